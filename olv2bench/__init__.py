@@ -1,0 +1,33 @@
+"""olv2bench: the OpenLane-V2 lane-topology metrics, exact and fast.
+
+>>> import olv2bench
+>>> gt = olv2bench.load_ground_truth("gt.pkl")          # doctest: +SKIP
+>>> pred = olv2bench.load_predictions("pred.pkl")       # doctest: +SKIP
+>>> olv2bench.evaluate(gt, pred, protocol="v1.0")["OLS"]  # doctest: +SKIP
+"""
+
+from ._version import __version__
+from .adapters import load_ground_truth, load_predictions
+from .config import EvalConfig, Metric, Protocol, TieOrder
+from .dataset import GroundTruth, Predictions
+from .errors import InputError
+from .evaluator import Evaluator, OLV2BenchWarning, evaluate, evaluate_protocols
+from .result import Result
+
+__all__ = [
+    "__version__",
+    "load_ground_truth",
+    "load_predictions",
+    "evaluate",
+    "evaluate_protocols",
+    "Evaluator",
+    "Result",
+    "EvalConfig",
+    "Metric",
+    "Protocol",
+    "TieOrder",
+    "GroundTruth",
+    "Predictions",
+    "InputError",
+    "OLV2BenchWarning",
+]

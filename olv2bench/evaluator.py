@@ -1,0 +1,279 @@
+"""The public engine: :func:`evaluate` (one shot) and :class:`Evaluator` (streamed).
+
+Both run the same stages — validate frames, :func:`~olv2bench.evidence.frame_evidence`
+per frame, :func:`~olv2bench.aggregate.aggregate` over the evidence — so a
+stream, a batch or a merge of evaluators gives exactly the one-shot numbers
+when frames arrive in the same order.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+
+from ._version import __version__
+from .aggregate import aggregate
+from .config import EvalConfig, Protocol
+from .dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
+from .errors import InputError
+from .evidence import FrameEvidence, frame_evidence
+from .frames import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
+from .kitsort import TieOrder
+from .result import Result
+
+__all__ = ["Evaluator", "evaluate", "evaluate_protocols", "OLV2BenchWarning"]
+
+log = logging.getLogger(__name__)
+
+
+class OLV2BenchWarning(UserWarning):
+    """A condition that changes how a number should be read."""
+
+
+def _config(protocol: Union[str, Protocol], tie_order: Union[str, TieOrder]) -> EvalConfig:
+    return EvalConfig(protocol=protocol, tie_order=tie_order)
+
+
+class Evaluator:
+    """Streamed evaluation with ``update`` / ``merge`` / ``compute`` / ``reset``.
+
+    Its state is the per-frame evidence (confidences, tp flags, matches and
+    topology APs), a few kilobytes a frame, so evaluators on several workers
+    can be merged and a result computed once.
+
+    Parameters
+    ----------
+    protocol : {"v1.1", "v1.0"}
+        TOP protocol version.
+    tie_order : {"kit", "stable"}
+        Order of tied confidences; ``"kit"`` reproduces the official kit.
+
+    Notes
+    -----
+    AP ranks all predictions of all frames together, so tied confidences in
+    *different* frames are ordered by where their frames stand in the
+    concatenation, as in the official kit. Feed frames in the ground truth's
+    order (and merge evaluators in that order) to reproduce its numbers
+    exactly; with ``tie_order="stable"`` ties follow that order too.
+
+    Examples
+    --------
+    >>> ev = Evaluator(protocol="v1.1")                    # doctest: +SKIP
+    >>> for token, gt, pred in batches:                    # doctest: +SKIP
+    ...     ev.update(token, gt["annotation"], pred)
+    >>> ev.compute()["OLS"]                                # doctest: +SKIP
+    """
+
+    def __init__(self, protocol: Union[str, Protocol] = "v1.1", tie_order: Union[str, TieOrder] = "kit") -> None:
+        self.config = _config(protocol, tie_order)
+        self._protocols: Tuple[Protocol, ...] = (self.config.protocol,)
+        self._evidence: List[FrameEvidence] = []
+        self._tokens: Dict[Token, int] = {}
+
+    def update(self, token: Any, gt: Union[Mapping[str, Any], Frame], pred: Union[Mapping[str, Any], Frame]) -> None:
+        """Add one frame.
+
+        Parameters
+        ----------
+        token : tuple of str
+            ``(split, segment_id, timestamp)``.
+        gt : dict or Frame
+            The frame's official ``annotation`` dict.
+        pred : dict or Frame
+            The frame's official ``predictions`` dict (arrays may be numpy
+            arrays, lists or CPU torch tensors).
+        """
+        tok = as_token(token)
+        if tok in self._tokens:
+            raise ValueError(f"frame {'/'.join(tok)} was already added; each frame counts once")
+        g = gt if isinstance(gt, Frame) else gt_frame(tok, gt)
+        p = pred if isinstance(pred, Frame) else pred_frame(tok, pred)
+        self._add(frame_evidence(g, p, self.config, self._protocols))
+
+    def _add(self, ev: FrameEvidence) -> None:
+        if ev.token in self._tokens:
+            raise ValueError(f"frame {'/'.join(ev.token)} was already added; each frame counts once")
+        self._tokens[ev.token] = len(self._evidence)
+        self._evidence.append(ev)
+
+    def merge(self, other: "Evaluator") -> "Evaluator":
+        """Append another evaluator's frames after this one's (returns self)."""
+        if not isinstance(other, Evaluator):
+            raise TypeError(f"other must be an Evaluator, got {type(other).__name__}")
+        if other.config != self.config:
+            raise ValueError(
+                f"cannot merge evaluators with different configurations: {self.config.to_dict()} "
+                f"vs {other.config.to_dict()}"
+            )
+        for ev in other._evidence:
+            self._add(ev)
+        return self
+
+    def reset(self) -> None:
+        """Forget every frame."""
+        self._evidence.clear()
+        self._tokens.clear()
+
+    def __len__(self) -> int:
+        return len(self._evidence)
+
+    def __getstate__(self) -> Dict[str, Any]:
+        return {"config": self.config, "evidence": self._evidence}
+
+    def __setstate__(self, state: Dict[str, Any]) -> None:
+        self.config = state["config"]
+        self._protocols = (self.config.protocol,)
+        self._evidence = []
+        self._tokens = {}
+        for ev in state["evidence"]:
+            self._add(ev)
+
+    def compute(self, submission: Optional[Mapping[str, Any]] = None) -> Result:
+        """The metrics over every frame added so far."""
+        return _result(self._evidence, self.config, submission or {})
+
+
+def _result(evidence: Sequence[FrameEvidence], config: EvalConfig, submission: Mapping[str, Any]) -> Result:
+    agg = aggregate(evidence, config)
+    for w in agg.warnings:
+        warnings.warn(w, OLV2BenchWarning, stacklevel=3)
+    return Result(
+        config=config,
+        metrics=agg.metrics,
+        lane_ap=agg.lane_ap,
+        attribute_ap=agg.attribute_ap,
+        counts=agg.counts,
+        ties=agg.ties,
+        top_vertices=agg.top_vertices,
+        warnings=agg.warnings,
+        submission=dict(submission),
+        version=__version__,
+    )
+
+
+def _as_ground_truth(gt: Any) -> GroundTruth:
+    if isinstance(gt, GroundTruth):
+        return gt
+    if isinstance(gt, (str, os.PathLike)):
+        from .adapters import load_ground_truth
+
+        return load_ground_truth(gt)
+    return ground_truth_from_dict(gt, source="ground_truth")
+
+
+def _as_predictions(pred: Any) -> Predictions:
+    if isinstance(pred, Predictions):
+        return pred
+    if isinstance(pred, (str, os.PathLike)):
+        from .adapters import load_predictions
+
+        return load_predictions(pred)
+    return predictions_from_dict(pred, source="predictions")
+
+
+def pair_frames(
+    gt: GroundTruth, pred: Predictions, allow_missing_frames: bool = False
+) -> Iterable[Tuple[Frame, Frame]]:
+    """GT and predicted frames side by side, in GT order, after checking the sets.
+
+    Raises
+    ------
+    InputError
+        Predictions for frames the GT does not have; frames without a
+        prediction (unless ``allow_missing_frames``).
+    """
+    extra = [t for t in pred.frames if t not in gt.frames]
+    if extra:
+        raise InputError(
+            f"{len(extra)} predicted frame(s) are not in the ground truth ({gt.source}), e.g. "
+            + ", ".join("/".join(t) for t in extra[:3]),
+            source=pred.source,
+        )
+    missing = [t for t in gt.frames if t not in pred.frames]
+    if missing and not allow_missing_frames:
+        raise InputError(
+            f"{len(missing)} of {len(gt.frames)} ground-truth frame(s) have no prediction, e.g. "
+            + ", ".join("/".join(t) for t in missing[:3])
+            + " (use --allow-missing-frames / allow_missing_frames=True to score them as empty)",
+            source=pred.source,
+        )
+    if missing:
+        warnings.warn(
+            f"{len(missing)} of {len(gt.frames)} frames have no prediction and are scored as empty",
+            OLV2BenchWarning,
+            stacklevel=3,
+        )
+    for token, g in gt.frames.items():
+        p = pred.frames.get(token)
+        yield g, (p if p is not None else empty_pred_frame(token))
+
+
+def evaluate_protocols(
+    ground_truth: Any,
+    predictions: Any,
+    protocols: Sequence[Union[str, Protocol]] = ("v1.1",),
+    *,
+    tie_order: Union[str, TieOrder] = "kit",
+    allow_missing_frames: bool = False,
+    jobs: int = 1,
+) -> Dict[str, Result]:
+    """Score one prediction set under several protocols, sharing the geometry.
+
+    Returns
+    -------
+    dict of str to Result
+        Keyed by protocol version.
+    """
+    gt = _as_ground_truth(ground_truth)
+    pred = _as_predictions(predictions)
+    configs = [_config(p, tie_order) for p in protocols]
+    protos = tuple(c.protocol for c in configs)
+    pairs = list(pair_frames(gt, pred, allow_missing_frames))
+    from .parallel import evidence_for_pairs
+
+    evidence = evidence_for_pairs(pairs, configs[0], protos, jobs=jobs)
+    log.debug("scored %d frames", len(evidence))
+    out: Dict[str, Result] = {}
+    for cfg in configs:
+        out[cfg.protocol.value] = _result(evidence, cfg, pred.metadata)
+    return out
+
+
+def evaluate(
+    ground_truth: Any,
+    predictions: Any,
+    protocol: Union[str, Protocol] = "v1.1",
+    *,
+    tie_order: Union[str, TieOrder] = "kit",
+    allow_missing_frames: bool = False,
+    jobs: int = 1,
+) -> Result:
+    """Score a prediction set against ground truth.
+
+    Parameters
+    ----------
+    ground_truth : GroundTruth, path, or the official GT dict
+        ``{(split, segment_id, timestamp): {..., "annotation": {...}}}``.
+    predictions : Predictions, path, or the official submission dict
+        ``{"method": ..., "results": {token: {"predictions": {...}}}}``.
+    protocol : {"v1.1", "v1.0"}
+    tie_order : {"kit", "stable"}
+    allow_missing_frames : bool
+        Score GT frames without a prediction as empty predictions (warns).
+    jobs : int
+        Processes to spread frames over (results are identical).
+
+    Returns
+    -------
+    Result
+    """
+    return evaluate_protocols(
+        ground_truth,
+        predictions,
+        (protocol,),
+        tie_order=tie_order,
+        allow_missing_frames=allow_missing_frames,
+        jobs=jobs,
+    )[Protocol(protocol).value]

@@ -1,0 +1,177 @@
+"""Per-frame evidence: everything aggregation needs, and nothing more.
+
+:func:`frame_evidence` runs geometry and matching on one frame and keeps the
+small result — confidences with tp flags at every threshold, the matches, the
+GT counts and the frame's topology APs — so that AP, TOP and OLS (and the
+bootstrap of the leaderboard) never need the geometry again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Dict, Optional, Sequence, Tuple
+
+import numpy as np
+
+from . import geometry, kitsort
+from .config import NUM_ATTRIBUTES, EvalConfig, Protocol
+from .frames import Frame, Token
+from .matching import greedy_match
+from .topology import VertexAPs, frame_topology
+
+__all__ = ["FrameEvidence", "frame_evidence", "kit_order"]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FrameEvidence:
+    """What one frame contributes to every metric.
+
+    Attributes
+    ----------
+    token : tuple of str
+    n_gt_lanes, n_gt_te : int
+    lane_conf : numpy.ndarray of float64, shape (P,)
+    lane_tp : numpy.ndarray of bool, shape (n_thresholds, P)
+    lane_match : numpy.ndarray of int64, shape (n_thresholds, P)
+        Matched GT lane where ``lane_tp``.
+    te_conf : numpy.ndarray of float64, shape (Q,)
+    te_attr : numpy.ndarray of int64, shape (Q,)
+    te_tp : numpy.ndarray of bool, shape (Q,)
+        Matches at the traffic threshold without attribute filter.
+    te_match : numpy.ndarray of int64, shape (Q,)
+    te_tp_attr : numpy.ndarray of bool, shape (Q,)
+        Matches when only elements of the prediction's own attribute count.
+    gt_attr_counts : numpy.ndarray of int64, shape (13,)
+    top : dict
+        ``{protocol: (TOP_ll APs, TOP_lt APs)}`` as ``(sum, count, nontrivial)``.
+    te_nan_columns : int
+        Predictions whose distance column holds NaN (float16 area overflow).
+    """
+
+    token: Token
+    n_gt_lanes: int
+    n_gt_te: int
+    lane_conf: np.ndarray
+    lane_tp: np.ndarray
+    lane_match: np.ndarray
+    te_conf: np.ndarray
+    te_attr: np.ndarray
+    te_tp: np.ndarray
+    te_match: np.ndarray
+    te_tp_attr: np.ndarray
+    gt_attr_counts: np.ndarray
+    top: Dict[Protocol, Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]]
+    te_nan_columns: int = 0
+
+
+def kit_order(conf: np.ndarray, tie_order) -> np.ndarray:
+    """Visiting order ``argsort(-conf)`` in the chosen tie order."""
+    return kitsort.argsort(-np.asarray(conf, dtype=np.float64), tie_order)
+
+
+def frame_evidence(
+    gt: Frame,
+    pred: Frame,
+    config: EvalConfig,
+    protocols: Sequence[Protocol],
+    lane_dist: Optional[np.ndarray] = None,
+) -> FrameEvidence:
+    """Compute one frame's evidence.
+
+    Parameters
+    ----------
+    gt, pred : Frame
+        Validated ground truth and predictions of the same token.
+    config : EvalConfig
+    protocols : sequence of Protocol
+        TOP evidence is kept for each of these.
+    lane_dist : numpy.ndarray, shape (G, P), optional
+        A precomputed lane distance matrix (the batched geometry path).
+    """
+    tie = config.tie_order
+    if lane_dist is None:
+        relax = geometry.ego_relaxation(gt.lane_points)
+        lane_dist = geometry.lane_distance_matrix(
+            gt.lane_points, pred.lane_points, relax, config.chamfer_prefilter_m, config.sentinel_distance_m
+        )
+    lane_conf = pred.lane_conf
+    lane_order = kit_order(lane_conf, tie)
+    tps, matches = [], []
+    for t in config.lane_thresholds_m:
+        tp, m = greedy_match(lane_dist, lane_order, t)
+        tps.append(tp)
+        matches.append(m)
+    P = len(lane_conf)
+    lane_tp = np.stack(tps) if tps else np.zeros((0, P), bool)
+    lane_match = np.stack(matches) if matches else np.zeros((0, P), np.int64)
+
+    te_dist = geometry.te_distance_matrix(gt.te_boxes, gt.te_box_rank, pred.te_boxes, pred.te_box_rank)
+    te_conf = pred.te_conf
+    te_order = kit_order(te_conf, tie)
+    thr = config.te_iou_distance_threshold
+    te_tp, te_match = greedy_match(te_dist, te_order, thr)
+    nan_cols = int(np.isnan(te_dist).any(axis=0).sum()) if te_dist.size else 0
+
+    # Per attribute: GT and predictions filtered alike, matched on their own.
+    te_tp_attr = np.zeros(len(te_conf), dtype=bool)
+    present = np.unique(pred.te_attr)
+    for a in present.tolist():
+        pm = np.flatnonzero(pred.te_attr == a)
+        gm = np.flatnonzero(gt.te_attr == a)
+        if gm.size == 0:
+            continue
+        sub = te_dist[np.ix_(gm, pm)]
+        order = kit_order(te_conf[pm], tie)
+        tp_a, _ = greedy_match(sub, order, thr)
+        te_tp_attr[pm] = tp_a
+    gt_attr_counts = np.bincount(gt.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64)
+
+    top = {}
+    for proto in protocols:
+        ll, lt = frame_topology(
+            Protocol(proto),
+            gt.topology_lclc,
+            gt.topology_lcte,
+            pred.topology_lclc,
+            pred.topology_lcte,
+            lane_conf,
+            lane_order,
+            tps,
+            matches,
+            gt.num_lanes,
+            te_conf,
+            te_order,
+            te_tp,
+            te_match,
+            gt.num_elements,
+            config.edge_confidence_threshold,
+            tie,
+        )
+        top[Protocol(proto)] = (ll.as_tuple(), lt.as_tuple())
+
+    return FrameEvidence(
+        token=gt.token,
+        n_gt_lanes=gt.num_lanes,
+        n_gt_te=gt.num_elements,
+        lane_conf=lane_conf,
+        lane_tp=lane_tp,
+        lane_match=lane_match,
+        te_conf=te_conf,
+        te_attr=pred.te_attr,
+        te_tp=te_tp,
+        te_match=te_match,
+        te_tp_attr=te_tp_attr,
+        gt_attr_counts=gt_attr_counts,
+        top=top,
+        te_nan_columns=nan_cols,
+    )
+
+
+def combine_top(evidence: Sequence[FrameEvidence], protocol: Protocol) -> Tuple[VertexAPs, VertexAPs]:
+    """Sum the topology APs of many frames (order-independent)."""
+    ll, lt = VertexAPs(), VertexAPs()
+    for ev in evidence:
+        a, b = ev.top[protocol]
+        ll.add(VertexAPs(*a))
+        lt.add(VertexAPs(*b))
+    return ll, lt

@@ -1,0 +1,272 @@
+"""Typed frames, validated once at the boundary.
+
+A :class:`Frame` holds one frame of ground truth (``confidence`` fields are
+``None``) or of predictions. :func:`gt_frame` and :func:`pred_frame` turn the
+official per-frame dicts (``annotation`` and ``predictions``) into frames and
+raise :class:`~olv2bench.errors.InputError` naming the field on bad input.
+Arrays may be numpy arrays or anything ``numpy.asarray`` accepts (CPU torch
+tensors included); torch is never imported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .config import NUM_ATTRIBUTES
+from .errors import InputError
+
+__all__ = ["Token", "Frame", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
+
+Token = Tuple[str, str, str]
+
+#: Precision rank of a float dtype, as used to emulate the kit's scalar maths.
+DTYPE_RANK = {np.dtype(np.float16): 0, np.dtype(np.float32): 1, np.dtype(np.float64): 2}
+
+_FRAME_KEYS = ("lane_centerline", "traffic_element", "topology_lclc", "topology_lcte")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Frame:
+    """One frame of lanes, traffic elements and topology.
+
+    Attributes
+    ----------
+    token : tuple of str
+        ``(split, segment_id, timestamp)``.
+    lane_points : tuple of numpy.ndarray, each of shape (n_i, 3)
+        Lane centerlines in metres, ego frame, in their given dtype.
+    lane_conf : numpy.ndarray of float64, shape (L,), or None
+        Lane confidences (None for ground truth).
+    te_boxes : numpy.ndarray of float64, shape (T, 2, 2)
+        Traffic-element corners ``[[x1, y1], [x2, y2]]`` in pixels.
+    te_box_rank : numpy.ndarray of int8, shape (T,)
+        Precision of each given box: 0 float16, 1 float32, 2 float64.
+    te_attr : numpy.ndarray of int64, shape (T,)
+        Attribute codes 0..12.
+    te_conf : numpy.ndarray of float64, shape (T,), or None
+    topology_lclc : numpy.ndarray of float64, shape (L, L)
+    topology_lcte : numpy.ndarray of float64, shape (L, T)
+    lane_ids, te_ids, te_category : tuple
+        Carried, not scored.
+    """
+
+    token: Token
+    lane_points: Tuple[np.ndarray, ...]
+    lane_conf: Optional[np.ndarray]
+    te_boxes: np.ndarray
+    te_box_rank: np.ndarray
+    te_attr: np.ndarray
+    te_conf: Optional[np.ndarray]
+    topology_lclc: np.ndarray
+    topology_lcte: np.ndarray
+    lane_ids: Tuple[Any, ...] = ()
+    te_ids: Tuple[Any, ...] = ()
+    te_category: Tuple[Any, ...] = ()
+
+    @property
+    def num_lanes(self) -> int:
+        return len(self.lane_points)
+
+    @property
+    def num_elements(self) -> int:
+        return len(self.te_attr)
+
+
+def as_token(token: Any, *, source: Optional[str] = None) -> Token:
+    """Normalise a frame token to a tuple of three strings."""
+    if isinstance(token, (tuple, list)) and len(token) == 3:
+        return tuple(str(t) for t in token)  # type: ignore[return-value]
+    raise InputError(
+        f"a frame token must be (split, segment_id, timestamp), got {token!r}", source=source
+    )
+
+
+def _array(value: Any, field: str, *, numeric: bool = True) -> np.ndarray:
+    try:
+        arr = np.asarray(value)
+    except Exception as exc:  # array-likes may raise anything
+        raise InputError(f"cannot be read as an array ({exc})", field=field) from None
+    if numeric and not (arr.dtype.kind in "fiub"):
+        raise InputError(f"expected numbers, got an array of dtype {arr.dtype}", field=field)
+    return arr
+
+
+def _scalar(value: Any, field: str) -> float:
+    arr = _array(value, field)
+    if arr.size != 1:
+        raise InputError(f"expected one number, got shape {arr.shape}", field=field)
+    out = float(arr.reshape(()))
+    if not np.isfinite(out):
+        raise InputError(f"must be finite, got {out}", field=field)
+    return out
+
+
+def _items(container: Mapping[str, Any], key: str) -> Sequence[Any]:
+    if key not in container:
+        raise InputError("missing", field=key)
+    items = container[key]
+    if not isinstance(items, (list, tuple)):
+        raise InputError(f"expected a list, got {type(items).__name__}", field=key)
+    return items
+
+
+def _instance(item: Any, field: str, keys: Sequence[str]) -> Mapping[str, Any]:
+    if not isinstance(item, Mapping):
+        raise InputError(f"expected a dict, got {type(item).__name__}", field=field)
+    for k in keys:
+        if k not in item:
+            raise InputError(f"missing key {k!r}", field=field)
+    return item
+
+
+def _lane_points(value: Any, field: str) -> np.ndarray:
+    pts = _array(value, field)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 1:
+        raise InputError(f"expected an array of shape (n, 3) with n >= 1, got shape {pts.shape}", field=field)
+    if pts.dtype not in DTYPE_RANK:
+        pts = pts.astype(np.float64)
+    if not np.isfinite(pts).all():
+        raise InputError("coordinates must be finite (found NaN or inf)", field=field)
+    return pts
+
+
+def _box(value: Any, field: str) -> Tuple[np.ndarray, int]:
+    box = _array(value, field)
+    if box.shape != (2, 2):
+        raise InputError(f"expected an array of shape (2, 2), got shape {box.shape}", field=field)
+    rank = DTYPE_RANK.get(box.dtype, 2)
+    box64 = box.astype(np.float64)
+    if not np.isfinite(box64).all():
+        raise InputError("corners must be finite (found NaN or inf)", field=field)
+    return box64, rank
+
+
+def _attribute(value: Any, field: str) -> int:
+    arr = _array(value, field)
+    if arr.size != 1:
+        raise InputError(f"expected one integer, got shape {arr.shape}", field=field)
+    a = arr.reshape(())
+    if not np.isfinite(float(a)) or float(a) != int(a) or not 0 <= int(a) < NUM_ATTRIBUTES:
+        raise InputError(f"expected an integer 0..{NUM_ATTRIBUTES - 1}, got {a!r}", field=field)
+    return int(a)
+
+
+def _matrix(container: Mapping[str, Any], key: str, shape: Tuple[int, int], *, binary: bool) -> np.ndarray:
+    if key not in container:
+        raise InputError("missing", field=key)
+    mat = _array(container[key], key)
+    if mat.size == 0 and 0 in shape:
+        return np.zeros(shape, dtype=np.float64)
+    if mat.shape != shape:
+        raise InputError(f"expected shape {shape}, got {mat.shape}", field=key)
+    mat = mat.astype(np.float64)
+    if not np.isfinite(mat).all():
+        raise InputError("entries must be finite (found NaN or inf)", field=key)
+    if binary and not np.isin(mat, (0.0, 1.0)).all():
+        raise InputError("ground-truth topology must hold only 0 and 1", field=key)
+    return mat
+
+
+def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
+    what = "predictions" if predictions else "annotation"
+    if not isinstance(data, Mapping):
+        raise InputError(f"expected the {what} dict, got {type(data).__name__}", token=token)
+    try:
+        for k in _FRAME_KEYS:
+            if k not in data:
+                raise InputError("missing", field=k)
+        lane_keys = ("id", "points", "confidence") if predictions else ("id", "points")
+        te_keys = ("id", "attribute", "points", "confidence") if predictions else ("id", "attribute", "points")
+
+        lanes = _items(data, "lane_centerline")
+        lane_points, lane_ids, lane_conf = [], [], []
+        for i, item in enumerate(lanes):
+            field = f"lane_centerline[{i}]"
+            inst = _instance(item, field, lane_keys)
+            lane_points.append(_lane_points(inst["points"], field + ".points"))
+            lane_ids.append(inst["id"])
+            if predictions:
+                lane_conf.append(_scalar(inst["confidence"], field + ".confidence"))
+
+        elements = _items(data, "traffic_element")
+        boxes, ranks, attrs, te_ids, te_conf, cats = [], [], [], [], [], []
+        for i, item in enumerate(elements):
+            field = f"traffic_element[{i}]"
+            inst = _instance(item, field, te_keys)
+            box, rank = _box(inst["points"], field + ".points")
+            boxes.append(box)
+            ranks.append(rank)
+            attrs.append(_attribute(inst["attribute"], field + ".attribute"))
+            te_ids.append(inst["id"])
+            cats.append(inst.get("category"))
+            if predictions:
+                te_conf.append(_scalar(inst["confidence"], field + ".confidence"))
+
+        if predictions:
+            seen = {}
+            for kind, ids in (("lane_centerline", lane_ids), ("traffic_element", te_ids)):
+                for i, ident in enumerate(ids):
+                    key = _hashable(ident)
+                    if key in seen:
+                        raise InputError(
+                            f"id {ident!r} is used twice in this frame (also at {seen[key]})",
+                            field=f"{kind}[{i}].id",
+                        )
+                    seen[key] = f"{kind}[{i}]"
+
+        L, T = len(lane_points), len(boxes)
+        lclc = _matrix(data, "topology_lclc", (L, L), binary=not predictions)
+        lcte = _matrix(data, "topology_lcte", (L, T), binary=not predictions)
+    except InputError as err:
+        raise err.located(token=token) from None
+
+    return Frame(
+        token=token,
+        lane_points=tuple(lane_points),
+        lane_conf=np.asarray(lane_conf, dtype=np.float64) if predictions else None,
+        te_boxes=np.asarray(boxes, dtype=np.float64).reshape(T, 2, 2),
+        te_box_rank=np.asarray(ranks, dtype=np.int8),
+        te_attr=np.asarray(attrs, dtype=np.int64),
+        te_conf=np.asarray(te_conf, dtype=np.float64) if predictions else None,
+        topology_lclc=lclc,
+        topology_lcte=lcte,
+        lane_ids=tuple(lane_ids),
+        te_ids=tuple(te_ids),
+        te_category=tuple(cats),
+    )
+
+
+def _hashable(ident: Any) -> Any:
+    try:
+        hash(ident)
+        return ident.item() if isinstance(ident, np.generic) else ident
+    except TypeError:
+        return repr(ident)
+
+
+def gt_frame(token: Any, annotation: Any) -> Frame:
+    """Validate one ground-truth ``annotation`` dict into a :class:`Frame`."""
+    return _build(annotation, as_token(token), predictions=False)
+
+
+def pred_frame(token: Any, predictions: Any) -> Frame:
+    """Validate one ``predictions`` dict into a :class:`Frame`."""
+    return _build(predictions, as_token(token), predictions=True)
+
+
+def empty_pred_frame(token: Token) -> Frame:
+    """The frame scored for a missing prediction (with ``allow_missing_frames``)."""
+    return Frame(
+        token=token,
+        lane_points=(),
+        lane_conf=np.zeros(0),
+        te_boxes=np.zeros((0, 2, 2)),
+        te_box_rank=np.zeros(0, np.int8),
+        te_attr=np.zeros(0, np.int64),
+        te_conf=np.zeros(0),
+        topology_lclc=np.zeros((0, 0)),
+        topology_lcte=np.zeros((0, 0)),
+    )

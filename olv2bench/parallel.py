@@ -1,0 +1,44 @@
+"""Frame evidence for many frames, in one process or spread over several."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+from typing import List, Sequence, Tuple
+
+from .config import EvalConfig, Protocol
+from .evidence import FrameEvidence, frame_evidence
+from .frames import Frame
+
+__all__ = ["evidence_for_pairs"]
+
+
+def _chunk_evidence(args: Tuple[Sequence[Tuple[Frame, Frame]], EvalConfig, Tuple[Protocol, ...]]) -> List[FrameEvidence]:
+    pairs, config, protocols = args
+    return [frame_evidence(g, p, config, protocols) for g, p in pairs]
+
+
+def evidence_for_pairs(
+    pairs: Sequence[Tuple[Frame, Frame]],
+    config: EvalConfig,
+    protocols: Tuple[Protocol, ...],
+    jobs: int = 1,
+) -> List[FrameEvidence]:
+    """Evidence of every ``(gt, pred)`` pair, in the order given.
+
+    With ``jobs > 1`` the frames are cut into contiguous chunks scored by
+    worker processes; the evidence of a frame does not depend on any other
+    frame, so the result is identical to ``jobs=1``.
+    """
+    if not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
+    if jobs == 1 or len(pairs) < 2:
+        return _chunk_evidence((pairs, config, protocols))
+    n_chunks = min(len(pairs), jobs * 4)
+    size = -(-len(pairs) // n_chunks)
+    chunks = [pairs[i : i + size] for i in range(0, len(pairs), size)]
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        parts = list(pool.map(_chunk_evidence, [(c, config, protocols) for c in chunks]))
+    return [ev for part in parts for ev in part]
