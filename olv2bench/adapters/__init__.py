@@ -1,5 +1,58 @@
-"""Adapters: files in the formats users have, to validated frames."""
+"""Adapters: files in the formats users have, to validated frames.
 
+:func:`open_ground_truth` and :func:`open_predictions` choose the reader by
+what the path is: a ``.pkl`` / ``.pickle`` file (the official formats), a
+``.parquet`` file (olv2bench's columnar format), or, for ground truth, a
+folder of the dataset's JSON tree.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+from ..dataset import GroundTruth, Predictions
+from ..errors import InputError
 from .pickle_io import load_ground_truth, load_predictions, restricted_load
 
-__all__ = ["load_ground_truth", "load_predictions", "restricted_load"]
+__all__ = ["load_ground_truth", "load_predictions", "restricted_load", "open_ground_truth", "open_predictions"]
+
+_PICKLE = (".pkl", ".pickle")
+_PARQUET = (".parquet", ".pq")
+
+
+def open_ground_truth(path, split: Optional[str] = None, point_interval: Optional[int] = None) -> GroundTruth:
+    """Read ground truth from a pickle, a Parquet file or a JSON tree."""
+    source = os.fspath(path)
+    if os.path.isdir(source):
+        from .json_tree import load_json_tree
+
+        return load_json_tree(source, split=split, point_interval=point_interval)
+    low = source.lower()
+    if low.endswith(_PARQUET):
+        from .parquet_io import read_ground_truth
+
+        return read_ground_truth(source)
+    if low.endswith(_PICKLE):
+        return load_ground_truth(source)
+    if not os.path.exists(source):
+        raise InputError("no such file or folder", source=source)
+    raise InputError(
+        "unknown ground-truth format: expected a .pkl/.pickle file, a .parquet file or a JSON-tree folder",
+        source=source,
+    )
+
+
+def open_predictions(path) -> Predictions:
+    """Read predictions from a submission pickle or a Parquet file."""
+    source = os.fspath(path)
+    low = source.lower()
+    if low.endswith(_PARQUET):
+        from .parquet_io import read_predictions
+
+        return read_predictions(source)
+    if low.endswith(_PICKLE):
+        return load_predictions(source)
+    if not os.path.exists(source):
+        raise InputError("no such file", source=source)
+    raise InputError("unknown prediction format: expected a .pkl/.pickle or a .parquet file", source=source)

@@ -1,0 +1,99 @@
+"""The ``olv2bench`` command line. The only module that prints."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import warnings
+from typing import Any, Dict, List, Optional, Sequence
+
+from ._version import __version__
+from .errors import InputError
+from .report import format_table
+
+__all__ = ["main"]
+
+EXIT_OK, EXIT_REGRESSION, EXIT_INPUT = 0, 1, 2
+EXIT_INTERNAL = 3
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="olv2bench",
+        description="The OpenLane-V2 lane-topology metrics (DET_l, DET_t, TOP_ll, TOP_lt, OLS), exact and fast.",
+    )
+    parser.add_argument("--version", action="version", version=f"olv2bench {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    score = sub.add_parser("score", help="score predictions against ground truth")
+    score.add_argument("pred", metavar="PRED", help="predictions: submission pickle (.pkl) or Parquet (.parquet)")
+    score.add_argument("gt", metavar="GT", help="ground truth: GT pickle, Parquet, or the dataset's JSON folder")
+    score.add_argument("--protocol", choices=("v1.0", "v1.1", "both"), default="v1.1",
+                       help="TOP protocol: v1.0 (SMERF era), v1.1 (current leaderboard; default), or both")
+    score.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    score.add_argument("--allow-missing-frames", action="store_true",
+                       help="score GT frames without a prediction as empty predictions (warns)")
+    score.add_argument("--tie-order", choices=("kit", "stable"), default="kit",
+                       help="order of tied confidences: as the official kit (default) or input order")
+    score.add_argument("--jobs", type=int, default=1, metavar="N", help="processes to spread frames over (default 1)")
+    score.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
+    score.add_argument("--point-interval", type=int, default=None, metavar="N",
+                       help="keep every N-th GT lane point from a JSON tree (default: 20 for val/test, 1 for train)")
+    return parser
+
+
+def _score(args: argparse.Namespace) -> int:
+    from .adapters import open_ground_truth, open_predictions
+    from .evaluator import evaluate_protocols
+
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be a positive integer, got {args.jobs}")
+    gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval)
+    pred = open_predictions(args.pred)
+    protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
+    results = evaluate_protocols(
+        gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs
+    )
+    if args.json:
+        if args.protocol == "both":
+            payload: Dict[str, Any] = {p: r.to_dict() for p, r in results.items()}
+        else:
+            payload = results[args.protocol].to_dict()
+        sys.stdout.write(json.dumps(payload, indent=2) + "\n")
+    else:
+        sys.stdout.write(format_table(list(results.values())) + "\n")
+    return EXIT_OK
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    sys.stderr.write(f"olv2bench: warning: {message}\n")
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the command line; returns the exit code."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="olv2bench: %(message)s")
+    warnings.showwarning = _show_warning
+    handlers = {"score": _score}
+    try:
+        return handlers[args.command](args)
+    except InputError as err:
+        sys.stderr.write(f"olv2bench: error: {err}\n")
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        sys.stderr.write("olv2bench: interrupted\n")
+        return 130
+    except Exception as exc:  # never a traceback for users; --debug shows it
+        if args.debug:
+            raise
+        sys.stderr.write(f"olv2bench: internal error: {type(exc).__name__}: {exc} (rerun with --debug for details)\n")
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
