@@ -70,16 +70,32 @@ def iou_distance(gt: np.ndarray, pred: np.ndarray) -> float:
     bxmax = min(pred[1][0], gt[1][0])
     bymax = min(pred[1][1], gt[1][1])
     zero = np.float64(0)  # a Python 0 promoted numpy < 2 scalars to float64
-    w = bxmax - bxmin
-    h = bymax - bymin
-    inter = (w if not zero > w else zero) * (h if not zero > h else zero)
-    union = (pred[1][0] - pred[0][0]) * (pred[1][1] - pred[0][1]) + (gt[1][0] - gt[0][0]) * (gt[1][1] - gt[0][1]) - inter
     with np.errstate(all="ignore"):
+        w = bxmax - bxmin
+        h = bymax - bymin
+        inter = (w if not zero > w else zero) * (h if not zero > h else zero)
+        p_area = (pred[1][0] - pred[0][0]) * (pred[1][1] - pred[0][1])
+        g_area = (gt[1][0] - gt[0][0]) * (gt[1][1] - gt[0][1])
+        union = p_area + g_area - inter
         return float(np.float64(1) - np.float64(inter / union))
 
 
 def _relaxation(points: np.ndarray) -> float:
-    ego = min(float(np.linalg.norm(p)) for p in points)
+    """``max(0.5, 1 - 0.005 e)``, ``e`` the smallest point norm in the lane's dtype.
+
+    The kit's norm goes through BLAS, whose float32 summation order (and use
+    of FMA) depends on the build; the squares are summed here in float32, in
+    order, which agrees with it to the last bit or one ulp (1e-9 in ``r``).
+    """
+    if points.dtype == np.float64:
+        ego = min(math.sqrt(sum(float(x) ** 2 for x in p)) for p in points)
+    else:
+        norms = []
+        for p in points:
+            x, y, z = (np.float32(v) for v in p)
+            sq = np.float32(np.float32(np.float32(x * x) + np.float32(y * y)) + np.float32(z * z))
+            norms.append(float(np.sqrt(sq.astype(points.dtype))))
+        ego = min(norms)
     return max(0.5, 1.0 - 5e-3 * ego)
 
 

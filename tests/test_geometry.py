@@ -1,0 +1,86 @@
+"""Distances: the vectorised geometry against similaritymeasures and the slow reference."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
+
+from olv2bench import geometry, reference
+
+similaritymeasures = pytest.importorskip("similaritymeasures")
+
+curves = st.integers(1, 14).flatmap(
+    lambda n: hnp.arrays(np.float64, (n, 3), elements=st.floats(-30, 30, allow_nan=False, width=32))
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(curves, curves)
+def test_frechet_matches_similaritymeasures_and_reference(a, b):
+    oracle = similaritymeasures.frechet_dist(b, a, p=2)
+    slow = reference.frechet(a, b)
+    c = np.sqrt(((b[:, None, :] - a[None, :, :]) ** 2).sum(-1))[None]
+    fast = geometry.discrete_frechet(c)[0]
+    assert slow == pytest.approx(oracle, rel=1e-12, abs=1e-12)
+    assert fast == pytest.approx(oracle, rel=1e-12, abs=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(curves.filter(lambda x: len(x) >= 2), min_size=1, max_size=4),
+       st.lists(curves, min_size=1, max_size=5), st.floats(0, 2))
+def test_lane_matrix_matches_reference(gts, preds, shift):
+    gts = [g.astype(np.float32) for g in gts]
+    preds = [p.astype(np.float32) for p in preds] + [gts[0] + np.float32(shift)]
+    r = geometry.ego_relaxation(gts)
+    fast = geometry.lane_distance_matrix(gts, preds, r)
+    for i, g in enumerate(gts):
+        ri = reference._relaxation(g)
+        assert r[i] == pytest.approx(ri, rel=1e-7)
+        for j, p in enumerate(preds):
+            slow = reference.frechet(g, p) * ri if reference.chamfer(g, p) * ri < 3.0 else 1024.0
+            if slow < 3.0 or fast[i, j] < 3.0:
+                assert fast[i, j] == pytest.approx(slow, rel=1e-9)
+            else:  # both too far to match at any threshold
+                assert fast[i, j] >= 3.0 and slow >= 3.0
+
+
+def test_closed_loop_gt_drops_its_repeated_point_for_the_prefilter():
+    t = np.linspace(0, 2 * np.pi, 11)
+    loop = np.column_stack([5 * np.cos(t), 5 * np.sin(t), np.zeros(11)]).astype(np.float32)
+    loop[-1] = loop[0]
+    pred = loop + np.float32(0.3)
+    r = geometry.ego_relaxation([loop])
+    fast = geometry.lane_distance_matrix([loop], [pred], r)[0, 0]
+    assert fast == pytest.approx(reference.frechet(loop, pred) * reference._relaxation(loop))
+
+
+boxes = st.tuples(st.floats(0, 1900), st.floats(0, 1000), st.floats(1, 400), st.floats(1, 400)).map(
+    lambda b: np.array([[b[0], b[1]], [b[0] + b[2], b[1] + b[3]]])
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(boxes, min_size=1, max_size=4), st.lists(boxes, min_size=1, max_size=4),
+       st.sampled_from([np.float16, np.float32, np.float64]))
+def test_te_distance_matches_scalar_reference(gts, preds, pdtype):
+    g = np.stack(gts).astype(np.float32)
+    p = np.stack(preds).astype(pdtype)
+    rank = {np.float16: 0, np.float32: 1, np.float64: 2}[pdtype]
+    fast = geometry.te_distance_matrix(g.astype(np.float64), np.ones(len(g), int),
+                                       p.astype(np.float64), np.full(len(p), rank))
+    for i in range(len(g)):
+        for j in range(len(p)):
+            slow = reference.iou_distance(g[i], p[j])
+            if np.isnan(slow):
+                assert np.isnan(fast[i, j])
+            else:
+                assert fast[i, j] == slow
+
+
+def test_float16_area_overflow_gives_nan():
+    g = np.array([[[0.0, 0.0], [400.0, 400.0]]])
+    p = np.array([[[10.0, 10.0], [310.0, 310.0]]])  # inside: 90,000 px^2 > float16 max
+    d = geometry.te_distance_matrix(g, np.array([1]), p, np.array([0]))
+    assert np.isnan(d[0, 0])  # intersection and union both overflow: inf - inf
+    d32 = geometry.te_distance_matrix(g, np.array([1]), p, np.array([1]))
+    assert d32[0, 0] == pytest.approx(1 - 90000 / 160000)
