@@ -90,10 +90,7 @@ def frame_evidence(
     """
     tie = config.tie_order
     if lane_dist is None:
-        relax = geometry.ego_relaxation(gt.lane_points)
-        lane_dist = geometry.lane_distance_matrix(
-            gt.lane_points, pred.lane_points, relax, config.chamfer_prefilter_m, config.sentinel_distance_m
-        )
+        lane_dist = geometry.lane_distance_matrix(gt, pred, config.chamfer_prefilter_m, config.sentinel_distance_m)
     lane_conf = pred.lane_conf
     lane_order = kit_order(lane_conf, tie)
     tps, matches = [], []

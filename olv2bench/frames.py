@@ -24,6 +24,7 @@ Token = Tuple[str, str, str]
 
 #: Precision rank of a float dtype, as used to emulate the kit's scalar maths.
 DTYPE_RANK = {np.dtype(np.float16): 0, np.dtype(np.float32): 1, np.dtype(np.float64): 2}
+RANK_DTYPE = {0: np.float16, 1: np.float32, 2: np.float64}
 
 _FRAME_KEYS = ("lane_centerline", "traffic_element", "topology_lclc", "topology_lcte")
 
@@ -36,8 +37,12 @@ class Frame:
     ----------
     token : tuple of str
         ``(split, segment_id, timestamp)``.
-    lane_points : tuple of numpy.ndarray, each of shape (n_i, 3)
-        Lane centerlines in metres, ego frame, in their given dtype.
+    lane_xyz : numpy.ndarray of float64, shape (N, 3)
+        The points of every lane, concatenated (metres, ego frame).
+    lane_offsets : numpy.ndarray of int64, shape (L + 1,)
+        Lane ``i`` is ``lane_xyz[lane_offsets[i]:lane_offsets[i + 1]]``.
+    lane_rank : numpy.ndarray of int8, shape (L,)
+        Precision each lane was given in: 0 float16, 1 float32, 2 float64.
     lane_conf : numpy.ndarray of float64, shape (L,), or None
         Lane confidences (None for ground truth).
     te_boxes : numpy.ndarray of float64, shape (T, 2, 2)
@@ -54,7 +59,9 @@ class Frame:
     """
 
     token: Token
-    lane_points: Tuple[np.ndarray, ...]
+    lane_xyz: np.ndarray
+    lane_offsets: np.ndarray
+    lane_rank: np.ndarray
     lane_conf: Optional[np.ndarray]
     te_boxes: np.ndarray
     te_box_rank: np.ndarray
@@ -68,7 +75,15 @@ class Frame:
 
     @property
     def num_lanes(self) -> int:
-        return len(self.lane_points)
+        return len(self.lane_rank)
+
+    @property
+    def lane_points(self) -> Tuple[np.ndarray, ...]:
+        """Each lane's points in the dtype it was given in (exact: upcasts are exact)."""
+        o = self.lane_offsets
+        return tuple(
+            self.lane_xyz[o[i] : o[i + 1]].astype(RANK_DTYPE[int(self.lane_rank[i])]) for i in range(self.num_lanes)
+        )
 
     @property
     def num_elements(self) -> int:
@@ -122,10 +137,12 @@ def _instance(item: Any, field: str, keys: Sequence[str]) -> Mapping[str, Any]:
     return item
 
 
-def _lane_points(value: Any, field: str) -> np.ndarray:
+def _lane_points(value: Any, field: str, min_points: int) -> np.ndarray:
     pts = _array(value, field)
-    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 1:
-        raise InputError(f"expected an array of shape (n, 3) with n >= 1, got shape {pts.shape}", field=field)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < min_points:
+        raise InputError(
+            f"expected an array of shape (n, 3) with n >= {min_points}, got shape {pts.shape}", field=field
+        )
     if pts.dtype not in DTYPE_RANK:
         pts = pts.astype(np.float64)
     if not np.isfinite(pts).all():
@@ -186,7 +203,8 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
         for i, item in enumerate(lanes):
             field = f"lane_centerline[{i}]"
             inst = _instance(item, field, lane_keys)
-            lane_points.append(_lane_points(inst["points"], field + ".points"))
+            # A one-point GT lane has no Chamfer distance (the kit crashes on it).
+            lane_points.append(_lane_points(inst["points"], field + ".points", 1 if predictions else 2))
             lane_ids.append(inst["id"])
             if predictions:
                 lane_conf.append(_scalar(inst["confidence"], field + ".confidence"))
@@ -223,9 +241,13 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
     except InputError as err:
         raise err.located(token=token) from None
 
+    offsets = np.zeros(len(lane_points) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(p) for p in lane_points])
     return Frame(
         token=token,
-        lane_points=tuple(lane_points),
+        lane_xyz=np.concatenate(lane_points).astype(np.float64) if lane_points else np.zeros((0, 3)),
+        lane_offsets=offsets,
+        lane_rank=np.asarray([DTYPE_RANK[p.dtype] for p in lane_points], dtype=np.int8),
         lane_conf=np.asarray(lane_conf, dtype=np.float64) if predictions else None,
         te_boxes=np.asarray(boxes, dtype=np.float64).reshape(T, 2, 2),
         te_box_rank=np.asarray(ranks, dtype=np.int8),
@@ -261,7 +283,9 @@ def empty_pred_frame(token: Token) -> Frame:
     """The frame scored for a missing prediction (with ``allow_missing_frames``)."""
     return Frame(
         token=token,
-        lane_points=(),
+        lane_xyz=np.zeros((0, 3)),
+        lane_offsets=np.zeros(1, np.int64),
+        lane_rank=np.zeros(0, np.int8),
         lane_conf=np.zeros(0),
         te_boxes=np.zeros((0, 2, 2)),
         te_box_rank=np.zeros(0, np.int8),

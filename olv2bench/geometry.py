@@ -14,7 +14,7 @@ below it, so no number changes (see the spec).
 
 from __future__ import annotations
 
-from typing import Dict, List, Sequence, Tuple
+from typing import List
 
 import numpy as np
 
@@ -27,33 +27,41 @@ _MARGIN = 1e-9
 _CHUNK = 8192
 
 
-def ego_relaxation(lane_points: Sequence[np.ndarray]) -> np.ndarray:
+def ego_relaxation(xyz: np.ndarray, offsets: np.ndarray, rank: np.ndarray) -> np.ndarray:
     """Relaxation factor of each ground-truth lane.
 
-    The minimum distance to the ego origin is taken in the lane's own dtype,
-    as ``scipy.spatial.distance.euclidean`` does in the kit; the factor is
-    then computed in float64.
+    The minimum distance to the ego origin is taken in the lane's own dtype
+    (squares summed in float32 for float32 and float16 lanes, as numpy does);
+    the factor ``max(0.5, 1 - 0.005 e)`` is then computed in float64.
 
     Parameters
     ----------
-    lane_points : sequence of numpy.ndarray, each of shape (n_i, 3)
+    xyz : numpy.ndarray of float64, shape (N, 3)
+        Points of all lanes, concatenated.
+    offsets : numpy.ndarray of int, shape (G + 1,)
+    rank : numpy.ndarray of int, shape (G,)
+        0 float16, 1 float32, 2 float64.
 
     Returns
     -------
     numpy.ndarray of float64, shape (G,)
     """
-    out = np.empty(len(lane_points), dtype=np.float64)
-    for g, pts in enumerate(lane_points):
-        if pts.dtype == np.float64:
-            norms = np.sqrt(np.sum(pts * pts, axis=1))
-        else:
-            # float32 and float16 norms: squares summed in float32, then
-            # rounded to the lane's dtype and square-rooted there.
-            p32 = pts.astype(np.float32)
-            sq = (p32[:, 0] * p32[:, 0] + p32[:, 1] * p32[:, 1]) + p32[:, 2] * p32[:, 2]
-            norms = np.sqrt(sq.astype(pts.dtype))
-        out[g] = max(0.5, 1.0 - 5e-3 * float(norms.min()))
-    return out
+    G = len(rank)
+    if G == 0:
+        return np.zeros(0)
+    point_rank = np.repeat(np.asarray(rank), np.diff(offsets))
+    norms = np.sqrt(np.sum(xyz * xyz, axis=1))
+    low = point_rank < 2
+    if low.any():
+        p32 = xyz[low].astype(np.float32)
+        sq = (p32[:, 0] * p32[:, 0] + p32[:, 1] * p32[:, 1]) + p32[:, 2] * p32[:, 2]
+        half = point_rank[low] == 0
+        n32 = np.sqrt(sq).astype(np.float64)
+        if half.any():
+            n32[half] = np.sqrt(sq[half].astype(np.float16)).astype(np.float64)
+        norms[low] = n32
+    ego = np.minimum.reduceat(norms, np.asarray(offsets[:-1]))
+    return np.maximum(0.5, 1.0 - 5e-3 * ego)
 
 
 def discrete_frechet(c: np.ndarray) -> np.ndarray:
@@ -96,21 +104,12 @@ def _pair_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
     return np.sqrt((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2])
 
 
-def lane_distance_matrix(
-    gt_lanes: Sequence[np.ndarray],
-    pred_lanes: Sequence[np.ndarray],
-    relaxation: np.ndarray,
-    prefilter_m: float = 3.0,
-    sentinel: float = 1024.0,
-) -> np.ndarray:
-    """Relaxed Fréchet distances of every GT lane to every predicted lane.
+def lane_distance_matrix(gt, pred, prefilter_m: float = 3.0, sentinel: float = 1024.0) -> np.ndarray:
+    """Relaxed Fréchet distances of every GT lane of a frame to every predicted lane.
 
     Parameters
     ----------
-    gt_lanes : sequence of numpy.ndarray, each of shape (n_g, 3)
-    pred_lanes : sequence of numpy.ndarray, each of shape (m_p, 3)
-    relaxation : numpy.ndarray, shape (G,)
-        From :func:`ego_relaxation`.
+    gt, pred : Frame
     prefilter_m : float
         Pairs with relaxed Chamfer distance not below this keep ``sentinel``.
     sentinel : float
@@ -119,60 +118,94 @@ def lane_distance_matrix(
     -------
     numpy.ndarray of float64, shape (G, P)
     """
-    G, P = len(gt_lanes), len(pred_lanes)
-    out = np.full((G, P), sentinel, dtype=np.float64)
-    if G == 0 or P == 0:
-        return out
-    g64 = [np.asarray(x, dtype=np.float64) for x in gt_lanes]
-    p64 = [np.asarray(x, dtype=np.float64) for x in pred_lanes]
-    g_ends = np.stack([np.stack((x[0], x[-1])) for x in g64])  # (G, 2, 3)
-    p_ends = np.stack([np.stack((x[0], x[-1])) for x in p64])
-    d = g_ends[:, None, :, :] - p_ends[None, :, :, :]
-    bound = np.sqrt(np.max(np.sum(d * d, axis=-1), axis=-1))  # (G, P), <= Fréchet
+    return lane_distance_matrices([(gt, pred)], prefilter_m, sentinel)[0]
+
+
+def lane_distance_matrices(pairs, prefilter_m: float = 3.0, sentinel: float = 1024.0) -> List[np.ndarray]:
+    """:func:`lane_distance_matrix` of many frames, batching the pairs of all frames.
+
+    Parameters
+    ----------
+    pairs : sequence of (Frame, Frame)
+        Ground truth and predictions of each frame.
+
+    Returns
+    -------
+    list of numpy.ndarray, shape (G_f, P_f) each
+    """
+    outs = [np.full((g.num_lanes, p.num_lanes), sentinel, dtype=np.float64) for g, p in pairs]
     limit = prefilter_m * (1.0 + _MARGIN)
-    gi, pi = np.nonzero(relaxation[:, None] * bound < limit)
-    if gi.size == 0:
-        return out
-    g_n = np.array([len(x) for x in g64])
-    p_n = np.array([len(x) for x in p64])
-    closed = np.array([bool((x[0] == x[-1]).all()) for x in g64])
-    groups: Dict[Tuple[int, int], List[int]] = {}
-    keys = list(zip(g_n[gi].tolist(), p_n[pi].tolist()))
-    for idx, key in enumerate(keys):
-        groups.setdefault(key, []).append(idx)
-    for (n, m), members in groups.items():
-        sel = np.asarray(members)
-        for lo in range(0, len(sel), _CHUNK):
-            chunk = sel[lo : lo + _CHUNK]
-            cg, cp = gi[chunk], pi[chunk]
-            gt = np.stack([g64[g] for g in cg])
-            pr = np.stack([p64[p] for p in cp])
+    cand_f, cand_g, cand_p = [], [], []
+    relax = []
+    for f, (g, p) in enumerate(pairs):
+        r = ego_relaxation(g.lane_xyz, g.lane_offsets, g.lane_rank)
+        relax.append(r)
+        if g.num_lanes == 0 or p.num_lanes == 0:
+            continue
+        go, po = g.lane_offsets, p.lane_offsets
+        ends_g = np.stack((g.lane_xyz[go[:-1]], g.lane_xyz[go[1:] - 1]), axis=1)  # (G, 2, 3)
+        ends_p = np.stack((p.lane_xyz[po[:-1]], p.lane_xyz[po[1:] - 1]), axis=1)
+        d = ends_g[:, None] - ends_p[None]
+        bound = np.sqrt(np.max(np.sum(d * d, axis=-1), axis=-1))  # both ends are coupled: <= Fréchet
+        gi, pi = np.nonzero(r[:, None] * bound < limit)
+        cand_f.append(np.full(gi.size, f))
+        cand_g.append(gi)
+        cand_p.append(pi)
+    if not cand_f:
+        return outs
+    cf, cg, cp = np.concatenate(cand_f), np.concatenate(cand_g), np.concatenate(cand_p)
+    if cf.size == 0:
+        return outs
+    # Global views of every frame's lanes.
+    g_base = np.concatenate(([0], np.cumsum([g.num_lanes for g, _ in pairs])))
+    p_base = np.concatenate(([0], np.cumsum([p.num_lanes for _, p in pairs])))
+    g_xyz = np.concatenate([g.lane_xyz for g, _ in pairs])
+    p_xyz = np.concatenate([p.lane_xyz for _, p in pairs])
+    g_pt_base = np.concatenate(([0], np.cumsum([len(g.lane_xyz) for g, _ in pairs])))
+    p_pt_base = np.concatenate(([0], np.cumsum([len(p.lane_xyz) for _, p in pairs])))
+    g_start = np.concatenate([g.lane_offsets[:-1] + g_pt_base[f] for f, (g, _) in enumerate(pairs)])
+    p_start = np.concatenate([p.lane_offsets[:-1] + p_pt_base[f] for f, (_, p) in enumerate(pairs)])
+    g_len = np.concatenate([np.diff(g.lane_offsets) for g, _ in pairs])
+    p_len = np.concatenate([np.diff(p.lane_offsets) for _, p in pairs])
+    r_all = np.concatenate(relax)
+    closed_all = np.all(g_xyz[g_start] == g_xyz[g_start + g_len - 1], axis=1)
+
+    G_idx = g_base[cf] + cg
+    P_idx = p_base[cf] + cp
+    n_of, m_of = g_len[G_idx], p_len[P_idx]
+    key = n_of.astype(np.int64) * (int(m_of.max()) + 1) + m_of
+    order = np.argsort(key, kind="stable")
+    bounds = np.flatnonzero(np.diff(key[order])) + 1
+    for grp in np.split(order, bounds):
+        n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
+        for lo in range(0, len(grp), _CHUNK):
+            sel = grp[lo : lo + _CHUNK]
+            gt = g_xyz[g_start[G_idx[sel]][:, None] + np.arange(n)]
+            pr = p_xyz[p_start[P_idx[sel]][:, None] + np.arange(m)]
             c = _pair_distances(gt, pr)  # (K, m, n)
-            r = relaxation[cg]
-            # Relaxed Chamfer pre-filter, dropping a closed GT's repeated last point.
-            cl = closed[cg]
+            r = r_all[G_idx[sel]]
+            row_min = c.min(axis=2)  # (K, m): per predicted point
             col_min = c.min(axis=1)  # (K, n): per GT point
-            if cl.any() and n > 1:
-                cmask = np.where(cl[:, None, None], np.arange(n)[None, None, :] < n - 1, True)
-                c_ch = np.where(cmask, c, np.inf)
-                dist_pred = c_ch.min(axis=2).mean(axis=1)
-                n_eff = np.where(cl, n - 1, n)
-                dist_gt = np.where(cmask[:, 0, :], col_min, 0.0).sum(axis=1) / n_eff
-                dist_gt = np.where(cl, dist_gt, col_min.mean(axis=1))
+            closed = closed_all[G_idx[sel]]
+            if closed.any() and n > 1:
+                # A closed GT drops its repeated last point for the Chamfer pre-filter.
+                dist_pred = np.where(closed[:, None], c[:, :, : n - 1].min(axis=2), row_min).mean(axis=1)
+                dist_gt = np.where(closed, col_min[:, : n - 1].mean(axis=1), col_min.mean(axis=1))
             else:
-                dist_pred = c.min(axis=2).mean(axis=1)
+                dist_pred = row_min.mean(axis=1)
                 dist_gt = col_min.mean(axis=1)
-            chamfer = (dist_pred + dist_gt) / 2
-            keep = chamfer * r < prefilter_m
-            # Hausdorff distance is a lower bound of Fréchet: prune further.
-            haus = np.maximum(c.min(axis=2).max(axis=1), col_min.max(axis=1))
-            keep &= r * haus < limit
+            keep = (dist_pred + dist_gt) / 2 * r < prefilter_m
+            # The Hausdorff distance is also a lower bound of Fréchet.
+            keep &= r * np.maximum(row_min.max(axis=1), col_min.max(axis=1)) < limit
             if not keep.any():
                 continue
             fre = discrete_frechet(c[keep])
-            out[cg[keep], cp[keep]] = fre * r[keep]
-    # Entries at or above the pre-filter can never match; keep them comparable.
-    return out
+            ks = sel[keep]
+            vals = fre * r[keep]
+            for f in np.unique(cf[ks]).tolist():
+                mine = cf[ks] == f
+                outs[f][cg[ks][mine], cp[ks][mine]] = vals[mine]
+    return outs
 
 
 _INT = 3  # rank of a Python int in the emulated scalar maths

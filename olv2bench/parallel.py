@@ -6,6 +6,7 @@ import concurrent.futures
 import multiprocessing
 from typing import List, Sequence, Tuple
 
+from . import geometry
 from .config import EvalConfig, Protocol
 from .evidence import FrameEvidence, frame_evidence
 from .frames import Frame
@@ -13,9 +14,18 @@ from .frames import Frame
 __all__ = ["evidence_for_pairs"]
 
 
+#: Frames whose lane pairs are batched together in the geometry.
+_BATCH = 64
+
+
 def _chunk_evidence(args: Tuple[Sequence[Tuple[Frame, Frame]], EvalConfig, Tuple[Protocol, ...]]) -> List[FrameEvidence]:
     pairs, config, protocols = args
-    return [frame_evidence(g, p, config, protocols) for g, p in pairs]
+    out = []
+    for lo in range(0, len(pairs), _BATCH):
+        batch = pairs[lo : lo + _BATCH]
+        dists = geometry.lane_distance_matrices(batch, config.chamfer_prefilter_m, config.sentinel_distance_m)
+        out.extend(frame_evidence(g, p, config, protocols, lane_dist=d) for (g, p), d in zip(batch, dists))
+    return out
 
 
 def evidence_for_pairs(

@@ -6,8 +6,21 @@ from hypothesis import given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
 from olv2bench import geometry, reference
+from olv2bench.frames import gt_frame, pred_frame
 
 similaritymeasures = pytest.importorskip("similaritymeasures")
+
+def _frames(gts, preds):
+    n = len(gts)
+    gt = gt_frame(("val", "s", "0"), {
+        "lane_centerline": [{"id": i, "points": g} for i, g in enumerate(gts)], "traffic_element": [],
+        "topology_lclc": np.zeros((n, n)), "topology_lcte": np.zeros((n, 0))})
+    m = len(preds)
+    pred = pred_frame(("val", "s", "0"), {
+        "lane_centerline": [{"id": i, "points": p, "confidence": 0.5} for i, p in enumerate(preds)],
+        "traffic_element": [], "topology_lclc": np.zeros((m, m)), "topology_lcte": np.zeros((m, 0))})
+    return gt, pred
+
 
 curves = st.integers(1, 14).flatmap(
     lambda n: hnp.arrays(np.float64, (n, 3), elements=st.floats(-30, 30, allow_nan=False, width=32))
@@ -31,8 +44,9 @@ def test_frechet_matches_similaritymeasures_and_reference(a, b):
 def test_lane_matrix_matches_reference(gts, preds, shift):
     gts = [g.astype(np.float32) for g in gts]
     preds = [p.astype(np.float32) for p in preds] + [gts[0] + np.float32(shift)]
-    r = geometry.ego_relaxation(gts)
-    fast = geometry.lane_distance_matrix(gts, preds, r)
+    g, p = _frames(gts, preds)
+    r = geometry.ego_relaxation(g.lane_xyz, g.lane_offsets, g.lane_rank)
+    fast = geometry.lane_distance_matrix(g, p)
     for i, g in enumerate(gts):
         ri = reference._relaxation(g)
         assert r[i] == pytest.approx(ri, rel=1e-7)
@@ -49,8 +63,7 @@ def test_closed_loop_gt_drops_its_repeated_point_for_the_prefilter():
     loop = np.column_stack([5 * np.cos(t), 5 * np.sin(t), np.zeros(11)]).astype(np.float32)
     loop[-1] = loop[0]
     pred = loop + np.float32(0.3)
-    r = geometry.ego_relaxation([loop])
-    fast = geometry.lane_distance_matrix([loop], [pred], r)[0, 0]
+    fast = geometry.lane_distance_matrix(*_frames([loop], [pred]))[0, 0]
     assert fast == pytest.approx(reference.frechet(loop, pred) * reference._relaxation(loop))
 
 
