@@ -16,6 +16,7 @@ import numpy as np
 from . import geometry, kitsort
 from .config import NUM_ATTRIBUTES, EvalConfig, Protocol
 from .frames import Frame, Token
+from .kitsort import TieOrder
 from .matching import greedy_match
 from .topology import VertexAPs, frame_topology
 
@@ -109,18 +110,7 @@ def frame_evidence(
     te_tp, te_match = greedy_match(te_dist, te_order, thr)
     nan_cols = int(np.isnan(te_dist).any(axis=0).sum()) if te_dist.size else 0
 
-    # Per attribute: GT and predictions filtered alike, matched on their own.
-    te_tp_attr = np.zeros(len(te_conf), dtype=bool)
-    present = np.unique(pred.te_attr)
-    for a in present.tolist():
-        pm = np.flatnonzero(pred.te_attr == a)
-        gm = np.flatnonzero(gt.te_attr == a)
-        if gm.size == 0:
-            continue
-        sub = te_dist[np.ix_(gm, pm)]
-        order = kit_order(te_conf[pm], tie)
-        tp_a, _ = greedy_match(sub, order, thr)
-        te_tp_attr[pm] = tp_a
+    te_tp_attr = _attribute_matches(te_dist, gt.te_attr, pred.te_attr, te_conf, thr, tie)
     gt_attr_counts = np.bincount(gt.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64)
 
     top = {}
@@ -162,6 +152,30 @@ def frame_evidence(
         top=top,
         te_nan_columns=nan_cols,
     )
+
+
+def _attribute_matches(te_dist, gt_attr, pred_attr, conf, threshold, tie) -> np.ndarray:
+    """Matches when GT and predictions are filtered by attribute alike.
+
+    Attributes never compete for a GT element, so one greedy pass suffices:
+    a prediction sees only GT of its own attribute (others at +inf; a NaN of
+    its own attribute still blocks it, as numpy's ``min`` does), and each
+    attribute's predictions are visited in the kit order of that subset.
+    """
+    P = len(conf)
+    if P == 0 or len(gt_attr) == 0:
+        return np.zeros(P, dtype=bool)
+    masked = np.where(gt_attr[:, None] == pred_attr[None, :], te_dist, np.inf)
+    by_attr = np.argsort(pred_attr, kind="stable")
+    bounds = np.flatnonzero(np.diff(pred_attr[by_attr])) + 1
+    offsets = np.concatenate(([0], bounds, [P]))
+    if tie is TieOrder.KIT and np.diff(offsets).max() > 16:
+        local = kitsort.segmented_argsort(-conf[by_attr], offsets)
+    else:
+        keys = -conf[by_attr]
+        local = np.lexsort((keys, np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))))
+    tp, _ = greedy_match(masked, by_attr[local], threshold)
+    return tp
 
 
 def combine_top(evidence: Sequence[FrameEvidence], protocol: Protocol) -> Tuple[VertexAPs, VertexAPs]:

@@ -214,59 +214,70 @@ def frame_topology(
 ) -> Tuple[VertexAPs, VertexAPs]:
     """TOP_ll and TOP_lt evidence of one frame under one protocol.
 
+    The kit collects per-vertex APs for every lane threshold (and, in v1.0,
+    every one of the ten confidence cuts); many of those combinations select
+    the same matches, so each distinct matched set is scored once and its
+    APs counted as often as the kit counts them.
+
     Returns
     -------
     (VertexAPs, VertexAPs)
-        The per-vertex APs of the frame for TOP_ll and for TOP_lt, over all
-        lane thresholds (and, for v1.0, all ten confidence cuts).
+        The per-vertex APs of the frame for TOP_ll and for TOP_lt.
     """
     ll, lt = VertexAPs(), VertexAPs()
     lclc_on = 0 not in gt_lclc.shape
     lcte_on = 0 not in gt_lcte.shape
     if not (lclc_on or lcte_on):
         return ll, lt
-    gt_ll = gt_lclc.astype(bool)
-    gt_lt = gt_lcte.astype(bool)
     weak = protocol is Protocol.V1_1
-    cache: Dict[Tuple[str, bytes, bytes], Tuple[np.ndarray, bool]] = {}
-
-    def add(target: VertexAPs, kind: str, keep_l: np.ndarray, keep_t: np.ndarray, t_idx: int) -> None:
-        key = (kind, keep_l.tobytes(), keep_t.tobytes())
-        if key not in cache:
-            lg, lp = lane_match[t_idx][keep_l], np.flatnonzero(keep_l)
-            if kind == "ll":
-                S = scored_matrix(gt_lclc, pred_lclc, lg, lp, lg, lp, weak)
-                a, na = vertex_aps(gt_ll, S, threshold, tie_order)
-                b, nb = vertex_aps(gt_ll.T, S.T, threshold, tie_order)
-            else:
-                tg, tpi = te_match[keep_t], np.flatnonzero(keep_t)
-                S = scored_matrix(gt_lcte, pred_lcte, lg, lp, tg, tpi, weak)
-                a, na = vertex_aps(gt_lt, S, threshold, tie_order)
-                b, nb = vertex_aps(gt_lt.T, S.T, threshold, tie_order)
-            cache[key] = (np.concatenate((a, b)), na or nb)
-        vals, nontrivial = cache[key]
-        target.add_values(vals, nontrivial)
-
-    empty_t = np.zeros(len(te_conf), dtype=bool)
+    # (lane keep mask, lane threshold index, te keep mask), one per combination the kit visits.
+    combos: List[Tuple[np.ndarray, int, np.ndarray]] = []
     if weak:
-        for t_idx in range(len(lane_tp)):
-            if lclc_on:
-                add(ll, "ll", lane_tp[t_idx], empty_t, t_idx)
-            if lcte_on:
-                add(lt, "lt", lane_tp[t_idx], te_tp, t_idx)
-        return ll, lt
-
-    lane_cuts: List[np.ndarray] = [
-        confidence_cuts(lane_conf, lane_order, lane_tp[t], n_gt_lanes) if len(lane_conf) else np.zeros(0)
-        for t in range(len(lane_tp))
-    ]
-    te_cuts = confidence_cuts(te_conf, te_order, te_tp, n_gt_te) if len(te_conf) else np.zeros(0)
-    for r in range(10):
-        keep_te = te_tp & (te_conf >= te_cuts[r]) if len(te_conf) else empty_t
-        for t_idx in range(len(lane_tp)):
-            keep_l = lane_tp[t_idx] & (lane_conf >= lane_cuts[t_idx][r]) if len(lane_conf) else lane_tp[t_idx]
-            if lclc_on:
-                add(ll, "ll", keep_l, empty_t, t_idx)
-            if lcte_on:
-                add(lt, "lt", keep_l, keep_te, t_idx)
+        combos = [(lane_tp[t], t, te_tp) for t in range(len(lane_tp))]
+    else:
+        lane_cuts = [
+            confidence_cuts(lane_conf, lane_order, lane_tp[t], n_gt_lanes) if len(lane_conf) else None
+            for t in range(len(lane_tp))
+        ]
+        te_cuts = confidence_cuts(te_conf, te_order, te_tp, n_gt_te) if len(te_conf) else None
+        for r in range(10):
+            keep_te = te_tp & (te_conf >= te_cuts[r]) if te_cuts is not None else te_tp
+            for t in range(len(lane_tp)):
+                cut = lane_cuts[t]
+                combos.append((lane_tp[t] & (lane_conf >= cut[r]) if cut is not None else lane_tp[t], t, keep_te))
+    if lclc_on:
+        _score_combos(ll, gt_lclc, pred_lclc, [(k, t, None) for k, t, _ in combos], lane_match, None, weak,
+                      threshold, tie_order)
+    if lcte_on:
+        _score_combos(lt, gt_lcte, pred_lcte, combos, lane_match, te_match, weak, threshold, tie_order)
     return ll, lt
+
+
+def _score_combos(target, gt, pred_matrix, combos, lane_match, te_match, weak, threshold, tie_order) -> None:
+    """Per-vertex APs (rows, then columns) of every combination, scored once per distinct one."""
+    distinct: Dict[Tuple[bytes, bytes, bytes], int] = {}
+    mult: List[int] = []
+    mats: List[np.ndarray] = []
+    for keep_l, t, keep_t in combos:
+        lg, lp = lane_match[t][keep_l], np.flatnonzero(keep_l)
+        key = (lg.tobytes(), lp.tobytes(), b"" if keep_t is None else keep_t.tobytes())
+        if key in distinct:
+            mult[distinct[key]] += 1
+            continue
+        distinct[key] = len(mats)
+        mult.append(1)
+        if keep_t is None:
+            S = scored_matrix(gt, pred_matrix, lg, lp, lg, lp, weak)
+        else:
+            S = scored_matrix(gt, pred_matrix, lg, lp, te_match[keep_t], np.flatnonzero(keep_t), weak)
+        mats.append(S)
+    R, C = gt.shape
+    width = max(R, C)
+    gt_b = gt.astype(bool)
+    # Rows of every S, then columns of every S, padded to one width with
+    # entries that are neither GT nor predicted (they change no AP).
+    blocks_gt = [np.pad(gt_b, ((0, 0), (0, width - C)))] * len(mats) + [np.pad(gt_b.T, ((0, 0), (0, width - R)))] * len(mats)
+    blocks_s = [np.pad(S, ((0, 0), (0, width - C))) for S in mats] + [np.pad(S.T, ((0, 0), (0, width - R))) for S in mats]
+    aps, nontrivial = vertex_aps(np.concatenate(blocks_gt), np.concatenate(blocks_s), threshold, tie_order)
+    counts = np.concatenate([np.repeat(mult, R), np.repeat(mult, C)])
+    target.add_values(np.repeat(aps, counts), nontrivial)
