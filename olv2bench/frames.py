@@ -110,6 +110,10 @@ def _array(value: Any, field: str, *, numeric: bool = True) -> np.ndarray:
 
 
 def _scalar(value: Any, field: str) -> float:
+    if type(value) is float or isinstance(value, np.floating):
+        out = float(value)
+        if out - out == 0.0:  # finite
+            return out
     arr = _array(value, field)
     if arr.size != 1:
         raise InputError(f"expected one number, got shape {arr.shape}", field=field)
@@ -129,7 +133,7 @@ def _items(container: Mapping[str, Any], key: str) -> Sequence[Any]:
 
 
 def _instance(item: Any, field: str, keys: Sequence[str]) -> Mapping[str, Any]:
-    if not isinstance(item, Mapping):
+    if type(item) is not dict and not isinstance(item, Mapping):
         raise InputError(f"expected a dict, got {type(item).__name__}", field=field)
     for k in keys:
         if k not in item:
@@ -138,15 +142,17 @@ def _instance(item: Any, field: str, keys: Sequence[str]) -> Mapping[str, Any]:
 
 
 def _lane_points(value: Any, field: str, min_points: int) -> np.ndarray:
-    pts = _array(value, field)
-    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < min_points:
+    """Shape and dtype of one lane (finiteness is checked per frame, at once)."""
+    pts = value if type(value) is np.ndarray else _array(value, field)
+    shape = pts.shape
+    if len(shape) != 2 or shape[1] != 3 or shape[0] < min_points:
         raise InputError(
             f"expected an array of shape (n, 3) with n >= {min_points}, got shape {pts.shape}", field=field
         )
     if pts.dtype not in DTYPE_RANK:
+        if pts.dtype.kind not in "fiub":
+            raise InputError(f"expected numbers, got an array of dtype {pts.dtype}", field=field)
         pts = pts.astype(np.float64)
-    if not np.isfinite(pts).all():
-        raise InputError("coordinates must be finite (found NaN or inf)", field=field)
     return pts
 
 
@@ -189,7 +195,7 @@ def _matrix(container: Mapping[str, Any], key: str, shape: Tuple[int, int], *, b
 
 def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
     what = "predictions" if predictions else "annotation"
-    if not isinstance(data, Mapping):
+    if type(data) is not dict and not isinstance(data, Mapping):
         raise InputError(f"expected the {what} dict, got {type(data).__name__}", token=token)
     try:
         for k in _FRAME_KEYS:
@@ -243,9 +249,16 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
 
     offsets = np.zeros(len(lane_points) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(p) for p in lane_points])
+    xyz = np.concatenate(lane_points).astype(np.float64) if lane_points else np.zeros((0, 3))
+    bad = ~np.isfinite(xyz).all(axis=1)
+    if bad.any():
+        lane = int(np.searchsorted(offsets, np.flatnonzero(bad)[0], side="right")) - 1
+        raise InputError(
+            "coordinates must be finite (found NaN or inf)", token=token, field=f"lane_centerline[{lane}].points"
+        )
     return Frame(
         token=token,
-        lane_xyz=np.concatenate(lane_points).astype(np.float64) if lane_points else np.zeros((0, 3)),
+        lane_xyz=xyz,
         lane_offsets=offsets,
         lane_rank=np.asarray([DTYPE_RANK[p.dtype] for p in lane_points], dtype=np.int8),
         lane_conf=np.asarray(lane_conf, dtype=np.float64) if predictions else None,
@@ -262,6 +275,8 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
 
 
 def _hashable(ident: Any) -> Any:
+    if type(ident) is int or type(ident) is str:
+        return ident
     try:
         hash(ident)
         return ident.item() if isinstance(ident, np.generic) else ident

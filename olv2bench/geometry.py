@@ -99,9 +99,16 @@ def discrete_frechet(c: np.ndarray) -> np.ndarray:
 
 
 def _pair_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
-    """Point distances ``(K, m, n)`` between pred (rows) and GT (columns)."""
-    d = pred[:, :, None, :] - gt[:, None, :, :]
-    return np.sqrt((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2])
+    """Point distances ``(K, m, n)`` between pred (rows) and GT (columns).
+
+    Summed in scipy's ``cdist`` order, ``sqrt((dx^2 + dy^2) + dz^2)``.
+    """
+    total = None
+    for k in range(3):
+        d = pred[:, :, k][:, :, None] - gt[:, :, k][:, None, :]
+        d *= d
+        total = d if total is None else np.add(total, d, out=total)
+    return np.sqrt(total, out=total)
 
 
 def lane_distance_matrix(gt, pred, prefilter_m: float = 3.0, sentinel: float = 1024.0) -> np.ndarray:
@@ -184,28 +191,39 @@ def lane_distance_matrices(pairs, prefilter_m: float = 3.0, sentinel: float = 10
             pr = p_xyz[p_start[P_idx[sel]][:, None] + np.arange(m)]
             c = _pair_distances(gt, pr)  # (K, m, n)
             r = r_all[G_idx[sel]]
-            row_min = c.min(axis=2)  # (K, m): per predicted point
-            col_min = c.min(axis=1)  # (K, n): per GT point
-            closed = closed_all[G_idx[sel]]
-            if closed.any() and n > 1:
-                # A closed GT drops its repeated last point for the Chamfer pre-filter.
-                dist_pred = np.where(closed[:, None], c[:, :, : n - 1].min(axis=2), row_min).mean(axis=1)
-                dist_gt = np.where(closed, col_min[:, : n - 1].mean(axis=1), col_min.mean(axis=1))
-            else:
-                dist_pred = row_min.mean(axis=1)
-                dist_gt = col_min.mean(axis=1)
-            keep = (dist_pred + dist_gt) / 2 * r < prefilter_m
-            # The Hausdorff distance is also a lower bound of Fréchet.
-            keep &= r * np.maximum(row_min.max(axis=1), col_min.max(axis=1)) < limit
+            fre = discrete_frechet(c)
+            vals = fre * r
+            keep = vals < limit
+            # Chamfer is a lower bound of Fréchet, so the kit's pre-filter only
+            # matters where float rounding could put it above a distance that
+            # is itself just below the threshold: check those pairs exactly.
+            near = keep & (vals >= prefilter_m * (1.0 - 1e-6))
+            if near.any():
+                keep[near] = _chamfer(c[near], closed_all[G_idx[sel][near]]) * r[near] < prefilter_m
             if not keep.any():
                 continue
-            fre = discrete_frechet(c[keep])
             ks = sel[keep]
-            vals = fre * r[keep]
+            vals = vals[keep]
             for f in np.unique(cf[ks]).tolist():
                 mine = cf[ks] == f
                 outs[f][cg[ks][mine], cp[ks][mine]] = vals[mine]
     return outs
+
+
+def _chamfer(c: np.ndarray, closed: np.ndarray) -> np.ndarray:
+    """Chamfer distance from point distances ``(K, m, n)`` (pred rows, GT columns).
+
+    A closed GT (first point equal to the last) drops its last point.
+    """
+    n = c.shape[2]
+    out = np.empty(len(c))
+    for flag in (False, True):
+        sel = closed == flag
+        if not sel.any():
+            continue
+        cc = c[sel][:, :, : n - 1] if flag and n > 1 else c[sel]
+        out[sel] = (cc.min(axis=2).mean(axis=1) + cc.min(axis=1).mean(axis=1)) / 2
+    return out
 
 
 _INT = 3  # rank of a Python int in the emulated scalar maths
