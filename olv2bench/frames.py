@@ -188,7 +188,7 @@ def _matrix(container: Mapping[str, Any], key: str, shape: Tuple[int, int], *, b
     mat = mat.astype(np.float64)
     if not np.isfinite(mat).all():
         raise InputError("entries must be finite (found NaN or inf)", field=key)
-    if binary and not np.isin(mat, (0.0, 1.0)).all():
+    if binary and not ((mat == 0.0) | (mat == 1.0)).all():
         raise InputError("ground-truth topology must hold only 0 and 1", field=key)
     return mat
 

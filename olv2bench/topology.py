@@ -272,12 +272,18 @@ def _score_combos(target, gt, pred_matrix, combos, lane_match, te_match, weak, t
             S = scored_matrix(gt, pred_matrix, lg, lp, te_match[keep_t], np.flatnonzero(keep_t), weak)
         mats.append(S)
     R, C = gt.shape
+    n = len(mats)
     width = max(R, C)
     gt_b = gt.astype(bool)
     # Rows of every S, then columns of every S, padded to one width with
     # entries that are neither GT nor predicted (they change no AP).
-    blocks_gt = [np.pad(gt_b, ((0, 0), (0, width - C)))] * len(mats) + [np.pad(gt_b.T, ((0, 0), (0, width - R)))] * len(mats)
-    blocks_s = [np.pad(S, ((0, 0), (0, width - C))) for S in mats] + [np.pad(S.T, ((0, 0), (0, width - R))) for S in mats]
-    aps, nontrivial = vertex_aps(np.concatenate(blocks_gt), np.concatenate(blocks_s), threshold, tie_order)
+    all_gt = np.zeros((n * (R + C), width), dtype=bool)
+    all_s = np.zeros((n * (R + C), width), dtype=np.float64)
+    stack = np.stack(mats)
+    all_gt[: n * R, :C] = np.tile(gt_b, (n, 1))
+    all_gt[n * R :, :R] = np.tile(gt_b.T, (n, 1))
+    all_s[: n * R, :C] = stack.reshape(n * R, C)
+    all_s[n * R :, :R] = stack.transpose(0, 2, 1).reshape(n * C, R)
+    aps, nontrivial = vertex_aps(all_gt, all_s, threshold, tie_order)
     counts = np.concatenate([np.repeat(mult, R), np.repeat(mult, C)])
     target.add_values(np.repeat(aps, counts), nontrivial)
