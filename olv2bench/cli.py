@@ -43,7 +43,41 @@ def _parser() -> argparse.ArgumentParser:
     score.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
     score.add_argument("--point-interval", type=int, default=None, metavar="N",
                        help="keep every N-th GT lane point from a JSON tree (default: 20 for val/test, 1 for train)")
+
+    conv = sub.add_parser("convert", help="convert between submission/GT pickles, Parquet and the JSON tree")
+    conv.add_argument("src", metavar="IN", help="a .pkl submission or GT, a .parquet file, or a JSON-tree folder")
+    conv.add_argument("dst", metavar="OUT", help="the output: a .parquet or a .pkl file")
+    conv.add_argument("--keep-all-edges", action="store_true",
+                      help="keep every topology entry, not only those above 0.5 (which alone can change TOP)")
+    conv.add_argument("--split", default=None, help="split to read when IN is the root of a JSON tree")
+    conv.add_argument("--point-interval", type=int, default=None, metavar="N",
+                      help="keep every N-th GT lane point from a JSON tree (default: 20 for val/test, 1 for train)")
     return parser
+
+
+def _progress(label: str):
+    """A one-line progress bar on stderr (only on a terminal)."""
+    if not sys.stderr.isatty():
+        return None
+
+    def show(done: int, total: int) -> None:
+        width = 30
+        filled = int(width * done / max(total, 1))
+        sys.stderr.write(f"\r{label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames")
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def _convert(args: argparse.Namespace) -> int:
+    from .adapters.convert import convert
+
+    kind, n = convert(args.src, args.dst, keep_all_edges=args.keep_all_edges, split=args.split,
+                      point_interval=args.point_interval, progress=_progress("converting"))
+    sys.stderr.write(f"olv2bench: wrote {n} {kind.replace('_', ' ')} frame(s) to {args.dst}\n")
+    return EXIT_OK
 
 
 def _score(args: argparse.Namespace) -> int:
@@ -79,7 +113,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="olv2bench: %(message)s")
     warnings.showwarning = _show_warning
-    handlers = {"score": _score}
+    handlers = {"score": _score, "convert": _convert}
     try:
         return handlers[args.command](args)
     except InputError as err:

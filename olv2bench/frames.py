@@ -37,8 +37,9 @@ class Frame:
     ----------
     token : tuple of str
         ``(split, segment_id, timestamp)``.
-    lane_xyz : numpy.ndarray of float64, shape (N, 3)
-        The points of every lane, concatenated (metres, ego frame).
+    lane_xyz : numpy.ndarray of float, shape (N, 3)
+        The points of every lane, concatenated (metres, ego frame), in the
+        widest dtype the frame's lanes came in (upcasts are exact).
     lane_offsets : numpy.ndarray of int64, shape (L + 1,)
         Lane ``i`` is ``lane_xyz[lane_offsets[i]:lane_offsets[i + 1]]``.
     lane_rank : numpy.ndarray of int8, shape (L,)
@@ -249,7 +250,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
 
     offsets = np.zeros(len(lane_points) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(p) for p in lane_points])
-    xyz = np.concatenate(lane_points).astype(np.float64) if lane_points else np.zeros((0, 3))
+    xyz = np.concatenate(lane_points) if lane_points else np.zeros((0, 3))
     bad = ~np.isfinite(xyz).all(axis=1)
     if bad.any():
         lane = int(np.searchsorted(offsets, np.flatnonzero(bad)[0], side="right")) - 1

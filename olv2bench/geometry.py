@@ -49,6 +49,7 @@ def ego_relaxation(xyz: np.ndarray, offsets: np.ndarray, rank: np.ndarray) -> np
     G = len(rank)
     if G == 0:
         return np.zeros(0)
+    xyz = np.asarray(xyz, dtype=np.float64)
     point_rank = np.repeat(np.asarray(rank), np.diff(offsets))
     norms = np.sqrt(np.sum(xyz * xyz, axis=1))
     low = point_rank < 2
@@ -150,8 +151,8 @@ def lane_distance_matrices(pairs, prefilter_m: float = 3.0, sentinel: float = 10
         if g.num_lanes == 0 or p.num_lanes == 0:
             continue
         go, po = g.lane_offsets, p.lane_offsets
-        ends_g = np.stack((g.lane_xyz[go[:-1]], g.lane_xyz[go[1:] - 1]), axis=1)  # (G, 2, 3)
-        ends_p = np.stack((p.lane_xyz[po[:-1]], p.lane_xyz[po[1:] - 1]), axis=1)
+        ends_g = np.stack((g.lane_xyz[go[:-1]], g.lane_xyz[go[1:] - 1]), axis=1).astype(np.float64)  # (G, 2, 3)
+        ends_p = np.stack((p.lane_xyz[po[:-1]], p.lane_xyz[po[1:] - 1]), axis=1).astype(np.float64)
         d = ends_g[:, None] - ends_p[None]
         bound = np.sqrt(np.max(np.sum(d * d, axis=-1), axis=-1))  # both ends are coupled: <= Fréchet
         gi, pi = np.nonzero(r[:, None] * bound < limit)
@@ -166,8 +167,8 @@ def lane_distance_matrices(pairs, prefilter_m: float = 3.0, sentinel: float = 10
     # Global views of every frame's lanes.
     g_base = np.concatenate(([0], np.cumsum([g.num_lanes for g, _ in pairs])))
     p_base = np.concatenate(([0], np.cumsum([p.num_lanes for _, p in pairs])))
-    g_xyz = np.concatenate([g.lane_xyz for g, _ in pairs])
-    p_xyz = np.concatenate([p.lane_xyz for _, p in pairs])
+    g_xyz = np.concatenate([g.lane_xyz for g, _ in pairs]).astype(np.float64, copy=False)
+    p_xyz = np.concatenate([p.lane_xyz for _, p in pairs]).astype(np.float64, copy=False)
     g_pt_base = np.concatenate(([0], np.cumsum([len(g.lane_xyz) for g, _ in pairs])))
     p_pt_base = np.concatenate(([0], np.cumsum([len(p.lane_xyz) for _, p in pairs])))
     g_start = np.concatenate([g.lane_offsets[:-1] + g_pt_base[f] for f, (g, _) in enumerate(pairs)])

@@ -108,3 +108,73 @@ def load_predictions(path: PathLike) -> Predictions:
     """Load and validate an official submission pickle."""
     source = os.fspath(path)
     return predictions_from_dict(restricted_load(source), source=source)
+
+
+def _narrowest(values: np.ndarray):
+    """The narrowest float dtype holding every value exactly."""
+    v = np.asarray(values, dtype=np.float64)
+    for dt in (np.float16, np.float32):
+        with np.errstate(over="ignore"):
+            if np.array_equal(v.astype(dt).astype(np.float64), v):
+                return dt
+    return np.float64
+
+
+def frame_to_official(frame, predictions: bool) -> Dict[str, Any]:
+    """A frame as the official per-frame dict (``annotation`` or ``predictions``)."""
+    from ..frames import RANK_DTYPE
+
+    lanes = []
+    for i, pts in enumerate(frame.lane_points):
+        lane = {"id": frame.lane_ids[i] if frame.lane_ids else i, "points": pts}
+        if predictions:
+            lane["confidence"] = float(frame.lane_conf[i])
+        lanes.append(lane)
+    elements = []
+    for j in range(frame.num_elements):
+        te = {
+            "id": frame.te_ids[j] if frame.te_ids else 10_000 + j,
+            "category": frame.te_category[j] if frame.te_category else None,
+            "attribute": int(frame.te_attr[j]),
+            "points": frame.te_boxes[j].astype(RANK_DTYPE[int(frame.te_box_rank[j])]),
+        }
+        if predictions:
+            te["confidence"] = float(frame.te_conf[j])
+        elements.append(te)
+    if predictions:
+        lclc = frame.topology_lclc.astype(_narrowest(frame.topology_lclc))
+        lcte = frame.topology_lcte.astype(_narrowest(frame.topology_lcte))
+    else:
+        lclc = frame.topology_lclc.astype(np.int8)
+        lcte = frame.topology_lcte.astype(np.int8)
+    return {"lane_centerline": lanes, "traffic_element": elements, "topology_lclc": lclc, "topology_lcte": lcte}
+
+
+def dump_predictions(predictions: Predictions, path: PathLike) -> int:
+    """Write predictions as an official submission pickle. Returns the frame count."""
+    data = dict(predictions.metadata)
+    data["results"] = {t: {"predictions": frame_to_official(f, True)} for t, f in predictions.frames.items()}
+    _atomic_pickle(data, path)
+    return len(predictions.frames)
+
+
+def dump_ground_truth(ground_truth: GroundTruth, path: PathLike) -> int:
+    """Write ground truth as an official collection pickle. Returns the frame count."""
+    data = {
+        t: {"segment_id": t[1], "timestamp": t[2], "annotation": frame_to_official(f, False)}
+        for t, f in ground_truth.frames.items()
+    }
+    _atomic_pickle(data, path)
+    return len(ground_truth.frames)
+
+
+def _atomic_pickle(data: Any, path: PathLike) -> None:
+    target = os.fspath(path)
+    tmp = target + ".part"
+    try:
+        with open(tmp, "wb") as fh:
+            pickle.dump(data, fh, protocol=4)
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)

@@ -1,0 +1,81 @@
+"""``olv2bench convert``: between the official pickles, Parquet and the JSON tree."""
+
+from __future__ import annotations
+
+import os
+from typing import Callable, Optional, Tuple
+
+from ..dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
+from ..errors import InputError
+from . import open_ground_truth
+from .pickle_io import dump_ground_truth, dump_predictions, restricted_load
+
+__all__ = ["convert", "load_any"]
+
+Progress = Optional[Callable[[int, int], None]]
+
+
+def load_any(path, split: Optional[str] = None, point_interval: Optional[int] = None):
+    """Load a file or folder of either kind; returns GroundTruth or Predictions."""
+    source = os.fspath(path)
+    low = source.lower()
+    if os.path.isdir(source):
+        return open_ground_truth(source, split=split, point_interval=point_interval)
+    if low.endswith((".parquet", ".pq")):
+        from .parquet_io import _open_file, read_ground_truth, read_predictions
+
+        try:
+            return read_predictions(source)
+        except InputError as err:
+            if "holds ground_truth data" in err.message:
+                return read_ground_truth(source)
+            raise
+    if low.endswith((".pkl", ".pickle")):
+        data = restricted_load(source)
+        if isinstance(data, dict) and "results" in data:
+            return predictions_from_dict(data, source=source)
+        return ground_truth_from_dict(data, source=source)
+    if not os.path.exists(source):
+        raise InputError("no such file or folder", source=source)
+    raise InputError("unknown format: expected .pkl/.pickle, .parquet or a JSON-tree folder", source=source)
+
+
+def convert(
+    src,
+    dst,
+    *,
+    keep_all_edges: bool = False,
+    split: Optional[str] = None,
+    point_interval: Optional[int] = None,
+    progress: Progress = None,
+) -> Tuple[str, int]:
+    """Convert ``src`` to the format ``dst``'s suffix names.
+
+    Submission pickle <-> Parquet; GT pickle, GT Parquet or JSON tree ->
+    Parquet or pickle. The input is validated as ``score`` validates it.
+
+    Returns
+    -------
+    (kind, frames) : (str, int)
+        ``"predictions"`` or ``"ground_truth"``, and the number of frames.
+    """
+    out = os.fspath(dst)
+    low = out.lower()
+    if os.path.isdir(out):
+        raise InputError("is a folder; name the output file (.parquet or .pkl)", source=out)
+    data = load_any(src, split=split, point_interval=point_interval)
+    kind = "predictions" if isinstance(data, Predictions) else "ground_truth"
+    if low.endswith((".parquet", ".pq")):
+        from .parquet_io import write_ground_truth, write_predictions
+
+        if isinstance(data, Predictions):
+            n = write_predictions(data, out, keep_all_edges=keep_all_edges, progress=progress)
+        else:
+            n = write_ground_truth(data, out, progress=progress)
+    elif low.endswith((".pkl", ".pickle")):
+        n = dump_predictions(data, out) if isinstance(data, Predictions) else dump_ground_truth(data, out)
+        if progress:
+            progress(n, n)
+    else:
+        raise InputError("unknown output format: name a .parquet or .pkl file", source=out)
+    return kind, n
