@@ -18,7 +18,7 @@ import numpy as np
 from .config import NUM_ATTRIBUTES
 from .errors import InputError
 
-__all__ = ["Token", "Frame", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
+__all__ = ["Token", "Frame", "Edges", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
 
 Token = Tuple[str, str, str]
 
@@ -27,6 +27,21 @@ DTYPE_RANK = {np.dtype(np.float16): 0, np.dtype(np.float32): 1, np.dtype(np.floa
 RANK_DTYPE = {0: np.float16, 1: np.float32, 2: np.float64}
 
 _FRAME_KEYS = ("lane_centerline", "traffic_element", "topology_lclc", "topology_lcte")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Edges:
+    """A sparse topology matrix: ``values`` at ``(rows, cols)``, 0 elsewhere."""
+
+    shape: Tuple[int, int]
+    rows: np.ndarray
+    cols: np.ndarray
+    values: np.ndarray
+
+    def dense(self) -> np.ndarray:
+        out = np.zeros(self.shape, dtype=np.float64)
+        out[self.rows, self.cols] = self.values
+        return out
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -53,8 +68,10 @@ class Frame:
     te_attr : numpy.ndarray of int64, shape (T,)
         Attribute codes 0..12.
     te_conf : numpy.ndarray of float64, shape (T,), or None
-    topology_lclc : numpy.ndarray of float64, shape (L, L)
-    topology_lcte : numpy.ndarray of float64, shape (L, T)
+    lclc : numpy.ndarray of shape (L, L), or Edges
+        Lane-lane topology, dense (any float dtype) or as sparse edges;
+        :attr:`topology_lclc` gives it dense.
+    lcte : numpy.ndarray of shape (L, T), or Edges
     lane_ids, te_ids, te_category : tuple
         Carried, not scored.
     """
@@ -68,11 +85,21 @@ class Frame:
     te_box_rank: np.ndarray
     te_attr: np.ndarray
     te_conf: Optional[np.ndarray]
-    topology_lclc: np.ndarray
-    topology_lcte: np.ndarray
+    lclc: Any
+    lcte: Any
     lane_ids: Tuple[Any, ...] = ()
     te_ids: Tuple[Any, ...] = ()
     te_category: Tuple[Any, ...] = ()
+
+    @property
+    def topology_lclc(self) -> np.ndarray:
+        """Lane-lane topology as a dense ``(L, L)`` array."""
+        return self.lclc.dense() if isinstance(self.lclc, Edges) else self.lclc
+
+    @property
+    def topology_lcte(self) -> np.ndarray:
+        """Lane-element topology as a dense ``(L, T)`` array."""
+        return self.lcte.dense() if isinstance(self.lcte, Edges) else self.lcte
 
     @property
     def num_lanes(self) -> int:
@@ -186,7 +213,8 @@ def _matrix(container: Mapping[str, Any], key: str, shape: Tuple[int, int], *, b
         return np.zeros(shape, dtype=np.float64)
     if mat.shape != shape:
         raise InputError(f"expected shape {shape}, got {mat.shape}", field=key)
-    mat = mat.astype(np.float64)
+    if mat.dtype.kind != "f":
+        mat = mat.astype(np.float64)
     if not np.isfinite(mat).all():
         raise InputError("entries must be finite (found NaN or inf)", field=key)
     if binary and not ((mat == 0.0) | (mat == 1.0)).all():
@@ -267,8 +295,8 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
         te_box_rank=np.asarray(ranks, dtype=np.int8),
         te_attr=np.asarray(attrs, dtype=np.int64),
         te_conf=np.asarray(te_conf, dtype=np.float64) if predictions else None,
-        topology_lclc=lclc,
-        topology_lcte=lcte,
+        lclc=lclc,
+        lcte=lcte,
         lane_ids=tuple(lane_ids),
         te_ids=tuple(te_ids),
         te_category=tuple(cats),
@@ -307,6 +335,6 @@ def empty_pred_frame(token: Token) -> Frame:
         te_box_rank=np.zeros(0, np.int8),
         te_attr=np.zeros(0, np.int64),
         te_conf=np.zeros(0),
-        topology_lclc=np.zeros((0, 0)),
-        topology_lcte=np.zeros((0, 0)),
+        lclc=np.zeros((0, 0)),
+        lcte=np.zeros((0, 0)),
     )

@@ -84,19 +84,23 @@ def discrete_frechet(c: np.ndarray) -> np.ndarray:
     K, m, n = c.shape
     if K == 0:
         return np.zeros(0)
-    # Skew so that anti-diagonal k (cells i + j = k) is row k: s[:, k, i] = c[:, i, k - i].
+    # Skew so that anti-diagonal k (cells i + j = k) is row k: s[:, k, 1 + i] = c[:, i, k - i];
+    # column 0 is padding (+inf), standing for the cell left of i = 0.
     ii, jj = np.meshgrid(np.arange(m), np.arange(n), indexing="ij")
-    s = np.full((K, m + n - 1, m), np.inf)
-    s[:, ii + jj, ii] = c
-    inf_col = np.full((K, 1), np.inf)
-    prev2 = np.full((K, m), np.inf)
+    s = np.full((K, m + n - 1, m + 1), np.inf)
+    s[:, ii + jj, ii + 1] = c
+    prev2 = np.full((K, m + 1), np.inf)
     prev1 = s[:, 0, :].copy()
+    cur = np.empty((K, m + 1))
+    tmp = np.empty((K, m))
     for k in range(1, m + n - 1):
-        up = np.concatenate((inf_col, prev1[:, :-1]), axis=1)  # cell (i-1, j)
-        diag = np.concatenate((inf_col, prev2[:, :-1]), axis=1)  # cell (i-1, j-1)
-        cur = np.maximum(s[:, k, :], np.minimum(np.minimum(prev1, up), diag))
-        prev2, prev1 = prev1, cur
-    return prev1[:, m - 1]
+        # cell (i, j) <- max(c, min(cell (i, j-1), cell (i-1, j), cell (i-1, j-1)))
+        np.minimum(prev1[:, 1:], prev1[:, :-1], out=tmp)
+        np.minimum(tmp, prev2[:, :-1], out=tmp)
+        cur[:, 0] = np.inf
+        np.maximum(s[:, k, 1:], tmp, out=cur[:, 1:])
+        prev2, prev1, cur = prev1, cur, prev2
+    return prev1[:, m].copy()
 
 
 def _pair_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
@@ -151,11 +155,18 @@ def lane_distance_matrices(pairs, prefilter_m: float = 3.0, sentinel: float = 10
         if g.num_lanes == 0 or p.num_lanes == 0:
             continue
         go, po = g.lane_offsets, p.lane_offsets
-        ends_g = np.stack((g.lane_xyz[go[:-1]], g.lane_xyz[go[1:] - 1]), axis=1).astype(np.float64)  # (G, 2, 3)
-        ends_p = np.stack((p.lane_xyz[po[:-1]], p.lane_xyz[po[1:] - 1]), axis=1).astype(np.float64)
-        d = ends_g[:, None] - ends_p[None]
-        bound = np.sqrt(np.max(np.sum(d * d, axis=-1), axis=-1))  # both ends are coupled: <= Fréchet
-        gi, pi = np.nonzero(r[:, None] * bound < limit)
+        # Both curves' first points are coupled, and so are their last points:
+        # either distance is a lower bound of the Fréchet distance.
+        bound2 = None
+        for gs, ps in ((go[:-1], po[:-1]), (go[1:] - 1, po[1:] - 1)):
+            gp = g.lane_xyz[gs].astype(np.float64)
+            pp = p.lane_xyz[ps].astype(np.float64)
+            d2 = None
+            for k in range(3):
+                dk = gp[:, k][:, None] - pp[:, k][None, :]
+                d2 = dk * dk if d2 is None else d2 + dk * dk
+            bound2 = d2 if bound2 is None else np.maximum(bound2, d2)
+        gi, pi = np.nonzero((r * r)[:, None] * bound2 < limit * limit)
         cand_f.append(np.full(gi.size, f))
         cand_g.append(gi)
         cand_p.append(pi)
@@ -190,8 +201,17 @@ def lane_distance_matrices(pairs, prefilter_m: float = 3.0, sentinel: float = 10
             sel = grp[lo : lo + _CHUNK]
             gt = g_xyz[g_start[G_idx[sel]][:, None] + np.arange(n)]
             pr = p_xyz[p_start[P_idx[sel]][:, None] + np.arange(m)]
-            c = _pair_distances(gt, pr)  # (K, m, n)
             r = r_all[G_idx[sel]]
+            # Every GT point is coupled with some predicted point: the middle
+            # GT point's distance to the nearest predicted point bounds too.
+            dm = pr - gt[:, n // 2][:, None, :]
+            mid = np.sqrt(np.min((dm[..., 0] * dm[..., 0] + dm[..., 1] * dm[..., 1]) + dm[..., 2] * dm[..., 2], axis=1))
+            near_enough = r * mid < limit
+            if not near_enough.all():
+                sel, gt, pr, r = sel[near_enough], gt[near_enough], pr[near_enough], r[near_enough]
+                if not sel.size:
+                    continue
+            c = _pair_distances(gt, pr)  # (K, m, n)
             fre = discrete_frechet(c)
             vals = fre * r
             keep = vals < limit
@@ -247,6 +267,28 @@ def _promote(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(both_int, _INT, np.where(one_int, 2, np.maximum(a, b)))
 
 
+def _te_distance_float32(gt_boxes: np.ndarray, pred_boxes: np.ndarray) -> np.ndarray:
+    """:func:`te_distance_matrix` when every box is float32 (the common case).
+
+    All intermediates are then float32, except where a side is negative: the
+    kit's ``max(side, 0)`` returns a Python 0, the intersection is a float64
+    zero and the distance exactly 1.
+    """
+    g = gt_boxes.astype(np.float32)
+    p = pred_boxes.astype(np.float32)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        w = np.minimum(p[None, :, 1, 0], g[:, None, 1, 0]) - np.maximum(p[None, :, 0, 0], g[:, None, 0, 0])
+        h = np.minimum(p[None, :, 1, 1], g[:, None, 1, 1]) - np.maximum(p[None, :, 0, 1], g[:, None, 0, 1])
+        inter = w * h
+        p_area = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])
+        g_area = (g[:, 1, 0] - g[:, 0, 0]) * (g[:, 1, 1] - g[:, 0, 1])
+        union = (p_area[None, :] + g_area[:, None]) - inter
+        ratio = inter / union
+    out = 1.0 - ratio.astype(np.float64)
+    out[(w < 0) | (h < 0)] = 1.0
+    return out
+
+
 def te_distance_matrix(
     gt_boxes: np.ndarray, gt_rank: np.ndarray, pred_boxes: np.ndarray, pred_rank: np.ndarray
 ) -> np.ndarray:
@@ -272,6 +314,8 @@ def te_distance_matrix(
     G, P = len(gt_boxes), len(pred_boxes)
     if G == 0 or P == 0:
         return np.ones((G, P), dtype=np.float64) * 1024.0
+    if (np.asarray(gt_rank) == 1).all() and (np.asarray(pred_rank) == 1).all():
+        return _te_distance_float32(gt_boxes, pred_boxes)
     gr = np.broadcast_to(np.asarray(gt_rank, np.int64)[:, None], (G, P))
     pr = np.broadcast_to(np.asarray(pred_rank, np.int64)[None, :], (G, P))
 

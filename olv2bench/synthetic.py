@@ -188,14 +188,19 @@ def _frame_pred(rng: np.random.Generator, ann: Dict[str, Any], spec: PredSpec, o
     if spec.confidence_decimals is not None:
         conf = np.round(conf, spec.confidence_decimals)
     L = len(lanes)
-    gl = ann["topology_lclc"]
+    # Predicted edges: GT edges between matched lanes get a high score, the rest noise.
+    src_idx = np.array([-1 if x is None else x for x in src], dtype=np.int64)
+    known = src_idx >= 0
+    gl = np.asarray(ann["topology_lclc"], dtype=bool)
     lclc = rng.uniform(0, 0.45, (L, L))
-    for a, sa in enumerate(src):
-        for b, sb in enumerate(src):
-            if sa is not None and sb is not None and gl[sa, sb]:
-                lclc[a, b] = rng.uniform(0.3 + 0.6 * q, 1.0)
-            elif rng.random() < 0.03 * (1 - q):
-                lclc[a, b] = rng.uniform(0.5, 0.9)
+    if known.any() and gl.size:
+        pair = known[:, None] & known[None, :]
+        true_edge = np.zeros((L, L), dtype=bool)
+        ks = np.flatnonzero(known)
+        true_edge[np.ix_(ks, ks)] = gl[np.ix_(src_idx[ks], src_idx[ks])]
+        lclc = np.where(pair & true_edge, rng.uniform(0.3 + 0.6 * q, 1.0, (L, L)), lclc)
+    spurious = rng.random((L, L)) < 0.03 * (1 - q)
+    lclc = np.where(spurious, rng.uniform(0.5, 0.9, (L, L)), lclc)
     elements, tsrc = [], []
     for j, te in enumerate(ann["traffic_element"]):
         if rng.random() > 0.4 + 0.55 * q:
@@ -214,12 +219,15 @@ def _frame_pred(rng: np.random.Generator, ann: Dict[str, Any], spec: PredSpec, o
     te_conf = np.clip(np.array([rng.beta(2 + 6 * q, 2) if s is not None else rng.beta(2, 4) for s in tsrc]), 0, 1)
     if spec.confidence_decimals is not None:
         te_conf = np.round(te_conf, spec.confidence_decimals)
-    gt_lt = ann["topology_lcte"]
+    gt_lt = np.asarray(ann["topology_lcte"], dtype=bool)
     lcte = rng.uniform(0, 0.45, (L, T))
-    for a, sa in enumerate(src):
-        for b, sb in enumerate(tsrc):
-            if sa is not None and sb is not None and gt_lt[sa, sb]:
-                lcte[a, b] = rng.uniform(0.3 + 0.6 * q, 1.0)
+    tsrc_idx = np.array([-1 if x is None else x for x in tsrc], dtype=np.int64)
+    tknown = tsrc_idx >= 0
+    if known.any() and tknown.any() and gt_lt.size:
+        ks, ts = np.flatnonzero(known), np.flatnonzero(tknown)
+        true_edge = np.zeros((L, T), dtype=bool)
+        true_edge[np.ix_(ks, ts)] = gt_lt[np.ix_(src_idx[ks], tsrc_idx[ts])]
+        lcte = np.where(true_edge, rng.uniform(0.3 + 0.6 * q, 1.0, (L, T)), lcte)
     conf_cast = (lambda c: dt.type(c)) if dt == np.float16 else float
     return {
         "lane_centerline": [

@@ -149,10 +149,9 @@ def scored_matrix(
         v1.1 fills unmatched entries with ``(1 - GT) * (0.5 + eps)``; v1.0
         with ``1 - GT``.
     """
-    fill = (1.0 - gt) * WEAK_FILL if fill_weak else 1.0 - gt
-    S = fill.copy()
+    S = (1.0 - gt) * WEAK_FILL if fill_weak else 1.0 - gt
     if row_gt.size and col_gt.size:
-        S[np.ix_(row_gt, col_gt)] = pred_matrix[np.ix_(row_pred, col_pred)]
+        S[row_gt[:, None], col_gt[None, :]] = pred_matrix[row_pred][:, col_pred]
     return S
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..dataset import METADATA_KEYS, GroundTruth, Predictions
 from ..errors import InputError
-from ..frames import DTYPE_RANK, RANK_DTYPE, Frame, Token, as_token, gt_frame, pred_frame
+from ..frames import DTYPE_RANK, RANK_DTYPE, Edges, Frame, Token, as_token, gt_frame, pred_frame
 
 __all__ = [
     "FORMAT_NAME",
@@ -275,6 +275,9 @@ class _Writer:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(self._tmp, 0o666 & ~umask)  # mkstemp made it private
             os.replace(self._tmp, self.path)
             self._tmp = None
 
@@ -499,125 +502,146 @@ def _read_frames(source: str, kind: str) -> Tuple[List[Frame], Dict[bytes, bytes
     return frames, meta
 
 
+_RANK_LUT = np.full(65, -1, dtype=np.int8)
+_RANK_LUT[[16, 32, 64]] = [0, 1, 2]
+
+
+def _frame_of(offsets: np.ndarray, index: int) -> int:
+    """The frame whose slice of a list column holds flat position ``index``."""
+    return int(np.searchsorted(offsets, index, side="right")) - 1
+
+
 def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
+    """Frames of one row group; every check runs on whole columns at once."""
     n = table.num_rows
     col = lambda name: table.column(name).combine_chunks()  # noqa: E731
     splits = col("split").to_pylist()
     segs = col("segment_id").to_pylist()
     stamps = col("timestamp").to_pylist()
+    tokens = [(str(a), str(b), str(c)) for a, b, c in zip(splits, segs, stamps)]
+
+    def fail(frame: int, message: str, field: str):
+        raise InputError(message, source=source, token=tokens[frame], field=field)
+
+    def lists(name: str, dtype=None):
+        offsets, values = _list_parts(col(name))
+        return offsets, (_numbers(values, dtype) if dtype is not None else values)
 
     lane_fo, lane_pts = _list_parts(col("lane_points"))  # frame -> lanes
-    pt_off, pt_vals = _list_parts(lane_pts)  # lane -> floats
+    pt_off, pt_vals = _list_parts(lane_pts)  # lane -> numbers
     xyz_flat = _numbers(pt_vals)
-    lane_bits_fo, lane_bits = _list_parts(col("lane_points_bits"))
-    lane_bits = _numbers(lane_bits, np.int64)
-    lane_id_fo, lane_ids = _list_parts(col("lane_id"))
-    lane_ids = lane_ids.to_pylist()
+    n_lanes = np.diff(lane_fo)
+    per_lane = {
+        "lane_points_bits": lists("lane_points_bits", np.int64),
+        "lane_id": (lambda o_v: (o_v[0], o_v[1].to_pylist()))(_list_parts(col("lane_id"))),
+    }
     te_fo, te_box = _list_parts(col("te_box"))
-    te_box = _numbers(te_box.flatten()).reshape(-1, 4) if len(te_box) else np.zeros((0, 4))
-    te_bits = _numbers(_list_parts(col("te_box_bits"))[1], np.int64)
-    te_attr = _numbers(_list_parts(col("te_attribute"))[1], np.int64)
-    te_cat = _list_parts(col("te_category"))[1].to_pylist()
-    te_ids = _list_parts(col("te_id"))[1].to_pylist()
-    ll_fo, ll_from = _list_parts(col("lclc_from"))
-    ll_to = _numbers(_list_parts(col("lclc_to"))[1], np.int64)
-    ll_from = _numbers(ll_from, np.int64)
-    lt_fo, lt_lane = _list_parts(col("lcte_lane"))
-    lt_el = _numbers(_list_parts(col("lcte_element"))[1], np.int64)
-    lt_lane = _numbers(lt_lane, np.int64)
+    n_te = np.diff(te_fo)
+    boxes_all = _numbers(te_box.flatten()).reshape(-1, 4) if len(te_box) else np.zeros((0, 4))
+    per_te = {
+        "te_box_bits": lists("te_box_bits", np.int64),
+        "te_attribute": lists("te_attribute", np.int64),
+        "te_category": (lambda o_v: (o_v[0], o_v[1].to_pylist()))(_list_parts(col("te_category"))),
+        "te_id": (lambda o_v: (o_v[0], o_v[1].to_pylist()))(_list_parts(col("te_id"))),
+    }
     if pred:
-        lane_conf = _numbers(_list_parts(col("lane_confidence"))[1], np.float64)
-        te_conf = _numbers(_list_parts(col("te_confidence"))[1], np.float64)
-        ll_conf = _numbers(_list_parts(col("lclc_confidence"))[1], np.float64)
-        lt_conf = _numbers(_list_parts(col("lcte_confidence"))[1], np.float64)
+        per_lane["lane_confidence"] = lists("lane_confidence", np.float64)
+        per_te["te_confidence"] = lists("te_confidence", np.float64)
+    for group, counts in ((per_lane, n_lanes), (per_te, n_te)):
+        for name, (offs, _) in group.items():
+            got = np.diff(offs)
+            if not np.array_equal(got, counts):
+                f = int(np.flatnonzero(got != counts)[0])
+                fail(f, f"has {got[f]} entries for {counts[f]} items", name)
+    edges = {}
+    for a, b, c in (("lclc_from", "lclc_to", "lclc_confidence"), ("lcte_lane", "lcte_element", "lcte_confidence")):
+        oa, va = lists(a, np.int64)
+        ob, vb = lists(b, np.int64)
+        names = (a, b)
+        if pred:
+            oc, vc = lists(c, np.float64)
+            names += (c,)
+        else:
+            oc, vc = oa, np.ones(len(va))
+        if not (np.array_equal(oa, ob) and np.array_equal(oa, oc)):
+            f = int(np.flatnonzero((oa != ob) | (oa != oc))[0]) - 1
+            fail(max(f, 0), "edge columns disagree in length", "/".join(names))
+        edges[a] = (oa, va, vb, vc)
 
-    # Whole-batch checks first, then the frame that fails is located.
+    # Whole-column checks; the first offending frame is named.
     lens = np.diff(pt_off)
-    checks = [
-        (np.diff(lane_bits_fo), "lane_points_bits", np.diff(lane_fo)),
-        (np.diff(lane_id_fo), "lane_id", np.diff(lane_fo)),
-    ]
-    for got, name, want in checks:
-        if not np.array_equal(got, want):
-            f = int(np.flatnonzero(got != want)[0])
-            raise InputError(f"has {got[f]} entries for {want[f]} lanes", source=source,
-                             token=(splits[f], segs[f], stamps[f]), field=name)
+    min_numbers = 3 if pred else 6
+    bad = np.flatnonzero((lens % 3 != 0) | (lens < min_numbers))
+    if bad.size:
+        f = _frame_of(lane_fo, bad[0])
+        fail(f, f"lane {bad[0] - lane_fo[f]} holds {lens[bad[0]]} numbers; expected 3 per point and at least "
+                f"{min_numbers // 3} point(s)", "lane_points")
+    bad = np.flatnonzero(~np.isfinite(xyz_flat))
+    if bad.size:
+        f = _frame_of(lane_fo, _frame_of(pt_off, bad[0]))
+        fail(f, "coordinates must be finite (found NaN or inf)", "lane_points")
+    bad = np.flatnonzero(~np.isfinite(boxes_all).all(axis=1))
+    if bad.size:
+        fail(_frame_of(te_fo, bad[0]), "corners must be finite (found NaN or inf)", "te_box")
+    lane_rank = _RANK_LUT[np.clip(per_lane["lane_points_bits"][1], 0, 64)]
+    te_rank = _RANK_LUT[np.clip(per_te["te_box_bits"][1], 0, 64)]
+    for name, ranks, offs in (("lane_points_bits", lane_rank, lane_fo), ("te_box_bits", te_rank, te_fo)):
+        bad = np.flatnonzero(ranks < 0)
+        if bad.size:
+            fail(_frame_of(offs, bad[0]), "precision must be 16, 32 or 64", name)
+    attrs_all = per_te["te_attribute"][1]
+    bad = np.flatnonzero((attrs_all < 0) | (attrs_all > 12))
+    if bad.size:
+        fail(_frame_of(te_fo, bad[0]), "attributes must be integers 0..12", "te_attribute")
+    if pred:
+        for name, offs in (("lane_confidence", lane_fo), ("te_confidence", te_fo)):
+            bad = np.flatnonzero(~np.isfinite(per_lane.get(name, per_te.get(name))[1]))
+            if bad.size:
+                fail(_frame_of(offs, bad[0]), "confidences must be finite", name)
+    for a, b, limit_rows, limit_cols in (("lclc_from", "lclc_to", n_lanes, n_lanes), ("lcte_lane", "lcte_element", n_lanes, n_te)):
+        oa, va, vb, vc = edges[a]
+        owner = np.repeat(np.arange(n), np.diff(oa))
+        bad = np.flatnonzero((va < 0) | (vb < 0) | (va >= limit_rows[owner]) | (vb >= limit_cols[owner]))
+        if bad.size:
+            fail(int(owner[bad[0]]), "edge endpoints out of range", f"{a}/{b}")
+        if pred and not np.isfinite(vc).all():
+            fail(int(owner[np.flatnonzero(~np.isfinite(vc))[0]]), "edge confidences must be finite", a)
+
+    lane_ids = per_lane["lane_id"][1]
+    te_ids = per_te["te_id"][1]
+    te_cat = per_te["te_category"][1]
     out: List[Frame] = []
     for f in range(n):
-        token = (str(splits[f]), str(segs[f]), str(stamps[f]))
-        where = dict(source=source, token=token)
         a, b = int(lane_fo[f]), int(lane_fo[f + 1])
-        L = b - a
-        fl = lens[a:b]
-        if (fl % 3).any() or (fl < (3 if pred else 6)).any():
-            i = int(np.flatnonzero((fl % 3 != 0) | (fl < (3 if pred else 6)))[0])
-            raise InputError(f"lane {i} holds {fl[i]} numbers; expected 3 per point and at least "
-                             f"{1 if pred else 2} point(s)", field=f"lane_points[{i}]", **where)
-        lo, hi = int(pt_off[a]), int(pt_off[b])
-        bits = lane_bits[a:b]
-        if not np.isin(bits, (16, 32, 64)).all():
-            raise InputError("precision must be 16, 32 or 64", field="lane_points_bits", **where)
-        xyz = xyz_flat[lo:hi].reshape(-1, 3)
-        if not np.isfinite(xyz).all():
-            raise InputError("coordinates must be finite (found NaN or inf)", field="lane_points", **where)
         ta, tb = int(te_fo[f]), int(te_fo[f + 1])
-        T = tb - ta
-        boxes = te_box[ta:tb].reshape(T, 2, 2).astype(np.float64)
-        tbits = te_bits[ta:tb]
-        attrs = te_attr[ta:tb]
-        if len(tbits) != T or len(attrs) != T:
-            raise InputError("traffic-element columns disagree in length", field="te_box", **where)
-        if not np.isfinite(boxes).all():
-            raise InputError("corners must be finite (found NaN or inf)", field="te_box", **where)
-        if ((attrs < 0) | (attrs > 12)).any():
-            raise InputError("attributes must be integers 0..12", field="te_attribute", **where)
-        if not np.isin(tbits, (16, 32, 64)).all():
-            raise InputError("precision must be 16, 32 or 64", field="te_box_bits", **where)
-        lclc = np.zeros((L, L))
-        la, lb = int(ll_fo[f]), int(ll_fo[f + 1])
-        src, dst = ll_from[la:lb], ll_to[la:lb]
-        if len(src) and (src.min() < 0 or dst.min() < 0 or src.max() >= L or dst.max() >= L):
-            raise InputError(f"edge endpoints must be lane indices 0..{L - 1}", field="lclc_from/lclc_to", **where)
-        lcte = np.zeros((L, T))
-        ea, eb = int(lt_fo[f]), int(lt_fo[f + 1])
-        el, ee = lt_lane[ea:eb], lt_el[ea:eb]
-        if len(el) and (el.min() < 0 or ee.min() < 0 or el.max() >= L or ee.max() >= T):
-            raise InputError("edge endpoints out of range", field="lcte_lane/lcte_element", **where)
-        if pred:
-            lclc[src, dst] = ll_conf[la:lb]
-            lcte[el, ee] = lt_conf[ea:eb]
-            lc, tc = lane_conf[a:b], te_conf[ta:tb]
-            if len(lc) != L or len(tc) != T:
-                raise InputError("confidence columns disagree in length", field="lane_confidence", **where)
-            if not (np.isfinite(lc).all() and np.isfinite(tc).all()
-                    and np.isfinite(lclc).all() and np.isfinite(lcte).all()):
-                raise InputError("confidences must be finite", field="confidence", **where)
-        else:
-            lclc[src, dst] = 1.0
-            lcte[el, ee] = 1.0
-        lids = lane_ids[a:b]
-        tids = te_ids[ta:tb]
-        if pred:
-            allids = list(lids) + list(tids)
-            if len(set(allids)) != len(allids):
-                raise InputError("an id is used twice in this frame", field="lane_id/te_id", **where)
-        offsets = np.zeros(L + 1, np.int64)
-        offsets[1:] = (pt_off[a + 1 : b + 1] - pt_off[a]) // 3
-        ranks = np.vectorize(_RANK_OF_BITS.get, otypes=[np.int8])(bits) if L else np.zeros(0, np.int8)
+        L, T = b - a, tb - ta
+        lids, tids = lane_ids[a:b], te_ids[ta:tb]
+        if pred and len(set(lids) | set(tids)) != L + T:
+            fail(f, "an id is used twice in this frame", "lane_id/te_id")
+        ranks = lane_rank[a:b]
+        lo, hi = int(pt_off[a]), int(pt_off[b])
+        xyz = xyz_flat[lo:hi].reshape(-1, 3)
         widest = RANK_DTYPE[int(ranks.max())] if L else np.float64
+        mats = []
+        for key, shape in (("lclc_from", (L, L)), ("lcte_lane", (L, T))):
+            oa, va, vb, vc = edges[key]
+            ea, eb = int(oa[f]), int(oa[f + 1])
+            e = Edges(shape, va[ea:eb], vb[ea:eb], vc[ea:eb])
+            mats.append(e if pred else e.dense())
+        offsets = (pt_off[a : b + 1] - pt_off[a]) // 3
         out.append(
             Frame(
-                token=token,
-                lane_xyz=xyz.astype(widest),
-                lane_offsets=offsets,
+                token=tokens[f],
+                lane_xyz=xyz.astype(widest, copy=False),
+                lane_offsets=offsets.astype(np.int64),
                 lane_rank=ranks,
-                lane_conf=lane_conf[a:b] if pred else None,
-                te_boxes=boxes,
-                te_box_rank=np.vectorize(_RANK_OF_BITS.get, otypes=[np.int8])(tbits) if T else np.zeros(0, np.int8),
-                te_attr=attrs.astype(np.int64),
-                te_conf=te_conf[ta:tb] if pred else None,
-                topology_lclc=lclc,
-                topology_lcte=lcte,
+                lane_conf=per_lane["lane_confidence"][1][a:b] if pred else None,
+                te_boxes=boxes_all[ta:tb].reshape(T, 2, 2).astype(np.float64),
+                te_box_rank=te_rank[ta:tb],
+                te_attr=attrs_all[ta:tb],
+                te_conf=per_te["te_confidence"][1][ta:tb] if pred else None,
+                lclc=mats[0],
+                lcte=mats[1],
                 lane_ids=tuple(lids),
                 te_ids=tuple(tids),
                 te_category=tuple(te_cat[ta:tb]),
