@@ -19,7 +19,7 @@ from . import kitsort
 from .config import Protocol
 from .kitsort import TieOrder
 
-__all__ = ["VertexAPs", "vertex_aps", "scored_matrix", "confidence_cuts", "frame_topology"]
+__all__ = ["VertexAPs", "vertex_aps", "confidence_cuts", "frame_topology"]
 
 _EPS32 = float(np.finfo(np.float32).eps)
 #: Weak false edge of protocol v1.1: ``0.5 + float32 eps`` (computed in float64).
@@ -125,36 +125,6 @@ def _rerank_kit(rel, sub_gt, sub_pred, scores, which) -> None:
         rel[r, : hi - lo] = sub_gt[r, ranked]
 
 
-def scored_matrix(
-    gt: np.ndarray,
-    pred_matrix: np.ndarray,
-    row_gt: np.ndarray,
-    row_pred: np.ndarray,
-    col_gt: np.ndarray,
-    col_pred: np.ndarray,
-    fill_weak: bool,
-) -> np.ndarray:
-    """Build ``S`` from matched rows and columns, filling the rest.
-
-    Parameters
-    ----------
-    gt : numpy.ndarray of float64, shape (R, C)
-        GT 0/1 adjacency.
-    pred_matrix : numpy.ndarray, shape (P_rows, P_cols)
-        Predicted edge confidences.
-    row_gt, row_pred : numpy.ndarray of int, shape (M,)
-        Matched GT rows and the predictions matched to them.
-    col_gt, col_pred : numpy.ndarray of int, shape (N,)
-    fill_weak : bool
-        v1.1 fills unmatched entries with ``(1 - GT) * (0.5 + eps)``; v1.0
-        with ``1 - GT``.
-    """
-    S = (1.0 - gt) * WEAK_FILL if fill_weak else 1.0 - gt
-    if row_gt.size and col_gt.size:
-        S[row_gt[:, None], col_gt[None, :]] = pred_matrix[row_pred][:, col_pred]
-    return S
-
-
 def _closest_observation_index(n: int) -> np.ndarray:
     """numpy 1.2x ``percentile(method='closest_observation')`` positions."""
     q = np.true_divide(np.arange(10, 101, 10), 100)
@@ -192,6 +162,15 @@ def confidence_cuts(conf: np.ndarray, order: np.ndarray, tp: np.ndarray, n_gt: i
     return sorted_conf[last]
 
 
+def _gt_side(n_gt: int, tp: np.ndarray, match: np.ndarray, conf: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """For each GT item: the prediction matched to it (or -1) and that prediction's confidence."""
+    pred_of = np.full(n_gt, -1, dtype=np.int64)
+    hit = np.flatnonzero(tp)
+    pred_of[match[hit]] = hit
+    conf_of = np.where(pred_of >= 0, conf[np.maximum(pred_of, 0)] if len(conf) else 0.0, -np.inf)
+    return pred_of, conf_of
+
+
 def frame_topology(
     protocol: Protocol,
     gt_lclc: np.ndarray,
@@ -214,9 +193,10 @@ def frame_topology(
     """TOP_ll and TOP_lt evidence of one frame under one protocol.
 
     The kit collects per-vertex APs for every lane threshold (and, in v1.0,
-    every one of the ten confidence cuts); many of those combinations select
-    the same matches, so each distinct matched set is scored once and its
-    APs counted as often as the kit counts them.
+    for every one of the ten confidence cuts). Each combination is a pair of
+    masks over the GT items ("matched, and above the cut"); many coincide, so
+    each distinct one is scored once and its APs counted as often as the kit
+    counts them.
 
     Returns
     -------
@@ -229,56 +209,70 @@ def frame_topology(
     if not (lclc_on or lcte_on):
         return ll, lt
     weak = protocol is Protocol.V1_1
-    # (lane keep mask, lane threshold index, te keep mask), one per combination the kit visits.
-    combos: List[Tuple[np.ndarray, int, np.ndarray]] = []
+    n_t = len(lane_tp)
+    lane_side = [_gt_side(n_gt_lanes, lane_tp[t], lane_match[t], lane_conf) for t in range(n_t)]
+    te_pred, te_confs = _gt_side(n_gt_te, te_tp, te_match, te_conf)
     if weak:
-        combos = [(lane_tp[t], t, te_tp) for t in range(len(lane_tp))]
+        lane_masks = [[lane_side[t][0] >= 0] for t in range(n_t)]
+        te_masks = [te_pred >= 0]
     else:
-        lane_cuts = [
-            confidence_cuts(lane_conf, lane_order, lane_tp[t], n_gt_lanes) if len(lane_conf) else None
-            for t in range(len(lane_tp))
-        ]
-        te_cuts = confidence_cuts(te_conf, te_order, te_tp, n_gt_te) if len(te_conf) else None
-        for r in range(10):
-            keep_te = te_tp & (te_conf >= te_cuts[r]) if te_cuts is not None else te_tp
-            for t in range(len(lane_tp)):
-                cut = lane_cuts[t]
-                combos.append((lane_tp[t] & (lane_conf >= cut[r]) if cut is not None else lane_tp[t], t, keep_te))
+        # Cut r keeps matched predictions with confidence >= cut_r (no prediction: no cut, no match).
+        lane_masks = []
+        for t in range(n_t):
+            if len(lane_conf):
+                cuts = confidence_cuts(lane_conf, lane_order, lane_tp[t], n_gt_lanes)
+                lane_masks.append([lane_side[t][1] >= c for c in cuts])
+            else:
+                lane_masks.append([np.zeros(n_gt_lanes, bool)] * 10)
+        if len(te_conf):
+            te_masks = [te_confs >= c for c in confidence_cuts(te_conf, te_order, te_tp, n_gt_te)]
+        else:
+            te_masks = [np.zeros(n_gt_te, bool)] * 10
+    # The combinations the kit visits: (threshold, lane mask, element mask).
+    combos = [(t, lane_masks[t][r], te_masks[r]) for r in range(len(te_masks)) for t in range(n_t)]
     if lclc_on:
-        _score_combos(ll, gt_lclc, pred_lclc, [(k, t, None) for k, t, _ in combos], lane_match, None, weak,
-                      threshold, tie_order)
+        remapped = [_remap(pred_lclc, lane_side[t][0], lane_side[t][0]) for t in range(n_t)]
+        _score_masks(ll, gt_lclc, remapped, [(t, m, m) for t, m, _ in combos], weak, threshold, tie_order)
     if lcte_on:
-        _score_combos(lt, gt_lcte, pred_lcte, combos, lane_match, te_match, weak, threshold, tie_order)
+        remapped = [_remap(pred_lcte, lane_side[t][0], te_pred) for t in range(n_t)]
+        _score_masks(lt, gt_lcte, remapped, combos, weak, threshold, tie_order)
     return ll, lt
 
 
-def _score_combos(target, gt, pred_matrix, combos, lane_match, te_match, weak, threshold, tie_order) -> None:
-    """Per-vertex APs (rows, then columns) of every combination, scored once per distinct one."""
-    distinct: Dict[Tuple[bytes, bytes, bytes], int] = {}
+def _remap(pred_matrix: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """The predicted matrix in GT index space (entries of unmatched GT are meaningless)."""
+    if pred_matrix.size == 0:
+        return np.zeros((len(rows), len(cols)))
+    return np.asarray(pred_matrix, dtype=np.float64)[np.maximum(rows, 0)][:, np.maximum(cols, 0)]
+
+
+def _score_masks(target: VertexAPs, gt: np.ndarray, remapped, combos, weak, threshold, tie_order) -> None:
+    """Per-vertex APs (rows, then columns) of every combination, each distinct one scored once."""
+    distinct: Dict[Tuple[int, bytes, bytes], int] = {}
     mult: List[int] = []
-    mats: List[np.ndarray] = []
-    for keep_l, t, keep_t in combos:
-        lg, lp = lane_match[t][keep_l], np.flatnonzero(keep_l)
-        key = (lg.tobytes(), lp.tobytes(), b"" if keep_t is None else keep_t.tobytes())
-        if key in distinct:
-            mult[distinct[key]] += 1
-            continue
-        distinct[key] = len(mats)
-        mult.append(1)
-        if keep_t is None:
-            S = scored_matrix(gt, pred_matrix, lg, lp, lg, lp, weak)
+    picks: List[Tuple[int, np.ndarray, np.ndarray]] = []
+    for t, rmask, cmask in combos:
+        key = (t, rmask.tobytes(), cmask.tobytes())
+        k = distinct.get(key)
+        if k is None:
+            distinct[key] = len(picks)
+            picks.append((t, rmask, cmask))
+            mult.append(1)
         else:
-            S = scored_matrix(gt, pred_matrix, lg, lp, te_match[keep_t], np.flatnonzero(keep_t), weak)
-        mats.append(S)
+            mult[k] += 1
     R, C = gt.shape
-    n = len(mats)
+    n = len(picks)
+    fill = (1.0 - gt) * WEAK_FILL if weak else 1.0 - gt
+    rows = np.stack([p[1] for p in picks])  # (n, R)
+    cols = np.stack([p[2] for p in picks])  # (n, C)
+    source = np.stack([remapped[p[0]] for p in picks])  # (n, R, C)
+    stack = np.where(rows[:, :, None] & cols[:, None, :], source, fill[None])
     width = max(R, C)
     gt_b = gt.astype(bool)
     # Rows of every S, then columns of every S, padded to one width with
     # entries that are neither GT nor predicted (they change no AP).
     all_gt = np.zeros((n * (R + C), width), dtype=bool)
     all_s = np.zeros((n * (R + C), width), dtype=np.float64)
-    stack = np.stack(mats)
     all_gt[: n * R, :C] = np.tile(gt_b, (n, 1))
     all_gt[n * R :, :R] = np.tile(gt_b.T, (n, 1))
     all_s[: n * R, :C] = stack.reshape(n * R, C)
