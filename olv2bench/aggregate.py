@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -25,7 +25,9 @@ _EPS32 = np.float32(np.finfo(np.float32).eps)
 _RECALL_LEVELS = np.arange(0, 1 + 1e-3, 0.1).astype(np.float32)
 
 
-def average_precision(conf: np.ndarray, tp: np.ndarray, n_gt: int, tie_order: TieOrder) -> np.float32:
+def average_precision(
+    conf: np.ndarray, tp: np.ndarray, n_gt: int, tie_order: TieOrder, order: Optional[np.ndarray] = None
+) -> np.float32:
     """11-point interpolated AP over a concatenation of frames.
 
     Parameters
@@ -35,6 +37,8 @@ def average_precision(conf: np.ndarray, tp: np.ndarray, n_gt: int, tie_order: Ti
     tp : numpy.ndarray of bool, shape (N,)
     n_gt : int
     tie_order : TieOrder
+    order : numpy.ndarray of int, shape (N,), optional
+        ``argsort(-conf)`` in ``tie_order``, when already known.
 
     Returns
     -------
@@ -44,7 +48,8 @@ def average_precision(conf: np.ndarray, tp: np.ndarray, n_gt: int, tie_order: Ti
     n = len(conf)
     if n == 0 and n_gt == 0:
         return np.float32(1)
-    order = kitsort.argsort(-np.asarray(conf, dtype=np.float64), tie_order)
+    if order is None:
+        order = kitsort.argsort(-np.asarray(conf, dtype=np.float64), tie_order)
     tpf = tp[order].astype(np.float32)
     tps = np.cumsum(tpf, dtype=np.float32)
     fps = np.cumsum(np.float32(1) - tpf, dtype=np.float32)
@@ -106,7 +111,9 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
     n_gt_te = sum(e.n_gt_te for e in evidence)
     gt_attr = np.sum([e.gt_attr_counts for e in evidence], axis=0) if evidence else np.zeros(NUM_ATTRIBUTES, int)
 
-    lane_aps = [average_precision(lane_conf, lane_tp[i], n_gt_lanes, tie) for i in range(lane_tp.shape[0])]
+    # The three lane thresholds rank the same confidences: sort once.
+    lane_order = kitsort.argsort(-lane_conf, tie)
+    lane_aps = [average_precision(lane_conf, lane_tp[i], n_gt_lanes, tie, lane_order) for i in range(lane_tp.shape[0])]
     det_l = _mean32(lane_aps)
 
     attr_aps, attribute_ap = [], {}

@@ -9,7 +9,7 @@ bootstrap of the leaderboard) never need the geometry again.
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -18,9 +18,9 @@ from .config import NUM_ATTRIBUTES, EvalConfig, Protocol
 from .frames import Frame, Token
 from .kitsort import TieOrder
 from .matching import greedy_match
-from .topology import VertexAPs, frame_topology
+from .topology import VertexAPs, frame_blocks, score_blocks
 
-__all__ = ["FrameEvidence", "frame_evidence", "kit_order"]
+__all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "combine_top"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -77,81 +77,97 @@ def frame_evidence(
     protocols: Sequence[Protocol],
     lane_dist: Optional[np.ndarray] = None,
 ) -> FrameEvidence:
-    """Compute one frame's evidence.
+    """Compute one frame's evidence (see :func:`frames_evidence`)."""
+    return frames_evidence([(gt, pred)], config, protocols, None if lane_dist is None else [lane_dist])[0]
+
+
+def frames_evidence(
+    pairs: Sequence[Tuple[Frame, Frame]],
+    config: EvalConfig,
+    protocols: Sequence[Protocol],
+    lane_dists: Optional[Sequence[np.ndarray]] = None,
+) -> List[FrameEvidence]:
+    """Evidence of several frames; their topology is scored in one pass.
 
     Parameters
     ----------
-    gt, pred : Frame
+    pairs : sequence of (Frame, Frame)
         Validated ground truth and predictions of the same token.
     config : EvalConfig
     protocols : sequence of Protocol
         TOP evidence is kept for each of these.
-    lane_dist : numpy.ndarray, shape (G, P), optional
-        A precomputed lane distance matrix (the batched geometry path).
+    lane_dists : sequence of numpy.ndarray, optional
+        Precomputed lane distance matrices (the batched geometry path).
     """
+    if lane_dists is None:
+        lane_dists = geometry.lane_distance_matrices(pairs, config.chamfer_prefilter_m, config.sentinel_distance_m)
+    protocols = [Protocol(p) for p in protocols]
+    partial = [_matches(g, p, d, config) for (g, p), d in zip(pairs, lane_dists)]
+    tops: List[Dict[Protocol, Tuple]] = [dict() for _ in pairs]
+    for proto in protocols:
+        blocks, owners = [], []
+        for f, ((g, p), m) in enumerate(zip(pairs, partial)):
+            for b in frame_blocks(
+                proto, g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte,
+                p.lane_conf, m["lane_order"], m["lane_tp"], m["lane_match"], g.num_lanes,
+                p.te_conf, m["te_order"], m["te_tp"], m["te_match"], g.num_elements,
+                config.edge_confidence_threshold, config.tie_order,
+            ):
+                blocks.append(b)
+                owners.append(f)
+        scored = score_blocks(blocks, config.edge_confidence_threshold, config.tie_order)
+        for f in range(len(pairs)):
+            tops[f][proto] = {"ll": VertexAPs().as_tuple(), "lt": VertexAPs().as_tuple()}
+        for f, b, v in zip(owners, blocks, scored):
+            tops[f][proto][b.kind] = v.as_tuple()
+    out = []
+    for (g, p), m, top in zip(pairs, partial, tops):
+        out.append(
+            FrameEvidence(
+                token=g.token,
+                n_gt_lanes=g.num_lanes,
+                n_gt_te=g.num_elements,
+                lane_conf=p.lane_conf,
+                lane_tp=m["lane_tp"],
+                lane_match=m["lane_match"],
+                te_conf=p.te_conf,
+                te_attr=p.te_attr,
+                te_tp=m["te_tp"],
+                te_match=m["te_match"],
+                te_tp_attr=m["te_tp_attr"],
+                gt_attr_counts=np.bincount(g.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64),
+                top={proto: (t["ll"], t["lt"]) for proto, t in top.items()},
+                te_nan_columns=m["te_nan"],
+            )
+        )
+    return out
+
+
+def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> Dict[str, object]:
+    """Matching of one frame at every threshold, with the orders it used."""
     tie = config.tie_order
-    if lane_dist is None:
-        lane_dist = geometry.lane_distance_matrix(gt, pred, config.chamfer_prefilter_m, config.sentinel_distance_m)
-    lane_conf = pred.lane_conf
-    lane_order = kit_order(lane_conf, tie)
+    lane_order = kit_order(pred.lane_conf, tie)
+    P = len(pred.lane_conf)
     tps, matches = [], []
     for t in config.lane_thresholds_m:
         tp, m = greedy_match(lane_dist, lane_order, t)
         tps.append(tp)
         matches.append(m)
-    P = len(lane_conf)
-    lane_tp = np.stack(tps) if tps else np.zeros((0, P), bool)
-    lane_match = np.stack(matches) if matches else np.zeros((0, P), np.int64)
-
     te_dist = geometry.te_distance_matrix(gt.te_boxes, gt.te_box_rank, pred.te_boxes, pred.te_box_rank)
-    te_conf = pred.te_conf
-    te_order = kit_order(te_conf, tie)
+    te_order = kit_order(pred.te_conf, tie)
     thr = config.te_iou_distance_threshold
     te_tp, te_match = greedy_match(te_dist, te_order, thr)
-    nan_cols = int(np.isnan(te_dist).any(axis=0).sum()) if te_dist.size else 0
-
-    te_tp_attr = _attribute_matches(te_dist, gt.te_attr, pred.te_attr, te_conf, thr, tie)
-    gt_attr_counts = np.bincount(gt.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64)
-
-    top = {}
-    for proto in protocols:
-        ll, lt = frame_topology(
-            Protocol(proto),
-            gt.topology_lclc,
-            gt.topology_lcte,
-            pred.topology_lclc,
-            pred.topology_lcte,
-            lane_conf,
-            lane_order,
-            tps,
-            matches,
-            gt.num_lanes,
-            te_conf,
-            te_order,
-            te_tp,
-            te_match,
-            gt.num_elements,
-            config.edge_confidence_threshold,
-            tie,
-        )
-        top[Protocol(proto)] = (ll.as_tuple(), lt.as_tuple())
-
-    return FrameEvidence(
-        token=gt.token,
-        n_gt_lanes=gt.num_lanes,
-        n_gt_te=gt.num_elements,
-        lane_conf=lane_conf,
-        lane_tp=lane_tp,
-        lane_match=lane_match,
-        te_conf=te_conf,
-        te_attr=pred.te_attr,
-        te_tp=te_tp,
-        te_match=te_match,
-        te_tp_attr=te_tp_attr,
-        gt_attr_counts=gt_attr_counts,
-        top=top,
-        te_nan_columns=nan_cols,
-    )
+    return {
+        "lane_order": lane_order,
+        "lane_tp": np.stack(tps) if tps else np.zeros((0, P), bool),
+        "lane_match": np.stack(matches) if matches else np.zeros((0, P), np.int64),
+        "te_order": te_order,
+        "te_tp": te_tp,
+        "te_match": te_match,
+        # Per attribute: GT and predictions filtered alike, matched on their own.
+        "te_tp_attr": _attribute_matches(te_dist, gt.te_attr, pred.te_attr, pred.te_conf, thr, tie),
+        "te_nan": int(np.isnan(te_dist).any(axis=0).sum()) if te_dist.size else 0,
+    }
 
 
 def _attribute_matches(te_dist, gt_attr, pred_attr, conf, threshold, tie) -> np.ndarray:

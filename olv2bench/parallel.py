@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import concurrent.futures
-import multiprocessing
 from typing import List, Sequence, Tuple
 
-from . import geometry
 from .config import EvalConfig, Protocol
-from .evidence import FrameEvidence, frame_evidence
+from .evidence import FrameEvidence, frames_evidence
 from .frames import Frame
 
 __all__ = ["evidence_for_pairs"]
@@ -23,8 +20,7 @@ def _chunk_evidence(args: Tuple[Sequence[Tuple[Frame, Frame]], EvalConfig, Tuple
     out = []
     for lo in range(0, len(pairs), _BATCH):
         batch = pairs[lo : lo + _BATCH]
-        dists = geometry.lane_distance_matrices(batch, config.chamfer_prefilter_m, config.sentinel_distance_m)
-        out.extend(frame_evidence(g, p, config, protocols, lane_dist=d) for (g, p), d in zip(batch, dists))
+        out.extend(frames_evidence(batch, config, protocols))
     return out
 
 
@@ -47,6 +43,9 @@ def evidence_for_pairs(
     n_chunks = min(len(pairs), jobs * 4)
     size = -(-len(pairs) // n_chunks)
     chunks = [pairs[i : i + size] for i in range(0, len(pairs), size)]
+    import concurrent.futures  # only with jobs > 1: keeps start-up short
+    import multiprocessing
+
     methods = multiprocessing.get_all_start_methods()
     ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
     with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:

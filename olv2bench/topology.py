@@ -5,7 +5,8 @@ matched predictions, every row (and, in a second call on the transposes, every
 column) gets an average precision over the entries of ``S`` strictly above the
 edge-confidence threshold, ranked by descending score. The protocols differ
 only in which matches build ``S`` and how unmatched entries are filled; both
-are in :func:`frame_topology`.
+are in :func:`frame_blocks`; :func:`score_blocks` scores the blocks of many
+frames in one vectorised pass.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from . import kitsort
 from .config import Protocol
 from .kitsort import TieOrder
 
-__all__ = ["VertexAPs", "vertex_aps", "confidence_cuts", "frame_topology"]
+__all__ = ["VertexAPs", "Block", "vertex_aps", "confidence_cuts", "frame_blocks", "score_blocks"]
 
 _EPS32 = float(np.finfo(np.float32).eps)
 #: Weak false edge of protocol v1.1: ``0.5 + float32 eps`` (computed in float64).
@@ -57,7 +58,7 @@ class VertexAPs:
 
 def vertex_aps(
     gt: np.ndarray, scores: np.ndarray, threshold: float, tie_order: TieOrder
-) -> Tuple[np.ndarray, bool]:
+) -> Tuple[np.ndarray, np.ndarray]:
     """Average precision of every row.
 
     Parameters
@@ -74,20 +75,22 @@ def vertex_aps(
     aps : numpy.ndarray of float64, shape (R,)
         1 where a row has neither GT nor predicted neighbours, 0 where it has
         only one of them, else ``sum_k P_k rel_k / |N|`` with float32 precisions.
-    nontrivial : bool
-        Whether any row used the ranking formula.
+    ranked : numpy.ndarray of bool, shape (R,)
+        Rows whose AP came from the ranking formula (not a constant).
     """
     R, C = gt.shape
     aps = np.zeros(R, dtype=np.float64)
+    ranked = np.zeros(R, dtype=bool)
     if R == 0:
-        return aps, False
+        return aps, ranked
     pred = scores > threshold
     n_pred = pred.sum(axis=1)
     n_gt = gt.sum(axis=1)
     aps[(n_pred == 0) & (n_gt == 0)] = 1.0
-    rows = np.flatnonzero((n_pred > 0) & (n_gt > 0))
+    ranked = (n_pred > 0) & (n_gt > 0)
+    rows = np.flatnonzero(ranked)
     if rows.size == 0:
-        return aps, False
+        return aps, ranked
     sub_pred, sub_gt = pred[rows], gt[rows]
     keys = np.where(sub_pred, -scores[rows], np.inf)
     order = np.argsort(keys, axis=1, kind="stable")
@@ -105,7 +108,7 @@ def vertex_aps(
     prec = tp / k
     num = np.sum(prec * relf, axis=1, dtype=np.float32)
     aps[rows] = num.astype(np.float64) / n_gt[rows]
-    return aps, True
+    return aps, ranked
 
 
 def _rerank_kit(rel, sub_gt, sub_pred, scores, which) -> None:
@@ -171,7 +174,7 @@ def _gt_side(n_gt: int, tp: np.ndarray, match: np.ndarray, conf: np.ndarray) -> 
     return pred_of, conf_of
 
 
-def frame_topology(
+def frame_blocks(
     protocol: Protocol,
     gt_lclc: np.ndarray,
     gt_lcte: np.ndarray,
@@ -189,8 +192,8 @@ def frame_topology(
     n_gt_te: int,
     threshold: float,
     tie_order: TieOrder,
-) -> Tuple[VertexAPs, VertexAPs]:
-    """TOP_ll and TOP_lt evidence of one frame under one protocol.
+) -> List["Block"]:
+    """The matrices whose per-vertex APs make one frame's TOP_ll and TOP_lt.
 
     The kit collects per-vertex APs for every lane threshold (and, in v1.0,
     for every one of the ten confidence cuts). Each combination is a pair of
@@ -200,14 +203,15 @@ def frame_topology(
 
     Returns
     -------
-    (VertexAPs, VertexAPs)
-        The per-vertex APs of the frame for TOP_ll and for TOP_lt.
+    list of Block
+        One for TOP_ll and one for TOP_lt (none for a term whose GT matrix
+        has a zero dimension); score them with :func:`score_blocks`.
     """
-    ll, lt = VertexAPs(), VertexAPs()
+    blocks: List[Block] = []
     lclc_on = 0 not in gt_lclc.shape
     lcte_on = 0 not in gt_lcte.shape
     if not (lclc_on or lcte_on):
-        return ll, lt
+        return blocks
     weak = protocol is Protocol.V1_1
     n_t = len(lane_tp)
     lane_side = [_gt_side(n_gt_lanes, lane_tp[t], lane_match[t], lane_conf) for t in range(n_t)]
@@ -232,11 +236,11 @@ def frame_topology(
     combos = [(t, lane_masks[t][r], te_masks[r]) for r in range(len(te_masks)) for t in range(n_t)]
     if lclc_on:
         remapped = [_remap(pred_lclc, lane_side[t][0], lane_side[t][0]) for t in range(n_t)]
-        _score_masks(ll, gt_lclc, remapped, [(t, m, m) for t, m, _ in combos], weak, threshold, tie_order)
+        blocks.append(_block("ll", gt_lclc, remapped, [(t, m, m) for t, m, _ in combos], weak))
     if lcte_on:
         remapped = [_remap(pred_lcte, lane_side[t][0], te_pred) for t in range(n_t)]
-        _score_masks(lt, gt_lcte, remapped, combos, weak, threshold, tie_order)
-    return ll, lt
+        blocks.append(_block("lt", gt_lcte, remapped, combos, weak))
+    return blocks
 
 
 def _remap(pred_matrix: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -246,8 +250,26 @@ def _remap(pred_matrix: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.nd
     return np.asarray(pred_matrix, dtype=np.float64)[np.maximum(rows, 0)][:, np.maximum(cols, 0)]
 
 
-def _score_masks(target: VertexAPs, gt: np.ndarray, remapped, combos, weak, threshold, tie_order) -> None:
-    """Per-vertex APs (rows, then columns) of every combination, each distinct one scored once."""
+class Block:
+    """Rows to score for one term of one frame: every distinct S, rows then columns.
+
+    Attributes
+    ----------
+    kind : str
+        ``"ll"`` or ``"lt"``.
+    gt, scores : numpy.ndarray, shape (rows, width)
+        Padded with entries that are neither GT nor predicted (no AP changes).
+    counts : numpy.ndarray of int, shape (rows,)
+        How many times the kit counts each row's AP.
+    """
+
+    __slots__ = ("kind", "gt", "scores", "counts")
+
+    def __init__(self, kind: str, gt: np.ndarray, scores: np.ndarray, counts: np.ndarray) -> None:
+        self.kind, self.gt, self.scores, self.counts = kind, gt, scores, counts
+
+
+def _block(kind: str, gt: np.ndarray, remapped, combos, weak) -> Block:
     distinct: Dict[Tuple[int, bytes, bytes], int] = {}
     mult: List[int] = []
     picks: List[Tuple[int, np.ndarray, np.ndarray]] = []
@@ -269,14 +291,34 @@ def _score_masks(target: VertexAPs, gt: np.ndarray, remapped, combos, weak, thre
     stack = np.where(rows[:, :, None] & cols[:, None, :], source, fill[None])
     width = max(R, C)
     gt_b = gt.astype(bool)
-    # Rows of every S, then columns of every S, padded to one width with
-    # entries that are neither GT nor predicted (they change no AP).
     all_gt = np.zeros((n * (R + C), width), dtype=bool)
     all_s = np.zeros((n * (R + C), width), dtype=np.float64)
     all_gt[: n * R, :C] = np.tile(gt_b, (n, 1))
     all_gt[n * R :, :R] = np.tile(gt_b.T, (n, 1))
     all_s[: n * R, :C] = stack.reshape(n * R, C)
     all_s[n * R :, :R] = stack.transpose(0, 2, 1).reshape(n * C, R)
-    aps, nontrivial = vertex_aps(all_gt, all_s, threshold, tie_order)
     counts = np.concatenate([np.repeat(mult, R), np.repeat(mult, C)])
-    target.add_values(np.repeat(aps, counts), nontrivial)
+    return Block(kind, all_gt, all_s, counts)
+
+
+def score_blocks(blocks: Sequence[Block], threshold: float, tie_order: TieOrder) -> List[VertexAPs]:
+    """Per-vertex APs of many blocks in one vectorised pass (one result a block)."""
+    if not blocks:
+        return []
+    width = max(b.gt.shape[1] for b in blocks)
+    sizes = [len(b.counts) for b in blocks]
+    gt = np.zeros((sum(sizes), width), dtype=bool)
+    sc = np.zeros((sum(sizes), width), dtype=np.float64)
+    lo = 0
+    for b, n in zip(blocks, sizes):
+        gt[lo : lo + n, : b.gt.shape[1]] = b.gt
+        sc[lo : lo + n, : b.gt.shape[1]] = b.scores
+        lo += n
+    aps, ranked = vertex_aps(gt, sc, threshold, tie_order)
+    out, lo = [], 0
+    for b, n in zip(blocks, sizes):
+        v = VertexAPs()
+        v.add_values(np.repeat(aps[lo : lo + n], b.counts), bool(ranked[lo : lo + n].any()))
+        out.append(v)
+        lo += n
+    return out

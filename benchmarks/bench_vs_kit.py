@@ -1,0 +1,87 @@
+"""olv2bench against the official OpenLane-V2 kit, whole processes, side by side.
+
+    bash benchmarks/setup_kit.sh               # once: the kit in its pinned environment
+    python benchmarks/bench_vs_kit.py [CASE ...] [--kit-python .kit/bin/python] [--repeat 3]
+
+CASE is a folder with ``gt.pkl`` and ``pred.pkl`` (default: the shared
+``public-perf-100``). Each run starts a fresh process: the kit's (Python 3.8,
+numpy 1.23.5, the kit's own ``evaluate`` with its F-score replaced by a no-op,
+as the task times it) and ``olv2bench score ... --json``. It prints both
+wall times, their ratio and the largest difference between the five numbers.
+The kit is a benchmark-only dependency, installed from PyPI into its own
+virtual environment; nothing of it is imported by olv2bench.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DEFAULT_CASE = os.path.join(HERE, "..", "..", "shared", "conformance", "perf", "public-perf-100")
+METRICS = ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS")
+
+# Runs in the kit's interpreter. The F-score needs modules (cv2, ortools) that
+# the OpenLane-V2 Score does not use; they are stubbed and the F-score skipped.
+KIT_HARNESS = r"""
+import json, sys, types
+for name in ("cv2",):
+    sys.modules.setdefault(name, types.ModuleType(name))
+try:
+    import ortools.graph.pywrapgraph  # noqa: F401
+except Exception:
+    for name in ("ortools", "ortools.graph", "ortools.graph.pywrapgraph"):
+        sys.modules[name] = types.ModuleType(name)
+    sys.modules["ortools"].graph = sys.modules["ortools.graph"]
+    sys.modules["ortools.graph"].pywrapgraph = sys.modules["ortools.graph.pywrapgraph"]
+import importlib
+ev = importlib.import_module("openlanev2.centerline.evaluation.evaluate")
+ev.f1.bench_one_submit = lambda **kw: float("nan")
+m = ev.evaluate(sys.argv[2], sys.argv[1], verbose=False)["OpenLane-V2 Score"]
+print(json.dumps({"DET_l": float(m["DET_l"]), "DET_t": float(m["DET_t"]), "TOP_ll": float(m["TOP_ll"]),
+                  "TOP_lt": float(m["TOP_lt"]), "OLS": float(m["score"])}))
+"""
+
+
+def timed(cmd):
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if out.returncode != 0:
+        raise SystemExit(f"{cmd[0]} failed:\n{out.stderr[-2000:]}")
+    return wall, json.loads(out.stdout)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("cases", nargs="*", default=[DEFAULT_CASE])
+    ap.add_argument("--kit-python", default=os.path.join(HERE, "..", ".kit", "bin", "python"))
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args(argv)
+    if not os.path.exists(args.kit_python):
+        print(f"no kit interpreter at {args.kit_python}; run: bash benchmarks/setup_kit.sh", file=sys.stderr)
+        return 2
+    for case in args.cases:
+        pred, gt = os.path.join(case, "pred.pkl"), os.path.join(case, "gt.pkl")
+        kit_times, ours_times = [], []
+        for _ in range(args.repeat):
+            # Alternate, so that both meet the same machine load.
+            w, kit = timed([args.kit_python, "-c", KIT_HARNESS, pred, gt])
+            kit_times.append(w)
+            w, ours = timed([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "v1.1", "--json"])
+            ours_times.append(w)
+        off = max(abs(kit[k] - ours[k]) for k in METRICS)
+        k_med, o_med = statistics.median(kit_times), statistics.median(ours_times)
+        print(f"{os.path.basename(os.path.normpath(case))}: official kit {k_med:.2f} s, olv2bench {o_med:.2f} s "
+              f"(medians of {args.repeat} whole processes), ratio {k_med / o_med:.1f}x; "
+              f"largest difference of the five numbers {off:.1e}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
