@@ -147,25 +147,40 @@ def lane_distance_matrices(pairs, prefilter_m: float = 3.0, sentinel: float = 10
     """
     outs = [np.full((g.num_lanes, p.num_lanes), sentinel, dtype=np.float64) for g, p in pairs]
     limit = prefilter_m * (1.0 + _MARGIN)
+    if not pairs:
+        return outs
+    # Global views of every frame's lanes.
+    g_base = np.concatenate(([0], np.cumsum([g.num_lanes for g, _ in pairs])))
+    p_base = np.concatenate(([0], np.cumsum([p.num_lanes for _, p in pairs])))
+    g_xyz = np.concatenate([g.lane_xyz for g, _ in pairs]).astype(np.float64, copy=False)
+    p_xyz = np.concatenate([p.lane_xyz for _, p in pairs]).astype(np.float64, copy=False)
+    g_pt_base = np.concatenate(([0], np.cumsum([len(g.lane_xyz) for g, _ in pairs])))
+    p_pt_base = np.concatenate(([0], np.cumsum([len(p.lane_xyz) for _, p in pairs])))
+    g_start = np.concatenate([g.lane_offsets[:-1] + g_pt_base[f] for f, (g, _) in enumerate(pairs)]).astype(np.int64)
+    p_start = np.concatenate([p.lane_offsets[:-1] + p_pt_base[f] for f, (_, p) in enumerate(pairs)]).astype(np.int64)
+    g_len = np.concatenate([np.diff(g.lane_offsets) for g, _ in pairs]).astype(np.int64)
+    p_len = np.concatenate([np.diff(p.lane_offsets) for _, p in pairs]).astype(np.int64)
+    g_rank = np.concatenate([g.lane_rank for g, _ in pairs])
+    r_all = ego_relaxation(g_xyz, np.append(g_start, len(g_xyz)), g_rank) if len(g_rank) else np.zeros(0)
+    g_first, g_last = g_xyz[g_start], g_xyz[g_start + g_len - 1]
+    p_first, p_last = p_xyz[p_start], p_xyz[p_start + p_len - 1]
+    closed_all = np.all(g_first == g_last, axis=1)
+
     cand_f, cand_g, cand_p = [], [], []
-    relax = []
     for f, (g, p) in enumerate(pairs):
-        r = ego_relaxation(g.lane_xyz, g.lane_offsets, g.lane_rank)
-        relax.append(r)
         if g.num_lanes == 0 or p.num_lanes == 0:
             continue
-        go, po = g.lane_offsets, p.lane_offsets
+        gs, ge, ps, pe = g_base[f], g_base[f + 1], p_base[f], p_base[f + 1]
         # Both curves' first points are coupled, and so are their last points:
         # either distance is a lower bound of the Fréchet distance.
         bound2 = None
-        for gs, ps in ((go[:-1], po[:-1]), (go[1:] - 1, po[1:] - 1)):
-            gp = g.lane_xyz[gs].astype(np.float64)
-            pp = p.lane_xyz[ps].astype(np.float64)
+        for gp, pp in ((g_first[gs:ge], p_first[ps:pe]), (g_last[gs:ge], p_last[ps:pe])):
             d2 = None
             for k in range(3):
                 dk = gp[:, k][:, None] - pp[:, k][None, :]
                 d2 = dk * dk if d2 is None else d2 + dk * dk
             bound2 = d2 if bound2 is None else np.maximum(bound2, d2)
+        r = r_all[gs:ge]
         gi, pi = np.nonzero((r * r)[:, None] * bound2 < limit * limit)
         cand_f.append(np.full(gi.size, f))
         cand_g.append(gi)
@@ -175,19 +190,6 @@ def lane_distance_matrices(pairs, prefilter_m: float = 3.0, sentinel: float = 10
     cf, cg, cp = np.concatenate(cand_f), np.concatenate(cand_g), np.concatenate(cand_p)
     if cf.size == 0:
         return outs
-    # Global views of every frame's lanes.
-    g_base = np.concatenate(([0], np.cumsum([g.num_lanes for g, _ in pairs])))
-    p_base = np.concatenate(([0], np.cumsum([p.num_lanes for _, p in pairs])))
-    g_xyz = np.concatenate([g.lane_xyz for g, _ in pairs]).astype(np.float64, copy=False)
-    p_xyz = np.concatenate([p.lane_xyz for _, p in pairs]).astype(np.float64, copy=False)
-    g_pt_base = np.concatenate(([0], np.cumsum([len(g.lane_xyz) for g, _ in pairs])))
-    p_pt_base = np.concatenate(([0], np.cumsum([len(p.lane_xyz) for _, p in pairs])))
-    g_start = np.concatenate([g.lane_offsets[:-1] + g_pt_base[f] for f, (g, _) in enumerate(pairs)])
-    p_start = np.concatenate([p.lane_offsets[:-1] + p_pt_base[f] for f, (_, p) in enumerate(pairs)])
-    g_len = np.concatenate([np.diff(g.lane_offsets) for g, _ in pairs])
-    p_len = np.concatenate([np.diff(p.lane_offsets) for _, p in pairs])
-    r_all = np.concatenate(relax)
-    closed_all = np.all(g_xyz[g_start] == g_xyz[g_start + g_len - 1], axis=1)
 
     G_idx = g_base[cf] + cg
     P_idx = p_base[cf] + cp
