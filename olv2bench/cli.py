@@ -10,6 +10,7 @@ import warnings
 from typing import Any, Dict, List, Optional, Sequence
 
 from ._version import __version__
+from .config import Metric
 from .errors import InputError
 from .report import format_table
 
@@ -52,7 +53,51 @@ def _parser() -> argparse.ArgumentParser:
     conv.add_argument("--split", default=None, help="split to read when IN is the root of a JSON tree")
     conv.add_argument("--point-interval", type=int, default=None, metavar="N",
                       help="keep every N-th GT lane point from a JSON tree (default: 20 for val/test, 1 for train)")
+
+    chk = sub.add_parser("check", help="fail (exit 1) when a metric dropped below a baseline result")
+    chk.add_argument("result", metavar="RESULT.json", help="what 'olv2bench score --json' printed")
+    chk.add_argument("--baseline", required=True, metavar="BASELINE.json", help="the reference result")
+    chk.add_argument("--tolerance", action="append", metavar="T|METRIC=T",
+                     help="allowed drop, for all metrics or one (repeatable; default 0)")
+    chk.add_argument("--metrics", nargs="+", choices=[m.value for m in Metric], default=None,
+                     help="metrics to check (default: all five)")
+    chk.add_argument("--github", action="store_true", help="print regressions as GitHub Actions error annotations")
+
+    lb = sub.add_parser("leaderboard", help="score every entry of a leaderboard folder and render its tables")
+    lb.add_argument("folder", metavar="FOLDER", help="a folder with manifest.json (see leaderboard/README.md)")
+    lb.add_argument("--bootstrap", type=int, default=None, metavar="N", help="resamples (default: manifest, else 1000)")
+    lb.add_argument("--seed", type=int, default=None, help="bootstrap seed (default: manifest, else 0)")
+    lb.add_argument("--no-cache", action="store_true", help="rescore every entry")
     return parser
+
+
+def _check(args: argparse.Namespace) -> int:
+    from .check import find_regressions, load_result, parse_tolerances
+
+    metrics = args.metrics or [m.value for m in Metric]
+    tolerances = parse_tolerances(args.tolerance, metrics)
+    current = load_result(args.result)
+    baseline = load_result(args.baseline)
+    regressions = find_regressions(current, baseline, metrics, tolerances)
+    for r in regressions:
+        if args.github:
+            sys.stdout.write(f"::error title=olv2bench regression::{r.line()}\n")
+        else:
+            sys.stdout.write(r.line() + "\n")
+    if not regressions:
+        checked = ", ".join(p for p in baseline if p in current)
+        sys.stdout.write(f"no regression ({len(metrics)} metric(s), protocol {checked})\n")
+        return EXIT_OK
+    return EXIT_REGRESSION
+
+
+def _leaderboard(args: argparse.Namespace) -> int:
+    from .leaderboard.run import run_leaderboard
+
+    report = run_leaderboard(args.folder, bootstrap=args.bootstrap, seed=args.seed, use_cache=not args.no_cache,
+                             log=lambda line: sys.stderr.write(f"olv2bench: {line}\n"))
+    sys.stdout.write(report + "\n")
+    return EXIT_OK
 
 
 def _progress(label: str):
@@ -113,7 +158,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="olv2bench: %(message)s")
     warnings.showwarning = _show_warning
-    handlers = {"score": _score, "convert": _convert}
+    handlers = {"score": _score, "convert": _convert, "check": _check, "leaderboard": _leaderboard}
     try:
         return handlers[args.command](args)
     except InputError as err:

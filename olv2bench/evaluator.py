@@ -23,7 +23,7 @@ from .frames import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_fra
 from .kitsort import TieOrder
 from .result import Result
 
-__all__ = ["Evaluator", "evaluate", "evaluate_protocols", "OLV2BenchWarning"]
+__all__ = ["Evaluator", "evaluate", "evaluate_protocols", "result_from_evidence", "pair_frames", "OLV2BenchWarning"]
 
 log = logging.getLogger(__name__)
 
@@ -133,6 +133,13 @@ class Evaluator:
     def compute(self, submission: Optional[Mapping[str, Any]] = None) -> Result:
         """The metrics over every frame added so far."""
         return _result(self._evidence, self.config, submission or {})
+
+
+def result_from_evidence(
+    evidence: Sequence[FrameEvidence], config: EvalConfig, submission: Optional[Mapping[str, Any]] = None
+) -> Result:
+    """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`."""
+    return _result(evidence, config, submission or {})
 
 
 def _result(evidence: Sequence[FrameEvidence], config: EvalConfig, submission: Mapping[str, Any]) -> Result:

@@ -1,0 +1,1 @@
+"""The leaderboard: many entries scored side by side, with paired bootstrap intervals."""
