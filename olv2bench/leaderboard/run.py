@@ -206,4 +206,6 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
              f"{resamples} paired bootstrap resamples"]
     lines += [f"warning: {w}" for w in report["bootstrap"]["warnings"]]
     lines.append("wrote " + ", ".join(os.path.relpath(p, manifest.folder) for p in written))
+    if not any(p.endswith(".png") for p in written):
+        lines.append("no PNG chart: it needs matplotlib (pip install 'olv2bench[plot]')")
     return "\n".join(lines)
