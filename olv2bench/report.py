@@ -24,6 +24,9 @@ def format_table(results: Sequence[Result]) -> str:
         lines.append(f"{r.protocol:<9}" + "".join(f"{r[n]:>9.4f}" for n in names))
     first = results[0]
     c = first.counts
+    method = first.submission.get("method")
+    if method:
+        lines.append(f"method: {method}")
     lines.append(
         f"{c['frames']} frames; lanes {c['gt_lanes']} GT / {c['pred_lanes']} predicted; "
         f"traffic elements {c['gt_traffic_elements']} GT / {c['pred_traffic_elements']} predicted"
