@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import warnings
 from typing import Any, Dict, List, Optional, Sequence
@@ -172,6 +173,22 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             raise
         sys.stderr.write(f"olv2bench: internal error: {type(exc).__name__}: {exc} (rerun with --debug for details)\n")
         return EXIT_INTERNAL
+
+
+def entry() -> None:
+    """The console script: :func:`main`, then a fast exit.
+
+    A scored split leaves millions of small objects behind; freeing them one
+    by one at interpreter exit costs a noticeable share of a short run, and
+    nothing needs it. Output is flushed first; no olv2bench code registers
+    exit handlers.
+    """
+    code = main()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    finally:
+        os._exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Callable, Dict, Mapping, Optional
 
 from .errors import InputError
 from .frames import Frame, Token, as_token, gt_frame, pred_frame
@@ -44,20 +44,27 @@ class Predictions:
         return len(self.frames)
 
 
+def _frames(entries: Mapping[Any, Any], key: str, build: Callable[[Any, Any], Frame], source: str) -> Dict[Token, Frame]:
+    """Validate ``{token: {key: frame dict}}`` into frames, naming the source on error."""
+    frames: Dict[Token, Frame] = {}
+    for raw_token, entry in entries.items():
+        token = as_token(raw_token, source=source)
+        if not isinstance(entry, Mapping) or key not in entry:
+            raise InputError(f"expected a dict with a {key!r} entry", source=source, token=token)
+        if token in frames:
+            raise InputError("this frame appears twice", source=source, token=token)
+        try:
+            frames[token] = build(token, entry[key])
+        except InputError as err:
+            raise err.located(source=source) from None
+    return frames
+
+
 def ground_truth_from_dict(data: Any, source: str = "<ground truth>") -> GroundTruth:
     """Validate the official GT collection ``{token: {..., "annotation": {...}}}``."""
     if not isinstance(data, Mapping):
         raise InputError(f"expected a dict of frames, got {type(data).__name__}", source=source)
-    frames: Dict[Token, Frame] = {}
-    for raw_token, entry in data.items():
-        token = as_token(raw_token, source=source)
-        if not isinstance(entry, Mapping) or "annotation" not in entry:
-            raise InputError("expected a dict with an 'annotation' entry", source=source, token=token)
-        try:
-            frames[token] = gt_frame(token, entry["annotation"])
-        except InputError as err:
-            raise err.located(source=source) from None
-    return GroundTruth(frames=frames, source=source)
+    return GroundTruth(frames=_frames(data, "annotation", gt_frame, source), source=source)
 
 
 def predictions_from_dict(data: Any, source: str = "<predictions>") -> Predictions:
@@ -69,14 +76,5 @@ def predictions_from_dict(data: Any, source: str = "<predictions>") -> Predictio
     results = data["results"]
     if not isinstance(results, Mapping):
         raise InputError(f"expected a dict of frames, got {type(results).__name__}", source=source, field="results")
-    frames: Dict[Token, Frame] = {}
-    for raw_token, entry in results.items():
-        token = as_token(raw_token, source=source)
-        if not isinstance(entry, Mapping) or "predictions" not in entry:
-            raise InputError("expected a dict with a 'predictions' entry", source=source, token=token)
-        try:
-            frames[token] = pred_frame(token, entry["predictions"])
-        except InputError as err:
-            raise err.located(source=source) from None
     metadata = {k: v for k, v in data.items() if k != "results"}
-    return Predictions(frames=frames, metadata=metadata, source=source)
+    return Predictions(frames=_frames(results, "predictions", pred_frame, source), metadata=metadata, source=source)

@@ -17,7 +17,7 @@ from . import geometry, kitsort
 from .config import NUM_ATTRIBUTES, EvalConfig, Protocol
 from .frames import Frame, Token
 from .kitsort import TieOrder
-from .matching import greedy_match
+from .matching import greedy_match, greedy_match_thresholds
 from .topology import VertexAPs, frame_blocks, score_blocks
 
 __all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "combine_top"]
@@ -147,20 +147,15 @@ def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) 
     """Matching of one frame at every threshold, with the orders it used."""
     tie = config.tie_order
     lane_order = kit_order(pred.lane_conf, tie)
-    P = len(pred.lane_conf)
-    tps, matches = [], []
-    for t in config.lane_thresholds_m:
-        tp, m = greedy_match(lane_dist, lane_order, t)
-        tps.append(tp)
-        matches.append(m)
+    lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
     te_dist = geometry.te_distance_matrix(gt.te_boxes, gt.te_box_rank, pred.te_boxes, pred.te_box_rank)
     te_order = kit_order(pred.te_conf, tie)
     thr = config.te_iou_distance_threshold
     te_tp, te_match = greedy_match(te_dist, te_order, thr)
     return {
         "lane_order": lane_order,
-        "lane_tp": np.stack(tps) if tps else np.zeros((0, P), bool),
-        "lane_match": np.stack(matches) if matches else np.zeros((0, P), np.int64),
+        "lane_tp": lane_tp,
+        "lane_match": lane_match,
         "te_order": te_order,
         "te_tp": te_tp,
         "te_match": te_match,

@@ -235,11 +235,26 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
 
         lanes = _items(data, "lane_centerline")
         lane_points, lane_ids, lane_conf = [], [], []
+        # A one-point GT lane has no Chamfer distance (the kit crashes on it).
+        min_points = 1 if predictions else 2
         for i, item in enumerate(lanes):
+            # Fast path for the usual shapes; anything else takes the checks
+            # below, which name the field in their message.
+            pts = item.get("points") if type(item) is dict else None
+            if (type(pts) is np.ndarray and pts.ndim == 2 and pts.shape[1] == 3 and pts.shape[0] >= min_points
+                    and pts.dtype in DTYPE_RANK and "id" in item):
+                conf = item.get("confidence") if predictions else 0.0
+                if type(conf) is float or isinstance(conf, np.floating):
+                    c = float(conf)
+                    if c - c == 0.0:
+                        lane_points.append(pts)
+                        lane_ids.append(item["id"])
+                        if predictions:
+                            lane_conf.append(c)
+                        continue
             field = f"lane_centerline[{i}]"
             inst = _instance(item, field, lane_keys)
-            # A one-point GT lane has no Chamfer distance (the kit crashes on it).
-            lane_points.append(_lane_points(inst["points"], field + ".points", 1 if predictions else 2))
+            lane_points.append(_lane_points(inst["points"], field + ".points", min_points))
             lane_ids.append(inst["id"])
             if predictions:
                 lane_conf.append(_scalar(inst["confidence"], field + ".confidence"))

@@ -197,8 +197,7 @@ def segmented_argsort(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     dup = _duplicated(keys, seg_of)
     k = keys.copy()  # k[pos] == keys[t[pos]] throughout
 
-    start = offsets[:-1][sizes >= 2]
-    lo = start.copy()
+    lo = offsets[:-1][sizes >= 2].copy()
     hi = offsets[1:][sizes >= 2] - 1
     sz0 = hi - lo + 1
     depth = np.array([2 * (int(s).bit_length() - 1) for s in sz0], dtype=np.int64)

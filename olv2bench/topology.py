@@ -247,7 +247,7 @@ def _remap(pred_matrix: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.nd
     """The predicted matrix in GT index space (entries of unmatched GT are meaningless)."""
     if pred_matrix.size == 0:
         return np.zeros((len(rows), len(cols)))
-    return np.asarray(pred_matrix, dtype=np.float64)[np.maximum(rows, 0)][:, np.maximum(cols, 0)]
+    return pred_matrix[np.maximum(rows, 0)][:, np.maximum(cols, 0)].astype(np.float64)
 
 
 class Block:
