@@ -1,0 +1,93 @@
+"""Smaller pieces: evaluator pickling (multi-GPU), the evidence store, close/far, the human table."""
+
+import pickle
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+import olv2bench
+from olv2bench import synthetic
+from olv2bench.breakdown import close_far_split, close_lanes
+from olv2bench.config import EvalConfig
+from olv2bench.dataset import ground_truth_from_dict, predictions_from_dict
+from olv2bench.evaluator import pair_frames, result_from_evidence
+from olv2bench.leaderboard.store import load_evidence, save_evidence
+from olv2bench.parallel import evidence_for_pairs
+
+from conftest import case_paths
+
+METRICS = ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS")
+
+
+@pytest.fixture(scope="module")
+def case():
+    gt, pred = synthetic.make_case(synthetic.SceneSpec(frames=6, lanes=9, elements=4),
+                                   synthetic.PredSpec(quality=0.6, confidence_decimals=1, seed=4))
+    return ground_truth_from_dict(gt), predictions_from_dict(pred)
+
+
+def test_evaluator_survives_pickling_as_all_gather_does(case):
+    g, p = case
+    pairs = list(pair_frames(g, p))
+    a, b = olv2bench.Evaluator("v1.0"), olv2bench.Evaluator("v1.0")
+    for gf, pf in pairs[:3]:
+        a.update(gf.token, gf, pf)
+    for gf, pf in pairs[3:]:
+        b.update(gf.token, gf, pf)
+    gathered = [pickle.loads(pickle.dumps(e)) for e in (a, b)]
+    merged = gathered[0].merge(gathered[1]).compute()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        one = olv2bench.evaluate(g, p, "v1.0")
+    assert all(merged[m] == one[m] for m in METRICS)
+
+
+def test_evidence_store_round_trip(case, tmp_path):
+    g, p = case
+    ev = evidence_for_pairs(list(pair_frames(g, p)), EvalConfig(), ("v1.0", "v1.1"))
+    save_evidence(ev, tmp_path / "e.npz")
+    back = load_evidence(tmp_path / "e.npz")
+    for proto in ("v1.0", "v1.1"):
+        a = result_from_evidence(ev, EvalConfig(protocol=proto)).to_dict()
+        b = result_from_evidence(back, EvalConfig(protocol=proto)).to_dict()
+        assert a == b
+
+
+def test_close_far_split(case):
+    g, p = case
+    parts = close_far_split(g, p)
+    for token, frame in g.frames.items():
+        close, far = parts["close"][0].frames[token], parts["far"][0].frames[token]
+        assert close.num_lanes + far.num_lanes == frame.num_lanes
+        assert (np.abs(close.lane_xyz[:, 0]) <= 25).all()
+        assert close.topology_lclc.shape == (close.num_lanes, close.num_lanes)
+        assert close.topology_lcte.shape == (close.num_lanes, frame.num_elements)
+        keep = close_lanes(frame)
+        assert np.array_equal(close.topology_lclc, frame.topology_lclc[np.ix_(keep, keep)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = olv2bench.evaluate(*parts["close"], "v1.1")
+    assert 0 <= r["OLS"] <= 1
+
+
+def test_human_table_names_the_protocol():
+    pred, gt = case_paths("public-edge")
+    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "v1.0"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0
+    assert out.stdout.splitlines()[0].split()[0] == "protocol" and "v1.0" in out.stdout
+    assert "kit crashes" not in out.stderr
+
+
+def test_stable_tie_order_is_named_and_differs_only_with_ties():
+    pred, gt = case_paths("public-ties")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        kit = olv2bench.evaluate(gt, pred, tie_order="kit")
+        stable = olv2bench.evaluate(gt, pred, tie_order="stable")
+    assert stable.to_dict()["config"]["tie_order"] == "stable"
+    assert kit.ties["lane_confidences_tied"] > 0
+    assert kit["DET_l"] != stable["DET_l"]
