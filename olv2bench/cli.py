@@ -8,7 +8,7 @@ import logging
 import os
 import sys
 import warnings
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, Optional, Sequence
 
 from ._version import __version__
 from .config import Metric

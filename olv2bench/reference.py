@@ -242,9 +242,8 @@ def reference_scores(
         attr_aps.append(_ap(confs, tps, n_gt, tie))
     det_t = float(np.asarray(attr_aps, dtype=np.float32).mean())
 
-    te_match = {}
-    for f, (g, p) in enumerate(zip(gts, preds)):
-        te_match[f] = _tpfp(te_d[f], list(p.te_conf), config.te_iou_distance_threshold, tie)
+    te_match = {f: _tpfp(te_d[f], list(p.te_conf), config.te_iou_distance_threshold, tie)
+                for f, p in enumerate(preds)}
 
     v10 = config.protocol is Protocol.V1_0
     cuts = range(10) if v10 else [None]

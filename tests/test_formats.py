@@ -16,7 +16,6 @@ from olv2bench import synthetic
 from olv2bench.adapters import open_ground_truth, open_predictions
 from olv2bench.adapters.json_tree import write_json_tree
 from olv2bench.adapters.parquet_io import PredictionWriter, read_predictions, write_ground_truth, write_predictions
-from olv2bench.errors import InputError
 
 from conftest import METRICS, case_paths
 

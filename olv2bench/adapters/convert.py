@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from typing import Callable, Optional, Tuple
 
-from ..dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
+from ..dataset import Predictions, ground_truth_from_dict, predictions_from_dict
 from ..errors import InputError
 from . import open_ground_truth
 from .pickle_io import dump_ground_truth, dump_predictions, restricted_load
@@ -22,7 +22,7 @@ def load_any(path, split: Optional[str] = None, point_interval: Optional[int] = 
     if os.path.isdir(source):
         return open_ground_truth(source, split=split, point_interval=point_interval)
     if low.endswith((".parquet", ".pq")):
-        from .parquet_io import _open_file, read_ground_truth, read_predictions
+        from .parquet_io import read_ground_truth, read_predictions
 
         try:
             return read_predictions(source)

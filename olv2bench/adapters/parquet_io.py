@@ -17,9 +17,9 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..dataset import METADATA_KEYS, GroundTruth, Predictions
+from ..dataset import GroundTruth, Predictions
 from ..errors import InputError
-from ..frames import DTYPE_RANK, RANK_DTYPE, Edges, Frame, Token, as_token, gt_frame, pred_frame
+from ..frames import RANK_DTYPE, Edges, Frame, Token, as_token, pred_frame
 
 __all__ = [
     "FORMAT_NAME",
