@@ -88,7 +88,7 @@ class Aggregate:
     counts: Dict[str, int]
     ties: Dict[str, int]
     top_vertices: Dict[str, int]
-    te_nan_predictions: int
+    te_overflow_predictions: int
     warnings: Tuple[str, ...]
 
 
@@ -144,12 +144,12 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
     top_lt = _top_mean(*lt.as_tuple())
     ols = float(np.asarray([det_l, det_t, math.sqrt(top_ll), math.sqrt(top_lt)], dtype=np.float64).mean())
 
-    nan_preds = sum(e.te_nan_columns for e in evidence)
-    if nan_preds:
+    overflow = sum(e.te_overflow for e in evidence)
+    if overflow:
         warns.append(
-            f"{nan_preds} traffic-element prediction(s) have a NaN distance (a float16 box area above "
-            "65,504 px^2 overflows, as in the official kit) and can match nothing; cast boxes to "
-            "float32 to avoid it"
+            f"{overflow} traffic-element prediction(s) are float16 boxes whose area overflows (above 65,504 px^2): "
+            "their IoU distance becomes 1 or NaN, as in the official kit, so they match nothing; cast the "
+            "boxes to float32 to avoid it"
         )
 
     return Aggregate(
@@ -168,6 +168,6 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
             "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
         },
         top_vertices={"TOP_ll": ll.count, "TOP_lt": lt.count},
-        te_nan_predictions=nan_preds,
+        te_overflow_predictions=overflow,
         warnings=tuple(warns),
     )

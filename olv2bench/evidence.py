@@ -45,8 +45,9 @@ class FrameEvidence:
     gt_attr_counts : numpy.ndarray of int64, shape (13,)
     top : dict
         ``{protocol: (TOP_ll APs, TOP_lt APs)}`` as ``(sum, count, nontrivial)``.
-    te_nan_columns : int
-        Predictions whose distance column holds NaN (float16 area overflow).
+    te_overflow : int
+        Predicted float16 boxes whose area overflows (above 65,504 px^2): as
+        in the official kit, they match nothing.
     """
 
     token: Token
@@ -62,7 +63,7 @@ class FrameEvidence:
     te_tp_attr: np.ndarray
     gt_attr_counts: np.ndarray
     top: Dict[Protocol, Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]]
-    te_nan_columns: int = 0
+    te_overflow: int = 0
 
 
 def kit_order(conf: np.ndarray, tie_order) -> np.ndarray:
@@ -137,7 +138,7 @@ def frames_evidence(
                 te_tp_attr=m["te_tp_attr"],
                 gt_attr_counts=np.bincount(g.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64),
                 top={proto: (t["ll"], t["lt"]) for proto, t in top.items()},
-                te_nan_columns=m["te_nan"],
+                te_overflow=m["te_overflow"],
             )
         )
     return out
@@ -161,7 +162,7 @@ def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) 
         "te_match": te_match,
         # Per attribute: GT and predictions filtered alike, matched on their own.
         "te_tp_attr": _attribute_matches(te_dist, gt.te_attr, pred.te_attr, pred.te_conf, thr, tie),
-        "te_nan": int(np.isnan(te_dist).any(axis=0).sum()) if te_dist.size else 0,
+        "te_overflow": int(geometry.float16_area_overflow(pred.te_boxes, pred.te_box_rank).sum()),
     }
 
 

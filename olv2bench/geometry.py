@@ -18,7 +18,8 @@ from typing import List
 
 import numpy as np
 
-__all__ = ["ego_relaxation", "lane_distance_matrix", "te_distance_matrix", "discrete_frechet"]
+__all__ = ["ego_relaxation", "lane_distance_matrix", "lane_distance_matrices", "te_distance_matrix",
+           "float16_area_overflow", "discrete_frechet"]
 
 #: Lower bounds are compared with this relative margin, so float rounding of a
 #: bound can never prune a pair that the kit would keep.
@@ -289,6 +290,27 @@ def _te_distance_float32(gt_boxes: np.ndarray, pred_boxes: np.ndarray) -> np.nda
     out = 1.0 - ratio.astype(np.float64)
     out[(w < 0) | (h < 0)] = 1.0
     return out
+
+
+def float16_area_overflow(boxes: np.ndarray, rank: np.ndarray) -> np.ndarray:
+    """Which float16 boxes have an area that overflows float16 (the kit's IoU then fails).
+
+    Parameters
+    ----------
+    boxes : numpy.ndarray, shape (T, 2, 2)
+    rank : numpy.ndarray of int, shape (T,)
+
+    Returns
+    -------
+    numpy.ndarray of bool, shape (T,)
+    """
+    half = np.asarray(rank) == 0
+    if not half.any():
+        return np.zeros(len(half), dtype=bool)
+    with np.errstate(over="ignore"):
+        b = boxes.astype(np.float16)
+        area = (b[:, 1, 0] - b[:, 0, 0]) * (b[:, 1, 1] - b[:, 0, 1])
+    return half & ~np.isfinite(area)
 
 
 def te_distance_matrix(

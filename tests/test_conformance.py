@@ -5,6 +5,7 @@ import subprocess
 import sys
 import warnings
 
+import numpy as np
 import pytest
 
 import olv2bench
@@ -98,3 +99,17 @@ def test_evaluator_stream_split_merge_equal_one_shot(case, protocol):
     for k in METRICS:
         assert streamed[k] == one[k]
         assert merged[k] == one[k]
+
+
+def test_float16_box_overflow_is_reproduced_and_warned():
+    pred, gt = case_paths("public-f16-bigbox")
+    with pytest.warns(olv2bench.OLV2BenchWarning, match=r"\d+ traffic-element prediction\(s\) are float16 boxes"):
+        res = olv2bench.evaluate(gt, pred)
+    assert abs(res["DET_t"] - expected("public-f16-bigbox")["v1.1"]["DET_t"]) <= TOL
+    # The same boxes in float32 do not overflow, and score higher (0.194 in the official kit).
+    sub = olv2bench.load_predictions(pred)
+    import dataclasses
+
+    frames = {t: dataclasses.replace(f, te_box_rank=np.ones_like(f.te_box_rank)) for t, f in sub.frames.items()}
+    res32 = olv2bench.evaluate(gt, dataclasses.replace(sub, frames=frames))
+    assert res32["DET_t"] > res["DET_t"] + 0.05 and not any("float16" in w for w in res32.warnings)

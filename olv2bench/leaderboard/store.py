@@ -41,7 +41,7 @@ def save_evidence(evidence: Sequence[FrameEvidence], path) -> None:
         te_match=cat([e.te_match for e in evidence], (0,), np.int64),
         te_tp_attr=cat([e.te_tp_attr for e in evidence], (0,), bool),
         gt_attr_counts=np.array([e.gt_attr_counts for e in evidence], dtype=np.int64).reshape(len(evidence), -1),
-        te_nan=np.array([e.te_nan_columns for e in evidence], dtype=np.int64),
+        te_overflow=np.array([e.te_overflow for e in evidence], dtype=np.int64),
         protocols=np.array([p.value for p in protos], dtype=str),
         top=top,
     )
@@ -78,6 +78,6 @@ def load_evidence(path) -> List[FrameEvidence]:
             te_tp_attr=d["te_tp_attr"][c:e],
             gt_attr_counts=d["gt_attr_counts"][f],
             top=top,
-            te_nan_columns=int(d["te_nan"][f]),
+            te_overflow=int(d["te_overflow"][f]),
         ))
     return out
