@@ -80,16 +80,17 @@ class Evaluator:
         token : tuple of str
             ``(split, segment_id, timestamp)``.
         gt : dict or Frame
-            The frame's official ``annotation`` dict.
+            The frame's official ``annotation`` dict (or its collection
+            entry, ``{..., "annotation": {...}}``).
         pred : dict or Frame
-            The frame's official ``predictions`` dict (arrays may be numpy
-            arrays, lists or CPU torch tensors).
+            The frame's official ``predictions`` dict (or ``{"predictions":
+            {...}}``); arrays may be numpy arrays, lists or CPU torch tensors.
         """
         tok = as_token(token)
         if tok in self._tokens:
             raise ValueError(f"frame {'/'.join(tok)} was already added; each frame counts once")
-        g = gt if isinstance(gt, Frame) else gt_frame(tok, gt)
-        p = pred if isinstance(pred, Frame) else pred_frame(tok, pred)
+        g = gt if isinstance(gt, Frame) else gt_frame(tok, _unwrap(gt, "annotation"))
+        p = pred if isinstance(pred, Frame) else pred_frame(tok, _unwrap(pred, "predictions"))
         self._add(frame_evidence(g, p, self.config, self._protocols))
 
     def _add(self, ev: FrameEvidence) -> None:
@@ -140,6 +141,13 @@ def result_from_evidence(
 ) -> Result:
     """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`."""
     return _result(evidence, config, submission or {})
+
+
+def _unwrap(entry: Any, key: str) -> Any:
+    """Accept a whole collection entry (``{"annotation": ...}``) where its inner dict is expected."""
+    if isinstance(entry, Mapping) and key in entry and "lane_centerline" not in entry:
+        return entry[key]
+    return entry
 
 
 def _result(evidence: Sequence[FrameEvidence], config: EvalConfig, submission: Mapping[str, Any]) -> Result:

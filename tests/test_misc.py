@@ -91,3 +91,12 @@ def test_stable_tie_order_is_named_and_differs_only_with_ties():
     assert stable.to_dict()["config"]["tie_order"] == "stable"
     assert kit.ties["lane_confidences_tied"] > 0
     assert kit["DET_l"] != stable["DET_l"]
+
+
+def test_update_accepts_whole_collection_entries():
+    gt, pred = synthetic.make_case(synthetic.SceneSpec(frames=2, lanes=5, elements=2))
+    a, b = olv2bench.Evaluator(), olv2bench.Evaluator()
+    for token, entry in gt.items():
+        a.update(token, entry["annotation"], pred["results"][token]["predictions"])
+        b.update(token, entry, pred["results"][token])
+    assert a.compute().to_dict() == b.compute().to_dict()
