@@ -56,6 +56,10 @@ class VertexAPs:
         return (self.total, self.count, self.nontrivial)
 
 
+#: Relevant entries scored per vectorised chunk (bounds the working memory).
+_ENTRY_CHUNK = 16384
+
+
 def vertex_aps(
     gt: np.ndarray, scores: np.ndarray, threshold: float, tie_order: TieOrder
 ) -> Tuple[np.ndarray, np.ndarray]:
@@ -77,55 +81,74 @@ def vertex_aps(
         only one of them, else ``sum_k P_k rel_k / |N|`` with float32 precisions.
     ranked : numpy.ndarray of bool, shape (R,)
         Rows whose AP came from the ranking formula (not a constant).
+
+    Notes
+    -----
+    Only the rank ``k`` of each relevant entry (a GT neighbour that is also
+    predicted) matters: ``P_k = i / k`` for the ``i``-th relevant entry. So
+    instead of sorting every row, each relevant entry counts the predicted
+    entries ranked before it (higher scores, and equal scores at lower
+    columns: input order). Where a row's tie order is the kit's and a tie
+    mixes relevant and other entries (possible only above 16 entries, where
+    numpy's sort stops being an insertion sort), the row is ranked by
+    :func:`kitsort.segmented_argsort` instead.
     """
     R, C = gt.shape
     aps = np.zeros(R, dtype=np.float64)
-    ranked = np.zeros(R, dtype=bool)
     if R == 0:
-        return aps, ranked
+        return aps, np.zeros(0, dtype=bool)
     pred = scores > threshold
     n_pred = pred.sum(axis=1)
     n_gt = gt.sum(axis=1)
     aps[(n_pred == 0) & (n_gt == 0)] = 1.0
     ranked = (n_pred > 0) & (n_gt > 0)
-    rows = np.flatnonzero(ranked)
-    if rows.size == 0:
+    rr, cc = np.nonzero(gt & pred & ranked[:, None])  # relevant entries, row by row
+    if rr.size == 0:
         return aps, ranked
-    sub_pred, sub_gt = pred[rows], gt[rows]
-    keys = np.where(sub_pred, -scores[rows], np.inf)
-    order = np.argsort(keys, axis=1, kind="stable")
-    rel = np.take_along_axis(sub_gt & sub_pred, order, axis=1)
+    k = np.empty(rr.size, dtype=np.int64)
+    mixed = np.zeros(R, dtype=bool)
+    cols = np.arange(C)
+    for lo in range(0, rr.size, _ENTRY_CHUNK):
+        r, c = rr[lo : lo + _ENTRY_CHUNK], cc[lo : lo + _ENTRY_CHUNK]
+        row_s, row_p = scores[r], pred[r]
+        s = row_s[np.arange(len(r)), c][:, None]
+        tie = row_p & (row_s == s)
+        k[lo : lo + len(r)] = (row_p & (row_s > s)).sum(axis=1) + (tie & (cols[None, :] < c[:, None])).sum(axis=1) + 1
+        if tie_order is TieOrder.KIT:
+            mixed[r[(tie & ~gt[r]).any(axis=1)]] = True
     if tie_order is TieOrder.KIT:
-        sk = np.take_along_axis(keys, order, axis=1)
-        mixed = ((sk[:, 1:] == sk[:, :-1]) & (rel[:, 1:] != rel[:, :-1]) & np.isfinite(sk[:, 1:])).any(axis=1)
-        mixed &= n_pred[rows] > 16  # up to 16 entries numpy's sort is an insertion sort: stable
+        mixed &= n_pred > 16  # up to 16 entries numpy's sort is an insertion sort: stable
         if mixed.any():
-            rel = rel.copy()
-            _rerank_kit(rel, sub_gt, sub_pred, scores[rows], np.flatnonzero(mixed))
-    relf = rel.astype(np.float32)
-    tp = np.cumsum(relf, axis=1, dtype=np.float32)
-    k = np.arange(1, C + 1, dtype=np.float32)
-    prec = tp / k
-    num = np.sum(prec * relf, axis=1, dtype=np.float32)
+            _kit_ranks(k, rr, cc, np.flatnonzero(mixed), scores, pred)
+    # i-th relevant entry of its row, in rank order.
+    order = np.lexsort((k, rr))
+    rs, ks = rr[order], k[order]
+    first = np.concatenate(([True], rs[1:] != rs[:-1]))
+    starts = np.flatnonzero(first)
+    i = np.arange(rs.size) - np.repeat(starts, np.diff(np.append(starts, rs.size))) + 1
+    prec = i.astype(np.float32) / ks.astype(np.float32)
+    num = np.add.reduceat(prec, starts, dtype=np.float32)
+    rows = rs[starts]
     aps[rows] = num.astype(np.float64) / n_gt[rows]
     return aps, ranked
 
 
-def _rerank_kit(rel, sub_gt, sub_pred, scores, which) -> None:
-    """Recompute the relevance order of rows ``which`` in kit order."""
-    vals, offs, cols = [], [0], []
+def _kit_ranks(k: np.ndarray, rr: np.ndarray, cc: np.ndarray, which: np.ndarray, scores, pred) -> None:
+    """Overwrite the ranks of the relevant entries of rows ``which`` with kit-order ranks."""
+    vals, offs, colsets = [], [0], []
     for r in which:
-        c = np.flatnonzero(sub_pred[r])
-        cols.append(c)
+        c = np.flatnonzero(pred[r])
+        colsets.append(c)
         vals.append(-scores[r, c])
         offs.append(offs[-1] + len(c))
     perm = kitsort.segmented_argsort(np.concatenate(vals), np.asarray(offs))
-    allcols = np.concatenate(cols)
     for n, r in enumerate(which):
         lo, hi = offs[n], offs[n + 1]
-        ranked = allcols[perm[lo:hi]]
-        rel[r, :] = False
-        rel[r, : hi - lo] = sub_gt[r, ranked]
+        ranked_cols = colsets[n][perm[lo:hi] - lo]
+        position = np.empty(scores.shape[1], dtype=np.int64)
+        position[ranked_cols] = np.arange(1, hi - lo + 1)
+        mine = np.flatnonzero(rr == r)
+        k[mine] = position[cc[mine]]
 
 
 def _closest_observation_index(n: int) -> np.ndarray:
