@@ -64,6 +64,9 @@ def ground_truth_from_dict(data: Any, source: str = "<ground truth>") -> GroundT
     """Validate the official GT collection ``{token: {..., "annotation": {...}}}``."""
     if not isinstance(data, Mapping):
         raise InputError(f"expected a dict of frames, got {type(data).__name__}", source=source)
+    if "results" in data:
+        raise InputError("this is a submission (it has 'results'), not a ground-truth collection; pass it as PRED",
+                         source=source)
     return GroundTruth(frames=_frames(data, "annotation", gt_frame, source), source=source)
 
 
@@ -72,7 +75,9 @@ def predictions_from_dict(data: Any, source: str = "<predictions>") -> Predictio
     if not isinstance(data, Mapping):
         raise InputError(f"expected a submission dict, got {type(data).__name__}", source=source)
     if "results" not in data:
-        raise InputError("missing the 'results' entry of a submission", source=source, field="results")
+        hint = " (this looks like a ground-truth collection; pass it as GT)" if any(
+            isinstance(v, Mapping) and "annotation" in v for v in list(data.values())[:1]) else ""
+        raise InputError("missing the 'results' entry of a submission" + hint, source=source, field="results")
     results = data["results"]
     if not isinstance(results, Mapping):
         raise InputError(f"expected a dict of frames, got {type(results).__name__}", source=source, field="results")

@@ -218,3 +218,11 @@ def test_result_api(good):
         r["nope"]
     with pytest.raises(ValueError, match="protocol must be one of"):
         olv2bench.evaluate(gt, pred, "v2")
+
+
+def test_swapped_arguments_are_named():
+    pred, gt = case_paths("public-edge")
+    res = _cli("score", gt, pred)
+    _assert_clean_failure(res, "pass it as PRED")
+    with pytest.raises(InputError, match="pass it as GT"):
+        olv2bench.load_predictions(gt)
