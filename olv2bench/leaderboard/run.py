@@ -22,6 +22,7 @@ from .._version import __version__
 from ..adapters import open_ground_truth, open_predictions
 from ..breakdown import close_far_split
 from ..config import EvalConfig, Metric
+from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
 from ..parallel import evidence_for_pairs
 from . import bootstrap as bs
@@ -193,7 +194,7 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
     resamples = manifest.resamples if bootstrap is None else bootstrap
     seed = manifest.seed if seed is None else seed
     if resamples < 0:
-        raise ValueError("--bootstrap must not be negative")
+        raise InputError(f"--bootstrap must not be negative, got {resamples}")
     gt = open_ground_truth(manifest.ground_truth, split=manifest.split, point_interval=manifest.point_interval)
     gt_digest = _file_digest(manifest.ground_truth)
     cache_dir = os.path.join(manifest.folder, ".cache") if use_cache else None
