@@ -203,3 +203,12 @@ def test_parquet_gt_and_wrong_kind(tmp_path):
     write_ground_truth(olv2bench.load_ground_truth(gt_pkl), g)
     res = _cli("score", str(g), gt_pkl)
     assert res.returncode == 2 and "expected predictions" in res.stderr
+
+
+def test_convert_back_to_pickles(tmp_path):
+    pred_pkl, gt_pkl = case_paths("public-ties")
+    for src, mid, back in ((pred_pkl, "p.parquet", "p.pkl"), (gt_pkl, "g.parquet", "g.pkl")):
+        assert _cli("convert", src, str(tmp_path / mid)).returncode == 0
+        assert _cli("convert", str(tmp_path / mid), str(tmp_path / back)).returncode == 0
+    base = _scores(gt_pkl, pred_pkl)
+    assert _scores(str(tmp_path / "g.pkl"), str(tmp_path / "p.pkl")) == base

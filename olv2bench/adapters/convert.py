@@ -22,14 +22,9 @@ def load_any(path, split: Optional[str] = None, point_interval: Optional[int] = 
     if os.path.isdir(source):
         return open_ground_truth(source, split=split, point_interval=point_interval)
     if low.endswith((".parquet", ".pq")):
-        from .parquet_io import read_ground_truth, read_predictions
+        from .parquet_io import parquet_kind, read_ground_truth, read_predictions
 
-        try:
-            return read_predictions(source)
-        except InputError as err:
-            if "holds ground_truth data" in err.message:
-                return read_ground_truth(source)
-            raise
+        return read_predictions(source) if parquet_kind(source) == "predictions" else read_ground_truth(source)
     if low.endswith((".pkl", ".pickle")):
         data = restricted_load(source)
         if isinstance(data, dict) and "results" in data:

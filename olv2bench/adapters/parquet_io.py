@@ -143,7 +143,7 @@ def _encode(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> Dict[st
         cols["lane_points"].append([flat[3 * o[i] : 3 * o[i + 1]] for i in range(fr.num_lanes)])
         cols["lane_points_bits"].append([_BITS[int(r)] for r in fr.lane_rank])
         cols["te_id"].append(list(fr.te_ids))
-        cols["te_category"].append([None if c is None else int(c) for c in fr.te_category] or [])
+        cols["te_category"].append([None if c is None else int(c) for c in fr.te_category])
         cols["te_attribute"].append(fr.te_attr.astype(np.int8))
         cols["te_box"].append(list(fr.te_boxes.reshape(-1, 4)))
         cols["te_box_bits"].append([_BITS[int(r)] for r in fr.te_box_rank])
@@ -657,6 +657,23 @@ def _tokens_unique(frames: Iterable[Frame], source: str) -> Dict[Token, Frame]:
             raise InputError("this frame appears twice", source=source, token=fr.token)
         out[fr.token] = fr
     return out
+
+
+def parquet_kind(path) -> str:
+    """``"predictions"`` or ``"ground_truth"``, from an olv2bench Parquet file's metadata."""
+    source = os.fspath(path)
+    _, pq = _pa()
+    if not os.path.isfile(source):
+        raise InputError("no such file", source=source)
+    try:
+        meta = pq.read_schema(source).metadata or {}
+    except Exception as exc:
+        raise InputError(f"not a readable Parquet file ({_short(exc)})", source=source) from None
+    kind = meta.get(_META_KIND, b"").decode()
+    if meta.get(_META_FORMAT) != FORMAT_NAME.encode() or kind not in ("predictions", "ground_truth"):
+        raise InputError(f"not an olv2bench Parquet file (no '{_META_FORMAT.decode()}' key in its metadata)",
+                         source=source)
+    return kind
 
 
 def read_predictions(path) -> Predictions:
