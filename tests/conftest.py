@@ -1,7 +1,19 @@
 import json
+import os
 import pathlib
 
 import pytest
+from hypothesis import settings
+
+# CI runs the same examples every time; OLV2BENCH_EXAMPLES=10 runs ten times as many.
+settings.register_profile("ci", derandomize=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
+
+
+def examples(n: int) -> int:
+    """A test's number of hypothesis examples, scaled by OLV2BENCH_EXAMPLES."""
+    return n * int(os.environ.get("OLV2BENCH_EXAMPLES", "1"))
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CASES_DIR = ROOT / "fixtures" / "conformance"

@@ -14,6 +14,8 @@ from olv2bench.dataset import ground_truth_from_dict, predictions_from_dict
 from olv2bench.evaluator import pair_frames
 from olv2bench.reference import reference_scores
 
+from conftest import examples
+
 METRICS = ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS")
 
 cases = st.builds(
@@ -39,7 +41,7 @@ def _quiet(fn, *a, **k):
         return fn(*a, **k)
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cases, st.sampled_from(["v1.0", "v1.1"]), st.sampled_from(["kit", "stable"]))
 def test_engine_equals_reference(case, protocol, tie_order):
     gt, pred = case
@@ -68,7 +70,7 @@ def _perfect(gt, step=1e-3):
     return {"method": "perfect", "results": results}
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=examples(15), deadline=None)
 @given(st.integers(0, 1000), st.sampled_from([("v1.0", 0.0), ("v1.1", 0.0), ("v1.1", 1e-3)]))
 def test_perfect_predictions_score_one(seed, protocol_step):
     """A copy of the GT scores 1 everywhere: with every confidence 1.0 (the
@@ -90,7 +92,7 @@ def test_v1_0_cuts_penalise_a_perfect_copy_with_graded_confidences():
     assert r["DET_l"] == pytest.approx(1.0) and r["TOP_ll"] < 0.9
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=examples(20), deadline=None)
 @given(cases, st.integers(0, 2**31 - 1), st.sampled_from(["v1.0", "v1.1"]))
 def test_permuting_predictions_changes_nothing(case, seed, protocol):
     gt, pred = case
@@ -116,7 +118,7 @@ def test_permuting_predictions_changes_nothing(case, seed, protocol):
         assert a[k] == pytest.approx(b[k], abs=1e-12), k
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=examples(20), deadline=None)
 @given(cases, st.integers(1, 4), st.sampled_from(["v1.0", "v1.1"]))
 def test_batching_streaming_merging_equal_one_shot(case, n_parts, protocol):
     gt, pred = case

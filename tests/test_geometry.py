@@ -8,6 +8,8 @@ from hypothesis.extra import numpy as hnp
 from olv2bench import geometry, reference
 from olv2bench.frames import gt_frame, pred_frame
 
+from conftest import examples
+
 similaritymeasures = pytest.importorskip("similaritymeasures")
 
 def _frames(gts, preds):
@@ -27,7 +29,7 @@ curves = st.integers(1, 14).flatmap(
 )
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=examples(200), deadline=None)
 @given(curves, curves)
 def test_frechet_matches_similaritymeasures_and_reference(a, b):
     oracle = similaritymeasures.frechet_dist(b, a, p=2)
@@ -38,7 +40,7 @@ def test_frechet_matches_similaritymeasures_and_reference(a, b):
     assert fast == pytest.approx(oracle, rel=1e-12, abs=1e-12)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(st.lists(curves.filter(lambda x: len(x) >= 2), min_size=1, max_size=4),
        st.lists(curves, min_size=1, max_size=5), st.floats(0, 2))
 def test_lane_matrix_matches_reference(gts, preds, shift):
@@ -72,7 +74,7 @@ boxes = st.tuples(st.floats(0, 1900), st.floats(0, 1000), st.floats(1, 400), st.
 )
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(st.lists(boxes, min_size=1, max_size=4), st.lists(boxes, min_size=1, max_size=4),
        st.sampled_from([np.float16, np.float32, np.float64]))
 def test_te_distance_matches_scalar_reference(gts, preds, pdtype):

@@ -6,6 +6,8 @@ from hypothesis import given, settings, strategies as st
 
 from olv2bench import kitsort
 
+from conftest import examples
+
 NUMPY_IS_KIT = kitsort._NUMPY_IS_KIT
 
 
@@ -55,7 +57,7 @@ def test_the_killer_reaches_the_heapsort(monkeypatch):
     assert calls
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=examples(150), deadline=None)
 @given(st.lists(st.lists(st.sampled_from([0.0, 0.1, 0.5, 0.5, 1.0, -1.0, float("nan")]), min_size=0, max_size=90),
                 min_size=1, max_size=6))
 def test_segmented_many_arrays(parts):

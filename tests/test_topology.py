@@ -8,8 +8,10 @@ from olv2bench import reference
 from olv2bench.kitsort import TieOrder, argsort
 from olv2bench.topology import confidence_cuts, vertex_aps
 
+from conftest import examples
 
-@settings(max_examples=120, deadline=None)
+
+@settings(max_examples=examples(120), deadline=None)
 @given(st.integers(1, 6), st.integers(1, 40), st.integers(0, 2**31 - 1), st.sampled_from([TieOrder.KIT, TieOrder.STABLE]))
 def test_vertex_aps_match_reference(rows, cols, seed, tie):
     rng = np.random.default_rng(seed)
