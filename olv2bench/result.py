@@ -59,7 +59,10 @@ class Result:
         return self.config.protocol.value
 
     def __getitem__(self, name: Union[str, Metric]) -> float:
-        key = Metric(name).value if not isinstance(name, Metric) else name.value
+        try:
+            key = Metric(name).value
+        except ValueError:
+            raise KeyError(f"{name!r}: expected one of {', '.join(m.value for m in Metric)}") from None
         return self.metrics[key]
 
     def to_dict(self) -> Dict[str, Any]:

@@ -214,7 +214,7 @@ def test_result_api(good):
     import json
 
     assert json.loads(r.to_json())["DET_l"] == r["DET_l"]
-    with pytest.raises(ValueError):
+    with pytest.raises(KeyError, match="expected one of DET_l"):
         r["nope"]
     with pytest.raises(ValueError, match="protocol must be one of"):
         olv2bench.evaluate(gt, pred, "v2")
