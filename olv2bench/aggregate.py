@@ -88,7 +88,6 @@ class Aggregate:
     counts: Dict[str, int]
     ties: Dict[str, int]
     top_vertices: Dict[str, int]
-    te_overflow_predictions: int
     warnings: Tuple[str, ...]
 
 
@@ -168,6 +167,5 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
             "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
         },
         top_vertices={"TOP_ll": ll.count, "TOP_lt": lt.count},
-        te_overflow_predictions=overflow,
         warnings=tuple(warns),
     )
