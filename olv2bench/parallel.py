@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import List, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 from .config import EvalConfig, Protocol
 from .evidence import FrameEvidence, frames_evidence
@@ -13,6 +13,17 @@ __all__ = ["evidence_for_pairs"]
 
 #: Frames whose lane pairs are batched together in the geometry.
 _BATCH = 64
+
+
+#: The frames a forked worker reads (inherited from the parent, never pickled).
+_FORKED: Optional[Sequence[Tuple[Frame, Frame]]] = None
+
+
+def _forked_chunk(args: Tuple[int, int, EvalConfig, Tuple[Protocol, ...]]) -> List[FrameEvidence]:
+    lo, hi, config, protocols = args
+    if _FORKED is None:  # the parent sets it before forking
+        raise RuntimeError("worker started without the parent's frames")
+    return _chunk_evidence((_FORKED[lo:hi], config, protocols))
 
 
 def _chunk_evidence(args: Tuple[Sequence[Tuple[Frame, Frame]], EvalConfig, Tuple[Protocol, ...]]) -> List[FrameEvidence]:
@@ -42,12 +53,22 @@ def evidence_for_pairs(
         return _chunk_evidence((pairs, config, protocols))
     n_chunks = min(len(pairs), jobs * 4)
     size = -(-len(pairs) // n_chunks)
-    chunks = [pairs[i : i + size] for i in range(0, len(pairs), size)]
+    bounds = [(i, min(i + size, len(pairs))) for i in range(0, len(pairs), size)]
     import concurrent.futures  # only with jobs > 1: keeps start-up short
     import multiprocessing
 
-    methods = multiprocessing.get_all_start_methods()
-    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        parts = list(pool.map(_chunk_evidence, [(c, config, protocols) for c in chunks]))
+    global _FORKED
+    if "fork" in multiprocessing.get_all_start_methods():
+        # Workers inherit the frames; only their ranges and the evidence cross processes.
+        _FORKED = pairs
+        try:
+            ctx = multiprocessing.get_context("fork")
+            with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+                parts = list(pool.map(_forked_chunk, [(lo, hi, config, protocols) for lo, hi in bounds]))
+        finally:
+            _FORKED = None
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            parts = list(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols) for lo, hi in bounds]))
     return [ev for part in parts for ev in part]
