@@ -26,6 +26,21 @@ Token = Tuple[str, str, str]
 DTYPE_RANK = {np.dtype(np.float16): 0, np.dtype(np.float32): 1, np.dtype(np.float64): 2}
 RANK_DTYPE = {0: np.float16, 1: np.float32, 2: np.float64}
 
+
+def narrowest_rank(values: Any) -> int:
+    """The narrowest float rank (0 float16, 1 float32, 2 float64) holding every value exactly.
+
+    An empty array gets float32.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return 1
+    for rank in (0, 1):
+        with np.errstate(over="ignore"):
+            if np.array_equal(v.astype(RANK_DTYPE[rank]).astype(np.float64), v):
+                return rank
+    return 2
+
 _FRAME_KEYS = ("lane_centerline", "traffic_element", "topology_lclc", "topology_lcte")
 
 

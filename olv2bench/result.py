@@ -78,7 +78,7 @@ class Result:
                 "top_vertices": dict(self.top_vertices),
                 "config": self.config.to_dict(),
                 "warnings": list(self.warnings),
-                "submission": _jsonable(self.submission),
+                "submission": to_jsonable(self.submission),
                 "olv2bench_version": self.version,
             }
         )
@@ -88,11 +88,12 @@ class Result:
         return json.dumps(self.to_dict(), indent=indent, sort_keys=False)
 
 
-def _jsonable(value: Any) -> Any:
+def to_jsonable(value: Any) -> Any:
+    """``value`` with numpy scalars made Python numbers and anything else unknown made a string."""
     if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): to_jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [to_jsonable(v) for v in value]
     if isinstance(value, (str, int, float, bool)) or value is None:
         return value
     try:

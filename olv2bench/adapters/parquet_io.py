@@ -19,7 +19,8 @@ import numpy as np
 
 from ..dataset import GroundTruth, Predictions
 from ..errors import InputError
-from ..frames import RANK_DTYPE, Edges, Frame, Token, as_token, pred_frame
+from ..frames import RANK_DTYPE, Edges, Frame, Token, as_token, narrowest_rank, pred_frame
+from ..result import to_jsonable
 
 __all__ = [
     "FORMAT_NAME",
@@ -40,7 +41,6 @@ _META_SUBMISSION = b"olv2bench.submission"
 _META_EDGES = b"olv2bench.edges"
 
 _BITS = {0: 16, 1: 32, 2: 64}
-_RANK_OF_BITS = {16: 0, 32: 1, 64: 2}
 _EDGE_THRESHOLD = 0.5
 
 
@@ -55,19 +55,6 @@ def _pa():
 
 def _float_type(pa, rank: int):
     return {0: pa.float16(), 1: pa.float32(), 2: pa.float64()}[rank]
-
-
-def _exact_rank(values: np.ndarray) -> int:
-    """The narrowest float rank that holds every value exactly."""
-    v = np.asarray(values, dtype=np.float64)
-    if v.size == 0:
-        return 1
-    with np.errstate(over="ignore"):
-        if np.array_equal(v.astype(np.float16).astype(np.float64), v):
-            return 0
-    if np.array_equal(v.astype(np.float32).astype(np.float64), v):
-        return 1
-    return 2
 
 
 def _schema(pa, kind: str, ranks: Mapping[str, int], id_types: Mapping[str, Any]):
@@ -213,7 +200,7 @@ class _Writer:
     def _open(self, cols: Dict[str, list]) -> None:
         pa, pq = _pa()
         if self._ranks is None:
-            self._ranks = {name: _exact_rank(_column_values(cols, name)) for name in _FLOAT_COLUMNS[self.kind]}
+            self._ranks = {name: narrowest_rank(_column_values(cols, name)) for name in _FLOAT_COLUMNS[self.kind]}
         lane_ids = [i for row in cols["lane_id"] for i in row]
         te_ids = [i for row in cols["te_id"] for i in row]
         self._id_types = {
@@ -225,7 +212,7 @@ class _Writer:
             _META_FORMAT: FORMAT_NAME.encode(),
             _META_VERSION: FORMAT_VERSION.encode(),
             _META_KIND: self.kind.encode(),
-            _META_SUBMISSION: json.dumps(_jsonable(self.metadata)).encode(),
+            _META_SUBMISSION: json.dumps(to_jsonable(self.metadata)).encode(),
             _META_EDGES: (b"all" if self.keep_all_edges else b"above-0.5") if self.kind == "predictions" else b"gt",
         }
         self._schema = schema.with_metadata(meta)
@@ -243,10 +230,10 @@ class _Writer:
             self._open(cols)
         for name in _FLOAT_COLUMNS[self.kind]:
             vals = _column_values(cols, name)
-            if _exact_rank(vals) > self._ranks[name]:
+            if narrowest_rank(vals) > self._ranks[name]:
                 raise InputError(
                     f"column {name} was opened as float{_BITS[self._ranks[name]]} but a later frame needs "
-                    f"float{_BITS[_exact_rank(vals)]} to keep its numbers exact; pass "
+                    f"float{_BITS[narrowest_rank(vals)]} to keep its numbers exact; pass "
                     f"precision={{'{name}': 'float64'}} to the writer",
                     source=self.path, token=self._buffer[0].token,
                 )
@@ -366,7 +353,7 @@ def write_predictions(predictions: Any, path, keep_all_edges: bool = False, row_
         raise TypeError("predictions must be a Predictions, a submission dict or a {token: predictions} dict")
     frames = list(preds.frames.values())
     cols = _encode(frames, "predictions", keep_all_edges)
-    ranks = {name: _exact_rank(_column_values(cols, name)) for name in _FLOAT_COLUMNS["predictions"]}
+    ranks = {name: narrowest_rank(_column_values(cols, name)) for name in _FLOAT_COLUMNS["predictions"]}
     meta = {k: v for k, v in preds.metadata.items() if k != "results"}
     w = _Writer(path, "predictions", meta, keep_all_edges, row_group_frames, ranks)
     _write_all(w, frames, progress)
@@ -377,7 +364,7 @@ def write_ground_truth(ground_truth: GroundTruth, path, row_group_frames: int = 
     """Write validated ground truth. Returns the frame count."""
     frames = list(ground_truth.frames.values())
     cols = _encode(frames, "ground_truth", False)
-    ranks = {name: _exact_rank(_column_values(cols, name)) for name in _FLOAT_COLUMNS["ground_truth"]}
+    ranks = {name: narrowest_rank(_column_values(cols, name)) for name in _FLOAT_COLUMNS["ground_truth"]}
     w = _Writer(path, "ground_truth", {}, False, row_group_frames, ranks)
     _write_all(w, frames, progress)
     return w.frames_written
@@ -393,18 +380,6 @@ def _write_all(w: _Writer, frames: Sequence[Frame], progress) -> None:
     except BaseException:
         w.abort()
         raise
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, (str, int, float, bool)) or value is None:
-        return value
-    return str(value)
 
 
 # ---------------------------------------------------------------- reading

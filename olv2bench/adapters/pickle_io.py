@@ -110,19 +110,9 @@ def load_predictions(path: PathLike) -> Predictions:
     return predictions_from_dict(restricted_load(source), source=source)
 
 
-def _narrowest(values: np.ndarray):
-    """The narrowest float dtype holding every value exactly."""
-    v = np.asarray(values, dtype=np.float64)
-    for dt in (np.float16, np.float32):
-        with np.errstate(over="ignore"):
-            if np.array_equal(v.astype(dt).astype(np.float64), v):
-                return dt
-    return np.float64
-
-
 def frame_to_official(frame, predictions: bool) -> Dict[str, Any]:
     """A frame as the official per-frame dict (``annotation`` or ``predictions``)."""
-    from ..frames import RANK_DTYPE
+    from ..frames import RANK_DTYPE, narrowest_rank
 
     lanes = []
     for i, pts in enumerate(frame.lane_points):
@@ -142,8 +132,8 @@ def frame_to_official(frame, predictions: bool) -> Dict[str, Any]:
             te["confidence"] = float(frame.te_conf[j])
         elements.append(te)
     if predictions:
-        lclc = frame.topology_lclc.astype(_narrowest(frame.topology_lclc))
-        lcte = frame.topology_lcte.astype(_narrowest(frame.topology_lcte))
+        lclc = frame.topology_lclc.astype(RANK_DTYPE[narrowest_rank(frame.topology_lclc)])
+        lcte = frame.topology_lcte.astype(RANK_DTYPE[narrowest_rank(frame.topology_lcte)])
     else:
         lclc = frame.topology_lclc.astype(np.int8)
         lcte = frame.topology_lcte.astype(np.int8)
