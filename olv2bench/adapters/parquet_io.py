@@ -151,12 +151,24 @@ def _encode(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> Dict[st
     return cols
 
 
-def _column_values(cols: Dict[str, list], name: str) -> np.ndarray:
-    parts = []
-    for row in cols[name]:
-        for item in row if name in ("lane_points", "te_box") else [row]:
-            parts.append(np.asarray(item, dtype=np.float64).reshape(-1))
-    return np.concatenate(parts) if parts else np.zeros(0)
+def _float_values(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> Dict[str, np.ndarray]:
+    """Every value each float column of ``frames`` will hold (to choose its precision)."""
+    cat = lambda parts: np.concatenate(parts) if parts else np.zeros(0)  # noqa: E731
+    out = {
+        "lane_points": cat([f.lane_xyz.reshape(-1) for f in frames]),
+        "te_box": cat([f.te_boxes.reshape(-1) for f in frames]),
+    }
+    if kind == "predictions":
+        out["lane_confidence"] = cat([f.lane_conf for f in frames])
+        out["te_confidence"] = cat([f.te_conf for f in frames])
+        out["lclc_confidence"] = cat([_edges(f.topology_lclc, True, keep_all_edges)[2] for f in frames])
+        out["lcte_confidence"] = cat([_edges(f.topology_lcte, True, keep_all_edges)[2] for f in frames])
+    return out
+
+
+def _ranks(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> Dict[str, int]:
+    """The narrowest exact precision of each float column."""
+    return {name: narrowest_rank(v) for name, v in _float_values(frames, kind, keep_all_edges).items()}
 
 
 class _Writer:
@@ -200,7 +212,7 @@ class _Writer:
     def _open(self, cols: Dict[str, list]) -> None:
         pa, pq = _pa()
         if self._ranks is None:
-            self._ranks = {name: narrowest_rank(_column_values(cols, name)) for name in _FLOAT_COLUMNS[self.kind]}
+            self._ranks = _ranks(self._buffer, self.kind, self.keep_all_edges)
         lane_ids = [i for row in cols["lane_id"] for i in row]
         te_ids = [i for row in cols["te_id"] for i in row]
         self._id_types = {
@@ -228,12 +240,11 @@ class _Writer:
         cols = _encode(self._buffer, self.kind, self.keep_all_edges)
         if self._writer is None:
             self._open(cols)
-        for name in _FLOAT_COLUMNS[self.kind]:
-            vals = _column_values(cols, name)
-            if narrowest_rank(vals) > self._ranks[name]:
+        for name, need in _ranks(self._buffer, self.kind, self.keep_all_edges).items():
+            if need > self._ranks[name]:
                 raise InputError(
                     f"column {name} was opened as float{_BITS[self._ranks[name]]} but a later frame needs "
-                    f"float{_BITS[narrowest_rank(vals)]} to keep its numbers exact; pass "
+                    f"float{_BITS[need]} to keep its numbers exact; pass "
                     f"precision={{'{name}': 'float64'}} to the writer",
                     source=self.path, token=self._buffer[0].token,
                 )
@@ -352,10 +363,8 @@ def write_predictions(predictions: Any, path, keep_all_edges: bool = False, row_
     else:
         raise TypeError("predictions must be a Predictions, a submission dict or a {token: predictions} dict")
     frames = list(preds.frames.values())
-    cols = _encode(frames, "predictions", keep_all_edges)
-    ranks = {name: narrowest_rank(_column_values(cols, name)) for name in _FLOAT_COLUMNS["predictions"]}
     meta = {k: v for k, v in preds.metadata.items() if k != "results"}
-    w = _Writer(path, "predictions", meta, keep_all_edges, row_group_frames, ranks)
+    w = _Writer(path, "predictions", meta, keep_all_edges, row_group_frames, _ranks(frames, "predictions", keep_all_edges))
     _write_all(w, frames, progress)
     return w.frames_written
 
@@ -363,9 +372,7 @@ def write_predictions(predictions: Any, path, keep_all_edges: bool = False, row_
 def write_ground_truth(ground_truth: GroundTruth, path, row_group_frames: int = 256, progress=None) -> int:
     """Write validated ground truth. Returns the frame count."""
     frames = list(ground_truth.frames.values())
-    cols = _encode(frames, "ground_truth", False)
-    ranks = {name: narrowest_rank(_column_values(cols, name)) for name in _FLOAT_COLUMNS["ground_truth"]}
-    w = _Writer(path, "ground_truth", {}, False, row_group_frames, ranks)
+    w = _Writer(path, "ground_truth", {}, False, row_group_frames, _ranks(frames, "ground_truth", False))
     _write_all(w, frames, progress)
     return w.frames_written
 
