@@ -172,9 +172,9 @@ def _as_ground_truth(gt: Any) -> GroundTruth:
     if isinstance(gt, GroundTruth):
         return gt
     if isinstance(gt, (str, os.PathLike)):
-        from .adapters import load_ground_truth
+        from .adapters import open_ground_truth
 
-        return load_ground_truth(gt)
+        return open_ground_truth(gt)
     return ground_truth_from_dict(gt, source="ground_truth")
 
 
@@ -182,9 +182,9 @@ def _as_predictions(pred: Any) -> Predictions:
     if isinstance(pred, Predictions):
         return pred
     if isinstance(pred, (str, os.PathLike)):
-        from .adapters import load_predictions
+        from .adapters import open_predictions
 
-        return load_predictions(pred)
+        return open_predictions(pred)
     return predictions_from_dict(pred, source="predictions")
 
 
@@ -270,7 +270,8 @@ def evaluate(
     Parameters
     ----------
     ground_truth : GroundTruth, path, or the official GT dict
-        ``{(split, segment_id, timestamp): {..., "annotation": {...}}}``.
+        ``{(split, segment_id, timestamp): {..., "annotation": {...}}}``; a
+        path is read as ``olv2bench score`` reads GT (pickle, Parquet, JSON tree).
     predictions : Predictions, path, or the official submission dict
         ``{"method": ..., "results": {token: {"predictions": {...}}}}``.
     protocol : {"v1.1", "v1.0"}

@@ -212,3 +212,12 @@ def test_convert_back_to_pickles(tmp_path):
         assert _cli("convert", str(tmp_path / mid), str(tmp_path / back)).returncode == 0
     base = _scores(gt_pkl, pred_pkl)
     assert _scores(str(tmp_path / "g.pkl"), str(tmp_path / "p.pkl")) == base
+
+
+def test_evaluate_reads_paths_as_score_does(tmp_path):
+    pred_pkl, gt_pkl = case_paths("public-mixed-a")
+    write_json_tree(olv2bench.load_ground_truth(gt_pkl), tmp_path / "tree")
+    write_predictions(olv2bench.load_predictions(pred_pkl), tmp_path / "p.parquet")
+    a = olv2bench.evaluate(gt_pkl, pred_pkl, "v1.0")
+    b = olv2bench.evaluate(str(tmp_path / "tree"), str(tmp_path / "p.parquet"), "v1.0")
+    assert all(a[m] == b[m] for m in METRICS)
