@@ -338,11 +338,5 @@ def argsort(values, tie_order: TieOrder = TieOrder.KIT) -> np.ndarray:
 
 def count_tied(values) -> int:
     """Number of entries whose value equals at least one other entry's."""
-    v = np.sort(np.asarray(values, dtype=np.float64))
-    if len(v) < 2:
-        return 0
-    same = v[1:] == v[:-1]
-    flag = np.zeros(len(v), dtype=bool)
-    flag[1:] |= same
-    flag[:-1] |= same
-    return int(flag.sum())
+    v = np.asarray(values, dtype=np.float64)
+    return int(_duplicated(v, np.zeros(len(v), dtype=np.int64)).sum())
