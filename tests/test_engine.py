@@ -98,14 +98,16 @@ def test_permuting_predictions_changes_nothing(case, seed, protocol):
     gt, pred = case
     rng = np.random.default_rng(seed)
     perm_pred = copy.deepcopy(pred)
+    serial = iter(range(1, 10**6))
     for token, entry in perm_pred["results"].items():
         p = entry["predictions"]
         L, T = len(p["lane_centerline"]), len(p["traffic_element"])
-        # Distinct confidences, so that no tie order is involved.
-        for i, lane in enumerate(pred["results"][token]["predictions"]["lane_centerline"]):
-            lane["confidence"] = float(lane["confidence"]) * 0.5 + i * 1e-7
-        for j, te in enumerate(pred["results"][token]["predictions"]["traffic_element"]):
-            te["confidence"] = float(te["confidence"]) * 0.5 + j * 1e-7
+        # Distinct confidences over all frames (AP ranks the frames' predictions
+        # together), so that no tie order is involved.
+        for lane in pred["results"][token]["predictions"]["lane_centerline"]:
+            lane["confidence"] = float(lane["confidence"]) * 0.5 + next(serial) * 1e-9
+        for te in pred["results"][token]["predictions"]["traffic_element"]:
+            te["confidence"] = float(te["confidence"]) * 0.5 + next(serial) * 1e-9
         src = pred["results"][token]["predictions"]
         lp, tq = rng.permutation(L), rng.permutation(T)
         p["lane_centerline"] = [src["lane_centerline"][i] for i in lp]
