@@ -22,9 +22,9 @@ import sys
 import tempfile
 import time
 
-from olv2bench import synthetic
-from olv2bench.adapters.parquet_io import write_ground_truth, write_predictions
-from olv2bench.dataset import ground_truth_from_dict
+from olv2bench.frames.dataset import ground_truth_from_dict
+from olv2bench.io.parquet_io import write_ground_truth, write_predictions
+from olv2bench.testing import synthetic
 
 
 def score(pred: str, gt: str, protocol: str):

@@ -26,12 +26,13 @@ import warnings
 import numpy as np
 
 import olv2bench
-from olv2bench import geometry, synthetic
 from olv2bench.config import EvalConfig
 from olv2bench.evaluator import pair_frames
-from olv2bench.evidence import frame_evidence
-from olv2bench.aggregate import aggregate
-from olv2bench.reference import reference_scores
+from olv2bench.metrics import geometry
+from olv2bench.metrics.aggregate import aggregate
+from olv2bench.metrics.evidence import frame_evidence
+from olv2bench.testing import synthetic
+from olv2bench.testing.reference import reference_scores
 
 WORKLOADS = {
     "perf-like (11-point predictions)": dict(frames=100, lanes=33, pred_lanes=200, points=11, dtype="float32"),

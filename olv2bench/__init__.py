@@ -7,18 +7,18 @@
 """
 
 from ._version import __version__
-from .adapters import load_ground_truth, load_predictions, open_ground_truth, open_predictions
 from .config import EvalConfig, Metric, Protocol, TieOrder
-from .dataset import GroundTruth, Predictions
 from .errors import InputError
 from .evaluator import Evaluator, OLV2BenchWarning, evaluate, evaluate_protocols
+from .frames.dataset import GroundTruth, Predictions
+from .io import load_ground_truth, load_predictions, open_ground_truth, open_predictions
 from .result import Result
 
 
 def __getattr__(name):
     # The Parquet writers need pyarrow; import them only when asked for.
     if name in ("PredictionWriter", "write_predictions", "write_ground_truth"):
-        from .adapters import parquet_io
+        from .io import parquet_io
 
         return getattr(parquet_io, name)
     raise AttributeError(f"module 'olv2bench' has no attribute {name!r}")

@@ -6,7 +6,7 @@ import dataclasses
 import enum
 from typing import Any, Dict, Tuple
 
-from .kitsort import TieOrder
+from .metrics.kitsort import TieOrder
 
 __all__ = ["Protocol", "Metric", "TieOrder", "EvalConfig", "NUM_ATTRIBUTES", "ATTRIBUTE_NAMES"]
 

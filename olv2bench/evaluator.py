@@ -1,7 +1,7 @@
 """The public engine: :func:`evaluate` (one shot) and :class:`Evaluator` (streamed).
 
-Both run the same stages — validate frames, :func:`~olv2bench.evidence.frame_evidence`
-per frame, :func:`~olv2bench.aggregate.aggregate` over the evidence — so a
+Both run the same stages — validate frames, :func:`~olv2bench.metrics.evidence.frame_evidence`
+per frame, :func:`~olv2bench.metrics.aggregate.aggregate` over the evidence — so a
 stream, a batch or a merge of evaluators gives exactly the one-shot numbers
 when frames arrive in the same order.
 """
@@ -14,13 +14,13 @@ import warnings
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 from ._version import __version__
-from .aggregate import aggregate
 from .config import EvalConfig, Protocol
-from .dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .errors import InputError
-from .evidence import FrameEvidence, frame_evidence
-from .frames import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
-from .kitsort import TieOrder
+from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
+from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
+from .metrics.aggregate import aggregate
+from .metrics.evidence import FrameEvidence, frame_evidence
+from .metrics.kitsort import TieOrder
 from .result import Result
 
 __all__ = ["Evaluator", "evaluate", "evaluate_protocols", "result_from_evidence", "pair_frames", "OLV2BenchWarning"]
@@ -172,7 +172,7 @@ def _as_ground_truth(gt: Any) -> GroundTruth:
     if isinstance(gt, GroundTruth):
         return gt
     if isinstance(gt, (str, os.PathLike)):
-        from .adapters import open_ground_truth
+        from .io import open_ground_truth
 
         return open_ground_truth(gt)
     return ground_truth_from_dict(gt, source="ground_truth")
@@ -182,7 +182,7 @@ def _as_predictions(pred: Any) -> Predictions:
     if isinstance(pred, Predictions):
         return pred
     if isinstance(pred, (str, os.PathLike)):
-        from .adapters import open_predictions
+        from .io import open_predictions
 
         return open_predictions(pred)
     return predictions_from_dict(pred, source="predictions")
@@ -246,7 +246,7 @@ def evaluate_protocols(
     configs = [_config(p, tie_order) for p in protocols]
     protos = tuple(c.protocol for c in configs)
     pairs = list(pair_frames(gt, pred, allow_missing_frames))
-    from .parallel import evidence_for_pairs
+    from .metrics.parallel import evidence_for_pairs
 
     evidence = evidence_for_pairs(pairs, configs[0], protos, jobs=jobs)
     log.debug("scored %d frames", len(evidence))

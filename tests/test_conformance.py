@@ -7,11 +7,10 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import CASES, METRICS, case_paths, expected
 
 import olv2bench
 from olv2bench.evaluator import pair_frames
-
-from conftest import CASES, METRICS, case_paths, expected
 
 TOL = 1e-6
 

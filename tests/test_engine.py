@@ -5,16 +5,16 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from conftest import examples
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import olv2bench
-from olv2bench import synthetic
 from olv2bench.config import EvalConfig
-from olv2bench.dataset import ground_truth_from_dict, predictions_from_dict
 from olv2bench.evaluator import pair_frames
-from olv2bench.reference import reference_scores
-
-from conftest import examples
+from olv2bench.frames.dataset import ground_truth_from_dict, predictions_from_dict
+from olv2bench.testing import synthetic
+from olv2bench.testing.reference import reference_scores
 
 METRICS = ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS")
 

@@ -11,13 +11,13 @@ import pytest
 
 pytest.importorskip("pyarrow")
 
-import olv2bench
-from olv2bench import synthetic
-from olv2bench.adapters import open_ground_truth, open_predictions
-from olv2bench.adapters.json_tree import write_json_tree
-from olv2bench.adapters.parquet_io import PredictionWriter, read_predictions, write_ground_truth, write_predictions
-
 from conftest import METRICS, case_paths
+
+import olv2bench
+from olv2bench.io import open_ground_truth, open_predictions
+from olv2bench.io.json_tree import write_json_tree
+from olv2bench.io.parquet_io import PredictionWriter, read_predictions, write_ground_truth, write_predictions
+from olv2bench.testing import synthetic
 
 CASES = ["public-ties", "public-f16-bigbox", "public-varpts", "public-sparse", "public-edge", "public-float16"]
 

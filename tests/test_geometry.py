@@ -2,13 +2,14 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from conftest import examples
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from olv2bench import geometry, reference
-from olv2bench.frames import gt_frame, pred_frame
-
-from conftest import examples
+from olv2bench.frames.frame import gt_frame, pred_frame
+from olv2bench.metrics import geometry
+from olv2bench.testing import reference
 
 similaritymeasures = pytest.importorskip("similaritymeasures")
 

@@ -8,12 +8,11 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import case_paths
 
 import olv2bench
-from olv2bench import synthetic
 from olv2bench.errors import InputError
-
-from conftest import case_paths
+from olv2bench.testing import synthetic
 
 TOKEN = None
 

@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
-
-from olv2bench import kitsort
-
 from conftest import examples
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from olv2bench.metrics import kitsort
 
 NUMPY_IS_KIT = kitsort._NUMPY_IS_KIT
 

@@ -11,14 +11,14 @@ import pytest
 
 pytest.importorskip("pyarrow")
 
-from olv2bench import synthetic
-from olv2bench.adapters.parquet_io import write_ground_truth, write_predictions
-from olv2bench.dataset import ground_truth_from_dict
+from conftest import ROOT, case_paths
+
+from olv2bench.frames.dataset import ground_truth_from_dict
+from olv2bench.io.parquet_io import write_ground_truth, write_predictions
 from olv2bench.leaderboard import bootstrap as bs
 from olv2bench.leaderboard.render import latex_table, marks
 from olv2bench.leaderboard.run import run_leaderboard
-
-from conftest import ROOT, case_paths
+from olv2bench.testing import synthetic
 
 LB = ROOT / "leaderboard"
 
@@ -146,9 +146,9 @@ def test_intervals_narrow_with_more_frames():
                                    synthetic.PredSpec(quality=0.6))
     import olv2bench
     from olv2bench.config import EvalConfig
-    from olv2bench.dataset import predictions_from_dict
     from olv2bench.evaluator import pair_frames
-    from olv2bench.parallel import evidence_for_pairs
+    from olv2bench.frames.dataset import predictions_from_dict
+    from olv2bench.metrics.parallel import evidence_for_pairs
 
     def widths(copies):
         g, p = {}, {"results": {}}

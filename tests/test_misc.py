@@ -7,17 +7,16 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import case_paths
 
 import olv2bench
-from olv2bench import synthetic
-from olv2bench.breakdown import close_far_split, close_lanes
 from olv2bench.config import EvalConfig
-from olv2bench.dataset import ground_truth_from_dict, predictions_from_dict
 from olv2bench.evaluator import pair_frames, result_from_evidence
+from olv2bench.frames.dataset import ground_truth_from_dict, predictions_from_dict
 from olv2bench.leaderboard.store import load_evidence, save_evidence
-from olv2bench.parallel import evidence_for_pairs
-
-from conftest import case_paths
+from olv2bench.metrics.breakdown import close_far_split, close_lanes
+from olv2bench.metrics.parallel import evidence_for_pairs
+from olv2bench.testing import synthetic
 
 METRICS = ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS")
 

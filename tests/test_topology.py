@@ -2,13 +2,13 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
-
-from olv2bench import reference
-from olv2bench.kitsort import TieOrder, argsort
-from olv2bench.topology import confidence_cuts, vertex_aps
-
 from conftest import examples
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from olv2bench.metrics.kitsort import TieOrder, argsort
+from olv2bench.metrics.topology import confidence_cuts, vertex_aps
+from olv2bench.testing import reference
 
 
 @settings(max_examples=examples(120), deadline=None)

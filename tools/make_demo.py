@@ -10,10 +10,10 @@ import os
 import shutil
 import sys
 
-from olv2bench import synthetic
-from olv2bench.adapters.json_tree import write_json_tree
-from olv2bench.adapters.parquet_io import write_predictions
-from olv2bench.dataset import ground_truth_from_dict
+from olv2bench.frames.dataset import ground_truth_from_dict
+from olv2bench.io.json_tree import write_json_tree
+from olv2bench.io.parquet_io import write_predictions
+from olv2bench.testing import synthetic
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OUT = os.path.join(HERE, "..", "fixtures", "demo")

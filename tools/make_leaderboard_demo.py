@@ -11,9 +11,9 @@ variants. Everything here is olv2bench.synthetic output: not results.
 import os
 import sys
 
-from olv2bench import synthetic
-from olv2bench.adapters.parquet_io import write_ground_truth, write_predictions
-from olv2bench.dataset import ground_truth_from_dict
+from olv2bench.frames.dataset import ground_truth_from_dict
+from olv2bench.io.parquet_io import write_ground_truth, write_predictions
+from olv2bench.testing import synthetic
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OUT = os.path.join(HERE, "..", "leaderboard")

@@ -21,7 +21,7 @@ from typing import Dict, List, Mapping, Sequence
 import numpy as np
 
 from ..config import NUM_ATTRIBUTES, Protocol
-from ..evidence import FrameEvidence
+from ..metrics.evidence import FrameEvidence
 
 __all__ = ["Evidence", "from_evidence", "frame_weights", "segment_weights", "resampled_metrics", "interval"]
 

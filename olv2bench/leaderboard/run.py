@@ -19,12 +19,12 @@ from typing import Any, Callable, Dict, Optional
 import numpy as np
 
 from .._version import __version__
-from ..adapters import open_ground_truth, open_predictions
-from ..breakdown import close_far_split
+from ..io import open_ground_truth, open_predictions
+from ..metrics.breakdown import close_far_split
 from ..config import EvalConfig, Metric
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
-from ..parallel import evidence_for_pairs
+from ..metrics.parallel import evidence_for_pairs
 from . import bootstrap as bs
 from .manifest import Manifest, load_manifest
 from .render import write_outputs

@@ -8,7 +8,7 @@ from typing import List, Sequence
 import numpy as np
 
 from ..config import Protocol
-from ..evidence import FrameEvidence
+from ..metrics.evidence import FrameEvidence
 
 __all__ = ["save_evidence", "load_evidence"]
 

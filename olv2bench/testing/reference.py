@@ -15,9 +15,9 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from .config import NUM_ATTRIBUTES, EvalConfig, Protocol
-from .frames import Frame
-from .kitsort import TieOrder, reference_argsort
+from ..config import NUM_ATTRIBUTES, EvalConfig, Protocol
+from ..frames.frame import Frame
+from ..metrics.kitsort import TieOrder, reference_argsort
 
 __all__ = ["reference_scores", "frechet", "chamfer", "iou_distance"]
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import os
 from typing import Optional
 
-from ..dataset import GroundTruth, Predictions
 from ..errors import InputError
+from ..frames.dataset import GroundTruth, Predictions
 from .pickle_io import load_ground_truth, load_predictions, restricted_load
 
 __all__ = ["load_ground_truth", "load_predictions", "restricted_load", "open_ground_truth", "open_predictions"]

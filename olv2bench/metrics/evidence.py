@@ -13,9 +13,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..config import NUM_ATTRIBUTES, EvalConfig, Protocol
+from ..frames.frame import Frame, Token
 from . import geometry, kitsort
-from .config import NUM_ATTRIBUTES, EvalConfig, Protocol
-from .frames import Frame, Token
 from .kitsort import TieOrder
 from .matching import greedy_match, greedy_match_thresholds
 from .topology import VertexAPs, frame_blocks, score_blocks

@@ -13,8 +13,8 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-from .dataset import GroundTruth, Predictions
-from .frames import Frame
+from ..frames.dataset import GroundTruth, Predictions
+from ..frames.frame import Frame
 
 __all__ = ["close_lanes", "keep_lanes", "close_far_split"]
 

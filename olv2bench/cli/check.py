@@ -11,8 +11,8 @@ import json
 import os
 from typing import Dict, List, Mapping, Optional, Sequence
 
-from .config import Metric
-from .errors import InputError
+from ..config import Metric
+from ..errors import InputError
 
 __all__ = ["Regression", "load_result", "parse_tolerances", "find_regressions"]
 

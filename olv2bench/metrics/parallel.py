@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import List, Optional, Sequence, Tuple
 
-from .config import EvalConfig, Protocol
+from ..config import EvalConfig, Protocol
+from ..frames.frame import Frame
 from .evidence import FrameEvidence, frames_evidence
-from .frames import Frame
 
 __all__ = ["evidence_for_pairs"]
 

@@ -19,8 +19,8 @@ from typing import Any, Callable, Dict, Tuple, Union
 
 import numpy as np
 
-from ..dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from ..errors import InputError
+from ..frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 
 __all__ = ["RestrictedUnpickler", "restricted_load", "load_ground_truth", "load_predictions"]
 
@@ -112,7 +112,7 @@ def load_predictions(path: PathLike) -> Predictions:
 
 def frame_to_official(frame, predictions: bool) -> Dict[str, Any]:
     """A frame as the official per-frame dict (``annotation`` or ``predictions``)."""
-    from ..frames import RANK_DTYPE, narrowest_rank
+    from ..frames.frame import RANK_DTYPE, narrowest_rank
 
     lanes = []
     for i, pts in enumerate(frame.lane_points):

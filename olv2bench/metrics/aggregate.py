@@ -13,8 +13,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..config import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, EvalConfig, Protocol
 from . import kitsort
-from .config import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, EvalConfig, Protocol
 from .evidence import FrameEvidence, combine_top
 from .kitsort import TieOrder
 

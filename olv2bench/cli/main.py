@@ -10,10 +10,10 @@ import sys
 import warnings
 from typing import Any, Dict, Optional, Sequence
 
-from ._version import __version__
-from .config import Metric
-from .errors import InputError
-from .report import format_table
+from .._version import __version__
+from ..config import Metric
+from ..errors import InputError
+from .table import format_table
 
 __all__ = ["main"]
 
@@ -93,7 +93,7 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _leaderboard(args: argparse.Namespace) -> int:
-    from .leaderboard.run import run_leaderboard
+    from ..leaderboard.run import run_leaderboard
 
     report = run_leaderboard(args.folder, bootstrap=args.bootstrap, seed=args.seed, use_cache=not args.no_cache,
                              log=lambda line: sys.stderr.write(f"olv2bench: {line}\n"))
@@ -118,7 +118,7 @@ def _progress(label: str):
 
 
 def _convert(args: argparse.Namespace) -> int:
-    from .adapters.convert import convert
+    from ..io.convert import convert
 
     kind, n = convert(args.src, args.dst, keep_all_edges=args.keep_all_edges, split=args.split,
                       point_interval=args.point_interval, progress=_progress("converting"))
@@ -127,8 +127,8 @@ def _convert(args: argparse.Namespace) -> int:
 
 
 def _score(args: argparse.Namespace) -> int:
-    from .adapters import open_ground_truth, open_predictions
-    from .evaluator import evaluate_protocols
+    from ..evaluator import evaluate_protocols
+    from ..io import open_ground_truth, open_predictions
 
     if args.jobs < 1:
         raise InputError(f"--jobs must be a positive integer, got {args.jobs}")

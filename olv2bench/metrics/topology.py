@@ -16,8 +16,8 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
+from ..config import Protocol
 from . import kitsort
-from .config import Protocol
 from .kitsort import TieOrder
 
 __all__ = ["VertexAPs", "Block", "vertex_aps", "confidence_cuts", "frame_blocks", "score_blocks"]

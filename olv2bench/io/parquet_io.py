@@ -17,9 +17,9 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..dataset import GroundTruth, Predictions
 from ..errors import InputError
-from ..frames import RANK_DTYPE, Edges, Frame, Token, as_token, narrowest_rank, pred_frame
+from ..frames.dataset import GroundTruth, Predictions
+from ..frames.frame import RANK_DTYPE, Edges, Frame, Token, as_token, narrowest_rank, pred_frame
 from ..result import to_jsonable
 
 __all__ = [
@@ -352,7 +352,7 @@ def write_predictions(predictions: Any, path, keep_all_edges: bool = False, row_
                       progress=None) -> int:
     """Write a whole prediction set (a :class:`Predictions`, an official
     submission dict, or a ``{token: predictions}`` dict). Returns the frame count."""
-    from ..dataset import predictions_from_dict
+    from ..frames.dataset import predictions_from_dict
 
     if isinstance(predictions, Predictions):
         preds = predictions

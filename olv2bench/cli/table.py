@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from .config import Metric
-from .result import Result
+from ..config import Metric
+from ..result import Result
 
 __all__ = ["format_table"]
 

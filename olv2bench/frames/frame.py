@@ -15,8 +15,8 @@ from typing import Any, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .config import NUM_ATTRIBUTES
-from .errors import InputError
+from ..config import NUM_ATTRIBUTES
+from ..errors import InputError
 
 __all__ = ["Token", "Frame", "Edges", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
 
@@ -147,7 +147,7 @@ def _array(value: Any, field: str, *, numeric: bool = True) -> np.ndarray:
         arr = np.asarray(value)
     except Exception as exc:  # array-likes may raise anything
         raise InputError(f"cannot be read as an array ({exc})", field=field) from None
-    if numeric and not (arr.dtype.kind in "fiub"):
+    if numeric and arr.dtype.kind not in "fiub":
         raise InputError(f"expected numbers, got an array of dtype {arr.dtype}", field=field)
     return arr
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable, Dict, Mapping
 
-from .errors import InputError
-from .frames import Frame, Token, as_token, gt_frame, pred_frame
+from ..errors import InputError
+from .frame import Frame, Token, as_token, gt_frame, pred_frame
 
 __all__ = ["GroundTruth", "Predictions", "ground_truth_from_dict", "predictions_from_dict"]
 

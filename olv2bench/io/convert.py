@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 from typing import Callable, Optional, Tuple
 
-from ..dataset import Predictions, ground_truth_from_dict, predictions_from_dict
 from ..errors import InputError
+from ..frames.dataset import Predictions, ground_truth_from_dict, predictions_from_dict
 from . import open_ground_truth
 from .pickle_io import dump_ground_truth, dump_predictions, restricted_load
 

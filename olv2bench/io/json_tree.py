@@ -18,9 +18,9 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from ..dataset import GroundTruth
 from ..errors import InputError
-from ..frames import Frame, Token, gt_frame
+from ..frames.dataset import GroundTruth
+from ..frames.frame import Frame, Token, gt_frame
 
 __all__ = ["load_json_tree", "write_json_tree", "default_point_interval", "find_frame_files"]
 

@@ -1,0 +1,1 @@
+"""The metrics: distances, matching, per-frame evidence, DET, TOP and OLS."""

@@ -1,0 +1,1 @@
+"""Test helpers kept apart from the engine: the slow reference oracle and the scene generator."""
