@@ -1,25 +1,68 @@
-"""The one error type that bad input raises."""
+"""The one error type that bad input raises, and how user data is quoted in messages."""
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+import re
+from typing import Any, Mapping, Optional, Sequence
 
-__all__ = ["InputError"]
+__all__ = ["InputError", "quote", "clip", "one_line", "MAX_QUOTED_CHARS"]
+
+#: At most this many characters of one piece of user data (a path, a token, a
+#: value) appear in a message; longer ones are cut in the middle with "...".
+MAX_QUOTED_CHARS = 100
+#: A whole message body is cut to this many characters (library text included).
+_MAX_MESSAGE_CHARS = 400
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+
+
+def one_line(text: str) -> str:
+    """``text`` as one printable line: control characters escaped, undecodable bytes shown as escapes."""
+    text = _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
+    # Lone surrogates (undecodable bytes of a file name) cannot be written to a UTF-8 stream.
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def clip(text: Any, limit: int = MAX_QUOTED_CHARS) -> str:
+    """``str(text)`` on one line, at most about ``limit`` characters (the middle is cut)."""
+    s = one_line(str(text))
+    if len(s) <= limit:
+        return s
+    head = (limit - 3) // 2
+    return s[:head] + "..." + s[len(s) - (limit - 3 - head):]
+
+
+def quote(value: Any, limit: int = MAX_QUOTED_CHARS) -> str:
+    """``repr(value)`` for a message, cut to about ``limit`` characters.
+
+    Use it for every piece of user data a message shows.
+    """
+    try:
+        text = repr(value) if isinstance(value, str) else repr(value)[: 4 * limit]
+    except Exception:  # a hostile __repr__ must not replace the message
+        text = f"<{type(value).__name__}>"
+    return clip(text, limit)
 
 
 class InputError(ValueError):
     """Input that cannot be scored, with where it was found.
 
+    Every part of the rendered message is on one line and quotes at most
+    :data:`MAX_QUOTED_CHARS` characters of the path, the token and the field.
+
     Parameters
     ----------
     message : str
-        What is wrong and what was expected.
+        What is wrong and what was expected. Quote user values with :func:`quote`.
     source : str, optional
         The file (or the Python argument) the input came from.
     token : sequence of str, optional
         The frame token ``(split, segment_id, timestamp)``.
     field : str, optional
         The field inside the frame, e.g. ``lane_centerline[3].points``.
+    parameter : str, optional
+        The API parameter (``allow_missing_frames``, ``point_interval``, ...)
+        that the message names by its Python name; a front end such as the
+        command line may spell it its own way (:meth:`render`).
     """
 
     def __init__(
@@ -29,22 +72,40 @@ class InputError(ValueError):
         source: Optional[str] = None,
         token: Optional[Sequence[str]] = None,
         field: Optional[str] = None,
+        parameter: Optional[str] = None,
     ) -> None:
         self.message = message
         self.source = source
         self.token = tuple(token) if token is not None else None
         self.field = field
+        self.parameter = parameter
         super().__init__(str(self))
 
-    def __str__(self) -> str:
+    def render(self, spellings: Optional[Mapping[str, str]] = None) -> str:
+        """The message on one line, with :attr:`parameter` spelled as ``spellings`` says.
+
+        Parameters
+        ----------
+        spellings : mapping of str to str, optional
+            ``{"allow_missing_frames": "--allow-missing-frames", ...}``: how the
+            caller names each API parameter. ``name=True`` and ``name`` in the
+            message become the spelling.
+        """
         where = []
         if self.source:
-            where.append(str(self.source))
+            where.append(clip(self.source))
         if self.token is not None:
-            where.append("frame " + "/".join(str(t) for t in self.token))
+            where.append("frame " + clip("/".join(str(t) for t in self.token)))
         if self.field:
-            where.append(self.field)
-        return (": ".join(where) + ": " if where else "") + self.message
+            where.append(clip(self.field))
+        message = str(self.message)
+        if self.parameter and spellings and self.parameter in spellings:
+            name = re.escape(self.parameter)
+            message = re.sub(rf"\b{name}(=True)?\b", spellings[self.parameter].replace("\\", r"\\"), message)
+        return (": ".join(where) + ": " if where else "") + clip(message, _MAX_MESSAGE_CHARS)
+
+    def __str__(self) -> str:
+        return self.render()
 
     def located(self, *, source: Optional[str] = None, token=None) -> "InputError":
         """A copy with the source (and token) filled in where missing."""
@@ -53,4 +114,5 @@ class InputError(ValueError):
             source=self.source or source,
             token=self.token if self.token is not None else token,
             field=self.field,
+            parameter=self.parameter,
         )

@@ -13,15 +13,18 @@ import os
 import warnings
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
+import numpy as np
+
 from ._version import __version__
 from .config import EvalConfig, Protocol
-from .errors import InputError
+from .errors import InputError, clip
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
+from .metrics import kitsort
 from .metrics.aggregate import aggregate
 from .metrics.evidence import FrameEvidence, frame_evidence
 from .metrics.kitsort import TieOrder
-from .result import Result
+from .result import GroundTruthIdentity, Result
 
 __all__ = ["Evaluator", "evaluate", "evaluate_protocols", "result_from_evidence", "pair_frames", "OLV2BenchWarning"]
 
@@ -49,28 +52,44 @@ class Evaluator:
         TOP protocol version.
     tie_order : {"kit", "stable"}
         Order of tied confidences; ``"kit"`` reproduces the official kit.
+    order : sequence of tokens, optional
+        The ground truth's frame order (``list(gt.frames)``, or the dataset's
+        token list). :meth:`compute` then ranks the frames in this order,
+        whatever order they were added or merged in, and refuses frames
+        missing from it or never added.
 
     Notes
     -----
     AP ranks all predictions of all frames together, so tied confidences in
-    *different* frames are ordered by where their frames stand in the
-    concatenation, as in the official kit. Feed frames in the ground truth's
-    order (and merge evaluators in that order) to reproduce its numbers
-    exactly; with ``tie_order="stable"`` ties follow that order too.
+    *different* frames are ordered by where their frames stand, as in the
+    official kit (under ``tie_order="kit"``, any tie can move with the
+    frames' order). A one-shot :func:`evaluate` uses the GT's order. To get
+    exactly its numbers from frames added in another order -- for example
+    the strided shards of ``torch.utils.data.DistributedSampler``, merged
+    rank by rank -- pass ``order`` here or to :meth:`compute`. Without it,
+    :meth:`compute` warns (:class:`OLV2BenchWarning`) when merged evidence is
+    not in token order and holds ties that the order can move.
 
     Examples
     --------
-    >>> ev = Evaluator(protocol="v1.1")                    # doctest: +SKIP
+    >>> ev = Evaluator(protocol="v1.1", order=gt_tokens)   # doctest: +SKIP
     >>> for token, gt, pred in batches:                    # doctest: +SKIP
     ...     ev.update(token, gt["annotation"], pred)
     >>> ev.compute()["OLS"]                                # doctest: +SKIP
     """
 
-    def __init__(self, protocol: Union[str, Protocol] = "v1.1", tie_order: Union[str, TieOrder] = "kit") -> None:
+    def __init__(
+        self,
+        protocol: Union[str, Protocol] = "v1.1",
+        tie_order: Union[str, TieOrder] = "kit",
+        order: Optional[Iterable[Any]] = None,
+    ) -> None:
         self.config = _config(protocol, tie_order)
         self._protocols: Tuple[Protocol, ...] = (self.config.protocol,)
         self._evidence: List[FrameEvidence] = []
         self._tokens: Dict[Token, int] = {}
+        self._order: Optional[Tuple[Token, ...]] = _as_order(order) if order is not None else None
+        self._merged = False
 
     def update(self, token: Any, gt: Union[Mapping[str, Any], Frame], pred: Union[Mapping[str, Any], Frame]) -> None:
         """Add one frame.
@@ -88,19 +107,25 @@ class Evaluator:
         """
         tok = as_token(token)
         if tok in self._tokens:
-            raise ValueError(f"frame {'/'.join(tok)} was already added; each frame counts once")
+            raise ValueError(f"frame {clip('/'.join(tok))} was already added; each frame counts once")
         g = gt if isinstance(gt, Frame) else gt_frame(tok, _unwrap(gt, "annotation"))
         p = pred if isinstance(pred, Frame) else pred_frame(tok, _unwrap(pred, "predictions"))
         self._add(frame_evidence(g, p, self.config, self._protocols))
 
     def _add(self, ev: FrameEvidence) -> None:
         if ev.token in self._tokens:
-            raise ValueError(f"frame {'/'.join(ev.token)} was already added; each frame counts once")
+            raise ValueError(f"frame {clip('/'.join(ev.token))} was already added; each frame counts once")
         self._tokens[ev.token] = len(self._evidence)
         self._evidence.append(ev)
 
     def merge(self, other: "Evaluator") -> "Evaluator":
-        """Append another evaluator's frames after this one's (returns self)."""
+        """Append another evaluator's frames after this one's (returns self).
+
+        Raises
+        ------
+        ValueError
+            Different configurations or different ``order``; a frame both hold.
+        """
         if not isinstance(other, Evaluator):
             raise TypeError(f"other must be an Evaluator, got {type(other).__name__}")
         if other.config != self.config:
@@ -108,39 +133,163 @@ class Evaluator:
                 f"cannot merge evaluators with different configurations: {self.config.to_dict()} "
                 f"vs {other.config.to_dict()}"
             )
+        if self._order is not None and other._order is not None and self._order != other._order:
+            raise ValueError("cannot merge evaluators built with different frame orders")
+        clash = [ev.token for ev in other._evidence if ev.token in self._tokens]
+        if clash:
+            raise ValueError(
+                f"{len(clash)} frame(s) are in both evaluators, e.g. {clip('/'.join(clash[0]))}; each frame counts "
+                "once (a sampler that pads the last shard repeats frames: drop the padding)"
+            )
+        if self._order is None:
+            self._order = other._order
         for ev in other._evidence:
             self._add(ev)
+        if other._evidence:
+            self._merged = True
         return self
 
     def reset(self) -> None:
-        """Forget every frame."""
+        """Forget every frame (the configuration and ``order`` stay)."""
         self._evidence.clear()
         self._tokens.clear()
+        self._merged = False
 
     def __len__(self) -> int:
         return len(self._evidence)
 
     def __getstate__(self) -> Dict[str, Any]:
-        return {"config": self.config, "evidence": self._evidence}
+        return {"config": self.config, "evidence": self._evidence, "order": self._order, "merged": self._merged}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
         self._protocols = (self.config.protocol,)
         self._evidence = []
         self._tokens = {}
+        self._order = state.get("order")
+        self._merged = bool(state.get("merged", False))
         for ev in state["evidence"]:
             self._add(ev)
 
-    def compute(self, submission: Optional[Mapping[str, Any]] = None) -> Result:
-        """The metrics over every frame added so far."""
-        return _result(self._evidence, self.config, submission or {})
+    def compute(self, submission: Optional[Mapping[str, Any]] = None, order: Optional[Iterable[Any]] = None) -> Result:
+        """The metrics over every frame added so far.
+
+        Parameters
+        ----------
+        submission : dict, optional
+            Metadata to record in the result.
+        order : sequence of tokens, optional
+            Rank the frames in this order (the ground truth's), overriding the
+            evaluator's own ``order``; it must name every frame added, and only
+            those.
+
+        Raises
+        ------
+        ValueError
+            No frame was added; ``order`` misses a frame that was added or
+            names one that was not.
+        """
+        if not self._evidence:
+            raise ValueError("no frame was added: there is nothing to compute")
+        wanted = _as_order(order) if order is not None else self._order
+        if wanted is not None:
+            evidence = self._in_order(wanted)
+        else:
+            evidence = self._evidence
+            if self._merged:
+                _warn_if_order_sensitive(evidence, self.config.tie_order)
+        return _result(evidence, self.config, submission or {})
+
+    def _in_order(self, order: Tuple[Token, ...]) -> List[FrameEvidence]:
+        unknown = [t for t in order if t not in self._tokens]
+        if unknown:
+            raise ValueError(
+                f"order names {len(unknown)} frame(s) that were never added, e.g. {clip('/'.join(unknown[0]))}; "
+                "the numbers would not be those of the full ordered set (pass only the tokens of the frames added "
+                "to score a subset)"
+            )
+        if len(order) != len(self._tokens):
+            placed = set(order)
+            missing = [t for t in self._tokens if t not in placed]
+            raise ValueError(
+                f"{len(missing)} frame(s) that were added are not in order, e.g. {clip('/'.join(missing[0]))}"
+            )
+        return [self._evidence[self._tokens[t]] for t in order]
+
+
+def _as_order(order: Iterable[Any]) -> Tuple[Token, ...]:
+    """Validated tokens of a frame order (no repeats)."""
+    if isinstance(order, (str, bytes)):
+        raise TypeError("order must be a sequence of frame tokens, not a string")
+    tokens = tuple(as_token(t) for t in order)
+    if len(set(tokens)) != len(tokens):
+        seen: set = set()
+        dup = next(t for t in tokens if t in seen or seen.add(t))  # type: ignore[func-returns-value]
+        raise ValueError(f"order names frame {clip('/'.join(dup))} more than once")
+    return tokens
+
+
+def _token_key(token: Token) -> Tuple[str, str, int, str]:
+    """Sort key of the dataset's order: split, segment, then timestamps numerically."""
+    return (token[0], token[1], len(token[2]), token[2])
+
+
+def _order_sensitive_ties(evidence: Sequence[FrameEvidence], tie_order: TieOrder) -> int:
+    """Confidences whose rank can change when the frames are reordered.
+
+    Under ``"stable"`` these are the confidences tied with one in another
+    frame; under ``"kit"`` (an unstable sort) every tied confidence.
+    """
+    total = 0
+    for name in ("lane_conf", "te_conf"):
+        parts = [getattr(e, name) for e in evidence]
+        conf = np.concatenate(parts) if parts else np.zeros(0)
+        if len(conf) < 2:
+            continue
+        if TieOrder(tie_order) is TieOrder.KIT:
+            total += kitsort.count_tied(conf)
+            continue
+        frame = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
+        by = np.lexsort((frame, conf))
+        c, f = conf[by], frame[by]
+        starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
+        spans = np.maximum.reduceat(f, starts) > np.minimum.reduceat(f, starts)
+        sizes = np.diff(np.r_[starts, len(c)])
+        total += int(sizes[spans].sum())
+    return total
+
+
+def _warn_if_order_sensitive(evidence: Sequence[FrameEvidence], tie_order: TieOrder) -> None:
+    tokens = [e.token for e in evidence]
+    keys = [_token_key(t) for t in tokens]
+    if all(a <= b for a, b in zip(keys, keys[1:])):
+        return  # in the dataset's token order, as the GT collections and the JSON tree are
+    tied = _order_sensitive_ties(evidence, tie_order)
+    if tied:
+        warnings.warn(
+            f"merged evidence is not in token order and {tied} tied confidence(s) can change rank with the frames' "
+            "order, so the numbers may differ from a one-shot evaluation; pass the ground truth's token order as "
+            "order=... to Evaluator or compute()",
+            OLV2BenchWarning,
+            stacklevel=3,
+        )
 
 
 def result_from_evidence(
-    evidence: Sequence[FrameEvidence], config: EvalConfig, submission: Optional[Mapping[str, Any]] = None
+    evidence: Sequence[FrameEvidence],
+    config: EvalConfig,
+    submission: Optional[Mapping[str, Any]] = None,
+    *,
+    point_interval: Optional[int] = None,
 ) -> Result:
-    """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`."""
-    return _result(evidence, config, submission or {})
+    """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`.
+
+    Raises
+    ------
+    ValueError
+        ``evidence`` is empty.
+    """
+    return _result(evidence, config, submission or {}, point_interval=point_interval)
 
 
 def _unwrap(entry: Any, key: str) -> Any:
@@ -150,7 +299,17 @@ def _unwrap(entry: Any, key: str) -> Any:
     return entry
 
 
-def _result(evidence: Sequence[FrameEvidence], config: EvalConfig, submission: Mapping[str, Any]) -> Result:
+def _result(
+    evidence: Sequence[FrameEvidence],
+    config: EvalConfig,
+    submission: Mapping[str, Any],
+    *,
+    notes: Sequence[str] = (),
+    point_interval: Optional[int] = None,
+) -> Result:
+    """The result of ``evidence``; ``notes`` (already warned about) join its warnings."""
+    if not evidence:
+        raise ValueError("no frame to score: a result needs at least one frame")
     agg = aggregate(evidence, config)
     for w in agg.warnings:
         warnings.warn(w, OLV2BenchWarning, stacklevel=3)
@@ -162,9 +321,10 @@ def _result(evidence: Sequence[FrameEvidence], config: EvalConfig, submission: M
         counts=agg.counts,
         ties=agg.ties,
         top_vertices=agg.top_vertices,
-        warnings=agg.warnings,
+        warnings=tuple(notes) + agg.warnings,
         submission=dict(submission),
         version=__version__,
+        ground_truth=GroundTruthIdentity.of([e.token for e in evidence], point_interval),
     )
 
 
@@ -188,41 +348,69 @@ def _as_predictions(pred: Any) -> Predictions:
     return predictions_from_dict(pred, source="predictions")
 
 
-def pair_frames(
-    gt: GroundTruth, pred: Predictions, allow_missing_frames: bool = False
-) -> Iterable[Tuple[Frame, Frame]]:
-    """GT and predicted frames side by side, in GT order, after checking the sets.
-
-    Raises
-    ------
-    InputError
-        Predictions for frames the GT does not have; frames without a
-        prediction (unless ``allow_missing_frames``).
-    """
+def _pairs(
+    gt: GroundTruth, pred: Predictions, allow_missing_frames: bool, gt_frames_only: bool
+) -> Tuple[List[Tuple[Frame, Frame]], List[str]]:
+    """The pairs of :func:`pair_frames` and the notes to warn about."""
+    notes = []
     extra = [t for t in pred.frames if t not in gt.frames]
-    if extra:
+    if extra and not gt_frames_only:
         raise InputError(
-            f"{len(extra)} predicted frame(s) are not in the ground truth ({gt.source}), e.g. "
-            + ", ".join("/".join(t) for t in extra[:3]),
+            f"{len(extra)} predicted frame(s) are not in the ground truth ({clip(gt.source)}), e.g. "
+            + ", ".join(clip("/".join(t), 60) for t in extra[:3])
+            + " (gt_frames_only=True scores the ground truth's frames only)",
             source=pred.source,
+            parameter="gt_frames_only",
+        )
+    if extra:
+        notes.append(
+            f"{clip(pred.source)}: left out {len(extra)} of {len(pred.frames)} predicted frame(s) that are not in "
+            f"the ground truth; scored its {len(gt.frames)} frame(s) only"
         )
     missing = [t for t in gt.frames if t not in pred.frames]
     if missing and not allow_missing_frames:
         raise InputError(
             f"{len(missing)} of {len(gt.frames)} ground-truth frame(s) have no prediction, e.g. "
-            + ", ".join("/".join(t) for t in missing[:3])
-            + " (use --allow-missing-frames / allow_missing_frames=True to score them as empty)",
+            + ", ".join(clip("/".join(t), 60) for t in missing[:3])
+            + " (allow_missing_frames=True scores them as empty)",
             source=pred.source,
+            parameter="allow_missing_frames",
         )
     if missing:
-        warnings.warn(
-            f"{len(missing)} of {len(gt.frames)} frames have no prediction and are scored as empty",
-            OLV2BenchWarning,
-            stacklevel=3,
+        notes.append(
+            f"{clip(pred.source)}: {len(missing)} of {len(gt.frames)} frames have no prediction and are scored as empty"
         )
+    pairs = []
     for token, g in gt.frames.items():
         p = pred.frames.get(token)
-        yield g, (p if p is not None else empty_pred_frame(token))
+        pairs.append((g, p if p is not None else empty_pred_frame(token)))
+    return pairs, notes
+
+
+def pair_frames(
+    gt: GroundTruth, pred: Predictions, allow_missing_frames: bool = False, gt_frames_only: bool = False
+) -> List[Tuple[Frame, Frame]]:
+    """GT and predicted frames side by side, in GT order, after checking the sets.
+
+    Parameters
+    ----------
+    gt : GroundTruth
+    pred : Predictions
+    allow_missing_frames : bool
+        Pair GT frames without a prediction with an empty prediction (warns).
+    gt_frames_only : bool
+        Leave out predicted frames the GT does not have (warns with the count).
+
+    Raises
+    ------
+    InputError
+        Predictions for frames the GT does not have (unless ``gt_frames_only``);
+        frames without a prediction (unless ``allow_missing_frames``).
+    """
+    pairs, notes = _pairs(gt, pred, allow_missing_frames, gt_frames_only)
+    for note in notes:
+        warnings.warn(note, OLV2BenchWarning, stacklevel=2)
+    return pairs
 
 
 def evaluate_protocols(
@@ -232,27 +420,37 @@ def evaluate_protocols(
     *,
     tie_order: Union[str, TieOrder] = "kit",
     allow_missing_frames: bool = False,
+    gt_frames_only: bool = False,
     jobs: int = 1,
 ) -> Dict[str, Result]:
     """Score one prediction set under several protocols, sharing the geometry.
+
+    Parameters are those of :func:`evaluate`.
 
     Returns
     -------
     dict of str to Result
         Keyed by protocol version.
     """
-    gt = _as_ground_truth(ground_truth)
-    pred = _as_predictions(predictions)
-    configs = [_config(p, tie_order) for p in protocols]
-    protos = tuple(c.protocol for c in configs)
-    pairs = list(pair_frames(gt, pred, allow_missing_frames))
-    from .metrics.parallel import evidence_for_pairs
+    from .metrics.parallel import check_jobs, evidence_for_pairs
 
+    check_jobs(jobs)
+    configs = [_config(p, tie_order) for p in protocols]
+    if not configs:
+        raise ValueError("protocols must name at least one protocol")
+    gt = _as_ground_truth(ground_truth)
+    if not gt.frames:
+        raise InputError("the ground truth holds no frame: there is nothing to score", source=gt.source)
+    pred = _as_predictions(predictions)
+    protos = tuple(c.protocol for c in configs)
+    pairs, notes = _pairs(gt, pred, allow_missing_frames, gt_frames_only)
+    for note in notes:
+        warnings.warn(note, OLV2BenchWarning, stacklevel=3)
     evidence = evidence_for_pairs(pairs, configs[0], protos, jobs=jobs)
     log.debug("scored %d frames", len(evidence))
     out: Dict[str, Result] = {}
     for cfg in configs:
-        out[cfg.protocol.value] = _result(evidence, cfg, pred.metadata)
+        out[cfg.protocol.value] = _result(evidence, cfg, pred.metadata, notes=notes, point_interval=gt.point_interval)
     return out
 
 
@@ -263,6 +461,7 @@ def evaluate(
     *,
     tie_order: Union[str, TieOrder] = "kit",
     allow_missing_frames: bool = False,
+    gt_frames_only: bool = False,
     jobs: int = 1,
 ) -> Result:
     """Score a prediction set against ground truth.
@@ -278,12 +477,23 @@ def evaluate(
     tie_order : {"kit", "stable"}
     allow_missing_frames : bool
         Score GT frames without a prediction as empty predictions (warns).
+    gt_frames_only : bool
+        Score a prediction set that covers more frames than the GT on the GT's
+        frames only, leaving the others out (warns with the count); without
+        it, predicted frames outside the GT are an error.
     jobs : int
-        Processes to spread frames over (results are identical).
+        Processes to spread frames over (results are identical); at most
+        :data:`~olv2bench.metrics.parallel.JOBS_PER_CPU` per usable CPU.
 
     Returns
     -------
     Result
+
+    Raises
+    ------
+    InputError
+        Bad input, including a ground truth without frames (an InputError is
+        a ValueError).
     """
     return evaluate_protocols(
         ground_truth,
@@ -291,5 +501,6 @@ def evaluate(
         (protocol,),
         tie_order=tie_order,
         allow_missing_frames=allow_missing_frames,
+        gt_frames_only=gt_frames_only,
         jobs=jobs,
     )[Protocol(protocol).value]

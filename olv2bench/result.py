@@ -3,12 +3,61 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
-from typing import Any, Dict, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple, Union
 
 from .config import EvalConfig, Metric
 
-__all__ = ["Result"]
+__all__ = ["Result", "GroundTruthIdentity", "tokens_digest"]
+
+
+def tokens_digest(tokens: Iterable[Sequence[str]]) -> str:
+    """SHA-256 (hex) of the sorted frame tokens: the same set of frames gives the same digest, whatever the order."""
+    canonical = json.dumps(sorted([str(t) for t in tok] for tok in tokens), separators=(",", ":"))
+    return hashlib.sha256(canonical.encode("utf-8", "surrogatepass")).hexdigest()
+
+
+@dataclasses.dataclass(frozen=True)
+class GroundTruthIdentity:
+    """Which ground truth a result was scored on, so that two results can be told comparable.
+
+    Attributes
+    ----------
+    frames : int
+        Number of scored frames.
+    tokens_sha256 : str
+        :func:`tokens_digest` of the scored frames' tokens.
+    splits : tuple of str
+        The splits the tokens name, sorted.
+    point_interval : int or None
+        The lane-point subsampling applied when the GT was read from the
+        dataset's JSON tree; None when the GT file stores its points as they
+        are scored (pickle, Parquet) or when the evaluator was fed frames.
+    """
+
+    frames: int
+    tokens_sha256: str
+    splits: Tuple[str, ...]
+    point_interval: Optional[int] = None
+
+    @classmethod
+    def of(cls, tokens: Sequence[Sequence[str]], point_interval: Optional[int] = None) -> "GroundTruthIdentity":
+        """The identity of the frames ``tokens`` (each ``(split, segment_id, timestamp)``)."""
+        return cls(
+            frames=len(tokens),
+            tokens_sha256=tokens_digest(tokens),
+            splits=tuple(sorted({str(t[0]) for t in tokens})),
+            point_interval=point_interval,
+        )
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {
+            "frames": self.frames,
+            "tokens_sha256": self.tokens_sha256,
+            "splits": list(self.splits),
+            "point_interval": self.point_interval,
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +90,8 @@ class Result:
         Metadata of the submission (method, authors, ...), where known.
     version : str
         olv2bench version.
+    ground_truth : GroundTruthIdentity or None
+        The frames scored (count, token digest, splits, point interval).
     """
 
     config: EvalConfig
@@ -53,6 +104,7 @@ class Result:
     warnings: Tuple[str, ...] = ()
     submission: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     version: str = ""
+    ground_truth: Optional[GroundTruthIdentity] = None
 
     @property
     def protocol(self) -> str:
@@ -77,6 +129,7 @@ class Result:
                 "ties": dict(self.ties),
                 "top_vertices": dict(self.top_vertices),
                 "config": self.config.to_dict(),
+                "ground_truth": self.ground_truth.to_dict() if self.ground_truth is not None else None,
                 "warnings": list(self.warnings),
                 "submission": to_jsonable(self.submission),
                 "olv2bench_version": self.version,

@@ -12,13 +12,27 @@ from typing import Any, Dict, Optional, Sequence
 
 from .._version import __version__
 from ..config import Metric
-from ..errors import InputError
+from ..errors import InputError, clip, one_line
 from .table import format_table
 
-__all__ = ["main"]
+__all__ = ["main", "FLAGS"]
 
 EXIT_OK, EXIT_REGRESSION, EXIT_INPUT = 0, 1, 2
 EXIT_INTERNAL = 3
+
+#: How the command line spells the API parameters that library messages name.
+FLAGS = {
+    "allow_missing_frames": "--allow-missing-frames",
+    "gt_frames_only": "--gt-frames-only",
+    "jobs": "--jobs",
+    "split": "--split",
+    "point_interval": "--point-interval",
+    "bootstrap": "--bootstrap",
+    "seed": "--seed",
+    "tie_order": "--tie-order",
+}
+#: Characters of a warning shown on one line.
+_MAX_WARNING_CHARS = 600
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -31,17 +45,25 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    score = sub.add_parser("score", help="score predictions against ground truth")
-    score.add_argument("pred", metavar="PRED", help="predictions: submission pickle (.pkl) or Parquet (.parquet)")
-    score.add_argument("gt", metavar="GT", help="ground truth: GT pickle, Parquet, or the dataset's JSON folder")
+    score = sub.add_parser("score", help="score predictions against ground truth",
+                           usage="olv2bench score PRED [PRED ...] GT [options]")
+    score.add_argument("paths", nargs="+", metavar="PRED... GT",
+                       help="one or more prediction files (submission pickle .pkl or Parquet .parquet), then the "
+                            "ground truth (GT pickle, Parquet, or the dataset's JSON folder), read once for all")
     score.add_argument("--protocol", choices=("v1.0", "v1.1", "both"), default="v1.1",
                        help="TOP protocol: v1.0 (SMERF era), v1.1 (current leaderboard; default), or both")
-    score.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    score.add_argument("--json", action="store_true",
+                       help="print one JSON object on stdout (with several PRED files: one per file, keyed by "
+                            "the file name as given)")
     score.add_argument("--allow-missing-frames", action="store_true",
                        help="score GT frames without a prediction as empty predictions (warns)")
+    score.add_argument("--gt-frames-only", action="store_true",
+                       help="score a prediction file that covers more frames than GT on GT's frames only, and "
+                            "say how many were left out (without it, extra frames are an error)")
     score.add_argument("--tie-order", choices=("kit", "stable"), default="kit",
                        help="order of tied confidences: as the official kit (default) or input order")
-    score.add_argument("--jobs", type=int, default=1, metavar="N", help="processes to spread frames over (default 1)")
+    score.add_argument("--jobs", type=int, default=1, metavar="N",
+                       help="processes to spread frames over (default 1; at most 4 per CPU)")
     score.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
     score.add_argument("--point-interval", type=int, default=None, metavar="N",
                        help="keep every N-th GT lane point from a JSON tree (default: 20 for val/test, 1 for train)")
@@ -62,7 +84,11 @@ def _parser() -> argparse.ArgumentParser:
                      help="allowed drop, for all metrics or one (repeatable; default 0)")
     chk.add_argument("--metrics", nargs="+", choices=[m.value for m in Metric], default=None,
                      help="metrics to check (default: all five)")
-    chk.add_argument("--github", action="store_true", help="print regressions as GitHub Actions error annotations")
+    chk.add_argument("--github", action="store_true",
+                     help="print regressions, improvements and warnings as GitHub Actions annotations")
+    chk.add_argument("--allow-different-gt", action="store_true",
+                     help="compare even when the results' ground truth (frames, split, point interval, counts) or "
+                          "configuration differ (each difference is printed as a warning)")
 
     lb = sub.add_parser("leaderboard", help="score every entry of a leaderboard folder and render its tables")
     lb.add_argument("folder", metavar="FOLDER", help="a folder with manifest.json (see leaderboard/README.md)")
@@ -72,24 +98,72 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _out(text: str) -> None:
+    """Write to stdout; a failure to write is an environment problem naming standard output."""
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _silence_stdout()
+        raise InputError("the reader of the output went away (broken pipe)", source="standard output") from None
+    except OSError as exc:
+        raise InputError(f"cannot be written ({exc.strerror or exc})", source="standard output") from None
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's last flush cannot fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+def _gh(text: str) -> str:
+    """A value for a GitHub Actions workflow command."""
+    return text.replace("%", "%25").replace("\r", "%0D").replace("\n", "%0A")
+
+
+def _warn_line(text: str, github: bool) -> None:
+    if github:
+        _out(f"::warning title=olv2bench::{_gh(text)}\n")
+    else:
+        sys.stderr.write(f"olv2bench: warning: {text}\n")
+
+
 def _check(args: argparse.Namespace) -> int:
-    from .check import find_regressions, load_result, parse_tolerances
+    from .check import compare, incomparabilities, load_result, parse_tolerances
 
     metrics = args.metrics or [m.value for m in Metric]
     tolerances = parse_tolerances(args.tolerance, metrics)
     current = load_result(args.result)
     baseline = load_result(args.baseline)
-    regressions = find_regressions(current, baseline, metrics, tolerances)
-    for r in regressions:
-        if args.github:
-            sys.stdout.write(f"::error title=olv2bench regression::{r.line()}\n")
-        else:
-            sys.stdout.write(r.line() + "\n")
-    if not regressions:
-        checked = ", ".join(p for p in baseline if p in current)
-        sys.stdout.write(f"no regression ({len(metrics)} metric(s), protocol {checked})\n")
-        return EXIT_OK
-    return EXIT_REGRESSION
+    comparison = compare(current, baseline, metrics, tolerances)
+    for proto in comparison.protocols:
+        for name, block in ((args.result, current[proto]), (args.baseline, baseline[proto])):
+            if block.ground_truth is None:
+                _warn_line(
+                    f"{clip(name)}: records no ground-truth identity (written by an olv2bench that did not); "
+                    f"compared ({proto}) without checking that both results scored the same frames; rescore it to "
+                    "record one", args.github)
+        diffs = incomparabilities(current[proto], baseline[proto])
+        if diffs and not args.allow_different_gt:
+            raise InputError(
+                f"the result and the baseline are not comparable ({proto}): " + "; ".join(diffs)
+                + " (--allow-different-gt compares them anyway)"
+            )
+        for d in diffs:
+            _warn_line(f"compared although not comparable ({proto}): {d}", args.github)
+    for r in comparison.regressions:
+        _out(f"::error title=olv2bench regression::{_gh(r.line())}\n" if args.github else r.line() + "\n")
+    for r in comparison.improvements:
+        _out(f"::notice title=olv2bench improvement::{_gh(r.line())}\n" if args.github else r.line() + "\n")
+    if comparison.regressions:
+        return EXIT_REGRESSION
+    gains = len(comparison.improvements)
+    _out(f"no regression ({len(metrics)} metric(s), protocol {', '.join(comparison.protocols)})"
+         + (f"; {gains} improvement(s) beyond the tolerance" if gains else "") + "\n")
+    return EXIT_OK
 
 
 def _leaderboard(args: argparse.Namespace) -> int:
@@ -97,7 +171,7 @@ def _leaderboard(args: argparse.Namespace) -> int:
 
     report = run_leaderboard(args.folder, bootstrap=args.bootstrap, seed=args.seed, use_cache=not args.no_cache,
                              log=lambda line: sys.stderr.write(f"olv2bench: {line}\n"))
-    sys.stdout.write(report + "\n")
+    _out(report + "\n")
     return EXIT_OK
 
 
@@ -129,28 +203,52 @@ def _convert(args: argparse.Namespace) -> int:
 def _score(args: argparse.Namespace) -> int:
     from ..evaluator import evaluate_protocols
     from ..io import open_ground_truth, open_predictions
+    from ..metrics.parallel import check_jobs
 
-    if args.jobs < 1:
-        raise InputError(f"--jobs must be a positive integer, got {args.jobs}")
-    gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval)
-    pred = open_predictions(args.pred)
+    if len(args.paths) < 2:
+        raise InputError("expected one or more PRED files and then GT, got one path")
+    *preds, gt_path = args.paths
+    seen = set()
+    for p in preds:
+        if p in seen:
+            raise InputError("is given twice as PRED", source=p)
+        seen.add(p)
+    check_jobs(args.jobs)
+    gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval)
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
-    results = evaluate_protocols(
-        gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs
-    )
-    if args.json:
-        if args.protocol == "both":
-            payload: Dict[str, Any] = {p: r.to_dict() for p, r in results.items()}
+    payloads: Dict[str, Any] = {}
+    for path in preds:
+        pred = open_predictions(path)
+        results = evaluate_protocols(
+            gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames,
+            gt_frames_only=args.gt_frames_only, jobs=args.jobs,
+        )
+        del pred
+        if args.json:
+            if args.protocol == "both":
+                payloads[path] = {p: r.to_dict() for p, r in results.items()}
+            else:
+                payloads[path] = results[args.protocol].to_dict()
         else:
-            payload = results[args.protocol].to_dict()
-        sys.stdout.write(json.dumps(payload, indent=2) + "\n")
-    else:
-        sys.stdout.write(format_table(list(results.values())) + "\n")
+            header = f"== {one_line(path)}\n" if len(preds) > 1 else ""
+            _out(header + format_table(list(results.values())) + "\n")
+    if args.json:
+        payload = payloads[preds[0]] if len(preds) == 1 else payloads
+        _out(json.dumps(payload, indent=2) + "\n")
     return EXIT_OK
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    sys.stderr.write(f"olv2bench: warning: {message}\n")
+    sys.stderr.write(f"olv2bench: warning: {clip(message, _MAX_WARNING_CHARS)}\n")
+
+
+def _os_message(exc: OSError) -> str:
+    """``file: what is wrong`` for an operating-system error."""
+    name = exc.filename2 if exc.filename2 is not None else exc.filename
+    what = exc.strerror or str(exc) or type(exc).__name__
+    if name is not None:
+        return f"{clip(os.fsdecode(name) if isinstance(name, bytes) else name)}: {clip(what)}"
+    return clip(what)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -160,19 +258,33 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="olv2bench: %(message)s")
     warnings.showwarning = _show_warning
     handlers = {"score": _score, "convert": _convert, "check": _check, "leaderboard": _leaderboard}
+    # Exit 2 for every input or environment problem, one line each; exit 3 only for bugs.
     try:
         return handlers[args.command](args)
     except InputError as err:
-        sys.stderr.write(f"olv2bench: error: {err}\n")
-        return EXIT_INPUT
+        return _fail(err.render(FLAGS))
+    except OSError as exc:  # a missing folder, a full disk, a permission, ... where a reader did not say
+        return _fail(_os_message(exc))
+    except UnicodeError as exc:
+        return _fail(f"an input is not valid UTF-8 text ({clip(exc)})")
+    except RecursionError:
+        return _fail("an input is nested too deeply to be read")
+    except MemoryError:
+        return _fail("not enough memory to read the input")
     except KeyboardInterrupt:
         sys.stderr.write("olv2bench: interrupted\n")
         return 130
     except Exception as exc:  # never a traceback for users; --debug shows it
         if args.debug:
             raise
-        sys.stderr.write(f"olv2bench: internal error: {type(exc).__name__}: {exc} (rerun with --debug for details)\n")
+        sys.stderr.write(f"olv2bench: internal error: {type(exc).__name__}: {clip(exc, 200)} "
+                         "(rerun with --debug for details)\n")
         return EXIT_INTERNAL
+
+
+def _fail(line: str) -> int:
+    sys.stderr.write(f"olv2bench: error: {line}\n")
+    return EXIT_INPUT
 
 
 def entry() -> None:
@@ -187,6 +299,8 @@ def entry() -> None:
     try:
         sys.stdout.flush()
         sys.stderr.flush()
+    except OSError:
+        pass
     finally:
         os._exit(code)
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, Mapping
+from typing import Any, Callable, Dict, Mapping, Optional
 
 from ..errors import InputError
 from .frame import Frame, Token, as_token, gt_frame, pred_frame
@@ -23,10 +23,14 @@ class GroundTruth:
     frames : dict of token to Frame
         In the order of the source (the evaluation order).
     source : str
+    point_interval : int or None
+        Every how many lane points were kept when reading (the JSON tree);
+        None when the source stores the points as they are scored.
     """
 
     frames: Dict[Token, Frame]
     source: str = "<ground truth>"
+    point_interval: Optional[int] = None
 
     def __len__(self) -> int:
         return len(self.frames)

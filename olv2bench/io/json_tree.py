@@ -60,7 +60,8 @@ def find_frame_files(root: str, split: Optional[str] = None) -> List[Tuple[Token
                 )
             if split is None:
                 if len(splits) > 1:
-                    raise InputError(f"holds several splits ({', '.join(splits)}); choose one with --split", source=root)
+                    raise InputError(f"holds several splits ({', '.join(splits)}); choose one with split=...", source=root,
+                                     parameter="split")
                 split = splits[0]
             elif split not in splits:
                 raise InputError(f"has no split {split!r} (found: {', '.join(splits)})", source=root)
@@ -117,8 +118,9 @@ def load_json_tree(path, split: Optional[str] = None, point_interval: Optional[i
     if not os.path.isdir(source):
         raise InputError("no such folder", source=source)
     if point_interval is not None and point_interval < 1:
-        raise InputError(f"--point-interval must be a positive integer, got {point_interval}")
+        raise InputError(f"point_interval must be a positive integer, got {point_interval}", parameter="point_interval")
     frames: Dict[Token, Frame] = {}
+    intervals = set()
     for token, file in find_frame_files(source, split):
         try:
             with open(file, "rb") as fh:
@@ -130,11 +132,12 @@ def load_json_tree(path, split: Optional[str] = None, point_interval: Optional[i
         if not isinstance(data, dict) or "annotation" not in data:
             raise InputError("this frame has no 'annotation'", source=file, token=token)
         interval = point_interval or default_point_interval(token[0])
+        intervals.add(interval)
         try:
             frames[token] = gt_frame(token, _convert(data["annotation"], interval, file))
         except InputError as err:
             raise err.located(source=file, token=token) from None
-    return GroundTruth(frames=frames, source=source)
+    return GroundTruth(frames=frames, source=source, point_interval=intervals.pop() if len(intervals) == 1 else None)
 
 
 def write_json_tree(ground_truth: GroundTruth, root, upsample: int = 20) -> int:

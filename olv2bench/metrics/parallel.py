@@ -2,13 +2,48 @@
 
 from __future__ import annotations
 
+import os
 from typing import List, Optional, Sequence, Tuple
 
 from ..config import EvalConfig, Protocol
+from ..errors import InputError
 from ..frames.frame import Frame
 from .evidence import FrameEvidence, frames_evidence
 
-__all__ = ["evidence_for_pairs"]
+__all__ = ["evidence_for_pairs", "check_jobs", "usable_cpus", "JOBS_PER_CPU"]
+
+#: At most this many worker processes per usable CPU: the work is CPU-bound,
+#: so more only add start-up time and memory.
+JOBS_PER_CPU = 4
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity where the OS tells it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def check_jobs(jobs: object) -> int:
+    """``jobs`` if it is a usable number of processes.
+
+    Raises
+    ------
+    InputError
+        Not a positive integer, or more than :data:`JOBS_PER_CPU` per usable CPU.
+    """
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise InputError(f"jobs must be a positive integer, got {jobs!r:.40}", parameter="jobs")
+    cpus = usable_cpus()
+    if jobs > JOBS_PER_CPU * cpus:
+        raise InputError(
+            f"jobs {jobs} is more than {JOBS_PER_CPU} processes per CPU (this machine lets olv2bench use {cpus}, "
+            f"so at most {JOBS_PER_CPU * cpus}): scoring is CPU-bound, and more processes only add start-up time "
+            "and memory",
+            parameter="jobs",
+        )
+    return jobs
 
 
 #: Frames whose lane pairs are batched together in the geometry.
@@ -47,8 +82,7 @@ def evidence_for_pairs(
     worker processes; the evidence of a frame does not depend on any other
     frame, so the result is identical to ``jobs=1``.
     """
-    if not isinstance(jobs, int) or jobs < 1:
-        raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
+    check_jobs(jobs)
     if jobs == 1 or len(pairs) < 2:
         return _chunk_evidence((pairs, config, protocols))
     n_chunks = min(len(pairs), jobs * 4)
