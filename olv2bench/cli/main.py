@@ -13,6 +13,7 @@ from typing import Any, Dict, Optional, Sequence
 from .._version import __version__
 from ..config import Metric
 from ..errors import InputError
+from . import plots
 from .table import format_table
 
 __all__ = ["main"]
@@ -69,6 +70,7 @@ def _parser() -> argparse.ArgumentParser:
     lb.add_argument("--bootstrap", type=int, default=None, metavar="N", help="resamples (default: manifest, else 1000)")
     lb.add_argument("--seed", type=int, default=None, help="bootstrap seed (default: manifest, else 0)")
     lb.add_argument("--no-cache", action="store_true", help="rescore every entry")
+    plots.add_parsers(sub)
     return parser
 
 
@@ -159,7 +161,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="olv2bench: %(message)s")
     warnings.showwarning = _show_warning
-    handlers = {"score": _score, "convert": _convert, "check": _check, "leaderboard": _leaderboard}
+    handlers = {"score": _score, "convert": _convert, "check": _check, "leaderboard": _leaderboard,
+                "plot": plots.run_plot, "trend": plots.run_trend}
     try:
         return handlers[args.command](args)
     except InputError as err:

@@ -1,0 +1,139 @@
+"""``olv2bench plot`` (bird's-eye views of frames) and ``olv2bench trend`` (metrics across checkpoints)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any, Dict, List
+
+from ..config import EvalConfig, Metric
+from ..errors import InputError
+
+__all__ = ["add_parsers", "run_plot", "run_trend"]
+
+
+def add_parsers(sub: Any) -> None:
+    """Add the ``plot`` and ``trend`` sub-commands to the CLI's sub-parsers."""
+    plot = sub.add_parser("plot", help="draw frames in the bird's-eye view: predictions against the ground truth")
+    plot.add_argument("pred", metavar="PRED", help="predictions: submission pickle or Parquet")
+    plot.add_argument("gt", metavar="GT", help="ground truth: GT pickle, Parquet, or the dataset's JSON folder")
+    which = plot.add_mutually_exclusive_group(required=True)
+    which.add_argument("--frame", action="append", metavar="TOKEN",
+                       help="a frame, as split/segment/timestamp or its timestamp alone (repeatable)")
+    which.add_argument("--segment", metavar="ID", help="every frame of one segment")
+    which.add_argument("--worst", type=int, metavar="N", help="the N frames with most lane errors")
+    plot.add_argument("--out", required=True, metavar="DIR", help="folder for the PNG files (created if needed)")
+    plot.add_argument("--threshold-m", type=float, default=1.0,
+                      help="lane threshold of the true/false-positive marks: 1, 2 or 3 (default 1)")
+    plot.add_argument("--protocol", choices=("v1.0", "v1.1"), default="v1.1", help="TOP protocol of the title's numbers")
+    plot.add_argument("--allow-missing-frames", action="store_true", help="draw GT frames without a prediction as empty")
+    plot.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
+    plot.add_argument("--point-interval", type=int, default=None, metavar="N",
+                      help="keep every N-th GT lane point from a JSON tree (default: 20 for val/test, 1 for train)")
+
+    trend = sub.add_parser("trend", help="plot each metric across checkpoints (one prediction file each)")
+    trend.add_argument("files", nargs="+", metavar="PRED... GT", help="prediction files, then the ground truth")
+    trend.add_argument("--out", required=True, metavar="PNG", help="the chart to write")
+    trend.add_argument("--x", dest="x_pattern", default=None, metavar="REGEX",
+                       help="regular expression with one group: the checkpoint number in each file name "
+                            "(default: the last number in the name, else natural order)")
+    trend.add_argument("--protocol", choices=("v1.0", "v1.1", "both"), default="v1.1")
+    trend.add_argument("--json", action="store_true", help="print the scores as one JSON object keyed by file")
+    trend.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
+    trend.add_argument("--point-interval", type=int, default=None, metavar="N")
+
+
+def _select(tokens: List[tuple], args: argparse.Namespace) -> List[int]:
+    if args.segment is not None:
+        chosen = [i for i, t in enumerate(tokens) if len(t) > 1 and t[1] == args.segment]
+        if not chosen:
+            raise InputError(f"no GT frame of segment {args.segment[:100]!r}", source=args.gt)
+        return chosen
+    chosen = []
+    for wanted in args.frame:
+        hits = [i for i, t in enumerate(tokens) if "/".join(t) == wanted or t[-1] == wanted]
+        if not hits:
+            raise InputError(f"no GT frame {wanted[:100]!r} (give split/segment/timestamp or the timestamp)",
+                             source=args.gt)
+        if len(hits) > 1:
+            raise InputError(f"{wanted[:100]!r} names {len(hits)} frames; give split/segment/timestamp", source=args.gt)
+        chosen.extend(h for h in hits if h not in chosen)
+    return chosen
+
+
+def run_plot(args: argparse.Namespace) -> int:
+    from ..evaluator import pair_frames
+    from ..io import open_ground_truth, open_predictions
+    from ..metrics.parallel import evidence_for_pairs
+    from ..plots.bev import frame_view, picture_name, require_matplotlib, save_frame_png, worst_frames
+
+    config = EvalConfig(protocol=args.protocol)
+    if args.threshold_m not in config.lane_thresholds_m:
+        raise InputError(f"--threshold-m must be one of {', '.join(f'{t:g}' for t in config.lane_thresholds_m)}")
+    if args.worst is not None and args.worst < 1:
+        raise InputError("--worst must be a positive integer")
+    require_matplotlib()
+    gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval)
+    pred = open_predictions(args.pred)
+    pairs = list(pair_frames(gt, pred, args.allow_missing_frames))
+    k = config.lane_thresholds_m.index(args.threshold_m)
+    if args.worst is not None:
+        evidence = evidence_for_pairs(pairs, config, (config.protocol,))
+        chosen = worst_frames(evidence, k, args.worst)
+        ev_of = {i: evidence[i] for i in chosen}
+    else:
+        chosen = _select([g.token for g, _ in pairs], args)
+        ev_of = {}
+    try:
+        os.makedirs(args.out, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the output folder: {exc.strerror or exc}", source=args.out) from None
+    for i in chosen:
+        g, p = pairs[i]
+        view = frame_view(g, p, config, args.threshold_m, evidence=ev_of.get(i))
+        path = os.path.join(args.out, picture_name(g.token))
+        save_frame_png(view, path)
+        tp, fp, fn = view.counts
+        sys.stdout.write(f"{path}: TP {tp} FP {fp} missed {fn} at {args.threshold_m:g} m\n")
+    return 0
+
+
+def run_trend(args: argparse.Namespace) -> int:
+    from ..evaluator import evaluate_protocols
+    from ..io import open_ground_truth, open_predictions
+    from ..plots.bev import require_matplotlib
+    from ..plots.trend import Checkpoint, best_index, checkpoint_order, save_trend_png
+
+    if len(args.files) < 2:
+        raise InputError("give at least one prediction file and the ground truth")
+    preds, gt_path = args.files[:-1], args.files[-1]
+    require_matplotlib()
+    try:
+        order = checkpoint_order(preds, args.x_pattern)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval)
+    protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
+    checkpoints = []
+    for path, x in order:
+        results = evaluate_protocols(gt, open_predictions(path), protocols)
+        checkpoints.append(Checkpoint(path=path, x=x, results=results))
+    save_trend_png(checkpoints, args.out)
+    names = [m.value for m in Metric]
+    if args.json:
+        payload: Dict[str, Any] = {
+            os.path.basename(c.path): {"x": c.x, **{p: r.to_dict() for p, r in c.results.items()}} for c in checkpoints
+        }
+        sys.stdout.write(json.dumps(payload, indent=2) + "\n")
+        return 0
+    for proto in protocols:
+        best = {n: best_index([c.results[proto][n] for c in checkpoints]) for n in names}
+        sys.stdout.write(f"protocol {proto} (* best)\n")
+        sys.stdout.write(f"{'checkpoint':<32} {'x':>8} " + " ".join(f"{n:>9}" for n in names) + "\n")
+        for i, c in enumerate(checkpoints):
+            cells = " ".join(f"{c.results[proto][n]:>8.4f}{'*' if best[n] == i else ' '}" for n in names)
+            sys.stdout.write(f"{os.path.basename(c.path)[:32]:<32} {c.x:>8g} {cells}\n")
+    sys.stdout.write(f"wrote {args.out}\n")
+    return 0

@@ -1,0 +1,320 @@
+"""Bird's-eye-view pictures of one frame: predictions against the ground truth.
+
+What a picture shows is computed here (:func:`frame_view`, no matplotlib);
+:func:`draw_frame` only draws it. Each prediction is marked a true positive or
+a false positive by the same matching the metrics use, at one of the lane
+thresholds; GT lanes that no prediction matched are marked missed. Lane-lane
+edges are compared through those matches: a predicted edge (confidence
+strictly above the edge threshold) between two matched lanes is *correct*
+when the GT has the edge between their matches, *spurious* otherwise; a GT
+edge that no correct predicted edge covers is *missed*.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..config import EvalConfig
+from ..errors import InputError
+from ..frames.frame import Frame
+from ..metrics.evidence import FrameEvidence, frames_evidence
+
+__all__ = ["FrameView", "frame_view", "draw_frame", "save_frame_png", "BEV_RANGE_M", "require_matplotlib",
+           "lane_errors", "worst_frames", "picture_name"]
+
+#: The evaluated bird's-eye-view range, ``(x_min, x_max, y_min, y_max)`` in metres.
+BEV_RANGE_M = (-50.0, 50.0, -25.0, 25.0)
+#: Front-camera image size ``(width, height)`` in pixels, the frame of traffic-element boxes.
+FRONT_IMAGE_PX = (2048, 1550)
+
+GT_COLOUR = "#2ca02c"
+MISSED_COLOUR = "#9467bd"
+TP_COLOUR = "#1f77b4"
+FP_COLOUR = "#d62728"
+EDGE_COLOURS = {"correct": "#111111", "missed": "#ff7f0e", "spurious": "#e377c2"}
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameView:
+    """Everything one picture shows.
+
+    Attributes
+    ----------
+    token : tuple of str
+    threshold_m : float
+        The lane threshold the marks refer to.
+    gt_lanes, pred_lanes : tuple of numpy.ndarray, each of shape (n, 3)
+    pred_conf : numpy.ndarray of float64, shape (P,)
+    pred_tp : numpy.ndarray of bool, shape (P,)
+    pred_match : numpy.ndarray of int64, shape (P,)
+        Matched GT lane where ``pred_tp``.
+    gt_missed : numpy.ndarray of bool, shape (G,)
+    edges : tuple of (str, str, int, int)
+        ``(status, side, i, j)``: ``status`` is ``"correct"``, ``"missed"`` or
+        ``"spurious"``; ``side`` says whose lanes ``i -> j`` index (``"gt"`` or
+        ``"pred"``).
+    gt_boxes, pred_boxes : numpy.ndarray, shape (T, 2, 2)
+    gt_te_attr, pred_te_attr : numpy.ndarray of int64
+    pred_te_tp : numpy.ndarray of bool
+    gt_lcte, pred_lcte : tuple of (int, int)
+        Lane-element associations ``(lane, element)`` (predictions: above the
+        edge threshold).
+    top_ll, top_lt : float or None
+        The frame's own per-vertex TOP means (None where it has no vertex).
+    protocol : str
+    """
+
+    token: Tuple[str, ...]
+    threshold_m: float
+    gt_lanes: Tuple[np.ndarray, ...]
+    pred_lanes: Tuple[np.ndarray, ...]
+    pred_conf: np.ndarray
+    pred_tp: np.ndarray
+    pred_match: np.ndarray
+    gt_missed: np.ndarray
+    edges: Tuple[Tuple[str, str, int, int], ...]
+    gt_boxes: np.ndarray
+    pred_boxes: np.ndarray
+    gt_te_attr: np.ndarray
+    pred_te_attr: np.ndarray
+    pred_te_tp: np.ndarray
+    gt_lcte: Tuple[Tuple[int, int], ...]
+    pred_lcte: Tuple[Tuple[int, int], ...]
+    top_ll: Optional[float]
+    top_lt: Optional[float]
+    protocol: str
+
+    @property
+    def counts(self) -> Tuple[int, int, int]:
+        """``(true positives, false positives, missed GT)`` at the threshold."""
+        tp = int(self.pred_tp.sum())
+        return tp, len(self.pred_tp) - tp, int(self.gt_missed.sum())
+
+
+def frame_view(gt: Frame, pred: Frame, config: EvalConfig, threshold_m: float = 1.0,
+               evidence: Optional[FrameEvidence] = None) -> FrameView:
+    """What the picture of one frame shows, from the metrics' own matching.
+
+    Parameters
+    ----------
+    gt, pred : Frame
+        Validated frames of the same token.
+    config : EvalConfig
+        Its protocol gives the frame's TOP numbers; its lane thresholds must
+        include ``threshold_m``.
+    threshold_m : float
+        One of ``config.lane_thresholds_m``.
+    evidence : FrameEvidence, optional
+        The frame's evidence under ``config`` when already computed.
+    """
+    if threshold_m not in config.lane_thresholds_m:
+        raise ValueError(f"threshold_m must be one of the lane thresholds {list(config.lane_thresholds_m)}, "
+                         f"got {threshold_m!r}")
+    k = config.lane_thresholds_m.index(threshold_m)
+    ev = evidence if evidence is not None else frames_evidence([(gt, pred)], config, [config.protocol])[0]
+    tp = np.asarray(ev.lane_tp[k], dtype=bool)
+    match = np.asarray(ev.lane_match[k], dtype=np.int64)
+    missed = np.ones(gt.num_lanes, dtype=bool)
+    missed[match[tp]] = False
+
+    cut = config.edge_confidence_threshold
+    gt_ll = np.asarray(gt.topology_lclc) > 0
+    with np.errstate(invalid="ignore"):
+        pred_ll = np.asarray(pred.topology_lclc, dtype=np.float64) > cut
+    edges: List[Tuple[str, str, int, int]] = []
+    covered = np.zeros_like(gt_ll)
+    for i, j in zip(*np.nonzero(pred_ll)):
+        i, j = int(i), int(j)
+        if tp[i] and tp[j] and gt_ll[match[i], match[j]]:
+            covered[match[i], match[j]] = True
+            edges.append(("correct", "pred", i, j))
+        else:
+            edges.append(("spurious", "pred", i, j))
+    for a, b in zip(*np.nonzero(gt_ll & ~covered)):
+        edges.append(("missed", "gt", int(a), int(b)))
+
+    gt_lt = np.asarray(gt.topology_lcte) > 0
+    with np.errstate(invalid="ignore"):
+        pred_lt = np.asarray(pred.topology_lcte, dtype=np.float64) > cut
+    ll, lt = ev.top[config.protocol]
+    return FrameView(
+        token=tuple(gt.token),
+        threshold_m=float(threshold_m),
+        gt_lanes=tuple(np.asarray(p, dtype=np.float64) for p in gt.lane_points),
+        pred_lanes=tuple(np.asarray(p, dtype=np.float64) for p in pred.lane_points),
+        pred_conf=np.asarray(pred.lane_conf if pred.lane_conf is not None else np.zeros(0), dtype=np.float64),
+        pred_tp=tp,
+        pred_match=match,
+        gt_missed=missed,
+        edges=tuple(edges),
+        gt_boxes=np.asarray(gt.te_boxes, dtype=np.float64),
+        pred_boxes=np.asarray(pred.te_boxes, dtype=np.float64),
+        gt_te_attr=np.asarray(gt.te_attr),
+        pred_te_attr=np.asarray(pred.te_attr),
+        pred_te_tp=np.asarray(ev.te_tp, dtype=bool),
+        gt_lcte=tuple((int(a), int(b)) for a, b in zip(*np.nonzero(gt_lt))),
+        pred_lcte=tuple((int(a), int(b)) for a, b in zip(*np.nonzero(pred_lt))),
+        top_ll=(ll[0] / ll[1]) if ll[1] else None,
+        top_lt=(lt[0] / lt[1]) if lt[1] else None,
+        protocol=config.protocol.value,
+    )
+
+
+def require_matplotlib():
+    """Import matplotlib with the non-interactive Agg backend, or explain how to get it."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg", force=True)
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise InputError("pictures need matplotlib: pip install 'olv2bench[plot]'") from None
+    return plt
+
+
+def _bev(xyz: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Plot coordinates: x forward drawn up, y left drawn left (the axis is inverted)."""
+    return xyz[:, 1], xyz[:, 0]
+
+
+def _along(xyz: np.ndarray, fraction: float) -> np.ndarray:
+    """The lane's point nearest ``fraction`` of the way along its points."""
+    return xyz[int(round(fraction * (len(xyz) - 1)))]
+
+
+def _draw_lane(ax, xyz: np.ndarray, colour: str, *, width: float, style: str = "-", alpha: float = 1.0,
+               zorder: int = 2) -> None:
+    h, v = _bev(xyz)
+    ax.plot(h, v, style, color=colour, lw=width, alpha=alpha, zorder=zorder, solid_capstyle="round")
+    if len(xyz) >= 2:  # direction: an arrowhead on the last segment
+        ax.annotate("", xy=(h[-1], v[-1]), xytext=(h[-2], v[-2]), zorder=zorder,
+                    arrowprops=dict(arrowstyle="-|>", color=colour, lw=width * 0.8, alpha=alpha,
+                                    shrinkA=0, shrinkB=0, mutation_scale=8 + 2 * width))
+
+
+def _fmt(value: Optional[float]) -> str:
+    return "-" if value is None or not math.isfinite(value) else f"{value:.3f}"
+
+
+def draw_frame(view: FrameView, title_extra: str = ""):
+    """A matplotlib figure of one :class:`FrameView`: BEV on the left, front-view boxes on the right."""
+    plt = require_matplotlib()
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Rectangle
+
+    with plt.rc_context({"text.usetex": False, "text.parse_math": False, "svg.hashsalt": "olv2bench"}):
+        fig = plt.figure(figsize=(12.0, 8.0), dpi=100)
+        bev = fig.add_axes([0.05, 0.08, 0.5, 0.82])
+        front = fig.add_axes([0.6, 0.45, 0.38, 0.4])
+        x0, x1, y0, y1 = BEV_RANGE_M
+        bev.add_patch(Rectangle((y0, x0), y1 - y0, x1 - x0, fill=False, ls=":", lw=0.8, ec="#888888", zorder=0))
+        for i, xyz in enumerate(view.gt_lanes):
+            if view.gt_missed[i]:
+                _draw_lane(bev, xyz, MISSED_COLOUR, width=2.2, style="--", zorder=2)
+            else:
+                _draw_lane(bev, xyz, GT_COLOUR, width=4.0, alpha=0.45, zorder=1)
+        for i, xyz in enumerate(view.pred_lanes):
+            _draw_lane(bev, xyz, TP_COLOUR if view.pred_tp[i] else FP_COLOUR, width=1.4, zorder=3)
+        joins_gt: List[np.ndarray] = []
+        joins_pred: List[np.ndarray] = []
+        for status, side, i, j in view.edges:
+            lanes = view.gt_lanes if side == "gt" else view.pred_lanes
+            a, b = lanes[i], lanes[j]
+            (joins_gt if side == "gt" else joins_pred).append(0.5 * (a[-1] + b[0]))
+            ha, va = _bev(np.stack([_along(a, 0.8), _along(b, 0.2)]))
+            style = {"correct": "-", "missed": "--", "spurious": ":"}[status]
+            bev.annotate("", xy=(ha[1], va[1]), xytext=(ha[0], va[0]), zorder=4,
+                         arrowprops=dict(arrowstyle="->", color=EDGE_COLOURS[status], lw=1.0, ls=style,
+                                         connectionstyle="arc3,rad=0.25", shrinkA=2, shrinkB=2))
+        for points, colour in ((joins_gt, GT_COLOUR), (joins_pred, TP_COLOUR)):
+            if points:
+                h, v = _bev(np.asarray(points))
+                bev.scatter(h, v, s=14, color=colour, edgecolors="black", linewidths=0.4, zorder=5)
+        for side, lanes, pairs, colour in (("GT", view.gt_lanes, view.gt_lcte, GT_COLOUR),
+                                           ("P", view.pred_lanes, view.pred_lcte, TP_COLOUR)):
+            for lane in sorted({a for a, _ in pairs}):  # label the lanes that traffic elements govern
+                h, v = _bev(_along(lanes[lane], 0.5)[None, :])
+                bev.text(h[0], v[0], f"{side} {lane}", fontsize=6, color=colour, zorder=6,
+                         bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.7))
+        bev.scatter([0.0], [0.0], marker="^", s=60, color="black", zorder=6)
+        bev.set_xlim(y1 + 2, y0 - 2)  # y (left) drawn to the left
+        bev.set_ylim(x0 - 2, x1 + 2)
+        bev.set_aspect("equal")
+        bev.set_xlabel("y (m, left)")
+        bev.set_ylabel("x (m, forward)")
+        bev.grid(True, lw=0.3, alpha=0.5)
+
+        width_px, height_px = FRONT_IMAGE_PX
+        front.add_patch(Rectangle((0, 0), width_px, height_px, fill=False, lw=0.8, ec="#888888"))
+        for t, box in enumerate(view.gt_boxes):
+            (u0, v0), (u1, v1) = box
+            front.add_patch(Rectangle((u0, v0), u1 - u0, v1 - v0, fill=False, lw=2.0, ec=GT_COLOUR, alpha=0.6))
+            governed = [a for a, b in view.gt_lcte if b == t]
+            label = f"a{view.gt_te_attr[t]}" + (f" -> GT {','.join(map(str, governed))}" if governed else "")
+            front.text(u0, v0 - 12, label, fontsize=6, color=GT_COLOUR)
+        for t, box in enumerate(view.pred_boxes):
+            (u0, v0), (u1, v1) = box
+            colour = TP_COLOUR if view.pred_te_tp[t] else FP_COLOUR
+            front.add_patch(Rectangle((u0, v0), u1 - u0, v1 - v0, fill=False, lw=1.0, ec=colour))
+            governed = [a for a, b in view.pred_lcte if b == t]
+            label = f"a{view.pred_te_attr[t]}" + (f" -> P {','.join(map(str, governed))}" if governed else "")
+            front.text(u0, v1 + 30, label, fontsize=6, color=colour)
+        front.set_xlim(0, width_px)
+        front.set_ylim(height_px, 0)
+        front.set_aspect("equal")
+        front.set_title("front view: traffic elements (attribute -> governed lanes)", fontsize=8)
+        front.tick_params(labelsize=6)
+
+        handles = [
+            Line2D([], [], color=GT_COLOUR, lw=4, alpha=0.45, label="GT lane (matched)"),
+            Line2D([], [], color=MISSED_COLOUR, lw=2, ls="--", label="GT lane missed"),
+            Line2D([], [], color=TP_COLOUR, lw=1.4, label=f"prediction, true positive (< {view.threshold_m:g} m)"),
+            Line2D([], [], color=FP_COLOUR, lw=1.4, label="prediction, false positive"),
+            Line2D([], [], color=EDGE_COLOURS["correct"], lw=1, label="edge correct"),
+            Line2D([], [], color=EDGE_COLOURS["missed"], lw=1, ls="--", label="edge missed (GT)"),
+            Line2D([], [], color=EDGE_COLOURS["spurious"], lw=1, ls=":", label="edge spurious"),
+            Line2D([], [], marker="o", ls="", color=GT_COLOUR, mec="black", label="joining point (GT / predicted)"),
+        ]
+        fig.legend(handles=handles, loc="lower right", bbox_to_anchor=(0.98, 0.06), fontsize=8, frameon=False)
+        tp, fp, fn = view.counts
+        fig.suptitle(
+            f"{'/'.join(view.token)}   lanes TP {tp}  FP {fp}  missed {fn} at {view.threshold_m:g} m   "
+            f"TOP_ll {_fmt(view.top_ll)}  TOP_lt {_fmt(view.top_lt)} ({view.protocol}){title_extra}",
+            fontsize=10,
+        )
+    return fig
+
+
+def save_frame_png(view: FrameView, path: str) -> None:
+    """Draw ``view`` and write it as a PNG; the same view gives the same bytes."""
+    plt = require_matplotlib()
+    fig = draw_frame(view)
+    try:
+        fig.savefig(path, format="png", metadata={"Software": None})
+    except OSError as exc:
+        raise InputError(f"cannot write the picture: {exc.strerror or exc}", source=path) from None
+    finally:
+        plt.close(fig)
+
+
+def lane_errors(evidence: FrameEvidence, k: int) -> int:
+    """False positives plus missed GT lanes of one frame at the ``k``-th lane threshold."""
+    tp = np.asarray(evidence.lane_tp[k], dtype=bool)
+    return int(len(tp) - tp.sum()) + int(evidence.n_gt_lanes - tp.sum())
+
+
+def worst_frames(evidence: Sequence[FrameEvidence], k: int, n: int) -> List[int]:
+    """Indices of the ``n`` frames with most lane errors at the ``k``-th threshold (ties in evaluation order)."""
+    errors = [lane_errors(ev, k) for ev in evidence]
+    return sorted(range(len(evidence)), key=lambda i: -errors[i])[:n]
+
+
+def picture_name(token: Sequence[str]) -> str:
+    """A safe file name for a frame's picture: tokens come from strangers' files."""
+    raw = "_".join(str(t) for t in token[1:] or token)
+    safe = "".join(c if (c.isascii() and (c.isalnum() or c in "-_.")) else "_" for c in raw).lstrip(".")
+    return (safe[:120] or "frame") + ".png"

@@ -1,0 +1,133 @@
+"""Metrics across checkpoints: one prediction file a checkpoint, one GT.
+
+:func:`checkpoint_order` puts the files in training order (a number taken
+from each name, or the names' natural order); :func:`trend_points` scores them
+against one ground truth, read and validated once; :func:`save_trend_png`
+draws each metric against the checkpoint with the best one marked.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+from typing import Dict, List, Optional, Sequence, Tuple
+
+from ..config import Metric
+from ..errors import InputError
+from ..result import Result
+
+__all__ = ["Checkpoint", "checkpoint_order", "best_index", "save_trend_png"]
+
+_NUMBER = re.compile(r"(\d+(?:\.\d+)?)")
+
+
+@dataclasses.dataclass(frozen=True)
+class Checkpoint:
+    """One scored checkpoint.
+
+    Attributes
+    ----------
+    path : str
+    x : float
+        Its position on the horizontal axis (a number from its name, or its rank).
+    results : dict of str to Result
+        Keyed by protocol.
+    """
+
+    path: str
+    x: float
+    results: Dict[str, Result]
+
+
+def _natural_key(path: str) -> Tuple:
+    name = os.path.basename(path)
+    return tuple(int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name))
+
+
+def checkpoint_order(paths: Sequence[str], x_pattern: Optional[str] = None) -> List[Tuple[str, float]]:
+    """Order prediction files as checkpoints and give each its x value.
+
+    Parameters
+    ----------
+    paths : sequence of str
+    x_pattern : str, optional
+        A regular expression with one group matching a number in the file
+        name (e.g. ``"epoch_(\\d+)"``); without it, the last number in every
+        name when all have one, else the rank in natural order.
+
+    Returns
+    -------
+    list of (path, x)
+        Sorted by x, then by natural order of the names.
+    """
+    if len(set(paths)) != len(paths):
+        raise ValueError("a prediction file is given twice")
+    if x_pattern is not None:
+        try:
+            rx = re.compile(x_pattern)
+        except re.error as exc:
+            raise ValueError(f"x_pattern is not a regular expression: {exc}") from None
+        if rx.groups < 1:
+            raise ValueError("x_pattern needs one group around the number, e.g. 'epoch_(\\d+)'")
+        xs: List[float] = []
+        for p in paths:
+            m = rx.search(os.path.basename(p))
+            try:
+                xs.append(float(m.group(1)) if m else float("nan"))
+            except (TypeError, ValueError):
+                xs.append(float("nan"))
+            if xs[-1] != xs[-1]:
+                raise InputError(f"no number matches the pattern {x_pattern!r} in the file name", source=p)
+    else:
+        found = [_NUMBER.findall(os.path.basename(p)) for p in paths]
+        if all(found):
+            xs = [float(f[-1]) for f in found]
+        else:
+            ranked = sorted(paths, key=_natural_key)
+            xs = [float(ranked.index(p)) for p in paths]
+    return sorted(zip(paths, xs), key=lambda px: (px[1], _natural_key(px[0])))
+
+
+def best_index(values: Sequence[float]) -> Optional[int]:
+    """Index of the highest finite value (the first on ties), or None."""
+    best = None
+    for i, v in enumerate(values):
+        if v == v and (best is None or v > values[best]):
+            best = i
+    return best
+
+
+def save_trend_png(checkpoints: Sequence[Checkpoint], path: str, metrics: Sequence[str] = ()) -> None:
+    """Each metric against the checkpoint, one panel a protocol, the best checkpoint of each metric marked."""
+    from .bev import require_matplotlib
+
+    plt = require_matplotlib()
+    names = list(metrics) or [m.value for m in Metric]
+    protocols = sorted({p for c in checkpoints for p in c.results})
+    with plt.rc_context({"text.usetex": False, "text.parse_math": False}):
+        fig, axes = plt.subplots(1, len(protocols), figsize=(6.5 * len(protocols), 4.5), dpi=100, squeeze=False)
+        xs = [c.x for c in checkpoints]
+        for ax, proto in zip(axes[0], protocols):
+            for name in names:
+                ys = [c.results[proto][name] if proto in c.results else float("nan") for c in checkpoints]
+                (line,) = ax.plot(xs, ys, marker="o", ms=3, lw=1.4, label=name)
+                b = best_index(ys)
+                if b is not None:
+                    ax.scatter([xs[b]], [ys[b]], marker="*", s=140, color=line.get_color(), edgecolors="black",
+                               linewidths=0.6, zorder=5)
+                    if name == Metric.OLS.value:
+                        ax.annotate(f"best OLS {ys[b]:.4f}\n{os.path.basename(checkpoints[b].path)}",
+                                    (xs[b], ys[b]), textcoords="offset points", xytext=(6, 8), fontsize=7)
+            ax.set_title(f"protocol {proto}", fontsize=10)
+            ax.set_xlabel("checkpoint")
+            ax.set_ylabel("score")
+            ax.grid(True, lw=0.3, alpha=0.5)
+            ax.legend(fontsize=8, loc="best")
+        fig.tight_layout()
+        try:
+            fig.savefig(path, format="png", metadata={"Software": None})
+        except OSError as exc:
+            raise InputError(f"cannot write the chart: {exc.strerror or exc}", source=path) from None
+        finally:
+            plt.close(fig)
