@@ -129,3 +129,74 @@ def test_missing_matplotlib_is_a_clear_error(monkeypatch, capsys):
     pred, gt = case_paths("public-edge-f0")
     assert main(["plot", pred, gt, "--worst", "1", "--out", "unused"]) == 2
     assert "pip install 'olv2bench[plot]'" in capsys.readouterr().err
+
+
+def _synthetic_pair(tmp_path):
+    import pickle
+
+    from olv2bench.testing import synthetic
+
+    gt = synthetic.make_ground_truth(synthetic.SceneSpec(frames=6, segments=2, lanes=8, elements=3), seed=4)
+    paths = []
+    for name, quality in (("weak", 0.4), ("strong", 0.9)):
+        pred = synthetic.make_predictions(gt, synthetic.PredSpec(quality=quality, seed=7), method=name)
+        paths.append(str(tmp_path / f"{name}.pkl"))
+        with open(paths[-1], "wb") as fh:
+            pickle.dump(pred, fh)
+    gt_path = str(tmp_path / "gt.pkl")
+    with open(gt_path, "wb") as fh:
+        pickle.dump(gt, fh)
+    return paths, gt_path
+
+
+def test_report_page_is_self_contained_and_consistent(tmp_path, capsys):
+    import re
+
+    from olv2bench.analysis.report import analyse, frame_rows
+
+    (weak, strong), gt = _synthetic_pair(tmp_path)
+    assert main(["report", strong, gt, "--out", str(tmp_path / "r"), "--worst", "2"]) == 0
+    page = (tmp_path / "r" / "index.html").read_text()
+    assert not re.search(r"(src|href)=\"(https?:)?//", page) and page.count("data:image/png;base64,") == 2
+    assert "sortTable" in page and "Every frame" in page
+    a = analyse(olv2bench.open_ground_truth(gt), olv2bench.open_predictions(strong), EvalConfig(), pictures=False)
+    # The rows add up to the whole.
+    assert sum(r.gt_lanes for r in a.rows) == a.result.counts["gt_lanes"]
+    assert sum(r.pred_lanes for r in a.rows) == a.result.counts["pred_lanes"]
+    # The pictured frames are the worst by lane errors.
+    worst = max(r.lane_errors(0) for r in a.rows)
+    assert any(f"{worst} lane errors" in line for line in page.splitlines())
+    assert frame_rows(a.evidence, EvalConfig())[0] == a.rows[0]
+
+
+def test_comparison_of_two_submissions(tmp_path):
+    from olv2bench.analysis.report import compare
+
+    (weak, strong), gt = _synthetic_pair(tmp_path)
+    g = olv2bench.open_ground_truth(gt)
+    c = compare(g, olv2bench.open_predictions(weak), olv2bench.open_predictions(strong), EvalConfig(), resamples=200,
+                worst=0)
+    for metric, (delta, lo, hi) in c.change.items():
+        assert delta == pytest.approx(c.b.result[metric] - c.a.result[metric])
+        assert lo <= hi
+    assert c.change["DET_l"][0] > 0 and c.change["DET_l"][1] > 0  # a much better submission: a clear gain
+    same = compare(g, olv2bench.open_predictions(weak), olv2bench.open_predictions(weak), EvalConfig(), resamples=50,
+                   worst=0)
+    assert all(v == (0.0, 0.0, 0.0) for v in same.change.values())
+    assert main(["report", weak, strong, gt, "--out", str(tmp_path / "c"), "--worst", "1", "--bootstrap", "100"]) == 0
+    page = (tmp_path / "c" / "index.html").read_text()
+    assert "Change B - A" in page and "Frame by frame" in page
+
+
+def test_report_escapes_what_submissions_say(tmp_path):
+    import pickle
+
+    (weak, strong), gt = _synthetic_pair(tmp_path)
+    with open(weak, "rb") as fh:
+        pred = pickle.load(fh)
+    pred["method"] = "<script>alert(1)</script>"
+    with open(weak, "wb") as fh:
+        pickle.dump(pred, fh)
+    assert main(["report", weak, gt, "--out", str(tmp_path / "x"), "--worst", "0"]) == 0
+    page = (tmp_path / "x" / "index.html").read_text()
+    assert "<script>alert" not in page and "&lt;script&gt;alert(1)" in page

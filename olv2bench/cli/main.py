@@ -162,7 +162,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="olv2bench: %(message)s")
     warnings.showwarning = _show_warning
     handlers = {"score": _score, "convert": _convert, "check": _check, "leaderboard": _leaderboard,
-                "plot": plots.run_plot, "trend": plots.run_trend}
+                "plot": plots.run_plot, "report": plots.run_report, "trend": plots.run_trend}
     try:
         return handlers[args.command](args)
     except InputError as err:

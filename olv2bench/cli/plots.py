@@ -1,4 +1,5 @@
-"""``olv2bench plot`` (bird's-eye views of frames) and ``olv2bench trend`` (metrics across checkpoints)."""
+"""Error analysis commands: ``plot`` (bird's-eye views of frames), ``report`` (an HTML page of one submission,
+or two compared) and ``trend`` (metrics across checkpoints)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from typing import Any, Dict, List
 from ..config import EvalConfig, Metric
 from ..errors import InputError
 
-__all__ = ["add_parsers", "run_plot", "run_trend"]
+__all__ = ["add_parsers", "run_plot", "run_report", "run_trend"]
 
 
 def add_parsers(sub: Any) -> None:
@@ -32,6 +33,19 @@ def add_parsers(sub: Any) -> None:
     plot.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
     plot.add_argument("--point-interval", type=int, default=None, metavar="N",
                       help="keep every N-th GT lane point from a JSON tree (default: 20 for val/test, 1 for train)")
+
+    rep = sub.add_parser("report", help="write an HTML error-analysis page (PRED GT), or compare two (A B GT)")
+    rep.add_argument("files", nargs="+", metavar="PRED [B] GT", help="one or two prediction files, then the ground truth")
+    rep.add_argument("--out", required=True, metavar="DIR", help="folder for index.html (created if needed)")
+    rep.add_argument("--protocol", choices=("v1.0", "v1.1"), default="v1.1")
+    rep.add_argument("--worst", type=int, default=8, metavar="N", help="frames to picture (default 8; 0 for none)")
+    rep.add_argument("--threshold-m", type=float, default=1.0, help="lane threshold of the marks and rankings")
+    rep.add_argument("--bootstrap", type=int, default=1000, metavar="N", help="resamples of a comparison (default 1000)")
+    rep.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    rep.add_argument("--allow-missing-frames", action="store_true", help="score GT frames without a prediction as empty")
+    rep.add_argument("--jobs", type=int, default=1, metavar="N", help="processes to spread frames over")
+    rep.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
+    rep.add_argument("--point-interval", type=int, default=None, metavar="N")
 
     trend = sub.add_parser("trend", help="plot each metric across checkpoints (one prediction file each)")
     trend.add_argument("files", nargs="+", metavar="PRED... GT", help="prediction files, then the ground truth")
@@ -136,4 +150,53 @@ def run_trend(args: argparse.Namespace) -> int:
             cells = " ".join(f"{c.results[proto][n]:>8.4f}{'*' if best[n] == i else ' '}" for n in names)
             sys.stdout.write(f"{os.path.basename(c.path)[:32]:<32} {c.x:>8g} {cells}\n")
     sys.stdout.write(f"wrote {args.out}\n")
+    return 0
+
+
+def _progress(label: str):
+    """A progress line on stderr, only on a terminal."""
+    if not sys.stderr.isatty():
+        return None
+
+    def show(done: int, total: int) -> None:
+        sys.stderr.write(f"\r{label} {done}/{total}" + ("\n" if done >= total else ""))
+        sys.stderr.flush()
+
+    return show
+
+
+def run_report(args: argparse.Namespace) -> int:
+    from ..analysis.report import analyse, compare, render_analysis, render_comparison
+    from ..io import open_ground_truth, open_predictions
+
+    if len(args.files) not in (2, 3):
+        raise InputError("give PRED GT, or A B GT")
+    config = EvalConfig(protocol=args.protocol)
+    if args.threshold_m not in config.lane_thresholds_m:
+        raise InputError(f"--threshold-m must be one of {', '.join(f'{t:g}' for t in config.lane_thresholds_m)}")
+    if args.worst < 0 or args.bootstrap < 1:
+        raise InputError("--worst must be >= 0 and --bootstrap >= 1")
+    if args.worst:
+        from ..plots.bev import require_matplotlib
+
+        require_matplotlib()
+    gt = open_ground_truth(args.files[-1], split=args.split, point_interval=args.point_interval)
+    preds = [open_predictions(p) for p in args.files[:-1]]
+    common = dict(threshold_m=args.threshold_m, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs,
+                  progress=_progress("pictures"))
+    if len(preds) == 1:
+        page = render_analysis(analyse(gt, preds[0], config, worst=args.worst, **common))
+    else:
+        page = render_comparison(compare(gt, preds[0], preds[1], config, resamples=args.bootstrap, seed=args.seed,
+                                         worst=args.worst, **common))
+    path = os.path.join(args.out, "index.html")
+    try:
+        os.makedirs(args.out, exist_ok=True)
+        tmp = path + f".{os.getpid()}.tmp"
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(page)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise InputError(f"cannot write the page: {exc.strerror or exc}", source=path) from None
+    sys.stdout.write(f"wrote {path}\n")
     return 0

@@ -1,0 +1,345 @@
+"""Error-analysis pages: one submission, or two side by side, as self-contained HTML.
+
+:func:`analyse` scores a submission once and keeps what the page needs (the
+result, the per-frame rows, the worst frames' pictures); :func:`compare`
+does it for two submissions on the same GT and adds per-frame deltas and the
+paired bootstrap interval of every metric's change; :func:`render_analysis`
+and :func:`render_comparison` turn them into one HTML page with no external
+reference (pictures are embedded as data URIs, the sorting script inline).
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import html
+import io
+import os
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..config import EvalConfig, Metric
+from ..evaluator import pair_frames, result_from_evidence
+from ..frames.dataset import GroundTruth, Predictions
+from ..frames.frame import Frame
+from ..leaderboard import bootstrap
+from ..leaderboard.render import _SORT_JS as SORT_SCRIPT
+from ..metrics.evidence import FrameEvidence
+from ..metrics.parallel import evidence_for_pairs
+from ..result import Result
+
+__all__ = ["FrameRow", "Analysis", "Comparison", "frame_rows", "analyse", "compare", "render_analysis",
+           "render_comparison"]
+
+Progress = Optional[Callable[[int, int], None]]
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameRow:
+    """One frame's own numbers.
+
+    Attributes
+    ----------
+    token : tuple of str
+    gt_lanes, pred_lanes, gt_elements, pred_elements : int
+    lane_tp : tuple of int
+        True positives at each lane threshold.
+    element_tp : int
+        Traffic-element true positives (no attribute filter).
+    top_ll, top_lt : float or None
+        Per-vertex TOP means of the frame (None where it has no vertex).
+    top_ll_vertices, top_lt_vertices : int
+    """
+
+    token: Tuple[str, ...]
+    gt_lanes: int
+    pred_lanes: int
+    gt_elements: int
+    pred_elements: int
+    lane_tp: Tuple[int, ...]
+    element_tp: int
+    top_ll: Optional[float]
+    top_lt: Optional[float]
+    top_ll_vertices: int
+    top_lt_vertices: int
+
+    def lane_errors(self, k: int) -> int:
+        """False positives plus missed GT lanes at the ``k``-th threshold."""
+        return (self.pred_lanes - self.lane_tp[k]) + (self.gt_lanes - self.lane_tp[k])
+
+    def top_ll_loss(self) -> float:
+        """What the frame takes off TOP_ll: its vertices times their shortfall from 1."""
+        return 0.0 if self.top_ll is None else self.top_ll_vertices * (1.0 - self.top_ll)
+
+
+def frame_rows(evidence: Sequence[FrameEvidence], config: EvalConfig) -> List[FrameRow]:
+    """Per-frame rows from evidence, under ``config.protocol``."""
+    rows = []
+    for ev in evidence:
+        (ll_sum, ll_n, _), (lt_sum, lt_n, _) = ev.top[config.protocol]
+        rows.append(FrameRow(
+            token=tuple(ev.token),
+            gt_lanes=int(ev.n_gt_lanes),
+            pred_lanes=int(len(ev.lane_conf)),
+            gt_elements=int(ev.n_gt_te),
+            pred_elements=int(len(ev.te_conf)),
+            lane_tp=tuple(int(t.sum()) for t in ev.lane_tp) if len(ev.lane_conf) else (0,) * len(config.lane_thresholds_m),
+            element_tp=int(np.asarray(ev.te_tp).sum()),
+            top_ll=ll_sum / ll_n if ll_n else None,
+            top_lt=lt_sum / lt_n if lt_n else None,
+            top_ll_vertices=int(ll_n),
+            top_lt_vertices=int(lt_n),
+        ))
+    return rows
+
+
+@dataclasses.dataclass(frozen=True)
+class Analysis:
+    """One scored submission and what its page shows.
+
+    Attributes
+    ----------
+    name : str
+    result : Result
+    rows : list of FrameRow
+        In GT order.
+    pictures : dict of int to bytes
+        PNG of each pictured frame, by its index in ``rows``.
+    threshold_m : float
+    evidence : list of FrameEvidence
+    """
+
+    name: str
+    result: Result
+    rows: List[FrameRow]
+    pictures: Dict[int, bytes]
+    threshold_m: float
+    evidence: List[FrameEvidence]
+
+
+def _pairs(gt: GroundTruth, pred: Predictions, allow_missing_frames: bool) -> List[Tuple[Frame, Frame]]:
+    return list(pair_frames(gt, pred, allow_missing_frames))
+
+
+def _pictures(pairs, evidence, config, threshold_m, chosen: Sequence[int]) -> Dict[int, bytes]:
+    from ..plots.bev import draw_frame, frame_view, require_matplotlib
+
+    plt = require_matplotlib()
+    out = {}
+    for i in chosen:
+        g, p = pairs[i]
+        fig = draw_frame(frame_view(g, p, config, threshold_m, evidence=evidence[i]))
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=70, metadata={"Software": None})
+        plt.close(fig)
+        out[i] = buf.getvalue()
+    return out
+
+
+def analyse(gt: GroundTruth, pred: Predictions, config: EvalConfig, *, threshold_m: float = 1.0, worst: int = 8,
+            pictures: bool = True, allow_missing_frames: bool = False, jobs: int = 1,
+            progress: Progress = None) -> Analysis:
+    """Score ``pred`` once and choose the frames to picture (the ``worst`` by lane errors at ``threshold_m``)."""
+    if threshold_m not in config.lane_thresholds_m:
+        raise ValueError(f"threshold_m must be one of {list(config.lane_thresholds_m)}, got {threshold_m!r}")
+    if worst < 0:
+        raise ValueError(f"worst must be >= 0, got {worst}")
+    pairs = _pairs(gt, pred, allow_missing_frames)
+    evidence = evidence_for_pairs(pairs, config, (config.protocol,), jobs=jobs)
+    result = result_from_evidence(evidence, config, pred.metadata)
+    rows = frame_rows(evidence, config)
+    k = config.lane_thresholds_m.index(threshold_m)
+    chosen = sorted(range(len(rows)), key=lambda i: -rows[i].lane_errors(k))[:worst]
+    pics: Dict[int, bytes] = {}
+    if pictures and chosen:
+        for n, i in enumerate(chosen, 1):
+            pics.update(_pictures(pairs, evidence, config, threshold_m, [i]))
+            if progress:
+                progress(n, len(chosen))
+    name = str(pred.metadata.get("method") or os.path.basename(pred.source))
+    return Analysis(name=name, result=result, rows=rows, pictures=pics, threshold_m=threshold_m, evidence=evidence)
+
+
+@dataclasses.dataclass(frozen=True)
+class Comparison:
+    """Two submissions on one GT.
+
+    Attributes
+    ----------
+    a, b : Analysis
+    change : dict of str to (float, float, float)
+        Per metric: the change ``b - a`` and its 95% paired bootstrap interval.
+    resamples : int
+    """
+
+    a: Analysis
+    b: Analysis
+    change: Dict[str, Tuple[float, float, float]]
+    resamples: int
+
+
+def compare(gt: GroundTruth, pred_a: Predictions, pred_b: Predictions, config: EvalConfig, *, resamples: int = 1000,
+            seed: int = 0, threshold_m: float = 1.0, worst: int = 4, allow_missing_frames: bool = False,
+            jobs: int = 1, progress: Progress = None) -> Comparison:
+    """Score both submissions and bootstrap the change of every metric (frames resampled, paired)."""
+    if resamples < 1:
+        raise ValueError(f"resamples must be >= 1, got {resamples}")
+    a = analyse(gt, pred_a, config, threshold_m=threshold_m, worst=worst, allow_missing_frames=allow_missing_frames,
+                jobs=jobs, progress=progress)
+    b = analyse(gt, pred_b, config, threshold_m=threshold_m, worst=worst, allow_missing_frames=allow_missing_frames,
+                jobs=jobs, progress=progress)
+    rng = np.random.default_rng(seed)
+    weights = bootstrap.frame_weights(len(a.rows), resamples, rng)
+    sa = bootstrap.resampled_metrics(bootstrap.from_evidence(a.evidence), weights, [config.protocol])[config.protocol]
+    sb = bootstrap.resampled_metrics(bootstrap.from_evidence(b.evidence), weights, [config.protocol])[config.protocol]
+    change = {}
+    for m in Metric:
+        lo, hi = bootstrap.interval(sb[m.value] - sa[m.value])
+        change[m.value] = (b.result[m.value] - a.result[m.value], lo, hi)
+    return Comparison(a=a, b=b, change=change, resamples=resamples)
+
+
+# ---------------------------------------------------------------------- HTML
+
+_STYLE = ("body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;margin:1em 0}"
+          "td,th{border:1px solid #ccc;padding:3px 7px;text-align:right;font-size:13px}"
+          "th{cursor:pointer;background:#f4f4f4}td:first-child{text-align:left;font-family:monospace}"
+          ".scroll{max-height:480px;overflow:auto;display:inline-block}.gain{color:#006400}.loss{color:#a40000}"
+          "figure{margin:1em 0}figcaption{font-family:monospace}img{max-width:100%}")
+
+
+def _num(x: Optional[float], digits: int = 4) -> Tuple[str, str, str]:
+    if x is None or not np.isfinite(x):
+        return ("-", "", "")
+    return (f"{x:.{digits}f}", repr(float(x)), "")
+
+
+def _table(headers: Sequence[str], rows: Sequence[Sequence[Tuple[str, str, str]]], scroll: bool = False) -> str:
+    """A sortable table; cells are ``(text, sort value, css class)``, all escaped here."""
+    out = ["<div class=\"scroll\">" if scroll else "", "<table><thead><tr>"]
+    out += [f'<th onclick="sortTable(this)" title="click to sort">{html.escape(h)}</th>' for h in headers]
+    out.append("</tr></thead><tbody>")
+    for row in rows:
+        cells = []
+        for text, value, cls in row:
+            attrs = (f' data-v="{html.escape(value)}"' if value else "") + (f' class="{html.escape(cls)}"' if cls else "")
+            cells.append(f"<td{attrs}>{html.escape(text)}</td>")
+        out.append("<tr>" + "".join(cells) + "</tr>")
+    out.append("</tbody></table>" + ("</div>" if scroll else ""))
+    return "".join(out)
+
+
+def _txt(x: object) -> Tuple[str, str, str]:
+    return (str(x), "", "")
+
+
+def _int(x: int) -> Tuple[str, str, str]:
+    return (str(x), str(x), "")
+
+
+def _page(title: str, body: Sequence[str]) -> str:
+    return ("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>" + html.escape(title)
+            + f"</title><style>{_STYLE}</style><script>{SORT_SCRIPT}</script></head><body>\n"
+            + "\n".join(body) + "\n</body></html>\n")
+
+
+def _summary(results: Sequence[Tuple[str, Result]]) -> str:
+    names = [m.value for m in Metric]
+    rows = [[_txt(n)] + [_num(r[m]) for m in names] for n, r in results]
+    return _table(["submission"] + names, rows)
+
+
+def _frame_table(rows: Sequence[FrameRow], thresholds: Sequence[float]) -> str:
+    headers = ["frame", "GT lanes", "pred lanes"] + [f"TP {t:g} m" for t in thresholds]
+    headers += [f"missed {thresholds[0]:g} m", "GT TEs", "pred TEs", "TE TP", "TOP_ll", "TOP_lt"]
+    body = []
+    for r in rows:
+        cells = [_txt("/".join(r.token)), _int(r.gt_lanes), _int(r.pred_lanes)] + [_int(t) for t in r.lane_tp]
+        cells += [_int(r.gt_lanes - r.lane_tp[0]), _int(r.gt_elements), _int(r.pred_elements), _int(r.element_tp),
+                  _num(r.top_ll, 3), _num(r.top_lt, 3)]
+        body.append(cells)
+    return _table(headers, body, scroll=True)
+
+
+def _figures(a: Analysis) -> List[str]:
+    out = []
+    for i, png in a.pictures.items():
+        token = "/".join(a.rows[i].token)
+        data = base64.b64encode(png).decode("ascii")
+        out.append(f'<figure><img alt="{html.escape(token)}" src="data:image/png;base64,{data}">'
+                   f"<figcaption>{html.escape(token)}: {a.rows[i].lane_errors(0)} lane errors at "
+                   f"{a.threshold_m:g} m</figcaption></figure>")
+    return out
+
+
+def render_analysis(a: Analysis, title: Optional[str] = None) -> str:
+    """The error-analysis page of one submission."""
+    r = a.result
+    thresholds = r.config.lane_thresholds_m
+    k = thresholds.index(a.threshold_m)
+    title = title or f"olv2bench error analysis: {a.name}"
+    body = [f"<h1>{html.escape(title)}</h1>",
+            f"<p>Protocol {html.escape(r.protocol)}, tie order {html.escape(r.config.tie_order.value)}, "
+            f"{len(a.rows)} frames, olv2bench {html.escape(r.version)}. Click a column to sort.</p>",
+            "<h2>Scores</h2>", _summary([(a.name, r)]),
+            "<h2>Lane AP per threshold</h2>",
+            _table(list(r.lane_ap), [[_num(v) for v in r.lane_ap.values()]])]
+    by_errors = sorted(range(len(a.rows)), key=lambda i: -a.rows[i].lane_errors(k))[:10]
+    by_top = sorted(range(len(a.rows)), key=lambda i: -a.rows[i].top_ll_loss())[:10]
+    body.append(f"<h2>Frames that cost most</h2><p>By lane errors (false positives plus missed GT) at "
+                f"{a.threshold_m:g} m, and by what they take off TOP_ll (vertices times 1 - the frame's mean).</p>")
+    body.append(_table(["frame", "lane errors", "missed", "false positives"],
+                       [[_txt("/".join(a.rows[i].token)), _int(a.rows[i].lane_errors(k)),
+                         _int(a.rows[i].gt_lanes - a.rows[i].lane_tp[k]),
+                         _int(a.rows[i].pred_lanes - a.rows[i].lane_tp[k])] for i in by_errors]))
+    body.append(_table(["frame", "TOP_ll loss", "TOP_ll", "vertices"],
+                       [[_txt("/".join(a.rows[i].token)), _num(a.rows[i].top_ll_loss(), 3),
+                         _num(a.rows[i].top_ll, 3), _int(a.rows[i].top_ll_vertices)] for i in by_top]))
+    body.append("<h2>Every frame</h2>")
+    body.append(_frame_table(a.rows, thresholds))
+    if a.pictures:
+        body.append(f"<h2>The worst frames in the bird's-eye view ({a.threshold_m:g} m)</h2>")
+        body.extend(_figures(a))
+    return _page(title, body)
+
+
+def render_comparison(c: Comparison, title: Optional[str] = None) -> str:
+    """The page comparing ``c.b`` against ``c.a``, frame by frame."""
+    a, b = c.a, c.b
+    thresholds = a.result.config.lane_thresholds_m
+    title = title or f"olv2bench comparison: {b.name} against {a.name}"
+    body = [f"<h1>{html.escape(title)}</h1>",
+            f"<p>Protocol {html.escape(a.result.protocol)}, {len(a.rows)} frames. Intervals: 95% paired bootstrap "
+            f"over frames, {c.resamples} resamples.</p>",
+            "<h2>Scores</h2>", _summary([("A: " + a.name, a.result), ("B: " + b.name, b.result)]),
+            "<h2>Change B - A</h2>"]
+    rows = []
+    for m, (d, lo, hi) in c.change.items():
+        significant = lo > 0 or hi < 0
+        cls = ("gain" if d > 0 else "loss") if significant else ""
+        rows.append([_txt(m), (f"{d:+.4f}", repr(d), cls), _num(lo), _num(hi), _txt("yes" if significant else "no")])
+    body.append(_table(["metric", "B - A", "95% low", "95% high", "interval excludes 0"], rows))
+    deltas = []
+    for ra, rb in zip(a.rows, b.rows):
+        d_tp = rb.lane_tp[0] - ra.lane_tp[0]
+        d_fp = (rb.pred_lanes - rb.lane_tp[0]) - (ra.pred_lanes - ra.lane_tp[0])
+        d_top = None if ra.top_ll is None or rb.top_ll is None else rb.top_ll - ra.top_ll
+        deltas.append((ra, rb, d_tp, d_fp, d_top))
+    deltas.sort(key=lambda t: (t[2] - t[3], t[4] or 0.0))
+    body.append(f"<h2>Frame by frame</h2><p>Sorted from B's largest loss to its largest gain (true positives "
+                f"gained minus false positives added at {thresholds[0]:g} m).</p>")
+    table_rows = []
+    for ra, rb, d_tp, d_fp, d_top in deltas:
+        table_rows.append([_txt("/".join(ra.token)), _int(ra.gt_lanes), _int(ra.lane_tp[0]), _int(rb.lane_tp[0]),
+                           (f"{d_tp:+d}", str(d_tp), "gain" if d_tp > 0 else "loss" if d_tp < 0 else ""),
+                           (f"{d_fp:+d}", str(d_fp), "loss" if d_fp > 0 else "gain" if d_fp < 0 else ""),
+                           _num(ra.top_ll, 3), _num(rb.top_ll, 3),
+                           ("-", "", "") if d_top is None else (f"{d_top:+.3f}", repr(d_top), "")])
+    body.append(_table(["frame", "GT lanes", f"TP A {thresholds[0]:g} m", f"TP B {thresholds[0]:g} m", "dTP", "dFP",
+                        "TOP_ll A", "TOP_ll B", "dTOP_ll"], table_rows, scroll=True))
+    for side, an in (("A", a), ("B", b)):
+        if an.pictures:
+            body.append(f"<h2>{side}: its worst frames ({html.escape(an.name)})</h2>")
+            body.extend(_figures(an))
+    return _page(title, body)
