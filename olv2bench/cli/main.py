@@ -204,18 +204,19 @@ def _convert(args: argparse.Namespace) -> int:
 
 def _score(args: argparse.Namespace) -> int:
     from ..evaluator import evaluate_protocols
-    from ..io import open_ground_truth, open_predictions
+    from ..io import open_ground_truth, open_predictions, require_regular_file
     from ..metrics.parallel import check_jobs
 
     if len(args.paths) < 2:
         raise InputError("expected one or more PRED files and then GT, got one path")
     *preds, gt_path = args.paths
+    check_jobs(args.jobs)
     seen = set()
-    for p in preds:
+    for p in preds:  # every PRED path before the GT is read: a typo fails at once
         if p in seen:
             raise InputError("is given twice as PRED", source=p)
         seen.add(p)
-    check_jobs(args.jobs)
+        require_regular_file(p)
     gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval)
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
     payloads: Dict[str, Any] = {}
