@@ -88,8 +88,26 @@ class Evaluator:
         self._protocols: Tuple[Protocol, ...] = (self.config.protocol,)
         self._evidence: List[FrameEvidence] = []
         self._tokens: Dict[Token, int] = {}
-        self._order: Optional[Tuple[Token, ...]] = _as_order(order) if order is not None else None
+        self._order: Optional[Tuple[Token, ...]] = None
+        self._placed: frozenset = frozenset()
         self._merged = False
+        if order is not None:
+            self._set_order(_as_order(order))
+
+    def _set_order(self, order: Optional[Tuple[Token, ...]]) -> None:
+        self._order = order
+        self._placed = frozenset(order) if order is not None else frozenset()
+
+    def _check_placed(self, tokens: Iterable[Token]) -> None:
+        """Refuse, as soon as it is added, a frame that the evaluator's order does not name."""
+        if self._order is None:
+            return
+        stray = [t for t in tokens if t not in self._placed]
+        if stray:
+            raise ValueError(
+                f"frame {clip('/'.join(stray[0]))} is not in the evaluator's order"
+                + (f" ({len(stray)} such frames)" if len(stray) > 1 else "")
+            )
 
     def update(self, token: Any, gt: Union[Mapping[str, Any], Frame], pred: Union[Mapping[str, Any], Frame]) -> None:
         """Add one frame.
@@ -108,6 +126,7 @@ class Evaluator:
         tok = as_token(token)
         if tok in self._tokens:
             raise ValueError(f"frame {clip('/'.join(tok))} was already added; each frame counts once")
+        self._check_placed([tok])
         g = gt if isinstance(gt, Frame) else gt_frame(tok, _unwrap(gt, "annotation"))
         p = pred if isinstance(pred, Frame) else pred_frame(tok, _unwrap(pred, "predictions"))
         self._add(frame_evidence(g, p, self.config, self._protocols))
@@ -141,8 +160,15 @@ class Evaluator:
                 f"{len(clash)} frame(s) are in both evaluators, e.g. {clip('/'.join(clash[0]))}; each frame counts "
                 "once (a sampler that pads the last shard repeats frames: drop the padding)"
             )
-        if self._order is None:
-            self._order = other._order
+        if self._order is None and other._order is not None:
+            saved = self._order
+            self._set_order(other._order)
+            try:
+                self._check_placed(self._tokens)
+            except ValueError:
+                self._set_order(saved)
+                raise
+        self._check_placed([ev.token for ev in other._evidence])
         for ev in other._evidence:
             self._add(ev)
         if other._evidence:
@@ -166,7 +192,7 @@ class Evaluator:
         self._protocols = (self.config.protocol,)
         self._evidence = []
         self._tokens = {}
-        self._order = state.get("order")
+        self._set_order(state.get("order"))
         self._merged = bool(state.get("merged", False))
         for ev in state["evidence"]:
             self._add(ev)

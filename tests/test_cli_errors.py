@@ -18,6 +18,7 @@ import warnings
 import pytest
 
 import olv2bench
+import olv2bench.evaluator
 import olv2bench.io
 from olv2bench.cli import main
 from olv2bench.errors import MAX_QUOTED_CHARS, InputError, clip, quote
@@ -209,19 +210,34 @@ def test_output_folder_missing(files, tmp_path, capsys):
     (OSError(errno.ENOSPC, "No space left on device", "x.parquet"), ("x.parquet", "No space left"), 2),
     (PermissionError(errno.EACCES, "Permission denied", "secret.pkl"), ("secret.pkl", "Permission denied"), 2),
     (IsADirectoryError(errno.EISDIR, "Is a directory", "d.pkl"), ("d.pkl", "Is a directory"), 2),
-    (OSError(errno.EIO, "Input/output error"), ("Input/output error",), 2),
-    (UnicodeDecodeError("utf-8", b"\xff", 0, 1, "invalid start byte"), ("not valid UTF-8",), 2),
-    (RecursionError("maximum recursion depth exceeded"), ("nested too deeply",), 2),
-    (MemoryError(), ("not enough memory",), 2),
+    (OSError(errno.EIO, "Input/output error"), ("a.pkl", "Input/output error"), 2),
+    (UnicodeDecodeError("utf-8", b"\xff", 0, 1, "invalid start byte"), ("a.pkl", "not valid UTF-8"), 2),
+    (RecursionError("maximum recursion depth exceeded"), ("a.pkl", "nested too deeply"), 2),
+    (MemoryError(), ("a.pkl", "more memory"), 2),
     (ZeroDivisionError("division by zero"), ("internal error", "ZeroDivisionError"), 3),
 ])
 def test_errors_readers_did_not_name_are_still_one_line(files, capsys, monkeypatch, exc, needles, exit_code):
-    def broken(path):
+    def broken(*args, **kwargs):
         raise exc
 
     monkeypatch.setattr(olv2bench.io, "open_predictions", broken)
     code, _, err = _run(capsys, "score", _p(files, "a.pkl"), _p(files, "gt.pkl"))
     _one_line(code, err, *needles, exit_code=exit_code)
+
+
+@pytest.mark.parametrize("exc, needle", [
+    (OSError(errno.ENOSPC, "No space left on device"), "No space left"),
+    (UnicodeDecodeError("utf-8", b"\xff", 0, 1, "invalid start byte"), "not valid UTF-8"),
+    (RecursionError("maximum recursion depth exceeded"), "nested too deeply"),
+    (MemoryError(), "not enough memory"),
+])
+def test_last_resort_outside_readers(files, capsys, monkeypatch, exc, needle):
+    def broken(*args, **kwargs):
+        raise exc
+
+    monkeypatch.setattr(olv2bench.evaluator, "evaluate_protocols", broken)
+    code, _, err = _run(capsys, "score", _p(files, "a.pkl"), _p(files, "gt.pkl"))
+    _one_line(code, err, needle)
 
 
 # ------------------------------------------------------------------ several prediction files, one GT

@@ -143,6 +143,13 @@ def test_order_must_name_exactly_the_frames_added():
     half = _shards(g, p, 2, "kit")[0]
     with pytest.raises(ValueError, match="never added"):  # dropped frames (drop_last) cannot pass silently
         half.compute(order=tokens)
+    ordered = olv2bench.Evaluator(order=tokens[1:])
+    gf, pf = pair_frames(g, p)[0]
+    with pytest.raises(ValueError, match="not in the evaluator's order"):  # refused at once, on its rank
+        ordered.update(gf.token, gf, pf)
+    with pytest.raises(ValueError, match="not in the evaluator's order"):
+        ordered.merge(_shards(g, p, 2, "kit")[0])
+    assert len(ordered) == 0
 
 
 def test_merge_refuses_different_orders_and_repeated_frames():

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
 import sys
 import warnings
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Dict, Iterator, Optional, Sequence
 
 from .._version import __version__
 from ..config import Metric
@@ -202,6 +203,23 @@ def _convert(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+@contextlib.contextmanager
+def _reading(path: str) -> Iterator[None]:
+    """Name ``path`` in the failures its reader did not name (they are exit 2 either way)."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise InputError(f"cannot be read ({clip(exc.strerror or exc)})", source=path) from None
+    except UnicodeError as exc:
+        raise InputError(f"holds text that is not valid UTF-8 ({clip(exc)})", source=path) from None
+    except RecursionError:
+        raise InputError("is nested too deeply to be read", source=path) from None
+    except MemoryError:
+        raise InputError("needs more memory than there is to be read", source=path) from None
+
+
 def _score(args: argparse.Namespace) -> int:
     from ..evaluator import evaluate_protocols
     from ..io import open_ground_truth, open_predictions, require_regular_file
@@ -217,11 +235,13 @@ def _score(args: argparse.Namespace) -> int:
             raise InputError("is given twice as PRED", source=p)
         seen.add(p)
         require_regular_file(p)
-    gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval)
+    with _reading(gt_path):
+        gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval)
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
     payloads: Dict[str, Any] = {}
     for path in preds:
-        pred = open_predictions(path)
+        with _reading(path):
+            pred = open_predictions(path)
         results = evaluate_protocols(
             gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames,
             gt_frames_only=args.gt_frames_only, jobs=args.jobs,
