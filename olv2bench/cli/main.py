@@ -172,8 +172,11 @@ def _check(args: argparse.Namespace) -> int:
 def _leaderboard(args: argparse.Namespace) -> int:
     from ..leaderboard.run import run_leaderboard
 
+    def log(line: str) -> None:
+        sys.stderr.write(f"olv2bench: {one_line(line)}\n")
+
     report = run_leaderboard(args.folder, bootstrap=args.bootstrap, seed=args.seed, use_cache=not args.no_cache,
-                             log=lambda line: sys.stderr.write(f"olv2bench: {line}\n"))
+                             log=log)
     _out(report + "\n")
     return EXIT_OK
 
@@ -199,7 +202,7 @@ def _convert(args: argparse.Namespace) -> int:
 
     kind, n = convert(args.src, args.dst, keep_all_edges=args.keep_all_edges, split=args.split,
                       point_interval=args.point_interval, progress=_progress("converting"))
-    sys.stderr.write(f"olv2bench: wrote {n} {kind.replace('_', ' ')} frame(s) to {args.dst}\n")
+    sys.stderr.write(f"olv2bench: wrote {n} {kind.replace('_', ' ')} frame(s) to {clip(args.dst)}\n")
     return EXIT_OK
 
 

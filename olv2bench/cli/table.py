@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Sequence
 
 from ..config import Metric
+from ..errors import clip
 from ..result import Result
 
 __all__ = ["format_table"]
@@ -26,7 +27,7 @@ def format_table(results: Sequence[Result]) -> str:
     c = first.counts
     method = first.submission.get("method")
     if method:
-        lines.append(f"method: {method}")
+        lines.append(f"method: {clip(method)}")
     lines.append(
         f"{c['frames']} frames; lanes {c['gt_lanes']} GT / {c['pred_lanes']} predicted; "
         f"traffic elements {c['gt_traffic_elements']} GT / {c['pred_traffic_elements']} predicted"
