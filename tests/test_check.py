@@ -8,6 +8,9 @@ import os
 import pickle
 
 import pytest
+from conftest import examples
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from olv2bench.cli import main
 from olv2bench.cli.check import MAX_RESULT_BYTES
@@ -257,3 +260,46 @@ def test_regressions_still_fail(scored, tmp_path, capsys):
     base = _write(tmp_path, "base.json", r["base"])
     code, out, _ = _run(capsys, "check", _write(tmp_path, "w.json", worse), "--baseline", base, "--github")
     assert code == 1 and out.startswith("::error title=olv2bench regression::TOP_ll (v1.1) dropped")
+
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-10 ** 20, 10 ** 20) | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3),
+    max_leaves=8,
+)
+
+
+def _paths(value, prefix=()):
+    yield prefix
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from _paths(v, prefix + (k,))
+
+
+@settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_mutated_results_never_crash(scored, tmp_path, data):
+    _, r = scored
+    mutated = copy.deepcopy(r["base"])
+    where = data.draw(st.sampled_from(list(_paths(mutated))))
+    replacement = data.draw(_JSON)
+    if where:
+        node = mutated
+        for k in where[:-1]:
+            node = node[k]
+        if data.draw(st.booleans()):
+            node[where[-1]] = replacement
+        else:
+            del node[where[-1]]
+    else:
+        mutated = replacement
+    path = tmp_path / "m.json"
+    path.write_text(json.dumps(mutated))
+    base = _write(tmp_path, "b.json", r["base"])
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(["check", str(path), "--baseline", base])
+        code2 = main(["check", base, "--baseline", str(path)])
+    assert code in (0, 1, 2) and code2 in (0, 1, 2), err.getvalue()
+    assert "internal error" not in err.getvalue()
