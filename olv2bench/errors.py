@@ -12,7 +12,7 @@ __all__ = ["InputError", "quote", "clip", "one_line", "MAX_QUOTED_CHARS"]
 MAX_QUOTED_CHARS = 100
 #: A whole message body is cut to this many characters (library text included).
 _MAX_MESSAGE_CHARS = 400
-_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
 
 
 def one_line(text: str) -> str:
@@ -37,7 +37,7 @@ def quote(value: Any, limit: int = MAX_QUOTED_CHARS) -> str:
     Use it for every piece of user data a message shows.
     """
     try:
-        text = repr(value) if isinstance(value, str) else repr(value)[: 4 * limit]
+        text = repr(value)
     except Exception:  # a hostile __repr__ must not replace the message
         text = f"<{type(value).__name__}>"
     return clip(text, limit)
