@@ -11,6 +11,7 @@ import os
 import pathlib
 import pickle
 import re
+import shutil
 import subprocess
 import sys
 import warnings
@@ -201,6 +202,18 @@ def test_paths_that_are_not_files(files, tmp_path, capsys):
         _one_line(code, err, needle)
 
 
+def test_json_tree_topology_out_of_int8(tmp_path, capsys):
+    root = pathlib.Path(__file__).resolve().parent.parent / "fixtures" / "demo"
+    tree = tmp_path / "gt"
+    shutil.copytree(root / "gt", tree)
+    frame = sorted(tree.rglob("info/*.json"))[0]
+    data = json.loads(frame.read_text())
+    data["annotation"]["topology_lclc"][0][0] = 257
+    frame.write_text(json.dumps(data))
+    code, _, err = _run(capsys, "score", str(root / "preds.parquet"), str(tree))
+    _one_line(code, err, frame.name, "malformed annotation")
+
+
 def test_output_folder_missing(files, tmp_path, capsys):
     code, _, err = _run(capsys, "convert", _p(files, "a.pkl"), str(tmp_path / "no" / "such" / "out.parquet"))
     _one_line(code, err, str(tmp_path / "no" / "such"))
@@ -214,6 +227,7 @@ def test_output_folder_missing(files, tmp_path, capsys):
     (UnicodeDecodeError("utf-8", b"\xff", 0, 1, "invalid start byte"), ("a.pkl", "not valid UTF-8"), 2),
     (RecursionError("maximum recursion depth exceeded"), ("a.pkl", "nested too deeply"), 2),
     (MemoryError(), ("a.pkl", "more memory"), 2),
+    (OverflowError("Python integer 257 out of bounds for int8"), ("a.pkl", "out of range"), 2),
     (ZeroDivisionError("division by zero"), ("internal error", "ZeroDivisionError"), 3),
 ])
 def test_errors_readers_did_not_name_are_still_one_line(files, capsys, monkeypatch, exc, needles, exit_code):

@@ -219,6 +219,8 @@ def _reading(path: str) -> Iterator[None]:
         raise InputError(f"holds text that is not valid UTF-8 ({clip(exc)})", source=path) from None
     except RecursionError:
         raise InputError("is nested too deeply to be read", source=path) from None
+    except OverflowError as exc:
+        raise InputError(f"holds a number out of range ({clip(exc)})", source=path) from None
     except MemoryError:
         raise InputError("needs more memory than there is to be read", source=path) from None
 

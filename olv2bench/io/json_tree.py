@@ -97,7 +97,7 @@ def _convert(annotation: dict, interval: int, path: str) -> dict:
         ]
         out["topology_lclc"] = np.array(annotation.get("topology_lclc", []), dtype=np.int8)
         out["topology_lcte"] = np.array(annotation.get("topology_lcte", []), dtype=np.int8)
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:  # OverflowError: topology 257 into int8
         raise InputError(f"malformed annotation ({type(exc).__name__}: {exc})", source=path) from None
     return out
 
