@@ -214,6 +214,23 @@ def test_json_tree_topology_out_of_int8(tmp_path, capsys):
     _one_line(code, err, frame.name, "malformed annotation")
 
 
+def test_split_and_point_interval_with_a_gt_file(files, capsys):
+    d = files
+    code, _, err = _run(capsys, "score", _p(d, "a.pkl"), _p(d, "gt.pkl"), "--split", "test")
+    _one_line(code, err, "--split 'test' does not match", "(val)")
+    code, _, err = _run(capsys, "score", _p(d, "a.pkl"), _p(d, "gt.pkl"), "--split", "val")
+    assert code == 0 and err == ""
+    code, _, err = _run(capsys, "score", _p(d, "a.pkl"), _p(d, "gt.pkl"), "--point-interval", "5")
+    assert code == 0 and "--point-interval applies to a JSON tree only" in err
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs")
+def test_convert_refuses_a_fifo(tmp_path, capsys):
+    os.mkfifo(tmp_path / "in.pkl")
+    code, _, err = _run(capsys, "convert", str(tmp_path / "in.pkl"), str(tmp_path / "out.parquet"))
+    _one_line(code, err, "in.pkl", "not a regular file")
+
+
 def test_output_folder_missing(files, tmp_path, capsys):
     code, _, err = _run(capsys, "convert", _p(files, "a.pkl"), str(tmp_path / "no" / "such" / "out.parquet"))
     _one_line(code, err, str(tmp_path / "no" / "such"))

@@ -13,7 +13,7 @@ from typing import Any, Dict, Iterator, Optional, Sequence
 
 from .._version import __version__
 from ..config import Metric
-from ..errors import InputError, clip, one_line
+from ..errors import InputError, clip, one_line, quote
 from . import plots
 from .table import format_table
 
@@ -198,10 +198,14 @@ def _progress(label: str):
 
 
 def _convert(args: argparse.Namespace) -> int:
+    from ..io import require_regular_file
     from ..io.convert import convert
 
-    kind, n = convert(args.src, args.dst, keep_all_edges=args.keep_all_edges, split=args.split,
-                      point_interval=args.point_interval, progress=_progress("converting"))
+    if not os.path.isdir(args.src):
+        require_regular_file(args.src)  # a FIFO would block the reader
+    with _reading(args.src):
+        kind, n = convert(args.src, args.dst, keep_all_edges=args.keep_all_edges, split=args.split,
+                          point_interval=args.point_interval, progress=_progress("converting"))
     sys.stderr.write(f"olv2bench: wrote {n} {kind.replace('_', ' ')} frame(s) to {clip(args.dst)}\n")
     return EXIT_OK
 
@@ -242,6 +246,14 @@ def _score(args: argparse.Namespace) -> int:
         require_regular_file(p)
     with _reading(gt_path):
         gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval)
+    if args.split is not None and not os.path.isdir(gt_path):
+        held = sorted({t[0] for t in gt.frames})
+        if held != [args.split]:  # a file holds its split: never score another one silently
+            raise InputError(f"--split {quote(args.split, 40)} does not match the split(s) this file holds "
+                             f"({clip(', '.join(held), 60)})", source=gt_path)
+    if args.point_interval is not None and gt.point_interval is None:
+        sys.stderr.write(f"olv2bench: warning: {clip(gt_path)}: --point-interval applies to a JSON tree only; this "
+                         "file stores its lane points as they are scored\n")
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
     payloads: Dict[str, Any] = {}
     for path in preds:
