@@ -1,52 +1,28 @@
-"""Protocol versions, metric names and the evaluation configuration."""
+"""The evaluation configuration (its defaults come from :mod:`olv2bench.constants`).
+
+``Protocol``, ``Metric``, ``TieOrder`` and the attribute names are re-exported
+from :mod:`olv2bench.constants`.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-import enum
 from typing import Any, Dict, Tuple
 
-from .metrics.kitsort import TieOrder
+from .constants import (
+    ATTRIBUTE_NAMES,
+    CHAMFER_PREFILTER_M,
+    EDGE_CONFIDENCE_THRESHOLD,
+    LANE_THRESHOLDS_M,
+    NUM_ATTRIBUTES,
+    SENTINEL_DISTANCE_M,
+    TE_IOU_DISTANCE_THRESHOLD,
+    Metric,
+    Protocol,
+    TieOrder,
+)
 
 __all__ = ["Protocol", "Metric", "TieOrder", "EvalConfig", "NUM_ATTRIBUTES", "ATTRIBUTE_NAMES"]
-
-
-class Protocol(str, enum.Enum):
-    """The official kit's TOP protocol versions."""
-
-    #: Kit before November 2023 (SMERF and the papers built on it).
-    V1_0 = "v1.0"
-    #: The current protocol (the centerline task of kit v2.1).
-    V1_1 = "v1.1"
-
-
-class Metric(str, enum.Enum):
-    """The five numbers of the OpenLane-V2 Score."""
-
-    DET_L = "DET_l"
-    DET_T = "DET_t"
-    TOP_LL = "TOP_ll"
-    TOP_LT = "TOP_lt"
-    OLS = "OLS"
-
-
-#: Traffic-element attribute names, by their integer code.
-ATTRIBUTE_NAMES: Tuple[str, ...] = (
-    "unknown",
-    "red",
-    "green",
-    "yellow",
-    "go_straight",
-    "turn_left",
-    "turn_right",
-    "no_left_turn",
-    "no_right_turn",
-    "u_turn",
-    "no_u_turn",
-    "slight_left",
-    "slight_right",
-)
-NUM_ATTRIBUTES = len(ATTRIBUTE_NAMES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,11 +50,11 @@ class EvalConfig:
 
     protocol: Protocol = Protocol.V1_1
     tie_order: TieOrder = TieOrder.KIT
-    lane_thresholds_m: Tuple[float, ...] = (1.0, 2.0, 3.0)
-    te_iou_distance_threshold: float = 0.75
-    edge_confidence_threshold: float = 0.5
-    chamfer_prefilter_m: float = 3.0
-    sentinel_distance_m: float = 1024.0
+    lane_thresholds_m: Tuple[float, ...] = LANE_THRESHOLDS_M
+    te_iou_distance_threshold: float = TE_IOU_DISTANCE_THRESHOLD
+    edge_confidence_threshold: float = EDGE_CONFIDENCE_THRESHOLD
+    chamfer_prefilter_m: float = CHAMFER_PREFILTER_M
+    sentinel_distance_m: float = SENTINEL_DISTANCE_M
 
     def __post_init__(self) -> None:
         try:

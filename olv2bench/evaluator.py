@@ -14,13 +14,13 @@ import warnings
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 from ._version import __version__
-from .config import EvalConfig, Protocol
+from .config import EvalConfig
+from .constants import Protocol, TieOrder
 from .errors import InputError
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
 from .metrics.aggregate import aggregate
 from .metrics.evidence import FrameEvidence, frame_evidence
-from .metrics.kitsort import TieOrder
 from .result import Result
 
 __all__ = ["Evaluator", "evaluate", "evaluate_protocols", "result_from_evidence", "pair_frames", "OLV2BenchWarning"]

@@ -204,7 +204,7 @@ def test_check_exit_codes(results):
     bad = _cli("check", str(d / "worse.json"), "--baseline", str(d / "base.json"))
     assert bad.returncode == 1
     lines = bad.stdout.strip().splitlines()
-    assert len(lines) == 2 and any("TOP_ll (v1.1)" in l and "-0.010000" in l for l in lines)
+    assert len(lines) == 2 and any("TOP_ll (v1.1)" in line and "-0.010000" in line for line in lines)
     within = _cli("check", str(d / "worse.json"), "--baseline", str(d / "base.json"), "--tolerance", "0.02")
     assert within.returncode == 0
     one = _cli("check", str(d / "worse.json"), "--baseline", str(d / "base.json"), "--tolerance", "TOP_ll=0.02")

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from olv2bench.metrics.kitsort import TieOrder, argsort
-from olv2bench.metrics.topology import confidence_cuts, vertex_aps
+from olv2bench.metrics.top import confidence_cuts, vertex_aps
 from olv2bench.testing import reference
 
 

@@ -11,12 +11,12 @@ import json
 import os
 from typing import Dict, List, Mapping, Optional, Sequence
 
-from ..config import Metric
+from ..constants import METRIC_NAMES
 from ..errors import InputError
 
 __all__ = ["Regression", "load_result", "parse_tolerances", "find_regressions"]
 
-METRICS = tuple(m.value for m in Metric)
+METRICS = METRIC_NAMES
 
 
 @dataclasses.dataclass(frozen=True)

@@ -17,6 +17,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..constants import EDGE_CONFIDENCE_THRESHOLD, NUM_ATTRIBUTES
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions
 from ..frames.frame import RANK_DTYPE, Edges, Frame, Token, as_token, narrowest_rank, pred_frame
@@ -41,7 +42,7 @@ _META_SUBMISSION = b"olv2bench.submission"
 _META_EDGES = b"olv2bench.edges"
 
 _BITS = {0: 16, 1: 32, 2: 64}
-_EDGE_THRESHOLD = 0.5
+_EDGE_THRESHOLD = EDGE_CONFIDENCE_THRESHOLD
 
 
 def _pa():
@@ -572,9 +573,9 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
         if bad.size:
             fail(_frame_of(offs, bad[0]), "precision must be 16, 32 or 64", name)
     attrs_all = per_te["te_attribute"][1]
-    bad = np.flatnonzero((attrs_all < 0) | (attrs_all > 12))
+    bad = np.flatnonzero((attrs_all < 0) | (attrs_all >= NUM_ATTRIBUTES))
     if bad.size:
-        fail(_frame_of(te_fo, bad[0]), "attributes must be integers 0..12", "te_attribute")
+        fail(_frame_of(te_fo, bad[0]), f"attributes must be integers 0..{NUM_ATTRIBUTES - 1}", "te_attribute")
     if pred:
         for name, offs in (("lane_confidence", lane_fo), ("te_confidence", te_fo)):
             bad = np.flatnonzero(~np.isfinite(per_lane.get(name, per_te.get(name))[1]))

@@ -20,13 +20,14 @@ from typing import Dict, List, Mapping, Sequence
 
 import numpy as np
 
-from ..config import NUM_ATTRIBUTES, Protocol
+from ..constants import FLOAT32_EPS, NUM_ATTRIBUTES, NUM_RECALL_LEVELS, RECALL_LEVELS, Metric, Protocol
 from ..metrics.evidence import FrameEvidence
+from ..metrics.ols import ols
 
 __all__ = ["Evidence", "from_evidence", "frame_weights", "segment_weights", "resampled_metrics", "interval"]
 
-_LEVELS = np.arange(0, 1 + 1e-3, 0.1)
-_EPS = float(np.finfo(np.float32).eps)
+_LEVELS = RECALL_LEVELS
+_EPS = FLOAT32_EPS
 _CHUNK = 200
 
 
@@ -43,7 +44,7 @@ class Evidence:
     te_attr: np.ndarray
     te_tp_attr: np.ndarray
     te_frame: np.ndarray
-    gt_attr: np.ndarray  # (F, 13)
+    gt_attr: np.ndarray  # (F, NUM_ATTRIBUTES)
     top: Mapping[Protocol, np.ndarray]  # (F, 4): ll sum, ll count, lt sum, lt count
 
 
@@ -110,7 +111,7 @@ def _weighted_ap(conf: np.ndarray, tp: np.ndarray, frame: np.ndarray, n_gt: np.n
             first = (recall < s - 1e-12).sum(axis=1)  # recall never decreases along a row
             hit = first < n
             ap[hit] += suffix[np.flatnonzero(hit), first[hit]]
-        ap /= 11
+        ap /= NUM_RECALL_LEVELS
         none = (cn[:, -1] == 0) & (g == 0)
         ap[none] = 1.0
         out[lo : lo + _CHUNK] = ap
@@ -132,8 +133,13 @@ def resampled_metrics(ev: Evidence, W: np.ndarray, protocols: Sequence[Protocol]
         with np.errstate(invalid="ignore", divide="ignore"):
             ll = np.where(t[:, 1] > 0, t[:, 0] / np.maximum(t[:, 1], 1), 0.0)
             lt = np.where(t[:, 3] > 0, t[:, 2] / np.maximum(t[:, 3], 1), 0.0)
-        ols = (det_l + det_t + np.sqrt(ll) + np.sqrt(lt)) / 4
-        out[p] = {"DET_l": det_l, "DET_t": det_t, "TOP_ll": ll, "TOP_lt": lt, "OLS": ols}
+        out[p] = {
+            Metric.DET_L.value: det_l,
+            Metric.DET_T.value: det_t,
+            Metric.TOP_LL.value: ll,
+            Metric.TOP_LT.value: lt,
+            Metric.OLS.value: ols(det_l, det_t, ll, lt),
+        }
     return out
 
 

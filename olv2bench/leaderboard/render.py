@@ -13,10 +13,12 @@ import json
 import os
 from typing import Any, Dict, List, Optional, Sequence
 
+from ..constants import METRIC_NAMES
+
 __all__ = ["write_outputs", "render_markdown", "render_csv", "render_latex", "render_html", "marks",
            "latex_table"]
 
-METRICS = ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS")
+METRICS = METRIC_NAMES
 LATEX_NAMES = {"DET_l": "DET$_l$", "DET_t": "DET$_t$", "TOP_ll": "TOP$_{ll}$", "TOP_lt": "TOP$_{lt}$", "OLS": "OLS"}
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import warnings
 from typing import Any, Callable, Dict, Optional
@@ -24,6 +23,7 @@ from ..metrics.breakdown import close_far_split
 from ..config import EvalConfig, Metric
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
+from ..metrics.ols import ols
 from ..metrics.parallel import evidence_for_pairs
 from . import bootstrap as bs
 from .manifest import Manifest, load_manifest
@@ -97,10 +97,10 @@ def _ols_check(row) -> Dict[str, Any]:
     """Is the printed OLS what its four printed metrics give, within their rounding?"""
     m = row.metrics
     half = 0.5e-4  # printed to 4 decimals
-    lo = (max(m["DET_l"] - half, 0) + max(m["DET_t"] - half, 0) + math.sqrt(max(m["TOP_ll"] - half, 0))
-          + math.sqrt(max(m["TOP_lt"] - half, 0))) / 4
-    hi = (m["DET_l"] + half + m["DET_t"] + half + math.sqrt(m["TOP_ll"] + half) + math.sqrt(m["TOP_lt"] + half)) / 4
-    computed = (m["DET_l"] + m["DET_t"] + math.sqrt(m["TOP_ll"]) + math.sqrt(m["TOP_lt"])) / 4
+    parts = [m[k.value] for k in (Metric.DET_L, Metric.DET_T, Metric.TOP_LL, Metric.TOP_LT)]
+    lo = ols(*(max(v - half, 0.0) for v in parts))
+    hi = ols(*(v + half for v in parts))
+    computed = ols(m["DET_l"], m["DET_t"], m["TOP_ll"], m["TOP_lt"])
     return {"computed": computed, "consistent": bool(lo - half <= m["OLS"] <= hi + half)}
 
 

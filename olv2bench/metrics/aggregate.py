@@ -1,81 +1,29 @@
-"""Aggregation: frame evidence -> AP, DET_l, DET_t, TOP_ll, TOP_lt, OLS.
+"""Aggregation: frame evidence -> every number of a :class:`~olv2bench.result.Result`.
 
-Every number is computed in the precision the official kit computes it (its
-tp/fp, recalls and precisions are float32, so are its APs and their means),
-so that results match it to the last bit where the same operations allow.
+Each metric lives in its own module; this one only gathers the evidence of
+all frames and calls them:
+
+* DET_l, DET_t: :mod:`olv2bench.metrics.det`;
+* TOP_ll, TOP_lt (and how the protocols differ): :mod:`olv2bench.metrics.top`;
+* OLS: :mod:`olv2bench.metrics.ols`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from ..config import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, EvalConfig, Protocol
+from ..config import EvalConfig
+from ..constants import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, Metric
 from . import kitsort
-from .evidence import FrameEvidence, combine_top
-from .kitsort import TieOrder
+from .det import average_precision, det_l, det_t
+from .evidence import FrameEvidence
+from .ols import ols
+from .top import top_scores
 
 __all__ = ["average_precision", "Aggregate", "aggregate"]
-
-_EPS32 = np.float32(np.finfo(np.float32).eps)
-#: The kit's 11 recall levels, compared with float32 recalls in float32.
-_RECALL_LEVELS = np.arange(0, 1 + 1e-3, 0.1).astype(np.float32)
-
-
-def average_precision(
-    conf: np.ndarray, tp: np.ndarray, n_gt: int, tie_order: TieOrder, order: Optional[np.ndarray] = None
-) -> np.float32:
-    """11-point interpolated AP over a concatenation of frames.
-
-    Parameters
-    ----------
-    conf : numpy.ndarray, shape (N,)
-        Confidences, frame by frame in evaluation order.
-    tp : numpy.ndarray of bool, shape (N,)
-    n_gt : int
-    tie_order : TieOrder
-    order : numpy.ndarray of int, shape (N,), optional
-        ``argsort(-conf)`` in ``tie_order``, when already known.
-
-    Returns
-    -------
-    numpy.float32
-        1 when there is neither a prediction nor a GT.
-    """
-    n = len(conf)
-    if n == 0 and n_gt == 0:
-        return np.float32(1)
-    if order is None:
-        order = kitsort.argsort(-np.asarray(conf, dtype=np.float64), tie_order)
-    tpf = tp[order].astype(np.float32)
-    tps = np.cumsum(tpf, dtype=np.float32)
-    fps = np.cumsum(np.float32(1) - tpf, dtype=np.float32)
-    recall = tps / np.float32(max(float(n_gt), float(_EPS32)))
-    precision = tps / np.maximum(tps + fps, _EPS32)
-    # Largest precision at recall >= s: a suffix maximum, since recall never decreases.
-    suffix_max = np.maximum.accumulate(precision[::-1])[::-1] if n else precision
-    first = np.searchsorted(recall, _RECALL_LEVELS, side="left")
-    ap = np.float32(0)
-    for f in first.tolist():
-        if f < n:
-            ap = np.float32(ap + suffix_max[f])
-    return np.float32(ap / np.float32(11))
-
-
-def _mean32(values: Sequence[np.float32]) -> float:
-    return float(np.asarray(values, dtype=np.float32).mean())
-
-
-def _top_mean(total: float, count: int, nontrivial: bool) -> float:
-    if count == 0:
-        return 0.0
-    if nontrivial:
-        return total / count
-    # All per-vertex APs were the kit's float32 constants: its mean is float32.
-    return float(np.float32(total / count))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,38 +58,22 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
     n_gt_te = sum(e.n_gt_te for e in evidence)
     gt_attr = np.sum([e.gt_attr_counts for e in evidence], axis=0) if evidence else np.zeros(NUM_ATTRIBUTES, int)
 
-    # The three lane thresholds rank the same confidences: sort once.
-    lane_order = kitsort.argsort(-lane_conf, tie)
-    lane_aps = [average_precision(lane_conf, lane_tp[i], n_gt_lanes, tie, lane_order) for i in range(lane_tp.shape[0])]
-    det_l = _mean32(lane_aps)
-
-    attr_aps, attribute_ap = [], {}
+    det_l_value, lane_aps = det_l(lane_conf, lane_tp, n_gt_lanes, tie)
+    det_t_value, attr_aps = det_t(te_conf, te_attr, te_tp_attr, gt_attr, tie)
+    attribute_ap = {}
     for a in range(NUM_ATTRIBUTES):
-        sel = te_attr == a
-        ap = average_precision(te_conf[sel], te_tp_attr[sel], int(gt_attr[a]), tie)
-        attr_aps.append(ap)
+        n_pred = int((te_attr == a).sum())
         attribute_ap[ATTRIBUTE_NAMES[a]] = {
             "code": a,
-            "AP": float(ap),
+            "AP": float(attr_aps[a]),
             "gt": int(gt_attr[a]),
-            "predicted": int(sel.sum()),
-            "vacuous": bool(gt_attr[a] == 0 and not sel.any()),
+            "predicted": n_pred,
+            "vacuous": bool(gt_attr[a] == 0 and n_pred == 0),
         }
-    det_t = _mean32(attr_aps)
-
-    ll, lt = combine_top(evidence, config.protocol)
-    if ll.count == 0 or lt.count == 0:
-        missing = [name for name, v in (("TOP_ll", ll), ("TOP_lt", lt)) if v.count == 0]
-        if config.protocol is Protocol.V1_0:
-            warns.append(
-                f"{' and '.join(missing)}: no frame has GT topology of that kind; the official v1.0 kit "
-                "crashes here ('need at least one array to concatenate'); scored 0 as v1.1 does"
-            )
-        else:
-            warns.append(f"{' and '.join(missing)}: no frame has GT topology of that kind; scored 0")
-    top_ll = _top_mean(*ll.as_tuple())
-    top_lt = _top_mean(*lt.as_tuple())
-    ols = float(np.asarray([det_l, det_t, math.sqrt(top_ll), math.sqrt(top_lt)], dtype=np.float64).mean())
+    top = top_scores(evidence, config.protocol)
+    if top.warning:
+        warns.append(top.warning)
+    ols_value = ols(det_l_value, det_t_value, top.top_ll, top.top_lt)
 
     overflow = sum(e.te_overflow for e in evidence)
     if overflow:
@@ -152,7 +84,13 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
         )
 
     return Aggregate(
-        metrics={"DET_l": det_l, "DET_t": det_t, "TOP_ll": top_ll, "TOP_lt": top_lt, "OLS": ols},
+        metrics={
+            Metric.DET_L.value: det_l_value,
+            Metric.DET_T.value: det_t_value,
+            Metric.TOP_LL.value: top.top_ll,
+            Metric.TOP_LT.value: top.top_lt,
+            Metric.OLS.value: ols_value,
+        },
         lane_ap={f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)},
         attribute_ap=attribute_ap,
         counts={
@@ -166,6 +104,6 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
             "lane_confidences_tied": kitsort.count_tied(lane_conf),
             "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
         },
-        top_vertices={"TOP_ll": ll.count, "TOP_lt": lt.count},
+        top_vertices={Metric.TOP_LL.value: top.ll_vertices, Metric.TOP_LT.value: top.lt_vertices},
         warnings=tuple(warns),
     )

@@ -13,12 +13,12 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import NUM_ATTRIBUTES, EvalConfig, Protocol
+from ..config import EvalConfig
+from ..constants import KIT_INSERTION_SORT_MAX, NUM_ATTRIBUTES, Protocol, TieOrder
 from ..frames.frame import Frame, Token
 from . import geometry, kitsort
-from .kitsort import TieOrder
-from .matching import greedy_match, greedy_match_thresholds
-from .topology import VertexAPs, frame_blocks, score_blocks
+from .matching import FrameMatches, greedy_match, greedy_match_thresholds
+from .top import FrameTop, combine_top, frames_top
 
 __all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "combine_top"]
 
@@ -42,9 +42,10 @@ class FrameEvidence:
     te_match : numpy.ndarray of int64, shape (Q,)
     te_tp_attr : numpy.ndarray of bool, shape (Q,)
         Matches when only elements of the prediction's own attribute count.
-    gt_attr_counts : numpy.ndarray of int64, shape (13,)
-    top : dict
-        ``{protocol: (TOP_ll APs, TOP_lt APs)}`` as ``(sum, count, nontrivial)``.
+    gt_attr_counts : numpy.ndarray of int64, shape (NUM_ATTRIBUTES,)
+    top : dict of Protocol to FrameTop
+        ``{protocol: (TOP_ll APs, TOP_lt APs)}``, each ``(sum, count, nontrivial)``
+        (see :func:`~olv2bench.metrics.top.frames_top`).
     te_overflow : int
         Predicted float16 boxes whose area overflows (above 65,504 px^2): as
         in the official kit, they match nothing.
@@ -62,7 +63,7 @@ class FrameEvidence:
     te_match: np.ndarray
     te_tp_attr: np.ndarray
     gt_attr_counts: np.ndarray
-    top: Dict[Protocol, Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]]
+    top: Dict[Protocol, FrameTop]
     te_overflow: int = 0
 
 
@@ -102,25 +103,8 @@ def frames_evidence(
     """
     if lane_dists is None:
         lane_dists = geometry.lane_distance_matrices(pairs, config.chamfer_prefilter_m, config.sentinel_distance_m)
-    protocols = [Protocol(p) for p in protocols]
     partial = [_matches(g, p, d, config) for (g, p), d in zip(pairs, lane_dists)]
-    tops: List[Dict[Protocol, Tuple]] = [dict() for _ in pairs]
-    for proto in protocols:
-        blocks, owners = [], []
-        for f, ((g, p), m) in enumerate(zip(pairs, partial)):
-            for b in frame_blocks(
-                proto, g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte,
-                p.lane_conf, m["lane_order"], m["lane_tp"], m["lane_match"], g.num_lanes,
-                p.te_conf, m["te_order"], m["te_tp"], m["te_match"], g.num_elements,
-                config.edge_confidence_threshold, config.tie_order,
-            ):
-                blocks.append(b)
-                owners.append(f)
-        scored = score_blocks(blocks, config.edge_confidence_threshold, config.tie_order)
-        for f in range(len(pairs)):
-            tops[f][proto] = {"ll": VertexAPs().as_tuple(), "lt": VertexAPs().as_tuple()}
-        for f, b, v in zip(owners, blocks, scored):
-            tops[f][proto][b.kind] = v.as_tuple()
+    tops = frames_top(pairs, partial, protocols, config)
     out = []
     for (g, p), m, top in zip(pairs, partial, tops):
         out.append(
@@ -129,22 +113,22 @@ def frames_evidence(
                 n_gt_lanes=g.num_lanes,
                 n_gt_te=g.num_elements,
                 lane_conf=p.lane_conf,
-                lane_tp=m["lane_tp"],
-                lane_match=m["lane_match"],
+                lane_tp=m.lane_tp,
+                lane_match=m.lane_match,
                 te_conf=p.te_conf,
                 te_attr=p.te_attr,
-                te_tp=m["te_tp"],
-                te_match=m["te_match"],
-                te_tp_attr=m["te_tp_attr"],
+                te_tp=m.te_tp,
+                te_match=m.te_match,
+                te_tp_attr=m.te_tp_attr,
                 gt_attr_counts=np.bincount(g.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64),
-                top={proto: (t["ll"], t["lt"]) for proto, t in top.items()},
-                te_overflow=m["te_overflow"],
+                top=top,
+                te_overflow=m.te_overflow,
             )
         )
     return out
 
 
-def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> Dict[str, object]:
+def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> FrameMatches:
     """Matching of one frame at every threshold, with the orders it used."""
     tie = config.tie_order
     lane_order = kit_order(pred.lane_conf, tie)
@@ -153,17 +137,17 @@ def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) 
     te_order = kit_order(pred.te_conf, tie)
     thr = config.te_iou_distance_threshold
     te_tp, te_match = greedy_match(te_dist, te_order, thr)
-    return {
-        "lane_order": lane_order,
-        "lane_tp": lane_tp,
-        "lane_match": lane_match,
-        "te_order": te_order,
-        "te_tp": te_tp,
-        "te_match": te_match,
+    return FrameMatches(
+        lane_order=lane_order,
+        lane_tp=lane_tp,
+        lane_match=lane_match,
+        te_order=te_order,
+        te_tp=te_tp,
+        te_match=te_match,
         # Per attribute: GT and predictions filtered alike, matched on their own.
-        "te_tp_attr": _attribute_matches(te_dist, gt.te_attr, pred.te_attr, pred.te_conf, thr, tie),
-        "te_overflow": int(geometry.float16_area_overflow(pred.te_boxes, pred.te_box_rank).sum()),
-    }
+        te_tp_attr=_attribute_matches(te_dist, gt.te_attr, pred.te_attr, pred.te_conf, thr, tie),
+        te_overflow=int(geometry.float16_area_overflow(pred.te_boxes, pred.te_box_rank).sum()),
+    )
 
 
 def _attribute_matches(te_dist, gt_attr, pred_attr, conf, threshold, tie) -> np.ndarray:
@@ -181,20 +165,10 @@ def _attribute_matches(te_dist, gt_attr, pred_attr, conf, threshold, tie) -> np.
     by_attr = np.argsort(pred_attr, kind="stable")
     bounds = np.flatnonzero(np.diff(pred_attr[by_attr])) + 1
     offsets = np.concatenate(([0], bounds, [P]))
-    if tie is TieOrder.KIT and np.diff(offsets).max() > 16:
+    if tie is TieOrder.KIT and np.diff(offsets).max() > KIT_INSERTION_SORT_MAX:
         local = kitsort.segmented_argsort(-conf[by_attr], offsets)
     else:
         keys = -conf[by_attr]
         local = np.lexsort((keys, np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))))
     tp, _ = greedy_match(masked, by_attr[local], threshold)
     return tp
-
-
-def combine_top(evidence: Sequence[FrameEvidence], protocol: Protocol) -> Tuple[VertexAPs, VertexAPs]:
-    """Sum the topology APs of many frames (order-independent)."""
-    ll, lt = VertexAPs(), VertexAPs()
-    for ev in evidence:
-        a, b = ev.top[protocol]
-        ll.add(VertexAPs(*a))
-        lt.add(VertexAPs(*b))
-    return ll, lt

@@ -18,6 +18,8 @@ from typing import List
 
 import numpy as np
 
+from ..constants import CHAMFER_PREFILTER_M, EGO_RELAXATION_FLOOR, EGO_RELAXATION_PER_M, SENTINEL_DISTANCE_M
+
 __all__ = ["ego_relaxation", "lane_distance_matrix", "lane_distance_matrices", "te_distance_matrix",
            "float16_area_overflow", "discrete_frechet"]
 
@@ -63,7 +65,7 @@ def ego_relaxation(xyz: np.ndarray, offsets: np.ndarray, rank: np.ndarray) -> np
             n32[half] = np.sqrt(sq[half].astype(np.float16)).astype(np.float64)
         norms[low] = n32
     ego = np.minimum.reduceat(norms, np.asarray(offsets[:-1]))
-    return np.maximum(0.5, 1.0 - 5e-3 * ego)
+    return np.maximum(EGO_RELAXATION_FLOOR, 1.0 - EGO_RELAXATION_PER_M * ego)
 
 
 def discrete_frechet(c: np.ndarray) -> np.ndarray:
@@ -117,7 +119,9 @@ def _pair_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
     return np.sqrt(total, out=total)
 
 
-def lane_distance_matrix(gt, pred, prefilter_m: float = 3.0, sentinel: float = 1024.0) -> np.ndarray:
+def lane_distance_matrix(
+    gt, pred, prefilter_m: float = CHAMFER_PREFILTER_M, sentinel: float = SENTINEL_DISTANCE_M
+) -> np.ndarray:
     """Relaxed Fréchet distances of every GT lane of a frame to every predicted lane.
 
     Parameters
@@ -134,7 +138,9 @@ def lane_distance_matrix(gt, pred, prefilter_m: float = 3.0, sentinel: float = 1
     return lane_distance_matrices([(gt, pred)], prefilter_m, sentinel)[0]
 
 
-def lane_distance_matrices(pairs, prefilter_m: float = 3.0, sentinel: float = 1024.0) -> List[np.ndarray]:
+def lane_distance_matrices(
+    pairs, prefilter_m: float = CHAMFER_PREFILTER_M, sentinel: float = SENTINEL_DISTANCE_M
+) -> List[np.ndarray]:
     """:func:`lane_distance_matrix` of many frames, batching the pairs of all frames.
 
     Parameters
@@ -337,7 +343,7 @@ def te_distance_matrix(
     """
     G, P = len(gt_boxes), len(pred_boxes)
     if G == 0 or P == 0:
-        return np.ones((G, P), dtype=np.float64) * 1024.0
+        return np.full((G, P), SENTINEL_DISTANCE_M, dtype=np.float64)
     if (np.asarray(gt_rank) == 1).all() and (np.asarray(pred_rank) == 1).all():
         return _te_distance_float32(gt_boxes, pred_boxes)
     gr = np.broadcast_to(np.asarray(gt_rank, np.int64)[:, None], (G, P))

@@ -17,24 +17,16 @@ Three implementations live here:
 
 from __future__ import annotations
 
-import enum
 from typing import List, Sequence, Tuple
 
 import numpy as np
 
+from ..constants import KIT_INSERTION_SORT_MAX, TieOrder
+
 __all__ = ["TieOrder", "argsort", "segmented_argsort", "reference_argsort", "count_tied"]
 
 #: numpy stops partitioning a range of at most this many entries + 1.
-_SMALL = 15
-
-
-class TieOrder(str, enum.Enum):
-    """How entries with equal sort keys are ordered."""
-
-    #: numpy 1.2x ``argsort(kind="quicksort")``, as in the official kit.
-    KIT = "kit"
-    #: Ties kept in input order (a stable sort).
-    STABLE = "stable"
+_SMALL = KIT_INSERTION_SORT_MAX - 1
 
 
 def _numpy_is_kit() -> bool:
@@ -133,8 +125,8 @@ def _reference_heapsort(v: Sequence[float], t: List[int], pl: int, pr: int) -> N
                 break
         a[i] = tmp
 
-    for l in range(m // 2, 0, -1):
-        sift(a[l], l, m)
+    for start in range(m // 2, 0, -1):
+        sift(a[start], start, m)
     while m > 1:
         tmp = a[m]
         a[m] = a[1]
@@ -260,7 +252,7 @@ def _cond_swap(k: np.ndarray, t: np.ndarray, a: np.ndarray, b: np.ndarray) -> No
 
 
 def _partition_level(k, t, lo, hi, depth):
-    """One Hoare partition of every range ``[lo, hi]`` (all larger than 16)."""
+    """One Hoare partition of every range ``[lo, hi]`` (all larger than ``KIT_INSERTION_SORT_MAX``)."""
     empty = np.zeros(0, np.int64)
     if len(lo) == 0:
         return empty, empty, empty, np.zeros(0, bool)

@@ -11,17 +11,31 @@ It is far too slow for real use: tests compare the engine against it.
 from __future__ import annotations
 
 import math
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import NUM_ATTRIBUTES, EvalConfig, Protocol
+from ..config import EvalConfig
+from ..constants import (
+    EGO_RELAXATION_FLOOR,
+    EGO_RELAXATION_PER_M,
+    FLOAT32_EPS,
+    NUM_ATTRIBUTES,
+    NUM_CONFIDENCE_CUTS,
+    NUM_RECALL_LEVELS,
+    RECALL_LEVELS,
+    WEAK_FALSE_EDGE,
+    Metric,
+    Protocol,
+    TieOrder,
+)
 from ..frames.frame import Frame
-from ..metrics.kitsort import TieOrder, reference_argsort
+from ..metrics.kitsort import reference_argsort
+from ..metrics.ols import ols
 
 __all__ = ["reference_scores", "frechet", "chamfer", "iou_distance"]
 
-EPS32 = np.float32(np.finfo(np.float32).eps)
+EPS32 = np.float32(FLOAT32_EPS)
 
 
 def _argsort_desc(values: Sequence[float], tie_order: TieOrder) -> List[int]:
@@ -96,7 +110,7 @@ def _relaxation(points: np.ndarray) -> float:
             sq = np.float32(np.float32(np.float32(x * x) + np.float32(y * y)) + np.float32(z * z))
             norms.append(float(np.sqrt(sq.astype(points.dtype))))
         ego = min(norms)
-    return max(0.5, 1.0 - 5e-3 * ego)
+    return max(EGO_RELAXATION_FLOOR, 1.0 - EGO_RELAXATION_PER_M * ego)
 
 
 def _tpfp(dist: List[List[float]], conf: List[float], threshold: float, tie: TieOrder):
@@ -130,12 +144,12 @@ def _ap(conf: List[float], tp: List[int], n_gt: int, tie: TieOrder) -> np.float3
         recalls.append(np.float32(tps / np.float32(max(n_gt, float(EPS32)))))
         precisions.append(np.float32(tps / max(np.float32(tps + fps), EPS32)))
     ap = np.float32(0)
-    for s in np.arange(0, 1 + 1e-3, 0.1):
+    for s in RECALL_LEVELS:
         level = np.float32(s)  # numpy < 2 compared the float32 recalls in float32
         ok = [p for r, p in zip(recalls, precisions) if r >= level]
         if ok:
             ap = np.float32(ap + max(ok))
-    return np.float32(ap / np.float32(11))
+    return np.float32(ap / np.float32(NUM_RECALL_LEVELS))
 
 
 def _vertex_ap(gt_nb: List[int], scores: List[float], threshold: float, tie: TieOrder) -> Tuple[float, bool]:
@@ -184,7 +198,7 @@ def _cuts(conf: List[float], tp: List[int], n_gt: int, tie: TieOrder) -> List[fl
 
 
 def reference_scores(
-    gts: Sequence[Frame], preds: Sequence[Frame], config: EvalConfig = EvalConfig()
+    gts: Sequence[Frame], preds: Sequence[Frame], config: Optional[EvalConfig] = None
 ) -> Dict[str, float]:
     """The five numbers, computed the slow way.
 
@@ -192,12 +206,15 @@ def reference_scores(
     ----------
     gts, preds : sequence of Frame
         Ground truth and predictions, paired by position, in evaluation order.
-    config : EvalConfig
+    config : EvalConfig, optional
+        Default: ``EvalConfig()``.
 
     Returns
     -------
     dict of str to float
     """
+    if config is None:
+        config = EvalConfig()
     tie = config.tie_order
     lane_d, te_d = [], []
     for g, p in zip(gts, preds):
@@ -246,7 +263,7 @@ def reference_scores(
                 for f, p in enumerate(preds)}
 
     v10 = config.protocol is Protocol.V1_0
-    cuts = range(10) if v10 else [None]
+    cuts = range(NUM_CONFIDENCE_CUTS) if v10 else [None]
     ll_vals: List[float] = []
     lt_vals: List[float] = []
     flags = {"ll": False, "lt": False}
@@ -278,7 +295,7 @@ def reference_scores(
                             elif v10:
                                 S[i, j] = 1 - gmat[i, j]
                             else:
-                                S[i, j] = (1 - gmat[i, j]) * (0.5 + float(EPS32))
+                                S[i, j] = (1 - gmat[i, j]) * WEAK_FALSE_EDGE
                     got, nt = _graph_aps(gmat.astype(bool), S, config.edge_confidence_threshold, tie)
                     vals += got
                     flags[kind] |= nt
@@ -290,8 +307,13 @@ def reference_scores(
         return m if nontrivial else float(np.float32(m))
 
     top_ll, top_lt = mean(ll_vals, flags["ll"]), mean(lt_vals, flags["lt"])
-    ols = float(np.mean([det_l, det_t, math.sqrt(top_ll), math.sqrt(top_lt)]))
-    return {"DET_l": det_l, "DET_t": det_t, "TOP_ll": top_ll, "TOP_lt": top_lt, "OLS": ols}
+    return {
+        Metric.DET_L.value: det_l,
+        Metric.DET_T.value: det_t,
+        Metric.TOP_LL.value: top_ll,
+        Metric.TOP_LT.value: top_lt,
+        Metric.OLS.value: ols(det_l, det_t, top_ll, top_lt),
+    }
 
 
 _DTYPES = {0: np.float16, 1: np.float32, 2: np.float64}

@@ -1,30 +1,106 @@
-"""Per-frame topology evidence: per-vertex average precisions of one frame.
+"""TOP_ll and TOP_lt: topology scores, and the one place where the protocols differ.
 
-For a GT adjacency ``A (R, C)`` and a scored matrix ``S (R, C)`` built from the
-matched predictions, every row (and, in a second call on the transposes, every
-column) gets an average precision over the entries of ``S`` strictly above the
-edge-confidence threshold, ranked by descending score. The protocols differ
-only in which matches build ``S`` and how unmatched entries are filled; both
-are in :func:`frame_blocks`; :func:`score_blocks` scores the blocks of many
-frames in one vectorised pass.
+TOP_ll scores the lane-lane adjacency, TOP_lt the lane-traffic-element
+adjacency. For a GT adjacency ``A (R, C)`` and a scored matrix ``S (R, C)``
+built from the matched predictions (``matching.py``: the matches DET uses),
+every row and every column of ``S`` gets an average precision over its entries
+strictly above the edge-confidence threshold, ranked by descending score.
+TOP is the mean of all these per-vertex APs over every frame, lane threshold
+and (v1.0) confidence cut (``docs/metrics.md``).
+
+The pipeline in this module:
+
+* :func:`frame_blocks` builds, for one frame, every distinct ``S`` the kit
+  scores (one :class:`Block` per term);
+* :func:`score_blocks` / :func:`vertex_aps` score the blocks of many frames in
+  one vectorised pass;
+* :func:`frames_top` runs both on a batch of frames for each protocol asked
+  (the per-frame evidence keeps the sums);
+* :func:`top_scores` turns the sums of all frames into TOP_ll and TOP_lt.
+
+How the protocols differ (:data:`RULES`, used by :func:`frame_blocks`, and
+:func:`top_scores`):
+
+* **v1.1** scores one ``S`` per lane threshold. An entry between vertices
+  that are not both matched scores ``(1 - A) * (0.5 + eps)``
+  (:data:`~olv2bench.constants.WEAK_FALSE_EDGE`): a false edge just above the
+  threshold, so a missed GT vertex costs precision as well as recall.
+* **v1.0** scores ten ``S`` per lane threshold, one per confidence cut (the
+  recall percentiles 10, 20, ..., 100 of the frame's predictions, see
+  :func:`confidence_cuts`): only matched predictions at or above the cut keep
+  their vertices. An entry between vertices that are not both kept scores
+  ``1 - A``: missed GT edges score 0 (never predicted), absent ones 1 (a
+  strong false edge).
+* Where no frame has GT topology of a kind, the v1.0 kit crashes; both
+  protocols score that term 0 here (with a warning).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Dict, List, Sequence, Tuple
+from typing import TYPE_CHECKING, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import Protocol
+from ..constants import FLOAT32_EPS, KIT_INSERTION_SORT_MAX, NUM_CONFIDENCE_CUTS, WEAK_FALSE_EDGE, Protocol, TieOrder
 from . import kitsort
-from .kitsort import TieOrder
 
-__all__ = ["VertexAPs", "Block", "vertex_aps", "confidence_cuts", "frame_blocks", "score_blocks"]
+if TYPE_CHECKING:  # pragma: no cover
+    from ..config import EvalConfig
+    from ..frames.frame import Frame
+    from .evidence import FrameEvidence
+    from .matching import FrameMatches
 
-_EPS32 = float(np.finfo(np.float32).eps)
-#: Weak false edge of protocol v1.1: ``0.5 + float32 eps`` (computed in float64).
-WEAK_FILL = 0.5 + _EPS32
+__all__ = [
+    "RULES",
+    "ProtocolRules",
+    "VertexAPs",
+    "Block",
+    "vertex_aps",
+    "confidence_cuts",
+    "frame_blocks",
+    "score_blocks",
+    "frames_top",
+    "TopScores",
+    "top_scores",
+    "top_mean",
+    "combine_top",
+    "FrameTop",
+]
+
+#: Weak false edge of protocol v1.1 (kept under its former name).
+WEAK_FILL = WEAK_FALSE_EDGE
+
+
+@dataclasses.dataclass(frozen=True)
+class ProtocolRules:
+    """What a TOP protocol does differently.
+
+    Attributes
+    ----------
+    confidence_cuts : bool
+        Score one matrix per confidence cut (v1.0) instead of one per lane
+        threshold (v1.1).
+    unmatched_scale : float
+        Entries between vertices that are not both matched (or kept) score
+        ``(1 - A) * unmatched_scale``.
+    crashes_without_gt_topology : bool
+        The official kit of this protocol crashes where no frame has GT
+        topology of a kind (we score 0 and warn).
+    """
+
+    confidence_cuts: bool
+    unmatched_scale: float
+    crashes_without_gt_topology: bool
+
+
+#: The rules of each protocol: the whole difference between v1.0 and v1.1.
+RULES: Dict[Protocol, ProtocolRules] = {
+    Protocol.V1_0: ProtocolRules(confidence_cuts=True, unmatched_scale=1.0, crashes_without_gt_topology=True),
+    Protocol.V1_1: ProtocolRules(confidence_cuts=False, unmatched_scale=WEAK_FALSE_EDGE,
+                                 crashes_without_gt_topology=False),
+}
 
 
 class VertexAPs:
@@ -117,7 +193,7 @@ def vertex_aps(
         if tie_order is TieOrder.KIT:
             mixed[r[(tie & ~gt[r]).any(axis=1)]] = True
     if tie_order is TieOrder.KIT:
-        mixed &= n_pred > 16  # up to 16 entries numpy's sort is an insertion sort: stable
+        mixed &= n_pred > KIT_INSERTION_SORT_MAX  # up to that, numpy's sort is an insertion sort: stable
         if mixed.any():
             _kit_ranks(k, rr, cc, np.flatnonzero(mixed), scores, pred)
     # i-th relevant entry of its row, in rank order.
@@ -181,7 +257,7 @@ def confidence_cuts(conf: np.ndarray, order: np.ndarray, tp: np.ndarray, n_gt: i
     """
     sorted_conf = conf[order]
     tps = np.cumsum(tp[order].astype(np.float32), dtype=np.float32)
-    recall = tps / np.float32(max(n_gt, _EPS32))
+    recall = tps / np.float32(max(n_gt, FLOAT32_EPS))
     taken = recall[_closest_observation_index(len(recall))]
     # Recall never decreases: the last position holding a value is found by bisection.
     last = np.searchsorted(recall, taken, side="right") - 1
@@ -235,11 +311,11 @@ def frame_blocks(
     lcte_on = 0 not in gt_lcte.shape
     if not (lclc_on or lcte_on):
         return blocks
-    weak = protocol is Protocol.V1_1
+    rules = RULES[Protocol(protocol)]
     n_t = len(lane_tp)
     lane_side = [_gt_side(n_gt_lanes, lane_tp[t], lane_match[t], lane_conf) for t in range(n_t)]
     te_pred, te_confs = _gt_side(n_gt_te, te_tp, te_match, te_conf)
-    if weak:
+    if not rules.confidence_cuts:
         lane_masks = [[lane_side[t][0] >= 0] for t in range(n_t)]
         te_masks = [te_pred >= 0]
     else:
@@ -250,19 +326,19 @@ def frame_blocks(
                 cuts = confidence_cuts(lane_conf, lane_order, lane_tp[t], n_gt_lanes)
                 lane_masks.append([lane_side[t][1] >= c for c in cuts])
             else:
-                lane_masks.append([np.zeros(n_gt_lanes, bool)] * 10)
+                lane_masks.append([np.zeros(n_gt_lanes, bool)] * NUM_CONFIDENCE_CUTS)
         if len(te_conf):
             te_masks = [te_confs >= c for c in confidence_cuts(te_conf, te_order, te_tp, n_gt_te)]
         else:
-            te_masks = [np.zeros(n_gt_te, bool)] * 10
+            te_masks = [np.zeros(n_gt_te, bool)] * NUM_CONFIDENCE_CUTS
     # The combinations the kit visits: (threshold, lane mask, element mask).
     combos = [(t, lane_masks[t][r], te_masks[r]) for r in range(len(te_masks)) for t in range(n_t)]
     if lclc_on:
         remapped = [_remap(pred_lclc, lane_side[t][0], lane_side[t][0]) for t in range(n_t)]
-        blocks.append(_block("ll", gt_lclc, remapped, [(t, m, m) for t, m, _ in combos], weak))
+        blocks.append(_block("ll", gt_lclc, remapped, [(t, m, m) for t, m, _ in combos], rules))
     if lcte_on:
         remapped = [_remap(pred_lcte, lane_side[t][0], te_pred) for t in range(n_t)]
-        blocks.append(_block("lt", gt_lcte, remapped, combos, weak))
+        blocks.append(_block("lt", gt_lcte, remapped, combos, rules))
     return blocks
 
 
@@ -292,7 +368,7 @@ class Block:
         self.kind, self.gt, self.scores, self.counts = kind, gt, scores, counts
 
 
-def _block(kind: str, gt: np.ndarray, remapped, combos, weak) -> Block:
+def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules) -> Block:
     distinct: Dict[Tuple[int, bytes, bytes], int] = {}
     mult: List[int] = []
     picks: List[Tuple[int, np.ndarray, np.ndarray]] = []
@@ -307,7 +383,8 @@ def _block(kind: str, gt: np.ndarray, remapped, combos, weak) -> Block:
             mult[k] += 1
     R, C = gt.shape
     n = len(picks)
-    fill = (1.0 - gt) * WEAK_FILL if weak else 1.0 - gt
+    # Entries between vertices that are not both matched: the protocol's rule.
+    fill = (1.0 - gt) * rules.unmatched_scale
     rows = np.stack([p[1] for p in picks])  # (n, R)
     cols = np.stack([p[2] for p in picks])  # (n, C)
     source = np.stack([remapped[p[0]] for p in picks])  # (n, R, C)
@@ -345,3 +422,115 @@ def score_blocks(blocks: Sequence[Block], threshold: float, tie_order: TieOrder)
         out.append(v)
         lo += n
     return out
+
+
+#: One frame's TOP evidence under one protocol: ``(TOP_ll APs, TOP_lt APs)``,
+#: each as ``(sum, count, nontrivial)`` (see :class:`VertexAPs`).
+FrameTop = Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]
+
+
+def frames_top(
+    pairs: Sequence[Tuple["Frame", "Frame"]],
+    matches: Sequence["FrameMatches"],
+    protocols: Sequence[Protocol],
+    config: "EvalConfig",
+) -> List[Dict[Protocol, FrameTop]]:
+    """The TOP evidence of a batch of frames under each protocol.
+
+    Only this step depends on the protocol: the matches (and everything DET
+    needs) are computed once for all protocols.
+
+    Parameters
+    ----------
+    pairs : sequence of (Frame, Frame)
+        Validated GT and predicted frames.
+    matches : sequence of FrameMatches
+        Their matches (same order).
+    protocols : sequence of Protocol
+    config : EvalConfig
+
+    Returns
+    -------
+    list of dict of Protocol to FrameTop
+        One per frame.
+    """
+    tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in pairs]
+    empty = VertexAPs().as_tuple()
+    for proto in [Protocol(p) for p in protocols]:
+        blocks, owners = [], []
+        for f, ((g, p), m) in enumerate(zip(pairs, matches)):
+            for b in frame_blocks(
+                proto, g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte,
+                p.lane_conf, m.lane_order, m.lane_tp, m.lane_match, g.num_lanes,
+                p.te_conf, m.te_order, m.te_tp, m.te_match, g.num_elements,
+                config.edge_confidence_threshold, config.tie_order,
+            ):
+                blocks.append(b)
+                owners.append(f)
+        scored = score_blocks(blocks, config.edge_confidence_threshold, config.tie_order)
+        terms: List[Dict[str, Tuple[float, int, bool]]] = [{"ll": empty, "lt": empty} for _ in pairs]
+        for f, b, v in zip(owners, blocks, scored):
+            terms[f][b.kind] = v.as_tuple()
+        for f, t in enumerate(terms):
+            tops[f][proto] = (t["ll"], t["lt"])
+    return tops
+
+
+def combine_top(evidence: Sequence["FrameEvidence"], protocol: Protocol) -> Tuple[VertexAPs, VertexAPs]:
+    """Sum the topology APs of many frames (order-independent)."""
+    ll, lt = VertexAPs(), VertexAPs()
+    for ev in evidence:
+        a, b = ev.top[protocol]
+        ll.add(VertexAPs(*a))
+        lt.add(VertexAPs(*b))
+    return ll, lt
+
+
+def top_mean(total: float, count: int, nontrivial: bool) -> float:
+    """The kit's mean of per-vertex APs (0 where there is none).
+
+    Where every AP was one of the kit's float32 constants (0 or 1), its mean
+    is a float32 too; otherwise a float64.
+    """
+    if count == 0:
+        return 0.0
+    if nontrivial:
+        return total / count
+    return float(np.float32(total / count))
+
+
+@dataclasses.dataclass(frozen=True)
+class TopScores:
+    """TOP_ll and TOP_lt of a set of frames under one protocol.
+
+    Attributes
+    ----------
+    top_ll, top_lt : float
+    ll_vertices, lt_vertices : int
+        How many per-vertex APs each mean averages.
+    warning : str or None
+        Set where a term has no GT topology at all (it scores 0).
+    """
+
+    top_ll: float
+    top_lt: float
+    ll_vertices: int
+    lt_vertices: int
+    warning: Optional[str] = None
+
+
+def top_scores(evidence: Sequence["FrameEvidence"], protocol: Protocol) -> TopScores:
+    """TOP_ll and TOP_lt over per-frame evidence (any order)."""
+    protocol = Protocol(protocol)
+    ll, lt = combine_top(evidence, protocol)
+    warning = None
+    if ll.count == 0 or lt.count == 0:
+        missing = " and ".join(name for name, v in (("TOP_ll", ll), ("TOP_lt", lt)) if v.count == 0)
+        if RULES[protocol].crashes_without_gt_topology:
+            warning = (
+                f"{missing}: no frame has GT topology of that kind; the official {protocol.value} kit "
+                "crashes here ('need at least one array to concatenate'); scored 0 as v1.1 does"
+            )
+        else:
+            warning = f"{missing}: no frame has GT topology of that kind; scored 0"
+    return TopScores(top_mean(*ll.as_tuple()), top_mean(*lt.as_tuple()), ll.count, lt.count, warning)

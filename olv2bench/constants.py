@@ -1,0 +1,127 @@
+"""Every fixed name and number of the benchmark, in one place.
+
+The enumerations (:class:`Metric`, :class:`Protocol`, :class:`TieOrder`) and
+the numbers the official kit hard-codes live here; :class:`~olv2bench.config.EvalConfig`
+takes its defaults from them. The semantics behind each number are described
+in ``docs/metrics.md``.
+
+This module imports nothing from the package (only numpy), so every layer may
+use it.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Tuple
+
+import numpy as np
+
+__all__ = [
+    "Metric",
+    "Protocol",
+    "TieOrder",
+    "METRIC_NAMES",
+    "FLOAT32_EPS",
+    "RECALL_LEVELS",
+    "NUM_RECALL_LEVELS",
+    "NUM_CONFIDENCE_CUTS",
+    "LANE_THRESHOLDS_M",
+    "TE_IOU_DISTANCE_THRESHOLD",
+    "EDGE_CONFIDENCE_THRESHOLD",
+    "CHAMFER_PREFILTER_M",
+    "EGO_RELAXATION_FLOOR",
+    "EGO_RELAXATION_PER_M",
+    "SENTINEL_DISTANCE_M",
+    "WEAK_FALSE_EDGE",
+    "ATTRIBUTE_NAMES",
+    "NUM_ATTRIBUTES",
+    "KIT_INSERTION_SORT_MAX",
+]
+
+
+class Metric(str, enum.Enum):
+    """The five numbers of the OpenLane-V2 Score."""
+
+    DET_L = "DET_l"
+    DET_T = "DET_t"
+    TOP_LL = "TOP_ll"
+    TOP_LT = "TOP_lt"
+    OLS = "OLS"
+
+
+#: The five metric names, in the order results list them.
+METRIC_NAMES: Tuple[str, ...] = tuple(m.value for m in Metric)
+
+
+class Protocol(str, enum.Enum):
+    """The official kit's TOP protocol versions (they differ only in TOP; see ``metrics/top.py``)."""
+
+    #: Kit before November 2023 (SMERF and the papers built on it).
+    V1_0 = "v1.0"
+    #: The current protocol (the centerline task of kit v2.1).
+    V1_1 = "v1.1"
+
+
+class TieOrder(str, enum.Enum):
+    """How entries with equal sort keys are ordered."""
+
+    #: numpy 1.2x ``argsort(kind="quicksort")``, as in the official kit.
+    KIT = "kit"
+    #: Ties kept in input order (a stable sort).
+    STABLE = "stable"
+
+
+#: float32 machine epsilon (a Python float; exactly representable in float32).
+#: The kit guards its recall and precision divisions with it, and v1.1 adds it
+#: to the weak false-edge score.
+FLOAT32_EPS: float = float(np.finfo(np.float32).eps)
+
+#: The 11 recall levels 0, 0.1, ..., 1 of the interpolated AP, as the kit makes
+#: them (``arange`` in float64; AP compares them with recalls in float32).
+RECALL_LEVELS: np.ndarray = np.arange(0, 1 + 1e-3, 0.1)
+RECALL_LEVELS.setflags(write=False)
+NUM_RECALL_LEVELS: int = len(RECALL_LEVELS)
+
+#: Confidence cuts (recall percentiles 10, 20, ..., 100) of the v1.0 TOP protocol.
+NUM_CONFIDENCE_CUTS: int = 10
+
+#: Relaxed Fréchet thresholds of DET_l, in metres.
+LANE_THRESHOLDS_M: Tuple[float, ...] = (1.0, 2.0, 3.0)
+#: Traffic elements match where ``1 - IoU`` is below this.
+TE_IOU_DISTANCE_THRESHOLD: float = 0.75
+#: Topology entries count as predicted where strictly above this (also the
+#: default cut of the Parquet writers: no other entry can change TOP).
+EDGE_CONFIDENCE_THRESHOLD: float = 0.5
+#: The lane relaxation factor is ``max(EGO_RELAXATION_FLOOR, 1 - EGO_RELAXATION_PER_M * e)``,
+#: ``e`` the GT lane's smallest distance from the ego vehicle, in metres.
+EGO_RELAXATION_FLOOR: float = 0.5
+EGO_RELAXATION_PER_M: float = 5e-3
+#: Lane pairs whose relaxed Chamfer distance is not below this keep the sentinel.
+CHAMFER_PREFILTER_M: float = 3.0
+#: Distance stored for pairs too far apart (or absent) to match.
+SENTINEL_DISTANCE_M: float = 1024.0
+#: Score of a GT-absent entry between two unmatched vertices under v1.1:
+#: ``(1 - gt) * (0.5 + eps)``, computed in float64.
+WEAK_FALSE_EDGE: float = 0.5 + FLOAT32_EPS
+
+#: Traffic-element attribute names, by their integer code.
+ATTRIBUTE_NAMES: Tuple[str, ...] = (
+    "unknown",
+    "red",
+    "green",
+    "yellow",
+    "go_straight",
+    "turn_left",
+    "turn_right",
+    "no_left_turn",
+    "no_right_turn",
+    "u_turn",
+    "no_u_turn",
+    "slight_left",
+    "slight_right",
+)
+NUM_ATTRIBUTES: int = len(ATTRIBUTE_NAMES)
+
+#: numpy's introsort (the kit's ``argsort``) insertion-sorts ranges of at most
+#: this many entries, so ties among at most this many entries keep input order.
+KIT_INSERTION_SORT_MAX: int = 16

@@ -1,0 +1,45 @@
+"""OLS, the OpenLane-V2 Score: the one formula every caller uses.
+
+``OLS = (DET_l + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 4`` (``docs/metrics.md``),
+summed left to right in float64 — the order of numpy's ``mean`` over the four
+values, so a scalar and an array of resamples give the same bits.
+"""
+
+from __future__ import annotations
+
+from typing import TypeVar, Union, overload
+
+import numpy as np
+
+__all__ = ["ols"]
+
+_A = TypeVar("_A", bound=np.ndarray)
+
+
+@overload
+def ols(det_l: float, det_t: float, top_ll: float, top_lt: float) -> float: ...
+
+
+@overload
+def ols(det_l: _A, det_t: _A, top_ll: _A, top_lt: _A) -> _A: ...
+
+
+def ols(det_l, det_t, top_ll, top_lt):  # type: ignore[no-untyped-def]
+    """The OpenLane-V2 Score from its four parts.
+
+    Parameters
+    ----------
+    det_l, det_t, top_ll, top_lt : float or numpy.ndarray of float64, shape (B,)
+        The four metrics (scalars, or one value per bootstrap resample).
+
+    Returns
+    -------
+    float or numpy.ndarray of float64, shape (B,)
+        A Python float when every part is a scalar.
+    """
+    value: Union[float, np.ndarray] = (
+        np.float64(det_l) + np.float64(det_t) + np.sqrt(np.float64(top_ll)) + np.sqrt(np.float64(top_lt))
+    ) / 4.0
+    if np.ndim(value) == 0:
+        return float(value)
+    return value
