@@ -11,7 +11,7 @@ tensors included); torch is never imported.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -131,6 +131,19 @@ class Frame:
     @property
     def num_elements(self) -> int:
         return len(self.te_attr)
+
+    @property
+    def confidences(self) -> Tuple[np.ndarray, np.ndarray]:
+        """``(lane_conf, te_conf)`` of a prediction frame, shapes ``(L,)`` and ``(T,)``.
+
+        Raises
+        ------
+        ValueError
+            On a ground-truth frame (it has no confidences).
+        """
+        if self.lane_conf is None or self.te_conf is None:
+            raise ValueError(f"frame {'/'.join(self.token)} is ground truth: it has no confidences")
+        return self.lane_conf, self.te_conf
 
 
 def as_token(token: Any, *, source: Optional[str] = None) -> Token:
@@ -289,7 +302,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
                 te_conf.append(_scalar(inst["confidence"], field + ".confidence"))
 
         if predictions:
-            seen = {}
+            seen: Dict[Any, str] = {}
             for kind, ids in (("lane_centerline", lane_ids), ("traffic_element", te_ids)):
                 for i, ident in enumerate(ids):
                     key = _hashable(ident)

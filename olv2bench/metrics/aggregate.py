@@ -60,7 +60,7 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
 
     det_l_value, lane_aps = det_l(lane_conf, lane_tp, n_gt_lanes, tie)
     det_t_value, attr_aps = det_t(te_conf, te_attr, te_tp_attr, gt_attr, tie)
-    attribute_ap = {}
+    attribute_ap: Dict[str, Dict[str, object]] = {}
     for a in range(NUM_ATTRIBUTES):
         n_pred = int((te_attr == a).sum())
         attribute_ap[ATTRIBUTE_NAMES[a]] = {

@@ -107,15 +107,16 @@ def frames_evidence(
     tops = frames_top(pairs, partial, protocols, config)
     out = []
     for (g, p), m, top in zip(pairs, partial, tops):
+        lane_conf, te_conf = p.confidences
         out.append(
             FrameEvidence(
                 token=g.token,
                 n_gt_lanes=g.num_lanes,
                 n_gt_te=g.num_elements,
-                lane_conf=p.lane_conf,
+                lane_conf=lane_conf,
                 lane_tp=m.lane_tp,
                 lane_match=m.lane_match,
-                te_conf=p.te_conf,
+                te_conf=te_conf,
                 te_attr=p.te_attr,
                 te_tp=m.te_tp,
                 te_match=m.te_match,
@@ -131,10 +132,11 @@ def frames_evidence(
 def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> FrameMatches:
     """Matching of one frame at every threshold, with the orders it used."""
     tie = config.tie_order
-    lane_order = kit_order(pred.lane_conf, tie)
+    lane_conf, te_conf = pred.confidences
+    lane_order = kit_order(lane_conf, tie)
     lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
     te_dist = geometry.te_distance_matrix(gt.te_boxes, gt.te_box_rank, pred.te_boxes, pred.te_box_rank)
-    te_order = kit_order(pred.te_conf, tie)
+    te_order = kit_order(te_conf, tie)
     thr = config.te_iou_distance_threshold
     te_tp, te_match = greedy_match(te_dist, te_order, thr)
     return FrameMatches(
@@ -145,7 +147,7 @@ def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) 
         te_tp=te_tp,
         te_match=te_match,
         # Per attribute: GT and predictions filtered alike, matched on their own.
-        te_tp_attr=_attribute_matches(te_dist, gt.te_attr, pred.te_attr, pred.te_conf, thr, tie),
+        te_tp_attr=_attribute_matches(te_dist, gt.te_attr, pred.te_attr, te_conf, thr, tie),
         te_overflow=int(geometry.float16_area_overflow(pred.te_boxes, pred.te_box_rank).sum()),
     )
 

@@ -111,11 +111,12 @@ def _pair_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
 
     Summed in scipy's ``cdist`` order, ``sqrt((dx^2 + dy^2) + dz^2)``.
     """
-    total = None
-    for k in range(3):
+    total = pred[:, :, 0][:, :, None] - gt[:, :, 0][:, None, :]
+    total *= total
+    for k in (1, 2):
         d = pred[:, :, k][:, :, None] - gt[:, :, k][:, None, :]
         d *= d
-        total = d if total is None else np.add(total, d, out=total)
+        np.add(total, d, out=total)
     return np.sqrt(total, out=total)
 
 
@@ -180,13 +181,11 @@ def lane_distance_matrices(
         gs, ge, ps, pe = g_base[f], g_base[f + 1], p_base[f], p_base[f + 1]
         # Both curves' first points are coupled, and so are their last points:
         # either distance is a lower bound of the Fréchet distance.
-        bound2 = None
+        ends = []
         for gp, pp in ((g_first[gs:ge], p_first[ps:pe]), (g_last[gs:ge], p_last[ps:pe])):
-            d2 = None
-            for k in range(3):
-                dk = gp[:, k][:, None] - pp[:, k][None, :]
-                d2 = dk * dk if d2 is None else d2 + dk * dk
-            bound2 = d2 if bound2 is None else np.maximum(bound2, d2)
+            d0, d1, d2 = (gp[:, k][:, None] - pp[:, k][None, :] for k in range(3))
+            ends.append((d0 * d0 + d1 * d1) + d2 * d2)
+        bound2 = np.maximum(ends[0], ends[1])
         r = r_all[gs:ge]
         gi, pi = np.nonzero((r * r)[:, None] * bound2 < limit * limit)
         cand_f.append(np.full(gi.size, f))

@@ -24,7 +24,7 @@ def ols(det_l: float, det_t: float, top_ll: float, top_lt: float) -> float: ...
 def ols(det_l: _A, det_t: _A, top_ll: _A, top_lt: _A) -> _A: ...
 
 
-def ols(det_l, det_t, top_ll, top_lt):  # type: ignore[no-untyped-def]
+def ols(det_l, det_t, top_ll, top_lt):
     """The OpenLane-V2 Score from its four parts.
 
     Parameters

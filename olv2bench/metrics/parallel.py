@@ -68,7 +68,7 @@ def evidence_for_pairs(
         finally:
             _FORKED = None
     else:
-        ctx = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        spawn = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
             parts = list(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols) for lo, hi in bounds]))
     return [ev for part in parts for ev in part]

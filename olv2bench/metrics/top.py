@@ -281,8 +281,8 @@ def frame_blocks(
     pred_lcte: np.ndarray,
     lane_conf: np.ndarray,
     lane_order: np.ndarray,
-    lane_tp: Sequence[np.ndarray],
-    lane_match: Sequence[np.ndarray],
+    lane_tp: np.ndarray,
+    lane_match: np.ndarray,
     n_gt_lanes: int,
     te_conf: np.ndarray,
     te_order: np.ndarray,
@@ -459,10 +459,11 @@ def frames_top(
     for proto in [Protocol(p) for p in protocols]:
         blocks, owners = [], []
         for f, ((g, p), m) in enumerate(zip(pairs, matches)):
+            lane_conf, te_conf = p.confidences
             for b in frame_blocks(
                 proto, g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte,
-                p.lane_conf, m.lane_order, m.lane_tp, m.lane_match, g.num_lanes,
-                p.te_conf, m.te_order, m.te_tp, m.te_match, g.num_elements,
+                lane_conf, m.lane_order, m.lane_tp, m.lane_match, g.num_lanes,
+                te_conf, m.te_order, m.te_tp, m.te_match, g.num_elements,
                 config.edge_confidence_threshold, config.tie_order,
             ):
                 blocks.append(b)

@@ -237,9 +237,9 @@ def reference_scores(
     for t in config.lane_thresholds_m:
         confs, tps, n_gt = [], [], 0
         for f, (g, p) in enumerate(zip(gts, preds)):
-            tp, m = _tpfp(lane_d[f], list(p.lane_conf), t, tie)
+            tp, m = _tpfp(lane_d[f], list(p.confidences[0]), t, tie)
             lane_match[(f, t)] = (tp, m)
-            confs += list(p.lane_conf)
+            confs += list(p.confidences[0])
             tps += tp
             n_gt += g.num_lanes
         lane_aps.append(_ap(confs, tps, n_gt, tie))
@@ -252,18 +252,18 @@ def reference_scores(
             gi = [i for i in range(g.num_elements) if g.te_attr[i] == a]
             pi = [i for i in range(p.num_elements) if p.te_attr[i] == a]
             sub = [[te_d[f][i][j] for j in pi] for i in gi]
-            tp, _ = _tpfp(sub, [p.te_conf[j] for j in pi], config.te_iou_distance_threshold, tie)
-            confs += [p.te_conf[j] for j in pi]
+            tp, _ = _tpfp(sub, [p.confidences[1][j] for j in pi], config.te_iou_distance_threshold, tie)
+            confs += [p.confidences[1][j] for j in pi]
             tps += tp
             n_gt += len(gi)
         attr_aps.append(_ap(confs, tps, n_gt, tie))
     det_t = float(np.asarray(attr_aps, dtype=np.float32).mean())
 
-    te_match = {f: _tpfp(te_d[f], list(p.te_conf), config.te_iou_distance_threshold, tie)
+    te_match = {f: _tpfp(te_d[f], list(p.confidences[1]), config.te_iou_distance_threshold, tie)
                 for f, p in enumerate(preds)}
 
     v10 = config.protocol is Protocol.V1_0
-    cuts = range(NUM_CONFIDENCE_CUTS) if v10 else [None]
+    cuts = range(NUM_CONFIDENCE_CUTS) if v10 else range(1)  # v1.1: no cut
     ll_vals: List[float] = []
     lt_vals: List[float] = []
     flags = {"ll": False, "lt": False}
@@ -276,11 +276,11 @@ def reference_scores(
                 elems = {tm[i]: i for i in range(p.num_elements) if ttp[i]}
                 if v10:
                     if p.num_lanes:
-                        lc = _cuts(list(p.lane_conf), ltp, g.num_lanes, tie)[r]
-                        lanes = {k: i for k, i in lanes.items() if p.lane_conf[i] >= lc}
+                        lc = _cuts(list(p.confidences[0]), ltp, g.num_lanes, tie)[r]
+                        lanes = {k: i for k, i in lanes.items() if p.confidences[0][i] >= lc}
                     if p.num_elements:
-                        tc = _cuts(list(p.te_conf), ttp, g.num_elements, tie)[r]
-                        elems = {k: i for k, i in elems.items() if p.te_conf[i] >= tc}
+                        tc = _cuts(list(p.confidences[1]), ttp, g.num_elements, tie)[r]
+                        elems = {k: i for k, i in elems.items() if p.confidences[1][i] >= tc}
                 for kind, gmat, pmat, cols, vals in (
                     ("ll", g.topology_lclc, p.topology_lclc, lanes, ll_vals),
                     ("lt", g.topology_lcte, p.topology_lcte, elems, lt_vals),

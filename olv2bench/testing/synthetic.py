@@ -9,7 +9,7 @@ output is synthetic and never a result of any model.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -168,7 +168,8 @@ def _resample(pts: np.ndarray, m: int) -> np.ndarray:
 def _frame_pred(rng: np.random.Generator, ann: Dict[str, Any], spec: PredSpec, occlusion: float) -> Dict[str, Any]:
     q = float(np.clip(spec.quality, 0.0, 1.0))
     dt = np.dtype(spec.dtype)
-    lanes, src = [], []
+    lanes: List[np.ndarray] = []
+    src: List[Optional[int]] = []
     for g, lane in enumerate(ann["lane_centerline"]):
         pts = lane["points"].astype(np.float64)
         hidden = occlusion > 0 and np.abs(pts[:, 0]).min() > 25 and rng.random() < occlusion
@@ -201,7 +202,8 @@ def _frame_pred(rng: np.random.Generator, ann: Dict[str, Any], spec: PredSpec, o
         lclc = np.where(pair & true_edge, rng.uniform(0.3 + 0.6 * q, 1.0, (L, L)), lclc)
     spurious = rng.random((L, L)) < 0.03 * (1 - q)
     lclc = np.where(spurious, rng.uniform(0.5, 0.9, (L, L)), lclc)
-    elements, tsrc = [], []
+    elements: List[Tuple[np.ndarray, int]] = []
+    tsrc: List[Optional[int]] = []
     for j, te in enumerate(ann["traffic_element"]):
         if rng.random() > 0.4 + 0.55 * q:
             continue
