@@ -1,26 +1,49 @@
 """olv2bench: the OpenLane-V2 lane-topology metrics, exact and fast.
 
 >>> import olv2bench
->>> gt = olv2bench.load_ground_truth("gt.pkl")          # doctest: +SKIP
->>> pred = olv2bench.load_predictions("pred.pkl")       # doctest: +SKIP
->>> olv2bench.evaluate(gt, pred, protocol="v1.0")["OLS"]  # doctest: +SKIP
+>>> gt = olv2bench.open_ground_truth("data/OpenLane-V2/val/")   # doctest: +SKIP
+>>> pred = olv2bench.open_predictions("preds.parquet")          # doctest: +SKIP
+>>> result = olv2bench.evaluate(gt, pred, config=olv2bench.EvalConfig(protocol="v1.0"))  # doctest: +SKIP
+>>> result["OLS"]; print(result)                                 # doctest: +SKIP
+
+The package follows its pipeline (``docs/architecture.md``): ``io`` (files ->
+frames), ``frames`` (validation), ``metrics`` (one file per metric: ``det``,
+``top``, ``ols``), ``result``, then ``cli`` and ``leaderboard``.
 """
+
+import functools
+import warnings
+from typing import Any, Callable
 
 from ._version import __version__
 from .config import EvalConfig, Metric, Protocol, TieOrder
 from .errors import InputError
 from .evaluator import Evaluator, OLV2BenchWarning, evaluate, evaluate_protocols
 from .frames.dataset import GroundTruth, Predictions
-from .io import load_ground_truth, load_predictions, open_ground_truth, open_predictions
+from .io import open_ground_truth, open_predictions, write_ground_truth, write_predictions
 from .result import Result
 
 
-def __getattr__(name):
-    # The Parquet writers need pyarrow; import them only when asked for.
-    if name in ("PredictionWriter", "write_predictions", "write_ground_truth"):
-        from .io import parquet_io
+def _deprecated(old: str, new: str, target: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(target)
+    def alias(*args: Any, **kwargs: Any) -> Any:
+        warnings.warn(f"olv2bench.{old} is deprecated; use olv2bench.{new}", DeprecationWarning, stacklevel=2)
+        return target(*args, **kwargs)
 
-        return getattr(parquet_io, name)
+    alias.__doc__ = f"Deprecated alias (removed in the next release): use :func:`olv2bench.{new}`."
+    return alias
+
+
+def __getattr__(name: str) -> Any:
+    if name == "PredictionWriter":
+        from .io.parquet_io import PredictionWriter
+
+        return PredictionWriter
+    if name in ("load_ground_truth", "load_predictions"):
+        # The pickle-only readers of 0.1: kept (reading pickles whatever their suffix) for one release.
+        from .io import pickle_io
+
+        return _deprecated(name, name.replace("load_", "open_"), getattr(pickle_io, name))
     raise AttributeError(f"module 'olv2bench' has no attribute {name!r}")
 
 
@@ -28,11 +51,9 @@ __all__ = [
     "__version__",
     "open_ground_truth",
     "open_predictions",
-    "PredictionWriter",
     "write_predictions",
     "write_ground_truth",
-    "load_ground_truth",
-    "load_predictions",
+    "PredictionWriter",
     "evaluate",
     "evaluate_protocols",
     "Evaluator",
@@ -45,4 +66,6 @@ __all__ = [
     "Predictions",
     "InputError",
     "OLV2BenchWarning",
+    "load_ground_truth",
+    "load_predictions",
 ]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 __all__ = ["InputError"]
 
@@ -20,6 +20,11 @@ class InputError(ValueError):
         The frame token ``(split, segment_id, timestamp)``.
     field : str, optional
         The field inside the frame, e.g. ``lane_centerline[3].points``.
+    option : str, optional
+        The API argument the message refers to, as ``name`` or ``name=VALUE``
+        (e.g. ``allow_missing_frames=True``); ``message`` names it by the
+        placeholder ``{option}``. ``str(error)`` writes it in library terms;
+        the command line writes the matching flag (:meth:`render`).
     """
 
     def __init__(
@@ -29,14 +34,23 @@ class InputError(ValueError):
         source: Optional[str] = None,
         token: Optional[Sequence[str]] = None,
         field: Optional[str] = None,
+        option: Optional[str] = None,
     ) -> None:
         self.message = message
         self.source = source
         self.token = tuple(token) if token is not None else None
         self.field = field
+        self.option = option
         super().__init__(str(self))
 
     def __str__(self) -> str:
+        return self.render()
+
+    def render(self, option_style: Optional[Callable[[str], str]] = None) -> str:
+        """The message, with :attr:`option` written by ``option_style`` (default: as given)."""
+        message = self.message
+        if self.option is not None:
+            message = message.replace("{option}", option_style(self.option) if option_style else self.option)
         where = []
         if self.source:
             where.append(str(self.source))
@@ -44,7 +58,7 @@ class InputError(ValueError):
             where.append("frame " + "/".join(str(t) for t in self.token))
         if self.field:
             where.append(self.field)
-        return (": ".join(where) + ": " if where else "") + self.message
+        return (": ".join(where) + ": " if where else "") + message
 
     def located(self, *, source: Optional[str] = None, token=None) -> "InputError":
         """A copy with the source (and token) filled in where missing."""
@@ -53,4 +67,5 @@ class InputError(ValueError):
             source=self.source or source,
             token=self.token if self.token is not None else token,
             field=self.field,
+            option=self.option,
         )

@@ -8,10 +8,11 @@ when frames arrive in the same order.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import warnings
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 from ._version import __version__
 from .config import EvalConfig
@@ -23,7 +24,18 @@ from .metrics.aggregate import aggregate
 from .metrics.evidence import FrameEvidence, frame_evidence
 from .result import Result
 
-__all__ = ["Evaluator", "evaluate", "evaluate_protocols", "result_from_evidence", "pair_frames", "OLV2BenchWarning"]
+__all__ = [
+    "Evaluator",
+    "evaluate",
+    "evaluate_protocols",
+    "make_config",
+    "result_from_evidence",
+    "pair_frames",
+    "OLV2BenchWarning",
+]
+
+#: ``progress(done, total)``: told how many frames are scored so far.
+Progress = Callable[[int, int], None]
 
 log = logging.getLogger(__name__)
 
@@ -32,8 +44,49 @@ class OLV2BenchWarning(UserWarning):
     """A condition that changes how a number should be read."""
 
 
-def _config(protocol: Union[str, Protocol], tie_order: Union[str, TieOrder]) -> EvalConfig:
-    return EvalConfig(protocol=protocol, tie_order=tie_order)
+_Choice = Union[str, Protocol, None]
+
+
+def make_config(
+    config: Optional[EvalConfig] = None,
+    protocol: Union[str, Protocol, None] = None,
+    tie_order: Union[str, TieOrder, None] = None,
+) -> EvalConfig:
+    """``config`` (default :class:`EvalConfig()`) with the shortcuts ``protocol`` and ``tie_order`` applied.
+
+    Raises
+    ------
+    TypeError
+        ``config`` is not an :class:`EvalConfig`.
+    ValueError
+        An unknown protocol or tie order.
+    """
+    if config is None:
+        config = EvalConfig()
+    elif not isinstance(config, EvalConfig):
+        raise TypeError(f"config must be an EvalConfig, got {type(config).__name__}")
+    changes: Dict[str, Any] = {}
+    if protocol is not None:
+        changes["protocol"] = protocol
+    if tie_order is not None:
+        changes["tie_order"] = tie_order
+    return dataclasses.replace(config, **changes) if changes else config
+
+
+def _protocol_set(protocols: Iterable[Union[str, Protocol]]) -> Tuple[Protocol, ...]:
+    if isinstance(protocols, (str, Protocol)):
+        protocols = (protocols,)
+    out: List[Protocol] = []
+    for p in protocols:
+        try:
+            proto = Protocol(p)
+        except ValueError:
+            raise ValueError(f"protocol must be one of {[q.value for q in Protocol]}, got {p!r}") from None
+        if proto not in out:
+            out.append(proto)
+    if not out:
+        raise ValueError("protocols must name at least one protocol")
+    return tuple(out)
 
 
 class Evaluator:
@@ -45,10 +98,18 @@ class Evaluator:
 
     Parameters
     ----------
-    protocol : {"v1.1", "v1.0"}
-        TOP protocol version.
-    tie_order : {"kit", "stable"}
-        Order of tied confidences; ``"kit"`` reproduces the official kit.
+    protocol : {"v1.1", "v1.0"}, optional
+        TOP protocol of :meth:`compute` (a shortcut for ``config.protocol``).
+    tie_order : {"kit", "stable"}, optional
+        Order of tied confidences (a shortcut for ``config.tie_order``);
+        ``"kit"`` reproduces the official kit.
+    config : EvalConfig, optional
+        Everything else that decides the numbers (default: ``EvalConfig()``).
+    protocols : sequence of {"v1.0", "v1.1"}, optional
+        Protocols to keep evidence for (default: the one protocol). Geometry,
+        matching and DET are computed once for all of them; only the TOP step
+        is repeated. :meth:`compute` gives the first of them (or ``protocol``
+        where given), :meth:`compute_all` every one.
 
     Notes
     -----
@@ -60,17 +121,39 @@ class Evaluator:
 
     Examples
     --------
-    >>> ev = Evaluator(protocol="v1.1")                    # doctest: +SKIP
+    >>> ev = Evaluator(protocols=("v1.0", "v1.1"))          # doctest: +SKIP
     >>> for token, gt, pred in batches:                    # doctest: +SKIP
     ...     ev.update(token, gt["annotation"], pred)
-    >>> ev.compute()["OLS"]                                # doctest: +SKIP
+    >>> ev.compute()["OLS"], ev.compute_all()["v1.1"]["OLS"]  # doctest: +SKIP
     """
 
-    def __init__(self, protocol: Union[str, Protocol] = "v1.1", tie_order: Union[str, TieOrder] = "kit") -> None:
-        self.config = _config(protocol, tie_order)
-        self._protocols: Tuple[Protocol, ...] = (self.config.protocol,)
+    def __init__(
+        self,
+        protocol: _Choice = None,
+        tie_order: Union[str, TieOrder, None] = None,
+        *,
+        config: Optional[EvalConfig] = None,
+        protocols: Optional[Sequence[Union[str, Protocol]]] = None,
+    ) -> None:
+        base = make_config(config, protocol, tie_order)
+        if protocols is None:
+            self._protocols: Tuple[Protocol, ...] = (base.protocol,)
+        else:
+            self._protocols = _protocol_set(protocols)
+            if protocol is None and config is None:
+                base = make_config(base, self._protocols[0])
+            elif base.protocol not in self._protocols:
+                raise ValueError(
+                    f"protocol {base.protocol.value} is not among protocols {[p.value for p in self._protocols]}"
+                )
+        self.config = base
         self._evidence: List[FrameEvidence] = []
         self._tokens: Dict[Token, int] = {}
+
+    @property
+    def protocols(self) -> Tuple[Protocol, ...]:
+        """The protocols this evaluator keeps evidence for (the first is :meth:`compute`'s)."""
+        return self._protocols
 
     def update(self, token: Any, gt: Union[Mapping[str, Any], Frame], pred: Union[Mapping[str, Any], Frame]) -> None:
         """Add one frame.
@@ -108,6 +191,11 @@ class Evaluator:
                 f"cannot merge evaluators with different configurations: {self.config.to_dict()} "
                 f"vs {other.config.to_dict()}"
             )
+        if set(other._protocols) != set(self._protocols):
+            raise ValueError(
+                f"cannot merge evaluators holding different protocols: {[p.value for p in self._protocols]} "
+                f"vs {[p.value for p in other._protocols]}"
+            )
         for ev in other._evidence:
             self._add(ev)
         return self
@@ -121,19 +209,33 @@ class Evaluator:
         return len(self._evidence)
 
     def __getstate__(self) -> Dict[str, Any]:
-        return {"config": self.config, "evidence": self._evidence}
+        return {"config": self.config, "evidence": self._evidence, "protocols": self._protocols}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
-        self._protocols = (self.config.protocol,)
+        self._protocols = tuple(state.get("protocols", (self.config.protocol,)))
         self._evidence = []
         self._tokens = {}
         for ev in state["evidence"]:
             self._add(ev)
 
-    def compute(self, submission: Optional[Mapping[str, Any]] = None) -> Result:
-        """The metrics over every frame added so far."""
-        return _result(self._evidence, self.config, submission or {})
+    def compute(
+        self, submission: Optional[Mapping[str, Any]] = None, *, protocol: Union[str, Protocol, None] = None
+    ) -> Result:
+        """The metrics over every frame added so far, under ``protocol`` (default: this evaluator's)."""
+        config = self.config
+        if protocol is not None:
+            config = make_config(config, protocol)
+            if config.protocol not in self._protocols:
+                raise ValueError(
+                    f"this evaluator keeps no evidence for {config.protocol.value}; "
+                    f"create it with protocols=({', '.join(repr(p.value) for p in self._protocols + (config.protocol,))})"
+                )
+        return _result(self._evidence, config, submission or {})
+
+    def compute_all(self, submission: Optional[Mapping[str, Any]] = None) -> Dict[str, Result]:
+        """One result per protocol held, keyed by version (``"v1.0"``, ``"v1.1"``)."""
+        return {p.value: self.compute(submission, protocol=p) for p in self._protocols}
 
 
 def result_from_evidence(
@@ -211,8 +313,9 @@ def pair_frames(
         raise InputError(
             f"{len(missing)} of {len(gt.frames)} ground-truth frame(s) have no prediction, e.g. "
             + ", ".join("/".join(t) for t in missing[:3])
-            + " (use --allow-missing-frames / allow_missing_frames=True to score them as empty)",
+            + " (use {option} to score them as empty)",
             source=pred.source,
+            option="allow_missing_frames=True",
         )
     if missing:
         warnings.warn(
@@ -230,40 +333,50 @@ def evaluate_protocols(
     predictions: Any,
     protocols: Sequence[Union[str, Protocol]] = ("v1.1",),
     *,
-    tie_order: Union[str, TieOrder] = "kit",
+    config: Optional[EvalConfig] = None,
+    tie_order: Union[str, TieOrder, None] = None,
     allow_missing_frames: bool = False,
     jobs: int = 1,
+    progress: Optional[Progress] = None,
 ) -> Dict[str, Result]:
-    """Score one prediction set under several protocols, sharing the geometry.
+    """Score one prediction set under several protocols at the cost of about one.
+
+    Geometry, matching, DET and the evidence the protocols share are computed
+    once; only the protocol-specific TOP step runs per protocol.
+
+    Parameters
+    ----------
+    ground_truth, predictions, config, tie_order, allow_missing_frames, jobs, progress
+        As in :func:`evaluate` (``config.protocol`` is ignored).
+    protocols : sequence of {"v1.0", "v1.1"}
 
     Returns
     -------
     dict of str to Result
-        Keyed by protocol version.
+        Keyed by protocol version, in the order asked.
     """
+    protos = _protocol_set(protocols)
+    base = make_config(config, protos[0], tie_order)
     gt = _as_ground_truth(ground_truth)
     pred = _as_predictions(predictions)
-    configs = [_config(p, tie_order) for p in protocols]
-    protos = tuple(c.protocol for c in configs)
     pairs = list(pair_frames(gt, pred, allow_missing_frames))
     from .metrics.parallel import evidence_for_pairs
 
-    evidence = evidence_for_pairs(pairs, configs[0], protos, jobs=jobs)
+    evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress)
     log.debug("scored %d frames", len(evidence))
-    out: Dict[str, Result] = {}
-    for cfg in configs:
-        out[cfg.protocol.value] = _result(evidence, cfg, pred.metadata)
-    return out
+    return {p.value: _result(evidence, make_config(base, p), pred.metadata) for p in protos}
 
 
 def evaluate(
     ground_truth: Any,
     predictions: Any,
-    protocol: Union[str, Protocol] = "v1.1",
+    protocol: Union[str, Protocol, None] = None,
     *,
-    tie_order: Union[str, TieOrder] = "kit",
+    config: Optional[EvalConfig] = None,
+    tie_order: Union[str, TieOrder, None] = None,
     allow_missing_frames: bool = False,
     jobs: int = 1,
+    progress: Optional[Progress] = None,
 ) -> Result:
     """Score a prediction set against ground truth.
 
@@ -274,22 +387,36 @@ def evaluate(
         path is read as ``olv2bench score`` reads GT (pickle, Parquet, JSON tree).
     predictions : Predictions, path, or the official submission dict
         ``{"method": ..., "results": {token: {"predictions": {...}}}}``.
-    protocol : {"v1.1", "v1.0"}
-    tie_order : {"kit", "stable"}
+    protocol : {"v1.1", "v1.0"}, optional
+        Shortcut for ``config.protocol`` (default v1.1).
+    config : EvalConfig, optional
+        Everything that decides the numbers (default: ``EvalConfig()``, the
+        official leaderboard's settings).
+    tie_order : {"kit", "stable"}, optional
+        Shortcut for ``config.tie_order`` (default ``"kit"``).
     allow_missing_frames : bool
         Score GT frames without a prediction as empty predictions (warns).
     jobs : int
         Processes to spread frames over (results are identical).
+    progress : callable, optional
+        Called as ``progress(done, total)`` while frames are scored (the
+        command line draws a bar on a terminal with it).
 
     Returns
     -------
     Result
+
+    Examples
+    --------
+    >>> evaluate(gt, pred, config=EvalConfig(protocol="v1.0"))["OLS"]  # doctest: +SKIP
     """
+    cfg = make_config(config, protocol, tie_order)
     return evaluate_protocols(
         ground_truth,
         predictions,
-        (protocol,),
-        tie_order=tie_order,
+        (cfg.protocol,),
+        config=cfg,
         allow_missing_frames=allow_missing_frames,
         jobs=jobs,
-    )[Protocol(protocol).value]
+        progress=progress,
+    )[cfg.protocol.value]

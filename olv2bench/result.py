@@ -6,7 +6,8 @@ import dataclasses
 import json
 from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
-from .config import EvalConfig, Metric
+from .config import EvalConfig
+from .constants import Metric
 
 __all__ = ["Result"]
 
@@ -16,8 +17,10 @@ class Result:
     """Scores of one evaluation under one protocol.
 
     ``result["OLS"]`` (or ``result[Metric.OLS]``) gives one of the five numbers;
+    the details are attributes (``result.lane_ap``, ``result.counts``, ...);
     :meth:`to_dict` and :meth:`to_json` give everything, with the protocol and
-    configuration that produced it.
+    configuration that produced it; ``str(result)`` is the human table that
+    ``olv2bench score`` prints.
 
     Attributes
     ----------
@@ -62,8 +65,21 @@ class Result:
         try:
             key = Metric(name).value
         except ValueError:
-            raise KeyError(f"{name!r}: expected one of {', '.join(m.value for m in Metric)}") from None
+            details = [f.name for f in dataclasses.fields(self) if f.name != "metrics"] + ["protocol"]
+            raise KeyError(
+                f"{name!r} is not a metric: expected one of {', '.join(m.value for m in Metric)}; "
+                f"the details are attributes: {', '.join('result.' + d for d in details)}"
+            ) from None
         return self.metrics[key]
+
+    def keys(self) -> Tuple[str, ...]:
+        """The five metric names (so that ``dict(result)`` gives the five numbers)."""
+        return tuple(m.value for m in Metric)
+
+    def __str__(self) -> str:
+        from .summary import format_table
+
+        return format_table([self])
 
     def to_dict(self) -> Dict[str, Any]:
         """A JSON-ready dict: the five numbers at the top, then the details."""

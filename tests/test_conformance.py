@@ -71,8 +71,8 @@ def test_cli_json_both(case):
 
 def _frames(case):
     pred, gt = case_paths(case)
-    g = olv2bench.load_ground_truth(gt)
-    p = olv2bench.load_predictions(pred)
+    g = olv2bench.open_ground_truth(gt)
+    p = olv2bench.open_predictions(pred)
     return list(pair_frames(g, p))
 
 
@@ -106,7 +106,7 @@ def test_float16_box_overflow_is_reproduced_and_warned():
         res = olv2bench.evaluate(gt, pred)
     assert abs(res["DET_t"] - expected("public-f16-bigbox")["v1.1"]["DET_t"]) <= TOL
     # The same boxes in float32 do not overflow, and score higher (0.194 in the official kit).
-    sub = olv2bench.load_predictions(pred)
+    sub = olv2bench.open_predictions(pred)
     import dataclasses
 
     frames = {t: dataclasses.replace(f, te_box_rank=np.ones_like(f.te_box_rank)) for t, f in sub.frames.items()}

@@ -38,7 +38,7 @@ def test_six_combinations_score_alike(case, tmp_path):
     pred_pkl, gt_pkl = case_paths(case)
     assert _cli("convert", pred_pkl, str(tmp_path / "p.parquet")).returncode == 0
     assert _cli("convert", gt_pkl, str(tmp_path / "g.parquet")).returncode == 0
-    write_json_tree(olv2bench.load_ground_truth(gt_pkl), tmp_path / "tree")
+    write_json_tree(olv2bench.open_ground_truth(gt_pkl), tmp_path / "tree")
     base = _scores(gt_pkl, pred_pkl)
     for gt in (gt_pkl, str(tmp_path / "g.parquet"), str(tmp_path / "tree")):
         for pred in (pred_pkl, str(tmp_path / "p.parquet")):
@@ -50,7 +50,7 @@ def test_six_combinations_score_alike(case, tmp_path):
 
 def test_json_tree_levels_and_point_interval(tmp_path):
     pred_pkl, gt_pkl = case_paths("public-mixed-a")
-    gt = olv2bench.load_ground_truth(gt_pkl)
+    gt = olv2bench.open_ground_truth(gt_pkl)
     write_json_tree(gt, tmp_path)
     root_gt = open_ground_truth(str(tmp_path))
     split_gt = open_ground_truth(str(tmp_path / "val"))
@@ -69,7 +69,7 @@ def test_json_tree_levels_and_point_interval(tmp_path):
 
 def test_json_tree_errors(tmp_path):
     pred_pkl, gt_pkl = case_paths("public-edge")
-    write_json_tree(olv2bench.load_ground_truth(gt_pkl), tmp_path)
+    write_json_tree(olv2bench.open_ground_truth(gt_pkl), tmp_path)
     info = tmp_path / "val" / sorted(os.listdir(tmp_path / "val"))[0] / "info"
     victim = sorted(info.iterdir())[0]
     text = victim.read_text()
@@ -92,7 +92,7 @@ def test_json_tree_errors(tmp_path):
 def parquet_pred(tmp_path):
     pred_pkl, gt_pkl = case_paths("public-mixed-a")
     path = tmp_path / "p.parquet"
-    write_predictions(olv2bench.load_predictions(pred_pkl), path)
+    write_predictions(olv2bench.open_predictions(pred_pkl), path)
     return path, gt_pkl
 
 
@@ -200,7 +200,7 @@ def test_writer_keeps_float16_and_float64_exact(tmp_path):
 def test_parquet_gt_and_wrong_kind(tmp_path):
     pred_pkl, gt_pkl = case_paths("public-edge")
     g = tmp_path / "g.parquet"
-    write_ground_truth(olv2bench.load_ground_truth(gt_pkl), g)
+    write_ground_truth(olv2bench.open_ground_truth(gt_pkl), g)
     res = _cli("score", str(g), gt_pkl)
     assert res.returncode == 2 and "expected predictions" in res.stderr
 
@@ -216,8 +216,8 @@ def test_convert_back_to_pickles(tmp_path):
 
 def test_evaluate_reads_paths_as_score_does(tmp_path):
     pred_pkl, gt_pkl = case_paths("public-mixed-a")
-    write_json_tree(olv2bench.load_ground_truth(gt_pkl), tmp_path / "tree")
-    write_predictions(olv2bench.load_predictions(pred_pkl), tmp_path / "p.parquet")
+    write_json_tree(olv2bench.open_ground_truth(gt_pkl), tmp_path / "tree")
+    write_predictions(olv2bench.open_predictions(pred_pkl), tmp_path / "p.parquet")
     a = olv2bench.evaluate(gt_pkl, pred_pkl, "v1.0")
     b = olv2bench.evaluate(str(tmp_path / "tree"), str(tmp_path / "p.parquet"), "v1.0")
     assert all(a[m] == b[m] for m in METRICS)

@@ -90,7 +90,7 @@ def test_bad_prediction_names_file_frame_and_field(kind, good, tmp_path):
     token = next(iter(pred["results"]))
     pred_path = _write(tmp_path, "pred.pkl", pred)
     with pytest.raises(InputError) as info:
-        olv2bench.load_predictions(pred_path)
+        olv2bench.open_predictions(pred_path)
     msg = str(info.value)
     assert pred_path in msg and "/".join(token) in msg and field in msg and what in msg
     gt_path = _write(tmp_path, "gt.pkl", gt)
@@ -157,13 +157,13 @@ def test_malicious_pickle_is_refused_and_does_not_run(tmp_path, which):
     _assert_clean_failure(res, "refused to load", "system")
     assert not marker.exists()
     with pytest.raises(InputError, match="refused"):
-        (olv2bench.load_predictions if which == "pred" else olv2bench.load_ground_truth)(bad)
+        (olv2bench.open_predictions if which == "pred" else olv2bench.open_ground_truth)(bad)
     assert not marker.exists()
 
 
 def test_numpy2_pickles_load():
     pred, gt = case_paths("public-np2")
-    assert len(olv2bench.load_predictions(pred)) == len(olv2bench.load_ground_truth(gt))
+    assert len(olv2bench.open_predictions(pred)) == len(olv2bench.open_ground_truth(gt))
 
 
 class _Tensor:
@@ -224,4 +224,4 @@ def test_swapped_arguments_are_named():
     res = _cli("score", gt, pred)
     _assert_clean_failure(res, "pass it as PRED")
     with pytest.raises(InputError, match="pass it as GT"):
-        olv2bench.load_predictions(gt)
+        olv2bench.open_predictions(gt)

@@ -8,7 +8,7 @@ import logging
 import os
 import sys
 import warnings
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Callable, Dict, Optional, Sequence
 
 from .._version import __version__
 from ..config import Metric
@@ -97,18 +97,27 @@ def _check(args: argparse.Namespace) -> int:
 def _leaderboard(args: argparse.Namespace) -> int:
     from ..leaderboard.run import run_leaderboard
 
-    report = run_leaderboard(args.folder, bootstrap=args.bootstrap, seed=args.seed, use_cache=not args.no_cache,
-                             log=lambda line: sys.stderr.write(f"olv2bench: {line}\n"))
+    def log(line: str) -> None:  # progress: on a terminal only
+        if sys.stderr.isatty():
+            sys.stderr.write(f"olv2bench: {line}\n")
+
+    report = run_leaderboard(args.folder, bootstrap=args.bootstrap, seed=args.seed, use_cache=not args.no_cache, log=log)
     sys.stdout.write(report + "\n")
     return EXIT_OK
 
 
-def _progress(label: str):
-    """A one-line progress bar on stderr (only on a terminal)."""
+#: Scoring fewer frames than this is too quick to deserve a progress bar.
+_PROGRESS_MIN_FRAMES = 500
+
+
+def _progress(label: str, min_total: int = 0) -> Optional[Callable[[int, int], None]]:
+    """A one-line progress bar on stderr (only on a terminal; never on a pipe)."""
     if not sys.stderr.isatty():
         return None
 
     def show(done: int, total: int) -> None:
+        if total < min_total:
+            return
         width = 30
         filled = int(width * done / max(total, 1))
         sys.stderr.write(f"\r{label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames")
@@ -138,7 +147,8 @@ def _score(args: argparse.Namespace) -> int:
     pred = open_predictions(args.pred)
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
     results = evaluate_protocols(
-        gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs
+        gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs,
+        progress=_progress("scoring", min_total=_PROGRESS_MIN_FRAMES),
     )
     if args.json:
         if args.protocol == "both":
@@ -149,6 +159,13 @@ def _score(args: argparse.Namespace) -> int:
     else:
         sys.stdout.write(format_table(list(results.values())) + "\n")
     return EXIT_OK
+
+
+def _flag(option: str) -> str:
+    """The flag of an API option: ``allow_missing_frames=True`` -> ``--allow-missing-frames``, ``split=NAME`` -> ``--split NAME``."""
+    name, _, value = option.partition("=")
+    flag = "--" + name.replace("_", "-")
+    return flag if value in ("", "True") else f"{flag} {value}"
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -166,7 +183,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         return handlers[args.command](args)
     except InputError as err:
-        sys.stderr.write(f"olv2bench: error: {err}\n")
+        sys.stderr.write(f"olv2bench: error: {err.render(_flag)}\n")
         return EXIT_INPUT
     except KeyboardInterrupt:
         sys.stderr.write("olv2bench: interrupted\n")

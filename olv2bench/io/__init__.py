@@ -1,21 +1,32 @@
-"""Adapters: files in the formats users have, to validated frames.
+"""Adapters: files in the formats users have, to validated frames, and back.
 
-:func:`open_ground_truth` and :func:`open_predictions` choose the reader by
-what the path is: a ``.pkl`` / ``.pickle`` file (the official formats), a
-``.parquet`` file (olv2bench's columnar format), or, for ground truth, a
-folder of the dataset's JSON tree.
+One name per direction: :func:`open_ground_truth` and :func:`open_predictions`
+read, :func:`write_ground_truth` and :func:`write_predictions` write. They
+choose the format by what the path is: a ``.pkl`` / ``.pickle`` file (the
+official formats), a ``.parquet`` file (olv2bench's columnar format), or, for
+reading ground truth, a folder of the dataset's JSON tree. The per-format
+modules (``pickle_io``, ``parquet_io``, ``json_tree``) hold the readers and
+writers these dispatch to.
 """
 
 from __future__ import annotations
 
 import os
-from typing import Optional
+from typing import Any, Optional
 
 from ..errors import InputError
-from ..frames.dataset import GroundTruth, Predictions
-from .pickle_io import load_ground_truth, load_predictions, restricted_load
+from ..frames.dataset import GroundTruth, Predictions, predictions_from_dict
+from .pickle_io import dump_ground_truth, dump_predictions, load_ground_truth, load_predictions, restricted_load
 
-__all__ = ["load_ground_truth", "load_predictions", "restricted_load", "open_ground_truth", "open_predictions"]
+__all__ = [
+    "open_ground_truth",
+    "open_predictions",
+    "write_ground_truth",
+    "write_predictions",
+    "load_ground_truth",
+    "load_predictions",
+    "restricted_load",
+]
 
 _PICKLE = (".pkl", ".pickle")
 _PARQUET = (".parquet", ".pq")
@@ -56,3 +67,51 @@ def open_predictions(path) -> Predictions:
     if not os.path.exists(source):
         raise InputError("no such file", source=source)
     raise InputError("unknown prediction format: expected a .pkl/.pickle or a .parquet file", source=source)
+
+
+def write_predictions(predictions: Any, path, **options: Any) -> int:
+    """Write a prediction set; returns the number of frames written.
+
+    Parameters
+    ----------
+    predictions : Predictions, or an official submission dict
+        (Parquet also takes a ``{token: predictions}`` dict).
+    path : str or os.PathLike
+        ``.pkl`` / ``.pickle``: the official submission pickle; any other
+        name: olv2bench's Parquet format.
+    **options
+        Parquet only: ``keep_all_edges``, ``row_group_frames``, ``progress``
+        (see :func:`olv2bench.io.parquet_io.write_predictions`).
+    """
+    target = os.fspath(path)
+    if target.lower().endswith(_PICKLE):
+        if options:
+            raise TypeError(f"options {sorted(options)} apply to Parquet only, not to a pickle")
+        if not isinstance(predictions, Predictions):
+            predictions = predictions_from_dict(predictions)
+        return dump_predictions(predictions, target)
+    from .parquet_io import write_predictions as write_parquet
+
+    return write_parquet(predictions, target, **options)
+
+
+def write_ground_truth(ground_truth: GroundTruth, path, **options: Any) -> int:
+    """Write ground truth; returns the number of frames written.
+
+    Parameters
+    ----------
+    ground_truth : GroundTruth
+    path : str or os.PathLike
+        ``.pkl`` / ``.pickle``: the official collection pickle; any other
+        name: olv2bench's Parquet format.
+    **options
+        Parquet only: ``row_group_frames``, ``progress``.
+    """
+    target = os.fspath(path)
+    if target.lower().endswith(_PICKLE):
+        if options:
+            raise TypeError(f"options {sorted(options)} apply to Parquet only, not to a pickle")
+        return dump_ground_truth(ground_truth, target)
+    from .parquet_io import write_ground_truth as write_parquet
+
+    return write_parquet(ground_truth, target, **options)

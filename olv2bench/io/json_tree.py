@@ -60,7 +60,11 @@ def find_frame_files(root: str, split: Optional[str] = None) -> List[Tuple[Token
                 )
             if split is None:
                 if len(splits) > 1:
-                    raise InputError(f"holds several splits ({', '.join(splits)}); choose one with --split", source=root)
+                    raise InputError(
+                        f"holds several splits ({', '.join(splits)}); choose one with {{option}}",
+                        source=root,
+                        option="split=NAME",
+                    )
                 split = splits[0]
             elif split not in splits:
                 raise InputError(f"has no split {split!r} (found: {', '.join(splits)})", source=root)
@@ -117,7 +121,7 @@ def load_json_tree(path, split: Optional[str] = None, point_interval: Optional[i
     if not os.path.isdir(source):
         raise InputError("no such folder", source=source)
     if point_interval is not None and point_interval < 1:
-        raise InputError(f"--point-interval must be a positive integer, got {point_interval}")
+        raise InputError(f"{{option}} must be a positive integer, got {point_interval}", option="point_interval")
     frames: Dict[Token, Frame] = {}
     for token, file in find_frame_files(source, split):
         try:

@@ -194,7 +194,7 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
     resamples = manifest.resamples if bootstrap is None else bootstrap
     seed = manifest.seed if seed is None else seed
     if resamples < 0:
-        raise InputError(f"--bootstrap must not be negative, got {resamples}")
+        raise InputError(f"{{option}} must not be negative, got {resamples}", option="bootstrap")
     gt = open_ground_truth(manifest.ground_truth, split=manifest.split, point_interval=manifest.point_interval)
     gt_digest = _file_digest(manifest.ground_truth)
     cache_dir = os.path.join(manifest.folder, ".cache") if use_cache else None

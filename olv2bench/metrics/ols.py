@@ -7,7 +7,7 @@ values, so a scalar and an array of resamples give the same bits.
 
 from __future__ import annotations
 
-from typing import TypeVar, Union, overload
+from typing import Any, TypeVar, Union, overload
 
 import numpy as np
 
@@ -24,7 +24,7 @@ def ols(det_l: float, det_t: float, top_ll: float, top_lt: float) -> float: ...
 def ols(det_l: _A, det_t: _A, top_ll: _A, top_lt: _A) -> _A: ...
 
 
-def ols(det_l, det_t, top_ll, top_lt):
+def ols(det_l: Any, det_t: Any, top_ll: Any, top_lt: Any) -> Any:
     """The OpenLane-V2 Score from its four parts.
 
     Parameters

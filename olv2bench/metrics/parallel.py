@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import List, Optional, Sequence, Tuple
+from typing import Callable, List, Optional, Sequence, Tuple
 
 from ..config import EvalConfig, Protocol
 from ..frames.frame import Frame
@@ -28,10 +28,20 @@ def _forked_chunk(args: Tuple[int, int, EvalConfig, Tuple[Protocol, ...]]) -> Li
 
 def _chunk_evidence(args: Tuple[Sequence[Tuple[Frame, Frame]], EvalConfig, Tuple[Protocol, ...]]) -> List[FrameEvidence]:
     pairs, config, protocols = args
-    out = []
+    return _batched(pairs, config, protocols, None)
+
+
+def _batched(
+    pairs: Sequence[Tuple[Frame, Frame]],
+    config: EvalConfig,
+    protocols: Tuple[Protocol, ...],
+    progress: Optional[Callable[[int, int], None]],
+) -> List[FrameEvidence]:
+    out: List[FrameEvidence] = []
     for lo in range(0, len(pairs), _BATCH):
-        batch = pairs[lo : lo + _BATCH]
-        out.extend(frames_evidence(batch, config, protocols))
+        out.extend(frames_evidence(pairs[lo : lo + _BATCH], config, protocols))
+        if progress is not None:
+            progress(len(out), len(pairs))
     return out
 
 
@@ -40,17 +50,19 @@ def evidence_for_pairs(
     config: EvalConfig,
     protocols: Tuple[Protocol, ...],
     jobs: int = 1,
+    progress: Optional[Callable[[int, int], None]] = None,
 ) -> List[FrameEvidence]:
     """Evidence of every ``(gt, pred)`` pair, in the order given.
 
     With ``jobs > 1`` the frames are cut into contiguous chunks scored by
     worker processes; the evidence of a frame does not depend on any other
-    frame, so the result is identical to ``jobs=1``.
+    frame, so the result is identical to ``jobs=1``. ``progress(done, total)``
+    is called as frames are done (by batch, or by chunk with several jobs).
     """
     if not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
     if jobs == 1 or len(pairs) < 2:
-        return _chunk_evidence((pairs, config, protocols))
+        return _batched(pairs, config, protocols, progress)
     n_chunks = min(len(pairs), jobs * 4)
     size = -(-len(pairs) // n_chunks)
     bounds = [(i, min(i + size, len(pairs))) for i in range(0, len(pairs), size)]
@@ -64,11 +76,25 @@ def evidence_for_pairs(
         try:
             ctx = multiprocessing.get_context("fork")
             with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-                parts = list(pool.map(_forked_chunk, [(lo, hi, config, protocols) for lo, hi in bounds]))
+                parts = _collect(pool.map(_forked_chunk, [(lo, hi, config, protocols) for lo, hi in bounds]),
+                                 len(pairs), progress)
         finally:
             _FORKED = None
     else:
         spawn = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
-            parts = list(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols) for lo, hi in bounds]))
+            parts = _collect(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols) for lo, hi in bounds]),
+                             len(pairs), progress)
     return [ev for part in parts for ev in part]
+
+
+def _collect(parts, total: int, progress: Optional[Callable[[int, int], None]]) -> List[List[FrameEvidence]]:
+    """The workers' results in order, reporting progress as each arrives."""
+    out: List[List[FrameEvidence]] = []
+    done = 0
+    for part in parts:
+        out.append(part)
+        done += len(part)
+        if progress is not None:
+            progress(done, total)
+    return out
