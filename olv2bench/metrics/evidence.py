@@ -18,7 +18,7 @@ from ..constants import KIT_INSERTION_SORT_MAX, NUM_ATTRIBUTES, Protocol, TieOrd
 from ..frames.frame import Frame, Token
 from . import geometry, kitsort
 from .matching import FrameMatches, greedy_match, greedy_match_thresholds
-from .top import FrameTop, combine_top, frames_top
+from .top import FrameTop, TopTerm, combine_top, frames_top
 
 __all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "combine_top"]
 
@@ -44,8 +44,9 @@ class FrameEvidence:
         Matches when only elements of the prediction's own attribute count.
     gt_attr_counts : numpy.ndarray of int64, shape (NUM_ATTRIBUTES,)
     top : dict of Protocol to FrameTop
-        ``{protocol: (TOP_ll APs, TOP_lt APs)}``, each ``(sum, count, nontrivial)``
-        (see :func:`~olv2bench.metrics.top.frames_top`).
+        ``{protocol: FrameTop(ll, lt)}``, each term a ``TopTerm(total, count,
+        nontrivial)`` (see :func:`~olv2bench.metrics.top.frames_top`); plain
+        nested tuples are accepted and converted.
     te_overflow : int
         Predicted float16 boxes whose area overflows (above 65,504 px^2): as
         in the official kit, they match nothing.
@@ -65,6 +66,12 @@ class FrameEvidence:
     gt_attr_counts: np.ndarray
     top: Dict[Protocol, FrameTop]
     te_overflow: int = 0
+
+    def __post_init__(self) -> None:
+        top = {}
+        for proto, (ll, lt) in self.top.items():
+            top[Protocol(proto)] = FrameTop(TopTerm(*ll), TopTerm(*lt))
+        object.__setattr__(self, "top", top)
 
 
 def kit_order(conf: np.ndarray, tie_order) -> np.ndarray:

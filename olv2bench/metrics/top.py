@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import TYPE_CHECKING, Dict, List, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -67,6 +67,7 @@ __all__ = [
     "top_mean",
     "combine_top",
     "FrameTop",
+    "TopTerm",
 ]
 
 #: Weak false edge of protocol v1.1 (kept under its former name).
@@ -103,6 +104,21 @@ RULES: Dict[Protocol, ProtocolRules] = {
 }
 
 
+class TopTerm(NamedTuple):
+    """One frame's per-vertex APs of one TOP term, summed (see :class:`VertexAPs`)."""
+
+    total: float
+    count: int
+    nontrivial: bool
+
+
+class FrameTop(NamedTuple):
+    """One frame's TOP evidence under one protocol."""
+
+    ll: TopTerm
+    lt: TopTerm
+
+
 class VertexAPs:
     """Sum, count and kind of a batch of per-vertex APs.
 
@@ -128,8 +144,8 @@ class VertexAPs:
         self.count += other.count
         self.nontrivial = self.nontrivial or other.nontrivial
 
-    def as_tuple(self) -> Tuple[float, int, bool]:
-        return (self.total, self.count, self.nontrivial)
+    def as_tuple(self) -> TopTerm:
+        return TopTerm(self.total, self.count, self.nontrivial)
 
 
 #: Relevant entries scored per vectorised chunk (bounds the working memory).
@@ -424,11 +440,6 @@ def score_blocks(blocks: Sequence[Block], threshold: float, tie_order: TieOrder)
     return out
 
 
-#: One frame's TOP evidence under one protocol: ``(TOP_ll APs, TOP_lt APs)``,
-#: each as ``(sum, count, nontrivial)`` (see :class:`VertexAPs`).
-FrameTop = Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]
-
-
 def frames_top(
     pairs: Sequence[Tuple["Frame", "Frame"]],
     matches: Sequence["FrameMatches"],
@@ -469,11 +480,11 @@ def frames_top(
                 blocks.append(b)
                 owners.append(f)
         scored = score_blocks(blocks, config.edge_confidence_threshold, config.tie_order)
-        terms: List[Dict[str, Tuple[float, int, bool]]] = [{"ll": empty, "lt": empty} for _ in pairs]
+        terms: List[Dict[str, TopTerm]] = [{"ll": empty, "lt": empty} for _ in pairs]
         for f, b, v in zip(owners, blocks, scored):
             terms[f][b.kind] = v.as_tuple()
         for f, t in enumerate(terms):
-            tops[f][proto] = (t["ll"], t["lt"])
+            tops[f][proto] = FrameTop(t["ll"], t["lt"])
     return tops
 
 
