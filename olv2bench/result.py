@@ -77,7 +77,7 @@ class Result:
         return tuple(m.value for m in Metric)
 
     def __str__(self) -> str:
-        from .summary import format_table
+        from .cli.table import format_table  # TODO(arch): moves below cli once the table's other edits are merged
 
         return format_table([self])
 
