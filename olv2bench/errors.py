@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import re
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 __all__ = ["InputError", "quote", "clip", "one_line", "MAX_QUOTED_CHARS"]
 
@@ -46,7 +46,7 @@ def quote(value: Any, limit: int = MAX_QUOTED_CHARS) -> str:
 class InputError(ValueError):
     """Input that cannot be scored, with where it was found.
 
-    Every part of the rendered message is on one line and quotes at most
+    The rendered message is one line and quotes at most
     :data:`MAX_QUOTED_CHARS` characters of the path, the token and the field.
 
     Parameters
@@ -59,10 +59,11 @@ class InputError(ValueError):
         The frame token ``(split, segment_id, timestamp)``.
     field : str, optional
         The field inside the frame, e.g. ``lane_centerline[3].points``.
-    parameter : str, optional
-        The API parameter (``allow_missing_frames``, ``point_interval``, ...)
-        that the message names by its Python name; a front end such as the
-        command line may spell it its own way (:meth:`render`).
+    option : str, optional
+        The API argument the message refers to, as ``name`` or ``name=VALUE``
+        (e.g. ``allow_missing_frames=True``); ``message`` names it by the
+        placeholder ``{option}``. ``str(error)`` writes it in library terms;
+        the command line writes the matching flag (:meth:`render`).
     """
 
     def __init__(
@@ -72,25 +73,23 @@ class InputError(ValueError):
         source: Optional[str] = None,
         token: Optional[Sequence[str]] = None,
         field: Optional[str] = None,
-        parameter: Optional[str] = None,
+        option: Optional[str] = None,
     ) -> None:
         self.message = message
         self.source = source
         self.token = tuple(token) if token is not None else None
         self.field = field
-        self.parameter = parameter
+        self.option = option
         super().__init__(str(self))
 
-    def render(self, spellings: Optional[Mapping[str, str]] = None) -> str:
-        """The message on one line, with :attr:`parameter` spelled as ``spellings`` says.
+    def __str__(self) -> str:
+        return self.render()
 
-        Parameters
-        ----------
-        spellings : mapping of str to str, optional
-            ``{"allow_missing_frames": "--allow-missing-frames", ...}``: how the
-            caller names each API parameter. ``name=True`` and ``name`` in the
-            message become the spelling.
-        """
+    def render(self, option_style: Optional[Callable[[str], str]] = None) -> str:
+        """The message on one line, with :attr:`option` written by ``option_style`` (default: as given)."""
+        message = str(self.message)
+        if self.option is not None:
+            message = message.replace("{option}", option_style(self.option) if option_style else self.option)
         where = []
         if self.source:
             where.append(clip(self.source))
@@ -98,14 +97,7 @@ class InputError(ValueError):
             where.append("frame " + clip("/".join(str(t) for t in self.token)))
         if self.field:
             where.append(clip(self.field))
-        message = str(self.message)
-        if self.parameter and spellings and self.parameter in spellings:
-            name = re.escape(self.parameter)
-            message = re.sub(rf"\b{name}(=True)?\b", spellings[self.parameter].replace("\\", r"\\"), message)
         return (": ".join(where) + ": " if where else "") + clip(message, _MAX_MESSAGE_CHARS)
-
-    def __str__(self) -> str:
-        return self.render()
 
     def located(self, *, source: Optional[str] = None, token=None) -> "InputError":
         """A copy with the source (and token) filled in where missing."""
@@ -114,5 +106,5 @@ class InputError(ValueError):
             source=self.source or source,
             token=self.token if self.token is not None else token,
             field=self.field,
-            parameter=self.parameter,
+            option=self.option,
         )

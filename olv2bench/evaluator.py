@@ -8,25 +8,37 @@ when frames arrive in the same order.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import warnings
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from ._version import __version__
-from .config import EvalConfig, Protocol
+from .config import EvalConfig
+from .constants import Protocol, TieOrder
 from .errors import InputError, clip
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
 from .metrics import kitsort
 from .metrics.aggregate import aggregate
 from .metrics.evidence import FrameEvidence, frame_evidence
-from .metrics.kitsort import TieOrder
 from .result import GroundTruthIdentity, Result
 
-__all__ = ["Evaluator", "evaluate", "evaluate_protocols", "result_from_evidence", "pair_frames", "OLV2BenchWarning"]
+__all__ = [
+    "Evaluator",
+    "evaluate",
+    "evaluate_protocols",
+    "make_config",
+    "result_from_evidence",
+    "pair_frames",
+    "OLV2BenchWarning",
+]
+
+#: ``progress(done, total)``: told how many frames are scored so far.
+Progress = Callable[[int, int], None]
 
 log = logging.getLogger(__name__)
 
@@ -35,8 +47,49 @@ class OLV2BenchWarning(UserWarning):
     """A condition that changes how a number should be read."""
 
 
-def _config(protocol: Union[str, Protocol], tie_order: Union[str, TieOrder]) -> EvalConfig:
-    return EvalConfig(protocol=protocol, tie_order=tie_order)
+_Choice = Union[str, Protocol, None]
+
+
+def make_config(
+    config: Optional[EvalConfig] = None,
+    protocol: Union[str, Protocol, None] = None,
+    tie_order: Union[str, TieOrder, None] = None,
+) -> EvalConfig:
+    """``config`` (default :class:`EvalConfig()`) with the shortcuts ``protocol`` and ``tie_order`` applied.
+
+    Raises
+    ------
+    TypeError
+        ``config`` is not an :class:`EvalConfig`.
+    ValueError
+        An unknown protocol or tie order.
+    """
+    if config is None:
+        config = EvalConfig()
+    elif not isinstance(config, EvalConfig):
+        raise TypeError(f"config must be an EvalConfig, got {type(config).__name__}")
+    changes: Dict[str, Any] = {}
+    if protocol is not None:
+        changes["protocol"] = protocol
+    if tie_order is not None:
+        changes["tie_order"] = tie_order
+    return dataclasses.replace(config, **changes) if changes else config
+
+
+def _protocol_set(protocols: Iterable[Union[str, Protocol]]) -> Tuple[Protocol, ...]:
+    if isinstance(protocols, (str, Protocol)):
+        protocols = (protocols,)
+    out: List[Protocol] = []
+    for p in protocols:
+        try:
+            proto = Protocol(p)
+        except ValueError:
+            raise ValueError(f"protocol must be one of {[q.value for q in Protocol]}, got {p!r}") from None
+        if proto not in out:
+            out.append(proto)
+    if not out:
+        raise ValueError("protocols must name at least one protocol")
+    return tuple(out)
 
 
 class Evaluator:
@@ -48,15 +101,24 @@ class Evaluator:
 
     Parameters
     ----------
-    protocol : {"v1.1", "v1.0"}
-        TOP protocol version.
-    tie_order : {"kit", "stable"}
-        Order of tied confidences; ``"kit"`` reproduces the official kit.
+    protocol : {"v1.1", "v1.0"}, optional
+        TOP protocol of :meth:`compute` (a shortcut for ``config.protocol``).
+    tie_order : {"kit", "stable"}, optional
+        Order of tied confidences (a shortcut for ``config.tie_order``);
+        ``"kit"`` reproduces the official kit.
+    config : EvalConfig, optional
+        Everything else that decides the numbers (default: ``EvalConfig()``).
+    protocols : sequence of {"v1.0", "v1.1"}, optional
+        Protocols to keep evidence for (default: the one protocol). Geometry,
+        matching and DET are computed once for all of them; only the TOP step
+        is repeated. :meth:`compute` gives the first of them (or ``protocol``
+        where given), :meth:`compute_all` every one.
     order : sequence of tokens, optional
         The ground truth's frame order (``list(gt.frames)``, or the dataset's
         token list). :meth:`compute` then ranks the frames in this order,
-        whatever order they were added or merged in, and refuses frames
-        missing from it or never added.
+        whatever order they were added or merged in; a frame outside it is
+        refused when added, and :meth:`compute` refuses an order naming
+        frames that were never added.
 
     Notes
     -----
@@ -72,20 +134,33 @@ class Evaluator:
 
     Examples
     --------
-    >>> ev = Evaluator(protocol="v1.1", order=gt_tokens)   # doctest: +SKIP
+    >>> ev = Evaluator(protocols=("v1.0", "v1.1"))          # doctest: +SKIP
     >>> for token, gt, pred in batches:                    # doctest: +SKIP
     ...     ev.update(token, gt["annotation"], pred)
-    >>> ev.compute()["OLS"]                                # doctest: +SKIP
+    >>> ev.compute()["OLS"], ev.compute_all()["v1.1"]["OLS"]  # doctest: +SKIP
     """
 
     def __init__(
         self,
-        protocol: Union[str, Protocol] = "v1.1",
-        tie_order: Union[str, TieOrder] = "kit",
+        protocol: _Choice = None,
+        tie_order: Union[str, TieOrder, None] = None,
+        *,
+        config: Optional[EvalConfig] = None,
+        protocols: Optional[Sequence[Union[str, Protocol]]] = None,
         order: Optional[Iterable[Any]] = None,
     ) -> None:
-        self.config = _config(protocol, tie_order)
-        self._protocols: Tuple[Protocol, ...] = (self.config.protocol,)
+        base = make_config(config, protocol, tie_order)
+        if protocols is None:
+            self._protocols: Tuple[Protocol, ...] = (base.protocol,)
+        else:
+            self._protocols = _protocol_set(protocols)
+            if protocol is None and config is None:
+                base = make_config(base, self._protocols[0])
+            elif base.protocol not in self._protocols:
+                raise ValueError(
+                    f"protocol {base.protocol.value} is not among protocols {[p.value for p in self._protocols]}"
+                )
+        self.config = base
         self._evidence: List[FrameEvidence] = []
         self._tokens: Dict[Token, int] = {}
         self._order: Optional[Tuple[Token, ...]] = None
@@ -108,6 +183,11 @@ class Evaluator:
                 f"frame {clip('/'.join(stray[0]))} is not in the evaluator's order"
                 + (f" ({len(stray)} such frames)" if len(stray) > 1 else "")
             )
+
+    @property
+    def protocols(self) -> Tuple[Protocol, ...]:
+        """The protocols this evaluator keeps evidence for (the first is :meth:`compute`'s)."""
+        return self._protocols
 
     def update(self, token: Any, gt: Union[Mapping[str, Any], Frame], pred: Union[Mapping[str, Any], Frame]) -> None:
         """Add one frame.
@@ -143,7 +223,8 @@ class Evaluator:
         Raises
         ------
         ValueError
-            Different configurations or different ``order``; a frame both hold.
+            Different configurations, protocols or orders; a frame both hold;
+            a frame outside the order.
         """
         if not isinstance(other, Evaluator):
             raise TypeError(f"other must be an Evaluator, got {type(other).__name__}")
@@ -151,6 +232,11 @@ class Evaluator:
             raise ValueError(
                 f"cannot merge evaluators with different configurations: {self.config.to_dict()} "
                 f"vs {other.config.to_dict()}"
+            )
+        if set(other._protocols) != set(self._protocols):
+            raise ValueError(
+                f"cannot merge evaluators holding different protocols: {[p.value for p in self._protocols]} "
+                f"vs {[p.value for p in other._protocols]}"
             )
         if self._order is not None and other._order is not None and self._order != other._order:
             raise ValueError("cannot merge evaluators built with different frame orders")
@@ -185,11 +271,12 @@ class Evaluator:
         return len(self._evidence)
 
     def __getstate__(self) -> Dict[str, Any]:
-        return {"config": self.config, "evidence": self._evidence, "order": self._order, "merged": self._merged}
+        return {"config": self.config, "evidence": self._evidence, "protocols": self._protocols,
+                "order": self._order, "merged": self._merged}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
-        self._protocols = (self.config.protocol,)
+        self._protocols = tuple(state.get("protocols", (self.config.protocol,)))
         self._evidence = []
         self._tokens = {}
         self._set_order(state.get("order"))
@@ -197,13 +284,21 @@ class Evaluator:
         for ev in state["evidence"]:
             self._add(ev)
 
-    def compute(self, submission: Optional[Mapping[str, Any]] = None, order: Optional[Iterable[Any]] = None) -> Result:
-        """The metrics over every frame added so far.
+    def compute(
+        self,
+        submission: Optional[Mapping[str, Any]] = None,
+        *,
+        protocol: Union[str, Protocol, None] = None,
+        order: Optional[Iterable[Any]] = None,
+    ) -> Result:
+        """The metrics over every frame added so far, under ``protocol`` (default: this evaluator's).
 
         Parameters
         ----------
         submission : dict, optional
             Metadata to record in the result.
+        protocol : {"v1.0", "v1.1"}, optional
+            One of the protocols the evaluator keeps evidence for.
         order : sequence of tokens, optional
             Rank the frames in this order (the ground truth's), overriding the
             evaluator's own ``order``; it must name every frame added, and only
@@ -213,18 +308,32 @@ class Evaluator:
         ------
         ValueError
             No frame was added; ``order`` misses a frame that was added or
-            names one that was not.
+            names one that was not; a protocol without evidence.
         """
         if not self._evidence:
             raise ValueError("no frame was added: there is nothing to compute")
+        config = self.config
+        if protocol is not None:
+            config = make_config(config, protocol)
+            if config.protocol not in self._protocols:
+                raise ValueError(
+                    f"this evaluator keeps no evidence for {config.protocol.value}; "
+                    f"create it with protocols=({', '.join(repr(p.value) for p in self._protocols + (config.protocol,))})"
+                )
         wanted = _as_order(order) if order is not None else self._order
         if wanted is not None:
             evidence = self._in_order(wanted)
         else:
             evidence = self._evidence
             if self._merged:
-                _warn_if_order_sensitive(evidence, self.config.tie_order)
-        return _result(evidence, self.config, submission or {})
+                _warn_if_order_sensitive(evidence, config.tie_order)
+        return _result(evidence, config, submission or {})
+
+    def compute_all(
+        self, submission: Optional[Mapping[str, Any]] = None, *, order: Optional[Iterable[Any]] = None
+    ) -> Dict[str, Result]:
+        """One result per protocol held, keyed by version (``"v1.0"``, ``"v1.1"``); ``order`` as in :meth:`compute`."""
+        return {p.value: self.compute(submission, protocol=p, order=order) for p in self._protocols}
 
     def _in_order(self, order: Tuple[Token, ...]) -> List[FrameEvidence]:
         unknown = [t for t in order if t not in self._tokens]
@@ -286,8 +395,7 @@ def _order_sensitive_ties(evidence: Sequence[FrameEvidence], tie_order: TieOrder
 
 
 def _warn_if_order_sensitive(evidence: Sequence[FrameEvidence], tie_order: TieOrder) -> None:
-    tokens = [e.token for e in evidence]
-    keys = [_token_key(t) for t in tokens]
+    keys = [_token_key(e.token) for e in evidence]
     if all(a <= b for a, b in zip(keys, keys[1:])):
         return  # in the dataset's token order, as the GT collections and the JSON tree are
     tied = _order_sensitive_ties(evidence, tie_order)
@@ -384,9 +492,9 @@ def _pairs(
         raise InputError(
             f"{len(extra)} predicted frame(s) are not in the ground truth ({clip(gt.source)}), e.g. "
             + ", ".join(clip("/".join(t), 60) for t in extra[:3])
-            + " (gt_frames_only=True scores the ground truth's frames only)",
+            + " (use {option} to score the ground truth's frames only)",
             source=pred.source,
-            parameter="gt_frames_only",
+            option="gt_frames_only=True",
         )
     if extra:
         notes.append(
@@ -398,9 +506,9 @@ def _pairs(
         raise InputError(
             f"{len(missing)} of {len(gt.frames)} ground-truth frame(s) have no prediction, e.g. "
             + ", ".join(clip("/".join(t), 60) for t in missing[:3])
-            + " (allow_missing_frames=True scores them as empty)",
+            + " (use {option} to score them as empty)",
             source=pred.source,
-            parameter="allow_missing_frames",
+            option="allow_missing_frames=True",
         )
     if missing:
         notes.append(
@@ -444,51 +552,60 @@ def evaluate_protocols(
     predictions: Any,
     protocols: Sequence[Union[str, Protocol]] = ("v1.1",),
     *,
-    tie_order: Union[str, TieOrder] = "kit",
+    config: Optional[EvalConfig] = None,
+    tie_order: Union[str, TieOrder, None] = None,
     allow_missing_frames: bool = False,
     gt_frames_only: bool = False,
     jobs: int = 1,
+    progress: Optional[Progress] = None,
 ) -> Dict[str, Result]:
-    """Score one prediction set under several protocols, sharing the geometry.
+    """Score one prediction set under several protocols at the cost of about one.
 
-    Parameters are those of :func:`evaluate`.
+    Geometry, matching, DET and the evidence the protocols share are computed
+    once; only the protocol-specific TOP step runs per protocol.
+
+    Parameters
+    ----------
+    ground_truth, predictions, config, tie_order, allow_missing_frames, gt_frames_only, jobs, progress
+        As in :func:`evaluate` (``config.protocol`` is ignored).
+    protocols : sequence of {"v1.0", "v1.1"}
 
     Returns
     -------
     dict of str to Result
-        Keyed by protocol version.
+        Keyed by protocol version, in the order asked.
     """
     from .metrics.parallel import check_jobs, evidence_for_pairs
 
     check_jobs(jobs)
-    configs = [_config(p, tie_order) for p in protocols]
-    if not configs:
-        raise ValueError("protocols must name at least one protocol")
+    protos = _protocol_set(protocols)
+    base = make_config(config, protos[0], tie_order)
     gt = _as_ground_truth(ground_truth)
     if not gt.frames:
         raise InputError("the ground truth holds no frame: there is nothing to score", source=gt.source)
     pred = _as_predictions(predictions)
-    protos = tuple(c.protocol for c in configs)
     pairs, notes = _pairs(gt, pred, allow_missing_frames, gt_frames_only)
     for note in notes:
         warnings.warn(note, OLV2BenchWarning, stacklevel=3)
-    evidence = evidence_for_pairs(pairs, configs[0], protos, jobs=jobs)
+    evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress)
     log.debug("scored %d frames", len(evidence))
-    out: Dict[str, Result] = {}
-    for cfg in configs:
-        out[cfg.protocol.value] = _result(evidence, cfg, pred.metadata, notes=notes, point_interval=gt.point_interval)
-    return out
+    return {
+        p.value: _result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval)
+        for p in protos
+    }
 
 
 def evaluate(
     ground_truth: Any,
     predictions: Any,
-    protocol: Union[str, Protocol] = "v1.1",
+    protocol: Union[str, Protocol, None] = None,
     *,
-    tie_order: Union[str, TieOrder] = "kit",
+    config: Optional[EvalConfig] = None,
+    tie_order: Union[str, TieOrder, None] = None,
     allow_missing_frames: bool = False,
     gt_frames_only: bool = False,
     jobs: int = 1,
+    progress: Optional[Progress] = None,
 ) -> Result:
     """Score a prediction set against ground truth.
 
@@ -499,8 +616,13 @@ def evaluate(
         path is read as ``olv2bench score`` reads GT (pickle, Parquet, JSON tree).
     predictions : Predictions, path, or the official submission dict
         ``{"method": ..., "results": {token: {"predictions": {...}}}}``.
-    protocol : {"v1.1", "v1.0"}
-    tie_order : {"kit", "stable"}
+    protocol : {"v1.1", "v1.0"}, optional
+        Shortcut for ``config.protocol`` (default v1.1).
+    config : EvalConfig, optional
+        Everything that decides the numbers (default: ``EvalConfig()``, the
+        official leaderboard's settings).
+    tie_order : {"kit", "stable"}, optional
+        Shortcut for ``config.tie_order`` (default ``"kit"``).
     allow_missing_frames : bool
         Score GT frames without a prediction as empty predictions (warns).
     gt_frames_only : bool
@@ -510,6 +632,9 @@ def evaluate(
     jobs : int
         Processes to spread frames over (results are identical); at most
         :data:`~olv2bench.metrics.parallel.JOBS_PER_CPU` per usable CPU.
+    progress : callable, optional
+        Called as ``progress(done, total)`` while frames are scored (the
+        command line draws a bar on a terminal with it).
 
     Returns
     -------
@@ -520,13 +645,19 @@ def evaluate(
     InputError
         Bad input, including a ground truth without frames (an InputError is
         a ValueError).
+
+    Examples
+    --------
+    >>> evaluate(gt, pred, config=EvalConfig(protocol="v1.0"))["OLS"]  # doctest: +SKIP
     """
+    cfg = make_config(config, protocol, tie_order)
     return evaluate_protocols(
         ground_truth,
         predictions,
-        (protocol,),
-        tie_order=tie_order,
+        (cfg.protocol,),
+        config=cfg,
         allow_missing_frames=allow_missing_frames,
         gt_frames_only=gt_frames_only,
         jobs=jobs,
-    )[Protocol(protocol).value]
+        progress=progress,
+    )[cfg.protocol.value]

@@ -108,11 +108,10 @@ def test_missing_frames_message_library_terms_and_cli_flag(files, capsys):
     assert "allow_missing_frames" not in line
 
 
-def test_render_spells_only_the_named_parameter():
-    err = InputError("point_interval must be a positive integer, got 0", parameter="point_interval")
-    assert err.render({"point_interval": "--point-interval"}) == "--point-interval must be a positive integer, got 0"
+def test_render_writes_the_option_in_the_callers_terms():
+    err = InputError("{option} must be a positive integer, got 0", option="point_interval")
+    assert err.render(lambda o: "--" + o.replace("_", "-")) == "--point-interval must be a positive integer, got 0"
     assert str(err) == "point_interval must be a positive integer, got 0"
-    assert InputError("split it", parameter=None).render({"split": "--split"}) == "split it"
 
 
 # ------------------------------------------------------------------ user data is clipped, one line

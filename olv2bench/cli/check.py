@@ -22,7 +22,7 @@ import re
 import stat
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
-from ..config import Metric, Protocol
+from ..constants import METRIC_NAMES, Protocol
 from ..errors import InputError, clip, quote
 
 __all__ = [
@@ -38,7 +38,7 @@ __all__ = [
     "find_regressions",
 ]
 
-METRICS = tuple(m.value for m in Metric)
+METRICS = METRIC_NAMES
 PROTOCOLS = tuple(p.value for p in Protocol)
 #: A result file larger than this is refused unread (``score --json`` writes a few kilobytes).
 MAX_RESULT_BYTES = 4 << 20

@@ -9,7 +9,7 @@ import logging
 import os
 import sys
 import warnings
-from typing import Any, Dict, Iterator, Optional, Sequence
+from typing import Any, Callable, Dict, Iterator, Optional, Sequence
 
 from .._version import __version__
 from ..config import Metric
@@ -17,22 +17,11 @@ from ..errors import InputError, clip, one_line, quote
 from . import plots
 from .table import format_table
 
-__all__ = ["main", "FLAGS"]
+__all__ = ["main"]
 
 EXIT_OK, EXIT_REGRESSION, EXIT_INPUT = 0, 1, 2
 EXIT_INTERNAL = 3
 
-#: How the command line spells the API parameters that library messages name.
-FLAGS = {
-    "allow_missing_frames": "--allow-missing-frames",
-    "gt_frames_only": "--gt-frames-only",
-    "jobs": "--jobs",
-    "split": "--split",
-    "point_interval": "--point-interval",
-    "bootstrap": "--bootstrap",
-    "seed": "--seed",
-    "tie_order": "--tie-order",
-}
 #: Characters of a warning shown on one line.
 _MAX_WARNING_CHARS = 600
 
@@ -172,21 +161,27 @@ def _check(args: argparse.Namespace) -> int:
 def _leaderboard(args: argparse.Namespace) -> int:
     from ..leaderboard.run import run_leaderboard
 
-    def log(line: str) -> None:
-        sys.stderr.write(f"olv2bench: {one_line(line)}\n")
+    def log(line: str) -> None:  # progress: on a terminal only
+        if sys.stderr.isatty():
+            sys.stderr.write(f"olv2bench: {one_line(line)}\n")
 
-    report = run_leaderboard(args.folder, bootstrap=args.bootstrap, seed=args.seed, use_cache=not args.no_cache,
-                             log=log)
+    report = run_leaderboard(args.folder, bootstrap=args.bootstrap, seed=args.seed, use_cache=not args.no_cache, log=log)
     _out(report + "\n")
     return EXIT_OK
 
 
-def _progress(label: str):
-    """A one-line progress bar on stderr (only on a terminal)."""
+#: Scoring fewer frames than this is too quick to deserve a progress bar.
+_PROGRESS_MIN_FRAMES = 500
+
+
+def _progress(label: str, min_total: int = 0) -> Optional[Callable[[int, int], None]]:
+    """A one-line progress bar on stderr (only on a terminal; never on a pipe)."""
     if not sys.stderr.isatty():
         return None
 
     def show(done: int, total: int) -> None:
+        if total < min_total:
+            return
         width = 30
         filled = int(width * done / max(total, 1))
         sys.stderr.write(f"\r{label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames")
@@ -262,6 +257,7 @@ def _score(args: argparse.Namespace) -> int:
         results = evaluate_protocols(
             gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames,
             gt_frames_only=args.gt_frames_only, jobs=args.jobs,
+            progress=_progress("scoring", min_total=_PROGRESS_MIN_FRAMES),
         )
         del pred
         if args.json:
@@ -276,6 +272,13 @@ def _score(args: argparse.Namespace) -> int:
         payload = payloads[preds[0]] if len(preds) == 1 else payloads
         _out(json.dumps(payload, indent=2) + "\n")
     return EXIT_OK
+
+
+def _flag(option: str) -> str:
+    """The flag of an API option: ``allow_missing_frames=True`` -> ``--allow-missing-frames``, ``split=NAME`` -> ``--split NAME``."""
+    name, _, value = option.partition("=")
+    flag = "--" + name.replace("_", "-")
+    return flag if value in ("", "True") else f"{flag} {value}"
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -303,7 +306,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         return handlers[args.command](args)
     except InputError as err:
-        return _fail(err.render(FLAGS))
+        return _fail(err.render(_flag))
     except OSError as exc:  # a missing folder, a full disk, a permission, ... where a reader did not say
         return _fail(_os_message(exc))
     except UnicodeError as exc:

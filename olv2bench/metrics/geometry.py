@@ -18,6 +18,8 @@ from typing import List
 
 import numpy as np
 
+from ..constants import CHAMFER_PREFILTER_M, EGO_RELAXATION_FLOOR, EGO_RELAXATION_PER_M, SENTINEL_DISTANCE_M
+
 __all__ = ["ego_relaxation", "lane_distance_matrix", "lane_distance_matrices", "te_distance_matrix",
            "float16_area_overflow", "discrete_frechet"]
 
@@ -63,7 +65,7 @@ def ego_relaxation(xyz: np.ndarray, offsets: np.ndarray, rank: np.ndarray) -> np
             n32[half] = np.sqrt(sq[half].astype(np.float16)).astype(np.float64)
         norms[low] = n32
     ego = np.minimum.reduceat(norms, np.asarray(offsets[:-1]))
-    return np.maximum(0.5, 1.0 - 5e-3 * ego)
+    return np.maximum(EGO_RELAXATION_FLOOR, 1.0 - EGO_RELAXATION_PER_M * ego)
 
 
 def discrete_frechet(c: np.ndarray) -> np.ndarray:
@@ -109,15 +111,18 @@ def _pair_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
 
     Summed in scipy's ``cdist`` order, ``sqrt((dx^2 + dy^2) + dz^2)``.
     """
-    total = None
-    for k in range(3):
+    total = pred[:, :, 0][:, :, None] - gt[:, :, 0][:, None, :]
+    total *= total
+    for k in (1, 2):
         d = pred[:, :, k][:, :, None] - gt[:, :, k][:, None, :]
         d *= d
-        total = d if total is None else np.add(total, d, out=total)
+        np.add(total, d, out=total)
     return np.sqrt(total, out=total)
 
 
-def lane_distance_matrix(gt, pred, prefilter_m: float = 3.0, sentinel: float = 1024.0) -> np.ndarray:
+def lane_distance_matrix(
+    gt, pred, prefilter_m: float = CHAMFER_PREFILTER_M, sentinel: float = SENTINEL_DISTANCE_M
+) -> np.ndarray:
     """Relaxed Fréchet distances of every GT lane of a frame to every predicted lane.
 
     Parameters
@@ -134,7 +139,9 @@ def lane_distance_matrix(gt, pred, prefilter_m: float = 3.0, sentinel: float = 1
     return lane_distance_matrices([(gt, pred)], prefilter_m, sentinel)[0]
 
 
-def lane_distance_matrices(pairs, prefilter_m: float = 3.0, sentinel: float = 1024.0) -> List[np.ndarray]:
+def lane_distance_matrices(
+    pairs, prefilter_m: float = CHAMFER_PREFILTER_M, sentinel: float = SENTINEL_DISTANCE_M
+) -> List[np.ndarray]:
     """:func:`lane_distance_matrix` of many frames, batching the pairs of all frames.
 
     Parameters
@@ -174,13 +181,11 @@ def lane_distance_matrices(pairs, prefilter_m: float = 3.0, sentinel: float = 10
         gs, ge, ps, pe = g_base[f], g_base[f + 1], p_base[f], p_base[f + 1]
         # Both curves' first points are coupled, and so are their last points:
         # either distance is a lower bound of the Fréchet distance.
-        bound2 = None
+        ends = []
         for gp, pp in ((g_first[gs:ge], p_first[ps:pe]), (g_last[gs:ge], p_last[ps:pe])):
-            d2 = None
-            for k in range(3):
-                dk = gp[:, k][:, None] - pp[:, k][None, :]
-                d2 = dk * dk if d2 is None else d2 + dk * dk
-            bound2 = d2 if bound2 is None else np.maximum(bound2, d2)
+            d0, d1, d2 = (gp[:, k][:, None] - pp[:, k][None, :] for k in range(3))
+            ends.append((d0 * d0 + d1 * d1) + d2 * d2)
+        bound2 = np.maximum(ends[0], ends[1])
         r = r_all[gs:ge]
         gi, pi = np.nonzero((r * r)[:, None] * bound2 < limit * limit)
         cand_f.append(np.full(gi.size, f))
@@ -337,7 +342,7 @@ def te_distance_matrix(
     """
     G, P = len(gt_boxes), len(pred_boxes)
     if G == 0 or P == 0:
-        return np.ones((G, P), dtype=np.float64) * 1024.0
+        return np.full((G, P), SENTINEL_DISTANCE_M, dtype=np.float64)
     if (np.asarray(gt_rank) == 1).all() and (np.asarray(pred_rank) == 1).all():
         return _te_distance_float32(gt_boxes, pred_boxes)
     gr = np.broadcast_to(np.asarray(gt_rank, np.int64)[:, None], (G, P))
