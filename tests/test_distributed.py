@@ -179,3 +179,21 @@ def test_zero_frames_is_an_error():
         ev.compute()
     with pytest.raises(ValueError, match="no frame"):
         olv2bench.evaluate({}, {"method": "x", "results": {}})
+
+
+def test_both_protocols_with_order():
+    g, p = CASES[1]
+    tokens = list(g.frames)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        one = olv2bench.evaluate_protocols(g, p, ("v1.0", "v1.1"))
+    shards = []
+    for rank in range(3):
+        ev = olv2bench.Evaluator(protocols=("v1.0", "v1.1"), order=tokens)
+        for gf, pf in pair_frames(g, p)[rank::3]:
+            ev.update(gf.token, gf, pf)
+        shards.append(ev)
+    total = _merge(shards, [2, 0, 1])
+    got = total.compute_all()
+    for proto in ("v1.0", "v1.1"):
+        _same(got[proto], one[proto])
