@@ -201,16 +201,17 @@ def test_paths_that_are_not_files(files, tmp_path, capsys):
         _one_line(code, err, needle)
 
 
-def test_json_tree_topology_out_of_int8(tmp_path, capsys):
+@pytest.mark.parametrize("value", [257, 1.5, -1, 10 ** 30])
+def test_json_tree_topology_out_of_range(tmp_path, capsys, value):
     root = pathlib.Path(__file__).resolve().parent.parent / "fixtures" / "demo"
     tree = tmp_path / "gt"
     shutil.copytree(root / "gt", tree)
     frame = sorted(tree.rglob("info/*.json"))[0]
     data = json.loads(frame.read_text())
-    data["annotation"]["topology_lclc"][0][0] = 257
+    data["annotation"]["topology_lclc"][0][0] = value  # 257 wrapped to 1 in an int8 under numpy 1.x
     frame.write_text(json.dumps(data))
     code, _, err = _run(capsys, "score", str(root / "preds.parquet"), str(tree))
-    _one_line(code, err, frame.name, "malformed annotation")
+    _one_line(code, err, frame.name, "topology_lclc", "only 0 and 1")
 
 
 def test_split_and_point_interval_with_a_gt_file(files, capsys):

@@ -98,9 +98,10 @@ def _convert(annotation: dict, interval: int, path: str) -> dict:
         out["traffic_element"] = [
             dict(te, points=np.array(te["points"], dtype=np.float32)) for te in annotation.get("traffic_element", [])
         ]
-        out["topology_lclc"] = np.array(annotation.get("topology_lclc", []), dtype=np.int8)
-        out["topology_lcte"] = np.array(annotation.get("topology_lcte", []), dtype=np.int8)
-    except (KeyError, TypeError, ValueError, OverflowError) as exc:  # OverflowError: topology 257 into int8
+        # float64, not int8: 257 or 1.5 must reach the frame rules, not wrap to 1 (numpy 1.x) or overflow.
+        out["topology_lclc"] = np.array(annotation.get("topology_lclc", []), dtype=np.float64)
+        out["topology_lcte"] = np.array(annotation.get("topology_lcte", []), dtype=np.float64)
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
         raise InputError(f"malformed annotation ({type(exc).__name__}: {exc})", source=path) from None
     return out
 
