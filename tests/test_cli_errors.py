@@ -245,6 +245,8 @@ def test_output_folder_missing(files, tmp_path, capsys):
     (RecursionError("maximum recursion depth exceeded"), ("a.pkl", "nested too deeply"), 2),
     (MemoryError(), ("a.pkl", "more memory"), 2),
     (OverflowError("Python integer 257 out of bounds for int8"), ("a.pkl", "out of range"), 2),
+    (ValueError("setting an array element with a sequence"), ("a.pkl", "ValueError"), 2),
+    (KeyError("lane_centerline"), ("internal error", "KeyError"), 3),
     (ZeroDivisionError("division by zero"), ("internal error", "ZeroDivisionError"), 3),
 ])
 def test_errors_readers_did_not_name_are_still_one_line(files, capsys, monkeypatch, exc, needles, exit_code):

@@ -207,9 +207,17 @@ def _convert(args: argparse.Namespace) -> int:
 
 @contextlib.contextmanager
 def _reading(path: str) -> Iterator[None]:
-    """Name ``path`` in the failures its reader did not name (they are exit 2 either way)."""
+    """Name ``path`` in the failures its reader did not name.
+
+    Readers raise :class:`InputError` for what they check; what escapes them
+    while reading a file (an OS error without a file name, undecodable text,
+    nesting, a number out of range, memory, a ValueError of numpy or pyarrow
+    about the content) is still a problem of that file: exit 2, not 3.
+    """
     try:
         yield
+    except InputError:
+        raise
     except OSError as exc:
         if exc.filename is not None:
             raise
@@ -222,6 +230,8 @@ def _reading(path: str) -> Iterator[None]:
         raise InputError(f"holds a number out of range ({clip(exc)})", source=path) from None
     except MemoryError:
         raise InputError("needs more memory than there is to be read", source=path) from None
+    except ValueError as exc:  # numpy or pyarrow refusing the content where the reader did not look first
+        raise InputError(f"cannot be read ({type(exc).__name__}: {clip(exc)})", source=path) from None
 
 
 def _score(args: argparse.Namespace) -> int:
