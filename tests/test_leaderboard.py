@@ -67,7 +67,7 @@ def small_board(tmp_path_factory):
         "bootstrap": {"resamples": 200, "seed": 0},
         "entries": [{"name": n, "predictions": f"subs/{n}.parquet", "trainable_params": 1000} for n in
                     ("base", "same", "good", "bad")],
-        "published": {"source": "paper", "protocol": "unstated", "baseline": "SMERF (baseline)", "rows": published},
+        "published": {"source": "paper", "protocol": "unstated", "baseline": "SMERF", "rows": published},
     }
     (root / "manifest.json").write_text(json.dumps(manifest))
     return root, gt
@@ -169,6 +169,7 @@ def test_intervals_narrow_with_more_frames():
 
 
 def test_bad_manifest(tmp_path):
+    (tmp_path / "gt.parquet").write_bytes(b"")
     (tmp_path / "manifest.json").write_text(json.dumps({"ground_truth": "gt.parquet", "entries": [
         {"name": "a", "predictions": "missing.parquet"}]}))
     res = _cli("leaderboard", str(tmp_path))

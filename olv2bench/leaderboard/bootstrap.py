@@ -23,7 +23,11 @@ import numpy as np
 from ..config import NUM_ATTRIBUTES, Protocol
 from ..metrics.evidence import FrameEvidence
 
-__all__ = ["Evidence", "from_evidence", "frame_weights", "segment_weights", "resampled_metrics", "interval"]
+__all__ = ["Evidence", "from_evidence", "frame_weights", "segment_weights", "resampled_metrics", "interval",
+           "MAX_WEIGHT_CELLS"]
+
+#: Bound on resamples x frames: the weight matrices hold 8 bytes a cell (20 million: 160 MB each).
+MAX_WEIGHT_CELLS = 20_000_000
 
 _LEVELS = np.arange(0, 1 + 1e-3, 0.1)
 _EPS = float(np.finfo(np.float32).eps)
@@ -73,8 +77,12 @@ def from_evidence(evidence: Sequence[FrameEvidence]) -> Evidence:
 
 def frame_weights(n_frames: int, resamples: int, rng: np.random.Generator) -> np.ndarray:
     """``(resamples, n_frames)`` draw counts of a frame bootstrap."""
-    draws = rng.integers(0, n_frames, size=(resamples, n_frames))
-    return np.stack([np.bincount(d, minlength=n_frames) for d in draws]).astype(float)
+    out = np.empty((resamples, n_frames))
+    for lo in range(0, resamples, _CHUNK):  # drawn in blocks (the same stream as one draw), to bound memory
+        draws = rng.integers(0, n_frames, size=(min(_CHUNK, resamples - lo), n_frames))
+        for i, d in enumerate(draws):
+            out[lo + i] = np.bincount(d, minlength=n_frames)
+    return out
 
 
 def segment_weights(segment_of_frame: Sequence[str], resamples: int, rng: np.random.Generator) -> np.ndarray:

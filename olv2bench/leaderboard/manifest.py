@@ -1,4 +1,9 @@
-"""The leaderboard manifest (``manifest.json``), validated (see ``leaderboard/README.md``)."""
+"""The leaderboard manifest (``manifest.json``), validated (see ``leaderboard/README.md``).
+
+Every path in a manifest is relative to the leaderboard folder and must
+resolve, after symbolic links, to a file inside it: a manifest cannot make
+olv2bench read (or tell whether there is) a file anywhere else.
+"""
 
 from __future__ import annotations
 
@@ -6,14 +11,99 @@ import dataclasses
 import json
 import math
 import os
+import re
 from typing import Any, Dict, List, Optional, Tuple
 
-from ..config import Metric, Protocol
+from ..config import Metric, Protocol, TieOrder
 from ..errors import InputError
 
-__all__ = ["Entry", "PublishedRow", "Manifest", "load_manifest"]
+__all__ = ["Entry", "PublishedRow", "Manifest", "load_manifest", "resolve_inside", "parse_params", "format_params", "quote",
+           "MAX_MANIFEST_BYTES", "MAX_TEXT_CHARS"]
 
 METRICS = tuple(m.value for m in Metric)
+#: A manifest larger than this is refused (a real one is a few kilobytes).
+MAX_MANIFEST_BYTES = 4 << 20
+#: The longest name or metadata string a manifest may hold.
+MAX_TEXT_CHARS = 2000
+#: How much of a user string a message quotes.
+QUOTE_CHARS = 100
+_SUFFIX = {"": 1, "K": 10**3, "M": 10**6, "B": 10**9, "G": 10**9}
+_PARAMS_RE = re.compile(r"^\s*([0-9]+(?:\.[0-9]+)?)\s*([KMBG]?)\s*$", re.IGNORECASE)
+
+
+def quote(value: Any) -> str:
+    """``repr`` of a user string, cut to :data:`QUOTE_CHARS` characters."""
+    text = str(value)
+    return repr(text if len(text) <= QUOTE_CHARS else text[:QUOTE_CHARS] + "...")
+
+
+def parse_params(value: Any) -> Optional[int]:
+    """A trainable-parameter count from an integer or a printed form such as ``"39.62M"`` or ``"132K"``.
+
+    Returns None for None or ``""``; raises ValueError for anything else that is not a count.
+    """
+    if value is None or value == "":
+        return None
+    if isinstance(value, bool):
+        raise ValueError("expected a count")
+    if isinstance(value, int):
+        if value < 0:
+            raise ValueError("expected a non-negative count")
+        return value
+    if not isinstance(value, str):
+        raise ValueError("expected an integer or a string such as '39.62M'")
+    m = _PARAMS_RE.match(value)
+    if not m:
+        raise ValueError("expected an integer or a string such as '39.62M' or '132K'")
+    number, suffix = m.group(1), m.group(2).upper()
+    whole, _, frac = number.partition(".")
+    scale = _SUFFIX[suffix]
+    # exact decimal arithmetic: "39.62M" is 39620000, not 39619999.99...
+    count = int(whole) * scale + (int(frac) * scale // 10 ** len(frac) if frac else 0)
+    if frac and int(frac) * scale % 10 ** len(frac):
+        raise ValueError(f"{value!r} is not a whole number of parameters")
+    return count
+
+
+def format_params(count: Optional[int]) -> str:
+    """How every output writes a parameter count: ``39620000`` -> ``"39.62M"``, ``132000`` -> ``"132K"``.
+
+    Exact (no rounding: ``1234567`` -> ``"1.234567M"``), so :func:`parse_params` reads it back; ``"-"`` for None.
+    """
+    if count is None:
+        return "-"
+    for suffix, unit in (("B", 10**9), ("M", 10**6), ("K", 10**3)):
+        if count >= unit:
+            whole, frac = divmod(count, unit)
+            digits = str(frac).rjust(len(str(unit)) - 1, "0").rstrip("0")
+            return f"{whole}.{digits}{suffix}" if digits else f"{whole}{suffix}"
+    return str(count)
+
+
+def resolve_inside(folder_real: str, value: str, path: str, field: str, directory_ok: bool = False) -> str:
+    """The real path of ``value`` (relative to ``folder_real``), refused unless it stays inside the folder.
+
+    The refusal does not depend on whether the target exists, so it tells nothing about files
+    outside the folder.
+    """
+    outside = (f"{quote(value)} is not inside the leaderboard folder: paths must be relative to it, "
+               "without '..', and must not lead out of it through a symbolic link")
+    if not value or "\0" in value:
+        _fail(path, field, f"{quote(value)} is not a usable path")
+    parts = re.split(r"[\\/]+", value)
+    if os.path.isabs(value) or value.startswith(("/", "\\")) or ".." in parts or re.match(r"^[A-Za-z]:", value):
+        _fail(path, field, outside)
+    real = os.path.realpath(os.path.join(folder_real, value))
+    if real == folder_real or os.path.commonpath([real, folder_real]) != folder_real:
+        _fail(path, field, outside)
+    if directory_ok and os.path.isdir(real):
+        return real
+    if os.path.exists(real) and not os.path.isfile(real):
+        _fail(path, field, f"{quote(value)} is not a regular file")
+    if not os.path.isfile(real):
+        _fail(path, field, f"no such file in the leaderboard folder: {quote(value)}"
+              + (" (a file or a JSON-tree folder is expected)" if directory_ok else ""))
+    return real
 
 
 @dataclasses.dataclass(frozen=True)
@@ -21,7 +111,7 @@ class Entry:
     """A scored entry: a prediction file and what it is."""
 
     name: str
-    predictions: str  # absolute path
+    predictions: str  # real path, inside the leaderboard folder
     base_model: str = ""
     training: str = ""
     fusion: str = ""
@@ -36,14 +126,14 @@ class PublishedRow:
 
     name: str
     metrics: Dict[str, float]
-    trainable_params: str = ""
+    trainable_params: Optional[int] = None
     lambda_: Optional[float] = None
     notes: str = ""
 
 
 @dataclasses.dataclass(frozen=True)
 class Manifest:
-    path: str
+    path: str  # real path of manifest.json
     title: str
     note: str
     synthetic: bool
@@ -51,6 +141,7 @@ class Manifest:
     split: Optional[str]
     point_interval: Optional[int]
     protocols: Tuple[Protocol, ...]
+    tie_order: TieOrder
     baseline: str
     entries: Tuple[Entry, ...]
     resamples: int
@@ -67,7 +158,14 @@ class Manifest:
 
 
 def _fail(path: str, field: str, message: str):
-    raise InputError(message, source=path, field=field)
+    raise InputError(message, source=path, field=field or None)
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+_ENTRY_KEYS = {"name", "predictions", "base_model", "training", "fusion", "trainable_params", "lambda", "notes"}
 
 
 def _get(d: Dict[str, Any], key: str, kind, path: str, field: str, default=None, required=False):
@@ -80,35 +178,74 @@ def _get(d: Dict[str, Any], key: str, kind, path: str, field: str, default=None,
         v = float(v)
     if not isinstance(v, kind) or (kind in (int, float) and isinstance(v, bool)):
         _fail(path, f"{field}{key}", f"expected {getattr(kind, '__name__', kind)}, got {type(v).__name__}")
+    if isinstance(v, float) and not math.isfinite(v):
+        _fail(path, f"{field}{key}", f"expected a finite number, got {v}")
+    if isinstance(v, str) and len(v) > MAX_TEXT_CHARS:
+        _fail(path, f"{field}{key}", f"longer than {MAX_TEXT_CHARS} characters")
     return v
 
 
-def load_manifest(folder) -> Manifest:
-    """Read and validate ``<folder>/manifest.json``."""
-    path = os.path.join(os.fspath(folder), "manifest.json")
+def _params(d: Dict[str, Any], path: str, field: str) -> Optional[int]:
     try:
-        with open(path) as fh:
-            raw = json.load(fh)
-    except FileNotFoundError:
-        raise InputError("no manifest.json in this folder", source=os.fspath(folder)) from None
+        return parse_params(d.get("trainable_params"))
     except ValueError as exc:
-        raise InputError(f"not valid JSON ({exc})", source=path) from None
+        _fail(path, field + "trainable_params", f"{exc}, got {quote(d.get('trainable_params'))}")
+    return None
+
+
+def load_manifest(folder) -> Manifest:
+    """Read and validate ``<folder>/manifest.json``.
+
+    Raises
+    ------
+    InputError
+        A missing or unreadable manifest, a bad field, or a path that leaves the folder.
+    """
+    given = os.fspath(folder)
+    if not os.path.isdir(given):
+        raise InputError("not a folder (expected a leaderboard folder with manifest.json)", source=given)
+    base = os.path.realpath(given)
+    path = os.path.join(given, "manifest.json")
+    if not os.path.lexists(path):
+        raise InputError("no manifest.json in this folder", source=given)
+    real = resolve_inside(base, "manifest.json", path, "")
+    try:
+        with open(real, "rb") as fh:
+            data = fh.read(MAX_MANIFEST_BYTES + 1)
+    except OSError as exc:
+        raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})", source=path) from None
+    if len(data) > MAX_MANIFEST_BYTES:
+        raise InputError(f"larger than {MAX_MANIFEST_BYTES >> 20} MiB; a manifest is a few kilobytes", source=path)
+    try:
+        raw = json.loads(data.decode("utf-8"), parse_constant=_no_constant)
+    except UnicodeDecodeError:
+        raise InputError("not UTF-8 text", source=path) from None
+    except RecursionError:
+        raise InputError("not valid JSON (nested too deeply)", source=path) from None
+    except ValueError as exc:
+        raise InputError(f"not valid JSON ({str(exc)[:QUOTE_CHARS]})", source=path) from None
     if not isinstance(raw, dict):
         _fail(path, "", "expected a JSON object")
-    base = os.path.dirname(os.path.abspath(path))
-    known = {"title", "note", "synthetic", "ground_truth", "split", "point_interval", "protocols", "baseline",
-             "entries", "bootstrap", "close_far_x_m", "published"}
+    known = {"title", "note", "synthetic", "ground_truth", "split", "point_interval", "protocols", "tie_order",
+             "baseline", "entries", "bootstrap", "close_far_x_m", "published"}
     for k in raw:
         if k not in known:
-            _fail(path, k, f"unknown key; expected one of {', '.join(sorted(known))}")
+            _fail(path, quote(k), f"unknown key; expected one of {', '.join(sorted(known))}")
     gt = _get(raw, "ground_truth", str, path, "", required=True)
+    gt_path = resolve_inside(base, gt, path, "ground_truth", directory_ok=True)
     protocols = raw.get("protocols", ["v1.0", "v1.1"])
-    if not isinstance(protocols, list) or not protocols:
-        _fail(path, "protocols", "expected a non-empty list of 'v1.0' / 'v1.1'")
+    if (not isinstance(protocols, list) or not protocols or not all(isinstance(p, str) for p in protocols)
+            or len(set(protocols)) != len(protocols)):
+        _fail(path, "protocols", "expected a non-empty list of distinct 'v1.0' / 'v1.1'")
     try:
         protos = tuple(Protocol(p) for p in protocols)
     except ValueError:
-        _fail(path, "protocols", f"expected 'v1.0' and/or 'v1.1', got {protocols!r}")
+        _fail(path, "protocols", f"expected 'v1.0' and/or 'v1.1', got {quote(protocols)}")
+    tie = _get(raw, "tie_order", str, path, "", "kit")
+    try:
+        tie_order = TieOrder(tie)
+    except ValueError:
+        _fail(path, "tie_order", f"expected 'kit' or 'stable', got {quote(tie)}")
     entries: List[Entry] = []
     names = set()
     raw_entries = raw.get("entries", [])
@@ -118,15 +255,18 @@ def load_manifest(folder) -> Manifest:
         f = f"entries[{i}]."
         if not isinstance(e, dict):
             _fail(path, f"entries[{i}]", "expected an object")
+        for k in e:
+            if k not in _ENTRY_KEYS:
+                _fail(path, f + quote(k), f"unknown key; expected one of {', '.join(sorted(_ENTRY_KEYS))}")
         name = _get(e, "name", str, path, f, required=True)
+        if not name.strip():
+            _fail(path, f + "name", "must not be empty")
         if name in names:
-            _fail(path, f + "name", f"duplicate entry name {name!r}")
+            _fail(path, f + "name", f"duplicate entry name {quote(name)}")
         names.add(name)
         pred = _get(e, "predictions", str, path, f, required=True)
-        pred_path = os.path.normpath(os.path.join(base, pred))
-        if not os.path.exists(pred_path):
-            _fail(path, f + "predictions", f"no such file: {pred_path}")
-        params = _get(e, "trainable_params", int, path, f)
+        pred_path = resolve_inside(base, pred, path, f + "predictions")
+        params = _params(e, path, f)
         lam = _get(e, "lambda", float, path, f)
         entries.append(Entry(
             name=name, predictions=pred_path, base_model=_get(e, "base_model", str, path, f, ""),
@@ -135,7 +275,7 @@ def load_manifest(folder) -> Manifest:
         ))
     baseline = _get(raw, "baseline", str, path, "", default=entries[0].name if entries else "")
     if entries and baseline not in names:
-        _fail(path, "baseline", f"names no entry ({baseline!r}); expected one of {', '.join(sorted(names))}")
+        _fail(path, "baseline", f"names no entry ({quote(baseline)}); expected one of the entries' names")
     boot = raw.get("bootstrap", {}) or {}
     if not isinstance(boot, dict):
         _fail(path, "bootstrap", "expected an object with 'resamples' and 'seed'")
@@ -143,17 +283,30 @@ def load_manifest(folder) -> Manifest:
     seed = _get(boot, "seed", int, path, "bootstrap.", 0)
     if resamples < 0:
         _fail(path, "bootstrap.resamples", "must not be negative")
+    if seed < 0:
+        _fail(path, "bootstrap.seed", "must not be negative")
+    close_far = _get(raw, "close_far_x_m", float, path, "", 25.0)
+    if close_far < 0:
+        _fail(path, "close_far_x_m", f"must not be negative, got {close_far}")
+    point_interval = _get(raw, "point_interval", int, path, "")
+    if point_interval is not None and point_interval < 1:
+        _fail(path, "point_interval", f"must be a positive integer, got {point_interval}")
 
     pub = raw.get("published", {}) or {}
     if not isinstance(pub, dict):
         _fail(path, "published", "expected an object with 'source', 'protocol', 'baseline' and 'rows'")
     rows: List[PublishedRow] = []
     pub_names = set()
-    for i, r in enumerate(pub.get("rows", []) or []):
+    raw_rows = pub.get("rows", []) or []
+    if not isinstance(raw_rows, list):
+        _fail(path, "published.rows", "expected a list")
+    for i, r in enumerate(raw_rows):
         f = f"published.rows[{i}]."
         if not isinstance(r, dict):
             _fail(path, f"published.rows[{i}]", "expected an object")
         name = _get(r, "name", str, path, f, required=True)
+        if name in pub_names:
+            _fail(path, f + "name", f"duplicate published row name {quote(name)}")
         pub_names.add(name)
         metrics = {}
         for m in METRICS:
@@ -161,26 +314,26 @@ def load_manifest(folder) -> Manifest:
             if not (math.isfinite(v) and 0 <= v <= 1):
                 _fail(path, f + m, f"expected a number in [0, 1], got {v}")
             metrics[m] = v
-        rows.append(PublishedRow(name=name, metrics=metrics,
-                                 trainable_params=str(_get(r, "trainable_params", (str, int), path, f, "")),
+        rows.append(PublishedRow(name=name, metrics=metrics, trainable_params=_params(r, path, f),
                                  lambda_=_get(r, "lambda", float, path, f), notes=_get(r, "notes", str, path, f, "")))
     pub_base = _get(pub, "baseline", str, path, "published.", rows[0].name if rows else None)
     if rows and pub_base not in pub_names:
-        _fail(path, "published.baseline", f"names no published row ({pub_base!r})")
+        _fail(path, "published.baseline", f"names no published row ({quote(pub_base)})")
     return Manifest(
-        path=os.path.abspath(path),
+        path=real,
         title=_get(raw, "title", str, path, "", "Leaderboard"),
         note=_get(raw, "note", str, path, "", ""),
         synthetic=bool(_get(raw, "synthetic", bool, path, "", False)),
-        ground_truth=os.path.normpath(os.path.join(base, gt)),
+        ground_truth=gt_path,
         split=_get(raw, "split", str, path, ""),
-        point_interval=_get(raw, "point_interval", int, path, ""),
+        point_interval=point_interval,
         protocols=protos,
+        tie_order=tie_order,
         baseline=baseline,
         entries=tuple(entries),
         resamples=resamples,
         seed=seed,
-        close_far_x_m=_get(raw, "close_far_x_m", float, path, "", 25.0),
+        close_far_x_m=close_far,
         published_source=_get(pub, "source", str, path, "published.", ""),
         published_protocol=_get(pub, "protocol", str, path, "published.", "not stated"),
         published_baseline=pub_base,

@@ -2,6 +2,26 @@
 
 Every renderer is a pure function of the report (no clock, no randomness),
 so two runs write identical files.
+
+Every string that comes from the manifest or a submission (titles, names,
+metadata, sources) is escaped for the format it lands in, so a hostile name
+stays text:
+
+* LaTeX: the ten special characters, ``<``, ``>`` and ``|`` become commands or
+  escapes, line breaks and control characters become spaces; ``\\input``,
+  ``\\write18``, ``$...$`` and ``^^`` sequences print as text (captions included).
+* Markdown: backslash escapes for every character with a meaning inline
+  (including ``|``, ``<``, ``>``, ``&`` and ``$``), and for block markers at the
+  start of a text; line breaks become spaces, so no name can start a table row
+  or carry HTML.
+* CSV: a text cell that starts with ``=``, ``+``, ``-``, ``@``, a tab, a carriage
+  return or a line feed is prefixed with ``'`` (OWASP's advice against formula
+  injection). Numeric columns are written by olv2bench from numbers (``repr``
+  of a float, so ``-0.01`` stays a number) and are never prefixed.
+* HTML: every text and attribute value through :func:`html.escape`; the sort
+  script reads cells with ``textContent`` and writes no markup.
+* PNG: names and titles are drawn as plain text (mathtext is off), so
+  ``$...$`` neither renders math nor fails.
 """
 
 from __future__ import annotations
@@ -11,13 +31,21 @@ import html
 import io
 import json
 import os
+import re
+import unicodedata
 from typing import Any, Dict, List, Optional, Sequence
 
-__all__ = ["write_outputs", "render_markdown", "render_csv", "render_latex", "render_html", "marks",
-           "latex_table"]
+from ..errors import InputError
+from .store import write_atomic
+
+__all__ = ["write_outputs", "render_markdown", "render_csv", "render_latex", "render_html", "render_png", "marks",
+           "latex_table", "tex_escape", "md_escape", "csv_text", "OUTPUT_FILES"]
 
 METRICS = ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS")
 LATEX_NAMES = {"DET_l": "DET$_l$", "DET_t": "DET$_t$", "TOP_ll": "TOP$_{ll}$", "TOP_lt": "TOP$_{lt}$", "OLS": "OLS"}
+#: The files :func:`write_outputs` writes (the PNG only with matplotlib).
+OUTPUT_FILES = ("LEADERBOARD.md", "leaderboard.csv", "leaderboard.json", "leaderboard.tex", "leaderboard_wide.tex",
+                "leaderboard.html", "leaderboard.png")
 
 
 def _f4(x: Optional[float]) -> str:
@@ -32,16 +60,17 @@ def _ci(ci: Optional[Sequence[float]]) -> str:
     return "" if not ci else f"[{ci[0]:.4f}, {ci[1]:.4f}]"
 
 
-def _params(p: Any) -> str:
-    if p is None or p == "":
-        return "-"
-    if isinstance(p, str):
-        return p
-    if p >= 1e6:
-        return f"{p / 1e6:.2f}M"
-    if p >= 1e3:
-        return f"{p / 1e3:.0f}K"
-    return str(p)
+def _lam(x: Optional[float]) -> str:
+    return "-" if x is None else f"{x:g}"
+
+
+def _one_line(s: Any) -> str:
+    """``s`` as one line of text: line breaks, tabs and other control or format characters become spaces."""
+    out = []
+    for c in str(s):
+        cat = unicodedata.category(c)
+        out.append(" " if cat in ("Cc", "Cf", "Zl", "Zp", "Cs") else c)
+    return re.sub(r"\s+", " ", "".join(out)).strip()
 
 
 def marks(values: Sequence[float]) -> List[str]:
@@ -64,26 +93,49 @@ def _scored_rows(report, protocol):
 
 # ------------------------------------------------------------------ Markdown
 
+#: Characters with an inline meaning in GitHub-flavoured Markdown (HTML, entities, links, emphasis, code,
+#: strike-through, math, table cells).
+_MD_INLINE = frozenset("\\`*_[]<>|~$&")
+
+
+def md_escape(s: Any, line_start: bool = False) -> str:
+    """``s`` as inert Markdown text on one line (GitHub-flavoured: no HTML, link, emphasis, math or table cell).
+
+    ``line_start``: the text begins a line, so block markers (list, heading, setext underline) are escaped too.
+    """
+    text = "".join("\\" + c if c in _MD_INLINE else c for c in _one_line(s))
+    if not line_start:
+        return text
+    if text[:1] in ("+", "-", "=", "#"):
+        return "\\" + text
+    return re.sub(r"^([0-9]+)([.)])", r"\1\\\2", text)  # an ordered list
+
+
+def _md_or_dash(s: Any) -> str:
+    return md_escape(s) if s else "-"
+
 
 def render_markdown(report: Dict[str, Any]) -> str:
     out = io.StringIO()
     w = out.write
-    w(f"# {report['title']}\n\n")
+    w(f"# {md_escape(report['title'])}\n\n")
     if report["synthetic"]:
         w(f"> **{_label(report)}**\n\n")
     if report["note"]:
-        w(report["note"] + "\n\n")
+        w(md_escape(report["note"], line_start=True) + "\n\n")
     g = report["ground_truth"]
     b = report["bootstrap"]
-    w(f"Ground truth: `{g['path']}`, {g['frames']} frames in {g['segments']} segment(s). "
-      f"Baseline: **{report['baseline']}**. Intervals: 95% paired bootstrap over frames "
+    base_name = md_escape(report["baseline"])
+    w(f"Ground truth: {md_escape(g['path'])}, {g['frames']} frames in {g['segments']} segment(s). "
+      f"Baseline: **{base_name}**. Intervals: 95% paired bootstrap over frames "
       f"({b['resamples']} resamples, seed {b['seed']}); a delta is significant (\\*) when its interval "
-      f"excludes 0; (s) marks the same over whole segments (shown with {b['min_segments']} segments or more). olv2bench {report['olv2bench_version']}.\n\n")
+      f"excludes 0; (s) marks the same over whole segments (shown with {b['min_segments']} segments or more). "
+      f"olv2bench {md_escape(report['olv2bench_version'])}.\n\n")
     for warning in b["warnings"]:
-        w(f"> Warning: {warning}\n\n")
+        w(f"> Warning: {md_escape(warning)}\n\n")
     for p in report["protocols"]:
         rows = _scored_rows(report, p)
-        w(f"## Scored entries, protocol {p}\n\n")
+        w(f"## Scored entries, protocol {md_escape(p)}\n\n")
         w("| Entry | base | training | fusion | params | lambda | " + " | ".join(METRICS) + " |\n")
         w("|---" * (6 + len(METRICS)) + "|\n")
         col_marks = {m: marks([e["results"][p]["metrics"][m] for e in rows]) for m in METRICS}
@@ -97,11 +149,11 @@ def render_markdown(report: Dict[str, Any]) -> str:
                 if "ci" in r:
                     v += f" {_ci(r['ci'][m])}"
                 cells.append(v)
-            name = e["name"] + (" (baseline)" if e["baseline"] else "")
-            w(f"| {name} | {e['base_model'] or '-'} | {e['training'] or '-'} | {e['fusion'] or '-'} | "
-              f"{_params(e['trainable_params'])} | {'-' if e['lambda'] is None else e['lambda']} | "
+            name = md_escape(e["name"]) + (" (baseline)" if e["baseline"] else "")
+            w(f"| {name} | {_md_or_dash(e['base_model'])} | {_md_or_dash(e['training'])} | "
+              f"{_md_or_dash(e['fusion'])} | {md_escape(e['trainable_params'])} | {_lam(e['lambda'])} | "
               + " | ".join(cells) + " |\n")
-        w(f"\n### Change against {report['baseline']}, protocol {p}\n\n")
+        w(f"\n### Change against {base_name}, protocol {md_escape(p)}\n\n")
         w("| Entry | " + " | ".join(METRICS) + " |\n" + "|---" * (1 + len(METRICS)) + "|\n")
         for e in rows:
             if e["baseline"]:
@@ -114,20 +166,22 @@ def render_markdown(report: Dict[str, Any]) -> str:
                     c += f" {_ci(d['ci'])}" + (" \\*" if d["significant"] else "") + (
                         " (s)" if d["significant_segments"] and report["bootstrap"]["segment_marks"] else "")
                 cells.append(c)
-            w(f"| {e['name']} | " + " | ".join(cells) + " |\n")
-        w(f"\n### Breakdowns, protocol {p}\n\n")
-        w(f"Close (every point |x| <= {report['close_far_x_m']:g} m) and far lanes, GT and predictions filtered "
-          "alike, topology restricted to the kept lanes:\n\n")
+            w(f"| {md_escape(e['name'])} | " + " | ".join(cells) + " |\n")
+        w(f"\n### Breakdowns, protocol {md_escape(p)}\n\n")
+        w(f"Close (every point \\|x\\| <= {report['close_far_x_m']:g} m) and far lanes, GT and predictions "
+          "filtered alike, topology restricted to the kept lanes:\n\n")
         w("| Entry | part | GT lanes | " + " | ".join(METRICS) + " |\n" + "|---" * (3 + len(METRICS)) + "|\n")
         for e in rows:
             for part in ("close", "far"):
                 bd = e["breakdown"][p][part]
-                w(f"| {e['name']} | {part} | {bd['gt_lanes']} | " + " | ".join(_f4(bd[m]) for m in METRICS) + " |\n")
+                w(f"| {md_escape(e['name'])} | {part} | {bd['gt_lanes']} | "
+                  + " | ".join(_f4(bd[m]) for m in METRICS) + " |\n")
         thresholds = list(rows[0]["results"][p]["lane_ap"]) if rows else []
         w("\nLane AP per threshold, and DET_t per attribute (v: vacuous, absent from GT and predictions, "
           "scored 1):\n\n")
         attrs = list(rows[0]["results"][p]["attribute_ap"]) if rows else []
-        w("| Entry | " + " | ".join(f"AP@{t}" for t in thresholds) + " | " + " | ".join(attrs) + " |\n")
+        w("| Entry | " + " | ".join(f"AP@{md_escape(t)}" for t in thresholds) + " | "
+          + " | ".join(md_escape(a) for a in attrs) + " |\n")
         w("|---" * (1 + len(thresholds) + len(attrs)) + "|\n")
         for e in rows:
             r = e["results"][p]
@@ -135,12 +189,12 @@ def render_markdown(report: Dict[str, Any]) -> str:
             for a in attrs:
                 info = r["attribute_ap"][a]
                 cells.append("1 (v)" if info["vacuous"] else _f4(info["AP"]))
-            w(f"| {e['name']} | " + " | ".join(cells) + " |\n")
+            w(f"| {md_escape(e['name'])} | " + " | ".join(cells) + " |\n")
         w("\n")
     pub = report["published"]
     if pub["rows"]:
-        w(f"## Published rows (numbers only, not rescored)\n\nSource: {pub['source'] or 'not given'}. "
-          f"Protocol: {pub['protocol']}. Baseline: {pub['baseline']}.\n\n")
+        w(f"## Published rows (numbers only, not rescored)\n\nSource: {md_escape(pub['source'] or 'not given')}. "
+          f"Protocol: {md_escape(pub['protocol'])}. Baseline: {md_escape(pub['baseline'])}.\n\n")
         w("| Model | lambda | trainable params | " + " | ".join(METRICS) + " | OLS check |\n")
         w("|---" * (4 + len(METRICS)) + "|\n")
         col_marks = {m: marks([r["metrics"][m] for r in pub["rows"]]) for m in METRICS}
@@ -155,7 +209,7 @@ def render_markdown(report: Dict[str, Any]) -> str:
                 cells.append(v)
             chk = r["ols_check"]
             check = "ok" if chk["consistent"] else f"INCONSISTENT (four metrics give {chk['computed']:.4f})"
-            w(f"| {r['name']} | {'-' if r['lambda'] is None else r['lambda']} | {r['trainable_params'] or '-'} | "
+            w(f"| {md_escape(r['name'])} | {_lam(r['lambda'])} | {md_escape(r['trainable_params'])} | "
               + " | ".join(cells) + f" | {check} |\n")
         w("\n")
     return out.getvalue()
@@ -163,11 +217,26 @@ def render_markdown(report: Dict[str, Any]) -> str:
 
 # ----------------------------------------------------------------------- CSV
 
+#: First characters that make a spreadsheet read a cell as a formula (OWASP), plus a line feed.
+_CSV_TRIGGERS = ("=", "+", "-", "@", "\t", "\r", "\n")
+
+
+def csv_text(s: Any) -> str:
+    """A text cell that no spreadsheet evaluates: prefixed with ``'`` when it starts with a formula trigger."""
+    text = "" if s is None else str(s)
+    return "'" + text if text.startswith(_CSV_TRIGGERS) else text
+
 
 def render_csv(report: Dict[str, Any]) -> str:
+    """One row per scored entry and protocol, then one per published row.
+
+    Text columns (``kind``, ``name``, ``protocol``, ``base_model``, ``training``, ``fusion``,
+    ``trainable_params``) go through :func:`csv_text`; every other column is a number or a boolean
+    written by olv2bench, never prefixed.
+    """
     out = io.StringIO()
     cols = ["kind", "name", "protocol", "synthetic", "baseline", "base_model", "training", "fusion",
-            "trainable_params", "lambda"]
+            "trainable_params", "trainable_params_count", "lambda"]
     for m in METRICS:
         cols += [m, f"{m}_ci_lo", f"{m}_ci_hi", f"{m}_delta", f"{m}_rel", f"{m}_delta_ci_lo", f"{m}_delta_ci_hi",
                  f"{m}_significant", f"{m}_significant_segments"]
@@ -175,13 +244,17 @@ def render_csv(report: Dict[str, Any]) -> str:
     wr = csv.DictWriter(out, fieldnames=cols, lineterminator="\n")
     wr.writeheader()
     num = lambda x: "" if x is None else repr(float(x))  # noqa: E731
+    count = lambda x: "" if x is None else str(int(x))  # noqa: E731
+    params = lambda r: "" if r["trainable_params_count"] is None else csv_text(r["trainable_params"])  # noqa: E731
     for p in report["protocols"]:
         for e in _scored_rows(report, p):
             r = e["results"][p]
-            row = {"kind": "scored", "name": e["name"], "protocol": p, "synthetic": report["synthetic"],
-                   "baseline": e["baseline"], "base_model": e["base_model"], "training": e["training"],
-                   "fusion": e["fusion"], "trainable_params": e["trainable_params"] or "",
-                   "lambda": num(e["lambda"]), "ols_consistent": ""}
+            row = {"kind": "scored", "name": csv_text(e["name"]), "protocol": csv_text(p),
+                   "synthetic": report["synthetic"], "baseline": e["baseline"],
+                   "base_model": csv_text(e["base_model"]), "training": csv_text(e["training"]),
+                   "fusion": csv_text(e["fusion"]), "trainable_params": params(e),
+                   "trainable_params_count": count(e["trainable_params_count"]), "lambda": num(e["lambda"]),
+                   "ols_consistent": ""}
             for m in METRICS:
                 row[m] = num(r["metrics"][m])
                 ci = r.get("ci", {}).get(m)
@@ -196,9 +269,10 @@ def render_csv(report: Dict[str, Any]) -> str:
             wr.writerow(row)
     for r in report["published"]["rows"]:
         row = {c: "" for c in cols}
-        row.update({"kind": "published", "name": r["name"], "protocol": report["published"]["protocol"],
-                    "synthetic": False, "baseline": r["baseline"], "trainable_params": r["trainable_params"],
-                    "lambda": num(r["lambda"]), "ols_consistent": r["ols_check"]["consistent"]})
+        row.update({"kind": "published", "name": csv_text(r["name"]), "protocol": csv_text(report["published"]["protocol"]),
+                    "synthetic": False, "baseline": r["baseline"], "trainable_params": params(r),
+                    "trainable_params_count": count(r["trainable_params_count"]), "lambda": num(r["lambda"]),
+                    "ols_consistent": r["ols_check"]["consistent"]})
         for m in METRICS:
             row[m] = num(r["metrics"][m])
             row[f"{m}_rel"] = num(r["relative"][m])
@@ -208,16 +282,38 @@ def render_csv(report: Dict[str, Any]) -> str:
 
 # --------------------------------------------------------------------- LaTeX
 
+_TEX = {"\\": "\\textbackslash{}", "&": "\\&", "%": "\\%", "$": "\\$", "#": "\\#", "_": "\\_", "{": "\\{",
+        "}": "\\}", "~": "\\textasciitilde{}", "^": "\\textasciicircum{}", "<": "\\textless{}",
+        ">": "\\textgreater{}", "|": "\\textbar{}"}
 
-def latex_table(rows: Sequence[Dict[str, Any]], caption: str, label: str, extra_cols=True) -> str:
+
+def tex_escape(s: Any) -> str:
+    """``s`` as inert LaTeX text on one line; the word ``lambda`` is set as the Greek letter."""
+    text = "".join(_TEX.get(c, c) for c in _one_line(s))
+    return re.sub(r"\blambda\b", lambda m: "$\\lambda$", text)
+
+
+def latex_table(rows: Sequence[Dict[str, Any]], caption: str, label: str, extra_cols: bool = True,
+                wide: bool = False) -> str:
     """A booktabs table: 4 decimals, best in \\textbf, second in \\underline (ties alike).
 
-    ``rows``: ``{"name", "lambda", "params", "metrics"}`` dicts.
+    ``rows``: ``{"name", "lambda", "params", "metrics"}`` dicts, optionally ``"ci"`` (metric -> [lo, hi])
+    and ``"baseline"`` (marked with a dagger); every string in them, and ``caption``, is user text and escaped
+    here. ``wide=False`` gives a ``table`` that fits ``\\columnwidth`` of a two-column paper (the model and
+    the five metrics, ``\\small``: 222 pt wide with the demo's names, ``article`` has 229.5 pt);
+    ``wide=True`` a ``table*`` across both columns that adds lambda and the trainable parameters
+    (``extra_cols``) and each metric's interval under its value.
     """
     col_marks = {m: marks([r["metrics"][m] for r in rows]) for m in METRICS}
-    lines = ["\\begin{table}[t]", "\\centering", f"\\caption{{{caption}}}", f"\\label{{{label}}}",
-             "\\begin{tabular}{l" + ("cc" if extra_cols else "") + "c" * len(METRICS) + "}", "\\toprule",
-             "Model" + (" & $\\lambda$ & Trainable params" if extra_cols else "") + " & "
+    any_ci = wide and any(r.get("ci") for r in rows)
+    extra_cols = extra_cols and wide
+    env = "table*" if wide else "table"
+    spec = "@{}l" + ("cr" if extra_cols else "") + "c" * len(METRICS) + "@{}"
+    dagger = " $^\\dagger$: baseline." if any(r.get("baseline") for r in rows) else ""
+    lines = [f"\\begin{{{env}}}[t]", "\\centering", "\\caption{" + tex_escape(caption) + dagger + "}",
+             f"\\label{{{label}}}", "\\small", "\\setlength{\\tabcolsep}{" + ("4pt" if wide else "3pt") + "}",
+             f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
+             "Model" + (" & $\\lambda$ & Params" if extra_cols else "") + " & "
              + " & ".join(LATEX_NAMES[m] for m in METRICS) + " \\\\", "\\midrule"]
     for i, r in enumerate(rows):
         cells = []
@@ -225,36 +321,38 @@ def latex_table(rows: Sequence[Dict[str, Any]], caption: str, label: str, extra_
             v = f"{r['metrics'][m]:.4f}"
             mk = col_marks[m][i]
             cells.append(f"\\textbf{{{v}}}" if mk == "best" else f"\\underline{{{v}}}" if mk == "second" else v)
-        lam = "-" if r.get("lambda") is None else f"{r['lambda']:g}"
-        name = _tex_escape(r["name"])
-        lines.append(name + (f" & {lam} & {_tex_escape(r.get('params', '-'))}" if extra_cols else "") + " & "
-                     + " & ".join(cells) + " \\\\")
-    lines += ["\\bottomrule", "\\end{tabular}", "\\end{table}"]
+        name = tex_escape(r["name"]) + ("$^\\dagger$" if r.get("baseline") else "")
+        extra = f" & {_lam(r.get('lambda'))} & {tex_escape(r.get('params') or '-')}" if extra_cols else ""
+        lines.append(name + extra + " & " + " & ".join(cells) + " \\\\")
+        if any_ci:
+            ci = r.get("ci") or {}
+            sub = ["{\\scriptsize" + (f" [{ci[m][0]:.4f}, {ci[m][1]:.4f}]" if m in ci else "") + "}" for m in METRICS]
+            lines.append(("& & " if extra_cols else "") + " & " + " & ".join(sub) + " \\\\")
+    lines += ["\\bottomrule", "\\end{tabular}", f"\\end{{{env}}}"]
     return "\n".join(lines) + "\n"
 
 
-def _tex_escape(s: str) -> str:
-    rep = {"\\": "\\textbackslash{}", "&": "\\&", "%": "\\%", "$": "\\$", "#": "\\#", "_": "\\_", "{": "\\{",
-           "}": "\\}", "~": "\\textasciitilde{}", "^": "\\textasciicircum{}"}
-    return "".join(rep.get(c, c) for c in str(s)).replace("lambda", "$\\lambda$")
-
-
-def render_latex(report: Dict[str, Any]) -> str:
-    parts = ["% Generated by olv2bench " + report["olv2bench_version"] + "; needs \\usepackage{booktabs}.\n"]
+def render_latex(report: Dict[str, Any], wide: bool = False) -> str:
+    """Every table of the report as LaTeX (``wide``: ``table*`` versions with intervals, see :func:`latex_table`)."""
+    kind = ("table* versions with 95% intervals" if wide else "tables that fit \\columnwidth")
+    parts = [f"% Generated by olv2bench {report['olv2bench_version']}: {kind}; needs \\usepackage{{booktabs}}.\n"]
     syn = " Synthetic demo entries, not results." if report["synthetic"] else ""
+    suffix = "-wide" if wide else ""
     for p in report["protocols"]:
-        rows = [{"name": e["name"] + (" (baseline)" if e["baseline"] else ""), "lambda": e["lambda"],
-                 "params": _params(e["trainable_params"]), "metrics": e["results"][p]["metrics"]}
+        rows = [{"name": e["name"], "baseline": e["baseline"], "lambda": e["lambda"], "params": e["trainable_params"],
+                 "metrics": e["results"][p]["metrics"], "ci": e["results"][p].get("ci")}
                 for e in _scored_rows(report, p)]
         if rows:
-            parts.append(latex_table(rows, f"{report['title']}: scored entries, protocol {p}.{syn}",
-                                     f"tab:olv2bench-{p.replace('.', '')}"))
+            iv = (" Under each value its 95% paired-bootstrap interval over frames." if wide and rows[0]["ci"] else "")
+            parts.append(latex_table(rows, f"{report['title']}: scored entries, protocol {p}.{iv}{syn}",
+                                     f"tab:olv2bench-{p.replace('.', '')}{suffix}", wide=wide))
     pub = report["published"]
     if pub["rows"]:
-        rows = [{"name": r["name"], "lambda": r["lambda"], "params": r["trainable_params"] or "-",
+        rows = [{"name": r["name"], "baseline": r["baseline"], "lambda": r["lambda"], "params": r["trainable_params"],
                  "metrics": r["metrics"]} for r in pub["rows"]]
         parts.append(latex_table(rows, f"Published results ({pub['source'] or 'source not given'}; protocol "
-                                       f"{pub['protocol']}).", "tab:olv2bench-published"))
+                                       f"{pub['protocol']}).", f"tab:olv2bench-published{suffix}",
+                                 wide=wide))
     return "\n".join(parts)
 
 
@@ -278,34 +376,38 @@ function sortTable(th) {
 """
 
 
+def _esc(s: Any) -> str:
+    return html.escape(str(s), quote=True)
+
+
 def _html_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    """``rows``: cells as ``(text, sort_value, css_class)`` or plain text."""
+    """``rows``: cells as ``(text, sort_value, css_class)`` or plain text; everything is escaped here."""
     h = ["<table><thead><tr>"]
-    h += [f'<th onclick="sortTable(this)" title="click to sort">{html.escape(x)}</th>' for x in headers]
+    h += [f'<th onclick="sortTable(this)" title="click to sort">{_esc(x)}</th>' for x in headers]
     h.append("</tr></thead><tbody>")
     for row in rows:
         h.append("<tr>")
         for cell in row:
             text, value, cls = cell if isinstance(cell, tuple) else (str(cell), None, "")
-            attrs = (f' data-v="{value}"' if value is not None else "") + (f' class="{cls}"' if cls else "")
-            h.append(f"<td{attrs}>{html.escape(text)}</td>")
+            attrs = (f' data-v="{_esc(value)}"' if value is not None else "") + (f' class="{_esc(cls)}"' if cls else "")
+            h.append(f"<td{attrs}>{_esc(text)}</td>")
         h.append("</tr>")
     h.append("</tbody></table>")
     return "".join(h)
 
 
 def render_html(report: Dict[str, Any]) -> str:
-    body = [f"<h1>{html.escape(report['title'])}</h1>"]
+    body = [f"<h1>{_esc(report['title'])}</h1>"]
     if report["synthetic"]:
-        body.append(f'<p class="warn">{html.escape(_label(report))}</p>')
+        body.append(f'<p class="warn">{_esc(_label(report))}</p>')
     if report["note"]:
-        body.append(f"<p>{html.escape(report['note'])}</p>")
+        body.append(f"<p>{_esc(report['note'])}</p>")
     g, b = report["ground_truth"], report["bootstrap"]
-    body.append(f"<p>Ground truth {html.escape(g['path'])}: {g['frames']} frames, {g['segments']} segment(s). "
-                f"Baseline {html.escape(report['baseline'])}. 95% paired bootstrap over frames, {b['resamples']} "
+    body.append(f"<p>Ground truth {_esc(g['path'])}: {g['frames']} frames, {g['segments']} segment(s). "
+                f"Baseline {_esc(report['baseline'])}. 95% paired bootstrap over frames, {b['resamples']} "
                 f"resamples, seed {b['seed']}; * significant, (s) significant over segments.</p>")
     for warning in b["warnings"]:
-        body.append(f'<p class="warn">Warning: {html.escape(warning)}</p>')
+        body.append(f'<p class="warn">Warning: {_esc(warning)}</p>')
     for p in report["protocols"]:
         rows_in = _scored_rows(report, p)
         col_marks = {m: marks([e["results"][p]["metrics"][m] for e in rows_in]) for m in METRICS}
@@ -313,7 +415,7 @@ def render_html(report: Dict[str, Any]) -> str:
         for i, e in enumerate(rows_in):
             r = e["results"][p]
             row = [e["name"] + (" (baseline)" if e["baseline"] else ""), e["training"] or "-", e["fusion"] or "-",
-                   (_params(e["trainable_params"]), e["trainable_params"] or 0, "")]
+                   (e["trainable_params"], e["trainable_params_count"] or 0, "")]
             for m in METRICS:
                 text = _f4(r["metrics"][m]) + (" " + _ci(r["ci"][m]) if "ci" in r else "")
                 row.append((text, r["metrics"][m], col_marks[m][i]))
@@ -321,25 +423,25 @@ def render_html(report: Dict[str, Any]) -> str:
             row.append((f"{d['abs']:+.4f}" + (" *" if d.get("significant") else "") if d else "-",
                         d["abs"] if d else 0, ""))
             rows.append(row)
-        body.append(f"<h2>Scored entries, protocol {p}</h2>")
+        body.append(f"<h2>Scored entries, protocol {_esc(p)}</h2>")
         body.append(_html_table(["Entry", "training", "fusion", "params"] + list(METRICS) + ["dOLS"], rows))
     pub = report["published"]
     if pub["rows"]:
         col_marks = {m: marks([r["metrics"][m] for r in pub["rows"]]) for m in METRICS}
         rows = []
         for i, r in enumerate(pub["rows"]):
-            row = [r["name"], "-" if r["lambda"] is None else f"{r['lambda']:g}", r["trainable_params"] or "-"]
+            row = [r["name"], _lam(r["lambda"]), (r["trainable_params"], r["trainable_params_count"] or 0, "")]
             row += [(_f4(r["metrics"][m]), r["metrics"][m], col_marks[m][i]) for m in METRICS]
             row.append("ok" if r["ols_check"]["consistent"] else "inconsistent")
             rows.append(row)
-        body.append(f"<h2>Published rows (protocol {html.escape(pub['protocol'])})</h2>"
-                    f"<p>Source: {html.escape(pub['source'] or 'not given')}. Numbers only, not rescored.</p>")
+        body.append(f"<h2>Published rows (protocol {_esc(pub['protocol'])})</h2>"
+                    f"<p>Source: {_esc(pub['source'] or 'not given')}. Numbers only, not rescored.</p>")
         body.append(_html_table(["Model", "lambda", "params"] + list(METRICS) + ["OLS check"], rows))
     style = ("body{font-family:sans-serif;margin:2em}table{border-collapse:collapse;margin:1em 0}"
              "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}th{cursor:pointer;background:#f4f4f4}"
              "td:first-child{text-align:left}.best{font-weight:bold}.second{text-decoration:underline}"
              ".warn{color:#a40000;font-weight:bold}")
-    return ("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>" + html.escape(report["title"])
+    return ("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>" + _esc(report["title"])
             + f"</title><style>{style}</style><script>{_SORT_JS}</script></head><body>\n" + "\n".join(body)
             + "\n</body></html>\n")
 
@@ -347,61 +449,87 @@ def render_html(report: Dict[str, Any]) -> str:
 # ----------------------------------------------------------------------- PNG
 
 
-def render_png(report: Dict[str, Any], path: str) -> bool:
-    """A chart of every metric with its interval; False when matplotlib is missing."""
+def render_png(report: Dict[str, Any]) -> Optional[bytes]:
+    """A chart of every metric with its interval, as PNG bytes; None when matplotlib is missing.
+
+    Names and titles are drawn as plain text (no mathtext).
+    """
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        return False
+        return None
     protos = report["protocols"]
     fig, axes = plt.subplots(len(protos), 1, figsize=(11, 3.6 * len(protos)), squeeze=False)
-    for ax, p in zip(axes[:, 0], protos):
-        rows = _scored_rows(report, p)
-        n = len(rows)
-        width = 0.8 / max(n, 1)
-        for i, e in enumerate(rows):
-            r = e["results"][p]
-            xs = [k + (i - (n - 1) / 2) * width for k in range(len(METRICS))]
-            ys = [r["metrics"][m] for m in METRICS]
-            if "ci" in r:
-                err = [[y - r["ci"][m][0] for m, y in zip(METRICS, ys)], [r["ci"][m][1] - y for m, y in zip(METRICS, ys)]]
-                err = [[max(v, 0) for v in side] for side in err]
-            else:
-                err = None
-            ax.errorbar(xs, ys, yerr=err, fmt="o", ms=3, capsize=2, label=e["name"])
-        ax.set_xticks(range(len(METRICS)))
-        ax.set_xticklabels(METRICS)
-        ax.set_ylim(0, 1)
-        ax.set_title(f"{report['title']} — protocol {p}" + (" (SYNTHETIC DEMO, not results)" if report["synthetic"] else ""),
-                     fontsize=9)
-        ax.grid(axis="y", alpha=0.3)
-        ax.legend(fontsize=6, ncol=5, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110, metadata={"Software": None})
-    plt.close(fig)
-    return True
+    try:
+        for ax, p in zip(axes[:, 0], protos):
+            rows = _scored_rows(report, p)
+            n = len(rows)
+            width = 0.8 / max(n, 1)
+            for i, e in enumerate(rows):
+                r = e["results"][p]
+                xs = [k + (i - (n - 1) / 2) * width for k in range(len(METRICS))]
+                ys = [r["metrics"][m] for m in METRICS]
+                if "ci" in r:
+                    err = [[y - r["ci"][m][0] for m, y in zip(METRICS, ys)],
+                           [r["ci"][m][1] - y for m, y in zip(METRICS, ys)]]
+                    err = [[max(v, 0) for v in side] for side in err]
+                else:
+                    err = None
+                # a label starting with "_" would be left out of the legend: a space keeps it
+                name = _one_line(e["name"])
+                ax.errorbar(xs, ys, yerr=err, fmt="o", ms=3, capsize=2, label=" " + name if name.startswith("_") else name)
+            ax.set_xticks(range(len(METRICS)))
+            ax.set_xticklabels(METRICS)
+            ax.set_ylim(0, 1)
+            title = ax.set_title(f"{_one_line(report['title'])} — protocol {p}"
+                                 + (" (SYNTHETIC DEMO, not results)" if report["synthetic"] else ""), fontsize=9)
+            _plain(title)
+            ax.grid(axis="y", alpha=0.3)
+            if rows:
+                for text in ax.legend(fontsize=6, ncol=5, loc="upper right").get_texts():
+                    _plain(text)
+        fig.tight_layout()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
+    finally:
+        plt.close(fig)
+    return buf.getvalue()
+
+
+def _plain(text) -> None:
+    """Draw a matplotlib Text as it is: no mathtext (matplotlib >= 3.5), else dollar signs escaped."""
+    if hasattr(text, "set_parse_math"):
+        text.set_parse_math(False)
+    else:  # pragma: no cover - matplotlib < 3.5
+        text.set_text(text.get_text().replace("$", "\\$"))
 
 
 def write_outputs(report: Dict[str, Any], folder: str) -> List[str]:
-    """Write every output into ``folder``; returns the paths written."""
+    """Write every output into ``folder``; returns the paths written.
+
+    Each file is replaced atomically. Raises InputError when one cannot be written (missing folder,
+    disk full, permission denied).
+    """
     written = []
 
-    def put(name: str, text: str) -> None:
+    def put(name: str, data: bytes) -> None:
         path = os.path.join(folder, name)
-        with open(path + ".part", "w", newline="") as fh:
-            fh.write(text)
-        os.replace(path + ".part", path)
+        try:
+            write_atomic(path, data)
+        except OSError as exc:
+            raise InputError(f"cannot write {name} ({exc.strerror or type(exc).__name__})", source=folder) from None
         written.append(path)
 
-    put("LEADERBOARD.md", render_markdown(report))
-    put("leaderboard.csv", render_csv(report))
-    put("leaderboard.json", json.dumps(report, indent=2, sort_keys=False) + "\n")
-    put("leaderboard.tex", render_latex(report))
-    put("leaderboard.html", render_html(report))
-    png = os.path.join(folder, "leaderboard.png")
-    if render_png(report, png):
-        written.append(png)
+    put("LEADERBOARD.md", render_markdown(report).encode("utf-8"))
+    put("leaderboard.csv", render_csv(report).encode("utf-8"))
+    put("leaderboard.json", (json.dumps(report, indent=2, sort_keys=False) + "\n").encode("utf-8"))
+    put("leaderboard.tex", render_latex(report).encode("utf-8"))
+    put("leaderboard_wide.tex", render_latex(report, wide=True).encode("utf-8"))
+    put("leaderboard.html", render_html(report).encode("utf-8"))
+    png = render_png(report)
+    if png is not None:
+        put("leaderboard.png", png)
     return written

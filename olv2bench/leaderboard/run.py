@@ -1,91 +1,169 @@
 """``olv2bench leaderboard FOLDER``: score every entry, bootstrap, render.
 
-Scores are cached per entry in ``FOLDER/.cache`` under a key made of the
-content of its prediction file, the content of the ground truth, the
-protocols, the close/far limit and the olv2bench version, so adding an entry
-rescores only that entry. The cache holds per-frame evidence as ``.npz``
-(read without pickle) and the point estimates as JSON.
+Scores are cached per entry in ``FOLDER/.cache`` under a key made of
+everything that can change a number: the content of its prediction file and
+of the ground truth (every file of a JSON tree), the split and point interval
+the ground truth is read with, the protocols, the whole evaluation
+configuration (tie order included), the close/far limit, the olv2bench version
+and the cache format. Adding an entry rescores only that entry. Each entry
+carries checksums (see :mod:`.store`): a damaged, truncated or edited entry is
+rescored with a warning, never used.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
+import stat
 import warnings
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict, Mapping, Optional
 
 import numpy as np
 
 from .._version import __version__
-from ..io import open_ground_truth, open_predictions
-from ..metrics.breakdown import close_far_split
 from ..config import EvalConfig, Metric
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
+from ..io import open_ground_truth, open_predictions
+from ..metrics.breakdown import close_far_split
 from ..metrics.parallel import evidence_for_pairs
 from . import bootstrap as bs
-from .manifest import Manifest, load_manifest
+from .manifest import Manifest, format_params, load_manifest
 from .render import write_outputs
-from .store import load_evidence, save_evidence
+from .store import CacheError, read_entry, write_entry
 
-__all__ = ["run_leaderboard", "build_report", "MIN_SEGMENTS"]
+__all__ = ["run_leaderboard", "build_report", "MIN_SEGMENTS", "cache_fields"]
 
 METRICS = tuple(m.value for m in Metric)
 #: Fewer segments than this and segment-level intervals are flagged as unreliable.
 MIN_SEGMENTS = 10
 
 
-def _file_digest(path: str, h=None) -> str:
-    h = h or hashlib.sha256()
-    if os.path.isdir(path):
-        for root, dirs, files in os.walk(path):
-            dirs.sort()
-            for name in sorted(files):
-                full = os.path.join(root, name)
-                h.update(os.path.relpath(full, path).encode() + b"\0")
-                _file_digest(full, h)
+def _display(path: str, folder: str) -> str:
+    return os.path.relpath(path, folder)
+
+
+def _hash_file(path: str, h, folder: str) -> None:
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError("not a regular file", source=_display(path, folder))
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError as exc:
+        raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})", source=_display(path, folder)) from None
+
+
+def _file_digest(path: str, folder: str) -> str:
+    """SHA-256 of a file, or of every file (names and contents) of a folder, which must stay inside ``folder``."""
+    h = hashlib.sha256()
+    if not os.path.isdir(path):
+        _hash_file(path, h, folder)
         return h.hexdigest()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
+    seen = set()
+    for root, dirs, files in os.walk(path, followlinks=True):
+        real_root = os.path.realpath(root)
+        if real_root in seen:  # a symbolic-link loop
+            dirs[:] = []
+            continue
+        seen.add(real_root)
+        dirs.sort()
+        for name in sorted(files) + [d for d in dirs if os.path.islink(os.path.join(root, d))]:
+            full = os.path.join(root, name)
+            real = os.path.realpath(full)
+            if os.path.commonpath([real, folder]) != folder:
+                raise InputError("leads out of the leaderboard folder through a symbolic link",
+                                 source=_display(full, folder))
+            if name in files:
+                h.update(_display(full, path).encode("utf-8", "surrogateescape") + b"\0")
+                _hash_file(full, h, folder)
     return h.hexdigest()
+
+
+def cache_fields(manifest: Manifest, pred_digest: str, gt_digest: str) -> Dict[str, Any]:
+    """Everything that can change an entry's numbers, as JSON-ready data (the cache key's input)."""
+    return {
+        "olv2bench": __version__,
+        "predictions_sha256": pred_digest,
+        "ground_truth_sha256": gt_digest,
+        "split": manifest.split,
+        "point_interval": manifest.point_interval,
+        "protocols": [p.value for p in manifest.protocols],
+        "configs": [EvalConfig(protocol=p, tie_order=manifest.tie_order).to_dict() for p in manifest.protocols],
+        "close_far_x_m": manifest.close_far_x_m,
+    }
+
+
+def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
+    """Raise CacheError unless ``payload`` has every number the report reads, finite where it must be."""
+    try:
+        for p in manifest.protocols:
+            r = payload["results"][p.value]
+            bd = payload["breakdown"][p.value]
+            for m in METRICS:
+                if not isinstance(r[m], float) or not math.isfinite(r[m]):
+                    raise CacheError(f"bad value of {m}")
+                for part in ("close", "far"):
+                    if not isinstance(bd[part][m], float):
+                        raise CacheError(f"bad breakdown value of {m}")
+            for part in ("close", "far"):
+                if not isinstance(bd[part]["gt_lanes"], int):
+                    raise CacheError("bad breakdown count")
+            if not all(isinstance(r[k], dict) for k in ("lane_ap", "attribute_ap", "counts", "ties")):
+                raise CacheError("bad result record")
+    except (KeyError, TypeError) as exc:
+        raise CacheError(f"incomplete payload ({type(exc).__name__})") from None
+
+
+def _read_predictions(path: str, folder: str):
+    try:
+        return open_predictions(path)
+    except OSError as exc:
+        raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})", source=_display(path, folder)) from None
 
 
 def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_digest: str, log) -> Dict[str, Any]:
     protos = manifest.protocols
-    key_text = "|".join([_file_digest(entry.predictions), gt_digest, ",".join(p.value for p in protos),
-                         f"{manifest.close_far_x_m:g}", __version__])
-    key = hashlib.sha256(key_text.encode()).hexdigest()[:32]
-    ev_path = os.path.join(cache_dir, key + ".npz") if cache_dir else None
-    js_path = os.path.join(cache_dir, key + ".json") if cache_dir else None
-    if ev_path and os.path.exists(ev_path) and os.path.exists(js_path):
-        with open(js_path) as fh:
-            cached = json.load(fh)
-        return {"evidence": load_evidence(ev_path), "results": cached["results"],
-                "breakdown": cached["breakdown"], "cached": True}
-    log(f"scoring {entry.name}")
-    pred = open_predictions(entry.predictions)
-    config = EvalConfig(protocol=protos[0])
+    folder = manifest.folder
+    fields = cache_fields(manifest, _file_digest(entry.predictions, folder), gt_digest)
+    if cache_dir:
+        try:
+            hit = read_entry(cache_dir, fields, list(gt.frames))
+            if hit is not None:
+                _check_payload(hit[1], manifest)
+        except CacheError as exc:
+            warnings.warn(f"cache entry of {entry.name[:100]!r} is {exc}; scoring it again", OLV2BenchWarning,
+                          stacklevel=2)
+            hit = None
+        if hit is not None:
+            evidence, payload = hit
+            return {"evidence": evidence, "results": payload["results"], "breakdown": payload["breakdown"],
+                    "cached": True}
+    log(f"scoring {entry.name[:100]}")
+    pred = _read_predictions(entry.predictions, folder)
+    config = EvalConfig(protocol=protos[0], tie_order=manifest.tie_order)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", OLV2BenchWarning)
         evidence = evidence_for_pairs(list(pair_frames(gt, pred)), config, protos)
-        results = {p.value: result_from_evidence(evidence, EvalConfig(protocol=p), pred.metadata).to_dict()
+        results = {p.value: result_from_evidence(evidence, EvalConfig(protocol=p, tie_order=manifest.tie_order),
+                                                 pred.metadata).to_dict()
                    for p in protos}
         breakdown: Dict[str, Dict[str, Any]] = {p.value: {} for p in protos}
         for part, (g_part, p_part) in close_far_split(gt, pred, manifest.close_far_x_m).items():
             part_ev = evidence_for_pairs(list(pair_frames(g_part, p_part)), config, protos)
             for p in protos:
-                r = result_from_evidence(part_ev, EvalConfig(protocol=p))
+                r = result_from_evidence(part_ev, EvalConfig(protocol=p, tie_order=manifest.tie_order))
                 breakdown[p.value][part] = {m: r[m] for m in METRICS}
                 breakdown[p.value][part]["gt_lanes"] = r.counts["gt_lanes"]
     if cache_dir:
-        os.makedirs(cache_dir, exist_ok=True)
-        save_evidence(evidence, ev_path)
-        with open(js_path + ".part", "w") as fh:
-            json.dump({"entry": entry.name, "results": results, "breakdown": breakdown}, fh)
-        os.replace(js_path + ".part", js_path)
+        try:
+            write_entry(cache_dir, fields, evidence, {"entry": entry.name, "results": results, "breakdown": breakdown})
+        except OSError as exc:  # the cache only saves time: go on without it
+            warnings.warn(f"could not write the cache entry of {entry.name[:100]!r} "
+                          f"({exc.strerror or type(exc).__name__}); its scores are not cached", OLV2BenchWarning,
+                          stacklevel=2)
     return {"evidence": evidence, "results": results, "breakdown": breakdown, "cached": False}
 
 
@@ -130,8 +208,9 @@ def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
         data = scored[e.name]
         item: Dict[str, Any] = {
             "name": e.name, "base_model": e.base_model, "training": e.training, "fusion": e.fusion,
-            "trainable_params": e.trainable_params, "lambda": e.lambda_, "notes": e.notes,
-            "predictions": os.path.relpath(e.predictions, manifest.folder), "baseline": e.name == base,
+            "trainable_params": format_params(e.trainable_params), "trainable_params_count": e.trainable_params,
+            "lambda": e.lambda_, "notes": e.notes,
+            "predictions": _display(e.predictions, manifest.folder), "baseline": e.name == base,
             "results": {}, "breakdown": data["breakdown"],
         }
         for p in protos:
@@ -162,7 +241,8 @@ def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
     pub_base = next((r for r in manifest.published if r.name == manifest.published_baseline), None)
     for r in manifest.published:
         published.append({
-            "name": r.name, "trainable_params": r.trainable_params, "lambda": r.lambda_, "notes": r.notes,
+            "name": r.name, "trainable_params": format_params(r.trainable_params),
+            "trainable_params_count": r.trainable_params, "lambda": r.lambda_, "notes": r.notes,
             "metrics": dict(r.metrics), "baseline": r.name == manifest.published_baseline,
             "ols_check": _ols_check(r),
             "relative": {m: (_rel(r.metrics[m], pub_base.metrics[m]) if pub_base and r is not pub_base else None)
@@ -173,7 +253,7 @@ def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
         "note": manifest.note,
         "synthetic": manifest.synthetic,
         "olv2bench_version": __version__,
-        "ground_truth": {"path": os.path.relpath(manifest.ground_truth, manifest.folder), "frames": len(tokens),
+        "ground_truth": {"path": _display(manifest.ground_truth, manifest.folder), "frames": len(tokens),
                          "segments": len(segments)},
         "protocols": protos,
         "baseline": base,
@@ -189,14 +269,31 @@ def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
 
 def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int] = None, use_cache: bool = True,
                     log: Callable[[str], None] = lambda line: None) -> str:
-    """Score, bootstrap and render; returns a one-paragraph summary."""
+    """Score, bootstrap and render; returns a one-paragraph summary.
+
+    Raises
+    ------
+    InputError
+        A bad manifest or input file, a path out of the folder, an output that cannot be written
+        (missing folder, disk full, permission denied), or too many resamples for the memory bound.
+    """
     manifest = load_manifest(folder)
     resamples = manifest.resamples if bootstrap is None else bootstrap
     seed = manifest.seed if seed is None else seed
     if resamples < 0:
-        raise InputError(f"--bootstrap must not be negative, got {resamples}")
-    gt = open_ground_truth(manifest.ground_truth, split=manifest.split, point_interval=manifest.point_interval)
-    gt_digest = _file_digest(manifest.ground_truth)
+        raise InputError(f"the number of bootstrap resamples must not be negative, got {resamples}")
+    if seed < 0:
+        raise InputError(f"the bootstrap seed must not be negative, got {seed}")
+    try:
+        gt = open_ground_truth(manifest.ground_truth, split=manifest.split, point_interval=manifest.point_interval)
+    except OSError as exc:
+        raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})",
+                         source=_display(manifest.ground_truth, manifest.folder)) from None
+    if resamples * len(gt.frames) > bs.MAX_WEIGHT_CELLS:
+        raise InputError(f"{resamples} bootstrap resamples of {len(gt.frames)} frames exceed the bound of "
+                         f"{bs.MAX_WEIGHT_CELLS:,} resampled frames (memory); use at most "
+                         f"{bs.MAX_WEIGHT_CELLS // max(len(gt.frames), 1)} resamples")
+    gt_digest = _file_digest(manifest.ground_truth, manifest.folder)
     cache_dir = os.path.join(manifest.folder, ".cache") if use_cache else None
     scored = {e.name: _score_entry(gt, e, manifest, cache_dir, gt_digest, log) for e in manifest.entries}
     report = build_report(manifest, gt, scored, resamples, seed)
@@ -206,7 +303,7 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
              f"{len(manifest.published)} published rows; protocols {', '.join(report['protocols'])}; "
              f"{resamples} paired bootstrap resamples"]
     lines += [f"warning: {w}" for w in report["bootstrap"]["warnings"]]
-    lines.append("wrote " + ", ".join(os.path.relpath(p, manifest.folder) for p in written))
+    lines.append("wrote " + ", ".join(_display(p, manifest.folder) for p in written))
     if not any(p.endswith(".png") for p in written):
         lines.append("no PNG chart: it needs matplotlib (pip install 'olv2bench[plot]')")
     return "\n".join(lines)

@@ -1,22 +1,73 @@
-"""Per-frame evidence to and from ``.npz`` (no pickle: ``allow_pickle=False``)."""
+"""The leaderboard's score cache: per-frame evidence as ``.npz`` (no pickle) and the point estimates as JSON.
+
+A cache entry is two files named by its key, ``<key>.npz`` and ``<key>.json``.
+The JSON file is written last and commits the entry: it holds the key's fields
+(so a hash collision or a renamed file is caught), the SHA-256 of the ``.npz``
+bytes, the payload (results and breakdowns), and a SHA-256 checksum over all of
+that. :func:`read_entry` trusts nothing it has not verified: a truncated,
+corrupted or edited entry raises :class:`CacheError`, and the caller rescores.
+
+The checksum detects damage and edits; it is not a signature. Whoever can
+write the leaderboard folder can also write a consistent forgery, so publish
+a folder you do not control with ``--no-cache``.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import io
+import json
 import os
-from typing import List, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import Protocol
+from ..config import NUM_ATTRIBUTES, Protocol
 from ..metrics.evidence import FrameEvidence
 
-__all__ = ["save_evidence", "load_evidence"]
+__all__ = ["save_evidence", "load_evidence", "evidence_bytes", "evidence_from_bytes", "CacheError",
+           "CACHE_FORMAT", "cache_key", "write_entry", "read_entry", "write_atomic"]
 
 _PROTOCOLS = (Protocol.V1_0, Protocol.V1_1)
+#: Bumped whenever what a cache entry holds (or how it is keyed) changes.
+CACHE_FORMAT = 2
 
 
-def save_evidence(evidence: Sequence[FrameEvidence], path) -> None:
-    """Write evidence of frames (in order) to ``path`` atomically."""
+class CacheError(Exception):
+    """A cache entry that cannot be trusted (the message says why); the caller rescores."""
+
+
+def write_atomic(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a uniquely named temporary file in the same folder.
+
+    The temporary file is removed on every failure; an existing file keeps its permissions.
+    Raises OSError (disk full, permission denied, missing folder).
+    """
+    # TODO(harden-parquet): switch to olv2bench.io._atomic once it lands in main.
+    import tempfile
+
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".part", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        try:
+            mode = os.stat(path).st_mode & 0o7777
+        except FileNotFoundError:
+            umask = os.umask(0)
+            os.umask(umask)
+            mode = 0o666 & ~umask
+        os.chmod(tmp, mode)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _arrays(evidence: Sequence[FrameEvidence]) -> Dict[str, np.ndarray]:
     lane_n = np.array([len(e.lane_conf) for e in evidence], dtype=np.int64)
     te_n = np.array([len(e.te_conf) for e in evidence], dtype=np.int64)
     n_t = evidence[0].lane_tp.shape[0] if evidence else 3
@@ -26,7 +77,7 @@ def save_evidence(evidence: Sequence[FrameEvidence], path) -> None:
         for k, p in enumerate(protos):
             top[f, k] = np.array(e.top[p], dtype=np.float64)
     cat = lambda xs, shape, dt: np.concatenate(xs, axis=-1) if len(xs) else np.zeros(shape, dt)  # noqa: E731
-    arrays = dict(
+    return dict(
         tokens=np.array([list(e.token) for e in evidence], dtype=str).reshape(-1, 3),
         n_gt_lanes=np.array([e.n_gt_lanes for e in evidence], dtype=np.int64),
         n_gt_te=np.array([e.n_gt_te for e in evidence], dtype=np.int64),
@@ -45,15 +96,59 @@ def save_evidence(evidence: Sequence[FrameEvidence], path) -> None:
         protocols=np.array([p.value for p in protos], dtype=str),
         top=top,
     )
-    tmp = os.fspath(path) + ".part.npz"
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
 
 
-def load_evidence(path) -> List[FrameEvidence]:
-    """Read what :func:`save_evidence` wrote."""
-    with np.load(path, allow_pickle=False) as z:
+def evidence_bytes(evidence: Sequence[FrameEvidence]) -> bytes:
+    """The ``.npz`` bytes of the evidence of frames (in order)."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **_arrays(evidence))
+    return buf.getvalue()
+
+
+def save_evidence(evidence: Sequence[FrameEvidence], path) -> None:
+    """Write evidence of frames (in order) to ``path`` atomically."""
+    write_atomic(os.fspath(path), evidence_bytes(evidence))
+
+
+_KINDS = {"tokens": "U", "n_gt_lanes": "i", "n_gt_te": "i", "lane_n": "i", "te_n": "i", "lane_conf": "f",
+          "lane_tp": "b", "lane_match": "i", "te_conf": "f", "te_attr": "i", "te_tp": "b", "te_match": "i",
+          "te_tp_attr": "b", "gt_attr_counts": "i", "te_overflow": "i", "protocols": "U", "top": "f"}
+
+
+def _check_arrays(d: Mapping[str, np.ndarray]) -> None:
+    """Raise ValueError unless the arrays are what :func:`_arrays` writes (kinds and shapes agree)."""
+    for k, kind in _KINDS.items():
+        if k not in d:
+            raise ValueError(f"array {k!r} missing")
+        if d[k].dtype.kind != kind:
+            raise ValueError(f"array {k!r} has dtype {d[k].dtype}")
+    F = len(d["n_gt_lanes"])
+    for k in ("n_gt_te", "lane_n", "te_n", "te_overflow"):
+        if d[k].shape != (F,):
+            raise ValueError(f"array {k!r} has shape {d[k].shape}, expected ({F},)")
+    if d["tokens"].shape != (F, 3) or d["gt_attr_counts"].shape != (F, NUM_ATTRIBUTES):
+        raise ValueError("tokens or attribute counts of the wrong shape")
+    if (d["lane_n"] < 0).any() or (d["te_n"] < 0).any():
+        raise ValueError("negative counts")
+    P, Q = int(d["lane_n"].sum()), int(d["te_n"].sum())
+    n_t = d["lane_tp"].shape[0] if d["lane_tp"].ndim == 2 else -1
+    if d["lane_conf"].shape != (P,) or d["lane_tp"].shape != (n_t, P) or d["lane_match"].shape != (n_t, P):
+        raise ValueError("lane arrays disagree with the lane counts")
+    for k in ("te_conf", "te_attr", "te_tp", "te_match", "te_tp_attr"):
+        if d[k].shape != (Q,):
+            raise ValueError("traffic-element arrays disagree with their counts")
+    if ((d["te_attr"] < 0) | (d["te_attr"] >= NUM_ATTRIBUTES)).any():
+        raise ValueError("attribute codes out of range")
+    protos = [Protocol(str(p)) for p in d["protocols"]]  # ValueError for an unknown protocol
+    if d["protocols"].ndim != 1 or d["top"].shape != (F, len(protos), 2, 3):
+        raise ValueError("topology arrays of the wrong shape")
+
+
+def evidence_from_bytes(data: bytes) -> List[FrameEvidence]:
+    """Read what :func:`evidence_bytes` wrote; ValueError (or another exception) when it is not that."""
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
         d = {k: z[k] for k in z.files}
+    _check_arrays(d)
     lo = np.concatenate(([0], np.cumsum(d["lane_n"])))
     to = np.concatenate(([0], np.cumsum(d["te_n"])))
     protos = [Protocol(str(p)) for p in d["protocols"]]
@@ -81,3 +176,86 @@ def load_evidence(path) -> List[FrameEvidence]:
             te_overflow=int(d["te_overflow"][f]),
         ))
     return out
+
+
+def load_evidence(path) -> List[FrameEvidence]:
+    """Read what :func:`save_evidence` wrote."""
+    with open(path, "rb") as fh:
+        return evidence_from_bytes(fh.read())
+
+
+# ---------------------------------------------------------------- entries
+
+
+def _canonical(obj: Any) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def cache_key(fields: Mapping[str, Any]) -> str:
+    """The file stem of the entry keyed by ``fields`` (JSON-ready: every input that can change a number)."""
+    return _sha256(_canonical({"format": CACHE_FORMAT, **fields}))[:40]
+
+
+def _paths(cache_dir: str, key: str) -> Tuple[str, str]:
+    return os.path.join(cache_dir, key + ".npz"), os.path.join(cache_dir, key + ".json")
+
+
+def write_entry(cache_dir: str, fields: Mapping[str, Any], evidence: Sequence[FrameEvidence],
+                payload: Mapping[str, Any]) -> None:
+    """Store an entry (the evidence first, then the JSON that commits it). Raises OSError."""
+    os.makedirs(cache_dir, exist_ok=True)
+    key = cache_key(fields)
+    ev_path, js_path = _paths(cache_dir, key)
+    blob = evidence_bytes(evidence)
+    body = {"format": CACHE_FORMAT, "key": dict(fields), "evidence_sha256": _sha256(blob), "payload": dict(payload)}
+    record = dict(body, checksum=_sha256(_canonical(body)))
+    write_atomic(ev_path, blob)
+    write_atomic(js_path, json.dumps(record).encode() + b"\n")  # key order kept: the report shows it
+
+
+def read_entry(cache_dir: str, fields: Mapping[str, Any],
+               tokens: Sequence[Tuple[str, str, str]]) -> Optional[Tuple[List[FrameEvidence], Dict[str, Any]]]:
+    """The verified ``(evidence, payload)`` of an entry; None when there is none.
+
+    Raises
+    ------
+    CacheError
+        A part is missing, truncated, corrupted or edited, or its evidence is not of the frames ``tokens``.
+    """
+    key = cache_key(fields)
+    ev_path, js_path = _paths(cache_dir, key)
+    have_ev, have_js = os.path.lexists(ev_path), os.path.lexists(js_path)
+    if not have_ev and not have_js:
+        return None
+    if not (have_ev and have_js):
+        raise CacheError(f"incomplete (no {os.path.basename(js_path if have_ev else ev_path)})")
+    try:
+        with open(js_path, "rb") as fh:
+            record = json.loads(fh.read().decode("utf-8"))
+        with open(ev_path, "rb") as fh:
+            blob = fh.read()
+    except (OSError, ValueError, RecursionError) as exc:
+        raise CacheError(f"unreadable ({type(exc).__name__})") from None
+    if not isinstance(record, dict) or not isinstance(record.get("checksum"), str):
+        raise CacheError("not a cache record")
+    body = {k: v for k, v in record.items() if k != "checksum"}
+    if record["checksum"] != _sha256(_canonical(body)):
+        raise CacheError("altered or truncated (checksum mismatch)")
+    if body.get("format") != CACHE_FORMAT or body.get("key") != json.loads(_canonical(dict(fields))):
+        raise CacheError("written for other inputs")
+    if body.get("evidence_sha256") != _sha256(blob):
+        raise CacheError("evidence altered or truncated (checksum mismatch)")
+    try:
+        evidence = evidence_from_bytes(blob)
+    except Exception as exc:  # any failure to decode means: do not trust, rescore
+        raise CacheError(f"evidence unreadable ({type(exc).__name__})") from None
+    if [e.token for e in evidence] != [tuple(t) for t in tokens]:
+        raise CacheError("evidence of other frames")
+    payload = body.get("payload")
+    if not isinstance(payload, dict):
+        raise CacheError("no payload")
+    return evidence, payload
