@@ -138,7 +138,7 @@ def test_adding_an_entry_rescores_only_it(small_board, tmp_path):
     (board / "manifest.json").write_text(json.dumps(m))
     scored = []
     summary = run_leaderboard(board, log=scored.append)
-    assert scored == ["scoring new"] and "1 scored now, 4 from cache" in summary
+    assert scored == ["scoring 'new'"] and "1 scored now, 4 from cache" in summary
 
 
 def test_intervals_narrow_with_more_frames():

@@ -276,7 +276,8 @@ def load_manifest(folder) -> Manifest:
     baseline = _get(raw, "baseline", str, path, "", default=entries[0].name if entries else "")
     if entries and baseline not in names:
         _fail(path, "baseline", f"names no entry ({quote(baseline)}); expected one of the entries' names")
-    boot = raw.get("bootstrap", {}) or {}
+    boot = raw.get("bootstrap", {})
+    boot = {} if boot is None else boot
     if not isinstance(boot, dict):
         _fail(path, "bootstrap", "expected an object with 'resamples' and 'seed'")
     resamples = _get(boot, "resamples", int, path, "bootstrap.", 1000)
@@ -292,12 +293,15 @@ def load_manifest(folder) -> Manifest:
     if point_interval is not None and point_interval < 1:
         _fail(path, "point_interval", f"must be a positive integer, got {point_interval}")
 
-    pub = raw.get("published", {}) or {}
+    pub = raw.get("published", {})
+    pub = {} if pub is None else pub
     if not isinstance(pub, dict):
         _fail(path, "published", "expected an object with 'source', 'protocol', 'baseline' and 'rows'")
     rows: List[PublishedRow] = []
     pub_names = set()
-    raw_rows = pub.get("rows", []) or []
+    raw_rows = pub.get("rows", [])
+    if raw_rows is None:
+        raw_rows = []
     if not isinstance(raw_rows, list):
         _fail(path, "published.rows", "expected a list")
     for i, r in enumerate(raw_rows):

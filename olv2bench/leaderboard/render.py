@@ -8,15 +8,17 @@ metadata, sources) is escaped for the format it lands in, so a hostile name
 stays text:
 
 * LaTeX: the ten special characters, ``<``, ``>`` and ``|`` become commands or
-  escapes, line breaks and control characters become spaces; ``\\input``,
+  escapes, brackets are braced (a row starting with ``[`` would be read as the
+  optional argument of the previous ``\\\\``), line breaks and control
+  characters become spaces; ``\\input``,
   ``\\write18``, ``$...$`` and ``^^`` sequences print as text (captions included).
 * Markdown: backslash escapes for every character with a meaning inline
   (including ``|``, ``<``, ``>``, ``&`` and ``$``), and for block markers at the
   start of a text; line breaks become spaces, so no name can start a table row
   or carry HTML.
-* CSV: a text cell that starts with ``=``, ``+``, ``-``, ``@``, a tab, a carriage
-  return or a line feed is prefixed with ``'`` (OWASP's advice against formula
-  injection). Numeric columns are written by olv2bench from numbers (``repr``
+* CSV: a text cell is put on one line (control characters become spaces), and
+  one that starts with ``=``, ``+``, ``-``, ``@``, a tab or a carriage return is
+  prefixed with ``'`` (OWASP's advice against formula injection). Numeric columns are written by olv2bench from numbers (``repr``
   of a float, so ``-0.01`` stays a number) and are never prefixed.
 * HTML: every text and attribute value through :func:`html.escape`; the sort
   script reads cells with ``textContent`` and writes no markup.
@@ -168,7 +170,7 @@ def render_markdown(report: Dict[str, Any]) -> str:
                 cells.append(c)
             w(f"| {md_escape(e['name'])} | " + " | ".join(cells) + " |\n")
         w(f"\n### Breakdowns, protocol {md_escape(p)}\n\n")
-        w(f"Close (every point \\|x\\| <= {report['close_far_x_m']:g} m) and far lanes, GT and predictions "
+        w(f"Close (every point \\|x\\| at most {report['close_far_x_m']:g} m) and far lanes, GT and predictions "
           "filtered alike, topology restricted to the kept lanes:\n\n")
         w("| Entry | part | GT lanes | " + " | ".join(METRICS) + " |\n" + "|---" * (3 + len(METRICS)) + "|\n")
         for e in rows:
@@ -222,8 +224,13 @@ _CSV_TRIGGERS = ("=", "+", "-", "@", "\t", "\r", "\n")
 
 
 def csv_text(s: Any) -> str:
-    """A text cell that no spreadsheet evaluates: prefixed with ``'`` when it starts with a formula trigger."""
-    text = "" if s is None else str(s)
+    """A text cell that no spreadsheet evaluates and that stays on its row.
+
+    Line breaks and control characters become spaces (a bare carriage return would end the row in many
+    readers), then a cell that starts with a formula trigger (``=``, ``+``, ``-``, ``@``, tab, carriage
+    return) gets a ``'`` in front, as OWASP advises.
+    """
+    text = "" if s is None else _one_line(s)
     return "'" + text if text.startswith(_CSV_TRIGGERS) else text
 
 
@@ -284,7 +291,7 @@ def render_csv(report: Dict[str, Any]) -> str:
 
 _TEX = {"\\": "\\textbackslash{}", "&": "\\&", "%": "\\%", "$": "\\$", "#": "\\#", "_": "\\_", "{": "\\{",
         "}": "\\}", "~": "\\textasciitilde{}", "^": "\\textasciicircum{}", "<": "\\textless{}",
-        ">": "\\textgreater{}", "|": "\\textbar{}"}
+        ">": "\\textgreater{}", "|": "\\textbar{}", "[": "{[}", "]": "{]}"}
 
 
 def tex_escape(s: Any) -> str:

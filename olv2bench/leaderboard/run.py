@@ -29,7 +29,7 @@ from ..io import open_ground_truth, open_predictions
 from ..metrics.breakdown import close_far_split
 from ..metrics.parallel import evidence_for_pairs
 from . import bootstrap as bs
-from .manifest import Manifest, format_params, load_manifest
+from .manifest import Manifest, format_params, load_manifest, quote
 from .render import write_outputs
 from .store import CacheError, read_entry, write_entry
 
@@ -124,7 +124,8 @@ def _read_predictions(path: str, folder: str):
         raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})", source=_display(path, folder)) from None
 
 
-def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_digest: str, log) -> Dict[str, Any]:
+def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_digest: str,
+                 log: Callable[[str], object]) -> Dict[str, Any]:
     protos = manifest.protocols
     folder = manifest.folder
     fields = cache_fields(manifest, _file_digest(entry.predictions, folder), gt_digest)
@@ -134,14 +135,14 @@ def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_dig
             if hit is not None:
                 _check_payload(hit[1], manifest)
         except CacheError as exc:
-            warnings.warn(f"cache entry of {entry.name[:100]!r} is {exc}; scoring it again", OLV2BenchWarning,
+            warnings.warn(f"cache entry of {quote(entry.name)} is {exc}; scoring it again", OLV2BenchWarning,
                           stacklevel=2)
             hit = None
         if hit is not None:
             evidence, payload = hit
             return {"evidence": evidence, "results": payload["results"], "breakdown": payload["breakdown"],
                     "cached": True}
-    log(f"scoring {entry.name[:100]}")
+    log(f"scoring {quote(entry.name)}")
     pred = _read_predictions(entry.predictions, folder)
     config = EvalConfig(protocol=protos[0], tie_order=manifest.tie_order)
     with warnings.catch_warnings():
@@ -161,7 +162,7 @@ def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_dig
         try:
             write_entry(cache_dir, fields, evidence, {"entry": entry.name, "results": results, "breakdown": breakdown})
         except OSError as exc:  # the cache only saves time: go on without it
-            warnings.warn(f"could not write the cache entry of {entry.name[:100]!r} "
+            warnings.warn(f"could not write the cache entry of {quote(entry.name)} "
                           f"({exc.strerror or type(exc).__name__}); its scores are not cached", OLV2BenchWarning,
                           stacklevel=2)
     return {"evidence": evidence, "results": results, "breakdown": breakdown, "cached": False}
@@ -268,7 +269,7 @@ def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
 
 
 def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int] = None, use_cache: bool = True,
-                    log: Callable[[str], None] = lambda line: None) -> str:
+                    log: Callable[[str], object] = lambda line: None) -> str:
     """Score, bootstrap and render; returns a one-paragraph summary.
 
     Raises

@@ -101,7 +101,7 @@ def _arrays(evidence: Sequence[FrameEvidence]) -> Dict[str, np.ndarray]:
 def evidence_bytes(evidence: Sequence[FrameEvidence]) -> bytes:
     """The ``.npz`` bytes of the evidence of frames (in order)."""
     buf = io.BytesIO()
-    np.savez_compressed(buf, **_arrays(evidence))
+    np.savez_compressed(buf, **_arrays(evidence))  # type: ignore[arg-type]
     return buf.getvalue()
 
 
@@ -160,7 +160,7 @@ def evidence_from_bytes(data: bytes) -> List[FrameEvidence]:
             t = d["top"][f, k]
             top[p] = ((float(t[0, 0]), int(t[0, 1]), bool(t[0, 2])), (float(t[1, 0]), int(t[1, 1]), bool(t[1, 2])))
         out.append(FrameEvidence(
-            token=tuple(str(x) for x in d["tokens"][f]),
+            token=(str(d["tokens"][f][0]), str(d["tokens"][f][1]), str(d["tokens"][f][2])),
             n_gt_lanes=int(d["n_gt_lanes"][f]),
             n_gt_te=int(d["n_gt_te"][f]),
             lane_conf=d["lane_conf"][a:b],
