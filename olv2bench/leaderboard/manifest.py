@@ -14,13 +14,13 @@ import os
 import re
 from typing import Any, Dict, List, Optional, Tuple
 
-from ..config import Metric, Protocol, TieOrder
+from ..constants import METRIC_NAMES, Protocol, TieOrder
 from ..errors import InputError
 
 __all__ = ["Entry", "PublishedRow", "Manifest", "load_manifest", "resolve_inside", "parse_params", "format_params", "quote",
            "MAX_MANIFEST_BYTES", "MAX_TEXT_CHARS"]
 
-METRICS = tuple(m.value for m in Metric)
+METRICS = METRIC_NAMES
 #: A manifest larger than this is refused (a real one is a few kilobytes).
 MAX_MANIFEST_BYTES = 4 << 20
 #: The longest name or metadata string a manifest may hold.

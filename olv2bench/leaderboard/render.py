@@ -37,13 +37,14 @@ import re
 import unicodedata
 from typing import Any, Dict, List, Optional, Sequence
 
+from ..constants import METRIC_NAMES
 from ..errors import InputError
 from .store import write_atomic
 
 __all__ = ["write_outputs", "render_markdown", "render_csv", "render_latex", "render_html", "render_png", "marks",
            "latex_table", "tex_escape", "md_escape", "csv_text", "OUTPUT_FILES"]
 
-METRICS = ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS")
+METRICS = METRIC_NAMES
 LATEX_NAMES = {"DET_l": "DET$_l$", "DET_t": "DET$_t$", "TOP_ll": "TOP$_{ll}$", "TOP_lt": "TOP$_{lt}$", "OLS": "OLS"}
 #: The files :func:`write_outputs` writes (the PNG only with matplotlib).
 OUTPUT_FILES = ("LEADERBOARD.md", "leaderboard.csv", "leaderboard.json", "leaderboard.tex", "leaderboard_wide.tex",

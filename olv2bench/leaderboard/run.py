@@ -27,6 +27,7 @@ from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
 from ..io import open_ground_truth, open_predictions
 from ..metrics.breakdown import close_far_split
+from ..metrics.ols import ols
 from ..metrics.parallel import evidence_for_pairs
 from . import bootstrap as bs
 from .manifest import Manifest, format_params, load_manifest, quote
@@ -176,10 +177,10 @@ def _ols_check(row) -> Dict[str, Any]:
     """Is the printed OLS what its four printed metrics give, within their rounding?"""
     m = row.metrics
     half = 0.5e-4  # printed to 4 decimals
-    lo = (max(m["DET_l"] - half, 0) + max(m["DET_t"] - half, 0) + math.sqrt(max(m["TOP_ll"] - half, 0))
-          + math.sqrt(max(m["TOP_lt"] - half, 0))) / 4
-    hi = (m["DET_l"] + half + m["DET_t"] + half + math.sqrt(m["TOP_ll"] + half) + math.sqrt(m["TOP_lt"] + half)) / 4
-    computed = (m["DET_l"] + m["DET_t"] + math.sqrt(m["TOP_ll"]) + math.sqrt(m["TOP_lt"])) / 4
+    parts = [m[k.value] for k in (Metric.DET_L, Metric.DET_T, Metric.TOP_LL, Metric.TOP_LT)]
+    lo = ols(*(max(v - half, 0.0) for v in parts))
+    hi = ols(*(v + half for v in parts))
+    computed = ols(m["DET_l"], m["DET_t"], m["TOP_ll"], m["TOP_lt"])
     return {"computed": computed, "consistent": bool(lo - half <= m["OLS"] <= hi + half)}
 
 
@@ -282,9 +283,9 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
     resamples = manifest.resamples if bootstrap is None else bootstrap
     seed = manifest.seed if seed is None else seed
     if resamples < 0:
-        raise InputError(f"the number of bootstrap resamples must not be negative, got {resamples}")
+        raise InputError(f"{{option}} must not be negative, got {resamples}", option="bootstrap")
     if seed < 0:
-        raise InputError(f"the bootstrap seed must not be negative, got {seed}")
+        raise InputError(f"{{option}} must not be negative, got {seed}", option="seed")
     try:
         gt = open_ground_truth(manifest.ground_truth, split=manifest.split, point_interval=manifest.point_interval)
     except OSError as exc:
@@ -293,7 +294,7 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
     if resamples * len(gt.frames) > bs.MAX_WEIGHT_CELLS:
         raise InputError(f"{resamples} bootstrap resamples of {len(gt.frames)} frames exceed the bound of "
                          f"{bs.MAX_WEIGHT_CELLS:,} resampled frames (memory); use at most "
-                         f"{bs.MAX_WEIGHT_CELLS // max(len(gt.frames), 1)} resamples")
+                         f"{bs.MAX_WEIGHT_CELLS // max(len(gt.frames), 1)} ({{option}})", option="bootstrap")
     gt_digest = _file_digest(manifest.ground_truth, manifest.folder)
     cache_dir = os.path.join(manifest.folder, ".cache") if use_cache else None
     scored = {e.name: _score_entry(gt, e, manifest, cache_dir, gt_digest, log) for e in manifest.entries}
