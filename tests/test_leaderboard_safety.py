@@ -235,6 +235,22 @@ def test_cache_key_covers_every_input(board):
     assert {"olv2bench", "configs"} <= set(base) and base["configs"][0]["tie_order"] == "kit"
 
 
+def test_cache_that_leads_elsewhere_is_not_used(board, tmp_path):
+    root = _copy(board, tmp_path)
+    elsewhere = tmp_path / "elsewhere"
+    shutil.move(str(root / ".cache"), elsewhere)
+    (root / ".cache").symlink_to(elsewhere)
+    summary, scored, warned = _run_collecting(root)
+    assert len(scored) == 2 and len(warned) == 1 and "without the cache" in warned[0]
+    os.unlink(root / ".cache")
+    shutil.copytree(elsewhere, root / ".cache")
+    entry = sorted((root / ".cache").glob("*.json"))[0]
+    entry.unlink()
+    os.mkfifo(entry)  # a read would block forever
+    summary, scored, warned = _run_collecting(root)
+    assert len(scored) == 1 and "regular files" in warned[0]
+
+
 def test_cache_write_failure_is_a_warning(board, tmp_path, monkeypatch):
     root = _copy(board, tmp_path)
     shutil.rmtree(root / ".cache")
@@ -550,6 +566,12 @@ def test_broken_manifest_is_exit_2(pathboard, text):
     root, _ = pathboard
     (root / "manifest.json").write_bytes(text.encode("latin-1"))
     _refusal(root)
+
+
+def test_ground_truth_without_frames_is_exit_2(pathboard):
+    root, _ = pathboard
+    write_ground_truth(ground_truth_from_dict({}), root / "gt.parquet")
+    assert "no frame" in _refusal(root)
 
 
 def test_bad_cli_values_are_exit_2(pathboard):

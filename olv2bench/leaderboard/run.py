@@ -162,10 +162,10 @@ def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_dig
     if cache_dir:
         try:
             write_entry(cache_dir, fields, evidence, {"entry": entry.name, "results": results, "breakdown": breakdown})
-        except OSError as exc:  # the cache only saves time: go on without it
+        except (OSError, InputError) as exc:  # the cache only saves time: go on without it
+            why = exc.strerror if isinstance(exc, OSError) else exc.message
             warnings.warn(f"could not write the cache entry of {quote(entry.name)} "
-                          f"({exc.strerror or type(exc).__name__}); its scores are not cached", OLV2BenchWarning,
-                          stacklevel=2)
+                          f"({why or type(exc).__name__}); its scores are not cached", OLV2BenchWarning, stacklevel=2)
     return {"evidence": evidence, "results": results, "breakdown": breakdown, "cached": False}
 
 
@@ -291,12 +291,19 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
     except OSError as exc:
         raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})",
                          source=_display(manifest.ground_truth, manifest.folder)) from None
+    if not gt.frames:
+        raise InputError("the ground truth has no frame: nothing to score",
+                         source=_display(manifest.ground_truth, manifest.folder))
     if resamples * len(gt.frames) > bs.MAX_WEIGHT_CELLS:
         raise InputError(f"{resamples} bootstrap resamples of {len(gt.frames)} frames exceed the bound of "
                          f"{bs.MAX_WEIGHT_CELLS:,} resampled frames (memory); use at most "
                          f"{bs.MAX_WEIGHT_CELLS // max(len(gt.frames), 1)} ({{option}})", option="bootstrap")
     gt_digest = _file_digest(manifest.ground_truth, manifest.folder)
     cache_dir = os.path.join(manifest.folder, ".cache") if use_cache else None
+    if cache_dir and os.path.lexists(cache_dir) and (os.path.islink(cache_dir) or not os.path.isdir(cache_dir)):
+        warnings.warn(".cache is not a folder of the leaderboard folder (a link or a file); scoring without the cache",
+                      OLV2BenchWarning, stacklevel=2)
+        cache_dir = None
     scored = {e.name: _score_entry(gt, e, manifest, cache_dir, gt_digest, log) for e in manifest.entries}
     report = build_report(manifest, gt, scored, resamples, seed)
     written = write_outputs(report, manifest.folder)

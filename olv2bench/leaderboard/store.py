@@ -18,6 +18,7 @@ import hashlib
 import io
 import json
 import os
+import stat
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
@@ -234,6 +235,9 @@ def read_entry(cache_dir: str, fields: Mapping[str, Any],
     if not (have_ev and have_js):
         raise CacheError(f"incomplete (no {os.path.basename(js_path if have_ev else ev_path)})")
     try:
+        for part in (js_path, ev_path):  # no link, FIFO or device: a read could hang or leave the folder
+            if not stat.S_ISREG(os.lstat(part).st_mode):
+                raise CacheError(f"not made of regular files ({os.path.basename(part)})")
         with open(js_path, "rb") as fh:
             record = json.loads(fh.read().decode("utf-8"))
         with open(ev_path, "rb") as fh:
