@@ -393,7 +393,7 @@ def test_html_is_inert(hostile):
     assert "&lt;script&gt;alert(1)&lt;/script&gt;" in page
 
 
-def test_png_draws_names_as_plain_text(tmp_path):
+def test_png_draws_names_as_plain_text(tmp_path, monkeypatch):
     pytest.importorskip("matplotlib")
     root = tmp_path / "b"
     root.mkdir()
@@ -401,6 +401,15 @@ def test_png_draws_names_as_plain_text(tmp_path):
     res = _main("leaderboard", str(root))
     assert res.returncode == 0, res.stderr
     assert (root / "leaderboard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # and no text went through the mathtext parser at all
+    import matplotlib.mathtext
+
+    def no_math(*a, **k):
+        raise AssertionError("mathtext used")
+
+    report = _report(root)
+    monkeypatch.setattr(matplotlib.mathtext.MathTextParser, "parse", no_math)
+    assert render.render_png(report)[:4] == b"\x89PNG"
 
 
 def test_params_are_written_one_way_everywhere(tmp_path):
