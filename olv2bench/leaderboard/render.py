@@ -385,7 +385,7 @@ function sortTable(th) {
 
 
 def _esc(s: Any) -> str:
-    return html.escape(str(s), quote=True)
+    return html.escape(_one_line(s), quote=True)
 
 
 def _html_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
