@@ -97,6 +97,10 @@ def cache_fields(manifest: Manifest, pred_digest: str, gt_digest: str) -> Dict[s
     }
 
 
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
 def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
     """Raise CacheError unless ``payload`` has every number the report reads, finite where it must be."""
     try:
@@ -104,10 +108,10 @@ def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
             r = payload["results"][p.value]
             bd = payload["breakdown"][p.value]
             for m in METRICS:
-                if not isinstance(r[m], float) or not math.isfinite(r[m]):
+                if not _is_number(r[m]) or not math.isfinite(r[m]):
                     raise CacheError(f"bad value of {m}")
                 for part in ("close", "far"):
-                    if not isinstance(bd[part][m], float):
+                    if not _is_number(bd[part][m]):
                         raise CacheError(f"bad breakdown value of {m}")
             for part in ("close", "far"):
                 if not isinstance(bd[part]["gt_lanes"], int):
