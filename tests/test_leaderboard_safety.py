@@ -259,10 +259,10 @@ def test_cache_write_failure_is_a_warning(board, tmp_path, monkeypatch):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(store, "write_atomic", full)
-    monkeypatch.setattr(render, "write_atomic", full)
+    monkeypatch.setattr(render, "write_all_atomic", full)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        with pytest.raises(InputError, match="cannot write LEADERBOARD.md .No space left"):
+        with pytest.raises(InputError, match="cannot write the outputs .No space left"):
             run_leaderboard(root)  # the outputs cannot be written either: exit 2, below
     assert sum("could not write the cache entry" in str(w.message) for w in caught) == 2
 
@@ -536,7 +536,7 @@ def test_environment_problems_are_exit_2(pathboard, monkeypatch, capsys):
         def fail(*a, _e=errno, _t=text, **k):
             raise OSError(_e, _t)
 
-        monkeypatch.setattr(render, "write_atomic", fail)
+        monkeypatch.setattr(render, "write_all_atomic", fail)
         monkeypatch.setattr(store, "write_atomic", fail)
         capsys.readouterr()
         assert cli_main(["leaderboard", str(root), "--no-cache"]) == 2
@@ -553,6 +553,29 @@ def test_environment_problems_are_exit_2(pathboard, monkeypatch, capsys):
     capsys.readouterr()
     assert cli_main(["leaderboard", str(root), "--no-cache"]) == 2
     assert "Permission denied" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs resource limits")
+def test_full_disk_leaves_the_old_outputs(board, tmp_path):
+    import resource
+
+    root = _copy(board, tmp_path)
+    names = [n for n in render.OUTPUT_FILES if (root / n).exists()]
+    before = {n: (root / n).read_bytes() for n in names}
+    m = json.loads((root / "manifest.json").read_text())
+    m["title"] = "a new title"
+    (root / "manifest.json").write_text(json.dumps(m))
+    limit = max(len(b) for b in before.values()) // 2  # the largest output cannot be written
+
+    def small_files():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    res = subprocess.run([sys.executable, "-m", "olv2bench", "leaderboard", str(root)], capture_output=True,
+                         text=True, preexec_fn=small_files)
+    errors = [line for line in res.stderr.splitlines() if "error" in line]
+    assert res.returncode == 2 and len(errors) == 1 and "File too large" in errors[0], res.stderr
+    assert {n: (root / n).read_bytes() for n in names} == before
+    assert [p.name for p in list(root.iterdir()) + list((root / ".cache").iterdir()) if ".part" in p.name] == []
 
 
 @pytest.mark.parametrize("edit", [

@@ -39,7 +39,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 from ..constants import METRIC_NAMES
 from ..errors import InputError
-from .store import write_atomic
+from .store import write_all_atomic
 
 __all__ = ["write_outputs", "render_markdown", "render_csv", "render_latex", "render_html", "render_png", "marks",
            "latex_table", "tex_escape", "md_escape", "csv_text", "OUTPUT_FILES"]
@@ -518,26 +518,21 @@ def _plain(text) -> None:
 def write_outputs(report: Dict[str, Any], folder: str) -> List[str]:
     """Write every output into ``folder``; returns the paths written.
 
-    Each file is replaced atomically. Raises InputError when one cannot be written (missing folder,
-    disk full, permission denied).
+    All files are rendered, then written to temporary files, then renamed into place, so a failure
+    (missing folder, disk full, permission denied: InputError) leaves the previous outputs as they were.
     """
-    written = []
-
-    def put(name: str, data: bytes) -> None:
-        path = os.path.join(folder, name)
-        try:
-            write_atomic(path, data)
-        except OSError as exc:
-            raise InputError(f"cannot write {name} ({exc.strerror or type(exc).__name__})", source=folder) from None
-        written.append(path)
-
-    put("LEADERBOARD.md", render_markdown(report).encode("utf-8"))
-    put("leaderboard.csv", render_csv(report).encode("utf-8"))
-    put("leaderboard.json", (json.dumps(report, indent=2, sort_keys=False) + "\n").encode("utf-8"))
-    put("leaderboard.tex", render_latex(report).encode("utf-8"))
-    put("leaderboard_wide.tex", render_latex(report, wide=True).encode("utf-8"))
-    put("leaderboard.html", render_html(report).encode("utf-8"))
+    files = [("LEADERBOARD.md", render_markdown(report).encode("utf-8")),
+             ("leaderboard.csv", render_csv(report).encode("utf-8")),
+             ("leaderboard.json", (json.dumps(report, indent=2, sort_keys=False) + "\n").encode("utf-8")),
+             ("leaderboard.tex", render_latex(report).encode("utf-8")),
+             ("leaderboard_wide.tex", render_latex(report, wide=True).encode("utf-8")),
+             ("leaderboard.html", render_html(report).encode("utf-8"))]
     png = render_png(report)
     if png is not None:
-        put("leaderboard.png", png)
-    return written
+        files.append(("leaderboard.png", png))
+    try:
+        write_all_atomic([(os.path.join(folder, name), data) for name, data in files])
+    except OSError as exc:
+        name = os.path.basename(exc.filename) if isinstance(getattr(exc, "filename", None), str) else "the outputs"
+        raise InputError(f"cannot write {name} ({exc.strerror or type(exc).__name__})", source=folder) from None
+    return [os.path.join(folder, name) for name, _ in files]

@@ -27,7 +27,7 @@ from ..config import NUM_ATTRIBUTES, Protocol
 from ..metrics.evidence import FrameEvidence
 
 __all__ = ["save_evidence", "load_evidence", "evidence_bytes", "evidence_from_bytes", "CacheError",
-           "CACHE_FORMAT", "cache_key", "write_entry", "read_entry", "write_atomic"]
+           "CACHE_FORMAT", "cache_key", "write_entry", "read_entry", "write_atomic", "write_all_atomic"]
 
 _PROTOCOLS = (Protocol.V1_0, Protocol.V1_1)
 #: Bumped whenever what a cache entry holds (or how it is keyed) changes.
@@ -38,13 +38,8 @@ class CacheError(Exception):
     """A cache entry that cannot be trusted (the message says why); the caller rescores."""
 
 
-def write_atomic(path: str, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a uniquely named temporary file in the same folder.
-
-    The temporary file is removed on every failure; an existing file keeps its permissions.
-    Raises OSError (disk full, permission denied, missing folder).
-    """
-    # TODO(harden-parquet): switch to olv2bench.io._atomic once it lands in main.
+def _stage(path: str, data: bytes) -> str:
+    """``data`` in a new, uniquely named temporary file beside ``path``, with the permissions ``path`` will have."""
     import tempfile
 
     folder = os.path.dirname(os.path.abspath(path))
@@ -59,13 +54,52 @@ def write_atomic(path: str, data: bytes) -> None:
             os.umask(umask)
             mode = 0o666 & ~umask
         os.chmod(tmp, mode)
-        os.replace(tmp, path)
     except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
+        _remove(tmp)
         raise
+    return tmp
+
+
+def _remove(tmp: str) -> None:
+    try:
+        os.unlink(tmp)
+    except OSError:
+        pass
+
+
+def write_atomic(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a uniquely named temporary file in the same folder.
+
+    The temporary file is removed on every failure; an existing file keeps its permissions.
+    Raises OSError (disk full, permission denied, missing folder).
+    """
+    write_all_atomic([(path, data)])
+
+
+def write_all_atomic(files: Sequence[Tuple[str, bytes]]) -> None:
+    """Write several files so that a failure while writing (disk full) leaves every old file as it was.
+
+    Every file is written to a temporary file first; only when all are complete are they renamed onto
+    their targets. Raises OSError naming the target (``filename``).
+    """
+    # TODO(harden-parquet): build on olv2bench.io._atomic once it lands in main.
+    staged: List[Tuple[str, str]] = []
+    try:
+        for path, data in files:
+            try:
+                staged.append((_stage(path, data), path))
+            except OSError as exc:
+                raise OSError(exc.errno, exc.strerror, path) from None
+        while staged:
+            tmp, path = staged[0]
+            try:
+                os.replace(tmp, path)
+            except OSError as exc:
+                raise OSError(exc.errno, exc.strerror, path) from None
+            staged.pop(0)
+    finally:
+        for tmp, _ in staged:
+            _remove(tmp)
 
 
 def _arrays(evidence: Sequence[FrameEvidence]) -> Dict[str, np.ndarray]:
