@@ -308,7 +308,7 @@ def latex_table(rows: Sequence[Dict[str, Any]], caption: str, label: str, extra_
     ``rows``: ``{"name", "lambda", "params", "metrics"}`` dicts, optionally ``"ci"`` (metric -> [lo, hi])
     and ``"baseline"`` (marked with a dagger); every string in them, and ``caption``, is user text and escaped
     here. ``wide=False`` gives a ``table`` that fits ``\\columnwidth`` of a two-column paper (the model and
-    the five metrics, ``\\small``: 222 pt wide with the demo's names, ``article`` has 229.5 pt);
+    the five metrics, ``\\small``: 225 pt wide with the demo's names, ``article`` has 229.5 pt);
     ``wide=True`` a ``table*`` across both columns that adds lambda and the trainable parameters
     (``extra_cols``) and each metric's interval under its value.
     """
