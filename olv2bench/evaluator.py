@@ -129,8 +129,9 @@ class Evaluator:
     exactly its numbers from frames added in another order -- for example
     the strided shards of ``torch.utils.data.DistributedSampler``, merged
     rank by rank -- pass ``order`` here or to :meth:`compute`. Without it,
-    :meth:`compute` warns (:class:`OLV2BenchWarning`) when merged evidence is
-    not in token order and holds ties that the order can move.
+    :meth:`compute` warns (:class:`OLV2BenchWarning`) when the frames, as
+    added and merged, are not in token order (the order of the dataset's
+    collections and JSON tree) and hold ties that the order can move.
 
     Examples
     --------
@@ -165,7 +166,6 @@ class Evaluator:
         self._tokens: Dict[Token, int] = {}
         self._order: Optional[Tuple[Token, ...]] = None
         self._placed: frozenset = frozenset()
-        self._merged = False
         if order is not None:
             self._set_order(_as_order(order))
 
@@ -257,22 +257,19 @@ class Evaluator:
         self._check_placed([ev.token for ev in other._evidence])
         for ev in other._evidence:
             self._add(ev)
-        if other._evidence:
-            self._merged = True
         return self
 
     def reset(self) -> None:
         """Forget every frame (the configuration and ``order`` stay)."""
         self._evidence.clear()
         self._tokens.clear()
-        self._merged = False
 
     def __len__(self) -> int:
         return len(self._evidence)
 
     def __getstate__(self) -> Dict[str, Any]:
         return {"config": self.config, "evidence": self._evidence, "protocols": self._protocols,
-                "order": self._order, "merged": self._merged}
+                "order": self._order}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
@@ -280,7 +277,6 @@ class Evaluator:
         self._evidence = []
         self._tokens = {}
         self._set_order(state.get("order"))
-        self._merged = bool(state.get("merged", False))
         for ev in state["evidence"]:
             self._add(ev)
 
@@ -325,8 +321,7 @@ class Evaluator:
             evidence = self._in_order(wanted)
         else:
             evidence = self._evidence
-            if self._merged:
-                _warn_if_order_sensitive(evidence, config.tie_order)
+            _warn_if_order_sensitive(evidence, config.tie_order)
         return _result(evidence, config, submission or {})
 
     def compute_all(
@@ -401,9 +396,9 @@ def _warn_if_order_sensitive(evidence: Sequence[FrameEvidence], tie_order: TieOr
     tied = _order_sensitive_ties(evidence, tie_order)
     if tied:
         warnings.warn(
-            f"merged evidence is not in token order and {tied} tied confidence(s) can change rank with the frames' "
-            "order, so the numbers may differ from a one-shot evaluation; pass the ground truth's token order as "
-            "order=... to Evaluator or compute()",
+            f"the frames, as added and merged, are not in token order, and {tied} tied confidence(s) can change rank "
+            "with the frames' order, so the numbers may differ from a one-shot evaluation; pass the ground truth's "
+            "token order as order=... to Evaluator or compute()",
             OLV2BenchWarning,
             stacklevel=3,
         )

@@ -197,3 +197,17 @@ def test_both_protocols_with_order():
     got = total.compute_all()
     for proto in ("v1.0", "v1.1"):
         _same(got[proto], one[proto])
+
+
+def test_a_single_evaluator_fed_out_of_order_warns_too():
+    g, p = CASES[0]
+    pairs = pair_frames(g, p)
+    ev = olv2bench.Evaluator()
+    for gf, pf in pairs[::-1]:  # e.g. a shuffled loader
+        ev.update(gf.token, gf, pf)
+    with pytest.warns(olv2bench.OLV2BenchWarning, match="not in token order"):
+        ev.compute()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        one = olv2bench.evaluate(g, p)
+    _same(ev.compute(order=list(g.frames)), one)
