@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from typing import Any, Callable, Optional, Sequence
 
-__all__ = ["InputError", "quote", "clip", "one_line", "MAX_QUOTED_CHARS"]
+__all__ = ["InputError", "quote", "clip", "clip_user_data", "one_line", "MAX_QUOTED_CHARS"]
 
 #: At most this many characters of one piece of user data (a path, a token, a
 #: value) appear in a message; longer ones are cut in the middle with "...".
@@ -13,6 +13,8 @@ MAX_QUOTED_CHARS = 100
 #: A whole message body is cut to this many characters (library text included).
 _MAX_MESSAGE_CHARS = 400
 _CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+#: What user data looks like inside a message: a quoted string, or a run without spaces (a path, a repr).
+_QUOTED = re.compile(r"'[^']{%d,}'|\"[^\"]{%d,}\"|\S{%d,}" % ((MAX_QUOTED_CHARS,) * 3))
 
 
 def one_line(text: str) -> str:
@@ -29,6 +31,11 @@ def clip(text: Any, limit: int = MAX_QUOTED_CHARS) -> str:
         return s
     head = (limit - 3) // 2
     return s[:head] + "..." + s[len(s) - (limit - 3 - head):]
+
+
+def clip_user_data(message: str) -> str:
+    """``message`` with every quoted string or space-free run longer than :data:`MAX_QUOTED_CHARS` cut."""
+    return _QUOTED.sub(lambda m: clip(m.group()), message)
 
 
 def quote(value: Any, limit: int = MAX_QUOTED_CHARS) -> str:
@@ -97,7 +104,7 @@ class InputError(ValueError):
             where.append("frame " + clip("/".join(str(t) for t in self.token)))
         if self.field:
             where.append(clip(self.field))
-        return (": ".join(where) + ": " if where else "") + clip(message, _MAX_MESSAGE_CHARS)
+        return (": ".join(where) + ": " if where else "") + clip(clip_user_data(one_line(message)), _MAX_MESSAGE_CHARS)
 
     def located(self, *, source: Optional[str] = None, token=None) -> "InputError":
         """A copy with the source (and token) filled in where missing."""

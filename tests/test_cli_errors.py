@@ -361,3 +361,10 @@ def test_full_disk_on_stdout(files):
                               "--json"], stdout=full, stderr=subprocess.PIPE, text=True, timeout=120)
     assert res.returncode == 2, res.stderr
     assert res.stderr.strip() == "olv2bench: error: standard output: cannot be written (No space left on device)"
+
+
+def test_user_data_inside_a_message_body_is_clipped_too():
+    text = str(InputError(f"has no split {'x' * 5000!r} (found: val)"))
+    assert len(text) < 2 * MAX_QUOTED_CHARS and text.endswith("(found: val)")
+    text = str(InputError("bad " + "/a" * 3000 + " end"))
+    assert len(text) < 2 * MAX_QUOTED_CHARS and text.startswith("bad ") and text.endswith(" end")
