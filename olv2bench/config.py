@@ -6,6 +6,8 @@ import dataclasses
 import enum
 from typing import Any, Dict, Tuple
 
+import numpy as np
+
 from .metrics.kitsort import TieOrder
 
 __all__ = ["Protocol", "Metric", "TieOrder", "EvalConfig", "NUM_ATTRIBUTES", "ATTRIBUTE_NAMES"]
@@ -107,3 +109,10 @@ class EvalConfig:
             "chamfer_prefilter_m": self.chamfer_prefilter_m,
             "sentinel_distance_m": self.sentinel_distance_m,
         }
+
+#: The kit's F-score grid: x = -50, -49, ..., 49 m (``linspace(-50, 50, 100, endpoint=False)``).
+FSCORE_GRID_X = np.linspace(-50.0, 50.0, num=100, endpoint=False)
+#: Point distance (m) below which a resampled point matches; 1.5 m for a point seen by one lane only.
+FSCORE_DISTANCE_M = 1.5
+#: Share of a lane's visible points that must match for it to count as recalled / precise.
+FSCORE_RATIO = 0.75

@@ -163,6 +163,8 @@ def _result(evidence: Sequence[FrameEvidence], config: EvalConfig, submission: M
         ties=agg.ties,
         top_vertices=agg.top_vertices,
         warnings=agg.warnings,
+        f_score=agg.f_score,
+        fscore_counts=agg.fscore_counts,
         submission=dict(submission),
         version=__version__,
     )

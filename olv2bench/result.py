@@ -8,7 +8,10 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 from .config import EvalConfig, Metric
 
-__all__ = ["Result"]
+__all__ = ["Result", "FSCORE_KEY"]
+
+#: Name of the F-score in results and JSON.
+FSCORE_KEY = "F_score"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +40,11 @@ class Result:
     top_vertices : dict of str to int
         How many per-vertex APs each TOP term averages.
     warnings : tuple of str
+    f_score : float or None
+        The kit's "F-Score for 3D Lane" (``result["F_score"]``), not part of
+        OLS; None where SciPy is missing.
+    fscore_counts : dict of str to int, or None
+        Its recalled, precise, GT and predicted lane counts.
     submission : dict
         Metadata of the submission (method, authors, ...), where known.
     version : str
@@ -51,6 +59,8 @@ class Result:
     ties: Mapping[str, int]
     top_vertices: Mapping[str, int]
     warnings: Tuple[str, ...] = ()
+    f_score: Optional[float] = None
+    fscore_counts: Optional[Mapping[str, int]] = None
     submission: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     version: str = ""
 
@@ -59,6 +69,10 @@ class Result:
         return self.config.protocol.value
 
     def __getitem__(self, name: Union[str, Metric]) -> float:
+        if name == FSCORE_KEY:
+            if self.f_score is None:
+                raise KeyError(f"{FSCORE_KEY}: not computed (it needs SciPy)")
+            return self.f_score
         try:
             key = Metric(name).value
         except ValueError:
@@ -69,8 +83,10 @@ class Result:
         """A JSON-ready dict: the five numbers at the top, then the details."""
         out: Dict[str, Any] = {"protocol": self.protocol}
         out.update({m.value: float(self.metrics[m.value]) for m in Metric})
+        out[FSCORE_KEY] = None if self.f_score is None else float(self.f_score)
         out.update(
             {
+                "fscore_counts": None if self.fscore_counts is None else dict(self.fscore_counts),
                 "lane_ap": dict(self.lane_ap),
                 "attribute_ap": {k: dict(v) for k, v in self.attribute_ap.items()},
                 "counts": dict(self.counts),

@@ -5,23 +5,24 @@ from __future__ import annotations
 from typing import Sequence
 
 from ..config import Metric
-from ..result import Result
+from ..result import FSCORE_KEY, Result
 
 __all__ = ["format_table"]
 
 
 def format_table(results: Sequence[Result]) -> str:
-    """A compact table of the five numbers, one row a protocol.
+    """A compact table of the five numbers and the F-score (not part of OLS), one row a protocol.
 
     Parameters
     ----------
     results : sequence of Result
     """
     names = [m.value for m in Metric]
-    head = f"{'protocol':<9}" + "".join(f"{n:>9}" for n in names)
+    head = f"{'protocol':<9}" + "".join(f"{n:>9}" for n in names) + f"{FSCORE_KEY:>9}"
     lines = [head, "-" * len(head)]
     for r in results:
-        lines.append(f"{r.protocol:<9}" + "".join(f"{r[n]:>9.4f}" for n in names))
+        f_text = "n/a" if r.f_score is None else f"{r.f_score:.4f}"
+        lines.append(f"{r.protocol:<9}" + "".join(f"{r[n]:>9.4f}" for n in names) + f"{f_text:>9}")
     first = results[0]
     c = first.counts
     method = first.submission.get("method")

@@ -14,7 +14,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..config import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, EvalConfig, Protocol
-from . import kitsort
+from . import fscore, kitsort
 from .evidence import FrameEvidence, combine_top
 from .kitsort import TieOrder
 
@@ -89,6 +89,24 @@ class Aggregate:
     ties: Dict[str, int]
     top_vertices: Dict[str, int]
     warnings: Tuple[str, ...]
+    f_score: Optional[float] = None
+    fscore_counts: Optional[Dict[str, int]] = None
+
+
+def _fscore(evidence: Sequence[FrameEvidence], warns: List[str]) -> Tuple[Optional[float], Optional[Dict[str, int]]]:
+    """The F-score over all frames (None, with a warning, where SciPy is missing)."""
+    if any(e.fscore is None for e in evidence):
+        warns.append("F_score: not computed, it needs SciPy (pip install 'olv2bench[fscore]')")
+        return None, None
+    total = fscore.FScoreCounts()
+    for e in evidence:
+        total = total + e.fscore  # type: ignore[operator]
+    if total.unresolved_frames:
+        warns.append(
+            f"F_score: {total.unresolved_frames} frame(s) have equal-cost lane matchings that count differently, "
+            "and the official kit's choice among them could not be reproduced; F_score may differ from the kit's"
+        )
+    return fscore.f_score(total), dataclasses.asdict(total)
 
 
 def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregate:
@@ -151,6 +169,8 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
             "boxes to float32 to avoid it"
         )
 
+    f_value, f_counts = _fscore(evidence, warns)
+
     return Aggregate(
         metrics={"DET_l": det_l, "DET_t": det_t, "TOP_ll": top_ll, "TOP_lt": top_lt, "OLS": ols},
         lane_ap={f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)},
@@ -168,4 +188,6 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
         },
         top_vertices={"TOP_ll": ll.count, "TOP_lt": lt.count},
         warnings=tuple(warns),
+        f_score=f_value,
+        fscore_counts=f_counts,
     )

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..config import NUM_ATTRIBUTES, EvalConfig, Protocol
 from ..frames.frame import Frame, Token
-from . import geometry, kitsort
+from . import fscore, geometry, kitsort
 from .kitsort import TieOrder
 from .matching import greedy_match, greedy_match_thresholds
 from .topology import VertexAPs, frame_blocks, score_blocks
@@ -48,6 +48,8 @@ class FrameEvidence:
     te_overflow : int
         Predicted float16 boxes whose area overflows (above 65,504 px^2): as
         in the official kit, they match nothing.
+    fscore : FScoreCounts or None
+        The frame's F-score counts (None without SciPy).
     """
 
     token: Token
@@ -64,6 +66,7 @@ class FrameEvidence:
     gt_attr_counts: np.ndarray
     top: Dict[Protocol, Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]]
     te_overflow: int = 0
+    fscore: Optional[fscore.FScoreCounts] = None
 
 
 def kit_order(conf: np.ndarray, tie_order) -> np.ndarray:
@@ -121,6 +124,7 @@ def frames_evidence(
             tops[f][proto] = {"ll": VertexAPs().as_tuple(), "lt": VertexAPs().as_tuple()}
         for f, b, v in zip(owners, blocks, scored):
             tops[f][proto][b.kind] = v.as_tuple()
+    with_fscore = fscore.scipy_available()
     out = []
     for (g, p), m, top in zip(pairs, partial, tops):
         out.append(
@@ -139,6 +143,7 @@ def frames_evidence(
                 gt_attr_counts=np.bincount(g.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64),
                 top={proto: (t["ll"], t["lt"]) for proto, t in top.items()},
                 te_overflow=m["te_overflow"],
+                fscore=fscore.frame_fscore(g, p) if with_fscore else None,
             )
         )
     return out

@@ -1,0 +1,293 @@
+"""The kit's "F-Score for 3D Lane", computed per frame and summed.
+
+What the official kit (v1.0.0 to v2.1.0, the same code) does, restated:
+
+* Lanes are resampled on the fixed grid ``x = -50, -49, ..., 49`` m (ego x
+  forward): ``y`` and ``z`` by linear interpolation in x, extrapolated beyond
+  the lane's ends, after a stable sort of the points by x, with the segment
+  arithmetic in the lane's own float type (as SciPy's ``interp1d`` does it).
+  A grid point is *visible* where ``min x <= step <= max x``.
+* A lane is kept if its first point has ``x < 49``, its last point has
+  ``x > -50``, it has 2+ points and 2+ visible grid points. Every predicted
+  lane counts: there is no confidence cut.
+* For a GT lane g and a prediction p, per grid point: distance
+  ``sqrt(dy^2 + dz^2)`` where both are visible, 0 where neither is, 1.5 where
+  only one is. ``matched(g, p)`` counts the points visible in both with a
+  distance below 1.5 m. The cost is the (numpy pairwise) sum of the 100
+  distances truncated to an integer (1 when strictly between 0 and 1), as a
+  C ``int64`` and then wrapped to ``int32``.
+* The min-cost assignment of ``min(G, P)`` pairs is found. A matched pair
+  with cost below 150 recalls g when ``matched / visible(g) >= 0.75`` and
+  is precise when ``matched / visible(p) >= 0.75``.
+* Over all frames: ``R = recalled / GT``, ``P = precise / predicted``,
+  ``F = 2 R P / (R + P)`` (0 where a denominator is 0).
+
+Equal-cost optima: the kit's min-cost-flow solver picks one optimum in its own
+way, and different optima can recall a different number of lanes. Each frame
+is therefore solved exactly (SciPy's ``linear_sum_assignment``) together with
+the lowest and highest counts over all optima; where these differ, the frame's
+counts come from :mod:`olv2bench.metrics.kitflow`, which follows the kit
+solver's own steps. SciPy is an optional dependency (``olv2bench[fscore]``):
+without it no F-score is given.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..config import FSCORE_DISTANCE_M, FSCORE_GRID_X, FSCORE_RATIO
+from ..frames.frame import RANK_DTYPE, Frame
+
+__all__ = ["FScoreCounts", "frame_fscore", "f_score", "scipy_available", "resample_lanes", "pair_matrices"]
+
+_NUM_STEPS = len(FSCORE_GRID_X)
+#: A matched pair counts only below this cost (the kit's 1.5 m times 100 points).
+_MAX_COST = FSCORE_DISTANCE_M * _NUM_STEPS
+_INT64_MIN = np.iinfo(np.int64).min
+#: Largest number of (GT, prediction, grid point) distances held at once.
+_BLOCK = 1 << 21
+
+
+def scipy_available() -> bool:
+    """Whether SciPy (needed for the F-score) can be imported."""
+    try:
+        import scipy.optimize  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@dataclasses.dataclass(frozen=True)
+class FScoreCounts:
+    """What frames contribute to the F-score (a sum over frames is again one).
+
+    Attributes
+    ----------
+    recalled : int
+        GT lanes in a counted match covering 75 % of their visible points.
+    precise : int
+        Predicted lanes in a counted match covering 75 % of theirs.
+    gt : int
+        GT lanes kept (in the grid's range, 2+ visible points).
+    predicted : int
+        Predicted lanes kept.
+    tied_frames : int
+        Frames whose equal-cost optima give different counts (their counts
+        follow the kit solver's own choice).
+    unresolved_frames : int
+        Tied frames where that choice could not be reproduced (their counts
+        are those of one optimum, possibly not the kit's).
+    """
+
+    recalled: int = 0
+    precise: int = 0
+    gt: int = 0
+    predicted: int = 0
+    tied_frames: int = 0
+    unresolved_frames: int = 0
+
+    def __add__(self, other: "FScoreCounts") -> "FScoreCounts":
+        return FScoreCounts(*(a + b for a, b in zip(dataclasses.astuple(self), dataclasses.astuple(other))))
+
+
+def f_score(counts: FScoreCounts) -> float:
+    """The kit's F-score from summed counts, in its float64 operation order."""
+    recall = counts.recalled / counts.gt if counts.gt else 0.0
+    precision = counts.precise / counts.predicted if counts.predicted else 0.0
+    if recall + precision == 0.0:
+        return 0.0
+    return 2 * recall * precision / (recall + precision)
+
+
+def resample_lanes(xyz: np.ndarray, offsets: np.ndarray, ranks: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lanes resampled on the F-score grid, as the kit's interpolation does it.
+
+    Parameters
+    ----------
+    xyz : numpy.ndarray of float, shape (N, 3)
+        The points of all lanes, concatenated.
+    offsets : numpy.ndarray of int, shape (L + 1,)
+        Lane ``i`` is ``xyz[offsets[i]:offsets[i + 1]]``; every lane has 2+ points.
+    ranks : numpy.ndarray of int, shape (L,)
+        Float type of each lane (0 float16, 1 float32, 2 float64): the
+        segment slopes are computed in it.
+
+    Returns
+    -------
+    y, z : numpy.ndarray of float64, shape (L, 100)
+    visible : numpy.ndarray of bool, shape (L, 100)
+    """
+    n_lanes = len(offsets) - 1
+    y = np.empty((n_lanes, _NUM_STEPS))
+    z = np.empty((n_lanes, _NUM_STEPS))
+    visible = np.empty((n_lanes, _NUM_STEPS), dtype=bool)
+    if n_lanes == 0:
+        return y, z, visible
+    counts = np.diff(offsets)
+    for rank in np.unique(ranks).tolist():
+        lanes = np.flatnonzero(ranks == rank)
+        starts, sizes = offsets[lanes], counts[lanes]
+        local = np.repeat(np.cumsum(sizes) - sizes, sizes)
+        rows = np.repeat(starts, sizes) + np.arange(int(sizes.sum())) - local
+        pts = xyz[rows].astype(RANK_DTYPE[rank])
+        owner = np.repeat(np.arange(len(lanes)), sizes)
+        sub_off = np.concatenate(([0], np.cumsum(sizes)))
+        x = pts[:, 0]
+        # A stable sort by x within each lane (interp1d sorts with mergesort).
+        order = np.lexsort((x, owner))
+        xs, ys, zs = x[order], pts[order, 1], pts[order, 2]
+        # searchsorted(left) within each lane = how many of its x are below the step.
+        below = np.add.reduceat((xs[:, None] < FSCORE_GRID_X[None, :]).astype(np.int64), sub_off[:-1], axis=0)
+        idx = np.clip(below, 1, (sizes - 1)[:, None]) + sub_off[:-1, None]
+        lo, hi = idx - 1, idx
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            dx = xs[hi] - xs[lo]
+            off = FSCORE_GRID_X[None, :] - xs[lo]
+            y[lanes] = ((ys[hi] - ys[lo]) / dx) * off + ys[lo]
+            z[lanes] = ((zs[hi] - zs[lo]) / dx) * off + zs[lo]
+        xmin = np.minimum.reduceat(x, sub_off[:-1])
+        xmax = np.maximum.reduceat(x, sub_off[:-1])
+        visible[lanes] = (FSCORE_GRID_X[None, :] >= xmin[:, None]) & (FSCORE_GRID_X[None, :] <= xmax[:, None])
+    return y, z, visible
+
+
+def _kept(frame: Frame) -> np.ndarray:
+    """Lanes the kit keeps before resampling: 2+ points, ends inside the grid's range."""
+    o = frame.lane_offsets
+    if frame.num_lanes == 0:
+        return np.zeros(0, dtype=bool)
+    first_x = frame.lane_xyz[o[:-1], 0]
+    last_x = frame.lane_xyz[o[1:] - 1, 0]
+    return (np.diff(o) > 1) & (first_x < FSCORE_GRID_X[-1]) & (last_x > FSCORE_GRID_X[0])
+
+
+def _grid_lanes(frame: Frame) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Resampled kept lanes with 2+ visible grid points: y, z, visible (each (K, 100))."""
+    keep = np.flatnonzero(_kept(frame))
+    o = frame.lane_offsets
+    starts, ends = o[keep], o[keep + 1]
+    sizes = ends - starts
+    sub = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
+    rows = np.repeat(starts - sub[:-1], sizes) + np.arange(int(sub[-1]))
+    y, z, vis = resample_lanes(frame.lane_xyz[rows], sub, frame.lane_rank[keep])
+    ok = vis.sum(axis=1) > 1
+    return y[ok], z[ok], vis[ok]
+
+
+def _pairwise_sum_100(d: np.ndarray) -> np.ndarray:
+    """``numpy.sum(d, axis=-1)`` for 100 values, in numpy's pairwise order, whatever the numpy."""
+    acc = d[..., 0:8].copy()
+    for i in range(8, 96, 8):
+        acc += d[..., i : i + 8]
+    out = ((acc[..., 0] + acc[..., 1]) + (acc[..., 2] + acc[..., 3])) + ((acc[..., 4] + acc[..., 5]) + (acc[..., 6] + acc[..., 7]))
+    for i in range(96, 100):
+        out += d[..., i]
+    return out
+
+
+def _int_cost(total: np.ndarray) -> np.ndarray:
+    """The kit's integer cost: truncation as a C int64 (NaN, inf and overflow give INT64_MIN), wrapped to int32."""
+    finite = np.isfinite(total) & (np.abs(total) < 2.0**63)
+    c = np.full(total.shape, _INT64_MIN, dtype=np.int64)
+    c[finite] = np.trunc(total[finite]).astype(np.int64)
+    c[(total > 0) & (total < 1)] = 1
+    return c.astype(np.int32).astype(np.int64)
+
+
+def pair_matrices(
+    gy: np.ndarray, gz: np.ndarray, gvis: np.ndarray, py: np.ndarray, pz: np.ndarray, pvis: np.ndarray
+) -> Tuple[np.ndarray, np.ndarray]:
+    """Integer costs and matched-point counts of every (GT, prediction) pair.
+
+    Parameters
+    ----------
+    gy, gz, gvis : numpy.ndarray, shape (G, 100)
+    py, pz, pvis : numpy.ndarray, shape (P, 100)
+
+    Returns
+    -------
+    cost : numpy.ndarray of int64, shape (G, P)
+        The kit's costs (int32 values).
+    matched : numpy.ndarray of int64, shape (G, P)
+        Points visible in both lanes that are closer than 1.5 m.
+    """
+    G, P = len(gy), len(py)
+    cost = np.zeros((G, P), dtype=np.int64)
+    matched = np.zeros((G, P), dtype=np.int64)
+    step = max(1, _BLOCK // max(1, P * _NUM_STEPS))
+    for a in range(0, G, step):
+        b = min(G, a + step)
+        with np.errstate(over="ignore", invalid="ignore"):
+            d = np.sqrt(np.square(gy[a:b, None] - py[None]) + np.square(gz[a:b, None] - pz[None]))
+        both = gvis[a:b, None] & pvis[None]
+        one = gvis[a:b, None] ^ pvis[None]
+        with np.errstate(invalid="ignore"):
+            matched[a:b] = (both & (d < FSCORE_DISTANCE_M)).sum(axis=-1)
+        d[~(both | one)] = 0.0
+        d[one] = FSCORE_DISTANCE_M
+        cost[a:b] = _int_cost(_pairwise_sum_100(d))
+    return cost, matched
+
+
+def _assign(cost: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    from scipy.optimize import linear_sum_assignment
+
+    return linear_sum_assignment(cost)
+
+
+def _count(rows: np.ndarray, cols: np.ndarray, good_r: np.ndarray, good_p: np.ndarray) -> Tuple[int, int]:
+    return int(good_r[rows, cols].sum()), int(good_p[rows, cols].sum())
+
+
+def frame_fscore(gt: Frame, pred: Frame) -> FScoreCounts:
+    """The F-score counts of one frame (needs SciPy; see :func:`scipy_available`).
+
+    Parameters
+    ----------
+    gt, pred : Frame
+        Ground truth and predictions of the same token.
+    """
+    gy, gz, gvis = _grid_lanes(gt)
+    py, pz, pvis = _grid_lanes(pred)
+    G, P = len(gy), len(py)
+    if G == 0 or P == 0:
+        return FScoreCounts(gt=G, predicted=P)
+    cost, matched = pair_matrices(gy, gz, gvis, py, pz, pvis)
+    counted = cost < _MAX_COST
+    good_r = counted & (matched / gvis.sum(axis=1).astype(np.float64)[:, None] >= FSCORE_RATIO)
+    good_p = counted & (matched / pvis.sum(axis=1).astype(np.float64)[None, :] >= FSCORE_RATIO)
+    base = cost.astype(np.float64)
+    rows, cols = _assign(base)
+    recalled, precise = _count(rows, cols, good_r, good_p)
+    tied = False
+    # Lexicographic objectives: least cost first, then fewest/most good pairs.
+    weight = float(2 * (min(G, P) + 1))
+    for good, which in ((good_r, 0), (good_p, 1)):
+        lo = _count(*_assign(base * weight + good), good_r, good_p)[which]
+        hi = _count(*_assign(base * weight - good), good_r, good_p)[which]
+        tied = tied or lo != hi
+    unresolved = False
+    if tied:
+        from .kitflow import kit_assignment
+
+        kit = kit_assignment(cost)
+        if kit is None:
+            unresolved = True
+        else:
+            recalled, precise = _count(kit[0], kit[1], good_r, good_p)
+    return FScoreCounts(
+        recalled=recalled, precise=precise, gt=G, predicted=P, tied_frames=int(tied), unresolved_frames=int(unresolved)
+    )
+
+
+def frames_fscore(pairs: Sequence[Tuple[Frame, Frame]]) -> Optional[FScoreCounts]:
+    """Summed counts of many frames, or None without SciPy."""
+    if not scipy_available():
+        return None
+    total = FScoreCounts()
+    for g, p in pairs:
+        total = total + frame_fscore(g, p)
+    return total
