@@ -1,0 +1,184 @@
+"""The kit's F-Score for 3D Lane: conformance, streaming, the tie solver, and a slow reference."""
+
+import json
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+from conftest import CASES, ROOT, case_paths, examples, expected
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import olv2bench
+from olv2bench.evaluator import pair_frames
+from olv2bench.frames.frame import gt_frame, pred_frame
+from olv2bench.metrics import fscore
+from olv2bench.metrics.kitflow import kit_assignment
+from olv2bench.testing.fscore_reference import reference_frame
+
+pytest.importorskip("scipy")
+
+TOL = 1e-9
+
+
+def _evaluate(case, protocols=("v1.0", "v1.1")):
+    pred, gt = case_paths(case)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
+        return olv2bench.evaluate_protocols(gt, pred, protocols)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_fscore_matches_the_kit(case):
+    res = _evaluate(case)
+    for r in res.values():
+        assert abs(r["F_score"] - expected(case)["F_score"]) <= TOL, (r["F_score"], expected(case)["F_score"])
+
+
+def test_ties_case_needs_the_kit_solver():
+    # public-ties has frames whose optimal assignments count differently: any
+    # exact assignment would not do, the kit solver's choice gives its number.
+    res = _evaluate("public-ties", ("v1.1",))["v1.1"]
+    assert res.fscore_counts["tied_frames"] >= 1 and res.fscore_counts["unresolved_frames"] == 0
+    assert res["F_score"] == expected("public-ties")["F_score"]
+
+
+def test_cli_json_and_table_show_fscore():
+    pred, gt = case_paths("public-mixed-a")
+    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--json"],
+                         capture_output=True, text=True, check=True)
+    payload = json.loads(out.stdout)
+    assert abs(payload["F_score"] - expected("public-mixed-a")["F_score"]) <= TOL
+    assert list(payload)[:7] == ["protocol", "DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS", "F_score"]
+    table = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt],
+                           capture_output=True, text=True, check=True).stdout
+    head, _, row = table.splitlines()[:3]
+    assert head.split()[-2:] == ["OLS", "F_score"]
+    assert row.split()[-1] == f"{expected('public-mixed-a')['F_score']:.4f}"
+
+
+def test_streaming_and_merge_give_the_same_fscore():
+    pred, gt = case_paths("public-ties")
+    g, p = olv2bench.load_ground_truth(gt), olv2bench.load_predictions(pred)
+    frames = list(pair_frames(g, p))
+    a, b = olv2bench.Evaluator(), olv2bench.Evaluator()
+    for k, (gf, pf) in enumerate(frames):
+        (a if k % 2 else b).update(gf.token, gf, pf)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
+        merged = b.merge(a).compute()
+    assert merged["F_score"] == expected("public-ties")["F_score"]
+
+
+def test_fscore_is_none_without_scipy(monkeypatch):
+    monkeypatch.setattr(fscore, "scipy_available", lambda: False)
+    pred, gt = case_paths("public-edge-f0")
+    with pytest.warns(olv2bench.OLV2BenchWarning, match="F_score: not computed"):
+        res = olv2bench.evaluate(gt, pred)
+    assert res.f_score is None and res.to_dict()["F_score"] is None
+    with pytest.raises(KeyError, match="SciPy"):
+        res["F_score"]
+
+
+def test_f_score_formula_and_empty_sides():
+    assert fscore.f_score(fscore.FScoreCounts()) == 0.0
+    assert fscore.f_score(fscore.FScoreCounts(recalled=0, precise=0, gt=3, predicted=0)) == 0.0
+    c = fscore.FScoreCounts(recalled=2, precise=3, gt=4, predicted=5)
+    assert fscore.f_score(c) == 2 * 0.5 * 0.6 / (0.5 + 0.6)
+    assert c + c == fscore.FScoreCounts(recalled=4, precise=6, gt=8, predicted=10)
+
+
+def test_pairwise_sum_is_numpys():
+    rng = np.random.default_rng(3)
+    d = rng.standard_normal((50, 100)) * 10.0 ** rng.integers(-8, 8, size=(50, 100))
+    ours = fscore._pairwise_sum_100(d)
+    assert all(ours[i] == np.sum(d[i]) for i in range(len(d)))
+
+
+def test_int_cost_wraps_as_the_kit():
+    total = np.array([0.0, 0.5, 1.0, 149.99, 2.0**31 + 5, 2.0**40, np.nan, np.inf, 1e300])
+    got = fscore._int_cost(total).tolist()
+    assert got == [0, 1, 1, 149, -(2**31) + 5, 0, 0, 0, 0]
+
+
+# -- the kit's solver ---------------------------------------------------------------------------
+
+def _kitflow_cases():
+    with open(ROOT / "fixtures" / "kitflow" / "ortools_assignments.json") as fh:
+        return json.load(fh)["cases"]
+
+
+def test_kitflow_returns_ortools_assignments():
+    cases = _kitflow_cases()
+    assert len(cases) >= 200
+    for case in cases:
+        rows, cols = kit_assignment(np.asarray(case["cost"]))
+        assert sorted(map(list, zip(rows.tolist(), cols.tolist()))) == case["pairs"], case["cost"]
+
+
+@settings(max_examples=examples(60), deadline=None)
+@given(st.integers(1, 7), st.integers(1, 9), st.integers(1, 6), st.integers(0, 2**32 - 1))
+def test_kitflow_is_an_optimal_assignment(G, P, spread, seed):
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.default_rng(seed)
+    cost = rng.integers(-spread, spread + 1, size=(G, P)) * rng.integers(1, 50)
+    rows, cols = kit_assignment(cost)
+    assert len(rows) == min(G, P) and len(set(rows.tolist())) == len(set(cols.tolist())) == min(G, P)
+    r, c = linear_sum_assignment(cost)
+    assert cost[rows, cols].sum() == cost[r, c].sum()
+
+
+# -- against the slow reference -----------------------------------------------------------------
+
+DTYPES = (np.float16, np.float32, np.float64)
+
+
+@st.composite
+def lane_sets(draw):
+    """A few GT lanes and predictions near them, with duplicate x, reversals and all dtypes."""
+    n_gt = draw(st.integers(0, 4))
+    xs_pool = st.sampled_from([-70.0, -55.5, -50.0, -49.0, -20.25, 0.0, 3.5, 10.0, 48.5, 49.0, 60.0])
+    def lane(min_pts):
+        n = draw(st.integers(min_pts, 6))
+        x = np.array(sorted(draw(st.lists(st.one_of(xs_pool, st.floats(-60, 60)), min_size=n, max_size=n))))
+        if draw(st.booleans()):
+            x = x[::-1]
+        y = np.array(draw(st.lists(st.floats(-4, 4), min_size=n, max_size=n)))
+        z = np.array(draw(st.lists(st.floats(-1, 1), min_size=n, max_size=n)))
+        return np.stack([x, y, z], axis=1)
+    gts = [lane(2).astype(draw(st.sampled_from(DTYPES))) for _ in range(n_gt)]
+    preds = []
+    for _ in range(draw(st.integers(0, 5))):
+        if gts and draw(st.booleans()):
+            base = gts[draw(st.integers(0, len(gts) - 1))].astype(np.float64)
+            shift = np.array([0.0, draw(st.sampled_from([0.0, 0.3, 1.0, 1.49, 1.5, 2.5])), 0.0])
+            pts = base + shift
+        else:
+            pts = lane(1)
+        preds.append(pts.astype(draw(st.sampled_from(DTYPES))))
+    return gts, preds
+
+
+def _frames(gts, preds):
+    token = ("val", "seg", "0")
+    ann = {"lane_centerline": [{"id": i, "points": p} for i, p in enumerate(gts)], "traffic_element": [],
+           "topology_lclc": np.zeros((len(gts), len(gts))), "topology_lcte": np.zeros((len(gts), 0))}
+    pre = {"lane_centerline": [{"id": i, "points": p, "confidence": 0.5} for i, p in enumerate(preds)],
+           "traffic_element": [], "topology_lclc": np.zeros((len(preds), len(preds))),
+           "topology_lcte": np.zeros((len(preds), 0))}
+    return gt_frame(token, ann), pred_frame(token, pre)
+
+
+@settings(max_examples=examples(150), deadline=None)
+@given(lane_sets())
+def test_frame_counts_match_the_reference(lanes):
+    gts, preds = lanes
+    g, p = _frames(gts, preds)
+    got = fscore.frame_fscore(g, p)
+    n_gt, n_pred, outcomes = reference_frame(g.lane_points, p.lane_points)
+    assert (got.gt, got.predicted) == (n_gt, n_pred)
+    assert (got.recalled, got.precise) in outcomes
+    assert bool(got.tied_frames) == (len({r for r, _ in outcomes}) > 1 or len({q for _, q in outcomes}) > 1)
