@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from typing import List, Sequence
 
@@ -9,6 +10,7 @@ import numpy as np
 
 from ..config import Protocol
 from ..metrics.evidence import FrameEvidence
+from ..metrics.fscore import FScoreCounts
 
 __all__ = ["save_evidence", "load_evidence"]
 
@@ -45,6 +47,8 @@ def save_evidence(evidence: Sequence[FrameEvidence], path) -> None:
         protocols=np.array([p.value for p in protos], dtype=str),
         top=top,
     )
+    if evidence and all(e.fscore is not None for e in evidence):
+        arrays["fscore"] = np.array([dataclasses.astuple(e.fscore) for e in evidence], dtype=np.int64)
     tmp = os.fspath(path) + ".part.npz"
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)
@@ -57,6 +61,7 @@ def load_evidence(path) -> List[FrameEvidence]:
     lo = np.concatenate(([0], np.cumsum(d["lane_n"])))
     to = np.concatenate(([0], np.cumsum(d["te_n"])))
     protos = [Protocol(str(p)) for p in d["protocols"]]
+    fscores = d.get("fscore")
     out = []
     for f in range(len(d["n_gt_lanes"])):
         a, b, c, e = lo[f], lo[f + 1], to[f], to[f + 1]
@@ -79,5 +84,6 @@ def load_evidence(path) -> List[FrameEvidence]:
             gt_attr_counts=d["gt_attr_counts"][f],
             top=top,
             te_overflow=int(d["te_overflow"][f]),
+            fscore=None if fscores is None else FScoreCounts(*(int(v) for v in fscores[f])),
         ))
     return out
