@@ -101,11 +101,6 @@ def _fscore(evidence: Sequence[FrameEvidence], warns: List[str]) -> Tuple[Option
     total = fscore.FScoreCounts()
     for e in evidence:
         total = total + e.fscore  # type: ignore[operator]
-    if total.unresolved_frames:
-        warns.append(
-            f"F_score: {total.unresolved_frames} frame(s) have equal-cost lane matchings that count differently, "
-            "and the official kit's choice among them could not be reproduced; F_score may differ from the kit's"
-        )
     return fscore.f_score(total), dataclasses.asdict(total)
 
 

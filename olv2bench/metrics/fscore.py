@@ -77,9 +77,6 @@ class FScoreCounts:
     tied_frames : int
         Frames whose equal-cost optima give different counts (their counts
         follow the kit solver's own choice).
-    unresolved_frames : int
-        Tied frames where that choice could not be reproduced (their counts
-        are those of one optimum, possibly not the kit's).
     """
 
     recalled: int = 0
@@ -87,7 +84,6 @@ class FScoreCounts:
     gt: int = 0
     predicted: int = 0
     tied_frames: int = 0
-    unresolved_frames: int = 0
 
     def __add__(self, other: "FScoreCounts") -> "FScoreCounts":
         return FScoreCounts(*(a + b for a, b in zip(dataclasses.astuple(self), dataclasses.astuple(other))))
@@ -269,18 +265,11 @@ def frame_fscore(gt: Frame, pred: Frame) -> FScoreCounts:
         lo = _count(*_assign(base * weight + good), good_r, good_p)[which]
         hi = _count(*_assign(base * weight - good), good_r, good_p)[which]
         tied = tied or lo != hi
-    unresolved = False
     if tied:
         from .kitflow import kit_assignment
 
-        kit = kit_assignment(cost)
-        if kit is None:
-            unresolved = True
-        else:
-            recalled, precise = _count(kit[0], kit[1], good_r, good_p)
-    return FScoreCounts(
-        recalled=recalled, precise=precise, gt=G, predicted=P, tied_frames=int(tied), unresolved_frames=int(unresolved)
-    )
+        recalled, precise = _count(*kit_assignment(cost), good_r, good_p)
+    return FScoreCounts(recalled=recalled, precise=precise, gt=G, predicted=P, tied_frames=int(tied))
 
 
 def frames_fscore(pairs: Sequence[Tuple[Frame, Frame]]) -> Optional[FScoreCounts]:

@@ -25,7 +25,7 @@ whose optimal assignments count differently.
 
 from __future__ import annotations
 
-from typing import List, Optional, Tuple
+from typing import List, Tuple
 
 import numpy as np
 
@@ -197,7 +197,7 @@ class _Flow:
         return rows, cols
 
 
-def kit_assignment(cost: np.ndarray) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+def kit_assignment(cost: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """The (GT, prediction) pairs the kit's min-cost-flow solver returns.
 
     Parameters
