@@ -47,8 +47,9 @@ def save_evidence(evidence: Sequence[FrameEvidence], path) -> None:
         protocols=np.array([p.value for p in protos], dtype=str),
         top=top,
     )
-    if evidence and all(e.fscore is not None for e in evidence):
-        arrays["fscore"] = np.array([dataclasses.astuple(e.fscore) for e in evidence], dtype=np.int64)
+    fscores = [dataclasses.astuple(e.fscore) for e in evidence if e.fscore is not None]
+    if evidence and len(fscores) == len(evidence):
+        arrays["fscore"] = np.array(fscores, dtype=np.int64)
     tmp = os.fspath(path) + ".part.npz"
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)
