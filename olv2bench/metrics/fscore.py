@@ -48,7 +48,7 @@ _NUM_STEPS = len(FSCORE_GRID_X)
 _MAX_COST = FSCORE_DISTANCE_M * _NUM_STEPS
 _INT64_MIN = np.iinfo(np.int64).min
 #: Largest number of (GT, prediction, grid point) distances held at once.
-_BLOCK = 1 << 21
+_BLOCK = 1 << 18
 
 
 def scipy_available() -> bool:
