@@ -9,7 +9,7 @@ kit's interpreter (Python 3.8, numpy 1.23.5, SciPy 1.8.0, OR-Tools 9.3, the
 closest to its pinned 9.2 that the package index still serves) on the dicts its
 ``evaluate`` would pass; olv2bench's runs here on the frames it reads. Both
 time only the F-score (files already loaded), best of ``--repeat`` runs, and
-the script prints both numbers, both times and their ratio.
+the script prints both numbers, both times (wall and CPU) and their ratios.
 """
 
 from __future__ import annotations
@@ -40,13 +40,14 @@ with open(sys.argv[2], "rb") as f:
     results = pickle.load(f)["results"]
 gts = {t: gt[t]["annotation"] for t in gt}
 preds = {t: results[t]["predictions"] for t in gt}
-best, value = None, None
+best, cpu, value = None, None, None
 for _ in range(int(sys.argv[3])):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     value = LaneEval().bench_one_submit(gts=gts, preds=preds)
-    dt = time.perf_counter() - t0
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
     best = dt if best is None else min(best, dt)
-print(json.dumps({"F_score": float(value), "seconds": best}))
+    cpu = dc if cpu is None else min(cpu, dc)
+print(json.dumps({"F_score": float(value), "seconds": best, "cpu_seconds": cpu}))
 """
 
 
@@ -57,15 +58,16 @@ def ours(case: str, repeat: int):
     gt = olv2bench.open_ground_truth(os.path.join(case, "gt.pkl"))
     pred = olv2bench.open_predictions(os.path.join(case, "pred.pkl"))
     pairs = [(g, pred.frames[t]) for t, g in gt.frames.items()]
-    best, counts = None, None
+    best, cpu, counts = None, None, None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         counts = frames_fscore(pairs)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         best = dt if best is None else min(best, dt)
+        cpu = dc if cpu is None else min(cpu, dc)
     if counts is None:
         raise SystemExit("olv2bench's F-score needs SciPy")
-    return f_score(counts), best, counts
+    return f_score(counts), best, cpu, counts
 
 
 def main(argv=None) -> int:
@@ -82,11 +84,13 @@ def main(argv=None) -> int:
     if out.returncode != 0:
         raise SystemExit(f"the kit failed:\n{out.stderr[-2000:]}")
     kit = json.loads(out.stdout.strip().splitlines()[-1])
-    value, seconds, counts = ours(case, args.repeat)
-    print(f"case: {os.path.basename(case)}")
-    print(f"kit F_score       {kit['F_score']!r:<22} {kit['seconds']:8.3f} s")
-    print(f"olv2bench F_score {value!r:<22} {seconds:8.3f} s   ({counts.tied_frames} frame(s) with tied optima)")
-    print(f"difference {abs(value - kit['F_score']):.3g}; speed-up {kit['seconds'] / seconds:.1f}x (best of {args.repeat})")
+    value, seconds, cpu, counts = ours(case, args.repeat)
+    print(f"case: {os.path.basename(case)}  (best of {args.repeat}; wall and CPU seconds)")
+    print(f"kit F_score       {kit['F_score']!r:<22} {kit['seconds']:8.3f} s wall {kit['cpu_seconds']:8.3f} s CPU")
+    print(f"olv2bench F_score {value!r:<22} {seconds:8.3f} s wall {cpu:8.3f} s CPU"
+          f"   ({counts.tied_frames} frame(s) with tied optima)")
+    print(f"difference {abs(value - kit['F_score']):.3g}; speed-up {kit['seconds'] / seconds:.1f}x wall, "
+          f"{kit['cpu_seconds'] / cpu:.1f}x CPU (CPU time is the steadier figure on a busy machine)")
     return 0
 
 

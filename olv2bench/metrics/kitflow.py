@@ -45,48 +45,33 @@ class _Flow:
         src, sink = 0, G + P + 1
         src2, sink2 = G + P + 2, G + P + 3
         n = G + P + 4
-        tails: List[int] = []
-        heads: List[int] = []
-        caps: List[int] = []
-        costs: List[int] = []
-
-        def arc(t: int, h: int, c: int, w: int) -> None:
-            tails.append(t)
-            heads.append(h)
-            caps.append(c)
-            costs.append(w)
-
-        # Forward arcs in the order of the built graph: by tail, then insertion.
-        for i in range(G):
-            arc(src, 1 + i, 1, 0)
-        c = cost.tolist()
-        for i in range(G):
-            row = c[i]
-            for j in range(P):
-                arc(1 + i, 1 + G + j, 1, int(row[j]))
-        for j in range(P):
-            arc(1 + G + j, sink, 1, 0)
-        arc(sink, sink2, k, 0)
-        arc(src2, src, k, 0)
+        # Forward arcs in the order of the built graph (by tail, then insertion):
+        # source -> GT, GT -> predictions (row by row), predictions -> sink, sink -> sink2, source2 -> source.
+        gt_nodes = np.arange(1, G + 1)
+        pred_nodes = np.arange(G + 1, G + P + 1)
+        tails = np.concatenate([np.full(G, src), np.repeat(gt_nodes, P), pred_nodes, [sink, src2]])
+        heads = np.concatenate([gt_nodes, np.tile(pred_nodes, G), np.full(P, sink), [sink2, src]])
+        caps = np.concatenate([np.ones(G + G * P + P, np.int64), [k, k]])
+        scaled = np.concatenate([np.zeros(G, np.int64), cost.ravel().astype(np.int64), np.zeros(P + 2, np.int64)]) * (n + 1)
         m = len(tails)
         self.m, self.n, self.G, self.P = m, n, G, P
         # Arc a < m is forward; a + m is its reverse.
-        scale = n + 1
-        self.head = heads + tails
-        self.cost = [w * scale for w in costs] + [-w * scale for w in costs]
-        self.resid = caps + [0] * m
-        incoming: List[List[int]] = [[] for _ in range(n)]
-        outgoing: List[List[int]] = [[] for _ in range(n)]
-        for a in range(m):
-            outgoing[tails[a]].append(a)
-            incoming[heads[a]].append(a + m)
-        self.adj = [incoming[v] + outgoing[v] for v in range(n)]
+        self.head = np.concatenate([heads, tails]).tolist()
+        self.cost = np.concatenate([scaled, -scaled]).tolist()
+        self.resid = np.concatenate([caps, np.zeros(m, np.int64)]).tolist()
+        # A node's arcs: its reverse arcs (in forward-arc order), then its own.
+        by_tail = np.argsort(tails, kind="stable")
+        by_head = np.argsort(heads, kind="stable") + m
+        out_bounds = np.searchsorted(tails[by_tail], np.arange(n + 1))
+        in_bounds = np.searchsorted(heads[by_head - m], np.arange(n + 1))
+        out_l, in_l = by_tail.tolist(), by_head.tolist()
+        self.adj = [in_l[in_bounds[v] : in_bounds[v + 1]] + out_l[out_bounds[v] : out_bounds[v + 1]] for v in range(n)]
         self.excess = [0] * n
         self.excess[src2] = k
         self.excess[sink2] = -k
         self.pot = [0] * n
         self.first = [0] * n
-        self.eps = max([1] + [abs(w) for w in self.cost[:m]])
+        self.eps = max(1, int(np.abs(scaled).max()))
         self.stack: List[int] = []
 
     def opposite(self, a: int) -> int:
