@@ -74,15 +74,6 @@ class _Flow:
         self.eps = max(1, int(np.abs(scaled).max()))
         self.stack: List[int] = []
 
-    def opposite(self, a: int) -> int:
-        return a + self.m if a < self.m else a - self.m
-
-    def push(self, a: int, tail: int, amount: int) -> None:
-        self.resid[a] -= amount
-        self.resid[a + self.m if a < self.m else a - self.m] += amount
-        self.excess[tail] -= amount
-        self.excess[self.head[a]] += amount
-
     def relabel(self, v: int) -> None:
         """Lower v's potential: by epsilon if that makes an arc admissible, else as far as allowed."""
         eps = self.eps
@@ -113,7 +104,7 @@ class _Flow:
     def discharge(self, v: int) -> None:
         """Push v's excess along admissible arcs (looking ahead at each head), relabelling v when stuck."""
         adj_all, resid, cost, pot, head = self.adj, self.resid, self.cost, self.pot, self.head
-        excess, first, stack = self.excess, self.first, self.stack
+        excess, first, stack, m = self.excess, self.first, self.stack, self.m
         adj = adj_all[v]
         n_adj = len(adj)
         while True:
@@ -141,7 +132,12 @@ class _Flow:
                                 ok = cost[a] + tp - pot[h] < 0
                         if ok:
                             was_active = excess[h] > 0
-                            self.push(a, v, min(excess[v], resid[a]))
+                            ra, ev = resid[a], excess[v]
+                            amount = ev if ev < ra else ra
+                            resid[a] = ra - amount
+                            resid[a + m if a < m else a - m] += amount
+                            excess[v] = ev - amount
+                            excess[h] += amount
                             if excess[h] > 0 and not was_active:
                                 stack.append(h)
                             if excess[v] == 0:
@@ -152,14 +148,17 @@ class _Flow:
 
     def saturate(self) -> None:
         """Saturate every admissible arc (from each node's cursor on); no node then has one."""
-        resid, cost, pot, head = self.resid, self.cost, self.pot, self.head
+        resid, cost, pot, head, excess, m = self.resid, self.cost, self.pot, self.head, self.excess, self.m
         for v in range(self.n):
             tp = pot[v]
             adj = self.adj[v]
-            for pos in range(self.first[v], len(adj)):
-                a = adj[pos]
-                if resid[a] > 0 and cost[a] + tp - pot[head[a]] < 0:
-                    self.push(a, v, resid[a])
+            for a in adj[self.first[v] :]:
+                r = resid[a]
+                if r > 0 and cost[a] + tp - pot[head[a]] < 0:
+                    resid[a] = 0
+                    resid[a + m if a < m else a - m] += r
+                    excess[v] -= r
+                    excess[head[a]] += r
             self.first[v] = len(adj)
 
     def refine(self) -> None:
