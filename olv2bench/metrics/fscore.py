@@ -222,8 +222,8 @@ def pair_matrices(
         one = gvis[a:b, None] ^ pvis[None]
         with np.errstate(invalid="ignore"):
             matched[a:b] = (both & (d < FSCORE_DISTANCE_M)).sum(axis=-1)
-        d[~(both | one)] = 0.0
-        d[one] = FSCORE_DISTANCE_M
+        # 1.5 m where one lane is visible, 0 where neither is.
+        d = np.where(both, d, one * FSCORE_DISTANCE_M)
         cost[a:b] = _int_cost(_pairwise_sum_100(d))
     return cost, matched
 
