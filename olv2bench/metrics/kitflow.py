@@ -66,6 +66,7 @@ class _Flow:
         in_bounds = np.searchsorted(heads[by_head - m], np.arange(n + 1))
         out_l, in_l = by_tail.tolist(), by_head.tolist()
         self.adj = [in_l[in_bounds[v] : in_bounds[v + 1]] + out_l[out_bounds[v] : out_bounds[v + 1]] for v in range(n)]
+        self.sizes = [len(arcs) for arcs in self.adj]
         self.excess = [0] * n
         self.excess[src2] = k
         self.excess[sink2] = -k
@@ -104,9 +105,9 @@ class _Flow:
     def discharge(self, v: int) -> None:
         """Push v's excess along admissible arcs (looking ahead at each head), relabelling v when stuck."""
         adj_all, resid, cost, pot, head = self.adj, self.resid, self.cost, self.pot, self.head
-        excess, first, stack, m = self.excess, self.first, self.stack, self.m
+        excess, first, stack, m, sizes = self.excess, self.first, self.stack, self.m, self.sizes
         adj = adj_all[v]
-        n_adj = len(adj)
+        n_adj = sizes[v]
         while True:
             tp = pot[v]
             pos = first[v]
@@ -121,7 +122,7 @@ class _Flow:
                             ok = False
                             hp = pot[h]
                             hadj = adj_all[h]
-                            for hpos in range(first[h], len(hadj)):
+                            for hpos in range(first[h], sizes[h]):
                                 b = hadj[hpos]
                                 if resid[b] > 0 and cost[b] + hp - pot[head[b]] < 0:
                                     first[h] = hpos
