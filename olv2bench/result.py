@@ -10,7 +10,10 @@ from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple, Unio
 from .config import EvalConfig
 from .constants import Metric
 
-__all__ = ["Result", "GroundTruthIdentity", "tokens_digest"]
+__all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "FSCORE_KEY"]
+
+#: Name of the F-score in results and JSON.
+FSCORE_KEY = "F_score"
 
 
 def tokens_digest(tokens: Iterable[Sequence[str]]) -> str:
@@ -89,6 +92,11 @@ class Result:
     top_vertices : dict of str to int
         How many per-vertex APs each TOP term averages.
     warnings : tuple of str
+    f_score : float or None
+        The kit's "F-Score for 3D Lane" (``result["F_score"]``), not part of
+        OLS; None where SciPy is missing.
+    fscore_counts : dict of str to int, or None
+        Its recalled, precise, GT and predicted lane counts.
     submission : dict
         Metadata of the submission (method, authors, ...), where known.
     version : str
@@ -105,6 +113,8 @@ class Result:
     ties: Mapping[str, int]
     top_vertices: Mapping[str, int]
     warnings: Tuple[str, ...] = ()
+    f_score: Optional[float] = None
+    fscore_counts: Optional[Mapping[str, int]] = None
     submission: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     version: str = ""
     ground_truth: Optional[GroundTruthIdentity] = None
@@ -114,6 +124,10 @@ class Result:
         return self.config.protocol.value
 
     def __getitem__(self, name: Union[str, Metric]) -> float:
+        if name == FSCORE_KEY:
+            if self.f_score is None:
+                raise KeyError(f"{FSCORE_KEY}: not computed (it needs SciPy)")
+            return self.f_score
         try:
             key = Metric(name).value
         except ValueError:
@@ -137,8 +151,10 @@ class Result:
         """A JSON-ready dict: the five numbers at the top, then the details."""
         out: Dict[str, Any] = {"protocol": self.protocol}
         out.update({m.value: float(self.metrics[m.value]) for m in Metric})
+        out[FSCORE_KEY] = None if self.f_score is None else float(self.f_score)
         out.update(
             {
+                "fscore_counts": None if self.fscore_counts is None else dict(self.fscore_counts),
                 "lane_ap": dict(self.lane_ap),
                 "attribute_ap": {k: dict(v) for k, v in self.attribute_ap.items()},
                 "counts": dict(self.counts),

@@ -87,7 +87,7 @@ def test_result_is_a_table_a_dict_and_json(scene):
     gt, pred = scene
     r = olv2bench.evaluate(gt, pred)
     text = str(r)
-    assert text.splitlines()[0].split() == ["protocol", *METRICS]
+    assert text.splitlines()[0].split() == ["protocol", *METRICS, "F_score"]
     assert text.splitlines()[2].split()[0] == "v1.1" and f"{r['OLS']:.4f}" in text
     assert dict(r) == {m: r[m] for m in METRICS}
     assert json.loads(r.to_json())["OLS"] == r.to_dict()["OLS"] == r["OLS"]

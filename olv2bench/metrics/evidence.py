@@ -16,7 +16,7 @@ import numpy as np
 from ..config import EvalConfig
 from ..constants import KIT_INSERTION_SORT_MAX, NUM_ATTRIBUTES, Protocol, TieOrder
 from ..frames.frame import Frame, Token
-from . import geometry, kitsort
+from . import fscore, geometry, kitsort
 from .matching import FrameMatches, greedy_match, greedy_match_thresholds
 from .top import FrameTop, TopTerm, combine_top, frames_top
 
@@ -50,6 +50,8 @@ class FrameEvidence:
     te_overflow : int
         Predicted float16 boxes whose area overflows (above 65,504 px^2): as
         in the official kit, they match nothing.
+    fscore : FScoreCounts or None
+        The frame's F-score counts (None without SciPy).
     """
 
     token: Token
@@ -66,6 +68,7 @@ class FrameEvidence:
     gt_attr_counts: np.ndarray
     top: Dict[Protocol, FrameTop]
     te_overflow: int = 0
+    fscore: Optional[fscore.FScoreCounts] = None
 
     def __post_init__(self) -> None:
         top = {}
@@ -112,6 +115,7 @@ def frames_evidence(
         lane_dists = geometry.lane_distance_matrices(pairs, config.chamfer_prefilter_m, config.sentinel_distance_m)
     partial = [_matches(g, p, d, config) for (g, p), d in zip(pairs, lane_dists)]
     tops = frames_top(pairs, partial, protocols, config)
+    with_fscore = fscore.scipy_available()
     out = []
     for (g, p), m, top in zip(pairs, partial, tops):
         lane_conf, te_conf = p.confidences
@@ -131,6 +135,7 @@ def frames_evidence(
                 gt_attr_counts=np.bincount(g.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64),
                 top=top,
                 te_overflow=m.te_overflow,
+                fscore=fscore.frame_fscore(g, p) if with_fscore else None,
             )
         )
     return out
