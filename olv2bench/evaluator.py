@@ -451,6 +451,8 @@ def _result(
         ties=agg.ties,
         top_vertices=agg.top_vertices,
         warnings=tuple(notes) + agg.warnings,
+        f_score=agg.f_score,
+        fscore_counts=agg.fscore_counts,
         submission=dict(submission),
         version=__version__,
         ground_truth=GroundTruthIdentity.of([e.token for e in evidence], point_interval),
