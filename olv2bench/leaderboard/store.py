@@ -34,7 +34,7 @@ __all__ = ["save_evidence", "load_evidence", "evidence_bytes", "evidence_from_by
 
 _PROTOCOLS = (Protocol.V1_0, Protocol.V1_1)
 #: Bumped whenever what a cache entry holds (or how it is keyed) changes.
-CACHE_FORMAT = 2
+CACHE_FORMAT = 3  # 3: evidence carries the F-score counts
 
 
 class CacheError(Exception):
