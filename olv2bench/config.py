@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-from typing import Any, Dict, Tuple
+from typing import Any, Dict, Iterable, Optional, Tuple, Union
 
 from .metrics.kitsort import TieOrder
 
-__all__ = ["Protocol", "Metric", "TieOrder", "EvalConfig", "NUM_ATTRIBUTES", "ATTRIBUTE_NAMES"]
+__all__ = ["Protocol", "Metric", "TieOrder", "EvalConfig", "NUM_ATTRIBUTES", "ATTRIBUTE_NAMES", "Breakdowns",
+           "CLOSE_FAR_X_M", "FRAME_PARTS"]
 
 
 class Protocol(str, enum.Enum):
@@ -107,3 +108,86 @@ class EvalConfig:
             "chamfer_prefilter_m": self.chamfer_prefilter_m,
             "sentinel_distance_m": self.sentinel_distance_m,
         }
+
+
+#: SMERF's close/far limit: a lane is close when every point has ``|x| <=`` this (metres).
+CLOSE_FAR_X_M = 25.0
+#: The parts that cut every frame, in report order, by breakdown.
+FRAME_PARTS: Dict[str, Tuple[str, str]] = {
+    "close_far": ("close", "far"),
+    "intersection": ("intersection", "non_intersection"),
+}
+_BREAKDOWN_NAMES = ("close_far", "intersection", "segment")
+
+
+@dataclasses.dataclass(frozen=True)
+class Breakdowns:
+    """Which breakdowns to compute besides the whole set.
+
+    Attributes
+    ----------
+    close_far : bool
+        ``close`` / ``far``: lanes (GT and predicted, each by its own points)
+        with every point within ``|x| <= close_far_x_m``, and the others.
+    intersection : bool
+        ``intersection`` / ``non_intersection``: GT lanes by their
+        ``is_intersection_or_connector`` flag, predicted lanes by the flag of
+        their nearest GT lane (SMERF's assignment).
+    segment : bool
+        Every segment on its own, keyed by segment id.
+    close_far_x_m : float
+        The close/far limit in metres.
+    """
+
+    close_far: bool = False
+    intersection: bool = False
+    segment: bool = False
+    close_far_x_m: float = CLOSE_FAR_X_M
+
+    def __post_init__(self) -> None:
+        x = float(self.close_far_x_m)
+        if not (x >= 0.0 and x != float("inf")):
+            raise ValueError(f"close_far_x_m must be a finite number >= 0, got {self.close_far_x_m!r}")
+        object.__setattr__(self, "close_far_x_m", x)
+
+    @classmethod
+    def parse(
+        cls, value: Union[None, str, Iterable[str], "Breakdowns"], close_far_x_m: Optional[float] = None
+    ) -> "Breakdowns":
+        """From ``"close-far,intersection,segment"``, a list of such names, or None (none).
+
+        Names take ``-`` or ``_``; ``close_far_x_m`` overrides the limit.
+        """
+        if isinstance(value, Breakdowns):
+            return value if close_far_x_m is None else dataclasses.replace(value, close_far_x_m=close_far_x_m)
+        names = [] if value is None else (value.split(",") if isinstance(value, str) else list(value))
+        flags = {}
+        for raw in names:
+            if not isinstance(raw, str):
+                raise TypeError(f"breakdown names must be strings, got {type(raw).__name__}")
+            name = raw.strip().replace("-", "_")
+            if not name:
+                continue
+            if name not in _BREAKDOWN_NAMES:
+                raise ValueError(
+                    f"unknown breakdown {raw.strip()[:40]!r}; expected some of "
+                    + ", ".join(n.replace("_", "-") for n in _BREAKDOWN_NAMES)
+                )
+            flags[name] = True
+        return cls(close_far_x_m=CLOSE_FAR_X_M if close_far_x_m is None else close_far_x_m, **flags)
+
+    @property
+    def frame_parts(self) -> Tuple[str, ...]:
+        """Names of the parts that cut every frame (``close``, ``far``, ...)."""
+        out: Tuple[str, ...] = ()
+        for name, parts in FRAME_PARTS.items():
+            if getattr(self, name):
+                out += parts
+        return out
+
+    def __bool__(self) -> bool:
+        return self.close_far or self.intersection or self.segment
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {"close_far": self.close_far, "intersection": self.intersection, "segment": self.segment,
+                "close_far_x_m": self.close_far_x_m}

@@ -14,11 +14,12 @@ import warnings
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 from ._version import __version__
-from .config import EvalConfig, Protocol
+from .config import FRAME_PARTS, Breakdowns, EvalConfig, Protocol
 from .errors import InputError
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
 from .metrics.aggregate import aggregate
+from .metrics.breakdown import check_intersection_flags
 from .metrics.evidence import FrameEvidence, frame_evidence
 from .metrics.kitsort import TieOrder
 from .result import Result
@@ -26,6 +27,9 @@ from .result import Result
 __all__ = ["Evaluator", "evaluate", "evaluate_protocols", "result_from_evidence", "pair_frames", "OLV2BenchWarning"]
 
 log = logging.getLogger(__name__)
+
+#: What ``breakdowns=`` accepts.
+BreakdownsLike = Union[None, str, Sequence[str], Breakdowns]
 
 
 class OLV2BenchWarning(UserWarning):
@@ -49,6 +53,11 @@ class Evaluator:
         TOP protocol version.
     tie_order : {"kit", "stable"}
         Order of tied confidences; ``"kit"`` reproduces the official kit.
+    breakdowns : str, sequence of str or Breakdowns, optional
+        Also score parts: ``"close-far"``, ``"intersection"``, ``"segment"``
+        (see :func:`evaluate`); ``compute()`` then fills ``Result.breakdowns``.
+    close_far_x_m : float, optional
+        The close/far limit (default 25 m).
 
     Notes
     -----
@@ -66,8 +75,15 @@ class Evaluator:
     >>> ev.compute()["OLS"]                                # doctest: +SKIP
     """
 
-    def __init__(self, protocol: Union[str, Protocol] = "v1.1", tie_order: Union[str, TieOrder] = "kit") -> None:
+    def __init__(
+        self,
+        protocol: Union[str, Protocol] = "v1.1",
+        tie_order: Union[str, TieOrder] = "kit",
+        breakdowns: BreakdownsLike = None,
+        close_far_x_m: Optional[float] = None,
+    ) -> None:
         self.config = _config(protocol, tie_order)
+        self.breakdowns = Breakdowns.parse(breakdowns, close_far_x_m)
         self._protocols: Tuple[Protocol, ...] = (self.config.protocol,)
         self._evidence: List[FrameEvidence] = []
         self._tokens: Dict[Token, int] = {}
@@ -91,7 +107,9 @@ class Evaluator:
             raise ValueError(f"frame {'/'.join(tok)} was already added; each frame counts once")
         g = gt if isinstance(gt, Frame) else gt_frame(tok, _unwrap(gt, "annotation"))
         p = pred if isinstance(pred, Frame) else pred_frame(tok, _unwrap(pred, "predictions"))
-        self._add(frame_evidence(g, p, self.config, self._protocols))
+        if self.breakdowns.intersection:
+            check_intersection_flags([g], source="gt")
+        self._add(frame_evidence(g, p, self.config, self._protocols, breakdowns=self.breakdowns))
 
     def _add(self, ev: FrameEvidence) -> None:
         if ev.token in self._tokens:
@@ -103,10 +121,10 @@ class Evaluator:
         """Append another evaluator's frames after this one's (returns self)."""
         if not isinstance(other, Evaluator):
             raise TypeError(f"other must be an Evaluator, got {type(other).__name__}")
-        if other.config != self.config:
+        if other.config != self.config or other.breakdowns != self.breakdowns:
             raise ValueError(
-                f"cannot merge evaluators with different configurations: {self.config.to_dict()} "
-                f"vs {other.config.to_dict()}"
+                f"cannot merge evaluators with different configurations: {self.config.to_dict()}, "
+                f"{self.breakdowns.to_dict()} vs {other.config.to_dict()}, {other.breakdowns.to_dict()}"
             )
         for ev in other._evidence:
             self._add(ev)
@@ -121,10 +139,11 @@ class Evaluator:
         return len(self._evidence)
 
     def __getstate__(self) -> Dict[str, Any]:
-        return {"config": self.config, "evidence": self._evidence}
+        return {"config": self.config, "evidence": self._evidence, "breakdowns": self.breakdowns}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
+        self.breakdowns = state.get("breakdowns", Breakdowns())
         self._protocols = (self.config.protocol,)
         self._evidence = []
         self._tokens = {}
@@ -133,14 +152,21 @@ class Evaluator:
 
     def compute(self, submission: Optional[Mapping[str, Any]] = None) -> Result:
         """The metrics over every frame added so far."""
-        return _result(self._evidence, self.config, submission or {})
+        return _result(self._evidence, self.config, submission or {}, self.breakdowns)
 
 
 def result_from_evidence(
-    evidence: Sequence[FrameEvidence], config: EvalConfig, submission: Optional[Mapping[str, Any]] = None
+    evidence: Sequence[FrameEvidence],
+    config: EvalConfig,
+    submission: Optional[Mapping[str, Any]] = None,
+    breakdowns: BreakdownsLike = None,
 ) -> Result:
-    """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`."""
-    return _result(evidence, config, submission or {})
+    """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`.
+
+    ``breakdowns`` may name ``close-far`` and ``intersection`` only where the
+    evidence was computed with them (``FrameEvidence.parts``).
+    """
+    return _result(evidence, config, submission or {}, Breakdowns.parse(breakdowns))
 
 
 def _unwrap(entry: Any, key: str) -> Any:
@@ -150,10 +176,35 @@ def _unwrap(entry: Any, key: str) -> Any:
     return entry
 
 
-def _result(evidence: Sequence[FrameEvidence], config: EvalConfig, submission: Mapping[str, Any]) -> Result:
+def _result(
+    evidence: Sequence[FrameEvidence],
+    config: EvalConfig,
+    submission: Mapping[str, Any],
+    breakdowns: Optional[Breakdowns] = None,
+    label: str = "",
+) -> Result:
     agg = aggregate(evidence, config)
     for w in agg.warnings:
-        warnings.warn(w, OLV2BenchWarning, stacklevel=3)
+        warnings.warn(f"{label}: {w}" if label else w, OLV2BenchWarning, stacklevel=3)
+    parts: Dict[str, Result] = {}
+    kinds: Dict[str, str] = {}
+    if breakdowns:
+        for kind, names in FRAME_PARTS.items():
+            if not getattr(breakdowns, kind):
+                continue
+            for name in names:
+                if any(name not in ev.parts for ev in evidence):
+                    raise ValueError(f"the evidence has no {name!r} part; compute it with breakdowns={kind!r}")
+                parts[name] = _result([ev.parts[name] for ev in evidence], config, {},
+                                      label=f"{name} ({config.protocol.value})")
+                kinds[name] = kind
+        if breakdowns.segment:
+            for name, seg in _segments(evidence).items():
+                if name in parts:
+                    raise InputError(f"segment id {name!r} is also the name of a breakdown part; "
+                                     "score the segment breakdown on its own")
+                parts[name] = _result(seg, config, {}, label=f"segment {name} ({config.protocol.value})")
+                kinds[name] = "segment"
     return Result(
         config=config,
         metrics=agg.metrics,
@@ -165,7 +216,22 @@ def _result(evidence: Sequence[FrameEvidence], config: EvalConfig, submission: M
         warnings=agg.warnings,
         submission=dict(submission),
         version=__version__,
+        breakdowns=parts,
+        breakdown_kinds=kinds,
+        breakdown_config=breakdowns if breakdowns else None,
+        evidence=tuple(evidence),
     )
+
+
+def _segments(evidence: Sequence[FrameEvidence]) -> Dict[str, List[FrameEvidence]]:
+    """Frames by segment, in order of first appearance (keyed ``split/segment`` where ids repeat across splits)."""
+    groups: Dict[Tuple[str, str], List[FrameEvidence]] = {}
+    for ev in evidence:
+        groups.setdefault((ev.token[0], ev.token[1]), []).append(ev)
+    seen: Dict[str, int] = {}
+    for _, seg in groups:
+        seen[seg] = seen.get(seg, 0) + 1
+    return {(f"{split}/{seg}" if seen[seg] > 1 else seg): evs for (split, seg), evs in groups.items()}
 
 
 def _as_ground_truth(gt: Any) -> GroundTruth:
@@ -233,8 +299,12 @@ def evaluate_protocols(
     tie_order: Union[str, TieOrder] = "kit",
     allow_missing_frames: bool = False,
     jobs: int = 1,
+    breakdowns: BreakdownsLike = None,
+    close_far_x_m: Optional[float] = None,
 ) -> Dict[str, Result]:
     """Score one prediction set under several protocols, sharing the geometry.
+
+    ``breakdowns`` and ``close_far_x_m`` as in :func:`evaluate`.
 
     Returns
     -------
@@ -244,15 +314,18 @@ def evaluate_protocols(
     gt = _as_ground_truth(ground_truth)
     pred = _as_predictions(predictions)
     configs = [_config(p, tie_order) for p in protocols]
+    parts = Breakdowns.parse(breakdowns, close_far_x_m)
     protos = tuple(c.protocol for c in configs)
+    if parts.intersection:
+        check_intersection_flags(list(gt.frames.values()), source=gt.source)
     pairs = list(pair_frames(gt, pred, allow_missing_frames))
     from .metrics.parallel import evidence_for_pairs
 
-    evidence = evidence_for_pairs(pairs, configs[0], protos, jobs=jobs)
+    evidence = evidence_for_pairs(pairs, configs[0], protos, jobs=jobs, breakdowns=parts)
     log.debug("scored %d frames", len(evidence))
     out: Dict[str, Result] = {}
     for cfg in configs:
-        out[cfg.protocol.value] = _result(evidence, cfg, pred.metadata)
+        out[cfg.protocol.value] = _result(evidence, cfg, pred.metadata, parts)
     return out
 
 
@@ -264,6 +337,8 @@ def evaluate(
     tie_order: Union[str, TieOrder] = "kit",
     allow_missing_frames: bool = False,
     jobs: int = 1,
+    breakdowns: BreakdownsLike = None,
+    close_far_x_m: Optional[float] = None,
 ) -> Result:
     """Score a prediction set against ground truth.
 
@@ -280,10 +355,26 @@ def evaluate(
         Score GT frames without a prediction as empty predictions (warns).
     jobs : int
         Processes to spread frames over (results are identical).
+    breakdowns : str, sequence of str or Breakdowns, optional
+        Parts to score on their own besides the whole set, as
+        ``"close-far,intersection,segment"`` or a list of those names:
+        ``close`` / ``far`` (every lane point within ``|x| <= close_far_x_m``,
+        SMERF's split), ``intersection`` / ``non_intersection`` (GT lanes by
+        their ``is_intersection_or_connector`` flag, which the GT must then
+        carry; predicted lanes by their nearest GT lane) and every segment.
+        The parts are in ``Result.breakdowns``, as Results.
+    close_far_x_m : float, optional
+        The close/far limit in metres (default 25).
 
     Returns
     -------
     Result
+
+    Raises
+    ------
+    InputError
+        Bad input, or ``breakdowns`` names ``intersection`` and a GT lane has
+        no ``is_intersection_or_connector`` flag.
     """
     return evaluate_protocols(
         ground_truth,
@@ -292,4 +383,6 @@ def evaluate(
         tie_order=tie_order,
         allow_missing_frames=allow_missing_frames,
         jobs=jobs,
+        breakdowns=breakdowns,
+        close_far_x_m=close_far_x_m,
     )[Protocol(protocol).value]

@@ -4,11 +4,104 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Any, Dict, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
-from .config import EvalConfig, Metric
+from .config import Breakdowns, EvalConfig, Metric
 
-__all__ = ["Result"]
+__all__ = ["Result", "FrameRecord", "frame_table"]
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameRecord:
+    """What one frame contributes, to find the frames that hurt a number.
+
+    Attributes
+    ----------
+    split, segment_id, timestamp : str
+        The frame's token.
+    gt_lanes, pred_lanes, gt_traffic_elements, pred_traffic_elements : int
+    lane_tp : tuple of int
+        True positives at each lane threshold (``Result.config.lane_thresholds_m``).
+    traffic_element_tp : int
+        True positives at the traffic-element threshold (no attribute filter).
+    TOP_ll, TOP_lt : float or None
+        Mean of the frame's per-vertex APs under the result's protocol
+        (over thresholds, and confidence cuts for v1.0); None where the frame
+        has no GT topology of that kind.
+    TOP_ll_vertices, TOP_lt_vertices : int
+        How many per-vertex APs each mean averages (the whole set's TOP is
+        the sum of ``TOP * vertices`` over frames, divided by the sum of
+        ``vertices``).
+    """
+
+    split: str
+    segment_id: str
+    timestamp: str
+    gt_lanes: int
+    pred_lanes: int
+    gt_traffic_elements: int
+    pred_traffic_elements: int
+    lane_tp: Tuple[int, ...]
+    traffic_element_tp: int
+    TOP_ll: Optional[float]
+    TOP_lt: Optional[float]
+    TOP_ll_vertices: int
+    TOP_lt_vertices: int
+
+
+def _frame_records(evidence: Sequence[Any], config: EvalConfig) -> List[FrameRecord]:
+    out = []
+    for ev in evidence:
+        ll, lt = ev.top[config.protocol]
+        out.append(FrameRecord(
+            split=ev.token[0], segment_id=ev.token[1], timestamp=ev.token[2],
+            gt_lanes=int(ev.n_gt_lanes), pred_lanes=int(len(ev.lane_conf)),
+            gt_traffic_elements=int(ev.n_gt_te), pred_traffic_elements=int(len(ev.te_conf)),
+            lane_tp=tuple(int(n) for n in ev.lane_tp.sum(axis=1)),
+            traffic_element_tp=int(ev.te_tp.sum()),
+            TOP_ll=ll[0] / ll[1] if ll[1] else None,
+            TOP_lt=lt[0] / lt[1] if lt[1] else None,
+            TOP_ll_vertices=int(ll[1]), TOP_lt_vertices=int(lt[1]),
+        ))
+    return out
+
+
+def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
+    """The per-frame records of one or more protocols' results as columns.
+
+    Counts and true positives come once (they do not depend on the
+    protocol); ``TOP_ll`` / ``TOP_lt`` (and their vertex counts) come per
+    result, suffixed with ``_<protocol>`` when there are several.
+
+    Parameters
+    ----------
+    results : sequence of Result
+        Results of the same frames (for instance one per protocol).
+
+    Returns
+    -------
+    dict of str to list
+        Column name to one value a frame, in evaluation order.
+    """
+    if not results:
+        raise ValueError("frame_table needs at least one result")
+    first = results[0]
+    rows = first.per_frame
+    cols: Dict[str, List[Any]] = {}
+    for name in ("split", "segment_id", "timestamp", "gt_lanes", "pred_lanes", "gt_traffic_elements",
+                 "pred_traffic_elements"):
+        cols[name] = [getattr(r, name) for r in rows]
+    for i, t in enumerate(first.config.lane_thresholds_m):
+        cols[f"lane_tp_{t:g}m"] = [r.lane_tp[i] for r in rows]
+    cols["traffic_element_tp"] = [r.traffic_element_tp for r in rows]
+    for res in results:
+        suffix = f"_{res.protocol}" if len(results) > 1 else ""
+        rr = res.per_frame
+        if len(rr) != len(rows):
+            raise ValueError("frame_table: the results hold different frames")
+        for name in ("TOP_ll", "TOP_lt", "TOP_ll_vertices", "TOP_lt_vertices"):
+            cols[name + suffix] = [getattr(r, name) for r in rr]
+    return cols
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +134,16 @@ class Result:
         Metadata of the submission (method, authors, ...), where known.
     version : str
         olv2bench version.
+    breakdowns : dict of str to Result
+        Parts scored on their own, where asked for: ``close``, ``far``,
+        ``intersection``, ``non_intersection`` and each segment id.
+    breakdown_kinds : dict of str to str
+        Which breakdown each part belongs to (``close_far``, ``intersection``
+        or ``segment``).
+    breakdown_config : Breakdowns or None
+        The breakdowns asked for (with the close/far limit).
+    evidence : tuple of FrameEvidence
+        The per-frame evidence behind the numbers (for :attr:`per_frame`).
     """
 
     config: EvalConfig
@@ -53,6 +156,44 @@ class Result:
     warnings: Tuple[str, ...] = ()
     submission: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     version: str = ""
+    breakdowns: Mapping[str, "Result"] = dataclasses.field(default_factory=dict)
+    breakdown_kinds: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    breakdown_config: Optional[Breakdowns] = None
+    evidence: Tuple[Any, ...] = dataclasses.field(default=(), repr=False, compare=False)
+
+    @property
+    def per_frame(self) -> List[FrameRecord]:
+        """One :class:`FrameRecord` a frame, in evaluation order."""
+        return _frame_records(self.evidence, self.config)
+
+    def per_frame_pandas(self):
+        """:attr:`per_frame` as a ``pandas.DataFrame`` (needs pandas), one row a frame."""
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ImportError("per_frame_pandas() needs pandas: pip install pandas") from None
+        return pd.DataFrame(frame_table([self]))
+
+    def to_kit_dict(self) -> Dict[str, Dict[str, float]]:
+        """The official kit's own result structure (``openlanev2.evaluate``'s return value).
+
+        ``{"OpenLane-V2 Score": {"score", "DET_l", "DET_t", "TOP_ll", "TOP_lt"},
+        "F-Score for 3D Lane": {"score"}}``; the F-score entry is there only
+        when this result has an F-score.
+        """
+        out: Dict[str, Dict[str, float]] = {
+            "OpenLane-V2 Score": {
+                "score": float(self.metrics["OLS"]),
+                "DET_l": float(self.metrics["DET_l"]),
+                "DET_t": float(self.metrics["DET_t"]),
+                "TOP_ll": float(self.metrics["TOP_ll"]),
+                "TOP_lt": float(self.metrics["TOP_lt"]),
+            }
+        }
+        f_score = self.metrics.get("F_score", getattr(self, "F_score", None))
+        if f_score is not None:
+            out["F-Score for 3D Lane"] = {"score": float(f_score)}
+        return out
 
     @property
     def protocol(self) -> str:
@@ -82,6 +223,19 @@ class Result:
                 "olv2bench_version": self.version,
             }
         )
+        if self.breakdown_config:
+            out["breakdown_config"] = self.breakdown_config.to_dict()
+            out["breakdowns"] = {name: r.part_dict(self.breakdown_kinds.get(name, ""))
+                                 for name, r in self.breakdowns.items()}
+        return out
+
+    def part_dict(self, kind: str = "") -> Dict[str, Any]:
+        """A compact dict of a breakdown part: the five numbers, counts, TOP vertices, warnings."""
+        out: Dict[str, Any] = {m.value: float(self.metrics[m.value]) for m in Metric}
+        if kind:
+            out["kind"] = kind
+        out.update({"counts": dict(self.counts), "top_vertices": dict(self.top_vertices),
+                    "warnings": list(self.warnings)})
         return out
 
     def to_json(self, indent: Optional[int] = 2) -> str:

@@ -11,7 +11,7 @@ tensors included); torch is never imported.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Optional, Sequence, Tuple
+from typing import Any, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -42,6 +42,8 @@ def narrowest_rank(values: Any) -> int:
     return 2
 
 _FRAME_KEYS = ("lane_centerline", "traffic_element", "topology_lclc", "topology_lcte")
+#: The GT lane flag that the intersection breakdown reads.
+INTERSECTION_KEY = "is_intersection_or_connector"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -89,6 +91,10 @@ class Frame:
     lcte : numpy.ndarray of shape (L, T), or Edges
     lane_ids, te_ids, te_category : tuple
         Carried, not scored.
+    lane_intersection : numpy.ndarray of bool, shape (L,), or None
+        Ground truth's ``is_intersection_or_connector`` flag of each lane;
+        None when some lane does not carry it (and always for predictions).
+        Only the intersection breakdown reads it.
     """
 
     token: Token
@@ -105,6 +111,7 @@ class Frame:
     lane_ids: Tuple[Any, ...] = ()
     te_ids: Tuple[Any, ...] = ()
     te_category: Tuple[Any, ...] = ()
+    lane_intersection: Optional[np.ndarray] = None
 
     @property
     def topology_lclc(self) -> np.ndarray:
@@ -210,6 +217,16 @@ def _box(value: Any, field: str) -> Tuple[np.ndarray, int]:
     return box64, rank
 
 
+def _flag(value: Any, field: str) -> bool:
+    """A lane's ``is_intersection_or_connector``: a bool, or 0 / 1."""
+    if type(value) is bool:
+        return value
+    arr = _array(value, field)
+    if arr.size != 1 or arr.dtype.kind not in "biu" or int(arr.reshape(())) not in (0, 1):
+        raise InputError(f"expected true or false, got {value!r}"[:120], field=field)
+    return bool(arr.reshape(()))
+
+
 def _attribute(value: Any, field: str) -> int:
     arr = _array(value, field)
     if arr.size != 1:
@@ -250,6 +267,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
 
         lanes = _items(data, "lane_centerline")
         lane_points, lane_ids, lane_conf = [], [], []
+        flags: List[Any] = []  # GT only: the raw flag of each lane, None where absent
         # A one-point GT lane has no Chamfer distance (the kit crashes on it).
         min_points = 1 if predictions else 2
         for i, item in enumerate(lanes):
@@ -266,6 +284,8 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
                         lane_ids.append(item["id"])
                         if predictions:
                             lane_conf.append(c)
+                        else:
+                            flags.append(item.get(INTERSECTION_KEY))
                         continue
             field = f"lane_centerline[{i}]"
             inst = _instance(item, field, lane_keys)
@@ -273,6 +293,13 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
             lane_ids.append(inst["id"])
             if predictions:
                 lane_conf.append(_scalar(inst["confidence"], field + ".confidence"))
+            else:
+                flags.append(inst.get(INTERSECTION_KEY))
+        intersection = None
+        if not predictions and all(f is not None for f in flags):
+            intersection = np.asarray(
+                [_flag(f, f"lane_centerline[{i}].{INTERSECTION_KEY}") for i, f in enumerate(flags)], dtype=bool
+            )
 
         elements = _items(data, "traffic_element")
         boxes, ranks, attrs, te_ids, te_conf, cats = [], [], [], [], [], []
@@ -330,6 +357,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
         lane_ids=tuple(lane_ids),
         te_ids=tuple(te_ids),
         te_category=tuple(cats),
+        lane_intersection=intersection,
     )
 
 

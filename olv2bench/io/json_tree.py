@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..frames.dataset import GroundTruth
-from ..frames.frame import Frame, Token, gt_frame
+from ..frames.frame import INTERSECTION_KEY, Frame, Token, gt_frame
 
 __all__ = ["load_json_tree", "write_json_tree", "default_point_interval", "find_frame_files"]
 
@@ -160,7 +160,10 @@ def write_json_tree(ground_truth: GroundTruth, root, upsample: int = 20) -> int:
                 dense[::upsample] = p  # the kept points are the originals, bit for bit
             else:
                 dense = p
-            lanes.append({"id": _plain(fr.lane_ids[i]), "points": dense.tolist()})
+            lane = {"id": _plain(fr.lane_ids[i]), "points": dense.tolist()}
+            if fr.lane_intersection is not None:
+                lane[INTERSECTION_KEY] = bool(fr.lane_intersection[i])
+            lanes.append(lane)
         elements = [
             {
                 "id": _plain(fr.te_ids[j]),

@@ -33,7 +33,11 @@ __all__ = [
 ]
 
 FORMAT_NAME = "olv2bench-frames"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"
+#: Versions this reader accepts; version 1 files have no ``lane_intersection`` column.
+READ_VERSIONS = ("1", "2")
+#: Columns that a file may lack (then the frames have no intersection flags).
+_OPTIONAL_COLUMNS = ("lane_intersection",)
 _META_FORMAT = b"olv2bench.format"
 _META_VERSION = b"olv2bench.format_version"
 _META_KIND = b"olv2bench.kind"
@@ -67,6 +71,9 @@ def _schema(pa, kind: str, ranks: Mapping[str, int], id_types: Mapping[str, Any]
         pa.field("lane_points", pa.list_(pa.list_(f("lane_points")))),
         pa.field("lane_points_bits", pa.list_(pa.uint8())),
     ]
+    if kind == "ground_truth":
+        # A null list: some lane of the frame carried no flag.
+        fields.append(pa.field("lane_intersection", pa.list_(pa.bool_())))
     if kind == "predictions":
         fields.append(pa.field("lane_confidence", pa.list_(f("lane_confidence"))))
     fields += [
@@ -117,7 +124,7 @@ def _encode(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> Dict[st
     """Columns (as Python/numpy lists) of a batch of frames."""
     pred = kind == "predictions"
     cols: Dict[str, list] = {k: [] for k in (
-        "split", "segment_id", "timestamp", "lane_id", "lane_points", "lane_points_bits", "lane_confidence",
+        "split", "segment_id", "timestamp", "lane_id", "lane_points", "lane_points_bits", "lane_confidence", "lane_intersection",
         "te_id", "te_category", "te_attribute", "te_box", "te_box_bits", "te_confidence",
         "lclc_from", "lclc_to", "lclc_confidence", "lcte_lane", "lcte_element", "lcte_confidence")}
     for fr in frames:
@@ -140,12 +147,17 @@ def _encode(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> Dict[st
         a2, b2, c2 = _edges(fr.topology_lcte, pred, keep_all_edges)
         cols["lcte_lane"].append(a2)
         cols["lcte_element"].append(b2)
+        if not pred:
+            flags = fr.lane_intersection
+            cols["lane_intersection"].append(None if flags is None else flags.tolist())
         if pred:
             cols["lane_confidence"].append(fr.lane_conf)
             cols["te_confidence"].append(fr.te_conf)
             cols["lclc_confidence"].append(c)
             cols["lcte_confidence"].append(c2)
-    if not pred:
+    if pred:
+        del cols["lane_intersection"]
+    else:
         for k in ("lane_confidence", "te_confidence", "lclc_confidence", "lcte_confidence"):
             del cols[k]
     return cols
@@ -409,9 +421,10 @@ def _open_file(source: str, kind: str):
             source=source,
         )
     version = meta.get(_META_VERSION, b"").decode()
-    if version != FORMAT_VERSION:
+    if version not in READ_VERSIONS:
         raise InputError(
-            f"format version {version or '(none)'} is not supported; this olv2bench reads version {FORMAT_VERSION}",
+            f"format version {version or '(none)'} is not supported; this olv2bench reads versions "
+            f"{', '.join(READ_VERSIONS)}",
             source=source,
         )
     got_kind = meta.get(_META_KIND, b"").decode()
@@ -421,6 +434,8 @@ def _open_file(source: str, kind: str):
     have = pf.schema_arrow
     for field in expected:
         if field.name not in have.names:
+            if field.name in _OPTIONAL_COLUMNS:
+                continue
             raise InputError(f"missing column {field.name!r}", source=source, field=field.name)
         if not _compatible(have.field(field.name).type, field.type, pa):
             raise InputError(
@@ -589,6 +604,7 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
         if pred and not np.isfinite(vc).all():
             fail(int(owner[np.flatnonzero(~np.isfinite(vc))[0]]), "edge confidences must be finite", a)
 
+    flags = _intersection_flags(table, n_lanes, fail) if not pred else [None] * n
     lane_ids = per_lane["lane_id"][1]
     te_ids = per_te["te_id"][1]
     te_cat = per_te["te_category"][1]
@@ -627,9 +643,29 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
                 lane_ids=tuple(lids),
                 te_ids=tuple(tids),
                 te_category=tuple(te_cat[ta:tb]),
+                lane_intersection=flags[f],
             )
         )
     return out
+
+
+def _intersection_flags(table, n_lanes: np.ndarray, fail) -> List[Optional[np.ndarray]]:
+    """Each frame's ``lane_intersection`` flags (None for a null entry or a file without the column)."""
+    if "lane_intersection" not in table.column_names:
+        return [None] * len(n_lanes)
+    arr = table.column("lane_intersection").combine_chunks()
+    offsets, values = _list_parts(arr)
+    if values.null_count:
+        first = int(np.flatnonzero(values.is_null().to_numpy(zero_copy_only=False))[0])
+        fail(_frame_of(offsets, first), "a null flag (give every lane's flag, or null for the frame)",
+             "lane_intersection")
+    valid = ~arr.is_null().to_numpy(zero_copy_only=False)
+    got = np.diff(offsets)
+    bad = np.flatnonzero(valid & (got != n_lanes))
+    if bad.size:
+        fail(int(bad[0]), f"has {got[bad[0]]} flags for {n_lanes[bad[0]]} lanes", "lane_intersection")
+    flat = values.to_numpy(zero_copy_only=False).astype(bool)
+    return [flat[offsets[f] : offsets[f + 1]] if valid[f] else None for f in range(len(n_lanes))]
 
 
 def _tokens_unique(frames: Iterable[Frame], source: str) -> Dict[Token, Frame]:

@@ -112,13 +112,15 @@ def load_predictions(path: PathLike) -> Predictions:
 
 def frame_to_official(frame, predictions: bool) -> Dict[str, Any]:
     """A frame as the official per-frame dict (``annotation`` or ``predictions``)."""
-    from ..frames.frame import RANK_DTYPE, narrowest_rank
+    from ..frames.frame import INTERSECTION_KEY, RANK_DTYPE, narrowest_rank
 
     lanes = []
     for i, pts in enumerate(frame.lane_points):
         lane = {"id": frame.lane_ids[i] if frame.lane_ids else i, "points": pts}
         if predictions:
             lane["confidence"] = float(frame.lane_conf[i])
+        elif frame.lane_intersection is not None:
+            lane[INTERSECTION_KEY] = bool(frame.lane_intersection[i])
         lanes.append(lane)
     elements = []
     for j in range(frame.num_elements):

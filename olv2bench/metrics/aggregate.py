@@ -141,7 +141,15 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
             warns.append(f"{' and '.join(missing)}: no frame has GT topology of that kind; scored 0")
     top_ll = _top_mean(*ll.as_tuple())
     top_lt = _top_mean(*lt.as_tuple())
-    ols = float(np.asarray([det_l, det_t, math.sqrt(top_ll), math.sqrt(top_lt)], dtype=np.float64).mean())
+    if ll.nontrivial or lt.nontrivial:
+        ols = float(np.asarray([det_l, det_t, math.sqrt(top_ll), math.sqrt(top_lt)], dtype=np.float64).mean())
+    else:
+        # Both TOP terms are the kit's float32 (constant per-vertex APs, or its
+        # float32 0 without any vertex), and so are the DET terms: its mean of
+        # the four is then float32 too.
+        four = np.asarray([det_l, det_t, top_ll, top_lt], dtype=np.float32)
+        four[2:] = np.sqrt(four[2:])
+        ols = float(four.mean())
 
     overflow = sum(e.te_overflow for e in evidence)
     if overflow:

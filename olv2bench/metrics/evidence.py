@@ -9,11 +9,11 @@ bootstrap of the leaderboard) never need the geometry again.
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import NUM_ATTRIBUTES, EvalConfig, Protocol
+from ..config import NUM_ATTRIBUTES, Breakdowns, EvalConfig, Protocol
 from ..frames.frame import Frame, Token
 from . import geometry, kitsort
 from .kitsort import TieOrder
@@ -48,6 +48,9 @@ class FrameEvidence:
     te_overflow : int
         Predicted float16 boxes whose area overflows (above 65,504 px^2): as
         in the official kit, they match nothing.
+    parts : dict of str to FrameEvidence
+        The evidence of each breakdown part of the frame (``close``, ``far``,
+        ``intersection``, ``non_intersection``), where asked for.
     """
 
     token: Token
@@ -64,6 +67,7 @@ class FrameEvidence:
     gt_attr_counts: np.ndarray
     top: Dict[Protocol, Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]]
     te_overflow: int = 0
+    parts: Mapping[str, "FrameEvidence"] = dataclasses.field(default_factory=dict)
 
 
 def kit_order(conf: np.ndarray, tie_order) -> np.ndarray:
@@ -77,9 +81,11 @@ def frame_evidence(
     config: EvalConfig,
     protocols: Sequence[Protocol],
     lane_dist: Optional[np.ndarray] = None,
+    breakdowns: Optional[Breakdowns] = None,
 ) -> FrameEvidence:
     """Compute one frame's evidence (see :func:`frames_evidence`)."""
-    return frames_evidence([(gt, pred)], config, protocols, None if lane_dist is None else [lane_dist])[0]
+    return frames_evidence([(gt, pred)], config, protocols, None if lane_dist is None else [lane_dist],
+                           breakdowns)[0]
 
 
 def frames_evidence(
@@ -87,6 +93,7 @@ def frames_evidence(
     config: EvalConfig,
     protocols: Sequence[Protocol],
     lane_dists: Optional[Sequence[np.ndarray]] = None,
+    breakdowns: Optional[Breakdowns] = None,
 ) -> List[FrameEvidence]:
     """Evidence of several frames; their topology is scored in one pass.
 
@@ -99,9 +106,22 @@ def frames_evidence(
         TOP evidence is kept for each of these.
     lane_dists : sequence of numpy.ndarray, optional
         Precomputed lane distance matrices (the batched geometry path).
+    breakdowns : Breakdowns, optional
+        Also keep the evidence of each frame part it names
+        (:attr:`FrameEvidence.parts`).
     """
     if lane_dists is None:
         lane_dists = geometry.lane_distance_matrices(pairs, config.chamfer_prefilter_m, config.sentinel_distance_m)
+    part_names = breakdowns.frame_parts if breakdowns is not None else ()
+    parts: List[Dict[str, FrameEvidence]] = [{} for _ in pairs]
+    if part_names:
+        from .breakdown import cut_parts, frame_part_masks
+
+        masks = frame_part_masks(pairs, lane_dists, breakdowns, config)
+        for name in part_names:
+            sub_pairs, sub_dists = cut_parts(pairs, lane_dists, masks, name)
+            for f, ev in enumerate(frames_evidence(sub_pairs, config, protocols, sub_dists)):
+                parts[f][name] = ev
     protocols = [Protocol(p) for p in protocols]
     partial = [_matches(g, p, d, config) for (g, p), d in zip(pairs, lane_dists)]
     tops: List[Dict[Protocol, Tuple]] = [dict() for _ in pairs]
@@ -122,7 +142,7 @@ def frames_evidence(
         for f, b, v in zip(owners, blocks, scored):
             tops[f][proto][b.kind] = v.as_tuple()
     out = []
-    for (g, p), m, top in zip(pairs, partial, tops):
+    for (g, p), m, top, part in zip(pairs, partial, tops, parts):
         out.append(
             FrameEvidence(
                 token=g.token,
@@ -139,6 +159,7 @@ def frames_evidence(
                 gt_attr_counts=np.bincount(g.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64),
                 top={proto: (t["ll"], t["lt"]) for proto, t in top.items()},
                 te_overflow=m["te_overflow"],
+                parts=part,
             )
         )
     return out

@@ -380,3 +380,88 @@ def te_distance_matrix(
         union = _round(s - inter, union_r)
         ratio = _round(inter / union, _promote(inter_r, union_r))
     return 1.0 - ratio
+
+
+def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: float = 1024.0) -> List[np.ndarray]:
+    """For every predicted lane, the GT lane of its frame nearest by relaxed Fréchet distance.
+
+    The distance is the one of SMERF's intersection split: ``r_g * Fréchet``
+    where the relaxed Chamfer distance (the GT's last point kept, as in the
+    v1.0 kit) is below ``prefilter_m``, ``sentinel`` elsewhere; the nearest is
+    its ``argmin`` (the first GT lane on ties, and where every entry is the
+    sentinel). Columns of ``lane_dists`` with a value below the sentinel are
+    decided by it (no other pair can be nearer: pruned pairs are provably
+    farther); the others are computed here for every GT lane of the frame.
+
+    Parameters
+    ----------
+    pairs : sequence of (Frame, Frame)
+    lane_dists : sequence of numpy.ndarray, shape (G_f, P_f) each
+        :func:`lane_distance_matrices` of ``pairs``.
+
+    Returns
+    -------
+    list of numpy.ndarray of int64, shape (P_f,) each
+        Empty where the frame has no GT lane.
+    """
+    outs: List[np.ndarray] = []
+    todo_f, todo_g, todo_p = [], [], []
+    limit = prefilter_m * (1.0 + _MARGIN)
+    for f, ((g, p), d) in enumerate(zip(pairs, lane_dists)):
+        G, P = d.shape
+        if G == 0:
+            outs.append(np.zeros(0, dtype=np.int64))
+            continue
+        best = np.argmin(d, axis=0) if P else np.zeros(0, dtype=np.int64)
+        outs.append(best.astype(np.int64))
+        open_cols = np.flatnonzero((d >= sentinel).all(axis=0))
+        if not open_cols.size:
+            continue
+        # Chamfer >= the distance between the two lanes' bounding boxes.
+        go, po = g.lane_offsets, p.lane_offsets
+        g_lo = np.minimum.reduceat(g.lane_xyz, go[:-1], axis=0)
+        g_hi = np.maximum.reduceat(g.lane_xyz, go[:-1], axis=0)
+        p_lo = np.minimum.reduceat(p.lane_xyz, po[:-1], axis=0)[open_cols]
+        p_hi = np.maximum.reduceat(p.lane_xyz, po[:-1], axis=0)[open_cols]
+        gap = np.maximum(0.0, np.maximum(g_lo[:, None, :] - p_hi[None], p_lo[None] - g_hi[:, None, :]))
+        box = np.sqrt(np.sum(gap * gap, axis=2))
+        r = ego_relaxation(g.lane_xyz, go, g.lane_rank)
+        gi, ci = np.nonzero(r[:, None] * box < limit)
+        todo_f.append(np.full(gi.size, f))
+        todo_g.append(gi)
+        todo_p.append(open_cols[ci])
+    if not todo_f or not sum(len(x) for x in todo_f):
+        return outs
+    cf, cg, cp = np.concatenate(todo_f), np.concatenate(todo_g), np.concatenate(todo_p)
+    vals = np.full(cf.size, sentinel)
+    # Group the pairs by point counts, then compute Chamfer and Fréchet exactly.
+    n_of = np.array([pairs[f][0].lane_offsets[g + 1] - pairs[f][0].lane_offsets[g] for f, g in zip(cf, cg)])
+    m_of = np.array([pairs[f][1].lane_offsets[q + 1] - pairs[f][1].lane_offsets[q] for f, q in zip(cf, cp)])
+    key = n_of * (int(m_of.max()) + 1) + m_of
+    order = np.argsort(key, kind="stable")
+    relax = {f: ego_relaxation(pairs[f][0].lane_xyz, pairs[f][0].lane_offsets, pairs[f][0].lane_rank)
+             for f in np.unique(cf).tolist()}
+    for grp in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
+        n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
+        for lo in range(0, len(grp), _CHUNK):
+            sel = grp[lo : lo + _CHUNK]
+            gt = np.stack([_lane(pairs[f][0], g) for f, g in zip(cf[sel], cg[sel])])
+            pr = np.stack([_lane(pairs[f][1], q) for f, q in zip(cf[sel], cp[sel])])
+            r = np.array([relax[f][g] for f, g in zip(cf[sel].tolist(), cg[sel].tolist())])
+            c = _pair_distances(gt, pr)
+            gate = _chamfer(c, np.zeros(len(sel), dtype=bool)) * r < prefilter_m
+            if gate.any():
+                vals[sel[gate]] = discrete_frechet(c[gate]) * r[gate]
+    for f in np.unique(cf).tolist():
+        mine = cf == f
+        g, p = pairs[f]
+        col = np.full((g.num_lanes, p.num_lanes), sentinel)
+        col[cg[mine], cp[mine]] = vals[mine]
+        cols = np.unique(cp[mine])
+        outs[f][cols] = np.argmin(col[:, cols], axis=0)
+    return outs
+
+
+def _lane(frame, i: int) -> np.ndarray:
+    o = frame.lane_offsets
+    return frame.lane_xyz[o[i] : o[i + 1]].astype(np.float64, copy=False)

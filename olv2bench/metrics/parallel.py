@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import List, Optional, Sequence, Tuple
 
-from ..config import EvalConfig, Protocol
+from ..config import Breakdowns, EvalConfig, Protocol
 from ..frames.frame import Frame
 from .evidence import FrameEvidence, frames_evidence
 
@@ -19,19 +19,22 @@ _BATCH = 64
 _FORKED: Optional[Sequence[Tuple[Frame, Frame]]] = None
 
 
-def _forked_chunk(args: Tuple[int, int, EvalConfig, Tuple[Protocol, ...]]) -> List[FrameEvidence]:
-    lo, hi, config, protocols = args
+_Args = Tuple[Sequence[Tuple[Frame, Frame]], EvalConfig, Tuple[Protocol, ...], Optional[Breakdowns]]
+
+
+def _forked_chunk(args: Tuple[int, int, EvalConfig, Tuple[Protocol, ...], Optional[Breakdowns]]) -> List[FrameEvidence]:
+    lo, hi, config, protocols, breakdowns = args
     if _FORKED is None:  # the parent sets it before forking
         raise RuntimeError("worker started without the parent's frames")
-    return _chunk_evidence((_FORKED[lo:hi], config, protocols))
+    return _chunk_evidence((_FORKED[lo:hi], config, protocols, breakdowns))
 
 
-def _chunk_evidence(args: Tuple[Sequence[Tuple[Frame, Frame]], EvalConfig, Tuple[Protocol, ...]]) -> List[FrameEvidence]:
-    pairs, config, protocols = args
+def _chunk_evidence(args: _Args) -> List[FrameEvidence]:
+    pairs, config, protocols, breakdowns = args
     out = []
     for lo in range(0, len(pairs), _BATCH):
         batch = pairs[lo : lo + _BATCH]
-        out.extend(frames_evidence(batch, config, protocols))
+        out.extend(frames_evidence(batch, config, protocols, breakdowns=breakdowns))
     return out
 
 
@@ -40,6 +43,7 @@ def evidence_for_pairs(
     config: EvalConfig,
     protocols: Tuple[Protocol, ...],
     jobs: int = 1,
+    breakdowns: Optional[Breakdowns] = None,
 ) -> List[FrameEvidence]:
     """Evidence of every ``(gt, pred)`` pair, in the order given.
 
@@ -50,7 +54,7 @@ def evidence_for_pairs(
     if not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
     if jobs == 1 or len(pairs) < 2:
-        return _chunk_evidence((pairs, config, protocols))
+        return _chunk_evidence((pairs, config, protocols, breakdowns))
     n_chunks = min(len(pairs), jobs * 4)
     size = -(-len(pairs) // n_chunks)
     bounds = [(i, min(i + size, len(pairs))) for i in range(0, len(pairs), size)]
@@ -64,11 +68,11 @@ def evidence_for_pairs(
         try:
             ctx = multiprocessing.get_context("fork")
             with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-                parts = list(pool.map(_forked_chunk, [(lo, hi, config, protocols) for lo, hi in bounds]))
+                parts = list(pool.map(_forked_chunk, [(lo, hi, config, protocols, breakdowns) for lo, hi in bounds]))
         finally:
             _FORKED = None
     else:
         ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            parts = list(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols) for lo, hi in bounds]))
+            parts = list(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols, breakdowns) for lo, hi in bounds]))
     return [ev for part in parts for ev in part]
