@@ -8,62 +8,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 from .config import Breakdowns, EvalConfig, Metric
 
-__all__ = ["Result", "FrameRecord", "frame_table"]
-
-
-@dataclasses.dataclass(frozen=True)
-class FrameRecord:
-    """What one frame contributes, to find the frames that hurt a number.
-
-    Attributes
-    ----------
-    split, segment_id, timestamp : str
-        The frame's token.
-    gt_lanes, pred_lanes, gt_traffic_elements, pred_traffic_elements : int
-    lane_tp : tuple of int
-        True positives at each lane threshold (``Result.config.lane_thresholds_m``).
-    traffic_element_tp : int
-        True positives at the traffic-element threshold (no attribute filter).
-    TOP_ll, TOP_lt : float or None
-        Mean of the frame's per-vertex APs under the result's protocol
-        (over thresholds, and confidence cuts for v1.0); None where the frame
-        has no GT topology of that kind.
-    TOP_ll_vertices, TOP_lt_vertices : int
-        How many per-vertex APs each mean averages (the whole set's TOP is
-        the sum of ``TOP * vertices`` over frames, divided by the sum of
-        ``vertices``).
-    """
-
-    split: str
-    segment_id: str
-    timestamp: str
-    gt_lanes: int
-    pred_lanes: int
-    gt_traffic_elements: int
-    pred_traffic_elements: int
-    lane_tp: Tuple[int, ...]
-    traffic_element_tp: int
-    TOP_ll: Optional[float]
-    TOP_lt: Optional[float]
-    TOP_ll_vertices: int
-    TOP_lt_vertices: int
-
-
-def _frame_records(evidence: Sequence[Any], config: EvalConfig) -> List[FrameRecord]:
-    out = []
-    for ev in evidence:
-        ll, lt = ev.top[config.protocol]
-        out.append(FrameRecord(
-            split=ev.token[0], segment_id=ev.token[1], timestamp=ev.token[2],
-            gt_lanes=int(ev.n_gt_lanes), pred_lanes=int(len(ev.lane_conf)),
-            gt_traffic_elements=int(ev.n_gt_te), pred_traffic_elements=int(len(ev.te_conf)),
-            lane_tp=tuple(int(n) for n in ev.lane_tp.sum(axis=1)),
-            traffic_element_tp=int(ev.te_tp.sum()),
-            TOP_ll=ll[0] / ll[1] if ll[1] else None,
-            TOP_lt=lt[0] / lt[1] if lt[1] else None,
-            TOP_ll_vertices=int(ll[1]), TOP_lt_vertices=int(lt[1]),
-        ))
-    return out
+__all__ = ["Result", "frame_table"]
 
 
 def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
@@ -88,19 +33,20 @@ def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
     first = results[0]
     rows = first.per_frame
     cols: Dict[str, List[Any]] = {}
-    for name in ("split", "segment_id", "timestamp", "gt_lanes", "pred_lanes", "gt_traffic_elements",
-                 "pred_traffic_elements"):
+    for i, name in enumerate(("split", "segment_id", "timestamp")):
+        cols[name] = [r.token[i] for r in rows]
+    for name in ("gt_lanes", "pred_lanes", "gt_elements", "pred_elements"):
         cols[name] = [getattr(r, name) for r in rows]
     for i, t in enumerate(first.config.lane_thresholds_m):
         cols[f"lane_tp_{t:g}m"] = [r.lane_tp[i] for r in rows]
-    cols["traffic_element_tp"] = [r.traffic_element_tp for r in rows]
+    cols["element_tp"] = [r.element_tp for r in rows]
     for res in results:
         suffix = f"_{res.protocol}" if len(results) > 1 else ""
         rr = res.per_frame
-        if len(rr) != len(rows):
+        if [r.token for r in rr] != [r.token for r in rows]:
             raise ValueError("frame_table: the results hold different frames")
         for name in ("TOP_ll", "TOP_lt", "TOP_ll_vertices", "TOP_lt_vertices"):
-            cols[name + suffix] = [getattr(r, name) for r in rr]
+            cols[name + suffix] = [getattr(r, name.lower()) for r in rr]
     return cols
 
 
@@ -162,9 +108,17 @@ class Result:
     evidence: Tuple[Any, ...] = dataclasses.field(default=(), repr=False, compare=False)
 
     @property
-    def per_frame(self) -> List[FrameRecord]:
-        """One :class:`FrameRecord` a frame, in evaluation order."""
-        return _frame_records(self.evidence, self.config)
+    def per_frame(self) -> List[Any]:
+        """One :class:`~olv2bench.analysis.report.FrameRow` a frame, in evaluation order.
+
+        Token, GT and predicted lane and element counts, true positives at
+        each lane threshold and of elements, and the frame's TOP_ll / TOP_lt
+        per-vertex means under this result's protocol (None without GT
+        topology of that kind) with their vertex counts.
+        """
+        from .analysis.report import frame_rows  # the analysis layer owns the row type
+
+        return frame_rows(self.evidence, self.config)
 
     def per_frame_pandas(self):
         """:attr:`per_frame` as a ``pandas.DataFrame`` (needs pandas), one row a frame."""

@@ -11,10 +11,10 @@ import warnings
 from typing import Any, Dict, Optional, Sequence
 
 from .._version import __version__
-from ..config import Metric
+from ..config import Breakdowns, Metric
 from ..errors import InputError
 from . import plots
-from .table import format_table
+from .table import format_breakdowns, format_table
 
 __all__ = ["main"]
 
@@ -46,6 +46,13 @@ def _parser() -> argparse.ArgumentParser:
     score.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
     score.add_argument("--point-interval", type=int, default=None, metavar="N",
                        help="keep every N-th GT lane point from a JSON tree (default: 20 for val/test, 1 for train)")
+    score.add_argument("--breakdown", default=None, metavar="PARTS",
+                       help="also score parts, comma-separated: close-far (SMERF's |x| split), intersection "
+                            "(needs the GT flag is_intersection_or_connector), segment")
+    score.add_argument("--close-far-x-m", type=float, default=None, metavar="M",
+                       help="close/far limit in metres (default 25)")
+    score.add_argument("--per-frame", default=None, metavar="FILE",
+                       help="write one row a frame (counts, true positives, TOP means) to FILE (.csv or .parquet)")
 
     conv = sub.add_parser("convert", help="convert between submission/GT pickles, Parquet and the JSON tree")
     conv.add_argument("src", metavar="IN", help="a .pkl submission or GT, a .parquet file, or a JSON-tree folder")
@@ -137,9 +144,22 @@ def _score(args: argparse.Namespace) -> int:
     gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval)
     pred = open_predictions(args.pred)
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
+    try:
+        breakdowns = Breakdowns.parse(args.breakdown, args.close_far_x_m)
+    except ValueError as exc:
+        raise InputError(f"--breakdown / --close-far-x-m: {exc}") from None
+    if args.close_far_x_m is not None and not breakdowns.close_far:
+        raise InputError("--close-far-x-m needs --breakdown close-far")
     results = evaluate_protocols(
-        gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs
+        gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs,
+        breakdowns=breakdowns,
     )
+    if args.per_frame:
+        from ..io.frame_table import write_frame_table
+        from ..result import frame_table
+
+        n = write_frame_table(frame_table(list(results.values())), args.per_frame)
+        sys.stderr.write(f"olv2bench: wrote {n} frame row(s) to {args.per_frame}\n")
     if args.json:
         if args.protocol == "both":
             payload: Dict[str, Any] = {p: r.to_dict() for p, r in results.items()}
@@ -148,6 +168,8 @@ def _score(args: argparse.Namespace) -> int:
         sys.stdout.write(json.dumps(payload, indent=2) + "\n")
     else:
         sys.stdout.write(format_table(list(results.values())) + "\n")
+        if breakdowns:
+            sys.stdout.write("\n" + format_breakdowns(list(results.values())) + "\n")
     return EXIT_OK
 
 

@@ -7,7 +7,7 @@ from typing import Sequence
 from ..config import Metric
 from ..result import Result
 
-__all__ = ["format_table"]
+__all__ = ["format_table", "format_breakdowns"]
 
 
 def format_table(results: Sequence[Result]) -> str:
@@ -38,4 +38,28 @@ def format_table(results: Sequence[Result]) -> str:
     tied = first.ties["lane_confidences_tied"] + first.ties["traffic_element_confidences_tied"]
     if tied:
         lines.append(f"{tied} tied confidences, ordered as the official kit orders them (tie order: {first.config.tie_order.value})")
+    return "\n".join(lines)
+
+
+def format_breakdowns(results: Sequence[Result]) -> str:
+    """The breakdown parts of each result, one row a part, protocol named.
+
+    Parameters
+    ----------
+    results : sequence of Result
+        With :attr:`~olv2bench.result.Result.breakdowns`.
+    """
+    names = [m.value for m in Metric]
+    width = max([len("part")] + [len(p) for r in results for p in r.breakdowns])
+    head = f"{'protocol':<9}{'part':<{width + 2}}" + "".join(f"{n:>9}" for n in names) + f"{'GT/pred lanes':>16}"
+    lines = [head, "-" * len(head)]
+    for r in results:
+        for part, sub in r.breakdowns.items():
+            c = sub.counts
+            lanes = f"{c['gt_lanes']}/{c['pred_lanes']}"
+            lines.append(f"{r.protocol:<9}{part:<{width + 2}}" + "".join(f"{sub[n]:>9.4f}" for n in names)
+                         + f"{lanes:>16}")
+    cfg = results[0].breakdown_config if results else None
+    if cfg is not None and cfg.close_far:
+        lines.append(f"close: every lane point within |x| <= {cfg.close_far_x_m:g} m; far: the other lanes")
     return "\n".join(lines)

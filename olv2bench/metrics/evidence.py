@@ -114,7 +114,7 @@ def frames_evidence(
         lane_dists = geometry.lane_distance_matrices(pairs, config.chamfer_prefilter_m, config.sentinel_distance_m)
     part_names = breakdowns.frame_parts if breakdowns is not None else ()
     parts: List[Dict[str, FrameEvidence]] = [{} for _ in pairs]
-    if part_names:
+    if breakdowns is not None and part_names:
         from .breakdown import cut_parts, frame_part_masks
 
         masks = frame_part_masks(pairs, lane_dists, breakdowns, config)

@@ -391,7 +391,11 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
     its ``argmin`` (the first GT lane on ties, and where every entry is the
     sentinel). Columns of ``lane_dists`` with a value below the sentinel are
     decided by it (no other pair can be nearer: pruned pairs are provably
-    farther); the others are computed here for every GT lane of the frame.
+    farther). In the other columns every pair whose Chamfer distance can be
+    under the gate gets its exact Fréchet distance; the others are skipped by
+    two lower bounds of Chamfer (the distance between the lanes' bounding
+    boxes, then each point's distance to the other lane's box, averaged as
+    Chamfer averages).
 
     Parameters
     ----------
@@ -405,63 +409,79 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
         Empty where the frame has no GT lane.
     """
     outs: List[np.ndarray] = []
-    todo_f, todo_g, todo_p = [], [], []
     limit = prefilter_m * (1.0 + _MARGIN)
-    for f, ((g, p), d) in enumerate(zip(pairs, lane_dists)):
+    if not pairs:
+        return outs
+    g_base = np.concatenate(([0], np.cumsum([g.num_lanes for g, _ in pairs])))
+    p_base = np.concatenate(([0], np.cumsum([p.num_lanes for _, p in pairs])))
+    g_pt = np.concatenate(([0], np.cumsum([len(g.lane_xyz) for g, _ in pairs])))
+    p_pt = np.concatenate(([0], np.cumsum([len(p.lane_xyz) for _, p in pairs])))
+    g_xyz = np.concatenate([g.lane_xyz for g, _ in pairs]).astype(np.float64, copy=False)
+    p_xyz = np.concatenate([p.lane_xyz for _, p in pairs]).astype(np.float64, copy=False)
+    g_start = np.concatenate([g.lane_offsets[:-1] + g_pt[f] for f, (g, _) in enumerate(pairs)]).astype(np.int64)
+    p_start = np.concatenate([p.lane_offsets[:-1] + p_pt[f] for f, (_, p) in enumerate(pairs)]).astype(np.int64)
+    g_len = np.concatenate([np.diff(g.lane_offsets) for g, _ in pairs]).astype(np.int64)
+    p_len = np.concatenate([np.diff(p.lane_offsets) for _, p in pairs]).astype(np.int64)
+    g_rank = np.concatenate([g.lane_rank for g, _ in pairs])
+    if len(g_start) and len(p_start):
+        r_all = ego_relaxation(g_xyz, np.append(g_start, len(g_xyz)), g_rank)
+        g_lo, g_hi = np.minimum.reduceat(g_xyz, g_start, axis=0), np.maximum.reduceat(g_xyz, g_start, axis=0)
+        p_lo, p_hi = np.minimum.reduceat(p_xyz, p_start, axis=0), np.maximum.reduceat(p_xyz, p_start, axis=0)
+    todo_f, todo_g, todo_p = [], [], []
+    for f, d in enumerate(lane_dists):
         G, P = d.shape
         if G == 0:
             outs.append(np.zeros(0, dtype=np.int64))
             continue
-        best = np.argmin(d, axis=0) if P else np.zeros(0, dtype=np.int64)
-        outs.append(best.astype(np.int64))
-        open_cols = np.flatnonzero((d >= sentinel).all(axis=0))
+        outs.append(np.argmin(d, axis=0).astype(np.int64) if P else np.zeros(0, dtype=np.int64))
+        open_cols = np.flatnonzero((d >= sentinel).all(axis=0)) if P else np.zeros(0, dtype=np.int64)
         if not open_cols.size:
             continue
+        gs, ge, pc = g_base[f], g_base[f + 1], p_base[f] + open_cols
         # Chamfer >= the distance between the two lanes' bounding boxes.
-        go, po = g.lane_offsets, p.lane_offsets
-        g_lo = np.minimum.reduceat(g.lane_xyz, go[:-1], axis=0)
-        g_hi = np.maximum.reduceat(g.lane_xyz, go[:-1], axis=0)
-        p_lo = np.minimum.reduceat(p.lane_xyz, po[:-1], axis=0)[open_cols]
-        p_hi = np.maximum.reduceat(p.lane_xyz, po[:-1], axis=0)[open_cols]
-        gap = np.maximum(0.0, np.maximum(g_lo[:, None, :] - p_hi[None], p_lo[None] - g_hi[:, None, :]))
+        gap = np.maximum(0.0, np.maximum(g_lo[gs:ge, None, :] - p_hi[None, pc], p_lo[None, pc] - g_hi[gs:ge, None, :]))
         box = np.sqrt(np.sum(gap * gap, axis=2))
-        r = ego_relaxation(g.lane_xyz, go, g.lane_rank)
-        gi, ci = np.nonzero(r[:, None] * box < limit)
+        gi, ci = np.nonzero(r_all[gs:ge, None] * box < limit)
         todo_f.append(np.full(gi.size, f))
-        todo_g.append(gi)
-        todo_p.append(open_cols[ci])
-    if not todo_f or not sum(len(x) for x in todo_f):
+        todo_g.append(gs + gi)
+        todo_p.append(pc[ci])
+    if not todo_f:
         return outs
     cf, cg, cp = np.concatenate(todo_f), np.concatenate(todo_g), np.concatenate(todo_p)
+    if not cf.size:
+        return outs
     vals = np.full(cf.size, sentinel)
-    # Group the pairs by point counts, then compute Chamfer and Fréchet exactly.
-    n_of = np.array([pairs[f][0].lane_offsets[g + 1] - pairs[f][0].lane_offsets[g] for f, g in zip(cf, cg)])
-    m_of = np.array([pairs[f][1].lane_offsets[q + 1] - pairs[f][1].lane_offsets[q] for f, q in zip(cf, cp)])
+    hit = np.zeros(cf.size, dtype=bool)
+    n_of, m_of = g_len[cg], p_len[cp]
     key = n_of * (int(m_of.max()) + 1) + m_of
     order = np.argsort(key, kind="stable")
-    relax = {f: ego_relaxation(pairs[f][0].lane_xyz, pairs[f][0].lane_offsets, pairs[f][0].lane_rank)
-             for f in np.unique(cf).tolist()}
     for grp in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
         n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
         for lo in range(0, len(grp), _CHUNK):
             sel = grp[lo : lo + _CHUNK]
-            gt = np.stack([_lane(pairs[f][0], g) for f, g in zip(cf[sel], cg[sel])])
-            pr = np.stack([_lane(pairs[f][1], q) for f, q in zip(cf[sel], cp[sel])])
-            r = np.array([relax[f][g] for f, g in zip(cf[sel].tolist(), cg[sel].tolist())])
+            gl, pl = cg[sel], cp[sel]
+            gt = g_xyz[g_start[gl][:, None] + np.arange(n)]
+            pr = p_xyz[p_start[pl][:, None] + np.arange(m)]
+            r = r_all[gl]
+            # Each point is at least as far from the other lane as from its box.
+            out_p = np.maximum(0.0, np.maximum(g_lo[gl][:, None] - pr, pr - g_hi[gl][:, None]))
+            out_g = np.maximum(0.0, np.maximum(p_lo[pl][:, None] - gt, gt - p_hi[pl][:, None]))
+            bound = (np.sqrt(np.sum(out_p * out_p, axis=2)).mean(axis=1)
+                     + np.sqrt(np.sum(out_g * out_g, axis=2)).mean(axis=1)) / 2
+            near = r * bound < limit
+            if not near.any():
+                continue
+            sel, gt, pr, r = sel[near], gt[near], pr[near], r[near]
             c = _pair_distances(gt, pr)
             gate = _chamfer(c, np.zeros(len(sel), dtype=bool)) * r < prefilter_m
             if gate.any():
                 vals[sel[gate]] = discrete_frechet(c[gate]) * r[gate]
-    for f in np.unique(cf).tolist():
-        mine = cf == f
+                hit[sel[gate]] = True
+    for f in np.unique(cf[hit]).tolist():
+        mine = hit & (cf == f)
         g, p = pairs[f]
-        col = np.full((g.num_lanes, p.num_lanes), sentinel)
-        col[cg[mine], cp[mine]] = vals[mine]
-        cols = np.unique(cp[mine])
-        outs[f][cols] = np.argmin(col[:, cols], axis=0)
+        cols = np.unique(cp[mine] - p_base[f])
+        block = np.full((g.num_lanes, len(cols)), sentinel)
+        block[cg[mine] - g_base[f], np.searchsorted(cols, cp[mine] - p_base[f])] = vals[mine]
+        outs[f][cols] = np.argmin(block, axis=0)
     return outs
-
-
-def _lane(frame, i: int) -> np.ndarray:
-    o = frame.lane_offsets
-    return frame.lane_xyz[o[i] : o[i + 1]].astype(np.float64, copy=False)
