@@ -117,11 +117,12 @@ def render_markdown(report: Dict[str, Any]) -> str:
             w(f"| {e['name']} | " + " | ".join(cells) + " |\n")
         w(f"\n### Breakdowns, protocol {p}\n\n")
         w(f"Close (every point |x| <= {report['close_far_x_m']:g} m) and far lanes, GT and predictions filtered "
-          "alike, topology restricted to the kept lanes:\n\n")
+          "alike, topology restricted to the kept lanes; intersection / non_intersection (GT by its "
+          "is_intersection_or_connector flag, predictions by their nearest GT lane; only where the GT has the "
+          "flag); then each segment on its own:\n\n")
         w("| Entry | part | GT lanes | " + " | ".join(METRICS) + " |\n" + "|---" * (3 + len(METRICS)) + "|\n")
         for e in rows:
-            for part in ("close", "far"):
-                bd = e["breakdown"][p][part]
+            for part, bd in e["breakdown"][p].items():
                 w(f"| {e['name']} | {part} | {bd['gt_lanes']} | " + " | ".join(_f4(bd[m]) for m in METRICS) + " |\n")
         thresholds = list(rows[0]["results"][p]["lane_ap"]) if rows else []
         w("\nLane AP per threshold, and DET_t per attribute (v: vacuous, absent from GT and predictions, "

@@ -20,8 +20,7 @@ import numpy as np
 
 from .._version import __version__
 from ..io import open_ground_truth, open_predictions
-from ..metrics.breakdown import close_far_split
-from ..config import EvalConfig, Metric
+from ..config import Breakdowns, EvalConfig, Metric
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
 from ..metrics.parallel import evidence_for_pairs
@@ -56,7 +55,7 @@ def _file_digest(path: str, h=None) -> str:
 def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_digest: str, log) -> Dict[str, Any]:
     protos = manifest.protocols
     key_text = "|".join([_file_digest(entry.predictions), gt_digest, ",".join(p.value for p in protos),
-                         f"{manifest.close_far_x_m:g}", __version__])
+                         f"{manifest.close_far_x_m:g}", "parts:close-far,intersection,segment", __version__])
     key = hashlib.sha256(key_text.encode()).hexdigest()[:32]
     ev_path = os.path.join(cache_dir, key + ".npz") if cache_dir else None
     js_path = os.path.join(cache_dir, key + ".json") if cache_dir else None
@@ -70,16 +69,19 @@ def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_dig
     config = EvalConfig(protocol=protos[0])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", OLV2BenchWarning)
-        evidence = evidence_for_pairs(list(pair_frames(gt, pred)), config, protos)
-        results = {p.value: result_from_evidence(evidence, EvalConfig(protocol=p), pred.metadata).to_dict()
-                   for p in protos}
+        # Close/far, intersection (where the GT carries its flags) and every segment.
+        parts = Breakdowns(close_far=True, segment=True, close_far_x_m=manifest.close_far_x_m,
+                           intersection=all(f.lane_intersection is not None for f in gt.frames.values()))
+        evidence = evidence_for_pairs(list(pair_frames(gt, pred)), config, protos, breakdowns=parts)
         breakdown: Dict[str, Dict[str, Any]] = {p.value: {} for p in protos}
-        for part, (g_part, p_part) in close_far_split(gt, pred, manifest.close_far_x_m).items():
-            part_ev = evidence_for_pairs(list(pair_frames(g_part, p_part)), config, protos)
-            for p in protos:
-                r = result_from_evidence(part_ev, EvalConfig(protocol=p))
-                breakdown[p.value][part] = {m: r[m] for m in METRICS}
-                breakdown[p.value][part]["gt_lanes"] = r.counts["gt_lanes"]
+        results = {}
+        for p in protos:
+            r = result_from_evidence(evidence, EvalConfig(protocol=p), pred.metadata, breakdowns=parts)
+            results[p.value] = r.to_dict()
+            for part, sub in r.breakdowns.items():
+                breakdown[p.value][part] = {m: sub[m] for m in METRICS}
+                breakdown[p.value][part].update(gt_lanes=sub.counts["gt_lanes"], kind=r.breakdown_kinds[part])
+            results[p.value].pop("breakdowns", None)
     if cache_dir:
         os.makedirs(cache_dir, exist_ok=True)
         save_evidence(evidence, ev_path)
