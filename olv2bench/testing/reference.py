@@ -290,7 +290,12 @@ def reference_scores(
         return m if nontrivial else float(np.float32(m))
 
     top_ll, top_lt = mean(ll_vals, flags["ll"]), mean(lt_vals, flags["lt"])
-    ols = float(np.mean([det_l, det_t, math.sqrt(top_ll), math.sqrt(top_lt)]))
+    if flags["ll"] or flags["lt"]:
+        ols = float(np.mean([det_l, det_t, math.sqrt(top_ll), math.sqrt(top_lt)]))
+    else:
+        # The kit's four terms are then all float32 scalars, and so is its mean.
+        ols = float(np.mean(np.array([det_l, det_t, np.sqrt(np.float32(top_ll)), np.sqrt(np.float32(top_lt))],
+                                     dtype=np.float32)))
     return {"DET_l": det_l, "DET_t": det_t, "TOP_ll": top_ll, "TOP_lt": top_lt, "OLS": ols}
 
 
