@@ -8,7 +8,7 @@ so the flags are made here, the way the shared breakdown cases make theirs: a
 lane is flagged when its heading turns by more than 20 degrees from its first
 to its last segment, plus a seeded tenth of the others.
 
-Prints the best of N runs (default 5) of ``evaluate_protocols(..., ("v1.0",
+Prints the best of N runs (default 5, CPU time of the process) of ``evaluate_protocols(..., ("v1.0",
 "v1.1"))``, plain and with ``breakdowns="close-far,intersection"``, and their
 ratio, both for the engine alone (frames already loaded) and with loading
 (what ``olv2bench score --protocol both`` does). The machine is shared, so
@@ -50,11 +50,12 @@ def with_flags(gt: GroundTruth, seed: int = 0) -> GroundTruth:
 
 
 def best(fn, repeat: int) -> float:
+    """Best of ``repeat`` runs, in CPU seconds of this process (steadier than wall time on a shared machine)."""
     times = []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
+        times.append(time.process_time() - t)
     return min(times)
 
 
@@ -68,10 +69,10 @@ def main() -> int:
     protocols = ("v1.0", "v1.1")
     warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
 
-    t = time.perf_counter()
+    t = time.process_time()
     gt = olv2bench.load_ground_truth(gt_path)
     pred = olv2bench.load_predictions(pred_path)
-    load = time.perf_counter() - t
+    load = time.process_time() - t
     flagged = with_flags(gt)
     n_pred = sum(f.num_lanes for f in pred.frames.values())
     print(f"{os.path.normpath(args.folder)}: {len(gt)} frames, "

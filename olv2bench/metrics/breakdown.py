@@ -46,8 +46,11 @@ def close_lanes(frame: Frame, x_limit_m: float = CLOSE_FAR_X_M) -> np.ndarray:
     return counts == 0
 
 
-def keep_lanes(frame: Frame, keep: np.ndarray) -> Frame:
-    """The frame with only the lanes where ``keep`` holds (topology restricted alike)."""
+def keep_lanes(frame: Frame, keep: np.ndarray, keep_ids: bool = True) -> Frame:
+    """The frame with only the lanes where ``keep`` holds (topology restricted alike).
+
+    ``keep_ids=False`` drops the lane ids (which no metric reads) instead of cutting them.
+    """
     idx = np.flatnonzero(keep)
     o = frame.lane_offsets
     lengths = np.diff(o)[idx]
@@ -64,7 +67,7 @@ def keep_lanes(frame: Frame, keep: np.ndarray) -> Frame:
         lane_conf=None if frame.lane_conf is None else frame.lane_conf[idx],
         lclc=frame.topology_lclc[np.ix_(idx, idx)],
         lcte=frame.topology_lcte[idx],
-        lane_ids=tuple(frame.lane_ids[i] for i in idx) if frame.lane_ids else (),
+        lane_ids=tuple(frame.lane_ids[i] for i in idx) if frame.lane_ids and keep_ids else (),
         lane_intersection=None if flags is None else flags[idx],
     )
 
@@ -154,6 +157,6 @@ def cut_parts(
     sub_pairs, sub_dists = [], []
     for (g, p), d, m in zip(pairs, lane_dists, masks):
         gk, pk = m[part]
-        sub_pairs.append((keep_lanes(g, gk), keep_lanes(p, pk)))
+        sub_pairs.append((keep_lanes(g, gk, keep_ids=False), keep_lanes(p, pk, keep_ids=False)))
         sub_dists.append(d[np.ix_(gk, pk)])
     return sub_pairs, sub_dists

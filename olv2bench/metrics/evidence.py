@@ -94,6 +94,7 @@ def frames_evidence(
     protocols: Sequence[Protocol],
     lane_dists: Optional[Sequence[np.ndarray]] = None,
     breakdowns: Optional[Breakdowns] = None,
+    _elements: Optional[Sequence[Dict[str, object]]] = None,
 ) -> List[FrameEvidence]:
     """Evidence of several frames; their topology is scored in one pass.
 
@@ -109,21 +110,32 @@ def frames_evidence(
     breakdowns : Breakdowns, optional
         Also keep the evidence of each frame part it names
         (:attr:`FrameEvidence.parts`).
+    _elements : sequence of dict, optional
+        Traffic-element matches of each pair, already made (the parts of a
+        frame keep all its elements, so they reuse the whole frame's).
     """
     if lane_dists is None:
         lane_dists = geometry.lane_distance_matrices(pairs, config.chamfer_prefilter_m, config.sentinel_distance_m)
+    elements = _elements if _elements is not None else [_element_matches(g, p, config) for g, p in pairs]
+    partial = [dict(_lane_matches(p, d, config), **e) for (_, p), d, e in zip(pairs, lane_dists, elements)]
     part_names = breakdowns.frame_parts if breakdowns is not None else ()
     parts: List[Dict[str, FrameEvidence]] = [{} for _ in pairs]
     if breakdowns is not None and part_names:
         from .breakdown import cut_parts, frame_part_masks
 
+        # Every part of every frame in one pass (the topology is scored in one batch).
         masks = frame_part_masks(pairs, lane_dists, breakdowns, config)
+        all_pairs: List[Tuple[Frame, Frame]] = []
+        all_dists: List[np.ndarray] = []
         for name in part_names:
             sub_pairs, sub_dists = cut_parts(pairs, lane_dists, masks, name)
-            for f, ev in enumerate(frames_evidence(sub_pairs, config, protocols, sub_dists)):
-                parts[f][name] = ev
+            all_pairs += sub_pairs
+            all_dists += sub_dists
+        evs = frames_evidence(all_pairs, config, protocols, all_dists, _elements=list(elements) * len(part_names))
+        for k, name in enumerate(part_names):
+            for f in range(len(pairs)):
+                parts[f][name] = evs[k * len(pairs) + f]
     protocols = [Protocol(p) for p in protocols]
-    partial = [_matches(g, p, d, config) for (g, p), d in zip(pairs, lane_dists)]
     tops: List[Dict[Protocol, Tuple]] = [dict() for _ in pairs]
     for proto in protocols:
         blocks, owners = [], []
@@ -165,19 +177,21 @@ def frames_evidence(
     return out
 
 
-def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> Dict[str, object]:
-    """Matching of one frame at every threshold, with the orders it used."""
-    tie = config.tie_order
-    lane_order = kit_order(pred.lane_conf, tie)
+def _lane_matches(pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> Dict[str, object]:
+    """Lane matching of one frame at every threshold, with the order it used."""
+    lane_order = kit_order(pred.lane_conf, config.tie_order)
     lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
+    return {"lane_order": lane_order, "lane_tp": lane_tp, "lane_match": lane_match}
+
+
+def _element_matches(gt: Frame, pred: Frame, config: EvalConfig) -> Dict[str, object]:
+    """Traffic-element matching of one frame, with and without the attribute filter."""
+    tie = config.tie_order
     te_dist = geometry.te_distance_matrix(gt.te_boxes, gt.te_box_rank, pred.te_boxes, pred.te_box_rank)
     te_order = kit_order(pred.te_conf, tie)
     thr = config.te_iou_distance_threshold
     te_tp, te_match = greedy_match(te_dist, te_order, thr)
     return {
-        "lane_order": lane_order,
-        "lane_tp": lane_tp,
-        "lane_match": lane_match,
         "te_order": te_order,
         "te_tp": te_tp,
         "te_match": te_match,

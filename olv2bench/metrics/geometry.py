@@ -427,6 +427,7 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
         r_all = ego_relaxation(g_xyz, np.append(g_start, len(g_xyz)), g_rank)
         g_lo, g_hi = np.minimum.reduceat(g_xyz, g_start, axis=0), np.maximum.reduceat(g_xyz, g_start, axis=0)
         p_lo, p_hi = np.minimum.reduceat(p_xyz, p_start, axis=0), np.maximum.reduceat(p_xyz, p_start, axis=0)
+        g_pieces, p_pieces = _piece_boxes(g_xyz, g_start, g_len), _piece_boxes(p_xyz, p_start, p_len)
     todo_f, todo_g, todo_p = [], [], []
     for f, d in enumerate(lane_dists):
         G, P = d.shape
@@ -439,8 +440,7 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
             continue
         gs, ge, pc = g_base[f], g_base[f + 1], p_base[f] + open_cols
         # Chamfer >= the distance between the two lanes' bounding boxes.
-        gap = np.maximum(0.0, np.maximum(g_lo[gs:ge, None, :] - p_hi[None, pc], p_lo[None, pc] - g_hi[gs:ge, None, :]))
-        box = np.sqrt(np.sum(gap * gap, axis=2))
+        box = _box_gap(g_lo[gs:ge, None, :], g_hi[gs:ge, None, :], p_lo[None, pc], p_hi[None, pc])
         gi, ci = np.nonzero(r_all[gs:ge, None] * box < limit)
         todo_f.append(np.full(gi.size, f))
         todo_g.append(gs + gi)
@@ -448,10 +448,20 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
     if not todo_f:
         return outs
     cf, cg, cp = np.concatenate(todo_f), np.concatenate(todo_g), np.concatenate(todo_p)
+    # Each term of Chamfer is a mean over one lane's points of their distance to the other
+    # lane: at least the mean distance of its pieces' boxes to the other lane's box.
+    to_g = _box_gap(p_pieces[0][cp], p_pieces[1][cp], g_lo[cg][:, None], g_hi[cg][:, None])  # (K, k)
+    to_p = _box_gap(g_pieces[0][cg], g_pieces[1][cg], p_lo[cp][:, None], p_hi[cp][:, None])
+    bound = (np.einsum("kj,kj->k", to_g, p_pieces[2][cp]) + np.einsum("kj,kj->k", to_p, g_pieces[2][cg])) / 2
+    near = r_all[cg] * bound < limit
+    cf, cg, cp = cf[near], cg[near], cp[near]
     if not cf.size:
         return outs
     vals = np.full(cf.size, sentinel)
     hit = np.zeros(cf.size, dtype=bool)
+    # Lanes of one point count (the usual case) are gathered as whole blocks.
+    g_uniform = g_xyz.reshape(len(g_len), -1, 3) if len(g_len) and (g_len == g_len[0]).all() else None
+    p_uniform = p_xyz.reshape(len(p_len), -1, 3) if len(p_len) and (p_len == p_len[0]).all() else None
     n_of, m_of = g_len[cg], p_len[cp]
     key = n_of * (int(m_of.max()) + 1) + m_of
     order = np.argsort(key, kind="stable")
@@ -460,14 +470,11 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
         for lo in range(0, len(grp), _CHUNK):
             sel = grp[lo : lo + _CHUNK]
             gl, pl = cg[sel], cp[sel]
-            gt = g_xyz[g_start[gl][:, None] + np.arange(n)]
-            pr = p_xyz[p_start[pl][:, None] + np.arange(m)]
+            gt = g_uniform[gl] if g_uniform is not None else g_xyz[g_start[gl][:, None] + np.arange(n)]
+            pr = p_uniform[pl] if p_uniform is not None else p_xyz[p_start[pl][:, None] + np.arange(m)]
             r = r_all[gl]
             # Each point is at least as far from the other lane as from its box.
-            out_p = np.maximum(0.0, np.maximum(g_lo[gl][:, None] - pr, pr - g_hi[gl][:, None]))
-            out_g = np.maximum(0.0, np.maximum(p_lo[pl][:, None] - gt, gt - p_hi[pl][:, None]))
-            bound = (np.sqrt(np.sum(out_p * out_p, axis=2)).mean(axis=1)
-                     + np.sqrt(np.sum(out_g * out_g, axis=2)).mean(axis=1)) / 2
+            bound = (_mean_box_distance(pr, g_lo[gl], g_hi[gl]) + _mean_box_distance(gt, p_lo[pl], p_hi[pl])) / 2
             near = r * bound < limit
             if not near.any():
                 continue
@@ -485,3 +492,38 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
         block[cg[mine] - g_base[f], np.searchsorted(cols, cp[mine] - p_base[f])] = vals[mine]
         outs[f][cols] = np.argmin(block, axis=0)
     return outs
+
+
+def _mean_box_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Mean distance of each curve's points ``(K, n, 3)`` to a box ``lo, hi`` ``(K, 3)``; shape (K,)."""
+    d = np.clip(points, lo[:, None, :], hi[:, None, :])
+    np.subtract(points, d, out=d)
+    return np.sqrt(np.einsum("kni,kni->kn", d, d)).mean(axis=1)
+
+
+#: Pieces a lane is cut into for the box bounds of :func:`nearest_gt_lanes`.
+_PIECES = 4
+
+
+def _piece_boxes(xyz: np.ndarray, start: np.ndarray, length: np.ndarray):
+    """Bounding boxes of each lane's ``_PIECES`` consecutive pieces, with each piece's share of the points.
+
+    Returns
+    -------
+    lo, hi : numpy.ndarray, shape (L, _PIECES, 3)
+    weight : numpy.ndarray, shape (L, _PIECES)
+        Points in the piece divided by points in the lane (0 for an empty piece).
+    """
+    cuts = start[:, None] + (np.arange(_PIECES + 1)[None, :] * length[:, None]) // _PIECES  # (L, k + 1)
+    first = cuts[:, :-1].reshape(-1)
+    lo = np.minimum.reduceat(xyz, first, axis=0).reshape(len(start), _PIECES, 3)
+    hi = np.maximum.reduceat(xyz, first, axis=0).reshape(len(start), _PIECES, 3)
+    return lo, hi, np.diff(cuts, axis=1) / length[:, None]
+
+
+def _box_gap(lo_a, hi_a, lo_b, hi_b) -> np.ndarray:
+    """Distance between boxes (broadcast over leading axes; last axis the 3 coordinates)."""
+    gap = np.maximum(lo_a - hi_b, lo_b - hi_a)
+    np.maximum(gap, 0.0, out=gap)
+    gap *= gap
+    return np.sqrt((gap[..., 0] + gap[..., 1]) + gap[..., 2])
