@@ -10,9 +10,11 @@ to its last segment, plus a seeded tenth of the others.
 
 Prints the best of N runs (default 5, CPU time of the process) of ``evaluate_protocols(..., ("v1.0",
 "v1.1"))``, plain and with ``breakdowns="close-far,intersection"``, and their
-ratio, both for the engine alone (frames already loaded) and with loading
-(what ``olv2bench score --protocol both`` does). The machine is shared, so
-read the ratios rather than the absolute times.
+ratio, both for the engine alone (frames already loaded) and with loading;
+then the wall time of the command itself (``olv2bench score PRED GT
+--protocol both``, with and without ``--breakdown close-far,intersection``,
+on a copy of the GT carrying the flags). The machine is shared, so read the
+ratios rather than the absolute times.
 """
 
 from __future__ import annotations
@@ -20,7 +22,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import subprocess
 import sys
+import tempfile
 import time
 import warnings
 
@@ -28,6 +32,7 @@ import numpy as np
 
 import olv2bench
 from olv2bench.frames.dataset import GroundTruth
+from olv2bench.io.pickle_io import dump_ground_truth
 
 DEFAULT = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "conformance", "perf", "public-perf-100")
 
@@ -92,7 +97,23 @@ def main() -> int:
           f"({each['intersection'] / plain:.2f}x)")
     print(f"--breakdown close-far,intersection       {parts:7.3f} s")
     print(f"ratio, engine only                       {parts / plain:7.2f}x")
-    print(f"ratio, with loading (as 'score' runs)    {(parts + load) / (plain + load):7.2f}x   (goal <= 3x)")
+    print(f"ratio, with loading                      {(parts + load) / (plain + load):7.2f}x   (goal <= 3x)")
+    # The command itself, on a copy of the GT with the flags (wall time, best of N).
+    with tempfile.TemporaryDirectory() as tmp:
+        flagged_path = os.path.join(tmp, "gt.pkl")
+        dump_ground_truth(flagged, flagged_path)
+        cmd = [sys.executable, "-m", "olv2bench", "score", pred_path, flagged_path, "--protocol", "both"]
+        walls = {}
+        for label, extra in (("plain", []), ("breakdowns", ["--breakdown", "close-far,intersection"])):
+            times = []
+            for _ in range(args.repeat):
+                t = time.perf_counter()
+                subprocess.run(cmd + extra, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                times.append(time.perf_counter() - t)
+            walls[label] = min(times)
+    print(f"olv2bench score --protocol both          {walls['plain']:7.3f} s wall")
+    print(f"  ... --breakdown close-far,intersection {walls['breakdowns']:7.3f} s wall   "
+          f"({walls['breakdowns'] / walls['plain']:.2f}x, goal <= 3x)")
     return 0
 
 

@@ -85,10 +85,11 @@ def _scene(frames=6, seed=3, quality=0.6, flags=True):
     gt, pred = synthetic.make_case(synthetic.SceneSpec(frames=frames, lanes=10, elements=3, segments=3),
                                    synthetic.PredSpec(quality=quality, seed=seed, lanes=16))
     rng = np.random.default_rng(seed)
-    if flags:
-        for entry in gt.values():
-            for lane in entry["annotation"]["lane_centerline"]:
-                lane[INTERSECTION_KEY] = bool(rng.random() < 0.3)
+    for entry in gt.values():
+        for lane in entry["annotation"]["lane_centerline"]:
+            lane[INTERSECTION_KEY] = bool(rng.random() < 0.3)  # more flags than the generator's turns
+            if not flags:
+                del lane[INTERSECTION_KEY]
     return ground_truth_from_dict(gt), predictions_from_dict(pred)
 
 
@@ -368,6 +369,12 @@ def test_parquet_version_1_files_still_read(tmp_path):
     a = _quiet(olv2bench.evaluate, g, _paths("public-edge")[0])
     b = _quiet(olv2bench.evaluate, back, _paths("public-edge")[0])
     assert a.metrics == b.metrics
+
+
+def test_synthetic_ground_truth_flags_its_turning_lanes():
+    gt = synthetic.make_ground_truth(synthetic.SceneSpec(frames=2, kind="intersection"))
+    lanes = next(iter(gt.values()))["annotation"]["lane_centerline"]
+    assert [lane[INTERSECTION_KEY] for lane in lanes][:4] == [True, False, False, True]
 
 
 def test_bad_flag_is_an_input_error():

@@ -109,7 +109,7 @@ def test_board_numbers(small_board):
     assert round(100 * pub["NF"]["relative"]["TOP_ll"]) == 16
     assert round(100 * pub["NF + lambda"]["relative"]["TOP_lt"]) == 7
     bd = by["good"]["breakdown"]["v1.1"]
-    assert {"close", "far"} <= set(bd) and bd["close"]["gt_lanes"] + bd["far"]["gt_lanes"] > 0
+    assert {"close", "far", "intersection", "non_intersection"} <= set(bd) and bd["close"]["gt_lanes"] + bd["far"]["gt_lanes"] > 0
     segments = [k for k, v in bd.items() if v["kind"] == "segment"]
     assert len(segments) == 2 and sum(bd[s]["gt_lanes"] for s in segments) == bd["close"]["gt_lanes"] + bd["far"]["gt_lanes"]
 

@@ -13,6 +13,8 @@ from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
+from ..frames.frame import INTERSECTION_KEY
+
 __all__ = ["SceneSpec", "PredSpec", "make_ground_truth", "make_predictions", "make_case"]
 
 LANE_WIDTH_M = 3.5
@@ -111,7 +113,8 @@ def _frame_gt(rng: np.random.Generator, spec: SceneSpec, kind: str) -> Dict[str,
         pts = _polyline(rng, str(lk), lateral, spec.points)
         if i % 2:  # the other half: successors, shifted ahead
             pts = pts + np.array([100.0 / (spec.points - 1) * (spec.points // 2), 0, 0])
-        lanes.append({"id": 100 + i, "points": pts.astype(np.float32)})
+        # The dataset's own flag: turning lanes cross an intersection.
+        lanes.append({"id": 100 + i, "points": pts.astype(np.float32), INTERSECTION_KEY: bool(lk == "turn")})
     lclc = np.zeros((L, L), dtype=np.int8)
     for i in range(0, L - 1, 2):
         lclc[i, i + 1] = 1
