@@ -75,8 +75,8 @@ def main() -> int:
     warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
 
     t = time.process_time()
-    gt = olv2bench.load_ground_truth(gt_path)
-    pred = olv2bench.load_predictions(pred_path)
+    gt = olv2bench.open_ground_truth(gt_path)
+    pred = olv2bench.open_predictions(pred_path)
     load = time.process_time() - t
     flagged = with_flags(gt)
     n_pred = sum(f.num_lanes for f in pred.frames.values())

@@ -183,7 +183,7 @@ def test_gt_without_the_flag_is_an_input_error(tmp_path):
     pred, gt = _paths("public-edge")
     from olv2bench.io.pickle_io import dump_ground_truth
 
-    plain = olv2bench.load_ground_truth(gt)
+    plain = olv2bench.open_ground_truth(gt)
     stripped = GroundTruth({t: dataclasses.replace(f, lane_intersection=None) for t, f in plain.frames.items()})
     dump_ground_truth(stripped, tmp_path / "gt.pkl")
     out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, str(tmp_path / "gt.pkl"),
@@ -340,12 +340,12 @@ def test_readers_keep_the_intersection_flag(tmp_path):
     from olv2bench.io.parquet_io import read_ground_truth, write_ground_truth
     from olv2bench.io.pickle_io import dump_ground_truth
 
-    g = olv2bench.load_ground_truth(_paths("public-dense")[1])
+    g = olv2bench.open_ground_truth(_paths("public-dense")[1])
     assert all(f.lane_intersection is not None for f in g.frames.values())
     write_ground_truth(g, tmp_path / "g.parquet")
     dump_ground_truth(g, tmp_path / "g.pkl")
     write_json_tree(g, tmp_path / "tree")
-    for back in (read_ground_truth(tmp_path / "g.parquet"), olv2bench.load_ground_truth(tmp_path / "g.pkl"),
+    for back in (read_ground_truth(tmp_path / "g.parquet"), olv2bench.open_ground_truth(tmp_path / "g.pkl"),
                  load_json_tree(tmp_path / "tree", point_interval=20)):
         for a, b in zip(g.frames.values(), back.frames.values()):
             assert np.array_equal(a.lane_intersection, b.lane_intersection)
@@ -356,7 +356,7 @@ def test_parquet_version_1_files_still_read(tmp_path):
 
     from olv2bench.io.parquet_io import read_ground_truth, write_ground_truth
 
-    g = olv2bench.load_ground_truth(_paths("public-edge")[1])
+    g = olv2bench.open_ground_truth(_paths("public-edge")[1])
     write_ground_truth(g, tmp_path / "g.parquet")
     table = pq.read_table(tmp_path / "g.parquet")
     meta = dict(table.schema.metadata)
