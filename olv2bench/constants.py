@@ -36,6 +36,7 @@ __all__ = [
     "ATTRIBUTE_NAMES",
     "NUM_ATTRIBUTES",
     "KIT_INSERTION_SORT_MAX",
+    "CLOSE_FAR_X_M",
 ]
 
 
@@ -133,3 +134,5 @@ FSCORE_GRID_X = np.linspace(-50.0, 50.0, num=100, endpoint=False)
 FSCORE_DISTANCE_M = 1.5
 #: Share of a lane's visible points that must match for it to count as recalled / precise.
 FSCORE_RATIO = 0.75
+#: SMERF's close/far limit: a lane is close when every point has ``|x| <=`` this (metres).
+CLOSE_FAR_X_M: float = 25.0

@@ -5,12 +5,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
-from .config import EvalConfig
+from .config import Breakdowns, EvalConfig
 from .constants import Metric
 
-__all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "FSCORE_KEY"]
+__all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "frame_table", "FSCORE_KEY"]
 
 #: Name of the F-score in results and JSON.
 FSCORE_KEY = "F_score"
@@ -64,6 +64,45 @@ class GroundTruthIdentity:
         }
 
 
+def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
+    """The per-frame records of one or more protocols' results as columns.
+
+    Counts and true positives come once (they do not depend on the
+    protocol); ``TOP_ll`` / ``TOP_lt`` (and their vertex counts) come per
+    result, suffixed with ``_<protocol>`` when there are several.
+
+    Parameters
+    ----------
+    results : sequence of Result
+        Results of the same frames (for instance one per protocol).
+
+    Returns
+    -------
+    dict of str to list
+        Column name to one value a frame, in evaluation order.
+    """
+    if not results:
+        raise ValueError("frame_table needs at least one result")
+    first = results[0]
+    rows = first.per_frame
+    cols: Dict[str, List[Any]] = {}
+    for i, name in enumerate(("split", "segment_id", "timestamp")):
+        cols[name] = [r.token[i] for r in rows]
+    for name in ("gt_lanes", "pred_lanes", "gt_elements", "pred_elements"):
+        cols[name] = [getattr(r, name) for r in rows]
+    for i, t in enumerate(first.config.lane_thresholds_m):
+        cols[f"lane_tp_{t:g}m"] = [r.lane_tp[i] for r in rows]
+    cols["element_tp"] = [r.element_tp for r in rows]
+    for res in results:
+        suffix = f"_{res.protocol}" if len(results) > 1 else ""
+        rr = res.per_frame
+        if [r.token for r in rr] != [r.token for r in rows]:
+            raise ValueError("frame_table: the results hold different frames")
+        for name in ("TOP_ll", "TOP_lt", "TOP_ll_vertices", "TOP_lt_vertices"):
+            cols[name + suffix] = [getattr(r, name.lower()) for r in rr]
+    return cols
+
+
 @dataclasses.dataclass(frozen=True)
 class Result:
     """Scores of one evaluation under one protocol.
@@ -103,6 +142,16 @@ class Result:
         olv2bench version.
     ground_truth : GroundTruthIdentity or None
         The frames scored (count, token digest, splits, point interval).
+    breakdowns : dict of str to Result
+        Parts scored on their own, where asked for: ``close``, ``far``,
+        ``intersection``, ``non_intersection`` and each segment id.
+    breakdown_kinds : dict of str to str
+        Which breakdown each part belongs to (``close_far``, ``intersection``
+        or ``segment``).
+    breakdown_config : Breakdowns or None
+        The breakdowns asked for (with the close/far limit).
+    evidence : tuple of FrameEvidence
+        The per-frame evidence behind the numbers (for :attr:`per_frame`).
     """
 
     config: EvalConfig
@@ -118,6 +167,52 @@ class Result:
     submission: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     version: str = ""
     ground_truth: Optional[GroundTruthIdentity] = None
+    breakdowns: Mapping[str, "Result"] = dataclasses.field(default_factory=dict)
+    breakdown_kinds: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    breakdown_config: Optional[Breakdowns] = None
+    evidence: Tuple[Any, ...] = dataclasses.field(default=(), repr=False, compare=False)
+
+    @property
+    def per_frame(self) -> List[Any]:
+        """One :class:`~olv2bench.analysis.report.FrameRow` a frame, in evaluation order.
+
+        Token, GT and predicted lane and element counts, true positives at
+        each lane threshold and of elements, and the frame's TOP_ll / TOP_lt
+        per-vertex means under this result's protocol (None without GT
+        topology of that kind) with their vertex counts.
+        """
+        from .analysis.report import frame_rows  # the analysis layer owns the row type
+
+        return frame_rows(self.evidence, self.config)
+
+    def per_frame_pandas(self):
+        """:attr:`per_frame` as a ``pandas.DataFrame`` (needs pandas), one row a frame."""
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ImportError("per_frame_pandas() needs pandas: pip install pandas") from None
+        return pd.DataFrame(frame_table([self]))
+
+    def to_kit_dict(self) -> Dict[str, Dict[str, float]]:
+        """The official kit's own result structure (``openlanev2.evaluate``'s return value).
+
+        ``{"OpenLane-V2 Score": {"score", "DET_l", "DET_t", "TOP_ll", "TOP_lt"},
+        "F-Score for 3D Lane": {"score"}}``; the F-score entry is there only
+        when this result has an F-score.
+        """
+        out: Dict[str, Dict[str, float]] = {
+            "OpenLane-V2 Score": {
+                "score": float(self.metrics["OLS"]),
+                "DET_l": float(self.metrics["DET_l"]),
+                "DET_t": float(self.metrics["DET_t"]),
+                "TOP_ll": float(self.metrics["TOP_ll"]),
+                "TOP_lt": float(self.metrics["TOP_lt"]),
+            }
+        }
+        f_score = self.metrics.get("F_score", getattr(self, "F_score", None))
+        if f_score is not None:
+            out["F-Score for 3D Lane"] = {"score": float(f_score)}
+        return out
 
     @property
     def protocol(self) -> str:
@@ -167,6 +262,19 @@ class Result:
                 "olv2bench_version": self.version,
             }
         )
+        if self.breakdown_config:
+            out["breakdown_config"] = self.breakdown_config.to_dict()
+            out["breakdowns"] = {name: r.part_dict(self.breakdown_kinds.get(name, ""))
+                                 for name, r in self.breakdowns.items()}
+        return out
+
+    def part_dict(self, kind: str = "") -> Dict[str, Any]:
+        """A compact dict of a breakdown part: the five numbers, counts, TOP vertices, warnings."""
+        out: Dict[str, Any] = {m.value: float(self.metrics[m.value]) for m in Metric}
+        if kind:
+            out["kind"] = kind
+        out.update({"counts": dict(self.counts), "top_vertices": dict(self.top_vertices),
+                    "warnings": list(self.warnings)})
         return out
 
     def to_json(self, indent: Optional[int] = 2) -> str:

@@ -12,10 +12,10 @@ import warnings
 from typing import Any, Callable, Dict, Iterator, Optional, Sequence
 
 from .._version import __version__
-from ..config import Metric
+from ..config import Breakdowns, Metric
 from ..errors import InputError, clip, one_line, quote
 from . import plots
-from .table import format_table
+from .table import format_breakdowns, format_table
 
 __all__ = ["main"]
 
@@ -58,6 +58,13 @@ def _parser() -> argparse.ArgumentParser:
     score.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
     score.add_argument("--point-interval", type=int, default=None, metavar="N",
                        help="keep every N-th GT lane point from a JSON tree (default: 20 for val/test, 1 for train)")
+    score.add_argument("--breakdown", default=None, metavar="PARTS",
+                       help="also score parts, comma-separated: close-far (SMERF's |x| split), intersection "
+                            "(needs the GT flag is_intersection_or_connector), segment")
+    score.add_argument("--close-far-x-m", type=float, default=None, metavar="M",
+                       help="close/far limit in metres (default 25)")
+    score.add_argument("--per-frame", default=None, metavar="FILE",
+                       help="write one row a frame (counts, true positives, TOP means) to FILE (.csv or .parquet)")
 
     conv = sub.add_parser("convert", help="convert between submission/GT pickles, Parquet and the JSON tree")
     conv.add_argument("src", metavar="IN", help="a .pkl submission or GT, a .parquet file, or a JSON-tree folder")
@@ -260,6 +267,14 @@ def _score(args: argparse.Namespace) -> int:
         sys.stderr.write(f"olv2bench: warning: {clip(gt_path)}: --point-interval applies to a JSON tree only; this "
                          "file stores its lane points as they are scored\n")
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
+    try:
+        breakdowns = Breakdowns.parse(args.breakdown, args.close_far_x_m)
+    except ValueError as exc:
+        raise InputError(f"--breakdown / --close-far-x-m: {exc}") from None
+    if args.close_far_x_m is not None and not breakdowns.close_far:
+        raise InputError("--close-far-x-m needs --breakdown close-far")
+    if args.per_frame and len(preds) > 1:
+        raise InputError("--per-frame writes the frames of one PRED file; give one")
     payloads: Dict[str, Any] = {}
     for path in preds:
         with _reading(path):
@@ -267,9 +282,15 @@ def _score(args: argparse.Namespace) -> int:
         results = evaluate_protocols(
             gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames,
             gt_frames_only=args.gt_frames_only, jobs=args.jobs,
-            progress=_progress("scoring", min_total=_PROGRESS_MIN_FRAMES),
+            progress=_progress("scoring", min_total=_PROGRESS_MIN_FRAMES), breakdowns=breakdowns,
         )
         del pred
+        if args.per_frame:
+            from ..io.frame_table import write_frame_table
+            from ..result import frame_table
+
+            n = write_frame_table(frame_table(list(results.values())), args.per_frame)
+            sys.stderr.write(f"olv2bench: wrote {n} frame row(s) to {clip(args.per_frame)}\n")
         if args.json:
             if args.protocol == "both":
                 payloads[path] = {p: r.to_dict() for p, r in results.items()}
@@ -277,7 +298,10 @@ def _score(args: argparse.Namespace) -> int:
                 payloads[path] = results[args.protocol].to_dict()
         else:
             header = f"== {one_line(path)}\n" if len(preds) > 1 else ""
-            _out(header + format_table(list(results.values())) + "\n")
+            table = format_table(list(results.values()))
+            if breakdowns:
+                table += "\n\n" + format_breakdowns(list(results.values()))
+            _out(header + table + "\n")
     if args.json:
         payload = payloads[preds[0]] if len(preds) == 1 else payloads
         _out(json.dumps(payload, indent=2) + "\n")

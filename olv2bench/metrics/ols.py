@@ -17,26 +17,34 @@ _A = TypeVar("_A", bound=np.ndarray)
 
 
 @overload
-def ols(det_l: float, det_t: float, top_ll: float, top_lt: float) -> float: ...
+def ols(det_l: float, det_t: float, top_ll: float, top_lt: float, float32: bool = False) -> float: ...
 
 
 @overload
-def ols(det_l: _A, det_t: _A, top_ll: _A, top_lt: _A) -> _A: ...
+def ols(det_l: _A, det_t: _A, top_ll: _A, top_lt: _A, float32: bool = False) -> _A: ...
 
 
-def ols(det_l: Any, det_t: Any, top_ll: Any, top_lt: Any) -> Any:
+def ols(det_l: Any, det_t: Any, top_ll: Any, top_lt: Any, float32: bool = False) -> Any:
     """The OpenLane-V2 Score from its four parts.
 
     Parameters
     ----------
     det_l, det_t, top_ll, top_lt : float or numpy.ndarray of float64, shape (B,)
         The four metrics (scalars, or one value per bootstrap resample).
+    float32 : bool
+        Scalars only: compute in float32, as the kit does when all four terms
+        are float32 scalars (both TOP terms made of its float32 constant
+        per-vertex APs, or empty; see :attr:`~olv2bench.metrics.top.TopScores.float32`).
 
     Returns
     -------
     float or numpy.ndarray of float64, shape (B,)
         A Python float when every part is a scalar.
     """
+    if float32:
+        four = np.asarray([det_l, det_t, top_ll, top_lt], dtype=np.float32)
+        four[2:] = np.sqrt(four[2:])
+        return float(four.mean())  # numpy's float32 mean of the four, as the kit's
     value: Union[float, np.ndarray] = (
         np.float64(det_l) + np.float64(det_t) + np.sqrt(np.float64(top_ll)) + np.sqrt(np.float64(top_lt))
     ) / 4.0
