@@ -1,101 +1,555 @@
-"""The official pickle formats, read with a restricted unpickler.
+"""The official pickle formats, read by reconstructing, not trusting.
 
-A submission pickle comes from someone else; plain ``pickle.load`` would run
-whatever it names. :class:`RestrictedUnpickler` resolves only the handful of
-numpy reconstructors and types that arrays and scalars need (under both the
+A submission pickle comes from someone else. :class:`RestrictedUnpickler`
+(a subclass of the pure-Python :class:`pickle._Unpickler`) resolves no
+global at all: the handful of names that numpy arrays, dtypes and scalars
+and the protocol 0-2 encodings of bytes and sets need (under the
 ``numpy.core`` names numpy 1.x writes and the ``numpy._core`` names numpy 2
-writes); any other global is refused before anything in the file runs.
+writes, and ``_codecs.encode``, which protocols 0-2 use for ``bytes``) are
+mapped to olv2bench's own builders, which validate their arguments and
+build the objects themselves:
+
+* dtypes: only plain numeric, bool and (non-empty) string dtypes; the dtype
+  state in the file must be exactly the one numpy writes for that dtype
+  (no fields, subarrays, flags, object or void types);
+* arrays: from a validated shape, dtype and a buffer of exactly
+  ``size * itemsize`` bytes, copied into a fresh array (no strides from the
+  file, no zero-size items, no object arrays, nothing allocated before the
+  buffer is there); ``numpy.ndarray`` itself is not callable;
+* ``bytes``, ``bytearray``, ``set``, ``frozenset``, ``complex``: only from
+  data (never ``bytearray(10**9)``);
+* ``_codecs.encode``: only ``(str, "latin1")``, what pickle writes.
+
+Opcodes that only serve to build arbitrary objects (``BUILD`` on anything
+but an array or dtype being reconstructed, ``INST``, ``OBJ``, ``NEWOBJ``,
+extension codes, out-of-band buffers) are refused, and item opcodes accept
+only their own container type. The unpickler uses a dict memo (so a
+``LONG_BINPUT`` index cannot make it allocate) and reads every counted
+object from the file before allocating it.
+
+Every allocation is charged to a :class:`~olv2bench.io.limits.Budget`
+relative to the file's size, and the decoded tree is then measured with
+:func:`~olv2bench.io.limits.check_decoded` (expanded size through shared
+references, nesting depth, integer width) before anything else touches it.
 """
 
 from __future__ import annotations
 
-import builtins
-import functools
-import importlib
 import io
 import os
 import pickle
-from typing import Any, Callable, Dict, Tuple, Union
+import re
+import struct
+from typing import Any, Callable, Dict, Optional, Tuple, Union
 
 import numpy as np
 
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
+from .limits import Budget, check_decoded, read_regular_file
 
-__all__ = ["RestrictedUnpickler", "restricted_load", "load_ground_truth", "load_predictions"]
+__all__ = ["RestrictedUnpickler", "restricted_load", "restricted_loads", "load_ground_truth", "load_predictions"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
 
-def _numpy_attr(suffix: str, name: str) -> Callable[[], Any]:
-    """Resolve ``numpy._core.<suffix>.<name>`` (numpy 2) or ``numpy.core...`` (1.x)."""
-
-    def resolve() -> Any:
-        for base in ("numpy._core", "numpy.core"):
-            try:
-                module = importlib.import_module(f"{base}.{suffix}")
-                return getattr(module, name)
-            except (ImportError, AttributeError):
-                continue
-        raise pickle.UnpicklingError(f"numpy has no {suffix}.{name}")
-
-    return resolve
+class _Refused(pickle.UnpicklingError):
+    """A pickle that names or builds something the formats do not hold."""
 
 
-_ALLOWED: Dict[Tuple[str, str], Callable[[], Any]] = {}
-for _base in ("numpy.core", "numpy._core"):
-    _ALLOWED[(f"{_base}.multiarray", "_reconstruct")] = _numpy_attr("multiarray", "_reconstruct")
-    _ALLOWED[(f"{_base}.multiarray", "scalar")] = _numpy_attr("multiarray", "scalar")
-    _ALLOWED[(f"{_base}.numeric", "_frombuffer")] = _numpy_attr("numeric", "_frombuffer")
-_ALLOWED[("numpy", "ndarray")] = lambda: np.ndarray
-_ALLOWED[("numpy", "dtype")] = lambda: np.dtype
-for _name in ("set", "frozenset", "complex", "bytearray"):
-    _ALLOWED[("builtins", _name)] = functools.partial(getattr, builtins, _name)
+# --- dtypes ------------------------------------------------------------------
+
+_PLAIN_CODES = frozenset(
+    ["b1", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "f2", "f4", "f8", "c8", "c16"]
+)
+_STRING_CODE = re.compile(r"[US][1-9][0-9]{0,5}")
+_BYTE_ORDERS = ("<", ">", "|", "=")
 
 
-class RestrictedUnpickler(pickle.Unpickler):
-    """An unpickler that admits only builtins, numpy arrays, dtypes and scalars."""
+def _plain_dtype(code: Any) -> np.dtype:
+    if type(code) is bytes:
+        code = code.decode("latin-1")
+    if type(code) is str and (code in _PLAIN_CODES or _STRING_CODE.fullmatch(code)):
+        return np.dtype(code)
+    text = repr(code)[:40]
+    raise _Refused(f"refused dtype {text}: only plain numeric, bool and string arrays are allowed")
+
+
+class _DtypeStub:
+    """A dtype being reconstructed: ``numpy.dtype(code, align, copy)``, then its state."""
+
+    __slots__ = ("dtype", "built")
+
+    def __init__(self, dtype: np.dtype) -> None:
+        self.dtype = dtype
+        self.built = False
+
+    def build(self, state: Any) -> None:
+        if self.built:
+            raise _Refused("a dtype is given its state twice")
+        if type(state) is not tuple or len(state) != 8 or state[0] != 3 or state[1] not in _BYTE_ORDERS:
+            raise _Refused(f"refused dtype state of {self.dtype}: not the state numpy writes for it")
+        dt = self.dtype
+        order = state[1]
+        if order == "=":
+            order = "<" if np.little_endian else ">"
+        if order in "<>" and dt.byteorder != "|":
+            dt = dt.newbyteorder(order)
+        expected = dt.__reduce__()[2]
+        if not (expected[1] == order or (order == "|" and expected[1] == "|")) or not all(
+            type(a) is type(b) and a == b for a, b in zip(state[2:], expected[2:])
+        ):
+            raise _Refused(f"refused dtype state of {self.dtype}: fields, subarrays or flags are not allowed")
+        self.dtype = dt
+        self.built = True
+
+
+def _dtype(code: Any = None, align: Any = False, copy: Any = True) -> _DtypeStub:
+    if align not in (False, True) or copy not in (False, True):  # 0 and 1 compare equal
+        raise _Refused("refused dtype arguments")
+    return _DtypeStub(_plain_dtype(code))
+
+
+def _as_dtype(obj: Any) -> np.dtype:
+    if type(obj) is _DtypeStub:
+        return obj.dtype
+    raise _Refused(f"expected a dtype, got {type(obj).__name__}")
+
+
+# --- arrays and scalars ------------------------------------------------------
+
+class _NdarrayMarker:
+    """Stands for ``numpy.ndarray`` as the first argument of ``_reconstruct``; not callable."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return "numpy.ndarray"
+
+
+_NDARRAY = _NdarrayMarker()
+_MAX_DIMS = 32
+
+
+def _shape(shape: Any, limit: int) -> Tuple[int, ...]:
+    if type(shape) is list:
+        shape = tuple(shape)
+    if type(shape) is not tuple or len(shape) > _MAX_DIMS:
+        raise _Refused("refused array shape: expected a tuple of at most 32 sizes")
+    out = []
+    for n in shape:
+        if type(n) is not int and not isinstance(n, np.integer):
+            raise _Refused("refused array shape: sizes must be integers")
+        n = int(n)
+        if not 0 <= n <= limit:
+            raise _Refused(f"refused array shape: size {n} out of range")
+        out.append(n)
+    return tuple(out)
+
+
+def _count(shape: Tuple[int, ...]) -> int:
+    total = 1
+    for n in shape:
+        total *= n
+    return total
+
+
+class _ArrayStub:
+    """An array being reconstructed: ``_reconstruct(ndarray, ...)``, then its state."""
+
+    __slots__ = ("array", "budget")
+
+    def __init__(self, budget: Budget) -> None:
+        self.array: Optional[np.ndarray] = None
+        self.budget = budget
+
+    def build(self, state: Any) -> None:
+        if self.array is not None:
+            raise _Refused("an array is given its state twice")
+        if type(state) is not tuple or len(state) not in (4, 5):
+            raise _Refused("refused array state: not the state numpy writes")
+        if len(state) == 5:
+            if state[0] != 1:
+                raise _Refused("refused array state: unknown version")
+            state = state[1:]
+        shape, dtype, fortran, raw = state
+        if fortran not in (False, True):
+            raise _Refused("refused array state: bad memory order")
+        self.array = _make_array(raw, _as_dtype(dtype), shape, bool(fortran), self.budget)
+
+
+def _buffer(raw: Any) -> Union[bytes, bytearray]:
+    if type(raw) is bytes or type(raw) is bytearray:
+        return raw
+    raise _Refused(f"refused array data of type {type(raw).__name__}: expected bytes (object arrays are not allowed)")
+
+
+def _make_array(raw: Any, dt: np.dtype, shape: Any, fortran: bool, budget: Budget) -> np.ndarray:
+    """A fresh array of ``shape`` and ``dt`` holding exactly the bytes ``raw``."""
+    buf = _buffer(raw)
+    shp = _shape(shape, len(buf) + 1 if len(buf) else budget.limit)
+    count = _count(shp)
+    nbytes = count * dt.itemsize
+    if nbytes != len(buf):
+        raise _Refused(f"refused array: shape {shp} of {dt} needs {nbytes} bytes, the file gives {len(buf)}")
+    budget.charge(nbytes, "array data")
+    if dt.kind == "b":
+        flat = np.frombuffer(buf, dtype=np.uint8, count=count) != 0
+    else:
+        flat = np.frombuffer(buf, dtype=dt, count=count)
+        if dt.kind == "U" and count:
+            codes = flat.view(dt.byteorder.replace("|", "=") + "u4" if dt.byteorder != "=" else "=u4")
+            if int(codes.max()) > 0x10FFFF:
+                raise _Refused("refused string array: not valid unicode")
+        flat = flat.copy()
+    return flat.reshape(shp, order="F" if fortran else "C")
+
+
+def _reconstruct(cls: Any = None, shape: Any = None, typecode: Any = None) -> _ArrayStub:
+    raise AssertionError("replaced per unpickler")  # pragma: no cover
+
+
+def _check_reconstruct_args(cls: Any) -> None:
+    if cls is not _NDARRAY:
+        raise _Refused("refused to reconstruct anything but a plain numpy.ndarray")
+
+
+def _scalar_value(dtype: Any, raw: Any = None) -> Any:
+    dt = _as_dtype(dtype)
+    buf = _buffer(raw)
+    if len(buf) != dt.itemsize:
+        raise _Refused(f"refused numpy scalar: {dt} needs {dt.itemsize} bytes, the file gives {len(buf)}")
+    if dt.kind == "b":
+        return np.bool_(buf != b"\x00")
+    arr = np.frombuffer(buf, dtype=dt, count=1)
+    if dt.kind == "U" and int(arr.view(dt.byteorder.replace("|", "=") + "u4" if dt.byteorder != "=" else "=u4").max()) > 0x10FFFF:
+        raise _Refused("refused string scalar: not valid unicode")
+    return arr[0]
+
+
+# --- builtins that protocols 0-2 reach through REDUCE ------------------------
+
+def _bytes_of(*args: Any) -> bytes:
+    if not args:
+        return b""
+    if len(args) == 1 and type(args[0]) in (bytes, bytearray):
+        return bytes(args[0])
+    raise _Refused("refused bytes(): only from bytes")
+
+
+def _bytearray_of(*args: Any) -> bytearray:
+    if not args:
+        return bytearray()
+    if len(args) == 1 and type(args[0]) in (bytes, bytearray):
+        return bytearray(args[0])
+    raise _Refused("refused bytearray(): only from bytes")
+
+
+def _items_of(args: Tuple[Any, ...], what: str) -> Any:
+    if not args:
+        return ()
+    if len(args) == 1 and type(args[0]) in (list, tuple):
+        return args[0]
+    raise _Refused(f"refused {what}(): only from a list")
+
+
+def _complex_of(real: Any = 0.0, imag: Any = 0.0) -> complex:
+    if type(real) in (int, float) and type(imag) in (int, float):
+        return complex(real, imag)
+    raise _Refused("refused complex(): only from two numbers")
+
+
+def _encode(obj: Any = None, encoding: Any = "utf-8", errors: Any = "strict") -> bytes:
+    if type(obj) is str and encoding in ("latin1", "latin-1") and errors == "strict":
+        return obj.encode("latin-1")
+    raise _Refused("refused _codecs.encode: only (str, 'latin1'), as pickle writes bytes")
+
+
+_CORE = ("numpy.core", "numpy._core")
+_STOP: Any = pickle._Stop  # type: ignore[attr-defined]
+
+
+#: The pure-Python unpickler (its memo is a dict, and every opcode can be replaced).
+_PyUnpickler: Any = pickle._Unpickler
+
+
+class RestrictedUnpickler(_PyUnpickler):
+    """An unpickler that rebuilds dicts, lists, numbers, strings and plain numpy arrays, and nothing else.
+
+    Parameters
+    ----------
+    file : binary file
+        The pickle stream.
+    budget : Budget, optional
+        Where allocations are charged; by default a budget for a file of the
+        stream's remaining length (or the floor when it is unknown).
+    """
+
+    dispatch: Dict[int, Callable[..., None]] = dict(_PyUnpickler.dispatch)
+
+    def __init__(self, file: Any, budget: Optional[Budget] = None) -> None:
+        super().__init__(file, fix_imports=False)
+        self._stream = file
+        if budget is None:
+            size = 0
+            if isinstance(file, io.BytesIO):
+                size = len(file.getbuffer()) - file.tell()
+            budget = Budget(size)
+        self.budget = budget
+        charge = budget.charge
+
+        def reconstruct(cls: Any = None, shape: Any = None, typecode: Any = None) -> _ArrayStub:
+            _check_reconstruct_args(cls)
+            return _ArrayStub(budget)
+
+        def frombuffer(buf: Any = None, dtype: Any = None, shape: Any = None, order: Any = "C") -> np.ndarray:
+            if order not in ("C", "F"):
+                raise _Refused("refused array: bad memory order")
+            return _make_array(buf, _as_dtype(dtype), shape, order == "F", budget)
+
+        def counted(make: Callable[..., Any], what: str) -> Callable[..., Any]:
+            def build(*args: Any) -> Any:
+                out = make(*args)
+                charge(8 * len(out) if what in ("set", "frozenset") else len(out), what)
+                return out
+
+            return build
+
+        globals_: Dict[Tuple[str, str], Any] = {("numpy", "ndarray"): _NDARRAY, ("numpy", "dtype"): _dtype}
+        for base in _CORE:
+            globals_[(base + ".multiarray", "_reconstruct")] = reconstruct
+            globals_[(base + ".multiarray", "scalar")] = _scalar_value
+            globals_[(base + ".numeric", "_frombuffer")] = frombuffer
+        for mod in ("builtins", "__builtin__"):
+            globals_[(mod, "bytes")] = counted(_bytes_of, "bytes")
+            globals_[(mod, "bytearray")] = counted(_bytearray_of, "bytes")
+            globals_[(mod, "set")] = counted(lambda *a: set(_items_of(a, "set")), "set")
+            globals_[(mod, "frozenset")] = counted(lambda *a: frozenset(_items_of(a, "frozenset")), "frozenset")
+            globals_[(mod, "complex")] = _complex_of
+        globals_[("_codecs", "encode")] = counted(_encode, "bytes")
+        self._globals = globals_
+        self._callables: Dict[int, Callable[..., Any]] = {id(v): v for v in globals_.values() if callable(v)}
+
+    def load(self) -> Any:
+        """Decode one pickle from the stream.
+
+        Reads straight from the stream (``FRAME`` opcodes only announce how
+        much follows, so they are skipped), which is about twice as fast as
+        the stdlib's pure-Python loop.
+        """
+        fh = self._stream
+        self.read = read = fh.read
+        self.readline = fh.readline
+        self.readinto = fh.readinto
+        self.metastack: list = []
+        self.stack: list = []
+        self.append = self.stack.append
+        self.proto = 0
+        dispatch = self.dispatch
+        try:
+            while True:
+                key = read(1)
+                if not key:
+                    raise EOFError
+                dispatch[key[0]](self)
+        except _STOP as stop:
+            return stop.value
+
+    def load_frame(self) -> None:
+        if len(self.read(8)) != 8:
+            raise EOFError
+
+    dispatch[pickle.FRAME[0]] = load_frame
 
     def find_class(self, module: str, name: str) -> Any:
-        resolve = _ALLOWED.get((module, name))
-        if resolve is None:
-            raise pickle.UnpicklingError(
-                f"refused to load {module}.{name}: the format holds only dicts, lists, numbers, "
-                "strings and numpy arrays"
+        found = self._globals.get((module, name))
+        if found is None:
+            raise _Refused(
+                f"refused to load {str(module)[:60]}.{str(name)[:60]}: the format holds only dicts, lists, "
+                "numbers, strings and numpy arrays"
             )
-        return resolve()
+        return found
+
+    def persistent_load(self, pid: Any) -> Any:
+        raise _Refused("refused a persistent id")
+
+    # -- opcodes that build objects -----------------------------------------
+
+    def load_reduce(self) -> None:
+        stack = self.stack
+        args = stack.pop()
+        func = self._callables.get(id(stack[-1]))
+        if func is None or func is not stack[-1]:
+            raise _Refused(f"refused to call a {type(stack[-1]).__name__}")
+        if type(args) is not tuple:
+            raise _Refused("refused call arguments that are not a tuple")
+        stack[-1] = func(*args)
+
+    dispatch[pickle.REDUCE[0]] = load_reduce
+
+    def load_build(self) -> None:
+        stack = self.stack
+        state = stack.pop()
+        inst = stack[-1]
+        if type(inst) is _ArrayStub or type(inst) is _DtypeStub:
+            inst.build(state)
+        else:
+            raise _Refused(f"refused to set the state of a {type(inst).__name__}")
+
+    dispatch[pickle.BUILD[0]] = load_build
+
+    def _refuse_opcode(self) -> None:
+        raise _Refused("refused an opcode that builds arbitrary objects (INST, OBJ, NEWOBJ, EXT, out-of-band buffers)")
+
+    for _op in (pickle.INST, pickle.OBJ, pickle.NEWOBJ, pickle.NEWOBJ_EX, pickle.EXT1, pickle.EXT2, pickle.EXT4,
+                pickle.NEXT_BUFFER, pickle.READONLY_BUFFER):
+        dispatch[_op[0]] = _refuse_opcode
+
+    # -- container opcodes accept only their own container -------------------
+
+    def load_setitem(self) -> None:
+        stack = self.stack
+        value = stack.pop()
+        key = stack.pop()
+        target = stack[-1]
+        if type(target) is not dict:
+            raise _Refused(f"refused to set an item of a {type(target).__name__}")
+        target[key] = value
+
+    dispatch[pickle.SETITEM[0]] = load_setitem
+
+    def load_setitems(self) -> None:
+        items = self.pop_mark()
+        target = self.stack[-1]
+        if type(target) is not dict:
+            raise _Refused(f"refused to set items of a {type(target).__name__}")
+        for i in range(0, len(items) - 1, 2):
+            target[items[i]] = items[i + 1]
+
+    dispatch[pickle.SETITEMS[0]] = load_setitems
+
+    def load_append(self) -> None:
+        stack = self.stack
+        value = stack.pop()
+        target = stack[-1]
+        if type(target) is not list:
+            raise _Refused(f"refused to append to a {type(target).__name__}")
+        target.append(value)
+
+    dispatch[pickle.APPEND[0]] = load_append
+
+    def load_appends(self) -> None:
+        items = self.pop_mark()
+        target = self.stack[-1]
+        if type(target) is not list:
+            raise _Refused(f"refused to append to a {type(target).__name__}")
+        target.extend(items)
+
+    dispatch[pickle.APPENDS[0]] = load_appends
+
+    def load_additems(self) -> None:
+        items = self.pop_mark()
+        target = self.stack[-1]
+        if type(target) is not set:
+            raise _Refused(f"refused to add items to a {type(target).__name__}")
+        target.update(items)
+
+    dispatch[pickle.ADDITEMS[0]] = load_additems
+
+    # -- counted data is read before it is allocated -------------------------
+
+    def load_bytearray8(self) -> None:
+        (n,) = struct.unpack("<Q", self.read(8))
+        data = self.read(n)
+        if len(data) != n:
+            raise EOFError("the file ends inside a bytearray")
+        self.append(bytearray(data))
+
+    dispatch[pickle.BYTEARRAY8[0]] = load_bytearray8
+
+    def _text_number(self, parse: Callable[[bytes], Any]) -> None:
+        data = self.readline()
+        if len(data) > 64:
+            raise _Refused("refused a text integer of more than 64 digits")
+        self.append(parse(data))
+
+    def load_int(self) -> None:
+        self._text_number(lambda d: False if d == b"00\n" else True if d == b"01\n" else int(d, 0))
+
+    dispatch[pickle.INT[0]] = load_int
+
+    def load_long(self) -> None:
+        self._text_number(lambda d: int(d[:-1].rstrip(b"L"), 0))
+
+    dispatch[pickle.LONG[0]] = load_long
+
+    del _op
+
+
+def _finish(obj: Any, budget: Budget) -> Any:
+    """Measure the decoded tree and put the reconstructed arrays and dtypes in place."""
+
+    def resolve(x: Any) -> Tuple[Any, int]:
+        if type(x) is _ArrayStub:
+            if x.array is None:
+                raise InputError("holds an array without its data")
+            return x.array, int(x.array.size) * max(8, x.array.dtype.itemsize)
+        if type(x) is _DtypeStub:
+            return x.dtype, 8
+        raise InputError(f"holds a {type(x).__name__}, which the format does not have")
+
+    return check_decoded(obj, budget, resolve=resolve)
+
+
+def restricted_loads(data: bytes, source: str = "<bytes>") -> Any:
+    """Decode pickle bytes with :class:`RestrictedUnpickler` and check the result.
+
+    Raises
+    ------
+    InputError
+        Empty, truncated, not a pickle, naming anything beyond what the
+        official formats need, or decoding to more than its budget allows.
+    """
+    if not data:
+        raise InputError("the file is empty", source=source)
+    budget = Budget(len(data))
+    try:
+        obj = RestrictedUnpickler(io.BytesIO(data), budget).load()
+        return _finish(obj, budget)
+    except InputError as err:
+        raise InputError(f"not a loadable pickle: {err.message}", source=source) from None
+    except _Refused as exc:
+        raise InputError(f"not a loadable pickle: {_short(exc)}", source=source) from None
+    except EOFError:
+        raise InputError("the file is truncated", source=source) from None
+    except MemoryError:
+        raise InputError("not a loadable pickle: out of memory while decoding it", source=source) from None
+    except RecursionError:
+        raise InputError("not a loadable pickle: nested too deeply", source=source) from None
+    except Exception as exc:  # any failure of a stranger's bytes is bad input
+        raise InputError(f"not a valid pickle ({type(exc).__name__}: {_short(exc)})", source=source) from None
+
+
+def _short(exc: BaseException) -> str:
+    text = str(exc)
+    return text if len(text) <= 160 else text[:157] + "..."
 
 
 def restricted_load(path: PathLike) -> Any:
     """Read a pickle file with :class:`RestrictedUnpickler`.
 
+    The file must be a regular file (a symbolic link to one is followed).
+
     Raises
     ------
     InputError
-        The file is missing, empty, truncated, not a pickle, or names
-        anything beyond what the official formats need.
+        The file is missing, not a regular file, empty, truncated, not a
+        pickle, names anything beyond what the official formats need, or
+        decodes to more than :func:`~olv2bench.io.limits.decoded_budget`
+        allows for its size.
     """
     source = os.fspath(path)
-    try:
-        with open(source, "rb") as fh:
-            data = fh.read()
-    except FileNotFoundError:
-        raise InputError("no such file", source=source) from None
-    except IsADirectoryError:
-        raise InputError("is a folder, expected a pickle file", source=source) from None
-    except OSError as exc:
-        raise InputError(f"cannot be read ({exc.strerror or exc})", source=source) from None
-    if not data:
-        raise InputError("the file is empty", source=source)
-    try:
-        obj = RestrictedUnpickler(io.BytesIO(data)).load()
-    except pickle.UnpicklingError as exc:
-        raise InputError(f"not a loadable pickle: {exc}", source=source) from None
-    except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError,
-            ImportError, OverflowError, MemoryError) as exc:
-        msg = "the file is truncated" if isinstance(exc, EOFError) else f"not a valid pickle ({type(exc).__name__}: {exc})"
-        raise InputError(msg, source=source) from None
-    return obj
+    return restricted_loads(read_regular_file(source, what="pickle file"), source)
 
 
 def load_ground_truth(path: PathLike) -> GroundTruth:
