@@ -46,7 +46,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
-from .limits import Budget, check_decoded, read_regular_file
+from .limits import MAX_NESTING, Budget, check_decoded, read_regular_file
 
 __all__ = ["RestrictedUnpickler", "restricted_load", "restricted_loads", "load_ground_truth", "load_predictions"]
 
@@ -227,6 +227,45 @@ def _scalar_value(dtype: Any, raw: Any = None) -> Any:
     return arr[0]
 
 
+# --- what gets hashed ----------------------------------------------------------
+
+#: Most elements a dict key or set element may expand to (a frame token has 3).
+_MAX_KEY_ELEMENTS = 4096
+
+
+def _check_hashable(key: Any) -> None:
+    """Refuse a dict key or set element that hashing could not survive.
+
+    CPython hashes nested tuples recursively in C, without a depth guard,
+    and without caching: a tuple nested a million deep crashes the process,
+    and one that shares its parts ("billion laughs") never finishes. Keys
+    are therefore bounded in depth and expanded size before anything hashes
+    them.
+    """
+    t = type(key)
+    if t is not tuple and t is not frozenset:
+        return
+    todo = [(key, 1)]
+    seen = 0
+    while todo:
+        obj, depth = todo.pop()
+        if depth > MAX_NESTING:
+            raise _Refused(f"refused a dict key or set element nested more than {MAX_NESTING} deep")
+        for item in obj:
+            seen += 1
+            if seen > _MAX_KEY_ELEMENTS:
+                raise _Refused(f"refused a dict key or set element of more than {_MAX_KEY_ELEMENTS} parts")
+            ti = type(item)
+            if ti is tuple or ti is frozenset:
+                todo.append((item, depth + 1))
+
+
+def _check_items(items: Any) -> Any:
+    for item in items:
+        _check_hashable(item)
+    return items
+
+
 # --- builtins that protocols 0-2 reach through REDUCE ------------------------
 
 def _bytes_of(*args: Any) -> bytes:
@@ -249,7 +288,7 @@ def _items_of(args: Tuple[Any, ...], what: str) -> Any:
     if not args:
         return ()
     if len(args) == 1 and type(args[0]) in (list, tuple):
-        return args[0]
+        return _check_items(args[0])
     raise _Refused(f"refused {what}(): only from a list")
 
 
@@ -414,6 +453,8 @@ class RestrictedUnpickler(_PyUnpickler):
         target = stack[-1]
         if type(target) is not dict:
             raise _Refused(f"refused to set an item of a {type(target).__name__}")
+        if type(key) is not str:
+            _check_hashable(key)
         target[key] = value
 
     dispatch[pickle.SETITEM[0]] = load_setitem
@@ -424,7 +465,10 @@ class RestrictedUnpickler(_PyUnpickler):
         if type(target) is not dict:
             raise _Refused(f"refused to set items of a {type(target).__name__}")
         for i in range(0, len(items) - 1, 2):
-            target[items[i]] = items[i + 1]
+            key = items[i]
+            if type(key) is not str:
+                _check_hashable(key)
+            target[key] = items[i + 1]
 
     dispatch[pickle.SETITEMS[0]] = load_setitems
 
@@ -452,9 +496,21 @@ class RestrictedUnpickler(_PyUnpickler):
         target = self.stack[-1]
         if type(target) is not set:
             raise _Refused(f"refused to add items to a {type(target).__name__}")
-        target.update(items)
+        target.update(_check_items(items))
 
     dispatch[pickle.ADDITEMS[0]] = load_additems
+
+    def load_frozenset(self) -> None:
+        self.append(frozenset(_check_items(self.pop_mark())))
+
+    dispatch[pickle.FROZENSET[0]] = load_frozenset
+
+    def load_dict(self) -> None:
+        items = self.pop_mark()
+        _check_items(items[0::2])
+        self.append({items[i]: items[i + 1] for i in range(0, len(items) - 1, 2)})
+
+    dispatch[pickle.DICT[0]] = load_dict
 
     # -- counted data is read before it is allocated -------------------------
 
