@@ -14,13 +14,9 @@ import warnings
 import numpy as np
 import pytest
 from conftest import METRICS, case_paths, examples, expected
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 from hostile import (
     FALSE,
-    NONE,
     PROTO3,
-    TRUE,
     assert_refused,
     call,
     dtype,
@@ -37,6 +33,8 @@ from hostile import (
     tup,
     ustr,
 )
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import olv2bench
 from olv2bench.errors import InputError
@@ -351,7 +349,7 @@ def test_fuzz_mutated_pickles(tmp_path_factory, mutations):
     assert results[0]["rc"] == 0, results[0]
     want = _numbers(results[0]["stdout"])
     assert any(res["rc"] == 2 for res in results[1:])
-    for (kind, which), res in zip(kinds[1:], results[1:]):
+    for (kind, _which), res in zip(kinds[1:], results[1:]):
         assert res["rc"] in (0, 2), (kind, res)
         if res["rc"] == 2:
             assert_refused(res)
