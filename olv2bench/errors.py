@@ -1,10 +1,40 @@
-"""The one error type that bad input raises."""
+"""The one error type that bad input raises, the one warning category, and safe quoting."""
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
-__all__ = ["InputError"]
+__all__ = ["InputError", "OLV2BenchWarning", "quote", "QUOTE_CHARS"]
+
+#: Most characters of user data that a message quotes.
+QUOTE_CHARS = 100
+
+
+class OLV2BenchWarning(UserWarning):
+    """A condition that changes how a number should be read."""
+
+
+def quote(value: Any, limit: int = QUOTE_CHARS) -> str:
+    """A short, safe rendering of user data for a message.
+
+    Never calls ``repr`` on containers or arrays (they may be huge or
+    deeply nested): strings and numbers are quoted up to ``limit``
+    characters, anything else is named by its type and size.
+    """
+    if isinstance(value, (str, bytes)):
+        text = repr(value[: limit + 1])
+    elif isinstance(value, bool) or value is None or isinstance(value, float):
+        text = repr(value)
+    elif isinstance(value, int):
+        text = repr(value) if -(10 ** 30) < value < 10 ** 30 else f"an integer of {value.bit_length()} bits"
+    elif hasattr(value, "shape") and hasattr(value, "dtype"):
+        shape = getattr(value, "shape", ())
+        text = repr(value.item()) if shape == () and hasattr(value, "item") else f"an array of shape {tuple(shape)}"
+    elif isinstance(value, (list, tuple, dict, set, frozenset)):
+        text = f"a {type(value).__name__} of {len(value)} items"
+    else:
+        text = f"a {type(value).__name__}"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class InputError(ValueError):
@@ -41,7 +71,7 @@ class InputError(ValueError):
         if self.source:
             where.append(str(self.source))
         if self.token is not None:
-            where.append("frame " + "/".join(str(t) for t in self.token))
+            where.append("frame " + "/".join(_part(t) for t in self.token))
         if self.field:
             where.append(self.field)
         return (": ".join(where) + ": " if where else "") + self.message
@@ -54,3 +84,8 @@ class InputError(ValueError):
             token=self.token if self.token is not None else token,
             field=self.field,
         )
+
+
+def _part(value: Any) -> str:
+    text = value if isinstance(value, str) else quote(value)
+    return text if len(text) <= QUOTE_CHARS else text[: QUOTE_CHARS - 3] + "..."

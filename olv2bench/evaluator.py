@@ -15,7 +15,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 from ._version import __version__
 from .config import EvalConfig, Protocol
-from .errors import InputError
+from .errors import InputError, OLV2BenchWarning
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
 from .metrics.aggregate import aggregate
@@ -26,10 +26,6 @@ from .result import Result
 __all__ = ["Evaluator", "evaluate", "evaluate_protocols", "result_from_evidence", "pair_frames", "OLV2BenchWarning"]
 
 log = logging.getLogger(__name__)
-
-
-class OLV2BenchWarning(UserWarning):
-    """A condition that changes how a number should be read."""
 
 
 def _config(protocol: Union[str, Protocol], tie_order: Union[str, TieOrder]) -> EvalConfig:

@@ -283,6 +283,8 @@ def _base_pickles():
 
 
 _MUTATIONS = ("truncate", "flip", "byte", "insert", "delete", "huge_len", "nest", "swap_type")
+#: Mutations that must not change a number.
+_HARMLESS = ("reprotocol", "extra_metadata")
 
 
 def _mutate(data: bytes, kind: str, pos: int, arg: int) -> bytes:
@@ -321,7 +323,7 @@ def _numbers(stdout: str):
 
 
 @settings(max_examples=examples(2), deadline=None, suppress_health_check=list(HealthCheck))
-@given(st.lists(st.tuples(st.sampled_from(_MUTATIONS), st.integers(0, 1 << 30), st.integers(0, 1 << 16),
+@given(st.lists(st.tuples(st.sampled_from(_MUTATIONS + _HARMLESS), st.integers(0, 1 << 30), st.integers(0, 1 << 16),
                           st.sampled_from([2, 4, 5])), min_size=12, max_size=12))
 def test_fuzz_mutated_pickles(tmp_path_factory, mutations):
     """Twelve mutations per example, all scored in one confined subprocess."""
@@ -339,9 +341,14 @@ def test_fuzz_mutated_pickles(tmp_path_factory, mutations):
     kinds.append(("none", None))
     for i, (kind, pos, arg, proto) in enumerate(mutations):
         which = i % 2  # mutate the predictions or the ground truth
-        src = base[proto] if which == 0 else pickle.dumps(gt, protocol=proto)
         path = tmp / f"m{i}.pkl"
-        path.write_bytes(_mutate(src, kind, pos, arg))
+        if kind in _HARMLESS:
+            which = 0
+            obj = dict(pred, **({"note": "x" * (arg % 100), "authors": ["a", "b"]} if kind == "extra_metadata" else {}))
+            path.write_bytes(pickle.dumps(obj, protocol=arg % 6))
+        else:
+            src = base[proto] if which == 0 else pickle.dumps(gt, protocol=proto)
+            path.write_bytes(_mutate(src, kind, pos, arg))
         args = [str(path), str(gt_path)] if which == 0 else [str(tmp / "pred4.pkl"), str(path)]
         jobs.append(["score", *args, "--protocol", "both", "--json"])
         kinds.append((kind, which))
@@ -351,6 +358,8 @@ def test_fuzz_mutated_pickles(tmp_path_factory, mutations):
     assert any(res["rc"] == 2 for res in results[1:])
     for (kind, _which), res in zip(kinds[1:], results[1:]):
         assert res["rc"] in (0, 2), (kind, res)
+        if kind == "truncate" or (kind in _HARMLESS and res["rc"] != 0):
+            assert res["rc"] == 2 and kind == "truncate", (kind, res)
         if res["rc"] == 2:
             assert_refused(res)
             continue
@@ -360,7 +369,7 @@ def test_fuzz_mutated_pickles(tmp_path_factory, mutations):
         for p in got:
             for k in METRICS:
                 assert 0.0 <= got[p][k] <= 1.0, (kind, got)
-        if kind in ("truncate", "huge_len"):
+        if kind in _HARMLESS:
             assert got == want, (kind, got, want)
         assert res["rss_growth_kb"] < 400_000
 

@@ -2,6 +2,7 @@
 
 from .dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frame import Frame, Token, as_token, gt_frame, pred_frame
+from .rules import RangeCounts, count_out_of_range, warn_out_of_range
 
-__all__ = ["Frame", "GroundTruth", "Predictions", "Token", "as_token", "ground_truth_from_dict", "gt_frame",
-           "pred_frame", "predictions_from_dict"]
+__all__ = ["Frame", "GroundTruth", "Predictions", "RangeCounts", "Token", "as_token", "count_out_of_range",
+           "ground_truth_from_dict", "gt_frame", "pred_frame", "predictions_from_dict", "warn_out_of_range"]

@@ -7,6 +7,7 @@ from typing import Any, Callable, Dict, Mapping
 
 from ..errors import InputError
 from .frame import Frame, Token, as_token, gt_frame, pred_frame
+from .rules import warn_out_of_range
 
 __all__ = ["GroundTruth", "Predictions", "ground_truth_from_dict", "predictions_from_dict"]
 
@@ -67,7 +68,9 @@ def ground_truth_from_dict(data: Any, source: str = "<ground truth>") -> GroundT
     if "results" in data:
         raise InputError("this is a submission (it has 'results'), not a ground-truth collection; pass it as PRED",
                          source=source)
-    return GroundTruth(frames=_frames(data, "annotation", gt_frame, source), source=source)
+    frames = _frames(data, "annotation", gt_frame, source)
+    warn_out_of_range(frames.values(), "ground truth", source)
+    return GroundTruth(frames=frames, source=source)
 
 
 def predictions_from_dict(data: Any, source: str = "<predictions>") -> Predictions:
@@ -82,4 +85,6 @@ def predictions_from_dict(data: Any, source: str = "<predictions>") -> Predictio
     if not isinstance(results, Mapping):
         raise InputError(f"expected a dict of frames, got {type(results).__name__}", source=source, field="results")
     metadata = {k: v for k, v in data.items() if k != "results"}
-    return Predictions(frames=_frames(results, "predictions", pred_frame, source), metadata=metadata, source=source)
+    frames = _frames(results, "predictions", pred_frame, source)
+    warn_out_of_range(frames.values(), "predictions", source)
+    return Predictions(frames=frames, metadata=metadata, source=source)

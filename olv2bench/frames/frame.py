@@ -11,12 +11,12 @@ tensors included); torch is never imported.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ..config import NUM_ATTRIBUTES
-from ..errors import InputError
+from ..errors import InputError, quote
 
 __all__ = ["Token", "Frame", "Edges", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
 
@@ -135,10 +135,12 @@ class Frame:
 
 def as_token(token: Any, *, source: Optional[str] = None) -> Token:
     """Normalise a frame token to a tuple of three strings."""
-    if isinstance(token, (tuple, list)) and len(token) == 3:
+    if isinstance(token, (tuple, list)) and len(token) == 3 and all(
+        isinstance(t, (str, int, np.integer, np.str_)) for t in token
+    ):
         return tuple(str(t) for t in token)  # type: ignore[return-value]
     raise InputError(
-        f"a frame token must be (split, segment_id, timestamp), got {token!r}", source=source
+        f"a frame token must be (split, segment_id, timestamp), got {quote(token)}", source=source
     )
 
 
@@ -146,7 +148,7 @@ def _array(value: Any, field: str, *, numeric: bool = True) -> np.ndarray:
     try:
         arr = np.asarray(value)
     except Exception as exc:  # array-likes may raise anything
-        raise InputError(f"cannot be read as an array ({exc})", field=field) from None
+        raise InputError(f"cannot be read as an array ({quote(str(exc))})", field=field) from None
     if numeric and arr.dtype.kind not in "fiub":
         raise InputError(f"expected numbers, got an array of dtype {arr.dtype}", field=field)
     return arr
@@ -180,7 +182,7 @@ def _instance(item: Any, field: str, keys: Sequence[str]) -> Mapping[str, Any]:
         raise InputError(f"expected a dict, got {type(item).__name__}", field=field)
     for k in keys:
         if k not in item:
-            raise InputError(f"missing key {k!r}", field=field)
+            raise InputError(f"missing key {quote(k)}", field=field)
     return item
 
 
@@ -216,7 +218,7 @@ def _attribute(value: Any, field: str) -> int:
         raise InputError(f"expected one integer, got shape {arr.shape}", field=field)
     a = arr.reshape(())
     if not np.isfinite(float(a)) or float(a) != int(a) or not 0 <= int(a) < NUM_ATTRIBUTES:
-        raise InputError(f"expected an integer 0..{NUM_ATTRIBUTES - 1}, got {a!r}", field=field)
+        raise InputError(f"expected an integer 0..{NUM_ATTRIBUTES - 1}, got {quote(a)}", field=field)
     return int(a)
 
 
@@ -289,13 +291,13 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
                 te_conf.append(_scalar(inst["confidence"], field + ".confidence"))
 
         if predictions:
-            seen = {}
+            seen: Dict[Any, str] = {}
             for kind, ids in (("lane_centerline", lane_ids), ("traffic_element", te_ids)):
                 for i, ident in enumerate(ids):
                     key = _hashable(ident)
                     if key in seen:
                         raise InputError(
-                            f"id {ident!r} is used twice in this frame (also at {seen[key]})",
+                            f"id {quote(ident)} is used twice in this frame (also at {seen[key]})",
                             field=f"{kind}[{i}].id",
                         )
                     seen[key] = f"{kind}[{i}]"

@@ -247,6 +247,7 @@ def check_decoded(
     if not isinstance(root, _CONTAINERS):
         return leaf(root)[0]
 
+    skipping = bool(skip_keys)
     # A frame: [container, children, next index, size, depth, changes]
     stack: List[list] = []
 
@@ -277,10 +278,25 @@ def check_decoded(
         descended = False
         while i < n:
             k = kids[i]
-            if is_dict and i % 2 == 1 and type(kids[i - 1]) is str and kids[i - 1] in skip_keys:
+            t = type(k)
+            if t is str:
+                size += len(k)
                 i += 1
                 continue
-            if isinstance(k, _CONTAINERS):
+            if t is int:
+                if not -_INT_LIMIT < k < _INT_LIMIT:
+                    _int_size(k)
+                size += 8
+                i += 1
+                continue
+            if t is float or t is bool or k is None:
+                size += 8
+                i += 1
+                continue
+            if skipping and is_dict and i % 2 == 1 and type(kids[i - 1]) is str and kids[i - 1] in skip_keys:
+                i += 1
+                continue
+            if t is list or t is dict or t is tuple or t is set or t is frozenset:
                 m = memo.get(id(k))
                 if m is None:
                     f[2], f[3], f[4] = i, size, depth
@@ -302,6 +318,8 @@ def check_decoded(
                     f[5] = []
                 f[5].append((i, new))
             i += 1
+        if size > limit:
+            raise InputError(budget.exceeded("data"))
         if descended:
             continue
         stack.pop()

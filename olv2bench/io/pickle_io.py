@@ -40,7 +40,7 @@ import os
 import pickle
 import re
 import struct
-from typing import Any, Callable, Dict, Optional, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -306,6 +306,7 @@ def _encode(obj: Any = None, encoding: Any = "utf-8", errors: Any = "strict") ->
 
 _CORE = ("numpy.core", "numpy._core")
 _STOP: Any = pickle._Stop  # type: ignore[attr-defined]
+_U32 = struct.Struct("<I").unpack
 
 
 #: The pure-Python unpickler (its memo is a dict, and every opcode can be replaced).
@@ -380,17 +381,56 @@ class RestrictedUnpickler(_PyUnpickler):
         self.read = read = fh.read
         self.readline = fh.readline
         self.readinto = fh.readinto
-        self.metastack: list = []
-        self.stack: list = []
-        self.append = self.stack.append
+        self.metastack: List[Any] = []
+        self.stack: List[Any] = []
+        stack = self.stack
+        self.append = append = stack.append
         self.proto = 0
         dispatch = self.dispatch
+        memo = self.memo
+        metastack = self.metastack
+        # The most frequent opcodes of array-heavy pickles run inline; the
+        # rest go through the (restricted) dispatch table.
+        memoize, binget, binint1, mark, tuple2, short_binbytes = 0x94, 0x68, 0x4B, 0x28, 0x86, 0x43
+        newfalse, tuple1, tuple3, empty_dict, long_binget = 0x89, 0x85, 0x87, 0x7D, 0x6A
         try:
             while True:
                 key = read(1)
                 if not key:
                     raise EOFError
-                dispatch[key[0]](self)
+                op = key[0]
+                if op == memoize:
+                    memo[len(memo)] = stack[-1]
+                elif op == binget:
+                    append(memo[read(1)[0]])
+                elif op == binint1:
+                    append(read(1)[0])
+                elif op == mark:
+                    metastack.append(stack)
+                    self.stack = stack = []
+                    self.append = append = stack.append
+                elif op == tuple2:
+                    stack[-2:] = [(stack[-2], stack[-1])]
+                elif op == short_binbytes:
+                    n = read(1)[0]
+                    data = read(n)
+                    if len(data) != n:
+                        raise EOFError
+                    append(data)
+                elif op == newfalse:
+                    append(False)
+                elif op == tuple1:
+                    stack[-1] = (stack[-1],)
+                elif op == tuple3:
+                    stack[-3:] = [(stack[-3], stack[-2], stack[-1])]
+                elif op == empty_dict:
+                    append({})
+                elif op == long_binget:
+                    append(memo[_U32(read(4))[0]])
+                else:
+                    dispatch[op](self)
+                    stack = self.stack
+                    append = self.append
         except _STOP as stop:
             return stop.value
 

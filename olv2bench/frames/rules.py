@@ -1,0 +1,132 @@
+"""Value rules that every reader applies to validated frames.
+
+The structural rules (required keys, shapes, finiteness, binary GT topology,
+attribute codes) are enforced when a frame is built (:mod:`.frame`), and
+every reader builds its frames there or applies the same checks. This
+module holds the rules for values that the official kit *accepts* but that
+lie outside the documented ranges:
+
+* confidences of lanes and traffic elements outside [0, 1];
+* traffic-element boxes whose second corner is not below-right of the first
+  (``x2 < x1`` or ``y2 < y1``, "inverted");
+* predicted topology values outside [0, 1].
+
+They are scored exactly as the kit scores them (nothing is clipped or
+reordered), and :func:`warn_out_of_range` warns once per collection of
+frames, with the counts.
+
+Readers call, once per loaded collection::
+
+    warn_out_of_range(frames.values(), what="predictions", source=path)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import Iterable, Optional
+
+import numpy as np
+
+from ..errors import OLV2BenchWarning
+from .frame import Edges, Frame
+
+__all__ = ["RangeCounts", "count_out_of_range", "warn_out_of_range"]
+
+
+@dataclasses.dataclass(frozen=True)
+class RangeCounts:
+    """How many values of a set of frames lie outside the documented ranges.
+
+    Attributes
+    ----------
+    lane_confidence, te_confidence : int
+        Confidences outside [0, 1].
+    inverted_boxes : int
+        Traffic-element boxes with ``x2 < x1`` or ``y2 < y1``.
+    topology : int
+        Topology entries outside [0, 1] (predictions only; ground truth must
+        be 0 or 1 and is refused otherwise).
+    frames : int
+        Frames with at least one of the above.
+    """
+
+    lane_confidence: int = 0
+    te_confidence: int = 0
+    inverted_boxes: int = 0
+    topology: int = 0
+    frames: int = 0
+
+    def __add__(self, other: "RangeCounts") -> "RangeCounts":
+        return RangeCounts(*(a + b for a, b in zip(dataclasses.astuple(self), dataclasses.astuple(other))))
+
+    @property
+    def total(self) -> int:
+        return self.lane_confidence + self.te_confidence + self.inverted_boxes + self.topology
+
+    def describe(self) -> str:
+        parts = []
+        if self.lane_confidence:
+            parts.append(f"{self.lane_confidence} lane confidence(s) outside [0, 1]")
+        if self.te_confidence:
+            parts.append(f"{self.te_confidence} traffic-element confidence(s) outside [0, 1]")
+        if self.inverted_boxes:
+            parts.append(f"{self.inverted_boxes} inverted traffic-element box(es) (x2 < x1 or y2 < y1)")
+        if self.topology:
+            parts.append(f"{self.topology} topology value(s) outside [0, 1]")
+        return ", ".join(parts)
+
+
+def _outside_unit(values: Optional[np.ndarray]) -> int:
+    if values is None or np.size(values) == 0:
+        return 0
+    v = np.asarray(values)
+    return int(np.count_nonzero((v < 0.0) | (v > 1.0)))
+
+
+def _topology_values(mat: object) -> np.ndarray:
+    return mat.values if isinstance(mat, Edges) else np.asarray(mat)
+
+
+def count_out_of_range(frame: Frame) -> RangeCounts:
+    """The out-of-range values of one frame (see the module docstring)."""
+    boxes = frame.te_boxes
+    inverted = int(np.count_nonzero((boxes[:, 1, 0] < boxes[:, 0, 0]) | (boxes[:, 1, 1] < boxes[:, 0, 1]))) if len(
+        boxes) else 0
+    predictions = frame.lane_conf is not None
+    lane_c = _outside_unit(frame.lane_conf) if predictions else 0
+    te_c = _outside_unit(frame.te_conf) if predictions else 0
+    topo = (_outside_unit(_topology_values(frame.lclc)) + _outside_unit(_topology_values(frame.lcte))) if predictions else 0
+    any_ = 1 if (inverted or lane_c or te_c or topo) else 0
+    return RangeCounts(lane_c, te_c, inverted, topo, any_)
+
+
+def warn_out_of_range(frames: Iterable[Frame], what: str, source: Optional[str] = None) -> RangeCounts:
+    """Count out-of-range values over ``frames`` and warn once if there are any.
+
+    Parameters
+    ----------
+    frames : iterable of Frame
+    what : str
+        "predictions" or "ground truth", for the message.
+    source : str, optional
+        The file, for the message.
+
+    Returns
+    -------
+    RangeCounts
+        The totals (all zero when nothing is out of range).
+    """
+    total = RangeCounts()
+    for fr in frames:
+        c = count_out_of_range(fr)
+        if c.frames:
+            total = total + c
+    if total.total:
+        where = f"{source}: " if source else ""
+        warnings.warn(
+            f"{where}{what}: {total.describe()} in {total.frames} frame(s); scored as the official kit scores them",
+            OLV2BenchWarning,
+            stacklevel=3,
+        )
+    return total
