@@ -6,23 +6,47 @@ The path may be the root (then ``split`` picks the split when it holds
 several), a split folder, or one segment folder. As the official
 preprocessing does, lane points are subsampled ``points[::N]`` with N = 20 for
 val and test (201 -> 11 points) and 1 for train, stored as float32; traffic
-element corners as float32; topology as int8. Frames are ordered by segment
-and timestamp, the order of the official collection pickles.
+element corners as float32. Frames are ordered by segment and timestamp, the
+order of the official collection pickles.
+
+Every frame file goes through the same frame rules as a pickle's frames
+(:func:`~olv2bench.frames.frame.gt_frame`): a frame without
+``traffic_element`` or ``topology_lcte`` is the same error as in a pickle,
+not an empty list. Topology is checked as given (0 or 1) before any cast,
+so a value such as 257 is refused instead of wrapping around in int8 as it
+does in the official preprocessing under numpy < 1.24.
+
+Files are read defensively (see :mod:`olv2bench.io.limits`):
+
+* only regular files, at most :data:`~olv2bench.io.limits.JSON_MAX_FILE_BYTES`
+  each; FIFOs, devices and sockets are refused without being opened for
+  blocking reads. Symbolic links are followed (datasets kept in git-annex,
+  DVC or on another disk are links), but their target must be a regular
+  file, so a link to ``/dev/zero`` is refused;
+* UTF-8 only (as JSON requires); ``NaN``, ``Infinity`` and ``-Infinity``
+  are not JSON and are refused; numbers too large for a float (``1e400``)
+  become infinite and are refused where a finite value is required;
+* what a frame keeps (ids, categories) nests at most
+  :data:`~olv2bench.io.limits.MAX_NESTING` deep; nesting too deep for the
+  parser is refused rather than crashing it.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from typing import Dict, List, Optional, Tuple
+import sys
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
 from ..errors import InputError
 from ..frames.dataset import GroundTruth
 from ..frames.frame import Frame, Token, gt_frame
+from ..frames.rules import warn_out_of_range
+from .limits import JSON_MAX_FILE_BYTES, Budget, check_decoded, read_regular_file
 
-__all__ = ["load_json_tree", "write_json_tree", "default_point_interval", "find_frame_files"]
+__all__ = ["load_json_tree", "write_json_tree", "default_point_interval", "find_frame_files", "read_frame_file"]
 
 
 def default_point_interval(split: str) -> int:
@@ -81,24 +105,83 @@ def find_frame_files(root: str, split: Optional[str] = None) -> List[Tuple[Token
     return files
 
 
-def _convert(annotation: dict, interval: int, path: str) -> dict:
-    """The official collection's conversions, without touching the parsed JSON."""
+#: Values handed to numpy (which bounds their nesting itself) rather than walked.
+_ARRAY_KEYS = frozenset(["points", "topology_lclc", "topology_lcte"])
+
+
+def _convert(annotation: Any, interval: int, path: str) -> dict:
+    """The official collection's conversions, without touching the parsed JSON.
+
+    Only keys that are present are converted; a missing key is left missing
+    for the frame rules to report.
+    """
     if not isinstance(annotation, dict):
         raise InputError("'annotation' is not an object", source=path)
     out = dict(annotation)
     try:
-        out["lane_centerline"] = [
-            dict(lane, points=np.array(lane["points"][::interval], dtype=np.float32))
-            for lane in annotation.get("lane_centerline", [])
-        ]
-        out["traffic_element"] = [
-            dict(te, points=np.array(te["points"], dtype=np.float32)) for te in annotation.get("traffic_element", [])
-        ]
-        out["topology_lclc"] = np.array(annotation.get("topology_lclc", []), dtype=np.int8)
-        out["topology_lcte"] = np.array(annotation.get("topology_lcte", []), dtype=np.int8)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"malformed annotation ({type(exc).__name__}: {exc})", source=path) from None
+        with np.errstate(over="ignore", invalid="ignore"):
+            if isinstance(annotation.get("lane_centerline"), list):
+                out["lane_centerline"] = [
+                    dict(lane, points=np.array(lane["points"][::interval], dtype=np.float32))
+                    if isinstance(lane, dict) and isinstance(lane.get("points"), list) else lane
+                    for lane in annotation["lane_centerline"]
+                ]
+            if isinstance(annotation.get("traffic_element"), list):
+                out["traffic_element"] = [
+                    dict(te, points=np.array(te["points"], dtype=np.float32))
+                    if isinstance(te, dict) and isinstance(te.get("points"), list) else te
+                    for te in annotation["traffic_element"]
+                ]
+            for key in ("topology_lclc", "topology_lcte"):
+                if isinstance(annotation.get(key), list):
+                    # As given: the frame rules check 0/1 before any cast.
+                    out[key] = np.asarray(annotation[key])
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
+        raise InputError(f"malformed annotation ({type(exc).__name__}: {str(exc)[:100]})", source=path) from None
     return out
+
+
+def _not_json(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _bounded_int(text: str) -> int:
+    if len(text) > 64:
+        raise ValueError("an integer of more than 64 digits")
+    return int(text)
+
+
+#: Pythons without a limit on int() of long strings parse them in quadratic time.
+_INT_HOOK = None if hasattr(sys, "get_int_max_str_digits") else _bounded_int
+
+
+def read_frame_file(path: str) -> Any:
+    """Parse one JSON frame file under the limits of the module docstring.
+
+    Raises
+    ------
+    InputError
+        Not a regular file, too large, not UTF-8, not JSON, holds NaN or
+        Infinity, or nests too deeply.
+    """
+    raw = read_regular_file(path, JSON_MAX_FILE_BYTES, what="JSON frame file")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"is not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start})",
+                         source=path) from None
+    try:
+        data = json.loads(text, parse_constant=_not_json, parse_int=_INT_HOOK)
+    except RecursionError:
+        raise InputError("not valid JSON (nested too deeply)", source=path) from None
+    except ValueError as exc:
+        raise InputError(f"not valid JSON ({str(exc)[:100]})", source=path) from None
+    if isinstance(data, dict) and "annotation" in data:
+        try:
+            check_decoded(data["annotation"], Budget(len(raw)), skip_keys=_ARRAY_KEYS)
+        except InputError as err:
+            raise InputError(err.message, source=path, field="annotation") from None
+    return data
 
 
 def load_json_tree(path, split: Optional[str] = None, point_interval: Optional[int] = None) -> GroundTruth:
@@ -120,13 +203,7 @@ def load_json_tree(path, split: Optional[str] = None, point_interval: Optional[i
         raise InputError(f"--point-interval must be a positive integer, got {point_interval}")
     frames: Dict[Token, Frame] = {}
     for token, file in find_frame_files(source, split):
-        try:
-            with open(file, "rb") as fh:
-                data = json.load(fh)
-        except ValueError as exc:
-            raise InputError(f"not valid JSON ({exc})", source=file) from None
-        except OSError as exc:
-            raise InputError(f"cannot be read ({exc.strerror})", source=file) from None
+        data = read_frame_file(file)
         if not isinstance(data, dict) or "annotation" not in data:
             raise InputError("this frame has no 'annotation'", source=file, token=token)
         interval = point_interval or default_point_interval(token[0])
@@ -134,6 +211,7 @@ def load_json_tree(path, split: Optional[str] = None, point_interval: Optional[i
             frames[token] = gt_frame(token, _convert(data["annotation"], interval, file))
         except InputError as err:
             raise err.located(source=file, token=token) from None
+    warn_out_of_range(frames.values(), "ground truth", source)
     return GroundTruth(frames=frames, source=source)
 
 
