@@ -189,7 +189,7 @@ def test_missing_keys_are_the_same_error_as_in_a_pickle(tree, tmp_path, key):
 
 # --- values the kit accepts outside the documented ranges --------------------------------------
 
-def test_out_of_range_values_are_scored_and_warned_once(case):
+def test_out_of_range_values_are_scored_and_warned_once(case, tmp_path):
     gt, pred = case
     import copy
 
@@ -209,6 +209,17 @@ def test_out_of_range_values_are_scored_and_warned_once(case):
     text = str(mine[0].message)
     for part in ("2 lane confidence", "1 traffic-element confidence", "1 inverted", "9 topology", "2 frame"):
         assert part in text, text
+    from olv2bench.io.parquet_io import read_predictions, write_predictions
+
+    path = os.path.join(str(tmp_path), "odd.parquet")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        write_predictions(odd, path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        read_predictions(path)
+    assert [str(w.message).split(": ", 1)[1] for w in caught if issubclass(w.category, olv2bench.OLV2BenchWarning)] == [
+        text.split(": ", 1)[1]]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = olv2bench.evaluate(gt, p)

@@ -20,6 +20,7 @@ import numpy as np
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions
 from ..frames.frame import RANK_DTYPE, Edges, Frame, Token, as_token, narrowest_rank, pred_frame
+from ..frames.rules import warn_out_of_range
 from ..result import to_jsonable
 
 __all__ = [
@@ -666,11 +667,15 @@ def read_predictions(path) -> Predictions:
         metadata = json.loads(meta.get(_META_SUBMISSION, b"{}").decode() or "{}")
     except ValueError:
         raise InputError("its submission metadata is not valid JSON", source=source) from None
-    return Predictions(frames=_tokens_unique(frames, source), metadata=metadata, source=source)
+    unique = _tokens_unique(frames, source)
+    warn_out_of_range(unique.values(), "predictions", source)
+    return Predictions(frames=unique, metadata=metadata, source=source)
 
 
 def read_ground_truth(path) -> GroundTruth:
     """Read an olv2bench Parquet ground-truth file."""
     source = os.fspath(path)
     frames, _ = _read_frames(source, "ground_truth")
-    return GroundTruth(frames=_tokens_unique(frames, source), source=source)
+    unique = _tokens_unique(frames, source)
+    warn_out_of_range(unique.values(), "ground truth", source)
+    return GroundTruth(frames=unique, source=source)
