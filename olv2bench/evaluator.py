@@ -18,6 +18,7 @@ from .config import EvalConfig, Protocol
 from .errors import InputError, OLV2BenchWarning
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
+from .frames.rules import RangeCounts, count_out_of_range
 from .metrics.aggregate import aggregate
 from .metrics.evidence import FrameEvidence, frame_evidence
 from .metrics.kitsort import TieOrder
@@ -67,6 +68,7 @@ class Evaluator:
         self._protocols: Tuple[Protocol, ...] = (self.config.protocol,)
         self._evidence: List[FrameEvidence] = []
         self._tokens: Dict[Token, int] = {}
+        self._ranges = RangeCounts()
 
     def update(self, token: Any, gt: Union[Mapping[str, Any], Frame], pred: Union[Mapping[str, Any], Frame]) -> None:
         """Add one frame.
@@ -88,6 +90,12 @@ class Evaluator:
         g = gt if isinstance(gt, Frame) else gt_frame(tok, _unwrap(gt, "annotation"))
         p = pred if isinstance(pred, Frame) else pred_frame(tok, _unwrap(pred, "predictions"))
         self._add(frame_evidence(g, p, self.config, self._protocols))
+        # Frames built here from dicts have not been through a reader's warning.
+        for fr, built in ((g, not isinstance(gt, Frame)), (p, not isinstance(pred, Frame))):
+            if built:
+                c = count_out_of_range(fr)
+                if c.frames:
+                    self._ranges = self._ranges + c
 
     def _add(self, ev: FrameEvidence) -> None:
         if ev.token in self._tokens:
@@ -106,29 +114,44 @@ class Evaluator:
             )
         for ev in other._evidence:
             self._add(ev)
+        self._ranges = self._ranges + other._ranges
         return self
 
     def reset(self) -> None:
         """Forget every frame."""
         self._evidence.clear()
         self._tokens.clear()
+        self._ranges = RangeCounts()
 
     def __len__(self) -> int:
         return len(self._evidence)
 
     def __getstate__(self) -> Dict[str, Any]:
-        return {"config": self.config, "evidence": self._evidence}
+        return {"config": self.config, "evidence": self._evidence, "ranges": self._ranges}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
         self._protocols = (self.config.protocol,)
         self._evidence = []
         self._tokens = {}
+        self._ranges = state.get("ranges", RangeCounts())
         for ev in state["evidence"]:
             self._add(ev)
 
     def compute(self, submission: Optional[Mapping[str, Any]] = None) -> Result:
-        """The metrics over every frame added so far."""
+        """The metrics over every frame added so far.
+
+        Values outside the documented ranges in the frames given as dicts
+        (see :mod:`olv2bench.frames.rules`) are warned about here, once, with
+        their counts.
+        """
+        if self._ranges.total:
+            warnings.warn(
+                f"frames added: {self._ranges.describe()} in {self._ranges.frames} frame(s); "
+                "scored as the official kit scores them",
+                OLV2BenchWarning,
+                stacklevel=2,
+            )
         return _result(self._evidence, self.config, submission or {})
 
 

@@ -341,3 +341,23 @@ def test_fuzz_mutated_json_trees(tmp_path_factory, mutations):
         if kind in _HARMLESS:
             assert got == want, (kind, got, want)
         assert res["rss_growth_kb"] < 400_000
+
+
+def test_evaluator_warns_once_at_compute(case):
+    import copy
+
+    gt, pred = case
+    odd = copy.deepcopy(pred)
+    tokens = list(gt)
+    odd["results"][tokens[0]]["predictions"]["lane_centerline"][0]["confidence"] = 1.5
+    odd["results"][tokens[1]]["predictions"]["lane_centerline"][0]["confidence"] = 7.0
+    a, b = olv2bench.Evaluator(), olv2bench.Evaluator()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        a.update(tokens[0], gt[tokens[0]], odd["results"][tokens[0]])
+        b.update(tokens[1], gt[tokens[1]], odd["results"][tokens[1]])
+        assert not [w for w in caught if issubclass(w.category, olv2bench.OLV2BenchWarning)]
+        merged = pickle.loads(pickle.dumps(a)).merge(pickle.loads(pickle.dumps(b)))
+        merged.compute()
+    mine = [str(w.message) for w in caught if "outside" in str(w.message)]
+    assert len(mine) == 1 and "2 lane confidence(s)" in mine[0] and "2 frame(s)" in mine[0], mine

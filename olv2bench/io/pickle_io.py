@@ -193,6 +193,8 @@ def _make_array(raw: Any, dt: np.dtype, shape: Any, fortran: bool, budget: Budge
     if nbytes != len(buf):
         raise _Refused(f"refused array: shape {shp} of {dt} needs {nbytes} bytes, the file gives {len(buf)}")
     budget.charge(nbytes, "array data")
+    if count == 0:  # older numpy refuses frombuffer on an empty buffer
+        return np.empty(shp, dtype=dt, order="F" if fortran else "C")
     if dt.kind == "b":
         flat = np.frombuffer(buf, dtype=np.uint8, count=count) != 0
     else:
