@@ -177,12 +177,11 @@ def test_missing_keys_are_the_same_error_as_in_a_pickle(tree, tmp_path, key):
     ts = os.path.basename(path)[:-5]
     seg = os.path.basename(os.path.dirname(os.path.dirname(path)))
     token = ("val", seg, ts)
-    gt = olv2bench.load_ground_truth  # noqa: F841 - the pickle path below
     ann = dict(data["annotation"])
     pkl = tmp_path / "gt.pkl"
     pkl.write_bytes(pickle.dumps({token: {"annotation": ann}}))
     with pytest.raises(InputError) as info:
-        olv2bench.load_ground_truth(str(pkl))
+        olv2bench.open_ground_truth(str(pkl))
     msg_pickle = str(info.value)
     assert msg_json.split(": ", 1)[1] == msg_pickle.split(": ", 1)[1]
 

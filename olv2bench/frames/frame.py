@@ -132,6 +132,19 @@ class Frame:
     def num_elements(self) -> int:
         return len(self.te_attr)
 
+    @property
+    def confidences(self) -> Tuple[np.ndarray, np.ndarray]:
+        """``(lane_conf, te_conf)`` of a prediction frame, shapes ``(L,)`` and ``(T,)``.
+
+        Raises
+        ------
+        ValueError
+            On a ground-truth frame (it has no confidences).
+        """
+        if self.lane_conf is None or self.te_conf is None:
+            raise ValueError(f"frame {'/'.join(self.token)} is ground truth: it has no confidences")
+        return self.lane_conf, self.te_conf
+
 
 def as_token(token: Any, *, source: Optional[str] = None) -> Token:
     """Normalise a frame token to a tuple of three strings."""
