@@ -17,6 +17,11 @@ from typing import Tuple
 import numpy as np
 
 __all__ = [
+    "DECODED_FLOOR_BYTES",
+    "DECODED_BYTES_PER_FILE_BYTE",
+    "MAX_NESTING",
+    "MAX_INT_BITS",
+    "JSON_MAX_FILE_BYTES",
     "Metric",
     "Protocol",
     "TieOrder",
@@ -125,3 +130,17 @@ NUM_ATTRIBUTES: int = len(ATTRIBUTE_NAMES)
 #: numpy's introsort (the kit's ``argsort``) insertion-sorts ranges of at most
 #: this many entries, so ties among at most this many entries keep input order.
 KIT_INSERTION_SORT_MAX: int = 16
+
+# --- Input budgets (what a stranger's file may make the readers decode) ---------
+# The reasons for each number are in olv2bench/io/limits.py.
+
+#: Absolute floor of the decoded-size budget of one file (bytes).
+DECODED_FLOOR_BYTES: int = 64 << 20
+#: Decoded bytes allowed per byte of the file (a file without shared references needs at most 8).
+DECODED_BYTES_PER_FILE_BYTE: int = 16
+#: Deepest allowed nesting of lists, tuples, sets and dicts in a decoded file.
+MAX_NESTING: int = 32
+#: Widest allowed integer in a decoded file, in bits (sign excluded).
+MAX_INT_BITS: int = 128
+#: Largest JSON-tree frame file read (bytes).
+JSON_MAX_FILE_BYTES: int = 16 << 20

@@ -25,6 +25,8 @@ with an absolute floor so that small legitimate files never hit the bound:
   lanes of 201 points). Python objects parsed from JSON take up to ~20 bytes
   per byte of text, so the cap also bounds the memory of one frame.
 
+The numbers are defined in :mod:`olv2bench.constants`.
+
 The readers' own bookkeeping (the unpickler's stack and memo, Python object
 headers) is proportional to the file size as well, but not part of the
 decoded size.
@@ -38,6 +40,13 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
+from ..constants import (
+    DECODED_BYTES_PER_FILE_BYTE,
+    DECODED_FLOOR_BYTES,
+    JSON_MAX_FILE_BYTES,
+    MAX_INT_BITS,
+    MAX_NESTING,
+)
 from ..errors import InputError
 
 __all__ = [
@@ -51,17 +60,6 @@ __all__ = [
     "read_regular_file",
     "check_decoded",
 ]
-
-#: Absolute floor of the decoded-size budget (bytes).
-DECODED_FLOOR_BYTES = 64 << 20
-#: Decoded bytes allowed per byte of the file.
-DECODED_BYTES_PER_FILE_BYTE = 16
-#: Deepest allowed nesting of lists, tuples, sets and dicts.
-MAX_NESTING = 32
-#: Widest allowed integer, in bits (sign excluded).
-MAX_INT_BITS = 128
-#: Largest JSON frame file read (bytes).
-JSON_MAX_FILE_BYTES = 16 << 20
 
 
 def decoded_budget(file_size: int) -> int:
