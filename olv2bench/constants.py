@@ -22,6 +22,7 @@ __all__ = [
     "MAX_NESTING",
     "MAX_INT_BITS",
     "JSON_MAX_FILE_BYTES",
+    "MAX_TOKEN_CHARS",
     "Metric",
     "Protocol",
     "TieOrder",
@@ -142,5 +143,7 @@ DECODED_BYTES_PER_FILE_BYTE: int = 16
 MAX_NESTING: int = 32
 #: Widest allowed integer in a decoded file, in bits (sign excluded).
 MAX_INT_BITS: int = 128
+#: Longest part of a frame token (split, segment id, timestamp are a few characters).
+MAX_TOKEN_CHARS: int = 256
 #: Largest JSON-tree frame file read (bytes).
 JSON_MAX_FILE_BYTES: int = 16 << 20

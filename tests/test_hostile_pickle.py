@@ -379,3 +379,12 @@ def test_mutation_helper_changes_bytes():
     for kind in _MUTATIONS:
         assert _mutate(data, kind, 5, 3) != data or kind == "huge_len"
     restricted_loads(io.BytesIO(data).getvalue())
+
+
+def test_token_parts_are_short_strings(gt_path):
+    long_ts = submission(points_f4(), token=tup(ustr("val"), ustr("seg"), ustr("1" * 100_000)))
+    with pytest.raises(InputError, match="at most 256 characters"):
+        olv2bench.frames.predictions_from_dict(restricted_loads(long_ts))
+    listed = submission(points_f4(), token=tup(ustr("val"), ustr("seg"), tup(ustr("1"))))
+    with pytest.raises(InputError, match="must be .split, segment_id, timestamp."):
+        olv2bench.frames.predictions_from_dict(restricted_loads(listed))

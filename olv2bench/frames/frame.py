@@ -16,6 +16,7 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from ..config import NUM_ATTRIBUTES
+from ..constants import MAX_TOKEN_CHARS
 from ..errors import InputError, quote
 
 __all__ = ["Token", "Frame", "Edges", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
@@ -151,7 +152,10 @@ def as_token(token: Any, *, source: Optional[str] = None) -> Token:
     if isinstance(token, (tuple, list)) and len(token) == 3 and all(
         isinstance(t, (str, int, np.integer, np.str_)) for t in token
     ):
-        return tuple(str(t) for t in token)  # type: ignore[return-value]
+        out = tuple(str(t) for t in token)
+        if max(len(t) for t in out) > MAX_TOKEN_CHARS:
+            raise InputError(f"a frame token part may have at most {MAX_TOKEN_CHARS} characters", source=source)
+        return out  # type: ignore[return-value]
     raise InputError(
         f"a frame token must be (split, segment_id, timestamp), got {quote(token)}", source=source
     )
