@@ -96,8 +96,14 @@ class _DtypeStub:
         if order in "<>" and dt.byteorder != "|":
             dt = dt.newbyteorder(order)
         expected = dt.__reduce__()[2]
-        if not (expected[1] == order or (order == "|" and expected[1] == "|")) or not all(
-            type(a) is type(b) and a == b for a, b in zip(state[2:], expected[2:])
+        # The dtype is built from the allowed code alone; the state is only
+        # checked. Flags may be numpy's own or NPY_NEEDS_INIT (8), which
+        # numpy versions set differently for string types; anything else
+        # (object, pointer, Python-API flags) is refused.
+        flags_ok = type(state[7]) is int and state[7] in (expected[7], 0, 8)
+        order_ok = expected[1] == order or expected[1] == "|"  # byte order is moot for one-byte items
+        if not flags_ok or not order_ok or not all(
+            type(a) is type(b) and a == b for a, b in zip(state[2:7], expected[2:7])
         ):
             raise _Refused(f"refused dtype state of {self.dtype}: fields, subarrays or flags are not allowed")
         self.dtype = dt
