@@ -1,49 +1,62 @@
-"""The one error type that bad input raises, the one warning category, and safe quoting."""
+"""The one error type that bad input raises, the one warning category, and how user data is quoted."""
 
 from __future__ import annotations
 
+import re
 from typing import Any, Callable, Optional, Sequence
 
-__all__ = ["InputError", "OLV2BenchWarning", "quote", "QUOTE_CHARS"]
+__all__ = ["InputError", "OLV2BenchWarning", "quote", "clip", "one_line", "MAX_QUOTED_CHARS"]
 
-#: Most characters of user data that a message quotes.
-QUOTE_CHARS = 100
+#: At most this many characters of one piece of user data (a path, a token, a
+#: value) appear in a message; longer ones are cut in the middle with "...".
+MAX_QUOTED_CHARS = 100
+#: A whole message body is cut to this many characters (library text included).
+_MAX_MESSAGE_CHARS = 400
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
 
 
 class OLV2BenchWarning(UserWarning):
     """A condition that changes how a number should be read."""
 
 
-def quote(value: Any, limit: int = QUOTE_CHARS) -> str:
-    """A short, safe rendering of user data for a message.
+def one_line(text: str) -> str:
+    """``text`` as one printable line: control characters escaped, undecodable bytes shown as escapes."""
+    text = _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
+    # Lone surrogates (undecodable bytes of a file name) cannot be written to a UTF-8 stream.
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
 
-    Never calls ``repr`` on containers or arrays (they may be huge or
-    deeply nested): strings and numbers are quoted up to ``limit``
-    characters, anything else is named by its type and size.
+
+def clip(text: Any, limit: int = MAX_QUOTED_CHARS) -> str:
+    """``str(text)`` on one line, at most about ``limit`` characters (the middle is cut)."""
+    s = one_line(str(text))
+    if len(s) <= limit:
+        return s
+    head = (limit - 3) // 2
+    return s[:head] + "..." + s[len(s) - (limit - 3 - head):]
+
+
+def quote(value: Any, limit: int = MAX_QUOTED_CHARS) -> str:
+    """``repr(value)`` for a message, cut to about ``limit`` characters.
+
+    Use it for every piece of user data a message shows.
     """
-    if isinstance(value, (str, bytes)):
-        text = repr(value[: limit + 1])
-    elif isinstance(value, bool) or value is None or isinstance(value, float):
+    try:
         text = repr(value)
-    elif isinstance(value, int):
-        text = repr(value) if -(10 ** 30) < value < 10 ** 30 else f"an integer of {value.bit_length()} bits"
-    elif hasattr(value, "shape") and hasattr(value, "dtype"):
-        shape = getattr(value, "shape", ())
-        text = repr(value.item()) if shape == () and hasattr(value, "item") else f"an array of shape {tuple(shape)}"
-    elif isinstance(value, (list, tuple, dict, set, frozenset)):
-        text = f"a {type(value).__name__} of {len(value)} items"
-    else:
-        text = f"a {type(value).__name__}"
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    except Exception:  # a hostile __repr__ must not replace the message
+        text = f"<{type(value).__name__}>"
+    return clip(text, limit)
 
 
 class InputError(ValueError):
     """Input that cannot be scored, with where it was found.
 
+    The rendered message is one line and quotes at most
+    :data:`MAX_QUOTED_CHARS` characters of the path, the token and the field.
+
     Parameters
     ----------
     message : str
-        What is wrong and what was expected.
+        What is wrong and what was expected. Quote user values with :func:`quote`.
     source : str, optional
         The file (or the Python argument) the input came from.
     token : sequence of str, optional
@@ -77,18 +90,18 @@ class InputError(ValueError):
         return self.render()
 
     def render(self, option_style: Optional[Callable[[str], str]] = None) -> str:
-        """The message, with :attr:`option` written by ``option_style`` (default: as given)."""
-        message = self.message
+        """The message on one line, with :attr:`option` written by ``option_style`` (default: as given)."""
+        message = str(self.message)
         if self.option is not None:
             message = message.replace("{option}", option_style(self.option) if option_style else self.option)
         where = []
         if self.source:
-            where.append(str(self.source))
+            where.append(clip(self.source))
         if self.token is not None:
-            where.append("frame " + "/".join(_part(t) for t in self.token))
+            where.append("frame " + clip("/".join(str(t) for t in self.token)))
         if self.field:
-            where.append(self.field)
-        return (": ".join(where) + ": " if where else "") + message
+            where.append(clip(self.field))
+        return (": ".join(where) + ": " if where else "") + clip(message, _MAX_MESSAGE_CHARS)
 
     def located(self, *, source: Optional[str] = None, token=None) -> "InputError":
         """A copy with the source (and token) filled in where missing."""
@@ -99,8 +112,3 @@ class InputError(ValueError):
             field=self.field,
             option=self.option,
         )
-
-
-def _part(value: Any) -> str:
-    text = value if isinstance(value, str) else quote(value)
-    return text if len(text) <= QUOTE_CHARS else text[: QUOTE_CHARS - 3] + "..."

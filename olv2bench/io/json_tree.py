@@ -138,7 +138,8 @@ def _convert(annotation: Any, interval: int, path: str) -> dict:
                 ]
             for key in ("topology_lclc", "topology_lcte"):
                 if isinstance(annotation.get(key), list):
-                    # As given: the frame rules check 0/1 before any cast.
+                    # As given (not int8): 257 or 1.5 must reach the frame rules, not wrap to 1
+                    # (numpy 1.x) or overflow; strings stay strings and are refused there.
                     out[key] = np.asarray(annotation[key])
     except (KeyError, TypeError, ValueError, OverflowError) as exc:
         raise InputError(f"malformed annotation ({type(exc).__name__}: {str(exc)[:100]})", source=path) from None
@@ -206,17 +207,19 @@ def load_json_tree(path, split: Optional[str] = None, point_interval: Optional[i
     if point_interval is not None and point_interval < 1:
         raise InputError(f"{{option}} must be a positive integer, got {point_interval}", option="point_interval")
     frames: Dict[Token, Frame] = {}
+    intervals = set()
     for token, file in find_frame_files(source, split):
         data = read_frame_file(file)
         if not isinstance(data, dict) or "annotation" not in data:
             raise InputError("this frame has no 'annotation'", source=file, token=token)
         interval = point_interval or default_point_interval(token[0])
+        intervals.add(interval)
         try:
             frames[token] = gt_frame(token, _convert(data["annotation"], interval, file))
         except InputError as err:
             raise err.located(source=file, token=token) from None
     warn_out_of_range(frames.values(), "ground truth", source)
-    return GroundTruth(frames=frames, source=source)
+    return GroundTruth(frames=frames, source=source, point_interval=intervals.pop() if len(intervals) == 1 else None)
 
 
 def write_json_tree(ground_truth: GroundTruth, root, upsample: int = 20) -> int:
