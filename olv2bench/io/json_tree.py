@@ -140,7 +140,10 @@ def _convert(annotation: Any, interval: int, path: str) -> dict:
                 if isinstance(annotation.get(key), list):
                     # As given (not int8): 257 or 1.5 must reach the frame rules, not wrap to 1
                     # (numpy 1.x) or overflow; strings stay strings and are refused there.
-                    out[key] = np.asarray(annotation[key])
+                    mat = np.asarray(annotation[key])
+                    if mat.dtype.kind == "O":  # integers beyond int64 (or mixed): as numbers, for the rules
+                        mat = np.array(annotation[key], dtype=np.float64)
+                    out[key] = mat
     except (KeyError, TypeError, ValueError, OverflowError) as exc:
         raise InputError(f"malformed annotation ({type(exc).__name__}: {str(exc)[:100]})", source=path) from None
     return out
