@@ -126,8 +126,9 @@ class Evaluator:
     exactly its numbers from frames added in another order -- for example
     the strided shards of ``torch.utils.data.DistributedSampler``, merged
     rank by rank -- pass ``order`` here or to :meth:`compute`. Without it,
-    :meth:`compute` warns (:class:`OLV2BenchWarning`) when merged evidence is
-    not in token order and holds ties that the order can move.
+    :meth:`compute` warns (:class:`OLV2BenchWarning`) when the frames, as
+    added and merged, are not in token order (the order of the dataset's
+    collections and JSON tree) and hold ties that the order can move.
 
     Examples
     --------
@@ -162,7 +163,6 @@ class Evaluator:
         self._tokens: Dict[Token, int] = {}
         self._order: Optional[Tuple[Token, ...]] = None
         self._placed: frozenset = frozenset()
-        self._merged = False
         self._ranges = RangeCounts()
         self._ranges_silenced = False
         if order is not None:
@@ -263,15 +263,12 @@ class Evaluator:
         for ev in other._evidence:
             self._add(ev)
         self._ranges = self._ranges + other._ranges
-        if other._evidence:
-            self._merged = True
         return self
 
     def reset(self) -> None:
         """Forget every frame (the configuration and ``order`` stay)."""
         self._evidence.clear()
         self._tokens.clear()
-        self._merged = False
         self._ranges = RangeCounts()
 
     def __len__(self) -> int:
@@ -279,8 +276,7 @@ class Evaluator:
 
     def __getstate__(self) -> Dict[str, Any]:
         return {"config": self.config, "evidence": self._evidence, "protocols": self._protocols,
-                "order": self._order, "merged": self._merged,
-                "ranges": self._ranges}
+                "order": self._order, "ranges": self._ranges}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
@@ -288,7 +284,6 @@ class Evaluator:
         self._evidence = []
         self._tokens = {}
         self._set_order(state.get("order"))
-        self._merged = bool(state.get("merged", False))
         self._ranges = state.get("ranges", RangeCounts())
         self._ranges_silenced = False
         for ev in state["evidence"]:
@@ -341,8 +336,7 @@ class Evaluator:
             evidence = self._in_order(wanted)
         else:
             evidence = self._evidence
-            if self._merged:
-                _warn_if_order_sensitive(evidence, config.tie_order)
+            _warn_if_order_sensitive(evidence, config.tie_order)
         return _result(evidence, config, submission or {})
 
     def compute_all(
@@ -432,9 +426,9 @@ def _warn_if_order_sensitive(evidence: Sequence[FrameEvidence], tie_order: TieOr
     tied = _order_sensitive_ties(evidence, tie_order)
     if tied:
         warnings.warn(
-            f"merged evidence is not in token order and {tied} tied confidence(s) can change rank with the frames' "
-            "order, so the numbers may differ from a one-shot evaluation; pass the ground truth's token order as "
-            "order=... to Evaluator or compute()",
+            f"the frames, as added and merged, are not in token order, and {tied} tied confidence(s) can change rank "
+            "with the frames' order, so the numbers may differ from a one-shot evaluation; pass the ground truth's "
+            "token order as order=... to Evaluator or compute()",
             OLV2BenchWarning,
             stacklevel=3,
         )
