@@ -14,6 +14,7 @@ a folder you do not control with ``--no-cache``.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
@@ -25,6 +26,7 @@ import numpy as np
 
 from ..config import NUM_ATTRIBUTES, Protocol
 from ..metrics.evidence import FrameEvidence
+from ..metrics.fscore import FScoreCounts
 
 __all__ = ["save_evidence", "load_evidence", "evidence_bytes", "evidence_from_bytes", "CacheError",
            "CACHE_FORMAT", "cache_key", "write_entry", "read_entry", "write_atomic", "write_all_atomic"]
@@ -112,7 +114,7 @@ def _arrays(evidence: Sequence[FrameEvidence]) -> Dict[str, np.ndarray]:
         for k, p in enumerate(protos):
             top[f, k] = np.array(e.top[p], dtype=np.float64)
     cat = lambda xs, shape, dt: np.concatenate(xs, axis=-1) if len(xs) else np.zeros(shape, dt)  # noqa: E731
-    return dict(
+    arrays = dict(
         tokens=np.array([list(e.token) for e in evidence], dtype=str).reshape(-1, 3),
         n_gt_lanes=np.array([e.n_gt_lanes for e in evidence], dtype=np.int64),
         n_gt_te=np.array([e.n_gt_te for e in evidence], dtype=np.int64),
@@ -131,6 +133,10 @@ def _arrays(evidence: Sequence[FrameEvidence]) -> Dict[str, np.ndarray]:
         protocols=np.array([p.value for p in protos], dtype=str),
         top=top,
     )
+    fscores = [dataclasses.astuple(e.fscore) for e in evidence if e.fscore is not None]
+    if evidence and len(fscores) == len(evidence):
+        arrays["fscore"] = np.array(fscores, dtype=np.int64)
+    return arrays
 
 
 def evidence_bytes(evidence: Sequence[FrameEvidence]) -> bytes:
@@ -184,6 +190,11 @@ def evidence_from_bytes(data: bytes) -> List[FrameEvidence]:
     with np.load(io.BytesIO(data), allow_pickle=False) as z:
         d = {k: z[k] for k in z.files}
     _check_arrays(d)
+    fscores = d.get("fscore")
+    if fscores is not None and (fscores.dtype.kind != "i" or fscores.shape[0] != len(d["n_gt_lanes"])
+                                or fscores.ndim != 2 or fscores.shape[1] != len(dataclasses.fields(FScoreCounts))
+                                or (fscores < 0).any()):
+        raise ValueError("F-score counts of the wrong shape")
     lo = np.concatenate(([0], np.cumsum(d["lane_n"])))
     to = np.concatenate(([0], np.cumsum(d["te_n"])))
     protos = [Protocol(str(p)) for p in d["protocols"]]
@@ -209,6 +220,7 @@ def evidence_from_bytes(data: bytes) -> List[FrameEvidence]:
             gt_attr_counts=d["gt_attr_counts"][f],
             top=top,
             te_overflow=int(d["te_overflow"][f]),
+            fscore=None if fscores is None else FScoreCounts(*(int(v) for v in fscores[f])),
         ))
     return out
 

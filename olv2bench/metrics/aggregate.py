@@ -11,13 +11,13 @@ all frames and calls them:
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ..config import EvalConfig
 from ..constants import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, Metric
-from . import kitsort
+from . import fscore, kitsort
 from .det import average_precision, det_l, det_t
 from .evidence import FrameEvidence
 from .ols import ols
@@ -37,6 +37,19 @@ class Aggregate:
     ties: Dict[str, int]
     top_vertices: Dict[str, int]
     warnings: Tuple[str, ...]
+    f_score: Optional[float] = None
+    fscore_counts: Optional[Dict[str, int]] = None
+
+
+def _fscore(evidence: Sequence[FrameEvidence], warns: List[str]) -> Tuple[Optional[float], Optional[Dict[str, int]]]:
+    """The F-score over all frames (None, with a warning, where SciPy is missing)."""
+    if any(e.fscore is None for e in evidence):
+        warns.append("F_score: not computed, it needs SciPy (pip install 'olv2bench[fscore]')")
+        return None, None
+    total = fscore.FScoreCounts()
+    for e in evidence:
+        total = total + e.fscore  # type: ignore[operator]
+    return fscore.f_score(total), dataclasses.asdict(total)
 
 
 def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregate:
@@ -83,6 +96,8 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
             "boxes to float32 to avoid it"
         )
 
+    f_value, f_counts = _fscore(evidence, warns)
+
     return Aggregate(
         metrics={
             Metric.DET_L.value: det_l_value,
@@ -106,4 +121,6 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
         },
         top_vertices={Metric.TOP_LL.value: top.ll_vertices, Metric.TOP_LT.value: top.lt_vertices},
         warnings=tuple(warns),
+        f_score=f_value,
+        fscore_counts=f_counts,
     )
