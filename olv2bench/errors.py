@@ -1,11 +1,11 @@
-"""The one error type that bad input raises, and how user data is quoted in messages."""
+"""The one error type that bad input raises, the one warning category, and how user data is quoted."""
 
 from __future__ import annotations
 
 import re
 from typing import Any, Callable, Optional, Sequence
 
-__all__ = ["InputError", "quote", "clip", "clip_user_data", "one_line", "MAX_QUOTED_CHARS"]
+__all__ = ["InputError", "OLV2BenchWarning", "quote", "clip", "clip_user_data", "one_line", "MAX_QUOTED_CHARS"]
 
 #: At most this many characters of one piece of user data (a path, a token, a
 #: value) appear in a message; longer ones are cut in the middle with "...".
@@ -15,6 +15,10 @@ _MAX_MESSAGE_CHARS = 400
 _CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
 #: What user data looks like inside a message: a quoted string, or a run without spaces (a path, a repr).
 _QUOTED = re.compile(r"'[^']{%d,}'|\"[^\"]{%d,}\"|\S{%d,}" % ((MAX_QUOTED_CHARS,) * 3))
+
+
+class OLV2BenchWarning(UserWarning):
+    """A condition that changes how a number should be read."""
 
 
 def one_line(text: str) -> str:

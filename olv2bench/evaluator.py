@@ -19,9 +19,10 @@ import numpy as np
 from ._version import __version__
 from .config import FRAME_PARTS, Breakdowns, EvalConfig
 from .constants import Protocol, TieOrder
-from .errors import InputError, clip
+from .errors import InputError, OLV2BenchWarning, clip
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
+from .frames.rules import RangeCounts, count_out_of_range
 from .metrics import kitsort
 from .metrics.aggregate import aggregate
 from .metrics.breakdown import check_intersection_flags
@@ -45,10 +46,6 @@ log = logging.getLogger(__name__)
 
 #: What ``breakdowns=`` accepts.
 BreakdownsLike = Union[None, str, Sequence[str], Breakdowns]
-
-
-class OLV2BenchWarning(UserWarning):
-    """A condition that changes how a number should be read."""
 
 
 _Choice = Union[str, Protocol, None]
@@ -178,6 +175,8 @@ class Evaluator:
         self._tokens: Dict[Token, int] = {}
         self._order: Optional[Tuple[Token, ...]] = None
         self._placed: frozenset = frozenset()
+        self._ranges = RangeCounts()
+        self._ranges_silenced = False
         if order is not None:
             self._set_order(_as_order(order))
 
@@ -224,6 +223,12 @@ class Evaluator:
         if self.breakdowns.intersection:
             check_intersection_flags([g], source="gt")
         self._add(frame_evidence(g, p, self.config, self._protocols, breakdowns=self.breakdowns))
+        # Frames built here from dicts have not been through a reader's warning.
+        for fr, built in ((g, not isinstance(gt, Frame)), (p, not isinstance(pred, Frame))):
+            if built:
+                c = count_out_of_range(fr)
+                if c.frames:
+                    self._ranges = self._ranges + c
 
     def _add(self, ev: FrameEvidence) -> None:
         if ev.token in self._tokens:
@@ -271,19 +276,21 @@ class Evaluator:
         self._check_placed([ev.token for ev in other._evidence])
         for ev in other._evidence:
             self._add(ev)
+        self._ranges = self._ranges + other._ranges
         return self
 
     def reset(self) -> None:
         """Forget every frame (the configuration and ``order`` stay)."""
         self._evidence.clear()
         self._tokens.clear()
+        self._ranges = RangeCounts()
 
     def __len__(self) -> int:
         return len(self._evidence)
 
     def __getstate__(self) -> Dict[str, Any]:
         return {"config": self.config, "evidence": self._evidence, "protocols": self._protocols,
-                "order": self._order, "breakdowns": self.breakdowns}
+                "order": self._order, "breakdowns": self.breakdowns, "ranges": self._ranges}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
@@ -292,6 +299,8 @@ class Evaluator:
         self._evidence = []
         self._tokens = {}
         self._set_order(state.get("order"))
+        self._ranges = state.get("ranges", RangeCounts())
+        self._ranges_silenced = False
         for ev in state["evidence"]:
             self._add(ev)
 
@@ -315,6 +324,10 @@ class Evaluator:
             evaluator's own ``order``; it must name every frame added, and only
             those.
 
+        Values outside the documented ranges in frames given as dicts (see
+        :mod:`olv2bench.frames.rules`) are warned about here, once, with
+        their counts.
+
         Raises
         ------
         ValueError
@@ -323,6 +336,8 @@ class Evaluator:
         """
         if not self._evidence:
             raise ValueError("no frame was added: there is nothing to compute")
+        if not self._ranges_silenced:
+            self._warn_ranges()
         config = self.config
         if protocol is not None:
             config = make_config(config, protocol)
@@ -343,7 +358,22 @@ class Evaluator:
         self, submission: Optional[Mapping[str, Any]] = None, *, order: Optional[Iterable[Any]] = None
     ) -> Dict[str, Result]:
         """One result per protocol held, keyed by version (``"v1.0"``, ``"v1.1"``); ``order`` as in :meth:`compute`."""
-        return {p.value: self.compute(submission, protocol=p, order=order) for p in self._protocols}
+        if self._evidence:
+            self._warn_ranges()
+        self._ranges_silenced = True
+        try:
+            return {p.value: self.compute(submission, protocol=p, order=order) for p in self._protocols}
+        finally:
+            self._ranges_silenced = False
+
+    def _warn_ranges(self) -> None:
+        if self._ranges.total:
+            warnings.warn(
+                f"frames added: {self._ranges.describe()} in {self._ranges.frames} frame(s); "
+                "scored as the official kit scores them",
+                OLV2BenchWarning,
+                stacklevel=3,
+            )
 
     def _in_order(self, order: Tuple[Token, ...]) -> List[FrameEvidence]:
         unknown = [t for t in order if t not in self._tokens]

@@ -16,7 +16,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from ..config import NUM_ATTRIBUTES
-from ..errors import InputError
+from ..constants import MAX_TOKEN_CHARS
+from ..errors import InputError, quote
 
 __all__ = ["Token", "Frame", "Edges", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
 
@@ -155,10 +156,15 @@ class Frame:
 
 def as_token(token: Any, *, source: Optional[str] = None) -> Token:
     """Normalise a frame token to a tuple of three strings."""
-    if isinstance(token, (tuple, list)) and len(token) == 3:
-        return tuple(str(t) for t in token)  # type: ignore[return-value]
+    if isinstance(token, (tuple, list)) and len(token) == 3 and all(
+        isinstance(t, (str, int, np.integer, np.str_)) for t in token
+    ):
+        out = tuple(str(t) for t in token)
+        if max(len(t) for t in out) > MAX_TOKEN_CHARS:
+            raise InputError(f"a frame token part may have at most {MAX_TOKEN_CHARS} characters", source=source)
+        return out  # type: ignore[return-value]
     raise InputError(
-        f"a frame token must be (split, segment_id, timestamp), got {token!r}", source=source
+        f"a frame token must be (split, segment_id, timestamp), got {quote(token)}", source=source
     )
 
 
@@ -166,7 +172,7 @@ def _array(value: Any, field: str, *, numeric: bool = True) -> np.ndarray:
     try:
         arr = np.asarray(value)
     except Exception as exc:  # array-likes may raise anything
-        raise InputError(f"cannot be read as an array ({exc})", field=field) from None
+        raise InputError(f"cannot be read as an array ({quote(str(exc))})", field=field) from None
     if numeric and arr.dtype.kind not in "fiub":
         raise InputError(f"expected numbers, got an array of dtype {arr.dtype}", field=field)
     return arr
@@ -200,7 +206,7 @@ def _instance(item: Any, field: str, keys: Sequence[str]) -> Mapping[str, Any]:
         raise InputError(f"expected a dict, got {type(item).__name__}", field=field)
     for k in keys:
         if k not in item:
-            raise InputError(f"missing key {k!r}", field=field)
+            raise InputError(f"missing key {quote(k)}", field=field)
     return item
 
 
@@ -246,7 +252,7 @@ def _attribute(value: Any, field: str) -> int:
         raise InputError(f"expected one integer, got shape {arr.shape}", field=field)
     a = arr.reshape(())
     if not np.isfinite(float(a)) or float(a) != int(a) or not 0 <= int(a) < NUM_ATTRIBUTES:
-        raise InputError(f"expected an integer 0..{NUM_ATTRIBUTES - 1}, got {a!r}", field=field)
+        raise InputError(f"expected an integer 0..{NUM_ATTRIBUTES - 1}, got {quote(a)}", field=field)
     return int(a)
 
 
@@ -335,7 +341,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
                     key = _hashable(ident)
                     if key in seen:
                         raise InputError(
-                            f"id {ident!r} is used twice in this frame (also at {seen[key]})",
+                            f"id {quote(ident)} is used twice in this frame (also at {seen[key]})",
                             field=f"{kind}[{i}].id",
                         )
                     seen[key] = f"{kind}[{i}]"
