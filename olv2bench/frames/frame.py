@@ -17,6 +17,7 @@ import numpy as np
 
 from ..config import NUM_ATTRIBUTES
 from ..errors import InputError
+from .rules import MIN_POINTS_GT, MIN_POINTS_PRED, lane_problem
 
 __all__ = ["Token", "Frame", "Edges", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
 
@@ -309,17 +310,15 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
     offsets = np.zeros(len(lane_points) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(p) for p in lane_points])
     xyz = np.concatenate(lane_points) if lane_points else np.zeros((0, 3))
-    bad = ~np.isfinite(xyz).all(axis=1)
-    if bad.any():
-        lane = int(np.searchsorted(offsets, np.flatnonzero(bad)[0], side="right")) - 1
-        raise InputError(
-            "coordinates must be finite (found NaN or inf)", token=token, field=f"lane_centerline[{lane}].points"
-        )
+    lane_rank = np.asarray([DTYPE_RANK[p.dtype] for p in lane_points], dtype=np.int8)
+    problem = lane_problem(xyz, offsets, lane_rank, MIN_POINTS_PRED if predictions else MIN_POINTS_GT)
+    if problem:
+        raise InputError(problem[1], token=token, field=f"lane_centerline[{problem[0]}].points")
     return Frame(
         token=token,
         lane_xyz=xyz,
         lane_offsets=offsets,
-        lane_rank=np.asarray([DTYPE_RANK[p.dtype] for p in lane_points], dtype=np.int8),
+        lane_rank=lane_rank,
         lane_conf=np.asarray(lane_conf, dtype=np.float64) if predictions else None,
         te_boxes=np.asarray(boxes, dtype=np.float64).reshape(T, 2, 2),
         te_box_rank=np.asarray(ranks, dtype=np.int8),

@@ -35,6 +35,14 @@ def load_any(path, split: Optional[str] = None, point_interval: Optional[int] = 
     raise InputError("unknown format: expected .pkl/.pickle, .parquet or a JSON-tree folder", source=source)
 
 
+def _same_file(a: str, b: str) -> bool:
+    """Whether ``a`` and ``b`` name the same existing file (through links, ``..`` or hard links)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
 def convert(
     src,
     dst,
@@ -58,6 +66,13 @@ def convert(
     low = out.lower()
     if os.path.isdir(out):
         raise InputError("is a folder; name the output file (.parquet or .pkl)", source=out)
+    if not low.endswith((".parquet", ".pq", ".pkl", ".pickle")):
+        raise InputError("unknown output format: name a .parquet or .pkl file", source=out)
+    if _same_file(os.fspath(src), out):
+        raise InputError("is the input file; convert never overwrites its input, name another output", source=out)
+    folder = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(folder):
+        raise InputError(f"cannot write (the folder {folder[-100:]} does not exist)", source=out)
     data = load_any(src, split=split, point_interval=point_interval)
     kind = "predictions" if isinstance(data, Predictions) else "ground_truth"
     if low.endswith((".parquet", ".pq")):

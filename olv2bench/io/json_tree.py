@@ -21,6 +21,7 @@ import numpy as np
 from ..errors import InputError
 from ..frames.dataset import GroundTruth
 from ..frames.frame import Frame, Token, gt_frame
+from ._atomic import os_error, write_atomic
 
 __all__ = ["load_json_tree", "write_json_tree", "default_point_interval", "find_frame_files"]
 
@@ -149,7 +150,10 @@ def write_json_tree(ground_truth: GroundTruth, root, upsample: int = 20) -> int:
     count = 0
     for (split, seg, ts), fr in ground_truth.frames.items():
         folder = os.path.join(root, split, seg, "info")
-        os.makedirs(folder, exist_ok=True)
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as exc:
+            raise os_error(exc, folder, "cannot create the folder") from None
         lanes = []
         for i, pts in enumerate(fr.lane_points):
             p = pts.astype(np.float64)
@@ -182,8 +186,7 @@ def write_json_tree(ground_truth: GroundTruth, root, upsample: int = 20) -> int:
                 "topology_lcte": fr.topology_lcte.astype(int).tolist(),
             },
         }
-        with open(os.path.join(folder, ts + ".json"), "w") as fh:
-            json.dump(frame, fh)
+        write_atomic(os.path.join(folder, ts + ".json"), json.dumps(frame))
         count += 1
     return count
 

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+import re
+import stat
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
@@ -20,7 +21,18 @@ import numpy as np
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions
 from ..frames.frame import RANK_DTYPE, Edges, Frame, Token, as_token, narrowest_rank, pred_frame
+from ..frames.rules import (
+    MIN_POINTS_GT,
+    MIN_POINTS_PRED,
+    attribute_problem,
+    box_problem,
+    edge_problem,
+    finite_problem,
+    lane_problem,
+    topology_problem,
+)
 from ..result import to_jsonable
+from ._atomic import AtomicFile, os_error
 
 __all__ = [
     "FORMAT_NAME",
@@ -44,12 +56,20 @@ _BITS = {0: 16, 1: 32, 2: 64}
 _EDGE_THRESHOLD = 0.5
 
 
+#: Oldest pyarrow that writes and verifies page checksums (``write_page_checksum``,
+#: ``page_checksum_verification``, both pyarrow 13).
+MIN_PYARROW = (13, 0)
+
+
 def _pa():
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:  # pragma: no cover - exercised only without the extra
-        raise InputError("reading and writing Parquet needs pyarrow: pip install 'olv2bench[parquet]'") from None
+        raise InputError("reading and writing Parquet needs pyarrow >= 13: pip install 'pyarrow>=13'") from None
+    version = tuple(int(x) for x in re.findall(r"\d+", pa.__version__)[:2])
+    if version < MIN_PYARROW:  # pragma: no cover - CI has a recent pyarrow
+        raise InputError(f"Parquet needs pyarrow >= 13 (page checksums); this is pyarrow {pa.__version__}")
     return pa, pq
 
 
@@ -57,21 +77,28 @@ def _float_type(pa, rank: int):
     return {0: pa.float16(), 1: pa.float32(), 2: pa.float64()}[rank]
 
 
-def _schema(pa, kind: str, ranks: Mapping[str, int], id_types: Mapping[str, Any]):
+#: Column kinds besides the float columns: rank 0 is the narrow type, 1 the string fallback.
+_ID_TYPES = ("int64", "string")
+_CATEGORY_TYPES = ("int16", "string")
+
+
+def _schema(pa, kind: str, ranks: Mapping[str, int]):
+    """The Arrow schema for column types ``ranks`` (float columns 0..2; ids and category 0..1)."""
     f = lambda name: _float_type(pa, ranks[name])  # noqa: E731
+    ident = lambda name: pa.int64() if ranks.get(name, 0) == 0 else pa.string()  # noqa: E731
     fields = [
         pa.field("split", pa.string(), nullable=False),
         pa.field("segment_id", pa.string(), nullable=False),
         pa.field("timestamp", pa.string(), nullable=False),
-        pa.field("lane_id", pa.list_(id_types["lane"])),
+        pa.field("lane_id", pa.list_(ident("lane_id"))),
         pa.field("lane_points", pa.list_(pa.list_(f("lane_points")))),
         pa.field("lane_points_bits", pa.list_(pa.uint8())),
     ]
     if kind == "predictions":
         fields.append(pa.field("lane_confidence", pa.list_(f("lane_confidence"))))
     fields += [
-        pa.field("te_id", pa.list_(id_types["te"])),
-        pa.field("te_category", pa.list_(pa.int16())),
+        pa.field("te_id", pa.list_(ident("te_id"))),
+        pa.field("te_category", pa.list_(pa.int16() if ranks.get("te_category", 0) == 0 else pa.string())),
         pa.field("te_attribute", pa.list_(pa.int8())),
         pa.field("te_box", pa.list_(pa.list_(f("te_box"), 4))),
         pa.field("te_box_bits", pa.list_(pa.uint8())),
@@ -96,6 +123,7 @@ _FLOAT_COLUMNS = {
     "ground_truth": ("lane_points", "te_box"),
     "predictions": ("lane_points", "te_box", "lane_confidence", "te_confidence", "lclc_confidence", "lcte_confidence"),
 }
+_OTHER_COLUMNS = ("lane_id", "te_id", "te_category")
 
 
 def _edges(mat: np.ndarray, predictions: bool, keep_all: bool) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -109,8 +137,19 @@ def _edges(mat: np.ndarray, predictions: bool, keep_all: bool) -> Tuple[np.ndarr
     return a.astype(np.int32), b.astype(np.int32), mat[a, b]
 
 
-def _id_kind(ids: Sequence[Any]) -> str:
-    return "int" if all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in ids) else "str"
+_INT64 = (-(2**63), 2**63 - 1)
+_INT16 = (-(2**15), 2**15 - 1)
+
+
+def _int_kind(values: Iterable[Any], bounds: Tuple[int, int], none_ok: bool) -> int:
+    """0 if every value is an integer within ``bounds`` (or None, where allowed), else 1 (strings)."""
+    lo, hi = bounds
+    for v in values:
+        if v is None and none_ok:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= int(v) <= hi:
+            return 1
+    return 0
 
 
 def _encode(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> Dict[str, list]:
@@ -130,7 +169,7 @@ def _encode(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> Dict[st
         cols["lane_points"].append([flat[3 * o[i] : 3 * o[i + 1]] for i in range(fr.num_lanes)])
         cols["lane_points_bits"].append([_BITS[int(r)] for r in fr.lane_rank])
         cols["te_id"].append(list(fr.te_ids))
-        cols["te_category"].append([None if c is None else int(c) for c in fr.te_category])
+        cols["te_category"].append(list(fr.te_category))
         cols["te_attribute"].append(fr.te_attr.astype(np.int8))
         cols["te_box"].append(list(fr.te_boxes.reshape(-1, 4)))
         cols["te_box_bits"].append([_BITS[int(r)] for r in fr.te_box_rank])
@@ -167,12 +206,28 @@ def _float_values(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> D
 
 
 def _ranks(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> Dict[str, int]:
-    """The narrowest exact precision of each float column."""
-    return {name: narrowest_rank(v) for name, v in _float_values(frames, kind, keep_all_edges).items()}
+    """The narrowest exact type of every column whose type the writer chooses."""
+    out = {name: narrowest_rank(v) for name, v in _float_values(frames, kind, keep_all_edges).items()}
+    out["lane_id"] = _int_kind((i for f in frames for i in f.lane_ids), _INT64, False)
+    out["te_id"] = _int_kind((i for f in frames for i in f.te_ids), _INT64, False)
+    out["te_category"] = _int_kind((c for f in frames for c in f.te_category), _INT16, True)
+    return out
+
+
+def _default_ranks(kind: str) -> Dict[str, int]:
+    out = {name: 1 for name in _FLOAT_COLUMNS[kind]}
+    out.update({name: 0 for name in _OTHER_COLUMNS})
+    return out
 
 
 class _Writer:
-    """Shared machinery of the prediction and ground-truth writers."""
+    """Shared machinery of the prediction and ground-truth writers.
+
+    Column types start at ``ranks`` (or at what the first row group needs)
+    and widen when a later row group needs a wider type: the row groups
+    written so far are read back and written again in the wider type, so a
+    valid stream is never refused (see ``docs/format.md``).
+    """
 
     def __init__(self, path, kind: str, metadata: Optional[Mapping[str, Any]], keep_all_edges: bool,
                  row_group_frames: int, ranks: Optional[Mapping[str, int]] = None) -> None:
@@ -183,14 +238,24 @@ class _Writer:
         self.row_group_frames = int(row_group_frames)
         if self.row_group_frames < 1:
             raise ValueError(f"row_group_frames must be positive, got {row_group_frames}")
-        self._ranks = dict(ranks) if ranks else None
+        self._start: Dict[str, int] = dict(ranks) if ranks else {}
+        self._ranks: Optional[Dict[str, int]] = None
+        self._meta_bytes = {
+            _META_FORMAT: FORMAT_NAME.encode(),
+            _META_VERSION: FORMAT_VERSION.encode(),
+            _META_KIND: kind.encode(),
+            _META_SUBMISSION: json.dumps(to_jsonable(self.metadata)).encode(),
+            _META_EDGES: (b"all" if keep_all_edges else b"above-0.5") if kind == "predictions" else b"gt",
+        }
         self._buffer: List[Frame] = []
         self._tokens: set = set()
         self._writer = None
         self._schema = None
-        self._tmp: Optional[str] = None
-        self._id_types = None
+        self._file: Optional[AtomicFile] = None
+        self._state = "open"
         self.frames_written = 0
+        #: How many times the written row groups were rewritten in wider types.
+        self.widenings = 0
 
     def __enter__(self):
         return self
@@ -202,57 +267,62 @@ class _Writer:
             self.abort()
 
     def _add_frame(self, frame: Frame) -> None:
+        if self._state != "open":
+            raise ValueError(f"this writer is {self._state}; open a new one")
         if frame.token in self._tokens:
             raise InputError("this frame was already written", source=self.path, token=frame.token)
         self._tokens.add(frame.token)
         self._buffer.append(frame)
         if len(self._buffer) >= self.row_group_frames:
-            self._flush()
+            self._guarded(self._flush)
 
-    def _open(self, cols: Dict[str, list]) -> None:
+    def _guarded(self, step) -> None:
+        """Run a writing step; on any failure drop the partial file (operating-system errors become InputError)."""
+        try:
+            step()
+        except OSError as exc:
+            self.abort()
+            raise os_error(exc, self.path) from None
+        except BaseException:
+            self.abort()
+            raise
+
+    def _open(self, ranks: Dict[str, int]) -> None:
         pa, pq = _pa()
-        if self._ranks is None:
-            self._ranks = _ranks(self._buffer, self.kind, self.keep_all_edges)
-        lane_ids = [i for row in cols["lane_id"] for i in row]
-        te_ids = [i for row in cols["te_id"] for i in row]
-        self._id_types = {
-            "lane": pa.int64() if _id_kind(lane_ids) == "int" else pa.string(),
-            "te": pa.int64() if _id_kind(te_ids) == "int" else pa.string(),
-        }
-        schema = _schema(pa, self.kind, self._ranks, self._id_types)
-        meta = {
-            _META_FORMAT: FORMAT_NAME.encode(),
-            _META_VERSION: FORMAT_VERSION.encode(),
-            _META_KIND: self.kind.encode(),
-            _META_SUBMISSION: json.dumps(to_jsonable(self.metadata)).encode(),
-            _META_EDGES: (b"all" if self.keep_all_edges else b"above-0.5") if self.kind == "predictions" else b"gt",
-        }
-        self._schema = schema.with_metadata(meta)
-        folder = os.path.dirname(os.path.abspath(self.path))
-        fd, self._tmp = tempfile.mkstemp(prefix=".olv2bench-", suffix=".parquet.part", dir=folder)
-        os.close(fd)
-        self._writer = pq.ParquetWriter(self._tmp, self._schema, compression="zstd")
+        self._ranks = ranks
+        self._schema = _schema(pa, self.kind, ranks).with_metadata(self._meta_bytes)
+        self._file = AtomicFile(self.path)
+        self._writer = pq.ParquetWriter(self._file.file, self._schema, compression="zstd", write_page_checksum=True)
 
-    def _flush(self) -> None:
-        if not self._buffer:
-            return
+    def _widen(self, ranks: Dict[str, int]) -> None:
+        """Rewrite every row group written so far with the wider column types ``ranks``."""
+        _, pq = _pa()
+        old_file, old_writer = self._file, self._writer
+        assert old_file is not None and old_writer is not None  # only called once a file is open
+        self._file = self._writer = None
+        try:
+            old_writer.close()
+            old_file.file.flush()
+            old_file.file.seek(0)
+            self._open(ranks)
+            pf = pq.ParquetFile(old_file.file)
+            pred = self.kind == "predictions"
+            for rg in range(pf.num_row_groups):
+                frames = _decode(pf.read_row_group(rg), pred, self.path, 0)
+                self._write(_encode(frames, self.kind, True))
+        finally:
+            old_file.discard()
+        self.widenings += 1
+
+    def _write(self, cols: Dict[str, list]) -> None:
         pa, _ = _pa()
-        cols = _encode(self._buffer, self.kind, self.keep_all_edges)
-        if self._writer is None:
-            self._open(cols)
-        for name, need in _ranks(self._buffer, self.kind, self.keep_all_edges).items():
-            if need > self._ranks[name]:
-                raise InputError(
-                    f"column {name} was opened as float{_BITS[self._ranks[name]]} but a later frame needs "
-                    f"float{_BITS[need]} to keep its numbers exact; pass "
-                    f"precision={{'{name}': 'float64'}} to the writer",
-                    source=self.path, token=self._buffer[0].token,
-                )
+        assert self._ranks is not None and self._writer is not None
         for k in ("lane_id", "te_id"):
-            if self._id_types[k.split("_")[0]] == pa.string():
-                cols[k] = [[str(i) for i in row] for row in cols[k]]
-            else:
-                cols[k] = [[int(i) for i in row] for row in cols[k]]
+            conv = int if self._ranks[k] == 0 else str
+            cols[k] = [[conv(i) for i in row] for row in cols[k]]
+        narrow_cat = self._ranks["te_category"] == 0
+        cols["te_category"] = [[None if c is None else (int(c) if narrow_cat else str(c)) for c in row]
+                               for row in cols["te_category"]]
         # pyarrow takes half floats only from numpy float16: cast every float column.
         for name in _FLOAT_COLUMNS[self.kind]:
             dt = RANK_DTYPE[self._ranks[name]]
@@ -260,36 +330,53 @@ class _Writer:
                 cols[name] = [[np.asarray(x, dtype=dt) for x in row] for row in cols[name]]
             else:
                 cols[name] = [np.asarray(row, dtype=dt) for row in cols[name]]
-        table = pa.Table.from_pydict(cols, schema=self._schema)
-        self._writer.write_table(table)
+        self._writer.write_table(pa.Table.from_pydict(cols, schema=self._schema))
+
+    def _flush(self) -> None:
+        if not self._buffer:
+            return
+        need = _ranks(self._buffer, self.kind, self.keep_all_edges)
+        if self._ranks is None:
+            start = _default_ranks(self.kind) if not self._start else dict(self._start)
+            self._open({k: max(need[k], self._start.get(k, 0)) for k in start})
+        elif any(need[k] > self._ranks[k] for k in need):
+            self._widen({k: max(need[k], self._ranks[k]) for k in self._ranks})
+        self._write(_encode(self._buffer, self.kind, self.keep_all_edges))
         self.frames_written += len(self._buffer)
         self._buffer = []
 
-    def close(self) -> None:
-        """Write what is buffered and move the file into place."""
-        if self._writer is None and not self._buffer:
-            self._open(_encode([], self.kind, self.keep_all_edges))
+    def _finish(self) -> None:
+        if self._writer is None:
+            self._open(dict(self._start) if self._start else _default_ranks(self.kind))
         self._flush()
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(self._tmp, 0o666 & ~umask)  # mkstemp made it private
-            os.replace(self._tmp, self.path)
-            self._tmp = None
+        assert self._writer is not None and self._file is not None
+        self._writer.close()
+        self._writer = None
+        self._file.commit()
+        self._file = None
+
+    def close(self) -> None:
+        """Write what is buffered and move the file into place (on failure, nothing is left behind)."""
+        if self._state == "closed":
+            return
+        if self._state == "aborted":
+            raise ValueError(f"this writer was aborted after an error; {self.path} was not written")
+        self._guarded(self._finish)
+        self._state = "closed"
 
     def abort(self) -> None:
         """Drop the partial file: a failed job leaves no file behind."""
+        if self._state != "closed":
+            self._state = "aborted"
         if self._writer is not None:
             try:
                 self._writer.close()
             except Exception:  # the file is discarded anyway
                 pass
             self._writer = None
-        if self._tmp and os.path.exists(self._tmp):
-            os.remove(self._tmp)
-        self._tmp = None
+        if self._file is not None:
+            self._file.discard()
+            self._file = None
         self._buffer = []
 
 
@@ -299,10 +386,12 @@ _PRECISION_NAMES = {"float16": 0, "float32": 1, "float64": 2}
 def _ranks_from(precision: Optional[Mapping[str, str]], kind: str) -> Optional[Dict[str, int]]:
     if precision is None:
         return None
-    ranks = {name: 1 for name in _FLOAT_COLUMNS[kind]}
+    ranks = _default_ranks(kind)
+    for name in _FLOAT_COLUMNS[kind]:
+        ranks[name] = 0
     for name, value in precision.items():
-        if name not in ranks:
-            raise ValueError(f"precision: unknown column {name!r}; expected one of {sorted(ranks)}")
+        if name not in _FLOAT_COLUMNS[kind]:
+            raise ValueError(f"precision: unknown column {name!r}; expected one of {sorted(_FLOAT_COLUMNS[kind])}")
         if value not in _PRECISION_NAMES:
             raise ValueError(f"precision[{name!r}] must be float16, float32 or float64, got {value!r}")
         ranks[name] = _PRECISION_NAMES[value]
@@ -314,7 +403,14 @@ class PredictionWriter(_Writer):
 
     Use it as a context manager in an inference loop; memory stays flat. The
     file is written under a temporary name and moved into place on a clean
-    exit, so a crashed job leaves either a complete file or none.
+    exit, so a crashed job leaves either a complete file or none (and no
+    temporary file: see :class:`~olv2bench.io._atomic.AtomicFile`).
+
+    Every valid stream is accepted: each column starts in the narrowest type
+    that holds the first row group exactly, and when a later frame needs a
+    wider type (float16 -> float32 -> float64, integer ids -> string ids),
+    the row groups written so far are rewritten in the wider type (the
+    :attr:`widenings` count says how often that happened).
 
     Parameters
     ----------
@@ -326,9 +422,11 @@ class PredictionWriter(_Writer):
     row_group_frames : int
         Frames a row group.
     precision : dict, optional
-        Float type of each float column (``"float16"``, ``"float32"`` or
-        ``"float64"``); by default the narrowest that holds the first row
-        group exactly.
+        The narrowest float type of a float column (``"float16"``,
+        ``"float32"`` or ``"float64"``); a column starts at this type (or at
+        what the first row group needs, if wider) and widens as needed.
+        Giving ``"float64"`` for a column whose precision will grow avoids
+        the rewrite.
 
     Examples
     --------
@@ -391,47 +489,129 @@ def _write_all(w: _Writer, frames: Sequence[Frame], progress) -> None:
 
 # ---------------------------------------------------------------- reading
 
+#: A file may declare at most this many times its own size in decoded bytes...
+MAX_DECODE_RATIO = 64
+#: ... but every file may declare this much, however small it is ...
+DECODE_FLOOR_BYTES = 256 * 2**20
+#: ... and no file more than this.
+MAX_DECODED_BYTES = 8 * 2**30
+#: Bytes a decoded value takes at most besides its page bytes (offsets, validity, levels).
+_BYTES_PER_VALUE = 8
+
+_EDGE_MODES = {"predictions": ("above-0.5", "all"), "ground_truth": ("gt",)}
+
+
+def decode_budget(file_size: int) -> int:
+    """Decoded bytes a Parquet file of ``file_size`` bytes may declare (see ``docs/format.md``)."""
+    return int(min(MAX_DECODED_BYTES, max(DECODE_FLOOR_BYTES, MAX_DECODE_RATIO * file_size)))
+
+
+def _check_source(source: str) -> int:
+    """The size of ``source``, a regular file (no folder, FIFO or device)."""
+    try:
+        st = os.stat(source)
+    except FileNotFoundError:
+        raise InputError("no such file", source=source) from None
+    except OSError as exc:
+        raise os_error(exc, source, "cannot be read") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError("is a folder, expected a .parquet file", source=source)
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError("is not a regular file (a FIFO, socket or device?)", source=source)
+    return int(st.st_size)
+
+
+def _meta_text(meta: Mapping[bytes, bytes], key: bytes, source: str) -> str:
+    raw = meta.get(key, b"")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(f"metadata key '{key.decode()}' is not UTF-8 text", source=source) from None
+
+
+def _check_budget(pf, file_size: int, source: str) -> None:
+    """Refuse a file whose metadata declares more decoded data than its size allows, before decoding."""
+    md = pf.metadata
+    budget = decode_budget(file_size)
+    declared = values = rows = 0
+    for r in range(md.num_row_groups):
+        rg = md.row_group(r)
+        if rg.num_rows < 0:
+            raise InputError(f"row group {r} declares {rg.num_rows} rows", source=source)
+        rows += rg.num_rows
+        for c in range(rg.num_columns):
+            cc = rg.column(c)
+            first = cc.data_page_offset
+            if cc.has_dictionary_page and cc.dictionary_page_offset is not None:
+                first = min(first, cc.dictionary_page_offset)
+            sizes = (cc.total_uncompressed_size, cc.total_compressed_size, cc.num_values, first)
+            if min(sizes) < 0 or first + cc.total_compressed_size > file_size:
+                raise InputError(f"row group {r}, column {c}: the metadata declares sizes or offsets outside the file",
+                                 source=source)
+            declared += cc.total_uncompressed_size
+            values += cc.num_values
+    if rows != md.num_rows:
+        raise InputError(f"the metadata declares {md.num_rows} rows but its row groups hold {rows}", source=source)
+    need = max(declared, _BYTES_PER_VALUE * values)
+    if need > budget:
+        raise InputError(
+            f"declares {need / 2**20:.0f} MiB of decoded data for a {file_size / 2**10:.0f} KiB file; olv2bench "
+            f"decodes at most max({DECODE_FLOOR_BYTES // 2**20} MiB, {MAX_DECODE_RATIO} x the file size), "
+            f"never more than {MAX_DECODED_BYTES // 2**30} GiB", source=source)
+
 
 def _open_file(source: str, kind: str):
     pa, pq = _pa()
-    if not os.path.exists(source):
-        raise InputError("no such file", source=source)
-    if os.path.isdir(source):
-        raise InputError("is a folder, expected a .parquet file", source=source)
+    size = _check_source(source)
     try:
-        pf = pq.ParquetFile(source)
+        pf = pq.ParquetFile(source, page_checksum_verification=True)
+        meta = pf.schema_arrow.metadata or {}
+        have = pf.schema_arrow
+    except MemoryError:
+        raise InputError("not a readable Parquet file (its footer is too large)", source=source) from None
     except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ...
         raise InputError(f"not a readable Parquet file ({_short(exc)})", source=source) from None
-    meta = pf.schema_arrow.metadata or {}
     if meta.get(_META_FORMAT) != FORMAT_NAME.encode():
         raise InputError(
             f"not an olv2bench Parquet file (no '{_META_FORMAT.decode()}' = '{FORMAT_NAME}' key in its metadata)",
             source=source,
         )
-    version = meta.get(_META_VERSION, b"").decode()
+    version = _meta_text(meta, _META_VERSION, source)
     if version != FORMAT_VERSION:
         raise InputError(
-            f"format version {version or '(none)'} is not supported; this olv2bench reads version {FORMAT_VERSION}",
+            f"format version {version[:20] or '(none)'} is not supported; this olv2bench reads version {FORMAT_VERSION}",
             source=source,
         )
-    got_kind = meta.get(_META_KIND, b"").decode()
+    got_kind = _meta_text(meta, _META_KIND, source)
     if got_kind != kind:
-        raise InputError(f"holds {got_kind or 'unknown'} data, expected {kind.replace('_', ' ')}", source=source)
-    expected = _schema(pa, kind, {n: 2 for n in _FLOAT_COLUMNS[kind]}, {"lane": pa.int64(), "te": pa.int64()})
-    have = pf.schema_arrow
+        shown = got_kind[:30] if got_kind in ("predictions", "ground_truth") else "unknown"
+        raise InputError(f"holds {shown.replace('_', ' ')} data, expected {kind.replace('_', ' ')}", source=source)
+    edges = _meta_text(meta, _META_EDGES, source)
+    if edges not in _EDGE_MODES[kind]:
+        raise InputError(f"metadata key '{_META_EDGES.decode()}' is {edges[:30]!r}; expected one of "
+                         f"{', '.join(_EDGE_MODES[kind])}", source=source)
+    expected = _schema(pa, kind, {n: 2 for n in _FLOAT_COLUMNS[kind]})
+    if len(set(have.names)) != len(have.names):
+        raise InputError("a column name appears twice", source=source)
     for field in expected:
         if field.name not in have.names:
             raise InputError(f"missing column {field.name!r}", source=source, field=field.name)
         if not _compatible(have.field(field.name).type, field.type, pa):
             raise InputError(
-                f"column {field.name!r} has type {have.field(field.name).type}, expected {field.type}",
+                f"column {field.name!r} has type {str(have.field(field.name).type)[:100]}, expected {field.type}",
                 source=source, field=field.name,
             )
+    try:
+        _check_budget(pf, size, source)
+    except InputError:
+        raise
+    except Exception as exc:
+        raise InputError(f"malformed Parquet metadata ({_short(exc)})", source=source) from None
     return pf, meta
 
 
 def _compatible(got, want, pa) -> bool:
-    """Same nesting; any float width where a float is expected; int or string ids."""
+    """Same nesting; any float width where a float is expected; int or string ids and categories."""
     if pa.types.is_floating(want):
         return pa.types.is_floating(got)
     if pa.types.is_fixed_size_list(want):
@@ -439,18 +619,20 @@ def _compatible(got, want, pa) -> bool:
             got.value_type, want.value_type, pa)
     if pa.types.is_list(want):
         return pa.types.is_list(got) and _compatible(got.value_type, want.value_type, pa)
-    if pa.types.is_integer(want) and want == pa.int64():
-        return pa.types.is_integer(got) or pa.types.is_string(got)
+    if want == pa.int64() or want == pa.int16():
+        return got == want or pa.types.is_string(got)
     return got == want
 
 
-def _short(exc: Exception) -> str:
+def _short(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
-    return (text[0] if text else type(exc).__name__)[:200]
+    return (text[0] if text else type(exc).__name__)[:100]
 
 
 def _list_parts(arr) -> Tuple[np.ndarray, Any]:
     arr = arr.combine_chunks() if hasattr(arr, "combine_chunks") else arr
+    if arr.null_count:
+        raise ValueError("a list is null")
     offsets = np.asarray(arr.offsets, dtype=np.int64)
     return offsets - offsets[0], arr.values.slice(int(offsets[0]), int(offsets[-1] - offsets[0]))
 
@@ -467,17 +649,28 @@ def _read_frames(source: str, kind: str) -> Tuple[List[Frame], Dict[bytes, bytes
     pred = kind == "predictions"
     frames: List[Frame] = []
     row0 = 0
+    budget = decode_budget(_check_source(source))
+    decoded = 0
     for rg in range(pf.num_row_groups):
         try:
             table = pf.read_row_group(rg)
+        except MemoryError:
+            raise InputError(f"row group {rg} does not fit in memory", source=source) from None
         except Exception as exc:
             raise InputError(f"row group {rg} cannot be read ({_short(exc)}); the file may be truncated or corrupt",
                              source=source) from None
+        decoded += table.nbytes
+        if decoded > budget:
+            raise InputError(f"row group {rg} decodes to more data than its metadata declares", source=source)
+        if table.num_rows != pf.metadata.row_group(rg).num_rows:
+            raise InputError(f"row group {rg} holds another number of rows than its metadata declares", source=source)
         try:
             frames.extend(_decode(table, pred, source, row0))
         except InputError:
             raise
-        except (ValueError, TypeError, IndexError) as exc:
+        except MemoryError:
+            raise InputError(f"row group {rg} does not fit in memory", source=source) from None
+        except (ValueError, TypeError, IndexError, KeyError, OverflowError) as exc:
             raise InputError(f"rows {row0}..{row0 + table.num_rows - 1}: malformed data ({_short(exc)})",
                              source=source) from None
         row0 += table.num_rows
@@ -493,14 +686,17 @@ def _frame_of(offsets: np.ndarray, index: int) -> int:
     return int(np.searchsorted(offsets, index, side="right")) - 1
 
 
+def _strings(column) -> List[str]:
+    if column.null_count:
+        raise ValueError("a token part is null")
+    return column.to_pylist()
+
+
 def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
-    """Frames of one row group; every check runs on whole columns at once."""
+    """Frames of one row group; the frame rules (``olv2bench.frames.rules``) run on whole columns at once."""
     n = table.num_rows
     col = lambda name: table.column(name).combine_chunks()  # noqa: E731
-    splits = col("split").to_pylist()
-    segs = col("segment_id").to_pylist()
-    stamps = col("timestamp").to_pylist()
-    tokens = [(str(a), str(b), str(c)) for a, b, c in zip(splits, segs, stamps)]
+    tokens = list(zip(_strings(col("split")), _strings(col("segment_id")), _strings(col("timestamp"))))
 
     def fail(frame: int, message: str, field: str):
         raise InputError(message, source=source, token=tokens[frame], field=field)
@@ -509,22 +705,30 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
         offsets, values = _list_parts(col(name))
         return offsets, (_numbers(values, dtype) if dtype is not None else values)
 
+    def objects(name: str, nulls_ok: bool = False):
+        offsets, values = _list_parts(col(name))
+        if values.null_count and not nulls_ok:
+            raise ValueError(f"null values in {name}")
+        return offsets, values.to_pylist()
+
     lane_fo, lane_pts = _list_parts(col("lane_points"))  # frame -> lanes
     pt_off, pt_vals = _list_parts(lane_pts)  # lane -> numbers
     xyz_flat = _numbers(pt_vals)
     n_lanes = np.diff(lane_fo)
     per_lane = {
         "lane_points_bits": lists("lane_points_bits", np.int64),
-        "lane_id": (lambda o_v: (o_v[0], o_v[1].to_pylist()))(_list_parts(col("lane_id"))),
+        "lane_id": objects("lane_id"),
     }
     te_fo, te_box = _list_parts(col("te_box"))
     n_te = np.diff(te_fo)
+    if te_box.null_count:
+        raise ValueError("a box is null")
     boxes_all = _numbers(te_box.flatten()).reshape(-1, 4) if len(te_box) else np.zeros((0, 4))
     per_te = {
         "te_box_bits": lists("te_box_bits", np.int64),
         "te_attribute": lists("te_attribute", np.int64),
-        "te_category": (lambda o_v: (o_v[0], o_v[1].to_pylist()))(_list_parts(col("te_category"))),
-        "te_id": (lambda o_v: (o_v[0], o_v[1].to_pylist()))(_list_parts(col("te_id"))),
+        "te_category": objects("te_category", nulls_ok=True),
+        "te_id": objects("te_id"),
     }
     if pred:
         per_lane["lane_confidence"] = lists("lane_confidence", np.float64)
@@ -550,44 +754,44 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
             fail(max(f, 0), "edge columns disagree in length", "/".join(names))
         edges[a] = (oa, va, vb, vc)
 
-    # Whole-column checks; the first offending frame is named.
+    # Structure of the lane lists (Parquet's own); then the shared frame rules.
     lens = np.diff(pt_off)
-    min_numbers = 3 if pred else 6
-    bad = np.flatnonzero((lens % 3 != 0) | (lens < min_numbers))
+    bad = np.flatnonzero(lens % 3 != 0)
     if bad.size:
         f = _frame_of(lane_fo, bad[0])
-        fail(f, f"lane {bad[0] - lane_fo[f]} holds {lens[bad[0]]} numbers; expected 3 per point and at least "
-                f"{min_numbers // 3} point(s)", "lane_points")
-    bad = np.flatnonzero(~np.isfinite(xyz_flat))
-    if bad.size:
-        f = _frame_of(lane_fo, _frame_of(pt_off, bad[0]))
-        fail(f, "coordinates must be finite (found NaN or inf)", "lane_points")
-    bad = np.flatnonzero(~np.isfinite(boxes_all).all(axis=1))
-    if bad.size:
-        fail(_frame_of(te_fo, bad[0]), "corners must be finite (found NaN or inf)", "te_box")
+        fail(f, f"holds {lens[bad[0]]} numbers; expected 3 per point", f"lane_centerline[{bad[0] - lane_fo[f]}].points")
     lane_rank = _RANK_LUT[np.clip(per_lane["lane_points_bits"][1], 0, 64)]
     te_rank = _RANK_LUT[np.clip(per_te["te_box_bits"][1], 0, 64)]
-    for name, ranks, offs in (("lane_points_bits", lane_rank, lane_fo), ("te_box_bits", te_rank, te_fo)):
-        bad = np.flatnonzero(ranks < 0)
-        if bad.size:
-            fail(_frame_of(offs, bad[0]), "precision must be 16, 32 or 64", name)
+    xyz_all = xyz_flat.reshape(-1, 3)
+    problem = lane_problem(xyz_all, pt_off // 3, lane_rank, MIN_POINTS_PRED if pred else MIN_POINTS_GT)
+    if problem:
+        f = _frame_of(lane_fo, problem[0])
+        fail(f, problem[1] + " (columns lane_points, lane_points_bits)",
+             f"lane_centerline[{problem[0] - lane_fo[f]}].points")
+    problem = box_problem(boxes_all, te_rank)
+    if problem:
+        f = _frame_of(te_fo, problem[0])
+        fail(f, problem[1] + " (columns te_box, te_box_bits)", f"traffic_element[{problem[0] - te_fo[f]}].points")
     attrs_all = per_te["te_attribute"][1]
-    bad = np.flatnonzero((attrs_all < 0) | (attrs_all > 12))
-    if bad.size:
-        fail(_frame_of(te_fo, bad[0]), "attributes must be integers 0..12", "te_attribute")
+    problem = attribute_problem(attrs_all)
+    if problem:
+        f = _frame_of(te_fo, problem[0])
+        fail(f, problem[1], f"traffic_element[{problem[0] - te_fo[f]}].attribute")
     if pred:
-        for name, offs in (("lane_confidence", lane_fo), ("te_confidence", te_fo)):
-            bad = np.flatnonzero(~np.isfinite(per_lane.get(name, per_te.get(name))[1]))
-            if bad.size:
-                fail(_frame_of(offs, bad[0]), "confidences must be finite", name)
-    for a, b, limit_rows, limit_cols in (("lclc_from", "lclc_to", n_lanes, n_lanes), ("lcte_lane", "lcte_element", n_lanes, n_te)):
+        for name, offs, what in (("lane_confidence", lane_fo, "lane_centerline"), ("te_confidence", te_fo, "traffic_element")):
+            problem = finite_problem(per_lane.get(name, per_te.get(name))[1], "confidences")
+            if problem:
+                f = _frame_of(offs, problem[0])
+                fail(f, problem[1], f"{what}[{problem[0] - offs[f]}].confidence")
+    for a, b, key, limit_rows, limit_cols in (("lclc_from", "lclc_to", "topology_lclc", n_lanes, n_lanes),
+                                              ("lcte_lane", "lcte_element", "topology_lcte", n_lanes, n_te)):
         oa, va, vb, vc = edges[a]
         owner = np.repeat(np.arange(n), np.diff(oa))
-        bad = np.flatnonzero((va < 0) | (vb < 0) | (va >= limit_rows[owner]) | (vb >= limit_cols[owner]))
-        if bad.size:
-            fail(int(owner[bad[0]]), "edge endpoints out of range", f"{a}/{b}")
-        if pred and not np.isfinite(vc).all():
-            fail(int(owner[np.flatnonzero(~np.isfinite(vc))[0]]), "edge confidences must be finite", a)
+        problem = edge_problem(va, vb, limit_rows[owner], limit_cols[owner], owner)
+        if problem is None:
+            problem = topology_problem(vc, binary=not pred)
+        if problem:
+            fail(int(owner[problem[0]]), problem[1] + f" (columns {a}, {b})", key)
 
     lane_ids = per_lane["lane_id"][1]
     te_ids = per_te["te_id"][1]
@@ -645,27 +849,37 @@ def parquet_kind(path) -> str:
     """``"predictions"`` or ``"ground_truth"``, from an olv2bench Parquet file's metadata."""
     source = os.fspath(path)
     _, pq = _pa()
-    if not os.path.isfile(source):
-        raise InputError("no such file", source=source)
+    _check_source(source)
     try:
         meta = pq.read_schema(source).metadata or {}
+    except MemoryError:
+        raise InputError("not a readable Parquet file (its footer is too large)", source=source) from None
     except Exception as exc:
         raise InputError(f"not a readable Parquet file ({_short(exc)})", source=source) from None
-    kind = meta.get(_META_KIND, b"").decode()
+    kind = _meta_text(meta, _META_KIND, source)
     if meta.get(_META_FORMAT) != FORMAT_NAME.encode() or kind not in ("predictions", "ground_truth"):
         raise InputError(f"not an olv2bench Parquet file (no '{_META_FORMAT.decode()}' key in its metadata)",
                          source=source)
     return kind
 
 
+def _submission(meta: Mapping[bytes, bytes], source: str) -> Dict[str, Any]:
+    text = _meta_text(meta, _META_SUBMISSION, source) or "{}"
+    try:
+        metadata = json.loads(text)
+    except (ValueError, RecursionError):
+        raise InputError("its submission metadata is not valid JSON", source=source) from None
+    if not isinstance(metadata, dict):
+        raise InputError(f"its submission metadata is a JSON {type(metadata).__name__}, expected an object",
+                         source=source)
+    return metadata
+
+
 def read_predictions(path) -> Predictions:
     """Read an olv2bench Parquet prediction file."""
     source = os.fspath(path)
     frames, meta = _read_frames(source, "predictions")
-    try:
-        metadata = json.loads(meta.get(_META_SUBMISSION, b"{}").decode() or "{}")
-    except ValueError:
-        raise InputError("its submission metadata is not valid JSON", source=source) from None
+    metadata = _submission(meta, source)
     return Predictions(frames=_tokens_unique(frames, source), metadata=metadata, source=source)
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
+from ._atomic import AtomicFile
 
 __all__ = ["RestrictedUnpickler", "restricted_load", "load_ground_truth", "load_predictions"]
 
@@ -159,12 +160,5 @@ def dump_ground_truth(ground_truth: GroundTruth, path: PathLike) -> int:
 
 
 def _atomic_pickle(data: Any, path: PathLike) -> None:
-    target = os.fspath(path)
-    tmp = target + ".part"
-    try:
-        with open(tmp, "wb") as fh:
-            pickle.dump(data, fh, protocol=4)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    with AtomicFile(path) as fh:
+        pickle.dump(data, fh, protocol=4)
