@@ -1,6 +1,8 @@
 """File size, scoring time and peak memory of Parquet against the official pickle.
 
     python benchmarks/bench_formats.py [--frames 4800] [--keep DIR]
+    python benchmarks/bench_formats.py --writer [--frames 1200]
+
 
 Builds a validation-scale input with olv2bench.synthetic (4,800 frames, 200
 predicted lanes and 50 predicted elements a frame, 11 float32 points a lane),
@@ -9,6 +11,12 @@ Parquet, then scores each with ``olv2bench score`` in a child process and
 reports its wall time and maximum resident set size (as ``/usr/bin/time -v``
 does). Goals: Parquet at most a third of the pickle's size; scoring it under
 1.5 GB peak.
+
+``--writer`` measures what ``PredictionWriter`` pays for never refusing a
+stream: file size and write time when each column starts in the narrowest
+type (the default), when every float column is float64 from the start, and
+when the last frame of the stream needs float64 (so that everything written
+before is rewritten once).
 """
 
 from __future__ import annotations
@@ -55,12 +63,49 @@ def build(folder: str, frames: int) -> None:
     print(f"Parquet written in {time.perf_counter() - t:.1f} s")
 
 
+def writer_costs(frames: int) -> None:
+    """Size and time of the three PredictionWriter strategies (see the module docstring)."""
+    import numpy as np
+
+    from olv2bench.io.parquet_io import PredictionWriter
+
+    scene = synthetic.SceneSpec(frames=frames, segments=max(1, frames // 32), lanes=33, elements=8)
+    gt = synthetic.make_ground_truth(scene, seed=1)
+    pred = synthetic.make_predictions(gt, synthetic.PredSpec(lanes=200, elements=50, quality=0.6, seed=1))
+    items = list(pred["results"].items())
+    last = items[-1][1]["predictions"]["lane_centerline"][0]
+    late = dict(last, points=last["points"].astype(np.float64) + 1e-9)  # needs float64
+    folder = tempfile.mkdtemp(prefix="olv2bench-bench-")
+    f64 = {k: "float64" for k in ("lane_points", "te_box", "lane_confidence", "te_confidence",
+                                  "lclc_confidence", "lcte_confidence")}
+    try:
+        for label, precision, widen in (("narrowest (default)", None, False), ("float64 from the start", f64, False),
+                                        ("narrowest, last frame needs float64", None, True)):
+            path = os.path.join(folder, "w.parquet")
+            t = time.perf_counter()
+            with PredictionWriter(path, precision=precision) as w:
+                for i, (token, entry) in enumerate(items):
+                    p = entry["predictions"]
+                    if widen and i == len(items) - 1:
+                        p = dict(p, lane_centerline=[late] + p["lane_centerline"][1:])
+                    w.add(token, p)
+            wall = time.perf_counter() - t
+            print(f"writer {label:38s}: {os.path.getsize(path) / 1e6:7.1f} MB, {wall:6.2f} s, "
+                  f"{w.widenings} rewrite(s)")
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=4800)
     ap.add_argument("--keep", default=None, help="write the files here and keep them")
     ap.add_argument("--build-only", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--writer", action="store_true", help="measure the PredictionWriter strategies instead")
     args = ap.parse_args(argv)
+    if args.writer:
+        writer_costs(args.frames)
+        return 0
     if args.build_only:
         build(args.build_only, args.frames)
         return 0

@@ -97,10 +97,10 @@ def lane_problem(xyz: np.ndarray, offsets: np.ndarray, ranks: np.ndarray, min_po
     p = finite_problem(xyz, "coordinates")
     if p:
         return lane_of(p[0]), p[1]
-    point_rank = np.repeat(np.asarray(ranks), counts)
-    p = _representable(xyz, point_rank)
+    value_rank = np.repeat(np.asarray(ranks), counts * 3)
+    p = _representable(np.asarray(xyz).reshape(-1), value_rank)
     if p:
-        return lane_of(p[0]), p[1]
+        return lane_of(p[0] // 3), p[1]
     return None
 
 

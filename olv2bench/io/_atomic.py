@@ -40,6 +40,9 @@ __all__ = ["AtomicFile", "write_atomic", "os_error"]
 #: Suffix of the named temporary files (when ``O_TMPFILE`` is not available).
 TEMP_SUFFIX = ".olv2bench-part"
 
+#: Use unnamed temporary files where the system has them (tests turn this off to exercise the named ones).
+USE_O_TMPFILE = True
+
 _LIVE: Set["AtomicFile"] = set()
 _LOCK = threading.Lock()
 _installed_handler: Optional[Callable[..., Any]] = None
@@ -143,7 +146,7 @@ class AtomicFile:
 
     def _create(self) -> int:
         flags = getattr(os, "O_TMPFILE", 0)
-        if flags and os.path.isdir("/proc/self/fd"):
+        if flags and USE_O_TMPFILE and os.path.isdir("/proc/self/fd"):
             try:
                 return os.open(self._folder, flags | os.O_RDWR, 0o600)
             except OSError as exc:
