@@ -20,13 +20,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import METRICS, ROOT, examples
-from hypothesis import HealthCheck, given, seed, settings
+from hypothesis import HealthCheck, example, given, seed, settings
 from hypothesis import strategies as st
 
 import olv2bench
 from olv2bench.errors import InputError
 from olv2bench.frames.dataset import ground_truth_from_dict, predictions_from_dict
 from olv2bench.io import _atomic, parquet_io
+from olv2bench.io._parquet_meta import read_declared_path
 from olv2bench.io.convert import convert
 from olv2bench.io.parquet_io import PredictionWriter, read_ground_truth, read_predictions, write_ground_truth, write_predictions
 from olv2bench.testing import synthetic
@@ -111,6 +112,28 @@ def test_decompression_bomb_is_refused_before_decoding(case, tmp_path, monkeypat
         read_predictions(path)
     assert parquet_io.decode_budget(52_000) == parquet_io.DECODE_FLOOR_BYTES < 1.7e9
     assert parquet_io.decode_budget(10**12) == parquet_io.MAX_DECODED_BYTES
+
+
+_STRING_BOMB = textwrap.dedent("""
+    import resource, sys
+    resource.setrlimit(resource.RLIMIT_AS, (2 * 2**30, 2 * 2**30))
+    from olv2bench.io.parquet_io import read_predictions
+    print(len(read_predictions(sys.argv[1]).frames))
+""")
+
+
+def test_repeated_long_strings_are_not_expanded(case, tmp_path):
+    """One 8 MB token part on 400 rows: 3.2 GB as plain strings, a few kB in the file."""
+    table = pq.read_table(case["dir"] / "pred.parquet")
+    rows = 400
+    table = table.take(np.arange(rows) % table.num_rows)
+    big = pa.DictionaryArray.from_arrays(pa.array(np.zeros(rows, np.int32)), pa.array(["9" * 8_000_000]))
+    table = table.set_column(0, "split", big).set_column(2, "timestamp", pa.array([str(i) for i in range(rows)]))
+    path = tmp_path / "strings.parquet"
+    pq.write_table(table, path, compression="zstd", write_page_checksum=True)
+    assert os.path.getsize(path) < 500_000
+    res = subprocess.run([sys.executable, "-c", _STRING_BOMB, str(path)], capture_output=True, text=True, env=ENV)
+    assert res.returncode == 0 and res.stdout.strip() == str(rows), res.stderr[-500:]
 
 
 def test_bits_must_agree_with_the_values(case, tmp_path):
@@ -214,12 +237,11 @@ def test_parquet_uses_the_frame_rules_of_the_pickle_path(case, tmp_path):
     """The same bad value gives the same message (and field) through both readers."""
     pred = pickle.loads(pickle.dumps(case["pred"]))
     token = next(iter(pred["results"]))
-    pts = pred["results"][token]["predictions"]["lane_centerline"][2]["points"]
+    lane = pred["results"][token]["predictions"]["lane_centerline"][2]
+    lane["points"] = lane["points"].copy()
+    lane["points"].reshape(-1)[4] = np.inf
     with pytest.raises(InputError) as from_pickle:
-        predictions_from_dict(dict(pred, results={token: {"predictions": dict(
-            pred["results"][token]["predictions"], lane_centerline=[
-                dict(l, points=np.where(np.arange(pts.size).reshape(pts.shape) == 4, np.inf, l["points"])) if i == 2 else l
-                for i, l in enumerate(pred["results"][token]["predictions"]["lane_centerline"])])}}))
+        predictions_from_dict(dict(pred, results={token: pred["results"][token]}))
 
     def inf(t):
         rows = t.column("lane_points").to_pylist()
@@ -247,11 +269,20 @@ def test_null_lists_and_non_regular_files_are_refused(case, tmp_path):
     assert "not a regular file" in line
 
 
+def test_files_without_checksums_are_read_with_a_warning(case, tmp_path):
+    old = tmp_path / "old.parquet"
+    pq.write_table(pq.read_table(case["dir"] / "pred.parquet"), old, compression="zstd")  # as olv2bench < 0.2 wrote
+    with pytest.warns(olv2bench.OLV2BenchWarning, match="carry no checksum"):
+        assert _scores(read_predictions(old), case["gt"]) == case["ref"]
+
+
 def test_shipped_parquet_files_are_read():
     for path in [ROOT / "fixtures" / "demo" / "preds.parquet", *sorted((ROOT / "leaderboard").rglob("*.parquet"))]:
         kind = parquet_io.parquet_kind(path)
         data = read_predictions(path) if kind == "predictions" else read_ground_truth(path)
         assert len(data.frames) > 0
+        declared = read_declared_path(str(path))
+        assert declared.pages and not declared.pages_without_checksum  # regenerated with checksums
 
 
 # ------------------------------------------------------------------ writers
@@ -454,16 +485,24 @@ class _Worker:
     """One process, limited to 2 GiB of address space, that scores many files in turn."""
 
     def __init__(self):
+        self._start()
+
+    def _start(self):
         self.proc = subprocess.Popen([sys.executable, "-c", _WORKER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, env=ENV, text=True)
 
     def score(self, pred, gt):
-        self.proc.stdin.write(json.dumps(["score", str(pred), str(gt), "--json", "--protocol", "v1.1"]) + "\n")
-        self.proc.stdin.flush()
-        line = self.proc.stdout.readline()
+        try:
+            self.proc.stdin.write(json.dumps(["score", str(pred), str(gt), "--json", "--protocol", "v1.1"]) + "\n")
+            self.proc.stdin.flush()
+            line = self.proc.stdout.readline()
+        except BrokenPipeError:
+            line = ""
         if not line:
             self.proc.wait(timeout=60)
-            raise AssertionError(f"the worker died (exit {self.proc.returncode}): {self.proc.stderr.read()[-2000:]}")
+            code, err = self.proc.returncode, self.proc.stderr.read()[-2000:]
+            self._start()  # the next example gets a live worker (and hypothesis can shrink this one)
+            raise AssertionError(f"the worker died (exit {code}): {err}")
         return json.loads(line)
 
     def close(self):
@@ -538,6 +577,8 @@ def _mutate(src, dst, mutation):
 
 
 @seed(20261212)
+@example(mutation=("footer", 0.125, b"\x7f"), target="pred")  # pyarrow's metadata accessors abort on this one
+@example(mutation=("flip", [(0.001, 5)]), target="gt")  # a page header loses its checksum field
 @settings(max_examples=examples(60), deadline=None, suppress_health_check=list(HealthCheck))
 @given(mutation=_mutation, target=st.sampled_from(["pred", "gt"]))
 def test_fuzz_mutated_parquet_is_exit_2_or_the_same_numbers(case, worker, tmp_path_factory, mutation, target):

@@ -14,6 +14,7 @@ import json
 import os
 import re
 import stat
+import warnings
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
@@ -33,6 +34,7 @@ from ..frames.rules import (
 )
 from ..result import to_jsonable
 from ._atomic import AtomicFile, os_error
+from ._parquet_meta import Declared, MalformedParquet, read_declared_path
 
 __all__ = [
     "FORMAT_NAME",
@@ -529,42 +531,40 @@ def _meta_text(meta: Mapping[bytes, bytes], key: bytes, source: str) -> str:
         raise InputError(f"metadata key '{key.decode()}' is not UTF-8 text", source=source) from None
 
 
-def _check_budget(pf, file_size: int, source: str) -> None:
-    """Refuse a file whose metadata declares more decoded data than its size allows, before decoding."""
-    md = pf.metadata
+def _check_declared(source: str, file_size: int) -> Declared:
+    """Read what the footer and page headers declare and refuse, before decoding, more than the budget."""
+    try:
+        declared = read_declared_path(source)
+    except MalformedParquet as exc:
+        raise InputError(f"not a readable Parquet file ({exc})", source=source) from None
+    except OSError as exc:
+        raise os_error(exc, source, "cannot be read") from None
     budget = decode_budget(file_size)
-    declared = values = rows = 0
-    for r in range(md.num_row_groups):
-        rg = md.row_group(r)
-        if rg.num_rows < 0:
-            raise InputError(f"row group {r} declares {rg.num_rows} rows", source=source)
-        rows += rg.num_rows
-        for c in range(rg.num_columns):
-            cc = rg.column(c)
-            first = cc.data_page_offset
-            if cc.has_dictionary_page and cc.dictionary_page_offset is not None:
-                first = min(first, cc.dictionary_page_offset)
-            sizes = (cc.total_uncompressed_size, cc.total_compressed_size, cc.num_values, first)
-            if min(sizes) < 0 or first + cc.total_compressed_size > file_size:
-                raise InputError(f"row group {r}, column {c}: the metadata declares sizes or offsets outside the file",
-                                 source=source)
-            declared += cc.total_uncompressed_size
-            values += cc.num_values
-    if rows != md.num_rows:
-        raise InputError(f"the metadata declares {md.num_rows} rows but its row groups hold {rows}", source=source)
-    need = max(declared, _BYTES_PER_VALUE * values)
+    need = max(declared.uncompressed_bytes, _BYTES_PER_VALUE * declared.values)
     if need > budget:
         raise InputError(
             f"declares {need / 2**20:.0f} MiB of decoded data for a {file_size / 2**10:.0f} KiB file; olv2bench "
             f"decodes at most max({DECODE_FLOOR_BYTES // 2**20} MiB, {MAX_DECODE_RATIO} x the file size), "
             f"never more than {MAX_DECODED_BYTES // 2**30} GiB", source=source)
+    if 0 < declared.pages_without_checksum < declared.pages:
+        raise InputError(f"{declared.pages_without_checksum} of its {declared.pages} pages carry no checksum while the "
+                         "others do: the file is damaged", source=source)
+    if declared.pages_without_checksum:
+        from ..evaluator import OLV2BenchWarning
+
+        warnings.warn(f"{source}: {declared.pages_without_checksum} of its {declared.pages} pages carry no checksum "
+                      "(written by an older olv2bench or another tool), so damage to them cannot be detected; "
+                      "convert it again to add them", OLV2BenchWarning, stacklevel=4)
+    return declared
 
 
 def _open_file(source: str, kind: str):
     pa, pq = _pa()
     size = _check_source(source)
     try:
-        pf = pq.ParquetFile(source, page_checksum_verification=True)
+        # Strings stay dictionary-encoded: one long string repeated on every row is
+        # decoded once (a kilobyte file cannot expand into gigabytes of copies).
+        pf = pq.ParquetFile(source, page_checksum_verification=True, read_dictionary=_STRING_LEAVES)
         meta = pf.schema_arrow.metadata or {}
         have = pf.schema_arrow
     except MemoryError:
@@ -579,7 +579,8 @@ def _open_file(source: str, kind: str):
     version = _meta_text(meta, _META_VERSION, source)
     if version != FORMAT_VERSION:
         raise InputError(
-            f"format version {version[:20] or '(none)'} is not supported; this olv2bench reads version {FORMAT_VERSION}",
+            f"format version {_shown(version, 30, False) if version else '(none)'} is not supported; "
+            f"this olv2bench reads version {FORMAT_VERSION}",
             source=source,
         )
     got_kind = _meta_text(meta, _META_KIND, source)
@@ -588,7 +589,7 @@ def _open_file(source: str, kind: str):
         raise InputError(f"holds {shown.replace('_', ' ')} data, expected {kind.replace('_', ' ')}", source=source)
     edges = _meta_text(meta, _META_EDGES, source)
     if edges not in _EDGE_MODES[kind]:
-        raise InputError(f"metadata key '{_META_EDGES.decode()}' is {edges[:30]!r}; expected one of "
+        raise InputError(f"metadata key '{_META_EDGES.decode()}' is {_shown(edges)}; expected one of "
                          f"{', '.join(_EDGE_MODES[kind])}", source=source)
     expected = _schema(pa, kind, {n: 2 for n in _FLOAT_COLUMNS[kind]})
     if len(set(have.names)) != len(have.names):
@@ -598,20 +599,19 @@ def _open_file(source: str, kind: str):
             raise InputError(f"missing column {field.name!r}", source=source, field=field.name)
         if not _compatible(have.field(field.name).type, field.type, pa):
             raise InputError(
-                f"column {field.name!r} has type {str(have.field(field.name).type)[:100]}, expected {field.type}",
+                f"column {field.name!r} has type {_shown(have.field(field.name).type, 100, False)}, expected {field.type}",
                 source=source, field=field.name,
             )
-    try:
-        _check_budget(pf, size, source)
-    except InputError:
-        raise
-    except Exception as exc:
-        raise InputError(f"malformed Parquet metadata ({_short(exc)})", source=source) from None
-    return pf, meta
+    declared = _check_declared(source, size)
+    if pf.num_row_groups != len(declared.row_group_rows):
+        raise InputError("pyarrow and the footer disagree on the row groups", source=source)
+    return pf, meta, declared
 
 
 def _compatible(got, want, pa) -> bool:
     """Same nesting; any float width where a float is expected; int or string ids and categories."""
+    if pa.types.is_dictionary(got):  # strings are read as dictionaries
+        got = got.value_type
     if pa.types.is_floating(want):
         return pa.types.is_floating(got)
     if pa.types.is_fixed_size_list(want):
@@ -624,9 +624,19 @@ def _compatible(got, want, pa) -> bool:
     return got == want
 
 
+def _shown(value: Any, limit: int = 30, quoted: bool = True) -> str:
+    """User data for a message: control characters escaped, at most ``limit`` characters."""
+    text = str(value)
+    cut = len(text) > limit
+    text = repr(text[:limit])[1:-1]
+    text = (text + "...") if cut else text
+    return f"'{text}'" if quoted else text
+
+
 def _short(exc: BaseException) -> str:
+    """The first line of an exception's text (which may quote the file), for a message."""
     text = str(exc).strip().splitlines()
-    return (text[0] if text else type(exc).__name__)[:100]
+    return _shown(text[0] if text else type(exc).__name__, 100, False)
 
 
 def _list_parts(arr) -> Tuple[np.ndarray, Any]:
@@ -645,7 +655,7 @@ def _numbers(values, dtype=None) -> np.ndarray:
 
 
 def _read_frames(source: str, kind: str) -> Tuple[List[Frame], Dict[bytes, bytes]]:
-    pf, meta = _open_file(source, kind)
+    pf, meta, declared = _open_file(source, kind)
     pred = kind == "predictions"
     frames: List[Frame] = []
     row0 = 0
@@ -662,7 +672,7 @@ def _read_frames(source: str, kind: str) -> Tuple[List[Frame], Dict[bytes, bytes
         decoded += table.nbytes
         if decoded > budget:
             raise InputError(f"row group {rg} decodes to more data than its metadata declares", source=source)
-        if table.num_rows != pf.metadata.row_group(rg).num_rows:
+        if table.num_rows != declared.row_group_rows[rg]:
             raise InputError(f"row group {rg} holds another number of rows than its metadata declares", source=source)
         try:
             frames.extend(_decode(table, pred, source, row0))
@@ -686,10 +696,25 @@ def _frame_of(offsets: np.ndarray, index: int) -> int:
     return int(np.searchsorted(offsets, index, side="right")) - 1
 
 
+#: Leaf columns that may hold strings (read as dictionaries; see _open_file).
+_STRING_LEAVES = ["split", "segment_id", "timestamp", "lane_id.list.element", "te_id.list.element",
+                  "te_category.list.element"]
+
+
+def _pylist(values) -> list:
+    """``values.to_pylist()``, but a dictionary array's repeated entries share one Python object."""
+    if not hasattr(values, "dictionary"):
+        return values.to_pylist()
+    entries = values.dictionary.to_pylist()
+    if values.null_count:
+        return [None if i is None else entries[i] for i in values.indices.to_pylist()]
+    return [entries[i] for i in values.indices.to_numpy(zero_copy_only=False)]
+
+
 def _strings(column) -> List[str]:
     if column.null_count:
         raise ValueError("a token part is null")
-    return column.to_pylist()
+    return _pylist(column)
 
 
 def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
@@ -709,7 +734,7 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
         offsets, values = _list_parts(col(name))
         if values.null_count and not nulls_ok:
             raise ValueError(f"null values in {name}")
-        return offsets, values.to_pylist()
+        return offsets, _pylist(values)
 
     lane_fo, lane_pts = _list_parts(col("lane_points"))  # frame -> lanes
     pt_off, pt_vals = _list_parts(lane_pts)  # lane -> numbers
