@@ -181,6 +181,16 @@ def test_duplicated_edge_is_an_error(case, tmp_path):
             read_ground_truth(gt)
 
 
+def test_edge_rule_finds_duplicates_in_any_order():
+    from olv2bench.frames.rules import edge_problem
+
+    rows, cols, group = np.array([2, 0, 1, 0]), np.array([1, 1, 0, 1]), np.array([0, 0, 0, 1])
+    size = np.full(4, 3)
+    assert edge_problem(rows, cols, size, size, group) is None  # (0, 1) twice, but in two frames
+    assert edge_problem(rows, cols, size, size) == (3, "edge (0, 1) is given twice")
+    assert edge_problem(np.array([0, 5]), np.array([0, 0]), size[:2], size[:2])[1] == "edge endpoints out of range"
+
+
 @pytest.mark.parametrize("key,value,needle", [
     (b"olv2bench.format_version", b"\xff\xfe", "not UTF-8"),
     (b"olv2bench.kind", b"pred\xc3ictions", "not UTF-8"),

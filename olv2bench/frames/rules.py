@@ -41,8 +41,10 @@ def rank_problem(ranks: np.ndarray) -> Problem:
 def _representable(values: np.ndarray, owner_rank: np.ndarray) -> Problem:
     """Index (into ``values``) of the first value its precision cannot hold exactly."""
     v = np.asarray(values)
-    if v.dtype in (np.dtype(np.float16),):
+    if v.dtype == np.dtype(np.float16) or not v.size:
         return None
+    if v.dtype == np.dtype(np.float32) and int(np.min(owner_rank)) >= 1:
+        return None  # float32 values declared 32 or 64 bits (the pickle reader's usual case)
     for rank in (0, 1):
         if v.dtype == np.dtype(np.float32) and rank == 1:
             break
@@ -160,7 +162,14 @@ def edge_problem(rows: np.ndarray, cols: np.ndarray, n_rows: np.ndarray, n_cols:
         return int(bad[0]), "edge endpoints out of range"
     if r.size > 1:
         g = np.zeros(r.size, np.int64) if group is None else np.asarray(group, dtype=np.int64)
-        order = np.lexsort((c, r, g))
+        n_r, n_c = int(r.max()) + 1, int(c.max()) + 1
+        if (int(g.max()) + 1) * n_r * n_c < 2**62:
+            key = (g * n_r + r) * n_c + c
+            if bool((key[1:] > key[:-1]).all()):  # written in row-major order: no edge twice
+                return None
+            order = np.argsort(key, kind="stable")
+        else:  # pragma: no cover - only absurd indices get here
+            order = np.lexsort((c, r, g))
         same = (np.diff(g[order]) == 0) & (np.diff(r[order]) == 0) & (np.diff(c[order]) == 0)
         dup = np.flatnonzero(same)
         if dup.size:

@@ -708,7 +708,7 @@ def _pylist(values) -> list:
     entries = values.dictionary.to_pylist()
     if values.null_count:
         return [None if i is None else entries[i] for i in values.indices.to_pylist()]
-    return [entries[i] for i in values.indices.to_numpy(zero_copy_only=False)]
+    return [entries[i] for i in values.indices.to_numpy().tolist()]
 
 
 def _strings(column) -> List[str]:
