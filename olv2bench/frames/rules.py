@@ -13,7 +13,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from ..config import NUM_ATTRIBUTES
+from ..constants import NUM_ATTRIBUTES
 
 __all__ = ["lane_problem", "box_problem", "attribute_problem", "finite_problem", "topology_problem",
            "edge_problem", "rank_problem", "MIN_POINTS_GT", "MIN_POINTS_PRED"]

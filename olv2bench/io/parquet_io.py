@@ -19,6 +19,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..constants import EDGE_CONFIDENCE_THRESHOLD
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions
 from ..frames.frame import RANK_DTYPE, Edges, Frame, Token, as_token, narrowest_rank, pred_frame
@@ -55,7 +56,7 @@ _META_SUBMISSION = b"olv2bench.submission"
 _META_EDGES = b"olv2bench.edges"
 
 _BITS = {0: 16, 1: 32, 2: 64}
-_EDGE_THRESHOLD = 0.5
+_EDGE_THRESHOLD = EDGE_CONFIDENCE_THRESHOLD
 
 
 #: Oldest pyarrow that writes and verifies page checksums (``write_page_checksum``,
