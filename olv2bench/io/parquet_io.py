@@ -769,7 +769,7 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
     for a, b, c in (("lclc_from", "lclc_to", "lclc_confidence"), ("lcte_lane", "lcte_element", "lcte_confidence")):
         oa, va = lists(a, np.int64)
         ob, vb = lists(b, np.int64)
-        names = (a, b)
+        names: Tuple[str, ...] = (a, b)
         if pred:
             oc, vc = lists(c, np.float64)
             names += (c,)
@@ -805,7 +805,7 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
         fail(f, problem[1], f"traffic_element[{problem[0] - te_fo[f]}].attribute")
     if pred:
         for name, offs, what in (("lane_confidence", lane_fo, "lane_centerline"), ("te_confidence", te_fo, "traffic_element")):
-            problem = finite_problem(per_lane.get(name, per_te.get(name))[1], "confidences")
+            problem = finite_problem((per_lane[name] if name in per_lane else per_te[name])[1], "confidences")
             if problem:
                 f = _frame_of(offs, problem[0])
                 fail(f, problem[1], f"{what}[{problem[0] - offs[f]}].confidence")
@@ -824,14 +824,14 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
     te_cat = per_te["te_category"][1]
     out: List[Frame] = []
     for f in range(n):
-        a, b = int(lane_fo[f]), int(lane_fo[f + 1])
+        la, lb = int(lane_fo[f]), int(lane_fo[f + 1])
         ta, tb = int(te_fo[f]), int(te_fo[f + 1])
-        L, T = b - a, tb - ta
-        lids, tids = lane_ids[a:b], te_ids[ta:tb]
+        L, T = lb - la, tb - ta
+        lids, tids = lane_ids[la:lb], te_ids[ta:tb]
         if pred and len(set(lids) | set(tids)) != L + T:
             fail(f, "an id is used twice in this frame", "lane_id/te_id")
-        ranks = lane_rank[a:b]
-        lo, hi = int(pt_off[a]), int(pt_off[b])
+        ranks = lane_rank[la:lb]
+        lo, hi = int(pt_off[la]), int(pt_off[lb])
         xyz = xyz_flat[lo:hi].reshape(-1, 3)
         widest = RANK_DTYPE[int(ranks.max())] if L else np.float64
         mats = []
@@ -840,14 +840,14 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
             ea, eb = int(oa[f]), int(oa[f + 1])
             e = Edges(shape, va[ea:eb], vb[ea:eb], vc[ea:eb])
             mats.append(e if pred else e.dense())
-        offsets = (pt_off[a : b + 1] - pt_off[a]) // 3
+        offsets = (pt_off[la : lb + 1] - pt_off[la]) // 3
         out.append(
             Frame(
                 token=tokens[f],
                 lane_xyz=xyz.astype(widest, copy=False),
                 lane_offsets=offsets.astype(np.int64),
                 lane_rank=ranks,
-                lane_conf=per_lane["lane_confidence"][1][a:b] if pred else None,
+                lane_conf=per_lane["lane_confidence"][1][la:lb] if pred else None,
                 te_boxes=boxes_all[ta:tb].reshape(T, 2, 2).astype(np.float64),
                 te_box_rank=te_rank[ta:tb],
                 te_attr=attrs_all[ta:tb],
