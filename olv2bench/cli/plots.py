@@ -11,6 +11,7 @@ from typing import Any, Dict, List
 
 from ..config import EvalConfig, Metric
 from ..errors import InputError
+from ..io._atomic import os_error, write_atomic
 
 __all__ = ["add_parsers", "run_plot", "run_report", "run_trend"]
 
@@ -192,11 +193,8 @@ def run_report(args: argparse.Namespace) -> int:
     path = os.path.join(args.out, "index.html")
     try:
         os.makedirs(args.out, exist_ok=True)
-        tmp = path + f".{os.getpid()}.tmp"
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(page)
-        os.replace(tmp, path)
     except OSError as exc:
-        raise InputError(f"cannot write the page: {exc.strerror or exc}", source=path) from None
+        raise os_error(exc, args.out, "cannot create the folder") from None
+    write_atomic(path, page)
     sys.stdout.write(f"wrote {path}\n")
     return 0

@@ -21,6 +21,7 @@ import numpy as np
 from ..config import EvalConfig
 from ..errors import InputError
 from ..frames.frame import Frame
+from ..io._atomic import AtomicFile
 from ..metrics.evidence import FrameEvidence, frames_evidence
 
 __all__ = ["FrameView", "frame_view", "draw_frame", "save_frame_png", "BEV_RANGE_M", "require_matplotlib",
@@ -294,9 +295,8 @@ def save_frame_png(view: FrameView, path: str) -> None:
     plt = require_matplotlib()
     fig = draw_frame(view)
     try:
-        fig.savefig(path, format="png", metadata={"Software": None})
-    except OSError as exc:
-        raise InputError(f"cannot write the picture: {exc.strerror or exc}", source=path) from None
+        with AtomicFile(path) as fh:  # complete or absent; OS errors are InputError
+            fig.savefig(fh, format="png", metadata={"Software": None})
     finally:
         plt.close(fig)
 

@@ -15,6 +15,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from ..config import Metric
 from ..errors import InputError
+from ..io._atomic import AtomicFile
 from ..result import Result
 
 __all__ = ["Checkpoint", "checkpoint_order", "best_index", "save_trend_png"]
@@ -126,8 +127,7 @@ def save_trend_png(checkpoints: Sequence[Checkpoint], path: str, metrics: Sequen
             ax.legend(fontsize=8, loc="best")
         fig.tight_layout()
         try:
-            fig.savefig(path, format="png", metadata={"Software": None})
-        except OSError as exc:
-            raise InputError(f"cannot write the chart: {exc.strerror or exc}", source=path) from None
+            with AtomicFile(path) as fh:  # complete or absent; OS errors are InputError
+                fig.savefig(fh, format="png", metadata={"Software": None})
         finally:
             plt.close(fig)
