@@ -17,10 +17,13 @@ import os
 import struct
 from typing import Any, BinaryIO, Dict, List, Tuple
 
-__all__ = ["Declared", "MalformedParquet", "read_declared", "MAX_FOOTER_BYTES"]
+__all__ = ["Declared", "MalformedParquet", "read_declared", "read_declared_path", "MAX_FOOTER_BYTES", "MAX_PAGES_FLOOR"]
 
 #: Footers larger than this are refused (olv2bench's own are a few kB per row group).
-MAX_FOOTER_BYTES = 16 * 2**20
+MAX_FOOTER_BYTES = 4 * 2**20
+#: A file may have this many pages, or one per KiB of its size if more (olv2bench
+#: writes about one per MiB of data and column): reading headers costs time.
+MAX_PAGES_FLOOR = 100_000
 _MAX_DEPTH = 16
 _MAX_PAGE_HEADER = 64 * 2**10
 _MAGIC = b"PAR1"
@@ -147,12 +150,16 @@ def _int(d: Dict[int, Any], key: int, what: str, default: Any = None) -> int:
 
 def _page(fh: BinaryIO, offset: int, end: int) -> Tuple[Dict[int, Any], int]:
     """The page header at ``offset`` and the offset of the next page."""
-    fh.seek(offset)
-    r = _Reader(fh.read(min(_MAX_PAGE_HEADER, end - offset)))
-    try:
-        header = r.struct()
-    except MalformedParquet as exc:
-        raise MalformedParquet(f"the page header at byte {offset} is damaged ({exc})") from None
+    for limit in (1024, _MAX_PAGE_HEADER):  # headers are small; statistics can make them longer
+        fh.seek(offset)
+        chunk = fh.read(min(limit, end - offset))
+        r = _Reader(chunk)
+        try:
+            header = r.struct()
+            break
+        except MalformedParquet as exc:
+            if limit == _MAX_PAGE_HEADER or len(chunk) < limit:
+                raise MalformedParquet(f"the page header at byte {offset} is damaged ({exc})") from None
     size = _int(header, 3, f"page size at byte {offset}")
     return header, offset + r.pos + size
 
@@ -185,6 +192,7 @@ def read_declared(fh: BinaryIO, file_size: int) -> Declared:
     if not isinstance(groups, list):
         raise MalformedParquet("the metadata has no valid row groups")
     data_end = file_size - 8 - footer_len
+    max_pages = max(MAX_PAGES_FLOOR, file_size // 1024)
     for g, group in enumerate(groups):
         if not isinstance(group, dict) or not isinstance(group.get(1), list):
             raise MalformedParquet(f"row group {g} is damaged")
@@ -212,6 +220,8 @@ def read_declared(fh: BinaryIO, file_size: int) -> Declared:
                     if isinstance(header.get(key), dict):
                         values += _int(header[key], 1, f"page value count ({where})")
                 out.pages += 1
+                if out.pages > max_pages:
+                    raise MalformedParquet(f"it has over {max_pages} pages, far more than a file of its size needs")
                 out.pages_without_checksum += 4 not in header
                 pos = nxt
             if values != declared_values:

@@ -550,18 +550,22 @@ def _check_declared(source: str, file_size: int) -> Declared:
     if 0 < declared.pages_without_checksum < declared.pages:
         raise InputError(f"{declared.pages_without_checksum} of its {declared.pages} pages carry no checksum while the "
                          "others do: the file is damaged", source=source)
+    return declared
+
+
+def _warn_unchecked(declared: Declared, source: str) -> None:
     if declared.pages_without_checksum:
         from ..evaluator import OLV2BenchWarning
 
         warnings.warn(f"{source}: {declared.pages_without_checksum} of its {declared.pages} pages carry no checksum "
                       "(written by an older olv2bench or another tool), so damage to them cannot be detected; "
-                      "convert it again to add them", OLV2BenchWarning, stacklevel=4)
-    return declared
+                      "convert it again to add them", OLV2BenchWarning, stacklevel=5)
 
 
 def _open_file(source: str, kind: str):
     pa, pq = _pa()
     size = _check_source(source)
+    declared = _check_declared(source, size)  # before pyarrow reads anything
     try:
         # Strings stay dictionary-encoded: one long string repeated on every row is
         # decoded once (a kilobyte file cannot expand into gigabytes of copies).
@@ -603,9 +607,9 @@ def _open_file(source: str, kind: str):
                 f"column {field.name!r} has type {_shown(have.field(field.name).type, 100, False)}, expected {field.type}",
                 source=source, field=field.name,
             )
-    declared = _check_declared(source, size)
     if pf.num_row_groups != len(declared.row_group_rows):
         raise InputError("pyarrow and the footer disagree on the row groups", source=source)
+    _warn_unchecked(declared, source)
     return pf, meta, declared
 
 
