@@ -415,6 +415,17 @@ def test_killed_writer_leaves_no_output(tmp_path, sig, mode):
         assert left == []
 
 
+def test_write_all_atomic_replaces_all_or_nothing(tmp_path, monkeypatch):
+    a, b = tmp_path / "a.txt", tmp_path / "b.bin"
+    a.write_text("old a")
+    os.chmod(a, 0o600)
+    _atomic.write_all_atomic([(a, "new a"), (b, b"new b")])
+    assert a.read_text() == "new a" and b.read_bytes() == b"new b" and stat.S_IMODE(os.stat(a).st_mode) == 0o600
+    with pytest.raises(InputError, match="does not exist"):
+        _atomic.write_all_atomic([(a, "newer a"), (tmp_path / "no" / "c.txt", "c")])
+    assert a.read_text() == "new a" and _leftovers(tmp_path) == ["a.txt", "b.bin"]
+
+
 def test_replacing_a_file_keeps_its_permissions(case, tmp_path):
     for name, write in (("p.parquet", lambda p: write_predictions(case["pred"], p)),
                         ("p.pkl", lambda p: convert(case["dir"] / "pred.parquet", p)),

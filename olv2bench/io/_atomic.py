@@ -31,11 +31,11 @@ import os
 import secrets
 import signal
 import threading
-from typing import IO, Any, Callable, Optional, Set, Union
+from typing import IO, Any, Callable, List, Optional, Sequence, Set, Tuple, Union
 
 from ..errors import InputError
 
-__all__ = ["AtomicFile", "write_atomic", "os_error"]
+__all__ = ["AtomicFile", "write_atomic", "write_all_atomic", "os_error", "TEMP_SUFFIX"]
 
 #: Suffix of the named temporary files (when ``O_TMPFILE`` is not available).
 TEMP_SUFFIX = ".olv2bench-part"
@@ -256,3 +256,28 @@ def write_atomic(path: Union[str, "os.PathLike[str]"], data: Union[bytes, str], 
         f.discard()
         raise
     f.commit()
+
+
+def write_all_atomic(files: Sequence[Tuple[Union[str, "os.PathLike[str]"], Union[bytes, str]]]) -> None:
+    """Write several files; none is replaced unless every one was written completely.
+
+    Every file is staged first (a failure there, such as a full disk, leaves
+    every target as it was and no temporary file); then all are moved into
+    place, in order.
+    """
+    staged: List[AtomicFile] = []
+    try:
+        for path, data in files:
+            f = AtomicFile(path, text=isinstance(data, str))
+            staged.append(f)
+            try:
+                f.file.write(data)
+                f.file.flush()
+            except OSError as exc:
+                raise os_error(exc, f.path) from None
+        while staged:
+            staged[0].commit()
+            staged.pop(0)
+    finally:
+        for f in staged:
+            f.discard()
