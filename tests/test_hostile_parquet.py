@@ -92,8 +92,13 @@ def _scores(pred, gt):
 
 def test_decompression_bomb_is_refused_before_decoding(case, tmp_path, monkeypatch):
     """A small file that declares gigabytes is refused from its metadata alone."""
+    # The real bounds: a 52 KB file may declare 256 MiB (the floor), not 1.7 GB; a huge file at most 8 GiB.
+    assert parquet_io.decode_budget(52_000) == parquet_io.DECODE_FLOOR_BYTES < 1.7e9
+    assert parquet_io.decode_budget(10**12) == parquet_io.MAX_DECODED_BYTES
+    # The same check with a 4 MiB floor, so that the bomb is quick to build.
+    monkeypatch.setattr(parquet_io, "DECODE_FLOOR_BYTES", 4 * 2**20)
     table = pq.read_table(case["dir"] / "pred.parquet")
-    n_values = 40_000_000  # 80 MB of float16 zeros: compresses to a few kB
+    n_values = 1_000_000  # 8 MB declared (8 bytes a value) for a file of a few kB
     lanes = table.column("lane_points").combine_chunks()
     inner = pa.ListArray.from_arrays(pa.array([0, n_values], pa.int32()), pa.array(np.zeros(n_values, np.float16)))
     rows = [inner] + [pa.array(lanes[i].values, type=pa.list_(pa.float16())) for i in range(1, len(lanes))]
@@ -102,7 +107,7 @@ def test_decompression_bomb_is_refused_before_decoding(case, tmp_path, monkeypat
     table = table.set_column(table.schema.get_field_index("lane_points"), "lane_points", bomb)
     path = tmp_path / "bomb.parquet"
     pq.write_table(table, path, compression="zstd", write_page_checksum=True)
-    assert os.path.getsize(path) < 200_000
+    assert os.path.getsize(path) < 60_000
 
     def no_decoding(*a, **k):
         raise AssertionError("decoded before the budget check")
@@ -110,8 +115,6 @@ def test_decompression_bomb_is_refused_before_decoding(case, tmp_path, monkeypat
     monkeypatch.setattr(pq.ParquetFile, "read_row_group", no_decoding)
     with pytest.raises(InputError, match="MiB of decoded data"):
         read_predictions(path)
-    assert parquet_io.decode_budget(52_000) == parquet_io.DECODE_FLOOR_BYTES < 1.7e9
-    assert parquet_io.decode_budget(10**12) == parquet_io.MAX_DECODED_BYTES
 
 
 _STRING_BOMB = textwrap.dedent("""
