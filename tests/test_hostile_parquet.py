@@ -185,7 +185,7 @@ def test_duplicated_edge_is_an_error(case, tmp_path):
 
 
 def test_edge_rule_finds_duplicates_in_any_order():
-    from olv2bench.frames.rules import edge_problem
+    from olv2bench.frames.checks import edge_problem
 
     rows, cols, group = np.array([2, 0, 1, 0]), np.array([1, 1, 0, 1]), np.array([0, 0, 0, 1])
     size = np.full(4, 3)

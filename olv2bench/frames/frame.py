@@ -17,7 +17,7 @@ import numpy as np
 
 from ..config import NUM_ATTRIBUTES
 from ..errors import InputError
-from .rules import MIN_POINTS_GT, MIN_POINTS_PRED, lane_problem
+from .checks import MIN_POINTS_GT, MIN_POINTS_PRED, lane_problem
 
 __all__ = ["Token", "Frame", "Edges", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
 

@@ -21,9 +21,7 @@ import numpy as np
 
 from ..constants import EDGE_CONFIDENCE_THRESHOLD
 from ..errors import InputError
-from ..frames.dataset import GroundTruth, Predictions
-from ..frames.frame import RANK_DTYPE, Edges, Frame, Token, as_token, narrowest_rank, pred_frame
-from ..frames.rules import (
+from ..frames.checks import (
     MIN_POINTS_GT,
     MIN_POINTS_PRED,
     attribute_problem,
@@ -33,6 +31,8 @@ from ..frames.rules import (
     lane_problem,
     topology_problem,
 )
+from ..frames.dataset import GroundTruth, Predictions
+from ..frames.frame import RANK_DTYPE, Edges, Frame, Token, as_token, narrowest_rank, pred_frame
 from ..result import to_jsonable
 from ._atomic import AtomicFile, os_error
 from ._parquet_meta import Declared, MalformedParquet, read_declared_path
@@ -723,7 +723,7 @@ def _strings(column) -> List[str]:
 
 
 def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
-    """Frames of one row group; the frame rules (``olv2bench.frames.rules``) run on whole columns at once."""
+    """Frames of one row group; the frame rules (``olv2bench.frames.checks``) run on whole columns at once."""
     n = table.num_rows
     col = lambda name: table.column(name).combine_chunks()  # noqa: E731
     tokens = list(zip(_strings(col("split")), _strings(col("segment_id")), _strings(col("timestamp"))))

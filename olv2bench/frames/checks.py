@@ -1,8 +1,9 @@
-"""The numeric rules every frame obeys, on whole arrays at once.
+"""The numeric rules every frame obeys, checked on whole arrays at once.
 
 Every reader (official pickles, the JSON tree, Parquet) applies these same
-rules; a reader that holds many frames in one array (Parquet) calls them once
-for all of them and maps the offending index back to its frame. Each check
+checks; a reader that holds many frames in one array (Parquet) calls them once
+for all of them and maps the offending index back to its frame. This module
+imports nothing from :mod:`.frame` (which calls it while it builds frames). Each check
 returns ``None`` when every entry passes, else ``(index, message)`` for the
 first entry (lane, element or edge, counted in the arrays given) that fails.
 """
