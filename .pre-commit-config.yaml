@@ -14,6 +14,6 @@ repos:
         name: mypy olv2bench
         entry: mypy olv2bench
         language: python
-        additional_dependencies: ["mypy==2.4.1", "numpy>=1.22", "pyarrow>=10"]
+        additional_dependencies: ["mypy==2.4.1", "numpy>=1.22", "pyarrow>=15"]
         pass_filenames: false
         types: [python]

@@ -60,8 +60,8 @@ _EDGE_THRESHOLD = EDGE_CONFIDENCE_THRESHOLD
 
 
 #: Oldest pyarrow that writes and verifies page checksums (``write_page_checksum``,
-#: ``page_checksum_verification``, both pyarrow 13).
-MIN_PYARROW = (13, 0)
+#: ``page_checksum_verification``, both added to pyarrow in 15.0: apache/arrow#38360).
+MIN_PYARROW = (15, 0)
 
 
 def _pa():
@@ -69,10 +69,10 @@ def _pa():
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:  # pragma: no cover - exercised only without the extra
-        raise InputError("reading and writing Parquet needs pyarrow >= 13: pip install 'pyarrow>=13'") from None
+        raise InputError("reading and writing Parquet needs pyarrow >= 15: pip install 'pyarrow>=15'") from None
     version = tuple(int(x) for x in re.findall(r"\d+", pa.__version__)[:2])
     if version < MIN_PYARROW:  # pragma: no cover - CI has a recent pyarrow
-        raise InputError(f"Parquet needs pyarrow >= 13 (page checksums); this is pyarrow {pa.__version__}")
+        raise InputError(f"Parquet needs pyarrow >= 15 (page checksums); this is pyarrow {pa.__version__}")
     return pa, pq
 
 
