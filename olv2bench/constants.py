@@ -125,3 +125,11 @@ NUM_ATTRIBUTES: int = len(ATTRIBUTE_NAMES)
 #: numpy's introsort (the kit's ``argsort``) insertion-sorts ranges of at most
 #: this many entries, so ties among at most this many entries keep input order.
 KIT_INSERTION_SORT_MAX: int = 16
+
+# F-Score for 3D Lane (the kit's second number, not part of OLS)
+#: The kit's F-score grid: x = -50, -49, ..., 49 m (``linspace(-50, 50, 100, endpoint=False)``).
+FSCORE_GRID_X = np.linspace(-50.0, 50.0, num=100, endpoint=False)
+#: Point distance (m) below which a resampled point matches; 1.5 m for a point seen by one lane only.
+FSCORE_DISTANCE_M = 1.5
+#: Share of a lane's visible points that must match for it to count as recalled / precise.
+FSCORE_RATIO = 0.75
