@@ -44,6 +44,7 @@ from ..errors import InputError
 from ..frames.dataset import GroundTruth
 from ..frames.frame import INTERSECTION_KEY, Frame, Token, gt_frame
 from ..frames.rules import warn_out_of_range
+from ._atomic import os_error, write_atomic
 from .limits import JSON_MAX_FILE_BYTES, Budget, check_decoded, read_regular_file
 
 __all__ = ["load_json_tree", "write_json_tree", "default_point_interval", "find_frame_files", "read_frame_file"]
@@ -237,7 +238,10 @@ def write_json_tree(ground_truth: GroundTruth, root, upsample: int = 20) -> int:
     count = 0
     for (split, seg, ts), fr in ground_truth.frames.items():
         folder = os.path.join(root, split, seg, "info")
-        os.makedirs(folder, exist_ok=True)
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as exc:
+            raise os_error(exc, folder, "cannot create the folder") from None
         lanes = []
         for i, pts in enumerate(fr.lane_points):
             p = pts.astype(np.float64)
@@ -273,8 +277,7 @@ def write_json_tree(ground_truth: GroundTruth, root, upsample: int = 20) -> int:
                 "topology_lcte": fr.topology_lcte.astype(int).tolist(),
             },
         }
-        with open(os.path.join(folder, ts + ".json"), "w") as fh:
-            json.dump(frame, fh)
+        write_atomic(os.path.join(folder, ts + ".json"), json.dumps(frame))
         count += 1
     return count
 
