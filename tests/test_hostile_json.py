@@ -111,7 +111,7 @@ def test_file_size_cap(tree):
     victim = _files(tree)[0]
     with open(victim, "r+b") as fh:
         fh.truncate(JSON_MAX_FILE_BYTES + 1)  # sparse: nothing is written
-    _refused(tree, "more than the 16 MiB")
+    _refused(tree, "at most 16 MiB")
 
 
 # --- text that is not what JSON allows -----------------------------------------------------------

@@ -19,11 +19,11 @@ import json
 import math
 import os
 import re
-import stat
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 from ..constants import METRIC_NAMES, Protocol
 from ..errors import InputError, clip, quote
+from ..io.limits import read_regular_file
 
 __all__ = [
     "Change",
@@ -119,25 +119,7 @@ class Comparison:
 
 def _read_json(source: str) -> Any:
     """The JSON value in ``source``: a regular UTF-8 file of at most :data:`MAX_RESULT_BYTES`."""
-    try:
-        st = os.stat(source)
-    except FileNotFoundError:
-        raise InputError("no such file", source=source) from None
-    except OSError as exc:
-        raise InputError(f"cannot be read ({exc.strerror})", source=source) from None
-    if stat.S_ISDIR(st.st_mode):
-        raise InputError("is a folder; expected the JSON file that 'olv2bench score --json' prints", source=source)
-    if not stat.S_ISREG(st.st_mode):
-        raise InputError("is not a regular file (a FIFO, socket or device); expected a JSON file", source=source)
-    if st.st_size > MAX_RESULT_BYTES:
-        raise InputError(f"is {st.st_size:,} bytes; a result is at most {MAX_RESULT_BYTES:,}", source=source)
-    try:
-        with open(source, "rb") as fh:
-            raw = fh.read(MAX_RESULT_BYTES + 1)
-    except OSError as exc:
-        raise InputError(f"cannot be read ({exc.strerror})", source=source) from None
-    if len(raw) > MAX_RESULT_BYTES:
-        raise InputError(f"is larger than {MAX_RESULT_BYTES:,} bytes, the most a result can be", source=source)
+    raw = read_regular_file(source, MAX_RESULT_BYTES, "result (what 'olv2bench score --json' prints)")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:

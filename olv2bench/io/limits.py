@@ -68,7 +68,8 @@ def decoded_budget(file_size: int) -> int:
 
 
 def _mib(n: int) -> str:
-    return f"{n / (1 << 20):.0f} MiB" if n >= 1 << 20 else f"{n} bytes"
+    """A size for a message: whole MiB when exact, else bytes."""
+    return f"{n >> 20} MiB" if n >= 1 << 20 and n % (1 << 20) == 0 else f"{n:,} bytes"
 
 
 class Budget:
@@ -136,7 +137,7 @@ def read_regular_file(path: str, max_bytes: Optional[int] = None, what: str = "f
         if not stat.S_ISREG(st.st_mode):
             raise InputError(f"is not a regular file (a FIFO, device or socket), expected a {what}", source=path)
         if max_bytes is not None and st.st_size > max_bytes:
-            raise InputError(f"is {_mib(st.st_size)}, more than the {_mib(max_bytes)} a {what} may be", source=path)
+            raise InputError(f"is {_mib(st.st_size)}; a {what} may be at most {_mib(max_bytes)}", source=path)
         if hasattr(os, "set_blocking"):
             os.set_blocking(fd, True)
         with os.fdopen(fd, "rb", closefd=True) as fh:
