@@ -17,6 +17,12 @@ from typing import Tuple
 import numpy as np
 
 __all__ = [
+    "DECODED_FLOOR_BYTES",
+    "DECODED_BYTES_PER_FILE_BYTE",
+    "MAX_NESTING",
+    "MAX_INT_BITS",
+    "JSON_MAX_FILE_BYTES",
+    "MAX_TOKEN_CHARS",
     "Metric",
     "Protocol",
     "TieOrder",
@@ -36,6 +42,7 @@ __all__ = [
     "ATTRIBUTE_NAMES",
     "NUM_ATTRIBUTES",
     "KIT_INSERTION_SORT_MAX",
+    "CLOSE_FAR_X_M",
 ]
 
 
@@ -133,3 +140,21 @@ FSCORE_GRID_X = np.linspace(-50.0, 50.0, num=100, endpoint=False)
 FSCORE_DISTANCE_M = 1.5
 #: Share of a lane's visible points that must match for it to count as recalled / precise.
 FSCORE_RATIO = 0.75
+#: SMERF's close/far limit: a lane is close when every point has ``|x| <=`` this (metres).
+CLOSE_FAR_X_M: float = 25.0
+
+# --- Input budgets (what a stranger's file may make the readers decode) ---------
+# The reasons for each number are in olv2bench/io/limits.py.
+
+#: Absolute floor of the decoded-size budget of one file (bytes).
+DECODED_FLOOR_BYTES: int = 64 << 20
+#: Decoded bytes allowed per byte of the file (a file without shared references needs at most 8).
+DECODED_BYTES_PER_FILE_BYTE: int = 16
+#: Deepest allowed nesting of lists, tuples, sets and dicts in a decoded file.
+MAX_NESTING: int = 32
+#: Widest allowed integer in a decoded file, in bits (sign excluded).
+MAX_INT_BITS: int = 128
+#: Longest part of a frame token (split, segment id, timestamp are a few characters).
+MAX_TOKEN_CHARS: int = 256
+#: Largest JSON-tree frame file read (bytes).
+JSON_MAX_FILE_BYTES: int = 16 << 20

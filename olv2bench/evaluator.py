@@ -17,13 +17,15 @@ from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Seque
 import numpy as np
 
 from ._version import __version__
-from .config import EvalConfig
+from .config import FRAME_PARTS, Breakdowns, EvalConfig
 from .constants import Protocol, TieOrder
-from .errors import InputError, clip
+from .errors import InputError, OLV2BenchWarning, clip
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
+from .frames.rules import RangeCounts, count_out_of_range
 from .metrics import kitsort
 from .metrics.aggregate import aggregate
+from .metrics.breakdown import check_intersection_flags
 from .metrics.evidence import FrameEvidence, frame_evidence
 from .result import GroundTruthIdentity, Result
 
@@ -42,9 +44,8 @@ Progress = Callable[[int, int], None]
 
 log = logging.getLogger(__name__)
 
-
-class OLV2BenchWarning(UserWarning):
-    """A condition that changes how a number should be read."""
+#: What ``breakdowns=`` accepts.
+BreakdownsLike = Union[None, str, Sequence[str], Breakdowns]
 
 
 _Choice = Union[str, Protocol, None]
@@ -119,6 +120,11 @@ class Evaluator:
         whatever order they were added or merged in; a frame outside it is
         refused when added, and :meth:`compute` refuses an order naming
         frames that were never added.
+    breakdowns : str, sequence of str or Breakdowns, optional
+        Also score parts: ``"close-far"``, ``"intersection"``, ``"segment"``
+        (see :func:`evaluate`); ``compute()`` then fills ``Result.breakdowns``.
+    close_far_x_m : float, optional
+        The close/far limit (default 25 m).
 
     Notes
     -----
@@ -149,7 +155,10 @@ class Evaluator:
         config: Optional[EvalConfig] = None,
         protocols: Optional[Sequence[Union[str, Protocol]]] = None,
         order: Optional[Iterable[Any]] = None,
+        breakdowns: BreakdownsLike = None,
+        close_far_x_m: Optional[float] = None,
     ) -> None:
+        self.breakdowns = Breakdowns.parse(breakdowns, close_far_x_m)
         base = make_config(config, protocol, tie_order)
         if protocols is None:
             self._protocols: Tuple[Protocol, ...] = (base.protocol,)
@@ -166,6 +175,8 @@ class Evaluator:
         self._tokens: Dict[Token, int] = {}
         self._order: Optional[Tuple[Token, ...]] = None
         self._placed: frozenset = frozenset()
+        self._ranges = RangeCounts()
+        self._ranges_silenced = False
         if order is not None:
             self._set_order(_as_order(order))
 
@@ -209,7 +220,15 @@ class Evaluator:
         self._check_placed([tok])
         g = gt if isinstance(gt, Frame) else gt_frame(tok, _unwrap(gt, "annotation"))
         p = pred if isinstance(pred, Frame) else pred_frame(tok, _unwrap(pred, "predictions"))
-        self._add(frame_evidence(g, p, self.config, self._protocols))
+        if self.breakdowns.intersection:
+            check_intersection_flags([g], source="gt")
+        self._add(frame_evidence(g, p, self.config, self._protocols, breakdowns=self.breakdowns))
+        # Frames built here from dicts have not been through a reader's warning.
+        for fr, built in ((g, not isinstance(gt, Frame)), (p, not isinstance(pred, Frame))):
+            if built:
+                c = count_out_of_range(fr)
+                if c.frames:
+                    self._ranges = self._ranges + c
 
     def _add(self, ev: FrameEvidence) -> None:
         if ev.token in self._tokens:
@@ -228,10 +247,10 @@ class Evaluator:
         """
         if not isinstance(other, Evaluator):
             raise TypeError(f"other must be an Evaluator, got {type(other).__name__}")
-        if other.config != self.config:
+        if other.config != self.config or other.breakdowns != self.breakdowns:
             raise ValueError(
-                f"cannot merge evaluators with different configurations: {self.config.to_dict()} "
-                f"vs {other.config.to_dict()}"
+                f"cannot merge evaluators with different configurations: {self.config.to_dict()}, "
+                f"{self.breakdowns.to_dict()} vs {other.config.to_dict()}, {other.breakdowns.to_dict()}"
             )
         if set(other._protocols) != set(self._protocols):
             raise ValueError(
@@ -257,26 +276,31 @@ class Evaluator:
         self._check_placed([ev.token for ev in other._evidence])
         for ev in other._evidence:
             self._add(ev)
+        self._ranges = self._ranges + other._ranges
         return self
 
     def reset(self) -> None:
         """Forget every frame (the configuration and ``order`` stay)."""
         self._evidence.clear()
         self._tokens.clear()
+        self._ranges = RangeCounts()
 
     def __len__(self) -> int:
         return len(self._evidence)
 
     def __getstate__(self) -> Dict[str, Any]:
         return {"config": self.config, "evidence": self._evidence, "protocols": self._protocols,
-                "order": self._order}
+                "order": self._order, "breakdowns": self.breakdowns, "ranges": self._ranges}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
+        self.breakdowns = state.get("breakdowns", Breakdowns())
         self._protocols = tuple(state.get("protocols", (self.config.protocol,)))
         self._evidence = []
         self._tokens = {}
         self._set_order(state.get("order"))
+        self._ranges = state.get("ranges", RangeCounts())
+        self._ranges_silenced = False
         for ev in state["evidence"]:
             self._add(ev)
 
@@ -300,6 +324,10 @@ class Evaluator:
             evaluator's own ``order``; it must name every frame added, and only
             those.
 
+        Values outside the documented ranges in frames given as dicts (see
+        :mod:`olv2bench.frames.rules`) are warned about here, once, with
+        their counts.
+
         Raises
         ------
         ValueError
@@ -308,6 +336,8 @@ class Evaluator:
         """
         if not self._evidence:
             raise ValueError("no frame was added: there is nothing to compute")
+        if not self._ranges_silenced:
+            self._warn_ranges()
         config = self.config
         if protocol is not None:
             config = make_config(config, protocol)
@@ -322,13 +352,28 @@ class Evaluator:
         else:
             evidence = self._evidence
             _warn_if_order_sensitive(evidence, config.tie_order)
-        return _result(evidence, config, submission or {})
+        return _result(evidence, config, submission or {}, breakdowns=self.breakdowns)
 
     def compute_all(
         self, submission: Optional[Mapping[str, Any]] = None, *, order: Optional[Iterable[Any]] = None
     ) -> Dict[str, Result]:
         """One result per protocol held, keyed by version (``"v1.0"``, ``"v1.1"``); ``order`` as in :meth:`compute`."""
-        return {p.value: self.compute(submission, protocol=p, order=order) for p in self._protocols}
+        if self._evidence:
+            self._warn_ranges()
+        self._ranges_silenced = True
+        try:
+            return {p.value: self.compute(submission, protocol=p, order=order) for p in self._protocols}
+        finally:
+            self._ranges_silenced = False
+
+    def _warn_ranges(self) -> None:
+        if self._ranges.total:
+            warnings.warn(
+                f"frames added: {self._ranges.describe()} in {self._ranges.frames} frame(s); "
+                "scored as the official kit scores them",
+                OLV2BenchWarning,
+                stacklevel=3,
+            )
 
     def _in_order(self, order: Tuple[Token, ...]) -> List[FrameEvidence]:
         unknown = [t for t in order if t not in self._tokens]
@@ -410,15 +455,20 @@ def result_from_evidence(
     submission: Optional[Mapping[str, Any]] = None,
     *,
     point_interval: Optional[int] = None,
+    breakdowns: BreakdownsLike = None,
 ) -> Result:
     """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`.
+
+    ``breakdowns`` may name ``close-far`` and ``intersection`` only where the
+    evidence was computed with them (``FrameEvidence.parts``).
 
     Raises
     ------
     ValueError
-        ``evidence`` is empty.
+        ``evidence`` is empty, or lacks a part that ``breakdowns`` names.
     """
-    return _result(evidence, config, submission or {}, point_interval=point_interval)
+    return _result(evidence, config, submission or {}, point_interval=point_interval,
+                   breakdowns=Breakdowns.parse(breakdowns))
 
 
 def _unwrap(entry: Any, key: str) -> Any:
@@ -435,13 +485,38 @@ def _result(
     *,
     notes: Sequence[str] = (),
     point_interval: Optional[int] = None,
+    breakdowns: Optional[Breakdowns] = None,
+    label: str = "",
 ) -> Result:
-    """The result of ``evidence``; ``notes`` (already warned about) join its warnings."""
+    """The result of ``evidence``; ``notes`` (already warned about) join its warnings.
+
+    ``breakdowns`` adds the parts' results; ``label`` names the part in its warnings.
+    """
     if not evidence:
         raise ValueError("no frame to score: a result needs at least one frame")
     agg = aggregate(evidence, config)
     for w in agg.warnings:
-        warnings.warn(w, OLV2BenchWarning, stacklevel=3)
+        warnings.warn(f"{label}: {w}" if label else w, OLV2BenchWarning, stacklevel=3)
+    parts: Dict[str, Result] = {}
+    kinds: Dict[str, str] = {}
+    if breakdowns:
+        for kind, names in FRAME_PARTS.items():
+            if not getattr(breakdowns, kind):
+                continue
+            for name in names:
+                if any(name not in ev.parts for ev in evidence):
+                    raise ValueError(f"the evidence has no {name!r} part; compute it with breakdowns={kind!r}")
+                parts[name] = _result([ev.parts[name] for ev in evidence], config, {}, point_interval=point_interval,
+                                      label=f"{name} ({config.protocol.value})")
+                kinds[name] = kind
+        if breakdowns.segment:
+            for name, seg in _segments(evidence).items():
+                if name in parts:
+                    raise InputError(f"segment id {clip(name)!r} is also the name of a breakdown part; "
+                                     "score the segment breakdown on its own")
+                parts[name] = _result(seg, config, {}, point_interval=point_interval,
+                                      label=f"segment {clip(name)} ({config.protocol.value})")
+                kinds[name] = "segment"
     return Result(
         config=config,
         metrics=agg.metrics,
@@ -456,7 +531,22 @@ def _result(
         submission=dict(submission),
         version=__version__,
         ground_truth=GroundTruthIdentity.of([e.token for e in evidence], point_interval),
+        breakdowns=parts,
+        breakdown_kinds=kinds,
+        breakdown_config=breakdowns if breakdowns else None,
+        evidence=tuple(evidence),
     )
+
+
+def _segments(evidence: Sequence[FrameEvidence]) -> Dict[str, List[FrameEvidence]]:
+    """Frames by segment, in order of first appearance (keyed ``split/segment`` where ids repeat across splits)."""
+    groups: Dict[Tuple[str, str], List[FrameEvidence]] = {}
+    for ev in evidence:
+        groups.setdefault((ev.token[0], ev.token[1]), []).append(ev)
+    seen: Dict[str, int] = {}
+    for _, seg in groups:
+        seen[seg] = seen.get(seg, 0) + 1
+    return {(f"{split}/{seg}" if seen[seg] > 1 else seg): evs for (split, seg), evs in groups.items()}
 
 
 def _as_ground_truth(gt: Any) -> GroundTruth:
@@ -555,6 +645,8 @@ def evaluate_protocols(
     gt_frames_only: bool = False,
     jobs: int = 1,
     progress: Optional[Progress] = None,
+    breakdowns: BreakdownsLike = None,
+    close_far_x_m: Optional[float] = None,
 ) -> Dict[str, Result]:
     """Score one prediction set under several protocols at the cost of about one.
 
@@ -565,6 +657,8 @@ def evaluate_protocols(
     ----------
     ground_truth, predictions, config, tie_order, allow_missing_frames, gt_frames_only, jobs, progress
         As in :func:`evaluate` (``config.protocol`` is ignored).
+    breakdowns, close_far_x_m
+        As in :func:`evaluate`.
     protocols : sequence of {"v1.0", "v1.1"}
 
     Returns
@@ -580,14 +674,18 @@ def evaluate_protocols(
     gt = _as_ground_truth(ground_truth)
     if not gt.frames:
         raise InputError("the ground truth holds no frame: there is nothing to score", source=gt.source)
+    parts = Breakdowns.parse(breakdowns, close_far_x_m)
+    if parts.intersection:
+        check_intersection_flags(list(gt.frames.values()), source=gt.source)
     pred = _as_predictions(predictions)
     pairs, notes = _pairs(gt, pred, allow_missing_frames, gt_frames_only)
     for note in notes:
         warnings.warn(note, OLV2BenchWarning, stacklevel=3)
-    evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress)
+    evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress, breakdowns=parts)
     log.debug("scored %d frames", len(evidence))
     return {
-        p.value: _result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval)
+        p.value: _result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
+                         breakdowns=parts)
         for p in protos
     }
 
@@ -603,6 +701,8 @@ def evaluate(
     gt_frames_only: bool = False,
     jobs: int = 1,
     progress: Optional[Progress] = None,
+    breakdowns: BreakdownsLike = None,
+    close_far_x_m: Optional[float] = None,
 ) -> Result:
     """Score a prediction set against ground truth.
 
@@ -632,6 +732,16 @@ def evaluate(
     progress : callable, optional
         Called as ``progress(done, total)`` while frames are scored (the
         command line draws a bar on a terminal with it).
+    breakdowns : str, sequence of str or Breakdowns, optional
+        Parts to score on their own besides the whole set, as
+        ``"close-far,intersection,segment"`` or a list of those names:
+        ``close`` / ``far`` (every lane point within ``|x| <= close_far_x_m``,
+        SMERF's split), ``intersection`` / ``non_intersection`` (GT lanes by
+        their ``is_intersection_or_connector`` flag, which the GT must then
+        carry; predicted lanes by their nearest GT lane) and every segment.
+        The parts are in ``Result.breakdowns``, as Results.
+    close_far_x_m : float, optional
+        The close/far limit in metres (default 25).
 
     Returns
     -------
@@ -641,7 +751,8 @@ def evaluate(
     ------
     InputError
         Bad input, including a ground truth without frames (an InputError is
-        a ValueError).
+        a ValueError), or ``breakdowns`` names ``intersection`` and a GT lane
+        has no ``is_intersection_or_connector`` flag.
 
     Examples
     --------
@@ -657,4 +768,6 @@ def evaluate(
         gt_frames_only=gt_frames_only,
         jobs=jobs,
         progress=progress,
+        breakdowns=breakdowns,
+        close_far_x_m=close_far_x_m,
     )[cfg.protocol.value]

@@ -22,11 +22,10 @@ from typing import Any, Callable, Dict, Mapping, Optional
 import numpy as np
 
 from .._version import __version__
-from ..config import EvalConfig, Metric
+from ..config import Breakdowns, EvalConfig, Metric
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
 from ..io import open_ground_truth, open_predictions
-from ..metrics.breakdown import close_far_split
 from ..metrics.ols import ols
 from ..metrics.parallel import evidence_for_pairs
 from . import bootstrap as bs
@@ -94,6 +93,7 @@ def cache_fields(manifest: Manifest, pred_digest: str, gt_digest: str) -> Dict[s
         "protocols": [p.value for p in manifest.protocols],
         "configs": [EvalConfig(protocol=p, tie_order=manifest.tie_order).to_dict() for p in manifest.protocols],
         "close_far_x_m": manifest.close_far_x_m,
+        "breakdowns": ["close-far", "intersection where the GT has its flags", "segment"],
     }
 
 
@@ -152,17 +152,20 @@ def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_dig
     config = EvalConfig(protocol=protos[0], tie_order=manifest.tie_order)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", OLV2BenchWarning)
-        evidence = evidence_for_pairs(list(pair_frames(gt, pred)), config, protos)
-        results = {p.value: result_from_evidence(evidence, EvalConfig(protocol=p, tie_order=manifest.tie_order),
-                                                 pred.metadata).to_dict()
-                   for p in protos}
+        # Close/far, intersection (where the GT carries its flags) and every segment.
+        parts = Breakdowns(close_far=True, segment=True, close_far_x_m=manifest.close_far_x_m,
+                           intersection=all(f.lane_intersection is not None for f in gt.frames.values()))
+        evidence = evidence_for_pairs(list(pair_frames(gt, pred)), config, protos, breakdowns=parts)
         breakdown: Dict[str, Dict[str, Any]] = {p.value: {} for p in protos}
-        for part, (g_part, p_part) in close_far_split(gt, pred, manifest.close_far_x_m).items():
-            part_ev = evidence_for_pairs(list(pair_frames(g_part, p_part)), config, protos)
-            for p in protos:
-                r = result_from_evidence(part_ev, EvalConfig(protocol=p, tie_order=manifest.tie_order))
-                breakdown[p.value][part] = {m: r[m] for m in METRICS}
-                breakdown[p.value][part]["gt_lanes"] = r.counts["gt_lanes"]
+        results = {}
+        for p in protos:
+            r = result_from_evidence(evidence, EvalConfig(protocol=p, tie_order=manifest.tie_order), pred.metadata,
+                                     breakdowns=parts)
+            results[p.value] = r.to_dict()
+            results[p.value].pop("breakdowns", None)
+            for part, sub in r.breakdowns.items():
+                breakdown[p.value][part] = {m: sub[m] for m in METRICS}
+                breakdown[p.value][part].update(gt_lanes=sub.counts["gt_lanes"], kind=r.breakdown_kinds[part])
     if cache_dir:
         try:
             write_entry(cache_dir, fields, evidence, {"entry": entry.name, "results": results, "breakdown": breakdown})

@@ -86,7 +86,7 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
     top = top_scores(evidence, config.protocol)
     if top.warning:
         warns.append(top.warning)
-    ols_value = ols(det_l_value, det_t_value, top.top_ll, top.top_lt)
+    ols_value = ols(det_l_value, det_t_value, top.top_ll, top.top_lt, float32=top.float32)
 
     overflow = sum(e.te_overflow for e in evidence)
     if overflow:

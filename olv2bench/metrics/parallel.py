@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from typing import Callable, List, Optional, Sequence, Tuple
 
-from ..config import EvalConfig, Protocol
+from ..config import Breakdowns, EvalConfig, Protocol
 from ..errors import InputError
 from ..frames.frame import Frame
 from .evidence import FrameEvidence, frames_evidence
@@ -54,16 +54,19 @@ _BATCH = 64
 _FORKED: Optional[Sequence[Tuple[Frame, Frame]]] = None
 
 
-def _forked_chunk(args: Tuple[int, int, EvalConfig, Tuple[Protocol, ...]]) -> List[FrameEvidence]:
-    lo, hi, config, protocols = args
+_Args = Tuple[Sequence[Tuple[Frame, Frame]], EvalConfig, Tuple[Protocol, ...], Optional[Breakdowns]]
+
+
+def _forked_chunk(args: Tuple[int, int, EvalConfig, Tuple[Protocol, ...], Optional[Breakdowns]]) -> List[FrameEvidence]:
+    lo, hi, config, protocols, breakdowns = args
     if _FORKED is None:  # the parent sets it before forking
         raise RuntimeError("worker started without the parent's frames")
-    return _chunk_evidence((_FORKED[lo:hi], config, protocols))
+    return _chunk_evidence((_FORKED[lo:hi], config, protocols, breakdowns))
 
 
-def _chunk_evidence(args: Tuple[Sequence[Tuple[Frame, Frame]], EvalConfig, Tuple[Protocol, ...]]) -> List[FrameEvidence]:
-    pairs, config, protocols = args
-    return _batched(pairs, config, protocols, None)
+def _chunk_evidence(args: _Args) -> List[FrameEvidence]:
+    pairs, config, protocols, breakdowns = args
+    return _batched(pairs, config, protocols, None, breakdowns)
 
 
 def _batched(
@@ -71,10 +74,11 @@ def _batched(
     config: EvalConfig,
     protocols: Tuple[Protocol, ...],
     progress: Optional[Callable[[int, int], None]],
+    breakdowns: Optional[Breakdowns] = None,
 ) -> List[FrameEvidence]:
     out: List[FrameEvidence] = []
     for lo in range(0, len(pairs), _BATCH):
-        out.extend(frames_evidence(pairs[lo : lo + _BATCH], config, protocols))
+        out.extend(frames_evidence(pairs[lo : lo + _BATCH], config, protocols, breakdowns=breakdowns))
         if progress is not None:
             progress(len(out), len(pairs))
     return out
@@ -86,6 +90,7 @@ def evidence_for_pairs(
     protocols: Tuple[Protocol, ...],
     jobs: int = 1,
     progress: Optional[Callable[[int, int], None]] = None,
+    breakdowns: Optional[Breakdowns] = None,
 ) -> List[FrameEvidence]:
     """Evidence of every ``(gt, pred)`` pair, in the order given.
 
@@ -96,7 +101,7 @@ def evidence_for_pairs(
     """
     check_jobs(jobs)
     if jobs == 1 or len(pairs) < 2:
-        return _batched(pairs, config, protocols, progress)
+        return _batched(pairs, config, protocols, progress, breakdowns)
     n_chunks = min(len(pairs), jobs * 4)
     size = -(-len(pairs) // n_chunks)
     bounds = [(i, min(i + size, len(pairs))) for i in range(0, len(pairs), size)]
@@ -110,14 +115,14 @@ def evidence_for_pairs(
         try:
             ctx = multiprocessing.get_context("fork")
             with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-                parts = _collect(pool.map(_forked_chunk, [(lo, hi, config, protocols) for lo, hi in bounds]),
+                parts = _collect(pool.map(_forked_chunk, [(lo, hi, config, protocols, breakdowns) for lo, hi in bounds]),
                                  len(pairs), progress)
         finally:
             _FORKED = None
     else:
         spawn = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
-            parts = _collect(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols) for lo, hi in bounds]),
+            parts = _collect(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols, breakdowns) for lo, hi in bounds]),
                              len(pairs), progress)
     return [ev for part in parts for ev in part]
 
