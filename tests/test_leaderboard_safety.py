@@ -575,7 +575,7 @@ def test_full_disk_leaves_the_old_outputs(board, tmp_path):
     errors = [line for line in res.stderr.splitlines() if "error" in line]
     assert res.returncode == 2 and len(errors) == 1 and "File too large" in errors[0], res.stderr
     assert {n: (root / n).read_bytes() for n in names} == before
-    assert [p.name for p in list(root.iterdir()) + list((root / ".cache").iterdir()) if ".part" in p.name] == []
+    assert [p.name for p in list(root.iterdir()) + list((root / ".cache").iterdir()) if "part" in p.name] == []
 
 
 @pytest.mark.parametrize("edit", [
@@ -673,7 +673,7 @@ def test_committed_leaderboard_outputs_are_not_stale(tmp_path):
 def test_no_temporary_files_left(board, tmp_path):
     root = _copy(board, tmp_path)
     run_leaderboard(root)
-    leftovers = [p for p in list(root.iterdir()) + list((root / ".cache").iterdir()) if ".part" in p.name]
+    leftovers = [p for p in list(root.iterdir()) + list((root / ".cache").iterdir()) if "part" in p.name]
     assert leftovers == []
 
 

@@ -25,6 +25,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from ..config import NUM_ATTRIBUTES, Protocol
+from ..io._atomic import AtomicFile, os_error
+from ..io._atomic import write_atomic as _write_atomic
 from ..metrics.evidence import FrameEvidence
 from ..metrics.fscore import FScoreCounts
 from ..metrics.top import FrameTop, TopTerm
@@ -41,68 +43,37 @@ class CacheError(Exception):
     """A cache entry that cannot be trusted (the message says why); the caller rescores."""
 
 
-def _stage(path: str, data: bytes) -> str:
-    """``data`` in a new, uniquely named temporary file beside ``path``, with the permissions ``path`` will have."""
-    import tempfile
-
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".part", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        try:
-            mode = os.stat(path).st_mode & 0o7777
-        except FileNotFoundError:
-            umask = os.umask(0)
-            os.umask(umask)
-            mode = 0o666 & ~umask
-        os.chmod(tmp, mode)
-    except BaseException:
-        _remove(tmp)
-        raise
-    return tmp
-
-
-def _remove(tmp: str) -> None:
-    try:
-        os.unlink(tmp)
-    except OSError:
-        pass
-
-
 def write_atomic(path: str, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a uniquely named temporary file in the same folder.
+    """Replace ``path`` with ``data`` atomically (:func:`olv2bench.io._atomic.write_atomic`).
 
-    The temporary file is removed on every failure; an existing file keeps its permissions.
-    Raises OSError (disk full, permission denied, missing folder).
+    Raises InputError naming the file when it cannot be written (disk full, permission denied,
+    missing folder).
     """
-    write_all_atomic([(path, data)])
+    _write_atomic(path, data)
 
 
 def write_all_atomic(files: Sequence[Tuple[str, bytes]]) -> None:
     """Write several files so that a failure while writing (disk full) leaves every old file as it was.
 
-    Every file is written to a temporary file first; only when all are complete are they renamed onto
-    their targets. Raises OSError naming the target (``filename``).
+    Every file is written and synced to its temporary file first; only when all are complete are they
+    moved onto their targets. Raises InputError naming the file that failed.
     """
-    # TODO(harden-parquet): build on olv2bench.io._atomic once it lands in main.
-    staged: List[Tuple[str, str]] = []
+    opened: List[AtomicFile] = []
     try:
         for path, data in files:
+            f = AtomicFile(path)
+            opened.append(f)
             try:
-                staged.append((_stage(path, data), path))
+                f.file.write(data)
+                f.file.flush()
+                os.fsync(f.file.fileno())
             except OSError as exc:
-                raise OSError(exc.errno, exc.strerror, path) from None
-        while staged:
-            tmp, path = staged[0]
-            try:
-                os.replace(tmp, path)
-            except OSError as exc:
-                raise OSError(exc.errno, exc.strerror, path) from None
-            staged.pop(0)
+                raise os_error(exc, f.path) from None
+        for f in opened:
+            f.commit()
     finally:
-        for tmp, _ in staged:
-            _remove(tmp)
+        for f in opened:
+            f.discard()  # a no-op for those committed
 
 
 def _arrays(evidence: Sequence[FrameEvidence]) -> Dict[str, np.ndarray]:
