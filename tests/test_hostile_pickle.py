@@ -218,7 +218,8 @@ def test_memory_bombs_are_refused_confined(tmp_path, gt_path):
 def test_every_protocol_gives_identical_numbers(tmp_path, case, protocol):
     pred, gt = case_paths(case)
     with open(pred, "rb") as fh:
-        data = pickle.load(fh)  # a trusted fixture
+        # A trusted fixture, read with olv2bench's own reader: pickle.load cannot read a numpy-2 pickle under numpy 1.x.
+        data = restricted_loads(fh.read())
     path = tmp_path / "pred.pkl"
     with open(path, "wb") as fh:
         pickle.dump(data, fh, protocol=protocol)

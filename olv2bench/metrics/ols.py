@@ -45,9 +45,10 @@ def ols(det_l: Any, det_t: Any, top_ll: Any, top_lt: Any, float32: bool = False)
         four = np.asarray([det_l, det_t, top_ll, top_lt], dtype=np.float32)
         four[2:] = np.sqrt(four[2:])
         return float(four.mean())  # numpy's float32 mean of the four, as the kit's
-    value: Union[float, np.ndarray] = (
-        np.float64(det_l) + np.float64(det_t) + np.sqrt(np.float64(top_ll)) + np.sqrt(np.float64(top_lt))
-    ) / 4.0
+    def f64(x: Any) -> np.ndarray:  # np.float64(x) would turn a one-element array into a scalar on numpy 1.x
+        return np.asarray(x, dtype=np.float64)
+
+    value: Union[float, np.ndarray] = (f64(det_l) + f64(det_t) + np.sqrt(f64(top_ll)) + np.sqrt(f64(top_lt))) / 4.0
     if np.ndim(value) == 0:
         return float(value)
     return value
