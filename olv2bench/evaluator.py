@@ -20,7 +20,7 @@ from .constants import Protocol, TieOrder
 from .errors import InputError
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
-from .metrics.aggregate import aggregate
+from .metrics.aggregate import aggregate_protocols
 from .metrics.evidence import FrameEvidence, frame_evidence
 from .result import Result
 
@@ -235,7 +235,7 @@ class Evaluator:
 
     def compute_all(self, submission: Optional[Mapping[str, Any]] = None) -> Dict[str, Result]:
         """One result per protocol held, keyed by version (``"v1.0"``, ``"v1.1"``)."""
-        return {p.value: self.compute(submission, protocol=p) for p in self._protocols}
+        return _results(self._evidence, self.config, self._protocols, submission or {})
 
 
 def result_from_evidence(
@@ -253,21 +253,34 @@ def _unwrap(entry: Any, key: str) -> Any:
 
 
 def _result(evidence: Sequence[FrameEvidence], config: EvalConfig, submission: Mapping[str, Any]) -> Result:
-    agg = aggregate(evidence, config)
-    for w in agg.warnings:
-        warnings.warn(w, OLV2BenchWarning, stacklevel=3)
-    return Result(
-        config=config,
-        metrics=agg.metrics,
-        lane_ap=agg.lane_ap,
-        attribute_ap=agg.attribute_ap,
-        counts=agg.counts,
-        ties=agg.ties,
-        top_vertices=agg.top_vertices,
-        warnings=agg.warnings,
-        submission=dict(submission),
-        version=__version__,
-    )
+    return _results(evidence, config, (config.protocol,), submission, stacklevel=4)[config.protocol.value]
+
+
+def _results(
+    evidence: Sequence[FrameEvidence],
+    config: EvalConfig,
+    protocols: Sequence[Protocol],
+    submission: Mapping[str, Any],
+    stacklevel: int = 3,
+) -> Dict[str, Result]:
+    """One result per protocol; DET and the counts are aggregated once."""
+    out: Dict[str, Result] = {}
+    for proto, agg in aggregate_protocols(evidence, config, protocols).items():
+        for w in agg.warnings:
+            warnings.warn(w, OLV2BenchWarning, stacklevel=stacklevel)
+        out[proto.value] = Result(
+            config=make_config(config, proto),
+            metrics=agg.metrics,
+            lane_ap=agg.lane_ap,
+            attribute_ap=agg.attribute_ap,
+            counts=agg.counts,
+            ties=agg.ties,
+            top_vertices=agg.top_vertices,
+            warnings=agg.warnings,
+            submission=dict(submission),
+            version=__version__,
+        )
+    return out
 
 
 def _as_ground_truth(gt: Any) -> GroundTruth:
@@ -364,7 +377,7 @@ def evaluate_protocols(
 
     evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress)
     log.debug("scored %d frames", len(evidence))
-    return {p.value: _result(evidence, make_config(base, p), pred.metadata) for p in protos}
+    return _results(evidence, base, protos, pred.metadata)
 
 
 def evaluate(

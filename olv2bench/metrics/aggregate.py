@@ -16,14 +16,14 @@ from typing import Dict, List, Sequence, Tuple
 import numpy as np
 
 from ..config import EvalConfig
-from ..constants import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, Metric
+from ..constants import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, Metric, Protocol
 from . import kitsort
 from .det import average_precision, det_l, det_t
 from .evidence import FrameEvidence
 from .ols import ols
 from .top import top_scores
 
-__all__ = ["average_precision", "Aggregate", "aggregate"]
+__all__ = ["average_precision", "Aggregate", "aggregate", "aggregate_protocols"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +41,17 @@ class Aggregate:
 
 def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregate:
     """Turn per-frame evidence (in evaluation order) into the metrics."""
+    return aggregate_protocols(evidence, config, (config.protocol,))[config.protocol]
+
+
+def aggregate_protocols(
+    evidence: Sequence[FrameEvidence], config: EvalConfig, protocols: Sequence[Protocol]
+) -> Dict[Protocol, Aggregate]:
+    """:func:`aggregate` under several protocols: DET and the counts once, TOP per protocol.
+
+    ``config.protocol`` is ignored; each result's configuration is ``config``
+    with its protocol.
+    """
     tie = config.tie_order
     warns: List[str] = []
     if evidence:
@@ -70,11 +81,6 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
             "predicted": n_pred,
             "vacuous": bool(gt_attr[a] == 0 and n_pred == 0),
         }
-    top = top_scores(evidence, config.protocol)
-    if top.warning:
-        warns.append(top.warning)
-    ols_value = ols(det_l_value, det_t_value, top.top_ll, top.top_lt)
-
     overflow = sum(e.te_overflow for e in evidence)
     if overflow:
         warns.append(
@@ -83,6 +89,41 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
             "boxes to float32 to avoid it"
         )
 
+    counts = {
+        "frames": len(evidence),
+        "gt_lanes": n_gt_lanes,
+        "pred_lanes": int(len(lane_conf)),
+        "gt_traffic_elements": n_gt_te,
+        "pred_traffic_elements": int(len(te_conf)),
+    }
+    ties = {
+        "lane_confidences_tied": kitsort.count_tied(lane_conf),
+        "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
+    }
+
+    out: Dict[Protocol, Aggregate] = {}
+    for proto in protocols:
+        out[Protocol(proto)] = _one_protocol(
+            evidence, Protocol(proto), config, det_l_value, det_t_value, lane_aps, attribute_ap, counts, ties, warns
+        )
+    return out
+
+
+def _one_protocol(
+    evidence: Sequence[FrameEvidence],
+    protocol: Protocol,
+    config: EvalConfig,
+    det_l_value: float,
+    det_t_value: float,
+    lane_aps: List[np.float32],
+    attribute_ap: Dict[str, Dict[str, object]],
+    counts: Dict[str, int],
+    ties: Dict[str, int],
+    shared_warnings: List[str],
+) -> Aggregate:
+    top = top_scores(evidence, protocol)
+    warns = ([top.warning] if top.warning else []) + shared_warnings
+    ols_value = ols(det_l_value, det_t_value, top.top_ll, top.top_lt)
     return Aggregate(
         metrics={
             Metric.DET_L.value: det_l_value,
@@ -92,18 +133,9 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
             Metric.OLS.value: ols_value,
         },
         lane_ap={f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)},
-        attribute_ap=attribute_ap,
-        counts={
-            "frames": len(evidence),
-            "gt_lanes": n_gt_lanes,
-            "pred_lanes": int(len(lane_conf)),
-            "gt_traffic_elements": n_gt_te,
-            "pred_traffic_elements": int(len(te_conf)),
-        },
-        ties={
-            "lane_confidences_tied": kitsort.count_tied(lane_conf),
-            "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
-        },
+        attribute_ap={k: dict(v) for k, v in attribute_ap.items()},
+        counts=dict(counts),
+        ties=dict(ties),
         top_vertices={Metric.TOP_LL.value: top.ll_vertices, Metric.TOP_LT.value: top.lt_vertices},
         warnings=tuple(warns),
     )

@@ -62,6 +62,8 @@ __all__ = [
     "frame_blocks",
     "score_blocks",
     "frames_top",
+    "FrameSides",
+    "frame_sides",
     "TopScores",
     "top_scores",
     "top_mean",
@@ -307,6 +309,7 @@ def frame_blocks(
     n_gt_te: int,
     threshold: float,
     tie_order: TieOrder,
+    shared: Optional["FrameSides"] = None,
 ) -> List["Block"]:
     """The matrices whose per-vertex APs make one frame's TOP_ll and TOP_lt.
 
@@ -315,6 +318,9 @@ def frame_blocks(
     masks over the GT items ("matched, and above the cut"); many coincide, so
     each distinct one is scored once and its APs counted as often as the kit
     counts them.
+
+    ``shared`` is what :func:`frame_sides` computed for the frame (the part
+    that does not depend on the protocol), when scoring several protocols.
 
     Returns
     -------
@@ -329,8 +335,11 @@ def frame_blocks(
         return blocks
     rules = RULES[Protocol(protocol)]
     n_t = len(lane_tp)
-    lane_side = [_gt_side(n_gt_lanes, lane_tp[t], lane_match[t], lane_conf) for t in range(n_t)]
-    te_pred, te_confs = _gt_side(n_gt_te, te_tp, te_match, te_conf)
+    if shared is None:
+        shared = frame_sides(pred_lclc, pred_lcte, lane_conf, lane_tp, lane_match, n_gt_lanes, te_conf, te_tp, te_match,
+                             n_gt_te, lclc_on, lcte_on)
+    lane_side = shared.lane_side
+    te_pred, te_confs = shared.te_side
     if not rules.confidence_cuts:
         lane_masks = [[lane_side[t][0] >= 0] for t in range(n_t)]
         te_masks = [te_pred >= 0]
@@ -350,12 +359,53 @@ def frame_blocks(
     # The combinations the kit visits: (threshold, lane mask, element mask).
     combos = [(t, lane_masks[t][r], te_masks[r]) for r in range(len(te_masks)) for t in range(n_t)]
     if lclc_on:
-        remapped = [_remap(pred_lclc, lane_side[t][0], lane_side[t][0]) for t in range(n_t)]
-        blocks.append(_block("ll", gt_lclc, remapped, [(t, m, m) for t, m, _ in combos], rules))
+        blocks.append(_block("ll", gt_lclc, shared.remapped_ll, [(t, m, m) for t, m, _ in combos], rules))
     if lcte_on:
-        remapped = [_remap(pred_lcte, lane_side[t][0], te_pred) for t in range(n_t)]
-        blocks.append(_block("lt", gt_lcte, remapped, combos, rules))
+        blocks.append(_block("lt", gt_lcte, shared.remapped_lt, combos, rules))
     return blocks
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FrameSides:
+    """The protocol-independent part of one frame's TOP evidence.
+
+    Attributes
+    ----------
+    lane_side : list of (numpy.ndarray, numpy.ndarray), one per lane threshold
+        For each GT lane: the prediction matched to it (or -1), and its confidence.
+    te_side : (numpy.ndarray, numpy.ndarray)
+        The same for the GT traffic elements.
+    remapped_ll, remapped_lt : list of numpy.ndarray, one per lane threshold
+        The predicted topology in GT index space (empty where the term is off).
+    """
+
+    lane_side: List[Tuple[np.ndarray, np.ndarray]]
+    te_side: Tuple[np.ndarray, np.ndarray]
+    remapped_ll: List[np.ndarray]
+    remapped_lt: List[np.ndarray]
+
+
+def frame_sides(
+    pred_lclc: np.ndarray,
+    pred_lcte: np.ndarray,
+    lane_conf: np.ndarray,
+    lane_tp: np.ndarray,
+    lane_match: np.ndarray,
+    n_gt_lanes: int,
+    te_conf: np.ndarray,
+    te_tp: np.ndarray,
+    te_match: np.ndarray,
+    n_gt_te: int,
+    ll_on: bool = True,
+    lt_on: bool = True,
+) -> FrameSides:
+    """What :func:`frame_blocks` needs of a frame whatever the protocol (computed once for all protocols)."""
+    n_t = len(lane_tp)
+    lane_side = [_gt_side(n_gt_lanes, lane_tp[t], lane_match[t], lane_conf) for t in range(n_t)]
+    te_side = _gt_side(n_gt_te, te_tp, te_match, te_conf)
+    ll = [_remap(pred_lclc, lane_side[t][0], lane_side[t][0]) for t in range(n_t)] if ll_on else []
+    lt = [_remap(pred_lcte, lane_side[t][0], te_side[0]) for t in range(n_t)] if lt_on else []
+    return FrameSides(lane_side, te_side, ll, lt)
 
 
 def _remap(pred_matrix: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -467,15 +517,29 @@ def frames_top(
     """
     tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in pairs]
     empty = VertexAPs().as_tuple()
+    # Dense topology and the matched sides, once for all protocols.
+    frames = []
+    for (g, p), m in zip(pairs, matches):
+        lane_conf, te_conf = p.confidences
+        gt_ll, gt_lt, pred_ll, pred_lt = g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte
+        ll_on, lt_on = 0 not in gt_ll.shape, 0 not in gt_lt.shape
+        sides = None
+        if ll_on or lt_on:
+            sides = frame_sides(pred_ll, pred_lt, lane_conf, m.lane_tp, m.lane_match, g.num_lanes,
+                                te_conf, m.te_tp, m.te_match, g.num_elements, ll_on, lt_on)
+        frames.append((gt_ll, gt_lt, pred_ll, pred_lt, lane_conf, te_conf, sides))
     for proto in [Protocol(p) for p in protocols]:
         blocks, owners = [], []
-        for f, ((g, p), m) in enumerate(zip(pairs, matches)):
-            lane_conf, te_conf = p.confidences
+        for f, ((g, _p), m, (gt_ll, gt_lt, pred_ll, pred_lt, lane_conf, te_conf, sides)) in enumerate(
+            zip(pairs, matches, frames)
+        ):
+            if sides is None:
+                continue
             for b in frame_blocks(
-                proto, g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte,
+                proto, gt_ll, gt_lt, pred_ll, pred_lt,
                 lane_conf, m.lane_order, m.lane_tp, m.lane_match, g.num_lanes,
                 te_conf, m.te_order, m.te_tp, m.te_match, g.num_elements,
-                config.edge_confidence_threshold, config.tie_order,
+                config.edge_confidence_threshold, config.tie_order, shared=sides,
             ):
                 blocks.append(b)
                 owners.append(f)
