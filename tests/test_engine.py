@@ -6,7 +6,7 @@ import warnings
 import numpy as np
 import pytest
 from conftest import examples
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import olv2bench
@@ -77,8 +77,7 @@ def test_perfect_predictions_score_one(seed, protocol_step):
     kit's dummy evaluation) under both protocols, with distinct ones under v1.1."""
     protocol, step = protocol_step
     gt = synthetic.make_ground_truth(synthetic.SceneSpec(frames=3, lanes=6, elements=3), seed=seed)
-    if not all(e["annotation"]["traffic_element"] and e["annotation"]["lane_centerline"] for e in gt.values()):
-        return
+    assume(all(e["annotation"]["traffic_element"] and e["annotation"]["lane_centerline"] for e in gt.values()))
     r = _quiet(olv2bench.evaluate, gt, _perfect(gt, step), protocol)
     for k in METRICS:
         assert r[k] == pytest.approx(1.0, abs=1e-6), k
@@ -126,7 +125,6 @@ def test_batching_streaming_merging_equal_one_shot(case, n_parts, protocol):
     gt, pred = case
     one = _quiet(olv2bench.evaluate, gt, pred, protocol)
     tokens = list(gt)
-    parts = [tokens[i::n_parts] for i in range(n_parts)]
     # Contiguous shards in GT order, merged in order.
     shards = np.array_split(np.arange(len(tokens)), n_parts)
     evs = []
@@ -140,10 +138,10 @@ def test_batching_streaming_merging_equal_one_shot(case, n_parts, protocol):
     for ev in evs[1:]:
         merged.merge(ev)
     m = _quiet(merged.compute)
-    assert len(parts) == n_parts
+    assert len(merged) == len(tokens) and [len(ev) for ev in evs[1:]] == [len(s) for s in shards[1:]]
+    assert m.counts == one.counts
     for k in METRICS:
         assert m[k] == one[k], k
-        assert 0.0 <= one[k] <= 1.0
 
 
 def test_jobs_give_identical_results():

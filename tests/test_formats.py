@@ -2,8 +2,6 @@
 
 import json
 import os
-import subprocess
-import sys
 import warnings
 
 import numpy as np
@@ -12,6 +10,7 @@ import pytest
 pytest.importorskip("pyarrow")
 
 from conftest import METRICS, case_paths
+from helpers import run_cli
 
 import olv2bench
 from olv2bench.io import open_ground_truth, open_predictions
@@ -22,8 +21,7 @@ from olv2bench.testing import synthetic
 CASES = ["public-ties", "public-f16-bigbox", "public-varpts", "public-sparse", "public-edge", "public-float16"]
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "olv2bench", *args], capture_output=True, text=True)
+_cli = run_cli  # in-process; the subprocess smoke tests use run_cli_process
 
 
 def _scores(gt, pred):

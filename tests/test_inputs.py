@@ -3,12 +3,11 @@
 import copy
 import os
 import pickle
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 from conftest import case_paths
+from helpers import run_cli
 
 import olv2bench
 from olv2bench.errors import InputError
@@ -35,8 +34,7 @@ def _write(tmp_path, name, obj):
     return str(path)
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "olv2bench", *args], capture_output=True, text=True)
+_cli = run_cli  # in-process; the subprocess smoke tests use run_cli_process
 
 
 def _assert_clean_failure(res, *needles):

@@ -3,8 +3,6 @@
 import copy
 import json
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -12,6 +10,7 @@ import pytest
 pytest.importorskip("pyarrow")
 
 from conftest import ROOT, case_paths
+from helpers import run_cli
 
 from olv2bench.frames.dataset import ground_truth_from_dict
 from olv2bench.io.parquet_io import write_ground_truth, write_predictions
@@ -23,8 +22,7 @@ from olv2bench.testing import synthetic
 LB = ROOT / "leaderboard"
 
 
-def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "olv2bench", *args], capture_output=True, text=True, cwd=cwd)
+_cli = run_cli  # in-process; the subprocess smoke tests use run_cli_process
 
 
 def _published():

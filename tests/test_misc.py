@@ -17,6 +17,7 @@ from olv2bench.leaderboard.store import load_evidence, save_evidence
 from olv2bench.metrics.breakdown import close_far_split, close_lanes
 from olv2bench.metrics.parallel import evidence_for_pairs
 from olv2bench.testing import synthetic
+from olv2bench.testing.reference import reference_scores
 
 METRICS = ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS")
 
@@ -69,7 +70,18 @@ def test_close_far_split(case):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = olv2bench.evaluate(*parts["close"], "v1.1")
-    assert 0 <= r["OLS"] <= 1
+    close_gt, close_pred = parts["close"]
+    assert r.counts["gt_lanes"] == sum(f.num_lanes for f in close_gt.frames.values()) < g_lanes(g)
+    assert r.counts["pred_lanes"] == sum(f.num_lanes for f in close_pred.frames.values())
+    # The close part is scored as any prediction set: as the slow reference scores it.
+    pairs = list(pair_frames(close_gt, close_pred))
+    ref = reference_scores([a for a, _ in pairs], [b for _, b in pairs], EvalConfig(protocol="v1.1"))
+    for k in ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS"):
+        assert r[k] == pytest.approx(ref[k], abs=1e-9), k
+
+
+def g_lanes(gt):
+    return sum(f.num_lanes for f in gt.frames.values())
 
 
 def test_human_table_names_the_protocol():

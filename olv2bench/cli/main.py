@@ -13,6 +13,7 @@ from typing import Any, Callable, Dict, Optional, Sequence
 from .._version import __version__
 from ..config import Metric
 from ..errors import InputError
+from ..evaluator import OLV2BenchWarning
 from . import plots
 from .table import format_table
 
@@ -176,8 +177,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the command line; returns the exit code."""
     parser = _parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="olv2bench: %(message)s")
-    warnings.showwarning = _show_warning
+    # Logging and warning display are set for this call only, so that main() can run in-process too.
+    logger = logging.getLogger("olv2bench")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("olv2bench: %(message)s"))
+    old_level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.DEBUG if args.debug else logging.WARNING)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("default", OLV2BenchWarning)
+            warnings.showwarning = _show_warning
+            return _run(args)
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(old_level)
+
+
+def _run(args: argparse.Namespace) -> int:
     handlers = {"score": _score, "convert": _convert, "check": _check, "leaderboard": _leaderboard,
                 "plot": plots.run_plot, "report": plots.run_report, "trend": plots.run_trend}
     try:

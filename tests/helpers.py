@@ -1,0 +1,45 @@
+"""Helpers shared by the test modules (import as ``from helpers import ...``)."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import os
+import subprocess
+import sys
+from typing import Optional
+
+import olv2bench.cli
+
+
+@dataclasses.dataclass(frozen=True)
+class CliRun:
+    """What one command-line run returned and printed (the fields of ``subprocess.CompletedProcess``)."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def run_cli(*args: str, cwd: Optional[str] = None) -> CliRun:
+    """``olv2bench ARGS...`` in this process, through :func:`olv2bench.cli.main`, with its output captured."""
+    out, err = io.StringIO(), io.StringIO()
+    old = os.getcwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = olv2bench.cli.main([str(a) for a in args])
+            except SystemExit as exc:  # argparse's usage errors
+                code = exc.code if isinstance(exc.code, int) else 2
+    finally:
+        os.chdir(old)
+    return CliRun(code, out.getvalue(), err.getvalue())
+
+
+def run_cli_process(*args: str, cwd: Optional[str] = None) -> CliRun:
+    """``python -m olv2bench ARGS...`` as a child process (the smoke tests of the real entry point)."""
+    res = subprocess.run([sys.executable, "-m", "olv2bench", *map(str, args)], capture_output=True, text=True, cwd=cwd)
+    return CliRun(res.returncode, res.stdout, res.stderr)
