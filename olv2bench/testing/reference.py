@@ -1,6 +1,6 @@
 """A deliberately slow, obviously correct implementation: the test oracle.
 
-Every step of ``../shared/spec/metrics.md`` is written out as plain loops over
+Every step of ``docs/metrics.md`` is written out as plain loops over
 frames, pairs, points and vertices, with the official kit's numeric types made
 explicit (numpy < 2 promoted a Python int with a numpy float scalar to
 float64; here such ints are written as ``np.float64``). It shares nothing with
