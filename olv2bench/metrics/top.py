@@ -359,9 +359,9 @@ def frame_blocks(
     # The combinations the kit visits: (threshold, lane mask, element mask).
     combos = [(t, lane_masks[t][r], te_masks[r]) for r in range(len(te_masks)) for t in range(n_t)]
     if lclc_on:
-        blocks.append(_block("ll", gt_lclc, shared.remapped_ll, [(t, m, m) for t, m, _ in combos], rules))
+        blocks.append(_block("ll", gt_lclc, shared.remapped_ll, [(t, m, m) for t, m, _ in combos], rules, threshold))
     if lcte_on:
-        blocks.append(_block("lt", gt_lcte, shared.remapped_lt, combos, rules))
+        blocks.append(_block("lt", gt_lcte, shared.remapped_lt, combos, rules, threshold))
     return blocks
 
 
@@ -423,18 +423,41 @@ class Block:
     kind : str
         ``"ll"`` or ``"lt"``.
     gt, scores : numpy.ndarray, shape (rows, width)
-        Padded with entries that are neither GT nor predicted (no AP changes).
+        The rows (and columns, as rows) of vertices that are matched in their
+        S, padded with entries that are neither GT nor predicted (no AP changes).
     counts : numpy.ndarray of int, shape (rows,)
         How many times the kit counts each row's AP.
+    fixed_aps, fixed_counts : numpy.ndarray, shape (k,)
+        APs known without ranking, of the rows and columns of vertices that
+        are not matched in their S (their entries are all the protocol's
+        fill), and how many times each is counted.
+    fixed_ranked : bool
+        Whether any of those came from the ranking formula in the kit.
     """
 
-    __slots__ = ("kind", "gt", "scores", "counts")
+    __slots__ = ("kind", "gt", "scores", "counts", "fixed_aps", "fixed_counts", "fixed_ranked")
 
-    def __init__(self, kind: str, gt: np.ndarray, scores: np.ndarray, counts: np.ndarray) -> None:
+    def __init__(self, kind: str, gt: np.ndarray, scores: np.ndarray, counts: np.ndarray,
+                 fixed_aps: Optional[np.ndarray] = None, fixed_counts: Optional[np.ndarray] = None,
+                 fixed_ranked: bool = False) -> None:
         self.kind, self.gt, self.scores, self.counts = kind, gt, scores, counts
+        self.fixed_aps = np.zeros(0) if fixed_aps is None else fixed_aps
+        self.fixed_counts = np.zeros(0, dtype=np.int64) if fixed_counts is None else fixed_counts
+        self.fixed_ranked = fixed_ranked
 
 
-def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules) -> Block:
+def _fixed_vertex_aps(n_gt: np.ndarray, width: int, fill_predicted: bool) -> Tuple[np.ndarray, np.ndarray]:
+    """APs (and ranked flags) of vertices whose entries are all fill: GT entries 0, the others the fill score.
+
+    No entry is then both GT and predicted, so the AP is 1 only where the
+    vertex has no GT neighbour and nothing is predicted, else 0.
+    """
+    n_pred = width - n_gt if fill_predicted else np.zeros_like(n_gt)
+    aps = ((n_gt == 0) & (n_pred == 0)).astype(np.float64)
+    return aps, (n_gt > 0) & (n_pred > 0)
+
+
+def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, threshold: float = 0.5) -> Block:
     distinct: Dict[Tuple[int, bytes, bytes], int] = {}
     mult: List[int] = []
     picks: List[Tuple[int, np.ndarray, np.ndarray]] = []
@@ -448,23 +471,40 @@ def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules) ->
         else:
             mult[k] += 1
     R, C = gt.shape
-    n = len(picks)
+    gt_b = gt.astype(bool)
     # Entries between vertices that are not both matched: the protocol's rule.
     fill = (1.0 - gt) * rules.unmatched_scale
     rows = np.stack([p[1] for p in picks])  # (n, R)
     cols = np.stack([p[2] for p in picks])  # (n, C)
-    source = np.stack([remapped[p[0]] for p in picks])  # (n, R, C)
-    stack = np.where(rows[:, :, None] & cols[:, None, :], source, fill[None])
+    t_of = np.array([p[0] for p in picks], dtype=np.int64)
+    weights = np.asarray(mult, dtype=np.int64)
+    source = np.stack(remapped)  # (n_thresholds, R, C)
+    if threshold < 0:  # GT entries (fill 0) would count as predicted: rank every vertex
+        rows = np.ones_like(rows)
+        cols = np.ones_like(cols)
+    # Matched vertices: their row (column) of S mixes predicted scores and fill.
+    kr, ki = np.nonzero(rows)
+    kc, kj = np.nonzero(cols)
+    row_s = np.where(cols[kr], source[t_of[kr], ki], fill[ki])  # (m, C)
+    col_s = np.where(rows[kc], source[t_of[kc], :, kj], fill[:, kj].T)  # (m', R)
     width = max(R, C)
-    gt_b = gt.astype(bool)
-    all_gt = np.zeros((n * (R + C), width), dtype=bool)
-    all_s = np.zeros((n * (R + C), width), dtype=np.float64)
-    all_gt[: n * R, :C] = np.tile(gt_b, (n, 1))
-    all_gt[n * R :, :R] = np.tile(gt_b.T, (n, 1))
-    all_s[: n * R, :C] = stack.reshape(n * R, C)
-    all_s[n * R :, :R] = stack.transpose(0, 2, 1).reshape(n * C, R)
-    counts = np.concatenate([np.repeat(mult, R), np.repeat(mult, C)])
-    return Block(kind, all_gt, all_s, counts)
+    m, m2 = len(kr), len(kc)
+    all_gt = np.zeros((m + m2, width), dtype=bool)
+    all_s = np.zeros((m + m2, width), dtype=np.float64)
+    all_gt[:m, :C] = gt_b[ki]
+    all_gt[m:, :R] = gt_b[:, kj].T
+    all_s[:m, :C] = row_s
+    all_s[m:, :R] = col_s
+    counts = np.concatenate([weights[kr], weights[kc]])
+    # Unmatched vertices: every entry is fill, so their AP is known.
+    fill_predicted = rules.unmatched_scale > threshold
+    row_aps, row_ranked = _fixed_vertex_aps(gt_b.sum(axis=1), C, fill_predicted)
+    col_aps, col_ranked = _fixed_vertex_aps(gt_b.sum(axis=0), R, fill_predicted)
+    row_w = weights @ ~rows  # (R,): how often each row is unmatched in a counted S
+    col_w = weights @ ~cols
+    fixed_ranked = bool((row_ranked & (row_w > 0)).any() or (col_ranked & (col_w > 0)).any())
+    return Block(kind, all_gt, all_s, counts, np.concatenate([row_aps, col_aps]), np.concatenate([row_w, col_w]),
+                 fixed_ranked)
 
 
 def score_blocks(blocks: Sequence[Block], threshold: float, tie_order: TieOrder) -> List[VertexAPs]:
@@ -484,7 +524,8 @@ def score_blocks(blocks: Sequence[Block], threshold: float, tie_order: TieOrder)
     out, lo = [], 0
     for b, n in zip(blocks, sizes):
         v = VertexAPs()
-        v.add_values(np.repeat(aps[lo : lo + n], b.counts), bool(ranked[lo : lo + n].any()))
+        values = np.concatenate([np.repeat(aps[lo : lo + n], b.counts), np.repeat(b.fixed_aps, b.fixed_counts)])
+        v.add_values(values, bool(ranked[lo : lo + n].any()) or b.fixed_ranked)
         out.append(v)
         lo += n
     return out
