@@ -1,19 +1,58 @@
-"""The one error type that bad input raises."""
+"""The one error type that bad input raises, and how user data is quoted in messages."""
 
 from __future__ import annotations
 
-from typing import Callable, Optional, Sequence
+import re
+from typing import Any, Callable, Optional, Sequence
 
-__all__ = ["InputError"]
+__all__ = ["InputError", "quote", "clip", "one_line", "MAX_QUOTED_CHARS"]
+
+#: At most this many characters of one piece of user data (a path, a token, a
+#: value) appear in a message; longer ones are cut in the middle with "...".
+MAX_QUOTED_CHARS = 100
+#: A whole message body is cut to this many characters (library text included).
+_MAX_MESSAGE_CHARS = 400
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+
+def one_line(text: str) -> str:
+    """``text`` as one printable line: control characters escaped, undecodable bytes shown as escapes."""
+    text = _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
+    # Lone surrogates (undecodable bytes of a file name) cannot be written to a UTF-8 stream.
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def clip(text: Any, limit: int = MAX_QUOTED_CHARS) -> str:
+    """``str(text)`` on one line, at most about ``limit`` characters (the middle is cut)."""
+    s = one_line(str(text))
+    if len(s) <= limit:
+        return s
+    head = (limit - 3) // 2
+    return s[:head] + "..." + s[len(s) - (limit - 3 - head):]
+
+
+def quote(value: Any, limit: int = MAX_QUOTED_CHARS) -> str:
+    """``repr(value)`` for a message, cut to about ``limit`` characters.
+
+    Use it for every piece of user data a message shows.
+    """
+    try:
+        text = repr(value)
+    except Exception:  # a hostile __repr__ must not replace the message
+        text = f"<{type(value).__name__}>"
+    return clip(text, limit)
 
 
 class InputError(ValueError):
     """Input that cannot be scored, with where it was found.
 
+    The rendered message is one line and quotes at most
+    :data:`MAX_QUOTED_CHARS` characters of the path, the token and the field.
+
     Parameters
     ----------
     message : str
-        What is wrong and what was expected.
+        What is wrong and what was expected. Quote user values with :func:`quote`.
     source : str, optional
         The file (or the Python argument) the input came from.
     token : sequence of str, optional
@@ -47,18 +86,18 @@ class InputError(ValueError):
         return self.render()
 
     def render(self, option_style: Optional[Callable[[str], str]] = None) -> str:
-        """The message, with :attr:`option` written by ``option_style`` (default: as given)."""
-        message = self.message
+        """The message on one line, with :attr:`option` written by ``option_style`` (default: as given)."""
+        message = str(self.message)
         if self.option is not None:
             message = message.replace("{option}", option_style(self.option) if option_style else self.option)
         where = []
         if self.source:
-            where.append(str(self.source))
+            where.append(clip(self.source))
         if self.token is not None:
-            where.append("frame " + "/".join(str(t) for t in self.token))
+            where.append("frame " + clip("/".join(str(t) for t in self.token)))
         if self.field:
-            where.append(self.field)
-        return (": ".join(where) + ": " if where else "") + message
+            where.append(clip(self.field))
+        return (": ".join(where) + ": " if where else "") + clip(message, _MAX_MESSAGE_CHARS)
 
     def located(self, *, source: Optional[str] = None, token=None) -> "InputError":
         """A copy with the source (and token) filled in where missing."""

@@ -110,7 +110,7 @@ class TopTerm(NamedTuple):
     """One frame's per-vertex APs of one TOP term, summed (see :class:`VertexAPs`)."""
 
     total: float
-    count: int
+    vertices: int  # how many per-vertex APs (``count`` would shadow ``tuple.count``)
     nontrivial: bool
 
 
