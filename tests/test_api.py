@@ -1,5 +1,6 @@
 """The public API: configuration, several protocols from one pass, loaders, results, errors."""
 
+import importlib
 import json
 import pickle
 import warnings
@@ -128,3 +129,40 @@ def test_library_errors_name_arguments_and_the_cli_names_flags(scene, tmp_path, 
     assert olv2bench.cli.main(["score", str(tmp_path / "p.pkl"), str(tmp_path / "g.pkl")]) == 2
     line = capsys.readouterr().err
     assert "--allow-missing-frames" in line and "allow_missing_frames" not in line
+
+
+def test_progress_is_drawn_on_a_terminal_only(monkeypatch):
+    cli_main = importlib.import_module("olv2bench.cli.main")  # the module (olv2bench.cli.main is also the function)
+
+    class Tty:
+        def __init__(self):
+            self.text = []
+
+        def isatty(self):
+            return True
+
+        def write(self, s):
+            self.text.append(s)
+
+        def flush(self):
+            pass
+
+    tty = Tty()
+    monkeypatch.setattr(cli_main.sys, "stderr", tty)
+    show = cli_main._progress("scoring", min_total=10)
+    show(5, 20)
+    show(20, 20)
+    assert "".join(tty.text).count("scoring [") == 2 and tty.text[-1] == "\n"
+    show(1, 5)  # below min_total: nothing
+    assert "".join(tty.text).count("scoring [") == 2
+    monkeypatch.setattr(cli_main.sys, "stderr", __import__("io").StringIO())
+    assert cli_main._progress("scoring") is None  # a pipe or a file: no bar
+
+
+def test_cli_score_prints_no_progress_on_a_pipe():
+    from conftest import ROOT
+    from helpers import run_cli
+
+    demo = ROOT / "fixtures" / "demo"
+    res = run_cli("score", demo / "preds.parquet", demo / "gt", "--json")
+    assert res.returncode == 0 and res.stderr == "" and json.loads(res.stdout)["protocol"] == "v1.1"
