@@ -32,6 +32,7 @@ from ..metrics.parallel import evidence_for_pairs
 from . import bootstrap as bs
 from .manifest import Manifest, format_params, load_manifest, quote
 from .render import write_outputs
+from .rows import EntryRow, PublishedRow
 from .store import CacheError, read_entry, write_entry
 
 __all__ = ["run_leaderboard", "build_report", "MIN_SEGMENTS", "cache_fields"]
@@ -212,13 +213,13 @@ def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
     entries = []
     for e in manifest.entries:
         data = scored[e.name]
-        item: Dict[str, Any] = {
-            "name": e.name, "base_model": e.base_model, "training": e.training, "fusion": e.fusion,
-            "trainable_params": format_params(e.trainable_params), "trainable_params_count": e.trainable_params,
-            "lambda": e.lambda_, "notes": e.notes,
-            "predictions": _display(e.predictions, manifest.folder), "baseline": e.name == base,
-            "results": {}, "breakdown": data["breakdown"],
-        }
+        item = EntryRow(
+            name=e.name, base_model=e.base_model, training=e.training, fusion=e.fusion,
+            trainable_params=format_params(e.trainable_params), trainable_params_count=e.trainable_params,
+            lambda_=e.lambda_, notes=e.notes,
+            predictions=_display(e.predictions, manifest.folder), baseline=e.name == base,
+            results={}, breakdown=data["breakdown"],
+        )
         for p in protos:
             r = data["results"][p]
             res = {m: r[m] for m in METRICS}
@@ -241,19 +242,19 @@ def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
                         d["significant_segments"] = bool(d["ci_segments"][0] > 0 or d["ci_segments"][1] < 0)
                     delta[m] = d
                 block["delta"] = delta
-            item["results"][p] = block
-        entries.append(item)
+            item.results[p] = block
+        entries.append(item.to_dict())
     published = []
     pub_base = next((r for r in manifest.published if r.name == manifest.published_baseline), None)
     for r in manifest.published:
-        published.append({
-            "name": r.name, "trainable_params": format_params(r.trainable_params),
-            "trainable_params_count": r.trainable_params, "lambda": r.lambda_, "notes": r.notes,
-            "metrics": dict(r.metrics), "baseline": r.name == manifest.published_baseline,
-            "ols_check": _ols_check(r),
-            "relative": {m: (_rel(r.metrics[m], pub_base.metrics[m]) if pub_base and r is not pub_base else None)
-                         for m in METRICS},
-        })
+        published.append(PublishedRow(
+            name=r.name, trainable_params=format_params(r.trainable_params),
+            trainable_params_count=r.trainable_params, lambda_=r.lambda_, notes=r.notes,
+            metrics=dict(r.metrics), baseline=r.name == manifest.published_baseline,
+            ols_check=_ols_check(r),
+            relative={m: (_rel(r.metrics[m], pub_base.metrics[m]) if pub_base and r is not pub_base else None)
+                      for m in METRICS},
+        ).to_dict())
     return {
         "title": manifest.title,
         "note": manifest.note,

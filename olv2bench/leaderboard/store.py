@@ -25,6 +25,7 @@ import numpy as np
 
 from ..config import NUM_ATTRIBUTES, Protocol
 from ..metrics.evidence import FrameEvidence
+from ..metrics.top import FrameTop, TopTerm
 
 __all__ = ["save_evidence", "load_evidence", "evidence_bytes", "evidence_from_bytes", "CacheError",
            "CACHE_FORMAT", "cache_key", "write_entry", "read_entry", "write_atomic", "write_all_atomic"]
@@ -193,7 +194,8 @@ def evidence_from_bytes(data: bytes) -> List[FrameEvidence]:
         top = {}
         for k, p in enumerate(protos):
             t = d["top"][f, k]
-            top[p] = ((float(t[0, 0]), int(t[0, 1]), bool(t[0, 2])), (float(t[1, 0]), int(t[1, 1]), bool(t[1, 2])))
+            top[p] = FrameTop(TopTerm(float(t[0, 0]), int(t[0, 1]), bool(t[0, 2])),
+                              TopTerm(float(t[1, 0]), int(t[1, 1]), bool(t[1, 2])))
         out.append(FrameEvidence(
             token=(str(d["tokens"][f][0]), str(d["tokens"][f][1]), str(d["tokens"][f][2])),
             n_gt_lanes=int(d["n_gt_lanes"][f]),

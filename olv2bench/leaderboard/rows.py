@@ -1,0 +1,88 @@
+"""Typed rows of the leaderboard report (``build_report``); the renderers read their ``to_dict()`` form."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Dict, Mapping, Optional
+
+__all__ = ["EntryRow", "PublishedRow"]
+
+
+@dataclasses.dataclass(frozen=True)
+class EntryRow:
+    """One scored entry of the leaderboard.
+
+    Attributes
+    ----------
+    name, base_model, training, fusion, notes : str
+    trainable_params : str
+        As displayed (e.g. ``"1.2M"``); ``trainable_params_count`` is the number.
+    trainable_params_count : int or None
+    lambda_ : float or None
+        The entry's loss weight (``"lambda"`` in the report).
+    predictions : str
+        Its prediction file, relative to the leaderboard folder.
+    baseline : bool
+    results : dict
+        Per protocol: metrics, lane and attribute APs, counts, ties and, with
+        the bootstrap, intervals and the paired differences to the baseline.
+    breakdown : dict
+        Per protocol and part (close, far): the five metrics and the GT lanes.
+    """
+
+    name: str
+    base_model: Any
+    training: Any
+    fusion: Any
+    trainable_params: Any
+    trainable_params_count: Optional[int]
+    lambda_: Optional[float]
+    notes: Any
+    predictions: str
+    baseline: bool
+    results: Dict[str, Dict[str, Any]]
+    breakdown: Mapping[str, Any]
+
+    def to_dict(self) -> Dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["lambda"] = out.pop("lambda_")
+        # Keep the report's key order: lambda sits after the parameter counts.
+        order = ["name", "base_model", "training", "fusion", "trainable_params", "trainable_params_count", "lambda",
+                 "notes", "predictions", "baseline", "results", "breakdown"]
+        return {k: out[k] for k in order}
+
+
+@dataclasses.dataclass(frozen=True)
+class PublishedRow:
+    """One published (quoted, not rescored) result.
+
+    Attributes
+    ----------
+    name, notes : str
+    trainable_params : str
+    trainable_params_count : int or None
+    lambda_ : float or None
+    metrics : dict of str to float
+    baseline : bool
+    ols_check : dict
+        ``computed`` (OLS from the four printed metrics) and ``consistent``.
+    relative : dict of str to float or None
+        Relative change against the published baseline.
+    """
+
+    name: str
+    trainable_params: Any
+    trainable_params_count: Optional[int]
+    lambda_: Optional[float]
+    notes: Any
+    metrics: Dict[str, float]
+    baseline: bool
+    ols_check: Dict[str, Any]
+    relative: Dict[str, Optional[float]]
+
+    def to_dict(self) -> Dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["lambda"] = out.pop("lambda_")
+        order = ["name", "trainable_params", "trainable_params_count", "lambda", "notes", "metrics", "baseline",
+                 "ols_check", "relative"]
+        return {k: out[k] for k in order}
