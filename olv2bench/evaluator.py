@@ -306,8 +306,6 @@ class Evaluator:
             No frame was added; ``order`` misses a frame that was added or
             names one that was not; a protocol without evidence.
         """
-        if not self._evidence:
-            raise ValueError("no frame was added: there is nothing to compute")
         config = self.config
         if protocol is not None:
             config = make_config(config, protocol)
@@ -316,26 +314,23 @@ class Evaluator:
                     f"this evaluator keeps no evidence for {config.protocol.value}; "
                     f"create it with protocols=({', '.join(repr(p.value) for p in self._protocols + (config.protocol,))})"
                 )
-        wanted = _as_order(order) if order is not None else self._order
-        if wanted is not None:
-            evidence = self._in_order(wanted)
-        else:
-            evidence = self._evidence
-            _warn_if_order_sensitive(evidence, config.tie_order)
-        return _result(evidence, config, submission or {})
+        return _result(self._ordered_evidence(order), config, submission or {})
 
     def compute_all(
         self, submission: Optional[Mapping[str, Any]] = None, *, order: Optional[Iterable[Any]] = None
     ) -> Dict[str, Result]:
         """One result per protocol held, keyed by version (``"v1.0"``, ``"v1.1"``); ``order`` as in :meth:`compute`."""
+        return _results(self._ordered_evidence(order), self.config, self._protocols, submission or {})
+
+    def _ordered_evidence(self, order: Optional[Iterable[Any]]) -> List[FrameEvidence]:
+        """The evidence in ``order`` (or the evaluator's own), warning where an unknown order can move a number."""
+        if not self._evidence:
+            raise ValueError("no frame was added: there is nothing to compute")
         wanted = _as_order(order) if order is not None else self._order
         if wanted is not None:
-            evidence = self._in_order(wanted)
-        else:
-            evidence = self._evidence
-            if self._merged:
-                _warn_if_order_sensitive(evidence, self.config.tie_order)
-        return _results(evidence, self.config, self._protocols, submission or {})
+            return self._in_order(wanted)
+        _warn_if_order_sensitive(self._evidence, self.config.tie_order, stacklevel=4)
+        return self._evidence
 
     def _in_order(self, order: Tuple[Token, ...]) -> List[FrameEvidence]:
         unknown = [t for t in order if t not in self._tokens]
@@ -396,7 +391,7 @@ def _order_sensitive_ties(evidence: Sequence[FrameEvidence], tie_order: TieOrder
     return total
 
 
-def _warn_if_order_sensitive(evidence: Sequence[FrameEvidence], tie_order: TieOrder) -> None:
+def _warn_if_order_sensitive(evidence: Sequence[FrameEvidence], tie_order: TieOrder, stacklevel: int = 3) -> None:
     keys = [_token_key(e.token) for e in evidence]
     if all(a <= b for a, b in zip(keys, keys[1:])):
         return  # in the dataset's token order, as the GT collections and the JSON tree are
@@ -407,7 +402,7 @@ def _warn_if_order_sensitive(evidence: Sequence[FrameEvidence], tie_order: TieOr
             "with the frames' order, so the numbers may differ from a one-shot evaluation; pass the ground truth's "
             "token order as order=... to Evaluator or compute()",
             OLV2BenchWarning,
-            stacklevel=3,
+            stacklevel=stacklevel,
         )
 
 
