@@ -184,13 +184,13 @@ class _Writer:
         self.row_group_frames = int(row_group_frames)
         if self.row_group_frames < 1:
             raise ValueError(f"row_group_frames must be positive, got {row_group_frames}")
-        self._ranks = dict(ranks) if ranks else None
+        self._ranks: Any = dict(ranks) if ranks else None
         self._buffer: List[Frame] = []
         self._tokens: set = set()
-        self._writer = None
-        self._schema = None
+        self._writer: Any = None
+        self._schema: Any = None
         self._tmp: Optional[str] = None
-        self._id_types = None
+        self._id_types: Any = None
         self.frames_written = 0
 
     def __enter__(self):
@@ -276,8 +276,9 @@ class _Writer:
             self._writer = None
             umask = os.umask(0)
             os.umask(umask)
-            os.chmod(self._tmp, 0o666 & ~umask)  # mkstemp made it private
-            os.replace(self._tmp, self.path)
+            tmp = str(self._tmp)
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp made it private
+            os.replace(tmp, self.path)
             self._tmp = None
 
     def abort(self) -> None:
@@ -537,19 +538,20 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
                 f = int(np.flatnonzero(got != counts)[0])
                 fail(f, f"has {got[f]} entries for {counts[f]} items", name)
     edges = {}
-    for a, b, c in (("lclc_from", "lclc_to", "lclc_confidence"), ("lcte_lane", "lcte_element", "lcte_confidence")):
-        oa, va = lists(a, np.int64)
-        ob, vb = lists(b, np.int64)
-        names = (a, b)
+    for col_a, col_b, col_c in (("lclc_from", "lclc_to", "lclc_confidence"),
+                                ("lcte_lane", "lcte_element", "lcte_confidence")):
+        oa, va = lists(col_a, np.int64)
+        ob, vb = lists(col_b, np.int64)
+        names: Tuple[str, ...] = (col_a, col_b)
         if pred:
-            oc, vc = lists(c, np.float64)
-            names += (c,)
+            oc, vc = lists(col_c, np.float64)
+            names += (col_c,)
         else:
             oc, vc = oa, np.ones(len(va))
         if not (np.array_equal(oa, ob) and np.array_equal(oa, oc)):
             f = int(np.flatnonzero((oa != ob) | (oa != oc))[0]) - 1
             fail(max(f, 0), "edge columns disagree in length", "/".join(names))
-        edges[a] = (oa, va, vb, vc)
+        edges[col_a] = (oa, va, vb, vc)
 
     # Whole-column checks; the first offending frame is named.
     lens = np.diff(pt_off)
@@ -578,17 +580,18 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
         fail(_frame_of(te_fo, bad[0]), f"attributes must be integers 0..{NUM_ATTRIBUTES - 1}", "te_attribute")
     if pred:
         for name, offs in (("lane_confidence", lane_fo), ("te_confidence", te_fo)):
-            bad = np.flatnonzero(~np.isfinite(per_lane.get(name, per_te.get(name))[1]))
+            bad = np.flatnonzero(~np.isfinite((per_lane[name] if name in per_lane else per_te[name])[1]))
             if bad.size:
                 fail(_frame_of(offs, bad[0]), "confidences must be finite", name)
-    for a, b, limit_rows, limit_cols in (("lclc_from", "lclc_to", n_lanes, n_lanes), ("lcte_lane", "lcte_element", n_lanes, n_te)):
-        oa, va, vb, vc = edges[a]
+    for key_a, key_b, limit_rows, limit_cols in (("lclc_from", "lclc_to", n_lanes, n_lanes),
+                                                 ("lcte_lane", "lcte_element", n_lanes, n_te)):
+        oa, va, vb, vc = edges[key_a]
         owner = np.repeat(np.arange(n), np.diff(oa))
         bad = np.flatnonzero((va < 0) | (vb < 0) | (va >= limit_rows[owner]) | (vb >= limit_cols[owner]))
         if bad.size:
-            fail(int(owner[bad[0]]), "edge endpoints out of range", f"{a}/{b}")
+            fail(int(owner[bad[0]]), "edge endpoints out of range", f"{key_a}/{key_b}")
         if pred and not np.isfinite(vc).all():
-            fail(int(owner[np.flatnonzero(~np.isfinite(vc))[0]]), "edge confidences must be finite", a)
+            fail(int(owner[np.flatnonzero(~np.isfinite(vc))[0]]), "edge confidences must be finite", key_a)
 
     lane_ids = per_lane["lane_id"][1]
     te_ids = per_te["te_id"][1]
