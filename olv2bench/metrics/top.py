@@ -487,12 +487,23 @@ def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, th
     kc, kj = np.nonzero(cols)
     row_s = np.where(cols[kr], source[t_of[kr], ki], fill[ki])  # (m, C)
     col_s = np.where(rows[kc], source[t_of[kc], :, kj], fill[:, kj].T)  # (m', R)
+    row_g, col_g = gt_b[ki], gt_b[:, kj].T
+    fixed = []  # (aps, counts, ranked) known without ranking
+    if threshold >= 0:
+        # A matched vertex none of whose GT neighbours is predicted has no relevant entry: no ranking needed.
+        row_p, col_p = row_s > threshold, col_s > threshold
+        row_rel, col_rel = (row_g & row_p).any(axis=1), (col_g & col_p).any(axis=1)
+        for g_, p_, rel, w in ((row_g, row_p, row_rel, weights[kr]), (col_g, col_p, col_rel, weights[kc])):
+            n_gt, n_pred = g_[~rel].sum(axis=1), p_[~rel].sum(axis=1)
+            fixed.append((((n_gt == 0) & (n_pred == 0)).astype(np.float64), w[~rel], bool(((n_gt > 0) & (n_pred > 0)).any())))
+        row_s, row_g, kr = row_s[row_rel], row_g[row_rel], kr[row_rel]
+        col_s, col_g, kc = col_s[col_rel], col_g[col_rel], kc[col_rel]
     width = max(R, C)
     m, m2 = len(kr), len(kc)
     all_gt = np.zeros((m + m2, width), dtype=bool)
     all_s = np.zeros((m + m2, width), dtype=np.float64)
-    all_gt[:m, :C] = gt_b[ki]
-    all_gt[m:, :R] = gt_b[:, kj].T
+    all_gt[:m, :C] = row_g
+    all_gt[m:, :R] = col_g
     all_s[:m, :C] = row_s
     all_s[m:, :R] = col_s
     counts = np.concatenate([weights[kr], weights[kc]])
@@ -503,8 +514,9 @@ def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, th
     row_w = weights @ ~rows  # (R,): how often each row is unmatched in a counted S
     col_w = weights @ ~cols
     fixed_ranked = bool((row_ranked & (row_w > 0)).any() or (col_ranked & (col_w > 0)).any())
-    return Block(kind, all_gt, all_s, counts, np.concatenate([row_aps, col_aps]), np.concatenate([row_w, col_w]),
-                 fixed_ranked)
+    fixed_ranked = fixed_ranked or any(r for _, w, r in fixed if len(w))
+    return Block(kind, all_gt, all_s, counts, np.concatenate([row_aps, col_aps] + [a for a, _, _ in fixed]),
+                 np.concatenate([row_w, col_w] + [w for _, w, _ in fixed]), fixed_ranked)
 
 
 def score_blocks(blocks: Sequence[Block], threshold: float, tie_order: TieOrder) -> List[VertexAPs]:
