@@ -457,7 +457,8 @@ def _fixed_vertex_aps(n_gt: np.ndarray, width: int, fill_predicted: bool) -> Tup
     return aps, (n_gt > 0) & (n_pred > 0)
 
 
-def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, threshold: float = 0.5) -> Block:
+def _distinct(combos) -> Tuple[List[Tuple[int, np.ndarray, np.ndarray]], List[int]]:
+    """The distinct (threshold, row mask, column mask) combinations, and how often each occurs."""
     distinct: Dict[Tuple[int, bytes, bytes], int] = {}
     mult: List[int] = []
     picks: List[Tuple[int, np.ndarray, np.ndarray]] = []
@@ -470,6 +471,42 @@ def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, th
             mult.append(1)
         else:
             mult[k] += 1
+    return picks, mult
+
+
+def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, threshold: float = 0.5) -> Block:
+    """The block of one term: every S in full (cheapest with few distinct S, as under v1.1)."""
+    if rules.confidence_cuts:
+        return _block_matched(kind, gt, remapped, combos, rules, threshold)
+    picks, mult = _distinct(combos)
+    R, C = gt.shape
+    n = len(picks)
+    # Entries between vertices that are not both matched: the protocol's rule.
+    fill = (1.0 - gt) * rules.unmatched_scale
+    rows = np.stack([p[1] for p in picks])  # (n, R)
+    cols = np.stack([p[2] for p in picks])  # (n, C)
+    source = np.stack([remapped[p[0]] for p in picks])  # (n, R, C)
+    stack = np.where(rows[:, :, None] & cols[:, None, :], source, fill[None])
+    width = max(R, C)
+    gt_b = gt.astype(bool)
+    all_gt = np.zeros((n * (R + C), width), dtype=bool)
+    all_s = np.zeros((n * (R + C), width), dtype=np.float64)
+    all_gt[: n * R, :C] = np.tile(gt_b, (n, 1))
+    all_gt[n * R :, :R] = np.tile(gt_b.T, (n, 1))
+    all_s[: n * R, :C] = stack.reshape(n * R, C)
+    all_s[n * R :, :R] = stack.transpose(0, 2, 1).reshape(n * C, R)
+    counts = np.concatenate([np.repeat(mult, R), np.repeat(mult, C)])
+    return Block(kind, all_gt, all_s, counts)
+
+
+def _block_matched(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, threshold: float) -> Block:
+    """The block of one term, ranking only the vertices that need it (cheapest with many distinct S, as under v1.0).
+
+    A vertex that is not matched in its S has only fill entries, and a
+    matched one none of whose GT neighbours is predicted has no relevant
+    entry: the AP of both is known without ranking (0 or 1).
+    """
+    picks, mult = _distinct(combos)
     R, C = gt.shape
     gt_b = gt.astype(bool)
     # Entries between vertices that are not both matched: the protocol's rule.
