@@ -38,6 +38,7 @@ How the protocols differ (:data:`RULES`, used by :func:`frame_blocks`, and
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import TYPE_CHECKING, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
@@ -245,6 +246,7 @@ def _kit_ranks(k: np.ndarray, rr: np.ndarray, cc: np.ndarray, which: np.ndarray,
         k[mine] = position[cc[mine]]
 
 
+@functools.lru_cache(maxsize=1024)
 def _closest_observation_index(n: int) -> np.ndarray:
     """numpy 1.2x ``percentile(method='closest_observation')`` positions."""
     q = np.true_divide(np.arange(10, 101, 10), 100)
@@ -253,6 +255,7 @@ def _closest_observation_index(n: int) -> np.ndarray:
     gamma = index - prev
     res = np.where((gamma == 0) & (prev % 2 == 0), prev, prev + 1).astype(np.int64)
     res[res < 0] = 0
+    res.setflags(write=False)  # cached: shared by every call with the same n
     return res
 
 
@@ -349,11 +352,11 @@ def frame_blocks(
         for t in range(n_t):
             if len(lane_conf):
                 cuts = confidence_cuts(lane_conf, lane_order, lane_tp[t], n_gt_lanes)
-                lane_masks.append([lane_side[t][1] >= c for c in cuts])
+                lane_masks.append(list(lane_side[t][1][None, :] >= cuts[:, None]))
             else:
                 lane_masks.append([np.zeros(n_gt_lanes, bool)] * NUM_CONFIDENCE_CUTS)
         if len(te_conf):
-            te_masks = [te_confs >= c for c in confidence_cuts(te_conf, te_order, te_tp, n_gt_te)]
+            te_masks = list(te_confs[None, :] >= confidence_cuts(te_conf, te_order, te_tp, n_gt_te)[:, None])
         else:
             te_masks = [np.zeros(n_gt_te, bool)] * NUM_CONFIDENCE_CUTS
     # The combinations the kit visits: (threshold, lane mask, element mask).
