@@ -6,23 +6,24 @@ from typing import Sequence
 
 from ..config import Metric
 from ..errors import clip
-from ..result import Result
+from ..result import FSCORE_KEY, Result
 
-__all__ = ["format_table"]
+__all__ = ["format_table", "format_breakdowns"]
 
 
 def format_table(results: Sequence[Result]) -> str:
-    """A compact table of the five numbers, one row a protocol.
+    """A compact table of the five numbers and the F-score (not part of OLS), one row a protocol.
 
     Parameters
     ----------
     results : sequence of Result
     """
     names = [m.value for m in Metric]
-    head = f"{'protocol':<9}" + "".join(f"{n:>9}" for n in names)
+    head = f"{'protocol':<9}" + "".join(f"{n:>9}" for n in names) + f"{FSCORE_KEY:>9}"
     lines = [head, "-" * len(head)]
     for r in results:
-        lines.append(f"{r.protocol:<9}" + "".join(f"{r[n]:>9.4f}" for n in names))
+        f_text = "n/a" if r.f_score is None else f"{r.f_score:.4f}"
+        lines.append(f"{r.protocol:<9}" + "".join(f"{r[n]:>9.4f}" for n in names) + f"{f_text:>9}")
     first = results[0]
     c = first.counts
     method = first.submission.get("method")
@@ -39,4 +40,28 @@ def format_table(results: Sequence[Result]) -> str:
     tied = first.ties["lane_confidences_tied"] + first.ties["traffic_element_confidences_tied"]
     if tied:
         lines.append(f"{tied} tied confidences, ordered as the official kit orders them (tie order: {first.config.tie_order.value})")
+    return "\n".join(lines)
+
+
+def format_breakdowns(results: Sequence[Result]) -> str:
+    """The breakdown parts of each result, one row a part, protocol named.
+
+    Parameters
+    ----------
+    results : sequence of Result
+        With :attr:`~olv2bench.result.Result.breakdowns`.
+    """
+    names = [m.value for m in Metric]
+    width = max([len("part")] + [len(p) for r in results for p in r.breakdowns])
+    head = f"{'protocol':<9}{'part':<{width + 2}}" + "".join(f"{n:>9}" for n in names) + f"{'GT/pred lanes':>16}"
+    lines = [head, "-" * len(head)]
+    for r in results:
+        for part, sub in r.breakdowns.items():
+            c = sub.counts
+            lanes = f"{c['gt_lanes']}/{c['pred_lanes']}"
+            lines.append(f"{r.protocol:<9}{part:<{width + 2}}" + "".join(f"{sub[n]:>9.4f}" for n in names)
+                         + f"{lanes:>16}")
+    cfg = results[0].breakdown_config if results else None
+    if cfg is not None and cfg.close_far:
+        lines.append(f"close: every lane point within |x| <= {cfg.close_far_x_m:g} m; far: the other lanes")
     return "\n".join(lines)

@@ -11,13 +11,13 @@ all frames and calls them:
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ..config import EvalConfig
 from ..constants import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, Metric, Protocol
-from . import kitsort
+from . import fscore, kitsort
 from .det import average_precision, det_l, det_t
 from .evidence import FrameEvidence
 from .ols import ols
@@ -37,6 +37,19 @@ class Aggregate:
     ties: Dict[str, int]
     top_vertices: Dict[str, int]
     warnings: Tuple[str, ...]
+    f_score: Optional[float] = None
+    fscore_counts: Optional[Dict[str, int]] = None
+
+
+def _fscore(evidence: Sequence[FrameEvidence], warns: List[str]) -> Tuple[Optional[float], Optional[Dict[str, int]]]:
+    """The F-score over all frames (None, with a warning, where SciPy is missing)."""
+    if any(e.fscore is None for e in evidence):
+        warns.append("F_score: not computed, it needs SciPy (pip install 'olv2bench[fscore]')")
+        return None, None
+    total = fscore.FScoreCounts()
+    for e in evidence:
+        total = total + e.fscore  # type: ignore[operator]
+    return fscore.f_score(total), dataclasses.asdict(total)
 
 
 def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregate:
@@ -47,10 +60,9 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
 def aggregate_protocols(
     evidence: Sequence[FrameEvidence], config: EvalConfig, protocols: Sequence[Protocol]
 ) -> Dict[Protocol, Aggregate]:
-    """:func:`aggregate` under several protocols: DET and the counts once, TOP per protocol.
+    """:func:`aggregate` under several protocols: DET, the F-score and the counts once, TOP per protocol.
 
-    ``config.protocol`` is ignored; each result's configuration is ``config``
-    with its protocol.
+    ``config.protocol`` is ignored.
     """
     tie = config.tie_order
     warns: List[str] = []
@@ -81,6 +93,7 @@ def aggregate_protocols(
             "predicted": n_pred,
             "vacuous": bool(gt_attr[a] == 0 and n_pred == 0),
         }
+
     overflow = sum(e.te_overflow for e in evidence)
     if overflow:
         warns.append(
@@ -88,54 +101,40 @@ def aggregate_protocols(
             "their IoU distance becomes 1 or NaN, as in the official kit, so they match nothing; cast the "
             "boxes to float32 to avoid it"
         )
-
-    counts = {
-        "frames": len(evidence),
-        "gt_lanes": n_gt_lanes,
-        "pred_lanes": int(len(lane_conf)),
-        "gt_traffic_elements": n_gt_te,
-        "pred_traffic_elements": int(len(te_conf)),
-    }
-    ties = {
-        "lane_confidences_tied": kitsort.count_tied(lane_conf),
-        "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
-    }
+    f_value, f_counts = _fscore(evidence, warns)
+    shared = dict(
+        lane_ap={f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)},
+        counts={
+            "frames": len(evidence),
+            "gt_lanes": n_gt_lanes,
+            "pred_lanes": int(len(lane_conf)),
+            "gt_traffic_elements": n_gt_te,
+            "pred_traffic_elements": int(len(te_conf)),
+        },
+        ties={
+            "lane_confidences_tied": kitsort.count_tied(lane_conf),
+            "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
+        },
+    )
 
     out: Dict[Protocol, Aggregate] = {}
-    for proto in protocols:
-        out[Protocol(proto)] = _one_protocol(
-            evidence, Protocol(proto), config, det_l_value, det_t_value, lane_aps, attribute_ap, counts, ties, warns
+    for proto in [Protocol(p) for p in protocols]:
+        top = top_scores(evidence, proto)
+        out[proto] = Aggregate(
+            metrics={
+                Metric.DET_L.value: det_l_value,
+                Metric.DET_T.value: det_t_value,
+                Metric.TOP_LL.value: top.top_ll,
+                Metric.TOP_LT.value: top.top_lt,
+                Metric.OLS.value: ols(det_l_value, det_t_value, top.top_ll, top.top_lt, float32=top.float32),
+            },
+            lane_ap=dict(shared["lane_ap"]),
+            attribute_ap={k: dict(v) for k, v in attribute_ap.items()},
+            counts=dict(shared["counts"]),
+            ties=dict(shared["ties"]),
+            top_vertices={Metric.TOP_LL.value: top.ll_vertices, Metric.TOP_LT.value: top.lt_vertices},
+            warnings=tuple(([top.warning] if top.warning else []) + warns),
+            f_score=f_value,
+            fscore_counts=None if f_counts is None else dict(f_counts),
         )
     return out
-
-
-def _one_protocol(
-    evidence: Sequence[FrameEvidence],
-    protocol: Protocol,
-    config: EvalConfig,
-    det_l_value: float,
-    det_t_value: float,
-    lane_aps: List[np.float32],
-    attribute_ap: Dict[str, Dict[str, object]],
-    counts: Dict[str, int],
-    ties: Dict[str, int],
-    shared_warnings: List[str],
-) -> Aggregate:
-    top = top_scores(evidence, protocol)
-    warns = ([top.warning] if top.warning else []) + shared_warnings
-    ols_value = ols(det_l_value, det_t_value, top.top_ll, top.top_lt)
-    return Aggregate(
-        metrics={
-            Metric.DET_L.value: det_l_value,
-            Metric.DET_T.value: det_t_value,
-            Metric.TOP_LL.value: top.top_ll,
-            Metric.TOP_LT.value: top.top_lt,
-            Metric.OLS.value: ols_value,
-        },
-        lane_ap={f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)},
-        attribute_ap={k: dict(v) for k, v in attribute_ap.items()},
-        counts=dict(counts),
-        ties=dict(ties),
-        top_vertices={Metric.TOP_LL.value: top.ll_vertices, Metric.TOP_LT.value: top.lt_vertices},
-        warnings=tuple(warns),
-    )

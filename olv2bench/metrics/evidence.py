@@ -9,14 +9,14 @@ bootstrap of the leaderboard) never need the geometry again.
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import EvalConfig
+from ..config import Breakdowns, EvalConfig
 from ..constants import KIT_INSERTION_SORT_MAX, NUM_ATTRIBUTES, Protocol, TieOrder
 from ..frames.frame import Frame, Token
-from . import geometry, kitsort
+from . import fscore, geometry, kitsort
 from .matching import FrameMatches, greedy_match, greedy_match_thresholds
 from .top import FrameTop, TopTerm, combine_top, frames_top
 
@@ -50,6 +50,11 @@ class FrameEvidence:
     te_overflow : int
         Predicted float16 boxes whose area overflows (above 65,504 px^2): as
         in the official kit, they match nothing.
+    fscore : FScoreCounts or None
+        The frame's F-score counts (None without SciPy).
+    parts : dict of str to FrameEvidence
+        The evidence of each breakdown part of the frame (``close``, ``far``,
+        ``intersection``, ``non_intersection``), where asked for.
     """
 
     token: Token
@@ -66,6 +71,8 @@ class FrameEvidence:
     gt_attr_counts: np.ndarray
     top: Dict[Protocol, FrameTop]
     te_overflow: int = 0
+    fscore: Optional[fscore.FScoreCounts] = None
+    parts: Mapping[str, "FrameEvidence"] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         top = {}
@@ -85,9 +92,11 @@ def frame_evidence(
     config: EvalConfig,
     protocols: Sequence[Protocol],
     lane_dist: Optional[np.ndarray] = None,
+    breakdowns: Optional[Breakdowns] = None,
 ) -> FrameEvidence:
     """Compute one frame's evidence (see :func:`frames_evidence`)."""
-    return frames_evidence([(gt, pred)], config, protocols, None if lane_dist is None else [lane_dist])[0]
+    return frames_evidence([(gt, pred)], config, protocols, None if lane_dist is None else [lane_dist],
+                           breakdowns)[0]
 
 
 def frames_evidence(
@@ -95,6 +104,8 @@ def frames_evidence(
     config: EvalConfig,
     protocols: Sequence[Protocol],
     lane_dists: Optional[Sequence[np.ndarray]] = None,
+    breakdowns: Optional[Breakdowns] = None,
+    _elements: Optional[Sequence[FrameMatches]] = None,
 ) -> List[FrameEvidence]:
     """Evidence of several frames; their topology is scored in one pass.
 
@@ -107,13 +118,40 @@ def frames_evidence(
         TOP evidence is kept for each of these.
     lane_dists : sequence of numpy.ndarray, optional
         Precomputed lane distance matrices (the batched geometry path).
+    breakdowns : Breakdowns, optional
+        Also keep the evidence of each frame part it names
+        (:attr:`FrameEvidence.parts`).
+    _elements : sequence of FrameMatches, optional
+        Matches whose traffic-element fields to reuse, one a pair (the parts
+        of a frame keep all its elements, so they reuse the whole frame's).
     """
     if lane_dists is None:
         lane_dists = geometry.lane_distance_matrices(pairs, config.chamfer_prefilter_m, config.sentinel_distance_m)
-    partial = [_matches(g, p, d, config) for (g, p), d in zip(pairs, lane_dists)]
+    if _elements is None:
+        partial = [_matches(g, p, d, config) for (g, p), d in zip(pairs, lane_dists)]
+    else:
+        partial = [_lane_matches(p, d, config, e) for (_, p), d, e in zip(pairs, lane_dists, _elements)]
     tops = frames_top(pairs, partial, protocols, config)
+    with_fscore = fscore.scipy_available()
+    part_names = breakdowns.frame_parts if breakdowns is not None else ()
+    parts: List[Dict[str, FrameEvidence]] = [{} for _ in pairs]
+    if breakdowns is not None and part_names:
+        from .breakdown import cut_parts, frame_part_masks
+
+        # Every part of every frame in one pass (their topology is scored in one batch).
+        masks = frame_part_masks(pairs, lane_dists, breakdowns, config)
+        all_pairs: List[Tuple[Frame, Frame]] = []
+        all_dists: List[np.ndarray] = []
+        for name in part_names:
+            sub_pairs, sub_dists = cut_parts(pairs, lane_dists, masks, name)
+            all_pairs += sub_pairs
+            all_dists += sub_dists
+        evs = frames_evidence(all_pairs, config, protocols, all_dists, _elements=list(partial) * len(part_names))
+        for k, name in enumerate(part_names):
+            for f in range(len(pairs)):
+                parts[f][name] = evs[k * len(pairs) + f]
     out = []
-    for (g, p), m, top in zip(pairs, partial, tops):
+    for (g, p), m, top, part in zip(pairs, partial, tops, parts):
         lane_conf, te_conf = p.confidences
         out.append(
             FrameEvidence(
@@ -131,9 +169,18 @@ def frames_evidence(
                 gt_attr_counts=np.bincount(g.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64),
                 top=top,
                 te_overflow=m.te_overflow,
+                fscore=fscore.frame_fscore(g, p) if with_fscore else None,
+                parts=part,
             )
         )
     return out
+
+
+def _lane_matches(pred: Frame, lane_dist: np.ndarray, config: EvalConfig, elements: FrameMatches) -> FrameMatches:
+    """Lane matching of one frame at every threshold; the element fields are ``elements``'."""
+    lane_order = kit_order(pred.confidences[0], config.tie_order)
+    lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
+    return dataclasses.replace(elements, lane_order=lane_order, lane_tp=lane_tp, lane_match=lane_match)
 
 
 def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> FrameMatches:

@@ -385,3 +385,150 @@ def te_distance_matrix(
         union = _round(s - inter, union_r)
         ratio = _round(inter / union, _promote(inter_r, union_r))
     return 1.0 - ratio
+
+
+def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: float = 1024.0) -> List[np.ndarray]:
+    """For every predicted lane, the GT lane of its frame nearest by relaxed Fréchet distance.
+
+    The distance is the one of SMERF's intersection split: ``r_g * Fréchet``
+    where the relaxed Chamfer distance (the GT's last point kept, as in the
+    v1.0 kit) is below ``prefilter_m``, ``sentinel`` elsewhere; the nearest is
+    its ``argmin`` (the first GT lane on ties, and where every entry is the
+    sentinel). Columns of ``lane_dists`` with a value below the sentinel are
+    decided by it (no other pair can be nearer: pruned pairs are provably
+    farther). In the other columns every pair whose Chamfer distance can be
+    under the gate gets its exact Fréchet distance; the others are skipped by
+    two lower bounds of Chamfer (the distance between the lanes' bounding
+    boxes, then each point's distance to the other lane's box, averaged as
+    Chamfer averages).
+
+    Parameters
+    ----------
+    pairs : sequence of (Frame, Frame)
+    lane_dists : sequence of numpy.ndarray, shape (G_f, P_f) each
+        :func:`lane_distance_matrices` of ``pairs``.
+
+    Returns
+    -------
+    list of numpy.ndarray of int64, shape (P_f,) each
+        Empty where the frame has no GT lane.
+    """
+    outs: List[np.ndarray] = []
+    limit = prefilter_m * (1.0 + _MARGIN)
+    if not pairs:
+        return outs
+    g_base = np.concatenate(([0], np.cumsum([g.num_lanes for g, _ in pairs])))
+    p_base = np.concatenate(([0], np.cumsum([p.num_lanes for _, p in pairs])))
+    g_pt = np.concatenate(([0], np.cumsum([len(g.lane_xyz) for g, _ in pairs])))
+    p_pt = np.concatenate(([0], np.cumsum([len(p.lane_xyz) for _, p in pairs])))
+    g_xyz = np.concatenate([g.lane_xyz for g, _ in pairs]).astype(np.float64, copy=False)
+    p_xyz = np.concatenate([p.lane_xyz for _, p in pairs]).astype(np.float64, copy=False)
+    g_start = np.concatenate([g.lane_offsets[:-1] + g_pt[f] for f, (g, _) in enumerate(pairs)]).astype(np.int64)
+    p_start = np.concatenate([p.lane_offsets[:-1] + p_pt[f] for f, (_, p) in enumerate(pairs)]).astype(np.int64)
+    g_len = np.concatenate([np.diff(g.lane_offsets) for g, _ in pairs]).astype(np.int64)
+    p_len = np.concatenate([np.diff(p.lane_offsets) for _, p in pairs]).astype(np.int64)
+    g_rank = np.concatenate([g.lane_rank for g, _ in pairs])
+    if len(g_start) and len(p_start):
+        r_all = ego_relaxation(g_xyz, np.append(g_start, len(g_xyz)), g_rank)
+        g_lo, g_hi = np.minimum.reduceat(g_xyz, g_start, axis=0), np.maximum.reduceat(g_xyz, g_start, axis=0)
+        p_lo, p_hi = np.minimum.reduceat(p_xyz, p_start, axis=0), np.maximum.reduceat(p_xyz, p_start, axis=0)
+        g_pieces, p_pieces = _piece_boxes(g_xyz, g_start, g_len), _piece_boxes(p_xyz, p_start, p_len)
+    todo_f, todo_g, todo_p = [], [], []
+    for f, d in enumerate(lane_dists):
+        G, P = d.shape
+        if G == 0:
+            outs.append(np.zeros(0, dtype=np.int64))
+            continue
+        outs.append(np.argmin(d, axis=0).astype(np.int64) if P else np.zeros(0, dtype=np.int64))
+        open_cols = np.flatnonzero((d >= sentinel).all(axis=0)) if P else np.zeros(0, dtype=np.int64)
+        if not open_cols.size:
+            continue
+        gs, ge, pc = g_base[f], g_base[f + 1], p_base[f] + open_cols
+        # Chamfer >= the distance between the two lanes' bounding boxes.
+        box = _box_gap(g_lo[gs:ge, None, :], g_hi[gs:ge, None, :], p_lo[None, pc], p_hi[None, pc])
+        gi, ci = np.nonzero(r_all[gs:ge, None] * box < limit)
+        todo_f.append(np.full(gi.size, f))
+        todo_g.append(gs + gi)
+        todo_p.append(pc[ci])
+    if not todo_f:
+        return outs
+    cf, cg, cp = np.concatenate(todo_f), np.concatenate(todo_g), np.concatenate(todo_p)
+    # Each term of Chamfer is a mean over one lane's points of their distance to the other
+    # lane: at least the mean distance of its pieces' boxes to the other lane's box.
+    to_g = _box_gap(p_pieces[0][cp], p_pieces[1][cp], g_lo[cg][:, None], g_hi[cg][:, None])  # (K, k)
+    to_p = _box_gap(g_pieces[0][cg], g_pieces[1][cg], p_lo[cp][:, None], p_hi[cp][:, None])
+    bound = (np.einsum("kj,kj->k", to_g, p_pieces[2][cp]) + np.einsum("kj,kj->k", to_p, g_pieces[2][cg])) / 2
+    near = r_all[cg] * bound < limit
+    cf, cg, cp = cf[near], cg[near], cp[near]
+    if not cf.size:
+        return outs
+    vals = np.full(cf.size, sentinel)
+    hit = np.zeros(cf.size, dtype=bool)
+    # Lanes of one point count (the usual case) are gathered as whole blocks.
+    g_uniform = g_xyz.reshape(len(g_len), -1, 3) if len(g_len) and (g_len == g_len[0]).all() else None
+    p_uniform = p_xyz.reshape(len(p_len), -1, 3) if len(p_len) and (p_len == p_len[0]).all() else None
+    n_of, m_of = g_len[cg], p_len[cp]
+    key = n_of * (int(m_of.max()) + 1) + m_of
+    order = np.argsort(key, kind="stable")
+    for grp in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
+        n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
+        for lo in range(0, len(grp), _CHUNK):
+            sel = grp[lo : lo + _CHUNK]
+            gl, pl = cg[sel], cp[sel]
+            gt = g_uniform[gl] if g_uniform is not None else g_xyz[g_start[gl][:, None] + np.arange(n)]
+            pr = p_uniform[pl] if p_uniform is not None else p_xyz[p_start[pl][:, None] + np.arange(m)]
+            r = r_all[gl]
+            # Each point is at least as far from the other lane as from its box.
+            bound = (_mean_box_distance(pr, g_lo[gl], g_hi[gl]) + _mean_box_distance(gt, p_lo[pl], p_hi[pl])) / 2
+            near = r * bound < limit
+            if not near.any():
+                continue
+            sel, gt, pr, r = sel[near], gt[near], pr[near], r[near]
+            c = _pair_distances(gt, pr)
+            gate = _chamfer(c, np.zeros(len(sel), dtype=bool)) * r < prefilter_m
+            if gate.any():
+                vals[sel[gate]] = discrete_frechet(c[gate]) * r[gate]
+                hit[sel[gate]] = True
+    for f in np.unique(cf[hit]).tolist():
+        mine = hit & (cf == f)
+        g, p = pairs[f]
+        cols = np.unique(cp[mine] - p_base[f])
+        block = np.full((g.num_lanes, len(cols)), sentinel)
+        block[cg[mine] - g_base[f], np.searchsorted(cols, cp[mine] - p_base[f])] = vals[mine]
+        outs[f][cols] = np.argmin(block, axis=0)
+    return outs
+
+
+def _mean_box_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Mean distance of each curve's points ``(K, n, 3)`` to a box ``lo, hi`` ``(K, 3)``; shape (K,)."""
+    d = np.clip(points, lo[:, None, :], hi[:, None, :])
+    np.subtract(points, d, out=d)
+    return np.sqrt(np.einsum("kni,kni->kn", d, d)).mean(axis=1)
+
+
+#: Pieces a lane is cut into for the box bounds of :func:`nearest_gt_lanes`.
+_PIECES = 4
+
+
+def _piece_boxes(xyz: np.ndarray, start: np.ndarray, length: np.ndarray):
+    """Bounding boxes of each lane's ``_PIECES`` consecutive pieces, with each piece's share of the points.
+
+    Returns
+    -------
+    lo, hi : numpy.ndarray, shape (L, _PIECES, 3)
+    weight : numpy.ndarray, shape (L, _PIECES)
+        Points in the piece divided by points in the lane (0 for an empty piece).
+    """
+    cuts = start[:, None] + (np.arange(_PIECES + 1)[None, :] * length[:, None]) // _PIECES  # (L, k + 1)
+    first = cuts[:, :-1].reshape(-1)
+    lo = np.minimum.reduceat(xyz, first, axis=0).reshape(len(start), _PIECES, 3)
+    hi = np.maximum.reduceat(xyz, first, axis=0).reshape(len(start), _PIECES, 3)
+    return lo, hi, np.diff(cuts, axis=1) / length[:, None]
+
+
+def _box_gap(lo_a, hi_a, lo_b, hi_b) -> np.ndarray:
+    """Distance between boxes (broadcast over leading axes; last axis the 3 coordinates)."""
+    gap = np.maximum(lo_a - hi_b, lo_b - hi_a)
+    np.maximum(gap, 0.0, out=gap)
+    gap *= gap
+    return np.sqrt((gap[..., 0] + gap[..., 1]) + gap[..., 2])

@@ -679,6 +679,9 @@ class TopScores:
         How many per-vertex APs each mean averages.
     warning : str or None
         Set where a term has no GT topology at all (it scores 0).
+    float32 : bool
+        Both terms are float32 in the kit (every per-vertex AP one of its
+        float32 constants, or no vertex at all): its OLS is then float32 too.
     """
 
     top_ll: float
@@ -686,6 +689,7 @@ class TopScores:
     ll_vertices: int
     lt_vertices: int
     warning: Optional[str] = None
+    float32: bool = False
 
 
 def top_scores(evidence: Sequence["FrameEvidence"], protocol: Protocol) -> TopScores:
@@ -702,4 +706,5 @@ def top_scores(evidence: Sequence["FrameEvidence"], protocol: Protocol) -> TopSc
             )
         else:
             warning = f"{missing}: no frame has GT topology of that kind; scored 0"
-    return TopScores(top_mean(*ll.as_tuple()), top_mean(*lt.as_tuple()), ll.count, lt.count, warning)
+    return TopScores(top_mean(*ll.as_tuple()), top_mean(*lt.as_tuple()), ll.count, lt.count, warning,
+                     float32=not (ll.nontrivial or lt.nontrivial))

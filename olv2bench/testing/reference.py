@@ -312,7 +312,7 @@ def reference_scores(
         Metric.DET_T.value: det_t,
         Metric.TOP_LL.value: top_ll,
         Metric.TOP_LT.value: top_lt,
-        Metric.OLS.value: ols(det_l, det_t, top_ll, top_lt),
+        Metric.OLS.value: ols(det_l, det_t, top_ll, top_lt, float32=not (flags["ll"] or flags["lt"])),
     }
 
 
