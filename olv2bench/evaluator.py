@@ -24,7 +24,7 @@ from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, pr
 from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
 from .frames.rules import RangeCounts, count_out_of_range
 from .metrics import kitsort
-from .metrics.aggregate import aggregate
+from .metrics.aggregate import Aggregate, aggregate, aggregate_protocols
 from .metrics.breakdown import check_intersection_flags
 from .metrics.evidence import FrameEvidence, frame_evidence
 from .result import GroundTruthIdentity, Result
@@ -487,14 +487,18 @@ def _result(
     point_interval: Optional[int] = None,
     breakdowns: Optional[Breakdowns] = None,
     label: str = "",
+    agg: Optional[Aggregate] = None,
 ) -> Result:
     """The result of ``evidence``; ``notes`` (already warned about) join its warnings.
 
-    ``breakdowns`` adds the parts' results; ``label`` names the part in its warnings.
+    ``breakdowns`` adds the parts' results; ``label`` names the part in its warnings; ``agg``
+    is the aggregate of ``evidence`` under ``config`` where already computed
+    (:func:`~olv2bench.metrics.aggregate.aggregate_protocols` shares DET between protocols).
     """
     if not evidence:
         raise ValueError("no frame to score: a result needs at least one frame")
-    agg = aggregate(evidence, config)
+    if agg is None:
+        agg = aggregate(evidence, config)
     for w in agg.warnings:
         warnings.warn(f"{label}: {w}" if label else w, OLV2BenchWarning, stacklevel=3)
     parts: Dict[str, Result] = {}
@@ -683,9 +687,10 @@ def evaluate_protocols(
         warnings.warn(note, OLV2BenchWarning, stacklevel=3)
     evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress, breakdowns=parts)
     log.debug("scored %d frames", len(evidence))
+    aggs = aggregate_protocols(evidence, base, protos) if evidence else {}  # DET and counts once for all protocols
     return {
         p.value: _result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
-                         breakdowns=parts)
+                         breakdowns=parts, agg=aggs.get(p))
         for p in protos
     }
 

@@ -102,20 +102,18 @@ def aggregate_protocols(
             "boxes to float32 to avoid it"
         )
     f_value, f_counts = _fscore(evidence, warns)
-    shared = dict(
-        lane_ap={f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)},
-        counts={
-            "frames": len(evidence),
-            "gt_lanes": n_gt_lanes,
-            "pred_lanes": int(len(lane_conf)),
-            "gt_traffic_elements": n_gt_te,
-            "pred_traffic_elements": int(len(te_conf)),
-        },
-        ties={
-            "lane_confidences_tied": kitsort.count_tied(lane_conf),
-            "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
-        },
-    )
+    lane_ap = {f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)}
+    counts = {
+        "frames": len(evidence),
+        "gt_lanes": n_gt_lanes,
+        "pred_lanes": int(len(lane_conf)),
+        "gt_traffic_elements": n_gt_te,
+        "pred_traffic_elements": int(len(te_conf)),
+    }
+    ties = {
+        "lane_confidences_tied": kitsort.count_tied(lane_conf),
+        "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
+    }
 
     out: Dict[Protocol, Aggregate] = {}
     for proto in [Protocol(p) for p in protocols]:
@@ -128,10 +126,10 @@ def aggregate_protocols(
                 Metric.TOP_LT.value: top.top_lt,
                 Metric.OLS.value: ols(det_l_value, det_t_value, top.top_ll, top.top_lt, float32=top.float32),
             },
-            lane_ap=dict(shared["lane_ap"]),
+            lane_ap=dict(lane_ap),
             attribute_ap={k: dict(v) for k, v in attribute_ap.items()},
-            counts=dict(shared["counts"]),
-            ties=dict(shared["ties"]),
+            counts=dict(counts),
+            ties=dict(ties),
             top_vertices={Metric.TOP_LL.value: top.ll_vertices, Metric.TOP_LT.value: top.lt_vertices},
             warnings=tuple(([top.warning] if top.warning else []) + warns),
             f_score=f_value,
