@@ -48,6 +48,11 @@ class EvalConfig:
         Pairs whose relaxed Chamfer distance is not below this keep the sentinel.
     sentinel_distance_m : float
         Distance stored for pairs that are too far apart to match.
+    f_score : bool
+        Also compute the kit's F-Score for 3D Lane (needs SciPy). It is not
+        part of OLS and costs more than the five numbers together (about
+        20 ms a frame of 200 predicted lanes); a training loop that only
+        watches OLS may turn it off.
     """
 
     protocol: Protocol = Protocol.V1_1
@@ -57,6 +62,7 @@ class EvalConfig:
     edge_confidence_threshold: float = EDGE_CONFIDENCE_THRESHOLD
     chamfer_prefilter_m: float = CHAMFER_PREFILTER_M
     sentinel_distance_m: float = SENTINEL_DISTANCE_M
+    f_score: bool = True
 
     def __post_init__(self) -> None:
         try:
@@ -84,6 +90,7 @@ class EvalConfig:
             "edge_confidence_threshold": self.edge_confidence_threshold,
             "chamfer_prefilter_m": self.chamfer_prefilter_m,
             "sentinel_distance_m": self.sentinel_distance_m,
+            "f_score": self.f_score,
         }
 
 

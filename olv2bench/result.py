@@ -221,7 +221,7 @@ class Result:
     def __getitem__(self, name: Union[str, Metric]) -> float:
         if name == FSCORE_KEY:
             if self.f_score is None:
-                raise KeyError(f"{FSCORE_KEY}: not computed (it needs SciPy)")
+                raise KeyError(f"{FSCORE_KEY}: not computed (turned off by EvalConfig(f_score=False), or SciPy is missing)")
             return self.f_score
         try:
             key = Metric(name).value

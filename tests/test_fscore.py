@@ -7,7 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import CASES, ROOT, case_paths, examples, expected
+from conftest import CASES, METRICS, ROOT, case_paths, examples, expected
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -182,3 +182,20 @@ def test_frame_counts_match_the_reference(lanes):
     assert (got.gt, got.predicted) == (n_gt, n_pred)
     assert (got.recalled, got.precise) in outcomes
     assert bool(got.tied_frames) == (len({r for r, _ in outcomes}) > 1 or len({q for _, q in outcomes}) > 1)
+
+
+def test_f_score_can_be_turned_off_without_changing_the_five_numbers(capsys):
+    import json
+
+    from olv2bench.cli import main
+
+    pred, gt = case_paths("public-mixed-a")
+    on = olv2bench.evaluate(gt, pred)
+    off = olv2bench.evaluate(gt, pred, config=olv2bench.EvalConfig(f_score=False))
+    assert off.f_score is None and on.f_score is not None and not any("F_score" in w for w in off.warnings)
+    assert all(on[m] == off[m] for m in METRICS)
+    with pytest.raises(KeyError, match="f_score=False"):
+        off["F_score"]
+    assert main(["score", pred, gt, "--json", "--no-f-score"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["F_score"] is None and payload["config"]["f_score"] is False

@@ -285,12 +285,17 @@ def incomparabilities(current: ResultBlock, baseline: ResultBlock) -> List[str]:
             out.append(f"{name.replace('_', ' ')}: result {x}, baseline {y}")
     if current.config is not None and baseline.config is not None:
         for key in sorted(set(current.config) | set(baseline.config)):
-            if key == "protocol":
+            if key in _NOT_COMPARED:
                 continue
             x, y = current.config.get(key), baseline.config.get(key)
             if x != y:
                 out.append(f"{clip(key, 40)}: result {_show(x)}, baseline {_show(y)}")
     return out
+
+
+#: Configuration entries that do not change the checked numbers: the protocol is checked per block, and
+#: whether the F-score was computed leaves the five numbers as they are.
+_NOT_COMPARED = ("protocol", "f_score")
 
 
 def compare(

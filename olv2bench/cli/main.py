@@ -12,7 +12,7 @@ import warnings
 from typing import Any, Callable, Dict, Iterator, Optional, Sequence
 
 from .._version import __version__
-from ..config import Breakdowns, Metric
+from ..config import Breakdowns, EvalConfig, Metric
 from ..errors import InputError, clip, one_line, quote
 from ..evaluator import OLV2BenchWarning
 from . import plots
@@ -64,6 +64,8 @@ def _parser() -> argparse.ArgumentParser:
                             "(needs the GT flag is_intersection_or_connector), segment")
     score.add_argument("--close-far-x-m", type=float, default=None, metavar="M",
                        help="close/far limit in metres (default 25)")
+    score.add_argument("--no-f-score", action="store_true",
+                       help="skip the F-Score for 3D Lane (not part of OLS; the slowest number to compute)")
     score.add_argument("--per-frame", default=None, metavar="FILE",
                        help="write one row a frame (counts, true positives, TOP means) to FILE (.csv or .parquet)")
 
@@ -281,7 +283,8 @@ def _score(args: argparse.Namespace) -> int:
         with _reading(path):
             pred = open_predictions(path)
         results = evaluate_protocols(
-            gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames,
+            gt, pred, protocols, config=EvalConfig(tie_order=args.tie_order, f_score=not args.no_f_score),
+            allow_missing_frames=args.allow_missing_frames,
             gt_frames_only=args.gt_frames_only, jobs=args.jobs,
             progress=_progress("scoring", min_total=_PROGRESS_MIN_FRAMES), breakdowns=breakdowns,
         )

@@ -41,8 +41,11 @@ class Aggregate:
     fscore_counts: Optional[Dict[str, int]] = None
 
 
-def _fscore(evidence: Sequence[FrameEvidence], warns: List[str]) -> Tuple[Optional[float], Optional[Dict[str, int]]]:
-    """The F-score over all frames (None, with a warning, where SciPy is missing)."""
+def _fscore(evidence: Sequence[FrameEvidence], config: EvalConfig,
+            warns: List[str]) -> Tuple[Optional[float], Optional[Dict[str, int]]]:
+    """The F-score over all frames (None where it was turned off, or with a warning where SciPy is missing)."""
+    if not config.f_score:
+        return None, None
     if any(e.fscore is None for e in evidence):
         warns.append("F_score: not computed, it needs SciPy (pip install 'olv2bench[fscore]')")
         return None, None
@@ -101,7 +104,7 @@ def aggregate_protocols(
             "their IoU distance becomes 1 or NaN, as in the official kit, so they match nothing; cast the "
             "boxes to float32 to avoid it"
         )
-    f_value, f_counts = _fscore(evidence, warns)
+    f_value, f_counts = _fscore(evidence, config, warns)
     lane_ap = {f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)}
     counts = {
         "frames": len(evidence),

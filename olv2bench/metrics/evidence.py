@@ -132,7 +132,8 @@ def frames_evidence(
     else:
         partial = [_lane_matches(p, d, config, e) for (_, p), d, e in zip(pairs, lane_dists, _elements)]
     tops = frames_top(pairs, partial, protocols, config)
-    with_fscore = fscore.scipy_available()
+    # The F-score is a whole-frame number: breakdown parts (scored through _elements) do not repeat it.
+    with_fscore = config.f_score and _elements is None and fscore.scipy_available()
     part_names = breakdowns.frame_parts if breakdowns is not None else ()
     parts: List[Dict[str, FrameEvidence]] = [{} for _ in pairs]
     if breakdowns is not None and part_names:
