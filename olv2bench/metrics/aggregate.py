@@ -17,8 +17,10 @@ from ..config import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, EvalConfig, Protocol
 from . import kitsort
 from .evidence import FrameEvidence, combine_top
 from .kitsort import TieOrder
+from .topology import VertexAPs
 
-__all__ = ["average_precision", "Aggregate", "aggregate"]
+__all__ = ["average_precision", "Aggregate", "aggregate", "threshold_aps", "attribute_aps", "top_warnings",
+           "overflow_warnings"]
 
 _EPS32 = np.float32(np.finfo(np.float32).eps)
 #: The kit's 11 recall levels, compared with float32 recalls in float32.
@@ -110,46 +112,17 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
     n_gt_te = sum(e.n_gt_te for e in evidence)
     gt_attr = np.sum([e.gt_attr_counts for e in evidence], axis=0) if evidence else np.zeros(NUM_ATTRIBUTES, int)
 
-    # The three lane thresholds rank the same confidences: sort once.
-    lane_order = kitsort.argsort(-lane_conf, tie)
-    lane_aps = [average_precision(lane_conf, lane_tp[i], n_gt_lanes, tie, lane_order) for i in range(lane_tp.shape[0])]
+    lane_aps = threshold_aps(lane_conf, lane_tp, n_gt_lanes, tie)
     det_l = _mean32(lane_aps)
-
-    attr_aps, attribute_ap = [], {}
-    for a in range(NUM_ATTRIBUTES):
-        sel = te_attr == a
-        ap = average_precision(te_conf[sel], te_tp_attr[sel], int(gt_attr[a]), tie)
-        attr_aps.append(ap)
-        attribute_ap[ATTRIBUTE_NAMES[a]] = {
-            "code": a,
-            "AP": float(ap),
-            "gt": int(gt_attr[a]),
-            "predicted": int(sel.sum()),
-            "vacuous": bool(gt_attr[a] == 0 and not sel.any()),
-        }
+    attr_aps, attribute_ap = attribute_aps(te_conf, te_attr, te_tp_attr, gt_attr, tie)
     det_t = _mean32(attr_aps)
 
     ll, lt = combine_top(evidence, config.protocol)
-    if ll.count == 0 or lt.count == 0:
-        missing = [name for name, v in (("TOP_ll", ll), ("TOP_lt", lt)) if v.count == 0]
-        if config.protocol is Protocol.V1_0:
-            warns.append(
-                f"{' and '.join(missing)}: no frame has GT topology of that kind; the official v1.0 kit "
-                "crashes here ('need at least one array to concatenate'); scored 0 as v1.1 does"
-            )
-        else:
-            warns.append(f"{' and '.join(missing)}: no frame has GT topology of that kind; scored 0")
+    warns.extend(top_warnings(ll, lt, config.protocol))
     top_ll = _top_mean(*ll.as_tuple())
     top_lt = _top_mean(*lt.as_tuple())
     ols = float(np.asarray([det_l, det_t, math.sqrt(top_ll), math.sqrt(top_lt)], dtype=np.float64).mean())
-
-    overflow = sum(e.te_overflow for e in evidence)
-    if overflow:
-        warns.append(
-            f"{overflow} traffic-element prediction(s) are float16 boxes whose area overflows (above 65,504 px^2): "
-            "their IoU distance becomes 1 or NaN, as in the official kit, so they match nothing; cast the "
-            "boxes to float32 to avoid it"
-        )
+    warns.extend(overflow_warnings(sum(e.te_overflow for e in evidence)))
 
     return Aggregate(
         metrics={"DET_l": det_l, "DET_t": det_t, "TOP_ll": top_ll, "TOP_lt": top_lt, "OLS": ols},
@@ -169,3 +142,53 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
         top_vertices={"TOP_ll": ll.count, "TOP_lt": lt.count},
         warnings=tuple(warns),
     )
+
+
+def threshold_aps(conf: np.ndarray, tp: np.ndarray, n_gt: int, tie_order: TieOrder) -> List[np.float32]:
+    """AP at every threshold of one class: ``tp`` is ``(n_thresholds, N)``; the confidences are sorted once."""
+    order = kitsort.argsort(-np.asarray(conf, dtype=np.float64), tie_order)
+    return [average_precision(conf, tp[i], n_gt, tie_order, order) for i in range(tp.shape[0])]
+
+
+def attribute_aps(
+    te_conf: np.ndarray, te_attr: np.ndarray, te_tp_attr: np.ndarray, gt_attr: np.ndarray, tie_order: TieOrder
+) -> Tuple[List[np.float32], Dict[str, Dict[str, object]]]:
+    """The 13 traffic-element attribute APs of DET_t, and their details by attribute name."""
+    aps: List[np.float32] = []
+    details: Dict[str, Dict[str, object]] = {}
+    for a in range(NUM_ATTRIBUTES):
+        sel = te_attr == a
+        ap = average_precision(te_conf[sel], te_tp_attr[sel], int(gt_attr[a]), tie_order)
+        aps.append(ap)
+        details[ATTRIBUTE_NAMES[a]] = {
+            "code": a,
+            "AP": float(ap),
+            "gt": int(gt_attr[a]),
+            "predicted": int(sel.sum()),
+            "vacuous": bool(gt_attr[a] == 0 and not sel.any()),
+        }
+    return aps, details
+
+
+def top_warnings(ll: VertexAPs, lt: VertexAPs, protocol: Protocol) -> List[str]:
+    """The warning for TOP terms that no frame contributes to (the v1.0 kit crashes there)."""
+    missing = [name for name, v in (("TOP_ll", ll), ("TOP_lt", lt)) if v.count == 0]
+    if not missing:
+        return []
+    if protocol is Protocol.V1_0:
+        return [
+            f"{' and '.join(missing)}: no frame has GT topology of that kind; the official v1.0 kit "
+            "crashes here ('need at least one array to concatenate'); scored 0 as v1.1 does"
+        ]
+    return [f"{' and '.join(missing)}: no frame has GT topology of that kind; scored 0"]
+
+
+def overflow_warnings(overflow: int) -> List[str]:
+    """The warning for float16 boxes whose area overflows (``overflow`` of them)."""
+    if not overflow:
+        return []
+    return [
+        f"{overflow} traffic-element prediction(s) are float16 boxes whose area overflows (above 65,504 px^2): "
+        "their IoU distance becomes 1 or NaN, as in the official kit, so they match nothing; cast the "
+        "boxes to float32 to avoid it"
+    ]

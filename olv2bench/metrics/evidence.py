@@ -9,7 +9,7 @@ bootstrap of the leaderboard) never need the geometry again.
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -20,7 +20,8 @@ from .kitsort import TieOrder
 from .matching import greedy_match, greedy_match_thresholds
 from .topology import VertexAPs, frame_blocks, score_blocks
 
-__all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "combine_top"]
+__all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "combine_top", "te_matches",
+           "class_matches", "TopInputs", "top_evidence"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -104,23 +105,16 @@ def frames_evidence(
         lane_dists = geometry.lane_distance_matrices(pairs, config.chamfer_prefilter_m, config.sentinel_distance_m)
     protocols = [Protocol(p) for p in protocols]
     partial = [_matches(g, p, d, config) for (g, p), d in zip(pairs, lane_dists)]
-    tops: List[Dict[Protocol, Tuple]] = [dict() for _ in pairs]
-    for proto in protocols:
-        blocks, owners = [], []
-        for f, ((g, p), m) in enumerate(zip(pairs, partial)):
-            for b in frame_blocks(
-                proto, g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte,
-                p.lane_conf, m["lane_order"], m["lane_tp"], m["lane_match"], g.num_lanes,
-                p.te_conf, m["te_order"], m["te_tp"], m["te_match"], g.num_elements,
-                config.edge_confidence_threshold, config.tie_order,
-            ):
-                blocks.append(b)
-                owners.append(f)
-        scored = score_blocks(blocks, config.edge_confidence_threshold, config.tie_order)
-        for f in range(len(pairs)):
-            tops[f][proto] = {"ll": VertexAPs().as_tuple(), "lt": VertexAPs().as_tuple()}
-        for f, b, v in zip(owners, blocks, scored):
-            tops[f][proto][b.kind] = v.as_tuple()
+    tops = top_evidence(
+        [
+            TopInputs(g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte, p.lane_conf,
+                      m["lane_order"], m["lane_tp"], m["lane_match"], g.num_lanes,
+                      p.te_conf, m["te_order"], m["te_tp"], m["te_match"], g.num_elements)
+            for (g, p), m in zip(pairs, partial)
+        ],
+        config,
+        protocols,
+    )
     out = []
     for (g, p), m, top in zip(pairs, partial, tops):
         out.append(
@@ -137,7 +131,7 @@ def frames_evidence(
                 te_match=m["te_match"],
                 te_tp_attr=m["te_tp_attr"],
                 gt_attr_counts=np.bincount(g.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64),
-                top={proto: (t["ll"], t["lt"]) for proto, t in top.items()},
+                top=top,
                 te_overflow=m["te_overflow"],
             )
         )
@@ -146,47 +140,134 @@ def frames_evidence(
 
 def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> Dict[str, object]:
     """Matching of one frame at every threshold, with the orders it used."""
-    tie = config.tie_order
-    lane_order = kit_order(pred.lane_conf, tie)
+    lane_order = kit_order(pred.lane_conf, config.tie_order)
     lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
+    out: Dict[str, object] = {"lane_order": lane_order, "lane_tp": lane_tp, "lane_match": lane_match}
+    out.update(te_matches(gt, pred, config))
+    return out
+
+
+def te_matches(gt, pred, config: EvalConfig) -> Dict[str, object]:
+    """Traffic-element matching of one frame (shared by every task).
+
+    Parameters
+    ----------
+    gt, pred : frames with ``te_boxes``, ``te_box_rank``, ``te_attr`` (and ``te_conf``)
+    config : EvalConfig
+
+    Returns
+    -------
+    dict
+        ``te_order``, ``te_tp``, ``te_match`` (no attribute filter, for TOP),
+        ``te_tp_attr`` (GT and predictions filtered by attribute alike, for
+        DET_t) and ``te_overflow`` (float16 boxes whose area overflows).
+    """
+    tie = config.tie_order
     te_dist = geometry.te_distance_matrix(gt.te_boxes, gt.te_box_rank, pred.te_boxes, pred.te_box_rank)
     te_order = kit_order(pred.te_conf, tie)
     thr = config.te_iou_distance_threshold
     te_tp, te_match = greedy_match(te_dist, te_order, thr)
     return {
-        "lane_order": lane_order,
-        "lane_tp": lane_tp,
-        "lane_match": lane_match,
         "te_order": te_order,
         "te_tp": te_tp,
         "te_match": te_match,
-        # Per attribute: GT and predictions filtered alike, matched on their own.
-        "te_tp_attr": _attribute_matches(te_dist, gt.te_attr, pred.te_attr, pred.te_conf, thr, tie),
+        "te_tp_attr": class_matches(te_dist, gt.te_attr, pred.te_attr, pred.te_conf, (thr,), tie)[0],
         "te_overflow": int(geometry.float16_area_overflow(pred.te_boxes, pred.te_box_rank).sum()),
     }
 
 
-def _attribute_matches(te_dist, gt_attr, pred_attr, conf, threshold, tie) -> np.ndarray:
-    """Matches when GT and predictions are filtered by attribute alike.
+@dataclasses.dataclass(frozen=True, eq=False)
+class TopInputs:
+    """What the topology terms of one frame read (any task).
 
-    Attributes never compete for a GT element, so one greedy pass suffices:
-    a prediction sees only GT of its own attribute (others at +inf; a NaN of
-    its own attribute still blocks it, as numpy's ``min`` does), and each
-    attribute's predictions are visited in the kit order of that subset.
+    ``gt_ll (L, L)`` / ``gt_lt (L, T)`` are the GT adjacencies, ``pred_ll`` /
+    ``pred_lt`` the predicted edge confidences; the lane and element fields
+    are the matching's (confidences, visiting order, tp and matched GT per
+    lane threshold, GT counts).
+    """
+
+    gt_ll: np.ndarray
+    gt_lt: np.ndarray
+    pred_ll: np.ndarray
+    pred_lt: np.ndarray
+    lane_conf: np.ndarray
+    lane_order: np.ndarray
+    lane_tp: Any  # (n_thresholds, P) bool, or a sequence of (P,)
+    lane_match: Any
+    n_gt_lanes: int
+    te_conf: np.ndarray
+    te_order: np.ndarray
+    te_tp: np.ndarray
+    te_match: np.ndarray
+    n_gt_te: int
+
+
+TopEvidence = Dict[Protocol, Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]]
+
+
+def top_evidence(items: Sequence[TopInputs], config: EvalConfig, protocols: Sequence[Protocol]) -> List[TopEvidence]:
+    """Per-frame TOP evidence of many frames, scored in one pass per protocol.
+
+    Returns
+    -------
+    list of dict
+        One per item: ``{protocol: (TOP_ll APs, TOP_lt APs)}`` as ``(sum, count, nontrivial)``.
+    """
+    tops: List[Dict[Protocol, Dict[str, Tuple[float, int, bool]]]] = [dict() for _ in items]
+    for proto in protocols:
+        proto = Protocol(proto)
+        blocks, owners = [], []
+        for f, it in enumerate(items):
+            for b in frame_blocks(
+                proto, it.gt_ll, it.gt_lt, it.pred_ll, it.pred_lt,
+                it.lane_conf, it.lane_order, it.lane_tp, it.lane_match, it.n_gt_lanes,
+                it.te_conf, it.te_order, it.te_tp, it.te_match, it.n_gt_te,
+                config.edge_confidence_threshold, config.tie_order,
+            ):
+                blocks.append(b)
+                owners.append(f)
+        scored = score_blocks(blocks, config.edge_confidence_threshold, config.tie_order)
+        for f in range(len(items)):
+            tops[f][proto] = {"ll": VertexAPs().as_tuple(), "lt": VertexAPs().as_tuple()}
+        for f, b, v in zip(owners, blocks, scored):
+            tops[f][proto][b.kind] = v.as_tuple()
+    return [{proto: (t["ll"], t["lt"]) for proto, t in top.items()} for top in tops]
+
+
+def class_matches(dist, gt_cls, pred_cls, conf, thresholds: Sequence[float], tie) -> np.ndarray:
+    """Matches when GT and predictions are filtered by class alike, at several thresholds.
+
+    Classes never compete for a GT item, so one greedy pass a threshold
+    suffices: a prediction sees only GT of its own class (others at +inf; a
+    NaN of its own class still blocks it, as numpy's ``min`` does), and each
+    class's predictions are visited in the kit order of that subset.
+
+    Parameters
+    ----------
+    dist : numpy.ndarray, shape (G, P)
+    gt_cls : numpy.ndarray of int, shape (G,)
+    pred_cls : numpy.ndarray of int, shape (P,)
+    conf : numpy.ndarray, shape (P,)
+    thresholds : sequence of float
+    tie : TieOrder
+
+    Returns
+    -------
+    numpy.ndarray of bool, shape (len(thresholds), P)
     """
     P = len(conf)
-    if P == 0 or len(gt_attr) == 0:
-        return np.zeros(P, dtype=bool)
-    masked = np.where(gt_attr[:, None] == pred_attr[None, :], te_dist, np.inf)
-    by_attr = np.argsort(pred_attr, kind="stable")
-    bounds = np.flatnonzero(np.diff(pred_attr[by_attr])) + 1
+    if P == 0 or len(gt_cls) == 0:
+        return np.zeros((len(thresholds), P), dtype=bool)
+    masked = np.where(gt_cls[:, None] == pred_cls[None, :], dist, np.inf)
+    by_cls = np.argsort(pred_cls, kind="stable")
+    bounds = np.flatnonzero(np.diff(pred_cls[by_cls])) + 1
     offsets = np.concatenate(([0], bounds, [P]))
     if tie is TieOrder.KIT and np.diff(offsets).max() > 16:
-        local = kitsort.segmented_argsort(-conf[by_attr], offsets)
+        local = kitsort.segmented_argsort(-conf[by_cls], offsets)
     else:
-        keys = -conf[by_attr]
+        keys = -conf[by_cls]
         local = np.lexsort((keys, np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))))
-    tp, _ = greedy_match(masked, by_attr[local], threshold)
+    tp, _ = greedy_match_thresholds(masked, by_cls[local], thresholds)
     return tp
 
 
