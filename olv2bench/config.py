@@ -8,7 +8,8 @@ from typing import Any, Dict, Tuple
 
 from .metrics.kitsort import TieOrder
 
-__all__ = ["Protocol", "Metric", "TieOrder", "EvalConfig", "NUM_ATTRIBUTES", "ATTRIBUTE_NAMES"]
+__all__ = ["Protocol", "Metric", "LaneSegmentMetric", "Task", "TieOrder", "EvalConfig", "NUM_ATTRIBUTES",
+           "ATTRIBUTE_NAMES", "AREA_CATEGORIES", "AREA_THRESHOLDS_M", "task_metrics"]
 
 
 class Protocol(str, enum.Enum):
@@ -29,6 +30,37 @@ class Metric(str, enum.Enum):
     TOP_LT = "TOP_lt"
     OLS = "OLS"
 
+
+class Task(str, enum.Enum):
+    """The OpenLane-V2 tasks that olv2bench scores."""
+
+    #: Lane centerlines ("OpenLane Topology"), scored by the OpenLane-V2 Score (OLS).
+    CENTERLINE = "centerline"
+    #: Lane segments with lanelines and areas, scored by the OpenLane-V2 UniScore (OLUS).
+    LANESEGMENT = "lanesegment"
+
+
+class LaneSegmentMetric(str, enum.Enum):
+    """The six numbers of the OpenLane-V2 UniScore (lane-segment task)."""
+
+    DET_L = "DET_l"
+    DET_A = "DET_a"
+    DET_T = "DET_t"
+    TOP_LL = "TOP_ll"
+    TOP_LT = "TOP_lt"
+    OLUS = "OLUS"
+
+
+def task_metrics(task) -> Tuple[str, ...]:
+    """The metric names of a task, the overall score last."""
+    metrics = LaneSegmentMetric if Task(task) is Task.LANESEGMENT else Metric
+    return tuple(m.value for m in metrics)
+
+
+#: Area categories that DET_a scores, by code (others are carried, never scored).
+AREA_CATEGORIES: Dict[int, str] = {1: "pedestrian_crossing", 2: "road_boundary"}
+#: Chamfer thresholds of DET_a, in metres (no relaxation).
+AREA_THRESHOLDS_M: Tuple[float, ...] = (0.5, 1.0, 1.5)
 
 #: Traffic-element attribute names, by their integer code.
 ATTRIBUTE_NAMES: Tuple[str, ...] = (

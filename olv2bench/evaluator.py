@@ -14,14 +14,13 @@ import warnings
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 from ._version import __version__
-from .config import EvalConfig, Protocol
+from .config import EvalConfig, Protocol, Task
 from .errors import InputError
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
-from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
-from .metrics.aggregate import aggregate
-from .metrics.evidence import FrameEvidence, frame_evidence
+from .frames.frame import Frame, Token, as_token
 from .metrics.kitsort import TieOrder
 from .result import Result
+from .tasks import TaskSpec, task_spec
 
 __all__ = ["Evaluator", "evaluate", "evaluate_protocols", "result_from_evidence", "pair_frames", "OLV2BenchWarning"]
 
@@ -49,6 +48,8 @@ class Evaluator:
         TOP protocol version.
     tie_order : {"kit", "stable"}
         Order of tied confidences; ``"kit"`` reproduces the official kit.
+    task : {"centerline", "lanesegment"}
+        Which task the frames are of (the per-frame dicts differ).
 
     Notes
     -----
@@ -66,10 +67,12 @@ class Evaluator:
     >>> ev.compute()["OLS"]                                # doctest: +SKIP
     """
 
-    def __init__(self, protocol: Union[str, Protocol] = "v1.1", tie_order: Union[str, TieOrder] = "kit") -> None:
+    def __init__(self, protocol: Union[str, Protocol] = "v1.1", tie_order: Union[str, TieOrder] = "kit",
+                 task: Union[str, Task] = "centerline") -> None:
         self.config = _config(protocol, tie_order)
+        self._task: TaskSpec = task_spec(task)
         self._protocols: Tuple[Protocol, ...] = (self.config.protocol,)
-        self._evidence: List[FrameEvidence] = []
+        self._evidence: List[Any] = []
         self._tokens: Dict[Token, int] = {}
 
     def update(self, token: Any, gt: Union[Mapping[str, Any], Frame], pred: Union[Mapping[str, Any], Frame]) -> None:
@@ -79,21 +82,27 @@ class Evaluator:
         ----------
         token : tuple of str
             ``(split, segment_id, timestamp)``.
-        gt : dict or Frame
+        gt : dict or frame
             The frame's official ``annotation`` dict (or its collection
-            entry, ``{..., "annotation": {...}}``).
-        pred : dict or Frame
+            entry, ``{..., "annotation": {...}}``), of the evaluator's task.
+        pred : dict or frame
             The frame's official ``predictions`` dict (or ``{"predictions":
             {...}}``); arrays may be numpy arrays, lists or CPU torch tensors.
         """
         tok = as_token(token)
         if tok in self._tokens:
             raise ValueError(f"frame {'/'.join(tok)} was already added; each frame counts once")
-        g = gt if isinstance(gt, Frame) else gt_frame(tok, _unwrap(gt, "annotation"))
-        p = pred if isinstance(pred, Frame) else pred_frame(tok, _unwrap(pred, "predictions"))
-        self._add(frame_evidence(g, p, self.config, self._protocols))
+        spec = self._task
+        g = gt if isinstance(gt, spec.frame_types) else spec.gt_frame(tok, _unwrap(gt, "annotation", spec))
+        p = pred if isinstance(pred, spec.frame_types) else spec.pred_frame(tok, _unwrap(pred, "predictions", spec))
+        self._add(spec.evidence([(g, p)], self.config, self._protocols)[0])
 
-    def _add(self, ev: FrameEvidence) -> None:
+    @property
+    def task(self) -> str:
+        """The task scored: ``"centerline"`` or ``"lanesegment"``."""
+        return self._task.task.value
+
+    def _add(self, ev: Any) -> None:
         if ev.token in self._tokens:
             raise ValueError(f"frame {'/'.join(ev.token)} was already added; each frame counts once")
         self._tokens[ev.token] = len(self._evidence)
@@ -103,6 +112,8 @@ class Evaluator:
         """Append another evaluator's frames after this one's (returns self)."""
         if not isinstance(other, Evaluator):
             raise TypeError(f"other must be an Evaluator, got {type(other).__name__}")
+        if other._task.task is not self._task.task:
+            raise ValueError(f"cannot merge a {other.task} evaluator into a {self.task} one")
         if other.config != self.config:
             raise ValueError(
                 f"cannot merge evaluators with different configurations: {self.config.to_dict()} "
@@ -121,10 +132,11 @@ class Evaluator:
         return len(self._evidence)
 
     def __getstate__(self) -> Dict[str, Any]:
-        return {"config": self.config, "evidence": self._evidence}
+        return {"config": self.config, "evidence": self._evidence, "task": self.task}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
+        self._task = task_spec(state.get("task", "centerline"))
         self._protocols = (self.config.protocol,)
         self._evidence = []
         self._tokens = {}
@@ -133,25 +145,26 @@ class Evaluator:
 
     def compute(self, submission: Optional[Mapping[str, Any]] = None) -> Result:
         """The metrics over every frame added so far."""
-        return _result(self._evidence, self.config, submission or {})
+        return _result(self._evidence, self.config, submission or {}, self._task)
 
 
 def result_from_evidence(
-    evidence: Sequence[FrameEvidence], config: EvalConfig, submission: Optional[Mapping[str, Any]] = None
+    evidence: Sequence[Any], config: EvalConfig, submission: Optional[Mapping[str, Any]] = None,
+    task: Union[str, Task] = "centerline",
 ) -> Result:
     """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`."""
-    return _result(evidence, config, submission or {})
+    return _result(evidence, config, submission or {}, task_spec(task))
 
 
-def _unwrap(entry: Any, key: str) -> Any:
+def _unwrap(entry: Any, key: str, spec: TaskSpec) -> Any:
     """Accept a whole collection entry (``{"annotation": ...}``) where its inner dict is expected."""
-    if isinstance(entry, Mapping) and key in entry and "lane_centerline" not in entry:
+    if isinstance(entry, Mapping) and key in entry and spec.frame_key not in entry:
         return entry[key]
     return entry
 
 
-def _result(evidence: Sequence[FrameEvidence], config: EvalConfig, submission: Mapping[str, Any]) -> Result:
-    agg = aggregate(evidence, config)
+def _result(evidence: Sequence[Any], config: EvalConfig, submission: Mapping[str, Any], spec: TaskSpec) -> Result:
+    agg = spec.aggregate(evidence, config)
     for w in agg.warnings:
         warnings.warn(w, OLV2BenchWarning, stacklevel=3)
     return Result(
@@ -165,27 +178,40 @@ def _result(evidence: Sequence[FrameEvidence], config: EvalConfig, submission: M
         warnings=agg.warnings,
         submission=dict(submission),
         version=__version__,
+        task=spec.task.value,
+        area_ap=agg.area_ap,
     )
 
 
-def _as_ground_truth(gt: Any) -> GroundTruth:
+def _as_ground_truth(gt: Any, task: Optional[str] = None) -> GroundTruth:
     if isinstance(gt, GroundTruth):
-        return gt
-    if isinstance(gt, (str, os.PathLike)):
+        out = gt
+    elif isinstance(gt, (str, os.PathLike)):
         from .io import open_ground_truth
 
-        return open_ground_truth(gt)
-    return ground_truth_from_dict(gt, source="ground_truth")
+        out = open_ground_truth(gt)
+    else:
+        return ground_truth_from_dict(gt, source="ground_truth", task=task)
+    _same_task(out.task, task, out.source)
+    return out
 
 
-def _as_predictions(pred: Any) -> Predictions:
+def _as_predictions(pred: Any, task: Optional[str] = None) -> Predictions:
     if isinstance(pred, Predictions):
-        return pred
-    if isinstance(pred, (str, os.PathLike)):
+        out = pred
+    elif isinstance(pred, (str, os.PathLike)):
         from .io import open_predictions
 
-        return open_predictions(pred)
-    return predictions_from_dict(pred, source="predictions")
+        out = open_predictions(pred)
+    else:
+        return predictions_from_dict(pred, source="predictions", task=task)
+    _same_task(out.task, task, out.source)
+    return out
+
+
+def _same_task(found: str, wanted: Optional[str], source: str) -> None:
+    if wanted is not None and Task(found) is not Task(wanted):
+        raise InputError(f"the frames are of the {found} task, not {Task(wanted).value}", source=source)
 
 
 def pair_frames(
@@ -214,15 +240,21 @@ def pair_frames(
             + " (use --allow-missing-frames / allow_missing_frames=True to score them as empty)",
             source=pred.source,
         )
+    if gt.task != pred.task:
+        raise InputError(
+            f"the predictions are of the {pred.task} task but the ground truth ({gt.source}) is of the {gt.task} task",
+            source=pred.source,
+        )
     if missing:
         warnings.warn(
             f"{len(missing)} of {len(gt.frames)} frames have no prediction and are scored as empty",
             OLV2BenchWarning,
             stacklevel=3,
         )
+    empty = task_spec(gt.task).empty_pred_frame
     for token, g in gt.frames.items():
         p = pred.frames.get(token)
-        yield g, (p if p is not None else empty_pred_frame(token))
+        yield g, (p if p is not None else empty(token))
 
 
 def evaluate_protocols(
@@ -233,26 +265,31 @@ def evaluate_protocols(
     tie_order: Union[str, TieOrder] = "kit",
     allow_missing_frames: bool = False,
     jobs: int = 1,
+    task: Optional[str] = None,
 ) -> Dict[str, Result]:
     """Score one prediction set under several protocols, sharing the geometry.
+
+    The task (centerline or lane segment) is read from the inputs; ``task``
+    insists on one (bad input of the other task is refused).
 
     Returns
     -------
     dict of str to Result
         Keyed by protocol version.
     """
-    gt = _as_ground_truth(ground_truth)
-    pred = _as_predictions(predictions)
+    gt = _as_ground_truth(ground_truth, task)
+    pred = _as_predictions(predictions, task)
     configs = [_config(p, tie_order) for p in protocols]
     protos = tuple(c.protocol for c in configs)
     pairs = list(pair_frames(gt, pred, allow_missing_frames))
     from .metrics.parallel import evidence_for_pairs
 
-    evidence = evidence_for_pairs(pairs, configs[0], protos, jobs=jobs)
+    spec = task_spec(gt.task)
+    evidence = evidence_for_pairs(pairs, configs[0], protos, jobs=jobs, task=spec.task.value)
     log.debug("scored %d frames", len(evidence))
     out: Dict[str, Result] = {}
     for cfg in configs:
-        out[cfg.protocol.value] = _result(evidence, cfg, pred.metadata)
+        out[cfg.protocol.value] = _result(evidence, cfg, pred.metadata, spec)
     return out
 
 
@@ -264,6 +301,7 @@ def evaluate(
     tie_order: Union[str, TieOrder] = "kit",
     allow_missing_frames: bool = False,
     jobs: int = 1,
+    task: Optional[str] = None,
 ) -> Result:
     """Score a prediction set against ground truth.
 
@@ -280,6 +318,8 @@ def evaluate(
         Score GT frames without a prediction as empty predictions (warns).
     jobs : int
         Processes to spread frames over (results are identical).
+    task : {"centerline", "lanesegment"}, optional
+        Insist on a task (by default it is read from the inputs).
 
     Returns
     -------
@@ -292,4 +332,5 @@ def evaluate(
         tie_order=tie_order,
         allow_missing_frames=allow_missing_frames,
         jobs=jobs,
+        task=task,
     )[Protocol(protocol).value]

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import enum
 import json
 from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
-from .config import EvalConfig, Metric
+from .config import EvalConfig, Metric, Task, task_metrics
 
 __all__ = ["Result"]
 
@@ -15,7 +16,8 @@ __all__ = ["Result"]
 class Result:
     """Scores of one evaluation under one protocol.
 
-    ``result["OLS"]`` (or ``result[Metric.OLS]``) gives one of the five numbers;
+    ``result["OLS"]`` (or ``result[Metric.OLS]``) gives one of the five numbers
+    (six for the lane-segment task: ``result["OLUS"]``);
     :meth:`to_dict` and :meth:`to_json` give everything, with the protocol and
     configuration that produced it.
 
@@ -23,7 +25,9 @@ class Result:
     ----------
     config : EvalConfig
     metrics : dict of str to float
-        ``DET_l``, ``DET_t``, ``TOP_ll``, ``TOP_lt``, ``OLS``.
+        ``DET_l``, ``DET_t``, ``TOP_ll``, ``TOP_lt``, ``OLS``; for the
+        lane-segment task ``DET_l``, ``DET_a``, ``DET_t``, ``TOP_ll``,
+        ``TOP_lt``, ``OLUS``.
     lane_ap : dict of str to float
         AP at each lane threshold (``"1m"``, ``"2m"``, ``"3m"``).
     attribute_ap : dict
@@ -41,6 +45,10 @@ class Result:
         Metadata of the submission (method, authors, ...), where known.
     version : str
         olv2bench version.
+    task : str
+        ``"centerline"`` or ``"lanesegment"``.
+    area_ap : dict
+        Lane-segment task: per area category, AP at each Chamfer threshold.
     """
 
     config: EvalConfig
@@ -53,25 +61,31 @@ class Result:
     warnings: Tuple[str, ...] = ()
     submission: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     version: str = ""
+    task: str = Task.CENTERLINE.value
+    area_ap: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
 
     @property
     def protocol(self) -> str:
         return self.config.protocol.value
 
     def __getitem__(self, name: Union[str, Metric]) -> float:
-        try:
-            key = Metric(name).value
-        except ValueError:
-            raise KeyError(f"{name!r}: expected one of {', '.join(m.value for m in Metric)}") from None
+        key = name.value if isinstance(name, enum.Enum) else name
+        names = task_metrics(self.task)
+        if key not in names:
+            raise KeyError(f"{name!r}: expected one of {', '.join(names)}")
         return self.metrics[key]
 
     def to_dict(self) -> Dict[str, Any]:
         """A JSON-ready dict: the five numbers at the top, then the details."""
         out: Dict[str, Any] = {"protocol": self.protocol}
-        out.update({m.value: float(self.metrics[m.value]) for m in Metric})
+        if self.task != Task.CENTERLINE.value:
+            out["task"] = self.task
+        out.update({m: float(self.metrics[m]) for m in task_metrics(self.task)})
+        out["lane_ap"] = dict(self.lane_ap)
+        if self.task != Task.CENTERLINE.value:
+            out["area_ap"] = {k: dict(v) for k, v in self.area_ap.items()}
         out.update(
             {
-                "lane_ap": dict(self.lane_ap),
                 "attribute_ap": {k: dict(v) for k, v in self.attribute_ap.items()},
                 "counts": dict(self.counts),
                 "ties": dict(self.ties),

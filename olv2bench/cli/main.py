@@ -37,6 +37,8 @@ def _parser() -> argparse.ArgumentParser:
     score.add_argument("--protocol", choices=("v1.0", "v1.1", "both"), default="v1.1",
                        help="TOP protocol: v1.0 (SMERF era), v1.1 (current leaderboard; default), or both")
     score.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    score.add_argument("--task", choices=("centerline", "lanesegment"), default=None,
+                       help="insist on a task (default: read from the files; lane segments give DET_a and OLUS)")
     score.add_argument("--allow-missing-frames", action="store_true",
                        help="score GT frames without a prediction as empty predictions (warns)")
     score.add_argument("--tie-order", choices=("kit", "stable"), default="kit",
@@ -136,7 +138,8 @@ def _score(args: argparse.Namespace) -> int:
     pred = open_predictions(args.pred)
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
     results = evaluate_protocols(
-        gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs
+        gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs,
+        task=args.task,
     )
     if args.json:
         if args.protocol == "both":

@@ -4,20 +4,20 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from ..config import Metric
+from ..config import task_metrics
 from ..result import Result
 
 __all__ = ["format_table"]
 
 
 def format_table(results: Sequence[Result]) -> str:
-    """A compact table of the five numbers, one row a protocol.
+    """A compact table of the five numbers (six for lane segments), one row a protocol.
 
     Parameters
     ----------
     results : sequence of Result
     """
-    names = [m.value for m in Metric]
+    names = list(task_metrics(results[0].task))
     head = f"{'protocol':<9}" + "".join(f"{n:>9}" for n in names)
     lines = [head, "-" * len(head)]
     for r in results:
@@ -27,15 +27,28 @@ def format_table(results: Sequence[Result]) -> str:
     method = first.submission.get("method")
     if method:
         lines.append(f"method: {method}")
-    lines.append(
-        f"{c['frames']} frames; lanes {c['gt_lanes']} GT / {c['pred_lanes']} predicted; "
-        f"traffic elements {c['gt_traffic_elements']} GT / {c['pred_traffic_elements']} predicted"
-    )
-    lines.append("lane AP " + ", ".join(f"{k}: {v:.4f}" for k, v in first.lane_ap.items()))
+    if first.task == "lanesegment":
+        lines.append(
+            f"{c['frames']} frames; lane segments {c['gt_lane_segments']} GT / {c['pred_lane_segments']} predicted; "
+            f"areas {c['gt_areas']} GT / {c['pred_areas']} predicted; "
+            f"traffic elements {c['gt_traffic_elements']} GT / {c['pred_traffic_elements']} predicted"
+        )
+    else:
+        lines.append(
+            f"{c['frames']} frames; lanes {c['gt_lanes']} GT / {c['pred_lanes']} predicted; "
+            f"traffic elements {c['gt_traffic_elements']} GT / {c['pred_traffic_elements']} predicted"
+        )
+    for r in results:
+        prefix = f"({r.protocol}) " if len(results) > 1 and r.area_ap else ""
+        lines.append(prefix + "lane AP " + ", ".join(f"{k}: {v:.4f}" for k, v in r.lane_ap.items()))
+        for name, a in r.area_ap.items():
+            lines.append(prefix + f"{name} AP " + ", ".join(f"{k}: {v:.4f}" for k, v in a["AP"].items()))
+        if not r.area_ap:
+            break
     vacuous = [name for name, a in first.attribute_ap.items() if a["vacuous"]]
     if vacuous:
         lines.append(f"DET_t counts {len(vacuous)} vacuous attribute(s) as AP 1: " + ", ".join(vacuous))
-    tied = first.ties["lane_confidences_tied"] + first.ties["traffic_element_confidences_tied"]
+    tied = sum(first.ties.values())
     if tied:
         lines.append(f"{tied} tied confidences, ordered as the official kit orders them (tie order: {first.config.tie_order.value})")
     return "\n".join(lines)

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, Mapping
+from typing import Any, Callable, Dict, Mapping, Optional
 
 from ..errors import InputError
-from .frame import Frame, Token, as_token, gt_frame, pred_frame
+from .frame import Frame, Token, as_token
 
 __all__ = ["GroundTruth", "Predictions", "ground_truth_from_dict", "predictions_from_dict"]
 
@@ -21,12 +21,17 @@ class GroundTruth:
     Attributes
     ----------
     frames : dict of token to Frame
-        In the order of the source (the evaluation order).
+        In the order of the source (the evaluation order); lane-segment
+        frames (:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`) for
+        that task.
     source : str
+    task : str
+        ``"centerline"`` or ``"lanesegment"``.
     """
 
     frames: Dict[Token, Frame]
     source: str = "<ground truth>"
+    task: str = "centerline"
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -39,6 +44,7 @@ class Predictions:
     frames: Dict[Token, Frame]
     metadata: Dict[str, Any] = dataclasses.field(default_factory=dict)
     source: str = "<predictions>"
+    task: str = "centerline"
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -60,18 +66,27 @@ def _frames(entries: Mapping[Any, Any], key: str, build: Callable[[Any, Any], Fr
     return frames
 
 
-def ground_truth_from_dict(data: Any, source: str = "<ground truth>") -> GroundTruth:
-    """Validate the official GT collection ``{token: {..., "annotation": {...}}}``."""
+def ground_truth_from_dict(data: Any, source: str = "<ground truth>", task: Optional[str] = None) -> GroundTruth:
+    """Validate the official GT collection ``{token: {..., "annotation": {...}}}``.
+
+    The task (centerline or lane segment) is read from the frames unless ``task`` insists on one.
+    """
     if not isinstance(data, Mapping):
         raise InputError(f"expected a dict of frames, got {type(data).__name__}", source=source)
     if "results" in data:
         raise InputError("this is a submission (it has 'results'), not a ground-truth collection; pass it as PRED",
                          source=source)
-    return GroundTruth(frames=_frames(data, "annotation", gt_frame, source), source=source)
+    from ..tasks import detect_task, task_spec
+
+    spec = task_spec(detect_task(data, "annotation", source=source, task=task))
+    return GroundTruth(frames=_frames(data, "annotation", spec.gt_frame, source), source=source, task=spec.task.value)
 
 
-def predictions_from_dict(data: Any, source: str = "<predictions>") -> Predictions:
-    """Validate the official submission ``{"method": ..., "results": {token: {"predictions": {...}}}}``."""
+def predictions_from_dict(data: Any, source: str = "<predictions>", task: Optional[str] = None) -> Predictions:
+    """Validate the official submission ``{"method": ..., "results": {token: {"predictions": {...}}}}``.
+
+    The task (centerline or lane segment) is read from the frames unless ``task`` insists on one.
+    """
     if not isinstance(data, Mapping):
         raise InputError(f"expected a submission dict, got {type(data).__name__}", source=source)
     if "results" not in data:
@@ -82,4 +97,8 @@ def predictions_from_dict(data: Any, source: str = "<predictions>") -> Predictio
     if not isinstance(results, Mapping):
         raise InputError(f"expected a dict of frames, got {type(results).__name__}", source=source, field="results")
     metadata = {k: v for k, v in data.items() if k != "results"}
-    return Predictions(frames=_frames(results, "predictions", pred_frame, source), metadata=metadata, source=source)
+    from ..tasks import detect_task, task_spec
+
+    spec = task_spec(detect_task(results, "predictions", source=source, task=task))
+    return Predictions(frames=_frames(results, "predictions", spec.pred_frame, source), metadata=metadata, source=source,
+                       task=spec.task.value)

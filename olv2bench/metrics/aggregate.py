@@ -91,6 +91,8 @@ class Aggregate:
     ties: Dict[str, int]
     top_vertices: Dict[str, int]
     warnings: Tuple[str, ...]
+    #: Lane-segment task: per area category, its APs (empty for the centerline task).
+    area_ap: Dict[str, Dict[str, object]] = dataclasses.field(default_factory=dict)
 
 
 def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregate:

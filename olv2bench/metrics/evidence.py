@@ -147,7 +147,7 @@ def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) 
     return out
 
 
-def te_matches(gt, pred, config: EvalConfig) -> Dict[str, object]:
+def te_matches(gt, pred, config: EvalConfig) -> Dict[str, Any]:
     """Traffic-element matching of one frame (shared by every task).
 
     Parameters
