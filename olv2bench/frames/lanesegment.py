@@ -1,0 +1,341 @@
+"""Typed frames of the lane-segment task, validated once at the boundary.
+
+A :class:`LaneSegmentFrame` holds one frame of lane segments (a centerline
+and its left and right lanelines), areas (pedestrian crossings and road
+boundaries), traffic elements and the two topology matrices. Ground truth
+has no ``confidence`` fields. :func:`ls_gt_frame` and :func:`ls_pred_frame`
+turn the official per-frame dicts into frames with the rules and messages of
+the centerline frames (:mod:`olv2bench.frames.frame`), and the traffic
+elements carry the same fields, so the engine's traffic-element matching
+reads either kind of frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..errors import InputError
+from .frame import (
+    DTYPE_RANK,
+    RANK_DTYPE,
+    Token,
+    _attribute,
+    _box,
+    _hashable,
+    _instance,
+    _items,
+    _lane_points,
+    _matrix,
+    _scalar,
+    as_token,
+)
+
+__all__ = ["Polylines", "LaneSegmentFrame", "ls_gt_frame", "ls_pred_frame", "ls_empty_pred_frame",
+           "LANE_SEGMENT_KEYS", "is_lanesegment_dict"]
+
+#: The keys of a lane-segment frame dict.
+LANE_SEGMENT_KEYS = ("lane_segment", "area", "traffic_element", "topology_lsls", "topology_lste")
+#: The three polylines of a lane segment, in the order the distance reads them.
+LINE_KEYS = ("centerline", "left_laneline", "right_laneline")
+
+
+def is_lanesegment_dict(data: Any) -> bool:
+    """Whether a per-frame dict is of the lane-segment task (it has ``lane_segment``)."""
+    return isinstance(data, Mapping) and "lane_segment" in data
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Polylines:
+    """Many polylines, concatenated.
+
+    Attributes
+    ----------
+    xyz : numpy.ndarray of float, shape (N, 3)
+        Every point (metres, ego frame), in the widest dtype given (upcasts are exact).
+    offsets : numpy.ndarray of int64, shape (K + 1,)
+        Line ``i`` is ``xyz[offsets[i]:offsets[i + 1]]``.
+    rank : numpy.ndarray of int8, shape (K,)
+        Precision each line was given in: 0 float16, 1 float32, 2 float64.
+    """
+
+    xyz: np.ndarray
+    offsets: np.ndarray
+    rank: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.rank)
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """Points of each line, shape (K,)."""
+        return np.diff(self.offsets)
+
+    @property
+    def closed(self) -> np.ndarray:
+        """Lines whose last point equals the first in every coordinate, shape (K,)."""
+        if self.count == 0:
+            return np.zeros(0, dtype=bool)
+        return np.all(self.xyz[self.offsets[:-1]] == self.xyz[self.offsets[1:] - 1], axis=1)
+
+    def line(self, i: int) -> np.ndarray:
+        """Line ``i`` in the dtype it was given in."""
+        return self.xyz[self.offsets[i] : self.offsets[i + 1]].astype(RANK_DTYPE[int(self.rank[i])])
+
+    @staticmethod
+    def empty() -> "Polylines":
+        return Polylines(np.zeros((0, 3)), np.zeros(1, np.int64), np.zeros(0, np.int8))
+
+    @staticmethod
+    def build(lines: Sequence[np.ndarray]) -> "Polylines":
+        """Concatenate validated ``(n, 3)`` arrays (see :func:`olv2bench.frames.frame._lane_points`)."""
+        if not lines:
+            return Polylines.empty()
+        offsets = np.zeros(len(lines) + 1, dtype=np.int64)
+        offsets[1:] = np.cumsum([len(p) for p in lines])
+        return Polylines(
+            xyz=np.concatenate(lines),
+            offsets=offsets,
+            rank=np.asarray([DTYPE_RANK[p.dtype] for p in lines], dtype=np.int8),
+        )
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LaneSegmentFrame:
+    """One frame of the lane-segment task.
+
+    Attributes
+    ----------
+    token : tuple of str
+    centerline, left, right : Polylines
+        The three lines of every lane segment (``L`` each, in list order).
+    lane_conf : numpy.ndarray of float64, shape (L,), or None
+    area : Polylines
+        The points of every area (``A``).
+    area_category : numpy.ndarray of int64, shape (A,)
+        1 pedestrian crossing, 2 road boundary (others are carried, never scored).
+    area_conf : numpy.ndarray of float64, shape (A,), or None
+    te_boxes : numpy.ndarray of float64, shape (T, 2, 2)
+    te_box_rank : numpy.ndarray of int8, shape (T,)
+    te_attr : numpy.ndarray of int64, shape (T,)
+    te_conf : numpy.ndarray of float64, shape (T,), or None
+    topology_lsls : numpy.ndarray, shape (L, L)
+        ``[i, j]``: segment j follows segment i (GT 0/1, predictions confidences).
+    topology_lste : numpy.ndarray, shape (L, T)
+        ``[i, j]``: element j governs segment i.
+    lane_ids, area_ids, te_ids, te_category : tuple
+        Carried, not scored.
+    lane_extra : tuple of dict
+        Per segment: laneline types and ``is_intersection_or_connector``
+        (carried, never scored).
+    """
+
+    token: Token
+    centerline: Polylines
+    left: Polylines
+    right: Polylines
+    lane_conf: Optional[np.ndarray]
+    area: Polylines
+    area_category: np.ndarray
+    area_conf: Optional[np.ndarray]
+    te_boxes: np.ndarray
+    te_box_rank: np.ndarray
+    te_attr: np.ndarray
+    te_conf: Optional[np.ndarray]
+    topology_lsls: np.ndarray
+    topology_lste: np.ndarray
+    lane_ids: Tuple[Any, ...] = ()
+    area_ids: Tuple[Any, ...] = ()
+    te_ids: Tuple[Any, ...] = ()
+    te_category: Tuple[Any, ...] = ()
+    lane_extra: Tuple[Mapping[str, Any], ...] = ()
+
+    @property
+    def num_lanes(self) -> int:
+        return self.centerline.count
+
+    @property
+    def num_areas(self) -> int:
+        return self.area.count
+
+    @property
+    def num_elements(self) -> int:
+        return len(self.te_attr)
+
+
+_EXTRA_KEYS = ("left_laneline_type", "right_laneline_type", "is_intersection_or_connector")
+
+
+def _finite(lines: Polylines, kind: str, what: str, token: Token) -> None:
+    bad = ~np.isfinite(lines.xyz).all(axis=1)
+    if bad.any():
+        i = int(np.searchsorted(lines.offsets, np.flatnonzero(bad)[0], side="right")) - 1
+        raise InputError("coordinates must be finite (found NaN or inf)", token=token, field=f"{kind}[{i}].{what}")
+
+
+def _category(value: Any, field: str) -> int:
+    """An area category: any integer (only 1 and 2 are scored)."""
+    arr = np.asarray(value) if not isinstance(value, (int, np.integer)) else None
+    if arr is not None:
+        if arr.dtype.kind not in "fiub" or arr.size != 1:
+            raise InputError(f"expected one integer, got {str(value)[:100]!r}", field=field)
+        value = arr.reshape(()).item()
+    if isinstance(value, float) and not float(value).is_integer():
+        raise InputError(f"expected an integer, got {value!r}", field=field)
+    return int(value)
+
+
+def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
+    what = "predictions" if predictions else "annotation"
+    if type(data) is not dict and not isinstance(data, Mapping):
+        raise InputError(f"expected the {what} dict, got {type(data).__name__}", token=token)
+    try:
+        for k in LANE_SEGMENT_KEYS:
+            if k not in data:
+                raise InputError("missing", field=k)
+        # A one-point GT line has no Chamfer distance (the kit crashes on it).
+        min_points = 1 if predictions else 2
+        lane_keys = ("id",) + LINE_KEYS + (("confidence",) if predictions else ())
+        lines: List[List[np.ndarray]] = [[], [], []]
+        lane_ids: List[Any] = []
+        lane_conf: List[float] = []
+        extras: List[Mapping[str, Any]] = []
+        for i, item in enumerate(_items(data, "lane_segment")):
+            field = f"lane_segment[{i}]"
+            fast = type(item) is dict and "id" in item
+            if fast:
+                for key in LINE_KEYS:
+                    pts = item.get(key)
+                    if not (type(pts) is np.ndarray and pts.ndim == 2 and pts.shape[1] == 3
+                            and pts.shape[0] >= min_points and pts.dtype in DTYPE_RANK):
+                        fast = False
+                        break
+            c = 0.0
+            if fast and predictions:
+                conf = item.get("confidence")
+                fast = type(conf) is float or isinstance(conf, np.floating)
+                if fast:
+                    c = float(conf)
+                    fast = c - c == 0.0
+            if fast:
+                for n, key in enumerate(LINE_KEYS):
+                    lines[n].append(item[key])
+            else:
+                inst = _instance(item, field, lane_keys)
+                for n, key in enumerate(LINE_KEYS):
+                    lines[n].append(_lane_points(inst[key], f"{field}.{key}", min_points))
+                if predictions:
+                    c = _scalar(inst["confidence"], field + ".confidence")
+            lane_ids.append(item["id"])
+            if predictions:
+                lane_conf.append(c)
+            extras.append({k: item[k] for k in _EXTRA_KEYS if k in item})
+
+        area_keys = ("id", "category", "points") + (("confidence",) if predictions else ())
+        area_pts: List[np.ndarray] = []
+        area_cat: List[int] = []
+        area_ids: List[Any] = []
+        area_conf: List[float] = []
+        for i, item in enumerate(_items(data, "area")):
+            field = f"area[{i}]"
+            inst = _instance(item, field, area_keys)
+            area_pts.append(_lane_points(inst["points"], field + ".points", min_points))
+            cat = inst["category"]
+            area_cat.append(cat if type(cat) is int else _category(cat, field + ".category"))
+            area_ids.append(inst["id"])
+            if predictions:
+                area_conf.append(_scalar(inst["confidence"], field + ".confidence"))
+
+        te_keys = ("id", "attribute", "points") + (("confidence",) if predictions else ())
+        boxes, ranks, attrs, te_ids, te_conf, cats = [], [], [], [], [], []
+        for i, item in enumerate(_items(data, "traffic_element")):
+            field = f"traffic_element[{i}]"
+            inst = _instance(item, field, te_keys)
+            box, rank = _box(inst["points"], field + ".points")
+            boxes.append(box)
+            ranks.append(rank)
+            attrs.append(_attribute(inst["attribute"], field + ".attribute"))
+            te_ids.append(inst["id"])
+            cats.append(inst.get("category"))
+            if predictions:
+                te_conf.append(_scalar(inst["confidence"], field + ".confidence"))
+
+        if predictions:
+            # Ids are unique within each kind (the official GT itself reuses
+            # lane-segment ids for areas).
+            for kind, ids in (("lane_segment", lane_ids), ("area", area_ids), ("traffic_element", te_ids)):
+                seen: Dict[Any, str] = {}
+                for i, ident in enumerate(ids):
+                    key = _hashable(ident)
+                    if key in seen:
+                        raise InputError(
+                            f"id {ident!r} is used twice in this frame (also at {seen[key]})",
+                            field=f"{kind}[{i}].id",
+                        )
+                    seen[key] = f"{kind}[{i}]"
+
+        L, T = len(lane_ids), len(boxes)
+        lsls = _matrix(data, "topology_lsls", (L, L), binary=not predictions)
+        lste = _matrix(data, "topology_lste", (L, T), binary=not predictions)
+    except InputError as err:
+        raise err.located(token=token) from None
+
+    center, left, right = (Polylines.build(x) for x in lines)
+    area = Polylines.build(area_pts)
+    for poly, key in zip((center, left, right), LINE_KEYS):
+        _finite(poly, "lane_segment", key, token)
+    _finite(area, "area", "points", token)
+    return LaneSegmentFrame(
+        token=token,
+        centerline=center,
+        left=left,
+        right=right,
+        lane_conf=np.asarray(lane_conf, dtype=np.float64) if predictions else None,
+        area=area,
+        area_category=np.asarray(area_cat, dtype=np.int64),
+        area_conf=np.asarray(area_conf, dtype=np.float64) if predictions else None,
+        te_boxes=np.asarray(boxes, dtype=np.float64).reshape(T, 2, 2),
+        te_box_rank=np.asarray(ranks, dtype=np.int8),
+        te_attr=np.asarray(attrs, dtype=np.int64),
+        te_conf=np.asarray(te_conf, dtype=np.float64) if predictions else None,
+        topology_lsls=lsls,
+        topology_lste=lste,
+        lane_ids=tuple(lane_ids),
+        area_ids=tuple(area_ids),
+        te_ids=tuple(te_ids),
+        te_category=tuple(cats),
+        lane_extra=tuple(extras),
+    )
+
+
+def ls_gt_frame(token: Any, annotation: Any) -> LaneSegmentFrame:
+    """Validate one lane-segment ground-truth ``annotation`` dict."""
+    return _build(annotation, as_token(token), predictions=False)
+
+
+def ls_pred_frame(token: Any, predictions: Any) -> LaneSegmentFrame:
+    """Validate one lane-segment ``predictions`` dict."""
+    return _build(predictions, as_token(token), predictions=True)
+
+
+def ls_empty_pred_frame(token: Token) -> LaneSegmentFrame:
+    """The frame scored for a missing prediction (with ``allow_missing_frames``)."""
+    return LaneSegmentFrame(
+        token=token,
+        centerline=Polylines.empty(),
+        left=Polylines.empty(),
+        right=Polylines.empty(),
+        lane_conf=np.zeros(0),
+        area=Polylines.empty(),
+        area_category=np.zeros(0, np.int64),
+        area_conf=np.zeros(0),
+        te_boxes=np.zeros((0, 2, 2)),
+        te_box_rank=np.zeros(0, np.int8),
+        te_attr=np.zeros(0, np.int64),
+        te_conf=np.zeros(0),
+        topology_lsls=np.zeros((0, 0)),
+        topology_lste=np.zeros((0, 0)),
+    )

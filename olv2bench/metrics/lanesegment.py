@@ -1,0 +1,221 @@
+"""Distances of the lane-segment task, all pairs of many frames at once.
+
+* :func:`lane_segment_distance_matrices` — ``LD[g, p] = r_g * 0.5 * (Fréchet(centerlines)
+  + Chamfer(left lanelines) + Chamfer(right lanelines))`` where the relaxed
+  centerline Chamfer pre-filter passes, else the sentinel;
+* :func:`area_distance_matrices` — Chamfer distance of area points (no
+  relaxation, no pre-filter).
+
+Every Chamfer distance of a ground-truth line follows the closed-ring rule of
+the protocol (``drop_closing``: v1.1 drops a GT line's last point when it
+equals its first, v1.0 keeps it). The point distances, the Chamfer means and
+the Fréchet recurrence are the centerline engine's
+(:mod:`olv2bench.metrics.geometry`).
+
+Pairs whose distance is provably at least the pre-filter threshold keep the
+sentinel without their Fréchet distance being computed: such a distance can
+match at no threshold, and the arg-min of a column that matters is always
+below it, so no number changes. Unlike the centerline task the pre-filter
+here is not implied by the distance (half a sum of three terms can be below
+the threshold while the centerline Chamfer is above it), so it is always
+evaluated exactly, as the official kit does.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, List, Sequence, Tuple
+
+import numpy as np
+
+from .geometry import _chamfer, _pair_distances, discrete_frechet, ego_relaxation
+
+__all__ = ["lane_segment_distance_matrices", "area_distance_matrices"]
+
+#: Lower bounds are compared with this relative margin, so float rounding of a
+#: bound can never prune a pair that the kit would keep.
+_MARGIN = 1e-9
+#: Pairs per vectorised batch (bounds the working memory).
+_CHUNK = 4096
+
+
+class _Lines:
+    """One kind of polyline of every frame of a batch, with global indices."""
+
+    def __init__(self, polys) -> None:
+        counts = [p.count for p in polys]
+        self.base = np.concatenate(([0], np.cumsum(counts))).astype(np.int64)
+        pt_base = np.concatenate(([0], np.cumsum([len(p.xyz) for p in polys]))).astype(np.int64)
+        self.xyz = (np.concatenate([p.xyz for p in polys]) if polys else np.zeros((0, 3))).astype(np.float64, copy=False)
+        self.start = (np.concatenate([p.offsets[:-1] + pt_base[f] for f, p in enumerate(polys)])
+                      if polys else np.zeros(0)).astype(np.int64)
+        self.length = (np.concatenate([np.diff(p.offsets) for p in polys]) if polys else np.zeros(0)).astype(np.int64)
+        self.rank = np.concatenate([p.rank for p in polys]) if polys else np.zeros(0, np.int8)
+        if len(self.start):
+            self.closed = np.all(self.xyz[self.start] == self.xyz[self.start + self.length - 1], axis=1)
+        else:
+            self.closed = np.zeros(0, dtype=bool)
+
+    def points(self, idx: np.ndarray, n: int) -> np.ndarray:
+        """The points of lines ``idx`` (all of ``n`` points), shape (K, n, 3)."""
+        return self.xyz[self.start[idx][:, None] + np.arange(n)]
+
+    def ends(self) -> Tuple[np.ndarray, np.ndarray]:
+        return self.xyz[self.start], self.xyz[self.start + self.length - 1]
+
+
+def _chamfer_of(gt: _Lines, pred: _Lines, gi: np.ndarray, pi: np.ndarray, n: int, m: int, drop: bool) -> np.ndarray:
+    """Chamfer distance of GT lines ``gi`` (``n`` points) and predicted lines ``pi`` (``m`` points)."""
+    c = _pair_distances(gt.points(gi, n), pred.points(pi, m))
+    return _chamfer(c, gt.closed[gi] & drop)
+
+
+def _groups(keys: np.ndarray) -> List[np.ndarray]:
+    """Indices grouped by equal rows of ``keys`` (K, k)."""
+    if len(keys) == 0:
+        return []
+    _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.flatnonzero(np.diff(inverse[order])) + 1
+    return np.split(order, bounds)
+
+
+def lane_segment_distance_matrices(
+    pairs: Sequence[Tuple[object, object]],
+    drop_closing: bool,
+    prefilter_m: float = 3.0,
+    sentinel: float = 1024.0,
+) -> List[np.ndarray]:
+    """Relaxed lane-segment distances of every GT segment to every predicted segment, frame by frame.
+
+    Parameters
+    ----------
+    pairs : sequence of (LaneSegmentFrame, LaneSegmentFrame)
+        Ground truth and predictions of each frame.
+    drop_closing : bool
+        Chamfer drops a GT line's repeated closing point (protocol v1.1).
+    prefilter_m : float
+        Pairs whose relaxed centerline Chamfer distance is not below this keep ``sentinel``.
+    sentinel : float
+
+    Returns
+    -------
+    list of numpy.ndarray of float64, shape (G_f, P_f)
+    """
+    outs = [np.full((g.num_lanes, p.num_lanes), sentinel, dtype=np.float64) for g, p in pairs]  # type: ignore[attr-defined]
+    if not pairs:
+        return outs
+    limit = prefilter_m * (1.0 + _MARGIN)
+    lines = {side: (_Lines([getattr(g, side) for g, _ in pairs]), _Lines([getattr(p, side) for _, p in pairs]))
+             for side in ("centerline", "left", "right")}
+    gc, pc = lines["centerline"]
+    r_all = ego_relaxation(gc.xyz, np.append(gc.start, len(gc.xyz)), gc.rank) if len(gc.rank) else np.zeros(0)
+    g_first, g_last = gc.ends()
+    p_first, p_last = pc.ends()
+
+    # Candidates: the coupled end points bound the centerline Fréchet distance from below.
+    cand_f, cand_g, cand_p = [], [], []
+    for f in range(len(pairs)):
+        gs, ge, ps, pe = gc.base[f], gc.base[f + 1], pc.base[f], pc.base[f + 1]
+        if ge == gs or pe == ps:
+            continue
+        bound2 = np.zeros((ge - gs, pe - ps))
+        for gp, pp in ((g_first[gs:ge], p_first[ps:pe]), (g_last[gs:ge], p_last[ps:pe])):
+            d2 = np.zeros_like(bound2)
+            for k in range(3):
+                dk = gp[:, k][:, None] - pp[:, k][None, :]
+                d2 += dk * dk
+            np.maximum(bound2, d2, out=bound2)
+        r = r_all[gs:ge]
+        gi, pi = np.nonzero((0.25 * r * r)[:, None] * bound2 < limit * limit)
+        cand_f.append(np.full(gi.size, f))
+        cand_g.append(gi + gs)
+        cand_p.append(pi + ps)
+    if not cand_f:
+        return outs
+    cf, G, P = np.concatenate(cand_f), np.concatenate(cand_g), np.concatenate(cand_p)
+    if not cf.size:
+        return outs
+    gl, pl = lines["left"]
+    gr, pr = lines["right"]
+    keys = np.stack([gc.length[G], pc.length[P], gl.length[G], pl.length[P], gr.length[G], pr.length[P]], axis=1)
+    for grp in _groups(keys):
+        nc, mc, nl, ml, nr, mr = (int(v) for v in keys[grp[0]])
+        for lo in range(0, len(grp), _CHUNK):
+            sel = grp[lo : lo + _CHUNK]
+            g, p = G[sel], P[sel]
+            r = r_all[g]
+            c = _pair_distances(gc.points(g, nc), pc.points(p, mc))  # (K, mc, nc)
+            # The kit's pre-filter, exactly: relaxed centerline Chamfer below the threshold.
+            keep = _chamfer(c, gc.closed[g] & drop_closing) * r < prefilter_m
+            if not keep.any():
+                continue
+            sel, g, p, r, c = sel[keep], g[keep], p[keep], r[keep], c[keep]
+            left = _chamfer_of(gl, pl, g, p, nl, ml, drop_closing)
+            right = _chamfer_of(gr, pr, g, p, nr, mr, drop_closing)
+            # Every point of either centerline is coupled with some point of the
+            # other: the largest nearest-point distance bounds Fréchet from below.
+            hausdorff = np.maximum(c.min(axis=2).max(axis=1), c.min(axis=1).max(axis=1))
+            near = (0.5 * ((hausdorff + left) + right)) * r < limit
+            if not near.any():
+                continue
+            sel, g, p, r, c, left, right = sel[near], g[near], p[near], r[near], c[near], left[near], right[near]
+            vals = (0.5 * ((discrete_frechet(c) + left) + right)) * r
+            fs = cf[sel]
+            for f in np.unique(fs).tolist():
+                mine = fs == f
+                outs[f][g[mine] - gc.base[f], p[mine] - pc.base[f]] = vals[mine]
+    return outs
+
+
+def area_distance_matrices(
+    pairs: Sequence[Tuple[object, object]], drop_closing: bool, sentinel: float = 1024.0
+) -> List[np.ndarray]:
+    """Chamfer distances of every GT area to every predicted area, frame by frame.
+
+    Parameters
+    ----------
+    pairs : sequence of (LaneSegmentFrame, LaneSegmentFrame)
+    drop_closing : bool
+        Drop a GT area's repeated closing point (protocol v1.1).
+    sentinel : float
+        Only where a frame has no GT or no predicted area (an empty matrix).
+
+    Returns
+    -------
+    list of numpy.ndarray of float64, shape (G_f, P_f)
+    """
+    outs = [np.full((g.num_areas, p.num_areas), sentinel, dtype=np.float64) for g, p in pairs]  # type: ignore[attr-defined]
+    if not pairs:
+        return outs
+    ga = _Lines([g.area for g, _ in pairs])  # type: ignore[attr-defined]
+    pa = _Lines([p.area for _, p in pairs])  # type: ignore[attr-defined]
+    cand_f, cand_g, cand_p = [], [], []
+    for f in range(len(pairs)):
+        gs, ge, ps, pe = ga.base[f], ga.base[f + 1], pa.base[f], pa.base[f + 1]
+        gi, pi = np.meshgrid(np.arange(gs, ge), np.arange(ps, pe), indexing="ij")
+        cand_f.append(np.full(gi.size, f))
+        cand_g.append(gi.reshape(-1))
+        cand_p.append(pi.reshape(-1))
+    cf, G, P = np.concatenate(cand_f), np.concatenate(cand_g), np.concatenate(cand_p)
+    keys = np.stack([ga.length[G], pa.length[P]], axis=1)
+    for grp in _groups(keys):
+        n, m = (int(v) for v in keys[grp[0]])
+        for lo in range(0, len(grp), _CHUNK):
+            sel = grp[lo : lo + _CHUNK]
+            vals = _chamfer_of(ga, pa, G[sel], P[sel], n, m, drop_closing)
+            fs = cf[sel]
+            for f in np.unique(fs).tolist():
+                mine = fs == f
+                outs[f][G[sel][mine] - ga.base[f], P[sel][mine] - pa.base[f]] = vals[mine]
+    return outs
+
+
+def closed_ground_truth(pairs: Sequence[Tuple[object, object]]) -> Dict[str, bool]:
+    """Whether any GT line (``"lanes"``) or area (``"areas"``) of the frames is a closed ring.
+
+    Where none is, both protocols' distances are the same and computed once.
+    """
+    lanes = any(bool(getattr(g, side).closed.any()) for g, _ in pairs for side in ("centerline", "left", "right"))
+    areas = any(bool(g.area.closed.any()) for g, _ in pairs)  # type: ignore[attr-defined]
+    return {"lanes": lanes, "areas": areas}

@@ -1,0 +1,288 @@
+"""The lane-segment task: per-frame evidence and the OpenLane-V2 UniScore.
+
+The engine's parts are shared with the centerline task: kit-order sorting,
+greedy matching (:mod:`.matching`, :func:`.evidence.class_matches`), the
+traffic-element matching (:func:`.evidence.te_matches`), both TOP protocols
+(:func:`.evidence.top_evidence`) and the 11-point AP (:mod:`.aggregate`).
+What is the task's own: the distances (:mod:`.lanesegment`), the area AP
+(DET_a), and that the distances, so every match, can differ between the
+protocols: their Chamfer distances treat a closed GT ring differently.
+Everything that depends on the protocol is therefore kept per protocol.
+
+    OLUS = mean(DET_l, DET_a, DET_t, sqrt(TOP_ll), sqrt(TOP_lt))
+
+computed in the precision the kit computes it (float32 where every term is).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..config import AREA_CATEGORIES, AREA_THRESHOLDS_M, NUM_ATTRIBUTES, EvalConfig, Protocol
+from ..frames.frame import Token
+from ..frames.lanesegment import LaneSegmentFrame
+from . import kitsort
+from .aggregate import Aggregate, _mean32, attribute_aps, overflow_warnings, threshold_aps, top_warnings
+from .evidence import TopInputs, class_matches, combine_top, kit_order, te_matches, top_evidence
+from .lanesegment import area_distance_matrices, closed_ground_truth, lane_segment_distance_matrices
+from .matching import greedy_match_thresholds
+from .topology import VertexAPs
+
+__all__ = ["LaneSegmentEvidence", "lanesegment_evidence", "aggregate_lanesegment", "drops_closing_point"]
+
+
+def drops_closing_point(protocol: Protocol) -> bool:
+    """Whether the protocol's Chamfer distance drops a GT ring's repeated closing point (v1.1 does)."""
+    return Protocol(protocol) is Protocol.V1_1
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LaneSegmentEvidence:
+    """What one lane-segment frame contributes to every metric.
+
+    Attributes
+    ----------
+    token : tuple of str
+    n_gt_lanes, n_gt_te : int
+    lane_conf : numpy.ndarray of float64, shape (P,)
+    lane_tp, lane_match : dict of Protocol to numpy.ndarray, shape (3, P)
+        Matches at each lane threshold (the same arrays where the protocols agree).
+    area_conf : numpy.ndarray of float64, shape (A,)
+    area_category : numpy.ndarray of int64, shape (A,)
+    area_tp : dict of Protocol to numpy.ndarray of bool, shape (3, A)
+        Matches at each area threshold, GT and predictions filtered by category alike.
+    gt_area_counts : numpy.ndarray of int64, shape (len(AREA_CATEGORIES),)
+    te_conf, te_attr, te_tp, te_match, te_tp_attr, gt_attr_counts, te_overflow
+        As in :class:`~olv2bench.metrics.evidence.FrameEvidence`.
+    top : dict
+        ``{protocol: (TOP_ll APs, TOP_lt APs)}`` as ``(sum, count, nontrivial)``.
+    """
+
+    token: Token
+    n_gt_lanes: int
+    n_gt_te: int
+    lane_conf: np.ndarray
+    lane_tp: Dict[Protocol, np.ndarray]
+    lane_match: Dict[Protocol, np.ndarray]
+    area_conf: np.ndarray
+    area_category: np.ndarray
+    area_tp: Dict[Protocol, np.ndarray]
+    gt_area_counts: np.ndarray
+    te_conf: np.ndarray
+    te_attr: np.ndarray
+    te_tp: np.ndarray
+    te_match: np.ndarray
+    te_tp_attr: np.ndarray
+    gt_attr_counts: np.ndarray
+    top: Dict[Protocol, Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]]
+    te_overflow: int = 0
+
+
+def _conf(values: Optional[np.ndarray]) -> np.ndarray:
+    """Confidences of a predicted frame (never None there)."""
+    return np.zeros(0) if values is None else values
+
+
+def _per_rule(pairs, protocols, closed: bool, compute) -> Dict[Protocol, List[np.ndarray]]:
+    """Distance matrices of each protocol, computed once where the closed-ring rules cannot differ."""
+    out: Dict[Protocol, List[np.ndarray]] = {}
+    by_rule: Dict[bool, List[np.ndarray]] = {}
+    for proto in protocols:
+        rule = drops_closing_point(proto)
+        if rule not in by_rule:
+            if by_rule and not closed:
+                by_rule[rule] = next(iter(by_rule.values()))
+            else:
+                by_rule[rule] = compute(pairs, rule)
+        out[proto] = by_rule[rule]
+    return out
+
+
+def lanesegment_evidence(
+    pairs: Sequence[Tuple[LaneSegmentFrame, LaneSegmentFrame]],
+    config: EvalConfig,
+    protocols: Sequence[Protocol],
+) -> List[LaneSegmentEvidence]:
+    """Evidence of several lane-segment frames under each of ``protocols``.
+
+    Parameters
+    ----------
+    pairs : sequence of (LaneSegmentFrame, LaneSegmentFrame)
+        Validated ground truth and predictions of the same token.
+    config : EvalConfig
+        Its lane thresholds, traffic threshold, pre-filter, sentinel and tie order are used.
+    protocols : sequence of Protocol
+    """
+    protocols = list(dict.fromkeys(Protocol(p) for p in protocols))
+    tie = config.tie_order
+    closed = closed_ground_truth(pairs)
+    lane_d = _per_rule(
+        pairs, protocols, closed["lanes"],
+        lambda ps, rule: lane_segment_distance_matrices(ps, rule, config.chamfer_prefilter_m, config.sentinel_distance_m),
+    )
+    area_d = _per_rule(
+        pairs, protocols, closed["areas"],
+        lambda ps, rule: area_distance_matrices(ps, rule, config.sentinel_distance_m),
+    )
+    frames = []
+    for f, (g, p) in enumerate(pairs):
+        te = te_matches(g, p, config)
+        lane_order = kit_order(_conf(p.lane_conf), tie)
+        lane: Dict[Protocol, Tuple[np.ndarray, np.ndarray]] = {}
+        area: Dict[Protocol, np.ndarray] = {}
+        for proto in protocols:
+            shared = next((q for q in lane if lane_d[q][f] is lane_d[proto][f]), None)
+            lane[proto] = lane[shared] if shared is not None else greedy_match_thresholds(
+                lane_d[proto][f], lane_order, config.lane_thresholds_m)
+            shared = next((q for q in area if area_d[q][f] is area_d[proto][f]), None)
+            area[proto] = area[shared] if shared is not None else class_matches(
+                area_d[proto][f], g.area_category, p.area_category, _conf(p.area_conf), AREA_THRESHOLDS_M, tie)
+        frames.append((te, lane_order, lane, area))
+
+    tops: List[Dict[Protocol, Tuple]] = [dict() for _ in pairs]
+    for proto in protocols:
+        items = [
+            TopInputs(g.topology_lsls, g.topology_lste, p.topology_lsls, p.topology_lste, _conf(p.lane_conf),
+                      lane_order, lane[proto][0], lane[proto][1], g.num_lanes,
+                      _conf(p.te_conf), te["te_order"], te["te_tp"], te["te_match"], g.num_elements)
+            for (g, p), (te, lane_order, lane, _) in zip(pairs, frames)
+        ]
+        for f, t in enumerate(top_evidence(items, config, [proto])):
+            tops[f].update(t)
+
+    out = []
+    cats = np.asarray(sorted(AREA_CATEGORIES))
+    for (g, p), (te, _, lane, area), top in zip(pairs, frames, tops):
+        out.append(
+            LaneSegmentEvidence(
+                token=g.token,
+                n_gt_lanes=g.num_lanes,
+                n_gt_te=g.num_elements,
+                lane_conf=_conf(p.lane_conf),
+                lane_tp={q: v[0] for q, v in lane.items()},
+                lane_match={q: v[1] for q, v in lane.items()},
+                area_conf=_conf(p.area_conf),
+                area_category=p.area_category,
+                area_tp=area,
+                gt_area_counts=(g.area_category[:, None] == cats[None, :]).sum(axis=0).astype(np.int64),
+                te_conf=_conf(p.te_conf),
+                te_attr=p.te_attr,
+                te_tp=te["te_tp"],
+                te_match=te["te_match"],
+                te_tp_attr=te["te_tp_attr"],
+                gt_attr_counts=np.bincount(g.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64),
+                top=top,
+                te_overflow=te["te_overflow"],
+            )
+        )
+    return out
+
+
+def _kit_top(v: VertexAPs) -> np.floating:
+    """A TOP term as the kit's ``np.hstack(acc).mean()`` types it.
+
+    float64 where any per-vertex AP came from the ranking formula; float32
+    where all were the constants 0 and 1 (or no frame contributed).
+    """
+    if v.count == 0:
+        return np.float32(0)
+    if v.nontrivial:
+        return np.float64(v.total / v.count)
+    return np.float32(v.total / v.count)
+
+
+def kit_uniscore(terms: Sequence[np.floating]) -> float:
+    """``mean(DET_l, DET_a, DET_t, sqrt(TOP_ll), sqrt(TOP_lt))`` in the kit's precision.
+
+    Parameters
+    ----------
+    terms : sequence of numpy scalars
+        DET_l, DET_a, DET_t (float32) and TOP_ll, TOP_lt (float32 or float64).
+    """
+    det_l, det_a, det_t, top_ll, top_lt = terms
+    values = [det_l, det_a, det_t, np.sqrt(top_ll), np.sqrt(top_lt)]
+    dtype = np.result_type(*[v.dtype for v in values])
+    return float(np.asarray(values, dtype=dtype).mean())
+
+
+def aggregate_lanesegment(evidence: Sequence[LaneSegmentEvidence], config: EvalConfig) -> Aggregate:
+    """Turn lane-segment evidence (in evaluation order) into the six metrics and their details."""
+    proto = config.protocol
+    tie = config.tie_order
+    n_thr = len(config.lane_thresholds_m)
+    if evidence:
+        lane_conf = np.concatenate([e.lane_conf for e in evidence])
+        lane_tp = np.concatenate([e.lane_tp[proto] for e in evidence], axis=1)
+        area_conf = np.concatenate([e.area_conf for e in evidence])
+        area_cat = np.concatenate([e.area_category for e in evidence])
+        area_tp = np.concatenate([e.area_tp[proto] for e in evidence], axis=1)
+        te_conf = np.concatenate([e.te_conf for e in evidence])
+        te_attr = np.concatenate([e.te_attr for e in evidence])
+        te_tp_attr = np.concatenate([e.te_tp_attr for e in evidence])
+        gt_area = np.sum([e.gt_area_counts for e in evidence], axis=0)
+        gt_attr = np.sum([e.gt_attr_counts for e in evidence], axis=0)
+    else:
+        lane_conf = area_conf = te_conf = np.zeros(0)
+        lane_tp = np.zeros((n_thr, 0), bool)
+        area_tp = np.zeros((len(AREA_THRESHOLDS_M), 0), bool)
+        area_cat = te_attr = np.zeros(0, np.int64)
+        te_tp_attr = np.zeros(0, bool)
+        gt_area = np.zeros(len(AREA_CATEGORIES), np.int64)
+        gt_attr = np.zeros(NUM_ATTRIBUTES, np.int64)
+    n_gt_lanes = sum(e.n_gt_lanes for e in evidence)
+    n_gt_te = sum(e.n_gt_te for e in evidence)
+
+    lane_aps = threshold_aps(lane_conf, lane_tp, n_gt_lanes, tie)
+    det_l = np.float32(_mean32(lane_aps))
+
+    area_aps: List[np.float32] = []
+    area_ap: Dict[str, Dict[str, object]] = {}
+    for k, (code, name) in enumerate(sorted(AREA_CATEGORIES.items())):
+        sel = area_cat == code
+        aps = threshold_aps(area_conf[sel], area_tp[:, sel], int(gt_area[k]), tie)
+        area_aps.extend(aps)
+        area_ap[name] = {
+            "code": code,
+            "AP": {f"{t:g}m": float(ap) for t, ap in zip(AREA_THRESHOLDS_M, aps)},
+            "gt": int(gt_area[k]),
+            "predicted": int(sel.sum()),
+            "vacuous": bool(gt_area[k] == 0 and not sel.any()),
+        }
+    det_a = np.float32(_mean32(area_aps))
+
+    attr_aps, attribute_ap = attribute_aps(te_conf, te_attr, te_tp_attr, gt_attr, tie)
+    det_t = np.float32(_mean32(attr_aps))
+
+    ll, lt = combine_top(evidence, proto)  # type: ignore[arg-type]
+    warns = top_warnings(ll, lt, proto)
+    top_ll, top_lt = _kit_top(ll), _kit_top(lt)
+    olus = kit_uniscore([det_l, det_a, det_t, top_ll, top_lt])
+    warns.extend(overflow_warnings(sum(e.te_overflow for e in evidence)))
+
+    return Aggregate(
+        metrics={"DET_l": float(det_l), "DET_a": float(det_a), "DET_t": float(det_t),
+                 "TOP_ll": float(top_ll), "TOP_lt": float(top_lt), "OLUS": olus},
+        lane_ap={f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)},
+        attribute_ap=attribute_ap,
+        counts={
+            "frames": len(evidence),
+            "gt_lane_segments": n_gt_lanes,
+            "pred_lane_segments": int(len(lane_conf)),
+            "gt_areas": int(gt_area.sum()),
+            "pred_areas": int(len(area_conf)),
+            "gt_traffic_elements": n_gt_te,
+            "pred_traffic_elements": int(len(te_conf)),
+        },
+        ties={
+            "lane_confidences_tied": kitsort.count_tied(lane_conf),
+            "area_confidences_tied": kitsort.count_tied(area_conf),
+            "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
+        },
+        top_vertices={"TOP_ll": ll.count, "TOP_lt": lt.count},
+        warnings=tuple(warns),
+        area_ap=area_ap,
+    )
+
