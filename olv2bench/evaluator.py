@@ -225,6 +225,11 @@ def pair_frames(
         Predictions for frames the GT does not have; frames without a
         prediction (unless ``allow_missing_frames``).
     """
+    if gt.task != pred.task:
+        raise InputError(
+            f"the predictions are of the {pred.task} task but the ground truth ({gt.source}) is of the {gt.task} task",
+            source=pred.source,
+        )
     extra = [t for t in pred.frames if t not in gt.frames]
     if extra:
         raise InputError(
@@ -238,11 +243,6 @@ def pair_frames(
             f"{len(missing)} of {len(gt.frames)} ground-truth frame(s) have no prediction, e.g. "
             + ", ".join("/".join(t) for t in missing[:3])
             + " (use --allow-missing-frames / allow_missing_frames=True to score them as empty)",
-            source=pred.source,
-        )
-    if gt.task != pred.task:
-        raise InputError(
-            f"the predictions are of the {pred.task} task but the ground truth ({gt.source}) is of the {gt.task} task",
             source=pred.source,
         )
     if missing:

@@ -1,0 +1,288 @@
+"""The lane-segment task (OLUS): conformance with the official kit, both protocols, and its parts."""
+
+import json
+import pathlib
+import pickle
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+from conftest import examples
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import olv2bench
+from olv2bench.config import AREA_CATEGORIES, ATTRIBUTE_NAMES
+from olv2bench.errors import InputError
+from olv2bench.evaluator import pair_frames
+from olv2bench.frames.lanesegment import ls_gt_frame, ls_pred_frame
+from olv2bench.metrics.lanesegment import area_distance_matrices, lane_segment_distance_matrices
+from olv2bench.testing import reference
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+LS_DIR = ROOT / "fixtures" / "lanesegment"
+LS_CASES = sorted(p.name for p in LS_DIR.iterdir() if (p / "expected.json").exists())
+LS_METRICS = ("DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt", "OLUS")
+TOL = 1e-6
+
+
+def _expected(case):
+    with open(LS_DIR / case / "expected.json") as fh:
+        return json.load(fh)
+
+
+def _paths(case):
+    return str(LS_DIR / case / "pred.pkl"), str(LS_DIR / case / "gt.pkl")
+
+
+def _terms(exp, proto):
+    """The official numbers of a protocol (where the kit crashed, the terms it finished first)."""
+    want = exp[proto] if "devkit_error" not in exp[proto] else exp["v1.0_partial"]
+    return {k: v for k, v in want.items() if k in LS_METRICS}
+
+
+def _quiet(fn, *args, **kwargs):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
+        return fn(*args, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def scored():
+    """Every case scored once under both protocols."""
+    out = {}
+    for case in LS_CASES:
+        pred, gt = _paths(case)
+        out[case] = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+    return out
+
+
+def test_cases_are_present():
+    assert len(LS_CASES) == 21
+
+
+@pytest.mark.parametrize("case", LS_CASES)
+def test_conformance_both_protocols(case, scored):
+    exp = _expected(case)
+    for proto in ("v1.0", "v1.1"):
+        res = scored[case][proto]
+        assert res.task == "lanesegment" and res.protocol == proto
+        want = _terms(exp, proto)
+        for k, v in want.items():
+            assert abs(res[k] - v) <= TOL, (proto, k, res[k], v)
+        # The detection terms are float32 in the kit and reproduced to the last bit.
+        for k in ("DET_l", "DET_a", "DET_t"):
+            if k in want:
+                assert res[k] == want[k], (proto, k)
+
+
+@pytest.mark.parametrize("case", LS_CASES)
+def test_breakdown_matches_kit(case, scored):
+    exp = _expected(case)["kit_breakdown"]
+    for proto, kit in exp.items():
+        res = scored[case][proto]
+        for t, ap in kit["DET_l"].items():
+            assert res.lane_ap[f"{float(t):g}m"] == ap
+        for cat, aps in kit["DET_a"].items():
+            mine = res.area_ap[AREA_CATEGORIES[int(cat)]]["AP"]
+            for t, ap in aps.items():
+                assert mine[f"{float(t):g}m"] == ap, (proto, cat, t)
+        for a, ap in kit["DET_t"].items():
+            assert res.attribute_ap[ATTRIBUTE_NAMES[int(a)]]["AP"] == ap
+
+
+CRASH_CASES = [c for c in LS_CASES if "devkit_error" in _expected(c)["v1.0"]]
+
+
+@pytest.mark.parametrize("case", CRASH_CASES)
+def test_v10_crash_scores_zero_and_warns(case):
+    pred, gt = _paths(case)
+    with pytest.warns(olv2bench.OLV2BenchWarning, match="v1.0 kit crashes"):
+        res = olv2bench.evaluate(gt, pred, protocol="v1.0")
+    partial = _expected(case)["v1.0_partial"]
+    for k in ("TOP_ll", "TOP_lt"):
+        if k not in partial:
+            assert res[k] == 0.0
+
+
+def test_closed_ring_rule_differs_between_protocols(scored):
+    # Edge frame 2: the repeated GT closing point decides a crossing match at 0.5 m.
+    v10 = scored["public-ls-edge-f2"]["v1.0"].area_ap["pedestrian_crossing"]["AP"]["0.5m"]
+    v11 = scored["public-ls-edge-f2"]["v1.1"].area_ap["pedestrian_crossing"]["AP"]["0.5m"]
+    assert v11 == 0.0 and v10 > 0.3
+
+
+@pytest.mark.parametrize("case", ["public-ls-mixed-a", "public-ls-edge-f2"])
+def test_cli_json_both(case):
+    pred, gt = _paths(case)
+    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "both", "--json"],
+                         capture_output=True, text=True, check=True)
+    payload = json.loads(out.stdout)
+    exp = _expected(case)
+    for proto in ("v1.0", "v1.1"):
+        assert payload[proto]["task"] == "lanesegment"
+        want = _terms(exp, proto)
+        for k, v in want.items():
+            assert abs(payload[proto][k] - v) <= TOL
+        assert set(LS_METRICS) <= set(payload[proto])
+
+
+def test_cli_table_and_task_flag():
+    pred, gt = _paths("public-ls-mixed-c")
+    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--task", "lanesegment"],
+                         capture_output=True, text=True, check=True)
+    assert "OLUS" in out.stdout and "DET_a" in out.stdout and "road_boundary AP" in out.stdout
+    bad = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--task", "centerline"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "lanesegment task" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.parametrize("protocol", ["v1.0", "v1.1"])
+def test_evaluator_stream_merge_pickle_equal_one_shot(protocol):
+    pred, gt = _paths("public-ls-ties")
+    g = olv2bench.load_ground_truth(gt)
+    p = olv2bench.load_predictions(pred)
+    raw_gt = pickle.loads(pathlib.Path(gt).read_bytes())
+    raw_pred = pickle.loads(pathlib.Path(pred).read_bytes())["results"]
+    one = _quiet(olv2bench.evaluate, g, p, protocol=protocol).to_dict()
+    stream = olv2bench.Evaluator(protocol=protocol, task="lanesegment")
+    a = olv2bench.Evaluator(protocol=protocol, task="lanesegment")
+    b = olv2bench.Evaluator(protocol=protocol, task="lanesegment")
+    pairs = list(pair_frames(g, p))
+    for n, (gf, pf) in enumerate(pairs):
+        # Official dicts (whole collection entries) and frames alike.
+        stream.update(gf.token, raw_gt[gf.token], raw_pred[gf.token])
+        (a if n < len(pairs) // 2 else b).update(gf.token, gf, pf)
+    merged = pickle.loads(pickle.dumps(a)).merge(b)
+    for ev in (stream, merged):
+        got = _quiet(ev.compute).to_dict()
+        for k in LS_METRICS:
+            assert got[k] == one[k]
+    with pytest.raises(ValueError, match="cannot merge"):
+        olv2bench.Evaluator(protocol=protocol).merge(a)
+
+
+def test_frame_sets_are_checked():
+    pred, gt = _paths("public-ls-mixed-c")
+    g = olv2bench.load_ground_truth(gt)
+    p = olv2bench.load_predictions(pred)
+    first = next(iter(p.frames))
+    fewer = olv2bench.Predictions(frames={t: f for t, f in p.frames.items() if t != first}, task="lanesegment")
+    with pytest.raises(InputError, match="have no prediction"):
+        olv2bench.evaluate(g, fewer)
+    res = _quiet(olv2bench.evaluate, g, fewer, allow_missing_frames=True)
+    assert res.counts["frames"] == len(g)
+    extra = dict(p.frames)
+    extra[("val", "x", "1")] = p.frames[first]
+    with pytest.raises(InputError, match="not in the ground truth"):
+        olv2bench.evaluate(g, olv2bench.Predictions(frames=extra, task="lanesegment"))
+    centerline = olv2bench.load_predictions(str(ROOT / "fixtures" / "conformance" / "public-edge" / "pred.pkl"))
+    with pytest.raises(InputError, match="centerline task"):
+        olv2bench.evaluate(g, centerline)
+
+
+def _segment(y, x0=0.0, n=10, conf=None, ident=0):
+    xs = np.linspace(x0, x0 + 30.0, n, dtype=np.float32)
+    line = lambda dy: np.stack([xs, np.full(n, y + dy, np.float32), np.zeros(n, np.float32)], axis=1)  # noqa: E731
+    seg = {"id": ident, "centerline": line(0.0), "left_laneline": line(1.75), "right_laneline": line(-1.75),
+           "left_laneline_type": 1, "right_laneline_type": 2, "is_intersection_or_connector": False}
+    if conf is not None:
+        seg["confidence"] = conf
+    return seg
+
+
+def _frame(segments, areas=(), predictions=False):
+    L = len(segments)
+    return {"lane_segment": list(segments), "area": list(areas), "traffic_element": [],
+            "topology_lsls": np.zeros((L, L), np.float32 if predictions else np.int8),
+            "topology_lste": np.zeros((L, 0), np.float32 if predictions else np.int8)}
+
+
+def test_validation_names_the_field():
+    tok = ("val", "s", "1")
+    bad = _segment(0.0, conf=0.5)
+    bad["left_laneline"] = np.zeros((4, 2), np.float32)
+    with pytest.raises(InputError, match=r"lane_segment\[0\]\.left_laneline: expected an array of shape"):
+        ls_pred_frame(tok, _frame([bad], predictions=True))
+    with pytest.raises(InputError, match=r"lane_segment\[0\]: missing key 'confidence'"):
+        ls_pred_frame(tok, _frame([_segment(0.0)], predictions=True))
+    area = {"id": 1, "category": 1, "points": np.zeros((3, 3)), "confidence": float("nan")}
+    with pytest.raises(InputError, match=r"area\[0\]\.confidence: must be finite"):
+        ls_pred_frame(tok, _frame([], [area], predictions=True))
+    with pytest.raises(InputError, match="missing"):
+        ls_gt_frame(tok, {"lane_segment": []})
+    dup = [_segment(0.0, conf=0.5, ident=3), _segment(4.0, conf=0.5, ident=3)]
+    with pytest.raises(InputError, match="used twice"):
+        ls_pred_frame(tok, _frame(dup, predictions=True))
+
+
+def test_prefilter_refuses_what_the_distance_would_accept():
+    # Exact lanelines, centerline shifted: distance = 0.5 * r * shift, but the
+    # kit computes it only where r * Chamfer(centerlines) < 3.
+    tok = ("val", "s", "1")
+    gt = ls_gt_frame(tok, _frame([_segment(0.0, x0=-15.0, n=11)]))  # through the ego origin: r = 1
+    out = []
+    for shift in (3.2, 2.9):
+        seg = _segment(0.0, x0=-15.0, n=11, conf=0.9)
+        seg["centerline"] = seg["centerline"] + np.array([0, shift, 0], np.float32)
+        pred = ls_pred_frame(tok, _frame([seg], predictions=True))
+        out.append(lane_segment_distance_matrices([(gt, pred)], True)[0][0, 0])
+    assert out[0] == 1024.0
+    assert abs(out[1] - 0.5 * 2.9) < 1e-5
+
+
+def _ref_chamfer(gt, pred, drop):
+    if drop:
+        return reference.chamfer(gt, pred)
+    d = [[reference._dist(p, g) for g in gt] for p in pred]
+    return (sum(min(d[i][j] for i in range(len(pred))) for j in range(len(gt))) / len(gt)
+            + sum(min(row) for row in d) / len(pred)) / 2
+
+
+def _ref_ls(g, p, drop):
+    r = reference._relaxation(g["centerline"])
+    if _ref_chamfer(g["centerline"], p["centerline"], drop) * r >= 3.0:
+        return 1024.0
+    return 0.5 * (reference.frechet(g["centerline"], p["centerline"])
+                  + _ref_chamfer(g["left_laneline"], p["left_laneline"], drop)
+                  + _ref_chamfer(g["right_laneline"], p["right_laneline"], drop)) * r
+
+
+_coord = st.floats(-4.0, 4.0, allow_nan=False, width=32)
+
+
+@settings(max_examples=examples(25), deadline=None)
+@given(st.lists(st.tuples(_coord, st.integers(2, 12), st.integers(2, 12), st.booleans()), min_size=1, max_size=4),
+       st.lists(st.tuples(_coord, _coord, st.integers(1, 12)), min_size=1, max_size=5), st.booleans())
+def test_distances_match_plain_reference(gts, preds, drop):
+    tok = ("val", "s", "1")
+    rng = np.random.default_rng(len(gts) * 7 + len(preds))
+    g_segs = []
+    for k, (y, n, m, closed) in enumerate(gts):
+        s = _segment(y, x0=20.0 * k, n=n)
+        s["left_laneline"] = _segment(y, x0=20.0 * k, n=m)["left_laneline"]
+        if closed:  # a ring-like laneline whose ends coincide
+            s["right_laneline"][-1] = s["right_laneline"][0]
+        g_segs.append(s)
+    p_segs = []
+    for k, (dy, dx, n) in enumerate(preds):
+        s = _segment(gts[k % len(gts)][0] + dy, x0=20.0 * (k % len(gts)) + dx, n=n, conf=0.5, ident=k)
+        for key in ("centerline", "left_laneline", "right_laneline"):
+            s[key] = s[key] + rng.normal(0, 0.3, s[key].shape).astype(np.float32)
+        p_segs.append(s)
+    areas_g = [{"id": 0, "category": 1, "points": np.concatenate([g_segs[0]["left_laneline"], g_segs[0]["left_laneline"][:1]])}]
+    areas_p = [{"id": 0, "category": 1, "points": p_segs[0]["right_laneline"], "confidence": 0.4}]
+    g = ls_gt_frame(tok, _frame(g_segs, areas_g))
+    p = ls_pred_frame(tok, _frame(p_segs, areas_p, predictions=True))
+    got = lane_segment_distance_matrices([(g, p)], drop)[0]
+    for i, gs in enumerate(g_segs):
+        for j, ps in enumerate(p_segs):
+            want = _ref_ls(gs, ps, drop)
+            if want < 3.0:
+                assert abs(got[i, j] - want) <= 1e-9 * max(1.0, want), (i, j, got[i, j], want)
+            else:
+                assert got[i, j] >= 3.0 - 1e-9
+    area = area_distance_matrices([(g, p)], drop)[0]
+    assert abs(area[0, 0] - _ref_chamfer(areas_g[0]["points"], areas_p[0]["points"], drop)) <= 1e-12
