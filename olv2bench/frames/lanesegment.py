@@ -127,10 +127,8 @@ class LaneSegmentFrame:
     topology_lste : numpy.ndarray, shape (L, T)
         ``[i, j]``: element j governs segment i.
     lane_ids, area_ids, te_ids, te_category : tuple
-        Carried, not scored.
-    lane_extra : tuple of dict
-        Per segment: laneline types and ``is_intersection_or_connector``
-        (carried, never scored).
+        Carried, not scored (laneline types and ``is_intersection_or_connector``
+        are never read).
     """
 
     token: Token
@@ -151,7 +149,6 @@ class LaneSegmentFrame:
     area_ids: Tuple[Any, ...] = ()
     te_ids: Tuple[Any, ...] = ()
     te_category: Tuple[Any, ...] = ()
-    lane_extra: Tuple[Mapping[str, Any], ...] = ()
 
     @property
     def num_lanes(self) -> int:
@@ -166,7 +163,7 @@ class LaneSegmentFrame:
         return len(self.te_attr)
 
 
-_EXTRA_KEYS = ("left_laneline_type", "right_laneline_type", "is_intersection_or_connector")
+_XYZ = (3,)
 
 
 def _finite(lines: Polylines, kind: str, what: str, token: Token) -> None:
@@ -200,39 +197,39 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
         min_points = 1 if predictions else 2
         lane_keys = ("id",) + LINE_KEYS + (("confidence",) if predictions else ())
         lines: List[List[np.ndarray]] = [[], [], []]
+        cl, ll, rl = lines
         lane_ids: List[Any] = []
         lane_conf: List[float] = []
-        extras: List[Mapping[str, Any]] = []
+        ndarray, floating = np.ndarray, np.floating
         for i, item in enumerate(_items(data, "lane_segment")):
-            field = f"lane_segment[{i}]"
-            fast = type(item) is dict and "id" in item
-            if fast:
-                for key in LINE_KEYS:
-                    pts = item.get(key)
-                    if not (type(pts) is np.ndarray and pts.ndim == 2 and pts.shape[1] == 3
-                            and pts.shape[0] >= min_points and pts.dtype in DTYPE_RANK):
-                        fast = False
-                        break
-            c = 0.0
-            if fast and predictions:
-                conf = item.get("confidence")
-                fast = type(conf) is float or isinstance(conf, np.floating)
-                if fast:
+            # Fast path for the usual layout (dtypes are checked below, at once);
+            # anything else takes the checks that name the field.
+            if type(item) is dict:
+                a, b, r = item.get("centerline"), item.get("left_laneline"), item.get("right_laneline")
+                conf = item.get("confidence") if predictions else 0.0
+                if (type(a) is ndarray and type(b) is ndarray and type(r) is ndarray
+                        and a.shape[1:] == _XYZ and b.shape[1:] == _XYZ and r.shape[1:] == _XYZ
+                        and len(a) >= min_points and len(b) >= min_points and len(r) >= min_points
+                        and (type(conf) is float or isinstance(conf, floating)) and "id" in item):
                     c = float(conf)
-                    fast = c - c == 0.0
-            if fast:
-                for n, key in enumerate(LINE_KEYS):
-                    lines[n].append(item[key])
-            else:
-                inst = _instance(item, field, lane_keys)
-                for n, key in enumerate(LINE_KEYS):
-                    lines[n].append(_lane_points(inst[key], f"{field}.{key}", min_points))
-                if predictions:
-                    c = _scalar(inst["confidence"], field + ".confidence")
-            lane_ids.append(item["id"])
+                    if c - c == 0.0:
+                        cl.append(a)
+                        ll.append(b)
+                        rl.append(r)
+                        lane_ids.append(item["id"])
+                        lane_conf.append(c)
+                        continue
+            field = f"lane_segment[{i}]"
+            inst = _instance(item, field, lane_keys)
+            for n, key in enumerate(LINE_KEYS):
+                lines[n].append(_lane_points(inst[key], f"{field}.{key}", min_points))
+            lane_ids.append(inst["id"])
             if predictions:
-                lane_conf.append(c)
-            extras.append({k: item[k] for k in _EXTRA_KEYS if k in item})
+                lane_conf.append(_scalar(inst["confidence"], field + ".confidence"))
+        for n, line_key in enumerate(LINE_KEYS):
+            given = lines[n]
+            for i in [i for i, pts in enumerate(given) if pts.dtype not in DTYPE_RANK]:
+                given[i] = _lane_points(given[i], f"lane_segment[{i}].{line_key}", min_points)
 
         area_keys = ("id", "category", "points") + (("confidence",) if predictions else ())
         area_pts: List[np.ndarray] = []
@@ -267,6 +264,11 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
             # Ids are unique within each kind (the official GT itself reuses
             # lane-segment ids for areas).
             for kind, ids in (("lane_segment", lane_ids), ("area", area_ids), ("traffic_element", te_ids)):
+                try:
+                    if len(set(ids)) == len(ids):
+                        continue
+                except TypeError:  # unhashable ids: checked one by one
+                    pass
                 seen: Dict[Any, str] = {}
                 for i, ident in enumerate(ids):
                     key = _hashable(ident)
@@ -307,7 +309,6 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
         area_ids=tuple(area_ids),
         te_ids=tuple(te_ids),
         te_category=tuple(cats),
-        lane_extra=tuple(extras),
     )
 
 

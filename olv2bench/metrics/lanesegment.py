@@ -168,8 +168,22 @@ def lane_segment_distance_matrices(
     return outs
 
 
+def _boxes(lines: _Lines) -> Tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned bounding box of every line, ``(K, 3)`` lows and highs."""
+    if not len(lines.start):
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    return (np.minimum.reduceat(lines.xyz, lines.start, axis=0),
+            np.maximum.reduceat(lines.xyz, lines.start, axis=0))
+
+
+def _to_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Distance of points ``(K, n, 3)`` to boxes ``(K, 3)``, shape (K, n)."""
+    gap = np.maximum(np.maximum(lo[:, None, :] - points, points - hi[:, None, :]), 0.0)
+    return np.sqrt(np.sum(gap * gap, axis=2))
+
+
 def area_distance_matrices(
-    pairs: Sequence[Tuple[object, object]], drop_closing: bool, sentinel: float = 1024.0
+    pairs: Sequence[Tuple[object, object]], drop_closing: bool, limit_m: float = np.inf, sentinel: float = 1024.0
 ) -> List[np.ndarray]:
     """Chamfer distances of every GT area to every predicted area, frame by frame.
 
@@ -178,8 +192,10 @@ def area_distance_matrices(
     pairs : sequence of (LaneSegmentFrame, LaneSegmentFrame)
     drop_closing : bool
         Drop a GT area's repeated closing point (protocol v1.1).
+    limit_m : float
+        Pairs whose distance is provably at least this keep ``sentinel``
+        (the largest area threshold: such a pair can match at none).
     sentinel : float
-        Only where a frame has no GT or no predicted area (an empty matrix).
 
     Returns
     -------
@@ -190,24 +206,45 @@ def area_distance_matrices(
         return outs
     ga = _Lines([g.area for g, _ in pairs])  # type: ignore[attr-defined]
     pa = _Lines([p.area for _, p in pairs])  # type: ignore[attr-defined]
+    g_lo, g_hi = _boxes(ga)
+    p_lo, p_hi = _boxes(pa)
+    limit = limit_m * (1.0 + _MARGIN)
     cand_f, cand_g, cand_p = [], [], []
     for f in range(len(pairs)):
         gs, ge, ps, pe = ga.base[f], ga.base[f + 1], pa.base[f], pa.base[f + 1]
-        gi, pi = np.meshgrid(np.arange(gs, ge), np.arange(ps, pe), indexing="ij")
+        if ge == gs or pe == ps:
+            continue
+        # Every point distance is at least the gap between the two boxes, so Chamfer is too.
+        gap = np.maximum(np.maximum(p_lo[None, ps:pe] - g_hi[gs:ge, None], g_lo[gs:ge, None] - p_hi[None, ps:pe]), 0.0)
+        gi, pi = np.nonzero(np.sum(gap * gap, axis=2) < limit * limit)
         cand_f.append(np.full(gi.size, f))
-        cand_g.append(gi.reshape(-1))
-        cand_p.append(pi.reshape(-1))
+        cand_g.append(gi + gs)
+        cand_p.append(pi + ps)
+    if not cand_f:
+        return outs
     cf, G, P = np.concatenate(cand_f), np.concatenate(cand_g), np.concatenate(cand_p)
     keys = np.stack([ga.length[G], pa.length[P]], axis=1)
     for grp in _groups(keys):
         n, m = (int(v) for v in keys[grp[0]])
         for lo in range(0, len(grp), _CHUNK):
             sel = grp[lo : lo + _CHUNK]
-            vals = _chamfer_of(ga, pa, G[sel], P[sel], n, m, drop_closing)
+            g, p = G[sel], P[sel]
+            gp, pp = ga.points(g, n), pa.points(p, m)
+            # Each point's distance to the other side's box bounds its nearest-point distance.
+            drop = ga.closed[g] & drop_closing
+            to_p = _to_box(gp, p_lo[p], p_hi[p])
+            if drop.any() and n > 1:
+                to_p[drop, n - 1] = np.nan  # the dropped closing point takes no part
+            bound = 0.5 * (np.nanmean(to_p, axis=1) + _to_box(pp, g_lo[g], g_hi[g]).mean(axis=1))
+            near = bound < limit
+            if not near.any():
+                continue
+            sel, g, p, gp, pp, drop = sel[near], g[near], p[near], gp[near], pp[near], drop[near]
+            vals = _chamfer(_pair_distances(gp, pp), drop)
             fs = cf[sel]
             for f in np.unique(fs).tolist():
                 mine = fs == f
-                outs[f][G[sel][mine] - ga.base[f], P[sel][mine] - pa.base[f]] = vals[mine]
+                outs[f][g[mine] - ga.base[f], p[mine] - pa.base[f]] = vals[mine]
     return outs
 
 

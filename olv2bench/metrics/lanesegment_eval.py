@@ -125,7 +125,7 @@ def lanesegment_evidence(
     )
     area_d = _per_rule(
         pairs, protocols, closed["areas"],
-        lambda ps, rule: area_distance_matrices(ps, rule, config.sentinel_distance_m),
+        lambda ps, rule: area_distance_matrices(ps, rule, max(AREA_THRESHOLDS_M), config.sentinel_distance_m),
     )
     frames = []
     for f, (g, p) in enumerate(pairs):

@@ -1,0 +1,80 @@
+"""olv2bench on the lane-segment timing case, whole processes, against the official kit's figures.
+
+    python benchmarks/bench_lanesegment.py [CASE] [--repeat 3]
+
+CASE is a folder with ``gt.pkl``, ``pred.pkl`` and ``expected.json`` (default:
+the shared ``lanesegment/perf/public-ls-perf-100``). Each run starts a fresh
+``olv2bench score PRED GT --protocol P --json`` process, for P in v1.1, v1.0
+and both. It prints the best wall time and the process's CPU time (user +
+system: on a shared machine the wall time also counts waiting for a core),
+the ratio to the kit's whole-process time on the same files (15.7 s under
+v1.1, 21.0 s under the v1.0 fork, measured on an idle 2-core machine: see
+the case's README; for "both" their sum, as the kit needs one process a
+protocol), and the largest difference from the kit's six numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DEFAULT_CASE = os.path.join(HERE, "..", "..", "..", "shared", "conformance", "lanesegment", "perf", "public-ls-perf-100")
+METRICS = ("DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt", "OLUS")
+#: Whole-process seconds of the official kit on public-ls-perf-100 (the case's README).
+KIT_WHOLE_PROCESS_S = {"v1.1": 15.7, "v1.0": 21.0}
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def timed(cmd, env):
+    cpu0 = _children_cpu()
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    cpu = _children_cpu() - cpu0
+    if out.returncode != 0:
+        raise SystemExit(f"olv2bench failed:\n{out.stderr[-2000:]}")
+    return wall, cpu, json.loads(out.stdout)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("case", nargs="?", default=DEFAULT_CASE)
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args(argv)
+    case = os.path.abspath(args.case)
+    with open(os.path.join(case, "expected.json")) as fh:
+        expected = json.load(fh)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.path.join(HERE, "..") + os.pathsep + env.get("PYTHONPATH", "")
+    pred, gt = os.path.join(case, "pred.pkl"), os.path.join(case, "gt.pkl")
+    print(f"case: {case}")
+    print(f"{'protocol':<9}{'wall s':>9}{'cpu s':>9}{'kit s':>8}{'x wall':>8}{'x cpu':>8}{'max |diff|':>12}")
+    for proto in ("v1.1", "v1.0", "both"):
+        cmd = [sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", proto, "--json"]
+        runs = [timed(cmd, env) for _ in range(args.repeat)]
+        wall = min(r[0] for r in runs)
+        cpu = min(r[1] for r in runs)
+        payload = runs[0][2]
+        results = payload if proto == "both" else {proto: payload}
+        diff = max(abs(results[p][k] - expected[p][k]) for p in results for k in METRICS if k in expected[p])
+        kit = sum(KIT_WHOLE_PROCESS_S[p] for p in results)
+        print(f"{proto:<9}{wall:>9.2f}{cpu:>9.2f}{kit:>8.1f}{kit / wall:>8.1f}{kit / cpu:>8.1f}{diff:>12.2e}")
+    seconds = expected.get("devkit_seconds", {})
+    if seconds:
+        print("kit in-process (evaluate() on loaded dicts): "
+              + ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
