@@ -20,8 +20,8 @@ from .kitsort import TieOrder
 from .matching import greedy_match, greedy_match_thresholds
 from .topology import VertexAPs, frame_blocks, score_blocks
 
-__all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "combine_top", "te_matches",
-           "class_matches", "TopInputs", "top_evidence"]
+__all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "kit_orders", "class_orders",
+           "combine_top", "te_matches", "class_matches", "TopInputs", "top_evidence"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -147,13 +147,16 @@ def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) 
     return out
 
 
-def te_matches(gt, pred, config: EvalConfig) -> Dict[str, Any]:
+def te_matches(gt, pred, config: EvalConfig, orders: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> Dict[str, Any]:
     """Traffic-element matching of one frame (shared by every task).
 
     Parameters
     ----------
     gt, pred : frames with ``te_boxes``, ``te_box_rank``, ``te_attr`` (and ``te_conf``)
     config : EvalConfig
+    orders : (numpy.ndarray, numpy.ndarray), optional
+        The kit order of the confidences and the attribute-filtered visiting
+        order (:func:`kit_orders`, :func:`class_orders`), when already known.
 
     Returns
     -------
@@ -164,14 +167,15 @@ def te_matches(gt, pred, config: EvalConfig) -> Dict[str, Any]:
     """
     tie = config.tie_order
     te_dist = geometry.te_distance_matrix(gt.te_boxes, gt.te_box_rank, pred.te_boxes, pred.te_box_rank)
-    te_order = kit_order(pred.te_conf, tie)
+    te_order = kit_order(pred.te_conf, tie) if orders is None else orders[0]
     thr = config.te_iou_distance_threshold
     te_tp, te_match = greedy_match(te_dist, te_order, thr)
+    attr_order = None if orders is None else orders[1]
     return {
         "te_order": te_order,
         "te_tp": te_tp,
         "te_match": te_match,
-        "te_tp_attr": class_matches(te_dist, gt.te_attr, pred.te_attr, pred.te_conf, (thr,), tie)[0],
+        "te_tp_attr": class_matches(te_dist, gt.te_attr, pred.te_attr, pred.te_conf, (thr,), tie, attr_order)[0],
         "te_overflow": int(geometry.float16_area_overflow(pred.te_boxes, pred.te_box_rank).sum()),
     }
 
@@ -234,7 +238,8 @@ def top_evidence(items: Sequence[TopInputs], config: EvalConfig, protocols: Sequ
     return [{proto: (t["ll"], t["lt"]) for proto, t in top.items()} for top in tops]
 
 
-def class_matches(dist, gt_cls, pred_cls, conf, thresholds: Sequence[float], tie) -> np.ndarray:
+def class_matches(dist, gt_cls, pred_cls, conf, thresholds: Sequence[float], tie,
+                  order: Optional[np.ndarray] = None) -> np.ndarray:
     """Matches when GT and predictions are filtered by class alike, at several thresholds.
 
     Classes never compete for a GT item, so one greedy pass a threshold
@@ -250,6 +255,8 @@ def class_matches(dist, gt_cls, pred_cls, conf, thresholds: Sequence[float], tie
     conf : numpy.ndarray, shape (P,)
     thresholds : sequence of float
     tie : TieOrder
+    order : numpy.ndarray of int, shape (P,), optional
+        The visiting order, when already known (see :func:`class_orders`).
 
     Returns
     -------
@@ -259,16 +266,46 @@ def class_matches(dist, gt_cls, pred_cls, conf, thresholds: Sequence[float], tie
     if P == 0 or len(gt_cls) == 0:
         return np.zeros((len(thresholds), P), dtype=bool)
     masked = np.where(gt_cls[:, None] == pred_cls[None, :], dist, np.inf)
-    by_cls = np.argsort(pred_cls, kind="stable")
-    bounds = np.flatnonzero(np.diff(pred_cls[by_cls])) + 1
-    offsets = np.concatenate(([0], bounds, [P]))
-    if tie is TieOrder.KIT and np.diff(offsets).max() > 16:
-        local = kitsort.segmented_argsort(-conf[by_cls], offsets)
-    else:
-        keys = -conf[by_cls]
-        local = np.lexsort((keys, np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))))
-    tp, _ = greedy_match_thresholds(masked, by_cls[local], thresholds)
+    if order is None:
+        order = class_orders([conf], [pred_cls], tie)[0]
+    tp, _ = greedy_match_thresholds(masked, order, thresholds)
     return tp
+
+
+def _segment_orders(values: Sequence[np.ndarray], groups: Sequence[np.ndarray], tie) -> List[np.ndarray]:
+    """For each array, ``argsort(values)`` within each run of equal ``groups`` (runs in array order)."""
+    sizes = [len(v) for v in values]
+    base = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
+    if base[-1] == 0:
+        return [np.zeros(0, np.int64) for _ in values]
+    keys = np.concatenate([np.asarray(v, dtype=np.float64) for v in values])
+    # Segment ids: the frame, then the group within it.
+    seg = np.concatenate([np.full(n, f, np.int64) for f, n in enumerate(sizes)])
+    grp = np.concatenate([np.asarray(g, dtype=np.int64) for g in groups])
+    starts = np.flatnonzero(np.concatenate(([True], (seg[1:] != seg[:-1]) | (grp[1:] != grp[:-1]))))
+    if tie is TieOrder.KIT:
+        perm = kitsort.segmented_argsort(keys, np.append(starts, len(keys)))
+    else:
+        seg_id = np.cumsum(np.isin(np.arange(len(keys)), starts)) - 1
+        perm = np.lexsort((keys, seg_id))
+    return [perm[base[f] : base[f + 1]] - base[f] for f in range(len(values))]
+
+
+def kit_orders(confs: Sequence[np.ndarray], tie) -> List[np.ndarray]:
+    """:func:`kit_order` of many arrays at once (one sort call)."""
+    return _segment_orders([-np.asarray(c, dtype=np.float64) for c in confs], [np.zeros(len(c)) for c in confs], tie)
+
+
+def class_orders(confs: Sequence[np.ndarray], classes: Sequence[np.ndarray], tie) -> List[np.ndarray]:
+    """Visiting orders of class-filtered matching, many frames at once.
+
+    For each frame: its predictions grouped by class (ascending), each class
+    in the kit order of its own subset (``argsort(-conf)`` of the subset).
+    """
+    by_cls = [np.argsort(np.asarray(c), kind="stable") for c in classes]
+    local = _segment_orders([-np.asarray(conf, dtype=np.float64)[b] for conf, b in zip(confs, by_cls)],
+                            [np.asarray(c)[b] for c, b in zip(classes, by_cls)], tie)
+    return [b[loc] for b, loc in zip(by_cls, local)]
 
 
 def combine_top(evidence: Sequence[FrameEvidence], protocol: Protocol) -> Tuple[VertexAPs, VertexAPs]:

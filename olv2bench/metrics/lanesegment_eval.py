@@ -26,7 +26,7 @@ from ..frames.frame import Token
 from ..frames.lanesegment import LaneSegmentFrame
 from . import kitsort
 from .aggregate import Aggregate, _mean32, attribute_aps, overflow_warnings, threshold_aps, top_warnings
-from .evidence import TopInputs, class_matches, combine_top, kit_order, te_matches, top_evidence
+from .evidence import TopInputs, class_matches, class_orders, combine_top, kit_orders, te_matches, top_evidence
 from .lanesegment import area_distance_matrices, closed_ground_truth, lane_segment_distance_matrices
 from .matching import greedy_match_thresholds
 from .topology import VertexAPs
@@ -127,10 +127,15 @@ def lanesegment_evidence(
         pairs, protocols, closed["areas"],
         lambda ps, rule: area_distance_matrices(ps, rule, max(AREA_THRESHOLDS_M), config.sentinel_distance_m),
     )
+    # Every visiting order of the batch in one sort call a kind.
+    lane_orders = kit_orders([_conf(p.lane_conf) for _, p in pairs], tie)
+    te_orders = kit_orders([_conf(p.te_conf) for _, p in pairs], tie)
+    attr_orders = class_orders([_conf(p.te_conf) for _, p in pairs], [p.te_attr for _, p in pairs], tie)
+    area_orders = class_orders([_conf(p.area_conf) for _, p in pairs], [p.area_category for _, p in pairs], tie)
     frames = []
     for f, (g, p) in enumerate(pairs):
-        te = te_matches(g, p, config)
-        lane_order = kit_order(_conf(p.lane_conf), tie)
+        te = te_matches(g, p, config, (te_orders[f], attr_orders[f]))
+        lane_order = lane_orders[f]
         lane: Dict[Protocol, Tuple[np.ndarray, np.ndarray]] = {}
         area: Dict[Protocol, np.ndarray] = {}
         for proto in protocols:
@@ -139,7 +144,8 @@ def lanesegment_evidence(
                 lane_d[proto][f], lane_order, config.lane_thresholds_m)
             shared = next((q for q in area if area_d[q][f] is area_d[proto][f]), None)
             area[proto] = area[shared] if shared is not None else class_matches(
-                area_d[proto][f], g.area_category, p.area_category, _conf(p.area_conf), AREA_THRESHOLDS_M, tie)
+                area_d[proto][f], g.area_category, p.area_category, _conf(p.area_conf), AREA_THRESHOLDS_M, tie,
+                area_orders[f])
         frames.append((te, lane_order, lane, area))
 
     tops: List[Dict[Protocol, Tuple]] = [dict() for _ in pairs]
