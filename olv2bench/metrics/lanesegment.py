@@ -29,7 +29,8 @@ import numpy as np
 
 from .geometry import _chamfer, _pair_distances, discrete_frechet, ego_relaxation
 
-__all__ = ["lane_segment_distance_matrices", "area_distance_matrices"]
+__all__ = ["lane_segment_distance_matrices", "area_distance_matrices", "area_distance_matrices_rules",
+           "closed_ground_truth"]
 
 #: Lower bounds are compared with this relative margin, so float rounding of a
 #: bound can never prune a pair that the kit would keep.
@@ -201,7 +202,22 @@ def area_distance_matrices(
     -------
     list of numpy.ndarray of float64, shape (G_f, P_f)
     """
-    outs = [np.full((g.num_areas, p.num_areas), sentinel, dtype=np.float64) for g, p in pairs]  # type: ignore[attr-defined]
+    return area_distance_matrices_rules(pairs, (drop_closing,), limit_m, sentinel)[drop_closing]
+
+
+def area_distance_matrices_rules(
+    pairs: Sequence[Tuple[object, object]], rules: Sequence[bool], limit_m: float = np.inf, sentinel: float = 1024.0
+) -> Dict[bool, List[np.ndarray]]:
+    """:func:`area_distance_matrices` under several closed-ring rules, sharing the point distances.
+
+    Returns
+    -------
+    dict of bool to list of numpy.ndarray
+        Keyed by ``drop_closing``.
+    """
+    rules = tuple(dict.fromkeys(bool(r) for r in rules))
+    outs = {r: [np.full((g.num_areas, p.num_areas), sentinel, dtype=np.float64) for g, p in pairs]  # type: ignore[attr-defined]
+            for r in rules}
     if not pairs:
         return outs
     ga = _Lines([g.area for g, _ in pairs])  # type: ignore[attr-defined]
@@ -231,20 +247,25 @@ def area_distance_matrices(
             g, p = G[sel], P[sel]
             gp, pp = ga.points(g, n), pa.points(p, m)
             # Each point's distance to the other side's box bounds its nearest-point distance.
-            drop = ga.closed[g] & drop_closing
             to_p = _to_box(gp, p_lo[p], p_hi[p])
-            if drop.any() and n > 1:
-                to_p[drop, n - 1] = np.nan  # the dropped closing point takes no part
-            bound = 0.5 * (np.nanmean(to_p, axis=1) + _to_box(pp, g_lo[g], g_hi[g]).mean(axis=1))
-            near = bound < limit
+            to_g = _to_box(pp, g_lo[g], g_hi[g]).mean(axis=1)
+            closed = ga.closed[g] & (n > 1)
+            near = np.zeros(len(sel), dtype=bool)
+            for rule in rules:
+                mean_p = to_p.mean(axis=1)
+                if rule and closed.any():  # the dropped closing point takes no part
+                    mean_p[closed] = to_p[closed, : n - 1].mean(axis=1)
+                near |= 0.5 * (mean_p + to_g) < limit
             if not near.any():
                 continue
-            sel, g, p, gp, pp, drop = sel[near], g[near], p[near], gp[near], pp[near], drop[near]
-            vals = _chamfer(_pair_distances(gp, pp), drop)
+            sel, g, p, gp, pp = sel[near], g[near], p[near], gp[near], pp[near]
+            c = _pair_distances(gp, pp)
             fs = cf[sel]
-            for f in np.unique(fs).tolist():
-                mine = fs == f
-                outs[f][g[mine] - ga.base[f], p[mine] - pa.base[f]] = vals[mine]
+            frames = [(f, fs == f) for f in np.unique(fs).tolist()]
+            for rule in rules:
+                vals = _chamfer(c, ga.closed[g] & rule)
+                for f, mine in frames:
+                    outs[rule][f][g[mine] - ga.base[f], p[mine] - pa.base[f]] = vals[mine]
     return outs
 
 

@@ -27,7 +27,7 @@ from ..frames.lanesegment import LaneSegmentFrame
 from . import kitsort
 from .aggregate import Aggregate, _mean32, attribute_aps, overflow_warnings, threshold_aps, top_warnings
 from .evidence import TopInputs, class_matches, class_orders, combine_top, kit_orders, te_matches, top_evidence
-from .lanesegment import area_distance_matrices, closed_ground_truth, lane_segment_distance_matrices
+from .lanesegment import area_distance_matrices_rules, closed_ground_truth, lane_segment_distance_matrices
 from .matching import greedy_match_thresholds
 from .topology import VertexAPs
 
@@ -123,10 +123,9 @@ def lanesegment_evidence(
         pairs, protocols, closed["lanes"],
         lambda ps, rule: lane_segment_distance_matrices(ps, rule, config.chamfer_prefilter_m, config.sentinel_distance_m),
     )
-    area_d = _per_rule(
-        pairs, protocols, closed["areas"],
-        lambda ps, rule: area_distance_matrices(ps, rule, max(AREA_THRESHOLDS_M), config.sentinel_distance_m),
-    )
+    rules = [drops_closing_point(q) for q in protocols] if closed["areas"] else [True]
+    by_rule = area_distance_matrices_rules(pairs, rules, max(AREA_THRESHOLDS_M), config.sentinel_distance_m)
+    area_d = {q: by_rule[drops_closing_point(q) if closed["areas"] else True] for q in protocols}
     # Every visiting order of the batch in one sort call a kind.
     lane_orders = kit_orders([_conf(p.lane_conf) for _, p in pairs], tie)
     te_orders = kit_orders([_conf(p.te_conf) for _, p in pairs], tie)
