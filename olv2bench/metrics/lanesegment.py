@@ -71,13 +71,19 @@ def _chamfer_of(gt: _Lines, pred: _Lines, gi: np.ndarray, pi: np.ndarray, n: int
 
 
 def _groups(keys: np.ndarray) -> List[np.ndarray]:
-    """Indices grouped by equal rows of ``keys`` (K, k)."""
+    """Indices grouped by equal rows of ``keys`` (K, k) of non-negative integers."""
     if len(keys) == 0:
         return []
-    _, inverse = np.unique(keys, axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    order = np.argsort(inverse, kind="stable")
-    bounds = np.flatnonzero(np.diff(inverse[order])) + 1
+    keys = np.asarray(keys, dtype=np.int64)
+    radix = [int(col.max()) + 1 for col in keys.T]
+    if float(np.prod(np.asarray(radix, dtype=np.float64))) < 2.0**62:
+        code = np.zeros(len(keys), dtype=np.int64)
+        for col, base in zip(keys.T, radix):  # one integer a row
+            code = code * base + col
+    else:
+        code = np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
+    order = np.argsort(code, kind="stable")
+    bounds = np.flatnonzero(np.diff(code[order])) + 1
     return np.split(order, bounds)
 
 
