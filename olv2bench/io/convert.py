@@ -60,6 +60,9 @@ def convert(
         raise InputError("is a folder; name the output file (.parquet or .pkl)", source=out)
     data = load_any(src, split=split, point_interval=point_interval)
     kind = "predictions" if isinstance(data, Predictions) else "ground_truth"
+    if data.task != "centerline":
+        raise InputError(f"converting {data.task} files is not supported yet (score them directly)",
+                         source=os.fspath(src))
     if low.endswith((".parquet", ".pq")):
         from .parquet_io import write_ground_truth, write_predictions
 
