@@ -286,3 +286,87 @@ def test_distances_match_plain_reference(gts, preds, drop):
                 assert got[i, j] >= 3.0 - 1e-9
     area = area_distance_matrices([(g, p)], drop)[0]
     assert abs(area[0, 0] - _ref_chamfer(areas_g[0]["points"], areas_p[0]["points"], drop)) <= 1e-12
+
+
+def _geos_resample(curve, n):
+    """Plain Python resampling as GEOS's LineString.interpolate walks a line."""
+    p = [[float(v) for v in q] for q in curve]
+    seg = [((p[i + 1][0] - p[i][0]) ** 2 + (p[i + 1][1] - p[i][1]) ** 2) ** 0.5 for i in range(len(p) - 1)]
+    total = 0.0
+    for s in seg:
+        total += s
+    out = []
+    for x in np.linspace(0, total, n).tolist():
+        if x <= 0.0:
+            out.append(p[0])
+            continue
+        acc = 0.0
+        for i, s in enumerate(seg):
+            if acc + s > x:
+                f = (x - acc) / s
+                out.append(p[i] if f <= 0 else p[i + 1] if f >= 1 else [(b - a) * f + a for a, b in zip(p[i], p[i + 1])])
+                break
+            acc += s
+        else:
+            out.append(p[-1])
+    return np.asarray(out, dtype=np.float32)
+
+
+@settings(max_examples=examples(30), deadline=None)
+@given(st.lists(st.tuples(st.integers(2, 40), st.sampled_from([0.01, 1.0, 20.0]), st.booleans(), st.booleans()),
+                min_size=1, max_size=6), st.sampled_from([2, 3, 10, 20]), st.integers(0, 2**31))
+def test_resampling_walks_lines_as_geos(specs, n, seed):
+    from olv2bench.io.lanesegment_tree import resample_lines
+
+    rng = np.random.default_rng(seed)
+    lines = []
+    for m, scale, closed, repeat in specs:
+        c = np.cumsum(rng.normal(0, scale, (m, 3)), axis=0)
+        if repeat and m > 2:
+            c[1] = c[0]
+        if closed:
+            c[-1] = c[0]
+        lines.append(c)
+    got = resample_lines(lines, n)
+    for c, g in zip(lines, got):
+        assert g.dtype == np.float32 and g.shape == (n, 3)
+        assert np.array_equal(g, _geos_resample(c, n))
+        if np.array_equal(c[-1], c[0]):
+            assert np.array_equal(g[-1], g[0])  # a closed ring keeps its closing point
+
+
+def test_resampling_matches_shapely_when_installed():
+    shapely = pytest.importorskip("shapely.geometry")
+    from olv2bench.io.lanesegment_tree import resample_lines
+
+    rng = np.random.default_rng(3)
+    lines = [np.cumsum(rng.normal(0, 2.0, (int(m), 3)), axis=0) for m in rng.integers(2, 60, 40)]
+    for c, g in zip(lines, resample_lines(lines, 20)):
+        ls = shapely.LineString(c)
+        want = np.array([ls.interpolate(d).coords[0] for d in np.linspace(0, ls.length, 20)], dtype=np.float32)
+        assert np.array_equal(g, want)
+
+
+def test_json_tree_round_trip(tmp_path):
+    from olv2bench.io.lanesegment_tree import write_lanesegment_tree
+
+    pred, gt = _paths("public-ls-edge")
+    g = olv2bench.load_ground_truth(gt)
+    write_lanesegment_tree(g, tmp_path)
+    back = olv2bench.open_ground_truth(tmp_path, task="lanesegment")
+    assert back.task == "lanesegment" and set(back.frames) == set(g.frames)
+    for token, fr in g.frames.items():
+        b = back.frames[token]
+        assert np.array_equal(b.topology_lsls, fr.topology_lsls) and np.array_equal(b.topology_lste, fr.topology_lste)
+        for side in ("centerline", "left", "right", "area"):
+            pa, pb = getattr(fr, side), getattr(b, side)
+            assert np.array_equal(pb.lengths, np.where(pa.lengths > 0, 20 if side == "area" else 10, 0))
+            if side != "area":  # evenly spaced GT lines resample to themselves, up to rounding
+                same = pa.lengths == pb.lengths
+                for i in np.flatnonzero(same):
+                    assert np.allclose(pa.line(i), pb.line(i), atol=1e-4)
+    # Found without --task too (the folder holds only lane-segment files), and scored.
+    res = _quiet(olv2bench.evaluate, str(tmp_path), pred, allow_missing_frames=False)
+    assert res.task == "lanesegment"
+    with pytest.raises(InputError, match="point-interval"):
+        olv2bench.open_ground_truth(tmp_path, point_interval=5)

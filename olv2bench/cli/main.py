@@ -134,8 +134,13 @@ def _score(args: argparse.Namespace) -> int:
 
     if args.jobs < 1:
         raise InputError(f"--jobs must be a positive integer, got {args.jobs}")
-    gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval)
-    pred = open_predictions(args.pred)
+    if args.task is None and os.path.isdir(args.gt):
+        # A JSON tree holds both tasks' files: read the predictions' task.
+        pred = open_predictions(args.pred)
+        gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval, task=pred.task)
+    else:
+        gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval, task=args.task)
+        pred = open_predictions(args.pred)
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
     results = evaluate_protocols(
         gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs,

@@ -41,8 +41,11 @@ def _subdirs(path: str) -> List[str]:
         raise InputError(f"cannot be listed ({exc.strerror})", source=path) from None
 
 
-def find_frame_files(root: str, split: Optional[str] = None) -> List[Tuple[Token, str]]:
-    """Every frame file below ``root``, as ``(token, path)`` in evaluation order."""
+def find_frame_files(root: str, split: Optional[str] = None, lanesegment: bool = False) -> List[Tuple[Token, str]]:
+    """Every frame file below ``root``, as ``(token, path)`` in evaluation order.
+
+    With ``lanesegment``, the lane-segment files ``info/<timestamp>-ls.json`` instead.
+    """
     root = os.path.normpath(root)
     if _is_segment(root):
         segments = [(os.path.basename(os.path.dirname(root)) or "val", os.path.basename(root), root)]
@@ -70,14 +73,15 @@ def find_frame_files(root: str, split: Optional[str] = None) -> List[Tuple[Token
     for split_name, seg, seg_path in segments:
         info = os.path.join(seg_path, "info")
         stamps = []
+        suffix = "-ls.json" if lanesegment else ".json"
         for name in os.listdir(info):
-            if not name.endswith(".json") or name.endswith("-ls.json"):
+            if not name.endswith(suffix) or (not lanesegment and name.endswith("-ls.json")):
                 continue
-            stamps.append(name[: -len(".json")])
+            stamps.append(name[: -len(suffix)])
         for ts in sorted(stamps, key=lambda t: (len(t), t)):
-            files.append(((split_name, seg, ts), os.path.join(info, ts + ".json")))
+            files.append(((split_name, seg, ts), os.path.join(info, ts + suffix)))
     if not files:
-        raise InputError("no frame files (info/<timestamp>.json) found", source=root)
+        raise InputError(f"no frame files (info/<timestamp>{'-ls' if lanesegment else ''}.json) found", source=root)
     return files
 
 

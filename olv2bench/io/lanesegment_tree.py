@@ -1,0 +1,210 @@
+"""Lane-segment ground truth from the dataset's JSON tree (``info/<timestamp>-ls.json``).
+
+The official lane-segment preprocessing resamples every line to a fixed
+number of points evenly spaced along its length in the ground plane (x, y),
+z interpolated, as shapely's ``LineString.interpolate`` (GEOS) does, and
+stores them as float32: 10 points a centerline and laneline, 20 an area by
+default. :func:`resample_lines` reproduces that to the last bit: the
+distances are ``numpy.linspace(0, length, n)`` with the length summed segment
+by segment, each distance falls in the first segment whose cumulative end
+lies beyond it, and the point is ``(p1 - p0) * fraction + p0`` per coordinate.
+A closed ring keeps its repeated closing point (the last distance is the
+whole length, which resolves to the last point). Traffic-element corners
+become float32 and topology int8, as in the official collection.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from ..frames.dataset import GroundTruth
+from ..frames.frame import Token
+from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame
+from .json_tree import find_frame_files
+
+__all__ = ["DEFAULT_N_POINTS", "resample_lines", "load_lanesegment_tree", "write_lanesegment_tree"]
+
+#: Points a line keeps in the official lane-segment collection.
+DEFAULT_N_POINTS: Mapping[str, int] = {"centerline": 10, "left_laneline": 10, "right_laneline": 10, "area": 20}
+
+
+def resample_lines(lines: Sequence[np.ndarray], n: int) -> List[np.ndarray]:
+    """Resample polylines to ``n`` points evenly spaced along their ground-plane length.
+
+    Parameters
+    ----------
+    lines : sequence of numpy.ndarray of float64, shape (m_i, 3), m_i >= 2
+    n : int
+        Points a resampled line has (n >= 2).
+
+    Returns
+    -------
+    list of numpy.ndarray of float32, shape (n, 3)
+    """
+    if not lines:
+        return []
+    lengths = np.array([len(p) for p in lines])
+    S = int(lengths.max()) - 1  # segments of the longest line
+    L = len(lines)
+    pts = np.zeros((L, S + 1, 3))
+    for i, p in enumerate(lines):
+        pts[i, : len(p)] = p
+    d = pts[:, 1:, :2] - pts[:, :-1, :2]
+    seg = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])  # (L, S)
+    valid = np.arange(S)[None, :] < (lengths - 1)[:, None]
+    seg[~valid] = 0.0
+    end = np.cumsum(seg, axis=1)  # cumulative length at each segment's end, summed in order
+    total = end[np.arange(L), lengths - 2]
+    # numpy.linspace(0, total, n) of each line: k * (total / (n - 1)), the last one exactly the total.
+    x = np.arange(n)[None, :] * (total / (n - 1))[:, None]
+    x[:, -1] = total
+    # The first segment whose end lies beyond x (S where none: the end point).
+    beyond = np.where(valid, end, np.inf)
+    idx = (beyond[:, None, :] <= x[:, :, None]).sum(axis=2)  # (L, n)
+    at_end = idx >= (lengths - 1)[:, None]
+    i = np.minimum(idx, S - 1)
+    rows = np.arange(L)[:, None]
+    start = np.where(i == 0, 0.0, end[rows, np.maximum(i - 1, 0)])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = (x - start) / seg[rows, i]
+    p0, p1 = pts[rows, i], pts[rows, i + 1]
+    out = (p1 - p0) * frac[..., None] + p0
+    out = np.where((frac <= 0.0)[..., None], p0, out)
+    out = np.where((frac >= 1.0)[..., None], p1, out)
+    out = np.where(at_end[..., None], pts[np.arange(L), lengths - 1][:, None, :], out)
+    out = np.where((x <= 0.0)[..., None], pts[:, :1], out)
+    return [o.astype(np.float32) for o in out]
+
+
+def _points(value, field: str, path: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"malformed points ({exc})", source=path, field=field) from None
+    if arr.ndim != 2 or arr.shape[1] != 3 or len(arr) < 2:
+        raise InputError(f"expected a list of at least 2 [x, y, z] points, got shape {arr.shape}", source=path, field=field)
+    return arr
+
+
+def _convert(annotation: dict, n_points: Mapping[str, int], path: str) -> dict:
+    """The official lane-segment collection's conversions, without touching the parsed JSON."""
+    if not isinstance(annotation, dict):
+        raise InputError("'annotation' is not an object", source=path)
+    out = dict(annotation)
+    try:
+        segments = annotation.get("lane_segment", [])
+        areas = annotation.get("area", [])
+        resampled = {}
+        for key in ("centerline", "left_laneline", "right_laneline"):
+            raw = [_points(s[key], f"lane_segment[{i}].{key}", path) for i, s in enumerate(segments)]
+            resampled[key] = resample_lines(raw, n_points[key])
+        out["lane_segment"] = [
+            dict(s, **{key: resampled[key][i] for key in resampled}) for i, s in enumerate(segments)
+        ]
+        area_pts = resample_lines([_points(a["points"], f"area[{i}].points", path) for i, a in enumerate(areas)],
+                                  n_points["area"])
+        out["area"] = [dict(a, points=p) for a, p in zip(areas, area_pts)]
+        out["traffic_element"] = [
+            dict(te, points=np.array(te["points"], dtype=np.float32)) for te in annotation.get("traffic_element", [])
+        ]
+        out["topology_lsls"] = np.array(annotation.get("topology_lsls", []), dtype=np.int8)
+        out["topology_lste"] = np.array(annotation.get("topology_lste", []), dtype=np.int8)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"malformed annotation ({type(exc).__name__}: {exc})", source=path) from None
+    return out
+
+
+def load_lanesegment_tree(path, split: Optional[str] = None, n_points: Optional[Mapping[str, int]] = None) -> GroundTruth:
+    """Read lane-segment ground truth from the dataset's JSON tree.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The dataset root, a split folder or a segment folder.
+    split : str, optional
+        Which split to read when ``path`` is a root holding several.
+    n_points : dict, optional
+        Points per resampled line, by kind (default :data:`DEFAULT_N_POINTS`).
+    """
+    source = os.fspath(path)
+    if not os.path.isdir(source):
+        raise InputError("no such folder", source=source)
+    counts = dict(DEFAULT_N_POINTS)
+    counts.update(n_points or {})
+    if any(int(v) < 2 for v in counts.values()):
+        raise InputError(f"every line needs at least 2 points, got {counts}")
+    frames: Dict[Token, LaneSegmentFrame] = {}
+    for token, file in find_frame_files(source, split, lanesegment=True):
+        try:
+            with open(file, "rb") as fh:
+                data = json.load(fh)
+        except ValueError as exc:
+            raise InputError(f"not valid JSON ({exc})", source=file) from None
+        except OSError as exc:
+            raise InputError(f"cannot be read ({exc.strerror})", source=file) from None
+        if not isinstance(data, dict) or "annotation" not in data:
+            raise InputError("this frame has no 'annotation'", source=file, token=token)
+        try:
+            frames[token] = ls_gt_frame(token, _convert(data["annotation"], counts, file))
+        except InputError as err:
+            raise err.located(source=file, token=token) from None
+    return GroundTruth(frames=frames, source=source, task="lanesegment")  # type: ignore[arg-type]
+
+
+def write_lanesegment_tree(ground_truth: GroundTruth, root) -> int:
+    """Write lane-segment ground truth as ``<split>/<segment>/info/<timestamp>-ls.json`` (for tests and demos).
+
+    The points are written as they are (reading the tree back resamples
+    them). Returns the number of files.
+    """
+    root = os.fspath(root)
+    count = 0
+    for (split, seg, ts), fr in ground_truth.frames.items():
+        if not isinstance(fr, LaneSegmentFrame):
+            raise TypeError("write_lanesegment_tree needs lane-segment frames")
+        folder = os.path.join(root, split, seg, "info")
+        os.makedirs(folder, exist_ok=True)
+        segments = [
+            {"id": _plain(fr.lane_ids[i]) if fr.lane_ids else i,
+             "centerline": fr.centerline.line(i).astype(np.float64).tolist(),
+             "left_laneline": fr.left.line(i).astype(np.float64).tolist(),
+             "right_laneline": fr.right.line(i).astype(np.float64).tolist()}
+            for i in range(fr.num_lanes)
+        ]
+        areas = [
+            {"id": _plain(fr.area_ids[i]) if fr.area_ids else i, "category": int(fr.area_category[i]),
+             "points": fr.area.line(i).astype(np.float64).tolist()}
+            for i in range(fr.num_areas)
+        ]
+        elements = [
+            {"id": _plain(fr.te_ids[j]) if fr.te_ids else j,
+             "category": _plain(fr.te_category[j]) if fr.te_category else None,
+             "attribute": int(fr.te_attr[j]), "points": fr.te_boxes[j].tolist()}
+            for j in range(fr.num_elements)
+        ]
+        frame = {
+            "version": "v2.1",
+            "segment_id": seg,
+            "timestamp": ts,
+            "meta_data": {"source": "olv2bench.write_lanesegment_tree"},
+            "annotation": {
+                "lane_segment": segments,
+                "area": areas,
+                "traffic_element": elements,
+                "topology_lsls": fr.topology_lsls.astype(int).tolist(),
+                "topology_lste": fr.topology_lste.astype(int).tolist(),
+            },
+        }
+        with open(os.path.join(folder, ts + "-ls.json"), "w") as fh:
+            json.dump(frame, fh)
+        count += 1
+    return count
+
+
+def _plain(value):
+    return value.item() if isinstance(value, np.generic) else value
