@@ -370,3 +370,26 @@ def test_json_tree_round_trip(tmp_path):
     assert res.task == "lanesegment"
     with pytest.raises(InputError, match="point-interval"):
         olv2bench.open_ground_truth(tmp_path, point_interval=5)
+
+
+def test_stable_tie_order_moves_the_numbers_the_readme_names():
+    # The case README: sorting stably changes edge f8 by -0.070 (DET_l) and
+    # +0.080 (TOP_ll), and public-ls-ties by +0.0025 (DET_l) and +0.0038 (DET_a).
+    for case, moves in (("public-ls-edge-f8", {"DET_l": -0.070, "TOP_ll": 0.080}),
+                        ("public-ls-ties", {"DET_l": 0.0025, "DET_a": 0.0038})):
+        pred, gt = _paths(case)
+        kit = _expected(case)["v1.1"]
+        stable = _quiet(olv2bench.evaluate, gt, pred, tie_order="stable")
+        assert stable.config.tie_order.value == "stable"
+        for k, d in moves.items():
+            assert abs(stable[k] - kit[k] - d) < 5e-4, (case, k)
+
+
+def test_jobs_give_identical_results():
+    pred, gt = _paths("public-ls-sparse")
+    one = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+    two = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"), jobs=2)
+    for proto in one:
+        assert one[proto].to_dict()["area_ap"] == two[proto].to_dict()["area_ap"]
+        for k in LS_METRICS:
+            assert one[proto][k] == two[proto][k]
