@@ -393,3 +393,18 @@ def test_jobs_give_identical_results():
         assert one[proto].to_dict()["area_ap"] == two[proto].to_dict()["area_ap"]
         for k in LS_METRICS:
             assert one[proto][k] == two[proto][k]
+
+
+def test_check_compares_lane_segment_results(tmp_path):
+    from olv2bench.cli.main import main
+
+    paths = {}
+    for case in ("public-ls-mixed-a", "public-ls-mixed-b"):
+        pred, gt = _paths(case)
+        res = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+        paths[case] = tmp_path / f"{case}.json"
+        paths[case].write_text(json.dumps({p: r.to_dict() for p, r in res.items()}))
+    same = [str(paths["public-ls-mixed-a"]), "--baseline", str(paths["public-ls-mixed-a"])]
+    assert main(["check"] + same) == 0
+    assert main(["check", str(paths["public-ls-mixed-b"]), "--baseline", str(paths["public-ls-mixed-a"]),
+                 "--metrics", "DET_a", "OLUS"]) == 1

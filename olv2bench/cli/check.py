@@ -11,12 +11,13 @@ import json
 import os
 from typing import Dict, List, Mapping, Optional, Sequence
 
-from ..config import Metric
+from ..config import Task, task_metrics
 from ..errors import InputError
 
 __all__ = ["Regression", "load_result", "parse_tolerances", "find_regressions"]
 
-METRICS = tuple(m.value for m in Metric)
+#: Every metric of every task (the centerline task's five first).
+METRICS = tuple(dict.fromkeys(m for t in Task for m in task_metrics(t)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +59,11 @@ def load_result(path) -> Dict[str, Dict[str, float]]:
         if not isinstance(block, dict):
             raise InputError(f"entry {proto!r} is not an object", source=source)
         values = {}
-        for m in METRICS:
+        try:
+            names = task_metrics(block.get("task", Task.CENTERLINE.value))
+        except ValueError:
+            raise InputError(f"unknown task {block.get('task')!r}", source=source, field=f"{proto}.task") from None
+        for m in names:
             v = block.get(m)
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise InputError(f"missing or non-numeric {m!r}", source=source, field=f"{proto}.{m}")
@@ -105,6 +110,8 @@ def find_regressions(
     out = []
     for proto in common:
         for m in metrics:
+            if m not in baseline[proto] or m not in current[proto]:
+                raise InputError(f"{m} is not in both results (they may be of different tasks)")
             b, c = baseline[proto][m], current[proto][m]
             if b - c > tolerances.get(m, 0.0) + 1e-12:
                 out.append(Regression(proto, m, b, c, tolerances.get(m, 0.0)))

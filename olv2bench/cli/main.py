@@ -11,7 +11,7 @@ import warnings
 from typing import Any, Dict, Optional, Sequence
 
 from .._version import __version__
-from ..config import Metric
+from ..config import Task, task_metrics
 from ..errors import InputError
 from .table import format_table
 
@@ -19,6 +19,8 @@ __all__ = ["main"]
 
 EXIT_OK, EXIT_REGRESSION, EXIT_INPUT = 0, 1, 2
 EXIT_INTERNAL = 3
+#: Metric names ``check --metrics`` accepts (every task's).
+CHECK_METRICS = tuple(dict.fromkeys(m for t in Task for m in task_metrics(t)))
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -62,8 +64,8 @@ def _parser() -> argparse.ArgumentParser:
     chk.add_argument("--baseline", required=True, metavar="BASELINE.json", help="the reference result")
     chk.add_argument("--tolerance", action="append", metavar="T|METRIC=T",
                      help="allowed drop, for all metrics or one (repeatable; default 0)")
-    chk.add_argument("--metrics", nargs="+", choices=[m.value for m in Metric], default=None,
-                     help="metrics to check (default: all five)")
+    chk.add_argument("--metrics", nargs="+", choices=list(CHECK_METRICS), default=None,
+                     help="metrics to check (default: all of the task's: five, six for lane segments)")
     chk.add_argument("--github", action="store_true", help="print regressions as GitHub Actions error annotations")
 
     lb = sub.add_parser("leaderboard", help="score every entry of a leaderboard folder and render its tables")
@@ -77,10 +79,10 @@ def _parser() -> argparse.ArgumentParser:
 def _check(args: argparse.Namespace) -> int:
     from .check import find_regressions, load_result, parse_tolerances
 
-    metrics = args.metrics or [m.value for m in Metric]
-    tolerances = parse_tolerances(args.tolerance, metrics)
     current = load_result(args.result)
     baseline = load_result(args.baseline)
+    metrics = args.metrics or list(next(iter(baseline.values())))
+    tolerances = parse_tolerances(args.tolerance, metrics)
     regressions = find_regressions(current, baseline, metrics, tolerances)
     for r in regressions:
         if args.github:
