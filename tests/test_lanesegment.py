@@ -408,3 +408,24 @@ def test_check_compares_lane_segment_results(tmp_path):
     assert main(["check"] + same) == 0
     assert main(["check", str(paths["public-ls-mixed-b"]), "--baseline", str(paths["public-ls-mixed-a"]),
                  "--metrics", "DET_a", "OLUS"]) == 1
+
+
+@pytest.mark.parametrize("case", ["public-ls-float16", "public-ls-sparse", "public-ls-edge"])
+def test_parquet_and_pickle_round_trips_change_no_number(case, tmp_path):
+    from olv2bench.cli.main import main
+
+    pred, gt = _paths(case)
+    pq_pred, pq_gt, pkl_pred = tmp_path / "p.parquet", tmp_path / "g.parquet", tmp_path / "p.pkl"
+    for src, dst in ((pred, pq_pred), (gt, pq_gt), (str(pq_pred), pkl_pred)):
+        assert _quiet(main, ["convert", str(src), str(dst)]) == 0
+    keys = LS_METRICS + ("lane_ap", "area_ap", "attribute_ap", "counts", "ties")
+    want = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+    for g, p in ((str(pq_gt), str(pq_pred)), (gt, str(pkl_pred))):
+        got = _quiet(olv2bench.evaluate_protocols, g, p, ("v1.0", "v1.1"))
+        for proto in want:
+            a, b = want[proto].to_dict(), got[proto].to_dict()
+            assert all(a[k] == b[k] for k in keys), proto
+    back = olv2bench.open_predictions(str(pq_pred))
+    assert back.task == "lanesegment" and back.metadata == olv2bench.load_predictions(pred).metadata
+    with pytest.raises(InputError, match="expected ground truth"):
+        olv2bench.open_ground_truth(str(pq_pred))

@@ -56,6 +56,10 @@ def open_ground_truth(path, split: Optional[str] = None, point_interval: Optiona
         return load_json_tree(source, split=split, point_interval=point_interval)
     low = source.lower()
     if low.endswith(_PARQUET):
+        from .parquet_lanesegment import is_lanesegment_parquet, read_ls_ground_truth
+
+        if os.path.isfile(source) and is_lanesegment_parquet(source):
+            return read_ls_ground_truth(source)
         from .parquet_io import read_ground_truth
 
         return read_ground_truth(source)
@@ -79,6 +83,10 @@ def open_predictions(path) -> Predictions:
     source = os.fspath(path)
     low = source.lower()
     if low.endswith(_PARQUET):
+        from .parquet_lanesegment import is_lanesegment_parquet, read_ls_predictions
+
+        if os.path.isfile(source) and is_lanesegment_parquet(source):
+            return read_ls_predictions(source)
         from .parquet_io import read_predictions
 
         return read_predictions(source)

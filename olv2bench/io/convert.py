@@ -22,6 +22,11 @@ def load_any(path, split: Optional[str] = None, point_interval: Optional[int] = 
     if os.path.isdir(source):
         return open_ground_truth(source, split=split, point_interval=point_interval)
     if low.endswith((".parquet", ".pq")):
+        from .parquet_lanesegment import is_lanesegment_parquet, ls_parquet_kind, read_ls_ground_truth, read_ls_predictions
+
+        if os.path.isfile(source) and is_lanesegment_parquet(source):
+            is_pred = ls_parquet_kind(source) == "predictions"
+            return read_ls_predictions(source) if is_pred else read_ls_ground_truth(source)
         from .parquet_io import parquet_kind, read_ground_truth, read_predictions
 
         return read_predictions(source) if parquet_kind(source) == "predictions" else read_ground_truth(source)
@@ -60,9 +65,8 @@ def convert(
         raise InputError("is a folder; name the output file (.parquet or .pkl)", source=out)
     data = load_any(src, split=split, point_interval=point_interval)
     kind = "predictions" if isinstance(data, Predictions) else "ground_truth"
-    if data.task != "centerline":
-        raise InputError(f"converting {data.task} files is not supported yet (score them directly)",
-                         source=os.fspath(src))
+    if data.task == "lanesegment":
+        return kind, _convert_lanesegment(data, out, low, keep_all_edges, progress)
     if low.endswith((".parquet", ".pq")):
         from .parquet_io import write_ground_truth, write_predictions
 
@@ -77,3 +81,27 @@ def convert(
     else:
         raise InputError("unknown output format: name a .parquet or .pkl file", source=out)
     return kind, n
+
+
+def _convert_lanesegment(data, out: str, low: str, keep_all_edges: bool, progress: Progress) -> int:
+    """Write lane-segment frames as Parquet or as the official pickle."""
+    from .parquet_lanesegment import ls_frame_to_official, write_ls_ground_truth, write_ls_predictions
+    from .pickle_io import _atomic_pickle
+
+    pred = isinstance(data, Predictions)
+    if low.endswith((".parquet", ".pq")):
+        n = write_ls_predictions(data, out, keep_all_edges=keep_all_edges) if pred else write_ls_ground_truth(data, out)
+    elif low.endswith((".pkl", ".pickle")):
+        if pred:
+            payload = dict(data.metadata)
+            payload["results"] = {t: {"predictions": ls_frame_to_official(f, True)} for t, f in data.frames.items()}
+        else:
+            payload = {t: {"segment_id": t[1], "timestamp": t[2], "annotation": ls_frame_to_official(f, False)}
+                       for t, f in data.frames.items()}
+        _atomic_pickle(payload, out)
+        n = len(data.frames)
+    else:
+        raise InputError("unknown output format: name a .parquet or .pkl file", source=out)
+    if progress:
+        progress(n, n)
+    return n

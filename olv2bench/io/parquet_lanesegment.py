@@ -1,0 +1,405 @@
+"""olv2bench's Parquet format for lane-segment predictions and ground truth.
+
+The lane-segment sibling of :mod:`olv2bench.io.parquet_io` (format name
+``olv2bench-lanesegment-frames``): one row a frame; lane segments, areas,
+traffic elements and topology edges are list columns. Each line's points are
+stored flat (``x0, y0, z0, x1, ...``) in the narrowest float type that holds
+every value of the column exactly, with the line's given precision beside it
+(``*_bits``), so reading gives back the arrays the metrics read, bit for bit.
+Topology is stored as edges; for predictions only edges with confidence above
+0.5 by default (no other entry can change TOP_ll or TOP_lt).
+
+Columns (``[]`` a list a frame, ``[[]]`` a list of lists):
+
+* ``split``, ``segment_id``, ``timestamp``: str
+* ``ls_id`` [], ``ls_centerline`` / ``ls_left_laneline`` / ``ls_right_laneline`` [[]],
+  ``ls_centerline_bits`` / ``ls_left_laneline_bits`` / ``ls_right_laneline_bits`` [] (16, 32, 64),
+  ``ls_confidence`` [] (predictions)
+* ``area_id`` [], ``area_category`` [], ``area_points`` [[]], ``area_points_bits`` [],
+  ``area_confidence`` [] (predictions)
+* ``te_id`` [], ``te_category`` [], ``te_attribute`` [], ``te_box`` [[4]], ``te_box_bits`` [],
+  ``te_confidence`` [] (predictions)
+* ``lsls_from``, ``lsls_to``, ``lste_lane``, ``lste_element`` [] (int32), and
+  ``lsls_confidence``, ``lste_confidence`` [] (predictions)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+from ..errors import InputError
+from ..frames.dataset import GroundTruth, Predictions
+from ..frames.frame import RANK_DTYPE, as_token, narrowest_rank
+from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame, ls_pred_frame
+from ..result import to_jsonable
+from .parquet_io import _META_EDGES, _META_FORMAT, _META_KIND, _META_SUBMISSION, _META_VERSION, _pa, _short
+
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "is_lanesegment_parquet", "ls_parquet_kind", "write_ls_predictions",
+           "write_ls_ground_truth", "read_ls_predictions", "read_ls_ground_truth"]
+
+FORMAT_NAME = "olv2bench-lanesegment-frames"
+FORMAT_VERSION = "1"
+_BITS = {0: 16, 1: 32, 2: 64}
+_RANK_OF_BITS = {16: 0, 32: 1, 64: 2}
+_EDGE_THRESHOLD = 0.5
+_LINES = (("centerline", "centerline"), ("left_laneline", "left"), ("right_laneline", "right"))
+
+
+def is_lanesegment_parquet(path) -> bool:
+    """Whether ``path`` is a Parquet file of this format (by its metadata)."""
+    _, pq = _pa()
+    try:
+        meta = pq.read_schema(os.fspath(path)).metadata or {}
+    except Exception:  # not readable: the caller's reader reports it
+        return False
+    return meta.get(_META_FORMAT) == FORMAT_NAME.encode()
+
+
+def ls_parquet_kind(path) -> str:
+    """``"predictions"`` or ``"ground_truth"``, from a lane-segment Parquet file's metadata."""
+    _, pq = _pa()
+    try:
+        meta = pq.read_schema(os.fspath(path)).metadata or {}
+    except Exception as exc:
+        raise InputError(f"not a readable Parquet file ({_short(exc)})", source=os.fspath(path)) from None
+    return meta.get(_META_KIND, b"").decode()
+
+
+def _flat(points: np.ndarray) -> np.ndarray:
+    return np.asarray(points, dtype=np.float64).reshape(-1)
+
+
+def _columns(frames: List[LaneSegmentFrame], pred: bool, keep_all_edges: bool) -> Dict[str, list]:
+    cols: Dict[str, list] = {k: [] for k in ("split", "segment_id", "timestamp")}
+
+    def put(name: str, value: Any) -> None:
+        cols.setdefault(name, []).append(value)
+
+    for fr in frames:
+        split, seg, ts = fr.token
+        put("split", split)
+        put("segment_id", seg)
+        put("timestamp", ts)
+        put("ls_id", list(fr.lane_ids) if fr.lane_ids else list(range(fr.num_lanes)))
+        for key, side in _LINES:
+            poly = getattr(fr, side)
+            put(f"ls_{key}", [_flat(poly.line(i)) for i in range(poly.count)])
+            put(f"ls_{key}_bits", [_BITS[int(r)] for r in poly.rank])
+        put("area_id", list(fr.area_ids) if fr.area_ids else list(range(fr.num_areas)))
+        put("area_category", [int(c) for c in fr.area_category])
+        put("area_points", [_flat(fr.area.line(i)) for i in range(fr.num_areas)])
+        put("area_points_bits", [_BITS[int(r)] for r in fr.area.rank])
+        put("te_id", list(fr.te_ids) if fr.te_ids else list(range(fr.num_elements)))
+        put("te_category", [None if c is None else int(c) for c in fr.te_category] if fr.te_category
+            else [None] * fr.num_elements)
+        put("te_attribute", [int(a) for a in fr.te_attr])
+        put("te_box", [fr.te_boxes[j].reshape(-1) for j in range(fr.num_elements)])
+        put("te_box_bits", [_BITS[int(r)] for r in fr.te_box_rank])
+        for name, mat, a, b in (("lsls", fr.topology_lsls, "from", "to"), ("lste", fr.topology_lste, "lane", "element")):
+            m = np.asarray(mat, dtype=np.float64)
+            sel = (m != 0) if (not pred or keep_all_edges) else (m > _EDGE_THRESHOLD)
+            i, j = np.nonzero(sel)
+            put(f"{name}_{a}", i.astype(np.int32))
+            put(f"{name}_{b}", j.astype(np.int32))
+            if pred:
+                put(f"{name}_confidence", m[i, j])
+        if pred:
+            put("ls_confidence", np.asarray(fr.lane_conf, dtype=np.float64))
+            put("area_confidence", np.asarray(fr.area_conf, dtype=np.float64))
+            put("te_confidence", np.asarray(fr.te_conf, dtype=np.float64))
+    return cols
+
+
+_FLOATS = ("ls_centerline", "ls_left_laneline", "ls_right_laneline", "area_points", "te_box",
+           "ls_confidence", "area_confidence", "te_confidence", "lsls_confidence", "lste_confidence")
+_NESTED = ("ls_centerline", "ls_left_laneline", "ls_right_laneline", "area_points", "te_box")
+
+
+def _ids_type(pa, rows: List[list]):
+    ids = [i for row in rows for i in row]
+    ints = all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in ids)
+    return pa.int64() if ints else pa.string()
+
+
+def _write(frames: List[LaneSegmentFrame], path, pred: bool, metadata: Optional[dict], keep_all_edges: bool,
+           row_group_frames: int = 256) -> int:
+    pa, pq = _pa()
+    target = os.fspath(path)
+    cols = _columns(frames, pred, keep_all_edges)
+    fields = [pa.field(k, pa.string(), nullable=False) for k in ("split", "segment_id", "timestamp")]
+    arrays = {k: cols[k] for k in ("split", "segment_id", "timestamp")}
+    for name, values in cols.items():
+        if name in arrays:
+            continue
+        if name in _FLOATS:
+            flat = [x for row in values for x in (row if name in _NESTED else [row])]
+            rank = narrowest_rank(np.concatenate([np.asarray(x, np.float64).reshape(-1) for x in flat])) if flat else 1
+            ftype = {0: pa.float16(), 1: pa.float32(), 2: pa.float64()}[rank]
+            dt = RANK_DTYPE[rank]
+            if name in _NESTED:
+                typ = pa.list_(pa.list_(ftype, 4)) if name == "te_box" else pa.list_(pa.list_(ftype))
+                arrays[name] = [[np.asarray(x, dtype=dt) for x in row] for row in values]
+            else:
+                typ = pa.list_(ftype)
+                arrays[name] = [np.asarray(row, dtype=dt) for row in values]
+        elif name.endswith("_id"):
+            typ = pa.list_(_ids_type(pa, values))
+            arrays[name] = [[str(i) if typ.value_type == pa.string() else int(i) for i in row] for row in values]
+        elif name.endswith("_bits"):
+            typ = pa.list_(pa.uint8())
+            arrays[name] = values
+        elif name in ("area_category", "te_category", "te_attribute"):
+            typ = pa.list_(pa.int64())
+            arrays[name] = values
+        else:  # edge indices
+            typ = pa.list_(pa.int32())
+            arrays[name] = values
+        fields.append(pa.field(name, typ))
+    meta = {
+        _META_FORMAT: FORMAT_NAME.encode(),
+        _META_VERSION: FORMAT_VERSION.encode(),
+        _META_KIND: (b"predictions" if pred else b"ground_truth"),
+        _META_SUBMISSION: json.dumps(to_jsonable(metadata or {})).encode(),
+        _META_EDGES: (b"all" if keep_all_edges else b"above-0.5") if pred else b"gt",
+    }
+    schema = pa.schema(fields).with_metadata(meta)
+    table = pa.Table.from_pydict(arrays, schema=schema)
+    folder = os.path.dirname(os.path.abspath(target))
+    fd, tmp = tempfile.mkstemp(prefix=".olv2bench-", suffix=".parquet.part", dir=folder)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp, compression="zstd", row_group_size=max(1, int(row_group_frames)))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return len(frames)
+
+
+def write_ls_predictions(predictions: Predictions, path, keep_all_edges: bool = False) -> int:
+    """Write lane-segment predictions. Returns the number of frames."""
+    return _write(_ls_frames(predictions.frames.values()), path, True, predictions.metadata, keep_all_edges)
+
+
+def write_ls_ground_truth(ground_truth: GroundTruth, path) -> int:
+    """Write lane-segment ground truth. Returns the number of frames."""
+    return _write(_ls_frames(ground_truth.frames.values()), path, False, None, False)
+
+
+def _ls_frames(frames) -> List[LaneSegmentFrame]:
+    out = list(frames)
+    if not all(isinstance(f, LaneSegmentFrame) for f in out):
+        raise TypeError("the lane-segment Parquet writers need lane-segment frames")
+    return out
+
+
+class _Column:
+    """A list column as numpy: frame ``f`` holds entries ``offsets[f]:offsets[f + 1]``.
+
+    For a list of lists, ``inner`` gives each entry's span in ``values``.
+    """
+
+    def __init__(self, table, name: str) -> None:
+        if name not in table.column_names:
+            raise InputError(f"missing column {name!r}", field=name)
+        arr = table.column(name).combine_chunks()
+        if arr.null_count:
+            raise InputError("null entries", field=name)
+        self.offsets = np.asarray(arr.offsets, dtype=np.int64)
+        inner = arr.values
+        self.inner: Optional[np.ndarray] = None
+        if hasattr(inner, "offsets") or hasattr(inner.type, "list_size"):
+            if hasattr(inner, "offsets"):
+                self.inner = np.asarray(inner.offsets, dtype=np.int64)
+            else:
+                self.inner = np.arange(len(inner) + 1, dtype=np.int64) * inner.type.list_size
+            inner = inner.flatten() if not hasattr(inner, "offsets") else inner.values
+        if inner.null_count and name not in ("te_category",):
+            raise InputError("null values", field=name)
+        if hasattr(inner.type, "bit_width") and not str(inner.type).startswith(("int", "uint")):
+            self.values = inner.to_numpy(zero_copy_only=False)
+        elif str(inner.type).startswith(("int", "uint")) and not inner.null_count:
+            self.values = inner.to_numpy(zero_copy_only=False)
+        else:
+            self.values = np.asarray(inner.to_pylist(), dtype=object)
+
+    def frame(self, f: int) -> np.ndarray:
+        return self.values[self.offsets[f] : self.offsets[f + 1]]
+
+    def lines(self, f: int) -> List[np.ndarray]:
+        assert self.inner is not None
+        lo, hi = self.offsets[f], self.offsets[f + 1]
+        return [self.values[self.inner[k] : self.inner[k + 1]] for k in range(lo, hi)]
+
+
+def _lines(flat_rows: List[np.ndarray], bits: np.ndarray, field: str) -> List[np.ndarray]:
+    out = []
+    for i, (flat, b) in enumerate(zip(flat_rows, bits.tolist())):
+        rank = _RANK_OF_BITS.get(int(b))
+        if rank is None:
+            raise InputError(f"precision must be 16, 32 or 64 bits, got {b}", field=f"{field}[{i}]")
+        if flat.size % 3:
+            raise InputError(f"expected x, y, z triples, got {flat.size} numbers", field=f"{field}[{i}]")
+        out.append(flat.reshape(-1, 3).astype(RANK_DTYPE[rank], copy=False))
+    return out
+
+
+def _ids(values: np.ndarray) -> list:
+    return values.tolist()
+
+
+def _frame_dict(cols: Dict[str, _Column], f: int, pred: bool) -> dict:
+    """Frame ``f`` as the official per-frame dict."""
+    ls_id = _ids(cols["ls_id"].frame(f))
+    te_id = _ids(cols["te_id"].frame(f))
+    L, T = len(ls_id), len(te_id)
+    lines = {key: _lines(cols[f"ls_{key}"].lines(f), cols[f"ls_{key}_bits"].frame(f), f"ls_{key}") for key, _ in _LINES}
+    conf = cols["ls_confidence"].frame(f).tolist() if pred else None
+    segments = []
+    for i in range(L):
+        seg: Dict[str, Any] = {"id": ls_id[i]}
+        seg.update({key: lines[key][i] for key, _ in _LINES})
+        if conf is not None:
+            seg["confidence"] = conf[i]
+        segments.append(seg)
+    area_pts = _lines(cols["area_points"].lines(f), cols["area_points_bits"].frame(f), "area_points")
+    area_id, area_cat = _ids(cols["area_id"].frame(f)), cols["area_category"].frame(f).tolist()
+    area_conf = cols["area_confidence"].frame(f).tolist() if pred else None
+    areas = []
+    for i, pts in enumerate(area_pts):
+        a: Dict[str, Any] = {"id": area_id[i], "category": area_cat[i], "points": pts}
+        if area_conf is not None:
+            a["confidence"] = area_conf[i]
+        areas.append(a)
+    boxes = cols["te_box"].lines(f)
+    te_bits = cols["te_box_bits"].frame(f).tolist()
+    te_cat, te_attr = cols["te_category"].frame(f).tolist(), cols["te_attribute"].frame(f).tolist()
+    te_conf = cols["te_confidence"].frame(f).tolist() if pred else None
+    elements = []
+    for j in range(T):
+        rank = _RANK_OF_BITS.get(int(te_bits[j]))
+        if rank is None:
+            raise InputError("precision must be 16, 32 or 64 bits", field=f"te_box_bits[{j}]")
+        te: Dict[str, Any] = {"id": te_id[j], "category": te_cat[j], "attribute": te_attr[j],
+                              "points": np.asarray(boxes[j], dtype=np.float64).reshape(2, 2).astype(RANK_DTYPE[rank])}
+        if te_conf is not None:
+            te["confidence"] = te_conf[j]
+        elements.append(te)
+    out: Dict[str, Any] = {"lane_segment": segments, "area": areas, "traffic_element": elements}
+    for name, shape, src, dst in (("lsls", (L, L), "from", "to"), ("lste", (L, T), "lane", "element")):
+        m = np.zeros(shape, dtype=np.float64 if pred else np.int8)
+        rows_i = cols[f"{name}_{src}"].frame(f).astype(np.int64)
+        cols_j = cols[f"{name}_{dst}"].frame(f).astype(np.int64)
+        if len(rows_i) != len(cols_j) or (len(rows_i) and (rows_i.min() < 0 or cols_j.min() < 0
+                                                            or rows_i.max() >= shape[0] or cols_j.max() >= shape[1])):
+            raise InputError(f"edge indices out of range for shape {shape}", field=f"{name}_{src}")
+        m[rows_i, cols_j] = cols[f"{name}_confidence"].frame(f) if pred else 1
+        out[f"topology_{name}"] = m
+    return out
+
+
+_LIST_COLUMNS = ("ls_id", "ls_centerline", "ls_centerline_bits", "ls_left_laneline", "ls_left_laneline_bits",
+                 "ls_right_laneline", "ls_right_laneline_bits", "area_id", "area_category", "area_points",
+                 "area_points_bits", "te_id", "te_category", "te_attribute", "te_box", "te_box_bits",
+                 "lsls_from", "lsls_to", "lste_lane", "lste_element")
+_PRED_COLUMNS = ("ls_confidence", "area_confidence", "te_confidence", "lsls_confidence", "lste_confidence")
+
+
+def _read(path, kind: str):
+    source = os.fspath(path)
+    _, pq = _pa()
+    if not os.path.isfile(source):
+        raise InputError("no such file", source=source)
+    try:
+        table = pq.read_table(source)
+    except Exception as exc:
+        raise InputError(f"not a readable Parquet file ({_short(exc)})", source=source) from None
+    meta = table.schema.metadata or {}
+    if meta.get(_META_FORMAT) != FORMAT_NAME.encode():
+        raise InputError(f"not an olv2bench lane-segment Parquet file (no '{_META_FORMAT.decode()}' = "
+                         f"'{FORMAT_NAME}' key in its metadata)", source=source)
+    if meta.get(_META_VERSION, b"").decode() != FORMAT_VERSION:
+        raise InputError(f"format version {meta.get(_META_VERSION, b'').decode() or '(none)'} is not supported",
+                         source=source)
+    got = meta.get(_META_KIND, b"").decode()
+    if got != kind:
+        raise InputError(f"holds {got or 'unknown'} data, expected {kind.replace('_', ' ')}", source=source)
+    pred = kind == "predictions"
+    build = ls_pred_frame if pred else ls_gt_frame
+    try:
+        cols = {name: _Column(table, name) for name in _LIST_COLUMNS + (_PRED_COLUMNS if pred else ())}
+        keys = [table.column(k).to_pylist() for k in ("split", "segment_id", "timestamp")]
+    except InputError as err:
+        raise err.located(source=source) from None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"malformed columns ({type(exc).__name__}: {_short(exc)})", source=source) from None
+    frames: Dict[Any, LaneSegmentFrame] = {}
+    for f, raw in enumerate(zip(*keys)):
+        token = as_token(raw, source=source)
+        if token in frames:
+            raise InputError("this frame appears twice", source=source, token=token)
+        try:
+            frames[token] = build(token, _frame_dict(cols, f, pred))
+        except InputError as err:
+            raise err.located(source=source, token=token) from None
+        except (IndexError, TypeError, ValueError) as exc:
+            raise InputError(f"malformed row ({type(exc).__name__}: {_short(exc)})", source=source, token=token) from None
+    return frames, meta, source
+
+
+def read_ls_predictions(path) -> Predictions:
+    """Read an olv2bench lane-segment Parquet prediction file."""
+    frames, meta, source = _read(path, "predictions")
+    try:
+        metadata = json.loads(meta.get(_META_SUBMISSION, b"{}").decode() or "{}")
+    except ValueError:
+        raise InputError("its submission metadata is not valid JSON", source=source) from None
+    return Predictions(frames=frames, metadata=metadata, source=source, task="lanesegment")
+
+
+def read_ls_ground_truth(path) -> GroundTruth:
+    """Read an olv2bench lane-segment Parquet ground-truth file."""
+    frames, _, source = _read(path, "ground_truth")
+    return GroundTruth(frames=frames, source=source, task="lanesegment")
+
+
+def ls_frame_to_official(frame: LaneSegmentFrame, predictions: bool) -> dict:
+    """A lane-segment frame as the official per-frame dict (``annotation`` or ``predictions``)."""
+    segments = []
+    for i in range(frame.num_lanes):
+        seg = {"id": frame.lane_ids[i] if frame.lane_ids else i}
+        seg.update({key: getattr(frame, side).line(i) for key, side in _LINES})
+        if predictions:
+            seg["confidence"] = float(frame.lane_conf[i])  # type: ignore[index]
+        segments.append(seg)
+    areas = []
+    for i in range(frame.num_areas):
+        a = {"id": frame.area_ids[i] if frame.area_ids else i, "category": int(frame.area_category[i]),
+             "points": frame.area.line(i)}
+        if predictions:
+            a["confidence"] = float(frame.area_conf[i])  # type: ignore[index]
+        areas.append(a)
+    elements = []
+    for j in range(frame.num_elements):
+        te = {"id": frame.te_ids[j] if frame.te_ids else j,
+              "category": frame.te_category[j] if frame.te_category else None,
+              "attribute": int(frame.te_attr[j]),
+              "points": frame.te_boxes[j].astype(RANK_DTYPE[int(frame.te_box_rank[j])])}
+        if predictions:
+            te["confidence"] = float(frame.te_conf[j])  # type: ignore[index]
+        elements.append(te)
+    if predictions:
+        lsls = frame.topology_lsls.astype(RANK_DTYPE[narrowest_rank(frame.topology_lsls)])
+        lste = frame.topology_lste.astype(RANK_DTYPE[narrowest_rank(frame.topology_lste)])
+    else:
+        lsls, lste = frame.topology_lsls.astype(np.int8), frame.topology_lste.astype(np.int8)
+    return {"lane_segment": segments, "area": areas, "traffic_element": elements,
+            "topology_lsls": lsls, "topology_lste": lste}
