@@ -36,3 +36,25 @@ def test_confidence_cuts_match_reference():
         got = confidence_cuts(conf, order, tp, n_gt)
         want = reference._cuts(list(conf), [int(x) for x in tp], n_gt, TieOrder.KIT)
         assert list(got) == want
+
+
+def _lcg_bits(n, seed):
+    x, out = seed, []
+    for _ in range(n):
+        x = (1103515245 * x + 12345) % 2**31
+        out.append((x >> 16) % 5 < 2)
+    return np.array(out)
+
+
+# np.dot(precisions, rel) of the kit's per-vertex AP, as numpy 1.23.5 with its
+# OpenBLAS computes it on Zen (and Haswell) cores, the official numbers' machines.
+_PINNED_DOTS = [(7, 1, "0x1.141d42p+0"), (31, 2, "0x1.99d77ep+2"), (32, 3, "0x1.f9e55cp+1"), (45, 4, "0x1.f417a8p+2"),
+                (64, 5, "0x1.c4019ap+3"), (150, 6, "0x1.a32ec2p+4"), (257, 7, "0x1.555c32p+5")]
+
+
+@pytest.mark.parametrize("n, seed, dot", _PINNED_DOTS)
+def test_vertex_ap_sums_as_the_kits_blas_does(n, seed, dot):
+    rel = _lcg_bits(n, seed)
+    scores = np.linspace(1.0, 0.6, n)[None, :]  # distinct, all predicted, in rank order
+    aps, ranked = vertex_aps(rel[None, :], scores, 0.5, TieOrder.KIT)
+    assert ranked[0] and aps[0] == float.fromhex(dot) / rel.sum()

@@ -127,10 +127,74 @@ def vertex_aps(
     starts = np.flatnonzero(first)
     i = np.arange(rs.size) - np.repeat(starts, np.diff(np.append(starts, rs.size))) + 1
     prec = i.astype(np.float32) / ks.astype(np.float32)
-    num = np.add.reduceat(prec, starts, dtype=np.float32)
+    num = _kit_dot_sums(prec, ks - 1, n_pred[rs], starts)
     rows = rs[starts]
     aps[rows] = num.astype(np.float64) / n_gt[rows]
     return aps, ranked
+
+
+#: Elements per iteration of the BLAS float32 dot kernel (4 accumulators of 8 lanes).
+_SDOT_BLOCK = 32
+
+
+def _sequential_sums(values: np.ndarray, seg: np.ndarray, n_seg: int, dtype) -> np.ndarray:
+    """Sum of each segment, accumulated one value after the other in ``dtype``.
+
+    ``seg`` holds each value's segment (values of a segment contiguous, in order).
+    """
+    out = np.zeros(n_seg, dtype=dtype)
+    if not len(values):
+        return out
+    values = values.astype(dtype, copy=False)
+    starts = np.flatnonzero(np.concatenate(([True], seg[1:] != seg[:-1])))
+    lengths = np.diff(np.append(starts, len(values)))
+    acc = np.zeros(len(starts), dtype=dtype)
+    for j in range(int(lengths.max())):
+        m = lengths > j
+        acc[m] += values[starts[m] + j]
+    out[seg[starts]] = acc
+    return out
+
+
+def _kit_dot_sums(prec: np.ndarray, pos: np.ndarray, n_pred: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """``numpy.dot(precisions, rel)`` of every row as the kit's pinned environment computes it.
+
+    The kit's per-vertex AP is a float32 dot product, which numpy 1.2x hands
+    to OpenBLAS's ``sdot``; on the x86-64 machines the official numbers come
+    from (Haswell and Zen kernels) that kernel sums whole blocks of 32 in 32
+    float32 lanes (4 accumulators of 8), reduces the lanes pairwise, adds the
+    remaining entries in float64 and rounds the total to float32. Entries
+    with ``rel = 0`` add exact zeros, so only the relevant ones are summed.
+
+    Parameters
+    ----------
+    prec : numpy.ndarray of float32, shape (E,)
+        Precision at each relevant entry, rows contiguous, in rank order.
+    pos : numpy.ndarray of int, shape (E,)
+        The entry's 0-based rank among its row's predicted entries.
+    n_pred : numpy.ndarray of int, shape (E,)
+        Predicted entries of the entry's row (the dot product's length).
+    starts : numpy.ndarray of int, shape (R,)
+        First entry of each row.
+
+    Returns
+    -------
+    numpy.ndarray of float32, shape (R,)
+    """
+    n_rows = len(starts)
+    row = np.repeat(np.arange(n_rows), np.diff(np.append(starts, len(prec))))
+    blocked = pos < (n_pred // _SDOT_BLOCK) * _SDOT_BLOCK
+    tail = _sequential_sums(prec[~blocked], row[~blocked], n_rows, np.float64)
+    kernel = np.zeros(n_rows, dtype=np.float32)
+    if blocked.any():
+        lane_key = row[blocked] * _SDOT_BLOCK + pos[blocked] % _SDOT_BLOCK
+        by_lane = np.argsort(lane_key, kind="stable")  # rank order within each lane
+        lanes = _sequential_sums(prec[blocked][by_lane], lane_key[by_lane], n_rows * _SDOT_BLOCK, np.float32)
+        acc = lanes.reshape(n_rows, 4, 8)
+        half = acc[:, :, :4] + acc[:, :, 4:]
+        quad = (half[:, 0] + half[:, 1]) + (half[:, 2] + half[:, 3])
+        kernel = (quad[:, 0] + quad[:, 1]) + (quad[:, 2] + quad[:, 3])
+    return (tail + kernel.astype(np.float64)).astype(np.float32)
 
 
 def _kit_ranks(k: np.ndarray, rr: np.ndarray, cc: np.ndarray, which: np.ndarray, scores, pred) -> None:
