@@ -184,7 +184,9 @@ def _kit_dot_sums(prec: np.ndarray, pos: np.ndarray, n_pred: np.ndarray, starts:
     n_rows = len(starts)
     row = np.repeat(np.arange(n_rows), np.diff(np.append(starts, len(prec))))
     blocked = pos < (n_pred // _SDOT_BLOCK) * _SDOT_BLOCK
-    tail = _sequential_sums(prec[~blocked], row[~blocked], n_rows, np.float64)
+    # The float64 tail adds at most 31 float32 precisions, each at least 1/k for
+    # a rank k: fewer than 53 bits apart, so the sum is exact in any order.
+    tail = np.bincount(row[~blocked], weights=prec[~blocked].astype(np.float64), minlength=n_rows)
     kernel = np.zeros(n_rows, dtype=np.float32)
     if blocked.any():
         lane_key = row[blocked] * _SDOT_BLOCK + pos[blocked] % _SDOT_BLOCK
