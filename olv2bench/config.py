@@ -1,84 +1,37 @@
-"""Protocol versions, metric names and the evaluation configuration."""
+"""The evaluation configuration (its defaults come from :mod:`olv2bench.constants`).
+
+``Protocol``, ``Metric``, ``Task``, ``LaneSegmentMetric``, ``TieOrder``, the
+attribute names and the area categories are re-exported from
+:mod:`olv2bench.constants`.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-import enum
-from typing import Any, Dict, Tuple
+from typing import Any, Dict, Iterable, Optional, Tuple, Union
 
-from .metrics.kitsort import TieOrder
+from .constants import (
+    AREA_CATEGORIES,
+    AREA_THRESHOLDS_M,
+    ATTRIBUTE_NAMES,
+    CHAMFER_PREFILTER_M,
+    CLOSE_FAR_X_M,
+    EDGE_CONFIDENCE_THRESHOLD,
+    LANE_THRESHOLDS_M,
+    NUM_ATTRIBUTES,
+    SENTINEL_DISTANCE_M,
+    TE_IOU_DISTANCE_THRESHOLD,
+    LaneSegmentMetric,
+    Metric,
+    Protocol,
+    Task,
+    TieOrder,
+    task_metrics,
+)
 
 __all__ = ["Protocol", "Metric", "LaneSegmentMetric", "Task", "TieOrder", "EvalConfig", "NUM_ATTRIBUTES",
-           "ATTRIBUTE_NAMES", "AREA_CATEGORIES", "AREA_THRESHOLDS_M", "task_metrics"]
-
-
-class Protocol(str, enum.Enum):
-    """The official kit's TOP protocol versions."""
-
-    #: Kit before November 2023 (SMERF and the papers built on it).
-    V1_0 = "v1.0"
-    #: The current protocol (the centerline task of kit v2.1).
-    V1_1 = "v1.1"
-
-
-class Metric(str, enum.Enum):
-    """The five numbers of the OpenLane-V2 Score."""
-
-    DET_L = "DET_l"
-    DET_T = "DET_t"
-    TOP_LL = "TOP_ll"
-    TOP_LT = "TOP_lt"
-    OLS = "OLS"
-
-
-class Task(str, enum.Enum):
-    """The OpenLane-V2 tasks that olv2bench scores."""
-
-    #: Lane centerlines ("OpenLane Topology"), scored by the OpenLane-V2 Score (OLS).
-    CENTERLINE = "centerline"
-    #: Lane segments with lanelines and areas, scored by the OpenLane-V2 UniScore (OLUS).
-    LANESEGMENT = "lanesegment"
-
-
-class LaneSegmentMetric(str, enum.Enum):
-    """The six numbers of the OpenLane-V2 UniScore (lane-segment task)."""
-
-    DET_L = "DET_l"
-    DET_A = "DET_a"
-    DET_T = "DET_t"
-    TOP_LL = "TOP_ll"
-    TOP_LT = "TOP_lt"
-    OLUS = "OLUS"
-
-
-def task_metrics(task) -> Tuple[str, ...]:
-    """The metric names of a task, the overall score last."""
-    metrics = LaneSegmentMetric if Task(task) is Task.LANESEGMENT else Metric
-    return tuple(m.value for m in metrics)
-
-
-#: Area categories that DET_a scores, by code (others are carried, never scored).
-AREA_CATEGORIES: Dict[int, str] = {1: "pedestrian_crossing", 2: "road_boundary"}
-#: Chamfer thresholds of DET_a, in metres (no relaxation).
-AREA_THRESHOLDS_M: Tuple[float, ...] = (0.5, 1.0, 1.5)
-
-#: Traffic-element attribute names, by their integer code.
-ATTRIBUTE_NAMES: Tuple[str, ...] = (
-    "unknown",
-    "red",
-    "green",
-    "yellow",
-    "go_straight",
-    "turn_left",
-    "turn_right",
-    "no_left_turn",
-    "no_right_turn",
-    "u_turn",
-    "no_u_turn",
-    "slight_left",
-    "slight_right",
-)
-NUM_ATTRIBUTES = len(ATTRIBUTE_NAMES)
+           "ATTRIBUTE_NAMES", "AREA_CATEGORIES", "AREA_THRESHOLDS_M", "task_metrics", "Breakdowns", "CLOSE_FAR_X_M",
+           "FRAME_PARTS"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,11 +59,11 @@ class EvalConfig:
 
     protocol: Protocol = Protocol.V1_1
     tie_order: TieOrder = TieOrder.KIT
-    lane_thresholds_m: Tuple[float, ...] = (1.0, 2.0, 3.0)
-    te_iou_distance_threshold: float = 0.75
-    edge_confidence_threshold: float = 0.5
-    chamfer_prefilter_m: float = 3.0
-    sentinel_distance_m: float = 1024.0
+    lane_thresholds_m: Tuple[float, ...] = LANE_THRESHOLDS_M
+    te_iou_distance_threshold: float = TE_IOU_DISTANCE_THRESHOLD
+    edge_confidence_threshold: float = EDGE_CONFIDENCE_THRESHOLD
+    chamfer_prefilter_m: float = CHAMFER_PREFILTER_M
+    sentinel_distance_m: float = SENTINEL_DISTANCE_M
 
     def __post_init__(self) -> None:
         try:
@@ -139,3 +92,84 @@ class EvalConfig:
             "chamfer_prefilter_m": self.chamfer_prefilter_m,
             "sentinel_distance_m": self.sentinel_distance_m,
         }
+
+
+#: The parts that cut every frame, in report order, by breakdown.
+FRAME_PARTS: Dict[str, Tuple[str, str]] = {
+    "close_far": ("close", "far"),
+    "intersection": ("intersection", "non_intersection"),
+}
+_BREAKDOWN_NAMES = ("close_far", "intersection", "segment")
+
+
+@dataclasses.dataclass(frozen=True)
+class Breakdowns:
+    """Which breakdowns to compute besides the whole set.
+
+    Attributes
+    ----------
+    close_far : bool
+        ``close`` / ``far``: lanes (GT and predicted, each by its own points)
+        with every point within ``|x| <= close_far_x_m``, and the others.
+    intersection : bool
+        ``intersection`` / ``non_intersection``: GT lanes by their
+        ``is_intersection_or_connector`` flag, predicted lanes by the flag of
+        their nearest GT lane (SMERF's assignment).
+    segment : bool
+        Every segment on its own, keyed by segment id.
+    close_far_x_m : float
+        The close/far limit in metres.
+    """
+
+    close_far: bool = False
+    intersection: bool = False
+    segment: bool = False
+    close_far_x_m: float = CLOSE_FAR_X_M
+
+    def __post_init__(self) -> None:
+        x = float(self.close_far_x_m)
+        if not (x >= 0.0 and x != float("inf")):
+            raise ValueError(f"close_far_x_m must be a finite number >= 0, got {self.close_far_x_m!r}")
+        object.__setattr__(self, "close_far_x_m", x)
+
+    @classmethod
+    def parse(
+        cls, value: Union[None, str, Iterable[str], "Breakdowns"], close_far_x_m: Optional[float] = None
+    ) -> "Breakdowns":
+        """From ``"close-far,intersection,segment"``, a list of such names, or None (none).
+
+        Names take ``-`` or ``_``; ``close_far_x_m`` overrides the limit.
+        """
+        if isinstance(value, Breakdowns):
+            return value if close_far_x_m is None else dataclasses.replace(value, close_far_x_m=close_far_x_m)
+        names = [] if value is None else (value.split(",") if isinstance(value, str) else list(value))
+        flags = {}
+        for raw in names:
+            if not isinstance(raw, str):
+                raise TypeError(f"breakdown names must be strings, got {type(raw).__name__}")
+            name = raw.strip().replace("-", "_")
+            if not name:
+                continue
+            if name not in _BREAKDOWN_NAMES:
+                raise ValueError(
+                    f"unknown breakdown {raw.strip()[:40]!r}; expected some of "
+                    + ", ".join(n.replace("_", "-") for n in _BREAKDOWN_NAMES)
+                )
+            flags[name] = True
+        return cls(close_far_x_m=CLOSE_FAR_X_M if close_far_x_m is None else close_far_x_m, **flags)
+
+    @property
+    def frame_parts(self) -> Tuple[str, ...]:
+        """Names of the parts that cut every frame (``close``, ``far``, ...)."""
+        out: Tuple[str, ...] = ()
+        for name, parts in FRAME_PARTS.items():
+            if getattr(self, name):
+                out += parts
+        return out
+
+    def __bool__(self) -> bool:
+        return self.close_far or self.intersection or self.segment
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {"close_far": self.close_far, "intersection": self.intersection, "segment": self.segment,
+                "close_far_x_m": self.close_far_x_m}

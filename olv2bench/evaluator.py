@@ -8,31 +8,89 @@ when frames arrive in the same order.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import warnings
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
 
 from ._version import __version__
-from .config import EvalConfig, Protocol, Task
-from .errors import InputError
+from .config import FRAME_PARTS, Breakdowns, EvalConfig
+from .constants import Protocol, Task, TieOrder
+from .errors import InputError, OLV2BenchWarning, clip
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token
-from .metrics.kitsort import TieOrder
-from .result import Result
+from .frames.rules import RangeCounts, count_out_of_range
+from .metrics import kitsort
+from .metrics.breakdown import check_intersection_flags
+from .metrics.evidence import FrameEvidence
+from .result import GroundTruthIdentity, Result
 from .tasks import TaskSpec, task_spec
 
-__all__ = ["Evaluator", "evaluate", "evaluate_protocols", "result_from_evidence", "pair_frames", "OLV2BenchWarning"]
+__all__ = [
+    "Evaluator",
+    "evaluate",
+    "evaluate_protocols",
+    "make_config",
+    "result_from_evidence",
+    "pair_frames",
+    "OLV2BenchWarning",
+]
+
+#: ``progress(done, total)``: told how many frames are scored so far.
+Progress = Callable[[int, int], None]
 
 log = logging.getLogger(__name__)
 
+#: What ``breakdowns=`` accepts.
+BreakdownsLike = Union[None, str, Sequence[str], Breakdowns]
 
-class OLV2BenchWarning(UserWarning):
-    """A condition that changes how a number should be read."""
+
+_Choice = Union[str, Protocol, None]
 
 
-def _config(protocol: Union[str, Protocol], tie_order: Union[str, TieOrder]) -> EvalConfig:
-    return EvalConfig(protocol=protocol, tie_order=tie_order)
+def make_config(
+    config: Optional[EvalConfig] = None,
+    protocol: Union[str, Protocol, None] = None,
+    tie_order: Union[str, TieOrder, None] = None,
+) -> EvalConfig:
+    """``config`` (default :class:`EvalConfig()`) with the shortcuts ``protocol`` and ``tie_order`` applied.
+
+    Raises
+    ------
+    TypeError
+        ``config`` is not an :class:`EvalConfig`.
+    ValueError
+        An unknown protocol or tie order.
+    """
+    if config is None:
+        config = EvalConfig()
+    elif not isinstance(config, EvalConfig):
+        raise TypeError(f"config must be an EvalConfig, got {type(config).__name__}")
+    changes: Dict[str, Any] = {}
+    if protocol is not None:
+        changes["protocol"] = protocol
+    if tie_order is not None:
+        changes["tie_order"] = tie_order
+    return dataclasses.replace(config, **changes) if changes else config
+
+
+def _protocol_set(protocols: Iterable[Union[str, Protocol]]) -> Tuple[Protocol, ...]:
+    if isinstance(protocols, (str, Protocol)):
+        protocols = (protocols,)
+    out: List[Protocol] = []
+    for p in protocols:
+        try:
+            proto = Protocol(p)
+        except ValueError:
+            raise ValueError(f"protocol must be one of {[q.value for q in Protocol]}, got {p!r}") from None
+        if proto not in out:
+            out.append(proto)
+    if not out:
+        raise ValueError("protocols must name at least one protocol")
+    return tuple(out)
 
 
 class Evaluator:
@@ -44,36 +102,109 @@ class Evaluator:
 
     Parameters
     ----------
-    protocol : {"v1.1", "v1.0"}
-        TOP protocol version.
-    tie_order : {"kit", "stable"}
-        Order of tied confidences; ``"kit"`` reproduces the official kit.
-    task : {"centerline", "lanesegment"}
-        Which task the frames are of (the per-frame dicts differ).
+    protocol : {"v1.1", "v1.0"}, optional
+        TOP protocol of :meth:`compute` (a shortcut for ``config.protocol``).
+    tie_order : {"kit", "stable"}, optional
+        Order of tied confidences (a shortcut for ``config.tie_order``);
+        ``"kit"`` reproduces the official kit.
+    config : EvalConfig, optional
+        Everything else that decides the numbers (default: ``EvalConfig()``).
+    protocols : sequence of {"v1.0", "v1.1"}, optional
+        Protocols to keep evidence for (default: the one protocol). Geometry,
+        matching and DET are computed once for all of them; only the TOP step
+        is repeated. :meth:`compute` gives the first of them (or ``protocol``
+        where given), :meth:`compute_all` every one.
+    order : sequence of tokens, optional
+        The ground truth's frame order (``list(gt.frames)``, or the dataset's
+        token list). :meth:`compute` then ranks the frames in this order,
+        whatever order they were added or merged in; a frame outside it is
+        refused when added, and :meth:`compute` refuses an order naming
+        frames that were never added.
+    breakdowns : str, sequence of str or Breakdowns, optional
+        Also score parts: ``"close-far"``, ``"intersection"``, ``"segment"``
+        (see :func:`evaluate`); ``compute()`` then fills ``Result.breakdowns``.
+    close_far_x_m : float, optional
+        The close/far limit (default 25 m).
+    task : {"centerline", "lanesegment"}, optional
+        Which task the frames are of (the per-frame dicts differ; default
+        centerline). Breakdowns are computed for the centerline task only.
 
     Notes
     -----
     AP ranks all predictions of all frames together, so tied confidences in
-    *different* frames are ordered by where their frames stand in the
-    concatenation, as in the official kit. Feed frames in the ground truth's
-    order (and merge evaluators in that order) to reproduce its numbers
-    exactly; with ``tie_order="stable"`` ties follow that order too.
+    *different* frames are ordered by where their frames stand, as in the
+    official kit (under ``tie_order="kit"``, any tie can move with the
+    frames' order). A one-shot :func:`evaluate` uses the GT's order. To get
+    exactly its numbers from frames added in another order -- for example
+    the strided shards of ``torch.utils.data.DistributedSampler``, merged
+    rank by rank -- pass ``order`` here or to :meth:`compute`. Without it,
+    :meth:`compute` warns (:class:`OLV2BenchWarning`) when the frames, as
+    added and merged, are not in token order (the order of the dataset's
+    collections and JSON tree) and hold ties that the order can move.
 
     Examples
     --------
-    >>> ev = Evaluator(protocol="v1.1")                    # doctest: +SKIP
+    >>> ev = Evaluator(protocols=("v1.0", "v1.1"))          # doctest: +SKIP
     >>> for token, gt, pred in batches:                    # doctest: +SKIP
     ...     ev.update(token, gt["annotation"], pred)
-    >>> ev.compute()["OLS"]                                # doctest: +SKIP
+    >>> ev.compute()["OLS"], ev.compute_all()["v1.1"]["OLS"]  # doctest: +SKIP
     """
 
-    def __init__(self, protocol: Union[str, Protocol] = "v1.1", tie_order: Union[str, TieOrder] = "kit",
-                 task: Union[str, Task] = "centerline") -> None:
-        self.config = _config(protocol, tie_order)
+    def __init__(
+        self,
+        protocol: _Choice = None,
+        tie_order: Union[str, TieOrder, None] = None,
+        *,
+        config: Optional[EvalConfig] = None,
+        protocols: Optional[Sequence[Union[str, Protocol]]] = None,
+        order: Optional[Iterable[Any]] = None,
+        breakdowns: BreakdownsLike = None,
+        close_far_x_m: Optional[float] = None,
+        task: Union[str, Task] = "centerline",
+    ) -> None:
         self._task: TaskSpec = task_spec(task)
-        self._protocols: Tuple[Protocol, ...] = (self.config.protocol,)
+        self.breakdowns = Breakdowns.parse(breakdowns, close_far_x_m)
+        _check_task_breakdowns(self._task, self.breakdowns)
+        base = make_config(config, protocol, tie_order)
+        if protocols is None:
+            self._protocols: Tuple[Protocol, ...] = (base.protocol,)
+        else:
+            self._protocols = _protocol_set(protocols)
+            if protocol is None and config is None:
+                base = make_config(base, self._protocols[0])
+            elif base.protocol not in self._protocols:
+                raise ValueError(
+                    f"protocol {base.protocol.value} is not among protocols {[p.value for p in self._protocols]}"
+                )
+        self.config = base
         self._evidence: List[Any] = []
         self._tokens: Dict[Token, int] = {}
+        self._order: Optional[Tuple[Token, ...]] = None
+        self._placed: frozenset = frozenset()
+        self._ranges = RangeCounts()
+        self._ranges_silenced = False
+        if order is not None:
+            self._set_order(_as_order(order))
+
+    def _set_order(self, order: Optional[Tuple[Token, ...]]) -> None:
+        self._order = order
+        self._placed = frozenset(order) if order is not None else frozenset()
+
+    def _check_placed(self, tokens: Iterable[Token]) -> None:
+        """Refuse, as soon as it is added, a frame that the evaluator's order does not name."""
+        if self._order is None:
+            return
+        stray = [t for t in tokens if t not in self._placed]
+        if stray:
+            raise ValueError(
+                f"frame {clip('/'.join(stray[0]))} is not in the evaluator's order"
+                + (f" ({len(stray)} such frames)" if len(stray) > 1 else "")
+            )
+
+    @property
+    def protocols(self) -> Tuple[Protocol, ...]:
+        """The protocols this evaluator keeps evidence for (the first is :meth:`compute`'s)."""
+        return self._protocols
 
     def update(self, token: Any, gt: Union[Mapping[str, Any], Frame], pred: Union[Mapping[str, Any], Frame]) -> None:
         """Add one frame.
@@ -91,11 +222,20 @@ class Evaluator:
         """
         tok = as_token(token)
         if tok in self._tokens:
-            raise ValueError(f"frame {'/'.join(tok)} was already added; each frame counts once")
+            raise ValueError(f"frame {clip('/'.join(tok))} was already added; each frame counts once")
+        self._check_placed([tok])
         spec = self._task
-        g = gt if isinstance(gt, spec.frame_types) else spec.gt_frame(tok, _unwrap(gt, "annotation", spec))
-        p = pred if isinstance(pred, spec.frame_types) else spec.pred_frame(tok, _unwrap(pred, "predictions", spec))
-        self._add(spec.evidence([(g, p)], self.config, self._protocols)[0])
+        g: Any = gt if isinstance(gt, spec.frame_types) else spec.gt_frame(tok, _unwrap(gt, "annotation", spec))
+        p: Any = pred if isinstance(pred, spec.frame_types) else spec.pred_frame(tok, _unwrap(pred, "predictions", spec))
+        if self.breakdowns.intersection:
+            check_intersection_flags([g], source="gt")
+        self._add(spec.evidence([(g, p)], self.config, self._protocols, breakdowns=self.breakdowns)[0])
+        # Frames built here from dicts have not been through a reader's warning.
+        for fr, built in ((g, not isinstance(gt, spec.frame_types)), (p, not isinstance(pred, spec.frame_types))):
+            if built:
+                c = count_out_of_range(fr)
+                if c.frames:
+                    self._ranges = self._ranges + c
 
     @property
     def task(self) -> str:
@@ -104,56 +244,253 @@ class Evaluator:
 
     def _add(self, ev: Any) -> None:
         if ev.token in self._tokens:
-            raise ValueError(f"frame {'/'.join(ev.token)} was already added; each frame counts once")
+            raise ValueError(f"frame {clip('/'.join(ev.token))} was already added; each frame counts once")
         self._tokens[ev.token] = len(self._evidence)
         self._evidence.append(ev)
 
     def merge(self, other: "Evaluator") -> "Evaluator":
-        """Append another evaluator's frames after this one's (returns self)."""
+        """Append another evaluator's frames after this one's (returns self).
+
+        Raises
+        ------
+        ValueError
+            Different configurations, protocols or orders; a frame both hold;
+            a frame outside the order.
+        """
         if not isinstance(other, Evaluator):
             raise TypeError(f"other must be an Evaluator, got {type(other).__name__}")
         if other._task.task is not self._task.task:
             raise ValueError(f"cannot merge a {other.task} evaluator into a {self.task} one")
-        if other.config != self.config:
+        if other.config != self.config or other.breakdowns != self.breakdowns:
             raise ValueError(
-                f"cannot merge evaluators with different configurations: {self.config.to_dict()} "
-                f"vs {other.config.to_dict()}"
+                f"cannot merge evaluators with different configurations: {self.config.to_dict()}, "
+                f"{self.breakdowns.to_dict()} vs {other.config.to_dict()}, {other.breakdowns.to_dict()}"
             )
+        if set(other._protocols) != set(self._protocols):
+            raise ValueError(
+                f"cannot merge evaluators holding different protocols: {[p.value for p in self._protocols]} "
+                f"vs {[p.value for p in other._protocols]}"
+            )
+        if self._order is not None and other._order is not None and self._order != other._order:
+            raise ValueError("cannot merge evaluators built with different frame orders")
+        clash = [ev.token for ev in other._evidence if ev.token in self._tokens]
+        if clash:
+            raise ValueError(
+                f"{len(clash)} frame(s) are in both evaluators, e.g. {clip('/'.join(clash[0]))}; each frame counts "
+                "once (a sampler that pads the last shard repeats frames: drop the padding)"
+            )
+        if self._order is None and other._order is not None:
+            saved = self._order
+            self._set_order(other._order)
+            try:
+                self._check_placed(self._tokens)
+            except ValueError:
+                self._set_order(saved)
+                raise
+        self._check_placed([ev.token for ev in other._evidence])
         for ev in other._evidence:
             self._add(ev)
+        self._ranges = self._ranges + other._ranges
         return self
 
     def reset(self) -> None:
-        """Forget every frame."""
+        """Forget every frame (the configuration and ``order`` stay)."""
         self._evidence.clear()
         self._tokens.clear()
+        self._ranges = RangeCounts()
 
     def __len__(self) -> int:
         return len(self._evidence)
 
     def __getstate__(self) -> Dict[str, Any]:
-        return {"config": self.config, "evidence": self._evidence, "task": self.task}
+        return {"config": self.config, "evidence": self._evidence, "protocols": self._protocols,
+                "order": self._order, "breakdowns": self.breakdowns, "ranges": self._ranges, "task": self.task}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
         self._task = task_spec(state.get("task", "centerline"))
-        self._protocols = (self.config.protocol,)
+        self.breakdowns = state.get("breakdowns", Breakdowns())
+        self._protocols = tuple(state.get("protocols", (self.config.protocol,)))
         self._evidence = []
         self._tokens = {}
+        self._set_order(state.get("order"))
+        self._ranges = state.get("ranges", RangeCounts())
+        self._ranges_silenced = False
         for ev in state["evidence"]:
             self._add(ev)
 
-    def compute(self, submission: Optional[Mapping[str, Any]] = None) -> Result:
-        """The metrics over every frame added so far."""
-        return _result(self._evidence, self.config, submission or {}, self._task)
+    def compute(
+        self,
+        submission: Optional[Mapping[str, Any]] = None,
+        *,
+        protocol: Union[str, Protocol, None] = None,
+        order: Optional[Iterable[Any]] = None,
+    ) -> Result:
+        """The metrics over every frame added so far, under ``protocol`` (default: this evaluator's).
+
+        Parameters
+        ----------
+        submission : dict, optional
+            Metadata to record in the result.
+        protocol : {"v1.0", "v1.1"}, optional
+            One of the protocols the evaluator keeps evidence for.
+        order : sequence of tokens, optional
+            Rank the frames in this order (the ground truth's), overriding the
+            evaluator's own ``order``; it must name every frame added, and only
+            those.
+
+        Values outside the documented ranges in frames given as dicts (see
+        :mod:`olv2bench.frames.rules`) are warned about here, once, with
+        their counts.
+
+        Raises
+        ------
+        ValueError
+            No frame was added; ``order`` misses a frame that was added or
+            names one that was not; a protocol without evidence.
+        """
+        if not self._evidence:
+            raise ValueError("no frame was added: there is nothing to compute")
+        if not self._ranges_silenced:
+            self._warn_ranges()
+        config = self.config
+        if protocol is not None:
+            config = make_config(config, protocol)
+            if config.protocol not in self._protocols:
+                raise ValueError(
+                    f"this evaluator keeps no evidence for {config.protocol.value}; "
+                    f"create it with protocols=({', '.join(repr(p.value) for p in self._protocols + (config.protocol,))})"
+                )
+        wanted = _as_order(order) if order is not None else self._order
+        if wanted is not None:
+            evidence = self._in_order(wanted)
+        else:
+            evidence = self._evidence
+            _warn_if_order_sensitive(evidence, config.tie_order)
+        return _result(evidence, config, submission or {}, breakdowns=self.breakdowns, spec=self._task)
+
+    def compute_all(
+        self, submission: Optional[Mapping[str, Any]] = None, *, order: Optional[Iterable[Any]] = None
+    ) -> Dict[str, Result]:
+        """One result per protocol held, keyed by version (``"v1.0"``, ``"v1.1"``); ``order`` as in :meth:`compute`."""
+        if self._evidence:
+            self._warn_ranges()
+        self._ranges_silenced = True
+        try:
+            return {p.value: self.compute(submission, protocol=p, order=order) for p in self._protocols}
+        finally:
+            self._ranges_silenced = False
+
+    def _warn_ranges(self) -> None:
+        if self._ranges.total:
+            warnings.warn(
+                f"frames added: {self._ranges.describe()} in {self._ranges.frames} frame(s); "
+                "scored as the official kit scores them",
+                OLV2BenchWarning,
+                stacklevel=3,
+            )
+
+    def _in_order(self, order: Tuple[Token, ...]) -> List[Any]:
+        unknown = [t for t in order if t not in self._tokens]
+        if unknown:
+            raise ValueError(
+                f"order names {len(unknown)} frame(s) that were never added, e.g. {clip('/'.join(unknown[0]))}; "
+                "the numbers would not be those of the full ordered set (pass only the tokens of the frames added "
+                "to score a subset)"
+            )
+        if len(order) != len(self._tokens):
+            placed = set(order)
+            missing = [t for t in self._tokens if t not in placed]
+            raise ValueError(
+                f"{len(missing)} frame(s) that were added are not in order, e.g. {clip('/'.join(missing[0]))}"
+            )
+        return [self._evidence[self._tokens[t]] for t in order]
+
+
+def _as_order(order: Iterable[Any]) -> Tuple[Token, ...]:
+    """Validated tokens of a frame order (no repeats)."""
+    if isinstance(order, (str, bytes)):
+        raise TypeError("order must be a sequence of frame tokens, not a string")
+    tokens = tuple(as_token(t) for t in order)
+    if len(set(tokens)) != len(tokens):
+        seen: set = set()
+        dup = next(t for t in tokens if t in seen or seen.add(t))  # type: ignore[func-returns-value]
+        raise ValueError(f"order names frame {clip('/'.join(dup))} more than once")
+    return tokens
+
+
+def _token_key(token: Token) -> Tuple[str, str, int, str]:
+    """Sort key of the dataset's order: split, segment, then timestamps numerically."""
+    return (token[0], token[1], len(token[2]), token[2])
+
+
+def _order_sensitive_ties(evidence: Sequence[FrameEvidence], tie_order: TieOrder) -> int:
+    """Confidences whose rank can change when the frames are reordered.
+
+    Under ``"stable"`` these are the confidences tied with one in another
+    frame; under ``"kit"`` (an unstable sort) every tied confidence.
+    """
+    total = 0
+    for name in ("lane_conf", "area_conf", "te_conf"):
+        if evidence and not hasattr(evidence[0], name):
+            continue  # areas: lane-segment task only
+        parts = [getattr(e, name) for e in evidence]
+        conf = np.concatenate(parts) if parts else np.zeros(0)
+        if len(conf) < 2:
+            continue
+        if TieOrder(tie_order) is TieOrder.KIT:
+            total += kitsort.count_tied(conf)
+            continue
+        frame = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
+        by = np.lexsort((frame, conf))
+        c, f = conf[by], frame[by]
+        starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
+        spans = np.maximum.reduceat(f, starts) > np.minimum.reduceat(f, starts)
+        sizes = np.diff(np.r_[starts, len(c)])
+        total += int(sizes[spans].sum())
+    return total
+
+
+def _warn_if_order_sensitive(evidence: Sequence[FrameEvidence], tie_order: TieOrder) -> None:
+    keys = [_token_key(e.token) for e in evidence]
+    if all(a <= b for a, b in zip(keys, keys[1:])):
+        return  # in the dataset's token order, as the GT collections and the JSON tree are
+    tied = _order_sensitive_ties(evidence, tie_order)
+    if tied:
+        warnings.warn(
+            f"the frames, as added and merged, are not in token order, and {tied} tied confidence(s) can change rank "
+            "with the frames' order, so the numbers may differ from a one-shot evaluation; pass the ground truth's "
+            "token order as order=... to Evaluator or compute()",
+            OLV2BenchWarning,
+            stacklevel=3,
+        )
 
 
 def result_from_evidence(
-    evidence: Sequence[Any], config: EvalConfig, submission: Optional[Mapping[str, Any]] = None,
+    evidence: Sequence[Any],
+    config: EvalConfig,
+    submission: Optional[Mapping[str, Any]] = None,
+    *,
+    point_interval: Optional[int] = None,
+    breakdowns: BreakdownsLike = None,
     task: Union[str, Task] = "centerline",
 ) -> Result:
-    """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`."""
-    return _result(evidence, config, submission or {}, task_spec(task))
+    """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`.
+
+    ``breakdowns`` may name ``close-far`` and ``intersection`` only where the
+    evidence was computed with them (``FrameEvidence.parts``); ``task`` is the
+    task the evidence is of (lane-segment evidence comes from
+    :func:`~olv2bench.metrics.lanesegment_eval.lanesegment_evidence`).
+
+    Raises
+    ------
+    ValueError
+        ``evidence`` is empty, or lacks a part that ``breakdowns`` names.
+    """
+    spec = task_spec(task)
+    parts = Breakdowns.parse(breakdowns)
+    _check_task_breakdowns(spec, parts)
+    return _result(evidence, config, submission or {}, point_interval=point_interval, breakdowns=parts, spec=spec)
 
 
 def _unwrap(entry: Any, key: str, spec: TaskSpec) -> Any:
@@ -163,10 +500,48 @@ def _unwrap(entry: Any, key: str, spec: TaskSpec) -> Any:
     return entry
 
 
-def _result(evidence: Sequence[Any], config: EvalConfig, submission: Mapping[str, Any], spec: TaskSpec) -> Result:
+def _result(
+    evidence: Sequence[Any],
+    config: EvalConfig,
+    submission: Mapping[str, Any],
+    *,
+    notes: Sequence[str] = (),
+    point_interval: Optional[int] = None,
+    breakdowns: Optional[Breakdowns] = None,
+    label: str = "",
+    spec: Optional[TaskSpec] = None,
+) -> Result:
+    """The result of ``evidence``; ``notes`` (already warned about) join its warnings.
+
+    ``breakdowns`` adds the parts' results; ``label`` names the part in its
+    warnings; ``spec`` is the task of the evidence (default centerline).
+    """
+    spec = task_spec(Task.CENTERLINE) if spec is None else spec
+    if not evidence:
+        raise ValueError("no frame to score: a result needs at least one frame")
     agg = spec.aggregate(evidence, config)
     for w in agg.warnings:
-        warnings.warn(w, OLV2BenchWarning, stacklevel=3)
+        warnings.warn(f"{label}: {w}" if label else w, OLV2BenchWarning, stacklevel=3)
+    parts: Dict[str, Result] = {}
+    kinds: Dict[str, str] = {}
+    if breakdowns:
+        for kind, names in FRAME_PARTS.items():
+            if not getattr(breakdowns, kind):
+                continue
+            for name in names:
+                if any(name not in ev.parts for ev in evidence):
+                    raise ValueError(f"the evidence has no {name!r} part; compute it with breakdowns={kind!r}")
+                parts[name] = _result([ev.parts[name] for ev in evidence], config, {}, point_interval=point_interval,
+                                      label=f"{name} ({config.protocol.value})")
+                kinds[name] = kind
+        if breakdowns.segment:
+            for name, seg in _segments(evidence).items():
+                if name in parts:
+                    raise InputError(f"segment id {clip(name)!r} is also the name of a breakdown part; "
+                                     "score the segment breakdown on its own")
+                parts[name] = _result(seg, config, {}, point_interval=point_interval,
+                                      label=f"segment {clip(name)} ({config.protocol.value})")
+                kinds[name] = "segment"
     return Result(
         config=config,
         metrics=agg.metrics,
@@ -175,12 +550,36 @@ def _result(evidence: Sequence[Any], config: EvalConfig, submission: Mapping[str
         counts=agg.counts,
         ties=agg.ties,
         top_vertices=agg.top_vertices,
-        warnings=agg.warnings,
+        warnings=tuple(notes) + agg.warnings,
+        f_score=agg.f_score,
+        fscore_counts=agg.fscore_counts,
         submission=dict(submission),
         version=__version__,
         task=spec.task.value,
         area_ap=agg.area_ap,
+        ground_truth=GroundTruthIdentity.of([e.token for e in evidence], point_interval),
+        breakdowns=parts,
+        breakdown_kinds=kinds,
+        breakdown_config=breakdowns if breakdowns else None,
+        evidence=tuple(evidence),
     )
+
+
+def _segments(evidence: Sequence[FrameEvidence]) -> Dict[str, List[FrameEvidence]]:
+    """Frames by segment, in order of first appearance (keyed ``split/segment`` where ids repeat across splits)."""
+    groups: Dict[Tuple[str, str], List[FrameEvidence]] = {}
+    for ev in evidence:
+        groups.setdefault((ev.token[0], ev.token[1]), []).append(ev)
+    seen: Dict[str, int] = {}
+    for _, seg in groups:
+        seen[seg] = seen.get(seg, 0) + 1
+    return {(f"{split}/{seg}" if seen[seg] > 1 else seg): evs for (split, seg), evs in groups.items()}
+
+
+def _check_task_breakdowns(spec: TaskSpec, breakdowns: Breakdowns) -> None:
+    """Refuse breakdowns where the task has none (the lane-segment task)."""
+    if breakdowns and spec.task is not Task.CENTERLINE:
+        raise ValueError(f"breakdowns are computed for the centerline task only, not {spec.task.value}")
 
 
 def _as_ground_truth(gt: Any, task: Optional[str] = None) -> GroundTruth:
@@ -189,7 +588,7 @@ def _as_ground_truth(gt: Any, task: Optional[str] = None) -> GroundTruth:
     elif isinstance(gt, (str, os.PathLike)):
         from .io import open_ground_truth
 
-        out = open_ground_truth(gt)
+        out = open_ground_truth(gt, task=task)
     else:
         return ground_truth_from_dict(gt, source="ground_truth", task=task)
     _same_task(out.task, task, out.source)
@@ -214,47 +613,77 @@ def _same_task(found: str, wanted: Optional[str], source: str) -> None:
         raise InputError(f"the frames are of the {found} task, not {Task(wanted).value}", source=source)
 
 
-def pair_frames(
-    gt: GroundTruth, pred: Predictions, allow_missing_frames: bool = False
-) -> Iterable[Tuple[Frame, Frame]]:
-    """GT and predicted frames side by side, in GT order, after checking the sets.
-
-    Raises
-    ------
-    InputError
-        Predictions for frames the GT does not have; frames without a
-        prediction (unless ``allow_missing_frames``).
-    """
+def _pairs(
+    gt: GroundTruth, pred: Predictions, allow_missing_frames: bool, gt_frames_only: bool
+) -> Tuple[List[Tuple[Any, Any]], List[str]]:
+    """The pairs of :func:`pair_frames` and the notes to warn about."""
     if gt.task != pred.task:
         raise InputError(
-            f"the predictions are of the {pred.task} task but the ground truth ({gt.source}) is of the {gt.task} task",
+            f"the predictions are of the {pred.task} task but the ground truth ({clip(gt.source)}) is of the "
+            f"{gt.task} task",
             source=pred.source,
         )
+    notes = []
     extra = [t for t in pred.frames if t not in gt.frames]
-    if extra:
+    if extra and not gt_frames_only:
         raise InputError(
-            f"{len(extra)} predicted frame(s) are not in the ground truth ({gt.source}), e.g. "
-            + ", ".join("/".join(t) for t in extra[:3]),
+            f"{len(extra)} predicted frame(s) are not in the ground truth ({clip(gt.source)}), e.g. "
+            + ", ".join(clip("/".join(t), 60) for t in extra[:3])
+            + " (use {option} to score the ground truth's frames only)",
             source=pred.source,
+            option="gt_frames_only=True",
+        )
+    if extra:
+        notes.append(
+            f"{clip(pred.source)}: left out {len(extra)} of {len(pred.frames)} predicted frame(s) that are not in "
+            f"the ground truth; scored its {len(gt.frames)} frame(s) only"
         )
     missing = [t for t in gt.frames if t not in pred.frames]
     if missing and not allow_missing_frames:
         raise InputError(
             f"{len(missing)} of {len(gt.frames)} ground-truth frame(s) have no prediction, e.g. "
-            + ", ".join("/".join(t) for t in missing[:3])
-            + " (use --allow-missing-frames / allow_missing_frames=True to score them as empty)",
+            + ", ".join(clip("/".join(t), 60) for t in missing[:3])
+            + " (use {option} to score them as empty)",
             source=pred.source,
+            option="allow_missing_frames=True",
         )
     if missing:
-        warnings.warn(
-            f"{len(missing)} of {len(gt.frames)} frames have no prediction and are scored as empty",
-            OLV2BenchWarning,
-            stacklevel=3,
+        notes.append(
+            f"{clip(pred.source)}: {len(missing)} of {len(gt.frames)} frames have no prediction and are scored as empty"
         )
     empty = task_spec(gt.task).empty_pred_frame
+    pairs = []
     for token, g in gt.frames.items():
         p = pred.frames.get(token)
-        yield g, (p if p is not None else empty(token))
+        pairs.append((g, p if p is not None else empty(token)))
+    return pairs, notes
+
+
+def pair_frames(
+    gt: GroundTruth, pred: Predictions, allow_missing_frames: bool = False, gt_frames_only: bool = False
+) -> List[Tuple[Any, Any]]:
+    """GT and predicted frames side by side, in GT order, after checking the sets.
+
+    Parameters
+    ----------
+    gt : GroundTruth
+    pred : Predictions
+    allow_missing_frames : bool
+        Pair GT frames without a prediction with an empty prediction (warns).
+    gt_frames_only : bool
+        Leave out predicted frames the GT does not have (warns with the count).
+
+    Raises
+    ------
+    InputError
+        GT and predictions of different tasks; predictions for frames the GT
+        does not have (unless ``gt_frames_only``); frames without a prediction
+        (unless ``allow_missing_frames``).
+    """
+    pairs, notes = _pairs(gt, pred, allow_missing_frames, gt_frames_only)
+    for note in notes:
+        warnings.warn(note, OLV2BenchWarning, stacklevel=2)
+    return pairs
 
 
 def evaluate_protocols(
@@ -262,12 +691,28 @@ def evaluate_protocols(
     predictions: Any,
     protocols: Sequence[Union[str, Protocol]] = ("v1.1",),
     *,
-    tie_order: Union[str, TieOrder] = "kit",
+    config: Optional[EvalConfig] = None,
+    tie_order: Union[str, TieOrder, None] = None,
     allow_missing_frames: bool = False,
+    gt_frames_only: bool = False,
     jobs: int = 1,
+    progress: Optional[Progress] = None,
+    breakdowns: BreakdownsLike = None,
+    close_far_x_m: Optional[float] = None,
     task: Optional[str] = None,
 ) -> Dict[str, Result]:
-    """Score one prediction set under several protocols, sharing the geometry.
+    """Score one prediction set under several protocols at the cost of about one.
+
+    Geometry, matching, DET and the evidence the protocols share are computed
+    once; only the protocol-specific TOP step runs per protocol.
+
+    Parameters
+    ----------
+    ground_truth, predictions, config, tie_order, allow_missing_frames, gt_frames_only, jobs, progress
+        As in :func:`evaluate` (``config.protocol`` is ignored).
+    breakdowns, close_far_x_m
+        As in :func:`evaluate`.
+    protocols : sequence of {"v1.0", "v1.1"}
 
     The task (centerline or lane segment) is read from the inputs; ``task``
     insists on one (bad input of the other task is refused).
@@ -275,32 +720,48 @@ def evaluate_protocols(
     Returns
     -------
     dict of str to Result
-        Keyed by protocol version.
+        Keyed by protocol version, in the order asked.
     """
-    gt = _as_ground_truth(ground_truth, task)
-    pred = _as_predictions(predictions, task)
-    configs = [_config(p, tie_order) for p in protocols]
-    protos = tuple(c.protocol for c in configs)
-    pairs = list(pair_frames(gt, pred, allow_missing_frames))
-    from .metrics.parallel import evidence_for_pairs
+    from .metrics.parallel import check_jobs, evidence_for_pairs
 
+    check_jobs(jobs)
+    protos = _protocol_set(protocols)
+    base = make_config(config, protos[0], tie_order)
+    gt = _as_ground_truth(ground_truth, task)
+    if not gt.frames:
+        raise InputError("the ground truth holds no frame: there is nothing to score", source=gt.source)
     spec = task_spec(gt.task)
-    evidence = evidence_for_pairs(pairs, configs[0], protos, jobs=jobs, task=spec.task.value)
+    parts = Breakdowns.parse(breakdowns, close_far_x_m)
+    _check_task_breakdowns(spec, parts)
+    if parts.intersection:
+        check_intersection_flags(list(gt.frames.values()), source=gt.source)
+    pred = _as_predictions(predictions, task)
+    pairs, notes = _pairs(gt, pred, allow_missing_frames, gt_frames_only)
+    for note in notes:
+        warnings.warn(note, OLV2BenchWarning, stacklevel=3)
+    evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress, breakdowns=parts,
+                                  task=spec.task.value)
     log.debug("scored %d frames", len(evidence))
-    out: Dict[str, Result] = {}
-    for cfg in configs:
-        out[cfg.protocol.value] = _result(evidence, cfg, pred.metadata, spec)
-    return out
+    return {
+        p.value: _result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
+                         breakdowns=parts, spec=spec)
+        for p in protos
+    }
 
 
 def evaluate(
     ground_truth: Any,
     predictions: Any,
-    protocol: Union[str, Protocol] = "v1.1",
+    protocol: Union[str, Protocol, None] = None,
     *,
-    tie_order: Union[str, TieOrder] = "kit",
+    config: Optional[EvalConfig] = None,
+    tie_order: Union[str, TieOrder, None] = None,
     allow_missing_frames: bool = False,
+    gt_frames_only: bool = False,
     jobs: int = 1,
+    progress: Optional[Progress] = None,
+    breakdowns: BreakdownsLike = None,
+    close_far_x_m: Optional[float] = None,
     task: Optional[str] = None,
 ) -> Result:
     """Score a prediction set against ground truth.
@@ -312,25 +773,65 @@ def evaluate(
         path is read as ``olv2bench score`` reads GT (pickle, Parquet, JSON tree).
     predictions : Predictions, path, or the official submission dict
         ``{"method": ..., "results": {token: {"predictions": {...}}}}``.
-    protocol : {"v1.1", "v1.0"}
-    tie_order : {"kit", "stable"}
+    protocol : {"v1.1", "v1.0"}, optional
+        Shortcut for ``config.protocol`` (default v1.1).
+    config : EvalConfig, optional
+        Everything that decides the numbers (default: ``EvalConfig()``, the
+        official leaderboard's settings).
+    tie_order : {"kit", "stable"}, optional
+        Shortcut for ``config.tie_order`` (default ``"kit"``).
     allow_missing_frames : bool
         Score GT frames without a prediction as empty predictions (warns).
+    gt_frames_only : bool
+        Score a prediction set that covers more frames than the GT on the GT's
+        frames only, leaving the others out (warns with the count); without
+        it, predicted frames outside the GT are an error.
     jobs : int
-        Processes to spread frames over (results are identical).
+        Processes to spread frames over (results are identical); at most
+        :data:`~olv2bench.metrics.parallel.JOBS_PER_CPU` per usable CPU.
+    progress : callable, optional
+        Called as ``progress(done, total)`` while frames are scored (the
+        command line draws a bar on a terminal with it).
+    breakdowns : str, sequence of str or Breakdowns, optional
+        Parts to score on their own besides the whole set, as
+        ``"close-far,intersection,segment"`` or a list of those names:
+        ``close`` / ``far`` (every lane point within ``|x| <= close_far_x_m``,
+        SMERF's split), ``intersection`` / ``non_intersection`` (GT lanes by
+        their ``is_intersection_or_connector`` flag, which the GT must then
+        carry; predicted lanes by their nearest GT lane) and every segment.
+        The parts are in ``Result.breakdowns``, as Results.
+    close_far_x_m : float, optional
+        The close/far limit in metres (default 25).
     task : {"centerline", "lanesegment"}, optional
-        Insist on a task (by default it is read from the inputs).
+        Insist on a task (by default it is read from the inputs; bad input
+        of the other task is refused). Breakdowns are centerline-only.
 
     Returns
     -------
     Result
+
+    Raises
+    ------
+    InputError
+        Bad input, including a ground truth without frames (an InputError is
+        a ValueError), or ``breakdowns`` names ``intersection`` and a GT lane
+        has no ``is_intersection_or_connector`` flag.
+
+    Examples
+    --------
+    >>> evaluate(gt, pred, config=EvalConfig(protocol="v1.0"))["OLS"]  # doctest: +SKIP
     """
+    cfg = make_config(config, protocol, tie_order)
     return evaluate_protocols(
         ground_truth,
         predictions,
-        (protocol,),
-        tie_order=tie_order,
+        (cfg.protocol,),
+        config=cfg,
         allow_missing_frames=allow_missing_frames,
+        gt_frames_only=gt_frames_only,
         jobs=jobs,
+        progress=progress,
+        breakdowns=breakdowns,
+        close_far_x_m=close_far_x_m,
         task=task,
-    )[Protocol(protocol).value]
+    )[cfg.protocol.value]

@@ -4,12 +4,104 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import hashlib
 import json
-from typing import Any, Dict, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
-from .config import EvalConfig, Metric, Task, task_metrics
+from .config import Breakdowns, EvalConfig
+from .constants import Metric, Task, task_metrics
 
-__all__ = ["Result"]
+__all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "frame_table", "FSCORE_KEY"]
+
+#: Name of the F-score in results and JSON.
+FSCORE_KEY = "F_score"
+
+
+def tokens_digest(tokens: Iterable[Sequence[str]]) -> str:
+    """SHA-256 (hex) of the sorted frame tokens: the same set of frames gives the same digest, whatever the order."""
+    canonical = json.dumps(sorted([str(t) for t in tok] for tok in tokens), separators=(",", ":"))
+    return hashlib.sha256(canonical.encode("utf-8", "surrogatepass")).hexdigest()
+
+
+@dataclasses.dataclass(frozen=True)
+class GroundTruthIdentity:
+    """Which ground truth a result was scored on, so that two results can be told comparable.
+
+    Attributes
+    ----------
+    frames : int
+        Number of scored frames.
+    tokens_sha256 : str
+        :func:`tokens_digest` of the scored frames' tokens.
+    splits : tuple of str
+        The splits the tokens name, sorted.
+    point_interval : int or None
+        The lane-point subsampling applied when the GT was read from the
+        dataset's JSON tree; None when the GT file stores its points as they
+        are scored (pickle, Parquet) or when the evaluator was fed frames.
+    """
+
+    frames: int
+    tokens_sha256: str
+    splits: Tuple[str, ...]
+    point_interval: Optional[int] = None
+
+    @classmethod
+    def of(cls, tokens: Sequence[Sequence[str]], point_interval: Optional[int] = None) -> "GroundTruthIdentity":
+        """The identity of the frames ``tokens`` (each ``(split, segment_id, timestamp)``)."""
+        return cls(
+            frames=len(tokens),
+            tokens_sha256=tokens_digest(tokens),
+            splits=tuple(sorted({str(t[0]) for t in tokens})),
+            point_interval=point_interval,
+        )
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {
+            "frames": self.frames,
+            "tokens_sha256": self.tokens_sha256,
+            "splits": list(self.splits),
+            "point_interval": self.point_interval,
+        }
+
+
+def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
+    """The per-frame records of one or more protocols' results as columns.
+
+    Counts and true positives come once (they do not depend on the
+    protocol); ``TOP_ll`` / ``TOP_lt`` (and their vertex counts) come per
+    result, suffixed with ``_<protocol>`` when there are several.
+
+    Parameters
+    ----------
+    results : sequence of Result
+        Results of the same frames (for instance one per protocol).
+
+    Returns
+    -------
+    dict of str to list
+        Column name to one value a frame, in evaluation order.
+    """
+    if not results:
+        raise ValueError("frame_table needs at least one result")
+    first = results[0]
+    rows = first.per_frame
+    cols: Dict[str, List[Any]] = {}
+    for i, name in enumerate(("split", "segment_id", "timestamp")):
+        cols[name] = [r.token[i] for r in rows]
+    for name in ("gt_lanes", "pred_lanes", "gt_elements", "pred_elements"):
+        cols[name] = [getattr(r, name) for r in rows]
+    for i, t in enumerate(first.config.lane_thresholds_m):
+        cols[f"lane_tp_{t:g}m"] = [r.lane_tp[i] for r in rows]
+    cols["element_tp"] = [r.element_tp for r in rows]
+    for res in results:
+        suffix = f"_{res.protocol}" if len(results) > 1 else ""
+        rr = res.per_frame
+        if [r.token for r in rr] != [r.token for r in rows]:
+            raise ValueError("frame_table: the results hold different frames")
+        for name in ("TOP_ll", "TOP_lt", "TOP_ll_vertices", "TOP_lt_vertices"):
+            cols[name + suffix] = [getattr(r, name.lower()) for r in rr]
+    return cols
 
 
 @dataclasses.dataclass(frozen=True)
@@ -18,8 +110,10 @@ class Result:
 
     ``result["OLS"]`` (or ``result[Metric.OLS]``) gives one of the five numbers
     (six for the lane-segment task: ``result["OLUS"]``);
+    the details are attributes (``result.lane_ap``, ``result.counts``, ...);
     :meth:`to_dict` and :meth:`to_json` give everything, with the protocol and
-    configuration that produced it.
+    configuration that produced it; ``str(result)`` is the human table that
+    ``olv2bench score`` prints.
 
     Attributes
     ----------
@@ -41,6 +135,11 @@ class Result:
     top_vertices : dict of str to int
         How many per-vertex APs each TOP term averages.
     warnings : tuple of str
+    f_score : float or None
+        The kit's "F-Score for 3D Lane" (``result["F_score"]``), not part of
+        OLS; None where SciPy is missing.
+    fscore_counts : dict of str to int, or None
+        Its recalled, precise, GT and predicted lane counts.
     submission : dict
         Metadata of the submission (method, authors, ...), where known.
     version : str
@@ -49,6 +148,18 @@ class Result:
         ``"centerline"`` or ``"lanesegment"``.
     area_ap : dict
         Lane-segment task: per area category, AP at each Chamfer threshold.
+    ground_truth : GroundTruthIdentity or None
+        The frames scored (count, token digest, splits, point interval).
+    breakdowns : dict of str to Result
+        Parts scored on their own, where asked for: ``close``, ``far``,
+        ``intersection``, ``non_intersection`` and each segment id.
+    breakdown_kinds : dict of str to str
+        Which breakdown each part belongs to (``close_far``, ``intersection``
+        or ``segment``).
+    breakdown_config : Breakdowns or None
+        The breakdowns asked for (with the close/far limit).
+    evidence : tuple of FrameEvidence
+        The per-frame evidence behind the numbers (for :attr:`per_frame`).
     """
 
     config: EvalConfig
@@ -59,30 +170,102 @@ class Result:
     ties: Mapping[str, int]
     top_vertices: Mapping[str, int]
     warnings: Tuple[str, ...] = ()
+    f_score: Optional[float] = None
+    fscore_counts: Optional[Mapping[str, int]] = None
     submission: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     version: str = ""
     task: str = Task.CENTERLINE.value
     area_ap: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
+    ground_truth: Optional[GroundTruthIdentity] = None
+    breakdowns: Mapping[str, "Result"] = dataclasses.field(default_factory=dict)
+    breakdown_kinds: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    breakdown_config: Optional[Breakdowns] = None
+    evidence: Tuple[Any, ...] = dataclasses.field(default=(), repr=False, compare=False)
+
+    @property
+    def per_frame(self) -> List[Any]:
+        """One :class:`~olv2bench.analysis.report.FrameRow` a frame, in evaluation order.
+
+        Token, GT and predicted lane and element counts, true positives at
+        each lane threshold and of elements, and the frame's TOP_ll / TOP_lt
+        per-vertex means under this result's protocol (None without GT
+        topology of that kind) with their vertex counts.
+        """
+        from .analysis.report import frame_rows  # the analysis layer owns the row type
+
+        return frame_rows(self.evidence, self.config)
+
+    def per_frame_pandas(self):
+        """:attr:`per_frame` as a ``pandas.DataFrame`` (needs pandas), one row a frame."""
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ImportError("per_frame_pandas() needs pandas: pip install pandas") from None
+        return pd.DataFrame(frame_table([self]))
+
+    def to_kit_dict(self) -> Dict[str, Dict[str, float]]:
+        """The official kit's own result structure (``openlanev2.evaluate``'s return value).
+
+        ``{"OpenLane-V2 Score": {"score", "DET_l", "DET_t", "TOP_ll", "TOP_lt"},
+        "F-Score for 3D Lane": {"score"}}``; the F-score entry is there only
+        when this result has an F-score. Centerline task only.
+        """
+        if self.task != Task.CENTERLINE.value:
+            raise ValueError(f"to_kit_dict: only results of the centerline task have it, this one is {self.task}")
+        out: Dict[str, Dict[str, float]] = {
+            "OpenLane-V2 Score": {
+                "score": float(self.metrics["OLS"]),
+                "DET_l": float(self.metrics["DET_l"]),
+                "DET_t": float(self.metrics["DET_t"]),
+                "TOP_ll": float(self.metrics["TOP_ll"]),
+                "TOP_lt": float(self.metrics["TOP_lt"]),
+            }
+        }
+        f_score = self.metrics.get("F_score", getattr(self, "F_score", None))
+        if f_score is not None:
+            out["F-Score for 3D Lane"] = {"score": float(f_score)}
+        return out
 
     @property
     def protocol(self) -> str:
         return self.config.protocol.value
 
     def __getitem__(self, name: Union[str, Metric]) -> float:
+        if name == FSCORE_KEY:
+            if self.f_score is None:
+                raise KeyError(f"{FSCORE_KEY}: not computed (it needs SciPy)")
+            return self.f_score
         key = name.value if isinstance(name, enum.Enum) else name
         names = task_metrics(self.task)
         if key not in names:
-            raise KeyError(f"{name!r}: expected one of {', '.join(names)}")
+            details = [f.name for f in dataclasses.fields(self) if f.name != "metrics"] + ["protocol"]
+            raise KeyError(
+                f"{name!r} is not a metric: expected one of {', '.join(names)}; "
+                f"the details are attributes: {', '.join('result.' + d for d in details)}"
+            )
         return self.metrics[key]
+
+    def keys(self) -> Tuple[str, ...]:
+        """The task's metric names (so that ``dict(result)`` gives its five numbers, six for lane segments)."""
+        return task_metrics(self.task)
+
+    def __str__(self) -> str:
+        from .cli.table import format_table  # TODO(arch): moves below cli once the table's other edits are merged
+
+        return format_table([self])
 
     def to_dict(self) -> Dict[str, Any]:
         """A JSON-ready dict: the five numbers at the top, then the details."""
         out: Dict[str, Any] = {"protocol": self.protocol}
-        if self.task != Task.CENTERLINE.value:
+        lanesegment = self.task != Task.CENTERLINE.value
+        if lanesegment:
             out["task"] = self.task
         out.update({m: float(self.metrics[m]) for m in task_metrics(self.task)})
+        if not lanesegment:  # the lane-segment task has no F-score
+            out[FSCORE_KEY] = None if self.f_score is None else float(self.f_score)
+            out["fscore_counts"] = None if self.fscore_counts is None else dict(self.fscore_counts)
         out["lane_ap"] = dict(self.lane_ap)
-        if self.task != Task.CENTERLINE.value:
+        if lanesegment:
             out["area_ap"] = {k: dict(v) for k, v in self.area_ap.items()}
         out.update(
             {
@@ -91,11 +274,25 @@ class Result:
                 "ties": dict(self.ties),
                 "top_vertices": dict(self.top_vertices),
                 "config": self.config.to_dict(),
+                "ground_truth": self.ground_truth.to_dict() if self.ground_truth is not None else None,
                 "warnings": list(self.warnings),
                 "submission": to_jsonable(self.submission),
                 "olv2bench_version": self.version,
             }
         )
+        if self.breakdown_config:
+            out["breakdown_config"] = self.breakdown_config.to_dict()
+            out["breakdowns"] = {name: r.part_dict(self.breakdown_kinds.get(name, ""))
+                                 for name, r in self.breakdowns.items()}
+        return out
+
+    def part_dict(self, kind: str = "") -> Dict[str, Any]:
+        """A compact dict of a breakdown part: the five numbers, counts, TOP vertices, warnings."""
+        out: Dict[str, Any] = {m: float(self.metrics[m]) for m in task_metrics(self.task)}
+        if kind:
+            out["kind"] = kind
+        out.update({"counts": dict(self.counts), "top_vertices": dict(self.top_vertices),
+                    "warnings": list(self.warnings)})
         return out
 
     def to_json(self, indent: Optional[int] = 2) -> str:

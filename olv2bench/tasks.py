@@ -16,7 +16,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
-from .config import EvalConfig, Protocol, Task
+from .config import Breakdowns, EvalConfig
+from .constants import Protocol, Task
 from .errors import InputError
 from .frames import frame as _centerline
 from .frames import lanesegment as _lanesegment
@@ -49,15 +50,24 @@ class TaskSpec:
     empty_pred_frame: Callable[[Token], Any]
     frame_types: Tuple[type, ...]
 
-    def evidence(self, pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, protocols: Sequence[Protocol]) -> List[Any]:
-        """Per-frame evidence of ``pairs`` (validated frames of this task) under ``protocols``."""
+    def evidence(self, pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, protocols: Sequence[Protocol],
+                 breakdowns: Optional[Breakdowns] = None) -> List[Any]:
+        """Per-frame evidence of ``pairs`` (validated frames of this task) under ``protocols``.
+
+        Raises
+        ------
+        ValueError
+            ``breakdowns`` asked of the lane-segment task (it has none yet).
+        """
         if self.task is Task.LANESEGMENT:
             from .metrics.lanesegment_eval import lanesegment_evidence
 
+            if breakdowns:
+                raise ValueError("breakdowns are computed for the centerline task only")
             return list(lanesegment_evidence(pairs, config, protocols))
         from .metrics.evidence import frames_evidence
 
-        return list(frames_evidence(pairs, config, protocols))
+        return list(frames_evidence(pairs, config, protocols, breakdowns=breakdowns))
 
     def aggregate(self, evidence: Sequence[Any], config: EvalConfig):
         """The metrics of per-frame evidence (in evaluation order), as an :class:`~olv2bench.metrics.aggregate.Aggregate`."""

@@ -142,8 +142,8 @@ def test_cli_table_and_task_flag():
 @pytest.mark.parametrize("protocol", ["v1.0", "v1.1"])
 def test_evaluator_stream_merge_pickle_equal_one_shot(protocol):
     pred, gt = _paths("public-ls-ties")
-    g = olv2bench.load_ground_truth(gt)
-    p = olv2bench.load_predictions(pred)
+    g = olv2bench.open_ground_truth(gt)
+    p = olv2bench.open_predictions(pred)
     raw_gt = pickle.loads(pathlib.Path(gt).read_bytes())
     raw_pred = pickle.loads(pathlib.Path(pred).read_bytes())["results"]
     one = _quiet(olv2bench.evaluate, g, p, protocol=protocol).to_dict()
@@ -166,8 +166,8 @@ def test_evaluator_stream_merge_pickle_equal_one_shot(protocol):
 
 def test_frame_sets_are_checked():
     pred, gt = _paths("public-ls-mixed-c")
-    g = olv2bench.load_ground_truth(gt)
-    p = olv2bench.load_predictions(pred)
+    g = olv2bench.open_ground_truth(gt)
+    p = olv2bench.open_predictions(pred)
     first = next(iter(p.frames))
     fewer = olv2bench.Predictions(frames={t: f for t, f in p.frames.items() if t != first}, task="lanesegment")
     with pytest.raises(InputError, match="have no prediction"):
@@ -178,7 +178,7 @@ def test_frame_sets_are_checked():
     extra[("val", "x", "1")] = p.frames[first]
     with pytest.raises(InputError, match="not in the ground truth"):
         olv2bench.evaluate(g, olv2bench.Predictions(frames=extra, task="lanesegment"))
-    centerline = olv2bench.load_predictions(str(ROOT / "fixtures" / "conformance" / "public-edge" / "pred.pkl"))
+    centerline = olv2bench.open_predictions(str(ROOT / "fixtures" / "conformance" / "public-edge" / "pred.pkl"))
     with pytest.raises(InputError, match="centerline task"):
         olv2bench.evaluate(g, centerline)
 
@@ -351,7 +351,7 @@ def test_json_tree_round_trip(tmp_path):
     from olv2bench.io.lanesegment_tree import write_lanesegment_tree
 
     pred, gt = _paths("public-ls-edge")
-    g = olv2bench.load_ground_truth(gt)
+    g = olv2bench.open_ground_truth(gt)
     write_lanesegment_tree(g, tmp_path)
     back = olv2bench.open_ground_truth(tmp_path, task="lanesegment")
     assert back.task == "lanesegment" and set(back.frames) == set(g.frames)
@@ -406,8 +406,15 @@ def test_check_compares_lane_segment_results(tmp_path):
         paths[case].write_text(json.dumps({p: r.to_dict() for p, r in res.items()}))
     same = [str(paths["public-ls-mixed-a"]), "--baseline", str(paths["public-ls-mixed-a"])]
     assert main(["check"] + same) == 0
-    assert main(["check", str(paths["public-ls-mixed-b"]), "--baseline", str(paths["public-ls-mixed-a"]),
-                 "--metrics", "DET_a", "OLUS"]) == 1
+    other = [str(paths["public-ls-mixed-b"]), "--baseline", str(paths["public-ls-mixed-a"]), "--metrics", "DET_a", "OLUS"]
+    assert main(["check"] + other) == 2  # another ground truth: not comparable
+    assert main(["check"] + other + ["--allow-different-gt"]) == 1
+    # A lane-segment result and a centerline one are never of the same experiment.
+    cl = tmp_path / "centerline.json"
+    cres = _quiet(olv2bench.evaluate_protocols, str(ROOT / "fixtures" / "conformance" / "public-edge" / "gt.pkl"),
+                  str(ROOT / "fixtures" / "conformance" / "public-edge" / "pred.pkl"), ("v1.0", "v1.1"))
+    cl.write_text(json.dumps({p: r.to_dict() for p, r in cres.items()}))
+    assert main(["check", str(cl), "--baseline", str(paths["public-ls-mixed-a"]), "--allow-different-gt"]) == 2
 
 
 @pytest.mark.parametrize("case", ["public-ls-float16", "public-ls-sparse", "public-ls-edge"])
@@ -426,7 +433,7 @@ def test_parquet_and_pickle_round_trips_change_no_number(case, tmp_path):
             a, b = want[proto].to_dict(), got[proto].to_dict()
             assert all(a[k] == b[k] for k in keys), proto
     back = olv2bench.open_predictions(str(pq_pred))
-    assert back.task == "lanesegment" and back.metadata == olv2bench.load_predictions(pred).metadata
+    assert back.task == "lanesegment" and back.metadata == olv2bench.open_predictions(pred).metadata
     with pytest.raises(InputError, match="expected ground truth"):
         olv2bench.open_ground_truth(str(pq_pred))
 
@@ -439,7 +446,7 @@ def test_bootstrap_with_unit_weights_gives_the_point_estimates(case):
     from olv2bench.metrics.lanesegment_eval import lanesegment_evidence
 
     pred, gt = _paths(case)
-    pairs = list(pair_frames(olv2bench.load_ground_truth(gt), olv2bench.load_predictions(pred)))
+    pairs = list(pair_frames(olv2bench.open_ground_truth(gt), olv2bench.open_predictions(pred)))
     protos = (Protocol.V1_0, Protocol.V1_1)
     flat = ls_from_evidence(lanesegment_evidence(pairs, EvalConfig(tie_order="stable"), protos))
     ones = np.ones((1, len(pairs)))

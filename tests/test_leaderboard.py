@@ -67,7 +67,7 @@ def small_board(tmp_path_factory):
         "bootstrap": {"resamples": 200, "seed": 0},
         "entries": [{"name": n, "predictions": f"subs/{n}.parquet", "trainable_params": 1000} for n in
                     ("base", "same", "good", "bad")],
-        "published": {"source": "paper", "protocol": "unstated", "baseline": "SMERF (baseline)", "rows": published},
+        "published": {"source": "paper", "protocol": "unstated", "baseline": "SMERF", "rows": published},
     }
     (root / "manifest.json").write_text(json.dumps(manifest))
     return root, gt
@@ -109,7 +109,9 @@ def test_board_numbers(small_board):
     assert round(100 * pub["NF"]["relative"]["TOP_ll"]) == 16
     assert round(100 * pub["NF + lambda"]["relative"]["TOP_lt"]) == 7
     bd = by["good"]["breakdown"]["v1.1"]
-    assert set(bd) == {"close", "far"} and bd["close"]["gt_lanes"] + bd["far"]["gt_lanes"] > 0
+    assert {"close", "far", "intersection", "non_intersection"} <= set(bd) and bd["close"]["gt_lanes"] + bd["far"]["gt_lanes"] > 0
+    segments = [k for k, v in bd.items() if v["kind"] == "segment"]
+    assert len(segments) == 2 and sum(bd[s]["gt_lanes"] for s in segments) == bd["close"]["gt_lanes"] + bd["far"]["gt_lanes"]
 
 
 def test_inconsistent_published_row_is_flagged(small_board, tmp_path):
@@ -138,7 +140,7 @@ def test_adding_an_entry_rescores_only_it(small_board, tmp_path):
     (board / "manifest.json").write_text(json.dumps(m))
     scored = []
     summary = run_leaderboard(board, log=scored.append)
-    assert scored == ["scoring new"] and "1 scored now, 4 from cache" in summary
+    assert scored == ["scoring 'new'"] and "1 scored now, 4 from cache" in summary
 
 
 def test_intervals_narrow_with_more_frames():
@@ -169,6 +171,7 @@ def test_intervals_narrow_with_more_frames():
 
 
 def test_bad_manifest(tmp_path):
+    (tmp_path / "gt.parquet").write_bytes(b"")
     (tmp_path / "manifest.json").write_text(json.dumps({"ground_truth": "gt.parquet", "entries": [
         {"name": "a", "predictions": "missing.parquet"}]}))
     res = _cli("leaderboard", str(tmp_path))
@@ -204,7 +207,7 @@ def test_check_exit_codes(results):
     bad = _cli("check", str(d / "worse.json"), "--baseline", str(d / "base.json"))
     assert bad.returncode == 1
     lines = bad.stdout.strip().splitlines()
-    assert len(lines) == 2 and any("TOP_ll (v1.1)" in l and "-0.010000" in l for l in lines)
+    assert len(lines) == 2 and any("TOP_ll (v1.1)" in line and "-0.010000" in line for line in lines)
     within = _cli("check", str(d / "worse.json"), "--baseline", str(d / "base.json"), "--tolerance", "0.02")
     assert within.returncode == 0
     one = _cli("check", str(d / "worse.json"), "--baseline", str(d / "base.json"), "--tolerance", "TOP_ll=0.02")

@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
 import sys
 import warnings
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Callable, Dict, Iterator, Optional, Sequence
 
 from .._version import __version__
-from ..config import Task, task_metrics
-from ..errors import InputError
-from .table import format_table
+from ..config import Breakdowns
+from ..constants import Task, task_metrics
+from ..errors import InputError, clip, one_line, quote
+from . import plots
+from .table import format_breakdowns, format_table
 
 __all__ = ["main"]
 
@@ -21,6 +24,9 @@ EXIT_OK, EXIT_REGRESSION, EXIT_INPUT = 0, 1, 2
 EXIT_INTERNAL = 3
 #: Metric names ``check --metrics`` accepts (every task's).
 CHECK_METRICS = tuple(dict.fromkeys(m for t in Task for m in task_metrics(t)))
+
+#: Characters of a warning shown on one line.
+_MAX_WARNING_CHARS = 600
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -33,22 +39,37 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    score = sub.add_parser("score", help="score predictions against ground truth")
-    score.add_argument("pred", metavar="PRED", help="predictions: submission pickle (.pkl) or Parquet (.parquet)")
-    score.add_argument("gt", metavar="GT", help="ground truth: GT pickle, Parquet, or the dataset's JSON folder")
+    score = sub.add_parser("score", help="score predictions against ground truth",
+                           usage="olv2bench score PRED [PRED ...] GT [options]")
+    score.add_argument("paths", nargs="+", metavar="PRED... GT",
+                       help="one or more prediction files (submission pickle .pkl or Parquet .parquet), then the "
+                            "ground truth (GT pickle, Parquet, or the dataset's JSON folder), read once for all")
     score.add_argument("--protocol", choices=("v1.0", "v1.1", "both"), default="v1.1",
                        help="TOP protocol: v1.0 (SMERF era), v1.1 (current leaderboard; default), or both")
-    score.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    score.add_argument("--task", choices=("centerline", "lanesegment"), default=None,
+    score.add_argument("--json", action="store_true",
+                       help="print one JSON object on stdout (with several PRED files: one per file, keyed by "
+                            "the file name as given)")
+    score.add_argument("--task", choices=tuple(t.value for t in Task), default=None,
                        help="insist on a task (default: read from the files; lane segments give DET_a and OLUS)")
     score.add_argument("--allow-missing-frames", action="store_true",
                        help="score GT frames without a prediction as empty predictions (warns)")
+    score.add_argument("--gt-frames-only", action="store_true",
+                       help="score a prediction file that covers more frames than GT on GT's frames only, and "
+                            "say how many were left out (without it, extra frames are an error)")
     score.add_argument("--tie-order", choices=("kit", "stable"), default="kit",
                        help="order of tied confidences: as the official kit (default) or input order")
-    score.add_argument("--jobs", type=int, default=1, metavar="N", help="processes to spread frames over (default 1)")
+    score.add_argument("--jobs", type=int, default=1, metavar="N",
+                       help="processes to spread frames over (default 1; at most 4 per CPU)")
     score.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
     score.add_argument("--point-interval", type=int, default=None, metavar="N",
                        help="keep every N-th GT lane point from a JSON tree (default: 20 for val/test, 1 for train)")
+    score.add_argument("--breakdown", default=None, metavar="PARTS",
+                       help="also score parts, comma-separated: close-far (SMERF's |x| split), intersection "
+                            "(needs the GT flag is_intersection_or_connector), segment")
+    score.add_argument("--close-far-x-m", type=float, default=None, metavar="M",
+                       help="close/far limit in metres (default 25)")
+    score.add_argument("--per-frame", default=None, metavar="FILE",
+                       help="write one row a frame (counts, true positives, TOP means) to FILE (.csv or .parquet)")
 
     conv = sub.add_parser("convert", help="convert between submission/GT pickles, Parquet and the JSON tree")
     conv.add_argument("src", metavar="IN", help="a .pkl submission or GT, a .parquet file, or a JSON-tree folder")
@@ -66,51 +87,114 @@ def _parser() -> argparse.ArgumentParser:
                      help="allowed drop, for all metrics or one (repeatable; default 0)")
     chk.add_argument("--metrics", nargs="+", choices=list(CHECK_METRICS), default=None,
                      help="metrics to check (default: all of the task's: five, six for lane segments)")
-    chk.add_argument("--github", action="store_true", help="print regressions as GitHub Actions error annotations")
+    chk.add_argument("--github", action="store_true",
+                     help="print regressions, improvements and warnings as GitHub Actions annotations")
+    chk.add_argument("--allow-different-gt", action="store_true",
+                     help="compare even when the results' ground truth (frames, split, point interval, counts) or "
+                          "configuration differ (each difference is printed as a warning)")
 
     lb = sub.add_parser("leaderboard", help="score every entry of a leaderboard folder and render its tables")
     lb.add_argument("folder", metavar="FOLDER", help="a folder with manifest.json (see leaderboard/README.md)")
     lb.add_argument("--bootstrap", type=int, default=None, metavar="N", help="resamples (default: manifest, else 1000)")
     lb.add_argument("--seed", type=int, default=None, help="bootstrap seed (default: manifest, else 0)")
     lb.add_argument("--no-cache", action="store_true", help="rescore every entry")
+    plots.add_parsers(sub)
     return parser
 
 
-def _check(args: argparse.Namespace) -> int:
-    from .check import find_regressions, load_result, parse_tolerances
+def _out(text: str) -> None:
+    """Write to stdout; a failure to write is an environment problem naming standard output."""
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _silence_stdout()
+        raise InputError("the reader of the output went away (broken pipe)", source="standard output") from None
+    except OSError as exc:
+        raise InputError(f"cannot be written ({exc.strerror or exc})", source="standard output") from None
 
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's last flush cannot fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+def _gh(text: str) -> str:
+    """A value for a GitHub Actions workflow command."""
+    return text.replace("%", "%25").replace("\r", "%0D").replace("\n", "%0A")
+
+
+def _warn_line(text: str, github: bool) -> None:
+    if github:
+        _out(f"::warning title=olv2bench::{_gh(text)}\n")
+    else:
+        sys.stderr.write(f"olv2bench: warning: {text}\n")
+
+
+def _check(args: argparse.Namespace) -> int:
+    from .check import compare, incomparabilities, load_result, parse_tolerances
+
+    parse_tolerances(args.tolerance, args.metrics or [])  # a bad --tolerance fails before any file is read
     current = load_result(args.result)
     baseline = load_result(args.baseline)
-    metrics = args.metrics or list(next(iter(baseline.values())))
+    metrics = args.metrics or list(next(iter(baseline.values())).metrics)  # the task's metrics
     tolerances = parse_tolerances(args.tolerance, metrics)
-    regressions = find_regressions(current, baseline, metrics, tolerances)
-    for r in regressions:
-        if args.github:
-            sys.stdout.write(f"::error title=olv2bench regression::{r.line()}\n")
-        else:
-            sys.stdout.write(r.line() + "\n")
-    if not regressions:
-        checked = ", ".join(p for p in baseline if p in current)
-        sys.stdout.write(f"no regression ({len(metrics)} metric(s), protocol {checked})\n")
-        return EXIT_OK
-    return EXIT_REGRESSION
+    comparison = compare(current, baseline, metrics, tolerances)
+    for proto in comparison.protocols:
+        for name, block in ((args.result, current[proto]), (args.baseline, baseline[proto])):
+            if block.ground_truth is None:
+                _warn_line(
+                    f"{clip(name)}: records no ground-truth identity (written by an olv2bench that did not); "
+                    f"compared ({proto}) without checking that both results scored the same frames; rescore it to "
+                    "record one", args.github)
+        diffs = incomparabilities(current[proto], baseline[proto])
+        if diffs and not args.allow_different_gt:
+            raise InputError(
+                f"the result and the baseline are not comparable ({proto}): " + "; ".join(diffs)
+                + " (--allow-different-gt compares them anyway)"
+            )
+        for d in diffs:
+            _warn_line(f"compared although not comparable ({proto}): {d}", args.github)
+    for r in comparison.regressions:
+        _out(f"::error title=olv2bench regression::{_gh(r.line())}\n" if args.github else r.line() + "\n")
+    for r in comparison.improvements:
+        _out(f"::notice title=olv2bench improvement::{_gh(r.line())}\n" if args.github else r.line() + "\n")
+    if comparison.regressions:
+        return EXIT_REGRESSION
+    gains = len(comparison.improvements)
+    _out(f"no regression ({len(metrics)} metric(s), protocol {', '.join(comparison.protocols)})"
+         + (f"; {gains} improvement(s) beyond the tolerance" if gains else "") + "\n")
+    return EXIT_OK
 
 
 def _leaderboard(args: argparse.Namespace) -> int:
     from ..leaderboard.run import run_leaderboard
 
-    report = run_leaderboard(args.folder, bootstrap=args.bootstrap, seed=args.seed, use_cache=not args.no_cache,
-                             log=lambda line: sys.stderr.write(f"olv2bench: {line}\n"))
-    sys.stdout.write(report + "\n")
+    def log(line: str) -> None:  # progress: on a terminal only
+        if sys.stderr.isatty():
+            sys.stderr.write(f"olv2bench: {one_line(line)}\n")
+
+    report = run_leaderboard(args.folder, bootstrap=args.bootstrap, seed=args.seed, use_cache=not args.no_cache, log=log)
+    _out(report + "\n")
     return EXIT_OK
 
 
-def _progress(label: str):
-    """A one-line progress bar on stderr (only on a terminal)."""
+#: Scoring fewer frames than this is too quick to deserve a progress bar.
+_PROGRESS_MIN_FRAMES = 500
+
+
+def _progress(label: str, min_total: int = 0) -> Optional[Callable[[int, int], None]]:
+    """A one-line progress bar on stderr (only on a terminal; never on a pipe)."""
     if not sys.stderr.isatty():
         return None
 
     def show(done: int, total: int) -> None:
+        if total < min_total:
+            return
         width = 30
         filled = int(width * done / max(total, 1))
         sys.stderr.write(f"\r{label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames")
@@ -122,45 +206,144 @@ def _progress(label: str):
 
 
 def _convert(args: argparse.Namespace) -> int:
+    from ..io import require_regular_file
     from ..io.convert import convert
 
-    kind, n = convert(args.src, args.dst, keep_all_edges=args.keep_all_edges, split=args.split,
-                      point_interval=args.point_interval, progress=_progress("converting"))
-    sys.stderr.write(f"olv2bench: wrote {n} {kind.replace('_', ' ')} frame(s) to {args.dst}\n")
+    if not os.path.isdir(args.src):
+        require_regular_file(args.src)  # a FIFO would block the reader
+    with _reading(args.src):
+        kind, n = convert(args.src, args.dst, keep_all_edges=args.keep_all_edges, split=args.split,
+                          point_interval=args.point_interval, progress=_progress("converting"))
+    sys.stderr.write(f"olv2bench: wrote {n} {kind.replace('_', ' ')} frame(s) to {clip(args.dst)}\n")
     return EXIT_OK
+
+
+@contextlib.contextmanager
+def _reading(path: str) -> Iterator[None]:
+    """Name ``path`` in the failures its reader did not name.
+
+    Readers raise :class:`InputError` for what they check; what escapes them
+    while reading a file (an OS error without a file name, undecodable text,
+    nesting, a number out of range, memory, a ValueError of numpy or pyarrow
+    about the content) is still a problem of that file: exit 2, not 3.
+    """
+    try:
+        yield
+    except InputError:
+        raise
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise InputError(f"cannot be read ({clip(exc.strerror or exc)})", source=path) from None
+    except UnicodeError as exc:
+        raise InputError(f"holds text that is not valid UTF-8 ({clip(exc)})", source=path) from None
+    except RecursionError:
+        raise InputError("is nested too deeply to be read", source=path) from None
+    except OverflowError as exc:
+        raise InputError(f"holds a number out of range ({clip(exc)})", source=path) from None
+    except MemoryError:
+        raise InputError("needs more memory than there is to be read", source=path) from None
+    except ValueError as exc:  # numpy or pyarrow refusing the content where the reader did not look first
+        raise InputError(f"cannot be read ({type(exc).__name__}: {clip(exc)})", source=path) from None
 
 
 def _score(args: argparse.Namespace) -> int:
     from ..evaluator import evaluate_protocols
-    from ..io import open_ground_truth, open_predictions
+    from ..io import open_ground_truth, open_predictions, require_regular_file
+    from ..metrics.parallel import check_jobs
 
-    if args.jobs < 1:
-        raise InputError(f"--jobs must be a positive integer, got {args.jobs}")
-    if args.task is None and os.path.isdir(args.gt):
-        # A JSON tree holds both tasks' files: read the predictions' task.
-        pred = open_predictions(args.pred)
-        gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval, task=pred.task)
-    else:
-        gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval, task=args.task)
-        pred = open_predictions(args.pred)
+    if len(args.paths) < 2:
+        raise InputError("expected one or more PRED files and then GT, got one path")
+    *preds, gt_path = args.paths
+    check_jobs(args.jobs)
+    seen = set()
+    for p in preds:  # every PRED path before the GT is read: a typo fails at once
+        if p in seen:
+            raise InputError("is given twice as PRED", source=p)
+        seen.add(p)
+        require_regular_file(p)
+    task, first_pred = args.task, None
+    if task is None and os.path.isdir(gt_path):
+        # A JSON tree holds both tasks' files: read the first PRED's task.
+        with _reading(preds[0]):
+            first_pred = open_predictions(preds[0])
+        task = first_pred.task
+    with _reading(gt_path):
+        gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval, task=task)
+    if args.split is not None and not os.path.isdir(gt_path):
+        held = sorted({t[0] for t in gt.frames})
+        if held != [args.split]:  # a file holds its split: never score another one silently
+            raise InputError(f"--split {quote(args.split, 40)} does not match the split(s) this file holds "
+                             f"({clip(', '.join(held), 60)})", source=gt_path)
+    if args.point_interval is not None and gt.point_interval is None:
+        sys.stderr.write(f"olv2bench: warning: {clip(gt_path)}: --point-interval applies to a JSON tree only; this "
+                         "file stores its lane points as they are scored\n")
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
-    results = evaluate_protocols(
-        gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs,
-        task=args.task,
-    )
-    if args.json:
-        if args.protocol == "both":
-            payload: Dict[str, Any] = {p: r.to_dict() for p, r in results.items()}
+    try:
+        breakdowns = Breakdowns.parse(args.breakdown, args.close_far_x_m)
+    except ValueError as exc:
+        raise InputError(f"--breakdown / --close-far-x-m: {exc}") from None
+    if args.close_far_x_m is not None and not breakdowns.close_far:
+        raise InputError("--close-far-x-m needs --breakdown close-far")
+    if args.per_frame and len(preds) > 1:
+        raise InputError("--per-frame writes the frames of one PRED file; give one")
+    if gt.task != Task.CENTERLINE.value and (breakdowns or args.per_frame):
+        raise InputError(f"{'--breakdown' if breakdowns else '--per-frame'} applies to the centerline task only; "
+                         f"the ground truth is of the {gt.task} task", source=gt_path)
+    payloads: Dict[str, Any] = {}
+    for path in preds:
+        if first_pred is not None and path == preds[0]:
+            pred, first_pred = first_pred, None
         else:
-            payload = results[args.protocol].to_dict()
-        sys.stdout.write(json.dumps(payload, indent=2) + "\n")
-    else:
-        sys.stdout.write(format_table(list(results.values())) + "\n")
+            with _reading(path):
+                pred = open_predictions(path)
+        results = evaluate_protocols(
+            gt, pred, protocols, tie_order=args.tie_order, allow_missing_frames=args.allow_missing_frames,
+            gt_frames_only=args.gt_frames_only, jobs=args.jobs,
+            progress=_progress("scoring", min_total=_PROGRESS_MIN_FRAMES), breakdowns=breakdowns, task=args.task,
+        )
+        del pred
+        if args.per_frame:
+            from ..io.frame_table import write_frame_table
+            from ..result import frame_table
+
+            n = write_frame_table(frame_table(list(results.values())), args.per_frame)
+            sys.stderr.write(f"olv2bench: wrote {n} frame row(s) to {clip(args.per_frame)}\n")
+        if args.json:
+            if args.protocol == "both":
+                payloads[path] = {p: r.to_dict() for p, r in results.items()}
+            else:
+                payloads[path] = results[args.protocol].to_dict()
+        else:
+            header = f"== {one_line(path)}\n" if len(preds) > 1 else ""
+            table = format_table(list(results.values()))
+            if breakdowns:
+                table += "\n\n" + format_breakdowns(list(results.values()))
+            _out(header + table + "\n")
+    if args.json:
+        payload = payloads[preds[0]] if len(preds) == 1 else payloads
+        _out(json.dumps(payload, indent=2) + "\n")
     return EXIT_OK
 
 
+def _flag(option: str) -> str:
+    """The flag of an API option: ``allow_missing_frames=True`` -> ``--allow-missing-frames``, ``split=NAME`` -> ``--split NAME``."""
+    name, _, value = option.partition("=")
+    flag = "--" + name.replace("_", "-")
+    return flag if value in ("", "True") else f"{flag} {value}"
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    sys.stderr.write(f"olv2bench: warning: {message}\n")
+    sys.stderr.write(f"olv2bench: warning: {clip(message, _MAX_WARNING_CHARS)}\n")
+
+
+def _os_message(exc: OSError) -> str:
+    """``file: what is wrong`` for an operating-system error."""
+    name = exc.filename2 if exc.filename2 is not None else exc.filename
+    what = exc.strerror or str(exc) or type(exc).__name__
+    if name is not None:
+        return f"{clip(os.fsdecode(name) if isinstance(name, bytes) else name)}: {clip(what)}"
+    return clip(what)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -169,20 +352,35 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="olv2bench: %(message)s")
     warnings.showwarning = _show_warning
-    handlers = {"score": _score, "convert": _convert, "check": _check, "leaderboard": _leaderboard}
+    handlers = {"score": _score, "convert": _convert, "check": _check, "leaderboard": _leaderboard,
+                "plot": plots.run_plot, "report": plots.run_report, "trend": plots.run_trend}
+    # Exit 2 for every input or environment problem, one line each; exit 3 only for bugs.
     try:
         return handlers[args.command](args)
     except InputError as err:
-        sys.stderr.write(f"olv2bench: error: {err}\n")
-        return EXIT_INPUT
+        return _fail(err.render(_flag))
+    except OSError as exc:  # a missing folder, a full disk, a permission, ... where a reader did not say
+        return _fail(_os_message(exc))
+    except UnicodeError as exc:
+        return _fail(f"an input is not valid UTF-8 text ({clip(exc)})")
+    except RecursionError:
+        return _fail("an input is nested too deeply to be read")
+    except MemoryError:
+        return _fail("not enough memory to read the input")
     except KeyboardInterrupt:
         sys.stderr.write("olv2bench: interrupted\n")
         return 130
     except Exception as exc:  # never a traceback for users; --debug shows it
         if args.debug:
             raise
-        sys.stderr.write(f"olv2bench: internal error: {type(exc).__name__}: {exc} (rerun with --debug for details)\n")
+        sys.stderr.write(f"olv2bench: internal error: {type(exc).__name__}: {clip(exc, 200)} "
+                         "(rerun with --debug for details)\n")
         return EXIT_INTERNAL
+
+
+def _fail(line: str) -> int:
+    sys.stderr.write(f"olv2bench: error: {line}\n")
+    return EXIT_INPUT
 
 
 def entry() -> None:
@@ -197,6 +395,8 @@ def entry() -> None:
     try:
         sys.stdout.flush()
         sys.stderr.flush()
+    except OSError:
+        pass
     finally:
         os._exit(code)
 

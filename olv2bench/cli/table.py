@@ -4,30 +4,36 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from ..config import task_metrics
-from ..result import Result
+from ..config import Metric, Task, task_metrics
+from ..errors import clip
+from ..result import FSCORE_KEY, Result
 
-__all__ = ["format_table"]
+__all__ = ["format_table", "format_breakdowns"]
 
 
 def format_table(results: Sequence[Result]) -> str:
-    """A compact table of the five numbers (six for lane segments), one row a protocol.
+    """A compact table of the task's numbers, one row a protocol.
+
+    Centerline: the five numbers and the F-score (not part of OLS); lane
+    segments: the six numbers of the UniScore (no F-score).
 
     Parameters
     ----------
     results : sequence of Result
     """
     names = list(task_metrics(results[0].task))
-    head = f"{'protocol':<9}" + "".join(f"{n:>9}" for n in names)
+    with_f = results[0].task == Task.CENTERLINE.value
+    head = f"{'protocol':<9}" + "".join(f"{n:>9}" for n in names) + (f"{FSCORE_KEY:>9}" if with_f else "")
     lines = [head, "-" * len(head)]
     for r in results:
-        lines.append(f"{r.protocol:<9}" + "".join(f"{r[n]:>9.4f}" for n in names))
+        f_text = "n/a" if r.f_score is None else f"{r.f_score:.4f}"
+        lines.append(f"{r.protocol:<9}" + "".join(f"{r[n]:>9.4f}" for n in names) + (f"{f_text:>9}" if with_f else ""))
     first = results[0]
     c = first.counts
     method = first.submission.get("method")
     if method:
-        lines.append(f"method: {method}")
-    if first.task == "lanesegment":
+        lines.append(f"method: {clip(method)}")
+    if first.task == Task.LANESEGMENT.value:
         lines.append(
             f"{c['frames']} frames; lane segments {c['gt_lane_segments']} GT / {c['pred_lane_segments']} predicted; "
             f"areas {c['gt_areas']} GT / {c['pred_areas']} predicted; "
@@ -51,4 +57,28 @@ def format_table(results: Sequence[Result]) -> str:
     tied = sum(first.ties.values())
     if tied:
         lines.append(f"{tied} tied confidences, ordered as the official kit orders them (tie order: {first.config.tie_order.value})")
+    return "\n".join(lines)
+
+
+def format_breakdowns(results: Sequence[Result]) -> str:
+    """The breakdown parts of each result, one row a part, protocol named.
+
+    Parameters
+    ----------
+    results : sequence of Result
+        With :attr:`~olv2bench.result.Result.breakdowns`.
+    """
+    names = [m.value for m in Metric]
+    width = max([len("part")] + [len(p) for r in results for p in r.breakdowns])
+    head = f"{'protocol':<9}{'part':<{width + 2}}" + "".join(f"{n:>9}" for n in names) + f"{'GT/pred lanes':>16}"
+    lines = [head, "-" * len(head)]
+    for r in results:
+        for part, sub in r.breakdowns.items():
+            c = sub.counts
+            lanes = f"{c['gt_lanes']}/{c['pred_lanes']}"
+            lines.append(f"{r.protocol:<9}{part:<{width + 2}}" + "".join(f"{sub[n]:>9.4f}" for n in names)
+                         + f"{lanes:>16}")
+    cfg = results[0].breakdown_config if results else None
+    if cfg is not None and cfg.close_far:
+        lines.append(f"close: every lane point within |x| <= {cfg.close_far_x_m:g} m; far: the other lanes")
     return "\n".join(lines)

@@ -7,6 +7,7 @@ from typing import Any, Callable, Dict, Mapping, Optional
 
 from ..errors import InputError
 from .frame import Frame, Token, as_token
+from .rules import warn_out_of_range
 
 __all__ = ["GroundTruth", "Predictions", "ground_truth_from_dict", "predictions_from_dict"]
 
@@ -25,12 +26,16 @@ class GroundTruth:
         frames (:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`) for
         that task.
     source : str
+    point_interval : int or None
+        Every how many lane points were kept when reading (the JSON tree);
+        None when the source stores the points as they are scored.
     task : str
         ``"centerline"`` or ``"lanesegment"``.
     """
 
     frames: Dict[Token, Frame]
     source: str = "<ground truth>"
+    point_interval: Optional[int] = None
     task: str = "centerline"
 
     def __len__(self) -> int:
@@ -79,7 +84,9 @@ def ground_truth_from_dict(data: Any, source: str = "<ground truth>", task: Opti
     from ..tasks import detect_task, task_spec
 
     spec = task_spec(detect_task(data, "annotation", source=source, task=task))
-    return GroundTruth(frames=_frames(data, "annotation", spec.gt_frame, source), source=source, task=spec.task.value)
+    frames = _frames(data, "annotation", spec.gt_frame, source)
+    warn_out_of_range(frames.values(), "ground truth", source)
+    return GroundTruth(frames=frames, source=source, task=spec.task.value)
 
 
 def predictions_from_dict(data: Any, source: str = "<predictions>", task: Optional[str] = None) -> Predictions:
@@ -100,5 +107,6 @@ def predictions_from_dict(data: Any, source: str = "<predictions>", task: Option
     from ..tasks import detect_task, task_spec
 
     spec = task_spec(detect_task(results, "predictions", source=source, task=task))
-    return Predictions(frames=_frames(results, "predictions", spec.pred_frame, source), metadata=metadata, source=source,
-                       task=spec.task.value)
+    frames = _frames(results, "predictions", spec.pred_frame, source)
+    warn_out_of_range(frames.values(), "predictions", source)
+    return Predictions(frames=frames, metadata=metadata, source=source, task=spec.task.value)

@@ -11,12 +11,14 @@ tensors included); torch is never imported.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ..config import NUM_ATTRIBUTES
-from ..errors import InputError
+from ..constants import MAX_TOKEN_CHARS
+from ..errors import InputError, quote
+from .checks import MIN_POINTS_GT, MIN_POINTS_PRED, lane_problem
 
 __all__ = ["Token", "Frame", "Edges", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
 
@@ -42,6 +44,8 @@ def narrowest_rank(values: Any) -> int:
     return 2
 
 _FRAME_KEYS = ("lane_centerline", "traffic_element", "topology_lclc", "topology_lcte")
+#: The GT lane flag that the intersection breakdown reads.
+INTERSECTION_KEY = "is_intersection_or_connector"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -89,6 +93,10 @@ class Frame:
     lcte : numpy.ndarray of shape (L, T), or Edges
     lane_ids, te_ids, te_category : tuple
         Carried, not scored.
+    lane_intersection : numpy.ndarray of bool, shape (L,), or None
+        Ground truth's ``is_intersection_or_connector`` flag of each lane;
+        None when some lane does not carry it (and always for predictions).
+        Only the intersection breakdown reads it.
     """
 
     token: Token
@@ -105,6 +113,7 @@ class Frame:
     lane_ids: Tuple[Any, ...] = ()
     te_ids: Tuple[Any, ...] = ()
     te_category: Tuple[Any, ...] = ()
+    lane_intersection: Optional[np.ndarray] = None
 
     @property
     def topology_lclc(self) -> np.ndarray:
@@ -132,13 +141,31 @@ class Frame:
     def num_elements(self) -> int:
         return len(self.te_attr)
 
+    @property
+    def confidences(self) -> Tuple[np.ndarray, np.ndarray]:
+        """``(lane_conf, te_conf)`` of a prediction frame, shapes ``(L,)`` and ``(T,)``.
+
+        Raises
+        ------
+        ValueError
+            On a ground-truth frame (it has no confidences).
+        """
+        if self.lane_conf is None or self.te_conf is None:
+            raise ValueError(f"frame {'/'.join(self.token)} is ground truth: it has no confidences")
+        return self.lane_conf, self.te_conf
+
 
 def as_token(token: Any, *, source: Optional[str] = None) -> Token:
     """Normalise a frame token to a tuple of three strings."""
-    if isinstance(token, (tuple, list)) and len(token) == 3:
-        return tuple(str(t) for t in token)  # type: ignore[return-value]
+    if isinstance(token, (tuple, list)) and len(token) == 3 and all(
+        isinstance(t, (str, int, np.integer, np.str_)) for t in token
+    ):
+        out = tuple(str(t) for t in token)
+        if max(len(t) for t in out) > MAX_TOKEN_CHARS:
+            raise InputError(f"a frame token part may have at most {MAX_TOKEN_CHARS} characters", source=source)
+        return out  # type: ignore[return-value]
     raise InputError(
-        f"a frame token must be (split, segment_id, timestamp), got {token!r}", source=source
+        f"a frame token must be (split, segment_id, timestamp), got {quote(token)}", source=source
     )
 
 
@@ -146,7 +173,7 @@ def _array(value: Any, field: str, *, numeric: bool = True) -> np.ndarray:
     try:
         arr = np.asarray(value)
     except Exception as exc:  # array-likes may raise anything
-        raise InputError(f"cannot be read as an array ({exc})", field=field) from None
+        raise InputError(f"cannot be read as an array ({quote(str(exc))})", field=field) from None
     if numeric and arr.dtype.kind not in "fiub":
         raise InputError(f"expected numbers, got an array of dtype {arr.dtype}", field=field)
     return arr
@@ -180,7 +207,7 @@ def _instance(item: Any, field: str, keys: Sequence[str]) -> Mapping[str, Any]:
         raise InputError(f"expected a dict, got {type(item).__name__}", field=field)
     for k in keys:
         if k not in item:
-            raise InputError(f"missing key {k!r}", field=field)
+            raise InputError(f"missing key {quote(k)}", field=field)
     return item
 
 
@@ -210,13 +237,23 @@ def _box(value: Any, field: str) -> Tuple[np.ndarray, int]:
     return box64, rank
 
 
+def _flag(value: Any, field: str) -> bool:
+    """A lane's ``is_intersection_or_connector``: a bool, or 0 / 1."""
+    if type(value) is bool:
+        return value
+    arr = _array(value, field)
+    if arr.size != 1 or arr.dtype.kind not in "biu" or int(arr.reshape(())) not in (0, 1):
+        raise InputError(f"expected true or false, got {value!r}"[:120], field=field)
+    return bool(arr.reshape(()))
+
+
 def _attribute(value: Any, field: str) -> int:
     arr = _array(value, field)
     if arr.size != 1:
         raise InputError(f"expected one integer, got shape {arr.shape}", field=field)
     a = arr.reshape(())
     if not np.isfinite(float(a)) or float(a) != int(a) or not 0 <= int(a) < NUM_ATTRIBUTES:
-        raise InputError(f"expected an integer 0..{NUM_ATTRIBUTES - 1}, got {a!r}", field=field)
+        raise InputError(f"expected an integer 0..{NUM_ATTRIBUTES - 1}, got {quote(a)}", field=field)
     return int(a)
 
 
@@ -250,6 +287,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
 
         lanes = _items(data, "lane_centerline")
         lane_points, lane_ids, lane_conf = [], [], []
+        flags: List[Any] = []  # GT only: the raw flag of each lane, None where absent
         # A one-point GT lane has no Chamfer distance (the kit crashes on it).
         min_points = 1 if predictions else 2
         for i, item in enumerate(lanes):
@@ -266,6 +304,8 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
                         lane_ids.append(item["id"])
                         if predictions:
                             lane_conf.append(c)
+                        else:
+                            flags.append(item.get(INTERSECTION_KEY))
                         continue
             field = f"lane_centerline[{i}]"
             inst = _instance(item, field, lane_keys)
@@ -273,6 +313,13 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
             lane_ids.append(inst["id"])
             if predictions:
                 lane_conf.append(_scalar(inst["confidence"], field + ".confidence"))
+            else:
+                flags.append(inst.get(INTERSECTION_KEY))
+        intersection = None
+        if not predictions and all(f is not None for f in flags):
+            intersection = np.asarray(
+                [_flag(f, f"lane_centerline[{i}].{INTERSECTION_KEY}") for i, f in enumerate(flags)], dtype=bool
+            )
 
         elements = _items(data, "traffic_element")
         boxes, ranks, attrs, te_ids, te_conf, cats = [], [], [], [], [], []
@@ -289,13 +336,13 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
                 te_conf.append(_scalar(inst["confidence"], field + ".confidence"))
 
         if predictions:
-            seen = {}
+            seen: Dict[Any, str] = {}
             for kind, ids in (("lane_centerline", lane_ids), ("traffic_element", te_ids)):
                 for i, ident in enumerate(ids):
                     key = _hashable(ident)
                     if key in seen:
                         raise InputError(
-                            f"id {ident!r} is used twice in this frame (also at {seen[key]})",
+                            f"id {quote(ident)} is used twice in this frame (also at {seen[key]})",
                             field=f"{kind}[{i}].id",
                         )
                     seen[key] = f"{kind}[{i}]"
@@ -309,17 +356,15 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
     offsets = np.zeros(len(lane_points) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(p) for p in lane_points])
     xyz = np.concatenate(lane_points) if lane_points else np.zeros((0, 3))
-    bad = ~np.isfinite(xyz).all(axis=1)
-    if bad.any():
-        lane = int(np.searchsorted(offsets, np.flatnonzero(bad)[0], side="right")) - 1
-        raise InputError(
-            "coordinates must be finite (found NaN or inf)", token=token, field=f"lane_centerline[{lane}].points"
-        )
+    lane_rank = np.asarray([DTYPE_RANK[p.dtype] for p in lane_points], dtype=np.int8)
+    problem = lane_problem(xyz, offsets, lane_rank, MIN_POINTS_PRED if predictions else MIN_POINTS_GT)
+    if problem:
+        raise InputError(problem[1], token=token, field=f"lane_centerline[{problem[0]}].points")
     return Frame(
         token=token,
         lane_xyz=xyz,
         lane_offsets=offsets,
-        lane_rank=np.asarray([DTYPE_RANK[p.dtype] for p in lane_points], dtype=np.int8),
+        lane_rank=lane_rank,
         lane_conf=np.asarray(lane_conf, dtype=np.float64) if predictions else None,
         te_boxes=np.asarray(boxes, dtype=np.float64).reshape(T, 2, 2),
         te_box_rank=np.asarray(ranks, dtype=np.int8),
@@ -330,6 +375,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
         lane_ids=tuple(lane_ids),
         te_ids=tuple(te_ids),
         te_category=tuple(cats),
+        lane_intersection=intersection,
     )
 
 

@@ -40,6 +40,14 @@ def load_any(path, split: Optional[str] = None, point_interval: Optional[int] = 
     raise InputError("unknown format: expected .pkl/.pickle, .parquet or a JSON-tree folder", source=source)
 
 
+def _same_file(a: str, b: str) -> bool:
+    """Whether ``a`` and ``b`` name the same existing file (through links, ``..`` or hard links)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
 def convert(
     src,
     dst,
@@ -63,11 +71,23 @@ def convert(
     low = out.lower()
     if os.path.isdir(out):
         raise InputError("is a folder; name the output file (.parquet or .pkl)", source=out)
+    if not low.endswith((".parquet", ".pq", ".pkl", ".pickle")):
+        raise InputError("unknown output format: name a .parquet or .pkl file", source=out)
+    if _same_file(os.fspath(src), out):
+        raise InputError("is the input file; convert never overwrites its input, name another output", source=out)
+    folder = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(folder):
+        raise InputError(f"cannot write (the folder {folder[-100:]} does not exist)", source=out)
     data = load_any(src, split=split, point_interval=point_interval)
     kind = "predictions" if isinstance(data, Predictions) else "ground_truth"
-    if data.task == "lanesegment":
-        return kind, _convert_lanesegment(data, out, low, keep_all_edges, progress)
-    if low.endswith((".parquet", ".pq")):
+    if data.task == "lanesegment" and low.endswith((".parquet", ".pq")):
+        from .parquet_lanesegment import write_ls_ground_truth, write_ls_predictions
+
+        pred = isinstance(data, Predictions)
+        n = write_ls_predictions(data, out, keep_all_edges=keep_all_edges) if pred else write_ls_ground_truth(data, out)
+        if progress:
+            progress(n, n)
+    elif low.endswith((".parquet", ".pq")):
         from .parquet_io import write_ground_truth, write_predictions
 
         if isinstance(data, Predictions):
@@ -81,27 +101,3 @@ def convert(
     else:
         raise InputError("unknown output format: name a .parquet or .pkl file", source=out)
     return kind, n
-
-
-def _convert_lanesegment(data, out: str, low: str, keep_all_edges: bool, progress: Progress) -> int:
-    """Write lane-segment frames as Parquet or as the official pickle."""
-    from .parquet_lanesegment import ls_frame_to_official, write_ls_ground_truth, write_ls_predictions
-    from .pickle_io import _atomic_pickle
-
-    pred = isinstance(data, Predictions)
-    if low.endswith((".parquet", ".pq")):
-        n = write_ls_predictions(data, out, keep_all_edges=keep_all_edges) if pred else write_ls_ground_truth(data, out)
-    elif low.endswith((".pkl", ".pickle")):
-        if pred:
-            payload = dict(data.metadata)
-            payload["results"] = {t: {"predictions": ls_frame_to_official(f, True)} for t, f in data.frames.items()}
-        else:
-            payload = {t: {"segment_id": t[1], "timestamp": t[2], "annotation": ls_frame_to_official(f, False)}
-                       for t, f in data.frames.items()}
-        _atomic_pickle(payload, out)
-        n = len(data.frames)
-    else:
-        raise InputError("unknown output format: name a .parquet or .pkl file", source=out)
-    if progress:
-        progress(n, n)
-    return n

@@ -25,7 +25,9 @@ from ..errors import InputError
 from ..frames.dataset import GroundTruth
 from ..frames.frame import Token
 from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame
-from .json_tree import find_frame_files
+from ..frames.rules import warn_out_of_range
+from ._atomic import os_error, write_atomic
+from .json_tree import find_frame_files, read_frame_file
 
 __all__ = ["DEFAULT_N_POINTS", "resample_lines", "load_lanesegment_tree", "write_lanesegment_tree"]
 
@@ -140,19 +142,14 @@ def load_lanesegment_tree(path, split: Optional[str] = None, n_points: Optional[
         raise InputError(f"every line needs at least 2 points, got {counts}")
     frames: Dict[Token, LaneSegmentFrame] = {}
     for token, file in find_frame_files(source, split, lanesegment=True):
-        try:
-            with open(file, "rb") as fh:
-                data = json.load(fh)
-        except ValueError as exc:
-            raise InputError(f"not valid JSON ({exc})", source=file) from None
-        except OSError as exc:
-            raise InputError(f"cannot be read ({exc.strerror})", source=file) from None
+        data = read_frame_file(file)  # the centerline tree's limits: regular file, size, UTF-8, no NaN
         if not isinstance(data, dict) or "annotation" not in data:
             raise InputError("this frame has no 'annotation'", source=file, token=token)
         try:
             frames[token] = ls_gt_frame(token, _convert(data["annotation"], counts, file))
         except InputError as err:
             raise err.located(source=file, token=token) from None
+    warn_out_of_range(frames.values(), "ground truth", source)
     return GroundTruth(frames=frames, source=source, task="lanesegment")  # type: ignore[arg-type]
 
 
@@ -168,7 +165,10 @@ def write_lanesegment_tree(ground_truth: GroundTruth, root) -> int:
         if not isinstance(fr, LaneSegmentFrame):
             raise TypeError("write_lanesegment_tree needs lane-segment frames")
         folder = os.path.join(root, split, seg, "info")
-        os.makedirs(folder, exist_ok=True)
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as exc:
+            raise os_error(exc, folder, "cannot create the folder") from None
         segments = [
             {"id": _plain(fr.lane_ids[i]) if fr.lane_ids else i,
              "centerline": fr.centerline.line(i).astype(np.float64).tolist(),
@@ -200,8 +200,7 @@ def write_lanesegment_tree(ground_truth: GroundTruth, root) -> int:
                 "topology_lste": fr.topology_lste.astype(int).tolist(),
             },
         }
-        with open(os.path.join(folder, ts + "-ls.json"), "w") as fh:
-            json.dump(frame, fh)
+        write_atomic(os.path.join(folder, ts + "-ls.json"), json.dumps(frame))
         count += 1
     return count
 

@@ -21,23 +21,49 @@ Columns (``[]`` a list a frame, ``[[]]`` a list of lists):
   ``te_confidence`` [] (predictions)
 * ``lsls_from``, ``lsls_to``, ``lste_lane``, ``lste_element`` [] (int32), and
   ``lsls_confidence``, ``lste_confidence`` [] (predictions)
+
+Files are written and read with the machinery of :mod:`olv2bench.io.parquet_io`:
+written atomically (:mod:`olv2bench.io._atomic`) with page checksums; read
+only after the footer's declared sizes fit the decode budget
+(:mod:`olv2bench.io._parquet_meta`), with checksums verified, strings kept
+dictionary-encoded and each row group checked against its declared size.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
 from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from ..constants import EDGE_CONFIDENCE_THRESHOLD
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions
 from ..frames.frame import RANK_DTYPE, as_token, narrowest_rank
 from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame, ls_pred_frame
+from ..frames.rules import warn_out_of_range
 from ..result import to_jsonable
-from .parquet_io import _META_EDGES, _META_FORMAT, _META_KIND, _META_SUBMISSION, _META_VERSION, _pa, _short
+from ._atomic import AtomicFile, os_error
+from .parquet_io import (
+    _EDGE_MODES,
+    _META_EDGES,
+    _META_FORMAT,
+    _META_KIND,
+    _META_SUBMISSION,
+    _META_VERSION,
+    _check_declared,
+    _check_source,
+    _meta_text,
+    _pa,
+    _pylist,
+    _short,
+    _shown,
+    _submission,
+    _warn_unchecked,
+    decode_budget,
+)
+from .pickle_io import ls_frame_to_official  # noqa: F401  (re-exported: it used to live here)
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "is_lanesegment_parquet", "ls_parquet_kind", "write_ls_predictions",
            "write_ls_ground_truth", "read_ls_predictions", "read_ls_ground_truth"]
@@ -46,28 +72,38 @@ FORMAT_NAME = "olv2bench-lanesegment-frames"
 FORMAT_VERSION = "1"
 _BITS = {0: 16, 1: 32, 2: 64}
 _RANK_OF_BITS = {16: 0, 32: 1, 64: 2}
-_EDGE_THRESHOLD = 0.5
+_EDGE_THRESHOLD = EDGE_CONFIDENCE_THRESHOLD
 _LINES = (("centerline", "centerline"), ("left_laneline", "left"), ("right_laneline", "right"))
+
+
+def _schema_meta(source: str) -> Dict[bytes, bytes]:
+    """The key-value metadata of a Parquet file, read only after its footer fits the budgets."""
+    _, pq = _pa()
+    _check_declared(source, _check_source(source))
+    try:
+        return dict(pq.read_schema(source).metadata or {})
+    except MemoryError:
+        raise InputError("not a readable Parquet file (its footer is too large)", source=source) from None
+    except Exception as exc:
+        raise InputError(f"not a readable Parquet file ({_short(exc)})", source=source) from None
 
 
 def is_lanesegment_parquet(path) -> bool:
     """Whether ``path`` is a Parquet file of this format (by its metadata)."""
-    _, pq = _pa()
     try:
-        meta = pq.read_schema(os.fspath(path)).metadata or {}
-    except Exception:  # not readable: the caller's reader reports it
+        meta = _schema_meta(os.fspath(path))
+    except InputError:  # not readable: the caller's reader reports it
         return False
     return meta.get(_META_FORMAT) == FORMAT_NAME.encode()
 
 
 def ls_parquet_kind(path) -> str:
     """``"predictions"`` or ``"ground_truth"``, from a lane-segment Parquet file's metadata."""
-    _, pq = _pa()
-    try:
-        meta = pq.read_schema(os.fspath(path)).metadata or {}
-    except Exception as exc:
-        raise InputError(f"not a readable Parquet file ({_short(exc)})", source=os.fspath(path)) from None
-    return meta.get(_META_KIND, b"").decode()
+    source = os.fspath(path)
+    kind = _meta_text(_schema_meta(source), _META_KIND, source)
+    if kind not in ("predictions", "ground_truth"):
+        raise InputError(f"metadata key '{_META_KIND.decode()}' is {_shown(kind)}", source=source)
+    return kind
 
 
 def _flat(points: np.ndarray) -> np.ndarray:
@@ -169,29 +205,30 @@ def _write(frames: List[LaneSegmentFrame], path, pred: bool, metadata: Optional[
     }
     schema = pa.schema(fields).with_metadata(meta)
     table = pa.Table.from_pydict(arrays, schema=schema)
-    folder = os.path.dirname(os.path.abspath(target))
-    fd, tmp = tempfile.mkstemp(prefix=".olv2bench-", suffix=".parquet.part", dir=folder)
-    os.close(fd)
+    out = AtomicFile(target)
     try:
-        pq.write_table(table, tmp, compression="zstd", row_group_size=max(1, int(row_group_frames)))
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+        pq.write_table(table, out.file, compression="zstd", row_group_size=max(1, int(row_group_frames)),
+                       write_page_checksum=True)
+    except OSError as exc:
+        out.discard()
+        raise os_error(exc, target) from None
+    except BaseException:
+        out.discard()
+        raise
+    out.commit()
     return len(frames)
 
 
-def write_ls_predictions(predictions: Predictions, path, keep_all_edges: bool = False) -> int:
+def write_ls_predictions(predictions: Predictions, path, keep_all_edges: bool = False,
+                         row_group_frames: int = 256) -> int:
     """Write lane-segment predictions. Returns the number of frames."""
-    return _write(_ls_frames(predictions.frames.values()), path, True, predictions.metadata, keep_all_edges)
+    return _write(_ls_frames(predictions.frames.values()), path, True, predictions.metadata, keep_all_edges,
+                  row_group_frames)
 
 
-def write_ls_ground_truth(ground_truth: GroundTruth, path) -> int:
+def write_ls_ground_truth(ground_truth: GroundTruth, path, row_group_frames: int = 256) -> int:
     """Write lane-segment ground truth. Returns the number of frames."""
-    return _write(_ls_frames(ground_truth.frames.values()), path, False, None, False)
+    return _write(_ls_frames(ground_truth.frames.values()), path, False, None, False, row_group_frames)
 
 
 def _ls_frames(frames) -> List[LaneSegmentFrame]:
@@ -313,93 +350,106 @@ _LIST_COLUMNS = ("ls_id", "ls_centerline", "ls_centerline_bits", "ls_left_laneli
 _PRED_COLUMNS = ("ls_confidence", "area_confidence", "te_confidence", "lsls_confidence", "lste_confidence")
 
 
-def _read(path, kind: str):
-    source = os.fspath(path)
+#: Leaf columns that may hold strings (read as dictionaries, decoded once however often repeated).
+_STRING_LEAVES = ["split", "segment_id", "timestamp", "ls_id.list.element", "area_id.list.element",
+                  "te_id.list.element"]
+
+
+def _open(source: str, kind: str):
+    """The Parquet file, checked as :mod:`.parquet_io` checks its own before decoding anything."""
     _, pq = _pa()
-    if not os.path.isfile(source):
-        raise InputError("no such file", source=source)
+    size = _check_source(source)
+    declared = _check_declared(source, size)  # before pyarrow reads anything
     try:
-        table = pq.read_table(source)
-    except Exception as exc:
+        pf = pq.ParquetFile(source, page_checksum_verification=True, read_dictionary=_STRING_LEAVES)
+        meta = pf.schema_arrow.metadata or {}
+        names = pf.schema_arrow.names
+    except MemoryError:
+        raise InputError("not a readable Parquet file (its footer is too large)", source=source) from None
+    except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ...
         raise InputError(f"not a readable Parquet file ({_short(exc)})", source=source) from None
-    meta = table.schema.metadata or {}
     if meta.get(_META_FORMAT) != FORMAT_NAME.encode():
         raise InputError(f"not an olv2bench lane-segment Parquet file (no '{_META_FORMAT.decode()}' = "
                          f"'{FORMAT_NAME}' key in its metadata)", source=source)
-    if meta.get(_META_VERSION, b"").decode() != FORMAT_VERSION:
-        raise InputError(f"format version {meta.get(_META_VERSION, b'').decode() or '(none)'} is not supported",
-                         source=source)
-    got = meta.get(_META_KIND, b"").decode()
+    version = _meta_text(meta, _META_VERSION, source)
+    if version != FORMAT_VERSION:
+        raise InputError(f"format version {_shown(version, 30, False) if version else '(none)'} is not supported; "
+                         f"this olv2bench reads version {FORMAT_VERSION}", source=source)
+    got = _meta_text(meta, _META_KIND, source)
     if got != kind:
-        raise InputError(f"holds {got or 'unknown'} data, expected {kind.replace('_', ' ')}", source=source)
+        shown = got if got in ("predictions", "ground_truth") else "unknown"
+        raise InputError(f"holds {shown.replace('_', ' ')} data, expected {kind.replace('_', ' ')}", source=source)
+    edges = _meta_text(meta, _META_EDGES, source)
+    if edges not in _EDGE_MODES[kind]:
+        raise InputError(f"metadata key '{_META_EDGES.decode()}' is {_shown(edges)}; expected one of "
+                         f"{', '.join(_EDGE_MODES[kind])}", source=source)
+    if len(set(names)) != len(names):
+        raise InputError("a column name appears twice", source=source)
+    if pf.num_row_groups != len(declared.row_group_rows):
+        raise InputError("pyarrow and the footer disagree on the row groups", source=source)
+    _warn_unchecked(declared, source)
+    return pf, meta, declared, size
+
+
+def _read(path, kind: str):
+    source = os.fspath(path)
+    pf, meta, declared, size = _open(source, kind)
     pred = kind == "predictions"
     build = ls_pred_frame if pred else ls_gt_frame
-    try:
-        cols = {name: _Column(table, name) for name in _LIST_COLUMNS + (_PRED_COLUMNS if pred else ())}
-        keys = [table.column(k).to_pylist() for k in ("split", "segment_id", "timestamp")]
-    except InputError as err:
-        raise err.located(source=source) from None
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"malformed columns ({type(exc).__name__}: {_short(exc)})", source=source) from None
+    budget = decode_budget(size)
+    decoded = 0
     frames: Dict[Any, LaneSegmentFrame] = {}
-    for f, raw in enumerate(zip(*keys)):
-        token = as_token(raw, source=source)
-        if token in frames:
-            raise InputError("this frame appears twice", source=source, token=token)
+    for rg in range(pf.num_row_groups):
         try:
-            frames[token] = build(token, _frame_dict(cols, f, pred))
+            table = pf.read_row_group(rg)
+        except MemoryError:
+            raise InputError(f"row group {rg} does not fit in memory", source=source) from None
+        except Exception as exc:
+            raise InputError(f"row group {rg} cannot be read ({_short(exc)}); the file may be truncated or corrupt",
+                             source=source) from None
+        decoded += table.nbytes
+        if decoded > budget:
+            raise InputError(f"row group {rg} decodes to more data than its metadata declares", source=source)
+        if table.num_rows != declared.row_group_rows[rg]:
+            raise InputError(f"row group {rg} holds another number of rows than its metadata declares", source=source)
+        try:
+            cols = {name: _Column(table, name) for name in _LIST_COLUMNS + (_PRED_COLUMNS if pred else ())}
+            keys = []
+            for k in ("split", "segment_id", "timestamp"):
+                if k not in table.column_names:
+                    raise InputError(f"missing column {k!r}", field=k)
+                column = table.column(k).combine_chunks()
+                if column.null_count:
+                    raise InputError("a token part is null", field=k)
+                keys.append(_pylist(column))
         except InputError as err:
-            raise err.located(source=source, token=token) from None
-        except (IndexError, TypeError, ValueError) as exc:
-            raise InputError(f"malformed row ({type(exc).__name__}: {_short(exc)})", source=source, token=token) from None
+            raise err.located(source=source) from None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"malformed columns ({type(exc).__name__}: {_short(exc)})", source=source) from None
+        for f, raw in enumerate(zip(*keys)):
+            token = as_token(raw, source=source)
+            if token in frames:
+                raise InputError("this frame appears twice", source=source, token=token)
+            try:
+                frames[token] = build(token, _frame_dict(cols, f, pred))
+            except InputError as err:
+                raise err.located(source=source, token=token) from None
+            except (IndexError, TypeError, ValueError) as exc:
+                raise InputError(f"malformed row ({type(exc).__name__}: {_short(exc)})", source=source,
+                                 token=token) from None
     return frames, meta, source
 
 
 def read_ls_predictions(path) -> Predictions:
     """Read an olv2bench lane-segment Parquet prediction file."""
     frames, meta, source = _read(path, "predictions")
-    try:
-        metadata = json.loads(meta.get(_META_SUBMISSION, b"{}").decode() or "{}")
-    except ValueError:
-        raise InputError("its submission metadata is not valid JSON", source=source) from None
+    metadata = _submission(meta, source)
+    warn_out_of_range(frames.values(), "predictions", source)
     return Predictions(frames=frames, metadata=metadata, source=source, task="lanesegment")
 
 
 def read_ls_ground_truth(path) -> GroundTruth:
     """Read an olv2bench lane-segment Parquet ground-truth file."""
     frames, _, source = _read(path, "ground_truth")
+    warn_out_of_range(frames.values(), "ground truth", source)
     return GroundTruth(frames=frames, source=source, task="lanesegment")
-
-
-def ls_frame_to_official(frame: LaneSegmentFrame, predictions: bool) -> dict:
-    """A lane-segment frame as the official per-frame dict (``annotation`` or ``predictions``)."""
-    segments = []
-    for i in range(frame.num_lanes):
-        seg = {"id": frame.lane_ids[i] if frame.lane_ids else i}
-        seg.update({key: getattr(frame, side).line(i) for key, side in _LINES})
-        if predictions:
-            seg["confidence"] = float(frame.lane_conf[i])  # type: ignore[index]
-        segments.append(seg)
-    areas = []
-    for i in range(frame.num_areas):
-        a = {"id": frame.area_ids[i] if frame.area_ids else i, "category": int(frame.area_category[i]),
-             "points": frame.area.line(i)}
-        if predictions:
-            a["confidence"] = float(frame.area_conf[i])  # type: ignore[index]
-        areas.append(a)
-    elements = []
-    for j in range(frame.num_elements):
-        te = {"id": frame.te_ids[j] if frame.te_ids else j,
-              "category": frame.te_category[j] if frame.te_category else None,
-              "attribute": int(frame.te_attr[j]),
-              "points": frame.te_boxes[j].astype(RANK_DTYPE[int(frame.te_box_rank[j])])}
-        if predictions:
-            te["confidence"] = float(frame.te_conf[j])  # type: ignore[index]
-        elements.append(te)
-    if predictions:
-        lsls = frame.topology_lsls.astype(RANK_DTYPE[narrowest_rank(frame.topology_lsls)])
-        lste = frame.topology_lste.astype(RANK_DTYPE[narrowest_rank(frame.topology_lste)])
-    else:
-        lsls, lste = frame.topology_lsls.astype(np.int8), frame.topology_lste.astype(np.int8)
-    return {"lane_segment": segments, "area": areas, "traffic_element": elements,
-            "topology_lsls": lsls, "topology_lste": lste}

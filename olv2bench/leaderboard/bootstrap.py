@@ -20,13 +20,18 @@ from typing import Dict, List, Mapping, Sequence
 
 import numpy as np
 
-from ..config import NUM_ATTRIBUTES, Protocol
+from ..constants import FLOAT32_EPS, NUM_ATTRIBUTES, NUM_RECALL_LEVELS, RECALL_LEVELS, Metric, Protocol
 from ..metrics.evidence import FrameEvidence
+from ..metrics.ols import ols
 
-__all__ = ["Evidence", "from_evidence", "frame_weights", "segment_weights", "resampled_metrics", "interval"]
+__all__ = ["Evidence", "from_evidence", "frame_weights", "segment_weights", "resampled_metrics", "interval",
+           "MAX_WEIGHT_CELLS"]
 
-_LEVELS = np.arange(0, 1 + 1e-3, 0.1)
-_EPS = float(np.finfo(np.float32).eps)
+#: Bound on resamples x frames: the weight matrices hold 8 bytes a cell (20 million: 160 MB each).
+MAX_WEIGHT_CELLS = 20_000_000
+
+_LEVELS = RECALL_LEVELS
+_EPS = FLOAT32_EPS
 _CHUNK = 200
 
 
@@ -43,7 +48,7 @@ class Evidence:
     te_attr: np.ndarray
     te_tp_attr: np.ndarray
     te_frame: np.ndarray
-    gt_attr: np.ndarray  # (F, 13)
+    gt_attr: np.ndarray  # (F, NUM_ATTRIBUTES)
     top: Mapping[Protocol, np.ndarray]  # (F, 4): ll sum, ll count, lt sum, lt count
 
 
@@ -73,8 +78,12 @@ def from_evidence(evidence: Sequence[FrameEvidence]) -> Evidence:
 
 def frame_weights(n_frames: int, resamples: int, rng: np.random.Generator) -> np.ndarray:
     """``(resamples, n_frames)`` draw counts of a frame bootstrap."""
-    draws = rng.integers(0, n_frames, size=(resamples, n_frames))
-    return np.stack([np.bincount(d, minlength=n_frames) for d in draws]).astype(float)
+    out = np.empty((resamples, n_frames))
+    for lo in range(0, resamples, _CHUNK):  # drawn in blocks (the same stream as one draw), to bound memory
+        draws = rng.integers(0, n_frames, size=(min(_CHUNK, resamples - lo), n_frames))
+        for i, d in enumerate(draws):
+            out[lo + i] = np.bincount(d, minlength=n_frames)
+    return out
 
 
 def segment_weights(segment_of_frame: Sequence[str], resamples: int, rng: np.random.Generator) -> np.ndarray:
@@ -110,7 +119,7 @@ def _weighted_ap(conf: np.ndarray, tp: np.ndarray, frame: np.ndarray, n_gt: np.n
             first = (recall < s - 1e-12).sum(axis=1)  # recall never decreases along a row
             hit = first < n
             ap[hit] += suffix[np.flatnonzero(hit), first[hit]]
-        ap /= 11
+        ap /= NUM_RECALL_LEVELS
         none = (cn[:, -1] == 0) & (g == 0)
         ap[none] = 1.0
         out[lo : lo + _CHUNK] = ap
@@ -132,8 +141,13 @@ def resampled_metrics(ev: Evidence, W: np.ndarray, protocols: Sequence[Protocol]
         with np.errstate(invalid="ignore", divide="ignore"):
             ll = np.where(t[:, 1] > 0, t[:, 0] / np.maximum(t[:, 1], 1), 0.0)
             lt = np.where(t[:, 3] > 0, t[:, 2] / np.maximum(t[:, 3], 1), 0.0)
-        ols = (det_l + det_t + np.sqrt(ll) + np.sqrt(lt)) / 4
-        out[p] = {"DET_l": det_l, "DET_t": det_t, "TOP_ll": ll, "TOP_lt": lt, "OLS": ols}
+        out[p] = {
+            Metric.DET_L.value: det_l,
+            Metric.DET_T.value: det_t,
+            Metric.TOP_LL.value: ll,
+            Metric.TOP_LT.value: lt,
+            Metric.OLS.value: ols(det_l, det_t, ll, lt),
+        }
     return out
 
 

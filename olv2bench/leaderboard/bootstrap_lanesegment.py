@@ -14,8 +14,9 @@ from typing import Dict, Mapping, Sequence
 
 import numpy as np
 
-from ..config import AREA_CATEGORIES, NUM_ATTRIBUTES, Protocol
+from ..constants import AREA_CATEGORIES, NUM_ATTRIBUTES, LaneSegmentMetric, Protocol
 from ..metrics.lanesegment_eval import LaneSegmentEvidence
+from ..metrics.ols import olus
 from .bootstrap import _weighted_ap
 
 __all__ = ["LaneSegmentFlat", "ls_from_evidence", "ls_resampled_metrics"]
@@ -96,6 +97,7 @@ def ls_resampled_metrics(ev: LaneSegmentFlat, W: np.ndarray,
         with np.errstate(invalid="ignore", divide="ignore"):
             ll = np.where(t[:, 1] > 0, t[:, 0] / np.maximum(t[:, 1], 1), 0.0)
             lt = np.where(t[:, 3] > 0, t[:, 2] / np.maximum(t[:, 3], 1), 0.0)
-        olus = (det_l + det_a + det_t + np.sqrt(ll) + np.sqrt(lt)) / 5
-        out[p] = {"DET_l": det_l, "DET_a": det_a, "DET_t": det_t, "TOP_ll": ll, "TOP_lt": lt, "OLUS": olus}
+        M = LaneSegmentMetric
+        out[p] = {M.DET_L.value: det_l, M.DET_A.value: det_a, M.DET_T.value: det_t, M.TOP_LL.value: ll,
+                  M.TOP_LT.value: lt, M.OLUS.value: olus(det_l, det_a, det_t, ll, lt)}
     return out

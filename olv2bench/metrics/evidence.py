@@ -9,19 +9,19 @@ bootstrap of the leaderboard) never need the geometry again.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import NUM_ATTRIBUTES, EvalConfig, Protocol
+from ..config import Breakdowns, EvalConfig
+from ..constants import NUM_ATTRIBUTES, Protocol, TieOrder
 from ..frames.frame import Frame, Token
-from . import geometry, kitsort
-from .kitsort import TieOrder
-from .matching import greedy_match, greedy_match_thresholds
-from .topology import VertexAPs, frame_blocks, score_blocks
+from . import fscore, geometry, kitsort
+from .matching import ElementMatches, FrameMatches, greedy_match, greedy_match_thresholds
+from .top import FrameTop, TopTerm, combine_top, frames_top
 
 __all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "kit_orders", "class_orders",
-           "combine_top", "te_matches", "class_matches", "TopInputs", "top_evidence"]
+           "combine_top", "te_matches", "class_matches"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -43,12 +43,19 @@ class FrameEvidence:
     te_match : numpy.ndarray of int64, shape (Q,)
     te_tp_attr : numpy.ndarray of bool, shape (Q,)
         Matches when only elements of the prediction's own attribute count.
-    gt_attr_counts : numpy.ndarray of int64, shape (13,)
-    top : dict
-        ``{protocol: (TOP_ll APs, TOP_lt APs)}`` as ``(sum, count, nontrivial)``.
+    gt_attr_counts : numpy.ndarray of int64, shape (NUM_ATTRIBUTES,)
+    top : dict of Protocol to FrameTop
+        ``{protocol: FrameTop(ll, lt)}``, each term a ``TopTerm(total, count,
+        nontrivial)`` (see :func:`~olv2bench.metrics.top.frames_top`); plain
+        nested tuples are accepted and converted.
     te_overflow : int
         Predicted float16 boxes whose area overflows (above 65,504 px^2): as
         in the official kit, they match nothing.
+    fscore : FScoreCounts or None
+        The frame's F-score counts (None without SciPy).
+    parts : dict of str to FrameEvidence
+        The evidence of each breakdown part of the frame (``close``, ``far``,
+        ``intersection``, ``non_intersection``), where asked for.
     """
 
     token: Token
@@ -63,8 +70,16 @@ class FrameEvidence:
     te_match: np.ndarray
     te_tp_attr: np.ndarray
     gt_attr_counts: np.ndarray
-    top: Dict[Protocol, Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]]
+    top: Dict[Protocol, FrameTop]
     te_overflow: int = 0
+    fscore: Optional[fscore.FScoreCounts] = None
+    parts: Mapping[str, "FrameEvidence"] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        top = {}
+        for proto, (ll, lt) in self.top.items():
+            top[Protocol(proto)] = FrameTop(TopTerm(*ll), TopTerm(*lt))
+        object.__setattr__(self, "top", top)
 
 
 def kit_order(conf: np.ndarray, tie_order) -> np.ndarray:
@@ -78,9 +93,11 @@ def frame_evidence(
     config: EvalConfig,
     protocols: Sequence[Protocol],
     lane_dist: Optional[np.ndarray] = None,
+    breakdowns: Optional[Breakdowns] = None,
 ) -> FrameEvidence:
     """Compute one frame's evidence (see :func:`frames_evidence`)."""
-    return frames_evidence([(gt, pred)], config, protocols, None if lane_dist is None else [lane_dist])[0]
+    return frames_evidence([(gt, pred)], config, protocols, None if lane_dist is None else [lane_dist],
+                           breakdowns)[0]
 
 
 def frames_evidence(
@@ -88,6 +105,8 @@ def frames_evidence(
     config: EvalConfig,
     protocols: Sequence[Protocol],
     lane_dists: Optional[Sequence[np.ndarray]] = None,
+    breakdowns: Optional[Breakdowns] = None,
+    _elements: Optional[Sequence[FrameMatches]] = None,
 ) -> List[FrameEvidence]:
     """Evidence of several frames; their topology is scored in one pass.
 
@@ -100,54 +119,91 @@ def frames_evidence(
         TOP evidence is kept for each of these.
     lane_dists : sequence of numpy.ndarray, optional
         Precomputed lane distance matrices (the batched geometry path).
+    breakdowns : Breakdowns, optional
+        Also keep the evidence of each frame part it names
+        (:attr:`FrameEvidence.parts`).
+    _elements : sequence of FrameMatches, optional
+        Matches whose traffic-element fields to reuse, one a pair (the parts
+        of a frame keep all its elements, so they reuse the whole frame's).
     """
     if lane_dists is None:
         lane_dists = geometry.lane_distance_matrices(pairs, config.chamfer_prefilter_m, config.sentinel_distance_m)
-    protocols = [Protocol(p) for p in protocols]
-    partial = [_matches(g, p, d, config) for (g, p), d in zip(pairs, lane_dists)]
-    tops = top_evidence(
-        [
-            TopInputs(g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte, p.lane_conf,
-                      m["lane_order"], m["lane_tp"], m["lane_match"], g.num_lanes,
-                      p.te_conf, m["te_order"], m["te_tp"], m["te_match"], g.num_elements)
-            for (g, p), m in zip(pairs, partial)
-        ],
-        config,
-        protocols,
-    )
+    if _elements is None:
+        partial = [_matches(g, p, d, config) for (g, p), d in zip(pairs, lane_dists)]
+    else:
+        partial = [_lane_matches(p, d, config, e) for (_, p), d, e in zip(pairs, lane_dists, _elements)]
+    tops = frames_top(pairs, partial, protocols, config)
+    with_fscore = fscore.scipy_available()
+    part_names = breakdowns.frame_parts if breakdowns is not None else ()
+    parts: List[Dict[str, FrameEvidence]] = [{} for _ in pairs]
+    if breakdowns is not None and part_names:
+        from .breakdown import cut_parts, frame_part_masks
+
+        # Every part of every frame in one pass (their topology is scored in one batch).
+        masks = frame_part_masks(pairs, lane_dists, breakdowns, config)
+        all_pairs: List[Tuple[Frame, Frame]] = []
+        all_dists: List[np.ndarray] = []
+        for name in part_names:
+            sub_pairs, sub_dists = cut_parts(pairs, lane_dists, masks, name)
+            all_pairs += sub_pairs
+            all_dists += sub_dists
+        evs = frames_evidence(all_pairs, config, protocols, all_dists, _elements=list(partial) * len(part_names))
+        for k, name in enumerate(part_names):
+            for f in range(len(pairs)):
+                parts[f][name] = evs[k * len(pairs) + f]
     out = []
-    for (g, p), m, top in zip(pairs, partial, tops):
+    for (g, p), m, top, part in zip(pairs, partial, tops, parts):
+        lane_conf, te_conf = p.confidences
         out.append(
             FrameEvidence(
                 token=g.token,
                 n_gt_lanes=g.num_lanes,
                 n_gt_te=g.num_elements,
-                lane_conf=p.lane_conf,
-                lane_tp=m["lane_tp"],
-                lane_match=m["lane_match"],
-                te_conf=p.te_conf,
+                lane_conf=lane_conf,
+                lane_tp=m.lane_tp,
+                lane_match=m.lane_match,
+                te_conf=te_conf,
                 te_attr=p.te_attr,
-                te_tp=m["te_tp"],
-                te_match=m["te_match"],
-                te_tp_attr=m["te_tp_attr"],
+                te_tp=m.te_tp,
+                te_match=m.te_match,
+                te_tp_attr=m.te_tp_attr,
                 gt_attr_counts=np.bincount(g.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64),
                 top=top,
-                te_overflow=m["te_overflow"],
+                te_overflow=m.te_overflow,
+                fscore=fscore.frame_fscore(g, p) if with_fscore else None,
+                parts=part,
             )
         )
     return out
 
 
-def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> Dict[str, object]:
-    """Matching of one frame at every threshold, with the orders it used."""
-    lane_order = kit_order(pred.lane_conf, config.tie_order)
+def _lane_matches(pred: Frame, lane_dist: np.ndarray, config: EvalConfig, elements: FrameMatches) -> FrameMatches:
+    """Lane matching of one frame at every threshold; the element fields are ``elements``'."""
+    lane_order = kit_order(pred.confidences[0], config.tie_order)
     lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
-    out: Dict[str, object] = {"lane_order": lane_order, "lane_tp": lane_tp, "lane_match": lane_match}
-    out.update(te_matches(gt, pred, config))
-    return out
+    return dataclasses.replace(elements, lane_order=lane_order, lane_tp=lane_tp, lane_match=lane_match)
 
 
-def te_matches(gt, pred, config: EvalConfig, orders: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> Dict[str, Any]:
+def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> FrameMatches:
+    """Matching of one frame at every threshold, with the orders it used."""
+    lane_conf, _ = pred.confidences
+    lane_order = kit_order(lane_conf, config.tie_order)
+    lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
+    te = te_matches(gt, pred, config)
+    return FrameMatches(
+        lane_order=lane_order,
+        lane_tp=lane_tp,
+        lane_match=lane_match,
+        te_order=te.te_order,
+        te_tp=te.te_tp,
+        te_match=te.te_match,
+        te_tp_attr=te.te_tp_attr,
+        te_overflow=te.te_overflow,
+    )
+
+
+def te_matches(gt: Any, pred: Any, config: EvalConfig,
+               orders: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> ElementMatches:
     """Traffic-element matching of one frame (shared by every task).
 
     Parameters
@@ -160,86 +216,29 @@ def te_matches(gt, pred, config: EvalConfig, orders: Optional[Tuple[np.ndarray, 
 
     Returns
     -------
-    dict
-        ``te_order``, ``te_tp``, ``te_match`` (no attribute filter, for TOP),
-        ``te_tp_attr`` (GT and predictions filtered by attribute alike, for
-        DET_t) and ``te_overflow`` (float16 boxes whose area overflows).
+    ElementMatches
+        Without attribute filter (for TOP), with GT and predictions filtered
+        by attribute alike (for DET_t), and the float16 boxes whose area overflows.
     """
     tie = config.tie_order
+    te_conf = np.zeros(0) if pred.te_conf is None else pred.te_conf
     te_dist = geometry.te_distance_matrix(gt.te_boxes, gt.te_box_rank, pred.te_boxes, pred.te_box_rank)
-    te_order = kit_order(pred.te_conf, tie) if orders is None else orders[0]
+    te_order = kit_order(te_conf, tie) if orders is None else orders[0]
     thr = config.te_iou_distance_threshold
     te_tp, te_match = greedy_match(te_dist, te_order, thr)
     attr_order = None if orders is None else orders[1]
-    return {
-        "te_order": te_order,
-        "te_tp": te_tp,
-        "te_match": te_match,
-        "te_tp_attr": class_matches(te_dist, gt.te_attr, pred.te_attr, pred.te_conf, (thr,), tie, attr_order)[0],
-        "te_overflow": int(geometry.float16_area_overflow(pred.te_boxes, pred.te_box_rank).sum()),
-    }
+    return ElementMatches(
+        te_order=te_order,
+        te_tp=te_tp,
+        te_match=te_match,
+        # Per attribute: GT and predictions filtered alike, matched on their own.
+        te_tp_attr=class_matches(te_dist, gt.te_attr, pred.te_attr, te_conf, (thr,), tie, attr_order)[0],
+        te_overflow=int(geometry.float16_area_overflow(pred.te_boxes, pred.te_box_rank).sum()),
+    )
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class TopInputs:
-    """What the topology terms of one frame read (any task).
-
-    ``gt_ll (L, L)`` / ``gt_lt (L, T)`` are the GT adjacencies, ``pred_ll`` /
-    ``pred_lt`` the predicted edge confidences; the lane and element fields
-    are the matching's (confidences, visiting order, tp and matched GT per
-    lane threshold, GT counts).
-    """
-
-    gt_ll: np.ndarray
-    gt_lt: np.ndarray
-    pred_ll: np.ndarray
-    pred_lt: np.ndarray
-    lane_conf: np.ndarray
-    lane_order: np.ndarray
-    lane_tp: Any  # (n_thresholds, P) bool, or a sequence of (P,)
-    lane_match: Any
-    n_gt_lanes: int
-    te_conf: np.ndarray
-    te_order: np.ndarray
-    te_tp: np.ndarray
-    te_match: np.ndarray
-    n_gt_te: int
-
-
-TopEvidence = Dict[Protocol, Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]]
-
-
-def top_evidence(items: Sequence[TopInputs], config: EvalConfig, protocols: Sequence[Protocol]) -> List[TopEvidence]:
-    """Per-frame TOP evidence of many frames, scored in one pass per protocol.
-
-    Returns
-    -------
-    list of dict
-        One per item: ``{protocol: (TOP_ll APs, TOP_lt APs)}`` as ``(sum, count, nontrivial)``.
-    """
-    tops: List[Dict[Protocol, Dict[str, Tuple[float, int, bool]]]] = [dict() for _ in items]
-    for proto in protocols:
-        proto = Protocol(proto)
-        blocks, owners = [], []
-        for f, it in enumerate(items):
-            for b in frame_blocks(
-                proto, it.gt_ll, it.gt_lt, it.pred_ll, it.pred_lt,
-                it.lane_conf, it.lane_order, it.lane_tp, it.lane_match, it.n_gt_lanes,
-                it.te_conf, it.te_order, it.te_tp, it.te_match, it.n_gt_te,
-                config.edge_confidence_threshold, config.tie_order,
-            ):
-                blocks.append(b)
-                owners.append(f)
-        scored = score_blocks(blocks, config.edge_confidence_threshold, config.tie_order)
-        for f in range(len(items)):
-            tops[f][proto] = {"ll": VertexAPs().as_tuple(), "lt": VertexAPs().as_tuple()}
-        for f, b, v in zip(owners, blocks, scored):
-            tops[f][proto][b.kind] = v.as_tuple()
-    return [{proto: (t["ll"], t["lt"]) for proto, t in top.items()} for top in tops]
-
-
-def class_matches(dist, gt_cls, pred_cls, conf, thresholds: Sequence[float], tie,
-                  order: Optional[np.ndarray] = None) -> np.ndarray:
+def class_matches(dist: np.ndarray, gt_cls: np.ndarray, pred_cls: np.ndarray, conf: np.ndarray,
+                  thresholds: Sequence[float], tie: TieOrder, order: Optional[np.ndarray] = None) -> np.ndarray:
     """Matches when GT and predictions are filtered by class alike, at several thresholds.
 
     Classes never compete for a GT item, so one greedy pass a threshold
@@ -272,7 +271,7 @@ def class_matches(dist, gt_cls, pred_cls, conf, thresholds: Sequence[float], tie
     return tp
 
 
-def _segment_orders(values: Sequence[np.ndarray], groups: Sequence[np.ndarray], tie) -> List[np.ndarray]:
+def _segment_orders(values: Sequence[np.ndarray], groups: Sequence[np.ndarray], tie: TieOrder) -> List[np.ndarray]:
     """For each array, ``argsort(values)`` within each run of equal ``groups`` (runs in array order)."""
     sizes = [len(v) for v in values]
     base = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
@@ -291,12 +290,12 @@ def _segment_orders(values: Sequence[np.ndarray], groups: Sequence[np.ndarray], 
     return [perm[base[f] : base[f + 1]] - base[f] for f in range(len(values))]
 
 
-def kit_orders(confs: Sequence[np.ndarray], tie) -> List[np.ndarray]:
+def kit_orders(confs: Sequence[np.ndarray], tie: TieOrder) -> List[np.ndarray]:
     """:func:`kit_order` of many arrays at once (one sort call)."""
     return _segment_orders([-np.asarray(c, dtype=np.float64) for c in confs], [np.zeros(len(c)) for c in confs], tie)
 
 
-def class_orders(confs: Sequence[np.ndarray], classes: Sequence[np.ndarray], tie) -> List[np.ndarray]:
+def class_orders(confs: Sequence[np.ndarray], classes: Sequence[np.ndarray], tie: TieOrder) -> List[np.ndarray]:
     """Visiting orders of class-filtered matching, many frames at once.
 
     For each frame: its predictions grouped by class (ascending), each class
@@ -306,13 +305,3 @@ def class_orders(confs: Sequence[np.ndarray], classes: Sequence[np.ndarray], tie
     local = _segment_orders([-np.asarray(conf, dtype=np.float64)[b] for conf, b in zip(confs, by_cls)],
                             [np.asarray(c)[b] for c, b in zip(classes, by_cls)], tie)
     return [b[loc] for b, loc in zip(by_cls, local)]
-
-
-def combine_top(evidence: Sequence[FrameEvidence], protocol: Protocol) -> Tuple[VertexAPs, VertexAPs]:
-    """Sum the topology APs of many frames (order-independent)."""
-    ll, lt = VertexAPs(), VertexAPs()
-    for ev in evidence:
-        a, b = ev.top[protocol]
-        ll.add(VertexAPs(*a))
-        lt.add(VertexAPs(*b))
-    return ll, lt

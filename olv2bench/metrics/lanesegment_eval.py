@@ -3,7 +3,8 @@
 The engine's parts are shared with the centerline task: kit-order sorting,
 greedy matching (:mod:`.matching`, :func:`.evidence.class_matches`), the
 traffic-element matching (:func:`.evidence.te_matches`), both TOP protocols
-(:func:`.evidence.top_evidence`) and the 11-point AP (:mod:`.aggregate`).
+(:func:`.top.top_evidence`), the 11-point AP (:mod:`.det`) and the OLUS
+formula (:func:`.ols.olus`).
 What is the task's own: the distances (:mod:`.lanesegment`), the area AP
 (DET_a), and that the distances, so every match, can differ between the
 protocols: their Chamfer distances treat a closed GT ring differently.
@@ -21,15 +22,19 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import AREA_CATEGORIES, AREA_THRESHOLDS_M, NUM_ATTRIBUTES, EvalConfig, Protocol
+from ..config import EvalConfig
+from ..constants import AREA_CATEGORIES, AREA_THRESHOLDS_M, NUM_ATTRIBUTES, LaneSegmentMetric, Protocol
 from ..frames.frame import Token
 from ..frames.lanesegment import LaneSegmentFrame
 from . import kitsort
-from .aggregate import Aggregate, _mean32, attribute_aps, overflow_warnings, threshold_aps, top_warnings
-from .evidence import TopInputs, class_matches, class_orders, combine_top, kit_orders, te_matches, top_evidence
+from .aggregate import Aggregate, attribute_details, overflow_warnings
+from .det import det_l as det_l_aps
+from .det import det_t as det_t_aps
+from .evidence import class_matches, class_orders, kit_orders, te_matches
 from .lanesegment import area_distance_matrices_rules, closed_ground_truth, lane_segment_distance_matrices
 from .matching import greedy_match_thresholds
-from .topology import VertexAPs
+from .ols import olus
+from .top import FrameTop, TopInputs, VertexAPs, combine_top, top_evidence, top_scores
 
 __all__ = ["LaneSegmentEvidence", "lanesegment_evidence", "aggregate_lanesegment", "drops_closing_point"]
 
@@ -57,8 +62,8 @@ class LaneSegmentEvidence:
     gt_area_counts : numpy.ndarray of int64, shape (len(AREA_CATEGORIES),)
     te_conf, te_attr, te_tp, te_match, te_tp_attr, gt_attr_counts, te_overflow
         As in :class:`~olv2bench.metrics.evidence.FrameEvidence`.
-    top : dict
-        ``{protocol: (TOP_ll APs, TOP_lt APs)}`` as ``(sum, count, nontrivial)``.
+    top : dict of Protocol to FrameTop
+        ``{protocol: FrameTop(ll, lt)}``, each term a ``TopTerm(total, count, nontrivial)``.
     """
 
     token: Token
@@ -77,7 +82,7 @@ class LaneSegmentEvidence:
     te_match: np.ndarray
     te_tp_attr: np.ndarray
     gt_attr_counts: np.ndarray
-    top: Dict[Protocol, Tuple[Tuple[float, int, bool], Tuple[float, int, bool]]]
+    top: Dict[Protocol, FrameTop]
     te_overflow: int = 0
 
 
@@ -147,12 +152,12 @@ def lanesegment_evidence(
                 area_orders[f])
         frames.append((te, lane_order, lane, area))
 
-    tops: List[Dict[Protocol, Tuple]] = [dict() for _ in pairs]
+    tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in pairs]
     for proto in protocols:
         items = [
             TopInputs(g.topology_lsls, g.topology_lste, p.topology_lsls, p.topology_lste, _conf(p.lane_conf),
                       lane_order, lane[proto][0], lane[proto][1], g.num_lanes,
-                      _conf(p.te_conf), te["te_order"], te["te_tp"], te["te_match"], g.num_elements)
+                      _conf(p.te_conf), te.te_order, te.te_tp, te.te_match, g.num_elements)
             for (g, p), (te, lane_order, lane, _) in zip(pairs, frames)
         ]
         for f, t in enumerate(top_evidence(items, config, [proto])):
@@ -175,12 +180,12 @@ def lanesegment_evidence(
                 gt_area_counts=(g.area_category[:, None] == cats[None, :]).sum(axis=0).astype(np.int64),
                 te_conf=_conf(p.te_conf),
                 te_attr=p.te_attr,
-                te_tp=te["te_tp"],
-                te_match=te["te_match"],
-                te_tp_attr=te["te_tp_attr"],
+                te_tp=te.te_tp,
+                te_match=te.te_match,
+                te_tp_attr=te.te_tp_attr,
                 gt_attr_counts=np.bincount(g.te_attr, minlength=NUM_ATTRIBUTES).astype(np.int64),
                 top=top,
-                te_overflow=te["te_overflow"],
+                te_overflow=te.te_overflow,
             )
         )
     return out
@@ -197,20 +202,6 @@ def _kit_top(v: VertexAPs) -> np.floating:
     if v.nontrivial:
         return np.float64(v.total / v.count)
     return np.float32(v.total / v.count)
-
-
-def kit_uniscore(terms: Sequence[np.floating]) -> float:
-    """``mean(DET_l, DET_a, DET_t, sqrt(TOP_ll), sqrt(TOP_lt))`` in the kit's precision.
-
-    Parameters
-    ----------
-    terms : sequence of numpy scalars
-        DET_l, DET_a, DET_t (float32) and TOP_ll, TOP_lt (float32 or float64).
-    """
-    det_l, det_a, det_t, top_ll, top_lt = terms
-    values = [det_l, det_a, det_t, np.sqrt(top_ll), np.sqrt(top_lt)]
-    dtype = np.result_type(*[v.dtype for v in values])
-    return float(np.asarray(values, dtype=dtype).mean())
 
 
 def aggregate_lanesegment(evidence: Sequence[LaneSegmentEvidence], config: EvalConfig) -> Aggregate:
@@ -240,14 +231,14 @@ def aggregate_lanesegment(evidence: Sequence[LaneSegmentEvidence], config: EvalC
     n_gt_lanes = sum(e.n_gt_lanes for e in evidence)
     n_gt_te = sum(e.n_gt_te for e in evidence)
 
-    lane_aps = threshold_aps(lane_conf, lane_tp, n_gt_lanes, tie)
-    det_l = np.float32(_mean32(lane_aps))
+    det_l_value, lane_aps = det_l_aps(lane_conf, lane_tp, n_gt_lanes, tie)
+    det_l = np.float32(det_l_value)
 
     area_aps: List[np.float32] = []
     area_ap: Dict[str, Dict[str, object]] = {}
     for k, (code, name) in enumerate(sorted(AREA_CATEGORIES.items())):
         sel = area_cat == code
-        aps = threshold_aps(area_conf[sel], area_tp[:, sel], int(gt_area[k]), tie)
+        _, aps = det_l_aps(area_conf[sel], area_tp[:, sel], int(gt_area[k]), tie)
         area_aps.extend(aps)
         area_ap[name] = {
             "code": code,
@@ -256,20 +247,28 @@ def aggregate_lanesegment(evidence: Sequence[LaneSegmentEvidence], config: EvalC
             "predicted": int(sel.sum()),
             "vacuous": bool(gt_area[k] == 0 and not sel.any()),
         }
-    det_a = np.float32(_mean32(area_aps))
+    det_a = np.float32(np.asarray(area_aps, dtype=np.float32).mean())
 
-    attr_aps, attribute_ap = attribute_aps(te_conf, te_attr, te_tp_attr, gt_attr, tie)
-    det_t = np.float32(_mean32(attr_aps))
+    det_t_value, attr_aps = det_t_aps(te_conf, te_attr, te_tp_attr, gt_attr, tie)
+    det_t = np.float32(det_t_value)
+    attribute_ap = attribute_details(attr_aps, te_attr, gt_attr)
 
     ll, lt = combine_top(evidence, proto)  # type: ignore[arg-type]
-    warns = top_warnings(ll, lt, proto)
+    warning = top_scores(evidence, proto).warning  # type: ignore[arg-type]
+    warns = [] if warning is None else [warning]
     top_ll, top_lt = _kit_top(ll), _kit_top(lt)
-    olus = kit_uniscore([det_l, det_a, det_t, top_ll, top_lt])
+    olus_value = olus(det_l, det_a, det_t, top_ll, top_lt)
     warns.extend(overflow_warnings(sum(e.te_overflow for e in evidence)))
 
     return Aggregate(
-        metrics={"DET_l": float(det_l), "DET_a": float(det_a), "DET_t": float(det_t),
-                 "TOP_ll": float(top_ll), "TOP_lt": float(top_lt), "OLUS": olus},
+        metrics={
+            LaneSegmentMetric.DET_L.value: float(det_l),
+            LaneSegmentMetric.DET_A.value: float(det_a),
+            LaneSegmentMetric.DET_T.value: float(det_t),
+            LaneSegmentMetric.TOP_LL.value: float(top_ll),
+            LaneSegmentMetric.TOP_LT.value: float(top_lt),
+            LaneSegmentMetric.OLUS.value: olus_value,
+        },
         lane_ap={f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)},
         attribute_ap=attribute_ap,
         counts={
@@ -286,7 +285,7 @@ def aggregate_lanesegment(evidence: Sequence[LaneSegmentEvidence], config: EvalC
             "area_confidences_tied": kitsort.count_tied(area_conf),
             "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
         },
-        top_vertices={"TOP_ll": ll.count, "TOP_lt": lt.count},
+        top_vertices={LaneSegmentMetric.TOP_LL.value: ll.count, LaneSegmentMetric.TOP_LT.value: lt.count},
         warnings=tuple(warns),
         area_ap=area_ap,
     )
