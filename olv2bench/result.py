@@ -191,6 +191,8 @@ class Result:
         per-vertex means under this result's protocol (None without GT
         topology of that kind) with their vertex counts.
         """
+        if self.task != Task.CENTERLINE.value:
+            raise ValueError(f"per_frame: centerline task only (this result is of the {self.task} task)")
         from .analysis.report import frame_rows  # the analysis layer owns the row type
 
         return frame_rows(self.evidence, self.config)
@@ -211,7 +213,7 @@ class Result:
         when this result has an F-score. Centerline task only.
         """
         if self.task != Task.CENTERLINE.value:
-            raise ValueError(f"to_kit_dict: only results of the centerline task have it, this one is {self.task}")
+            raise ValueError(f"to_kit_dict: centerline task only (this result is of the {self.task} task)")
         out: Dict[str, Dict[str, float]] = {
             "OpenLane-V2 Score": {
                 "score": float(self.metrics["OLS"]),

@@ -1,6 +1,7 @@
 """The lane-segment task (OLUS): conformance with the official kit, both protocols, and its parts."""
 
 import json
+import os
 import pathlib
 import pickle
 import subprocess
@@ -368,7 +369,7 @@ def test_json_tree_round_trip(tmp_path):
     # Found without --task too (the folder holds only lane-segment files), and scored.
     res = _quiet(olv2bench.evaluate, str(tmp_path), pred, allow_missing_frames=False)
     assert res.task == "lanesegment"
-    with pytest.raises(InputError, match="point-interval"):
+    with pytest.raises(InputError, match="point_interval applies to centerline"):
         olv2bench.open_ground_truth(tmp_path, point_interval=5)
 
 
@@ -457,3 +458,43 @@ def test_bootstrap_with_unit_weights_gives_the_point_estimates(case):
             assert abs(got[p][k][0] - want[k]) < 1e-5, (p, k)
     draws = ls_resampled_metrics(flat, frame_weights(len(pairs), 20, np.random.default_rng(0)), protos)
     assert draws[Protocol.V1_1]["OLUS"].shape == (20,) and np.isfinite(draws[Protocol.V1_1]["OLUS"]).all()
+
+
+def test_centerline_only_views_refuse_lane_segment_results():
+    pred, gt = _paths("public-ls-mixed-a")
+    res = _quiet(olv2bench.evaluate, gt, pred)
+    assert res.task == "lanesegment" and res.keys() == LS_METRICS and "F_score" not in res.to_dict()
+    for view in (lambda: res.per_frame, res.to_kit_dict):
+        with pytest.raises(ValueError, match="centerline task only"):
+            view()
+    with pytest.raises(ValueError, match="centerline task only"):
+        _quiet(olv2bench.evaluate, gt, pred, breakdowns="close-far")
+    with pytest.raises(ValueError, match="centerline task only"):
+        olv2bench.Evaluator(task="lanesegment", breakdowns="segment")
+
+
+def test_lane_segment_parquet_goes_through_the_hardened_reader(tmp_path):
+    from olv2bench.errors import InputError
+    from olv2bench.io._parquet_meta import read_declared_path
+    from olv2bench.io.parquet_lanesegment import write_ls_predictions
+
+    pred, _ = _paths("public-ls-sparse")
+    p = olv2bench.open_predictions(pred)
+    out = tmp_path / "p.parquet"
+    assert write_ls_predictions(p, out) == len(p.frames)
+    declared = read_declared_path(str(out))
+    assert declared.pages and declared.pages_without_checksum == 0  # written with page checksums
+    back = olv2bench.open_predictions(out)
+    assert back.task == "lanesegment" and list(back.frames) == list(p.frames)
+    # One flipped byte inside the data pages: refused as damaged, never scored.
+    raw = bytearray(out.read_bytes())
+    raw[len(raw) // 3] ^= 0xFF
+    bad = tmp_path / "bad.parquet"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(InputError, match="checksum|corrupt"):
+        olv2bench.open_predictions(bad)
+    # A FIFO is refused before it is opened.
+    fifo = tmp_path / "fifo.parquet"
+    os.mkfifo(fifo)
+    with pytest.raises(InputError, match="regular file"):
+        olv2bench.open_predictions(fifo)
