@@ -16,7 +16,7 @@ import warnings
 from typing import Any, Callable
 
 from ._version import __version__
-from .config import EvalConfig, Metric, Protocol, TieOrder
+from .config import EvalConfig, LaneSegmentMetric, Metric, Protocol, Task, TieOrder
 from .errors import InputError
 from .evaluator import Evaluator, OLV2BenchWarning, evaluate, evaluate_protocols
 from .frames.dataset import GroundTruth, Predictions
@@ -60,6 +60,8 @@ __all__ = [
     "Result",
     "EvalConfig",
     "Metric",
+    "LaneSegmentMetric",
+    "Task",
     "Protocol",
     "TieOrder",
     "GroundTruth",

@@ -498,3 +498,14 @@ def test_lane_segment_parquet_goes_through_the_hardened_reader(tmp_path):
     os.mkfifo(fifo)
     with pytest.raises(InputError, match="regular file"):
         olv2bench.open_predictions(fifo)
+
+
+def test_lane_segment_names_have_one_source():
+    from olv2bench import config, constants
+
+    assert olv2bench.Task is constants.Task is config.Task
+    assert olv2bench.LaneSegmentMetric is constants.LaneSegmentMetric is config.LaneSegmentMetric
+    assert constants.task_metrics("lanesegment") == LS_METRICS == constants.LANESEGMENT_METRIC_NAMES
+    assert constants.task_metrics(olv2bench.Task.CENTERLINE) == constants.METRIC_NAMES
+    assert config.AREA_THRESHOLDS_M is constants.AREA_THRESHOLDS_M
+    assert config.AREA_CATEGORIES is constants.AREA_CATEGORIES
