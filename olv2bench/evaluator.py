@@ -24,6 +24,7 @@ from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, pr
 from .frames.frame import Frame, Token, as_token
 from .frames.rules import RangeCounts, count_out_of_range
 from .metrics import kitsort
+from .metrics.aggregate import Aggregate, aggregate_protocols
 from .metrics.breakdown import check_intersection_flags
 from .metrics.evidence import FrameEvidence
 from .result import GroundTruthIdentity, Result
@@ -510,16 +511,20 @@ def _result(
     breakdowns: Optional[Breakdowns] = None,
     label: str = "",
     spec: Optional[TaskSpec] = None,
+    agg: Optional[Aggregate] = None,
 ) -> Result:
     """The result of ``evidence``; ``notes`` (already warned about) join its warnings.
 
     ``breakdowns`` adds the parts' results; ``label`` names the part in its
-    warnings; ``spec`` is the task of the evidence (default centerline).
+    warnings; ``spec`` is the task of the evidence (default centerline); ``agg``
+    is the aggregate of ``evidence`` under ``config`` where already computed
+    (:func:`~olv2bench.metrics.aggregate.aggregate_protocols` shares DET between protocols).
     """
     spec = task_spec(Task.CENTERLINE) if spec is None else spec
     if not evidence:
         raise ValueError("no frame to score: a result needs at least one frame")
-    agg = spec.aggregate(evidence, config)
+    if agg is None:
+        agg = spec.aggregate(evidence, config)
     for w in agg.warnings:
         warnings.warn(f"{label}: {w}" if label else w, OLV2BenchWarning, stacklevel=3)
     parts: Dict[str, Result] = {}
@@ -742,9 +747,12 @@ def evaluate_protocols(
     evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress, breakdowns=parts,
                                   task=spec.task.value)
     log.debug("scored %d frames", len(evidence))
+    # DET and counts once for all protocols (centerline; lane-segment matches can differ between protocols).
+    aggs: Dict[Protocol, Aggregate] = (aggregate_protocols(evidence, base, protos)
+                                       if evidence and spec.task is Task.CENTERLINE else {})
     return {
         p.value: _result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
-                         breakdowns=parts, spec=spec)
+                         breakdowns=parts, spec=spec, agg=aggs.get(p))
         for p in protos
     }
 

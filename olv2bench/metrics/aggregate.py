@@ -16,14 +16,15 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..config import EvalConfig
-from ..constants import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, Metric
+from ..constants import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, Metric, Protocol
 from . import fscore, kitsort
 from .det import average_precision, det_l, det_t
 from .evidence import FrameEvidence
 from .ols import ols
 from .top import top_scores
 
-__all__ = ["average_precision", "Aggregate", "aggregate", "attribute_details", "overflow_warnings"]
+__all__ = ["average_precision", "Aggregate", "aggregate", "aggregate_protocols", "attribute_details",
+           "overflow_warnings"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +57,16 @@ def _fscore(evidence: Sequence[FrameEvidence], warns: List[str]) -> Tuple[Option
 
 def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregate:
     """Turn per-frame evidence (in evaluation order) into the metrics."""
+    return aggregate_protocols(evidence, config, (config.protocol,))[config.protocol]
+
+
+def aggregate_protocols(
+    evidence: Sequence[FrameEvidence], config: EvalConfig, protocols: Sequence[Protocol]
+) -> Dict[Protocol, Aggregate]:
+    """:func:`aggregate` under several protocols: DET, the F-score and the counts once, TOP per protocol.
+
+    ``config.protocol`` is ignored.
+    """
     tie = config.tie_order
     warns: List[str] = []
     if evidence:
@@ -76,41 +87,42 @@ def aggregate(evidence: Sequence[FrameEvidence], config: EvalConfig) -> Aggregat
     det_l_value, lane_aps = det_l(lane_conf, lane_tp, n_gt_lanes, tie)
     det_t_value, attr_aps = det_t(te_conf, te_attr, te_tp_attr, gt_attr, tie)
     attribute_ap = attribute_details(attr_aps, te_attr, gt_attr)
-    top = top_scores(evidence, config.protocol)
-    if top.warning:
-        warns.append(top.warning)
-    ols_value = ols(det_l_value, det_t_value, top.top_ll, top.top_lt, float32=top.float32)
-
     warns.extend(overflow_warnings(sum(e.te_overflow for e in evidence)))
-
     f_value, f_counts = _fscore(evidence, warns)
+    lane_ap = {f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)}
+    counts = {
+        "frames": len(evidence),
+        "gt_lanes": n_gt_lanes,
+        "pred_lanes": int(len(lane_conf)),
+        "gt_traffic_elements": n_gt_te,
+        "pred_traffic_elements": int(len(te_conf)),
+    }
+    ties = {
+        "lane_confidences_tied": kitsort.count_tied(lane_conf),
+        "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
+    }
 
-    return Aggregate(
-        metrics={
-            Metric.DET_L.value: det_l_value,
-            Metric.DET_T.value: det_t_value,
-            Metric.TOP_LL.value: top.top_ll,
-            Metric.TOP_LT.value: top.top_lt,
-            Metric.OLS.value: ols_value,
-        },
-        lane_ap={f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)},
-        attribute_ap=attribute_ap,
-        counts={
-            "frames": len(evidence),
-            "gt_lanes": n_gt_lanes,
-            "pred_lanes": int(len(lane_conf)),
-            "gt_traffic_elements": n_gt_te,
-            "pred_traffic_elements": int(len(te_conf)),
-        },
-        ties={
-            "lane_confidences_tied": kitsort.count_tied(lane_conf),
-            "traffic_element_confidences_tied": kitsort.count_tied(te_conf),
-        },
-        top_vertices={Metric.TOP_LL.value: top.ll_vertices, Metric.TOP_LT.value: top.lt_vertices},
-        warnings=tuple(warns),
-        f_score=f_value,
-        fscore_counts=f_counts,
-    )
+    out: Dict[Protocol, Aggregate] = {}
+    for proto in [Protocol(p) for p in protocols]:
+        top = top_scores(evidence, proto)
+        out[proto] = Aggregate(
+            metrics={
+                Metric.DET_L.value: det_l_value,
+                Metric.DET_T.value: det_t_value,
+                Metric.TOP_LL.value: top.top_ll,
+                Metric.TOP_LT.value: top.top_lt,
+                Metric.OLS.value: ols(det_l_value, det_t_value, top.top_ll, top.top_lt, float32=top.float32),
+            },
+            lane_ap=dict(lane_ap),
+            attribute_ap={k: dict(v) for k, v in attribute_ap.items()},
+            counts=dict(counts),
+            ties=dict(ties),
+            top_vertices={Metric.TOP_LL.value: top.ll_vertices, Metric.TOP_LT.value: top.lt_vertices},
+            warnings=tuple(([top.warning] if top.warning else []) + warns),
+            f_score=f_value,
+            fscore_counts=None if f_counts is None else dict(f_counts),
+        )
+    return out
 
 
 def attribute_details(attr_aps: Sequence[np.float32], te_attr: np.ndarray,

@@ -38,6 +38,7 @@ How the protocols differ (:data:`RULES`, used by :func:`frame_blocks`, and
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import TYPE_CHECKING, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
@@ -64,6 +65,8 @@ __all__ = [
     "frames_top",
     "TopInputs",
     "top_evidence",
+    "FrameSides",
+    "frame_sides",
     "TopScores",
     "top_scores",
     "top_mean",
@@ -110,7 +113,7 @@ class TopTerm(NamedTuple):
     """One frame's per-vertex APs of one TOP term, summed (see :class:`VertexAPs`)."""
 
     total: float
-    count: int
+    vertices: int  # how many per-vertex APs (``count`` would shadow ``tuple.count``)
     nontrivial: bool
 
 
@@ -311,6 +314,7 @@ def _kit_ranks(k: np.ndarray, rr: np.ndarray, cc: np.ndarray, which: np.ndarray,
         k[mine] = position[cc[mine]]
 
 
+@functools.lru_cache(maxsize=1024)
 def _closest_observation_index(n: int) -> np.ndarray:
     """numpy 1.2x ``percentile(method='closest_observation')`` positions."""
     q = np.true_divide(np.arange(10, 101, 10), 100)
@@ -319,6 +323,7 @@ def _closest_observation_index(n: int) -> np.ndarray:
     gamma = index - prev
     res = np.where((gamma == 0) & (prev % 2 == 0), prev, prev + 1).astype(np.int64)
     res[res < 0] = 0
+    res.setflags(write=False)  # cached: shared by every call with the same n
     return res
 
 
@@ -375,6 +380,7 @@ def frame_blocks(
     n_gt_te: int,
     threshold: float,
     tie_order: TieOrder,
+    shared: Optional["FrameSides"] = None,
 ) -> List["Block"]:
     """The matrices whose per-vertex APs make one frame's TOP_ll and TOP_lt.
 
@@ -383,6 +389,9 @@ def frame_blocks(
     masks over the GT items ("matched, and above the cut"); many coincide, so
     each distinct one is scored once and its APs counted as often as the kit
     counts them.
+
+    ``shared`` is what :func:`frame_sides` computed for the frame (the part
+    that does not depend on the protocol), when scoring several protocols.
 
     Returns
     -------
@@ -397,8 +406,11 @@ def frame_blocks(
         return blocks
     rules = RULES[Protocol(protocol)]
     n_t = len(lane_tp)
-    lane_side = [_gt_side(n_gt_lanes, lane_tp[t], lane_match[t], lane_conf) for t in range(n_t)]
-    te_pred, te_confs = _gt_side(n_gt_te, te_tp, te_match, te_conf)
+    if shared is None:
+        shared = frame_sides(pred_lclc, pred_lcte, lane_conf, lane_tp, lane_match, n_gt_lanes, te_conf, te_tp, te_match,
+                             n_gt_te, lclc_on, lcte_on)
+    lane_side = shared.lane_side
+    te_pred, te_confs = shared.te_side
     if not rules.confidence_cuts:
         lane_masks = [[lane_side[t][0] >= 0] for t in range(n_t)]
         te_masks = [te_pred >= 0]
@@ -408,22 +420,63 @@ def frame_blocks(
         for t in range(n_t):
             if len(lane_conf):
                 cuts = confidence_cuts(lane_conf, lane_order, lane_tp[t], n_gt_lanes)
-                lane_masks.append([lane_side[t][1] >= c for c in cuts])
+                lane_masks.append(list(lane_side[t][1][None, :] >= cuts[:, None]))
             else:
                 lane_masks.append([np.zeros(n_gt_lanes, bool)] * NUM_CONFIDENCE_CUTS)
         if len(te_conf):
-            te_masks = [te_confs >= c for c in confidence_cuts(te_conf, te_order, te_tp, n_gt_te)]
+            te_masks = list(te_confs[None, :] >= confidence_cuts(te_conf, te_order, te_tp, n_gt_te)[:, None])
         else:
             te_masks = [np.zeros(n_gt_te, bool)] * NUM_CONFIDENCE_CUTS
     # The combinations the kit visits: (threshold, lane mask, element mask).
     combos = [(t, lane_masks[t][r], te_masks[r]) for r in range(len(te_masks)) for t in range(n_t)]
     if lclc_on:
-        remapped = [_remap(pred_lclc, lane_side[t][0], lane_side[t][0]) for t in range(n_t)]
-        blocks.append(_block("ll", gt_lclc, remapped, [(t, m, m) for t, m, _ in combos], rules))
+        blocks.append(_block("ll", gt_lclc, shared.remapped_ll, [(t, m, m) for t, m, _ in combos], rules, threshold))
     if lcte_on:
-        remapped = [_remap(pred_lcte, lane_side[t][0], te_pred) for t in range(n_t)]
-        blocks.append(_block("lt", gt_lcte, remapped, combos, rules))
+        blocks.append(_block("lt", gt_lcte, shared.remapped_lt, combos, rules, threshold))
     return blocks
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FrameSides:
+    """The protocol-independent part of one frame's TOP evidence.
+
+    Attributes
+    ----------
+    lane_side : list of (numpy.ndarray, numpy.ndarray), one per lane threshold
+        For each GT lane: the prediction matched to it (or -1), and its confidence.
+    te_side : (numpy.ndarray, numpy.ndarray)
+        The same for the GT traffic elements.
+    remapped_ll, remapped_lt : list of numpy.ndarray, one per lane threshold
+        The predicted topology in GT index space (empty where the term is off).
+    """
+
+    lane_side: List[Tuple[np.ndarray, np.ndarray]]
+    te_side: Tuple[np.ndarray, np.ndarray]
+    remapped_ll: List[np.ndarray]
+    remapped_lt: List[np.ndarray]
+
+
+def frame_sides(
+    pred_lclc: np.ndarray,
+    pred_lcte: np.ndarray,
+    lane_conf: np.ndarray,
+    lane_tp: np.ndarray,
+    lane_match: np.ndarray,
+    n_gt_lanes: int,
+    te_conf: np.ndarray,
+    te_tp: np.ndarray,
+    te_match: np.ndarray,
+    n_gt_te: int,
+    ll_on: bool = True,
+    lt_on: bool = True,
+) -> FrameSides:
+    """What :func:`frame_blocks` needs of a frame whatever the protocol (computed once for all protocols)."""
+    n_t = len(lane_tp)
+    lane_side = [_gt_side(n_gt_lanes, lane_tp[t], lane_match[t], lane_conf) for t in range(n_t)]
+    te_side = _gt_side(n_gt_te, te_tp, te_match, te_conf)
+    ll = [_remap(pred_lclc, lane_side[t][0], lane_side[t][0]) for t in range(n_t)] if ll_on else []
+    lt = [_remap(pred_lcte, lane_side[t][0], te_side[0]) for t in range(n_t)] if lt_on else []
+    return FrameSides(lane_side, te_side, ll, lt)
 
 
 def _remap(pred_matrix: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -441,18 +494,42 @@ class Block:
     kind : str
         ``"ll"`` or ``"lt"``.
     gt, scores : numpy.ndarray, shape (rows, width)
-        Padded with entries that are neither GT nor predicted (no AP changes).
+        The rows (and columns, as rows) of vertices that are matched in their
+        S, padded with entries that are neither GT nor predicted (no AP changes).
     counts : numpy.ndarray of int, shape (rows,)
         How many times the kit counts each row's AP.
+    fixed_aps, fixed_counts : numpy.ndarray, shape (k,)
+        APs known without ranking, of the rows and columns of vertices that
+        are not matched in their S (their entries are all the protocol's
+        fill), and how many times each is counted.
+    fixed_ranked : bool
+        Whether any of those came from the ranking formula in the kit.
     """
 
-    __slots__ = ("kind", "gt", "scores", "counts")
+    __slots__ = ("kind", "gt", "scores", "counts", "fixed_aps", "fixed_counts", "fixed_ranked")
 
-    def __init__(self, kind: str, gt: np.ndarray, scores: np.ndarray, counts: np.ndarray) -> None:
+    def __init__(self, kind: str, gt: np.ndarray, scores: np.ndarray, counts: np.ndarray,
+                 fixed_aps: Optional[np.ndarray] = None, fixed_counts: Optional[np.ndarray] = None,
+                 fixed_ranked: bool = False) -> None:
         self.kind, self.gt, self.scores, self.counts = kind, gt, scores, counts
+        self.fixed_aps = np.zeros(0) if fixed_aps is None else fixed_aps
+        self.fixed_counts = np.zeros(0, dtype=np.int64) if fixed_counts is None else fixed_counts
+        self.fixed_ranked = fixed_ranked
 
 
-def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules) -> Block:
+def _fixed_vertex_aps(n_gt: np.ndarray, width: int, fill_predicted: bool) -> Tuple[np.ndarray, np.ndarray]:
+    """APs (and ranked flags) of vertices whose entries are all fill: GT entries 0, the others the fill score.
+
+    No entry is then both GT and predicted, so the AP is 1 only where the
+    vertex has no GT neighbour and nothing is predicted, else 0.
+    """
+    n_pred = width - n_gt if fill_predicted else np.zeros_like(n_gt)
+    aps = ((n_gt == 0) & (n_pred == 0)).astype(np.float64)
+    return aps, (n_gt > 0) & (n_pred > 0)
+
+
+def _distinct(combos) -> Tuple[List[Tuple[int, np.ndarray, np.ndarray]], List[int]]:
+    """The distinct (threshold, row mask, column mask) combinations, and how often each occurs."""
     distinct: Dict[Tuple[int, bytes, bytes], int] = {}
     mult: List[int] = []
     picks: List[Tuple[int, np.ndarray, np.ndarray]] = []
@@ -465,6 +542,14 @@ def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules) ->
             mult.append(1)
         else:
             mult[k] += 1
+    return picks, mult
+
+
+def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, threshold: float = 0.5) -> Block:
+    """The block of one term: every S in full (cheapest with few distinct S, as under v1.1)."""
+    if rules.confidence_cuts:
+        return _block_matched(kind, gt, remapped, combos, rules, threshold)
+    picks, mult = _distinct(combos)
     R, C = gt.shape
     n = len(picks)
     # Entries between vertices that are not both matched: the protocol's rule.
@@ -485,6 +570,63 @@ def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules) ->
     return Block(kind, all_gt, all_s, counts)
 
 
+def _block_matched(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, threshold: float) -> Block:
+    """The block of one term, ranking only the vertices that need it (cheapest with many distinct S, as under v1.0).
+
+    A vertex that is not matched in its S has only fill entries, and a
+    matched one none of whose GT neighbours is predicted has no relevant
+    entry: the AP of both is known without ranking (0 or 1).
+    """
+    picks, mult = _distinct(combos)
+    R, C = gt.shape
+    gt_b = gt.astype(bool)
+    # Entries between vertices that are not both matched: the protocol's rule.
+    fill = (1.0 - gt) * rules.unmatched_scale
+    rows = np.stack([p[1] for p in picks])  # (n, R)
+    cols = np.stack([p[2] for p in picks])  # (n, C)
+    t_of = np.array([p[0] for p in picks], dtype=np.int64)
+    weights = np.asarray(mult, dtype=np.int64)
+    source = np.stack(remapped)  # (n_thresholds, R, C)
+    if threshold < 0:  # GT entries (fill 0) would count as predicted: rank every vertex
+        rows = np.ones_like(rows)
+        cols = np.ones_like(cols)
+    # Matched vertices: their row (column) of S mixes predicted scores and fill.
+    kr, ki = np.nonzero(rows)
+    kc, kj = np.nonzero(cols)
+    row_s = np.where(cols[kr], source[t_of[kr], ki], fill[ki])  # (m, C)
+    col_s = np.where(rows[kc], source[t_of[kc], :, kj], fill[:, kj].T)  # (m', R)
+    row_g, col_g = gt_b[ki], gt_b[:, kj].T
+    fixed = []  # (aps, counts, ranked) known without ranking
+    if threshold >= 0:
+        # A matched vertex none of whose GT neighbours is predicted has no relevant entry: no ranking needed.
+        row_p, col_p = row_s > threshold, col_s > threshold
+        row_rel, col_rel = (row_g & row_p).any(axis=1), (col_g & col_p).any(axis=1)
+        for g_, p_, rel, w in ((row_g, row_p, row_rel, weights[kr]), (col_g, col_p, col_rel, weights[kc])):
+            n_gt, n_pred = g_[~rel].sum(axis=1), p_[~rel].sum(axis=1)
+            fixed.append((((n_gt == 0) & (n_pred == 0)).astype(np.float64), w[~rel], bool(((n_gt > 0) & (n_pred > 0)).any())))
+        row_s, row_g, kr = row_s[row_rel], row_g[row_rel], kr[row_rel]
+        col_s, col_g, kc = col_s[col_rel], col_g[col_rel], kc[col_rel]
+    width = max(R, C)
+    m, m2 = len(kr), len(kc)
+    all_gt = np.zeros((m + m2, width), dtype=bool)
+    all_s = np.zeros((m + m2, width), dtype=np.float64)
+    all_gt[:m, :C] = row_g
+    all_gt[m:, :R] = col_g
+    all_s[:m, :C] = row_s
+    all_s[m:, :R] = col_s
+    counts = np.concatenate([weights[kr], weights[kc]])
+    # Unmatched vertices: every entry is fill, so their AP is known.
+    fill_predicted = rules.unmatched_scale > threshold
+    row_aps, row_ranked = _fixed_vertex_aps(gt_b.sum(axis=1), C, fill_predicted)
+    col_aps, col_ranked = _fixed_vertex_aps(gt_b.sum(axis=0), R, fill_predicted)
+    row_w = weights @ ~rows  # (R,): how often each row is unmatched in a counted S
+    col_w = weights @ ~cols
+    fixed_ranked = bool((row_ranked & (row_w > 0)).any() or (col_ranked & (col_w > 0)).any())
+    fixed_ranked = fixed_ranked or any(r for _, w, r in fixed if len(w))
+    return Block(kind, all_gt, all_s, counts, np.concatenate([row_aps, col_aps] + [a for a, _, _ in fixed]),
+                 np.concatenate([row_w, col_w] + [w for _, w, _ in fixed]), fixed_ranked)
+
+
 def score_blocks(blocks: Sequence[Block], threshold: float, tie_order: TieOrder) -> List[VertexAPs]:
     """Per-vertex APs of many blocks in one vectorised pass (one result a block)."""
     if not blocks:
@@ -502,7 +644,8 @@ def score_blocks(blocks: Sequence[Block], threshold: float, tie_order: TieOrder)
     out, lo = [], 0
     for b, n in zip(blocks, sizes):
         v = VertexAPs()
-        v.add_values(np.repeat(aps[lo : lo + n], b.counts), bool(ranked[lo : lo + n].any()))
+        values = np.concatenate([np.repeat(aps[lo : lo + n], b.counts), np.repeat(b.fixed_aps, b.fixed_counts)])
+        v.add_values(values, bool(ranked[lo : lo + n].any()) or b.fixed_ranked)
         out.append(v)
         lo += n
     return out
@@ -545,14 +688,23 @@ def top_evidence(items: Sequence[TopInputs], config: "EvalConfig",
     """
     tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in items]
     empty = VertexAPs().as_tuple()
+    # The matched sides of each frame, once for all protocols.
+    sides: List[Optional["FrameSides"]] = []
+    for it in items:
+        ll_on, lt_on = 0 not in it.gt_ll.shape, 0 not in it.gt_lt.shape
+        sides.append(frame_sides(it.pred_ll, it.pred_lt, it.lane_conf, it.lane_tp, it.lane_match, it.n_gt_lanes,
+                                 it.te_conf, it.te_tp, it.te_match, it.n_gt_te, ll_on, lt_on)
+                     if (ll_on or lt_on) else None)
     for proto in [Protocol(p) for p in protocols]:
         blocks, owners = [], []
-        for f, it in enumerate(items):
+        for f, (it, side) in enumerate(zip(items, sides)):
+            if side is None:
+                continue
             for b in frame_blocks(
                 proto, it.gt_ll, it.gt_lt, it.pred_ll, it.pred_lt,
                 it.lane_conf, it.lane_order, it.lane_tp, it.lane_match, it.n_gt_lanes,
                 it.te_conf, it.te_order, it.te_tp, it.te_match, it.n_gt_te,
-                config.edge_confidence_threshold, config.tie_order,
+                config.edge_confidence_threshold, config.tie_order, shared=side,
             ):
                 blocks.append(b)
                 owners.append(f)
