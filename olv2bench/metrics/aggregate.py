@@ -44,8 +44,11 @@ class Aggregate:
     area_ap: Dict[str, Dict[str, object]] = dataclasses.field(default_factory=dict)
 
 
-def _fscore(evidence: Sequence[FrameEvidence], warns: List[str]) -> Tuple[Optional[float], Optional[Dict[str, int]]]:
-    """The F-score over all frames (None, with a warning, where SciPy is missing)."""
+def _fscore(evidence: Sequence[FrameEvidence], config: EvalConfig,
+            warns: List[str]) -> Tuple[Optional[float], Optional[Dict[str, int]]]:
+    """The F-score over all frames (None where it was turned off, or with a warning where SciPy is missing)."""
+    if not config.f_score:
+        return None, None
     if any(e.fscore is None for e in evidence):
         warns.append("F_score: not computed, it needs SciPy (pip install 'olv2bench[fscore]')")
         return None, None
@@ -88,7 +91,7 @@ def aggregate_protocols(
     det_t_value, attr_aps = det_t(te_conf, te_attr, te_tp_attr, gt_attr, tie)
     attribute_ap = attribute_details(attr_aps, te_attr, gt_attr)
     warns.extend(overflow_warnings(sum(e.te_overflow for e in evidence)))
-    f_value, f_counts = _fscore(evidence, warns)
+    f_value, f_counts = _fscore(evidence, config, warns)
     lane_ap = {f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)}
     counts = {
         "frames": len(evidence),
