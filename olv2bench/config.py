@@ -1,7 +1,8 @@
 """The evaluation configuration (its defaults come from :mod:`olv2bench.constants`).
 
-``Protocol``, ``Metric``, ``TieOrder`` and the attribute names are re-exported
-from :mod:`olv2bench.constants`.
+``Protocol``, ``Metric``, ``Task``, ``LaneSegmentMetric``, ``TieOrder``, the
+attribute names and the area categories are re-exported from
+:mod:`olv2bench.constants`.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ import dataclasses
 from typing import Any, Dict, Iterable, Optional, Tuple, Union
 
 from .constants import (
+    AREA_CATEGORIES,
+    AREA_THRESHOLDS_M,
     ATTRIBUTE_NAMES,
     CHAMFER_PREFILTER_M,
     CLOSE_FAR_X_M,
@@ -18,13 +21,17 @@ from .constants import (
     NUM_ATTRIBUTES,
     SENTINEL_DISTANCE_M,
     TE_IOU_DISTANCE_THRESHOLD,
+    LaneSegmentMetric,
     Metric,
     Protocol,
+    Task,
     TieOrder,
+    task_metrics,
 )
 
-__all__ = ["Protocol", "Metric", "TieOrder", "EvalConfig", "NUM_ATTRIBUTES", "ATTRIBUTE_NAMES", "Breakdowns",
-           "CLOSE_FAR_X_M", "FRAME_PARTS"]
+__all__ = ["Protocol", "Metric", "LaneSegmentMetric", "Task", "TieOrder", "EvalConfig", "NUM_ATTRIBUTES",
+           "ATTRIBUTE_NAMES", "AREA_CATEGORIES", "AREA_THRESHOLDS_M", "task_metrics", "Breakdowns", "CLOSE_FAR_X_M",
+           "FRAME_PARTS"]
 
 
 @dataclasses.dataclass(frozen=True)

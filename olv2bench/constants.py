@@ -12,7 +12,7 @@ use it.
 from __future__ import annotations
 
 import enum
-from typing import Tuple
+from typing import Dict, Tuple, Union
 
 import numpy as np
 
@@ -27,6 +27,12 @@ __all__ = [
     "Protocol",
     "TieOrder",
     "METRIC_NAMES",
+    "Task",
+    "LaneSegmentMetric",
+    "LANESEGMENT_METRIC_NAMES",
+    "task_metrics",
+    "AREA_CATEGORIES",
+    "AREA_THRESHOLDS_M",
     "FLOAT32_EPS",
     "RECALL_LEVELS",
     "NUM_RECALL_LEVELS",
@@ -58,6 +64,41 @@ class Metric(str, enum.Enum):
 
 #: The five metric names, in the order results list them.
 METRIC_NAMES: Tuple[str, ...] = tuple(m.value for m in Metric)
+
+
+class Task(str, enum.Enum):
+    """The OpenLane-V2 tasks that olv2bench scores."""
+
+    #: Lane centerlines ("OpenLane Topology"), scored by the OpenLane-V2 Score (OLS).
+    CENTERLINE = "centerline"
+    #: Lane segments with lanelines and areas, scored by the OpenLane-V2 UniScore (OLUS).
+    LANESEGMENT = "lanesegment"
+
+
+class LaneSegmentMetric(str, enum.Enum):
+    """The six numbers of the OpenLane-V2 UniScore (lane-segment task)."""
+
+    DET_L = "DET_l"
+    DET_A = "DET_a"
+    DET_T = "DET_t"
+    TOP_LL = "TOP_ll"
+    TOP_LT = "TOP_lt"
+    OLUS = "OLUS"
+
+
+#: The six lane-segment metric names, in the order results list them.
+LANESEGMENT_METRIC_NAMES: Tuple[str, ...] = tuple(m.value for m in LaneSegmentMetric)
+
+
+def task_metrics(task: Union[str, Task]) -> Tuple[str, ...]:
+    """The metric names of a task, the overall score last."""
+    return LANESEGMENT_METRIC_NAMES if Task(task) is Task.LANESEGMENT else METRIC_NAMES
+
+
+#: Area categories that DET_a scores, by code (others are carried, never scored).
+AREA_CATEGORIES: Dict[int, str] = {1: "pedestrian_crossing", 2: "road_boundary"}
+#: Chamfer thresholds of DET_a, in metres (no relaxation).
+AREA_THRESHOLDS_M: Tuple[float, ...] = (0.5, 1.0, 1.5)
 
 
 class Protocol(str, enum.Enum):

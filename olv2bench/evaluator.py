@@ -18,16 +18,17 @@ import numpy as np
 
 from ._version import __version__
 from .config import FRAME_PARTS, Breakdowns, EvalConfig
-from .constants import Protocol, TieOrder
+from .constants import Protocol, Task, TieOrder
 from .errors import InputError, OLV2BenchWarning, clip
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
-from .frames.frame import Frame, Token, as_token, empty_pred_frame, gt_frame, pred_frame
+from .frames.frame import Frame, Token, as_token
 from .frames.rules import RangeCounts, count_out_of_range
 from .metrics import kitsort
-from .metrics.aggregate import Aggregate, aggregate, aggregate_protocols
+from .metrics.aggregate import Aggregate, aggregate_protocols
 from .metrics.breakdown import check_intersection_flags
-from .metrics.evidence import FrameEvidence, frame_evidence
+from .metrics.evidence import FrameEvidence
 from .result import GroundTruthIdentity, Result
+from .tasks import TaskSpec, task_spec
 
 __all__ = [
     "Evaluator",
@@ -125,6 +126,9 @@ class Evaluator:
         (see :func:`evaluate`); ``compute()`` then fills ``Result.breakdowns``.
     close_far_x_m : float, optional
         The close/far limit (default 25 m).
+    task : {"centerline", "lanesegment"}, optional
+        Which task the frames are of (the per-frame dicts differ; default
+        centerline). Breakdowns are computed for the centerline task only.
 
     Notes
     -----
@@ -157,8 +161,11 @@ class Evaluator:
         order: Optional[Iterable[Any]] = None,
         breakdowns: BreakdownsLike = None,
         close_far_x_m: Optional[float] = None,
+        task: Union[str, Task] = "centerline",
     ) -> None:
+        self._task: TaskSpec = task_spec(task)
         self.breakdowns = Breakdowns.parse(breakdowns, close_far_x_m)
+        _check_task_breakdowns(self._task, self.breakdowns)
         base = make_config(config, protocol, tie_order)
         if protocols is None:
             self._protocols: Tuple[Protocol, ...] = (base.protocol,)
@@ -171,7 +178,7 @@ class Evaluator:
                     f"protocol {base.protocol.value} is not among protocols {[p.value for p in self._protocols]}"
                 )
         self.config = base
-        self._evidence: List[FrameEvidence] = []
+        self._evidence: List[Any] = []
         self._tokens: Dict[Token, int] = {}
         self._order: Optional[Tuple[Token, ...]] = None
         self._placed: frozenset = frozenset()
@@ -207,10 +214,10 @@ class Evaluator:
         ----------
         token : tuple of str
             ``(split, segment_id, timestamp)``.
-        gt : dict or Frame
+        gt : dict or frame
             The frame's official ``annotation`` dict (or its collection
-            entry, ``{..., "annotation": {...}}``).
-        pred : dict or Frame
+            entry, ``{..., "annotation": {...}}``), of the evaluator's task.
+        pred : dict or frame
             The frame's official ``predictions`` dict (or ``{"predictions":
             {...}}``); arrays may be numpy arrays, lists or CPU torch tensors.
         """
@@ -218,19 +225,25 @@ class Evaluator:
         if tok in self._tokens:
             raise ValueError(f"frame {clip('/'.join(tok))} was already added; each frame counts once")
         self._check_placed([tok])
-        g = gt if isinstance(gt, Frame) else gt_frame(tok, _unwrap(gt, "annotation"))
-        p = pred if isinstance(pred, Frame) else pred_frame(tok, _unwrap(pred, "predictions"))
+        spec = self._task
+        g: Any = gt if isinstance(gt, spec.frame_types) else spec.gt_frame(tok, _unwrap(gt, "annotation", spec))
+        p: Any = pred if isinstance(pred, spec.frame_types) else spec.pred_frame(tok, _unwrap(pred, "predictions", spec))
         if self.breakdowns.intersection:
             check_intersection_flags([g], source="gt")
-        self._add(frame_evidence(g, p, self.config, self._protocols, breakdowns=self.breakdowns))
+        self._add(spec.evidence([(g, p)], self.config, self._protocols, breakdowns=self.breakdowns)[0])
         # Frames built here from dicts have not been through a reader's warning.
-        for fr, built in ((g, not isinstance(gt, Frame)), (p, not isinstance(pred, Frame))):
+        for fr, built in ((g, not isinstance(gt, spec.frame_types)), (p, not isinstance(pred, spec.frame_types))):
             if built:
                 c = count_out_of_range(fr)
                 if c.frames:
                     self._ranges = self._ranges + c
 
-    def _add(self, ev: FrameEvidence) -> None:
+    @property
+    def task(self) -> str:
+        """The task scored: ``"centerline"`` or ``"lanesegment"``."""
+        return self._task.task.value
+
+    def _add(self, ev: Any) -> None:
         if ev.token in self._tokens:
             raise ValueError(f"frame {clip('/'.join(ev.token))} was already added; each frame counts once")
         self._tokens[ev.token] = len(self._evidence)
@@ -247,6 +260,8 @@ class Evaluator:
         """
         if not isinstance(other, Evaluator):
             raise TypeError(f"other must be an Evaluator, got {type(other).__name__}")
+        if other._task.task is not self._task.task:
+            raise ValueError(f"cannot merge a {other.task} evaluator into a {self.task} one")
         if other.config != self.config or other.breakdowns != self.breakdowns:
             raise ValueError(
                 f"cannot merge evaluators with different configurations: {self.config.to_dict()}, "
@@ -290,10 +305,11 @@ class Evaluator:
 
     def __getstate__(self) -> Dict[str, Any]:
         return {"config": self.config, "evidence": self._evidence, "protocols": self._protocols,
-                "order": self._order, "breakdowns": self.breakdowns, "ranges": self._ranges}
+                "order": self._order, "breakdowns": self.breakdowns, "ranges": self._ranges, "task": self.task}
 
     def __setstate__(self, state: Dict[str, Any]) -> None:
         self.config = state["config"]
+        self._task = task_spec(state.get("task", "centerline"))
         self.breakdowns = state.get("breakdowns", Breakdowns())
         self._protocols = tuple(state.get("protocols", (self.config.protocol,)))
         self._evidence = []
@@ -352,7 +368,7 @@ class Evaluator:
         else:
             evidence = self._evidence
             _warn_if_order_sensitive(evidence, config.tie_order)
-        return _result(evidence, config, submission or {}, breakdowns=self.breakdowns)
+        return _result(evidence, config, submission or {}, breakdowns=self.breakdowns, spec=self._task)
 
     def compute_all(
         self, submission: Optional[Mapping[str, Any]] = None, *, order: Optional[Iterable[Any]] = None
@@ -375,7 +391,7 @@ class Evaluator:
                 stacklevel=3,
             )
 
-    def _in_order(self, order: Tuple[Token, ...]) -> List[FrameEvidence]:
+    def _in_order(self, order: Tuple[Token, ...]) -> List[Any]:
         unknown = [t for t in order if t not in self._tokens]
         if unknown:
             raise ValueError(
@@ -416,7 +432,9 @@ def _order_sensitive_ties(evidence: Sequence[FrameEvidence], tie_order: TieOrder
     frame; under ``"kit"`` (an unstable sort) every tied confidence.
     """
     total = 0
-    for name in ("lane_conf", "te_conf"):
+    for name in ("lane_conf", "area_conf", "te_conf"):
+        if evidence and not hasattr(evidence[0], name):
+            continue  # areas: lane-segment task only
         parts = [getattr(e, name) for e in evidence]
         conf = np.concatenate(parts) if parts else np.zeros(0)
         if len(conf) < 2:
@@ -450,36 +468,41 @@ def _warn_if_order_sensitive(evidence: Sequence[FrameEvidence], tie_order: TieOr
 
 
 def result_from_evidence(
-    evidence: Sequence[FrameEvidence],
+    evidence: Sequence[Any],
     config: EvalConfig,
     submission: Optional[Mapping[str, Any]] = None,
     *,
     point_interval: Optional[int] = None,
     breakdowns: BreakdownsLike = None,
+    task: Union[str, Task] = "centerline",
 ) -> Result:
     """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`.
 
     ``breakdowns`` may name ``close-far`` and ``intersection`` only where the
-    evidence was computed with them (``FrameEvidence.parts``).
+    evidence was computed with them (``FrameEvidence.parts``); ``task`` is the
+    task the evidence is of (lane-segment evidence comes from
+    :func:`~olv2bench.metrics.lanesegment_eval.lanesegment_evidence`).
 
     Raises
     ------
     ValueError
         ``evidence`` is empty, or lacks a part that ``breakdowns`` names.
     """
-    return _result(evidence, config, submission or {}, point_interval=point_interval,
-                   breakdowns=Breakdowns.parse(breakdowns))
+    spec = task_spec(task)
+    parts = Breakdowns.parse(breakdowns)
+    _check_task_breakdowns(spec, parts)
+    return _result(evidence, config, submission or {}, point_interval=point_interval, breakdowns=parts, spec=spec)
 
 
-def _unwrap(entry: Any, key: str) -> Any:
+def _unwrap(entry: Any, key: str, spec: TaskSpec) -> Any:
     """Accept a whole collection entry (``{"annotation": ...}``) where its inner dict is expected."""
-    if isinstance(entry, Mapping) and key in entry and "lane_centerline" not in entry:
+    if isinstance(entry, Mapping) and key in entry and spec.frame_key not in entry:
         return entry[key]
     return entry
 
 
 def _result(
-    evidence: Sequence[FrameEvidence],
+    evidence: Sequence[Any],
     config: EvalConfig,
     submission: Mapping[str, Any],
     *,
@@ -487,18 +510,21 @@ def _result(
     point_interval: Optional[int] = None,
     breakdowns: Optional[Breakdowns] = None,
     label: str = "",
+    spec: Optional[TaskSpec] = None,
     agg: Optional[Aggregate] = None,
 ) -> Result:
     """The result of ``evidence``; ``notes`` (already warned about) join its warnings.
 
-    ``breakdowns`` adds the parts' results; ``label`` names the part in its warnings; ``agg``
+    ``breakdowns`` adds the parts' results; ``label`` names the part in its
+    warnings; ``spec`` is the task of the evidence (default centerline); ``agg``
     is the aggregate of ``evidence`` under ``config`` where already computed
     (:func:`~olv2bench.metrics.aggregate.aggregate_protocols` shares DET between protocols).
     """
+    spec = task_spec(Task.CENTERLINE) if spec is None else spec
     if not evidence:
         raise ValueError("no frame to score: a result needs at least one frame")
     if agg is None:
-        agg = aggregate(evidence, config)
+        agg = spec.aggregate(evidence, config)
     for w in agg.warnings:
         warnings.warn(f"{label}: {w}" if label else w, OLV2BenchWarning, stacklevel=3)
     parts: Dict[str, Result] = {}
@@ -534,6 +560,8 @@ def _result(
         fscore_counts=agg.fscore_counts,
         submission=dict(submission),
         version=__version__,
+        task=spec.task.value,
+        area_ap=agg.area_ap,
         ground_truth=GroundTruthIdentity.of([e.token for e in evidence], point_interval),
         breakdowns=parts,
         breakdown_kinds=kinds,
@@ -553,30 +581,53 @@ def _segments(evidence: Sequence[FrameEvidence]) -> Dict[str, List[FrameEvidence
     return {(f"{split}/{seg}" if seen[seg] > 1 else seg): evs for (split, seg), evs in groups.items()}
 
 
-def _as_ground_truth(gt: Any) -> GroundTruth:
+def _check_task_breakdowns(spec: TaskSpec, breakdowns: Breakdowns) -> None:
+    """Refuse breakdowns where the task has none (the lane-segment task)."""
+    if breakdowns and spec.task is not Task.CENTERLINE:
+        raise ValueError(f"breakdowns are computed for the centerline task only, not {spec.task.value}")
+
+
+def _as_ground_truth(gt: Any, task: Optional[str] = None) -> GroundTruth:
     if isinstance(gt, GroundTruth):
-        return gt
-    if isinstance(gt, (str, os.PathLike)):
+        out = gt
+    elif isinstance(gt, (str, os.PathLike)):
         from .io import open_ground_truth
 
-        return open_ground_truth(gt)
-    return ground_truth_from_dict(gt, source="ground_truth")
+        out = open_ground_truth(gt, task=task)
+    else:
+        return ground_truth_from_dict(gt, source="ground_truth", task=task)
+    _same_task(out.task, task, out.source)
+    return out
 
 
-def _as_predictions(pred: Any) -> Predictions:
+def _as_predictions(pred: Any, task: Optional[str] = None) -> Predictions:
     if isinstance(pred, Predictions):
-        return pred
-    if isinstance(pred, (str, os.PathLike)):
+        out = pred
+    elif isinstance(pred, (str, os.PathLike)):
         from .io import open_predictions
 
-        return open_predictions(pred)
-    return predictions_from_dict(pred, source="predictions")
+        out = open_predictions(pred)
+    else:
+        return predictions_from_dict(pred, source="predictions", task=task)
+    _same_task(out.task, task, out.source)
+    return out
+
+
+def _same_task(found: str, wanted: Optional[str], source: str) -> None:
+    if wanted is not None and Task(found) is not Task(wanted):
+        raise InputError(f"the frames are of the {found} task, not {Task(wanted).value}", source=source)
 
 
 def _pairs(
     gt: GroundTruth, pred: Predictions, allow_missing_frames: bool, gt_frames_only: bool
-) -> Tuple[List[Tuple[Frame, Frame]], List[str]]:
+) -> Tuple[List[Tuple[Any, Any]], List[str]]:
     """The pairs of :func:`pair_frames` and the notes to warn about."""
+    if gt.task != pred.task:
+        raise InputError(
+            f"the predictions are of the {pred.task} task but the ground truth ({clip(gt.source)}) is of the "
+            f"{gt.task} task",
+            source=pred.source,
+        )
     notes = []
     extra = [t for t in pred.frames if t not in gt.frames]
     if extra and not gt_frames_only:
@@ -605,16 +656,17 @@ def _pairs(
         notes.append(
             f"{clip(pred.source)}: {len(missing)} of {len(gt.frames)} frames have no prediction and are scored as empty"
         )
+    empty = task_spec(gt.task).empty_pred_frame
     pairs = []
     for token, g in gt.frames.items():
         p = pred.frames.get(token)
-        pairs.append((g, p if p is not None else empty_pred_frame(token)))
+        pairs.append((g, p if p is not None else empty(token)))
     return pairs, notes
 
 
 def pair_frames(
     gt: GroundTruth, pred: Predictions, allow_missing_frames: bool = False, gt_frames_only: bool = False
-) -> List[Tuple[Frame, Frame]]:
+) -> List[Tuple[Any, Any]]:
     """GT and predicted frames side by side, in GT order, after checking the sets.
 
     Parameters
@@ -629,8 +681,9 @@ def pair_frames(
     Raises
     ------
     InputError
-        Predictions for frames the GT does not have (unless ``gt_frames_only``);
-        frames without a prediction (unless ``allow_missing_frames``).
+        GT and predictions of different tasks; predictions for frames the GT
+        does not have (unless ``gt_frames_only``); frames without a prediction
+        (unless ``allow_missing_frames``).
     """
     pairs, notes = _pairs(gt, pred, allow_missing_frames, gt_frames_only)
     for note in notes:
@@ -651,6 +704,7 @@ def evaluate_protocols(
     progress: Optional[Progress] = None,
     breakdowns: BreakdownsLike = None,
     close_far_x_m: Optional[float] = None,
+    task: Optional[str] = None,
 ) -> Dict[str, Result]:
     """Score one prediction set under several protocols at the cost of about one.
 
@@ -665,6 +719,9 @@ def evaluate_protocols(
         As in :func:`evaluate`.
     protocols : sequence of {"v1.0", "v1.1"}
 
+    The task (centerline or lane segment) is read from the inputs; ``task``
+    insists on one (bad input of the other task is refused).
+
     Returns
     -------
     dict of str to Result
@@ -675,22 +732,27 @@ def evaluate_protocols(
     check_jobs(jobs)
     protos = _protocol_set(protocols)
     base = make_config(config, protos[0], tie_order)
-    gt = _as_ground_truth(ground_truth)
+    gt = _as_ground_truth(ground_truth, task)
     if not gt.frames:
         raise InputError("the ground truth holds no frame: there is nothing to score", source=gt.source)
+    spec = task_spec(gt.task)
     parts = Breakdowns.parse(breakdowns, close_far_x_m)
+    _check_task_breakdowns(spec, parts)
     if parts.intersection:
         check_intersection_flags(list(gt.frames.values()), source=gt.source)
-    pred = _as_predictions(predictions)
+    pred = _as_predictions(predictions, task)
     pairs, notes = _pairs(gt, pred, allow_missing_frames, gt_frames_only)
     for note in notes:
         warnings.warn(note, OLV2BenchWarning, stacklevel=3)
-    evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress, breakdowns=parts)
+    evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress, breakdowns=parts,
+                                  task=spec.task.value)
     log.debug("scored %d frames", len(evidence))
-    aggs = aggregate_protocols(evidence, base, protos) if evidence else {}  # DET and counts once for all protocols
+    # DET and counts once for all protocols (centerline; lane-segment matches can differ between protocols).
+    aggs: Dict[Protocol, Aggregate] = (aggregate_protocols(evidence, base, protos)
+                                       if evidence and spec.task is Task.CENTERLINE else {})
     return {
         p.value: _result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
-                         breakdowns=parts, agg=aggs.get(p))
+                         breakdowns=parts, spec=spec, agg=aggs.get(p))
         for p in protos
     }
 
@@ -708,6 +770,7 @@ def evaluate(
     progress: Optional[Progress] = None,
     breakdowns: BreakdownsLike = None,
     close_far_x_m: Optional[float] = None,
+    task: Optional[str] = None,
 ) -> Result:
     """Score a prediction set against ground truth.
 
@@ -747,6 +810,9 @@ def evaluate(
         The parts are in ``Result.breakdowns``, as Results.
     close_far_x_m : float, optional
         The close/far limit in metres (default 25).
+    task : {"centerline", "lanesegment"}, optional
+        Insist on a task (by default it is read from the inputs; bad input
+        of the other task is refused). Breakdowns are centerline-only.
 
     Returns
     -------
@@ -775,4 +841,5 @@ def evaluate(
         progress=progress,
         breakdowns=breakdowns,
         close_far_x_m=close_far_x_m,
+        task=task,
     )[cfg.protocol.value]

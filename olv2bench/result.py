@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import enum
 import hashlib
 import json
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 from .config import Breakdowns, EvalConfig
-from .constants import Metric
+from .constants import Metric, Task, task_metrics
 
 __all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "frame_table", "FSCORE_KEY"]
 
@@ -107,7 +108,8 @@ def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
 class Result:
     """Scores of one evaluation under one protocol.
 
-    ``result["OLS"]`` (or ``result[Metric.OLS]``) gives one of the five numbers;
+    ``result["OLS"]`` (or ``result[Metric.OLS]``) gives one of the five numbers
+    (six for the lane-segment task: ``result["OLUS"]``);
     the details are attributes (``result.lane_ap``, ``result.counts``, ...);
     :meth:`to_dict` and :meth:`to_json` give everything, with the protocol and
     configuration that produced it; ``str(result)`` is the human table that
@@ -117,7 +119,9 @@ class Result:
     ----------
     config : EvalConfig
     metrics : dict of str to float
-        ``DET_l``, ``DET_t``, ``TOP_ll``, ``TOP_lt``, ``OLS``.
+        ``DET_l``, ``DET_t``, ``TOP_ll``, ``TOP_lt``, ``OLS``; for the
+        lane-segment task ``DET_l``, ``DET_a``, ``DET_t``, ``TOP_ll``,
+        ``TOP_lt``, ``OLUS``.
     lane_ap : dict of str to float
         AP at each lane threshold (``"1m"``, ``"2m"``, ``"3m"``).
     attribute_ap : dict
@@ -140,6 +144,10 @@ class Result:
         Metadata of the submission (method, authors, ...), where known.
     version : str
         olv2bench version.
+    task : str
+        ``"centerline"`` or ``"lanesegment"``.
+    area_ap : dict
+        Lane-segment task: per area category, AP at each Chamfer threshold.
     ground_truth : GroundTruthIdentity or None
         The frames scored (count, token digest, splits, point interval).
     breakdowns : dict of str to Result
@@ -166,6 +174,8 @@ class Result:
     fscore_counts: Optional[Mapping[str, int]] = None
     submission: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     version: str = ""
+    task: str = Task.CENTERLINE.value
+    area_ap: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
     ground_truth: Optional[GroundTruthIdentity] = None
     breakdowns: Mapping[str, "Result"] = dataclasses.field(default_factory=dict)
     breakdown_kinds: Mapping[str, str] = dataclasses.field(default_factory=dict)
@@ -181,6 +191,8 @@ class Result:
         per-vertex means under this result's protocol (None without GT
         topology of that kind) with their vertex counts.
         """
+        if self.task != Task.CENTERLINE.value:
+            raise ValueError(f"per_frame: centerline task only (this result is of the {self.task} task)")
         from .analysis.report import frame_rows  # the analysis layer owns the row type
 
         return frame_rows(self.evidence, self.config)
@@ -198,8 +210,10 @@ class Result:
 
         ``{"OpenLane-V2 Score": {"score", "DET_l", "DET_t", "TOP_ll", "TOP_lt"},
         "F-Score for 3D Lane": {"score"}}``; the F-score entry is there only
-        when this result has an F-score.
+        when this result has an F-score. Centerline task only.
         """
+        if self.task != Task.CENTERLINE.value:
+            raise ValueError(f"to_kit_dict: centerline task only (this result is of the {self.task} task)")
         out: Dict[str, Dict[str, float]] = {
             "OpenLane-V2 Score": {
                 "score": float(self.metrics["OLS"]),
@@ -223,19 +237,19 @@ class Result:
             if self.f_score is None:
                 raise KeyError(f"{FSCORE_KEY}: not computed (turned off by EvalConfig(f_score=False), or SciPy is missing)")
             return self.f_score
-        try:
-            key = Metric(name).value
-        except ValueError:
+        key = name.value if isinstance(name, enum.Enum) else name
+        names = task_metrics(self.task)
+        if key not in names:
             details = [f.name for f in dataclasses.fields(self) if f.name != "metrics"] + ["protocol"]
             raise KeyError(
-                f"{name!r} is not a metric: expected one of {', '.join(m.value for m in Metric)}; "
+                f"{name!r} is not a metric: expected one of {', '.join(names)}; "
                 f"the details are attributes: {', '.join('result.' + d for d in details)}"
-            ) from None
+            )
         return self.metrics[key]
 
     def keys(self) -> Tuple[str, ...]:
-        """The five metric names (so that ``dict(result)`` gives the five numbers)."""
-        return tuple(m.value for m in Metric)
+        """The task's metric names (so that ``dict(result)`` gives its five numbers, six for lane segments)."""
+        return task_metrics(self.task)
 
     def __str__(self) -> str:
         from .cli.table import format_table  # TODO(arch): moves below cli once the table's other edits are merged
@@ -245,12 +259,18 @@ class Result:
     def to_dict(self) -> Dict[str, Any]:
         """A JSON-ready dict: the five numbers at the top, then the details."""
         out: Dict[str, Any] = {"protocol": self.protocol}
-        out.update({m.value: float(self.metrics[m.value]) for m in Metric})
-        out[FSCORE_KEY] = None if self.f_score is None else float(self.f_score)
+        lanesegment = self.task != Task.CENTERLINE.value
+        if lanesegment:
+            out["task"] = self.task
+        out.update({m: float(self.metrics[m]) for m in task_metrics(self.task)})
+        if not lanesegment:  # the lane-segment task has no F-score
+            out[FSCORE_KEY] = None if self.f_score is None else float(self.f_score)
+            out["fscore_counts"] = None if self.fscore_counts is None else dict(self.fscore_counts)
+        out["lane_ap"] = dict(self.lane_ap)
+        if lanesegment:
+            out["area_ap"] = {k: dict(v) for k, v in self.area_ap.items()}
         out.update(
             {
-                "fscore_counts": None if self.fscore_counts is None else dict(self.fscore_counts),
-                "lane_ap": dict(self.lane_ap),
                 "attribute_ap": {k: dict(v) for k, v in self.attribute_ap.items()},
                 "counts": dict(self.counts),
                 "ties": dict(self.ties),
@@ -270,7 +290,7 @@ class Result:
 
     def part_dict(self, kind: str = "") -> Dict[str, Any]:
         """A compact dict of a breakdown part: the five numbers, counts, TOP vertices, warnings."""
-        out: Dict[str, Any] = {m.value: float(self.metrics[m.value]) for m in Metric}
+        out: Dict[str, Any] = {m: float(self.metrics[m]) for m in task_metrics(self.task)}
         if kind:
             out["kind"] = kind
         out.update({"counts": dict(self.counts), "top_vertices": dict(self.top_vertices),

@@ -21,7 +21,7 @@ import os
 import re
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
-from ..constants import METRIC_NAMES, Protocol
+from ..constants import Protocol, Task, task_metrics
 from ..errors import InputError, clip, quote
 from ..io.limits import read_regular_file
 
@@ -38,14 +38,15 @@ __all__ = [
     "find_regressions",
 ]
 
-METRICS = METRIC_NAMES
+#: Every metric of every task (the centerline task's five first).
+METRICS = tuple(dict.fromkeys(m for t in Task for m in task_metrics(t)))
 PROTOCOLS = tuple(p.value for p in Protocol)
 #: A result file larger than this is refused unread (``score --json`` writes a few kilobytes).
 MAX_RESULT_BYTES = 4 << 20
 #: Differences below this are rounding, never a change.
 _EPS = 1e-12
 #: GT counts that belong to the ground truth's identity.
-_GT_COUNTS = ("gt_lanes", "gt_traffic_elements")
+_GT_COUNTS = ("gt_lanes", "gt_lane_segments", "gt_areas", "gt_traffic_elements")
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
@@ -88,7 +89,7 @@ class ResultBlock:
     ----------
     protocol : str
     metrics : dict of str to float
-        The five numbers, all finite.
+        The task's numbers (five; six for lane segments), all finite.
     config : dict or None
         The configuration, None when the file does not record it.
     ground_truth : dict or None
@@ -98,6 +99,8 @@ class ResultBlock:
         GT lanes and traffic elements, where recorded.
     version : str
         The olv2bench that wrote it ("" if unknown).
+    task : str
+        ``"centerline"`` or ``"lanesegment"``.
     """
 
     protocol: str
@@ -106,6 +109,7 @@ class ResultBlock:
     ground_truth: Optional[Dict[str, Any]]
     gt_counts: Dict[str, int]
     version: str = ""
+    task: str = Task.CENTERLINE.value
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,8 +178,13 @@ def _block(block: Any, key: Optional[str], source: str) -> ResultBlock:
         raise InputError(f"holds a result of protocol {quote(proto, 40)} under the key {quote(key, 40)}",
                          source=source)
     prefix = f"{key}." if key else ""
+    task = block.get("task", Task.CENTERLINE.value)
+    try:
+        names = task_metrics(task)
+    except ValueError:
+        raise InputError(f"unknown task {quote(task, 40)}", source=source, field=f"{prefix}task") from None
     metrics = {}
-    for m in METRICS:
+    for m in names:
         if m not in block:
             raise InputError(f"missing {m!r}", source=source, field=f"{prefix}{m}")
         metrics[m] = _number(block[m], source, f"{prefix}{m}")
@@ -202,6 +211,7 @@ def _block(block: Any, key: Optional[str], source: str) -> ResultBlock:
         ground_truth=_identity(block.get("ground_truth"), source, f"{prefix}ground_truth"),
         gt_counts=gt_counts,
         version=version if isinstance(version, str) else "",
+        task=Task(task).value,
     )
 
 
@@ -267,6 +277,8 @@ def _show(value: Any) -> str:
 def incomparabilities(current: ResultBlock, baseline: ResultBlock) -> List[str]:
     """Why two results of one protocol are not results of the same experiment (empty: comparable)."""
     out: List[str] = []
+    if current.task != baseline.task:
+        out.append(f"task: result {current.task}, baseline {baseline.task}")
     a, b = current.ground_truth, baseline.ground_truth
     if a is not None and b is not None:
         if a["frames"] != b["frames"]:
@@ -314,6 +326,8 @@ def compare(
     drops, gains = [], []
     for proto in common:
         for m in metrics:
+            if m not in baseline[proto].metrics or m not in current[proto].metrics:
+                raise InputError(f"{m} is not in both results (they may be of different tasks)")
             b, c = baseline[proto].metrics[m], current[proto].metrics[m]
             t = tolerances.get(m, 0.0)
             if b - c > t + _EPS:

@@ -12,7 +12,8 @@ import warnings
 from typing import Any, Callable, Dict, Iterator, Optional, Sequence
 
 from .._version import __version__
-from ..config import Breakdowns, EvalConfig, Metric
+from ..config import Breakdowns, EvalConfig
+from ..constants import Task, task_metrics
 from ..errors import InputError, clip, one_line, quote
 from ..evaluator import OLV2BenchWarning
 from . import plots
@@ -22,6 +23,8 @@ __all__ = ["main"]
 
 EXIT_OK, EXIT_REGRESSION, EXIT_INPUT = 0, 1, 2
 EXIT_INTERNAL = 3
+#: Metric names ``check --metrics`` accepts (every task's).
+CHECK_METRICS = tuple(dict.fromkeys(m for t in Task for m in task_metrics(t)))
 
 #: Characters of a warning shown on one line.
 _MAX_WARNING_CHARS = 600
@@ -47,6 +50,8 @@ def _parser() -> argparse.ArgumentParser:
     score.add_argument("--json", action="store_true",
                        help="print one JSON object on stdout (with several PRED files: one per file, keyed by "
                             "the file name as given)")
+    score.add_argument("--task", choices=tuple(t.value for t in Task), default=None,
+                       help="insist on a task (default: read from the files; lane segments give DET_a and OLUS)")
     score.add_argument("--allow-missing-frames", action="store_true",
                        help="score GT frames without a prediction as empty predictions (warns)")
     score.add_argument("--gt-frames-only", action="store_true",
@@ -83,8 +88,8 @@ def _parser() -> argparse.ArgumentParser:
     chk.add_argument("--baseline", required=True, metavar="BASELINE.json", help="the reference result")
     chk.add_argument("--tolerance", action="append", metavar="T|METRIC=T",
                      help="allowed drop, for all metrics or one (repeatable; default 0)")
-    chk.add_argument("--metrics", nargs="+", choices=[m.value for m in Metric], default=None,
-                     help="metrics to check (default: all five)")
+    chk.add_argument("--metrics", nargs="+", choices=list(CHECK_METRICS), default=None,
+                     help="metrics to check (default: all of the task's: five, six for lane segments)")
     chk.add_argument("--github", action="store_true",
                      help="print regressions, improvements and warnings as GitHub Actions annotations")
     chk.add_argument("--allow-different-gt", action="store_true",
@@ -136,10 +141,11 @@ def _warn_line(text: str, github: bool) -> None:
 def _check(args: argparse.Namespace) -> int:
     from .check import compare, incomparabilities, load_result, parse_tolerances
 
-    metrics = args.metrics or [m.value for m in Metric]
-    tolerances = parse_tolerances(args.tolerance, metrics)
+    parse_tolerances(args.tolerance, args.metrics or [])  # a bad --tolerance fails before any file is read
     current = load_result(args.result)
     baseline = load_result(args.baseline)
+    metrics = args.metrics or list(next(iter(baseline.values())).metrics)  # the task's metrics
+    tolerances = parse_tolerances(args.tolerance, metrics)
     comparison = compare(current, baseline, metrics, tolerances)
     for proto in comparison.protocols:
         for name, block in ((args.result, current[proto]), (args.baseline, baseline[proto])):
@@ -259,8 +265,14 @@ def _score(args: argparse.Namespace) -> int:
             raise InputError("is given twice as PRED", source=p)
         seen.add(p)
         require_regular_file(p)
+    task, first_pred = args.task, None
+    if task is None and os.path.isdir(gt_path):
+        # A JSON tree holds both tasks' files: read the first PRED's task.
+        with _reading(preds[0]):
+            first_pred = open_predictions(preds[0])
+        task = first_pred.task
     with _reading(gt_path):
-        gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval)
+        gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval, task=task)
     if args.split is not None and not os.path.isdir(gt_path):
         held = sorted({t[0] for t in gt.frames})
         if held != [args.split]:  # a file holds its split: never score another one silently
@@ -278,15 +290,21 @@ def _score(args: argparse.Namespace) -> int:
         raise InputError("--close-far-x-m needs --breakdown close-far")
     if args.per_frame and len(preds) > 1:
         raise InputError("--per-frame writes the frames of one PRED file; give one")
+    if gt.task != Task.CENTERLINE.value and (breakdowns or args.per_frame):
+        raise InputError(f"{'--breakdown' if breakdowns else '--per-frame'} applies to the centerline task only; "
+                         f"the ground truth is of the {gt.task} task", source=gt_path)
     payloads: Dict[str, Any] = {}
     for path in preds:
-        with _reading(path):
-            pred = open_predictions(path)
+        if first_pred is not None and path == preds[0]:
+            pred, first_pred = first_pred, None
+        else:
+            with _reading(path):
+                pred = open_predictions(path)
         results = evaluate_protocols(
             gt, pred, protocols, config=EvalConfig(tie_order=args.tie_order, f_score=not args.no_f_score),
             allow_missing_frames=args.allow_missing_frames,
             gt_frames_only=args.gt_frames_only, jobs=args.jobs,
-            progress=_progress("scoring", min_total=_PROGRESS_MIN_FRAMES), breakdowns=breakdowns,
+            progress=_progress("scoring", min_total=_PROGRESS_MIN_FRAMES), breakdowns=breakdowns, task=args.task,
         )
         del pred
         if args.per_frame:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from ..config import Metric
+from ..config import Metric, Task, task_metrics
 from ..errors import clip
 from ..result import FSCORE_KEY, Result
 
@@ -12,32 +12,49 @@ __all__ = ["format_table", "format_breakdowns"]
 
 
 def format_table(results: Sequence[Result]) -> str:
-    """A compact table of the five numbers and the F-score (not part of OLS), one row a protocol.
+    """A compact table of the task's numbers, one row a protocol.
+
+    Centerline: the five numbers and the F-score (not part of OLS); lane
+    segments: the six numbers of the UniScore (no F-score).
 
     Parameters
     ----------
     results : sequence of Result
     """
-    names = [m.value for m in Metric]
-    head = f"{'protocol':<9}" + "".join(f"{n:>9}" for n in names) + f"{FSCORE_KEY:>9}"
+    names = list(task_metrics(results[0].task))
+    with_f = results[0].task == Task.CENTERLINE.value
+    head = f"{'protocol':<9}" + "".join(f"{n:>9}" for n in names) + (f"{FSCORE_KEY:>9}" if with_f else "")
     lines = [head, "-" * len(head)]
     for r in results:
         f_text = "n/a" if r.f_score is None else f"{r.f_score:.4f}"
-        lines.append(f"{r.protocol:<9}" + "".join(f"{r[n]:>9.4f}" for n in names) + f"{f_text:>9}")
+        lines.append(f"{r.protocol:<9}" + "".join(f"{r[n]:>9.4f}" for n in names) + (f"{f_text:>9}" if with_f else ""))
     first = results[0]
     c = first.counts
     method = first.submission.get("method")
     if method:
         lines.append(f"method: {clip(method)}")
-    lines.append(
-        f"{c['frames']} frames; lanes {c['gt_lanes']} GT / {c['pred_lanes']} predicted; "
-        f"traffic elements {c['gt_traffic_elements']} GT / {c['pred_traffic_elements']} predicted"
-    )
-    lines.append("lane AP " + ", ".join(f"{k}: {v:.4f}" for k, v in first.lane_ap.items()))
+    if first.task == Task.LANESEGMENT.value:
+        lines.append(
+            f"{c['frames']} frames; lane segments {c['gt_lane_segments']} GT / {c['pred_lane_segments']} predicted; "
+            f"areas {c['gt_areas']} GT / {c['pred_areas']} predicted; "
+            f"traffic elements {c['gt_traffic_elements']} GT / {c['pred_traffic_elements']} predicted"
+        )
+    else:
+        lines.append(
+            f"{c['frames']} frames; lanes {c['gt_lanes']} GT / {c['pred_lanes']} predicted; "
+            f"traffic elements {c['gt_traffic_elements']} GT / {c['pred_traffic_elements']} predicted"
+        )
+    for r in results:
+        prefix = f"({r.protocol}) " if len(results) > 1 and r.area_ap else ""
+        lines.append(prefix + "lane AP " + ", ".join(f"{k}: {v:.4f}" for k, v in r.lane_ap.items()))
+        for name, a in r.area_ap.items():
+            lines.append(prefix + f"{name} AP " + ", ".join(f"{k}: {v:.4f}" for k, v in a["AP"].items()))
+        if not r.area_ap:
+            break
     vacuous = [name for name, a in first.attribute_ap.items() if a["vacuous"]]
     if vacuous:
         lines.append(f"DET_t counts {len(vacuous)} vacuous attribute(s) as AP 1: " + ", ".join(vacuous))
-    tied = first.ties["lane_confidences_tied"] + first.ties["traffic_element_confidences_tied"]
+    tied = sum(first.ties.values())
     if tied:
         lines.append(f"{tied} tied confidences, ordered as the official kit orders them (tie order: {first.config.tie_order.value})")
     return "\n".join(lines)

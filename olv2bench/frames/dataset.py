@@ -6,7 +6,7 @@ import dataclasses
 from typing import Any, Callable, Dict, Mapping, Optional
 
 from ..errors import InputError
-from .frame import Frame, Token, as_token, gt_frame, pred_frame
+from .frame import Frame, Token, as_token
 from .rules import warn_out_of_range
 
 __all__ = ["GroundTruth", "Predictions", "ground_truth_from_dict", "predictions_from_dict"]
@@ -22,16 +22,21 @@ class GroundTruth:
     Attributes
     ----------
     frames : dict of token to Frame
-        In the order of the source (the evaluation order).
+        In the order of the source (the evaluation order); lane-segment
+        frames (:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`) for
+        that task.
     source : str
     point_interval : int or None
         Every how many lane points were kept when reading (the JSON tree);
         None when the source stores the points as they are scored.
+    task : str
+        ``"centerline"`` or ``"lanesegment"``.
     """
 
     frames: Dict[Token, Frame]
     source: str = "<ground truth>"
     point_interval: Optional[int] = None
+    task: str = "centerline"
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -44,6 +49,7 @@ class Predictions:
     frames: Dict[Token, Frame]
     metadata: Dict[str, Any] = dataclasses.field(default_factory=dict)
     source: str = "<predictions>"
+    task: str = "centerline"
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -65,20 +71,29 @@ def _frames(entries: Mapping[Any, Any], key: str, build: Callable[[Any, Any], Fr
     return frames
 
 
-def ground_truth_from_dict(data: Any, source: str = "<ground truth>") -> GroundTruth:
-    """Validate the official GT collection ``{token: {..., "annotation": {...}}}``."""
+def ground_truth_from_dict(data: Any, source: str = "<ground truth>", task: Optional[str] = None) -> GroundTruth:
+    """Validate the official GT collection ``{token: {..., "annotation": {...}}}``.
+
+    The task (centerline or lane segment) is read from the frames unless ``task`` insists on one.
+    """
     if not isinstance(data, Mapping):
         raise InputError(f"expected a dict of frames, got {type(data).__name__}", source=source)
     if "results" in data:
         raise InputError("this is a submission (it has 'results'), not a ground-truth collection; pass it as PRED",
                          source=source)
-    frames = _frames(data, "annotation", gt_frame, source)
+    from ..tasks import detect_task, task_spec
+
+    spec = task_spec(detect_task(data, "annotation", source=source, task=task))
+    frames = _frames(data, "annotation", spec.gt_frame, source)
     warn_out_of_range(frames.values(), "ground truth", source)
-    return GroundTruth(frames=frames, source=source)
+    return GroundTruth(frames=frames, source=source, task=spec.task.value)
 
 
-def predictions_from_dict(data: Any, source: str = "<predictions>") -> Predictions:
-    """Validate the official submission ``{"method": ..., "results": {token: {"predictions": {...}}}}``."""
+def predictions_from_dict(data: Any, source: str = "<predictions>", task: Optional[str] = None) -> Predictions:
+    """Validate the official submission ``{"method": ..., "results": {token: {"predictions": {...}}}}``.
+
+    The task (centerline or lane segment) is read from the frames unless ``task`` insists on one.
+    """
     if not isinstance(data, Mapping):
         raise InputError(f"expected a submission dict, got {type(data).__name__}", source=source)
     if "results" not in data:
@@ -89,6 +104,9 @@ def predictions_from_dict(data: Any, source: str = "<predictions>") -> Predictio
     if not isinstance(results, Mapping):
         raise InputError(f"expected a dict of frames, got {type(results).__name__}", source=source, field="results")
     metadata = {k: v for k, v in data.items() if k != "results"}
-    frames = _frames(results, "predictions", pred_frame, source)
+    from ..tasks import detect_task, task_spec
+
+    spec = task_spec(detect_task(results, "predictions", source=source, task=task))
+    frames = _frames(results, "predictions", spec.pred_frame, source)
     warn_out_of_range(frames.values(), "predictions", source)
-    return Predictions(frames=frames, metadata=metadata, source=source)
+    return Predictions(frames=frames, metadata=metadata, source=source, task=spec.task.value)

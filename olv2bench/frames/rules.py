@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
-from typing import Iterable, Optional
+from typing import Any, Iterable, Optional
 
 import numpy as np
 
@@ -49,6 +49,8 @@ class RangeCounts:
         be 0 or 1 and is refused otherwise).
     frames : int
         Frames with at least one of the above.
+    area_confidence : int
+        Area confidences outside [0, 1] (lane-segment task).
     """
 
     lane_confidence: int = 0
@@ -56,18 +58,21 @@ class RangeCounts:
     inverted_boxes: int = 0
     topology: int = 0
     frames: int = 0
+    area_confidence: int = 0
 
     def __add__(self, other: "RangeCounts") -> "RangeCounts":
         return RangeCounts(*(a + b for a, b in zip(dataclasses.astuple(self), dataclasses.astuple(other))))
 
     @property
     def total(self) -> int:
-        return self.lane_confidence + self.te_confidence + self.inverted_boxes + self.topology
+        return self.lane_confidence + self.te_confidence + self.inverted_boxes + self.topology + self.area_confidence
 
     def describe(self) -> str:
         parts = []
         if self.lane_confidence:
             parts.append(f"{self.lane_confidence} lane confidence(s) outside [0, 1]")
+        if self.area_confidence:
+            parts.append(f"{self.area_confidence} area confidence(s) outside [0, 1]")
         if self.te_confidence:
             parts.append(f"{self.te_confidence} traffic-element confidence(s) outside [0, 1]")
         if self.inverted_boxes:
@@ -88,20 +93,30 @@ def _topology_values(mat: object) -> np.ndarray:
     return mat.values if isinstance(mat, Edges) else np.asarray(mat)
 
 
-def count_out_of_range(frame: Frame) -> RangeCounts:
-    """The out-of-range values of one frame (see the module docstring)."""
+def count_out_of_range(frame: Any) -> RangeCounts:
+    """The out-of-range values of one frame (see the module docstring).
+
+    ``frame`` is a :class:`~olv2bench.frames.frame.Frame` or a lane-segment
+    frame (:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`, whose
+    topology is ``topology_lsls`` / ``topology_lste`` and which has areas).
+    """
     boxes = frame.te_boxes
     inverted = int(np.count_nonzero((boxes[:, 1, 0] < boxes[:, 0, 0]) | (boxes[:, 1, 1] < boxes[:, 0, 1]))) if len(
         boxes) else 0
     predictions = frame.lane_conf is not None
     lane_c = _outside_unit(frame.lane_conf) if predictions else 0
     te_c = _outside_unit(frame.te_conf) if predictions else 0
-    topo = (_outside_unit(_topology_values(frame.lclc)) + _outside_unit(_topology_values(frame.lcte))) if predictions else 0
-    any_ = 1 if (inverted or lane_c or te_c or topo) else 0
-    return RangeCounts(lane_c, te_c, inverted, topo, any_)
+    if isinstance(frame, Frame):
+        ll, lt = frame.lclc, frame.lcte
+    else:
+        ll, lt = frame.topology_lsls, frame.topology_lste
+    topo = (_outside_unit(_topology_values(ll)) + _outside_unit(_topology_values(lt))) if predictions else 0
+    area_c = _outside_unit(getattr(frame, "area_conf", None)) if predictions else 0
+    any_ = 1 if (inverted or lane_c or te_c or topo or area_c) else 0
+    return RangeCounts(lane_c, te_c, inverted, topo, any_, area_c)
 
 
-def warn_out_of_range(frames: Iterable[Frame], what: str, source: Optional[str] = None) -> RangeCounts:
+def warn_out_of_range(frames: Iterable[Any], what: str, source: Optional[str] = None) -> RangeCounts:
     """Count out-of-range values over ``frames`` and warn once if there are any.
 
     Parameters

@@ -15,6 +15,7 @@ import os
 import stat
 from typing import Any, Optional
 
+from ..constants import Task
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions, predictions_from_dict
 from .pickle_io import dump_ground_truth, dump_predictions, load_ground_truth, load_predictions, restricted_load
@@ -54,21 +55,56 @@ def require_regular_file(source: str) -> None:
         raise InputError("is not a regular file (a FIFO, socket or device)", source=source)
 
 
-def open_ground_truth(path, split: Optional[str] = None, point_interval: Optional[int] = None) -> GroundTruth:
-    """Read ground truth from a pickle, a Parquet file or a JSON tree."""
-    source = os.fspath(path)
-    if os.path.isdir(source):
-        from .json_tree import load_json_tree
+def open_ground_truth(path, split: Optional[str] = None, point_interval: Optional[int] = None,
+                      task: Optional[str] = None) -> GroundTruth:
+    """Read ground truth from a pickle, a Parquet file or a JSON tree.
 
+    ``task`` (``"centerline"`` or ``"lanesegment"``) insists on a task; in a
+    JSON tree it chooses between the centerline files ``<timestamp>.json``
+    (the default where both are present) and the lane-segment files
+    ``<timestamp>-ls.json``.
+    """
+    source = os.fspath(path)
+    if task is not None:
+        try:
+            task = Task(task).value
+        except ValueError:
+            raise ValueError(f"task must be one of {[t.value for t in Task]}, got {task!r}") from None
+    if os.path.isdir(source):
+        from .json_tree import find_frame_files, load_json_tree
+
+        if task is None:
+            try:
+                find_frame_files(source, split)
+                task = "centerline"
+            except InputError:
+                try:
+                    find_frame_files(source, split, lanesegment=True)
+                    task = "lanesegment"
+                except InputError:
+                    task = "centerline"  # the centerline message names what is missing
+        if task == "lanesegment":
+            if point_interval is not None:
+                raise InputError("{option} applies to centerline trees; lane segments are resampled "
+                                 "to fixed point counts", source=source, option="point_interval")
+            from .lanesegment_tree import load_lanesegment_tree
+
+            return load_lanesegment_tree(source, split=split)
         return load_json_tree(source, split=split, point_interval=point_interval)
     low = source.lower()
     if low.endswith(_PARQUET + _PICKLE):
         require_regular_file(source)
     if low.endswith(_PARQUET):
+        from .parquet_lanesegment import is_lanesegment_parquet, read_ls_ground_truth
+
+        if os.path.isfile(source) and is_lanesegment_parquet(source):
+            return read_ls_ground_truth(source)
         from .parquet_io import read_ground_truth
 
         return read_ground_truth(source)
     if low.endswith(_PICKLE):
+        if task is not None:
+            return load_ground_truth(source, task=task)
         return load_ground_truth(source)
     if not os.path.exists(source):
         raise InputError("no such file or folder", source=source)
@@ -85,6 +121,10 @@ def open_predictions(path) -> Predictions:
     if low.endswith(_PARQUET + _PICKLE):
         require_regular_file(source)
     if low.endswith(_PARQUET):
+        from .parquet_lanesegment import is_lanesegment_parquet, read_ls_predictions
+
+        if os.path.isfile(source) and is_lanesegment_parquet(source):
+            return read_ls_predictions(source)
         from .parquet_io import read_predictions
 
         return read_predictions(source)
@@ -118,6 +158,10 @@ def write_predictions(predictions: Any, path, **options: Any) -> int:
         if not isinstance(predictions, Predictions):
             predictions = predictions_from_dict(predictions)
         return dump_predictions(predictions, target)
+    if isinstance(predictions, Predictions) and predictions.task == Task.LANESEGMENT.value:
+        from .parquet_lanesegment import write_ls_predictions
+
+        return write_ls_predictions(predictions, target, **options)
     from .parquet_io import write_predictions as write_parquet
 
     return write_parquet(predictions, target, **options)
@@ -140,6 +184,10 @@ def write_ground_truth(ground_truth: GroundTruth, path, **options: Any) -> int:
         if options:
             raise TypeError(f"options {sorted(options)} apply to Parquet only, not to a pickle")
         return dump_ground_truth(ground_truth, target)
+    if ground_truth.task == Task.LANESEGMENT.value:
+        from .parquet_lanesegment import write_ls_ground_truth
+
+        return write_ls_ground_truth(ground_truth, target, **options)
     from .parquet_io import write_ground_truth as write_parquet
 
     return write_parquet(ground_truth, target, **options)

@@ -22,6 +22,11 @@ def load_any(path, split: Optional[str] = None, point_interval: Optional[int] = 
     if os.path.isdir(source):
         return open_ground_truth(source, split=split, point_interval=point_interval)
     if low.endswith((".parquet", ".pq")):
+        from .parquet_lanesegment import is_lanesegment_parquet, ls_parquet_kind, read_ls_ground_truth, read_ls_predictions
+
+        if os.path.isfile(source) and is_lanesegment_parquet(source):
+            is_pred = ls_parquet_kind(source) == "predictions"
+            return read_ls_predictions(source) if is_pred else read_ls_ground_truth(source)
         from .parquet_io import parquet_kind, read_ground_truth, read_predictions
 
         return read_predictions(source) if parquet_kind(source) == "predictions" else read_ground_truth(source)
@@ -75,7 +80,14 @@ def convert(
         raise InputError(f"cannot write (the folder {folder[-100:]} does not exist)", source=out)
     data = load_any(src, split=split, point_interval=point_interval)
     kind = "predictions" if isinstance(data, Predictions) else "ground_truth"
-    if low.endswith((".parquet", ".pq")):
+    if data.task == "lanesegment" and low.endswith((".parquet", ".pq")):
+        from .parquet_lanesegment import write_ls_ground_truth, write_ls_predictions
+
+        pred = isinstance(data, Predictions)
+        n = write_ls_predictions(data, out, keep_all_edges=keep_all_edges) if pred else write_ls_ground_truth(data, out)
+        if progress:
+            progress(n, n)
+    elif low.endswith((".parquet", ".pq")):
         from .parquet_io import write_ground_truth, write_predictions
 
         if isinstance(data, Predictions):

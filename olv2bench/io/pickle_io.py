@@ -49,7 +49,8 @@ from ..frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, p
 from ._atomic import AtomicFile
 from .limits import MAX_NESTING, Budget, check_decoded, read_regular_file
 
-__all__ = ["RestrictedUnpickler", "restricted_load", "restricted_loads", "load_ground_truth", "load_predictions"]
+__all__ = ["RestrictedUnpickler", "restricted_load", "restricted_loads", "load_ground_truth", "load_predictions",
+           "frame_to_official", "ls_frame_to_official", "dump_predictions", "dump_ground_truth"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -657,16 +658,16 @@ def restricted_load(path: PathLike) -> Any:
     return restricted_loads(read_regular_file(source, what="pickle file"), source)
 
 
-def load_ground_truth(path: PathLike) -> GroundTruth:
-    """Load and validate an official GT collection pickle."""
+def load_ground_truth(path: PathLike, task: Optional[str] = None) -> GroundTruth:
+    """Load and validate an official GT collection pickle (of ``task``, else of the task its frames are)."""
     source = os.fspath(path)
-    return ground_truth_from_dict(restricted_load(source), source=source)
+    return ground_truth_from_dict(restricted_load(source), source=source, task=task)
 
 
-def load_predictions(path: PathLike) -> Predictions:
-    """Load and validate an official submission pickle."""
+def load_predictions(path: PathLike, task: Optional[str] = None) -> Predictions:
+    """Load and validate an official submission pickle (of ``task``, else of the task its frames are)."""
     source = os.fspath(path)
-    return predictions_from_dict(restricted_load(source), source=source)
+    return predictions_from_dict(restricted_load(source), source=source, task=task)
 
 
 def frame_to_official(frame, predictions: bool) -> Dict[str, Any]:
@@ -701,18 +702,65 @@ def frame_to_official(frame, predictions: bool) -> Dict[str, Any]:
     return {"lane_centerline": lanes, "traffic_element": elements, "topology_lclc": lclc, "topology_lcte": lcte}
 
 
+#: The three lines of a lane segment: official key, LaneSegmentFrame attribute.
+_LS_LINES = (("centerline", "centerline"), ("left_laneline", "left"), ("right_laneline", "right"))
+
+
+def ls_frame_to_official(frame: Any, predictions: bool) -> Dict[str, Any]:
+    """A lane-segment frame (:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`) as the official
+    per-frame dict (``annotation`` or ``predictions``)."""
+    from ..frames.frame import RANK_DTYPE, narrowest_rank
+
+    segments = []
+    for i in range(frame.num_lanes):
+        seg = {"id": frame.lane_ids[i] if frame.lane_ids else i}
+        seg.update({key: getattr(frame, side).line(i) for key, side in _LS_LINES})
+        if predictions:
+            seg["confidence"] = float(frame.lane_conf[i])
+        segments.append(seg)
+    areas = []
+    for i in range(frame.num_areas):
+        a = {"id": frame.area_ids[i] if frame.area_ids else i, "category": int(frame.area_category[i]),
+             "points": frame.area.line(i)}
+        if predictions:
+            a["confidence"] = float(frame.area_conf[i])
+        areas.append(a)
+    elements = []
+    for j in range(frame.num_elements):
+        te = {"id": frame.te_ids[j] if frame.te_ids else j,
+              "category": frame.te_category[j] if frame.te_category else None,
+              "attribute": int(frame.te_attr[j]),
+              "points": frame.te_boxes[j].astype(RANK_DTYPE[int(frame.te_box_rank[j])])}
+        if predictions:
+            te["confidence"] = float(frame.te_conf[j])
+        elements.append(te)
+    if predictions:
+        lsls = frame.topology_lsls.astype(RANK_DTYPE[narrowest_rank(frame.topology_lsls)])
+        lste = frame.topology_lste.astype(RANK_DTYPE[narrowest_rank(frame.topology_lste)])
+    else:
+        lsls, lste = frame.topology_lsls.astype(np.int8), frame.topology_lste.astype(np.int8)
+    return {"lane_segment": segments, "area": areas, "traffic_element": elements,
+            "topology_lsls": lsls, "topology_lste": lste}
+
+
+def _to_official(task: str) -> Callable[[Any, bool], Dict[str, Any]]:
+    return ls_frame_to_official if task == "lanesegment" else frame_to_official
+
+
 def dump_predictions(predictions: Predictions, path: PathLike) -> int:
-    """Write predictions as an official submission pickle. Returns the frame count."""
+    """Write predictions (of either task) as an official submission pickle. Returns the frame count."""
+    official = _to_official(predictions.task)
     data = dict(predictions.metadata)
-    data["results"] = {t: {"predictions": frame_to_official(f, True)} for t, f in predictions.frames.items()}
+    data["results"] = {t: {"predictions": official(f, True)} for t, f in predictions.frames.items()}
     _atomic_pickle(data, path)
     return len(predictions.frames)
 
 
 def dump_ground_truth(ground_truth: GroundTruth, path: PathLike) -> int:
-    """Write ground truth as an official collection pickle. Returns the frame count."""
+    """Write ground truth (of either task) as an official collection pickle. Returns the frame count."""
+    official = _to_official(ground_truth.task)
     data = {
-        t: {"segment_id": t[1], "timestamp": t[2], "annotation": frame_to_official(f, False)}
+        t: {"segment_id": t[1], "timestamp": t[2], "annotation": official(f, False)}
         for t, f in ground_truth.frames.items()
     }
     _atomic_pickle(data, path)

@@ -23,7 +23,8 @@ from .evidence import FrameEvidence
 from .ols import ols
 from .top import top_scores
 
-__all__ = ["average_precision", "Aggregate", "aggregate", "aggregate_protocols"]
+__all__ = ["average_precision", "Aggregate", "aggregate", "aggregate_protocols", "attribute_details",
+           "overflow_warnings"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +40,8 @@ class Aggregate:
     warnings: Tuple[str, ...]
     f_score: Optional[float] = None
     fscore_counts: Optional[Dict[str, int]] = None
+    #: Lane-segment task: per area category, its APs (empty for the centerline task).
+    area_ap: Dict[str, Dict[str, object]] = dataclasses.field(default_factory=dict)
 
 
 def _fscore(evidence: Sequence[FrameEvidence], config: EvalConfig,
@@ -86,24 +89,8 @@ def aggregate_protocols(
 
     det_l_value, lane_aps = det_l(lane_conf, lane_tp, n_gt_lanes, tie)
     det_t_value, attr_aps = det_t(te_conf, te_attr, te_tp_attr, gt_attr, tie)
-    attribute_ap: Dict[str, Dict[str, object]] = {}
-    for a in range(NUM_ATTRIBUTES):
-        n_pred = int((te_attr == a).sum())
-        attribute_ap[ATTRIBUTE_NAMES[a]] = {
-            "code": a,
-            "AP": float(attr_aps[a]),
-            "gt": int(gt_attr[a]),
-            "predicted": n_pred,
-            "vacuous": bool(gt_attr[a] == 0 and n_pred == 0),
-        }
-
-    overflow = sum(e.te_overflow for e in evidence)
-    if overflow:
-        warns.append(
-            f"{overflow} traffic-element prediction(s) are float16 boxes whose area overflows (above 65,504 px^2): "
-            "their IoU distance becomes 1 or NaN, as in the official kit, so they match nothing; cast the "
-            "boxes to float32 to avoid it"
-        )
+    attribute_ap = attribute_details(attr_aps, te_attr, gt_attr)
+    warns.extend(overflow_warnings(sum(e.te_overflow for e in evidence)))
     f_value, f_counts = _fscore(evidence, config, warns)
     lane_ap = {f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)}
     counts = {
@@ -139,3 +126,39 @@ def aggregate_protocols(
             fscore_counts=None if f_counts is None else dict(f_counts),
         )
     return out
+
+
+def attribute_details(attr_aps: Sequence[np.float32], te_attr: np.ndarray,
+                      gt_attr: np.ndarray) -> Dict[str, Dict[str, object]]:
+    """The details of DET_t by attribute name (shared by every task).
+
+    Parameters
+    ----------
+    attr_aps : sequence of numpy.float32, one per attribute code
+    te_attr : numpy.ndarray of int64, shape (Q,)
+        Attribute codes of every predicted traffic element.
+    gt_attr : numpy.ndarray of int, shape (NUM_ATTRIBUTES,)
+        GT elements of each attribute.
+    """
+    details: Dict[str, Dict[str, object]] = {}
+    for a in range(NUM_ATTRIBUTES):
+        n_pred = int((te_attr == a).sum())
+        details[ATTRIBUTE_NAMES[a]] = {
+            "code": a,
+            "AP": float(attr_aps[a]),
+            "gt": int(gt_attr[a]),
+            "predicted": n_pred,
+            "vacuous": bool(gt_attr[a] == 0 and n_pred == 0),
+        }
+    return details
+
+
+def overflow_warnings(overflow: int) -> List[str]:
+    """The warning for float16 boxes whose area overflows (``overflow`` of them; none when 0)."""
+    if not overflow:
+        return []
+    return [
+        f"{overflow} traffic-element prediction(s) are float16 boxes whose area overflows (above 65,504 px^2): "
+        "their IoU distance becomes 1 or NaN, as in the official kit, so they match nothing; cast the "
+        "boxes to float32 to avoid it"
+    ]

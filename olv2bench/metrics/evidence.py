@@ -9,18 +9,19 @@ bootstrap of the leaderboard) never need the geometry again.
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ..config import Breakdowns, EvalConfig
-from ..constants import KIT_INSERTION_SORT_MAX, NUM_ATTRIBUTES, Protocol, TieOrder
+from ..constants import NUM_ATTRIBUTES, Protocol, TieOrder
 from ..frames.frame import Frame, Token
 from . import fscore, geometry, kitsort
-from .matching import FrameMatches, greedy_match, greedy_match_thresholds
+from .matching import ElementMatches, FrameMatches, greedy_match, greedy_match_thresholds
 from .top import FrameTop, TopTerm, combine_top, frames_top
 
-__all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "combine_top"]
+__all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "kit_orders", "class_orders",
+           "combine_top", "te_matches", "class_matches"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -186,46 +187,122 @@ def _lane_matches(pred: Frame, lane_dist: np.ndarray, config: EvalConfig, elemen
 
 def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> FrameMatches:
     """Matching of one frame at every threshold, with the orders it used."""
-    tie = config.tie_order
-    lane_conf, te_conf = pred.confidences
-    lane_order = kit_order(lane_conf, tie)
+    lane_conf, _ = pred.confidences
+    lane_order = kit_order(lane_conf, config.tie_order)
     lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
-    te_dist = geometry.te_distance_matrix(gt.te_boxes, gt.te_box_rank, pred.te_boxes, pred.te_box_rank)
-    te_order = kit_order(te_conf, tie)
-    thr = config.te_iou_distance_threshold
-    te_tp, te_match = greedy_match(te_dist, te_order, thr)
+    te = te_matches(gt, pred, config)
     return FrameMatches(
         lane_order=lane_order,
         lane_tp=lane_tp,
         lane_match=lane_match,
+        te_order=te.te_order,
+        te_tp=te.te_tp,
+        te_match=te.te_match,
+        te_tp_attr=te.te_tp_attr,
+        te_overflow=te.te_overflow,
+    )
+
+
+def te_matches(gt: Any, pred: Any, config: EvalConfig,
+               orders: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> ElementMatches:
+    """Traffic-element matching of one frame (shared by every task).
+
+    Parameters
+    ----------
+    gt, pred : frames with ``te_boxes``, ``te_box_rank``, ``te_attr`` (and ``te_conf``)
+    config : EvalConfig
+    orders : (numpy.ndarray, numpy.ndarray), optional
+        The kit order of the confidences and the attribute-filtered visiting
+        order (:func:`kit_orders`, :func:`class_orders`), when already known.
+
+    Returns
+    -------
+    ElementMatches
+        Without attribute filter (for TOP), with GT and predictions filtered
+        by attribute alike (for DET_t), and the float16 boxes whose area overflows.
+    """
+    tie = config.tie_order
+    te_conf = np.zeros(0) if pred.te_conf is None else pred.te_conf
+    te_dist = geometry.te_distance_matrix(gt.te_boxes, gt.te_box_rank, pred.te_boxes, pred.te_box_rank)
+    te_order = kit_order(te_conf, tie) if orders is None else orders[0]
+    thr = config.te_iou_distance_threshold
+    te_tp, te_match = greedy_match(te_dist, te_order, thr)
+    attr_order = None if orders is None else orders[1]
+    return ElementMatches(
         te_order=te_order,
         te_tp=te_tp,
         te_match=te_match,
         # Per attribute: GT and predictions filtered alike, matched on their own.
-        te_tp_attr=_attribute_matches(te_dist, gt.te_attr, pred.te_attr, te_conf, thr, tie),
+        te_tp_attr=class_matches(te_dist, gt.te_attr, pred.te_attr, te_conf, (thr,), tie, attr_order)[0],
         te_overflow=int(geometry.float16_area_overflow(pred.te_boxes, pred.te_box_rank).sum()),
     )
 
 
-def _attribute_matches(te_dist, gt_attr, pred_attr, conf, threshold, tie) -> np.ndarray:
-    """Matches when GT and predictions are filtered by attribute alike.
+def class_matches(dist: np.ndarray, gt_cls: np.ndarray, pred_cls: np.ndarray, conf: np.ndarray,
+                  thresholds: Sequence[float], tie: TieOrder, order: Optional[np.ndarray] = None) -> np.ndarray:
+    """Matches when GT and predictions are filtered by class alike, at several thresholds.
 
-    Attributes never compete for a GT element, so one greedy pass suffices:
-    a prediction sees only GT of its own attribute (others at +inf; a NaN of
-    its own attribute still blocks it, as numpy's ``min`` does), and each
-    attribute's predictions are visited in the kit order of that subset.
+    Classes never compete for a GT item, so one greedy pass a threshold
+    suffices: a prediction sees only GT of its own class (others at +inf; a
+    NaN of its own class still blocks it, as numpy's ``min`` does), and each
+    class's predictions are visited in the kit order of that subset.
+
+    Parameters
+    ----------
+    dist : numpy.ndarray, shape (G, P)
+    gt_cls : numpy.ndarray of int, shape (G,)
+    pred_cls : numpy.ndarray of int, shape (P,)
+    conf : numpy.ndarray, shape (P,)
+    thresholds : sequence of float
+    tie : TieOrder
+    order : numpy.ndarray of int, shape (P,), optional
+        The visiting order, when already known (see :func:`class_orders`).
+
+    Returns
+    -------
+    numpy.ndarray of bool, shape (len(thresholds), P)
     """
     P = len(conf)
-    if P == 0 or len(gt_attr) == 0:
-        return np.zeros(P, dtype=bool)
-    masked = np.where(gt_attr[:, None] == pred_attr[None, :], te_dist, np.inf)
-    by_attr = np.argsort(pred_attr, kind="stable")
-    bounds = np.flatnonzero(np.diff(pred_attr[by_attr])) + 1
-    offsets = np.concatenate(([0], bounds, [P]))
-    if tie is TieOrder.KIT and np.diff(offsets).max() > KIT_INSERTION_SORT_MAX:
-        local = kitsort.segmented_argsort(-conf[by_attr], offsets)
-    else:
-        keys = -conf[by_attr]
-        local = np.lexsort((keys, np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))))
-    tp, _ = greedy_match(masked, by_attr[local], threshold)
+    if P == 0 or len(gt_cls) == 0:
+        return np.zeros((len(thresholds), P), dtype=bool)
+    masked = np.where(gt_cls[:, None] == pred_cls[None, :], dist, np.inf)
+    if order is None:
+        order = class_orders([conf], [pred_cls], tie)[0]
+    tp, _ = greedy_match_thresholds(masked, order, thresholds)
     return tp
+
+
+def _segment_orders(values: Sequence[np.ndarray], groups: Sequence[np.ndarray], tie: TieOrder) -> List[np.ndarray]:
+    """For each array, ``argsort(values)`` within each run of equal ``groups`` (runs in array order)."""
+    sizes = [len(v) for v in values]
+    base = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
+    if base[-1] == 0:
+        return [np.zeros(0, np.int64) for _ in values]
+    keys = np.concatenate([np.asarray(v, dtype=np.float64) for v in values])
+    # Segment ids: the frame, then the group within it.
+    seg = np.concatenate([np.full(n, f, np.int64) for f, n in enumerate(sizes)])
+    grp = np.concatenate([np.asarray(g, dtype=np.int64) for g in groups])
+    starts = np.flatnonzero(np.concatenate(([True], (seg[1:] != seg[:-1]) | (grp[1:] != grp[:-1]))))
+    if tie is TieOrder.KIT:
+        perm = kitsort.segmented_argsort(keys, np.append(starts, len(keys)))
+    else:
+        seg_id = np.cumsum(np.isin(np.arange(len(keys)), starts)) - 1
+        perm = np.lexsort((keys, seg_id))
+    return [perm[base[f] : base[f + 1]] - base[f] for f in range(len(values))]
+
+
+def kit_orders(confs: Sequence[np.ndarray], tie: TieOrder) -> List[np.ndarray]:
+    """:func:`kit_order` of many arrays at once (one sort call)."""
+    return _segment_orders([-np.asarray(c, dtype=np.float64) for c in confs], [np.zeros(len(c)) for c in confs], tie)
+
+
+def class_orders(confs: Sequence[np.ndarray], classes: Sequence[np.ndarray], tie: TieOrder) -> List[np.ndarray]:
+    """Visiting orders of class-filtered matching, many frames at once.
+
+    For each frame: its predictions grouped by class (ascending), each class
+    in the kit order of its own subset (``argsort(-conf)`` of the subset).
+    """
+    by_cls = [np.argsort(np.asarray(c), kind="stable") for c in classes]
+    local = _segment_orders([-np.asarray(conf, dtype=np.float64)[b] for conf, b in zip(confs, by_cls)],
+                            [np.asarray(c)[b] for c, b in zip(classes, by_cls)], tie)
+    return [b[loc] for b, loc in zip(by_cls, local)]

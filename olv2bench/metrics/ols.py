@@ -11,7 +11,7 @@ from typing import Any, TypeVar, Union, overload
 
 import numpy as np
 
-__all__ = ["ols"]
+__all__ = ["ols", "olus"]
 
 _A = TypeVar("_A", bound=np.ndarray)
 
@@ -52,3 +52,30 @@ def ols(det_l: Any, det_t: Any, top_ll: Any, top_lt: Any, float32: bool = False)
     if np.ndim(value) == 0:
         return float(value)
     return value
+
+
+def olus(det_l: Any, det_a: Any, det_t: Any, top_ll: Any, top_lt: Any) -> Any:
+    """The OpenLane-V2 UniScore (lane-segment task): the one formula every caller uses.
+
+    ``OLUS = mean(DET_l, DET_a, DET_t, sqrt(TOP_ll), sqrt(TOP_lt))``. For
+    numpy scalars, in the kit's precision: the square roots are taken in each
+    term's own precision and the mean in the widest of them, as numpy does
+    for the kit's list of numpy scalars.
+
+    Parameters
+    ----------
+    det_l, det_a, det_t : numpy.float32, or numpy.ndarray of float64, shape (B,)
+    top_ll, top_lt : numpy.float32 or numpy.float64 (float64 where any
+        per-vertex AP came from the ranking formula), or numpy.ndarray of
+        float64, shape (B,) (one value per bootstrap resample)
+
+    Returns
+    -------
+    float or numpy.ndarray of float64, shape (B,)
+        A Python float when every part is a scalar.
+    """
+    if np.ndim(det_l) or np.ndim(top_ll):
+        return (np.asarray(det_l, np.float64) + det_a + det_t + np.sqrt(top_ll) + np.sqrt(top_lt)) / 5
+    values = [np.asarray(v) for v in (det_l, det_a, det_t, np.sqrt(top_ll), np.sqrt(top_lt))]
+    dtype = np.result_type(*[v.dtype for v in values])
+    return float(np.asarray(values, dtype=dtype).mean())

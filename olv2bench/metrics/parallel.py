@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import os
-from typing import Callable, List, Optional, Sequence, Tuple
+from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 from ..config import Breakdowns, EvalConfig, Protocol
 from ..errors import InputError
-from ..frames.frame import Frame
-from .evidence import FrameEvidence, frames_evidence
 
 __all__ = ["evidence_for_pairs", "check_jobs", "usable_cpus", "JOBS_PER_CPU"]
 
@@ -51,48 +49,53 @@ _BATCH = 64
 
 
 #: The frames a forked worker reads (inherited from the parent, never pickled).
-_FORKED: Optional[Sequence[Tuple[Frame, Frame]]] = None
+_FORKED: Optional[Sequence[Tuple[Any, Any]]] = None
 
 
-_Args = Tuple[Sequence[Tuple[Frame, Frame]], EvalConfig, Tuple[Protocol, ...], Optional[Breakdowns]]
+_Args = Tuple[Sequence[Tuple[Any, Any]], EvalConfig, Tuple[Protocol, ...], Optional[Breakdowns], str]
 
 
-def _forked_chunk(args: Tuple[int, int, EvalConfig, Tuple[Protocol, ...], Optional[Breakdowns]]) -> List[FrameEvidence]:
-    lo, hi, config, protocols, breakdowns = args
+def _forked_chunk(args: Tuple[int, int, EvalConfig, Tuple[Protocol, ...], Optional[Breakdowns], str]) -> List[Any]:
+    lo, hi, config, protocols, breakdowns, task = args
     if _FORKED is None:  # the parent sets it before forking
         raise RuntimeError("worker started without the parent's frames")
-    return _chunk_evidence((_FORKED[lo:hi], config, protocols, breakdowns))
+    return _chunk_evidence((_FORKED[lo:hi], config, protocols, breakdowns, task))
 
 
-def _chunk_evidence(args: _Args) -> List[FrameEvidence]:
-    pairs, config, protocols, breakdowns = args
-    return _batched(pairs, config, protocols, None, breakdowns)
+def _chunk_evidence(args: _Args) -> List[Any]:
+    pairs, config, protocols, breakdowns, task = args
+    return _batched(pairs, config, protocols, None, breakdowns, task)
 
 
 def _batched(
-    pairs: Sequence[Tuple[Frame, Frame]],
+    pairs: Sequence[Tuple[Any, Any]],
     config: EvalConfig,
     protocols: Tuple[Protocol, ...],
     progress: Optional[Callable[[int, int], None]],
     breakdowns: Optional[Breakdowns] = None,
-) -> List[FrameEvidence]:
-    out: List[FrameEvidence] = []
+    task: str = "centerline",
+) -> List[Any]:
+    from ..tasks import task_spec
+
+    spec = task_spec(task)
+    out: List[Any] = []
     for lo in range(0, len(pairs), _BATCH):
-        out.extend(frames_evidence(pairs[lo : lo + _BATCH], config, protocols, breakdowns=breakdowns))
+        out.extend(spec.evidence(pairs[lo : lo + _BATCH], config, protocols, breakdowns=breakdowns))
         if progress is not None:
             progress(len(out), len(pairs))
     return out
 
 
 def evidence_for_pairs(
-    pairs: Sequence[Tuple[Frame, Frame]],
+    pairs: Sequence[Tuple[Any, Any]],
     config: EvalConfig,
     protocols: Tuple[Protocol, ...],
     jobs: int = 1,
     progress: Optional[Callable[[int, int], None]] = None,
     breakdowns: Optional[Breakdowns] = None,
-) -> List[FrameEvidence]:
-    """Evidence of every ``(gt, pred)`` pair, in the order given.
+    task: str = "centerline",
+) -> List[Any]:
+    """Evidence of every ``(gt, pred)`` pair (frames of ``task``), in the order given.
 
     With ``jobs > 1`` the frames are cut into contiguous chunks scored by
     worker processes; the evidence of a frame does not depend on any other
@@ -101,7 +104,7 @@ def evidence_for_pairs(
     """
     check_jobs(jobs)
     if jobs == 1 or len(pairs) < 2:
-        return _batched(pairs, config, protocols, progress, breakdowns)
+        return _batched(pairs, config, protocols, progress, breakdowns, task)
     n_chunks = min(len(pairs), jobs * 4)
     size = -(-len(pairs) // n_chunks)
     bounds = [(i, min(i + size, len(pairs))) for i in range(0, len(pairs), size)]
@@ -115,21 +118,23 @@ def evidence_for_pairs(
         try:
             ctx = multiprocessing.get_context("fork")
             with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-                parts = _collect(pool.map(_forked_chunk, [(lo, hi, config, protocols, breakdowns) for lo, hi in bounds]),
+                parts = _collect(pool.map(_forked_chunk, [(lo, hi, config, protocols, breakdowns, task)
+                                                          for lo, hi in bounds]),
                                  len(pairs), progress)
         finally:
             _FORKED = None
     else:
         spawn = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
-            parts = _collect(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols, breakdowns) for lo, hi in bounds]),
+            parts = _collect(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols, breakdowns, task)
+                                                        for lo, hi in bounds]),
                              len(pairs), progress)
     return [ev for part in parts for ev in part]
 
 
-def _collect(parts, total: int, progress: Optional[Callable[[int, int], None]]) -> List[List[FrameEvidence]]:
+def _collect(parts, total: int, progress: Optional[Callable[[int, int], None]]) -> List[List[Any]]:
     """The workers' results in order, reporting progress as each arrives."""
-    out: List[List[FrameEvidence]] = []
+    out: List[List[Any]] = []
     done = 0
     for part in parts:
         out.append(part)

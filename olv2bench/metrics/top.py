@@ -63,6 +63,8 @@ __all__ = [
     "frame_blocks",
     "score_blocks",
     "frames_top",
+    "TopInputs",
+    "top_evidence",
     "FrameSides",
     "frame_sides",
     "TopScores",
@@ -222,10 +224,76 @@ def vertex_aps(
     starts = np.flatnonzero(first)
     i = np.arange(rs.size) - np.repeat(starts, np.diff(np.append(starts, rs.size))) + 1
     prec = i.astype(np.float32) / ks.astype(np.float32)
-    num = np.add.reduceat(prec, starts, dtype=np.float32)
+    num = _kit_dot_sums(prec, ks - 1, n_pred[rs], starts)
     rows = rs[starts]
     aps[rows] = num.astype(np.float64) / n_gt[rows]
     return aps, ranked
+
+
+#: Elements per iteration of the BLAS float32 dot kernel (4 accumulators of 8 lanes).
+_SDOT_BLOCK = 32
+
+
+def _sequential_sums(values: np.ndarray, seg: np.ndarray, n_seg: int, dtype) -> np.ndarray:
+    """Sum of each segment, accumulated one value after the other in ``dtype``.
+
+    ``seg`` holds each value's segment (values of a segment contiguous, in order).
+    """
+    out = np.zeros(n_seg, dtype=dtype)
+    if not len(values):
+        return out
+    values = values.astype(dtype, copy=False)
+    starts = np.flatnonzero(np.concatenate(([True], seg[1:] != seg[:-1])))
+    lengths = np.diff(np.append(starts, len(values)))
+    acc = np.zeros(len(starts), dtype=dtype)
+    for j in range(int(lengths.max())):
+        m = lengths > j
+        acc[m] += values[starts[m] + j]
+    out[seg[starts]] = acc
+    return out
+
+
+def _kit_dot_sums(prec: np.ndarray, pos: np.ndarray, n_pred: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """``numpy.dot(precisions, rel)`` of every row as the kit's pinned environment computes it.
+
+    The kit's per-vertex AP is a float32 dot product, which numpy 1.2x hands
+    to OpenBLAS's ``sdot``; on the x86-64 machines the official numbers come
+    from (Haswell and Zen kernels) that kernel sums whole blocks of 32 in 32
+    float32 lanes (4 accumulators of 8), reduces the lanes pairwise, adds the
+    remaining entries in float64 and rounds the total to float32. Entries
+    with ``rel = 0`` add exact zeros, so only the relevant ones are summed.
+
+    Parameters
+    ----------
+    prec : numpy.ndarray of float32, shape (E,)
+        Precision at each relevant entry, rows contiguous, in rank order.
+    pos : numpy.ndarray of int, shape (E,)
+        The entry's 0-based rank among its row's predicted entries.
+    n_pred : numpy.ndarray of int, shape (E,)
+        Predicted entries of the entry's row (the dot product's length).
+    starts : numpy.ndarray of int, shape (R,)
+        First entry of each row.
+
+    Returns
+    -------
+    numpy.ndarray of float32, shape (R,)
+    """
+    n_rows = len(starts)
+    row = np.repeat(np.arange(n_rows), np.diff(np.append(starts, len(prec))))
+    blocked = pos < (n_pred // _SDOT_BLOCK) * _SDOT_BLOCK
+    # The float64 tail adds at most 31 float32 precisions, each at least 1/k for
+    # a rank k: fewer than 53 bits apart, so the sum is exact in any order.
+    tail = np.bincount(row[~blocked], weights=prec[~blocked].astype(np.float64), minlength=n_rows)
+    kernel = np.zeros(n_rows, dtype=np.float32)
+    if blocked.any():
+        lane_key = row[blocked] * _SDOT_BLOCK + pos[blocked] % _SDOT_BLOCK
+        by_lane = np.argsort(lane_key, kind="stable")  # rank order within each lane
+        lanes = _sequential_sums(prec[blocked][by_lane], lane_key[by_lane], n_rows * _SDOT_BLOCK, np.float32)
+        acc = lanes.reshape(n_rows, 4, 8)
+        half = acc[:, :, :4] + acc[:, :, 4:]
+        quad = (half[:, 0] + half[:, 1]) + (half[:, 2] + half[:, 3])
+        kernel = (quad[:, 0] + quad[:, 1]) + (quad[:, 2] + quad[:, 3])
+    return (tail + kernel.astype(np.float64)).astype(np.float32)
 
 
 def _kit_ranks(k: np.ndarray, rr: np.ndarray, cc: np.ndarray, which: np.ndarray, scores, pred) -> None:
@@ -583,13 +651,79 @@ def score_blocks(blocks: Sequence[Block], threshold: float, tie_order: TieOrder)
     return out
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class TopInputs:
+    """What the topology terms of one frame read (any task).
+
+    ``gt_ll (L, L)`` / ``gt_lt (L, T)`` are the GT adjacencies, ``pred_ll`` /
+    ``pred_lt`` the predicted edge confidences; the lane and element fields
+    are the matching's (confidences ``(P,)`` / ``(Q,)``, visiting order, tp
+    and matched GT per lane threshold ``(n_thresholds, P)``, GT counts).
+    """
+
+    gt_ll: np.ndarray
+    gt_lt: np.ndarray
+    pred_ll: np.ndarray
+    pred_lt: np.ndarray
+    lane_conf: np.ndarray
+    lane_order: np.ndarray
+    lane_tp: np.ndarray
+    lane_match: np.ndarray
+    n_gt_lanes: int
+    te_conf: np.ndarray
+    te_order: np.ndarray
+    te_tp: np.ndarray
+    te_match: np.ndarray
+    n_gt_te: int
+
+
+def top_evidence(items: Sequence[TopInputs], config: "EvalConfig",
+                 protocols: Sequence[Protocol]) -> List[Dict[Protocol, FrameTop]]:
+    """Per-frame TOP evidence of many frames (any task), scored in one pass per protocol.
+
+    Returns
+    -------
+    list of dict of Protocol to FrameTop
+        One per item.
+    """
+    tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in items]
+    empty = VertexAPs().as_tuple()
+    # The matched sides of each frame, once for all protocols.
+    sides: List[Optional["FrameSides"]] = []
+    for it in items:
+        ll_on, lt_on = 0 not in it.gt_ll.shape, 0 not in it.gt_lt.shape
+        sides.append(frame_sides(it.pred_ll, it.pred_lt, it.lane_conf, it.lane_tp, it.lane_match, it.n_gt_lanes,
+                                 it.te_conf, it.te_tp, it.te_match, it.n_gt_te, ll_on, lt_on)
+                     if (ll_on or lt_on) else None)
+    for proto in [Protocol(p) for p in protocols]:
+        blocks, owners = [], []
+        for f, (it, side) in enumerate(zip(items, sides)):
+            if side is None:
+                continue
+            for b in frame_blocks(
+                proto, it.gt_ll, it.gt_lt, it.pred_ll, it.pred_lt,
+                it.lane_conf, it.lane_order, it.lane_tp, it.lane_match, it.n_gt_lanes,
+                it.te_conf, it.te_order, it.te_tp, it.te_match, it.n_gt_te,
+                config.edge_confidence_threshold, config.tie_order, shared=side,
+            ):
+                blocks.append(b)
+                owners.append(f)
+        scored = score_blocks(blocks, config.edge_confidence_threshold, config.tie_order)
+        terms: List[Dict[str, TopTerm]] = [{"ll": empty, "lt": empty} for _ in items]
+        for f, b, v in zip(owners, blocks, scored):
+            terms[f][b.kind] = v.as_tuple()
+        for f, t in enumerate(terms):
+            tops[f][proto] = FrameTop(t["ll"], t["lt"])
+    return tops
+
+
 def frames_top(
     pairs: Sequence[Tuple["Frame", "Frame"]],
     matches: Sequence["FrameMatches"],
     protocols: Sequence[Protocol],
     config: "EvalConfig",
 ) -> List[Dict[Protocol, FrameTop]]:
-    """The TOP evidence of a batch of frames under each protocol.
+    """The TOP evidence of a batch of centerline frames under each protocol.
 
     Only this step depends on the protocol: the matches (and everything DET
     needs) are computed once for all protocols.
@@ -608,41 +742,13 @@ def frames_top(
     list of dict of Protocol to FrameTop
         One per frame.
     """
-    tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in pairs]
-    empty = VertexAPs().as_tuple()
-    # Dense topology and the matched sides, once for all protocols.
-    frames = []
+    items = []
     for (g, p), m in zip(pairs, matches):
         lane_conf, te_conf = p.confidences
-        gt_ll, gt_lt, pred_ll, pred_lt = g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte
-        ll_on, lt_on = 0 not in gt_ll.shape, 0 not in gt_lt.shape
-        sides = None
-        if ll_on or lt_on:
-            sides = frame_sides(pred_ll, pred_lt, lane_conf, m.lane_tp, m.lane_match, g.num_lanes,
-                                te_conf, m.te_tp, m.te_match, g.num_elements, ll_on, lt_on)
-        frames.append((gt_ll, gt_lt, pred_ll, pred_lt, lane_conf, te_conf, sides))
-    for proto in [Protocol(p) for p in protocols]:
-        blocks, owners = [], []
-        for f, ((g, _p), m, (gt_ll, gt_lt, pred_ll, pred_lt, lane_conf, te_conf, sides)) in enumerate(
-            zip(pairs, matches, frames)
-        ):
-            if sides is None:
-                continue
-            for b in frame_blocks(
-                proto, gt_ll, gt_lt, pred_ll, pred_lt,
-                lane_conf, m.lane_order, m.lane_tp, m.lane_match, g.num_lanes,
-                te_conf, m.te_order, m.te_tp, m.te_match, g.num_elements,
-                config.edge_confidence_threshold, config.tie_order, shared=sides,
-            ):
-                blocks.append(b)
-                owners.append(f)
-        scored = score_blocks(blocks, config.edge_confidence_threshold, config.tie_order)
-        terms: List[Dict[str, TopTerm]] = [{"ll": empty, "lt": empty} for _ in pairs]
-        for f, b, v in zip(owners, blocks, scored):
-            terms[f][b.kind] = v.as_tuple()
-        for f, t in enumerate(terms):
-            tops[f][proto] = FrameTop(t["ll"], t["lt"])
-    return tops
+        items.append(TopInputs(g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte,
+                               lane_conf, m.lane_order, m.lane_tp, m.lane_match, g.num_lanes,
+                               te_conf, m.te_order, m.te_tp, m.te_match, g.num_elements))
+    return top_evidence(items, config, protocols)
 
 
 def combine_top(evidence: Sequence["FrameEvidence"], protocol: Protocol) -> Tuple[VertexAPs, VertexAPs]:

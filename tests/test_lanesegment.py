@@ -1,0 +1,511 @@
+"""The lane-segment task (OLUS): conformance with the official kit, both protocols, and its parts."""
+
+import json
+import os
+import pathlib
+import pickle
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+from conftest import examples
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import olv2bench
+from olv2bench.config import AREA_CATEGORIES, ATTRIBUTE_NAMES
+from olv2bench.errors import InputError
+from olv2bench.evaluator import pair_frames
+from olv2bench.frames.lanesegment import ls_gt_frame, ls_pred_frame
+from olv2bench.metrics.lanesegment import area_distance_matrices, lane_segment_distance_matrices
+from olv2bench.testing import reference
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+LS_DIR = ROOT / "fixtures" / "lanesegment"
+LS_CASES = sorted(p.name for p in LS_DIR.iterdir() if (p / "expected.json").exists())
+LS_METRICS = ("DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt", "OLUS")
+TOL = 1e-6
+
+
+def _expected(case):
+    with open(LS_DIR / case / "expected.json") as fh:
+        return json.load(fh)
+
+
+def _paths(case):
+    return str(LS_DIR / case / "pred.pkl"), str(LS_DIR / case / "gt.pkl")
+
+
+def _terms(exp, proto):
+    """The official numbers of a protocol (where the kit crashed, the terms it finished first)."""
+    want = exp[proto] if "devkit_error" not in exp[proto] else exp["v1.0_partial"]
+    return {k: v for k, v in want.items() if k in LS_METRICS}
+
+
+def _quiet(fn, *args, **kwargs):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
+        return fn(*args, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def scored():
+    """Every case scored once under both protocols."""
+    out = {}
+    for case in LS_CASES:
+        pred, gt = _paths(case)
+        out[case] = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+    return out
+
+
+def test_cases_are_present():
+    assert len(LS_CASES) == 21
+
+
+@pytest.mark.parametrize("case", LS_CASES)
+def test_conformance_both_protocols(case, scored):
+    exp = _expected(case)
+    for proto in ("v1.0", "v1.1"):
+        res = scored[case][proto]
+        assert res.task == "lanesegment" and res.protocol == proto
+        want = _terms(exp, proto)
+        for k, v in want.items():
+            assert abs(res[k] - v) <= TOL, (proto, k, res[k], v)
+        # The detection terms are float32 in the kit and reproduced to the last bit.
+        for k in ("DET_l", "DET_a", "DET_t"):
+            if k in want:
+                assert res[k] == want[k], (proto, k)
+
+
+@pytest.mark.parametrize("case", LS_CASES)
+def test_breakdown_matches_kit(case, scored):
+    exp = _expected(case)["kit_breakdown"]
+    for proto, kit in exp.items():
+        res = scored[case][proto]
+        for t, ap in kit["DET_l"].items():
+            assert res.lane_ap[f"{float(t):g}m"] == ap
+        for cat, aps in kit["DET_a"].items():
+            mine = res.area_ap[AREA_CATEGORIES[int(cat)]]["AP"]
+            for t, ap in aps.items():
+                assert mine[f"{float(t):g}m"] == ap, (proto, cat, t)
+        for a, ap in kit["DET_t"].items():
+            assert res.attribute_ap[ATTRIBUTE_NAMES[int(a)]]["AP"] == ap
+
+
+CRASH_CASES = [c for c in LS_CASES if "devkit_error" in _expected(c)["v1.0"]]
+
+
+@pytest.mark.parametrize("case", CRASH_CASES)
+def test_v10_crash_scores_zero_and_warns(case):
+    pred, gt = _paths(case)
+    with pytest.warns(olv2bench.OLV2BenchWarning, match="v1.0 kit crashes"):
+        res = olv2bench.evaluate(gt, pred, protocol="v1.0")
+    partial = _expected(case)["v1.0_partial"]
+    for k in ("TOP_ll", "TOP_lt"):
+        if k not in partial:
+            assert res[k] == 0.0
+
+
+def test_closed_ring_rule_differs_between_protocols(scored):
+    # Edge frame 2: the repeated GT closing point decides a crossing match at 0.5 m.
+    v10 = scored["public-ls-edge-f2"]["v1.0"].area_ap["pedestrian_crossing"]["AP"]["0.5m"]
+    v11 = scored["public-ls-edge-f2"]["v1.1"].area_ap["pedestrian_crossing"]["AP"]["0.5m"]
+    assert v11 == 0.0 and v10 > 0.3
+
+
+@pytest.mark.parametrize("case", ["public-ls-mixed-a", "public-ls-edge-f2"])
+def test_cli_json_both(case):
+    pred, gt = _paths(case)
+    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "both", "--json"],
+                         capture_output=True, text=True, check=True)
+    payload = json.loads(out.stdout)
+    exp = _expected(case)
+    for proto in ("v1.0", "v1.1"):
+        assert payload[proto]["task"] == "lanesegment"
+        want = _terms(exp, proto)
+        for k, v in want.items():
+            assert abs(payload[proto][k] - v) <= TOL
+        assert set(LS_METRICS) <= set(payload[proto])
+
+
+def test_cli_table_and_task_flag():
+    pred, gt = _paths("public-ls-mixed-c")
+    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--task", "lanesegment"],
+                         capture_output=True, text=True, check=True)
+    assert "OLUS" in out.stdout and "DET_a" in out.stdout and "road_boundary AP" in out.stdout
+    bad = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--task", "centerline"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "lanesegment task" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.parametrize("protocol", ["v1.0", "v1.1"])
+def test_evaluator_stream_merge_pickle_equal_one_shot(protocol):
+    pred, gt = _paths("public-ls-ties")
+    g = olv2bench.open_ground_truth(gt)
+    p = olv2bench.open_predictions(pred)
+    raw_gt = pickle.loads(pathlib.Path(gt).read_bytes())
+    raw_pred = pickle.loads(pathlib.Path(pred).read_bytes())["results"]
+    one = _quiet(olv2bench.evaluate, g, p, protocol=protocol).to_dict()
+    stream = olv2bench.Evaluator(protocol=protocol, task="lanesegment")
+    a = olv2bench.Evaluator(protocol=protocol, task="lanesegment")
+    b = olv2bench.Evaluator(protocol=protocol, task="lanesegment")
+    pairs = list(pair_frames(g, p))
+    for n, (gf, pf) in enumerate(pairs):
+        # Official dicts (whole collection entries) and frames alike.
+        stream.update(gf.token, raw_gt[gf.token], raw_pred[gf.token])
+        (a if n < len(pairs) // 2 else b).update(gf.token, gf, pf)
+    merged = pickle.loads(pickle.dumps(a)).merge(b)
+    for ev in (stream, merged):
+        got = _quiet(ev.compute).to_dict()
+        for k in LS_METRICS:
+            assert got[k] == one[k]
+    with pytest.raises(ValueError, match="cannot merge"):
+        olv2bench.Evaluator(protocol=protocol).merge(a)
+
+
+def test_frame_sets_are_checked():
+    pred, gt = _paths("public-ls-mixed-c")
+    g = olv2bench.open_ground_truth(gt)
+    p = olv2bench.open_predictions(pred)
+    first = next(iter(p.frames))
+    fewer = olv2bench.Predictions(frames={t: f for t, f in p.frames.items() if t != first}, task="lanesegment")
+    with pytest.raises(InputError, match="have no prediction"):
+        olv2bench.evaluate(g, fewer)
+    res = _quiet(olv2bench.evaluate, g, fewer, allow_missing_frames=True)
+    assert res.counts["frames"] == len(g)
+    extra = dict(p.frames)
+    extra[("val", "x", "1")] = p.frames[first]
+    with pytest.raises(InputError, match="not in the ground truth"):
+        olv2bench.evaluate(g, olv2bench.Predictions(frames=extra, task="lanesegment"))
+    centerline = olv2bench.open_predictions(str(ROOT / "fixtures" / "conformance" / "public-edge" / "pred.pkl"))
+    with pytest.raises(InputError, match="centerline task"):
+        olv2bench.evaluate(g, centerline)
+
+
+def _segment(y, x0=0.0, n=10, conf=None, ident=0):
+    xs = np.linspace(x0, x0 + 30.0, n, dtype=np.float32)
+    line = lambda dy: np.stack([xs, np.full(n, y + dy, np.float32), np.zeros(n, np.float32)], axis=1)  # noqa: E731
+    seg = {"id": ident, "centerline": line(0.0), "left_laneline": line(1.75), "right_laneline": line(-1.75),
+           "left_laneline_type": 1, "right_laneline_type": 2, "is_intersection_or_connector": False}
+    if conf is not None:
+        seg["confidence"] = conf
+    return seg
+
+
+def _frame(segments, areas=(), predictions=False):
+    L = len(segments)
+    return {"lane_segment": list(segments), "area": list(areas), "traffic_element": [],
+            "topology_lsls": np.zeros((L, L), np.float32 if predictions else np.int8),
+            "topology_lste": np.zeros((L, 0), np.float32 if predictions else np.int8)}
+
+
+def test_validation_names_the_field():
+    tok = ("val", "s", "1")
+    bad = _segment(0.0, conf=0.5)
+    bad["left_laneline"] = np.zeros((4, 2), np.float32)
+    with pytest.raises(InputError, match=r"lane_segment\[0\]\.left_laneline: expected an array of shape"):
+        ls_pred_frame(tok, _frame([bad], predictions=True))
+    with pytest.raises(InputError, match=r"lane_segment\[0\]: missing key 'confidence'"):
+        ls_pred_frame(tok, _frame([_segment(0.0)], predictions=True))
+    area = {"id": 1, "category": 1, "points": np.zeros((3, 3)), "confidence": float("nan")}
+    with pytest.raises(InputError, match=r"area\[0\]\.confidence: must be finite"):
+        ls_pred_frame(tok, _frame([], [area], predictions=True))
+    with pytest.raises(InputError, match="missing"):
+        ls_gt_frame(tok, {"lane_segment": []})
+    dup = [_segment(0.0, conf=0.5, ident=3), _segment(4.0, conf=0.5, ident=3)]
+    with pytest.raises(InputError, match="used twice"):
+        ls_pred_frame(tok, _frame(dup, predictions=True))
+
+
+def test_prefilter_refuses_what_the_distance_would_accept():
+    # Exact lanelines, centerline shifted: distance = 0.5 * r * shift, but the
+    # kit computes it only where r * Chamfer(centerlines) < 3.
+    tok = ("val", "s", "1")
+    gt = ls_gt_frame(tok, _frame([_segment(0.0, x0=-15.0, n=11)]))  # through the ego origin: r = 1
+    out = []
+    for shift in (3.2, 2.9):
+        seg = _segment(0.0, x0=-15.0, n=11, conf=0.9)
+        seg["centerline"] = seg["centerline"] + np.array([0, shift, 0], np.float32)
+        pred = ls_pred_frame(tok, _frame([seg], predictions=True))
+        out.append(lane_segment_distance_matrices([(gt, pred)], True)[0][0, 0])
+    assert out[0] == 1024.0
+    assert abs(out[1] - 0.5 * 2.9) < 1e-5
+
+
+def _ref_chamfer(gt, pred, drop):
+    if drop:
+        return reference.chamfer(gt, pred)
+    d = [[reference._dist(p, g) for g in gt] for p in pred]
+    return (sum(min(d[i][j] for i in range(len(pred))) for j in range(len(gt))) / len(gt)
+            + sum(min(row) for row in d) / len(pred)) / 2
+
+
+def _ref_ls(g, p, drop):
+    r = reference._relaxation(g["centerline"])
+    if _ref_chamfer(g["centerline"], p["centerline"], drop) * r >= 3.0:
+        return 1024.0
+    return 0.5 * (reference.frechet(g["centerline"], p["centerline"])
+                  + _ref_chamfer(g["left_laneline"], p["left_laneline"], drop)
+                  + _ref_chamfer(g["right_laneline"], p["right_laneline"], drop)) * r
+
+
+_coord = st.floats(-4.0, 4.0, allow_nan=False, width=32)
+
+
+@settings(max_examples=examples(25), deadline=None)
+@given(st.lists(st.tuples(_coord, st.integers(2, 12), st.integers(2, 12), st.booleans()), min_size=1, max_size=4),
+       st.lists(st.tuples(_coord, _coord, st.integers(1, 12)), min_size=1, max_size=5), st.booleans())
+def test_distances_match_plain_reference(gts, preds, drop):
+    tok = ("val", "s", "1")
+    rng = np.random.default_rng(len(gts) * 7 + len(preds))
+    g_segs = []
+    for k, (y, n, m, closed) in enumerate(gts):
+        s = _segment(y, x0=20.0 * k, n=n)
+        s["left_laneline"] = _segment(y, x0=20.0 * k, n=m)["left_laneline"]
+        if closed:  # a ring-like laneline whose ends coincide
+            s["right_laneline"][-1] = s["right_laneline"][0]
+        g_segs.append(s)
+    p_segs = []
+    for k, (dy, dx, n) in enumerate(preds):
+        s = _segment(gts[k % len(gts)][0] + dy, x0=20.0 * (k % len(gts)) + dx, n=n, conf=0.5, ident=k)
+        for key in ("centerline", "left_laneline", "right_laneline"):
+            s[key] = s[key] + rng.normal(0, 0.3, s[key].shape).astype(np.float32)
+        p_segs.append(s)
+    areas_g = [{"id": 0, "category": 1, "points": np.concatenate([g_segs[0]["left_laneline"], g_segs[0]["left_laneline"][:1]])}]
+    areas_p = [{"id": 0, "category": 1, "points": p_segs[0]["right_laneline"], "confidence": 0.4}]
+    g = ls_gt_frame(tok, _frame(g_segs, areas_g))
+    p = ls_pred_frame(tok, _frame(p_segs, areas_p, predictions=True))
+    got = lane_segment_distance_matrices([(g, p)], drop)[0]
+    for i, gs in enumerate(g_segs):
+        for j, ps in enumerate(p_segs):
+            want = _ref_ls(gs, ps, drop)
+            if want < 3.0:
+                assert abs(got[i, j] - want) <= 1e-9 * max(1.0, want), (i, j, got[i, j], want)
+            else:
+                assert got[i, j] >= 3.0 - 1e-9
+    area = area_distance_matrices([(g, p)], drop)[0]
+    assert abs(area[0, 0] - _ref_chamfer(areas_g[0]["points"], areas_p[0]["points"], drop)) <= 1e-12
+
+
+def _geos_resample(curve, n):
+    """Plain Python resampling as GEOS's LineString.interpolate walks a line."""
+    p = [[float(v) for v in q] for q in curve]
+    seg = [((p[i + 1][0] - p[i][0]) ** 2 + (p[i + 1][1] - p[i][1]) ** 2) ** 0.5 for i in range(len(p) - 1)]
+    total = 0.0
+    for s in seg:
+        total += s
+    out = []
+    for x in np.linspace(0, total, n).tolist():
+        if x <= 0.0:
+            out.append(p[0])
+            continue
+        acc = 0.0
+        for i, s in enumerate(seg):
+            if acc + s > x:
+                f = (x - acc) / s
+                out.append(p[i] if f <= 0 else p[i + 1] if f >= 1 else [(b - a) * f + a for a, b in zip(p[i], p[i + 1])])
+                break
+            acc += s
+        else:
+            out.append(p[-1])
+    return np.asarray(out, dtype=np.float32)
+
+
+@settings(max_examples=examples(30), deadline=None)
+@given(st.lists(st.tuples(st.integers(2, 40), st.sampled_from([0.01, 1.0, 20.0]), st.booleans(), st.booleans()),
+                min_size=1, max_size=6), st.sampled_from([2, 3, 10, 20]), st.integers(0, 2**31))
+def test_resampling_walks_lines_as_geos(specs, n, seed):
+    from olv2bench.io.lanesegment_tree import resample_lines
+
+    rng = np.random.default_rng(seed)
+    lines = []
+    for m, scale, closed, repeat in specs:
+        c = np.cumsum(rng.normal(0, scale, (m, 3)), axis=0)
+        if repeat and m > 2:
+            c[1] = c[0]
+        if closed:
+            c[-1] = c[0]
+        lines.append(c)
+    got = resample_lines(lines, n)
+    for c, g in zip(lines, got):
+        assert g.dtype == np.float32 and g.shape == (n, 3)
+        assert np.array_equal(g, _geos_resample(c, n))
+        if np.array_equal(c[-1], c[0]):
+            assert np.array_equal(g[-1], g[0])  # a closed ring keeps its closing point
+
+
+def test_resampling_matches_shapely_when_installed():
+    shapely = pytest.importorskip("shapely.geometry")
+    from olv2bench.io.lanesegment_tree import resample_lines
+
+    rng = np.random.default_rng(3)
+    lines = [np.cumsum(rng.normal(0, 2.0, (int(m), 3)), axis=0) for m in rng.integers(2, 60, 40)]
+    for c, g in zip(lines, resample_lines(lines, 20)):
+        ls = shapely.LineString(c)
+        want = np.array([ls.interpolate(d).coords[0] for d in np.linspace(0, ls.length, 20)], dtype=np.float32)
+        assert np.array_equal(g, want)
+
+
+def test_json_tree_round_trip(tmp_path):
+    from olv2bench.io.lanesegment_tree import write_lanesegment_tree
+
+    pred, gt = _paths("public-ls-edge")
+    g = olv2bench.open_ground_truth(gt)
+    write_lanesegment_tree(g, tmp_path)
+    back = olv2bench.open_ground_truth(tmp_path, task="lanesegment")
+    assert back.task == "lanesegment" and set(back.frames) == set(g.frames)
+    for token, fr in g.frames.items():
+        b = back.frames[token]
+        assert np.array_equal(b.topology_lsls, fr.topology_lsls) and np.array_equal(b.topology_lste, fr.topology_lste)
+        for side in ("centerline", "left", "right", "area"):
+            pa, pb = getattr(fr, side), getattr(b, side)
+            assert np.array_equal(pb.lengths, np.where(pa.lengths > 0, 20 if side == "area" else 10, 0))
+            if side != "area":  # evenly spaced GT lines resample to themselves, up to rounding
+                same = pa.lengths == pb.lengths
+                for i in np.flatnonzero(same):
+                    assert np.allclose(pa.line(i), pb.line(i), atol=1e-4)
+    # Found without --task too (the folder holds only lane-segment files), and scored.
+    res = _quiet(olv2bench.evaluate, str(tmp_path), pred, allow_missing_frames=False)
+    assert res.task == "lanesegment"
+    with pytest.raises(InputError, match="point_interval applies to centerline"):
+        olv2bench.open_ground_truth(tmp_path, point_interval=5)
+
+
+def test_stable_tie_order_moves_the_numbers_the_readme_names():
+    # The case README: sorting stably changes edge f8 by -0.070 (DET_l) and
+    # +0.080 (TOP_ll), and public-ls-ties by +0.0025 (DET_l) and +0.0038 (DET_a).
+    for case, moves in (("public-ls-edge-f8", {"DET_l": -0.070, "TOP_ll": 0.080}),
+                        ("public-ls-ties", {"DET_l": 0.0025, "DET_a": 0.0038})):
+        pred, gt = _paths(case)
+        kit = _expected(case)["v1.1"]
+        stable = _quiet(olv2bench.evaluate, gt, pred, tie_order="stable")
+        assert stable.config.tie_order.value == "stable"
+        for k, d in moves.items():
+            assert abs(stable[k] - kit[k] - d) < 5e-4, (case, k)
+
+
+def test_jobs_give_identical_results():
+    pred, gt = _paths("public-ls-sparse")
+    one = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+    two = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"), jobs=2)
+    for proto in one:
+        assert one[proto].to_dict()["area_ap"] == two[proto].to_dict()["area_ap"]
+        for k in LS_METRICS:
+            assert one[proto][k] == two[proto][k]
+
+
+def test_check_compares_lane_segment_results(tmp_path):
+    from olv2bench.cli.main import main
+
+    paths = {}
+    for case in ("public-ls-mixed-a", "public-ls-mixed-b"):
+        pred, gt = _paths(case)
+        res = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+        paths[case] = tmp_path / f"{case}.json"
+        paths[case].write_text(json.dumps({p: r.to_dict() for p, r in res.items()}))
+    same = [str(paths["public-ls-mixed-a"]), "--baseline", str(paths["public-ls-mixed-a"])]
+    assert main(["check"] + same) == 0
+    other = [str(paths["public-ls-mixed-b"]), "--baseline", str(paths["public-ls-mixed-a"]), "--metrics", "DET_a", "OLUS"]
+    assert main(["check"] + other) == 2  # another ground truth: not comparable
+    assert main(["check"] + other + ["--allow-different-gt"]) == 1
+    # A lane-segment result and a centerline one are never of the same experiment.
+    cl = tmp_path / "centerline.json"
+    cres = _quiet(olv2bench.evaluate_protocols, str(ROOT / "fixtures" / "conformance" / "public-edge" / "gt.pkl"),
+                  str(ROOT / "fixtures" / "conformance" / "public-edge" / "pred.pkl"), ("v1.0", "v1.1"))
+    cl.write_text(json.dumps({p: r.to_dict() for p, r in cres.items()}))
+    assert main(["check", str(cl), "--baseline", str(paths["public-ls-mixed-a"]), "--allow-different-gt"]) == 2
+
+
+@pytest.mark.parametrize("case", ["public-ls-float16", "public-ls-sparse", "public-ls-edge"])
+def test_parquet_and_pickle_round_trips_change_no_number(case, tmp_path):
+    from olv2bench.cli.main import main
+
+    pred, gt = _paths(case)
+    pq_pred, pq_gt, pkl_pred = tmp_path / "p.parquet", tmp_path / "g.parquet", tmp_path / "p.pkl"
+    for src, dst in ((pred, pq_pred), (gt, pq_gt), (str(pq_pred), pkl_pred)):
+        assert _quiet(main, ["convert", str(src), str(dst)]) == 0
+    keys = LS_METRICS + ("lane_ap", "area_ap", "attribute_ap", "counts", "ties")
+    want = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+    for g, p in ((str(pq_gt), str(pq_pred)), (gt, str(pkl_pred))):
+        got = _quiet(olv2bench.evaluate_protocols, g, p, ("v1.0", "v1.1"))
+        for proto in want:
+            a, b = want[proto].to_dict(), got[proto].to_dict()
+            assert all(a[k] == b[k] for k in keys), proto
+    back = olv2bench.open_predictions(str(pq_pred))
+    assert back.task == "lanesegment" and back.metadata == olv2bench.open_predictions(pred).metadata
+    with pytest.raises(InputError, match="expected ground truth"):
+        olv2bench.open_ground_truth(str(pq_pred))
+
+
+@pytest.mark.parametrize("case", ["public-ls-mixed-c", "public-ls-edge"])
+def test_bootstrap_with_unit_weights_gives_the_point_estimates(case):
+    from olv2bench.config import EvalConfig, Protocol
+    from olv2bench.leaderboard.bootstrap import frame_weights
+    from olv2bench.leaderboard.bootstrap_lanesegment import ls_from_evidence, ls_resampled_metrics
+    from olv2bench.metrics.lanesegment_eval import lanesegment_evidence
+
+    pred, gt = _paths(case)
+    pairs = list(pair_frames(olv2bench.open_ground_truth(gt), olv2bench.open_predictions(pred)))
+    protos = (Protocol.V1_0, Protocol.V1_1)
+    flat = ls_from_evidence(lanesegment_evidence(pairs, EvalConfig(tie_order="stable"), protos))
+    ones = np.ones((1, len(pairs)))
+    got = ls_resampled_metrics(flat, ones, protos)
+    for p in protos:
+        want = _quiet(olv2bench.evaluate, gt, pred, protocol=p.value, tie_order="stable")
+        for k in LS_METRICS:
+            assert abs(got[p][k][0] - want[k]) < 1e-5, (p, k)
+    draws = ls_resampled_metrics(flat, frame_weights(len(pairs), 20, np.random.default_rng(0)), protos)
+    assert draws[Protocol.V1_1]["OLUS"].shape == (20,) and np.isfinite(draws[Protocol.V1_1]["OLUS"]).all()
+
+
+def test_centerline_only_views_refuse_lane_segment_results():
+    pred, gt = _paths("public-ls-mixed-a")
+    res = _quiet(olv2bench.evaluate, gt, pred)
+    assert res.task == "lanesegment" and res.keys() == LS_METRICS and "F_score" not in res.to_dict()
+    for view in (lambda: res.per_frame, res.to_kit_dict):
+        with pytest.raises(ValueError, match="centerline task only"):
+            view()
+    with pytest.raises(ValueError, match="centerline task only"):
+        _quiet(olv2bench.evaluate, gt, pred, breakdowns="close-far")
+    with pytest.raises(ValueError, match="centerline task only"):
+        olv2bench.Evaluator(task="lanesegment", breakdowns="segment")
+
+
+def test_lane_segment_parquet_goes_through_the_hardened_reader(tmp_path):
+    from olv2bench.errors import InputError
+    from olv2bench.io._parquet_meta import read_declared_path
+    from olv2bench.io.parquet_lanesegment import write_ls_predictions
+
+    pred, _ = _paths("public-ls-sparse")
+    p = olv2bench.open_predictions(pred)
+    out = tmp_path / "p.parquet"
+    assert write_ls_predictions(p, out) == len(p.frames)
+    declared = read_declared_path(str(out))
+    assert declared.pages and declared.pages_without_checksum == 0  # written with page checksums
+    back = olv2bench.open_predictions(out)
+    assert back.task == "lanesegment" and list(back.frames) == list(p.frames)
+    # One flipped byte inside the data pages: refused as damaged, never scored.
+    raw = bytearray(out.read_bytes())
+    raw[len(raw) // 3] ^= 0xFF
+    bad = tmp_path / "bad.parquet"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(InputError, match="checksum|corrupt"):
+        olv2bench.open_predictions(bad)
+    # A FIFO is refused before it is opened.
+    fifo = tmp_path / "fifo.parquet"
+    os.mkfifo(fifo)
+    with pytest.raises(InputError, match="regular file"):
+        olv2bench.open_predictions(fifo)
+
+
+def test_lane_segment_names_have_one_source():
+    from olv2bench import config, constants
+
+    assert olv2bench.Task is constants.Task is config.Task
+    assert olv2bench.LaneSegmentMetric is constants.LaneSegmentMetric is config.LaneSegmentMetric
+    assert constants.task_metrics("lanesegment") == LS_METRICS == constants.LANESEGMENT_METRIC_NAMES
+    assert constants.task_metrics(olv2bench.Task.CENTERLINE) == constants.METRIC_NAMES
+    assert config.AREA_THRESHOLDS_M is constants.AREA_THRESHOLDS_M
+    assert config.AREA_CATEGORIES is constants.AREA_CATEGORIES
