@@ -184,7 +184,7 @@ class Result:
 
     @property
     def per_frame(self) -> List[Any]:
-        """One :class:`~olv2bench.analysis.report.FrameRow` a frame, in evaluation order.
+        """One :class:`~olv2bench.metrics.per_frame.FrameRow` a frame, in evaluation order.
 
         Token, GT and predicted lane and element counts, true positives at
         each lane threshold and of elements, and the frame's TOP_ll / TOP_lt
@@ -193,7 +193,7 @@ class Result:
         """
         if self.task != Task.CENTERLINE.value:
             raise ValueError(f"per_frame: centerline task only (this result is of the {self.task} task)")
-        from .analysis.report import frame_rows  # the analysis layer owns the row type
+        from .metrics.per_frame import frame_rows
 
         return frame_rows(self.evidence, self.config)
 
@@ -252,7 +252,7 @@ class Result:
         return task_metrics(self.task)
 
     def __str__(self) -> str:
-        from .cli.table import format_table  # TODO(arch): moves below cli once the table's other edits are merged
+        from .table import format_table
 
         return format_table([self])
 

@@ -16,8 +16,8 @@ from ..config import Breakdowns, EvalConfig
 from ..constants import Task, task_metrics
 from ..errors import InputError, clip, one_line, quote
 from ..evaluator import OLV2BenchWarning
+from ..table import format_breakdowns, format_table
 from . import plots
-from .table import format_breakdowns, format_table
 
 __all__ = ["main"]
 

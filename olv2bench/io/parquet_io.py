@@ -568,7 +568,7 @@ def _check_declared(source: str, file_size: int) -> Declared:
 
 def _warn_unchecked(declared: Declared, source: str) -> None:
     if declared.pages_without_checksum:
-        from ..evaluator import OLV2BenchWarning
+        from ..errors import OLV2BenchWarning
 
         warnings.warn(f"{source}: {declared.pages_without_checksum} of its {declared.pages} pages carry no checksum "
                       "(written by an older olv2bench or another tool), so damage to them cannot be detected; "

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from ..config import Metric, Task, task_metrics
-from ..errors import clip
-from ..result import FSCORE_KEY, Result
+from .config import Metric, Task, task_metrics
+from .errors import clip
+from .result import FSCORE_KEY, Result
 
 __all__ = ["format_table", "format_breakdowns"]
 
