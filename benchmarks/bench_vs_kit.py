@@ -6,7 +6,8 @@
 CASE is a folder with ``gt.pkl`` and ``pred.pkl`` (default: the shared
 ``public-perf-100``). Each run starts a fresh process: the kit's (Python 3.8,
 numpy 1.23.5, the kit's own ``evaluate`` with its F-score replaced by a no-op,
-as the task times it) and ``olv2bench score ... --json``. It prints both
+as the task times it) and ``olv2bench score ... --json --no-f-score`` (like for
+like: ``bench_fscore.py`` compares the two F-scores). It prints both
 wall times, their ratio and the largest difference between the five numbers.
 The kit is a benchmark-only dependency, installed from PyPI into its own
 virtual environment; nothing of it is imported by olv2bench.
@@ -73,7 +74,8 @@ def main(argv=None) -> int:
             # Alternate, so that both meet the same machine load.
             w, kit = timed([args.kit_python, "-c", KIT_HARNESS, pred, gt])
             kit_times.append(w)
-            w, ours = timed([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "v1.1", "--json"])
+            w, ours = timed([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "v1.1", "--json",
+                             "--no-f-score"])
             ours_times.append(w)
         off = max(abs(kit[k] - ours[k]) for k in METRICS)
         k_med, o_med = statistics.median(kit_times), statistics.median(ours_times)
