@@ -34,7 +34,7 @@ import olv2bench
 from olv2bench.frames.dataset import GroundTruth
 from olv2bench.io.pickle_io import dump_ground_truth
 
-DEFAULT = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "conformance", "perf", "public-perf-100")
+DEFAULT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "conformance", "perf", "public-perf-100")
 
 
 def with_flags(gt: GroundTruth, seed: int = 0) -> GroundTruth:

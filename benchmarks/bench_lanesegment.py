@@ -24,7 +24,7 @@ import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-DEFAULT_CASE = os.path.join(HERE, "..", "..", "..", "shared", "conformance", "lanesegment", "perf", "public-ls-perf-100")
+DEFAULT_CASE = os.path.join(HERE, "..", "..", "shared", "conformance", "lanesegment", "perf", "public-ls-perf-100")
 METRICS = ("DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt", "OLUS")
 #: Whole-process seconds of the official kit on public-ls-perf-100 (the case's README).
 KIT_WHOLE_PROCESS_S = {"v1.1": 15.7, "v1.0": 21.0}
