@@ -193,13 +193,6 @@ def _int_cost(total: np.ndarray) -> np.ndarray:
     return c.astype(np.int32).astype(np.int64)
 
 
-def _runs(vis: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """First and last visible grid index and the number of visible points of each lane (one run each)."""
-    count = vis.sum(axis=1)
-    first = vis.argmax(axis=1)
-    return first, first + count - 1, count
-
-
 def pair_matrices(
     gy: np.ndarray, gz: np.ndarray, gvis: np.ndarray, py: np.ndarray, pz: np.ndarray, pvis: np.ndarray
 ) -> Tuple[np.ndarray, np.ndarray]:
@@ -220,31 +213,19 @@ def pair_matrices(
         Points visible in both lanes that are closer than 1.5 m.
     """
     G, P = len(gy), len(py)
-    gfirst, glast, gcount = _runs(gvis)
-    pfirst, plast, pcount = _runs(pvis)
-    # Pairs without a common visible point sum 1.5 m per visible point: multiples
-    # of 1.5 below 2^53, exact in any order, so no per-point work.
-    cost = _int_cost(FSCORE_DISTANCE_M * (gcount[:, None] + pcount[None, :]).astype(np.float64))
-    matched = np.zeros((G, P), dtype=np.int64)
-    lo = np.maximum(gfirst[:, None], pfirst[None, :])
-    hi = np.minimum(glast[:, None], plast[None, :])
-    rows, cols = np.nonzero(lo <= hi)
-    chunk = max(1, _BLOCK // _NUM_STEPS)
-    for s in range(0, len(rows), chunk):
-        i, j = rows[s : s + chunk], cols[s : s + chunk]
-        start, length = lo[i, j], hi[i, j] - lo[i, j] + 1
-        # Distances only where both lanes are visible.
-        offsets = np.cumsum(length) - length
-        pair = np.repeat(np.arange(len(i)), length)
-        step = np.arange(int(length.sum())) - offsets[pair] + start[pair]
-        gi, pj = i[pair], j[pair]
+    cost = np.empty((G, P), dtype=np.int64)
+    matched = np.empty((G, P), dtype=np.int64)
+    rows = max(1, _BLOCK // max(1, P * _NUM_STEPS))  # GT lanes a block: bounds the (rows, P, 100) arrays
+    for s in range(0, G, rows):
+        g = slice(s, s + rows)
+        both = gvis[g, None, :] & pvis[None, :, :]
         with np.errstate(over="ignore", invalid="ignore"):
-            dist = np.sqrt(np.square(gy[gi, step] - py[pj, step]) + np.square(gz[gi, step] - pz[pj, step]))
-            matched[i, j] = np.add.reduceat((dist < FSCORE_DISTANCE_M).astype(np.int64), offsets)
-        # All 100 points in order, for the pairwise sum: 1.5 m where one lane is visible, 0 where neither is.
-        full = (gvis[i] ^ pvis[j]) * FSCORE_DISTANCE_M
-        full[pair, step] = dist
-        cost[i, j] = _int_cost(_pairwise_sum_100(full))
+            dist = np.sqrt(np.square(gy[g, None, :] - py[None, :, :]) + np.square(gz[g, None, :] - pz[None, :, :]))
+            matched[g] = (both & (dist < FSCORE_DISTANCE_M)).sum(axis=2)
+        # All 100 points in order, for the pairwise sum: the distance where both lanes are visible, 1.5 m where
+        # one is, 0 where neither is (sums of multiples of 1.5 are exact in any order).
+        full = np.where(both, dist, (gvis[g, None, :] ^ pvis[None, :, :]) * FSCORE_DISTANCE_M)
+        cost[g] = _int_cost(_pairwise_sum_100(full))
     return cost, matched
 
 
