@@ -6,8 +6,8 @@ Builds the workload of ``bench_formats.py`` (4,800 frames, 200 predicted lanes
 and 50 elements a frame, Parquet), then runs, each in its own process:
 ``olv2bench score`` (the reference), ``olv2bench report PRED GT`` (scores,
 ranks the frames and pictures the worst N) and ``olv2bench report A B GT``
-(two submissions, 1,000 paired bootstrap resamples). Goal: a report in under a
-minute.
+(two submissions, 1,000 paired bootstrap resamples), with and without the
+F-score (its slowest number). Goal: a report in under a minute.
 """
 
 from __future__ import annotations
@@ -51,11 +51,14 @@ def main(argv=None) -> int:
         print(f"workload: {args.frames} frames x 200 predicted lanes and 50 elements (Parquet)")
         wall, rss = run(["score", pred, gt])
         print(f"score                 : {wall:6.2f} s, peak RSS {rss:6.0f} MB")
-        wall, rss = run(["report", pred, gt, "--out", os.path.join(folder, "one"), "--worst", str(args.worst)])
-        size = os.path.getsize(os.path.join(folder, "one", "index.html")) / 1e6
-        print(f"report PRED GT        : {wall:6.2f} s, peak RSS {rss:6.0f} MB, page {size:.1f} MB (goal < 60 s)")
-        wall, rss = run(["report", pred, pred, gt, "--out", os.path.join(folder, "two"), "--worst", "2"])
-        print(f"report A B GT (A = B) : {wall:6.2f} s, peak RSS {rss:6.0f} MB")
+        for extra in ([], ["--no-f-score"]):
+            wall, rss = run(["report", pred, gt, "--out", os.path.join(folder, "one"), "--worst", str(args.worst),
+                             *extra])
+            size = os.path.getsize(os.path.join(folder, "one", "index.html")) / 1e6
+            print(f"report PRED GT {' '.join(extra) or '(F-score)':13s}: {wall:6.2f} s, peak RSS {rss:6.0f} MB, "
+                  f"page {size:.1f} MB (goal < 60 s)")
+        wall, rss = run(["report", pred, pred, gt, "--out", os.path.join(folder, "two"), "--worst", "2", "--no-f-score"])
+        print(f"report A B GT (A = B, --no-f-score): {wall:6.2f} s, peak RSS {rss:6.0f} MB")
     finally:
         if not args.keep:
             shutil.rmtree(folder, ignore_errors=True)

@@ -159,6 +159,8 @@ def test_report_page_is_self_contained_and_consistent(tmp_path, capsys):
     page = (tmp_path / "r" / "index.html").read_text()
     assert not re.search(r"(src|href)=\"(https?:)?//", page) and page.count("data:image/png;base64,") == 2
     assert "sortTable" in page and "Every frame" in page
+    assert "<th onclick=\"sortTable(this)\" title=\"click to sort\">F_score</th>" in page
+    assert "Breakdowns" in page and ">close<" in page and ">far<" in page  # and each segment
     a = analyse(olv2bench.open_ground_truth(gt), olv2bench.open_predictions(strong), EvalConfig(), pictures=False)
     # The rows add up to the whole.
     assert sum(r.gt_lanes for r in a.rows) == a.result.counts["gt_lanes"]

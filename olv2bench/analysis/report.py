@@ -20,13 +20,12 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..config import EvalConfig, Metric
-from ..evaluator import pair_frames, result_from_evidence
+from ..evaluator import evaluate_protocols, pair_frames
 from ..frames.dataset import GroundTruth, Predictions
 from ..frames.frame import Frame
 from ..leaderboard import bootstrap
 from ..leaderboard.render import _SORT_JS as SORT_SCRIPT
 from ..metrics.evidence import FrameEvidence
-from ..metrics.parallel import evidence_for_pairs
 from ..metrics.per_frame import FrameRow, frame_rows
 from ..result import Result
 
@@ -79,17 +78,28 @@ def _pictures(pairs, evidence, config, threshold_m, chosen: Sequence[int]) -> Di
     return out
 
 
+def default_breakdowns(gt: GroundTruth) -> str:
+    """The breakdowns a page shows: close/far and each segment, and the intersection split where the GT has flags."""
+    flagged = bool(gt.frames) and all(f.lane_intersection is not None for f in gt.frames.values())
+    return "close-far,segment" + (",intersection" if flagged else "")
+
+
 def analyse(gt: GroundTruth, pred: Predictions, config: EvalConfig, *, threshold_m: float = 1.0, worst: int = 8,
             pictures: bool = True, allow_missing_frames: bool = False, jobs: int = 1,
-            progress: Progress = None) -> Analysis:
-    """Score ``pred`` once and choose the frames to picture (the ``worst`` by lane errors at ``threshold_m``)."""
+            progress: Progress = None, breakdowns: Optional[str] = None) -> Analysis:
+    """Score ``pred`` once and choose the frames to picture (the ``worst`` by lane errors at ``threshold_m``).
+
+    ``breakdowns`` (as :func:`olv2bench.evaluate` takes them) defaults to :func:`default_breakdowns`.
+    """
     if threshold_m not in config.lane_thresholds_m:
         raise ValueError(f"threshold_m must be one of {list(config.lane_thresholds_m)}, got {threshold_m!r}")
     if worst < 0:
         raise ValueError(f"worst must be >= 0, got {worst}")
     pairs = _pairs(gt, pred, allow_missing_frames)
-    evidence = evidence_for_pairs(pairs, config, (config.protocol,), jobs=jobs)
-    result = result_from_evidence(evidence, config, pred.metadata)
+    result = evaluate_protocols(gt, pred, (config.protocol,), config=config, allow_missing_frames=allow_missing_frames,
+                                jobs=jobs, breakdowns=default_breakdowns(gt) if breakdowns is None else breakdowns,
+                                )[config.protocol.value]
+    evidence = list(result.evidence)
     rows = frame_rows(evidence, config)
     k = config.lane_thresholds_m.index(threshold_m)
     chosen = sorted(range(len(rows)), key=lambda i: -rows[i].lane_errors(k))[:worst]
@@ -127,10 +137,8 @@ def compare(gt: GroundTruth, pred_a: Predictions, pred_b: Predictions, config: E
     """Score both submissions and bootstrap the change of every metric (frames resampled, paired)."""
     if resamples < 1:
         raise ValueError(f"resamples must be >= 1, got {resamples}")
-    a = analyse(gt, pred_a, config, threshold_m=threshold_m, worst=worst, allow_missing_frames=allow_missing_frames,
-                jobs=jobs, progress=progress)
-    b = analyse(gt, pred_b, config, threshold_m=threshold_m, worst=worst, allow_missing_frames=allow_missing_frames,
-                jobs=jobs, progress=progress)
+    a, b = (analyse(gt, pred, config, threshold_m=threshold_m, worst=worst, allow_missing_frames=allow_missing_frames,
+                    jobs=jobs, progress=progress, breakdowns="") for pred in (pred_a, pred_b))
     rng = np.random.default_rng(seed)
     weights = bootstrap.frame_weights(len(a.rows), resamples, rng)
     sa = bootstrap.resampled_metrics(bootstrap.from_evidence(a.evidence), weights, [config.protocol])[config.protocol]
@@ -188,8 +196,20 @@ def _page(title: str, body: Sequence[str]) -> str:
 
 def _summary(results: Sequence[Tuple[str, Result]]) -> str:
     names = [m.value for m in Metric]
-    rows = [[_txt(n)] + [_num(r[m]) for m in names] for n, r in results]
-    return _table(["submission"] + names, rows)
+    rows = [[_txt(n)] + [_num(r[m]) for m in names] + [_num(r.f_score)] for n, r in results]
+    return _table(["submission"] + names + ["F_score"], rows)
+
+
+def _breakdowns(r: Result) -> List[str]:
+    """One sortable table of the result's breakdown parts (close/far, intersection, segments), if any."""
+    if not r.breakdowns:
+        return []
+    names = [m.value for m in Metric]
+    rows = [[_txt(part)] + [_num(p[m]) for m in names] + [_int(p.counts.get("gt_lanes", 0))]
+            for part, p in r.breakdowns.items()]
+    return ["<h2>Breakdowns</h2><p>Each part scored on its own (SMERF's close/far and intersection splits, and each "
+            "segment), matching and TOP redone inside the part.</p>",
+            _table(["part"] + names + ["GT lanes"], rows)]
 
 
 def _frame_table(rows: Sequence[FrameRow], thresholds: Sequence[float]) -> str:
@@ -226,7 +246,7 @@ def render_analysis(a: Analysis, title: Optional[str] = None) -> str:
             f"{len(a.rows)} frames, olv2bench {html.escape(r.version)}. Click a column to sort.</p>",
             "<h2>Scores</h2>", _summary([(a.name, r)]),
             "<h2>Lane AP per threshold</h2>",
-            _table(list(r.lane_ap), [[_num(v) for v in r.lane_ap.values()]])]
+            _table(list(r.lane_ap), [[_num(v) for v in r.lane_ap.values()]])] + _breakdowns(r)
     by_errors = sorted(range(len(a.rows)), key=lambda i: -a.rows[i].lane_errors(k))[:10]
     by_top = sorted(range(len(a.rows)), key=lambda i: -a.rows[i].top_ll_loss())[:10]
     body.append(f"<h2>Frames that cost most</h2><p>By lane errors (false positives plus missed GT) at "

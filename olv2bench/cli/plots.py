@@ -45,6 +45,7 @@ def add_parsers(sub: Any) -> None:
     rep.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     rep.add_argument("--allow-missing-frames", action="store_true", help="score GT frames without a prediction as empty")
     rep.add_argument("--jobs", type=int, default=1, metavar="N", help="processes to spread frames over")
+    rep.add_argument("--no-f-score", action="store_true", help="skip the F-Score for 3D Lane (its slowest number)")
     rep.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
     rep.add_argument("--point-interval", type=int, default=None, metavar="N")
 
@@ -172,7 +173,7 @@ def run_report(args: argparse.Namespace) -> int:
 
     if len(args.files) not in (2, 3):
         raise InputError("give PRED GT, or A B GT")
-    config = EvalConfig(protocol=args.protocol)
+    config = EvalConfig(protocol=args.protocol, f_score=not args.no_f_score)
     if args.threshold_m not in config.lane_thresholds_m:
         raise InputError(f"--threshold-m must be one of {', '.join(f'{t:g}' for t in config.lane_thresholds_m)}")
     if args.worst < 0 or args.bootstrap < 1:

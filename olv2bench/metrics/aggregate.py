@@ -49,8 +49,9 @@ def _fscore(evidence: Sequence[FrameEvidence], config: EvalConfig,
     """The F-score over all frames (None where it was turned off, or with a warning where SciPy is missing)."""
     if not config.f_score:
         return None, None
-    if any(e.fscore is None for e in evidence):
-        warns.append("F_score: not computed, it needs SciPy (pip install 'olv2bench[fscore]')")
+    if any(e.fscore is None for e in evidence):  # SciPy missing, or a breakdown part (the F-score is whole-frame)
+        if not fscore.scipy_available():
+            warns.append("F_score: not computed, it needs SciPy (pip install 'olv2bench[fscore]')")
         return None, None
     total = fscore.FScoreCounts()
     for e in evidence:
