@@ -223,9 +223,8 @@ class Result:
                 "TOP_lt": float(self.metrics["TOP_lt"]),
             }
         }
-        f_score = self.metrics.get("F_score", getattr(self, "F_score", None))
-        if f_score is not None:
-            out["F-Score for 3D Lane"] = {"score": float(f_score)}
+        if self.f_score is not None:
+            out["F-Score for 3D Lane"] = {"score": float(self.f_score)}
         return out
 
     @property

@@ -1,6 +1,5 @@
 """The public API: configuration, several protocols from one pass, loaders, results, errors."""
 
-import importlib
 import json
 import pickle
 import warnings
@@ -132,7 +131,7 @@ def test_library_errors_name_arguments_and_the_cli_names_flags(scene, tmp_path, 
 
 
 def test_progress_is_drawn_on_a_terminal_only(monkeypatch):
-    cli_main = importlib.import_module("olv2bench.cli.main")  # the module (olv2bench.cli.main is also the function)
+    from olv2bench.cli import progress as cli_progress
 
     class Tty:
         def __init__(self):
@@ -148,15 +147,15 @@ def test_progress_is_drawn_on_a_terminal_only(monkeypatch):
             pass
 
     tty = Tty()
-    monkeypatch.setattr(cli_main.sys, "stderr", tty)
-    show = cli_main._progress("scoring", min_total=10)
+    monkeypatch.setattr(cli_progress.sys, "stderr", tty)
+    show = cli_progress.progress_bar("scoring", min_total=10)
     show(5, 20)
     show(20, 20)
     assert "".join(tty.text).count("scoring [") == 2 and tty.text[-1] == "\n"
     show(1, 5)  # below min_total: nothing
     assert "".join(tty.text).count("scoring [") == 2
-    monkeypatch.setattr(cli_main.sys, "stderr", __import__("io").StringIO())
-    assert cli_main._progress("scoring") is None  # a pipe or a file: no bar
+    monkeypatch.setattr(cli_progress.sys, "stderr", __import__("io").StringIO())
+    assert cli_progress.progress_bar("scoring") is None  # a pipe or a file: no bar
 
 
 def test_cli_score_prints_no_progress_on_a_pipe():

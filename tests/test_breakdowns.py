@@ -9,7 +9,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import METRICS, ROOT, examples
+from conftest import METRICS, ROOT, examples, expected
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -331,8 +331,8 @@ def test_to_kit_dict_has_the_kits_keys():
     kit = r.to_kit_dict()
     assert set(kit["OpenLane-V2 Score"]) == {"score", "DET_l", "DET_t", "TOP_ll", "TOP_lt"}
     assert kit["OpenLane-V2 Score"]["score"] == r["OLS"]
-    if "F_score" in r.metrics:
-        assert kit["F-Score for 3D Lane"] == {"score": r.metrics["F_score"]}
+    assert r.f_score is not None  # SciPy is a test dependency
+    assert kit["F-Score for 3D Lane"] == {"score": r.f_score} == {"score": expected("public-dense")["F_score"]}
 
 
 def test_readers_keep_the_intersection_flag(tmp_path):

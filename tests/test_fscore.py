@@ -61,7 +61,7 @@ def test_cli_json_and_table_show_fscore():
 
 def test_streaming_and_merge_give_the_same_fscore():
     pred, gt = case_paths("public-ties")
-    g, p = olv2bench.load_ground_truth(gt), olv2bench.load_predictions(pred)
+    g, p = olv2bench.open_ground_truth(gt), olv2bench.open_predictions(pred)
     frames = list(pair_frames(g, p))
     a, b = olv2bench.Evaluator(), olv2bench.Evaluator()
     for k, (gf, pf) in enumerate(frames):

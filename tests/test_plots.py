@@ -11,7 +11,8 @@ from olv2bench.cli import main
 from olv2bench.config import EvalConfig
 from olv2bench.evaluator import pair_frames
 from olv2bench.metrics.evidence import frames_evidence
-from olv2bench.plots.bev import frame_view, picture_name, save_frame_png, worst_frames
+from olv2bench.metrics.per_frame import frame_rows, worst_rows
+from olv2bench.plots.bev import frame_view, picture_name, save_frame_png
 from olv2bench.plots.trend import best_index, checkpoint_order
 
 pytest.importorskip("matplotlib")
@@ -69,7 +70,7 @@ def test_worst_frames_rank_by_lane_errors():
     pairs = _pairs("public-mixed-b")
     ev = frames_evidence(pairs, config, [config.protocol])
     errors = [int(len(e.lane_tp[0]) - e.lane_tp[0].sum() + e.n_gt_lanes - e.lane_tp[0].sum()) for e in ev]
-    chosen = worst_frames(ev, 0, 3)
+    chosen = worst_rows(frame_rows(ev, config), 0, 3)
     assert [errors[i] for i in chosen] == sorted(errors, reverse=True)[:3]
 
 
@@ -128,7 +129,7 @@ def test_missing_matplotlib_is_a_clear_error(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     pred, gt = case_paths("public-edge-f0")
     assert main(["plot", pred, gt, "--worst", "1", "--out", "unused"]) == 2
-    assert "pip install 'olv2bench[plot]'" in capsys.readouterr().err
+    assert "[plot] extra: pip install matplotlib" in capsys.readouterr().err
 
 
 def _synthetic_pair(tmp_path):
@@ -152,7 +153,8 @@ def _synthetic_pair(tmp_path):
 def test_report_page_is_self_contained_and_consistent(tmp_path, capsys):
     import re
 
-    from olv2bench.analysis.report import analyse, frame_rows
+    from olv2bench.analysis.report import analyse
+    from olv2bench.metrics.per_frame import frame_rows
 
     (weak, strong), gt = _synthetic_pair(tmp_path)
     assert main(["report", strong, gt, "--out", str(tmp_path / "r"), "--worst", "2"]) == 0

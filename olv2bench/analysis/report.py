@@ -15,22 +15,23 @@ import dataclasses
 import html
 import io
 import os
+import warnings
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ..config import EvalConfig, Metric
+from ..errors import OLV2BenchWarning
 from ..evaluator import evaluate_protocols, pair_frames
 from ..frames.dataset import GroundTruth, Predictions
 from ..frames.frame import Frame
 from ..leaderboard import bootstrap
-from ..leaderboard.render import _SORT_JS as SORT_SCRIPT
+from ..leaderboard.render import SORT_SCRIPT
 from ..metrics.evidence import FrameEvidence
-from ..metrics.per_frame import FrameRow, frame_rows
+from ..metrics.per_frame import FrameRow, frame_rows, worst_rows
 from ..result import Result
 
-__all__ = ["FrameRow", "Analysis", "Comparison", "frame_rows", "analyse", "compare", "render_analysis",
-           "render_comparison"]
+__all__ = ["Analysis", "Comparison", "default_breakdowns", "analyse", "compare", "render_analysis", "render_comparison"]
 
 Progress = Optional[Callable[[int, int], None]]
 
@@ -59,23 +60,16 @@ class Analysis:
     evidence: List[FrameEvidence]
 
 
-def _pairs(gt: GroundTruth, pred: Predictions, allow_missing_frames: bool) -> List[Tuple[Frame, Frame]]:
-    return list(pair_frames(gt, pred, allow_missing_frames))
-
-
-def _pictures(pairs, evidence, config, threshold_m, chosen: Sequence[int]) -> Dict[int, bytes]:
+def _picture(pair: Tuple[Frame, Frame], evidence: FrameEvidence, config: EvalConfig, threshold_m: float) -> bytes:
+    """The PNG of one frame's bird's-eye view, small enough to embed."""
     from ..plots.bev import draw_frame, frame_view, require_matplotlib
 
     plt = require_matplotlib()
-    out = {}
-    for i in chosen:
-        g, p = pairs[i]
-        fig = draw_frame(frame_view(g, p, config, threshold_m, evidence=evidence[i]))
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=70, metadata={"Software": None})
-        plt.close(fig)
-        out[i] = buf.getvalue()
-    return out
+    fig = draw_frame(frame_view(pair[0], pair[1], config, threshold_m, evidence=evidence))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=70, metadata={"Software": None})
+    plt.close(fig)
+    return buf.getvalue()
 
 
 def default_breakdowns(gt: GroundTruth) -> str:
@@ -95,18 +89,20 @@ def analyse(gt: GroundTruth, pred: Predictions, config: EvalConfig, *, threshold
         raise ValueError(f"threshold_m must be one of {list(config.lane_thresholds_m)}, got {threshold_m!r}")
     if worst < 0:
         raise ValueError(f"worst must be >= 0, got {worst}")
-    pairs = _pairs(gt, pred, allow_missing_frames)
     result = evaluate_protocols(gt, pred, (config.protocol,), config=config, allow_missing_frames=allow_missing_frames,
                                 jobs=jobs, breakdowns=default_breakdowns(gt) if breakdowns is None else breakdowns,
                                 )[config.protocol.value]
     evidence = list(result.evidence)
     rows = frame_rows(evidence, config)
     k = config.lane_thresholds_m.index(threshold_m)
-    chosen = sorted(range(len(rows)), key=lambda i: -rows[i].lane_errors(k))[:worst]
+    chosen = worst_rows(rows, k, worst)
     pics: Dict[int, bytes] = {}
     if pictures and chosen:
+        with warnings.catch_warnings():  # evaluate_protocols has already said what pairing the frames found
+            warnings.simplefilter("ignore", OLV2BenchWarning)
+            pairs = list(pair_frames(gt, pred, allow_missing_frames))
         for n, i in enumerate(chosen, 1):
-            pics.update(_pictures(pairs, evidence, config, threshold_m, [i]))
+            pics[i] = _picture(pairs[i], evidence[i], config, threshold_m)
             if progress:
                 progress(n, len(chosen))
     name = str(pred.metadata.get("method") or os.path.basename(pred.source))
@@ -207,8 +203,14 @@ def _breakdowns(r: Result) -> List[str]:
     names = [m.value for m in Metric]
     rows = [[_txt(part)] + [_num(p[m]) for m in names] + [_int(p.counts.get("gt_lanes", 0))]
             for part, p in r.breakdowns.items()]
-    return ["<h2>Breakdowns</h2><p>Each part scored on its own (SMERF's close/far and intersection splits, and each "
-            "segment), matching and TOP redone inside the part.</p>",
+    has = set(r.breakdowns)
+    kinds = [label for label, parts in (("SMERF's close/far split", {"close", "far"}),
+                                        ("SMERF's intersection split", {"intersection", "non_intersection"}))
+             if parts & has]
+    if has - {"close", "far", "intersection", "non_intersection"}:
+        kinds.append("each segment")
+    return [f"<h2>Breakdowns</h2><p>Each part scored on its own ({html.escape(', '.join(kinds))}), matching and TOP "
+            "redone inside the part.</p>",
             _table(["part"] + names + ["GT lanes"], rows)]
 
 
@@ -247,7 +249,7 @@ def render_analysis(a: Analysis, title: Optional[str] = None) -> str:
             "<h2>Scores</h2>", _summary([(a.name, r)]),
             "<h2>Lane AP per threshold</h2>",
             _table(list(r.lane_ap), [[_num(v) for v in r.lane_ap.values()]])] + _breakdowns(r)
-    by_errors = sorted(range(len(a.rows)), key=lambda i: -a.rows[i].lane_errors(k))[:10]
+    by_errors = worst_rows(a.rows, k, 10)
     by_top = sorted(range(len(a.rows)), key=lambda i: -a.rows[i].top_ll_loss())[:10]
     body.append(f"<h2>Frames that cost most</h2><p>By lane errors (false positives plus missed GT) at "
                 f"{a.threshold_m:g} m, and by what they take off TOP_ll (vertices times 1 - the frame's mean).</p>")

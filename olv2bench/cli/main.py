@@ -9,7 +9,7 @@ import logging
 import os
 import sys
 import warnings
-from typing import Any, Callable, Dict, Iterator, Optional, Sequence
+from typing import Any, Dict, Iterator, Optional, Sequence
 
 from .._version import __version__
 from ..config import Breakdowns, EvalConfig
@@ -18,6 +18,7 @@ from ..errors import InputError, clip, one_line, quote
 from ..evaluator import OLV2BenchWarning
 from ..table import format_breakdowns, format_table
 from . import plots
+from .progress import progress_bar
 
 __all__ = ["main"]
 
@@ -190,24 +191,6 @@ def _leaderboard(args: argparse.Namespace) -> int:
 _PROGRESS_MIN_FRAMES = 500
 
 
-def _progress(label: str, min_total: int = 0) -> Optional[Callable[[int, int], None]]:
-    """A one-line progress bar on stderr (only on a terminal; never on a pipe)."""
-    if not sys.stderr.isatty():
-        return None
-
-    def show(done: int, total: int) -> None:
-        if total < min_total:
-            return
-        width = 30
-        filled = int(width * done / max(total, 1))
-        sys.stderr.write(f"\r{label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames")
-        if done >= total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-    return show
-
-
 def _convert(args: argparse.Namespace) -> int:
     from ..io import require_regular_file
     from ..io.convert import convert
@@ -216,7 +199,7 @@ def _convert(args: argparse.Namespace) -> int:
         require_regular_file(args.src)  # a FIFO would block the reader
     with _reading(args.src):
         kind, n = convert(args.src, args.dst, keep_all_edges=args.keep_all_edges, split=args.split,
-                          point_interval=args.point_interval, progress=_progress("converting"))
+                          point_interval=args.point_interval, progress=progress_bar("converting"))
     sys.stderr.write(f"olv2bench: wrote {n} {kind.replace('_', ' ')} frame(s) to {clip(args.dst)}\n")
     return EXIT_OK
 
@@ -304,7 +287,7 @@ def _score(args: argparse.Namespace) -> int:
             gt, pred, protocols, config=EvalConfig(tie_order=args.tie_order, f_score=not args.no_f_score),
             allow_missing_frames=args.allow_missing_frames,
             gt_frames_only=args.gt_frames_only, jobs=args.jobs,
-            progress=_progress("scoring", min_total=_PROGRESS_MIN_FRAMES), breakdowns=breakdowns, task=args.task,
+            progress=progress_bar("scoring", min_total=_PROGRESS_MIN_FRAMES), breakdowns=breakdowns, task=args.task,
         )
         del pred
         if args.per_frame:

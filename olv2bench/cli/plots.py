@@ -12,6 +12,7 @@ from typing import Any, Dict, List
 from ..config import EvalConfig, Metric
 from ..errors import InputError
 from ..io._atomic import os_error, write_atomic
+from .progress import progress_bar
 
 __all__ = ["add_parsers", "run_plot", "run_report", "run_trend"]
 
@@ -36,7 +37,7 @@ def add_parsers(sub: Any) -> None:
                       help="keep every N-th GT lane point from a JSON tree (default: 20 for val/test, 1 for train)")
 
     rep = sub.add_parser("report", help="write an HTML error-analysis page (PRED GT), or compare two (A B GT)")
-    rep.add_argument("files", nargs="+", metavar="PRED [B] GT", help="one or two prediction files, then the ground truth")
+    rep.add_argument("files", nargs="+", metavar="FILE", help="PRED GT, or A B GT: one or two prediction files, then the ground truth")
     rep.add_argument("--out", required=True, metavar="DIR", help="folder for index.html (created if needed)")
     rep.add_argument("--protocol", choices=("v1.0", "v1.1"), default="v1.1")
     rep.add_argument("--worst", type=int, default=8, metavar="N", help="frames to picture (default 8; 0 for none)")
@@ -83,7 +84,8 @@ def run_plot(args: argparse.Namespace) -> int:
     from ..evaluator import pair_frames
     from ..io import open_ground_truth, open_predictions
     from ..metrics.parallel import evidence_for_pairs
-    from ..plots.bev import frame_view, picture_name, require_matplotlib, save_frame_png, worst_frames
+    from ..metrics.per_frame import frame_rows, worst_rows
+    from ..plots.bev import frame_view, picture_name, require_matplotlib, save_frame_png
 
     config = EvalConfig(protocol=args.protocol)
     if args.threshold_m not in config.lane_thresholds_m:
@@ -97,7 +99,7 @@ def run_plot(args: argparse.Namespace) -> int:
     k = config.lane_thresholds_m.index(args.threshold_m)
     if args.worst is not None:
         evidence = evidence_for_pairs(pairs, config, (config.protocol,))
-        chosen = worst_frames(evidence, k, args.worst)
+        chosen = worst_rows(frame_rows(evidence, config), k, args.worst)
         ev_of = {i: evidence[i] for i in chosen}
     else:
         chosen = _select([g.token for g, _ in pairs], args)
@@ -155,18 +157,6 @@ def run_trend(args: argparse.Namespace) -> int:
     return 0
 
 
-def _progress(label: str):
-    """A progress line on stderr, only on a terminal."""
-    if not sys.stderr.isatty():
-        return None
-
-    def show(done: int, total: int) -> None:
-        sys.stderr.write(f"\r{label} {done}/{total}" + ("\n" if done >= total else ""))
-        sys.stderr.flush()
-
-    return show
-
-
 def run_report(args: argparse.Namespace) -> int:
     from ..analysis.report import analyse, compare, render_analysis, render_comparison
     from ..io import open_ground_truth, open_predictions
@@ -185,7 +175,7 @@ def run_report(args: argparse.Namespace) -> int:
     gt = open_ground_truth(args.files[-1], split=args.split, point_interval=args.point_interval)
     preds = [open_predictions(p) for p in args.files[:-1]]
     common = dict(threshold_m=args.threshold_m, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs,
-                  progress=_progress("pictures"))
+                  progress=progress_bar("pictures", unit="pictures"))
     if len(preds) == 1:
         page = render_analysis(analyse(gt, preds[0], config, worst=args.worst, **common))
     else:

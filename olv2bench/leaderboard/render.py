@@ -367,7 +367,8 @@ def render_latex(report: Dict[str, Any], wide: bool = False) -> str:
 
 # ---------------------------------------------------------------------- HTML
 
-_SORT_JS = """
+#: The click-to-sort script of every HTML table olv2bench writes (reads only ``textContent`` and ``data-v``).
+SORT_SCRIPT = """
 function sortTable(th) {
   var table = th.closest('table'), idx = Array.prototype.indexOf.call(th.parentNode.children, th);
   var body = table.tBodies[0], rows = Array.prototype.slice.call(body.rows);
@@ -451,7 +452,7 @@ def render_html(report: Dict[str, Any]) -> str:
              "td:first-child{text-align:left}.best{font-weight:bold}.second{text-decoration:underline}"
              ".warn{color:#a40000;font-weight:bold}")
     return ("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>" + _esc(report["title"])
-            + f"</title><style>{style}</style><script>{_SORT_JS}</script></head><body>\n" + "\n".join(body)
+            + f"</title><style>{style}</style><script>{SORT_SCRIPT}</script></head><body>\n" + "\n".join(body)
             + "\n</body></html>\n")
 
 

@@ -322,5 +322,5 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
     lines += [f"warning: {w}" for w in report["bootstrap"]["warnings"]]
     lines.append("wrote " + ", ".join(_display(p, manifest.folder) for p in written))
     if not any(p.endswith(".png") for p in written):
-        lines.append("no PNG chart: it needs matplotlib (pip install 'olv2bench[plot]')")
+        lines.append("no PNG chart: it needs matplotlib (olv2bench's [plot] extra: pip install matplotlib)")
     return "\n".join(lines)

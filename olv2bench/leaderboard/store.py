@@ -9,7 +9,7 @@ corrupted or edited entry raises :class:`CacheError`, and the caller rescores.
 
 The checksum detects damage and edits; it is not a signature. Whoever can
 write the leaderboard folder can also write a consistent forgery, so publish
-a folder you do not control with ``--no-cache``.
+a folder you do not control with the cache turned off (``use_cache=False``).
 """
 
 from __future__ import annotations

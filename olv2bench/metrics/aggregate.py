@@ -51,7 +51,7 @@ def _fscore(evidence: Sequence[FrameEvidence], config: EvalConfig,
         return None, None
     if any(e.fscore is None for e in evidence):  # SciPy missing, or a breakdown part (the F-score is whole-frame)
         if not fscore.scipy_available():
-            warns.append("F_score: not computed, it needs SciPy (pip install 'olv2bench[fscore]')")
+            warns.append("F_score: not computed, it needs SciPy (olv2bench's [fscore] extra: pip install scipy)")
         return None, None
     total = fscore.FScoreCounts()
     for e in evidence:

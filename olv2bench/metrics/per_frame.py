@@ -1,4 +1,4 @@
-"""Per-frame numbers: one record a frame, from its evidence (the ``--per-frame`` table, the report's rows)."""
+"""Per-frame numbers: one record a frame, from its evidence (the command line's per-frame table, the report's rows)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 from ..config import EvalConfig
 from .evidence import FrameEvidence
 
-__all__ = ["FrameRow", "frame_rows"]
+__all__ = ["FrameRow", "frame_rows", "worst_rows"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,3 +70,8 @@ def frame_rows(evidence: Sequence[FrameEvidence], config: EvalConfig) -> List[Fr
             top_lt_vertices=int(lt_n),
         ))
     return rows
+
+
+def worst_rows(rows: Sequence[FrameRow], k: int, n: int) -> List[int]:
+    """Indices of the ``n`` rows with most lane errors at the ``k``-th threshold (ties in evaluation order)."""
+    return sorted(range(len(rows)), key=lambda i: -rows[i].lane_errors(k))[:n]

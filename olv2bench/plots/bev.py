@@ -25,7 +25,7 @@ from ..io._atomic import AtomicFile
 from ..metrics.evidence import FrameEvidence, frames_evidence
 
 __all__ = ["FrameView", "frame_view", "draw_frame", "save_frame_png", "BEV_RANGE_M", "require_matplotlib",
-           "lane_errors", "worst_frames", "picture_name"]
+           "picture_name"]
 
 #: The evaluated bird's-eye-view range, ``(x_min, x_max, y_min, y_max)`` in metres.
 BEV_RANGE_M = (-50.0, 50.0, -25.0, 25.0)
@@ -173,7 +173,7 @@ def require_matplotlib():
         matplotlib.use("Agg", force=True)
         import matplotlib.pyplot as plt
     except ImportError:
-        raise InputError("pictures need matplotlib: pip install 'olv2bench[plot]'") from None
+        raise InputError("pictures need matplotlib (olv2bench's [plot] extra: pip install matplotlib)") from None
     return plt
 
 
@@ -299,18 +299,6 @@ def save_frame_png(view: FrameView, path: str) -> None:
             fig.savefig(fh, format="png", metadata={"Software": None})
     finally:
         plt.close(fig)
-
-
-def lane_errors(evidence: FrameEvidence, k: int) -> int:
-    """False positives plus missed GT lanes of one frame at the ``k``-th lane threshold."""
-    tp = np.asarray(evidence.lane_tp[k], dtype=bool)
-    return int(len(tp) - tp.sum()) + int(evidence.n_gt_lanes - tp.sum())
-
-
-def worst_frames(evidence: Sequence[FrameEvidence], k: int, n: int) -> List[int]:
-    """Indices of the ``n`` frames with most lane errors at the ``k``-th threshold (ties in evaluation order)."""
-    errors = [lane_errors(ev, k) for ev in evidence]
-    return sorted(range(len(evidence)), key=lambda i: -errors[i])[:n]
 
 
 def picture_name(token: Sequence[str]) -> str:
