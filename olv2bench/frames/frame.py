@@ -335,17 +335,8 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
             if predictions:
                 te_conf.append(_scalar(inst["confidence"], field + ".confidence"))
 
-        if predictions:
-            seen: Dict[Any, str] = {}
-            for kind, ids in (("lane_centerline", lane_ids), ("traffic_element", te_ids)):
-                for i, ident in enumerate(ids):
-                    key = _hashable(ident)
-                    if key in seen:
-                        raise InputError(
-                            f"id {quote(ident)} is used twice in this frame (also at {seen[key]})",
-                            field=f"{kind}[{i}].id",
-                        )
-                    seen[key] = f"{kind}[{i}]"
+        if predictions:  # one namespace for lanes and elements, as the kit's check has it
+            check_unique_ids((("lane_centerline", lane_ids), ("traffic_element", te_ids)))
 
         L, T = len(lane_points), len(boxes)
         lclc = _matrix(data, "topology_lclc", (L, L), binary=not predictions)
@@ -377,6 +368,29 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
         te_category=tuple(cats),
         lane_intersection=intersection,
     )
+
+
+def check_unique_ids(groups: Sequence[Tuple[str, Sequence[Any]]]) -> None:
+    """Refuse an id used twice among ``groups``, ``(kind, ids)`` pairs that share one namespace.
+
+    Raises
+    ------
+    InputError
+        Naming the second use (``kind[i].id``) and the first.
+    """
+    try:
+        if len({ident for _, ids in groups for ident in ids}) == sum(len(ids) for _, ids in groups):
+            return
+    except TypeError:  # unhashable ids: checked one by one
+        pass
+    seen: Dict[Any, str] = {}
+    for kind, ids in groups:
+        for i, ident in enumerate(ids):
+            key = _hashable(ident)
+            if key in seen:
+                raise InputError(f"id {quote(ident)} is used twice in this frame (also at {seen[key]})",
+                                 field=f"{kind}[{i}].id")
+            seen[key] = f"{kind}[{i}]"
 
 
 def _hashable(ident: Any) -> Any:

@@ -13,7 +13,7 @@ reads either kind of frame.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -24,13 +24,13 @@ from .frame import (
     Token,
     _attribute,
     _box,
-    _hashable,
     _instance,
     _items,
     _lane_points,
     _matrix,
     _scalar,
     as_token,
+    check_unique_ids,
 )
 
 __all__ = ["Polylines", "LaneSegmentFrame", "ls_gt_frame", "ls_pred_frame", "ls_empty_pred_frame",
@@ -263,21 +263,8 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
         if predictions:
             # Ids are unique within each kind (the official GT itself reuses
             # lane-segment ids for areas).
-            for kind, ids in (("lane_segment", lane_ids), ("area", area_ids), ("traffic_element", te_ids)):
-                try:
-                    if len(set(ids)) == len(ids):
-                        continue
-                except TypeError:  # unhashable ids: checked one by one
-                    pass
-                seen: Dict[Any, str] = {}
-                for i, ident in enumerate(ids):
-                    key = _hashable(ident)
-                    if key in seen:
-                        raise InputError(
-                            f"id {ident!r} is used twice in this frame (also at {seen[key]})",
-                            field=f"{kind}[{i}].id",
-                        )
-                    seen[key] = f"{kind}[{i}]"
+            for group in (("lane_segment", lane_ids), ("area", area_ids), ("traffic_element", te_ids)):
+                check_unique_ids((group,))
 
         L, T = len(lane_ids), len(boxes)
         lsls = _matrix(data, "topology_lsls", (L, L), binary=not predictions)

@@ -126,15 +126,24 @@ def _weighted_ap(conf: np.ndarray, tp: np.ndarray, frame: np.ndarray, n_gt: np.n
     return out
 
 
-def resampled_metrics(ev: Evidence, W: np.ndarray, protocols: Sequence[Protocol]) -> Dict[Protocol, Dict[str, np.ndarray]]:
-    """The five metrics (and DET parts) for every resample, per protocol."""
-    det_l = np.mean([_weighted_ap(ev.lane_conf, ev.lane_tp[t], ev.lane_frame, ev.n_gt_lanes, W)
-                     for t in range(ev.lane_tp.shape[0])], axis=0)
+def det_t_samples(ev, W: np.ndarray) -> np.ndarray:
+    """DET_t for every resample ``W (B, F)``: the mean of the attributes' weighted APs.
+
+    ``ev`` is any flat evidence with ``te_conf``, ``te_attr``, ``te_tp_attr``, ``te_frame`` and ``gt_attr``
+    (:class:`Evidence`, or the lane-segment task's).
+    """
     attr = []
     for a in range(NUM_ATTRIBUTES):
         sel = ev.te_attr == a
         attr.append(_weighted_ap(ev.te_conf[sel], ev.te_tp_attr[sel], ev.te_frame[sel], ev.gt_attr[:, a], W))
-    det_t = np.mean(attr, axis=0)
+    return np.mean(attr, axis=0)
+
+
+def resampled_metrics(ev: Evidence, W: np.ndarray, protocols: Sequence[Protocol]) -> Dict[Protocol, Dict[str, np.ndarray]]:
+    """The five metrics (and DET parts) for every resample, per protocol."""
+    det_l = np.mean([_weighted_ap(ev.lane_conf, ev.lane_tp[t], ev.lane_frame, ev.n_gt_lanes, W)
+                     for t in range(ev.lane_tp.shape[0])], axis=0)
+    det_t = det_t_samples(ev, W)
     out: Dict[Protocol, Dict[str, np.ndarray]] = {}
     for p in protocols:
         t = W @ ev.top[p]

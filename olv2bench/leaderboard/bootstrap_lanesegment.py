@@ -17,7 +17,7 @@ import numpy as np
 from ..constants import AREA_CATEGORIES, NUM_ATTRIBUTES, LaneSegmentMetric, Protocol
 from ..metrics.lanesegment_eval import LaneSegmentEvidence
 from ..metrics.ols import olus
-from .bootstrap import _weighted_ap
+from .bootstrap import _weighted_ap, det_t_samples
 
 __all__ = ["LaneSegmentFlat", "ls_from_evidence", "ls_resampled_metrics"]
 
@@ -75,11 +75,7 @@ def ls_from_evidence(evidence: Sequence[LaneSegmentEvidence]) -> LaneSegmentFlat
 def ls_resampled_metrics(ev: LaneSegmentFlat, W: np.ndarray,
                          protocols: Sequence[Protocol]) -> Dict[Protocol, Dict[str, np.ndarray]]:
     """The six metrics for every resample ``W (B, F)``, per protocol."""
-    attr = []
-    for a in range(NUM_ATTRIBUTES):
-        sel = ev.te_attr == a
-        attr.append(_weighted_ap(ev.te_conf[sel], ev.te_tp_attr[sel], ev.te_frame[sel], ev.gt_attr[:, a], W))
-    det_t = np.mean(attr, axis=0)
+    det_t = det_t_samples(ev, W)
     out: Dict[Protocol, Dict[str, np.ndarray]] = {}
     for p in protocols:
         p = Protocol(p)
