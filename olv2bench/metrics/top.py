@@ -10,15 +10,18 @@ and (v1.0) confidence cut (``docs/metrics.md``).
 
 The pipeline in this module:
 
-* :func:`frame_blocks` builds, for one frame, every distinct ``S`` the kit
-  scores (one :class:`Block` per term);
-* :func:`score_blocks` / :func:`vertex_aps` score the blocks of many frames in
-  one vectorised pass;
-* :func:`frames_top` runs both on a batch of frames for each protocol asked
-  (the per-frame evidence keeps the sums);
+* :func:`frame_sides` finds, for one frame, the prediction matched to each GT
+  vertex and the predicted topology in GT index space (shared by the protocols);
+* :func:`_kept_masks` says which GT vertices keep their match in each matrix
+  ``S`` the kit scores (the protocol's own step);
+* :func:`top_evidence` counts the per-vertex APs of every row and column of
+  every ``S`` of a batch of frames in a few vectorised passes, ranking
+  (:func:`vertex_aps`) only the rows whose AP is not a constant;
+* :func:`frames_top` runs it on a batch of centerline frames for each
+  protocol asked (the per-frame evidence keeps the sums);
 * :func:`top_scores` turns the sums of all frames into TOP_ll and TOP_lt.
 
-How the protocols differ (:data:`RULES`, used by :func:`frame_blocks`, and
+How the protocols differ (:data:`RULES`, used by :func:`_kept_masks` and :func:`_term_batch`, and
 :func:`top_scores`):
 
 * **v1.1** scores one ``S`` per lane threshold. An entry between vertices
@@ -57,11 +60,8 @@ __all__ = [
     "RULES",
     "ProtocolRules",
     "VertexAPs",
-    "Block",
     "vertex_aps",
     "confidence_cuts",
-    "frame_blocks",
-    "score_blocks",
     "frames_top",
     "TopInputs",
     "top_evidence",
@@ -155,6 +155,8 @@ class VertexAPs:
 
 #: Relevant entries scored per vectorised chunk (bounds the working memory).
 _ENTRY_CHUNK = 16384
+#: Entries of a padded batch of TOP matrices, and of the rows built from it at once (bounds the working memory).
+_PAD_ENTRIES = 1 << 21
 
 
 def vertex_aps(
@@ -362,80 +364,6 @@ def _gt_side(n_gt: int, tp: np.ndarray, match: np.ndarray, conf: np.ndarray) -> 
     return pred_of, conf_of
 
 
-def frame_blocks(
-    protocol: Protocol,
-    gt_lclc: np.ndarray,
-    gt_lcte: np.ndarray,
-    pred_lclc: np.ndarray,
-    pred_lcte: np.ndarray,
-    lane_conf: np.ndarray,
-    lane_order: np.ndarray,
-    lane_tp: np.ndarray,
-    lane_match: np.ndarray,
-    n_gt_lanes: int,
-    te_conf: np.ndarray,
-    te_order: np.ndarray,
-    te_tp: np.ndarray,
-    te_match: np.ndarray,
-    n_gt_te: int,
-    threshold: float,
-    tie_order: TieOrder,
-    shared: Optional["FrameSides"] = None,
-) -> List["Block"]:
-    """The matrices whose per-vertex APs make one frame's TOP_ll and TOP_lt.
-
-    The kit collects per-vertex APs for every lane threshold (and, in v1.0,
-    for every one of the ten confidence cuts). Each combination is a pair of
-    masks over the GT items ("matched, and above the cut"); many coincide, so
-    each distinct one is scored once and its APs counted as often as the kit
-    counts them.
-
-    ``shared`` is what :func:`frame_sides` computed for the frame (the part
-    that does not depend on the protocol), when scoring several protocols.
-
-    Returns
-    -------
-    list of Block
-        One for TOP_ll and one for TOP_lt (none for a term whose GT matrix
-        has a zero dimension); score them with :func:`score_blocks`.
-    """
-    blocks: List[Block] = []
-    lclc_on = 0 not in gt_lclc.shape
-    lcte_on = 0 not in gt_lcte.shape
-    if not (lclc_on or lcte_on):
-        return blocks
-    rules = RULES[Protocol(protocol)]
-    n_t = len(lane_tp)
-    if shared is None:
-        shared = frame_sides(pred_lclc, pred_lcte, lane_conf, lane_tp, lane_match, n_gt_lanes, te_conf, te_tp, te_match,
-                             n_gt_te, lclc_on, lcte_on)
-    lane_side = shared.lane_side
-    te_pred, te_confs = shared.te_side
-    if not rules.confidence_cuts:
-        lane_masks = [[lane_side[t][0] >= 0] for t in range(n_t)]
-        te_masks = [te_pred >= 0]
-    else:
-        # Cut r keeps matched predictions with confidence >= cut_r (no prediction: no cut, no match).
-        lane_masks = []
-        for t in range(n_t):
-            if len(lane_conf):
-                cuts = confidence_cuts(lane_conf, lane_order, lane_tp[t], n_gt_lanes)
-                lane_masks.append(list(lane_side[t][1][None, :] >= cuts[:, None]))
-            else:
-                lane_masks.append([np.zeros(n_gt_lanes, bool)] * NUM_CONFIDENCE_CUTS)
-        if len(te_conf):
-            te_masks = list(te_confs[None, :] >= confidence_cuts(te_conf, te_order, te_tp, n_gt_te)[:, None])
-        else:
-            te_masks = [np.zeros(n_gt_te, bool)] * NUM_CONFIDENCE_CUTS
-    # The combinations the kit visits: (threshold, lane mask, element mask).
-    combos = [(t, lane_masks[t][r], te_masks[r]) for r in range(len(te_masks)) for t in range(n_t)]
-    if lclc_on:
-        blocks.append(_block("ll", gt_lclc, shared.remapped_ll, [(t, m, m) for t, m, _ in combos], rules, threshold))
-    if lcte_on:
-        blocks.append(_block("lt", gt_lcte, shared.remapped_lt, combos, rules, threshold))
-    return blocks
-
-
 @dataclasses.dataclass(frozen=True, eq=False)
 class FrameSides:
     """The protocol-independent part of one frame's TOP evidence.
@@ -470,7 +398,7 @@ def frame_sides(
     ll_on: bool = True,
     lt_on: bool = True,
 ) -> FrameSides:
-    """What :func:`frame_blocks` needs of a frame whatever the protocol (computed once for all protocols)."""
+    """What :func:`top_evidence` needs of a frame whatever the protocol (computed once for all protocols)."""
     n_t = len(lane_tp)
     lane_side = [_gt_side(n_gt_lanes, lane_tp[t], lane_match[t], lane_conf) for t in range(n_t)]
     te_side = _gt_side(n_gt_te, te_tp, te_match, te_conf)
@@ -486,169 +414,181 @@ def _remap(pred_matrix: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.nd
     return pred_matrix[np.maximum(rows, 0)][:, np.maximum(cols, 0)].astype(np.float64)
 
 
-class Block:
-    """Rows to score for one term of one frame: every distinct S, rows then columns.
+def _kept_masks(item: "TopInputs", side: FrameSides, rules: ProtocolRules) -> Tuple[np.ndarray, np.ndarray]:
+    """Which GT lanes and GT elements keep their matched prediction in each matrix the kit scores.
+
+    Returns
+    -------
+    lanes : numpy.ndarray of bool, shape (n_thresholds, n_cuts, R)
+    elements : numpy.ndarray of bool, shape (n_cuts, C)
+        ``n_cuts`` is 1 under v1.1 (kept = matched) and the ten confidence
+        cuts under v1.0 (kept = matched with confidence at or above the cut;
+        nothing is kept where nothing is predicted).
+    """
+    n_t = len(item.lane_tp)
+    te_pred, te_confs = side.te_side
+    if not rules.confidence_cuts:
+        lanes = np.stack([side.lane_side[t][0] >= 0 for t in range(n_t)])[:, None, :]
+        return lanes, (te_pred >= 0)[None, :]
+    lanes = np.zeros((n_t, NUM_CONFIDENCE_CUTS, item.n_gt_lanes), dtype=bool)
+    if len(item.lane_conf):
+        for t in range(n_t):
+            cuts = confidence_cuts(item.lane_conf, item.lane_order, item.lane_tp[t], item.n_gt_lanes)
+            lanes[t] = side.lane_side[t][1][None, :] >= cuts[:, None]
+    elements = np.zeros((NUM_CONFIDENCE_CUTS, item.n_gt_te), dtype=bool)
+    if len(item.te_conf):
+        elements = te_confs[None, :] >= confidence_cuts(item.te_conf, item.te_order, item.te_tp, item.n_gt_te)[:, None]
+    return lanes, elements
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _TermBatch:
+    """One TOP term of a batch of frames, padded to the batch's largest frame.
+
+    Matrix ``(t, r)`` of frame ``f`` (lane threshold ``t``, confidence cut
+    ``r``) is ``S[i, j] = X[f, t, i, j]`` where row ``i`` and column ``j`` are
+    both kept (``K[f, t, r, i]`` and ``L[f, t, r, j]``), else the fill
+    ``Fm[f, i, j]``. Padding is neither GT nor predicted (score -inf, never kept).
 
     Attributes
     ----------
-    kind : str
-        ``"ll"`` or ``"lt"``.
-    gt, scores : numpy.ndarray, shape (rows, width)
-        The rows (and columns, as rows) of vertices that are matched in their
-        S, padded with entries that are neither GT nor predicted (no AP changes).
-    counts : numpy.ndarray of int, shape (rows,)
-        How many times the kit counts each row's AP.
-    fixed_aps, fixed_counts : numpy.ndarray, shape (k,)
-        APs known without ranking, of the rows and columns of vertices that
-        are not matched in their S (their entries are all the protocol's
-        fill), and how many times each is counted.
-    fixed_ranked : bool
-        Whether any of those came from the ranking formula in the kit.
+    gt : numpy.ndarray of bool, shape (F, R, C)
+    x : numpy.ndarray of float64, shape (F, T, R, C)
+    fill : numpy.ndarray of float64, shape (F, R, C)
+    rows_kept : numpy.ndarray of bool, shape (F, T, NC, R)
+    cols_kept : numpy.ndarray of bool, shape (F, T, NC, C)
+    rows_valid : numpy.ndarray of bool, shape (F, R)
+    cols_valid : numpy.ndarray of bool, shape (F, C)
     """
 
-    __slots__ = ("kind", "gt", "scores", "counts", "fixed_aps", "fixed_counts", "fixed_ranked")
+    gt: np.ndarray
+    x: np.ndarray
+    fill: np.ndarray
+    rows_kept: np.ndarray
+    cols_kept: np.ndarray
+    rows_valid: np.ndarray
+    cols_valid: np.ndarray
 
-    def __init__(self, kind: str, gt: np.ndarray, scores: np.ndarray, counts: np.ndarray,
-                 fixed_aps: Optional[np.ndarray] = None, fixed_counts: Optional[np.ndarray] = None,
-                 fixed_ranked: bool = False) -> None:
-        self.kind, self.gt, self.scores, self.counts = kind, gt, scores, counts
-        self.fixed_aps = np.zeros(0) if fixed_aps is None else fixed_aps
-        self.fixed_counts = np.zeros(0, dtype=np.int64) if fixed_counts is None else fixed_counts
-        self.fixed_ranked = fixed_ranked
+    def transposed(self) -> "_TermBatch":
+        """The same matrices with rows and columns exchanged (columns become rows)."""
+        return _TermBatch(self.gt.transpose(0, 2, 1), self.x.transpose(0, 1, 3, 2), self.fill.transpose(0, 2, 1),
+                          self.cols_kept, self.rows_kept, self.cols_valid, self.rows_valid)
 
 
-def _fixed_vertex_aps(n_gt: np.ndarray, width: int, fill_predicted: bool) -> Tuple[np.ndarray, np.ndarray]:
-    """APs (and ranked flags) of vertices whose entries are all fill: GT entries 0, the others the fill score.
+def _term_batch(terms: Sequence[Tuple[np.ndarray, Sequence[np.ndarray], np.ndarray, np.ndarray]],
+                scale: float) -> _TermBatch:
+    """Pad the frames' ``(gt (R, C), x per threshold (R, C), rows kept (T, NC, R), cols kept (T, NC, C))``."""
+    F = len(terms)
+    T, NC = terms[0][2].shape[:2]
+    R = max(g.shape[0] for g, _, _, _ in terms)
+    C = max(g.shape[1] for g, _, _, _ in terms)
+    gt = np.zeros((F, R, C), dtype=bool)
+    x = np.full((F, T, R, C), -np.inf)
+    fill = np.full((F, R, C), -np.inf)
+    rows_kept = np.zeros((F, T, NC, R), dtype=bool)
+    cols_kept = np.zeros((F, T, NC, C), dtype=bool)
+    rows_valid = np.zeros((F, R), dtype=bool)
+    cols_valid = np.zeros((F, C), dtype=bool)
+    for f, (g, xs, k, ell) in enumerate(terms):
+        r, c = g.shape
+        gt[f, :r, :c] = g.astype(bool)
+        x[f, :, :r, :c] = xs
+        # Entries between vertices that are not both kept: the protocol's fill, (1 - A) * scale.
+        fill[f, :r, :c] = (1.0 - g) * scale
+        rows_kept[f, :, :, :r] = k
+        cols_kept[f, :, :, :c] = ell
+        rows_valid[f, :r] = True
+        cols_valid[f, :c] = True
+    return _TermBatch(gt, x, fill, rows_kept, cols_kept, rows_valid, cols_valid)
 
-    No entry is then both GT and predicted, so the AP is 1 only where the
-    vertex has no GT neighbour and nothing is predicted, else 0.
+
+def _row_values(b: _TermBatch, threshold: float, tie_order: TieOrder) -> Tuple[List[np.ndarray], np.ndarray, np.ndarray]:
+    """The per-vertex APs of every row of every matrix of a term batch.
+
+    Rows whose AP is a constant (no GT neighbour that is also predicted) are
+    counted without building them: their AP is 1 where the row has neither GT
+    nor predicted entries, else 0. The others are built once per run of
+    matrices in which they do not change, and ranked by :func:`vertex_aps`.
+
+    Returns
+    -------
+    ranked_aps : list of numpy.ndarray of float64, one per frame
+        The ranked APs, each repeated as often as the kit counts it.
+    ones : numpy.ndarray of int, shape (F,)
+        How many constant APs of 1.
+    nontrivial : numpy.ndarray of bool, shape (F,)
+        Whether any AP came from the ranking formula.
     """
-    n_pred = width - n_gt if fill_predicted else np.zeros_like(n_gt)
-    aps = ((n_gt == 0) & (n_pred == 0)).astype(np.float64)
-    return aps, (n_gt > 0) & (n_pred > 0)
+    F, T, NC, R = b.rows_kept.shape
+    xp = b.x > threshold  # (F, T, R, C)
+    fp = b.fill > threshold  # (F, R, C)
+    gfp = b.gt & fp
+    # Predicted (and relevant) entries of every row of every matrix, counted with one product:
+    # a kept row takes x where its column is kept and the fill elsewhere.
+    cols = b.cols_kept.astype(np.float32)  # (F, T, NC, C)
+    d_pred = xp.astype(np.float32) - fp[:, None].astype(np.float32)
+    d_rel = (b.gt[:, None] & xp).astype(np.float32) - gfp[:, None].astype(np.float32)
+    kept = b.rows_kept
+    n_pred = fp.sum(axis=2)[:, None, None, :] + np.where(kept, np.matmul(cols, d_pred.transpose(0, 1, 3, 2)), 0)
+    n_rel = gfp.sum(axis=2)[:, None, None, :] + np.where(kept, np.matmul(cols, d_rel.transpose(0, 1, 3, 2)), 0)
+    n_gt = b.gt.sum(axis=2)[:, None, None, :]
+    valid = np.broadcast_to(b.rows_valid[:, None, None, :], kept.shape)
+    nontrivial = (valid & (n_gt > 0) & (n_pred > 0)).any(axis=(1, 2, 3))
+    ones = (valid & (n_gt == 0) & (n_pred == 0)).sum(axis=(1, 2, 3))
+    # A row changes from one cut to the next where its own state or (if kept) the kept columns change.
+    new = np.ones(kept.shape, dtype=bool)
+    if NC > 1:
+        cols_changed = (b.cols_kept[:, :, 1:] != b.cols_kept[:, :, :-1]).any(axis=3)  # (F, T, NC - 1)
+        new[:, :, 1:] = (kept[:, :, 1:] != kept[:, :, :-1]) | (kept[:, :, 1:] & cols_changed[..., None])
+    nxt = np.full(kept.shape, NC, dtype=np.int64)
+    for cut in range(NC - 2, -1, -1):
+        nxt[:, :, cut] = np.where(new[:, :, cut + 1], cut + 1, nxt[:, :, cut + 1])
+    runs = nxt - np.arange(NC)[None, None, :, None]
+    f, t, r, i = np.nonzero(valid & new & (n_rel > 0))
+    ranked_aps: List[np.ndarray] = [np.zeros(0)] * F
+    if len(f):
+        aps = np.empty(len(f))
+        step = max(1, _PAD_ENTRIES // max(1, b.x.shape[3]))
+        for lo in range(0, len(f), step):  # rows built a bounded chunk at a time
+            f_, t_, r_, i_ = f[lo : lo + step], t[lo : lo + step], r[lo : lo + step], i[lo : lo + step]
+            keep_cols = kept[f_, t_, r_, i_][:, None] & b.cols_kept[f_, t_, r_]
+            scores = np.where(keep_cols, b.x[f_, t_, i_], b.fill[f_, i_])
+            aps[lo : lo + step] = vertex_aps(b.gt[f_, i_], scores, threshold, tie_order)[0]
+        values = np.repeat(aps, runs[f, t, r, i])
+        bounds = np.cumsum(np.bincount(np.repeat(f, runs[f, t, r, i]), minlength=F))[:-1]
+        ranked_aps = np.split(values, bounds)
+    return ranked_aps, ones, nontrivial
 
 
-def _distinct(combos) -> Tuple[List[Tuple[int, np.ndarray, np.ndarray]], List[int]]:
-    """The distinct (threshold, row mask, column mask) combinations, and how often each occurs."""
-    distinct: Dict[Tuple[int, bytes, bytes], int] = {}
-    mult: List[int] = []
-    picks: List[Tuple[int, np.ndarray, np.ndarray]] = []
-    for t, rmask, cmask in combos:
-        key = (t, rmask.tobytes(), cmask.tobytes())
-        k = distinct.get(key)
-        if k is None:
-            distinct[key] = len(picks)
-            picks.append((t, rmask, cmask))
-            mult.append(1)
-        else:
-            mult[k] += 1
-    return picks, mult
-
-
-def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, threshold: float = 0.5) -> Block:
-    """The block of one term: every S in full (cheapest with few distinct S, as under v1.1)."""
-    if rules.confidence_cuts:
-        return _block_matched(kind, gt, remapped, combos, rules, threshold)
-    picks, mult = _distinct(combos)
-    R, C = gt.shape
-    n = len(picks)
-    # Entries between vertices that are not both matched: the protocol's rule.
-    fill = (1.0 - gt) * rules.unmatched_scale
-    rows = np.stack([p[1] for p in picks])  # (n, R)
-    cols = np.stack([p[2] for p in picks])  # (n, C)
-    source = np.stack([remapped[p[0]] for p in picks])  # (n, R, C)
-    stack = np.where(rows[:, :, None] & cols[:, None, :], source, fill[None])
-    width = max(R, C)
-    gt_b = gt.astype(bool)
-    all_gt = np.zeros((n * (R + C), width), dtype=bool)
-    all_s = np.zeros((n * (R + C), width), dtype=np.float64)
-    all_gt[: n * R, :C] = np.tile(gt_b, (n, 1))
-    all_gt[n * R :, :R] = np.tile(gt_b.T, (n, 1))
-    all_s[: n * R, :C] = stack.reshape(n * R, C)
-    all_s[n * R :, :R] = stack.transpose(0, 2, 1).reshape(n * C, R)
-    counts = np.concatenate([np.repeat(mult, R), np.repeat(mult, C)])
-    return Block(kind, all_gt, all_s, counts)
-
-
-def _block_matched(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, threshold: float) -> Block:
-    """The block of one term, ranking only the vertices that need it (cheapest with many distinct S, as under v1.0).
-
-    A vertex that is not matched in its S has only fill entries, and a
-    matched one none of whose GT neighbours is predicted has no relevant
-    entry: the AP of both is known without ranking (0 or 1).
-    """
-    picks, mult = _distinct(combos)
-    R, C = gt.shape
-    gt_b = gt.astype(bool)
-    # Entries between vertices that are not both matched: the protocol's rule.
-    fill = (1.0 - gt) * rules.unmatched_scale
-    rows = np.stack([p[1] for p in picks])  # (n, R)
-    cols = np.stack([p[2] for p in picks])  # (n, C)
-    t_of = np.array([p[0] for p in picks], dtype=np.int64)
-    weights = np.asarray(mult, dtype=np.int64)
-    source = np.stack(remapped)  # (n_thresholds, R, C)
-    if threshold < 0:  # GT entries (fill 0) would count as predicted: rank every vertex
-        rows = np.ones_like(rows)
-        cols = np.ones_like(cols)
-    # Matched vertices: their row (column) of S mixes predicted scores and fill.
-    kr, ki = np.nonzero(rows)
-    kc, kj = np.nonzero(cols)
-    row_s = np.where(cols[kr], source[t_of[kr], ki], fill[ki])  # (m, C)
-    col_s = np.where(rows[kc], source[t_of[kc], :, kj], fill[:, kj].T)  # (m', R)
-    row_g, col_g = gt_b[ki], gt_b[:, kj].T
-    fixed = []  # (aps, counts, ranked) known without ranking
-    if threshold >= 0:
-        # A matched vertex none of whose GT neighbours is predicted has no relevant entry: no ranking needed.
-        row_p, col_p = row_s > threshold, col_s > threshold
-        row_rel, col_rel = (row_g & row_p).any(axis=1), (col_g & col_p).any(axis=1)
-        for g_, p_, rel, w in ((row_g, row_p, row_rel, weights[kr]), (col_g, col_p, col_rel, weights[kc])):
-            n_gt, n_pred = g_[~rel].sum(axis=1), p_[~rel].sum(axis=1)
-            fixed.append((((n_gt == 0) & (n_pred == 0)).astype(np.float64), w[~rel], bool(((n_gt > 0) & (n_pred > 0)).any())))
-        row_s, row_g, kr = row_s[row_rel], row_g[row_rel], kr[row_rel]
-        col_s, col_g, kc = col_s[col_rel], col_g[col_rel], kc[col_rel]
-    width = max(R, C)
-    m, m2 = len(kr), len(kc)
-    all_gt = np.zeros((m + m2, width), dtype=bool)
-    all_s = np.zeros((m + m2, width), dtype=np.float64)
-    all_gt[:m, :C] = row_g
-    all_gt[m:, :R] = col_g
-    all_s[:m, :C] = row_s
-    all_s[m:, :R] = col_s
-    counts = np.concatenate([weights[kr], weights[kc]])
-    # Unmatched vertices: every entry is fill, so their AP is known.
-    fill_predicted = rules.unmatched_scale > threshold
-    row_aps, row_ranked = _fixed_vertex_aps(gt_b.sum(axis=1), C, fill_predicted)
-    col_aps, col_ranked = _fixed_vertex_aps(gt_b.sum(axis=0), R, fill_predicted)
-    row_w = weights @ ~rows  # (R,): how often each row is unmatched in a counted S
-    col_w = weights @ ~cols
-    fixed_ranked = bool((row_ranked & (row_w > 0)).any() or (col_ranked & (col_w > 0)).any())
-    fixed_ranked = fixed_ranked or any(r for _, w, r in fixed if len(w))
-    return Block(kind, all_gt, all_s, counts, np.concatenate([row_aps, col_aps] + [a for a, _, _ in fixed]),
-                 np.concatenate([row_w, col_w] + [w for _, w, _ in fixed]), fixed_ranked)
-
-
-def score_blocks(blocks: Sequence[Block], threshold: float, tie_order: TieOrder) -> List[VertexAPs]:
-    """Per-vertex APs of many blocks in one vectorised pass (one result a block)."""
-    if not blocks:
-        return []
-    width = max(b.gt.shape[1] for b in blocks)
-    sizes = [len(b.counts) for b in blocks]
-    gt = np.zeros((sum(sizes), width), dtype=bool)
-    sc = np.zeros((sum(sizes), width), dtype=np.float64)
-    lo = 0
-    for b, n in zip(blocks, sizes):
-        gt[lo : lo + n, : b.gt.shape[1]] = b.gt
-        sc[lo : lo + n, : b.gt.shape[1]] = b.scores
-        lo += n
-    aps, ranked = vertex_aps(gt, sc, threshold, tie_order)
-    out, lo = [], 0
-    for b, n in zip(blocks, sizes):
-        v = VertexAPs()
-        values = np.concatenate([np.repeat(aps[lo : lo + n], b.counts), np.repeat(b.fixed_aps, b.fixed_counts)])
-        v.add_values(values, bool(ranked[lo : lo + n].any()) or b.fixed_ranked)
-        out.append(v)
-        lo += n
+def _term_tops(terms, scale: float, threshold: float, tie_order: TieOrder) -> List[TopTerm]:
+    """One :class:`TopTerm` per frame of ``terms`` (see :func:`_term_batch`): rows and columns of every matrix."""
+    out: List[TopTerm] = [VertexAPs().as_tuple()] * len(terms)
+    for group in _padding_groups([g.shape for g, _, _, _ in terms], len(terms[0][1]) if terms else 0):
+        members = [terms[f] for f in group]
+        batch = _term_batch(members, scale)
+        rows = _row_values(batch, threshold, tie_order)
+        cols = _row_values(batch.transposed(), threshold, tie_order)
+        for n, (f, (g, _, k, _)) in enumerate(zip(group, members)):
+            n_matrices = k.shape[0] * k.shape[1]
+            total = math.fsum(rows[0][n].tolist() + cols[0][n].tolist() + [float(rows[1][n] + cols[1][n])])
+            out[f] = TopTerm(total, n_matrices * (g.shape[0] + g.shape[1]), bool(rows[2][n] or cols[2][n]))
     return out
+
+
+def _padding_groups(shapes: Sequence[Tuple[int, int]], n_thresholds: int) -> List[List[int]]:
+    """Frames grouped by size so that no padded batch exceeds :data:`_PAD_ENTRIES` entries (one frame may)."""
+    order = sorted(range(len(shapes)), key=lambda f: shapes[f][0] * shapes[f][1])
+    groups: List[List[int]] = []
+    rows = cols = 0
+    for f in order:
+        r, c = max(rows, shapes[f][0]), max(cols, shapes[f][1])
+        if groups and (len(groups[-1]) + 1) * max(1, n_thresholds) * r * c <= _PAD_ENTRIES:
+            groups[-1].append(f)
+            rows, cols = r, c
+        else:
+            groups.append([f])
+            rows, cols = shapes[f]
+    return groups
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -679,7 +619,13 @@ class TopInputs:
 
 def top_evidence(items: Sequence[TopInputs], config: "EvalConfig",
                  protocols: Sequence[Protocol]) -> List[Dict[Protocol, FrameTop]]:
-    """Per-frame TOP evidence of many frames (any task), scored in one pass per protocol.
+    """Per-frame TOP evidence of many frames (any task), scored in one pass per protocol and term.
+
+    Every matrix the kit scores for a frame (one per lane threshold, times
+    the ten confidence cuts under v1.0) is described by which GT vertices
+    keep their match in it (:func:`_kept_masks`); the per-vertex APs of all
+    of them, over all frames, are counted in a few vectorised passes
+    (:func:`_term_tops`).
 
     Returns
     -------
@@ -688,32 +634,29 @@ def top_evidence(items: Sequence[TopInputs], config: "EvalConfig",
     """
     tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in items]
     empty = VertexAPs().as_tuple()
+    ll_on = [0 not in it.gt_ll.shape for it in items]
+    lt_on = [0 not in it.gt_lt.shape for it in items]
     # The matched sides of each frame, once for all protocols.
-    sides: List[Optional["FrameSides"]] = []
-    for it in items:
-        ll_on, lt_on = 0 not in it.gt_ll.shape, 0 not in it.gt_lt.shape
-        sides.append(frame_sides(it.pred_ll, it.pred_lt, it.lane_conf, it.lane_tp, it.lane_match, it.n_gt_lanes,
-                                 it.te_conf, it.te_tp, it.te_match, it.n_gt_te, ll_on, lt_on)
-                     if (ll_on or lt_on) else None)
+    sides = [frame_sides(it.pred_ll, it.pred_lt, it.lane_conf, it.lane_tp, it.lane_match, it.n_gt_lanes,
+                         it.te_conf, it.te_tp, it.te_match, it.n_gt_te, a, b) if (a or b) else None
+             for it, a, b in zip(items, ll_on, lt_on)]
     for proto in [Protocol(p) for p in protocols]:
-        blocks, owners = [], []
+        rules = RULES[proto]
+        ll_terms, lt_terms, ll_of, lt_of = [], [], [], []
         for f, (it, side) in enumerate(zip(items, sides)):
             if side is None:
                 continue
-            for b in frame_blocks(
-                proto, it.gt_ll, it.gt_lt, it.pred_ll, it.pred_lt,
-                it.lane_conf, it.lane_order, it.lane_tp, it.lane_match, it.n_gt_lanes,
-                it.te_conf, it.te_order, it.te_tp, it.te_match, it.n_gt_te,
-                config.edge_confidence_threshold, config.tie_order, shared=side,
-            ):
-                blocks.append(b)
-                owners.append(f)
-        scored = score_blocks(blocks, config.edge_confidence_threshold, config.tie_order)
-        terms: List[Dict[str, TopTerm]] = [{"ll": empty, "lt": empty} for _ in items]
-        for f, b, v in zip(owners, blocks, scored):
-            terms[f][b.kind] = v.as_tuple()
-        for f, t in enumerate(terms):
-            tops[f][proto] = FrameTop(t["ll"], t["lt"])
+            lanes, elements = _kept_masks(it, side, rules)
+            if ll_on[f]:
+                ll_terms.append((it.gt_ll, side.remapped_ll, lanes, lanes))
+                ll_of.append(f)
+            if lt_on[f]:
+                lt_terms.append((it.gt_lt, side.remapped_lt, lanes, np.broadcast_to(elements, lanes.shape[:2] + elements.shape[1:])))
+                lt_of.append(f)
+        ll = dict(zip(ll_of, _term_tops(ll_terms, rules.unmatched_scale, config.edge_confidence_threshold, config.tie_order)))
+        lt = dict(zip(lt_of, _term_tops(lt_terms, rules.unmatched_scale, config.edge_confidence_threshold, config.tie_order)))
+        for f in range(len(items)):
+            tops[f][proto] = FrameTop(ll.get(f, empty), lt.get(f, empty))
     return tops
 
 
