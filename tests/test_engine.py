@@ -163,3 +163,17 @@ def test_evaluator_reset_and_duplicate_token():
     assert len(ev) == 0
     with pytest.raises(ValueError, match="different configurations"):
         olv2bench.Evaluator("v1.0").merge(olv2bench.Evaluator("v1.1"))
+
+
+@settings(max_examples=examples(25), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(cases, st.sampled_from(["v1.0", "v1.1"]), st.sampled_from([-0.5, 0.0, 0.3, 0.9, 1.0, 1.2]))
+def test_engine_equals_reference_at_other_edge_thresholds(case, protocol, threshold):
+    """Where fill entries are (or are not) predicted, and GT entries of unmatched vertices too (threshold < 0)."""
+    gt, pred = case
+    g, p = ground_truth_from_dict(gt), predictions_from_dict(pred)
+    pairs = list(pair_frames(g, p))
+    config = EvalConfig(protocol=protocol, edge_confidence_threshold=threshold)
+    fast = _quiet(olv2bench.evaluate, g, p, config=config)
+    slow = _quiet(reference_scores, [a for a, _ in pairs], [b for _, b in pairs], config)
+    for k in ("TOP_ll", "TOP_lt"):
+        assert fast[k] == pytest.approx(slow[k], abs=1e-9), k
