@@ -86,6 +86,9 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=4800)
     ap.add_argument("--keep", default=None, help="build the files here (or reuse them) and keep them")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--with-f-score", action="store_true",
+                    help="score the F-score too (by default it is left out: it is shared by both protocols and "
+                         "costs several times the rest, so it would hide what this benchmark measures)")
     args = ap.parse_args(argv)
     folder = args.keep or tempfile.mkdtemp(prefix="olv2bench-protocols-")
     os.makedirs(folder, exist_ok=True)
@@ -94,7 +97,10 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         build(folder, args.frames)
         print(f"built {args.frames} frames x 200 predicted lanes in {time.perf_counter() - t:.0f} s: {folder}")
-    score = [sys.executable, "-m", "olv2bench", "score", pred, gt, "--json", "--protocol"]
+    score = [sys.executable, "-m", "olv2bench", "score", pred, gt, "--json"]
+    if not args.with_f_score:
+        score.append("--no-f-score")
+    score.append("--protocol")
     variants = {
         "floor": [sys.executable, "-c", FLOOR, pred, gt],
         "v1.1": score + ["v1.1"],

@@ -1,5 +1,7 @@
 """Per-vertex APs: the vectorised ranks against the reference's sort, ties included."""
 
+import math
+
 import numpy as np
 import pytest
 from conftest import examples
@@ -58,3 +60,34 @@ def test_vertex_ap_sums_as_the_kits_blas_does(n, seed, dot):
     scores = np.linspace(1.0, 0.6, n)[None, :]  # distinct, all predicted, in rank order
     aps, ranked = vertex_aps(rel[None, :], scores, 0.5, TieOrder.KIT)
     assert ranked[0] and aps[0] == float.fromhex(dot) / rel.sum()
+
+
+@settings(max_examples=examples(60), deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from([1, 10]), st.sampled_from([1.0, 0.5000001192092896]),
+       st.sampled_from([0.0, 0.5]), st.sampled_from([TieOrder.KIT, TieOrder.STABLE]))
+def test_ranking_from_gt_entries_equals_building_the_rows(seed, n_cuts, scale, threshold, tie):
+    """The fast path of TOP (ranks from the GT entries, every cut at once) against the general one
+    (every distinct row built and ranked by vertex_aps), on frames with ties everywhere and wide rows."""
+    from olv2bench.metrics import top
+
+    rng = np.random.default_rng(seed)
+    terms = []
+    for _ in range(int(rng.integers(1, 5))):
+        r, c = int(rng.integers(1, 30)), int(rng.integers(1, 30))
+        gt = (rng.random((r, c)) < 0.3).astype(np.float64)
+        xs = [rng.choice([0.0, 0.3, 0.5, scale, 0.75, 1.0], size=(r, c)) for _ in range(3)]
+        rows_kept = rng.random((3, n_cuts, r)) < 0.7
+        cols_kept = rng.random((3, n_cuts, c)) < 0.7
+        terms.append((gt, xs, rows_kept, cols_kept))
+    batch = top._term_batch(terms, scale)
+    for side in (batch, batch.transposed()):
+        fast, ones, _ = top._row_values(side, threshold, tie)
+        F = side.gt.shape[0]
+        kept = side.rows_kept
+        pred = side.x > threshold
+        n_pred = ((side.fill > threshold).sum(axis=2)[:, None, None, :]
+                  + np.where(kept, np.einsum("ftrc,ftic->ftri", side.cols_kept.astype(int),
+                                             pred.astype(int) - (side.fill > threshold)[:, None].astype(int)), 0))
+        f, slow = top._rank_changed_rows(side, n_pred, threshold, tie)
+        for frame in range(F):
+            assert math.fsum(fast[frame].tolist()) == math.fsum(slow[f == frame].tolist())

@@ -288,13 +288,16 @@ def _kit_dot_sums(prec: np.ndarray, pos: np.ndarray, n_pred: np.ndarray, starts:
     tail = np.bincount(row[~blocked], weights=prec[~blocked].astype(np.float64), minlength=n_rows)
     kernel = np.zeros(n_rows, dtype=np.float32)
     if blocked.any():
-        lane_key = row[blocked] * _SDOT_BLOCK + pos[blocked] % _SDOT_BLOCK
+        # Only the rows with entries in whole blocks go through the kernel's lanes.
+        kernel_rows, local = np.unique(row[blocked], return_inverse=True)
+        lane_key = local.reshape(-1) * _SDOT_BLOCK + pos[blocked] % _SDOT_BLOCK
         by_lane = np.argsort(lane_key, kind="stable")  # rank order within each lane
-        lanes = _sequential_sums(prec[blocked][by_lane], lane_key[by_lane], n_rows * _SDOT_BLOCK, np.float32)
-        acc = lanes.reshape(n_rows, 4, 8)
+        lanes = _sequential_sums(prec[blocked][by_lane], lane_key[by_lane], len(kernel_rows) * _SDOT_BLOCK,
+                                 np.float32)
+        acc = lanes.reshape(len(kernel_rows), 4, 8)
         half = acc[:, :, :4] + acc[:, :, 4:]
         quad = (half[:, 0] + half[:, 1]) + (half[:, 2] + half[:, 3])
-        kernel = (quad[:, 0] + quad[:, 1]) + (quad[:, 2] + quad[:, 3])
+        kernel[kernel_rows] = (quad[:, 0] + quad[:, 1]) + (quad[:, 2] + quad[:, 3])
     return (tail + kernel.astype(np.float64)).astype(np.float32)
 
 
@@ -507,8 +510,9 @@ def _row_values(b: _TermBatch, threshold: float, tie_order: TieOrder) -> Tuple[L
 
     Rows whose AP is a constant (no GT neighbour that is also predicted) are
     counted without building them: their AP is 1 where the row has neither GT
-    nor predicted entries, else 0. The others are built once per run of
-    matrices in which they do not change, and ranked by :func:`vertex_aps`.
+    nor predicted entries, else 0. The others are ranked by
+    :func:`_entry_aps` (or, where the threshold is negative, built and
+    ranked by :func:`vertex_aps`).
 
     Returns
     -------
@@ -520,21 +524,121 @@ def _row_values(b: _TermBatch, threshold: float, tie_order: TieOrder) -> Tuple[L
         Whether any AP came from the ranking formula.
     """
     F, T, NC, R = b.rows_kept.shape
+    kept = b.rows_kept
     xp = b.x > threshold  # (F, T, R, C)
     fp = b.fill > threshold  # (F, R, C)
-    gfp = b.gt & fp
-    # Predicted (and relevant) entries of every row of every matrix, counted with one product:
+    # Predicted entries of every row of every matrix, counted with one product:
     # a kept row takes x where its column is kept and the fill elsewhere.
-    cols = b.cols_kept.astype(np.float32)  # (F, T, NC, C)
-    d_pred = xp.astype(np.float32) - fp[:, None].astype(np.float32)
-    d_rel = (b.gt[:, None] & xp).astype(np.float32) - gfp[:, None].astype(np.float32)
-    kept = b.rows_kept
-    n_pred = fp.sum(axis=2)[:, None, None, :] + np.where(kept, np.matmul(cols, d_pred.transpose(0, 1, 3, 2)), 0)
-    n_rel = gfp.sum(axis=2)[:, None, None, :] + np.where(kept, np.matmul(cols, d_rel.transpose(0, 1, 3, 2)), 0)
-    n_gt = b.gt.sum(axis=2)[:, None, None, :]
+    d_pred = xp.astype(np.float32) - fp[:, None].astype(np.float32)  # (F, T, R, C)
+    cols = np.ascontiguousarray(b.cols_kept.transpose(0, 1, 3, 2), dtype=np.float32)  # (F, T, C, NC)
+    changed = np.matmul(d_pred, cols).transpose(0, 1, 3, 2)  # (F, T, NC, R)
+    n_pred = (fp.sum(axis=2)[:, None, None, :] + np.where(kept, changed, 0)).astype(np.int64)
+    n_gt = b.gt.sum(axis=2)
     valid = np.broadcast_to(b.rows_valid[:, None, None, :], kept.shape)
-    nontrivial = (valid & (n_gt > 0) & (n_pred > 0)).any(axis=(1, 2, 3))
-    ones = (valid & (n_gt == 0) & (n_pred == 0)).sum(axis=(1, 2, 3))
+    has_gt = (n_gt > 0)[:, None, None, :]
+    nontrivial = (valid & has_gt & (n_pred > 0)).any(axis=(1, 2, 3))
+    ones = (valid & ~has_gt & (n_pred == 0)).sum(axis=(1, 2, 3))
+    if threshold >= 0:
+        where, aps = _entry_aps(b, xp, n_pred, n_gt, cols, threshold, tie_order)
+        f = where[0]
+        values = aps
+    else:
+        f, values = _rank_changed_rows(b, n_pred, threshold, tie_order)
+    bounds = np.cumsum(np.bincount(f, minlength=F))[:-1]
+    return np.split(values, bounds), ones, nontrivial
+
+
+def _entry_aps(b: _TermBatch, xp: np.ndarray, n_pred: np.ndarray, n_gt: np.ndarray, cols: np.ndarray,
+               threshold: float, tie_order: TieOrder) -> Tuple[Tuple[np.ndarray, ...], np.ndarray]:
+    """APs of the rows with a relevant entry, ranked from the GT entries (a non-negative threshold).
+
+    A GT entry's fill is 0, never predicted: the relevant entries of row
+    ``i`` of matrix ``(t, r)`` are its GT entries ``(i, c)`` with both
+    vertices kept and ``x > threshold``, scored ``s = x``. Its rank is 1 plus
+    the predicted entries before it (higher scores; equal scores at lower
+    columns, the input order of :func:`vertex_aps`): for each other column,
+    whether it comes first as a kept entry (``x``) and as a fill entry does not
+    depend on the cut, so the counts of all cuts come from one product with
+    the kept columns. Rows where the kit's order could differ from the input
+    order (a tie with a non-GT entry, more than 16 predicted entries) are
+    built and ranked by :func:`vertex_aps`.
+
+    Returns
+    -------
+    where : tuple of numpy.ndarray of int, each shape (n,)
+        ``(f, t, r, i)`` of the rows, in frame order.
+    aps : numpy.ndarray of float64, shape (n,)
+    """
+    F, T, NC, R = b.rows_kept.shape
+    C = b.x.shape[3]
+    gf, gi, gc = np.nonzero(b.gt)  # GT entries, frame by frame
+    if not len(gf):
+        return (np.zeros(0, dtype=np.int64),) * 4, np.zeros(0)  # no relevant entry anywhere
+    per_frame = np.bincount(gf, minlength=F)
+    slot = np.arange(len(gf)) - np.repeat(np.cumsum(per_frame) - per_frame, per_frame)
+    row_x = b.x[gf, :, gi]  # (E, T, C)
+    row_fill = b.fill[gf, gi][:, None, :]  # (E, 1, C)
+    s = row_x[np.arange(len(gf)), :, gc][:, :, None]  # (E, T, 1): the entry's own score
+    before = np.arange(C)[None, None, :] < gc[:, None, None]
+    first_x = xp[gf, :, gi] & ((row_x > s) | ((row_x == s) & before))
+    first_fill = (row_fill > threshold) & ((row_fill > s) | ((row_fill == s) & before))
+    counts = [(first_x, first_fill)]
+    if tie_order is TieOrder.KIT:
+        other = ~b.gt[gf, gi][:, None, :]
+        counts.append((xp[gf, :, gi] & (row_x == s) & other, (row_fill > threshold) & (row_fill == s) & other))
+    per_cut = []
+    for kept_x, kept_fill in counts:
+        # Entries before the relevant one: the fill's where the column is not kept, x's where it is.
+        diff = np.zeros((F, T, int(per_frame.max()), C), dtype=np.float32)
+        diff[gf, :, slot] = kept_x.astype(np.float32) - kept_fill.astype(np.float32)
+        by_cut = np.matmul(diff, cols)[gf, :, slot]  # (E, T, NC)
+        per_cut.append(kept_fill.sum(axis=2)[:, :, None] + by_cut.astype(np.int64))
+    relevant = b.rows_kept[gf, :, :, gi] & b.cols_kept[gf, :, :, gc] & xp[gf, :, gi, gc][:, :, None]  # (E, T, NC)
+    e, t, r = np.nonzero(relevant)
+    if not len(e):
+        return (np.zeros(0, dtype=np.int64),) * 4, np.zeros(0)
+    f, i = gf[e], gi[e]
+    k = per_cut[0][e, t, r] + 1
+    row = ((f * T + t) * NC + r) * R + i
+    order = np.lexsort((k, row))
+    row, k, e, t, r = row[order], k[order], e[order], t[order], r[order]
+    first = np.concatenate(([True], row[1:] != row[:-1]))
+    starts = np.flatnonzero(first)
+    nth = np.arange(len(row)) - np.repeat(starts, np.diff(np.append(starts, len(row)))) + 1
+    f_r, t_r, r_r, i_r = gf[e[starts]], t[starts], r[starts], gi[e[starts]]
+    rows_pred = n_pred[f_r, t_r, r_r, i_r]
+    prec = nth.astype(np.float32) / k.astype(np.float32)
+    num = _kit_dot_sums(prec, k - 1, np.repeat(rows_pred, np.diff(np.append(starts, len(row)))), starts)
+    aps = num.astype(np.float64) / n_gt[f_r, i_r]
+    if tie_order is TieOrder.KIT:
+        ties = per_cut[1][e, t, r] > 0
+        mixed = np.logical_or.reduceat(ties, starts) & (rows_pred > KIT_INSERTION_SORT_MAX)
+        if mixed.any():
+            m = np.flatnonzero(mixed)
+            scores = np.where(b.rows_kept[f_r[m], t_r[m], r_r[m], i_r[m]][:, None] & b.cols_kept[f_r[m], t_r[m], r_r[m]],
+                              b.x[f_r[m], t_r[m], i_r[m]], b.fill[f_r[m], i_r[m]])
+            aps[m] = vertex_aps(b.gt[f_r[m], i_r[m]], scores, threshold, tie_order)[0]
+    return (f_r, t_r, r_r, i_r), aps
+
+
+def _rank_changed_rows(b: _TermBatch, n_pred: np.ndarray, threshold: float,
+                       tie_order: TieOrder) -> Tuple[np.ndarray, np.ndarray]:
+    """APs of the rows with a relevant entry, each built once per run of cuts in which it does not change.
+
+    The general path (any threshold): GT entries of vertices that are not
+    both kept score 0, predicted where the threshold is negative.
+
+    Returns
+    -------
+    f : numpy.ndarray of int, shape (n,)
+        The frame of each AP, in frame order.
+    values : numpy.ndarray of float64, shape (n,)
+        The APs, each repeated as often as the kit counts it.
+    """
+    F, T, NC, R = b.rows_kept.shape
+    kept = b.rows_kept
+    pred = np.where(kept[..., None] & b.cols_kept[:, :, :, None, :], b.x[:, :, None], b.fill[:, None, None]) > threshold
+    n_rel = (pred & b.gt[:, None, None]).any(axis=4)  # (F, T, NC, R)
     # A row changes from one cut to the next where its own state or (if kept) the kept columns change.
     new = np.ones(kept.shape, dtype=bool)
     if NC > 1:
@@ -544,20 +648,16 @@ def _row_values(b: _TermBatch, threshold: float, tie_order: TieOrder) -> Tuple[L
     for cut in range(NC - 2, -1, -1):
         nxt[:, :, cut] = np.where(new[:, :, cut + 1], cut + 1, nxt[:, :, cut + 1])
     runs = nxt - np.arange(NC)[None, None, :, None]
-    f, t, r, i = np.nonzero(valid & new & (n_rel > 0))
-    ranked_aps: List[np.ndarray] = [np.zeros(0)] * F
-    if len(f):
-        aps = np.empty(len(f))
-        step = max(1, _PAD_ENTRIES // max(1, b.x.shape[3]))
-        for lo in range(0, len(f), step):  # rows built a bounded chunk at a time
-            f_, t_, r_, i_ = f[lo : lo + step], t[lo : lo + step], r[lo : lo + step], i[lo : lo + step]
-            keep_cols = kept[f_, t_, r_, i_][:, None] & b.cols_kept[f_, t_, r_]
-            scores = np.where(keep_cols, b.x[f_, t_, i_], b.fill[f_, i_])
-            aps[lo : lo + step] = vertex_aps(b.gt[f_, i_], scores, threshold, tie_order)[0]
-        values = np.repeat(aps, runs[f, t, r, i])
-        bounds = np.cumsum(np.bincount(np.repeat(f, runs[f, t, r, i]), minlength=F))[:-1]
-        ranked_aps = np.split(values, bounds)
-    return ranked_aps, ones, nontrivial
+    f, t, r, i = np.nonzero(b.rows_valid[:, None, None, :] & new & n_rel)
+    aps = np.empty(len(f))
+    step = max(1, _PAD_ENTRIES // max(1, b.x.shape[3]))
+    for lo in range(0, len(f), step):  # rows built a bounded chunk at a time
+        f_, t_, r_, i_ = f[lo : lo + step], t[lo : lo + step], r[lo : lo + step], i[lo : lo + step]
+        keep_cols = kept[f_, t_, r_, i_][:, None] & b.cols_kept[f_, t_, r_]
+        scores = np.where(keep_cols, b.x[f_, t_, i_], b.fill[f_, i_])
+        aps[lo : lo + step] = vertex_aps(b.gt[f_, i_], scores, threshold, tie_order)[0]
+    w = runs[f, t, r, i]
+    return np.repeat(f, w), np.repeat(aps, w)
 
 
 def _term_tops(terms, scale: float, threshold: float, tie_order: TieOrder) -> List[TopTerm]:
