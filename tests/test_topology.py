@@ -71,23 +71,25 @@ def test_ranking_from_gt_entries_equals_building_the_rows(seed, n_cuts, scale, t
     from olv2bench.metrics import top
 
     rng = np.random.default_rng(seed)
-    terms = []
-    for _ in range(int(rng.integers(1, 5))):
-        r, c = int(rng.integers(1, 30)), int(rng.integers(1, 30))
-        gt = (rng.random((r, c)) < 0.3).astype(np.float64)
-        xs = [rng.choice([0.0, 0.3, 0.5, scale, 0.75, 1.0], size=(r, c)) for _ in range(3)]
-        rows_kept = rng.random((3, n_cuts, r)) < 0.7
-        cols_kept = rng.random((3, n_cuts, c)) < 0.7
-        terms.append((gt, xs, rows_kept, cols_kept))
-    batch = top._term_batch(terms, scale)
-    for side in (batch, batch.transposed()):
-        fast, ones, _ = top._row_values(side, threshold, tie)
-        F = side.gt.shape[0]
-        kept = side.rows_kept
-        pred = side.x > threshold
-        n_pred = ((side.fill > threshold).sum(axis=2)[:, None, None, :]
-                  + np.where(kept, np.einsum("ftrc,ftic->ftri", side.cols_kept.astype(int),
-                                             pred.astype(int) - (side.fill > threshold)[:, None].astype(int)), 0))
-        f, slow = top._rank_changed_rows(side, n_pred, threshold, tie)
+    F, T = int(rng.integers(1, 5)), 3
+    shapes = [(int(rng.integers(1, 30)), int(rng.integers(1, 30))) for _ in range(F)]
+    R, C = max(r for r, _ in shapes), max(c for _, c in shapes)
+    gt_values = np.zeros((F, R, C))
+    x = np.full((F, T, R, C), -np.inf)
+    rows_valid, cols_valid = np.zeros((F, R), bool), np.zeros((F, C), bool)
+    for f, (r, c) in enumerate(shapes):
+        gt_values[f, :r, :c] = rng.random((r, c)) < 0.3
+        x[f, :, :r, :c] = rng.choice([0.0, 0.3, 0.5, scale, 0.75, 1.0], size=(T, r, c))
+        rows_valid[f, :r], cols_valid[f, :c] = True, True
+    unused = np.zeros((F, T, R)), np.zeros((F, T, C)), np.zeros((F, T, R), bool), np.zeros((F, T, C), bool)
+    base = top._TermFrames(list(range(F)), gt_values != 0, gt_values, x, rows_valid, cols_valid, *unused,
+                           cols_are_lanes=False, threshold=threshold)
+    rows_kept = (rng.random((F, T, n_cuts, R)) < 0.7) & rows_valid[:, None, None, :]
+    cols_kept = (rng.random((F, T, n_cuts, C)) < 0.7) & cols_valid[:, None, None, :]
+    fill = base.fill(scale)
+    for b, fl, rk, ck in ((base, fill, rows_kept, cols_kept),
+                          (base.transposed(), fill.transpose(0, 2, 1), cols_kept, rows_kept)):
+        fast, _, _ = top._row_values(b, fl, rk, ck, threshold, tie)
+        f, slow = top._rank_changed_rows(b, fl, rk, ck, threshold, tie)
         for frame in range(F):
             assert math.fsum(fast[frame].tolist()) == math.fsum(slow[f == frame].tolist())

@@ -12,16 +12,20 @@ The pipeline in this module:
 
 * :func:`frame_sides` finds, for one frame, the prediction matched to each GT
   vertex and the predicted topology in GT index space (shared by the protocols);
-* :func:`_kept_masks` says which GT vertices keep their match in each matrix
-  ``S`` the kit scores (the protocol's own step);
-* :func:`top_evidence` counts the per-vertex APs of every row and column of
-  every ``S`` of a batch of frames in a few vectorised passes, ranking
-  (:func:`vertex_aps`) only the rows whose AP is not a constant;
+* :class:`_TermFrames` pads one term of a group of frames, with what the
+  ranking of each GT entry needs whatever the protocol;
+* :func:`_kept` says which GT vertices keep their match in each matrix ``S``
+  the kit scores, and :meth:`_TermFrames.fill` what the others score (the
+  protocol's own step);
+* :func:`_row_values` counts the per-vertex APs of every row of every ``S``
+  in a few vectorised passes; only rows whose AP is not a constant are
+  ranked (:func:`_entry_aps`, from the GT entries);
+* :func:`top_evidence` runs these on a batch of frames (any task);
 * :func:`frames_top` runs it on a batch of centerline frames for each
   protocol asked (the per-frame evidence keeps the sums);
 * :func:`top_scores` turns the sums of all frames into TOP_ll and TOP_lt.
 
-How the protocols differ (:data:`RULES`, used by :func:`_kept_masks` and :func:`_term_batch`, and
+How the protocols differ (:data:`RULES`, used by :func:`_kept` and :meth:`_TermFrames.fill`, and
 :func:`top_scores`):
 
 * **v1.1** scores one ``S`` per lane threshold. An entry between vertices
@@ -417,102 +421,181 @@ def _remap(pred_matrix: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.nd
     return pred_matrix[np.maximum(rows, 0)][:, np.maximum(cols, 0)].astype(np.float64)
 
 
-def _kept_masks(item: "TopInputs", side: FrameSides, rules: ProtocolRules) -> Tuple[np.ndarray, np.ndarray]:
-    """Which GT lanes and GT elements keep their matched prediction in each matrix the kit scores.
+def _confidence_cuts_batch(confs: Sequence[np.ndarray], orders: Sequence[np.ndarray], tps: Sequence[np.ndarray],
+                           n_gts: Sequence[int]) -> np.ndarray:
+    """:func:`confidence_cuts` of many frames at once.
 
     Returns
     -------
-    lanes : numpy.ndarray of bool, shape (n_thresholds, n_cuts, R)
-    elements : numpy.ndarray of bool, shape (n_cuts, C)
-        ``n_cuts`` is 1 under v1.1 (kept = matched) and the ten confidence
-        cuts under v1.0 (kept = matched with confidence at or above the cut;
-        nothing is kept where nothing is predicted).
+    numpy.ndarray of float64, shape (F, NUM_CONFIDENCE_CUTS)
+        +inf for a frame without predictions: nothing is kept there.
     """
-    n_t = len(item.lane_tp)
-    te_pred, te_confs = side.te_side
-    if not rules.confidence_cuts:
-        lanes = np.stack([side.lane_side[t][0] >= 0 for t in range(n_t)])[:, None, :]
-        return lanes, (te_pred >= 0)[None, :]
-    lanes = np.zeros((n_t, NUM_CONFIDENCE_CUTS, item.n_gt_lanes), dtype=bool)
-    if len(item.lane_conf):
-        for t in range(n_t):
-            cuts = confidence_cuts(item.lane_conf, item.lane_order, item.lane_tp[t], item.n_gt_lanes)
-            lanes[t] = side.lane_side[t][1][None, :] >= cuts[:, None]
-    elements = np.zeros((NUM_CONFIDENCE_CUTS, item.n_gt_te), dtype=bool)
-    if len(item.te_conf):
-        elements = te_confs[None, :] >= confidence_cuts(item.te_conf, item.te_order, item.te_tp, item.n_gt_te)[:, None]
-    return lanes, elements
+    F = len(confs)
+    out = np.full((F, NUM_CONFIDENCE_CUTS), np.inf)
+    sizes = np.array([len(c) for c in confs], dtype=np.int64)
+    has = np.flatnonzero(sizes)
+    if not len(has):
+        return out
+    P = int(sizes.max())
+    sorted_conf = np.zeros((len(has), P))
+    hits = np.zeros((len(has), P), dtype=np.float32)
+    for n, f in enumerate(has.tolist()):
+        sorted_conf[n, : sizes[f]] = confs[f][orders[f]]
+        hits[n, : sizes[f]] = tps[f][orders[f]]
+    denom = np.array([np.float32(max(n_gts[f], FLOAT32_EPS)) for f in has.tolist()], dtype=np.float32)
+    recall = np.cumsum(hits, axis=1, dtype=np.float32) / denom[:, None]
+    recall[np.arange(P)[None, :] >= sizes[has][:, None]] = np.inf
+    rows = np.arange(len(has))[:, None]
+    taken = recall[rows, np.stack([_closest_observation_index(int(sizes[f])) for f in has.tolist()])]
+    # Recall never decreases: the last position holding a value is how many are at most it, less one.
+    last = (recall[:, None, :] <= taken[:, :, None]).sum(axis=2) - 1
+    out[has] = sorted_conf[rows, last]
+    return out
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class _TermBatch:
-    """One TOP term of a batch of frames, padded to the batch's largest frame.
+class _TermFrames:
+    """One TOP term of a group of frames, padded to the group's largest frame: what no protocol changes.
 
     Matrix ``(t, r)`` of frame ``f`` (lane threshold ``t``, confidence cut
-    ``r``) is ``S[i, j] = X[f, t, i, j]`` where row ``i`` and column ``j`` are
-    both kept (``K[f, t, r, i]`` and ``L[f, t, r, j]``), else the fill
-    ``Fm[f, i, j]``. Padding is neither GT nor predicted (score -inf, never kept).
+    ``r``) is ``S[i, j] = x[f, t, i, j]`` where row ``i`` and column ``j`` are
+    both kept, else the protocol's fill ``(1 - A[i, j]) * scale``. Padding is
+    neither GT nor predicted (score -inf, never kept).
 
     Attributes
     ----------
+    frames : list of int
+        The frames (indices into the batch) of the group.
     gt : numpy.ndarray of bool, shape (F, R, C)
+    gt_values : numpy.ndarray of float64, shape (F, R, C)
+        The GT matrices as given (0 in the padding).
     x : numpy.ndarray of float64, shape (F, T, R, C)
-    fill : numpy.ndarray of float64, shape (F, R, C)
-    rows_kept : numpy.ndarray of bool, shape (F, T, NC, R)
-    cols_kept : numpy.ndarray of bool, shape (F, T, NC, C)
-    rows_valid : numpy.ndarray of bool, shape (F, R)
-    cols_valid : numpy.ndarray of bool, shape (F, C)
+    valid : numpy.ndarray of bool, shape (F, R, C)
+    rows_valid, cols_valid : numpy.ndarray of bool, shape (F, R) / (F, C)
+    row_conf, col_conf : numpy.ndarray of float64, shape (F, T, R) / (F, T, C)
+        Confidence of the prediction matched to each GT vertex (-inf: none).
+    row_matched, col_matched : numpy.ndarray of bool, shape (F, T, R) / (F, T, C)
+    cols_are_lanes : bool
+        The columns are the rows' lanes (TOP_ll) rather than elements (TOP_lt).
     """
 
-    gt: np.ndarray
-    x: np.ndarray
-    fill: np.ndarray
-    rows_kept: np.ndarray
-    cols_kept: np.ndarray
-    rows_valid: np.ndarray
-    cols_valid: np.ndarray
+    def __init__(self, frames, gt, gt_values, x, rows_valid, cols_valid, row_conf, col_conf, row_matched,
+                 col_matched, cols_are_lanes: bool, threshold: float) -> None:
+        self.frames, self.gt, self.gt_values, self.x = frames, gt, gt_values, x
+        self.rows_valid, self.cols_valid = rows_valid, cols_valid
+        self.row_conf, self.col_conf, self.row_matched, self.col_matched = row_conf, col_conf, row_matched, col_matched
+        self.cols_are_lanes = cols_are_lanes
+        self.valid = rows_valid[:, :, None] & cols_valid[:, None, :]
+        # What the ranking reads of the predicted scores, the same under every protocol.
+        self.pred = x > threshold
+        self.pred32 = self.pred.astype(np.float32)
+        self.n_gt = gt.sum(axis=2)
+        self.gf, self.gi, self.gc = np.nonzero(gt)  # GT entries, frame by frame
+        F = gt.shape[0]
+        self.per_frame = np.bincount(self.gf, minlength=F)
+        self.slot = np.arange(len(self.gf)) - np.repeat(np.cumsum(self.per_frame) - self.per_frame, self.per_frame)
+        gf, gi, gc = self.gf, self.gi, self.gc
+        C = x.shape[3]
+        self.row_x = x[gf, :, gi]  # (E, T, C)
+        self.entry_x = self.row_x[np.arange(len(gf)), :, gc][:, :, None]  # (E, T, 1): the entry's own score
+        self.before = np.arange(C)[None, None, :] < gc[:, None, None]  # (E, 1, C)
+        row_pred = self.pred[gf, :, gi]
+        self.first_x = row_pred & ((self.row_x > self.entry_x) | ((self.row_x == self.entry_x) & self.before))
+        self.other = ~gt[gf, gi][:, None, :]  # (E, 1, C): non-GT columns of the entry's row
+        self.tie_x = row_pred & (self.row_x == self.entry_x) & self.other
+        self.entry_pred = self.pred[gf, :, gi, gc]  # (E, T)
+        self._transposed: Optional["_TermFrames"] = None
+        self.threshold = threshold
 
-    def transposed(self) -> "_TermBatch":
+    def transposed(self) -> "_TermFrames":
         """The same matrices with rows and columns exchanged (columns become rows)."""
-        return _TermBatch(self.gt.transpose(0, 2, 1), self.x.transpose(0, 1, 3, 2), self.fill.transpose(0, 2, 1),
-                          self.cols_kept, self.rows_kept, self.cols_valid, self.rows_valid)
+        if self._transposed is None:
+            t = _TermFrames(self.frames, self.gt.transpose(0, 2, 1), self.gt_values.transpose(0, 2, 1),
+                            self.x.transpose(0, 1, 3, 2), self.cols_valid, self.rows_valid, self.col_conf,
+                            self.row_conf, self.col_matched, self.row_matched, self.cols_are_lanes, self.threshold)
+            t._transposed = self
+            self._transposed = t
+        return self._transposed
+
+    def fill(self, scale: float) -> np.ndarray:
+        """The protocol's score of entries between vertices that are not both kept, shape (F, R, C)."""
+        return np.where(self.valid, (1.0 - self.gt_values) * scale, -np.inf)
 
 
-def _term_batch(terms: Sequence[Tuple[np.ndarray, Sequence[np.ndarray], np.ndarray, np.ndarray]],
-                scale: float) -> _TermBatch:
-    """Pad the frames' ``(gt (R, C), x per threshold (R, C), rows kept (T, NC, R), cols kept (T, NC, C))``."""
-    F = len(terms)
-    T, NC = terms[0][2].shape[:2]
-    R = max(g.shape[0] for g, _, _, _ in terms)
-    C = max(g.shape[1] for g, _, _, _ in terms)
-    gt = np.zeros((F, R, C), dtype=bool)
+def _term_frames(kind: str, members: Sequence[int], items: Sequence["TopInputs"], sides: Sequence[Optional["FrameSides"]],
+                 threshold: float) -> _TermFrames:
+    """Pad the ``kind`` (``"ll"`` or ``"lt"``) term of frames ``members`` into a :class:`_TermFrames`."""
+    lanes_cols = kind == "ll"
+    gts = [items[f].gt_ll if lanes_cols else items[f].gt_lt for f in members]
+    F = len(members)
+    T = len(items[members[0]].lane_tp)
+    R = max(g.shape[0] for g in gts)
+    C = max(g.shape[1] for g in gts)
+    gt_values = np.zeros((F, R, C))
     x = np.full((F, T, R, C), -np.inf)
-    fill = np.full((F, R, C), -np.inf)
-    rows_kept = np.zeros((F, T, NC, R), dtype=bool)
-    cols_kept = np.zeros((F, T, NC, C), dtype=bool)
     rows_valid = np.zeros((F, R), dtype=bool)
     cols_valid = np.zeros((F, C), dtype=bool)
-    for f, (g, xs, k, ell) in enumerate(terms):
+    row_conf = np.full((F, T, R), -np.inf)
+    col_conf = np.full((F, T, C), -np.inf)
+    row_matched = np.zeros((F, T, R), dtype=bool)
+    col_matched = np.zeros((F, T, C), dtype=bool)
+    for n, (f, g) in enumerate(zip(members, gts)):
+        side = sides[f]
+        assert side is not None  # members have the term on
         r, c = g.shape
-        gt[f, :r, :c] = g.astype(bool)
-        x[f, :, :r, :c] = xs
-        # Entries between vertices that are not both kept: the protocol's fill, (1 - A) * scale.
-        fill[f, :r, :c] = (1.0 - g) * scale
-        rows_kept[f, :, :, :r] = k
-        cols_kept[f, :, :, :c] = ell
-        rows_valid[f, :r] = True
-        cols_valid[f, :c] = True
-    return _TermBatch(gt, x, fill, rows_kept, cols_kept, rows_valid, cols_valid)
+        gt_values[n, :r, :c] = g
+        x[n, :, :r, :c] = side.remapped_ll if lanes_cols else side.remapped_lt
+        rows_valid[n, :r] = True
+        cols_valid[n, :c] = True
+        for t, (pred_of, conf_of) in enumerate(side.lane_side):
+            row_matched[n, t, :r] = pred_of >= 0
+            row_conf[n, t, :r] = conf_of
+        if lanes_cols:
+            col_matched[n] = row_matched[n]
+            col_conf[n] = row_conf[n]
+        else:
+            col_matched[n, :, :c] = side.te_side[0] >= 0
+            col_conf[n, :, :c] = side.te_side[1]
+    return _TermFrames(list(members), gt_values != 0, gt_values, x, rows_valid, cols_valid, row_conf, col_conf,
+                       row_matched, col_matched, lanes_cols, threshold)
 
 
-def _row_values(b: _TermBatch, threshold: float, tie_order: TieOrder) -> Tuple[List[np.ndarray], np.ndarray, np.ndarray]:
-    """The per-vertex APs of every row of every matrix of a term batch.
+def _kept(base: _TermFrames, rules: ProtocolRules, lane_cuts: Optional[np.ndarray],
+          te_cuts: Optional[np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
+    """Which GT vertices keep their matched prediction in each matrix the kit scores.
+
+    Under v1.1 one matrix per lane threshold (kept = matched); under v1.0 ten
+    more per threshold (kept = matched with confidence at or above the cut).
+
+    Returns
+    -------
+    rows_kept, cols_kept : numpy.ndarray of bool, shape (F, T, NC, R) / (F, T, NC, C)
+    """
+    if not rules.confidence_cuts:
+        return base.row_matched[:, :, None, :], base.col_matched[:, :, None, :]
+    assert lane_cuts is not None and te_cuts is not None
+    rows = base.row_conf[:, :, None, :] >= lane_cuts[base.frames][:, :, :, None]
+    col_cuts = lane_cuts[base.frames] if base.cols_are_lanes else te_cuts[base.frames][:, None, :]
+    cols = base.col_conf[:, :, None, :] >= col_cuts[..., None]
+    return rows, cols
+
+
+def _row_values(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kept: np.ndarray, threshold: float,
+                tie_order: TieOrder) -> Tuple[List[np.ndarray], np.ndarray, np.ndarray]:
+    """The per-vertex APs of every row of every matrix of a term.
 
     Rows whose AP is a constant (no GT neighbour that is also predicted) are
     counted without building them: their AP is 1 where the row has neither GT
     nor predicted entries, else 0. The others are ranked by
     :func:`_entry_aps` (or, where the threshold is negative, built and
     ranked by :func:`vertex_aps`).
+
+    Parameters
+    ----------
+    b : _TermFrames
+    fill : numpy.ndarray of float64, shape (F, R, C)
+    rows_kept, cols_kept : numpy.ndarray of bool, shape (F, T, NC, R) / (F, T, NC, C)
+    threshold : float
+    tie_order : TieOrder
 
     Returns
     -------
@@ -523,33 +606,30 @@ def _row_values(b: _TermBatch, threshold: float, tie_order: TieOrder) -> Tuple[L
     nontrivial : numpy.ndarray of bool, shape (F,)
         Whether any AP came from the ranking formula.
     """
-    F, T, NC, R = b.rows_kept.shape
-    kept = b.rows_kept
-    xp = b.x > threshold  # (F, T, R, C)
-    fp = b.fill > threshold  # (F, R, C)
-    # Predicted entries of every row of every matrix, counted with one product:
+    F = b.gt.shape[0]
+    T, NC = rows_kept.shape[1:3]
+    fill_pred = fill > threshold  # (F, R, C)
+    # Predicted entries of every row of every matrix, counted with products:
     # a kept row takes x where its column is kept and the fill elsewhere.
-    d_pred = xp.astype(np.float32) - fp[:, None].astype(np.float32)  # (F, T, R, C)
-    cols = np.ascontiguousarray(b.cols_kept.transpose(0, 1, 3, 2), dtype=np.float32)  # (F, T, C, NC)
-    changed = np.matmul(d_pred, cols).transpose(0, 1, 3, 2)  # (F, T, NC, R)
-    n_pred = (fp.sum(axis=2)[:, None, None, :] + np.where(kept, changed, 0)).astype(np.int64)
-    n_gt = b.gt.sum(axis=2)
-    valid = np.broadcast_to(b.rows_valid[:, None, None, :], kept.shape)
-    has_gt = (n_gt > 0)[:, None, None, :]
+    cols = np.ascontiguousarray(np.broadcast_to(cols_kept, (F, T, NC, b.x.shape[3])).transpose(0, 1, 3, 2),
+                                dtype=np.float32)  # (F, T, C, NC)
+    swap = np.matmul(b.pred32, cols) - np.matmul(fill_pred.astype(np.float32)[:, None], cols)  # (F, T, R, NC)
+    n_pred = fill_pred.sum(axis=2)[:, None, None, :] + np.where(rows_kept, swap.transpose(0, 1, 3, 2), 0)
+    n_pred = n_pred.astype(np.int64)
+    valid = b.rows_valid[:, None, None, :]
+    has_gt = (b.n_gt > 0)[:, None, None, :]
     nontrivial = (valid & has_gt & (n_pred > 0)).any(axis=(1, 2, 3))
     ones = (valid & ~has_gt & (n_pred == 0)).sum(axis=(1, 2, 3))
     if threshold >= 0:
-        where, aps = _entry_aps(b, xp, n_pred, n_gt, cols, threshold, tie_order)
-        f = where[0]
-        values = aps
+        f, values = _entry_aps(b, fill, rows_kept, cols_kept, cols, n_pred, threshold, tie_order)
     else:
-        f, values = _rank_changed_rows(b, n_pred, threshold, tie_order)
+        f, values = _rank_changed_rows(b, fill, rows_kept, cols_kept, threshold, tie_order)
     bounds = np.cumsum(np.bincount(f, minlength=F))[:-1]
     return np.split(values, bounds), ones, nontrivial
 
 
-def _entry_aps(b: _TermBatch, xp: np.ndarray, n_pred: np.ndarray, n_gt: np.ndarray, cols: np.ndarray,
-               threshold: float, tie_order: TieOrder) -> Tuple[Tuple[np.ndarray, ...], np.ndarray]:
+def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kept: np.ndarray, cols: np.ndarray,
+               n_pred: np.ndarray, threshold: float, tie_order: TieOrder) -> Tuple[np.ndarray, np.ndarray]:
     """APs of the rows with a relevant entry, ranked from the GT entries (a non-negative threshold).
 
     A GT entry's fill is 0, never predicted: the relevant entries of row
@@ -565,64 +645,66 @@ def _entry_aps(b: _TermBatch, xp: np.ndarray, n_pred: np.ndarray, n_gt: np.ndarr
 
     Returns
     -------
-    where : tuple of numpy.ndarray of int, each shape (n,)
-        ``(f, t, r, i)`` of the rows, in frame order.
+    f : numpy.ndarray of int, shape (n,)
+        The frame of each row, in frame order.
     aps : numpy.ndarray of float64, shape (n,)
     """
-    F, T, NC, R = b.rows_kept.shape
+    F, T, NC, R = n_pred.shape
     C = b.x.shape[3]
-    gf, gi, gc = np.nonzero(b.gt)  # GT entries, frame by frame
+    none = np.zeros(0, dtype=np.int64), np.zeros(0)
+    gf, gi, gc = b.gf, b.gi, b.gc
     if not len(gf):
-        return (np.zeros(0, dtype=np.int64),) * 4, np.zeros(0)  # no relevant entry anywhere
-    per_frame = np.bincount(gf, minlength=F)
-    slot = np.arange(len(gf)) - np.repeat(np.cumsum(per_frame) - per_frame, per_frame)
-    row_x = b.x[gf, :, gi]  # (E, T, C)
-    row_fill = b.fill[gf, gi][:, None, :]  # (E, 1, C)
-    s = row_x[np.arange(len(gf)), :, gc][:, :, None]  # (E, T, 1): the entry's own score
-    before = np.arange(C)[None, None, :] < gc[:, None, None]
-    first_x = xp[gf, :, gi] & ((row_x > s) | ((row_x == s) & before))
-    first_fill = (row_fill > threshold) & ((row_fill > s) | ((row_fill == s) & before))
-    counts = [(first_x, first_fill)]
+        return none  # no GT entry anywhere
+    relevant = (np.broadcast_to(rows_kept, (F, T, NC, R))[gf, :, :, gi]
+                & np.broadcast_to(cols_kept, (F, T, NC, C))[gf, :, :, gc] & b.entry_pred[:, :, None])  # (E, T, NC)
+    e, t, r = np.nonzero(relevant)
+    if not len(e):
+        return none
+    row_fill = fill[gf, gi][:, None, :]  # (E, 1, C)
+    fill_pred = row_fill > threshold
+    counts = [(b.first_x, fill_pred & ((row_fill > b.entry_x) | ((row_fill == b.entry_x) & b.before)))]
     if tie_order is TieOrder.KIT:
-        other = ~b.gt[gf, gi][:, None, :]
-        counts.append((xp[gf, :, gi] & (row_x == s) & other, (row_fill > threshold) & (row_fill == s) & other))
+        counts.append((b.tie_x, np.broadcast_to(fill_pred & (row_fill == b.entry_x) & b.other, b.tie_x.shape)))
     per_cut = []
     for kept_x, kept_fill in counts:
         # Entries before the relevant one: the fill's where the column is not kept, x's where it is.
-        diff = np.zeros((F, T, int(per_frame.max()), C), dtype=np.float32)
-        diff[gf, :, slot] = kept_x.astype(np.float32) - kept_fill.astype(np.float32)
-        by_cut = np.matmul(diff, cols)[gf, :, slot]  # (E, T, NC)
-        per_cut.append(kept_fill.sum(axis=2)[:, :, None] + by_cut.astype(np.int64))
-    relevant = b.rows_kept[gf, :, :, gi] & b.cols_kept[gf, :, :, gc] & xp[gf, :, gi, gc][:, :, None]  # (E, T, NC)
-    e, t, r = np.nonzero(relevant)
-    if not len(e):
-        return (np.zeros(0, dtype=np.int64),) * 4, np.zeros(0)
+        diff = np.zeros((F, T, int(b.per_frame.max()), C), dtype=np.float32)
+        diff[gf, :, b.slot] = kept_x.astype(np.float32) - kept_fill.astype(np.float32)
+        by_cut = np.matmul(diff, cols)[gf[e], t, b.slot[e], r]  # (n,)
+        per_cut.append(kept_fill.sum(axis=2)[e, t] + by_cut.astype(np.int64))
     f, i = gf[e], gi[e]
-    k = per_cut[0][e, t, r] + 1
+    k = per_cut[0] + 1
     row = ((f * T + t) * NC + r) * R + i
     order = np.lexsort((k, row))
     row, k, e, t, r = row[order], k[order], e[order], t[order], r[order]
-    first = np.concatenate(([True], row[1:] != row[:-1]))
-    starts = np.flatnonzero(first)
-    nth = np.arange(len(row)) - np.repeat(starts, np.diff(np.append(starts, len(row)))) + 1
+    starts = np.flatnonzero(np.concatenate(([True], row[1:] != row[:-1])))
+    lengths = np.diff(np.append(starts, len(row)))
+    nth = np.arange(len(row)) - np.repeat(starts, lengths) + 1
     f_r, t_r, r_r, i_r = gf[e[starts]], t[starts], r[starts], gi[e[starts]]
     rows_pred = n_pred[f_r, t_r, r_r, i_r]
     prec = nth.astype(np.float32) / k.astype(np.float32)
-    num = _kit_dot_sums(prec, k - 1, np.repeat(rows_pred, np.diff(np.append(starts, len(row)))), starts)
-    aps = num.astype(np.float64) / n_gt[f_r, i_r]
+    num = _kit_dot_sums(prec, k - 1, np.repeat(rows_pred, lengths), starts)
+    aps = num.astype(np.float64) / b.n_gt[f_r, i_r]
     if tie_order is TieOrder.KIT:
-        ties = per_cut[1][e, t, r] > 0
+        ties = per_cut[1][order] > 0
         mixed = np.logical_or.reduceat(ties, starts) & (rows_pred > KIT_INSERTION_SORT_MAX)
         if mixed.any():
             m = np.flatnonzero(mixed)
-            scores = np.where(b.rows_kept[f_r[m], t_r[m], r_r[m], i_r[m]][:, None] & b.cols_kept[f_r[m], t_r[m], r_r[m]],
-                              b.x[f_r[m], t_r[m], i_r[m]], b.fill[f_r[m], i_r[m]])
-            aps[m] = vertex_aps(b.gt[f_r[m], i_r[m]], scores, threshold, tie_order)[0]
-    return (f_r, t_r, r_r, i_r), aps
+            aps[m] = vertex_aps(b.gt[f_r[m], i_r[m]], _built_rows(b, fill, rows_kept, cols_kept, f_r[m], t_r[m], r_r[m],
+                                                                     i_r[m]), threshold, tie_order)[0]
+    return f_r, aps
 
 
-def _rank_changed_rows(b: _TermBatch, n_pred: np.ndarray, threshold: float,
-                       tie_order: TieOrder) -> Tuple[np.ndarray, np.ndarray]:
+def _built_rows(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kept: np.ndarray, f, t, r, i) -> np.ndarray:
+    """Row ``i`` of matrix ``(t, r)`` of frame ``f``, for each index given: shape (n, C)."""
+    F, T, NC = rows_kept.shape[0], b.x.shape[1], max(rows_kept.shape[2], cols_kept.shape[2])
+    rk = np.broadcast_to(rows_kept, (F, T, NC, b.x.shape[2]))
+    ck = np.broadcast_to(cols_kept, (F, T, NC, b.x.shape[3]))
+    return np.where(rk[f, t, r, i][:, None] & ck[f, t, r], b.x[f, t, i], fill[f, i])
+
+
+def _rank_changed_rows(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kept: np.ndarray,
+                       threshold: float, tie_order: TieOrder) -> Tuple[np.ndarray, np.ndarray]:
     """APs of the rows with a relevant entry, each built once per run of cuts in which it does not change.
 
     The general path (any threshold): GT entries of vertices that are not
@@ -635,14 +717,16 @@ def _rank_changed_rows(b: _TermBatch, n_pred: np.ndarray, threshold: float,
     values : numpy.ndarray of float64, shape (n,)
         The APs, each repeated as often as the kit counts it.
     """
-    F, T, NC, R = b.rows_kept.shape
-    kept = b.rows_kept
-    pred = np.where(kept[..., None] & b.cols_kept[:, :, :, None, :], b.x[:, :, None], b.fill[:, None, None]) > threshold
+    F, T, R, C = b.x.shape
+    NC = max(rows_kept.shape[2], cols_kept.shape[2])
+    kept = np.broadcast_to(rows_kept, (F, T, NC, R))
+    cols_kept = np.broadcast_to(cols_kept, (F, T, NC, C))
+    pred = np.where(kept[..., None] & cols_kept[:, :, :, None, :], b.x[:, :, None], fill[:, None, None]) > threshold
     n_rel = (pred & b.gt[:, None, None]).any(axis=4)  # (F, T, NC, R)
     # A row changes from one cut to the next where its own state or (if kept) the kept columns change.
     new = np.ones(kept.shape, dtype=bool)
     if NC > 1:
-        cols_changed = (b.cols_kept[:, :, 1:] != b.cols_kept[:, :, :-1]).any(axis=3)  # (F, T, NC - 1)
+        cols_changed = (cols_kept[:, :, 1:] != cols_kept[:, :, :-1]).any(axis=3)  # (F, T, NC - 1)
         new[:, :, 1:] = (kept[:, :, 1:] != kept[:, :, :-1]) | (kept[:, :, 1:] & cols_changed[..., None])
     nxt = np.full(kept.shape, NC, dtype=np.int64)
     for cut in range(NC - 2, -1, -1):
@@ -650,33 +734,17 @@ def _rank_changed_rows(b: _TermBatch, n_pred: np.ndarray, threshold: float,
     runs = nxt - np.arange(NC)[None, None, :, None]
     f, t, r, i = np.nonzero(b.rows_valid[:, None, None, :] & new & n_rel)
     aps = np.empty(len(f))
-    step = max(1, _PAD_ENTRIES // max(1, b.x.shape[3]))
+    step = max(1, _PAD_ENTRIES // max(1, C))
     for lo in range(0, len(f), step):  # rows built a bounded chunk at a time
-        f_, t_, r_, i_ = f[lo : lo + step], t[lo : lo + step], r[lo : lo + step], i[lo : lo + step]
-        keep_cols = kept[f_, t_, r_, i_][:, None] & b.cols_kept[f_, t_, r_]
-        scores = np.where(keep_cols, b.x[f_, t_, i_], b.fill[f_, i_])
-        aps[lo : lo + step] = vertex_aps(b.gt[f_, i_], scores, threshold, tie_order)[0]
+        sl = slice(lo, lo + step)
+        scores = _built_rows(b, fill, kept, cols_kept, f[sl], t[sl], r[sl], i[sl])
+        aps[sl] = vertex_aps(b.gt[f[sl], i[sl]], scores, threshold, tie_order)[0]
     w = runs[f, t, r, i]
     return np.repeat(f, w), np.repeat(aps, w)
 
 
-def _term_tops(terms, scale: float, threshold: float, tie_order: TieOrder) -> List[TopTerm]:
-    """One :class:`TopTerm` per frame of ``terms`` (see :func:`_term_batch`): rows and columns of every matrix."""
-    out: List[TopTerm] = [VertexAPs().as_tuple()] * len(terms)
-    for group in _padding_groups([g.shape for g, _, _, _ in terms], len(terms[0][1]) if terms else 0):
-        members = [terms[f] for f in group]
-        batch = _term_batch(members, scale)
-        rows = _row_values(batch, threshold, tie_order)
-        cols = _row_values(batch.transposed(), threshold, tie_order)
-        for n, (f, (g, _, k, _)) in enumerate(zip(group, members)):
-            n_matrices = k.shape[0] * k.shape[1]
-            total = math.fsum(rows[0][n].tolist() + cols[0][n].tolist() + [float(rows[1][n] + cols[1][n])])
-            out[f] = TopTerm(total, n_matrices * (g.shape[0] + g.shape[1]), bool(rows[2][n] or cols[2][n]))
-    return out
-
-
 def _padding_groups(shapes: Sequence[Tuple[int, int]], n_thresholds: int) -> List[List[int]]:
-    """Frames grouped by size so that no padded batch exceeds :data:`_PAD_ENTRIES` entries (one frame may)."""
+    """Frames grouped by size so that no padded group exceeds :data:`_PAD_ENTRIES` entries (one frame may)."""
     order = sorted(range(len(shapes)), key=lambda f: shapes[f][0] * shapes[f][1])
     groups: List[List[int]] = []
     rows = cols = 0
@@ -719,45 +787,60 @@ class TopInputs:
 
 def top_evidence(items: Sequence[TopInputs], config: "EvalConfig",
                  protocols: Sequence[Protocol]) -> List[Dict[Protocol, FrameTop]]:
-    """Per-frame TOP evidence of many frames (any task), scored in one pass per protocol and term.
+    """Per-frame TOP evidence of many frames (any task), every protocol from one padding of each term.
 
     Every matrix the kit scores for a frame (one per lane threshold, times
     the ten confidence cuts under v1.0) is described by which GT vertices
-    keep their match in it (:func:`_kept_masks`); the per-vertex APs of all
-    of them, over all frames, are counted in a few vectorised passes
-    (:func:`_term_tops`).
+    keep their match in it (:func:`_kept`). What the protocols share (the
+    matched sides, the predicted topology in GT index space, which entries
+    rank before each GT entry) is computed once per group of frames
+    (:class:`_TermFrames`); each protocol then adds its cuts and its fill,
+    and the per-vertex APs of all its matrices are counted in a few
+    vectorised passes (:func:`_row_values`).
 
     Returns
     -------
     list of dict of Protocol to FrameTop
         One per item.
     """
-    tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in items]
-    empty = VertexAPs().as_tuple()
-    ll_on = [0 not in it.gt_ll.shape for it in items]
-    lt_on = [0 not in it.gt_lt.shape for it in items]
+    if not items:
+        return []
+    threshold, tie_order = config.edge_confidence_threshold, config.tie_order
+    protocols = [Protocol(p) for p in protocols]
+    n_t = len(items[0].lane_tp)
+    on = {"ll": [0 not in it.gt_ll.shape for it in items], "lt": [0 not in it.gt_lt.shape for it in items]}
     # The matched sides of each frame, once for all protocols.
     sides = [frame_sides(it.pred_ll, it.pred_lt, it.lane_conf, it.lane_tp, it.lane_match, it.n_gt_lanes,
                          it.te_conf, it.te_tp, it.te_match, it.n_gt_te, a, b) if (a or b) else None
-             for it, a, b in zip(items, ll_on, lt_on)]
-    for proto in [Protocol(p) for p in protocols]:
-        rules = RULES[proto]
-        ll_terms, lt_terms, ll_of, lt_of = [], [], [], []
-        for f, (it, side) in enumerate(zip(items, sides)):
-            if side is None:
-                continue
-            lanes, elements = _kept_masks(it, side, rules)
-            if ll_on[f]:
-                ll_terms.append((it.gt_ll, side.remapped_ll, lanes, lanes))
-                ll_of.append(f)
-            if lt_on[f]:
-                lt_terms.append((it.gt_lt, side.remapped_lt, lanes, np.broadcast_to(elements, lanes.shape[:2] + elements.shape[1:])))
-                lt_of.append(f)
-        ll = dict(zip(ll_of, _term_tops(ll_terms, rules.unmatched_scale, config.edge_confidence_threshold, config.tie_order)))
-        lt = dict(zip(lt_of, _term_tops(lt_terms, rules.unmatched_scale, config.edge_confidence_threshold, config.tie_order)))
-        for f in range(len(items)):
-            tops[f][proto] = FrameTop(ll.get(f, empty), lt.get(f, empty))
-    return tops
+             for it, a, b in zip(items, on["ll"], on["lt"])]
+    lane_cuts = te_cuts = None
+    if any(RULES[p].confidence_cuts for p in protocols):
+        confs, orders = [it.lane_conf for it in items], [it.lane_order for it in items]
+        lane_cuts = np.stack([_confidence_cuts_batch(confs, orders, [it.lane_tp[t] for it in items],
+                                                     [it.n_gt_lanes for it in items]) for t in range(n_t)], axis=1)
+        te_cuts = _confidence_cuts_batch([it.te_conf for it in items], [it.te_order for it in items],
+                                         [it.te_tp for it in items], [it.n_gt_te for it in items])
+    empty = VertexAPs().as_tuple()
+    terms: Dict[Tuple[Protocol, str], Dict[int, TopTerm]] = {(p, k): {} for p in protocols for k in on}
+    for kind in on:
+        frames = [f for f, is_on in enumerate(on[kind]) if is_on]
+        shapes = [(items[f].gt_ll if kind == "ll" else items[f].gt_lt).shape for f in frames]
+        for group in _padding_groups(shapes, n_t):
+            base = _term_frames(kind, [frames[g] for g in group], items, sides, threshold)
+            for proto in protocols:
+                rules = RULES[proto]
+                rows_kept, cols_kept = _kept(base, rules, lane_cuts, te_cuts)
+                fill = base.fill(rules.unmatched_scale)
+                rows = _row_values(base, fill, rows_kept, cols_kept, threshold, tie_order)
+                cols = _row_values(base.transposed(), fill.transpose(0, 2, 1), cols_kept, rows_kept, threshold,
+                                   tie_order)
+                n_matrices = n_t * max(rows_kept.shape[2], cols_kept.shape[2])
+                for n, g in enumerate(group):
+                    total = math.fsum(rows[0][n].tolist() + cols[0][n].tolist() + [float(rows[1][n] + cols[1][n])])
+                    terms[proto, kind][frames[g]] = TopTerm(total, n_matrices * sum(shapes[g]),
+                                                            bool(rows[2][n] or cols[2][n]))
+    return [{p: FrameTop(terms[p, "ll"].get(f, empty), terms[p, "lt"].get(f, empty)) for p in protocols}
+            for f in range(len(items))]
 
 
 def frames_top(
