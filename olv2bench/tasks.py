@@ -17,7 +17,7 @@ import dataclasses
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 from .config import Breakdowns, EvalConfig
-from .constants import Protocol, Task
+from .constants import Protocol, Task, task_metrics
 from .errors import InputError
 from .frames import frame as _centerline
 from .frames import lanesegment as _lanesegment
@@ -68,6 +68,25 @@ class TaskSpec:
         from .metrics.evidence import frames_evidence
 
         return list(frames_evidence(pairs, config, protocols, breakdowns=breakdowns))
+
+    @property
+    def metrics(self) -> Tuple[str, ...]:
+        """The task's metric names, the overall score last (:func:`~olv2bench.constants.task_metrics`)."""
+        return task_metrics(self.task)
+
+    def overall(self, parts: Mapping[str, Any]) -> Any:
+        """The task's overall score (OLS or OLUS) from its other metrics.
+
+        Parameters
+        ----------
+        parts : mapping of str to float or numpy.ndarray of float64, shape (B,)
+            Every name of :attr:`metrics` but the last (scalars, or one value per bootstrap resample).
+        """
+        from .metrics.ols import olus, ols
+
+        if self.task is Task.LANESEGMENT:
+            return olus(parts["DET_l"], parts["DET_a"], parts["DET_t"], parts["TOP_ll"], parts["TOP_lt"])
+        return ols(parts["DET_l"], parts["DET_t"], parts["TOP_ll"], parts["TOP_lt"])
 
     def aggregate(self, evidence: Sequence[Any], config: EvalConfig):
         """The metrics of per-frame evidence (in evaluation order), as an :class:`~olv2bench.metrics.aggregate.Aggregate`."""

@@ -442,21 +442,20 @@ def test_parquet_and_pickle_round_trips_change_no_number(case, tmp_path):
 @pytest.mark.parametrize("case", ["public-ls-mixed-c", "public-ls-edge"])
 def test_bootstrap_with_unit_weights_gives_the_point_estimates(case):
     from olv2bench.config import EvalConfig, Protocol
-    from olv2bench.leaderboard.bootstrap import frame_weights
-    from olv2bench.leaderboard.bootstrap_lanesegment import ls_from_evidence, ls_resampled_metrics
+    from olv2bench.leaderboard.bootstrap import frame_weights, from_evidence, resampled_metrics
     from olv2bench.metrics.lanesegment_eval import lanesegment_evidence
 
     pred, gt = _paths(case)
     pairs = list(pair_frames(olv2bench.open_ground_truth(gt), olv2bench.open_predictions(pred)))
     protos = (Protocol.V1_0, Protocol.V1_1)
-    flat = ls_from_evidence(lanesegment_evidence(pairs, EvalConfig(tie_order="stable"), protos))
+    flat = from_evidence(lanesegment_evidence(pairs, EvalConfig(tie_order="stable"), protos))
     ones = np.ones((1, len(pairs)))
-    got = ls_resampled_metrics(flat, ones, protos)
+    got = resampled_metrics(flat, ones, protos)
     for p in protos:
         want = _quiet(olv2bench.evaluate, gt, pred, protocol=p.value, tie_order="stable")
         for k in LS_METRICS:
             assert abs(got[p][k][0] - want[k]) < 1e-5, (p, k)
-    draws = ls_resampled_metrics(flat, frame_weights(len(pairs), 20, np.random.default_rng(0)), protos)
+    draws = resampled_metrics(flat, frame_weights(len(pairs), 20, np.random.default_rng(0)), protos)
     assert draws[Protocol.V1_1]["OLUS"].shape == (20,) and np.isfinite(draws[Protocol.V1_1]["OLUS"]).all()
 
 

@@ -1,4 +1,4 @@
-"""Paired bootstrap of the metrics from per-frame evidence (no geometry again).
+"""Paired bootstrap of the metrics from per-frame evidence (no geometry again), for both tasks.
 
 A resample is a vector of frame weights (how many times each frame is
 drawn); the same weights serve every entry, so differences are paired.
@@ -11,18 +11,28 @@ run's last copy (precision rises along a run of true positives and falls
 along a run of false ones, so no other copy can hold a maximum). Ties follow
 input order here (the intervals describe sampling variability; the point
 estimates use the kit's tie order), and sums are float64.
+
+One path serves both tasks: :func:`from_evidence` flattens centerline
+evidence (:class:`~olv2bench.metrics.evidence.FrameEvidence`) or lane-segment
+evidence (:class:`~olv2bench.metrics.lanesegment_eval.LaneSegmentEvidence`:
+areas besides, and lane matches that may differ between protocols, the
+closed-ring rule), and :func:`resampled_metrics` gives the task's metrics
+(:func:`~olv2bench.constants.task_metrics`), the overall score through
+:meth:`~olv2bench.tasks.TaskSpec.overall`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Mapping, Sequence
+from typing import Callable, Dict, List, Mapping, Sequence, Tuple, Union
 
 import numpy as np
 
-from ..constants import FLOAT32_EPS, NUM_ATTRIBUTES, NUM_RECALL_LEVELS, RECALL_LEVELS, Metric, Protocol
+from ..constants import (AREA_CATEGORIES, AREA_THRESHOLDS_M, FLOAT32_EPS, LANE_THRESHOLDS_M, NUM_ATTRIBUTES,
+                         NUM_RECALL_LEVELS, RECALL_LEVELS, LaneSegmentMetric, Metric, Protocol, Task)
 from ..metrics.evidence import FrameEvidence
-from ..metrics.ols import ols
+from ..metrics.lanesegment_eval import LaneSegmentEvidence
+from ..tasks import task_spec
 
 __all__ = ["Evidence", "from_evidence", "frame_weights", "segment_weights", "resampled_metrics", "interval",
            "MAX_WEIGHT_CELLS"]
@@ -37,42 +47,100 @@ _CHUNK = 200
 
 @dataclasses.dataclass(frozen=True)
 class Evidence:
-    """One entry's evidence as flat arrays (frames in evaluation order)."""
+    """One entry's evidence as flat arrays (frames in evaluation order).
 
+    Attributes
+    ----------
+    task : Task
+    n_frames : int
+        F.
+    lane_conf : numpy.ndarray of float64, shape (N,)
+    lane_tp : dict of Protocol to numpy.ndarray of bool, shape (thresholds, N)
+        The lane matches of each protocol (one array for all where they cannot differ: centerlines).
+    lane_frame : numpy.ndarray of int64, shape (N,)
+    n_gt_lanes : numpy.ndarray of float64, shape (F,)
+    area_conf : numpy.ndarray of float64, shape (M,)
+        Lane-segment task (M = 0 for centerlines), as ``area_cat``, ``area_tp``, ``area_frame``, ``gt_area``.
+    area_cat : numpy.ndarray of int64, shape (M,)
+    area_tp : dict of Protocol to numpy.ndarray of bool, shape (thresholds, M)
+    area_frame : numpy.ndarray of int64, shape (M,)
+    gt_area : numpy.ndarray of float64, shape (F, len(AREA_CATEGORIES))
+    te_conf, te_attr, te_tp_attr, te_frame : numpy.ndarray, shape (Q,)
+    gt_attr : numpy.ndarray of float64, shape (F, NUM_ATTRIBUTES)
+    top : dict of Protocol to numpy.ndarray of float64, shape (F, 4)
+        Per frame: TOP_ll sum, TOP_ll count, TOP_lt sum, TOP_lt count.
+    """
+
+    task: Task
     n_frames: int
     lane_conf: np.ndarray
-    lane_tp: np.ndarray  # (thresholds, N)
+    lane_tp: Mapping[Protocol, np.ndarray]
     lane_frame: np.ndarray
-    n_gt_lanes: np.ndarray  # (F,)
+    n_gt_lanes: np.ndarray
+    area_conf: np.ndarray
+    area_cat: np.ndarray
+    area_tp: Mapping[Protocol, np.ndarray]
+    area_frame: np.ndarray
+    gt_area: np.ndarray
     te_conf: np.ndarray
     te_attr: np.ndarray
     te_tp_attr: np.ndarray
     te_frame: np.ndarray
-    gt_attr: np.ndarray  # (F, NUM_ATTRIBUTES)
-    top: Mapping[Protocol, np.ndarray]  # (F, 4): ll sum, ll count, lt sum, lt count
+    gt_attr: np.ndarray
+    top: Mapping[Protocol, np.ndarray]
 
 
-def from_evidence(evidence: Sequence[FrameEvidence]) -> Evidence:
+def from_evidence(evidence: Sequence[Union[FrameEvidence, LaneSegmentEvidence]]) -> Evidence:
+    """Flatten per-frame evidence of either task (every frame of one task, holding the same protocols)."""
     F = len(evidence)
-    lane_n = [len(e.lane_conf) for e in evidence]
-    te_n = [len(e.te_conf) for e in evidence]
+    lanesegment = bool(evidence) and isinstance(evidence[0], LaneSegmentEvidence)
+    if any(isinstance(e, LaneSegmentEvidence) is not lanesegment for e in evidence):
+        raise ValueError("evidence of both tasks: flatten one entry's evidence at a time")
     protos = list(evidence[0].top) if evidence else []
-    top = {
-        p: np.array([[e.top[p][0][0], e.top[p][0][1], e.top[p][1][0], e.top[p][1][1]] for e in evidence], float)
-        for p in protos
-    }
+
+    def cat(key: str, empty: np.ndarray) -> np.ndarray:
+        return np.concatenate([getattr(e, key) for e in evidence]) if F else empty
+
+    def frame_of(key: str) -> np.ndarray:
+        return np.repeat(np.arange(F), [len(getattr(e, key)) for e in evidence]).astype(np.int64)
+
+    def per_protocol(key: str, n: int) -> Dict[Protocol, np.ndarray]:
+        if not F:
+            return {p: np.zeros((n, 0), bool) for p in protos}
+        if not lanesegment:  # centerline lane matches do not depend on the protocol: one array for all
+            one = np.concatenate([getattr(e, key) for e in evidence], axis=1)
+            return {p: one for p in protos}
+        return {p: np.concatenate([getattr(e, key)[p] for e in evidence], axis=1) for p in protos}
+
+    n_cat = len(AREA_CATEGORIES)
+    if lanesegment:
+        area_conf, area_cat = cat("area_conf", np.zeros(0)), cat("area_category", np.zeros(0, np.int64))
+        area_tp, area_frame = per_protocol("area_tp", len(AREA_THRESHOLDS_M)), frame_of("area_conf")
+        gt_area = np.array([e.gt_area_counts for e in evidence], float).reshape(F, n_cat)
+    else:
+        area_conf, area_cat, area_frame = np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        area_tp = {p: np.zeros((len(AREA_THRESHOLDS_M), 0), bool) for p in protos}
+        gt_area = np.zeros((F, n_cat))
     return Evidence(
+        task=Task.LANESEGMENT if lanesegment else Task.CENTERLINE,
         n_frames=F,
-        lane_conf=np.concatenate([e.lane_conf for e in evidence]) if F else np.zeros(0),
-        lane_tp=np.concatenate([e.lane_tp for e in evidence], axis=1) if F else np.zeros((3, 0), bool),
-        lane_frame=np.repeat(np.arange(F), lane_n),
+        lane_conf=cat("lane_conf", np.zeros(0)),
+        lane_tp=per_protocol("lane_tp", len(LANE_THRESHOLDS_M)),
+        lane_frame=frame_of("lane_conf"),
         n_gt_lanes=np.array([e.n_gt_lanes for e in evidence], float),
-        te_conf=np.concatenate([e.te_conf for e in evidence]) if F else np.zeros(0),
-        te_attr=np.concatenate([e.te_attr for e in evidence]) if F else np.zeros(0, int),
-        te_tp_attr=np.concatenate([e.te_tp_attr for e in evidence]) if F else np.zeros(0, bool),
-        te_frame=np.repeat(np.arange(F), te_n),
+        area_conf=area_conf,
+        area_cat=area_cat,
+        area_tp=area_tp,
+        area_frame=area_frame,
+        gt_area=gt_area,
+        te_conf=cat("te_conf", np.zeros(0)),
+        te_attr=cat("te_attr", np.zeros(0, int)),
+        te_tp_attr=cat("te_tp_attr", np.zeros(0, bool)),
+        te_frame=frame_of("te_conf"),
         gt_attr=np.array([e.gt_attr_counts for e in evidence], float).reshape(F, NUM_ATTRIBUTES),
-        top=top,
+        top={p: np.array([[e.top[p][0][0], e.top[p][0][1], e.top[p][1][0], e.top[p][1][1]] for e in evidence],
+                         float).reshape(F, 4)
+             for p in protos},
     )
 
 
@@ -126,6 +194,21 @@ def _weighted_ap(conf: np.ndarray, tp: np.ndarray, frame: np.ndarray, n_gt: np.n
     return out
 
 
+class _Shared:
+    """Samples of a term computed once for the protocols whose matches are equal (a small memo)."""
+
+    def __init__(self) -> None:
+        self._seen: List[Tuple[np.ndarray, np.ndarray]] = []
+
+    def get(self, tp: np.ndarray, compute: Callable[[], np.ndarray]) -> np.ndarray:
+        for known, samples in self._seen:
+            if known is tp or (known.shape == tp.shape and np.array_equal(known, tp)):
+                return samples
+        samples = compute()
+        self._seen.append((tp, samples))
+        return samples
+
+
 def det_t_samples(ev, W: np.ndarray) -> np.ndarray:
     """DET_t for every resample ``W (B, F)``: the mean of the attributes' weighted APs.
 
@@ -139,24 +222,46 @@ def det_t_samples(ev, W: np.ndarray) -> np.ndarray:
     return np.mean(attr, axis=0)
 
 
+def _det_l(ev: Evidence, tp: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """DET_l for every resample: the mean over the lane thresholds of the weighted APs."""
+    return np.mean([_weighted_ap(ev.lane_conf, tp[t], ev.lane_frame, ev.n_gt_lanes, W) for t in range(tp.shape[0])],
+                   axis=0)
+
+
+def _det_a(ev: Evidence, tp: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """DET_a for every resample: the mean over area categories and Chamfer thresholds of the weighted APs."""
+    aps = []
+    for k, code in enumerate(sorted(AREA_CATEGORIES)):
+        sel = ev.area_cat == code
+        for t in range(tp.shape[0]):
+            aps.append(_weighted_ap(ev.area_conf[sel], tp[t][sel], ev.area_frame[sel], ev.gt_area[:, k], W))
+    return np.mean(aps, axis=0)
+
+
 def resampled_metrics(ev: Evidence, W: np.ndarray, protocols: Sequence[Protocol]) -> Dict[Protocol, Dict[str, np.ndarray]]:
-    """The five metrics (and DET parts) for every resample, per protocol."""
-    det_l = np.mean([_weighted_ap(ev.lane_conf, ev.lane_tp[t], ev.lane_frame, ev.n_gt_lanes, W)
-                     for t in range(ev.lane_tp.shape[0])], axis=0)
+    """The task's metrics for every resample ``W (B, F)``, per protocol.
+
+    Returns
+    -------
+    dict of Protocol to dict of str to numpy.ndarray of float64, shape (B,)
+        Keyed by :func:`~olv2bench.constants.task_metrics` of ``ev.task``, in that order.
+    """
+    spec = task_spec(ev.task)
     det_t = det_t_samples(ev, W)
+    lanes, areas = _Shared(), _Shared()
     out: Dict[Protocol, Dict[str, np.ndarray]] = {}
     for p in protocols:
+        p = Protocol(p)
         t = W @ ev.top[p]
         with np.errstate(invalid="ignore", divide="ignore"):
             ll = np.where(t[:, 1] > 0, t[:, 0] / np.maximum(t[:, 1], 1), 0.0)
             lt = np.where(t[:, 3] > 0, t[:, 2] / np.maximum(t[:, 3], 1), 0.0)
-        out[p] = {
-            Metric.DET_L.value: det_l,
-            Metric.DET_T.value: det_t,
-            Metric.TOP_LL.value: ll,
-            Metric.TOP_LT.value: lt,
-            Metric.OLS.value: ols(det_l, det_t, ll, lt),
-        }
+        parts = {Metric.DET_L.value: lanes.get(ev.lane_tp[p], lambda: _det_l(ev, ev.lane_tp[p], W))}
+        if ev.task is Task.LANESEGMENT:
+            parts[LaneSegmentMetric.DET_A.value] = areas.get(ev.area_tp[p], lambda: _det_a(ev, ev.area_tp[p], W))
+        parts.update({Metric.DET_T.value: det_t, Metric.TOP_LL.value: ll, Metric.TOP_LT.value: lt})
+        parts[spec.metrics[-1]] = spec.overall(parts)
+        out[p] = {m: parts[m] for m in spec.metrics}
     return out
 
 
