@@ -82,7 +82,7 @@ class TaskSpec:
         parts : mapping of str to float or numpy.ndarray of float64, shape (B,)
             Every name of :attr:`metrics` but the last (scalars, or one value per bootstrap resample).
         """
-        from .metrics.ols import olus, ols
+        from .metrics.ols import ols, olus
 
         if self.task is Task.LANESEGMENT:
             return olus(parts["DET_l"], parts["DET_a"], parts["DET_t"], parts["TOP_ll"], parts["TOP_lt"])

@@ -102,7 +102,7 @@ def test_board_numbers(small_board):
             assert d["rel"] == pytest.approx(by["good"]["results"][p]["metrics"][m] / base - 1)
     assert report["bootstrap"]["warnings"] and "2 segment" in report["bootstrap"]["warnings"][0]
     pub = {r["name"]: r for r in report["published"]["rows"]}
-    assert all(r["ols_check"]["consistent"] for r in pub.values())
+    assert all(r["score_check"]["consistent"] for r in pub.values())
     assert pub["NF"]["relative"]["TOP_ll"] == pytest.approx(0.0691 / 0.0595 - 1)
     assert round(100 * pub["NF"]["relative"]["TOP_ll"]) == 16
     assert round(100 * pub["NF + lambda"]["relative"]["TOP_lt"]) == 7
@@ -122,7 +122,7 @@ def test_inconsistent_published_row_is_flagged(small_board, tmp_path):
     (board / "manifest.json").write_text(json.dumps(m))
     run_leaderboard(board)
     rows = json.loads((board / "leaderboard.json").read_text())["published"]["rows"]
-    assert not rows[1]["ols_check"]["consistent"] and rows[0]["ols_check"]["consistent"]
+    assert not rows[1]["score_check"]["consistent"] and rows[0]["score_check"]["consistent"]
     assert "INCONSISTENT" in (board / "LEADERBOARD.md").read_text()
 
 

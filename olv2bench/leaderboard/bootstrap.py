@@ -116,7 +116,7 @@ def from_evidence(evidence: Sequence[Union[FrameEvidence, LaneSegmentEvidence]])
     if lanesegment:
         area_conf, area_cat = cat("area_conf", np.zeros(0)), cat("area_category", np.zeros(0, np.int64))
         area_tp, area_frame = per_protocol("area_tp", len(AREA_THRESHOLDS_M)), frame_of("area_conf")
-        gt_area = np.array([e.gt_area_counts for e in evidence], float).reshape(F, n_cat)
+        gt_area = np.array([getattr(e, "gt_area_counts") for e in evidence], dtype=np.float64).reshape(F, n_cat)
     else:
         area_conf, area_cat, area_frame = np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64)
         area_tp = {p: np.zeros((len(AREA_THRESHOLDS_M), 0), bool) for p in protos}

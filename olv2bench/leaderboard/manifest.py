@@ -14,13 +14,12 @@ import os
 import re
 from typing import Any, Dict, List, Optional, Tuple
 
-from ..constants import METRIC_NAMES, Protocol, TieOrder
+from ..constants import Protocol, Task, TieOrder, task_metrics
 from ..errors import InputError
 
 __all__ = ["Entry", "PublishedRow", "Manifest", "load_manifest", "resolve_inside", "parse_params", "format_params", "quote",
            "MAX_MANIFEST_BYTES", "MAX_TEXT_CHARS"]
 
-METRICS = METRIC_NAMES
 #: A manifest larger than this is refused (a real one is a few kilobytes).
 MAX_MANIFEST_BYTES = 4 << 20
 #: The longest name or metadata string a manifest may hold.
@@ -151,10 +150,17 @@ class Manifest:
     published_protocol: str
     published_baseline: Optional[str]
     published: Tuple[PublishedRow, ...]
+    #: The task every file of the board is of (``"task"`` in the manifest; default centerline).
+    task: Task = Task.CENTERLINE
 
     @property
     def folder(self) -> str:
         return os.path.dirname(self.path)
+
+    @property
+    def metrics(self) -> Tuple[str, ...]:
+        """The task's metric names, the overall score (the ranking key: OLS or OLUS) last."""
+        return task_metrics(self.task)
 
 
 def _fail(path: str, field: str, message: str):
@@ -226,11 +232,16 @@ def load_manifest(folder) -> Manifest:
         raise InputError(f"not valid JSON ({str(exc)[:QUOTE_CHARS]})", source=path) from None
     if not isinstance(raw, dict):
         _fail(path, "", "expected a JSON object")
-    known = {"title", "note", "synthetic", "ground_truth", "split", "point_interval", "protocols", "tie_order",
-             "baseline", "entries", "bootstrap", "close_far_x_m", "published"}
+    known = {"title", "note", "synthetic", "task", "ground_truth", "split", "point_interval", "protocols",
+             "tie_order", "baseline", "entries", "bootstrap", "close_far_x_m", "published"}
     for k in raw:
         if k not in known:
             _fail(path, quote(k), f"unknown key; expected one of {', '.join(sorted(known))}")
+    task_name = _get(raw, "task", str, path, "", Task.CENTERLINE.value)
+    try:
+        task = Task(task_name)
+    except ValueError:
+        _fail(path, "task", f"expected one of {', '.join(repr(t.value) for t in Task)}, got {quote(task_name)}")
     gt = _get(raw, "ground_truth", str, path, "", required=True)
     gt_path = resolve_inside(base, gt, path, "ground_truth", directory_ok=True)
     protocols = raw.get("protocols", ["v1.0", "v1.1"])
@@ -292,6 +303,9 @@ def load_manifest(folder) -> Manifest:
     point_interval = _get(raw, "point_interval", int, path, "")
     if point_interval is not None and point_interval < 1:
         _fail(path, "point_interval", f"must be a positive integer, got {point_interval}")
+    if point_interval is not None and task is not Task.CENTERLINE:
+        _fail(path, "point_interval", "applies to centerline JSON trees; lane segments are resampled to fixed "
+                                      "point counts")
 
     pub = raw.get("published", {})
     pub = {} if pub is None else pub
@@ -313,7 +327,7 @@ def load_manifest(folder) -> Manifest:
             _fail(path, f + "name", f"duplicate published row name {quote(name)}")
         pub_names.add(name)
         metrics = {}
-        for m in METRICS:
+        for m in task_metrics(task):
             v = _get(r, m, float, path, f, required=True)
             if not (math.isfinite(v) and 0 <= v <= 1):
                 _fail(path, f + m, f"expected a number in [0, 1], got {v}")
@@ -342,4 +356,5 @@ def load_manifest(folder) -> Manifest:
         published_protocol=_get(pub, "protocol", str, path, "published.", "not stated"),
         published_baseline=pub_base,
         published=tuple(rows),
+        task=task,
     )

@@ -44,8 +44,8 @@ from .store import write_all_atomic
 __all__ = ["write_outputs", "render_markdown", "render_csv", "render_latex", "render_html", "render_png", "marks",
            "latex_table", "tex_escape", "md_escape", "csv_text", "OUTPUT_FILES"]
 
-METRICS = METRIC_NAMES
-LATEX_NAMES = {"DET_l": "DET$_l$", "DET_t": "DET$_t$", "TOP_ll": "TOP$_{ll}$", "TOP_lt": "TOP$_{lt}$", "OLS": "OLS"}
+LATEX_NAMES = {"DET_l": "DET$_l$", "DET_a": "DET$_a$", "DET_t": "DET$_t$", "TOP_ll": "TOP$_{ll}$",
+               "TOP_lt": "TOP$_{lt}$", "OLS": "OLS", "OLUS": "OLUS"}
 #: The files :func:`write_outputs` writes (the PNG only with matplotlib).
 OUTPUT_FILES = ("LEADERBOARD.md", "leaderboard.csv", "leaderboard.json", "leaderboard.tex", "leaderboard_wide.tex",
                 "leaderboard.html", "leaderboard.png")
@@ -94,6 +94,11 @@ def _scored_rows(report, protocol):
     return [e for e in report["entries"] if protocol in e["results"]]
 
 
+def _metrics(report: Dict[str, Any]) -> List[str]:
+    """The report's metric columns: its task's metrics, the overall score (OLS or OLUS) last."""
+    return list(report["metrics"])
+
+
 # ------------------------------------------------------------------ Markdown
 
 #: Characters with an inline meaning in GitHub-flavoured Markdown (HTML, entities, links, emphasis, code,
@@ -121,6 +126,7 @@ def _md_or_dash(s: Any) -> str:
 def render_markdown(report: Dict[str, Any]) -> str:
     out = io.StringIO()
     w = out.write
+    metrics = _metrics(report)
     w(f"# {md_escape(report['title'])}\n\n")
     if report["synthetic"]:
         w(f"> **{_label(report)}**\n\n")
@@ -139,13 +145,13 @@ def render_markdown(report: Dict[str, Any]) -> str:
     for p in report["protocols"]:
         rows = _scored_rows(report, p)
         w(f"## Scored entries, protocol {md_escape(p)}\n\n")
-        w("| Entry | base | training | fusion | params | lambda | " + " | ".join(METRICS) + " |\n")
-        w("|---" * (6 + len(METRICS)) + "|\n")
-        col_marks = {m: marks([e["results"][p]["metrics"][m] for e in rows]) for m in METRICS}
+        w("| Entry | base | training | fusion | params | lambda | " + " | ".join(metrics) + " |\n")
+        w("|---" * (6 + len(metrics)) + "|\n")
+        col_marks = {m: marks([e["results"][p]["metrics"][m] for e in rows]) for m in metrics}
         for i, e in enumerate(rows):
             r = e["results"][p]
             cells = []
-            for m in METRICS:
+            for m in metrics:
                 v = _f4(r["metrics"][m])
                 mk = col_marks[m][i]
                 v = f"**{v}**" if mk == "best" else f"<u>{v}</u>" if mk == "second" else v
@@ -157,12 +163,12 @@ def render_markdown(report: Dict[str, Any]) -> str:
               f"{_md_or_dash(e['fusion'])} | {md_escape(e['trainable_params'])} | {_lam(e['lambda'])} | "
               + " | ".join(cells) + " |\n")
         w(f"\n### Change against {base_name}, protocol {md_escape(p)}\n\n")
-        w("| Entry | " + " | ".join(METRICS) + " |\n" + "|---" * (1 + len(METRICS)) + "|\n")
+        w("| Entry | " + " | ".join(metrics) + " |\n" + "|---" * (1 + len(metrics)) + "|\n")
         for e in rows:
             if e["baseline"]:
                 continue
             cells = []
-            for m in METRICS:
+            for m in metrics:
                 d = e["results"][p]["delta"][m]
                 c = f"{d['abs']:+.4f} ({_pct(d['rel'])})"
                 if "ci" in d:
@@ -170,53 +176,82 @@ def render_markdown(report: Dict[str, Any]) -> str:
                         " (s)" if d["significant_segments"] and report["bootstrap"]["segment_marks"] else "")
                 cells.append(c)
             w(f"| {md_escape(e['name'])} | " + " | ".join(cells) + " |\n")
-        w(f"\n### Breakdowns, protocol {md_escape(p)}\n\n")
-        w(f"Close (every point \\|x\\| at most {report['close_far_x_m']:g} m) and far lanes, GT and predictions "
-          "filtered alike, topology restricted to the kept lanes; intersection / non_intersection (GT by its "
-          "is_intersection_or_connector flag, predictions by their nearest GT lane; only where the GT has the "
-          "flag); then each segment on its own:\n\n")
-        w("| Entry | part | GT lanes | " + " | ".join(METRICS) + " |\n" + "|---" * (3 + len(METRICS)) + "|\n")
-        for e in rows:
-            for part, bd in e["breakdown"][p].items():
-                w(f"| {md_escape(e['name'])} | {md_escape(part)} | {bd['gt_lanes']} | "
-                  + " | ".join(_f4(bd[m]) for m in METRICS) + " |\n")
-        thresholds = list(rows[0]["results"][p]["lane_ap"]) if rows else []
-        w("\nLane AP per threshold, and DET_t per attribute (v: vacuous, absent from GT and predictions, "
-          "scored 1):\n\n")
-        attrs = list(rows[0]["results"][p]["attribute_ap"]) if rows else []
-        w("| Entry | " + " | ".join(f"AP@{md_escape(t)}" for t in thresholds) + " | "
-          + " | ".join(md_escape(a) for a in attrs) + " |\n")
-        w("|---" * (1 + len(thresholds) + len(attrs)) + "|\n")
-        for e in rows:
-            r = e["results"][p]
-            cells = [_f4(r["lane_ap"][t]) for t in thresholds]
-            for a in attrs:
-                info = r["attribute_ap"][a]
-                cells.append("1 (v)" if info["vacuous"] else _f4(info["AP"]))
-            w(f"| {md_escape(e['name'])} | " + " | ".join(cells) + " |\n")
+        if report["breakdowns"]:
+            _markdown_breakdowns(w, report, rows, p, metrics)
+        _markdown_details(w, rows, p)
         w("\n")
+    _markdown_published(w, report, metrics)
+    return out.getvalue()
+
+
+def _markdown_breakdowns(w, report: Dict[str, Any], rows: Sequence[Dict[str, Any]], p: str,
+                         metrics: Sequence[str]) -> None:
+    """The breakdown table of protocol ``p`` (centerline boards: close/far, intersection, segments)."""
+    w(f"\n### Breakdowns, protocol {md_escape(p)}\n\n")
+    w(f"Close (every point \\|x\\| at most {report['close_far_x_m']:g} m) and far lanes, GT and predictions "
+      "filtered alike, topology restricted to the kept lanes; intersection / non_intersection (GT by its "
+      "is_intersection_or_connector flag, predictions by their nearest GT lane; only where the GT has the "
+      "flag); then each segment on its own:\n\n")
+    w("| Entry | part | GT lanes | " + " | ".join(metrics) + " |\n" + "|---" * (3 + len(metrics)) + "|\n")
+    for e in rows:
+        for part, bd in e["breakdown"][p].items():
+            w(f"| {md_escape(e['name'])} | {md_escape(part)} | {bd['gt_lanes']} | "
+              + " | ".join(_f4(bd[m]) for m in metrics) + " |\n")
+
+
+def _markdown_details(w, rows: Sequence[Dict[str, Any]], p: str) -> None:
+    """APs per lane threshold, per area category and threshold (lane segments) and per attribute."""
+    thresholds = list(rows[0]["results"][p]["lane_ap"]) if rows else []
+    area_ap = rows[0]["results"][p].get("area_ap", {}) if rows else {}
+    areas = [(c, t) for c, info in area_ap.items() for t in info["AP"]]
+    w("\nLane AP per threshold, " + ("area AP per category and Chamfer threshold, " if areas else "")
+      + "and DET_t per attribute (v: vacuous, absent from GT and predictions, scored 1):\n\n")
+    attrs = list(rows[0]["results"][p]["attribute_ap"]) if rows else []
+    w("| Entry | " + " | ".join(f"AP@{md_escape(t)}" for t in thresholds) + " | "
+      + "".join(f"{md_escape(c)}@{md_escape(t)} | " for c, t in areas)
+      + " | ".join(md_escape(a) for a in attrs) + " |\n")
+    w("|---" * (1 + len(thresholds) + len(areas) + len(attrs)) + "|\n")
+    for e in rows:
+        r = e["results"][p]
+        cells = [_f4(r["lane_ap"][t]) for t in thresholds]
+        for c, t in areas:
+            info = r["area_ap"][c]
+            cells.append("1 (v)" if info["vacuous"] else _f4(info["AP"][t]))
+        for a in attrs:
+            info = r["attribute_ap"][a]
+            cells.append("1 (v)" if info["vacuous"] else _f4(info["AP"]))
+        w(f"| {md_escape(e['name'])} | " + " | ".join(cells) + " |\n")
+
+
+def _markdown_published(w, report: Dict[str, Any], metrics: Sequence[str]) -> None:
+    """The published rows, with the check of their overall score."""
+    score = metrics[-1]
     pub = report["published"]
     if pub["rows"]:
         w(f"## Published rows (numbers only, not rescored)\n\nSource: {md_escape(pub['source'] or 'not given')}. "
           f"Protocol: {md_escape(pub['protocol'])}. Baseline: {md_escape(pub['baseline'])}.\n\n")
-        w("| Model | lambda | trainable params | " + " | ".join(METRICS) + " | OLS check |\n")
-        w("|---" * (4 + len(METRICS)) + "|\n")
-        col_marks = {m: marks([r["metrics"][m] for r in pub["rows"]]) for m in METRICS}
+        w("| Model | lambda | trainable params | " + " | ".join(metrics) + f" | {score} check |\n")
+        w("|---" * (4 + len(metrics)) + "|\n")
+        col_marks = {m: marks([r["metrics"][m] for r in pub["rows"]]) for m in metrics}
         for i, r in enumerate(pub["rows"]):
             cells = []
-            for m in METRICS:
+            for m in metrics:
                 v = _f4(r["metrics"][m])
                 mk = col_marks[m][i]
                 v = f"**{v}**" if mk == "best" else f"<u>{v}</u>" if mk == "second" else v
                 if r["relative"][m] is not None:
                     v += f" ({_pct(r['relative'][m])})"
                 cells.append(v)
-            chk = r["ols_check"]
-            check = "ok" if chk["consistent"] else f"INCONSISTENT (four metrics give {chk['computed']:.4f})"
+            chk = r["score_check"]
+            check = "ok" if chk["consistent"] else (f"INCONSISTENT ({_COUNT_WORDS.get(len(metrics) - 1, 'its')} "
+                                                    f"metrics give {chk['computed']:.4f})")
             w(f"| {md_escape(r['name'])} | {_lam(r['lambda'])} | {md_escape(r['trainable_params'])} | "
               + " | ".join(cells) + f" | {check} |\n")
         w("\n")
-    return out.getvalue()
+
+
+#: How the published-row check names the parts of the overall score.
+_COUNT_WORDS = {4: "four", 5: "five"}
 
 
 # ----------------------------------------------------------------------- CSV
@@ -244,12 +279,14 @@ def render_csv(report: Dict[str, Any]) -> str:
     written by olv2bench, never prefixed.
     """
     out = io.StringIO()
+    metrics = _metrics(report)
+    consistent = f"{metrics[-1].lower()}_consistent"  # ols_consistent, olus_consistent
     cols = ["kind", "name", "protocol", "synthetic", "baseline", "base_model", "training", "fusion",
             "trainable_params", "trainable_params_count", "lambda"]
-    for m in METRICS:
+    for m in metrics:
         cols += [m, f"{m}_ci_lo", f"{m}_ci_hi", f"{m}_delta", f"{m}_rel", f"{m}_delta_ci_lo", f"{m}_delta_ci_hi",
                  f"{m}_significant", f"{m}_significant_segments"]
-    cols.append("ols_consistent")
+    cols.append(consistent)
     wr = csv.DictWriter(out, fieldnames=cols, lineterminator="\n")
     wr.writeheader()
     num = lambda x: "" if x is None else repr(float(x))  # noqa: E731
@@ -263,8 +300,8 @@ def render_csv(report: Dict[str, Any]) -> str:
                    "base_model": csv_text(e["base_model"]), "training": csv_text(e["training"]),
                    "fusion": csv_text(e["fusion"]), "trainable_params": params(e),
                    "trainable_params_count": count(e["trainable_params_count"]), "lambda": num(e["lambda"]),
-                   "ols_consistent": ""}
-            for m in METRICS:
+                   consistent: ""}
+            for m in metrics:
                 row[m] = num(r["metrics"][m])
                 ci = r.get("ci", {}).get(m)
                 row[f"{m}_ci_lo"], row[f"{m}_ci_hi"] = (num(ci[0]), num(ci[1])) if ci else ("", "")
@@ -281,8 +318,8 @@ def render_csv(report: Dict[str, Any]) -> str:
         row.update({"kind": "published", "name": csv_text(r["name"]), "protocol": csv_text(report["published"]["protocol"]),
                     "synthetic": False, "baseline": r["baseline"], "trainable_params": params(r),
                     "trainable_params_count": count(r["trainable_params_count"]), "lambda": num(r["lambda"]),
-                    "ols_consistent": r["ols_check"]["consistent"]})
-        for m in METRICS:
+                    consistent: r["score_check"]["consistent"]})
+        for m in metrics:
             row[m] = num(r["metrics"][m])
             row[f"{m}_rel"] = num(r["relative"][m])
         wr.writerow(row)
@@ -303,7 +340,7 @@ def tex_escape(s: Any) -> str:
 
 
 def latex_table(rows: Sequence[Dict[str, Any]], caption: str, label: str, extra_cols: bool = True,
-                wide: bool = False) -> str:
+                wide: bool = False, metrics: Sequence[str] = METRIC_NAMES) -> str:
     """A booktabs table: 4 decimals, best in \\textbf, second in \\underline (ties alike).
 
     ``rows``: ``{"name", "lambda", "params", "metrics"}`` dicts, optionally ``"ci"`` (metric -> [lo, hi])
@@ -311,22 +348,24 @@ def latex_table(rows: Sequence[Dict[str, Any]], caption: str, label: str, extra_
     here. ``wide=False`` gives a ``table`` that fits ``\\columnwidth`` of a two-column paper (the model and
     the five metrics, ``\\small``: 225 pt wide with the demo's names, ``article`` has 229.5 pt);
     ``wide=True`` a ``table*`` across both columns that adds lambda and the trainable parameters
-    (``extra_cols``) and each metric's interval under its value.
+    (``extra_cols``) and each metric's interval under its value. ``metrics``: the columns (the task's
+    metrics, :func:`~olv2bench.constants.task_metrics`; default the centerline task's five).
     """
-    col_marks = {m: marks([r["metrics"][m] for r in rows]) for m in METRICS}
+    metrics = list(metrics)
+    col_marks = {m: marks([r["metrics"][m] for r in rows]) for m in metrics}
     any_ci = wide and any(r.get("ci") for r in rows)
     extra_cols = extra_cols and wide
     env = "table*" if wide else "table"
-    spec = "@{}l" + ("cr" if extra_cols else "") + "c" * len(METRICS) + "@{}"
+    spec = "@{}l" + ("cr" if extra_cols else "") + "c" * len(metrics) + "@{}"
     dagger = " $^\\dagger$: baseline." if any(r.get("baseline") for r in rows) else ""
     lines = [f"\\begin{{{env}}}[t]", "\\centering", "\\caption{" + tex_escape(caption) + dagger + "}",
              f"\\label{{{label}}}", "\\small", "\\setlength{\\tabcolsep}{" + ("4pt" if wide else "3pt") + "}",
              f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
              "Model" + (" & $\\lambda$ & Params" if extra_cols else "") + " & "
-             + " & ".join(LATEX_NAMES[m] for m in METRICS) + " \\\\", "\\midrule"]
+             + " & ".join(LATEX_NAMES[m] for m in metrics) + " \\\\", "\\midrule"]
     for i, r in enumerate(rows):
         cells = []
-        for m in METRICS:
+        for m in metrics:
             v = f"{r['metrics'][m]:.4f}"
             mk = col_marks[m][i]
             cells.append(f"\\textbf{{{v}}}" if mk == "best" else f"\\underline{{{v}}}" if mk == "second" else v)
@@ -335,7 +374,7 @@ def latex_table(rows: Sequence[Dict[str, Any]], caption: str, label: str, extra_
         lines.append(name + extra + " & " + " & ".join(cells) + " \\\\")
         if any_ci:
             ci = r.get("ci") or {}
-            sub = ["{\\scriptsize" + (f" [{ci[m][0]:.4f}, {ci[m][1]:.4f}]" if m in ci else "") + "}" for m in METRICS]
+            sub = ["{\\scriptsize" + (f" [{ci[m][0]:.4f}, {ci[m][1]:.4f}]" if m in ci else "") + "}" for m in metrics]
             lines.append(("& & " if extra_cols else "") + " & " + " & ".join(sub) + " \\\\")
     lines += ["\\bottomrule", "\\end{tabular}", f"\\end{{{env}}}"]
     return "\n".join(lines) + "\n"
@@ -354,14 +393,15 @@ def render_latex(report: Dict[str, Any], wide: bool = False) -> str:
         if rows:
             iv = (" Under each value its 95% paired-bootstrap interval over frames." if wide and rows[0]["ci"] else "")
             parts.append(latex_table(rows, f"{report['title']}: scored entries, protocol {p}.{iv}{syn}",
-                                     f"tab:olv2bench-{p.replace('.', '')}{suffix}", wide=wide))
+                                     f"tab:olv2bench-{p.replace('.', '')}{suffix}", wide=wide,
+                                     metrics=_metrics(report)))
     pub = report["published"]
     if pub["rows"]:
         rows = [{"name": r["name"], "baseline": r["baseline"], "lambda": r["lambda"], "params": r["trainable_params"],
                  "metrics": r["metrics"]} for r in pub["rows"]]
         parts.append(latex_table(rows, f"Published results ({pub['source'] or 'source not given'}; protocol "
                                        f"{pub['protocol']}).", f"tab:olv2bench-published{suffix}",
-                                 wide=wide))
+                                 wide=wide, metrics=_metrics(report)))
     return "\n".join(parts)
 
 
@@ -407,6 +447,8 @@ def _html_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 
 
 def render_html(report: Dict[str, Any]) -> str:
+    metrics = _metrics(report)
+    score = metrics[-1]  # the ranking key: OLS or OLUS
     body = [f"<h1>{_esc(report['title'])}</h1>"]
     if report["synthetic"]:
         body.append(f'<p class="warn">{_esc(_label(report))}</p>')
@@ -420,33 +462,33 @@ def render_html(report: Dict[str, Any]) -> str:
         body.append(f'<p class="warn">Warning: {_esc(warning)}</p>')
     for p in report["protocols"]:
         rows_in = _scored_rows(report, p)
-        col_marks = {m: marks([e["results"][p]["metrics"][m] for e in rows_in]) for m in METRICS}
+        col_marks = {m: marks([e["results"][p]["metrics"][m] for e in rows_in]) for m in metrics}
         rows = []
         for i, e in enumerate(rows_in):
             r = e["results"][p]
             row = [e["name"] + (" (baseline)" if e["baseline"] else ""), e["training"] or "-", e["fusion"] or "-",
                    (e["trainable_params"], e["trainable_params_count"] or 0, "")]
-            for m in METRICS:
+            for m in metrics:
                 text = _f4(r["metrics"][m]) + (" " + _ci(r["ci"][m]) if "ci" in r else "")
                 row.append((text, r["metrics"][m], col_marks[m][i]))
-            d = r.get("delta", {}).get("OLS")
+            d = r.get("delta", {}).get(score)
             row.append((f"{d['abs']:+.4f}" + (" *" if d.get("significant") else "") if d else "-",
                         d["abs"] if d else 0, ""))
             rows.append(row)
         body.append(f"<h2>Scored entries, protocol {_esc(p)}</h2>")
-        body.append(_html_table(["Entry", "training", "fusion", "params"] + list(METRICS) + ["dOLS"], rows))
+        body.append(_html_table(["Entry", "training", "fusion", "params"] + list(metrics) + [f"d{score}"], rows))
     pub = report["published"]
     if pub["rows"]:
-        col_marks = {m: marks([r["metrics"][m] for r in pub["rows"]]) for m in METRICS}
+        col_marks = {m: marks([r["metrics"][m] for r in pub["rows"]]) for m in metrics}
         rows = []
         for i, r in enumerate(pub["rows"]):
             row = [r["name"], _lam(r["lambda"]), (r["trainable_params"], r["trainable_params_count"] or 0, "")]
-            row += [(_f4(r["metrics"][m]), r["metrics"][m], col_marks[m][i]) for m in METRICS]
-            row.append("ok" if r["ols_check"]["consistent"] else "inconsistent")
+            row += [(_f4(r["metrics"][m]), r["metrics"][m], col_marks[m][i]) for m in metrics]
+            row.append("ok" if r["score_check"]["consistent"] else "inconsistent")
             rows.append(row)
         body.append(f"<h2>Published rows (protocol {_esc(pub['protocol'])})</h2>"
                     f"<p>Source: {_esc(pub['source'] or 'not given')}. Numbers only, not rescored.</p>")
-        body.append(_html_table(["Model", "lambda", "params"] + list(METRICS) + ["OLS check"], rows))
+        body.append(_html_table(["Model", "lambda", "params"] + list(metrics) + [f"{score} check"], rows))
     style = ("body{font-family:sans-serif;margin:2em}table{border-collapse:collapse;margin:1em 0}"
              "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}th{cursor:pointer;background:#f4f4f4}"
              "td:first-child{text-align:left}.best{font-weight:bold}.second{text-decoration:underline}"
@@ -472,6 +514,7 @@ def render_png(report: Dict[str, Any]) -> Optional[bytes]:
     except ImportError:
         return None
     protos = report["protocols"]
+    metrics = _metrics(report)
     fig, axes = plt.subplots(len(protos), 1, figsize=(11, 3.6 * len(protos)), squeeze=False)
     try:
         for ax, p in zip(axes[:, 0], protos):
@@ -480,19 +523,19 @@ def render_png(report: Dict[str, Any]) -> Optional[bytes]:
             width = 0.8 / max(n, 1)
             for i, e in enumerate(rows):
                 r = e["results"][p]
-                xs = [k + (i - (n - 1) / 2) * width for k in range(len(METRICS))]
-                ys = [r["metrics"][m] for m in METRICS]
+                xs = [k + (i - (n - 1) / 2) * width for k in range(len(metrics))]
+                ys = [r["metrics"][m] for m in metrics]
                 if "ci" in r:
-                    err = [[y - r["ci"][m][0] for m, y in zip(METRICS, ys)],
-                           [r["ci"][m][1] - y for m, y in zip(METRICS, ys)]]
+                    err = [[y - r["ci"][m][0] for m, y in zip(metrics, ys)],
+                           [r["ci"][m][1] - y for m, y in zip(metrics, ys)]]
                     err = [[max(v, 0) for v in side] for side in err]
                 else:
                     err = None
                 # a label starting with "_" would be left out of the legend: a space keeps it
                 name = _one_line(e["name"])
                 ax.errorbar(xs, ys, yerr=err, fmt="o", ms=3, capsize=2, label=" " + name if name.startswith("_") else name)
-            ax.set_xticks(range(len(METRICS)))
-            ax.set_xticklabels(METRICS)
+            ax.set_xticks(range(len(metrics)))
+            ax.set_xticklabels(metrics)
             ax.set_ylim(0, 1)
             title = ax.set_title(f"{_one_line(report['title'])} — protocol {p}"
                                  + (" (SYNTHETIC DEMO, not results)" if report["synthetic"] else ""), fontsize=9)

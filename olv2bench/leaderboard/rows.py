@@ -24,10 +24,11 @@ class EntryRow:
         Its prediction file, relative to the leaderboard folder.
     baseline : bool
     results : dict
-        Per protocol: metrics, lane and attribute APs, counts, ties and, with
+        Per protocol: metrics, lane (and area) and attribute APs, counts, ties and, with
         the bootstrap, intervals and the paired differences to the baseline.
     breakdown : dict
-        Per protocol and part (close, far): the five metrics and the GT lanes.
+        Per protocol and part (close, far, ...): the task's metrics and the GT lanes (empty where the
+        task has no breakdowns: lane segments).
     """
 
     name: str
@@ -64,8 +65,8 @@ class PublishedRow:
     lambda_ : float or None
     metrics : dict of str to float
     baseline : bool
-    ols_check : dict
-        ``computed`` (OLS from the four printed metrics) and ``consistent``.
+    score_check : dict
+        ``computed`` (the overall score, OLS or OLUS, from the other printed metrics) and ``consistent``.
     relative : dict of str to float or None
         Relative change against the published baseline.
     """
@@ -77,12 +78,12 @@ class PublishedRow:
     notes: Any
     metrics: Dict[str, float]
     baseline: bool
-    ols_check: Dict[str, Any]
+    score_check: Dict[str, Any]
     relative: Dict[str, Optional[float]]
 
     def to_dict(self) -> Dict[str, Any]:
         out = dataclasses.asdict(self)
         out["lambda"] = out.pop("lambda_")
         order = ["name", "trainable_params", "trainable_params_count", "lambda", "notes", "metrics", "baseline",
-                 "ols_check", "relative"]
+                 "score_check", "relative"]
         return {k: out[k] for k in order}

@@ -4,8 +4,8 @@ Scores are cached per entry in ``FOLDER/.cache`` under a key made of
 everything that can change a number: the content of its prediction file and
 of the ground truth (every file of a JSON tree), the split and point interval
 the ground truth is read with, the protocols, the whole evaluation
-configuration (tie order included), the close/far limit, the olv2bench version
-and the cache format. Adding an entry rescores only that entry. Each entry
+configuration (tie order included), the close/far limit, the task, the
+olv2bench version and the cache format. Adding an entry rescores only that entry. Each entry
 carries checksums (see :mod:`.store`): a damaged, truncated or edited entry is
 rescored with a warning, never used.
 """
@@ -17,17 +17,17 @@ import math
 import os
 import stat
 import warnings
-from typing import Any, Callable, Dict, Mapping, Optional
+from typing import Any, Callable, Dict, Mapping, Optional, Tuple
 
 import numpy as np
 
 from .._version import __version__
-from ..config import Breakdowns, EvalConfig, Metric
+from ..config import Breakdowns, EvalConfig, Task
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
 from ..io import open_ground_truth, open_predictions
-from ..metrics.ols import ols
 from ..metrics.parallel import evidence_for_pairs
+from ..tasks import task_spec
 from . import bootstrap as bs
 from .manifest import Manifest, format_params, load_manifest, quote
 from .render import write_outputs
@@ -36,7 +36,6 @@ from .store import CacheError, read_entry, write_entry
 
 __all__ = ["run_leaderboard", "build_report", "MIN_SEGMENTS", "cache_fields"]
 
-METRICS = tuple(m.value for m in Metric)
 #: Fewer segments than this and segment-level intervals are flagged as unreliable.
 MIN_SEGMENTS = 10
 
@@ -87,6 +86,7 @@ def cache_fields(manifest: Manifest, pred_digest: str, gt_digest: str) -> Dict[s
     """Everything that can change an entry's numbers, as JSON-ready data (the cache key's input)."""
     return {
         "olv2bench": __version__,
+        "task": manifest.task.value,
         "predictions_sha256": pred_digest,
         "ground_truth_sha256": gt_digest,
         "split": manifest.split,
@@ -94,8 +94,14 @@ def cache_fields(manifest: Manifest, pred_digest: str, gt_digest: str) -> Dict[s
         "protocols": [p.value for p in manifest.protocols],
         "configs": [EvalConfig(protocol=p, tie_order=manifest.tie_order).to_dict() for p in manifest.protocols],
         "close_far_x_m": manifest.close_far_x_m,
-        "breakdowns": ["close-far", "intersection where the GT has its flags", "segment"],
+        "breakdowns": (["close-far", "intersection where the GT has its flags", "segment"]
+                       if _has_breakdowns(manifest) else []),
     }
+
+
+def _has_breakdowns(manifest: Manifest) -> bool:
+    """Whether the board's task has breakdowns (close/far, intersection, segment): the centerline task only."""
+    return manifest.task is Task.CENTERLINE
 
 
 def _is_number(x: Any) -> bool:
@@ -108,26 +114,47 @@ def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
         for p in manifest.protocols:
             r = payload["results"][p.value]
             bd = payload["breakdown"][p.value]
-            for m in METRICS:
+            found = r.get("task", Task.CENTERLINE.value)  # Result.to_dict names the task where not centerline
+            if found != manifest.task.value:
+                raise CacheError(f"scored for the {found} task")
+            for m in manifest.metrics:
                 if not _is_number(r[m]) or not math.isfinite(r[m]):
                     raise CacheError(f"bad value of {m}")
-                for part in ("close", "far"):
-                    if not _is_number(bd[part][m]):
-                        raise CacheError(f"bad breakdown value of {m}")
-            for part in ("close", "far"):
+            parts = ("close", "far") if _has_breakdowns(manifest) else ()
+            if not _has_breakdowns(manifest) and bd:
+                raise CacheError("breakdowns where the task has none")
+            for part in parts:
                 if not isinstance(bd[part]["gt_lanes"], int):
                     raise CacheError("bad breakdown count")
-            if not all(isinstance(r[k], dict) for k in ("lane_ap", "attribute_ap", "counts", "ties")):
+                for m in manifest.metrics:
+                    if not _is_number(bd[part][m]):
+                        raise CacheError(f"bad breakdown value of {m}")
+            if not all(isinstance(r[k], dict) for k in _detail_keys(manifest)):
                 raise CacheError("bad result record")
     except (KeyError, TypeError) as exc:
         raise CacheError(f"incomplete payload ({type(exc).__name__})") from None
 
 
-def _read_predictions(path: str, folder: str):
+def _detail_keys(manifest: Manifest) -> Tuple[str, ...]:
+    """The result details the report carries: APs per threshold (and per area category), counts, ties."""
+    areas = ("area_ap",) if manifest.task is Task.LANESEGMENT else ()
+    return ("lane_ap",) + areas + ("attribute_ap", "counts", "ties")
+
+
+def _read_predictions(path: str, folder: str, task: Task):
+    """The predictions of ``path``, refused unless they are of the board's ``task``."""
     try:
-        return open_predictions(path)
+        pred = open_predictions(path)
     except OSError as exc:
         raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})", source=_display(path, folder)) from None
+    _check_task(pred.task, task, path, folder)
+    return pred
+
+
+def _check_task(found: str, task: Task, path: str, folder: str) -> None:
+    if Task(found) is not task:
+        raise InputError(f"the frames are of the {found} task, but the manifest's task is {task.value} "
+                         f"(its \"task\" key; default {Task.CENTERLINE.value})", source=_display(path, folder))
 
 
 def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_digest: str,
@@ -149,23 +176,25 @@ def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_dig
             return {"evidence": evidence, "results": payload["results"], "breakdown": payload["breakdown"],
                     "cached": True}
     log(f"scoring {quote(entry.name)}")
-    pred = _read_predictions(entry.predictions, folder)
+    pred = _read_predictions(entry.predictions, folder, manifest.task)
     config = EvalConfig(protocol=protos[0], tie_order=manifest.tie_order)
+    task = manifest.task.value
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", OLV2BenchWarning)
-        # Close/far, intersection (where the GT carries its flags) and every segment.
-        parts = Breakdowns(close_far=True, segment=True, close_far_x_m=manifest.close_far_x_m,
-                           intersection=all(f.lane_intersection is not None for f in gt.frames.values()))
-        evidence = evidence_for_pairs(list(pair_frames(gt, pred)), config, protos, breakdowns=parts)
+        # Close/far, intersection (where the GT carries its flags) and every segment, where the task has them.
+        parts = (Breakdowns(close_far=True, segment=True, close_far_x_m=manifest.close_far_x_m,
+                            intersection=all(f.lane_intersection is not None for f in gt.frames.values()))
+                 if _has_breakdowns(manifest) else Breakdowns())
+        evidence = evidence_for_pairs(list(pair_frames(gt, pred)), config, protos, breakdowns=parts, task=task)
         breakdown: Dict[str, Dict[str, Any]] = {p.value: {} for p in protos}
         results = {}
         for p in protos:
             r = result_from_evidence(evidence, EvalConfig(protocol=p, tie_order=manifest.tie_order), pred.metadata,
-                                     breakdowns=parts)
+                                     breakdowns=parts, task=task)
             results[p.value] = r.to_dict()
             results[p.value].pop("breakdowns", None)
             for part, sub in r.breakdowns.items():
-                breakdown[p.value][part] = {m: sub[m] for m in METRICS}
+                breakdown[p.value][part] = {m: sub[m] for m in manifest.metrics}
                 breakdown[p.value][part].update(gt_lanes=sub.counts["gt_lanes"], kind=r.breakdown_kinds[part])
     if cache_dir:
         try:
@@ -181,20 +210,22 @@ def _rel(value: float, base: float) -> Optional[float]:
     return None if base == 0 else value / base - 1.0
 
 
-def _ols_check(row) -> Dict[str, Any]:
-    """Is the printed OLS what its four printed metrics give, within their rounding?"""
+def _score_check(row, manifest: Manifest) -> Dict[str, Any]:
+    """Is the printed overall score (OLS or OLUS) what its printed parts give, within their rounding?"""
     m = row.metrics
     half = 0.5e-4  # printed to 4 decimals
-    parts = [m[k.value] for k in (Metric.DET_L, Metric.DET_T, Metric.TOP_LL, Metric.TOP_LT)]
-    lo = ols(*(max(v - half, 0.0) for v in parts))
-    hi = ols(*(v + half for v in parts))
-    computed = ols(m["DET_l"], m["DET_t"], m["TOP_ll"], m["TOP_lt"])
-    return {"computed": computed, "consistent": bool(lo - half <= m["OLS"] <= hi + half)}
+    spec = task_spec(manifest.task)
+    *names, score = manifest.metrics
+    lo = spec.overall({k: max(m[k] - half, 0.0) for k in names})  # the score rises with every part
+    hi = spec.overall({k: m[k] + half for k in names})
+    computed = spec.overall({k: m[k] for k in names})
+    return {"computed": computed, "consistent": bool(lo - half <= m[score] <= hi + half)}
 
 
 def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resamples: int, seed: int) -> Dict[str, Any]:
     """Everything the outputs show, as plain JSON-ready data."""
     protos = [p.value for p in manifest.protocols]
+    metrics = manifest.metrics
     tokens = list(gt.frames)
     segments = sorted({t[1] for t in tokens})
     boot_warn = []
@@ -225,16 +256,16 @@ def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
         )
         for p in protos:
             r = data["results"][p]
-            res = {m: r[m] for m in METRICS}
-            block: Dict[str, Any] = {"metrics": res, "lane_ap": r["lane_ap"], "attribute_ap": r["attribute_ap"],
-                                     "counts": r["counts"], "ties": r["ties"]}
+            res = {m: r[m] for m in metrics}
+            block: Dict[str, Any] = {"metrics": res}
+            block.update({k: r[k] for k in _detail_keys(manifest)})
             if resamples:
-                block["ci"] = {m: bs.interval(samples[e.name][p][m]) for m in METRICS}
-                block["ci_segments"] = {m: bs.interval(seg_samples[e.name][p][m]) for m in METRICS}
+                block["ci"] = {m: bs.interval(samples[e.name][p][m]) for m in metrics}
+                block["ci_segments"] = {m: bs.interval(seg_samples[e.name][p][m]) for m in metrics}
             if e.name != base:
                 b = scored[base]["results"][p]
                 delta = {}
-                for m in METRICS:
+                for m in metrics:
                     d: Dict[str, Any] = {"abs": res[m] - b[m], "rel": _rel(res[m], b[m])}
                     if resamples:
                         diff = samples[e.name][p][m] - samples[base][p][m]
@@ -254,14 +285,17 @@ def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
             name=r.name, trainable_params=format_params(r.trainable_params),
             trainable_params_count=r.trainable_params, lambda_=r.lambda_, notes=r.notes,
             metrics=dict(r.metrics), baseline=r.name == manifest.published_baseline,
-            ols_check=_ols_check(r),
+            score_check=_score_check(r, manifest),
             relative={m: (_rel(r.metrics[m], pub_base.metrics[m]) if pub_base and r is not pub_base else None)
-                      for m in METRICS},
+                      for m in metrics},
         ).to_dict())
     return {
         "title": manifest.title,
         "note": manifest.note,
         "synthetic": manifest.synthetic,
+        "task": manifest.task.value,
+        "metrics": list(metrics),
+        "breakdowns": _has_breakdowns(manifest),
         "olv2bench_version": __version__,
         "ground_truth": {"path": _display(manifest.ground_truth, manifest.folder), "frames": len(tokens),
                          "segments": len(segments)},
@@ -295,10 +329,14 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
     if seed < 0:
         raise InputError(f"{{option}} must not be negative, got {seed}", option="seed")
     try:
-        gt = open_ground_truth(manifest.ground_truth, split=manifest.split, point_interval=manifest.point_interval)
+        # A JSON tree may hold both tasks' files: the manifest's task chooses; a file is read as it is.
+        tree_task = manifest.task.value if os.path.isdir(manifest.ground_truth) else None
+        gt = open_ground_truth(manifest.ground_truth, split=manifest.split, point_interval=manifest.point_interval,
+                               task=tree_task)
     except OSError as exc:
         raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})",
                          source=_display(manifest.ground_truth, manifest.folder)) from None
+    _check_task(gt.task, manifest.task, manifest.ground_truth, manifest.folder)
     if not gt.frames:
         raise InputError("the ground truth has no frame: nothing to score",
                          source=_display(manifest.ground_truth, manifest.folder))
