@@ -253,3 +253,36 @@ def test_one_protocol_board(tmp_path):
     want = json.loads(run_cli("score", tmp_path / "subs" / "kit.pkl", tmp_path / "gt.pkl", "--protocol", "v1.0",
                               "--json").stdout)
     assert report["entries"][0]["results"]["v1.0"]["metrics"] == {m: want[m] for m in LS_METRICS}
+
+
+def test_json_tree_ground_truth(tmp_path):
+    """A lane-segment JSON tree (``-ls.json`` files) as the board's ground truth: the manifest's task reads it."""
+    from olv2bench.io.lanesegment_tree import write_lanesegment_tree
+
+    _write_board(tmp_path, bootstrap={"resamples": 0}, published={}, ground_truth="tree")
+    write_lanesegment_tree(olv2bench.open_ground_truth(str(tmp_path / "gt.pkl")), tmp_path / "tree")
+    res = run_cli("leaderboard", tmp_path)
+    assert res.returncode == 0, res.stderr
+    want = json.loads(run_cli("score", tmp_path / "subs" / "kit.pkl", tmp_path / "tree", "--protocol", "both",
+                              "--json").stdout)
+    got = _report(tmp_path)["entries"][0]["results"]
+    for p in ("v1.0", "v1.1"):
+        assert got[p]["metrics"] == {m: want[p][m] for m in LS_METRICS}
+
+
+def test_the_documented_manifest_scores(tmp_path):
+    """docs/lanesegment.md's example manifest, with a pickle and a Parquet submission, runs as written."""
+    pytest.importorskip("pyarrow")
+    text = (ROOT / "docs" / "lanesegment.md").read_text()
+    block = text.split("## A lane-segment leaderboard", 1)[1].split("```json", 1)[1].split("```", 1)[0]
+    _write_board(tmp_path)
+    (tmp_path / "manifest.json").write_text(block)
+    olv2bench.write_predictions(olv2bench.open_predictions(str(tmp_path / "subs" / "shifted.pkl")),
+                                str(tmp_path / "subs" / "ours.parquet"))
+    res = run_cli("leaderboard", tmp_path, "--bootstrap", "20")
+    assert res.returncode == 0, res.stderr
+    report = _report(tmp_path)
+    assert report["task"] == "lanesegment" and report["published"]["rows"][0]["score_check"]["consistent"]
+    by = {e["name"]: e["results"]["v1.1"]["metrics"] for e in report["entries"]}
+    want = json.loads(run_cli("score", tmp_path / "subs" / "shifted.pkl", tmp_path / "gt.pkl", "--json").stdout)
+    assert by["ours"] == {m: want[m] for m in LS_METRICS}  # the Parquet copy scores as the pickle
