@@ -5,6 +5,7 @@ import dataclasses
 import json
 import pickle
 import shutil
+import subprocess
 import warnings
 
 import numpy as np
@@ -286,3 +287,18 @@ def test_the_documented_manifest_scores(tmp_path):
     by = {e["name"]: e["results"]["v1.1"]["metrics"] for e in report["entries"]}
     want = json.loads(run_cli("score", tmp_path / "subs" / "shifted.pkl", tmp_path / "gt.pkl", "--json").stdout)
     assert by["ours"] == {m: want[m] for m in LS_METRICS}  # the Parquet copy scores as the pickle
+
+
+def test_six_metric_tables_fit_the_column(board, tmp_path):
+    """The narrow LaTeX tables of a lane-segment board fit ``\\columnwidth`` (the published ones all in bold)."""
+    if shutil.which("pdflatex") is None:
+        pytest.skip("no pdflatex")
+    shutil.copy(board / "leaderboard.tex", tmp_path / "t.tex")
+    (tmp_path / "doc.tex").write_text("\\documentclass[twocolumn]{article}\\usepackage{booktabs}\\begin{document}"
+                                      "\\input{t.tex}\\end{document}\n")
+    res = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error", "-no-shell-escape", "doc.tex"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    log = (tmp_path / "doc.log").read_text(errors="replace")
+    assert res.returncode == 0, log[-2000:]
+    assert "Overfull" not in log
+    assert (board / "leaderboard.tex").read_text().count("\\footnotesize") == 3

@@ -346,12 +346,14 @@ def latex_table(rows: Sequence[Dict[str, Any]], caption: str, label: str, extra_
     ``rows``: ``{"name", "lambda", "params", "metrics"}`` dicts, optionally ``"ci"`` (metric -> [lo, hi])
     and ``"baseline"`` (marked with a dagger); every string in them, and ``caption``, is user text and escaped
     here. ``wide=False`` gives a ``table`` that fits ``\\columnwidth`` of a two-column paper (the model and
-    the five metrics, ``\\small``: 225 pt wide with the demo's names, ``article`` has 229.5 pt);
+    the five metrics, ``\\small``: 225 pt wide with the demo's names, ``article`` has 229.5 pt; six metrics
+    (the lane-segment task's) in ``\\footnotesize``, 2 pt apart, which fit with every value in bold);
     ``wide=True`` a ``table*`` across both columns that adds lambda and the trainable parameters
     (``extra_cols``) and each metric's interval under its value. ``metrics``: the columns (the task's
     metrics, :func:`~olv2bench.constants.task_metrics`; default the centerline task's five).
     """
     metrics = list(metrics)
+    roomy = wide or len(metrics) <= len(METRIC_NAMES)  # six metrics in a column: a smaller font, tighter
     col_marks = {m: marks([r["metrics"][m] for r in rows]) for m in metrics}
     any_ci = wide and any(r.get("ci") for r in rows)
     extra_cols = extra_cols and wide
@@ -359,7 +361,8 @@ def latex_table(rows: Sequence[Dict[str, Any]], caption: str, label: str, extra_
     spec = "@{}l" + ("cr" if extra_cols else "") + "c" * len(metrics) + "@{}"
     dagger = " $^\\dagger$: baseline." if any(r.get("baseline") for r in rows) else ""
     lines = [f"\\begin{{{env}}}[t]", "\\centering", "\\caption{" + tex_escape(caption) + dagger + "}",
-             f"\\label{{{label}}}", "\\small", "\\setlength{\\tabcolsep}{" + ("4pt" if wide else "3pt") + "}",
+             f"\\label{{{label}}}", "\\small" if roomy else "\\footnotesize",
+             "\\setlength{\\tabcolsep}{" + ("4pt" if wide else "3pt" if roomy else "2pt") + "}",
              f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
              "Model" + (" & $\\lambda$ & Params" if extra_cols else "") + " & "
              + " & ".join(LATEX_NAMES[m] for m in metrics) + " \\\\", "\\midrule"]
