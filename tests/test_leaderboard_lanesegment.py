@@ -302,3 +302,11 @@ def test_six_metric_tables_fit_the_column(board, tmp_path):
     assert res.returncode == 0, log[-2000:]
     assert "Overfull" not in log
     assert (board / "leaderboard.tex").read_text().count("\\footnotesize") == 3
+
+
+def test_a_manifest_without_a_task_is_a_centerline_board():
+    """The shipped manifest predates the key: it reads as centerline, and its committed report says so."""
+    assert "task" not in json.loads((ROOT / "leaderboard" / "manifest.json").read_text())
+    assert load_manifest(ROOT / "leaderboard").task is Task.CENTERLINE
+    report = json.loads((ROOT / "leaderboard" / "leaderboard.json").read_text())
+    assert report["task"] == "centerline" and report["metrics"][-1] == "OLS" and report["breakdowns"]
