@@ -5,9 +5,14 @@ everything that can change a number: the content of its prediction file and
 of the ground truth (every file of a JSON tree), the split and point interval
 the ground truth is read with, the protocols, the whole evaluation
 configuration (tie order included), the close/far limit, the task, the
-olv2bench version and the cache format. Adding an entry rescores only that entry. Each entry
-carries checksums (see :mod:`.store`): a damaged, truncated or edited entry is
-rescored with a warning, never used.
+olv2bench version and the cache format. Adding an entry rescores only that
+entry. Each entry carries checksums (see :mod:`.store`): a damaged, truncated
+or edited entry is rescored with a warning, never used.
+
+A manifest's ``task`` (centerline by default, or lanesegment) is checked
+against the ground truth and every submission, and chooses the metrics, the
+evidence (:meth:`~olv2bench.tasks.TaskSpec.evidence`, through the parallel
+workers) and the bootstrap's terms; the lane-segment task has no breakdowns.
 """
 
 from __future__ import annotations
