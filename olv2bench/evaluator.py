@@ -128,7 +128,7 @@ class Evaluator:
         The close/far limit (default 25 m).
     task : {"centerline", "lanesegment"}, optional
         Which task the frames are of (the per-frame dicts differ; default
-        centerline). Breakdowns are computed for the centerline task only.
+        centerline). Both tasks have the same breakdowns.
 
     Notes
     -----
@@ -165,7 +165,6 @@ class Evaluator:
     ) -> None:
         self._task: TaskSpec = task_spec(task)
         self.breakdowns = Breakdowns.parse(breakdowns, close_far_x_m)
-        _check_task_breakdowns(self._task, self.breakdowns)
         base = make_config(config, protocol, tie_order)
         if protocols is None:
             self._protocols: Tuple[Protocol, ...] = (base.protocol,)
@@ -490,7 +489,6 @@ def result_from_evidence(
     """
     spec = task_spec(task)
     parts = Breakdowns.parse(breakdowns)
-    _check_task_breakdowns(spec, parts)
     return _result(evidence, config, submission or {}, point_interval=point_interval, breakdowns=parts, spec=spec)
 
 
@@ -537,7 +535,7 @@ def _result(
                 if any(name not in ev.parts for ev in evidence):
                     raise ValueError(f"the evidence has no {name!r} part; compute it with breakdowns={kind!r}")
                 parts[name] = _result([ev.parts[name] for ev in evidence], config, {}, point_interval=point_interval,
-                                      label=f"{name} ({config.protocol.value})")
+                                      label=f"{name} ({config.protocol.value})", spec=spec)
                 kinds[name] = kind
         if breakdowns.segment:
             for name, seg in _segments(evidence).items():
@@ -545,7 +543,7 @@ def _result(
                     raise InputError(f"segment id {clip(name)!r} is also the name of a breakdown part; "
                                      "score the segment breakdown on its own")
                 parts[name] = _result(seg, config, {}, point_interval=point_interval,
-                                      label=f"segment {clip(name)} ({config.protocol.value})")
+                                      label=f"segment {clip(name)} ({config.protocol.value})", spec=spec)
                 kinds[name] = "segment"
     return Result(
         config=config,
@@ -579,12 +577,6 @@ def _segments(evidence: Sequence[FrameEvidence]) -> Dict[str, List[FrameEvidence
     for _, seg in groups:
         seen[seg] = seen.get(seg, 0) + 1
     return {(f"{split}/{seg}" if seen[seg] > 1 else seg): evs for (split, seg), evs in groups.items()}
-
-
-def _check_task_breakdowns(spec: TaskSpec, breakdowns: Breakdowns) -> None:
-    """Refuse breakdowns where the task has none (the lane-segment task)."""
-    if breakdowns and spec.task is not Task.CENTERLINE:
-        raise ValueError(f"breakdowns are computed for the centerline task only, not {spec.task.value}")
 
 
 def _as_ground_truth(gt: Any, task: Optional[str] = None) -> GroundTruth:
@@ -737,7 +729,6 @@ def evaluate_protocols(
         raise InputError("the ground truth holds no frame: there is nothing to score", source=gt.source)
     spec = task_spec(gt.task)
     parts = Breakdowns.parse(breakdowns, close_far_x_m)
-    _check_task_breakdowns(spec, parts)
     if parts.intersection:
         check_intersection_flags(list(gt.frames.values()), source=gt.source)
     pred = _as_predictions(predictions, task)
@@ -812,7 +803,8 @@ def evaluate(
         The close/far limit in metres (default 25).
     task : {"centerline", "lanesegment"}, optional
         Insist on a task (by default it is read from the inputs; bad input
-        of the other task is refused). Breakdowns are centerline-only.
+        of the other task is refused). Both tasks have the same breakdowns
+        (for lane segments see ``docs/lanesegment.md``).
 
     Returns
     -------

@@ -9,7 +9,7 @@ import json
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 from .config import Breakdowns, EvalConfig
-from .constants import Metric, Task, task_metrics
+from .constants import AREA_THRESHOLDS_M, LaneSegmentMetric, Metric, Task, task_metrics
 
 __all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "frame_table", "FSCORE_KEY"]
 
@@ -68,9 +68,12 @@ class GroundTruthIdentity:
 def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
     """The per-frame records of one or more protocols' results as columns.
 
-    Counts and true positives come once (they do not depend on the
-    protocol); ``TOP_ll`` / ``TOP_lt`` (and their vertex counts) come per
-    result, suffixed with ``_<protocol>`` when there are several.
+    Counts come once; centerline true positives too (they do not depend on
+    the protocol). ``TOP_ll`` / ``TOP_lt`` (and their vertex counts) come per
+    result, suffixed with ``_<protocol>`` when there are several, and so do
+    the lane-segment task's true positives (``lane_tp_*``, ``area_tp_*``:
+    closed GT rings can match differently under the two protocols). A
+    lane-segment table adds ``gt_areas`` and ``pred_areas``.
 
     Parameters
     ----------
@@ -89,16 +92,30 @@ def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
     cols: Dict[str, List[Any]] = {}
     for i, name in enumerate(("split", "segment_id", "timestamp")):
         cols[name] = [r.token[i] for r in rows]
-    for name in ("gt_lanes", "pred_lanes", "gt_elements", "pred_elements"):
+    segments = first.task == Task.LANESEGMENT.value
+    if any(r.task != first.task for r in results):
+        raise ValueError("frame_table: the results are of different tasks")
+    counts = ("gt_lanes", "pred_lanes", "gt_areas", "pred_areas") if segments else ("gt_lanes", "pred_lanes")
+    for name in counts + ("gt_elements", "pred_elements"):
         cols[name] = [getattr(r, name) for r in rows]
-    for i, t in enumerate(first.config.lane_thresholds_m):
-        cols[f"lane_tp_{t:g}m"] = [r.lane_tp[i] for r in rows]
+
+    def true_positives(rr: List[Any], suffix: str) -> None:
+        for i, t in enumerate(first.config.lane_thresholds_m):
+            cols[f"lane_tp_{t:g}m{suffix}"] = [r.lane_tp[i] for r in rr]
+        if segments:
+            for i, t in enumerate(AREA_THRESHOLDS_M):
+                cols[f"area_tp_{t:g}m{suffix}"] = [r.area_tp[i] for r in rr]
+
+    if not segments:
+        true_positives(rows, "")
     cols["element_tp"] = [r.element_tp for r in rows]
     for res in results:
         suffix = f"_{res.protocol}" if len(results) > 1 else ""
         rr = res.per_frame
         if [r.token for r in rr] != [r.token for r in rows]:
             raise ValueError("frame_table: the results hold different frames")
+        if segments:
+            true_positives(rr, suffix)
         for name in ("TOP_ll", "TOP_lt", "TOP_ll_vertices", "TOP_lt_vertices"):
             cols[name + suffix] = [getattr(r, name.lower()) for r in rr]
     return cols
@@ -189,10 +206,10 @@ class Result:
         Token, GT and predicted lane and element counts, true positives at
         each lane threshold and of elements, and the frame's TOP_ll / TOP_lt
         per-vertex means under this result's protocol (None without GT
-        topology of that kind) with their vertex counts.
+        topology of that kind) with their vertex counts; for the
+        lane-segment task the lanes are lane segments, and the rows add the
+        areas (counts, true positives at each area threshold).
         """
-        if self.task != Task.CENTERLINE.value:
-            raise ValueError(f"per_frame: centerline task only (this result is of the {self.task} task)")
         from .metrics.per_frame import frame_rows
 
         return frame_rows(self.evidence, self.config)
@@ -210,10 +227,13 @@ class Result:
 
         ``{"OpenLane-V2 Score": {"score", "DET_l", "DET_t", "TOP_ll", "TOP_lt"},
         "F-Score for 3D Lane": {"score"}}``; the F-score entry is there only
-        when this result has an F-score. Centerline task only.
+        when this result has an F-score. For the lane-segment task, the
+        return value of the kit's ``openlanev2.lanesegment.evaluation.evaluate``:
+        ``{"OpenLane-V2 UniScore": {"score", "DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt"}}``.
         """
-        if self.task != Task.CENTERLINE.value:
-            raise ValueError(f"to_kit_dict: centerline task only (this result is of the {self.task} task)")
+        if self.task == Task.LANESEGMENT.value:
+            terms = {m: float(self.metrics[m]) for m in task_metrics(self.task) if m != LaneSegmentMetric.OLUS.value}
+            return {"OpenLane-V2 UniScore": {"score": float(self.metrics[LaneSegmentMetric.OLUS.value]), **terms}}
         out: Dict[str, Dict[str, float]] = {
             "OpenLane-V2 Score": {
                 "score": float(self.metrics["OLS"]),

@@ -68,17 +68,29 @@ def format_breakdowns(results: Sequence[Result]) -> str:
     results : sequence of Result
         With :attr:`~olv2bench.result.Result.breakdowns`.
     """
-    names = [m.value for m in Metric]
+    segments = bool(results) and results[0].task == Task.LANESEGMENT.value
+    names = list(task_metrics(results[0].task)) if results else [m.value for m in Metric]
     width = max([len("part")] + [len(p) for r in results for p in r.breakdowns])
-    head = f"{'protocol':<9}{'part':<{width + 2}}" + "".join(f"{n:>9}" for n in names) + f"{'GT/pred lanes':>16}"
+    counted = "GT/pred segments" if segments else "GT/pred lanes"
+    head = f"{'protocol':<9}{'part':<{width + 2}}" + "".join(f"{n:>9}" for n in names) + f"{counted:>18}"
+    if segments:
+        head += f"{'GT/pred areas':>15}"
     lines = [head, "-" * len(head)]
     for r in results:
         for part, sub in r.breakdowns.items():
             c = sub.counts
-            lanes = f"{c['gt_lanes']}/{c['pred_lanes']}"
-            lines.append(f"{r.protocol:<9}{part:<{width + 2}}" + "".join(f"{sub[n]:>9.4f}" for n in names)
-                         + f"{lanes:>16}")
+            row = f"{r.protocol:<9}{part:<{width + 2}}" + "".join(f"{sub[n]:>9.4f}" for n in names)
+            if segments:
+                row += f"{c['gt_lane_segments']}/{c['pred_lane_segments']}".rjust(18)
+                row += f"{c['gt_areas']}/{c['pred_areas']}".rjust(15)
+            else:
+                row += f"{c['gt_lanes']}/{c['pred_lanes']}".rjust(18)
+            lines.append(row)
     cfg = results[0].breakdown_config if results else None
     if cfg is not None and cfg.close_far:
-        lines.append(f"close: every lane point within |x| <= {cfg.close_far_x_m:g} m; far: the other lanes")
+        if segments:
+            lines.append(f"close: every centerline point of a segment, and every point of an area, within "
+                         f"|x| <= {cfg.close_far_x_m:g} m; far: the others")
+        else:
+            lines.append(f"close: every lane point within |x| <= {cfg.close_far_x_m:g} m; far: the other lanes")
     return "\n".join(lines)

@@ -54,17 +54,13 @@ class TaskSpec:
                  breakdowns: Optional[Breakdowns] = None) -> List[Any]:
         """Per-frame evidence of ``pairs`` (validated frames of this task) under ``protocols``.
 
-        Raises
-        ------
-        ValueError
-            ``breakdowns`` asked of the lane-segment task (it has none yet).
+        ``breakdowns`` adds each frame part's evidence (``evidence.parts``):
+        the same splits for both tasks (:mod:`~olv2bench.metrics.breakdown`).
         """
         if self.task is Task.LANESEGMENT:
             from .metrics.lanesegment_eval import lanesegment_evidence
 
-            if breakdowns:
-                raise ValueError("breakdowns are computed for the centerline task only")
-            return list(lanesegment_evidence(pairs, config, protocols))
+            return list(lanesegment_evidence(pairs, config, protocols, breakdowns=breakdowns))
         from .metrics.evidence import frames_evidence
 
         return list(frames_evidence(pairs, config, protocols, breakdowns=breakdowns))

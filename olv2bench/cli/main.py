@@ -273,9 +273,6 @@ def _score(args: argparse.Namespace) -> int:
         raise InputError("--close-far-x-m needs --breakdown close-far")
     if args.per_frame and len(preds) > 1:
         raise InputError("--per-frame writes the frames of one PRED file; give one")
-    if gt.task != Task.CENTERLINE.value and (breakdowns or args.per_frame):
-        raise InputError(f"{'--breakdown' if breakdowns else '--per-frame'} applies to the centerline task only; "
-                         f"the ground truth is of the {gt.task} task", source=gt_path)
     payloads: Dict[str, Any] = {}
     for path in preds:
         if first_pred is not None and path == preds[0]:

@@ -20,10 +20,12 @@ import numpy as np
 from ..errors import InputError
 from .frame import (
     DTYPE_RANK,
+    INTERSECTION_KEY,
     RANK_DTYPE,
     Token,
     _attribute,
     _box,
+    _flag,
     _instance,
     _items,
     _lane_points,
@@ -85,6 +87,16 @@ class Polylines:
         """Line ``i`` in the dtype it was given in."""
         return self.xyz[self.offsets[i] : self.offsets[i + 1]].astype(RANK_DTYPE[int(self.rank[i])])
 
+    def subset(self, idx: np.ndarray) -> "Polylines":
+        """The lines ``idx`` (int array, shape (k,)), in that order."""
+        idx = np.asarray(idx, dtype=np.int64)
+        lengths = np.diff(self.offsets)[idx]
+        offsets = np.zeros(len(idx) + 1, dtype=np.int64)
+        offsets[1:] = np.cumsum(lengths)
+        # Point rows of the kept lines: each line's start, shifted to its new place.
+        rows = np.repeat(self.offsets[idx] - offsets[:-1], lengths) + np.arange(offsets[-1])
+        return Polylines(self.xyz[rows], offsets, self.rank[idx])
+
     @staticmethod
     def empty() -> "Polylines":
         return Polylines(np.zeros((0, 3)), np.zeros(1, np.int64), np.zeros(0, np.int8))
@@ -127,8 +139,11 @@ class LaneSegmentFrame:
     topology_lste : numpy.ndarray, shape (L, T)
         ``[i, j]``: element j governs segment i.
     lane_ids, area_ids, te_ids, te_category : tuple
-        Carried, not scored (laneline types and ``is_intersection_or_connector``
-        are never read).
+        Carried, not scored (laneline types are never read).
+    lane_intersection : numpy.ndarray of bool, shape (L,), or None
+        Ground truth's ``is_intersection_or_connector`` flag of each segment;
+        None for predictions and for GT where a segment lacks it. Only the
+        intersection breakdown reads it.
     """
 
     token: Token
@@ -149,6 +164,7 @@ class LaneSegmentFrame:
     area_ids: Tuple[Any, ...] = ()
     te_ids: Tuple[Any, ...] = ()
     te_category: Tuple[Any, ...] = ()
+    lane_intersection: Optional[np.ndarray] = None
 
     @property
     def num_lanes(self) -> int:
@@ -200,6 +216,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
         cl, ll, rl = lines
         lane_ids: List[Any] = []
         lane_conf: List[float] = []
+        flags: List[Any] = []  # GT only: the raw flag of each segment, None where absent
         ndarray, floating = np.ndarray, np.floating
         for i, item in enumerate(_items(data, "lane_segment")):
             # Fast path for the usual layout (dtypes are checked below, at once);
@@ -218,6 +235,8 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
                         rl.append(r)
                         lane_ids.append(item["id"])
                         lane_conf.append(c)
+                        if not predictions:
+                            flags.append(item.get(INTERSECTION_KEY))
                         continue
             field = f"lane_segment[{i}]"
             inst = _instance(item, field, lane_keys)
@@ -226,6 +245,13 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
             lane_ids.append(inst["id"])
             if predictions:
                 lane_conf.append(_scalar(inst["confidence"], field + ".confidence"))
+            else:
+                flags.append(inst.get(INTERSECTION_KEY))
+        intersection = None
+        if not predictions and all(f is not None for f in flags):
+            intersection = np.asarray(
+                [_flag(f, f"lane_segment[{i}].{INTERSECTION_KEY}") for i, f in enumerate(flags)], dtype=bool
+            )
         for n, line_key in enumerate(LINE_KEYS):
             given = lines[n]
             for i in [i for i, pts in enumerate(given) if pts.dtype not in DTYPE_RANK]:
@@ -296,6 +322,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
         area_ids=tuple(area_ids),
         te_ids=tuple(te_ids),
         te_category=tuple(cats),
+        lane_intersection=intersection,
     )
 
 

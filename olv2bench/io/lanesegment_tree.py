@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..frames.dataset import GroundTruth
-from ..frames.frame import Token
+from ..frames.frame import INTERSECTION_KEY, Token
 from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame
 from ..frames.rules import warn_out_of_range
 from ._atomic import os_error, write_atomic
@@ -173,7 +173,8 @@ def write_lanesegment_tree(ground_truth: GroundTruth, root) -> int:
             {"id": _plain(fr.lane_ids[i]) if fr.lane_ids else i,
              "centerline": fr.centerline.line(i).astype(np.float64).tolist(),
              "left_laneline": fr.left.line(i).astype(np.float64).tolist(),
-             "right_laneline": fr.right.line(i).astype(np.float64).tolist()}
+             "right_laneline": fr.right.line(i).astype(np.float64).tolist(),
+             **({} if fr.lane_intersection is None else {INTERSECTION_KEY: bool(fr.lane_intersection[i])})}
             for i in range(fr.num_lanes)
         ]
         areas = [

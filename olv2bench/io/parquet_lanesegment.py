@@ -14,7 +14,9 @@ Columns (``[]`` a list a frame, ``[[]]`` a list of lists):
 * ``split``, ``segment_id``, ``timestamp``: str
 * ``ls_id`` [], ``ls_centerline`` / ``ls_left_laneline`` / ``ls_right_laneline`` [[]],
   ``ls_centerline_bits`` / ``ls_left_laneline_bits`` / ``ls_right_laneline_bits`` [] (16, 32, 64),
-  ``ls_confidence`` [] (predictions)
+  ``ls_confidence`` [] (predictions), ``ls_intersection`` [] (bool, ground truth, optional: a
+  frame's ``is_intersection_or_connector`` flags, null where a segment lacks the flag; files
+  without the column read as frames without flags)
 * ``area_id`` [], ``area_category`` [], ``area_points`` [[]], ``area_points_bits`` [],
   ``area_confidence`` [] (predictions)
 * ``te_id`` [], ``te_category`` [], ``te_attribute`` [], ``te_box`` [[4]], ``te_box_bits`` [],
@@ -40,7 +42,7 @@ import numpy as np
 from ..constants import EDGE_CONFIDENCE_THRESHOLD
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions
-from ..frames.frame import RANK_DTYPE, as_token, narrowest_rank
+from ..frames.frame import INTERSECTION_KEY, RANK_DTYPE, as_token, narrowest_rank
 from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame, ls_pred_frame
 from ..frames.rules import warn_out_of_range
 from ..result import to_jsonable
@@ -122,6 +124,9 @@ def _columns(frames: List[LaneSegmentFrame], pred: bool, keep_all_edges: bool) -
         put("segment_id", seg)
         put("timestamp", ts)
         put("ls_id", list(fr.lane_ids) if fr.lane_ids else list(range(fr.num_lanes)))
+        if not pred:
+            flags = fr.lane_intersection
+            put("ls_intersection", None if flags is None else [bool(v) for v in flags])
         for key, side in _LINES:
             poly = getattr(fr, side)
             put(f"ls_{key}", [_flat(poly.line(i)) for i in range(poly.count)])
@@ -167,6 +172,8 @@ def _write(frames: List[LaneSegmentFrame], path, pred: bool, metadata: Optional[
     pa, pq = _pa()
     target = os.fspath(path)
     cols = _columns(frames, pred, keep_all_edges)
+    if not pred and all(v is None for v in cols.get("ls_intersection", [])):
+        cols.pop("ls_intersection", None)  # no frame has flags: no column
     fields = [pa.field(k, pa.string(), nullable=False) for k in ("split", "segment_id", "timestamp")]
     arrays = {k: cols[k] for k in ("split", "segment_id", "timestamp")}
     for name, values in cols.items():
@@ -188,6 +195,9 @@ def _write(frames: List[LaneSegmentFrame], path, pred: bool, metadata: Optional[
             arrays[name] = [[str(i) if typ.value_type == pa.string() else int(i) for i in row] for row in values]
         elif name.endswith("_bits"):
             typ = pa.list_(pa.uint8())
+            arrays[name] = values
+        elif name == "ls_intersection":
+            typ = pa.list_(pa.bool_())
             arrays[name] = values
         elif name in ("area_category", "te_category", "te_attribute"):
             typ = pa.list_(pa.int64())
@@ -293,19 +303,34 @@ def _ids(values: np.ndarray) -> list:
     return values.tolist()
 
 
-def _frame_dict(cols: Dict[str, _Column], f: int, pred: bool) -> dict:
-    """Frame ``f`` as the official per-frame dict."""
+def _flags(table) -> Optional[List[Optional[list]]]:
+    """Each frame's ``ls_intersection`` list (None for a null entry), or None for a file without the column."""
+    if "ls_intersection" not in table.column_names:
+        return None
+    pa, _ = _pa()
+    arr = table.column("ls_intersection").combine_chunks()
+    if not (pa.types.is_list(arr.type) and pa.types.is_boolean(arr.type.value_type)):
+        raise InputError(f"expected lists of booleans, got {_short(arr.type)}", field="ls_intersection")
+    return arr.to_pylist()
+
+
+def _frame_dict(cols: Dict[str, _Column], f: int, pred: bool, flags: Optional[list] = None) -> dict:
+    """Frame ``f`` as the official per-frame dict (``flags``: its ``ls_intersection`` entry, GT only)."""
     ls_id = _ids(cols["ls_id"].frame(f))
     te_id = _ids(cols["te_id"].frame(f))
     L, T = len(ls_id), len(te_id)
     lines = {key: _lines(cols[f"ls_{key}"].lines(f), cols[f"ls_{key}_bits"].frame(f), f"ls_{key}") for key, _ in _LINES}
     conf = cols["ls_confidence"].frame(f).tolist() if pred else None
+    if flags is not None and len(flags) != L:
+        raise InputError(f"has {len(flags)} flags for {L} lane segments", field="ls_intersection")
     segments = []
     for i in range(L):
         seg: Dict[str, Any] = {"id": ls_id[i]}
         seg.update({key: lines[key][i] for key, _ in _LINES})
         if conf is not None:
             seg["confidence"] = conf[i]
+        if flags is not None and flags[i] is not None:
+            seg[INTERSECTION_KEY] = flags[i]
         segments.append(seg)
     area_pts = _lines(cols["area_points"].lines(f), cols["area_points_bits"].frame(f), "area_points")
     area_id, area_cat = _ids(cols["area_id"].frame(f)), cols["area_category"].frame(f).tolist()
@@ -414,6 +439,7 @@ def _read(path, kind: str):
             raise InputError(f"row group {rg} holds another number of rows than its metadata declares", source=source)
         try:
             cols = {name: _Column(table, name) for name in _LIST_COLUMNS + (_PRED_COLUMNS if pred else ())}
+            flags = None if pred else _flags(table)
             keys = []
             for k in ("split", "segment_id", "timestamp"):
                 if k not in table.column_names:
@@ -431,7 +457,7 @@ def _read(path, kind: str):
             if token in frames:
                 raise InputError("this frame appears twice", source=source, token=token)
             try:
-                frames[token] = build(token, _frame_dict(cols, f, pred))
+                frames[token] = build(token, _frame_dict(cols, f, pred, None if flags is None else flags[f]))
             except InputError as err:
                 raise err.located(source=source, token=token) from None
             except (IndexError, TypeError, ValueError) as exc:

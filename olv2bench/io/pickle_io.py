@@ -709,7 +709,7 @@ _LS_LINES = (("centerline", "centerline"), ("left_laneline", "left"), ("right_la
 def ls_frame_to_official(frame: Any, predictions: bool) -> Dict[str, Any]:
     """A lane-segment frame (:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`) as the official
     per-frame dict (``annotation`` or ``predictions``)."""
-    from ..frames.frame import RANK_DTYPE, narrowest_rank
+    from ..frames.frame import INTERSECTION_KEY, RANK_DTYPE, narrowest_rank
 
     segments = []
     for i in range(frame.num_lanes):
@@ -717,6 +717,8 @@ def ls_frame_to_official(frame: Any, predictions: bool) -> Dict[str, Any]:
         seg.update({key: getattr(frame, side).line(i) for key, side in _LS_LINES})
         if predictions:
             seg["confidence"] = float(frame.lane_conf[i])
+        elif frame.lane_intersection is not None:
+            seg[INTERSECTION_KEY] = bool(frame.lane_intersection[i])
         segments.append(seg)
     areas = []
     for i in range(frame.num_areas):

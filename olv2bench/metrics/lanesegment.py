@@ -30,7 +30,7 @@ import numpy as np
 from .geometry import _chamfer, _pair_distances, discrete_frechet, ego_relaxation
 
 __all__ = ["lane_segment_distance_matrices", "area_distance_matrices", "area_distance_matrices_rules",
-           "closed_ground_truth"]
+           "closed_ground_truth", "nearest_gt_segments"]
 
 #: Lower bounds are compared with this relative margin, so float rounding of a
 #: bound can never prune a pair that the kit would keep.
@@ -92,6 +92,7 @@ def lane_segment_distance_matrices(
     drop_closing: bool,
     prefilter_m: float = 3.0,
     sentinel: float = 1024.0,
+    exact: bool = False,
 ) -> List[np.ndarray]:
     """Relaxed lane-segment distances of every GT segment to every predicted segment, frame by frame.
 
@@ -104,6 +105,10 @@ def lane_segment_distance_matrices(
     prefilter_m : float
         Pairs whose relaxed centerline Chamfer distance is not below this keep ``sentinel``.
     sentinel : float
+    exact : bool
+        Give every pair that passes the pre-filter its distance, as the kit
+        does, even where it cannot match (by default such pairs may keep the
+        sentinel; :func:`nearest_gt_segments` needs them).
 
     Returns
     -------
@@ -112,7 +117,8 @@ def lane_segment_distance_matrices(
     outs = [np.full((g.num_lanes, p.num_lanes), sentinel, dtype=np.float64) for g, p in pairs]  # type: ignore[attr-defined]
     if not pairs:
         return outs
-    limit = prefilter_m * (1.0 + _MARGIN)
+    # The bound that prunes pairs which cannot match (none is pruned when exact).
+    limit = np.inf if exact else prefilter_m * (1.0 + _MARGIN)
     lines = {side: (_Lines([getattr(g, side) for g, _ in pairs]), _Lines([getattr(p, side) for _, p in pairs]))
              for side in ("centerline", "left", "right")}
     gc, pc = lines["centerline"]
@@ -283,3 +289,58 @@ def closed_ground_truth(pairs: Sequence[Tuple[object, object]]) -> Dict[str, boo
     lanes = any(bool(getattr(g, side).closed.any()) for g, _ in pairs for side in ("centerline", "left", "right"))
     areas = any(bool(g.area.closed.any()) for g, _ in pairs)  # type: ignore[attr-defined]
     return {"lanes": lanes, "areas": areas}
+
+
+def nearest_gt_segments(
+    pairs: Sequence[Tuple[object, object]],
+    lane_dists: Sequence[np.ndarray],
+    prefilter_m: float = 3.0,
+    sentinel: float = 1024.0,
+) -> List[np.ndarray]:
+    """For every predicted segment, the GT segment of its frame nearest by the lane-segment distance.
+
+    The distance is the one the matching uses, as the kit computes it (v1.1's
+    closed-ring rule): ``r_g * 0.5 * (Fréchet + Chamfer + Chamfer)`` where the
+    relaxed centerline Chamfer distance is below ``prefilter_m``, ``sentinel``
+    elsewhere; the nearest is its ``argmin`` (the first GT segment on ties, and
+    where every entry is the sentinel). A column of ``lane_dists`` whose least
+    value is below the pruning bound is decided by it (a pruned pair is
+    provably farther); the other columns are computed again without pruning.
+
+    Parameters
+    ----------
+    pairs : sequence of (LaneSegmentFrame, LaneSegmentFrame)
+    lane_dists : sequence of numpy.ndarray, shape (G_f, P_f) each
+        :func:`lane_segment_distance_matrices` of ``pairs`` with ``drop_closing=True``.
+
+    Returns
+    -------
+    list of numpy.ndarray of int64, shape (P_f,) each
+        Empty where the frame has no GT segment.
+    """
+    limit = prefilter_m * (1.0 + _MARGIN)
+    outs: List[np.ndarray] = []
+    redo: List[Tuple[int, np.ndarray]] = []
+    for f, d in enumerate(lane_dists):
+        G, P = d.shape
+        if G == 0 or P == 0:
+            outs.append(np.zeros(0 if G == 0 else P, dtype=np.int64))
+            continue
+        outs.append(np.argmin(d, axis=0).astype(np.int64))
+        open_cols = np.flatnonzero(d.min(axis=0) >= limit)
+        if open_cols.size:
+            redo.append((f, open_cols))
+    if redo:
+        sub = [(pairs[f][0], _segments_of(pairs[f][1], cols)) for f, cols in redo]
+        full = lane_segment_distance_matrices(sub, True, prefilter_m, sentinel, exact=True)
+        for (f, cols), d in zip(redo, full):
+            outs[f][cols] = np.argmin(d, axis=0)
+    return outs
+
+
+def _segments_of(frame, cols: np.ndarray):
+    """``frame`` with only the lane segments ``cols`` (their three lines; nothing else is read)."""
+    import dataclasses
+
+    return dataclasses.replace(frame, centerline=frame.centerline.subset(cols), left=frame.left.subset(cols),
+                               right=frame.right.subset(cols))

@@ -18,21 +18,27 @@ computed in the precision the kit computes it (float32 where every term is).
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import EvalConfig
+from ..config import Breakdowns, EvalConfig
 from ..constants import AREA_CATEGORIES, AREA_THRESHOLDS_M, NUM_ATTRIBUTES, LaneSegmentMetric, Protocol
 from ..frames.frame import Token
 from ..frames.lanesegment import LaneSegmentFrame
 from . import kitsort
 from .aggregate import Aggregate, attribute_details, overflow_warnings
+from .breakdown import keep_segments, ls_part_masks
 from .det import det_l as det_l_aps
 from .det import det_t as det_t_aps
 from .evidence import class_matches, class_orders, kit_orders, te_matches
-from .lanesegment import area_distance_matrices_rules, closed_ground_truth, lane_segment_distance_matrices
-from .matching import greedy_match_thresholds
+from .lanesegment import (
+    area_distance_matrices_rules,
+    closed_ground_truth,
+    lane_segment_distance_matrices,
+    nearest_gt_segments,
+)
+from .matching import ElementMatches, greedy_match_thresholds
 from .ols import olus
 from .top import FrameTop, TopInputs, VertexAPs, combine_top, top_evidence, top_scores
 
@@ -64,6 +70,9 @@ class LaneSegmentEvidence:
         As in :class:`~olv2bench.metrics.evidence.FrameEvidence`.
     top : dict of Protocol to FrameTop
         ``{protocol: FrameTop(ll, lt)}``, each term a ``TopTerm(total, count, nontrivial)``.
+    parts : dict of str to LaneSegmentEvidence
+        The evidence of each breakdown part of the frame (``close``, ``far``,
+        ``intersection``, ``non_intersection``), where asked for.
     """
 
     token: Token
@@ -84,6 +93,7 @@ class LaneSegmentEvidence:
     gt_attr_counts: np.ndarray
     top: Dict[Protocol, FrameTop]
     te_overflow: int = 0
+    parts: Mapping[str, "LaneSegmentEvidence"] = dataclasses.field(default_factory=dict)
 
 
 def _conf(values: Optional[np.ndarray]) -> np.ndarray:
@@ -110,6 +120,7 @@ def lanesegment_evidence(
     pairs: Sequence[Tuple[LaneSegmentFrame, LaneSegmentFrame]],
     config: EvalConfig,
     protocols: Sequence[Protocol],
+    breakdowns: Optional[Breakdowns] = None,
 ) -> List[LaneSegmentEvidence]:
     """Evidence of several lane-segment frames under each of ``protocols``.
 
@@ -120,9 +131,13 @@ def lanesegment_evidence(
     config : EvalConfig
         Its lane thresholds, traffic threshold, pre-filter, sentinel and tie order are used.
     protocols : sequence of Protocol
+    breakdowns : Breakdowns, optional
+        Also keep the evidence of each frame part it names
+        (:attr:`LaneSegmentEvidence.parts`, see :mod:`.breakdown`). A part's
+        distances are the whole frame's, cut to its segments and areas, and
+        its traffic-element matches are the whole frame's (it keeps them all).
     """
     protocols = list(dict.fromkeys(Protocol(p) for p in protocols))
-    tie = config.tie_order
     closed = closed_ground_truth(pairs)
     lane_d = _per_rule(
         pairs, protocols, closed["lanes"],
@@ -131,14 +146,77 @@ def lanesegment_evidence(
     rules = [drops_closing_point(q) for q in protocols] if closed["areas"] else [True]
     by_rule = area_distance_matrices_rules(pairs, rules, max(AREA_THRESHOLDS_M), config.sentinel_distance_m)
     area_d = {q: by_rule[drops_closing_point(q) if closed["areas"] else True] for q in protocols}
+    out, te = _evidence(pairs, config, protocols, lane_d, area_d)
+    names = breakdowns.frame_parts if breakdowns is not None else ()
+    if not names:
+        return out
+    assert breakdowns is not None
+    nearest = None
+    if breakdowns.intersection:
+        # The nearest GT segment under v1.1's closed-ring rule, whichever protocols are scored.
+        v11 = next((q for q in protocols if drops_closing_point(q)), None)
+        nearest_d = lane_d[v11 if v11 is not None else protocols[0]]
+        if v11 is None and closed["lanes"]:
+            nearest_d = lane_segment_distance_matrices(pairs, True, config.chamfer_prefilter_m,
+                                                       config.sentinel_distance_m)
+        nearest = nearest_gt_segments(pairs, nearest_d, config.chamfer_prefilter_m, config.sentinel_distance_m)
+    masks = ls_part_masks(pairs, nearest, breakdowns)
+    # Every part of every frame in one pass (their topology is scored in one batch).
+    sub_pairs: List[Tuple[LaneSegmentFrame, LaneSegmentFrame]] = []
+    sub_lane: Dict[Protocol, List[np.ndarray]] = {q: [] for q in protocols}
+    sub_area: Dict[Protocol, List[np.ndarray]] = {q: [] for q in protocols}
+    sub_te: List[ElementMatches] = []
+    for name in names:
+        for f, (g, p) in enumerate(pairs):
+            m = masks[f][name]
+            sub_pairs.append((keep_segments(g, m.gt_lanes, m.gt_areas, keep_ids=False),
+                              keep_segments(p, m.pred_lanes, m.pred_areas, keep_ids=False)))
+            # Cut each distinct matrix once, so that protocols sharing one still share it.
+            cut: Dict[int, np.ndarray] = {}
+            for q in protocols:
+                sub_lane[q].append(_cut_once(cut, lane_d[q][f], m.gt_lanes, m.pred_lanes))
+                sub_area[q].append(_cut_once(cut, area_d[q][f], m.gt_areas, m.pred_areas))
+            sub_te.append(te[f])
+    evs, _ = _evidence(sub_pairs, config, protocols, sub_lane, sub_area, sub_te)
+    n = len(pairs)
+    return [dataclasses.replace(ev, parts={name: evs[k * n + f] for k, name in enumerate(names)})
+            for f, ev in enumerate(out)]
+
+
+def _cut_once(cache: Dict[int, np.ndarray], d: np.ndarray, rows: Optional[np.ndarray],
+              cols: Optional[np.ndarray]) -> np.ndarray:
+    """``d`` cut to ``rows`` x ``cols`` (all of it where either is None), each matrix cut once per ``cache``."""
+    if rows is None or cols is None:
+        return d
+    if id(d) not in cache:
+        cache[id(d)] = d[np.ix_(rows, cols)]
+    return cache[id(d)]
+
+
+def _evidence(
+    pairs: Sequence[Tuple[LaneSegmentFrame, LaneSegmentFrame]],
+    config: EvalConfig,
+    protocols: Sequence[Protocol],
+    lane_d: Dict[Protocol, List[np.ndarray]],
+    area_d: Dict[Protocol, List[np.ndarray]],
+    te_given: Optional[Sequence[ElementMatches]] = None,
+) -> Tuple[List[LaneSegmentEvidence], List[ElementMatches]]:
+    """Evidence of frames whose distance matrices (per protocol) are known; the element matches too, where given.
+
+    Protocols whose matrices of a frame are the same object share its matches.
+    """
+    tie = config.tie_order
     # Every visiting order of the batch in one sort call a kind.
     lane_orders = kit_orders([_conf(p.lane_conf) for _, p in pairs], tie)
-    te_orders = kit_orders([_conf(p.te_conf) for _, p in pairs], tie)
-    attr_orders = class_orders([_conf(p.te_conf) for _, p in pairs], [p.te_attr for _, p in pairs], tie)
     area_orders = class_orders([_conf(p.area_conf) for _, p in pairs], [p.area_category for _, p in pairs], tie)
+    if te_given is None:
+        te_orders = kit_orders([_conf(p.te_conf) for _, p in pairs], tie)
+        attr_orders = class_orders([_conf(p.te_conf) for _, p in pairs], [p.te_attr for _, p in pairs], tie)
+        te_all = [te_matches(g, p, config, (te_orders[f], attr_orders[f])) for f, (g, p) in enumerate(pairs)]
+    else:
+        te_all = list(te_given)
     frames = []
     for f, (g, p) in enumerate(pairs):
-        te = te_matches(g, p, config, (te_orders[f], attr_orders[f]))
         lane_order = lane_orders[f]
         lane: Dict[Protocol, Tuple[np.ndarray, np.ndarray]] = {}
         area: Dict[Protocol, np.ndarray] = {}
@@ -150,7 +228,7 @@ def lanesegment_evidence(
             area[proto] = area[shared] if shared is not None else class_matches(
                 area_d[proto][f], g.area_category, p.area_category, _conf(p.area_conf), AREA_THRESHOLDS_M, tie,
                 area_orders[f])
-        frames.append((te, lane_order, lane, area))
+        frames.append((te_all[f], lane_order, lane, area))
 
     tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in pairs]
     for proto in protocols:
@@ -188,7 +266,7 @@ def lanesegment_evidence(
                 te_overflow=te.te_overflow,
             )
         )
-    return out
+    return out, te_all
 
 
 def _kit_top(v: VertexAPs) -> np.floating:

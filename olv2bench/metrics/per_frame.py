@@ -1,14 +1,20 @@
-"""Per-frame numbers: one record a frame, from its evidence (the command line's per-frame table, the report's rows)."""
+"""Per-frame numbers: one record a frame, from its evidence (the command line's per-frame table, the report's rows).
+
+Both tasks give the same record; a lane-segment frame's "lanes" are its lane
+segments, and it adds its areas (counts and category-filtered true positives
+at each area threshold). Lane-segment matches can differ between the
+protocols (closed GT rings), so its true positives are the row's protocol's.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from typing import List, Optional, Sequence, Tuple
+from typing import Any, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import EvalConfig
-from .evidence import FrameEvidence
+from ..config import AREA_THRESHOLDS_M, EvalConfig
+from .lanesegment_eval import LaneSegmentEvidence
 
 __all__ = ["FrameRow", "frame_rows", "worst_rows"]
 
@@ -28,6 +34,11 @@ class FrameRow:
     top_ll, top_lt : float or None
         Per-vertex TOP means of the frame (None where it has no vertex).
     top_ll_vertices, top_lt_vertices : int
+    gt_areas, pred_areas : int or None
+        Lane-segment task: the frame's areas (None for the centerline task).
+    area_tp : tuple of int
+        Lane-segment task: area true positives at each area threshold, GT
+        and predictions filtered by category alike (empty for the centerline task).
     """
 
     token: Tuple[str, ...]
@@ -41,6 +52,9 @@ class FrameRow:
     top_lt: Optional[float]
     top_ll_vertices: int
     top_lt_vertices: int
+    gt_areas: Optional[int] = None
+    pred_areas: Optional[int] = None
+    area_tp: Tuple[int, ...] = ()
 
     def lane_errors(self, k: int) -> int:
         """False positives plus missed GT lanes at the ``k``-th threshold."""
@@ -51,23 +65,34 @@ class FrameRow:
         return 0.0 if self.top_ll is None else self.top_ll_vertices * (1.0 - self.top_ll)
 
 
-def frame_rows(evidence: Sequence[FrameEvidence], config: EvalConfig) -> List[FrameRow]:
-    """Per-frame rows from evidence, under ``config.protocol``."""
+def _tp(tp: np.ndarray, n: int) -> Tuple[int, ...]:
+    """True positives at each of ``n`` thresholds from a ``(n, P)`` flag array (P may be 0)."""
+    return tuple(int(t.sum()) for t in tp) if tp.size else (0,) * n
+
+
+def frame_rows(evidence: Sequence[Any], config: EvalConfig) -> List[FrameRow]:
+    """Per-frame rows from evidence (either task's), under ``config.protocol``."""
     rows = []
+    n_lane = len(config.lane_thresholds_m)
     for ev in evidence:
         (ll_sum, ll_n, _), (lt_sum, lt_n, _) = ev.top[config.protocol]
+        areas = isinstance(ev, LaneSegmentEvidence)
+        lane_tp = ev.lane_tp[config.protocol] if areas else ev.lane_tp
         rows.append(FrameRow(
             token=tuple(ev.token),
             gt_lanes=int(ev.n_gt_lanes),
             pred_lanes=int(len(ev.lane_conf)),
             gt_elements=int(ev.n_gt_te),
             pred_elements=int(len(ev.te_conf)),
-            lane_tp=tuple(int(t.sum()) for t in ev.lane_tp) if len(ev.lane_conf) else (0,) * len(config.lane_thresholds_m),
+            lane_tp=_tp(np.asarray(lane_tp), n_lane),
             element_tp=int(np.asarray(ev.te_tp).sum()),
             top_ll=ll_sum / ll_n if ll_n else None,
             top_lt=lt_sum / lt_n if lt_n else None,
             top_ll_vertices=int(ll_n),
             top_lt_vertices=int(lt_n),
+            gt_areas=int(ev.gt_area_counts.sum()) if areas else None,
+            pred_areas=int(len(ev.area_conf)) if areas else None,
+            area_tp=_tp(np.asarray(ev.area_tp[config.protocol]), len(AREA_THRESHOLDS_M)) if areas else (),
         ))
     return rows
 
