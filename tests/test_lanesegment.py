@@ -1,5 +1,6 @@
 """The lane-segment task (OLUS): conformance with the official kit, both protocols, and its parts."""
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -18,8 +19,10 @@ import olv2bench
 from olv2bench.config import AREA_CATEGORIES, ATTRIBUTE_NAMES
 from olv2bench.errors import InputError
 from olv2bench.evaluator import pair_frames
+from olv2bench.frames.dataset import ground_truth_from_dict
 from olv2bench.frames.lanesegment import ls_gt_frame, ls_pred_frame
 from olv2bench.metrics.lanesegment import area_distance_matrices, lane_segment_distance_matrices
+from olv2bench.result import frame_table
 from olv2bench.testing import reference
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -460,17 +463,15 @@ def test_bootstrap_with_unit_weights_gives_the_point_estimates(case):
     assert draws[Protocol.V1_1]["OLUS"].shape == (20,) and np.isfinite(draws[Protocol.V1_1]["OLUS"]).all()
 
 
-def test_centerline_only_views_refuse_lane_segment_results():
+def test_lane_segment_results_have_the_kits_dict_and_per_frame_rows():
     pred, gt = _paths("public-ls-mixed-a")
     res = _quiet(olv2bench.evaluate, gt, pred)
     assert res.task == "lanesegment" and res.keys() == LS_METRICS and "F_score" not in res.to_dict()
-    for view in (lambda: res.per_frame, res.to_kit_dict):
-        with pytest.raises(ValueError, match="centerline task only"):
-            view()
-    with pytest.raises(ValueError, match="centerline task only"):
-        _quiet(olv2bench.evaluate, gt, pred, breakdowns="close-far")
-    with pytest.raises(ValueError, match="centerline task only"):
-        olv2bench.Evaluator(task="lanesegment", breakdowns="segment")
+    kit = res.to_kit_dict()
+    assert list(kit) == ["OpenLane-V2 UniScore"]
+    assert kit["OpenLane-V2 UniScore"] == {"score": res["OLUS"], **{k: res[k] for k in LS_METRICS[:-1]}}
+    assert abs(kit["OpenLane-V2 UniScore"]["score"] - _expected("public-ls-mixed-a")["v1.1"]["OLUS"]) <= TOL
+    assert len(res.per_frame) == res.counts["frames"]
 
 
 def test_lane_segment_parquet_goes_through_the_hardened_reader(tmp_path):
@@ -509,3 +510,225 @@ def test_lane_segment_names_have_one_source():
     assert constants.task_metrics(olv2bench.Task.CENTERLINE) == constants.METRIC_NAMES
     assert config.AREA_THRESHOLDS_M is constants.AREA_THRESHOLDS_M
     assert config.AREA_CATEGORIES is constants.AREA_CATEGORIES
+
+
+# ---------------------------------------------------------------- breakdowns
+
+LS_PARTS = ("close", "far", "intersection", "non_intersection")
+
+
+def _raw(case, frames=None):
+    """A case's official GT collection and submission (its first ``frames`` frames)."""
+    gt = pickle.loads((LS_DIR / case / "gt.pkl").read_bytes())
+    sub = pickle.loads((LS_DIR / case / "pred.pkl").read_bytes())
+    if frames is not None:
+        gt = dict(list(gt.items())[:frames])
+    return gt, dict(sub, results={t: sub["results"][t] for t in gt})
+
+
+# The reference cuts every frame by plain loops (all pairs' distances in pure
+# Python): the hand-made frames whole, the first frame of every generated case
+# but public-ls-mixed-b (100 queries against two overlaid scenes: 6 s a frame).
+REF_CASES = [("public-ls-edge", None)] + [(c, 1) for c in LS_CASES if "edge" not in c and c != "public-ls-mixed-b"]
+
+
+@pytest.mark.parametrize("case,frames", REF_CASES)
+def test_ls_breakdowns_equal_cutting_the_input_and_scoring_it_whole(case, frames):
+    from olv2bench.testing.lanesegment_reference import reference_ls_parts
+
+    gt, sub = _raw(case, frames)
+    want = _quiet(reference_ls_parts, gt, sub, ("v1.0", "v1.1"), segments=True)
+    got = _quiet(olv2bench.evaluate_protocols, gt, sub, ("v1.0", "v1.1"),
+                 breakdowns="close-far,intersection,segment")
+    for proto in ("v1.0", "v1.1"):
+        parts = got[proto].breakdowns
+        assert set(parts) == set(want[proto])
+        for part, numbers in want[proto].items():
+            assert parts[part].task == "lanesegment" and parts[part].protocol == proto
+            for k in LS_METRICS:
+                assert parts[part][k] == numbers[k], (proto, part, k, parts[part][k], numbers[k])
+
+
+def test_ls_parts_split_segments_and_areas_and_keep_elements(scored):
+    pred, gt = _paths("public-ls-mixed-b")
+    res = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"), breakdowns="close-far,intersection")
+    for proto in ("v1.0", "v1.1"):
+        whole, parts = res[proto], res[proto].breakdowns
+        assert whole.to_dict()["OLUS"] == scored["public-ls-mixed-b"][proto]["OLUS"]  # the whole is unchanged
+        for a, b in (("close", "far"), ("intersection", "non_intersection")):
+            for key in ("gt_lane_segments", "pred_lane_segments", "gt_areas", "pred_areas"):
+                if a == "intersection" and key.endswith("areas"):
+                    # Areas carry no flag: both parts keep them all.
+                    assert parts[a].counts[key] == parts[b].counts[key] == whole.counts[key]
+                else:
+                    assert parts[a].counts[key] + parts[b].counts[key] == whole.counts[key], (a, key)
+                    assert parts[a].counts[key] > 0 and parts[b].counts[key] > 0
+            for part in (a, b):
+                assert parts[part]["DET_t"] == whole["DET_t"]
+                assert parts[part].counts["pred_traffic_elements"] == whole.counts["pred_traffic_elements"]
+    # The GT split follows the segments' own flag.
+    g = olv2bench.open_ground_truth(gt)
+    flagged = sum(int(f.lane_intersection.sum()) for f in g.frames.values())
+    assert res["v1.1"].breakdowns["intersection"].counts["gt_lane_segments"] == flagged > 0
+
+
+def _sentinel_column_frames():
+    """GT A (flagged) and B; a prediction whose only pre-filtered pair, with B, cannot match."""
+    tok = ("val", "s", "1")
+    a = _segment(0.0, ident=1)
+    a["is_intersection_or_connector"] = True
+    b = _segment(20.0, ident=2)
+    p = _segment(21.0, conf=0.9, ident=5)  # centerline 1 m off B: passes the pre-filter
+    for side, dy in (("left_laneline", 9.0), ("right_laneline", -9.0)):
+        p[side] = p[side] + np.array([0, dy, 0], np.float32)  # lanelines far off: distance above 3
+    return ls_gt_frame(tok, _frame([a, b])), ls_pred_frame(tok, _frame([p], predictions=True))
+
+
+def test_nearest_gt_segment_uses_the_kits_distance_beyond_the_pruning():
+    from olv2bench.metrics.lanesegment import nearest_gt_segments
+
+    g, p = _sentinel_column_frames()
+    pruned = lane_segment_distance_matrices([(g, p)], True)[0]
+    exact = lane_segment_distance_matrices([(g, p)], True, exact=True)[0]
+    assert pruned[:, 0].tolist() == [1024.0, 1024.0]  # no pair can match ...
+    assert exact[0, 0] == 1024.0 and 3.0 < exact[1, 0] < 1024.0  # ... but the kit's distance to B is known
+    assert nearest_gt_segments([(g, p)], [pruned])[0].tolist() == [1]  # B, not the first GT segment
+    gt = olv2bench.GroundTruth(frames={g.token: g}, task="lanesegment")
+    pr = olv2bench.Predictions(frames={p.token: p}, task="lanesegment")
+    parts = _quiet(olv2bench.evaluate, gt, pr, breakdowns="intersection").breakdowns
+    assert parts["intersection"].counts["pred_lane_segments"] == 0
+    assert parts["non_intersection"].counts["pred_lane_segments"] == 1
+    # Without GT segments, a prediction goes to non_intersection.
+    empty = ls_gt_frame(g.token, _frame([]))
+    parts = _quiet(olv2bench.evaluate, olv2bench.GroundTruth(frames={g.token: empty}, task="lanesegment"), pr,
+                   breakdowns="intersection").breakdowns
+    assert parts["non_intersection"].counts["pred_lane_segments"] == 1
+    assert parts["intersection"].counts["pred_lane_segments"] == 0
+
+
+def test_ls_gt_without_the_flag_is_refused_by_the_intersection_breakdown(tmp_path):
+    gt, sub = _raw("public-ls-edge", 2)
+    first = next(iter(gt))
+    seg = gt[first]["annotation"]["lane_segment"][0]
+    del seg["is_intersection_or_connector"]
+    assert ground_truth_from_dict(gt, task="lanesegment").frames[first].lane_intersection is None
+    with pytest.raises(InputError, match=r"lane_segment: .*is_intersection_or_connector.* GT lane segment"):
+        olv2bench.evaluate(gt, sub, breakdowns="intersection")
+    _quiet(olv2bench.evaluate, gt, sub, breakdowns="close-far")  # the other splits need no flag
+    seg["is_intersection_or_connector"] = 2
+    with pytest.raises(InputError, match=r"lane_segment\[0\]\.is_intersection_or_connector: expected true or false"):
+        ground_truth_from_dict(gt, task="lanesegment")
+
+
+def test_ls_readers_and_writers_keep_the_flag(tmp_path):
+    from olv2bench.io.lanesegment_tree import write_lanesegment_tree
+    from olv2bench.io.parquet_lanesegment import write_ls_ground_truth
+    from olv2bench.io.pickle_io import dump_ground_truth
+
+    g = olv2bench.open_ground_truth(_paths("public-ls-mixed-b")[1])
+    flags = {t: f.lane_intersection for t, f in g.frames.items()}
+    assert all(v is not None for v in flags.values()) and any(v.any() for v in flags.values())
+    dump_ground_truth(g, tmp_path / "gt.pkl")
+    write_ls_ground_truth(g, tmp_path / "gt.parquet")
+    write_lanesegment_tree(g, tmp_path / "tree")
+    for path in (tmp_path / "gt.pkl", tmp_path / "gt.parquet", tmp_path / "tree"):
+        back = olv2bench.open_ground_truth(path, task="lanesegment")
+        for t, f in back.frames.items():
+            assert np.array_equal(f.lane_intersection, flags[t]), path
+    # A file written from frames without flags has no flag column, and reads back without flags.
+    bare = olv2bench.GroundTruth(frames={t: dataclasses.replace(f, lane_intersection=None)
+                                         for t, f in g.frames.items()}, task="lanesegment")
+    write_ls_ground_truth(bare, tmp_path / "bare.parquet")
+    import pyarrow.parquet as pq
+
+    assert "ls_intersection" not in pq.read_schema(tmp_path / "bare.parquet").names
+    back = olv2bench.open_ground_truth(tmp_path / "bare.parquet")
+    assert all(f.lane_intersection is None for f in back.frames.values())
+    with pytest.raises(InputError, match="is_intersection_or_connector"):
+        olv2bench.evaluate(back, _paths("public-ls-mixed-b")[0], breakdowns="intersection")
+
+
+def test_ls_breakdowns_stream_and_merge_as_one_shot():
+    pred, gt = _paths("public-ls-ties")
+    g, p = olv2bench.open_ground_truth(gt), olv2bench.open_predictions(pred)
+    parts = "close-far,intersection,segment"
+    one = _quiet(olv2bench.evaluate_protocols, g, p, ("v1.0", "v1.1"), breakdowns=parts)
+    a = olv2bench.Evaluator(protocols=("v1.0", "v1.1"), task="lanesegment", breakdowns=parts)
+    b = olv2bench.Evaluator(protocols=("v1.0", "v1.1"), task="lanesegment", breakdowns=parts)
+    pairs = pair_frames(g, p)
+    for n, (gf, pf) in enumerate(pairs):
+        (a if n % 2 else b).update(gf.token, gf, pf)
+    merged = pickle.loads(pickle.dumps(a)).merge(b)
+    got = _quiet(merged.compute_all, order=list(g.frames))
+    for proto in ("v1.0", "v1.1"):
+        assert got[proto].to_dict()["breakdowns"] == one[proto].to_dict()["breakdowns"]
+
+
+def test_ls_close_far_limit_moves_segments_between_parts():
+    pred, gt = _paths("public-ls-mixed-c")
+    near = _quiet(olv2bench.evaluate, gt, pred, breakdowns="close-far", close_far_x_m=10).breakdowns
+    wide = _quiet(olv2bench.evaluate, gt, pred, breakdowns="close-far", close_far_x_m=60).breakdowns
+    assert near["close"].counts["gt_lane_segments"] < wide["close"].counts["gt_lane_segments"]
+    assert wide["far"].counts["gt_lane_segments"] == 0 and wide["far"].counts["gt_areas"] == 0
+
+
+def test_ls_per_frame_rows_are_each_frame_scored_alone():
+    gt, sub = _raw("public-ls-edge")
+    res = _quiet(olv2bench.evaluate_protocols, gt, sub, ("v1.0", "v1.1"))
+    for proto, r in res.items():
+        rows = r.per_frame
+        assert [row.token for row in rows] == list(gt)
+        for key, name in (("gt_lanes", "gt_lane_segments"), ("pred_lanes", "pred_lane_segments"),
+                          ("gt_areas", "gt_areas"), ("pred_areas", "pred_areas"),
+                          ("gt_elements", "gt_traffic_elements"), ("pred_elements", "pred_traffic_elements")):
+            assert sum(getattr(x, key) for x in rows) == r.counts[name]
+        for row in rows:
+            token = row.token
+            alone = _quiet(olv2bench.evaluate, {token: gt[token]}, {"results": {token: sub["results"][token]}},
+                           protocol=proto)
+            ev = alone.evidence[0]
+            assert row.lane_tp == tuple(int(t.sum()) for t in ev.lane_tp[alone.config.protocol])
+            assert row.area_tp == tuple(int(t.sum()) for t in ev.area_tp[alone.config.protocol])
+            for term in ("TOP_ll", "TOP_lt"):
+                mean, n = getattr(row, term.lower()), getattr(row, term.lower() + "_vertices")
+                assert n == alone.top_vertices[term]
+                if n:
+                    assert abs(mean - alone[term]) <= 1e-7, (token, term)
+    cols = frame_table(list(res.values()))
+    assert {"gt_areas", "pred_areas", "area_tp_0.5m_v1.0", "lane_tp_1m_v1.1", "TOP_ll_v1.0"} <= set(cols)
+    # Edge frame 2 alone: the closed-ring rule gives the two protocols different area matches.
+    differ = [i for i, (a, b) in enumerate(zip(cols["area_tp_0.5m_v1.0"], cols["area_tp_0.5m_v1.1"])) if a != b]
+    assert [cols["timestamp"][i] for i in differ] == [next(iter(_raw("public-ls-edge-f2")[0]))[2]]
+
+
+def test_cli_ls_breakdowns_and_per_frame_in_process(tmp_path, capsys):
+    from olv2bench.cli.main import main
+
+    pred, gt = _paths("public-ls-edge")
+    out_file = tmp_path / "frames.csv"
+    code = main(["score", pred, gt, "--protocol", "both", "--json", "--breakdown", "close-far,intersection,segment",
+                 "--close-far-x-m", "30", "--per-frame", str(out_file)])
+    cap = capsys.readouterr()
+    assert code == 0, cap.err
+    payload = json.loads(cap.out)
+    api = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"), breakdowns="close-far,intersection,segment",
+                 close_far_x_m=30)
+    for proto in ("v1.0", "v1.1"):
+        assert payload[proto]["breakdown_config"]["close_far_x_m"] == 30
+        for part in LS_PARTS:
+            got = payload[proto]["breakdowns"][part]
+            assert got["kind"] in ("close_far", "intersection")
+            assert {k: got[k] for k in LS_METRICS} == {k: api[proto].breakdowns[part][k] for k in LS_METRICS}
+        assert any(v["kind"] == "segment" for v in payload[proto]["breakdowns"].values())
+    import pandas as pd
+
+    df = pd.read_csv(out_file)
+    assert len(df) == payload["v1.1"]["counts"]["frames"]
+    assert df["pred_areas"].sum() == payload["v1.1"]["counts"]["pred_areas"]
+    code = main(["score", pred, gt, "--breakdown", "close-far,intersection"])
+    cap = capsys.readouterr()
+    assert code == 0, cap.err
+    rows = [line.split() for line in cap.out.splitlines()]
+    for part in LS_PARTS:
+        assert ["v1.1", part] in [r[:2] for r in rows]
+    assert "GT/pred segments" in cap.out and "OLUS" in cap.out and "centerline point" in cap.out
