@@ -117,8 +117,9 @@ def lane_segment_distance_matrices(
     outs = [np.full((g.num_lanes, p.num_lanes), sentinel, dtype=np.float64) for g, p in pairs]  # type: ignore[attr-defined]
     if not pairs:
         return outs
+    gate = prefilter_m * (1.0 + _MARGIN)
     # The bound that prunes pairs which cannot match (none is pruned when exact).
-    limit = np.inf if exact else prefilter_m * (1.0 + _MARGIN)
+    limit = np.inf if exact else gate
     lines = {side: (_Lines([getattr(g, side) for g, _ in pairs]), _Lines([getattr(p, side) for _, p in pairs]))
              for side in ("centerline", "left", "right")}
     gc, pc = lines["centerline"]
@@ -126,21 +127,32 @@ def lane_segment_distance_matrices(
     g_first, g_last = gc.ends()
     p_first, p_last = pc.ends()
 
-    # Candidates: the coupled end points bound the centerline Fréchet distance from below.
+    if exact:
+        g_lo, g_hi = _boxes(gc)
+        p_lo, p_hi = _boxes(pc)
+
+    # Candidates: the coupled end points bound the centerline Fréchet distance from
+    # below; when exact, the gap between the centerlines' boxes bounds their Chamfer
+    # distance (every point distance is at least the gap), so the pre-filter.
     cand_f, cand_g, cand_p = [], [], []
     for f in range(len(pairs)):
         gs, ge, ps, pe = gc.base[f], gc.base[f + 1], pc.base[f], pc.base[f + 1]
         if ge == gs or pe == ps:
             continue
-        bound2 = np.zeros((ge - gs, pe - ps))
-        for gp, pp in ((g_first[gs:ge], p_first[ps:pe]), (g_last[gs:ge], p_last[ps:pe])):
-            d2 = np.zeros_like(bound2)
-            for k in range(3):
-                dk = gp[:, k][:, None] - pp[:, k][None, :]
-                d2 += dk * dk
-            np.maximum(bound2, d2, out=bound2)
         r = r_all[gs:ge]
-        gi, pi = np.nonzero((0.25 * r * r)[:, None] * bound2 < limit * limit)
+        if exact:
+            gap = np.maximum(np.maximum(p_lo[None, ps:pe] - g_hi[gs:ge, None], g_lo[gs:ge, None] - p_hi[None, ps:pe]),
+                             0.0)
+            gi, pi = np.nonzero((r * r)[:, None] * np.sum(gap * gap, axis=2) < gate * gate)
+        else:
+            bound2 = np.zeros((ge - gs, pe - ps))
+            for gp, pp in ((g_first[gs:ge], p_first[ps:pe]), (g_last[gs:ge], p_last[ps:pe])):
+                d2 = np.zeros_like(bound2)
+                for k in range(3):
+                    dk = gp[:, k][:, None] - pp[:, k][None, :]
+                    d2 += dk * dk
+                np.maximum(bound2, d2, out=bound2)
+            gi, pi = np.nonzero((0.25 * r * r)[:, None] * bound2 < limit * limit)
         cand_f.append(np.full(gi.size, f))
         cand_g.append(gi + gs)
         cand_p.append(pi + ps)
@@ -158,7 +170,20 @@ def lane_segment_distance_matrices(
             sel = grp[lo : lo + _CHUNK]
             g, p = G[sel], P[sel]
             r = r_all[g]
-            c = _pair_distances(gc.points(g, nc), pc.points(p, mc))  # (K, mc, nc)
+            g_pts, p_pts = gc.points(g, nc), pc.points(p, mc)
+            if exact:
+                # Each point is at least as far from the other centerline as from its box:
+                # the means of those distances bound the Chamfer distance from below.
+                to_p = _to_box(g_pts, p_lo[p], p_hi[p])
+                dropped = gc.closed[g] & drop_closing & (nc > 1)
+                mean_g = to_p.mean(axis=1)
+                if dropped.any():
+                    mean_g[dropped] = to_p[dropped, : nc - 1].mean(axis=1)
+                near = 0.5 * (mean_g + _to_box(p_pts, g_lo[g], g_hi[g]).mean(axis=1)) * r < gate
+                if not near.any():
+                    continue
+                sel, g, p, r, g_pts, p_pts = sel[near], g[near], p[near], r[near], g_pts[near], p_pts[near]
+            c = _pair_distances(g_pts, p_pts)  # (K, mc, nc)
             # The kit's pre-filter, exactly: relaxed centerline Chamfer below the threshold.
             keep = _chamfer(c, gc.closed[g] & drop_closing) * r < prefilter_m
             if not keep.any():
