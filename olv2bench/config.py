@@ -126,6 +126,10 @@ class Breakdowns:
         Every segment on its own, keyed by segment id.
     close_far_x_m : float
         The close/far limit in metres.
+
+    The lane-segment task has the same splits: a segment by its centerline's
+    points and its own flag, a predicted one by its nearest GT segment; areas
+    split by their own points in close / far (``docs/lanesegment.md``).
     """
 
     close_far: bool = False
