@@ -732,3 +732,15 @@ def test_cli_ls_breakdowns_and_per_frame_in_process(tmp_path, capsys):
     for part in LS_PARTS:
         assert ["v1.1", part] in [r[:2] for r in rows]
     assert "GT/pred segments" in cap.out and "OLUS" in cap.out and "centerline point" in cap.out
+
+
+@pytest.mark.parametrize("command", [["report", "--out", "OUT"], ["trend", "--out", "OUT/t.png"],
+                                     ["plot", "--worst", "1", "--out", "OUT"]])
+def test_centerline_views_refuse_lane_segments_in_one_line(command, tmp_path, capsys):
+    from olv2bench.cli.main import main
+
+    pred, gt = _paths("public-ls-edge-f0")
+    args = [a.replace("OUT", str(tmp_path)) for a in command]
+    assert main([args[0], pred, gt] + args[1:]) == 2
+    err = capsys.readouterr().err
+    assert "centerline task only" in err and "lanesegment" in err and len(err.splitlines()) == 1

@@ -9,7 +9,7 @@ import os
 import sys
 from typing import Any, Dict, List
 
-from ..config import EvalConfig, Metric
+from ..config import EvalConfig, Metric, Task
 from ..errors import InputError
 from ..io._atomic import os_error, write_atomic
 from .progress import progress_bar
@@ -80,6 +80,13 @@ def _select(tokens: List[tuple], args: argparse.Namespace) -> List[int]:
     return chosen
 
 
+def _centerline_only(gt: Any, command: str, source: str) -> None:
+    """Refuse lane-segment ground truth in the commands that draw and rank centerlines (exit 2, not a crash)."""
+    if gt.task != Task.CENTERLINE.value:
+        raise InputError(f"'{command}' shows the centerline task only for now, not {gt.task} (score "
+                         "--breakdown / --per-frame cover both)", source=source)
+
+
 def run_plot(args: argparse.Namespace) -> int:
     from ..evaluator import pair_frames
     from ..io import open_ground_truth, open_predictions
@@ -94,6 +101,7 @@ def run_plot(args: argparse.Namespace) -> int:
         raise InputError("--worst must be a positive integer")
     require_matplotlib()
     gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval)
+    _centerline_only(gt, "plot", args.gt)
     pred = open_predictions(args.pred)
     pairs = list(pair_frames(gt, pred, args.allow_missing_frames))
     k = config.lane_thresholds_m.index(args.threshold_m)
@@ -133,6 +141,7 @@ def run_trend(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise InputError(str(exc)) from None
     gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval)
+    _centerline_only(gt, "trend", gt_path)
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
     checkpoints = []
     for path, x in order:
@@ -173,6 +182,7 @@ def run_report(args: argparse.Namespace) -> int:
 
         require_matplotlib()
     gt = open_ground_truth(args.files[-1], split=args.split, point_interval=args.point_interval)
+    _centerline_only(gt, "report", args.files[-1])
     preds = [open_predictions(p) for p in args.files[:-1]]
     common = dict(threshold_m=args.threshold_m, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs,
                   progress=progress_bar("pictures", unit="pictures"))
