@@ -391,10 +391,12 @@ def test_stable_tie_order_moves_the_numbers_the_readme_names():
 
 def test_jobs_give_identical_results():
     pred, gt = _paths("public-ls-sparse")
-    one = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
-    two = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"), jobs=2)
+    parts = "close-far,intersection,segment"
+    one = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"), breakdowns=parts)
+    two = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"), jobs=2, breakdowns=parts)
     for proto in one:
         assert one[proto].to_dict()["area_ap"] == two[proto].to_dict()["area_ap"]
+        assert one[proto].to_dict()["breakdowns"] == two[proto].to_dict()["breakdowns"]
         for k in LS_METRICS:
             assert one[proto][k] == two[proto][k]
 
@@ -744,3 +746,28 @@ def test_centerline_views_refuse_lane_segments_in_one_line(command, tmp_path, ca
     assert main([args[0], pred, gt] + args[1:]) == 2
     err = capsys.readouterr().err
     assert "centerline task only" in err and "lanesegment" in err and len(err.splitlines()) == 1
+
+
+@settings(max_examples=examples(30), deadline=None)
+@given(st.lists(st.tuples(st.floats(-6.0, 6.0, width=32), st.integers(2, 8)), min_size=1, max_size=4),
+       st.lists(st.tuples(st.floats(-9.0, 9.0, width=32), st.floats(-3.0, 3.0, width=32), st.floats(0.0, 6.0, width=32),
+                          st.integers(1, 8)), min_size=1, max_size=6))
+def test_nearest_gt_segment_is_the_plain_argmin(gts, preds):
+    from olv2bench.config import EvalConfig
+    from olv2bench.metrics.lanesegment import nearest_gt_segments
+    from olv2bench.testing.lanesegment_reference import reference_nearest
+
+    tok = ("val", "s", "1")
+    g_segs = [_segment(y, x0=5.0 * k, n=n, ident=k) for k, (y, n) in enumerate(gts)]
+    p_segs = []
+    for k, (y, dx, spread, n) in enumerate(preds):
+        s = _segment(y, x0=dx, n=n, conf=0.5, ident=k)
+        # Lanelines pushed apart: pairs that pass the pre-filter but cannot match.
+        s["left_laneline"] = s["left_laneline"] + np.array([0, spread, 0], np.float32)
+        s["right_laneline"] = s["right_laneline"] - np.array([0, spread, 0], np.float32)
+        p_segs.append(s)
+    g = ls_gt_frame(tok, _frame(g_segs))
+    p = ls_pred_frame(tok, _frame(p_segs, predictions=True))
+    d = lane_segment_distance_matrices([(g, p)], True)
+    got = nearest_gt_segments([(g, p)], d)[0].tolist()
+    assert got == [reference_nearest(g_segs, s, EvalConfig()) for s in p_segs]
