@@ -705,7 +705,7 @@ def test_ls_per_frame_rows_are_each_frame_scored_alone():
 def test_cli_ls_breakdowns_and_per_frame_in_process(tmp_path, capsys):
     from olv2bench.cli.main import main
 
-    pred, gt = _paths("public-ls-edge")
+    pred, gt = _paths("public-ls-edge-f2")  # one frame: a segment, closed and open areas
     out_file = tmp_path / "frames.csv"
     code = main(["score", pred, gt, "--protocol", "both", "--json", "--breakdown", "close-far,intersection,segment",
                  "--close-far-x-m", "30", "--per-frame", str(out_file)])
