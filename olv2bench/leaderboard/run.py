@@ -12,7 +12,7 @@ or edited entry is rescored with a warning, never used.
 A manifest's ``task`` (centerline by default, or lanesegment) is checked
 against the ground truth and every submission, and chooses the metrics, the
 evidence (:meth:`~olv2bench.tasks.TaskSpec.evidence`, through the parallel
-workers) and the bootstrap's terms; the lane-segment task has no breakdowns.
+workers) and the bootstrap's terms; lane-segment boards show no breakdowns yet.
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ def cache_fields(manifest: Manifest, pred_digest: str, gt_digest: str) -> Dict[s
 
 
 def _has_breakdowns(manifest: Manifest) -> bool:
-    """Whether the board's task has breakdowns (close/far, intersection, segment): the centerline task only."""
+    """Whether the board shows breakdowns (close/far, intersection, segment): centerline boards only, for now."""
     return manifest.task is Task.CENTERLINE
 
 
