@@ -15,6 +15,7 @@ from helpers import run_cli
 from olv2bench.frames.dataset import ground_truth_from_dict
 from olv2bench.io.parquet_io import write_ground_truth, write_predictions
 from olv2bench.leaderboard import bootstrap as bs
+from olv2bench.leaderboard import render
 from olv2bench.leaderboard.render import latex_table, marks
 from olv2bench.leaderboard.run import run_leaderboard
 from olv2bench.testing import synthetic
@@ -124,6 +125,30 @@ def test_inconsistent_published_row_is_flagged(small_board, tmp_path):
     rows = json.loads((board / "leaderboard.json").read_text())["published"]["rows"]
     assert not rows[1]["score_check"]["consistent"] and rows[0]["score_check"]["consistent"]
     assert "INCONSISTENT" in (board / "LEADERBOARD.md").read_text()
+
+
+def test_a_centerline_board_may_turn_its_breakdowns_off(small_board, tmp_path, monkeypatch):
+    """``"breakdowns": false``: no table, empty breakdown records, the same entry numbers, another cache key."""
+    monkeypatch.setattr(render, "render_png", lambda report: None)  # the chart costs half a second a run
+    root, _ = small_board
+    board = tmp_path / "b"
+    shutil.copytree(root, board)
+    m = json.loads((board / "manifest.json").read_text())
+    m["bootstrap"]["resamples"] = 0
+    m["entries"] = m["entries"][:1]  # two runs of one entry stay well under a second
+    (board / "manifest.json").write_text(json.dumps(m))
+    run_leaderboard(board)
+    with_bd = json.loads((board / "leaderboard.json").read_text())
+    assert with_bd["breakdowns"] and "### Breakdowns" in (board / "LEADERBOARD.md").read_text()
+    m["breakdowns"] = False
+    (board / "manifest.json").write_text(json.dumps(m))
+    scored = []
+    run_leaderboard(board, log=scored.append)
+    assert scored == ["scoring 'base'"]  # not served the entry scored with breakdowns
+    report = json.loads((board / "leaderboard.json").read_text())
+    assert not report["breakdowns"] and "Breakdowns" not in (board / "LEADERBOARD.md").read_text()
+    assert all(e["breakdown"] == {"v1.0": {}, "v1.1": {}} for e in report["entries"])
+    assert [e["results"] for e in report["entries"]] == [e["results"] for e in with_bd["entries"]]
 
 
 def test_adding_an_entry_rescores_only_it(small_board, tmp_path):

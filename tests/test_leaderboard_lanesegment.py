@@ -310,3 +310,170 @@ def test_a_manifest_without_a_task_is_a_centerline_board():
     assert load_manifest(ROOT / "leaderboard").task is Task.CENTERLINE
     report = json.loads((ROOT / "leaderboard" / "leaderboard.json").read_text())
     assert report["task"] == "centerline" and report["metrics"][-1] == "OLS" and report["breakdowns"]
+
+
+# ------------------------------------------------------------------ breakdowns
+
+BD_ARGS = ("--breakdown", "close-far,intersection,segment", "--protocol", "both", "--json")
+
+
+def _flag_and_split(frames, gt):
+    """Frames 5 and on moved to a second scene segment; in the GT, every third segment an intersection."""
+    out = {}
+    for i, (token, frame) in enumerate(frames.items()):
+        if gt:
+            for j, seg in enumerate(frame["annotation"]["lane_segment"]):
+                seg["is_intersection_or_connector"] = j % 3 == 0
+        out[(token[0], "00012000", token[2]) if i >= 5 else token] = frame
+    return out
+
+
+def _write_bd_board(root, **extra):
+    """The board of :func:`_write_board` over two scenes with intersection flags, breakdowns declared."""
+    _write_board(root, breakdowns=True, **extra)
+    with open(root / "gt.pkl", "rb") as fh:
+        gt = pickle.load(fh)
+    with open(root / "gt.pkl", "wb") as fh:
+        pickle.dump(_flag_and_split(gt, gt=True), fh)
+    for name in ENTRIES:
+        path = root / "subs" / f"{name}.pkl"
+        with open(path, "rb") as fh:
+            pred = pickle.load(fh)
+        pred["results"] = _flag_and_split(pred["results"], gt=False)
+        with open(path, "wb") as fh:
+            pickle.dump(pred, fh)
+
+
+@pytest.fixture(scope="module")
+def bd_board(tmp_path_factory, no_png):
+    root = tmp_path_factory.mktemp("lsbdboard")
+    _write_bd_board(root)
+    res = run_cli("leaderboard", root)
+    assert res.returncode == 0, res.stderr
+    return root
+
+
+def test_breakdowns_equal_score_breakdown_json_under_both_protocols(bd_board):
+    report = _report(bd_board)
+    assert report["breakdowns"] is True
+    by = {e["name"]: e for e in report["entries"]}
+    seen = set()
+    for name in ENTRIES:
+        res = run_cli("score", bd_board / "subs" / f"{name}.pkl", bd_board / "gt.pkl", *BD_ARGS)
+        assert res.returncode == 0, res.stderr
+        want = json.loads(res.stdout)
+        for p in ("v1.0", "v1.1"):
+            got, exp = by[name]["breakdown"][p], want[p]["breakdowns"]
+            assert list(got) == list(exp) == ["close", "far", "intersection", "non_intersection",
+                                              "00011000", "00012000"], (name, p)
+            for part, row in got.items():
+                assert {m: row[m] for m in LS_METRICS} == {m: exp[part][m] for m in LS_METRICS}, (name, p, part)
+                assert row["gt_lane_segments"] == exp[part]["counts"]["gt_lane_segments"]
+                assert row["gt_areas"] == exp[part]["counts"]["gt_areas"] and row["kind"] == exp[part]["kind"]
+                seen.add(row["OLUS"])
+            # the whole entry's numbers are those of `score --json` without breakdowns too
+            assert by[name]["results"][p]["metrics"] == {m: want[p][m] for m in LS_METRICS}
+            total = by[name]["results"][p]["counts"]["gt_lane_segments"]
+            for pair in (("close", "far"), ("intersection", "non_intersection"), ("00011000", "00012000")):
+                assert sum(got[k]["gt_lane_segments"] for k in pair) == total and all(
+                    got[k]["gt_lane_segments"] for k in pair), (name, p, pair)
+    assert len(seen) > 12  # parts, entries and protocols that differ
+
+
+def test_breakdown_tables_speak_of_segments_with_the_six_metrics(bd_board):
+    md = (bd_board / "LEADERBOARD.md").read_text()
+    assert md.count("### Breakdowns, protocol") == 2
+    assert "| Entry | part | GT lane segments | GT areas | DET_l | DET_a | DET_t | TOP_ll | TOP_lt | OLUS |" in md
+    assert "every centerline point \\|x\\| at most 25 m) and far lane segments" in md
+    assert "nearest GT segment" in md and "nearest GT lane" not in md and "GT lanes |" not in md
+    kit = _report(bd_board)["entries"][0]["breakdown"]["v1.1"]["intersection"]
+    row = (f"| kit | intersection | {kit['gt_lane_segments']} | {kit['gt_areas']} | "
+           + " | ".join(f"{kit[m]:.4f}" for m in LS_METRICS) + " |")
+    assert row in md
+
+
+def test_breakdowns_come_back_from_the_cache_unchanged(bd_board, tmp_path):
+    root = tmp_path / "b"
+    shutil.copytree(bd_board, root)
+    before = {n: (root / n).read_bytes() for n in ("LEADERBOARD.md", "leaderboard.json", "leaderboard.csv")}
+    scored = []
+    assert "0 scored now, 3 from cache" in run_leaderboard(root, log=scored.append) and scored == []
+    for name, data in before.items():
+        assert (root / name).read_bytes() == data, name
+    keys = [json.loads(p.read_text())["key"] for p in (root / ".cache").glob("*.json")]
+    assert len(keys) == 3 and all(k["task"] == "lanesegment" and k["breakdowns"] for k in keys)
+    # Without breakdowns the key differs: every entry is scored again, and the board has no table.
+    _edit(root, breakdowns=False)
+    scored = []
+    run_leaderboard(root, log=scored.append)
+    assert len(scored) == 3 and "Breakdowns" not in (root / "LEADERBOARD.md").read_text()
+    report = _report(root)
+    assert not report["breakdowns"] and all(e["breakdown"] == {"v1.0": {}, "v1.1": {}} for e in report["entries"])
+    assert [e["results"] for e in report["entries"]] == [e["results"] for e in _report(bd_board)["entries"]]
+
+
+@pytest.mark.parametrize("damage", ["drop a count", "count as text", "extra key", "no far part"])
+def test_a_bad_breakdown_record_in_the_cache_is_scored_again(bd_board, tmp_path, damage):
+    """A consistent entry (checksums and all) whose breakdown record is not what the board writes: rescored."""
+    root = tmp_path / "b"
+    shutil.copytree(bd_board, root)
+    manifest = load_manifest(root)
+    from olv2bench.leaderboard.run import _file_digest
+
+    fields = cache_fields(manifest, _file_digest(manifest.entries[0].predictions, manifest.folder),
+                          _file_digest(manifest.ground_truth, manifest.folder))
+    record = json.loads((root / ".cache" / f"{store.cache_key(fields)}.json").read_text())
+    payload = record["payload"]
+    rows = payload["breakdown"]["v1.1"]
+    if damage == "drop a count":
+        del rows["close"]["gt_areas"]
+    elif damage == "count as text":
+        rows["intersection"]["gt_lane_segments"] = "3"
+    elif damage == "extra key":
+        rows["far"]["gt_lanes"] = 3
+    else:
+        del rows["far"]
+    evidence = store.evidence_from_bytes((root / ".cache" / f"{store.cache_key(fields)}.npz").read_bytes())
+    store.write_entry(str(root / ".cache"), fields, evidence, payload)
+    scored = []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run_leaderboard(root, log=scored.append)
+    assert scored == ["scoring 'kit'"]
+    assert any("scoring it again" in str(w.message) for w in caught if issubclass(w.category, OLV2BenchWarning))
+    assert _report(root)["entries"] == _report(bd_board)["entries"]
+
+
+def test_one_protocol_breakdown_board(tmp_path):
+    _write_bd_board(tmp_path, protocols=["v1.0"], bootstrap={"resamples": 0}, published={})
+    assert run_cli("leaderboard", tmp_path).returncode == 0
+    got = _report(tmp_path)["entries"][1]["breakdown"]
+    want = json.loads(run_cli("score", tmp_path / "subs" / "inverted.pkl", tmp_path / "gt.pkl",
+                              *BD_ARGS[:2], "--protocol", "v1.0", "--json").stdout)["breakdowns"]
+    assert list(got) == ["v1.0"] and list(got["v1.0"]) == list(want)
+    for part, row in got["v1.0"].items():
+        assert {m: row[m] for m in LS_METRICS} == {m: want[part][m] for m in LS_METRICS}, part
+
+
+def test_breakdowns_without_ground_truth_flags_skip_intersection(tmp_path):
+    """GT segments without ``is_intersection_or_connector``: close/far and segments, no intersection split."""
+    _write_bd_board(tmp_path, bootstrap={"resamples": 0}, published={})
+    with open(tmp_path / "gt.pkl", "rb") as fh:
+        gt = pickle.load(fh)
+    for frame in gt.values():
+        for seg in frame["annotation"]["lane_segment"]:
+            del seg["is_intersection_or_connector"]
+    with open(tmp_path / "gt.pkl", "wb") as fh:
+        pickle.dump(gt, fh)
+    res = run_cli("leaderboard", tmp_path)
+    assert res.returncode == 0, res.stderr
+    parts = _report(tmp_path)["entries"][0]["breakdown"]["v1.1"]
+    assert list(parts) == ["close", "far", "00011000", "00012000"]
+
+
+@pytest.mark.parametrize("value", ["yes", 1, [True]])
+def test_a_bad_breakdowns_value_is_exit_2(tmp_path, value):
+    _write_board(tmp_path, bootstrap={"resamples": 0}, breakdowns=value)
+    res = run_cli("leaderboard", tmp_path)
+    assert res.returncode == 2 and "breakdowns" in res.stderr and "expected bool" in res.stderr
+    assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1

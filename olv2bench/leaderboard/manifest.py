@@ -152,6 +152,9 @@ class Manifest:
     published: Tuple[PublishedRow, ...]
     #: The task every file of the board is of (``"task"`` in the manifest; default centerline).
     task: Task = Task.CENTERLINE
+    #: Whether the board shows breakdowns: close/far, intersection (where the GT has its flags) and each
+    #: segment (``"breakdowns"`` in the manifest; default true for centerline boards, false for lane segments).
+    breakdowns: bool = True
 
     @property
     def folder(self) -> str:
@@ -233,7 +236,7 @@ def load_manifest(folder) -> Manifest:
     if not isinstance(raw, dict):
         _fail(path, "", "expected a JSON object")
     known = {"title", "note", "synthetic", "task", "ground_truth", "split", "point_interval", "protocols",
-             "tie_order", "baseline", "entries", "bootstrap", "close_far_x_m", "published"}
+             "tie_order", "baseline", "entries", "bootstrap", "close_far_x_m", "breakdowns", "published"}
     for k in raw:
         if k not in known:
             _fail(path, quote(k), f"unknown key; expected one of {', '.join(sorted(known))}")
@@ -300,6 +303,8 @@ def load_manifest(folder) -> Manifest:
     close_far = _get(raw, "close_far_x_m", float, path, "", 25.0)
     if close_far < 0:
         _fail(path, "close_far_x_m", f"must not be negative, got {close_far}")
+    # Lane-segment boards show breakdowns only when asked: scoring every part costs about as much again.
+    breakdowns = _get(raw, "breakdowns", bool, path, "", task is Task.CENTERLINE)
     point_interval = _get(raw, "point_interval", int, path, "")
     if point_interval is not None and point_interval < 1:
         _fail(path, "point_interval", f"must be a positive integer, got {point_interval}")
@@ -357,4 +362,5 @@ def load_manifest(folder) -> Manifest:
         published_baseline=pub_base,
         published=tuple(rows),
         task=task,
+        breakdowns=breakdowns,
     )

@@ -37,8 +37,9 @@ import re
 import unicodedata
 from typing import Any, Dict, List, Optional, Sequence
 
-from ..constants import METRIC_NAMES
+from ..constants import METRIC_NAMES, Task
 from ..errors import InputError
+from .rows import BREAKDOWN_COUNTS
 from .store import write_all_atomic
 
 __all__ = ["write_outputs", "render_markdown", "render_csv", "render_latex", "render_html", "render_png", "marks",
@@ -186,16 +187,27 @@ def render_markdown(report: Dict[str, Any]) -> str:
 
 def _markdown_breakdowns(w, report: Dict[str, Any], rows: Sequence[Dict[str, Any]], p: str,
                          metrics: Sequence[str]) -> None:
-    """The breakdown table of protocol ``p`` (centerline boards: close/far, intersection, segments)."""
+    """The breakdown table of protocol ``p``: close/far, intersection, segments, with the task's GT counts."""
+    task = Task(report["task"])
+    counts = BREAKDOWN_COUNTS[task]
     w(f"\n### Breakdowns, protocol {md_escape(p)}\n\n")
-    w(f"Close (every point \\|x\\| at most {report['close_far_x_m']:g} m) and far lanes, GT and predictions "
-      "filtered alike, topology restricted to the kept lanes; intersection / non_intersection (GT by its "
-      "is_intersection_or_connector flag, predictions by their nearest GT lane; only where the GT has the "
-      "flag); then each segment on its own:\n\n")
-    w("| Entry | part | GT lanes | " + " | ".join(metrics) + " |\n" + "|---" * (3 + len(metrics)) + "|\n")
+    x = f"{report['close_far_x_m']:g}"
+    if task is Task.LANESEGMENT:
+        w(f"Close (every centerline point \\|x\\| at most {x} m) and far lane segments, areas by their own "
+          "points, GT and predictions filtered alike, topology restricted to the kept segments; intersection / "
+          "non_intersection (GT by its is_intersection_or_connector flag, predictions by their nearest GT "
+          "segment, areas all kept; only where the GT has the flag); traffic elements all kept; then each "
+          "scene segment on its own:\n\n")
+    else:
+        w(f"Close (every point \\|x\\| at most {x} m) and far lanes, GT and predictions "
+          "filtered alike, topology restricted to the kept lanes; intersection / non_intersection (GT by its "
+          "is_intersection_or_connector flag, predictions by their nearest GT lane; only where the GT has the "
+          "flag); then each segment on its own:\n\n")
+    w("| Entry | part | " + "".join(f"{h} | " for _, h in counts) + " | ".join(metrics) + " |\n"
+      + "|---" * (2 + len(counts) + len(metrics)) + "|\n")
     for e in rows:
         for part, bd in e["breakdown"][p].items():
-            w(f"| {md_escape(e['name'])} | {md_escape(part)} | {bd['gt_lanes']} | "
+            w(f"| {md_escape(e['name'])} | {md_escape(part)} | " + "".join(f"{bd[k]} | " for k, _ in counts)
               + " | ".join(_f4(bd[m]) for m in metrics) + " |\n")
 
 

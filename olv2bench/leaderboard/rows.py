@@ -3,9 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Dict, Mapping, Optional, Tuple
 
-__all__ = ["EntryRow", "PublishedRow"]
+from ..constants import Task
+
+__all__ = ["EntryRow", "PublishedRow", "BreakdownRow", "BREAKDOWN_COUNTS"]
+
+#: The GT counts a breakdown row carries, per task: the keys of the part's ``Result.counts``, with the
+#: heading of their Markdown column.
+BREAKDOWN_COUNTS: Dict[Task, Tuple[Tuple[str, str], ...]] = {
+    Task.CENTERLINE: (("gt_lanes", "GT lanes"),),
+    Task.LANESEGMENT: (("gt_lane_segments", "GT lane segments"), ("gt_areas", "GT areas")),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,8 +36,8 @@ class EntryRow:
         Per protocol: metrics, lane (and area) and attribute APs, counts, ties and, with
         the bootstrap, intervals and the paired differences to the baseline.
     breakdown : dict
-        Per protocol and part (close, far, ...): the task's metrics and the GT lanes (empty where the
-        task has no breakdowns: lane segments).
+        Per protocol and part (close, far, ...): a :class:`BreakdownRow`'s ``to_dict()`` (empty where the
+        board shows no breakdowns).
     """
 
     name: str
@@ -87,3 +96,26 @@ class PublishedRow:
         order = ["name", "trainable_params", "trainable_params_count", "lambda", "notes", "metrics", "baseline",
                  "score_check", "relative"]
         return {k: out[k] for k in order}
+
+
+@dataclasses.dataclass(frozen=True)
+class BreakdownRow:
+    """One part (close, far, intersection, non_intersection, a segment) of one entry under one protocol.
+
+    Attributes
+    ----------
+    metrics : dict of str to float
+        The task's metrics on the part, the overall score last.
+    counts : dict of str to int
+        Its GT counts, as :data:`BREAKDOWN_COUNTS` names them for the task.
+    kind : str
+        ``close_far``, ``intersection`` or ``segment``.
+    """
+
+    metrics: Dict[str, float]
+    counts: Dict[str, int]
+    kind: str
+
+    def to_dict(self) -> Dict[str, Any]:
+        """The report's flat form: the metrics, then the counts, then ``kind``."""
+        return {**self.metrics, **self.counts, "kind": self.kind}

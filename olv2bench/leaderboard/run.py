@@ -12,7 +12,11 @@ or edited entry is rescored with a warning, never used.
 A manifest's ``task`` (centerline by default, or lanesegment) is checked
 against the ground truth and every submission, and chooses the metrics, the
 evidence (:meth:`~olv2bench.tasks.TaskSpec.evidence`, through the parallel
-workers) and the bootstrap's terms; lane-segment boards show no breakdowns yet.
+workers) and the bootstrap's terms. Its ``breakdowns`` (default: centerline
+boards only) adds close/far, intersection (where the GT carries its flags)
+and per-segment numbers of either task; they are cached in the entry's JSON
+payload (numbers written by ``json`` read back bit for bit) and the cache key
+says whether they were scored.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from ..tasks import task_spec
 from . import bootstrap as bs
 from .manifest import Manifest, format_params, load_manifest, quote
 from .render import write_outputs
-from .rows import EntryRow, PublishedRow
+from .rows import BREAKDOWN_COUNTS, BreakdownRow, EntryRow, PublishedRow
 from .store import CacheError, read_entry, write_entry
 
 __all__ = ["run_leaderboard", "build_report", "MIN_SEGMENTS", "cache_fields"]
@@ -105,8 +109,8 @@ def cache_fields(manifest: Manifest, pred_digest: str, gt_digest: str) -> Dict[s
 
 
 def _has_breakdowns(manifest: Manifest) -> bool:
-    """Whether the board shows breakdowns (close/far, intersection, segment): centerline boards only, for now."""
-    return manifest.task is Task.CENTERLINE
+    """Whether the board shows breakdowns (close/far, intersection, segment): its manifest's ``breakdowns``."""
+    return manifest.breakdowns
 
 
 def _is_number(x: Any) -> bool:
@@ -127,12 +131,18 @@ def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
                     raise CacheError(f"bad value of {m}")
             parts = ("close", "far") if _has_breakdowns(manifest) else ()
             if not _has_breakdowns(manifest) and bd:
-                raise CacheError("breakdowns where the task has none")
-            for part in parts:
-                if not isinstance(bd[part]["gt_lanes"], int):
-                    raise CacheError("bad breakdown count")
+                raise CacheError("breakdowns where the board has none")
+            for part in set(parts) | set(bd):
+                row = bd[part]
+                if set(row) != set(manifest.metrics) | {k for k, _ in BREAKDOWN_COUNTS[manifest.task]} | {"kind"}:
+                    raise CacheError("bad breakdown record")
+                if not isinstance(row["kind"], str):
+                    raise CacheError("bad breakdown kind")
+                for k, _ in BREAKDOWN_COUNTS[manifest.task]:
+                    if not isinstance(row[k], int) or isinstance(row[k], bool):
+                        raise CacheError("bad breakdown count")
                 for m in manifest.metrics:
-                    if not _is_number(bd[part][m]):
+                    if not _is_number(row[m]):
                         raise CacheError(f"bad breakdown value of {m}")
             if not all(isinstance(r[k], dict) for k in _detail_keys(manifest)):
                 raise CacheError("bad result record")
@@ -199,8 +209,10 @@ def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_dig
             results[p.value] = r.to_dict()
             results[p.value].pop("breakdowns", None)
             for part, sub in r.breakdowns.items():
-                breakdown[p.value][part] = {m: sub[m] for m in manifest.metrics}
-                breakdown[p.value][part].update(gt_lanes=sub.counts["gt_lanes"], kind=r.breakdown_kinds[part])
+                breakdown[p.value][part] = BreakdownRow(
+                    metrics={m: sub[m] for m in manifest.metrics},
+                    counts={k: sub.counts[k] for k, _ in BREAKDOWN_COUNTS[manifest.task]},
+                    kind=r.breakdown_kinds[part]).to_dict()
     if cache_dir:
         try:
             write_entry(cache_dir, fields, evidence, {"entry": entry.name, "results": results, "breakdown": breakdown})
