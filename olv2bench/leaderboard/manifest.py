@@ -303,7 +303,7 @@ def load_manifest(folder) -> Manifest:
     close_far = _get(raw, "close_far_x_m", float, path, "", 25.0)
     if close_far < 0:
         _fail(path, "close_far_x_m", f"must not be negative, got {close_far}")
-    # Lane-segment boards show breakdowns only when asked: scoring every part costs about as much again.
+    # Lane-segment boards show breakdowns only when asked: scoring every part takes about 4x as long.
     breakdowns = _get(raw, "breakdowns", bool, path, "", task is Task.CENTERLINE)
     point_interval = _get(raw, "point_interval", int, path, "")
     if point_interval is not None and point_interval < 1:
