@@ -8,21 +8,31 @@ edges are compared through those matches: a predicted edge (confidence
 strictly above the edge threshold) between two matched lanes is *correct*
 when the GT has the edge between their matches, *spurious* otherwise; a GT
 edge that no correct predicted edge covers is *missed*.
+
+Lane segments are drawn the same way by their centerlines (marks, arrows,
+edges, labels), each with its two lanelines as thin lines of its colour; areas
+are drawn as polygons where closed (last point equal to the first) and as
+polylines where open, GT areas light green, predicted ones dash-dotted, blue
+where they are true positives at the area threshold of the same rank as the
+lane threshold (0.5, 1 or 1.5 m) and red where not.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from ..config import EvalConfig
+from ..constants import AREA_THRESHOLDS_M
 from ..errors import InputError
 from ..frames.frame import Frame
+from ..frames.lanesegment import LaneSegmentFrame, Polylines
 from ..io._atomic import AtomicFile
 from ..metrics.evidence import FrameEvidence, frames_evidence
+from ..metrics.lanesegment_eval import LaneSegmentEvidence, lanesegment_evidence
 
 __all__ = ["FrameView", "frame_view", "draw_frame", "save_frame_png", "BEV_RANGE_M", "require_matplotlib",
            "picture_name"]
@@ -67,6 +77,16 @@ class FrameView:
     top_ll, top_lt : float or None
         The frame's own per-vertex TOP means (None where it has no vertex).
     protocol : str
+    gt_lanelines, pred_lanelines : tuple of numpy.ndarray, each of shape (n, 3)
+        Lane segments: the left and right laneline of every segment, in that
+        order (``2 * G`` and ``2 * P`` lines; empty for centerlines, whose
+        ``gt_lanes`` and ``pred_lanes`` are the segments' centerlines).
+    gt_areas, pred_areas : tuple of numpy.ndarray, each of shape (n, 3)
+        Lane segments: the areas (empty for centerlines).
+    pred_area_tp : numpy.ndarray of bool, shape (PA,)
+        True positives at ``area_threshold_m``.
+    area_threshold_m : float or None
+        The area threshold the marks refer to; None for a centerline view.
     """
 
     token: Tuple[str, ...]
@@ -88,6 +108,12 @@ class FrameView:
     top_ll: Optional[float]
     top_lt: Optional[float]
     protocol: str
+    gt_lanelines: Tuple[np.ndarray, ...] = ()
+    pred_lanelines: Tuple[np.ndarray, ...] = ()
+    gt_areas: Tuple[np.ndarray, ...] = ()
+    pred_areas: Tuple[np.ndarray, ...] = ()
+    pred_area_tp: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=bool))
+    area_threshold_m: Optional[float] = None
 
     @property
     def counts(self) -> Tuple[int, int, int]:
@@ -95,37 +121,44 @@ class FrameView:
         tp = int(self.pred_tp.sum())
         return tp, len(self.pred_tp) - tp, int(self.gt_missed.sum())
 
+    @property
+    def area_counts(self) -> Tuple[int, int]:
+        """Lane segments: ``(true positives, false positives)`` of the areas at ``area_threshold_m``."""
+        tp = int(self.pred_area_tp.sum())
+        return tp, len(self.pred_area_tp) - tp
 
-def frame_view(gt: Frame, pred: Frame, config: EvalConfig, threshold_m: float = 1.0,
-               evidence: Optional[FrameEvidence] = None) -> FrameView:
+
+def frame_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmentFrame], config: EvalConfig,
+               threshold_m: float = 1.0, evidence: Optional[Union[FrameEvidence, LaneSegmentEvidence]] = None
+               ) -> FrameView:
     """What the picture of one frame shows, from the metrics' own matching.
 
     Parameters
     ----------
-    gt, pred : Frame
-        Validated frames of the same token.
+    gt, pred : Frame or LaneSegmentFrame
+        Validated frames of the same token and task.
     config : EvalConfig
         Its protocol gives the frame's TOP numbers; its lane thresholds must
         include ``threshold_m``.
     threshold_m : float
         One of ``config.lane_thresholds_m``.
-    evidence : FrameEvidence, optional
+    evidence : FrameEvidence or LaneSegmentEvidence, optional
         The frame's evidence under ``config`` when already computed.
     """
     if threshold_m not in config.lane_thresholds_m:
         raise ValueError(f"threshold_m must be one of the lane thresholds {list(config.lane_thresholds_m)}, "
                          f"got {threshold_m!r}")
     k = config.lane_thresholds_m.index(threshold_m)
-    ev = evidence if evidence is not None else frames_evidence([(gt, pred)], config, [config.protocol])[0]
-    tp = np.asarray(ev.lane_tp[k], dtype=bool)
-    match = np.asarray(ev.lane_match[k], dtype=np.int64)
+    proto = config.protocol
+    t = _task_view(gt, pred, config, k, evidence)
+    tp, match, ev = t.tp, t.match, t.evidence
     missed = np.ones(gt.num_lanes, dtype=bool)
     missed[match[tp]] = False
 
     cut = config.edge_confidence_threshold
-    gt_ll = np.asarray(gt.topology_lclc) > 0
+    gt_ll = np.asarray(t.gt_ll) > 0
     with np.errstate(invalid="ignore"):
-        pred_ll = np.asarray(pred.topology_lclc, dtype=np.float64) > cut
+        pred_ll = np.asarray(t.pred_ll, dtype=np.float64) > cut
     edges: List[Tuple[str, str, int, int]] = []
     covered = np.zeros_like(gt_ll)
     for i, j in zip(*np.nonzero(pred_ll)):
@@ -138,15 +171,15 @@ def frame_view(gt: Frame, pred: Frame, config: EvalConfig, threshold_m: float = 
     for a, b in zip(*np.nonzero(gt_ll & ~covered)):
         edges.append(("missed", "gt", int(a), int(b)))
 
-    gt_lt = np.asarray(gt.topology_lcte) > 0
+    gt_lt = np.asarray(t.gt_lt) > 0
     with np.errstate(invalid="ignore"):
-        pred_lt = np.asarray(pred.topology_lcte, dtype=np.float64) > cut
-    ll, lt = ev.top[config.protocol]
+        pred_lt = np.asarray(t.pred_lt, dtype=np.float64) > cut
+    ll, lt = ev.top[proto]
     return FrameView(
         token=tuple(gt.token),
         threshold_m=float(threshold_m),
-        gt_lanes=tuple(np.asarray(p, dtype=np.float64) for p in gt.lane_points),
-        pred_lanes=tuple(np.asarray(p, dtype=np.float64) for p in pred.lane_points),
+        gt_lanes=t.gt_lanes,
+        pred_lanes=t.pred_lanes,
         pred_conf=np.asarray(pred.lane_conf if pred.lane_conf is not None else np.zeros(0), dtype=np.float64),
         pred_tp=tp,
         pred_match=match,
@@ -161,8 +194,59 @@ def frame_view(gt: Frame, pred: Frame, config: EvalConfig, threshold_m: float = 
         pred_lcte=tuple((int(a), int(b)) for a, b in zip(*np.nonzero(pred_lt))),
         top_ll=(ll[0] / ll[1]) if ll[1] else None,
         top_lt=(lt[0] / lt[1]) if lt[1] else None,
-        protocol=config.protocol.value,
+        protocol=proto.value,
+        **t.extra,
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class _TaskView:
+    """What :func:`frame_view` takes from a frame pair of either task: matches, graphs, lines to draw."""
+
+    evidence: Any
+    tp: np.ndarray
+    match: np.ndarray
+    gt_ll: np.ndarray
+    pred_ll: np.ndarray
+    gt_lt: np.ndarray
+    pred_lt: np.ndarray
+    gt_lanes: Tuple[np.ndarray, ...]
+    pred_lanes: Tuple[np.ndarray, ...]
+    extra: Dict[str, Any]
+
+
+def _task_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmentFrame], config: EvalConfig, k: int,
+               evidence: Optional[Union[FrameEvidence, LaneSegmentEvidence]]) -> _TaskView:
+    proto = config.protocol
+    if isinstance(gt, LaneSegmentFrame) and isinstance(pred, LaneSegmentFrame):
+        ls = evidence if isinstance(evidence, LaneSegmentEvidence) else lanesegment_evidence(
+            [(gt, pred)], config, [proto])[0]
+        extra = dict(gt_lanelines=_lanelines(gt), pred_lanelines=_lanelines(pred),
+                     gt_areas=_lines(gt.area), pred_areas=_lines(pred.area),
+                     pred_area_tp=np.asarray(ls.area_tp[proto][k], dtype=bool),
+                     area_threshold_m=float(AREA_THRESHOLDS_M[k]))
+        return _TaskView(ls, np.asarray(ls.lane_tp[proto][k], dtype=bool),
+                         np.asarray(ls.lane_match[proto][k], dtype=np.int64), gt.topology_lsls, pred.topology_lsls,
+                         gt.topology_lste, pred.topology_lste, _lines(gt.centerline), _lines(pred.centerline), extra)
+    if isinstance(gt, Frame) and isinstance(pred, Frame):
+        ev = evidence if isinstance(evidence, FrameEvidence) else frames_evidence([(gt, pred)], config, [proto])[0]
+        lanes = lambda f: tuple(np.asarray(p, dtype=np.float64) for p in f.lane_points)  # noqa: E731
+        return _TaskView(ev, np.asarray(ev.lane_tp[k], dtype=bool), np.asarray(ev.lane_match[k], dtype=np.int64),
+                         gt.topology_lclc, pred.topology_lclc, gt.topology_lcte, pred.topology_lcte,
+                         lanes(gt), lanes(pred), {})
+    raise ValueError("the ground truth and the predictions are frames of different tasks")
+
+
+def _lines(lines: Polylines) -> Tuple[np.ndarray, ...]:
+    """Every line of ``lines`` as its own float64 array (n, 3)."""
+    xyz = np.asarray(lines.xyz, dtype=np.float64)
+    return tuple(xyz[lines.offsets[i]:lines.offsets[i + 1]] for i in range(lines.count))
+
+
+def _lanelines(frame: LaneSegmentFrame) -> Tuple[np.ndarray, ...]:
+    """The left and right laneline of every segment, in that order."""
+    left, right = _lines(frame.left), _lines(frame.right)
+    return tuple(line for pair in zip(left, right) for line in pair)
 
 
 def require_matplotlib():
@@ -197,6 +281,25 @@ def _draw_lane(ax, xyz: np.ndarray, colour: str, *, width: float, style: str = "
                                     shrinkA=0, shrinkB=0, mutation_scale=8 + 2 * width))
 
 
+def _draw_area(ax, xyz: np.ndarray, colour: str, polygon: Any, *, gt: bool) -> None:
+    """An area: a polygon where its ring is closed, else a polyline; GT light and wide, predictions dash-dotted."""
+    h, v = _bev(xyz)
+    if len(xyz) >= 3 and np.array_equal(xyz[0], xyz[-1]):
+        ax.add_patch(polygon(np.stack([h, v], axis=1), closed=True, fill=gt, fc=colour, alpha=0.15 if gt else 1.0,
+                             ec=colour, lw=2.5 if gt else 1.0, ls="-" if gt else "-.", zorder=1 if gt else 3))
+    else:
+        ax.plot(h, v, "-" if gt else "-.", color=colour, lw=3.0 if gt else 1.0, alpha=0.35 if gt else 1.0,
+                zorder=1 if gt else 3)
+
+
+def _area_title(view: FrameView) -> str:
+    """The title's area counts (lane-segment views only)."""
+    if view.area_threshold_m is None:
+        return ""
+    tp, fp = view.area_counts
+    return f"   areas TP {tp}  FP {fp} at {view.area_threshold_m:g} m"
+
+
 def _fmt(value: Optional[float]) -> str:
     return "-" if value is None or not math.isfinite(value) else f"{value:.3f}"
 
@@ -205,7 +308,7 @@ def draw_frame(view: FrameView, title_extra: str = ""):
     """A matplotlib figure of one :class:`FrameView`: BEV on the left, front-view boxes on the right."""
     plt = require_matplotlib()
     from matplotlib.lines import Line2D
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Polygon, Rectangle
 
     with plt.rc_context({"text.usetex": False, "text.parse_math": False, "svg.hashsalt": "olv2bench"}):
         fig = plt.figure(figsize=(12.0, 8.0), dpi=100)
@@ -220,6 +323,17 @@ def draw_frame(view: FrameView, title_extra: str = ""):
                 _draw_lane(bev, xyz, GT_COLOUR, width=4.0, alpha=0.45, zorder=1)
         for i, xyz in enumerate(view.pred_lanes):
             _draw_lane(bev, xyz, TP_COLOUR if view.pred_tp[i] else FP_COLOUR, width=1.4, zorder=3)
+        for i, xyz in enumerate(view.gt_lanelines):
+            h, v = _bev(xyz)
+            bev.plot(h, v, "-", color=MISSED_COLOUR if view.gt_missed[i // 2] else GT_COLOUR, lw=0.8, alpha=0.6,
+                     zorder=1)
+        for i, xyz in enumerate(view.pred_lanelines):
+            h, v = _bev(xyz)
+            bev.plot(h, v, "-", color=TP_COLOUR if view.pred_tp[i // 2] else FP_COLOUR, lw=0.6, alpha=0.7, zorder=3)
+        for xyz in view.gt_areas:
+            _draw_area(bev, xyz, GT_COLOUR, Polygon, gt=True)
+        for i, xyz in enumerate(view.pred_areas):
+            _draw_area(bev, xyz, TP_COLOUR if view.pred_area_tp[i] else FP_COLOUR, Polygon, gt=False)
         joins_gt: List[np.ndarray] = []
         joins_pred: List[np.ndarray] = []
         for status, side, i, j in view.edges:
@@ -280,11 +394,22 @@ def draw_frame(view: FrameView, title_extra: str = ""):
             Line2D([], [], color=EDGE_COLOURS["spurious"], lw=1, ls=":", label="edge spurious"),
             Line2D([], [], marker="o", ls="", color=GT_COLOUR, mec="black", label="joining point (GT / predicted)"),
         ]
+        if view.area_threshold_m is not None:
+            handles[0:4] = [
+                Line2D([], [], color=GT_COLOUR, lw=4, alpha=0.45, label="GT segment (matched), thin: its lanelines"),
+                Line2D([], [], color=MISSED_COLOUR, lw=2, ls="--", label="GT segment missed"),
+                Line2D([], [], color=TP_COLOUR, lw=1.4, label=f"segment, true positive (< {view.threshold_m:g} m)"),
+                Line2D([], [], color=FP_COLOUR, lw=1.4, label="segment, false positive"),
+                Line2D([], [], color=GT_COLOUR, lw=3, alpha=0.35, label="GT area (closed: polygon)"),
+                Line2D([], [], color=TP_COLOUR, lw=1, ls="-.",
+                       label=f"area, true positive (< {view.area_threshold_m:g} m) / red: false positive"),
+            ]
         fig.legend(handles=handles, loc="lower right", bbox_to_anchor=(0.98, 0.06), fontsize=8, frameon=False)
         tp, fp, fn = view.counts
         fig.suptitle(
             f"{'/'.join(view.token)}   lanes TP {tp}  FP {fp}  missed {fn} at {view.threshold_m:g} m   "
-            f"TOP_ll {_fmt(view.top_ll)}  TOP_lt {_fmt(view.top_lt)} ({view.protocol}){title_extra}",
+            f"TOP_ll {_fmt(view.top_ll)}  TOP_lt {_fmt(view.top_lt)} ({view.protocol}){_area_title(view)}"
+            f"{title_extra}",
             fontsize=10,
         )
     return fig
