@@ -735,8 +735,7 @@ def test_cli_ls_breakdowns_and_per_frame_in_process(tmp_path, capsys):
     assert "GT/pred segments" in cap.out and "OLUS" in cap.out and "centerline point" in cap.out
 
 
-@pytest.mark.parametrize("command", [["report", "--out", "OUT"], ["trend", "--out", "OUT/t.png"],
-                                     ["plot", "--worst", "1", "--out", "OUT"]])
+@pytest.mark.parametrize("command", [["trend", "--out", "OUT/t.png"]])
 def test_centerline_views_refuse_lane_segments_in_one_line(command, tmp_path, capsys):
     from olv2bench.cli.main import main
 

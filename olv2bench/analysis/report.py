@@ -6,6 +6,10 @@ does it for two submissions on the same GT and adds per-frame deltas and the
 paired bootstrap interval of every metric's change; :func:`render_analysis`
 and :func:`render_comparison` turn them into one HTML page with no external
 reference (pictures are embedded as data URIs, the sorting script inline).
+
+Both tasks: a lane-segment page shows the six numbers (OLUS last), area AP per
+category and threshold, the breakdowns with their GT segments and areas, the
+frames' areas, and lane-segment pictures (:mod:`olv2bench.plots.bev`).
 """
 
 from __future__ import annotations
@@ -16,18 +20,18 @@ import html
 import io
 import os
 import warnings
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import EvalConfig, Metric
+from ..config import EvalConfig, Task
+from ..constants import AREA_THRESHOLDS_M, task_metrics
 from ..errors import OLV2BenchWarning
 from ..evaluator import evaluate_protocols, pair_frames
 from ..frames.dataset import GroundTruth, Predictions
-from ..frames.frame import Frame
 from ..leaderboard import bootstrap
 from ..leaderboard.render import SORT_SCRIPT
-from ..metrics.evidence import FrameEvidence
+from ..leaderboard.rows import BREAKDOWN_COUNTS
 from ..metrics.per_frame import FrameRow, frame_rows, worst_rows
 from ..result import Result
 
@@ -49,7 +53,8 @@ class Analysis:
     pictures : dict of int to bytes
         PNG of each pictured frame, by its index in ``rows``.
     threshold_m : float
-    evidence : list of FrameEvidence
+    evidence : list of FrameEvidence or list of LaneSegmentEvidence
+        As the task of the ground truth.
     """
 
     name: str
@@ -57,10 +62,10 @@ class Analysis:
     rows: List[FrameRow]
     pictures: Dict[int, bytes]
     threshold_m: float
-    evidence: List[FrameEvidence]
+    evidence: List[Any]
 
 
-def _picture(pair: Tuple[Frame, Frame], evidence: FrameEvidence, config: EvalConfig, threshold_m: float) -> bytes:
+def _picture(pair: Tuple[Any, Any], evidence: Any, config: EvalConfig, threshold_m: float) -> bytes:
     """The PNG of one frame's bird's-eye view, small enough to embed."""
     from ..plots.bev import draw_frame, frame_view, require_matplotlib
 
@@ -140,9 +145,9 @@ def compare(gt: GroundTruth, pred_a: Predictions, pred_b: Predictions, config: E
     sa = bootstrap.resampled_metrics(bootstrap.from_evidence(a.evidence), weights, [config.protocol])[config.protocol]
     sb = bootstrap.resampled_metrics(bootstrap.from_evidence(b.evidence), weights, [config.protocol])[config.protocol]
     change = {}
-    for m in Metric:
-        lo, hi = bootstrap.interval(sb[m.value] - sa[m.value])
-        change[m.value] = (b.result[m.value] - a.result[m.value], lo, hi)
+    for m in task_metrics(a.result.task):
+        lo, hi = bootstrap.interval(sb[m] - sa[m])
+        change[m] = (b.result[m] - a.result[m], lo, hi)
     return Comparison(a=a, b=b, change=change, resamples=resamples)
 
 
@@ -190,18 +195,39 @@ def _page(title: str, body: Sequence[str]) -> str:
             + "\n".join(body) + "\n</body></html>\n")
 
 
+def _segments(r: Result) -> bool:
+    return r.task == Task.LANESEGMENT.value
+
+
 def _summary(results: Sequence[Tuple[str, Result]]) -> str:
-    names = [m.value for m in Metric]
-    rows = [[_txt(n)] + [_num(r[m]) for m in names] + [_num(r.f_score)] for n, r in results]
-    return _table(["submission"] + names + ["F_score"], rows)
+    """The task's metrics of each result, and the F-score (centerline task)."""
+    names = list(task_metrics(results[0][1].task))
+    fscore = not _segments(results[0][1])
+    rows = [[_txt(n)] + [_num(r[m]) for m in names] + ([_num(r.f_score)] if fscore else []) for n, r in results]
+    return _table(["submission"] + names + (["F_score"] if fscore else []), rows)
+
+
+def _ap_tables(r: Result) -> List[str]:
+    """Lane AP per threshold; lane segments add area AP per category and Chamfer threshold."""
+    what = "Lane-segment" if _segments(r) else "Lane"
+    out = [f"<h2>{what} AP per threshold</h2>", _table(list(r.lane_ap), [[_num(v) for v in r.lane_ap.values()]])]
+    if r.area_ap:
+        thresholds = [f"{t:g}m" for t in AREA_THRESHOLDS_M]
+        rows = [[_txt(c), _int(info["gt"]), _int(info["predicted"])]
+                + [_txt("1 (vacuous)") if info["vacuous"] else _num(info["AP"][t]) for t in thresholds]
+                for c, info in r.area_ap.items()]
+        out += ["<h2>Area AP per category and Chamfer threshold</h2>",
+                _table(["category", "GT", "predicted"] + [f"AP@{t}" for t in thresholds], rows)]
+    return out
 
 
 def _breakdowns(r: Result) -> List[str]:
     """One sortable table of the result's breakdown parts (close/far, intersection, segments), if any."""
     if not r.breakdowns:
         return []
-    names = [m.value for m in Metric]
-    rows = [[_txt(part)] + [_num(p[m]) for m in names] + [_int(p.counts.get("gt_lanes", 0))]
+    names = list(task_metrics(r.task))
+    counts = BREAKDOWN_COUNTS[Task(r.task)]
+    rows = [[_txt(part)] + [_num(p[m]) for m in names] + [_int(p.counts.get(k, 0)) for k, _ in counts]
             for part, p in r.breakdowns.items()]
     has = set(r.breakdowns)
     kinds = [label for label, parts in (("SMERF's close/far split", {"close", "far"}),
@@ -211,17 +237,25 @@ def _breakdowns(r: Result) -> List[str]:
         kinds.append("each segment")
     return [f"<h2>Breakdowns</h2><p>Each part scored on its own ({html.escape(', '.join(kinds))}), matching and TOP "
             "redone inside the part.</p>",
-            _table(["part"] + names + ["GT lanes"], rows)]
+            _table(["part"] + names + [h for _, h in counts], rows)]
 
 
 def _frame_table(rows: Sequence[FrameRow], thresholds: Sequence[float]) -> str:
-    headers = ["frame", "GT lanes", "pred lanes"] + [f"TP {t:g} m" for t in thresholds]
-    headers += [f"missed {thresholds[0]:g} m", "GT TEs", "pred TEs", "TE TP", "TOP_ll", "TOP_lt"]
+    areas = bool(rows) and rows[0].gt_areas is not None  # lane segments
+    lanes = "segments" if areas else "lanes"
+    headers = ["frame", f"GT {lanes}", f"pred {lanes}"] + [f"TP {t:g} m" for t in thresholds]
+    headers += [f"missed {thresholds[0]:g} m"]
+    if areas:
+        headers += ["GT areas", "pred areas"] + [f"area TP {t:g} m" for t in AREA_THRESHOLDS_M]
+    headers += ["GT TEs", "pred TEs", "TE TP", "TOP_ll", "TOP_lt"]
     body = []
     for r in rows:
         cells = [_txt("/".join(r.token)), _int(r.gt_lanes), _int(r.pred_lanes)] + [_int(t) for t in r.lane_tp]
-        cells += [_int(r.gt_lanes - r.lane_tp[0]), _int(r.gt_elements), _int(r.pred_elements), _int(r.element_tp),
-                  _num(r.top_ll, 3), _num(r.top_lt, 3)]
+        cells += [_int(r.gt_lanes - r.lane_tp[0])]
+        if areas:
+            cells += [_int(r.gt_areas or 0), _int(r.pred_areas or 0)] + [_int(t) for t in r.area_tp]
+        cells += [_int(r.gt_elements), _int(r.pred_elements), _int(r.element_tp), _num(r.top_ll, 3),
+                  _num(r.top_lt, 3)]
         body.append(cells)
     return _table(headers, body, scroll=True)
 
@@ -246,9 +280,7 @@ def render_analysis(a: Analysis, title: Optional[str] = None) -> str:
     body = [f"<h1>{html.escape(title)}</h1>",
             f"<p>Protocol {html.escape(r.protocol)}, tie order {html.escape(r.config.tie_order.value)}, "
             f"{len(a.rows)} frames, olv2bench {html.escape(r.version)}. Click a column to sort.</p>",
-            "<h2>Scores</h2>", _summary([(a.name, r)]),
-            "<h2>Lane AP per threshold</h2>",
-            _table(list(r.lane_ap), [[_num(v) for v in r.lane_ap.values()]])] + _breakdowns(r)
+            "<h2>Scores</h2>", _summary([(a.name, r)])] + _ap_tables(r) + _breakdowns(r)
     by_errors = worst_rows(a.rows, k, 10)
     by_top = sorted(range(len(a.rows)), key=lambda i: -a.rows[i].top_ll_loss())[:10]
     body.append(f"<h2>Frames that cost most</h2><p>By lane errors (false positives plus missed GT) at "
@@ -300,7 +332,8 @@ def render_comparison(c: Comparison, title: Optional[str] = None) -> str:
                            (f"{d_fp:+d}", str(d_fp), "loss" if d_fp > 0 else "gain" if d_fp < 0 else ""),
                            _num(ra.top_ll, 3), _num(rb.top_ll, 3),
                            ("-", "", "") if d_top is None else (f"{d_top:+.3f}", repr(d_top), "")])
-    body.append(_table(["frame", "GT lanes", f"TP A {thresholds[0]:g} m", f"TP B {thresholds[0]:g} m", "dTP", "dFP",
+    lanes = "GT segments" if _segments(a.result) else "GT lanes"
+    body.append(_table(["frame", lanes, f"TP A {thresholds[0]:g} m", f"TP B {thresholds[0]:g} m", "dTP", "dFP",
                         "TOP_ll A", "TOP_ll B", "dTOP_ll"], table_rows, scroll=True))
     for side, an in (("A", a), ("B", b)):
         if an.pictures:

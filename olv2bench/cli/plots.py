@@ -81,10 +81,10 @@ def _select(tokens: List[tuple], args: argparse.Namespace) -> List[int]:
 
 
 def _centerline_only(gt: Any, command: str, source: str) -> None:
-    """Refuse lane-segment ground truth in the commands that draw and rank centerlines (exit 2, not a crash)."""
+    """Refuse lane-segment ground truth in ``trend``, which plots the centerline metrics (exit 2, not a crash)."""
     if gt.task != Task.CENTERLINE.value:
         raise InputError(f"'{command}' shows the centerline task only for now, not {gt.task} (score "
-                         "--breakdown / --per-frame cover both)", source=source)
+                         "with several PRED files, report and plot cover both)", source=source)
 
 
 def run_plot(args: argparse.Namespace) -> int:
@@ -101,12 +101,11 @@ def run_plot(args: argparse.Namespace) -> int:
         raise InputError("--worst must be a positive integer")
     require_matplotlib()
     gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval)
-    _centerline_only(gt, "plot", args.gt)
     pred = open_predictions(args.pred)
     pairs = list(pair_frames(gt, pred, args.allow_missing_frames))
     k = config.lane_thresholds_m.index(args.threshold_m)
     if args.worst is not None:
-        evidence = evidence_for_pairs(pairs, config, (config.protocol,))
+        evidence = evidence_for_pairs(pairs, config, (config.protocol,), task=gt.task)
         chosen = worst_rows(frame_rows(evidence, config), k, args.worst)
         ev_of = {i: evidence[i] for i in chosen}
     else:
@@ -182,7 +181,6 @@ def run_report(args: argparse.Namespace) -> int:
 
         require_matplotlib()
     gt = open_ground_truth(args.files[-1], split=args.split, point_interval=args.point_interval)
-    _centerline_only(gt, "report", args.files[-1])
     preds = [open_predictions(p) for p in args.files[:-1]]
     common = dict(threshold_m=args.threshold_m, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs,
                   progress=progress_bar("pictures", unit="pictures"))
