@@ -406,8 +406,9 @@ def draw_frame(view: FrameView, title_extra: str = ""):
             ]
         fig.legend(handles=handles, loc="lower right", bbox_to_anchor=(0.98, 0.06), fontsize=8, frameon=False)
         tp, fp, fn = view.counts
+        what = "lanes" if view.area_threshold_m is None else "segments"
         fig.suptitle(
-            f"{'/'.join(view.token)}   {'lanes' if view.area_threshold_m is None else 'segments'} TP {tp}  FP {fp}  missed {fn} at {view.threshold_m:g} m   "
+            f"{'/'.join(view.token)}   {what} TP {tp}  FP {fp}  missed {fn} at {view.threshold_m:g} m   "
             f"TOP_ll {_fmt(view.top_ll)}  TOP_lt {_fmt(view.top_lt)} ({view.protocol}){_area_title(view)}"
             f"{title_extra}",
             fontsize=10,
