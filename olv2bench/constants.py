@@ -17,6 +17,7 @@ from typing import Dict, Tuple, Union
 import numpy as np
 
 __all__ = [
+    "FSCORE_KEY",
     "DECODED_FLOOR_BYTES",
     "DECODED_BYTES_PER_FILE_BYTE",
     "MAX_NESTING",
@@ -181,6 +182,8 @@ FSCORE_GRID_X = np.linspace(-50.0, 50.0, num=100, endpoint=False)
 FSCORE_DISTANCE_M = 1.5
 #: Share of a lane's visible points that must match for it to count as recalled / precise.
 FSCORE_RATIO = 0.75
+#: The F-score's name in results, tables and the kit's output.
+FSCORE_KEY = "F_score"
 #: SMERF's close/far limit: a lane is close when every point has ``|x| <=`` this (metres).
 CLOSE_FAR_X_M: float = 25.0
 

@@ -9,12 +9,11 @@ import json
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 from .config import Breakdowns, EvalConfig
-from .constants import AREA_THRESHOLDS_M, LaneSegmentMetric, Metric, Task, task_metrics
+from .constants import AREA_THRESHOLDS_M, FSCORE_KEY, LaneSegmentMetric, Metric, Task, task_metrics
 
 __all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "frame_table", "FSCORE_KEY"]
 
 #: Name of the F-score in results and JSON.
-FSCORE_KEY = "F_score"
 
 
 def tokens_digest(tokens: Iterable[Sequence[str]]) -> str:

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 from .config import Metric, Task, task_metrics
+from .constants import FSCORE_KEY
 from .errors import clip
-from .result import FSCORE_KEY, Result
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .result import Result
 
 __all__ = ["format_table", "format_breakdowns"]
 

@@ -8,6 +8,7 @@ from typing import Any, Callable, Dict, Mapping, Optional
 from ..errors import InputError
 from .frame import Frame, Token, as_token
 from .rules import warn_out_of_range
+from .tasks import detect_task, frame_spec
 
 __all__ = ["GroundTruth", "Predictions", "ground_truth_from_dict", "predictions_from_dict"]
 
@@ -81,9 +82,7 @@ def ground_truth_from_dict(data: Any, source: str = "<ground truth>", task: Opti
     if "results" in data:
         raise InputError("this is a submission (it has 'results'), not a ground-truth collection; pass it as PRED",
                          source=source)
-    from ..tasks import detect_task, task_spec
-
-    spec = task_spec(detect_task(data, "annotation", source=source, task=task))
+    spec = frame_spec(detect_task(data, "annotation", source=source, task=task))
     frames = _frames(data, "annotation", spec.gt_frame, source)
     warn_out_of_range(frames.values(), "ground truth", source)
     return GroundTruth(frames=frames, source=source, task=spec.task.value)
@@ -104,9 +103,7 @@ def predictions_from_dict(data: Any, source: str = "<predictions>", task: Option
     if not isinstance(results, Mapping):
         raise InputError(f"expected a dict of frames, got {type(results).__name__}", source=source, field="results")
     metadata = {k: v for k, v in data.items() if k != "results"}
-    from ..tasks import detect_task, task_spec
-
-    spec = task_spec(detect_task(results, "predictions", source=source, task=task))
+    spec = frame_spec(detect_task(results, "predictions", source=source, task=task))
     frames = _frames(results, "predictions", spec.pred_frame, source)
     warn_out_of_range(frames.values(), "predictions", source)
     return Predictions(frames=frames, metadata=metadata, source=source, task=spec.task.value)

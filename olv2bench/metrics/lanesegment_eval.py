@@ -331,8 +331,8 @@ def aggregate_lanesegment(evidence: Sequence[LaneSegmentEvidence], config: EvalC
     det_t = np.float32(det_t_value)
     attribute_ap = attribute_details(attr_aps, te_attr, gt_attr)
 
-    ll, lt = combine_top(evidence, proto)  # type: ignore[arg-type]
-    warning = top_scores(evidence, proto).warning  # type: ignore[arg-type]
+    ll, lt = combine_top(evidence, proto)
+    warning = top_scores(evidence, proto).warning
     warns = [] if warning is None else [warning]
     top_ll, top_lt = _kit_top(ll), _kit_top(lt)
     olus_value = olus(det_l, det_a, det_t, top_ll, top_lt)

@@ -7,6 +7,7 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 from ..config import Breakdowns, EvalConfig, Protocol
 from ..errors import InputError
+from ..tasks import task_spec
 
 __all__ = ["evidence_for_pairs", "check_jobs", "usable_cpus", "JOBS_PER_CPU"]
 
@@ -75,8 +76,6 @@ def _batched(
     breakdowns: Optional[Breakdowns] = None,
     task: str = "centerline",
 ) -> List[Any]:
-    from ..tasks import task_spec
-
     spec = task_spec(task)
     out: List[Any] = []
     for lo in range(0, len(pairs), _BATCH):

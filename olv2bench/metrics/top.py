@@ -48,6 +48,7 @@ import dataclasses
 import functools
 import math
 from typing import TYPE_CHECKING, Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Protocol as _Structural
 
 import numpy as np
 
@@ -57,7 +58,6 @@ from . import kitsort
 if TYPE_CHECKING:  # pragma: no cover
     from ..config import EvalConfig
     from ..frames.frame import Frame
-    from .evidence import FrameEvidence
     from .matching import FrameMatches
 
 __all__ = [
@@ -111,6 +111,13 @@ RULES: Dict[Protocol, ProtocolRules] = {
     Protocol.V1_1: ProtocolRules(confidence_cuts=False, unmatched_scale=WEAK_FALSE_EDGE,
                                  crashes_without_gt_topology=False),
 }
+
+
+class _HasTop(_Structural):
+    """Per-frame evidence of any task: its TOP evidence under each protocol kept."""
+
+    @property
+    def top(self) -> Dict[Protocol, "FrameTop"]: ...
 
 
 class TopTerm(NamedTuple):
@@ -877,7 +884,7 @@ def frames_top(
     return top_evidence(items, config, protocols)
 
 
-def combine_top(evidence: Sequence["FrameEvidence"], protocol: Protocol) -> Tuple[VertexAPs, VertexAPs]:
+def combine_top(evidence: Sequence[_HasTop], protocol: Protocol) -> Tuple[VertexAPs, VertexAPs]:
     """Sum the topology APs of many frames (order-independent)."""
     ll, lt = VertexAPs(), VertexAPs()
     for ev in evidence:
@@ -924,7 +931,7 @@ class TopScores:
     float32: bool = False
 
 
-def top_scores(evidence: Sequence["FrameEvidence"], protocol: Protocol) -> TopScores:
+def top_scores(evidence: Sequence[_HasTop], protocol: Protocol) -> TopScores:
     """TOP_ll and TOP_lt over per-frame evidence (any order)."""
     protocol = Protocol(protocol)
     ll, lt = combine_top(evidence, protocol)
