@@ -128,10 +128,15 @@ def frames_evidence(
     """
     if lane_dists is None:
         lane_dists = geometry.lane_distance_matrices(pairs, config.chamfer_prefilter_m, config.sentinel_distance_m)
+    # Every frame's visiting orders in one sort call each.
+    tie = config.tie_order
+    lane_orders = kit_orders([p.confidences[0] for _, p in pairs], tie)
     if _elements is None:
-        partial = [_matches(g, p, d, config) for (g, p), d in zip(pairs, lane_dists)]
+        te_confs = [p.confidences[1] for _, p in pairs]
+        te_orders = zip(kit_orders(te_confs, tie), class_orders(te_confs, [p.te_attr for _, p in pairs], tie))
+        partial = [_matches(g, p, d, config, o, e) for (g, p), d, o, e in zip(pairs, lane_dists, lane_orders, te_orders)]
     else:
-        partial = [_lane_matches(p, d, config, e) for (_, p), d, e in zip(pairs, lane_dists, _elements)]
+        partial = [_lane_matches(d, config, o, e) for d, o, e in zip(lane_dists, lane_orders, _elements)]
     tops = frames_top(pairs, partial, protocols, config)
     # The F-score is a whole-frame number: breakdown parts (scored through _elements) do not repeat it.
     with_fscore = config.f_score and _elements is None and fscore.scipy_available()
@@ -178,19 +183,18 @@ def frames_evidence(
     return out
 
 
-def _lane_matches(pred: Frame, lane_dist: np.ndarray, config: EvalConfig, elements: FrameMatches) -> FrameMatches:
+def _lane_matches(lane_dist: np.ndarray, config: EvalConfig, lane_order: np.ndarray,
+                  elements: FrameMatches) -> FrameMatches:
     """Lane matching of one frame at every threshold; the element fields are ``elements``'."""
-    lane_order = kit_order(pred.confidences[0], config.tie_order)
     lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
     return dataclasses.replace(elements, lane_order=lane_order, lane_tp=lane_tp, lane_match=lane_match)
 
 
-def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig) -> FrameMatches:
-    """Matching of one frame at every threshold, with the orders it used."""
-    lane_conf, _ = pred.confidences
-    lane_order = kit_order(lane_conf, config.tie_order)
+def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig, lane_order: np.ndarray,
+             te_orders: Tuple[np.ndarray, np.ndarray]) -> FrameMatches:
+    """Matching of one frame at every threshold, in the visiting orders given (:func:`kit_orders`)."""
     lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
-    te = te_matches(gt, pred, config)
+    te = te_matches(gt, pred, config, te_orders)
     return FrameMatches(
         lane_order=lane_order,
         lane_tp=lane_tp,

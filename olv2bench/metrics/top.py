@@ -47,12 +47,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import TYPE_CHECKING, Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 from typing import Protocol as _Structural
 
 import numpy as np
 
 from ..constants import FLOAT32_EPS, KIT_INSERTION_SORT_MAX, NUM_CONFIDENCE_CUTS, WEAK_FALSE_EDGE, Protocol, TieOrder
+from ..frames.frame import Edges
 from . import kitsort
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -399,8 +400,8 @@ class FrameSides:
 
 
 def frame_sides(
-    pred_lclc: np.ndarray,
-    pred_lcte: np.ndarray,
+    pred_lclc: Union[np.ndarray, Edges],
+    pred_lcte: Union[np.ndarray, Edges],
     lane_conf: np.ndarray,
     lane_tp: np.ndarray,
     lane_match: np.ndarray,
@@ -421,11 +422,37 @@ def frame_sides(
     return FrameSides(lane_side, te_side, ll, lt)
 
 
-def _remap(pred_matrix: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """The predicted matrix in GT index space (entries of unmatched GT are meaningless)."""
-    if pred_matrix.size == 0:
-        return np.zeros((len(rows), len(cols)))
-    return pred_matrix[np.maximum(rows, 0)][:, np.maximum(cols, 0)].astype(np.float64)
+def _remap(pred_matrix: Union[np.ndarray, Edges], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """The predicted matrix in GT index space.
+
+    Entry ``(i, j)`` is the predicted edge between the predictions matched
+    to GT ``i`` and GT ``j`` (``rows`` / ``cols``: the prediction of each GT
+    item, -1 for none); 0 where either is unmatched, entries that no
+    matrix reads (an unmatched vertex is never kept).
+
+    Parameters
+    ----------
+    pred_matrix : numpy.ndarray, shape (P, Q), or Edges
+    rows : numpy.ndarray of int, shape (R,)
+    cols : numpy.ndarray of int, shape (C,)
+
+    Returns
+    -------
+    numpy.ndarray of float64, shape (R, C)
+    """
+    out = np.zeros((len(rows), len(cols)))
+    matched_rows, matched_cols = np.flatnonzero(rows >= 0), np.flatnonzero(cols >= 0)
+    if isinstance(pred_matrix, Edges):
+        gt_row = np.full(pred_matrix.shape[0], -1, dtype=np.int64)
+        gt_col = np.full(pred_matrix.shape[1], -1, dtype=np.int64)
+        gt_row[rows[matched_rows]] = matched_rows
+        gt_col[cols[matched_cols]] = matched_cols
+        gi, gj = gt_row[pred_matrix.rows], gt_col[pred_matrix.cols]
+        both = (gi >= 0) & (gj >= 0)
+        out[gi[both], gj[both]] = pred_matrix.values[both]
+    elif pred_matrix.size:
+        out[np.ix_(matched_rows, matched_cols)] = pred_matrix[np.ix_(rows[matched_rows], cols[matched_cols])]
+    return out
 
 
 def _confidence_cuts_batch(confs: Sequence[np.ndarray], orders: Sequence[np.ndarray], tps: Sequence[np.ndarray],
@@ -771,15 +798,15 @@ class TopInputs:
     """What the topology terms of one frame read (any task).
 
     ``gt_ll (L, L)`` / ``gt_lt (L, T)`` are the GT adjacencies, ``pred_ll`` /
-    ``pred_lt`` the predicted edge confidences; the lane and element fields
+    ``pred_lt`` the predicted edge confidences (dense, or :class:`~olv2bench.frames.frame.Edges`); the lane and element fields
     are the matching's (confidences ``(P,)`` / ``(Q,)``, visiting order, tp
     and matched GT per lane threshold ``(n_thresholds, P)``, GT counts).
     """
 
     gt_ll: np.ndarray
     gt_lt: np.ndarray
-    pred_ll: np.ndarray
-    pred_lt: np.ndarray
+    pred_ll: Union[np.ndarray, Edges]
+    pred_lt: Union[np.ndarray, Edges]
     lane_conf: np.ndarray
     lane_order: np.ndarray
     lane_tp: np.ndarray
@@ -878,7 +905,7 @@ def frames_top(
     items = []
     for (g, p), m in zip(pairs, matches):
         lane_conf, te_conf = p.confidences
-        items.append(TopInputs(g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte,
+        items.append(TopInputs(g.topology_lclc, g.topology_lcte, p.lclc, p.lcte,
                                lane_conf, m.lane_order, m.lane_tp, m.lane_match, g.num_lanes,
                                te_conf, m.te_order, m.te_tp, m.te_match, g.num_elements))
     return top_evidence(items, config, protocols)
