@@ -647,9 +647,10 @@ def _row_values(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_ke
     # a kept row takes x where its column is kept and the fill elsewhere.
     cols = np.ascontiguousarray(np.broadcast_to(cols_kept, (F, T, NC, b.x.shape[3])).transpose(0, 1, 3, 2),
                                 dtype=np.float32)  # (F, T, C, NC)
-    swap = np.matmul(b.pred32, cols) - np.matmul(fill_pred.astype(np.float32)[:, None], cols)  # (F, T, R, NC)
-    n_pred = fill_pred.sum(axis=2)[:, None, None, :] + np.where(rows_kept, swap.transpose(0, 1, 3, 2), 0)
-    n_pred = n_pred.astype(np.int64)
+    swap = np.matmul(b.pred32, cols)
+    swap -= np.matmul(fill_pred.astype(np.float32)[:, None], cols)  # (F, T, R, NC), exact small integers
+    n_pred = swap.transpose(0, 1, 3, 2) * rows_kept
+    n_pred += fill_pred.sum(axis=2, dtype=np.float32)[:, None, None, :]  # (F, T, NC, R)
     valid = b.rows_valid[:, None, None, :]
     has_gt = (b.n_gt > 0)[:, None, None, :]
     nontrivial = (valid & has_gt & (n_pred > 0)).any(axis=(1, 2, 3))
@@ -715,7 +716,7 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
     lengths = np.diff(np.append(starts, len(row)))
     nth = np.arange(len(row)) - np.repeat(starts, lengths) + 1
     f_r, t_r, r_r, i_r = gf[e[starts]], t[starts], r[starts], gi[e[starts]]
-    rows_pred = n_pred[f_r, t_r, r_r, i_r]
+    rows_pred = n_pred[f_r, t_r, r_r, i_r].astype(np.int64)
     prec = nth.astype(np.float32) / k.astype(np.float32)
     num = _kit_dot_sums(prec, k - 1, np.repeat(rows_pred, lengths), starts)
     aps = num.astype(np.float64) / b.n_gt[f_r, i_r]
