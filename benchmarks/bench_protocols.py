@@ -7,7 +7,7 @@ olv2bench.testing.synthetic — 4,800 frames, 200 predicted lanes and 50
 predicted elements a frame, as ``benchmarks/bench_formats.py`` builds it —
 then runs, interleaved, ``--repeat`` times each:
 
-* ``olv2bench score preds.parquet gt.parquet --protocol v1.1 --json``;
+* ``olv2bench score preds.parquet gt.parquet --json --no-f-score --protocol v1.1``;
 * the same with ``--protocol both``;
 * the I/O floor: a process that only reads the two Parquet files into numpy
   arrays (every column, list columns flattened).
@@ -15,7 +15,9 @@ then runs, interleaved, ``--repeat`` times each:
 Each is a child process; its wall time and CPU time (user + system, from
 ``wait4``) are recorded, and the best of the repeats is kept (the least
 disturbed by other load on the machine). Goals: ``both / v1.1 <= 1.15`` and
-``v1.1 / floor <= 3``. The CPU-time ratios are printed too: on a shared
+``v1.1 / floor <= 3``. The F-score is left out unless ``--with-f-score``: it
+is the same for both protocols and costs several times the rest, so it would
+hide the costs this compares. The CPU-time ratios are printed too: on a shared
 machine they move less than wall times.
 """
 
