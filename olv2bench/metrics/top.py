@@ -10,10 +10,10 @@ and (v1.0) confidence cut (``docs/metrics.md``).
 
 The pipeline in this module:
 
-* :func:`frame_sides` finds, for one frame, the prediction matched to each GT
-  vertex and the predicted topology in GT index space (shared by the protocols);
-* :class:`_TermFrames` pads one term of a group of frames, with what the
-  ranking of each GT entry needs whatever the protocol;
+* :func:`_term_frames` pads one term of a group of frames into a
+  :class:`_TermFrames`: the prediction matched to each GT vertex, the
+  predicted topology in GT index space and what the ranking of each GT
+  entry needs, whatever the protocol;
 * :func:`_kept` says which GT vertices keep their match in each matrix ``S``
   the kit scores, and :meth:`_TermFrames.fill` what the others score (the
   protocol's own step);
@@ -70,8 +70,6 @@ __all__ = [
     "frames_top",
     "TopInputs",
     "top_evidence",
-    "FrameSides",
-    "frame_sides",
     "TopScores",
     "top_scores",
     "top_mean",
@@ -370,91 +368,6 @@ def confidence_cuts(conf: np.ndarray, order: np.ndarray, tp: np.ndarray, n_gt: i
     return sorted_conf[last]
 
 
-def _gt_side(n_gt: int, tp: np.ndarray, match: np.ndarray, conf: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """For each GT item: the prediction matched to it (or -1) and that prediction's confidence."""
-    pred_of = np.full(n_gt, -1, dtype=np.int64)
-    hit = np.flatnonzero(tp)
-    pred_of[match[hit]] = hit
-    conf_of = np.where(pred_of >= 0, conf[np.maximum(pred_of, 0)] if len(conf) else 0.0, -np.inf)
-    return pred_of, conf_of
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class FrameSides:
-    """The protocol-independent part of one frame's TOP evidence.
-
-    Attributes
-    ----------
-    lane_side : list of (numpy.ndarray, numpy.ndarray), one per lane threshold
-        For each GT lane: the prediction matched to it (or -1), and its confidence.
-    te_side : (numpy.ndarray, numpy.ndarray)
-        The same for the GT traffic elements.
-    remapped_ll, remapped_lt : list of numpy.ndarray, one per lane threshold
-        The predicted topology in GT index space (empty where the term is off).
-    """
-
-    lane_side: List[Tuple[np.ndarray, np.ndarray]]
-    te_side: Tuple[np.ndarray, np.ndarray]
-    remapped_ll: List[np.ndarray]
-    remapped_lt: List[np.ndarray]
-
-
-def frame_sides(
-    pred_lclc: Union[np.ndarray, Edges],
-    pred_lcte: Union[np.ndarray, Edges],
-    lane_conf: np.ndarray,
-    lane_tp: np.ndarray,
-    lane_match: np.ndarray,
-    n_gt_lanes: int,
-    te_conf: np.ndarray,
-    te_tp: np.ndarray,
-    te_match: np.ndarray,
-    n_gt_te: int,
-    ll_on: bool = True,
-    lt_on: bool = True,
-) -> FrameSides:
-    """What :func:`top_evidence` needs of a frame whatever the protocol (computed once for all protocols)."""
-    n_t = len(lane_tp)
-    lane_side = [_gt_side(n_gt_lanes, lane_tp[t], lane_match[t], lane_conf) for t in range(n_t)]
-    te_side = _gt_side(n_gt_te, te_tp, te_match, te_conf)
-    ll = [_remap(pred_lclc, lane_side[t][0], lane_side[t][0]) for t in range(n_t)] if ll_on else []
-    lt = [_remap(pred_lcte, lane_side[t][0], te_side[0]) for t in range(n_t)] if lt_on else []
-    return FrameSides(lane_side, te_side, ll, lt)
-
-
-def _remap(pred_matrix: Union[np.ndarray, Edges], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """The predicted matrix in GT index space.
-
-    Entry ``(i, j)`` is the predicted edge between the predictions matched
-    to GT ``i`` and GT ``j`` (``rows`` / ``cols``: the prediction of each GT
-    item, -1 for none); 0 where either is unmatched, entries that no
-    matrix reads (an unmatched vertex is never kept).
-
-    Parameters
-    ----------
-    pred_matrix : numpy.ndarray, shape (P, Q), or Edges
-    rows : numpy.ndarray of int, shape (R,)
-    cols : numpy.ndarray of int, shape (C,)
-
-    Returns
-    -------
-    numpy.ndarray of float64, shape (R, C)
-    """
-    out = np.zeros((len(rows), len(cols)))
-    matched_rows, matched_cols = np.flatnonzero(rows >= 0), np.flatnonzero(cols >= 0)
-    if isinstance(pred_matrix, Edges):
-        gt_row = np.full(pred_matrix.shape[0], -1, dtype=np.int64)
-        gt_col = np.full(pred_matrix.shape[1], -1, dtype=np.int64)
-        gt_row[rows[matched_rows]] = matched_rows
-        gt_col[cols[matched_cols]] = matched_cols
-        gi, gj = gt_row[pred_matrix.rows], gt_col[pred_matrix.cols]
-        both = (gi >= 0) & (gj >= 0)
-        out[gi[both], gj[both]] = pred_matrix.values[both]
-    elif pred_matrix.size:
-        out[np.ix_(matched_rows, matched_cols)] = pred_matrix[np.ix_(rows[matched_rows], cols[matched_cols])]
-    return out
-
-
 def _confidence_cuts_batch(confs: Sequence[np.ndarray], orders: Sequence[np.ndarray], tps: Sequence[np.ndarray],
                            n_gts: Sequence[int]) -> np.ndarray:
     """:func:`confidence_cuts` of many frames at once.
@@ -555,42 +468,98 @@ class _TermFrames:
         return np.where(self.valid, (1.0 - self.gt_values) * scale, -np.inf)
 
 
-def _term_frames(kind: str, members: Sequence[int], items: Sequence["TopInputs"], sides: Sequence[Optional["FrameSides"]],
-                 threshold: float) -> _TermFrames:
-    """Pad the ``kind`` (``"ll"`` or ``"lt"``) term of frames ``members`` into a :class:`_TermFrames`."""
+def _matched(tps: Sequence[np.ndarray], matches: Sequence[np.ndarray], confs: Sequence[np.ndarray],
+             width: int) -> Tuple[np.ndarray, np.ndarray]:
+    """The prediction matched to each GT item of each frame, and its confidence, all frames at once.
+
+    Parameters
+    ----------
+    tps, matches : sequence of numpy.ndarray, shape (T, P_f) each
+        Each frame's matches at each threshold (true positive, matched GT).
+    confs : sequence of numpy.ndarray, shape (P_f,) each
+    width : int
+        The padded number of GT items.
+
+    Returns
+    -------
+    pred : numpy.ndarray of int, shape (F, T, width)
+        The matched prediction (its index in the frame), -1 for none.
+    conf : numpy.ndarray of float64, shape (F, T, width)
+        Its confidence, -inf for none.
+    """
+    F, T = len(tps), tps[0].shape[0]
+    pred = np.full((F, T, width), -1, dtype=np.int64)
+    conf = np.full((F, T, width), -np.inf)
+    sizes = [tp.shape[1] for tp in tps]
+    if not sum(sizes):
+        return pred, conf
+    frame = np.repeat(np.arange(F), sizes)
+    local = np.arange(len(frame)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    t, k = np.nonzero(np.concatenate(tps, axis=1))
+    gt = np.concatenate(matches, axis=1)[t, k]
+    pred[frame[k], t, gt] = local[k]
+    conf[frame[k], t, gt] = np.concatenate([np.asarray(c, dtype=np.float64) for c in confs])[k]
+    return pred, conf
+
+
+def _term_frames(kind: str, members: Sequence[int], batch: Sequence["TopInputs"], threshold: float) -> _TermFrames:
+    """Pad the ``kind`` (``"ll"`` or ``"lt"``) term of frames ``members`` of ``batch`` into a :class:`_TermFrames`.
+
+    The predicted topology is moved into GT index space: entry ``(i, j)`` of
+    threshold ``t`` is the predicted edge between the predictions matched to
+    GT ``i`` and GT ``j`` there; 0 where either is unmatched (an unmatched
+    vertex is never kept, so no matrix reads it).
+    """
     lanes_cols = kind == "ll"
-    gts = [items[f].gt_ll if lanes_cols else items[f].gt_lt for f in members]
-    F = len(members)
-    T = len(items[members[0]].lane_tp)
+    items = [batch[f] for f in members]
+    gts = [it.gt_ll if lanes_cols else it.gt_lt for it in items]
+    F, T = len(items), len(items[0].lane_tp)
     R = max(g.shape[0] for g in gts)
     C = max(g.shape[1] for g in gts)
     gt_values = np.zeros((F, R, C))
-    x = np.full((F, T, R, C), -np.inf)
     rows_valid = np.zeros((F, R), dtype=bool)
     cols_valid = np.zeros((F, C), dtype=bool)
-    row_conf = np.full((F, T, R), -np.inf)
-    col_conf = np.full((F, T, C), -np.inf)
-    row_matched = np.zeros((F, T, R), dtype=bool)
-    col_matched = np.zeros((F, T, C), dtype=bool)
-    for n, (f, g) in enumerate(zip(members, gts)):
-        side = sides[f]
-        assert side is not None  # members have the term on
-        r, c = g.shape
-        gt_values[n, :r, :c] = g
-        x[n, :, :r, :c] = side.remapped_ll if lanes_cols else side.remapped_lt
-        rows_valid[n, :r] = True
-        cols_valid[n, :c] = True
-        for t, (pred_of, conf_of) in enumerate(side.lane_side):
-            row_matched[n, t, :r] = pred_of >= 0
-            row_conf[n, t, :r] = conf_of
-        if lanes_cols:
-            col_matched[n] = row_matched[n]
-            col_conf[n] = row_conf[n]
-        else:
-            col_matched[n, :, :c] = side.te_side[0] >= 0
-            col_conf[n, :, :c] = side.te_side[1]
+    for n, g in enumerate(gts):
+        gt_values[n, : g.shape[0], : g.shape[1]] = g
+        rows_valid[n, : g.shape[0]] = True
+        cols_valid[n, : g.shape[1]] = True
+    row_pred, row_conf = _matched([it.lane_tp for it in items], [it.lane_match for it in items],
+                                  [it.lane_conf for it in items], R)
+    if lanes_cols:
+        col_pred, col_conf = row_pred, row_conf
+    else:
+        te_pred, te_conf = _matched([it.te_tp[None] for it in items], [it.te_match[None] for it in items],
+                                    [it.te_conf for it in items], C)
+        col_pred, col_conf = np.broadcast_to(te_pred, (F, T, C)), np.broadcast_to(te_conf, (F, T, C))
+    x = np.where(rows_valid[:, None, :, None] & cols_valid[:, None, None, :], 0.0, -np.inf)
+    x = np.ascontiguousarray(np.broadcast_to(x, (F, T, R, C)))
+    mats = [it.pred_ll if lanes_cols else it.pred_lt for it in items]
+    sparse: List[Tuple[int, Edges]] = [(n, m) for n, m in enumerate(mats) if isinstance(m, Edges)]
+    width = int(max(row_pred.max(initial=-1), col_pred.max(initial=-1))) + 1  # 0: nothing matched
+    if sparse and width:
+        # Every frame's predicted edges at once: each end to the GT item its prediction is matched to.
+        to_row = np.full((F, T, width), -1, dtype=np.int64)
+        to_col = np.full((F, T, width), -1, dtype=np.int64)
+        for to, pred in ((to_row, row_pred), (to_col, col_pred)):
+            f_, t_, g_ = np.nonzero(pred >= 0)
+            to[f_, t_, pred[f_, t_, g_]] = g_
+        en = np.concatenate([np.full(len(m.rows), n) for n, m in sparse])
+        er = np.concatenate([m.rows for _, m in sparse])
+        ec = np.concatenate([m.cols for _, m in sparse])
+        ev = np.concatenate([np.asarray(m.values, dtype=np.float64) for _, m in sparse])
+        # An edge whose prediction is matched nowhere (index past the matched ones) lands on no GT item.
+        gi = np.where(er[:, None] < width, to_row[en, :, np.minimum(er, width - 1)], -1)  # (E, T)
+        gj = np.where(ec[:, None] < width, to_col[en, :, np.minimum(ec, width - 1)], -1)
+        e_, t_ = np.nonzero((gi >= 0) & (gj >= 0))
+        x[en[e_], t_, gi[e_, t_], gj[e_, t_]] = ev[e_]
+    for n, m in enumerate(mats):
+        if isinstance(m, Edges) or not m.size:
+            continue
+        for t in range(T):
+            rows, cols = np.flatnonzero(row_pred[n, t] >= 0), np.flatnonzero(col_pred[n, t] >= 0)
+            x[n, t, rows[:, None], cols[None, :]] = m[row_pred[n, t, rows][:, None], col_pred[n, t, cols][None, :]]
     return _TermFrames(list(members), gt_values != 0, gt_values, x, rows_valid, cols_valid, row_conf, col_conf,
-                       row_matched, col_matched, lanes_cols, threshold)
+                       row_pred >= 0, col_pred >= 0, lanes_cols, threshold)
 
 
 def _kept(base: _TermFrames, rules: ProtocolRules, lane_cuts: Optional[np.ndarray],
@@ -844,10 +813,6 @@ def top_evidence(items: Sequence[TopInputs], config: "EvalConfig",
     protocols = [Protocol(p) for p in protocols]
     n_t = len(items[0].lane_tp)
     on = {"ll": [0 not in it.gt_ll.shape for it in items], "lt": [0 not in it.gt_lt.shape for it in items]}
-    # The matched sides of each frame, once for all protocols.
-    sides = [frame_sides(it.pred_ll, it.pred_lt, it.lane_conf, it.lane_tp, it.lane_match, it.n_gt_lanes,
-                         it.te_conf, it.te_tp, it.te_match, it.n_gt_te, a, b) if (a or b) else None
-             for it, a, b in zip(items, on["ll"], on["lt"])]
     lane_cuts = te_cuts = None
     if any(RULES[p].confidence_cuts for p in protocols):
         confs, orders = [it.lane_conf for it in items], [it.lane_order for it in items]
@@ -861,7 +826,7 @@ def top_evidence(items: Sequence[TopInputs], config: "EvalConfig",
         frames = [f for f, is_on in enumerate(on[kind]) if is_on]
         shapes = [(items[f].gt_ll if kind == "ll" else items[f].gt_lt).shape for f in frames]
         for group in _padding_groups(shapes, n_t):
-            base = _term_frames(kind, [frames[g] for g in group], items, sides, threshold)
+            base = _term_frames(kind, [frames[g] for g in group], items, threshold)
             for proto in protocols:
                 rules = RULES[proto]
                 rows_kept, cols_kept = _kept(base, rules, lane_cuts, te_cuts)
