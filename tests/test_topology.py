@@ -93,3 +93,28 @@ def test_ranking_from_gt_entries_equals_building_the_rows(seed, n_cuts, scale, t
         f, slow = top._rank_changed_rows(b, fl, rk, ck, threshold, tie)
         for frame in range(F):
             assert math.fsum(fast[frame].tolist()) == math.fsum(slow[f == frame].tolist())
+
+
+@settings(max_examples=examples(10), deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from(["v1.0", "v1.1"]), st.sampled_from(["kit", "stable"]),
+       st.sampled_from([64, 700, 5000]))
+def test_working_memory_bounds_change_no_number(seed, protocol, tie_order, budget):
+    """TOP cut into small pieces (GT entries a chunk at a time, a frame at a time, rows built in parts)
+    gives the numbers of one piece, on frames with dense GT topology."""
+    import olv2bench
+    from olv2bench.metrics import top
+    from olv2bench.testing import synthetic
+
+    gt, pred = synthetic.make_case(synthetic.SceneSpec(frames=3, lanes=12, elements=4, segments=1),
+                                   synthetic.PredSpec(quality=0.8, seed=seed), seed=seed)
+    for entry in gt.values():  # dense GT topology: many entries a row
+        ann = entry["annotation"]
+        ann["topology_lclc"] = (np.random.default_rng(seed).random(ann["topology_lclc"].shape) < 0.6).astype(np.float32)
+    whole = olv2bench.evaluate(gt, pred, protocol, tie_order=tie_order)
+    saved = top._PAD_ENTRIES
+    top._PAD_ENTRIES = budget
+    try:
+        pieces = olv2bench.evaluate(gt, pred, protocol, tie_order=tie_order)
+    finally:
+        top._PAD_ENTRIES = saved
+    assert (pieces["TOP_ll"], pieces["TOP_lt"]) == (whole["TOP_ll"], whole["TOP_lt"])

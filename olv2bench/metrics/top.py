@@ -437,19 +437,10 @@ class _TermFrames:
         self.pred32 = self.pred.astype(np.float32)
         self.n_gt = gt.sum(axis=2)
         self.gf, self.gi, self.gc = np.nonzero(gt)  # GT entries, frame by frame
-        F = gt.shape[0]
-        self.per_frame = np.bincount(self.gf, minlength=F)
-        self.slot = np.arange(len(self.gf)) - np.repeat(np.cumsum(self.per_frame) - self.per_frame, self.per_frame)
-        gf, gi, gc = self.gf, self.gi, self.gc
-        C = x.shape[3]
-        self.row_x = x[gf, :, gi]  # (E, T, C)
-        self.entry_x = self.row_x[np.arange(len(gf)), :, gc][:, :, None]  # (E, T, 1): the entry's own score
-        self.before = np.arange(C)[None, None, :] < gc[:, None, None]  # (E, 1, C)
-        row_pred = self.pred[gf, :, gi]
-        self.first_x = row_pred & ((self.row_x > self.entry_x) | ((self.row_x == self.entry_x) & self.before))
-        self.other = ~gt[gf, gi][:, None, :]  # (E, 1, C): non-GT columns of the entry's row
-        self.tie_x = row_pred & (self.row_x == self.entry_x) & self.other
-        self.entry_pred = self.pred[gf, :, gi, gc]  # (E, T)
+        step = max(1, _PAD_ENTRIES // max(1, x.shape[1] * x.shape[3]))
+        #: GT entries taken together (``[lo, hi)``), so that no per-entry array exceeds the budget.
+        self.entry_chunks = [(lo, min(len(self.gf), lo + step)) for lo in range(0, len(self.gf), step)]
+        self._entries: Dict[Tuple[int, int], _Entries] = {}
         self._transposed: Optional["_TermFrames"] = None
         self.threshold = threshold
 
@@ -466,6 +457,60 @@ class _TermFrames:
     def fill(self, scale: float) -> np.ndarray:
         """The protocol's score of entries between vertices that are not both kept, shape (F, R, C)."""
         return np.where(self.valid, (1.0 - self.gt_values) * scale, -np.inf)
+
+    def entries(self, lo: int, hi: int) -> "_Entries":
+        """What the ranking reads of GT entries ``lo`` to ``hi`` (kept for every protocol when there is one chunk)."""
+        got = self._entries.get((lo, hi))
+        if got is None:
+            got = _Entries.of(self, lo, hi)
+            if len(self.entry_chunks) == 1:
+                self._entries[lo, hi] = got
+        return got
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Entries:
+    """GT entries ``(f, i, c)`` of a :class:`_TermFrames` and the rows they lie in, whatever the protocol.
+
+    Attributes
+    ----------
+    gf, gi, gc : numpy.ndarray of int, shape (E,)
+        Frame, row and column of each entry.
+    entry_x : numpy.ndarray of float64, shape (E, T, 1)
+        The entry's own predicted score at each lane threshold.
+    before : numpy.ndarray of bool, shape (E, 1, C)
+        Columns before the entry's (they come first on equal scores).
+    first_x : numpy.ndarray of bool, shape (E, T, C)
+        Columns whose predicted score, where kept, ranks before the entry.
+    other : numpy.ndarray of bool, shape (E, 1, C)
+        The non-GT columns of the entry's row.
+    tie_x : numpy.ndarray of bool, shape (E, T, C)
+        Non-GT columns whose predicted score, where kept, equals the entry's.
+    entry_pred : numpy.ndarray of bool, shape (E, T)
+        The entry is predicted (where both its vertices are kept).
+    """
+
+    gf: np.ndarray
+    gi: np.ndarray
+    gc: np.ndarray
+    entry_x: np.ndarray
+    before: np.ndarray
+    first_x: np.ndarray
+    other: np.ndarray
+    tie_x: np.ndarray
+    entry_pred: np.ndarray
+
+    @classmethod
+    def of(cls, b: "_TermFrames", lo: int, hi: int) -> "_Entries":
+        gf, gi, gc = b.gf[lo:hi], b.gi[lo:hi], b.gc[lo:hi]
+        row_x = b.x[gf, :, gi]  # (E, T, C)
+        entry_x = row_x[np.arange(len(gf)), :, gc][:, :, None]
+        before = np.arange(b.x.shape[3])[None, None, :] < gc[:, None, None]
+        row_pred = b.pred[gf, :, gi]
+        first_x = row_pred & ((row_x > entry_x) | ((row_x == entry_x) & before))
+        other = ~b.gt[gf, gi][:, None, :]
+        tie_x = row_pred & (row_x == entry_x) & other
+        return cls(gf, gi, gc, entry_x, before, first_x, other, tie_x, b.pred[gf, :, gi, gc])
 
 
 def _matched(tps: Sequence[np.ndarray], matches: Sequence[np.ndarray], confs: Sequence[np.ndarray],
@@ -655,27 +700,31 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
     """
     F, T, NC, R = n_pred.shape
     C = b.x.shape[3]
-    none = np.zeros(0, dtype=np.int64), np.zeros(0)
-    gf, gi, gc = b.gf, b.gi, b.gc
-    if not len(gf):
-        return none  # no GT entry anywhere
-    relevant = (np.broadcast_to(rows_kept, (F, T, NC, R))[gf, :, :, gi]
-                & np.broadcast_to(cols_kept, (F, T, NC, C))[gf, :, :, gc] & b.entry_pred[:, :, None])  # (E, T, NC)
-    e, t, r = np.nonzero(relevant)
-    if not len(e):
-        return none
-    row_fill = fill[gf, gi][:, None, :]  # (E, 1, C)
-    fill_pred = row_fill > threshold
-    counts = [(b.first_x, fill_pred & ((row_fill > b.entry_x) | ((row_fill == b.entry_x) & b.before)))]
-    if tie_order is TieOrder.KIT:
-        counts.append((b.tie_x, np.broadcast_to(fill_pred & (row_fill == b.entry_x) & b.other, b.tie_x.shape)))
-    per_cut = []
-    for kept_x, kept_fill in counts:
-        # Entries before the relevant one: the fill's where the column is not kept, x's where it is.
-        diff = np.zeros((F, T, int(b.per_frame.max()), C), dtype=np.float32)
-        diff[gf, :, b.slot] = kept_x.astype(np.float32) - kept_fill.astype(np.float32)
-        by_cut = np.matmul(diff, cols)[gf[e], t, b.slot[e], r]  # (n,)
-        per_cut.append(kept_fill.sum(axis=2)[e, t] + by_cut.astype(np.int64))
+    rows_kept = np.broadcast_to(rows_kept, (F, T, NC, R))
+    cols_kept = np.broadcast_to(cols_kept, (F, T, NC, C))
+    found: List[Tuple[np.ndarray, ...]] = []  # per chunk: entry, threshold, cut, entries ranked before, ties
+    for lo, hi in b.entry_chunks:
+        en = b.entries(lo, hi)
+        relevant = rows_kept[en.gf, :, :, en.gi] & cols_kept[en.gf, :, :, en.gc] & en.entry_pred[:, :, None]
+        e, t, r = np.nonzero(relevant)  # (E, T, NC) -> the relevant entries of every matrix
+        if not len(e):
+            continue
+        row_fill = fill[en.gf, en.gi][:, None, :]  # (E, 1, C)
+        fill_pred = row_fill > threshold
+        counts = [(en.first_x, fill_pred & ((row_fill > en.entry_x) | ((row_fill == en.entry_x) & en.before)))]
+        if tie_order is TieOrder.KIT:
+            counts.append((en.tie_x, np.broadcast_to(fill_pred & (row_fill == en.entry_x) & en.other, en.tie_x.shape)))
+        per_cut = []
+        for kept_x, kept_fill in counts:
+            # Entries before the relevant one: the fill's where the column is not kept, x's where it is.
+            diff = kept_x.astype(np.float32) - kept_fill.astype(np.float32)
+            per_cut.append(kept_fill.sum(axis=2)[e, t] + _kept_column_sums(diff, en.gf, e, t, r, cols))
+        found.append((e + lo, t, r) + tuple(per_cut))
+    if not found:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    e, t, r = (np.concatenate([c[j] for c in found]) for j in range(3))
+    per_cut = [np.concatenate([c[j] for c in found]) for j in range(3, len(found[0]))]
+    gf, gi = b.gf, b.gi
     f, i = gf[e], gi[e]
     k = per_cut[0] + 1
     row = ((f * T + t) * NC + r) * R + i
@@ -693,10 +742,47 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
         ties = per_cut[1][order] > 0
         mixed = np.logical_or.reduceat(ties, starts) & (rows_pred > KIT_INSERTION_SORT_MAX)
         if mixed.any():
-            m = np.flatnonzero(mixed)
-            aps[m] = vertex_aps(b.gt[f_r[m], i_r[m]], _built_rows(b, fill, rows_kept, cols_kept, f_r[m], t_r[m], r_r[m],
-                                                                     i_r[m]), threshold, tie_order)[0]
+            step = max(1, _PAD_ENTRIES // max(1, C))
+            for m in np.array_split(np.flatnonzero(mixed), max(1, -(-int(mixed.sum()) // step))):
+                scores = _built_rows(b, fill, rows_kept, cols_kept, f_r[m], t_r[m], r_r[m], i_r[m])
+                aps[m] = vertex_aps(b.gt[f_r[m], i_r[m]], scores, threshold, tie_order)[0]
     return f_r, aps
+
+
+def _kept_column_sums(diff: np.ndarray, gf: np.ndarray, e: np.ndarray, t: np.ndarray, r: np.ndarray,
+                      cols: np.ndarray) -> np.ndarray:
+    """``sum_c diff[e, t, c] * cols[gf[e], t, c, r]`` for each ``(e, t, r)`` asked.
+
+    Parameters
+    ----------
+    diff : numpy.ndarray of float32, shape (E, T, C)
+    gf : numpy.ndarray of int, shape (E,)
+        Each entry's frame (entries frame by frame).
+    e, t, r : numpy.ndarray of int, shape (n,)
+    cols : numpy.ndarray of float32, shape (F, T, C, NC)
+        The kept columns of every matrix.
+
+    Returns
+    -------
+    numpy.ndarray of int64, shape (n,)
+    """
+    f0 = int(gf[0])
+    per = np.bincount(gf - f0)
+    slot = np.arange(len(gf)) - np.repeat(np.cumsum(per) - per, per)
+    T, C = diff.shape[1], diff.shape[2]
+    if len(per) * T * int(per.max()) * C <= _PAD_ENTRIES:
+        # One product for all frames, their entries padded to the most of any frame.
+        pad = np.zeros((len(per), T, int(per.max()), C), dtype=np.float32)
+        pad[gf - f0, :, slot] = diff
+        return np.matmul(pad, cols[f0 : f0 + len(per)])[gf[e] - f0, t, slot[e], r].astype(np.int64)
+    out = np.empty(len(e), dtype=np.int64)
+    frame_of = gf[e]
+    for f in np.unique(gf).tolist():  # a frame at a time: a frame with many GT entries
+        mine = np.flatnonzero(gf == f)
+        sums = np.matmul(diff[mine].transpose(1, 0, 2), cols[f])  # (T, E_f, NC)
+        ask = np.flatnonzero(frame_of == f)
+        out[ask] = sums[t[ask], slot[e[ask]], r[ask]].astype(np.int64)
+    return out
 
 
 def _built_rows(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kept: np.ndarray, f, t, r, i) -> np.ndarray:
