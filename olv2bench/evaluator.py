@@ -719,7 +719,7 @@ def evaluate_protocols(
     dict of str to Result
         Keyed by protocol version, in the order asked.
     """
-    from .metrics.parallel import check_jobs, evidence_for_pairs
+    from .parallel import check_jobs, evidence_for_pairs
 
     check_jobs(jobs)
     protos = _protocol_set(protocols)
@@ -787,7 +787,7 @@ def evaluate(
         it, predicted frames outside the GT are an error.
     jobs : int
         Processes to spread frames over (results are identical); at most
-        :data:`~olv2bench.metrics.parallel.JOBS_PER_CPU` per usable CPU.
+        :data:`~olv2bench.parallel.JOBS_PER_CPU` per usable CPU.
     progress : callable, optional
         Called as ``progress(done, total)`` while frames are scored (the
         command line draws a bar on a terminal with it).

@@ -13,8 +13,6 @@ from .constants import AREA_THRESHOLDS_M, FSCORE_KEY, LaneSegmentMetric, Metric,
 
 __all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "frame_table", "FSCORE_KEY"]
 
-#: Name of the F-score in results and JSON.
-
 
 def tokens_digest(tokens: Iterable[Sequence[str]]) -> str:
     """SHA-256 (hex) of the sorted frame tokens: the same set of frames gives the same digest, whatever the order."""

@@ -393,7 +393,7 @@ def test_bad_flag_is_an_input_error():
 def test_result_from_evidence_without_parts_is_refused():
     g, p = _scene(frames=2)
     from olv2bench.evaluator import result_from_evidence
-    from olv2bench.metrics.parallel import evidence_for_pairs
+    from olv2bench.parallel import evidence_for_pairs
 
     ev = evidence_for_pairs(list(pair_frames(g, p)), EvalConfig(), ("v1.1",))
     with pytest.raises(ValueError, match="no 'close' part"):

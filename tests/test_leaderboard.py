@@ -173,7 +173,7 @@ def test_intervals_narrow_with_more_frames():
     from olv2bench.config import EvalConfig
     from olv2bench.evaluator import pair_frames
     from olv2bench.frames.dataset import predictions_from_dict
-    from olv2bench.metrics.parallel import evidence_for_pairs
+    from olv2bench.parallel import evidence_for_pairs
 
     def widths(copies):
         g, p = {}, {"results": {}}

@@ -15,7 +15,7 @@ from olv2bench.evaluator import pair_frames, result_from_evidence
 from olv2bench.frames.dataset import ground_truth_from_dict, predictions_from_dict
 from olv2bench.leaderboard.store import load_evidence, save_evidence
 from olv2bench.metrics.breakdown import close_far_split, close_lanes
-from olv2bench.metrics.parallel import evidence_for_pairs
+from olv2bench.parallel import evidence_for_pairs
 from olv2bench.testing import synthetic
 from olv2bench.testing.reference import reference_scores
 

@@ -236,7 +236,7 @@ def _reading(path: str) -> Iterator[None]:
 def _score(args: argparse.Namespace) -> int:
     from ..evaluator import evaluate_protocols
     from ..io import open_ground_truth, open_predictions, require_regular_file
-    from ..metrics.parallel import check_jobs
+    from ..parallel import check_jobs
 
     if len(args.paths) < 2:
         raise InputError("expected one or more PRED files and then GT, got one path")

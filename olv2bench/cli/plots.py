@@ -90,8 +90,8 @@ def _centerline_only(gt: Any, command: str, source: str) -> None:
 def run_plot(args: argparse.Namespace) -> int:
     from ..evaluator import pair_frames
     from ..io import open_ground_truth, open_predictions
-    from ..metrics.parallel import evidence_for_pairs
     from ..metrics.per_frame import frame_rows, worst_rows
+    from ..parallel import evidence_for_pairs
     from ..plots.bev import frame_view, picture_name, require_matplotlib, save_frame_png
 
     config = EvalConfig(protocol=args.protocol)

@@ -35,7 +35,7 @@ from ..config import Breakdowns, EvalConfig, Task
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
 from ..io import open_ground_truth, open_predictions
-from ..metrics.parallel import evidence_for_pairs
+from ..parallel import evidence_for_pairs
 from ..tasks import task_spec
 from . import bootstrap as bs
 from .manifest import Manifest, format_params, load_manifest, quote

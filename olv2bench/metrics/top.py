@@ -359,13 +359,7 @@ def confidence_cuts(conf: np.ndarray, order: np.ndarray, tp: np.ndarray, n_gt: i
         Cut r is the sorted confidence at the last position whose recall
         equals the closest-observation recall percentile ``10 (r + 1)``.
     """
-    sorted_conf = conf[order]
-    tps = np.cumsum(tp[order].astype(np.float32), dtype=np.float32)
-    recall = tps / np.float32(max(n_gt, FLOAT32_EPS))
-    taken = recall[_closest_observation_index(len(recall))]
-    # Recall never decreases: the last position holding a value is found by bisection.
-    last = np.searchsorted(recall, taken, side="right") - 1
-    return sorted_conf[last]
+    return _confidence_cuts_batch([conf], [order], [tp], [n_gt])[0]
 
 
 def _confidence_cuts_batch(confs: Sequence[np.ndarray], orders: Sequence[np.ndarray], tps: Sequence[np.ndarray],
@@ -423,6 +417,14 @@ class _TermFrames:
     row_matched, col_matched : numpy.ndarray of bool, shape (F, T, R) / (F, T, C)
     cols_are_lanes : bool
         The columns are the rows' lanes (TOP_ll) rather than elements (TOP_lt).
+    pred, pred32 : numpy.ndarray of bool / float32, shape (F, T, R, C)
+        ``x > threshold``: the entries predicted where both vertices are kept.
+    n_gt : numpy.ndarray of int, shape (F, R)
+        GT entries of each row.
+    gf, gi, gc : numpy.ndarray of int, shape (E,)
+        The GT entries (frame, row, column), frame by frame.
+    entry_chunks : list of (int, int)
+        Ranges of GT entries whose :meth:`entries` stay within the memory budget.
     """
 
     def __init__(self, frames, gt, gt_values, x, rows_valid, cols_valid, row_conf, col_conf, row_matched,
@@ -612,7 +614,8 @@ def _kept(base: _TermFrames, rules: ProtocolRules, lane_cuts: Optional[np.ndarra
     """Which GT vertices keep their matched prediction in each matrix the kit scores.
 
     Under v1.1 one matrix per lane threshold (kept = matched); under v1.0 ten
-    more per threshold (kept = matched with confidence at or above the cut).
+    per threshold, one per confidence cut (kept = matched with confidence at
+    or above the cut).
 
     Returns
     -------

@@ -219,6 +219,10 @@ def _task_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmen
                evidence: Optional[Union[FrameEvidence, LaneSegmentEvidence]]) -> _TaskView:
     proto = config.protocol
     if isinstance(gt, LaneSegmentFrame) and isinstance(pred, LaneSegmentFrame):
+        if len(config.lane_thresholds_m) != len(AREA_THRESHOLDS_M):
+            raise ValueError(f"lane-segment pictures pair each lane threshold with the area threshold of the same "
+                             f"rank: config.lane_thresholds_m needs {len(AREA_THRESHOLDS_M)} thresholds, got "
+                             f"{len(config.lane_thresholds_m)}")
         ls = evidence if isinstance(evidence, LaneSegmentEvidence) else lanesegment_evidence(
             [(gt, pred)], config, [proto])[0]
         extra = dict(gt_lanelines=_lanelines(gt), pred_lanelines=_lanelines(pred),

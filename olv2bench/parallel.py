@@ -5,9 +5,9 @@ from __future__ import annotations
 import os
 from typing import Any, Callable, List, Optional, Sequence, Tuple
 
-from ..config import Breakdowns, EvalConfig, Protocol
-from ..errors import InputError
-from ..tasks import task_spec
+from .config import Breakdowns, EvalConfig, Protocol
+from .errors import InputError
+from .tasks import task_spec
 
 __all__ = ["evidence_for_pairs", "check_jobs", "usable_cpus", "JOBS_PER_CPU"]
 
