@@ -9,7 +9,8 @@ import os
 import sys
 from typing import Any, Dict, List
 
-from ..config import EvalConfig, Metric, Task
+from ..config import EvalConfig
+from ..constants import task_metrics
 from ..errors import InputError
 from ..io._atomic import os_error, write_atomic
 from .progress import progress_bar
@@ -80,13 +81,6 @@ def _select(tokens: List[tuple], args: argparse.Namespace) -> List[int]:
     return chosen
 
 
-def _centerline_only(gt: Any, command: str, source: str) -> None:
-    """Refuse lane-segment ground truth in ``trend``, which plots the centerline metrics (exit 2, not a crash)."""
-    if gt.task != Task.CENTERLINE.value:
-        raise InputError(f"'{command}' shows the centerline task only for now, not {gt.task} (score "
-                         "with several PRED files, report and plot cover both)", source=source)
-
-
 def run_plot(args: argparse.Namespace) -> int:
     from ..evaluator import pair_frames
     from ..io import open_ground_truth, open_predictions
@@ -139,15 +133,25 @@ def run_trend(args: argparse.Namespace) -> int:
         order = checkpoint_order(preds, args.x_pattern)
     except ValueError as exc:
         raise InputError(str(exc)) from None
-    gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval)
-    _centerline_only(gt, "trend", gt_path)
+    opened: Dict[str, Any] = {}
+    task = None
+    if os.path.isdir(gt_path):  # a JSON tree holds both tasks' files: read the first PRED's task, as score does
+        opened[preds[0]] = open_predictions(preds[0])
+        task = opened[preds[0]].task
+    gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval, task=task)
+    of_gt = "the first PRED and the ground truth are" if task is not None else "the ground truth is"
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
     checkpoints = []
     for path, x in order:
-        results = evaluate_protocols(gt, open_predictions(path), protocols)
+        pred = opened.pop(path) if path in opened else open_predictions(path)
+        if pred.task != gt.task:  # one task a chart: refused before this checkpoint is scored
+            raise InputError(f"this checkpoint is of the {pred.task} task but {of_gt} of the {gt.task} task "
+                             "(trend plots checkpoints of one task)", source=path)
+        results = evaluate_protocols(gt, pred, protocols)
+        del pred
         checkpoints.append(Checkpoint(path=path, x=x, results=results))
     save_trend_png(checkpoints, args.out)
-    names = [m.value for m in Metric]
+    names = task_metrics(gt.task)
     if args.json:
         payload: Dict[str, Any] = {
             os.path.basename(c.path): {"x": c.x, **{p: r.to_dict() for p, r in c.results.items()}} for c in checkpoints

@@ -1,9 +1,10 @@
 """Metrics across checkpoints: one prediction file a checkpoint, one GT.
 
 :func:`checkpoint_order` puts the files in training order (a number taken
-from each name, or the names' natural order); :func:`trend_points` scores them
-against one ground truth, read and validated once; :func:`save_trend_png`
-draws each metric against the checkpoint with the best one marked.
+from each name, or the names' natural order); the caller scores them against
+one ground truth, read and validated once; :func:`save_trend_png` draws each
+metric of their task (five for the centerline task, six for lane segments)
+against the checkpoint with the best one marked.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import os
 import re
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from ..config import Metric
+from ..constants import task_metrics
 from ..errors import InputError
 from ..io._atomic import AtomicFile
 from ..result import Result
@@ -100,11 +101,31 @@ def best_index(values: Sequence[float]) -> Optional[int]:
 
 
 def save_trend_png(checkpoints: Sequence[Checkpoint], path: str, metrics: Sequence[str] = ()) -> None:
-    """Each metric against the checkpoint, one panel a protocol, the best checkpoint of each metric marked."""
+    """Each metric against the checkpoint, one panel a protocol, the best checkpoint of each metric marked.
+
+    Parameters
+    ----------
+    checkpoints : sequence of Checkpoint
+        All of one task (centerline or lane segment), in the order to draw.
+    path : str
+        The PNG to write (complete or absent).
+    metrics : sequence of str, optional
+        The metric lines to draw (default: the task's, five or six); the best
+        of the task's overall score (OLS or OLUS) is labelled.
+
+    Raises
+    ------
+    ValueError
+        No checkpoint, or checkpoints of different tasks.
+    """
     from .bev import require_matplotlib
 
+    tasks = sorted({r.task for c in checkpoints for r in c.results.values()})
+    if len(tasks) != 1:
+        raise ValueError(f"checkpoints must be of one task, got {tasks or 'none'}")
     plt = require_matplotlib()
-    names = list(metrics) or [m.value for m in Metric]
+    overall = task_metrics(tasks[0])[-1]
+    names = list(metrics) or list(task_metrics(tasks[0]))
     protocols = sorted({p for c in checkpoints for p in c.results})
     with plt.rc_context({"text.usetex": False, "text.parse_math": False}):
         fig, axes = plt.subplots(1, len(protocols), figsize=(6.5 * len(protocols), 4.5), dpi=100, squeeze=False)
@@ -117,8 +138,8 @@ def save_trend_png(checkpoints: Sequence[Checkpoint], path: str, metrics: Sequen
                 if b is not None:
                     ax.scatter([xs[b]], [ys[b]], marker="*", s=140, color=line.get_color(), edgecolors="black",
                                linewidths=0.6, zorder=5)
-                    if name == Metric.OLS.value:
-                        ax.annotate(f"best OLS {ys[b]:.4f}\n{os.path.basename(checkpoints[b].path)}",
+                    if name == overall:
+                        ax.annotate(f"best {overall} {ys[b]:.4f}\n{os.path.basename(checkpoints[b].path)}",
                                     (xs[b], ys[b]), textcoords="offset points", xytext=(6, 8), fontsize=7)
             ax.set_title(f"protocol {proto}", fontsize=10)
             ax.set_xlabel("checkpoint")
