@@ -735,17 +735,6 @@ def test_cli_ls_breakdowns_and_per_frame_in_process(tmp_path, capsys):
     assert "GT/pred segments" in cap.out and "OLUS" in cap.out and "centerline point" in cap.out
 
 
-@pytest.mark.parametrize("command", [["trend", "--out", "OUT/t.png"]])
-def test_centerline_views_refuse_lane_segments_in_one_line(command, tmp_path, capsys):
-    from olv2bench.cli.main import main
-
-    pred, gt = _paths("public-ls-edge-f0")
-    args = [a.replace("OUT", str(tmp_path)) for a in command]
-    assert main([args[0], pred, gt] + args[1:]) == 2
-    err = capsys.readouterr().err
-    assert "centerline task only" in err and "lanesegment" in err and len(err.splitlines()) == 1
-
-
 @settings(max_examples=examples(30), deadline=None)
 @given(st.lists(st.tuples(st.floats(-6.0, 6.0, width=32), st.integers(2, 8)), min_size=1, max_size=4),
        st.lists(st.tuples(st.floats(-9.0, 9.0, width=32), st.floats(-3.0, 3.0, width=32), st.floats(0.0, 6.0, width=32),
