@@ -120,9 +120,8 @@ def test_checkpoints_of_another_task_are_one_line_exit_2(tmp_path, capsys, other
 
 def test_the_chart_needs_checkpoints_of_one_task(tmp_path):
     import olv2bench
-    from olv2bench.plots.trend import Checkpoint, save_trend_png
-
     from olv2bench.config import EvalConfig
+    from olv2bench.plots.trend import Checkpoint, save_trend_png
 
     ls = olv2bench.evaluate_protocols(GT, PRED, ("v1.1",))
     cl = olv2bench.evaluate_protocols(*reversed(case_paths("public-edge-f0")), ("v1.1",),
