@@ -101,19 +101,13 @@ def _conf(values: Optional[np.ndarray]) -> np.ndarray:
     return np.zeros(0) if values is None else values
 
 
-def _per_rule(pairs, protocols, closed: bool, compute) -> Dict[Protocol, List[np.ndarray]]:
-    """Distance matrices of each protocol, computed once where the closed-ring rules cannot differ."""
-    out: Dict[Protocol, List[np.ndarray]] = {}
-    by_rule: Dict[bool, List[np.ndarray]] = {}
-    for proto in protocols:
-        rule = drops_closing_point(proto)
-        if rule not in by_rule:
-            if by_rule and not closed:
-                by_rule[rule] = next(iter(by_rule.values()))
-            else:
-                by_rule[rule] = compute(pairs, rule)
-        out[proto] = by_rule[rule]
-    return out
+def _rule(protocol: Protocol, closed: bool) -> bool:
+    """The closed-ring rule a protocol's distances are computed under.
+
+    Where no GT ring is closed, the rules cannot differ, and every protocol
+    shares the distances of one (v1.1's).
+    """
+    return drops_closing_point(protocol) if closed else True
 
 
 def lanesegment_evidence(
@@ -139,13 +133,15 @@ def lanesegment_evidence(
     """
     protocols = list(dict.fromkeys(Protocol(p) for p in protocols))
     closed = closed_ground_truth(pairs)
-    lane_d = _per_rule(
-        pairs, protocols, closed["lanes"],
-        lambda ps, rule: lane_segment_distance_matrices(ps, rule, config.chamfer_prefilter_m, config.sentinel_distance_m),
-    )
-    rules = [drops_closing_point(q) for q in protocols] if closed["areas"] else [True]
-    by_rule = area_distance_matrices_rules(pairs, rules, max(AREA_THRESHOLDS_M), config.sentinel_distance_m)
-    area_d = {q: by_rule[drops_closing_point(q) if closed["areas"] else True] for q in protocols}
+    # The distance matrices by closed-ring rule; a protocol reads those of its rule.
+    lane_rule = {q: _rule(q, closed["lanes"]) for q in protocols}
+    area_rule = {q: _rule(q, closed["areas"]) for q in protocols}
+    lane_by_rule = {r: lane_segment_distance_matrices(pairs, r, config.chamfer_prefilter_m, config.sentinel_distance_m)
+                    for r in dict.fromkeys(lane_rule.values())}
+    area_by_rule = area_distance_matrices_rules(pairs, list(dict.fromkeys(area_rule.values())),
+                                                max(AREA_THRESHOLDS_M), config.sentinel_distance_m)
+    lane_d = {q: lane_by_rule[lane_rule[q]] for q in protocols}
+    area_d = {q: area_by_rule[area_rule[q]] for q in protocols}
     out, te = _evidence(pairs, config, protocols, lane_d, area_d)
     names = breakdowns.frame_parts if breakdowns is not None else ()
     if not names:
@@ -154,11 +150,8 @@ def lanesegment_evidence(
     nearest = None
     if breakdowns.intersection:
         # The nearest GT segment under v1.1's closed-ring rule, whichever protocols are scored.
-        v11 = next((q for q in protocols if drops_closing_point(q)), None)
-        nearest_d = lane_d[v11 if v11 is not None else protocols[0]]
-        if v11 is None and closed["lanes"]:
-            nearest_d = lane_segment_distance_matrices(pairs, True, config.chamfer_prefilter_m,
-                                                       config.sentinel_distance_m)
+        nearest_d = lane_by_rule[True] if True in lane_by_rule else lane_segment_distance_matrices(
+            pairs, True, config.chamfer_prefilter_m, config.sentinel_distance_m)
         nearest = nearest_gt_segments(pairs, nearest_d, config.chamfer_prefilter_m, config.sentinel_distance_m)
     masks = ls_part_masks(pairs, nearest, breakdowns)
     # Every part of every frame in one pass (their topology is scored in one batch).
@@ -171,11 +164,11 @@ def lanesegment_evidence(
             m = masks[f][name]
             sub_pairs.append((keep_segments(g, m.gt_lanes, m.gt_areas, keep_ids=False),
                               keep_segments(p, m.pred_lanes, m.pred_areas, keep_ids=False)))
-            # Cut each distinct matrix once, so that protocols sharing one still share it.
-            cut: Dict[int, np.ndarray] = {}
+            # Cut each rule's matrix once, so that protocols sharing one still share it.
+            cut: Dict[Tuple[str, bool], np.ndarray] = {}
             for q in protocols:
-                sub_lane[q].append(_cut_once(cut, lane_d[q][f], m.gt_lanes, m.pred_lanes))
-                sub_area[q].append(_cut_once(cut, area_d[q][f], m.gt_areas, m.pred_areas))
+                sub_lane[q].append(_cut_once(cut, ("lanes", lane_rule[q]), lane_d[q][f], m.gt_lanes, m.pred_lanes))
+                sub_area[q].append(_cut_once(cut, ("areas", area_rule[q]), area_d[q][f], m.gt_areas, m.pred_areas))
             sub_te.append(te[f])
     evs, _ = _evidence(sub_pairs, config, protocols, sub_lane, sub_area, sub_te)
     n = len(pairs)
@@ -183,14 +176,14 @@ def lanesegment_evidence(
             for f, ev in enumerate(out)]
 
 
-def _cut_once(cache: Dict[int, np.ndarray], d: np.ndarray, rows: Optional[np.ndarray],
-              cols: Optional[np.ndarray]) -> np.ndarray:
-    """``d`` cut to ``rows`` x ``cols`` (all of it where either is None), each matrix cut once per ``cache``."""
+def _cut_once(cache: Dict[Tuple[str, bool], np.ndarray], key: Tuple[str, bool], d: np.ndarray,
+              rows: Optional[np.ndarray], cols: Optional[np.ndarray]) -> np.ndarray:
+    """``d`` cut to ``rows`` x ``cols`` (all of it where either is None), cut once per ``key`` (kind, rule) of ``cache``."""
     if rows is None or cols is None:
         return d
-    if id(d) not in cache:
-        cache[id(d)] = d[np.ix_(rows, cols)]
-    return cache[id(d)]
+    if key not in cache:
+        cache[key] = d[np.ix_(rows, cols)]
+    return cache[key]
 
 
 def _evidence(
