@@ -16,33 +16,36 @@ lanes' rows; matching and TOP then run on the part as on a whole evaluation.
 A pair's lane distance does not depend on the other lanes, so each part's
 distance matrix is the whole frame's, cut alike.
 
-The lane-segment task has the same two splits (:func:`ls_part_masks`,
-:func:`keep_segments`): a segment is judged by its centerline's points (close
-/ far) and by its own flag (GT) or its nearest GT segment's
-(:func:`~olv2bench.metrics.lanesegment.nearest_gt_segments`); areas are split
-by their own points in close / far and all kept in intersection /
-non_intersection (they carry no flag); traffic elements are all kept.
+The lane-segment task has the same two splits, by the same code
+(:func:`part_masks`, :func:`cut_parts`): a segment is judged by its
+centerline's points (close / far) and by its own flag (GT) or its nearest GT
+segment's (:func:`~olv2bench.metrics.lanesegment.nearest_gt_segments`); areas
+are split by their own points in close / far and all kept in intersection /
+non_intersection (they carry no flag); traffic elements are all kept. What
+differs between the tasks is behind :func:`judged_lines`, :func:`area_lines`
+and :func:`cut_frame`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, TypeVar, Union, cast
 
 import numpy as np
 
-from ..config import CLOSE_FAR_X_M, Breakdowns, EvalConfig
+from ..config import CLOSE_FAR_X_M, FRAME_PARTS, Breakdowns
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions
 from ..frames.frame import INTERSECTION_KEY, Frame
 from ..frames.lanesegment import LaneSegmentFrame
-from . import geometry
 
 __all__ = ["close_lines", "close_lanes", "keep_lanes", "close_far_split", "check_intersection_flags",
-           "frame_part_masks", "cut_parts", "SegmentMasks", "keep_segments", "ls_part_masks"]
+           "PartMasks", "judged_lines", "area_lines", "cut_frame", "part_masks", "cut_parts", "keep_segments"]
 
-#: Keep masks of one part of one frame: (GT lanes, predicted lanes).
-Masks = Tuple[np.ndarray, np.ndarray]
+#: A frame of either task.
+AnyFrame = Union[Frame, LaneSegmentFrame]
+_F = TypeVar("_F", Frame, LaneSegmentFrame)
+_K = TypeVar("_K")
 
 
 def close_lines(xyz: np.ndarray, offsets: np.ndarray, x_limit_m: float = CLOSE_FAR_X_M) -> np.ndarray:
@@ -134,80 +137,6 @@ def check_intersection_flags(frames: Sequence[Any], source: str = "<ground truth
             )
 
 
-def frame_part_masks(
-    pairs: Sequence[Tuple[Frame, Frame]],
-    lane_dists: Sequence[np.ndarray],
-    breakdowns: Breakdowns,
-    config: EvalConfig,
-) -> List[Dict[str, Masks]]:
-    """Keep masks of every frame part, frame by frame.
-
-    Parameters
-    ----------
-    pairs : sequence of (Frame, Frame)
-    lane_dists : sequence of numpy.ndarray, shape (G_f, P_f) each
-        The frames' lane distance matrices.
-    breakdowns : Breakdowns
-    config : EvalConfig
-
-    Returns
-    -------
-    list of dict of str to (numpy.ndarray of bool (G,), numpy.ndarray of bool (P,))
-    """
-    out: List[Dict[str, Masks]] = [{} for _ in pairs]
-    if breakdowns.close_far:
-        x = breakdowns.close_far_x_m
-        for masks, (g, p) in zip(out, pairs):
-            gc, pc = close_lanes(g, x), close_lanes(p, x)
-            masks["close"] = (gc, pc)
-            masks["far"] = (~gc, ~pc)
-    if breakdowns.intersection:
-        check_intersection_flags([g for g, _ in pairs])
-        nearest = geometry.nearest_gt_lanes(pairs, lane_dists, config.chamfer_prefilter_m,
-                                            config.sentinel_distance_m)
-        for masks, (g, p), near in zip(out, pairs, nearest):
-            gi = np.asarray(g.lane_intersection, dtype=bool)
-            # Without GT lanes, predicted lanes go to non_intersection.
-            pi = gi[near] if g.num_lanes else np.zeros(p.num_lanes, dtype=bool)
-            masks["intersection"] = (gi, pi)
-            masks["non_intersection"] = (~gi, ~pi)
-    return out
-
-
-def cut_parts(
-    pairs: Sequence[Tuple[Frame, Frame]],
-    lane_dists: Sequence[np.ndarray],
-    masks: Sequence[Dict[str, Masks]],
-    part: str,
-) -> Tuple[List[Tuple[Frame, Frame]], List[np.ndarray]]:
-    """One part of every frame: its frames and its lane distance matrices."""
-    sub_pairs, sub_dists = [], []
-    for (g, p), d, m in zip(pairs, lane_dists, masks):
-        gk, pk = m[part]
-        sub_pairs.append((keep_lanes(g, gk, keep_ids=False), keep_lanes(p, pk, keep_ids=False)))
-        sub_dists.append(d[np.ix_(gk, pk)])
-    return sub_pairs, sub_dists
-
-
-@dataclasses.dataclass(frozen=True)
-class SegmentMasks:
-    """Keep masks of one part of one lane-segment frame.
-
-    Attributes
-    ----------
-    gt_lanes : numpy.ndarray of bool, shape (G,)
-    pred_lanes : numpy.ndarray of bool, shape (P,)
-    gt_areas : numpy.ndarray of bool, shape (GA,), or None
-        None: every area is kept (the part's area distances are the frame's).
-    pred_areas : numpy.ndarray of bool, shape (PA,), or None
-    """
-
-    gt_lanes: np.ndarray
-    pred_lanes: np.ndarray
-    gt_areas: Optional[np.ndarray] = None
-    pred_areas: Optional[np.ndarray] = None
-
-
 def keep_segments(frame: LaneSegmentFrame, keep: np.ndarray, keep_areas: Optional[np.ndarray] = None,
                   keep_ids: bool = True) -> LaneSegmentFrame:
     """The frame with only the lane segments where ``keep`` holds, and the areas where ``keep_areas`` does.
@@ -242,43 +171,138 @@ def keep_segments(frame: LaneSegmentFrame, keep: np.ndarray, keep_areas: Optiona
     return dataclasses.replace(frame, **changes)
 
 
-def ls_part_masks(
-    pairs: Sequence[Tuple[LaneSegmentFrame, LaneSegmentFrame]],
-    nearest: Optional[Sequence[np.ndarray]],
+@dataclasses.dataclass(frozen=True)
+class PartMasks:
+    """Keep masks of one part of one frame (either task).
+
+    Attributes
+    ----------
+    gt_lanes : numpy.ndarray of bool, shape (G,)
+        GT lanes (or lane segments) kept.
+    pred_lanes : numpy.ndarray of bool, shape (P,)
+    gt_areas : numpy.ndarray of bool, shape (GA,), or None
+        None: every area is kept (the part's area distances are the frame's);
+        always None for centerlines, which have no areas.
+    pred_areas : numpy.ndarray of bool, shape (PA,), or None
+    """
+
+    gt_lanes: np.ndarray
+    pred_lanes: np.ndarray
+    gt_areas: Optional[np.ndarray] = None
+    pred_areas: Optional[np.ndarray] = None
+
+
+def judged_lines(frame: AnyFrame) -> Tuple[np.ndarray, np.ndarray]:
+    """The points a frame's lanes are judged by in close / far: ``(xyz (N, 3), offsets (L + 1,))``.
+
+    A lane's own points; a lane segment's centerline's.
+    """
+    if isinstance(frame, LaneSegmentFrame):
+        return frame.centerline.xyz, frame.centerline.offsets
+    return frame.lane_xyz, frame.lane_offsets
+
+
+def area_lines(frame: AnyFrame) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """A frame's area points ``(xyz (N, 3), offsets (A + 1,))``; None where the task has no areas."""
+    if isinstance(frame, LaneSegmentFrame):
+        return frame.area.xyz, frame.area.offsets
+    return None
+
+
+def cut_frame(frame: _F, lanes: np.ndarray, areas: Optional[np.ndarray]) -> _F:
+    """The frame with only the kept lanes (and areas, where ``areas`` is not None), ids dropped."""
+    if isinstance(frame, LaneSegmentFrame):
+        return cast(_F, keep_segments(frame, lanes, areas, keep_ids=False))
+    return keep_lanes(frame, lanes, keep_ids=False)
+
+
+def part_masks(
+    pairs: Sequence[Tuple[AnyFrame, AnyFrame]],
     breakdowns: Breakdowns,
-) -> List[Dict[str, SegmentMasks]]:
-    """Keep masks of every part of every lane-segment frame.
+    nearest: Optional[Callable[[], Sequence[np.ndarray]]] = None,
+) -> List[Dict[str, PartMasks]]:
+    """Keep masks of every frame part, frame by frame (either task).
 
     Parameters
     ----------
-    pairs : sequence of (LaneSegmentFrame, LaneSegmentFrame)
-    nearest : sequence of numpy.ndarray of int64, shape (P_f,) each, or None
-        The nearest GT segment of every predicted segment
-        (:func:`~olv2bench.metrics.lanesegment.nearest_gt_segments`); needed
-        by the intersection breakdown only.
+    pairs : sequence of (Frame, Frame) or of (LaneSegmentFrame, LaneSegmentFrame)
     breakdowns : Breakdowns
+    nearest : callable returning a sequence of numpy.ndarray of int64, shape (P_f,) each, optional
+        The nearest GT lane of every predicted lane
+        (:func:`~olv2bench.metrics.geometry.nearest_gt_lanes`,
+        :func:`~olv2bench.metrics.lanesegment.nearest_gt_segments`), called
+        once the GT flags are checked; needed by the intersection breakdown only.
 
     Returns
     -------
-    list of dict of str to SegmentMasks
+    list of dict of str to PartMasks
+        Keyed by the part names of :data:`~olv2bench.config.FRAME_PARTS`.
     """
-    out: List[Dict[str, SegmentMasks]] = [{} for _ in pairs]
+    out: List[Dict[str, PartMasks]] = [{} for _ in pairs]
     if breakdowns.close_far:
+        close, far = FRAME_PARTS["close_far"]
         x = breakdowns.close_far_x_m
         for masks, (g, p) in zip(out, pairs):
-            gc = close_lines(g.centerline.xyz, g.centerline.offsets, x)
-            pc = close_lines(p.centerline.xyz, p.centerline.offsets, x)
-            ga, pa = close_lines(g.area.xyz, g.area.offsets, x), close_lines(p.area.xyz, p.area.offsets, x)
-            masks["close"] = SegmentMasks(gc, pc, ga, pa)
-            masks["far"] = SegmentMasks(~gc, ~pc, ~ga, ~pa)
+            gc, pc = close_lines(*judged_lines(g), x), close_lines(*judged_lines(p), x)
+            g_areas, p_areas = area_lines(g), area_lines(p)
+            ga = None if g_areas is None else close_lines(*g_areas, x)
+            pa = None if p_areas is None else close_lines(*p_areas, x)
+            masks[close] = PartMasks(gc, pc, ga, pa)
+            masks[far] = PartMasks(~gc, ~pc, None if ga is None else ~ga, None if pa is None else ~pa)
     if breakdowns.intersection:
         if nearest is None:
-            raise ValueError("the intersection breakdown needs the nearest GT segment of every prediction")
+            raise ValueError("the intersection breakdown needs the nearest GT lane of every prediction")
+        inside, outside = FRAME_PARTS["intersection"]
         check_intersection_flags([g for g, _ in pairs])
-        for masks, (g, p), near in zip(out, pairs, nearest):
+        for masks, (g, p), near in zip(out, pairs, nearest()):
             gi = np.asarray(g.lane_intersection, dtype=bool)
-            # Without GT segments, predicted segments go to non_intersection.
+            # Without GT lanes, predicted lanes go to non_intersection.
             pi = gi[near] if g.num_lanes else np.zeros(p.num_lanes, dtype=bool)
-            masks["intersection"] = SegmentMasks(gi, pi)
-            masks["non_intersection"] = SegmentMasks(~gi, ~pi)
+            masks[inside] = PartMasks(gi, pi)
+            masks[outside] = PartMasks(~gi, ~pi)
     return out
+
+
+def cut_parts(
+    pairs: Sequence[Tuple[_F, _F]],
+    masks: Sequence[Mapping[str, PartMasks]],
+    names: Sequence[str],
+    lane_dists: Mapping[_K, Sequence[np.ndarray]],
+    area_dists: Optional[Mapping[_K, Sequence[np.ndarray]]] = None,
+) -> Tuple[List[Tuple[_F, _F]], Dict[_K, List[np.ndarray]], Dict[_K, List[np.ndarray]]]:
+    """Every part of every frame: its frames and its distance matrices, part by part, frame by frame.
+
+    Parameters
+    ----------
+    pairs : sequence of (Frame, Frame) or of (LaneSegmentFrame, LaneSegmentFrame)
+    masks : sequence of mapping of str to PartMasks
+        :func:`part_masks` of ``pairs``.
+    names : sequence of str
+        The parts to cut.
+    lane_dists : mapping to sequence of numpy.ndarray, shape (G_f, P_f) each
+        Lane distance matrices of the frames, under any keys (one set per
+        closed-ring rule, say); each is cut once a part.
+    area_dists : mapping to sequence of numpy.ndarray, shape (GA_f, PA_f) each, optional
+        Area distance matrices alike; a part that keeps every area keeps them whole.
+
+    Returns
+    -------
+    pairs : list of (frame, frame), ``len(names) * len(pairs)``
+        Part ``k`` of frame ``f`` at ``k * len(pairs) + f``.
+    lane_dists, area_dists : dict to list of numpy.ndarray
+        Under the keys given, in the order of ``pairs``.
+    """
+    area_dists = {} if area_dists is None else area_dists
+    sub_pairs: List[Tuple[_F, _F]] = []
+    sub_lane: Dict[_K, List[np.ndarray]] = {k: [] for k in lane_dists}
+    sub_area: Dict[_K, List[np.ndarray]] = {k: [] for k in area_dists}
+    for name in names:
+        for f, (g, p) in enumerate(pairs):
+            m = masks[f][name]
+            sub_pairs.append((cut_frame(g, m.gt_lanes, m.gt_areas), cut_frame(p, m.pred_lanes, m.pred_areas)))
+            for k, ds in lane_dists.items():
+                sub_lane[k].append(ds[f][np.ix_(m.gt_lanes, m.pred_lanes)])
+            ga, pa = m.gt_areas, m.pred_areas
+            for k, ds in area_dists.items():
+                sub_area[k].append(ds[f] if ga is None or pa is None else ds[f][np.ix_(ga, pa)])
+    return sub_pairs, sub_lane, sub_area

@@ -143,17 +143,14 @@ def frames_evidence(
     part_names = breakdowns.frame_parts if breakdowns is not None else ()
     parts: List[Dict[str, FrameEvidence]] = [{} for _ in pairs]
     if breakdowns is not None and part_names:
-        from .breakdown import cut_parts, frame_part_masks
+        from .breakdown import cut_parts, part_masks
 
+        dists = lane_dists
+        masks = part_masks(pairs, breakdowns, lambda: geometry.nearest_gt_lanes(
+            pairs, dists, config.chamfer_prefilter_m, config.sentinel_distance_m))
         # Every part of every frame in one pass (their topology is scored in one batch).
-        masks = frame_part_masks(pairs, lane_dists, breakdowns, config)
-        all_pairs: List[Tuple[Frame, Frame]] = []
-        all_dists: List[np.ndarray] = []
-        for name in part_names:
-            sub_pairs, sub_dists = cut_parts(pairs, lane_dists, masks, name)
-            all_pairs += sub_pairs
-            all_dists += sub_dists
-        evs = frames_evidence(all_pairs, config, protocols, all_dists, _elements=list(partial) * len(part_names))
+        all_pairs, all_dists, _ = cut_parts(pairs, masks, part_names, {None: lane_dists})
+        evs = frames_evidence(all_pairs, config, protocols, all_dists[None], _elements=list(partial) * len(part_names))
         for k, name in enumerate(part_names):
             for f in range(len(pairs)):
                 parts[f][name] = evs[k * len(pairs) + f]

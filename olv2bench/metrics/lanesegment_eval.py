@@ -28,7 +28,7 @@ from ..frames.frame import Token
 from ..frames.lanesegment import LaneSegmentFrame
 from . import kitsort
 from .aggregate import Aggregate, attribute_details, overflow_warnings
-from .breakdown import keep_segments, ls_part_masks
+from .breakdown import cut_parts, part_masks
 from .det import det_l as det_l_aps
 from .det import det_t as det_t_aps
 from .evidence import class_matches, class_orders, kit_orders, te_matches
@@ -147,43 +147,24 @@ def lanesegment_evidence(
     if not names:
         return out
     assert breakdowns is not None
-    nearest = None
-    if breakdowns.intersection:
+
+    def nearest() -> List[np.ndarray]:
         # The nearest GT segment under v1.1's closed-ring rule, whichever protocols are scored.
         nearest_d = lane_by_rule[True] if True in lane_by_rule else lane_segment_distance_matrices(
             pairs, True, config.chamfer_prefilter_m, config.sentinel_distance_m)
-        nearest = nearest_gt_segments(pairs, nearest_d, config.chamfer_prefilter_m, config.sentinel_distance_m)
-    masks = ls_part_masks(pairs, nearest, breakdowns)
-    # Every part of every frame in one pass (their topology is scored in one batch).
-    sub_pairs: List[Tuple[LaneSegmentFrame, LaneSegmentFrame]] = []
-    sub_lane: Dict[Protocol, List[np.ndarray]] = {q: [] for q in protocols}
-    sub_area: Dict[Protocol, List[np.ndarray]] = {q: [] for q in protocols}
-    sub_te: List[ElementMatches] = []
-    for name in names:
-        for f, (g, p) in enumerate(pairs):
-            m = masks[f][name]
-            sub_pairs.append((keep_segments(g, m.gt_lanes, m.gt_areas, keep_ids=False),
-                              keep_segments(p, m.pred_lanes, m.pred_areas, keep_ids=False)))
-            # Cut each rule's matrix once, so that protocols sharing one still share it.
-            cut: Dict[Tuple[str, bool], np.ndarray] = {}
-            for q in protocols:
-                sub_lane[q].append(_cut_once(cut, ("lanes", lane_rule[q]), lane_d[q][f], m.gt_lanes, m.pred_lanes))
-                sub_area[q].append(_cut_once(cut, ("areas", area_rule[q]), area_d[q][f], m.gt_areas, m.pred_areas))
-            sub_te.append(te[f])
+        return nearest_gt_segments(pairs, nearest_d, config.chamfer_prefilter_m, config.sentinel_distance_m)
+
+    masks = part_masks(pairs, breakdowns, nearest)
+    # Every part of every frame in one pass (their topology is scored in one batch); each rule's
+    # matrices are cut once, so that protocols sharing them still share the parts'.
+    sub_pairs, lane_parts, area_parts = cut_parts(pairs, masks, names, lane_by_rule, area_by_rule)
+    sub_lane = {q: lane_parts[lane_rule[q]] for q in protocols}
+    sub_area = {q: area_parts[area_rule[q]] for q in protocols}
+    sub_te = list(te) * len(names)
     evs, _ = _evidence(sub_pairs, config, protocols, sub_lane, sub_area, sub_te)
     n = len(pairs)
     return [dataclasses.replace(ev, parts={name: evs[k * n + f] for k, name in enumerate(names)})
             for f, ev in enumerate(out)]
-
-
-def _cut_once(cache: Dict[Tuple[str, bool], np.ndarray], key: Tuple[str, bool], d: np.ndarray,
-              rows: Optional[np.ndarray], cols: Optional[np.ndarray]) -> np.ndarray:
-    """``d`` cut to ``rows`` x ``cols`` (all of it where either is None), cut once per ``key`` (kind, rule) of ``cache``."""
-    if rows is None or cols is None:
-        return d
-    if key not in cache:
-        cache[key] = d[np.ix_(rows, cols)]
-    return cache[key]
 
 
 def _evidence(
