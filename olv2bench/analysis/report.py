@@ -32,6 +32,7 @@ from ..frames.dataset import GroundTruth, Predictions
 from ..leaderboard import bootstrap
 from ..leaderboard.render import SORT_SCRIPT
 from ..leaderboard.rows import BREAKDOWN_COUNTS
+from ..metrics.breakdown import has_intersection_flags
 from ..metrics.per_frame import FrameRow, frame_rows, worst_rows
 from ..result import Result
 
@@ -79,8 +80,7 @@ def _picture(pair: Tuple[Any, Any], evidence: Any, config: EvalConfig, threshold
 
 def default_breakdowns(gt: GroundTruth) -> str:
     """The breakdowns a page shows: close/far and each segment, and the intersection split where the GT has flags."""
-    flagged = bool(gt.frames) and all(f.lane_intersection is not None for f in gt.frames.values())
-    return "close-far,segment" + (",intersection" if flagged else "")
+    return "close-far,segment" + (",intersection" if has_intersection_flags(gt) else "")
 
 
 def analyse(gt: GroundTruth, pred: Predictions, config: EvalConfig, *, threshold_m: float = 1.0, worst: int = 8,

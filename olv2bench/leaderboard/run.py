@@ -35,6 +35,7 @@ from ..config import Breakdowns, EvalConfig, Task
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
 from ..io import open_ground_truth, open_predictions
+from ..metrics.breakdown import has_intersection_flags
 from ..parallel import evidence_for_pairs
 from ..tasks import task_spec
 from . import bootstrap as bs
@@ -198,7 +199,7 @@ def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_dig
         warnings.simplefilter("ignore", OLV2BenchWarning)
         # Close/far, intersection (where the GT carries its flags) and every segment, where the task has them.
         parts = (Breakdowns(close_far=True, segment=True, close_far_x_m=manifest.close_far_x_m,
-                            intersection=all(f.lane_intersection is not None for f in gt.frames.values()))
+                            intersection=has_intersection_flags(gt))
                  if _has_breakdowns(manifest) else Breakdowns())
         evidence = evidence_for_pairs(list(pair_frames(gt, pred)), config, protos, breakdowns=parts, task=task)
         breakdown: Dict[str, Dict[str, Any]] = {p.value: {} for p in protos}

@@ -39,7 +39,7 @@ from ..frames.dataset import GroundTruth, Predictions
 from ..frames.frame import INTERSECTION_KEY, Frame
 from ..frames.lanesegment import LaneSegmentFrame
 
-__all__ = ["close_lines", "close_lanes", "keep_lanes", "close_far_split", "check_intersection_flags",
+__all__ = ["close_lines", "close_lanes", "keep_lanes", "close_far_split", "check_intersection_flags", "has_intersection_flags",
            "PartMasks", "judged_lines", "area_lines", "cut_frame", "part_masks", "cut_parts", "keep_segments"]
 
 #: A frame of either task.
@@ -117,6 +117,11 @@ def close_far_split(
             Predictions(frames=p_frames, metadata=pred.metadata, source=f"{pred.source} ({part})"),
         )
     return out
+
+
+def has_intersection_flags(gt: GroundTruth) -> bool:
+    """Whether the intersection breakdown can cut ``gt``: it has frames, and every one carries the flags."""
+    return bool(gt.frames) and all(f.lane_intersection is not None for f in gt.frames.values())
 
 
 def check_intersection_flags(frames: Sequence[Any], source: str = "<ground truth>") -> None:
