@@ -31,7 +31,7 @@ import numpy as np
 from ..constants import (AREA_CATEGORIES, AREA_THRESHOLDS_M, FLOAT32_EPS, LANE_THRESHOLDS_M, NUM_ATTRIBUTES,
                          NUM_RECALL_LEVELS, RECALL_LEVELS, LaneSegmentMetric, Metric, Protocol, Task)
 from ..metrics.evidence import FrameEvidence
-from ..metrics.lanesegment_eval import LaneSegmentEvidence
+from ..metrics.lanesegment_eval import LaneSegmentEvidence, is_lanesegment
 from ..tasks import task_spec
 
 __all__ = ["Evidence", "from_evidence", "frame_weights", "segment_weights", "resampled_metrics", "interval",
@@ -93,9 +93,7 @@ class Evidence:
 def from_evidence(evidence: Sequence[Union[FrameEvidence, LaneSegmentEvidence]]) -> Evidence:
     """Flatten per-frame evidence of either task (every frame of one task, holding the same protocols)."""
     F = len(evidence)
-    lanesegment = bool(evidence) and isinstance(evidence[0], LaneSegmentEvidence)
-    if any(isinstance(e, LaneSegmentEvidence) is not lanesegment for e in evidence):
-        raise ValueError("evidence of both tasks: flatten one entry's evidence at a time")
+    lanesegment = is_lanesegment(evidence)
     protos = list(evidence[0].top) if evidence else []
 
     def cat(key: str, empty: np.ndarray) -> np.ndarray:

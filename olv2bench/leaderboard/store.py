@@ -30,7 +30,7 @@ from ..io._atomic import AtomicFile, os_error
 from ..io._atomic import write_atomic as _write_atomic
 from ..metrics.evidence import FrameEvidence
 from ..metrics.fscore import FScoreCounts
-from ..metrics.lanesegment_eval import LaneSegmentEvidence
+from ..metrics.lanesegment_eval import LaneSegmentEvidence, is_lanesegment
 from ..metrics.top import FrameTop, TopTerm
 
 __all__ = ["save_evidence", "load_evidence", "evidence_bytes", "evidence_from_bytes", "CacheError",
@@ -78,16 +78,8 @@ def write_all_atomic(files: Sequence[Tuple[str, bytes]]) -> None:
             f.discard()  # a no-op for those committed
 
 
-def _lane_segment(evidence: Sequence[Any]) -> bool:
-    """Whether ``evidence`` is of the lane-segment task (every frame of one task)."""
-    lanesegment = bool(evidence) and isinstance(evidence[0], LaneSegmentEvidence)
-    if any(isinstance(e, LaneSegmentEvidence) is not lanesegment for e in evidence):
-        raise ValueError("evidence of both tasks in one cache entry")
-    return lanesegment
-
-
 def _arrays(evidence: Sequence[Any]) -> Dict[str, np.ndarray]:
-    lanesegment = _lane_segment(evidence)
+    lanesegment = is_lanesegment(evidence)
     lane_n = np.array([len(e.lane_conf) for e in evidence], dtype=np.int64)
     te_n = np.array([len(e.te_conf) for e in evidence], dtype=np.int64)
     protos = [p for p in _PROTOCOLS if evidence and p in evidence[0].top]
@@ -347,7 +339,7 @@ def read_entry(cache_dir: str, fields: Mapping[str, Any],
         raise CacheError(f"evidence unreadable ({type(exc).__name__})") from None
     if [e.token for e in evidence] != [tuple(t) for t in tokens]:
         raise CacheError("evidence of other frames")
-    found = (Task.LANESEGMENT if _lane_segment(evidence) else Task.CENTERLINE).value
+    found = (Task.LANESEGMENT if is_lanesegment(evidence) else Task.CENTERLINE).value
     if evidence and fields.get("task", Task.CENTERLINE.value) != found:
         raise CacheError(f"evidence of the {found} task")
     payload = body.get("payload")

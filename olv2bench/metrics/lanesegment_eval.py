@@ -42,7 +42,8 @@ from .matching import ElementMatches, greedy_match_thresholds
 from .ols import olus
 from .top import FrameTop, TopInputs, VertexAPs, combine_top, top_evidence, top_scores
 
-__all__ = ["LaneSegmentEvidence", "lanesegment_evidence", "aggregate_lanesegment", "drops_closing_point"]
+__all__ = ["LaneSegmentEvidence", "lanesegment_evidence", "aggregate_lanesegment", "drops_closing_point",
+           "is_lanesegment"]
 
 
 def drops_closing_point(protocol: Protocol) -> bool:
@@ -94,6 +95,20 @@ class LaneSegmentEvidence:
     top: Dict[Protocol, FrameTop]
     te_overflow: int = 0
     parts: Mapping[str, "LaneSegmentEvidence"] = dataclasses.field(default_factory=dict)
+
+
+def is_lanesegment(evidence: Sequence[object]) -> bool:
+    """Whether per-frame evidence is of the lane-segment task (False where empty).
+
+    Raises
+    ------
+    ValueError
+        Where the frames are of both tasks (the evidence of one evaluation is of one).
+    """
+    lanesegment = bool(evidence) and isinstance(evidence[0], LaneSegmentEvidence)
+    if any(isinstance(e, LaneSegmentEvidence) is not lanesegment for e in evidence):
+        raise ValueError("evidence of both tasks: give one evaluation's evidence at a time")
+    return lanesegment
 
 
 def _conf(values: Optional[np.ndarray]) -> np.ndarray:
