@@ -32,6 +32,7 @@ __all__ = [
     "LaneSegmentMetric",
     "LANESEGMENT_METRIC_NAMES",
     "task_metrics",
+    "ALL_METRIC_NAMES",
     "AREA_CATEGORIES",
     "AREA_THRESHOLDS_M",
     "FLOAT32_EPS",
@@ -94,6 +95,10 @@ LANESEGMENT_METRIC_NAMES: Tuple[str, ...] = tuple(m.value for m in LaneSegmentMe
 def task_metrics(task: Union[str, Task]) -> Tuple[str, ...]:
     """The metric names of a task, the overall score last."""
     return LANESEGMENT_METRIC_NAMES if Task(task) is Task.LANESEGMENT else METRIC_NAMES
+
+
+#: Every metric name of every task, each once (the centerline task's five first).
+ALL_METRIC_NAMES: Tuple[str, ...] = tuple(dict.fromkeys(m for t in Task for m in task_metrics(t)))
 
 
 #: Area categories that DET_a scores, by code (others are carried, never scored).

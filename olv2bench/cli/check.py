@@ -21,7 +21,7 @@ import os
 import re
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
-from ..constants import Protocol, Task, task_metrics
+from ..constants import ALL_METRIC_NAMES, Protocol, Task, task_metrics
 from ..errors import InputError, clip, quote
 from ..io.limits import read_regular_file
 
@@ -38,8 +38,6 @@ __all__ = [
     "find_regressions",
 ]
 
-#: Every metric of every task (the centerline task's five first).
-METRICS = tuple(dict.fromkeys(m for t in Task for m in task_metrics(t)))
 PROTOCOLS = tuple(p.value for p in Protocol)
 #: A result file larger than this is refused unread (``score --json`` writes a few kilobytes).
 MAX_RESULT_BYTES = 4 << 20
@@ -260,9 +258,9 @@ def parse_tolerances(items: Optional[Sequence[str]], metrics: Sequence[str]) -> 
         if not math.isfinite(t) or t < 0:
             raise InputError(f"--tolerance must be a finite number >= 0, got {quote(item, 60)}")
         if name:
-            if name not in METRICS:
+            if name not in ALL_METRIC_NAMES:
                 raise InputError(
-                    f"--tolerance names an unknown metric {quote(name, 40)}; expected one of {', '.join(METRICS)}")
+                    f"--tolerance names an unknown metric {quote(name, 40)}; expected one of {', '.join(ALL_METRIC_NAMES)}")
             if name in tol:
                 tol[name] = t
         else:

@@ -13,7 +13,7 @@ from typing import Any, Dict, Iterator, Optional, Sequence
 
 from .._version import __version__
 from ..config import Breakdowns, EvalConfig
-from ..constants import Task, task_metrics
+from ..constants import ALL_METRIC_NAMES, Task
 from ..errors import InputError, clip, one_line, quote
 from ..evaluator import OLV2BenchWarning
 from ..table import format_breakdowns, format_table
@@ -24,8 +24,6 @@ __all__ = ["main"]
 
 EXIT_OK, EXIT_REGRESSION, EXIT_INPUT = 0, 1, 2
 EXIT_INTERNAL = 3
-#: Metric names ``check --metrics`` accepts (every task's).
-CHECK_METRICS = tuple(dict.fromkeys(m for t in Task for m in task_metrics(t)))
 
 #: Characters of a warning shown on one line.
 _MAX_WARNING_CHARS = 600
@@ -89,7 +87,7 @@ def _parser() -> argparse.ArgumentParser:
     chk.add_argument("--baseline", required=True, metavar="BASELINE.json", help="the reference result")
     chk.add_argument("--tolerance", action="append", metavar="T|METRIC=T",
                      help="allowed drop, for all metrics or one (repeatable; default 0)")
-    chk.add_argument("--metrics", nargs="+", choices=list(CHECK_METRICS), default=None,
+    chk.add_argument("--metrics", nargs="+", choices=list(ALL_METRIC_NAMES), default=None,
                      help="metrics to check (default: all of the task's: five, six for lane segments)")
     chk.add_argument("--github", action="store_true",
                      help="print regressions, improvements and warnings as GitHub Actions annotations")
