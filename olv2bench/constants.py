@@ -33,6 +33,16 @@ __all__ = [
     "LANESEGMENT_METRIC_NAMES",
     "task_metrics",
     "ALL_METRIC_NAMES",
+    "COUNT_FRAMES",
+    "COUNT_GT_LANES",
+    "COUNT_PRED_LANES",
+    "COUNT_GT_LANE_SEGMENTS",
+    "COUNT_PRED_LANE_SEGMENTS",
+    "COUNT_GT_AREAS",
+    "COUNT_PRED_AREAS",
+    "COUNT_GT_TRAFFIC_ELEMENTS",
+    "COUNT_PRED_TRAFFIC_ELEMENTS",
+    "BREAKDOWN_COUNTS",
     "AREA_CATEGORIES",
     "AREA_THRESHOLDS_M",
     "FLOAT32_EPS",
@@ -99,6 +109,26 @@ def task_metrics(task: Union[str, Task]) -> Tuple[str, ...]:
 
 #: Every metric name of every task, each once (the centerline task's five first).
 ALL_METRIC_NAMES: Tuple[str, ...] = tuple(dict.fromkeys(m for t in Task for m in task_metrics(t)))
+
+
+# --- The keys of a result's counts (``Result.counts``) ------------------------
+COUNT_FRAMES = "frames"
+#: Centerline task: lanes.
+COUNT_GT_LANES = "gt_lanes"
+COUNT_PRED_LANES = "pred_lanes"
+#: Lane-segment task: lane segments and areas (of the categories DET_a scores).
+COUNT_GT_LANE_SEGMENTS = "gt_lane_segments"
+COUNT_PRED_LANE_SEGMENTS = "pred_lane_segments"
+COUNT_GT_AREAS = "gt_areas"
+COUNT_PRED_AREAS = "pred_areas"
+#: Both tasks: traffic elements.
+COUNT_GT_TRAFFIC_ELEMENTS = "gt_traffic_elements"
+COUNT_PRED_TRAFFIC_ELEMENTS = "pred_traffic_elements"
+#: The GT counts a breakdown row carries, per task: their count keys, with the heading of their column.
+BREAKDOWN_COUNTS: Dict[Task, Tuple[Tuple[str, str], ...]] = {
+    Task.CENTERLINE: ((COUNT_GT_LANES, "GT lanes"),),
+    Task.LANESEGMENT: ((COUNT_GT_LANE_SEGMENTS, "GT lane segments"), (COUNT_GT_AREAS, "GT areas")),
+}
 
 
 #: Area categories that DET_a scores, by code (others are carried, never scored).

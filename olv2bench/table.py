@@ -5,7 +5,18 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Sequence
 
 from .config import Metric, Task, task_metrics
-from .constants import FSCORE_KEY
+from .constants import (
+    COUNT_FRAMES,
+    COUNT_GT_AREAS,
+    COUNT_GT_LANE_SEGMENTS,
+    COUNT_GT_LANES,
+    COUNT_GT_TRAFFIC_ELEMENTS,
+    COUNT_PRED_AREAS,
+    COUNT_PRED_LANE_SEGMENTS,
+    COUNT_PRED_LANES,
+    COUNT_PRED_TRAFFIC_ELEMENTS,
+    FSCORE_KEY,
+)
 from .errors import clip
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -38,14 +49,14 @@ def format_table(results: Sequence[Result]) -> str:
         lines.append(f"method: {clip(method)}")
     if first.task == Task.LANESEGMENT.value:
         lines.append(
-            f"{c['frames']} frames; lane segments {c['gt_lane_segments']} GT / {c['pred_lane_segments']} predicted; "
-            f"areas {c['gt_areas']} GT / {c['pred_areas']} predicted; "
-            f"traffic elements {c['gt_traffic_elements']} GT / {c['pred_traffic_elements']} predicted"
+            f"{c[COUNT_FRAMES]} frames; lane segments {c[COUNT_GT_LANE_SEGMENTS]} GT / {c[COUNT_PRED_LANE_SEGMENTS]} predicted; "
+            f"areas {c[COUNT_GT_AREAS]} GT / {c[COUNT_PRED_AREAS]} predicted; "
+            f"traffic elements {c[COUNT_GT_TRAFFIC_ELEMENTS]} GT / {c[COUNT_PRED_TRAFFIC_ELEMENTS]} predicted"
         )
     else:
         lines.append(
-            f"{c['frames']} frames; lanes {c['gt_lanes']} GT / {c['pred_lanes']} predicted; "
-            f"traffic elements {c['gt_traffic_elements']} GT / {c['pred_traffic_elements']} predicted"
+            f"{c[COUNT_FRAMES]} frames; lanes {c[COUNT_GT_LANES]} GT / {c[COUNT_PRED_LANES]} predicted; "
+            f"traffic elements {c[COUNT_GT_TRAFFIC_ELEMENTS]} GT / {c[COUNT_PRED_TRAFFIC_ELEMENTS]} predicted"
         )
     for r in results:
         prefix = f"({r.protocol}) " if len(results) > 1 and r.area_ap else ""
@@ -84,10 +95,10 @@ def format_breakdowns(results: Sequence[Result]) -> str:
             c = sub.counts
             row = f"{r.protocol:<9}{part:<{width + 2}}" + "".join(f"{sub[n]:>9.4f}" for n in names)
             if segments:
-                row += f"{c['gt_lane_segments']}/{c['pred_lane_segments']}".rjust(18)
-                row += f"{c['gt_areas']}/{c['pred_areas']}".rjust(15)
+                row += f"{c[COUNT_GT_LANE_SEGMENTS]}/{c[COUNT_PRED_LANE_SEGMENTS]}".rjust(18)
+                row += f"{c[COUNT_GT_AREAS]}/{c[COUNT_PRED_AREAS]}".rjust(15)
             else:
-                row += f"{c['gt_lanes']}/{c['pred_lanes']}".rjust(18)
+                row += f"{c[COUNT_GT_LANES]}/{c[COUNT_PRED_LANES]}".rjust(18)
             lines.append(row)
     cfg = results[0].breakdown_config if results else None
     if cfg is not None and cfg.close_far:

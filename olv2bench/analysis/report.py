@@ -24,14 +24,13 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..config import EvalConfig, Task
-from ..constants import AREA_THRESHOLDS_M, task_metrics
+from ..config import FRAME_PARTS, EvalConfig, Task
+from ..constants import AREA_THRESHOLDS_M, BREAKDOWN_COUNTS, task_metrics
 from ..errors import OLV2BenchWarning
 from ..evaluator import evaluate_protocols, pair_frames
 from ..frames.dataset import GroundTruth, Predictions
 from ..leaderboard import bootstrap
 from ..leaderboard.render import SORT_SCRIPT
-from ..leaderboard.rows import BREAKDOWN_COUNTS
 from ..metrics.breakdown import has_intersection_flags
 from ..metrics.per_frame import FrameRow, frame_rows, worst_rows
 from ..result import Result
@@ -230,10 +229,9 @@ def _breakdowns(r: Result) -> List[str]:
     rows = [[_txt(part)] + [_num(p[m]) for m in names] + [_int(p.counts.get(k, 0)) for k, _ in counts]
             for part, p in r.breakdowns.items()]
     has = set(r.breakdowns)
-    kinds = [label for label, parts in (("SMERF's close/far split", {"close", "far"}),
-                                        ("SMERF's intersection split", {"intersection", "non_intersection"}))
-             if parts & has]
-    if has - {"close", "far", "intersection", "non_intersection"}:
+    labels = {"close_far": "SMERF's close/far split", "intersection": "SMERF's intersection split"}
+    kinds = [labels[name] for name, parts in FRAME_PARTS.items() if set(parts) & has]
+    if has - {part for parts in FRAME_PARTS.values() for part in parts}:
         kinds.append("each segment")
     return [f"<h2>Breakdowns</h2><p>Each part scored on its own ({html.escape(', '.join(kinds))}), matching and TOP "
             "redone inside the part.</p>",

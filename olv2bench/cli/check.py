@@ -21,7 +21,16 @@ import os
 import re
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
-from ..constants import ALL_METRIC_NAMES, Protocol, Task, task_metrics
+from ..constants import (
+    ALL_METRIC_NAMES,
+    COUNT_GT_AREAS,
+    COUNT_GT_LANE_SEGMENTS,
+    COUNT_GT_LANES,
+    COUNT_GT_TRAFFIC_ELEMENTS,
+    Protocol,
+    Task,
+    task_metrics,
+)
 from ..errors import InputError, clip, quote
 from ..io.limits import read_regular_file
 
@@ -44,7 +53,7 @@ MAX_RESULT_BYTES = 4 << 20
 #: Differences below this are rounding, never a change.
 _EPS = 1e-12
 #: GT counts that belong to the ground truth's identity.
-_GT_COUNTS = ("gt_lanes", "gt_lane_segments", "gt_areas", "gt_traffic_elements")
+_GT_COUNTS = (COUNT_GT_LANES, COUNT_GT_LANE_SEGMENTS, COUNT_GT_AREAS, COUNT_GT_TRAFFIC_ELEMENTS)
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
 

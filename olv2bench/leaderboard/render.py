@@ -37,9 +37,8 @@ import re
 import unicodedata
 from typing import Any, Dict, List, Optional, Sequence
 
-from ..constants import METRIC_NAMES, Task
+from ..constants import BREAKDOWN_COUNTS, METRIC_NAMES, Task
 from ..errors import InputError
-from .rows import BREAKDOWN_COUNTS
 from .store import write_all_atomic
 
 __all__ = ["write_outputs", "render_markdown", "render_csv", "render_latex", "render_html", "render_png", "marks",

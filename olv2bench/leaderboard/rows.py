@@ -7,15 +7,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple
 
 from ..constants import Task
 
-__all__ = ["EntryRow", "PublishedRow", "BreakdownRow", "BREAKDOWN_COUNTS"]
-
-#: The GT counts a breakdown row carries, per task: the keys of the part's ``Result.counts``, with the
-#: heading of their Markdown column.
-BREAKDOWN_COUNTS: Dict[Task, Tuple[Tuple[str, str], ...]] = {
-    Task.CENTERLINE: (("gt_lanes", "GT lanes"),),
-    Task.LANESEGMENT: (("gt_lane_segments", "GT lane segments"), ("gt_areas", "GT areas")),
-}
-
+__all__ = ["EntryRow", "PublishedRow", "BreakdownRow"]
 
 @dataclasses.dataclass(frozen=True)
 class EntryRow:
@@ -107,7 +99,7 @@ class BreakdownRow:
     metrics : dict of str to float
         The task's metrics on the part, the overall score last.
     counts : dict of str to int
-        Its GT counts, as :data:`BREAKDOWN_COUNTS` names them for the task.
+        Its GT counts, as :data:`~olv2bench.constants.BREAKDOWN_COUNTS` names them for the task.
     kind : str
         ``close_far``, ``intersection`` or ``segment``.
     """

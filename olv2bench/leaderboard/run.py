@@ -31,7 +31,8 @@ from typing import Any, Callable, Dict, Mapping, Optional, Tuple
 import numpy as np
 
 from .._version import __version__
-from ..config import Breakdowns, EvalConfig, Task
+from ..config import FRAME_PARTS, Breakdowns, EvalConfig, Task
+from ..constants import BREAKDOWN_COUNTS
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
 from ..io import open_ground_truth, open_predictions
@@ -41,7 +42,7 @@ from ..tasks import task_spec
 from . import bootstrap as bs
 from .manifest import Manifest, format_params, load_manifest, quote
 from .render import write_outputs
-from .rows import BREAKDOWN_COUNTS, BreakdownRow, EntryRow, PublishedRow
+from .rows import BreakdownRow, EntryRow, PublishedRow
 from .store import CacheError, read_entry, write_entry
 
 __all__ = ["run_leaderboard", "build_report", "MIN_SEGMENTS", "cache_fields"]
@@ -130,7 +131,7 @@ def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
             for m in manifest.metrics:
                 if not _is_number(r[m]) or not math.isfinite(r[m]):
                     raise CacheError(f"bad value of {m}")
-            parts = ("close", "far") if _has_breakdowns(manifest) else ()
+            parts = FRAME_PARTS["close_far"] if _has_breakdowns(manifest) else ()
             if not _has_breakdowns(manifest) and bd:
                 raise CacheError("breakdowns where the board has none")
             for part in set(parts) | set(bd):

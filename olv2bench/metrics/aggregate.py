@@ -16,7 +16,17 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..config import EvalConfig
-from ..constants import ATTRIBUTE_NAMES, NUM_ATTRIBUTES, Metric, Protocol
+from ..constants import (
+    ATTRIBUTE_NAMES,
+    COUNT_FRAMES,
+    COUNT_GT_LANES,
+    COUNT_GT_TRAFFIC_ELEMENTS,
+    COUNT_PRED_LANES,
+    COUNT_PRED_TRAFFIC_ELEMENTS,
+    NUM_ATTRIBUTES,
+    Metric,
+    Protocol,
+)
 from . import fscore, kitsort
 from .det import average_precision, det_l, det_t
 from .evidence import FrameEvidence
@@ -95,11 +105,11 @@ def aggregate_protocols(
     f_value, f_counts = _fscore(evidence, config, warns)
     lane_ap = {f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)}
     counts = {
-        "frames": len(evidence),
-        "gt_lanes": n_gt_lanes,
-        "pred_lanes": int(len(lane_conf)),
-        "gt_traffic_elements": n_gt_te,
-        "pred_traffic_elements": int(len(te_conf)),
+        COUNT_FRAMES: len(evidence),
+        COUNT_GT_LANES: n_gt_lanes,
+        COUNT_PRED_LANES: int(len(lane_conf)),
+        COUNT_GT_TRAFFIC_ELEMENTS: n_gt_te,
+        COUNT_PRED_TRAFFIC_ELEMENTS: int(len(te_conf)),
     }
     ties = {
         "lane_confidences_tied": kitsort.count_tied(lane_conf),

@@ -106,7 +106,7 @@ def close_far_split(
 ) -> Dict[str, Tuple[GroundTruth, Predictions]]:
     """``{"close": (gt, pred), "far": (gt, pred)}`` filtered as SMERF does."""
     out = {}
-    for part, want_close in (("close", True), ("far", False)):
+    for part, want_close in zip(FRAME_PARTS["close_far"], (True, False)):
         g_frames, p_frames = {}, {}
         for token, g in gt.frames.items():
             g_frames[token] = keep_lanes(g, close_lanes(g, x_limit_m) == want_close)

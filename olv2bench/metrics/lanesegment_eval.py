@@ -23,7 +23,20 @@ from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from ..config import Breakdowns, EvalConfig
-from ..constants import AREA_CATEGORIES, AREA_THRESHOLDS_M, NUM_ATTRIBUTES, LaneSegmentMetric, Protocol
+from ..constants import (
+    AREA_CATEGORIES,
+    AREA_THRESHOLDS_M,
+    COUNT_FRAMES,
+    COUNT_GT_AREAS,
+    COUNT_GT_LANE_SEGMENTS,
+    COUNT_GT_TRAFFIC_ELEMENTS,
+    COUNT_PRED_AREAS,
+    COUNT_PRED_LANE_SEGMENTS,
+    COUNT_PRED_TRAFFIC_ELEMENTS,
+    NUM_ATTRIBUTES,
+    LaneSegmentMetric,
+    Protocol,
+)
 from ..frames.frame import Token
 from ..frames.lanesegment import LaneSegmentFrame
 from . import kitsort
@@ -339,13 +352,13 @@ def aggregate_lanesegment(evidence: Sequence[LaneSegmentEvidence], config: EvalC
         lane_ap={f"{t:g}m": float(ap) for t, ap in zip(config.lane_thresholds_m, lane_aps)},
         attribute_ap=attribute_ap,
         counts={
-            "frames": len(evidence),
-            "gt_lane_segments": n_gt_lanes,
-            "pred_lane_segments": int(len(lane_conf)),
-            "gt_areas": int(gt_area.sum()),
-            "pred_areas": int(len(area_conf)),
-            "gt_traffic_elements": n_gt_te,
-            "pred_traffic_elements": int(len(te_conf)),
+            COUNT_FRAMES: len(evidence),
+            COUNT_GT_LANE_SEGMENTS: n_gt_lanes,
+            COUNT_PRED_LANE_SEGMENTS: int(len(lane_conf)),
+            COUNT_GT_AREAS: int(gt_area.sum()),
+            COUNT_PRED_AREAS: int(len(area_conf)),
+            COUNT_GT_TRAFFIC_ELEMENTS: n_gt_te,
+            COUNT_PRED_TRAFFIC_ELEMENTS: int(len(te_conf)),
         },
         ties={
             "lane_confidences_tied": kitsort.count_tied(lane_conf),
