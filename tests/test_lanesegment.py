@@ -758,3 +758,28 @@ def test_nearest_gt_segment_is_the_plain_argmin(gts, preds):
     d = lane_segment_distance_matrices([(g, p)], True)
     got = nearest_gt_segments([(g, p)], d)[0].tolist()
     assert got == [reference_nearest(g_segs, s, EvalConfig()) for s in p_segs]
+
+
+def test_area_counts_count_the_scored_categories_on_both_sides():
+    """An area of a category DET_a does not score changes no number and neither area count (GT nor predicted)."""
+    from olv2bench.frames.dataset import predictions_from_dict
+
+    gt, sub = _raw("public-ls-mixed-a", 2)
+    other = max(AREA_CATEGORIES) + 1
+    token = next(iter(gt))
+    points = np.array([[1.0, 0.0, 0.0], [2.0, 1.0, 0.0], [3.0, 0.0, 0.0]], np.float32)
+    more_gt = {t: dict(f, annotation=dict(f["annotation"])) for t, f in gt.items()}
+    more_gt[token]["annotation"]["area"] = list(gt[token]["annotation"]["area"]) + [
+        {"id": 990, "category": other, "points": points}]
+    results = {t: dict(f, predictions=dict(f["predictions"])) for t, f in sub["results"].items()}
+    results[token]["predictions"]["area"] = list(sub["results"][token]["predictions"]["area"]) + [
+        {"id": 990 + k, "category": other, "points": points + k, "confidence": 0.9} for k in range(3)]
+    more_sub = dict(sub, results=results)
+    base = _quiet(olv2bench.evaluate, ground_truth_from_dict(gt), predictions_from_dict(sub))
+    more = _quiet(olv2bench.evaluate, ground_truth_from_dict(more_gt), predictions_from_dict(more_sub))
+    assert {k: more[k] for k in LS_METRICS} == {k: base[k] for k in LS_METRICS}
+    assert more.counts == base.counts
+    scored = lambda areas: sum(a["category"] in AREA_CATEGORIES for a in areas)  # noqa: E731
+    assert base.counts["gt_areas"] == sum(scored(f["annotation"]["area"]) for f in gt.values())
+    assert base.counts["pred_areas"] == sum(scored(f["predictions"]["area"]) for f in sub["results"].values())
+    assert [(r.gt_areas, r.pred_areas) for r in more.per_frame] == [(r.gt_areas, r.pred_areas) for r in base.per_frame]

@@ -56,7 +56,7 @@ from .ols import olus
 from .top import FrameTop, TopInputs, VertexAPs, combine_top, top_evidence, top_scores
 
 __all__ = ["LaneSegmentEvidence", "lanesegment_evidence", "aggregate_lanesegment", "drops_closing_point",
-           "is_lanesegment"]
+           "is_lanesegment", "scored_areas"]
 
 
 def drops_closing_point(protocol: Protocol) -> bool:
@@ -108,6 +108,15 @@ class LaneSegmentEvidence:
     top: Dict[Protocol, FrameTop]
     te_overflow: int = 0
     parts: Mapping[str, "LaneSegmentEvidence"] = dataclasses.field(default_factory=dict)
+
+
+def scored_areas(category: np.ndarray) -> np.ndarray:
+    """Which areas DET_a scores: those of :data:`~olv2bench.constants.AREA_CATEGORIES` (shape (A,), bool).
+
+    The area counts (GT and predicted alike) count these only: an area of
+    another category is carried, never matched nor a false positive.
+    """
+    return np.isin(np.asarray(category, dtype=np.int64), np.asarray(sorted(AREA_CATEGORIES), dtype=np.int64))
 
 
 def is_lanesegment(evidence: Sequence[object]) -> bool:
@@ -356,7 +365,7 @@ def aggregate_lanesegment(evidence: Sequence[LaneSegmentEvidence], config: EvalC
             COUNT_GT_LANE_SEGMENTS: n_gt_lanes,
             COUNT_PRED_LANE_SEGMENTS: int(len(lane_conf)),
             COUNT_GT_AREAS: int(gt_area.sum()),
-            COUNT_PRED_AREAS: int(len(area_conf)),
+            COUNT_PRED_AREAS: int(scored_areas(area_cat).sum()),
             COUNT_GT_TRAFFIC_ELEMENTS: n_gt_te,
             COUNT_PRED_TRAFFIC_ELEMENTS: int(len(te_conf)),
         },

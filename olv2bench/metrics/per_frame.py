@@ -14,7 +14,7 @@ from typing import Any, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..config import AREA_THRESHOLDS_M, EvalConfig
-from .lanesegment_eval import LaneSegmentEvidence
+from .lanesegment_eval import LaneSegmentEvidence, scored_areas
 
 __all__ = ["FrameRow", "frame_rows", "worst_rows"]
 
@@ -35,7 +35,8 @@ class FrameRow:
         Per-vertex TOP means of the frame (None where it has no vertex).
     top_ll_vertices, top_lt_vertices : int
     gt_areas, pred_areas : int or None
-        Lane-segment task: the frame's areas (None for the centerline task).
+        Lane-segment task: the frame's areas of the categories DET_a scores
+        (:func:`~olv2bench.metrics.lanesegment_eval.scored_areas`; None for the centerline task).
     area_tp : tuple of int
         Lane-segment task: area true positives at each area threshold, GT
         and predictions filtered by category alike (empty for the centerline task).
@@ -91,7 +92,7 @@ def frame_rows(evidence: Sequence[Any], config: EvalConfig) -> List[FrameRow]:
             top_ll_vertices=int(ll_n),
             top_lt_vertices=int(lt_n),
             gt_areas=int(ev.gt_area_counts.sum()) if areas else None,
-            pred_areas=int(len(ev.area_conf)) if areas else None,
+            pred_areas=int(scored_areas(ev.area_category).sum()) if areas else None,
             area_tp=_tp(np.asarray(ev.area_tp[config.protocol]), len(AREA_THRESHOLDS_M)) if areas else (),
         ))
     return rows
