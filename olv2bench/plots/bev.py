@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -195,13 +195,22 @@ def frame_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmen
         top_ll=(ll[0] / ll[1]) if ll[1] else None,
         top_lt=(lt[0] / lt[1]) if lt[1] else None,
         protocol=proto.value,
-        **t.extra,
+        gt_lanelines=t.gt_lanelines,
+        pred_lanelines=t.pred_lanelines,
+        gt_areas=t.gt_areas,
+        pred_areas=t.pred_areas,
+        pred_area_tp=t.pred_area_tp,
+        area_threshold_m=t.area_threshold_m,
     )
 
 
 @dataclasses.dataclass(frozen=True)
 class _TaskView:
-    """What :func:`frame_view` takes from a frame pair of either task: matches, graphs, lines to draw."""
+    """What :func:`frame_view` takes from a frame pair of either task: matches, graphs, lines to draw.
+
+    The lanelines and areas are the lane-segment task's (as :class:`FrameView`
+    names them); a centerline view keeps their empty defaults.
+    """
 
     evidence: Any
     tp: np.ndarray
@@ -212,7 +221,12 @@ class _TaskView:
     pred_lt: np.ndarray
     gt_lanes: Tuple[np.ndarray, ...]
     pred_lanes: Tuple[np.ndarray, ...]
-    extra: Dict[str, Any]
+    gt_lanelines: Tuple[np.ndarray, ...] = ()
+    pred_lanelines: Tuple[np.ndarray, ...] = ()
+    gt_areas: Tuple[np.ndarray, ...] = ()
+    pred_areas: Tuple[np.ndarray, ...] = ()
+    pred_area_tp: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=bool))
+    area_threshold_m: Optional[float] = None
 
 
 def _task_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmentFrame], config: EvalConfig, k: int,
@@ -225,19 +239,19 @@ def _task_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmen
                              f"{len(config.lane_thresholds_m)}")
         ls = evidence if isinstance(evidence, LaneSegmentEvidence) else lanesegment_evidence(
             [(gt, pred)], config, [proto])[0]
-        extra = dict(gt_lanelines=_lanelines(gt), pred_lanelines=_lanelines(pred),
-                     gt_areas=_lines(gt.area), pred_areas=_lines(pred.area),
-                     pred_area_tp=np.asarray(ls.area_tp[proto][k], dtype=bool),
-                     area_threshold_m=float(AREA_THRESHOLDS_M[k]))
         return _TaskView(ls, np.asarray(ls.lane_tp[proto][k], dtype=bool),
                          np.asarray(ls.lane_match[proto][k], dtype=np.int64), gt.topology_lsls, pred.topology_lsls,
-                         gt.topology_lste, pred.topology_lste, _lines(gt.centerline), _lines(pred.centerline), extra)
+                         gt.topology_lste, pred.topology_lste, _lines(gt.centerline), _lines(pred.centerline),
+                         gt_lanelines=_lanelines(gt), pred_lanelines=_lanelines(pred),
+                         gt_areas=_lines(gt.area), pred_areas=_lines(pred.area),
+                         pred_area_tp=np.asarray(ls.area_tp[proto][k], dtype=bool),
+                         area_threshold_m=float(AREA_THRESHOLDS_M[k]))
     if isinstance(gt, Frame) and isinstance(pred, Frame):
         ev = evidence if isinstance(evidence, FrameEvidence) else frames_evidence([(gt, pred)], config, [proto])[0]
         lanes = lambda f: tuple(np.asarray(p, dtype=np.float64) for p in f.lane_points)  # noqa: E731
         return _TaskView(ev, np.asarray(ev.lane_tp[k], dtype=bool), np.asarray(ev.lane_match[k], dtype=np.int64),
                          gt.topology_lclc, pred.topology_lclc, gt.topology_lcte, pred.topology_lcte,
-                         lanes(gt), lanes(pred), {})
+                         lanes(gt), lanes(pred))
     raise ValueError("the ground truth and the predictions are frames of different tasks")
 
 
