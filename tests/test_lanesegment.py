@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 import olv2bench
 from olv2bench.config import AREA_CATEGORIES, ATTRIBUTE_NAMES
+from olv2bench.constants import Task, task_metrics
 from olv2bench.errors import InputError
 from olv2bench.evaluator import pair_frames
 from olv2bench.frames.dataset import ground_truth_from_dict
@@ -28,7 +29,7 @@ from olv2bench.testing import reference
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 LS_DIR = ROOT / "fixtures" / "lanesegment"
 LS_CASES = sorted(p.name for p in LS_DIR.iterdir() if (p / "expected.json").exists())
-LS_METRICS = ("DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt", "OLUS")
+LS_METRICS = task_metrics(Task.LANESEGMENT)
 TOL = 1e-6
 
 
@@ -507,7 +508,8 @@ def test_lane_segment_names_have_one_source():
 
     assert olv2bench.Task is constants.Task is config.Task
     assert olv2bench.LaneSegmentMetric is constants.LaneSegmentMetric is config.LaneSegmentMetric
-    assert constants.task_metrics("lanesegment") == LS_METRICS == constants.LANESEGMENT_METRIC_NAMES
+    assert constants.task_metrics("lanesegment") == ("DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt", "OLUS")
+    assert constants.task_metrics("lanesegment") == constants.LANESEGMENT_METRIC_NAMES
     assert constants.task_metrics(olv2bench.Task.CENTERLINE) == constants.METRIC_NAMES
     assert config.AREA_THRESHOLDS_M is constants.AREA_THRESHOLDS_M
     assert config.AREA_CATEGORIES is constants.AREA_CATEGORIES
@@ -607,7 +609,7 @@ def test_nearest_gt_segment_uses_the_kits_distance_beyond_the_pruning():
     assert parts["intersection"].counts["pred_lane_segments"] == 0
 
 
-def test_ls_gt_without_the_flag_is_refused_by_the_intersection_breakdown(tmp_path):
+def test_ls_gt_without_the_flag_is_refused_by_the_intersection_breakdown():
     gt, sub = _raw("public-ls-edge", 2)
     first = next(iter(gt))
     seg = gt[first]["annotation"]["lane_segment"][0]

@@ -15,6 +15,7 @@ from helpers import run_cli
 
 import olv2bench
 from olv2bench.config import EvalConfig, Protocol, Task
+from olv2bench.constants import task_metrics
 from olv2bench.evaluator import OLV2BenchWarning, pair_frames
 from olv2bench.leaderboard import render, store
 from olv2bench.leaderboard.manifest import load_manifest
@@ -23,7 +24,7 @@ from olv2bench.metrics.evidence import FrameEvidence
 from olv2bench.metrics.lanesegment_eval import lanesegment_evidence
 
 CASE = ROOT / "fixtures" / "lanesegment" / "public-ls-edge"  # 10 frames: the board scores in well under a second
-LS_METRICS = ("DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt", "OLUS")
+LS_METRICS = task_metrics(Task.LANESEGMENT)
 ENTRIES = ("kit", "inverted", "shifted")
 _RENDER_PNG = render.render_png
 

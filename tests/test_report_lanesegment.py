@@ -11,6 +11,7 @@ from helpers import run_cli
 
 import olv2bench
 from olv2bench.config import EvalConfig, Protocol
+from olv2bench.constants import Task, task_metrics
 from olv2bench.evaluator import pair_frames
 from olv2bench.metrics.lanesegment_eval import lanesegment_evidence
 from olv2bench.plots.bev import frame_view
@@ -19,7 +20,7 @@ pytest.importorskip("matplotlib")
 
 CASE = ROOT / "fixtures" / "lanesegment" / "public-ls-edge"  # 10 frames, segments, closed and open areas
 PRED, GT = str(CASE / "pred.pkl"), str(CASE / "gt.pkl")
-LS_METRICS = ("DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt", "OLUS")
+LS_METRICS = task_metrics(Task.LANESEGMENT)
 
 
 def _pairs():

@@ -8,7 +8,7 @@ import pytest
 from conftest import ROOT, case_paths
 
 from olv2bench.cli.main import main
-from olv2bench.constants import task_metrics
+from olv2bench.constants import Task, task_metrics
 
 pytest.importorskip("matplotlib")
 from olv2bench.plots.bev import require_matplotlib  # noqa: E402
@@ -17,7 +17,7 @@ require_matplotlib()  # pyplot's import (the slow part) at collection, not in th
 
 CASE = ROOT / "fixtures" / "lanesegment" / "public-ls-edge"  # 10 frames, segments, closed and open areas
 PRED, GT = str(CASE / "pred.pkl"), str(CASE / "gt.pkl")
-LS_METRICS = ("DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt", "OLUS")
+LS_METRICS = task_metrics(Task.LANESEGMENT)
 
 
 def _checkpoints(tmp_path):
