@@ -82,10 +82,18 @@ class RangeCounts:
         return ", ".join(parts)
 
 
+#: Unsigned view and bit pattern of 1.0 for each IEEE float width: a float is in [+0, 1] exactly when its
+#: bits, read as an unsigned integer, are at most those of 1.0 (a sign bit, NaN, inf or more than 1 is above).
+_UNIT_BITS = {2: (np.uint16, 0x3C00), 4: (np.uint32, 0x3F800000), 8: (np.uint64, 0x3FF0000000000000)}
+
+
 def _outside_unit(values: Optional[np.ndarray]) -> int:
     if values is None or np.size(values) == 0:
         return 0
     v = np.asarray(values)
+    bits = _UNIT_BITS.get(v.dtype.itemsize) if v.dtype.kind == "f" and v.dtype.isnative else None
+    if bits is not None and int(v.view(bits[0]).max()) <= bits[1]:
+        return 0  # the usual case, without float comparisons (slow in float16)
     return int(np.count_nonzero((v < 0.0) | (v > 1.0)))
 
 

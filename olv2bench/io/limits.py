@@ -156,6 +156,7 @@ def read_regular_file(path: str, max_bytes: Optional[int] = None, what: str = "f
 # --- the decoded-tree check -------------------------------------------------
 
 _CONTAINERS = (list, tuple, dict, set, frozenset)
+_STR_ONLY = frozenset([str])
 _INT_LIMIT = 1 << MAX_INT_BITS
 
 
@@ -247,7 +248,7 @@ def check_decoded(
         return leaf(root)[0]
 
     skipping = bool(skip_keys)
-    # A frame: [container, children, next index, size, depth, changes]
+    # A frame: [container, children, next index, size, depth, changes, string keys of a dict walked by values]
     stack: List[list] = []
 
     def push(c: Any) -> None:
@@ -257,6 +258,12 @@ def check_decoded(
             raise InputError(f"nests containers more than {MAX_NESTING} deep")
         on_path.add(id(c))
         if type(c) is dict:
+            keys = list(c)
+            if set(map(type, keys)) <= _STR_ONLY:
+                # String keys (the usual case) are measured at once and the
+                # walk visits the values only.
+                stack.append([c, list(c.values()), 0, 16 * len(keys) + sum(map(len, keys)), 0, None, keys])
+                return
             kids: Any = [z for kv in c.items() for z in kv]
             per = 8
         elif type(c) is list or type(c) is tuple:
@@ -265,14 +272,14 @@ def check_decoded(
             kids, per = list(c), 8
         else:  # a subclass of a container type
             raise InputError(f"holds a {type(c).__name__}, which the format does not have")
-        stack.append([c, kids, 0, per * len(kids), 0, None])
+        stack.append([c, kids, 0, per * len(kids), 0, None, None])
 
     push(root)
     result = root
     while stack:
         f = stack[-1]
-        c, kids, i, size, depth = f[0], f[1], f[2], f[3], f[4]
-        is_dict = type(c) is dict
+        c, kids, i, size, depth, keys = f[0], f[1], f[2], f[3], f[4], f[6]
+        is_dict = type(c) is dict and keys is None  # a dict walked as interleaved keys and values
         n = len(kids)
         descended = False
         while i < n:
@@ -292,7 +299,8 @@ def check_decoded(
                 size += 8
                 i += 1
                 continue
-            if skipping and is_dict and i % 2 == 1 and type(kids[i - 1]) is str and kids[i - 1] in skip_keys:
+            if skipping and (keys[i] in skip_keys if keys is not None else
+                             is_dict and i % 2 == 1 and type(kids[i - 1]) is str and kids[i - 1] in skip_keys):
                 i += 1
                 continue
             if t is list or t is dict or t is tuple or t is set or t is frozenset:
@@ -330,6 +338,9 @@ def check_decoded(
             if t is list:
                 for j, v in f[5]:
                     c[j] = v
+            elif keys is not None:
+                for j, v in f[5]:
+                    c[keys[j]] = v
             elif t is dict:
                 for j, v in f[5]:
                     if j % 2 == 0:

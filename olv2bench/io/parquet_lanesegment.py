@@ -37,11 +37,11 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from ..constants import EDGE_CONFIDENCE_THRESHOLD
+from ..constants import EDGE_CONFIDENCE_THRESHOLD, NUM_ATTRIBUTES
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions
-from ..frames.frame import RANK_DTYPE, as_token, narrowest_rank
-from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame, ls_pred_frame
+from ..frames.frame import RANK_DTYPE, as_token, check_unique_ids, narrowest_rank
+from ..frames.lanesegment import LaneSegmentFrame, Polylines, ls_gt_frame, ls_pred_frame
 from ..frames.rules import warn_out_of_range
 from ..result import to_jsonable
 from ._atomic import AtomicFile, os_error
@@ -343,6 +343,168 @@ def _frame_dict(cols: Dict[str, _Column], f: int, pred: bool) -> dict:
     return out
 
 
+def _rank_of(bits: np.ndarray) -> Optional[int]:
+    """The one precision (0, 1, 2) that every entry of ``bits`` gives, or None."""
+    if len(bits) == 0:
+        return 1
+    first = int(bits[0])
+    if first not in _RANK_OF_BITS or not (bits == first).all():
+        return None
+    return _RANK_OF_BITS[first]
+
+
+def _fast_polylines(col: _Column, bits: _Column, counts: np.ndarray, min_points: int) -> Optional[list]:
+    """Every frame's :class:`Polylines` of one line column at once, or None to take the per-frame path.
+
+    Taken when the row group's lines all have one precision, hold ``x, y, z``
+    triples, at least ``min_points`` each, finite: then each frame's lines,
+    cast to that precision and concatenated, are exactly what the per-frame
+    path builds from the same column.
+    """
+    inner = col.inner
+    if inner is None or not np.array_equal(np.diff(col.offsets), counts) or \
+            not np.array_equal(np.diff(bits.offsets), counts):
+        return None
+    rank = _rank_of(bits.values)
+    values = col.values
+    if rank is None or values.dtype.kind != "f":
+        return None
+    sizes = np.diff(inner)
+    if len(sizes) and (sizes.min() < 3 * min_points or (sizes % 3).any()):
+        return None
+    xyz = values.astype(RANK_DTYPE[rank])  # a copy, in the precision the lines were given in
+    if not np.isfinite(xyz).all():
+        return None
+    xyz = xyz.reshape(-1, 3)
+    line_at = col.offsets
+    out = []
+    for f in range(len(counts)):
+        lo, hi = int(line_at[f]), int(line_at[f + 1])
+        if lo == hi:
+            out.append(Polylines.empty())
+            continue
+        start = int(inner[lo]) // 3
+        offsets = inner[lo:hi + 1] // 3 - start
+        out.append(Polylines(xyz[start:start + int(offsets[-1])], offsets, np.full(hi - lo, rank, np.int8)))
+    return out
+
+
+def _fast_numbers(col: _Column, counts: np.ndarray, kinds: str) -> Optional[np.ndarray]:
+    """A flat numeric column whose frames hold ``counts`` entries each, or None."""
+    if col.inner is not None or not np.array_equal(np.diff(col.offsets), counts) or col.values.dtype.kind not in kinds:
+        return None
+    return col.values
+
+
+def _fast_frames(cols: Dict[str, _Column], pred: bool) -> Optional[List[Dict[str, Any]]]:
+    """The frames of a row group built column by column (their fields but the token), or None where a frame
+    needs the per-frame checks.
+
+    Builds exactly the frames :func:`_frame_dict` and the frame builder give
+    for a well-formed row group (consistent list lengths, valid precisions,
+    finite numbers, attributes in range, edges inside their matrices, unique
+    ids in prediction frames); anything else returns None and the row group
+    is read frame by frame, which names the first problem as before.
+    """
+    counts_l, counts_a, counts_t = (np.diff(cols[k].offsets) for k in ("ls_id", "area_id", "te_id"))
+    min_points = 1 if pred else 2
+    lines = [_fast_polylines(cols[f"ls_{key}"], cols[f"ls_{key}_bits"], counts_l, min_points) for key, _ in _LINES]
+    areas = _fast_polylines(cols["area_points"], cols["area_points_bits"], counts_a, min_points)
+    if any(x is None for x in lines) or areas is None:
+        return None
+    area_cat = _fast_numbers(cols["area_category"], counts_a, "i")
+    te_attr = _fast_numbers(cols["te_attribute"], counts_t, "iu")
+    te_bits = _fast_numbers(cols["te_box_bits"], counts_t, "iu")
+    if area_cat is None or te_attr is None or te_bits is None:
+        return None
+    if len(te_attr) and (te_attr.min() < 0 or te_attr.max() >= NUM_ATTRIBUTES):
+        return None
+    te_rank = np.full(len(te_bits), -1, dtype=np.int8)
+    for bits, rank in _RANK_OF_BITS.items():
+        te_rank[te_bits == bits] = rank
+    boxes = cols["te_box"]
+    if (te_rank < 0).any() or boxes.inner is None or not np.array_equal(np.diff(boxes.offsets), counts_t) \
+            or (np.diff(boxes.inner) != 4).any() or boxes.values.dtype.kind != "f":
+        return None
+    box64 = boxes.values.astype(np.float64).reshape(-1, 2, 2)
+    for rank in (0, 1):  # each box through its own precision, as _box reads it
+        sel = te_rank == rank
+        if sel.any():
+            box64[sel] = box64[sel].astype(RANK_DTYPE[rank]).astype(np.float64)
+    if not np.isfinite(box64).all():
+        return None
+    conf = {}
+    if pred:
+        for name, counts in (("ls", counts_l), ("area", counts_a), ("te", counts_t)):
+            values = _fast_numbers(cols[f"{name}_confidence"], counts, "f")
+            if values is None or not np.isfinite(values).all():
+                return None
+            conf[name] = values.astype(np.float64)
+    edges = {}
+    for name, src, dst in (("lsls", "from", "to"), ("lste", "lane", "element")):
+        rows_c, cols_c = cols[f"{name}_{src}"], cols[f"{name}_{dst}"]
+        counts = np.diff(rows_c.offsets)
+        rows_v, cols_v = _fast_numbers(rows_c, counts, "iu"), _fast_numbers(cols_c, counts, "iu")
+        values = _fast_numbers(cols[f"{name}_confidence"], counts, "f") if pred else None
+        if rows_v is None or cols_v is None or (pred and (values is None or not np.isfinite(values).all())):
+            return None
+        edges[name] = (rows_c.offsets, rows_v.astype(np.int64), cols_v.astype(np.int64), values)
+    at = {k: cols[k].offsets for k in ("ls_id", "area_id", "te_id")}
+    ids = {k: cols[k].values for k in ("ls_id", "area_id", "te_id")}
+    te_cat = cols["te_category"]
+    if te_cat.inner is not None or not np.array_equal(np.diff(te_cat.offsets), counts_t):
+        return None
+    frames = []
+    for f in range(len(counts_l)):
+        l0, l1 = int(at["ls_id"][f]), int(at["ls_id"][f + 1])
+        a0, a1 = int(at["area_id"][f]), int(at["area_id"][f + 1])
+        t0, t1 = int(at["te_id"][f]), int(at["te_id"][f + 1])
+        L, T = l1 - l0, t1 - t0
+        lane_ids, area_ids, te_ids = (tuple(ids[k][lo:hi].tolist()) for k, lo, hi in
+                                      (("ls_id", l0, l1), ("area_id", a0, a1), ("te_id", t0, t1)))
+        if pred:
+            try:
+                for group in (("lane_segment", lane_ids), ("area", area_ids), ("traffic_element", te_ids)):
+                    check_unique_ids((group,))
+            except InputError:
+                return None
+        mats = []
+        for name, shape in (("lsls", (L, L)), ("lste", (L, T))):
+            offsets, rows_v, cols_v, values = edges[name]
+            e0, e1 = int(offsets[f]), int(offsets[f + 1])
+            ri, cj = rows_v[e0:e1], cols_v[e0:e1]
+            if e1 > e0 and (ri.min() < 0 or cj.min() < 0 or ri.max() >= shape[0] or cj.max() >= shape[1]):
+                return None
+            if 0 in shape:
+                mats.append(np.zeros(shape, dtype=np.float64))
+                continue
+            # Predicted confidences in the precision they are stored in, at least float32 (float16
+            # arithmetic is slow; the values are the same): TOP reads them as float64.
+            m = np.zeros(shape, dtype=np.result_type(values.dtype, np.float32) if pred else np.float64)
+            m[ri, cj] = values[e0:e1] if pred else 1
+            mats.append(m)
+        frames.append(dict(
+            centerline=lines[0][f],
+            left=lines[1][f],
+            right=lines[2][f],
+            lane_conf=conf["ls"][l0:l1] if pred else None,
+            area=areas[f],
+            area_category=area_cat[a0:a1].astype(np.int64),
+            area_conf=conf["area"][a0:a1] if pred else None,
+            te_boxes=box64[t0:t1],
+            te_box_rank=te_rank[t0:t1],
+            te_attr=te_attr[t0:t1].astype(np.int64),
+            te_conf=conf["te"][t0:t1] if pred else None,
+            topology_lsls=mats[0],
+            topology_lste=mats[1],
+            lane_ids=lane_ids,
+            area_ids=area_ids,
+            te_ids=te_ids,
+            te_category=tuple(te_cat.values[t0:t1].tolist()),
+        ))
+    return frames
+
+
 _LIST_COLUMNS = ("ls_id", "ls_centerline", "ls_centerline_bits", "ls_left_laneline", "ls_left_laneline_bits",
                  "ls_right_laneline", "ls_right_laneline_bits", "area_id", "area_category", "area_points",
                  "area_points_bits", "te_id", "te_category", "te_attribute", "te_box", "te_box_bits",
@@ -426,10 +588,17 @@ def _read(path, kind: str):
             raise err.located(source=source) from None
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"malformed columns ({type(exc).__name__}: {_short(exc)})", source=source) from None
+        try:
+            built = _fast_frames(cols, pred)
+        except (IndexError, TypeError, ValueError):
+            built = None
         for f, raw in enumerate(zip(*keys)):
             token = as_token(raw, source=source)
             if token in frames:
                 raise InputError("this frame appears twice", source=source, token=token)
+            if built is not None:
+                frames[token] = LaneSegmentFrame(token=token, **built[f])
+                continue
             try:
                 frames[token] = build(token, _frame_dict(cols, f, pred))
             except InputError as err:

@@ -317,6 +317,26 @@ def _encode(obj: Any = None, encoding: Any = "utf-8", errors: Any = "strict") ->
 _CORE = ("numpy.core", "numpy._core")
 _STOP: Any = pickle._Stop  # type: ignore[attr-defined]
 _U32 = struct.Struct("<I").unpack
+_U16 = struct.Struct("<H").unpack
+_F64 = struct.Struct(">d").unpack
+_MISSING = object()
+_ndarray = np.ndarray
+#: Array kinds whose data needs no check beyond its length (bool and unicode have their own).
+_PLAIN_KINDS = frozenset("fiucS")
+#: Opcodes whose (restricted or stdlib) handler reads nothing from the stream.
+_NO_READ = frozenset(op[0] for op in (
+    pickle.REDUCE, pickle.BUILD, pickle.SETITEM, pickle.SETITEMS, pickle.APPEND, pickle.APPENDS, pickle.TUPLE,
+    pickle.EMPTY_LIST, pickle.EMPTY_TUPLE, pickle.NONE, pickle.NEWTRUE, pickle.STOP, pickle.DICT, pickle.LIST,
+    pickle.POP, pickle.POP_MARK, pickle.DUP, pickle.EMPTY_SET, pickle.ADDITEMS, pickle.FROZENSET,
+))
+#: A plain array as numpy's reduce writes it, from the BINGET of ``ndarray`` to its data (see ``_fast_array``).
+_ARRAY_OPS = re.compile(
+    rb"(?:h(.)|j(....))K\x00\x85\x94(?:h(.)|j(....))\x87\x94R\x94\(K\x01((?:K.|M..){1,3})([\x85\x86\x87])\x94"
+    rb"(?:h(.)|j(....))([\x88\x89])(?:C(.)|B(....))",
+    re.DOTALL,
+).match
+#: What follows the array data: MEMOIZE, TUPLE, MEMOIZE, BUILD.
+_ARRAY_TAIL = b"\x94t\x94b"
 
 
 #: The pure-Python unpickler (its memo is a dict, and every opcode can be replaced).
@@ -383,14 +403,25 @@ class RestrictedUnpickler(_PyUnpickler):
     def load(self) -> Any:
         """Decode one pickle from the stream.
 
-        Reads straight from the stream (``FRAME`` opcodes only announce how
-        much follows, so they are skipped), which is about twice as fast as
-        the stdlib's pure-Python loop.
+        Decodes from the stream's bytes by index (a stream that is not a
+        :class:`io.BytesIO` is read to its end first, and put back after the
+        pickle's end if it can seek). ``FRAME`` opcodes only announce how
+        much follows, so they are skipped. The most frequent opcodes run
+        inline, and a plain array (the opcodes numpy's reduce writes for
+        one, see :func:`_fast_array`) is rebuilt in one step, through the
+        same builders and checks as opcode by opcode.
         """
         fh = self._stream
-        self.read = read = fh.read
-        self.readline = fh.readline
-        self.readinto = fh.readinto
+        if isinstance(fh, io.BytesIO):
+            buf, origin = fh, None
+        else:
+            origin = fh.tell() if fh.seekable() else None
+            buf = io.BytesIO(fh.read())
+        data = buf.getvalue()  # shares the stream's buffer
+        pos, end = buf.tell(), len(data)
+        self.read = buf.read
+        self.readline = buf.readline
+        self.readinto = buf.readinto
         self.metastack: List[Any] = []
         self.stack: List[Any] = []
         stack = self.stack
@@ -399,22 +430,32 @@ class RestrictedUnpickler(_PyUnpickler):
         dispatch = self.dispatch
         memo = self.memo
         metastack = self.metastack
-        # The most frequent opcodes of array-heavy pickles run inline; the
-        # rest go through the (restricted) dispatch table.
+        reconstruct = self._globals[(_CORE[0] + ".multiarray", "_reconstruct")]
+        fast_array = self._fast_array
+        no_read = _NO_READ
         memoize, binget, binint1, mark, tuple2, short_binbytes = 0x94, 0x68, 0x4B, 0x28, 0x86, 0x43
-        newfalse, tuple1, tuple3, empty_dict, long_binget = 0x89, 0x85, 0x87, 0x7D, 0x6A
+        newfalse, tuple1, tuple3, empty_dict, long_binget, binint2 = 0x89, 0x85, 0x87, 0x7D, 0x6A, 0x4D
+        binfloat = 0x47
         try:
             while True:
-                key = read(1)
-                if not key:
+                if pos >= end:
                     raise EOFError
-                op = key[0]
+                op = data[pos]
+                pos += 1
                 if op == memoize:
                     memo[len(memo)] = stack[-1]
                 elif op == binget:
-                    append(memo[read(1)[0]])
+                    x = memo[data[pos]]
+                    pos += 1
+                    if x is reconstruct:
+                        after = fast_array(data, pos)
+                        if after:
+                            pos = after
+                            continue
+                    append(x)
                 elif op == binint1:
-                    append(read(1)[0])
+                    append(data[pos])
+                    pos += 1
                 elif op == mark:
                     metastack.append(stack)
                     self.stack = stack = []
@@ -422,11 +463,13 @@ class RestrictedUnpickler(_PyUnpickler):
                 elif op == tuple2:
                     stack[-2:] = [(stack[-2], stack[-1])]
                 elif op == short_binbytes:
-                    n = read(1)[0]
-                    data = read(n)
-                    if len(data) != n:
+                    n = data[pos]
+                    pos += 1
+                    chunk = data[pos:pos + n]
+                    if len(chunk) != n:
                         raise EOFError
-                    append(data)
+                    pos += n
+                    append(chunk)
                 elif op == newfalse:
                     append(False)
                 elif op == tuple1:
@@ -436,13 +479,110 @@ class RestrictedUnpickler(_PyUnpickler):
                 elif op == empty_dict:
                     append({})
                 elif op == long_binget:
-                    append(memo[_U32(read(4))[0]])
-                else:
+                    x = memo[_U32(data[pos:pos + 4])[0]]
+                    pos += 4
+                    if x is reconstruct:
+                        after = fast_array(data, pos)
+                        if after:
+                            pos = after
+                            continue
+                    append(x)
+                elif op == binint2:
+                    append(_U16(data[pos:pos + 2])[0])
+                    pos += 2
+                elif op == binfloat:
+                    append(_F64(data[pos:pos + 8])[0])
+                    pos += 8
+                elif op in no_read:
                     dispatch[op](self)
                     stack = self.stack
                     append = self.append
+                else:
+                    buf.seek(pos)
+                    dispatch[op](self)
+                    pos = buf.tell()
+                    stack = self.stack
+                    append = self.append
         except _STOP as stop:
+            buf.seek(pos)
+            if origin is not None:
+                fh.seek(origin + pos)
             return stop.value
+
+    def _fast_array(self, data: bytes, pos: int) -> int:
+        """Rebuild the plain array whose opcodes start at ``data[pos]``, right after the ``BINGET`` of ``_reconstruct``.
+
+        The opcodes are those numpy's ``__reduce__`` gives for an array of one
+        to three dimensions of at most 65,535 each, with its dtype and the
+        ``ndarray`` and ``b"b"`` arguments already in the memo (each ``BINGET``
+        may be a ``LONG_BINGET``): ``BINGET ndarray, BININT1 0, TUPLE1, MEMOIZE, BINGET b"b", TUPLE3, MEMOIZE,
+        REDUCE, MEMOIZE, MARK, BININT1 1, <sizes>, TUPLE1-3, MEMOIZE, BINGET
+        dtype, NEWFALSE | NEWTRUE, SHORT_BINBYTES | BINBYTES <data>, MEMOIZE,
+        TUPLE, MEMOIZE, BUILD``. Their effect is replayed: the same objects
+        are memoized in the same order, the stub is the one ``_reconstruct``
+        gives for ``ndarray``, and its array is what :meth:`_ArrayStub.build`
+        makes of that state (after the same checks, charged to the budget).
+        Anything else (another layout, a memo entry that is missing or not
+        what that place needs) returns 0, and the opcodes are then decoded
+        one by one, which refuses or accepts exactly as before.
+
+        Returns
+        -------
+        int
+            The position after the ``BUILD``, or 0.
+        """
+        m = _ARRAY_OPS(data, pos)
+        if m is None:
+            return 0
+        nd_h, nd_j, tc_h, tc_j, sizes, tup, dt_h, dt_j, fortran, short_n, long_n = m.groups()
+        memo = self.memo
+        nd = memo.get(nd_h[0] if nd_h is not None else _U32(nd_j)[0], _MISSING)
+        tc = memo.get(tc_h[0] if tc_h is not None else _U32(tc_j)[0], _MISSING)
+        dt = memo.get(dt_h[0] if dt_h is not None else _U32(dt_j)[0], _MISSING)
+        if nd is not _NDARRAY or tc is _MISSING or type(dt) is not _DtypeStub:
+            return 0
+        shape: Any = ()
+        i, k = 0, len(sizes)
+        while i < k:
+            if sizes[i] == 0x4B:  # BININT1
+                shape += (sizes[i + 1],)
+                i += 2
+            else:  # BININT2
+                shape += (sizes[i + 1] | sizes[i + 2] << 8,)
+                i += 3
+        if len(shape) != tup[0] - 0x84:  # TUPLE1 = 0x85 ... TUPLE3 = 0x87
+            return 0
+        n = short_n[0] if short_n is not None else _U32(long_n)[0]
+        start = m.end()
+        stop = start + n
+        if data[stop:stop + 4] != _ARRAY_TAIL:
+            return 0
+        raw = data[start:stop]
+        zero = (0,)
+        memo[len(memo)] = zero
+        args = (nd, zero, tc)
+        memo[len(memo)] = args
+        stub = _ArrayStub(self.budget)  # what _reconstruct(*args) returns for this ``nd``
+        memo[len(memo)] = stub
+        memo[len(memo)] = shape
+        memo[len(memo)] = raw
+        is_fortran = fortran == b"\x88"
+        memo[len(memo)] = (1, shape, dt, is_fortran, raw)
+        # _ArrayStub.build of that state: the state's own checks hold by
+        # construction; _make_array's hold at once for a non-empty buffer of
+        # exactly size * itemsize bytes of a type without its own rule (every
+        # size is then between 1 and the buffer's length).
+        dtype = dt.dtype
+        count = 1
+        for d in shape:
+            count *= d
+        if n and not is_fortran and count * dtype.itemsize == n and dtype.kind in _PLAIN_KINDS:
+            self.budget.charge(n, "array data")
+            stub.array = _ndarray(shape, dtype, raw).copy()
+        else:
+            stub.array = _make_array(raw, dtype, shape, is_fortran, self.budget)
+        self.append(stub)
+        return stop + 4
 
     def load_frame(self) -> None:
         if len(self.read(8)) != 8:
