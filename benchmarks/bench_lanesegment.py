@@ -1,6 +1,6 @@
 """olv2bench on the lane-segment timing case, whole processes, against the official kit's figures.
 
-    python benchmarks/bench_lanesegment.py [CASE] [--repeat 3]
+    python benchmarks/bench_lanesegment.py [CASE] [--repeat 3] [--kit-python .kit/bin/python]
 
 CASE is a folder with ``gt.pkl``, ``pred.pkl`` and ``expected.json`` (default:
 the shared ``lanesegment/perf/public-ls-perf-100``). Each run starts a fresh
@@ -11,6 +11,12 @@ the ratio to the kit's whole-process time on the same files (15.7 s under
 v1.1, 21.0 s under the v1.0 fork, measured on an idle 2-core machine: see
 the case's README; for "both" their sum, as the kit needs one process a
 protocol), and the largest difference from the kit's six numbers.
+
+With ``--kit-python`` (the kit's interpreter from ``bash
+benchmarks/setup_kit.sh``) the official kit's v1.1 evaluation is also run
+as a whole process before each olv2bench run, so that both meet the same
+machine load, and the v1.1 ratio is printed against that measurement too
+(the v1.0 fork is not on PyPI: its figure stays the README's).
 """
 
 from __future__ import annotations
@@ -46,10 +52,27 @@ def timed(cmd, env):
     return wall, cpu, json.loads(out.stdout)
 
 
+#: Runs in the kit's interpreter: its lane-segment evaluate() on the two files (cv2 and OR-Tools,
+#: which the lane-segment evaluation never calls, stubbed when absent).
+KIT_HARNESS = r"""
+import json, sys, types
+sys.modules.setdefault("cv2", types.ModuleType("cv2"))
+try:
+    import ortools.graph.pywrapgraph  # noqa: F401
+except Exception:
+    for name in ("ortools", "ortools.graph", "ortools.graph.pywrapgraph"):
+        sys.modules[name] = types.ModuleType(name)
+from openlanev2.lanesegment.evaluation import evaluate
+m = evaluate(sys.argv[2], sys.argv[1], verbose=False)["OpenLane-V2 UniScore"]
+print(json.dumps({k: float(v) for k, v in m.items()}))
+"""
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("case", nargs="?", default=DEFAULT_CASE)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--kit-python", default=None, help="the kit's interpreter: measure the kit (v1.1) live")
     args = parser.parse_args(argv)
     case = os.path.abspath(args.case)
     with open(os.path.join(case, "expected.json")) as fh:
@@ -59,16 +82,29 @@ def main(argv=None) -> int:
     pred, gt = os.path.join(case, "pred.pkl"), os.path.join(case, "gt.pkl")
     print(f"case: {case}")
     print(f"{'protocol':<9}{'wall s':>9}{'cpu s':>9}{'kit s':>8}{'x wall':>8}{'x cpu':>8}{'max |diff|':>12}")
+    live = []
     for proto in ("v1.1", "v1.0", "both"):
         cmd = [sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", proto, "--json"]
-        runs = [timed(cmd, env) for _ in range(args.repeat)]
+        runs = []
+        for _ in range(args.repeat):
+            if args.kit_python and proto == "v1.1":
+                live.append(timed([args.kit_python, "-c", KIT_HARNESS, pred, gt], dict(os.environ)))
+            runs.append(timed(cmd, env))
         wall = min(r[0] for r in runs)
         cpu = min(r[1] for r in runs)
         payload = runs[0][2]
+        if proto == "v1.1":
+            runs_v11 = runs
         results = payload if proto == "both" else {proto: payload}
         diff = max(abs(results[p][k] - expected[p][k]) for p in results for k in METRICS if k in expected[p])
         kit = sum(KIT_WHOLE_PROCESS_S[p] for p in results)
         print(f"{proto:<9}{wall:>9.2f}{cpu:>9.2f}{kit:>8.1f}{kit / wall:>8.1f}{kit / cpu:>8.1f}{diff:>12.2e}")
+    if live:
+        kit_wall = min(r[0] for r in live)
+        ours = min(r[0] for r in runs_v11)
+        off = max(abs(live[0][2]["score" if k == "OLUS" else k] - expected["v1.1"][k]) for k in METRICS)
+        print(f"kit v1.1 measured now: {kit_wall:.2f} s wall (best of {len(live)}), olv2bench {ours:.2f} s: "
+              f"{kit_wall / ours:.1f}x; kit against expected.json {off:.1e}")
     seconds = expected.get("devkit_seconds", {})
     if seconds:
         print("kit in-process (evaluate() on loaded dicts): "
