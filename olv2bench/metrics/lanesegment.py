@@ -64,6 +64,12 @@ class _Lines:
         return self.xyz[self.start], self.xyz[self.start + self.length - 1]
 
 
+def _chamfer_of(gt: _Lines, pred: _Lines, gi: np.ndarray, pi: np.ndarray, n: int, m: int, drop: bool) -> np.ndarray:
+    """Chamfer distance of GT lines ``gi`` (``n`` points) and predicted lines ``pi`` (``m`` points)."""
+    c = _pair_distances(gt.points(gi, n), pred.points(pi, m))
+    return _chamfer(c, gt.closed[gi] & drop)
+
+
 def _groups(keys: np.ndarray) -> List[np.ndarray]:
     """Indices grouped by equal rows of ``keys`` (K, k) of non-negative integers."""
     if len(keys) == 0:
@@ -139,7 +145,6 @@ def lane_segment_distance_matrices(
         return outs
     gl, pl = lines["left"]
     gr, pr = lines["right"]
-    boxes = {id(x): _boxes(x) for side in lines.values() for x in side}
     keys = np.stack([gc.length[G], pc.length[P], gl.length[G], pl.length[P], gr.length[G], pr.length[P]], axis=1)
     for grp in _groups(keys):
         nc, mc, nl, ml, nr, mr = (int(v) for v in keys[grp[0]])
@@ -147,39 +152,14 @@ def lane_segment_distance_matrices(
             sel = grp[lo : lo + _CHUNK]
             g, p = G[sel], P[sel]
             r = r_all[g]
-            # Lower bounds from each point's distance to the other line's box:
-            # the relaxed centerline Chamfer (the pre-filter) and the whole
-            # distance (Fréchet bounded by the largest of those distances),
-            # the centerlines' first, the lanelines' on what remains.
-            gp, pp = gc.points(g, nc), pc.points(p, mc)
-            to_p = _to_box(gp, *(b[p] for b in boxes[id(pc)]))
-            to_g = _to_box(pp, *(b[g] for b in boxes[id(gc)]))
-            bound_frechet = np.maximum(to_p.max(axis=1), to_g.max(axis=1))
-            possible = ((_chamfer_bound(to_p, to_g, gc.closed[g] & drop_closing) * r < limit)
-                        & ((0.5 * bound_frechet) * r < limit))
-            if not possible.any():
-                continue
-            sel, g, p, r, bound_frechet = sel[possible], g[possible], p[possible], r[possible], bound_frechet[possible]
-            pts = {id(gc): (gp[possible], pp[possible])}
-            bound = bound_frechet
-            for (gx, px), n, m in (((gl, pl), nl, ml), ((gr, pr), nr, mr)):
-                gp, pp = gx.points(g, n), px.points(p, m)
-                pts[id(gx)] = (gp, pp)
-                bound = bound + _chamfer_bound(_to_box(gp, *(b[p] for b in boxes[id(px)])),
-                                               _to_box(pp, *(b[g] for b in boxes[id(gx)])), gx.closed[g] & drop_closing)
-            possible = (0.5 * bound) * r < limit
-            if not possible.any():
-                continue
-            sel, g, p, r = sel[possible], g[possible], p[possible], r[possible]
-            pts = {k: (a[possible], b[possible]) for k, (a, b) in pts.items()}
-            c = _pair_distances(*pts[id(gc)])  # (K, mc, nc)
+            c = _pair_distances(gc.points(g, nc), pc.points(p, mc))  # (K, mc, nc)
             # The kit's pre-filter, exactly: relaxed centerline Chamfer below the threshold.
             keep = _chamfer(c, gc.closed[g] & drop_closing) * r < prefilter_m
             if not keep.any():
                 continue
             sel, g, p, r, c = sel[keep], g[keep], p[keep], r[keep], c[keep]
-            left = _chamfer(_pair_distances(pts[id(gl)][0][keep], pts[id(gl)][1][keep]), gl.closed[g] & drop_closing)
-            right = _chamfer(_pair_distances(pts[id(gr)][0][keep], pts[id(gr)][1][keep]), gr.closed[g] & drop_closing)
+            left = _chamfer_of(gl, pl, g, p, nl, ml, drop_closing)
+            right = _chamfer_of(gr, pr, g, p, nr, mr, drop_closing)
             # Every point of either centerline is coupled with some point of the
             # other: the largest nearest-point distance bounds Fréchet from below.
             hausdorff = np.maximum(c.min(axis=2).max(axis=1), c.min(axis=1).max(axis=1))
@@ -193,22 +173,6 @@ def lane_segment_distance_matrices(
                 mine = fs == f
                 outs[f][g[mine] - gc.base[f], p[mine] - pc.base[f]] = vals[mine]
     return outs
-
-
-def _chamfer_bound(to_pred: np.ndarray, to_gt: np.ndarray, closed: np.ndarray) -> np.ndarray:
-    """A lower bound of the Chamfer distance from point-to-box distances.
-
-    ``to_pred`` (K, n): each GT point's distance to the predicted line's box;
-    ``to_gt`` (K, m): each predicted point's to the GT line's box (each at
-    most that point's nearest-point distance). A closed GT line drops its
-    last point from its mean, as :func:`olv2bench.metrics.geometry._chamfer`
-    does (its box is the same: the dropped point repeats the first).
-    """
-    mean_g = to_pred.mean(axis=1)
-    n = to_pred.shape[1]
-    if n > 1 and closed.any():
-        mean_g[closed] = to_pred[closed, : n - 1].mean(axis=1)
-    return 0.5 * (mean_g + to_gt.mean(axis=1))
 
 
 def _boxes(lines: _Lines) -> Tuple[np.ndarray, np.ndarray]:
