@@ -25,7 +25,7 @@ import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-DEFAULT_DIR = os.path.join(HERE, "..", "..", "..", "scratch", "ls-val")
+DEFAULT_DIR = os.path.join(HERE, "..", "..", "scratch", "ls-val")  # beside the repository, as the shared cases
 GOAL_S, GOAL_GB = 20.0, 2.0
 
 

@@ -43,13 +43,19 @@ class _Lines:
     """One kind of polyline of every frame of a batch, with global indices."""
 
     def __init__(self, polys) -> None:
-        counts = [p.count for p in polys]
+        counts = np.asarray([p.count for p in polys], dtype=np.int64)
         self.base = np.concatenate(([0], np.cumsum(counts))).astype(np.int64)
         pt_base = np.concatenate(([0], np.cumsum([len(p.xyz) for p in polys]))).astype(np.int64)
         self.xyz = (np.concatenate([p.xyz for p in polys]) if polys else np.zeros((0, 3))).astype(np.float64, copy=False)
-        self.start = (np.concatenate([p.offsets[:-1] + pt_base[f] for f, p in enumerate(polys)])
-                      if polys else np.zeros(0)).astype(np.int64)
-        self.length = (np.concatenate([np.diff(p.offsets) for p in polys]) if polys else np.zeros(0)).astype(np.int64)
+        if polys:
+            # Each frame's line starts, shifted by the points of the frames before it.
+            starts = np.concatenate([p.offsets[:-1] for p in polys]).astype(np.int64)
+            self.start = starts + np.repeat(pt_base[:-1], counts)
+            ends = np.concatenate([p.offsets[1:] for p in polys]).astype(np.int64)
+            self.length = ends - starts
+        else:
+            self.start = np.zeros(0, dtype=np.int64)
+            self.length = np.zeros(0, dtype=np.int64)
         self.rank = np.concatenate([p.rank for p in polys]) if polys else np.zeros(0, np.int8)
         if len(self.start):
             self.closed = np.all(self.xyz[self.start] == self.xyz[self.start + self.length - 1], axis=1)
