@@ -14,7 +14,9 @@ Columns (``[]`` a list a frame, ``[[]]`` a list of lists):
 * ``split``, ``segment_id``, ``timestamp``: str
 * ``ls_id`` [], ``ls_centerline`` / ``ls_left_laneline`` / ``ls_right_laneline`` [[]],
   ``ls_centerline_bits`` / ``ls_left_laneline_bits`` / ``ls_right_laneline_bits`` [] (16, 32, 64),
-  ``ls_confidence`` [] (predictions)
+  ``ls_confidence`` [] (predictions), ``ls_intersection`` [] (bool, ground truth, optional: a
+  frame's ``is_intersection_or_connector`` flags, null where a segment lacks the flag; files
+  without the column read as frames without flags)
 * ``area_id`` [], ``area_category`` [], ``area_points`` [[]], ``area_points_bits`` [],
   ``area_confidence`` [] (predictions)
 * ``te_id`` [], ``te_category`` [], ``te_attribute`` [], ``te_box`` [[4]], ``te_box_bits`` [],
@@ -40,7 +42,7 @@ import numpy as np
 from ..constants import EDGE_CONFIDENCE_THRESHOLD, NUM_ATTRIBUTES
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions
-from ..frames.frame import RANK_DTYPE, as_token, check_unique_ids, narrowest_rank
+from ..frames.frame import INTERSECTION_KEY, RANK_DTYPE, as_token, check_unique_ids, narrowest_rank
 from ..frames.lanesegment import LaneSegmentFrame, Polylines, ls_gt_frame, ls_pred_frame
 from ..frames.rules import warn_out_of_range
 from ..result import to_jsonable
@@ -122,6 +124,9 @@ def _columns(frames: List[LaneSegmentFrame], pred: bool, keep_all_edges: bool) -
         put("segment_id", seg)
         put("timestamp", ts)
         put("ls_id", list(fr.lane_ids) if fr.lane_ids else list(range(fr.num_lanes)))
+        if not pred:
+            flags = fr.lane_intersection
+            put("ls_intersection", None if flags is None else [bool(v) for v in flags])
         for key, side in _LINES:
             poly = getattr(fr, side)
             put(f"ls_{key}", [_flat(poly.line(i)) for i in range(poly.count)])
@@ -167,6 +172,8 @@ def _write(frames: List[LaneSegmentFrame], path, pred: bool, metadata: Optional[
     pa, pq = _pa()
     target = os.fspath(path)
     cols = _columns(frames, pred, keep_all_edges)
+    if not pred and all(v is None for v in cols.get("ls_intersection", [])):
+        cols.pop("ls_intersection", None)  # no frame has flags: no column
     fields = [pa.field(k, pa.string(), nullable=False) for k in ("split", "segment_id", "timestamp")]
     arrays = {k: cols[k] for k in ("split", "segment_id", "timestamp")}
     for name, values in cols.items():
@@ -188,6 +195,9 @@ def _write(frames: List[LaneSegmentFrame], path, pred: bool, metadata: Optional[
             arrays[name] = [[str(i) if typ.value_type == pa.string() else int(i) for i in row] for row in values]
         elif name.endswith("_bits"):
             typ = pa.list_(pa.uint8())
+            arrays[name] = values
+        elif name == "ls_intersection":
+            typ = pa.list_(pa.bool_())
             arrays[name] = values
         elif name in ("area_category", "te_category", "te_attribute"):
             typ = pa.list_(pa.int64())
@@ -293,19 +303,34 @@ def _ids(values: np.ndarray) -> list:
     return values.tolist()
 
 
-def _frame_dict(cols: Dict[str, _Column], f: int, pred: bool) -> dict:
-    """Frame ``f`` as the official per-frame dict."""
+def _flags(table) -> Optional[List[Optional[list]]]:
+    """Each frame's ``ls_intersection`` list (None for a null entry), or None for a file without the column."""
+    if "ls_intersection" not in table.column_names:
+        return None
+    pa, _ = _pa()
+    arr = table.column("ls_intersection").combine_chunks()
+    if not (pa.types.is_list(arr.type) and pa.types.is_boolean(arr.type.value_type)):
+        raise InputError(f"expected lists of booleans, got {_short(arr.type)}", field="ls_intersection")
+    return arr.to_pylist()
+
+
+def _frame_dict(cols: Dict[str, _Column], f: int, pred: bool, flags: Optional[list] = None) -> dict:
+    """Frame ``f`` as the official per-frame dict (``flags``: its ``ls_intersection`` entry, GT only)."""
     ls_id = _ids(cols["ls_id"].frame(f))
     te_id = _ids(cols["te_id"].frame(f))
     L, T = len(ls_id), len(te_id)
     lines = {key: _lines(cols[f"ls_{key}"].lines(f), cols[f"ls_{key}_bits"].frame(f), f"ls_{key}") for key, _ in _LINES}
     conf = cols["ls_confidence"].frame(f).tolist() if pred else None
+    if flags is not None and len(flags) != L:
+        raise InputError(f"has {len(flags)} flags for {L} lane segments", field="ls_intersection")
     segments = []
     for i in range(L):
         seg: Dict[str, Any] = {"id": ls_id[i]}
         seg.update({key: lines[key][i] for key, _ in _LINES})
         if conf is not None:
             seg["confidence"] = conf[i]
+        if flags is not None and flags[i] is not None:
+            seg[INTERSECTION_KEY] = flags[i]
         segments.append(seg)
     area_pts = _lines(cols["area_points"].lines(f), cols["area_points_bits"].frame(f), "area_points")
     area_id, area_cat = _ids(cols["area_id"].frame(f)), cols["area_category"].frame(f).tolist()
@@ -396,15 +421,18 @@ def _fast_numbers(col: _Column, counts: np.ndarray, kinds: str) -> Optional[np.n
     return col.values
 
 
-def _fast_frames(cols: Dict[str, _Column], pred: bool) -> Optional[List[Dict[str, Any]]]:
+def _fast_frames(cols: Dict[str, _Column], pred: bool,
+                 flags: Optional[List[Optional[list]]] = None) -> Optional[List[Dict[str, Any]]]:
     """The frames of a row group built column by column (their fields but the token), or None where a frame
     needs the per-frame checks.
 
     Builds exactly the frames :func:`_frame_dict` and the frame builder give
     for a well-formed row group (consistent list lengths, valid precisions,
     finite numbers, attributes in range, edges inside their matrices, unique
-    ids in prediction frames); anything else returns None and the row group
-    is read frame by frame, which names the first problem as before.
+    ids in prediction frames, as many intersection flags as segments);
+    anything else returns None and the row group is read frame by frame,
+    which names the first problem as before. ``flags``: each GT frame's
+    ``ls_intersection`` entry (see :func:`_flags`).
     """
     counts_l, counts_a, counts_t = (np.diff(cols[k].offsets) for k in ("ls_id", "area_id", "te_id"))
     min_points = 1 if pred else 2
@@ -483,7 +511,15 @@ def _fast_frames(cols: Dict[str, _Column], pred: bool) -> Optional[List[Dict[str
             m = np.zeros(shape, dtype=np.result_type(values.dtype, np.float32) if pred else np.float64)
             m[ri, cj] = values[e0:e1] if pred else 1
             mats.append(m)
+        # The GT flags as the frame builder reads them: an array where every segment has one.
+        flag_list = None if flags is None else flags[f]
+        if flag_list is not None and len(flag_list) != L:
+            return None
+        intersection = None
+        if not pred and (L == 0 or (flag_list is not None and all(v is not None for v in flag_list))):
+            intersection = np.asarray(flag_list if flag_list is not None else [], dtype=bool)
         frames.append(dict(
+            lane_intersection=intersection,
             centerline=lines[0][f],
             left=lines[1][f],
             right=lines[2][f],
@@ -576,6 +612,7 @@ def _read(path, kind: str):
             raise InputError(f"row group {rg} holds another number of rows than its metadata declares", source=source)
         try:
             cols = {name: _Column(table, name) for name in _LIST_COLUMNS + (_PRED_COLUMNS if pred else ())}
+            flags = None if pred else _flags(table)
             keys = []
             for k in ("split", "segment_id", "timestamp"):
                 if k not in table.column_names:
@@ -589,7 +626,7 @@ def _read(path, kind: str):
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"malformed columns ({type(exc).__name__}: {_short(exc)})", source=source) from None
         try:
-            built = _fast_frames(cols, pred)
+            built = _fast_frames(cols, pred, flags)
         except (IndexError, TypeError, ValueError):
             built = None
         for f, raw in enumerate(zip(*keys)):
@@ -600,7 +637,7 @@ def _read(path, kind: str):
                 frames[token] = LaneSegmentFrame(token=token, **built[f])
                 continue
             try:
-                frames[token] = build(token, _frame_dict(cols, f, pred))
+                frames[token] = build(token, _frame_dict(cols, f, pred, None if flags is None else flags[f]))
             except InputError as err:
                 raise err.located(source=source, token=token) from None
             except (IndexError, TypeError, ValueError) as exc:

@@ -10,15 +10,22 @@ and (v1.0) confidence cut (``docs/metrics.md``).
 
 The pipeline in this module:
 
-* :func:`frame_blocks` builds, for one frame, every distinct ``S`` the kit
-  scores (one :class:`Block` per term);
-* :func:`score_blocks` / :func:`vertex_aps` score the blocks of many frames in
-  one vectorised pass;
-* :func:`frames_top` runs both on a batch of frames for each protocol asked
-  (the per-frame evidence keeps the sums);
+* :func:`frame_sides` finds, for one frame, the prediction matched to each GT
+  vertex and the predicted topology in GT index space (shared by the protocols);
+* :class:`_TermFrames` pads one term of a group of frames, with what the
+  ranking of each GT entry needs whatever the protocol;
+* :func:`_kept` says which GT vertices keep their match in each matrix ``S``
+  the kit scores, and :meth:`_TermFrames.fill` what the others score (the
+  protocol's own step);
+* :func:`_row_values` counts the per-vertex APs of every row of every ``S``
+  in a few vectorised passes; only rows whose AP is not a constant are
+  ranked (:func:`_entry_aps`, from the GT entries);
+* :func:`top_evidence` runs these on a batch of frames (any task);
+* :func:`frames_top` runs it on a batch of centerline frames for each
+  protocol asked (the per-frame evidence keeps the sums);
 * :func:`top_scores` turns the sums of all frames into TOP_ll and TOP_lt.
 
-How the protocols differ (:data:`RULES`, used by :func:`frame_blocks`, and
+How the protocols differ (:data:`RULES`, used by :func:`_kept` and :meth:`_TermFrames.fill`, and
 :func:`top_scores`):
 
 * **v1.1** scores one ``S`` per lane threshold. An entry between vertices
@@ -57,11 +64,8 @@ __all__ = [
     "RULES",
     "ProtocolRules",
     "VertexAPs",
-    "Block",
     "vertex_aps",
     "confidence_cuts",
-    "frame_blocks",
-    "score_blocks",
     "frames_top",
     "TopInputs",
     "top_evidence",
@@ -155,6 +159,8 @@ class VertexAPs:
 
 #: Relevant entries scored per vectorised chunk (bounds the working memory).
 _ENTRY_CHUNK = 16384
+#: Entries of a padded batch of TOP matrices, and of the rows built from it at once (bounds the working memory).
+_PAD_ENTRIES = 1 << 21
 
 
 def vertex_aps(
@@ -286,13 +292,16 @@ def _kit_dot_sums(prec: np.ndarray, pos: np.ndarray, n_pred: np.ndarray, starts:
     tail = np.bincount(row[~blocked], weights=prec[~blocked].astype(np.float64), minlength=n_rows)
     kernel = np.zeros(n_rows, dtype=np.float32)
     if blocked.any():
-        lane_key = row[blocked] * _SDOT_BLOCK + pos[blocked] % _SDOT_BLOCK
+        # Only the rows with entries in whole blocks go through the kernel's lanes.
+        kernel_rows, local = np.unique(row[blocked], return_inverse=True)
+        lane_key = local.reshape(-1) * _SDOT_BLOCK + pos[blocked] % _SDOT_BLOCK
         by_lane = np.argsort(lane_key, kind="stable")  # rank order within each lane
-        lanes = _sequential_sums(prec[blocked][by_lane], lane_key[by_lane], n_rows * _SDOT_BLOCK, np.float32)
-        acc = lanes.reshape(n_rows, 4, 8)
+        lanes = _sequential_sums(prec[blocked][by_lane], lane_key[by_lane], len(kernel_rows) * _SDOT_BLOCK,
+                                 np.float32)
+        acc = lanes.reshape(len(kernel_rows), 4, 8)
         half = acc[:, :, :4] + acc[:, :, 4:]
         quad = (half[:, 0] + half[:, 1]) + (half[:, 2] + half[:, 3])
-        kernel = (quad[:, 0] + quad[:, 1]) + (quad[:, 2] + quad[:, 3])
+        kernel[kernel_rows] = (quad[:, 0] + quad[:, 1]) + (quad[:, 2] + quad[:, 3])
     return (tail + kernel.astype(np.float64)).astype(np.float32)
 
 
@@ -362,80 +371,6 @@ def _gt_side(n_gt: int, tp: np.ndarray, match: np.ndarray, conf: np.ndarray) -> 
     return pred_of, conf_of
 
 
-def frame_blocks(
-    protocol: Protocol,
-    gt_lclc: np.ndarray,
-    gt_lcte: np.ndarray,
-    pred_lclc: np.ndarray,
-    pred_lcte: np.ndarray,
-    lane_conf: np.ndarray,
-    lane_order: np.ndarray,
-    lane_tp: np.ndarray,
-    lane_match: np.ndarray,
-    n_gt_lanes: int,
-    te_conf: np.ndarray,
-    te_order: np.ndarray,
-    te_tp: np.ndarray,
-    te_match: np.ndarray,
-    n_gt_te: int,
-    threshold: float,
-    tie_order: TieOrder,
-    shared: Optional["FrameSides"] = None,
-) -> List["Block"]:
-    """The matrices whose per-vertex APs make one frame's TOP_ll and TOP_lt.
-
-    The kit collects per-vertex APs for every lane threshold (and, in v1.0,
-    for every one of the ten confidence cuts). Each combination is a pair of
-    masks over the GT items ("matched, and above the cut"); many coincide, so
-    each distinct one is scored once and its APs counted as often as the kit
-    counts them.
-
-    ``shared`` is what :func:`frame_sides` computed for the frame (the part
-    that does not depend on the protocol), when scoring several protocols.
-
-    Returns
-    -------
-    list of Block
-        One for TOP_ll and one for TOP_lt (none for a term whose GT matrix
-        has a zero dimension); score them with :func:`score_blocks`.
-    """
-    blocks: List[Block] = []
-    lclc_on = 0 not in gt_lclc.shape
-    lcte_on = 0 not in gt_lcte.shape
-    if not (lclc_on or lcte_on):
-        return blocks
-    rules = RULES[Protocol(protocol)]
-    n_t = len(lane_tp)
-    if shared is None:
-        shared = frame_sides(pred_lclc, pred_lcte, lane_conf, lane_tp, lane_match, n_gt_lanes, te_conf, te_tp, te_match,
-                             n_gt_te, lclc_on, lcte_on)
-    lane_side = shared.lane_side
-    te_pred, te_confs = shared.te_side
-    if not rules.confidence_cuts:
-        lane_masks = [[lane_side[t][0] >= 0] for t in range(n_t)]
-        te_masks = [te_pred >= 0]
-    else:
-        # Cut r keeps matched predictions with confidence >= cut_r (no prediction: no cut, no match).
-        lane_masks = []
-        for t in range(n_t):
-            if len(lane_conf):
-                cuts = confidence_cuts(lane_conf, lane_order, lane_tp[t], n_gt_lanes)
-                lane_masks.append(list(lane_side[t][1][None, :] >= cuts[:, None]))
-            else:
-                lane_masks.append([np.zeros(n_gt_lanes, bool)] * NUM_CONFIDENCE_CUTS)
-        if len(te_conf):
-            te_masks = list(te_confs[None, :] >= confidence_cuts(te_conf, te_order, te_tp, n_gt_te)[:, None])
-        else:
-            te_masks = [np.zeros(n_gt_te, bool)] * NUM_CONFIDENCE_CUTS
-    # The combinations the kit visits: (threshold, lane mask, element mask).
-    combos = [(t, lane_masks[t][r], te_masks[r]) for r in range(len(te_masks)) for t in range(n_t)]
-    if lclc_on:
-        blocks.append(_block("ll", gt_lclc, shared.remapped_ll, [(t, m, m) for t, m, _ in combos], rules, threshold))
-    if lcte_on:
-        blocks.append(_block("lt", gt_lcte, shared.remapped_lt, combos, rules, threshold))
-    return blocks
-
-
 @dataclasses.dataclass(frozen=True, eq=False)
 class FrameSides:
     """The protocol-independent part of one frame's TOP evidence.
@@ -470,7 +405,7 @@ def frame_sides(
     ll_on: bool = True,
     lt_on: bool = True,
 ) -> FrameSides:
-    """What :func:`frame_blocks` needs of a frame whatever the protocol (computed once for all protocols)."""
+    """What :func:`top_evidence` needs of a frame whatever the protocol (computed once for all protocols)."""
     n_t = len(lane_tp)
     lane_side = [_gt_side(n_gt_lanes, lane_tp[t], lane_match[t], lane_conf) for t in range(n_t)]
     te_side = _gt_side(n_gt_te, te_tp, te_match, te_conf)
@@ -486,169 +421,342 @@ def _remap(pred_matrix: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.nd
     return pred_matrix[np.maximum(rows, 0)][:, np.maximum(cols, 0)].astype(np.float64)
 
 
-class Block:
-    """Rows to score for one term of one frame: every distinct S, rows then columns.
+def _confidence_cuts_batch(confs: Sequence[np.ndarray], orders: Sequence[np.ndarray], tps: Sequence[np.ndarray],
+                           n_gts: Sequence[int]) -> np.ndarray:
+    """:func:`confidence_cuts` of many frames at once.
+
+    Returns
+    -------
+    numpy.ndarray of float64, shape (F, NUM_CONFIDENCE_CUTS)
+        +inf for a frame without predictions: nothing is kept there.
+    """
+    F = len(confs)
+    out = np.full((F, NUM_CONFIDENCE_CUTS), np.inf)
+    sizes = np.array([len(c) for c in confs], dtype=np.int64)
+    has = np.flatnonzero(sizes)
+    if not len(has):
+        return out
+    P = int(sizes.max())
+    sorted_conf = np.zeros((len(has), P))
+    hits = np.zeros((len(has), P), dtype=np.float32)
+    for n, f in enumerate(has.tolist()):
+        sorted_conf[n, : sizes[f]] = confs[f][orders[f]]
+        hits[n, : sizes[f]] = tps[f][orders[f]]
+    denom = np.array([np.float32(max(n_gts[f], FLOAT32_EPS)) for f in has.tolist()], dtype=np.float32)
+    recall = np.cumsum(hits, axis=1, dtype=np.float32) / denom[:, None]
+    recall[np.arange(P)[None, :] >= sizes[has][:, None]] = np.inf
+    rows = np.arange(len(has))[:, None]
+    taken = recall[rows, np.stack([_closest_observation_index(int(sizes[f])) for f in has.tolist()])]
+    # Recall never decreases: the last position holding a value is how many are at most it, less one.
+    last = (recall[:, None, :] <= taken[:, :, None]).sum(axis=2) - 1
+    out[has] = sorted_conf[rows, last]
+    return out
+
+
+class _TermFrames:
+    """One TOP term of a group of frames, padded to the group's largest frame: what no protocol changes.
+
+    Matrix ``(t, r)`` of frame ``f`` (lane threshold ``t``, confidence cut
+    ``r``) is ``S[i, j] = x[f, t, i, j]`` where row ``i`` and column ``j`` are
+    both kept, else the protocol's fill ``(1 - A[i, j]) * scale``. Padding is
+    neither GT nor predicted (score -inf, never kept).
 
     Attributes
     ----------
-    kind : str
-        ``"ll"`` or ``"lt"``.
-    gt, scores : numpy.ndarray, shape (rows, width)
-        The rows (and columns, as rows) of vertices that are matched in their
-        S, padded with entries that are neither GT nor predicted (no AP changes).
-    counts : numpy.ndarray of int, shape (rows,)
-        How many times the kit counts each row's AP.
-    fixed_aps, fixed_counts : numpy.ndarray, shape (k,)
-        APs known without ranking, of the rows and columns of vertices that
-        are not matched in their S (their entries are all the protocol's
-        fill), and how many times each is counted.
-    fixed_ranked : bool
-        Whether any of those came from the ranking formula in the kit.
+    frames : list of int
+        The frames (indices into the batch) of the group.
+    gt : numpy.ndarray of bool, shape (F, R, C)
+    gt_values : numpy.ndarray of float64, shape (F, R, C)
+        The GT matrices as given (0 in the padding).
+    x : numpy.ndarray of float64, shape (F, T, R, C)
+    valid : numpy.ndarray of bool, shape (F, R, C)
+    rows_valid, cols_valid : numpy.ndarray of bool, shape (F, R) / (F, C)
+    row_conf, col_conf : numpy.ndarray of float64, shape (F, T, R) / (F, T, C)
+        Confidence of the prediction matched to each GT vertex (-inf: none).
+    row_matched, col_matched : numpy.ndarray of bool, shape (F, T, R) / (F, T, C)
+    cols_are_lanes : bool
+        The columns are the rows' lanes (TOP_ll) rather than elements (TOP_lt).
     """
 
-    __slots__ = ("kind", "gt", "scores", "counts", "fixed_aps", "fixed_counts", "fixed_ranked")
+    def __init__(self, frames, gt, gt_values, x, rows_valid, cols_valid, row_conf, col_conf, row_matched,
+                 col_matched, cols_are_lanes: bool, threshold: float) -> None:
+        self.frames, self.gt, self.gt_values, self.x = frames, gt, gt_values, x
+        self.rows_valid, self.cols_valid = rows_valid, cols_valid
+        self.row_conf, self.col_conf, self.row_matched, self.col_matched = row_conf, col_conf, row_matched, col_matched
+        self.cols_are_lanes = cols_are_lanes
+        self.valid = rows_valid[:, :, None] & cols_valid[:, None, :]
+        # What the ranking reads of the predicted scores, the same under every protocol.
+        self.pred = x > threshold
+        self.pred32 = self.pred.astype(np.float32)
+        self.n_gt = gt.sum(axis=2)
+        self.gf, self.gi, self.gc = np.nonzero(gt)  # GT entries, frame by frame
+        F = gt.shape[0]
+        self.per_frame = np.bincount(self.gf, minlength=F)
+        self.slot = np.arange(len(self.gf)) - np.repeat(np.cumsum(self.per_frame) - self.per_frame, self.per_frame)
+        gf, gi, gc = self.gf, self.gi, self.gc
+        C = x.shape[3]
+        self.row_x = x[gf, :, gi]  # (E, T, C)
+        self.entry_x = self.row_x[np.arange(len(gf)), :, gc][:, :, None]  # (E, T, 1): the entry's own score
+        self.before = np.arange(C)[None, None, :] < gc[:, None, None]  # (E, 1, C)
+        row_pred = self.pred[gf, :, gi]
+        self.first_x = row_pred & ((self.row_x > self.entry_x) | ((self.row_x == self.entry_x) & self.before))
+        self.other = ~gt[gf, gi][:, None, :]  # (E, 1, C): non-GT columns of the entry's row
+        self.tie_x = row_pred & (self.row_x == self.entry_x) & self.other
+        self.entry_pred = self.pred[gf, :, gi, gc]  # (E, T)
+        self._transposed: Optional["_TermFrames"] = None
+        self.threshold = threshold
 
-    def __init__(self, kind: str, gt: np.ndarray, scores: np.ndarray, counts: np.ndarray,
-                 fixed_aps: Optional[np.ndarray] = None, fixed_counts: Optional[np.ndarray] = None,
-                 fixed_ranked: bool = False) -> None:
-        self.kind, self.gt, self.scores, self.counts = kind, gt, scores, counts
-        self.fixed_aps = np.zeros(0) if fixed_aps is None else fixed_aps
-        self.fixed_counts = np.zeros(0, dtype=np.int64) if fixed_counts is None else fixed_counts
-        self.fixed_ranked = fixed_ranked
+    def transposed(self) -> "_TermFrames":
+        """The same matrices with rows and columns exchanged (columns become rows)."""
+        if self._transposed is None:
+            t = _TermFrames(self.frames, self.gt.transpose(0, 2, 1), self.gt_values.transpose(0, 2, 1),
+                            self.x.transpose(0, 1, 3, 2), self.cols_valid, self.rows_valid, self.col_conf,
+                            self.row_conf, self.col_matched, self.row_matched, self.cols_are_lanes, self.threshold)
+            t._transposed = self
+            self._transposed = t
+        return self._transposed
+
+    def fill(self, scale: float) -> np.ndarray:
+        """The protocol's score of entries between vertices that are not both kept, shape (F, R, C)."""
+        return np.where(self.valid, (1.0 - self.gt_values) * scale, -np.inf)
 
 
-def _fixed_vertex_aps(n_gt: np.ndarray, width: int, fill_predicted: bool) -> Tuple[np.ndarray, np.ndarray]:
-    """APs (and ranked flags) of vertices whose entries are all fill: GT entries 0, the others the fill score.
-
-    No entry is then both GT and predicted, so the AP is 1 only where the
-    vertex has no GT neighbour and nothing is predicted, else 0.
-    """
-    n_pred = width - n_gt if fill_predicted else np.zeros_like(n_gt)
-    aps = ((n_gt == 0) & (n_pred == 0)).astype(np.float64)
-    return aps, (n_gt > 0) & (n_pred > 0)
-
-
-def _distinct(combos) -> Tuple[List[Tuple[int, np.ndarray, np.ndarray]], List[int]]:
-    """The distinct (threshold, row mask, column mask) combinations, and how often each occurs."""
-    distinct: Dict[Tuple[int, bytes, bytes], int] = {}
-    mult: List[int] = []
-    picks: List[Tuple[int, np.ndarray, np.ndarray]] = []
-    for t, rmask, cmask in combos:
-        key = (t, rmask.tobytes(), cmask.tobytes())
-        k = distinct.get(key)
-        if k is None:
-            distinct[key] = len(picks)
-            picks.append((t, rmask, cmask))
-            mult.append(1)
+def _term_frames(kind: str, members: Sequence[int], items: Sequence["TopInputs"], sides: Sequence[Optional["FrameSides"]],
+                 threshold: float) -> _TermFrames:
+    """Pad the ``kind`` (``"ll"`` or ``"lt"``) term of frames ``members`` into a :class:`_TermFrames`."""
+    lanes_cols = kind == "ll"
+    gts = [items[f].gt_ll if lanes_cols else items[f].gt_lt for f in members]
+    F = len(members)
+    T = len(items[members[0]].lane_tp)
+    R = max(g.shape[0] for g in gts)
+    C = max(g.shape[1] for g in gts)
+    gt_values = np.zeros((F, R, C))
+    x = np.full((F, T, R, C), -np.inf)
+    rows_valid = np.zeros((F, R), dtype=bool)
+    cols_valid = np.zeros((F, C), dtype=bool)
+    row_conf = np.full((F, T, R), -np.inf)
+    col_conf = np.full((F, T, C), -np.inf)
+    row_matched = np.zeros((F, T, R), dtype=bool)
+    col_matched = np.zeros((F, T, C), dtype=bool)
+    for n, (f, g) in enumerate(zip(members, gts)):
+        side = sides[f]
+        assert side is not None  # members have the term on
+        r, c = g.shape
+        gt_values[n, :r, :c] = g
+        x[n, :, :r, :c] = side.remapped_ll if lanes_cols else side.remapped_lt
+        rows_valid[n, :r] = True
+        cols_valid[n, :c] = True
+        for t, (pred_of, conf_of) in enumerate(side.lane_side):
+            row_matched[n, t, :r] = pred_of >= 0
+            row_conf[n, t, :r] = conf_of
+        if lanes_cols:
+            col_matched[n] = row_matched[n]
+            col_conf[n] = row_conf[n]
         else:
-            mult[k] += 1
-    return picks, mult
+            col_matched[n, :, :c] = side.te_side[0] >= 0
+            col_conf[n, :, :c] = side.te_side[1]
+    return _TermFrames(list(members), gt_values != 0, gt_values, x, rows_valid, cols_valid, row_conf, col_conf,
+                       row_matched, col_matched, lanes_cols, threshold)
 
 
-def _block(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, threshold: float = 0.5) -> Block:
-    """The block of one term: every S in full (cheapest with few distinct S, as under v1.1)."""
-    if rules.confidence_cuts:
-        return _block_matched(kind, gt, remapped, combos, rules, threshold)
-    picks, mult = _distinct(combos)
-    R, C = gt.shape
-    n = len(picks)
-    # Entries between vertices that are not both matched: the protocol's rule.
-    fill = (1.0 - gt) * rules.unmatched_scale
-    rows = np.stack([p[1] for p in picks])  # (n, R)
-    cols = np.stack([p[2] for p in picks])  # (n, C)
-    source = np.stack([remapped[p[0]] for p in picks])  # (n, R, C)
-    stack = np.where(rows[:, :, None] & cols[:, None, :], source, fill[None])
-    width = max(R, C)
-    gt_b = gt.astype(bool)
-    all_gt = np.zeros((n * (R + C), width), dtype=bool)
-    all_s = np.zeros((n * (R + C), width), dtype=np.float64)
-    all_gt[: n * R, :C] = np.tile(gt_b, (n, 1))
-    all_gt[n * R :, :R] = np.tile(gt_b.T, (n, 1))
-    all_s[: n * R, :C] = stack.reshape(n * R, C)
-    all_s[n * R :, :R] = stack.transpose(0, 2, 1).reshape(n * C, R)
-    counts = np.concatenate([np.repeat(mult, R), np.repeat(mult, C)])
-    return Block(kind, all_gt, all_s, counts)
+def _kept(base: _TermFrames, rules: ProtocolRules, lane_cuts: Optional[np.ndarray],
+          te_cuts: Optional[np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
+    """Which GT vertices keep their matched prediction in each matrix the kit scores.
 
+    Under v1.1 one matrix per lane threshold (kept = matched); under v1.0 ten
+    more per threshold (kept = matched with confidence at or above the cut).
 
-def _block_matched(kind: str, gt: np.ndarray, remapped, combos, rules: ProtocolRules, threshold: float) -> Block:
-    """The block of one term, ranking only the vertices that need it (cheapest with many distinct S, as under v1.0).
-
-    A vertex that is not matched in its S has only fill entries, and a
-    matched one none of whose GT neighbours is predicted has no relevant
-    entry: the AP of both is known without ranking (0 or 1).
+    Returns
+    -------
+    rows_kept, cols_kept : numpy.ndarray of bool, shape (F, T, NC, R) / (F, T, NC, C)
     """
-    picks, mult = _distinct(combos)
-    R, C = gt.shape
-    gt_b = gt.astype(bool)
-    # Entries between vertices that are not both matched: the protocol's rule.
-    fill = (1.0 - gt) * rules.unmatched_scale
-    rows = np.stack([p[1] for p in picks])  # (n, R)
-    cols = np.stack([p[2] for p in picks])  # (n, C)
-    t_of = np.array([p[0] for p in picks], dtype=np.int64)
-    weights = np.asarray(mult, dtype=np.int64)
-    source = np.stack(remapped)  # (n_thresholds, R, C)
-    if threshold < 0:  # GT entries (fill 0) would count as predicted: rank every vertex
-        rows = np.ones_like(rows)
-        cols = np.ones_like(cols)
-    # Matched vertices: their row (column) of S mixes predicted scores and fill.
-    kr, ki = np.nonzero(rows)
-    kc, kj = np.nonzero(cols)
-    row_s = np.where(cols[kr], source[t_of[kr], ki], fill[ki])  # (m, C)
-    col_s = np.where(rows[kc], source[t_of[kc], :, kj], fill[:, kj].T)  # (m', R)
-    row_g, col_g = gt_b[ki], gt_b[:, kj].T
-    fixed = []  # (aps, counts, ranked) known without ranking
+    if not rules.confidence_cuts:
+        return base.row_matched[:, :, None, :], base.col_matched[:, :, None, :]
+    assert lane_cuts is not None and te_cuts is not None
+    rows = base.row_conf[:, :, None, :] >= lane_cuts[base.frames][:, :, :, None]
+    col_cuts = lane_cuts[base.frames] if base.cols_are_lanes else te_cuts[base.frames][:, None, :]
+    cols = base.col_conf[:, :, None, :] >= col_cuts[..., None]
+    return rows, cols
+
+
+def _row_values(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kept: np.ndarray, threshold: float,
+                tie_order: TieOrder) -> Tuple[List[np.ndarray], np.ndarray, np.ndarray]:
+    """The per-vertex APs of every row of every matrix of a term.
+
+    Rows whose AP is a constant (no GT neighbour that is also predicted) are
+    counted without building them: their AP is 1 where the row has neither GT
+    nor predicted entries, else 0. The others are ranked by
+    :func:`_entry_aps` (or, where the threshold is negative, built and
+    ranked by :func:`vertex_aps`).
+
+    Parameters
+    ----------
+    b : _TermFrames
+    fill : numpy.ndarray of float64, shape (F, R, C)
+    rows_kept, cols_kept : numpy.ndarray of bool, shape (F, T, NC, R) / (F, T, NC, C)
+    threshold : float
+    tie_order : TieOrder
+
+    Returns
+    -------
+    ranked_aps : list of numpy.ndarray of float64, one per frame
+        The ranked APs, each repeated as often as the kit counts it.
+    ones : numpy.ndarray of int, shape (F,)
+        How many constant APs of 1.
+    nontrivial : numpy.ndarray of bool, shape (F,)
+        Whether any AP came from the ranking formula.
+    """
+    F = b.gt.shape[0]
+    T, NC = rows_kept.shape[1:3]
+    fill_pred = fill > threshold  # (F, R, C)
+    # Predicted entries of every row of every matrix, counted with products:
+    # a kept row takes x where its column is kept and the fill elsewhere.
+    cols = np.ascontiguousarray(np.broadcast_to(cols_kept, (F, T, NC, b.x.shape[3])).transpose(0, 1, 3, 2),
+                                dtype=np.float32)  # (F, T, C, NC)
+    swap = np.matmul(b.pred32, cols) - np.matmul(fill_pred.astype(np.float32)[:, None], cols)  # (F, T, R, NC)
+    n_pred = fill_pred.sum(axis=2)[:, None, None, :] + np.where(rows_kept, swap.transpose(0, 1, 3, 2), 0)
+    n_pred = n_pred.astype(np.int64)
+    valid = b.rows_valid[:, None, None, :]
+    has_gt = (b.n_gt > 0)[:, None, None, :]
+    nontrivial = (valid & has_gt & (n_pred > 0)).any(axis=(1, 2, 3))
+    ones = (valid & ~has_gt & (n_pred == 0)).sum(axis=(1, 2, 3))
     if threshold >= 0:
-        # A matched vertex none of whose GT neighbours is predicted has no relevant entry: no ranking needed.
-        row_p, col_p = row_s > threshold, col_s > threshold
-        row_rel, col_rel = (row_g & row_p).any(axis=1), (col_g & col_p).any(axis=1)
-        for g_, p_, rel, w in ((row_g, row_p, row_rel, weights[kr]), (col_g, col_p, col_rel, weights[kc])):
-            n_gt, n_pred = g_[~rel].sum(axis=1), p_[~rel].sum(axis=1)
-            fixed.append((((n_gt == 0) & (n_pred == 0)).astype(np.float64), w[~rel], bool(((n_gt > 0) & (n_pred > 0)).any())))
-        row_s, row_g, kr = row_s[row_rel], row_g[row_rel], kr[row_rel]
-        col_s, col_g, kc = col_s[col_rel], col_g[col_rel], kc[col_rel]
-    width = max(R, C)
-    m, m2 = len(kr), len(kc)
-    all_gt = np.zeros((m + m2, width), dtype=bool)
-    all_s = np.zeros((m + m2, width), dtype=np.float64)
-    all_gt[:m, :C] = row_g
-    all_gt[m:, :R] = col_g
-    all_s[:m, :C] = row_s
-    all_s[m:, :R] = col_s
-    counts = np.concatenate([weights[kr], weights[kc]])
-    # Unmatched vertices: every entry is fill, so their AP is known.
-    fill_predicted = rules.unmatched_scale > threshold
-    row_aps, row_ranked = _fixed_vertex_aps(gt_b.sum(axis=1), C, fill_predicted)
-    col_aps, col_ranked = _fixed_vertex_aps(gt_b.sum(axis=0), R, fill_predicted)
-    row_w = weights @ ~rows  # (R,): how often each row is unmatched in a counted S
-    col_w = weights @ ~cols
-    fixed_ranked = bool((row_ranked & (row_w > 0)).any() or (col_ranked & (col_w > 0)).any())
-    fixed_ranked = fixed_ranked or any(r for _, w, r in fixed if len(w))
-    return Block(kind, all_gt, all_s, counts, np.concatenate([row_aps, col_aps] + [a for a, _, _ in fixed]),
-                 np.concatenate([row_w, col_w] + [w for _, w, _ in fixed]), fixed_ranked)
+        f, values = _entry_aps(b, fill, rows_kept, cols_kept, cols, n_pred, threshold, tie_order)
+    else:
+        f, values = _rank_changed_rows(b, fill, rows_kept, cols_kept, threshold, tie_order)
+    bounds = np.cumsum(np.bincount(f, minlength=F))[:-1]
+    return np.split(values, bounds), ones, nontrivial
 
 
-def score_blocks(blocks: Sequence[Block], threshold: float, tie_order: TieOrder) -> List[VertexAPs]:
-    """Per-vertex APs of many blocks in one vectorised pass (one result a block)."""
-    if not blocks:
-        return []
-    width = max(b.gt.shape[1] for b in blocks)
-    sizes = [len(b.counts) for b in blocks]
-    gt = np.zeros((sum(sizes), width), dtype=bool)
-    sc = np.zeros((sum(sizes), width), dtype=np.float64)
-    lo = 0
-    for b, n in zip(blocks, sizes):
-        gt[lo : lo + n, : b.gt.shape[1]] = b.gt
-        sc[lo : lo + n, : b.gt.shape[1]] = b.scores
-        lo += n
-    aps, ranked = vertex_aps(gt, sc, threshold, tie_order)
-    out, lo = [], 0
-    for b, n in zip(blocks, sizes):
-        v = VertexAPs()
-        values = np.concatenate([np.repeat(aps[lo : lo + n], b.counts), np.repeat(b.fixed_aps, b.fixed_counts)])
-        v.add_values(values, bool(ranked[lo : lo + n].any()) or b.fixed_ranked)
-        out.append(v)
-        lo += n
-    return out
+def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kept: np.ndarray, cols: np.ndarray,
+               n_pred: np.ndarray, threshold: float, tie_order: TieOrder) -> Tuple[np.ndarray, np.ndarray]:
+    """APs of the rows with a relevant entry, ranked from the GT entries (a non-negative threshold).
+
+    A GT entry's fill is 0, never predicted: the relevant entries of row
+    ``i`` of matrix ``(t, r)`` are its GT entries ``(i, c)`` with both
+    vertices kept and ``x > threshold``, scored ``s = x``. Its rank is 1 plus
+    the predicted entries before it (higher scores; equal scores at lower
+    columns, the input order of :func:`vertex_aps`): for each other column,
+    whether it comes first as a kept entry (``x``) and as a fill entry does not
+    depend on the cut, so the counts of all cuts come from one product with
+    the kept columns. Rows where the kit's order could differ from the input
+    order (a tie with a non-GT entry, more than 16 predicted entries) are
+    built and ranked by :func:`vertex_aps`.
+
+    Returns
+    -------
+    f : numpy.ndarray of int, shape (n,)
+        The frame of each row, in frame order.
+    aps : numpy.ndarray of float64, shape (n,)
+    """
+    F, T, NC, R = n_pred.shape
+    C = b.x.shape[3]
+    none = np.zeros(0, dtype=np.int64), np.zeros(0)
+    gf, gi, gc = b.gf, b.gi, b.gc
+    if not len(gf):
+        return none  # no GT entry anywhere
+    relevant = (np.broadcast_to(rows_kept, (F, T, NC, R))[gf, :, :, gi]
+                & np.broadcast_to(cols_kept, (F, T, NC, C))[gf, :, :, gc] & b.entry_pred[:, :, None])  # (E, T, NC)
+    e, t, r = np.nonzero(relevant)
+    if not len(e):
+        return none
+    row_fill = fill[gf, gi][:, None, :]  # (E, 1, C)
+    fill_pred = row_fill > threshold
+    counts = [(b.first_x, fill_pred & ((row_fill > b.entry_x) | ((row_fill == b.entry_x) & b.before)))]
+    if tie_order is TieOrder.KIT:
+        counts.append((b.tie_x, np.broadcast_to(fill_pred & (row_fill == b.entry_x) & b.other, b.tie_x.shape)))
+    per_cut = []
+    for kept_x, kept_fill in counts:
+        # Entries before the relevant one: the fill's where the column is not kept, x's where it is.
+        diff = np.zeros((F, T, int(b.per_frame.max()), C), dtype=np.float32)
+        diff[gf, :, b.slot] = kept_x.astype(np.float32) - kept_fill.astype(np.float32)
+        by_cut = np.matmul(diff, cols)[gf[e], t, b.slot[e], r]  # (n,)
+        per_cut.append(kept_fill.sum(axis=2)[e, t] + by_cut.astype(np.int64))
+    f, i = gf[e], gi[e]
+    k = per_cut[0] + 1
+    row = ((f * T + t) * NC + r) * R + i
+    order = np.lexsort((k, row))
+    row, k, e, t, r = row[order], k[order], e[order], t[order], r[order]
+    starts = np.flatnonzero(np.concatenate(([True], row[1:] != row[:-1])))
+    lengths = np.diff(np.append(starts, len(row)))
+    nth = np.arange(len(row)) - np.repeat(starts, lengths) + 1
+    f_r, t_r, r_r, i_r = gf[e[starts]], t[starts], r[starts], gi[e[starts]]
+    rows_pred = n_pred[f_r, t_r, r_r, i_r]
+    prec = nth.astype(np.float32) / k.astype(np.float32)
+    num = _kit_dot_sums(prec, k - 1, np.repeat(rows_pred, lengths), starts)
+    aps = num.astype(np.float64) / b.n_gt[f_r, i_r]
+    if tie_order is TieOrder.KIT:
+        ties = per_cut[1][order] > 0
+        mixed = np.logical_or.reduceat(ties, starts) & (rows_pred > KIT_INSERTION_SORT_MAX)
+        if mixed.any():
+            m = np.flatnonzero(mixed)
+            aps[m] = vertex_aps(b.gt[f_r[m], i_r[m]], _built_rows(b, fill, rows_kept, cols_kept, f_r[m], t_r[m], r_r[m],
+                                                                     i_r[m]), threshold, tie_order)[0]
+    return f_r, aps
+
+
+def _built_rows(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kept: np.ndarray, f, t, r, i) -> np.ndarray:
+    """Row ``i`` of matrix ``(t, r)`` of frame ``f``, for each index given: shape (n, C)."""
+    F, T, NC = rows_kept.shape[0], b.x.shape[1], max(rows_kept.shape[2], cols_kept.shape[2])
+    rk = np.broadcast_to(rows_kept, (F, T, NC, b.x.shape[2]))
+    ck = np.broadcast_to(cols_kept, (F, T, NC, b.x.shape[3]))
+    return np.where(rk[f, t, r, i][:, None] & ck[f, t, r], b.x[f, t, i], fill[f, i])
+
+
+def _rank_changed_rows(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kept: np.ndarray,
+                       threshold: float, tie_order: TieOrder) -> Tuple[np.ndarray, np.ndarray]:
+    """APs of the rows with a relevant entry, each built once per run of cuts in which it does not change.
+
+    The general path (any threshold): GT entries of vertices that are not
+    both kept score 0, predicted where the threshold is negative.
+
+    Returns
+    -------
+    f : numpy.ndarray of int, shape (n,)
+        The frame of each AP, in frame order.
+    values : numpy.ndarray of float64, shape (n,)
+        The APs, each repeated as often as the kit counts it.
+    """
+    F, T, R, C = b.x.shape
+    NC = max(rows_kept.shape[2], cols_kept.shape[2])
+    kept = np.broadcast_to(rows_kept, (F, T, NC, R))
+    cols_kept = np.broadcast_to(cols_kept, (F, T, NC, C))
+    pred = np.where(kept[..., None] & cols_kept[:, :, :, None, :], b.x[:, :, None], fill[:, None, None]) > threshold
+    n_rel = (pred & b.gt[:, None, None]).any(axis=4)  # (F, T, NC, R)
+    # A row changes from one cut to the next where its own state or (if kept) the kept columns change.
+    new = np.ones(kept.shape, dtype=bool)
+    if NC > 1:
+        cols_changed = (cols_kept[:, :, 1:] != cols_kept[:, :, :-1]).any(axis=3)  # (F, T, NC - 1)
+        new[:, :, 1:] = (kept[:, :, 1:] != kept[:, :, :-1]) | (kept[:, :, 1:] & cols_changed[..., None])
+    nxt = np.full(kept.shape, NC, dtype=np.int64)
+    for cut in range(NC - 2, -1, -1):
+        nxt[:, :, cut] = np.where(new[:, :, cut + 1], cut + 1, nxt[:, :, cut + 1])
+    runs = nxt - np.arange(NC)[None, None, :, None]
+    f, t, r, i = np.nonzero(b.rows_valid[:, None, None, :] & new & n_rel)
+    aps = np.empty(len(f))
+    step = max(1, _PAD_ENTRIES // max(1, C))
+    for lo in range(0, len(f), step):  # rows built a bounded chunk at a time
+        sl = slice(lo, lo + step)
+        scores = _built_rows(b, fill, kept, cols_kept, f[sl], t[sl], r[sl], i[sl])
+        aps[sl] = vertex_aps(b.gt[f[sl], i[sl]], scores, threshold, tie_order)[0]
+    w = runs[f, t, r, i]
+    return np.repeat(f, w), np.repeat(aps, w)
+
+
+def _padding_groups(shapes: Sequence[Tuple[int, int]], n_thresholds: int) -> List[List[int]]:
+    """Frames grouped by size so that no padded group exceeds :data:`_PAD_ENTRIES` entries (one frame may)."""
+    order = sorted(range(len(shapes)), key=lambda f: shapes[f][0] * shapes[f][1])
+    groups: List[List[int]] = []
+    rows = cols = 0
+    for f in order:
+        r, c = max(rows, shapes[f][0]), max(cols, shapes[f][1])
+        if groups and (len(groups[-1]) + 1) * max(1, n_thresholds) * r * c <= _PAD_ENTRIES:
+            groups[-1].append(f)
+            rows, cols = r, c
+        else:
+            groups.append([f])
+            rows, cols = shapes[f]
+    return groups
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -679,42 +787,60 @@ class TopInputs:
 
 def top_evidence(items: Sequence[TopInputs], config: "EvalConfig",
                  protocols: Sequence[Protocol]) -> List[Dict[Protocol, FrameTop]]:
-    """Per-frame TOP evidence of many frames (any task), scored in one pass per protocol.
+    """Per-frame TOP evidence of many frames (any task), every protocol from one padding of each term.
+
+    Every matrix the kit scores for a frame (one per lane threshold, times
+    the ten confidence cuts under v1.0) is described by which GT vertices
+    keep their match in it (:func:`_kept`). What the protocols share (the
+    matched sides, the predicted topology in GT index space, which entries
+    rank before each GT entry) is computed once per group of frames
+    (:class:`_TermFrames`); each protocol then adds its cuts and its fill,
+    and the per-vertex APs of all its matrices are counted in a few
+    vectorised passes (:func:`_row_values`).
 
     Returns
     -------
     list of dict of Protocol to FrameTop
         One per item.
     """
-    tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in items]
-    empty = VertexAPs().as_tuple()
+    if not items:
+        return []
+    threshold, tie_order = config.edge_confidence_threshold, config.tie_order
+    protocols = [Protocol(p) for p in protocols]
+    n_t = len(items[0].lane_tp)
+    on = {"ll": [0 not in it.gt_ll.shape for it in items], "lt": [0 not in it.gt_lt.shape for it in items]}
     # The matched sides of each frame, once for all protocols.
-    sides: List[Optional["FrameSides"]] = []
-    for it in items:
-        ll_on, lt_on = 0 not in it.gt_ll.shape, 0 not in it.gt_lt.shape
-        sides.append(frame_sides(it.pred_ll, it.pred_lt, it.lane_conf, it.lane_tp, it.lane_match, it.n_gt_lanes,
-                                 it.te_conf, it.te_tp, it.te_match, it.n_gt_te, ll_on, lt_on)
-                     if (ll_on or lt_on) else None)
-    for proto in [Protocol(p) for p in protocols]:
-        blocks, owners = [], []
-        for f, (it, side) in enumerate(zip(items, sides)):
-            if side is None:
-                continue
-            for b in frame_blocks(
-                proto, it.gt_ll, it.gt_lt, it.pred_ll, it.pred_lt,
-                it.lane_conf, it.lane_order, it.lane_tp, it.lane_match, it.n_gt_lanes,
-                it.te_conf, it.te_order, it.te_tp, it.te_match, it.n_gt_te,
-                config.edge_confidence_threshold, config.tie_order, shared=side,
-            ):
-                blocks.append(b)
-                owners.append(f)
-        scored = score_blocks(blocks, config.edge_confidence_threshold, config.tie_order)
-        terms: List[Dict[str, TopTerm]] = [{"ll": empty, "lt": empty} for _ in items]
-        for f, b, v in zip(owners, blocks, scored):
-            terms[f][b.kind] = v.as_tuple()
-        for f, t in enumerate(terms):
-            tops[f][proto] = FrameTop(t["ll"], t["lt"])
-    return tops
+    sides = [frame_sides(it.pred_ll, it.pred_lt, it.lane_conf, it.lane_tp, it.lane_match, it.n_gt_lanes,
+                         it.te_conf, it.te_tp, it.te_match, it.n_gt_te, a, b) if (a or b) else None
+             for it, a, b in zip(items, on["ll"], on["lt"])]
+    lane_cuts = te_cuts = None
+    if any(RULES[p].confidence_cuts for p in protocols):
+        confs, orders = [it.lane_conf for it in items], [it.lane_order for it in items]
+        lane_cuts = np.stack([_confidence_cuts_batch(confs, orders, [it.lane_tp[t] for it in items],
+                                                     [it.n_gt_lanes for it in items]) for t in range(n_t)], axis=1)
+        te_cuts = _confidence_cuts_batch([it.te_conf for it in items], [it.te_order for it in items],
+                                         [it.te_tp for it in items], [it.n_gt_te for it in items])
+    empty = VertexAPs().as_tuple()
+    terms: Dict[Tuple[Protocol, str], Dict[int, TopTerm]] = {(p, k): {} for p in protocols for k in on}
+    for kind in on:
+        frames = [f for f, is_on in enumerate(on[kind]) if is_on]
+        shapes = [(items[f].gt_ll if kind == "ll" else items[f].gt_lt).shape for f in frames]
+        for group in _padding_groups(shapes, n_t):
+            base = _term_frames(kind, [frames[g] for g in group], items, sides, threshold)
+            for proto in protocols:
+                rules = RULES[proto]
+                rows_kept, cols_kept = _kept(base, rules, lane_cuts, te_cuts)
+                fill = base.fill(rules.unmatched_scale)
+                rows = _row_values(base, fill, rows_kept, cols_kept, threshold, tie_order)
+                cols = _row_values(base.transposed(), fill.transpose(0, 2, 1), cols_kept, rows_kept, threshold,
+                                   tie_order)
+                n_matrices = n_t * max(rows_kept.shape[2], cols_kept.shape[2])
+                for n, g in enumerate(group):
+                    total = math.fsum(rows[0][n].tolist() + cols[0][n].tolist() + [float(rows[1][n] + cols[1][n])])
+                    terms[proto, kind][frames[g]] = TopTerm(total, n_matrices * sum(shapes[g]),
+                                                            bool(rows[2][n] or cols[2][n]))
+    return [{p: FrameTop(terms[p, "ll"].get(f, empty), terms[p, "lt"].get(f, empty)) for p in protocols}
+            for f in range(len(items))]
 
 
 def frames_top(
