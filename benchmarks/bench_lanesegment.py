@@ -1,6 +1,7 @@
 """olv2bench on the lane-segment timing case, whole processes, against the official kit's figures.
 
     python benchmarks/bench_lanesegment.py [CASE] [--repeat 3] [--kit-python .kit/bin/python]
+    python benchmarks/bench_lanesegment.py [CASE] --phases [--repeat 3]
 
 CASE is a folder with ``gt.pkl``, ``pred.pkl`` and ``expected.json`` (default:
 the shared ``lanesegment/perf/public-ls-perf-100``). Each run starts a fresh
@@ -17,6 +18,12 @@ benchmarks/setup_kit.sh``) the official kit's v1.1 evaluation is also run
 as a whole process before each olv2bench run, so that both meet the same
 machine load, and the v1.1 ratio is printed against that measurement too
 (the v1.0 fork is not on PyPI: its figure stays the README's).
+
+``--phases`` prints instead where one process's CPU time goes: imports,
+reading each pickle (restricted unpickler and decoded-tree check), building
+the frames, scoring under each protocol; each repeat is a fresh process (the
+first load of a file in a process pays its page faults), the best of each
+phase is shown.
 """
 
 from __future__ import annotations
@@ -68,11 +75,44 @@ print(json.dumps({k: float(v) for k, v in m.items()}))
 """
 
 
+#: One fresh process's phases (CPU seconds), printed as JSON.
+PHASES = r"""
+import json, sys, time, warnings
+warnings.simplefilter("ignore")
+t0 = time.process_time()
+from olv2bench.evaluator import evaluate_protocols
+from olv2bench.frames.dataset import ground_truth_from_dict, predictions_from_dict
+from olv2bench.io.pickle_io import restricted_load
+out = {"imports": time.process_time() - t0}
+def step(name, fn, *args):
+    t = time.process_time(); value = fn(*args); out[name] = time.process_time() - t; return value
+g = step("read gt.pkl", restricted_load, sys.argv[2])
+p = step("read pred.pkl", restricted_load, sys.argv[1])
+g = step("gt frames", ground_truth_from_dict, g)
+p = step("pred frames", predictions_from_dict, p)
+for proto in ("v1.1", "v1.0"):
+    step("score " + proto, evaluate_protocols, g, p, (proto,))
+print(json.dumps(out))
+"""
+
+
+def phases(pred: str, gt: str, env, repeat: int) -> None:
+    best = {}
+    for _ in range(repeat):
+        out = subprocess.run([sys.executable, "-c", PHASES, pred, gt], capture_output=True, text=True, env=env)
+        if out.returncode != 0:
+            raise SystemExit(out.stderr[-2000:])
+        for k, v in json.loads(out.stdout).items():
+            best[k] = min(best.get(k, v), v)
+    print(f"CPU seconds of one process (best of {repeat}): " + ", ".join(f"{k} {v:.3f}" for k, v in best.items()))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("case", nargs="?", default=DEFAULT_CASE)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--kit-python", default=None, help="the kit's interpreter: measure the kit (v1.1) live")
+    parser.add_argument("--phases", action="store_true", help="where one process's CPU time goes")
     args = parser.parse_args(argv)
     case = os.path.abspath(args.case)
     with open(os.path.join(case, "expected.json")) as fh:
@@ -81,6 +121,9 @@ def main(argv=None) -> int:
     env["PYTHONPATH"] = os.path.join(HERE, "..") + os.pathsep + env.get("PYTHONPATH", "")
     pred, gt = os.path.join(case, "pred.pkl"), os.path.join(case, "gt.pkl")
     print(f"case: {case}")
+    if args.phases:
+        phases(pred, gt, env, args.repeat)
+        return 0
     print(f"{'protocol':<9}{'wall s':>9}{'cpu s':>9}{'kit s':>8}{'x wall':>8}{'x cpu':>8}{'max |diff|':>12}")
     live = []
     for proto in ("v1.1", "v1.0", "both"):

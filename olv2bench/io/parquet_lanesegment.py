@@ -436,9 +436,10 @@ def _fast_frames(cols: Dict[str, _Column], pred: bool,
     """
     counts_l, counts_a, counts_t = (np.diff(cols[k].offsets) for k in ("ls_id", "area_id", "te_id"))
     min_points = 1 if pred else 2
-    lines = [_fast_polylines(cols[f"ls_{key}"], cols[f"ls_{key}_bits"], counts_l, min_points) for key, _ in _LINES]
+    found = [_fast_polylines(cols[f"ls_{key}"], cols[f"ls_{key}_bits"], counts_l, min_points) for key, _ in _LINES]
     areas = _fast_polylines(cols["area_points"], cols["area_points_bits"], counts_a, min_points)
-    if any(x is None for x in lines) or areas is None:
+    lines = [x for x in found if x is not None]
+    if len(lines) != len(found) or areas is None:
         return None
     area_cat = _fast_numbers(cols["area_category"], counts_a, "i")
     te_attr = _fast_numbers(cols["te_attribute"], counts_t, "iu")
@@ -506,10 +507,14 @@ def _fast_frames(cols: Dict[str, _Column], pred: bool,
             if 0 in shape:
                 mats.append(np.zeros(shape, dtype=np.float64))
                 continue
-            # Predicted confidences in the precision they are stored in, at least float32 (float16
-            # arithmetic is slow; the values are the same): TOP reads them as float64.
-            m = np.zeros(shape, dtype=np.result_type(values.dtype, np.float32) if pred else np.float64)
-            m[ri, cj] = values[e0:e1] if pred else 1
+            if values is None:  # ground truth
+                m = np.zeros(shape, dtype=np.float64)
+                m[ri, cj] = 1
+            else:
+                # Predicted confidences in the precision they are stored in, at least float32 (float16
+                # arithmetic is slow; the values are the same): TOP reads them as float64.
+                m = np.zeros(shape, dtype=np.result_type(values.dtype, np.float32))
+                m[ri, cj] = values[e0:e1]
             mats.append(m)
         # The GT flags as the frame builder reads them: an array where every segment has one.
         flag_list = None if flags is None else flags[f]

@@ -171,7 +171,7 @@ def _pred_frame(rng: np.random.Generator, ann: Dict[str, Any], spec: LsPredSpec)
         if rng.random() >= spec.recall or len(segments) >= spec.lanes:
             continue
         shift = np.array([rng.normal(0.0, 1.0), rng.normal(0.0, spec.lateral_m), 0.0])
-        item = {"id": len(segments)}
+        item: Dict[str, Any] = {"id": len(segments)}
         for key in ("centerline", "left_laneline", "right_laneline"):
             item[key] = _jitter(rng, seg[key], shift, 0.1)
         item.update(left_laneline_type=2, right_laneline_type=1, is_intersection_or_connector=False,
