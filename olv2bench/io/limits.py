@@ -195,6 +195,7 @@ def check_decoded(
     *,
     resolve: Optional[Callable[[Any], Tuple[Any, int]]] = None,
     skip_keys: frozenset = frozenset(),
+    placeholders: Tuple[type, ...] = (),
 ) -> Any:
     """Measure a decoded tree, refuse what breaks the budgets, resolve placeholders.
 
@@ -217,6 +218,9 @@ def check_decoded(
     skip_keys : frozenset of str
         Dict values under these keys are neither walked nor measured (their
         consumer bounds them itself).
+    placeholders : tuple of type
+        Types (none of them plain data) whose instances go to ``resolve``
+        straight away: the same outcome, without looking them up first.
 
     Returns
     -------
@@ -246,6 +250,10 @@ def check_decoded(
 
     if not isinstance(root, _CONTAINERS):
         return leaf(root)[0]
+    if placeholders and resolve is None:
+        raise ValueError("placeholders need resolve")
+    if any(t in _LEAF_SIZE or issubclass(t, (np.dtype,) + _CONTAINERS) for t in placeholders):
+        raise ValueError("a placeholder type must not be plain data")
 
     skipping = bool(skip_keys)
     # A frame: [container, children, next index, size, depth, changes, string keys of a dict walked by values]
@@ -315,6 +323,8 @@ def check_decoded(
                     raise InputError(f"nests containers more than {MAX_NESTING} deep")
                 if d > depth:
                     depth = d
+            elif t in placeholders:
+                new, s = resolve(k)  # type: ignore[misc]
             else:
                 new, s = leaf(k)
             size += s

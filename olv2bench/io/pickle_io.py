@@ -744,7 +744,7 @@ def _finish(obj: Any, budget: Budget) -> Any:
             return x.dtype, 8
         raise InputError(f"holds a {type(x).__name__}, which the format does not have")
 
-    return check_decoded(obj, budget, resolve=resolve)
+    return check_decoded(obj, budget, resolve=resolve, placeholders=(_ArrayStub, _DtypeStub))
 
 
 def restricted_loads(data: bytes, source: str = "<bytes>") -> Any:
