@@ -239,6 +239,23 @@ def lane_distance_matrices(
     return outs
 
 
+def _nearest(c: np.ndarray, axis: int) -> np.ndarray:
+    """``c.min(axis=axis)`` of point distances ``(K, m, n)`` along axis 1 or 2.
+
+    The minimum of a short axis as a loop of :func:`numpy.minimum` over its
+    slices: the same values (a minimum does not depend on the order), a few
+    times faster than numpy's reduction over an axis of ten.
+    """
+    k = c.shape[axis]
+    if k == 0 or k > 256:
+        return c.min(axis=axis)
+    part = c[:, 0] if axis == 1 else c[:, :, 0]
+    out = part.copy()
+    for j in range(1, k):
+        np.minimum(out, c[:, j] if axis == 1 else c[:, :, j], out=out)
+    return out
+
+
 def _chamfer(c: np.ndarray, closed: np.ndarray) -> np.ndarray:
     """Chamfer distance from point distances ``(K, m, n)`` (pred rows, GT columns).
 
@@ -251,7 +268,7 @@ def _chamfer(c: np.ndarray, closed: np.ndarray) -> np.ndarray:
         if not sel.any():
             continue
         cc = c[sel][:, :, : n - 1] if flag and n > 1 else c[sel]
-        out[sel] = (cc.min(axis=2).mean(axis=1) + cc.min(axis=1).mean(axis=1)) / 2
+        out[sel] = (_nearest(cc, 2).mean(axis=1) + _nearest(cc, 1).mean(axis=1)) / 2
     return out
 
 

@@ -27,7 +27,7 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from .geometry import _chamfer, _pair_distances, discrete_frechet, ego_relaxation
+from .geometry import _chamfer, _nearest, _pair_distances, discrete_frechet, ego_relaxation
 
 __all__ = ["lane_segment_distance_matrices", "area_distance_matrices", "area_distance_matrices_rules",
            "closed_ground_truth", "nearest_gt_segments"]
@@ -199,7 +199,7 @@ def lane_segment_distance_matrices(
             right = _chamfer_of(gr, pr, g, p, nr, mr, drop_closing)
             # Every point of either centerline is coupled with some point of the
             # other: the largest nearest-point distance bounds Fréchet from below.
-            hausdorff = np.maximum(c.min(axis=2).max(axis=1), c.min(axis=1).max(axis=1))
+            hausdorff = np.maximum(_nearest(c, 2).max(axis=1), _nearest(c, 1).max(axis=1))
             near = (0.5 * ((hausdorff + left) + right)) * r < limit
             if not near.any():
                 continue
