@@ -20,6 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import METRICS, ROOT, examples
+from helpers import CliRun
 from hypothesis import HealthCheck, example, given, seed, settings
 from hypothesis import strategies as st
 
@@ -35,7 +36,8 @@ from olv2bench.testing import synthetic
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 
 
-def _cli(*args, **kw):
+def _cli_process(*args, **kw):
+    """``python -m olv2bench ARGS`` as its own process: for what needs one (a file-size limit, a FIFO, a timeout)."""
     return subprocess.run([sys.executable, "-m", "olv2bench", *map(str, args)], capture_output=True, text=True,
                           env=ENV, **kw)
 
@@ -85,6 +87,14 @@ def _set(table, name, rows, typ=None):
 def _scores(pred, gt):
     r = olv2bench.evaluate(gt, pred, "v1.1")
     return {m: r[m] for m in METRICS}
+
+
+@pytest.fixture(scope="module")
+def worker():
+    """One confined process (2 GiB of address space) that runs every command line of this module in turn."""
+    w = _Worker()
+    yield w
+    w.close()
 
 
 # ------------------------------------------------------------------ one test per class
@@ -139,7 +149,7 @@ def test_repeated_long_strings_are_not_expanded(case, tmp_path):
     assert res.returncode == 0 and res.stdout.strip() == str(rows), res.stderr[-500:]
 
 
-def test_bits_must_agree_with_the_values(case, tmp_path):
+def test_bits_must_agree_with_the_values(case, worker, tmp_path):
     src = case["dir"] / "pred.parquet"
     # A 16-bit lane holding 1e6 (float16 tops out at 65504): refused, never inf.
     def big(t):
@@ -150,7 +160,7 @@ def test_bits_must_agree_with_the_values(case, tmp_path):
         return _set(_set(t, "lane_points", rows), "lane_points_bits", bits)
 
     bad = _rewrite(src, tmp_path / "big.parquet", big)
-    line = _one_line_error(_cli("score", bad, case["dir"] / "gt.pkl"))
+    line = _one_line_error(worker.cli("score", bad, case["dir"] / "gt.pkl"))
     assert "1000000.0" in line and "16-bit" in line and "lane_centerline[0].points" in line
     # float32 values declared 16-bit
     bad = _rewrite(src, tmp_path / "bits.parquet", lambda t: _set(
@@ -161,7 +171,7 @@ def test_bits_must_agree_with_the_values(case, tmp_path):
     assert _scores(read_predictions(src), case["gt"]) == case["ref"]
 
 
-def test_duplicated_edge_is_an_error(case, tmp_path):
+def test_duplicated_edge_is_an_error(case, worker, tmp_path):
     src = case["dir"] / "pred.parquet"
     t = pq.read_table(src)
     row = next(i for i, r in enumerate(t.column("lclc_from").to_pylist()) if r)
@@ -174,7 +184,7 @@ def test_duplicated_edge_is_an_error(case, tmp_path):
         return t
 
     bad = _rewrite(src, tmp_path / "dup.parquet", dup)
-    line = _one_line_error(_cli("score", bad, case["dir"] / "gt.pkl"))
+    line = _one_line_error(worker.cli("score", bad, case["dir"] / "gt.pkl"))
     assert "given twice" in line and "topology_lclc" in line
     gt = _rewrite(case["dir"] / "gt.parquet", tmp_path / "dupgt.parquet", lambda t: _set(
         _set(t, "lcte_lane", [r + r[:1] for r in t.column("lcte_lane").to_pylist()]),
@@ -206,16 +216,16 @@ def test_edge_rule_finds_duplicates_in_any_order():
     (b"olv2bench.submission", b"[" * 100_000 + b"]" * 100_000, "submission metadata"),
     (b"olv2bench.kind", b"ground_truth", "holds ground truth data"),
 ])
-def test_malformed_metadata_is_exit_2(case, tmp_path, key, value, needle):
+def test_malformed_metadata_is_exit_2(case, worker, tmp_path, key, value, needle):
     src = case["dir"] / "pred.parquet"
     meta = dict(pq.read_schema(src).metadata)
     meta[key] = value
     bad = _rewrite(src, tmp_path / "meta.parquet", metadata=meta)
-    line = _one_line_error(_cli("score", bad, case["dir"] / "gt.pkl"))
+    line = _one_line_error(worker.cli("score", bad, case["dir"] / "gt.pkl"))
     assert needle in line and len(line) < 400
 
 
-def test_pages_carry_checksums_and_a_flipped_bit_is_an_error(case, tmp_path):
+def test_pages_carry_checksums_and_a_flipped_bit_is_an_error(case, worker, tmp_path):
     src = case["dir"] / "pred.parquet"
     md = pq.ParquetFile(src).metadata
     data = bytearray(src.read_bytes())
@@ -226,7 +236,7 @@ def test_pages_carry_checksums_and_a_flipped_bit_is_an_error(case, tmp_path):
     data[pos] ^= 0x10
     bad = tmp_path / "flip.parquet"
     bad.write_bytes(bytes(data))
-    line = _one_line_error(_cli("score", bad, case["dir"] / "gt.pkl"))
+    line = _one_line_error(worker.cli("score", bad, case["dir"] / "gt.pkl"))
     assert "CRC" in line or "checksum" in line.lower()
     # every single-bit flip in the column data is an error or changes nothing
     rng = np.random.default_rng(0)
@@ -278,7 +288,7 @@ def test_null_lists_and_non_regular_files_are_refused(case, tmp_path):
         read_predictions(bad)
     fifo = tmp_path / "fifo.parquet"
     os.mkfifo(fifo)
-    line = _one_line_error(_cli("score", fifo, case["dir"] / "gt.pkl", timeout=60))
+    line = _one_line_error(_cli_process("score", fifo, case["dir"] / "gt.pkl", timeout=60))
     assert "not a regular file" in line
 
 
@@ -445,19 +455,19 @@ def test_replacing_a_file_keeps_its_permissions(case, tmp_path):
     assert stat.S_IMODE(os.stat(fresh).st_mode) == 0o666 & ~mask
 
 
-def test_convert_refuses_to_overwrite_its_input(case, tmp_path):
+def test_convert_refuses_to_overwrite_its_input(case, worker, tmp_path):
     src = tmp_path / "a.pkl"
     src.write_bytes((case["dir"] / "pred.pkl").read_bytes())
     before = src.read_bytes()
     (tmp_path / "link.pkl").symlink_to(src)
     (tmp_path / "sub").mkdir()
     for dst in (src, tmp_path / "link.pkl", tmp_path / "sub" / ".." / "a.pkl"):
-        line = _one_line_error(_cli("convert", src, dst))
+        line = _one_line_error(worker.cli("convert", src, dst))
         assert "input" in line
     assert src.read_bytes() == before
     # an unrelated X.pkl.part survives a conversion to X.pkl
     (tmp_path / "b.pkl.part").write_text("mine")
-    assert _cli("convert", case["dir"] / "pred.parquet", tmp_path / "b.pkl").returncode == 0
+    assert worker.cli("convert", case["dir"] / "pred.parquet", tmp_path / "b.pkl").returncode == 0
     assert (tmp_path / "b.pkl.part").read_text() == "mine"
     assert _scores(olv2bench.load_predictions(tmp_path / "b.pkl"), case["gt"]) == case["ref"]
 
@@ -469,12 +479,12 @@ def _no_fsize_limit_signal():
     resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
 
 
-def test_write_failures_are_exit_2_naming_the_file(case, tmp_path):
-    line = _one_line_error(_cli("convert", case["dir"] / "pred.pkl", tmp_path / "nowhere" / "p.parquet"))
+def test_write_failures_are_exit_2_naming_the_file(case, worker, tmp_path):
+    line = _one_line_error(worker.cli("convert", case["dir"] / "pred.pkl", tmp_path / "nowhere" / "p.parquet"))
     assert "nowhere" in line and "does not exist" in line
     # a full disk (simulated with a file-size limit): exit 2, no partial or temporary file
     for dst in ("p.parquet", "p.pkl"):
-        res = _cli("convert", case["dir"] / "pred.parquet", tmp_path / dst, preexec_fn=_no_fsize_limit_signal)
+        res = _cli_process("convert", case["dir"] / "pred.parquet", tmp_path / dst, preexec_fn=_no_fsize_limit_signal)
         line = _one_line_error(res)
         assert dst in line and "cannot write" in line
     assert _leftovers(tmp_path) == []
@@ -482,7 +492,7 @@ def test_write_failures_are_exit_2_naming_the_file(case, tmp_path):
         ro = tmp_path / "ro"
         ro.mkdir()
         os.chmod(ro, 0o500)
-        line = _one_line_error(_cli("convert", case["dir"] / "pred.pkl", ro / "p.parquet"))
+        line = _one_line_error(worker.cli("convert", case["dir"] / "pred.pkl", ro / "p.parquet"))
         assert "permission denied" in line
 
 
@@ -516,8 +526,16 @@ class _Worker:
                                      stderr=subprocess.PIPE, env=ENV, text=True)
 
     def score(self, pred, gt):
+        return self.run("score", pred, gt, "--json", "--protocol", "v1.1")
+
+    def cli(self, *args):
+        """``olv2bench ARGS`` in the confined worker, as a :class:`helpers.CliRun`."""
+        res = self.run(*args)
+        return CliRun(res["code"], res["out"], res["err"])
+
+    def run(self, *args):
         try:
-            self.proc.stdin.write(json.dumps(["score", str(pred), str(gt), "--json", "--protocol", "v1.1"]) + "\n")
+            self.proc.stdin.write(json.dumps([str(a) for a in args]) + "\n")
             self.proc.stdin.flush()
             line = self.proc.stdout.readline()
         except BrokenPipeError:
@@ -534,11 +552,6 @@ class _Worker:
         self.proc.wait(timeout=60)
 
 
-@pytest.fixture(scope="module")
-def worker():
-    w = _Worker()
-    yield w
-    w.close()
 
 
 _SWAPS = {
