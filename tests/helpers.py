@@ -22,8 +22,17 @@ class CliRun:
     stderr: str
 
 
-def run_cli(*args: str, cwd: Optional[str] = None) -> CliRun:
-    """``olv2bench ARGS...`` in this process, through :func:`olv2bench.cli.main`, with its output captured."""
+def _checked(run: CliRun, args: tuple, check: bool) -> CliRun:
+    if check and run.returncode != 0:
+        raise AssertionError(f"olv2bench {' '.join(map(str, args))} exited {run.returncode}: {run.stderr[-2000:]}")
+    return run
+
+
+def run_cli(*args: str, cwd: Optional[str] = None, check: bool = False) -> CliRun:
+    """``olv2bench ARGS...`` in this process, through :func:`olv2bench.cli.main`, with its output captured.
+
+    With ``check``, a non-zero exit fails the test (as ``subprocess.run(..., check=True)`` would).
+    """
     out, err = io.StringIO(), io.StringIO()
     old = os.getcwd()
     try:
@@ -36,10 +45,10 @@ def run_cli(*args: str, cwd: Optional[str] = None) -> CliRun:
                 code = exc.code if isinstance(exc.code, int) else 2
     finally:
         os.chdir(old)
-    return CliRun(code, out.getvalue(), err.getvalue())
+    return _checked(CliRun(code, out.getvalue(), err.getvalue()), args, check)
 
 
-def run_cli_process(*args: str, cwd: Optional[str] = None) -> CliRun:
+def run_cli_process(*args: str, cwd: Optional[str] = None, check: bool = False) -> CliRun:
     """``python -m olv2bench ARGS...`` as a child process (the smoke tests of the real entry point)."""
     res = subprocess.run([sys.executable, "-m", "olv2bench", *map(str, args)], capture_output=True, text=True, cwd=cwd)
-    return CliRun(res.returncode, res.stdout, res.stderr)
+    return _checked(CliRun(res.returncode, res.stdout, res.stderr), args, check)

@@ -3,13 +3,12 @@
 import dataclasses
 import json
 import pickle
-import subprocess
-import sys
 import warnings
 
 import numpy as np
 import pytest
 from conftest import METRICS, ROOT, examples, expected
+from helpers import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -186,8 +185,7 @@ def test_gt_without_the_flag_is_an_input_error(tmp_path):
     plain = olv2bench.open_ground_truth(gt)
     stripped = GroundTruth({t: dataclasses.replace(f, lane_intersection=None) for t, f in plain.frames.items()})
     dump_ground_truth(stripped, tmp_path / "gt.pkl")
-    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, str(tmp_path / "gt.pkl"),
-                          "--breakdown", "intersection"], capture_output=True, text=True)
+    out = run_cli("score", pred, str(tmp_path / "gt.pkl"), "--breakdown", "intersection")
     assert out.returncode == 2 and INTERSECTION_KEY in out.stderr and "Traceback" not in out.stderr
 
 
@@ -285,8 +283,7 @@ def test_per_frame_rows_add_up_to_the_whole(tmp_path):
 def test_cli_per_frame_file(tmp_path, ext):
     pred, gt = _paths("public-dense")
     out_file = tmp_path / f"frames.{ext}"
-    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "both",
-                          "--per-frame", str(out_file), "--json"], capture_output=True, text=True)
+    out = run_cli("score", pred, gt, "--protocol", "both", "--per-frame", str(out_file), "--json")
     assert out.returncode == 0, out.stderr
     import pandas as pd
 
@@ -295,16 +292,14 @@ def test_cli_per_frame_file(tmp_path, ext):
     assert len(df) == payload["v1.1"]["counts"]["frames"]
     assert df["pred_lanes"].sum() == payload["v1.1"]["counts"]["pred_lanes"]
     assert "TOP_ll_v1.0" in df.columns
-    bad = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--per-frame",
-                          str(tmp_path / "frames.txt")], capture_output=True, text=True)
+    bad = run_cli("score", pred, gt, "--per-frame", str(tmp_path / "frames.txt"))
     assert bad.returncode == 2 and ".csv" in bad.stderr
 
 
 def test_cli_breakdown_json_and_table():
     pred, gt = _paths("public-edge-f0")
-    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "both", "--json",
-                          "--breakdown", "close-far,intersection,segment", "--close-far-x-m", "25"],
-                         capture_output=True, text=True)
+    out = run_cli("score", pred, gt, "--protocol", "both", "--json", "--breakdown", "close-far,intersection,segment",
+                  "--close-far-x-m", "25")
     assert out.returncode == 0, out.stderr
     got = json.loads(out.stdout)
     with open(BD_DIR / "public-edge-f0" / "expected_breakdowns.json") as fh:
@@ -315,13 +310,11 @@ def test_cli_breakdown_json_and_table():
                 for m in METRICS:
                     assert abs(got[proto]["breakdowns"][part][m] - exp[proto][part][m]) <= TOL
         assert any(v.get("kind") == "segment" for v in got[proto]["breakdowns"].values())
-    table = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--breakdown", "close-far"],
-                           capture_output=True, text=True)
+    table = run_cli("score", pred, gt, "--breakdown", "close-far")
     assert table.returncode == 0
     rows = [line.split() for line in table.stdout.splitlines()]
     assert ["v1.1", "close"] in [r[:2] for r in rows] and ["v1.1", "far"] in [r[:2] for r in rows]
-    bad = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--breakdown", "nearby"],
-                         capture_output=True, text=True)
+    bad = run_cli("score", pred, gt, "--breakdown", "nearby")
     assert bad.returncode == 2 and "unknown breakdown" in bad.stderr
 
 

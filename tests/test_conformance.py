@@ -1,13 +1,12 @@
 """Every shared conformance case, both protocols, against the official kit's numbers."""
 
 import json
-import subprocess
-import sys
 import warnings
 
 import numpy as np
 import pytest
 from conftest import CASES, METRICS, case_paths, expected
+from helpers import run_cli, run_cli_process
 
 import olv2bench
 from olv2bench.evaluator import pair_frames
@@ -53,13 +52,12 @@ def test_devkit_error_cases_score_zero_and_warn(case):
     assert res["TOP_ll"] == 0.0 or res["TOP_lt"] == 0.0
 
 
-@pytest.mark.parametrize("case", ["public-edge", "public-ties", "public-f16all", "public-mixed-d"])
-def test_cli_json_both(case):
+# One case through a real `python -m olv2bench` process (the entry point, exit status, stdout), the rest in-process.
+@pytest.mark.parametrize("case,run", [("public-edge", run_cli_process), ("public-ties", run_cli),
+                                      ("public-f16all", run_cli), ("public-mixed-d", run_cli)])
+def test_cli_json_both(case, run):
     pred, gt = case_paths(case)
-    out = subprocess.run(
-        [sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "both", "--json"],
-        capture_output=True, text=True, check=True,
-    )
+    out = run("score", pred, gt, "--protocol", "both", "--json", check=True)
     payload = json.loads(out.stdout)
     assert set(payload) == {"v1.0", "v1.1"}
     exp = expected(case)

@@ -1,13 +1,12 @@
 """The kit's F-Score for 3D Lane: conformance, streaming, the tie solver, and a slow reference."""
 
 import json
-import subprocess
-import sys
 import warnings
 
 import numpy as np
 import pytest
 from conftest import CASES, METRICS, ROOT, case_paths, examples, expected
+from helpers import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -47,13 +46,11 @@ def test_ties_case_needs_the_kit_solver():
 
 def test_cli_json_and_table_show_fscore():
     pred, gt = case_paths("public-mixed-a")
-    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--json"],
-                         capture_output=True, text=True, check=True)
+    out = run_cli("score", pred, gt, "--json", check=True)
     payload = json.loads(out.stdout)
     assert abs(payload["F_score"] - expected("public-mixed-a")["F_score"]) <= TOL
     assert list(payload)[:7] == ["protocol", "DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS", "F_score"]
-    table = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt],
-                           capture_output=True, text=True, check=True).stdout
+    table = run_cli("score", pred, gt, check=True).stdout
     head, _, row = table.splitlines()[:3]
     assert head.split()[-2:] == ["OLS", "F_score"]
     assert row.split()[-1] == f"{expected('public-mixed-a')['F_score']:.4f}"

@@ -4,13 +4,12 @@ import json
 import os
 import pathlib
 import pickle
-import subprocess
-import sys
 import warnings
 
 import numpy as np
 import pytest
 from conftest import examples
+from helpers import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -118,8 +117,7 @@ def test_closed_ring_rule_differs_between_protocols(scored):
 @pytest.mark.parametrize("case", ["public-ls-mixed-a", "public-ls-edge-f2"])
 def test_cli_json_both(case):
     pred, gt = _paths(case)
-    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "both", "--json"],
-                         capture_output=True, text=True, check=True)
+    out = run_cli("score", pred, gt, "--protocol", "both", "--json", check=True)
     payload = json.loads(out.stdout)
     exp = _expected(case)
     for proto in ("v1.0", "v1.1"):
@@ -132,11 +130,9 @@ def test_cli_json_both(case):
 
 def test_cli_table_and_task_flag():
     pred, gt = _paths("public-ls-mixed-c")
-    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--task", "lanesegment"],
-                         capture_output=True, text=True, check=True)
+    out = run_cli("score", pred, gt, "--task", "lanesegment", check=True)
     assert "OLUS" in out.stdout and "DET_a" in out.stdout and "road_boundary AP" in out.stdout
-    bad = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--task", "centerline"],
-                         capture_output=True, text=True)
+    bad = run_cli("score", pred, gt, "--task", "centerline")
     assert bad.returncode == 2 and "lanesegment task" in bad.stderr and "Traceback" not in bad.stderr
 
 

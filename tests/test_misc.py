@@ -1,13 +1,12 @@
 """Smaller pieces: evaluator pickling (multi-GPU), the evidence store, close/far, the human table."""
 
 import pickle
-import subprocess
-import sys
 import warnings
 
 import numpy as np
 import pytest
 from conftest import case_paths
+from helpers import run_cli
 
 import olv2bench
 from olv2bench.config import EvalConfig
@@ -86,8 +85,7 @@ def g_lanes(gt):
 
 def test_human_table_names_the_protocol():
     pred, gt = case_paths("public-edge")
-    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "v1.0"],
-                         capture_output=True, text=True)
+    out = run_cli("score", pred, gt, "--protocol", "v1.0")
     assert out.returncode == 0
     assert out.stdout.splitlines()[0].split()[0] == "protocol" and "v1.0" in out.stdout
     assert "kit crashes" not in out.stderr
