@@ -5,15 +5,30 @@ import pathlib
 import pytest
 from hypothesis import settings
 
-# CI runs the same examples every time; OLV2BENCH_EXAMPLES=10 runs ten times as many.
+# Hypothesis profiles, chosen with HYPOTHESIS_PROFILE (read here, before the test modules are imported):
+#   default  each property test's own number of examples (``examples(n)`` = n), random examples;
+#   ci       the same numbers, derandomized: CI runs the same examples every time (the default when CI is set);
+#   deep     ten times as many examples (derandomized under CI): `HYPOTHESIS_PROFILE=deep python -m pytest -q -m fuzz`.
+# Every property test and every hand-rolled fuzz loop carries the ``fuzz`` marker, so ``-m fuzz`` selects them all.
+_SCALE = {"default": 1, "ci": 1, "deep": 10}
 settings.register_profile("ci", derandomize=True)
-if os.environ.get("CI"):
-    settings.load_profile("ci")
+settings.register_profile("deep", derandomize=bool(os.environ.get("CI")))
+PROFILE = os.environ.get("HYPOTHESIS_PROFILE") or ("ci" if os.environ.get("CI") else "default")
+if PROFILE not in _SCALE:
+    raise pytest.UsageError(f"HYPOTHESIS_PROFILE={PROFILE!r}: expected one of {', '.join(_SCALE)}")
+settings.load_profile(PROFILE)
 
 
 def examples(n: int) -> int:
-    """A test's number of hypothesis examples, scaled by OLV2BENCH_EXAMPLES."""
-    return n * int(os.environ.get("OLV2BENCH_EXAMPLES", "1"))
+    """A property test's number of examples: ``n`` in the default and ci profiles, ``10 * n`` in the deep one."""
+    return n * _SCALE[PROFILE]
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if getattr(getattr(item, "obj", None), "is_hypothesis_test", False):
+            item.add_marker(pytest.mark.fuzz)
+
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CASES_DIR = ROOT / "fixtures" / "conformance"

@@ -14,7 +14,7 @@ import os
 import struct
 import subprocess
 import sys
-from typing import Dict, List, Sequence
+from typing import Dict, List, Optional, Sequence
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ADDRESS_SPACE = 2 << 30
@@ -160,6 +160,27 @@ def run_confined(jobs: List[List[str]], seconds: int = SECONDS) -> List[Dict]:
             f"{jobs[last] if last >= 0 else None}\n{proc.stderr[-2000:]}"
         )
     return results
+
+
+def reference_numbers(pred_path: str, gt_path: str, protocols: Sequence[str] = ("v1.1",),
+                      point_interval: Optional[int] = None) -> Dict[str, Dict[str, float]]:
+    """The five numbers of files that the confined runner accepted, computed by the slow reference.
+
+    What a mutation left acceptable must be scored right, not merely land in [0, 1].
+    """
+    import warnings
+
+    import olv2bench
+    from olv2bench.config import EvalConfig
+    from olv2bench.evaluator import pair_frames
+    from olv2bench.testing.reference import reference_scores
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pairs = pair_frames(olv2bench.open_ground_truth(gt_path, point_interval=point_interval),
+                            olv2bench.open_predictions(pred_path))
+        return {p: reference_scores([g for g, _ in pairs], [f for _, f in pairs], EvalConfig(protocol=p))
+                for p in protocols}
 
 
 def assert_refused(result: Dict, *needles: str) -> None:

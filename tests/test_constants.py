@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+from conftest import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -34,7 +35,7 @@ def test_protocol_rules_cover_every_protocol():
     assert RULES[olv2bench.Protocol.V1_0].confidence_cuts and not RULES[olv2bench.Protocol.V1_1].confidence_cuts
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(st.lists(st.tuples(unit, unit, unit, unit), min_size=1, max_size=20))
 def test_ols_scalar_and_array_agree_with_numpy_mean(parts):
     arr = np.asarray(parts, dtype=np.float64)

@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 from conftest import METRICS, examples
-from hostile import assert_refused, run_confined
+from hostile import assert_refused, reference_numbers, run_confined
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -315,6 +315,7 @@ def test_fuzz_mutated_json_trees(tmp_path_factory, mutations):
     pred_path = tmp / "pred.pkl"
     pred_path.write_bytes(pickle.dumps(pred))
     jobs = [["score", str(pred_path), str(base), "--json", "--point-interval", "1"]]
+    trees = []
     for i, (kind, seed) in enumerate(mutations):
         t = tmp / f"t{i}"
         shutil.copytree(base, t)
@@ -325,18 +326,19 @@ def test_fuzz_mutated_json_trees(tmp_path_factory, mutations):
         with open(victim, "w", encoding="utf-8", errors="surrogateescape") as fh:
             fh.write(_mutate_text(text, kind, seed))
         jobs.append(["score", str(pred_path), str(t), "--json", "--point-interval", "1"])
+        trees.append(t)
     results = run_confined(jobs, seconds=30)
     assert results[0]["rc"] == 0, results[0]
     want = _numbers(results[0]["stdout"])
-    for (kind, _), res in zip(mutations, results[1:]):
+    for (kind, _), tree, res in zip(mutations, trees, results[1:]):
         assert res["rc"] in (0, 2), (kind, res)
         if res["rc"] == 2:
             assert kind not in _HARMLESS, (kind, res)
             assert_refused(res)
             continue
         got = _numbers(res["stdout"])
-        for k in METRICS:
-            assert 0.0 <= got[k] <= 1.0, (kind, got)
+        ref = reference_numbers(str(pred_path), str(tree), point_interval=1)["v1.1"]
+        assert got == pytest.approx(ref, abs=1e-9), (kind, got, ref)
         if kind in _HARMLESS:
             assert got == want, (kind, got, want)
         assert res["rss_growth_kb"] < 400_000

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import METRICS, ROOT, examples
 from helpers import CliRun
-from hypothesis import HealthCheck, example, given, seed, settings
+from hypothesis import HealthCheck, assume, example, given, seed, settings
 from hypothesis import strategies as st
 
 import olv2bench
@@ -225,6 +225,7 @@ def test_malformed_metadata_is_exit_2(case, worker, tmp_path, key, value, needle
     assert needle in line and len(line) < 400
 
 
+@pytest.mark.fuzz
 def test_pages_carry_checksums_and_a_flipped_bit_is_an_error(case, worker, tmp_path):
     src = case["dir"] / "pred.parquet"
     md = pq.ParquetFile(src).metadata
@@ -621,8 +622,7 @@ def _mutate(src, dst, mutation):
 def test_fuzz_mutated_parquet_is_exit_2_or_the_same_numbers(case, worker, tmp_path_factory, mutation, target):
     d = case["dir"]
     out = tmp_path_factory.mktemp("fuzz") / f"{target}.parquet"
-    if not _mutate(d / f"{target}.parquet", out, mutation):
-        return
+    assume(_mutate(d / f"{target}.parquet", out, mutation))  # a cast pyarrow cannot make is no example
     pred, gt = (out, d / "gt.parquet") if target == "pred" else (d / "pred.parquet", out)
     res = worker.score(pred, gt)
     assert res["code"] in (0, 2), (mutation, res)

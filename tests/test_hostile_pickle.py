@@ -28,6 +28,7 @@ from hostile import (
     points_f4,
     raw,
     reconstructed,
+    reference_numbers,
     run_confined,
     submission,
     tup,
@@ -357,7 +358,7 @@ def test_fuzz_mutated_pickles(tmp_path_factory, mutations):
     assert results[0]["rc"] == 0, results[0]
     want = _numbers(results[0]["stdout"])
     assert any(res["rc"] == 2 for res in results[1:])
-    for (kind, _which), res in zip(kinds[1:], results[1:]):
+    for (kind, _which), job, res in zip(kinds[1:], jobs[1:], results[1:]):
         assert res["rc"] in (0, 2), (kind, res)
         if kind == "truncate" or (kind in _HARMLESS and res["rc"] != 0):
             assert res["rc"] == 2 and kind == "truncate", (kind, res)
@@ -367,9 +368,8 @@ def test_fuzz_mutated_pickles(tmp_path_factory, mutations):
         got = _numbers(res["stdout"])
         if kind == "nest":
             raise AssertionError(f"a nested pickle was accepted: {res}")
-        for p in got:
-            for k in METRICS:
-                assert 0.0 <= got[p][k] <= 1.0, (kind, got)
+        ref = reference_numbers(job[1], job[2], protocols=("v1.0", "v1.1"))  # job: score PRED GT ...
+        assert got == {p: pytest.approx(ref[p], abs=1e-9) for p in ref}, (kind, got, ref)
         if kind in _HARMLESS:
             assert got == want, (kind, got, want)
         assert res["rss_growth_kb"] < 400_000

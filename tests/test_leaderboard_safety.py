@@ -50,10 +50,6 @@ HOSTILE = [
 ]
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "olv2bench", *args], capture_output=True, text=True)
-
-
 @dataclasses.dataclass
 class _Run:
     returncode: int
@@ -183,7 +179,7 @@ def test_damaged_cache_is_exit_0_with_a_warning_line(board, tmp_path):
     root = _copy(board, tmp_path)
     for f in (root / ".cache").glob("*.npz"):
         f.write_bytes(b"PK\x03\x04 truncated")
-    res = _cli("leaderboard", str(root))
+    res = _main("leaderboard", str(root))
     assert res.returncode == 0, res.stderr
     assert res.stderr.count("warning: cache entry") == 2 and "Traceback" not in res.stderr
 
