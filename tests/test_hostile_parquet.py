@@ -414,8 +414,11 @@ _KILL_SCRIPT = textwrap.dedent("""
 def test_killed_writer_leaves_no_output(tmp_path, sig, mode):
     out = tmp_path / "out.parquet"
     (tmp_path / "keep.txt").write_text("x")
+    # SIGINT at its default in the writer, even where this run inherits it ignored (a background job, an xdist
+    # worker): Python then turns it into KeyboardInterrupt, as in a terminal.
     proc = subprocess.Popen([sys.executable, "-c", _KILL_SCRIPT, str(out), mode], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, env=ENV, text=True)
+                            stderr=subprocess.PIPE, env=ENV, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert proc.stdout.readline().strip() == "writing", proc.stderr.read()
     time.sleep(0.2)
     proc.send_signal(sig)

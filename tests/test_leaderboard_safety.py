@@ -109,6 +109,13 @@ def board(tmp_path_factory):
     return root, gt
 
 
+@pytest.fixture()
+def without_png(monkeypatch):
+    """Leaderboard runs that leave out the chart, as they do without matplotlib: for the tests of the cache,
+    which never look at it (drawing it is most of a small board's run; the tests of the chart draw it)."""
+    monkeypatch.setattr(render, "render_png", lambda report: None)
+
+
 def _copy(board, tmp_path):
     dst = tmp_path / "b"
     shutil.copytree(board[0], dst)
@@ -123,7 +130,7 @@ def _run_collecting(root, **kw):
     return summary, scored, [str(w.message) for w in caught if issubclass(w.category, OLV2BenchWarning)]
 
 
-def test_cache_is_used_when_nothing_changed(board, tmp_path):
+def test_cache_is_used_when_nothing_changed(board, tmp_path, without_png):
     root = _copy(board, tmp_path)
     summary, scored, warned = _run_collecting(root)
     assert scored == [] and "0 scored now, 2 from cache" in summary and warned == []
@@ -131,7 +138,7 @@ def test_cache_is_used_when_nothing_changed(board, tmp_path):
 
 @pytest.mark.parametrize("damage", ["truncate npz", "flip npz byte", "truncate json", "edit number", "drop npz",
                                     "drop json", "garbage json", "forged evidence"])
-def test_damaged_cache_entry_is_rescored_with_a_warning(board, tmp_path, damage):
+def test_damaged_cache_entry_is_rescored_with_a_warning(board, tmp_path, damage, without_png):
     root = _copy(board, tmp_path)
     fresh = _numbers(_report(root))
     cache = root / ".cache"
@@ -184,7 +191,7 @@ def test_damaged_cache_is_exit_0_with_a_warning_line(board, tmp_path):
     assert res.stderr.count("warning: cache entry") == 2 and "Traceback" not in res.stderr
 
 
-def test_changing_the_point_interval_rescores(tmp_path):
+def test_changing_the_point_interval_rescores(tmp_path, without_png):
     root = tmp_path / "b"
     root.mkdir()
     _make_board(root, ["a"], gt_kind="json", point_interval=20)
@@ -202,7 +209,7 @@ def test_changing_the_point_interval_rescores(tmp_path):
     assert _numbers(_report(root)) == at7
 
 
-def test_changing_the_split_never_serves_old_numbers(tmp_path):
+def test_changing_the_split_never_serves_old_numbers(tmp_path, without_png):
     root = tmp_path / "b"
     root.mkdir()
     _make_board(root, ["a"], gt_kind="json", split="val")
@@ -231,7 +238,7 @@ def test_cache_key_covers_every_input(board):
     assert {"olv2bench", "configs"} <= set(base) and base["configs"][0]["tie_order"] == "kit"
 
 
-def test_cache_that_leads_elsewhere_is_not_used(board, tmp_path):
+def test_cache_that_leads_elsewhere_is_not_used(board, tmp_path, without_png):
     root = _copy(board, tmp_path)
     elsewhere = tmp_path / "elsewhere"
     shutil.move(str(root / ".cache"), elsewhere)
@@ -673,7 +680,7 @@ def test_no_temporary_files_left(board, tmp_path):
     assert leftovers == []
 
 
-def test_outputs_keep_their_permissions(board, tmp_path):
+def test_outputs_keep_their_permissions(board, tmp_path, without_png):
     root = _copy(board, tmp_path)
     os.chmod(root / "LEADERBOARD.md", 0o600)
     run_leaderboard(root)
