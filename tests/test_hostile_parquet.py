@@ -419,10 +419,15 @@ def test_killed_writer_leaves_no_output(tmp_path, sig, mode):
     proc = subprocess.Popen([sys.executable, "-c", _KILL_SCRIPT, str(out), mode], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, env=ENV, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    assert proc.stdout.readline().strip() == "writing", proc.stderr.read()
-    time.sleep(0.2)
-    proc.send_signal(sig)
-    proc.wait(timeout=60)
+    try:
+        assert proc.stdout.readline().strip() == "writing", proc.stderr.read()
+        time.sleep(0.2)
+        proc.send_signal(sig)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:  # a writer that outlived its signal fails the test, and is not left running
+            proc.kill()
+            proc.wait()
     assert not out.exists()
     left = _leftovers(tmp_path, keep=["keep.txt"])
     if sig == signal.SIGKILL and mode == "named":
