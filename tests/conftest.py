@@ -1,6 +1,8 @@
+import functools
 import json
 import os
 import pathlib
+import warnings
 
 import pytest
 from hypothesis import settings
@@ -49,3 +51,17 @@ def case_paths(case):
 @pytest.fixture(params=CASES)
 def case(request):
     return request.param
+
+
+@functools.lru_cache(maxsize=None)
+def scored_both(pred: str, gt: str):
+    """``evaluate_protocols(gt, pred, ("v1.0", "v1.1"))`` of two fixture files, computed once per test process.
+
+    For the tests that assert different things of the same scoring (the kit's five numbers, its F-score, the
+    baseline of a round trip); the results are shared, so treat them as read-only.
+    """
+    import olv2bench
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
+        return olv2bench.evaluate_protocols(gt, pred, ("v1.0", "v1.1"))

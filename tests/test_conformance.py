@@ -5,7 +5,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import CASES, METRICS, case_paths, expected
+from conftest import CASES, METRICS, case_paths, expected, scored_both
 from helpers import run_cli, run_cli_process
 
 import olv2bench
@@ -23,9 +23,7 @@ def _check(got, exp):
 def test_evaluate_both_protocols(case):
     pred, gt = case_paths(case)
     exp = expected(case)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
-        res = olv2bench.evaluate_protocols(gt, pred, ("v1.0", "v1.1"))
+    res = scored_both(pred, gt)
     for proto in ("v1.0", "v1.1"):
         if "devkit_error" in exp[proto]:
             continue

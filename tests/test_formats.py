@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("pyarrow")
 
-from conftest import METRICS, case_paths
+from conftest import METRICS, case_paths, scored_both
 from helpers import run_cli
 
 import olv2bench
@@ -31,13 +31,18 @@ def _scores(gt, pred):
     return {p: {k: r[k] for k in METRICS} for p, r in res.items()}
 
 
+def _baseline(pred_pkl, gt_pkl):
+    """:func:`_scores` of the shipped pickles, from the session's one scoring of them."""
+    return {p: {k: r[k] for k in METRICS} for p, r in scored_both(pred_pkl, gt_pkl).items()}
+
+
 @pytest.mark.parametrize("case", CASES)
 def test_six_combinations_score_alike(case, tmp_path):
     pred_pkl, gt_pkl = case_paths(case)
     assert _cli("convert", pred_pkl, str(tmp_path / "p.parquet")).returncode == 0
     assert _cli("convert", gt_pkl, str(tmp_path / "g.parquet")).returncode == 0
     write_json_tree(olv2bench.open_ground_truth(gt_pkl), tmp_path / "tree")
-    base = _scores(gt_pkl, pred_pkl)
+    base = _baseline(pred_pkl, gt_pkl)
     for gt in (gt_pkl, str(tmp_path / "g.parquet"), str(tmp_path / "tree")):
         for pred in (pred_pkl, str(tmp_path / "p.parquet")):
             got = _scores(gt, pred)
@@ -208,7 +213,7 @@ def test_convert_back_to_pickles(tmp_path):
     for src, mid, back in ((pred_pkl, "p.parquet", "p.pkl"), (gt_pkl, "g.parquet", "g.pkl")):
         assert _cli("convert", src, str(tmp_path / mid)).returncode == 0
         assert _cli("convert", str(tmp_path / mid), str(tmp_path / back)).returncode == 0
-    base = _scores(gt_pkl, pred_pkl)
+    base = _baseline(pred_pkl, gt_pkl)
     assert _scores(str(tmp_path / "g.pkl"), str(tmp_path / "p.pkl")) == base
 
 

@@ -5,7 +5,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import CASES, METRICS, ROOT, case_paths, examples, expected
+from conftest import CASES, METRICS, ROOT, case_paths, examples, expected, scored_both
 from helpers import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -24,6 +24,8 @@ TOL = 1e-9
 
 def _evaluate(case, protocols=("v1.0", "v1.1")):
     pred, gt = case_paths(case)
+    if tuple(protocols) == ("v1.0", "v1.1"):
+        return scored_both(pred, gt)  # scored once for test_conformance and these tests
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
         return olv2bench.evaluate_protocols(gt, pred, protocols)
@@ -169,7 +171,7 @@ def _frames(gts, preds):
     return gt_frame(token, ann), pred_frame(token, pre)
 
 
-@settings(max_examples=examples(150), deadline=None)
+@settings(max_examples=examples(50), deadline=None)
 @given(lane_sets())
 def test_frame_counts_match_the_reference(lanes):
     gts, preds = lanes

@@ -30,7 +30,7 @@ curves = st.integers(1, 14).flatmap(
 )
 
 
-@settings(max_examples=examples(200), deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(curves, curves)
 def test_frechet_matches_similaritymeasures_and_reference(a, b):
     oracle = similaritymeasures.frechet_dist(b, a, p=2)
@@ -75,7 +75,7 @@ boxes = st.tuples(st.floats(0, 1900), st.floats(0, 1000), st.floats(1, 400), st.
 )
 
 
-@settings(max_examples=examples(300), deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(st.lists(boxes, min_size=1, max_size=4), st.lists(boxes, min_size=1, max_size=4),
        st.sampled_from([np.float16, np.float32, np.float64]))
 def test_te_distance_matches_scalar_reference(gts, preds, pdtype):

@@ -8,7 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import examples
+from conftest import examples, scored_both
 from helpers import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -55,7 +55,7 @@ def scored():
     out = {}
     for case in LS_CASES:
         pred, gt = _paths(case)
-        out[case] = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+        out[case] = scored_both(pred, gt)
     return out
 
 
@@ -398,7 +398,7 @@ def test_check_compares_lane_segment_results(tmp_path):
     paths = {}
     for case in ("public-ls-mixed-a", "public-ls-mixed-b"):
         pred, gt = _paths(case)
-        res = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+        res = scored_both(pred, gt)
         paths[case] = tmp_path / f"{case}.json"
         paths[case].write_text(json.dumps({p: r.to_dict() for p, r in res.items()}))
     same = [str(paths["public-ls-mixed-a"]), "--baseline", str(paths["public-ls-mixed-a"])]
@@ -423,7 +423,7 @@ def test_parquet_and_pickle_round_trips_change_no_number(case, tmp_path):
     for src, dst in ((pred, pq_pred), (gt, pq_gt), (str(pq_pred), pkl_pred)):
         assert _quiet(main, ["convert", str(src), str(dst)]) == 0
     keys = LS_METRICS + ("lane_ap", "area_ap", "attribute_ap", "counts", "ties")
-    want = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+    want = scored_both(pred, gt)
     for g, p in ((str(pq_gt), str(pq_pred)), (gt, str(pkl_pred))):
         got = _quiet(olv2bench.evaluate_protocols, g, p, ("v1.0", "v1.1"))
         for proto in want:

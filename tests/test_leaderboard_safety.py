@@ -643,7 +643,7 @@ def _close(a, b, path=""):
         assert a == b, (path, a, b)
 
 
-def test_committed_leaderboard_outputs_are_not_stale(tmp_path):
+def test_committed_leaderboard_outputs_are_not_stale(tmp_path, without_png):
     """Regenerate leaderboard/ from its manifest: the committed files must be what olv2bench writes today.
 
     If this fails, run ``olv2bench leaderboard leaderboard/`` and commit the outputs. Bootstrap intervals
@@ -665,6 +665,7 @@ def test_committed_leaderboard_outputs_are_not_stale(tmp_path):
                 assert a[k] == b[k], k
             else:
                 assert math.isclose(fa, fb, rel_tol=1e-9, abs_tol=1e-12), k
+    # the chart is not compared (its pixels vary with matplotlib), so it is not drawn again here
     assert (LB / "leaderboard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # renderers are pure: the committed text outputs are exactly what the committed report renders to
     report = json.loads((LB / "leaderboard.json").read_text())
