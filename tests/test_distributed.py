@@ -1,5 +1,6 @@
 """Distributed validation: strided shards (DistributedSampler) merged in any order give the one-shot numbers under order=."""
 
+import functools
 import pickle
 import warnings
 
@@ -55,6 +56,15 @@ def _same(a, b):
     assert da == db
 
 
+@functools.lru_cache(maxsize=None)
+def _one_shot(seed, protocol, tie_order):
+    """The one-shot result of a case, computed once for all the examples that shard it."""
+    g, p = CASES[seed]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return olv2bench.evaluate(g, p, protocol, tie_order=tie_order)
+
+
 @settings(max_examples=examples(25), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.sampled_from(sorted(CASES)),
@@ -67,9 +77,7 @@ def _same(a, b):
 def test_strided_shards_merged_in_any_order_equal_one_shot(seed, world, tie_order, protocol, where, data):
     g, p = CASES[seed]
     tokens = list(g.frames)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        one = olv2bench.evaluate(g, p, protocol, tie_order=tie_order)
+    one = _one_shot(seed, protocol, tie_order)
     ranks = data.draw(st.permutations(range(world)))
     shards = []
     for rank in range(world):

@@ -45,6 +45,8 @@ def test_six_combinations_score_alike(case, tmp_path):
     base = _baseline(pred_pkl, gt_pkl)
     for gt in (gt_pkl, str(tmp_path / "g.parquet"), str(tmp_path / "tree")):
         for pred in (pred_pkl, str(tmp_path / "p.parquet")):
+            if (gt, pred) == (gt_pkl, pred_pkl):
+                continue  # the baseline itself
             got = _scores(gt, pred)
             for proto in base:
                 for k in METRICS:

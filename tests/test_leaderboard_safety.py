@@ -282,7 +282,9 @@ def hostile(tmp_path_factory):
     _make_board(root, names, title="\\input{secret} <b>T</b> | x\n| y", note="# \\write18{ls} <i>n</i>",
                 published={"source": "\\input{secret} $\\$ <s>", "protocol": "\\write18{rm -rf x} %", "rows": rows})
     (root / "secret.tex").write_text("SECRETCONTENT\n")
-    res = _main("leaderboard", str(root))
+    with pytest.MonkeyPatch.context() as mp:  # the chart of these names is test_png_draws_names_as_plain_text's
+        mp.setattr(render, "render_png", lambda report: None)
+        res = _main("leaderboard", str(root))
     assert res.returncode == 0, res.stderr
     return root
 
@@ -530,7 +532,7 @@ def test_inside_symlinks_are_fine(pathboard):
 # ------------------------------------------------------------------------------------- exit codes
 
 
-def test_environment_problems_are_exit_2(pathboard, monkeypatch, capsys):
+def test_environment_problems_are_exit_2(pathboard, monkeypatch, capsys, without_png):
     root, _ = pathboard
     assert cli_main(["leaderboard", str(root / "missing_folder")]) == 2
     assert cli_main(["leaderboard", str(root / "manifest.json")]) == 2  # a file, not a folder
