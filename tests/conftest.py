@@ -26,6 +26,26 @@ def examples(n: int) -> int:
     return n * _SCALE[PROFILE]
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config):
+    """Spread the suite over the machine's cores (at most 4) when pytest-xdist is installed (the ``test`` extra).
+
+    The README's ``python -m pytest -q`` thus runs in parallel; ``-n 0`` (or ``-p no:xdist``) runs in one
+    process, and without pytest-xdist the suite runs in one process as before. Tests are sent one by one
+    (``--dist load``): a module's fixtures may then be built once per worker, which balances better here than
+    sending whole files.
+    """
+    if not config.pluginmanager.hasplugin("xdist") or os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    opt = config.option
+    if opt.numprocesses is None and not opt.collectonly and not getattr(opt, "usepdb", False):
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        if min(cores, 4) > 1:
+            opt.numprocesses = min(cores, 4)
+            if opt.dist == "no":
+                opt.dist = "load"
+
+
 def pytest_collection_modifyitems(items):
     for item in items:
         if getattr(getattr(item, "obj", None), "is_hypothesis_test", False):
