@@ -1,5 +1,7 @@
 """Per-vertex APs: the vectorised ranks against the reference's sort, ties included."""
 
+import math
+
 import numpy as np
 import pytest
 from conftest import examples
@@ -58,3 +60,36 @@ def test_vertex_ap_sums_as_the_kits_blas_does(n, seed, dot):
     scores = np.linspace(1.0, 0.6, n)[None, :]  # distinct, all predicted, in rank order
     aps, ranked = vertex_aps(rel[None, :], scores, 0.5, TieOrder.KIT)
     assert ranked[0] and aps[0] == float.fromhex(dot) / rel.sum()
+
+
+@settings(max_examples=examples(60), deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from([1, 10]), st.sampled_from([1.0, 0.5000001192092896]),
+       st.sampled_from([0.0, 0.5]), st.sampled_from([TieOrder.KIT, TieOrder.STABLE]))
+def test_ranking_from_gt_entries_equals_building_the_rows(seed, n_cuts, scale, threshold, tie):
+    """The fast path of TOP (ranks from the GT entries, every cut at once) against the general one
+    (every distinct row built and ranked by vertex_aps), on frames with ties everywhere and wide rows."""
+    from olv2bench.metrics import top
+
+    rng = np.random.default_rng(seed)
+    F, T = int(rng.integers(1, 5)), 3
+    shapes = [(int(rng.integers(1, 30)), int(rng.integers(1, 30))) for _ in range(F)]
+    R, C = max(r for r, _ in shapes), max(c for _, c in shapes)
+    gt_values = np.zeros((F, R, C))
+    x = np.full((F, T, R, C), -np.inf)
+    rows_valid, cols_valid = np.zeros((F, R), bool), np.zeros((F, C), bool)
+    for f, (r, c) in enumerate(shapes):
+        gt_values[f, :r, :c] = rng.random((r, c)) < 0.3
+        x[f, :, :r, :c] = rng.choice([0.0, 0.3, 0.5, scale, 0.75, 1.0], size=(T, r, c))
+        rows_valid[f, :r], cols_valid[f, :c] = True, True
+    unused = np.zeros((F, T, R)), np.zeros((F, T, C)), np.zeros((F, T, R), bool), np.zeros((F, T, C), bool)
+    base = top._TermFrames(list(range(F)), gt_values != 0, gt_values, x, rows_valid, cols_valid, *unused,
+                           cols_are_lanes=False, threshold=threshold)
+    rows_kept = (rng.random((F, T, n_cuts, R)) < 0.7) & rows_valid[:, None, None, :]
+    cols_kept = (rng.random((F, T, n_cuts, C)) < 0.7) & cols_valid[:, None, None, :]
+    fill = base.fill(scale)
+    for b, fl, rk, ck in ((base, fill, rows_kept, cols_kept),
+                          (base.transposed(), fill.transpose(0, 2, 1), cols_kept, rows_kept)):
+        fast, _, _ = top._row_values(b, fl, rk, ck, threshold, tie)
+        f, slow = top._rank_changed_rows(b, fl, rk, ck, threshold, tie)
+        for frame in range(F):
+            assert math.fsum(fast[frame].tolist()) == math.fsum(slow[f == frame].tolist())
