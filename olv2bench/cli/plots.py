@@ -9,7 +9,8 @@ import os
 import sys
 from typing import Any, Dict, List
 
-from ..config import EvalConfig, Metric, Task
+from ..config import EvalConfig
+from ..constants import task_metrics
 from ..errors import InputError
 from ..io._atomic import os_error, write_atomic
 from .progress import progress_bar
@@ -80,13 +81,6 @@ def _select(tokens: List[tuple], args: argparse.Namespace) -> List[int]:
     return chosen
 
 
-def _centerline_only(gt: Any, command: str, source: str) -> None:
-    """Refuse lane-segment ground truth in the commands that draw and rank centerlines (exit 2, not a crash)."""
-    if gt.task != Task.CENTERLINE.value:
-        raise InputError(f"'{command}' shows the centerline task only for now, not {gt.task} (score "
-                         "--breakdown / --per-frame cover both)", source=source)
-
-
 def run_plot(args: argparse.Namespace) -> int:
     from ..evaluator import pair_frames
     from ..io import open_ground_truth, open_predictions
@@ -101,12 +95,11 @@ def run_plot(args: argparse.Namespace) -> int:
         raise InputError("--worst must be a positive integer")
     require_matplotlib()
     gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval)
-    _centerline_only(gt, "plot", args.gt)
     pred = open_predictions(args.pred)
     pairs = list(pair_frames(gt, pred, args.allow_missing_frames))
     k = config.lane_thresholds_m.index(args.threshold_m)
     if args.worst is not None:
-        evidence = evidence_for_pairs(pairs, config, (config.protocol,))
+        evidence = evidence_for_pairs(pairs, config, (config.protocol,), task=gt.task)
         chosen = worst_rows(frame_rows(evidence, config), k, args.worst)
         ev_of = {i: evidence[i] for i in chosen}
     else:
@@ -140,15 +133,25 @@ def run_trend(args: argparse.Namespace) -> int:
         order = checkpoint_order(preds, args.x_pattern)
     except ValueError as exc:
         raise InputError(str(exc)) from None
-    gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval)
-    _centerline_only(gt, "trend", gt_path)
+    opened: Dict[str, Any] = {}
+    task = None
+    if os.path.isdir(gt_path):  # a JSON tree holds both tasks' files: read the first PRED's task, as score does
+        opened[preds[0]] = open_predictions(preds[0])
+        task = opened[preds[0]].task
+    gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval, task=task)
+    of_gt = "the first PRED and the ground truth are" if task is not None else "the ground truth is"
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
     checkpoints = []
     for path, x in order:
-        results = evaluate_protocols(gt, open_predictions(path), protocols)
+        pred = opened.pop(path) if path in opened else open_predictions(path)
+        if pred.task != gt.task:  # one task a chart: refused before this checkpoint is scored
+            raise InputError(f"this checkpoint is of the {pred.task} task but {of_gt} of the {gt.task} task "
+                             "(trend plots checkpoints of one task)", source=path)
+        results = evaluate_protocols(gt, pred, protocols)
+        del pred
         checkpoints.append(Checkpoint(path=path, x=x, results=results))
     save_trend_png(checkpoints, args.out)
-    names = [m.value for m in Metric]
+    names = task_metrics(gt.task)
     if args.json:
         payload: Dict[str, Any] = {
             os.path.basename(c.path): {"x": c.x, **{p: r.to_dict() for p, r in c.results.items()}} for c in checkpoints
@@ -182,7 +185,6 @@ def run_report(args: argparse.Namespace) -> int:
 
         require_matplotlib()
     gt = open_ground_truth(args.files[-1], split=args.split, point_interval=args.point_interval)
-    _centerline_only(gt, "report", args.files[-1])
     preds = [open_predictions(p) for p in args.files[:-1]]
     common = dict(threshold_m=args.threshold_m, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs,
                   progress=progress_bar("pictures", unit="pictures"))

@@ -47,17 +47,18 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import TYPE_CHECKING, Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Protocol as _Structural
 
 import numpy as np
 
 from ..constants import FLOAT32_EPS, KIT_INSERTION_SORT_MAX, NUM_CONFIDENCE_CUTS, WEAK_FALSE_EDGE, Protocol, TieOrder
+from ..frames.frame import Edges
 from . import kitsort
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..config import EvalConfig
     from ..frames.frame import Frame
-    from .evidence import FrameEvidence
     from .matching import FrameMatches
 
 __all__ = [
@@ -111,6 +112,13 @@ RULES: Dict[Protocol, ProtocolRules] = {
     Protocol.V1_1: ProtocolRules(confidence_cuts=False, unmatched_scale=WEAK_FALSE_EDGE,
                                  crashes_without_gt_topology=False),
 }
+
+
+class _HasTop(_Structural):
+    """Per-frame evidence of any task: its TOP evidence under each protocol kept."""
+
+    @property
+    def top(self) -> Dict[Protocol, "FrameTop"]: ...
 
 
 class TopTerm(NamedTuple):
@@ -392,8 +400,8 @@ class FrameSides:
 
 
 def frame_sides(
-    pred_lclc: np.ndarray,
-    pred_lcte: np.ndarray,
+    pred_lclc: Union[np.ndarray, Edges],
+    pred_lcte: Union[np.ndarray, Edges],
     lane_conf: np.ndarray,
     lane_tp: np.ndarray,
     lane_match: np.ndarray,
@@ -414,11 +422,37 @@ def frame_sides(
     return FrameSides(lane_side, te_side, ll, lt)
 
 
-def _remap(pred_matrix: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """The predicted matrix in GT index space (entries of unmatched GT are meaningless)."""
-    if pred_matrix.size == 0:
-        return np.zeros((len(rows), len(cols)))
-    return pred_matrix[np.maximum(rows, 0)][:, np.maximum(cols, 0)].astype(np.float64)
+def _remap(pred_matrix: Union[np.ndarray, Edges], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """The predicted matrix in GT index space.
+
+    Entry ``(i, j)`` is the predicted edge between the predictions matched
+    to GT ``i`` and GT ``j`` (``rows`` / ``cols``: the prediction of each GT
+    item, -1 for none); 0 where either is unmatched, entries that no
+    matrix reads (an unmatched vertex is never kept).
+
+    Parameters
+    ----------
+    pred_matrix : numpy.ndarray, shape (P, Q), or Edges
+    rows : numpy.ndarray of int, shape (R,)
+    cols : numpy.ndarray of int, shape (C,)
+
+    Returns
+    -------
+    numpy.ndarray of float64, shape (R, C)
+    """
+    out = np.zeros((len(rows), len(cols)))
+    matched_rows, matched_cols = np.flatnonzero(rows >= 0), np.flatnonzero(cols >= 0)
+    if isinstance(pred_matrix, Edges):
+        gt_row = np.full(pred_matrix.shape[0], -1, dtype=np.int64)
+        gt_col = np.full(pred_matrix.shape[1], -1, dtype=np.int64)
+        gt_row[rows[matched_rows]] = matched_rows
+        gt_col[cols[matched_cols]] = matched_cols
+        gi, gj = gt_row[pred_matrix.rows], gt_col[pred_matrix.cols]
+        both = (gi >= 0) & (gj >= 0)
+        out[gi[both], gj[both]] = pred_matrix.values[both]
+    elif pred_matrix.size:
+        out[np.ix_(matched_rows, matched_cols)] = pred_matrix[np.ix_(rows[matched_rows], cols[matched_cols])]
+    return out
 
 
 def _confidence_cuts_batch(confs: Sequence[np.ndarray], orders: Sequence[np.ndarray], tps: Sequence[np.ndarray],
@@ -613,9 +647,10 @@ def _row_values(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_ke
     # a kept row takes x where its column is kept and the fill elsewhere.
     cols = np.ascontiguousarray(np.broadcast_to(cols_kept, (F, T, NC, b.x.shape[3])).transpose(0, 1, 3, 2),
                                 dtype=np.float32)  # (F, T, C, NC)
-    swap = np.matmul(b.pred32, cols) - np.matmul(fill_pred.astype(np.float32)[:, None], cols)  # (F, T, R, NC)
-    n_pred = fill_pred.sum(axis=2)[:, None, None, :] + np.where(rows_kept, swap.transpose(0, 1, 3, 2), 0)
-    n_pred = n_pred.astype(np.int64)
+    swap = np.matmul(b.pred32, cols)
+    swap -= np.matmul(fill_pred.astype(np.float32)[:, None], cols)  # (F, T, R, NC), exact small integers
+    n_pred = swap.transpose(0, 1, 3, 2) * rows_kept
+    n_pred += fill_pred.sum(axis=2, dtype=np.float32)[:, None, None, :]  # (F, T, NC, R)
     valid = b.rows_valid[:, None, None, :]
     has_gt = (b.n_gt > 0)[:, None, None, :]
     nontrivial = (valid & has_gt & (n_pred > 0)).any(axis=(1, 2, 3))
@@ -681,7 +716,7 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
     lengths = np.diff(np.append(starts, len(row)))
     nth = np.arange(len(row)) - np.repeat(starts, lengths) + 1
     f_r, t_r, r_r, i_r = gf[e[starts]], t[starts], r[starts], gi[e[starts]]
-    rows_pred = n_pred[f_r, t_r, r_r, i_r]
+    rows_pred = n_pred[f_r, t_r, r_r, i_r].astype(np.int64)
     prec = nth.astype(np.float32) / k.astype(np.float32)
     num = _kit_dot_sums(prec, k - 1, np.repeat(rows_pred, lengths), starts)
     aps = num.astype(np.float64) / b.n_gt[f_r, i_r]
@@ -764,15 +799,15 @@ class TopInputs:
     """What the topology terms of one frame read (any task).
 
     ``gt_ll (L, L)`` / ``gt_lt (L, T)`` are the GT adjacencies, ``pred_ll`` /
-    ``pred_lt`` the predicted edge confidences; the lane and element fields
+    ``pred_lt`` the predicted edge confidences (dense, or :class:`~olv2bench.frames.frame.Edges`); the lane and element fields
     are the matching's (confidences ``(P,)`` / ``(Q,)``, visiting order, tp
     and matched GT per lane threshold ``(n_thresholds, P)``, GT counts).
     """
 
     gt_ll: np.ndarray
     gt_lt: np.ndarray
-    pred_ll: np.ndarray
-    pred_lt: np.ndarray
+    pred_ll: Union[np.ndarray, Edges]
+    pred_lt: Union[np.ndarray, Edges]
     lane_conf: np.ndarray
     lane_order: np.ndarray
     lane_tp: np.ndarray
@@ -871,13 +906,13 @@ def frames_top(
     items = []
     for (g, p), m in zip(pairs, matches):
         lane_conf, te_conf = p.confidences
-        items.append(TopInputs(g.topology_lclc, g.topology_lcte, p.topology_lclc, p.topology_lcte,
+        items.append(TopInputs(g.topology_lclc, g.topology_lcte, p.lclc, p.lcte,
                                lane_conf, m.lane_order, m.lane_tp, m.lane_match, g.num_lanes,
                                te_conf, m.te_order, m.te_tp, m.te_match, g.num_elements))
     return top_evidence(items, config, protocols)
 
 
-def combine_top(evidence: Sequence["FrameEvidence"], protocol: Protocol) -> Tuple[VertexAPs, VertexAPs]:
+def combine_top(evidence: Sequence[_HasTop], protocol: Protocol) -> Tuple[VertexAPs, VertexAPs]:
     """Sum the topology APs of many frames (order-independent)."""
     ll, lt = VertexAPs(), VertexAPs()
     for ev in evidence:
@@ -924,7 +959,7 @@ class TopScores:
     float32: bool = False
 
 
-def top_scores(evidence: Sequence["FrameEvidence"], protocol: Protocol) -> TopScores:
+def top_scores(evidence: Sequence[_HasTop], protocol: Protocol) -> TopScores:
     """TOP_ll and TOP_lt over per-frame evidence (any order)."""
     protocol = Protocol(protocol)
     ll, lt = combine_top(evidence, protocol)
