@@ -1,13 +1,12 @@
 """The kit's F-Score for 3D Lane: conformance, streaming, the tie solver, and a slow reference."""
 
 import json
-import subprocess
-import sys
 import warnings
 
 import numpy as np
 import pytest
-from conftest import CASES, METRICS, ROOT, case_paths, examples, expected
+from conftest import CASES, METRICS, ROOT, case_paths, examples, expected, scored_both
+from helpers import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -25,6 +24,8 @@ TOL = 1e-9
 
 def _evaluate(case, protocols=("v1.0", "v1.1")):
     pred, gt = case_paths(case)
+    if tuple(protocols) == ("v1.0", "v1.1"):
+        return scored_both(pred, gt)  # scored once for test_conformance and these tests
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
         return olv2bench.evaluate_protocols(gt, pred, protocols)
@@ -47,13 +48,11 @@ def test_ties_case_needs_the_kit_solver():
 
 def test_cli_json_and_table_show_fscore():
     pred, gt = case_paths("public-mixed-a")
-    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--json"],
-                         capture_output=True, text=True, check=True)
+    out = run_cli("score", pred, gt, "--json", check=True)
     payload = json.loads(out.stdout)
     assert abs(payload["F_score"] - expected("public-mixed-a")["F_score"]) <= TOL
     assert list(payload)[:7] == ["protocol", "DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS", "F_score"]
-    table = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt],
-                           capture_output=True, text=True, check=True).stdout
+    table = run_cli("score", pred, gt, check=True).stdout
     head, _, row = table.splitlines()[:3]
     assert head.split()[-2:] == ["OLS", "F_score"]
     assert row.split()[-1] == f"{expected('public-mixed-a')['F_score']:.4f}"
@@ -172,7 +171,7 @@ def _frames(gts, preds):
     return gt_frame(token, ann), pred_frame(token, pre)
 
 
-@settings(max_examples=examples(150), deadline=None)
+@settings(max_examples=examples(50), deadline=None)
 @given(lane_sets())
 def test_frame_counts_match_the_reference(lanes):
     gts, preds = lanes

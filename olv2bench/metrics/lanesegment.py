@@ -27,7 +27,7 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from .geometry import _chamfer, _pair_distances, discrete_frechet, ego_relaxation
+from .geometry import _chamfer, _nearest, _pair_distances, discrete_frechet, ego_relaxation
 
 __all__ = ["lane_segment_distance_matrices", "area_distance_matrices", "area_distance_matrices_rules",
            "closed_ground_truth", "nearest_gt_segments"]
@@ -43,13 +43,19 @@ class _Lines:
     """One kind of polyline of every frame of a batch, with global indices."""
 
     def __init__(self, polys) -> None:
-        counts = [p.count for p in polys]
+        counts = np.asarray([p.count for p in polys], dtype=np.int64)
         self.base = np.concatenate(([0], np.cumsum(counts))).astype(np.int64)
         pt_base = np.concatenate(([0], np.cumsum([len(p.xyz) for p in polys]))).astype(np.int64)
         self.xyz = (np.concatenate([p.xyz for p in polys]) if polys else np.zeros((0, 3))).astype(np.float64, copy=False)
-        self.start = (np.concatenate([p.offsets[:-1] + pt_base[f] for f, p in enumerate(polys)])
-                      if polys else np.zeros(0)).astype(np.int64)
-        self.length = (np.concatenate([np.diff(p.offsets) for p in polys]) if polys else np.zeros(0)).astype(np.int64)
+        if polys:
+            # Each frame's line starts, shifted by the points of the frames before it.
+            starts = np.concatenate([p.offsets[:-1] for p in polys]).astype(np.int64)
+            self.start = starts + np.repeat(pt_base[:-1], counts)
+            ends = np.concatenate([p.offsets[1:] for p in polys]).astype(np.int64)
+            self.length = ends - starts
+        else:
+            self.start = np.zeros(0, dtype=np.int64)
+            self.length = np.zeros(0, dtype=np.int64)
         self.rank = np.concatenate([p.rank for p in polys]) if polys else np.zeros(0, np.int8)
         if len(self.start):
             self.closed = np.all(self.xyz[self.start] == self.xyz[self.start + self.length - 1], axis=1)
@@ -193,7 +199,7 @@ def lane_segment_distance_matrices(
             right = _chamfer_of(gr, pr, g, p, nr, mr, drop_closing)
             # Every point of either centerline is coupled with some point of the
             # other: the largest nearest-point distance bounds Fréchet from below.
-            hausdorff = np.maximum(c.min(axis=2).max(axis=1), c.min(axis=1).max(axis=1))
+            hausdorff = np.maximum(_nearest(c, 2).max(axis=1), _nearest(c, 1).max(axis=1))
             near = (0.5 * ((hausdorff + left) + right)) * r < limit
             if not near.any():
                 continue
@@ -217,7 +223,10 @@ def _boxes(lines: _Lines) -> Tuple[np.ndarray, np.ndarray]:
 def _to_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Distance of points ``(K, n, 3)`` to boxes ``(K, 3)``, shape (K, n)."""
     gap = np.maximum(np.maximum(lo[:, None, :] - points, points - hi[:, None, :]), 0.0)
-    return np.sqrt(np.sum(gap * gap, axis=2))
+    gap *= gap
+    total = gap[:, :, 0] + gap[:, :, 1]
+    total += gap[:, :, 2]
+    return np.sqrt(total, out=total)
 
 
 def area_distance_matrices(
