@@ -101,12 +101,13 @@ def test_picture_marks_follow_the_metrics_matching(threshold):
         tp, fp, missed = view.counts
         assert tp == int(ev.lane_tp[Protocol.V1_1][k].sum()) and fp == p.num_lanes - tp
         assert missed == g.num_lanes - tp
-        assert view.area_threshold_m == (0.5, 1.0, 1.5)[k]
-        assert view.area_counts == (int(ev.area_tp[Protocol.V1_1][k].sum()),
-                                    p.num_areas - int(ev.area_tp[Protocol.V1_1][k].sum()))
-        assert len(view.gt_lanelines) == 2 * g.num_lanes and len(view.pred_lanelines) == 2 * p.num_lanes
-        assert len(view.gt_areas) == g.num_areas and len(view.pred_areas) == p.num_areas
-        assert all(np.array_equal(view.gt_lanelines[2 * i], g.left.line(i)) for i in range(g.num_lanes))
+        seg = view.segments
+        assert seg is not None and seg.area_threshold_m == (0.5, 1.0, 1.5)[k]
+        assert seg.area_counts == (int(ev.area_tp[Protocol.V1_1][k].sum()),
+                                   p.num_areas - int(ev.area_tp[Protocol.V1_1][k].sum()))
+        assert len(seg.gt_lanelines) == 2 * g.num_lanes and len(seg.pred_lanelines) == 2 * p.num_lanes
+        assert len(seg.gt_areas) == g.num_areas and len(seg.pred_areas) == p.num_areas
+        assert all(np.array_equal(seg.gt_lanelines[2 * i], g.left.line(i)) for i in range(g.num_lanes))
         pred_edges = int((np.asarray(p.topology_lsls, dtype=float) > config.edge_confidence_threshold).sum())
         statuses = [e[0] for e in view.edges]
         assert statuses.count("correct") + statuses.count("spurious") == pred_edges

@@ -34,7 +34,7 @@ from ..io._atomic import AtomicFile
 from ..metrics.evidence import FrameEvidence, frames_evidence
 from ..metrics.lanesegment_eval import LaneSegmentEvidence, lanesegment_evidence
 
-__all__ = ["FrameView", "frame_view", "draw_frame", "save_frame_png", "BEV_RANGE_M", "require_matplotlib",
+__all__ = ["FrameView", "SegmentLayers", "frame_view", "draw_frame", "save_frame_png", "BEV_RANGE_M", "require_matplotlib",
            "picture_name"]
 
 #: The evaluated bird's-eye-view range, ``(x_min, x_max, y_min, y_max)`` in metres.
@@ -77,16 +77,10 @@ class FrameView:
     top_ll, top_lt : float or None
         The frame's own per-vertex TOP means (None where it has no vertex).
     protocol : str
-    gt_lanelines, pred_lanelines : tuple of numpy.ndarray, each of shape (n, 3)
-        Lane segments: the left and right laneline of every segment, in that
-        order (``2 * G`` and ``2 * P`` lines; empty for centerlines, whose
-        ``gt_lanes`` and ``pred_lanes`` are the segments' centerlines).
-    gt_areas, pred_areas : tuple of numpy.ndarray, each of shape (n, 3)
-        Lane segments: the areas (empty for centerlines).
-    pred_area_tp : numpy.ndarray of bool, shape (PA,)
-        True positives at ``area_threshold_m``.
-    area_threshold_m : float or None
-        The area threshold the marks refer to; None for a centerline view.
+    segments : SegmentLayers or None
+        Lane segments: their lanelines and the areas (``gt_lanes`` and
+        ``pred_lanes`` are then the segments' centerlines); None for a
+        centerline view.
     """
 
     token: Tuple[str, ...]
@@ -108,12 +102,7 @@ class FrameView:
     top_ll: Optional[float]
     top_lt: Optional[float]
     protocol: str
-    gt_lanelines: Tuple[np.ndarray, ...] = ()
-    pred_lanelines: Tuple[np.ndarray, ...] = ()
-    gt_areas: Tuple[np.ndarray, ...] = ()
-    pred_areas: Tuple[np.ndarray, ...] = ()
-    pred_area_tp: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=bool))
-    area_threshold_m: Optional[float] = None
+    segments: Optional["SegmentLayers"] = None
 
     @property
     def counts(self) -> Tuple[int, int, int]:
@@ -121,9 +110,33 @@ class FrameView:
         tp = int(self.pred_tp.sum())
         return tp, len(self.pred_tp) - tp, int(self.gt_missed.sum())
 
+
+@dataclasses.dataclass(frozen=True)
+class SegmentLayers:
+    """What a lane-segment picture draws besides the centerlines.
+
+    Attributes
+    ----------
+    gt_lanelines, pred_lanelines : tuple of numpy.ndarray, each of shape (n, 3)
+        The left and right laneline of every segment, in that order
+        (``2 * G`` and ``2 * P`` lines).
+    gt_areas, pred_areas : tuple of numpy.ndarray, each of shape (n, 3)
+    pred_area_tp : numpy.ndarray of bool, shape (PA,)
+        True positives at ``area_threshold_m``.
+    area_threshold_m : float
+        The area threshold the marks refer to.
+    """
+
+    gt_lanelines: Tuple[np.ndarray, ...]
+    pred_lanelines: Tuple[np.ndarray, ...]
+    gt_areas: Tuple[np.ndarray, ...]
+    pred_areas: Tuple[np.ndarray, ...]
+    pred_area_tp: np.ndarray
+    area_threshold_m: float
+
     @property
     def area_counts(self) -> Tuple[int, int]:
-        """Lane segments: ``(true positives, false positives)`` of the areas at ``area_threshold_m``."""
+        """``(true positives, false positives)`` of the areas at ``area_threshold_m``."""
         tp = int(self.pred_area_tp.sum())
         return tp, len(self.pred_area_tp) - tp
 
@@ -195,21 +208,13 @@ def frame_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmen
         top_ll=(ll[0] / ll[1]) if ll[1] else None,
         top_lt=(lt[0] / lt[1]) if lt[1] else None,
         protocol=proto.value,
-        gt_lanelines=t.gt_lanelines,
-        pred_lanelines=t.pred_lanelines,
-        gt_areas=t.gt_areas,
-        pred_areas=t.pred_areas,
-        pred_area_tp=t.pred_area_tp,
-        area_threshold_m=t.area_threshold_m,
+        segments=t.segments,
     )
 
 
 @dataclasses.dataclass(frozen=True)
 class _TaskView:
     """What :func:`frame_view` takes from a frame pair of either task: matches, graphs, lines to draw.
-
-    The lanelines and areas are the lane-segment task's (as :class:`FrameView`
-    names them); a centerline view keeps their empty defaults.
     """
 
     evidence: Any
@@ -221,12 +226,7 @@ class _TaskView:
     pred_lt: np.ndarray
     gt_lanes: Tuple[np.ndarray, ...]
     pred_lanes: Tuple[np.ndarray, ...]
-    gt_lanelines: Tuple[np.ndarray, ...] = ()
-    pred_lanelines: Tuple[np.ndarray, ...] = ()
-    gt_areas: Tuple[np.ndarray, ...] = ()
-    pred_areas: Tuple[np.ndarray, ...] = ()
-    pred_area_tp: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=bool))
-    area_threshold_m: Optional[float] = None
+    segments: Optional[SegmentLayers] = None
 
 
 def _task_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmentFrame], config: EvalConfig, k: int,
@@ -242,10 +242,8 @@ def _task_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmen
         return _TaskView(ls, np.asarray(ls.lane_tp[proto][k], dtype=bool),
                          np.asarray(ls.lane_match[proto][k], dtype=np.int64), gt.topology_lsls, pred.topology_lsls,
                          gt.topology_lste, pred.topology_lste, _lines(gt.centerline), _lines(pred.centerline),
-                         gt_lanelines=_lanelines(gt), pred_lanelines=_lanelines(pred),
-                         gt_areas=_lines(gt.area), pred_areas=_lines(pred.area),
-                         pred_area_tp=np.asarray(ls.area_tp[proto][k], dtype=bool),
-                         area_threshold_m=float(AREA_THRESHOLDS_M[k]))
+                         SegmentLayers(_lanelines(gt), _lanelines(pred), _lines(gt.area), _lines(pred.area),
+                                       np.asarray(ls.area_tp[proto][k], dtype=bool), float(AREA_THRESHOLDS_M[k])))
     if isinstance(gt, Frame) and isinstance(pred, Frame):
         ev = evidence if isinstance(evidence, FrameEvidence) else frames_evidence([(gt, pred)], config, [proto])[0]
         lanes = lambda f: tuple(np.asarray(p, dtype=np.float64) for p in f.lane_points)  # noqa: E731
@@ -312,10 +310,10 @@ def _draw_area(ax, xyz: np.ndarray, colour: str, polygon: Any, *, gt: bool) -> N
 
 def _area_title(view: FrameView) -> str:
     """The title's area counts (lane-segment views only)."""
-    if view.area_threshold_m is None:
+    if view.segments is None:
         return ""
-    tp, fp = view.area_counts
-    return f"   areas TP {tp}  FP {fp} at {view.area_threshold_m:g} m"
+    tp, fp = view.segments.area_counts
+    return f"   areas TP {tp}  FP {fp} at {view.segments.area_threshold_m:g} m"
 
 
 def _fmt(value: Optional[float]) -> str:
@@ -341,17 +339,20 @@ def draw_frame(view: FrameView, title_extra: str = ""):
                 _draw_lane(bev, xyz, GT_COLOUR, width=4.0, alpha=0.45, zorder=1)
         for i, xyz in enumerate(view.pred_lanes):
             _draw_lane(bev, xyz, TP_COLOUR if view.pred_tp[i] else FP_COLOUR, width=1.4, zorder=3)
-        for i, xyz in enumerate(view.gt_lanelines):
-            h, v = _bev(xyz)
-            bev.plot(h, v, "-", color=MISSED_COLOUR if view.gt_missed[i // 2] else GT_COLOUR, lw=0.8, alpha=0.6,
-                     zorder=1)
-        for i, xyz in enumerate(view.pred_lanelines):
-            h, v = _bev(xyz)
-            bev.plot(h, v, "-", color=TP_COLOUR if view.pred_tp[i // 2] else FP_COLOUR, lw=0.6, alpha=0.7, zorder=3)
-        for xyz in view.gt_areas:
-            _draw_area(bev, xyz, GT_COLOUR, Polygon, gt=True)
-        for i, xyz in enumerate(view.pred_areas):
-            _draw_area(bev, xyz, TP_COLOUR if view.pred_area_tp[i] else FP_COLOUR, Polygon, gt=False)
+        seg = view.segments
+        if seg is not None:
+            for i, xyz in enumerate(seg.gt_lanelines):
+                h, v = _bev(xyz)
+                bev.plot(h, v, "-", color=MISSED_COLOUR if view.gt_missed[i // 2] else GT_COLOUR, lw=0.8, alpha=0.6,
+                         zorder=1)
+            for i, xyz in enumerate(seg.pred_lanelines):
+                h, v = _bev(xyz)
+                bev.plot(h, v, "-", color=TP_COLOUR if view.pred_tp[i // 2] else FP_COLOUR, lw=0.6, alpha=0.7,
+                         zorder=3)
+            for xyz in seg.gt_areas:
+                _draw_area(bev, xyz, GT_COLOUR, Polygon, gt=True)
+            for i, xyz in enumerate(seg.pred_areas):
+                _draw_area(bev, xyz, TP_COLOUR if seg.pred_area_tp[i] else FP_COLOUR, Polygon, gt=False)
         joins_gt: List[np.ndarray] = []
         joins_pred: List[np.ndarray] = []
         for status, side, i, j in view.edges:
@@ -412,7 +413,7 @@ def draw_frame(view: FrameView, title_extra: str = ""):
             Line2D([], [], color=EDGE_COLOURS["spurious"], lw=1, ls=":", label="edge spurious"),
             Line2D([], [], marker="o", ls="", color=GT_COLOUR, mec="black", label="joining point (GT / predicted)"),
         ]
-        if view.area_threshold_m is not None:
+        if seg is not None:
             handles[0:4] = [
                 Line2D([], [], color=GT_COLOUR, lw=4, alpha=0.45, label="GT segment (matched), thin: its lanelines"),
                 Line2D([], [], color=MISSED_COLOUR, lw=2, ls="--", label="GT segment missed"),
@@ -420,11 +421,11 @@ def draw_frame(view: FrameView, title_extra: str = ""):
                 Line2D([], [], color=FP_COLOUR, lw=1.4, label="segment, false positive"),
                 Line2D([], [], color=GT_COLOUR, lw=3, alpha=0.35, label="GT area (closed: polygon)"),
                 Line2D([], [], color=TP_COLOUR, lw=1, ls="-.",
-                       label=f"area, true positive (< {view.area_threshold_m:g} m) / red: false positive"),
+                       label=f"area, true positive (< {seg.area_threshold_m:g} m) / red: false positive"),
             ]
         fig.legend(handles=handles, loc="lower right", bbox_to_anchor=(0.98, 0.06), fontsize=8, frameon=False)
         tp, fp, fn = view.counts
-        what = "lanes" if view.area_threshold_m is None else "segments"
+        what = "lanes" if seg is None else "segments"
         fig.suptitle(
             f"{'/'.join(view.token)}   {what} TP {tp}  FP {fp}  missed {fn} at {view.threshold_m:g} m   "
             f"TOP_ll {_fmt(view.top_ll)}  TOP_lt {_fmt(view.top_lt)} ({view.protocol}){_area_title(view)}"
