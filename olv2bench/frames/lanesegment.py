@@ -189,8 +189,12 @@ def _finite(lines: Polylines, kind: str, what: str, token: Token) -> None:
         raise InputError("coordinates must be finite (found NaN or inf)", token=token, field=f"{kind}[{i}].{what}")
 
 
+#: Area categories are held as int64.
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+
+
 def _category(value: Any, field: str) -> int:
-    """An area category: any integer (only 1 and 2 are scored)."""
+    """An area category: any integer that fits int64 (only 1 and 2 are scored)."""
     arr = np.asarray(value) if not isinstance(value, (int, np.integer)) else None
     if arr is not None:
         if arr.dtype.kind not in "fiub" or arr.size != 1:
@@ -198,7 +202,11 @@ def _category(value: Any, field: str) -> int:
         value = arr.reshape(()).item()
     if isinstance(value, float) and not float(value).is_integer():
         raise InputError(f"expected an integer, got {value!r}", field=field)
-    return int(value)
+    out = int(value)
+    if not _INT64_MIN <= out <= _INT64_MAX:
+        raise InputError(f"expected an integer category (1 pedestrian crossing, 2 road boundary), got "
+                         f"{str(out)[:40]}", field=field)
+    return out
 
 
 def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
@@ -267,7 +275,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
             inst = _instance(item, field, area_keys)
             area_pts.append(_lane_points(inst["points"], field + ".points", min_points))
             cat = inst["category"]
-            area_cat.append(cat if type(cat) is int else _category(cat, field + ".category"))
+            area_cat.append(cat if type(cat) is int and _INT64_MIN <= cat <= _INT64_MAX else _category(cat, field + ".category"))
             area_ids.append(inst["id"])
             if predictions:
                 area_conf.append(_scalar(inst["confidence"], field + ".confidence"))

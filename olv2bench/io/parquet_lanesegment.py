@@ -44,6 +44,7 @@ from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions
 from ..frames.frame import INTERSECTION_KEY, RANK_DTYPE, as_token, narrowest_rank
 from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame, ls_pred_frame
+from ..frames.checks import MIN_POINTS_GT, MIN_POINTS_PRED, box_problem, edge_problem, lane_problem
 from ..frames.rules import warn_out_of_range
 from ..result import to_jsonable
 from ._atomic import AtomicFile, os_error
@@ -56,6 +57,7 @@ from .parquet_io import (
     _META_VERSION,
     _check_declared,
     _check_source,
+    _compatible,
     _meta_text,
     _pa,
     _pylist,
@@ -136,8 +138,7 @@ def _columns(frames: List[LaneSegmentFrame], pred: bool, keep_all_edges: bool) -
         put("area_points", [_flat(fr.area.line(i)) for i in range(fr.num_areas)])
         put("area_points_bits", [_BITS[int(r)] for r in fr.area.rank])
         put("te_id", list(fr.te_ids) if fr.te_ids else list(range(fr.num_elements)))
-        put("te_category", [None if c is None else int(c) for c in fr.te_category] if fr.te_category
-            else [None] * fr.num_elements)
+        put("te_category", list(fr.te_category) if fr.te_category else [None] * fr.num_elements)
         put("te_attribute", [int(a) for a in fr.te_attr])
         put("te_box", [fr.te_boxes[j].reshape(-1) for j in range(fr.num_elements)])
         put("te_box_bits", [_BITS[int(r)] for r in fr.te_box_rank])
@@ -163,7 +164,7 @@ _NESTED = ("ls_centerline", "ls_left_laneline", "ls_right_laneline", "area_point
 
 def _ids_type(pa, rows: List[list]):
     ids = [i for row in rows for i in row]
-    ints = all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in ids)
+    ints = all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) and -(2**63) <= int(i) < 2**63 for i in ids)
     return pa.int64() if ints else pa.string()
 
 
@@ -199,7 +200,12 @@ def _write(frames: List[LaneSegmentFrame], path, pred: bool, metadata: Optional[
         elif name == "ls_intersection":
             typ = pa.list_(pa.bool_())
             arrays[name] = values
-        elif name in ("area_category", "te_category", "te_attribute"):
+        elif name == "te_category":  # integers (None where absent), or strings as the centerline format allows
+            ints = all(c is None or (isinstance(c, (int, np.integer)) and not isinstance(c, bool)
+                                     and -(2**63) <= int(c) < 2**63) for row in values for c in row)
+            typ = pa.list_(pa.int64() if ints else pa.string())
+            arrays[name] = [[None if c is None else (int(c) if ints else str(c)) for c in row] for row in values]
+        elif name in ("area_category", "te_attribute"):
             typ = pa.list_(pa.int64())
             arrays[name] = values
         else:  # edge indices
@@ -264,6 +270,8 @@ class _Column:
         inner = arr.values
         self.inner: Optional[np.ndarray] = None
         if hasattr(inner, "offsets") or hasattr(inner.type, "list_size"):
+            if inner.null_count:
+                raise InputError("a null entry in a list (a line or box)", field=name)
             if hasattr(inner, "offsets"):
                 self.inner = np.asarray(inner.offsets, dtype=np.int64)
             else:
@@ -271,9 +279,8 @@ class _Column:
             inner = inner.flatten() if not hasattr(inner, "offsets") else inner.values
         if inner.null_count and name not in ("te_category",):
             raise InputError("null values", field=name)
-        if hasattr(inner.type, "bit_width") and not str(inner.type).startswith(("int", "uint")):
-            self.values = inner.to_numpy(zero_copy_only=False)
-        elif str(inner.type).startswith(("int", "uint")) and not inner.null_count:
+        pa, _ = _pa()
+        if pa.types.is_floating(inner.type) or (pa.types.is_integer(inner.type) and not inner.null_count):
             self.values = inner.to_numpy(zero_copy_only=False)
         else:
             self.values = np.asarray(inner.to_pylist(), dtype=object)
@@ -368,6 +375,103 @@ def _frame_dict(cols: Dict[str, _Column], f: int, pred: bool, flags: Optional[li
     return out
 
 
+def _expected_schema(pa, kind: str):
+    """The columns a file of ``kind`` must have and their types (floats of any width; ids and
+    categories int64 or strings, as :func:`olv2bench.io.parquet_io._compatible` reads them)."""
+    floats = pa.list_(pa.float64())
+    lines = pa.list_(pa.list_(pa.float64()))
+    ints = pa.list_(pa.int64())
+    bits = pa.list_(pa.uint8())
+    edges = pa.list_(pa.int32())
+    fields = [(k, pa.string()) for k in ("split", "segment_id", "timestamp")] + [("ls_id", ints)]
+    for key, _ in _LINES:
+        fields += [(f"ls_{key}", lines), (f"ls_{key}_bits", bits)]
+    fields += [("area_id", ints), ("area_category", ints), ("area_points", lines), ("area_points_bits", bits),
+               ("te_id", ints), ("te_category", ints), ("te_attribute", ints),
+               ("te_box", pa.list_(pa.list_(pa.float64(), 4))), ("te_box_bits", bits),
+               ("lsls_from", edges), ("lsls_to", edges), ("lste_lane", edges), ("lste_element", edges)]
+    if kind == "predictions":
+        fields += [(name, floats) for name in _PRED_COLUMNS]
+    else:
+        fields.append(("ls_intersection", pa.list_(pa.bool_())))
+    return fields
+
+
+#: Columns a file may lack.
+_OPTIONAL = ("ls_intersection",)
+#: Per-frame lists that hold one entry per lane segment, area, traffic element or edge, by the list they follow.
+_SAME_LENGTH = {
+    "ls_id": ("ls_centerline", "ls_centerline_bits", "ls_left_laneline", "ls_left_laneline_bits",
+              "ls_right_laneline", "ls_right_laneline_bits", "ls_confidence"),
+    "area_id": ("area_category", "area_points", "area_points_bits", "area_confidence"),
+    "te_id": ("te_category", "te_attribute", "te_box", "te_box_bits", "te_confidence"),
+    "lsls_from": ("lsls_to", "lsls_confidence"),
+    "lste_lane": ("lste_element", "lste_confidence"),
+}
+_WHAT = {"ls_id": "lane segments", "area_id": "areas", "te_id": "traffic elements", "lsls_from": "edges",
+         "lste_lane": "edges"}
+_RANK_LUT = np.full(65, -1, dtype=np.int8)
+_RANK_LUT[[16, 32, 64]] = [0, 1, 2]
+
+
+def _frame_of(offsets: np.ndarray, index: int) -> int:
+    """The frame whose slice of a list column holds entry ``index``."""
+    return int(np.searchsorted(offsets, index, side="right")) - 1
+
+
+def _check_columns(cols: Dict[str, "_Column"], pred: bool, fail) -> None:
+    """The frame rules of :mod:`olv2bench.frames.checks` on whole columns of a row group, before any frame is built.
+
+    Every per-item list of a frame has as many entries as the item ids; every line holds x, y, z triples
+    of numbers its declared precision holds exactly (finite, enough points); boxes likewise; edges in range
+    and none twice. ``fail(frame, message, field)`` raises.
+    """
+    for lead, others in _SAME_LENGTH.items():
+        want = np.diff(cols[lead].offsets)
+        for name in others:
+            if name not in cols:
+                continue
+            got = np.diff(cols[name].offsets)
+            if not np.array_equal(got, want):
+                f = int(np.flatnonzero(got != want)[0])
+                fail(f, f"has {got[f]} entries for {want[f]} {_WHAT[lead]} (column {lead})", name)
+    lines = [(f"ls_{key}", "lane_segment", key) for key, _ in _LINES] + [("area_points", "area", "points")]
+    for name, kind, key in lines:
+        col = cols[name]
+        assert col.inner is not None
+        values = col.values
+        if values.dtype.kind != "f":  # the schema check admits only floats
+            fail(0, f"expected numbers, got {values.dtype}", name)
+        inner = col.inner - col.inner[0]
+        counts = np.diff(inner)
+        bad = np.flatnonzero(counts % 3)
+        if bad.size:
+            f = _frame_of(col.offsets, int(bad[0]))
+            fail(f, f"expected x, y, z triples, got {int(counts[bad[0]])} numbers (column {name})",
+                 f"{kind}[{int(bad[0]) - int(col.offsets[f])}].{key}")
+        ranks = _RANK_LUT[np.clip(cols[f"{name}_bits"].values.astype(np.int64), 0, 64)]
+        flat = values[int(col.inner[0]) : int(col.inner[-1])]
+        problem = lane_problem(flat.reshape(-1, 3), inner // 3, ranks, MIN_POINTS_PRED if pred else MIN_POINTS_GT)
+        if problem:
+            f = _frame_of(col.offsets, problem[0])
+            fail(f, f"{problem[1]} (columns {name}, {name}_bits)", f"{kind}[{problem[0] - int(col.offsets[f])}].{key}")
+    box = cols["te_box"]
+    if box.values.dtype.kind != "f":
+        fail(0, f"expected numbers, got {box.values.dtype}", "te_box")
+    ranks = _RANK_LUT[np.clip(cols["te_box_bits"].values.astype(np.int64), 0, 64)]
+    problem = box_problem(box.values.reshape(-1, 2, 2), ranks)
+    if problem:
+        f = _frame_of(box.offsets, problem[0])
+        fail(f, f"{problem[1]} (columns te_box, te_box_bits)", f"traffic_element[{problem[0] - int(box.offsets[f])}].points")
+    n_lanes, n_te = np.diff(cols["ls_id"].offsets), np.diff(cols["te_id"].offsets)
+    for a, b, key, limit_cols in (("lsls_from", "lsls_to", "topology_lsls", n_lanes), ("lste_lane", "lste_element",
+                                                                                        "topology_lste", n_te)):
+        owner = np.repeat(np.arange(len(n_lanes)), np.diff(cols[a].offsets))
+        problem = edge_problem(cols[a].values, cols[b].values, n_lanes[owner], limit_cols[owner], owner)
+        if problem:
+            fail(int(owner[problem[0]]), f"{problem[1]} (columns {a}, {b})", key)
+
+
 _LIST_COLUMNS = ("ls_id", "ls_centerline", "ls_centerline_bits", "ls_left_laneline", "ls_left_laneline_bits",
                  "ls_right_laneline", "ls_right_laneline_bits", "area_id", "area_category", "area_points",
                  "area_points_bits", "te_id", "te_category", "te_attribute", "te_box", "te_box_bits",
@@ -378,6 +482,25 @@ _PRED_COLUMNS = ("ls_confidence", "area_confidence", "te_confidence", "lsls_conf
 #: Leaf columns that may hold strings (read as dictionaries, decoded once however often repeated).
 _STRING_LEAVES = ["split", "segment_id", "timestamp", "ls_id.list.element", "area_id.list.element",
                   "te_id.list.element"]
+
+
+#: Integer columns that may not hold strings (ids and traffic-element categories may).
+_INTEGERS_ONLY = ("area_category", "te_attribute")
+
+
+def _check_schema(have, kind: str, source: str) -> None:
+    """Refuse a file whose columns are missing or of another type than :func:`_expected_schema` gives."""
+    pa, _ = _pa()
+    names = have.names
+    for name, want in _expected_schema(pa, kind):
+        if name not in names:
+            if name in _OPTIONAL:
+                continue
+            raise InputError(f"missing column {name!r}", source=source, field=name)
+        got = have.field(name).type
+        if not _compatible(got, want, pa) or (name in _INTEGERS_ONLY and not pa.types.is_integer(got.value_type)):
+            raise InputError(f"column {name!r} has type {_shown(got, 100, False)}, expected {want}",
+                             source=source, field=name)
 
 
 def _open(source: str, kind: str):
@@ -391,7 +514,13 @@ def _open(source: str, kind: str):
         names = pf.schema_arrow.names
     except MemoryError:
         raise InputError("not a readable Parquet file (its footer is too large)", source=source) from None
-    except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ...
+    except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ... (and KeyError for a string leaf it lacks)
+        try:  # a file without one of the string columns: say which, from the schema alone
+            schema = pq.read_schema(source)
+        except Exception:
+            schema = None
+        if schema is not None and (schema.metadata or {}).get(_META_FORMAT) == FORMAT_NAME.encode():
+            _check_schema(schema, kind, source)
         raise InputError(f"not a readable Parquet file ({_short(exc)})", source=source) from None
     if meta.get(_META_FORMAT) != FORMAT_NAME.encode():
         raise InputError(f"not an olv2bench lane-segment Parquet file (no '{_META_FORMAT.decode()}' = "
@@ -410,6 +539,7 @@ def _open(source: str, kind: str):
                          f"{', '.join(_EDGE_MODES[kind])}", source=source)
     if len(set(names)) != len(names):
         raise InputError("a column name appears twice", source=source)
+    _check_schema(pf.schema_arrow, kind, source)
     if pf.num_row_groups != len(declared.row_group_rows):
         raise InputError("pyarrow and the footer disagree on the row groups", source=source)
     _warn_unchecked(declared, source)
@@ -448,12 +578,19 @@ def _read(path, kind: str):
                 if column.null_count:
                     raise InputError("a token part is null", field=k)
                 keys.append(_pylist(column))
+            tokens = [as_token(raw, source=source) for raw in zip(*keys)]
+
+            def fail(f: int, message: str, field: str) -> None:
+                raise InputError(message, source=source, token=tokens[f], field=field)
+
+            _check_columns(cols, pred, fail)
         except InputError as err:
             raise err.located(source=source) from None
-        except (KeyError, TypeError, ValueError) as exc:
+        except MemoryError:
+            raise InputError(f"row group {rg} does not fit in memory", source=source) from None
+        except (KeyError, TypeError, ValueError, IndexError, OverflowError, AttributeError) as exc:
             raise InputError(f"malformed columns ({type(exc).__name__}: {_short(exc)})", source=source) from None
-        for f, raw in enumerate(zip(*keys)):
-            token = as_token(raw, source=source)
+        for f, token in enumerate(tokens):
             if token in frames:
                 raise InputError("this frame appears twice", source=source, token=token)
             try:
