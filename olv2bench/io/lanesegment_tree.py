@@ -50,6 +50,24 @@ def resample_lines(lines: Sequence[np.ndarray], n: int) -> List[np.ndarray]:
     """
     if not lines:
         return []
+    # Lines of one length at a time: padding every line to the longest would let one long line
+    # in a frame of many short ones claim (lines x longest) memory. The arithmetic of a line
+    # does not depend on the others, so the points are the same.
+    counts = np.array([len(p) for p in lines])
+    out: List[np.ndarray] = [np.zeros((0, 3), np.float32)] * len(lines)
+    for m in np.unique(counts).tolist():
+        which = np.flatnonzero(counts == m)
+        # At most ~4M comparisons (points x n) a batch: (lines, n, segments) booleans below.
+        step = max(1, (1 << 22) // max(1, m * n))
+        for lo in range(0, len(which), step):
+            part = which[lo : lo + step]
+            for i, pts in zip(part.tolist(), _resample_equal([lines[i] for i in part.tolist()], n)):
+                out[i] = pts
+    return out
+
+
+def _resample_equal(lines: Sequence[np.ndarray], n: int) -> List[np.ndarray]:
+    """:func:`resample_lines` of lines with the same number of points."""
     lengths = np.array([len(p) for p in lines])
     S = int(lengths.max()) - 1  # segments of the longest line
     L = len(lines)

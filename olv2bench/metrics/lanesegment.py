@@ -37,6 +37,14 @@ __all__ = ["lane_segment_distance_matrices", "area_distance_matrices", "area_dis
 _MARGIN = 1e-9
 #: Pairs per vectorised batch (bounds the working memory).
 _CHUNK = 4096
+#: Point distances per batch: lines of many points take fewer pairs a batch, so a
+#: submission of long lines cannot claim (pairs x points x points) memory at once.
+_POINT_PAIRS = 1 << 22
+
+
+def _step(*sizes: int) -> int:
+    """Pairs per batch for lines whose point-distance matrices have ``sizes`` entries."""
+    return max(1, min(_CHUNK, _POINT_PAIRS // max(1, *sizes)))
 
 
 class _Lines:
@@ -166,8 +174,9 @@ def lane_segment_distance_matrices(
     keys = np.stack([gc.length[G], pc.length[P], gl.length[G], pl.length[P], gr.length[G], pr.length[P]], axis=1)
     for grp in _groups(keys):
         nc, mc, nl, ml, nr, mr = (int(v) for v in keys[grp[0]])
-        for lo in range(0, len(grp), _CHUNK):
-            sel = grp[lo : lo + _CHUNK]
+        step = _step(nc * mc, nl * ml, nr * mr)
+        for lo in range(0, len(grp), step):
+            sel = grp[lo : lo + step]
             g, p = G[sel], P[sel]
             r = r_all[g]
             g_pts, p_pts = gc.points(g, nc), pc.points(p, mc)
@@ -279,8 +288,9 @@ def area_distance_matrices_rules(
     keys = np.stack([ga.length[G], pa.length[P]], axis=1)
     for grp in _groups(keys):
         n, m = (int(v) for v in keys[grp[0]])
-        for lo in range(0, len(grp), _CHUNK):
-            sel = grp[lo : lo + _CHUNK]
+        step = _step(n * m)
+        for lo in range(0, len(grp), step):
+            sel = grp[lo : lo + step]
             g, p = G[sel], P[sel]
             gp, pp = ga.points(g, n), pa.points(p, m)
             # Each point's distance to the other side's box bounds its nearest-point distance.
