@@ -186,8 +186,14 @@ def _block(block: Any, key: Optional[str], source: str) -> ResultBlock:
     metrics = {}
     for m in names:
         if m not in block:
-            raise InputError(f"missing {m!r}", source=source, field=f"{prefix}{m}")
+            other = [t.value for t in Task if t.value != task and all(k in block for k in task_metrics(t.value))]
+            said = f"its 'task' is {quote(task, 40)}" if "task" in block else "it has no 'task' key"
+            hint = f" ({said}, but the {other[0]} task's metrics)" if other else ""
+            raise InputError(f"missing {m!r}{hint}", source=source, field=f"{prefix}{m}")
         metrics[m] = _number(block[m], source, f"{prefix}{m}")
+        if not 0.0 <= metrics[m] <= 1.0:  # every metric is a mean of scores in [0, 1]
+            raise InputError(f"is {metrics[m]!r}, outside [0, 1]: not a result olv2bench wrote", source=source,
+                             field=f"{prefix}{m}")
     config = block.get("config")
     if config is not None and not isinstance(config, dict):
         raise InputError(f"expected an object, got {type(config).__name__}", source=source, field=f"{prefix}config")
