@@ -41,10 +41,10 @@ import numpy as np
 
 from ..constants import EDGE_CONFIDENCE_THRESHOLD
 from ..errors import InputError
+from ..frames.checks import MIN_POINTS_GT, MIN_POINTS_PRED, box_problem, edge_problem, lane_problem
 from ..frames.dataset import GroundTruth, Predictions
 from ..frames.frame import INTERSECTION_KEY, RANK_DTYPE, as_token, narrowest_rank
 from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame, ls_pred_frame
-from ..frames.checks import MIN_POINTS_GT, MIN_POINTS_PRED, box_problem, edge_problem, lane_problem
 from ..frames.rules import warn_out_of_range
 from ..result import to_jsonable
 from ._atomic import AtomicFile, os_error
@@ -580,7 +580,7 @@ def _read(path, kind: str):
                 keys.append(_pylist(column))
             tokens = [as_token(raw, source=source) for raw in zip(*keys)]
 
-            def fail(f: int, message: str, field: str) -> None:
+            def fail(f: int, message: str, field: str, tokens: List[Any] = tokens) -> None:
                 raise InputError(message, source=source, token=tokens[f], field=field)
 
             _check_columns(cols, pred, fail)

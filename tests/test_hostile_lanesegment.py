@@ -1,0 +1,484 @@
+"""Hostile and careless input to the lane-segment surfaces: Parquet, pickles' frame dicts, the JSON tree,
+the distances' working memory, and `check`.
+
+Every input either scores the number it means or is refused with one short line (InputError, exit 2):
+never an internal error, never a silently different number.
+"""
+
+import io
+import json
+import pickle
+import tracemalloc
+import warnings
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from conftest import ROOT, examples
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import olv2bench
+from olv2bench.errors import InputError
+from olv2bench.frames.lanesegment import ls_gt_frame, ls_pred_frame
+from olv2bench.io import parquet_lanesegment as pls
+from olv2bench.io.lanesegment_tree import resample_lines
+from olv2bench.metrics import lanesegment as lsm
+
+CASE = ROOT / "fixtures" / "lanesegment" / "public-ls-edge"
+LS_METRICS = ("DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt", "OLUS")
+
+
+def _quiet(fn, *args, **kwargs):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
+        return fn(*args, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """The case as pickles and Parquet, and its numbers."""
+    d = tmp_path_factory.mktemp("lshostile")
+    pred, gt = _quiet(olv2bench.open_predictions, CASE / "pred.pkl"), _quiet(olv2bench.open_ground_truth, CASE / "gt.pkl")
+    pls.write_ls_predictions(pred, d / "pred.parquet")
+    pls.write_ls_ground_truth(gt, d / "gt.parquet")
+    ref = _quiet(olv2bench.evaluate, CASE / "gt.pkl", CASE / "pred.pkl", "v1.1")
+    return {"dir": d, "pred": d / "pred.parquet", "gt": d / "gt.parquet", "ref": {m: ref[m] for m in LS_METRICS}}
+
+
+def _rewrite(src, dst, transform):
+    table = pq.read_table(src)
+    meta = table.schema.metadata
+    pq.write_table(transform(table).replace_schema_metadata(meta), dst, compression="zstd", write_page_checksum=True)
+    return dst
+
+
+def _with(name, rows, typ=None):
+    def transform(table):
+        t = typ or table.schema.field(name).type
+        return table.set_column(table.schema.get_field_index(name), name, pa.array(rows(table), type=t))
+    return transform
+
+
+def _rows(table, name):
+    return table.column(name).to_pylist()
+
+
+def _refused(path, kind, *needles):
+    read = pls.read_ls_predictions if kind == "pred" else pls.read_ls_ground_truth
+    with pytest.raises(InputError) as err:
+        _quiet(read, path)
+    text = str(err.value)
+    assert "\n" not in text and len(text) < 400, text
+    for n in needles:
+        assert n in text, (n, text)
+    return text
+
+
+# ------------------------------------------------------------------ Parquet: one test per bug found
+
+
+def test_a_column_that_is_not_a_list_is_refused_naming_it(files, tmp_path):
+    """Was an internal error (AttributeError: no attribute 'offsets'), exit 3."""
+    n = pq.read_metadata(files["pred"]).num_rows
+    for name in ("area_category", "ls_centerline", "lsls_confidence"):
+        bad = _rewrite(files["pred"], tmp_path / f"{name}.parquet", _with(name, lambda t: [1] * n, pa.int64()))
+        _refused(bad, "pred", f"column {name!r} has type int64")
+
+
+def test_a_missing_string_column_is_named(files, tmp_path):
+    """Was 'not a readable Parquet file (b'ls_id.list.element')'."""
+    bad = _rewrite(files["gt"], tmp_path / "noid.parquet", lambda t: t.drop(["ls_id"]))
+    _refused(bad, "gt", "missing column 'ls_id'")
+
+
+@pytest.mark.parametrize("name, change, what", [
+    ("ls_centerline", "extra", "lane segments"),   # was: the extra line silently dropped
+    ("area_points", "fewer", "areas"),              # was: the last area silently dropped
+    ("area_points_bits", "fewer", "areas"),         # was: zip() dropped the area
+    ("te_id", "empty", "traffic elements"),          # was: every element of the frame dropped
+])
+def test_per_frame_lists_of_other_lengths_are_refused(files, tmp_path, name, change, what):
+    def rows(table):
+        out = _rows(table, name)
+        f = next(i for i, r in enumerate(out) if r)
+        out[f] = out[f] + out[f][:1] if change == "extra" else (out[f][1:] if change == "fewer" else [])
+        return out
+    bad = _rewrite(files["gt"], tmp_path / "len.parquet", _with(name, rows))
+    _refused(bad, "gt", name, what)
+
+
+def test_values_the_declared_precision_cannot_hold_are_refused(files, tmp_path):
+    """Was silently rounded to the declared float32 (a different number)."""
+    def rows(table):
+        out = _rows(table, "ls_left_laneline")
+        f = next(i for i, r in enumerate(out) if r)
+        out[f][0][0] = 0.1
+        return out
+    bad = _rewrite(files["pred"], tmp_path / "repr.parquet", _with("ls_left_laneline", rows, pa.list_(pa.list_(pa.float64()))))
+    _refused(bad, "pred", "lane_segment[0].left_laneline", "cannot represent")
+
+
+def test_an_edge_given_twice_is_refused(files, tmp_path):
+    """Was scored with the last of the two confidences."""
+    table = pq.read_table(files["pred"])
+    f = next(i for i, r in enumerate(_rows(table, "lsls_from")) if r)
+
+    def dup(t):
+        for c in ("lsls_from", "lsls_to", "lsls_confidence"):
+            rows = _rows(t, c)
+            rows[f] = rows[f] + ([0.99] if c == "lsls_confidence" else rows[f][:1])
+            t = t.set_column(t.schema.get_field_index(c), c, pa.array(rows, t.schema.field(c).type))
+        return t
+    _refused(_rewrite(files["pred"], tmp_path / "dup.parquet", dup), "pred", "topology_lsls", "given twice")
+
+
+def test_edge_indices_of_another_type_are_refused(files, tmp_path):
+    """Boolean edge indices were read as 0 and 1 (TOP_ll 0.56 instead of 0.66)."""
+    bad = _rewrite(files["pred"], tmp_path / "b.parquet",
+                   _with("lsls_from", lambda t: [[bool(v) for v in r] for r in _rows(t, "lsls_from")], pa.list_(pa.bool_())))
+    _refused(bad, "pred", "lsls_from", "bool")
+
+
+def test_null_lines_and_string_categories_are_refused_plainly(files, tmp_path):
+    bad = _rewrite(files["gt"], tmp_path / "n.parquet",
+                   _with("te_box", lambda t: [[None] + r[1:] if r else r for r in _rows(t, "te_box")]))
+    _refused(bad, "gt", "te_box", "null")
+    bad = _rewrite(files["gt"], tmp_path / "s.parquet", _with(
+        "area_category", lambda t: [[str(v) for v in r] for r in _rows(t, "area_category")], pa.list_(pa.string())))
+    _refused(bad, "gt", "area_category", "has type")
+
+
+def test_intersection_column_of_the_wrong_shape(files, tmp_path):
+    def rows(change):
+        def f(t):
+            out = _rows(t, "ls_intersection")
+            k = next(i for i, r in enumerate(out) if r)
+            out[k] = out[k][1:] if change == "short" else out[k] + [True]
+            return out
+        return f
+    for change in ("short", "long"):
+        _refused(_rewrite(files["gt"], tmp_path / f"{change}.parquet", _with("ls_intersection", rows(change))),
+                 "gt", "ls_intersection", "flags for")
+    bad = _rewrite(files["gt"], tmp_path / "i.parquet", _with(
+        "ls_intersection", lambda t: [[int(v) for v in r] for r in _rows(t, "ls_intersection")], pa.list_(pa.int8())))
+    _refused(bad, "gt", "ls_intersection")
+    # A null list (a frame without flags) and the column on predictions change no number.
+    nulls = _rewrite(files["gt"], tmp_path / "nulls.parquet",
+                     _with("ls_intersection", lambda t: [None] * t.num_rows))
+    extra = _rewrite(files["pred"], tmp_path / "extra.parquet",
+                     lambda t: t.append_column("ls_intersection", pa.array([["x"]] * t.num_rows)))
+    got = _quiet(olv2bench.evaluate, nulls, extra, "v1.1")
+    assert {m: got[m] for m in LS_METRICS} == files["ref"]
+
+
+def test_te_categories_of_strings_and_huge_ids_are_written(tmp_path):
+    """The writer raised ValueError on a string category and OverflowError on an id beyond int64."""
+    with open(CASE / "pred.pkl", "rb") as fh:  # a fixture of this repository
+        sub = pickle.load(fh)
+    frame = next(iter(sub["results"].values()))["predictions"]
+    frame["traffic_element"][0]["category"] = "light"
+    frame["lane_segment"][0]["id"] = 2**64
+    pred = _from_dict(sub)
+    pls.write_ls_predictions(pred, tmp_path / "p.parquet")
+    back = pls.read_ls_predictions(tmp_path / "p.parquet")
+    token = next(iter(back.frames))
+    assert back.frames[token].te_category[0] == "light" and str(back.frames[token].lane_ids[0]) == str(2**64)
+    want = _quiet(olv2bench.evaluate, CASE / "gt.pkl", pred, "v1.1")
+    got = _quiet(olv2bench.evaluate, CASE / "gt.pkl", back, "v1.1")
+    assert {m: got[m] for m in LS_METRICS} == {m: want[m] for m in LS_METRICS}
+
+
+def _from_dict(sub):
+    from olv2bench.frames.dataset import predictions_from_dict
+
+    return predictions_from_dict(sub)
+
+
+# ------------------------------------------------------------------ Parquet: fuzzed columns
+
+_COLUMN_MUTATIONS = ("drop", "as_int", "null_row", "empty_row", "extra_entry", "nan_value", "tenth", "null_value")
+
+
+def _mutate(table, name, how, row):
+    typ = table.schema.field(name).type
+    rows = _rows(table, name)
+    row %= len(rows)
+    if how == "drop":
+        return table.drop([name])
+    if how == "as_int":
+        return table.set_column(table.schema.get_field_index(name), name, pa.array([1] * len(rows)))
+    if name in ("split", "segment_id", "timestamp"):
+        return None
+    if how == "null_row":
+        rows[row] = None
+    elif how == "empty_row":
+        rows[row] = []
+    elif how == "extra_entry":
+        if not rows[row]:
+            return None
+        rows[row] = rows[row] + rows[row][:1]
+    elif how == "null_value":
+        if not rows[row]:
+            return None
+        rows[row] = [None] + rows[row][1:]
+    else:  # a number no longer finite, or one no float16/float32 holds
+        value = float("nan") if how == "nan_value" else 0.1
+        if how == "tenth" and name.endswith("_confidence"):  # 0.1 is a confidence like any other
+            return None
+        if not pa.types.is_floating(getattr(getattr(typ.value_type, "value_type", typ.value_type), "value_type",
+                                            getattr(typ.value_type, "value_type", typ.value_type))) or not rows[row]:
+            return None
+        if isinstance(rows[row][0], list):
+            rows[row][0] = [value] + rows[row][0][1:]
+            typ = pa.list_(pa.list_(pa.float64(), 4)) if name == "te_box" else pa.list_(pa.list_(pa.float64()))
+        else:
+            rows[row] = [value] + rows[row][1:]
+            typ = pa.list_(pa.float64())
+    return table.set_column(table.schema.get_field_index(name), name, pa.array(rows, type=typ))
+
+
+def _fingerprint(frames):
+    """Everything of the frames that a metric reads."""
+    out = []
+    for token, fr in frames.items():
+        out.append((token, [(p.xyz.tobytes(), p.offsets.tobytes(), p.rank.tobytes()) for p in
+                            (fr.centerline, fr.left, fr.right, fr.area)],
+                    fr.area_category.tobytes(), fr.te_boxes.tobytes(), fr.te_attr.tobytes(),
+                    np.asarray(fr.topology_lsls, np.float64).tobytes(), np.asarray(fr.topology_lste, np.float64).tobytes(),
+                    None if fr.lane_conf is None else fr.lane_conf.tobytes(),
+                    None if fr.area_conf is None else fr.area_conf.tobytes()))
+    return out
+
+
+@pytest.fixture(scope="module")
+def tables(files):
+    out = {}
+    for kind in ("pred", "gt"):
+        read = pls.read_ls_predictions if kind == "pred" else pls.read_ls_ground_truth
+        out[kind] = (pq.read_table(files[kind]), _fingerprint(_quiet(read, files[kind]).frames))
+    return out
+
+
+@settings(max_examples=examples(40), deadline=None, suppress_health_check=list(HealthCheck))
+@given(kind=st.sampled_from(["pred", "gt"]), column=st.integers(0, 40), how=st.sampled_from(_COLUMN_MUTATIONS),
+       row=st.integers(0, 100))
+def test_mutated_columns_are_refused_or_read_the_same(files, tables, tmp_path_factory, kind, column, how, row):
+    table, want = tables[kind]
+    name = table.column_names[column % table.num_columns]
+    mutated = _mutate(table, name, how, row)
+    if mutated is None or mutated.equals(table):
+        return
+    path = tmp_path_factory.mktemp("mut") / "m.parquet"
+    pq.write_table(mutated.replace_schema_metadata(table.schema.metadata), path, write_page_checksum=True)
+    read = pls.read_ls_predictions if kind == "pred" else pls.read_ls_ground_truth
+    try:
+        got = _quiet(read, path)
+    except InputError as err:
+        assert "\n" not in str(err) and len(str(err)) < 400, str(err)
+        return
+    # Accepted: only where the mutation touched nothing a metric reads (an id, a flag, an element's category).
+    assert _fingerprint(got.frames) == want, (name, how)
+
+
+def test_bit_flips_and_truncations_are_refused_or_read_the_same(files, tables, tmp_path):
+    """Damaged files: the same frames, bit for bit, or InputError (one line)."""
+    raw = files["pred"].read_bytes()
+    rng = np.random.default_rng(7)
+    damaged = []
+    for pos in rng.integers(4, len(raw) - 8, size=examples(30)).tolist():
+        data = bytearray(raw)
+        data[pos] ^= 1 << int(rng.integers(0, 8))
+        damaged.append(bytes(data))
+    damaged += [raw[:cut] for cut in (len(raw) // 2, len(raw) - 9, 100, 0)]
+    refused = 0
+    path = tmp_path / "bad.parquet"
+    for data in damaged:
+        path.write_bytes(data)
+        try:
+            got = _quiet(pls.read_ls_predictions, path)
+        except InputError as err:
+            assert "\n" not in str(err) and len(str(err)) < 400, str(err)
+            refused += 1
+            continue
+        assert _fingerprint(got.frames) == tables["pred"][1]
+    assert refused >= 4
+
+
+# ------------------------------------------------------------------ frame dicts (pickles, JSON)
+
+
+def _frame(kind):
+    with open(CASE / ("gt.pkl" if kind == "gt" else "pred.pkl"), "rb") as fh:  # fixtures of this repository
+        data = pickle.load(fh)
+    if kind == "gt":
+        token, frame = next((t, f["annotation"]) for t, f in data.items() if f["annotation"]["area"])
+    else:
+        token, frame = next((t, f["predictions"]) for t, f in data["results"].items() if f["predictions"]["area"])
+    return token, frame
+
+
+_GT_FRAME, _PRED_FRAME = _frame("gt"), _frame("pred")
+
+_values = st.one_of(
+    st.none(), st.booleans(), st.integers(-(2**70), 2**70), st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=6), st.lists(st.integers(-3, 3), max_size=3), st.just(np.array([[2]])), st.just(b"x"),
+    st.just({"a": 1}), st.just(np.int64(1)), st.just(np.float32(2.0)),
+)
+
+
+@settings(max_examples=examples(80), deadline=None)
+@given(kind=st.sampled_from(["gt", "pred"]), key=st.sampled_from(["category", "flag", "confidence"]), value=_values)
+def test_scalar_fields_of_any_type(kind, key, value):
+    """An area category, a segment's flag, a confidence: accepted as what it means, or refused naming it."""
+    token, frame = _GT_FRAME if kind == "gt" else _PRED_FRAME
+    frame = dict(frame)
+    if key == "category":
+        frame["area"] = [dict(frame["area"][0], category=value)] + list(frame["area"][1:])
+        field = "area[0].category"
+    else:
+        name = "is_intersection_or_connector" if key == "flag" else "confidence"
+        if key == "confidence" and kind == "gt":
+            return
+        frame["lane_segment"] = [dict(frame["lane_segment"][0], **{name: value})] + list(frame["lane_segment"][1:])
+        field = f"lane_segment[0].{name}"
+    build = ls_gt_frame if kind == "gt" else ls_pred_frame
+    try:
+        fr = build(token, frame)
+    except InputError as err:
+        assert field in str(err) and "\n" not in str(err), str(err)
+        return
+    arr = np.asarray(value) if not isinstance(value, (dict, bytes)) else None
+    if key == "category":
+        assert arr is not None and arr.size == 1 and float(arr.reshape(())) == int(fr.area_category[0])
+    elif key == "flag" and kind == "gt":
+        assert value is None or (arr is not None and arr.size == 1 and bool(arr.reshape(())) == bool(fr.lane_intersection[0])
+                                 and int(arr.reshape(())) in (0, 1))
+    elif key == "confidence":
+        assert arr is not None and arr.size == 1 and float(arr.reshape(())) == fr.lane_conf[0]
+
+
+@pytest.mark.parametrize("value", [2**70, -(2**64), 1e300, np.uint64(2**64 - 1)])
+def test_area_categories_beyond_int64_are_refused_naming_the_field(value):
+    """Was OverflowError from the API (exit 2 from the CLI, naming no field)."""
+    token, frame = _PRED_FRAME
+    frame = dict(frame, area=[dict(frame["area"][0], category=value)] + list(frame["area"][1:]))
+    with pytest.raises(InputError, match=r"area\[0\]\.category"):
+        ls_pred_frame(token, frame)
+
+
+@settings(max_examples=examples(30), deadline=None)
+@given(kind=st.sampled_from(["gt", "pred"]), line=st.sampled_from(["centerline", "left_laneline", "right_laneline", "area"]),
+       n=st.integers(0, 3), bad=st.sampled_from([None, np.nan, np.inf, -np.inf, 1e300]), closed=st.booleans())
+def test_lines_of_few_points_and_odd_coordinates(kind, line, n, bad, closed):
+    token, frame = _GT_FRAME if kind == "gt" else _PRED_FRAME
+    frame = dict(frame)
+    pts = np.arange(3 * n, dtype=np.float64).reshape(n, 3)
+    if n and bad is not None:
+        pts[0, 1] = bad
+    if closed and n > 1:
+        pts[-1] = pts[0]
+    if line == "area":
+        frame["area"] = [dict(frame["area"][0], points=pts)] + list(frame["area"][1:])
+        field = "area[0].points"
+    else:
+        frame["lane_segment"] = [dict(frame["lane_segment"][0], **{line: pts})] + list(frame["lane_segment"][1:])
+        field = f"lane_segment[0].{line}"
+    build = ls_gt_frame if kind == "gt" else ls_pred_frame
+    need = 2 if kind == "gt" else 1
+    if n < need or (n and bad is not None and not np.isfinite(bad)):
+        with pytest.raises(InputError, match=field.replace("[", r"\[").replace("]", r"\]")):
+            build(token, frame)
+    else:
+        fr = build(token, frame)
+        got = fr.area.line(0) if line == "area" else getattr(fr, {"centerline": "centerline", "left_laneline": "left",
+                                                                    "right_laneline": "right"}[line]).line(0)
+        assert np.array_equal(got, pts)
+
+
+# ------------------------------------------------------------------ working memory
+
+
+def test_one_long_json_line_among_many_short_ones_stays_small():
+    """The resampling padded every line to the longest: 2000 lines and one of 20000 points took ~1 GB."""
+    lines = [np.array([[0.0, 0.0, 0.0], [1.0, float(i), 0.0]]) for i in range(2000)]
+    lines.append(np.stack([np.linspace(0, 50, 20000), np.zeros(20000), np.zeros(20000)], axis=1))
+    tracemalloc.start()
+    try:
+        out = resample_lines(lines, 10)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 64 * 2**20, peak
+    assert len(out) == 2001 and all(o.shape == (10, 3) and o.dtype == np.float32 for o in out)
+    # Each line resampled alone gives the same points.
+    for i in (0, 1999, 2000):
+        assert np.array_equal(resample_lines([lines[i]], 10)[0], out[i])
+
+
+def test_long_predicted_lines_are_scored_in_batches_of_bounded_memory(monkeypatch):
+    """Batches were 4096 pairs whatever the points: long areas claimed (pairs x points x points) memory at once."""
+    gt, pred = _GT_FRAME[1], _PRED_FRAME[1]
+    token = _GT_FRAME[0]
+    g = ls_gt_frame(token, gt)
+    long_areas = [dict(a, points=np.repeat(np.asarray(gt["area"][0]["points"], np.float64), 200, axis=0), id=9000 + i)
+                  for i, a in enumerate(pred["area"] * 4)]
+    p = ls_pred_frame(token, dict(pred, area=long_areas))
+    want = lsm.area_distance_matrices([(g, p)], True, limit_m=1.5)
+    monkeypatch.setattr(lsm, "_POINT_PAIRS", 1 << 16)
+    tracemalloc.start()
+    try:
+        got = lsm.area_distance_matrices([(g, p)], True, limit_m=1.5)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert all(np.array_equal(a, b) for a, b in zip(got, want))
+    assert peak < 16 * 2**20, peak
+
+
+def test_batches_shrink_with_the_points_only_beyond_the_usual_sizes():
+    assert lsm._step(20 * 20) == lsm._CHUNK and lsm._step(10**9) == 1
+
+
+# ------------------------------------------------------------------ check
+
+
+@pytest.fixture(scope="module")
+def ls_result(tmp_path_factory):
+    d = tmp_path_factory.mktemp("lscheck")
+    res = _quiet(olv2bench.evaluate, CASE / "gt.pkl", CASE / "pred.pkl", "v1.1")
+    path = d / "base.json"
+    path.write_text(res.to_json())
+    return path
+
+
+def _check(tmp_path, base, edit):
+    from olv2bench.cli.main import main
+
+    data = json.loads(base.read_text())
+    edit(data)
+    cur = tmp_path / "cur.json"
+    cur.write_text(json.dumps(data))
+    err = io.StringIO()
+    import contextlib
+
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        rc = main(["check", str(cur), "--baseline", str(base)])
+    return rc, err.getvalue()
+
+
+@pytest.mark.parametrize("metric", ["OLUS", "DET_a"])
+@pytest.mark.parametrize("value", [2.0, -0.1, 1.0000001])
+def test_check_refuses_metrics_outside_the_unit_interval(tmp_path, ls_result, metric, value):
+    """Was compared as if a result: -0.1 an exit-1 'dropped', 2.0 an 'improvement'."""
+    rc, err = _check(tmp_path, ls_result, lambda d: d.__setitem__(metric, value))
+    assert rc == 2 and metric in err and "outside [0, 1]" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_check_of_a_lane_segment_result_without_its_task_says_so(tmp_path, ls_result):
+    rc, err = _check(tmp_path, ls_result, lambda d: d.pop("task"))
+    assert rc == 2 and "no 'task' key" in err and "lanesegment" in err, err
+    rc, err = _check(tmp_path, ls_result, lambda d: d.__setitem__("OLUS", float("nan")))
+    assert rc == 2 and "non-finite" in err
+
