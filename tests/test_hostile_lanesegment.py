@@ -482,3 +482,66 @@ def test_check_of_a_lane_segment_result_without_its_task_says_so(tmp_path, ls_re
     rc, err = _check(tmp_path, ls_result, lambda d: d.__setitem__("OLUS", float("nan")))
     assert rc == 2 and "non-finite" in err
 
+
+
+# ------------------------------------------------------------------ the JSON tree (-ls.json)
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    from olv2bench.io.lanesegment_tree import write_lanesegment_tree
+
+    root = tmp_path_factory.mktemp("lstree")
+    write_lanesegment_tree(_quiet(olv2bench.open_ground_truth, CASE / "gt.pkl"), root)
+    first = sorted(root.rglob("*-ls.json"))[0]
+    return root, first, first.read_text()
+
+
+def _set_path(key, *index, value):
+    def edit(a):
+        target = a[key]
+        for i in index[:-1]:
+            target = target[i]
+        target[index[-1]] = value
+    return edit
+
+
+_TREE_EDITS = {
+    # was: OverflowError (numpy 2), or wrapped to 44 / to 1 for 257 (numpy 1.x): an internal error or a silent edge
+    "topology 300": (_set_path("topology_lsls", 0, 0, value=300), "topology_lsls", "only 0 and 1"),
+    "topology 257": (_set_path("topology_lsls", 0, 0, value=257), "topology_lsls", "only 0 and 1"),
+    # was: truncated to 0 by the int8 conversion, a GT edge silently dropped
+    "topology 0.5": (_set_path("topology_lsls", 0, 1, value=0.5), "topology_lsls", "only 0 and 1"),
+    "topology '1'": (_set_path("topology_lsls", 0, 0, value="1"), "topology_lsls", "expected numbers"),
+    # was: a frame without areas (or without anything) scored as such
+    "no area key": (lambda a: a.pop("area"), "area", "missing"),
+    "no annotation keys": (lambda a: a.clear(), "lane_segment", "missing"),
+    # was: the string parsed as a number
+    "coordinate '1'": (_set_path("lane_segment", 0, "centerline", 0, 0, value="1"), "lane_segment[0].centerline",
+                       "expected numbers"),
+    # was: 'coordinates must be finite (found NaN or inf)' for a finite number
+    "coordinate 1e39": (_set_path("lane_segment", 0, "left_laneline", 0, 0, value=1e39), "lane_segment[0].left_laneline",
+                        "float32 range"),
+    # was: 'malformed annotation (InputError: <path>: lane_segment[0]...)', the file named twice
+    "one point": (_set_path("lane_segment", 0, "centerline", value=[[0, 0, 0]]), "lane_segment[0].centerline", "at least 2"),
+    "segments not a list": (lambda a: a.__setitem__("lane_segment", {"a": 1}), "lane_segment", "a list of objects"),
+}
+
+
+@pytest.mark.parametrize("edit", sorted(_TREE_EDITS))
+def test_bad_lane_segment_json_is_refused_naming_the_field(tree, edit):
+    from olv2bench.io.lanesegment_tree import load_lanesegment_tree
+
+    root, first, text = tree
+    change, field, needle = _TREE_EDITS[edit]
+    data = json.loads(text)
+    change(data["annotation"])
+    try:
+        first.write_text(json.dumps(data))
+        with pytest.raises(InputError) as err:
+            _quiet(load_lanesegment_tree, root)
+    finally:
+        first.write_text(text)
+    msg = str(err.value)
+    assert field in msg and needle in msg and msg.count(str(first)) == 1 and "InputError" not in msg, msg
+

@@ -10,7 +10,9 @@ by segment, each distance falls in the first segment whose cumulative end
 lies beyond it, and the point is ``(p1 - p0) * fraction + p0`` per coordinate.
 A closed ring keeps its repeated closing point (the last distance is the
 whole length, which resolves to the last point). Traffic-element corners
-become float32 and topology int8, as in the official collection.
+become float32, as in the official collection; topology is kept as given (the
+official int8 would wrap 257 to 1 and truncate 0.5 to 0) for the frame rules to
+check, which hold 0 and 1 exactly either way.
 """
 
 from __future__ import annotations
@@ -101,41 +103,77 @@ def _resample_equal(lines: Sequence[np.ndarray], n: int) -> List[np.ndarray]:
     return [o.astype(np.float32) for o in out]
 
 
+#: The largest float32: the official collection stores every point in float32.
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def _points(value, field: str, path: str) -> np.ndarray:
     try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"malformed points ({exc})", source=path, field=field) from None
+        arr = np.asarray(value)
+        if arr.dtype.kind == "O":  # integers beyond int64, or ragged lists
+            arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise InputError(f"malformed points ({str(exc)[:100]})", source=path, field=field) from None
+    if arr.dtype.kind not in "fiub":  # a string is not a coordinate
+        raise InputError(f"expected numbers, got an array of dtype {arr.dtype}", source=path, field=field)
     if arr.ndim != 2 or arr.shape[1] != 3 or len(arr) < 2:
         raise InputError(f"expected a list of at least 2 [x, y, z] points, got shape {arr.shape}", source=path, field=field)
+    arr = arr.astype(np.float64)
+    if not (np.abs(arr) <= _FLOAT32_MAX).all():  # the official collection's float32 would make it inf
+        raise InputError(f"coordinates must be finite numbers within the float32 range (|x| <= {_FLOAT32_MAX:.4g})",
+                         source=path, field=field)
     return arr
 
 
 def _convert(annotation: dict, n_points: Mapping[str, int], path: str) -> dict:
-    """The official lane-segment collection's conversions, without touching the parsed JSON."""
+    """The official lane-segment collection's conversions, without touching the parsed JSON.
+
+    Only keys that are present are converted; a missing key is left missing for the frame
+    rules to report (as in :mod:`olv2bench.io.json_tree`).
+    """
     if not isinstance(annotation, dict):
         raise InputError("'annotation' is not an object", source=path)
     out = dict(annotation)
     try:
-        segments = annotation.get("lane_segment", [])
-        areas = annotation.get("area", [])
-        resampled = {}
-        for key in ("centerline", "left_laneline", "right_laneline"):
-            raw = [_points(s[key], f"lane_segment[{i}].{key}", path) for i, s in enumerate(segments)]
-            resampled[key] = resample_lines(raw, n_points[key])
-        out["lane_segment"] = [
-            dict(s, **{key: resampled[key][i] for key in resampled}) for i, s in enumerate(segments)
-        ]
-        area_pts = resample_lines([_points(a["points"], f"area[{i}].points", path) for i, a in enumerate(areas)],
-                                  n_points["area"])
-        out["area"] = [dict(a, points=p) for a, p in zip(areas, area_pts)]
-        out["traffic_element"] = [
-            dict(te, points=np.array(te["points"], dtype=np.float32)) for te in annotation.get("traffic_element", [])
-        ]
-        out["topology_lsls"] = np.array(annotation.get("topology_lsls", []), dtype=np.int8)
-        out["topology_lste"] = np.array(annotation.get("topology_lste", []), dtype=np.int8)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"malformed annotation ({type(exc).__name__}: {exc})", source=path) from None
+        if "lane_segment" in annotation:
+            segments = annotation["lane_segment"]
+            if not isinstance(segments, list) or not all(isinstance(s, dict) for s in segments):
+                raise InputError("expected a list of objects", source=path, field="lane_segment")
+            resampled = {}
+            for key in ("centerline", "left_laneline", "right_laneline"):
+                raw = [_points(s[key], f"lane_segment[{i}].{key}", path) for i, s in enumerate(segments)]
+                resampled[key] = resample_lines(raw, n_points[key])
+            out["lane_segment"] = [
+                dict(s, **{key: resampled[key][i] for key in resampled}) for i, s in enumerate(segments)
+            ]
+        if "area" in annotation:
+            areas = annotation["area"]
+            if not isinstance(areas, list) or not all(isinstance(a, dict) for a in areas):
+                raise InputError("expected a list of objects", source=path, field="area")
+            area_pts = resample_lines([_points(a["points"], f"area[{i}].points", path) for i, a in enumerate(areas)],
+                                      n_points["area"])
+            out["area"] = [dict(a, points=p) for a, p in zip(areas, area_pts)]
+        if isinstance(annotation.get("traffic_element"), list):
+            with np.errstate(over="ignore", invalid="ignore"):
+                out["traffic_element"] = [
+                    dict(te, points=np.array(te["points"], dtype=np.float32))
+                    if isinstance(te, dict) and isinstance(te.get("points"), list) else te
+                    for te in annotation["traffic_element"]
+                ]
+        for key in ("topology_lsls", "topology_lste"):
+            if isinstance(annotation.get(key), list):
+                # As given (not int8): 300 or 0.5 must reach the frame rules, not overflow or become 0;
+                # strings stay strings and are refused there.
+                mat = np.asarray(annotation[key])
+                if mat.dtype.kind == "O":  # integers beyond int64 (or mixed): as numbers, for the rules
+                    mat = np.array(annotation[key], dtype=np.float64)
+                out[key] = mat
+    except InputError:
+        raise
+    except KeyError as exc:
+        raise InputError(f"malformed annotation (missing key {str(exc)[:60]})", source=path) from None
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise InputError(f"malformed annotation ({type(exc).__name__}: {str(exc)[:100]})", source=path) from None
     return out
 
 
