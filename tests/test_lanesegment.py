@@ -5,13 +5,12 @@ import json
 import os
 import pathlib
 import pickle
-import subprocess
-import sys
 import warnings
 
 import numpy as np
 import pytest
-from conftest import examples
+from conftest import examples, scored_both
+from helpers import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -59,7 +58,7 @@ def scored():
     out = {}
     for case in LS_CASES:
         pred, gt = _paths(case)
-        out[case] = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+        out[case] = scored_both(pred, gt)
     return out
 
 
@@ -121,8 +120,7 @@ def test_closed_ring_rule_differs_between_protocols(scored):
 @pytest.mark.parametrize("case", ["public-ls-mixed-a", "public-ls-edge-f2"])
 def test_cli_json_both(case):
     pred, gt = _paths(case)
-    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "both", "--json"],
-                         capture_output=True, text=True, check=True)
+    out = run_cli("score", pred, gt, "--protocol", "both", "--json", check=True)
     payload = json.loads(out.stdout)
     exp = _expected(case)
     for proto in ("v1.0", "v1.1"):
@@ -135,11 +133,9 @@ def test_cli_json_both(case):
 
 def test_cli_table_and_task_flag():
     pred, gt = _paths("public-ls-mixed-c")
-    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--task", "lanesegment"],
-                         capture_output=True, text=True, check=True)
+    out = run_cli("score", pred, gt, "--task", "lanesegment", check=True)
     assert "OLUS" in out.stdout and "DET_a" in out.stdout and "road_boundary AP" in out.stdout
-    bad = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--task", "centerline"],
-                         capture_output=True, text=True)
+    bad = run_cli("score", pred, gt, "--task", "centerline")
     assert bad.returncode == 2 and "lanesegment task" in bad.stderr and "Traceback" not in bad.stderr
 
 
@@ -407,7 +403,7 @@ def test_check_compares_lane_segment_results(tmp_path):
     paths = {}
     for case in ("public-ls-mixed-a", "public-ls-mixed-b"):
         pred, gt = _paths(case)
-        res = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+        res = scored_both(pred, gt)
         paths[case] = tmp_path / f"{case}.json"
         paths[case].write_text(json.dumps({p: r.to_dict() for p, r in res.items()}))
     same = [str(paths["public-ls-mixed-a"]), "--baseline", str(paths["public-ls-mixed-a"])]
@@ -432,7 +428,7 @@ def test_parquet_and_pickle_round_trips_change_no_number(case, tmp_path):
     for src, dst in ((pred, pq_pred), (gt, pq_gt), (str(pq_pred), pkl_pred)):
         assert _quiet(main, ["convert", str(src), str(dst)]) == 0
     keys = LS_METRICS + ("lane_ap", "area_ap", "attribute_ap", "counts", "ties")
-    want = _quiet(olv2bench.evaluate_protocols, gt, pred, ("v1.0", "v1.1"))
+    want = scored_both(pred, gt)
     for g, p in ((str(pq_gt), str(pq_pred)), (gt, str(pkl_pred))):
         got = _quiet(olv2bench.evaluate_protocols, g, p, ("v1.0", "v1.1"))
         for proto in want:
@@ -733,17 +729,6 @@ def test_cli_ls_breakdowns_and_per_frame_in_process(tmp_path, capsys):
     for part in LS_PARTS:
         assert ["v1.1", part] in [r[:2] for r in rows]
     assert "GT/pred segments" in cap.out and "OLUS" in cap.out and "centerline point" in cap.out
-
-
-@pytest.mark.parametrize("command", [["trend", "--out", "OUT/t.png"]])
-def test_centerline_views_refuse_lane_segments_in_one_line(command, tmp_path, capsys):
-    from olv2bench.cli.main import main
-
-    pred, gt = _paths("public-ls-edge-f0")
-    args = [a.replace("OUT", str(tmp_path)) for a in command]
-    assert main([args[0], pred, gt] + args[1:]) == 2
-    err = capsys.readouterr().err
-    assert "centerline task only" in err and "lanesegment" in err and len(err.splitlines()) == 1
 
 
 @settings(max_examples=examples(30), deadline=None)

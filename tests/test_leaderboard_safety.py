@@ -50,10 +50,6 @@ HOSTILE = [
 ]
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "olv2bench", *args], capture_output=True, text=True)
-
-
 @dataclasses.dataclass
 class _Run:
     returncode: int
@@ -113,6 +109,13 @@ def board(tmp_path_factory):
     return root, gt
 
 
+@pytest.fixture()
+def without_png(monkeypatch):
+    """Leaderboard runs that leave out the chart, as they do without matplotlib: for the tests of the cache,
+    which never look at it (drawing it is most of a small board's run; the tests of the chart draw it)."""
+    monkeypatch.setattr(render, "render_png", lambda report: None)
+
+
 def _copy(board, tmp_path):
     dst = tmp_path / "b"
     shutil.copytree(board[0], dst)
@@ -127,7 +130,7 @@ def _run_collecting(root, **kw):
     return summary, scored, [str(w.message) for w in caught if issubclass(w.category, OLV2BenchWarning)]
 
 
-def test_cache_is_used_when_nothing_changed(board, tmp_path):
+def test_cache_is_used_when_nothing_changed(board, tmp_path, without_png):
     root = _copy(board, tmp_path)
     summary, scored, warned = _run_collecting(root)
     assert scored == [] and "0 scored now, 2 from cache" in summary and warned == []
@@ -135,7 +138,7 @@ def test_cache_is_used_when_nothing_changed(board, tmp_path):
 
 @pytest.mark.parametrize("damage", ["truncate npz", "flip npz byte", "truncate json", "edit number", "drop npz",
                                     "drop json", "garbage json", "forged evidence"])
-def test_damaged_cache_entry_is_rescored_with_a_warning(board, tmp_path, damage):
+def test_damaged_cache_entry_is_rescored_with_a_warning(board, tmp_path, damage, without_png):
     root = _copy(board, tmp_path)
     fresh = _numbers(_report(root))
     cache = root / ".cache"
@@ -183,12 +186,12 @@ def test_damaged_cache_is_exit_0_with_a_warning_line(board, tmp_path):
     root = _copy(board, tmp_path)
     for f in (root / ".cache").glob("*.npz"):
         f.write_bytes(b"PK\x03\x04 truncated")
-    res = _cli("leaderboard", str(root))
+    res = _main("leaderboard", str(root))
     assert res.returncode == 0, res.stderr
     assert res.stderr.count("warning: cache entry") == 2 and "Traceback" not in res.stderr
 
 
-def test_changing_the_point_interval_rescores(tmp_path):
+def test_changing_the_point_interval_rescores(tmp_path, without_png):
     root = tmp_path / "b"
     root.mkdir()
     _make_board(root, ["a"], gt_kind="json", point_interval=20)
@@ -206,7 +209,7 @@ def test_changing_the_point_interval_rescores(tmp_path):
     assert _numbers(_report(root)) == at7
 
 
-def test_changing_the_split_never_serves_old_numbers(tmp_path):
+def test_changing_the_split_never_serves_old_numbers(tmp_path, without_png):
     root = tmp_path / "b"
     root.mkdir()
     _make_board(root, ["a"], gt_kind="json", split="val")
@@ -235,7 +238,7 @@ def test_cache_key_covers_every_input(board):
     assert {"olv2bench", "configs"} <= set(base) and base["configs"][0]["tie_order"] == "kit"
 
 
-def test_cache_that_leads_elsewhere_is_not_used(board, tmp_path):
+def test_cache_that_leads_elsewhere_is_not_used(board, tmp_path, without_png):
     root = _copy(board, tmp_path)
     elsewhere = tmp_path / "elsewhere"
     shutil.move(str(root / ".cache"), elsewhere)
@@ -279,7 +282,9 @@ def hostile(tmp_path_factory):
     _make_board(root, names, title="\\input{secret} <b>T</b> | x\n| y", note="# \\write18{ls} <i>n</i>",
                 published={"source": "\\input{secret} $\\$ <s>", "protocol": "\\write18{rm -rf x} %", "rows": rows})
     (root / "secret.tex").write_text("SECRETCONTENT\n")
-    res = _main("leaderboard", str(root))
+    with pytest.MonkeyPatch.context() as mp:  # the chart of these names is test_png_draws_names_as_plain_text's
+        mp.setattr(render, "render_png", lambda report: None)
+        res = _main("leaderboard", str(root))
     assert res.returncode == 0, res.stderr
     return root
 
@@ -527,7 +532,7 @@ def test_inside_symlinks_are_fine(pathboard):
 # ------------------------------------------------------------------------------------- exit codes
 
 
-def test_environment_problems_are_exit_2(pathboard, monkeypatch, capsys):
+def test_environment_problems_are_exit_2(pathboard, monkeypatch, capsys, without_png):
     root, _ = pathboard
     assert cli_main(["leaderboard", str(root / "missing_folder")]) == 2
     assert cli_main(["leaderboard", str(root / "manifest.json")]) == 2  # a file, not a folder
@@ -640,7 +645,7 @@ def _close(a, b, path=""):
         assert a == b, (path, a, b)
 
 
-def test_committed_leaderboard_outputs_are_not_stale(tmp_path):
+def test_committed_leaderboard_outputs_are_not_stale(tmp_path, without_png):
     """Regenerate leaderboard/ from its manifest: the committed files must be what olv2bench writes today.
 
     If this fails, run ``olv2bench leaderboard leaderboard/`` and commit the outputs. Bootstrap intervals
@@ -662,6 +667,7 @@ def test_committed_leaderboard_outputs_are_not_stale(tmp_path):
                 assert a[k] == b[k], k
             else:
                 assert math.isclose(fa, fb, rel_tol=1e-9, abs_tol=1e-12), k
+    # the chart is not compared (its pixels vary with matplotlib), so it is not drawn again here
     assert (LB / "leaderboard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # renderers are pure: the committed text outputs are exactly what the committed report renders to
     report = json.loads((LB / "leaderboard.json").read_text())
@@ -677,7 +683,7 @@ def test_no_temporary_files_left(board, tmp_path):
     assert leftovers == []
 
 
-def test_outputs_keep_their_permissions(board, tmp_path):
+def test_outputs_keep_their_permissions(board, tmp_path, without_png):
     root = _copy(board, tmp_path)
     os.chmod(root / "LEADERBOARD.md", 0o600)
     run_leaderboard(root)

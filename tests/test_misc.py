@@ -1,13 +1,12 @@
 """Smaller pieces: evaluator pickling (multi-GPU), the evidence store, close/far, the human table."""
 
 import pickle
-import subprocess
-import sys
 import warnings
 
 import numpy as np
 import pytest
 from conftest import case_paths
+from helpers import run_cli
 
 import olv2bench
 from olv2bench.config import EvalConfig
@@ -15,7 +14,7 @@ from olv2bench.evaluator import pair_frames, result_from_evidence
 from olv2bench.frames.dataset import ground_truth_from_dict, predictions_from_dict
 from olv2bench.leaderboard.store import load_evidence, save_evidence
 from olv2bench.metrics.breakdown import close_far_split, close_lanes
-from olv2bench.metrics.parallel import evidence_for_pairs
+from olv2bench.parallel import evidence_for_pairs
 from olv2bench.testing import synthetic
 from olv2bench.testing.reference import reference_scores
 
@@ -86,8 +85,7 @@ def g_lanes(gt):
 
 def test_human_table_names_the_protocol():
     pred, gt = case_paths("public-edge")
-    out = subprocess.run([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "v1.0"],
-                         capture_output=True, text=True)
+    out = run_cli("score", pred, gt, "--protocol", "v1.0")
     assert out.returncode == 0
     assert out.stdout.splitlines()[0].split()[0] == "protocol" and "v1.0" in out.stdout
     assert "kit crashes" not in out.stderr
