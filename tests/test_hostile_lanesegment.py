@@ -545,3 +545,25 @@ def test_bad_lane_segment_json_is_refused_naming_the_field(tree, edit):
     msg = str(err.value)
     assert field in msg and needle in msg and msg.count(str(first)) == 1 and "InputError" not in msg, msg
 
+
+
+def test_a_small_file_declaring_much_data_is_refused_before_decoding(files, tmp_path, monkeypatch):
+    from olv2bench.io import parquet_io
+
+    monkeypatch.setattr(parquet_io, "DECODE_FLOOR_BYTES", 2**20)
+    n_values = 300_000  # 2.4 MB declared at 8 bytes a value, for a file of a few kB (zeros compress)
+
+    def bomb(table):
+        rows = _rows(table, "area_points")
+        f = next(i for i, r in enumerate(rows) if r)
+        rows[f] = [[0.0] * n_values] + rows[f][1:]
+        return table.set_column(table.schema.get_field_index("area_points"), "area_points",
+                                pa.array(rows, pa.list_(pa.list_(pa.float16()))))
+    path = _rewrite(files["pred"], tmp_path / "bomb.parquet", bomb)
+    assert path.stat().st_size < 200_000
+
+    def no_decoding(*a, **k):
+        raise AssertionError("decoded before the budget check")
+
+    monkeypatch.setattr(pq.ParquetFile, "read_row_group", no_decoding)
+    _refused(path, "pred", "MiB of decoded data")
