@@ -567,3 +567,29 @@ def test_a_small_file_declaring_much_data_is_refused_before_decoding(files, tmp_
 
     monkeypatch.setattr(pq.ParquetFile, "read_row_group", no_decoding)
     _refused(path, "pred", "MiB of decoded data")
+
+
+def test_pictures_of_tokens_that_share_a_file_name_are_all_kept(tmp_path, monkeypatch):
+    """Segment ids 'a/b' and 'a_b' both became a_b_<timestamp>.png: the second picture overwrote the first."""
+    pytest.importorskip("matplotlib")
+    import contextlib
+
+    from olv2bench.cli.main import main
+    from olv2bench.plots import bev
+
+    with open(CASE / "gt.pkl", "rb") as fh:  # fixtures of this repository
+        gt = pickle.load(fh)
+    with open(CASE / "pred.pkl", "rb") as fh:
+        sub = pickle.load(fh)
+    (t0, f0), (t1, f1) = list(gt.items())[:2]
+    names = {t0: (t0[0], "a/b", "1"), t1: (t1[0], "a_b", "1")}
+    gt = {names[t]: f for t, f in ((t0, f0), (t1, f1))}
+    sub["results"] = {names[t]: sub["results"][t] for t in (t0, t1)}
+    (tmp_path / "gt.pkl").write_bytes(pickle.dumps(gt))
+    (tmp_path / "pred.pkl").write_bytes(pickle.dumps(sub))
+    monkeypatch.setattr(bev, "save_frame_png", lambda view, path: open(path, "wb").write(b"png"))
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        rc = main(["plot", "--worst", "2", "--out", str(tmp_path / "out"), str(tmp_path / "pred.pkl"),
+                   str(tmp_path / "gt.pkl")])
+    assert rc == 0
+    assert len(list((tmp_path / "out").iterdir())) == 2

@@ -4,6 +4,7 @@ or two compared) and ``trend`` (metrics across checkpoints)."""
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -109,10 +110,16 @@ def run_plot(args: argparse.Namespace) -> int:
         os.makedirs(args.out, exist_ok=True)
     except OSError as exc:
         raise InputError(f"cannot create the output folder: {exc.strerror or exc}", source=args.out) from None
+    used = set()
     for i in chosen:
         g, p = pairs[i]
         view = frame_view(g, p, config, args.threshold_m, evidence=ev_of.get(i))
-        path = os.path.join(args.out, picture_name(g.token))
+        name = picture_name(g.token)
+        if name in used:  # two tokens that differ only in characters a file name cannot hold, or beyond its length
+            digest = hashlib.sha1("\x00".join(g.token).encode("utf-8", "surrogatepass")).hexdigest()[:10]
+            name = f"{name[:-4]}-{digest}.png"
+        used.add(name)
+        path = os.path.join(args.out, name)
         save_frame_png(view, path)
         tp, fp, fn = view.counts
         sys.stdout.write(f"{path}: TP {tp} FP {fp} missed {fn} at {args.threshold_m:g} m\n")
