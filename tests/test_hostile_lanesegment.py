@@ -282,6 +282,7 @@ def test_mutated_columns_are_refused_or_read_the_same(files, tables, tmp_path_fa
     assert _fingerprint(got.frames) == want, (name, how)
 
 
+@pytest.mark.fuzz
 def test_bit_flips_and_truncations_are_refused_or_read_the_same(files, tables, tmp_path):
     """Damaged files: the same frames, bit for bit, or InputError (one line)."""
     raw = files["pred"].read_bytes()
