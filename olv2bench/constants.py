@@ -17,6 +17,8 @@ from typing import Dict, Tuple, Union
 import numpy as np
 
 __all__ = [
+    "MAX_POINT_DISTANCES_PER_PAIR",
+    "POINT_DISTANCES_PER_BATCH",
     "FSCORE_KEY",
     "DECODED_FLOOR_BYTES",
     "DECODED_BYTES_PER_FILE_BYTE",
@@ -235,5 +237,10 @@ MAX_NESTING: int = 32
 MAX_INT_BITS: int = 128
 #: Longest part of a frame token (split, segment id, timestamp are a few characters).
 MAX_TOKEN_CHARS: int = 256
+#: Most point distances computed for one pair of lines (a lane of 4,096 points against another):
+#: the dataset's lines have at most a few hundred points; longer ones are refused, not run out of memory.
+MAX_POINT_DISTANCES_PER_PAIR: int = 1 << 24
+#: Point distances computed at once (pairs of lines are batched up to this; bounds the working memory).
+POINT_DISTANCES_PER_BATCH: int = 1 << 22
 #: Largest JSON-tree frame file read (bytes).
 JSON_MAX_FILE_BYTES: int = 16 << 20

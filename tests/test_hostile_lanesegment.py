@@ -427,7 +427,9 @@ def test_long_predicted_lines_are_scored_in_batches_of_bounded_memory(monkeypatc
                   for i, a in enumerate(pred["area"] * 4)]
     p = ls_pred_frame(token, dict(pred, area=long_areas))
     want = lsm.area_distance_matrices([(g, p)], True, limit_m=1.5)
-    monkeypatch.setattr(lsm, "_POINT_PAIRS", 1 << 16)
+    from olv2bench.metrics import geometry
+
+    monkeypatch.setattr(geometry, "POINT_DISTANCES_PER_BATCH", 1 << 16)
     tracemalloc.start()
     try:
         got = lsm.area_distance_matrices([(g, p)], True, limit_m=1.5)
@@ -439,7 +441,14 @@ def test_long_predicted_lines_are_scored_in_batches_of_bounded_memory(monkeypatc
 
 
 def test_batches_shrink_with_the_points_only_beyond_the_usual_sizes():
-    assert lsm._step(20 * 20) == lsm._CHUNK and lsm._step(10**9) == 1
+    assert lsm._step(20 * 20) == lsm._CHUNK and lsm._step(1 << 24) == 1
+
+
+def test_a_pair_of_lines_too_long_to_compare_is_refused():
+    from olv2bench.errors import InputError
+
+    with pytest.raises(InputError, match="lines too long to compare"):
+        lsm._step(10**9)
 
 
 # ------------------------------------------------------------------ check

@@ -223,3 +223,25 @@ def test_swapped_arguments_are_named():
     _assert_clean_failure(res, "pass it as PRED")
     with pytest.raises(InputError, match="pass it as GT"):
         olv2bench.open_predictions(gt)
+
+
+def test_lanes_too_long_to_compare_are_exit_2_not_out_of_memory(tmp_path):
+    """A GT lane and a predicted lane of 5,000 points each need 25 million point distances: refused in one line."""
+    gt = next(g for g in (synthetic.make_ground_truth(synthetic.SceneSpec(frames=1, lanes=3, elements=1), seed=s)
+                          for s in range(50)) if next(iter(g.values()))["annotation"]["lane_centerline"])
+    token = next(iter(gt))
+    pred = {"method": "long", "results": {token: {"predictions": copy.deepcopy(gt[token]["annotation"])}}}
+    for side in (gt[token]["annotation"], pred["results"][token]["predictions"]):
+        lane = side["lane_centerline"][0]
+        lane["points"] = np.linspace(lane["points"][0], lane["points"][-1], 5000).astype(np.float32)
+    for i, lane in enumerate(pred["results"][token]["predictions"]["lane_centerline"]):
+        lane["confidence"] = 1.0 - 0.1 * i
+    for te in pred["results"][token]["predictions"]["traffic_element"]:
+        te["confidence"] = 0.9
+    with pytest.raises(InputError, match="lines too long to compare"):
+        olv2bench.evaluate(gt, pred)
+    g, p = tmp_path / "gt.pkl", tmp_path / "pred.pkl"
+    g.write_bytes(pickle.dumps(gt))
+    p.write_bytes(pickle.dumps(pred))
+    res = run_cli("score", str(p), str(g))
+    assert res.returncode == 2 and "lines too long to compare" in res.stderr and len(res.stderr.strip().splitlines()) == 1

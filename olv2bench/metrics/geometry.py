@@ -18,7 +18,15 @@ from typing import List
 
 import numpy as np
 
-from ..constants import CHAMFER_PREFILTER_M, EGO_RELAXATION_FLOOR, EGO_RELAXATION_PER_M, SENTINEL_DISTANCE_M
+from ..constants import (
+    CHAMFER_PREFILTER_M,
+    EGO_RELAXATION_FLOOR,
+    EGO_RELAXATION_PER_M,
+    MAX_POINT_DISTANCES_PER_PAIR,
+    POINT_DISTANCES_PER_BATCH,
+    SENTINEL_DISTANCE_M,
+)
+from ..errors import InputError
 
 __all__ = ["ego_relaxation", "lane_distance_matrix", "lane_distance_matrices", "te_distance_matrix",
            "float16_area_overflow", "discrete_frechet"]
@@ -28,6 +36,25 @@ __all__ = ["ego_relaxation", "lane_distance_matrix", "lane_distance_matrices", "
 _MARGIN = 1e-9
 #: Pairs per vectorised Fréchet batch (bounds the working memory).
 _CHUNK = 8192
+
+
+def pair_batch(most: int, *sizes: int) -> int:
+    """Pairs of lines per batch, for pairs whose point-distance matrices have ``sizes`` entries.
+
+    At most ``most``, and few enough that a batch holds at most
+    :data:`~olv2bench.constants.POINT_DISTANCES_PER_BATCH` point distances.
+
+    Raises
+    ------
+    InputError
+        One pair alone needs more than :data:`~olv2bench.constants.MAX_POINT_DISTANCES_PER_PAIR`.
+    """
+    largest = max(1, *sizes)
+    if largest > MAX_POINT_DISTANCES_PER_PAIR:
+        raise InputError(f"lines too long to compare: one pair needs {largest:,} point distances, more than the "
+                         f"{MAX_POINT_DISTANCES_PER_PAIR:,} olv2bench computes for a pair (the dataset's lines have "
+                         "at most a few hundred points; resample longer ones)")
+    return max(1, min(most, POINT_DISTANCES_PER_BATCH // largest))
 
 
 def ego_relaxation(xyz: np.ndarray, offsets: np.ndarray, rank: np.ndarray) -> np.ndarray:
@@ -205,8 +232,9 @@ def lane_distance_matrices(
     bounds = np.flatnonzero(np.diff(key[order])) + 1
     for grp in np.split(order, bounds):
         n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
-        for lo in range(0, len(grp), _CHUNK):
-            sel = grp[lo : lo + _CHUNK]
+        step = pair_batch(_CHUNK, n * m)
+        for lo in range(0, len(grp), step):
+            sel = grp[lo : lo + step]
             gt = g_xyz[g_start[G_idx[sel]][:, None] + np.arange(n)]
             pr = p_xyz[p_start[P_idx[sel]][:, None] + np.arange(m)]
             r = r_all[G_idx[sel]]
@@ -489,8 +517,9 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
     order = np.argsort(key, kind="stable")
     for grp in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
         n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
-        for lo in range(0, len(grp), _CHUNK):
-            sel = grp[lo : lo + _CHUNK]
+        step = pair_batch(_CHUNK, n * m)
+        for lo in range(0, len(grp), step):
+            sel = grp[lo : lo + step]
             gl, pl = cg[sel], cp[sel]
             gt = g_uniform[gl] if g_uniform is not None else g_xyz[g_start[gl][:, None] + np.arange(n)]
             pr = p_uniform[pl] if p_uniform is not None else p_xyz[p_start[pl][:, None] + np.arange(m)]

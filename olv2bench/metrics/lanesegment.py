@@ -27,7 +27,7 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from .geometry import _chamfer, _nearest, _pair_distances, discrete_frechet, ego_relaxation
+from .geometry import _chamfer, _nearest, _pair_distances, discrete_frechet, ego_relaxation, pair_batch
 
 __all__ = ["lane_segment_distance_matrices", "area_distance_matrices", "area_distance_matrices_rules",
            "closed_ground_truth", "nearest_gt_segments"]
@@ -37,14 +37,9 @@ __all__ = ["lane_segment_distance_matrices", "area_distance_matrices", "area_dis
 _MARGIN = 1e-9
 #: Pairs per vectorised batch (bounds the working memory).
 _CHUNK = 4096
-#: Point distances per batch: lines of many points take fewer pairs a batch, so a
-#: submission of long lines cannot claim (pairs x points x points) memory at once.
-_POINT_PAIRS = 1 << 22
-
-
 def _step(*sizes: int) -> int:
     """Pairs per batch for lines whose point-distance matrices have ``sizes`` entries."""
-    return max(1, min(_CHUNK, _POINT_PAIRS // max(1, *sizes)))
+    return pair_batch(_CHUNK, *sizes)
 
 
 class _Lines:
