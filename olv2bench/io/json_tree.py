@@ -137,23 +137,31 @@ def _convert(annotation: Any, interval: int, path: str) -> dict:
                     if isinstance(lane, dict) and isinstance(lane.get("points"), list) else lane
                     for lane in annotation["lane_centerline"]
                 ]
-            if isinstance(annotation.get("traffic_element"), list):
-                out["traffic_element"] = [
-                    dict(te, points=np.array(te["points"], dtype=np.float32))
-                    if isinstance(te, dict) and isinstance(te.get("points"), list) else te
-                    for te in annotation["traffic_element"]
-                ]
-            for key in ("topology_lclc", "topology_lcte"):
-                if isinstance(annotation.get(key), list):
-                    # As given (not int8): 257 or 1.5 must reach the frame rules, not wrap to 1
-                    # (numpy 1.x) or overflow; strings stay strings and are refused there.
-                    mat = np.asarray(annotation[key])
-                    if mat.dtype.kind == "O":  # integers beyond int64 (or mixed): as numbers, for the rules
-                        mat = np.array(annotation[key], dtype=np.float64)
-                    out[key] = mat
+            convert_elements_and_topology(annotation, out, ("topology_lclc", "topology_lcte"))
     except (KeyError, TypeError, ValueError, OverflowError) as exc:
         raise InputError(f"malformed annotation ({type(exc).__name__}: {str(exc)[:100]})", source=path) from None
     return out
+
+
+def convert_elements_and_topology(annotation: dict, out: dict, topology_keys: Tuple[str, ...]) -> None:
+    """Into ``out``: the traffic elements' corners as float32, and each topology list as an array (any task).
+
+    Topology stays as given (not int8): 257 or 1.5 must reach the frame
+    rules, not wrap to 1 (numpy 1.x) or overflow; strings stay strings and
+    are refused there. Call under ``numpy.errstate(over="ignore", invalid="ignore")``.
+    """
+    if isinstance(annotation.get("traffic_element"), list):
+        out["traffic_element"] = [
+            dict(te, points=np.array(te["points"], dtype=np.float32))
+            if isinstance(te, dict) and isinstance(te.get("points"), list) else te
+            for te in annotation["traffic_element"]
+        ]
+    for key in topology_keys:
+        if isinstance(annotation.get(key), list):
+            mat = np.asarray(annotation[key])
+            if mat.dtype.kind == "O":  # integers beyond int64 (or mixed): as numbers, for the rules
+                mat = np.array(annotation[key], dtype=np.float64)
+            out[key] = mat
 
 
 def _not_json(name: str) -> Any:

@@ -29,7 +29,7 @@ from ..frames.frame import INTERSECTION_KEY, Token
 from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame
 from ..frames.rules import warn_out_of_range
 from ._atomic import os_error, write_atomic
-from .json_tree import find_frame_files, read_frame_file
+from .json_tree import convert_elements_and_topology, find_frame_files, read_frame_file
 
 __all__ = ["DEFAULT_N_POINTS", "resample_lines", "load_lanesegment_tree", "write_lanesegment_tree"]
 
@@ -153,21 +153,8 @@ def _convert(annotation: dict, n_points: Mapping[str, int], path: str) -> dict:
             area_pts = resample_lines([_points(a["points"], f"area[{i}].points", path) for i, a in enumerate(areas)],
                                       n_points["area"])
             out["area"] = [dict(a, points=p) for a, p in zip(areas, area_pts)]
-        if isinstance(annotation.get("traffic_element"), list):
-            with np.errstate(over="ignore", invalid="ignore"):
-                out["traffic_element"] = [
-                    dict(te, points=np.array(te["points"], dtype=np.float32))
-                    if isinstance(te, dict) and isinstance(te.get("points"), list) else te
-                    for te in annotation["traffic_element"]
-                ]
-        for key in ("topology_lsls", "topology_lste"):
-            if isinstance(annotation.get(key), list):
-                # As given (not int8): 300 or 0.5 must reach the frame rules, not overflow or become 0;
-                # strings stay strings and are refused there.
-                mat = np.asarray(annotation[key])
-                if mat.dtype.kind == "O":  # integers beyond int64 (or mixed): as numbers, for the rules
-                    mat = np.array(annotation[key], dtype=np.float64)
-                out[key] = mat
+        with np.errstate(over="ignore", invalid="ignore"):
+            convert_elements_and_topology(annotation, out, ("topology_lsls", "topology_lste"))
     except InputError:
         raise
     except KeyError as exc:
