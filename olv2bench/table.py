@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Sequence
+from typing import Any, Sequence
 
 from .config import Metric, Task, task_metrics
 from .constants import (
@@ -19,13 +19,13 @@ from .constants import (
 )
 from .errors import clip
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .result import Result
+# The results are :class:`~olv2bench.result.Result` objects, typed loosely here: ``result.py``
+# renders itself with this module (``str(result)``), so this module does not import it back.
 
 __all__ = ["format_table", "format_breakdowns"]
 
 
-def format_table(results: Sequence[Result]) -> str:
+def format_table(results: Sequence[Any]) -> str:
     """A compact table of the task's numbers, one row a protocol.
 
     Centerline: the five numbers and the F-score (not part of OLS); lane
@@ -74,7 +74,7 @@ def format_table(results: Sequence[Result]) -> str:
     return "\n".join(lines)
 
 
-def format_breakdowns(results: Sequence[Result]) -> str:
+def format_breakdowns(results: Sequence[Any]) -> str:
     """The breakdown parts of each result, one row a part, protocol named.
 
     Parameters
