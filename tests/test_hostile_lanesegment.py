@@ -142,9 +142,13 @@ def test_edge_indices_of_another_type_are_refused(files, tmp_path):
 
 
 def test_null_lines_and_string_categories_are_refused_plainly(files, tmp_path):
-    bad = _rewrite(files["gt"], tmp_path / "n.parquet",
-                   _with("te_box", lambda t: [[None] + r[1:] if r else r for r in _rows(t, "te_box")]))
-    _refused(bad, "gt", "te_box", "null")
+    try:
+        bad = _rewrite(files["gt"], tmp_path / "n.parquet",
+                       _with("te_box", lambda t: [[None] + r[1:] if r else r for r in _rows(t, "te_box")]))
+    except pa.ArrowNotImplementedError:  # pyarrow 17 (the last for Python 3.8) cannot write null list items
+        bad = None
+    if bad is not None:
+        _refused(bad, "gt", "te_box", "null")
     bad = _rewrite(files["gt"], tmp_path / "s.parquet", _with(
         "area_category", lambda t: [[str(v) for v in r] for r in _rows(t, "area_category")], pa.list_(pa.string())))
     _refused(bad, "gt", "area_category", "has type")
@@ -352,7 +356,7 @@ def test_scalar_fields_of_any_type(kind, key, value):
         return
     arr = np.asarray(value) if not isinstance(value, (dict, bytes)) else None
     if key == "category":
-        assert arr is not None and arr.size == 1 and float(arr.reshape(())) == int(fr.area_category[0])
+        assert arr is not None and arr.size == 1 and int(arr.reshape(()).item()) == int(fr.area_category[0])
     elif key == "flag" and kind == "gt":
         assert value is None or (arr is not None and arr.size == 1 and bool(arr.reshape(())) == bool(fr.lane_intersection[0])
                                  and int(arr.reshape(())) in (0, 1))
@@ -567,8 +571,12 @@ def test_a_small_file_declaring_much_data_is_refused_before_decoding(files, tmp_
         rows = _rows(table, "area_points")
         f = next(i for i, r in enumerate(rows) if r)
         rows[f] = [[0.0] * n_values] + rows[f][1:]
-        return table.set_column(table.schema.get_field_index("area_points"), "area_points",
-                                pa.array(rows, pa.list_(pa.list_(pa.float16()))))
+        # Built from numpy float16 arrays: older pyarrow cannot convert Python floats to float16.
+        lines = [np.asarray(line, dtype=np.float16) for r in rows for line in r]
+        inner = pa.ListArray.from_arrays(pa.array(np.cumsum([0] + [len(x) for x in lines]).astype(np.int32)),
+                                         pa.array(np.concatenate(lines)))
+        column = pa.ListArray.from_arrays(pa.array(np.cumsum([0] + [len(r) for r in rows]).astype(np.int32)), inner)
+        return table.set_column(table.schema.get_field_index("area_points"), "area_points", column)
     path = _rewrite(files["pred"], tmp_path / "bomb.parquet", bomb)
     assert path.stat().st_size < 200_000
 
