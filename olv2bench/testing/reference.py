@@ -45,17 +45,23 @@ def _argsort_desc(values: Sequence[float], tie_order: TieOrder) -> List[int]:
     return [int(i) for i in reference_argsort(neg)]
 
 
-def _dist(a: np.ndarray, b: np.ndarray) -> float:
+def _dist(a: Sequence[float], b: Sequence[float]) -> float:
     return math.sqrt(sum((float(x) - float(y)) ** 2 for x, y in zip(a, b)))
+
+
+def _floats(points: np.ndarray) -> List[List[float]]:
+    """The points as Python floats (each exactly its array value)."""
+    return np.asarray(points).tolist()
 
 
 def frechet(gt: np.ndarray, pred: np.ndarray) -> float:
     """Discrete Fréchet distance (Eiter and Mannila), plain dynamic programme."""
-    n, m = len(pred), len(gt)
+    g, p = _floats(gt), _floats(pred)
+    n, m = len(p), len(g)
     ca = [[0.0] * m for _ in range(n)]
     for i in range(n):
         for j in range(m):
-            c = _dist(pred[i], gt[j])
+            c = _dist(p[i], g[j])
             if i == 0 and j == 0:
                 ca[i][j] = c
             elif i == 0:
@@ -69,11 +75,12 @@ def frechet(gt: np.ndarray, pred: np.ndarray) -> float:
 
 def chamfer(gt: np.ndarray, pred: np.ndarray) -> float:
     """Symmetric mean nearest-point distance, dropping a closed GT's repeated last point."""
-    if all(float(a) == float(b) for a, b in zip(gt[0], gt[-1])):
-        gt = gt[:-1]
-    d = [[_dist(p, g) for g in gt] for p in pred]
-    to_gt = sum(min(row) for row in d) / len(pred)
-    to_pred = sum(min(d[i][j] for i in range(len(pred))) for j in range(len(gt))) / len(gt)
+    g, p = _floats(gt), _floats(pred)
+    if g[0] == g[-1]:
+        g = g[:-1]
+    d = [[_dist(a, b) for b in g] for a in p]
+    to_gt = sum(min(row) for row in d) / len(p)
+    to_pred = sum(min(d[i][j] for i in range(len(p))) for j in range(len(g))) / len(g)
     return (to_pred + to_gt) / 2
 
 
