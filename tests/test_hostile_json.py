@@ -362,3 +362,20 @@ def test_evaluator_warns_once_at_compute(case):
         merged.compute()
     mine = [str(w.message) for w in caught if "outside" in str(w.message)]
     assert len(mine) == 1 and "2 lane confidence(s)" in mine[0] and "2 frame(s)" in mine[0], mine
+
+
+def test_string_corners_and_ragged_lists_are_refused_quietly(recwarn):
+    """A traffic element's corners given as strings are refused (not parsed as numbers), and a ragged list
+    is refused without numpy's deprecation warning on numpy < 1.24."""
+    from olv2bench.errors import InputError
+    from olv2bench.frames.frame import gt_frame
+    from olv2bench.io.json_tree import _corners, as_array
+
+    corners = _corners([["1.5", "2"], ["3", "4"]])
+    assert isinstance(corners, list)
+    ann = {"lane_centerline": [], "traffic_element": [{"id": 1, "attribute": 0, "points": corners}],
+           "topology_lclc": np.zeros((0, 0)), "topology_lcte": np.zeros((0, 1))}
+    with pytest.raises(InputError, match="traffic_element\\[0\\].points"):
+        gt_frame(("val", "s", "1"), ann)
+    assert as_array([[1.0, 2.0], [3.0]]).dtype == object
+    assert not [w for w in recwarn if "ragged" in str(w.message).lower() or "VisibleDeprecation" in type(w.message).__name__]

@@ -36,6 +36,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import warnings
 from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
@@ -152,16 +153,33 @@ def convert_elements_and_topology(annotation: dict, out: dict, topology_keys: Tu
     """
     if isinstance(annotation.get("traffic_element"), list):
         out["traffic_element"] = [
-            dict(te, points=np.array(te["points"], dtype=np.float32))
+            dict(te, points=_corners(te["points"]))
             if isinstance(te, dict) and isinstance(te.get("points"), list) else te
             for te in annotation["traffic_element"]
         ]
     for key in topology_keys:
         if isinstance(annotation.get(key), list):
-            mat = np.asarray(annotation[key])
+            mat = as_array(annotation[key])
             if mat.dtype.kind == "O":  # integers beyond int64 (or mixed): as numbers, for the rules
                 mat = np.array(annotation[key], dtype=np.float64)
             out[key] = mat
+
+
+def as_array(value: Any) -> np.ndarray:
+    """``numpy.asarray(value)`` of a parsed JSON list, quietly: a ragged list is an object array on every numpy
+    (numpy < 1.24 warns about it on stderr, newer ones raise; the frame rules refuse it either way)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            return np.asarray(value)
+        except ValueError:  # ragged, numpy >= 1.24
+            return np.asarray(value, dtype=object)
+
+
+def _corners(value: list) -> Any:
+    """A traffic element's corners as float32, or as given where they are not numbers (the box rules refuse them)."""
+    arr = as_array(value)
+    return arr.astype(np.float32) if arr.dtype.kind in "fiub" else value
 
 
 def _not_json(name: str) -> Any:

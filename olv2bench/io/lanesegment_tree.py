@@ -29,7 +29,7 @@ from ..frames.frame import INTERSECTION_KEY, Token
 from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame
 from ..frames.rules import warn_out_of_range
 from ._atomic import os_error, write_atomic
-from .json_tree import convert_elements_and_topology, find_frame_files, read_frame_file
+from .json_tree import as_array, convert_elements_and_topology, find_frame_files, read_frame_file
 
 __all__ = ["DEFAULT_N_POINTS", "resample_lines", "load_lanesegment_tree", "write_lanesegment_tree"]
 
@@ -109,7 +109,7 @@ _FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 def _points(value, field: str, path: str) -> np.ndarray:
     try:
-        arr = np.asarray(value)
+        arr = as_array(value)
         if arr.dtype.kind == "O":  # integers beyond int64, or ragged lists
             arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError, OverflowError) as exc:

@@ -442,7 +442,7 @@ def _fast_frames(cols: Dict[str, _Column], pred: bool,
     ``ls_intersection`` entry (see :func:`_flags`).
     """
     counts_l, counts_a, counts_t = (np.diff(cols[k].offsets) for k in ("ls_id", "area_id", "te_id"))
-    min_points = 1 if pred else 2
+    min_points = MIN_POINTS_PRED if pred else MIN_POINTS_GT
     found = [_fast_polylines(cols[f"ls_{key}"], cols[f"ls_{key}_bits"], counts_l, min_points) for key, _ in _LINES]
     areas = _fast_polylines(cols["area_points"], cols["area_points_bits"], counts_a, min_points)
     lines = [x for x in found if x is not None]
@@ -589,7 +589,7 @@ _SAME_LENGTH = {
 _WHAT = {"ls_id": "lane segments", "area_id": "areas", "te_id": "traffic elements", "lsls_from": "edges",
          "lste_lane": "edges"}
 _RANK_LUT = np.full(65, -1, dtype=np.int8)
-_RANK_LUT[[16, 32, 64]] = [0, 1, 2]
+_RANK_LUT[list(_RANK_OF_BITS)] = list(_RANK_OF_BITS.values())
 
 
 def _frame_of(offsets: np.ndarray, index: int) -> int:

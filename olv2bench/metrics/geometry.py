@@ -49,7 +49,7 @@ def pair_batch(most: int, *sizes: int) -> int:
     InputError
         One pair alone needs more than :data:`~olv2bench.constants.MAX_POINT_DISTANCES_PER_PAIR`.
     """
-    largest = max(1, *sizes)
+    largest = max((1,) + sizes)
     if largest > MAX_POINT_DISTANCES_PER_PAIR:
         raise InputError(f"lines too long to compare: one pair needs {largest:,} point distances, more than the "
                          f"{MAX_POINT_DISTANCES_PER_PAIR:,} olv2bench computes for a pair (the dataset's lines have "
