@@ -17,6 +17,9 @@ from typing import Dict, Tuple, Union
 import numpy as np
 
 __all__ = [
+    "INT64_MIN",
+    "INT64_MAX",
+    "RESAMPLE_ENTRIES_PER_BATCH",
     "MAX_POINT_DISTANCES_PER_PAIR",
     "POINT_DISTANCES_PER_BATCH",
     "FSCORE_KEY",
@@ -237,6 +240,11 @@ MAX_NESTING: int = 32
 MAX_INT_BITS: int = 128
 #: Longest part of a frame token (split, segment id, timestamp are a few characters).
 MAX_TOKEN_CHARS: int = 256
+#: The integers (ids, categories) that readers and writers keep exactly: those of int64.
+INT64_MIN: int = -(2**63)
+INT64_MAX: int = 2**63 - 1
+#: Entries of the working arrays of resampling a batch of lines (lines x points x segments).
+RESAMPLE_ENTRIES_PER_BATCH: int = 1 << 22
 #: Most point distances computed for one pair of lines (a lane of 4,096 points against another):
 #: the dataset's lines have at most a few hundred points; longer ones are refused, not run out of memory.
 MAX_POINT_DISTANCES_PER_PAIR: int = 1 << 24

@@ -17,6 +17,7 @@ from typing import Any, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..constants import INT64_MAX, INT64_MIN
 from ..errors import InputError
 from .frame import (
     DTYPE_RANK,
@@ -190,7 +191,7 @@ def _finite(lines: Polylines, kind: str, what: str, token: Token) -> None:
 
 
 #: Area categories are held as int64.
-_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+_INT64_MIN, _INT64_MAX = INT64_MIN, INT64_MAX
 
 
 def _category(value: Any, field: str) -> int:

@@ -23,6 +23,7 @@ from typing import Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
+from ..constants import RESAMPLE_ENTRIES_PER_BATCH
 from ..errors import InputError
 from ..frames.dataset import GroundTruth
 from ..frames.frame import INTERSECTION_KEY, Token
@@ -59,8 +60,8 @@ def resample_lines(lines: Sequence[np.ndarray], n: int) -> List[np.ndarray]:
     out: List[np.ndarray] = [np.zeros((0, 3), np.float32)] * len(lines)
     for m in np.unique(counts).tolist():
         which = np.flatnonzero(counts == m)
-        # At most ~4M comparisons (points x n) a batch: (lines, n, segments) booleans below.
-        step = max(1, (1 << 22) // max(1, m * n))
+        # A bounded number of comparisons (points x n) a batch: (lines, n, segments) booleans below.
+        step = max(1, RESAMPLE_ENTRIES_PER_BATCH // max(1, m * n))
         for lo in range(0, len(which), step):
             part = which[lo : lo + step]
             for i, pts in zip(part.tolist(), _resample_equal([lines[i] for i in part.tolist()], n)):

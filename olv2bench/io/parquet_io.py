@@ -19,7 +19,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..constants import EDGE_CONFIDENCE_THRESHOLD
+from ..constants import EDGE_CONFIDENCE_THRESHOLD, INT64_MAX, INT64_MIN
 from ..errors import InputError
 from ..frames.checks import (
     MIN_POINTS_GT,
@@ -148,7 +148,7 @@ def _edges(mat: np.ndarray, predictions: bool, keep_all: bool) -> Tuple[np.ndarr
     return a.astype(np.int32), b.astype(np.int32), mat[a, b]
 
 
-_INT64 = (-(2**63), 2**63 - 1)
+_INT64 = (INT64_MIN, INT64_MAX)
 _INT16 = (-(2**15), 2**15 - 1)
 
 

@@ -39,7 +39,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from ..constants import EDGE_CONFIDENCE_THRESHOLD, NUM_ATTRIBUTES
+from ..constants import EDGE_CONFIDENCE_THRESHOLD, INT64_MAX, INT64_MIN, NUM_ATTRIBUTES
 from ..errors import InputError
 from ..frames.checks import MIN_POINTS_GT, MIN_POINTS_PRED, box_problem, edge_problem, lane_problem
 from ..frames.dataset import GroundTruth, Predictions
@@ -164,7 +164,7 @@ _NESTED = ("ls_centerline", "ls_left_laneline", "ls_right_laneline", "area_point
 
 def _ids_type(pa, rows: List[list]):
     ids = [i for row in rows for i in row]
-    ints = all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) and -(2**63) <= int(i) < 2**63 for i in ids)
+    ints = all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) and INT64_MIN <= int(i) <= INT64_MAX for i in ids)
     return pa.int64() if ints else pa.string()
 
 
@@ -202,7 +202,7 @@ def _write(frames: List[LaneSegmentFrame], path, pred: bool, metadata: Optional[
             arrays[name] = values
         elif name == "te_category":  # integers (None where absent), or strings as the centerline format allows
             ints = all(c is None or (isinstance(c, (int, np.integer)) and not isinstance(c, bool)
-                                     and -(2**63) <= int(c) < 2**63) for row in values for c in row)
+                                     and INT64_MIN <= int(c) <= INT64_MAX) for row in values for c in row)
             typ = pa.list_(pa.int64() if ints else pa.string())
             arrays[name] = [[None if c is None else (int(c) if ints else str(c)) for c in row] for row in values]
         elif name in ("area_category", "te_attribute"):
