@@ -15,7 +15,7 @@ import os
 import re
 import stat
 import warnings
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -675,12 +675,16 @@ def _numbers(values, dtype=None) -> np.ndarray:
     return out if dtype is None else out.astype(dtype, copy=False)
 
 
-def _read_frames(source: str, kind: str) -> Tuple[List[Frame], Dict[bytes, bytes]]:
-    pf, meta, declared = _open_file(source, kind)
-    pred = kind == "predictions"
-    frames: List[Frame] = []
-    row0 = 0
-    budget = decode_budget(_check_source(source))
+def checked_row_groups(pf: Any, declared: Any, budget: int, source: str) -> Iterator[Tuple[int, Any]]:
+    """``(index, table)`` of each row group of ``pf``, read only while what it decodes stays as declared.
+
+    Raises
+    ------
+    InputError
+        A row group cannot be read, does not fit in memory, decodes to more
+        than ``budget`` bytes in all, or holds another number of rows than
+        the metadata (``declared.row_group_rows``) says.
+    """
     decoded = 0
     for rg in range(pf.num_row_groups):
         try:
@@ -695,6 +699,15 @@ def _read_frames(source: str, kind: str) -> Tuple[List[Frame], Dict[bytes, bytes
             raise InputError(f"row group {rg} decodes to more data than its metadata declares", source=source)
         if table.num_rows != declared.row_group_rows[rg]:
             raise InputError(f"row group {rg} holds another number of rows than its metadata declares", source=source)
+        yield rg, table
+
+
+def _read_frames(source: str, kind: str) -> Tuple[List[Frame], Dict[bytes, bytes]]:
+    pf, meta, declared = _open_file(source, kind)
+    pred = kind == "predictions"
+    frames: List[Frame] = []
+    row0 = 0
+    for rg, table in checked_row_groups(pf, declared, decode_budget(_check_source(source)), source):
         try:
             frames.extend(_decode(table, pred, source, row0))
         except InputError:

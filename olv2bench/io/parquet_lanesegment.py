@@ -65,6 +65,7 @@ from .parquet_io import (
     _shown,
     _submission,
     _warn_unchecked,
+    checked_row_groups,
     decode_budget,
 )
 from .pickle_io import ls_frame_to_official  # noqa: F401  (re-exported: it used to live here)
@@ -729,22 +730,8 @@ def _read(path, kind: str):
     pf, meta, declared, size = _open(source, kind)
     pred = kind == "predictions"
     build = ls_pred_frame if pred else ls_gt_frame
-    budget = decode_budget(size)
-    decoded = 0
     frames: Dict[Any, LaneSegmentFrame] = {}
-    for rg in range(pf.num_row_groups):
-        try:
-            table = pf.read_row_group(rg)
-        except MemoryError:
-            raise InputError(f"row group {rg} does not fit in memory", source=source) from None
-        except Exception as exc:
-            raise InputError(f"row group {rg} cannot be read ({_short(exc)}); the file may be truncated or corrupt",
-                             source=source) from None
-        decoded += table.nbytes
-        if decoded > budget:
-            raise InputError(f"row group {rg} decodes to more data than its metadata declares", source=source)
-        if table.num_rows != declared.row_group_rows[rg]:
-            raise InputError(f"row group {rg} holds another number of rows than its metadata declares", source=source)
+    for rg, table in checked_row_groups(pf, declared, decode_budget(size), source):
         try:
             cols = {name: _Column(table, name) for name in _LIST_COLUMNS + (_PRED_COLUMNS if pred else ())}
             flags = None if pred else _flags(table)
