@@ -284,19 +284,11 @@ def write_json_tree(ground_truth: GroundTruth, root, upsample: int = 20) -> int:
                 dense[::upsample] = p  # the kept points are the originals, bit for bit
             else:
                 dense = p
-            lane = {"id": _plain(fr.lane_ids[i]), "points": dense.tolist()}
+            lane = {"id": json_scalar(fr.lane_ids[i]), "points": dense.tolist()}
             if fr.lane_intersection is not None:
                 lane[INTERSECTION_KEY] = bool(fr.lane_intersection[i])
             lanes.append(lane)
-        elements = [
-            {
-                "id": _plain(fr.te_ids[j]),
-                "category": _plain(fr.te_category[j]),
-                "attribute": int(fr.te_attr[j]),
-                "points": fr.te_boxes[j].tolist(),
-            }
-            for j in range(fr.num_elements)
-        ]
+        elements = element_dicts(fr)
         frame = {
             "version": "v2.0",
             "segment_id": seg,
@@ -314,5 +306,16 @@ def write_json_tree(ground_truth: GroundTruth, root, upsample: int = 20) -> int:
     return count
 
 
-def _plain(value):
+def element_dicts(frame: Any) -> List[Dict[str, Any]]:
+    """A frame's traffic elements as the dataset's JSON objects (any task); ids and categories as given."""
+    return [
+        {"id": json_scalar(frame.te_ids[j]) if frame.te_ids else j,
+         "category": json_scalar(frame.te_category[j]) if frame.te_category else None,
+         "attribute": int(frame.te_attr[j]), "points": frame.te_boxes[j].tolist()}
+        for j in range(frame.num_elements)
+    ]
+
+
+def json_scalar(value: Any) -> Any:
+    """A numpy scalar as the Python number JSON writes (anything else as it is)."""
     return value.item() if isinstance(value, np.generic) else value

@@ -30,7 +30,7 @@ from ..frames.frame import INTERSECTION_KEY, Token
 from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame
 from ..frames.rules import warn_out_of_range
 from ._atomic import os_error, write_atomic
-from .json_tree import as_array, convert_elements_and_topology, find_frame_files, read_frame_file
+from .json_tree import as_array, convert_elements_and_topology, element_dicts, find_frame_files, json_scalar, read_frame_file
 
 __all__ = ["DEFAULT_N_POINTS", "resample_lines", "load_lanesegment_tree", "write_lanesegment_tree"]
 
@@ -214,7 +214,7 @@ def write_lanesegment_tree(ground_truth: GroundTruth, root) -> int:
         except OSError as exc:
             raise os_error(exc, folder, "cannot create the folder") from None
         segments = [
-            {"id": _plain(fr.lane_ids[i]) if fr.lane_ids else i,
+            {"id": json_scalar(fr.lane_ids[i]) if fr.lane_ids else i,
              "centerline": fr.centerline.line(i).astype(np.float64).tolist(),
              "left_laneline": fr.left.line(i).astype(np.float64).tolist(),
              "right_laneline": fr.right.line(i).astype(np.float64).tolist(),
@@ -222,16 +222,11 @@ def write_lanesegment_tree(ground_truth: GroundTruth, root) -> int:
             for i in range(fr.num_lanes)
         ]
         areas = [
-            {"id": _plain(fr.area_ids[i]) if fr.area_ids else i, "category": int(fr.area_category[i]),
+            {"id": json_scalar(fr.area_ids[i]) if fr.area_ids else i, "category": int(fr.area_category[i]),
              "points": fr.area.line(i).astype(np.float64).tolist()}
             for i in range(fr.num_areas)
         ]
-        elements = [
-            {"id": _plain(fr.te_ids[j]) if fr.te_ids else j,
-             "category": _plain(fr.te_category[j]) if fr.te_category else None,
-             "attribute": int(fr.te_attr[j]), "points": fr.te_boxes[j].tolist()}
-            for j in range(fr.num_elements)
-        ]
+        elements = element_dicts(fr)
         frame = {
             "version": "v2.1",
             "segment_id": seg,
@@ -249,6 +244,3 @@ def write_lanesegment_tree(ground_truth: GroundTruth, root) -> int:
         count += 1
     return count
 
-
-def _plain(value):
-    return value.item() if isinstance(value, np.generic) else value
