@@ -35,8 +35,9 @@ class ElementMatches:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class FrameMatches:
-    """The matching of one frame at every threshold, with the orders it used.
+class FrameMatches(ElementMatches):
+    """The matching of one frame at every threshold, with the orders it used: the traffic elements'
+    (:class:`ElementMatches`) and the lanes'.
 
     Attributes
     ----------
@@ -45,24 +46,11 @@ class FrameMatches:
     lane_tp : numpy.ndarray of bool, shape (n_thresholds, P)
     lane_match : numpy.ndarray of int64, shape (n_thresholds, P)
         Matched GT lane where ``lane_tp``.
-    te_order : numpy.ndarray of int64, shape (Q,)
-    te_tp : numpy.ndarray of bool, shape (Q,)
-        Matches at the traffic threshold without attribute filter.
-    te_match : numpy.ndarray of int64, shape (Q,)
-    te_tp_attr : numpy.ndarray of bool, shape (Q,)
-        Matches when only GT elements of the prediction's own attribute count.
-    te_overflow : int
-        Predicted float16 boxes whose area overflows (they match nothing).
     """
 
     lane_order: np.ndarray
     lane_tp: np.ndarray
     lane_match: np.ndarray
-    te_order: np.ndarray
-    te_tp: np.ndarray
-    te_match: np.ndarray
-    te_tp_attr: np.ndarray
-    te_overflow: int
 
 
 def greedy_match(dist: np.ndarray, order: np.ndarray, threshold: float) -> Tuple[np.ndarray, np.ndarray]:
