@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import ROOT, examples
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import olv2bench
@@ -275,7 +275,10 @@ def test_mutated_columns_are_refused_or_read_the_same(files, tables, tmp_path_fa
     if mutated is None or mutated.equals(table):
         return
     path = tmp_path_factory.mktemp("mut") / "m.parquet"
-    pq.write_table(mutated.replace_schema_metadata(table.schema.metadata), path, write_page_checksum=True)
+    try:
+        pq.write_table(mutated.replace_schema_metadata(table.schema.metadata), path, write_page_checksum=True)
+    except pa.ArrowNotImplementedError:  # pyarrow 17 (the last for Python 3.8) cannot write null list items
+        assume(False)
     read = pls.read_ls_predictions if kind == "pred" else pls.read_ls_ground_truth
     try:
         got = _quiet(read, path)
