@@ -28,6 +28,7 @@ __all__ = [
     "MAX_NESTING",
     "MAX_INT_BITS",
     "JSON_MAX_FILE_BYTES",
+    "PICKLE_PEEK_BYTES",
     "MAX_TOKEN_CHARS",
     "Metric",
     "Protocol",
@@ -252,3 +253,6 @@ MAX_POINT_DISTANCES_PER_PAIR: int = 1 << 24
 POINT_DISTANCES_PER_BATCH: int = 1 << 22
 #: Largest JSON-tree frame file read (bytes).
 JSON_MAX_FILE_BYTES: int = 16 << 20
+#: Bytes of a pickle decoded first when only its task is asked (its first frame is in them; a frame of the
+#: dataset is well under 1 MiB); each further try reads four times as many, the last the whole file.
+PICKLE_PEEK_BYTES: int = 1 << 20

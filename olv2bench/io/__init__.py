@@ -23,6 +23,8 @@ from .pickle_io import dump_ground_truth, dump_predictions, load_ground_truth, l
 __all__ = [
     "open_ground_truth",
     "open_predictions",
+    "predictions_task",
+    "ground_truth_task",
     "write_ground_truth",
     "write_predictions",
     "load_ground_truth",
@@ -135,6 +137,74 @@ def open_predictions(path) -> Predictions:
     if not os.path.exists(source):
         raise InputError("no such file", source=source)
     raise InputError("unknown prediction format: expected a .pkl/.pickle or a .parquet file", source=source)
+
+
+def predictions_task(path, expected: Optional[str] = None) -> str:
+    """The task of a prediction file, read from as little of it as its format allows.
+
+    A Parquet file's task is in its metadata (the footer); a pickle's is read
+    off its first frame, decoded alone where the file was written as the kit's
+    writers write (:func:`~olv2bench.io.pickle_io.pickle_task`). So the tasks
+    of many files can be checked before any of them is read.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    expected : str, optional
+        The task the caller needs. Where the quick reading finds another, the
+        file is read as :func:`open_predictions` reads it and that answer is
+        returned, so that a file is never refused on a guess.
+
+    Returns
+    -------
+    str
+        ``"centerline"`` or ``"lanesegment"``.
+
+    Raises
+    ------
+    InputError
+        What :func:`open_predictions` raises for a file it cannot read (the
+        quick reading raises only where it has to decode the whole file).
+    """
+    source = os.fspath(path)
+    low = source.lower()
+    if low.endswith(_PARQUET) and os.path.isfile(source):
+        from .parquet_lanesegment import is_lanesegment_parquet
+
+        # The reader chooses its format by the same metadata: nothing to confirm.
+        return Task.LANESEGMENT.value if is_lanesegment_parquet(source) else Task.CENTERLINE.value
+    if low.endswith(_PICKLE) and os.path.isfile(source):
+        from .pickle_io import pickle_task
+
+        found = pickle_task(source, "predictions").value
+        if expected is None or found == Task(expected).value:
+            return found
+    return open_predictions(source).task
+
+
+def ground_truth_task(path) -> Optional[str]:
+    """The task of a ground-truth file, read from as little of it as its format allows (as :func:`predictions_task`).
+
+    Returns
+    -------
+    str or None
+        ``"centerline"`` or ``"lanesegment"``; None for a folder (a JSON tree
+        may hold both tasks' files) or a path that is not a GT file of a
+        known format (:func:`open_ground_truth` says what is wrong with it).
+    """
+    source = os.fspath(path)
+    low = source.lower()
+    if not os.path.isfile(source):
+        return None
+    if low.endswith(_PARQUET):
+        from .parquet_lanesegment import is_lanesegment_parquet
+
+        return Task.LANESEGMENT.value if is_lanesegment_parquet(source) else Task.CENTERLINE.value
+    if low.endswith(_PICKLE):
+        from .pickle_io import pickle_task
+
+        return pickle_task(source, "ground_truth").value
+    return None
 
 
 def write_predictions(predictions: Any, path, **options: Any) -> int:

@@ -58,6 +58,7 @@ __all__ = [
     "decoded_budget",
     "Budget",
     "read_regular_file",
+    "read_regular_head",
     "check_decoded",
 ]
 
@@ -100,6 +101,36 @@ class Budget:
         )
 
 
+def _open_regular(path: str, what: str, max_bytes: Optional[int] = None) -> Tuple[int, int]:
+    """Open a regular file for blocking reads: its descriptor and its size (see :func:`read_regular_file`)."""
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0)
+    try:
+        fd = os.open(path, flags)
+    except FileNotFoundError:
+        raise InputError("no such file", source=path) from None
+    except IsADirectoryError:
+        raise InputError(f"is a folder, expected a {what}", source=path) from None
+    except OSError as exc:
+        raise InputError(f"cannot be read ({exc.strerror or exc})", source=path) from None
+    try:
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise InputError(f"is a folder, expected a {what}", source=path)
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError(f"is not a regular file (a FIFO, device or socket), expected a {what}", source=path)
+        if max_bytes is not None and st.st_size > max_bytes:
+            raise InputError(f"is {_mib(st.st_size)}; a {what} may be at most {_mib(max_bytes)}", source=path)
+        if hasattr(os, "set_blocking"):
+            os.set_blocking(fd, True)
+    except OSError as exc:
+        os.close(fd)
+        raise InputError(f"cannot be read ({exc.strerror or exc})", source=path) from None
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd, int(st.st_size)
+
+
 def read_regular_file(path: str, max_bytes: Optional[int] = None, what: str = "file") -> bytes:
     """The bytes of a regular file, refusing FIFOs, devices, sockets and folders.
 
@@ -121,25 +152,8 @@ def read_regular_file(path: str, max_bytes: Optional[int] = None, what: str = "f
     InputError
         Missing, unreadable, not a regular file, or too large.
     """
-    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0)
+    fd, _ = _open_regular(path, what, max_bytes)
     try:
-        fd = os.open(path, flags)
-    except FileNotFoundError:
-        raise InputError("no such file", source=path) from None
-    except IsADirectoryError:
-        raise InputError(f"is a folder, expected a {what}", source=path) from None
-    except OSError as exc:
-        raise InputError(f"cannot be read ({exc.strerror or exc})", source=path) from None
-    try:
-        st = os.fstat(fd)
-        if stat.S_ISDIR(st.st_mode):
-            raise InputError(f"is a folder, expected a {what}", source=path)
-        if not stat.S_ISREG(st.st_mode):
-            raise InputError(f"is not a regular file (a FIFO, device or socket), expected a {what}", source=path)
-        if max_bytes is not None and st.st_size > max_bytes:
-            raise InputError(f"is {_mib(st.st_size)}; a {what} may be at most {_mib(max_bytes)}", source=path)
-        if hasattr(os, "set_blocking"):
-            os.set_blocking(fd, True)
         with os.fdopen(fd, "rb", closefd=True) as fh:
             fd = -1
             data = fh.read(-1 if max_bytes is None else max_bytes + 1)
@@ -151,6 +165,27 @@ def read_regular_file(path: str, max_bytes: Optional[int] = None, what: str = "f
         if fd >= 0:
             os.close(fd)
     return data
+
+
+def read_regular_head(path: str, n: int, what: str = "file") -> Tuple[bytes, int]:
+    """The first ``n`` bytes (at most) of a regular file and the file's size, with the checks of :func:`read_regular_file`.
+
+    Raises
+    ------
+    InputError
+        Missing, unreadable or not a regular file.
+    """
+    fd, size = _open_regular(path, what)
+    try:
+        with os.fdopen(fd, "rb", closefd=True) as fh:
+            fd = -1
+            data = fh.read(n)
+    except OSError as exc:
+        raise InputError(f"cannot be read ({exc.strerror or exc})", source=path) from None
+    finally:
+        if fd >= 0:
+            os.close(fd)
+    return data, size
 
 
 # --- the decoded-tree check -------------------------------------------------

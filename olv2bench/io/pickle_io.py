@@ -40,16 +40,19 @@ import os
 import pickle
 import re
 import struct
-from typing import Any, Callable, Dict, List, Optional, Tuple, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
 
 import numpy as np
 
+from ..constants import PICKLE_PEEK_BYTES, Task
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
+from ..frames.lanesegment import is_lanesegment_dict
+from ..frames.tasks import detect_task
 from ._atomic import AtomicFile
-from .limits import MAX_NESTING, Budget, check_decoded, read_regular_file
+from .limits import MAX_NESTING, Budget, check_decoded, read_regular_file, read_regular_head
 
-__all__ = ["RestrictedUnpickler", "restricted_load", "restricted_loads", "load_ground_truth", "load_predictions",
+__all__ = ["RestrictedUnpickler", "restricted_load", "restricted_loads", "pickle_task", "load_ground_truth", "load_predictions",
            "frame_to_official", "ls_frame_to_official", "dump_predictions", "dump_ground_truth"]
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -796,6 +799,115 @@ def restricted_load(path: PathLike) -> Any:
     """
     source = os.fspath(path)
     return restricted_loads(read_regular_file(source, what="pickle file"), source)
+
+
+# --- the task of a pickle, from its first frame ---------------------------------
+
+
+class _Peeked(Exception):
+    """The first frame's entry was met: its task, or None where it was not where the kit's writers put it."""
+
+    def __init__(self, task: Optional[Task]) -> None:
+        super().__init__(task)
+        self.task = task
+
+
+class _FirstFramePeek(RestrictedUnpickler):
+    """A :class:`RestrictedUnpickler` that stops where the first frame's entry of an official pickle is set.
+
+    The kit's writers (``pickle.dump``, ``mmcv.dump``) set a dict's items
+    right after building their values, so when the first frame's dict gets
+    its entry (``predictions`` or ``annotation``) that entry is complete;
+    the objects still being built then lie on the unpickler's stack: the
+    collection (a submission's ``results`` dict, empty until its first batch
+    of frames is set, or a GT collection itself), the frame's token and the
+    frame. Where the first such entry is not in that place (a pickle made
+    otherwise), the peek gives up and the whole file is decoded.
+    """
+
+    dispatch: Dict[int, Callable[..., None]] = dict(RestrictedUnpickler.dispatch)
+
+    def __init__(self, file: Any, budget: Budget, key: str) -> None:
+        super().__init__(file, budget)
+        self._key = key
+        self._collection = key == "annotation"  # a GT collection: the frames are the top-level dict's
+
+    def _met(self, keys: List[Any], values: List[Any]) -> None:
+        for k, v in zip(keys, values):
+            if type(k) is str and k == self._key:  # the first such entry decides, or the whole file does
+                if self._first_frame([x for level in self.metastack for x in level] + self.stack):
+                    raise _Peeked(Task.LANESEGMENT if is_lanesegment_dict(v) else Task.CENTERLINE)
+                raise _Peeked(None)
+
+    def _first_frame(self, held: List[Any]) -> bool:
+        """Whether ``held`` (the stack without its marks, ending with the frame) is ``[collection, token, frame]``
+        of a GT collection, or ``[submission, its pending items..., "results", {}, token, frame]``."""
+        if self._collection:
+            return len(held) == 3 and type(held[0]) is dict and not held[0]
+        return (len(held) >= 5 and len(held) % 2 == 1 and type(held[0]) is dict and type(held[-4]) is str
+                and held[-4] == "results" and type(held[-3]) is dict and not held[-3])
+
+    def load_setitem(self) -> None:
+        key, value = self.stack[-2], self.stack[-1]
+        RestrictedUnpickler.load_setitem(self)
+        self._met([key], [value])
+
+    dispatch[pickle.SETITEM[0]] = load_setitem
+
+    def load_setitems(self) -> None:
+        items = self.stack  # the items above the mark (pop_mark makes the stack below it current)
+        RestrictedUnpickler.load_setitems(self)
+        self._met(items[0::2], items[1::2])
+
+    dispatch[pickle.SETITEMS[0]] = load_setitems
+
+
+def pickle_task(path: PathLike, kind: str) -> Task:
+    """The task of an official pickle, decoded only as far as its first frame where the file is large.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    kind : {"predictions", "ground_truth"}
+        A submission (frames under ``results``, entries ``predictions``) or a GT collection (``annotation``).
+
+    Returns
+    -------
+    Task
+        What :func:`load_predictions` / :func:`load_ground_truth` read off the first frame. A file of at most
+        :data:`~olv2bench.constants.PICKLE_PEEK_BYTES` is decoded whole; of a larger one, the first that many
+        bytes are (then four, sixteen, ... times as many, up to the whole file), up to where the first frame's
+        entry is set, where the kit's writers put it (else the whole file is decoded). A large file made to set
+        that entry again later (no writer does) is judged by the entry it sets first. A file that is not a
+        submission or collection is centerline, which its reader then refuses.
+
+    Raises
+    ------
+    InputError
+        Missing, not a regular file, or not a loadable pickle where the whole file was decoded.
+    """
+    if kind not in ("predictions", "ground_truth"):
+        raise ValueError(f"kind must be 'predictions' or 'ground_truth', got {kind!r}")
+    source = os.fspath(path)
+    key = "predictions" if kind == "predictions" else "annotation"
+    n = PICKLE_PEEK_BYTES
+    while True:
+        head, size = read_regular_head(source, n, what="pickle file")
+        if len(head) >= size:
+            break
+        try:
+            _FirstFramePeek(io.BytesIO(head), Budget(size), key).load()
+        except _Peeked as found:
+            if found.task is not None:
+                return found.task
+            head = read_regular_file(source, what="pickle file")  # not the writers' layout: all of it decides
+            break
+        except Exception:  # where a prefix ends, decoding fails in any way: read more
+            pass
+        n *= 4
+    data = restricted_loads(head, source)
+    frames = data.get("results") if kind == "predictions" and isinstance(data, Mapping) else data
+    return detect_task(frames, key) if isinstance(frames, Mapping) else Task.CENTERLINE
 
 
 def load_ground_truth(path: PathLike, task: Optional[str] = None) -> GroundTruth:
