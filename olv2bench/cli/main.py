@@ -3,21 +3,21 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
 import os
 import sys
 import warnings
-from typing import Any, Dict, Iterator, Optional, Sequence
+from typing import Any, Dict, Optional, Sequence
 
 from .._version import __version__
 from ..config import Breakdowns, EvalConfig
-from ..constants import ALL_METRIC_NAMES, Task
+from ..constants import ALL_METRIC_NAMES
 from ..errors import InputError, clip, one_line, quote
 from ..evaluator import OLV2BenchWarning
 from ..table import format_breakdowns, format_table
 from . import plots
+from .inputs import add_task_option, open_inputs, reading
 from .progress import progress_bar
 
 __all__ = ["main"]
@@ -49,8 +49,7 @@ def _parser() -> argparse.ArgumentParser:
     score.add_argument("--json", action="store_true",
                        help="print one JSON object on stdout (with several PRED files: one per file, keyed by "
                             "the file name as given)")
-    score.add_argument("--task", choices=tuple(t.value for t in Task), default=None,
-                       help="insist on a task (default: read from the files; lane segments give DET_a and OLUS)")
+    add_task_option(score)
     score.add_argument("--allow-missing-frames", action="store_true",
                        help="score GT frames without a prediction as empty predictions (warns)")
     score.add_argument("--gt-frames-only", action="store_true",
@@ -195,45 +194,16 @@ def _convert(args: argparse.Namespace) -> int:
 
     if not os.path.isdir(args.src):
         require_regular_file(args.src)  # a FIFO would block the reader
-    with _reading(args.src):
+    with reading(args.src):
         kind, n = convert(args.src, args.dst, keep_all_edges=args.keep_all_edges, split=args.split,
                           point_interval=args.point_interval, progress=progress_bar("converting"))
     sys.stderr.write(f"olv2bench: wrote {n} {kind.replace('_', ' ')} frame(s) to {clip(args.dst)}\n")
     return EXIT_OK
 
 
-@contextlib.contextmanager
-def _reading(path: str) -> Iterator[None]:
-    """Name ``path`` in the failures its reader did not name.
-
-    Readers raise :class:`InputError` for what they check; what escapes them
-    while reading a file (an OS error without a file name, undecodable text,
-    nesting, a number out of range, memory, a ValueError of numpy or pyarrow
-    about the content) is still a problem of that file: exit 2, not 3.
-    """
-    try:
-        yield
-    except InputError:
-        raise
-    except OSError as exc:
-        if exc.filename is not None:
-            raise
-        raise InputError(f"cannot be read ({clip(exc.strerror or exc)})", source=path) from None
-    except UnicodeError as exc:
-        raise InputError(f"holds text that is not valid UTF-8 ({clip(exc)})", source=path) from None
-    except RecursionError:
-        raise InputError("is nested too deeply to be read", source=path) from None
-    except OverflowError as exc:
-        raise InputError(f"holds a number out of range ({clip(exc)})", source=path) from None
-    except MemoryError:
-        raise InputError("needs more memory than there is to be read", source=path) from None
-    except ValueError as exc:  # numpy or pyarrow refusing the content where the reader did not look first
-        raise InputError(f"cannot be read ({type(exc).__name__}: {clip(exc)})", source=path) from None
-
-
 def _score(args: argparse.Namespace) -> int:
     from ..evaluator import evaluate_protocols
-    from ..io import open_ground_truth, open_predictions, require_regular_file
+    from ..io import open_predictions, require_regular_file
     from ..parallel import check_jobs
 
     if len(args.paths) < 2:
@@ -246,14 +216,8 @@ def _score(args: argparse.Namespace) -> int:
             raise InputError("is given twice as PRED", source=p)
         seen.add(p)
         require_regular_file(p)
-    task, first_pred = args.task, None
-    if task is None and os.path.isdir(gt_path):
-        # A JSON tree holds both tasks' files: read the first PRED's task.
-        with _reading(preds[0]):
-            first_pred = open_predictions(preds[0])
-        task = first_pred.task
-    with _reading(gt_path):
-        gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval, task=task)
+    # Every PRED's task is checked (cheaply) before the GT is read and any PRED scored.
+    gt = open_inputs(preds, gt_path, task=args.task, split=args.split, point_interval=args.point_interval)
     if args.split is not None and not os.path.isdir(gt_path):
         held = sorted({t[0] for t in gt.frames})
         if held != [args.split]:  # a file holds its split: never score another one silently
@@ -273,11 +237,8 @@ def _score(args: argparse.Namespace) -> int:
         raise InputError("--per-frame writes the frames of one PRED file; give one")
     payloads: Dict[str, Any] = {}
     for path in preds:
-        if first_pred is not None and path == preds[0]:
-            pred, first_pred = first_pred, None
-        else:
-            with _reading(path):
-                pred = open_predictions(path)
+        with reading(path):
+            pred = open_predictions(path)
         results = evaluate_protocols(
             gt, pred, protocols, config=EvalConfig(tie_order=args.tie_order, f_score=not args.no_f_score),
             allow_missing_frames=args.allow_missing_frames,

@@ -14,6 +14,7 @@ from ..config import EvalConfig
 from ..constants import task_metrics
 from ..errors import InputError
 from ..io._atomic import os_error, write_atomic
+from .inputs import add_task_option, open_inputs, reading
 from .progress import progress_bar
 
 __all__ = ["add_parsers", "run_plot", "run_report", "run_trend"]
@@ -60,6 +61,7 @@ def add_parsers(sub: Any) -> None:
                             "(default: the last number in the name, else natural order)")
     trend.add_argument("--protocol", choices=("v1.0", "v1.1", "both"), default="v1.1")
     trend.add_argument("--json", action="store_true", help="print the scores as one JSON object keyed by file")
+    add_task_option(trend)
     trend.add_argument("--split", default=None, help="split to read when GT is the root of a JSON tree")
     trend.add_argument("--point-interval", type=int, default=None, metavar="N")
 
@@ -128,7 +130,7 @@ def run_plot(args: argparse.Namespace) -> int:
 
 def run_trend(args: argparse.Namespace) -> int:
     from ..evaluator import evaluate_protocols
-    from ..io import open_ground_truth, open_predictions
+    from ..io import open_predictions
     from ..plots.bev import require_matplotlib
     from ..plots.trend import Checkpoint, best_index, checkpoint_order, save_trend_png
 
@@ -140,21 +142,14 @@ def run_trend(args: argparse.Namespace) -> int:
         order = checkpoint_order(preds, args.x_pattern)
     except ValueError as exc:
         raise InputError(str(exc)) from None
-    opened: Dict[str, Any] = {}
-    task = None
-    if os.path.isdir(gt_path):  # a JSON tree holds both tasks' files: read the first PRED's task, as score does
-        opened[preds[0]] = open_predictions(preds[0])
-        task = opened[preds[0]].task
-    gt = open_ground_truth(gt_path, split=args.split, point_interval=args.point_interval, task=task)
-    of_gt = "the first PRED and the ground truth are" if task is not None else "the ground truth is"
+    # Every checkpoint's task is checked (cheaply) before the GT is read and any checkpoint scored.
+    gt = open_inputs(preds, gt_path, task=args.task, split=args.split, point_interval=args.point_interval)
     protocols = ("v1.0", "v1.1") if args.protocol == "both" else (args.protocol,)
     checkpoints = []
     for path, x in order:
-        pred = opened.pop(path) if path in opened else open_predictions(path)
-        if pred.task != gt.task:  # one task a chart: refused before this checkpoint is scored
-            raise InputError(f"this checkpoint is of the {pred.task} task but {of_gt} of the {gt.task} task "
-                             "(trend plots checkpoints of one task)", source=path)
-        results = evaluate_protocols(gt, pred, protocols)
+        with reading(path):
+            pred = open_predictions(path)
+        results = evaluate_protocols(gt, pred, protocols, task=args.task)
         del pred
         checkpoints.append(Checkpoint(path=path, x=x, results=results))
     save_trend_png(checkpoints, args.out)

@@ -1,0 +1,101 @@
+"""What ``score`` and ``trend`` share: the ``--task`` option, and reading prediction files against one ground truth.
+
+Every PRED file's task is checked before any is scored (:func:`open_inputs`),
+from as little of each file as its format allows
+(:func:`olv2bench.io.predictions_task`), so that a set of checkpoints with one
+of another task is refused at once, naming the first such file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from typing import Any, Iterator, Optional, Sequence
+
+from ..constants import Task
+from ..errors import InputError, clip
+
+__all__ = ["add_task_option", "reading", "open_inputs"]
+
+
+def add_task_option(parser: Any) -> None:
+    """Add ``--task centerline|lanesegment`` to a sub-command's parser."""
+    parser.add_argument("--task", choices=tuple(t.value for t in Task), default=None,
+                        help="insist on a task (default: read from the files; lane segments give DET_a and OLUS)")
+
+
+@contextlib.contextmanager
+def reading(path: str) -> Iterator[None]:
+    """Name ``path`` in the failures its reader did not name.
+
+    Readers raise :class:`InputError` for what they check; what escapes them
+    while reading a file (an OS error without a file name, undecodable text,
+    nesting, a number out of range, memory, a ValueError of numpy or pyarrow
+    about the content) is still a problem of that file: exit 2, not 3.
+    """
+    try:
+        yield
+    except InputError:
+        raise
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise InputError(f"cannot be read ({clip(exc.strerror or exc)})", source=path) from None
+    except UnicodeError as exc:
+        raise InputError(f"holds text that is not valid UTF-8 ({clip(exc)})", source=path) from None
+    except RecursionError:
+        raise InputError("is nested too deeply to be read", source=path) from None
+    except OverflowError as exc:
+        raise InputError(f"holds a number out of range ({clip(exc)})", source=path) from None
+    except MemoryError:
+        raise InputError("needs more memory than there is to be read", source=path) from None
+    except ValueError as exc:  # numpy or pyarrow refusing the content where the reader did not look first
+        raise InputError(f"cannot be read ({type(exc).__name__}: {clip(exc)})", source=path) from None
+
+
+def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], split: Optional[str],
+                point_interval: Optional[int]) -> Any:
+    """Check that every prediction file is of one task with the ground truth, then read the ground truth.
+
+    The task is ``task`` (``--task``) where given; else the GT file's; of a
+    JSON tree (which may hold both tasks' files), the first PRED's. Each
+    PRED's task is read from as little of it as its format allows, and so is
+    a GT file's; where they differ, the ground truth is read first, and a
+    PRED is refused only on its task as its reader reads it. The first PRED
+    of another task is exit 2, one line naming it and both tasks, before any
+    is scored.
+
+    Returns
+    -------
+    GroundTruth
+    """
+    from ..io import ground_truth_task, open_ground_truth, predictions_task
+
+    def task_of(path: str, expected: Optional[str] = None) -> str:
+        with reading(path):
+            return predictions_task(path, expected=expected)
+
+    gt = None
+    if task is not None:
+        wanted = Task(task).value
+        against = f"not of the {wanted} task that --task asks for"
+    elif os.path.isdir(gt_path):
+        wanted = task_of(preds[0])
+        against = f"but {clip(preds[0])}, whose task chose the JSON tree's files, is of the {wanted} task"
+    else:
+        with reading(gt_path):
+            wanted = ground_truth_task(gt_path) or ""
+        if any(task_of(p) != wanted for p in preds):  # a PRED may be refused: first the GT's own task
+            with reading(gt_path):
+                gt = open_ground_truth(gt_path, split=split, point_interval=point_interval)
+            wanted = gt.task
+        against = f"but the ground truth ({clip(gt_path)}) is of the {wanted} task"
+    for path in preds:
+        found = task_of(path, expected=wanted)
+        if found != wanted:
+            raise InputError(f"the predictions are of the {found} task, {against}", source=path)
+    if gt is None:
+        tree_task = wanted if task is None and os.path.isdir(gt_path) else None
+        with reading(gt_path):
+            gt = open_ground_truth(gt_path, split=split, point_interval=point_interval, task=task or tree_task)
+    return gt

@@ -1,0 +1,200 @@
+"""Every PRED's task before any is scored: the quick reading of a file's task (Parquet metadata, a pickle's first
+frame), equal to what the readers find; `score` and `trend` refuse a mixed set at once, and `trend --task`."""
+
+import io
+import json
+import pickle
+import struct
+
+import pytest
+from conftest import ROOT, case_paths
+from helpers import run_cli
+
+import olv2bench.evaluator
+from olv2bench.constants import PICKLE_PEEK_BYTES
+from olv2bench.io import (
+    ground_truth_task,
+    open_ground_truth,
+    open_predictions,
+    predictions_task,
+    write_ground_truth,
+    write_predictions,
+)
+from olv2bench.io.pickle_io import pickle_task
+
+LS_CASE = ROOT / "fixtures" / "lanesegment" / "public-ls-edge"
+LS_PRED, LS_GT = str(LS_CASE / "pred.pkl"), str(LS_CASE / "gt.pkl")
+CL_PRED, CL_GT = case_paths("public-edge-f0")
+
+
+def _fixture_pickles():
+    for folder in ("conformance", "lanesegment"):
+        for path in sorted((ROOT / "fixtures" / folder).glob("*/*.pkl")):
+            yield path, "ground_truth" if path.name.startswith("gt") else "predictions"
+
+
+def test_quick_task_of_every_fixture_pickle_in_every_protocol_is_the_readers():
+    """Every protocol the kit's writers can use (mmcv.dump writes 2), each file decoded only to its first frame."""
+    import olv2bench.io.pickle_io as pio
+    from olv2bench.io.limits import Budget
+
+    checked = 0
+    for path, kind in _fixture_pickles():
+        read = open_ground_truth(str(path)) if kind == "ground_truth" else open_predictions(str(path))
+        with open(path, "rb") as fh:  # a fixture of this repository, not foreign input
+            obj = pickle.load(fh)
+        key = "annotation" if kind == "ground_truth" else "predictions"
+        for protocol in range(pickle.HIGHEST_PROTOCOL + 1):
+            data = pickle.dumps(obj, protocol=protocol)
+            with pytest.raises(pio._Peeked) as found:  # stopped at the first frame, not at the end
+                pio._FirstFramePeek(io.BytesIO(data), Budget(len(data)), key).load()
+            assert found.value.task.value == read.task, (path, protocol)
+            checked += 1
+        assert pickle_task(path, kind).value == read.task  # a small file: decoded whole
+    assert checked > 100
+
+
+@pytest.mark.parametrize("pred, gt, task", [(LS_PRED, LS_GT, "lanesegment"), (CL_PRED, CL_GT, "centerline")])
+def test_quick_task_of_parquet_files_and_pickles(tmp_path, pred, gt, task):
+    write_predictions(open_predictions(pred), tmp_path / "pred.parquet")
+    write_ground_truth(open_ground_truth(gt), tmp_path / "gt.parquet")
+    for path in (pred, tmp_path / "pred.parquet"):
+        assert predictions_task(path) == task and predictions_task(path, expected=task) == task
+    for path in (gt, tmp_path / "gt.parquet"):
+        assert ground_truth_task(path) == task
+    assert ground_truth_task(ROOT / "fixtures" / "demo" / "gt") is None  # a JSON tree may hold both tasks
+
+
+def _big_submission():
+    """The lane-segment case's frames, copied under new tokens to several times the first bytes read."""
+    with open(LS_PRED, "rb") as fh:  # a fixture of this repository, not foreign input
+        sub = pickle.load(fh)
+    frames = list(sub["results"].values())
+    copies = 4 * PICKLE_PEEK_BYTES // len(pickle.dumps(frames, protocol=2)) + 1
+    results = {("val", f"{i // 100:05d}", f"{i:018d}"): pickle.loads(pickle.dumps(frame))  # no shared objects
+               for i, frame in enumerate(frames * copies)}
+    return dict(sub, results=results)
+
+
+def test_a_pickle_is_read_only_up_to_its_first_frame(tmp_path):
+    """A file whose end is missing: the quick reading names its task (it never got there); the reader refuses it."""
+    data = pickle.dumps(_big_submission(), protocol=2)
+    assert len(data) > 4 * PICKLE_PEEK_BYTES
+    cut = tmp_path / "cut.pkl"
+    cut.write_bytes(data[: 3 * PICKLE_PEEK_BYTES])
+    assert predictions_task(cut) == "lanesegment" == predictions_task(cut, expected="lanesegment")
+    with pytest.raises(olv2bench.InputError) as whole:
+        open_predictions(cut)
+    # Where the task found is not the one expected, the whole file is read: its own error, not a guess.
+    with pytest.raises(olv2bench.InputError) as confirmed:
+        predictions_task(cut, expected="centerline")
+    assert str(confirmed.value) == str(whole.value) and "pickle" in str(whole.value)
+
+
+def _rewritten_first_frame(tmp_path, large=True):
+    """A hand-made submission, larger than the first bytes read, that sets its first frame's ``predictions`` to an
+    empty dict (centerline, for the quick reading) and then, through the memo, to a lane-segment frame: the reader
+    sees lane segments."""
+    with open(LS_PRED, "rb") as fh:  # a fixture of this repository, not foreign input
+        sub = pickle.load(fh)
+    token, frame = next(iter(sub["results"].items()))
+
+    def text(s):
+        raw = s.encode()
+        return b"X" + struct.pack("<I", len(raw)) + raw  # BINUNICODE
+
+    inner = pickle.dumps(frame["predictions"], protocol=2)[2:-1]  # without PROTO and STOP
+    data = (b"\x80\x02" + b"}q\x00" + text("results") + b"}q\x01" + b"".join(text(t) for t in token) + b"\x87"
+            + b"}q\x02" + text("predictions") + b"}" + b"s" + b"s" + b"s"  # root["results"][token] = {"predictions": {}}
+            + b"h\x02" + text("predictions") + inner + b"s" + b"0"  # frame["predictions"] = the real one
+            + (text("x" * 2 * PICKLE_PEEK_BYTES) + b"0" if large else b"")  # a string pushed and dropped
+            + b".")
+    path = tmp_path / f"rewritten-{large}.pkl"
+    path.write_bytes(data)
+    return path
+
+
+def test_a_quick_reading_never_refuses_on_its_own(tmp_path):
+    path = _rewritten_first_frame(tmp_path)
+    assert open_predictions(path).task == "lanesegment"
+    assert predictions_task(path) == "centerline"  # what the first frame says when first set
+    assert predictions_task(path, expected="lanesegment") == "lanesegment"  # confirmed by the reader: accepted
+    # And scored: the refusal of another task rests on the reader's answer, not on the quick one.
+    assert run_cli("score", path, LS_GT, "--task", "lanesegment", "--allow-missing-frames").returncode == 0
+    small = _rewritten_first_frame(tmp_path, large=False)  # within the first bytes read: decoded whole
+    assert predictions_task(small) == "lanesegment" == open_predictions(small).task
+
+
+@pytest.fixture
+def scored(monkeypatch):
+    """The prediction sets that reached scoring."""
+    calls = []
+    real = olv2bench.evaluator.evaluate_protocols
+
+    def spy(gt, pred, *args, **kwargs):
+        calls.append(pred.source)
+        return real(gt, pred, *args, **kwargs)
+
+    monkeypatch.setattr(olv2bench.evaluator, "evaluate_protocols", spy)
+    return calls
+
+
+def _checkpoints(tmp_path, other):
+    """Two lane-segment checkpoints, then one of the centerline task (epoch 12)."""
+    paths = []
+    for name, src in (("epoch_4.pkl", LS_PRED), ("epoch_9.pkl", LS_PRED), ("epoch_12.pkl", other)):
+        (tmp_path / name).write_bytes(open(src, "rb").read())
+        paths.append(str(tmp_path / name))
+    return paths
+
+
+@pytest.mark.parametrize("command", ["score", "trend"])
+def test_a_mixed_set_is_refused_before_any_is_scored(tmp_path, scored, command):
+    pytest.importorskip("matplotlib") if command == "trend" else None
+    files = _checkpoints(tmp_path, CL_PRED)
+    out = ["--out", str(tmp_path / "t.png")] if command == "trend" else []
+    res = run_cli(command, *files, LS_GT, *out)
+    assert res.returncode == 2 and res.stdout == "" and len(res.stderr.splitlines()) == 1
+    assert files[2] in res.stderr and "of the centerline task" in res.stderr and "of the lanesegment task" in res.stderr
+    assert scored == [] and not (tmp_path / "t.png").exists()
+
+
+@pytest.mark.parametrize("command", ["score", "trend"])
+def test_the_task_flag_refuses_the_first_file_of_the_other_task(tmp_path, scored, command):
+    pytest.importorskip("matplotlib") if command == "trend" else None
+    files = _checkpoints(tmp_path, CL_PRED)
+    out = ["--out", str(tmp_path / "t.png")] if command == "trend" else []
+    res = run_cli(command, *files, LS_GT, "--task", "lanesegment", *out)
+    assert res.returncode == 2 and res.stdout == "" and len(res.stderr.splitlines()) == 1
+    assert files[2] in res.stderr and "--task" in res.stderr
+    assert "of the lanesegment task" in res.stderr and "of the centerline task" in res.stderr
+    assert scored == []
+
+
+def test_trend_task_flag_insists_and_gives_score_s_numbers(tmp_path, monkeypatch):
+    pytest.importorskip("matplotlib")
+    import olv2bench.plots.trend as trend
+
+    monkeypatch.setattr(trend, "save_trend_png", lambda checkpoints, path: None)  # the numbers, not the drawing
+    files = _checkpoints(tmp_path, LS_PRED)
+    res = run_cli("trend", *files, LS_GT, "--task", "lanesegment", "--json", "--out", str(tmp_path / "t.png"))
+    assert res.returncode == 0, res.stderr
+    payload = json.loads(res.stdout)
+    want = json.loads(run_cli("score", LS_PRED, LS_GT, "--json", check=True).stdout)
+    assert [payload[name]["v1.1"] for name in ("epoch_4.pkl", "epoch_9.pkl", "epoch_12.pkl")] == [want] * 3
+    # Without --task, the task is read from the files: the same numbers.
+    again = run_cli("trend", *files, LS_GT, "--json", "--out", str(tmp_path / "t.png"), check=True)
+    assert json.loads(again.stdout) == payload
+    bad = run_cli("trend", *files, LS_GT, "--task", "centerline", "--out", str(tmp_path / "t.png"))
+    assert bad.returncode == 2 and len(bad.stderr.splitlines()) == 1 and files[0] in bad.stderr
+    assert "of the lanesegment task" in bad.stderr and "of the centerline task" in bad.stderr
+
+
+def test_a_json_tree_takes_the_first_pred_s_task_and_refuses_the_others_at_once(tmp_path, scored):
+    """The demo's tree holds centerline files: a lane-segment PRED after a centerline one is refused first."""
+    demo = ROOT / "fixtures" / "demo"
+    ls = tmp_path / "ls.pkl"
+    ls.write_bytes(open(LS_PRED, "rb").read())
+    res = run_cli("score", demo / "preds.parquet", ls, demo / "gt")
+    assert res.returncode == 2 and res.stdout == "" and str(ls) in res.stderr and len(res.stderr.splitlines()) == 1
+    assert "of the lanesegment task" in res.stderr and "of the centerline task" in res.stderr and scored == []
