@@ -478,3 +478,19 @@ def test_a_bad_breakdowns_value_is_exit_2(tmp_path, value):
     res = run_cli("leaderboard", tmp_path)
     assert res.returncode == 2 and "breakdowns" in res.stderr and "expected bool" in res.stderr
     assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_a_submission_of_another_task_is_refused_before_any_is_scored(tmp_path, monkeypatch):
+    """The first entry of another task is refused before the others are scored (nothing is cached), on a quick
+    reading of each file that the refused one's whole reading confirms."""
+    import olv2bench.leaderboard.run as run
+
+    _write_board(tmp_path, bootstrap={"resamples": 0}, published={})
+    cl_pred, _ = case_paths("public-edge-f2")
+    shutil.copy(cl_pred, tmp_path / "subs" / "shifted.pkl")  # the last entry: kit and inverted come first
+    scored, real = [], run.evidence_for_pairs
+    monkeypatch.setattr(run, "evidence_for_pairs", lambda *a, **k: scored.append(a) or real(*a, **k))
+    res = run_cli("leaderboard", tmp_path)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+    assert "shifted.pkl" in res.stderr and "centerline task" in res.stderr and "task is lanesegment" in res.stderr
+    assert scored == [] and not any((tmp_path / ".cache").glob("*"))

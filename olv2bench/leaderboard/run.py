@@ -10,9 +10,10 @@ entry. Each entry carries checksums (see :mod:`.store`): a damaged, truncated
 or edited entry is rescored with a warning, never used.
 
 A manifest's ``task`` (centerline by default, or lanesegment) is checked
-against the ground truth and every submission, and chooses the metrics, the
-evidence (:meth:`~olv2bench.tasks.TaskSpec.evidence`, through the parallel
-workers) and the bootstrap's terms. Its ``breakdowns`` (default: centerline
+against the ground truth and then every submission, all before any is scored
+(a submission's task is read from as little of it as its format allows), and
+chooses the metrics, the evidence (:meth:`~olv2bench.tasks.TaskSpec.evidence`,
+through the parallel workers) and the bootstrap's terms. Its ``breakdowns`` (default: centerline
 boards only) adds close/far, intersection (where the GT carries its flags)
 and per-segment numbers of either task; they are cached in the entry's JSON
 payload (numbers written by ``json`` read back bit for bit) and the cache key
@@ -35,7 +36,7 @@ from ..config import FRAME_PARTS, Breakdowns, EvalConfig, Task
 from ..constants import BREAKDOWN_COUNTS
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
-from ..io import open_ground_truth, open_predictions
+from ..io import open_ground_truth, open_predictions, predictions_task
 from ..metrics.breakdown import has_intersection_flags
 from ..parallel import evidence_for_pairs
 from ..tasks import task_spec
@@ -166,6 +167,22 @@ def _read_predictions(path: str, folder: str, task: Task):
         raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})", source=_display(path, folder)) from None
     _check_task(pred.task, task, path, folder)
     return pred
+
+
+def _check_entry_tasks(manifest: Manifest) -> None:
+    """Refuse, before any is scored, the first submission that is not of the board's task.
+
+    Each file's task is read from as little of it as its format allows
+    (:func:`~olv2bench.io.predictions_task`), and from the whole file where
+    that finds another task.
+    """
+    for entry in manifest.entries:
+        try:
+            found = predictions_task(entry.predictions, expected=manifest.task.value)
+        except OSError as exc:
+            raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})",
+                             source=_display(entry.predictions, manifest.folder)) from None
+        _check_task(found, manifest.task, entry.predictions, manifest.folder)
 
 
 def _check_task(found: str, task: Task, path: str, folder: str) -> None:
@@ -363,6 +380,7 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
         raise InputError(f"{resamples} bootstrap resamples of {len(gt.frames)} frames exceed the bound of "
                          f"{bs.MAX_WEIGHT_CELLS:,} resampled frames (memory); use at most "
                          f"{bs.MAX_WEIGHT_CELLS // max(len(gt.frames), 1)} ({{option}})", option="bootstrap")
+    _check_entry_tasks(manifest)
     gt_digest = _file_digest(manifest.ground_truth, manifest.folder)
     cache_dir = os.path.join(manifest.folder, ".cache") if use_cache else None
     if cache_dir and os.path.lexists(cache_dir) and (os.path.islink(cache_dir) or not os.path.isdir(cache_dir)):
