@@ -22,6 +22,7 @@ from olv2bench.evaluator import pair_frames
 from olv2bench.frames.dataset import ground_truth_from_dict
 from olv2bench.frames.lanesegment import ls_gt_frame, ls_pred_frame
 from olv2bench.metrics.lanesegment import area_distance_matrices, lane_segment_distance_matrices
+from olv2bench.metrics.lanesegment_eval import scored_areas
 from olv2bench.result import frame_table
 from olv2bench.testing import reference
 
@@ -687,7 +688,8 @@ def test_ls_per_frame_rows_are_each_frame_scored_alone():
                            protocol=proto)
             ev = alone.evidence[0]
             assert row.lane_tp == tuple(int(t.sum()) for t in ev.lane_tp[alone.config.protocol])
-            assert row.area_tp == tuple(int(t.sum()) for t in ev.area_tp[alone.config.protocol])
+            scored = scored_areas(ev.area_category)  # an area of another category is never a true positive
+            assert row.area_tp == tuple(int(t[scored].sum()) for t in ev.area_tp[alone.config.protocol])
             for term in ("TOP_ll", "TOP_lt"):
                 mean, n = getattr(row, term.lower()), getattr(row, term.lower() + "_vertices")
                 assert n == alone.top_vertices[term]
@@ -781,3 +783,6 @@ def test_area_counts_count_the_scored_categories_on_both_sides():
     assert base.counts["gt_areas"] == sum(scored(f["annotation"]["area"]) for f in gt.values())
     assert base.counts["pred_areas"] == sum(scored(f["predictions"]["area"]) for f in sub["results"].values())
     assert [(r.gt_areas, r.pred_areas) for r in more.per_frame] == [(r.gt_areas, r.pred_areas) for r in base.per_frame]
+    # Nor the per-frame true positives, though the first prediction of the other category lies on its GT area.
+    assert more.evidence[0].area_tp[more.config.protocol][:, -3].all()
+    assert [r.area_tp for r in more.per_frame] == [r.area_tp for r in base.per_frame]

@@ -13,7 +13,7 @@ import olv2bench
 from olv2bench.config import EvalConfig, Protocol
 from olv2bench.constants import Task, task_metrics
 from olv2bench.evaluator import pair_frames
-from olv2bench.metrics.lanesegment_eval import lanesegment_evidence
+from olv2bench.metrics.lanesegment_eval import lanesegment_evidence, scored_areas
 from olv2bench.plots.bev import frame_view
 
 pytest.importorskip("matplotlib")
@@ -103,8 +103,10 @@ def test_picture_marks_follow_the_metrics_matching(threshold):
         assert missed == g.num_lanes - tp
         seg = view.segments
         assert seg is not None and seg.area_threshold_m == (0.5, 1.0, 1.5)[k]
-        assert seg.area_counts == (int(ev.area_tp[Protocol.V1_1][k].sum()),
-                                   p.num_areas - int(ev.area_tp[Protocol.V1_1][k].sum()))
+        scored = scored_areas(p.area_category)  # DET_a's categories: the fixture predicts one of another
+        tp_k = int(ev.area_tp[Protocol.V1_1][k][scored].sum())
+        assert seg.area_counts == (tp_k, int(scored.sum()) - tp_k)
+        assert seg.unscored_counts == (int((~scored_areas(g.area_category)).sum()), int((~scored).sum()))
         assert len(seg.gt_lanelines) == 2 * g.num_lanes and len(seg.pred_lanelines) == 2 * p.num_lanes
         assert len(seg.gt_areas) == g.num_areas and len(seg.pred_areas) == p.num_areas
         assert all(np.array_equal(seg.gt_lanelines[2 * i], g.left.line(i)) for i in range(g.num_lanes))
@@ -129,3 +131,73 @@ def test_a_picture_of_either_task_needs_frames_of_one_task():
     g, p = _pairs()[2]
     with pytest.raises(ValueError, match="different tasks"):
         frame_view(cg, p, EvalConfig(), 1.0)
+
+
+def _with_unscored_areas():
+    """The case with, in its third frame, a GT area of a category DET_a does not score, a prediction of that
+    category on it (the class-filtered matching pairs them) and one far from any area (an open line each)."""
+    import pickle
+
+    from olv2bench.constants import AREA_CATEGORIES
+    from olv2bench.frames.dataset import ground_truth_from_dict, predictions_from_dict
+
+    with open(GT, "rb") as fh:  # fixtures of this repository
+        gt = pickle.load(fh)
+    with open(PRED, "rb") as fh:
+        sub = pickle.load(fh)
+    token = list(gt)[2]
+    other = max(AREA_CATEGORIES) + 1
+    line = np.stack([np.linspace(30.0, 40.0, 20), np.full(20, -20.0), np.zeros(20)], axis=1).astype(np.float32)
+    gt[token]["annotation"]["area"].append({"id": 990, "category": other, "points": line})
+    sub["results"][token]["predictions"]["area"] += [
+        {"id": 990, "category": other, "points": line, "confidence": 0.9},
+        {"id": 991, "category": other, "points": line + np.float32([0.0, 40.0, 0.0]), "confidence": 0.8}]
+    return ground_truth_from_dict(gt), predictions_from_dict(sub), token
+
+
+def test_areas_of_unscored_categories_are_drawn_and_counted_as_the_metric_counts_them():
+    """Neither a true nor a false positive, nor a GT area to find: drawn grey, left out of every count the picture
+    and the page show, which are those of the case without the added ones (whose third frame already predicts an
+    area of another category)."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_hex
+
+    from olv2bench.analysis.report import analyse, render_analysis
+    from olv2bench.plots.bev import FP_COLOUR, TP_COLOUR, UNSCORED_COLOUR, draw_frame
+
+    gt, pred, token = _with_unscored_areas()
+    base_gt, base_pred = olv2bench.open_ground_truth(GT), olv2bench.open_predictions(PRED)
+    config = EvalConfig()
+    ev = lanesegment_evidence([(gt.frames[token], pred.frames[token])], config, [Protocol.V1_1])[0]
+    assert ev.area_tp[Protocol.V1_1][:, -2].all()  # the matching pairs the two of the other category
+    for threshold in config.lane_thresholds_m:
+        seg = frame_view(gt.frames[token], pred.frames[token], config, threshold).segments
+        base = frame_view(base_gt.frames[token], base_pred.frames[token], config, threshold).segments
+        assert seg.area_counts == base.area_counts
+        assert base.area_counts[0] + base.area_counts[1] == base_pred.frames[token].num_areas - 1
+        assert base.unscored_counts == (0, 1) and seg.unscored_counts == (1, 3)
+        assert not seg.pred_area_tp[~seg.pred_area_scored].any()
+
+    def drawn(g, p):
+        fig = draw_frame(frame_view(g.frames[token], p.frames[token], config, 1.0))
+        bev = fig.axes[0]
+        colours = [to_hex(x.get_color()) for x in bev.lines] + [to_hex(x.get_edgecolor()) for x in bev.patches]
+        texts = [t.get_text() for t in fig.legends[0].get_texts()], fig._suptitle.get_text()
+        plt.close(fig)
+        return {c: colours.count(c) for c in (TP_COLOUR, FP_COLOUR, UNSCORED_COLOUR)}, texts
+
+    (base_colours, (base_legend, base_title)), (colours, (legend, title)) = drawn(base_gt, base_pred), drawn(gt, pred)
+    assert colours[UNSCORED_COLOUR] == base_colours[UNSCORED_COLOUR] + 3  # the GT area and both predictions
+    assert base_colours[UNSCORED_COLOUR] >= 1  # the case's own prediction of another category
+    assert colours[TP_COLOUR] == base_colours[TP_COLOUR] and colours[FP_COLOUR] == base_colours[FP_COLOUR]
+    assert any("not scored (1 GT, 3 predicted)" in t for t in legend)
+    assert any("not scored (0 GT, 1 predicted)" in t for t in base_legend)
+    assert "(4 not scored)" in title and "(1 not scored)" in base_title
+    # The page: the frame's areas and area true positives are those DET_a counts, as without the added ones.
+    a, b = (analyse(g, p, config, worst=0) for g, p in ((gt, pred), (base_gt, base_pred)))
+    assert {m: a.result[m] for m in LS_METRICS} == {m: b.result[m] for m in LS_METRICS}
+    assert a.result.counts == b.result.counts
+    assert [(r.gt_areas, r.pred_areas, r.area_tp) for r in a.rows] == [
+        (r.gt_areas, r.pred_areas, r.area_tp) for r in b.rows]
+    assert sum(r.pred_areas for r in a.rows) == a.result.counts["pred_areas"]
+    assert _cells(render_analysis(a), "/".join(token)) == _cells(render_analysis(b), "/".join(token))

@@ -38,8 +38,10 @@ class FrameRow:
         Lane-segment task: the frame's areas of the categories DET_a scores
         (:func:`~olv2bench.metrics.lanesegment_eval.scored_areas`; None for the centerline task).
     area_tp : tuple of int
-        Lane-segment task: area true positives at each area threshold, GT
-        and predictions filtered by category alike (empty for the centerline task).
+        Lane-segment task: true positives among those predicted areas at each
+        area threshold, GT and predictions filtered by category alike (an area
+        of another category can match one of its own, but DET_a never counts
+        it); empty for the centerline task.
     """
 
     token: Tuple[str, ...]
@@ -93,7 +95,8 @@ def frame_rows(evidence: Sequence[Any], config: EvalConfig) -> List[FrameRow]:
             top_lt_vertices=int(lt_n),
             gt_areas=int(ev.gt_area_counts.sum()) if areas else None,
             pred_areas=int(scored_areas(ev.area_category).sum()) if areas else None,
-            area_tp=_tp(np.asarray(ev.area_tp[config.protocol]), len(AREA_THRESHOLDS_M)) if areas else (),
+            area_tp=_tp(np.asarray(ev.area_tp[config.protocol])[:, scored_areas(ev.area_category)],
+                        len(AREA_THRESHOLDS_M)) if areas else (),
         ))
     return rows
 

@@ -14,7 +14,10 @@ edges, labels), each with its two lanelines as thin lines of its colour; areas
 are drawn as polygons where closed (last point equal to the first) and as
 polylines where open, GT areas light green, predicted ones dash-dotted, blue
 where they are true positives at the area threshold of the same rank as the
-lane threshold (0.5, 1 or 1.5 m) and red where not.
+lane threshold (0.5, 1 or 1.5 m) and red where not. Areas are classified as
+DET_a classifies them (:func:`~olv2bench.metrics.lanesegment_eval.scored_areas`):
+one of a category it does not score is neither a true nor a false positive
+nor a GT area to find, and is drawn grey ("not scored"), GT and predicted alike.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from ..frames.frame import Frame
 from ..frames.lanesegment import LaneSegmentFrame, Polylines
 from ..io._atomic import AtomicFile
 from ..metrics.evidence import FrameEvidence, frames_evidence
-from ..metrics.lanesegment_eval import LaneSegmentEvidence, lanesegment_evidence
+from ..metrics.lanesegment_eval import LaneSegmentEvidence, lanesegment_evidence, scored_areas
 
 __all__ = ["FrameView", "SegmentLayers", "frame_view", "draw_frame", "save_frame_png", "BEV_RANGE_M", "require_matplotlib",
            "picture_name"]
@@ -46,6 +49,8 @@ GT_COLOUR = "#2ca02c"
 MISSED_COLOUR = "#9467bd"
 TP_COLOUR = "#1f77b4"
 FP_COLOUR = "#d62728"
+#: Areas of a category DET_a does not score (GT and predicted).
+UNSCORED_COLOUR = "#8c8c8c"
 EDGE_COLOURS = {"correct": "#111111", "missed": "#ff7f0e", "spurious": "#e377c2"}
 
 
@@ -121,8 +126,11 @@ class SegmentLayers:
         The left and right laneline of every segment, in that order
         (``2 * G`` and ``2 * P`` lines).
     gt_areas, pred_areas : tuple of numpy.ndarray, each of shape (n, 3)
+    gt_area_scored, pred_area_scored : numpy.ndarray of bool, shapes (GA,) and (PA,)
+        Whether each area is of a category DET_a scores.
     pred_area_tp : numpy.ndarray of bool, shape (PA,)
-        True positives at ``area_threshold_m``.
+        True positives at ``area_threshold_m`` (of scored areas only: the
+        metric never counts another one as a true or a false positive).
     area_threshold_m : float
         The area threshold the marks refer to.
     """
@@ -131,14 +139,21 @@ class SegmentLayers:
     pred_lanelines: Tuple[np.ndarray, ...]
     gt_areas: Tuple[np.ndarray, ...]
     pred_areas: Tuple[np.ndarray, ...]
+    gt_area_scored: np.ndarray
+    pred_area_scored: np.ndarray
     pred_area_tp: np.ndarray
     area_threshold_m: float
 
     @property
     def area_counts(self) -> Tuple[int, int]:
-        """``(true positives, false positives)`` of the areas at ``area_threshold_m``."""
-        tp = int(self.pred_area_tp.sum())
-        return tp, len(self.pred_area_tp) - tp
+        """``(true positives, false positives)`` of the scored predicted areas at ``area_threshold_m``."""
+        tp = int((self.pred_area_tp & self.pred_area_scored).sum())
+        return tp, int(self.pred_area_scored.sum()) - tp
+
+    @property
+    def unscored_counts(self) -> Tuple[int, int]:
+        """``(GT, predicted)`` areas of categories DET_a does not score."""
+        return int((~self.gt_area_scored).sum()), int((~self.pred_area_scored).sum())
 
 
 def frame_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmentFrame], config: EvalConfig,
@@ -242,8 +257,8 @@ def _task_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmen
         return _TaskView(ls, np.asarray(ls.lane_tp[proto][k], dtype=bool),
                          np.asarray(ls.lane_match[proto][k], dtype=np.int64), gt.topology_lsls, pred.topology_lsls,
                          gt.topology_lste, pred.topology_lste, _lines(gt.centerline), _lines(pred.centerline),
-                         SegmentLayers(_lanelines(gt), _lanelines(pred), _lines(gt.area), _lines(pred.area),
-                                       np.asarray(ls.area_tp[proto][k], dtype=bool), float(AREA_THRESHOLDS_M[k])))
+                         _segment_layers(gt, pred, np.asarray(ls.area_tp[proto][k], dtype=bool),
+                                         float(AREA_THRESHOLDS_M[k])))
     if isinstance(gt, Frame) and isinstance(pred, Frame):
         ev = evidence if isinstance(evidence, FrameEvidence) else frames_evidence([(gt, pred)], config, [proto])[0]
         lanes = lambda f: tuple(np.asarray(p, dtype=np.float64) for p in f.lane_points)  # noqa: E731
@@ -251,6 +266,14 @@ def _task_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmen
                          gt.topology_lclc, pred.topology_lclc, gt.topology_lcte, pred.topology_lcte,
                          lanes(gt), lanes(pred))
     raise ValueError("the ground truth and the predictions are frames of different tasks")
+
+
+def _segment_layers(gt: LaneSegmentFrame, pred: LaneSegmentFrame, area_tp: np.ndarray,
+                    area_threshold_m: float) -> SegmentLayers:
+    """The lanelines and areas of a frame pair, each area classified as DET_a classifies it."""
+    gt_scored, pred_scored = scored_areas(gt.area_category), scored_areas(pred.area_category)
+    return SegmentLayers(_lanelines(gt), _lanelines(pred), _lines(gt.area), _lines(pred.area), gt_scored,
+                         pred_scored, area_tp & pred_scored, area_threshold_m)
 
 
 def _lines(lines: Polylines) -> Tuple[np.ndarray, ...]:
@@ -309,11 +332,13 @@ def _draw_area(ax, xyz: np.ndarray, colour: str, polygon: Any, *, gt: bool) -> N
 
 
 def _area_title(view: FrameView) -> str:
-    """The title's area counts (lane-segment views only)."""
+    """The title's area counts (lane-segment views only; of the scored categories)."""
     if view.segments is None:
         return ""
     tp, fp = view.segments.area_counts
-    return f"   areas TP {tp}  FP {fp} at {view.segments.area_threshold_m:g} m"
+    unscored = sum(view.segments.unscored_counts)
+    return (f"   areas TP {tp}  FP {fp} at {view.segments.area_threshold_m:g} m"
+            + (f" ({unscored} not scored)" if unscored else ""))
 
 
 def _fmt(value: Optional[float]) -> str:
@@ -349,10 +374,12 @@ def draw_frame(view: FrameView, title_extra: str = ""):
                 h, v = _bev(xyz)
                 bev.plot(h, v, "-", color=TP_COLOUR if view.pred_tp[i // 2] else FP_COLOUR, lw=0.6, alpha=0.7,
                          zorder=3)
-            for xyz in seg.gt_areas:
-                _draw_area(bev, xyz, GT_COLOUR, Polygon, gt=True)
+            for i, xyz in enumerate(seg.gt_areas):
+                _draw_area(bev, xyz, GT_COLOUR if seg.gt_area_scored[i] else UNSCORED_COLOUR, Polygon, gt=True)
             for i, xyz in enumerate(seg.pred_areas):
-                _draw_area(bev, xyz, TP_COLOUR if seg.pred_area_tp[i] else FP_COLOUR, Polygon, gt=False)
+                colour = (UNSCORED_COLOUR if not seg.pred_area_scored[i] else
+                          TP_COLOUR if seg.pred_area_tp[i] else FP_COLOUR)
+                _draw_area(bev, xyz, colour, Polygon, gt=False)
         joins_gt: List[np.ndarray] = []
         joins_pred: List[np.ndarray] = []
         for status, side, i, j in view.edges:
@@ -423,6 +450,11 @@ def draw_frame(view: FrameView, title_extra: str = ""):
                 Line2D([], [], color=TP_COLOUR, lw=1, ls="-.",
                        label=f"area, true positive (< {seg.area_threshold_m:g} m) / red: false positive"),
             ]
+            gt_other, pred_other = seg.unscored_counts
+            if gt_other or pred_other:
+                handles.insert(6, Line2D([], [], color=UNSCORED_COLOUR, lw=2, ls="-.",
+                                         label=f"area of a category DET_a does not score: not scored "
+                                               f"({gt_other} GT, {pred_other} predicted)"))
         fig.legend(handles=handles, loc="lower right", bbox_to_anchor=(0.98, 0.06), fontsize=8, frameon=False)
         tp, fp, fn = view.counts
         what = "lanes" if seg is None else "segments"
