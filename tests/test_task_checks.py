@@ -10,6 +10,7 @@ import pytest
 from conftest import ROOT, case_paths
 from helpers import run_cli
 
+import olv2bench.analysis.report
 import olv2bench.evaluator
 from olv2bench.constants import PICKLE_PEEK_BYTES
 from olv2bench.io import (
@@ -136,6 +137,7 @@ def scored(monkeypatch):
         return real(gt, pred, *args, **kwargs)
 
     monkeypatch.setattr(olv2bench.evaluator, "evaluate_protocols", spy)
+    monkeypatch.setattr(olv2bench.analysis.report, "evaluate_protocols", spy)  # imported by name there
     return calls
 
 
@@ -198,3 +200,11 @@ def test_a_json_tree_takes_the_first_pred_s_task_and_refuses_the_others_at_once(
     res = run_cli("score", demo / "preds.parquet", ls, demo / "gt")
     assert res.returncode == 2 and res.stdout == "" and str(ls) in res.stderr and len(res.stderr.splitlines()) == 1
     assert "of the lanesegment task" in res.stderr and "of the centerline task" in res.stderr and scored == []
+
+
+def test_report_refuses_a_comparison_across_tasks_before_scoring_a(tmp_path, scored):
+    pytest.importorskip("matplotlib")
+    res = run_cli("report", LS_PRED, CL_PRED, LS_GT, "--out", tmp_path / "r", "--worst", "0")
+    assert res.returncode == 2 and len(res.stderr.splitlines()) == 1 and CL_PRED in res.stderr
+    assert "of the centerline task" in res.stderr and "of the lanesegment task" in res.stderr
+    assert scored == [] and not (tmp_path / "r").exists()

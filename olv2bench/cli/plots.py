@@ -86,7 +86,7 @@ def _select(tokens: List[tuple], args: argparse.Namespace) -> List[int]:
 
 def run_plot(args: argparse.Namespace) -> int:
     from ..evaluator import pair_frames
-    from ..io import open_ground_truth, open_predictions
+    from ..io import open_predictions
     from ..metrics.per_frame import frame_rows, worst_rows
     from ..parallel import evidence_for_pairs
     from ..plots.bev import frame_view, picture_name, require_matplotlib, save_frame_png
@@ -97,8 +97,9 @@ def run_plot(args: argparse.Namespace) -> int:
     if args.worst is not None and args.worst < 1:
         raise InputError("--worst must be a positive integer")
     require_matplotlib()
-    gt = open_ground_truth(args.gt, split=args.split, point_interval=args.point_interval)
-    pred = open_predictions(args.pred)
+    gt = open_inputs([args.pred], args.gt, task=None, split=args.split, point_interval=args.point_interval)
+    with reading(args.pred):
+        pred = open_predictions(args.pred)
     pairs = list(pair_frames(gt, pred, args.allow_missing_frames))
     k = config.lane_thresholds_m.index(args.threshold_m)
     if args.worst is not None:
@@ -173,7 +174,7 @@ def run_trend(args: argparse.Namespace) -> int:
 
 def run_report(args: argparse.Namespace) -> int:
     from ..analysis.report import analyse, compare, render_analysis, render_comparison
-    from ..io import open_ground_truth, open_predictions
+    from ..io import open_predictions
 
     if len(args.files) not in (2, 3):
         raise InputError("give PRED GT, or A B GT")
@@ -186,8 +187,12 @@ def run_report(args: argparse.Namespace) -> int:
         from ..plots.bev import require_matplotlib
 
         require_matplotlib()
-    gt = open_ground_truth(args.files[-1], split=args.split, point_interval=args.point_interval)
-    preds = [open_predictions(p) for p in args.files[:-1]]
+    # Both files' tasks are checked (cheaply) before the GT is read and A is scored.
+    gt = open_inputs(args.files[:-1], args.files[-1], task=None, split=args.split, point_interval=args.point_interval)
+    preds = []
+    for path in args.files[:-1]:
+        with reading(path):
+            preds.append(open_predictions(path))
     common = dict(threshold_m=args.threshold_m, allow_missing_frames=args.allow_missing_frames, jobs=args.jobs,
                   progress=progress_bar("pictures", unit="pictures"))
     if len(preds) == 1:
