@@ -63,7 +63,7 @@ def test_quick_task_of_parquet_files_and_pickles(tmp_path, pred, gt, task):
         assert predictions_task(path) == task and predictions_task(path, expected=task) == task
     for path in (gt, tmp_path / "gt.parquet"):
         assert ground_truth_task(path) == task
-    assert ground_truth_task(ROOT / "fixtures" / "demo" / "gt") is None  # a JSON tree may hold both tasks
+    assert ground_truth_task(tmp_path / "missing.pkl") is None  # its reader says what is wrong
 
 
 def _big_submission():
@@ -208,3 +208,25 @@ def test_report_refuses_a_comparison_across_tasks_before_scoring_a(tmp_path, sco
     assert res.returncode == 2 and len(res.stderr.splitlines()) == 1 and CL_PRED in res.stderr
     assert "of the centerline task" in res.stderr and "of the lanesegment task" in res.stderr
     assert scored == [] and not (tmp_path / "r").exists()
+
+
+def test_a_json_tree_with_both_tasks_files_takes_the_first_pred_s_task(tmp_path, scored):
+    """The demo's centerline tree and the lane-segment case's tree in one folder: the first PRED chooses which files
+    are read, and a later PRED of the other task is refused before any is scored."""
+    import shutil
+
+    from olv2bench.io.lanesegment_tree import write_lanesegment_tree
+
+    demo = ROOT / "fixtures" / "demo"
+    tree = tmp_path / "tree"
+    shutil.copytree(demo / "gt", tree)
+    write_lanesegment_tree(open_ground_truth(LS_GT), tree)
+    assert ground_truth_task(tree) is None and ground_truth_task(demo / "gt") == "centerline"
+    ls = json.loads(run_cli("score", LS_PRED, tree, "--json", check=True).stdout)
+    assert ls["task"] == "lanesegment" and ls["counts"]["frames"] == 10
+    cl = json.loads(run_cli("score", demo / "preds.parquet", tree, "--json", check=True).stdout)
+    assert cl == json.loads(run_cli("score", demo / "preds.parquet", demo / "gt", "--json", check=True).stdout)
+    scored.clear()
+    res = run_cli("score", demo / "preds.parquet", LS_PRED, tree)
+    assert res.returncode == 2 and res.stdout == "" and LS_PRED in res.stderr and len(res.stderr.splitlines()) == 1
+    assert "whose task chose the JSON tree's files" in res.stderr and scored == []

@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import contextlib
 import os
-from typing import Any, Iterator, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Optional, Sequence
 
 from ..constants import Task
 from ..errors import InputError, clip
+
+if TYPE_CHECKING:
+    from ..frames.dataset import GroundTruth
 
 __all__ = ["add_task_option", "reading", "open_inputs"]
 
@@ -54,16 +57,16 @@ def reading(path: str) -> Iterator[None]:
 
 
 def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], split: Optional[str],
-                point_interval: Optional[int]) -> Any:
+                point_interval: Optional[int]) -> "GroundTruth":
     """Check that every prediction file is of one task with the ground truth, then read the ground truth.
 
-    The task is ``task`` (``--task``) where given; else the GT file's; of a
-    JSON tree (which may hold both tasks' files), the first PRED's. Each
-    PRED's task is read from as little of it as its format allows, and so is
-    a GT file's; where they differ, the ground truth is read first, and a
-    PRED is refused only on its task as its reader reads it. The first PRED
-    of another task is exit 2, one line naming it and both tasks, before any
-    is scored.
+    The task is ``task`` (``--task``) where given; else the ground truth's:
+    a GT file's, a JSON tree's where it holds one task's frame files, the
+    first PRED's where it holds both. Each PRED's task is read from as little
+    of it as its format allows, and so is a GT file's; where they differ, the
+    ground truth is read first, and a PRED is refused only on its task as its
+    reader reads it. The first PRED of another task is exit 2, one line
+    naming it and both tasks, before any is scored.
 
     Returns
     -------
@@ -76,26 +79,29 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
             return predictions_task(path, expected=expected)
 
     gt = None
+    tree = os.path.isdir(gt_path)
     if task is not None:
         wanted = Task(task).value
         against = f"not of the {wanted} task that --task asks for"
-    elif os.path.isdir(gt_path):
-        wanted = task_of(preds[0])
-        against = f"but {clip(preds[0])}, whose task chose the JSON tree's files, is of the {wanted} task"
     else:
         with reading(gt_path):
-            wanted = ground_truth_task(gt_path) or ""
-        if any(task_of(p) != wanted for p in preds):  # a PRED may be refused: first the GT's own task
-            with reading(gt_path):
-                gt = open_ground_truth(gt_path, split=split, point_interval=point_interval)
-            wanted = gt.task
-        against = f"but the ground truth ({clip(gt_path)}) is of the {wanted} task"
+            quick = ground_truth_task(gt_path, split=split)
+        if quick is None and tree:  # a JSON tree with both tasks' files (or neither's): the first PRED chooses
+            wanted = task_of(preds[0])
+            against = f"but {clip(preds[0])}, whose task chose the JSON tree's files, is of the {wanted} task"
+        else:
+            wanted = quick or ""
+            if not tree and any(task_of(p) != wanted for p in preds):  # a PRED may be refused: the GT's own task
+                with reading(gt_path):
+                    gt = open_ground_truth(gt_path, split=split, point_interval=point_interval)
+                wanted = gt.task
+            against = f"but the ground truth ({clip(gt_path)}) is of the {wanted} task"
     for path in preds:
         found = task_of(path, expected=wanted)
         if found != wanted:
             raise InputError(f"the predictions are of the {found} task, {against}", source=path)
     if gt is None:
-        tree_task = wanted if task is None and os.path.isdir(gt_path) else None
         with reading(gt_path):
-            gt = open_ground_truth(gt_path, split=split, point_interval=point_interval, task=task or tree_task)
+            gt = open_ground_truth(gt_path, split=split, point_interval=point_interval,
+                                   task=task if task is not None else (wanted if tree else None))
     return gt

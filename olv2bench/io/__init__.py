@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 import stat
-from typing import Any, Optional
+from typing import Any, List, Optional
 
 from ..constants import Task
 from ..errors import InputError
@@ -73,18 +73,10 @@ def open_ground_truth(path, split: Optional[str] = None, point_interval: Optiona
         except ValueError:
             raise ValueError(f"task must be one of {[t.value for t in Task]}, got {task!r}") from None
     if os.path.isdir(source):
-        from .json_tree import find_frame_files, load_json_tree
+        from .json_tree import load_json_tree
 
-        if task is None:
-            try:
-                find_frame_files(source, split)
-                task = "centerline"
-            except InputError:
-                try:
-                    find_frame_files(source, split, lanesegment=True)
-                    task = "lanesegment"
-                except InputError:
-                    task = "centerline"  # the centerline message names what is missing
+        if task is None:  # centerline where the tree has its files (the centerline message names what is missing)
+            task = (_tree_tasks(source, split) or [Task.CENTERLINE.value])[0]
         if task == "lanesegment":
             if point_interval is not None:
                 raise InputError("{option} applies to centerline trees; lane segments are resampled "
@@ -182,18 +174,37 @@ def predictions_task(path, expected: Optional[str] = None) -> str:
     return open_predictions(source).task
 
 
-def ground_truth_task(path) -> Optional[str]:
-    """The task of a ground-truth file, read from as little of it as its format allows (as :func:`predictions_task`).
+def _tree_tasks(source: str, split: Optional[str]) -> List[str]:
+    """The tasks whose frame files a JSON tree holds (``<timestamp>.json``, ``<timestamp>-ls.json``), centerline first."""
+    from .json_tree import find_frame_files
+
+    found = []
+    for task in (Task.CENTERLINE, Task.LANESEGMENT):
+        try:
+            find_frame_files(source, split, lanesegment=task is Task.LANESEGMENT)
+            found.append(task.value)
+        except InputError:
+            pass
+    return found
+
+
+def ground_truth_task(path, split: Optional[str] = None) -> Optional[str]:
+    """The task of ground truth, read from as little of it as its format allows (as :func:`predictions_task`).
 
     Returns
     -------
     str or None
-        ``"centerline"`` or ``"lanesegment"``; None for a folder (a JSON tree
-        may hold both tasks' files) or a path that is not a GT file of a
-        known format (:func:`open_ground_truth` says what is wrong with it).
+        ``"centerline"`` or ``"lanesegment"``: of a JSON tree (read at
+        ``split`` where it is the root), the task whose frame files it holds
+        (found by their names). None for a tree that holds both tasks'
+        files or neither's, or a path that is not ground truth of a known
+        format (:func:`open_ground_truth` says what is wrong with it).
     """
     source = os.fspath(path)
     low = source.lower()
+    if os.path.isdir(source):
+        tasks = _tree_tasks(source, split)
+        return tasks[0] if len(tasks) == 1 else None
     if not os.path.isfile(source):
         return None
     if low.endswith(_PARQUET):
