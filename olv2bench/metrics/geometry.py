@@ -109,42 +109,80 @@ def discrete_frechet(c: np.ndarray) -> np.ndarray:
     numpy.ndarray of float64, shape (K,)
         The coupling distance (Eiter and Mannila), one entry of ``c`` each.
     """
-    if c.shape[1] > c.shape[2]:
-        c = np.swapaxes(c, 1, 2)  # the recurrence is symmetric; run over the shorter side
-    K, m, n = c.shape
+    return _coupling(np.ascontiguousarray(np.moveaxis(c, 0, -1)))
+
+
+def _coupling(s: np.ndarray) -> np.ndarray:
+    """:func:`discrete_frechet` of point distances laid out pairs last, ``s[i, j, k]``; shape (K,).
+
+    With the pairs on the last axis every step works on long contiguous runs.
+    The recurrence takes only minima and maxima of entries of ``s``, so it
+    commutes with any non-decreasing map of the entries: run on squared
+    distances, its square root is bit for bit the result on distances.
+    """
+    if s.shape[0] > s.shape[1]:
+        s = s.transpose(1, 0, 2)  # the recurrence is symmetric; run over the shorter side
+    m, n, K = s.shape
     if K == 0:
         return np.zeros(0)
-    # Skew so that anti-diagonal k (cells i + j = k) is row k: s[:, k, 1 + i] = c[:, i, k - i];
+    # Skew so that anti-diagonal d (cells i + j = d) is row d: t[d, 1 + i] = s[i, d - i];
     # column 0 is padding (+inf), standing for the cell left of i = 0.
     ii, jj = np.meshgrid(np.arange(m), np.arange(n), indexing="ij")
-    s = np.full((K, m + n - 1, m + 1), np.inf)
-    s[:, ii + jj, ii + 1] = c
-    prev2 = np.full((K, m + 1), np.inf)
-    prev1 = s[:, 0, :].copy()
-    cur = np.empty((K, m + 1))
-    tmp = np.empty((K, m))
-    for k in range(1, m + n - 1):
-        # cell (i, j) <- max(c, min(cell (i, j-1), cell (i-1, j), cell (i-1, j-1)))
-        np.minimum(prev1[:, 1:], prev1[:, :-1], out=tmp)
-        np.minimum(tmp, prev2[:, :-1], out=tmp)
-        cur[:, 0] = np.inf
-        np.maximum(s[:, k, 1:], tmp, out=cur[:, 1:])
+    t = np.full((m + n - 1, m + 1, K), np.inf)
+    t[(ii + jj).ravel(), (ii + 1).ravel()] = s.reshape(m * n, K)
+    prev2 = np.full((m + 1, K), np.inf)
+    prev1 = t[0].copy()
+    cur = np.empty((m + 1, K))
+    cur[0] = np.inf
+    tmp = np.empty((m, K))
+    for d in range(1, m + n - 1):
+        # cell (i, j) <- max(s, min(cell (i, j-1), cell (i-1, j), cell (i-1, j-1)))
+        np.minimum(prev1[1:], prev1[:-1], out=tmp)
+        np.minimum(tmp, prev2[:-1], out=tmp)
+        np.maximum(t[d, 1:], tmp, out=cur[1:])
         prev2, prev1, cur = prev1, cur, prev2
-    return prev1[:, m].copy()
+    return prev1[m].copy()
+
+
+def _squared_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """Squared point distances ``s[i, j, k]`` of pred point ``i`` to GT point ``j`` in pair ``k``.
+
+    Parameters
+    ----------
+    gt : numpy.ndarray of float64, shape (3, n, K)
+    pred : numpy.ndarray of float64, shape (3, m, K)
+
+    Returns
+    -------
+    numpy.ndarray of float64, shape (m, n, K)
+        ``(dx^2 + dy^2) + dz^2``, the order of scipy's ``cdist``.
+    """
+    total = pred[0][:, None, :] - gt[0][None, :, :]
+    total *= total
+    for k in (1, 2):
+        d = pred[k][:, None, :] - gt[k][None, :, :]
+        d *= d
+        np.add(total, d, out=total)
+    return total
 
 
 def _pair_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
-    """Point distances ``(K, m, n)`` between pred (rows) and GT (columns).
+    """Point distances between pred (rows) and GT (columns) of each pair.
 
-    Summed in scipy's ``cdist`` order, ``sqrt((dx^2 + dy^2) + dz^2)``.
+    Parameters
+    ----------
+    gt : numpy.ndarray of float64, shape (K, n, 3)
+    pred : numpy.ndarray of float64, shape (K, m, 3)
+
+    Returns
+    -------
+    numpy.ndarray of float64, shape (K, m, n)
+        Summed in scipy's ``cdist`` order, ``sqrt((dx^2 + dy^2) + dz^2)``
+        (computed pairs last, see :func:`_squared_distances`, and returned as
+        a view in this order).
     """
-    total = pred[:, :, 0][:, :, None] - gt[:, :, 0][:, None, :]
-    total *= total
-    for k in (1, 2):
-        d = pred[:, :, k][:, :, None] - gt[:, :, k][:, None, :]
-        d *= d
-        np.add(total, d, out=total)
-    return np.sqrt(total, out=total)
+    sq = _squared_distances(np.ascontiguousarray(gt.transpose(2, 1, 0)), np.ascontiguousarray(pred.transpose(2, 1, 0)))
+    return np.sqrt(sq, out=sq).transpose(2, 0, 1)
 
 
 def lane_distance_matrix(
@@ -180,7 +218,11 @@ def lane_distance_matrices(
     -------
     list of numpy.ndarray, shape (G_f, P_f) each
     """
-    outs = [np.full((g.num_lanes, p.num_lanes), sentinel, dtype=np.float64) for g, p in pairs]
+    p_count = np.array([p.num_lanes for _, p in pairs], dtype=np.int64)
+    sizes = np.array([g.num_lanes for g, _ in pairs], dtype=np.int64) * p_count
+    cell_base = np.concatenate(([0], np.cumsum(sizes)))
+    flat = np.full(int(cell_base[-1]), sentinel, dtype=np.float64)
+    outs = [flat[cell_base[f]:cell_base[f + 1]].reshape(g.num_lanes, p.num_lanes) for f, (g, p) in enumerate(pairs)]
     limit = prefilter_m * (1.0 + _MARGIN)
     if not pairs:
         return outs
@@ -230,40 +272,38 @@ def lane_distance_matrices(
     key = n_of.astype(np.int64) * (int(m_of.max()) + 1) + m_of
     order = np.argsort(key, kind="stable")
     bounds = np.flatnonzero(np.diff(key[order])) + 1
+    g_cols = np.ascontiguousarray(g_xyz.T)  # (3, N): coordinates gathered pairs last
+    p_cols = np.ascontiguousarray(p_xyz.T)
+    # Every frame's matrix is a view of one buffer, so a batch writes its values in one step.
+    cell = cell_base[cf] + cg * p_count[cf] + cp
     for grp in np.split(order, bounds):
         n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
         step = pair_batch(_CHUNK, n * m)
         for lo in range(0, len(grp), step):
             sel = grp[lo : lo + step]
-            gt = g_xyz[g_start[G_idx[sel]][:, None] + np.arange(n)]
-            pr = p_xyz[p_start[P_idx[sel]][:, None] + np.arange(m)]
+            gt = g_cols[:, g_start[G_idx[sel]][None, :] + np.arange(n)[:, None]]  # (3, n, K)
+            pr = p_cols[:, p_start[P_idx[sel]][None, :] + np.arange(m)[:, None]]  # (3, m, K)
             r = r_all[G_idx[sel]]
             # Every GT point is coupled with some predicted point: the middle
             # GT point's distance to the nearest predicted point bounds too.
             dm = pr - gt[:, n // 2][:, None, :]
-            mid = np.sqrt(np.min((dm[..., 0] * dm[..., 0] + dm[..., 1] * dm[..., 1]) + dm[..., 2] * dm[..., 2], axis=1))
+            mid = np.sqrt(np.min((dm[0] * dm[0] + dm[1] * dm[1]) + dm[2] * dm[2], axis=0))
             near_enough = r * mid < limit
             if not near_enough.all():
-                sel, gt, pr, r = sel[near_enough], gt[near_enough], pr[near_enough], r[near_enough]
+                sel, gt, pr, r = sel[near_enough], gt[..., near_enough], pr[..., near_enough], r[near_enough]
                 if not sel.size:
                     continue
-            c = _pair_distances(gt, pr)  # (K, m, n)
-            fre = discrete_frechet(c)
-            vals = fre * r
+            sq = _squared_distances(gt, pr)  # (m, n, K)
+            vals = np.sqrt(_coupling(sq)) * r
             keep = vals < limit
             # Chamfer is a lower bound of Fréchet, so the kit's pre-filter only
             # matters where float rounding could put it above a distance that
             # is itself just below the threshold: check those pairs exactly.
             near = keep & (vals >= prefilter_m * (1.0 - 1e-6))
             if near.any():
-                keep[near] = _chamfer(c[near], closed_all[G_idx[sel][near]]) * r[near] < prefilter_m
-            if not keep.any():
-                continue
-            ks = sel[keep]
-            vals = vals[keep]
-            for f in np.unique(cf[ks]).tolist():
-                mine = cf[ks] == f
-                outs[f][cg[ks][mine], cp[ks][mine]] = vals[mine]
+                c = np.ascontiguousarray(np.sqrt(sq[..., near]).transpose(2, 0, 1))  # (k, m, n)
+                keep[near] = _chamfer(c, closed_all[G_idx[sel][near]]) * r[near] < prefilter_m
+            flat[cell[sel[keep]]] = vals[keep]
     return outs
 
 
