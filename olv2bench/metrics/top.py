@@ -714,14 +714,17 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
             continue
         row_fill = fill[en.gf, en.gi][:, None, :]  # (E, 1, C)
         fill_pred = row_fill > threshold
-        counts = [(en.first_x, fill_pred & ((row_fill > en.entry_x) | ((row_fill == en.entry_x) & en.before)))]
+        first_fill = fill_pred & ((row_fill > en.entry_x) | ((row_fill == en.entry_x) & en.before))
+        # Entries before the relevant one: the fill's where the column is not kept, x's where it is.
+        per_cut = [_ranked_before(en.first_x, first_fill, en.gf, e, t, r, cols)]
         if tie_order is TieOrder.KIT:
-            counts.append((en.tie_x, np.broadcast_to(fill_pred & (row_fill == en.entry_x) & en.other, en.tie_x.shape)))
-        per_cut = []
-        for kept_x, kept_fill in counts:
-            # Entries before the relevant one: the fill's where the column is not kept, x's where it is.
-            diff = kept_x.astype(np.float32) - kept_fill.astype(np.float32)
-            per_cut.append(kept_fill.sum(axis=2)[e, t] + _kept_column_sums(diff, en.gf, e, t, r, cols))
+            # Ties with a non-GT entry only matter in rows long enough for the kit's sort to reorder them.
+            long = np.flatnonzero(n_pred[en.gf[e], t, r, en.gi[e]] > KIT_INSERTION_SORT_MAX)
+            ties = np.zeros(len(e), dtype=np.int64)
+            if long.size:
+                tie_fill = np.broadcast_to(fill_pred & (row_fill == en.entry_x) & en.other, en.tie_x.shape)
+                ties[long] = _ranked_before(en.tie_x, tie_fill, en.gf, e[long], t[long], r[long], cols)
+            per_cut.append(ties)
         found.append((e + lo, t, r) + tuple(per_cut))
     if not found:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
@@ -750,6 +753,22 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
                 scores = _built_rows(b, fill, rows_kept, cols_kept, f_r[m], t_r[m], r_r[m], i_r[m])
                 aps[m] = vertex_aps(b.gt[f_r[m], i_r[m]], scores, threshold, tie_order)[0]
     return f_r, aps
+
+
+def _ranked_before(kept_x: np.ndarray, kept_fill: np.ndarray, gf: np.ndarray, e: np.ndarray, t: np.ndarray,
+                   r: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Entries of the row of entry ``e`` in matrix ``(t, r)`` that count, for each ``(e, t, r)`` asked.
+
+    An entry counts as its predicted score where its column is kept
+    (``kept_x``) and as its fill where it is not (``kept_fill``), both of
+    shape (E, T, C) or broadcastable to it.
+
+    Returns
+    -------
+    numpy.ndarray of int64, shape (n,)
+    """
+    diff = kept_x.astype(np.float32) - kept_fill.astype(np.float32)
+    return kept_fill.sum(axis=2)[e, t] + _kept_column_sums(diff, gf, e, t, r, cols)
 
 
 def _kept_column_sums(diff: np.ndarray, gf: np.ndarray, e: np.ndarray, t: np.ndarray, r: np.ndarray,
