@@ -281,18 +281,18 @@ def lane_distance_matrices(
         step = pair_batch(_CHUNK, n * m)
         for lo in range(0, len(grp), step):
             sel = grp[lo : lo + step]
-            gt = g_cols[:, g_start[G_idx[sel]][None, :] + np.arange(n)[:, None]]  # (3, n, K)
             pr = p_cols[:, p_start[P_idx[sel]][None, :] + np.arange(m)[:, None]]  # (3, m, K)
             r = r_all[G_idx[sel]]
             # Every GT point is coupled with some predicted point: the middle
             # GT point's distance to the nearest predicted point bounds too.
-            dm = pr - gt[:, n // 2][:, None, :]
+            dm = pr - g_cols[:, g_start[G_idx[sel]] + n // 2][:, None, :]
             mid = np.sqrt(np.min((dm[0] * dm[0] + dm[1] * dm[1]) + dm[2] * dm[2], axis=0))
             near_enough = r * mid < limit
             if not near_enough.all():
-                sel, gt, pr, r = sel[near_enough], gt[..., near_enough], pr[..., near_enough], r[near_enough]
+                sel, pr, r = sel[near_enough], pr[..., near_enough], r[near_enough]
                 if not sel.size:
                     continue
+            gt = g_cols[:, g_start[G_idx[sel]][None, :] + np.arange(n)[:, None]]  # (3, n, K)
             sq = _squared_distances(gt, pr)  # (m, n, K)
             vals = np.sqrt(_coupling(sq)) * r
             keep = vals < limit

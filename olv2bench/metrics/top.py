@@ -718,11 +718,13 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
         # Entries before the relevant one: the fill's where the column is not kept, x's where it is.
         per_cut = [_ranked_before(en.first_x, first_fill, en.gf, e, t, r, cols)]
         if tie_order is TieOrder.KIT:
-            # Ties with a non-GT entry only matter in rows long enough for the kit's sort to reorder them.
-            long = np.flatnonzero(n_pred[en.gf[e], t, r, en.gi[e]] > KIT_INSERTION_SORT_MAX)
+            # Ties with a non-GT entry only matter in rows long enough for the kit's sort to reorder
+            # them, and are counted only for entries that have one (kept or not) at all.
+            tie_fill = np.broadcast_to(fill_pred & (row_fill == en.entry_x) & en.other, en.tie_x.shape)
+            some = en.tie_x.any(axis=2) | tie_fill.any(axis=2)  # (E, T)
+            long = np.flatnonzero(some[e, t] & (n_pred[en.gf[e], t, r, en.gi[e]] > KIT_INSERTION_SORT_MAX))
             ties = np.zeros(len(e), dtype=np.int64)
             if long.size:
-                tie_fill = np.broadcast_to(fill_pred & (row_fill == en.entry_x) & en.other, en.tie_x.shape)
                 ties[long] = _ranked_before(en.tie_x, tie_fill, en.gf, e[long], t[long], r[long], cols)
             per_cut.append(ties)
         found.append((e + lo, t, r) + tuple(per_cut))
