@@ -149,8 +149,8 @@ def _dense_keys(values: np.ndarray) -> np.ndarray:
     return out
 
 
-def _duplicated(keys: np.ndarray, seg_of: np.ndarray) -> np.ndarray:
-    """Whether each entry's key occurs twice or more in its own segment."""
+def _duplicated(keys: np.ndarray, seg_of: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Whether each entry's key occurs twice or more in its own segment, and the stable order by segment and key."""
     order = np.lexsort((keys, seg_of))
     ks, ss = keys[order], seg_of[order]
     same = (ks[1:] == ks[:-1]) & (ss[1:] == ss[:-1])
@@ -159,7 +159,7 @@ def _duplicated(keys: np.ndarray, seg_of: np.ndarray) -> np.ndarray:
     dup_sorted[:-1] |= same
     out = np.empty(len(keys), dtype=bool)
     out[order] = dup_sorted
-    return out
+    return out, order
 
 
 def segmented_argsort(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -186,7 +186,9 @@ def segmented_argsort(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         return t
     sizes = np.diff(offsets)
     seg_of = np.repeat(np.arange(len(sizes)), sizes)
-    dup = _duplicated(keys, seg_of)
+    dup, by_key = _duplicated(keys, seg_of)
+    if not dup.any():
+        return by_key  # no ties: every sort gives the one sorted order of each segment
     k = keys.copy()  # k[pos] == keys[t[pos]] throughout
 
     lo = offsets[:-1][sizes >= 2].copy()
@@ -331,4 +333,4 @@ def argsort(values, tie_order: TieOrder = TieOrder.KIT) -> np.ndarray:
 def count_tied(values) -> int:
     """Number of entries whose value equals at least one other entry's."""
     v = np.asarray(values, dtype=np.float64)
-    return int(_duplicated(v, np.zeros(len(v), dtype=np.int64)).sum())
+    return int(_duplicated(v, np.zeros(len(v), dtype=np.int64))[0].sum())
