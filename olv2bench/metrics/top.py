@@ -721,12 +721,12 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
             # Ties with a non-GT entry only matter in rows long enough for the kit's sort to reorder
             # them, and are counted only for entries that have one (kept or not) at all.
             tie_fill = np.broadcast_to(fill_pred & (row_fill == en.entry_x) & en.other, en.tie_x.shape)
-            some = en.tie_x.any(axis=2) | tie_fill.any(axis=2)  # (E, T)
+            some = np.any(en.tie_x, axis=2) | np.any(tie_fill, axis=2)  # (E, T)
             long = np.flatnonzero(some[e, t] & (n_pred[en.gf[e], t, r, en.gi[e]] > KIT_INSERTION_SORT_MAX))
-            ties = np.zeros(len(e), dtype=np.int64)
+            tied = np.zeros(len(e), dtype=np.int64)
             if long.size:
-                ties[long] = _ranked_before(en.tie_x, tie_fill, en.gf, e[long], t[long], r[long], cols)
-            per_cut.append(ties)
+                tied[long] = _ranked_before(en.tie_x, tie_fill, en.gf, e[long], t[long], r[long], cols)
+            per_cut.append(tied)
         found.append((e + lo, t, r) + tuple(per_cut))
     if not found:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
