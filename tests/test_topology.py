@@ -64,10 +64,11 @@ def test_vertex_ap_sums_as_the_kits_blas_does(n, seed, dot):
 
 @settings(max_examples=examples(60), deadline=None)
 @given(st.integers(0, 2**31 - 1), st.sampled_from([1, 10]), st.sampled_from([1.0, 0.5000001192092896]),
-       st.sampled_from([0.0, 0.5]), st.sampled_from([TieOrder.KIT, TieOrder.STABLE]))
-def test_ranking_from_gt_entries_equals_building_the_rows(seed, n_cuts, scale, threshold, tie):
-    """The fast path of TOP (ranks from the GT entries, every cut at once) against the general one
-    (every distinct row built and ranked by vertex_aps), on frames with ties everywhere and wide rows."""
+       st.sampled_from([0.0, 0.5]), st.sampled_from([TieOrder.KIT, TieOrder.STABLE]), st.booleans())
+def test_ranking_from_gt_entries_equals_building_the_rows(seed, n_cuts, scale, threshold, tie, repeat_cuts):
+    """The fast path of TOP (ranks from the GT entries, every cut at once, equal consecutive cuts ranked once)
+    against the general one (every distinct row built and ranked by vertex_aps), on frames with ties everywhere
+    and wide rows."""
     from olv2bench.metrics import top
 
     rng = np.random.default_rng(seed)
@@ -86,6 +87,11 @@ def test_ranking_from_gt_entries_equals_building_the_rows(seed, n_cuts, scale, t
                            cols_are_lanes=False, threshold=threshold)
     rows_kept = (rng.random((F, T, n_cuts, R)) < 0.7) & rows_valid[:, None, None, :]
     cols_kept = (rng.random((F, T, n_cuts, C)) < 0.7) & cols_valid[:, None, None, :]
+    if repeat_cuts:  # runs of equal matrices, as consecutive confidence cuts often give
+        for r in range(1, n_cuts):
+            same = rng.random((F, T)) < 0.6
+            rows_kept[:, :, r][same] = rows_kept[:, :, r - 1][same]
+            cols_kept[:, :, r][same] = cols_kept[:, :, r - 1][same]
     fill = base.fill(scale)
     for b, fl, rk, ck in ((base, fill, rows_kept, cols_kept),
                           (base.transposed(), fill.transpose(0, 2, 1), cols_kept, rows_kept)):

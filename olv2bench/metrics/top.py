@@ -705,10 +705,12 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
     C = b.x.shape[3]
     rows_kept = np.broadcast_to(rows_kept, (F, T, NC, R))
     cols_kept = np.broadcast_to(cols_kept, (F, T, NC, C))
+    first, repeats = _distinct_cuts(rows_kept, cols_kept)
     found: List[Tuple[np.ndarray, ...]] = []  # per chunk: entry, threshold, cut, entries ranked before, ties
     for lo, hi in b.entry_chunks:
         en = b.entries(lo, hi)
         relevant = rows_kept[en.gf, :, :, en.gi] & cols_kept[en.gf, :, :, en.gc] & en.entry_pred[:, :, None]
+        relevant &= first[en.gf]
         e, t, r = np.nonzero(relevant)  # (E, T, NC) -> the relevant entries of every matrix
         if not len(e):
             continue
@@ -754,7 +756,38 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
             for m in np.array_split(np.flatnonzero(mixed), max(1, -(-int(mixed.sum()) // step))):
                 scores = _built_rows(b, fill, rows_kept, cols_kept, f_r[m], t_r[m], r_r[m], i_r[m])
                 aps[m] = vertex_aps(b.gt[f_r[m], i_r[m]], scores, threshold, tie_order)[0]
-    return f_r, aps
+    times = repeats[f_r, t_r, r_r]
+    return np.repeat(f_r, times), np.repeat(aps, times)
+
+
+def _distinct_cuts(rows_kept: np.ndarray, cols_kept: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Which matrices differ from the previous cut's, and how many cuts in a row share each.
+
+    Consecutive confidence cuts often keep the same vertices: their matrices
+    are then the same, and so are all their APs, which are computed once and
+    counted once per cut.
+
+    Parameters
+    ----------
+    rows_kept, cols_kept : numpy.ndarray of bool, shape (F, T, NC, R) / (F, T, NC, C)
+
+    Returns
+    -------
+    first : numpy.ndarray of bool, shape (F, T, NC)
+        The matrix is the first of its run of equal ones.
+    repeats : numpy.ndarray of int64, shape (F, T, NC)
+        The length of the run a first matrix starts (1 elsewhere).
+    """
+    F, T, NC = rows_kept.shape[:3]
+    first = np.ones((F, T, NC), dtype=bool)
+    repeats = np.ones((F, T, NC), dtype=np.int64)
+    if NC > 1:
+        same = (rows_kept[:, :, 1:] == rows_kept[:, :, :-1]).all(axis=3)
+        same &= (cols_kept[:, :, 1:] == cols_kept[:, :, :-1]).all(axis=3)  # (F, T, NC - 1): cut r + 1 equals r
+        first[:, :, 1:] = ~same
+        for r in range(NC - 2, -1, -1):
+            repeats[:, :, r] += np.where(same[:, :, r], repeats[:, :, r + 1], 0)
+    return first, repeats
 
 
 def _ranked_before(kept_x: np.ndarray, kept_fill: np.ndarray, gf: np.ndarray, e: np.ndarray, t: np.ndarray,
