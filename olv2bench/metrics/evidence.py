@@ -17,7 +17,7 @@ from ..config import Breakdowns, EvalConfig
 from ..constants import NUM_ATTRIBUTES, Protocol, TieOrder
 from ..frames.frame import Frame, Token
 from . import fscore, geometry, kitsort
-from .matching import ElementMatches, FrameMatches, greedy_match, greedy_match_thresholds
+from .matching import ElementMatches, FrameMatches, greedy_match, greedy_match_frames, greedy_match_thresholds
 from .top import FrameTop, TopTerm, combine_top, frames_top
 
 __all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "kit_orders", "class_orders",
@@ -131,15 +131,18 @@ def frames_evidence(
     # Every frame's visiting orders in one sort call each.
     tie = config.tie_order
     lane_orders = kit_orders([p.confidences[0] for _, p in pairs], tie)
+    lanes = greedy_match_frames(lane_dists, lane_orders, config.lane_thresholds_m)
+    whole = _elements is None
     if _elements is None:
         te_confs = [p.confidences[1] for _, p in pairs]
         te_orders = zip(kit_orders(te_confs, tie), class_orders(te_confs, [p.te_attr for _, p in pairs], tie))
-        partial = [_matches(g, p, d, config, o, e) for (g, p), d, o, e in zip(pairs, lane_dists, lane_orders, te_orders)]
+        elements: Sequence[ElementMatches] = [te_matches(g, p, config, o) for (g, p), o in zip(pairs, te_orders)]
     else:
-        partial = [_lane_matches(d, config, o, e) for d, o, e in zip(lane_dists, lane_orders, _elements)]
+        elements = _elements
+    partial = [FrameMatches.joining(e, o, tp, m) for e, o, (tp, m) in zip(elements, lane_orders, lanes)]
     tops = frames_top(pairs, partial, protocols, config)
     # The F-score is a whole-frame number: breakdown parts (scored through _elements) do not repeat it.
-    with_fscore = config.f_score and _elements is None and fscore.scipy_available()
+    with_fscore = config.f_score and whole and fscore.scipy_available()
     part_names = breakdowns.frame_parts if breakdowns is not None else ()
     parts: List[Dict[str, FrameEvidence]] = [{} for _ in pairs]
     if breakdowns is not None and part_names:
@@ -178,30 +181,6 @@ def frames_evidence(
             )
         )
     return out
-
-
-def _lane_matches(lane_dist: np.ndarray, config: EvalConfig, lane_order: np.ndarray,
-                  elements: FrameMatches) -> FrameMatches:
-    """Lane matching of one frame at every threshold; the element fields are ``elements``'."""
-    lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
-    return dataclasses.replace(elements, lane_order=lane_order, lane_tp=lane_tp, lane_match=lane_match)
-
-
-def _matches(gt: Frame, pred: Frame, lane_dist: np.ndarray, config: EvalConfig, lane_order: np.ndarray,
-             te_orders: Tuple[np.ndarray, np.ndarray]) -> FrameMatches:
-    """Matching of one frame at every threshold, in the visiting orders given (:func:`kit_orders`)."""
-    lane_tp, lane_match = greedy_match_thresholds(lane_dist, lane_order, config.lane_thresholds_m)
-    te = te_matches(gt, pred, config, te_orders)
-    return FrameMatches(
-        lane_order=lane_order,
-        lane_tp=lane_tp,
-        lane_match=lane_match,
-        te_order=te.te_order,
-        te_tp=te.te_tp,
-        te_match=te.te_match,
-        te_tp_attr=te.te_tp_attr,
-        te_overflow=te.te_overflow,
-    )
 
 
 def te_matches(gt: Any, pred: Any, config: EvalConfig,

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence, Tuple
+from typing import List, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["ElementMatches", "FrameMatches", "greedy_match", "greedy_match_thresholds"]
+__all__ = ["ElementMatches", "FrameMatches", "greedy_match", "greedy_match_thresholds", "greedy_match_frames"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -52,6 +52,13 @@ class FrameMatches(ElementMatches):
     lane_tp: np.ndarray
     lane_match: np.ndarray
 
+    @classmethod
+    def joining(cls, elements: ElementMatches, lane_order: np.ndarray, lane_tp: np.ndarray,
+                lane_match: np.ndarray) -> "FrameMatches":
+        """The matching of a frame from its elements' matching and its lanes'."""
+        fields = {f.name: getattr(elements, f.name) for f in dataclasses.fields(ElementMatches)}
+        return cls(lane_order=lane_order, lane_tp=lane_tp, lane_match=lane_match, **fields)
+
 
 def greedy_match(dist: np.ndarray, order: np.ndarray, threshold: float) -> Tuple[np.ndarray, np.ndarray]:
     """Match predictions to their nearest GT in confidence order.
@@ -76,16 +83,8 @@ def greedy_match(dist: np.ndarray, order: np.ndarray, threshold: float) -> Tuple
     match : numpy.ndarray of int64, shape (P,)
         The matched GT index where ``tp``; meaningless elsewhere.
     """
-    G, P = dist.shape
-    tp = np.zeros(P, dtype=bool)
-    match = np.zeros(P, dtype=np.int64)
-    if G == 0 or P == 0:
-        return tp, match
-    best = dist.argmin(axis=0)
-    with np.errstate(invalid="ignore"):
-        ok = dist.min(axis=0) < threshold
-    _winners(best, order, ok, tp, match)
-    return tp, match
+    tp, match = greedy_match_frames([dist], [order], [threshold])[0]
+    return tp[0], match[0]
 
 
 def greedy_match_thresholds(
@@ -98,26 +97,65 @@ def greedy_match_thresholds(
     tp : numpy.ndarray of bool, shape (len(thresholds), P)
     match : numpy.ndarray of int64, shape (len(thresholds), P)
     """
-    G, P = dist.shape
-    tp = np.zeros((len(thresholds), P), dtype=bool)
-    match = np.zeros((len(thresholds), P), dtype=np.int64)
-    if G == 0 or P == 0:
-        return tp, match
-    best = dist.argmin(axis=0)
-    dmin = dist.min(axis=0)
-    for k, t in enumerate(thresholds):
-        with np.errstate(invalid="ignore"):
-            ok = dmin < t
-        _winners(best, order, ok, tp[k], match[k])
-    return tp, match
+    return greedy_match_frames([dist], [order], thresholds)[0]
 
 
-def _winners(best: np.ndarray, order: np.ndarray, ok: np.ndarray, tp: np.ndarray, match: np.ndarray) -> None:
-    """Mark, in place, the first passing prediction (in ``order``) of each nearest-GT group."""
+def greedy_match_frames(
+    dists: Sequence[np.ndarray], orders: Sequence[np.ndarray], thresholds: Sequence[float]
+) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """:func:`greedy_match_thresholds` of many frames, their matchings run together.
+
+    Frames never compete for a GT item, so the predictions of all frames are
+    visited in one pass a threshold: each frame's in its own order, each
+    taking only a GT item of its own frame.
+
+    Parameters
+    ----------
+    dists : sequence of numpy.ndarray, shape (G_f, P_f) each
+    orders : sequence of numpy.ndarray of int, shape (P_f,) each
+    thresholds : sequence of float
+
+    Returns
+    -------
+    list of (tp, match), shapes (len(thresholds), P_f) each
+    """
+    T = len(thresholds)
+    sizes = [d.shape[1] for d in dists]
+    best_of, dmin_of, group_of, order_of = [], [], [], []
+    g_base = p_base = 0
+    for d, o, P in zip(dists, orders, sizes):
+        G = d.shape[0]
+        if G and P:
+            best = d.argmin(axis=0)
+            dmin = d.min(axis=0)
+        else:  # nothing to take: no prediction passes
+            best, dmin = np.zeros(P, dtype=np.int64), np.full(P, np.inf)
+        best_of.append(best)
+        dmin_of.append(dmin)
+        group_of.append(best + g_base)
+        order_of.append(np.asarray(o, dtype=np.int64) + p_base)
+        g_base += G
+        p_base += P
+    tp = np.zeros((T, p_base), dtype=bool)
+    match = np.zeros((T, p_base), dtype=np.int64)
+    if p_base:
+        best, dmin = np.concatenate(best_of), np.concatenate(dmin_of)
+        group, order = np.concatenate(group_of), np.concatenate(order_of)
+        for k, t in enumerate(thresholds):
+            with np.errstate(invalid="ignore"):
+                ok = dmin < t
+            _winners(group, order, ok, tp[k], match[k], best)
+    bounds = np.cumsum(sizes)[:-1]
+    return [(a.copy(), b.copy()) for a, b in zip(np.split(tp, bounds, axis=1), np.split(match, bounds, axis=1))]
+
+
+def _winners(group: np.ndarray, order: np.ndarray, ok: np.ndarray, tp: np.ndarray, match: np.ndarray,
+             best: np.ndarray) -> None:
+    """Mark, in place, the first passing prediction (in ``order``) of each nearest-GT group; it matches ``best``."""
     cand = order[ok[order]]
     if cand.size:
-        by_gt = np.argsort(best[cand], kind="stable")
-        b = best[cand][by_gt]
+        by_gt = np.argsort(group[cand], kind="stable")
+        b = group[cand][by_gt]
         winners = cand[by_gt[np.concatenate(([True], b[1:] != b[:-1]))]]
         tp[winners] = True
         match[winners] = best[winners]
