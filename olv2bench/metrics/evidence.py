@@ -17,10 +17,10 @@ from ..config import Breakdowns, EvalConfig
 from ..constants import NUM_ATTRIBUTES, Protocol, TieOrder
 from ..frames.frame import Frame, Token
 from . import fscore, geometry, kitsort
-from .matching import ElementMatches, FrameMatches, greedy_match, greedy_match_frames, greedy_match_thresholds
+from .matching import ElementMatches, FrameMatches, greedy_match_frames
 from .top import FrameTop, TopTerm, combine_top, frames_top
 
-__all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_order", "kit_orders", "class_orders",
+__all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_orders", "class_orders",
            "combine_top", "te_matches", "class_matches"]
 
 
@@ -82,11 +82,6 @@ class FrameEvidence:
         object.__setattr__(self, "top", top)
 
 
-def kit_order(conf: np.ndarray, tie_order) -> np.ndarray:
-    """Visiting order ``argsort(-conf)`` in the chosen tie order."""
-    return kitsort.argsort(-np.asarray(conf, dtype=np.float64), tie_order)
-
-
 def frame_evidence(
     gt: Frame,
     pred: Frame,
@@ -134,9 +129,7 @@ def frames_evidence(
     lanes = greedy_match_frames(lane_dists, lane_orders, config.lane_thresholds_m)
     whole = _elements is None
     if _elements is None:
-        te_confs = [p.confidences[1] for _, p in pairs]
-        te_orders = zip(kit_orders(te_confs, tie), class_orders(te_confs, [p.te_attr for _, p in pairs], tie))
-        elements: Sequence[ElementMatches] = [te_matches(g, p, config, o) for (g, p), o in zip(pairs, te_orders)]
+        elements: Sequence[ElementMatches] = te_matches(pairs, config)
     else:
         elements = _elements
     partial = [FrameMatches.joining(e, o, tp, m) for e, o, (tp, m) in zip(elements, lane_orders, lanes)]
@@ -183,39 +176,42 @@ def frames_evidence(
     return out
 
 
-def te_matches(gt: Any, pred: Any, config: EvalConfig,
-               orders: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> ElementMatches:
-    """Traffic-element matching of one frame (shared by every task).
+def te_matches(pairs: Sequence[Tuple[Any, Any]], config: EvalConfig) -> List[ElementMatches]:
+    """Traffic-element matching of many frames (shared by every task), their greedy passes run together.
 
     Parameters
     ----------
-    gt, pred : frames with ``te_boxes``, ``te_box_rank``, ``te_attr`` (and ``te_conf``)
+    pairs : sequence of (GT frame, predicted frame)
+        Frames with ``te_boxes``, ``te_box_rank``, ``te_attr`` (and ``te_conf``).
     config : EvalConfig
-    orders : (numpy.ndarray, numpy.ndarray), optional
-        The kit order of the confidences and the attribute-filtered visiting
-        order (:func:`kit_orders`, :func:`class_orders`), when already known.
 
     Returns
     -------
-    ElementMatches
-        Without attribute filter (for TOP), with GT and predictions filtered
-        by attribute alike (for DET_t), and the float16 boxes whose area overflows.
+    list of ElementMatches
+        One a frame: without attribute filter (for TOP), with GT and
+        predictions filtered by attribute alike (for DET_t), and the float16
+        boxes whose area overflows.
     """
     tie = config.tie_order
-    te_conf = np.zeros(0) if pred.te_conf is None else pred.te_conf
-    te_dist = geometry.te_distance_matrix(gt.te_boxes, gt.te_box_rank, pred.te_boxes, pred.te_box_rank)
-    te_order = kit_order(te_conf, tie) if orders is None else orders[0]
     thr = config.te_iou_distance_threshold
-    te_tp, te_match = greedy_match(te_dist, te_order, thr)
-    attr_order = None if orders is None else orders[1]
-    return ElementMatches(
-        te_order=te_order,
-        te_tp=te_tp,
-        te_match=te_match,
-        # Per attribute: GT and predictions filtered alike, matched on their own.
-        te_tp_attr=class_matches(te_dist, gt.te_attr, pred.te_attr, te_conf, (thr,), tie, attr_order)[0],
-        te_overflow=int(geometry.float16_area_overflow(pred.te_boxes, pred.te_box_rank).sum()),
-    )
+    confs = [np.zeros(0) if p.te_conf is None else p.te_conf for _, p in pairs]
+    orders = kit_orders(confs, tie)
+    attr_orders = class_orders(confs, [p.te_attr for _, p in pairs], tie)
+    dists = [geometry.te_distance_matrix(g.te_boxes, g.te_box_rank, p.te_boxes, p.te_box_rank) for g, p in pairs]
+    plain = greedy_match_frames(dists, orders, (thr,))
+    # Per attribute: GT and predictions filtered alike, matched on their own.
+    by_attr = class_matches_frames(dists, [g.te_attr for g, _ in pairs], [p.te_attr for _, p in pairs], attr_orders,
+                                   (thr,))
+    return [
+        ElementMatches(
+            te_order=order,
+            te_tp=tp[0],
+            te_match=match[0],
+            te_tp_attr=attr_tp[0],
+            te_overflow=int(geometry.float16_area_overflow(p.te_boxes, p.te_box_rank).sum()),
+        )
+        for (_, p), order, (tp, match), attr_tp in zip(pairs, orders, plain, by_attr)
+    ]
 
 
 def class_matches(dist: np.ndarray, gt_cls: np.ndarray, pred_cls: np.ndarray, conf: np.ndarray,
@@ -242,14 +238,21 @@ def class_matches(dist: np.ndarray, gt_cls: np.ndarray, pred_cls: np.ndarray, co
     -------
     numpy.ndarray of bool, shape (len(thresholds), P)
     """
-    P = len(conf)
-    if P == 0 or len(gt_cls) == 0:
-        return np.zeros((len(thresholds), P), dtype=bool)
-    masked = np.where(gt_cls[:, None] == pred_cls[None, :], dist, np.inf)
     if order is None:
         order = class_orders([conf], [pred_cls], tie)[0]
-    tp, _ = greedy_match_thresholds(masked, order, thresholds)
-    return tp
+    return class_matches_frames([dist], [gt_cls], [pred_cls], [order], thresholds)[0]
+
+
+def class_matches_frames(dists: Sequence[np.ndarray], gt_cls: Sequence[np.ndarray], pred_cls: Sequence[np.ndarray],
+                         orders: Sequence[np.ndarray], thresholds: Sequence[float]) -> List[np.ndarray]:
+    """:func:`class_matches` of many frames, in their visiting orders (:func:`class_orders`), in one pass.
+
+    Returns
+    -------
+    list of numpy.ndarray of bool, shape (len(thresholds), P_f) each
+    """
+    masked = [np.where(g[:, None] == p[None, :], d, np.inf) for d, g, p in zip(dists, gt_cls, pred_cls)]
+    return [tp for tp, _ in greedy_match_frames(masked, orders, thresholds)]
 
 
 def _segment_orders(values: Sequence[np.ndarray], groups: Sequence[np.ndarray], tie: TieOrder) -> List[np.ndarray]:
@@ -272,7 +275,7 @@ def _segment_orders(values: Sequence[np.ndarray], groups: Sequence[np.ndarray], 
 
 
 def kit_orders(confs: Sequence[np.ndarray], tie: TieOrder) -> List[np.ndarray]:
-    """:func:`kit_order` of many arrays at once (one sort call)."""
+    """Visiting order ``argsort(-conf)`` of each array, in the chosen tie order (one sort call for all)."""
     return _segment_orders([-np.asarray(c, dtype=np.float64) for c in confs], [np.zeros(len(c)) for c in confs], tie)
 
 

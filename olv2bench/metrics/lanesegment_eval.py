@@ -221,9 +221,7 @@ def _evidence(
     lane_orders = kit_orders([_conf(p.lane_conf) for _, p in pairs], tie)
     area_orders = class_orders([_conf(p.area_conf) for _, p in pairs], [p.area_category for _, p in pairs], tie)
     if te_given is None:
-        te_orders = kit_orders([_conf(p.te_conf) for _, p in pairs], tie)
-        attr_orders = class_orders([_conf(p.te_conf) for _, p in pairs], [p.te_attr for _, p in pairs], tie)
-        te_all = [te_matches(g, p, config, (te_orders[f], attr_orders[f])) for f, (g, p) in enumerate(pairs)]
+        te_all = te_matches(pairs, config)
     else:
         te_all = list(te_given)
     frames = []
