@@ -243,31 +243,38 @@ def lane_distance_matrices(
     p_first, p_last = p_xyz[p_start], p_xyz[p_start + p_len - 1]
     closed_all = np.all(g_first == g_last, axis=1)
 
+    # Both curves' first points are coupled, and so are their last points:
+    # either distance is a lower bound of the Fréchet distance. A frame's
+    # pairs are first cut on the first points' larger distance along x or y
+    # (at most their distance, with a margin), then the survivors take the
+    # exact bound.
+    cheap = limit * (1.0 + _MARGIN)
     cand_f, cand_g, cand_p = [], [], []
     for f, (g, p) in enumerate(pairs):
         if g.num_lanes == 0 or p.num_lanes == 0:
             continue
         gs, ge, ps, pe = g_base[f], g_base[f + 1], p_base[f], p_base[f + 1]
-        # Both curves' first points are coupled, and so are their last points:
-        # either distance is a lower bound of the Fréchet distance.
-        ends = []
-        for gp, pp in ((g_first[gs:ge], p_first[ps:pe]), (g_last[gs:ge], p_last[ps:pe])):
-            d0, d1, d2 = (gp[:, k][:, None] - pp[:, k][None, :] for k in range(3))
-            ends.append((d0 * d0 + d1 * d1) + d2 * d2)
-        bound2 = np.maximum(ends[0], ends[1])
-        r = r_all[gs:ge]
-        gi, pi = np.nonzero((r * r)[:, None] * bound2 < limit * limit)
+        gp, pp = g_first[gs:ge], p_first[ps:pe]
+        apart = np.maximum(np.abs(gp[:, 0][:, None] - pp[:, 0][None, :]), np.abs(gp[:, 1][:, None] - pp[:, 1][None, :]))
+        gi, pi = np.nonzero(r_all[gs:ge][:, None] * apart < cheap)
         cand_f.append(np.full(gi.size, f))
         cand_g.append(gi)
         cand_p.append(pi)
     if not cand_f:
         return outs
     cf, cg, cp = np.concatenate(cand_f), np.concatenate(cand_g), np.concatenate(cand_p)
+    G_idx = g_base[cf] + cg
+    P_idx = p_base[cf] + cp
+    ends = []
+    for g_end, p_end in ((g_first, p_first), (g_last, p_last)):
+        d = g_end[G_idx] - p_end[P_idx]
+        ends.append((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) + d[:, 2] * d[:, 2])
+    r = r_all[G_idx]
+    near = (r * r) * np.maximum(ends[0], ends[1]) < limit * limit
+    cf, cg, cp, G_idx, P_idx = cf[near], cg[near], cp[near], G_idx[near], P_idx[near]
     if cf.size == 0:
         return outs
 
-    G_idx = g_base[cf] + cg
-    P_idx = p_base[cf] + cp
     n_of, m_of = g_len[G_idx], p_len[P_idx]
     key = n_of.astype(np.int64) * (int(m_of.max()) + 1) + m_of
     order = np.argsort(key, kind="stable")
