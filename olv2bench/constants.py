@@ -22,6 +22,8 @@ __all__ = [
     "RESAMPLE_ENTRIES_PER_BATCH",
     "MAX_POINT_DISTANCES_PER_PAIR",
     "POINT_DISTANCES_PER_BATCH",
+    "GEOMETRY_BATCH_PAIRS",
+    "LOWER_BOUND_MARGIN",
     "FSCORE_KEY",
     "DECODED_FLOOR_BYTES",
     "DECODED_BYTES_PER_FILE_BYTE",
@@ -250,5 +252,12 @@ RESAMPLE_ENTRIES_PER_BATCH: int = 1 << 22
 MAX_POINT_DISTANCES_PER_PAIR: int = 1 << 24
 #: Point distances computed at once (pairs of lines are batched up to this; bounds the working memory).
 POINT_DISTANCES_PER_BATCH: int = 1 << 22
+#: Pairs of lines batched together in the geometry, at most: the point distances of a batch of
+#: ten- or eleven-point lines (about 1 MB) then stay in a core's cache, which measured faster than
+#: larger batches (0.28 s against 0.43 s with 4,096 on 320 lane-segment frames).
+GEOMETRY_BATCH_PAIRS: int = 1024
+#: Relative margin by which a lower bound of a distance must clear a threshold before a pair is
+#: pruned on it, so that float rounding of the bound never prunes a pair the kit would keep.
+LOWER_BOUND_MARGIN: float = 1e-9
 #: Largest JSON-tree frame file read (bytes).
 JSON_MAX_FILE_BYTES: int = 16 << 20

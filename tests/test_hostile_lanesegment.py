@@ -448,14 +448,18 @@ def test_long_predicted_lines_are_scored_in_batches_of_bounded_memory(monkeypatc
 
 
 def test_batches_shrink_with_the_points_only_beyond_the_usual_sizes():
-    assert lsm._step(20 * 20) == lsm._CHUNK and lsm._step(1 << 24) == 1
+    from olv2bench.constants import GEOMETRY_BATCH_PAIRS
+    from olv2bench.metrics.geometry import pair_batch
+
+    assert pair_batch(20 * 20) == GEOMETRY_BATCH_PAIRS and pair_batch(1 << 24) == 1
 
 
 def test_a_pair_of_lines_too_long_to_compare_is_refused():
     from olv2bench.errors import InputError
+    from olv2bench.metrics.geometry import pair_batch
 
     with pytest.raises(InputError, match="lines too long to compare"):
-        lsm._step(10**9)
+        pair_batch(10**9)
 
 
 # ------------------------------------------------------------------ check

@@ -22,6 +22,8 @@ from ..constants import (
     CHAMFER_PREFILTER_M,
     EGO_RELAXATION_FLOOR,
     EGO_RELAXATION_PER_M,
+    GEOMETRY_BATCH_PAIRS,
+    LOWER_BOUND_MARGIN,
     MAX_POINT_DISTANCES_PER_PAIR,
     POINT_DISTANCES_PER_BATCH,
     SENTINEL_DISTANCE_M,
@@ -31,17 +33,13 @@ from ..errors import InputError
 __all__ = ["ego_relaxation", "lane_distance_matrix", "lane_distance_matrices", "te_distance_matrix",
            "float16_area_overflow", "discrete_frechet"]
 
-#: Lower bounds are compared with this relative margin, so float rounding of a
-#: bound can never prune a pair that the kit would keep.
-_MARGIN = 1e-9
-#: Pairs per vectorised Fréchet batch (bounds the working memory).
-_CHUNK = 8192
 
 
-def pair_batch(most: int, *sizes: int) -> int:
+def pair_batch(*sizes: int) -> int:
     """Pairs of lines per batch, for pairs whose point-distance matrices have ``sizes`` entries.
 
-    At most ``most``, and few enough that a batch holds at most
+    At most :data:`~olv2bench.constants.GEOMETRY_BATCH_PAIRS`, and few enough
+    that a batch holds at most
     :data:`~olv2bench.constants.POINT_DISTANCES_PER_BATCH` point distances.
 
     Raises
@@ -54,7 +52,7 @@ def pair_batch(most: int, *sizes: int) -> int:
         raise InputError(f"lines too long to compare: one pair needs {largest:,} point distances, more than the "
                          f"{MAX_POINT_DISTANCES_PER_PAIR:,} olv2bench computes for a pair (the dataset's lines have "
                          "at most a few hundred points; resample longer ones)")
-    return max(1, min(most, POINT_DISTANCES_PER_BATCH // largest))
+    return max(1, min(GEOMETRY_BATCH_PAIRS, POINT_DISTANCES_PER_BATCH // largest))
 
 
 def ego_relaxation(xyz: np.ndarray, offsets: np.ndarray, rank: np.ndarray) -> np.ndarray:
@@ -223,7 +221,7 @@ def lane_distance_matrices(
     cell_base = np.concatenate(([0], np.cumsum(sizes)))
     flat = np.full(int(cell_base[-1]), sentinel, dtype=np.float64)
     outs = [flat[cell_base[f]:cell_base[f + 1]].reshape(g.num_lanes, p.num_lanes) for f, (g, p) in enumerate(pairs)]
-    limit = prefilter_m * (1.0 + _MARGIN)
+    limit = prefilter_m * (1.0 + LOWER_BOUND_MARGIN)
     if not pairs:
         return outs
     # Global views of every frame's lanes.
@@ -248,7 +246,7 @@ def lane_distance_matrices(
     # pairs are first cut on the first points' larger distance along x or y
     # (at most their distance, with a margin), then the survivors take the
     # exact bound.
-    cheap = limit * (1.0 + _MARGIN)
+    cheap = limit * (1.0 + LOWER_BOUND_MARGIN)
     cand_f, cand_g, cand_p = [], [], []
     for f, (g, p) in enumerate(pairs):
         if g.num_lanes == 0 or p.num_lanes == 0:
@@ -285,7 +283,7 @@ def lane_distance_matrices(
     cell = cell_base[cf] + cg * p_count[cf] + cp
     for grp in np.split(order, bounds):
         n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
-        step = pair_batch(_CHUNK, n * m)
+        step = pair_batch(n * m)
         for lo in range(0, len(grp), step):
             sel = grp[lo : lo + step]
             pr = p_cols[:, p_start[P_idx[sel]][None, :] + np.arange(m)[:, None]]  # (3, m, K)
@@ -506,7 +504,7 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
         Empty where the frame has no GT lane.
     """
     outs: List[np.ndarray] = []
-    limit = prefilter_m * (1.0 + _MARGIN)
+    limit = prefilter_m * (1.0 + LOWER_BOUND_MARGIN)
     if not pairs:
         return outs
     g_base = np.concatenate(([0], np.cumsum([g.num_lanes for g, _ in pairs])))
@@ -564,7 +562,7 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
     order = np.argsort(key, kind="stable")
     for grp in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
         n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
-        step = pair_batch(_CHUNK, n * m)
+        step = pair_batch(n * m)
         for lo in range(0, len(grp), step):
             sel = grp[lo : lo + step]
             gl, pl = cg[sel], cp[sel]

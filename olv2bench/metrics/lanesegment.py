@@ -27,20 +27,11 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
+from ..constants import CHAMFER_PREFILTER_M, LOWER_BOUND_MARGIN, SENTINEL_DISTANCE_M
 from .geometry import _chamfer, _nearest, _pair_distances, discrete_frechet, ego_relaxation, pair_batch
 
 __all__ = ["lane_segment_distance_matrices", "area_distance_matrices", "area_distance_matrices_rules",
            "closed_ground_truth", "nearest_gt_segments"]
-
-#: Lower bounds are compared with this relative margin, so float rounding of a
-#: bound can never prune a pair that the kit would keep.
-_MARGIN = 1e-9
-#: Pairs per vectorised batch (bounds the working memory).
-_CHUNK = 4096
-def _step(*sizes: int) -> int:
-    """Pairs per batch for lines whose point-distance matrices have ``sizes`` entries."""
-    return pair_batch(_CHUNK, *sizes)
-
 
 class _Lines:
     """One kind of polyline of every frame of a batch, with global indices."""
@@ -99,8 +90,8 @@ def _groups(keys: np.ndarray) -> List[np.ndarray]:
 def lane_segment_distance_matrices(
     pairs: Sequence[Tuple[object, object]],
     drop_closing: bool,
-    prefilter_m: float = 3.0,
-    sentinel: float = 1024.0,
+    prefilter_m: float = CHAMFER_PREFILTER_M,
+    sentinel: float = SENTINEL_DISTANCE_M,
     exact: bool = False,
 ) -> List[np.ndarray]:
     """Relaxed lane-segment distances of every GT segment to every predicted segment, frame by frame.
@@ -126,7 +117,7 @@ def lane_segment_distance_matrices(
     outs = [np.full((g.num_lanes, p.num_lanes), sentinel, dtype=np.float64) for g, p in pairs]  # type: ignore[attr-defined]
     if not pairs:
         return outs
-    gate = prefilter_m * (1.0 + _MARGIN)
+    gate = prefilter_m * (1.0 + LOWER_BOUND_MARGIN)
     # The bound that prunes pairs which cannot match (none is pruned when exact).
     limit = np.inf if exact else gate
     lines = {side: (_Lines([getattr(g, side) for g, _ in pairs]), _Lines([getattr(p, side) for _, p in pairs]))
@@ -175,7 +166,7 @@ def lane_segment_distance_matrices(
     keys = np.stack([gc.length[G], pc.length[P], gl.length[G], pl.length[P], gr.length[G], pr.length[P]], axis=1)
     for grp in _groups(keys):
         nc, mc, nl, ml, nr, mr = (int(v) for v in keys[grp[0]])
-        step = _step(nc * mc, nl * ml, nr * mr)
+        step = pair_batch(nc * mc, nl * ml, nr * mr)
         for lo in range(0, len(grp), step):
             sel = grp[lo : lo + step]
             g, p = G[sel], P[sel]
@@ -234,7 +225,7 @@ def _to_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def area_distance_matrices(
-    pairs: Sequence[Tuple[object, object]], drop_closing: bool, limit_m: float = np.inf, sentinel: float = 1024.0
+    pairs: Sequence[Tuple[object, object]], drop_closing: bool, limit_m: float = np.inf, sentinel: float = SENTINEL_DISTANCE_M
 ) -> List[np.ndarray]:
     """Chamfer distances of every GT area to every predicted area, frame by frame.
 
@@ -256,7 +247,7 @@ def area_distance_matrices(
 
 
 def area_distance_matrices_rules(
-    pairs: Sequence[Tuple[object, object]], rules: Sequence[bool], limit_m: float = np.inf, sentinel: float = 1024.0
+    pairs: Sequence[Tuple[object, object]], rules: Sequence[bool], limit_m: float = np.inf, sentinel: float = SENTINEL_DISTANCE_M
 ) -> Dict[bool, List[np.ndarray]]:
     """:func:`area_distance_matrices` under several closed-ring rules, sharing the point distances.
 
@@ -274,7 +265,7 @@ def area_distance_matrices_rules(
     pa = _Lines([p.area for _, p in pairs])  # type: ignore[attr-defined]
     g_lo, g_hi = _boxes(ga)
     p_lo, p_hi = _boxes(pa)
-    limit = limit_m * (1.0 + _MARGIN)
+    limit = limit_m * (1.0 + LOWER_BOUND_MARGIN)
     cand_f, cand_g, cand_p = [], [], []
     for f in range(len(pairs)):
         gs, ge, ps, pe = ga.base[f], ga.base[f + 1], pa.base[f], pa.base[f + 1]
@@ -292,7 +283,7 @@ def area_distance_matrices_rules(
     keys = np.stack([ga.length[G], pa.length[P]], axis=1)
     for grp in _groups(keys):
         n, m = (int(v) for v in keys[grp[0]])
-        step = _step(n * m)
+        step = pair_batch(n * m)
         for lo in range(0, len(grp), step):
             sel = grp[lo : lo + step]
             g, p = G[sel], P[sel]
@@ -333,8 +324,8 @@ def closed_ground_truth(pairs: Sequence[Tuple[object, object]]) -> Dict[str, boo
 def nearest_gt_segments(
     pairs: Sequence[Tuple[object, object]],
     lane_dists: Sequence[np.ndarray],
-    prefilter_m: float = 3.0,
-    sentinel: float = 1024.0,
+    prefilter_m: float = CHAMFER_PREFILTER_M,
+    sentinel: float = SENTINEL_DISTANCE_M,
 ) -> List[np.ndarray]:
     """For every predicted segment, the GT segment of its frame nearest by the lane-segment distance.
 
@@ -357,7 +348,7 @@ def nearest_gt_segments(
     list of numpy.ndarray of int64, shape (P_f,) each
         Empty where the frame has no GT segment.
     """
-    limit = prefilter_m * (1.0 + _MARGIN)
+    limit = prefilter_m * (1.0 + LOWER_BOUND_MARGIN)
     outs: List[np.ndarray] = []
     redo: List[Tuple[int, np.ndarray]] = []
     for f, d in enumerate(lane_dists):
