@@ -30,7 +30,7 @@ from ..constants import (
 )
 from ..errors import InputError
 
-__all__ = ["ego_relaxation", "lane_distance_matrix", "lane_distance_matrices", "te_distance_matrix",
+__all__ = ["ego_relaxation", "FrameMatrices", "lane_distance_matrix", "lane_distance_matrices", "te_distance_matrix",
            "float16_area_overflow", "discrete_frechet"]
 
 
@@ -183,6 +183,34 @@ def _pair_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
     return np.sqrt(sq, out=sq).transpose(2, 0, 1)
 
 
+class FrameMatrices:
+    """One ``(G_f, P_f)`` matrix a frame, all views of one buffer, so that pairs of many frames are written at once.
+
+    Parameters
+    ----------
+    shapes : sequence of (int, int)
+        ``(G_f, P_f)`` of each frame.
+    fill : float
+        The value of every entry not written.
+
+    Attributes
+    ----------
+    mats : list of numpy.ndarray of float64, shape (G_f, P_f) each
+    """
+
+    def __init__(self, shapes, fill: float) -> None:
+        rows = np.array([g for g, _ in shapes], dtype=np.int64)
+        self._width = np.array([p for _, p in shapes], dtype=np.int64)
+        self._base = np.concatenate(([0], np.cumsum(rows * self._width)))
+        self._flat = np.full(int(self._base[-1]), fill, dtype=np.float64)
+        self.mats = [self._flat[self._base[f]:self._base[f + 1]].reshape(int(rows[f]), int(self._width[f]))
+                     for f in range(len(rows))]
+
+    def put(self, f: np.ndarray, i: np.ndarray, j: np.ndarray, values: np.ndarray) -> None:
+        """Set entry ``(i[k], j[k])`` of frame ``f[k]``'s matrix to ``values[k]``, for every ``k``."""
+        self._flat[self._base[f] + i * self._width[f] + j] = values
+
+
 def lane_distance_matrix(
     gt, pred, prefilter_m: float = CHAMFER_PREFILTER_M, sentinel: float = SENTINEL_DISTANCE_M
 ) -> np.ndarray:
@@ -216,11 +244,8 @@ def lane_distance_matrices(
     -------
     list of numpy.ndarray, shape (G_f, P_f) each
     """
-    p_count = np.array([p.num_lanes for _, p in pairs], dtype=np.int64)
-    sizes = np.array([g.num_lanes for g, _ in pairs], dtype=np.int64) * p_count
-    cell_base = np.concatenate(([0], np.cumsum(sizes)))
-    flat = np.full(int(cell_base[-1]), sentinel, dtype=np.float64)
-    outs = [flat[cell_base[f]:cell_base[f + 1]].reshape(g.num_lanes, p.num_lanes) for f, (g, p) in enumerate(pairs)]
+    matrices = FrameMatrices([(g.num_lanes, p.num_lanes) for g, p in pairs], sentinel)
+    outs = matrices.mats
     limit = prefilter_m * (1.0 + LOWER_BOUND_MARGIN)
     if not pairs:
         return outs
@@ -279,8 +304,6 @@ def lane_distance_matrices(
     bounds = np.flatnonzero(np.diff(key[order])) + 1
     g_cols = np.ascontiguousarray(g_xyz.T)  # (3, N): coordinates gathered pairs last
     p_cols = np.ascontiguousarray(p_xyz.T)
-    # Every frame's matrix is a view of one buffer, so a batch writes its values in one step.
-    cell = cell_base[cf] + cg * p_count[cf] + cp
     for grp in np.split(order, bounds):
         n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
         step = pair_batch(n * m)
@@ -308,7 +331,8 @@ def lane_distance_matrices(
             if near.any():
                 c = np.ascontiguousarray(np.sqrt(sq[..., near]).transpose(2, 0, 1))  # (k, m, n)
                 keep[near] = _chamfer(c, closed_all[G_idx[sel][near]]) * r[near] < prefilter_m
-            flat[cell[sel[keep]]] = vals[keep]
+            ks = sel[keep]
+            matrices.put(cf[ks], cg[ks], cp[ks], vals[keep])
     return outs
 
 

@@ -28,7 +28,7 @@ from typing import Dict, List, Sequence, Tuple
 import numpy as np
 
 from ..constants import CHAMFER_PREFILTER_M, LOWER_BOUND_MARGIN, SENTINEL_DISTANCE_M
-from .geometry import _chamfer, _nearest, _pair_distances, discrete_frechet, ego_relaxation, pair_batch
+from .geometry import FrameMatrices, _chamfer, _nearest, _pair_distances, discrete_frechet, ego_relaxation, pair_batch
 
 __all__ = ["lane_segment_distance_matrices", "area_distance_matrices", "area_distance_matrices_rules",
            "closed_ground_truth", "nearest_gt_segments"]
@@ -114,7 +114,8 @@ def lane_segment_distance_matrices(
     -------
     list of numpy.ndarray of float64, shape (G_f, P_f)
     """
-    outs = [np.full((g.num_lanes, p.num_lanes), sentinel, dtype=np.float64) for g, p in pairs]  # type: ignore[attr-defined]
+    matrices = FrameMatrices([(g.num_lanes, p.num_lanes) for g, p in pairs], sentinel)  # type: ignore[attr-defined]
+    outs = matrices.mats
     if not pairs:
         return outs
     gate = prefilter_m * (1.0 + LOWER_BOUND_MARGIN)
@@ -201,9 +202,7 @@ def lane_segment_distance_matrices(
             sel, g, p, r, c, left, right = sel[near], g[near], p[near], r[near], c[near], left[near], right[near]
             vals = (0.5 * ((discrete_frechet(c) + left) + right)) * r
             fs = cf[sel]
-            for f in np.unique(fs).tolist():
-                mine = fs == f
-                outs[f][g[mine] - gc.base[f], p[mine] - pc.base[f]] = vals[mine]
+            matrices.put(fs, g - gc.base[fs], p - pc.base[fs], vals)
     return outs
 
 
@@ -257,8 +256,9 @@ def area_distance_matrices_rules(
         Keyed by ``drop_closing``.
     """
     rules = tuple(dict.fromkeys(bool(r) for r in rules))
-    outs = {r: [np.full((g.num_areas, p.num_areas), sentinel, dtype=np.float64) for g, p in pairs]  # type: ignore[attr-defined]
-            for r in rules}
+    matrices = {r: FrameMatrices([(g.num_areas, p.num_areas) for g, p in pairs], sentinel)  # type: ignore[attr-defined]
+                for r in rules}
+    outs = {r: m.mats for r, m in matrices.items()}
     if not pairs:
         return outs
     ga = _Lines([g.area for g, _ in pairs])  # type: ignore[attr-defined]
@@ -303,11 +303,8 @@ def area_distance_matrices_rules(
             sel, g, p, gp, pp = sel[near], g[near], p[near], gp[near], pp[near]
             c = _pair_distances(gp, pp)
             fs = cf[sel]
-            frames = [(f, fs == f) for f in np.unique(fs).tolist()]
             for rule in rules:
-                vals = _chamfer(c, ga.closed[g] & rule)
-                for f, mine in frames:
-                    outs[rule][f][g[mine] - ga.base[f], p[mine] - pa.base[f]] = vals[mine]
+                matrices[rule].put(fs, g - ga.base[fs], p - pa.base[fs], _chamfer(c, ga.closed[g] & rule))
     return outs
 
 
