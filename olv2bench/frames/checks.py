@@ -67,10 +67,11 @@ def finite_problem(values: np.ndarray, what: str = "values") -> Problem:
     v = np.asarray(values)
     if v.dtype.kind != "f" or v.size == 0:
         return None
-    bad = np.flatnonzero(~np.isfinite(v.reshape(len(v), -1)).all(axis=1)) if v.ndim > 1 else np.flatnonzero(~np.isfinite(v))
-    if bad.size:
-        return int(bad[0]), f"{what} must be finite (found NaN or inf)"
-    return None
+    finite = np.isfinite(v)
+    if finite.all():  # the usual case, in one pass over contiguous values
+        return None
+    bad = np.flatnonzero(~finite.reshape(len(v), -1).all(axis=1)) if v.ndim > 1 else np.flatnonzero(~finite)
+    return int(bad[0]), f"{what} must be finite (found NaN or inf)"
 
 
 def lane_problem(xyz: np.ndarray, offsets: np.ndarray, ranks: np.ndarray, min_points: int) -> Problem:
