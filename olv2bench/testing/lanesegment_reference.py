@@ -89,12 +89,18 @@ def _close_far_keeps(g: Mapping[str, Any], p: Mapping[str, Any], x: float, want:
             [_close(a["points"], x) == want for a in p["area"]])
 
 
-def _intersection_keeps(g: Mapping[str, Any], p: Mapping[str, Any], config: EvalConfig, want: bool) -> Keep:
+def _pred_intersection_flags(g: Mapping[str, Any], p: Mapping[str, Any], config: EvalConfig) -> List[bool]:
+    """Each predicted segment's flag: its nearest GT segment's, False without GT segments."""
     flags = [bool(s[INTERSECTION_KEY]) for s in g["lane_segment"]]
     pred_flags = []
     for s in p["lane_segment"]:
         near = reference_nearest(g["lane_segment"], s, config)
         pred_flags.append(False if near is None else flags[near])
+    return pred_flags
+
+
+def _intersection_keeps(g: Mapping[str, Any], pred_flags: List[bool], want: bool) -> Keep:
+    flags = [bool(s[INTERSECTION_KEY]) for s in g["lane_segment"]]
     return [f == want for f in flags], None, [f == want for f in pred_flags], None
 
 
@@ -133,11 +139,19 @@ def reference_ls_parts(
     from ..evaluator import evaluate_protocols  # the plain evaluator, without breakdowns
 
     config = config or EvalConfig()
-    rules: Dict[str, Callable[[Mapping[str, Any], Mapping[str, Any]], Keep]] = {
-        "close": lambda g, p: _close_far_keeps(g, p, x_limit_m, True),
-        "far": lambda g, p: _close_far_keeps(g, p, x_limit_m, False),
-        "intersection": lambda g, p: _intersection_keeps(g, p, config, True),
-        "non_intersection": lambda g, p: _intersection_keeps(g, p, config, False),
+    # The nearest GT segment of every prediction, found once per frame for both intersection parts.
+    nearest_flags: Dict[Any, List[bool]] = {}
+
+    def pred_flags(token: Any, g: Mapping[str, Any], p: Mapping[str, Any]) -> List[bool]:
+        if token not in nearest_flags:
+            nearest_flags[token] = _pred_intersection_flags(g, p, config)
+        return nearest_flags[token]
+
+    rules: Dict[str, Callable[[Any, Mapping[str, Any], Mapping[str, Any]], Keep]] = {
+        "close": lambda t, g, p: _close_far_keeps(g, p, x_limit_m, True),
+        "far": lambda t, g, p: _close_far_keeps(g, p, x_limit_m, False),
+        "intersection": lambda t, g, p: _intersection_keeps(g, pred_flags(t, g, p), True),
+        "non_intersection": lambda t, g, p: _intersection_keeps(g, pred_flags(t, g, p), False),
     }
     results = submission["results"]
     out: Dict[str, Dict[str, Dict[str, float]]] = {proto: {} for proto in protocols}
@@ -151,7 +165,7 @@ def reference_ls_parts(
         g_part, p_part = {}, {}
         for token, entry in gt.items():
             g, p = entry["annotation"], results[token]["predictions"]
-            gk, gak, pk, pak = rules[name](g, p)
+            gk, gak, pk, pak = rules[name](token, g, p)
             g_part[token] = {"annotation": _cut(g, gk, gak)}
             p_part[token] = {"predictions": _cut(p, pk, pak)}
         score(name, g_part, p_part)
