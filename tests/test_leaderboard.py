@@ -48,9 +48,21 @@ def test_marks_ties_alike():
     assert marks([0.5, 0.4, 0.5, 0.3, 0.4]) == ["best", "second", "best", "", "second"]
 
 
+@pytest.fixture(scope="module", autouse=True)
+def no_png():
+    """Boards here skip the chart (drawing it costs a quarter of a second a run, and no test here looks at it;
+    test_leaderboard_safety.py's test_png_draws_names_as_plain_text draws a centerline board's)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(render, "render_png", lambda report: None)
+        yield
+
+
 @pytest.fixture(scope="module")
-def small_board(tmp_path_factory):
-    """A small board: GT of 2 segments, a baseline, a copy of it, a better and a worse entry."""
+def small_board(tmp_path_factory, no_png):
+    """A small board: GT of 2 segments, a baseline, a copy of it, a better and a worse entry.
+
+    Scored once here, so that every test starts from its outputs and cache, whichever worker runs it.
+    """
     root = tmp_path_factory.mktemp("board")
     gt = {}
     for seed in (1, 2):
@@ -69,15 +81,17 @@ def small_board(tmp_path_factory):
         "published": {"source": "paper", "protocol": "unstated", "baseline": "SMERF", "rows": published},
     }
     (root / "manifest.json").write_text(json.dumps(manifest))
+    run_leaderboard(root)
     return root, gt
 
 
 def test_board_outputs_are_complete_and_identical_twice(small_board):
     root, _ = small_board
-    assert _cli("leaderboard", str(root)).returncode == 0
+    res = _cli("leaderboard", str(root))
+    assert res.returncode == 0 and "0 scored now, 4 from cache" in res.stdout + res.stderr
     names = ["LEADERBOARD.md", "leaderboard.csv", "leaderboard.json", "leaderboard.tex", "leaderboard.html"]
     first = {n: (root / n).read_bytes() for n in names}
-    res = _cli("leaderboard", str(root), "--no-cache")
+    res = _cli("leaderboard", str(root), "--no-cache")  # scored again: the same bytes as served from the cache
     assert res.returncode == 0
     for n in names:
         assert (root / n).read_bytes() == first[n], n
@@ -127,9 +141,8 @@ def test_inconsistent_published_row_is_flagged(small_board, tmp_path):
     assert "INCONSISTENT" in (board / "LEADERBOARD.md").read_text()
 
 
-def test_a_centerline_board_may_turn_its_breakdowns_off(small_board, tmp_path, monkeypatch):
+def test_a_centerline_board_may_turn_its_breakdowns_off(small_board, tmp_path):
     """``"breakdowns": false``: no table, empty breakdown records, the same entry numbers, another cache key."""
-    monkeypatch.setattr(render, "render_png", lambda report: None)  # the chart costs half a second a run
     root, _ = small_board
     board = tmp_path / "b"
     shutil.copytree(root, board)
