@@ -111,8 +111,8 @@ def board(tmp_path_factory):
 
 @pytest.fixture()
 def without_png(monkeypatch):
-    """Leaderboard runs that leave out the chart, as they do without matplotlib: for the tests of the cache,
-    which never look at it (drawing it is most of a small board's run; the tests of the chart draw it)."""
+    """Leaderboard runs that leave out the chart, as they do without matplotlib: for the tests that never look at
+    it (drawing it is most of a small board's run; the tests of the chart and of the written files draw it)."""
     monkeypatch.setattr(render, "render_png", lambda report: None)
 
 
@@ -182,7 +182,7 @@ def test_damaged_cache_entry_is_rescored_with_a_warning(board, tmp_path, damage,
     assert scored == [] and warned == []
 
 
-def test_damaged_cache_is_exit_0_with_a_warning_line(board, tmp_path):
+def test_damaged_cache_is_exit_0_with_a_warning_line(board, tmp_path, without_png):
     root = _copy(board, tmp_path)
     for f in (root / ".cache").glob("*.npz"):
         f.write_bytes(b"PK\x03\x04 truncated")
@@ -254,7 +254,7 @@ def test_cache_that_leads_elsewhere_is_not_used(board, tmp_path, without_png):
     assert len(scored) == 1 and "regular files" in warned[0]
 
 
-def test_cache_write_failure_is_a_warning(board, tmp_path, monkeypatch):
+def test_cache_write_failure_is_a_warning(board, tmp_path, monkeypatch, without_png):
     root = _copy(board, tmp_path)
     shutil.rmtree(root / ".cache")
 
@@ -417,7 +417,7 @@ def test_png_draws_names_as_plain_text(tmp_path, monkeypatch):
     assert render.render_png(report)[:4] == b"\x89PNG"
 
 
-def test_params_are_written_one_way_everywhere(tmp_path):
+def test_params_are_written_one_way_everywhere(tmp_path, without_png):
     assert parse_params("39.62M") == 39620000 and parse_params("132K") == 132000 and parse_params(7) == 7
     for n in (0, 7, 999, 1000, 132000, 26280000, 39620000, 1234567, 3 * 10**9 + 1):
         assert parse_params(format_params(n)) == n
@@ -522,7 +522,7 @@ def test_json_tree_file_linked_out_is_refused(tmp_path):
     assert "symbolic link" in err or "not inside" in err
 
 
-def test_inside_symlinks_are_fine(pathboard):
+def test_inside_symlinks_are_fine(pathboard, without_png):
     root, _ = pathboard
     (root / "alias.parquet").symlink_to(root / "subs" / "e0.parquet")
     _set_pred(root, "alias.parquet")
