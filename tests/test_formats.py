@@ -25,9 +25,14 @@ _cli = run_cli  # in-process; the subprocess smoke tests use run_cli_process
 
 
 def _scores(gt, pred):
+    """The five numbers of both protocols; ``gt`` and ``pred`` are paths, or what was read from them."""
+    if not isinstance(gt, olv2bench.GroundTruth):
+        gt = open_ground_truth(gt)
+    if not isinstance(pred, olv2bench.Predictions):
+        pred = open_predictions(pred)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = olv2bench.evaluate_protocols(open_ground_truth(gt), open_predictions(pred), ("v1.0", "v1.1"))
+        res = olv2bench.evaluate_protocols(gt, pred, ("v1.0", "v1.1"))
     return {p: {k: r[k] for k in METRICS} for p, r in res.items()}
 
 
@@ -41,13 +46,17 @@ def test_six_combinations_score_alike(case, tmp_path):
     pred_pkl, gt_pkl = case_paths(case)
     assert _cli("convert", pred_pkl, str(tmp_path / "p.parquet")).returncode == 0
     assert _cli("convert", gt_pkl, str(tmp_path / "g.parquet")).returncode == 0
-    write_json_tree(olv2bench.open_ground_truth(gt_pkl), tmp_path / "tree")
+    # Each file is read once; every combination but the baseline's is scored from what was read.
+    gts = {gt_pkl: open_ground_truth(gt_pkl)}
+    write_json_tree(gts[gt_pkl], tmp_path / "tree")
+    gts.update((path, open_ground_truth(path)) for path in (str(tmp_path / "g.parquet"), str(tmp_path / "tree")))
+    preds = {path: open_predictions(path) for path in (pred_pkl, str(tmp_path / "p.parquet"))}
     base = _baseline(pred_pkl, gt_pkl)
-    for gt in (gt_pkl, str(tmp_path / "g.parquet"), str(tmp_path / "tree")):
-        for pred in (pred_pkl, str(tmp_path / "p.parquet")):
+    for gt in gts:
+        for pred in preds:
             if (gt, pred) == (gt_pkl, pred_pkl):
                 continue  # the baseline itself
-            got = _scores(gt, pred)
+            got = _scores(gts[gt], preds[pred])
             for proto in base:
                 for k in METRICS:
                     assert abs(got[proto][k] - base[proto][k]) <= 1e-9, (gt, pred, proto, k)
