@@ -22,6 +22,8 @@ from ..constants import (
     CHAMFER_PREFILTER_M,
     EGO_RELAXATION_FLOOR,
     EGO_RELAXATION_PER_M,
+    GEOMETRY_BATCH_PAIRS,
+    LOWER_BOUND_MARGIN,
     MAX_POINT_DISTANCES_PER_PAIR,
     POINT_DISTANCES_PER_BATCH,
     SENTINEL_DISTANCE_M,
@@ -31,17 +33,13 @@ from ..errors import InputError
 __all__ = ["ego_relaxation", "lane_distance_matrix", "lane_distance_matrices", "te_distance_matrix",
            "float16_area_overflow", "discrete_frechet"]
 
-#: Lower bounds are compared with this relative margin, so float rounding of a
-#: bound can never prune a pair that the kit would keep.
-_MARGIN = 1e-9
-#: Pairs per vectorised Fréchet batch (bounds the working memory).
-_CHUNK = 8192
 
 
-def pair_batch(most: int, *sizes: int) -> int:
+def pair_batch(*sizes: int) -> int:
     """Pairs of lines per batch, for pairs whose point-distance matrices have ``sizes`` entries.
 
-    At most ``most``, and few enough that a batch holds at most
+    At most :data:`~olv2bench.constants.GEOMETRY_BATCH_PAIRS`, and few enough
+    that a batch holds at most
     :data:`~olv2bench.constants.POINT_DISTANCES_PER_BATCH` point distances.
 
     Raises
@@ -54,7 +52,7 @@ def pair_batch(most: int, *sizes: int) -> int:
         raise InputError(f"lines too long to compare: one pair needs {largest:,} point distances, more than the "
                          f"{MAX_POINT_DISTANCES_PER_PAIR:,} olv2bench computes for a pair (the dataset's lines have "
                          "at most a few hundred points; resample longer ones)")
-    return max(1, min(most, POINT_DISTANCES_PER_BATCH // largest))
+    return max(1, min(GEOMETRY_BATCH_PAIRS, POINT_DISTANCES_PER_BATCH // largest))
 
 
 def ego_relaxation(xyz: np.ndarray, offsets: np.ndarray, rank: np.ndarray) -> np.ndarray:
@@ -109,42 +107,80 @@ def discrete_frechet(c: np.ndarray) -> np.ndarray:
     numpy.ndarray of float64, shape (K,)
         The coupling distance (Eiter and Mannila), one entry of ``c`` each.
     """
-    if c.shape[1] > c.shape[2]:
-        c = np.swapaxes(c, 1, 2)  # the recurrence is symmetric; run over the shorter side
-    K, m, n = c.shape
+    return _coupling(np.ascontiguousarray(np.moveaxis(c, 0, -1)))
+
+
+def _coupling(s: np.ndarray) -> np.ndarray:
+    """:func:`discrete_frechet` of point distances laid out pairs last, ``s[i, j, k]``; shape (K,).
+
+    With the pairs on the last axis every step works on long contiguous runs.
+    The recurrence takes only minima and maxima of entries of ``s``, so it
+    commutes with any non-decreasing map of the entries: run on squared
+    distances, its square root is bit for bit the result on distances.
+    """
+    if s.shape[0] > s.shape[1]:
+        s = s.transpose(1, 0, 2)  # the recurrence is symmetric; run over the shorter side
+    m, n, K = s.shape
     if K == 0:
         return np.zeros(0)
-    # Skew so that anti-diagonal k (cells i + j = k) is row k: s[:, k, 1 + i] = c[:, i, k - i];
+    # Skew so that anti-diagonal d (cells i + j = d) is row d: t[d, 1 + i] = s[i, d - i];
     # column 0 is padding (+inf), standing for the cell left of i = 0.
     ii, jj = np.meshgrid(np.arange(m), np.arange(n), indexing="ij")
-    s = np.full((K, m + n - 1, m + 1), np.inf)
-    s[:, ii + jj, ii + 1] = c
-    prev2 = np.full((K, m + 1), np.inf)
-    prev1 = s[:, 0, :].copy()
-    cur = np.empty((K, m + 1))
-    tmp = np.empty((K, m))
-    for k in range(1, m + n - 1):
-        # cell (i, j) <- max(c, min(cell (i, j-1), cell (i-1, j), cell (i-1, j-1)))
-        np.minimum(prev1[:, 1:], prev1[:, :-1], out=tmp)
-        np.minimum(tmp, prev2[:, :-1], out=tmp)
-        cur[:, 0] = np.inf
-        np.maximum(s[:, k, 1:], tmp, out=cur[:, 1:])
+    t = np.full((m + n - 1, m + 1, K), np.inf)
+    t[(ii + jj).ravel(), (ii + 1).ravel()] = s.reshape(m * n, K)
+    prev2 = np.full((m + 1, K), np.inf)
+    prev1 = t[0].copy()
+    cur = np.empty((m + 1, K))
+    cur[0] = np.inf
+    tmp = np.empty((m, K))
+    for d in range(1, m + n - 1):
+        # cell (i, j) <- max(s, min(cell (i, j-1), cell (i-1, j), cell (i-1, j-1)))
+        np.minimum(prev1[1:], prev1[:-1], out=tmp)
+        np.minimum(tmp, prev2[:-1], out=tmp)
+        np.maximum(t[d, 1:], tmp, out=cur[1:])
         prev2, prev1, cur = prev1, cur, prev2
-    return prev1[:, m].copy()
+    return prev1[m].copy()
+
+
+def _squared_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """Squared point distances ``s[i, j, k]`` of pred point ``i`` to GT point ``j`` in pair ``k``.
+
+    Parameters
+    ----------
+    gt : numpy.ndarray of float64, shape (3, n, K)
+    pred : numpy.ndarray of float64, shape (3, m, K)
+
+    Returns
+    -------
+    numpy.ndarray of float64, shape (m, n, K)
+        ``(dx^2 + dy^2) + dz^2``, the order of scipy's ``cdist``.
+    """
+    total = pred[0][:, None, :] - gt[0][None, :, :]
+    total *= total
+    for k in (1, 2):
+        d = pred[k][:, None, :] - gt[k][None, :, :]
+        d *= d
+        np.add(total, d, out=total)
+    return total
 
 
 def _pair_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
-    """Point distances ``(K, m, n)`` between pred (rows) and GT (columns).
+    """Point distances between pred (rows) and GT (columns) of each pair.
 
-    Summed in scipy's ``cdist`` order, ``sqrt((dx^2 + dy^2) + dz^2)``.
+    Parameters
+    ----------
+    gt : numpy.ndarray of float64, shape (K, n, 3)
+    pred : numpy.ndarray of float64, shape (K, m, 3)
+
+    Returns
+    -------
+    numpy.ndarray of float64, shape (K, m, n)
+        Summed in scipy's ``cdist`` order, ``sqrt((dx^2 + dy^2) + dz^2)``
+        (computed pairs last, see :func:`_squared_distances`, and returned as
+        a view in this order).
     """
-    total = pred[:, :, 0][:, :, None] - gt[:, :, 0][:, None, :]
-    total *= total
-    for k in (1, 2):
-        d = pred[:, :, k][:, :, None] - gt[:, :, k][:, None, :]
-        d *= d
-        np.add(total, d, out=total)
-    return np.sqrt(total, out=total)
+    sq = _squared_distances(np.ascontiguousarray(gt.transpose(2, 1, 0)), np.ascontiguousarray(pred.transpose(2, 1, 0)))
+    return np.sqrt(sq, out=sq).transpose(2, 0, 1)
 
 
 def lane_distance_matrix(
@@ -180,8 +216,12 @@ def lane_distance_matrices(
     -------
     list of numpy.ndarray, shape (G_f, P_f) each
     """
-    outs = [np.full((g.num_lanes, p.num_lanes), sentinel, dtype=np.float64) for g, p in pairs]
-    limit = prefilter_m * (1.0 + _MARGIN)
+    p_count = np.array([p.num_lanes for _, p in pairs], dtype=np.int64)
+    sizes = np.array([g.num_lanes for g, _ in pairs], dtype=np.int64) * p_count
+    cell_base = np.concatenate(([0], np.cumsum(sizes)))
+    flat = np.full(int(cell_base[-1]), sentinel, dtype=np.float64)
+    outs = [flat[cell_base[f]:cell_base[f + 1]].reshape(g.num_lanes, p.num_lanes) for f, (g, p) in enumerate(pairs)]
+    limit = prefilter_m * (1.0 + LOWER_BOUND_MARGIN)
     if not pairs:
         return outs
     # Global views of every frame's lanes.
@@ -201,69 +241,74 @@ def lane_distance_matrices(
     p_first, p_last = p_xyz[p_start], p_xyz[p_start + p_len - 1]
     closed_all = np.all(g_first == g_last, axis=1)
 
+    # Both curves' first points are coupled, and so are their last points:
+    # either distance is a lower bound of the Fréchet distance. A frame's
+    # pairs are first cut on the first points' larger distance along x or y
+    # (at most their distance, with a margin), then the survivors take the
+    # exact bound.
+    cheap = limit * (1.0 + LOWER_BOUND_MARGIN)
     cand_f, cand_g, cand_p = [], [], []
     for f, (g, p) in enumerate(pairs):
         if g.num_lanes == 0 or p.num_lanes == 0:
             continue
         gs, ge, ps, pe = g_base[f], g_base[f + 1], p_base[f], p_base[f + 1]
-        # Both curves' first points are coupled, and so are their last points:
-        # either distance is a lower bound of the Fréchet distance.
-        ends = []
-        for gp, pp in ((g_first[gs:ge], p_first[ps:pe]), (g_last[gs:ge], p_last[ps:pe])):
-            d0, d1, d2 = (gp[:, k][:, None] - pp[:, k][None, :] for k in range(3))
-            ends.append((d0 * d0 + d1 * d1) + d2 * d2)
-        bound2 = np.maximum(ends[0], ends[1])
-        r = r_all[gs:ge]
-        gi, pi = np.nonzero((r * r)[:, None] * bound2 < limit * limit)
+        gp, pp = g_first[gs:ge], p_first[ps:pe]
+        apart = np.maximum(np.abs(gp[:, 0][:, None] - pp[:, 0][None, :]), np.abs(gp[:, 1][:, None] - pp[:, 1][None, :]))
+        gi, pi = np.nonzero(r_all[gs:ge][:, None] * apart < cheap)
         cand_f.append(np.full(gi.size, f))
         cand_g.append(gi)
         cand_p.append(pi)
     if not cand_f:
         return outs
     cf, cg, cp = np.concatenate(cand_f), np.concatenate(cand_g), np.concatenate(cand_p)
+    G_idx = g_base[cf] + cg
+    P_idx = p_base[cf] + cp
+    ends = []
+    for g_end, p_end in ((g_first, p_first), (g_last, p_last)):
+        d = g_end[G_idx] - p_end[P_idx]
+        ends.append((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) + d[:, 2] * d[:, 2])
+    r = r_all[G_idx]
+    near = (r * r) * np.maximum(ends[0], ends[1]) < limit * limit
+    cf, cg, cp, G_idx, P_idx = cf[near], cg[near], cp[near], G_idx[near], P_idx[near]
     if cf.size == 0:
         return outs
 
-    G_idx = g_base[cf] + cg
-    P_idx = p_base[cf] + cp
     n_of, m_of = g_len[G_idx], p_len[P_idx]
     key = n_of.astype(np.int64) * (int(m_of.max()) + 1) + m_of
     order = np.argsort(key, kind="stable")
     bounds = np.flatnonzero(np.diff(key[order])) + 1
+    g_cols = np.ascontiguousarray(g_xyz.T)  # (3, N): coordinates gathered pairs last
+    p_cols = np.ascontiguousarray(p_xyz.T)
+    # Every frame's matrix is a view of one buffer, so a batch writes its values in one step.
+    cell = cell_base[cf] + cg * p_count[cf] + cp
     for grp in np.split(order, bounds):
         n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
-        step = pair_batch(_CHUNK, n * m)
+        step = pair_batch(n * m)
         for lo in range(0, len(grp), step):
             sel = grp[lo : lo + step]
-            gt = g_xyz[g_start[G_idx[sel]][:, None] + np.arange(n)]
-            pr = p_xyz[p_start[P_idx[sel]][:, None] + np.arange(m)]
+            pr = p_cols[:, p_start[P_idx[sel]][None, :] + np.arange(m)[:, None]]  # (3, m, K)
             r = r_all[G_idx[sel]]
             # Every GT point is coupled with some predicted point: the middle
             # GT point's distance to the nearest predicted point bounds too.
-            dm = pr - gt[:, n // 2][:, None, :]
-            mid = np.sqrt(np.min((dm[..., 0] * dm[..., 0] + dm[..., 1] * dm[..., 1]) + dm[..., 2] * dm[..., 2], axis=1))
+            dm = pr - g_cols[:, g_start[G_idx[sel]] + n // 2][:, None, :]
+            mid = np.sqrt(np.min((dm[0] * dm[0] + dm[1] * dm[1]) + dm[2] * dm[2], axis=0))
             near_enough = r * mid < limit
             if not near_enough.all():
-                sel, gt, pr, r = sel[near_enough], gt[near_enough], pr[near_enough], r[near_enough]
+                sel, pr, r = sel[near_enough], pr[..., near_enough], r[near_enough]
                 if not sel.size:
                     continue
-            c = _pair_distances(gt, pr)  # (K, m, n)
-            fre = discrete_frechet(c)
-            vals = fre * r
+            gt = g_cols[:, g_start[G_idx[sel]][None, :] + np.arange(n)[:, None]]  # (3, n, K)
+            sq = _squared_distances(gt, pr)  # (m, n, K)
+            vals = np.sqrt(_coupling(sq)) * r
             keep = vals < limit
             # Chamfer is a lower bound of Fréchet, so the kit's pre-filter only
             # matters where float rounding could put it above a distance that
             # is itself just below the threshold: check those pairs exactly.
             near = keep & (vals >= prefilter_m * (1.0 - 1e-6))
             if near.any():
-                keep[near] = _chamfer(c[near], closed_all[G_idx[sel][near]]) * r[near] < prefilter_m
-            if not keep.any():
-                continue
-            ks = sel[keep]
-            vals = vals[keep]
-            for f in np.unique(cf[ks]).tolist():
-                mine = cf[ks] == f
-                outs[f][cg[ks][mine], cp[ks][mine]] = vals[mine]
+                c = np.ascontiguousarray(np.sqrt(sq[..., near]).transpose(2, 0, 1))  # (k, m, n)
+                keep[near] = _chamfer(c, closed_all[G_idx[sel][near]]) * r[near] < prefilter_m
+            flat[cell[sel[keep]]] = vals[keep]
     return outs
 
 
@@ -459,7 +504,7 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
         Empty where the frame has no GT lane.
     """
     outs: List[np.ndarray] = []
-    limit = prefilter_m * (1.0 + _MARGIN)
+    limit = prefilter_m * (1.0 + LOWER_BOUND_MARGIN)
     if not pairs:
         return outs
     g_base = np.concatenate(([0], np.cumsum([g.num_lanes for g, _ in pairs])))
@@ -517,7 +562,7 @@ def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: floa
     order = np.argsort(key, kind="stable")
     for grp in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
         n, m = int(n_of[grp[0]]), int(m_of[grp[0]])
-        step = pair_batch(_CHUNK, n * m)
+        step = pair_batch(n * m)
         for lo in range(0, len(grp), step):
             sel = grp[lo : lo + step]
             gl, pl = cg[sel], cp[sel]

@@ -705,23 +705,30 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
     C = b.x.shape[3]
     rows_kept = np.broadcast_to(rows_kept, (F, T, NC, R))
     cols_kept = np.broadcast_to(cols_kept, (F, T, NC, C))
+    first, repeats = _distinct_cuts(rows_kept, cols_kept)
     found: List[Tuple[np.ndarray, ...]] = []  # per chunk: entry, threshold, cut, entries ranked before, ties
     for lo, hi in b.entry_chunks:
         en = b.entries(lo, hi)
         relevant = rows_kept[en.gf, :, :, en.gi] & cols_kept[en.gf, :, :, en.gc] & en.entry_pred[:, :, None]
+        relevant &= first[en.gf]
         e, t, r = np.nonzero(relevant)  # (E, T, NC) -> the relevant entries of every matrix
         if not len(e):
             continue
         row_fill = fill[en.gf, en.gi][:, None, :]  # (E, 1, C)
         fill_pred = row_fill > threshold
-        counts = [(en.first_x, fill_pred & ((row_fill > en.entry_x) | ((row_fill == en.entry_x) & en.before)))]
+        first_fill = fill_pred & ((row_fill > en.entry_x) | ((row_fill == en.entry_x) & en.before))
+        # Entries before the relevant one: the fill's where the column is not kept, x's where it is.
+        per_cut = [_ranked_before(en.first_x, first_fill, en.gf, e, t, r, cols)]
         if tie_order is TieOrder.KIT:
-            counts.append((en.tie_x, np.broadcast_to(fill_pred & (row_fill == en.entry_x) & en.other, en.tie_x.shape)))
-        per_cut = []
-        for kept_x, kept_fill in counts:
-            # Entries before the relevant one: the fill's where the column is not kept, x's where it is.
-            diff = kept_x.astype(np.float32) - kept_fill.astype(np.float32)
-            per_cut.append(kept_fill.sum(axis=2)[e, t] + _kept_column_sums(diff, en.gf, e, t, r, cols))
+            # Ties with a non-GT entry only matter in rows long enough for the kit's sort to reorder
+            # them, and are counted only for entries that have one (kept or not) at all.
+            tie_fill = np.broadcast_to(fill_pred & (row_fill == en.entry_x) & en.other, en.tie_x.shape)
+            some = np.any(en.tie_x, axis=2) | np.any(tie_fill, axis=2)  # (E, T)
+            long = np.flatnonzero(some[e, t] & (n_pred[en.gf[e], t, r, en.gi[e]] > KIT_INSERTION_SORT_MAX))
+            tied = np.zeros(len(e), dtype=np.int64)
+            if long.size:
+                tied[long] = _ranked_before(en.tie_x, tie_fill, en.gf, e[long], t[long], r[long], cols)
+            per_cut.append(tied)
         found.append((e + lo, t, r) + tuple(per_cut))
     if not found:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
@@ -749,7 +756,54 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
             for m in np.array_split(np.flatnonzero(mixed), max(1, -(-int(mixed.sum()) // step))):
                 scores = _built_rows(b, fill, rows_kept, cols_kept, f_r[m], t_r[m], r_r[m], i_r[m])
                 aps[m] = vertex_aps(b.gt[f_r[m], i_r[m]], scores, threshold, tie_order)[0]
-    return f_r, aps
+    times = repeats[f_r, t_r, r_r]
+    return np.repeat(f_r, times), np.repeat(aps, times)
+
+
+def _distinct_cuts(rows_kept: np.ndarray, cols_kept: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Which matrices differ from the previous cut's, and how many cuts in a row share each.
+
+    Consecutive confidence cuts often keep the same vertices: their matrices
+    are then the same, and so are all their APs, which are computed once and
+    counted once per cut.
+
+    Parameters
+    ----------
+    rows_kept, cols_kept : numpy.ndarray of bool, shape (F, T, NC, R) / (F, T, NC, C)
+
+    Returns
+    -------
+    first : numpy.ndarray of bool, shape (F, T, NC)
+        The matrix is the first of its run of equal ones.
+    repeats : numpy.ndarray of int64, shape (F, T, NC)
+        The length of the run a first matrix starts (1 elsewhere).
+    """
+    F, T, NC = rows_kept.shape[:3]
+    first = np.ones((F, T, NC), dtype=bool)
+    repeats = np.ones((F, T, NC), dtype=np.int64)
+    if NC > 1:
+        same = (rows_kept[:, :, 1:] == rows_kept[:, :, :-1]).all(axis=3)
+        same &= (cols_kept[:, :, 1:] == cols_kept[:, :, :-1]).all(axis=3)  # (F, T, NC - 1): cut r + 1 equals r
+        first[:, :, 1:] = ~same
+        for r in range(NC - 2, -1, -1):
+            repeats[:, :, r] += np.where(same[:, :, r], repeats[:, :, r + 1], 0)
+    return first, repeats
+
+
+def _ranked_before(kept_x: np.ndarray, kept_fill: np.ndarray, gf: np.ndarray, e: np.ndarray, t: np.ndarray,
+                   r: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Entries of the row of entry ``e`` in matrix ``(t, r)`` that count, for each ``(e, t, r)`` asked.
+
+    An entry counts as its predicted score where its column is kept
+    (``kept_x``) and as its fill where it is not (``kept_fill``), both of
+    shape (E, T, C) or broadcastable to it.
+
+    Returns
+    -------
+    numpy.ndarray of int64, shape (n,)
+    """
+    diff = kept_x.astype(np.float32) - kept_fill.astype(np.float32)
+    return kept_fill.sum(axis=2)[e, t] + _kept_column_sums(diff, gf, e, t, r, cols)
 
 
 def _kept_column_sums(diff: np.ndarray, gf: np.ndarray, e: np.ndarray, t: np.ndarray, r: np.ndarray,
