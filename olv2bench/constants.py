@@ -24,6 +24,7 @@ __all__ = [
     "POINT_DISTANCES_PER_BATCH",
     "GEOMETRY_BATCH_PAIRS",
     "LOWER_BOUND_MARGIN",
+    "PREFILTER_RECHECK_MARGIN",
     "FSCORE_KEY",
     "DECODED_FLOOR_BYTES",
     "DECODED_BYTES_PER_FILE_BYTE",
@@ -31,6 +32,7 @@ __all__ = [
     "MAX_INT_BITS",
     "JSON_MAX_FILE_BYTES",
     "PICKLE_PEEK_BYTES",
+    "PICKLE_PEEK_GROWTH",
     "MAX_TOKEN_CHARS",
     "Metric",
     "Protocol",
@@ -260,8 +262,13 @@ GEOMETRY_BATCH_PAIRS: int = 1024
 #: Relative margin by which a lower bound of a distance must clear a threshold before a pair is
 #: pruned on it, so that float rounding of the bound never prunes a pair the kit would keep.
 LOWER_BOUND_MARGIN: float = 1e-9
+#: Relative margin below the Chamfer pre-filter within which a pair's relaxed Fréchet distance is checked
+#: against the exact pre-filter: Chamfer is a lower bound of Fréchet, so only float rounding could put the
+#: pre-filter above a distance that is itself just below the threshold (a wide margin: the check is exact).
+PREFILTER_RECHECK_MARGIN: float = 1e-6
 #: Largest JSON-tree frame file read (bytes).
 JSON_MAX_FILE_BYTES: int = 16 << 20
 #: Bytes of a pickle decoded first when only its task is asked (its first frame is in them; a frame of the
-#: dataset is well under 1 MiB); each further try reads four times as many, the last the whole file.
+#: dataset is well under 1 MiB); each further try reads PICKLE_PEEK_GROWTH times as many, the last the whole file.
 PICKLE_PEEK_BYTES: int = 1 << 20
+PICKLE_PEEK_GROWTH: int = 4

@@ -13,6 +13,7 @@ from helpers import run_cli
 import olv2bench.analysis.report
 import olv2bench.evaluator
 from olv2bench.constants import PICKLE_PEEK_BYTES
+from olv2bench.errors import InputError
 from olv2bench.io import (
     ground_truth_task,
     open_ground_truth,
@@ -42,8 +43,7 @@ def test_quick_task_of_every_fixture_pickle_in_every_protocol_is_the_readers():
     checked = 0
     for path, kind in _fixture_pickles():
         read = open_ground_truth(str(path)) if kind == "ground_truth" else open_predictions(str(path))
-        with open(path, "rb") as fh:  # a fixture of this repository, not foreign input
-            obj = pickle.load(fh)
+        obj = pio.restricted_load(path)  # (the conformance pickles name numpy._core, unknown to numpy 1.x)
         key = "annotation" if kind == "ground_truth" else "predictions"
         for protocol in range(pickle.HIGHEST_PROTOCOL + 1):
             data = pickle.dumps(obj, protocol=protocol)
@@ -230,3 +230,21 @@ def test_a_json_tree_with_both_tasks_files_takes_the_first_pred_s_task(tmp_path,
     res = run_cli("score", demo / "preds.parquet", LS_PRED, tree)
     assert res.returncode == 2 and res.stdout == "" and LS_PRED in res.stderr and len(res.stderr.splitlines()) == 1
     assert "whose task chose the JSON tree's files" in res.stderr and scored == []
+
+
+@pytest.mark.parametrize("cut", [0, 300, -100])
+def test_a_damaged_parquet_pred_is_reported_by_its_reader_not_as_another_task(tmp_path, cut):
+    """A Parquet file whose footer cannot be read has no task: the message is the reader's, for every command."""
+    good = tmp_path / "good.parquet"
+    write_predictions(open_predictions(LS_PRED), good)
+    data = good.read_bytes()
+    bad = tmp_path / "bad.parquet"
+    bad.write_bytes(data[:cut] if cut else b"")
+    assert ground_truth_task(bad) is None
+    with pytest.raises(InputError) as want:
+        open_predictions(str(bad))
+    for args in (("score", bad, LS_GT), ("score", bad, LS_GT, "--task", "lanesegment"),
+                 ("score", LS_PRED, bad, LS_GT), ("trend", LS_PRED, bad, LS_GT, "--out", tmp_path / "t.png")):
+        res = run_cli(*args)
+        assert res.returncode == 2 and "task" not in res.stderr, (args, res.stderr)
+        assert str(want.value).splitlines()[0] in res.stderr, (args, res.stderr)

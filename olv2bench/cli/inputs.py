@@ -1,4 +1,5 @@
-"""What ``score`` and ``trend`` share: the ``--task`` option, and reading prediction files against one ground truth.
+"""What the commands that read PRED and GT files share: the ``--task`` option, and reading prediction files against
+one ground truth.
 
 Every PRED file's task is checked before any is scored (:func:`open_inputs`),
 from as little of each file as its format allows
@@ -10,7 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from typing import TYPE_CHECKING, Any, Iterator, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Dict, Iterator, Optional, Sequence
 
 from ..constants import Task
 from ..errors import InputError, clip
@@ -74,8 +75,15 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     """
     from ..io import ground_truth_task, open_ground_truth, predictions_task
 
+    quick: Dict[str, str] = {}  # each PRED's quick answer, read once
+
     def task_of(path: str, expected: Optional[str] = None) -> str:
-        with reading(path):
+        if path not in quick:
+            with reading(path):
+                quick[path] = predictions_task(path)
+        if expected is None or quick[path] == Task(expected).value:
+            return quick[path]
+        with reading(path):  # another task on a quick reading: the answer is the reader's
             return predictions_task(path, expected=expected)
 
     gt = None
@@ -85,12 +93,12 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
         against = f"not of the {wanted} task that --task asks for"
     else:
         with reading(gt_path):
-            quick = ground_truth_task(gt_path, split=split)
-        if quick is None and tree:  # a JSON tree with both tasks' files (or neither's): the first PRED chooses
+            gt_task = ground_truth_task(gt_path, split=split)
+        if gt_task is None and tree:  # a JSON tree with both tasks' files (or neither's): the first PRED chooses
             wanted = task_of(preds[0])
             against = f"but {clip(preds[0])}, whose task chose the JSON tree's files, is of the {wanted} task"
         else:
-            wanted = quick or ""
+            wanted = gt_task or ""
             if not tree and any(task_of(p) != wanted for p in preds):  # a PRED may be refused: the GT's own task
                 with reading(gt_path):
                     gt = open_ground_truth(gt_path, split=split, point_interval=point_interval)

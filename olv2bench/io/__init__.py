@@ -161,11 +161,14 @@ def predictions_task(path, expected: Optional[str] = None) -> str:
     source = os.fspath(path)
     low = source.lower()
     if low.endswith(_PARQUET) and os.path.isfile(source):
-        from .parquet_lanesegment import is_lanesegment_parquet
+        from .parquet_lanesegment import parquet_task
 
-        # The reader chooses its format by the same metadata: nothing to confirm.
-        return Task.LANESEGMENT.value if is_lanesegment_parquet(source) else Task.CENTERLINE.value
-    if low.endswith(_PICKLE) and os.path.isfile(source):
+        # The reader chooses its format by the same metadata: nothing to confirm, except an unreadable
+        # footer, which the reader below reports.
+        task = parquet_task(source)
+        if task is not None:
+            return task.value
+    elif low.endswith(_PICKLE) and os.path.isfile(source):
         from .pickle_io import pickle_task
 
         found = pickle_task(source, "predictions").value
@@ -208,9 +211,10 @@ def ground_truth_task(path, split: Optional[str] = None) -> Optional[str]:
     if not os.path.isfile(source):
         return None
     if low.endswith(_PARQUET):
-        from .parquet_lanesegment import is_lanesegment_parquet
+        from .parquet_lanesegment import parquet_task
 
-        return Task.LANESEGMENT.value if is_lanesegment_parquet(source) else Task.CENTERLINE.value
+        task = parquet_task(source)
+        return None if task is None else task.value
     if low.endswith(_PICKLE):
         from .pickle_io import pickle_task
 

@@ -39,7 +39,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from ..constants import EDGE_CONFIDENCE_THRESHOLD, INT64_MAX, INT64_MIN, NUM_ATTRIBUTES
+from ..constants import EDGE_CONFIDENCE_THRESHOLD, INT64_MAX, INT64_MIN, NUM_ATTRIBUTES, Task
 from ..errors import InputError
 from ..frames.checks import MIN_POINTS_GT, MIN_POINTS_PRED, box_problem, edge_problem, lane_problem
 from ..frames.dataset import GroundTruth, Predictions
@@ -70,7 +70,7 @@ from .parquet_io import (
 )
 from .pickle_io import ls_frame_to_official  # noqa: F401  (re-exported: it used to live here)
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "is_lanesegment_parquet", "ls_parquet_kind", "write_ls_predictions",
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "is_lanesegment_parquet", "ls_parquet_kind", "parquet_task", "write_ls_predictions",
            "write_ls_ground_truth", "read_ls_predictions", "read_ls_ground_truth"]
 
 FORMAT_NAME = "olv2bench-lanesegment-frames"
@@ -93,13 +93,22 @@ def _schema_meta(source: str) -> Dict[bytes, bytes]:
         raise InputError(f"not a readable Parquet file ({_short(exc)})", source=source) from None
 
 
-def is_lanesegment_parquet(path) -> bool:
-    """Whether ``path`` is a Parquet file of this format (by its metadata)."""
+def parquet_task(path) -> Optional[Task]:
+    """The task of an olv2bench Parquet file, from its metadata; None where its footer cannot be read.
+
+    A readable Parquet file that is not of this format is taken as the
+    centerline format's: its own reader says if it is not that either.
+    """
     try:
         meta = _schema_meta(os.fspath(path))
     except InputError:  # not readable: the caller's reader reports it
-        return False
-    return meta.get(_META_FORMAT) == FORMAT_NAME.encode()
+        return None
+    return Task.LANESEGMENT if meta.get(_META_FORMAT) == FORMAT_NAME.encode() else Task.CENTERLINE
+
+
+def is_lanesegment_parquet(path) -> bool:
+    """Whether ``path`` is a Parquet file of this format (by its metadata)."""
+    return parquet_task(path) is Task.LANESEGMENT
 
 
 def ls_parquet_kind(path) -> str:

@@ -44,7 +44,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
 
 import numpy as np
 
-from ..constants import PICKLE_PEEK_BYTES, Task
+from ..constants import PICKLE_PEEK_BYTES, PICKLE_PEEK_GROWTH, Task
 from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from ..frames.lanesegment import is_lanesegment_dict
@@ -904,7 +904,7 @@ def pickle_task(path: PathLike, kind: str) -> Task:
             break
         except Exception:  # where a prefix ends, decoding fails in any way: read more
             pass
-        n *= 4
+        n *= PICKLE_PEEK_GROWTH
     data = restricted_loads(head, source)
     frames = data.get("results") if kind == "predictions" and isinstance(data, Mapping) else data
     return detect_task(frames, key) if isinstance(frames, Mapping) else Task.CENTERLINE

@@ -21,7 +21,7 @@ from .matching import ElementMatches, FrameMatches, greedy_match_frames
 from .top import FrameTop, TopTerm, combine_top, frames_top
 
 __all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_orders", "class_orders",
-           "combine_top", "te_matches", "class_matches"]
+           "combine_top", "te_matches", "class_matches", "class_matches_frames"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -128,10 +128,7 @@ def frames_evidence(
     lane_orders = kit_orders([p.confidences[0] for _, p in pairs], tie)
     lanes = greedy_match_frames(lane_dists, lane_orders, config.lane_thresholds_m)
     whole = _elements is None
-    if _elements is None:
-        elements: Sequence[ElementMatches] = te_matches(pairs, config)
-    else:
-        elements = _elements
+    elements: Sequence[ElementMatches] = te_matches(pairs, config) if _elements is None else _elements
     partial = [FrameMatches.joining(e, o, tp, m) for e, o, (tp, m) in zip(elements, lane_orders, lanes)]
     tops = frames_top(pairs, partial, protocols, config)
     # The F-score is a whole-frame number: breakdown parts (scored through _elements) do not repeat it.
@@ -246,6 +243,14 @@ def class_matches(dist: np.ndarray, gt_cls: np.ndarray, pred_cls: np.ndarray, co
 def class_matches_frames(dists: Sequence[np.ndarray], gt_cls: Sequence[np.ndarray], pred_cls: Sequence[np.ndarray],
                          orders: Sequence[np.ndarray], thresholds: Sequence[float]) -> List[np.ndarray]:
     """:func:`class_matches` of many frames, in their visiting orders (:func:`class_orders`), in one pass.
+
+    Parameters
+    ----------
+    dists : sequence of numpy.ndarray, shape (G_f, P_f) each
+    gt_cls : sequence of numpy.ndarray of int, shape (G_f,) each
+    pred_cls : sequence of numpy.ndarray of int, shape (P_f,) each
+    orders : sequence of numpy.ndarray of int, shape (P_f,) each
+    thresholds : sequence of float
 
     Returns
     -------

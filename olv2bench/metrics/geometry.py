@@ -1,4 +1,4 @@
-"""Distances between ground truth and predictions, all pairs of a frame at once.
+"""Distances between ground truth and predictions, for all pairs of a batch of frames at once.
 
 * :func:`ego_relaxation` — the factor ``r_g = max(0.5, 1 - 0.005 e_g)``;
 * :func:`lane_distance_matrix` — ``LD[g, p] = r_g * Fréchet(g, p)`` where the
@@ -14,7 +14,7 @@ below it, so no number changes (see the spec).
 
 from __future__ import annotations
 
-from typing import List
+from typing import List, Sequence, Tuple
 
 import numpy as np
 
@@ -26,6 +26,7 @@ from ..constants import (
     LOWER_BOUND_MARGIN,
     MAX_POINT_DISTANCES_PER_PAIR,
     POINT_DISTANCES_PER_BATCH,
+    PREFILTER_RECHECK_MARGIN,
     SENTINEL_DISTANCE_M,
 )
 from ..errors import InputError
@@ -198,7 +199,7 @@ class FrameMatrices:
     mats : list of numpy.ndarray of float64, shape (G_f, P_f) each
     """
 
-    def __init__(self, shapes, fill: float) -> None:
+    def __init__(self, shapes: Sequence[Tuple[int, int]], fill: float) -> None:
         rows = np.array([g for g, _ in shapes], dtype=np.int64)
         self._width = np.array([p for _, p in shapes], dtype=np.int64)
         self._base = np.concatenate(([0], np.cumsum(rows * self._width)))
@@ -207,7 +208,14 @@ class FrameMatrices:
                      for f in range(len(rows))]
 
     def put(self, f: np.ndarray, i: np.ndarray, j: np.ndarray, values: np.ndarray) -> None:
-        """Set entry ``(i[k], j[k])`` of frame ``f[k]``'s matrix to ``values[k]``, for every ``k``."""
+        """Set entry ``(i[k], j[k])`` of frame ``f[k]``'s matrix to ``values[k]``, for every ``k``.
+
+        Parameters
+        ----------
+        f, i, j : numpy.ndarray of int, shape (K,)
+            Frame, row (GT) and column (prediction) of each entry.
+        values : numpy.ndarray of float, shape (K,)
+        """
         self._flat[self._base[f] + i * self._width[f] + j] = values
 
 
@@ -327,7 +335,7 @@ def lane_distance_matrices(
             # Chamfer is a lower bound of Fréchet, so the kit's pre-filter only
             # matters where float rounding could put it above a distance that
             # is itself just below the threshold: check those pairs exactly.
-            near = keep & (vals >= prefilter_m * (1.0 - 1e-6))
+            near = keep & (vals >= prefilter_m * (1.0 - PREFILTER_RECHECK_MARGIN))
             if near.any():
                 c = np.ascontiguousarray(np.sqrt(sq[..., near]).transpose(2, 0, 1))  # (k, m, n)
                 keep[near] = _chamfer(c, closed_all[G_idx[sel][near]]) * r[near] < prefilter_m
@@ -501,7 +509,8 @@ def te_distance_matrix(
     return 1.0 - ratio
 
 
-def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = 3.0, sentinel: float = 1024.0) -> List[np.ndarray]:
+def nearest_gt_lanes(pairs, lane_dists, prefilter_m: float = CHAMFER_PREFILTER_M,
+                     sentinel: float = SENTINEL_DISTANCE_M) -> List[np.ndarray]:
     """For every predicted lane, the GT lane of its frame nearest by relaxed Fréchet distance.
 
     The distance is the one of SMERF's intersection split: ``r_g * Fréchet``

@@ -1,7 +1,7 @@
 """The lane-segment task: per-frame evidence and the OpenLane-V2 UniScore.
 
 The engine's parts are shared with the centerline task: kit-order sorting,
-greedy matching (:mod:`.matching`, :func:`.evidence.class_matches`), the
+greedy matching (:mod:`.matching`, :func:`.evidence.class_matches_frames`), the
 traffic-element matching (:func:`.evidence.te_matches`), both TOP protocols
 (:func:`.top.top_evidence`), the 11-point AP (:mod:`.det`) and the OLUS
 formula (:func:`.ols.olus`).
@@ -18,7 +18,7 @@ computed in the precision the kit computes it (float32 where every term is).
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -44,14 +44,14 @@ from .aggregate import Aggregate, attribute_details, overflow_warnings
 from .breakdown import cut_parts, part_masks
 from .det import det_l as det_l_aps
 from .det import det_t as det_t_aps
-from .evidence import class_matches, class_orders, kit_orders, te_matches
+from .evidence import class_matches_frames, class_orders, kit_orders, te_matches
 from .lanesegment import (
     area_distance_matrices_rules,
     closed_ground_truth,
     lane_segment_distance_matrices,
     nearest_gt_segments,
 )
-from .matching import ElementMatches, greedy_match_thresholds
+from .matching import ElementMatches, greedy_match_frames
 from .ols import olus
 from .top import FrameTop, TopInputs, VertexAPs, combine_top, top_evidence, top_scores
 
@@ -114,7 +114,8 @@ def scored_areas(category: np.ndarray) -> np.ndarray:
     """Which areas DET_a scores: those of :data:`~olv2bench.constants.AREA_CATEGORIES` (shape (A,), bool).
 
     The area counts (GT and predicted alike) count these only: an area of
-    another category is carried, never matched nor a false positive.
+    another category is carried, and may match a GT area of its own
+    category, but DET_a never counts it as a true or a false positive.
     """
     return np.isin(np.asarray(category, dtype=np.int64), np.asarray(sorted(AREA_CATEGORIES), dtype=np.int64))
 
@@ -204,6 +205,19 @@ def lanesegment_evidence(
             for f, ev in enumerate(out)]
 
 
+def _own_matrices(dists: Dict[Protocol, List[np.ndarray]], earlier: Sequence[Protocol], proto: Protocol, n: int,
+                  matches: List[Dict[Protocol, Any]]) -> List[int]:
+    """The frames whose ``proto`` matrix is no earlier protocol's object; the others get that protocol's matches."""
+    own = []
+    for f in range(n):
+        shared = next((q for q in earlier if dists[q][f] is dists[proto][f]), None)
+        if shared is None:
+            own.append(f)
+        else:
+            matches[f][proto] = matches[f][shared]
+    return own
+
+
 def _evidence(
     pairs: Sequence[Tuple[LaneSegmentFrame, LaneSegmentFrame]],
     config: EvalConfig,
@@ -224,20 +238,22 @@ def _evidence(
         te_all = te_matches(pairs, config)
     else:
         te_all = list(te_given)
-    frames = []
-    for f, (g, p) in enumerate(pairs):
-        lane_order = lane_orders[f]
-        lane: Dict[Protocol, Tuple[np.ndarray, np.ndarray]] = {}
-        area: Dict[Protocol, np.ndarray] = {}
-        for proto in protocols:
-            shared = next((q for q in lane if lane_d[q][f] is lane_d[proto][f]), None)
-            lane[proto] = lane[shared] if shared is not None else greedy_match_thresholds(
-                lane_d[proto][f], lane_order, config.lane_thresholds_m)
-            shared = next((q for q in area if area_d[q][f] is area_d[proto][f]), None)
-            area[proto] = area[shared] if shared is not None else class_matches(
-                area_d[proto][f], g.area_category, p.area_category, _conf(p.area_conf), AREA_THRESHOLDS_M, tie,
-                area_orders[f])
-        frames.append((te_all[f], lane_order, lane, area))
+    lanes: List[Dict[Protocol, Tuple[np.ndarray, np.ndarray]]] = [dict() for _ in pairs]
+    areas: List[Dict[Protocol, np.ndarray]] = [dict() for _ in pairs]
+    for k, proto in enumerate(protocols):
+        # A frame whose matrix is an earlier protocol's object takes its matches; the others of the batch are
+        # matched together.
+        lane_own = _own_matrices(lane_d, protocols[:k], proto, len(pairs), lanes)
+        for f, m in zip(lane_own, greedy_match_frames([lane_d[proto][f] for f in lane_own],
+                                                      [lane_orders[f] for f in lane_own], config.lane_thresholds_m)):
+            lanes[f][proto] = m
+        area_own = _own_matrices(area_d, protocols[:k], proto, len(pairs), areas)
+        found = class_matches_frames([area_d[proto][f] for f in area_own], [pairs[f][0].area_category for f in area_own],
+                                     [pairs[f][1].area_category for f in area_own], [area_orders[f] for f in area_own],
+                                     AREA_THRESHOLDS_M)
+        for f, tp in zip(area_own, found):
+            areas[f][proto] = tp
+    frames = [(te_all[f], lane_orders[f], lanes[f], areas[f]) for f in range(len(pairs))]
 
     tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in pairs]
     for proto in protocols:

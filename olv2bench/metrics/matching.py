@@ -119,6 +119,8 @@ def greedy_match_frames(
     -------
     list of (tp, match), shapes (len(thresholds), P_f) each
     """
+    if not len(dists):
+        return []
     T = len(thresholds)
     sizes = [d.shape[1] for d in dists]
     best_of, dmin_of, group_of, order_of = [], [], [], []
@@ -145,7 +147,7 @@ def greedy_match_frames(
             with np.errstate(invalid="ignore"):
                 ok = dmin < t
             _winners(group, order, ok, tp[k], match[k], best)
-    bounds = np.cumsum(sizes)[:-1]
+    bounds = np.cumsum(sizes, dtype=np.int64)[:-1]
     return [(a.copy(), b.copy()) for a, b in zip(np.split(tp, bounds, axis=1), np.split(match, bounds, axis=1))]
 
 

@@ -698,8 +698,10 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
     Returns
     -------
     f : numpy.ndarray of int, shape (n,)
-        The frame of each row, in frame order.
+        The frame of each AP, in frame order.
     aps : numpy.ndarray of float64, shape (n,)
+        The APs, each repeated as often as the kit counts it (once a cut of
+        the run of equal matrices it belongs to, :func:`_distinct_cuts`).
     """
     F, T, NC, R = n_pred.shape
     C = b.x.shape[3]
@@ -776,7 +778,10 @@ def _distinct_cuts(rows_kept: np.ndarray, cols_kept: np.ndarray) -> Tuple[np.nda
     first : numpy.ndarray of bool, shape (F, T, NC)
         The matrix is the first of its run of equal ones.
     repeats : numpy.ndarray of int64, shape (F, T, NC)
-        The length of the run a first matrix starts (1 elsewhere).
+        The number of cuts from this one to the end of its run: for a first
+        matrix, its run's length, the count its APs are given (the other
+        matrices' values are not used). :func:`_rank_changed_rows` finds
+        the same runs row by row, a finer split that its own rows need.
     """
     F, T, NC = rows_kept.shape[:3]
     first = np.ones((F, T, NC), dtype=bool)

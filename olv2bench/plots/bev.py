@@ -147,7 +147,7 @@ class SegmentLayers:
     @property
     def area_counts(self) -> Tuple[int, int]:
         """``(true positives, false positives)`` of the scored predicted areas at ``area_threshold_m``."""
-        tp = int((self.pred_area_tp & self.pred_area_scored).sum())
+        tp = int(self.pred_area_tp.sum())  # of scored areas only
         return tp, int(self.pred_area_scored.sum()) - tp
 
     @property
@@ -440,21 +440,24 @@ def draw_frame(view: FrameView, title_extra: str = ""):
             Line2D([], [], color=EDGE_COLOURS["spurious"], lw=1, ls=":", label="edge spurious"),
             Line2D([], [], marker="o", ls="", color=GT_COLOUR, mec="black", label="joining point (GT / predicted)"),
         ]
-        if seg is not None:
-            handles[0:4] = [
-                Line2D([], [], color=GT_COLOUR, lw=4, alpha=0.45, label="GT segment (matched), thin: its lanelines"),
-                Line2D([], [], color=MISSED_COLOUR, lw=2, ls="--", label="GT segment missed"),
-                Line2D([], [], color=TP_COLOUR, lw=1.4, label=f"segment, true positive (< {view.threshold_m:g} m)"),
-                Line2D([], [], color=FP_COLOUR, lw=1.4, label="segment, false positive"),
+        if seg is not None:  # the lane entries become segment entries, followed by the areas'
+            area_handles = [
                 Line2D([], [], color=GT_COLOUR, lw=3, alpha=0.35, label="GT area (closed: polygon)"),
                 Line2D([], [], color=TP_COLOUR, lw=1, ls="-.",
                        label=f"area, true positive (< {seg.area_threshold_m:g} m) / red: false positive"),
             ]
             gt_other, pred_other = seg.unscored_counts
             if gt_other or pred_other:
-                handles.insert(6, Line2D([], [], color=UNSCORED_COLOUR, lw=2, ls="-.",
-                                         label=f"area of a category DET_a does not score: not scored "
-                                               f"({gt_other} GT, {pred_other} predicted)"))
+                area_handles.append(Line2D([], [], color=UNSCORED_COLOUR, lw=2, ls="-.",
+                                           label=f"area of a category DET_a does not score: not scored "
+                                                 f"({gt_other} GT, {pred_other} predicted)"))
+            handles[0:4] = [
+                Line2D([], [], color=GT_COLOUR, lw=4, alpha=0.45, label="GT segment (matched), thin: its lanelines"),
+                Line2D([], [], color=MISSED_COLOUR, lw=2, ls="--", label="GT segment missed"),
+                Line2D([], [], color=TP_COLOUR, lw=1.4, label=f"segment, true positive (< {view.threshold_m:g} m)"),
+                Line2D([], [], color=FP_COLOUR, lw=1.4, label="segment, false positive"),
+                *area_handles,
+            ]
         fig.legend(handles=handles, loc="lower right", bbox_to_anchor=(0.98, 0.06), fontsize=8, frameon=False)
         tp, fp, fn = view.counts
         what = "lanes" if seg is None else "segments"
