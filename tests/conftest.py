@@ -2,10 +2,18 @@ import functools
 import json
 import os
 import pathlib
+import sys
 import warnings
 
 import pytest
 from hypothesis import settings
+
+# Compiled test modules (with pytest's rewritten asserts) and package modules are cached in __pycache__ even
+# where PYTHONDONTWRITEBYTECODE is set (as on the project machine): otherwise every xdist worker and every
+# child process compiles them again, about a tenth of the suite's CPU time. Set before any test module is
+# imported, and for the worker and child processes through the environment.
+sys.dont_write_bytecode = False
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
 # Hypothesis profiles, chosen with HYPOTHESIS_PROFILE (read here, before the test modules are imported):
 #   default  each property test's own number of examples (``examples(n)`` = n), random examples;
