@@ -34,25 +34,46 @@ def _fixture_pickles():
             yield path, "ground_truth" if path.name.startswith("gt") else "predictions"
 
 
+def _shape(obj, kind):
+    """What decides where a writer puts a file's first frame entry: the keys around it, and one frame or more."""
+    if kind == "ground_truth":
+        first = next(iter(obj.values()))
+        return kind, tuple(first), tuple(first["annotation"]), len(obj) > 1
+    first = next(iter(obj["results"].values()))
+    return kind, tuple(obj), tuple(first), tuple(first["predictions"]), len(obj["results"]) > 1
+
+
 def test_quick_task_of_every_fixture_pickle_in_every_protocol_is_the_readers():
-    """Every protocol the kit's writers can use (mmcv.dump writes 2), each file decoded only to its first frame."""
+    """Every protocol the kit's writers can use (mmcv.dump writes 2), each file decoded only to its first frame.
+
+    Every fixture pickle as it is on disk and in protocol 2; every protocol on the smallest file of each shape (the
+    keys around its first frame, one frame or more), which is what decides where a protocol's opcodes set it."""
     import olv2bench.io.pickle_io as pio
     from olv2bench.io.limits import Budget
 
+    def peeked(obj, key, protocol):
+        data = pickle.dumps(obj, protocol=protocol)
+        with pytest.raises(pio._Peeked) as found:  # stopped at the first frame, not at the end
+            pio._FirstFramePeek(io.BytesIO(data), Budget(len(data)), key).load()
+        return found.value.task.value
+
     checked = 0
+    smallest = {}
     for path, kind in _fixture_pickles():
         read = open_ground_truth(str(path)) if kind == "ground_truth" else open_predictions(str(path))
         with open(path, "rb") as fh:  # a fixture of this repository, not foreign input
             obj = pickle.load(fh)
         key = "annotation" if kind == "ground_truth" else "predictions"
-        for protocol in range(pickle.HIGHEST_PROTOCOL + 1):
-            data = pickle.dumps(obj, protocol=protocol)
-            with pytest.raises(pio._Peeked) as found:  # stopped at the first frame, not at the end
-                pio._FirstFramePeek(io.BytesIO(data), Budget(len(data)), key).load()
-            assert found.value.task.value == read.task, (path, protocol)
-            checked += 1
+        assert peeked(obj, key, 2) == read.task, path
         assert pickle_task(path, kind).value == read.task  # a small file: decoded whole
-    assert checked > 100
+        shape = (read.task, *_shape(obj, kind))
+        if shape not in smallest or path.stat().st_size < smallest[shape][0]:
+            smallest[shape] = (path.stat().st_size, obj, key, read.task)
+        checked += 1
+    assert checked == 86 and len(smallest) == 8  # both tasks, both kinds, one frame or more
+    for _, obj, key, task in smallest.values():
+        for protocol in range(pickle.HIGHEST_PROTOCOL + 1):
+            assert peeked(obj, key, protocol) == task, (task, key, protocol)
 
 
 @pytest.mark.parametrize("pred, gt, task", [(LS_PRED, LS_GT, "lanesegment"), (CL_PRED, CL_GT, "centerline")])
