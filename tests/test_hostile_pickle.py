@@ -13,7 +13,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import METRICS, case_paths, examples, expected
+from conftest import METRICS, case_paths, examples, expected, scored_both
 from hostile import (
     FALSE,
     PROTO3,
@@ -214,9 +214,15 @@ def test_memory_bombs_are_refused_confined(tmp_path, gt_path):
 
 # --- 4. protocols 0-5 and both numpy module names --------------------------------------------
 
-@pytest.mark.parametrize("case", ["public-mixed-a", "public-float16", "public-np2"])
-@pytest.mark.parametrize("protocol", [0, 1, 2, 3, 4, 5])
+# Every protocol on the case with the most kinds of arrays (float16 and float32, C and Fortran order, scalars);
+# the others in protocol 2 (what mmcv.dump writes) and 5 (the fast path's opcodes), to cover both decoders.
+PROTOCOL_RUNS = [("public-float16", p) for p in range(6)] + [(c, p) for c in ("public-mixed-a", "public-np2")
+                                                                for p in (2, 5)]
+
+
+@pytest.mark.parametrize("case,protocol", PROTOCOL_RUNS)
 def test_every_protocol_gives_identical_numbers(tmp_path, case, protocol):
+    assert pickle.HIGHEST_PROTOCOL == 5  # a new protocol: add it to PROTOCOL_RUNS
     pred, gt = case_paths(case)
     with open(pred, "rb") as fh:
         # A trusted fixture, read with olv2bench's own reader: pickle.load cannot read a numpy-2 pickle under numpy 1.x.
@@ -226,8 +232,8 @@ def test_every_protocol_gives_identical_numbers(tmp_path, case, protocol):
         pickle.dump(data, fh, protocol=protocol)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
-        want = olv2bench.evaluate_protocols(gt, pred, ("v1.0", "v1.1"))
         got = olv2bench.evaluate_protocols(gt, str(path), ("v1.0", "v1.1"))
+    want = scored_both(pred, gt)  # the shipped file's own numbers, scored once a process
     exp = expected(case)
     for proto in ("v1.0", "v1.1"):
         for k in METRICS:
