@@ -77,9 +77,9 @@ def _frames(case):
 def test_evaluator_stream_split_merge_equal_one_shot(case, protocol):
     pairs = _frames(case)
     pred, gt = case_paths(case)
+    one = scored_both(pred, gt)[protocol]  # the one-shot numbers (evaluate_protocols = evaluate: test_api)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
-        one = olv2bench.evaluate(gt, pred, protocol=protocol).to_dict()
         stream = olv2bench.Evaluator(protocol=protocol)
         for g, p in pairs:
             stream.update(g.token, g, p)
