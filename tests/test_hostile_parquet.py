@@ -127,15 +127,7 @@ def test_decompression_bomb_is_refused_before_decoding(case, tmp_path, monkeypat
         read_predictions(path)
 
 
-_STRING_BOMB = textwrap.dedent("""
-    import resource, sys
-    resource.setrlimit(resource.RLIMIT_AS, (2 * 2**30, 2 * 2**30))
-    from olv2bench.io.parquet_io import read_predictions
-    print(len(read_predictions(sys.argv[1]).frames))
-""")
-
-
-def test_repeated_long_strings_are_not_expanded(case, tmp_path):
+def test_repeated_long_strings_are_not_expanded(case, worker, tmp_path):
     """One 8 MB token part on 400 rows: 3.2 GB as plain strings, a few kB in the file."""
     table = pq.read_table(case["dir"] / "pred.parquet")
     rows = 400
@@ -145,8 +137,7 @@ def test_repeated_long_strings_are_not_expanded(case, tmp_path):
     path = tmp_path / "strings.parquet"
     pq.write_table(table, path, compression="zstd", write_page_checksum=True)
     assert os.path.getsize(path) < 500_000
-    res = subprocess.run([sys.executable, "-c", _STRING_BOMB, str(path)], capture_output=True, text=True, env=ENV)
-    assert res.returncode == 0 and res.stdout.strip() == str(rows), res.stderr[-500:]
+    assert worker.frames_of(path) == rows  # read within 2 GiB of address space
 
 
 def test_bits_must_agree_with_the_values(case, worker, tmp_path):
@@ -481,20 +472,12 @@ def test_convert_refuses_to_overwrite_its_input(case, worker, tmp_path):
     assert _scores(olv2bench.load_predictions(tmp_path / "b.pkl"), case["gt"]) == case["ref"]
 
 
-def _no_fsize_limit_signal():
-    import resource
-
-    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
-
-
 def test_write_failures_are_exit_2_naming_the_file(case, worker, tmp_path):
     line = _one_line_error(worker.cli("convert", case["dir"] / "pred.pkl", tmp_path / "nowhere" / "p.parquet"))
     assert "nowhere" in line and "does not exist" in line
     # a full disk (simulated with a file-size limit): exit 2, no partial or temporary file
     for dst in ("p.parquet", "p.pkl"):
-        res = _cli_process("convert", case["dir"] / "pred.parquet", tmp_path / dst, preexec_fn=_no_fsize_limit_signal)
-        line = _one_line_error(res)
+        line = _one_line_error(worker.cli("convert", case["dir"] / "pred.parquet", tmp_path / dst, fsize=4096))
         assert dst in line and "cannot write" in line
     assert _leftovers(tmp_path) == []
     if os.geteuid() != 0:  # root writes anywhere
@@ -508,17 +491,30 @@ def test_write_failures_are_exit_2_naming_the_file(case, worker, tmp_path):
 # ------------------------------------------------------------------ fuzzing
 
 _WORKER = textwrap.dedent("""
-    import contextlib, io, json, resource, sys
+    import contextlib, io, json, resource, signal, sys
     resource.setrlimit(resource.RLIMIT_AS, (2 * 2**30, 2 * 2**30))
     from olv2bench.cli import main
+    from olv2bench.io.parquet_io import read_predictions
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # past a file-size limit a write fails (EFBIG), as on a full disk
     for line in sys.stdin:
-        args = json.loads(line)
+        job = json.loads(line)
         out, err = io.StringIO(), io.StringIO()
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        if "frames_of" in job:  # the frames read_predictions finds in a file, in this confined process
+            print(len(read_predictions(job["frames_of"]).frames), file=out)
+            code = 0
+        else:
+            fsize = job.get("fsize")
+            old = resource.getrlimit(resource.RLIMIT_FSIZE)
+            if fsize is not None:
+                resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, old[1]))
             try:
-                code = main(args)
-            except SystemExit as exc:
-                code = exc.code
+                with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                    try:
+                        code = main(job["args"])
+                    except SystemExit as exc:
+                        code = exc.code
+            finally:
+                resource.setrlimit(resource.RLIMIT_FSIZE, old)
         sys.__stdout__.write(json.dumps({"code": code, "out": out.getvalue(), "err": err.getvalue()}) + "\\n")
         sys.__stdout__.flush()
 """)
@@ -537,14 +533,24 @@ class _Worker:
     def score(self, pred, gt):
         return self.run("score", pred, gt, "--json", "--protocol", "v1.1")
 
-    def cli(self, *args):
-        """``olv2bench ARGS`` in the confined worker, as a :class:`helpers.CliRun`."""
-        res = self.run(*args)
+    def cli(self, *args, fsize=None):
+        """``olv2bench ARGS`` in the confined worker, as a :class:`helpers.CliRun`; with ``fsize``, under a file-size
+        limit of that many bytes (a full disk) for that run only."""
+        res = self.run(*args, fsize=fsize)
         return CliRun(res["code"], res["out"], res["err"])
 
-    def run(self, *args):
+    def frames_of(self, path):
+        """How many frames ``read_predictions`` finds in ``path``, read in the confined worker."""
+        res = self._send({"frames_of": str(path)})
+        assert res["code"] == 0, res
+        return int(res["out"])
+
+    def run(self, *args, fsize=None):
+        return self._send({"args": [str(a) for a in args], "fsize": fsize})
+
+    def _send(self, job):
         try:
-            self.proc.stdin.write(json.dumps([str(a) for a in args]) + "\n")
+            self.proc.stdin.write(json.dumps(job) + "\n")
             self.proc.stdin.flush()
             line = self.proc.stdout.readline()
         except BrokenPipeError:
