@@ -79,14 +79,29 @@ def test_picture_names_cannot_escape_the_folder():
     assert "/" not in picture_name(("val", "a/b", "c")) and not picture_name((".", ".", "..")).startswith(".")
 
 
-def test_plot_command(tmp_path, capsys):
+def test_plot_command(tmp_path, capsys, monkeypatch):
+    import olv2bench.plots.bev as bev
+
     pred, gt = case_paths("public-mixed-a")
     out = tmp_path / "pics"
-    assert main(["plot", pred, gt, "--worst", "2", "--out", str(out), "--threshold-m", "2"]) == 0
+    drawn = []
+
+    def save(view, path):  # the worst frames' pictures: which, and where (drawing them is test_pictures_...'s)
+        drawn.append(view)
+        with open(path, "wb") as fh:
+            fh.write(b"\x89PNG\r\n\x1a\n")
+
+    with monkeypatch.context() as mp:
+        mp.setattr(bev, "save_frame_png", save)
+        assert main(["plot", pred, gt, "--worst", "2", "--out", str(out), "--threshold-m", "2"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 2 and len(list(out.glob("*.png"))) == 2 and "at 2 m" in lines[0]
-    token = "/".join(next(iter(olv2bench.open_ground_truth(gt).frames)))
-    assert main(["plot", pred, gt, "--frame", token, "--out", str(out)]) == 0
+    assert len(drawn) == 2 and all(v.threshold_m == 2.0 for v in drawn)
+    first = next(iter(olv2bench.open_ground_truth(gt).frames))
+    token = "/".join(first)
+    assert main(["plot", pred, gt, "--frame", token, "--out", str(out)]) == 0  # drawn for real
+    picture = (out / picture_name(first)).read_bytes()
+    assert picture[:8] == b"\x89PNG\r\n\x1a\n" and len(picture) > 1000
     assert main(["plot", pred, gt, "--frame", "nope", "--out", str(out)]) == 2
     assert "no GT frame" in capsys.readouterr().err
     assert main(["plot", pred, gt, "--worst", "1", "--threshold-m", "1.5", "--out", str(out)]) == 2
