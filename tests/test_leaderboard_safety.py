@@ -403,18 +403,16 @@ def test_png_draws_names_as_plain_text(tmp_path, monkeypatch):
     root = tmp_path / "b"
     root.mkdir()
     _make_board(root, ["$\\frac{1}{$", "$x^2$", "_hidden", "a$b"], title="$\\undefinedmacro$")
-    res = _main("leaderboard", str(root))
-    assert res.returncode == 0, res.stderr
-    assert (root / "leaderboard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    # and no text went through the mathtext parser at all
+    # no text goes through the mathtext parser at all (render_png lets the error through: the run would fail)
     import matplotlib.mathtext
 
     def no_math(*a, **k):
         raise AssertionError("mathtext used")
 
-    report = _report(root)
     monkeypatch.setattr(matplotlib.mathtext.MathTextParser, "parse", no_math)
-    assert render.render_png(report)[:4] == b"\x89PNG"
+    res = _main("leaderboard", str(root))
+    assert res.returncode == 0, res.stderr
+    assert (root / "leaderboard.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_params_are_written_one_way_everywhere(tmp_path, without_png):
