@@ -11,8 +11,8 @@ import math
 import os
 import re
 import shutil
+import signal
 import subprocess
-import sys
 import warnings
 
 import pytest
@@ -569,12 +569,16 @@ def test_full_disk_leaves_the_old_outputs(board, tmp_path):
     m["title"] = "a new title"
     (root / "manifest.json").write_text(json.dumps(m))
     limit = max(len(b) for b in before.values()) // 2  # the largest output cannot be written
-
-    def small_files():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-
-    res = subprocess.run([sys.executable, "-m", "olv2bench", "leaderboard", str(root)], capture_output=True,
-                         text=True, preexec_fn=small_files)
+    # A real file-size limit on this process for the run (its output goes to memory): past it a write fails with
+    # EFBIG, as on a full disk, once SIGXFSZ (which would kill the process) is ignored.
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
+    try:
+        res = _main("leaderboard", str(root))
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, handler)
     errors = [line for line in res.stderr.splitlines() if "error" in line]
     assert res.returncode == 2 and len(errors) == 1 and "File too large" in errors[0], res.stderr
     assert {n: (root / n).read_bytes() for n in names} == before
