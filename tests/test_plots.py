@@ -188,7 +188,8 @@ def test_report_page_is_self_contained_and_consistent(tmp_path, capsys):
     assert frame_rows(a.evidence, EvalConfig())[0] == a.rows[0]
 
 
-def test_comparison_of_two_submissions(tmp_path):
+def test_comparison_of_two_submissions(tmp_path, monkeypatch):
+    import olv2bench.analysis.report as report
     from olv2bench.analysis.report import compare
 
     (weak, strong), gt = _synthetic_pair(tmp_path)
@@ -202,9 +203,12 @@ def test_comparison_of_two_submissions(tmp_path):
     same = compare(g, olv2bench.open_predictions(weak), olv2bench.open_predictions(weak), EvalConfig(), resamples=50,
                    worst=0)
     assert all(v == (0.0, 0.0, 0.0) for v in same.change.values())
+    drawn = []  # the worst frames' pictures, recorded (test_report_page_is_self_contained_... draws them)
+    monkeypatch.setattr(report, "_picture", lambda pair, *a: drawn.append(pair[0].token) or b"\x89PNG-recorded")
     assert main(["report", weak, strong, gt, "--out", str(tmp_path / "c"), "--worst", "1", "--bootstrap", "100"]) == 0
     page = (tmp_path / "c" / "index.html").read_text()
     assert "Change B - A" in page and "Frame by frame" in page
+    assert drawn and page.count("data:image/png;base64,") == len(drawn)
 
 
 def test_report_escapes_what_submissions_say(tmp_path):
