@@ -79,14 +79,29 @@ def test_picture_names_cannot_escape_the_folder():
     assert "/" not in picture_name(("val", "a/b", "c")) and not picture_name((".", ".", "..")).startswith(".")
 
 
-def test_plot_command(tmp_path, capsys):
+def test_plot_command(tmp_path, capsys, monkeypatch):
+    import olv2bench.plots.bev as bev
+
     pred, gt = case_paths("public-mixed-a")
     out = tmp_path / "pics"
-    assert main(["plot", pred, gt, "--worst", "2", "--out", str(out), "--threshold-m", "2"]) == 0
+    drawn = []
+
+    def save(view, path):  # the worst frames' pictures: which, and where (drawing them is test_pictures_...'s)
+        drawn.append(view)
+        with open(path, "wb") as fh:
+            fh.write(b"\x89PNG\r\n\x1a\n")
+
+    with monkeypatch.context() as mp:
+        mp.setattr(bev, "save_frame_png", save)
+        assert main(["plot", pred, gt, "--worst", "2", "--out", str(out), "--threshold-m", "2"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 2 and len(list(out.glob("*.png"))) == 2 and "at 2 m" in lines[0]
-    token = "/".join(next(iter(olv2bench.open_ground_truth(gt).frames)))
-    assert main(["plot", pred, gt, "--frame", token, "--out", str(out)]) == 0
+    assert len(drawn) == 2 and all(v.threshold_m == 2.0 for v in drawn)
+    first = next(iter(olv2bench.open_ground_truth(gt).frames))
+    token = "/".join(first)
+    assert main(["plot", pred, gt, "--frame", token, "--out", str(out)]) == 0  # drawn for real
+    picture = (out / picture_name(first)).read_bytes()
+    assert picture[:8] == b"\x89PNG\r\n\x1a\n" and len(picture) > 1000
     assert main(["plot", pred, gt, "--frame", "nope", "--out", str(out)]) == 2
     assert "no GT frame" in capsys.readouterr().err
     assert main(["plot", pred, gt, "--worst", "1", "--threshold-m", "1.5", "--out", str(out)]) == 2
@@ -173,7 +188,8 @@ def test_report_page_is_self_contained_and_consistent(tmp_path, capsys):
     assert frame_rows(a.evidence, EvalConfig())[0] == a.rows[0]
 
 
-def test_comparison_of_two_submissions(tmp_path):
+def test_comparison_of_two_submissions(tmp_path, monkeypatch):
+    import olv2bench.analysis.report as report
     from olv2bench.analysis.report import compare
 
     (weak, strong), gt = _synthetic_pair(tmp_path)
@@ -187,9 +203,12 @@ def test_comparison_of_two_submissions(tmp_path):
     same = compare(g, olv2bench.open_predictions(weak), olv2bench.open_predictions(weak), EvalConfig(), resamples=50,
                    worst=0)
     assert all(v == (0.0, 0.0, 0.0) for v in same.change.values())
+    drawn = []  # the worst frames' pictures, recorded (test_report_page_is_self_contained_... draws them)
+    monkeypatch.setattr(report, "_picture", lambda pair, *a: drawn.append(pair[0].token) or b"\x89PNG-recorded")
     assert main(["report", weak, strong, gt, "--out", str(tmp_path / "c"), "--worst", "1", "--bootstrap", "100"]) == 0
     page = (tmp_path / "c" / "index.html").read_text()
     assert "Change B - A" in page and "Frame by frame" in page
+    assert drawn and page.count("data:image/png;base64,") == len(drawn)
 
 
 def test_report_escapes_what_submissions_say(tmp_path):
