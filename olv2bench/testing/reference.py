@@ -59,13 +59,9 @@ def frechet(gt: np.ndarray, pred: np.ndarray) -> float:
     g, p = _floats(gt), _floats(pred)
     n, m = len(p), len(g)
     ca = [[0.0] * m for _ in range(n)]
-    dist = _dist
-    if all(len(x) == 3 for x in g) and all(len(x) == 3 for x in p):  # _dist written out for 3-d points
-        def dist(a: Sequence[float], b: Sequence[float]) -> float:
-            return math.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2)
     for i in range(n):
         for j in range(m):
-            c = dist(p[i], g[j])
+            c = _dist(p[i], g[j])
             if i == 0 and j == 0:
                 ca[i][j] = c
             elif i == 0:
@@ -82,11 +78,7 @@ def chamfer(gt: np.ndarray, pred: np.ndarray) -> float:
     g, p = _floats(gt), _floats(pred)
     if g[0] == g[-1]:
         g = g[:-1]
-    if all(len(x) == 3 for x in g) and all(len(x) == 3 for x in p):  # _dist written out for 3-d points
-        sqrt = math.sqrt
-        d = [[sqrt((ax - bx) ** 2 + (ay - by) ** 2 + (az - bz) ** 2) for bx, by, bz in g] for ax, ay, az in p]
-    else:
-        d = [[_dist(a, b) for b in g] for a in p]
+    d = [[_dist(a, b) for b in g] for a in p]
     to_gt = sum(min(row) for row in d) / len(p)
     to_pred = sum(min(d[i][j] for i in range(len(p))) for j in range(len(g))) / len(g)
     return (to_pred + to_gt) / 2
@@ -118,11 +110,6 @@ def _relaxation(points: np.ndarray) -> float:
     """
     if points.dtype == np.float64:
         ego = min(math.sqrt(sum(float(x) ** 2 for x in p)) for p in points)
-    elif points.ndim == 2 and points.shape[1] == 3 and len(points):  # the loop below, element by element at once
-        f = points.astype(np.float32)
-        x, y, z = f[:, 0], f[:, 1], f[:, 2]
-        sq = (x * x + y * y) + z * z  # float32 throughout, in the same order
-        ego = min(np.sqrt(sq.astype(points.dtype)).tolist())
     else:
         norms = []
         for p in points:
