@@ -40,6 +40,25 @@ def test_confidence_cuts_match_reference():
         assert list(got) == want
 
 
+@settings(max_examples=examples(40), deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 30), st.integers(0, 12), st.sampled_from([np.float16, np.float32, np.float64])),
+                min_size=1, max_size=8), st.integers(0, 2**31 - 1))
+def test_confidence_cuts_of_many_frames_equal_each_frame_alone(frames, seed):
+    """The batch (frames of other sizes and dtypes, some empty, some without GT) is the reference frame by frame."""
+    from olv2bench.metrics.top import _confidence_cuts_batch
+
+    rng = np.random.default_rng(seed)
+    confs = [np.round(rng.random(n), 1).astype(dtype) for n, _, dtype in frames]
+    tps = [rng.random(n) < 0.5 for n, _, _ in frames]
+    orders = [argsort(-c.astype(np.float64)) for c in confs]
+    got = _confidence_cuts_batch(confs, orders, tps, [g for _, g, _ in frames])
+    for n, (conf, tp, (_, n_gt, _)) in enumerate(zip(confs, tps, frames)):
+        if not len(conf):
+            assert np.all(got[n] == np.inf)  # nothing is kept
+        else:
+            assert list(got[n]) == reference._cuts(list(conf), [int(x) for x in tp], n_gt, TieOrder.KIT)
+
+
 def _lcg_bits(n, seed):
     x, out = seed, []
     for _ in range(n):

@@ -378,16 +378,24 @@ def _confidence_cuts_batch(confs: Sequence[np.ndarray], orders: Sequence[np.ndar
     if not len(has):
         return out
     P = int(sizes.max())
+    # Every frame's predictions in its order, all frames at once: row n of the padded arrays is frame has[n].
+    n_has = sizes[has]
+    starts = np.cumsum(sizes) - sizes
+    ranked = np.concatenate([orders[f] for f in has.tolist()]).astype(np.int64) + np.repeat(starts[has], n_has)
+    # Where each ranked prediction goes in the padded (frames, P) arrays, flattened.
+    slot = np.arange(len(ranked)) + np.repeat(np.arange(len(has)) * P - (np.cumsum(n_has) - n_has), n_has)
     sorted_conf = np.zeros((len(has), P))
     hits = np.zeros((len(has), P), dtype=np.float32)
-    for n, f in enumerate(has.tolist()):
-        sorted_conf[n, : sizes[f]] = confs[f][orders[f]]
-        hits[n, : sizes[f]] = tps[f][orders[f]]
-    denom = np.array([np.float32(max(n_gts[f], FLOAT32_EPS)) for f in has.tolist()], dtype=np.float32)
+    sorted_conf.reshape(-1)[slot] = np.concatenate([np.asarray(c) for c in confs])[ranked]
+    hits.reshape(-1)[slot] = np.concatenate([np.asarray(t, dtype=bool) for t in tps])[ranked]
+    n_gt = np.asarray(n_gts, dtype=np.int64)[has]
+    denom = np.where(n_gt > 0, n_gt.astype(np.float32), np.float32(FLOAT32_EPS))  # max(n_gt, eps) in float32
     recall = np.cumsum(hits, axis=1, dtype=np.float32) / denom[:, None]
-    recall[np.arange(P)[None, :] >= sizes[has][:, None]] = np.inf
+    recall[np.arange(P)[None, :] >= n_has[:, None]] = np.inf
     rows = np.arange(len(has))[:, None]
-    taken = recall[rows, np.stack([_closest_observation_index(int(sizes[f])) for f in has.tolist()])]
+    lengths, which = np.unique(n_has, return_inverse=True)
+    taken_at = np.stack([_closest_observation_index(int(n)) for n in lengths.tolist()])[which.reshape(-1)]
+    taken = recall[rows, taken_at]
     # Recall never decreases: the last position holding a value is how many are at most it, less one.
     last = (recall[:, None, :] <= taken[:, :, None]).sum(axis=2) - 1
     out[has] = sorted_conf[rows, last]
