@@ -253,14 +253,19 @@ def test_a_json_tree_with_both_tasks_files_takes_the_first_pred_s_task(tmp_path,
     assert "whose task chose the JSON tree's files" in res.stderr and scored == []
 
 
-@pytest.mark.parametrize("cut", [0, 300, -100])
-def test_a_damaged_parquet_pred_is_reported_by_its_reader_not_as_another_task(tmp_path, cut):
-    """A Parquet file whose footer cannot be read has no task: the message is the reader's, for every command."""
-    good = tmp_path / "good.parquet"
+@pytest.fixture(scope="module")
+def ls_parquet_bytes(tmp_path_factory):
+    """The lane-segment case's predictions as a Parquet file's bytes (written once for the module)."""
+    good = tmp_path_factory.mktemp("ls") / "good.parquet"
     write_predictions(open_predictions(LS_PRED), good)
-    data = good.read_bytes()
+    return good.read_bytes()
+
+
+@pytest.mark.parametrize("cut", [0, 300, -100])
+def test_a_damaged_parquet_pred_is_reported_by_its_reader_not_as_another_task(tmp_path, ls_parquet_bytes, cut):
+    """A Parquet file whose footer cannot be read has no task: the message is the reader's, for every command."""
     bad = tmp_path / "bad.parquet"
-    bad.write_bytes(data[:cut] if cut else b"")
+    bad.write_bytes(ls_parquet_bytes[:cut] if cut else b"")
     assert ground_truth_task(bad) is None
     with pytest.raises(InputError) as want:
         open_predictions(str(bad))
