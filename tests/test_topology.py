@@ -117,7 +117,7 @@ def test_ranking_from_gt_entries_equals_building_the_rows(seed, n_cuts, scale, t
         fast, _, _ = top._row_values(b, fl, rk, ck, threshold, tie)
         f, slow = top._rank_changed_rows(b, fl, rk, ck, threshold, tie)
         for frame in range(F):
-            assert math.fsum(fast[frame].tolist()) == math.fsum(slow[f == frame].tolist())
+            assert math.fsum(fast[frame]) == math.fsum(slow[f == frame].tolist())
 
 
 @settings(max_examples=examples(10), deadline=None)

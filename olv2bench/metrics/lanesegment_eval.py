@@ -218,6 +218,26 @@ def _own_matrices(dists: Dict[Protocol, List[np.ndarray]], earlier: Sequence[Pro
     return own
 
 
+def _sharing_lane_matches(protocols: Sequence[Protocol],
+                          lanes: Sequence[Dict[Protocol, Tuple[np.ndarray, np.ndarray]]]) -> List[List[Protocol]]:
+    """The protocols grouped so that, in every frame, those of a group read the same lane matches.
+
+    Topology reads only the lane and element matches, so each group's TOP
+    evidence comes from one pass of :func:`.top.top_evidence` (what the
+    protocols share computed once); where no GT ring is closed, that is one
+    group of all.
+    """
+    groups: List[List[Protocol]] = []
+    for proto in protocols:
+        for group in groups:
+            if all(lane[proto] is lane[group[0]] for lane in lanes):
+                group.append(proto)
+                break
+        else:
+            groups.append([proto])
+    return groups
+
+
 def _evidence(
     pairs: Sequence[Tuple[LaneSegmentFrame, LaneSegmentFrame]],
     config: EvalConfig,
@@ -256,14 +276,15 @@ def _evidence(
     frames = [(te_all[f], lane_orders[f], lanes[f], areas[f]) for f in range(len(pairs))]
 
     tops: List[Dict[Protocol, FrameTop]] = [dict() for _ in pairs]
-    for proto in protocols:
+    for group in _sharing_lane_matches(protocols, lanes):
+        proto = group[0]
         items = [
             TopInputs(g.topology_lsls, g.topology_lste, p.topology_lsls, p.topology_lste, _conf(p.lane_conf),
                       lane_order, lane[proto][0], lane[proto][1], g.num_lanes,
                       _conf(p.te_conf), te.te_order, te.te_tp, te.te_match, g.num_elements)
             for (g, p), (te, lane_order, lane, _) in zip(pairs, frames)
         ]
-        for f, t in enumerate(top_evidence(items, config, [proto])):
+        for f, t in enumerate(top_evidence(items, config, group)):
             tops[f].update(t)
 
     out = []

@@ -639,7 +639,8 @@ def _kept(base: _TermFrames, rules: ProtocolRules, lane_cuts: Optional[np.ndarra
 
 
 def _row_values(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kept: np.ndarray, threshold: float,
-                tie_order: TieOrder) -> Tuple[List[np.ndarray], np.ndarray, np.ndarray]:
+                tie_order: TieOrder, distinct: Optional[Tuple[np.ndarray, np.ndarray]] = None,
+                ) -> Tuple[List[List[float]], np.ndarray, np.ndarray]:
     """The per-vertex APs of every row of every matrix of a term.
 
     Rows whose AP is a constant (no GT neighbour that is also predicted) are
@@ -655,10 +656,13 @@ def _row_values(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_ke
     rows_kept, cols_kept : numpy.ndarray of bool, shape (F, T, NC, R) / (F, T, NC, C)
     threshold : float
     tie_order : TieOrder
+    distinct : (numpy.ndarray, numpy.ndarray), optional
+        :func:`_distinct_cuts` of these kept vertices, if already known (it
+        is the same for a term and its transpose).
 
     Returns
     -------
-    ranked_aps : list of numpy.ndarray of float64, one per frame
+    ranked_aps : list of list of float, one per frame
         The ranked APs, each repeated as often as the kit counts it.
     ones : numpy.ndarray of int, shape (F,)
         How many constant APs of 1.
@@ -681,15 +685,17 @@ def _row_values(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_ke
     nontrivial = (valid & has_gt & (n_pred > 0)).any(axis=(1, 2, 3))
     ones = (valid & ~has_gt & (n_pred == 0)).sum(axis=(1, 2, 3))
     if threshold >= 0:
-        f, values = _entry_aps(b, fill, rows_kept, cols_kept, cols, n_pred, threshold, tie_order)
+        f, values = _entry_aps(b, fill, rows_kept, cols_kept, cols, n_pred, threshold, tie_order, distinct)
     else:
         f, values = _rank_changed_rows(b, fill, rows_kept, cols_kept, threshold, tie_order)
-    bounds = np.cumsum(np.bincount(f, minlength=F))[:-1]
-    return np.split(values, bounds), ones, nontrivial
+    bounds = np.concatenate(([0], np.cumsum(np.bincount(f, minlength=F)))).tolist()
+    flat = values.tolist()
+    return [flat[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])], ones, nontrivial
 
 
 def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kept: np.ndarray, cols: np.ndarray,
-               n_pred: np.ndarray, threshold: float, tie_order: TieOrder) -> Tuple[np.ndarray, np.ndarray]:
+               n_pred: np.ndarray, threshold: float, tie_order: TieOrder,
+               distinct: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> Tuple[np.ndarray, np.ndarray]:
     """APs of the rows with a relevant entry, ranked from the GT entries (a non-negative threshold).
 
     A GT entry's fill is 0, never predicted: the relevant entries of row
@@ -715,7 +721,7 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
     C = b.x.shape[3]
     rows_kept = np.broadcast_to(rows_kept, (F, T, NC, R))
     cols_kept = np.broadcast_to(cols_kept, (F, T, NC, C))
-    first, repeats = _distinct_cuts(rows_kept, cols_kept)
+    first, repeats = distinct if distinct is not None else _distinct_cuts(rows_kept, cols_kept)
     found: List[Tuple[np.ndarray, ...]] = []  # per chunk: entry, threshold, cut, entries ranked before, ties
     for lo, hi in b.entry_chunks:
         en = b.entries(lo, hi)
@@ -987,12 +993,17 @@ def top_evidence(items: Sequence[TopInputs], config: "EvalConfig",
                 rules = RULES[proto]
                 rows_kept, cols_kept = _kept(base, rules, lane_cuts, te_cuts)
                 fill = base.fill(rules.unmatched_scale)
-                rows = _row_values(base, fill, rows_kept, cols_kept, threshold, tie_order)
+                n_cuts = max(rows_kept.shape[2], cols_kept.shape[2])
+                F, R, C = fill.shape
+                # The runs of equal matrices are those of the term and of its transpose alike.
+                distinct = _distinct_cuts(np.broadcast_to(rows_kept, (F, n_t, n_cuts, R)),
+                                          np.broadcast_to(cols_kept, (F, n_t, n_cuts, C)))
+                rows = _row_values(base, fill, rows_kept, cols_kept, threshold, tie_order, distinct)
                 cols = _row_values(base.transposed(), fill.transpose(0, 2, 1), cols_kept, rows_kept, threshold,
-                                   tie_order)
-                n_matrices = n_t * max(rows_kept.shape[2], cols_kept.shape[2])
+                                   tie_order, distinct)
+                n_matrices = n_t * n_cuts
                 for n, g in enumerate(group):
-                    total = math.fsum(rows[0][n].tolist() + cols[0][n].tolist() + [float(rows[1][n] + cols[1][n])])
+                    total = math.fsum(rows[0][n] + cols[0][n] + [float(rows[1][n] + cols[1][n])])
                     terms[proto, kind][frames[g]] = TopTerm(total, n_matrices * sum(shapes[g]),
                                                             bool(rows[2][n] or cols[2][n]))
     return [{p: FrameTop(terms[p, "ll"].get(f, empty), terms[p, "lt"].get(f, empty)) for p in protocols}
