@@ -754,7 +754,7 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
     f, i = gf[e], gi[e]
     k = per_cut[0] + 1
     row = ((f * T + t) * NC + r) * R + i
-    order = np.lexsort((k, row))
+    order = np.argsort(row * (C + 1) + k, kind="stable")  # by row, then rank (1 <= k <= C): lexsort's order
     row, k, e, t, r = row[order], k[order], e[order], t[order], r[order]
     starts = np.flatnonzero(np.concatenate(([True], row[1:] != row[:-1])))
     lengths = np.diff(np.append(starts, len(row)))
