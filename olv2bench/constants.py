@@ -21,6 +21,7 @@ __all__ = [
     "INT64_MAX",
     "RESAMPLE_ENTRIES_PER_BATCH",
     "MAX_POINT_DISTANCES_PER_PAIR",
+    "MAX_POINT_DISTANCES_PER_FRAME",
     "POINT_DISTANCES_PER_BATCH",
     "GEOMETRY_BATCH_PAIRS",
     "LOWER_BOUND_MARGIN",
@@ -253,6 +254,12 @@ RESAMPLE_ENTRIES_PER_BATCH: int = 1 << 22
 #: Most point distances computed for one pair of lines (a lane of 4,096 points against another):
 #: the dataset's lines have at most a few hundred points; longer ones are refused, not run out of memory.
 MAX_POINT_DISTANCES_PER_PAIR: int = 1 << 24
+#: Most point distances the candidate pairs of one frame may need (each pair a GT line or area and a
+#: predicted one whose ends are near enough for it to be compared in full). A frame of the dataset needs
+#: at most a few million (200 predicted and 50 GT lanes of 11 points, every pair compared: 1.2e6; lane
+#: segments, three lines of 10 points: 3e6). Hundreds of lines piled on top of one another reach billions,
+#: minutes a frame, and are refused; at this limit a frame takes about 6 s here.
+MAX_POINT_DISTANCES_PER_FRAME: int = 1 << 28
 #: Point distances computed at once (pairs of lines are batched up to this; bounds the working memory).
 POINT_DISTANCES_PER_BATCH: int = 1 << 22
 #: Pairs of lines batched together in the geometry, at most: the point distances of a batch of

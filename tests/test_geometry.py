@@ -100,3 +100,22 @@ def test_float16_area_overflow_gives_nan():
     assert np.isnan(d[0, 0])  # intersection and union both overflow: inf - inf
     d32 = geometry.te_distance_matrix(g, np.array([1]), p, np.array([1]))
     assert d32[0, 0] == pytest.approx(1 - 90000 / 160000)
+
+
+def test_lanes_piled_on_one_another_are_refused_past_the_frame_limit(monkeypatch):
+    """Identical lanes by the hundred make every pair a candidate: a frame whose pairs need more than
+    MAX_POINT_DISTANCES_PER_FRAME point distances is refused, naming the frame; one at the limit gets the same
+    distances as without a limit."""
+    from olv2bench.errors import InputError
+
+    lane = np.stack([np.linspace(0.0, 20.0, 11), np.zeros(11), np.zeros(11)], axis=1)
+    k, per_pair = 5, 11 * 11
+    pair = _frames([lane] * k, [lane] * k)
+    unlimited = geometry.lane_distance_matrices([pair])[0]
+    monkeypatch.setattr(geometry, "MAX_POINT_DISTANCES_PER_FRAME", k * k * per_pair)
+    np.testing.assert_array_equal(geometry.lane_distance_matrices([pair])[0], unlimited)
+    assert (unlimited == 0).all()
+    with pytest.raises(InputError) as refused:
+        geometry.lane_distance_matrices([_frames([lane] * k, [lane] * (k + 1))])
+    assert str(refused.value).startswith("frame val/s/0: ") and f"needs {k * (k + 1) * per_pair:.3g} point" in str(
+        refused.value)

@@ -618,3 +618,50 @@ def test_pictures_of_tokens_that_share_a_file_name_are_all_kept(tmp_path, monkey
                    str(tmp_path / "gt.pkl")])
     assert rc == 0
     assert len(list((tmp_path / "out").iterdir())) == 2
+
+
+def _piled_frame(k_gt, k_pred, areas=False):
+    """The case's first frame with ``k_gt`` GT and ``k_pred`` predicted copies of one segment (or, with ``areas``,
+    of one area and no segments), as official dicts: every pair is near enough to be compared in full."""
+    from olv2bench.io.pickle_io import restricted_load
+
+    gt, pred = restricted_load(CASE / "gt.pkl"), restricted_load(CASE / "pred.pkl")
+    token = next(iter(gt))
+    g_frame, p_frame = gt[token], pred["results"][token]["predictions"]
+    n_te_g, n_te_p = len(g_frame["annotation"]["traffic_element"]), len(p_frame["traffic_element"])
+    line = g_frame["annotation"]["lane_segment"][0]["centerline"]
+    segment = {key: value for key, value in g_frame["annotation"]["lane_segment"][0].items() if key != "id"}
+    area = {"category": 1, "points": line}
+    if areas:
+        g_items, p_items, g_areas, p_areas = [], [], [dict(area, id=i) for i in range(k_gt)], [
+            dict(area, id=i, confidence=0.5) for i in range(k_pred)]
+    else:
+        g_items = [dict(segment, id=i) for i in range(k_gt)]
+        p_items = [dict(segment, id=i, confidence=0.5) for i in range(k_pred)]
+        g_areas, p_areas = [], []
+    n_g, n_p = len(g_items), len(p_items)
+    g_ann = dict(g_frame["annotation"], lane_segment=g_items, area=g_areas, topology_lsls=np.zeros((n_g, n_g)),
+                 topology_lste=np.zeros((n_g, n_te_g)))
+    p_ann = dict(p_frame, lane_segment=p_items, area=p_areas, topology_lsls=np.zeros((n_p, n_p)),
+                 topology_lste=np.zeros((n_p, n_te_p)))
+    return {token: dict(g_frame, annotation=g_ann)}, dict(pred, results={token: {"predictions": p_ann}})
+
+
+@pytest.mark.parametrize("areas", [False, True], ids=["segments", "areas"])
+def test_lines_piled_on_one_another_are_refused_past_the_frame_limit(monkeypatch, areas):
+    """Identical lines by the hundred make every pair a candidate (billions of point distances from a few KB):
+    a frame whose candidate pairs need more than MAX_POINT_DISTANCES_PER_FRAME is refused, naming the frame; one at
+    the limit is scored."""
+    from olv2bench.metrics import geometry
+
+    k = 6
+    per_pair = 10 * 10 * (1 if areas else 3)  # lines of 10 points; a segment has three
+    gt, pred = _piled_frame(k, k, areas)
+    unlimited = _quiet(olv2bench.evaluate, gt, pred, "v1.1").to_dict()
+    monkeypatch.setattr(geometry, "MAX_POINT_DISTANCES_PER_FRAME", k * k * per_pair)
+    assert _quiet(olv2bench.evaluate, gt, pred, "v1.1").to_dict() == unlimited  # at the limit: scored, the same
+    gt, pred = _piled_frame(k, k + 1, areas)
+    with pytest.raises(InputError) as refused:
+        _quiet(olv2bench.evaluate, gt, pred, "v1.1")
+    assert str(refused.value).startswith("frame val/00011000/315970000000000000: ")
+    assert f"needs {k * (k + 1) * per_pair:.3g} point distances" in str(refused.value)

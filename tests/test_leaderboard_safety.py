@@ -516,8 +516,15 @@ def test_json_tree_file_linked_out_is_refused(tmp_path):
     target = tmp_path / "elsewhere.json"
     shutil.move(str(frame), target)
     frame.symlink_to(target)
-    err = _refusal(root)
-    assert "symbolic link" in err or "not inside" in err
+    # Refused before the link is followed: what lies outside (a frame, text of its own, nothing) is neither read
+    # nor told apart.
+    messages = [_refusal(root)]
+    target.write_text('{"annotation": "SECRET FROM OUTSIDE"}')
+    messages.append(_refusal(root))
+    target.unlink()
+    messages.append(_refusal(root))
+    assert "symbolic link" in messages[0] and "SECRET" not in messages[1]
+    assert len(set(messages)) == 1, messages
 
 
 def test_inside_symlinks_are_fine(pathboard, without_png):

@@ -364,6 +364,9 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
         raise InputError(f"{{option}} must not be negative, got {resamples}", option="bootstrap")
     if seed < 0:
         raise InputError(f"{{option}} must not be negative, got {seed}", option="seed")
+    # The digest walks the GT (a JSON tree's every file) and refuses a link out of the folder before
+    # anything is read from it: what lies outside is neither read nor told apart from what does not exist.
+    gt_digest = _file_digest(manifest.ground_truth, manifest.folder)
     try:
         # A JSON tree may hold both tasks' files: the manifest's task chooses; a file is read as it is.
         tree_task = manifest.task.value if os.path.isdir(manifest.ground_truth) else None
@@ -381,7 +384,6 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
                          f"{bs.MAX_WEIGHT_CELLS:,} resampled frames (memory); use at most "
                          f"{bs.MAX_WEIGHT_CELLS // max(len(gt.frames), 1)} ({{option}})", option="bootstrap")
     _check_entry_tasks(manifest)
-    gt_digest = _file_digest(manifest.ground_truth, manifest.folder)
     cache_dir = os.path.join(manifest.folder, ".cache") if use_cache else None
     if cache_dir and os.path.lexists(cache_dir) and (os.path.islink(cache_dir) or not os.path.isdir(cache_dir)):
         warnings.warn(".cache is not a folder of the leaderboard folder (a link or a file); scoring without the cache",

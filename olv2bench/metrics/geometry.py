@@ -24,14 +24,15 @@ from ..constants import (
     EGO_RELAXATION_PER_M,
     GEOMETRY_BATCH_PAIRS,
     LOWER_BOUND_MARGIN,
+    MAX_POINT_DISTANCES_PER_FRAME,
     MAX_POINT_DISTANCES_PER_PAIR,
     POINT_DISTANCES_PER_BATCH,
     PREFILTER_RECHECK_MARGIN,
     SENTINEL_DISTANCE_M,
 )
-from ..errors import InputError
+from ..errors import InputError, clip
 
-__all__ = ["ego_relaxation", "FrameMatrices", "lane_distance_matrix", "lane_distance_matrices", "te_distance_matrix",
+__all__ = ["ego_relaxation", "check_frame_work", "FrameMatrices", "lane_distance_matrix", "lane_distance_matrices", "te_distance_matrix",
            "float16_area_overflow", "discrete_frechet"]
 
 
@@ -54,6 +55,38 @@ def pair_batch(*sizes: int) -> int:
                          f"{MAX_POINT_DISTANCES_PER_PAIR:,} olv2bench computes for a pair (the dataset's lines have "
                          "at most a few hundred points; resample longer ones)")
     return max(1, min(GEOMETRY_BATCH_PAIRS, POINT_DISTANCES_PER_BATCH // largest))
+
+
+def check_frame_work(pairs: Sequence[Tuple[object, object]], frame: np.ndarray, work: np.ndarray, what: str) -> None:
+    """Refuse a frame whose candidate pairs need more than :data:`~olv2bench.constants.MAX_POINT_DISTANCES_PER_FRAME` point distances.
+
+    Parameters
+    ----------
+    pairs : sequence of (frame, frame)
+        The batch's GT and predicted frames (the GT's ``token`` names the frame).
+    frame : numpy.ndarray of int, shape (K,)
+        The frame of each candidate pair.
+    work : numpy.ndarray of int, shape (K,)
+        The point distances each candidate pair needs.
+    what : str
+        What the pairs are ("lanes", "lane segments", "areas").
+
+    Raises
+    ------
+    InputError
+        Names the first such frame and its count.
+    """
+    if not len(frame):
+        return
+    per = np.bincount(frame, weights=work.astype(np.float64), minlength=len(pairs))
+    over = np.flatnonzero(per > MAX_POINT_DISTANCES_PER_FRAME)
+    if over.size:
+        f = int(over[0])
+        token = getattr(pairs[f][0], "token", ())
+        raise InputError(f"frame {clip('/'.join(map(str, token)), 60)}: its GT and predicted {what} lie so close "
+                         f"together that comparing them needs {per[f]:.3g} point distances, more than the "
+                         f"{MAX_POINT_DISTANCES_PER_FRAME:,} olv2bench computes for a frame (a frame of the dataset "
+                         "needs about a million)")
 
 
 def ego_relaxation(xyz: np.ndarray, offsets: np.ndarray, rank: np.ndarray) -> np.ndarray:
@@ -307,6 +340,7 @@ def lane_distance_matrices(
         return outs
 
     n_of, m_of = g_len[G_idx], p_len[P_idx]
+    check_frame_work(pairs, cf, n_of * m_of, "lanes")
     key = n_of.astype(np.int64) * (int(m_of.max()) + 1) + m_of
     order = np.argsort(key, kind="stable")
     bounds = np.flatnonzero(np.diff(key[order])) + 1

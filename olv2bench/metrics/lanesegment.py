@@ -28,7 +28,7 @@ from typing import Dict, List, Sequence, Tuple
 import numpy as np
 
 from ..constants import CHAMFER_PREFILTER_M, LOWER_BOUND_MARGIN, SENTINEL_DISTANCE_M
-from .geometry import FrameMatrices, _chamfer, _nearest, _pair_distances, discrete_frechet, ego_relaxation, pair_batch
+from .geometry import FrameMatrices, _chamfer, _nearest, _pair_distances, check_frame_work, discrete_frechet, ego_relaxation, pair_batch
 
 __all__ = ["lane_segment_distance_matrices", "area_distance_matrices", "area_distance_matrices_rules",
            "closed_ground_truth", "nearest_gt_segments"]
@@ -165,6 +165,8 @@ def lane_segment_distance_matrices(
     gl, pl = lines["left"]
     gr, pr = lines["right"]
     keys = np.stack([gc.length[G], pc.length[P], gl.length[G], pl.length[P], gr.length[G], pr.length[P]], axis=1)
+    check_frame_work(pairs, cf, keys[:, 0] * keys[:, 1] + keys[:, 2] * keys[:, 3] + keys[:, 4] * keys[:, 5],
+                     "lane segments")
     for grp in _groups(keys):
         nc, mc, nl, ml, nr, mr = (int(v) for v in keys[grp[0]])
         step = pair_batch(nc * mc, nl * ml, nr * mr)
@@ -281,6 +283,7 @@ def area_distance_matrices_rules(
         return outs
     cf, G, P = np.concatenate(cand_f), np.concatenate(cand_g), np.concatenate(cand_p)
     keys = np.stack([ga.length[G], pa.length[P]], axis=1)
+    check_frame_work(pairs, cf, keys[:, 0] * keys[:, 1], "areas")
     for grp in _groups(keys):
         n, m = (int(v) for v in keys[grp[0]])
         step = pair_batch(n * m)
