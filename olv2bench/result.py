@@ -6,6 +6,7 @@ import dataclasses
 import enum
 import hashlib
 import json
+import math
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 from .config import Breakdowns, EvalConfig
@@ -318,14 +319,23 @@ class Result:
 
 
 def to_jsonable(value: Any) -> Any:
-    """``value`` with numpy scalars made Python numbers and anything else unknown made a string."""
+    """``value`` with numpy scalars made Python numbers and anything else JSON cannot hold made a string.
+
+    A NaN or infinite number becomes its text (``"nan"``, ``"inf"``): the
+    readers refuse such metadata (:func:`~olv2bench.frames.dataset.submission_metadata`),
+    so only metadata built by hand reaches this, and the JSON stays valid.
+    """
     if isinstance(value, Mapping):
         return {str(k): to_jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [to_jsonable(v) for v in value]
-    if isinstance(value, (str, int, float, bool)) or value is None:
+    if isinstance(value, (str, int, bool)) or value is None:
         return value
-    try:
-        return value.item()  # numpy scalars
-    except (AttributeError, ValueError):
-        return str(value)
+    if not isinstance(value, float):
+        try:
+            value = value.item()  # numpy scalars
+        except (AttributeError, ValueError):
+            return str(value)
+        if not isinstance(value, float):
+            return value if isinstance(value, (str, int, bool)) or value is None else str(value)
+    return value if math.isfinite(value) else repr(value)

@@ -121,6 +121,27 @@ def test_results_not_a_dict(tmp_path, good):
     _assert_clean_failure(_cli("score", path, _write(tmp_path, "gt.pkl", gt)), "results", "expected a dict")
 
 
+@pytest.mark.parametrize("field,value,needle", [
+    ("method", float("nan"), "'method' is nan"),
+    ("authors", ["a", np.float32("inf")], "'authors[1]' is inf"),
+    ("extra", {"deep": [{"x": -float("inf")}]}, "'extra/deep[0]/x' is -inf"),
+])
+def test_metadata_json_cannot_hold_is_refused(tmp_path, good, field, value, needle):
+    """Results repeat the submission's metadata in their JSON: a NaN or infinite number there is refused (one line,
+    exit 2), not written as the invalid JSON ``NaN``; finite metadata of any shape reaches ``--json`` as it is."""
+    gt, pred = good
+    gt_path = _write(tmp_path, "gt.pkl", gt)
+    bad = _write(tmp_path, "bad.pkl", dict(pred, **{field: value}))
+    _assert_clean_failure(_cli("score", bad, gt_path, "--json"), needle)
+    fine = _write(tmp_path, "fine.pkl", dict(pred, extra={"deep": [{"x": 1.5}]}, authors=["a", np.float32(2.5)]))
+    out = _cli("score", fine, gt_path, "--json")
+    assert out.returncode == 0
+    import json
+
+    submission = json.loads(out.stdout, parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))["submission"]
+    assert submission["extra"] == {"deep": [{"x": 1.5}]} and submission["authors"] == ["a", 2.5]
+
+
 @pytest.mark.parametrize("content,needle", [(b"", "empty"), (None, "truncated"), (b"not a pickle", "not")])
 def test_broken_files(tmp_path, content, needle):
     pred, gt = case_paths("public-edge")
@@ -245,3 +266,16 @@ def test_lanes_too_long_to_compare_are_exit_2_not_out_of_memory(tmp_path):
     p.write_bytes(pickle.dumps(pred))
     res = run_cli("score", str(p), str(g))
     assert res.returncode == 2 and "lines too long to compare" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_metadata_built_by_hand_still_gives_valid_json(good):
+    """Predictions built in code skip the readers' check: their NaN metadata is written as text, not as ``NaN``."""
+    import dataclasses
+    import json
+
+    gt, pred = good
+    built = olv2bench.frames.dataset.predictions_from_dict(pred)
+    odd = dataclasses.replace(built, metadata={"method": float("nan"), "seed": np.float32("-inf"), "n": np.int64(3)})
+    text = olv2bench.evaluate(gt, odd).to_json()
+    submission = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))["submission"]
+    assert submission == {"method": "nan", "seed": "-inf", "n": 3}

@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, Mapping, Optional
+import math
+from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple
 
-from ..errors import InputError
+import numpy as np
+
+from ..constants import MAX_NESTING
+from ..errors import InputError, clip
 from .frame import Frame, Token, as_token
 from .rules import warn_out_of_range
 from .tasks import detect_task, frame_spec
 
-__all__ = ["GroundTruth", "Predictions", "ground_truth_from_dict", "predictions_from_dict"]
+__all__ = ["GroundTruth", "Predictions", "ground_truth_from_dict", "predictions_from_dict", "submission_metadata"]
 
 #: Submission fields other than ``results`` that the official format carries.
 METADATA_KEYS = ("method", "e-mail", "institution / company", "country / region", "authors")
@@ -88,6 +92,33 @@ def ground_truth_from_dict(data: Any, source: str = "<ground truth>", task: Opti
     return GroundTruth(frames=frames, source=source, task=spec.task.value)
 
 
+def submission_metadata(metadata: Mapping[Any, Any], source: str) -> Dict[Any, Any]:
+    """The submission's metadata (method, authors, ...) as every reader keeps it, checked.
+
+    Results repeat it in their JSON, so it must be data JSON can hold: no
+    NaN or infinite number anywhere in it, and no nesting deeper than
+    :data:`~olv2bench.constants.MAX_NESTING`.
+
+    Raises
+    ------
+    InputError
+        Names the first offending entry.
+    """
+    todo: List[Tuple[Any, str, int]] = [(metadata, "", 0)]
+    while todo:
+        value, where, depth = todo.pop()
+        if depth > MAX_NESTING:
+            raise InputError(f"its submission metadata nests deeper than {MAX_NESTING}", source=source)
+        if isinstance(value, Mapping):
+            todo.extend((v, f"{where}/{k}" if where else str(k), depth + 1) for k, v in value.items())
+        elif isinstance(value, (list, tuple)):
+            todo.extend((v, f"{where}[{i}]", depth + 1) for i, v in enumerate(value))
+        elif isinstance(value, (float, np.floating)) and not math.isfinite(float(value)):
+            raise InputError(f"submission metadata '{clip(where, 60)}' is {float(value)!r}, a number JSON cannot "
+                             "hold (give it as text)", source=source)
+    return dict(metadata)
+
+
 def predictions_from_dict(data: Any, source: str = "<predictions>", task: Optional[str] = None) -> Predictions:
     """Validate the official submission ``{"method": ..., "results": {token: {"predictions": {...}}}}``.
 
@@ -102,7 +133,7 @@ def predictions_from_dict(data: Any, source: str = "<predictions>", task: Option
     results = data["results"]
     if not isinstance(results, Mapping):
         raise InputError(f"expected a dict of frames, got {type(results).__name__}", source=source, field="results")
-    metadata = {k: v for k, v in data.items() if k != "results"}
+    metadata = submission_metadata({k: v for k, v in data.items() if k != "results"}, source)
     spec = frame_spec(detect_task(results, "predictions", source=source, task=task))
     frames = _frames(results, "predictions", spec.pred_frame, source)
     warn_out_of_range(frames.values(), "predictions", source)

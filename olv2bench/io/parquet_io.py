@@ -31,7 +31,7 @@ from ..frames.checks import (
     lane_problem,
     topology_problem,
 )
-from ..frames.dataset import GroundTruth, Predictions
+from ..frames.dataset import GroundTruth, Predictions, submission_metadata
 from ..frames.frame import RANK_DTYPE, Edges, Frame, Token, as_token, narrowest_rank, pred_frame
 from ..frames.rules import warn_out_of_range
 from ..result import to_jsonable
@@ -952,7 +952,7 @@ def _submission(meta: Mapping[bytes, bytes], source: str) -> Dict[str, Any]:
     if not isinstance(metadata, dict):
         raise InputError(f"its submission metadata is a JSON {type(metadata).__name__}, expected an object",
                          source=source)
-    return metadata
+    return submission_metadata(metadata, source)
 
 
 def read_predictions(path) -> Predictions:
