@@ -614,7 +614,7 @@ def _pairs(
     gt: GroundTruth, pred: Predictions, allow_missing_frames: bool, gt_frames_only: bool
 ) -> Tuple[List[Tuple[Any, Any]], List[str]]:
     """The pairs of :func:`pair_frames` and the notes to warn about."""
-    if gt.task != pred.task:
+    if gt.task != pred.task and pred.frames:  # a submission without frames is of no task in particular
         raise InputError(
             f"the predictions are of the {pred.task} task but the ground truth ({clip(gt.source)}) is of the "
             f"{gt.task} task",

@@ -665,3 +665,39 @@ def test_lines_piled_on_one_another_are_refused_past_the_frame_limit(monkeypatch
         _quiet(olv2bench.evaluate, gt, pred, "v1.1")
     assert str(refused.value).startswith("frame val/00011000/315970000000000000: ")
     assert f"needs {k * (k + 1) * per_pair:.3g} point distances" in str(refused.value)
+
+
+def test_empty_collections_are_of_no_task(tmp_path):
+    """An empty GT collection or submission is of no task in particular: an empty GT beside lane-segment predictions
+    is "no frame", not "of the centerline task"; an empty lane-segment submission scores as frames without a
+    prediction (an error unless allowed), in every format."""
+    from helpers import run_cli
+
+    from olv2bench.io.pickle_io import restricted_load
+
+    sub = restricted_load(CASE / "pred.pkl")
+    (tmp_path / "gt.pkl").write_bytes(pickle.dumps({}))
+    (tmp_path / "pred.pkl").write_bytes(pickle.dumps(dict(sub, results={})))
+    res = run_cli("score", str(CASE / "pred.pkl"), str(tmp_path / "gt.pkl"))
+    assert res.returncode == 2 and "the ground truth holds no frame" in res.stderr and "task" not in res.stderr
+    n = len(restricted_load(CASE / "gt.pkl"))
+    res = run_cli("score", str(tmp_path / "pred.pkl"), str(CASE / "gt.pkl"))
+    assert res.returncode == 2 and f"{n} of {n} ground-truth frame(s) have no prediction" in res.stderr
+    res = run_cli("score", str(tmp_path / "pred.pkl"), str(CASE / "gt.pkl"), "--allow-missing-frames", "--json")
+    assert res.returncode == 0 and json.loads(res.stdout)["task"] == "lanesegment"
+    empty = _quiet(olv2bench.evaluate, CASE / "gt.pkl", dict(sub, results={}), "v1.1", allow_missing_frames=True)
+    assert empty["DET_l"] == 0.0 and empty.to_dict()["task"] == "lanesegment"
+
+
+def test_a_frame_without_its_segments_is_told_so():
+    """A lane-segment frame that lost ``lane_segment`` (it still has areas and segment topology) is refused for
+    that key, not for lacking the centerline task's ``lane_centerline``."""
+    from olv2bench.io.pickle_io import restricted_load
+
+    sub = restricted_load(CASE / "pred.pkl")
+    token = next(iter(sub["results"]))
+    frame = {k: v for k, v in sub["results"][token]["predictions"].items() if k != "lane_segment"}
+    broken = dict(sub, results={**sub["results"], token: {"predictions": frame}})
+    with pytest.raises(InputError, match="lane_segment: missing") as refused:
+        olv2bench.frames.dataset.predictions_from_dict(broken)
+    assert "lane_centerline" not in str(refused.value)

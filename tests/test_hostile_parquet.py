@@ -649,3 +649,22 @@ def test_fuzz_mutated_parquet_is_exit_2_or_the_same_numbers(case, worker, tmp_pa
     else:
         lines = res["err"].strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("olv2bench: error:") and len(lines[0]) < 400, res["err"]
+
+
+def test_files_of_no_rows_are_read_as_no_frames(case, worker, tmp_path):
+    """A well-formed Parquet file of no rows (pyarrow writes its row group with a dictionary page alone, or no page,
+    and a data page offset of 0) holds no frames: an empty GT is that error, empty predictions score as missing."""
+    for name in ("pred", "gt"):
+        src = case["dir"] / f"{name}.parquet"
+        empty = _rewrite(src, tmp_path / f"empty-{name}.parquet", lambda t: t.slice(0, 0),
+                         metadata=pq.read_schema(src).metadata)
+        assert pq.ParquetFile(empty).metadata.num_rows == 0
+        reader = olv2bench.open_predictions if name == "pred" else olv2bench.open_ground_truth
+        assert len(reader(empty).frames) == 0
+    line = _one_line_error(worker.cli("score", case["dir"] / "pred.parquet", tmp_path / "empty-gt.parquet"))
+    assert "the ground truth holds no frame" in line
+    line = _one_line_error(worker.cli("score", tmp_path / "empty-pred.parquet", case["dir"] / "gt.parquet"))
+    assert "4 of 4 ground-truth frame(s) have no prediction" in line
+    out = worker.cli("score", tmp_path / "empty-pred.parquet", case["dir"] / "gt.parquet", "--allow-missing-frames",
+                     "--json")
+    assert out.returncode == 0 and json.loads(out.stdout)["DET_l"] == 0.0

@@ -102,6 +102,8 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
             if not tree and any(task_of(p) != wanted for p in preds):  # a PRED may be refused: the GT's own task
                 with reading(gt_path):
                     gt = open_ground_truth(gt_path, split=split, point_interval=point_interval)
+                if not gt.frames:  # of no task: that is what is wrong
+                    raise InputError("the ground truth holds no frame: there is nothing to score", source=gt_path)
                 wanted = gt.task
             against = f"but the ground truth ({clip(gt_path)}) is of the {wanted} task"
     for path in preds:

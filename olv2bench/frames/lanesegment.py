@@ -45,9 +45,22 @@ LANE_SEGMENT_KEYS = ("lane_segment", "area", "traffic_element", "topology_lsls",
 LINE_KEYS = ("centerline", "left_laneline", "right_laneline")
 
 
+#: Per-frame keys that only the lane-segment task has.
+_LANESEGMENT_ONLY_KEYS = ("lane_segment", "area", "topology_lsls", "topology_lste")
+
+
 def is_lanesegment_dict(data: Any) -> bool:
-    """Whether a per-frame dict is of the lane-segment task (it has ``lane_segment``)."""
-    return isinstance(data, Mapping) and "lane_segment" in data
+    """Whether a per-frame dict is of the lane-segment task.
+
+    It has ``lane_segment``, or, without the centerline task's
+    ``lane_centerline``, another key only lane segments have (so that a
+    frame which lost its ``lane_segment`` is told so, not that it lacks
+    ``lane_centerline``).
+    """
+    if not isinstance(data, Mapping):
+        return False
+    return "lane_segment" in data or ("lane_centerline" not in data
+                                      and any(k in data for k in _LANESEGMENT_ONLY_KEYS))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -150,7 +150,8 @@ def predictions_task(path, expected: Optional[str] = None) -> str:
     Returns
     -------
     str
-        ``"centerline"`` or ``"lanesegment"``.
+        ``"centerline"`` or ``"lanesegment"``; ``expected`` for a file
+        without frames, which is of no task in particular.
 
     Raises
     ------
@@ -174,7 +175,10 @@ def predictions_task(path, expected: Optional[str] = None) -> str:
         found = pickle_task(source, "predictions").value
         if expected is None or found == Task(expected).value:
             return found
-    return open_predictions(source).task
+    pred = open_predictions(source)
+    if not pred.frames and expected is not None:  # no frame to be of another task
+        return Task(expected).value
+    return pred.task
 
 
 def _tree_tasks(source: str, split: Optional[str]) -> List[str]:

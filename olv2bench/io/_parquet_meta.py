@@ -203,10 +203,16 @@ def read_declared(fh: BinaryIO, file_size: int) -> Declared:
                 raise MalformedParquet(f"row group {g}, column {c}: no column metadata")
             where = f"row group {g}, column {c}"
             start = _int(md, 9, f"data page offset ({where})")
-            if 11 in md:
-                start = min(start, _int(md, 11, f"dictionary page offset ({where})"))
-            end = start + _int(md, 7, f"compressed size ({where})")
             declared_values = _int(md, 5, f"value count ({where})")
+            if 11 in md:
+                first = _int(md, 11, f"dictionary page offset ({where})")
+                # A chunk of no values (a row group of no rows) may hold its dictionary page alone; writers
+                # then give 0 as its data page offset.
+                start = first if start == 0 and declared_values == 0 else min(start, first)
+            size = _int(md, 7, f"compressed size ({where})")
+            if declared_values == 0 and size == 0:  # no page at all (no values, no dictionary)
+                continue
+            end = start + size
             declared_bytes = _int(md, 6, f"uncompressed size ({where})")
             if start < 4 or end > data_end:
                 raise MalformedParquet(f"{where}: its pages lie outside the file's data")
