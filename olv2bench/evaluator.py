@@ -588,6 +588,7 @@ def _as_ground_truth(gt: Any, task: Optional[str] = None) -> GroundTruth:
         out = open_ground_truth(gt, task=task)
     else:
         return ground_truth_from_dict(gt, source="ground_truth", task=task)
+    out.check_not_empty()  # of no task: that is what is wrong with it
     _same_task(out.task, task, out.source)
     return out
 
@@ -601,7 +602,8 @@ def _as_predictions(pred: Any, task: Optional[str] = None) -> Predictions:
         out = open_predictions(pred)
     else:
         return predictions_from_dict(pred, source="predictions", task=task)
-    _same_task(out.task, task, out.source)
+    if task is not None and not out.is_of(Task(task).value):
+        _same_task(out.task, task, out.source)
     return out
 
 
@@ -614,7 +616,7 @@ def _pairs(
     gt: GroundTruth, pred: Predictions, allow_missing_frames: bool, gt_frames_only: bool
 ) -> Tuple[List[Tuple[Any, Any]], List[str]]:
     """The pairs of :func:`pair_frames` and the notes to warn about."""
-    if gt.task != pred.task and pred.frames:  # a submission without frames is of no task in particular
+    if not pred.is_of(gt.task):
         raise InputError(
             f"the predictions are of the {pred.task} task but the ground truth ({clip(gt.source)}) is of the "
             f"{gt.task} task",
@@ -725,8 +727,7 @@ def evaluate_protocols(
     protos = _protocol_set(protocols)
     base = make_config(config, protos[0], tie_order)
     gt = _as_ground_truth(ground_truth, task)
-    if not gt.frames:
-        raise InputError("the ground truth holds no frame: there is nothing to score", source=gt.source)
+    gt.check_not_empty()
     spec = task_spec(gt.task)
     parts = Breakdowns.parse(breakdowns, close_far_x_m)
     if parts.intersection:

@@ -338,4 +338,4 @@ def to_jsonable(value: Any) -> Any:
             return str(value)
         if not isinstance(value, float):
             return value if isinstance(value, (str, int, bool)) or value is None else str(value)
-    return value if math.isfinite(value) else repr(value)
+    return value if math.isfinite(value) else str(float(value))  # "nan", "inf", "-inf"

@@ -687,6 +687,19 @@ def test_empty_collections_are_of_no_task(tmp_path):
     assert res.returncode == 0 and json.loads(res.stdout)["task"] == "lanesegment"
     empty = _quiet(olv2bench.evaluate, CASE / "gt.pkl", dict(sub, results={}), "v1.1", allow_missing_frames=True)
     assert empty["DET_l"] == 0.0 and empty.to_dict()["task"] == "lanesegment"
+    # The same submission converted to Parquet (an empty submission is written in the centerline format: no frame
+    # says otherwise), and an empty lane-segment Parquet file, read as no frames by the CLI and the library alike.
+    assert run_cli("convert", str(tmp_path / "pred.pkl"), str(tmp_path / "pred.parquet")).returncode == 0
+    pls.write_ls_predictions(olv2bench.frames.dataset.Predictions(frames={}, task="lanesegment"),
+                             tmp_path / "ls.parquet")
+    pls.write_ls_ground_truth(olv2bench.frames.dataset.GroundTruth(frames={}, task="lanesegment"),
+                              tmp_path / "gt.parquet")
+    for name in ("pred.parquet", "ls.parquet"):
+        res = run_cli("score", str(tmp_path / name), str(CASE / "gt.pkl"), "--allow-missing-frames", "--json")
+        assert res.returncode == 0 and json.loads(res.stdout)["DET_l"] == 0.0, res.stderr
+        assert _quiet(olv2bench.evaluate, CASE / "gt.pkl", tmp_path / name, allow_missing_frames=True)["DET_l"] == 0
+    res = run_cli("score", str(CASE / "pred.pkl"), str(tmp_path / "gt.parquet"))
+    assert res.returncode == 2 and "the ground truth holds no frame" in res.stderr
 
 
 def test_a_frame_without_its_segments_is_told_so():

@@ -207,7 +207,7 @@ def test_edge_rule_finds_duplicates_in_any_order():
     (b"olv2bench.submission", b"[" * 100_000 + b"]" * 100_000, "submission metadata"),
     (b"olv2bench.submission", b'{"method": NaN}', "submission metadata 'method' is nan"),
     (b"olv2bench.submission", b'{"authors": [1, -Infinity]}', "submission metadata 'authors[1]' is -inf"),
-    (b"olv2bench.submission", b'{"a": ' * 40 + b"1" + b"}" * 40, "nests deeper than"),
+    (b"olv2bench.submission", b'{"a": ' * 40 + b"1" + b"}" * 40, "nests containers more than"),
     (b"olv2bench.kind", b"ground_truth", "holds ground truth data"),
 ])
 def test_malformed_metadata_is_exit_2(case, worker, tmp_path, key, value, needle):

@@ -125,6 +125,7 @@ def test_results_not_a_dict(tmp_path, good):
     ("method", float("nan"), "'method' is nan"),
     ("authors", ["a", np.float32("inf")], "'authors[1]' is inf"),
     ("extra", {"deep": [{"x": -float("inf")}]}, "'extra/deep[0]/x' is -inf"),
+    ("method", np.array([np.nan, 1.0]), "'method' is not finite"),
 ])
 def test_metadata_json_cannot_hold_is_refused(tmp_path, good, field, value, needle):
     """Results repeat the submission's metadata in their JSON: a NaN or infinite number there is refused (one line,
@@ -275,7 +276,8 @@ def test_metadata_built_by_hand_still_gives_valid_json(good):
 
     gt, pred = good
     built = olv2bench.frames.dataset.predictions_from_dict(pred)
-    odd = dataclasses.replace(built, metadata={"method": float("nan"), "seed": np.float32("-inf"), "n": np.int64(3)})
+    odd = dataclasses.replace(built, metadata={"method": float("nan"), "seed": np.float32("-inf"), "n": np.int64(3),
+                                               "x": np.float64("inf")})
     text = olv2bench.evaluate(gt, odd).to_json()
     submission = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))["submission"]
-    assert submission == {"method": "nan", "seed": "-inf", "n": 3}
+    assert submission == {"method": "nan", "seed": "-inf", "n": 3, "x": "inf"}

@@ -494,3 +494,16 @@ def test_a_submission_of_another_task_is_refused_before_any_is_scored(tmp_path, 
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
     assert "shifted.pkl" in res.stderr and "centerline task" in res.stderr and "task is lanesegment" in res.stderr
     assert scored == [] and not any((tmp_path / ".cache").glob("*"))
+
+
+def test_an_empty_submission_is_an_entry_of_missing_frames(tmp_path):
+    """A submission without frames is of no task: on a lane-segment board it is not refused as centerline but
+    scored as frames without a prediction, which the board refuses, naming the file, as score does."""
+    _write_board(tmp_path, bootstrap={"resamples": 0}, published={})
+    with open(CASE / "pred.pkl", "rb") as fh:  # a fixture of this repository, not foreign input
+        sub = pickle.load(fh)
+    with open(tmp_path / "subs" / "shifted.pkl", "wb") as fh:
+        pickle.dump(dict(sub, results={}), fh)
+    res = run_cli("leaderboard", tmp_path)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "shifted.pkl" in res.stderr and "have no prediction" in res.stderr and "task" not in res.stderr

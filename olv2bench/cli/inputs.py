@@ -67,7 +67,8 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     of it as its format allows, and so is a GT file's; where they differ, the
     ground truth is read first, and a PRED is refused only on its task as its
     reader reads it. The first PRED of another task is exit 2, one line
-    naming it and both tasks, before any is scored.
+    naming it and both tasks, before any is scored; where that is because the
+    ground truth holds no frame, the error says so instead.
 
     Returns
     -------
@@ -102,8 +103,7 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
             if not tree and any(task_of(p) != wanted for p in preds):  # a PRED may be refused: the GT's own task
                 with reading(gt_path):
                     gt = open_ground_truth(gt_path, split=split, point_interval=point_interval)
-                if not gt.frames:  # of no task: that is what is wrong
-                    raise InputError("the ground truth holds no frame: there is nothing to score", source=gt_path)
+                gt.check_not_empty(gt_path)  # of no task: that is what is wrong with it
                 wanted = gt.task
             against = f"but the ground truth ({clip(gt_path)}) is of the {wanted} task"
     for path in preds:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
@@ -46,6 +45,15 @@ class GroundTruth:
     def __len__(self) -> int:
         return len(self.frames)
 
+    def check_not_empty(self, source: Optional[str] = None) -> None:
+        """Raise :class:`InputError` (naming ``source``, else its own) where it holds no frame.
+
+        Such ground truth is of no task: this is checked before its task is compared with anything.
+        """
+        if not self.frames:
+            raise InputError("the ground truth holds no frame: there is nothing to score",
+                             source=self.source if source is None else source)
+
 
 @dataclasses.dataclass(frozen=True)
 class Predictions:
@@ -58,6 +66,10 @@ class Predictions:
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def is_of(self, task: str) -> bool:
+        """Whether these predictions are of ``task``: theirs, or any task where they hold no frame."""
+        return not self.frames or self.task == task
 
 
 def _frames(entries: Mapping[Any, Any], key: str, build: Callable[[Any, Any], Frame], source: str) -> Dict[Token, Frame]:
@@ -96,26 +108,31 @@ def submission_metadata(metadata: Mapping[Any, Any], source: str) -> Dict[Any, A
     """The submission's metadata (method, authors, ...) as every reader keeps it, checked.
 
     Results repeat it in their JSON, so it must be data JSON can hold: no
-    NaN or infinite number anywhere in it, and no nesting deeper than
-    :data:`~olv2bench.constants.MAX_NESTING`.
+    NaN or infinite number anywhere in it (nor in an array in it), and no
+    containers nested more than :data:`~olv2bench.constants.MAX_NESTING`
+    deep (the decoded-file rule of :func:`~olv2bench.io.limits.check_decoded`).
 
     Raises
     ------
     InputError
-        Names the first offending entry.
+        Names an offending entry.
     """
-    todo: List[Tuple[Any, str, int]] = [(metadata, "", 0)]
+    todo: List[Tuple[Any, str, int]] = [(metadata, "", 1)]  # value, where, containers down to it
     while todo:
         value, where, depth = todo.pop()
-        if depth > MAX_NESTING:
-            raise InputError(f"its submission metadata nests deeper than {MAX_NESTING}", source=source)
+        is_container = isinstance(value, (Mapping, list, tuple))
+        if is_container and depth > MAX_NESTING:
+            raise InputError(f"its submission metadata nests containers more than {MAX_NESTING} deep", source=source)
         if isinstance(value, Mapping):
             todo.extend((v, f"{where}/{k}" if where else str(k), depth + 1) for k, v in value.items())
-        elif isinstance(value, (list, tuple)):
+        elif is_container:
             todo.extend((v, f"{where}[{i}]", depth + 1) for i, v in enumerate(value))
-        elif isinstance(value, (float, np.floating)) and not math.isfinite(float(value)):
-            raise InputError(f"submission metadata '{clip(where, 60)}' is {float(value)!r}, a number JSON cannot "
-                             "hold (give it as text)", source=source)
+        elif isinstance(value, (float, np.floating, np.ndarray)):
+            numbers = np.asarray(value)
+            if numbers.dtype.kind in "fc" and not np.isfinite(numbers).all():
+                shown = repr(float(value)) if numbers.ndim == 0 and numbers.dtype.kind == "f" else "not finite"
+                raise InputError(f"submission metadata '{clip(where, 60)}' is {shown}, a number JSON cannot hold "
+                                 "(give it as text)", source=source)
     return dict(metadata)
 
 

@@ -45,8 +45,8 @@ LANE_SEGMENT_KEYS = ("lane_segment", "area", "traffic_element", "topology_lsls",
 LINE_KEYS = ("centerline", "left_laneline", "right_laneline")
 
 
-#: Per-frame keys that only the lane-segment task has.
-_LANESEGMENT_ONLY_KEYS = ("lane_segment", "area", "topology_lsls", "topology_lste")
+#: Per-frame keys that only the lane-segment task has (the centerline task has traffic elements too).
+_LANESEGMENT_ONLY_KEYS = tuple(k for k in LANE_SEGMENT_KEYS if k != "traffic_element")
 
 
 def is_lanesegment_dict(data: Any) -> bool:

@@ -137,7 +137,8 @@ def predictions_task(path, expected: Optional[str] = None) -> str:
     A Parquet file's task is in its metadata (the footer); a pickle's is read
     off its first frame, decoded alone where the file was written as the kit's
     writers write (:func:`~olv2bench.io.pickle_io.pickle_task`). So the tasks
-    of many files can be checked before any of them is read.
+    of many files can be checked before any of them is read. A file without
+    frames is of every task (:meth:`~olv2bench.frames.dataset.Predictions.is_of`).
 
     Parameters
     ----------
@@ -167,7 +168,7 @@ def predictions_task(path, expected: Optional[str] = None) -> str:
         # The reader chooses its format by the same metadata: nothing to confirm, except an unreadable
         # footer, which the reader below reports.
         task = parquet_task(source)
-        if task is not None:
+        if task is not None and (expected is None or task is Task(expected)):
             return task.value
     elif low.endswith(_PICKLE) and os.path.isfile(source):
         from .pickle_io import pickle_task
@@ -176,7 +177,7 @@ def predictions_task(path, expected: Optional[str] = None) -> str:
         if expected is None or found == Task(expected).value:
             return found
     pred = open_predictions(source)
-    if not pred.frames and expected is not None:  # no frame to be of another task
+    if expected is not None and pred.is_of(Task(expected).value):  # theirs, or no frame to be of another
         return Task(expected).value
     return pred.task
 

@@ -164,6 +164,10 @@ def _columns(frames: List[LaneSegmentFrame], pred: bool, keep_all_edges: bool) -
             put("ls_confidence", np.asarray(fr.lane_conf, dtype=np.float64))
             put("area_confidence", np.asarray(fr.area_conf, dtype=np.float64))
             put("te_confidence", np.asarray(fr.te_conf, dtype=np.float64))
+    if not frames:  # no frame to name the columns: every column the reader expects, empty
+        pa, _ = _pa()
+        for name, _typ in _expected_schema(pa, "predictions" if pred else "ground_truth"):
+            cols.setdefault(name, [])
     return cols
 
 

@@ -165,7 +165,8 @@ def _read_predictions(path: str, folder: str, task: Task):
         pred = open_predictions(path)
     except OSError as exc:
         raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})", source=_display(path, folder)) from None
-    _check_task(pred.task, task, path, folder)
+    if not pred.is_of(task.value):
+        _check_task(pred.task, task, path, folder)
     return pred
 
 
@@ -375,10 +376,8 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
     except OSError as exc:
         raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})",
                          source=_display(manifest.ground_truth, manifest.folder)) from None
+    gt.check_not_empty(_display(manifest.ground_truth, manifest.folder))
     _check_task(gt.task, manifest.task, manifest.ground_truth, manifest.folder)
-    if not gt.frames:
-        raise InputError("the ground truth has no frame: nothing to score",
-                         source=_display(manifest.ground_truth, manifest.folder))
     if resamples * len(gt.frames) > bs.MAX_WEIGHT_CELLS:
         raise InputError(f"{resamples} bootstrap resamples of {len(gt.frames)} frames exceed the bound of "
                          f"{bs.MAX_WEIGHT_CELLS:,} resampled frames (memory); use at most "

@@ -30,7 +30,7 @@ from ..constants import (
     PREFILTER_RECHECK_MARGIN,
     SENTINEL_DISTANCE_M,
 )
-from ..errors import InputError, clip
+from ..errors import InputError
 
 __all__ = ["ego_relaxation", "check_frame_work", "FrameMatrices", "lane_distance_matrix", "lane_distance_matrices", "te_distance_matrix",
            "float16_area_overflow", "discrete_frechet"]
@@ -82,11 +82,10 @@ def check_frame_work(pairs: Sequence[Tuple[object, object]], frame: np.ndarray, 
     over = np.flatnonzero(per > MAX_POINT_DISTANCES_PER_FRAME)
     if over.size:
         f = int(over[0])
-        token = getattr(pairs[f][0], "token", ())
-        raise InputError(f"frame {clip('/'.join(map(str, token)), 60)}: its GT and predicted {what} lie so close "
-                         f"together that comparing them needs {per[f]:.3g} point distances, more than the "
-                         f"{MAX_POINT_DISTANCES_PER_FRAME:,} olv2bench computes for a frame (a frame of the dataset "
-                         "needs about a million)")
+        raise InputError(f"its GT and predicted {what} lie so close together that comparing them needs "
+                         f"{per[f]:.3g} point distances, more than the {MAX_POINT_DISTANCES_PER_FRAME:,} olv2bench "
+                         "computes for a frame (a frame of the dataset needs a few million at most)",
+                         token=getattr(pairs[f][0], "token", None))
 
 
 def ego_relaxation(xyz: np.ndarray, offsets: np.ndarray, rank: np.ndarray) -> np.ndarray:

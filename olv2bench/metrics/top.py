@@ -709,6 +709,17 @@ def _entry_aps(b: _TermFrames, fill: np.ndarray, rows_kept: np.ndarray, cols_kep
     order (a tie with a non-GT entry, more than 16 predicted entries) are
     built and ranked by :func:`vertex_aps`.
 
+    Parameters
+    ----------
+    b, fill, rows_kept, cols_kept, threshold, tie_order
+        As in :func:`_row_values`.
+    cols : numpy.ndarray of float32, shape (F, T, C, NC)
+        The kept columns of every matrix.
+    n_pred : numpy.ndarray of float32, shape (F, T, NC, R)
+        The predicted entries of every row of every matrix.
+    distinct : (numpy.ndarray, numpy.ndarray), optional
+        :func:`_distinct_cuts` of ``rows_kept`` and ``cols_kept``, if already known.
+
     Returns
     -------
     f : numpy.ndarray of int, shape (n,)
@@ -995,9 +1006,10 @@ def top_evidence(items: Sequence[TopInputs], config: "EvalConfig",
                 fill = base.fill(rules.unmatched_scale)
                 n_cuts = max(rows_kept.shape[2], cols_kept.shape[2])
                 F, R, C = fill.shape
-                # The runs of equal matrices are those of the term and of its transpose alike.
+                # The runs of equal matrices are those of the term and of its transpose alike (only
+                # the ranking from GT entries reads them, for a non-negative threshold).
                 distinct = _distinct_cuts(np.broadcast_to(rows_kept, (F, n_t, n_cuts, R)),
-                                          np.broadcast_to(cols_kept, (F, n_t, n_cuts, C)))
+                                          np.broadcast_to(cols_kept, (F, n_t, n_cuts, C))) if threshold >= 0 else None
                 rows = _row_values(base, fill, rows_kept, cols_kept, threshold, tie_order, distinct)
                 cols = _row_values(base.transposed(), fill.transpose(0, 2, 1), cols_kept, rows_kept, threshold,
                                    tie_order, distinct)
