@@ -72,6 +72,7 @@ __all__ = [
     "NUM_ATTRIBUTES",
     "KIT_INSERTION_SORT_MAX",
     "CLOSE_FAR_X_M",
+    "BEV_DRAW_MARGIN_M",
 ]
 
 
@@ -279,3 +280,8 @@ JSON_MAX_FILE_BYTES: int = 16 << 20
 #: dataset is well under 1 MiB); each further try reads PICKLE_PEEK_GROWTH times as many, the last the whole file.
 PICKLE_PEEK_BYTES: int = 1 << 20
 PICKLE_PEEK_GROWTH: int = 4
+#: How far beyond the evaluated bird's-eye-view range (``olv2bench.plots.bev.BEV_RANGE_M``) pictures draw
+#: geometry, in metres: lines and area outlines are cut at this box and marks beyond it are left out. More
+#: than the axes' 2 m pad plus the widest line's half-width (under 0.5 m), so no cut is in the picture; and a
+#: bounded box keeps matplotlib's dash generator from walking a line of 1e38 m for ever.
+BEV_DRAW_MARGIN_M: float = 5.0

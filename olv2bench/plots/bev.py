@@ -18,6 +18,14 @@ lane threshold (0.5, 1 or 1.5 m) and red where not. Areas are classified as
 DET_a classifies them (:func:`~olv2bench.metrics.lanesegment_eval.scored_areas`):
 one of a category it does not score is neither a true nor a false positive
 nor a GT area to find, and is drawn grey ("not scored"), GT and predicted alike.
+
+Only what lies in the drawing box :data:`BEV_DRAW_BOX_M` (the evaluated range
+widened by :data:`~olv2bench.constants.BEV_DRAW_MARGIN_M`, beyond the axes'
+limits) reaches matplotlib: lines are cut at it (:func:`clip_polyline`),
+closed areas clipped to it as polygons (:func:`clip_polygon`), and marks
+anchored outside it left out. Geometry inside the box is drawn as it is; a
+lane of points 1e38 m away would otherwise keep matplotlib's dash generator
+busy for ever.
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ from typing import Any, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from ..config import EvalConfig
-from ..constants import AREA_THRESHOLDS_M
+from ..constants import AREA_THRESHOLDS_M, BEV_DRAW_MARGIN_M
 from ..errors import InputError
 from ..frames.frame import Frame
 from ..frames.lanesegment import LaneSegmentFrame, Polylines
@@ -38,12 +46,22 @@ from ..metrics.evidence import FrameEvidence, frames_evidence
 from ..metrics.lanesegment_eval import LaneSegmentEvidence, lanesegment_evidence, scored_areas
 
 __all__ = ["FrameView", "SegmentLayers", "frame_view", "draw_frame", "save_frame_png", "BEV_RANGE_M", "require_matplotlib",
-           "picture_name"]
+           "picture_name", "BEV_DRAW_BOX_M", "inside_box", "clip_polyline", "clip_polygon"]
 
 #: The evaluated bird's-eye-view range, ``(x_min, x_max, y_min, y_max)`` in metres.
 BEV_RANGE_M = (-50.0, 50.0, -25.0, 25.0)
+#: The axes' limits are ``BEV_RANGE_M`` widened by this, in metres.
+_AXES_PAD_M = 2.0
+#: The drawing box, ``(x_min, x_max, y_min, y_max)`` in metres: ``BEV_RANGE_M`` widened by
+#: ``BEV_DRAW_MARGIN_M`` on every side. Geometry is cut at it before it reaches matplotlib.
+BEV_DRAW_BOX_M = (BEV_RANGE_M[0] - BEV_DRAW_MARGIN_M, BEV_RANGE_M[1] + BEV_DRAW_MARGIN_M,
+                  BEV_RANGE_M[2] - BEV_DRAW_MARGIN_M, BEV_RANGE_M[3] + BEV_DRAW_MARGIN_M)
 #: Front-camera image size ``(width, height)`` in pixels, the frame of traffic-element boxes.
 FRONT_IMAGE_PX = (2048, 1550)
+#: How far beyond the front image traffic-element boxes and their labels are drawn, in pixels: a box is
+#: cut there (its edges beyond are off the picture), and one wholly beyond, or a label anchored beyond,
+#: is left out (text at 1e9 pixels overflows the font rasteriser).
+_FRONT_DRAW_MARGIN_PX = 100.0
 
 GT_COLOUR = "#2ca02c"
 MISSED_COLOUR = "#9467bd"
@@ -300,6 +318,179 @@ def require_matplotlib():
     return plt
 
 
+Box = Tuple[float, float, float, float]
+#: The four sides of a box ``(x_min, x_max, y_min, y_max)``: ``(axis, index of the bound in the box, lower)``
+#: for the half-planes ``xy[:, axis] >= bound`` (lower) and ``xy[:, axis] <= bound``.
+_SIDES = ((0, 0, True), (0, 1, False), (1, 2, True), (1, 3, False))
+
+
+def inside_box(xy: np.ndarray, box: Box = BEV_DRAW_BOX_M) -> np.ndarray:
+    """Which points are finite and in ``box`` (its sides included).
+
+    Parameters
+    ----------
+    xy : numpy.ndarray, shape (n, k) with k >= 2
+        Points; columns 0 and 1 are x and y, any further ones are ignored.
+    box : tuple of float
+        ``(x_min, x_max, y_min, y_max)``.
+
+    Returns
+    -------
+    numpy.ndarray of bool, shape (n,)
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    x0, x1, y0, y1 = box
+    return (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)  # False for NaN
+
+
+def _in_side(xy: np.ndarray, axis: int, bound: float, lower: bool) -> np.ndarray:
+    """Which points (m, 2) are in the half-plane of one side of a box (False for NaN)."""
+    return xy[:, axis] >= bound if lower else xy[:, axis] <= bound
+
+
+def _crossing(inner: np.ndarray, outer: np.ndarray, axis: int, bound: float) -> np.ndarray:
+    """Where the segments ``inner -> outer`` (each (m, 2)) cross the line ``xy[:, axis] == bound``.
+
+    Measured from the inner end, so a far outer end costs no precision near the box; computed on halved
+    coordinates (exact scaling), so differences of coordinates near the float64 limit do not overflow.
+    Rows whose ends are on the same side give meaningless values, to be discarded by the caller.
+    """
+    with np.errstate(all="ignore"):
+        hi, ho = 0.5 * inner, 0.5 * outer
+        dh = ho - hi
+        s = (0.5 * bound - hi[:, axis]) / dh[:, axis]
+        out = 2.0 * (hi + s[:, None] * dh)
+    out[:, axis] = bound
+    return out
+
+
+def _clamp(xy: np.ndarray, box: Box) -> np.ndarray:
+    """``xy`` (m, 2) moved into ``box`` coordinate by coordinate (a no-op on points inside it): crossing
+    points computed far from the box may be off it by rounding."""
+    x0, x1, y0, y1 = box
+    return np.stack([np.clip(xy[:, 0], x0, x1), np.clip(xy[:, 1], y0, y1)], axis=1)
+
+
+def _front_rect(box: np.ndarray) -> Optional[Tuple[float, float, float, float]]:
+    """A traffic-element box ``((u0, v0), (u1, v1))`` cut to the front drawing frame, or None where none of it is in.
+
+    Returns
+    -------
+    (u0, v0, u1, v1) or None
+        The corners, each coordinate moved into the frame (the exact cut of an axis-aligned box); a box
+        inside the frame comes back as it is.
+    """
+    (u0, v0), (u1, v1) = (float(c) for c in box[0]), (float(c) for c in box[1])
+    width_px, height_px = FRONT_IMAGE_PX
+    lo_u, hi_u = -_FRONT_DRAW_MARGIN_PX, width_px + _FRONT_DRAW_MARGIN_PX
+    lo_v, hi_v = -_FRONT_DRAW_MARGIN_PX, height_px + _FRONT_DRAW_MARGIN_PX
+    if not all(math.isfinite(c) for c in (u0, v0, u1, v1)):
+        return None
+    if max(u0, u1) < lo_u or min(u0, u1) > hi_u or max(v0, v1) < lo_v or min(v0, v1) > hi_v:
+        return None
+    return (min(max(u0, lo_u), hi_u), min(max(v0, lo_v), hi_v), min(max(u1, lo_u), hi_u), min(max(v1, lo_v), hi_v))
+
+
+def _in_front(u: float, v: float) -> bool:
+    """Whether a label anchor lies in the front drawing frame."""
+    width_px, height_px = FRONT_IMAGE_PX
+    return (-_FRONT_DRAW_MARGIN_PX <= u <= width_px + _FRONT_DRAW_MARGIN_PX
+            and -_FRONT_DRAW_MARGIN_PX <= v <= height_px + _FRONT_DRAW_MARGIN_PX)
+
+
+def clip_polyline(xyz: np.ndarray, box: Box = BEV_DRAW_BOX_M) -> np.ndarray:
+    """The parts of a polyline inside ``box``, each segment clipped to it, the parts separated by NaN rows.
+
+    Every segment is clipped to the box on its own (against the four sides in turn, each crossing point
+    measured from the segment's end inside that side); consecutive clipped segments that share an
+    original point are joined, others are separated by a row of NaN, where matplotlib breaks the line.
+    Points inside the box are kept exactly (so is the whole line when it lies inside: the same values
+    reach matplotlib); a clipped piece lies on its original segment and keeps its direction. Points with
+    a non-finite coordinate are dropped with both their segments.
+
+    Parameters
+    ----------
+    xyz : numpy.ndarray, shape (n, k) with k >= 2
+        The polyline's points; columns 0 and 1 are x and y, any further ones are ignored.
+    box : tuple of float
+        ``(x_min, x_max, y_min, y_max)``.
+
+    Returns
+    -------
+    numpy.ndarray of float64, shape (m, 2)
+        x and y of the clipped pieces, NaN rows between them; ``xyz[:, :2]`` itself when every point is
+        inside the box, and no rows when nothing is.
+    """
+    xy = np.asarray(xyz, dtype=np.float64)[:, :2]
+    if inside_box(xy, box).all():
+        return xy
+    if len(xy) < 2:
+        return xy[:0]
+    p, q = xy[:-1].copy(), xy[1:].copy()
+    keep = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1)
+    moved_p, moved_q = np.zeros_like(keep), np.zeros_like(keep)
+    for axis, k, lower in _SIDES:
+        bound = box[k]
+        p_in, q_in = _in_side(p, axis, bound, lower), _in_side(q, axis, bound, lower)
+        keep &= p_in | q_in
+        move_p, move_q = keep & ~p_in, keep & ~q_in
+        p = np.where(move_p[:, None], _crossing(q, p, axis, bound), p)
+        q = np.where(move_q[:, None], _crossing(p, q, axis, bound), q)
+        moved_p |= move_p
+        moved_q |= move_q
+    p, q = _clamp(p, box), _clamp(q, box)
+    joined = np.zeros_like(keep)  # segment i continues segment i - 1 through their shared original point
+    joined[1:] = keep[:-1] & keep[1:] & ~moved_q[:-1] & ~moved_p[1:]
+    starts = keep & ~joined
+    rows = np.stack([np.full_like(p, np.nan), p, q], axis=1)  # (n - 1, 3, 2): break, start, end
+    mask = np.stack([starts & (np.cumsum(starts) > 1), starts, keep], axis=1)
+    return rows[mask]
+
+
+def clip_polygon(xyz: np.ndarray, box: Box = BEV_DRAW_BOX_M) -> np.ndarray:
+    """A polygon clipped to ``box`` (Sutherland-Hodgman, against the four sides in turn), so that a fill
+    stays a fill.
+
+    The ring is taken closed (a last point equal to the first is dropped before clipping, and the result
+    ends with its first point again). Points inside the box are kept exactly (so is the whole ring when
+    it lies inside: the same values reach matplotlib); the clipped ring may run along the box's sides,
+    beyond the axes' limits. Points with a non-finite coordinate are dropped.
+
+    Parameters
+    ----------
+    xyz : numpy.ndarray, shape (n, k) with k >= 2
+        The ring's points; columns 0 and 1 are x and y, any further ones are ignored.
+    box : tuple of float
+        ``(x_min, x_max, y_min, y_max)``.
+
+    Returns
+    -------
+    numpy.ndarray of float64, shape (m, 2)
+        x and y of the clipped ring, last point equal to the first; ``xyz[:, :2]`` itself when every
+        point is inside the box, and no rows when fewer than three points remain.
+    """
+    xy = np.asarray(xyz, dtype=np.float64)[:, :2]
+    if inside_box(xy, box).all():
+        return xy
+    ring = xy[np.isfinite(xy).all(axis=1)]
+    if len(ring) > 1 and np.array_equal(ring[0], ring[-1]):
+        ring = ring[:-1]
+    for axis, k, lower in _SIDES:
+        if not len(ring):
+            break
+        bound = box[k]
+        nxt = np.roll(ring, -1, axis=0)
+        here_in, next_in = _in_side(ring, axis, bound, lower), _in_side(nxt, axis, bound, lower)
+        inner = np.where(here_in[:, None], ring, nxt)
+        outer = np.where(here_in[:, None], nxt, ring)
+        rows = np.stack([_crossing(inner, outer, axis, bound), nxt], axis=1)  # (m, 2, 2): crossing, next point
+        ring = rows[np.stack([here_in != next_in, next_in], axis=1)]
+    if len(ring) < 3:
+        return xy[:0]
+    ring = _clamp(ring, box)
+    return np.concatenate([ring, ring[:1]])
+
+
 def _bev(xyz: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Plot coordinates: x forward drawn up, y left drawn left (the axis is inverted)."""
     return xyz[:, 1], xyz[:, 0]
@@ -312,23 +503,39 @@ def _along(xyz: np.ndarray, fraction: float) -> np.ndarray:
 
 def _draw_lane(ax, xyz: np.ndarray, colour: str, *, width: float, style: str = "-", alpha: float = 1.0,
                zorder: int = 2) -> None:
-    h, v = _bev(xyz)
-    ax.plot(h, v, style, color=colour, lw=width, alpha=alpha, zorder=zorder, solid_capstyle="round")
-    if len(xyz) >= 2:  # direction: an arrowhead on the last segment
-        ax.annotate("", xy=(h[-1], v[-1]), xytext=(h[-2], v[-2]), zorder=zorder,
-                    arrowprops=dict(arrowstyle="-|>", color=colour, lw=width * 0.8, alpha=alpha,
-                                    shrinkA=0, shrinkB=0, mutation_scale=8 + 2 * width))
+    """A lane, cut at the drawing box, with an arrowhead on its last segment where its last point is in
+    the box (else it would be off the picture); the arrow starts where that segment enters the box."""
+    shown = clip_polyline(xyz)
+    if len(shown):
+        h, v = _bev(shown)
+        ax.plot(h, v, style, color=colour, lw=width, alpha=alpha, zorder=zorder, solid_capstyle="round")
+    if len(xyz) >= 2 and inside_box(xyz[-1:])[0]:  # direction: an arrowhead on the last segment
+        last = clip_polyline(xyz[-2:])  # empty where the previous point is not finite
+        if len(last) == 2:
+            h, v = _bev(last)
+            ax.annotate("", xy=(h[-1], v[-1]), xytext=(h[-2], v[-2]), zorder=zorder,
+                        arrowprops=dict(arrowstyle="-|>", color=colour, lw=width * 0.8, alpha=alpha,
+                                        shrinkA=0, shrinkB=0, mutation_scale=8 + 2 * width))
 
 
 def _draw_area(ax, xyz: np.ndarray, colour: str, polygon: Any, *, gt: bool) -> None:
-    """An area: a polygon where its ring is closed, else a polyline; GT light and wide, predictions dash-dotted."""
-    h, v = _bev(xyz)
+    """An area: a polygon where its ring is closed, else a polyline; GT light and wide, predictions dash-dotted.
+
+    Polygons are clipped to the drawing box, polylines cut at it; nothing is drawn of an area outside it.
+    """
     if len(xyz) >= 3 and np.array_equal(xyz[0], xyz[-1]):
-        ax.add_patch(polygon(np.stack([h, v], axis=1), closed=True, fill=gt, fc=colour, alpha=0.15 if gt else 1.0,
-                             ec=colour, lw=2.5 if gt else 1.0, ls="-" if gt else "-.", zorder=1 if gt else 3))
+        ring = clip_polygon(xyz)
+        if len(ring):
+            h, v = _bev(ring)
+            ax.add_patch(polygon(np.stack([h, v], axis=1), closed=True, fill=gt, fc=colour,
+                                 alpha=0.15 if gt else 1.0, ec=colour, lw=2.5 if gt else 1.0, ls="-" if gt else "-.",
+                                 zorder=1 if gt else 3))
     else:
-        ax.plot(h, v, "-" if gt else "-.", color=colour, lw=3.0 if gt else 1.0, alpha=0.35 if gt else 1.0,
-                zorder=1 if gt else 3)
+        shown = clip_polyline(xyz)
+        if len(shown):
+            h, v = _bev(shown)
+            ax.plot(h, v, "-" if gt else "-.", color=colour, lw=3.0 if gt else 1.0, alpha=0.35 if gt else 1.0,
+                    zorder=1 if gt else 3)
 
 
 def _area_title(view: FrameView) -> str:
@@ -346,7 +553,23 @@ def _fmt(value: Optional[float]) -> str:
 
 
 def draw_frame(view: FrameView, title_extra: str = ""):
-    """A matplotlib figure of one :class:`FrameView`: BEV on the left, front-view boxes on the right."""
+    """A matplotlib figure of one :class:`FrameView`: BEV on the left, front-view boxes on the right.
+
+    Only the drawing box :data:`BEV_DRAW_BOX_M` of the BEV is drawn: lanes, lanelines and open areas are
+    cut at it, closed areas clipped to it; arrowheads of lanes whose last point is outside it, edge arrows
+    with an end outside it, joining points and lane labels outside it are left out (they would be off the
+    picture). A frame whose geometry lies inside the box is drawn exactly as it is.
+
+    Parameters
+    ----------
+    view : FrameView
+    title_extra : str
+        Appended to the title.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
     plt = require_matplotlib()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Polygon, Rectangle
@@ -367,13 +590,15 @@ def draw_frame(view: FrameView, title_extra: str = ""):
         seg = view.segments
         if seg is not None:
             for i, xyz in enumerate(seg.gt_lanelines):
-                h, v = _bev(xyz)
-                bev.plot(h, v, "-", color=MISSED_COLOUR if view.gt_missed[i // 2] else GT_COLOUR, lw=0.8, alpha=0.6,
-                         zorder=1)
+                h, v = _bev(clip_polyline(xyz))
+                if len(h):
+                    bev.plot(h, v, "-", color=MISSED_COLOUR if view.gt_missed[i // 2] else GT_COLOUR, lw=0.8,
+                             alpha=0.6, zorder=1)
             for i, xyz in enumerate(seg.pred_lanelines):
-                h, v = _bev(xyz)
-                bev.plot(h, v, "-", color=TP_COLOUR if view.pred_tp[i // 2] else FP_COLOUR, lw=0.6, alpha=0.7,
-                         zorder=3)
+                h, v = _bev(clip_polyline(xyz))
+                if len(h):
+                    bev.plot(h, v, "-", color=TP_COLOUR if view.pred_tp[i // 2] else FP_COLOUR, lw=0.6, alpha=0.7,
+                             zorder=3)
             for i, xyz in enumerate(seg.gt_areas):
                 _draw_area(bev, xyz, GT_COLOUR if seg.gt_area_scored[i] else UNSCORED_COLOUR, Polygon, gt=True)
             for i, xyz in enumerate(seg.pred_areas):
@@ -385,25 +610,33 @@ def draw_frame(view: FrameView, title_extra: str = ""):
         for status, side, i, j in view.edges:
             lanes = view.gt_lanes if side == "gt" else view.pred_lanes
             a, b = lanes[i], lanes[j]
-            (joins_gt if side == "gt" else joins_pred).append(0.5 * (a[-1] + b[0]))
-            ha, va = _bev(np.stack([_along(a, 0.8), _along(b, 0.2)]))
+            with np.errstate(over="ignore", invalid="ignore"):  # a point off the box is not drawn
+                (joins_gt if side == "gt" else joins_pred).append(0.5 * (a[-1] + b[0]))
+            ends = np.stack([_along(a, 0.8), _along(b, 0.2)])
+            if not inside_box(ends).all():
+                continue
+            ha, va = _bev(ends)
             style = {"correct": "-", "missed": "--", "spurious": ":"}[status]
             bev.annotate("", xy=(ha[1], va[1]), xytext=(ha[0], va[0]), zorder=4,
                          arrowprops=dict(arrowstyle="->", color=EDGE_COLOURS[status], lw=1.0, ls=style,
                                          connectionstyle="arc3,rad=0.25", shrinkA=2, shrinkB=2))
         for points, colour in ((joins_gt, GT_COLOUR), (joins_pred, TP_COLOUR)):
-            if points:
-                h, v = _bev(np.asarray(points))
+            shown = np.asarray(points)[inside_box(np.asarray(points))] if points else np.zeros((0, 3))
+            if len(shown):
+                h, v = _bev(shown)
                 bev.scatter(h, v, s=14, color=colour, edgecolors="black", linewidths=0.4, zorder=5)
         for side, lanes, pairs, colour in (("GT", view.gt_lanes, view.gt_lcte, GT_COLOUR),
                                            ("P", view.pred_lanes, view.pred_lcte, TP_COLOUR)):
             for lane in sorted({a for a, _ in pairs}):  # label the lanes that traffic elements govern
-                h, v = _bev(_along(lanes[lane], 0.5)[None, :])
+                anchor = _along(lanes[lane], 0.5)[None, :]
+                if not inside_box(anchor)[0]:
+                    continue
+                h, v = _bev(anchor)
                 bev.text(h[0], v[0], f"{side} {lane}", fontsize=6, color=colour, zorder=6,
                          bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.7))
         bev.scatter([0.0], [0.0], marker="^", s=60, color="black", zorder=6)
-        bev.set_xlim(y1 + 2, y0 - 2)  # y (left) drawn to the left
-        bev.set_ylim(x0 - 2, x1 + 2)
+        bev.set_xlim(y1 + _AXES_PAD_M, y0 - _AXES_PAD_M)  # y (left) drawn to the left
+        bev.set_ylim(x0 - _AXES_PAD_M, x1 + _AXES_PAD_M)
         bev.set_aspect("equal")
         bev.set_xlabel("y (m, left)")
         bev.set_ylabel("x (m, forward)")
@@ -412,18 +645,26 @@ def draw_frame(view: FrameView, title_extra: str = ""):
         width_px, height_px = FRONT_IMAGE_PX
         front.add_patch(Rectangle((0, 0), width_px, height_px, fill=False, lw=0.8, ec="#888888"))
         for t, box in enumerate(view.gt_boxes):
-            (u0, v0), (u1, v1) = box
+            rect = _front_rect(box)
+            if rect is None:
+                continue
+            u0, v0, u1, v1 = rect
             front.add_patch(Rectangle((u0, v0), u1 - u0, v1 - v0, fill=False, lw=2.0, ec=GT_COLOUR, alpha=0.6))
             governed = [a for a, b in view.gt_lcte if b == t]
             label = f"a{view.gt_te_attr[t]}" + (f" -> GT {','.join(map(str, governed))}" if governed else "")
-            front.text(u0, v0 - 12, label, fontsize=6, color=GT_COLOUR)
+            if _in_front(u0, v0 - 12):
+                front.text(u0, v0 - 12, label, fontsize=6, color=GT_COLOUR)
         for t, box in enumerate(view.pred_boxes):
-            (u0, v0), (u1, v1) = box
+            rect = _front_rect(box)
+            if rect is None:
+                continue
+            u0, v0, u1, v1 = rect
             colour = TP_COLOUR if view.pred_te_tp[t] else FP_COLOUR
             front.add_patch(Rectangle((u0, v0), u1 - u0, v1 - v0, fill=False, lw=1.0, ec=colour))
             governed = [a for a, b in view.pred_lcte if b == t]
             label = f"a{view.pred_te_attr[t]}" + (f" -> P {','.join(map(str, governed))}" if governed else "")
-            front.text(u0, v1 + 30, label, fontsize=6, color=colour)
+            if _in_front(u0, v1 + 30):
+                front.text(u0, v1 + 30, label, fontsize=6, color=colour)
         front.set_xlim(0, width_px)
         front.set_ylim(height_px, 0)
         front.set_aspect("equal")
