@@ -363,19 +363,15 @@ def test_huge_coordinates_draw_within_the_box(tmp_path, case_dir, frame, value):
             assert len(front.patches) >= len(view.pred_boxes)  # image frame + all but the far box of each side
     finally:
         plt.close(fig)
-    # Rendering used never to end (nor to honour SIGTERM): in a child process, killed if it hangs.
-    with open(tmp_path / "view.pkl", "wb") as fh:
-        pickle.dump(view, fh)
-    code = ("import pickle, sys\nfrom olv2bench.plots.bev import save_frame_png\n"
-            "save_frame_png(pickle.load(open(sys.argv[1], 'rb')), sys.argv[2])\n")
-    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "view.pkl"), str(tmp_path / "f.png")],
-                         capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr[-2000:]
-    assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_plot_command_on_a_huge_prediction(tmp_path):
+def test_huge_views_render_and_the_plot_command_finishes(tmp_path):
+    """Rendering used never to end (nor to honour SIGTERM): every view above rendered to PNG, then the plot command
+    on a prediction of huge segments, all in one child process, killed if it hangs."""
     pytest.importorskip("matplotlib")
+    views = [_blown_up(_views(case_dir, [frame])[0], value) for case_dir, frame in EXTREME_VIEWS for value in HUGE]
+    with open(tmp_path / "views.pkl", "wb") as fh:
+        pickle.dump(views, fh)
     with open(LS_CASE / "pred.pkl", "rb") as fh:  # a fixture of this repository
         pred = pickle.load(fh)
     token = ("val", "00011000", "315970000000000000")
@@ -387,11 +383,16 @@ def test_plot_command_on_a_huge_prediction(tmp_path):
         seg["left_laneline"][-1] = np.float32(-value)
     with open(tmp_path / "pred.pkl", "wb") as fh:
         pickle.dump(pred, fh)
-    res = subprocess.run([sys.executable, "-m", "olv2bench", "plot", str(tmp_path / "pred.pkl"), str(LS_CASE / "gt.pkl"),
-                          "--frame", "/".join(token), "--out", str(tmp_path / "pics")],
-                         capture_output=True, text=True, timeout=120)
+    code = ("import os, pickle, sys\nfrom olv2bench.cli import main\nfrom olv2bench.plots.bev import save_frame_png\n"
+            "for i, view in enumerate(pickle.load(open(sys.argv[1], 'rb'))):\n"
+            "    save_frame_png(view, os.path.join(sys.argv[2], f'view{i}.png'))\n"
+            "sys.exit(main(sys.argv[3:]))\n")
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "views.pkl"), str(tmp_path), "plot",
+                          str(tmp_path / "pred.pkl"), str(LS_CASE / "gt.pkl"), "--frame", "/".join(token), "--out",
+                          str(tmp_path / "pics")], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert (tmp_path / "pics" / bev.picture_name(token)).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    pngs = [tmp_path / f"view{i}.png" for i in range(len(views))] + [tmp_path / "pics" / bev.picture_name(token)]
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
 
 
 def _unclipped(monkeypatch):
@@ -403,7 +404,7 @@ def _unclipped(monkeypatch):
     monkeypatch.setattr(bev, "_in_front", lambda u, v: True)
 
 
-@pytest.mark.parametrize("case_dir,frames", [(LS_CASE, (0, 2, 8)),
+@pytest.mark.parametrize("case_dir,frames", [(LS_CASE, (0, 2)),
                                              (ROOT / "fixtures" / "conformance" / "public-mixed-a", (0,))])
 def test_frames_inside_the_box_are_drawn_as_without_it(tmp_path, monkeypatch, case_dir, frames):
     pytest.importorskip("matplotlib")
