@@ -558,7 +558,9 @@ def draw_frame(view: FrameView, title_extra: str = ""):
     Only the drawing box :data:`BEV_DRAW_BOX_M` of the BEV is drawn: lanes, lanelines and open areas are
     cut at it, closed areas clipped to it; arrowheads of lanes whose last point is outside it, edge arrows
     with an end outside it, joining points and lane labels outside it are left out (they would be off the
-    picture). A frame whose geometry lies inside the box is drawn exactly as it is.
+    picture). Traffic-element boxes are cut at the front image widened by ``_FRONT_DRAW_MARGIN_PX``; a box
+    wholly beyond it, and a label anchored beyond it, are left out. A frame whose geometry lies inside the
+    box is drawn exactly as it is.
 
     Parameters
     ----------
