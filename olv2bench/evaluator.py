@@ -587,7 +587,7 @@ def _as_ground_truth(gt: Any, task: Optional[str] = None) -> GroundTruth:
 
         out = open_ground_truth(gt, task=task)
     else:
-        return ground_truth_from_dict(gt, source="ground_truth", task=task)
+        out = ground_truth_from_dict(gt, source="ground_truth", task=task)
     out.check_not_empty()  # of no task: that is what is wrong with it
     _same_task(out.task, task, out.source)
     return out
@@ -727,7 +727,6 @@ def evaluate_protocols(
     protos = _protocol_set(protocols)
     base = make_config(config, protos[0], tie_order)
     gt = _as_ground_truth(ground_truth, task)
-    gt.check_not_empty()
     spec = task_spec(gt.task)
     parts = Breakdowns.parse(breakdowns, close_far_x_m)
     if parts.intersection:

@@ -329,13 +329,11 @@ def to_jsonable(value: Any) -> Any:
         return {str(k): to_jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [to_jsonable(v) for v in value]
-    if isinstance(value, (str, int, bool)) or value is None:
-        return value
-    if not isinstance(value, float):
+    if not isinstance(value, (str, int, float)) and value is not None:
         try:
             value = value.item()  # numpy scalars
         except (AttributeError, ValueError):
             return str(value)
-        if not isinstance(value, float):
-            return value if isinstance(value, (str, int, bool)) or value is None else str(value)
-    return value if math.isfinite(value) else str(float(value))  # "nan", "inf", "-inf"
+    if isinstance(value, float):
+        return value if math.isfinite(value) else str(float(value))  # "nan", "inf", "-inf"
+    return value if isinstance(value, (str, int)) or value is None else str(value)

@@ -62,6 +62,9 @@ FRONT_IMAGE_PX = (2048, 1550)
 #: cut there (its edges beyond are off the picture), and one wholly beyond, or a label anchored beyond,
 #: is left out (text at 1e9 pixels overflows the font rasteriser).
 _FRONT_DRAW_MARGIN_PX = 100.0
+#: The front drawing frame, ``(u_min, u_max, v_min, v_max)`` in pixels: the image widened by that margin.
+_FRONT_DRAW_BOX_PX = (-_FRONT_DRAW_MARGIN_PX, FRONT_IMAGE_PX[0] + _FRONT_DRAW_MARGIN_PX,
+                      -_FRONT_DRAW_MARGIN_PX, FRONT_IMAGE_PX[1] + _FRONT_DRAW_MARGIN_PX)
 
 GT_COLOUR = "#2ca02c"
 MISSED_COLOUR = "#9467bd"
@@ -380,22 +383,20 @@ def _front_rect(box: np.ndarray) -> Optional[Tuple[float, float, float, float]]:
         The corners, each coordinate moved into the frame (the exact cut of an axis-aligned box); a box
         inside the frame comes back as it is.
     """
-    (u0, v0), (u1, v1) = (float(c) for c in box[0]), (float(c) for c in box[1])
-    width_px, height_px = FRONT_IMAGE_PX
-    lo_u, hi_u = -_FRONT_DRAW_MARGIN_PX, width_px + _FRONT_DRAW_MARGIN_PX
-    lo_v, hi_v = -_FRONT_DRAW_MARGIN_PX, height_px + _FRONT_DRAW_MARGIN_PX
-    if not all(math.isfinite(c) for c in (u0, v0, u1, v1)):
+    corners = np.asarray(box, dtype=np.float64).reshape(2, 2)
+    if not np.isfinite(corners).all():
         return None
-    if max(u0, u1) < lo_u or min(u0, u1) > hi_u or max(v0, v1) < lo_v or min(v0, v1) > hi_v:
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    u_min, u_max, v_min, v_max = _FRONT_DRAW_BOX_PX
+    if hi[0] < u_min or lo[0] > u_max or hi[1] < v_min or lo[1] > v_max:
         return None
-    return (min(max(u0, lo_u), hi_u), min(max(v0, lo_v), hi_v), min(max(u1, lo_u), hi_u), min(max(v1, lo_v), hi_v))
+    (u0, v0), (u1, v1) = _clamp(corners, _FRONT_DRAW_BOX_PX).tolist()
+    return u0, v0, u1, v1
 
 
 def _in_front(u: float, v: float) -> bool:
     """Whether a label anchor lies in the front drawing frame."""
-    width_px, height_px = FRONT_IMAGE_PX
-    return (-_FRONT_DRAW_MARGIN_PX <= u <= width_px + _FRONT_DRAW_MARGIN_PX
-            and -_FRONT_DRAW_MARGIN_PX <= v <= height_px + _FRONT_DRAW_MARGIN_PX)
+    return bool(inside_box(np.array([[u, v]]), _FRONT_DRAW_BOX_PX)[0])
 
 
 def clip_polyline(xyz: np.ndarray, box: Box = BEV_DRAW_BOX_M) -> np.ndarray:
