@@ -668,3 +668,69 @@ def test_files_of_no_rows_are_read_as_no_frames(case, worker, tmp_path):
     out = worker.cli("score", tmp_path / "empty-pred.parquet", case["dir"] / "gt.parquet", "--allow-missing-frames",
                      "--json")
     assert out.returncode == 0 and json.loads(out.stdout)["DET_l"] == 0.0
+
+
+_ARROW_TYPES = [pa.bool_(), pa.int8(), pa.int16(), pa.int32(), pa.int64(), pa.uint8(), pa.uint16(), pa.uint32(),
+                pa.uint64(), pa.float16(), pa.float32(), pa.float64()]
+
+
+@settings(max_examples=examples(80), deadline=None)
+@given(typ=st.sampled_from(_ARROW_TYPES), data=st.data())
+def test_columns_read_off_their_buffers_equal_pyarrows_conversion(typ, data):
+    """parquet_io.numpy_of (which avoids pyarrow's to_numpy and its import of pandas) gives what to_numpy gives,
+    for every numeric type and bit offset, sliced and empty arrays, and arrays with nulls."""
+    n = data.draw(st.integers(0, 40))
+    if typ == pa.bool_():
+        raw = data.draw(st.lists(st.booleans(), min_size=n, max_size=n))
+    else:
+        raw = data.draw(st.lists(st.integers(0, 100), min_size=n, max_size=n))
+    if data.draw(st.booleans()) and n:
+        raw[data.draw(st.integers(0, n - 1))] = None
+    arr = pa.array(raw, type=typ if typ != pa.float16() else pa.float32())
+    if typ == pa.float16():
+        arr = pa.array(np.array([np.nan if v is None else v for v in raw], dtype=np.float16), type=typ,
+                       mask=np.array([v is None for v in raw], dtype=bool))
+    start = data.draw(st.integers(0, n))
+    part = arr.slice(start, data.draw(st.integers(0, n - start)))
+    got, want = parquet_io.numpy_of(part), part.to_numpy(zero_copy_only=False)
+    assert got.dtype == want.dtype and got.shape == want.shape
+    np.testing.assert_array_equal(got, want)  # NaN where a float is null, as pyarrow gives it
+    np.testing.assert_array_equal(parquet_io.validity(part), ~part.is_null().to_numpy(zero_copy_only=False))
+
+
+def test_reading_parquet_imports_neither_pandas_nor_pyarrow_compute(case, tmp_path):
+    """Where pandas is installed, importing it (through pyarrow's to_numpy) cost every Parquet-reading process a
+    quarter of a second, and pyarrow.compute (through flatten) another tenth; the readers need neither."""
+    code = textwrap.dedent("""
+        import sys
+        import olv2bench
+        olv2bench.evaluate(olv2bench.open_ground_truth(sys.argv[2]), olv2bench.open_predictions(sys.argv[1]))
+        print(sorted(m for m in ("pandas", "pyarrow.compute") if m in sys.modules))
+    """)
+    ls = ROOT / "fixtures" / "lanesegment" / "public-ls-edge"
+    for name in ("pred", "gt"):
+        convert(ls / f"{name}.pkl", tmp_path / f"ls-{name}.parquet")
+    for pred, gt in ((case["dir"] / "pred.parquet", case["dir"] / "gt.parquet"),
+                     (tmp_path / "ls-pred.parquet", tmp_path / "ls-gt.parquet")):
+        out = subprocess.run([sys.executable, "-c", code, str(pred), str(gt)], capture_output=True, text=True,
+                             timeout=120)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.strip() == "[]", (pred, out.stdout)
+
+
+def test_a_file_changed_in_place_is_read_again(case, tmp_path):
+    """The footer's declarations are kept for a file read again unchanged; a write in place, even of the same size
+    with its old modification time put back, is a change (its change time moves)."""
+    a, b = case["dir"] / "pred.parquet", case["dir"] / "gt.parquet"
+    path = tmp_path / "f.parquet"
+    path.write_bytes(a.read_bytes())
+    first = read_declared_path(str(path))
+    assert read_declared_path(str(path)) == first
+    st_old = os.stat(path)
+    time.sleep(0.01)
+    data = b.read_bytes()
+    with open(path, "r+b") as fh:  # same inode
+        fh.write(data)
+        fh.truncate(len(data))
+    os.utime(path, ns=(st_old.st_atime_ns, st_old.st_mtime_ns))
+    assert read_declared_path(str(path)) == read_declared_path(str(b)) != first

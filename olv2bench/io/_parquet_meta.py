@@ -241,7 +241,24 @@ def read_declared(fh: BinaryIO, file_size: int) -> Declared:
     return out
 
 
+#: The latest files' declarations, by what identifies a file's content: device, inode, size, modification
+#: and change times (a write in place changes the change time, which no caller can set back).
+_RECENT: Dict[Tuple[int, ...], Declared] = {}
+_RECENT_FILES = 8
+
+
 def read_declared_path(path: str) -> Declared:
-    """:func:`read_declared` of the file at ``path``."""
+    """:func:`read_declared` of the file at ``path``.
+
+    A file read again unchanged (finding its task, then reading it) is not parsed again.
+    """
     with open(path, "rb") as fh:
-        return read_declared(fh, os.fstat(fh.fileno()).st_size)
+        st = os.fstat(fh.fileno())
+        key = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+        found = _RECENT.get(key)
+        if found is None:
+            found = read_declared(fh, st.st_size)
+            while len(_RECENT) >= _RECENT_FILES:
+                del _RECENT[next(iter(_RECENT))]
+            _RECENT[key] = found
+    return dataclasses.replace(found, row_group_rows=list(found.row_group_rows))

@@ -10,6 +10,7 @@ confidence > 0.5 by default, since no other entry can change TOP_ll or TOP_lt.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -659,19 +660,83 @@ def _short(exc: BaseException) -> str:
     return _shown(text[0] if text else type(exc).__name__, 100, False)
 
 
+def numpy_of(values) -> np.ndarray:
+    """A boolean or numeric Arrow array as numpy, read off its data buffer (a read-only view where it can be).
+
+    pyarrow's own ``to_numpy`` (and ``np.asarray`` of an array) imports pandas where it is installed, a
+    quarter of a second of every process that reads a Parquet file. An array with nulls, or of another
+    type, is converted by pyarrow as before.
+
+    Parameters
+    ----------
+    values : pyarrow.Array
+        Usually of a boolean, integer or floating-point type, without nulls.
+
+    Returns
+    -------
+    numpy.ndarray, shape (len(values),)
+    """
+    n = len(values)
+    kinds = _arrow_kinds()
+    dtype = kinds.get(values.type.id)
+    buffers = values.buffers()
+    if dtype is None or values.null_count or len(buffers) != 2 or (buffers[1] is None and n):
+        return values.to_numpy(zero_copy_only=False)
+    if not n:
+        return np.empty(0, dtype=dtype)
+    if dtype == np.bool_:
+        return _bits(buffers[1], values.offset, n)
+    return np.frombuffer(buffers[1], dtype=dtype, count=n, offset=values.offset * dtype.itemsize)
+
+
+def _bits(buffer, offset: int, n: int) -> np.ndarray:
+    """``n`` bits of an Arrow bitmap from bit ``offset``, as booleans."""
+    bits = np.unpackbits(np.frombuffer(buffer, dtype=np.uint8), count=offset + n, bitorder="little")
+    return bits[offset:].astype(bool)
+
+
+def validity(values) -> np.ndarray:
+    """Which entries of an Arrow array are not null, shape (len(values),): ``~values.is_null()`` read off its
+    validity bitmap (``is_null`` imports pyarrow.compute)."""
+    if not values.null_count:
+        return np.ones(len(values), dtype=bool)
+    bitmap = values.buffers()[0]
+    if bitmap is None:  # an array of the null type: every entry is null
+        return np.zeros(len(values), dtype=bool)
+    return _bits(bitmap, values.offset, len(values))
+
+
+@functools.lru_cache(maxsize=None)
+def _arrow_kinds() -> Dict[int, np.dtype]:
+    """numpy's dtype of each Arrow boolean and numeric type, by Arrow type id."""
+    pa, _ = _pa()
+    pairs = ((pa.bool_(), np.bool_), (pa.int8(), np.int8), (pa.int16(), np.int16), (pa.int32(), np.int32),
+             (pa.int64(), np.int64), (pa.uint8(), np.uint8), (pa.uint16(), np.uint16), (pa.uint32(), np.uint32),
+             (pa.uint64(), np.uint64), (pa.float16(), np.float16), (pa.float32(), np.float32),
+             (pa.float64(), np.float64))
+    return {t.id: np.dtype(d) for t, d in pairs}
+
+
+def fixed_list_values(arr):
+    """The values of a fixed-size list array without nulls, as ``arr.flatten()`` gives them (which imports
+    pyarrow.compute, a tenth of a second of a process)."""
+    size = arr.type.list_size
+    return arr.values.slice(arr.offset * size, len(arr) * size)
+
+
 def _list_parts(arr, nulls_ok: bool = False) -> Tuple[np.ndarray, Any]:
     """Offsets (from 0) and values of a list column; a null list is refused unless ``nulls_ok``."""
     arr = arr.combine_chunks() if hasattr(arr, "combine_chunks") else arr
     if arr.null_count and not nulls_ok:
         raise ValueError("a list is null")
-    offsets = np.asarray(arr.offsets, dtype=np.int64)
+    offsets = numpy_of(arr.offsets).astype(np.int64)
     return offsets - offsets[0], arr.values.slice(int(offsets[0]), int(offsets[-1] - offsets[0]))
 
 
 def _numbers(values, dtype=None) -> np.ndarray:
     if values.null_count:
         raise ValueError("null values")
-    out = values.to_numpy(zero_copy_only=False)
+    out = numpy_of(values)
     return out if dtype is None else out.astype(dtype, copy=False)
 
 
@@ -742,7 +807,7 @@ def _pylist(values) -> list:
     entries = values.dictionary.to_pylist()
     if values.null_count:
         return [None if i is None else entries[i] for i in values.indices.to_pylist()]
-    return [entries[i] for i in values.indices.to_numpy().tolist()]
+    return [entries[i] for i in numpy_of(values.indices).tolist()]
 
 
 def _strings(column) -> List[str]:
@@ -782,7 +847,7 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:
     n_te = np.diff(te_fo)
     if te_box.null_count:
         raise ValueError("a box is null")
-    boxes_all = _numbers(te_box.flatten()).reshape(-1, 4) if len(te_box) else np.zeros((0, 4))
+    boxes_all = _numbers(fixed_list_values(te_box)).reshape(-1, 4) if len(te_box) else np.zeros((0, 4))
     per_te = {
         "te_box_bits": lists("te_box_bits", np.int64),
         "te_attribute": lists("te_attribute", np.int64),
@@ -904,15 +969,15 @@ def _intersection_flags(table, n_lanes: np.ndarray, fail) -> List[Optional[np.nd
     arr = table.column("lane_intersection").combine_chunks()
     offsets, values = _list_parts(arr, nulls_ok=True)  # a null list: the frame's lanes carry no flag
     if values.null_count:
-        first = int(np.flatnonzero(values.is_null().to_numpy(zero_copy_only=False))[0])
+        first = int(np.flatnonzero(~validity(values))[0])
         fail(_frame_of(offsets, first), "a null flag (give every lane's flag, or null for the frame)",
              "lane_intersection")
-    valid = ~arr.is_null().to_numpy(zero_copy_only=False)
+    valid = validity(arr)
     got = np.diff(offsets)
     bad = np.flatnonzero(valid & (got != n_lanes))
     if bad.size:
         fail(int(bad[0]), f"has {got[bad[0]]} flags for {n_lanes[bad[0]]} lanes", "lane_intersection")
-    flat = values.to_numpy(zero_copy_only=False).astype(bool)
+    flat = numpy_of(values)
     return [flat[offsets[f] : offsets[f + 1]] if valid[f] else None for f in range(len(n_lanes))]
 
 

@@ -67,6 +67,8 @@ from .parquet_io import (
     _warn_unchecked,
     checked_row_groups,
     decode_budget,
+    fixed_list_values,
+    numpy_of,
 )
 from .pickle_io import ls_frame_to_official  # noqa: F401  (re-exported: it used to live here)
 
@@ -280,22 +282,23 @@ class _Column:
         arr = table.column(name).combine_chunks()
         if arr.null_count:
             raise InputError("null entries", field=name)
-        self.offsets = np.asarray(arr.offsets, dtype=np.int64)
+        self.offsets = numpy_of(arr.offsets).astype(np.int64)
         inner = arr.values
         self.inner: Optional[np.ndarray] = None
         if hasattr(inner, "offsets") or hasattr(inner.type, "list_size"):
             if inner.null_count:
                 raise InputError("a null entry in a list (a line or box)", field=name)
             if hasattr(inner, "offsets"):
-                self.inner = np.asarray(inner.offsets, dtype=np.int64)
+                self.inner = numpy_of(inner.offsets).astype(np.int64)
+                inner = inner.values
             else:
                 self.inner = np.arange(len(inner) + 1, dtype=np.int64) * inner.type.list_size
-            inner = inner.flatten() if not hasattr(inner, "offsets") else inner.values
+                inner = fixed_list_values(inner)
         if inner.null_count and name not in ("te_category",):
             raise InputError("null values", field=name)
         pa, _ = _pa()
         if pa.types.is_floating(inner.type) or (pa.types.is_integer(inner.type) and not inner.null_count):
-            self.values = inner.to_numpy(zero_copy_only=False)
+            self.values = numpy_of(inner)
         else:
             self.values = np.asarray(inner.to_pylist(), dtype=object)
 
