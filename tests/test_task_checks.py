@@ -274,3 +274,27 @@ def test_a_damaged_parquet_pred_is_reported_by_its_reader_not_as_another_task(tm
         res = run_cli(*args)
         assert res.returncode == 2 and "task" not in res.stderr, (args, res.stderr)
         assert str(want.value).splitlines()[0] in res.stderr, (args, res.stderr)
+
+
+def test_a_small_pickle_whose_task_was_found_is_not_decoded_again(tmp_path, monkeypatch):
+    """Finding a small pickle's task decodes it whole; the reader that follows takes that tree for exactly those bytes
+    (and only once), and decodes anything else itself."""
+    from olv2bench.io import pickle_io
+
+    calls = []
+    real = pickle_io.restricted_loads
+    monkeypatch.setattr(pickle_io, "restricted_loads", lambda data, source="<bytes>": calls.append(source) or
+                        real(data, source))
+    path = tmp_path / "pred.pkl"
+    path.write_bytes(open(CL_PRED, "rb").read())
+    assert pickle_task(path, "predictions").value == "centerline" and len(calls) == 1
+    whole = pickle_io.restricted_load(path)
+    assert len(calls) == 1  # handed over
+    again = pickle_io.restricted_load(path)
+    assert again is not whole and len(calls) == 2  # taken once only
+    assert _shape(again, "predictions") == _shape(whole, "predictions")
+    pickle_task(path, "predictions")
+    path.write_bytes(open(LS_PRED, "rb").read())  # the file changes between the two readings
+    changed = pickle_io.restricted_load(path)
+    assert len(calls) == 4 and _shape(changed, "predictions") == _shape(real(path.read_bytes()), "predictions")
+    assert open_predictions(path).task == "lanesegment"

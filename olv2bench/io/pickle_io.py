@@ -787,7 +787,8 @@ def _short(exc: BaseException) -> str:
 def restricted_load(path: PathLike) -> Any:
     """Read a pickle file with :class:`RestrictedUnpickler`.
 
-    The file must be a regular file (a symbolic link to one is followed).
+    The file must be a regular file (a symbolic link to one is followed). Bytes that
+    :func:`pickle_task` has just decoded whole are not decoded again.
 
     Raises
     ------
@@ -798,7 +799,21 @@ def restricted_load(path: PathLike) -> Any:
         allows for its size.
     """
     source = os.fspath(path)
-    return restricted_loads(read_regular_file(source, what="pickle file"), source)
+    data = read_regular_file(source, what="pickle file")
+    try:
+        held = _HANDOVER.pop()
+    except IndexError:
+        held = None
+    if held is not None and held[0] == data:  # the very bytes pickle_task has just decoded
+        return held[1]
+    return restricted_loads(data, source)
+
+
+#: The last small pickle (at most PICKLE_PEEK_BYTES) that :func:`pickle_task` decoded whole, as ``(its bytes,
+#: the decoded tree)``, for the :func:`restricted_load` of the same bytes that usually follows (a file's task is
+#: found, then the file is read): taken once, by whichever reader comes next, and used only for exactly those
+#: bytes.
+_HANDOVER: List[Tuple[bytes, Any]] = []
 
 
 # --- the task of a pickle, from its first frame ---------------------------------
@@ -906,6 +921,8 @@ def pickle_task(path: PathLike, kind: str) -> Task:
             pass
         n *= PICKLE_PEEK_GROWTH
     data = restricted_loads(head, source)
+    if len(head) <= PICKLE_PEEK_BYTES:
+        _HANDOVER[:] = [(head, data)]
     frames = data.get("results") if kind == "predictions" and isinstance(data, Mapping) else data
     return detect_task(frames, key) if isinstance(frames, Mapping) else Task.CENTERLINE
 
