@@ -2,6 +2,7 @@
 
     python benchmarks/bench_lanesegment.py [CASE] [--repeat 3] [--kit-python .kit/bin/python]
     python benchmarks/bench_lanesegment.py [CASE] --phases [--repeat 3]
+    python benchmarks/bench_lanesegment.py [CASE] --format parquet [--repeat 3]
 
 CASE is a folder with ``gt.pkl``, ``pred.pkl`` and ``expected.json`` (default:
 the shared ``lanesegment/perf/public-ls-perf-100``). Each run starts a fresh
@@ -19,6 +20,10 @@ as a whole process before each olv2bench run, so that both meet the same
 machine load, and the v1.1 ratio is printed against that measurement too
 (the v1.0 fork is not on PyPI: its figure stays the README's).
 
+``--format parquet`` converts both pickles to olv2bench's Parquet format
+first (not timed) and times the same commands on those files, against the
+same kit figures (the kit reads only its pickles).
+
 ``--phases`` prints instead where one process's CPU time goes: imports,
 reading each pickle (restricted unpickler and decoded-tree check), building
 the frames, scoring under each protocol; each repeat is a fresh process (the
@@ -34,6 +39,7 @@ import os
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -113,6 +119,8 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--kit-python", default=None, help="the kit's interpreter: measure the kit (v1.1) live")
     parser.add_argument("--phases", action="store_true", help="where one process's CPU time goes")
+    parser.add_argument("--format", choices=("pickle", "parquet"), default="pickle",
+                        help="score the case's pickles, or the same frames converted to Parquet")
     args = parser.parse_args(argv)
     case = os.path.abspath(args.case)
     with open(os.path.join(case, "expected.json")) as fh:
@@ -124,6 +132,20 @@ def main(argv=None) -> int:
     if args.phases:
         phases(pred, gt, env, args.repeat)
         return 0
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.format == "parquet":
+            converted = []
+            for src, name in ((pred, "pred.parquet"), (gt, "gt.parquet")):
+                dst = os.path.join(tmp, name)
+                subprocess.run([sys.executable, "-m", "olv2bench", "convert", src, dst], check=True,
+                               capture_output=True, env=env)
+                converted.append(dst)
+            pred, gt = converted
+            print("format: Parquet (converted from the case's pickles; the kit's figures are on the pickles)")
+        return _compare(pred, gt, expected, env, args)
+
+
+def _compare(pred: str, gt: str, expected: dict, env, args) -> int:
     print(f"{'protocol':<9}{'wall s':>9}{'cpu s':>9}{'kit s':>8}{'x wall':>8}{'x cpu':>8}{'max |diff|':>12}")
     live = []
     for proto in ("v1.1", "v1.0", "both"):

@@ -38,18 +38,31 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 def arrays(col):
+    # Off the Arrow buffers: pyarrow's to_numpy and read_table import pandas where it is installed, and
+    # flatten imports pyarrow.compute, which olv2bench's readers do not (it would inflate the floor).
     col = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
     while pa.types.is_list(col.type) or pa.types.is_large_list(col.type) or pa.types.is_fixed_size_list(col.type):
-        if not pa.types.is_fixed_size_list(col.type):
-            np.asarray(col.offsets)
-        col = col.flatten()
-    return col.to_numpy(zero_copy_only=False)
+        if pa.types.is_fixed_size_list(col.type):
+            size = col.type.list_size
+            col = col.values.slice(col.offset * size, len(col) * size)
+        else:
+            width = np.int64 if pa.types.is_large_list(col.type) else np.int32
+            offsets = np.frombuffer(col.buffers()[1], dtype=width)[col.offset : col.offset + len(col) + 1]
+            col = col.values.slice(int(offsets[0]), int(offsets[-1] - offsets[0]))
+    if pa.types.is_boolean(col.type):
+        bits = np.unpackbits(np.frombuffer(col.buffers()[1], np.uint8), count=col.offset + len(col), bitorder="little")
+        return bits[col.offset:].astype(bool)
+    if pa.types.is_dictionary(col.type) or pa.types.is_string(col.type):
+        return np.array(col.to_pylist(), dtype=object)
+    dtype = np.dtype(col.type.to_pandas_dtype())
+    return np.frombuffer(col.buffers()[1], dtype=dtype, count=len(col), offset=col.offset * dtype.itemsize)
 
 total = 0
 for path in sys.argv[1:]:
-    table = pq.read_table(path)
+    table = pq.ParquetFile(path).read()
     for name in table.column_names:
         total += arrays(table.column(name)).size
+assert "pandas" not in sys.modules and "pyarrow.compute" not in sys.modules
 print(total)
 """
 
