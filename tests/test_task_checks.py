@@ -1,6 +1,7 @@
 """Every PRED's task before any is scored: the quick reading of a file's task (Parquet metadata, a pickle's first
 frame), equal to what the readers find; `score` and `trend` refuse a mixed set at once, and `trend --task`."""
 
+import contextlib
 import io
 import json
 import pickle
@@ -277,24 +278,32 @@ def test_a_damaged_parquet_pred_is_reported_by_its_reader_not_as_another_task(tm
 
 
 def test_a_small_pickle_whose_task_was_found_is_not_decoded_again(tmp_path, monkeypatch):
-    """Finding a small pickle's task decodes it whole; the reader that follows takes that tree for exactly those bytes
-    (and only once), and decodes anything else itself."""
+    """Finding a small pickle's task decodes it whole; a reader that follows takes that tree for exactly those bytes
+    (and only once), and decodes anything else itself. `score` on two small pickles decodes each once."""
+    from olv2bench.cli.main import main
     from olv2bench.io import pickle_io
 
     calls = []
     real = pickle_io.restricted_loads
     monkeypatch.setattr(pickle_io, "restricted_loads", lambda data, source="<bytes>": calls.append(source) or
                         real(data, source))
-    path = tmp_path / "pred.pkl"
-    path.write_bytes(open(CL_PRED, "rb").read())
-    assert pickle_task(path, "predictions").value == "centerline" and len(calls) == 1
-    whole = pickle_io.restricted_load(path)
-    assert len(calls) == 1  # handed over
-    again = pickle_io.restricted_load(path)
-    assert again is not whole and len(calls) == 2  # taken once only
-    assert _shape(again, "predictions") == _shape(whole, "predictions")
-    pickle_task(path, "predictions")
-    path.write_bytes(open(LS_PRED, "rb").read())  # the file changes between the two readings
-    changed = pickle_io.restricted_load(path)
-    assert len(calls) == 4 and _shape(changed, "predictions") == _shape(real(path.read_bytes()), "predictions")
-    assert open_predictions(path).task == "lanesegment"
+    pred, gt = tmp_path / "pred.pkl", tmp_path / "gt.pkl"
+    pred.write_bytes(open(CL_PRED, "rb").read())
+    gt.write_bytes(open(CL_GT, "rb").read())
+    assert pickle_task(gt, "ground_truth").value == "centerline"
+    assert pickle_task(pred, "predictions").value == "centerline" and len(calls) == 2
+    whole_gt, whole_pred = pickle_io.restricted_load(gt), pickle_io.restricted_load(pred)
+    assert len(calls) == 2  # both handed over, in the order the command line reads them
+    again = pickle_io.restricted_load(pred)
+    assert again is not whole_pred and len(calls) == 3  # taken once only
+    assert _shape(again, "predictions") == _shape(whole_pred, "predictions")
+    assert _shape(whole_gt, "ground_truth") == _shape(real(gt.read_bytes()), "ground_truth")
+    pickle_task(pred, "predictions")
+    pred.write_bytes(open(LS_PRED, "rb").read())  # the file changes between the two readings
+    changed = pickle_io.restricted_load(pred)
+    assert len(calls) == 5 and _shape(changed, "predictions") == _shape(real(pred.read_bytes()), "predictions")
+    pred.write_bytes(open(CL_PRED, "rb").read())
+    del calls[:]
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["score", str(pred), str(gt), "--json", "--protocol", "both"]) == 0
+    assert sorted(calls) == sorted([str(gt), str(pred)])

@@ -40,6 +40,7 @@ import os
 import pickle
 import re
 import struct
+import threading
 from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
 
 import numpy as np
@@ -800,20 +801,32 @@ def restricted_load(path: PathLike) -> Any:
     """
     source = os.fspath(path)
     data = read_regular_file(source, what="pickle file")
-    try:
-        held = _HANDOVER.pop()
-    except IndexError:
-        held = None
-    if held is not None and held[0] == data:  # the very bytes pickle_task has just decoded
-        return held[1]
-    return restricted_loads(data, source)
+    held = _take_decoded(data)
+    return held if held is not _MISSING else restricted_loads(data, source)
 
 
-#: The last small pickle (at most PICKLE_PEEK_BYTES) that :func:`pickle_task` decoded whole, as ``(its bytes,
-#: the decoded tree)``, for the :func:`restricted_load` of the same bytes that usually follows (a file's task is
-#: found, then the file is read): taken once, by whichever reader comes next, and used only for exactly those
-#: bytes.
-_HANDOVER: List[Tuple[bytes, Any]] = []
+#: The last few small pickles (at most PICKLE_PEEK_BYTES each) that :func:`pickle_task` decoded whole, as
+#: ``(their bytes, the decoded tree)``, oldest first, for the :func:`restricted_load` of the same bytes that
+#: usually follows (the tasks of the GT and the predictions are found, then both files are read).
+_DECODED: List[Tuple[bytes, Any]] = []
+_DECODED_KEPT = 4
+_DECODED_LOCK = threading.Lock()
+
+
+def _keep_decoded(data: bytes, tree: Any) -> None:
+    with _DECODED_LOCK:
+        _DECODED.append((data, tree))
+        del _DECODED[:-_DECODED_KEPT]
+
+
+def _take_decoded(data: bytes) -> Any:
+    """The tree kept for exactly these bytes, taken (it is handed out once), or ``_MISSING``."""
+    with _DECODED_LOCK:
+        for i, (held, tree) in enumerate(_DECODED):
+            if held == data:
+                del _DECODED[i]
+                return tree
+    return _MISSING
 
 
 # --- the task of a pickle, from its first frame ---------------------------------
@@ -922,7 +935,7 @@ def pickle_task(path: PathLike, kind: str) -> Task:
         n *= PICKLE_PEEK_GROWTH
     data = restricted_loads(head, source)
     if len(head) <= PICKLE_PEEK_BYTES:
-        _HANDOVER[:] = [(head, data)]
+        _keep_decoded(head, data)
     frames = data.get("results") if kind == "predictions" and isinstance(data, Mapping) else data
     return detect_task(frames, key) if isinstance(frames, Mapping) else Task.CENTERLINE
 
