@@ -287,6 +287,7 @@ def test_a_small_pickle_whose_task_was_found_is_not_decoded_again(tmp_path, monk
     real = pickle_io.restricted_loads
     monkeypatch.setattr(pickle_io, "restricted_loads", lambda data, source="<bytes>": calls.append(source) or
                         real(data, source))
+    monkeypatch.setattr(pickle_io, "_DECODED", [])  # nothing kept by earlier tests in this process
     pred, gt = tmp_path / "pred.pkl", tmp_path / "gt.pkl"
     pred.write_bytes(open(CL_PRED, "rb").read())
     gt.write_bytes(open(CL_GT, "rb").read())
