@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import struct
+import threading
 from typing import Any, BinaryIO, Dict, List, Tuple
 
 __all__ = ["Declared", "MalformedParquet", "read_declared", "read_declared_path", "MAX_FOOTER_BYTES", "MAX_PAGES_FLOOR"]
@@ -245,6 +246,7 @@ def read_declared(fh: BinaryIO, file_size: int) -> Declared:
 #: and change times (a write in place changes the change time, which no caller can set back).
 _RECENT: Dict[Tuple[int, ...], Declared] = {}
 _RECENT_FILES = 8
+_RECENT_LOCK = threading.Lock()
 
 
 def read_declared_path(path: str) -> Declared:
@@ -255,10 +257,12 @@ def read_declared_path(path: str) -> Declared:
     with open(path, "rb") as fh:
         st = os.fstat(fh.fileno())
         key = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
-        found = _RECENT.get(key)
+        with _RECENT_LOCK:
+            found = _RECENT.get(key)
         if found is None:
             found = read_declared(fh, st.st_size)
-            while len(_RECENT) >= _RECENT_FILES:
-                del _RECENT[next(iter(_RECENT))]
-            _RECENT[key] = found
+            with _RECENT_LOCK:
+                while len(_RECENT) >= _RECENT_FILES:
+                    del _RECENT[next(iter(_RECENT))]
+                _RECENT[key] = found
     return dataclasses.replace(found, row_group_rows=list(found.row_group_rows))
