@@ -718,19 +718,26 @@ def test_reading_parquet_imports_neither_pandas_nor_pyarrow_compute(case, tmp_pa
         assert out.stdout.strip() == "[]", (pred, out.stdout)
 
 
-def test_a_file_changed_in_place_is_read_again(case, tmp_path):
+def test_a_file_changed_in_place_is_read_again(case, tmp_path, monkeypatch):
     """The footer's declarations are kept for a file read again unchanged; a write in place, even of the same size
-    with its old modification time put back, is a change (its change time moves)."""
-    a, b = case["dir"] / "pred.parquet", case["dir"] / "gt.parquet"
+    with its old modification time put back, is a change (its change time moves), and so is another file."""
+    from olv2bench.io import _parquet_meta
+
+    parsed = []
+    real = _parquet_meta.read_declared
+    monkeypatch.setattr(_parquet_meta, "read_declared", lambda fh, size: parsed.append(size) or real(fh, size))
+    monkeypatch.setattr(_parquet_meta, "_RECENT", {})
     path = tmp_path / "f.parquet"
-    path.write_bytes(a.read_bytes())
+    data = (case["dir"] / "pred.parquet").read_bytes()
+    path.write_bytes(data)
     first = read_declared_path(str(path))
-    assert read_declared_path(str(path)) == first
+    assert read_declared_path(str(path)) == first and len(parsed) == 1
     st_old = os.stat(path)
-    time.sleep(0.01)
-    data = b.read_bytes()
-    with open(path, "r+b") as fh:  # same inode
+    time.sleep(0.05)
+    with open(path, "r+b") as fh:  # the same inode, size and bytes
         fh.write(data)
-        fh.truncate(len(data))
     os.utime(path, ns=(st_old.st_atime_ns, st_old.st_mtime_ns))
-    assert read_declared_path(str(path)) == read_declared_path(str(b)) != first
+    assert os.stat(path).st_mtime_ns == st_old.st_mtime_ns and os.stat(path).st_size == st_old.st_size
+    assert read_declared_path(str(path)) == first and len(parsed) == 2
+    other = read_declared_path(str(case["dir"] / "gt.parquet"))
+    assert other != first and len(parsed) == 3
