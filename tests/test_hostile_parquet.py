@@ -686,10 +686,11 @@ def test_columns_read_off_their_buffers_equal_pyarrows_conversion(typ, data):
         raw = data.draw(st.lists(st.integers(0, 100), min_size=n, max_size=n))
     if data.draw(st.booleans()) and n:
         raw[data.draw(st.integers(0, n - 1))] = None
-    arr = pa.array(raw, type=typ if typ != pa.float16() else pa.float32())
-    if typ == pa.float16():
+    if typ == pa.float16():  # pyarrow builds float16 arrays from numpy only
         arr = pa.array(np.array([np.nan if v is None else v for v in raw], dtype=np.float16), type=typ,
                        mask=np.array([v is None for v in raw], dtype=bool))
+    else:
+        arr = pa.array(raw, type=typ)
     start = data.draw(st.integers(0, n))
     part = arr.slice(start, data.draw(st.integers(0, n - start)))
     got, want = parquet_io.numpy_of(part), part.to_numpy(zero_copy_only=False)
