@@ -22,6 +22,7 @@ from .constants import UNGROUPED_PART, Protocol, Task, TieOrder
 from .errors import InputError, OLV2BenchWarning, clip
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token
+from .frames.pairing import frame_pairs, pair_frames
 from .frames.rules import RangeCounts, count_out_of_range, count_raw_lanes, raw_lanes_warning
 from .frames.selection import GroupMap, group_labels, select_frames
 from .io._atomic import write_atomic
@@ -769,79 +770,6 @@ def _same_task(found: str, wanted: Optional[str], source: str) -> None:
         raise InputError(f"the frames are of the {found} task, not {Task(wanted).value}", source=source)
 
 
-def _pairs(
-    gt: GroundTruth, pred: Predictions, allow_missing_frames: bool, gt_frames_only: bool
-) -> Tuple[List[Tuple[Any, Any]], List[str]]:
-    """The pairs of :func:`pair_frames` and the notes to warn about."""
-    if not pred.is_of(gt.task):
-        raise InputError(
-            f"the predictions are of the {pred.task} task but the ground truth ({clip(gt.source)}) is of the "
-            f"{gt.task} task",
-            source=pred.source,
-        )
-    notes = []
-    extra = [t for t in pred.frames if t not in gt.frames]
-    if extra and not gt_frames_only:
-        raise InputError(
-            f"{len(extra)} predicted frame(s) are not in the ground truth ({clip(gt.source)}), e.g. "
-            + ", ".join(clip("/".join(t), 60) for t in extra[:3])
-            + " (use {option} to score the ground truth's frames only)",
-            source=pred.source,
-            option="gt_frames_only=True",
-        )
-    if extra:
-        notes.append(
-            f"{clip(pred.source)}: left out {len(extra)} of {len(pred.frames)} predicted frame(s) that are not in "
-            f"the ground truth; scored its {len(gt.frames)} frame(s) only"
-        )
-    missing = [t for t in gt.frames if t not in pred.frames]
-    if missing and not allow_missing_frames:
-        raise InputError(
-            f"{len(missing)} of {len(gt.frames)} ground-truth frame(s) have no prediction, e.g. "
-            + ", ".join(clip("/".join(t), 60) for t in missing[:3])
-            + " (use {option} to score them as empty)",
-            source=pred.source,
-            option="allow_missing_frames=True",
-        )
-    if missing:
-        notes.append(
-            f"{clip(pred.source)}: {len(missing)} of {len(gt.frames)} frames have no prediction and are scored as empty"
-        )
-    empty = task_spec(gt.task).empty_pred_frame
-    pairs = []
-    for token, g in gt.frames.items():
-        p = pred.frames.get(token)
-        pairs.append((g, p if p is not None else empty(token)))
-    return pairs, notes
-
-
-def pair_frames(
-    gt: GroundTruth, pred: Predictions, allow_missing_frames: bool = False, gt_frames_only: bool = False
-) -> List[Tuple[Any, Any]]:
-    """GT and predicted frames side by side, in GT order, after checking the sets.
-
-    Parameters
-    ----------
-    gt : GroundTruth
-    pred : Predictions
-    allow_missing_frames : bool
-        Pair GT frames without a prediction with an empty prediction (warns).
-    gt_frames_only : bool
-        Leave out predicted frames the GT does not have (warns with the count).
-
-    Raises
-    ------
-    InputError
-        GT and predictions of different tasks; predictions for frames the GT
-        does not have (unless ``gt_frames_only``); frames without a prediction
-        (unless ``allow_missing_frames``).
-    """
-    pairs, notes = _pairs(gt, pred, allow_missing_frames, gt_frames_only)
-    for note in notes:
-        warnings.warn(note, OLV2BenchWarning, stacklevel=2)
-    return pairs
-
-
 def evaluate_protocols(
     ground_truth: Any,
     predictions: Any,
@@ -909,7 +837,7 @@ def evaluate_protocols(
     if parts.intersection:
         check_intersection_flags(list(gt.frames.values()), source=gt.source)
     pred = _as_predictions(predictions, task)
-    pairs, notes = _pairs(gt, pred, allow_missing_frames, gt_frames_only)
+    pairs, notes = frame_pairs(gt, pred, allow_missing_frames, gt_frames_only)
     for note in notes:
         warnings.warn(note, OLV2BenchWarning, stacklevel=3)
     evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress, breakdowns=parts,

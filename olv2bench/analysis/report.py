@@ -28,8 +28,9 @@ from ..bounds import check_pictures, check_resamples
 from ..config import FRAME_PARTS, EvalConfig, Task
 from ..constants import AREA_THRESHOLDS_M, BREAKDOWN_COUNTS, task_metrics
 from ..errors import OLV2BenchWarning
-from ..evaluator import evaluate_protocols, pair_frames
+from ..evaluator import evaluate_protocols
 from ..frames.dataset import GroundTruth, Predictions
+from ..frames.pairing import pair_frames
 from ..leaderboard import bootstrap
 from ..leaderboard.render import SORT_SCRIPT
 from ..metrics.breakdown import has_intersection_flags

@@ -136,7 +136,7 @@ def _check_out_folder(out: str, page: Optional[str] = None) -> None:
 
 
 def run_plot(args: argparse.Namespace) -> int:
-    from ..evaluator import pair_frames
+    from ..frames.pairing import pair_frames
     from ..io import open_predictions
     from ..metrics.per_frame import frame_rows, worst_rows
     from ..parallel import evidence_for_pairs
