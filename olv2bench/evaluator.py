@@ -16,8 +16,7 @@ from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Seque
 
 import numpy as np
 
-from ._version import __version__
-from .config import FRAME_PARTS, Breakdowns, EvalConfig
+from .config import Breakdowns, EvalConfig
 from .constants import UNGROUPED_PART, Protocol, Task, TieOrder
 from .errors import InputError, OLV2BenchWarning, clip
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
@@ -30,7 +29,7 @@ from .metrics import kitsort
 from .metrics.aggregate import Aggregate, aggregate_protocols
 from .metrics.breakdown import check_intersection_flags
 from .metrics.evidence import FrameEvidence
-from .result import GroundTruthIdentity, Result
+from .result import Result, assemble_result
 from .tasks import TaskSpec, task_spec
 from .transport import EvaluatorState, read_state_file, state_bytes, state_from_bytes
 
@@ -445,7 +444,7 @@ class Evaluator:
         else:
             evidence = self._evidence
             _warn_if_order_sensitive(evidence, config.tie_order)
-        return _result(evidence, config, submission or {}, breakdowns=self.breakdowns, spec=self._task,
+        return assemble_result(evidence, config, submission or {}, breakdowns=self.breakdowns, spec=self._task,
                        point_interval=self.point_interval)
 
     def compute_all(
@@ -572,7 +571,7 @@ def result_from_evidence(
     spec = task_spec(task)
     parts = Breakdowns.parse(breakdowns)
     _no_group(parts)
-    return _result(evidence, config, submission or {}, point_interval=point_interval, breakdowns=parts, spec=spec)
+    return assemble_result(evidence, config, submission or {}, point_interval=point_interval, breakdowns=parts, spec=spec)
 
 
 def _no_group(breakdowns: Breakdowns) -> None:
@@ -587,120 +586,6 @@ def _unwrap(entry: Any, key: str, spec: TaskSpec) -> Any:
     if isinstance(entry, Mapping) and key in entry and spec.frame_key not in entry:
         return entry[key]
     return entry
-
-
-def _result(
-    evidence: Sequence[Any],
-    config: EvalConfig,
-    submission: Mapping[str, Any],
-    *,
-    notes: Sequence[str] = (),
-    point_interval: Optional[int] = None,
-    breakdowns: Optional[Breakdowns] = None,
-    label: str = "",
-    spec: Optional[TaskSpec] = None,
-    agg: Optional[Aggregate] = None,
-    groups: Optional[Mapping[Token, Optional[str]]] = None,
-    frames_sha256: Optional[str] = None,
-    groups_sha256: Optional[str] = None,
-) -> Result:
-    """The result of ``evidence``; ``notes`` (already warned about) join its warnings.
-
-    ``breakdowns`` adds the parts' results; ``label`` names the part in its
-    warnings; ``spec`` is the task of the evidence (default centerline); ``agg``
-    is the aggregate of ``evidence`` under ``config`` where already computed
-    (:func:`~olv2bench.metrics.aggregate.aggregate_protocols` shares DET between protocols).
-    ``groups`` labels every frame for the group breakdown (None: no label);
-    ``frames_sha256`` and ``groups_sha256`` go into the ground-truth identity.
-    """
-    spec = task_spec(Task.CENTERLINE) if spec is None else spec
-    if not evidence:
-        raise ValueError("no frame to score: a result needs at least one frame")
-    if agg is None:
-        agg = spec.aggregate(evidence, config)
-    for w in agg.warnings:
-        warnings.warn(f"{label}: {w}" if label else w, OLV2BenchWarning, stacklevel=3)
-    parts: Dict[str, Result] = {}
-    kinds: Dict[str, str] = {}
-    if breakdowns:
-        for kind, names in FRAME_PARTS.items():
-            if not getattr(breakdowns, kind):
-                continue
-            for name in names:
-                if any(name not in ev.parts for ev in evidence):
-                    raise ValueError(f"the evidence has no {name!r} part; compute it with breakdowns={kind!r}")
-                parts[name] = _result([ev.parts[name] for ev in evidence], config, {}, point_interval=point_interval,
-                                      label=f"{name} ({config.protocol.value})", spec=spec)
-                kinds[name] = kind
-        if breakdowns.segment:
-            for name, seg in _segments(evidence).items():
-                if name in parts:
-                    raise InputError(f"segment id {clip(name)!r} is also the name of a breakdown part; "
-                                     "score the segment breakdown on its own")
-                parts[name] = _result(seg, config, {}, point_interval=point_interval,
-                                      label=f"segment {clip(name)} ({config.protocol.value})", spec=spec)
-                kinds[name] = "segment"
-        if breakdowns.group:
-            if groups is None:
-                raise ValueError("the group breakdown needs every frame's group label")
-            for name, members in _groups(evidence, groups).items():
-                if name in parts:
-                    raise InputError(f"group label {clip(name)!r} is also the name of another breakdown part; "
-                                     "score the group breakdown on its own")
-                parts[name] = _result(members, config, {}, point_interval=point_interval,
-                                      label=f"group {clip(name)} ({config.protocol.value})", spec=spec)
-                kinds[name] = "group"
-    return Result(
-        config=config,
-        metrics=agg.metrics,
-        lane_ap=agg.lane_ap,
-        attribute_ap=agg.attribute_ap,
-        counts=agg.counts,
-        ties=agg.ties,
-        top_vertices=agg.top_vertices,
-        warnings=tuple(notes) + agg.warnings,
-        f_score=agg.f_score,
-        fscore_counts=agg.fscore_counts,
-        submission=dict(submission),
-        version=__version__,
-        task=spec.task.value,
-        area_ap=agg.area_ap,
-        ground_truth=GroundTruthIdentity.of([e.token for e in evidence], point_interval,
-                                            frames_sha256=frames_sha256, groups_sha256=groups_sha256),
-        breakdowns=parts,
-        breakdown_kinds=kinds,
-        breakdown_config=breakdowns if breakdowns else None,
-        evidence=tuple(evidence),
-    )
-
-
-def _segments(evidence: Sequence[FrameEvidence]) -> Dict[str, List[FrameEvidence]]:
-    """Frames by segment, in order of first appearance (keyed ``split/segment`` where ids repeat across splits)."""
-    groups: Dict[Tuple[str, str], List[FrameEvidence]] = {}
-    for ev in evidence:
-        groups.setdefault((ev.token[0], ev.token[1]), []).append(ev)
-    seen: Dict[str, int] = {}
-    for _, seg in groups:
-        seen[seg] = seen.get(seg, 0) + 1
-    return {(f"{split}/{seg}" if seen[seg] > 1 else seg): evs for (split, seg), evs in groups.items()}
-
-
-def _groups(evidence: Sequence[FrameEvidence], labels: Mapping[Token, Optional[str]]) -> Dict[str, List[FrameEvidence]]:
-    """Frames by group label, in order of first appearance; the unlabelled ones last, as :data:`UNGROUPED_PART`."""
-    out: Dict[str, List[FrameEvidence]] = {}
-    rest: List[FrameEvidence] = []
-    for ev in evidence:
-        name = labels.get(ev.token)
-        if name is None:
-            rest.append(ev)
-        else:
-            out.setdefault(name, []).append(ev)
-    if rest:
-        if UNGROUPED_PART in out:
-            raise InputError(f"the group map uses the label {UNGROUPED_PART!r}, which names the frames without a "
-                             "label; rename it")
-        out[UNGROUPED_PART] = rest
-    return out
 
 
 def _check_interval(point_interval: Optional[int], task: str) -> Optional[int]:
@@ -847,7 +732,7 @@ def evaluate_protocols(
     aggs: Dict[Protocol, Aggregate] = (aggregate_protocols(evidence, base, protos)
                                        if evidence and spec.task is Task.CENTERLINE else {})
     return {
-        p.value: _result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
+        p.value: assemble_result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
                          breakdowns=parts, spec=spec, agg=aggs.get(p), groups=labels,
                          frames_sha256=gt.frames_sha256,
                          groups_sha256=None if group_map is None else group_map.sha256)

@@ -6,13 +6,22 @@ import dataclasses
 import enum
 import hashlib
 import json
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+import warnings
+from typing import TYPE_CHECKING, Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
-from .config import Breakdowns, EvalConfig
-from .constants import AREA_THRESHOLDS_M, FSCORE_KEY, LaneSegmentMetric, Metric, Task, task_metrics
+from ._version import __version__
+from .config import FRAME_PARTS, Breakdowns, EvalConfig
+from .constants import AREA_THRESHOLDS_M, FSCORE_KEY, UNGROUPED_PART, LaneSegmentMetric, Metric, Task, task_metrics
+from .errors import InputError, OLV2BenchWarning, clip
 from .jsonable import to_jsonable
 
-__all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "frame_table", "FSCORE_KEY"]
+if TYPE_CHECKING:  # types only: the result module sits above the metrics without importing them
+    from .frames.frame import Token
+    from .metrics.aggregate import Aggregate
+    from .metrics.evidence import FrameEvidence
+    from .tasks import TaskSpec
+
+__all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "frame_table", "assemble_result", "FSCORE_KEY"]
 
 
 def tokens_digest(tokens: Iterable[Sequence[str]]) -> str:
@@ -343,3 +352,113 @@ class Result:
 
     def to_json(self, indent: Optional[int] = 2) -> str:
         return json.dumps(self.to_dict(), indent=indent, sort_keys=False)
+
+
+def assemble_result(
+    evidence: Sequence[Any],
+    config: EvalConfig,
+    submission: Mapping[str, Any],
+    *,
+    notes: Sequence[str] = (),
+    point_interval: Optional[int] = None,
+    breakdowns: Optional[Breakdowns] = None,
+    label: str = "",
+    spec: "TaskSpec",
+    agg: Optional["Aggregate"] = None,
+    groups: Optional[Mapping[Token, Optional[str]]] = None,
+    frames_sha256: Optional[str] = None,
+    groups_sha256: Optional[str] = None,
+) -> Result:
+    """The result of ``evidence``; ``notes`` (already warned about) join its warnings.
+
+    ``breakdowns`` adds the parts' results; ``label`` names the part in its
+    warnings; ``spec`` is the task of the evidence; ``agg``
+    is the aggregate of ``evidence`` under ``config`` where already computed
+    (:func:`~olv2bench.metrics.aggregate.aggregate_protocols` shares DET between protocols).
+    ``groups`` labels every frame for the group breakdown (None: no label);
+    ``frames_sha256`` and ``groups_sha256`` go into the ground-truth identity.
+    """
+    if not evidence:
+        raise ValueError("no frame to score: a result needs at least one frame")
+    if agg is None:
+        agg = spec.aggregate(evidence, config)
+    for w in agg.warnings:
+        warnings.warn(f"{label}: {w}" if label else w, OLV2BenchWarning, stacklevel=3)
+    parts: Dict[str, Result] = {}
+    kinds: Dict[str, str] = {}
+
+    def add(kind: str, members: Mapping[str, Sequence[Any]], what: str = "") -> None:
+        # One part per member list, in order; ``what`` names the part (segment id, group label) where a name clashes,
+        # and the kind then heads the part's label in its warnings.
+        for name, evs in members.items():
+            if name in parts:
+                raise InputError(f"{what} {clip(name)!r} is also the name of another breakdown part; "
+                                 f"score the {kind} breakdown on its own")
+            parts[name] = assemble_result(evs, config, {}, point_interval=point_interval, spec=spec,
+                                          label=f"{kind + ' ' if what else ''}{clip(name)} ({config.protocol.value})")
+            kinds[name] = kind
+
+    if breakdowns:
+        for kind, names in FRAME_PARTS.items():
+            if getattr(breakdowns, kind):
+                for name in names:
+                    if any(name not in ev.parts for ev in evidence):
+                        raise ValueError(f"the evidence has no {name!r} part; compute it with breakdowns={kind!r}")
+                add(kind, {name: [ev.parts[name] for ev in evidence] for name in names})
+        if breakdowns.segment:
+            add("segment", _segments(evidence), "segment id")
+        if breakdowns.group:
+            if groups is None:
+                raise ValueError("the group breakdown needs every frame's group label")
+            add("group", _groups(evidence, groups), "group label")
+    return Result(
+        config=config,
+        metrics=agg.metrics,
+        lane_ap=agg.lane_ap,
+        attribute_ap=agg.attribute_ap,
+        counts=agg.counts,
+        ties=agg.ties,
+        top_vertices=agg.top_vertices,
+        warnings=tuple(notes) + agg.warnings,
+        f_score=agg.f_score,
+        fscore_counts=agg.fscore_counts,
+        submission=dict(submission),
+        version=__version__,
+        task=spec.task.value,
+        area_ap=agg.area_ap,
+        ground_truth=GroundTruthIdentity.of([e.token for e in evidence], point_interval,
+                                            frames_sha256=frames_sha256, groups_sha256=groups_sha256),
+        breakdowns=parts,
+        breakdown_kinds=kinds,
+        breakdown_config=breakdowns if breakdowns else None,
+        evidence=tuple(evidence),
+    )
+
+
+def _segments(evidence: Sequence[FrameEvidence]) -> Dict[str, List[FrameEvidence]]:
+    """Frames by segment, in order of first appearance (keyed ``split/segment`` where ids repeat across splits)."""
+    groups: Dict[Tuple[str, str], List[FrameEvidence]] = {}
+    for ev in evidence:
+        groups.setdefault((ev.token[0], ev.token[1]), []).append(ev)
+    seen: Dict[str, int] = {}
+    for _, seg in groups:
+        seen[seg] = seen.get(seg, 0) + 1
+    return {(f"{split}/{seg}" if seen[seg] > 1 else seg): evs for (split, seg), evs in groups.items()}
+
+
+def _groups(evidence: Sequence[FrameEvidence], labels: Mapping[Token, Optional[str]]) -> Dict[str, List[FrameEvidence]]:
+    """Frames by group label, in order of first appearance; the unlabelled ones last, as :data:`UNGROUPED_PART`."""
+    out: Dict[str, List[FrameEvidence]] = {}
+    rest: List[FrameEvidence] = []
+    for ev in evidence:
+        name = labels.get(ev.token)
+        if name is None:
+            rest.append(ev)
+        else:
+            out.setdefault(name, []).append(ev)
+    if rest:
+        if UNGROUPED_PART in out:
+            raise InputError(f"the group map uses the label {UNGROUPED_PART!r}, which names the frames without a "
+                             "label; rename it")
+        out[UNGROUPED_PART] = rest
+    return out
