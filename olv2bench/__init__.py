@@ -3,7 +3,7 @@
 >>> import olv2bench
 >>> gt = olv2bench.open_ground_truth("data/OpenLane-V2/val/")   # doctest: +SKIP
 >>> pred = olv2bench.open_predictions("preds.parquet")          # doctest: +SKIP
->>> result = olv2bench.evaluate(gt, pred, config=olv2bench.EvalConfig(protocol="v1.0"))  # doctest: +SKIP
+>>> result = olv2bench.evaluate(gt, pred, protocol="v1.0")                     # doctest: +SKIP
 >>> result["OLS"]; print(result)                                 # doctest: +SKIP
 
 The package follows its pipeline (``docs/architecture.md``): ``io`` (files ->

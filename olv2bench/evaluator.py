@@ -4,6 +4,23 @@ Both run the same stages — validate frames, :func:`~olv2bench.metrics.evidence
 per frame, :func:`~olv2bench.metrics.aggregate.aggregate` over the evidence — so a
 stream, a batch or a merge of evaluators gives exactly the one-shot numbers
 when frames arrive in the same order.
+
+The protocol is given one way in each API: ``protocol=`` to :func:`evaluate`
+(one result), ``protocols=`` to :func:`evaluate_protocols` and to
+:class:`Evaluator` (one result per protocol; ``Evaluator.compute`` gives the
+first). It is an argument of the call, not a field of the configuration,
+because the call decides what it returns and, for the evaluator, which
+evidence it keeps; it is what ``--protocol`` maps to on the command line, and
+a training loop names it without building an :class:`EvalConfig`.
+``EvalConfig.protocol`` records it in ``Result.config``.
+``evaluate(config=EvalConfig(protocol=...))``, ``Evaluator(protocol=...)``
+and ``Evaluator.compute(protocol=...)`` still work for one release, with a
+DeprecationWarning naming the replacement.
+
+:func:`evaluate` and :func:`evaluate_protocols` share one implementation
+(``_evaluate``), one record of their keyword options (``_Options``) and one
+text of their parameters. Frame pairing is :mod:`olv2bench.frames.pairing`,
+result assembly :func:`olv2bench.result.assemble_result`.
 """
 
 from __future__ import annotations
@@ -12,12 +29,12 @@ import dataclasses
 import logging
 import os
 import warnings
-from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, TypeVar, Union
 
 import numpy as np
 
 from .config import Breakdowns, EvalConfig
-from .constants import UNGROUPED_PART, Protocol, Task, TieOrder
+from .constants import DEFAULT_PROTOCOL, UNGROUPED_PART, Protocol, Task, TieOrder
 from .errors import InputError, OLV2BenchWarning, clip
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token
@@ -97,6 +114,63 @@ def _protocol_set(protocols: Iterable[Union[str, Protocol]]) -> Tuple[Protocol, 
     return tuple(out)
 
 
+def _deprecated(message: str, stacklevel: int) -> None:
+    """A :class:`DeprecationWarning` for a way of giving the protocol kept for one release (``stacklevel``: the caller's)."""
+    warnings.warn(message + " (the old way is removed in the next release; the numbers are the same)",
+                  DeprecationWarning, stacklevel=stacklevel + 1)
+
+
+def _evaluate_config(protocol: _Choice, config: Optional[EvalConfig], tie_order: Union[str, TieOrder, None]) -> EvalConfig:
+    """:func:`evaluate`'s configuration: ``protocol=`` decides; a config's own protocol, where it is not the
+    default and ``protocol`` is not given, is the deprecated way (still followed, with a warning)."""
+    if protocol is None and config is not None and isinstance(config, EvalConfig) \
+            and config.protocol is not DEFAULT_PROTOCOL:
+        _deprecated(f"evaluate(config=EvalConfig(protocol={config.protocol.value!r})) is deprecated: pass "
+                    f"protocol={config.protocol.value!r} to evaluate() (config.protocol only records the protocol "
+                    "in Result.config)", stacklevel=3)
+    return make_config(config, protocol, tie_order)
+
+
+def _evaluator_protocols(
+    protocol: _Choice, base: EvalConfig, config_given: bool,
+    protocols: Union[str, Protocol, Sequence[Union[str, Protocol]], None],
+) -> Tuple[EvalConfig, Tuple[Protocol, ...]]:
+    """An :class:`Evaluator`'s configuration (its protocol :meth:`~Evaluator.compute`'s) and the protocols it keeps.
+
+    ``protocols=`` is the one way; ``protocol=`` and a config's own protocol are followed as before for one
+    release, with a DeprecationWarning naming the replacement.
+    """
+    if protocol is not None:
+        cfg = make_config(base, protocol)
+        named = cfg.protocol.value
+        if protocols is None:
+            _deprecated(f"Evaluator(protocol={named!r}) is deprecated: use Evaluator(protocols={named!r})", stacklevel=3)
+            return cfg, (cfg.protocol,)
+        held = _protocol_set(protocols)
+        _deprecated(f"Evaluator(protocol={named!r}, protocols=...) is deprecated: list {named!r} first in protocols= "
+                    "(compute() gives the first)", stacklevel=3)
+        if cfg.protocol not in held:
+            raise ValueError(f"protocol {named} is not among protocols {[p.value for p in held]}")
+        return cfg, held
+    if protocols is None:
+        if config_given and base.protocol is not DEFAULT_PROTOCOL:
+            named = base.protocol.value
+            _deprecated(f"Evaluator(config=EvalConfig(protocol={named!r})) is deprecated: use "
+                        f"Evaluator(protocols={named!r}, config=...)", stacklevel=3)
+        return base, (base.protocol,)
+    held = _protocol_set(protocols)
+    if not config_given or base.protocol is held[0]:
+        return make_config(base, held[0]), held
+    if base.protocol in held:  # the config's protocol chose compute()'s among protocols
+        _deprecated(f"choosing compute()'s protocol through config.protocol ({base.protocol.value!r}) is deprecated: "
+                    f"list {base.protocol.value!r} first in protocols= (compute() gives the first)", stacklevel=3)
+        return base, held
+    if base.protocol is DEFAULT_PROTOCOL:  # a config that names no protocol but its default
+        return make_config(base, held[0]), held
+    raise ValueError(f"protocol {base.protocol.value} (config.protocol) is not among protocols "
+                     f"{[p.value for p in held]}")
+
+
 class Evaluator:
     """Streamed evaluation with ``update`` / ``merge`` / ``compute`` / ``reset``.
 
@@ -107,17 +181,24 @@ class Evaluator:
     Parameters
     ----------
     protocol : {"v1.1", "v1.0"}, optional
-        TOP protocol of :meth:`compute` (a shortcut for ``config.protocol``).
+        .. deprecated:: (removed in the next release)
+           Use ``protocols="v1.0"`` (the same numbers).
     tie_order : {"kit", "stable"}, optional
         Order of tied confidences (a shortcut for ``config.tie_order``);
         ``"kit"`` reproduces the official kit.
     config : EvalConfig, optional
         Everything else that decides the numbers (default: ``EvalConfig()``).
-    protocols : sequence of {"v1.0", "v1.1"}, optional
-        Protocols to keep evidence for (default: the one protocol). Geometry,
-        matching and DET are computed once for all of them; only the TOP step
-        is repeated. :meth:`compute` gives the first of them (or ``protocol``
-        where given), :meth:`compute_all` every one.
+        Its ``protocol`` is not the way to choose one (use ``protocols``):
+        a non-default one is still followed, with a DeprecationWarning, for
+        one release.
+    protocols : {"v1.0", "v1.1"} or a sequence of them, optional
+        The protocols to score, chosen here and only here (default
+        ``"v1.1"``): one name, or several to keep evidence for each.
+        Geometry, matching and DET are computed once for all of them; only
+        the TOP step is repeated. :meth:`compute` gives the first of them,
+        :meth:`compute_all` every one. (The constructor is where the
+        evidence is decided, so a training loop names its protocols once;
+        ``olv2bench score --protocol both`` is ``protocols=("v1.0", "v1.1")``.)
     order : sequence of tokens, optional
         The ground truth's frame order (``list(gt.frames)``, or the dataset's
         token list). :meth:`compute` then ranks the frames in this order,
@@ -167,36 +248,32 @@ class Evaluator:
         tie_order: Union[str, TieOrder, None] = None,
         *,
         config: Optional[EvalConfig] = None,
-        protocols: Optional[Sequence[Union[str, Protocol]]] = None,
+        protocols: Union[str, Protocol, Sequence[Union[str, Protocol]], None] = None,
         order: Optional[Iterable[Any]] = None,
         breakdowns: BreakdownsLike = None,
         close_far_x_m: Optional[float] = None,
         task: Union[str, Task] = "centerline",
         point_interval: Optional[int] = None,
     ) -> None:
+        base, held = _evaluator_protocols(protocol, make_config(config, None, tie_order), config is not None, protocols)
+        self._setup(base, held, task, Breakdowns.parse(breakdowns, close_far_x_m), point_interval, order)
+
+    def _setup(self, config: EvalConfig, protocols: Tuple[Protocol, ...], task: Union[str, Task],
+               breakdowns: Breakdowns, point_interval: Optional[int], order: Optional[Iterable[Any]]) -> None:
+        """Everything the constructor sets, from settled values (``config.protocol`` is :meth:`compute`'s)."""
         self._task: TaskSpec = task_spec(task)
         self.point_interval = _check_interval(point_interval, self._task.task.value)
-        self.breakdowns = Breakdowns.parse(breakdowns, close_far_x_m)
+        self.breakdowns = breakdowns
         _no_group(self.breakdowns)
-        base = make_config(config, protocol, tie_order)
-        if protocols is None:
-            self._protocols: Tuple[Protocol, ...] = (base.protocol,)
-        else:
-            self._protocols = _protocol_set(protocols)
-            if protocol is None and config is None:
-                base = make_config(base, self._protocols[0])
-            elif base.protocol not in self._protocols:
-                raise ValueError(
-                    f"protocol {base.protocol.value} is not among protocols {[p.value for p in self._protocols]}"
-                )
-        self.config = base
+        self._protocols: Tuple[Protocol, ...] = protocols
+        self.config = config
         self._evidence: List[Any] = []
         self._tokens: Dict[Token, int] = {}
         self._order: Optional[Tuple[Token, ...]] = None
         self._placed: frozenset = frozenset()
         self._ranges = RangeCounts()
         self._raw_lanes = (0, 0)  # GT lanes of the info files' 201 points, and their frames
-        self._ranges_silenced = False
+        self._computing_all = False
         if order is not None:
             self._set_order(_as_order(order))
 
@@ -338,8 +415,8 @@ class Evaluator:
 
     @classmethod
     def _from_state(cls, state: EvaluatorState, source: str) -> "Evaluator":
-        ev = cls(config=state.config, protocols=state.protocols, breakdowns=state.breakdowns, task=state.task,
-                 order=state.order, point_interval=state.point_interval)
+        ev = cls.__new__(cls)  # the state's protocols and configuration as saved, through no deprecated argument
+        ev._setup(state.config, tuple(state.protocols), state.task, state.breakdowns, state.point_interval, state.order)
         try:
             for e in state.evidence:
                 ev._add(e)
@@ -403,14 +480,17 @@ class Evaluator:
         protocol: Union[str, Protocol, None] = None,
         order: Optional[Iterable[Any]] = None,
     ) -> Result:
-        """The metrics over every frame added so far, under ``protocol`` (default: this evaluator's).
+        """The metrics over every frame added so far, under the first of :attr:`protocols`.
 
         Parameters
         ----------
         submission : dict, optional
             Metadata to record in the result.
         protocol : {"v1.0", "v1.1"}, optional
-            One of the protocols the evaluator keeps evidence for.
+            .. deprecated:: (removed in the next release)
+               One of the protocols held; use ``compute_all()[protocol]``
+               (the same numbers): the protocols are chosen once, by the
+               constructor's ``protocols``.
         order : sequence of tokens, optional
             Rank the frames in this order (the ground truth's), overriding the
             evaluator's own ``order``; it must name every frame added, and only
@@ -426,9 +506,13 @@ class Evaluator:
             No frame was added; ``order`` misses a frame that was added or
             names one that was not; a protocol without evidence.
         """
+        if protocol is not None and not self._computing_all:  # compute_all asks for each protocol
+            _deprecated(f"Evaluator.compute(protocol={str(getattr(protocol, 'value', protocol))[:20]!r}) is "
+                        "deprecated: use compute_all()[protocol] (the protocols are the constructor's protocols=)",
+                        stacklevel=2)
         if not self._evidence:
             raise ValueError("no frame was added: there is nothing to compute")
-        if not self._ranges_silenced:
+        if not self._computing_all:
             self._warn_ranges()
         config = self.config
         if protocol is not None:
@@ -445,7 +529,7 @@ class Evaluator:
             evidence = self._evidence
             _warn_if_order_sensitive(evidence, config.tie_order)
         return assemble_result(evidence, config, submission or {}, breakdowns=self.breakdowns, spec=self._task,
-                       point_interval=self.point_interval)
+                               point_interval=self.point_interval)
 
     def compute_all(
         self, submission: Optional[Mapping[str, Any]] = None, *, order: Optional[Iterable[Any]] = None
@@ -453,11 +537,11 @@ class Evaluator:
         """One result per protocol held, keyed by version (``"v1.0"``, ``"v1.1"``); ``order`` as in :meth:`compute`."""
         if self._evidence:
             self._warn_ranges()
-        self._ranges_silenced = True
+        self._computing_all = True
         try:
             return {p.value: self.compute(submission, protocol=p, order=order) for p in self._protocols}
         finally:
-            self._ranges_silenced = False
+            self._computing_all = False
 
     def _warn_ranges(self) -> None:
         if self._raw_lanes[0]:
@@ -626,7 +710,7 @@ def _as_ground_truth(gt: Any, task: Optional[str] = None, point_interval: Option
         raw = [n for n in (count_raw_lanes(f) for f in out.frames.values()) if n]
         if raw:
             warnings.warn(raw_lanes_warning(sum(raw), len(raw), lanesegment=out.task == Task.LANESEGMENT.value),
-                          OLV2BenchWarning, stacklevel=4)
+                          OLV2BenchWarning, stacklevel=3)
     if frames is not None:
         from .io import as_frame_list
 
@@ -655,123 +739,21 @@ def _same_task(found: str, wanted: Optional[str], source: str) -> None:
         raise InputError(f"the frames are of the {found} task, not {Task(wanted).value}", source=source)
 
 
-def evaluate_protocols(
-    ground_truth: Any,
-    predictions: Any,
-    protocols: Sequence[Union[str, Protocol]] = ("v1.1",),
-    *,
-    config: Optional[EvalConfig] = None,
-    tie_order: Union[str, TieOrder, None] = None,
-    allow_missing_frames: bool = False,
-    gt_frames_only: bool = False,
-    jobs: int = 1,
-    progress: Optional[Progress] = None,
-    breakdowns: BreakdownsLike = None,
-    close_far_x_m: Optional[float] = None,
-    task: Optional[str] = None,
-    point_interval: Optional[int] = None,
-    frames: Any = None,
-    groups: Any = None,
-) -> Dict[str, Result]:
-    """Score one prediction set under several protocols at the cost of about one.
-
-    Geometry, matching, DET and the evidence the protocols share are computed
-    once; only the protocol-specific TOP step runs per protocol.
-
-    Parameters
-    ----------
-    ground_truth, predictions, config, tie_order, allow_missing_frames, gt_frames_only, jobs, progress
-        As in :func:`evaluate` (``config.protocol`` is ignored).
-    point_interval
-        As in :func:`evaluate`.
-    breakdowns, close_far_x_m, frames, groups
-        As in :func:`evaluate`.
-    protocols : sequence of {"v1.0", "v1.1"}
-
-    The task (centerline or lane segment) is read from the inputs; ``task``
-    insists on one (bad input of the other task is refused).
-
-    Returns
-    -------
-    dict of str to Result
-        Keyed by protocol version, in the order asked.
-    """
-    from .parallel import check_jobs, evidence_for_pairs
-
-    check_jobs(jobs)
-    protos = _protocol_set(protocols)
-    base = make_config(config, protos[0], tie_order)
-    gt = _as_ground_truth(ground_truth, task, point_interval, frames)
-    spec = task_spec(gt.task)
-    parts = Breakdowns.parse(breakdowns, close_far_x_m)
-    group_map: Optional[GroupMap] = None
-    labels: Optional[Dict[Token, Optional[str]]] = None
-    if groups is not None:
-        from .io import as_group_map
-
-        group_map = as_group_map(groups)
-        parts = dataclasses.replace(parts, group=True)
-        labels = group_labels(gt, group_map)
-        unlabelled = sum(1 for v in labels.values() if v is None)
-        if unlabelled:
-            warnings.warn(f"{clip(group_map.source)}: {unlabelled} of {len(labels)} frame(s) have no group (neither "
-                          f"their segment id nor their log id is in the map); scored together as {UNGROUPED_PART!r}",
-                          OLV2BenchWarning, stacklevel=3)
-    elif parts.group:
-        raise InputError("the group breakdown needs a group map: {option}", option="groups=FILE")
-    if parts.intersection:
-        check_intersection_flags(list(gt.frames.values()), source=gt.source)
-    pred = _as_predictions(predictions, task)
-    pairs, notes = frame_pairs(gt, pred, allow_missing_frames, gt_frames_only)
-    for note in notes:
-        warnings.warn(note, OLV2BenchWarning, stacklevel=3)
-    evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress, breakdowns=parts,
-                                  task=spec.task.value)
-    log.debug("scored %d frames", len(evidence))
-    # DET and counts once for all protocols (centerline; lane-segment matches can differ between protocols).
-    aggs: Dict[Protocol, Aggregate] = (aggregate_protocols(evidence, base, protos)
-                                       if evidence and spec.task is Task.CENTERLINE else {})
-    return {
-        p.value: assemble_result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
-                         breakdowns=parts, spec=spec, agg=aggs.get(p), groups=labels,
-                         frames_sha256=gt.frames_sha256,
-                         groups_sha256=None if group_map is None else group_map.sha256)
-        for p in protos
-    }
-
-
-def evaluate(
-    ground_truth: Any,
-    predictions: Any,
-    protocol: Union[str, Protocol, None] = None,
-    *,
-    config: Optional[EvalConfig] = None,
-    tie_order: Union[str, TieOrder, None] = None,
-    allow_missing_frames: bool = False,
-    gt_frames_only: bool = False,
-    jobs: int = 1,
-    progress: Optional[Progress] = None,
-    breakdowns: BreakdownsLike = None,
-    close_far_x_m: Optional[float] = None,
-    task: Optional[str] = None,
-    point_interval: Optional[int] = None,
-    frames: Any = None,
-    groups: Any = None,
-) -> Result:
-    """Score a prediction set against ground truth.
-
-    Parameters
-    ----------
+#: The parameters :func:`evaluate` and :func:`evaluate_protocols` share, written once: the inputs ...
+_INPUTS_DOC = """\
     ground_truth : GroundTruth, path, or the official GT dict
         ``{(split, segment_id, timestamp): {..., "annotation": {...}}}``; a
         path is read as ``olv2bench score`` reads GT (pickle, Parquet, JSON tree).
     predictions : Predictions, path, or the official submission dict
         ``{"method": ..., "results": {token: {"predictions": {...}}}}``.
-    protocol : {"v1.1", "v1.0"}, optional
-        Shortcut for ``config.protocol`` (default v1.1).
+"""
+
+#: ... and the keyword options (in :class:`_Options`, besides ``config`` and ``tie_order``).
+_OPTIONS_DOC = """\
     config : EvalConfig, optional
-        Everything that decides the numbers (default: ``EvalConfig()``, the
-        official leaderboard's settings).
+        Everything else that decides the numbers (default: ``EvalConfig()``,
+        the official leaderboard's settings). Its ``protocol`` is not the way
+        to choose one (see above).
     tie_order : {"kit", "stable"}, optional
         Shortcut for ``config.tie_order`` (default ``"kit"``).
     allow_missing_frames : bool
@@ -821,6 +803,170 @@ def evaluate(
         as SMERF's city pickles): adds the ``group`` breakdown, one part a
         label, plus one for frames without a label (warns with the count).
         The result records the map's SHA-256 (``docs/geography.md``).
+"""
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _shared_parameters(func: _F) -> _F:
+    """Write :data:`_INPUTS_DOC` and :data:`_OPTIONS_DOC` into ``func``'s docstring at its markers."""
+    if func.__doc__:  # None under python -OO
+        func.__doc__ = func.__doc__.replace("    {inputs}\n", _INPUTS_DOC).replace("    {options}\n", _OPTIONS_DOC)
+    return func
+
+
+@dataclasses.dataclass(frozen=True)
+class _Options:
+    """The keyword options of :func:`evaluate` and :func:`evaluate_protocols` but ``config`` and ``tie_order``
+    (which settle the configuration, each API its own way): one record, so that the two share one implementation.
+
+    Each field is the keyword argument of the same name (documented in :data:`_OPTIONS_DOC`);
+    ``tests/test_api.py`` checks that both signatures carry exactly these, with these defaults.
+    """
+
+    allow_missing_frames: bool = False
+    gt_frames_only: bool = False
+    jobs: int = 1
+    progress: Optional[Progress] = None
+    breakdowns: BreakdownsLike = None
+    close_far_x_m: Optional[float] = None
+    task: Optional[str] = None
+    point_interval: Optional[int] = None
+    frames: Any = None
+    groups: Any = None
+
+    @classmethod
+    def of(cls, arguments: Mapping[str, Any]) -> "_Options":
+        """The options among a call's arguments (its ``locals()``)."""
+        return cls(**{f.name: arguments[f.name] for f in dataclasses.fields(cls)})
+
+
+def _evaluate(ground_truth: Any, predictions: Any, protos: Tuple[Protocol, ...], base: EvalConfig,
+              options: _Options) -> Dict[str, Result]:
+    """The one implementation of :func:`evaluate` and :func:`evaluate_protocols`: ``protos`` under ``base``."""
+    from .parallel import check_jobs, evidence_for_pairs
+
+    allow_missing_frames, gt_frames_only = options.allow_missing_frames, options.gt_frames_only
+    jobs, progress, task = options.jobs, options.progress, options.task
+    check_jobs(jobs)
+    gt = _as_ground_truth(ground_truth, task, options.point_interval, options.frames)
+    spec = task_spec(gt.task)
+    parts = Breakdowns.parse(options.breakdowns, options.close_far_x_m)
+    group_map: Optional[GroupMap] = None
+    labels: Optional[Dict[Token, Optional[str]]] = None
+    if options.groups is not None:
+        from .io import as_group_map
+
+        group_map = as_group_map(options.groups)
+        parts = dataclasses.replace(parts, group=True)
+        labels = group_labels(gt, group_map)
+        unlabelled = sum(1 for v in labels.values() if v is None)
+        if unlabelled:
+            warnings.warn(f"{clip(group_map.source)}: {unlabelled} of {len(labels)} frame(s) have no group (neither "
+                          f"their segment id nor their log id is in the map); scored together as {UNGROUPED_PART!r}",
+                          OLV2BenchWarning, stacklevel=3)
+    elif parts.group:
+        raise InputError("the group breakdown needs a group map: {option}", option="groups=FILE")
+    if parts.intersection:
+        check_intersection_flags(list(gt.frames.values()), source=gt.source)
+    pred = _as_predictions(predictions, task)
+    pairs, notes = frame_pairs(gt, pred, allow_missing_frames, gt_frames_only)
+    for note in notes:
+        warnings.warn(note, OLV2BenchWarning, stacklevel=3)
+    evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress, breakdowns=parts,
+                                  task=spec.task.value)
+    log.debug("scored %d frames", len(evidence))
+    # DET and counts once for all protocols (centerline; lane-segment matches can differ between protocols).
+    aggs: Dict[Protocol, Aggregate] = (aggregate_protocols(evidence, base, protos)
+                                       if evidence and spec.task is Task.CENTERLINE else {})
+    return {
+        p.value: assemble_result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
+                         breakdowns=parts, spec=spec, agg=aggs.get(p), groups=labels,
+                         frames_sha256=gt.frames_sha256,
+                         groups_sha256=None if group_map is None else group_map.sha256)
+        for p in protos
+    }
+
+
+@_shared_parameters
+def evaluate_protocols(
+    ground_truth: Any,
+    predictions: Any,
+    protocols: Sequence[Union[str, Protocol]] = ("v1.1",),
+    *,
+    config: Optional[EvalConfig] = None,
+    tie_order: Union[str, TieOrder, None] = None,
+    allow_missing_frames: bool = False,
+    gt_frames_only: bool = False,
+    jobs: int = 1,
+    progress: Optional[Progress] = None,
+    breakdowns: BreakdownsLike = None,
+    close_far_x_m: Optional[float] = None,
+    task: Optional[str] = None,
+    point_interval: Optional[int] = None,
+    frames: Any = None,
+    groups: Any = None,
+) -> Dict[str, Result]:
+    """Score one prediction set under several protocols at the cost of about one.
+
+    Geometry, matching, DET and the evidence the protocols share are computed
+    once; only the protocol-specific TOP step runs per protocol.
+
+    Parameters
+    ----------
+    {inputs}
+    protocols : sequence of {"v1.0", "v1.1"}
+        The protocols to score: the one way to choose them here
+        (``config.protocol`` is not read; ``olv2bench score --protocol both``
+        is ``("v1.0", "v1.1")``).
+    {options}
+
+    Returns
+    -------
+    dict of str to Result
+        Keyed by protocol version, in the order asked.
+
+    Raises
+    ------
+    InputError
+        As :func:`evaluate`.
+    """
+    protos = _protocol_set(protocols)
+    return _evaluate(ground_truth, predictions, protos, make_config(config, protos[0], tie_order),
+                     _Options.of(locals()))
+
+
+@_shared_parameters
+def evaluate(
+    ground_truth: Any,
+    predictions: Any,
+    protocol: Union[str, Protocol, None] = None,
+    *,
+    config: Optional[EvalConfig] = None,
+    tie_order: Union[str, TieOrder, None] = None,
+    allow_missing_frames: bool = False,
+    gt_frames_only: bool = False,
+    jobs: int = 1,
+    progress: Optional[Progress] = None,
+    breakdowns: BreakdownsLike = None,
+    close_far_x_m: Optional[float] = None,
+    task: Optional[str] = None,
+    point_interval: Optional[int] = None,
+    frames: Any = None,
+    groups: Any = None,
+) -> Result:
+    """Score a prediction set against ground truth.
+
+    Parameters
+    ----------
+    {inputs}
+    protocol : {"v1.1", "v1.0"}, optional
+        The protocol to score (default v1.1): the one way to choose it, as
+        ``--protocol`` on the command line. A config whose own ``protocol``
+        is not the default, without ``protocol``, is still followed for one
+        release, with a DeprecationWarning (``config.protocol`` records the
+        protocol in ``Result.config``; it does not choose it).
+    {options}
 
     Returns
     -------
@@ -835,22 +981,7 @@ def evaluate(
 
     Examples
     --------
-    >>> evaluate(gt, pred, config=EvalConfig(protocol="v1.0"))["OLS"]  # doctest: +SKIP
+    >>> evaluate(gt, pred, protocol="v1.0")["OLS"]  # doctest: +SKIP
     """
-    cfg = make_config(config, protocol, tie_order)
-    return evaluate_protocols(
-        ground_truth,
-        predictions,
-        (cfg.protocol,),
-        config=cfg,
-        allow_missing_frames=allow_missing_frames,
-        gt_frames_only=gt_frames_only,
-        jobs=jobs,
-        progress=progress,
-        breakdowns=breakdowns,
-        close_far_x_m=close_far_x_m,
-        task=task,
-        point_interval=point_interval,
-        frames=frames,
-        groups=groups,
-    )[cfg.protocol.value]
+    cfg = _evaluate_config(protocol, config, tie_order)
+    return _evaluate(ground_truth, predictions, (cfg.protocol,), cfg, _Options.of(locals()))[cfg.protocol.value]

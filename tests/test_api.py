@@ -31,10 +31,11 @@ def _numbers(result):
 
 def test_config_and_shortcuts_agree(scene):
     gt, pred = scene
-    by_config = olv2bench.evaluate(gt, pred, config=EvalConfig(protocol="v1.0", tie_order="stable"))
+    by_config = olv2bench.evaluate(gt, pred, "v1.0", config=EvalConfig(tie_order="stable"))
     by_shortcut = olv2bench.evaluate(gt, pred, "v1.0", tie_order="stable")
     assert by_config.config == by_shortcut.config and _numbers(by_config) == _numbers(by_shortcut)
-    # A shortcut overrides the configuration it is given with.
+    assert by_config.config == EvalConfig(protocol="v1.0", tie_order="stable")  # the protocol recorded in the config
+    # The protocol argument overrides the configuration it is given with.
     over = olv2bench.evaluate(gt, pred, protocol="v1.1", config=EvalConfig(protocol="v1.0"))
     assert over.protocol == "v1.1"
     with pytest.raises(TypeError, match="EvalConfig"):
@@ -46,7 +47,7 @@ def test_config_and_shortcuts_agree(scene):
 def test_evaluator_holds_several_protocols_from_one_pass(scene):
     gt, pred = scene
     both = Evaluator(protocols=("v1.0", "v1.1"))
-    one = {p: Evaluator(protocol=p) for p in ("v1.0", "v1.1")}
+    one = {p: Evaluator(protocols=p) for p in ("v1.0", "v1.1")}
     for g, p in pair_frames(gt, pred):
         both.update(g.token, g, p)
         for ev in one.values():
@@ -57,13 +58,10 @@ def test_evaluator_holds_several_protocols_from_one_pass(scene):
     for p, ev in one.items():
         assert _numbers(results[p]) == _numbers(ev.compute()) == _numbers(olv2bench.evaluate(gt, pred, p))
     assert both.compute().protocol == "v1.0"  # the first protocol is compute()'s
-    assert both.compute(protocol="v1.1").protocol == "v1.1"
-    with pytest.raises(ValueError, match="keeps no evidence for v1.0"):
-        one["v1.1"].compute(protocol="v1.0")
     with pytest.raises(ValueError, match="different protocols"):
         Evaluator(protocols=("v1.1", "v1.0")).merge(one["v1.1"])
     with pytest.raises(ValueError, match="not among protocols"):
-        Evaluator(protocol="v1.0", protocols=("v1.1",))
+        Evaluator(config=EvalConfig(protocol="v1.0"), protocols=("v1.1",))
     revived = pickle.loads(pickle.dumps(both))
     assert revived.protocols == both.protocols and _numbers(revived.compute_all()["v1.1"]) == _numbers(results["v1.1"])
 

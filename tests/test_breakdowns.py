@@ -218,8 +218,8 @@ def test_streaming_and_merging_equal_one_shot():
     spec = "close-far,intersection,segment"
     one = _quiet(olv2bench.evaluate, g, p, "v1.0", breakdowns=spec, close_far_x_m=20.0)
     pairs = list(pair_frames(g, p))
-    a = olv2bench.Evaluator("v1.0", breakdowns=spec, close_far_x_m=20.0)
-    b = olv2bench.Evaluator("v1.0", breakdowns=spec, close_far_x_m=20.0)
+    a = olv2bench.Evaluator(protocols="v1.0", breakdowns=spec, close_far_x_m=20.0)
+    b = olv2bench.Evaluator(protocols="v1.0", breakdowns=spec, close_far_x_m=20.0)
     for gf, pf in pairs[:2]:
         a.update(gf.token, gf, pf)
     for gf, pf in pairs[2:]:
@@ -231,7 +231,7 @@ def test_streaming_and_merging_equal_one_shot():
         for m in METRICS:
             assert merged.breakdowns[name][m] == part[m], (name, m)
     with pytest.raises(ValueError, match="different configurations"):
-        olv2bench.Evaluator("v1.0", breakdowns=spec).merge(olv2bench.Evaluator("v1.0", breakdowns="close-far"))
+        olv2bench.Evaluator(protocols="v1.0", breakdowns=spec).merge(olv2bench.Evaluator(protocols="v1.0", breakdowns="close-far"))
     jobs = _quiet(olv2bench.evaluate, g, p, "v1.0", breakdowns=spec, close_far_x_m=20.0, jobs=2)
     assert jobs.to_dict() == one.to_dict()
 

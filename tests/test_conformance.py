@@ -80,11 +80,11 @@ def test_evaluator_stream_split_merge_equal_one_shot(case, protocol):
     one = scored_both(pred, gt)[protocol]  # the one-shot numbers (evaluate_protocols = evaluate: test_api)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
-        stream = olv2bench.Evaluator(protocol=protocol)
+        stream = olv2bench.Evaluator(protocols=protocol)
         for g, p in pairs:
             stream.update(g.token, g, p)
         half = len(pairs) // 2
-        a, b = olv2bench.Evaluator(protocol=protocol), olv2bench.Evaluator(protocol=protocol)
+        a, b = olv2bench.Evaluator(protocols=protocol), olv2bench.Evaluator(protocols=protocol)
         for g, p in pairs[:half]:
             a.update(g.token, g, p)
         for g, p in pairs[half:]:

@@ -81,7 +81,7 @@ def test_strided_shards_merged_in_any_order_equal_one_shot(seed, world, tie_orde
     ranks = data.draw(st.permutations(range(world)))
     shards = []
     for rank in range(world):
-        ev = olv2bench.Evaluator(protocol, tie_order, order=tokens if where == "constructor" else None)
+        ev = olv2bench.Evaluator(protocols=protocol, tie_order=tie_order, order=tokens if where == "constructor" else None)
         for gf, pf in pair_frames(g, p)[rank::world]:
             ev.update(gf.token, gf, pf)
         shards.append(ev)

@@ -129,7 +129,7 @@ def test_batching_streaming_merging_equal_one_shot(case, n_parts, protocol):
     shards = np.array_split(np.arange(len(tokens)), n_parts)
     evs = []
     for idx in shards:
-        ev = olv2bench.Evaluator(protocol)
+        ev = olv2bench.Evaluator(protocols=protocol)
         for i in idx:
             t = tokens[i]
             ev.update(t, gt[t]["annotation"], pred["results"][t]["predictions"])
@@ -162,7 +162,7 @@ def test_evaluator_reset_and_duplicate_token():
     ev.reset()
     assert len(ev) == 0
     with pytest.raises(ValueError, match="different configurations"):
-        olv2bench.Evaluator("v1.0").merge(olv2bench.Evaluator("v1.1"))
+        olv2bench.Evaluator(protocols="v1.0").merge(olv2bench.Evaluator(protocols="v1.1"))
 
 
 @settings(max_examples=examples(25), deadline=None, suppress_health_check=[HealthCheck.too_slow])

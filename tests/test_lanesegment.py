@@ -149,9 +149,9 @@ def test_evaluator_stream_merge_pickle_equal_one_shot(protocol):
     raw_gt = pickle.loads(pathlib.Path(gt).read_bytes())
     raw_pred = pickle.loads(pathlib.Path(pred).read_bytes())["results"]
     one = _quiet(olv2bench.evaluate, g, p, protocol=protocol).to_dict()
-    stream = olv2bench.Evaluator(protocol=protocol, task="lanesegment")
-    a = olv2bench.Evaluator(protocol=protocol, task="lanesegment")
-    b = olv2bench.Evaluator(protocol=protocol, task="lanesegment")
+    stream = olv2bench.Evaluator(protocols=protocol, task="lanesegment")
+    a = olv2bench.Evaluator(protocols=protocol, task="lanesegment")
+    b = olv2bench.Evaluator(protocols=protocol, task="lanesegment")
     pairs = list(pair_frames(g, p))
     for n, (gf, pf) in enumerate(pairs):
         # Official dicts (whole collection entries) and frames alike.
@@ -163,7 +163,7 @@ def test_evaluator_stream_merge_pickle_equal_one_shot(protocol):
         for k in LS_METRICS:
             assert got[k] == one[k]
     with pytest.raises(ValueError, match="cannot merge"):
-        olv2bench.Evaluator(protocol=protocol).merge(a)
+        olv2bench.Evaluator(protocols=protocol).merge(a)
 
 
 def test_frame_sets_are_checked():

@@ -31,7 +31,7 @@ def case():
 def test_evaluator_survives_pickling_as_all_gather_does(case):
     g, p = case
     pairs = list(pair_frames(g, p))
-    a, b = olv2bench.Evaluator("v1.0"), olv2bench.Evaluator("v1.0")
+    a, b = olv2bench.Evaluator(protocols="v1.0"), olv2bench.Evaluator(protocols="v1.0")
     for gf, pf in pairs[:3]:
         a.update(gf.token, gf, pf)
     for gf, pf in pairs[3:]:

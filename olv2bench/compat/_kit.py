@@ -131,7 +131,8 @@ def _score(
         return _engine_evaluate(
             gt,
             predictions,
-            config=EvalConfig(protocol=protocol, f_score=f_score),
+            protocol,
+            config=EvalConfig(f_score=f_score),
             gt_frames_only=True,  # the kit scores the GT's frames and ignores other predicted frames
             progress=progress,
             breakdowns=breakdowns,
