@@ -1,5 +1,6 @@
 """Geographic evaluation: frame lists across splits (``--frames``) and results per group / city (``--groups``)."""
 
+import importlib.util
 import json
 import pickle
 import warnings
@@ -358,6 +359,32 @@ def test_report_shows_the_groups_and_trend_takes_a_frame_list(cities, tmp_path):
     listed = tmp_path / "frames.json"
     listed.write_text(json.dumps([list(t) for t in list(gt)[:10]]))
     out = run_cli("trend", pred_path, gt_path, "--frames", listed, "--out", tmp_path / "trend.png", "--json",
-                  check=True)
+                  "--gt-frames-only", check=True)
     scored = json.loads(out.stdout)[str(pred_path)]["v1.1"]
     assert scored["ground_truth"]["frames"] == 10 and "frames_sha256" in scored["ground_truth"]
+    assert "left out 44 of 54 predicted frame(s)" in out.stderr
+
+
+def test_every_command_treats_predictions_outside_the_list_as_score_does(cities, tmp_path):
+    # plot, report and trend used to drop them before --gt-frames-only applied; now, as for score, they are an
+    # error without it (exit 2, one line naming it) and scored on the listed frames with it.
+    gt, pred, _, _ = cities
+    gt_path, pred_path = tmp_path / "gt.pkl", tmp_path / "pred.pkl"
+    for path, data in ((gt_path, gt), (pred_path, pred)):
+        with open(path, "wb") as fh:
+            pickle.dump(data, fh)
+    listed = tmp_path / "frames.json"
+    listed.write_text(json.dumps([list(t) for t in list(gt)[:4]]))
+    first = "/".join(next(iter(gt)))
+    commands = {"score": ("score", "--no-f-score"), "report": ("report", "--out", tmp_path / "page", "--worst", "0"),
+                "trend": ("trend", "--out", tmp_path / "trend.png"),
+                "plot": ("plot", "--out", tmp_path / "pics", "--frame", first)}
+    if importlib.util.find_spec("matplotlib") is None:  # trend and plot need it first
+        del commands["trend"], commands["plot"]
+    for name, (command, *options) in commands.items():
+        run = run_cli(command, pred_path, gt_path, "--frames", listed, *options)
+        assert run.returncode == 2 and run.stderr.count("\n") == 1, (name, run.stderr)
+        assert "50 predicted frame(s) are not in the ground truth" in run.stderr and "--gt-frames-only" in run.stderr
+    ok = run_cli("report", pred_path, gt_path, "--frames", listed, "--out", tmp_path / "page", "--worst", "0",
+                 "--no-f-score", "--gt-frames-only", check=True)
+    assert "left out 50 of 54 predicted frame(s)" in ok.stderr

@@ -15,14 +15,13 @@ from typing import TYPE_CHECKING, Any, Dict, Iterator, Optional, Sequence, Tuple
 
 from ..constants import Task
 from ..errors import InputError, clip
-from .output import write_err
 
 if TYPE_CHECKING:
     from ..frames.dataset import GroundTruth
     from ..frames.selection import FrameList, GroupMap
 
 __all__ = ["POINT_INTERVAL_HELP", "add_task_option", "add_pairing_options", "check_order", "add_frames_option", "add_groups_option",
-           "read_selection", "listed_only", "reading", "open_inputs"]
+           "read_selection", "reading", "open_inputs"]
 
 
 #: ``--point-interval`` of the scoring commands (``convert`` has no ``--frames``).
@@ -36,29 +35,15 @@ def add_task_option(parser: Any) -> None:
                         help="insist on a task (default: read from the files; lane segments give DET_a and OLUS)")
 
 
-def add_frames_option(parser: Any, gt_frames_only_option: bool = False) -> None:
-    """Add ``--frames FILE`` (a frame list choosing the GT frames) to a sub-command's parser (``gt_frames_only_option``:
-    one that has ``--gt-frames-only`` for the predicted frames outside the list; the others leave them out)."""
+def add_frames_option(parser: Any) -> None:
+    """Add ``--frames FILE`` (a frame list choosing the GT frames) to a sub-command's parser; predicted frames outside
+    the list then follow ``--gt-frames-only`` (:func:`add_pairing_options`), in every command alike."""
     parser.add_argument("--frames", default=None, metavar="FILE",
                         help="score only the GT frames this list names, in its order: SMERF's 'split segment_id "
                              "timestamp' lines, a JSON list of such triples, or the kit's data dict "
                              "{split: {segment_id: [timestamps]}}; a JSON tree given at its root reads them from "
-                             "every split folder they name" + ("" if gt_frames_only_option else
-                                                                "; predicted frames outside the list are left out"))
-
-
-def listed_only(pred: Any, gt: "GroundTruth", frames: Optional["FrameList"]) -> Any:
-    """For commands without ``--gt-frames-only``: with a frame list, the predictions on the listed frames only
-    (a prediction file covers a whole split), saying how many frames were left out."""
-    if frames is None:
-        return pred
-    from ..frames.selection import predictions_on
-
-    kept, left = predictions_on(pred, gt)
-    if left:
-        write_err(f"olv2bench: warning: {clip(pred.source)}: left out {left} predicted frame(s) outside the "
-                  f"frame list ({clip(frames.source)})\n")
-    return kept
+                             "every split folder they name; predicted frames outside the list are an error unless "
+                             "--gt-frames-only")
 
 
 def add_groups_option(parser: Any, needs_breakdown: bool = True) -> None:

@@ -91,7 +91,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="skip the F-Score for 3D Lane (not part of OLS; the slowest number to compute)")
     score.add_argument("--per-frame", default=None, metavar="FILE",
                        help="write one row a frame (counts, true positives, TOP means) to FILE (.csv or .parquet)")
-    add_frames_option(score, gt_frames_only_option=True)
+    add_frames_option(score)
     add_groups_option(score)
 
     conv = sub.add_parser("convert", help="convert between submission/GT pickles, Parquet and the JSON tree")

@@ -19,7 +19,6 @@ from .inputs import (
     add_groups_option,
     add_pairing_options,
     add_task_option,
-    listed_only,
     open_inputs,
     read_selection,
     reading,
@@ -155,7 +154,7 @@ def run_plot(args: argparse.Namespace) -> int:
     gt = open_inputs([args.pred], args.gt, task=None, split=args.split, point_interval=args.point_interval,
                      frames=frames)
     with reading(args.pred):
-        pred = listed_only(open_predictions(args.pred), gt, frames)
+        pred = open_predictions(args.pred)
     pairs = list(pair_frames(gt, pred, args.allow_missing_frames, args.gt_frames_only))
     k = config.lane_thresholds_m.index(args.threshold_m)
     if args.worst is not None:
@@ -208,7 +207,7 @@ def run_trend(args: argparse.Namespace) -> int:
     checkpoints = []
     for path, x in order:
         with reading(path):
-            pred = listed_only(open_predictions(path), gt, frames)
+            pred = open_predictions(path)
         results = evaluate_protocols(gt, pred, protocols, task=args.task, allow_missing_frames=args.allow_missing_frames,
                                      gt_frames_only=args.gt_frames_only)
         del pred
@@ -268,7 +267,7 @@ def run_report(args: argparse.Namespace) -> int:
     preds = []
     for path in args.files[:-1]:
         with reading(path):
-            preds.append(listed_only(open_predictions(path), gt, frames))
+            preds.append(open_predictions(path))
     common = dict(threshold_m=args.threshold_m, allow_missing_frames=args.allow_missing_frames,
                   gt_frames_only=args.gt_frames_only, jobs=args.jobs,
                   progress=progress_bar("pictures", unit="pictures"))

@@ -23,11 +23,11 @@ from typing import Any, Callable, Container, Dict, List, Mapping, Optional, Sequ
 
 from ..constants import MAX_TOKEN_CHARS, UNGROUPED_PART
 from ..errors import InputError, clip, quote
-from .dataset import GroundTruth, Predictions
+from .dataset import GroundTruth
 from .frame import Token, as_token
 
 __all__ = ["FrameList", "GroupMap", "frame_list_of", "group_map_of", "select_frames", "group_labels",
-           "tokens_of_data_dict", "checked_tokens", "check_listed", "predictions_on", "MAX_SHOWN"]
+           "tokens_of_data_dict", "checked_tokens", "check_listed", "MAX_SHOWN"]
 
 #: Frames a message names at most.
 MAX_SHOWN = 3
@@ -228,13 +228,6 @@ def check_listed(frames: FrameList, held: Container[Token], gt_source: str) -> N
             "e.g. " + ", ".join(clip("/".join(t), 60) for t in missing[:MAX_SHOWN]),
             source=frames.source,
         )
-
-
-def predictions_on(pred: Predictions, gt: GroundTruth) -> Tuple[Predictions, int]:
-    """``pred`` without its frames that ``gt`` lacks, and how many were left out (commands whose frame list
-    implies ``gt_frames_only``)."""
-    kept = {t: f for t, f in pred.frames.items() if t in gt.frames}
-    return dataclasses.replace(pred, frames=kept), len(pred.frames) - len(kept)
 
 
 def group_labels(gt: GroundTruth, groups: GroupMap) -> Dict[Token, Optional[str]]:

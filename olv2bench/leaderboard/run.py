@@ -41,7 +41,8 @@ from ..bounds import check_resamples
 from ..config import FRAME_PARTS, Breakdowns, EvalConfig, Task
 from ..constants import BREAKDOWN_COUNTS, MAX_TREE_ENTRIES, UNGROUPED_PART
 from ..errors import InputError
-from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
+from ..evaluator import OLV2BenchWarning, result_from_evidence
+from ..frames.pairing import pair_frames
 from ..frames.selection import GroupMap, group_labels
 from ..io import as_frame_list, as_group_map, open_ground_truth, open_predictions, predictions_task
 from ..metrics.breakdown import has_intersection_flags
