@@ -214,12 +214,18 @@ def test_group_maps_by_segment_id_json_and_csv(cities, tmp_path):
     assert list(res.breakdowns) == ["A", "B", "(no group)"]
 
 
-def test_cli_group_breakdown_and_check(cities, tmp_path):
-    gt, pred, city, _ = cities
-    gt_path, pred_path = tmp_path / "gt.pkl", tmp_path / "pred.pkl"
-    for path, data in ((gt_path, gt), (pred_path, pred)):
+def _pickled(folder, gt, pred):
+    """``gt.pkl`` and ``pred.pkl`` written into ``folder``, their paths."""
+    paths = folder / "gt.pkl", folder / "pred.pkl"
+    for path, data in zip(paths, (gt, pred)):
         with open(path, "wb") as fh:
             pickle.dump(data, fh)
+    return paths
+
+
+def test_cli_group_breakdown_and_check(cities, tmp_path):
+    gt, pred, city, _ = cities
+    gt_path, pred_path = _pickled(tmp_path, gt, pred)
     table = run_cli("score", pred_path, gt_path, "--breakdown", "group", "--groups", city, "--no-f-score", check=True)
     assert "PIT 27 frame(s) of 2 segment(s)" in table.stdout and "9 of 54 frame(s) have no group" in table.stderr
     with_groups = tmp_path / "groups.json"
@@ -238,10 +244,7 @@ def test_cli_group_breakdown_and_check(cities, tmp_path):
 
 def test_frame_list_digest_makes_another_experiment(two_split_tree, tmp_path):
     root, gt, pred = two_split_tree
-    gt_path, pred_path = tmp_path / "gt.pkl", tmp_path / "pred.pkl"
-    for path, data in ((gt_path, gt), (pred_path, pred)):
-        with open(path, "wb") as fh:
-            pickle.dump(data, fh)
+    gt_path, pred_path = _pickled(tmp_path, gt, pred)
     everything = tmp_path / "all.txt"
     everything.write_text("".join(" ".join(t) + "\n" for t in gt))
     listed = tmp_path / "listed.json"
@@ -345,10 +348,7 @@ def group_labels_of(gt):
 
 def test_report_shows_the_groups_and_trend_takes_a_frame_list(cities, tmp_path):
     gt, pred, city, _ = cities
-    gt_path, pred_path = tmp_path / "gt.pkl", tmp_path / "pred.pkl"
-    for path, data in ((gt_path, gt), (pred_path, pred)):
-        with open(path, "wb") as fh:
-            pickle.dump(data, fh)
+    gt_path, pred_path = _pickled(tmp_path, gt, pred)
     run_cli("report", pred_path, gt_path, "--out", tmp_path / "page", "--worst", "0", "--groups", city,
             "--no-f-score", check=True)
     page = (tmp_path / "page" / "index.html").read_text()
@@ -369,10 +369,7 @@ def test_every_command_treats_predictions_outside_the_list_as_score_does(cities,
     # plot, report and trend used to drop them before --gt-frames-only applied; now, as for score, they are an
     # error without it (exit 2, one line naming it) and scored on the listed frames with it.
     gt, pred, _, _ = cities
-    gt_path, pred_path = tmp_path / "gt.pkl", tmp_path / "pred.pkl"
-    for path, data in ((gt_path, gt), (pred_path, pred)):
-        with open(path, "wb") as fh:
-            pickle.dump(data, fh)
+    gt_path, pred_path = _pickled(tmp_path, gt, pred)
     listed = tmp_path / "frames.json"
     listed.write_text(json.dumps([list(t) for t in list(gt)[:4]]))
     first = "/".join(next(iter(gt)))

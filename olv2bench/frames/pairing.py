@@ -11,14 +11,20 @@ about (:class:`~olv2bench.errors.OLV2BenchWarning`).
 from __future__ import annotations
 
 import warnings
-from typing import Any, List, Tuple
+from typing import Any, List, Sequence, Tuple
 
 from ..errors import InputError, OLV2BenchWarning, clip
 from .dataset import GroundTruth, Predictions
+from .frame import Token
 from .selection import MAX_SHOWN
 from .tasks import frame_spec
 
 __all__ = ["pair_frames", "frame_pairs"]
+
+
+def _some(tokens: Sequence[Token]) -> str:
+    """The first few of ``tokens``, as a message names them."""
+    return ", ".join(clip("/".join(t), 60) for t in tokens[:MAX_SHOWN])
 
 
 def frame_pairs(
@@ -41,9 +47,8 @@ def frame_pairs(
     extra = [t for t in pred.frames if t not in gt.frames]
     if extra and not gt_frames_only:
         raise InputError(
-            f"{len(extra)} predicted frame(s) are not in the ground truth ({clip(gt.source)}), e.g. "
-            + ", ".join(clip("/".join(t), 60) for t in extra[:MAX_SHOWN])
-            + " (use {option} to score the ground truth's frames only)",
+            f"{len(extra)} predicted frame(s) are not in the ground truth ({clip(gt.source)}), e.g. {_some(extra)}"
+            " (use {option} to score the ground truth's frames only)",
             source=pred.source,
             option="gt_frames_only=True",
         )
@@ -55,9 +60,8 @@ def frame_pairs(
     missing = [t for t in gt.frames if t not in pred.frames]
     if missing and not allow_missing_frames:
         raise InputError(
-            f"{len(missing)} of {len(gt.frames)} ground-truth frame(s) have no prediction, e.g. "
-            + ", ".join(clip("/".join(t), 60) for t in missing[:MAX_SHOWN])
-            + " (use {option} to score them as empty)",
+            f"{len(missing)} of {len(gt.frames)} ground-truth frame(s) have no prediction, e.g. {_some(missing)}"
+            " (use {option} to score them as empty)",
             source=pred.source,
             option="allow_missing_frames=True",
         )
