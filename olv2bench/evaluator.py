@@ -123,8 +123,7 @@ def _deprecated(message: str, stacklevel: int) -> None:
 def _evaluate_config(protocol: _Choice, config: Optional[EvalConfig], tie_order: Union[str, TieOrder, None]) -> EvalConfig:
     """:func:`evaluate`'s configuration: ``protocol=`` decides; a config's own protocol, where it is not the
     default and ``protocol`` is not given, is the deprecated way (still followed, with a warning)."""
-    if protocol is None and config is not None and isinstance(config, EvalConfig) \
-            and config.protocol is not DEFAULT_PROTOCOL:
+    if protocol is None and isinstance(config, EvalConfig) and config.protocol is not DEFAULT_PROTOCOL:
         _deprecated(f"evaluate(config=EvalConfig(protocol={config.protocol.value!r})) is deprecated: pass "
                     f"protocol={config.protocol.value!r} to evaluate() (config.protocol only records the protocol "
                     "in Result.config)", stacklevel=3)
