@@ -46,9 +46,10 @@ class EvalConfig:
         (``Result.config``). The call chooses it, not the configuration:
         ``protocol=`` to :func:`~olv2bench.evaluate`, ``protocols=`` to
         :func:`~olv2bench.evaluate_protocols` and :class:`~olv2bench.Evaluator`
-        (set here and given to them, it is followed for one release with a
-        DeprecationWarning); :func:`~olv2bench.evaluator.result_from_evidence`
-        reads it.
+        (set here, a non-default one given to ``evaluate`` or ``Evaluator``
+        is still followed for one release, with a DeprecationWarning;
+        ``evaluate_protocols`` does not read it).
+        :func:`~olv2bench.evaluator.result_from_evidence` reads it.
     tie_order : TieOrder
         ``"kit"`` reproduces the official kit's pinned numpy; ``"stable"``
         keeps tied entries in input order.
