@@ -22,11 +22,12 @@ from .constants import UNGROUPED_PART, Protocol, Task, TieOrder
 from .errors import InputError, OLV2BenchWarning, clip
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token
-from .frames.rules import RangeCounts, count_out_of_range, count_raw_lanes, raw_lanes_warning
+from .frames.rules import RangeCounts, count_out_of_range, raw_lanes_warning
 from .frames.selection import GroupMap, group_labels, select_frames
+from .frames.tasks import DEFAULT_TASK
 from .io._atomic import write_atomic
 from .metrics import kitsort
-from .metrics.aggregate import Aggregate, aggregate_protocols
+from .metrics.aggregate import Aggregate
 from .metrics.breakdown import check_intersection_flags
 from .metrics.evidence import FrameEvidence
 from .result import GroundTruthIdentity, Result
@@ -175,9 +176,10 @@ class Evaluator:
         point_interval: Optional[int] = None,
     ) -> None:
         self._task: TaskSpec = task_spec(task)
-        self.point_interval = _check_interval(point_interval, self._task.task.value)
+        self.point_interval = _check_interval(point_interval, self._task)
         self.breakdowns = Breakdowns.parse(breakdowns, close_far_x_m)
         _no_group(self.breakdowns)
+        self._task.check_breakdowns(self.breakdowns)
         base = make_config(config, protocol, tie_order)
         if protocols is None:
             self._protocols: Tuple[Protocol, ...] = (base.protocol,)
@@ -258,15 +260,15 @@ class Evaluator:
                 c = count_out_of_range(fr)
                 if c.frames:
                     self._ranges = self._ranges + c
-        if not isinstance(gt, spec.frame_types):
-            raw = count_raw_lanes(g)
+        if not isinstance(gt, spec.frame_types) and spec.raw_lanes is not None:
+            raw = spec.raw_lanes(g)
             if raw:
                 self._raw_lanes = (self._raw_lanes[0] + raw, self._raw_lanes[1] + 1)
 
     @property
     def task(self) -> str:
-        """The task scored: ``"centerline"`` or ``"lanesegment"``."""
-        return self._task.task.value
+        """The task scored: ``"centerline"``, ``"lanesegment"`` or a registered task's name."""
+        return self._task.name
 
     def _add(self, ev: Any) -> None:
         if ev.token in self._tokens:
@@ -285,7 +287,7 @@ class Evaluator:
         """
         if not isinstance(other, Evaluator):
             raise TypeError(f"other must be an Evaluator, got {type(other).__name__}")
-        if other._task.task is not self._task.task:
+        if other._task.name != self._task.name:
             raise ValueError(f"cannot merge a {other.task} evaluator into a {self.task} one")
         if other.config != self.config or other.breakdowns != self.breakdowns:
             raise ValueError(
@@ -331,7 +333,11 @@ class Evaluator:
         return len(self._evidence)
 
     def _state(self) -> EvaluatorState:
-        return EvaluatorState(task=self._task.task, config=self.config, protocols=self._protocols,
+        task = self._task.task
+        if not isinstance(task, Task):
+            raise ValueError(f"a {self.task} evaluator cannot be saved: the checked format holds the evidence of "
+                             "the built-in tasks only")
+        return EvaluatorState(task=task, config=self.config, protocols=self._protocols,
                               breakdowns=self.breakdowns, order=self._order, ranges=self._ranges,
                               evidence=tuple(self._evidence), point_interval=self.point_interval,
                               raw_lanes=self._raw_lanes)
@@ -461,7 +467,7 @@ class Evaluator:
 
     def _warn_ranges(self) -> None:
         if self._raw_lanes[0]:
-            warnings.warn(raw_lanes_warning(*self._raw_lanes, lanesegment=self._task.task is Task.LANESEGMENT),
+            warnings.warn(raw_lanes_warning(*self._raw_lanes, lanesegment=not self._task.point_interval),
                           OLV2BenchWarning, stacklevel=3)
         if self._ranges.total:
             warnings.warn(
@@ -571,6 +577,7 @@ def result_from_evidence(
     spec = task_spec(task)
     parts = Breakdowns.parse(breakdowns)
     _no_group(parts)
+    spec.check_breakdowns(parts)
     return _result(evidence, config, submission or {}, point_interval=point_interval, breakdowns=parts, spec=spec)
 
 
@@ -612,7 +619,7 @@ def _result(
     ``groups`` labels every frame for the group breakdown (None: no label);
     ``frames_sha256`` and ``groups_sha256`` go into the ground-truth identity.
     """
-    spec = task_spec(Task.CENTERLINE) if spec is None else spec
+    spec = task_spec(DEFAULT_TASK) if spec is None else spec
     if not evidence:
         raise ValueError("no frame to score: a result needs at least one frame")
     if agg is None:
@@ -662,7 +669,7 @@ def _result(
         fscore_counts=agg.fscore_counts,
         submission=dict(submission),
         version=__version__,
-        task=spec.task.value,
+        task=spec.name,
         area_ap=agg.area_ap,
         ground_truth=GroundTruthIdentity.of([e.token for e in evidence], point_interval,
                                             frames_sha256=frames_sha256, groups_sha256=groups_sha256),
@@ -702,14 +709,16 @@ def _groups(evidence: Sequence[FrameEvidence], labels: Mapping[Token, Optional[s
     return out
 
 
-def _check_interval(point_interval: Optional[int], task: str) -> Optional[int]:
+def _check_interval(point_interval: Optional[int], task: Union[str, Task, TaskSpec]) -> Optional[int]:
     if point_interval is None:
         return None
     if isinstance(point_interval, bool) or not isinstance(point_interval, (int, np.integer)) or point_interval < 1:
         raise ValueError(f"point_interval must be a positive integer, got {point_interval!r}")
-    if Task(task) is Task.LANESEGMENT:
-        raise ValueError("point_interval applies to the centerline task; lane segments are resampled to fixed "
-                         "point counts (olv2bench.open_ground_truth reads the -ls.json tree that way)")
+    spec = task_spec(task)
+    if not spec.point_interval:
+        raise ValueError(f"point_interval applies to the centerline task, not to the {spec.name} task (lane segments "
+                         "are resampled to fixed point counts: olv2bench.open_ground_truth reads the -ls.json tree "
+                         "that way)")
     return int(point_interval)
 
 
@@ -729,7 +738,7 @@ def _as_ground_truth(gt: Any, task: Optional[str] = None, point_interval: Option
         if point_interval is not None:
             from .io.json_tree import subsample_lanes
 
-            _check_interval(point_interval, task or Task.CENTERLINE.value)
+            _check_interval(point_interval, task or DEFAULT_TASK)
             if isinstance(gt, Mapping) and "results" not in gt:
                 gt = {k: (dict(v, annotation=subsample_lanes(v["annotation"], point_interval))
                           if isinstance(v, Mapping) and "annotation" in v else v) for k, v in gt.items()}
@@ -737,9 +746,11 @@ def _as_ground_truth(gt: Any, task: Optional[str] = None, point_interval: Option
         if point_interval is not None:
             _check_interval(point_interval, out.task)
             out = dataclasses.replace(out, point_interval=int(point_interval))
-        raw = [n for n in (count_raw_lanes(f) for f in out.frames.values()) if n]
+        spec = task_spec(out.task)
+        count = spec.raw_lanes
+        raw = [n for n in (count(f) for f in out.frames.values()) if n] if count is not None else []
         if raw:
-            warnings.warn(raw_lanes_warning(sum(raw), len(raw), lanesegment=out.task == Task.LANESEGMENT.value),
+            warnings.warn(raw_lanes_warning(sum(raw), len(raw), lanesegment=not spec.point_interval),
                           OLV2BenchWarning, stacklevel=4)
     if frames is not None:
         from .io import as_frame_list
@@ -759,14 +770,14 @@ def _as_predictions(pred: Any, task: Optional[str] = None) -> Predictions:
         out = open_predictions(pred)
     else:
         return predictions_from_dict(pred, source="predictions", task=task)
-    if task is not None and not out.is_of(Task(task).value):
+    if task is not None and not out.is_of(task_spec(task).name):
         _same_task(out.task, task, out.source)
     return out
 
 
 def _same_task(found: str, wanted: Optional[str], source: str) -> None:
-    if wanted is not None and Task(found) is not Task(wanted):
-        raise InputError(f"the frames are of the {found} task, not {Task(wanted).value}", source=source)
+    if wanted is not None and task_spec(found).name != task_spec(wanted).name:
+        raise InputError(f"the frames are of the {found} task, not {task_spec(wanted).name}", source=source)
 
 
 def _pairs(
@@ -891,6 +902,7 @@ def evaluate_protocols(
     gt = _as_ground_truth(ground_truth, task, point_interval, frames)
     spec = task_spec(gt.task)
     parts = Breakdowns.parse(breakdowns, close_far_x_m)
+    spec.check_breakdowns(parts)
     group_map: Optional[GroupMap] = None
     labels: Optional[Dict[Token, Optional[str]]] = None
     if groups is not None:
@@ -913,11 +925,11 @@ def evaluate_protocols(
     for note in notes:
         warnings.warn(note, OLV2BenchWarning, stacklevel=3)
     evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress, breakdowns=parts,
-                                  task=spec.task.value)
+                                  task=spec.name)
     log.debug("scored %d frames", len(evidence))
-    # DET and counts once for all protocols (centerline; lane-segment matches can differ between protocols).
-    aggs: Dict[Protocol, Aggregate] = (aggregate_protocols(evidence, base, protos)
-                                       if evidence and spec.task is Task.CENTERLINE else {})
+    # Where the task shares work between protocols (centerline: DET and counts once), every protocol's at once.
+    aggs: Dict[Protocol, Aggregate] = (spec.aggregate_protocols(evidence, base, protos)
+                                       if evidence and spec.aggregate_protocols is not None else {})
     return {
         p.value: _result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
                          breakdowns=parts, spec=spec, agg=aggs.get(p), groups=labels,

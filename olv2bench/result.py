@@ -9,10 +9,12 @@ import json
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 from .config import Breakdowns, EvalConfig
-from .constants import AREA_THRESHOLDS_M, FSCORE_KEY, LaneSegmentMetric, Metric, Task, task_metrics
+from .constants import AREA_THRESHOLDS_M, FSCORE_KEY, Metric
+from .frames.tasks import DEFAULT_TASK
 from .jsonable import to_jsonable
+from .tasks import task_spec
 
-__all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "frame_table", "FSCORE_KEY"]
+__all__ = ["Result", "GroundTruthIdentity", "tokens_digest", "frame_table", "lane_frame_table", "FSCORE_KEY"]
 
 
 def tokens_digest(tokens: Iterable[Sequence[str]]) -> str:
@@ -81,6 +83,29 @@ class GroundTruthIdentity:
 
 
 def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
+    """The per-frame records of one or more protocols' results (of one task and one frame set) as columns.
+
+    The task's :attr:`~olv2bench.tasks.TaskSpec.frame_table` makes them (the
+    built-in tasks': :func:`lane_frame_table`).
+
+    Parameters
+    ----------
+    results : sequence of Result
+
+    Returns
+    -------
+    dict of str to list
+        Column name to one value a frame, in evaluation order.
+    """
+    if not results:
+        raise ValueError("frame_table needs at least one result")
+    if any(r.task != results[0].task for r in results):
+        raise ValueError("frame_table: the results are of different tasks")
+    own = task_spec(results[0].task).frame_table
+    return own(results) if own is not None else lane_frame_table(results)
+
+
+def lane_frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
     """The per-frame records of one or more protocols' results as columns.
 
     Counts come once; centerline true positives too (they do not depend on
@@ -107,7 +132,7 @@ def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
     cols: Dict[str, List[Any]] = {}
     for i, name in enumerate(("split", "segment_id", "timestamp")):
         cols[name] = [r.token[i] for r in rows]
-    segments = first.task == Task.LANESEGMENT.value
+    segments = task_spec(first.task).areas
     if any(r.task != first.task for r in results):
         raise ValueError("frame_table: the results are of different tasks")
     counts = ("gt_lanes", "pred_lanes", "gt_areas", "pred_areas") if segments else ("gt_lanes", "pred_lanes")
@@ -207,7 +232,7 @@ class Result:
     fscore_counts: Optional[Mapping[str, int]] = None
     submission: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     version: str = ""
-    task: str = Task.CENTERLINE.value
+    task: str = DEFAULT_TASK
     area_ap: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
     ground_truth: Optional[GroundTruthIdentity] = None
     breakdowns: Mapping[str, "Result"] = dataclasses.field(default_factory=dict)
@@ -226,6 +251,9 @@ class Result:
         lane-segment task the lanes are lane segments, and the rows add the
         areas (counts, true positives at each area threshold).
         """
+        own = task_spec(self.task).frame_rows
+        if own is not None:
+            return own(self.evidence, self.config)
         from .metrics.per_frame import frame_rows
 
         return frame_rows(self.evidence, self.config)
@@ -247,21 +275,10 @@ class Result:
         return value of the kit's ``openlanev2.lanesegment.evaluation.evaluate``:
         ``{"OpenLane-V2 UniScore": {"score", "DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt"}}``.
         """
-        if self.task == Task.LANESEGMENT.value:
-            terms = {m: float(self.metrics[m]) for m in task_metrics(self.task) if m != LaneSegmentMetric.OLUS.value}
-            return {"OpenLane-V2 UniScore": {"score": float(self.metrics[LaneSegmentMetric.OLUS.value]), **terms}}
-        out: Dict[str, Dict[str, float]] = {
-            "OpenLane-V2 Score": {
-                "score": float(self.metrics["OLS"]),
-                "DET_l": float(self.metrics["DET_l"]),
-                "DET_t": float(self.metrics["DET_t"]),
-                "TOP_ll": float(self.metrics["TOP_ll"]),
-                "TOP_lt": float(self.metrics["TOP_lt"]),
-            }
-        }
-        if self.f_score is not None:
-            out["F-Score for 3D Lane"] = {"score": float(self.f_score)}
-        return out
+        own = task_spec(self.task).kit_dict
+        if own is None:
+            raise ValueError(f"the {self.task} task has no result structure of the official kit")
+        return own(self)
 
     @property
     def protocol(self) -> str:
@@ -273,10 +290,11 @@ class Result:
                 raise KeyError(f"{FSCORE_KEY}: not computed (turned off by EvalConfig(f_score=False), or SciPy is missing)")
             return self.f_score
         key = name.value if isinstance(name, enum.Enum) else name
-        names = task_metrics(self.task)
+        spec = task_spec(self.task)
+        names = spec.metrics
         if key not in names:
             details = [f.name for f in dataclasses.fields(self) if f.name != "metrics"] + ["protocol"]
-            valid = names + ((FSCORE_KEY,) if self.task == Task.CENTERLINE.value else ())
+            valid = names + ((FSCORE_KEY,) if spec.f_score else ())
             raise KeyError(
                 f"{name!r} is not a metric: expected one of {', '.join(valid)}; "
                 f"the details are attributes: {', '.join('result.' + d for d in details)}"
@@ -285,7 +303,7 @@ class Result:
 
     def keys(self) -> Tuple[str, ...]:
         """The task's metric names (so that ``dict(result)`` gives its five numbers, six for lane segments)."""
-        return task_metrics(self.task)
+        return task_spec(self.task).metrics
 
     def __str__(self) -> str:
         from .table import format_table
@@ -295,15 +313,15 @@ class Result:
     def to_dict(self) -> Dict[str, Any]:
         """A JSON-ready dict: the five numbers at the top, then the details."""
         out: Dict[str, Any] = {"protocol": self.protocol}
-        lanesegment = self.task != Task.CENTERLINE.value
-        if lanesegment:
+        spec = task_spec(self.task)
+        if spec.name != DEFAULT_TASK:
             out["task"] = self.task
-        out.update({m: float(self.metrics[m]) for m in task_metrics(self.task)})
-        if not lanesegment:  # the lane-segment task has no F-score
+        out.update({m: float(self.metrics[m]) for m in spec.metrics})
+        if spec.f_score:  # the lane-segment task has no F-score
             out[FSCORE_KEY] = None if self.f_score is None else float(self.f_score)
             out["fscore_counts"] = None if self.fscore_counts is None else dict(self.fscore_counts)
         out["lane_ap"] = dict(self.lane_ap)
-        if lanesegment:
+        if spec.areas:
             out["area_ap"] = {k: dict(v) for k, v in self.area_ap.items()}
         out.update(
             {
@@ -326,7 +344,7 @@ class Result:
 
     def part_dict(self, kind: str = "") -> Dict[str, Any]:
         """A compact dict of a breakdown part: the five numbers, counts, TOP vertices, warnings."""
-        out: Dict[str, Any] = {m: float(self.metrics[m]) for m in task_metrics(self.task)}
+        out: Dict[str, Any] = {m: float(self.metrics[m]) for m in task_spec(self.task).metrics}
         if kind:
             out["kind"] = kind
         if kind == "group":  # a group's size: how many frames and segments its numbers rest on

@@ -156,7 +156,7 @@ def ground_truth_from_dict(data: Any, source: str = "<ground truth>", task: Opti
         found = frame_meta(entry)
         if found is not None:
             meta[as_token(raw_token)] = found
-    return GroundTruth(frames=frames, source=source, task=spec.task.value, meta=meta)
+    return GroundTruth(frames=frames, source=source, task=spec.name, meta=meta)
 
 
 def submission_metadata(metadata: Mapping[Any, Any], source: str) -> Dict[Any, Any]:
@@ -209,4 +209,4 @@ def predictions_from_dict(data: Any, source: str = "<predictions>", task: Option
     spec = frame_spec(detect_task(results, "predictions", source=source, task=task))
     frames = _frames(results, "predictions", spec.pred_frame, source)
     warn_out_of_range(frames.values(), "predictions", source)
-    return Predictions(frames=frames, metadata=metadata, source=source, task=spec.task.value)
+    return Predictions(frames=frames, metadata=metadata, source=source, task=spec.name)

@@ -121,6 +121,11 @@ def count_out_of_range(frame: Any) -> RangeCounts:
     frame (:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`, whose
     topology is ``topology_lsls`` / ``topology_lste`` and which has areas).
     """
+    from .tasks import spec_of_frame
+
+    spec = spec_of_frame(frame)
+    if spec is not None and spec.out_of_range is not None:  # a task's own rule
+        return spec.out_of_range(frame)
     boxes = frame.te_boxes
     inverted = int(np.count_nonzero((boxes[:, 1, 0] < boxes[:, 0, 0]) | (boxes[:, 1, 1] < boxes[:, 0, 1]))) if len(
         boxes) else 0

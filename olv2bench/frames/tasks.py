@@ -1,9 +1,16 @@
-"""What each task's frames are: the frame-level half of :mod:`olv2bench.tasks`.
+"""What each task's frames are: the frame-level half of the task registry (:mod:`olv2bench.tasks`).
 
 A :class:`FrameSpec` says which list identifies a task's per-frame dict and
 which functions validate its GT and predicted frames; :func:`detect_task`
 reads the task off a collection. The readers and :mod:`.dataset` use these;
-how frames become metrics is :class:`olv2bench.tasks.TaskSpec`'s part.
+how frames become metrics is :class:`olv2bench.tasks.TaskSpec`'s part (a
+``TaskSpec`` is a ``FrameSpec``: :func:`olv2bench.tasks.register_task` files
+a task here too, so that the readers, below the metrics, know it).
+
+This module and :mod:`olv2bench.tasks` are the only places that name the
+built-in tasks. Tasks of other packages are found through the entry-point
+group :data:`ENTRY_POINT_GROUP` the first time a name or a frame dict is of
+no registered task (:func:`load_plugins`).
 """
 
 from __future__ import annotations
@@ -16,8 +23,14 @@ from ..errors import InputError
 from . import frame as _centerline
 from . import lanesegment as _lanesegment
 from .frame import Token
+from .rules import count_raw_lanes
 
-__all__ = ["FrameSpec", "FRAME_SPECS", "frame_spec", "detect_task"]
+__all__ = ["FrameSpec", "FRAME_SPECS", "ENTRY_POINT_GROUP", "frame_spec", "detect_task", "as_task",
+           "register_frame_spec", "load_plugins", "spec_of_frame", "DEFAULT_TASK"]
+
+#: The entry-point group under which other packages name their tasks (a :class:`olv2bench.tasks.TaskSpec`,
+#: or a callable that registers one).
+ENTRY_POINT_GROUP = "olv2bench.tasks"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,7 +39,8 @@ class FrameSpec:
 
     Attributes
     ----------
-    task : Task
+    task : Task or str
+        The task's name (a :class:`~olv2bench.constants.Task` for the built-in tasks, a plain string for others).
     frame_key : str
         The list that identifies a per-frame dict of this task (``lane_centerline`` / ``lane_segment``).
     gt_frame, pred_frame : callable ``(token, dict) -> frame``
@@ -35,72 +49,191 @@ class FrameSpec:
         The frame scored for a missing prediction.
     frame_types : tuple of type
         The frame classes of the task.
+    claims : callable ``(dict) -> bool``, optional
+        Whether a per-frame dict is of this task (default: it has :attr:`frame_key`).
+    out_of_range : callable ``(frame) -> RangeCounts``, optional
+        The frame's values outside the documented ranges
+        (:func:`~olv2bench.frames.rules.count_out_of_range`; default: the built-in tasks' rule).
+    raw_lanes : callable ``(frame) -> int``, optional
+        GT lanes still of the info files' raw point count (:func:`~olv2bench.frames.rules.count_raw_lanes`);
+        None: the task has no such rule.
+    raw_lanes_fix : str
+        The fix the raw-lanes warning names (:func:`~olv2bench.frames.rules.raw_lanes_warning`).
+    point_interval : bool
+        Whether GT lanes given as dicts may be subsampled (``point_interval=``).
     """
 
-    task: Task
+    task: Union[Task, str]
     frame_key: str
     gt_frame: Callable[[Any, Any], Any]
     pred_frame: Callable[[Any, Any], Any]
     empty_pred_frame: Callable[[Token], Any]
     frame_types: Tuple[type, ...]
+    claims: Optional[Callable[[Mapping[str, Any]], bool]] = None
+    out_of_range: Optional[Callable[[Any], Any]] = None
+    raw_lanes: Optional[Callable[[Any], int]] = None
+    raw_lanes_fix: str = ""
+    point_interval: bool = False
+
+    @property
+    def name(self) -> str:
+        """The task's name, a plain string (``"centerline"``, ``"lanesegment"``, or a plug-in's)."""
+        return self.task.value if isinstance(self.task, Task) else str(self.task)
+
+    def is_of(self, data: Mapping[str, Any]) -> bool:
+        """Whether a per-frame dict is of this task (:attr:`claims`, else it has :attr:`frame_key`)."""
+        return self.claims(data) if self.claims is not None else self.frame_key in data
 
 
-FRAME_SPECS: Dict[Task, FrameSpec] = {
-    Task.CENTERLINE: FrameSpec(
+#: Every registered task's frame half, by name; the built-in tasks first.
+FRAME_SPECS: Dict[str, FrameSpec] = {
+    Task.CENTERLINE.value: FrameSpec(
         task=Task.CENTERLINE,
         frame_key="lane_centerline",
         gt_frame=_centerline.gt_frame,
         pred_frame=_centerline.pred_frame,
         empty_pred_frame=_centerline.empty_pred_frame,
         frame_types=(_centerline.Frame,),
+        raw_lanes=count_raw_lanes,
+        point_interval=True,
     ),
-    Task.LANESEGMENT: FrameSpec(
+    Task.LANESEGMENT.value: FrameSpec(
         task=Task.LANESEGMENT,
         frame_key="lane_segment",
         gt_frame=_lanesegment.ls_gt_frame,
         pred_frame=_lanesegment.ls_pred_frame,
         empty_pred_frame=_lanesegment.ls_empty_pred_frame,
         frame_types=(_lanesegment.LaneSegmentFrame,),
+        claims=_lanesegment.is_lanesegment_dict,
+        raw_lanes=count_raw_lanes,
     ),
 }
+#: The task of a collection whose first frame no task claims (and of an empty one).
+DEFAULT_TASK: str = Task.CENTERLINE.value
+
+_PLUGINS_LOADED = [False]
 
 
-def as_task(task: Union[str, Task]) -> Task:
-    """The :class:`~olv2bench.constants.Task` of a name (``"centerline"`` or ``"lanesegment"``)."""
+def register_frame_spec(spec: FrameSpec, replace: bool = False) -> FrameSpec:
+    """File a task's frame half (:func:`olv2bench.tasks.register_task` does it for a whole task).
+
+    Raises
+    ------
+    ValueError
+        A task of that name is registered (and ``replace`` is false), or its frame key is another task's.
+    """
+    name = spec.name
+    if not name or not isinstance(name, str):
+        raise ValueError(f"a task needs a name, got {spec.task!r}")
+    if name in FRAME_SPECS and not replace:
+        raise ValueError(f"a task named {name!r} is already registered")
+    for other in FRAME_SPECS.values():
+        if other.name != name and other.frame_key == spec.frame_key:
+            raise ValueError(f"task {name!r}: its frame key {spec.frame_key!r} is task {other.name!r}'s")
+    FRAME_SPECS[name] = spec
+    return spec
+
+
+def load_plugins() -> None:
+    """Register the tasks other installed packages name under :data:`ENTRY_POINT_GROUP` (once).
+
+    An entry point is a :class:`~olv2bench.tasks.TaskSpec` (registered here)
+    or a callable that registers its tasks itself.
+    """
+    if _PLUGINS_LOADED[0]:
+        return
+    _PLUGINS_LOADED[0] = True
     try:
-        return Task(task)
-    except ValueError:
-        raise ValueError(f"task must be one of {[t.value for t in Task]}, got {task!r}") from None
+        from importlib import metadata
+    except ImportError:  # pragma: no cover (Python < 3.8)
+        return
+    found = metadata.entry_points()
+    points = (found.select(group=ENTRY_POINT_GROUP) if hasattr(found, "select")
+              else found.get(ENTRY_POINT_GROUP, ()))  # Python 3.8, 3.9
+    for point in points:
+        obj = point.load()
+        if isinstance(obj, FrameSpec):
+            if obj.name not in FRAME_SPECS:
+                from ..tasks import register_task
+
+                register_task(obj)  # type: ignore[arg-type]
+        elif callable(obj):
+            obj()
 
 
-def frame_spec(task: Union[str, Task]) -> FrameSpec:
+def as_task(task: Union[str, Task, FrameSpec]) -> Union[Task, str]:
+    """The name of a registered task: the :class:`~olv2bench.constants.Task` of a built-in one, else the string.
+
+    Raises
+    ------
+    ValueError
+        No registered task (nor any of an installed package's) has that name.
+    """
+    if isinstance(task, FrameSpec):
+        return task.task
+    name = task.value if isinstance(task, Task) else task
+    if not isinstance(name, str) or name not in FRAME_SPECS:
+        load_plugins()
+    if isinstance(name, str) and name in FRAME_SPECS:
+        return FRAME_SPECS[name].task
+    raise ValueError(f"task must be one of {list(FRAME_SPECS)}, got {task!r}")
+
+
+def frame_spec(task: Union[str, Task, FrameSpec]) -> FrameSpec:
     """The :class:`FrameSpec` of a task name."""
-    return FRAME_SPECS[as_task(task)]
+    if isinstance(task, FrameSpec):
+        return task
+    found = as_task(task)
+    return FRAME_SPECS[found.value if isinstance(found, Task) else found]
+
+
+def spec_of_frame(frame: Any) -> Optional[FrameSpec]:
+    """The registered task whose frame class ``frame`` is (None for none)."""
+    for spec in FRAME_SPECS.values():
+        if isinstance(frame, spec.frame_types):
+            return spec
+    return None
+
+
+def _claimant(inner: Mapping[str, Any]) -> Optional[FrameSpec]:
+    """The task that claims a per-frame dict: the first other task that does, else the default task where it has its key."""
+    default = FRAME_SPECS[DEFAULT_TASK]
+    for spec in FRAME_SPECS.values():
+        if spec is not default and spec.is_of(inner):
+            return spec
+    return default if default.frame_key in inner else None
 
 
 def detect_task(frames: Mapping[Any, Any], key: str, *, source: Optional[str] = None,
-                task: Union[None, str, Task] = None) -> Task:
+                task: Union[None, str, Task] = None) -> Union[Task, str]:
     """The task of a collection ``{token: {key: frame dict}}``, from its first frame.
 
     With ``task`` given, check that the collection is of that task instead.
+    A first frame that no task claims is of :data:`DEFAULT_TASK` (whose
+    validation says what it lacks).
 
     Raises
     ------
     InputError
-        ``task`` was given and the frames are of the other task.
+        ``task`` was given and the frames are of another task.
     """
-    found: Optional[Task] = None
+    found: Optional[FrameSpec] = None
     for entry in frames.values():
         inner = entry.get(key) if isinstance(entry, Mapping) else None
         if isinstance(inner, Mapping):
-            found = Task.LANESEGMENT if _lanesegment.is_lanesegment_dict(inner) else Task.CENTERLINE
+            found = _claimant(inner)
+            if found is None and not _PLUGINS_LOADED[0]:
+                load_plugins()
+                found = _claimant(inner)
+            if found is None:
+                found = FRAME_SPECS[DEFAULT_TASK]
         break
     if task is None:
-        return found or Task.CENTERLINE
-    wanted = as_task(task.value if isinstance(task, Task) else task)
-    if found is not None and found is not wanted:
+        return found.task if found is not None else FRAME_SPECS[DEFAULT_TASK].task
+    wanted = frame_spec(task)
+    if found is not None and found.name != wanted.name:
         raise InputError(
-            f"the frames are of the {found.value} task (they have {FRAME_SPECS[found].frame_key!r}), not {wanted.value}",
+            f"the frames are of the {found.name} task (they have {found.frame_key!r}), not {wanted.name}",
             source=source,
         )
-    return wanted
+    return wanted.task

@@ -819,7 +819,7 @@ def _work(req: Mapping[str, Any]) -> Tuple[Dict[str, Any], _Encoder]:
     import warnings
 
     from ..frames.dataset import ground_truth_from_dict, predictions_from_dict
-    from ..frames.tasks import detect_task
+    from ..frames.tasks import DEFAULT_TASK, detect_task, frame_spec
     from .pickle_decode import decode
 
     enc = _Encoder()
@@ -834,7 +834,11 @@ def _work(req: Mapping[str, Any]) -> Tuple[Dict[str, Any], _Encoder]:
     pred = req["kind"] == "predictions"
     key = "predictions" if pred else "annotation"
     frames = data.get("results") if pred and isinstance(data, Mapping) else data
-    quick = detect_task(frames, key) if isinstance(frames, Mapping) else Task.CENTERLINE
+    found = detect_task(frames, key) if isinstance(frames, Mapping) else frame_spec(DEFAULT_TASK).task
+    if not isinstance(found, Task):  # a registered task's frames have no checked framing: its own reader reads them
+        return _error_header(InputError(f"holds frames of the {found} task, which olv2bench reads from that task's "
+                                        "own format, not from a pickle"), None), enc
+    quick = found
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the caller warns, on the frames it rebuilt

@@ -1,0 +1,275 @@
+"""The registry of tasks: each task olv2bench scores, as the parts that differ between tasks.
+
+A :class:`TaskSpec` is the one description of a task: how its per-frame dicts
+become frames (the :class:`~olv2bench.frames.tasks.FrameSpec` half, which the
+readers use), how frames become per-frame evidence and evidence a result, its
+metric names and overall score, what its result, table and per-frame rows
+show, and which breakdowns it supports. The rest of the engine (evaluator
+streaming and merging, frame pairing, parallel workers, breakdown parts,
+result assembly, the command line) takes the spec and never asks which task
+it runs.
+
+Each built-in task's spec is in its own module: :mod:`.centerline` (lane
+centerlines and traffic elements; the OpenLane-V2 Score) and
+:mod:`.lanesegment` (lane segments, areas and traffic elements; the
+OpenLane-V2 UniScore). Another task is one module that builds a
+:class:`TaskSpec` and calls :func:`register_task` (``docs/architecture.md``,
+"Adding a task"); a package can name it under the entry-point group
+``olv2bench.tasks`` so that the command line finds it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
+
+from ..config import FRAME_PARTS, Breakdowns, EvalConfig
+from ..constants import Protocol, Task
+from ..frames.tasks import FRAME_SPECS, FrameSpec, as_task, detect_task, load_plugins, register_frame_spec
+
+__all__ = ["TaskSpec", "TaskReaders", "task_spec", "register_task", "unregister_task", "detect_task", "TASKS",
+           "task_names"]
+
+#: ``evidence(pairs, config, protocols, breakdowns) -> list``: per-frame evidence of ``(gt, pred)`` frame pairs.
+EvidenceFn = Callable[[Sequence[Tuple[Any, Any]], EvalConfig, Sequence[Protocol], Optional[Breakdowns]], List[Any]]
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskReaders:
+    """A task's own file format: how the readers' dispatch (:func:`olv2bench.open_ground_truth`,
+    :func:`olv2bench.open_predictions`) recognises and reads it.
+
+    The built-in formats (pickle, Parquet, the dataset's JSON tree) are tried
+    first; a file they do not read (a JSON file, or one of no format they
+    know) is offered to each registered task's readers in turn.
+
+    Attributes
+    ----------
+    accepts : callable ``(path, kind) -> bool``
+        Whether the file ``path`` (a regular file) is of this format; ``kind`` is
+        ``"ground_truth"`` or ``"predictions"``. It should read no more than it needs.
+    ground_truth : callable ``(path) -> GroundTruth``
+    predictions : callable ``(path) -> Predictions``
+        Read and validate the file (raising :class:`~olv2bench.errors.InputError` for bad input).
+    """
+
+    accepts: Callable[[str, str], bool]
+    ground_truth: Callable[[str], Any]
+    predictions: Callable[[str], Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec(FrameSpec):
+    """Everything particular to one task: its frames (:class:`~olv2bench.frames.tasks.FrameSpec`'s
+    attributes) and how they become per-frame evidence, metrics and the overall score.
+
+    Attributes
+    ----------
+    metric_names : tuple of str
+        The task's metric names, the overall score last.
+    overall_score : callable ``(parts) -> float or array``
+        The overall score from the other metrics (``parts`` maps every name of
+        :attr:`metric_names` but the last to a scalar, or to one value per bootstrap resample).
+    evidence_fn : callable ``(pairs, config, protocols, breakdowns) -> list``
+        Per-frame evidence of validated frame pairs, under every protocol; each
+        evidence has ``token`` and ``parts`` (a dict of breakdown part name to
+        that part's evidence; empty unless ``breakdowns`` asks for parts).
+    aggregate_fn : callable ``(evidence, config) -> Aggregate``
+        The metrics of evidence (in evaluation order) under ``config.protocol``.
+    aggregate_protocols : callable ``(evidence, config, protocols) -> dict``, optional
+        :attr:`aggregate_fn` under several protocols at once, where work can be
+        shared between them (None: one :attr:`aggregate_fn` a protocol).
+    breakdown_kinds : tuple of str
+        The breakdowns the task supports, among ``close_far``, ``intersection``,
+        ``segment`` and ``group`` (the first two need parts in the evidence).
+    f_score : bool
+        Whether results carry the kit's F-score (``F_score``).
+    areas : bool
+        Whether results carry area APs (``area_ap``) and the per-frame rows areas.
+    kit_dict : callable ``(result) -> dict``, optional
+        The official kit's own result structure (:meth:`~olv2bench.result.Result.to_kit_dict`).
+    count_line : callable ``(counts) -> str``
+        The line of counts under the score table (``counts`` is ``Result.counts``).
+    part_columns : tuple of (str, str, str, int)
+        The count columns of the breakdown table: heading, GT count key, predicted count key, width.
+    breakdown_counts : tuple of (str, str)
+        The GT counts a breakdown row of a report or leaderboard carries: count key and heading.
+    legend : str
+        What the overall score is made of, under the score table.
+    close_far_note : str
+        What close and far mean, under the breakdown table (``{x}``: the limit in metres).
+    frame_rows : callable ``(evidence, config) -> list``, optional
+        The per-frame rows of :attr:`~olv2bench.result.Result.per_frame` (None: the lane tasks'
+        :func:`~olv2bench.metrics.per_frame.frame_rows`).
+    frame_table : callable ``(results) -> dict of str to list``, optional
+        The per-frame table of results of one frame set (``--per-frame``; None: the lane tasks'
+        :func:`~olv2bench.result.lane_frame_table`).
+    readers : TaskReaders, optional
+        The task's own file format, where it has one.
+    """
+
+    metric_names: Tuple[str, ...] = ()
+    overall_score: Optional[Callable[[Mapping[str, Any]], Any]] = None
+    evidence_fn: Optional[EvidenceFn] = None
+    aggregate_fn: Optional[Callable[[Sequence[Any], EvalConfig], Any]] = None
+    aggregate_protocols: Optional[Callable[[Sequence[Any], EvalConfig, Sequence[Protocol]], Dict[Protocol, Any]]] = None
+    breakdown_kinds: Tuple[str, ...] = ("segment", "group")
+    f_score: bool = False
+    areas: bool = False
+    kit_dict: Optional[Callable[[Any], Dict[str, Dict[str, float]]]] = None
+    count_line: Optional[Callable[[Mapping[str, int]], str]] = None
+    part_columns: Tuple[Tuple[str, str, str, int], ...] = ()
+    breakdown_counts: Tuple[Tuple[str, str], ...] = ()
+    legend: str = ""
+    close_far_note: str = ""
+    frame_rows: Optional[Callable[[Sequence[Any], EvalConfig], List[Any]]] = None
+    frame_table: Optional[Callable[[Sequence[Any]], Dict[str, List[Any]]]] = None
+    readers: Optional[TaskReaders] = None
+
+    def evidence(self, pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, protocols: Sequence[Protocol],
+                 breakdowns: Optional[Breakdowns] = None) -> List[Any]:
+        """Per-frame evidence of ``pairs`` (validated frames of this task) under ``protocols``.
+
+        ``breakdowns`` adds each frame part's evidence (``evidence.parts``)
+        (:mod:`~olv2bench.metrics.breakdown` for the built-in tasks).
+        """
+        assert self.evidence_fn is not None  # register_task checks it
+        return list(self.evidence_fn(pairs, config, protocols, breakdowns))
+
+    @property
+    def metrics(self) -> Tuple[str, ...]:
+        """The task's metric names, the overall score last."""
+        return self.metric_names
+
+    def overall(self, parts: Mapping[str, Any]) -> Any:
+        """The task's overall score (OLS, OLUS, ...) from its other metrics.
+
+        Parameters
+        ----------
+        parts : mapping of str to float or numpy.ndarray of float64, shape (B,)
+            Every name of :attr:`metrics` but the last (scalars, or one value per bootstrap resample).
+        """
+        assert self.overall_score is not None  # register_task checks it
+        return self.overall_score(parts)
+
+    def aggregate(self, evidence: Sequence[Any], config: EvalConfig):
+        """The metrics of per-frame evidence (in evaluation order), as an :class:`~olv2bench.metrics.aggregate.Aggregate`."""
+        assert self.aggregate_fn is not None  # register_task checks it
+        return self.aggregate_fn(evidence, config)
+
+    def aggregates(self, evidence: Sequence[Any], config: EvalConfig,
+                   protocols: Sequence[Protocol]) -> Dict[Protocol, Any]:
+        """:meth:`aggregate` under each of ``protocols`` (``config.protocol`` is ignored)."""
+        if self.aggregate_protocols is not None:
+            return dict(self.aggregate_protocols(evidence, config, protocols))
+        return {p: self.aggregate(evidence, dataclasses.replace(config, protocol=p)) for p in protocols}
+
+    def check_breakdowns(self, breakdowns: Breakdowns) -> None:
+        """Refuse breakdowns the task does not support.
+
+        Raises
+        ------
+        ValueError
+            ``breakdowns`` names one that is not among :attr:`breakdown_kinds`.
+        """
+        kinds = tuple(FRAME_PARTS) + ("segment", "group")
+        missing = [k for k in kinds if getattr(breakdowns, k, False) and k not in self.breakdown_kinds]
+        if missing:
+            raise ValueError(f"the {self.name} task has no {missing[0].replace('_', '-')} breakdown "
+                             f"(it has: {', '.join(k.replace('_', '-') for k in self.breakdown_kinds) or 'none'})")
+
+
+class _Tasks(Mapping[str, TaskSpec]):
+    """The registered tasks by name (a read-only view; :func:`register_task` adds to it)."""
+
+    def __getitem__(self, key: Union[str, Task]) -> TaskSpec:
+        spec = FRAME_SPECS[key.value if isinstance(key, Task) else key]
+        if not isinstance(spec, TaskSpec):
+            raise KeyError(key)
+        return spec
+
+    def __iter__(self) -> Iterator[str]:
+        return iter([k for k, v in FRAME_SPECS.items() if isinstance(v, TaskSpec)])
+
+    def __len__(self) -> int:
+        return sum(1 for v in FRAME_SPECS.values() if isinstance(v, TaskSpec))
+
+    def __repr__(self) -> str:
+        return f"TASKS({list(self)})"
+
+
+#: Every registered task's spec, by name (``TASKS["centerline"]``; a :class:`~olv2bench.constants.Task` works too).
+TASKS: Mapping[str, TaskSpec] = _Tasks()
+
+
+def register_task(spec: TaskSpec, replace: bool = False) -> TaskSpec:
+    """Register a task: the evaluator, :func:`~olv2bench.evaluate`, the readers and the command line then know it.
+
+    Parameters
+    ----------
+    spec : TaskSpec
+        Its name must be new (unless ``replace``), and its frame key no other task's.
+    replace : bool
+        Replace a registered task of the same name.
+
+    Returns
+    -------
+    TaskSpec
+        ``spec``.
+
+    Raises
+    ------
+    TypeError
+        ``spec`` is not a :class:`TaskSpec`.
+    ValueError
+        The name is taken, or the spec lacks a part every task needs.
+    """
+    if not isinstance(spec, TaskSpec):
+        raise TypeError(f"register_task takes a TaskSpec, got {type(spec).__name__}")
+    missing = [n for n in ("evidence_fn", "aggregate_fn", "overall_score", "count_line") if getattr(spec, n) is None]
+    if not spec.metric_names:
+        missing.insert(0, "metric_names")
+    if missing:
+        raise ValueError(f"task {spec.name!r}: its spec needs {', '.join(missing)}")
+    if not spec.frame_types:
+        raise ValueError(f"task {spec.name!r}: its spec needs its frame_types")
+    return register_frame_spec(spec, replace=replace)  # type: ignore[return-value]
+
+
+def unregister_task(name: Union[str, Task]) -> None:
+    """Forget a task registered by :func:`register_task` (the built-in tasks stay).
+
+    Raises
+    ------
+    ValueError
+        A built-in task, or no task of that name.
+    """
+    key = name.value if isinstance(name, Task) else name
+    if key in {t.value for t in Task}:
+        raise ValueError(f"{key} is a built-in task")
+    if key not in FRAME_SPECS:
+        raise ValueError(f"no task named {key!r} is registered")
+    del FRAME_SPECS[key]
+
+
+def task_names() -> Tuple[str, ...]:
+    """The names of every registered task (and of installed packages' tasks), the built-in ones first."""
+    load_plugins()
+    return tuple(TASKS)
+
+
+def task_spec(task: Union[str, Task, TaskSpec]) -> TaskSpec:
+    """The :class:`TaskSpec` of a task name (``"centerline"``, ``"lanesegment"`` or a registered one).
+
+    Raises
+    ------
+    ValueError
+        No task of that name is registered.
+    """
+    if isinstance(task, TaskSpec):
+        return task
+    found = as_task(task)
+    return TASKS[found.value if isinstance(found, Task) else found]
+
+
+from . import centerline, lanesegment  # noqa: E402,F401  (the built-in tasks register themselves)

@@ -1,0 +1,80 @@
+"""The centerline task ("OpenLane Topology"): lane centerlines and traffic elements, scored by the OpenLane-V2 Score.
+
+Its frames are :class:`~olv2bench.frames.frame.Frame` (validated by
+:mod:`olv2bench.frames.frame`), its evidence
+:class:`~olv2bench.metrics.evidence.FrameEvidence`; DET, the F-score and the
+counts are shared between protocols (:func:`~olv2bench.metrics.aggregate.aggregate_protocols`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Dict, Mapping
+
+from ..constants import (
+    COUNT_FRAMES,
+    COUNT_GT_LANES,
+    COUNT_GT_TRAFFIC_ELEMENTS,
+    COUNT_PRED_LANES,
+    COUNT_PRED_TRAFFIC_ELEMENTS,
+    FSCORE_KEY,
+    METRIC_NAMES,
+    Task,
+)
+from ..frames.tasks import FRAME_SPECS
+from ..metrics.aggregate import aggregate, aggregate_protocols
+from ..metrics.evidence import frames_evidence
+from ..metrics.ols import ols
+from . import TaskSpec, register_task
+
+__all__ = ["SPEC"]
+
+
+def _overall(parts: Mapping[str, Any]) -> Any:
+    return ols(parts["DET_l"], parts["DET_t"], parts["TOP_ll"], parts["TOP_lt"])
+
+
+def _evidence(pairs, config, protocols, breakdowns):
+    return list(frames_evidence(pairs, config, protocols, breakdowns=breakdowns))
+
+
+def _kit_dict(result: Any) -> Dict[str, Dict[str, float]]:
+    m = result.metrics
+    out: Dict[str, Dict[str, float]] = {
+        "OpenLane-V2 Score": {
+            "score": float(m["OLS"]),
+            "DET_l": float(m["DET_l"]),
+            "DET_t": float(m["DET_t"]),
+            "TOP_ll": float(m["TOP_ll"]),
+            "TOP_lt": float(m["TOP_lt"]),
+        }
+    }
+    if result.f_score is not None:
+        out["F-Score for 3D Lane"] = {"score": float(result.f_score)}
+    return out
+
+
+def _count_line(c: Mapping[str, int]) -> str:
+    return (f"{c[COUNT_FRAMES]} frames; lanes {c[COUNT_GT_LANES]} GT / {c[COUNT_PRED_LANES]} predicted; "
+            f"traffic elements {c[COUNT_GT_TRAFFIC_ELEMENTS]} GT / {c[COUNT_PRED_TRAFFIC_ELEMENTS]} predicted")
+
+
+#: The centerline task's spec.
+SPEC = register_task(TaskSpec(
+    **{f.name: getattr(FRAME_SPECS[Task.CENTERLINE.value], f.name)
+       for f in dataclasses.fields(FRAME_SPECS[Task.CENTERLINE.value])},
+    metric_names=METRIC_NAMES,
+    overall_score=_overall,
+    evidence_fn=_evidence,
+    aggregate_fn=aggregate,
+    aggregate_protocols=aggregate_protocols,
+    breakdown_kinds=("close_far", "intersection", "segment", "group"),
+    f_score=True,
+    kit_dict=_kit_dict,
+    count_line=_count_line,
+    part_columns=(("GT/pred lanes", COUNT_GT_LANES, COUNT_PRED_LANES, 18),),
+    breakdown_counts=((COUNT_GT_LANES, "GT lanes"),),
+    legend=f"OLS = (DET_l + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 4; {FSCORE_KEY} (the kit's F-Score for 3D Lane) "
+           "is not part of it",
+    close_far_note="close: every lane point within |x| <= {x:g} m; far: the other lanes",
+), replace=True)

@@ -1,0 +1,71 @@
+"""The lane-segment task: lane segments (centerline and lanelines), areas and traffic elements, scored by the
+OpenLane-V2 UniScore.
+
+Its frames are :class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`, its
+evidence :class:`~olv2bench.metrics.lanesegment_eval.LaneSegmentEvidence`
+(lane matches can differ between protocols: one aggregate a protocol).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Dict, Mapping
+
+from ..constants import (
+    COUNT_FRAMES,
+    COUNT_GT_AREAS,
+    COUNT_GT_LANE_SEGMENTS,
+    COUNT_GT_TRAFFIC_ELEMENTS,
+    COUNT_PRED_AREAS,
+    COUNT_PRED_LANE_SEGMENTS,
+    COUNT_PRED_TRAFFIC_ELEMENTS,
+    LANESEGMENT_METRIC_NAMES,
+    LaneSegmentMetric,
+    Task,
+)
+from ..frames.tasks import FRAME_SPECS
+from ..metrics.lanesegment_eval import aggregate_lanesegment, lanesegment_evidence
+from ..metrics.ols import olus
+from . import TaskSpec, register_task
+
+__all__ = ["SPEC"]
+
+
+def _overall(parts: Mapping[str, Any]) -> Any:
+    return olus(parts["DET_l"], parts["DET_a"], parts["DET_t"], parts["TOP_ll"], parts["TOP_lt"])
+
+
+def _evidence(pairs, config, protocols, breakdowns):
+    return list(lanesegment_evidence(pairs, config, protocols, breakdowns=breakdowns))
+
+
+def _kit_dict(result: Any) -> Dict[str, Dict[str, float]]:
+    terms = {m: float(result.metrics[m]) for m in LANESEGMENT_METRIC_NAMES if m != LaneSegmentMetric.OLUS.value}
+    return {"OpenLane-V2 UniScore": {"score": float(result.metrics[LaneSegmentMetric.OLUS.value]), **terms}}
+
+
+def _count_line(c: Mapping[str, int]) -> str:
+    return (f"{c[COUNT_FRAMES]} frames; lane segments {c[COUNT_GT_LANE_SEGMENTS]} GT / {c[COUNT_PRED_LANE_SEGMENTS]} "
+            f"predicted; areas {c[COUNT_GT_AREAS]} GT / {c[COUNT_PRED_AREAS]} predicted; "
+            f"traffic elements {c[COUNT_GT_TRAFFIC_ELEMENTS]} GT / {c[COUNT_PRED_TRAFFIC_ELEMENTS]} predicted")
+
+
+#: The lane-segment task's spec.
+SPEC = register_task(TaskSpec(
+    **{f.name: getattr(FRAME_SPECS[Task.LANESEGMENT.value], f.name)
+       for f in dataclasses.fields(FRAME_SPECS[Task.LANESEGMENT.value])},
+    metric_names=LANESEGMENT_METRIC_NAMES,
+    overall_score=_overall,
+    evidence_fn=_evidence,
+    aggregate_fn=aggregate_lanesegment,
+    breakdown_kinds=("close_far", "intersection", "segment", "group"),
+    areas=True,
+    kit_dict=_kit_dict,
+    count_line=_count_line,
+    part_columns=(("GT/pred segments", COUNT_GT_LANE_SEGMENTS, COUNT_PRED_LANE_SEGMENTS, 18),
+                  ("GT/pred areas", COUNT_GT_AREAS, COUNT_PRED_AREAS, 15)),
+    breakdown_counts=((COUNT_GT_LANE_SEGMENTS, "GT lane segments"), (COUNT_GT_AREAS, "GT areas")),
+    legend="OLUS = (DET_l + DET_a + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 5",
+    close_far_note="close: every centerline point of a segment, and every point of an area, within |x| <= {x:g} m; "
+                   "far: the others",
+), replace=True)
