@@ -60,9 +60,8 @@ def format_table(results: Sequence[Any]) -> str:
 
 def legend(task: str) -> Sequence[str]:
     """The two lines under the score table: what the overall score is made of, and which numbers compare."""
-    made = task_spec(task).legend
-    return (made, "TOP_ll and TOP_lt (and so the overall score) of v1.0 and v1.1 are computed differently: "
-                  "compare numbers of the same protocol only")
+    spec = task_spec(task)
+    return tuple(line for line in (spec.legend, spec.protocol_note) if line)
 
 
 def format_breakdowns(results: Sequence[Any]) -> str:

@@ -13,8 +13,7 @@ import contextlib
 import os
 from typing import TYPE_CHECKING, Any, Dict, Iterator, Optional, Sequence, Tuple
 
-from ..constants import Task
-from ..errors import InputError, clip
+from ..errors import InputError, clip, quote
 from .output import write_err
 
 if TYPE_CHECKING:
@@ -30,10 +29,23 @@ POINT_INTERVAL_HELP = ("keep every N-th GT lane point from a JSON tree (default:
                        "with --frames, 20 for every split)")
 
 
+def task_name(text: str) -> str:
+    """The name of a registered task (an argparse ``type``: ``--task``'s choices are the registry's)."""
+    import argparse
+
+    from ..tasks import task_names
+
+    names = task_names()
+    if text not in names:
+        raise argparse.ArgumentTypeError(f"invalid choice: {quote(text, 40)} (choose from {', '.join(names)})")
+    return text
+
+
 def add_task_option(parser: Any) -> None:
-    """Add ``--task centerline|lanesegment`` to a sub-command's parser."""
-    parser.add_argument("--task", choices=tuple(t.value for t in Task), default=None,
-                        help="insist on a task (default: read from the files; lane segments give DET_a and OLUS)")
+    """Add ``--task NAME`` (a registered task: centerline, lanesegment, ...) to a sub-command's parser."""
+    parser.add_argument("--task", type=task_name, default=None, metavar="TASK",
+                        help="insist on a task: centerline, lanesegment or one a package registers (default: read "
+                             "from the files; lane segments give DET_a and OLUS)")
 
 
 def add_frames_option(parser: Any, gt_frames_only_option: bool = False) -> None:
@@ -151,6 +163,7 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     GroundTruth
     """
     from ..io import ground_truth_task, open_ground_truth, predictions_task
+    from ..tasks import task_spec
 
     check_order(preds, gt_path)
     quick: Dict[str, str] = {}  # each PRED's quick answer, read once
@@ -159,7 +172,7 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
         if path not in quick:
             with reading(path):
                 quick[path] = predictions_task(path)
-        if expected is None or quick[path] == Task(expected).value:
+        if expected is None or quick[path] == task_spec(expected).name:
             return quick[path]
         with reading(path):  # another task on a quick reading: the answer is the reader's
             return predictions_task(path, expected=expected)
@@ -167,7 +180,7 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     gt = None
     tree = os.path.isdir(gt_path)
     if task is not None:
-        wanted = Task(task).value
+        wanted = task_spec(task).name
         against = f"not of the {wanted} task that --task asks for"
     else:
         with reading(gt_path):

@@ -37,7 +37,7 @@ from ..constants import GT_POINT_INTERVAL, GT_SUBSAMPLED_SPLITS, NUM_ATTRIBUTES,
 from ..errors import OLV2BenchWarning
 from .frame import Edges, Frame
 
-__all__ = ["RangeCounts", "count_out_of_range", "warn_out_of_range", "count_raw_lanes", "raw_lanes_warning"]
+__all__ = ["RangeCounts", "count_out_of_range", "lane_out_of_range", "warn_out_of_range", "count_raw_lanes", "raw_lanes_warning"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,17 +115,23 @@ def _topology_values(mat: object) -> np.ndarray:
 
 
 def count_out_of_range(frame: Any) -> RangeCounts:
-    """The out-of-range values of one frame (see the module docstring).
+    """The out-of-range values of one frame (see the module docstring), by its task's rule
+    (:attr:`~olv2bench.frames.tasks.FrameSpec.out_of_range`; none: no value is out of range).
+    """
+    from .tasks import spec_of_frame
+
+    spec = spec_of_frame(frame)
+    rule = lane_out_of_range if spec is None else spec.out_of_range
+    return rule(frame) if rule is not None else RangeCounts()
+
+
+def lane_out_of_range(frame: Any) -> RangeCounts:
+    """The out-of-range values of a frame of the built-in tasks.
 
     ``frame`` is a :class:`~olv2bench.frames.frame.Frame` or a lane-segment
     frame (:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`, whose
     topology is ``topology_lsls`` / ``topology_lste`` and which has areas).
     """
-    from .tasks import spec_of_frame
-
-    spec = spec_of_frame(frame)
-    if spec is not None and spec.out_of_range is not None:  # a task's own rule
-        return spec.out_of_range(frame)
     boxes = frame.te_boxes
     inverted = int(np.count_nonzero((boxes[:, 1, 0] < boxes[:, 0, 0]) | (boxes[:, 1, 1] < boxes[:, 0, 1]))) if len(
         boxes) else 0

@@ -23,7 +23,7 @@ from ..errors import InputError
 from . import frame as _centerline
 from . import lanesegment as _lanesegment
 from .frame import Token
-from .rules import count_raw_lanes
+from .rules import count_raw_lanes, lane_out_of_range
 
 __all__ = ["FrameSpec", "FRAME_SPECS", "ENTRY_POINT_GROUP", "frame_spec", "detect_task", "as_task",
            "register_frame_spec", "load_plugins", "spec_of_frame", "DEFAULT_TASK"]
@@ -53,7 +53,7 @@ class FrameSpec:
         Whether a per-frame dict is of this task (default: it has :attr:`frame_key`).
     out_of_range : callable ``(frame) -> RangeCounts``, optional
         The frame's values outside the documented ranges
-        (:func:`~olv2bench.frames.rules.count_out_of_range`; default: the built-in tasks' rule).
+        (:func:`~olv2bench.frames.rules.count_out_of_range`); None: no value is out of range.
     raw_lanes : callable ``(frame) -> int``, optional
         GT lanes still of the info files' raw point count (:func:`~olv2bench.frames.rules.count_raw_lanes`);
         None: the task has no such rule.
@@ -94,6 +94,7 @@ FRAME_SPECS: Dict[str, FrameSpec] = {
         pred_frame=_centerline.pred_frame,
         empty_pred_frame=_centerline.empty_pred_frame,
         frame_types=(_centerline.Frame,),
+        out_of_range=lane_out_of_range,
         raw_lanes=count_raw_lanes,
         point_interval=True,
     ),
@@ -105,6 +106,7 @@ FRAME_SPECS: Dict[str, FrameSpec] = {
         empty_pred_frame=_lanesegment.ls_empty_pred_frame,
         frame_types=(_lanesegment.LaneSegmentFrame,),
         claims=_lanesegment.is_lanesegment_dict,
+        out_of_range=lane_out_of_range,
         raw_lanes=count_raw_lanes,
     ),
 }

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any, List, Optional
 from ..constants import Task
 from ..errors import InputError, OLV2BenchWarning, clip, quote
 from ..frames.dataset import GroundTruth, Predictions, predictions_from_dict
+from ..frames.tasks import FRAME_SPECS, frame_spec, load_plugins
 from .pickle_io import dump_ground_truth, dump_predictions, load_ground_truth, load_predictions, restricted_load
 
 if TYPE_CHECKING:
@@ -140,6 +141,36 @@ def file_format(source: str, what: str, warn: bool = True) -> str:
     return found
 
 
+def _format_or_task(source: str, what: str) -> Any:
+    """:func:`file_format`, or, for a file it refuses or finds to be JSON, the readers of the registered task whose
+    own format the file is (:attr:`olv2bench.tasks.TaskSpec.readers`)."""
+    try:
+        fmt = file_format(source, what)
+    except InputError:
+        if not os.path.isfile(source):
+            raise
+        own = _task_readers(source, what)
+        if own is None:
+            raise
+        return own
+    if fmt == JSON:
+        own = _task_readers(source, what)
+        if own is not None:
+            return own
+    return fmt
+
+
+def _task_readers(source: str, what: str) -> Any:
+    """The readers of the first registered task that accepts the regular file ``source`` (None for none)."""
+    kind = "predictions" if what.startswith("prediction") else "ground_truth"
+    load_plugins()
+    for spec in FRAME_SPECS.values():
+        readers = getattr(spec, "readers", None)  # a TaskSpec's own format, where it has one
+        if readers is not None and readers.accepts(source, kind):
+            return readers
+    return None
+
+
 def _write_format(target: str, what: str) -> str:
     """The format a writer writes to ``target``: the one its suffix names; any other name is refused."""
     named = _named_format(target)
@@ -229,10 +260,7 @@ def _open_ground_truth(path, split: Optional[str], point_interval: Optional[int]
                        frames: Optional["FrameList"]) -> GroundTruth:
     source = os.fspath(path)
     if task is not None:
-        try:
-            task = Task(task).value
-        except ValueError:
-            raise ValueError(f"task must be one of {[t.value for t in Task]}, got {task!r}") from None
+        task = frame_spec(task).name
     if os.path.isdir(source):
         from .json_tree import load_json_tree
 
@@ -248,7 +276,9 @@ def _open_ground_truth(path, split: Optional[str], point_interval: Optional[int]
         return load_json_tree(source, split=split, point_interval=point_interval, frames=frames)
     if not os.path.exists(source):
         raise InputError("no such file or folder", source=source)
-    fmt = file_format(source, "ground-truth")
+    fmt = _format_or_task(source, "ground-truth")
+    if not isinstance(fmt, str):
+        return fmt.ground_truth(source)
     if fmt == PARQUET:
         from .parquet_lanesegment import is_lanesegment_parquet, read_ls_ground_truth
 
@@ -272,7 +302,9 @@ def open_predictions(path) -> Predictions:
         raise InputError("is a folder; expected a .pkl/.pickle or a .parquet prediction file", source=source)
     if not os.path.exists(source):
         raise InputError("no such file", source=source)
-    fmt = file_format(source, "prediction")
+    fmt = _format_or_task(source, "prediction")
+    if not isinstance(fmt, str):
+        return fmt.predictions(source)
     if fmt == PARQUET:
         from .parquet_lanesegment import is_lanesegment_parquet, read_ls_predictions
 
@@ -325,17 +357,17 @@ def predictions_task(path, expected: Optional[str] = None) -> str:
         # The reader chooses its format by the same metadata: nothing to confirm, except an unreadable
         # footer, which the reader below reports.
         task = parquet_task(source)
-        if task is not None and (expected is None or task is Task(expected)):
+        if task is not None and (expected is None or task.value == frame_spec(expected).name):
             return task.value
     elif fmt == PICKLE:
         from .pickle_io import pickle_task
 
         found = pickle_task(source, "predictions").value
-        if expected is None or found == Task(expected).value:
+        if expected is None or found == frame_spec(expected).name:
             return found
     pred = open_predictions(source)
-    if expected is not None and pred.is_of(Task(expected).value):  # theirs, or no frame to be of another
-        return Task(expected).value
+    if expected is not None and pred.is_of(frame_spec(expected).name):  # theirs, or no frame to be of another
+        return frame_spec(expected).name
     return pred.task
 
 

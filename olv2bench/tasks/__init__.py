@@ -27,11 +27,16 @@ from ..config import FRAME_PARTS, Breakdowns, EvalConfig
 from ..constants import Protocol, Task
 from ..frames.tasks import FRAME_SPECS, FrameSpec, as_task, detect_task, load_plugins, register_frame_spec
 
-__all__ = ["TaskSpec", "TaskReaders", "task_spec", "register_task", "unregister_task", "detect_task", "TASKS",
+__all__ = ["TaskSpec", "TaskReaders", "TOP_PROTOCOL_NOTE", "task_spec", "register_task", "unregister_task", "detect_task", "TASKS",
            "task_names"]
 
 #: ``evidence(pairs, config, protocols, breakdowns) -> list``: per-frame evidence of ``(gt, pred)`` frame pairs.
 EvidenceFn = Callable[[Sequence[Tuple[Any, Any]], EvalConfig, Sequence[Protocol], Optional[Breakdowns]], List[Any]]
+
+
+#: Under the score table of a task whose TOP terms follow the protocol (both built-in tasks).
+TOP_PROTOCOL_NOTE = ("TOP_ll and TOP_lt (and so the overall score) of v1.0 and v1.1 are computed differently: "
+                     "compare numbers of the same protocol only")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +101,8 @@ class TaskSpec(FrameSpec):
         The GT counts a breakdown row of a report or leaderboard carries: count key and heading.
     legend : str
         What the overall score is made of, under the score table.
+    protocol_note : str
+        How the protocols differ, under the score table (:data:`TOP_PROTOCOL_NOTE` for the built-in tasks).
     close_far_note : str
         What close and far mean, under the breakdown table (``{x}``: the limit in metres).
     frame_rows : callable ``(evidence, config) -> list``, optional
@@ -121,6 +128,7 @@ class TaskSpec(FrameSpec):
     part_columns: Tuple[Tuple[str, str, str, int], ...] = ()
     breakdown_counts: Tuple[Tuple[str, str], ...] = ()
     legend: str = ""
+    protocol_note: str = ""
     close_far_note: str = ""
     frame_rows: Optional[Callable[[Sequence[Any], EvalConfig], List[Any]]] = None
     frame_table: Optional[Callable[[Sequence[Any]], Dict[str, List[Any]]]] = None

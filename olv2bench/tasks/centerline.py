@@ -25,7 +25,7 @@ from ..frames.tasks import FRAME_SPECS
 from ..metrics.aggregate import aggregate, aggregate_protocols
 from ..metrics.evidence import frames_evidence
 from ..metrics.ols import ols
-from . import TaskSpec, register_task
+from . import TOP_PROTOCOL_NOTE, TaskSpec, register_task
 
 __all__ = ["SPEC"]
 
@@ -76,5 +76,6 @@ SPEC = register_task(TaskSpec(
     breakdown_counts=((COUNT_GT_LANES, "GT lanes"),),
     legend=f"OLS = (DET_l + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 4; {FSCORE_KEY} (the kit's F-Score for 3D Lane) "
            "is not part of it",
+    protocol_note=TOP_PROTOCOL_NOTE,
     close_far_note="close: every lane point within |x| <= {x:g} m; far: the other lanes",
 ), replace=True)

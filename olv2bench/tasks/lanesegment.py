@@ -26,7 +26,7 @@ from ..constants import (
 from ..frames.tasks import FRAME_SPECS
 from ..metrics.lanesegment_eval import aggregate_lanesegment, lanesegment_evidence
 from ..metrics.ols import olus
-from . import TaskSpec, register_task
+from . import TOP_PROTOCOL_NOTE, TaskSpec, register_task
 
 __all__ = ["SPEC"]
 
@@ -66,6 +66,7 @@ SPEC = register_task(TaskSpec(
                   ("GT/pred areas", COUNT_GT_AREAS, COUNT_PRED_AREAS, 15)),
     breakdown_counts=((COUNT_GT_LANE_SEGMENTS, "GT lane segments"), (COUNT_GT_AREAS, "GT areas")),
     legend="OLUS = (DET_l + DET_a + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 5",
+    protocol_note=TOP_PROTOCOL_NOTE,
     close_far_note="close: every centerline point of a segment, and every point of an area, within |x| <= {x:g} m; "
                    "far: the others",
 ), replace=True)

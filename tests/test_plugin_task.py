@@ -1,0 +1,135 @@
+"""A toy third task added as docs/architecture.md ("Adding a task") says, scored by every engine path.
+
+The task is tests/plugin_points.py (one module: frame type, builders,
+evidence, aggregate, spec, readers); registered in-process by importing it,
+and for the command line through an entry point (``olv2bench.tasks``) of a
+distribution the test writes. Its numbers are checked against values worked
+out by hand (the module docstring gives the rule):
+
+* frame 1 (segment s1), GT (0,0), (10,0); predicted (0.5,0) @0.9 TP, (20,0) @0.8 FP, (10,0.2) @0.4 TP;
+* frame 2 (segment s1), GT (0,0); predicted (0,3) @0.7 FP, (0,0.9) @0.6 TP;
+* frame 3 (segment s2), GT (5,5); nothing predicted.
+
+Ranked: TP FP FP TP TP over 4 GT points: AP = (1/1 + 2/4 + 3/5) / 4 = 0.525;
+segment s1 alone (3 GT points): 2.1 / 3 = 0.7; s2: 0.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+import olv2bench
+from olv2bench import Evaluator, evaluate
+from olv2bench.table import format_breakdowns
+from olv2bench.tasks import TASKS, task_spec
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import plugin_points  # noqa: E402  (registers the task)
+
+TOKENS = [("train", "s1", "1"), ("train", "s1", "2"), ("train", "s2", "3")]
+GT = [{"points": [[0, 0], [10, 0]]}, {"points": [[0, 0]]}, {"points": [[5, 5]]}]
+PRED = [{"points": [[0.5, 0], [20, 0], [10, 0.2]], "confidence": [0.9, 0.8, 0.4]},
+        {"points": [[0, 3], [0, 0.9]], "confidence": [0.7, 0.6]},
+        {"points": [], "confidence": []}]
+AP = (1 / 1 + 2 / 4 + 3 / 5) / 4
+
+
+def _gt_dict():
+    return {t: {"annotation": g} for t, g in zip(TOKENS, GT)}
+
+
+def _pred_dict(n=3):
+    return {"method": "toy", "results": {t: {"predictions": p} for t, p in list(zip(TOKENS, PRED))[:n]}}
+
+
+def test_registered():
+    assert "points" in TASKS and task_spec("points") is plugin_points.SPEC
+    assert task_spec("points").metrics == ("DET_p", "PS")
+
+
+def test_evaluate_reads_the_task_off_the_frames():
+    r = evaluate(_gt_dict(), _pred_dict())
+    assert r.task == "points"
+    assert r["DET_p"] == pytest.approx(AP, abs=1e-12) and r["PS"] == r["DET_p"]
+    assert dict(r) == {"DET_p": r["DET_p"], "PS": r["PS"]}
+    assert r.counts == {"frames": 3, "gt_points": 4, "pred_points": 5}
+    d = r.to_dict()
+    assert d["task"] == "points" and d["PS"] == pytest.approx(AP) and "F_score" not in d
+    assert "PS = DET_p" in str(r) and "points 4 GT / 5 predicted" in str(r)
+    with pytest.raises(KeyError, match="DET_p, PS"):
+        r["OLS"]
+
+
+def test_missing_frame_scored_empty_and_segment_breakdown():
+    with pytest.warns(olv2bench.OLV2BenchWarning, match="no prediction"):
+        r = evaluate(_gt_dict(), _pred_dict(2), allow_missing_frames=True, breakdowns="segment", task="points")
+    assert r["PS"] == pytest.approx(AP)
+    assert r.breakdowns["s1"]["DET_p"] == pytest.approx(2.1 / 3) and r.breakdowns["s2"]["DET_p"] == 0.0
+    assert "GT/pred points" in format_breakdowns([r])
+    with pytest.raises(ValueError, match="no close-far breakdown"):
+        evaluate(_gt_dict(), _pred_dict(), breakdowns="close-far")
+
+
+def test_evaluator_update_merge_compute():
+    whole = Evaluator(task="points")
+    a, b = Evaluator(task="points"), Evaluator(task="points")
+    for i, (t, g, p) in enumerate(zip(TOKENS, GT, PRED)):
+        whole.update(t, g, p)
+        (a if i == 0 else b).update(t, {"annotation": g}, {"predictions": p})
+    assert whole.task == "points" and whole.compute()["PS"] == pytest.approx(AP)
+    assert a.merge(b).compute(order=TOKENS)["PS"] == pytest.approx(AP)
+    rows = whole.compute().per_frame
+    assert [(r.gt_points, r.pred_points, r.point_tp) for r in rows] == [(2, 3, 2), (1, 2, 1), (1, 0, 0)]
+    with pytest.raises(ValueError, match="cannot merge"):
+        Evaluator().merge(whole)
+    with pytest.raises(ValueError, match="cannot be saved"):
+        whole.to_bytes()
+
+
+def test_other_tasks_frames_refused():
+    with pytest.raises(olv2bench.InputError, match="of the points task"):
+        evaluate(_gt_dict(), _pred_dict(), task="centerline")
+
+
+def _write(path, kind, frames, key):
+    doc = {"olv2bench_points": kind, "method": "toy",
+           "frames": [dict(f, token=list(t)) for t, f in zip(TOKENS, frames)]}
+    with open(path, "w") as fh:
+        json.dump(doc, fh)
+    del key
+
+
+def test_score_command_with_per_frame(tmp_path):
+    """``olv2bench score`` in a fresh process: the task comes from an installed distribution's entry point."""
+    dist = tmp_path / "points_task-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: points-task\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[olv2bench.tasks]\npoints = plugin_points:SPEC\n")
+    gt, pred, table = tmp_path / "gt.json", tmp_path / "pred.json", tmp_path / "frames.csv"
+    _write(gt, "ground_truth", GT, "annotation")
+    _write(pred, "predictions", PRED, "predictions")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), HERE, os.environ.get("PYTHONPATH", "")]))
+    cmd = [sys.executable, "-m", "olv2bench", "score", str(pred), str(gt), "--json", "--protocol", "both",
+           "--per-frame", str(table), "--task", "points"]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    payload = json.loads(out.stdout)
+    assert set(payload) == {"v1.0", "v1.1"}
+    assert all(p["task"] == "points" and p["PS"] == pytest.approx(AP) for p in payload.values())
+    with open(table, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["segment_id"], r["gt_points"], r["pred_points"], r["point_tp"]) for r in rows] == [
+        ("s1", "2", "3", "2"), ("s1", "1", "2", "1"), ("s2", "1", "0", "0")]
+    # The table, the task read off the files (no --task), and an unknown task named in one line.
+    out = subprocess.run(cmd[:6], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "0.5250" in out.stdout and "PS = DET_p" in out.stdout
+    out = subprocess.run(cmd[:6] + ["--task", "nosuch"], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 2 and "nosuch" in out.stderr and "points" in out.stderr
