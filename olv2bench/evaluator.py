@@ -130,7 +130,7 @@ class Evaluator:
         (see :func:`evaluate`); ``compute()`` then fills ``Result.breakdowns``.
     close_far_x_m : float, optional
         The close/far limit (default 25 m).
-    task : {"centerline", "lanesegment"}, optional
+    task : {"centerline", "lanesegment"} or a registered task's name, optional
         Which task the frames are of (the per-frame dicts differ; default
         centerline). Both tasks have the same breakdowns.
     point_interval : int, optional
@@ -172,7 +172,7 @@ class Evaluator:
         order: Optional[Iterable[Any]] = None,
         breakdowns: BreakdownsLike = None,
         close_far_x_m: Optional[float] = None,
-        task: Union[str, Task] = "centerline",
+        task: Union[str, Task] = DEFAULT_TASK,
         point_interval: Optional[int] = None,
     ) -> None:
         self._task: TaskSpec = task_spec(task)
@@ -560,7 +560,7 @@ def result_from_evidence(
     *,
     point_interval: Optional[int] = None,
     breakdowns: BreakdownsLike = None,
-    task: Union[str, Task] = "centerline",
+    task: Union[str, Task] = DEFAULT_TASK,
 ) -> Result:
     """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`.
 

@@ -8,6 +8,7 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple
 from .config import Breakdowns, EvalConfig, Protocol
 from .constants import JOBS_PER_CPU
 from .errors import InputError
+from .frames.tasks import DEFAULT_TASK
 from .tasks import task_spec
 
 __all__ = ["evidence_for_pairs", "check_jobs", "usable_cpus", "JOBS_PER_CPU"]
@@ -71,7 +72,7 @@ def _batched(
     protocols: Tuple[Protocol, ...],
     progress: Optional[Callable[[int, int], None]],
     breakdowns: Optional[Breakdowns] = None,
-    task: str = "centerline",
+    task: str = DEFAULT_TASK,
 ) -> List[Any]:
     spec = task_spec(task)
     out: List[Any] = []
@@ -89,7 +90,7 @@ def evidence_for_pairs(
     jobs: int = 1,
     progress: Optional[Callable[[int, int], None]] = None,
     breakdowns: Optional[Breakdowns] = None,
-    task: str = "centerline",
+    task: str = DEFAULT_TASK,
 ) -> List[Any]:
     """Evidence of every ``(gt, pred)`` pair (frames of ``task``), in the order given.
 

@@ -32,6 +32,7 @@ from .constants import MAX_EVIDENCE_BYTES, MAX_TOKEN_CHARS, Protocol, Task
 from .errors import InputError
 from .frames.frame import Token, as_token
 from .frames.rules import RangeCounts
+from .frames.tasks import frame_spec
 from .io.checked_npz import CheckedNpz, npz_bytes
 from .io.limits import read_regular_file
 from .metrics.evidence_io import MAX_THRESHOLDS, evidence_arrays, evidence_members, read_evidence, read_header
@@ -279,8 +280,8 @@ def state_from_bytes(data: bytes, source: str = "evaluator bytes") -> EvaluatorS
                                        n_thresholds=n_t) for name, prefix in prefixes.items()}
         evidence = [dataclasses.replace(e, parts={name: by_part[name][f] for name in prefixes})
                     for f, e in enumerate(evidence)]
-    if task is Task.LANESEGMENT and meta["point_interval"] is not None:
-        raise _fail("meta.point_interval", "a lane-segment evaluator has no point interval", source)
+    if not frame_spec(task).point_interval and meta["point_interval"] is not None:
+        raise _fail("meta.point_interval", f"a {task.value} evaluator has no point interval", source)
     return EvaluatorState(task=task, config=config, protocols=tuple(protocols), breakdowns=parts, order=order,
                           ranges=ranges, evidence=tuple(evidence), point_interval=meta["point_interval"],
                           raw_lanes=(meta["raw_lanes"][0], meta["raw_lanes"][1]))

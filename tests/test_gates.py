@@ -101,3 +101,34 @@ def test_cli_protocol_choices_are_the_protocol_enum():
     both = PROTOCOL_NAMES + ("both",)
     assert seen == {"score": (both, DEFAULT_PROTOCOL.value), "plot": (PROTOCOL_NAMES, DEFAULT_PROTOCOL.value),
                     "report": (PROTOCOL_NAMES, DEFAULT_PROTOCOL.value), "trend": (both, DEFAULT_PROTOCOL.value)}
+
+
+def _task_counter():
+    spec = importlib.util.spec_from_file_location("count_task_branches", ROOT / "tools" / "count_task_branches.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+#: Files that still name a specific task outside the registry and the tasks' own modules (issue 23, pending:
+#: the built-in formats' dispatch and writers in io/, the evidence arrays with the leaderboard's store,
+#: bootstrap, manifest and renderer, the kit comparison in compat/, and the Task enum itself). The engine path
+#: a task goes through (evaluator, parallel, frames, result, table, report, cli) is not in it: it must stay so.
+TASK_NAMING_PENDING = {
+    "compat/_calls.py", "compat/_kit.py", "constants.py", "io/__init__.py", "io/convert.py", "io/parquet_io.py",
+    "io/pickle_worker.py", "io/pickle_write.py", "leaderboard/bootstrap.py", "leaderboard/manifest.py",
+    "leaderboard/render.py", "leaderboard/store.py", "metrics/evidence_io.py",
+}
+
+
+def test_only_the_registry_names_a_task():
+    found = {path for path, _ in _task_counter().task_mentions(str(ROOT / "olv2bench"))}
+    assert found <= TASK_NAMING_PENDING, sorted(found - TASK_NAMING_PENDING)
+
+
+def test_the_task_counter_sees_a_task_branch():
+    count = _task_counter().mentions
+    assert count('if spec.task is Task.LANESEGMENT:\n    pass\nx = t == "centerline"\ny = is_lanesegment(e)\n') == 3
+    assert count('"""centerline"""\nx = f["centerline"]\nk = ("centerline", "left")\n') == 0
+    assert _task_counter().is_task_module("frames/lanesegment.py") and _task_counter().is_task_module("tasks/x.py")
+    assert not _task_counter().is_task_module("evaluator.py")

@@ -25,8 +25,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..bounds import check_pictures, check_resamples
-from ..config import FRAME_PARTS, EvalConfig, Task
-from ..constants import AREA_THRESHOLDS_M, BREAKDOWN_COUNTS, task_metrics
+from ..config import FRAME_PARTS, EvalConfig
+from ..constants import AREA_THRESHOLDS_M, task_metrics
 from ..errors import OLV2BenchWarning
 from ..evaluator import evaluate_protocols, pair_frames
 from ..frames.dataset import GroundTruth, Predictions
@@ -35,6 +35,7 @@ from ..leaderboard.render import SORT_SCRIPT
 from ..metrics.breakdown import has_intersection_flags
 from ..metrics.per_frame import FrameRow, frame_rows, worst_rows
 from ..result import Result
+from ..tasks import task_spec
 
 __all__ = ["Analysis", "Comparison", "default_breakdowns", "analyse", "compare", "render_analysis", "render_comparison"]
 
@@ -201,13 +202,13 @@ def _page(title: str, body: Sequence[str]) -> str:
 
 
 def _segments(r: Result) -> bool:
-    return r.task == Task.LANESEGMENT.value
+    return task_spec(r.task).areas
 
 
 def _summary(results: Sequence[Tuple[str, Result]]) -> str:
     """The task's metrics of each result, and the F-score (centerline task)."""
     names = list(task_metrics(results[0][1].task))
-    fscore = not _segments(results[0][1])
+    fscore = task_spec(results[0][1].task).f_score
     rows = [[_txt(n)] + [_num(r[m]) for m in names] + ([_num(r.f_score)] if fscore else []) for n, r in results]
     return _table(["submission"] + names + (["F_score"] if fscore else []), rows)
 
@@ -231,7 +232,7 @@ def _breakdowns(r: Result) -> List[str]:
     if not r.breakdowns:
         return []
     names = list(task_metrics(r.task))
-    counts = BREAKDOWN_COUNTS[Task(r.task)]
+    counts = task_spec(r.task).breakdown_counts
     grouped = {part: p for part, p in r.breakdowns.items() if r.breakdown_kinds.get(part) == "group"}
     rows = [[_txt(part)] + [_num(p[m]) for m in names] + [_int(p.counts.get(k, 0)) for k, _ in counts]
             for part, p in r.breakdowns.items() if part not in grouped]

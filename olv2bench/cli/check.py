@@ -38,7 +38,9 @@ from ..constants import (
     task_metrics,
 )
 from ..errors import InputError, clip, quote
+from ..frames.tasks import DEFAULT_TASK
 from ..io.limits import read_regular_file
+from ..tasks import TASKS, task_spec
 
 __all__ = [
     "Change",
@@ -67,12 +69,12 @@ _SHA256 = re.compile(r"[0-9a-f]{64}")
 
 def check_metrics(task: str) -> tuple:
     """The numbers ``check`` compares for a task: the task's metrics, and the centerline task's ``F_score``."""
-    names = task_metrics(task)
-    return names + (FSCORE_KEY,) if Task(task) is Task.CENTERLINE else names
+    spec = task_spec(task)
+    return spec.metrics + (FSCORE_KEY,) if spec.f_score else spec.metrics
 
 
 #: Every name ``check --metrics`` accepts (every task's, each once).
-CHECK_METRIC_NAMES = tuple(dict.fromkeys(m for t in Task for m in check_metrics(t.value)))
+CHECK_METRIC_NAMES = tuple(dict.fromkeys(m for t in TASKS for m in check_metrics(t)))
 #: Why a result has no F-score (``score`` without SciPy, or with ``--no-f-score``).
 _NO_FSCORE = "scored without the F-score: install olv2bench[fscore] (SciPy) and rescore without --no-f-score"
 
@@ -143,7 +145,7 @@ class ResultBlock:
     ground_truth: Optional[Dict[str, Any]]
     gt_counts: Dict[str, int]
     version: str = ""
-    task: str = Task.CENTERLINE.value
+    task: str = DEFAULT_TASK
     breakdowns: Dict[str, Dict[str, float]] = dataclasses.field(default_factory=dict)
 
 
@@ -265,10 +267,10 @@ def _block(block: Any, key: Optional[str], source: str) -> ResultBlock:
         raise InputError(f"holds a result of protocol {quote(proto, 40)} under the key {quote(key, 40)}",
                          source=source)
     prefix = f"{key}." if key else ""
-    task = block.get("task", Task.CENTERLINE.value)
+    task = block.get("task", DEFAULT_TASK)
     try:
-        names = task_metrics(task)
-    except ValueError:
+        names = task_spec(task).metrics
+    except (ValueError, TypeError):
         raise InputError(f"unknown task {quote(task, 40)}", source=source, field=f"{prefix}task") from None
     metrics = {}
     for m in names:

@@ -11,7 +11,7 @@ from ..constants import MAX_NESTING
 from ..errors import InputError, clip
 from .frame import Frame, Token, as_token
 from .rules import warn_out_of_range
-from .tasks import detect_task, frame_spec
+from .tasks import DEFAULT_TASK, detect_task, frame_spec
 
 __all__ = ["GroundTruth", "Predictions", "FrameMeta", "frame_meta", "make_frame_meta", "ground_truth_from_dict", "predictions_from_dict",
            "submission_metadata"]
@@ -88,7 +88,7 @@ class GroundTruth:
     frames: Dict[Token, Frame]
     source: str = "<ground truth>"
     point_interval: Optional[int] = None
-    task: str = "centerline"
+    task: str = DEFAULT_TASK
     meta: Mapping[Token, FrameMeta] = dataclasses.field(default_factory=dict)
     frames_sha256: Optional[str] = None
 
@@ -112,7 +112,7 @@ class Predictions:
     frames: Dict[Token, Frame]
     metadata: Dict[str, Any] = dataclasses.field(default_factory=dict)
     source: str = "<predictions>"
-    task: str = "centerline"
+    task: str = DEFAULT_TASK
 
     def __len__(self) -> int:
         return len(self.frames)

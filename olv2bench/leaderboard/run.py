@@ -43,6 +43,7 @@ from ..constants import BREAKDOWN_COUNTS, MAX_TREE_ENTRIES, UNGROUPED_PART
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, pair_frames, result_from_evidence
 from ..frames.selection import GroupMap, group_labels
+from ..frames.tasks import DEFAULT_TASK
 from ..io import as_frame_list, as_group_map, open_ground_truth, open_predictions, predictions_task
 from ..metrics.breakdown import has_intersection_flags
 from ..parallel import evidence_for_pairs
@@ -186,7 +187,7 @@ def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
         for p in manifest.protocols:
             r = payload["results"][p.value]
             bd = payload["breakdown"][p.value]
-            found = r.get("task", Task.CENTERLINE.value)  # Result.to_dict names the task where not centerline
+            found = r.get("task", DEFAULT_TASK)  # Result.to_dict names the task where not the default one
             if found != manifest.task.value:
                 raise CacheError(f"scored for the {found} task")
             for m in manifest.metrics:
@@ -197,11 +198,11 @@ def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
                 raise CacheError("breakdowns where the board has none")
             for part in set(parts) | set(bd):
                 row = bd[part]
-                if set(row) != set(manifest.metrics) | {k for k, _ in BREAKDOWN_COUNTS[manifest.task]} | {"kind"}:
+                if set(row) != set(manifest.metrics) | {k for k, _ in task_spec(manifest.task).breakdown_counts} | {"kind"}:
                     raise CacheError("bad breakdown record")
                 if not isinstance(row["kind"], str):
                     raise CacheError("bad breakdown kind")
-                for k, _ in BREAKDOWN_COUNTS[manifest.task]:
+                for k, _ in task_spec(manifest.task).breakdown_counts:
                     if not isinstance(row[k], int) or isinstance(row[k], bool):
                         raise CacheError("bad breakdown count")
                 for m in manifest.metrics:
@@ -215,7 +216,7 @@ def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
 
 def _detail_keys(manifest: Manifest) -> Tuple[str, ...]:
     """The result details the report carries: APs per threshold (and per area category), counts, ties."""
-    areas = ("area_ap",) if manifest.task is Task.LANESEGMENT else ()
+    areas = ("area_ap",) if task_spec(manifest.task).areas else ()
     return ("lane_ap",) + areas + ("attribute_ap", "counts", "ties")
 
 
@@ -249,7 +250,7 @@ def _check_entry_tasks(manifest: Manifest) -> None:
 def _check_task(found: str, task: Task, path: str, folder: str) -> None:
     if Task(found) is not task:
         raise InputError(f"the frames are of the {found} task, but the manifest's task is {task.value} "
-                         f"(its \"task\" key; default {Task.CENTERLINE.value})", source=_display(path, folder))
+                         f"(its \"task\" key; default {DEFAULT_TASK})", source=_display(path, folder))
 
 
 def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_digest: str,

@@ -12,6 +12,7 @@ import dataclasses
 from typing import Any, Dict, Mapping
 
 from ..constants import (
+    BREAKDOWN_COUNTS,
     COUNT_FRAMES,
     COUNT_GT_LANES,
     COUNT_GT_TRAFFIC_ELEMENTS,
@@ -73,7 +74,7 @@ SPEC = register_task(TaskSpec(
     kit_dict=_kit_dict,
     count_line=_count_line,
     part_columns=(("GT/pred lanes", COUNT_GT_LANES, COUNT_PRED_LANES, 18),),
-    breakdown_counts=((COUNT_GT_LANES, "GT lanes"),),
+    breakdown_counts=BREAKDOWN_COUNTS[Task.CENTERLINE],
     legend=f"OLS = (DET_l + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 4; {FSCORE_KEY} (the kit's F-Score for 3D Lane) "
            "is not part of it",
     protocol_note=TOP_PROTOCOL_NOTE,

@@ -12,6 +12,7 @@ import dataclasses
 from typing import Any, Dict, Mapping
 
 from ..constants import (
+    BREAKDOWN_COUNTS,
     COUNT_FRAMES,
     COUNT_GT_AREAS,
     COUNT_GT_LANE_SEGMENTS,
@@ -64,7 +65,7 @@ SPEC = register_task(TaskSpec(
     count_line=_count_line,
     part_columns=(("GT/pred segments", COUNT_GT_LANE_SEGMENTS, COUNT_PRED_LANE_SEGMENTS, 18),
                   ("GT/pred areas", COUNT_GT_AREAS, COUNT_PRED_AREAS, 15)),
-    breakdown_counts=((COUNT_GT_LANE_SEGMENTS, "GT lane segments"), (COUNT_GT_AREAS, "GT areas")),
+    breakdown_counts=BREAKDOWN_COUNTS[Task.LANESEGMENT],
     legend="OLUS = (DET_l + DET_a + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 5",
     protocol_note=TOP_PROTOCOL_NOTE,
     close_far_note="close: every centerline point of a segment, and every point of an area, within |x| <= {x:g} m; "
