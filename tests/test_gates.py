@@ -111,11 +111,11 @@ def _task_counter():
 
 
 #: Files that still name a specific task outside the registry and the tasks' own modules (issue 23, pending:
-#: the built-in formats' dispatch and writers in io/, the evidence arrays with the leaderboard's store,
+#: the built-in formats' converter and pickle writers in io/, the evidence arrays with the leaderboard's store,
 #: bootstrap, manifest and renderer, the kit comparison in compat/, and the Task enum itself). The engine path
 #: a task goes through (evaluator, parallel, frames, result, table, report, cli) is not in it: it must stay so.
 TASK_NAMING_PENDING = {
-    "compat/_calls.py", "compat/_kit.py", "constants.py", "io/__init__.py", "io/convert.py", "io/parquet_io.py",
+    "compat/_calls.py", "compat/_kit.py", "constants.py", "io/convert.py", "io/parquet_io.py",
     "io/pickle_worker.py", "io/pickle_write.py", "leaderboard/bootstrap.py", "leaderboard/manifest.py",
     "leaderboard/render.py", "leaderboard/store.py", "metrics/evidence_io.py",
 }

@@ -20,10 +20,9 @@ import stat
 import warnings
 from typing import TYPE_CHECKING, Any, List, Optional
 
-from ..constants import Task
 from ..errors import InputError, OLV2BenchWarning, clip, quote
 from ..frames.dataset import GroundTruth, Predictions, predictions_from_dict
-from ..frames.tasks import FRAME_SPECS, frame_spec, load_plugins
+from ..frames.tasks import DEFAULT_TASK, FRAME_SPECS, frame_spec, load_plugins
 from .pickle_io import dump_ground_truth, dump_predictions, load_ground_truth, load_predictions, restricted_load
 
 if TYPE_CHECKING:
@@ -262,31 +261,19 @@ def _open_ground_truth(path, split: Optional[str], point_interval: Optional[int]
     if task is not None:
         task = frame_spec(task).name
     if os.path.isdir(source):
-        from .json_tree import load_json_tree
-
-        if task is None:  # centerline where the tree has its files (the centerline message names what is missing)
-            task = (_tree_tasks(source, split) or [Task.CENTERLINE.value])[0]
-        if task == "lanesegment":
-            if point_interval is not None:
-                raise InputError("{option} applies to centerline trees; lane segments are resampled "
-                                 "to fixed point counts", source=source, option="point_interval")
-            from .lanesegment_tree import load_lanesegment_tree
-
-            return load_lanesegment_tree(source, split=split, frames=frames)
-        return load_json_tree(source, split=split, point_interval=point_interval, frames=frames)
+        if task is None:  # the first task whose files the tree has (else the default task's message names them)
+            task = (_tree_tasks(source, split) or [DEFAULT_TASK])[0]
+        read_tree = _formats(task).read_tree
+        if read_tree is None:
+            raise InputError(f"the {task} task has no JSON tree", source=source)
+        return read_tree(source, split, point_interval, frames)
     if not os.path.exists(source):
         raise InputError("no such file or folder", source=source)
     fmt = _format_or_task(source, "ground-truth")
     if not isinstance(fmt, str):
         return fmt.ground_truth(source)
     if fmt == PARQUET:
-        from .parquet_lanesegment import is_lanesegment_parquet, read_ls_ground_truth
-
-        if is_lanesegment_parquet(source):
-            return read_ls_ground_truth(source)
-        from .parquet_io import read_ground_truth
-
-        return read_ground_truth(source)
+        return _read_parquet(source, "ground_truth")
     if fmt == PICKLE:
         if task is not None:
             return load_ground_truth(source, task=task)
@@ -306,13 +293,7 @@ def open_predictions(path) -> Predictions:
     if not isinstance(fmt, str):
         return fmt.predictions(source)
     if fmt == PARQUET:
-        from .parquet_lanesegment import is_lanesegment_parquet, read_ls_predictions
-
-        if is_lanesegment_parquet(source):
-            return read_ls_predictions(source)
-        from .parquet_io import read_predictions
-
-        return read_predictions(source)
+        return _read_parquet(source, "predictions")
     if fmt == PICKLE:
         return load_predictions(source)
     raise InputError("is a JSON file: predictions are read from a submission pickle (the official format) or "
@@ -381,13 +362,14 @@ def _quiet_format(source: str) -> Optional[str]:
 
 def _tree_tasks(source: str, split: Optional[str]) -> List[str]:
     """The tasks whose frame files a JSON tree holds (``<timestamp>.json``, ``<timestamp>-ls.json``), centerline first."""
-    from .json_tree import find_frame_files
-
     found = []
-    for task in (Task.CENTERLINE, Task.LANESEGMENT):
+    for name, spec in FRAME_SPECS.items():
+        formats = getattr(spec, "formats", None)
+        if formats is None or formats.tree_files is None:
+            continue
         try:
-            find_frame_files(source, split, lanesegment=task is Task.LANESEGMENT)
-            found.append(task.value)
+            formats.tree_files(source, split)
+            found.append(name)
         except InputError:
             pass
     return found
@@ -450,13 +432,8 @@ def write_predictions(predictions: Any, path, **options: Any) -> int:
         return dump_predictions(predictions, target)
     if isinstance(predictions, dict) and "results" in predictions:  # an official submission: its task from its frames
         predictions = predictions_from_dict(predictions)
-    if isinstance(predictions, Predictions) and predictions.task == Task.LANESEGMENT.value:
-        from .parquet_lanesegment import write_ls_predictions
-
-        return write_ls_predictions(predictions, target, **options)
-    from .parquet_io import write_predictions as write_parquet
-
-    return write_parquet(predictions, target, **options)
+    task = predictions.task if isinstance(predictions, Predictions) else DEFAULT_TASK  # a {token: dict} dict
+    return _write_parquet(predictions, target, task, "predictions", options)
 
 
 def write_ground_truth(ground_truth: GroundTruth, path, **options: Any) -> int:
@@ -481,10 +458,37 @@ def write_ground_truth(ground_truth: GroundTruth, path, **options: Any) -> int:
         if options:
             raise TypeError(f"options {sorted(options)} apply to Parquet only, not to a pickle")
         return dump_ground_truth(ground_truth, target)
-    if ground_truth.task == Task.LANESEGMENT.value:
-        from .parquet_lanesegment import write_ls_ground_truth
+    return _write_parquet(ground_truth, target, ground_truth.task, "ground_truth", options)
 
-        return write_ls_ground_truth(ground_truth, target, **options)
-    from .parquet_io import write_ground_truth as write_parquet
 
-    return write_parquet(ground_truth, target, **options)
+class _NoFormats:
+    tree_files = read_tree = read_parquet = write_parquet = None
+
+
+_NO_FORMATS = _NoFormats()
+
+
+def _formats(task: str) -> Any:
+    """The task's readers and writers of the tree and Parquet (:class:`olv2bench.tasks.TaskFormats`; empty for none)."""
+    found = getattr(frame_spec(task), "formats", None)
+    return found if found is not None else _NO_FORMATS
+
+
+def _read_parquet(source: str, kind: str) -> Any:
+    """Read olv2bench's Parquet in the format of the task its metadata names (a footer it cannot read: the
+    default task's reader says what is wrong)."""
+    from .parquet_lanesegment import parquet_task
+
+    found = parquet_task(source)
+    task = found.value if found is not None else DEFAULT_TASK
+    read = _formats(task).read_parquet
+    if read is None:  # pragma: no cover (every task a Parquet file can name has a reader)
+        raise InputError(f"the {task} task has no Parquet format", source=source)
+    return read(source, kind)
+
+
+def _write_parquet(data: Any, target: str, task: str, kind: str, options: Any) -> int:
+    write = _formats(task).write_parquet
+    if write is None:
+        raise InputError(f"the {task} task has no Parquet format: write a .pkl/.pickle file", source=target)
+    return write(data, target, kind, options)

@@ -27,8 +27,8 @@ from ..config import FRAME_PARTS, Breakdowns, EvalConfig
 from ..constants import Protocol, Task
 from ..frames.tasks import FRAME_SPECS, FrameSpec, as_task, detect_task, load_plugins, register_frame_spec
 
-__all__ = ["TaskSpec", "TaskReaders", "TOP_PROTOCOL_NOTE", "task_spec", "register_task", "unregister_task", "detect_task", "TASKS",
-           "task_names"]
+__all__ = ["TaskSpec", "TaskReaders", "TaskFormats", "TOP_PROTOCOL_NOTE", "task_spec", "register_task",
+           "unregister_task", "detect_task", "TASKS", "task_names"]
 
 #: ``evidence(pairs, config, protocols, breakdowns) -> list``: per-frame evidence of ``(gt, pred)`` frame pairs.
 EvidenceFn = Callable[[Sequence[Tuple[Any, Any]], EvalConfig, Sequence[Protocol], Optional[Breakdowns]], List[Any]]
@@ -61,6 +61,28 @@ class TaskReaders:
     accepts: Callable[[str, str], bool]
     ground_truth: Callable[[str], Any]
     predictions: Callable[[str], Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskFormats:
+    """A task's readers and writers of the formats the readers' dispatch routes by task
+    (:mod:`olv2bench.io`): the dataset's JSON tree and olv2bench's Parquet.
+
+    Attributes
+    ----------
+    tree_files : callable ``(root, split) -> list``, optional
+        The task's frame files in a JSON tree (raising :class:`~olv2bench.errors.InputError` where it has none).
+    read_tree : callable ``(root, split, point_interval, frames) -> GroundTruth``, optional
+    read_parquet : callable ``(path, kind) -> GroundTruth or Predictions``, optional
+        ``kind`` is ``"ground_truth"`` or ``"predictions"``.
+    write_parquet : callable ``(data, path, kind, options) -> int``, optional
+        Frames written; ``options`` are the writer's keyword options.
+    """
+
+    tree_files: Optional[Callable[[str, Optional[str]], Any]] = None
+    read_tree: Optional[Callable[[str, Optional[str], Optional[int], Any], Any]] = None
+    read_parquet: Optional[Callable[[str, str], Any]] = None
+    write_parquet: Optional[Callable[[Any, str, str, Mapping[str, Any]], int]] = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,6 +135,8 @@ class TaskSpec(FrameSpec):
         :func:`~olv2bench.result.lane_frame_table`).
     readers : TaskReaders, optional
         The task's own file format, where it has one.
+    formats : TaskFormats, optional
+        Its readers and writers of the JSON tree and of olv2bench's Parquet (the built-in tasks').
     """
 
     metric_names: Tuple[str, ...] = ()
@@ -133,6 +157,7 @@ class TaskSpec(FrameSpec):
     frame_rows: Optional[Callable[[Sequence[Any], EvalConfig], List[Any]]] = None
     frame_table: Optional[Callable[[Sequence[Any]], Dict[str, List[Any]]]] = None
     readers: Optional[TaskReaders] = None
+    formats: Optional[TaskFormats] = None
 
     def evidence(self, pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, protocols: Sequence[Protocol],
                  breakdowns: Optional[Breakdowns] = None) -> List[Any]:

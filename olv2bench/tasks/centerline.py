@@ -26,7 +26,7 @@ from ..frames.tasks import FRAME_SPECS
 from ..metrics.aggregate import aggregate, aggregate_protocols
 from ..metrics.evidence import frames_evidence
 from ..metrics.ols import ols
-from . import TOP_PROTOCOL_NOTE, TaskSpec, register_task
+from . import TOP_PROTOCOL_NOTE, TaskFormats, TaskSpec, register_task
 
 __all__ = ["SPEC"]
 
@@ -60,6 +60,31 @@ def _count_line(c: Mapping[str, int]) -> str:
             f"traffic elements {c[COUNT_GT_TRAFFIC_ELEMENTS]} GT / {c[COUNT_PRED_TRAFFIC_ELEMENTS]} predicted")
 
 
+def _tree_files(root, split):
+    from ..io.json_tree import find_frame_files
+
+    return find_frame_files(root, split)
+
+
+def _read_tree(root, split, point_interval, frames):
+    from ..io.json_tree import load_json_tree
+
+    return load_json_tree(root, split=split, point_interval=point_interval, frames=frames)
+
+
+def _read_parquet(path, kind):
+    from ..io import parquet_io
+
+    return parquet_io.read_ground_truth(path) if kind == "ground_truth" else parquet_io.read_predictions(path)
+
+
+def _write_parquet(data, path, kind, options):
+    from ..io import parquet_io
+
+    write = parquet_io.write_ground_truth if kind == "ground_truth" else parquet_io.write_predictions
+    return write(data, path, **options)
+
+
 #: The centerline task's spec.
 SPEC = register_task(TaskSpec(
     **{f.name: getattr(FRAME_SPECS[Task.CENTERLINE.value], f.name)
@@ -78,5 +103,7 @@ SPEC = register_task(TaskSpec(
     legend=f"OLS = (DET_l + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 4; {FSCORE_KEY} (the kit's F-Score for 3D Lane) "
            "is not part of it",
     protocol_note=TOP_PROTOCOL_NOTE,
+    formats=TaskFormats(tree_files=_tree_files, read_tree=_read_tree, read_parquet=_read_parquet,
+                        write_parquet=_write_parquet),
     close_far_note="close: every lane point within |x| <= {x:g} m; far: the other lanes",
 ), replace=True)

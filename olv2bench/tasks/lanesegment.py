@@ -27,7 +27,7 @@ from ..constants import (
 from ..frames.tasks import FRAME_SPECS
 from ..metrics.lanesegment_eval import aggregate_lanesegment, lanesegment_evidence
 from ..metrics.ols import olus
-from . import TOP_PROTOCOL_NOTE, TaskSpec, register_task
+from . import TOP_PROTOCOL_NOTE, TaskFormats, TaskSpec, register_task
 
 __all__ = ["SPEC"]
 
@@ -51,6 +51,35 @@ def _count_line(c: Mapping[str, int]) -> str:
             f"traffic elements {c[COUNT_GT_TRAFFIC_ELEMENTS]} GT / {c[COUNT_PRED_TRAFFIC_ELEMENTS]} predicted")
 
 
+def _tree_files(root, split):
+    from ..io.json_tree import find_frame_files
+
+    return find_frame_files(root, split, lanesegment=True)
+
+
+def _read_tree(root, split, point_interval, frames):
+    from ..errors import InputError
+    from ..io.lanesegment_tree import load_lanesegment_tree
+
+    if point_interval is not None:
+        raise InputError("{option} applies to centerline trees; lane segments are resampled "
+                         "to fixed point counts", source=root, option="point_interval")
+    return load_lanesegment_tree(root, split=split, frames=frames)
+
+
+def _read_parquet(path, kind):
+    from ..io import parquet_lanesegment as pq
+
+    return pq.read_ls_ground_truth(path) if kind == "ground_truth" else pq.read_ls_predictions(path)
+
+
+def _write_parquet(data, path, kind, options):
+    from ..io import parquet_lanesegment as pq
+
+    write = pq.write_ls_ground_truth if kind == "ground_truth" else pq.write_ls_predictions
+    return write(data, path, **options)
+
+
 #: The lane-segment task's spec.
 SPEC = register_task(TaskSpec(
     **{f.name: getattr(FRAME_SPECS[Task.LANESEGMENT.value], f.name)
@@ -68,6 +97,8 @@ SPEC = register_task(TaskSpec(
     breakdown_counts=BREAKDOWN_COUNTS[Task.LANESEGMENT],
     legend="OLUS = (DET_l + DET_a + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 5",
     protocol_note=TOP_PROTOCOL_NOTE,
+    formats=TaskFormats(tree_files=_tree_files, read_tree=_read_tree, read_parquet=_read_parquet,
+                        write_parquet=_write_parquet),
     close_far_note="close: every centerline point of a segment, and every point of an area, within |x| <= {x:g} m; "
                    "far: the others",
 ), replace=True)
