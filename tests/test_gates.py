@@ -110,14 +110,15 @@ def _task_counter():
     return module
 
 
-#: Files that still name a specific task outside the registry and the tasks' own modules (issue 23, pending:
-#: the built-in formats' converter and pickle writers in io/, the evidence arrays with the leaderboard's store,
-#: bootstrap, manifest and renderer, the kit comparison in compat/, and the Task enum itself). The engine path
-#: a task goes through (evaluator, parallel, frames, result, table, report, cli) is not in it: it must stay so.
+#: Files that still name a specific task outside the registry and the tasks' own modules (issue 23, pending):
+#: the kit's two entry points (compat/_calls.py), the Task enum and its constants, the centerline Parquet writer
+#: refusing a lane-segment frame (io/parquet_io.py), a lane segment's "centerline" field named in the pickle
+#: worker's frame check (a field, not the task), the leaderboard's manifest, store and bootstrap, and the
+#: evidence arrays (metrics/evidence_io.py), which lay out the built-in tasks' evidence. The engine path a task
+#: goes through (evaluator, parallel, frames, readers' dispatch, result, table, report, cli) is not in it.
 TASK_NAMING_PENDING = {
-    "compat/_calls.py", "compat/_kit.py", "constants.py", "io/convert.py", "io/parquet_io.py",
-    "io/pickle_worker.py", "io/pickle_write.py", "leaderboard/bootstrap.py", "leaderboard/manifest.py",
-    "leaderboard/render.py", "leaderboard/store.py", "metrics/evidence_io.py",
+    "compat/_calls.py", "constants.py", "io/parquet_io.py", "io/pickle_worker.py", "leaderboard/bootstrap.py",
+    "leaderboard/manifest.py", "leaderboard/store.py", "metrics/evidence_io.py",
 }
 
 

@@ -44,9 +44,9 @@ def mentions(source: str, filename: str = "<source>") -> int:
         if isinstance(node, ast.Subscript):
             skip.update(id(c) for c in ast.walk(node.slice) if isinstance(c, ast.Constant))
         elif isinstance(node, (ast.Tuple, ast.List)):
-            texts = [e.value for e in node.elts if isinstance(e, ast.Constant) and isinstance(e.value, str)]
-            if any(t not in TASK_NAMES for t in texts):
-                skip.update(id(e) for e in node.elts)
+            inner = [c for c in ast.walk(node) if isinstance(c, ast.Constant) and isinstance(c.value, str)]
+            if any(c.value not in TASK_NAMES for c in inner):
+                skip.update(id(c) for c in inner)
     n = 0
     for node in ast.walk(tree):
         if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "Task" \

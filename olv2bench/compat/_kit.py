@@ -20,9 +20,10 @@ from ..constants import Metric, Protocol, Task
 from ..errors import InputError, quote
 from ..evaluator import evaluate as _engine_evaluate
 from ..frames.dataset import GroundTruth, ground_truth_from_dict
-from ..io.pickle_io import frame_to_official, ls_frame_to_official
+from ..io.pickle_write import official_writer
 from ..metrics.top import combine_top
 from ..result import Result
+from ..tasks import task_spec
 
 __all__ = ["kit_metrics", "kit_breakdown", "format_metric", "dummy_submission", "FSCORE_SECTION"]
 
@@ -91,7 +92,7 @@ def dummy_submission(gt: GroundTruth) -> Dict[str, Any]:
     ids are numbered afresh (ids are never scored, and a submission needs
     them distinct across lanes and elements).
     """
-    to_official = ls_frame_to_official if gt.task == Task.LANESEGMENT.value else frame_to_official
+    to_official = official_writer(gt.task)
     results: Dict[Any, Any] = {}
     for token, frame in gt.frames.items():
         annotation = to_official(frame, False)
@@ -196,7 +197,7 @@ def kit_metrics(
     result = _score(ground_truth, predictions, proto, kind, verbose)
     name, section = _section(result)
     out: Dict[str, Dict[str, Any]] = {name: section}
-    if kind is Task.CENTERLINE:
+    if task_spec(kind).f_score:
         out[FSCORE_SECTION] = {} if result.f_score is None else {SCORE_KEY: np.float64(result.f_score)}
     return out
 

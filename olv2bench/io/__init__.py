@@ -273,7 +273,7 @@ def _open_ground_truth(path, split: Optional[str], point_interval: Optional[int]
     if not isinstance(fmt, str):
         return fmt.ground_truth(source)
     if fmt == PARQUET:
-        return _read_parquet(source, "ground_truth")
+        return read_parquet_file(source, "ground_truth")
     if fmt == PICKLE:
         if task is not None:
             return load_ground_truth(source, task=task)
@@ -293,7 +293,7 @@ def open_predictions(path) -> Predictions:
     if not isinstance(fmt, str):
         return fmt.predictions(source)
     if fmt == PARQUET:
-        return _read_parquet(source, "predictions")
+        return read_parquet_file(source, "predictions")
     if fmt == PICKLE:
         return load_predictions(source)
     raise InputError("is a JSON file: predictions are read from a submission pickle (the official format) or "
@@ -433,7 +433,7 @@ def write_predictions(predictions: Any, path, **options: Any) -> int:
     if isinstance(predictions, dict) and "results" in predictions:  # an official submission: its task from its frames
         predictions = predictions_from_dict(predictions)
     task = predictions.task if isinstance(predictions, Predictions) else DEFAULT_TASK  # a {token: dict} dict
-    return _write_parquet(predictions, target, task, "predictions", options)
+    return write_parquet_file(predictions, target, task, "predictions", options)
 
 
 def write_ground_truth(ground_truth: GroundTruth, path, **options: Any) -> int:
@@ -458,11 +458,11 @@ def write_ground_truth(ground_truth: GroundTruth, path, **options: Any) -> int:
         if options:
             raise TypeError(f"options {sorted(options)} apply to Parquet only, not to a pickle")
         return dump_ground_truth(ground_truth, target)
-    return _write_parquet(ground_truth, target, ground_truth.task, "ground_truth", options)
+    return write_parquet_file(ground_truth, target, ground_truth.task, "ground_truth", options)
 
 
 class _NoFormats:
-    tree_files = read_tree = read_parquet = write_parquet = None
+    tree_files = read_tree = read_parquet = write_parquet = parquet_kind = to_official = None
 
 
 _NO_FORMATS = _NoFormats()
@@ -474,20 +474,21 @@ def _formats(task: str) -> Any:
     return found if found is not None else _NO_FORMATS
 
 
-def _read_parquet(source: str, kind: str) -> Any:
+def read_parquet_file(source: str, kind: Optional[str] = None) -> Any:
     """Read olv2bench's Parquet in the format of the task its metadata names (a footer it cannot read: the
-    default task's reader says what is wrong)."""
+    default task's reader says what is wrong); ``kind`` (``"ground_truth"`` or ``"predictions"``) by default
+    the one the file says it holds."""
     from .parquet_lanesegment import parquet_task
 
     found = parquet_task(source)
-    task = found.value if found is not None else DEFAULT_TASK
-    read = _formats(task).read_parquet
-    if read is None:  # pragma: no cover (every task a Parquet file can name has a reader)
-        raise InputError(f"the {task} task has no Parquet format", source=source)
-    return read(source, kind)
+    formats = _formats(found.value if found is not None else DEFAULT_TASK)
+    if kind is None:
+        kind = formats.parquet_kind(source)
+    return formats.read_parquet(source, kind)
 
 
-def _write_parquet(data: Any, target: str, task: str, kind: str, options: Any) -> int:
+def write_parquet_file(data: Any, target: str, task: str, kind: str, options: Any) -> int:
+    """Write ``data`` (of ``task``) as olv2bench's Parquet of that task (``kind`` as :func:`read_parquet_file`'s)."""
     write = _formats(task).write_parquet
     if write is None:
         raise InputError(f"the {task} task has no Parquet format: write a .pkl/.pickle file", source=target)

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import os
-from typing import Callable, Optional, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 from ..errors import InputError
 from ..frames.dataset import Predictions, ground_truth_from_dict, predictions_from_dict
-from . import JSON, PARQUET, file_format, open_ground_truth
+from . import JSON, PARQUET, file_format, open_ground_truth, read_parquet_file, write_parquet_file
 from ._atomic import refuse_inputs
 from .pickle_io import dump_ground_truth, dump_predictions, restricted_load
 
@@ -28,14 +28,7 @@ def load_any(path, split: Optional[str] = None, point_interval: Optional[int] = 
         raise InputError("is a JSON file: the dataset's JSON ground truth is converted from its tree (give the "
                          "folder: the root, a split or a segment)", source=source)
     if fmt == PARQUET:
-        from .parquet_lanesegment import is_lanesegment_parquet, ls_parquet_kind, read_ls_ground_truth, read_ls_predictions
-
-        if os.path.isfile(source) and is_lanesegment_parquet(source):
-            is_pred = ls_parquet_kind(source) == "predictions"
-            return read_ls_predictions(source) if is_pred else read_ls_ground_truth(source)
-        from .parquet_io import parquet_kind, read_ground_truth, read_predictions
-
-        return read_predictions(source) if parquet_kind(source) == "predictions" else read_ground_truth(source)
+        return read_parquet_file(source)
     data = restricted_load(source)
     if isinstance(data, dict) and "results" in data:
         return predictions_from_dict(data, source=source)
@@ -73,20 +66,9 @@ def convert(
         raise InputError(f"cannot write (the folder {folder[-100:]} does not exist)", source=out)
     data = load_any(src, split=split, point_interval=point_interval)
     kind = "predictions" if isinstance(data, Predictions) else "ground_truth"
-    if data.task == "lanesegment" and low.endswith((".parquet", ".pq")):
-        from .parquet_lanesegment import write_ls_ground_truth, write_ls_predictions
-
-        pred = isinstance(data, Predictions)
-        n = write_ls_predictions(data, out, keep_all_edges=keep_all_edges) if pred else write_ls_ground_truth(data, out)
-        if progress:
-            progress(n, n)
-    elif low.endswith((".parquet", ".pq")):
-        from .parquet_io import write_ground_truth, write_predictions
-
-        if isinstance(data, Predictions):
-            n = write_predictions(data, out, keep_all_edges=keep_all_edges, progress=progress)
-        else:
-            n = write_ground_truth(data, out, progress=progress)
+    if low.endswith((".parquet", ".pq")):
+        options: Dict[str, Any] = {"keep_all_edges": keep_all_edges} if kind == "predictions" else {}
+        n = write_parquet_file(data, out, data.task, kind, dict(options, progress=progress))
     elif low.endswith((".pkl", ".pickle")):
         n = dump_predictions(data, out) if isinstance(data, Predictions) else dump_ground_truth(data, out)
         if progress:

@@ -59,6 +59,7 @@ import numpy as np
 
 from ..constants import MAX_NESTING, Task
 from ..errors import InputError
+from ..frames.tasks import DEFAULT_TASK
 from .limits import decoded_budget
 
 __all__ = ["Outcome", "run", "CPU_SECONDS", "CPU_BYTES_PER_SECOND", "WALL_FACTOR", "WALL_SECONDS"]
@@ -404,7 +405,7 @@ class Outcome:
     tree: Any = None
     frames: List[Any] = dataclasses.field(default_factory=list)
     metadata: Dict[Any, Any] = dataclasses.field(default_factory=dict)
-    frames_task: str = "centerline"
+    frames_task: str = DEFAULT_TASK
     frame_meta: Dict[Any, Any] = dataclasses.field(default_factory=dict)
     error: Optional[InputError] = None
 
@@ -819,7 +820,7 @@ def _work(req: Mapping[str, Any]) -> Tuple[Dict[str, Any], _Encoder]:
     import warnings
 
     from ..frames.dataset import ground_truth_from_dict, predictions_from_dict
-    from ..frames.tasks import DEFAULT_TASK, detect_task, frame_spec
+    from ..frames.tasks import detect_task, frame_spec
     from .pickle_decode import decode
 
     enc = _Encoder()

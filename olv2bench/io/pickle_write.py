@@ -8,10 +8,12 @@ from typing import Any, Callable, Dict, List, Union
 
 import numpy as np
 
+from ..errors import InputError
 from ..frames.dataset import GroundTruth, Predictions
+from ..frames.tasks import frame_spec
 from ._atomic import AtomicFile
 
-__all__ = ["frame_to_official", "ls_frame_to_official", "dump_predictions", "dump_ground_truth"]
+__all__ = ["frame_to_official", "ls_frame_to_official", "official_writer", "dump_predictions", "dump_ground_truth"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -86,13 +88,24 @@ def ls_frame_to_official(frame: Any, predictions: bool) -> Dict[str, Any]:
             "topology_lste": _topology(frame.topology_lste, predictions)}
 
 
-def _to_official(task: str) -> Callable[[Any, bool], Dict[str, Any]]:
-    return ls_frame_to_official if task == "lanesegment" else frame_to_official
+def official_writer(task: str) -> Callable[[Any, bool], Dict[str, Any]]:
+    """The task's frame-to-official-dict writer (:attr:`olv2bench.tasks.TaskFormats.to_official`).
+
+    Raises
+    ------
+    InputError
+        The task has no official per-frame dicts olv2bench writes.
+    """
+    formats = getattr(frame_spec(task), "formats", None)
+    write = None if formats is None else formats.to_official
+    if write is None:
+        raise InputError(f"the {task} task has no official pickle format olv2bench writes")
+    return write
 
 
 def dump_predictions(predictions: Predictions, path: PathLike) -> int:
     """Write predictions (of either task) as an official submission pickle. Returns the frame count."""
-    official = _to_official(predictions.task)
+    official = official_writer(predictions.task)
     data = dict(predictions.metadata)
     data["results"] = {t: {"predictions": official(f, True)} for t, f in predictions.frames.items()}
     _atomic_pickle(data, path)
@@ -101,7 +114,7 @@ def dump_predictions(predictions: Predictions, path: PathLike) -> int:
 
 def dump_ground_truth(ground_truth: GroundTruth, path: PathLike) -> int:
     """Write ground truth (of either task) as an official collection pickle. Returns the frame count."""
-    official = _to_official(ground_truth.task)
+    official = official_writer(ground_truth.task)
     data = {
         t: {"segment_id": t[1], "timestamp": t[2], "annotation": official(f, False)}
         for t, f in ground_truth.frames.items()

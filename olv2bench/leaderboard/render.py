@@ -37,8 +37,9 @@ import re
 import unicodedata
 from typing import Any, Dict, List, Optional, Sequence
 
-from ..constants import BREAKDOWN_COUNTS, METRIC_NAMES, Task
+from ..constants import METRIC_NAMES
 from ..errors import InputError, spreadsheet_safe
+from ..tasks import task_spec
 from .store import write_all_atomic
 
 __all__ = ["write_outputs", "PNG_NAME", "render_markdown", "render_csv", "render_latex", "render_html", "render_png", "marks",
@@ -210,21 +211,10 @@ def _markdown_groups(w, report: Dict[str, Any], metrics: Sequence[str]) -> None:
 def _markdown_breakdowns(w, report: Dict[str, Any], rows: Sequence[Dict[str, Any]], p: str,
                          metrics: Sequence[str]) -> None:
     """The breakdown table of protocol ``p``: close/far, intersection, segments, with the task's GT counts."""
-    task = Task(report["task"])
-    counts = BREAKDOWN_COUNTS[task]
+    spec = task_spec(report["task"])
+    counts = spec.breakdown_counts
     w(f"\n### Breakdowns, protocol {md_escape(p)}\n\n")
-    x = f"{report['close_far_x_m']:g}"
-    if task is Task.LANESEGMENT:
-        w(f"Close (every centerline point \\|x\\| at most {x} m) and far lane segments, areas by their own "
-          "points, GT and predictions filtered alike, topology restricted to the kept segments; intersection / "
-          "non_intersection (GT by its is_intersection_or_connector flag, predictions by their nearest GT "
-          "segment, areas all kept; only where the GT has the flag); traffic elements all kept; then each "
-          "scene segment on its own:\n\n")
-    else:
-        w(f"Close (every point \\|x\\| at most {x} m) and far lanes, GT and predictions "
-          "filtered alike, topology restricted to the kept lanes; intersection / non_intersection (GT by its "
-          "is_intersection_or_connector flag, predictions by their nearest GT lane; only where the GT has the "
-          "flag); then each segment on its own:\n\n")
+    w(spec.breakdowns_note_md.format(x=f"{report['close_far_x_m']:g}") + "\n\n")
     w("| Entry | part | " + "".join(f"{h} | " for _, h in counts) + " | ".join(metrics) + " |\n"
       + "|---" * (2 + len(counts) + len(metrics)) + "|\n")
     for e in rows:

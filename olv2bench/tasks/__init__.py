@@ -76,13 +76,19 @@ class TaskFormats:
     read_parquet : callable ``(path, kind) -> GroundTruth or Predictions``, optional
         ``kind`` is ``"ground_truth"`` or ``"predictions"``.
     write_parquet : callable ``(data, path, kind, options) -> int``, optional
-        Frames written; ``options`` are the writer's keyword options.
+        Frames written; ``options`` are the writer's keyword options (``progress`` among them).
+    parquet_kind : callable ``(path) -> str``, optional
+        Whether a Parquet file of the task holds ``"predictions"`` or ``"ground_truth"``.
+    to_official : callable ``(frame, predictions) -> dict``, optional
+        A frame as the official per-frame dict (``predictions``: with confidences), for the official pickles.
     """
 
     tree_files: Optional[Callable[[str, Optional[str]], Any]] = None
     read_tree: Optional[Callable[[str, Optional[str], Optional[int], Any], Any]] = None
     read_parquet: Optional[Callable[[str, str], Any]] = None
     write_parquet: Optional[Callable[[Any, str, str, Mapping[str, Any]], int]] = None
+    parquet_kind: Optional[Callable[[str], str]] = None
+    to_official: Optional[Callable[[Any, bool], Dict[str, Any]]] = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,6 +133,8 @@ class TaskSpec(FrameSpec):
         How the protocols differ, under the score table (:data:`TOP_PROTOCOL_NOTE` for the built-in tasks).
     close_far_note : str
         What close and far mean, under the breakdown table (``{x}``: the limit in metres).
+    breakdowns_note_md : str
+        What each breakdown keeps, above the leaderboard's Markdown breakdown table (``{x}`` as above).
     frame_rows : callable ``(evidence, config) -> list``, optional
         The per-frame rows of :attr:`~olv2bench.result.Result.per_frame` (None: the lane tasks'
         :func:`~olv2bench.metrics.per_frame.frame_rows`).
@@ -154,6 +162,7 @@ class TaskSpec(FrameSpec):
     legend: str = ""
     protocol_note: str = ""
     close_far_note: str = ""
+    breakdowns_note_md: str = "Each breakdown part on its own:"
     frame_rows: Optional[Callable[[Sequence[Any], EvalConfig], List[Any]]] = None
     frame_table: Optional[Callable[[Sequence[Any]], Dict[str, List[Any]]]] = None
     readers: Optional[TaskReaders] = None

@@ -85,6 +85,18 @@ def _write_parquet(data, path, kind, options):
     return write(data, path, **options)
 
 
+def _parquet_kind(path):
+    from ..io.parquet_io import parquet_kind
+
+    return parquet_kind(path)
+
+
+def _to_official(frame, predictions):
+    from ..io.pickle_write import frame_to_official
+
+    return frame_to_official(frame, predictions)
+
+
 #: The centerline task's spec.
 SPEC = register_task(TaskSpec(
     **{f.name: getattr(FRAME_SPECS[Task.CENTERLINE.value], f.name)
@@ -104,6 +116,10 @@ SPEC = register_task(TaskSpec(
            "is not part of it",
     protocol_note=TOP_PROTOCOL_NOTE,
     formats=TaskFormats(tree_files=_tree_files, read_tree=_read_tree, read_parquet=_read_parquet,
-                        write_parquet=_write_parquet),
+                        write_parquet=_write_parquet, parquet_kind=_parquet_kind, to_official=_to_official),
+    breakdowns_note_md=("Close (every point \\|x\\| at most {x} m) and far lanes, GT and predictions "
+                        "filtered alike, topology restricted to the kept lanes; intersection / non_intersection (GT "
+                        "by its is_intersection_or_connector flag, predictions by their nearest GT lane; only where "
+                        "the GT has the flag); then each segment on its own:"),
     close_far_note="close: every lane point within |x| <= {x:g} m; far: the other lanes",
 ), replace=True)

@@ -76,8 +76,25 @@ def _read_parquet(path, kind):
 def _write_parquet(data, path, kind, options):
     from ..io import parquet_lanesegment as pq
 
+    options = dict(options)
+    progress = options.pop("progress", None)  # the lane-segment writers write in one go: told once, at the end
     write = pq.write_ls_ground_truth if kind == "ground_truth" else pq.write_ls_predictions
-    return write(data, path, **options)
+    n = write(data, path, **options)
+    if progress:
+        progress(n, n)
+    return n
+
+
+def _parquet_kind(path):
+    from ..io.parquet_lanesegment import ls_parquet_kind
+
+    return ls_parquet_kind(path)
+
+
+def _to_official(frame, predictions):
+    from ..io.pickle_write import ls_frame_to_official
+
+    return ls_frame_to_official(frame, predictions)
 
 
 #: The lane-segment task's spec.
@@ -98,7 +115,12 @@ SPEC = register_task(TaskSpec(
     legend="OLUS = (DET_l + DET_a + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 5",
     protocol_note=TOP_PROTOCOL_NOTE,
     formats=TaskFormats(tree_files=_tree_files, read_tree=_read_tree, read_parquet=_read_parquet,
-                        write_parquet=_write_parquet),
+                        write_parquet=_write_parquet, parquet_kind=_parquet_kind, to_official=_to_official),
+    breakdowns_note_md=("Close (every centerline point \\|x\\| at most {x} m) and far lane segments, areas by "
+                        "their own points, GT and predictions filtered alike, topology restricted to the kept "
+                        "segments; intersection / non_intersection (GT by its is_intersection_or_connector flag, "
+                        "predictions by their nearest GT segment, areas all kept; only where the GT has the flag); "
+                        "traffic elements all kept; then each scene segment on its own:"),
     close_far_note="close: every centerline point of a segment, and every point of an area, within |x| <= {x:g} m; "
                    "far: the others",
 ), replace=True)
