@@ -85,8 +85,22 @@ class FrameSpec:
         return self.claims(data) if self.claims is not None else self.frame_key in data
 
 
-#: Every registered task's frame half, by name; the built-in tasks first.
-FRAME_SPECS: Dict[str, FrameSpec] = {
+class _ByName(Dict[str, FrameSpec]):
+    """A dict keyed by task name that also takes a :class:`~olv2bench.constants.Task` (whose hash is not its name's)."""
+
+    def __getitem__(self, key: Any) -> FrameSpec:
+        return super().__getitem__(key.value if isinstance(key, Task) else key)
+
+    def __contains__(self, key: Any) -> bool:
+        return super().__contains__(key.value if isinstance(key, Task) else key)
+
+    def get(self, key: Any, default: Any = None) -> Any:
+        return super().get(key.value if isinstance(key, Task) else key, default)
+
+
+#: Every registered task's frame half, by name (a :class:`~olv2bench.constants.Task` works too); the built-in
+#: tasks first.
+FRAME_SPECS: Dict[str, FrameSpec] = _ByName({
     Task.CENTERLINE.value: FrameSpec(
         task=Task.CENTERLINE,
         frame_key="lane_centerline",
@@ -109,7 +123,7 @@ FRAME_SPECS: Dict[str, FrameSpec] = {
         out_of_range=lane_out_of_range,
         raw_lanes=count_raw_lanes,
     ),
-}
+})
 #: The task of a collection whose first frame no task claims (and of an empty one).
 DEFAULT_TASK: str = Task.CENTERLINE.value
 
