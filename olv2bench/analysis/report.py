@@ -26,7 +26,7 @@ import numpy as np
 
 from ..bounds import check_pictures, check_resamples
 from ..config import FRAME_PARTS, EvalConfig
-from ..constants import AREA_THRESHOLDS_M, task_metrics
+from ..constants import AREA_THRESHOLDS_M
 from ..errors import OLV2BenchWarning
 from ..evaluator import evaluate_protocols, pair_frames
 from ..frames.dataset import GroundTruth, Predictions
@@ -151,7 +151,7 @@ def compare(gt: GroundTruth, pred_a: Predictions, pred_b: Predictions, config: E
     sa = bootstrap.resampled_metrics(bootstrap.from_evidence(a.evidence), weights, [config.protocol])[config.protocol]
     sb = bootstrap.resampled_metrics(bootstrap.from_evidence(b.evidence), weights, [config.protocol])[config.protocol]
     change = {}
-    for m in task_metrics(a.result.task):
+    for m in task_spec(a.result.task).metrics:
         lo, hi = bootstrap.interval(sb[m] - sa[m])
         change[m] = (b.result[m] - a.result[m], lo, hi)
     return Comparison(a=a, b=b, change=change, resamples=resamples)
@@ -207,7 +207,7 @@ def _segments(r: Result) -> bool:
 
 def _summary(results: Sequence[Tuple[str, Result]]) -> str:
     """The task's metrics of each result, and the F-score (centerline task)."""
-    names = list(task_metrics(results[0][1].task))
+    names = list(task_spec(results[0][1].task).metrics)
     fscore = task_spec(results[0][1].task).f_score
     rows = [[_txt(n)] + [_num(r[m]) for m in names] + ([_num(r.f_score)] if fscore else []) for n, r in results]
     return _table(["submission"] + names + (["F_score"] if fscore else []), rows)
@@ -231,7 +231,7 @@ def _breakdowns(r: Result) -> List[str]:
     """One sortable table of the result's breakdown parts (close/far, intersection, segments), if any."""
     if not r.breakdowns:
         return []
-    names = list(task_metrics(r.task))
+    names = list(task_spec(r.task).metrics)
     counts = task_spec(r.task).breakdown_counts
     grouped = {part: p for part, p in r.breakdowns.items() if r.breakdown_kinds.get(part) == "group"}
     rows = [[_txt(part)] + [_num(p[m]) for m in names] + [_int(p.counts.get(k, 0)) for k, _ in counts]

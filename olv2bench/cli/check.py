@@ -35,7 +35,6 @@ from ..constants import (
     FSCORE_KEY,
     Protocol,
     Task,
-    task_metrics,
 )
 from ..errors import InputError, clip, quote
 from ..frames.tasks import DEFAULT_TASK
@@ -218,7 +217,7 @@ def _parts(value: Any, task: str, source: str, field: str) -> Dict[str, Dict[str
         if not isinstance(part, dict):
             raise InputError(f"expected a breakdown part, got {type(part).__name__}", source=source, field=where)
         numbers = {}
-        for m in task_metrics(task):
+        for m in task_spec(task).metrics:
             if m not in part:
                 raise InputError(f"missing {m!r}", source=source, field=f"{where}.{m}")
             numbers[m] = _unit(part[m], source, f"{where}.{m}")
@@ -275,7 +274,7 @@ def _block(block: Any, key: Optional[str], source: str) -> ResultBlock:
     metrics = {}
     for m in names:
         if m not in block:
-            other = [t.value for t in Task if t.value != task and all(k in block for k in task_metrics(t.value))]
+            other = [t for t in TASKS if t != task and all(k in block for k in task_spec(t).metrics)]
             said = f"its 'task' is {quote(task, 40)}" if "task" in block else "it has no 'task' key"
             hint = f" ({said}, but the {other[0]} task's metrics)" if other else ""
             raise InputError(f"missing {m!r}{hint}", source=source, field=f"{prefix}{m}")

@@ -10,9 +10,10 @@ from typing import Any, Dict, List, Optional
 
 from ..bounds import check_pictures, check_resamples
 from ..config import EvalConfig
-from ..constants import DEFAULT_PROTOCOL, MAX_BOOTSTRAP_RESAMPLES, MAX_PICTURES, PROTOCOL_NAMES, task_metrics
+from ..constants import DEFAULT_PROTOCOL, MAX_BOOTSTRAP_RESAMPLES, MAX_PICTURES, PROTOCOL_NAMES
 from ..errors import InputError, clip
 from ..io._atomic import TEMP_SUFFIX, check_target, os_error, refuse_inputs, write_atomic
+from ..tasks import task_spec
 from .inputs import (
     POINT_INTERVAL_HELP,
     add_frames_option,
@@ -214,7 +215,7 @@ def run_trend(args: argparse.Namespace) -> int:
         del pred
         checkpoints.append(Checkpoint(path=path, x=x, results=results))
     save_trend_png(checkpoints, args.out)
-    names = task_metrics(gt.task)
+    names = task_spec(gt.task).metrics
     if args.json:
         payload: Dict[str, Any] = {
             c.path: {"x": c.x, **{p: r.to_dict() for p, r in c.results.items()}} for c in checkpoints

@@ -14,8 +14,10 @@ import os
 import re
 from typing import Any, Dict, List, Optional, Tuple
 
-from ..constants import Protocol, Task, TieOrder, task_metrics
+from ..constants import Protocol, Task, TieOrder
 from ..errors import InputError
+from ..frames.tasks import DEFAULT_TASK
+from ..tasks import task_spec
 
 __all__ = ["Entry", "PublishedRow", "Manifest", "load_manifest", "resolve_inside", "parse_params", "format_params", "quote",
            "MAX_MANIFEST_BYTES", "MAX_TEXT_CHARS"]
@@ -151,7 +153,7 @@ class Manifest:
     published_baseline: Optional[str]
     published: Tuple[PublishedRow, ...]
     #: The task every file of the board is of (``"task"`` in the manifest; default centerline).
-    task: Task = Task.CENTERLINE
+    task: Task = Task(DEFAULT_TASK)
     #: Whether the board shows breakdowns: close/far, intersection (where the GT has its flags) and each
     #: segment (``"breakdowns"`` in the manifest; default true for centerline boards, false for lane segments).
     breakdowns: bool = True
@@ -167,7 +169,7 @@ class Manifest:
     @property
     def metrics(self) -> Tuple[str, ...]:
         """The task's metric names, the overall score (the ranking key: OLS or OLUS) last."""
-        return task_metrics(self.task)
+        return task_spec(self.task).metrics
 
 
 def _fail(path: str, field: str, message: str):
@@ -231,7 +233,7 @@ def load_manifest(folder) -> Manifest:
     for k in raw:
         if k not in known:
             _fail(path, quote(k), f"unknown key; expected one of {', '.join(sorted(known))}")
-    task_name = _get(raw, "task", str, path, "", Task.CENTERLINE.value)
+    task_name = _get(raw, "task", str, path, "", DEFAULT_TASK)
     try:
         task = Task(task_name)
     except ValueError:
@@ -261,11 +263,11 @@ def load_manifest(folder) -> Manifest:
     if close_far < 0:
         _fail(path, "close_far_x_m", f"must not be negative, got {close_far}")
     # Lane-segment boards show breakdowns only when asked: scoring every part takes about 4x as long.
-    breakdowns = _get(raw, "breakdowns", bool, path, "", task is Task.CENTERLINE)
+    breakdowns = _get(raw, "breakdowns", bool, path, "", task_spec(task).board_breakdowns)
     point_interval = _get(raw, "point_interval", int, path, "")
     if point_interval is not None and point_interval < 1:
         _fail(path, "point_interval", f"must be a positive integer, got {point_interval}")
-    if point_interval is not None and task is not Task.CENTERLINE:
+    if point_interval is not None and not task_spec(task).point_interval:
         _fail(path, "point_interval", "applies to centerline JSON trees; lane segments are resampled to fixed "
                                       "point counts")
 
@@ -384,7 +386,7 @@ def _published(pub: Dict[str, Any], task: Task, path: str) -> Tuple[List[Publish
             _fail(path, f + "name", f"duplicate published row name {quote(name)}")
         pub_names.add(name)
         metrics = {}
-        for m in task_metrics(task):
+        for m in task_spec(task).metrics:
             v = _get(r, m, float, path, f, required=True)
             if not (math.isfinite(v) and 0 <= v <= 1):
                 _fail(path, f + m, f"expected a number in [0, 1], got {v}")

@@ -18,10 +18,11 @@ import subprocess
 import sys
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from ..constants import X_PATTERN_SECONDS, task_metrics
+from ..constants import X_PATTERN_SECONDS
 from ..errors import InputError, one_line, quote
 from ..io._atomic import AtomicFile
 from ..result import Result
+from ..tasks import task_spec
 
 __all__ = ["Checkpoint", "checkpoint_order", "best_index", "save_trend_png"]
 
@@ -177,8 +178,8 @@ def save_trend_png(checkpoints: Sequence[Checkpoint], path: str, metrics: Sequen
     if len(tasks) != 1:
         raise ValueError(f"checkpoints must be of one task, got {tasks or 'none'}")
     plt = require_matplotlib()
-    overall = task_metrics(tasks[0])[-1]
-    names = list(metrics) or list(task_metrics(tasks[0]))
+    overall = task_spec(tasks[0]).metrics[-1]
+    names = list(metrics) or list(task_spec(tasks[0]).metrics)
     protocols = sorted({p for c in checkpoints for p in c.results})
     with plt.rc_context({"text.usetex": False, "text.parse_math": False}):
         fig, axes = plt.subplots(1, len(protocols), figsize=(6.5 * len(protocols), 4.5), dpi=100, squeeze=False)

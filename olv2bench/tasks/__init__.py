@@ -141,6 +141,8 @@ class TaskSpec(FrameSpec):
     frame_table : callable ``(results) -> dict of str to list``, optional
         The per-frame table of results of one frame set (``--per-frame``; None: the lane tasks'
         :func:`~olv2bench.result.lane_frame_table`).
+    board_breakdowns : bool
+        Whether a leaderboard of the task shows its breakdowns unless its manifest says otherwise.
     readers : TaskReaders, optional
         The task's own file format, where it has one.
     formats : TaskFormats, optional
@@ -165,6 +167,7 @@ class TaskSpec(FrameSpec):
     breakdowns_note_md: str = "Each breakdown part on its own:"
     frame_rows: Optional[Callable[[Sequence[Any], EvalConfig], List[Any]]] = None
     frame_table: Optional[Callable[[Sequence[Any]], Dict[str, List[Any]]]] = None
+    board_breakdowns: bool = False
     readers: Optional[TaskReaders] = None
     formats: Optional[TaskFormats] = None
 

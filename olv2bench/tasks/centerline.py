@@ -108,6 +108,7 @@ SPEC = register_task(TaskSpec(
     aggregate_protocols=aggregate_protocols,
     breakdown_kinds=("close_far", "intersection", "segment", "group"),
     f_score=True,
+    board_breakdowns=True,
     kit_dict=_kit_dict,
     count_line=_count_line,
     part_columns=(("GT/pred lanes", COUNT_GT_LANES, COUNT_PRED_LANES, 18),),
