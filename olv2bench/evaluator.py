@@ -996,9 +996,9 @@ def evaluate(
         ``Result.breakdowns``, as Results.
     close_far_x_m : float, optional
         The close/far limit in metres (default 25).
-    task : {"centerline", "lanesegment"}, optional
+    task : {"centerline", "lanesegment"} or a registered task's name, optional
         Insist on a task (by default it is read from the inputs; bad input
-        of the other task is refused). Both tasks have the same breakdowns
+        of another task is refused; ``olv2bench.tasks.register_task`` adds tasks). Both tasks have the same breakdowns
         (for lane segments see ``docs/lanesegment.md``).
     point_interval : int, optional
         Centerline ground truth given as dicts: keep every N-th point of each

@@ -202,7 +202,7 @@ class Result:
     version : str
         olv2bench version.
     task : str
-        ``"centerline"`` or ``"lanesegment"``.
+        ``"centerline"``, ``"lanesegment"`` or a registered task's name (:mod:`olv2bench.tasks`).
     area_ap : dict
         Lane-segment task: per area category, AP at each Chamfer threshold.
     ground_truth : GroundTruthIdentity or None

@@ -74,7 +74,7 @@ class GroundTruth:
         Every how many lane points were kept when reading (the JSON tree);
         None when the source stores the points as they are scored.
     task : str
-        ``"centerline"`` or ``"lanesegment"``.
+        ``"centerline"``, ``"lanesegment"`` or a registered task's name (:mod:`olv2bench.tasks`).
     meta : dict of token to FrameMeta
         The frames' ``meta_data.source`` and ``source_id``, where the source
         has them (the kit's collections, the JSON tree, olv2bench's Parquet
