@@ -133,3 +133,49 @@ def test_score_command_with_per_frame(tmp_path):
     assert "0.5250" in out.stdout and "PS = DET_p" in out.stdout
     out = subprocess.run(cmd[:6] + ["--task", "nosuch"], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 2 and "nosuch" in out.stderr and "points" in out.stderr
+
+
+def test_registry_refuses_clashes_and_incomplete_specs():
+    import dataclasses
+
+    from olv2bench.tasks import TaskSpec, register_task, unregister_task
+
+    with pytest.raises(ValueError, match="already registered"):
+        register_task(plugin_points.SPEC)
+    with pytest.raises(ValueError, match="frame key 'points' is task 'points'"):
+        register_task(dataclasses.replace(plugin_points.SPEC, task="points2"))
+    with pytest.raises(ValueError, match="needs evidence_fn"):
+        dataclasses.replace(plugin_points.SPEC, task="points3", evidence_fn=None)
+    with pytest.raises(TypeError):
+        register_task(object())
+    with pytest.raises(ValueError, match="built-in"):
+        unregister_task("centerline")
+    other = register_task(dataclasses.replace(plugin_points.SPEC, task="points4", frame_key="points4"))
+    try:
+        assert task_spec("points4") is other and isinstance(other, TaskSpec)
+    finally:
+        unregister_task("points4")
+    with pytest.raises(ValueError, match="task must be one of"):
+        task_spec("points4")
+
+
+def test_a_broken_plugin_is_a_warning(monkeypatch):
+    from olv2bench.frames import tasks as registry
+
+    class Point:
+        name, value = "broken", "nowhere:SPEC"
+
+        def load(self):
+            raise ImportError("no module named nowhere")
+
+    class Found(dict):
+        def select(self, group):
+            return [Point()] if group == registry.ENTRY_POINT_GROUP else []
+
+    import importlib.metadata
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", lambda: Found())
+    monkeypatch.setattr(registry, "_PLUGINS_LOADED", [False])
+    with pytest.warns(olv2bench.OLV2BenchWarning, match="'broken'.*could not be loaded"):
+        registry.load_plugins()
+    assert "broken" not in TASKS

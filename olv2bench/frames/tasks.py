@@ -16,10 +16,11 @@ no registered task (:func:`load_plugins`).
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any, Callable, Dict, Mapping, Optional, Tuple, Union
 
 from ..constants import Task
-from ..errors import InputError
+from ..errors import InputError, OLV2BenchWarning
 from . import frame as _centerline
 from . import lanesegment as _lanesegment
 from .frame import Token
@@ -154,7 +155,8 @@ def load_plugins() -> None:
     """Register the tasks other installed packages name under :data:`ENTRY_POINT_GROUP` (once).
 
     An entry point is a :class:`~olv2bench.tasks.TaskSpec` (registered here)
-    or a callable that registers its tasks itself.
+    or a callable that registers its tasks itself. One that cannot be loaded
+    is warned about (:class:`~olv2bench.errors.OLV2BenchWarning`) and left out.
     """
     if _PLUGINS_LOADED[0]:
         return
@@ -167,14 +169,16 @@ def load_plugins() -> None:
     points = (found.select(group=ENTRY_POINT_GROUP) if hasattr(found, "select")
               else found.get(ENTRY_POINT_GROUP, ()))  # Python 3.8, 3.9
     for point in points:
-        obj = point.load()
-        if isinstance(obj, FrameSpec):
-            if obj.name not in FRAME_SPECS:
-                from ..tasks import register_task
-
-                register_task(obj)  # type: ignore[arg-type]
-        elif callable(obj):
-            obj()
+        try:
+            obj = point.load()
+            if isinstance(obj, FrameSpec):  # a TaskSpec (checked as it was made)
+                if obj.name not in FRAME_SPECS:
+                    register_frame_spec(obj)
+            elif callable(obj):
+                obj()
+        except Exception as exc:  # another package's bug: said once, and the other tasks still work
+            warnings.warn(f"the task plug-in {point.name!r} ({point.value}) could not be loaded: "
+                          f"{type(exc).__name__}: {str(exc)[:100]}", OLV2BenchWarning, stacklevel=2)
 
 
 def as_task(task: Union[str, Task, FrameSpec]) -> Union[Task, str]:

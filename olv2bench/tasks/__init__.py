@@ -171,6 +171,15 @@ class TaskSpec(FrameSpec):
     readers: Optional[TaskReaders] = None
     formats: Optional[TaskFormats] = None
 
+    def __post_init__(self) -> None:
+        missing = [n for n in ("evidence_fn", "aggregate_fn", "overall_score", "count_line") if getattr(self, n) is None]
+        if not self.metric_names:
+            missing.insert(0, "metric_names")
+        if not self.frame_types:
+            missing.append("frame_types")
+        if missing:
+            raise ValueError(f"task {self.name!r}: its TaskSpec needs {', '.join(missing)}")
+
     def evidence(self, pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, protocols: Sequence[Protocol],
                  breakdowns: Optional[Breakdowns] = None) -> List[Any]:
         """Per-frame evidence of ``pairs`` (validated frames of this task) under ``protocols``.
@@ -267,17 +276,11 @@ def register_task(spec: TaskSpec, replace: bool = False) -> TaskSpec:
     TypeError
         ``spec`` is not a :class:`TaskSpec`.
     ValueError
-        The name is taken, or the spec lacks a part every task needs.
+        The name is taken, or the frame key is another task's (a :class:`TaskSpec` that lacks a part every
+        task needs is refused as it is made).
     """
     if not isinstance(spec, TaskSpec):
         raise TypeError(f"register_task takes a TaskSpec, got {type(spec).__name__}")
-    missing = [n for n in ("evidence_fn", "aggregate_fn", "overall_score", "count_line") if getattr(spec, n) is None]
-    if not spec.metric_names:
-        missing.insert(0, "metric_names")
-    if missing:
-        raise ValueError(f"task {spec.name!r}: its spec needs {', '.join(missing)}")
-    if not spec.frame_types:
-        raise ValueError(f"task {spec.name!r}: its spec needs its frame_types")
     return register_frame_spec(spec, replace=replace)  # type: ignore[return-value]
 
 
