@@ -111,14 +111,12 @@ def _task_counter():
 
 
 #: Files that still name a specific task outside the registry and the tasks' own modules (issue 23, pending):
-#: the kit's two entry points (compat/_calls.py), the Task enum and its constants, the centerline Parquet writer
-#: refusing a lane-segment frame (io/parquet_io.py), a lane segment's "centerline" field named in the pickle
-#: worker's frame check (a field, not the task), the leaderboard's store and bootstrap, and the
-#: evidence arrays (metrics/evidence_io.py), which lay out the built-in tasks' evidence. The engine path a task
-#: goes through (evaluator, parallel, frames, readers' dispatch, result, table, report, cli) is not in it.
+#: the kit's two entry points (compat/_calls.py), the Task enum and its constants, and the evidence arrays
+#: (metrics/evidence_io.py) with the leaderboard's store and bootstrap, which lay out and resample the built-in
+#: tasks' evidence. The engine path a task goes through (evaluator, parallel, frames, readers' dispatch, result,
+#: table, report, cli) is not in it.
 TASK_NAMING_PENDING = {
-    "compat/_calls.py", "constants.py", "io/parquet_io.py", "io/pickle_worker.py", "leaderboard/bootstrap.py",
-    "leaderboard/store.py", "metrics/evidence_io.py",
+    "compat/_calls.py", "constants.py", "leaderboard/bootstrap.py", "leaderboard/store.py", "metrics/evidence_io.py",
 }
 
 

@@ -27,7 +27,7 @@ from .frame import Token
 from .rules import count_raw_lanes, lane_out_of_range
 
 __all__ = ["FrameSpec", "FRAME_SPECS", "ENTRY_POINT_GROUP", "frame_spec", "detect_task", "as_task",
-           "register_frame_spec", "load_plugins", "spec_of_frame", "DEFAULT_TASK"]
+           "register_frame_spec", "load_plugins", "spec_of_frame", "claimant", "DEFAULT_TASK"]
 
 #: The entry-point group under which other packages name their tasks (a :class:`olv2bench.tasks.TaskSpec`,
 #: or a callable that registers one).
@@ -58,8 +58,8 @@ class FrameSpec:
     raw_lanes : callable ``(frame) -> int``, optional
         GT lanes still of the info files' raw point count (:func:`~olv2bench.frames.rules.count_raw_lanes`);
         None: the task has no such rule.
-    raw_lanes_fix : str
-        The fix the raw-lanes warning names (:func:`~olv2bench.frames.rules.raw_lanes_warning`).
+    title : str
+        The task's name in messages (default: :attr:`name`; ``"lane-segment"``).
     point_interval : bool
         Whether GT lanes given as dicts may be subsampled (``point_interval=``).
     """
@@ -73,13 +73,18 @@ class FrameSpec:
     claims: Optional[Callable[[Mapping[str, Any]], bool]] = None
     out_of_range: Optional[Callable[[Any], Any]] = None
     raw_lanes: Optional[Callable[[Any], int]] = None
-    raw_lanes_fix: str = ""
+    title: str = ""
     point_interval: bool = False
 
     @property
     def name(self) -> str:
         """The task's name, a plain string (``"centerline"``, ``"lanesegment"``, or a plug-in's)."""
         return self.task.value if isinstance(self.task, Task) else str(self.task)
+
+    @property
+    def display(self) -> str:
+        """The task's name in messages (:attr:`title`, else :attr:`name`)."""
+        return self.title or self.name
 
     def is_of(self, data: Mapping[str, Any]) -> bool:
         """Whether a per-frame dict is of this task (:attr:`claims`, else it has :attr:`frame_key`)."""
@@ -121,6 +126,7 @@ FRAME_SPECS: Dict[str, FrameSpec] = _ByName({
         empty_pred_frame=_lanesegment.ls_empty_pred_frame,
         frame_types=(_lanesegment.LaneSegmentFrame,),
         claims=_lanesegment.is_lanesegment_dict,
+        title="lane-segment",
         out_of_range=lane_out_of_range,
         raw_lanes=count_raw_lanes,
     ),
@@ -215,7 +221,7 @@ def spec_of_frame(frame: Any) -> Optional[FrameSpec]:
     return None
 
 
-def _claimant(inner: Mapping[str, Any]) -> Optional[FrameSpec]:
+def claimant(inner: Mapping[str, Any]) -> Optional[FrameSpec]:
     """The task that claims a per-frame dict: the first other task that does, else the default task where it has its key."""
     default = FRAME_SPECS[DEFAULT_TASK]
     for spec in FRAME_SPECS.values():
@@ -241,10 +247,10 @@ def detect_task(frames: Mapping[Any, Any], key: str, *, source: Optional[str] = 
     for entry in frames.values():
         inner = entry.get(key) if isinstance(entry, Mapping) else None
         if isinstance(inner, Mapping):
-            found = _claimant(inner)
+            found = claimant(inner)
             if found is None and not _PLUGINS_LOADED[0]:
                 load_plugins()
-                found = _claimant(inner)
+                found = claimant(inner)
             if found is None:
                 found = FRAME_SPECS[DEFAULT_TASK]
         break

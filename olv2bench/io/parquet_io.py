@@ -31,8 +31,8 @@ from ..frames.checks import (
 from ..frames.dataset import FrameMeta, GroundTruth, Predictions, submission_metadata
 from ..frames.fields import RANK_DTYPE
 from ..frames.frame import Edges, Frame, Token, as_token, narrowest_rank, pred_frame
-from ..frames.lanesegment import LaneSegmentFrame, is_lanesegment_dict
 from ..frames.rules import warn_out_of_range
+from ..frames.tasks import claimant, spec_of_frame
 from ..jsonable import to_jsonable
 from ._atomic import AtomicFile, os_error
 from .parquet_common import (
@@ -500,11 +500,12 @@ class PredictionWriter(_Writer):
             writes centerline predictions (``lane_centerline``); write
             lane-segment predictions with :func:`olv2bench.io.write_predictions`.
         """
-        if isinstance(predictions, LaneSegmentFrame) or (
-                isinstance(predictions, Mapping) and is_lanesegment_dict(predictions)):
-            raise InputError("PredictionWriter writes predictions of the centerline task (lane_centerline); this "
-                             "frame is of the lane-segment task (lane_segment): write lane-segment predictions with "
-                             "olv2bench.io.write_predictions", source=self.path, token=_shown_token(token))
+        other = claimant(predictions) if isinstance(predictions, Mapping) else spec_of_frame(predictions)
+        if other is not None and Frame not in other.frame_types:
+            raise InputError(f"PredictionWriter writes predictions of the centerline task (lane_centerline); this "
+                             f"frame is of the {other.display} task ({other.frame_key}): write {other.display} "
+                             "predictions with olv2bench.io.write_predictions", source=self.path,
+                             token=_shown_token(token))
         frame = predictions if isinstance(predictions, Frame) else pred_frame(token, predictions)
         self._add_frame(frame)
 

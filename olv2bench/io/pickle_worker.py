@@ -362,8 +362,8 @@ def _check_frame(name: str, f: Dict[str, Any]) -> None:
         _matrix(f["lclc"], "lclc", (L, L))
         _matrix(f["lcte"], "lcte", (L, T))
     else:
-        L = _lines(f["centerline"], "centerline")
-        if _lines(f["left"], "left") != L or _lines(f["right"], "right") != L:
+        L, left, right = (_lines(f[side], side) for side in ("centerline", "left", "right"))
+        if left != L or right != L:
             raise Malformed("lane lines")
         A = _lines(f["area"], "area")
         _arr(f["area_category"], "area_category", "i", (A,), np.int64)
