@@ -133,6 +133,8 @@ def test_score_command_with_per_frame(tmp_path):
     assert "0.5250" in out.stdout and "PS = DET_p" in out.stdout
     out = subprocess.run(cmd[:6] + ["--task", "nosuch"], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 2 and "nosuch" in out.stderr and "points" in out.stderr
+    out = subprocess.run(cmd[:6] + ["--breakdown", "close-far"], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 2 and "no close-far breakdown" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_registry_refuses_clashes_and_incomplete_specs():

@@ -25,6 +25,7 @@ from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Seque
 
 from ..config import FRAME_PARTS, Breakdowns, EvalConfig
 from ..constants import Protocol, Task
+from ..errors import InputError
 from ..frames.tasks import FRAME_SPECS, FrameSpec, as_task, detect_task, load_plugins, register_frame_spec
 
 __all__ = ["TaskSpec", "TaskReaders", "TaskFormats", "TOP_PROTOCOL_NOTE", "task_spec", "register_task",
@@ -223,13 +224,13 @@ class TaskSpec(FrameSpec):
 
         Raises
         ------
-        ValueError
-            ``breakdowns`` names one that is not among :attr:`breakdown_kinds`.
+        InputError
+            ``breakdowns`` names one that is not among :attr:`breakdown_kinds` (an InputError is a ValueError).
         """
         kinds = tuple(FRAME_PARTS) + ("segment", "group")
         missing = [k for k in kinds if getattr(breakdowns, k, False) and k not in self.breakdown_kinds]
         if missing:
-            raise ValueError(f"the {self.name} task has no {missing[0].replace('_', '-')} breakdown "
+            raise InputError(f"the {self.name} task has no {missing[0].replace('_', '-')} breakdown "
                              f"(it has: {', '.join(k.replace('_', '-') for k in self.breakdown_kinds) or 'none'})")
 
 
