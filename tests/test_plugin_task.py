@@ -135,6 +135,16 @@ def test_score_command_with_per_frame(tmp_path):
     assert out.returncode == 2 and "nosuch" in out.stderr and "points" in out.stderr
     out = subprocess.run(cmd[:6] + ["--breakdown", "close-far"], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 2 and "no close-far breakdown" in out.stderr and "Traceback" not in out.stderr
+    # check reads its result back; report (lane frames only) refuses it in one line.
+    result = tmp_path / "r.json"
+    result.write_text(json.dumps(payload["v1.1"]))
+    base = [sys.executable, "-m", "olv2bench"]
+    out = subprocess.run(base + ["check", str(result), "--baseline", str(result)], capture_output=True, text=True,
+                         env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    out = subprocess.run(base + ["report", str(pred), str(gt), "--out", str(tmp_path / "r.html")],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 2 and "points task" in out.stderr and "internal error" not in out.stderr
 
 
 def test_registry_refuses_clashes_and_incomplete_specs():

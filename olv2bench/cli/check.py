@@ -34,7 +34,6 @@ from ..constants import (
     COUNT_GT_TRAFFIC_ELEMENTS,
     FSCORE_KEY,
     Protocol,
-    Task,
 )
 from ..errors import InputError, clip, quote
 from ..frames.tasks import DEFAULT_TASK
@@ -304,7 +303,7 @@ def _block(block: Any, key: Optional[str], source: str) -> ResultBlock:
         ground_truth=_identity(block.get("ground_truth"), source, f"{prefix}ground_truth"),
         gt_counts=gt_counts,
         version=version if isinstance(version, str) else "",
-        task=Task(task).value,
+        task=task_spec(task).name,
         breakdowns=_parts(block.get("breakdowns"), task, source, f"{prefix}breakdowns"),
     )
 

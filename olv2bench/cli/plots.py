@@ -155,6 +155,7 @@ def run_plot(args: argparse.Namespace) -> int:
     frames, _ = read_selection(args)
     gt = open_inputs([args.pred], args.gt, task=None, split=args.split, point_interval=args.point_interval,
                      frames=frames)
+    _check_frame_views(gt.task, "plot")
     with reading(args.pred):
         pred = listed_only(open_predictions(args.pred), gt, frames)
     pairs = list(pair_frames(gt, pred, args.allow_missing_frames, args.gt_frames_only))
@@ -264,6 +265,7 @@ def run_report(args: argparse.Namespace) -> int:
     # Both files' tasks are checked (cheaply) before the GT is read and A is scored.
     gt = open_inputs(args.files[:-1], args.files[-1], task=None, split=args.split, point_interval=args.point_interval,
                      frames=frames)
+    _check_frame_views(gt.task, "report")
     if len(args.files) == 3:
         check_resamples(args.bootstrap, len(gt.frames), option="bootstrap")
     preds = []
@@ -285,3 +287,10 @@ def run_report(args: argparse.Namespace) -> int:
     write_atomic(page_path, page.encode("utf-8", "backslashreplace"))  # a lone surrogate of a token shown as \udcff
     write_out(f"wrote {page_path}\n")
     return 0
+
+
+def _check_frame_views(task: str, command: str) -> None:
+    """Refuse a task whose frames the bird's-eye plots and the report cannot show (:attr:`TaskSpec.frame_views`)."""
+    if not task_spec(task).frame_views:
+        raise InputError(f"olv2bench {command} draws and analyses lane frames; the {task} task's frames are not "
+                         "of those (score them with olv2bench score)")

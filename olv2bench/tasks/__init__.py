@@ -142,6 +142,9 @@ class TaskSpec(FrameSpec):
     frame_table : callable ``(results) -> dict of str to list``, optional
         The per-frame table of results of one frame set (``--per-frame``; None: the lane tasks'
         :func:`~olv2bench.result.lane_frame_table`).
+    frame_views : bool
+        Whether its frames can be drawn and analysed frame by frame (``olv2bench plot``, ``report``; the
+        built-in tasks' lanes).
     board_breakdowns : bool
         Whether a leaderboard of the task shows its breakdowns unless its manifest says otherwise.
     readers : TaskReaders, optional
@@ -168,6 +171,7 @@ class TaskSpec(FrameSpec):
     breakdowns_note_md: str = "Each breakdown part on its own:"
     frame_rows: Optional[Callable[[Sequence[Any], EvalConfig], List[Any]]] = None
     frame_table: Optional[Callable[[Sequence[Any]], Dict[str, List[Any]]]] = None
+    frame_views: bool = False
     board_breakdowns: bool = False
     readers: Optional[TaskReaders] = None
     formats: Optional[TaskFormats] = None

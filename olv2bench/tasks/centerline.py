@@ -107,6 +107,7 @@ SPEC = register_task(TaskSpec(
     aggregate_fn=aggregate,
     aggregate_protocols=aggregate_protocols,
     breakdown_kinds=("close_far", "intersection", "segment", "group"),
+    frame_views=True,
     f_score=True,
     board_breakdowns=True,
     kit_dict=_kit_dict,

@@ -106,6 +106,7 @@ SPEC = register_task(TaskSpec(
     evidence_fn=_evidence,
     aggregate_fn=aggregate_lanesegment,
     breakdown_kinds=("close_far", "intersection", "segment", "group"),
+    frame_views=True,
     areas=True,
     kit_dict=_kit_dict,
     count_line=_count_line,
