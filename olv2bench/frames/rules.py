@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
-from typing import Any, Iterable, Optional
+from typing import Any, Callable, Dict, Iterable, Optional
 
 import numpy as np
 
@@ -37,7 +37,8 @@ from ..constants import GT_POINT_INTERVAL, GT_SUBSAMPLED_SPLITS, NUM_ATTRIBUTES,
 from ..errors import OLV2BenchWarning
 from .frame import Edges, Frame
 
-__all__ = ["RangeCounts", "count_out_of_range", "lane_out_of_range", "warn_out_of_range", "count_raw_lanes", "raw_lanes_warning"]
+__all__ = ["RangeCounts", "RANGE_RULES", "count_out_of_range", "lane_out_of_range", "no_range_rule",
+           "warn_out_of_range", "count_raw_lanes", "raw_lanes_warning"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,15 +115,25 @@ def _topology_values(mat: object) -> np.ndarray:
     return mat.values if isinstance(mat, Edges) else np.asarray(mat)
 
 
+#: The range rule of each registered task's frame class (:func:`~olv2bench.frames.tasks.register_frame_spec`
+#: files it); a frame of no class here is checked by :func:`lane_out_of_range`.
+RANGE_RULES: Dict[type, Callable[[Any], RangeCounts]] = {}
+
+
 def count_out_of_range(frame: Any) -> RangeCounts:
     """The out-of-range values of one frame (see the module docstring), by its task's rule
-    (:attr:`~olv2bench.frames.tasks.FrameSpec.out_of_range`; none: no value is out of range).
+    (:attr:`~olv2bench.frames.tasks.FrameSpec.out_of_range`, filed in :data:`RANGE_RULES`).
     """
-    from .tasks import spec_of_frame
+    for cls in type(frame).__mro__:
+        rule = RANGE_RULES.get(cls)
+        if rule is not None:
+            return rule(frame)
+    return lane_out_of_range(frame)
 
-    spec = spec_of_frame(frame)
-    rule = lane_out_of_range if spec is None else spec.out_of_range
-    return rule(frame) if rule is not None else RangeCounts()
+
+def no_range_rule(frame: Any) -> RangeCounts:
+    """The range rule of a task that has none: no value is out of range."""
+    return RangeCounts()
 
 
 def lane_out_of_range(frame: Any) -> RangeCounts:

@@ -24,10 +24,10 @@ from ..errors import InputError, OLV2BenchWarning
 from . import frame as _centerline
 from . import lanesegment as _lanesegment
 from .frame import Token
-from .rules import count_raw_lanes, lane_out_of_range
+from .rules import RANGE_RULES, count_raw_lanes, lane_out_of_range, no_range_rule
 
 __all__ = ["FrameSpec", "FRAME_SPECS", "ENTRY_POINT_GROUP", "frame_spec", "detect_task", "as_task",
-           "register_frame_spec", "load_plugins", "spec_of_frame", "claimant", "DEFAULT_TASK"]
+           "register_frame_spec", "unregister_frame_spec", "load_plugins", "spec_of_frame", "claimant", "DEFAULT_TASK"]
 
 #: The entry-point group under which other packages name their tasks (a :class:`olv2bench.tasks.TaskSpec`,
 #: or a callable that registers one).
@@ -154,7 +154,20 @@ def register_frame_spec(spec: FrameSpec, replace: bool = False) -> FrameSpec:
         if other.name != name and other.frame_key == spec.frame_key:
             raise ValueError(f"task {name!r}: its frame key {spec.frame_key!r} is task {other.name!r}'s")
     FRAME_SPECS[name] = spec
+    _file_rules(spec)
     return spec
+
+
+def _file_rules(spec: FrameSpec) -> None:
+    for cls in spec.frame_types:
+        RANGE_RULES[cls] = spec.out_of_range or no_range_rule
+
+
+def unregister_frame_spec(name: str) -> None:
+    """Forget a task filed by :func:`register_frame_spec` (its frame classes' rules too)."""
+    spec = FRAME_SPECS.pop(name)
+    for cls in spec.frame_types:
+        RANGE_RULES.pop(cls, None)
 
 
 def load_plugins() -> None:

@@ -26,7 +26,15 @@ from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Seque
 from ..config import FRAME_PARTS, Breakdowns, EvalConfig
 from ..constants import Protocol, Task
 from ..errors import InputError
-from ..frames.tasks import FRAME_SPECS, FrameSpec, as_task, detect_task, load_plugins, register_frame_spec
+from ..frames.tasks import (
+    FRAME_SPECS,
+    FrameSpec,
+    as_task,
+    detect_task,
+    load_plugins,
+    register_frame_spec,
+    unregister_frame_spec,
+)
 
 __all__ = ["TaskSpec", "TaskReaders", "TaskFormats", "TOP_PROTOCOL_NOTE", "task_spec", "register_task",
            "unregister_task", "detect_task", "TASKS", "task_names"]
@@ -302,7 +310,7 @@ def unregister_task(name: Union[str, Task]) -> None:
         raise ValueError(f"{key} is a built-in task")
     if key not in FRAME_SPECS:
         raise ValueError(f"no task named {key!r} is registered")
-    del FRAME_SPECS[key]
+    unregister_frame_spec(key)
 
 
 def task_names() -> Tuple[str, ...]:
