@@ -165,7 +165,13 @@ def _task_readers(source: str, what: str) -> Any:
     load_plugins()
     for spec in FRAME_SPECS.values():
         readers = getattr(spec, "readers", None)  # a TaskSpec's own format, where it has one
-        if readers is not None and readers.accepts(source, kind):
+        if readers is None:
+            continue
+        try:
+            ok = readers.accepts(source, kind)
+        except OSError:  # the built-in reader's message says what is wrong with the file
+            ok = False
+        if ok:
             return readers
     return None
 
