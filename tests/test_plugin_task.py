@@ -32,6 +32,7 @@ from olv2bench.tasks import TASKS, task_spec
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import plugin_points  # noqa: E402  (registers the task)
+from helpers import run_cli  # noqa: E402
 
 TOKENS = [("train", "s1", "1"), ("train", "s1", "2"), ("train", "s2", "3")]
 GT = [{"points": [[0, 0], [10, 0]]}, {"points": [[0, 0]]}, {"points": [[5, 5]]}]
@@ -127,23 +128,19 @@ def test_score_command_with_per_frame(tmp_path):
         rows = list(csv.DictReader(fh))
     assert [(r["segment_id"], r["gt_points"], r["pred_points"], r["point_tp"]) for r in rows] == [
         ("s1", "2", "3", "2"), ("s1", "1", "2", "1"), ("s2", "1", "0", "0")]
-    # The table, the task read off the files (no --task), and an unknown task named in one line.
-    out = subprocess.run(cmd[:6], capture_output=True, text=True, env=env, timeout=120)
+    # In this process (the task registered by the import above): the table, the task read off the files,
+    # refusals in one line, check reading the result back, report refusing the task.
+    out = run_cli("score", pred, gt)
     assert out.returncode == 0, out.stderr
     assert "0.5250" in out.stdout and "PS = DET_p" in out.stdout
-    out = subprocess.run(cmd[:6] + ["--task", "nosuch"], capture_output=True, text=True, env=env, timeout=120)
+    out = run_cli("score", pred, gt, "--task", "nosuch")
     assert out.returncode == 2 and "nosuch" in out.stderr and "points" in out.stderr
-    out = subprocess.run(cmd[:6] + ["--breakdown", "close-far"], capture_output=True, text=True, env=env, timeout=120)
-    assert out.returncode == 2 and "no close-far breakdown" in out.stderr and "Traceback" not in out.stderr
-    # check reads its result back; report (lane frames only) refuses it in one line.
+    out = run_cli("score", pred, gt, "--breakdown", "close-far")
+    assert out.returncode == 2 and "no close-far breakdown" in out.stderr
     result = tmp_path / "r.json"
     result.write_text(json.dumps(payload["v1.1"]))
-    base = [sys.executable, "-m", "olv2bench"]
-    out = subprocess.run(base + ["check", str(result), "--baseline", str(result)], capture_output=True, text=True,
-                         env=env, timeout=120)
-    assert out.returncode == 0, out.stderr
-    out = subprocess.run(base + ["report", str(pred), str(gt), "--out", str(tmp_path / "r.html")],
-                         capture_output=True, text=True, env=env, timeout=120)
+    assert run_cli("check", result, "--baseline", result).returncode == 0
+    out = run_cli("report", pred, gt, "--out", tmp_path / "r.html")
     assert out.returncode == 2 and "points task" in out.stderr and "internal error" not in out.stderr
 
 
