@@ -99,12 +99,12 @@ def test_other_tasks_frames_refused():
         evaluate(_gt_dict(), _pred_dict(), task="centerline")
 
 
-def _write(path, kind, frames, key):
+def _write(path, kind, frames):
+    """A file of the points task's own format (tests/plugin_points.py)."""
     doc = {"olv2bench_points": kind, "method": "toy",
            "frames": [dict(f, token=list(t)) for t, f in zip(TOKENS, frames)]}
     with open(path, "w") as fh:
         json.dump(doc, fh)
-    del key
 
 
 def test_score_command_with_per_frame(tmp_path):
@@ -114,8 +114,8 @@ def test_score_command_with_per_frame(tmp_path):
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: points-task\nVersion: 0.1\n")
     (dist / "entry_points.txt").write_text("[olv2bench.tasks]\npoints = plugin_points:SPEC\n")
     gt, pred, table = tmp_path / "gt.json", tmp_path / "pred.json", tmp_path / "frames.csv"
-    _write(gt, "ground_truth", GT, "annotation")
-    _write(pred, "predictions", PRED, "predictions")
+    _write(gt, "ground_truth", GT)
+    _write(pred, "predictions", PRED)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), HERE, os.environ.get("PYTHONPATH", "")]))
     cmd = [sys.executable, "-m", "olv2bench", "score", str(pred), str(gt), "--json", "--protocol", "both",
            "--per-frame", str(table), "--task", "points"]
