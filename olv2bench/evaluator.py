@@ -39,11 +39,12 @@ from .errors import InputError, OLV2BenchWarning, clip
 from .frames.dataset import GroundTruth, Predictions, ground_truth_from_dict, predictions_from_dict
 from .frames.frame import Frame, Token, as_token
 from .frames.pairing import frame_pairs, pair_frames
-from .frames.rules import RangeCounts, count_out_of_range, count_raw_lanes, raw_lanes_warning
+from .frames.rules import RangeCounts, count_out_of_range, raw_lanes_warning
 from .frames.selection import GroupMap, group_labels, select_frames
+from .frames.tasks import DEFAULT_TASK
 from .io._atomic import write_atomic
 from .metrics import kitsort
-from .metrics.aggregate import Aggregate, aggregate_protocols
+from .metrics.aggregate import Aggregate
 from .metrics.breakdown import check_intersection_flags
 from .metrics.evidence import FrameEvidence
 from .result import Result, assemble_result
@@ -209,7 +210,7 @@ class Evaluator:
         (see :func:`evaluate`); ``compute()`` then fills ``Result.breakdowns``.
     close_far_x_m : float, optional
         The close/far limit (default 25 m).
-    task : {"centerline", "lanesegment"}, optional
+    task : {"centerline", "lanesegment"} or a registered task's name, optional
         Which task the frames are of (the per-frame dicts differ; default
         centerline). Both tasks have the same breakdowns.
     point_interval : int, optional
@@ -251,7 +252,7 @@ class Evaluator:
         order: Optional[Iterable[Any]] = None,
         breakdowns: BreakdownsLike = None,
         close_far_x_m: Optional[float] = None,
-        task: Union[str, Task] = "centerline",
+        task: Union[str, Task] = DEFAULT_TASK,
         point_interval: Optional[int] = None,
     ) -> None:
         base, held = _evaluator_protocols(protocol, make_config(config, None, tie_order), config is not None, protocols)
@@ -261,9 +262,10 @@ class Evaluator:
                breakdowns: Breakdowns, point_interval: Optional[int], order: Optional[Iterable[Any]]) -> None:
         """Everything the constructor sets, from settled values (``config.protocol`` is :meth:`compute`'s)."""
         self._task: TaskSpec = task_spec(task)
-        self.point_interval = _check_interval(point_interval, self._task.task.value)
+        self.point_interval = _check_interval(point_interval, self._task)
         self.breakdowns = breakdowns
         _no_group(self.breakdowns)
+        self._task.check_breakdowns(self.breakdowns)
         self._protocols: Tuple[Protocol, ...] = protocols
         self.config = config
         self._evidence: List[Any] = []
@@ -334,15 +336,15 @@ class Evaluator:
                 c = count_out_of_range(fr)
                 if c.frames:
                     self._ranges = self._ranges + c
-        if not isinstance(gt, spec.frame_types):
-            raw = count_raw_lanes(g)
+        if not isinstance(gt, spec.frame_types) and spec.raw_lanes is not None:
+            raw = spec.raw_lanes(g)
             if raw:
                 self._raw_lanes = (self._raw_lanes[0] + raw, self._raw_lanes[1] + 1)
 
     @property
     def task(self) -> str:
-        """The task scored: ``"centerline"`` or ``"lanesegment"``."""
-        return self._task.task.value
+        """The task scored: ``"centerline"``, ``"lanesegment"`` or a registered task's name."""
+        return self._task.name
 
     def _add(self, ev: Any) -> None:
         if ev.token in self._tokens:
@@ -361,7 +363,7 @@ class Evaluator:
         """
         if not isinstance(other, Evaluator):
             raise TypeError(f"other must be an Evaluator, got {type(other).__name__}")
-        if other._task.task is not self._task.task:
+        if other._task.name != self._task.name:
             raise ValueError(f"cannot merge a {other.task} evaluator into a {self.task} one")
         if other.config != self.config or other.breakdowns != self.breakdowns:
             raise ValueError(
@@ -407,7 +409,11 @@ class Evaluator:
         return len(self._evidence)
 
     def _state(self) -> EvaluatorState:
-        return EvaluatorState(task=self._task.task, config=self.config, protocols=self._protocols,
+        task = self._task.task
+        if not isinstance(task, Task):
+            raise ValueError(f"a {self.task} evaluator cannot be saved: the checked format holds the evidence of "
+                             "the built-in tasks only")
+        return EvaluatorState(task=task, config=self.config, protocols=self._protocols,
                               breakdowns=self.breakdowns, order=self._order, ranges=self._ranges,
                               evidence=tuple(self._evidence), point_interval=self.point_interval,
                               raw_lanes=self._raw_lanes)
@@ -544,7 +550,7 @@ class Evaluator:
 
     def _warn_ranges(self) -> None:
         if self._raw_lanes[0]:
-            warnings.warn(raw_lanes_warning(*self._raw_lanes, lanesegment=self._task.task is Task.LANESEGMENT),
+            warnings.warn(raw_lanes_warning(*self._raw_lanes, lanesegment=not self._task.point_interval),
                           OLV2BenchWarning, stacklevel=3)
         if self._ranges.total:
             warnings.warn(
@@ -637,7 +643,7 @@ def result_from_evidence(
     *,
     point_interval: Optional[int] = None,
     breakdowns: BreakdownsLike = None,
-    task: Union[str, Task] = "centerline",
+    task: Union[str, Task] = DEFAULT_TASK,
 ) -> Result:
     """Aggregate per-frame evidence (in evaluation order) into a :class:`Result`.
 
@@ -654,6 +660,7 @@ def result_from_evidence(
     spec = task_spec(task)
     parts = Breakdowns.parse(breakdowns)
     _no_group(parts)
+    spec.check_breakdowns(parts)
     return assemble_result(evidence, config, submission or {}, point_interval=point_interval, breakdowns=parts, spec=spec)
 
 
@@ -671,14 +678,16 @@ def _unwrap(entry: Any, key: str, spec: TaskSpec) -> Any:
     return entry
 
 
-def _check_interval(point_interval: Optional[int], task: str) -> Optional[int]:
+def _check_interval(point_interval: Optional[int], task: Union[str, Task, TaskSpec]) -> Optional[int]:
     if point_interval is None:
         return None
     if isinstance(point_interval, bool) or not isinstance(point_interval, (int, np.integer)) or point_interval < 1:
         raise ValueError(f"point_interval must be a positive integer, got {point_interval!r}")
-    if Task(task) is Task.LANESEGMENT:
-        raise ValueError("point_interval applies to the centerline task; lane segments are resampled to fixed "
-                         "point counts (olv2bench.open_ground_truth reads the -ls.json tree that way)")
+    spec = task_spec(task)
+    if not spec.point_interval:
+        raise ValueError(f"point_interval applies to the centerline task, not to the {spec.name} task (lane segments "
+                         "are resampled to fixed point counts: olv2bench.open_ground_truth reads the -ls.json tree "
+                         "that way)")
     return int(point_interval)
 
 
@@ -698,7 +707,7 @@ def _as_ground_truth(gt: Any, task: Optional[str] = None, point_interval: Option
         if point_interval is not None:
             from .io.json_tree import subsample_lanes
 
-            _check_interval(point_interval, task or Task.CENTERLINE.value)
+            _check_interval(point_interval, task or DEFAULT_TASK)
             if isinstance(gt, Mapping) and "results" not in gt:
                 gt = {k: (dict(v, annotation=subsample_lanes(v["annotation"], point_interval))
                           if isinstance(v, Mapping) and "annotation" in v else v) for k, v in gt.items()}
@@ -706,9 +715,11 @@ def _as_ground_truth(gt: Any, task: Optional[str] = None, point_interval: Option
         if point_interval is not None:
             _check_interval(point_interval, out.task)
             out = dataclasses.replace(out, point_interval=int(point_interval))
-        raw = [n for n in (count_raw_lanes(f) for f in out.frames.values()) if n]
+        spec = task_spec(out.task)
+        count = spec.raw_lanes
+        raw = [n for n in (count(f) for f in out.frames.values()) if n] if count is not None else []
         if raw:
-            warnings.warn(raw_lanes_warning(sum(raw), len(raw), lanesegment=out.task == Task.LANESEGMENT.value),
+            warnings.warn(raw_lanes_warning(sum(raw), len(raw), lanesegment=not spec.point_interval),
                           OLV2BenchWarning, stacklevel=3)
     if frames is not None:
         from .io import as_frame_list
@@ -728,14 +739,14 @@ def _as_predictions(pred: Any, task: Optional[str] = None) -> Predictions:
         out = open_predictions(pred)
     else:
         return predictions_from_dict(pred, source="predictions", task=task)
-    if task is not None and not out.is_of(Task(task).value):
+    if task is not None and not out.is_of(task_spec(task).name):
         _same_task(out.task, task, out.source)
     return out
 
 
 def _same_task(found: str, wanted: Optional[str], source: str) -> None:
-    if wanted is not None and Task(found) is not Task(wanted):
-        raise InputError(f"the frames are of the {found} task, not {Task(wanted).value}", source=source)
+    if wanted is not None and task_spec(found).name != task_spec(wanted).name:
+        raise InputError(f"the frames are of the {found} task, not {task_spec(wanted).name}", source=source)
 
 
 #: The parameters :func:`evaluate` and :func:`evaluate_protocols` share, written once: the inputs ...
@@ -778,9 +789,9 @@ _OPTIONS_DOC = """\
         ``Result.breakdowns``, as Results.
     close_far_x_m : float, optional
         The close/far limit in metres (default 25).
-    task : {"centerline", "lanesegment"}, optional
+    task : {"centerline", "lanesegment"} or a registered task's name, optional
         Insist on a task (by default it is read from the inputs; bad input
-        of the other task is refused). Both tasks have the same breakdowns
+        of another task is refused; ``olv2bench.tasks.register_task`` adds tasks). Both tasks have the same breakdowns
         (for lane segments see ``docs/lanesegment.md``).
     point_interval : int, optional
         Centerline ground truth given as dicts: keep every N-th point of each
@@ -851,6 +862,7 @@ def _evaluate(ground_truth: Any, predictions: Any, protos: Tuple[Protocol, ...],
     gt = _as_ground_truth(ground_truth, task, options.point_interval, options.frames)
     spec = task_spec(gt.task)
     parts = Breakdowns.parse(options.breakdowns, options.close_far_x_m)
+    spec.check_breakdowns(parts)
     group_map: Optional[GroupMap] = None
     labels: Optional[Dict[Token, Optional[str]]] = None
     if options.groups is not None:
@@ -873,11 +885,11 @@ def _evaluate(ground_truth: Any, predictions: Any, protos: Tuple[Protocol, ...],
     for note in notes:
         warnings.warn(note, OLV2BenchWarning, stacklevel=3)
     evidence = evidence_for_pairs(pairs, base, protos, jobs=jobs, progress=progress, breakdowns=parts,
-                                  task=spec.task.value)
+                                  task=spec.name)
     log.debug("scored %d frames", len(evidence))
-    # DET and counts once for all protocols (centerline; lane-segment matches can differ between protocols).
-    aggs: Dict[Protocol, Aggregate] = (aggregate_protocols(evidence, base, protos)
-                                       if evidence and spec.task is Task.CENTERLINE else {})
+    # Where the task shares work between protocols (centerline: DET and counts once), every protocol's at once.
+    aggs: Dict[Protocol, Aggregate] = (spec.aggregate_protocols(evidence, base, protos)
+                                       if evidence and spec.aggregate_protocols is not None else {})
     return {
         p.value: assemble_result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
                          breakdowns=parts, spec=spec, agg=aggs.get(p), groups=labels,

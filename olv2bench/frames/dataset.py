@@ -11,7 +11,7 @@ from ..constants import MAX_NESTING
 from ..errors import InputError, clip
 from .frame import Frame, Token, as_token
 from .rules import warn_out_of_range
-from .tasks import detect_task, frame_spec
+from .tasks import DEFAULT_TASK, detect_task, frame_spec
 
 __all__ = ["GroundTruth", "Predictions", "FrameMeta", "frame_meta", "make_frame_meta", "ground_truth_from_dict", "predictions_from_dict",
            "submission_metadata"]
@@ -74,7 +74,7 @@ class GroundTruth:
         Every how many lane points were kept when reading (the JSON tree);
         None when the source stores the points as they are scored.
     task : str
-        ``"centerline"`` or ``"lanesegment"``.
+        ``"centerline"``, ``"lanesegment"`` or a registered task's name (:mod:`olv2bench.tasks`).
     meta : dict of token to FrameMeta
         The frames' ``meta_data.source`` and ``source_id``, where the source
         has them (the kit's collections, the JSON tree, olv2bench's Parquet
@@ -88,7 +88,7 @@ class GroundTruth:
     frames: Dict[Token, Frame]
     source: str = "<ground truth>"
     point_interval: Optional[int] = None
-    task: str = "centerline"
+    task: str = DEFAULT_TASK
     meta: Mapping[Token, FrameMeta] = dataclasses.field(default_factory=dict)
     frames_sha256: Optional[str] = None
 
@@ -112,7 +112,7 @@ class Predictions:
     frames: Dict[Token, Frame]
     metadata: Dict[str, Any] = dataclasses.field(default_factory=dict)
     source: str = "<predictions>"
-    task: str = "centerline"
+    task: str = DEFAULT_TASK
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -156,7 +156,7 @@ def ground_truth_from_dict(data: Any, source: str = "<ground truth>", task: Opti
         found = frame_meta(entry)
         if found is not None:
             meta[as_token(raw_token)] = found
-    return GroundTruth(frames=frames, source=source, task=spec.task.value, meta=meta)
+    return GroundTruth(frames=frames, source=source, task=spec.name, meta=meta)
 
 
 def submission_metadata(metadata: Mapping[Any, Any], source: str) -> Dict[Any, Any]:
@@ -209,4 +209,4 @@ def predictions_from_dict(data: Any, source: str = "<predictions>", task: Option
     spec = frame_spec(detect_task(results, "predictions", source=source, task=task))
     frames = _frames(results, "predictions", spec.pred_frame, source)
     warn_out_of_range(frames.values(), "predictions", source)
-    return Predictions(frames=frames, metadata=metadata, source=source, task=spec.task.value)
+    return Predictions(frames=frames, metadata=metadata, source=source, task=spec.name)
