@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 import olv2bench
 from olv2bench.evaluator import pair_frames
 from olv2bench.frames.frame import gt_frame, pred_frame
-from olv2bench.metrics import fscore
+from olv2bench.metrics import fscore, kitflow
 from olv2bench.metrics.kitflow import kit_assignment
 from olv2bench.testing.fscore_reference import reference_frame
 
@@ -109,12 +109,49 @@ def _kitflow_cases():
         return json.load(fh)["cases"]
 
 
-def test_kitflow_returns_ortools_assignments():
+#: The kernel's ways to run: plain Python always, numba's compiled code where numba is installed.
+KERNELS = [False, pytest.param(True, marks=pytest.mark.skipif(not kitflow.compiled_available(), reason="no numba"))]
+
+
+@pytest.mark.parametrize("compiled", KERNELS)
+def test_kitflow_returns_ortools_assignments(compiled):
     cases = _kitflow_cases()
     assert len(cases) >= 200
     for case in cases:
-        rows, cols = kit_assignment(np.asarray(case["cost"]))
+        rows, cols = kit_assignment(np.asarray(case["cost"]), compiled=compiled)
         assert sorted(map(list, zip(rows.tolist(), cols.tolist()))) == case["pairs"], case["cost"]
+
+
+def test_kitflow_floor_stops_a_run():
+    """A run whose potentials fall below the floor stops with status 1 (a compiled run is then redone plain)."""
+    cost = np.array([[0, 5, 9], [5, 0, 9]])
+    eps, n, m, state = kitflow._graph(cost)
+    assert kitflow._solve(eps, -1, n, m, *[a.tolist() for a in state]) == 1
+    assert kitflow._solve(eps, kitflow._NO_FLOOR, n, m, *[a.tolist() for a in state]) == 0
+
+
+@pytest.mark.skipif(not kitflow.compiled_available(), reason="no numba")
+def test_kitflow_compiled_agrees_on_large_frames(monkeypatch):
+    """Frames of the validation set's size, with many equal costs; a compiled run that gives up is redone plain."""
+    rng = np.random.default_rng(7)
+    for G, P in ((33, 200), (40, 35), (5, 60)):
+        cost = rng.integers(0, 4, size=(G, P)) * 150 + rng.integers(0, 2, size=(G, P))
+        plain = kit_assignment(cost, compiled=False)
+        assert all(np.array_equal(a, b) for a, b in zip(kit_assignment(cost, compiled=True), plain))
+        with monkeypatch.context() as mp:
+            mp.setattr(kitflow, "_FLOOR", 0)
+            assert kitflow._run(cost, True) is None
+            assert all(np.array_equal(a, b) for a, b in zip(kit_assignment(cost, compiled=True), plain))
+
+
+def test_kitflow_switches_to_compiled_after_plain_work(monkeypatch):
+    calls = []
+    monkeypatch.setattr(kitflow, "_run", lambda cost, compiled: calls.append(compiled) or np.eye(*cost.shape))
+    monkeypatch.setattr(kitflow, "_plain_pairs", 0)
+    monkeypatch.setattr(kitflow, "_PLAIN_PAIRS", 10)
+    for _ in range(3):
+        kit_assignment(np.zeros((3, 3)))
+    assert calls == [False, False, True]
 
 
 @settings(max_examples=examples(60), deadline=None)

@@ -19,181 +19,270 @@ module re-enacts those steps so that such frames get the kit's counts:
   "first admissible arc" cursor per node. Price updates are off, as they are
   in ``SimpleMinCostFlow``.
 
-It is plain Python (a few thousand arcs a frame) and runs only on the frames
-whose optimal assignments count differently.
+It runs only on the frames whose optimal assignments count differently. The
+solver is one kernel (``_solve``, ``_discharge``, ``_relabel``: indexing and
+integer arithmetic only), run as plain Python on lists, or, where numba is
+installed (``olv2bench[fast]``), compiled by it from the same source on int64
+arrays (about 50 times faster a frame). Compiling, or loading the compiled code
+from numba's cache, costs a few tenths of a second, so a process solves its
+first frames in plain Python (:data:`_PLAIN_PAIRS`) and compiles only once it
+has more to do; both give the same result on every frame (a compiled run whose
+potentials approach the int64 range stops and is redone in plain Python).
 """
 
 from __future__ import annotations
 
-from typing import List, Tuple
+import warnings
+from typing import Any, Optional, Tuple
 
 import numpy as np
 
-__all__ = ["kit_assignment"]
+__all__ = ["kit_assignment", "compiled_available"]
 
 #: OR-Tools divides epsilon by this at each phase.
 _ALPHA = 5
 _MIN_COST = -(2**63)
+#: A compiled run stops (and the frame is solved in plain Python) once a potential is below this: one relabel
+#: lowers a potential by at most two scaled costs (each below 2**58 here), so no int64 value can wrap before.
+_FLOOR = -(2**60)
+#: Scaled costs of a compiled run stay below this in size (else plain Python).
+_COST_LIMIT = 2**58
+#: Plain Python's floor: never reached (its integers do not wrap).
+_NO_FLOOR = -(2**4096)
+#: (G x P) pairs a process solves in plain Python before it compiles the kernel (about 0.6 s of work, what
+#: importing numba and loading the compiled kernel from its cache cost).
+_PLAIN_PAIRS = 100_000
+
+# -- the kernel: plain Python on lists, or compiled by numba on int64 arrays (the same source) ---------------
 
 
-class _Flow:
-    """A residual graph with OR-Tools' arc order and the solver's state."""
+def _relabel(v, eps, head, cost, resid, adj, start, excess, pot, first):
+    """Lower v's potential: by epsilon if that makes an arc admissible, else as far as allowed."""
+    guaranteed = pot[v] - eps
+    best = _MIN_COST
+    prev = _MIN_COST
+    best_pos = -1
+    for pos in range(start[v], start[v + 1]):
+        a = adj[pos]
+        if resid[a] > 0:
+            bound = pot[head[a]] - cost[a]
+            if bound > best:
+                if bound > guaranteed:
+                    pot[v] = guaranteed
+                    first[v] = pos
+                    return
+                prev = best
+                best = bound
+                best_pos = pos
+    if best == _MIN_COST:
+        if excess[v] != 0:
+            raise RuntimeError("infeasible flow problem")  # cannot happen: the graph is complete
+        pot[v] = guaranteed
+        first[v] = start[v]
+        return
+    new = best - eps
+    pot[v] = new
+    first[v] = best_pos if prev <= new else start[v]
 
-    def __init__(self, cost: np.ndarray) -> None:
-        G, P = cost.shape
-        k = min(G, P)
-        src, sink = 0, G + P + 1
-        src2, sink2 = G + P + 2, G + P + 3
-        n = G + P + 4
-        # Forward arcs in the order of the built graph (by tail, then insertion):
-        # source -> GT, GT -> predictions (row by row), predictions -> sink, sink -> sink2, source2 -> source.
-        gt_nodes = np.arange(1, G + 1)
-        pred_nodes = np.arange(G + 1, G + P + 1)
-        tails = np.concatenate([np.full(G, src), np.repeat(gt_nodes, P), pred_nodes, [sink, src2]])
-        heads = np.concatenate([gt_nodes, np.tile(pred_nodes, G), np.full(P, sink), [sink2, src]])
-        caps = np.concatenate([np.ones(G + G * P + P, np.int64), [k, k]])
-        scaled = np.concatenate([np.zeros(G, np.int64), cost.ravel().astype(np.int64), np.zeros(P + 2, np.int64)]) * (n + 1)
-        m = len(tails)
-        self.m, self.n, self.G, self.P = m, n, G, P
-        # Arc a < m is forward; a + m is its reverse.
-        self.head = np.concatenate([heads, tails]).tolist()
-        self.cost = np.concatenate([scaled, -scaled]).tolist()
-        self.resid = np.concatenate([caps, np.zeros(m, np.int64)]).tolist()
-        # A node's arcs: its reverse arcs (in forward-arc order), then its own.
-        by_tail = np.argsort(tails, kind="stable")
-        by_head = np.argsort(heads, kind="stable") + m
-        out_bounds = np.searchsorted(tails[by_tail], np.arange(n + 1))
-        in_bounds = np.searchsorted(heads[by_head - m], np.arange(n + 1))
-        out_l, in_l = by_tail.tolist(), by_head.tolist()
-        self.adj = [in_l[in_bounds[v] : in_bounds[v + 1]] + out_l[out_bounds[v] : out_bounds[v + 1]] for v in range(n)]
-        self.sizes = [len(arcs) for arcs in self.adj]
-        self.excess = [0] * n
-        self.excess[src2] = k
-        self.excess[sink2] = -k
-        self.pot = [0] * n
-        self.first = [0] * n
-        self.eps = max(1, int(np.abs(scaled).max()))
-        self.stack: List[int] = []
 
-    def relabel(self, v: int) -> None:
-        """Lower v's potential: by epsilon if that makes an arc admissible, else as far as allowed."""
-        eps = self.eps
-        pot = self.pot
-        guaranteed = pot[v] - eps
-        best = prev = _MIN_COST
-        best_pos = -1
-        resid, head, cost = self.resid, self.head, self.cost
-        for pos, a in enumerate(self.adj[v]):
+def _discharge(v, eps, sp, floor, head, cost, resid, adj, start, excess, pot, first, stack, m):
+    """Push v's excess along admissible arcs (looking ahead at each head), relabelling v when stuck.
+
+    Returns the new stack size, or -1 once a potential falls below ``floor``.
+    """
+    end = start[v + 1]
+    while True:
+        tp = pot[v]
+        pos = first[v]
+        while pos < end:
+            a = adj[pos]
             if resid[a] > 0:
-                bound = pot[head[a]] - cost[a]
-                if bound > best:
-                    if bound > guaranteed:
-                        pot[v] = guaranteed
-                        self.first[v] = pos
-                        return
-                    prev, best, best_pos = best, bound, pos
-        if best == _MIN_COST:
-            if self.excess[v] != 0:
-                raise RuntimeError("infeasible flow problem")  # cannot happen: the graph is complete
-            pot[v] = guaranteed
-            self.first[v] = 0
-            return
-        new = best - eps
-        pot[v] = new
-        self.first[v] = best_pos if prev <= new else 0
+                h = head[a]
+                if cost[a] + tp - pot[h] < 0:
+                    ok = True
+                    if excess[h] >= 0:
+                        # Look ahead: can h pass the flow on at its current potential?
+                        ok = False
+                        hp = pot[h]
+                        for hpos in range(first[h], start[h + 1]):
+                            b = adj[hpos]
+                            if resid[b] > 0 and cost[b] + hp - pot[head[b]] < 0:
+                                first[h] = hpos
+                                ok = True
+                                break
+                        if not ok:
+                            _relabel(h, eps, head, cost, resid, adj, start, excess, pot, first)
+                            if pot[h] < floor:
+                                return -1
+                            ok = cost[a] + tp - pot[h] < 0
+                    if ok:
+                        was_active = excess[h] > 0
+                        ra = resid[a]
+                        ev = excess[v]
+                        amount = ev if ev < ra else ra
+                        resid[a] = ra - amount
+                        resid[a + m if a < m else a - m] += amount
+                        excess[v] = ev - amount
+                        excess[h] += amount
+                        if excess[h] > 0 and not was_active:
+                            stack[sp] = h
+                            sp += 1
+                        if excess[v] == 0:
+                            first[v] = pos
+                            return sp
+            pos += 1
+        _relabel(v, eps, head, cost, resid, adj, start, excess, pot, first)
+        if pot[v] < floor:
+            return -1
 
-    def discharge(self, v: int) -> None:
-        """Push v's excess along admissible arcs (looking ahead at each head), relabelling v when stuck."""
-        adj_all, resid, cost, pot, head = self.adj, self.resid, self.cost, self.pot, self.head
-        excess, first, stack, m, sizes = self.excess, self.first, self.stack, self.m, self.sizes
-        adj = adj_all[v]
-        n_adj = sizes[v]
-        while True:
+
+def _solve(eps, floor, n, m, head, cost, resid, adj, start, excess, pot, first, stack):
+    """Every phase of the cost scaling, from ``eps`` (the largest scaled cost) down to 1; 0, or 1 once a
+    potential falls below ``floor`` (the state is then meaningless)."""
+    while True:
+        eps = eps // _ALPHA
+        if eps < 1:
+            eps = 1
+        # Saturate every admissible arc (from each node's cursor on); no node then has one.
+        for v in range(n):
             tp = pot[v]
-            pos = first[v]
-            while pos < n_adj:
+            end = start[v + 1]
+            for pos in range(first[v], end):
                 a = adj[pos]
-                if resid[a] > 0:
-                    h = head[a]
-                    if cost[a] + tp - pot[h] < 0:
-                        ok = True
-                        if excess[h] >= 0:
-                            # Look ahead: can h pass the flow on at its current potential?
-                            ok = False
-                            hp = pot[h]
-                            hadj = adj_all[h]
-                            for hpos in range(first[h], sizes[h]):
-                                b = hadj[hpos]
-                                if resid[b] > 0 and cost[b] + hp - pot[head[b]] < 0:
-                                    first[h] = hpos
-                                    ok = True
-                                    break
-                            if not ok:
-                                self.relabel(h)
-                                ok = cost[a] + tp - pot[h] < 0
-                        if ok:
-                            was_active = excess[h] > 0
-                            ra, ev = resid[a], excess[v]
-                            amount = ev if ev < ra else ra
-                            resid[a] = ra - amount
-                            resid[a + m if a < m else a - m] += amount
-                            excess[v] = ev - amount
-                            excess[h] += amount
-                            if excess[h] > 0 and not was_active:
-                                stack.append(h)
-                            if excess[v] == 0:
-                                first[v] = pos
-                                return
-                pos += 1
-            self.relabel(v)
-
-    def saturate(self) -> None:
-        """Saturate every admissible arc (from each node's cursor on); no node then has one."""
-        resid, cost, pot, head, excess, m = self.resid, self.cost, self.pot, self.head, self.excess, self.m
-        for v in range(self.n):
-            tp = pot[v]
-            adj = self.adj[v]
-            for a in adj[self.first[v] :]:
                 r = resid[a]
                 if r > 0 and cost[a] + tp - pot[head[a]] < 0:
                     resid[a] = 0
                     resid[a + m if a < m else a - m] += r
                     excess[v] -= r
                     excess[head[a]] += r
-            self.first[v] = len(adj)
-
-    def refine(self) -> None:
-        self.saturate()
-        self.stack = [v for v in range(self.n) if self.excess[v] > 0]
-        while self.stack:
-            self.discharge(self.stack.pop())
-
-    def solve(self) -> None:
-        while True:
-            self.eps = max(self.eps // _ALPHA, 1)
-            self.refine()
-            if self.eps == 1:
-                return
-
-    def matches(self) -> Tuple[np.ndarray, np.ndarray]:
-        G, P, m = self.G, self.P, self.m
-        flows = np.asarray(self.resid[m + G : m + G + G * P]).reshape(G, P)
-        rows, cols = np.nonzero(flows > 0)
-        return rows, cols
+            first[v] = end
+        sp = 0
+        for v in range(n):
+            if excess[v] > 0:
+                stack[sp] = v
+                sp += 1
+        while sp > 0:
+            sp -= 1
+            sp = _discharge(stack[sp], eps, sp, floor, head, cost, resid, adj, start, excess, pot, first, stack, m)
+            if sp < 0:
+                return 1
+        if eps == 1:
+            return 0
 
 
-def kit_assignment(cost: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+def _graph(cost: np.ndarray) -> Tuple[int, int, int, Tuple[np.ndarray, ...]]:
+    """OR-Tools' residual graph of the kit's flow problem: (eps, n, m, arrays of the kernel's state).
+
+    Arc ``a < m`` is forward, ``a + m`` its reverse. The arrays: head, scaled cost and residual capacity of
+    every arc; a node's arcs (its reverse arcs in forward-arc order, then its own), flat, node ``v``'s at
+    positions ``start[v]:start[v + 1]``; excess, potential, cursor of every node; an empty stack.
+    """
+    G, P = cost.shape
+    k = min(G, P)
+    src, sink = 0, G + P + 1
+    src2, sink2 = G + P + 2, G + P + 3
+    n = G + P + 4
+    # Forward arcs in the order of the built graph (by tail, then insertion):
+    # source -> GT, GT -> predictions (row by row), predictions -> sink, sink -> sink2, source2 -> source.
+    gt_nodes = np.arange(1, G + 1)
+    pred_nodes = np.arange(G + 1, G + P + 1)
+    tails = np.concatenate([np.full(G, src), np.repeat(gt_nodes, P), pred_nodes, [sink, src2]])
+    heads = np.concatenate([gt_nodes, np.tile(pred_nodes, G), np.full(P, sink), [sink2, src]])
+    caps = np.concatenate([np.ones(G + G * P + P, np.int64), [k, k]])
+    scaled = np.concatenate([np.zeros(G, np.int64), cost.ravel().astype(np.int64), np.zeros(P + 2, np.int64)]) * (n + 1)
+    m = len(tails)
+    by_tail = np.argsort(tails, kind="stable")
+    by_head = np.argsort(heads, kind="stable")
+    arcs = np.concatenate([by_head + m, by_tail])
+    node = np.concatenate([heads[by_head], tails[by_tail]])
+    order = np.lexsort((np.arange(2 * m), np.repeat([0, 1], m), node))
+    start = np.searchsorted(node[order], np.arange(n + 1)).astype(np.int64)
+    excess = np.zeros(n, np.int64)
+    excess[src2], excess[sink2] = k, -k
+    state = (np.concatenate([heads, tails]).astype(np.int64), np.concatenate([scaled, -scaled]),
+             np.concatenate([caps, np.zeros(m, np.int64)]), arcs[order].astype(np.int64), start, excess,
+             np.zeros(n, np.int64), start[:-1].copy(), np.zeros(n, np.int64))
+    return max(1, int(np.abs(scaled).max())), n, m, state
+
+
+_compiled: Any = None  # None: not tried yet; False: unavailable; else numba's dispatcher of _solve
+_plain_pairs = 0
+
+
+def _compiled_solve() -> Any:
+    """numba's compiled ``_solve`` (None without numba, or where it cannot compile or cache)."""
+    global _compiled
+    if _compiled is None:
+        _compiled = False
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                import numba
+                from numba.extending import register_jitable
+
+                register_jitable(_relabel)
+                register_jitable(_discharge)
+                _compiled = numba.njit(cache=True)(_solve)
+        except Exception:  # noqa: BLE001 - any failure of an optional accelerator means plain Python
+            _compiled = False
+    return _compiled or None
+
+
+def compiled_available() -> bool:
+    """Whether the compiled kernel can be used (numba importable)."""
+    return _compiled_solve() is not None
+
+
+def _run(cost: np.ndarray, compiled: bool) -> Optional[np.ndarray]:
+    """The flow on the GT -> prediction arcs, shape (G, P), or None where the compiled run gave up."""
+    global _compiled
+    G, P = cost.shape
+    eps, n, m, state = _graph(cost)
+    resid = state[2]
+    if compiled:
+        solve = _compiled_solve()
+        if solve is None or eps >= _COST_LIMIT:
+            return None
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                status = solve(eps, _FLOOR, n, m, *state)
+        except Exception:  # noqa: BLE001 - a compile failure: plain Python from now on
+            _compiled = False
+            return None
+        if status != 0:
+            return None
+    else:
+        lists = [a.tolist() for a in state]
+        _solve(eps, _NO_FLOOR, n, m, *lists)
+        resid = np.asarray(lists[2])
+    return resid[m + G : m + G + G * P].reshape(G, P)
+
+
+def kit_assignment(cost: np.ndarray, compiled: Optional[bool] = None) -> Tuple[np.ndarray, np.ndarray]:
     """The (GT, prediction) pairs the kit's min-cost-flow solver returns.
 
     Parameters
     ----------
     cost : numpy.ndarray of int, shape (G, P)
         The kit's integer costs (int32 values), G and P at least 1.
+    compiled : bool, optional
+        True: numba's compiled kernel (plain Python where it is unavailable or gives up); False: plain
+        Python; None (default): plain Python for the process's first :data:`_PLAIN_PAIRS` pairs, then
+        compiled where available. The result is the same.
 
     Returns
     -------
     rows, cols : numpy.ndarray of int64, shape (min(G, P),)
     """
-    flow = _Flow(np.asarray(cost, dtype=np.int64))
-    flow.solve()
-    return flow.matches()
+    global _plain_pairs
+    cost = np.asarray(cost, dtype=np.int64)
+    if compiled is None:
+        compiled = _plain_pairs >= _PLAIN_PAIRS
+    flows = _run(cost, True) if compiled else None
+    if flows is None:
+        _plain_pairs += cost.size
+        flows = _run(cost, False)
+    assert flows is not None  # the plain run always finishes
+    rows, cols = np.nonzero(flows > 0)
+    return rows, cols
