@@ -1,7 +1,7 @@
 """olv2bench against the official OpenLane-V2 kit, whole processes, side by side.
 
     bash benchmarks/setup_kit.sh               # once: the kit in its pinned environment
-    python benchmarks/bench_vs_kit.py [CASE ...] [--kit-python .kit/bin/python] [--repeat 3]
+    python benchmarks/bench_vs_kit.py [CASE ...] [--kit-python .kit/bin/python] [--repeat 3] [--with-f-score]
 
 CASE is a folder with ``gt.pkl`` and ``pred.pkl`` (default: the shared
 ``public-perf-100``; from a checkout without it, ``python benchmarks/make_perf_case.py DIR``
@@ -10,6 +10,10 @@ numpy 1.23.5, the kit's own ``evaluate`` with its F-score replaced by a no-op,
 as the task times it) and ``olv2bench score ... --json --no-f-score`` (like for
 like: ``bench_fscore.py`` compares the two F-scores). It prints both
 wall times, their ratio and the largest difference between the five numbers.
+``--with-f-score`` also times, interleaved in the same run, the kit's ``evaluate``
+with its real F-score (OR-Tools installed in the kit's environment) against
+``olv2bench score ... --json`` with the default flags (F-score on), and prints
+that ratio and the difference of the F-scores beside the first.
 The kit is a benchmark-only dependency, installed from PyPI into its own
 virtual environment; nothing of it is imported by olv2bench.
 """
@@ -25,7 +29,12 @@ import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-DEFAULT_CASE = os.path.join(HERE, "..", "..", "shared", "conformance", "perf", "public-perf-100")
+#: The shared perf case, beside the repository (or beside a worktree folder of it).
+DEFAULT_CASE = next(
+    (c for c in (os.path.join(HERE, *[".."] * up, "shared", "conformance", "perf", "public-perf-100") for up in (2, 3))
+     if os.path.isdir(c)),
+    os.path.join(HERE, "..", "..", "shared", "conformance", "perf", "public-perf-100"),
+)
 METRICS = ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS")
 
 # Runs in the kit's interpreter. The F-score needs modules (cv2, ortools) that
@@ -43,10 +52,13 @@ except Exception:
     sys.modules["ortools.graph"].pywrapgraph = sys.modules["ortools.graph.pywrapgraph"]
 import importlib
 ev = importlib.import_module("openlanev2.centerline.evaluation.evaluate")
-ev.f1.bench_one_submit = lambda **kw: float("nan")
-m = ev.evaluate(sys.argv[2], sys.argv[1], verbose=False)["OpenLane-V2 Score"]
+if sys.argv[3] == "no-f-score":
+    ev.f1.bench_one_submit = lambda **kw: float("nan")
+out = ev.evaluate(sys.argv[2], sys.argv[1], verbose=False)
+m = out["OpenLane-V2 Score"]
 print(json.dumps({"DET_l": float(m["DET_l"]), "DET_t": float(m["DET_t"]), "TOP_ll": float(m["TOP_ll"]),
-                  "TOP_lt": float(m["TOP_lt"]), "OLS": float(m["score"])}))
+                  "TOP_lt": float(m["TOP_lt"]), "OLS": float(m["score"]),
+                  "F_score": float(out["F-Score for 3D Lane"]["score"])}))
 """
 
 
@@ -64,6 +76,8 @@ def main(argv=None) -> int:
     ap.add_argument("cases", nargs="*", default=[DEFAULT_CASE])
     ap.add_argument("--kit-python", default=os.path.join(HERE, "..", ".kit", "bin", "python"))
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--with-f-score", action="store_true",
+                    help="also time the kit's evaluate with its real F-score against olv2bench's default flags")
     args = ap.parse_args(argv)
     if not os.path.exists(args.kit_python):
         print(f"no kit interpreter at {args.kit_python}; run: bash benchmarks/setup_kit.sh", file=sys.stderr)
@@ -74,19 +88,32 @@ def main(argv=None) -> int:
                   "python benchmarks/make_perf_case.py out/perf-100", file=sys.stderr)
             return 2
         pred, gt = os.path.join(case, "pred.pkl"), os.path.join(case, "gt.pkl")
-        kit_times, ours_times = [], []
+        modes = [("no-f-score", ["--no-f-score"])] + ([("f-score", [])] if args.with_f_score else [])
+        times = {mode: ([], []) for mode, _ in modes}
+        last = {}
         for _ in range(args.repeat):
             # Alternate, so that both meet the same machine load.
-            w, kit = timed([args.kit_python, "-c", KIT_HARNESS, pred, gt])
-            kit_times.append(w)
-            w, ours = timed([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "v1.1", "--json",
-                             "--no-f-score"])
-            ours_times.append(w)
-        off = max(abs(kit[k] - ours[k]) for k in METRICS)
-        k_med, o_med = statistics.median(kit_times), statistics.median(ours_times)
-        print(f"{os.path.basename(os.path.normpath(case))}: official kit {k_med:.2f} s, olv2bench {o_med:.2f} s "
-              f"(medians of {args.repeat} whole processes), ratio {k_med / o_med:.1f}x; "
-              f"largest difference of the five numbers {off:.1e}")
+            for mode, flags in modes:
+                w, kit = timed([args.kit_python, "-c", KIT_HARNESS, pred, gt, mode])
+                times[mode][0].append(w)
+                w, ours = timed([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "v1.1", "--json",
+                                 *flags])
+                times[mode][1].append(w)
+                last[mode] = kit, ours
+        name = os.path.basename(os.path.normpath(case))
+        for mode, _ in modes:
+            kit, ours = last[mode]
+            off = max(abs(kit[k] - ours[k]) for k in METRICS)
+            k_med, o_med = statistics.median(times[mode][0]), statistics.median(times[mode][1])
+            if mode == "no-f-score":
+                print(f"{name}: official kit {k_med:.2f} s, olv2bench --no-f-score {o_med:.2f} s "
+                      f"(medians of {args.repeat} whole processes), ratio {k_med / o_med:.1f}x; "
+                      f"largest difference of the five numbers {off:.1e}")
+            else:
+                f_off = abs(kit["F_score"] - ours["F_score"])
+                print(f"{name}: official kit with its F-score {k_med:.2f} s, olv2bench default flags {o_med:.2f} s "
+                      f"(medians of {args.repeat} whole processes), ratio {k_med / o_med:.1f}x; "
+                      f"largest difference of the five numbers {off:.1e}, of the F-scores {f_off:.1e}")
     return 0
 
 

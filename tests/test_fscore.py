@@ -293,3 +293,28 @@ def test_count_below_is_the_comparison_per_step(lanes, dtype):
     owner = np.repeat(np.arange(len(lanes)), [len(v) for v in lanes])
     want = np.array([[(x[owner == i] < s).sum() for s in fscore.FSCORE_GRID_X] for i in range(len(lanes))])
     assert (fscore._count_below(x, owner, len(lanes)) == want).all()
+
+
+# -- SciPy's assignment without scipy.optimize ----------------------------------------------------
+
+def test_lsap_module_alone_is_scipys_assignment():
+    from scipy.optimize import linear_sum_assignment
+
+    solve = fscore._load_lsap()
+    assert solve is not None  # SciPy >= 1.9 lays it out so (both CI environments)
+    rng = np.random.default_rng(3)
+    for G, P in ((1, 1), (3, 7), (7, 3), (30, 200)):
+        cost = rng.integers(0, 5, size=(G, P)).astype(np.float64) * 3.0
+        assert all(np.array_equal(a, b) for a, b in zip(solve(cost), linear_sum_assignment(cost)))
+
+
+def test_fscore_does_not_import_scipy_optimize():
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; from test_fscore import _frames; from olv2bench.metrics import fscore;"
+            "xyz = np.array([[-10.0, 0, 0], [10, 0, 0]]);"
+            "print(fscore.frame_fscore(*_frames([xyz, xyz + [0, 3.5, 0]], [xyz, xyz + [0, 3.4, 0]])).recalled,"
+            " 'scipy.optimize' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(ROOT / "tests"))
+    assert out.stdout.split() == ["2", "False"], out.stderr

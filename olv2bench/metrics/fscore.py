@@ -34,7 +34,8 @@ without it no F-score is given.
 from __future__ import annotations
 
 import dataclasses
-from typing import List, Optional, Sequence, Tuple
+import sys
+from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -52,13 +53,64 @@ _INT64_MIN = np.iinfo(np.int64).min
 _BLOCK = 1 << 18
 
 
+def _load_lsap() -> Optional[Callable[..., Tuple[np.ndarray, np.ndarray]]]:
+    """SciPy's ``linear_sum_assignment`` from its own extension module, without importing ``scipy.optimize``.
+
+    Importing ``scipy.optimize`` takes about 0.4 s (all its solvers); from SciPy 1.9 on its
+    ``linear_sum_assignment`` is the function of the compiled module ``scipy/optimize/_lsap``, which needs only
+    numpy, and loading that file alone takes a millisecond. Where the file is laid out otherwise (older SciPy:
+    a Python ``_lsap.py`` around ``_lsap_module``) or anything fails, None: the caller imports
+    ``scipy.optimize``.
+    """
+    import importlib.machinery
+    import importlib.util
+    import os
+
+    try:
+        import scipy
+
+        folder = os.path.join(os.path.dirname(scipy.__file__), "optimize")
+        if os.path.exists(os.path.join(folder, "_lsap.py")):
+            return None
+        for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+            path = os.path.join(folder, "_lsap" + suffix)
+            if os.path.isfile(path):
+                spec = importlib.util.spec_from_file_location("scipy.optimize._lsap", path)
+                if spec is None or spec.loader is None:
+                    return None
+                module = importlib.util.module_from_spec(spec)
+                spec.loader.exec_module(module)
+                solve = getattr(module, "linear_sum_assignment", None)
+                if callable(solve) and [a.tolist() for a in solve(np.array([[1.0, 0.0], [0.0, 1.0]]))] == [[0, 1], [1, 0]]:
+                    return solve
+                return None
+    except Exception:  # noqa: BLE001 - any surprise in another package's layout: the ordinary import
+        return None
+    return None
+
+
+_lsa: Optional[Callable[..., Tuple[np.ndarray, np.ndarray]]] = None
+
+
+def _linear_sum_assignment() -> Optional[Callable[..., Tuple[np.ndarray, np.ndarray]]]:
+    """SciPy's ``linear_sum_assignment`` (None without SciPy), found once: ``scipy.optimize``'s where it is
+    already imported, else its compiled module's alone (:func:`_load_lsap`), else by importing it."""
+    global _lsa
+    if _lsa is None:
+        imported = getattr(sys.modules.get("scipy.optimize"), "linear_sum_assignment", None)
+        _lsa = imported if callable(imported) else _load_lsap()
+        if _lsa is None:
+            try:
+                from scipy.optimize import linear_sum_assignment
+            except ImportError:
+                return None
+            _lsa = linear_sum_assignment
+    return _lsa
+
+
 def scipy_available() -> bool:
     """Whether SciPy (needed for the F-score) can be imported."""
-    try:
-        import scipy.optimize  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return _linear_sum_assignment() is not None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -268,9 +320,10 @@ def pair_matrices(
 
 
 def _assign(cost: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    from scipy.optimize import linear_sum_assignment
-
-    return linear_sum_assignment(cost)
+    solve = _linear_sum_assignment()
+    if solve is None:
+        raise ImportError("the F-score needs SciPy")
+    return solve(cost)
 
 
 def _count(rows: np.ndarray, cols: np.ndarray, good_r: np.ndarray, good_p: np.ndarray) -> Tuple[int, int]:
