@@ -125,9 +125,9 @@ def test_kitflow_returns_ortools_assignments(compiled):
 def test_kitflow_floor_stops_a_run():
     """A run whose potentials fall below the floor stops with status 1 (a compiled run is then redone plain)."""
     cost = np.array([[0, 5, 9], [5, 0, 9]])
-    eps, n, m, state = kitflow._graph(cost)
-    assert kitflow._solve(eps, -1, n, m, *[a.tolist() for a in state]) == 1
-    assert kitflow._solve(eps, kitflow._NO_FLOOR, n, m, *[a.tolist() for a in state]) == 0
+    eps, n, _, state = kitflow._graph(cost)
+    assert kitflow._solve(eps, -1, n, *[a.tolist() for a in state]) == 1
+    assert kitflow._solve(eps, kitflow._NO_FLOOR, n, *[a.tolist() for a in state]) == 0
 
 
 @pytest.mark.skipif(not kitflow.compiled_available(), reason="no numba")

@@ -56,16 +56,15 @@ _PLAIN_PAIRS = 100_000
 # -- the kernel: plain Python on lists, or compiled by numba on int64 arrays (the same source) ---------------
 
 
-def _relabel(v, eps, head, cost, resid, adj, start, excess, pot, first):
+def _relabel(v, eps, head, cost, resid, rev, start, excess, pot, first):
     """Lower v's potential: by epsilon if that makes an arc admissible, else as far as allowed."""
     guaranteed = pot[v] - eps
     best = _MIN_COST
     prev = _MIN_COST
     best_pos = -1
     for pos in range(start[v], start[v + 1]):
-        a = adj[pos]
-        if resid[a] > 0:
-            bound = pot[head[a]] - cost[a]
+        if resid[pos] > 0:
+            bound = pot[head[pos]] - cost[pos]
             if bound > best:
                 if bound > guaranteed:
                     pot[v] = guaranteed
@@ -85,7 +84,7 @@ def _relabel(v, eps, head, cost, resid, adj, start, excess, pot, first):
     first[v] = best_pos if prev <= new else start[v]
 
 
-def _discharge(v, eps, sp, floor, head, cost, resid, adj, start, excess, pot, first, stack, m):
+def _discharge(v, eps, sp, floor, head, cost, resid, rev, start, excess, pot, first, stack):
     """Push v's excess along admissible arcs (looking ahead at each head), relabelling v when stuck.
 
     Returns the new stack size, or -1 once a potential falls below ``floor``.
@@ -95,33 +94,31 @@ def _discharge(v, eps, sp, floor, head, cost, resid, adj, start, excess, pot, fi
         tp = pot[v]
         pos = first[v]
         while pos < end:
-            a = adj[pos]
-            if resid[a] > 0:
-                h = head[a]
-                if cost[a] + tp - pot[h] < 0:
+            if resid[pos] > 0:
+                h = head[pos]
+                if cost[pos] + tp - pot[h] < 0:
                     ok = True
                     if excess[h] >= 0:
                         # Look ahead: can h pass the flow on at its current potential?
                         ok = False
                         hp = pot[h]
                         for hpos in range(first[h], start[h + 1]):
-                            b = adj[hpos]
-                            if resid[b] > 0 and cost[b] + hp - pot[head[b]] < 0:
+                            if resid[hpos] > 0 and cost[hpos] + hp - pot[head[hpos]] < 0:
                                 first[h] = hpos
                                 ok = True
                                 break
                         if not ok:
-                            _relabel(h, eps, head, cost, resid, adj, start, excess, pot, first)
+                            _relabel(h, eps, head, cost, resid, rev, start, excess, pot, first)
                             if pot[h] < floor:
                                 return -1
-                            ok = cost[a] + tp - pot[h] < 0
+                            ok = cost[pos] + tp - pot[h] < 0
                     if ok:
                         was_active = excess[h] > 0
-                        ra = resid[a]
+                        ra = resid[pos]
                         ev = excess[v]
                         amount = ev if ev < ra else ra
-                        resid[a] = ra - amount
-                        resid[a + m if a < m else a - m] += amount
+                        resid[pos] = ra - amount
+                        resid[rev[pos]] += amount
                         excess[v] = ev - amount
                         excess[h] += amount
                         if excess[h] > 0 and not was_active:
@@ -131,12 +128,12 @@ def _discharge(v, eps, sp, floor, head, cost, resid, adj, start, excess, pot, fi
                             first[v] = pos
                             return sp
             pos += 1
-        _relabel(v, eps, head, cost, resid, adj, start, excess, pot, first)
+        _relabel(v, eps, head, cost, resid, rev, start, excess, pot, first)
         if pot[v] < floor:
             return -1
 
 
-def _solve(eps, floor, n, m, head, cost, resid, adj, start, excess, pot, first, stack):
+def _solve(eps, floor, n, head, cost, resid, rev, start, excess, pot, first, stack):
     """Every phase of the cost scaling, from ``eps`` (the largest scaled cost) down to 1; 0, or 1 once a
     potential falls below ``floor`` (the state is then meaningless)."""
     while True:
@@ -148,13 +145,12 @@ def _solve(eps, floor, n, m, head, cost, resid, adj, start, excess, pot, first, 
             tp = pot[v]
             end = start[v + 1]
             for pos in range(first[v], end):
-                a = adj[pos]
-                r = resid[a]
-                if r > 0 and cost[a] + tp - pot[head[a]] < 0:
-                    resid[a] = 0
-                    resid[a + m if a < m else a - m] += r
+                r = resid[pos]
+                if r > 0 and cost[pos] + tp - pot[head[pos]] < 0:
+                    resid[pos] = 0
+                    resid[rev[pos]] += r
                     excess[v] -= r
-                    excess[head[a]] += r
+                    excess[head[pos]] += r
             first[v] = end
         sp = 0
         for v in range(n):
@@ -163,19 +159,20 @@ def _solve(eps, floor, n, m, head, cost, resid, adj, start, excess, pot, first, 
                 sp += 1
         while sp > 0:
             sp -= 1
-            sp = _discharge(stack[sp], eps, sp, floor, head, cost, resid, adj, start, excess, pot, first, stack, m)
+            sp = _discharge(stack[sp], eps, sp, floor, head, cost, resid, rev, start, excess, pot, first, stack)
             if sp < 0:
                 return 1
         if eps == 1:
             return 0
 
 
-def _graph(cost: np.ndarray) -> Tuple[int, int, int, Tuple[np.ndarray, ...]]:
-    """OR-Tools' residual graph of the kit's flow problem: (eps, n, m, arrays of the kernel's state).
+def _graph(cost: np.ndarray) -> Tuple[int, int, np.ndarray, Tuple[np.ndarray, ...]]:
+    """OR-Tools' residual graph of the kit's flow problem: (eps, n, where the flows are, the kernel's state).
 
-    Arc ``a < m`` is forward, ``a + m`` its reverse. The arrays: head, scaled cost and residual capacity of
-    every arc; a node's arcs (its reverse arcs in forward-arc order, then its own), flat, node ``v``'s at
-    positions ``start[v]:start[v + 1]``; excess, potential, cursor of every node; an empty stack.
+    Each node's arcs (its reverse arcs in forward-arc order, then its own) lie at positions
+    ``start[v]:start[v + 1]`` of flat arrays: head, scaled cost, residual capacity and the position of the
+    arc's reverse. Then excess, potential and cursor of every node, and an empty stack. The flow of the
+    (g, p) arc is the residual capacity at ``where[g, p]`` (its reverse's position).
     """
     G, P = cost.shape
     k = min(G, P)
@@ -191,18 +188,25 @@ def _graph(cost: np.ndarray) -> Tuple[int, int, int, Tuple[np.ndarray, ...]]:
     caps = np.concatenate([np.ones(G + G * P + P, np.int64), [k, k]])
     scaled = np.concatenate([np.zeros(G, np.int64), cost.ravel().astype(np.int64), np.zeros(P + 2, np.int64)]) * (n + 1)
     m = len(tails)
+    # Arc a < m is forward, a + m its reverse; a node's arcs in OR-Tools' order, by a stable sort.
     by_tail = np.argsort(tails, kind="stable")
     by_head = np.argsort(heads, kind="stable")
     arcs = np.concatenate([by_head + m, by_tail])
     node = np.concatenate([heads[by_head], tails[by_tail]])
     order = np.lexsort((np.arange(2 * m), np.repeat([0, 1], m), node))
+    at = arcs[order]  # the arc at each position
+    position = np.empty(2 * m, np.int64)
+    position[at] = np.arange(2 * m)
     start = np.searchsorted(node[order], np.arange(n + 1)).astype(np.int64)
     excess = np.zeros(n, np.int64)
     excess[src2], excess[sink2] = k, -k
-    state = (np.concatenate([heads, tails]).astype(np.int64), np.concatenate([scaled, -scaled]),
-             np.concatenate([caps, np.zeros(m, np.int64)]), arcs[order].astype(np.int64), start, excess,
-             np.zeros(n, np.int64), start[:-1].copy(), np.zeros(n, np.int64))
-    return max(1, int(np.abs(scaled).max())), n, m, state
+    head = np.concatenate([heads, tails]).astype(np.int64)[at]
+    arc_cost = np.concatenate([scaled, -scaled])[at]
+    resid = np.concatenate([caps, np.zeros(m, np.int64)])[at]
+    rev = position[(at + m) % (2 * m)]
+    where = position[m + G : m + G + G * P].reshape(G, P)
+    state = (head, arc_cost, resid, rev, start, excess, np.zeros(n, np.int64), start[:-1].copy(), np.zeros(n, np.int64))
+    return max(1, int(np.abs(scaled).max())), n, where, state
 
 
 _compiled: Any = None  # None: not tried yet; False: unavailable; else numba's dispatcher of _solve
@@ -237,7 +241,7 @@ def _run(cost: np.ndarray, compiled: bool) -> Optional[np.ndarray]:
     """The flow on the GT -> prediction arcs, shape (G, P), or None where the compiled run gave up."""
     global _compiled
     G, P = cost.shape
-    eps, n, m, state = _graph(cost)
+    eps, n, where, state = _graph(cost)
     resid = state[2]
     if compiled:
         solve = _compiled_solve()
@@ -246,7 +250,7 @@ def _run(cost: np.ndarray, compiled: bool) -> Optional[np.ndarray]:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                status = solve(eps, _FLOOR, n, m, *state)
+                status = solve(eps, _FLOOR, n, *state)
         except Exception:  # noqa: BLE001 - a compile failure: plain Python from now on
             _compiled = False
             return None
@@ -254,9 +258,9 @@ def _run(cost: np.ndarray, compiled: bool) -> Optional[np.ndarray]:
             return None
     else:
         lists = [a.tolist() for a in state]
-        _solve(eps, _NO_FLOOR, n, m, *lists)
+        _solve(eps, _NO_FLOOR, n, *lists)
         resid = np.asarray(lists[2])
-    return resid[m + G : m + G + G * P].reshape(G, P)
+    return resid[where]
 
 
 def kit_assignment(cost: np.ndarray, compiled: Optional[bool] = None) -> Tuple[np.ndarray, np.ndarray]:
