@@ -92,7 +92,7 @@ def test_f_score_formula_and_empty_sides():
 def test_pairwise_sum_is_numpys():
     rng = np.random.default_rng(3)
     d = rng.standard_normal((50, 100)) * 10.0 ** rng.integers(-8, 8, size=(50, 100))
-    ours = fscore._pairwise_sum_100(d)
+    ours = fscore._pairwise_sum_100(np.ascontiguousarray(d.T))
     assert all(ours[i] == np.sum(d[i]) for i in range(len(d)))
 
 
@@ -294,6 +294,31 @@ def test_count_below_is_the_comparison_per_step(lanes, dtype):
     want = np.array([[(x[owner == i] < s).sum() for s in fscore.FSCORE_GRID_X] for i in range(len(lanes))])
     assert (fscore._count_below(x, owner, len(lanes)) == want).all()
 
+
+
+@pytest.mark.fuzz
+@settings(max_examples=examples(60), deadline=None)
+@given(st.lists(st.tuples(st.lists(st.sampled_from([-60.0, -50.0, -49.5, -3.0, 0.0, -0.0, 2.5, 49.0, 70.0, np.nan]),
+                                   min_size=2, max_size=6), st.sampled_from(["as is", "rising", "falling"])),
+                min_size=1, max_size=5),
+       st.sampled_from(DTYPES))
+def test_sorted_order_and_segments_are_the_stable_sort_and_clipped_search(lanes, dtype):
+    """The per-lane stable sort (skipped or a reversal where it can be) and the segment of every grid step."""
+    xs = []
+    for v, how in lanes:
+        v = np.asarray(v, dtype=dtype)
+        xs.append(np.sort(v) if how == "rising" else np.sort(v)[::-1] if how == "falling" else v)
+    x = np.concatenate(xs)
+    sizes = np.array([len(v) for v in xs])
+    sub_off = np.concatenate(([0], np.cumsum(sizes)))
+    owner = np.repeat(np.arange(len(xs)), sizes)
+    want = np.lexsort((x, owner))
+    order = fscore._sorted_order(x, sizes, sub_off)
+    assert (np.arange(len(x)) if order is None else order).tolist() == want.tolist()
+    xs_sorted = x[want]
+    below = fscore._count_below(xs_sorted, owner, len(xs))
+    want_lo = np.clip(below, 1, (sizes - 1)[:, None]) + sub_off[:-1, None] - 1
+    assert (fscore._segments(xs_sorted, owner, sub_off) == want_lo).all()
 
 # -- SciPy's assignment without scipy.optimize ----------------------------------------------------
 

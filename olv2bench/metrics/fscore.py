@@ -163,6 +163,44 @@ def _count_below(x: np.ndarray, owner: np.ndarray, n_lanes: int) -> np.ndarray:
     return np.cumsum(hist.reshape(n_lanes, _NUM_STEPS + 1)[:, :_NUM_STEPS], axis=1)
 
 
+def _sorted_order(x: np.ndarray, sizes: np.ndarray, sub_off: np.ndarray) -> Optional[np.ndarray]:
+    """The order of a stable sort by x within each lane (interp1d sorts with mergesort); None: as they are.
+
+    Lanes whose x rise (ties included) stay; lanes whose x strictly fall are reversed (the stable sort of
+    distinct keys); a frame with any other lane (ties in a falling lane, NaN, both ways) takes the stable sort.
+    """
+    rise = x[1:] >= x[:-1]
+    fall = x[1:] < x[:-1]
+    rise[sub_off[1:-1] - 1] = True  # from one lane's last point to the next lane's first
+    fall[sub_off[1:-1] - 1] = True
+    lane_rise = np.logical_and.reduceat(rise, sub_off[:-1])
+    if lane_rise.all():
+        return None
+    lane_fall = np.logical_and.reduceat(fall, sub_off[:-1])
+    if not (lane_rise | lane_fall).all():
+        return np.lexsort((x, np.repeat(np.arange(len(sizes)), sizes)))
+    pos = np.arange(len(x))
+    return np.where(np.repeat(lane_fall, sizes), np.repeat(sub_off[:-1] + sub_off[1:] - 1, sizes) - pos, pos)
+
+
+def _segments(xs: np.ndarray, owner: np.ndarray, sub_off: np.ndarray) -> np.ndarray:
+    """``lo[l, k]``: the index in ``xs`` of the first point of lane ``l``'s segment that grid step ``k`` uses.
+
+    That is ``clip(below, 1, size - 1) - 1`` past the lane's start, ``below`` as :func:`_count_below` counts
+    it. The lanes' x are sorted, so a point's first counting step rises along its lane: counting each lane's
+    first point from step 0 and its last never gives the clipped count directly.
+    """
+    n_lanes = len(sub_off) - 1
+    first = np.floor(xs.astype(np.float64)) + (1.0 - FSCORE_GRID_X[0])
+    first = np.where(np.isnan(first), _NUM_STEPS, np.clip(first, 0, _NUM_STEPS)).astype(np.int64)
+    first[sub_off[:-1]] = 0
+    first[sub_off[1:] - 1] = _NUM_STEPS
+    hist = np.bincount(owner * (_NUM_STEPS + 1) + first, minlength=n_lanes * (_NUM_STEPS + 1))
+    lo = np.cumsum(hist.reshape(n_lanes, _NUM_STEPS + 1)[:, :_NUM_STEPS], axis=1)
+    lo += (sub_off[:-1] - 1)[:, None]
+    return lo
+
+
 def resample_lanes(xyz: np.ndarray, offsets: np.ndarray, ranks: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lanes resampled on the F-score grid, as the kit's interpolation does it.
 
@@ -197,18 +235,25 @@ def resample_lanes(xyz: np.ndarray, offsets: np.ndarray, ranks: np.ndarray) -> T
         owner = np.repeat(np.arange(len(lanes)), sizes)
         sub_off = np.concatenate(([0], np.cumsum(sizes)))
         x = pts[:, 0]
-        # A stable sort by x within each lane (interp1d sorts with mergesort).
-        order = np.lexsort((x, owner))
-        xs, ys, zs = x[order], pts[order, 1], pts[order, 2]
-        # searchsorted(left) within each lane = how many of its x are below the step.
-        below = _count_below(xs, owner, len(lanes))
-        idx = np.clip(below, 1, (sizes - 1)[:, None]) + sub_off[:-1, None]
-        lo, hi = idx - 1, idx
+        xs, ys, zs = x, pts[:, 1], pts[:, 2]
+        order = _sorted_order(x, sizes, sub_off)
+        if order is not None:
+            xs, ys, zs = x[order], ys[order], zs[order]
+        # lo[l, k]: lane l's segment (its first point) for grid step k: searchsorted(left) of the step in the lane,
+        # less 1, clipped to the lane's segments.
+        lo = _segments(xs, owner, sub_off)
+        whole = len(lanes) == n_lanes
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            dx = xs[hi] - xs[lo]
-            off = FSCORE_GRID_X[None, :] - xs[lo]
-            y[lanes] = ((ys[hi] - ys[lo]) / dx) * off + ys[lo]
-            z[lanes] = ((zs[hi] - zs[lo]) / dx) * off + zs[lo]
+            # Each segment's slopes once, in the lane's float type (the same operations on the same values as
+            # per grid step); the rest is float64, where numpy would convert them (exactly) anyway.
+            dx = xs[1:] - xs[:-1]
+            off = FSCORE_GRID_X[None, :] - xs.astype(np.float64)[lo]
+            for out, v in ((y, ys), (z, zs)):
+                slope = ((v[1:] - v[:-1]) / dx).astype(np.float64)
+                part = np.multiply(slope[lo], off, out=out if whole else None)
+                part += v.astype(np.float64)[lo]
+                if not whole:
+                    out[lanes] = part
         xmin = np.minimum.reduceat(x, sub_off[:-1])
         xmax = np.maximum.reduceat(x, sub_off[:-1])
         visible[lanes] = (FSCORE_GRID_X[None, :] >= xmin[:, None]) & (FSCORE_GRID_X[None, :] <= xmax[:, None])
@@ -252,13 +297,15 @@ def _grid_lanes(*frames: Frame) -> List[Tuple[np.ndarray, np.ndarray, np.ndarray
 
 
 def _pairwise_sum_100(d: np.ndarray) -> np.ndarray:
-    """``numpy.sum(d, axis=-1)`` for 100 values, in numpy's pairwise order, whatever the numpy."""
-    acc = d[..., 0:8].copy()
+    """``numpy.sum`` of 100 values along the first axis of ``d`` (shape ``(100, ...)``), in numpy's pairwise
+    order for a contiguous run of 100 (eight running sums, combined pairwise, then the last four), whatever the
+    numpy. The grid axis comes first so that every step adds whole contiguous planes."""
+    acc = d[0:8].copy()
     for i in range(8, 96, 8):
-        acc += d[..., i : i + 8]
-    out = ((acc[..., 0] + acc[..., 1]) + (acc[..., 2] + acc[..., 3])) + ((acc[..., 4] + acc[..., 5]) + (acc[..., 6] + acc[..., 7]))
+        acc += d[i : i + 8]
+    out = ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]))
     for i in range(96, 100):
-        out += d[..., i]
+        out += d[i]
     return out
 
 
@@ -274,19 +321,24 @@ def _int_cost(total: np.ndarray) -> np.ndarray:
 def _pair_values(
     gy: np.ndarray, gz: np.ndarray, gvis: np.ndarray, py: np.ndarray, pz: np.ndarray, pvis: np.ndarray
 ) -> Tuple[np.ndarray, np.ndarray]:
-    """Integer costs and matched counts of aligned pairs: row ``k`` of the G arrays with row ``k`` of the P arrays.
+    """Integer costs and matched counts of aligned pairs, the grid axis first: shape ``(100, ...)``.
 
-    The arrays broadcast against each other (shape ``(..., 100)``); every value is computed element by element
-    in the same operations whatever the shapes, so a pair gets the same numbers alone or in a matrix.
+    The arrays broadcast against each other; every value is computed element by element in the same
+    operations whatever the shapes, so a pair gets the same numbers alone or in a matrix.
     """
     both = gvis & pvis
     with np.errstate(over="ignore", invalid="ignore"):
         dist = np.sqrt(np.square(gy - py) + np.square(gz - pz))
-        matched = (both & (dist < FSCORE_DISTANCE_M)).sum(axis=-1)
+        matched = (both & (dist < FSCORE_DISTANCE_M)).sum(axis=0)
     # All 100 points in order, for the pairwise sum: the distance where both lanes are visible, 1.5 m where
     # one is, 0 where neither is (sums of multiples of 1.5 are exact in any order).
     full = np.where(both, dist, (gvis ^ pvis) * FSCORE_DISTANCE_M)
     return _int_cost(_pairwise_sum_100(full)), matched.astype(np.int64)
+
+
+def _grid_first(*arrays: np.ndarray) -> List[np.ndarray]:
+    """Each (L, 100) array as a contiguous (100, L) one."""
+    return [np.ascontiguousarray(a.T) for a in arrays]
 
 
 def pair_matrices(
@@ -311,11 +363,12 @@ def pair_matrices(
     G, P = len(gy), len(py)
     cost = np.empty((G, P), dtype=np.int64)
     matched = np.empty((G, P), dtype=np.int64)
-    rows = max(1, _BLOCK // max(1, P * _NUM_STEPS))  # GT lanes a block: bounds the (rows, P, 100) arrays
+    rows = max(1, _BLOCK // max(1, P * _NUM_STEPS))  # GT lanes a block: bounds the (100, rows, P) arrays
+    gy, gz, gvis, py, pz, pvis = _grid_first(gy, gz, gvis, py, pz, pvis)
     for s in range(0, G, rows):
         g = slice(s, s + rows)
-        cost[g], matched[g] = _pair_values(gy[g, None, :], gz[g, None, :], gvis[g, None, :],
-                                           py[None, :, :], pz[None, :, :], pvis[None, :, :])
+        cost[g], matched[g] = _pair_values(gy[:, g, None], gz[:, g, None], gvis[:, g, None],
+                                           py[:, None, :], pz[:, None, :], pvis[:, None, :])
     return cost, matched
 
 
@@ -478,11 +531,13 @@ def _counts_pruned(
     matched = np.zeros((G, P), dtype=np.int64)
     budget = [_ROUNDS]
 
+    grid = _grid_first(gy, gz, gvis, py, pz, pvis)
+
     def fill(ii: np.ndarray, jj: np.ndarray) -> None:
         step = max(1, _BLOCK // _NUM_STEPS)
         for s in range(0, len(ii), step):
             i, j = ii[s : s + step], jj[s : s + step]
-            cost[i, j], matched[i, j] = _pair_values(gy[i], gz[i], gvis[i], py[j], pz[j], pvis[j])
+            cost[i, j], matched[i, j] = _pair_values(*(a[:, i] for a in grid[:3]), *(a[:, j] for a in grid[3:]))
         known[ii, jj] = True
 
     def solve(weight: int, tilt: np.ndarray) -> Optional[Tuple[np.ndarray, np.ndarray]]:
