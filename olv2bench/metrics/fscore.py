@@ -49,8 +49,9 @@ _NUM_STEPS = len(FSCORE_GRID_X)
 #: A matched pair counts only below this cost (the kit's 1.5 m times 100 points).
 _MAX_COST = FSCORE_DISTANCE_M * _NUM_STEPS
 _INT64_MIN = np.iinfo(np.int64).min
-#: Largest number of (GT, prediction, grid point) distances held at once.
-_BLOCK = 1 << 18
+#: Largest number of (GT, prediction, grid point) distances held at once: blocks of 2**16 (512 KB arrays) stay in
+#: the caches and out of fresh memory maps; 2**18 measured 3x slower on 33 x 200 frames.
+_BLOCK = 1 << 16
 
 
 def _load_lsap() -> Optional[Callable[..., Tuple[np.ndarray, np.ndarray]]]:
