@@ -69,7 +69,9 @@ def _run(cmd, env=None):
 
     with tempfile.TemporaryFile() as out:
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.PIPE, env=env)
+        # From a neutral folder: ``python -m`` puts the working folder first on sys.path, ahead of PYTHONPATH,
+        # so run from a checkout every tree would import that checkout's olv2bench.
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.PIPE, env=env, cwd=tempfile.gettempdir())
         _, status, usage = os.wait4(proc.pid, 0)
         wall = time.perf_counter() - t0
         err = proc.stderr.read().decode() if proc.stderr else ""
@@ -84,7 +86,7 @@ def cost(args) -> int:
     sys.path.insert(0, HERE)
     from bench_protocols import prepared
 
-    folder = args.keep or __import__("tempfile").mkdtemp(prefix="olv2bench-fscore-")
+    folder = os.path.abspath(args.keep or __import__("tempfile").mkdtemp(prefix="olv2bench-fscore-"))
     pred, gt = prepared(folder, args.frames)
     cases = {"val": (pred, gt)}
     perf = os.path.abspath(args.perf)
@@ -93,7 +95,8 @@ def cost(args) -> int:
     else:
         print(f"no perf case at {perf}: validation scale only")
     score = [sys.executable, "-m", "olv2bench", "score"]
-    trees = {"": None}  # this interpreter's olv2bench (PYTHONPATH as given)
+    # This checkout's olv2bench, and another checkout's, each by PYTHONPATH (the children run from a neutral folder).
+    trees = {"": dict(os.environ, PYTHONPATH=os.path.abspath(os.path.join(HERE, "..")))}
     if args.baseline:  # another checkout's olv2bench, interleaved
         trees["baseline "] = dict(os.environ, PYTHONPATH=os.path.abspath(args.baseline))
     best = {}
