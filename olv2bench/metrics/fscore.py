@@ -49,9 +49,11 @@ _NUM_STEPS = len(FSCORE_GRID_X)
 #: A matched pair counts only below this cost (the kit's 1.5 m times 100 points).
 _MAX_COST = FSCORE_DISTANCE_M * _NUM_STEPS
 _INT64_MIN = np.iinfo(np.int64).min
-#: Largest number of (GT, prediction, grid point) distances held at once: blocks of 2**16 (512 KB arrays) stay in
-#: the caches and out of fresh memory maps; 2**18 measured 3x slower on 33 x 200 frames.
-_BLOCK = 1 << 16
+#: Largest number of (GT, prediction, grid point) distances held at once (at least one GT lane's). Small blocks keep
+#: the temporaries in the caches and in the allocator's heap (glibc maps blocks of 128 KB and more afresh, page
+#: faults and all, unless bigger ones were freed before): in fresh processes 2**14 measured 0.52-0.55 s on perf-100
+#: and 0.72 s on 150 validation frames, 2**16 0.74-0.80 s and 0.76-0.81 s, 2**18 0.59-0.65 s and 1.07-1.12 s.
+_BLOCK = 1 << 14
 
 
 def _load_lsap() -> Optional[Callable[..., Tuple[np.ndarray, np.ndarray]]]:
