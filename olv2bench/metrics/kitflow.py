@@ -23,10 +23,10 @@ It runs only on the frames whose optimal assignments count differently. The
 solver is one kernel (``_solve``, ``_discharge``, ``_relabel``: indexing and
 integer arithmetic only), run as plain Python on lists, or, where numba is
 installed (``olv2bench[fast]``), compiled by it from the same source on int64
-arrays (about 50 times faster a frame). Compiling, or loading the compiled code
-from numba's cache, costs a few tenths of a second, so a process solves its
-first frames in plain Python (:data:`_PLAIN_PAIRS`) and compiles only once it
-has more to do; both give the same result on every frame (a compiled run whose
+arrays (about 2 ms instead of 36-40 ms a 33 x 200 frame). Importing numba and
+loading the compiled code from its cache cost about 0.6 s (compiling it the
+first time about 3 s), so a process solves its first frames in plain Python
+(:data:`_PLAIN_PAIRS`) and compiles only once it has more to do; both give the same result on every frame (a compiled run whose
 potentials approach the int64 range stops and is redone in plain Python).
 """
 
