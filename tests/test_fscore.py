@@ -326,7 +326,7 @@ def test_lsap_module_alone_is_scipys_assignment():
     from scipy.optimize import linear_sum_assignment
 
     solve = fscore._load_lsap()
-    assert solve is not None  # SciPy >= 1.9 lays it out so (both CI environments)
+    assert solve is not None  # SciPy 1.10 and 1.17 lay it out so (both CI environments)
     rng = np.random.default_rng(3)
     for G, P in ((1, 1), (3, 7), (7, 3), (30, 200)):
         cost = rng.integers(0, 5, size=(G, P)).astype(np.float64) * 3.0

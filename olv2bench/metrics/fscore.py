@@ -59,9 +59,9 @@ _BLOCK = 1 << 14
 def _load_lsap() -> Optional[Callable[..., Tuple[np.ndarray, np.ndarray]]]:
     """SciPy's ``linear_sum_assignment`` from its own extension module, without importing ``scipy.optimize``.
 
-    Importing ``scipy.optimize`` takes about 0.4 s (all its solvers); from SciPy 1.9 on its
+    Importing ``scipy.optimize`` takes about 0.4 s (all its solvers); in recent SciPy (1.10 and 1.17 checked) its
     ``linear_sum_assignment`` is the function of the compiled module ``scipy/optimize/_lsap``, which needs only
-    numpy, and loading that file alone takes a millisecond. Where the file is laid out otherwise (older SciPy:
+    numpy, and loading that file alone takes a millisecond. Where the file is laid out otherwise (older SciPy, 1.8 for one:
     a Python ``_lsap.py`` around ``_lsap_module``) or anything fails, None: the caller imports
     ``scipy.optimize``.
     """
