@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 import olv2bench
 from olv2bench.evaluator import pair_frames
 from olv2bench.frames.frame import gt_frame, pred_frame
-from olv2bench.metrics import fscore
+from olv2bench.metrics import fscore, kitflow
 from olv2bench.metrics.kitflow import kit_assignment
 from olv2bench.testing.fscore_reference import reference_frame
 
@@ -92,7 +92,7 @@ def test_f_score_formula_and_empty_sides():
 def test_pairwise_sum_is_numpys():
     rng = np.random.default_rng(3)
     d = rng.standard_normal((50, 100)) * 10.0 ** rng.integers(-8, 8, size=(50, 100))
-    ours = fscore._pairwise_sum_100(d)
+    ours = fscore._pairwise_sum_100(np.ascontiguousarray(d.T))
     assert all(ours[i] == np.sum(d[i]) for i in range(len(d)))
 
 
@@ -109,12 +109,49 @@ def _kitflow_cases():
         return json.load(fh)["cases"]
 
 
-def test_kitflow_returns_ortools_assignments():
+#: The kernel's ways to run: plain Python always, numba's compiled code where numba is installed.
+KERNELS = [False, pytest.param(True, marks=pytest.mark.skipif(not kitflow.compiled_available(), reason="no numba"))]
+
+
+@pytest.mark.parametrize("compiled", KERNELS)
+def test_kitflow_returns_ortools_assignments(compiled):
     cases = _kitflow_cases()
     assert len(cases) >= 200
     for case in cases:
-        rows, cols = kit_assignment(np.asarray(case["cost"]))
+        rows, cols = kit_assignment(np.asarray(case["cost"]), compiled=compiled)
         assert sorted(map(list, zip(rows.tolist(), cols.tolist()))) == case["pairs"], case["cost"]
+
+
+def test_kitflow_floor_stops_a_run():
+    """A run whose potentials fall below the floor stops with status 1 (a compiled run is then redone plain)."""
+    cost = np.array([[0, 5, 9], [5, 0, 9]])
+    eps, n, _, state = kitflow._graph(cost)
+    assert kitflow._solve(eps, -1, n, *[a.tolist() for a in state]) == 1
+    assert kitflow._solve(eps, kitflow._NO_FLOOR, n, *[a.tolist() for a in state]) == 0
+
+
+@pytest.mark.skipif(not kitflow.compiled_available(), reason="no numba")
+def test_kitflow_compiled_agrees_on_large_frames(monkeypatch):
+    """Frames of the validation set's size, with many equal costs; a compiled run that gives up is redone plain."""
+    rng = np.random.default_rng(7)
+    for G, P in ((33, 200), (40, 35), (5, 60)):
+        cost = rng.integers(0, 4, size=(G, P)) * 150 + rng.integers(0, 2, size=(G, P))
+        plain = kit_assignment(cost, compiled=False)
+        assert all(np.array_equal(a, b) for a, b in zip(kit_assignment(cost, compiled=True), plain))
+        with monkeypatch.context() as mp:
+            mp.setattr(kitflow, "_FLOOR", 0)
+            assert kitflow._run(cost, True) is None
+            assert all(np.array_equal(a, b) for a, b in zip(kit_assignment(cost, compiled=True), plain))
+
+
+def test_kitflow_switches_to_compiled_after_plain_work(monkeypatch):
+    calls = []
+    monkeypatch.setattr(kitflow, "_run", lambda cost, compiled: calls.append(compiled) or np.eye(*cost.shape))
+    monkeypatch.setattr(kitflow, "_plain_pairs", 0)
+    monkeypatch.setattr(kitflow, "_PLAIN_PAIRS", 10)
+    for _ in range(3):
+        kit_assignment(np.zeros((3, 3)))
+    assert calls == [False, False, True]
 
 
 @settings(max_examples=examples(60), deadline=None)
@@ -256,3 +293,53 @@ def test_count_below_is_the_comparison_per_step(lanes, dtype):
     owner = np.repeat(np.arange(len(lanes)), [len(v) for v in lanes])
     want = np.array([[(x[owner == i] < s).sum() for s in fscore.FSCORE_GRID_X] for i in range(len(lanes))])
     assert (fscore._count_below(x, owner, len(lanes)) == want).all()
+
+
+
+@pytest.mark.fuzz
+@settings(max_examples=examples(60), deadline=None)
+@given(st.lists(st.tuples(st.lists(st.sampled_from([-60.0, -50.0, -49.5, -3.0, 0.0, -0.0, 2.5, 49.0, 70.0, np.nan]),
+                                   min_size=2, max_size=6), st.sampled_from(["as is", "rising", "falling"])),
+                min_size=1, max_size=5),
+       st.sampled_from(DTYPES))
+def test_sorted_order_and_segments_are_the_stable_sort_and_clipped_search(lanes, dtype):
+    """The per-lane stable sort (skipped or a reversal where it can be) and the segment of every grid step."""
+    xs = []
+    for v, how in lanes:
+        v = np.asarray(v, dtype=dtype)
+        xs.append(np.sort(v) if how == "rising" else np.sort(v)[::-1] if how == "falling" else v)
+    x = np.concatenate(xs)
+    sizes = np.array([len(v) for v in xs])
+    sub_off = np.concatenate(([0], np.cumsum(sizes)))
+    owner = np.repeat(np.arange(len(xs)), sizes)
+    want = np.lexsort((x, owner))
+    order = fscore._sorted_order(x, sizes, sub_off)
+    assert (np.arange(len(x)) if order is None else order).tolist() == want.tolist()
+    xs_sorted = x[want]
+    below = fscore._count_below(xs_sorted, owner, len(xs))
+    want_lo = np.clip(below, 1, (sizes - 1)[:, None]) + sub_off[:-1, None] - 1
+    assert (fscore._segments(xs_sorted, owner, sub_off) == want_lo).all()
+
+# -- SciPy's assignment without scipy.optimize ----------------------------------------------------
+
+def test_lsap_module_alone_is_scipys_assignment():
+    from scipy.optimize import linear_sum_assignment
+
+    solve = fscore._load_lsap()
+    assert solve is not None  # SciPy 1.10 and 1.17 lay it out so (both CI environments)
+    rng = np.random.default_rng(3)
+    for G, P in ((1, 1), (3, 7), (7, 3), (30, 200)):
+        cost = rng.integers(0, 5, size=(G, P)).astype(np.float64) * 3.0
+        assert all(np.array_equal(a, b) for a, b in zip(solve(cost), linear_sum_assignment(cost)))
+
+
+def test_fscore_does_not_import_scipy_optimize():
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; from test_fscore import _frames; from olv2bench.metrics import fscore;"
+            "xyz = np.array([[-10.0, 0, 0], [10, 0, 0]]);"
+            "print(fscore.frame_fscore(*_frames([xyz, xyz + [0, 3.5, 0]], [xyz, xyz + [0, 3.4, 0]])).recalled,"
+            " 'scipy.optimize' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(ROOT / "tests"))
+    assert out.stdout.split() == ["2", "False"], out.stderr
