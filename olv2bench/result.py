@@ -95,8 +95,9 @@ class GroundTruthIdentity:
 def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
     """The per-frame records of one or more protocols' results (of one task and one frame set) as columns.
 
-    The task's :attr:`~olv2bench.tasks.TaskSpec.frame_table` makes them (the
-    built-in tasks': :func:`lane_frame_table`).
+    The task's :attr:`~olv2bench.tasks.TaskSpec.frame_table` makes them;
+    without one, :func:`lane_frame_table` makes those of the lane rows
+    (:func:`~olv2bench.metrics.per_frame.frame_rows`, the built-in tasks').
 
     Parameters
     ----------
@@ -106,13 +107,26 @@ def frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
     -------
     dict of str to list
         Column name to one value a frame, in evaluation order.
+
+    Raises
+    ------
+    InputError
+        The task has no per-frame table (an InputError is a ValueError).
+    ValueError
+        No results, or results of different tasks.
     """
     if not results:
         raise ValueError("frame_table needs at least one result")
     if any(r.task != results[0].task for r in results):
         raise ValueError("frame_table: the results are of different tasks")
-    own = task_spec(results[0].task).frame_table
-    return own(results) if own is not None else lane_frame_table(results)
+    spec = task_spec(results[0].task)
+    if spec.frame_table is not None:
+        return spec.frame_table(results)
+    from .metrics.per_frame import frame_rows
+
+    if spec.frame_rows is not frame_rows:  # rows of the task's own: only the task knows their columns
+        raise InputError(f"the {spec.name} task has no per-frame table (its TaskSpec has no frame_table)")
+    return lane_frame_table(results)
 
 
 def lane_frame_table(results: Sequence["Result"]) -> Dict[str, List[Any]]:
@@ -260,13 +274,18 @@ class Result:
         topology of that kind) with their vertex counts; for the
         lane-segment task the lanes are lane segments, and the rows add the
         areas (counts, true positives at each area threshold).
-        """
-        own = task_spec(self.task).frame_rows
-        if own is not None:
-            return own(self.evidence, self.config)
-        from .metrics.per_frame import frame_rows
 
-        return frame_rows(self.evidence, self.config)
+        The rows are the task's (:attr:`~olv2bench.tasks.TaskSpec.frame_rows`).
+
+        Raises
+        ------
+        InputError
+            The task has no per-frame rows.
+        """
+        spec = task_spec(self.task)
+        if spec.frame_rows is None:
+            raise InputError(f"the {spec.name} task has no per-frame rows (its TaskSpec has no frame_rows)")
+        return spec.frame_rows(self.evidence, self.config)
 
     def per_frame_pandas(self):
         """:attr:`per_frame` as a ``pandas.DataFrame`` (needs pandas), one row a frame."""

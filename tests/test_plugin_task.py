@@ -21,6 +21,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 
 import pytest
 
@@ -188,3 +189,97 @@ def test_a_broken_plugin_is_a_warning(monkeypatch):
     with pytest.warns(olv2bench.OLV2BenchWarning, match="'broken'.*could not be loaded"):
         registry.load_plugins()
     assert "broken" not in TASKS
+
+
+def _plugins(monkeypatch, *loaded, names=None):
+    """``load_plugins`` over entry points whose ``load()`` gives (or, for an exception, raises) each of ``loaded``."""
+    from olv2bench.frames import tasks as registry
+
+    class Point:
+        def __init__(self, name, obj):
+            self.name, self.value, self.obj = name, "somewhere:SPEC", obj
+
+        def load(self):
+            if isinstance(self.obj, BaseException):
+                raise self.obj
+            return self.obj
+
+    points = [Point(n, o) for n, o in zip(names or [f"p{i}" for i in range(len(loaded))], loaded)]
+
+    class Found(dict):
+        def select(self, group):
+            return points if group == registry.ENTRY_POINT_GROUP else []
+
+    import importlib.metadata
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", lambda: Found())
+    monkeypatch.setattr(registry, "_PLUGINS_LOADED", [False])
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        registry.load_plugins()
+    return [str(w.message) for w in seen if issubclass(w.category, olv2bench.OLV2BenchWarning)]
+
+
+def test_plugins_that_are_no_task_or_clash_are_warned_about_and_left_out(monkeypatch):
+    import dataclasses
+
+    from olv2bench.frames.tasks import FRAME_SPECS, FrameSpec
+    from olv2bench.tasks import register_task
+
+    builtin = TASKS["centerline"]
+    half = FrameSpec(task="half", frame_key="half", gt_frame=plugin_points.gt_frame, pred_frame=plugin_points.pred_frame,
+                     empty_pred_frame=plugin_points.empty_pred_frame, frame_types=(plugin_points.PointFrame,))
+    shadow = dataclasses.replace(plugin_points.SPEC, task="centerline", frame_key="shadow")
+    twin = dataclasses.replace(plugin_points.SPEC)  # another package's task of a registered name
+    said = _plugins(monkeypatch, plugin_points.SPEC, half, shadow, twin, 42,
+                    lambda: register_task(dataclasses.replace(shadow, frame_key="lane_centerline"), replace=True),
+                    SystemExit(1), ImportError("x" * 500))
+    assert len(said) == 7, said  # all but the first (the module registered itself as it was imported)
+    assert "FrameSpec, not a TaskSpec" in said[0] and "half" not in FRAME_SPECS
+    assert "'centerline' is already registered" in said[1] and "'points' is already registered" in said[2]
+    assert "neither a TaskSpec nor a callable" in said[3] and "built-in task" in said[4] and "SystemExit" in said[5]
+    assert len(said[6]) < 300
+    assert TASKS["centerline"] is builtin and task_spec("points") is plugin_points.SPEC
+
+
+def test_a_hostile_plugin_name_or_unreadable_metadata_is_one_short_warning(monkeypatch):
+    said = _plugins(monkeypatch, ImportError("no"), names=["evil\n" + "y" * 5000])
+    assert len(said) == 1 and "\n" not in said[0] and len(said[0]) < 300
+    import importlib.metadata
+
+    from olv2bench.frames import tasks as registry
+
+    def broken():
+        raise ValueError("bad entry_points.txt")
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", broken)
+    monkeypatch.setattr(registry, "_PLUGINS_LOADED", [False])
+    with pytest.warns(olv2bench.OLV2BenchWarning, match="entry points could not be read"):
+        registry.load_plugins()
+
+
+def test_a_task_without_per_frame_rows_is_refused_in_one_line(tmp_path):
+    import dataclasses
+
+    from olv2bench.result import frame_table
+    from olv2bench.tasks import register_task
+
+    gt, pred = tmp_path / "gt.json", tmp_path / "pred.json"
+    _write(gt, "ground_truth", GT)
+    _write(pred, "predictions", PRED)
+    try:
+        register_task(dataclasses.replace(plugin_points.SPEC, frame_rows=None, frame_table=None), replace=True)
+        r = evaluate(_gt_dict(), _pred_dict())
+        with pytest.raises(olv2bench.InputError, match="no per-frame rows"):
+            _ = r.per_frame
+        with pytest.raises(olv2bench.InputError, match="no per-frame table"):
+            frame_table([r])
+        out = run_cli("score", pred, gt, "--per-frame", tmp_path / "rows.csv")
+        assert out.returncode == 2 and "no per-frame table" in out.stderr and "internal error" not in out.stderr
+        register_task(dataclasses.replace(plugin_points.SPEC, frame_table=None), replace=True)  # rows, no table
+        r = evaluate(_gt_dict(), _pred_dict())
+        assert len(r.per_frame) == 3
+        with pytest.raises(olv2bench.InputError, match="no per-frame table"):
+            frame_table([r])
+    finally:
+        register_task(plugin_points.SPEC, replace=True)

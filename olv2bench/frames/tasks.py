@@ -20,7 +20,7 @@ import warnings
 from typing import Any, Callable, Dict, Mapping, Optional, Tuple, Union
 
 from ..constants import Task
-from ..errors import InputError, OLV2BenchWarning
+from ..errors import InputError, OLV2BenchWarning, clip
 from . import frame as _centerline
 from . import lanesegment as _lanesegment
 from .frame import Token
@@ -174,8 +174,10 @@ def load_plugins() -> None:
     """Register the tasks other installed packages name under :data:`ENTRY_POINT_GROUP` (once).
 
     An entry point is a :class:`~olv2bench.tasks.TaskSpec` (registered here)
-    or a callable that registers its tasks itself. One that cannot be loaded
-    is warned about (:class:`~olv2bench.errors.OLV2BenchWarning`) and left out.
+    or a callable that registers its tasks itself. One that cannot be loaded,
+    is neither, or names a task already registered (a built-in one, or
+    another package's) is warned about (:class:`~olv2bench.errors.OLV2BenchWarning`)
+    and left out: the other tasks still work.
     """
     if _PLUGINS_LOADED[0]:
         return
@@ -184,20 +186,41 @@ def load_plugins() -> None:
         from importlib import metadata
     except ImportError:  # pragma: no cover (Python < 3.8)
         return
-    found = metadata.entry_points()
-    points = (found.select(group=ENTRY_POINT_GROUP) if hasattr(found, "select")
-              else found.get(ENTRY_POINT_GROUP, ()))  # Python 3.8, 3.9
+    try:
+        found = metadata.entry_points()
+        points = list(found.select(group=ENTRY_POINT_GROUP) if hasattr(found, "select")
+                      else found.get(ENTRY_POINT_GROUP, ()))  # Python 3.8, 3.9
+    except Exception as exc:  # an installed distribution's unreadable metadata
+        _plugin_warning("the installed packages' entry points could not be read", exc)
+        return
     for point in points:
         try:
-            obj = point.load()
-            if isinstance(obj, FrameSpec):  # a TaskSpec (checked as it was made)
-                if obj.name not in FRAME_SPECS:
-                    register_frame_spec(obj)
-            elif callable(obj):
-                obj()
-        except Exception as exc:  # another package's bug: said once, and the other tasks still work
-            warnings.warn(f"the task plug-in {point.name!r} ({point.value}) could not be loaded: "
-                          f"{type(exc).__name__}: {str(exc)[:100]}", OLV2BenchWarning, stacklevel=2)
+            _load_plugin(point)
+        except (Exception, SystemExit) as exc:  # another package's bug: said once, and the other tasks still work
+            _plugin_warning(f"the task plug-in {clip(getattr(point, 'name', '?'), 60)!r} "
+                            f"({clip(getattr(point, 'value', '?'), 100)}) could not be loaded", exc)
+
+
+def _load_plugin(point: Any) -> None:
+    """Register one entry point's task (see :func:`load_plugins`); raise for one that is not a task."""
+    obj = point.load()
+    if isinstance(obj, FrameSpec):
+        if not hasattr(obj, "metric_names"):  # half a task: the readers would know it, the engine not
+            raise TypeError("it is a FrameSpec, not a TaskSpec")
+        held = FRAME_SPECS.get(obj.name)
+        if held is obj:  # its module registered it as it was imported
+            return
+        if held is not None:
+            raise ValueError(f"a task named {clip(obj.name, 60)!r} is already registered")
+        register_frame_spec(obj)
+    elif callable(obj):
+        obj()
+    else:
+        raise TypeError(f"it is a {type(obj).__name__}, neither a TaskSpec nor a callable that registers one")
+
+
+def _plugin_warning(what: str, exc: BaseException) -> None:
+    warnings.warn(f"{what}: {type(exc).__name__}: {clip(exc, 100)}", OLV2BenchWarning, stacklevel=3)
 
 
 def as_task(task: Union[str, Task, FrameSpec]) -> Union[Task, str]:

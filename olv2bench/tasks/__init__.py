@@ -145,11 +145,12 @@ class TaskSpec(FrameSpec):
     breakdowns_note_md : str
         What each breakdown keeps, above the leaderboard's Markdown breakdown table (``{x}`` as above).
     frame_rows : callable ``(evidence, config) -> list``, optional
-        The per-frame rows of :attr:`~olv2bench.result.Result.per_frame` (None: the lane tasks'
-        :func:`~olv2bench.metrics.per_frame.frame_rows`).
+        The per-frame rows of :attr:`~olv2bench.result.Result.per_frame` (the built-in tasks':
+        :func:`~olv2bench.metrics.per_frame.frame_rows`; None: the task has none, and ``per_frame`` and
+        ``--per-frame`` are refused in one line).
     frame_table : callable ``(results) -> dict of str to list``, optional
-        The per-frame table of results of one frame set (``--per-frame``; None: the lane tasks'
-        :func:`~olv2bench.result.lane_frame_table`).
+        The per-frame table of results of one frame set (``--per-frame``; None: with the built-in tasks'
+        rows, their :func:`~olv2bench.result.lane_frame_table`; with rows of the task's own, refused).
     frame_views : bool
         Whether its frames can be drawn and analysed frame by frame (``olv2bench plot``, ``report``; the
         built-in tasks' lanes).
@@ -277,7 +278,7 @@ def register_task(spec: TaskSpec, replace: bool = False) -> TaskSpec:
     spec : TaskSpec
         Its name must be new (unless ``replace``), and its frame key no other task's.
     replace : bool
-        Replace a registered task of the same name.
+        Replace a registered task of the same name (not a built-in one).
 
     Returns
     -------
@@ -289,11 +290,13 @@ def register_task(spec: TaskSpec, replace: bool = False) -> TaskSpec:
     TypeError
         ``spec`` is not a :class:`TaskSpec`.
     ValueError
-        The name is taken, or the frame key is another task's (a :class:`TaskSpec` that lacks a part every
-        task needs is refused as it is made).
+        The name is taken (a built-in task's, even with ``replace``), or the frame key is another task's (a
+        :class:`TaskSpec` that lacks a part every task needs is refused as it is made).
     """
     if not isinstance(spec, TaskSpec):
         raise TypeError(f"register_task takes a TaskSpec, got {type(spec).__name__}")
+    if isinstance(FRAME_SPECS.get(spec.name), TaskSpec) and spec.name in {t.value for t in Task}:
+        raise ValueError(f"{spec.name} is a built-in task: it cannot be replaced (register a task of another name)")
     return register_frame_spec(spec, replace=replace)  # type: ignore[return-value]
 
 

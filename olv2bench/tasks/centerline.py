@@ -26,6 +26,7 @@ from ..frames.tasks import FRAME_SPECS
 from ..metrics.aggregate import aggregate, aggregate_protocols
 from ..metrics.evidence import frames_evidence
 from ..metrics.ols import ols
+from ..metrics.per_frame import frame_rows
 from . import TOP_PROTOCOL_NOTE, TaskFormats, TaskSpec, register_task
 
 __all__ = ["SPEC"]
@@ -107,6 +108,7 @@ SPEC = register_task(TaskSpec(
     aggregate_fn=aggregate,
     aggregate_protocols=aggregate_protocols,
     breakdown_kinds=("close_far", "intersection", "segment", "group"),
+    frame_rows=frame_rows,
     frame_views=True,
     f_score=True,
     board_breakdowns=True,

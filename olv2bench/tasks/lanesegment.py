@@ -27,6 +27,7 @@ from ..constants import (
 from ..frames.tasks import FRAME_SPECS
 from ..metrics.lanesegment_eval import aggregate_lanesegment, lanesegment_evidence
 from ..metrics.ols import olus
+from ..metrics.per_frame import frame_rows
 from . import TOP_PROTOCOL_NOTE, TaskFormats, TaskSpec, register_task
 
 __all__ = ["SPEC"]
@@ -106,6 +107,7 @@ SPEC = register_task(TaskSpec(
     evidence_fn=_evidence,
     aggregate_fn=aggregate_lanesegment,
     breakdown_kinds=("close_far", "intersection", "segment", "group"),
+    frame_rows=frame_rows,
     frame_views=True,
     areas=True,
     kit_dict=_kit_dict,
