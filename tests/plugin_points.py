@@ -26,7 +26,7 @@ import numpy as np
 from olv2bench import GroundTruth, InputError, Predictions
 from olv2bench.frames import ground_truth_from_dict, predictions_from_dict
 from olv2bench.metrics.aggregate import Aggregate
-from olv2bench.tasks import TASKS, TaskReaders, TaskSpec, register_task
+from olv2bench.tasks import TaskReaders, TaskSpec, register_task
 
 NAME = "points"
 RADIUS_M = 1.0
@@ -175,7 +175,7 @@ def read_predictions(path: str) -> Predictions:
 
 # --- step 5: the spec, registered ----------------------------------------------------------------------------------
 
-SPEC = TaskSpec(
+SPEC = register_task(TaskSpec(
     task=NAME,
     frame_key="points",
     gt_frame=gt_frame,
@@ -193,7 +193,4 @@ SPEC = TaskSpec(
     frame_rows=frame_rows,
     frame_table=frame_table,
     readers=TaskReaders(accepts=_accepts, ground_truth=read_ground_truth, predictions=read_predictions),
-)
-
-if NAME not in TASKS:  # the entry point loads this module; the test imports it too
-    register_task(SPEC)
+))
