@@ -283,3 +283,24 @@ def test_a_task_without_per_frame_rows_is_refused_in_one_line(tmp_path):
             frame_table([r])
     finally:
         register_task(plugin_points.SPEC, replace=True)
+
+
+def test_a_claims_check_that_raises_leaves_the_other_tasks_working():
+    import dataclasses
+
+    from olv2bench.tasks import register_task, unregister_task
+    from olv2bench.testing import synthetic
+
+    def fussy(data):  # a plug-in's check that assumes its own dicts
+        return data["kind"] == "fussy"
+
+    register_task(dataclasses.replace(plugin_points.SPEC, task="fussy", frame_key="fussy", claims=fussy))
+    try:
+        gt, pred = synthetic.make_case(synthetic.SceneSpec(frames=2, segments=1, lanes=3, elements=2),
+                                       synthetic.PredSpec(quality=0.6, seed=2), seed=2)
+        assert evaluate(gt, pred).task == "centerline"
+        assert evaluate(_gt_dict(), _pred_dict()).task == "points"
+        with pytest.raises(olv2bench.InputError):
+            evaluate({TOKENS[0]: {"annotation": {"kind": []}}}, _pred_dict(1))  # unhashable: no claim, refused
+    finally:
+        unregister_task("fussy")

@@ -87,8 +87,17 @@ class FrameSpec:
         return self.title or self.name
 
     def is_of(self, data: Mapping[str, Any]) -> bool:
-        """Whether a per-frame dict is of this task (:attr:`claims`, else it has :attr:`frame_key`)."""
-        return self.claims(data) if self.claims is not None else self.frame_key in data
+        """Whether a per-frame dict is of this task (:attr:`claims`, else it has :attr:`frame_key`).
+
+        A ``claims`` that raises on a dict (a stranger's dict, another task's) does not claim it: the
+        dict is then validated as the task that does claim it, or the default one, says.
+        """
+        if self.claims is None:
+            return self.frame_key in data
+        try:
+            return bool(self.claims(data))
+        except Exception:  # a plug-in's check, on a dict it never expected
+            return False
 
 
 class _ByName(Dict[str, FrameSpec]):
