@@ -1,7 +1,7 @@
 """The public engine: :func:`evaluate` (one shot) and :class:`Evaluator` (streamed).
 
-Both run the same stages — validate frames, :func:`~olv2bench.metrics.evidence.frame_evidence`
-per frame, :func:`~olv2bench.metrics.aggregate.aggregate` over the evidence — so a
+Both run the same stages, each the task's (:class:`~olv2bench.tasks.TaskSpec`) —
+validate frames, per-frame evidence, the aggregate over the evidence — so a
 stream, a batch or a merge of evaluators gives exactly the one-shot numbers
 when frames arrive in the same order.
 
@@ -212,7 +212,8 @@ class Evaluator:
         The close/far limit (default 25 m).
     task : {"centerline", "lanesegment"} or a registered task's name, optional
         Which task the frames are of (the per-frame dicts differ; default
-        centerline). Both tasks have the same breakdowns.
+        centerline). The built-in tasks have the same breakdowns; a registered
+        task, those of its ``breakdown_kinds``.
     point_interval : int, optional
         Keep every N-th point of each GT lane given to :meth:`update` as a
         dict, as float32, as the official preprocessing does (N = 20 for val
@@ -791,8 +792,9 @@ _OPTIONS_DOC = """\
         The close/far limit in metres (default 25).
     task : {"centerline", "lanesegment"} or a registered task's name, optional
         Insist on a task (by default it is read from the inputs; bad input
-        of another task is refused; ``olv2bench.tasks.register_task`` adds tasks). Both tasks have the same breakdowns
-        (for lane segments see ``docs/lanesegment.md``).
+        of another task is refused; ``olv2bench.tasks.register_task`` adds tasks). The built-in tasks have the
+        same breakdowns (for lane segments see ``docs/lanesegment.md``); a registered task, those of its
+        ``breakdown_kinds``.
     point_interval : int, optional
         Centerline ground truth given as dicts: keep every N-th point of each
         GT lane, as float32, as the official preprocessing does (20 for val
@@ -926,8 +928,8 @@ def evaluate_protocols(
     Parameters
     ----------
     {inputs}
-    protocols : sequence of {"v1.0", "v1.1"}
-        The protocols to score: the one way to choose them here
+    protocols : {"v1.0", "v1.1"} or a sequence of them
+        The protocols to score (default ``("v1.1",)``): the one way to choose them here
         (``config.protocol`` is not read; ``olv2bench score --protocol both``
         is ``("v1.0", "v1.1")``).
     {options}

@@ -38,7 +38,7 @@ def format_table(results: Sequence[Any]) -> str:
     method = first.submission.get("method")
     if method:
         lines.append(f"method: {clip(method)}")
-    assert spec.count_line is not None  # register_task checks it
+    assert spec.count_line is not None  # TaskSpec.__post_init__ refuses a spec without it
     lines.append(spec.count_line(c))
     for r in results:
         prefix = f"({r.protocol}) " if len(results) > 1 and r.area_ap else ""

@@ -201,7 +201,7 @@ class TaskSpec(FrameSpec):
         ``breakdowns`` adds each frame part's evidence (``evidence.parts``)
         (:mod:`~olv2bench.metrics.breakdown` for the built-in tasks).
         """
-        assert self.evidence_fn is not None  # register_task checks it
+        assert self.evidence_fn is not None  # __post_init__ refuses a spec without it
         return list(self.evidence_fn(pairs, config, protocols, breakdowns))
 
     @property
@@ -217,20 +217,13 @@ class TaskSpec(FrameSpec):
         parts : mapping of str to float or numpy.ndarray of float64, shape (B,)
             Every name of :attr:`metrics` but the last (scalars, or one value per bootstrap resample).
         """
-        assert self.overall_score is not None  # register_task checks it
+        assert self.overall_score is not None  # __post_init__ refuses a spec without it
         return self.overall_score(parts)
 
     def aggregate(self, evidence: Sequence[Any], config: EvalConfig):
         """The metrics of per-frame evidence (in evaluation order), as an :class:`~olv2bench.metrics.aggregate.Aggregate`."""
-        assert self.aggregate_fn is not None  # register_task checks it
+        assert self.aggregate_fn is not None  # __post_init__ refuses a spec without it
         return self.aggregate_fn(evidence, config)
-
-    def aggregates(self, evidence: Sequence[Any], config: EvalConfig,
-                   protocols: Sequence[Protocol]) -> Dict[Protocol, Any]:
-        """:meth:`aggregate` under each of ``protocols`` (``config.protocol`` is ignored)."""
-        if self.aggregate_protocols is not None:
-            return dict(self.aggregate_protocols(evidence, config, protocols))
-        return {p: self.aggregate(evidence, dataclasses.replace(config, protocol=p)) for p in protocols}
 
     def check_breakdowns(self, breakdowns: Breakdowns) -> None:
         """Refuse breakdowns the task does not support.
