@@ -158,6 +158,9 @@ def test_registry_refuses_clashes_and_incomplete_specs():
         dataclasses.replace(plugin_points.SPEC, task="points3", evidence_fn=None)
     with pytest.raises(TypeError):
         register_task(object())
+    for name in ("", "two\nlines", "x" * 41, "-dash", "a b", "évian"):  # shown in messages, tables and --task
+        with pytest.raises(ValueError, match="a task's name is a letter"):
+            register_task(dataclasses.replace(plugin_points.SPEC, task=name, frame_key="points5"))
     with pytest.raises(ValueError, match="built-in"):
         unregister_task("centerline")
     other = register_task(dataclasses.replace(plugin_points.SPEC, task="points4", frame_key="points4"))

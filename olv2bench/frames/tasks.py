@@ -16,6 +16,7 @@ no registered task (:func:`load_plugins`).
 from __future__ import annotations
 
 import dataclasses
+import re
 import warnings
 from typing import Any, Callable, Dict, Mapping, Optional, Tuple, Union
 
@@ -144,6 +145,9 @@ FRAME_SPECS: Dict[str, FrameSpec] = _ByName({
 DEFAULT_TASK: str = Task.CENTERLINE.value
 
 _PLUGINS_LOADED = [False]
+#: A task's name: one short word (messages, tables, JSON and ``--task`` show it).
+_TASK_NAME_CHARS = 40
+_TASK_NAME = re.compile(rf"[A-Za-z][A-Za-z0-9_.-]{{0,{_TASK_NAME_CHARS - 1}}}")
 
 
 def register_frame_spec(spec: FrameSpec, replace: bool = False) -> FrameSpec:
@@ -152,11 +156,13 @@ def register_frame_spec(spec: FrameSpec, replace: bool = False) -> FrameSpec:
     Raises
     ------
     ValueError
-        A task of that name is registered (and ``replace`` is false), or its frame key is another task's.
+        Its name is not one short word (a letter, then letters, digits, ``_``, ``-``, ``.``), a task of that
+        name is registered (and ``replace`` is false), or its frame key is another task's.
     """
     name = spec.name
-    if not name or not isinstance(name, str):
-        raise ValueError(f"a task needs a name, got {spec.task!r}")
+    if not isinstance(name, str) or not _TASK_NAME.fullmatch(name):
+        raise ValueError(f"a task's name is a letter then at most {_TASK_NAME_CHARS - 1} letters, digits, '_', '-' "
+                         f"or '.' (it is shown in messages, tables and --task), got {clip(repr(spec.task), 60)}")
     if name in FRAME_SPECS and not replace:
         raise ValueError(f"a task named {name!r} is already registered")
     for other in FRAME_SPECS.values():

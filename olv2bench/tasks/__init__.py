@@ -269,7 +269,8 @@ def register_task(spec: TaskSpec, replace: bool = False) -> TaskSpec:
     Parameters
     ----------
     spec : TaskSpec
-        Its name must be new (unless ``replace``), and its frame key no other task's.
+        Its name must be new (unless ``replace``) and one short word (a letter, then at most 39 letters,
+        digits, ``_``, ``-`` or ``.``), and its frame key no other task's.
     replace : bool
         Replace a registered task of the same name (not a built-in one).
 
