@@ -307,3 +307,16 @@ def test_a_claims_check_that_raises_leaves_the_other_tasks_working():
             evaluate({TOKENS[0]: {"annotation": {"kind": []}}}, _pred_dict(1))  # unhashable: no claim, refused
     finally:
         unregister_task("fussy")
+
+
+def test_a_leaderboard_entry_of_a_registered_task_is_refused_in_one_line(tmp_path):
+    import shutil
+
+    board = tmp_path / "board"
+    shutil.copytree(os.path.join(HERE, os.pardir, "fixtures", "demo", "gt"), board / "gt")
+    shutil.copy(os.path.join(HERE, os.pardir, "fixtures", "demo", "preds.parquet"), board / "preds.parquet")
+    _write(board / "points.json", "predictions", PRED)
+    (board / "manifest.json").write_text(json.dumps({"title": "t", "ground_truth": "gt", "protocols": ["v1.1"], "entries": [
+        {"name": "A", "predictions": "preds.parquet"}, {"name": "B", "predictions": "points.json"}]}))
+    out = run_cli("leaderboard", board)
+    assert out.returncode == 2 and "of the points task, but the manifest's task is centerline" in out.stderr, out.stderr

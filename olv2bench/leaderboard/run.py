@@ -249,7 +249,7 @@ def _check_entry_tasks(manifest: Manifest) -> None:
 
 
 def _check_task(found: str, task: Task, path: str, folder: str) -> None:
-    if Task(found) is not task:
+    if found != task.value:  # a registered task's name is no Task
         raise InputError(f"the frames are of the {found} task, but the manifest's task is {task.value} "
                          f"(its \"task\" key; default {DEFAULT_TASK})", source=_display(path, folder))
 
