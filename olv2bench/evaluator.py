@@ -439,6 +439,13 @@ class Evaluator:
         configuration, protocols, breakdowns, order and the frames' tokens (the
         ground truth's identity): :meth:`from_bytes` gives an evaluator whose
         :meth:`compute` is exactly this one's. See :mod:`olv2bench.transport`.
+
+        Raises
+        ------
+        ValueError
+            The evaluator's task is a registered one, not a built-in task: the
+            checked format lays out the built-in tasks' evidence only (so do
+            :meth:`save` and pickling).
         """
         return state_bytes(self._state())
 
