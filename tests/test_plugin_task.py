@@ -168,6 +168,7 @@ def test_registry_refuses_clashes_and_incomplete_specs():
         assert task_spec("points4") is other and isinstance(other, TaskSpec)
     finally:
         unregister_task("points4")
+    assert evaluate(_gt_dict(), _pred_dict()).task == "points"  # its frame class's range rule stays the points task's
     with pytest.raises(ValueError, match="task must be one of"):
         task_spec("points4")
 

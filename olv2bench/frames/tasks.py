@@ -162,7 +162,7 @@ def register_frame_spec(spec: FrameSpec, replace: bool = False) -> FrameSpec:
     name = spec.name
     if not isinstance(name, str) or not _TASK_NAME.fullmatch(name):
         raise ValueError(f"a task's name is a letter then at most {_TASK_NAME_CHARS - 1} letters, digits, '_', '-' "
-                         f"or '.' (it is shown in messages, tables and --task), got {clip(repr(spec.task), 60)}")
+                         f"or '.' (it is shown in messages and tables), got {clip(repr(spec.task), 60)}")
     if name in FRAME_SPECS and not replace:
         raise ValueError(f"a task named {name!r} is already registered")
     for other in FRAME_SPECS.values():
@@ -179,10 +179,14 @@ def _file_rules(spec: FrameSpec) -> None:
 
 
 def unregister_frame_spec(name: str) -> None:
-    """Forget a task filed by :func:`register_frame_spec` (its frame classes' rules too)."""
+    """Forget a task filed by :func:`register_frame_spec` (its frame classes' rules too, unless another task
+    registered has the class: its rule is filed again)."""
     spec = FRAME_SPECS.pop(name)
     for cls in spec.frame_types:
         RANGE_RULES.pop(cls, None)
+    for other in FRAME_SPECS.values():
+        if set(other.frame_types) & set(spec.frame_types):
+            _file_rules(other)
 
 
 def load_plugins() -> None:
