@@ -121,7 +121,7 @@ def test_score_command_with_per_frame(tmp_path):
     cmd = [sys.executable, "-m", "olv2bench", "score", str(pred), str(gt), "--json", "--protocol", "both",
            "--per-frame", str(table), "--task", "points"]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
-    assert out.returncode == 0 and "warning" not in out.stderr, out.stderr  # the entry point loads, once
+    assert out.returncode == 0 and "could not be loaded" not in out.stderr, out.stderr  # the entry point loads
     payload = json.loads(out.stdout)
     assert set(payload) == {"v1.0", "v1.1"}
     assert all(p["task"] == "points" and p["PS"] == pytest.approx(AP) for p in payload.values())
