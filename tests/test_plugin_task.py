@@ -21,6 +21,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 
 import pytest
 
@@ -120,7 +121,7 @@ def test_score_command_with_per_frame(tmp_path):
     cmd = [sys.executable, "-m", "olv2bench", "score", str(pred), str(gt), "--json", "--protocol", "both",
            "--per-frame", str(table), "--task", "points"]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
-    assert out.returncode == 0, out.stderr
+    assert out.returncode == 0 and "could not be loaded" not in out.stderr, out.stderr  # the entry point loads
     payload = json.loads(out.stdout)
     assert set(payload) == {"v1.0", "v1.1"}
     assert all(p["task"] == "points" and p["PS"] == pytest.approx(AP) for p in payload.values())
@@ -157,6 +158,9 @@ def test_registry_refuses_clashes_and_incomplete_specs():
         dataclasses.replace(plugin_points.SPEC, task="points3", evidence_fn=None)
     with pytest.raises(TypeError):
         register_task(object())
+    for name in ("", "two\nlines", "x" * 41, "-dash", "a b", "évian"):  # shown in messages, tables and --task
+        with pytest.raises(ValueError, match="a task's name is a letter"):
+            register_task(dataclasses.replace(plugin_points.SPEC, task=name, frame_key="points5"))
     with pytest.raises(ValueError, match="built-in"):
         unregister_task("centerline")
     other = register_task(dataclasses.replace(plugin_points.SPEC, task="points4", frame_key="points4"))
@@ -164,6 +168,7 @@ def test_registry_refuses_clashes_and_incomplete_specs():
         assert task_spec("points4") is other and isinstance(other, TaskSpec)
     finally:
         unregister_task("points4")
+    assert evaluate(_gt_dict(), _pred_dict()).task == "points"  # its frame class's range rule stays the points task's
     with pytest.raises(ValueError, match="task must be one of"):
         task_spec("points4")
 
@@ -188,3 +193,131 @@ def test_a_broken_plugin_is_a_warning(monkeypatch):
     with pytest.warns(olv2bench.OLV2BenchWarning, match="'broken'.*could not be loaded"):
         registry.load_plugins()
     assert "broken" not in TASKS
+
+
+def _plugins(monkeypatch, *loaded, names=None):
+    """``load_plugins`` over entry points whose ``load()`` gives (or, for an exception, raises) each of ``loaded``."""
+    from olv2bench.frames import tasks as registry
+
+    class Point:
+        def __init__(self, name, obj):
+            self.name, self.value, self.obj = name, "somewhere:SPEC", obj
+
+        def load(self):
+            if isinstance(self.obj, BaseException):
+                raise self.obj
+            return self.obj
+
+    points = [Point(n, o) for n, o in zip(names or [f"p{i}" for i in range(len(loaded))], loaded)]
+
+    class Found(dict):
+        def select(self, group):
+            return points if group == registry.ENTRY_POINT_GROUP else []
+
+    import importlib.metadata
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", lambda: Found())
+    monkeypatch.setattr(registry, "_PLUGINS_LOADED", [False])
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        registry.load_plugins()
+    return [str(w.message) for w in seen if issubclass(w.category, olv2bench.OLV2BenchWarning)]
+
+
+def test_plugins_that_are_no_task_or_clash_are_warned_about_and_left_out(monkeypatch):
+    import dataclasses
+
+    from olv2bench.frames.tasks import FRAME_SPECS, FrameSpec
+    from olv2bench.tasks import register_task
+
+    builtin = TASKS["centerline"]
+    half = FrameSpec(task="half", frame_key="half", gt_frame=plugin_points.gt_frame, pred_frame=plugin_points.pred_frame,
+                     empty_pred_frame=plugin_points.empty_pred_frame, frame_types=(plugin_points.PointFrame,))
+    shadow = dataclasses.replace(plugin_points.SPEC, task="centerline", frame_key="shadow")
+    twin = dataclasses.replace(plugin_points.SPEC)  # another package's task of a registered name
+    said = _plugins(monkeypatch, plugin_points.SPEC, half, shadow, twin, 42,
+                    lambda: register_task(dataclasses.replace(shadow, frame_key="lane_centerline"), replace=True),
+                    SystemExit(1), ImportError("x" * 500))
+    assert len(said) == 7, said  # all but the first (the module registered itself as it was imported)
+    assert "FrameSpec, not a TaskSpec" in said[0] and "half" not in FRAME_SPECS
+    assert "'centerline' is already registered" in said[1] and "'points' is already registered" in said[2]
+    assert "neither a TaskSpec nor a callable" in said[3] and "built-in task" in said[4] and "SystemExit" in said[5]
+    assert len(said[6]) < 300
+    assert TASKS["centerline"] is builtin and task_spec("points") is plugin_points.SPEC
+
+
+def test_a_hostile_plugin_name_or_unreadable_metadata_is_one_short_warning(monkeypatch):
+    said = _plugins(monkeypatch, ImportError("no"), names=["evil\n" + "y" * 5000])
+    assert len(said) == 1 and "\n" not in said[0] and len(said[0]) < 300
+    import importlib.metadata
+
+    from olv2bench.frames import tasks as registry
+
+    def broken():
+        raise ValueError("bad entry_points.txt")
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", broken)
+    monkeypatch.setattr(registry, "_PLUGINS_LOADED", [False])
+    with pytest.warns(olv2bench.OLV2BenchWarning, match="entry points could not be read"):
+        registry.load_plugins()
+
+
+def test_a_task_without_per_frame_rows_is_refused_in_one_line(tmp_path):
+    import dataclasses
+
+    from olv2bench.result import frame_table
+    from olv2bench.tasks import register_task
+
+    gt, pred = tmp_path / "gt.json", tmp_path / "pred.json"
+    _write(gt, "ground_truth", GT)
+    _write(pred, "predictions", PRED)
+    try:
+        register_task(dataclasses.replace(plugin_points.SPEC, frame_rows=None, frame_table=None), replace=True)
+        r = evaluate(_gt_dict(), _pred_dict())
+        with pytest.raises(olv2bench.InputError, match="no per-frame rows"):
+            _ = r.per_frame
+        with pytest.raises(olv2bench.InputError, match="no per-frame table"):
+            frame_table([r])
+        out = run_cli("score", pred, gt, "--per-frame", tmp_path / "rows.csv")
+        assert out.returncode == 2 and "no per-frame table" in out.stderr and "internal error" not in out.stderr
+        register_task(dataclasses.replace(plugin_points.SPEC, frame_table=None), replace=True)  # rows, no table
+        r = evaluate(_gt_dict(), _pred_dict())
+        assert len(r.per_frame) == 3
+        with pytest.raises(olv2bench.InputError, match="no per-frame table"):
+            frame_table([r])
+    finally:
+        register_task(plugin_points.SPEC, replace=True)
+
+
+def test_a_claims_check_that_raises_leaves_the_other_tasks_working():
+    import dataclasses
+
+    from olv2bench.tasks import register_task, unregister_task
+    from olv2bench.testing import synthetic
+
+    def fussy(data):  # a plug-in's check that assumes its own dicts
+        return data["kind"] == "fussy"
+
+    register_task(dataclasses.replace(plugin_points.SPEC, task="fussy", frame_key="fussy", claims=fussy))
+    try:
+        gt, pred = synthetic.make_case(synthetic.SceneSpec(frames=2, segments=1, lanes=3, elements=2),
+                                       synthetic.PredSpec(quality=0.6, seed=2), seed=2)
+        assert evaluate(gt, pred).task == "centerline"
+        assert evaluate(_gt_dict(), _pred_dict()).task == "points"
+        with pytest.raises(olv2bench.InputError):
+            evaluate({TOKENS[0]: {"annotation": {"kind": []}}}, _pred_dict(1))  # unhashable: no claim, refused
+    finally:
+        unregister_task("fussy")
+
+
+def test_a_leaderboard_entry_of_a_registered_task_is_refused_in_one_line(tmp_path):
+    import shutil
+
+    board = tmp_path / "board"
+    shutil.copytree(os.path.join(HERE, os.pardir, "fixtures", "demo", "gt"), board / "gt")
+    shutil.copy(os.path.join(HERE, os.pardir, "fixtures", "demo", "preds.parquet"), board / "preds.parquet")
+    _write(board / "points.json", "predictions", PRED)
+    (board / "manifest.json").write_text(json.dumps({"title": "t", "ground_truth": "gt", "protocols": ["v1.1"], "entries": [
+        {"name": "A", "predictions": "preds.parquet"}, {"name": "B", "predictions": "points.json"}]}))
+    out = run_cli("leaderboard", board)
+    assert out.returncode == 2 and "of the points task, but the manifest's task is centerline" in out.stderr, out.stderr

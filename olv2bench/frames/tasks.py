@@ -16,11 +16,12 @@ no registered task (:func:`load_plugins`).
 from __future__ import annotations
 
 import dataclasses
+import re
 import warnings
 from typing import Any, Callable, Dict, Mapping, Optional, Tuple, Union
 
 from ..constants import Task
-from ..errors import InputError, OLV2BenchWarning
+from ..errors import InputError, OLV2BenchWarning, clip
 from . import frame as _centerline
 from . import lanesegment as _lanesegment
 from .frame import Token
@@ -87,8 +88,17 @@ class FrameSpec:
         return self.title or self.name
 
     def is_of(self, data: Mapping[str, Any]) -> bool:
-        """Whether a per-frame dict is of this task (:attr:`claims`, else it has :attr:`frame_key`)."""
-        return self.claims(data) if self.claims is not None else self.frame_key in data
+        """Whether a per-frame dict is of this task (:attr:`claims`, else it has :attr:`frame_key`).
+
+        A ``claims`` that raises on a dict (a stranger's dict, another task's) does not claim it: the
+        dict is then validated as the task that does claim it, or the default one, says.
+        """
+        if self.claims is None:
+            return self.frame_key in data
+        try:
+            return bool(self.claims(data))
+        except Exception:  # a plug-in's check, on a dict it never expected
+            return False
 
 
 class _ByName(Dict[str, FrameSpec]):
@@ -135,6 +145,9 @@ FRAME_SPECS: Dict[str, FrameSpec] = _ByName({
 DEFAULT_TASK: str = Task.CENTERLINE.value
 
 _PLUGINS_LOADED = [False]
+#: A task's name: one short word (messages, tables, JSON and ``--task`` show it).
+_TASK_NAME_CHARS = 40
+_TASK_NAME = re.compile(rf"[A-Za-z][A-Za-z0-9_.-]{{0,{_TASK_NAME_CHARS - 1}}}")
 
 
 def register_frame_spec(spec: FrameSpec, replace: bool = False) -> FrameSpec:
@@ -143,11 +156,13 @@ def register_frame_spec(spec: FrameSpec, replace: bool = False) -> FrameSpec:
     Raises
     ------
     ValueError
-        A task of that name is registered (and ``replace`` is false), or its frame key is another task's.
+        Its name is not one short word (a letter, then letters, digits, ``_``, ``-``, ``.``), a task of that
+        name is registered (and ``replace`` is false), or its frame key is another task's.
     """
     name = spec.name
-    if not name or not isinstance(name, str):
-        raise ValueError(f"a task needs a name, got {spec.task!r}")
+    if not isinstance(name, str) or not _TASK_NAME.fullmatch(name):
+        raise ValueError(f"a task's name is a letter then at most {_TASK_NAME_CHARS - 1} letters, digits, '_', '-' "
+                         f"or '.' (it is shown in messages and tables), got {clip(repr(spec.task), 60)}")
     if name in FRAME_SPECS and not replace:
         raise ValueError(f"a task named {name!r} is already registered")
     for other in FRAME_SPECS.values():
@@ -164,18 +179,24 @@ def _file_rules(spec: FrameSpec) -> None:
 
 
 def unregister_frame_spec(name: str) -> None:
-    """Forget a task filed by :func:`register_frame_spec` (its frame classes' rules too)."""
+    """Forget a task filed by :func:`register_frame_spec` (its frame classes' rules too, unless another task
+    registered has the class: its rule is filed again)."""
     spec = FRAME_SPECS.pop(name)
     for cls in spec.frame_types:
         RANGE_RULES.pop(cls, None)
+    for other in FRAME_SPECS.values():
+        if set(other.frame_types) & set(spec.frame_types):
+            _file_rules(other)
 
 
 def load_plugins() -> None:
     """Register the tasks other installed packages name under :data:`ENTRY_POINT_GROUP` (once).
 
     An entry point is a :class:`~olv2bench.tasks.TaskSpec` (registered here)
-    or a callable that registers its tasks itself. One that cannot be loaded
-    is warned about (:class:`~olv2bench.errors.OLV2BenchWarning`) and left out.
+    or a callable that registers its tasks itself. One that cannot be loaded,
+    is neither, or names a task already registered (a built-in one, or
+    another package's) is warned about (:class:`~olv2bench.errors.OLV2BenchWarning`)
+    and left out: the other tasks still work.
     """
     if _PLUGINS_LOADED[0]:
         return
@@ -184,20 +205,41 @@ def load_plugins() -> None:
         from importlib import metadata
     except ImportError:  # pragma: no cover (Python < 3.8)
         return
-    found = metadata.entry_points()
-    points = (found.select(group=ENTRY_POINT_GROUP) if hasattr(found, "select")
-              else found.get(ENTRY_POINT_GROUP, ()))  # Python 3.8, 3.9
+    try:
+        found = metadata.entry_points()
+        points = list(found.select(group=ENTRY_POINT_GROUP) if hasattr(found, "select")
+                      else found.get(ENTRY_POINT_GROUP, ()))  # Python 3.8, 3.9
+    except Exception as exc:  # an installed distribution's unreadable metadata
+        _plugin_warning("the installed packages' entry points could not be read", exc)
+        return
     for point in points:
         try:
-            obj = point.load()
-            if isinstance(obj, FrameSpec):  # a TaskSpec (checked as it was made)
-                if obj.name not in FRAME_SPECS:
-                    register_frame_spec(obj)
-            elif callable(obj):
-                obj()
-        except Exception as exc:  # another package's bug: said once, and the other tasks still work
-            warnings.warn(f"the task plug-in {point.name!r} ({point.value}) could not be loaded: "
-                          f"{type(exc).__name__}: {str(exc)[:100]}", OLV2BenchWarning, stacklevel=2)
+            _load_plugin(point)
+        except (Exception, SystemExit) as exc:  # another package's bug: said once, and the other tasks still work
+            _plugin_warning(f"the task plug-in {clip(getattr(point, 'name', '?'), 60)!r} "
+                            f"({clip(getattr(point, 'value', '?'), 100)}) could not be loaded", exc)
+
+
+def _load_plugin(point: Any) -> None:
+    """Register one entry point's task (see :func:`load_plugins`); raise for one that is not a task."""
+    obj = point.load()
+    if isinstance(obj, FrameSpec):
+        if not hasattr(obj, "metric_names"):  # half a task: the readers would know it, the engine not
+            raise TypeError("it is a FrameSpec, not a TaskSpec")
+        held = FRAME_SPECS.get(obj.name)
+        if held is obj:  # its module registered it as it was imported
+            return
+        if held is not None:
+            raise ValueError(f"a task named {clip(obj.name, 60)!r} is already registered")
+        register_frame_spec(obj)
+    elif callable(obj):
+        obj()
+    else:
+        raise TypeError(f"it is a {type(obj).__name__}, neither a TaskSpec nor a callable that registers one")
+
+
+def _plugin_warning(what: str, exc: BaseException) -> None:
+    warnings.warn(f"{what}: {type(exc).__name__}: {clip(exc, 100)}", OLV2BenchWarning, stacklevel=3)
 
 
 def as_task(task: Union[str, Task, FrameSpec]) -> Union[Task, str]:

@@ -145,11 +145,12 @@ class TaskSpec(FrameSpec):
     breakdowns_note_md : str
         What each breakdown keeps, above the leaderboard's Markdown breakdown table (``{x}`` as above).
     frame_rows : callable ``(evidence, config) -> list``, optional
-        The per-frame rows of :attr:`~olv2bench.result.Result.per_frame` (None: the lane tasks'
-        :func:`~olv2bench.metrics.per_frame.frame_rows`).
+        The per-frame rows of :attr:`~olv2bench.result.Result.per_frame` (the built-in tasks':
+        :func:`~olv2bench.metrics.per_frame.frame_rows`; None: the task has none, and ``per_frame`` and
+        ``--per-frame`` are refused in one line).
     frame_table : callable ``(results) -> dict of str to list``, optional
-        The per-frame table of results of one frame set (``--per-frame``; None: the lane tasks'
-        :func:`~olv2bench.result.lane_frame_table`).
+        The per-frame table of results of one frame set (``--per-frame``; None: with the built-in tasks'
+        rows, their :func:`~olv2bench.result.lane_frame_table`; with rows of the task's own, refused).
     frame_views : bool
         Whether its frames can be drawn and analysed frame by frame (``olv2bench plot``, ``report``; the
         built-in tasks' lanes).
@@ -200,7 +201,7 @@ class TaskSpec(FrameSpec):
         ``breakdowns`` adds each frame part's evidence (``evidence.parts``)
         (:mod:`~olv2bench.metrics.breakdown` for the built-in tasks).
         """
-        assert self.evidence_fn is not None  # register_task checks it
+        assert self.evidence_fn is not None  # __post_init__ refuses a spec without it
         return list(self.evidence_fn(pairs, config, protocols, breakdowns))
 
     @property
@@ -216,20 +217,13 @@ class TaskSpec(FrameSpec):
         parts : mapping of str to float or numpy.ndarray of float64, shape (B,)
             Every name of :attr:`metrics` but the last (scalars, or one value per bootstrap resample).
         """
-        assert self.overall_score is not None  # register_task checks it
+        assert self.overall_score is not None  # __post_init__ refuses a spec without it
         return self.overall_score(parts)
 
     def aggregate(self, evidence: Sequence[Any], config: EvalConfig):
         """The metrics of per-frame evidence (in evaluation order), as an :class:`~olv2bench.metrics.aggregate.Aggregate`."""
-        assert self.aggregate_fn is not None  # register_task checks it
+        assert self.aggregate_fn is not None  # __post_init__ refuses a spec without it
         return self.aggregate_fn(evidence, config)
-
-    def aggregates(self, evidence: Sequence[Any], config: EvalConfig,
-                   protocols: Sequence[Protocol]) -> Dict[Protocol, Any]:
-        """:meth:`aggregate` under each of ``protocols`` (``config.protocol`` is ignored)."""
-        if self.aggregate_protocols is not None:
-            return dict(self.aggregate_protocols(evidence, config, protocols))
-        return {p: self.aggregate(evidence, dataclasses.replace(config, protocol=p)) for p in protocols}
 
     def check_breakdowns(self, breakdowns: Breakdowns) -> None:
         """Refuse breakdowns the task does not support.
@@ -275,9 +269,10 @@ def register_task(spec: TaskSpec, replace: bool = False) -> TaskSpec:
     Parameters
     ----------
     spec : TaskSpec
-        Its name must be new (unless ``replace``), and its frame key no other task's.
+        Its name must be new (unless ``replace``) and one short word (a letter, then at most 39 letters,
+        digits, ``_``, ``-`` or ``.``), and its frame key no other task's.
     replace : bool
-        Replace a registered task of the same name.
+        Replace a registered task of the same name (not a built-in one).
 
     Returns
     -------
@@ -289,11 +284,13 @@ def register_task(spec: TaskSpec, replace: bool = False) -> TaskSpec:
     TypeError
         ``spec`` is not a :class:`TaskSpec`.
     ValueError
-        The name is taken, or the frame key is another task's (a :class:`TaskSpec` that lacks a part every
-        task needs is refused as it is made).
+        The name is taken (a built-in task's, even with ``replace``), or the frame key is another task's (a
+        :class:`TaskSpec` that lacks a part every task needs is refused as it is made).
     """
     if not isinstance(spec, TaskSpec):
         raise TypeError(f"register_task takes a TaskSpec, got {type(spec).__name__}")
+    if isinstance(FRAME_SPECS.get(spec.name), TaskSpec) and spec.name in {t.value for t in Task}:
+        raise ValueError(f"{spec.name} is a built-in task: it cannot be replaced (register a task of another name)")
     return register_frame_spec(spec, replace=replace)  # type: ignore[return-value]
 
 
