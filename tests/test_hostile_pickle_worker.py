@@ -356,3 +356,13 @@ def test_an_interrupt_while_a_crashed_worker_is_reaped_kills_no_other_process(tm
     with pytest.raises(KeyboardInterrupt):
         load_predictions(str(bomb))
     assert killed == []
+
+
+def test_a_bool_array_over_a_bytearray_that_changes_later_is_not_read_as_before():
+    """A bool array built over a bytearray holding 2 (numpy's True), then the bytearray set to 0 by SETITEM:
+    pickle.loads' array follows it (False); a 0/1 copy made at build time kept True. Now refused in one line."""
+    data = (b"\x80\x04]cnumpy.core.numeric\n_frombuffer\n(cbuiltins\nbytearray\nC\x01\x02\x85Rq\x03"
+            b"cnumpy\ndtype\nX\x02\x00\x00\x00b1\x89\x88\x87R(K\x03X\x01\x00\x00\x00|NNNJ\xff\xff\xff\xffJ\xff\xff"
+            b"\xff\xffK\x00tbK\x01\x85X\x01\x00\x00\x00CtRah\x03K\x00K\x00s0.")
+    assert _reference(data)[0].tolist() == [False]
+    assert _same_or_refused(data) is None

@@ -242,8 +242,12 @@ def _make_array(raw: Any, dt: np.dtype, shape: Any, fortran: bool, budget: Budge
                         order="F" if fortran else "C")
     if dt.kind == "b":
         flat = np.frombuffer(buf, dtype=np.uint8, count=count)
-        # A view where the bytes are 0/1, as numpy's (a bytearray changed later by SETITEM changes both alike)
-        flat = flat.view(np.bool_) if int(flat.max()) <= 1 else flat != 0
+        if int(flat.max()) <= 1:  # a view, as numpy's (a bytearray changed later by SETITEM changes both alike)
+            flat = flat.view(np.bool_)
+        elif type(buf) is bytearray:  # a copy of 0/1 would not follow later changes of the bytearray, as numpy's does
+            raise Refused("refused bool array: its data is a bytearray with bytes other than 0 and 1")
+        else:
+            flat = flat != 0
     else:
         flat = np.frombuffer(buf, dtype=dt, count=count)
         if dt.kind == "U" and count:
