@@ -45,6 +45,10 @@ def _variants():
     yield "big-endian lane", _frame(usual + [_lane(9, dtype=">f4")], boxes), True
     yield "int lane", _frame(usual + [_lane(9, dtype=np.int32)], boxes), True
     yield "numpy confidence", _frame(usual + [_lane(9, conf=np.float32(0.5))], boxes), True
+    yield "numpy confidences", _frame([_lane(i, conf=np.float32(0.1 * i)) for i in range(3)] + [
+        _lane(5, conf=np.float16(0.5)), _lane(6, conf=np.float64(0.7)), _lane(7, conf=np.longdouble(0.3))], boxes), True
+    yield "numpy inf confidence", _frame(usual + [_lane(9, conf=np.float32("inf"))], boxes), True
+    yield "numpy int confidence", _frame(usual + [_lane(9, conf=np.int32(1))], boxes), True
     yield "int confidence", _frame(usual + [_lane(9, conf=1)], boxes), True
     yield "NaN confidence", _frame(usual + [_lane(9, conf=float("nan"))], boxes), True
     yield "no confidence", _frame(usual + [_lane(9, conf=None)], boxes), True
@@ -112,6 +116,6 @@ def test_all_at_once_reading_equals_the_per_item_checks(name, data, pred, monkey
         m.setattr(fields_mod, "_usual_elements", lambda *a: None)
         apart = _outcome(data, pred)
     _same(together, apart)
-    if name == "usual":  # the all-at-once readers are what read the usual form
+    if name in ("usual", "numpy confidence", "numpy confidences"):  # the all-at-once readers read the usual form
         assert frame_mod._usual_lanes(data["lane_centerline"], 1, True) is not None
         assert fields_mod._usual_elements(data["traffic_element"], True) is not None

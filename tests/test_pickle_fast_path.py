@@ -196,7 +196,13 @@ def _lists_of_items():
     yield [{"id": "x" * i, "points": a, "flag": None, "ok": True} for i in range(3)]
     yield [{"id": 2 ** 70, "points": a}, {"id": 1, "points": a}]  # a 71-bit int
     yield [{"id": 1, "points": a}, {"points": a, "id": 2}]  # another key order
-    yield [{"id": 1, "points": a}, {"id": 1.5, "points": a}]  # mixed kinds under one key
+    yield [{"id": 1, "points": a}, {"id": 1.5, "points": a}]  # mixed kinds under one key (ints and floats)
+    # numpy's scalars among Python's (confidences of np.float32, ids of np.int64), and those charged otherwise
+    yield [{"id": i, "points": a, "confidence": np.float32(0.5) if i % 2 else 0.25} for i in range(4)]
+    yield [{"id": np.int64(i), "points": a, "confidence": np.float16(i), "flag": np.bool_(i)} for i in range(3)]
+    yield [{"id": 2 ** 70, "points": a}, {"id": 1.5, "points": a}]  # a 71-bit int among floats
+    yield [{"id": 1, "points": a, "confidence": np.complex64(1)}, {"id": 2, "points": a, "confidence": 0.5}]
+    yield [{"id": np.str_("abcdefghijk"), "points": a}, {"id": 2, "points": a}]
     yield [{"id": 1, "points": np.zeros(2, "<U9")}, {"id": 2, "points": np.zeros(2, "<U9")}]  # 36-byte items
     yield [{"id": 1, "points": np.zeros(2, np.complex128)}]
     yield [{"id": 1, "points": a}, [1, 2]]
@@ -204,7 +210,8 @@ def _lists_of_items():
 
 @pytest.mark.parametrize("protocol", [2, 4, 5])
 def test_frame_lists_are_measured_as_check_decoded_measures_them(protocol):
-    """The measure of a frame's list a key at a time (the first four lists) equals check_decoded's, to the byte."""
+    """The measure of a frame's list, a key at a time (where it takes the list) or an item at a time, equals
+    check_decoded's, to the byte."""
     from olv2bench.io.limits import check_decoded
 
     for items in _lists_of_items():

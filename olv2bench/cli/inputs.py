@@ -150,9 +150,25 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     -------
     GroundTruth
     """
-    from ..io import ground_truth_task, open_ground_truth, predictions_task
+    from ..io import forget_prefetched, prefetch
 
     check_order(preds, gt_path)
+    # The ground truth and the first PRED, where they are pickles, decoded at once in the background, each taken by
+    # its reader below (the same checks, in the same order, with the same messages).
+    if not os.path.isdir(gt_path):
+        prefetch(gt_path, "ground_truth", task)
+    if preds:
+        prefetch(preds[0], "predictions")
+    try:
+        return _open_inputs(preds, gt_path, task=task, split=split, point_interval=point_interval, frames=frames)
+    finally:
+        forget_prefetched()  # what no reader took (an error came first)
+
+
+def _open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], split: Optional[str],
+                 point_interval: Optional[int], frames: Optional["FrameList"]) -> "GroundTruth":
+    from ..io import ground_truth_task, open_ground_truth, predictions_task
+
     quick: Dict[str, str] = {}  # each PRED's quick answer, read once
 
     def task_of(path: str, expected: Optional[str] = None) -> str:

@@ -215,6 +215,23 @@ def _convert(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _import_in_background(name: str) -> Any:
+    """Import module ``name`` in a thread of its own (joined by the caller before it is needed); a failure is left
+    to the code that imports it next, which then fails as it would have."""
+    import importlib
+    import threading
+
+    def load() -> None:
+        try:
+            importlib.import_module(name)
+        except Exception:
+            pass
+
+    thread = threading.Thread(target=load, name=f"olv2bench-import-{name}", daemon=True)
+    thread.start()
+    return thread
+
+
 def _score(args: argparse.Namespace) -> int:
     from ..evaluator import evaluate_protocols
     from ..io import open_predictions, require_regular_file
@@ -239,6 +256,8 @@ def _score(args: argparse.Namespace) -> int:
 
         check_frame_table_path(args.per_frame)  # a typo in its name or folder must not cost the run
     frames, groups = read_selection(args)  # small files read first: a bad line fails before the GT is read
+    # The F-score's SciPy imported while the files are read (the pickles are decoded in other processes).
+    warm = None if args.no_f_score else _import_in_background("scipy.optimize")
     # Every PRED's task is checked (cheaply) before the GT is read and any PRED scored.
     gt = open_inputs(preds, gt_path, task=args.task, split=args.split, point_interval=args.point_interval,
                      frames=frames)
@@ -264,6 +283,9 @@ def _score(args: argparse.Namespace) -> int:
     for path in preds:
         with reading(path):
             pred = open_predictions(path)
+        if warm is not None:  # done before anything is scored (and a --jobs worker is started)
+            warm.join()
+            warm = None
         results = evaluate_protocols(
             gt, pred, protocols, config=EvalConfig(tie_order=args.tie_order, f_score=not args.no_f_score),
             allow_missing_frames=args.allow_missing_frames,

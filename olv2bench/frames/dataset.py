@@ -138,10 +138,12 @@ def _frames(entries: Mapping[Any, Any], key: str, build: Callable[[Any, Any], Fr
     return frames
 
 
-def ground_truth_from_dict(data: Any, source: str = "<ground truth>", task: Optional[str] = None) -> GroundTruth:
+def ground_truth_from_dict(data: Any, source: str = "<ground truth>", task: Optional[str] = None,
+                           warn: bool = True) -> GroundTruth:
     """Validate the official GT collection ``{token: {..., "annotation": {...}}}``.
 
-    The task (centerline or lane segment) is read from the frames unless ``task`` insists on one.
+    The task (centerline or lane segment) is read from the frames unless ``task`` insists on one. ``warn=False``
+    leaves out the out-of-range warning (and its count), for a caller that warns on the frames itself.
     """
     if not isinstance(data, Mapping):
         raise InputError(f"expected a dict of frames, got {type(data).__name__}", source=source)
@@ -150,7 +152,8 @@ def ground_truth_from_dict(data: Any, source: str = "<ground truth>", task: Opti
                          source=source)
     spec = frame_spec(detect_task(data, "annotation", source=source, task=task))
     frames = _frames(data, "annotation", spec.gt_frame, source)
-    warn_out_of_range(frames.values(), "ground truth", source)
+    if warn:
+        warn_out_of_range(frames.values(), "ground truth", source)
     meta = {}
     for raw_token, entry in data.items():
         found = frame_meta(entry)
@@ -191,10 +194,12 @@ def submission_metadata(metadata: Mapping[Any, Any], source: str) -> Dict[Any, A
     return dict(metadata)
 
 
-def predictions_from_dict(data: Any, source: str = "<predictions>", task: Optional[str] = None) -> Predictions:
+def predictions_from_dict(data: Any, source: str = "<predictions>", task: Optional[str] = None,
+                          warn: bool = True) -> Predictions:
     """Validate the official submission ``{"method": ..., "results": {token: {"predictions": {...}}}}``.
 
-    The task (centerline or lane segment) is read from the frames unless ``task`` insists on one.
+    The task (centerline or lane segment) is read from the frames unless ``task`` insists on one. ``warn=False``
+    leaves out the out-of-range warning (and its count), for a caller that warns on the frames itself.
     """
     if not isinstance(data, Mapping):
         raise InputError(f"expected a submission dict, got {type(data).__name__}", source=source)
@@ -208,5 +213,6 @@ def predictions_from_dict(data: Any, source: str = "<predictions>", task: Option
     metadata = submission_metadata({k: v for k, v in data.items() if k != "results"}, source)
     spec = frame_spec(detect_task(results, "predictions", source=source, task=task))
     frames = _frames(results, "predictions", spec.pred_frame, source)
-    warn_out_of_range(frames.values(), "predictions", source)
+    if warn:
+        warn_out_of_range(frames.values(), "predictions", source)
     return Predictions(frames=frames, metadata=metadata, source=source, task=spec.task.value)

@@ -201,7 +201,12 @@ def _usual_lanes(lanes: Sequence[Any], min_points: int, predictions: bool) -> Op
         if not predictions:
             return points, ids, [], list(map(dict.get, lanes, itertools.repeat(INTERSECTION_KEY)))
         conf = list(map(operator.itemgetter("confidence"), lanes))
-        if _types(conf) != {float} or not np.isfinite(np.asarray(conf, dtype=np.float64)).all():
+        kinds = _types(conf)
+        if kinds != {float}:  # numpy's floats among them (np.float32 confidences) are taken as the per-lane path takes them
+            if not all(issubclass(t, np.floating) or t is float for t in kinds):
+                return None
+            conf = list(map(float, conf))
+        if not np.isfinite(np.asarray(conf, dtype=np.float64)).all():
             return None
         return points, ids, conf, []
     except KeyError:

@@ -42,6 +42,8 @@ __all__ = [
     "as_frame_list",
     "as_group_map",
     "sniff_format",
+    "prefetch",
+    "forget_prefetched",
 ]
 
 _PICKLE = (".pkl", ".pickle")
@@ -337,6 +339,43 @@ def predictions_task(path, expected: Optional[str] = None) -> str:
     if expected is not None and pred.is_of(Task(expected).value):  # theirs, or no frame to be of another
         return Task(expected).value
     return pred.task
+
+
+def prefetch(path, kind: str, task: Optional[str] = None) -> bool:
+    """Start decoding ``path`` in the background where it is a pickle, for its reader that follows.
+
+    A hint, for a caller that knows which files it will read: the reader
+    (:func:`open_predictions`, :func:`open_ground_truth`, :func:`predictions_task`,
+    :func:`ground_truth_task` of the same path, ``kind`` and ``task``) takes
+    what was decoded (:func:`~olv2bench.io.pickle_io.prefetch`), so that a
+    submission and its ground truth are decoded at once. Anything else (a
+    Parquet file, a folder, a missing file) is left to its reader.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    kind : {"predictions", "ground_truth"}
+    task : str, optional
+        The ``task`` the reader will be given.
+
+    Returns
+    -------
+    bool
+        Whether a decoding was started.
+    """
+    source = os.fspath(path)
+    if _quiet_format(source) != PICKLE:
+        return False
+    from .pickle_io import prefetch as start
+
+    return start(source, kind, task=None if task is None else Task(task).value)
+
+
+def forget_prefetched() -> None:
+    """Drop what :func:`prefetch` decoded and no reader took."""
+    from .pickle_io import forget_prefetched as forget
+
+    forget()
 
 
 def _quiet_format(source: str) -> Optional[str]:

@@ -551,8 +551,9 @@ def _alike(items: List[Any]) -> int:
         kinds = _types(values)
         if kinds <= _EIGHT_BYTES:
             size += 8 * n
-        elif kinds == {int}:
-            if not -_INT_LIMIT < min(values) <= max(values) < _INT_LIMIT:
+        elif kinds <= _EIGHT_BYTES_OR_INT:  # ints in the plain range among them (an official id, a mixed confidence)
+            ints = values if kinds == {int} else [v for v in values if type(v) is int]
+            if not -_INT_LIMIT < min(ints) <= max(ints) < _INT_LIMIT:
                 return -1
             size += 8 * n
         elif kinds == {str}:
@@ -572,7 +573,11 @@ def _types(values: List[Any]) -> set:
     return set(map(type, values))
 
 
-_EIGHT_BYTES = {float, bool, type(None)}
+#: Leaves charged 8 bytes whatever their value: Python floats, bools and None, and numpy's real and integer
+#: scalars (a confidence written as ``np.float32``), as LEAF_SIZE charges them.
+_EIGHT_BYTES = {float, bool, type(None)} | {t for t in LEAF_SIZE if issubclass(t, (np.bool_, np.integer, np.floating))
+                                           and LEAF_SIZE[t](t()) == 8}
+_EIGHT_BYTES_OR_INT = _EIGHT_BYTES | {int}
 
 
 def _member(c: Any, k: Any, v: Any, seen: Dict[int, int]) -> int:

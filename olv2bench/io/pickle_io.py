@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 import threading
-from typing import Any, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 from ..constants import Task
 from ..errors import InputError
@@ -30,7 +30,8 @@ from .pickle_worker import Outcome, run
 from .pickle_write import dump_ground_truth, dump_predictions, frame_to_official, ls_frame_to_official
 
 __all__ = ["RestrictedUnpickler", "restricted_load", "restricted_loads", "pickle_task", "load_ground_truth",
-           "load_predictions", "frame_to_official", "ls_frame_to_official", "dump_predictions", "dump_ground_truth"]
+           "load_predictions", "prefetch", "forget_prefetched", "frame_to_official", "ls_frame_to_official",
+           "dump_predictions", "dump_ground_truth"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -52,9 +53,34 @@ _KEPT_LARGE_BYTES = 64 << 20
 _KEPT_LOCK = threading.Lock()
 
 
+
+
+class _Pending:
+    """A decoding :func:`prefetch` started in a thread of its own: its outcome, or what it raised, once done."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self.done = threading.Event()
+        self.outcome: Optional[Outcome] = None
+        self.error: Optional[BaseException] = None
+
+    def result(self) -> Outcome:
+        while not self.done.wait(0.1):  # short waits: a Ctrl-C another thread took is handled here soon
+            pass
+        if self.error is not None:
+            raise self.error
+        assert self.outcome is not None
+        return self.outcome
+
+
+#: What :func:`prefetch` is decoding, by the identity of the open file (as :data:`_KEPT`), each handed out once.
+_PENDING: Dict[_Key, _Pending] = {}
+
+
 def _new_lock_in_child() -> None:  # a fork taken while another thread held the lock: the child's is free
     global _KEPT_LOCK
     _KEPT_LOCK = threading.Lock()
+    _PENDING.clear()  # their threads are the parent's: the child decodes what it reads itself
 
 
 if hasattr(os, "register_at_fork"):
@@ -75,7 +101,12 @@ def _decoded(source: str, mode: str, kind: str = "predictions", task: Optional[s
                         return outcome
         if size == 0:
             return Outcome(error=InputError("the file is empty", source=source))
-        outcome = run(source, fd, size, mode, kind=kind, task=task)
+        pending = None
+        if key is not None:
+            with _KEPT_LOCK:
+                if key in _PENDING and _PENDING[key].source == source:
+                    pending = _PENDING.pop(key)
+        outcome = run(source, fd, size, mode, kind=kind, task=task) if pending is None else pending.result()
         if keep and key is not None:
             with _KEPT_LOCK:
                 if size > _KEPT_LARGE_BYTES:
@@ -85,6 +116,78 @@ def _decoded(source: str, mode: str, kind: str = "predictions", task: Optional[s
         return outcome
     finally:
         os.close(fd)
+
+
+def prefetch(path: PathLike, kind: str, task: Optional[str] = None) -> bool:
+    """Start decoding an official pickle in the background, for the reader of the same file that follows.
+
+    The file is decoded in the worker as :func:`pickle_task`,
+    :func:`load_predictions` or :func:`load_ground_truth` (of ``kind`` and
+    ``task``, with the same ``path``) would decode it, in a thread of its
+    own, so that several files are decoded at once and while the caller does
+    other work. That reader then takes the outcome (waiting for it) instead
+    of decoding the file again: the same frames, the same errors, raised
+    where they would have been. A file that is then not read (or is read
+    as another kind or task) is decoded for nothing; :func:`forget_prefetched`
+    drops what no reader took. A path that cannot be opened as a regular
+    file is left to its reader, which says what is wrong.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    kind : {"predictions", "ground_truth"}
+    task : str, optional
+        The ``task`` the reader will be given.
+
+    Returns
+    -------
+    bool
+        Whether a decoding was started (False: not a regular non-empty file, or already under way).
+    """
+    if kind not in ("predictions", "ground_truth"):
+        raise ValueError(f"kind must be 'predictions' or 'ground_truth', got {kind!r}")
+    source = os.fspath(path)
+    try:
+        fd, size = open_regular(source, "pickle file")
+    except InputError:
+        return False
+    try:
+        key = _identity(fd, kind, task)
+        pending = _Pending(source)
+        with _KEPT_LOCK:
+            start = size > 0 and key not in _PENDING and not any(held == key for held, _ in _KEPT)
+            if start:
+                _PENDING[key] = pending
+    except BaseException:
+        os.close(fd)
+        raise
+    if not start:
+        os.close(fd)
+        return False
+
+    def decode() -> None:
+        try:
+            pending.outcome = run(source, fd, size, "frames", kind=kind, task=task)
+        except BaseException as exc:  # handed to the reader, raised there
+            pending.error = exc
+        finally:
+            os.close(fd)
+            pending.done.set()
+
+    try:
+        threading.Thread(target=decode, name="olv2bench-pickle-prefetch", daemon=True).start()
+    except BaseException:
+        with _KEPT_LOCK:
+            _PENDING.pop(key, None)
+        os.close(fd)
+        raise
+    return True
+
+
+def forget_prefetched() -> None:
+    """Drop what :func:`prefetch` started and no reader took (their workers end on their own, within their limits)."""
+    with _KEPT_LOCK:
+        _PENDING.clear()
 
 
 def _tree(outcome: Outcome, source: str) -> Any:

@@ -509,7 +509,8 @@ if hasattr(os, "register_at_fork"):
 
 
 def _close_zygote() -> None:
-    """At exit: end this process's zygote and reap it (it ends its workers)."""
+    """At exit: end this process's zygote and reap it (it ends its workers); none is started after it."""
+    _AT_EXIT.append(False)  # (a thread still decoding, e.g. a prefetch, then fails instead of starting one)
     for z in _ZYGOTE:
         if z.owner == os.getpid():
             z.sock.close()
@@ -525,6 +526,8 @@ def _ask(request: Dict[str, Any], fds: Tuple[int, ...] = ()) -> Dict[str, Any]:
     with _ZYGOTE_LOCK:
         for attempt in (0, 1):
             if not _ZYGOTE or _ZYGOTE[0].owner != os.getpid():  # none yet, or inherited through a fork
+                if _AT_EXIT[1:]:
+                    raise OSError("the process is exiting")
                 if not _AT_EXIT:
                     import atexit
 
@@ -838,10 +841,10 @@ def _work(req: Mapping[str, Any]) -> Tuple[Dict[str, Any], _Encoder]:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the caller warns, on the frames it rebuilt
-            if pred:
-                got: Any = predictions_from_dict(data, source=source, task=req["task"])
+            if pred:  # warn=False: the caller counts (and warns) on the frames it rebuilt
+                got: Any = predictions_from_dict(data, source=source, task=req["task"], warn=False)
             else:
-                got = ground_truth_from_dict(data, source=source, task=req["task"])
+                got = ground_truth_from_dict(data, source=source, task=req["task"], warn=False)
     except InputError as err:
         return _error_header(err, quick), enc
     except (MemoryError, RecursionError):

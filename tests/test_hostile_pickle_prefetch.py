@@ -1,0 +1,199 @@
+"""Pickles decoded ahead of their readers (``prefetch``, as ``score`` decodes its GT and first PRED at once): the
+same frames and the same errors, raised by the reader; a file changed in between is decoded again; nothing is left
+when the command is interrupted while both are decoded."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+
+import pytest
+from conftest import ROOT, case_paths
+
+from olv2bench.errors import InputError
+from olv2bench.io import forget_prefetched, open_predictions, pickle_io, prefetch
+
+CL_PRED, CL_GT = case_paths("public-edge-f0")
+LS_PRED = str(ROOT / "fixtures" / "lanesegment" / "public-ls-edge" / "pred.pkl")
+#: Wide tuple keys repeated: a stream that takes the worker its whole CPU limit (3 s).
+_WIDE = b"(" + b"K\x01" * 10_000 + b"t" + b"q\x00"
+SLOW = b"\x80\x02}" + _WIDE + b"0" + (b"h\x00N" + b"s") * 450_000 + b"."
+#: A tuple key nested a million deep: the worker crashes hashing it.
+DEEP = b"\x80\x02}" + b"(" * 1_000_000 + b"t" * 1_000_000 + b"Ns."
+
+
+@pytest.fixture
+def calls(monkeypatch):
+    """The files the worker is asked to decode, in order (nothing kept or under way from earlier tests)."""
+    got = []
+    real = pickle_io.run
+    monkeypatch.setattr(pickle_io, "run", lambda source, *a, **k: got.append(source) or real(source, *a, **k))
+    monkeypatch.setattr(pickle_io, "_KEPT", [])
+    monkeypatch.setattr(pickle_io, "_PENDING", {})
+    return got
+
+
+def _copy(src, dst):
+    dst.write_bytes(open(src, "rb").read())
+    return str(dst)
+
+
+def _quiet(read, *args, **kwargs):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return read(*args, **kwargs)
+
+
+def _error(read, *args, **kwargs):
+    with pytest.raises(InputError) as err:
+        _quiet(read, *args, **kwargs)
+    return str(err.value)
+
+
+def test_a_prefetched_file_is_decoded_once_and_read_as_without(tmp_path, calls):
+    pred, gt = _copy(CL_PRED, tmp_path / "pred.pkl"), _copy(CL_GT, tmp_path / "gt.pkl")
+    assert prefetch(pred, "predictions") and prefetch(gt, "ground_truth")
+    assert not prefetch(pred, "predictions")  # under way already
+    got = _quiet(pickle_io.load_predictions, pred)
+    assert calls == [pred, gt]  # taken by its reader: not decoded again
+    again = _quiet(pickle_io.load_predictions, pred)  # handed out once; this one decoded itself
+    assert calls == [pred, gt, pred] and list(got.frames) == list(again.frames)
+    for token, frame in got.frames.items():
+        assert repr(frame) == repr(again.frames[token])
+    assert got.metadata == again.metadata and got.task == again.task
+    assert pickle_io.pickle_task(gt, "ground_truth").value == "centerline"  # the GT's, taken by the task check
+    assert len(calls) == 3 and _quiet(pickle_io.load_ground_truth, gt).frames  # ... and kept for its reader
+    assert len(calls) == 3 and pickle_io._PENDING == {}
+
+
+def test_a_prefetched_file_is_taken_only_by_a_reader_of_its_kind_task_and_name(tmp_path, calls):
+    pred = _copy(CL_PRED, tmp_path / "pred.pkl")
+    assert prefetch(pred, "predictions", task="lanesegment")
+    assert _quiet(pickle_io.load_predictions, pred).task == "centerline"  # another task: decoded itself
+    assert calls == [pred, pred]
+    refused = _error(pickle_io.load_predictions, pred, task="lanesegment")  # the one of that task took it
+    assert calls == [pred, pred] and refused == _error(pickle_io.load_predictions, pred, task="lanesegment")
+    del calls[:]
+    assert prefetch(pred, "predictions")
+    link = tmp_path / "link.pkl"
+    link.symlink_to(pred)
+    _quiet(pickle_io.load_predictions, str(link))  # the same file under another name: its messages name that
+    assert calls == [pred, str(link)]
+    forget_prefetched()
+    assert pickle_io._PENDING == {}
+    _quiet(pickle_io.load_predictions, pred)
+    assert calls == [pred, str(link), pred]
+
+
+def test_a_file_changed_after_its_prefetch_is_read_as_it_is_now(tmp_path, calls):
+    path = tmp_path / "pred.pkl"
+    pred = _copy(CL_PRED, path)
+    assert prefetch(pred, "predictions")
+    time.sleep(0.01)
+    _copy(LS_PRED, path)  # another file under the name: another identity
+    assert _quiet(pickle_io.load_predictions, pred).task == "lanesegment" and calls == [pred, pred]
+    forget_prefetched()
+
+
+@pytest.mark.parametrize("data,needle", [
+    (open(CL_PRED, "rb").read()[:-100], "the file is truncated"),
+    (b"\x80\x04\x95", "the file is truncated"),
+    (b"\x80\x02cos\nsystem\nq\x00.", "not a loadable pickle: refused to load os.system"),
+    (DEEP, "could not be decoded within its limits: it crashed the decoder (SIGSEGV)"),
+], ids=["truncated", "header only", "a global", "a crash"])
+def test_a_prefetched_bad_file_is_refused_by_its_reader_as_without(tmp_path, calls, data, needle):
+    """The error, decoding or a limit of the worker alike, is raised where the reader raises it, unchanged."""
+    path = tmp_path / "bad.pkl"
+    path.write_bytes(data)
+    assert prefetch(str(path), "predictions")
+    time.sleep(0.05)
+    first = _error(pickle_io.load_predictions, str(path))
+    assert needle in first and str(path) in first and len(first.splitlines()) == 1
+    assert first == _error(pickle_io.load_predictions, str(path)) and calls == [str(path)] * 2
+
+
+def test_what_is_no_pickle_is_left_to_its_reader(tmp_path, calls):
+    empty = tmp_path / "empty.pkl"
+    empty.write_bytes(b"")
+    parquet = str(ROOT / "fixtures" / "demo" / "preds.parquet")
+    for path in (tmp_path / "missing.pkl", tmp_path, empty, parquet):
+        assert not prefetch(str(path), "predictions")
+    assert not pickle_io.prefetch(str(empty), "predictions") and not pickle_io.prefetch(str(tmp_path), "predictions")
+    assert calls == [] and pickle_io._PENDING == {}
+    assert _error(open_predictions, str(empty)).endswith("empty.pkl: is empty")
+    with pytest.raises(ValueError, match="kind"):
+        pickle_io.prefetch(CL_PRED, "gt")
+
+
+def test_score_takes_both_prefetched_files_and_forgets_what_an_error_left(tmp_path, calls):
+    from helpers import run_cli
+
+    pred, gt = _copy(CL_PRED, tmp_path / "pred.pkl"), _copy(CL_GT, tmp_path / "gt.pkl")
+    res = run_cli("score", pred, gt, "--json", "--no-f-score")
+    assert res.returncode == 0 and sorted(calls) == sorted([pred, gt])
+    ls = _copy(LS_PRED, tmp_path / "ls.pkl")
+    del calls[:]
+    res = run_cli("score", ls, pred, gt, "--no-f-score")  # the first PRED is of another task: refused
+    assert res.returncode == 2 and str(ls) in res.stderr and len(res.stderr.splitlines()) == 1
+    assert pickle_io._PENDING == {}
+
+
+def _session(sid):
+    out = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat") as fh:
+                    fields = fh.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[3]) == sid:
+                out[int(name)] = fields[0]
+    return out
+
+
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "SIGKILL"])
+def test_nothing_is_left_when_score_is_interrupted_while_both_files_decode(tmp_path, how):
+    """``score PRED GT`` with both pickles slow to decode: two workers at once (the caller, the zygote and both
+    are seen); interrupted, the command ends and leaves no process behind."""
+    pred, gt = tmp_path / "pred.pkl", tmp_path / "gt.pkl"
+    pred.write_bytes(SLOW)
+    gt.write_bytes(SLOW + b"\x00")  # another file, as slow
+    proc = subprocess.Popen([sys.executable, "-m", "olv2bench", "score", str(pred), str(gt)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env=dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "")))
+    deadline = time.monotonic() + 20
+    while len(_session(proc.pid)) < 4 and time.monotonic() < deadline:  # caller, zygote, two workers
+        time.sleep(0.02)
+    assert len(_session(proc.pid)) >= 4, "the two files were not decoded at once"
+    os.kill(proc.pid, getattr(signal, how))
+    _, err = proc.communicate(timeout=30)
+    if how == "SIGINT":
+        assert proc.returncode == 130 and err == "olv2bench: interrupted\n", err
+    while _session(proc.pid) and time.monotonic() < deadline + 10:
+        time.sleep(0.05)
+    assert _session(proc.pid) == {}  # no worker, no zygote, no zombie
+
+
+def test_out_of_range_values_are_counted_by_the_caller_once(tmp_path):
+    """The worker leaves the count out (``warn=False``); the reader warns once, on the frames it rebuilt, as the
+    in-process rules warn on the same dict."""
+    import pickle
+
+    from olv2bench import OLV2BenchWarning
+    from olv2bench.frames.dataset import predictions_from_dict
+
+    data = pickle.loads(open(CL_PRED, "rb").read())
+    entry = next(iter(data["results"].values()))["predictions"]
+    entry["lane_centerline"][0]["confidence"] = 1.5
+    path = tmp_path / "pred.pkl"
+    path.write_bytes(pickle.dumps(data, protocol=4))
+    with warnings.catch_warnings(record=True) as got:
+        warnings.simplefilter("always")
+        pickle_io.load_predictions(str(path))
+        predictions_from_dict(data, source=str(path))
+        predictions_from_dict(data, source=str(path), warn=False)
+    texts = [str(w.message) for w in got if issubclass(w.category, OLV2BenchWarning)]
+    assert len(texts) == 2 and texts[0] == texts[1] and "1 lane confidence(s) outside [0, 1]" in texts[0], texts
