@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from typing import TYPE_CHECKING, Any, Dict, Iterator, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Any, Callable, Dict, Iterator, Optional, Sequence, Tuple
 
 from ..constants import Task
 from ..errors import InputError, clip
@@ -133,7 +133,8 @@ def check_order(preds: Sequence[str], gt_path: str) -> None:
 
 
 def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], split: Optional[str],
-                point_interval: Optional[int], frames: Optional["FrameList"] = None) -> "GroundTruth":
+                point_interval: Optional[int], frames: Optional["FrameList"] = None,
+                meanwhile: Optional[Callable[[], None]] = None) -> "GroundTruth":
     """Check that every prediction file is of one task with the ground truth, then read the ground truth.
 
     The task is ``task`` (``--task``) where given; else the ground truth's:
@@ -145,6 +146,9 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     naming it and both tasks, before any is scored; where that is because the
     ground truth holds no frame, the error says so instead. ``frames`` keeps
     the listed GT frames only (:func:`olv2bench.io.open_ground_truth`).
+    ``meanwhile`` is called once the ground truth and the first PRED, where
+    they are pickles, are being decoded in the background (before anything
+    is read here).
 
     Returns
     -------
@@ -160,6 +164,8 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     if preds:
         prefetch(preds[0], "predictions")
     try:
+        if meanwhile is not None:  # the caller's own work, while the pickles decode in their workers
+            meanwhile()
         return _open_inputs(preds, gt_path, task=task, split=split, point_interval=point_interval, frames=frames)
     finally:
         forget_prefetched()  # what no reader took (an error came first)

@@ -215,21 +215,13 @@ def _convert(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _import_in_background(name: str) -> Any:
-    """Import module ``name`` in a thread of its own (joined by the caller before it is needed); a failure is left
-    to the code that imports it next, which then fails as it would have."""
-    import importlib
-    import threading
-
-    def load() -> None:
-        try:
-            importlib.import_module(name)
-        except Exception:
-            pass
-
-    thread = threading.Thread(target=load, name=f"olv2bench-import-{name}", daemon=True)
-    thread.start()
-    return thread
+def _import_quietly() -> None:
+    """Import the F-score's SciPy now; a failure is left to the code that imports it next, which then fails as it
+    would have."""
+    try:
+        import scipy.optimize  # noqa: F401
+    except Exception:
+        pass
 
 
 def _score(args: argparse.Namespace) -> int:
@@ -256,11 +248,10 @@ def _score(args: argparse.Namespace) -> int:
 
         check_frame_table_path(args.per_frame)  # a typo in its name or folder must not cost the run
     frames, groups = read_selection(args)  # small files read first: a bad line fails before the GT is read
-    # The F-score's SciPy imported while the files are read (the pickles are decoded in other processes).
-    warm = None if args.no_f_score else _import_in_background("scipy.optimize")
-    # Every PRED's task is checked (cheaply) before the GT is read and any PRED scored.
+    # Every PRED's task is checked (cheaply) before the GT is read and any PRED scored; the F-score's SciPy is
+    # imported while the pickles among them decode in their workers.
     gt = open_inputs(preds, gt_path, task=args.task, split=args.split, point_interval=args.point_interval,
-                     frames=frames)
+                     frames=frames, meanwhile=None if args.no_f_score else _import_quietly)
     if args.split is not None and not os.path.isdir(gt_path):
         held = sorted({t[0] for t in gt.frames})
         if held != [args.split]:  # a file holds its split: never score another one silently
@@ -283,9 +274,6 @@ def _score(args: argparse.Namespace) -> int:
     for path in preds:
         with reading(path):
             pred = open_predictions(path)
-        if warm is not None:  # done before anything is scored (and a --jobs worker is started)
-            warm.join()
-            warm = None
         results = evaluate_protocols(
             gt, pred, protocols, config=EvalConfig(tie_order=args.tie_order, f_score=not args.no_f_score),
             allow_missing_frames=args.allow_missing_frames,
