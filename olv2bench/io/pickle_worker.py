@@ -5,7 +5,7 @@ that no check inside the process can bound: hashing a tuple key nested
 millions deep overflows the C stack, and a memo index near 2**32 makes it
 allocate tens of GB. Every pickle is therefore decoded by :func:`run` in a
 worker process. The workers are forked by a zygote (:class:`_Zygote`): a
-fresh interpreter (``sys.executable -I``, started with ``subprocess``, so the
+fresh interpreter (``sys.executable -I -S``, started with ``subprocess``, so the
 caller is never forked, whatever threads it runs), started once per process,
 single-threaded, which imports numpy and the frame rules once and forks one
 worker per file (as multiprocessing's forkserver does: about 20 ms a file,
@@ -441,7 +441,8 @@ class _Zygote:
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         boot = {"path": _import_path(), "root": _ROOT}
         try:
-            self.proc = subprocess.Popen([sys.executable, "-I", "-c", _BOOT, json.dumps(boot)], stdin=theirs.fileno(),
+            # -S: no site module (its .pth files cost tens of ms here); the caller's import path is passed instead
+            self.proc = subprocess.Popen([sys.executable, "-I", "-S", "-c", _BOOT, json.dumps(boot)], stdin=theirs.fileno(),
                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                          env=dict(os.environ, **_ENV), close_fds=True)
         finally:
