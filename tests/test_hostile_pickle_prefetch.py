@@ -197,3 +197,21 @@ def test_out_of_range_values_are_counted_by_the_caller_once(tmp_path):
         predictions_from_dict(data, source=str(path), warn=False)
     texts = [str(w.message) for w in got if issubclass(w.category, OLV2BenchWarning)]
     assert len(texts) == 2 and texts[0] == texts[1] and "1 lane confidence(s) outside [0, 1]" in texts[0], texts
+
+
+def test_open_inputs_runs_the_callers_work_while_pickles_decode_only(tmp_path, calls):
+    """``meanwhile`` (score's SciPy import) runs once the prefetches are under way; with no pickle to wait for, not."""
+    from olv2bench.cli.inputs import open_inputs
+
+    pred, gt = _copy(CL_PRED, tmp_path / "pred.pkl"), _copy(CL_GT, tmp_path / "gt.pkl")
+    seen = []
+
+    def meanwhile():
+        seen.append(sorted(calls))
+
+    _quiet(open_inputs, [pred], gt, task=None, split=None, point_interval=None, meanwhile=meanwhile)
+    assert seen == [sorted([pred, gt])]  # both decodings were started before it ran
+    demo = ROOT / "fixtures" / "demo"
+    _quiet(open_inputs, [str(demo / "preds.parquet")], str(demo / "gt"), task=None, split=None, point_interval=None,
+           meanwhile=meanwhile)
+    assert len(seen) == 1

@@ -148,7 +148,7 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     the listed GT frames only (:func:`olv2bench.io.open_ground_truth`).
     ``meanwhile`` is called once the ground truth and the first PRED, where
     they are pickles, are being decoded in the background (before anything
-    is read here).
+    is read here); not where neither is.
 
     Returns
     -------
@@ -159,12 +159,13 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     check_order(preds, gt_path)
     # The ground truth and the first PRED, where they are pickles, decoded at once in the background, each taken by
     # its reader below (the same checks, in the same order, with the same messages).
+    started = False
     if not os.path.isdir(gt_path):
-        prefetch(gt_path, "ground_truth", task)
+        started = prefetch(gt_path, "ground_truth", task)
     if preds:
-        prefetch(preds[0], "predictions")
+        started = prefetch(preds[0], "predictions") or started
     try:
-        if meanwhile is not None:  # the caller's own work, while the pickles decode in their workers
+        if meanwhile is not None and started:  # the caller's own work, while the pickles decode in their workers
             meanwhile()
         return _open_inputs(preds, gt_path, task=task, split=split, point_interval=point_interval, frames=frames)
     finally:
