@@ -215,3 +215,45 @@ def test_open_inputs_runs_the_callers_work_while_pickles_decode_only(tmp_path, c
     _quiet(open_inputs, [str(demo / "preds.parquet")], str(demo / "gt"), task=None, split=None, point_interval=None,
            meanwhile=meanwhile)
     assert len(seen) == 1
+
+
+@pytest.mark.skipif(not hasattr(os, "memfd_create"), reason="no memfd_create")
+def test_the_payload_through_the_memory_file_or_the_pipe_gives_the_same_frames(tmp_path, calls, monkeypatch):
+    """A payload of at most MEMFD_MAX_BYTES comes back in the caller's memory file (mapped, writable arrays), a
+    larger one on the pipe: the same frames; no memory file stays open."""
+    from olv2bench.io import pickle_worker
+
+    pred = _copy(CL_PRED, tmp_path / "pred.pkl")
+    created, used = [], []
+    real, real_mapped = os.memfd_create, pickle_worker._mapped
+    monkeypatch.setattr(os, "memfd_create", lambda *a: created.append(real(*a)) or created[-1])
+    monkeypatch.setattr(pickle_worker, "_mapped", lambda *a: used.append(real_mapped(*a)) or used[-1])
+    mapped = _quiet(pickle_io.load_predictions, pred)
+    monkeypatch.setattr(pickle_worker, "MEMFD_MAX_BYTES", 0)  # (the request carries it to the worker)
+    piped = _quiet(pickle_io.load_predictions, pred)
+    assert len(created) == 2 and len(calls) == 2
+    assert used[0] is not None and used[1] is None  # mapped, then read from the pipe
+    for fd in created:
+        with pytest.raises(OSError):
+            os.fstat(fd)  # closed (a mapping holds what the arrays use)
+    frame = next(iter(mapped.frames.values()))
+    assert frame.lane_xyz.flags.writeable
+    frame.lane_xyz[0, 0] += 0.0  # copy-on-write: the file's pages are not the frames'
+    for token, f in mapped.frames.items():
+        assert repr(f) == repr(piped.frames[token])
+
+
+@pytest.mark.skipif(not hasattr(os, "memfd_create"), reason="no memfd_create")
+def test_a_memory_file_of_another_length_is_a_malformed_result():
+    from olv2bench.io import pickle_worker
+
+    fd = os.memfd_create("t")
+    try:
+        assert pickle_worker._mapped(fd, 10) is None  # nothing written there: the payload follows on the pipe
+        os.write(fd, bytes(range(10)))
+        with pytest.raises(pickle_worker.Malformed, match="payload length"):
+            pickle_worker._mapped(fd, 20)
+        got = pickle_worker._mapped(fd, 10)
+        assert got.tolist() == list(range(10)) and got.flags.writeable
+    finally:
+        os.close(fd)

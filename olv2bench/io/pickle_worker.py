@@ -23,14 +23,20 @@ limits first:
 A worker dies with the zygote (``PR_SET_PDEATHSIG`` where Linux has it, and
 a thread that watches its parent), the zygote kills its workers and exits
 when its caller is gone (the end of its socket) and is ended and reaped at
-the caller's exit; nothing uses a temporary file or shared memory: nothing
-is left behind when either side is interrupted.
+the caller's exit; nothing uses a temporary file or named shared memory (the
+payload's anonymous memory file, below, goes with its last descriptor and
+mapping): nothing is left behind when either side is interrupted.
 
 The worker validates what it decoded into frames (or, for
 :func:`~olv2bench.io.pickle_io.restricted_load`, keeps the plain tree) and
 writes back, on a pipe of its own, never a pickle but a raw framing::
 
     b"OLV2PKW1" | header length (u64 LE) | payload length (u64 LE) | header (JSON) | payload
+
+A payload of at most :data:`MEMFD_MAX_BYTES` goes instead, before the
+header, into an anonymous memory file the caller created and passed along
+(``os.memfd_create``, where the system has it), which the caller maps: the
+worker then ends without waiting for the caller to read it.
 
 The header describes every value; arrays are ``[dtype, offset, shape,
 order]`` references into the payload, each at a 16-byte aligned offset after
@@ -61,7 +67,7 @@ from ..constants import MAX_NESTING, Task
 from ..errors import InputError
 from .limits import decoded_budget
 
-__all__ = ["Outcome", "run", "CPU_SECONDS", "CPU_BYTES_PER_SECOND", "WALL_FACTOR", "WALL_SECONDS"]
+__all__ = ["Outcome", "run", "CPU_SECONDS", "CPU_BYTES_PER_SECOND", "WALL_FACTOR", "WALL_SECONDS", "MEMFD_MAX_BYTES"]
 
 #: CPU seconds any file may take in the worker (start-up included) ...
 CPU_SECONDS = 3.0
@@ -577,8 +583,17 @@ def run(source: str, fd: int, size: int, mode: str, kind: str = "predictions", t
         raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
     memory, cpu, wall = limits_of(size)
     request = {"op": "spawn", "size": size, "source": source, "mode": mode, "kind": kind, "task": task,
-               "memory": memory, "cpu": cpu}
-    r, w = os.pipe()
+               "memory": memory, "cpu": cpu, "memfd_max": MEMFD_MAX_BYTES}
+    # The payload comes back in an anonymous memory file where the system has them (mapped here: no copy through
+    # the pipe; gone with its last descriptor, whoever is killed), else on the pipe after the header.
+    payload = os.memfd_create("olv2bench-payload", getattr(os, "MFD_CLOEXEC", 1)) if hasattr(
+        os, "memfd_create") else -1
+    try:
+        r, w = os.pipe()
+    except BaseException:
+        if payload >= 0:
+            os.close(payload)
+        raise
     try:
         import fcntl
 
@@ -589,7 +604,7 @@ def run(source: str, fd: int, size: int, mode: str, kind: str = "predictions", t
     try:
         try:
             try:
-                answer = _ask(request, (fd, w))
+                answer = _ask(request, (fd, w) if payload < 0 else (fd, w, payload))
             except (OSError, EOFError, ValueError) as exc:  # the zygote could not start, or ended
                 answer = {"error": str(exc) or type(exc).__name__}
             if "pid" not in answer:  # an environment problem (no process, no descriptor left): exit 2, named
@@ -602,7 +617,7 @@ def run(source: str, fd: int, size: int, mode: str, kind: str = "predictions", t
         with os.fdopen(r, "rb", buffering=0) as out:
             r = -1
             try:
-                return _receive(out, source, size, wall, memory)
+                return _receive(out, source, size, wall, memory, payload)
             except _Ended:  # the worker is gone without its result: how it ended says why
                 ended, pid = pid, 0  # asked once: once reaped, its pid may be another process's (never killed)
                 status = _reap(ended)
@@ -613,6 +628,8 @@ def run(source: str, fd: int, size: int, mode: str, kind: str = "predictions", t
     finally:
         if r >= 0:
             os.close(r)
+        if payload >= 0:
+            os.close(payload)  # (a mapping of it keeps its pages; nothing else does)
         if pid:
             _reap(pid, kill=True)
 
@@ -635,7 +652,25 @@ class _Ended(Exception):
     """The worker's output ended early."""
 
 
-def _receive(out: Any, source: str, size: int, wall: float, memory: int) -> Outcome:
+def _mapped(fd: int, n: int) -> Optional[np.ndarray]:
+    """The ``n`` bytes the worker wrote into the memory file ``fd``, mapped (copy-on-write: the arrays are writable);
+    None where it wrote none there (the payload follows the header on the pipe)."""
+    import mmap
+
+    written = os.fstat(fd).st_size
+    if written == 0:
+        return None
+    if written != n:
+        raise Malformed("payload length")
+    populate = getattr(mmap, "MAP_POPULATE", 0x8000 if sys.platform.startswith("linux") else 0)
+    try:  # mapped at once: its pages are the process's from the start, as a payload read into memory would be
+        mm = mmap.mmap(fd, n, flags=mmap.MAP_PRIVATE | populate, prot=mmap.PROT_READ | mmap.PROT_WRITE)
+    except OSError:
+        mm = mmap.mmap(fd, n, flags=mmap.MAP_PRIVATE, prot=mmap.PROT_READ | mmap.PROT_WRITE)
+    return np.frombuffer(mm, dtype=np.uint8)
+
+
+def _receive(out: Any, source: str, size: int, wall: float, memory: int, memfd: int = -1) -> Outcome:
     import time
 
     fd = out.fileno()
@@ -666,9 +701,13 @@ def _receive(out: Any, source: str, size: int, wall: float, memory: int) -> Outc
             raise Malformed("lengths")
         header = bytearray(n_header)
         fill(memoryview(header))
-        payload = np.empty(n_payload, dtype=np.uint8)
-        if n_payload:
-            fill(memoryview(payload))  # type: ignore[arg-type]
+        mapped = _mapped(memfd, n_payload) if memfd >= 0 else None
+        if mapped is not None:
+            payload = mapped
+        else:
+            payload = np.empty(n_payload, dtype=np.uint8)
+            if n_payload:
+                fill(memoryview(payload))  # type: ignore[arg-type]
     except TimeoutError:
         raise _limits_error(source, f"it took more than its {wall:.0f} s") from None
 
@@ -882,15 +921,19 @@ def _write_all(fd: int, data: Any) -> None:
         view = view[n:]
 
 
-def _send(fd: int, header: Dict[str, Any], enc: _Encoder) -> None:
-    text = json.dumps(header, ensure_ascii=True, separators=(",", ":")).encode("ascii")
-    _write_all(fd, _MAGIC + _LENGTHS.pack(len(text), enc.end) + text)
+#: The largest payload handed back in the caller's memory file (smaller ones, as most submissions' are): the worker
+#: then ends without waiting for the caller to read it (a caller busy importing, say), while a larger one goes through
+#: the pipe (faster there: the caller's buffer gets huge pages, a memory file's pages are small).
+MEMFD_MAX_BYTES = 256 << 20
+
+
+def _write_arrays(fd: int, arrays: List[Any]) -> None:
+    """Write the arrays of a payload at their aligned offsets, each freed once written."""
     pending = bytearray()
     pos = 0
-    arrays = enc.arrays
     for i in range(len(arrays)):
         a = arrays[i]
-        arrays[i] = None  # type: ignore[call-overload]  # written, then freed
+        arrays[i] = None  # written, then freed
         pad = -pos % _ALIGN
         if pad:
             pending += b"\0" * pad
@@ -910,8 +953,22 @@ def _send(fd: int, header: Dict[str, Any], enc: _Encoder) -> None:
         _write_all(fd, pending)
 
 
-def _worker(req: Mapping[str, Any], fd: int, out: int) -> None:
-    """A forked worker: set the limits, decode, validate, hand back (see the module docstring); never returns."""
+def _send(fd: int, header: Dict[str, Any], enc: _Encoder, payload: int = -1) -> None:
+    """Hand back: the framing's lengths and header on ``fd``, the payload after them there, or first (before the
+    header) into the caller's memory file ``payload`` where one is given."""
+    text = json.dumps(header, ensure_ascii=True, separators=(",", ":")).encode("ascii")
+    head = _MAGIC + _LENGTHS.pack(len(text), enc.end) + text
+    if payload >= 0 and enc.end:
+        _write_arrays(payload, enc.arrays)
+        _write_all(fd, head)
+        return
+    _write_all(fd, head)
+    _write_arrays(fd, enc.arrays)
+
+
+def _worker(req: Mapping[str, Any], fd: int, out: int, payload: int = -1) -> None:
+    """A forked worker: set the limits, decode, validate, hand back (see the module docstring); never returns.
+    ``payload``: the caller's memfd, where the payload goes (-1: after the header, on ``out``)."""
     try:
         _die_with_parent()
         _set_limits(int(req["memory"]), float(req["cpu"]))
@@ -921,7 +978,7 @@ def _worker(req: Mapping[str, Any], fd: int, out: int) -> None:
             header, enc = {"status": "memory"}, _Encoder()
         except RecursionError:
             header, enc = _error_header(InputError("not a loadable pickle: nested too deeply"), None), _Encoder()
-        _send(out, header, enc)
+        _send(out, header, enc, payload if enc.end <= int(req.get("memfd_max", 0)) else -1)
     except MemoryError:
         os._exit(3)
     except BaseException:
@@ -951,7 +1008,7 @@ def zygote_main() -> None:
     signal.pthread_sigmask(signal.SIG_SETMASK, [])
     sock = socket.socket(fileno=0)
     children: Dict[int, int] = {}
-    space = socket.CMSG_SPACE(2 * array.array("i").itemsize)
+    space = socket.CMSG_SPACE(3 * array.array("i").itemsize)
     while True:
         try:
             msg, ancillary, _flags, _addr = sock.recvmsg(1 << 16, space)
@@ -968,11 +1025,11 @@ def zygote_main() -> None:
                 fds.extend(got)
         try:
             req = json.loads(msg)
-            if req["op"] == "spawn" and len(fds) == 2:
+            if req["op"] == "spawn" and len(fds) in (2, 3):
                 pid = os.fork()
                 if pid == 0:
                     sock.close()
-                    _worker(req, fds[0], fds[1])
+                    _worker(req, fds[0], fds[1], fds[2] if len(fds) == 3 else -1)
                 children[pid] = 1
                 answer: Dict[str, Any] = {"pid": pid}
             elif req["op"] == "wait" and req.get("pid") in children:
