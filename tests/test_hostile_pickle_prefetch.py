@@ -200,21 +200,26 @@ def test_out_of_range_values_are_counted_by_the_caller_once(tmp_path):
 
 
 def test_open_inputs_runs_the_callers_work_while_pickles_decode_only(tmp_path, calls):
-    """``meanwhile`` (score's SciPy import) runs once the prefetches are under way; with no pickle to wait for, not."""
+    """``meanwhile(task)`` (score's SciPy import) runs once the task is known, while the prefetched PRED decodes;
+    with no pickle to wait for, not."""
     from olv2bench.cli.inputs import open_inputs
 
     pred, gt = _copy(CL_PRED, tmp_path / "pred.pkl"), _copy(CL_GT, tmp_path / "gt.pkl")
     seen = []
 
-    def meanwhile():
-        seen.append(sorted(calls))
+    def meanwhile(task):
+        seen.append((task, sorted(calls), sorted(pickle_io._PENDING)))
 
     _quiet(open_inputs, [pred], gt, task=None, split=None, point_interval=None, meanwhile=meanwhile)
-    assert seen == [sorted([pred, gt])]  # both decodings were started before it ran
+    assert len(seen) == 1 and seen[0][:2] == ("centerline", sorted([pred, gt]))  # both decodings started first
+    assert len(seen[0][2]) == 1  # the GT taken (its task), the PRED not yet
+    pickle_io._KEPT.clear()  # the PRED's outcome, kept for its reader by the task check
+    _quiet(open_inputs, [pred], gt, task="centerline", split=None, point_interval=None, meanwhile=meanwhile)
+    assert len(seen) == 2 and seen[1][0] == "centerline" and len(seen[1][2]) == 2  # --task: before either is taken
     demo = ROOT / "fixtures" / "demo"
     _quiet(open_inputs, [str(demo / "preds.parquet")], str(demo / "gt"), task=None, split=None, point_interval=None,
            meanwhile=meanwhile)
-    assert len(seen) == 1
+    assert len(seen) == 2
 
 
 @pytest.mark.skipif(not hasattr(os, "memfd_create"), reason="no memfd_create")

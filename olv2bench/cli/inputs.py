@@ -134,7 +134,7 @@ def check_order(preds: Sequence[str], gt_path: str) -> None:
 
 def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], split: Optional[str],
                 point_interval: Optional[int], frames: Optional["FrameList"] = None,
-                meanwhile: Optional[Callable[[], None]] = None) -> "GroundTruth":
+                meanwhile: Optional[Callable[[str], None]] = None) -> "GroundTruth":
     """Check that every prediction file is of one task with the ground truth, then read the ground truth.
 
     The task is ``task`` (``--task``) where given; else the ground truth's:
@@ -146,9 +146,9 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     naming it and both tasks, before any is scored; where that is because the
     ground truth holds no frame, the error says so instead. ``frames`` keeps
     the listed GT frames only (:func:`olv2bench.io.open_ground_truth`).
-    ``meanwhile`` is called once the ground truth and the first PRED, where
-    they are pickles, are being decoded in the background (before anything
-    is read here); not where neither is.
+    ``meanwhile(task)`` is called once the task is known from ``task`` or
+    the ground truth while the first PRED may still be decoding in the
+    background (where a pickle is being decoded so; not otherwise).
 
     Returns
     -------
@@ -165,15 +165,15 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     if preds:
         started = prefetch(preds[0], "predictions") or started
     try:
-        if meanwhile is not None and started:  # the caller's own work, while the pickles decode in their workers
-            meanwhile()
-        return _open_inputs(preds, gt_path, task=task, split=split, point_interval=point_interval, frames=frames)
+        return _open_inputs(preds, gt_path, task=task, split=split, point_interval=point_interval, frames=frames,
+                            meanwhile=meanwhile if started else None)
     finally:
         forget_prefetched()  # what no reader took (an error came first)
 
 
 def _open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], split: Optional[str],
-                 point_interval: Optional[int], frames: Optional["FrameList"]) -> "GroundTruth":
+                 point_interval: Optional[int], frames: Optional["FrameList"],
+                 meanwhile: Optional[Callable[[str], None]]) -> "GroundTruth":
     from ..io import ground_truth_task, open_ground_truth, predictions_task
 
     quick: Dict[str, str] = {}  # each PRED's quick answer, read once
@@ -192,6 +192,8 @@ def _open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spl
     if task is not None:
         wanted = Task(task).value
         against = f"not of the {wanted} task that --task asks for"
+        if meanwhile is not None:  # the caller's own work, while the pickles decode in their workers
+            meanwhile(wanted)
     else:
         with reading(gt_path):
             gt_task = ground_truth_task(gt_path, split=split)
@@ -200,6 +202,8 @@ def _open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spl
             against = f"but {clip(preds[0])}, whose task chose the JSON tree's files, is of the {wanted} task"
         else:
             wanted = gt_task or ""
+            if meanwhile is not None and wanted:  # (as above; the PRED may still be decoding)
+                meanwhile(wanted)
             if not tree and any(task_of(p) != wanted for p in preds):  # a PRED may be refused: the GT's own task
                 with reading(gt_path):
                     gt = open_ground_truth(gt_path, split=split, point_interval=point_interval, frames=frames)

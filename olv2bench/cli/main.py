@@ -215,9 +215,11 @@ def _convert(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _import_quietly() -> None:
-    """Import the F-score's SciPy now; a failure is left to the code that imports it next, which then fails as it
-    would have."""
+def _import_quietly(task: str) -> None:
+    """Import the F-score's SciPy now, for the centerline task (the lane-segment task has no F-score); a failure is
+    left to the code that imports it next, which then fails as it would have."""
+    if task != "centerline":
+        return
     try:
         import scipy.optimize  # noqa: F401
     except Exception:
