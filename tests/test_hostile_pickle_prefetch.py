@@ -199,29 +199,6 @@ def test_out_of_range_values_are_counted_by_the_caller_once(tmp_path):
     assert len(texts) == 2 and texts[0] == texts[1] and "1 lane confidence(s) outside [0, 1]" in texts[0], texts
 
 
-def test_open_inputs_runs_the_callers_work_while_pickles_decode_only(tmp_path, calls):
-    """``meanwhile(task)`` (score's SciPy import) runs once the task is known, while the prefetched PRED decodes;
-    with no pickle to wait for, not."""
-    from olv2bench.cli.inputs import open_inputs
-
-    pred, gt = _copy(CL_PRED, tmp_path / "pred.pkl"), _copy(CL_GT, tmp_path / "gt.pkl")
-    seen = []
-
-    def meanwhile(task):
-        seen.append((task, sorted(calls), sorted(pickle_io._PENDING)))
-
-    _quiet(open_inputs, [pred], gt, task=None, split=None, point_interval=None, meanwhile=meanwhile)
-    assert len(seen) == 1 and seen[0][:2] == ("centerline", sorted([pred, gt]))  # both decodings started first
-    assert len(seen[0][2]) == 1  # the GT taken (its task), the PRED not yet
-    pickle_io._KEPT.clear()  # the PRED's outcome, kept for its reader by the task check
-    _quiet(open_inputs, [pred], gt, task="centerline", split=None, point_interval=None, meanwhile=meanwhile)
-    assert len(seen) == 2 and seen[1][0] == "centerline" and len(seen[1][2]) == 2  # --task: before either is taken
-    demo = ROOT / "fixtures" / "demo"
-    _quiet(open_inputs, [str(demo / "preds.parquet")], str(demo / "gt"), task=None, split=None, point_interval=None,
-           meanwhile=meanwhile)
-    assert len(seen) == 2
-
-
 @pytest.mark.skipif(not hasattr(os, "memfd_create"), reason="no memfd_create")
 def test_the_payload_through_the_memory_file_or_the_pipe_gives_the_same_frames(tmp_path, calls, monkeypatch):
     """A payload of at most MEMFD_MAX_BYTES comes back in the caller's memory file (mapped, writable arrays), a

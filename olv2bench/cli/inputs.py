@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from typing import TYPE_CHECKING, Any, Callable, Dict, Iterator, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Any, Dict, Iterator, Optional, Sequence, Tuple
 
 from ..constants import Task
 from ..errors import InputError, clip
@@ -133,8 +133,7 @@ def check_order(preds: Sequence[str], gt_path: str) -> None:
 
 
 def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], split: Optional[str],
-                point_interval: Optional[int], frames: Optional["FrameList"] = None,
-                meanwhile: Optional[Callable[[str], None]] = None) -> "GroundTruth":
+                point_interval: Optional[int], frames: Optional["FrameList"] = None) -> "GroundTruth":
     """Check that every prediction file is of one task with the ground truth, then read the ground truth.
 
     The task is ``task`` (``--task``) where given; else the ground truth's:
@@ -146,9 +145,6 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     naming it and both tasks, before any is scored; where that is because the
     ground truth holds no frame, the error says so instead. ``frames`` keeps
     the listed GT frames only (:func:`olv2bench.io.open_ground_truth`).
-    ``meanwhile(task)`` is called once the task is known from ``task`` or
-    the ground truth while the first PRED may still be decoding in the
-    background (where a pickle is being decoded so; not otherwise).
 
     Returns
     -------
@@ -159,21 +155,18 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
     check_order(preds, gt_path)
     # The ground truth and the first PRED, where they are pickles, decoded at once in the background, each taken by
     # its reader below (the same checks, in the same order, with the same messages).
-    started = False
     if not os.path.isdir(gt_path):
-        started = prefetch(gt_path, "ground_truth", task)
+        prefetch(gt_path, "ground_truth", task)
     if preds:
-        started = prefetch(preds[0], "predictions") or started
+        prefetch(preds[0], "predictions")
     try:
-        return _open_inputs(preds, gt_path, task=task, split=split, point_interval=point_interval, frames=frames,
-                            meanwhile=meanwhile if started else None)
+        return _open_inputs(preds, gt_path, task=task, split=split, point_interval=point_interval, frames=frames)
     finally:
         forget_prefetched()  # what no reader took (an error came first)
 
 
 def _open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], split: Optional[str],
-                 point_interval: Optional[int], frames: Optional["FrameList"],
-                 meanwhile: Optional[Callable[[str], None]]) -> "GroundTruth":
+                 point_interval: Optional[int], frames: Optional["FrameList"]) -> "GroundTruth":
     from ..io import ground_truth_task, open_ground_truth, predictions_task
 
     quick: Dict[str, str] = {}  # each PRED's quick answer, read once
@@ -192,8 +185,6 @@ def _open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spl
     if task is not None:
         wanted = Task(task).value
         against = f"not of the {wanted} task that --task asks for"
-        if meanwhile is not None:  # the caller's own work, while the pickles decode in their workers
-            meanwhile(wanted)
     else:
         with reading(gt_path):
             gt_task = ground_truth_task(gt_path, split=split)
@@ -202,8 +193,6 @@ def _open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spl
             against = f"but {clip(preds[0])}, whose task chose the JSON tree's files, is of the {wanted} task"
         else:
             wanted = gt_task or ""
-            if meanwhile is not None and wanted:  # (as above; the PRED may still be decoding)
-                meanwhile(wanted)
             if not tree and any(task_of(p) != wanted for p in preds):  # a PRED may be refused: the GT's own task
                 with reading(gt_path):
                     gt = open_ground_truth(gt_path, split=split, point_interval=point_interval, frames=frames)

@@ -215,17 +215,6 @@ def _convert(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _import_quietly(task: str) -> None:
-    """Import the F-score's SciPy now, for the centerline task (the lane-segment task has no F-score); a failure is
-    left to the code that imports it next, which then fails as it would have."""
-    if task != "centerline":
-        return
-    try:
-        import scipy.optimize  # noqa: F401
-    except Exception:
-        pass
-
-
 def _score(args: argparse.Namespace) -> int:
     from ..evaluator import evaluate_protocols
     from ..io import open_predictions, require_regular_file
@@ -250,10 +239,9 @@ def _score(args: argparse.Namespace) -> int:
 
         check_frame_table_path(args.per_frame)  # a typo in its name or folder must not cost the run
     frames, groups = read_selection(args)  # small files read first: a bad line fails before the GT is read
-    # Every PRED's task is checked (cheaply) before the GT is read and any PRED scored; the F-score's SciPy is
-    # imported while the pickles among them decode in their workers.
+    # Every PRED's task is checked (cheaply) before the GT is read and any PRED scored.
     gt = open_inputs(preds, gt_path, task=args.task, split=args.split, point_interval=args.point_interval,
-                     frames=frames, meanwhile=None if args.no_f_score else _import_quietly)
+                     frames=frames)
     if args.split is not None and not os.path.isdir(gt_path):
         held = sorted({t[0] for t in gt.frames})
         if held != [args.split]:  # a file holds its split: never score another one silently

@@ -922,7 +922,7 @@ def _write_all(fd: int, data: Any) -> None:
 
 
 #: The largest payload handed back in the caller's memory file (smaller ones, as most submissions' are): the worker
-#: then ends without waiting for the caller to read it (a caller busy importing, say), while a larger one goes through
+#: then ends without waiting for the caller to read it (whose threads share one GIL), while a larger one goes through
 #: the pipe (faster there: the caller's buffer gets huge pages, a memory file's pages are small).
 MEMFD_MAX_BYTES = 256 << 20
 
