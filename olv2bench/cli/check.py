@@ -34,11 +34,11 @@ from ..constants import (
     COUNT_GT_TRAFFIC_ELEMENTS,
     FSCORE_KEY,
     Protocol,
-    Task,
-    task_metrics,
 )
 from ..errors import InputError, clip, quote
+from ..frames.tasks import DEFAULT_TASK
 from ..io.limits import read_regular_file
+from ..tasks import TASKS, task_spec
 
 __all__ = [
     "Change",
@@ -67,12 +67,12 @@ _SHA256 = re.compile(r"[0-9a-f]{64}")
 
 def check_metrics(task: str) -> tuple:
     """The numbers ``check`` compares for a task: the task's metrics, and the centerline task's ``F_score``."""
-    names = task_metrics(task)
-    return names + (FSCORE_KEY,) if Task(task) is Task.CENTERLINE else names
+    spec = task_spec(task)
+    return spec.metrics + (FSCORE_KEY,) if spec.f_score else spec.metrics
 
 
 #: Every name ``check --metrics`` accepts (every task's, each once).
-CHECK_METRIC_NAMES = tuple(dict.fromkeys(m for t in Task for m in check_metrics(t.value)))
+CHECK_METRIC_NAMES = tuple(dict.fromkeys(m for t in TASKS for m in check_metrics(t)))
 #: Why a result has no F-score (``score`` without SciPy, or with ``--no-f-score``).
 _NO_FSCORE = "scored without the F-score: install olv2bench[fscore] (SciPy) and rescore without --no-f-score"
 
@@ -143,7 +143,7 @@ class ResultBlock:
     ground_truth: Optional[Dict[str, Any]]
     gt_counts: Dict[str, int]
     version: str = ""
-    task: str = Task.CENTERLINE.value
+    task: str = DEFAULT_TASK
     breakdowns: Dict[str, Dict[str, float]] = dataclasses.field(default_factory=dict)
 
 
@@ -216,7 +216,7 @@ def _parts(value: Any, task: str, source: str, field: str) -> Dict[str, Dict[str
         if not isinstance(part, dict):
             raise InputError(f"expected a breakdown part, got {type(part).__name__}", source=source, field=where)
         numbers = {}
-        for m in task_metrics(task):
+        for m in task_spec(task).metrics:
             if m not in part:
                 raise InputError(f"missing {m!r}", source=source, field=f"{where}.{m}")
             numbers[m] = _unit(part[m], source, f"{where}.{m}")
@@ -265,15 +265,15 @@ def _block(block: Any, key: Optional[str], source: str) -> ResultBlock:
         raise InputError(f"holds a result of protocol {quote(proto, 40)} under the key {quote(key, 40)}",
                          source=source)
     prefix = f"{key}." if key else ""
-    task = block.get("task", Task.CENTERLINE.value)
+    task = block.get("task", DEFAULT_TASK)
     try:
-        names = task_metrics(task)
-    except ValueError:
+        names = task_spec(task).metrics
+    except (ValueError, TypeError):
         raise InputError(f"unknown task {quote(task, 40)}", source=source, field=f"{prefix}task") from None
     metrics = {}
     for m in names:
         if m not in block:
-            other = [t.value for t in Task if t.value != task and all(k in block for k in task_metrics(t.value))]
+            other = [t for t in TASKS if t != task and all(k in block for k in task_spec(t).metrics)]
             said = f"its 'task' is {quote(task, 40)}" if "task" in block else "it has no 'task' key"
             hint = f" ({said}, but the {other[0]} task's metrics)" if other else ""
             raise InputError(f"missing {m!r}{hint}", source=source, field=f"{prefix}{m}")
@@ -303,7 +303,7 @@ def _block(block: Any, key: Optional[str], source: str) -> ResultBlock:
         ground_truth=_identity(block.get("ground_truth"), source, f"{prefix}ground_truth"),
         gt_counts=gt_counts,
         version=version if isinstance(version, str) else "",
-        task=Task(task).value,
+        task=task_spec(task).name,
         breakdowns=_parts(block.get("breakdowns"), task, source, f"{prefix}breakdowns"),
     )
 

@@ -13,16 +13,14 @@ import contextlib
 import os
 from typing import TYPE_CHECKING, Any, Dict, Iterator, Optional, Sequence, Tuple
 
-from ..constants import Task
-from ..errors import InputError, clip
-from .output import write_err
+from ..errors import InputError, clip, quote
 
 if TYPE_CHECKING:
     from ..frames.dataset import GroundTruth
     from ..frames.selection import FrameList, GroupMap
 
 __all__ = ["POINT_INTERVAL_HELP", "add_task_option", "add_pairing_options", "check_order", "add_frames_option", "add_groups_option",
-           "read_selection", "listed_only", "reading", "open_inputs"]
+           "read_selection", "reading", "open_inputs"]
 
 
 #: ``--point-interval`` of the scoring commands (``convert`` has no ``--frames``).
@@ -30,35 +28,34 @@ POINT_INTERVAL_HELP = ("keep every N-th GT lane point from a JSON tree (default:
                        "with --frames, 20 for every split)")
 
 
+def task_name(text: str) -> str:
+    """The name of a registered task (an argparse ``type``: ``--task``'s choices are the registry's)."""
+    import argparse
+
+    from ..tasks import task_names
+
+    names = task_names()
+    if text not in names:
+        raise argparse.ArgumentTypeError(f"invalid choice: {quote(text, 40)} (choose from {', '.join(names)})")
+    return text
+
+
 def add_task_option(parser: Any) -> None:
-    """Add ``--task centerline|lanesegment`` to a sub-command's parser."""
-    parser.add_argument("--task", choices=tuple(t.value for t in Task), default=None,
-                        help="insist on a task (default: read from the files; lane segments give DET_a and OLUS)")
+    """Add ``--task NAME`` (a registered task: centerline, lanesegment, ...) to a sub-command's parser."""
+    parser.add_argument("--task", type=task_name, default=None, metavar="TASK",
+                        help="insist on a task: centerline, lanesegment or one a package registers (default: read "
+                             "from the files; lane segments give DET_a and OLUS)")
 
 
-def add_frames_option(parser: Any, gt_frames_only_option: bool = False) -> None:
-    """Add ``--frames FILE`` (a frame list choosing the GT frames) to a sub-command's parser (``gt_frames_only_option``:
-    one that has ``--gt-frames-only`` for the predicted frames outside the list; the others leave them out)."""
+def add_frames_option(parser: Any) -> None:
+    """Add ``--frames FILE`` (a frame list choosing the GT frames) to a sub-command's parser; predicted frames outside
+    the list then follow ``--gt-frames-only`` (:func:`add_pairing_options`), in every command alike."""
     parser.add_argument("--frames", default=None, metavar="FILE",
                         help="score only the GT frames this list names, in its order: SMERF's 'split segment_id "
                              "timestamp' lines, a JSON list of such triples, or the kit's data dict "
                              "{split: {segment_id: [timestamps]}}; a JSON tree given at its root reads them from "
-                             "every split folder they name" + ("" if gt_frames_only_option else
-                                                                "; predicted frames outside the list are left out"))
-
-
-def listed_only(pred: Any, gt: "GroundTruth", frames: Optional["FrameList"]) -> Any:
-    """For commands without ``--gt-frames-only``: with a frame list, the predictions on the listed frames only
-    (a prediction file covers a whole split), saying how many frames were left out."""
-    if frames is None:
-        return pred
-    from ..frames.selection import predictions_on
-
-    kept, left = predictions_on(pred, gt)
-    if left:
-        write_err(f"olv2bench: warning: {clip(pred.source)}: left out {left} predicted frame(s) outside the "
-                  f"frame list ({clip(frames.source)})\n")
-    return kept
+                             "every split folder they name; predicted frames outside the list are an error unless "
+                             "--gt-frames-only")
 
 
 def add_groups_option(parser: Any, needs_breakdown: bool = True) -> None:
@@ -168,6 +165,7 @@ def open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spli
 def _open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], split: Optional[str],
                  point_interval: Optional[int], frames: Optional["FrameList"]) -> "GroundTruth":
     from ..io import ground_truth_task, open_ground_truth, predictions_task
+    from ..tasks import task_spec
 
     quick: Dict[str, str] = {}  # each PRED's quick answer, read once
 
@@ -175,7 +173,7 @@ def _open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spl
         if path not in quick:
             with reading(path):
                 quick[path] = predictions_task(path)
-        if expected is None or quick[path] == Task(expected).value:
+        if expected is None or quick[path] == task_spec(expected).name:
             return quick[path]
         with reading(path):  # another task on a quick reading: the answer is the reader's
             return predictions_task(path, expected=expected)
@@ -183,7 +181,7 @@ def _open_inputs(preds: Sequence[str], gt_path: str, *, task: Optional[str], spl
     gt = None
     tree = os.path.isdir(gt_path)
     if task is not None:
-        wanted = Task(task).value
+        wanted = task_spec(task).name
         against = f"not of the {wanted} task that --task asks for"
     else:
         with reading(gt_path):

@@ -10,16 +10,16 @@ from typing import Any, Dict, List, Optional
 
 from ..bounds import check_pictures, check_resamples
 from ..config import EvalConfig
-from ..constants import DEFAULT_PROTOCOL, MAX_BOOTSTRAP_RESAMPLES, MAX_PICTURES, PROTOCOL_NAMES, task_metrics
+from ..constants import DEFAULT_PROTOCOL, MAX_BOOTSTRAP_RESAMPLES, MAX_PICTURES, PROTOCOL_NAMES
 from ..errors import InputError, clip
 from ..io._atomic import TEMP_SUFFIX, check_target, os_error, refuse_inputs, write_atomic
+from ..tasks import task_spec
 from .inputs import (
     POINT_INTERVAL_HELP,
     add_frames_option,
     add_groups_option,
     add_pairing_options,
     add_task_option,
-    listed_only,
     open_inputs,
     read_selection,
     reading,
@@ -136,7 +136,7 @@ def _check_out_folder(out: str, page: Optional[str] = None) -> None:
 
 
 def run_plot(args: argparse.Namespace) -> int:
-    from ..evaluator import pair_frames
+    from ..frames.pairing import pair_frames
     from ..io import open_predictions
     from ..metrics.per_frame import frame_rows, worst_rows
     from ..parallel import evidence_for_pairs
@@ -154,8 +154,9 @@ def run_plot(args: argparse.Namespace) -> int:
     frames, _ = read_selection(args)
     gt = open_inputs([args.pred], args.gt, task=None, split=args.split, point_interval=args.point_interval,
                      frames=frames)
+    _check_frame_views(gt.task, "plot")
     with reading(args.pred):
-        pred = listed_only(open_predictions(args.pred), gt, frames)
+        pred = open_predictions(args.pred)
     pairs = list(pair_frames(gt, pred, args.allow_missing_frames, args.gt_frames_only))
     k = config.lane_thresholds_m.index(args.threshold_m)
     if args.worst is not None:
@@ -208,13 +209,13 @@ def run_trend(args: argparse.Namespace) -> int:
     checkpoints = []
     for path, x in order:
         with reading(path):
-            pred = listed_only(open_predictions(path), gt, frames)
+            pred = open_predictions(path)
         results = evaluate_protocols(gt, pred, protocols, task=args.task, allow_missing_frames=args.allow_missing_frames,
                                      gt_frames_only=args.gt_frames_only)
         del pred
         checkpoints.append(Checkpoint(path=path, x=x, results=results))
     save_trend_png(checkpoints, args.out)
-    names = task_metrics(gt.task)
+    names = task_spec(gt.task).metrics
     if args.json:
         payload: Dict[str, Any] = {
             c.path: {"x": c.x, **{p: r.to_dict() for p, r in c.results.items()}} for c in checkpoints
@@ -263,12 +264,13 @@ def run_report(args: argparse.Namespace) -> int:
     # Both files' tasks are checked (cheaply) before the GT is read and A is scored.
     gt = open_inputs(args.files[:-1], args.files[-1], task=None, split=args.split, point_interval=args.point_interval,
                      frames=frames)
+    _check_frame_views(gt.task, "report")
     if len(args.files) == 3:
         check_resamples(args.bootstrap, len(gt.frames), option="bootstrap")
     preds = []
     for path in args.files[:-1]:
         with reading(path):
-            preds.append(listed_only(open_predictions(path), gt, frames))
+            preds.append(open_predictions(path))
     common = dict(threshold_m=args.threshold_m, allow_missing_frames=args.allow_missing_frames,
                   gt_frames_only=args.gt_frames_only, jobs=args.jobs,
                   progress=progress_bar("pictures", unit="pictures"))
@@ -284,3 +286,10 @@ def run_report(args: argparse.Namespace) -> int:
     write_atomic(page_path, page.encode("utf-8", "backslashreplace"))  # a lone surrogate of a token shown as \udcff
     write_out(f"wrote {page_path}\n")
     return 0
+
+
+def _check_frame_views(task: str, command: str) -> None:
+    """Refuse a task whose frames the bird's-eye plots and the report cannot show (:attr:`TaskSpec.frame_views`)."""
+    if not task_spec(task).frame_views:
+        raise InputError(f"olv2bench {command} draws and analyses lane frames; the {task} task's frames are not "
+                         "of those (score them with olv2bench score)")

@@ -20,9 +20,9 @@ import stat
 import warnings
 from typing import TYPE_CHECKING, Any, List, Optional
 
-from ..constants import Task
 from ..errors import InputError, OLV2BenchWarning, clip, quote
 from ..frames.dataset import GroundTruth, Predictions, predictions_from_dict
+from ..frames.tasks import DEFAULT_TASK, FRAME_SPECS, frame_spec, load_plugins
 from .pickle_io import dump_ground_truth, dump_predictions, load_ground_truth, load_predictions, restricted_load
 
 if TYPE_CHECKING:
@@ -142,6 +142,42 @@ def file_format(source: str, what: str, warn: bool = True) -> str:
     return found
 
 
+def _format_or_task(source: str, what: str) -> Any:
+    """:func:`file_format`, or, for a file it refuses or finds to be JSON, the readers of the registered task whose
+    own format the file is (:attr:`olv2bench.tasks.TaskSpec.readers`)."""
+    try:
+        fmt = file_format(source, what)
+    except InputError:
+        if not os.path.isfile(source):
+            raise
+        own = _task_readers(source, what)
+        if own is None:
+            raise
+        return own
+    if fmt == JSON:
+        own = _task_readers(source, what)
+        if own is not None:
+            return own
+    return fmt
+
+
+def _task_readers(source: str, what: str) -> Any:
+    """The readers of the first registered task that accepts the regular file ``source`` (None for none)."""
+    kind = "predictions" if what.startswith("prediction") else "ground_truth"
+    load_plugins()
+    for spec in FRAME_SPECS.values():
+        readers = getattr(spec, "readers", None)  # a TaskSpec's own format, where it has one
+        if readers is None:
+            continue
+        try:
+            ok = readers.accepts(source, kind)
+        except OSError:  # the built-in reader's message says what is wrong with the file
+            ok = False
+        if ok:
+            return readers
+    return None
+
+
 def _write_format(target: str, what: str) -> str:
     """The format a writer writes to ``target``: the one its suffix names; any other name is refused."""
     named = _named_format(target)
@@ -231,34 +267,21 @@ def _open_ground_truth(path, split: Optional[str], point_interval: Optional[int]
                        frames: Optional["FrameList"]) -> GroundTruth:
     source = os.fspath(path)
     if task is not None:
-        try:
-            task = Task(task).value
-        except ValueError:
-            raise ValueError(f"task must be one of {[t.value for t in Task]}, got {task!r}") from None
+        task = frame_spec(task).name
     if os.path.isdir(source):
-        from .json_tree import load_json_tree
-
-        if task is None:  # centerline where the tree has its files (the centerline message names what is missing)
-            task = (_tree_tasks(source, split) or [Task.CENTERLINE.value])[0]
-        if task == "lanesegment":
-            if point_interval is not None:
-                raise InputError("{option} applies to centerline trees; lane segments are resampled "
-                                 "to fixed point counts", source=source, option="point_interval")
-            from .lanesegment_tree import load_lanesegment_tree
-
-            return load_lanesegment_tree(source, split=split, frames=frames)
-        return load_json_tree(source, split=split, point_interval=point_interval, frames=frames)
+        if task is None:  # the first task whose files the tree has (else the default task's message names them)
+            task = (_tree_tasks(source, split) or [DEFAULT_TASK])[0]
+        read_tree = _formats(task).read_tree
+        if read_tree is None:
+            raise InputError(f"the {task} task has no JSON tree", source=source)
+        return read_tree(source, split, point_interval, frames)
     if not os.path.exists(source):
         raise InputError("no such file or folder", source=source)
-    fmt = file_format(source, "ground-truth")
+    fmt = _format_or_task(source, "ground-truth")
+    if not isinstance(fmt, str):
+        return fmt.ground_truth(source)
     if fmt == PARQUET:
-        from .parquet_lanesegment import is_lanesegment_parquet, read_ls_ground_truth
-
-        if is_lanesegment_parquet(source):
-            return read_ls_ground_truth(source)
-        from .parquet_io import read_ground_truth
-
-        return read_ground_truth(source)
+        return read_parquet_file(source, "ground_truth")
     if fmt == PICKLE:
         if task is not None:
             return load_ground_truth(source, task=task)
@@ -274,15 +297,11 @@ def open_predictions(path) -> Predictions:
         raise InputError("is a folder; expected a .pkl/.pickle or a .parquet prediction file", source=source)
     if not os.path.exists(source):
         raise InputError("no such file", source=source)
-    fmt = file_format(source, "prediction")
+    fmt = _format_or_task(source, "prediction")
+    if not isinstance(fmt, str):
+        return fmt.predictions(source)
     if fmt == PARQUET:
-        from .parquet_lanesegment import is_lanesegment_parquet, read_ls_predictions
-
-        if is_lanesegment_parquet(source):
-            return read_ls_predictions(source)
-        from .parquet_io import read_predictions
-
-        return read_predictions(source)
+        return read_parquet_file(source, "predictions")
     if fmt == PICKLE:
         return load_predictions(source)
     raise InputError("is a JSON file: predictions are read from a submission pickle (the official format) or "
@@ -327,17 +346,17 @@ def predictions_task(path, expected: Optional[str] = None) -> str:
         # The reader chooses its format by the same metadata: nothing to confirm, except an unreadable
         # footer, which the reader below reports.
         task = parquet_task(source)
-        if task is not None and (expected is None or task is Task(expected)):
+        if task is not None and (expected is None or task.value == frame_spec(expected).name):
             return task.value
     elif fmt == PICKLE:
         from .pickle_io import pickle_task
 
         found = pickle_task(source, "predictions").value
-        if expected is None or found == Task(expected).value:
+        if expected is None or found == frame_spec(expected).name:
             return found
     pred = open_predictions(source)
-    if expected is not None and pred.is_of(Task(expected).value):  # theirs, or no frame to be of another
-        return Task(expected).value
+    if expected is not None and pred.is_of(frame_spec(expected).name):  # theirs, or no frame to be of another
+        return frame_spec(expected).name
     return pred.task
 
 
@@ -368,7 +387,7 @@ def prefetch(path, kind: str, task: Optional[str] = None) -> bool:
         return False
     from .pickle_io import prefetch as start
 
-    return start(source, kind, task=None if task is None else Task(task).value)
+    return start(source, kind, task=None if task is None else frame_spec(task).name)
 
 
 def forget_prefetched() -> None:
@@ -388,13 +407,14 @@ def _quiet_format(source: str) -> Optional[str]:
 
 def _tree_tasks(source: str, split: Optional[str]) -> List[str]:
     """The tasks whose frame files a JSON tree holds (``<timestamp>.json``, ``<timestamp>-ls.json``), centerline first."""
-    from .json_tree import find_frame_files
-
     found = []
-    for task in (Task.CENTERLINE, Task.LANESEGMENT):
+    for name, spec in FRAME_SPECS.items():
+        formats = getattr(spec, "formats", None)
+        if formats is None or formats.tree_files is None:
+            continue
         try:
-            find_frame_files(source, split, lanesegment=task is Task.LANESEGMENT)
-            found.append(task.value)
+            formats.tree_files(source, split)
+            found.append(name)
         except InputError:
             pass
     return found
@@ -457,13 +477,8 @@ def write_predictions(predictions: Any, path, **options: Any) -> int:
         return dump_predictions(predictions, target)
     if isinstance(predictions, dict) and "results" in predictions:  # an official submission: its task from its frames
         predictions = predictions_from_dict(predictions)
-    if isinstance(predictions, Predictions) and predictions.task == Task.LANESEGMENT.value:
-        from .parquet_lanesegment import write_ls_predictions
-
-        return write_ls_predictions(predictions, target, **options)
-    from .parquet_io import write_predictions as write_parquet
-
-    return write_parquet(predictions, target, **options)
+    task = predictions.task if isinstance(predictions, Predictions) else DEFAULT_TASK  # a {token: dict} dict
+    return write_parquet_file(predictions, target, task, "predictions", options)
 
 
 def write_ground_truth(ground_truth: GroundTruth, path, **options: Any) -> int:
@@ -488,10 +503,38 @@ def write_ground_truth(ground_truth: GroundTruth, path, **options: Any) -> int:
         if options:
             raise TypeError(f"options {sorted(options)} apply to Parquet only, not to a pickle")
         return dump_ground_truth(ground_truth, target)
-    if ground_truth.task == Task.LANESEGMENT.value:
-        from .parquet_lanesegment import write_ls_ground_truth
+    return write_parquet_file(ground_truth, target, ground_truth.task, "ground_truth", options)
 
-        return write_ls_ground_truth(ground_truth, target, **options)
-    from .parquet_io import write_ground_truth as write_parquet
 
-    return write_parquet(ground_truth, target, **options)
+class _NoFormats:
+    tree_files = read_tree = read_parquet = write_parquet = parquet_kind = to_official = None
+
+
+_NO_FORMATS = _NoFormats()
+
+
+def _formats(task: str) -> Any:
+    """The task's readers and writers of the tree and Parquet (:class:`olv2bench.tasks.TaskFormats`; empty for none)."""
+    found = getattr(frame_spec(task), "formats", None)
+    return found if found is not None else _NO_FORMATS
+
+
+def read_parquet_file(source: str, kind: Optional[str] = None) -> Any:
+    """Read olv2bench's Parquet in the format of the task its metadata names (a footer it cannot read: the
+    default task's reader says what is wrong); ``kind`` (``"ground_truth"`` or ``"predictions"``) by default
+    the one the file says it holds."""
+    from .parquet_lanesegment import parquet_task
+
+    found = parquet_task(source)
+    formats = _formats(found.value if found is not None else DEFAULT_TASK)
+    if kind is None:
+        kind = formats.parquet_kind(source)
+    return formats.read_parquet(source, kind)
+
+
+def write_parquet_file(data: Any, target: str, task: str, kind: str, options: Any) -> int:
+    """Write ``data`` (of ``task``) as olv2bench's Parquet of that task (``kind`` as :func:`read_parquet_file`'s)."""
+    write = _formats(task).write_parquet
+    if write is None:
+        raise InputError(f"the {task} task has no Parquet format: write a .pkl/.pickle file", source=target)
+    return write(data, target, kind, options)

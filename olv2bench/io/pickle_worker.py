@@ -65,6 +65,7 @@ import numpy as np
 
 from ..constants import MAX_NESTING, Task
 from ..errors import InputError
+from ..frames.tasks import DEFAULT_TASK
 from .limits import decoded_budget
 
 __all__ = ["Outcome", "run", "CPU_SECONDS", "CPU_BYTES_PER_SECOND", "WALL_FACTOR", "WALL_SECONDS", "MEMFD_MAX_BYTES"]
@@ -367,8 +368,8 @@ def _check_frame(name: str, f: Dict[str, Any]) -> None:
         _matrix(f["lclc"], "lclc", (L, L))
         _matrix(f["lcte"], "lcte", (L, T))
     else:
-        L = _lines(f["centerline"], "centerline")
-        if _lines(f["left"], "left") != L or _lines(f["right"], "right") != L:
+        L, left, right = (_lines(f[side], side) for side in ("centerline", "left", "right"))
+        if left != L or right != L:
             raise Malformed("lane lines")
         A = _lines(f["area"], "area")
         _arr(f["area_category"], "area_category", "i", (A,), np.int64)
@@ -410,7 +411,7 @@ class Outcome:
     tree: Any = None
     frames: List[Any] = dataclasses.field(default_factory=list)
     metadata: Dict[Any, Any] = dataclasses.field(default_factory=dict)
-    frames_task: str = "centerline"
+    frames_task: str = DEFAULT_TASK
     frame_meta: Dict[Any, Any] = dataclasses.field(default_factory=dict)
     error: Optional[InputError] = None
 
@@ -862,7 +863,7 @@ def _work(req: Mapping[str, Any]) -> Tuple[Dict[str, Any], _Encoder]:
     import warnings
 
     from ..frames.dataset import ground_truth_from_dict, predictions_from_dict
-    from ..frames.tasks import detect_task
+    from ..frames.tasks import detect_task, frame_spec
     from .pickle_decode import decode
 
     enc = _Encoder()
@@ -877,7 +878,11 @@ def _work(req: Mapping[str, Any]) -> Tuple[Dict[str, Any], _Encoder]:
     pred = req["kind"] == "predictions"
     key = "predictions" if pred else "annotation"
     frames = data.get("results") if pred and isinstance(data, Mapping) else data
-    quick = detect_task(frames, key) if isinstance(frames, Mapping) else Task.CENTERLINE
+    found = detect_task(frames, key) if isinstance(frames, Mapping) else frame_spec(DEFAULT_TASK).task
+    if not isinstance(found, Task):  # a registered task's frames have no checked framing: its own reader reads them
+        return _error_header(InputError(f"holds frames of the {found} task, which olv2bench reads from that task's "
+                                        "own format, not from a pickle"), None), enc
+    quick = found
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the caller warns, on the frames it rebuilt
