@@ -11,22 +11,37 @@ frames), ``frames`` (validation), ``metrics`` (one file per metric: ``det``,
 ``top``, ``ols``), ``result``, then ``cli`` and ``leaderboard``.
 """
 
+from typing import TYPE_CHECKING as _TYPE_CHECKING
 from typing import Any as _Any
 from typing import Callable as _Callable
 from typing import List as _List
 
 from ._version import __version__
-from .config import EvalConfig, LaneSegmentMetric, Metric, Protocol, Task, TieOrder
-from .errors import InputError
-from .evaluator import Evaluator, OLV2BenchWarning, evaluate, evaluate_protocols
-from .frames.dataset import GroundTruth, Predictions
-from .io import open_ground_truth, open_predictions, write_ground_truth, write_predictions
-from .result import Result
+
+if _TYPE_CHECKING:  # the names, for type checkers; at run time each is imported on first use (__getattr__)
+    from .config import EvalConfig, LaneSegmentMetric, Metric, Protocol, Task, TieOrder
+    from .errors import InputError
+    from .evaluator import Evaluator, OLV2BenchWarning, evaluate, evaluate_protocols
+    from .frames.dataset import GroundTruth, Predictions
+    from .io import open_ground_truth, open_predictions, write_ground_truth, write_predictions
+    from .io.parquet_io import PredictionWriter
+    from .result import Result
 
 #: The deprecated names still importable (with a DeprecationWarning), for one release; not in ``__all__``.
 _DEPRECATED = ("load_ground_truth", "load_predictions")
-#: The public names imported on first use (``__getattr__``).
-_LAZY = ("PredictionWriter",)
+#: Where each public name lives. They are imported on first use, so that ``import olv2bench`` is cheap and the
+#: command line can start the pickle decoder's process before numpy is loaded (:mod:`olv2bench.zygote`).
+_HOME = {
+    "open_ground_truth": "io", "open_predictions": "io", "write_predictions": "io", "write_ground_truth": "io",
+    "PredictionWriter": "io.parquet_io",
+    "evaluate": "evaluator", "evaluate_protocols": "evaluator", "Evaluator": "evaluator",
+    "OLV2BenchWarning": "evaluator",
+    "Result": "result",
+    "EvalConfig": "config", "Metric": "config", "LaneSegmentMetric": "config", "Task": "config",
+    "Protocol": "config", "TieOrder": "config",
+    "GroundTruth": "frames.dataset", "Predictions": "frames.dataset",
+    "InputError": "errors",
+}
 
 
 def _deprecated(old: str, new: str, target: _Callable[..., _Any]) -> _Callable[..., _Any]:
@@ -43,10 +58,13 @@ def _deprecated(old: str, new: str, target: _Callable[..., _Any]) -> _Callable[.
 
 
 def __getattr__(name: str) -> _Any:
-    if name == "PredictionWriter":
-        from .io.parquet_io import PredictionWriter
+    home = _HOME.get(name)
+    if home is not None:
+        import importlib
 
-        return PredictionWriter
+        value = getattr(importlib.import_module(f"{__name__}.{home}"), name)
+        globals()[name] = value  # imported once
+        return value
     if name in _DEPRECATED:
         # The pickle-only readers of 0.1: kept (reading pickles whatever their suffix) for one release.
         from .io import pickle_io
@@ -81,4 +99,4 @@ __all__ = [
 
 def __dir__() -> _List[str]:
     """The module's names with the public ones imported on first use (the deprecated ones left out)."""
-    return sorted(set(globals()) | set(_LAZY))
+    return sorted(set(globals()) | set(_HOME))

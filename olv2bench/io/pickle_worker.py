@@ -83,24 +83,7 @@ WALL_SECONDS = 10.0
 _MAGIC = b"OLV2PKW1"
 _LENGTHS = struct.Struct("<QQ")
 _ALIGN = 16
-#: Environment of the worker: one thread for numpy's BLAS, few malloc arenas (address space is limited).
-_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MALLOC_ARENA_MAX": "2",
-        "MALLOC_MMAP_THRESHOLD_": "65536"}  # large arrays in their own mappings: freed, they leave at once
 _MODES = ("tree", "frames")
-_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-#: The worker's start: the parent's import path, then this module without olv2bench's own ``__init__``
-#: (which imports the metrics: a third of a second the worker does not need).
-_BOOT = (
-    "import json, os, sys, types\n"
-    "r = json.loads(sys.argv[1])\n"
-    "sys.path[:0] = r['path']\n"
-    "for n, p in (('olv2bench', ''), ('olv2bench.io', 'io')):\n"
-    "    m = types.ModuleType(n)\n"
-    "    m.__path__ = [os.path.join(r['root'], 'olv2bench', p)]\n"
-    "    sys.modules[n] = m\n"
-    "from olv2bench.io.pickle_worker import zygote_main\n"
-    "zygote_main()\n"
-)
 
 
 # --- values to JSON and arrays (both sides share the tags) ------------------------------------
@@ -422,10 +405,6 @@ def limits_of(size: int) -> Tuple[int, float, float]:
     return decoded_budget(size), cpu, WALL_FACTOR * cpu + WALL_SECONDS
 
 
-def _import_path() -> List[str]:
-    return [_ROOT] + [p for p in sys.path if p and os.path.isabs(p) and p != _ROOT]
-
-
 def _limits_error(source: str, reason: str) -> InputError:
     return InputError(f"could not be decoded within its limits: {reason}", source=source)
 
@@ -441,20 +420,9 @@ class _Zygote:
     """
 
     def __init__(self) -> None:
-        import socket
+        from .. import zygote
 
-        if not sys.executable:  # an embedding application that names no interpreter (None or "")
-            raise OSError("no Python interpreter to start: sys.executable is empty")
-        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        boot = {"path": _import_path(), "root": _ROOT}
-        try:
-            # -S: no site module (its .pth files cost tens of ms here); the caller's import path is passed instead
-            self.proc = subprocess.Popen([sys.executable, "-I", "-S", "-c", _BOOT, json.dumps(boot)], stdin=theirs.fileno(),
-                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                         env=dict(os.environ, **_ENV), close_fds=True)
-        finally:
-            theirs.close()
-        self.sock = ours
+        self.proc, self.sock = zygote.take_early() or zygote.spawn()
         self.owner = os.getpid()
         self.seq = 0
         self.orphans: List[int] = []  # workers whose start an interrupted caller never heard of
