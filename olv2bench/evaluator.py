@@ -411,9 +411,9 @@ class Evaluator:
 
     def _state(self) -> EvaluatorState:
         task = self._task.task
-        if not isinstance(task, Task):
+        if self._task.evidence_codec is None:
             raise ValueError(f"a {self.task} evaluator cannot be saved: the checked format holds the evidence of "
-                             "the built-in tasks only")
+                             "tasks with an evidence codec only (TaskSpec.evidence_codec)")
         return EvaluatorState(task=task, config=self.config, protocols=self._protocols,
                               breakdowns=self.breakdowns, order=self._order, ranges=self._ranges,
                               evidence=tuple(self._evidence), point_interval=self.point_interval,
@@ -443,9 +443,10 @@ class Evaluator:
         Raises
         ------
         ValueError
-            The evaluator's task is a registered one, not a built-in task: the
-            checked format lays out the built-in tasks' evidence only (so do
-            :meth:`save` and pickling).
+            The evaluator's task has no evidence codec
+            (:attr:`~olv2bench.tasks.TaskSpec.evidence_codec`; the built-in
+            tasks have one): the checked format lays out only such evidence
+            (so do :meth:`save` and pickling).
         """
         return state_bytes(self._state())
 

@@ -23,7 +23,7 @@ import dataclasses
 import json
 import math
 import os
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple, Union
 
 import numpy as np
 
@@ -36,6 +36,7 @@ from .frames.tasks import frame_spec
 from .io.checked_npz import CheckedNpz, npz_bytes
 from .io.limits import read_regular_file
 from .metrics.evidence_io import MAX_THRESHOLDS, evidence_arrays, evidence_members, read_evidence, read_header
+from .tasks import TASKS, task_spec
 
 __all__ = ["EvaluatorState", "state_bytes", "state_from_bytes", "read_state_file", "FORMAT", "VERSION"]
 
@@ -54,7 +55,8 @@ class EvaluatorState:
 
     Attributes
     ----------
-    task : Task
+    task : Task or str
+        The task (one whose :class:`~olv2bench.tasks.TaskSpec` has an evidence codec).
     config : EvalConfig
     protocols : tuple of Protocol
         The protocols of the TOP evidence (the first is ``compute``'s default).
@@ -73,7 +75,7 @@ class EvaluatorState:
         GT lanes of the info files' 201 points seen in frames added as dicts, and their frames.
     """
 
-    task: Task
+    task: Union[Task, str]
     config: EvalConfig
     protocols: Tuple[Protocol, ...]
     breakdowns: Breakdowns
@@ -98,7 +100,7 @@ def state_bytes(state: EvaluatorState, compress: bool = True) -> bytes:
         breakdown parts are not the state's.
     """
     evidence = list(state.evidence)
-    task, protocols = state.task, state.protocols
+    task, protocols = task_spec(state.task), state.protocols
     frame_parts = state.breakdowns.frame_parts
     n_t = len(state.config.lane_thresholds_m)
     arrays = evidence_arrays(evidence, protocols=protocols, task=task, n_thresholds=n_t)
@@ -115,7 +117,7 @@ def state_bytes(state: EvaluatorState, compress: bool = True) -> bytes:
         arrays["order"] = np.array([list(t) for t in state.order], dtype=str).reshape(-1, 3)
         if [tuple(t) for t in arrays["order"].tolist()] != list(state.order):
             raise ValueError("a token of the order ends in NUL characters, which the file format cannot hold")
-    meta = {"task": task.value, "config": state.config.to_dict(), "breakdowns": state.breakdowns.to_dict(),
+    meta = {"task": task.name, "config": state.config.to_dict(), "breakdowns": state.breakdowns.to_dict(),
             "protocols": [p.value for p in protocols], "order": state.order is not None,
             "ranges": dataclasses.asdict(state.ranges), "point_interval": state.point_interval,
             "raw_lanes": list(state.raw_lanes)}
@@ -225,10 +227,12 @@ def state_from_bytes(data: bytes, source: str = "evaluator bytes") -> EvaluatorS
     """
     # Every member name the format may hold: any other refuses the archive before decompressing.
     allowed = {"format", "version", "meta", "order"}
-    for task in Task:
-        allowed.update(evidence_members(task))
+    for spec in TASKS.values():
+        if spec.evidence_codec is None:
+            continue
+        allowed.update(evidence_members(spec))
         for name in ("close", "far", "intersection", "non_intersection"):
-            allowed.update(evidence_members(task, _PART.format(name), header=False))
+            allowed.update(evidence_members(spec, _PART.format(name), header=False))
     z = CheckedNpz(data, sorted(allowed), source=source)
     if "format" not in z or str(z.array("format", "U", (), max_chars=64)) != FORMAT:
         raise _fail("format", f"not a saved olv2bench Evaluator (no {FORMAT!r} format member)", source)
@@ -236,19 +240,18 @@ def state_from_bytes(data: bytes, source: str = "evaluator bytes") -> EvaluatorS
     if version != VERSION:
         raise _fail("version", f"format version {version}; this olv2bench reads version {VERSION}", source)
     meta = _meta(z)
-    try:
-        task = Task(meta["task"])
-    except ValueError:
-        raise _fail("meta.task", "an unknown task", source) from None
+    task = TASKS.get(meta["task"])
+    if task is None or task.evidence_codec is None:
+        raise _fail("meta.task", "an unknown task", source)
     config, parts, ranges = (_config(meta["config"], source), _breakdowns(meta["breakdowns"], source),
                              _ranges(meta["ranges"], source))
     try:
         protocols = [Protocol(p) for p in meta["protocols"]]
     except (ValueError, TypeError):
         raise _fail("meta.protocols", "an unknown protocol", source) from None
-    head_task, head_protos, tokens = read_header(z, MAX_EVIDENCE_BYTES)
+    head_task, head_protos, tokens = read_header(z, MAX_EVIDENCE_BYTES, TASKS)
     if head_task is not task:
-        raise _fail("task", f"{head_task.value} evidence in a {task.value} evaluator", source)
+        raise _fail("task", f"{head_task.name} evidence in a {task.name} evaluator", source)
     if head_protos != protocols or not protocols or config.protocol not in protocols:
         raise _fail("protocols", "the evidence's protocols disagree with the evaluator's", source)
     order: Optional[Tuple[Token, ...]] = None
@@ -271,7 +274,7 @@ def state_from_bytes(data: bytes, source: str = "evaluator bytes") -> EvaluatorS
         expected.update(evidence_members(task, prefix, header=False))
     extra = [n for n in z.names if n not in expected]
     if extra:
-        raise _fail(f"member {extra[0]!r}", f"a member that a {task.value} evaluator with these breakdowns does not "
+        raise _fail(f"member {extra[0]!r}", f"a member that a {task.name} evaluator with these breakdowns does not "
                     "hold", source)
     n_t = len(config.lane_thresholds_m)
     evidence = read_evidence(z, task=task, protocols=protocols, tokens=tokens, n_thresholds=n_t)
@@ -281,8 +284,8 @@ def state_from_bytes(data: bytes, source: str = "evaluator bytes") -> EvaluatorS
         evidence = [dataclasses.replace(e, parts={name: by_part[name][f] for name in prefixes})
                     for f, e in enumerate(evidence)]
     if not frame_spec(task).point_interval and meta["point_interval"] is not None:
-        raise _fail("meta.point_interval", f"a {task.value} evaluator has no point interval", source)
-    return EvaluatorState(task=task, config=config, protocols=tuple(protocols), breakdowns=parts, order=order,
+        raise _fail("meta.point_interval", f"a {task.name} evaluator has no point interval", source)
+    return EvaluatorState(task=task.task, config=config, protocols=tuple(protocols), breakdowns=parts, order=order,
                           ranges=ranges, evidence=tuple(evidence), point_interval=meta["point_interval"],
                           raw_lanes=(meta["raw_lanes"][0], meta["raw_lanes"][1]))
 

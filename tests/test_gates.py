@@ -110,14 +110,11 @@ def _task_counter():
     return module
 
 
-#: Files that still name a specific task outside the registry and the tasks' own modules (issue 23, pending):
-#: the kit's two entry points (compat/_calls.py), the Task enum and its constants, and the evidence arrays
-#: (metrics/evidence_io.py) with the leaderboard's store and bootstrap, which lay out and resample the built-in
-#: tasks' evidence. The engine path a task goes through (evaluator, parallel, frames, readers' dispatch, result,
-#: table, report, cli) is not in it.
-TASK_NAMING_PENDING = {
-    "compat/_calls.py", "constants.py", "leaderboard/bootstrap.py", "leaderboard/store.py", "metrics/evidence_io.py",
-}
+#: Files that still name a specific task outside the registry and the tasks' own modules (issue 23): the Task
+#: enum and its constants (constants.py), and the kit's two per-task entry points (compat/_calls.py: the kit's
+#: own function names, one a task). The evidence's arrays, the leaderboard's store and bootstrap take the task's
+#: spec (TaskSpec.evidence_codec, resample, areas).
+TASK_NAMING_PENDING = {"compat/_calls.py", "constants.py"}
 
 
 def test_only_the_registry_names_a_task():

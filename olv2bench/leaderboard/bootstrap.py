@@ -44,8 +44,8 @@ from ..constants import (
     Task,
 )
 from ..metrics.evidence import FrameEvidence
-from ..metrics.lanesegment_eval import LaneSegmentEvidence, is_lanesegment
-from ..tasks import task_spec
+from ..metrics.lanesegment_eval import LaneSegmentEvidence
+from ..tasks import evidence_spec, task_spec
 
 __all__ = ["Evidence", "from_evidence", "frame_weights", "segment_weights", "resampled_metrics", "interval",
            "MAX_WEIGHT_CELLS"]
@@ -65,7 +65,8 @@ class Evidence:
 
     Attributes
     ----------
-    task : Task
+    task : Task or str
+        The task's name (its spec's :attr:`~olv2bench.frames.tasks.FrameSpec.task`).
     n_frames : int
         F.
     lane_conf : numpy.ndarray of float64, shape (N,)
@@ -85,7 +86,7 @@ class Evidence:
         Per frame: TOP_ll sum, TOP_ll count, TOP_lt sum, TOP_lt count.
     """
 
-    task: Task
+    task: Union[Task, str]
     n_frames: int
     lane_conf: np.ndarray
     lane_tp: Mapping[Protocol, np.ndarray]
@@ -105,9 +106,22 @@ class Evidence:
 
 
 def from_evidence(evidence: Sequence[Union[FrameEvidence, LaneSegmentEvidence]]) -> Evidence:
-    """Flatten per-frame evidence of either task (every frame of one task, holding the same protocols)."""
+    """Flatten per-frame evidence of one task (every frame of one task, holding the same protocols).
+
+    The task (:func:`~olv2bench.tasks.evidence_spec`) must allow resampling
+    (:attr:`~olv2bench.tasks.TaskSpec.resample`); with :attr:`~olv2bench.tasks.TaskSpec.areas` its areas are
+    flattened too. Lane and area matches are one array a frame (the same under every protocol) or a dict of
+    protocol to array.
+
+    Raises
+    ------
+    ValueError
+        Evidence of a task that cannot be resampled, or of several tasks.
+    """
     F = len(evidence)
-    lanesegment = is_lanesegment(evidence)
+    spec = evidence_spec(evidence)
+    if not spec.resample:
+        raise ValueError(f"the {spec.name} task's metrics cannot be bootstrapped (its TaskSpec has no resample)")
     protos = list(evidence[0].top) if evidence else []
 
     def cat(key: str, empty: np.ndarray) -> np.ndarray:
@@ -119,23 +133,23 @@ def from_evidence(evidence: Sequence[Union[FrameEvidence, LaneSegmentEvidence]])
     def per_protocol(key: str, n: int) -> Dict[Protocol, np.ndarray]:
         if not F:
             return {p: np.zeros((n, 0), bool) for p in protos}
-        if not lanesegment:  # centerline lane matches do not depend on the protocol: one array for all
+        if not isinstance(getattr(evidence[0], key), Mapping):  # matches of every protocol: one array for all
             one = np.concatenate([getattr(e, key) for e in evidence], axis=1)
             return {p: one for p in protos}
         return {p: np.concatenate([getattr(e, key)[p] for e in evidence], axis=1) for p in protos}
 
     n_cat = len(AREA_CATEGORIES)
-    if lanesegment:
+    if spec.areas:
         area_conf, area_cat = cat("area_conf", np.zeros(0)), cat("area_category", np.zeros(0, np.int64))
         area_tp, area_frame = per_protocol("area_tp", len(AREA_THRESHOLDS_M)), frame_of("area_conf")
-        counts = [getattr(e, "gt_area_counts") for e in evidence]  # noqa: B009 (lane-segment evidence only)
+        counts = [getattr(e, "gt_area_counts") for e in evidence]  # noqa: B009 (evidence with areas only)
         gt_area = np.array(counts, dtype=np.float64).reshape(F, n_cat)
     else:
         area_conf, area_cat, area_frame = np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64)
         area_tp = {p: np.zeros((len(AREA_THRESHOLDS_M), 0), bool) for p in protos}
         gt_area = np.zeros((F, n_cat))
     return Evidence(
-        task=Task.LANESEGMENT if lanesegment else Task.CENTERLINE,
+        task=spec.task,
         n_frames=F,
         lane_conf=cat("lane_conf", np.zeros(0)),
         lane_tp=per_protocol("lane_tp", len(LANE_THRESHOLDS_M)),
@@ -270,7 +284,7 @@ def resampled_metrics(ev: Evidence, W: np.ndarray, protocols: Sequence[Protocol]
             ll = np.where(t[:, 1] > 0, t[:, 0] / np.maximum(t[:, 1], 1), 0.0)
             lt = np.where(t[:, 3] > 0, t[:, 2] / np.maximum(t[:, 3], 1), 0.0)
         parts = {Metric.DET_L.value: lanes.get(ev.lane_tp[p], functools.partial(_det_l, ev, ev.lane_tp[p], W))}
-        if ev.task is Task.LANESEGMENT:
+        if spec.areas:
             parts[LaneSegmentMetric.DET_A.value] = areas.get(ev.area_tp[p], functools.partial(_det_a, ev, ev.area_tp[p], W))
         parts.update({Metric.DET_T.value: det_t, Metric.TOP_LL.value: ll, Metric.TOP_LT.value: lt})
         parts[spec.metrics[-1]] = spec.overall(parts)

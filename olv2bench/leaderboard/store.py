@@ -20,13 +20,14 @@ import os
 import stat
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
-from ..constants import MAX_EVIDENCE_BYTES, Task
+from ..constants import MAX_EVIDENCE_BYTES
 from ..errors import InputError
+from ..frames.tasks import DEFAULT_TASK
 from ..io._atomic import AtomicFile, os_error
 from ..io._atomic import write_atomic as _write_atomic
 from ..io.checked_npz import CheckedNpz, npz_bytes
 from ..metrics.evidence_io import evidence_arrays, evidence_members, read_evidence, read_header
-from ..metrics.lanesegment_eval import is_lanesegment
+from ..tasks import TASKS, evidence_spec
 
 __all__ = ["save_evidence", "load_evidence", "evidence_bytes", "evidence_from_bytes", "CacheError",
            "CACHE_FORMAT", "cache_key", "write_entry", "read_entry", "write_atomic", "write_all_atomic"]
@@ -73,8 +74,9 @@ def write_all_atomic(files: Sequence[Tuple[str, bytes]]) -> None:
 
 
 def evidence_bytes(evidence: Sequence[Any]) -> bytes:
-    """The ``.npz`` bytes of the evidence of frames (in order), of either task (its ``task`` array says which)."""
-    return npz_bytes(evidence_arrays(evidence))
+    """The ``.npz`` bytes of the evidence of frames (in order), of any task with an evidence codec (its ``task``
+    array says which; :func:`~olv2bench.tasks.evidence_spec`)."""
+    return npz_bytes(evidence_arrays(evidence, task=evidence_spec(evidence)))
 
 
 def save_evidence(evidence: Sequence[Any], path) -> None:
@@ -82,8 +84,10 @@ def save_evidence(evidence: Sequence[Any], path) -> None:
     write_atomic(os.fspath(path), evidence_bytes(evidence))
 
 
-#: Every member an entry's ``.npz`` may hold (either task); any other refuses the entry before decompressing.
-_MEMBERS = tuple(sorted(set(evidence_members(Task.CENTERLINE)) | set(evidence_members(Task.LANESEGMENT))))
+def _members() -> Tuple[str, ...]:
+    """Every member an entry's ``.npz`` may hold (any task's); any other refuses the entry before decompressing."""
+    return tuple(sorted({n for spec in TASKS.values() if spec.evidence_codec is not None
+                         for n in evidence_members(spec)}))
 
 
 def evidence_from_bytes(data: bytes) -> List[Any]:
@@ -95,15 +99,15 @@ def evidence_from_bytes(data: bytes) -> List[Any]:
 
     Returns
     -------
-    list of FrameEvidence or list of LaneSegmentEvidence
+    list of FrameEvidence or list of LaneSegmentEvidence (or a registered task's evidence)
         As the arrays' ``task`` says.
     """
-    z = CheckedNpz(data, _MEMBERS, source="cache entry")
-    task, protos, tokens = read_header(z, MAX_EVIDENCE_BYTES)
+    z = CheckedNpz(data, _members(), source="cache entry")
+    task, protos, tokens = read_header(z, MAX_EVIDENCE_BYTES, TASKS)
     own = set(evidence_members(task))
     stray = [n for n in z.names if n not in own]
     if stray:
-        raise InputError(f"member {stray[0]!r} is not of {task.value} evidence", source="cache entry")
+        raise InputError(f"member {stray[0]!r} is not of {task.name} evidence", source="cache entry")
     return read_evidence(z, task=task, protocols=protos, tokens=tokens)
 
 
@@ -154,7 +158,7 @@ def read_entry(cache_dir: str, fields: Mapping[str, Any],
     ------
     CacheError
         A part is missing, truncated, corrupted or edited, or its evidence is not of the frames ``tokens``
-        or not of the task ``fields["task"]`` (default centerline).
+        or not of the task ``fields["task"]`` (default :data:`~olv2bench.frames.tasks.DEFAULT_TASK`).
     """
     key = cache_key(fields)
     ev_path, js_path = _paths(cache_dir, key)
@@ -190,8 +194,11 @@ def read_entry(cache_dir: str, fields: Mapping[str, Any],
         raise CacheError(f"evidence unreadable ({type(exc).__name__})") from None
     if [e.token for e in evidence] != [tuple(t) for t in tokens]:
         raise CacheError("evidence of other frames")
-    found = (Task.LANESEGMENT if is_lanesegment(evidence) else Task.CENTERLINE).value
-    if evidence and fields.get("task", Task.CENTERLINE.value) != found:
+    try:
+        found = evidence_spec(evidence).name
+    except ValueError as exc:
+        raise CacheError(f"evidence refused ({exc})") from None
+    if evidence and fields.get("task", DEFAULT_TASK) != found:
         raise CacheError(f"evidence of the {found} task")
     payload = body.get("payload")
     if not isinstance(payload, dict):

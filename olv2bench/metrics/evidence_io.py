@@ -24,32 +24,47 @@ as trustworthy as its sender.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..constants import AREA_CATEGORIES, AREA_THRESHOLDS_M, NUM_ATTRIBUTES, Protocol, Task
+from ..constants import AREA_CATEGORIES, AREA_THRESHOLDS_M, NUM_ATTRIBUTES, Protocol
 from ..errors import InputError
 from ..io.checked_npz import CheckedNpz
 from .evidence import FrameEvidence
 from .fscore import FScoreCounts
-from .lanesegment_eval import LaneSegmentEvidence, is_lanesegment
+from .lanesegment_eval import LaneSegmentEvidence
 from .top import FrameTop, TopTerm
 
-__all__ = ["evidence_arrays", "read_evidence", "evidence_members", "MAX_THRESHOLDS"]
+__all__ = ["evidence_arrays", "read_evidence", "evidence_members", "read_header", "MAX_THRESHOLDS",
+           "FRAME_EVIDENCE_MEMBERS", "LANESEGMENT_EVIDENCE_MEMBERS", "frame_evidence_arrays",
+           "lanesegment_evidence_arrays", "read_frame_evidence", "read_lanesegment_evidence"]
 
 #: Most matching thresholds an evidence file may hold (the benchmark uses three).
 MAX_THRESHOLDS = 64
 _ORDER = (Protocol.V1_0, Protocol.V1_1)
 _COMMON = ("n_gt_lanes", "n_gt_te", "lane_n", "te_n", "lane_conf", "te_conf", "te_attr", "te_tp", "te_match",
            "te_tp_attr", "gt_attr_counts", "te_overflow", "top", "lane_tp", "lane_match")
-_CENTERLINE = ("fscore",)
-_LANESEGMENT = ("area_n", "area_conf", "area_category", "area_tp", "gt_area_counts")
+#: The members of :class:`~olv2bench.metrics.evidence.FrameEvidence` arrays (:func:`frame_evidence_arrays`).
+FRAME_EVIDENCE_MEMBERS = _COMMON + ("fscore",)
+#: The members of :class:`~olv2bench.metrics.lanesegment_eval.LaneSegmentEvidence` arrays
+#: (:func:`lanesegment_evidence_arrays`).
+LANESEGMENT_EVIDENCE_MEMBERS = _COMMON + ("area_n", "area_conf", "area_category", "area_tp", "gt_area_counts")
 
 
-def evidence_members(task: Task, prefix: str = "", header: bool = True) -> Tuple[str, ...]:
-    """The member names :func:`evidence_arrays` may write (``header``: with ``task``, ``tokens``, ``protocols``)."""
-    own = _COMMON + (_LANESEGMENT if task is Task.LANESEGMENT else _CENTERLINE)
+def _codec(task: Any) -> Any:
+    """The evidence codec of a task's spec (:attr:`~olv2bench.tasks.TaskSpec.evidence_codec`), or ValueError."""
+    codec = getattr(task, "evidence_codec", None)
+    if codec is None:
+        raise ValueError(f"the {getattr(task, 'name', task)} task has no evidence codec: its evidence cannot be "
+                         "saved as arrays")
+    return codec
+
+
+def evidence_members(task: Any, prefix: str = "", header: bool = True) -> Tuple[str, ...]:
+    """The member names :func:`evidence_arrays` may write for ``task`` (a :class:`~olv2bench.tasks.TaskSpec`
+    with an evidence codec; ``header``: with ``task``, ``tokens``, ``protocols``)."""
+    own = tuple(_codec(task).members)
     return (("task", "tokens", "protocols") if header else ()) + tuple(prefix + n for n in own)
 
 
@@ -58,27 +73,56 @@ def _cat(xs: Sequence[np.ndarray], shape: Tuple[int, ...], dtype: Any) -> np.nda
 
 
 def evidence_arrays(evidence: Sequence[Any], prefix: str = "", *, header: bool = True,
-                    protocols: Optional[Sequence[Protocol]] = None, task: Optional[Task] = None,
+                    protocols: Optional[Sequence[Protocol]] = None, task: Any = None,
                     n_thresholds: int = 3) -> Dict[str, np.ndarray]:
-    """The arrays of the evidence of frames (in order), of either task; names carry ``prefix``.
+    """The arrays of the evidence of frames (in order) of ``task``; names carry ``prefix``.
 
-    ``header`` adds ``task``, ``tokens`` and ``protocols`` (unprefixed).
-    ``protocols`` and ``task`` default to the evidence's own (they are needed
-    where there is none); ``n_thresholds`` is the lane thresholds' count then.
+    ``task`` is the task's :class:`~olv2bench.tasks.TaskSpec`: its
+    :attr:`~olv2bench.tasks.TaskSpec.evidence_codec` lays the evidence out.
+    ``header`` adds ``task`` (the task's name), ``tokens`` and ``protocols``
+    (unprefixed). ``protocols`` defaults to the evidence's own (needed where
+    there is none); ``n_thresholds`` is the lane thresholds' count then.
+
+    Raises
+    ------
+    ValueError
+        The task has no evidence codec.
     """
-    ls = is_lanesegment(evidence) if evidence else task is Task.LANESEGMENT
-    found = [p for p in _ORDER if evidence and p in evidence[0].top]
+    codec = _codec(task)
+    found = [p for p in _ORDER if evidence and p in getattr(evidence[0], "top", {})]
     protos = list(protocols) if protocols is not None else found
+    out: Dict[str, np.ndarray] = {}
+    if header:
+        out["task"] = np.array(task.name)
+        out["tokens"] = np.array([list(e.token) for e in evidence], dtype=str).reshape(-1, 3)
+        out["protocols"] = np.array([p.value for p in protos], dtype=str)
+    arrays = codec.encode(evidence, protos, n_thresholds)
+    out.update({prefix + k: v for k, v in arrays.items()})
+    return out
+
+
+def frame_evidence_arrays(evidence: Sequence[FrameEvidence], protocols: Sequence[Protocol],
+                          n_thresholds: int) -> Dict[str, np.ndarray]:
+    """The arrays of :class:`~olv2bench.metrics.evidence.FrameEvidence` (:data:`FRAME_EVIDENCE_MEMBERS`)."""
+    return _arrays(evidence, protocols, n_thresholds, per_protocol_lanes=False)
+
+
+def lanesegment_evidence_arrays(evidence: Sequence[LaneSegmentEvidence], protocols: Sequence[Protocol],
+                                n_thresholds: int) -> Dict[str, np.ndarray]:
+    """The arrays of :class:`~olv2bench.metrics.lanesegment_eval.LaneSegmentEvidence`
+    (:data:`LANESEGMENT_EVIDENCE_MEMBERS`)."""
+    return _arrays(evidence, protocols, n_thresholds, per_protocol_lanes=True)
+
+
+def _arrays(evidence: Sequence[Any], protos: Sequence[Protocol], n_thresholds: int, *,
+            per_protocol_lanes: bool) -> Dict[str, np.ndarray]:
+    """The evidence's arrays (no header, no prefix); ``per_protocol_lanes``: lane-segment evidence."""
+    ls = per_protocol_lanes
     F = len(evidence)
     top = np.zeros((F, len(protos), 2, 3))
     for f, e in enumerate(evidence):
         for k, p in enumerate(protos):
             top[f, k] = np.array(e.top[p], dtype=np.float64)
-    out: Dict[str, np.ndarray] = {}
-    if header:
-        out["task"] = np.array((Task.LANESEGMENT if ls else Task.CENTERLINE).value)
-        out["tokens"] = np.array([list(e.token) for e in evidence], dtype=str).reshape(-1, 3)
-        out["protocols"] = np.array([p.value for p in protos], dtype=str)
     arrays: Dict[str, np.ndarray] = dict(
         n_gt_lanes=np.array([e.n_gt_lanes for e in evidence], dtype=np.int64),
         n_gt_te=np.array([e.n_gt_te for e in evidence], dtype=np.int64),
@@ -120,8 +164,7 @@ def evidence_arrays(evidence: Sequence[Any], prefix: str = "", *, header: bool =
             gt_area_counts=np.array([e.gt_area_counts for e in evidence], dtype=np.int64).reshape(
                 F, len(AREA_CATEGORIES)),
         )
-    out.update({prefix + k: v for k, v in arrays.items()})
-    return out
+    return arrays
 
 
 class _Fail:
@@ -155,14 +198,53 @@ def _check_matches(fail: _Fail, name: str, tp: np.ndarray, match: np.ndarray, n_
             raise fail(name, "a GT item is matched twice at one threshold")
 
 
-def read_evidence(z: CheckedNpz, *, task: Task, protocols: Sequence[Protocol], tokens: Sequence[Tuple[str, str, str]],
+def read_evidence(z: CheckedNpz, *, task: Any, protocols: Sequence[Protocol], tokens: Sequence[Tuple[str, str, str]],
                   prefix: str = "", n_thresholds: Optional[int] = None) -> List[Any]:
     """The evidence that :func:`evidence_arrays` wrote (with ``prefix``), checked.
 
     Parameters
     ----------
     z : CheckedNpz
-    task : Task
+    task : TaskSpec
+        The task (its :attr:`~olv2bench.tasks.TaskSpec.evidence_codec` reads the arrays).
+    protocols : sequence of Protocol
+        The protocols of its TOP evidence, in the file's order.
+    tokens : sequence of (str, str, str)
+        The frames' tokens (their count sizes every array).
+    prefix : str
+    n_thresholds : int, optional
+        The lane thresholds' count, where known (otherwise read, at most :data:`MAX_THRESHOLDS`).
+
+    Raises
+    ------
+    InputError
+        Naming the member that is missing, of another dtype or shape, or inconsistent.
+    ValueError
+        The task has no evidence codec.
+    """
+    return list(_codec(task).decode(z, protocols, tokens, prefix, n_thresholds))
+
+
+def read_frame_evidence(z: CheckedNpz, protocols: Sequence[Protocol], tokens: Sequence[Tuple[str, str, str]],
+                        prefix: str = "", n_thresholds: Optional[int] = None) -> List[FrameEvidence]:
+    """:class:`~olv2bench.metrics.evidence.FrameEvidence` from :func:`frame_evidence_arrays`' arrays, checked."""
+    return _read(z, protocols, tokens, prefix, n_thresholds, per_protocol_lanes=False)
+
+
+def read_lanesegment_evidence(z: CheckedNpz, protocols: Sequence[Protocol], tokens: Sequence[Tuple[str, str, str]],
+                              prefix: str = "", n_thresholds: Optional[int] = None) -> List[LaneSegmentEvidence]:
+    """:class:`~olv2bench.metrics.lanesegment_eval.LaneSegmentEvidence` from
+    :func:`lanesegment_evidence_arrays`' arrays, checked."""
+    return _read(z, protocols, tokens, prefix, n_thresholds, per_protocol_lanes=True)
+
+
+def _read(z: CheckedNpz, protocols: Sequence[Protocol], tokens: Sequence[Tuple[str, str, str]], prefix: str,
+          n_thresholds: Optional[int], *, per_protocol_lanes: bool) -> List[Any]:
+    """The checks and reading of :func:`read_evidence` (``per_protocol_lanes``: lane-segment evidence).
+
+    Parameters
+    ----------
+    z : CheckedNpz
     protocols : sequence of Protocol
         The protocols of its TOP evidence, in the file's order.
     tokens : sequence of (str, str, str)
@@ -178,7 +260,7 @@ def read_evidence(z: CheckedNpz, *, task: Task, protocols: Sequence[Protocol], t
     """
     fail = _Fail(z.source, prefix)
     F, K = len(tokens), len(protocols)
-    ls = task is Task.LANESEGMENT
+    ls = per_protocol_lanes
 
     def get(name: str, kind: str, shape: Optional[Tuple[int, ...]] = None, **kw: Any) -> np.ndarray:
         return z.array(prefix + name, kind, shape, **kw)
@@ -288,14 +370,18 @@ def read_evidence(z: CheckedNpz, *, task: Task, protocols: Sequence[Protocol], t
     return out
 
 
-def read_header(z: CheckedNpz, max_frames: int) -> Tuple[Task, List[Protocol], List[Tuple[str, str, str]]]:
-    """The ``task``, ``protocols`` and ``tokens`` members that :func:`evidence_arrays` writes with ``header``."""
+def read_header(z: CheckedNpz, max_frames: int,
+                tasks: Mapping[str, Any]) -> Tuple[Any, List[Protocol], List[Tuple[str, str, str]]]:
+    """The ``task``, ``protocols`` and ``tokens`` members that :func:`evidence_arrays` writes with ``header``.
+
+    ``tasks`` maps task names to their specs (:data:`olv2bench.tasks.TASKS`); the task returned is
+    its spec, one with an evidence codec (another is refused as unknown).
+    """
     fail = _Fail(z.source, "")
     raw = z.array("task", "U", ())
-    try:
-        task = Task(str(raw))
-    except ValueError:
-        raise fail("task", "an unknown task") from None
+    task = tasks.get(str(raw))
+    if task is None or getattr(task, "evidence_codec", None) is None:
+        raise fail("task", "an unknown task")
     names = z.array("protocols", "U", ndim=1, max_elements=len(_ORDER))
     try:
         protos = [Protocol(str(p)) for p in names]

@@ -27,6 +27,7 @@ from ..config import FRAME_PARTS, Breakdowns, EvalConfig
 from ..constants import Protocol, Task
 from ..errors import InputError
 from ..frames.tasks import (
+    DEFAULT_TASK,
     FRAME_SPECS,
     FrameSpec,
     as_task,
@@ -36,8 +37,8 @@ from ..frames.tasks import (
     unregister_frame_spec,
 )
 
-__all__ = ["TaskSpec", "TaskReaders", "TaskFormats", "TOP_PROTOCOL_NOTE", "task_spec", "register_task",
-           "unregister_task", "detect_task", "TASKS", "task_names"]
+__all__ = ["TaskSpec", "TaskReaders", "TaskFormats", "EvidenceCodec", "TOP_PROTOCOL_NOTE", "task_spec",
+           "register_task", "unregister_task", "detect_task", "TASKS", "task_names", "evidence_spec"]
 
 #: ``evidence(pairs, config, protocols, breakdowns) -> list``: per-frame evidence of ``(gt, pred)`` frame pairs.
 EvidenceFn = Callable[[Sequence[Tuple[Any, Any]], EvalConfig, Sequence[Protocol], Optional[Breakdowns]], List[Any]]
@@ -101,6 +102,33 @@ class TaskFormats:
 
 
 @dataclasses.dataclass(frozen=True)
+class EvidenceCodec:
+    """How a task's per-frame evidence becomes checked plain arrays and back: the ``.npz`` format of
+    :meth:`olv2bench.Evaluator.save` and of the leaderboard's score cache
+    (:mod:`olv2bench.metrics.evidence_io` adds the header and the members' prefix).
+
+    Attributes
+    ----------
+    evidence_type : type
+        The class of the task's per-frame evidence (how evidence is known to be of the task).
+    members : tuple of str
+        Every member name :attr:`encode` may write (no prefix); any other is refused before it is read.
+    encode : callable ``(evidence, protocols, n_thresholds) -> dict of str to numpy.ndarray``
+        The arrays of the evidence of frames (in order); ``n_thresholds`` (the lane thresholds' count) and
+        ``protocols`` size the arrays where there is no evidence.
+    decode : callable ``(z, protocols, tokens, prefix, n_thresholds) -> list``
+        The evidence back from a :class:`~olv2bench.io.checked_npz.CheckedNpz` (members named ``prefix + name``),
+        every array checked (raising :class:`~olv2bench.errors.InputError` naming the member);
+        ``n_thresholds`` is None where the file says it.
+    """
+
+    evidence_type: type
+    members: Tuple[str, ...]
+    encode: Callable[[Sequence[Any], Sequence[Protocol], int], Dict[str, Any]]
+    decode: Callable[[Any, Sequence[Protocol], Sequence[Tuple[str, str, str]], str, Optional[int]], List[Any]]
+
+
+@dataclasses.dataclass(frozen=True)
 class TaskSpec(FrameSpec):
     """Everything particular to one task: its frames (:class:`~olv2bench.frames.tasks.FrameSpec`'s
     attributes) and how they become per-frame evidence, metrics and the overall score.
@@ -160,6 +188,13 @@ class TaskSpec(FrameSpec):
         The task's own file format, where it has one.
     formats : TaskFormats, optional
         Its readers and writers of the JSON tree and of olv2bench's Parquet (the built-in tasks').
+    evidence_codec : EvidenceCodec, optional
+        Its evidence as checked arrays: what :meth:`~olv2bench.Evaluator.save` and the leaderboard's score
+        cache need (None: a task whose evaluator cannot be saved, refused in one line).
+    resample : bool
+        Whether the leaderboard can bootstrap its metrics from its evidence
+        (:mod:`olv2bench.leaderboard.bootstrap`: evidence with the built-in tasks' fields; with
+        :attr:`areas`, area APs besides).
     """
 
     metric_names: Tuple[str, ...] = ()
@@ -184,6 +219,8 @@ class TaskSpec(FrameSpec):
     board_breakdowns: bool = False
     readers: Optional[TaskReaders] = None
     formats: Optional[TaskFormats] = None
+    evidence_codec: Optional[EvidenceCodec] = None
+    resample: bool = False
 
     def __post_init__(self) -> None:
         missing = [n for n in ("evidence_fn", "aggregate_fn", "overall_score", "count_line") if getattr(self, n) is None]
@@ -328,6 +365,33 @@ def task_spec(task: Union[str, Task, TaskSpec]) -> TaskSpec:
         return task
     found = as_task(task)
     return TASKS[found.value if isinstance(found, Task) else found]
+
+
+def evidence_spec(evidence: Sequence[Any], default: Any = None) -> TaskSpec:
+    """The spec of the task whose evidence ``evidence`` is (by its :attr:`EvidenceCodec.evidence_type`).
+
+    Parameters
+    ----------
+    evidence : sequence
+        Per-frame evidence, every frame of one task.
+    default : TaskSpec, Task or str, optional
+        The task of no evidence (default: :data:`~olv2bench.frames.tasks.DEFAULT_TASK`).
+
+    Raises
+    ------
+    ValueError
+        Evidence of no registered task with an evidence codec, or frames of several tasks.
+    """
+    if not evidence:
+        return task_spec(DEFAULT_TASK if default is None else default)
+    kind = type(evidence[0])
+    found = [s for s in TASKS.values() if s.evidence_codec is not None and s.evidence_codec.evidence_type is kind]
+    if not found:
+        raise ValueError(f"{kind.__name__} is the evidence of no task with an evidence codec "
+                         "(TaskSpec.evidence_codec): it cannot be saved, cached or resampled")
+    if any(type(e) is not kind for e in evidence):
+        raise ValueError("per-frame evidence of several tasks (the evidence of one evaluation is of one)")
+    return found[0]
 
 
 from . import centerline, lanesegment  # noqa: E402,F401  (the built-in tasks register themselves)

@@ -24,10 +24,11 @@ from ..constants import (
 )
 from ..frames.tasks import FRAME_SPECS
 from ..metrics.aggregate import aggregate, aggregate_protocols
-from ..metrics.evidence import frames_evidence
+from ..metrics.evidence import FrameEvidence, frames_evidence
+from ..metrics.evidence_io import FRAME_EVIDENCE_MEMBERS, frame_evidence_arrays, read_frame_evidence
 from ..metrics.ols import ols
 from ..metrics.per_frame import frame_rows
-from . import TOP_PROTOCOL_NOTE, TaskFormats, TaskSpec, register_task
+from . import TOP_PROTOCOL_NOTE, EvidenceCodec, TaskFormats, TaskSpec, register_task
 
 __all__ = ["SPEC"]
 
@@ -119,6 +120,9 @@ SPEC = register_task(TaskSpec(
     legend=f"OLS = (DET_l + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 4; {FSCORE_KEY} (the kit's F-Score for 3D Lane) "
            "is not part of it",
     protocol_note=TOP_PROTOCOL_NOTE,
+    evidence_codec=EvidenceCodec(evidence_type=FrameEvidence, members=FRAME_EVIDENCE_MEMBERS, encode=frame_evidence_arrays,
+                                 decode=read_frame_evidence),
+    resample=True,
     formats=TaskFormats(tree_files=_tree_files, read_tree=_read_tree, read_parquet=_read_parquet,
                         write_parquet=_write_parquet, parquet_kind=_parquet_kind, to_official=_to_official),
     breakdowns_note_md=("Close (every point \\|x\\| at most {x} m) and far lanes, GT and predictions "

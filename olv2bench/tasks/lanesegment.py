@@ -25,10 +25,11 @@ from ..constants import (
     Task,
 )
 from ..frames.tasks import FRAME_SPECS
-from ..metrics.lanesegment_eval import aggregate_lanesegment, lanesegment_evidence
+from ..metrics.evidence_io import LANESEGMENT_EVIDENCE_MEMBERS, lanesegment_evidence_arrays, read_lanesegment_evidence
+from ..metrics.lanesegment_eval import LaneSegmentEvidence, aggregate_lanesegment, lanesegment_evidence
 from ..metrics.ols import olus
 from ..metrics.per_frame import frame_rows
-from . import TOP_PROTOCOL_NOTE, TaskFormats, TaskSpec, register_task
+from . import TOP_PROTOCOL_NOTE, EvidenceCodec, TaskFormats, TaskSpec, register_task
 
 __all__ = ["SPEC"]
 
@@ -117,6 +118,9 @@ SPEC = register_task(TaskSpec(
     breakdown_counts=BREAKDOWN_COUNTS[Task.LANESEGMENT],
     legend="OLUS = (DET_l + DET_a + DET_t + sqrt(TOP_ll) + sqrt(TOP_lt)) / 5",
     protocol_note=TOP_PROTOCOL_NOTE,
+    evidence_codec=EvidenceCodec(evidence_type=LaneSegmentEvidence, members=LANESEGMENT_EVIDENCE_MEMBERS,
+                                 encode=lanesegment_evidence_arrays, decode=read_lanesegment_evidence),
+    resample=True,
     formats=TaskFormats(tree_files=_tree_files, read_tree=_read_tree, read_parquet=_read_parquet,
                         write_parquet=_write_parquet, parquet_kind=_parquet_kind, to_official=_to_official),
     breakdowns_note_md=("Close (every centerline point \\|x\\| at most {x} m) and far lane segments, areas by "
