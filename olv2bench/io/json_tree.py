@@ -51,7 +51,8 @@ from ._atomic import os_error, write_atomic
 from .limits import JSON_MAX_FILE_BYTES, Budget, check_decoded, read_regular_file
 
 __all__ = ["load_json_tree", "write_json_tree", "default_point_interval", "find_frame_files", "read_frame_file",
-           "frame_folders", "listed_frame_files", "written_meta", "subsample_lanes", "read_tree_frames"]
+           "frame_folders", "listed_frame_files", "written_meta", "subsample_lanes", "read_tree_frames",
+           "tree_folder", "annotation_copy"]
 
 FrameT = TypeVar("FrameT")
 
@@ -158,15 +159,26 @@ _ARRAY_KEYS = frozenset(["points", "topology_lclc", "topology_lcte",
                          "centerline", "left_laneline", "right_laneline", "topology_lsls", "topology_lste"])
 
 
+def annotation_copy(annotation: Any, path: str) -> dict:
+    """A shallow copy of a frame file's ``annotation`` object, for the tree readers' conversions to fill.
+
+    Raises
+    ------
+    InputError
+        Where it is not an object, located at ``path``.
+    """
+    if not isinstance(annotation, dict):
+        raise InputError("'annotation' is not an object", source=path)
+    return dict(annotation)
+
+
 def _convert(annotation: Any, interval: int, path: str) -> dict:
     """The official collection's conversions, without touching the parsed JSON.
 
     Only keys that are present are converted; a missing key is left missing
     for the frame rules to report.
     """
-    if not isinstance(annotation, dict):
-        raise InputError("'annotation' is not an object", source=path)
-    out = dict(annotation)
+    out = annotation_copy(annotation, path)
     try:
         with np.errstate(over="ignore", invalid="ignore"):
             if isinstance(annotation.get("lane_centerline"), list):
@@ -309,6 +321,20 @@ def read_tree_frames(files: Sequence[Tuple[Token, str]], build: Callable[[Token,
     return out, meta
 
 
+def tree_folder(path: Any) -> str:
+    """The folder a tree reader reads (``path`` as a string).
+
+    Raises
+    ------
+    InputError
+        Where it is not a folder.
+    """
+    source = os.fspath(path)
+    if not os.path.isdir(source):
+        raise InputError("no such folder", source=source)
+    return source
+
+
 def load_json_tree(path, split: Optional[str] = None, point_interval: Optional[int] = None,
                    frames: Optional[FrameList] = None) -> GroundTruth:
     """Read ground truth from the dataset's JSON tree.
@@ -329,9 +355,7 @@ def load_json_tree(path, split: Optional[str] = None, point_interval: Optional[i
         Read only these frames, in the list's order; at a root, from every
         split folder they name (:func:`listed_frame_files`).
     """
-    source = os.fspath(path)
-    if not os.path.isdir(source):
-        raise InputError("no such folder", source=source)
+    source = tree_folder(path)
     if point_interval is not None and point_interval < 1:
         raise InputError(f"{{option}} must be a positive integer, got {point_interval}", option="point_interval")
     files = find_frame_files(source, split) if frames is None else listed_frame_files(source, frames, split)

@@ -32,6 +32,7 @@ from ..frames.rules import warn_out_of_range
 from ..frames.selection import FrameList
 from ._atomic import write_atomic
 from .json_tree import (
+    annotation_copy,
     as_array,
     convert_elements_and_topology,
     element_dicts,
@@ -40,6 +41,7 @@ from .json_tree import (
     json_scalar,
     listed_frame_files,
     read_tree_frames,
+    tree_folder,
     written_meta,
 )
 
@@ -143,9 +145,7 @@ def _convert(annotation: dict, n_points: Mapping[str, int], path: str) -> dict:
     Only keys that are present are converted; a missing key is left missing for the frame
     rules to report (as in :mod:`olv2bench.io.json_tree`).
     """
-    if not isinstance(annotation, dict):
-        raise InputError("'annotation' is not an object", source=path)
-    out = dict(annotation)
+    out = annotation_copy(annotation, path)
     try:
         if "lane_segment" in annotation:
             segments = annotation["lane_segment"]
@@ -182,19 +182,14 @@ def load_lanesegment_tree(path, split: Optional[str] = None, n_points: Optional[
 
     Parameters
     ----------
-    path : str or PathLike
-        The dataset root, a split folder or a segment folder.
-    split : str, optional
-        Which split to read when ``path`` is a root holding several.
+    path, split, frames
+        As in :func:`~olv2bench.io.json_tree.load_json_tree` (the dataset root, a
+        split folder or a segment folder; the split to read at a root; the
+        frames to read, in the list's order).
     n_points : dict, optional
         Points per resampled line, by kind (default :data:`DEFAULT_N_POINTS`).
-    frames : FrameList, optional
-        Read only these frames, in the list's order; at a root, from every
-        split folder they name (:func:`~olv2bench.io.json_tree.listed_frame_files`).
     """
-    source = os.fspath(path)
-    if not os.path.isdir(source):
-        raise InputError("no such folder", source=source)
+    source = tree_folder(path)
     counts = dict(DEFAULT_N_POINTS)
     counts.update(n_points or {})
     if any(int(v) < 2 for v in counts.values()):
