@@ -278,19 +278,32 @@ def test_refusals_name_the_file_frame_and_field_as_before(tmp_path):
     assert ours.value.token == tuple(token) and ours.value.field == ref.value.field
 
 
+def _shm():
+    """/dev/shm's entries, without multiprocessing's named semaphores (``sem.*``: other tests running beside this
+    one, with jobs > 1; olv2bench's decoder makes none)."""
+    return {n for n in os.listdir("/dev/shm") if not n.startswith("sem.")} if os.path.isdir("/dev/shm") else set()
+
+
 def test_nothing_is_left_behind(tmp_path):
-    before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+    import time
+
+    before = _shm()
     tmp_before = set(os.listdir(tmp_path))
     path = tmp_path / "amp.pkl"
     path.write_bytes(_amplification()["memo index near 2**32"])
     for _ in range(3):
         with pytest.raises(InputError):
             load_predictions(str(path))
-    assert (set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()) <= before
+    assert _shm() <= before
     assert set(os.listdir(tmp_path)) == tmp_before | {"amp.pkl"}
     from olv2bench.io import pickle_worker
 
-    assert _children(pickle_worker._ZYGOTE[0].proc.pid) == []  # every worker reaped
+    # Every worker reaped. A background decoding an earlier test of this process started and left (a prefetch no
+    # reader took) may still be under way on the same zygote: its worker is reaped when it ends.
+    deadline = time.monotonic() + 30
+    while _children(pickle_worker._ZYGOTE[0].proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _children(pickle_worker._ZYGOTE[0].proc.pid) == []
 
 
 def _children(pid):
