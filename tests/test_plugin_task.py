@@ -321,3 +321,28 @@ def test_a_leaderboard_entry_of_a_registered_task_is_refused_in_one_line(tmp_pat
         {"name": "A", "predictions": "preds.parquet"}, {"name": "B", "predictions": "points.json"}]}))
     out = run_cli("leaderboard", board)
     assert out.returncode == 2 and "of the points task, but the manifest's task is centerline" in out.stderr, out.stderr
+
+
+def test_an_accepts_check_that_raises_leaves_the_built_in_readers_working(tmp_path):
+    """A plug-in's ``accepts`` that fails on a file it never expected (here: not UTF-8 text) is "not mine", not a
+    crash of every read."""
+    import dataclasses
+
+    from olv2bench.tasks import register_task, unregister_task
+
+    def picky(path, kind):
+        with open(path, encoding="utf-8") as fh:
+            return fh.read(16).startswith("picky")
+
+    readers = dataclasses.replace(plugin_points.SPEC.readers, accepts=picky)
+    register_task(dataclasses.replace(plugin_points.SPEC, task="picky", frame_key="picky", readers=readers))
+    try:
+        case = os.path.join(HERE, os.pardir, "fixtures", "conformance", "public-edge")
+        junk = tmp_path / "preds.bin"
+        junk.write_bytes(b"\xff\xfe\x00 not any format olv2bench reads")  # offered to the plug-ins' readers
+        with pytest.raises(olv2bench.InputError, match="unknown prediction format"):
+            olv2bench.open_predictions(str(junk))
+        out = run_cli("score", junk, os.path.join(case, "gt.pkl"), "--json", "--no-f-score")
+        assert out.returncode == 2 and "unknown prediction format" in out.stderr, out.stderr
+    finally:
+        unregister_task("picky")

@@ -171,8 +171,8 @@ def _task_readers(source: str, what: str) -> Any:
             continue
         try:
             ok = readers.accepts(source, kind)
-        except OSError:  # the built-in reader's message says what is wrong with the file
-            ok = False
+        except Exception:  # noqa: BLE001 - a plug-in's check, on a file it never expected (or that it cannot
+            ok = False     # read): not its file; the built-in reader's message says what is wrong with it
         if ok:
             return readers
     return None
