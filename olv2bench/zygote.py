@@ -6,8 +6,8 @@ start (about a tenth of a second) is on the critical path of every run that
 reads a pickle. This module holds only what starting it needs (the standard
 library), outside ``olv2bench.io`` (whose package imports the readers), so
 that the command line can start it while its own imports are still under way
-(:func:`start_early`); :class:`~olv2bench.io.pickle_worker` then takes that
-process (:func:`take_early`) instead of starting one. Nothing here starts a
+(:func:`start_early`); the decoder (:mod:`olv2bench.io.pickle_worker`) then
+takes that process (:func:`take_early`) instead of starting one. Nothing here starts a
 process at import.
 """
 
