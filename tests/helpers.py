@@ -8,7 +8,7 @@ import io
 import os
 import subprocess
 import sys
-from typing import Optional
+from typing import Dict, Iterator, List, Optional, Tuple
 
 import olv2bench.cli
 
@@ -52,3 +52,25 @@ def run_cli_process(*args: str, cwd: Optional[str] = None, check: bool = False) 
     """``python -m olv2bench ARGS...`` as a child process (the smoke tests of the real entry point)."""
     res = subprocess.run([sys.executable, "-m", "olv2bench", *map(str, args)], capture_output=True, text=True, cwd=cwd)
     return _checked(CliRun(res.returncode, res.stdout, res.stderr), args, check)
+
+
+def _processes() -> Iterator[Tuple[int, List[str]]]:
+    """Every process's pid and the fields of ``/proc/PID/stat`` after its name (state, parent, group, session...)."""
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat") as fh:
+                    fields = fh.read().rsplit(")", 1)[1].split()
+            except OSError:  # ended meanwhile
+                continue
+            yield int(name), fields
+
+
+def children_of(pid: int) -> List[int]:
+    """Pids whose parent is ``pid``, zombies included."""
+    return [p for p, fields in _processes() if int(fields[1]) == pid]
+
+
+def session_of(sid: int) -> Dict[int, str]:
+    """Pids and states of the processes of session ``sid``."""
+    return {p: fields[0] for p, fields in _processes() if int(fields[3]) == sid}

@@ -21,7 +21,7 @@ import warnings
 import numpy as np
 import pytest
 from conftest import examples
-from helpers import run_cli
+from helpers import children_of, run_cli, session_of
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -301,23 +301,9 @@ def test_nothing_is_left_behind(tmp_path):
     # Every worker reaped. A background decoding an earlier test of this process started and left (a prefetch no
     # reader took) may still be under way on the same zygote: its worker is reaped when it ends.
     deadline = time.monotonic() + 30
-    while _children(pickle_worker._ZYGOTE[0].proc.pid) and time.monotonic() < deadline:
+    while children_of(pickle_worker._ZYGOTE[0].proc.pid) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert _children(pickle_worker._ZYGOTE[0].proc.pid) == []
-
-
-def _children(pid):
-    """Pids whose parent is ``pid``, zombies included."""
-    out = []
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                with open(f"/proc/{name}/stat") as fh:
-                    if int(fh.read().rsplit(")", 1)[1].split()[1]) == pid:
-                        out.append(int(name))
-            except OSError:
-                pass
-    return out
+    assert children_of(pickle_worker._ZYGOTE[0].proc.pid) == []
 
 
 # --- the worker's end: signals of the caller, threads ------------------------------------------
@@ -351,21 +337,6 @@ except KeyboardInterrupt:
 """
 
 
-def _session(sid):
-    """Pids and states of the processes of session ``sid``."""
-    out = {}
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                with open(f"/proc/{name}/stat") as fh:
-                    fields = fh.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[3]) == sid:
-                out[int(name)] = fields[0]
-    return out
-
-
 @pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "SIGKILL"])
 def test_nothing_is_left_when_the_caller_is_interrupted(tmp_path, how):
     """A caller interrupted while its worker decodes (a stream that takes the worker its whole CPU limit): the worker
@@ -381,17 +352,17 @@ def test_nothing_is_left_when_the_caller_is_interrupted(tmp_path, how):
                             start_new_session=True, env=dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "")))
     assert proc.stdout.readline().strip() == "ready"
     deadline = time.monotonic() + 20
-    while len(_session(proc.pid)) < 3 and time.monotonic() < deadline:  # caller, zygote, worker
+    while len(session_of(proc.pid)) < 3 and time.monotonic() < deadline:  # caller, zygote, worker
         time.sleep(0.05)
-    assert len(_session(proc.pid)) >= 3
+    assert len(session_of(proc.pid)) >= 3
     time.sleep(0.3)
     os.kill(proc.pid, getattr(signal, how))
     out, _ = proc.communicate(timeout=30)
     if how == "SIGINT":
         assert out.strip() == "interrupted []", out
-    while _session(proc.pid) and time.monotonic() < deadline + 10:
+    while session_of(proc.pid) and time.monotonic() < deadline + 10:
         time.sleep(0.05)
-    assert _session(proc.pid) == {}  # no worker, no zygote, no zombie
+    assert session_of(proc.pid) == {}  # no worker, no zygote, no zombie
     assert (set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()) <= shm
 
 

@@ -11,6 +11,7 @@ import warnings
 
 import pytest
 from conftest import ROOT, case_paths
+from helpers import session_of
 
 from olv2bench.errors import InputError
 from olv2bench.io import forget_prefetched, open_predictions, pickle_io, prefetch
@@ -140,20 +141,6 @@ def test_score_takes_both_prefetched_files_and_forgets_what_an_error_left(tmp_pa
     assert pickle_io._PENDING == {}
 
 
-def _session(sid):
-    out = {}
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                with open(f"/proc/{name}/stat") as fh:
-                    fields = fh.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[3]) == sid:
-                out[int(name)] = fields[0]
-    return out
-
-
 @pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "SIGKILL"])
 def test_nothing_is_left_when_score_is_interrupted_while_both_files_decode(tmp_path, how):
     """``score PRED GT`` with both pickles slow to decode: two workers at once (the caller, the zygote and both
@@ -165,16 +152,16 @@ def test_nothing_is_left_when_score_is_interrupted_while_both_files_decode(tmp_p
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env=dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "")))
     deadline = time.monotonic() + 20
-    while len(_session(proc.pid)) < 4 and time.monotonic() < deadline:  # caller, zygote, two workers
+    while len(session_of(proc.pid)) < 4 and time.monotonic() < deadline:  # caller, zygote, two workers
         time.sleep(0.02)
-    assert len(_session(proc.pid)) >= 4, "the two files were not decoded at once"
+    assert len(session_of(proc.pid)) >= 4, "the two files were not decoded at once"
     os.kill(proc.pid, getattr(signal, how))
     _, err = proc.communicate(timeout=30)
     if how == "SIGINT":
         assert proc.returncode == 130 and err == "olv2bench: interrupted\n", err
-    while _session(proc.pid) and time.monotonic() < deadline + 10:
+    while session_of(proc.pid) and time.monotonic() < deadline + 10:
         time.sleep(0.05)
-    assert _session(proc.pid) == {}  # no worker, no zygote, no zombie
+    assert session_of(proc.pid) == {}  # no worker, no zygote, no zombie
 
 
 def test_out_of_range_values_are_counted_by_the_caller_once(tmp_path):

@@ -15,6 +15,7 @@ import warnings
 import numpy as np
 import pytest
 from conftest import examples
+from helpers import children_of
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -266,18 +267,7 @@ def test_a_worker_started_for_an_interrupted_caller_is_reaped(tmp_path):
             os.close(x)
         load_predictions(sub)
 
-    def children():
-        found = []
-        for name in os.listdir("/proc"):
-            try:
-                with open(f"/proc/{name}/stat") as fh:
-                    if name.isdigit() and int(fh.read().rsplit(")", 1)[1].split()[1]) == z.proc.pid:
-                        found.append(int(name))
-            except OSError:
-                pass
-        return found
-
-    assert children() == []
+    assert children_of(z.proc.pid) == []
 
 
 _CODES = [b"f2", b"f4", b"f8", b"i2", b"i8", b"u1", b"b1"]
