@@ -19,7 +19,7 @@ from __future__ import annotations
 import ast
 import os
 import sys
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "olv2bench")
 TASK_NAMES = ("centerline", "lanesegment")
@@ -95,11 +95,8 @@ def main(argv: Sequence[str]) -> int:
     rest = [a for a in args if a != "--all"]
     root: Optional[str] = rest[0] if rest else None
     found = task_mentions(root or ROOT, include_task_modules=everything)
-    by_folder: Dict[str, int] = {}
     for rel, n in found:
         print(f"{rel}: {n}")
-        folder = rel.split("/")[0] if "/" in rel else "."
-        by_folder[folder] = by_folder.get(folder, 0) + 1
     print(f"files: {len(found)}, places: {sum(n for _, n in found)}")
     return 0
 
