@@ -14,15 +14,15 @@ import stat
 import sys
 from typing import Sequence
 
-__all__ = ["entry"]
+from .magic import PICKLE, SNIFF_BYTES, head_format
 
-#: The first byte of a pickle of protocol 2 or later (what pickle.dump and mmcv.dump write).
-_PICKLE_START = b"\x80"
+__all__ = ["entry"]
 
 
 def names_a_pickle(args: Sequence[str]) -> bool:
-    """Whether an argument names a regular file whose first byte is a pickle's (a FIFO, a device or a folder is
-    never opened; a file that cannot be read is passed over: the command says so when it reads it)."""
+    """Whether an argument names a regular file whose first bytes are a pickle's, by the readers' rule
+    (:func:`olv2bench.magic.head_format`). A FIFO, a device or a folder is never opened; a file that cannot be read
+    is passed over: the command says so when it reads it."""
     for arg in args:
         if arg.startswith("-") or len(arg) > 4096:
             continue
@@ -33,7 +33,7 @@ def names_a_pickle(args: Sequence[str]) -> bool:
         except (OSError, ValueError):
             continue
         try:
-            if os.read(fd, 1) == _PICKLE_START:
+            if head_format(os.read(fd, SNIFF_BYTES)) == PICKLE:
                 return True
         except OSError:
             pass

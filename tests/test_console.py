@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pickle
 import subprocess
 import sys
 import textwrap
@@ -38,6 +39,9 @@ def test_only_a_regular_file_that_starts_as_a_pickle_counts(tmp_path):
     (tmp_path / "p.json").write_bytes(b"{}")
     (tmp_path / "empty.pkl").write_bytes(b"")
     assert names_a_pickle([str(_CASE / "pred.pkl")])
+    old = tmp_path / "old.pkl"
+    old.write_bytes(pickle.dumps({"results": {}}, protocol=0))  # the readers' rule: protocols 0 and 1 too
+    assert names_a_pickle([str(old)])
     assert not names_a_pickle([str(fifo), str(tmp_path), str(tmp_path / "p.json"), str(tmp_path / "empty.pkl"),
                                str(tmp_path / "missing.pkl"), "--json", "x" * 5000, "a\0b"])
 

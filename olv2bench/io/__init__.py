@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any, List, Optional
 from ..errors import InputError, OLV2BenchWarning, clip, quote
 from ..frames.dataset import GroundTruth, Predictions, predictions_from_dict
 from ..frames.tasks import DEFAULT_TASK, FRAME_SPECS, frame_spec, load_plugins
+from ..magic import JSON, PARQUET, PICKLE, SNIFF_BYTES, head_format
 from .pickle_io import dump_ground_truth, dump_predictions, load_ground_truth, load_predictions, restricted_load
 
 if TYPE_CHECKING:
@@ -70,43 +71,21 @@ def require_regular_file(source: str) -> None:
         raise InputError("is not a regular file (a FIFO, socket or device)", source=source)
 
 
-#: The formats :func:`sniff_format` tells apart.
-PARQUET, PICKLE, JSON = "parquet", "pickle", "json"
 _FORMAT_NAMES = {PARQUET: "a Parquet file", PICKLE: "a pickle", JSON: "a JSON file"}
-#: The first opcode of a protocol 0 or 1 pickle of a dict, list, tuple or object (MARK, EMPTY_DICT, EMPTY_LIST,
-#: EMPTY_TUPLE, GLOBAL); protocols 2 to 5 start with PROTO (0x80) and the protocol number.
-_PICKLE_OPENERS = b"(}])c"
-#: Bytes read to tell the format.
-_SNIFF_BYTES = 64
 
 
 def _head(source: str) -> bytes:
     try:
         with open(source, "rb") as fh:
-            return fh.read(_SNIFF_BYTES)
+            return fh.read(SNIFF_BYTES)
     except OSError as exc:
         raise InputError(f"cannot be read ({exc.strerror or exc})", source=source) from None
 
 
 def sniff_format(path) -> Optional[str]:
-    """The format of a regular file by its first bytes: ``"parquet"``, ``"pickle"``, ``"json"``, or None.
-
-    Parquet starts with the magic bytes ``PAR1``; a pickle with the PROTO
-    opcode and its protocol (2 to 5), or, protocols 0 and 1, with the opcode
-    that opens a dict, list, tuple or object; JSON (after white space and a
-    byte-order mark) with ``{`` or ``[``, which are no pickle opcodes.
-    """
-    head = _head(os.fspath(path))
-    if head.startswith(b"PAR1"):
-        return PARQUET
-    if len(head) >= 2 and head[0] == 0x80 and 2 <= head[1] <= 5:
-        return PICKLE
-    text = head[3:] if head.startswith(b"\xef\xbb\xbf") else head
-    if text.lstrip(b" \t\r\n")[:1] in (b"{", b"["):
-        return JSON
-    if head[:1] and head[:1] in _PICKLE_OPENERS:
-        return PICKLE
-    return None
+    """The format of a regular file by its first bytes: ``"parquet"``, ``"pickle"``, ``"json"``, or None
+    (:func:`olv2bench.magic.head_format` says how)."""
+    return head_format(_head(os.fspath(path)))
 
 
 def _named_format(source: str) -> Optional[str]:
