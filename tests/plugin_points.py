@@ -26,7 +26,7 @@ import numpy as np
 from olv2bench import GroundTruth, InputError, Predictions
 from olv2bench.frames import ground_truth_from_dict, predictions_from_dict
 from olv2bench.metrics.aggregate import Aggregate
-from olv2bench.tasks import TaskReaders, TaskSpec, register_task
+from olv2bench.tasks import EvidenceCodec, TaskReaders, TaskSpec, register_task
 
 NAME = "points"
 RADIUS_M = 1.0
@@ -171,6 +171,30 @@ def read_ground_truth(path: str) -> GroundTruth:
 
 def read_predictions(path: str) -> Predictions:
     return _read(path, "predictions")
+
+
+# --- step 4b: its evidence as checked arrays (optional: Evaluator.save and the leaderboard's score cache) -----------
+
+def encode(evs: Sequence[PointEvidence], protocols: Any, n_thresholds: int) -> Dict[str, np.ndarray]:
+    return {"n": np.array([len(e.conf) for e in evs], np.int64),
+            "n_gt": np.array([e.n_gt for e in evs], np.int64),
+            "conf": np.concatenate([e.conf for e in evs]) if evs else np.zeros(0),
+            "tp": np.concatenate([e.tp for e in evs]) if evs else np.zeros(0, bool)}
+
+
+def decode(z: Any, protocols: Any, tokens: Sequence[Tuple[str, str, str]], prefix: str,
+           n_thresholds: Optional[int]) -> List[PointEvidence]:
+    n = z.array(prefix + "n", "i", (len(tokens),))
+    n_gt = z.array(prefix + "n_gt", "i", (len(tokens),))
+    conf, tp = z.array(prefix + "conf", "f", (int(n.sum()),)), z.array(prefix + "tp", "b", (int(n.sum()),))
+    at = np.concatenate(([0], np.cumsum(n)))
+    return [PointEvidence(tuple(t), conf[at[i]:at[i + 1]], tp[at[i]:at[i + 1]], int(n_gt[i]))  # type: ignore[arg-type]
+            for i, t in enumerate(tokens)]
+
+
+#: Not in SPEC (tests/test_evidence_codec.py checks that a task without one is refused): a test registers
+#: ``dataclasses.replace(SPEC, evidence_codec=CODEC)`` where it needs it.
+CODEC = EvidenceCodec(evidence_type=PointEvidence, members=("n", "n_gt", "conf", "tp"), encode=encode, decode=decode)
 
 
 # --- step 5: the spec, registered ----------------------------------------------------------------------------------

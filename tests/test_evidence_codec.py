@@ -19,7 +19,7 @@ from conftest import ROOT
 
 import olv2bench
 from olv2bench.leaderboard import bootstrap, store
-from olv2bench.tasks import TASKS, EvidenceCodec, evidence_spec, register_task
+from olv2bench.tasks import TASKS, evidence_spec, register_task
 
 sys.path.insert(0, str(ROOT / "tests"))
 import plugin_points  # noqa: E402  (registers the toy task)
@@ -78,26 +78,8 @@ def test_a_task_without_a_codec_is_refused_in_one_line():
         assert "\n" not in str(info.value) and "PointEvidence" in str(info.value) and "evidence codec" in str(info.value)
 
 
-def _encode(evidence, protocols, n_thresholds):
-    return {"n": np.array([len(e.conf) for e in evidence], np.int64),
-            "n_gt": np.array([e.n_gt for e in evidence], np.int64),
-            "conf": np.concatenate([e.conf for e in evidence]) if evidence else np.zeros(0),
-            "tp": np.concatenate([e.tp for e in evidence]) if evidence else np.zeros(0, bool)}
-
-
-def _decode(z, protocols, tokens, prefix, n_thresholds):
-    n = z.array(prefix + "n", "i", (len(tokens),))
-    n_gt = z.array(prefix + "n_gt", "i", (len(tokens),))
-    conf, tp = z.array(prefix + "conf", "f", (int(n.sum()),)), z.array(prefix + "tp", "b", (int(n.sum()),))
-    at = np.concatenate(([0], np.cumsum(n)))
-    return [plugin_points.PointEvidence(tuple(t), conf[at[i]:at[i + 1]], tp[at[i]:at[i + 1]], int(n_gt[i]))
-            for i, t in enumerate(tokens)]
-
-
 def test_a_task_with_a_codec_saves_and_loads():
-    codec = EvidenceCodec(evidence_type=plugin_points.PointEvidence, members=("n", "n_gt", "conf", "tp"),
-                          encode=_encode, decode=_decode)
-    register_task(dataclasses.replace(plugin_points.SPEC, evidence_codec=codec), replace=True)
+    register_task(dataclasses.replace(plugin_points.SPEC, evidence_codec=plugin_points.CODEC), replace=True)
     try:
         ev = olv2bench.Evaluator(task="points")
         ev.update(("train", "s", "1"), {"points": [[0, 0], [9, 9]]}, {"points": [[0.5, 0]], "confidence": [0.9]})

@@ -346,3 +346,88 @@ def test_an_accepts_check_that_raises_leaves_the_built_in_readers_working(tmp_pa
         assert out.returncode == 2 and "unknown prediction format" in out.stderr, out.stderr
     finally:
         unregister_task("picky")
+
+
+# B's predictions: frame 1 both GT points hit, frame 2 nothing, frame 3 its point: TP TP TP over 4 GT points.
+PRED_B = [{"points": [[0, 0], [10, 0]], "confidence": [0.9, 0.8]}, {"points": [], "confidence": []},
+          {"points": [[5, 5]], "confidence": [0.5]}]
+AP_B = (1 / 1 + 2 / 2 + 3 / 3) / 4
+
+
+def _points_board(tmp_path, **manifest):
+    board = tmp_path / "board"
+    board.mkdir()
+    _write(board / "gt.json", "ground_truth", GT)
+    _write(board / "a.json", "predictions", PRED)
+    _write(board / "b.json", "predictions", PRED_B)
+    doc = {"title": "points board", "task": "points", "ground_truth": "gt.json", "protocols": ["v1.1"],
+           "bootstrap": {"resamples": 50, "seed": 1},
+           "entries": [{"name": "A", "predictions": "a.json"}, {"name": "B", "predictions": "b.json"}],
+           "published": {"source": "paper", "rows": [{"name": "P", "DET_p": 0.5, "PS": 0.5}]}}
+    doc.update(manifest)
+    (board / "manifest.json").write_text(json.dumps(doc))
+    return board
+
+
+def test_a_leaderboard_of_a_registered_task(tmp_path):
+    """``olv2bench leaderboard`` of a board whose manifest names the points task: scored rows, bootstrap through the
+    task's own aggregate, the score cache (with the task's evidence codec) reused on the second run."""
+    import dataclasses
+
+    from olv2bench.tasks import register_task
+
+    board = _points_board(tmp_path)
+    register_task(dataclasses.replace(plugin_points.SPEC, evidence_codec=plugin_points.CODEC), replace=True)
+    try:
+        out = run_cli("leaderboard", board)
+        assert out.returncode == 0, out.stderr
+        assert "2 scored now, 0 from cache" in out.stdout
+        report = json.loads((board / "leaderboard.json").read_text())
+        assert report["task"] == "points" and report["metrics"] == ["DET_p", "PS"] and not report["breakdowns"]
+        a, b = ({e["name"]: e for e in report["entries"]}[n]["results"]["v1.1"] for n in "AB")
+        assert a["metrics"] == {"DET_p": pytest.approx(AP, abs=1e-12), "PS": pytest.approx(AP, abs=1e-12)}
+        assert b["metrics"]["PS"] == pytest.approx(AP_B, abs=1e-12)
+        assert b["delta"]["PS"]["abs"] == pytest.approx(AP_B - AP, abs=1e-12)
+        assert all(0 <= lo <= hi <= 1 for lo, hi in (a["ci"]["PS"], b["ci"]["PS"], a["ci_segments"]["PS"]))
+        assert report["published"]["rows"][0]["score_check"] == {"computed": 0.5, "consistent": True}
+        md = (board / "LEADERBOARD.md").read_text()
+        assert "| lambda | DET_p | PS |" in md and "<u>0.5250</u>" in md and "**0.7500**" in md
+        assert "Lane AP" not in md  # the task has no lanes: no table of lane APs
+        assert "DET\\_p & PS" in (board / "leaderboard.tex").read_text()
+        again = run_cli("leaderboard", board)
+        assert again.returncode == 0 and "0 scored now, 2 from cache" in again.stdout, again.stderr
+        assert json.loads((board / "leaderboard.json").read_text())["entries"] == report["entries"]
+    finally:
+        register_task(plugin_points.SPEC, replace=True)
+    # Without an evidence codec the board is scored without the cache (one warning line), to the same numbers.
+    out = run_cli("leaderboard", board)
+    assert out.returncode == 0 and "no evidence codec" in out.stderr and "2 scored now" in out.stdout, out.stderr
+    assert json.loads((board / "leaderboard.json").read_text())["entries"] == report["entries"]
+
+
+def test_the_bootstrap_of_a_registered_task_is_its_own_aggregate():
+    import numpy as np
+
+    from olv2bench import Protocol
+    from olv2bench.leaderboard import bootstrap
+
+    ev = Evaluator(task="points")
+    for t, g, p in zip(TOKENS, GT, PRED):
+        ev.update(t, g, p)
+    resample = bootstrap.resampler(list(ev._evidence), plugin_points.SPEC)
+    got = resample(np.array([[1.0, 1, 1], [2, 0, 1], [0, 0, 1]]), [Protocol.V1_1])[Protocol.V1_1]
+    # frame 1 twice, frame 3 once: .9 TP, .9 TP, .8 FP, .8 FP, .4 TP, .4 TP over 5 GT points; frame 3 alone: 0
+    assert got["PS"] == pytest.approx([AP, (1 + 1 + 3 / 5 + 4 / 6) / 5, 0.0], abs=1e-12)
+    assert list(got) == ["DET_p", "PS"]
+
+
+@pytest.mark.parametrize("change, said", [
+    ({"breakdowns": True}, "the points task has no close-far breakdown"),
+    ({"point_interval": 5}, "the points task has no point interval"),
+    ({"task": "nosuch"}, "expected one of 'centerline', 'lanesegment', 'points'"),
+    ({"published": {"rows": [{"name": "P", "OLS": 0.5}]}}, "DET_p"),
+])
+def test_a_registered_task_board_refuses_what_the_task_lacks_in_one_line(tmp_path, change, said):
+    out = run_cli("leaderboard", _points_board(tmp_path, **change))
+    assert out.returncode == 2 and said in out.stderr and "internal error" not in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1

@@ -18,17 +18,19 @@ evidence (:class:`~olv2bench.metrics.lanesegment_eval.LaneSegmentEvidence`:
 areas besides, and lane matches that may differ between protocols, the
 closed-ring rule), and :func:`resampled_metrics` gives the task's metrics
 (:func:`~olv2bench.constants.task_metrics`), the overall score through
-:meth:`~olv2bench.tasks.TaskSpec.overall`.
+:meth:`~olv2bench.tasks.TaskSpec.overall`. Another task (a plug-in) is
+resampled through its own aggregate (:func:`resampler`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable, Dict, List, Mapping, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Mapping, Sequence, Tuple, Union
 
 import numpy as np
 
+from ..config import EvalConfig
 from ..constants import (
     AREA_CATEGORIES,
     AREA_THRESHOLDS_M,
@@ -42,13 +44,14 @@ from ..constants import (
     Metric,
     Protocol,
     Task,
+    TieOrder,
 )
 from ..metrics.evidence import FrameEvidence
 from ..metrics.lanesegment_eval import LaneSegmentEvidence
-from ..tasks import evidence_spec, task_spec
+from ..tasks import TaskSpec, evidence_spec, task_spec
 
-__all__ = ["Evidence", "from_evidence", "frame_weights", "segment_weights", "resampled_metrics", "interval",
-           "MAX_WEIGHT_CELLS"]
+__all__ = ["Evidence", "from_evidence", "frame_weights", "segment_weights", "resampled_metrics", "resampler",
+           "Resampler", "interval", "MAX_WEIGHT_CELLS"]
 
 #: Bound on resamples x frames (:data:`~olv2bench.constants.MAX_BOOTSTRAP_CELLS`, checked by
 #: :func:`olv2bench.bounds.check_resamples`).
@@ -290,6 +293,45 @@ def resampled_metrics(ev: Evidence, W: np.ndarray, protocols: Sequence[Protocol]
         parts[spec.metrics[-1]] = spec.overall(parts)
         out[p] = {m: parts[m] for m in spec.metrics}
     return out
+
+
+#: ``(W, protocols) -> {protocol: {metric: samples}}``: one entry's metrics for every resample ``W (B, F)``.
+Resampler = Callable[[np.ndarray, Sequence[Protocol]], Dict[Protocol, Dict[str, np.ndarray]]]
+
+
+def resampler(evidence: Sequence[Any], spec: TaskSpec, tie_order: TieOrder = TieOrder.KIT) -> Resampler:
+    """How one entry's metrics are resampled: a function of frame weights ``W (B, F)`` and the protocols.
+
+    Evidence of a task whose spec says :attr:`~olv2bench.tasks.TaskSpec.resample` (the built-in tasks) is
+    flattened once (:func:`from_evidence`) and every resample computed on the flat arrays
+    (:func:`resampled_metrics`). Any other task's metrics are its own aggregate
+    (:meth:`~olv2bench.tasks.TaskSpec.aggregate`) of each resample's frames, each drawn frame as many times as
+    its weight, in order (one aggregate a resample and protocol: slower, and exact for whatever the task
+    computes).
+
+    Parameters
+    ----------
+    evidence : sequence
+        Per-frame evidence of ``spec``'s task, in evaluation order.
+    spec : TaskSpec
+    tie_order : TieOrder
+        The tie order of the aggregates (the flat path breaks ties in input order).
+    """
+    if spec.resample:
+        flat = from_evidence(evidence)
+        return functools.partial(resampled_metrics, flat)
+    frames = list(evidence)
+
+    def by_aggregate(W: np.ndarray, protocols: Sequence[Protocol]) -> Dict[Protocol, Dict[str, np.ndarray]]:
+        out: Dict[Protocol, Dict[str, np.ndarray]] = {}
+        for p in protocols:
+            config = EvalConfig(protocol=Protocol(p), tie_order=tie_order)
+            rows = [spec.aggregate([frames[i] for i in np.repeat(np.arange(len(frames)), w.astype(np.int64))],
+                                   config).metrics for w in W]
+            out[Protocol(p)] = {m: np.array([r[m] for r in rows], dtype=np.float64) for m in spec.metrics}
+        return out
+
+    return by_aggregate
 
 
 def interval(samples: np.ndarray, level: float = 0.95) -> List[float]:

@@ -12,12 +12,13 @@ import json
 import math
 import os
 import re
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple, Union
 
+from ..config import Breakdowns
 from ..constants import Protocol, Task, TieOrder
 from ..errors import InputError
 from ..frames.tasks import DEFAULT_TASK
-from ..tasks import task_spec
+from ..tasks import TaskSpec, task_names, task_spec
 
 __all__ = ["Entry", "PublishedRow", "Manifest", "load_manifest", "resolve_inside", "parse_params", "format_params", "quote",
            "MAX_MANIFEST_BYTES", "MAX_TEXT_CHARS"]
@@ -152,8 +153,9 @@ class Manifest:
     published_protocol: str
     published_baseline: Optional[str]
     published: Tuple[PublishedRow, ...]
-    #: The task every file of the board is of (``"task"`` in the manifest; default centerline).
-    task: Task = Task(DEFAULT_TASK)
+    #: The task every file of the board is of (``"task"`` in the manifest; default centerline): the
+    #: :class:`~olv2bench.constants.Task` of a built-in task, a registered task's name otherwise.
+    task: Union[Task, str] = Task(DEFAULT_TASK)
     #: Whether the board shows breakdowns: close/far, intersection (where the GT has its flags) and each
     #: segment (``"breakdowns"`` in the manifest; default true for centerline boards, false for lane segments).
     breakdowns: bool = True
@@ -167,9 +169,14 @@ class Manifest:
         return os.path.dirname(self.path)
 
     @property
+    def spec(self) -> TaskSpec:
+        """The task's spec (:func:`~olv2bench.tasks.task_spec`): what the board scores, caches and shows."""
+        return task_spec(self.task)
+
+    @property
     def metrics(self) -> Tuple[str, ...]:
         """The task's metric names, the overall score (the ranking key: OLS or OLUS) last."""
-        return task_spec(self.task).metrics
+        return self.spec.metrics
 
 
 def _fail(path: str, field: str, message: str):
@@ -233,11 +240,7 @@ def load_manifest(folder) -> Manifest:
     for k in raw:
         if k not in known:
             _fail(path, quote(k), f"unknown key; expected one of {', '.join(sorted(known))}")
-    task_name = _get(raw, "task", str, path, "", DEFAULT_TASK)
-    try:
-        task = Task(task_name)
-    except ValueError:
-        _fail(path, "task", f"expected one of {', '.join(repr(t.value) for t in Task)}, got {quote(task_name)}")
+    task = _task(raw, path)
     gt = _get(raw, "ground_truth", str, path, "", required=True)
     gt_path = resolve_inside(base, gt, path, "ground_truth", directory_ok=True)
     protocols = raw.get("protocols", ["v1.0", "v1.1"])
@@ -262,14 +265,7 @@ def load_manifest(folder) -> Manifest:
     close_far = _get(raw, "close_far_x_m", float, path, "", 25.0)
     if close_far < 0:
         _fail(path, "close_far_x_m", f"must not be negative, got {close_far}")
-    # Lane-segment boards show breakdowns only when asked: scoring every part takes about 4x as long.
-    breakdowns = _get(raw, "breakdowns", bool, path, "", task_spec(task).board_breakdowns)
-    point_interval = _get(raw, "point_interval", int, path, "")
-    if point_interval is not None and point_interval < 1:
-        _fail(path, "point_interval", f"must be a positive integer, got {point_interval}")
-    if point_interval is not None and not task_spec(task).point_interval:
-        _fail(path, "point_interval", "applies to centerline JSON trees; lane segments are resampled to fixed "
-                                      "point counts")
+    breakdowns, point_interval = _task_options(raw, task_spec(task), path)
 
     pub = raw.get("published", {})
     pub = {} if pub is None else pub
@@ -300,6 +296,32 @@ def load_manifest(folder) -> Manifest:
         frames=_inside_or_none(raw, "frames", base, path),
         groups=_inside_or_none(raw, "groups", base, path),
     )
+
+def _task(raw: Dict[str, Any], path: str) -> Union[Task, str]:
+    """The manifest's task: any registered task (the built-in ones, a plug-in's), refused in one line otherwise."""
+    name = _get(raw, "task", str, path, "", DEFAULT_TASK)
+    names = task_names()  # the installed packages' tasks too
+    if name not in names:
+        _fail(path, "task", f"expected one of {', '.join(repr(t) for t in names)}, got {quote(name)}")
+    return task_spec(name).task
+
+
+def _task_options(raw: Dict[str, Any], spec: TaskSpec, path: str) -> Tuple[bool, Optional[int]]:
+    """The manifest's ``breakdowns`` and ``point_interval``, each refused where the task has none."""
+    # Lane-segment boards show breakdowns only when asked: scoring every part takes about 4x as long.
+    breakdowns = _get(raw, "breakdowns", bool, path, "", spec.board_breakdowns)
+    if breakdowns:
+        try:  # a board's breakdowns: close/far and each segment (intersection where the GT has its flags)
+            spec.check_breakdowns(Breakdowns(close_far=True, segment=True))
+        except InputError as exc:
+            _fail(path, "breakdowns", f"{exc.message}; set \"breakdowns\": false")
+    point_interval = _get(raw, "point_interval", int, path, "")
+    if point_interval is not None and point_interval < 1:
+        _fail(path, "point_interval", f"must be a positive integer, got {point_interval}")
+    if point_interval is not None and not spec.point_interval:
+        _fail(path, "point_interval", f"applies to centerline JSON trees; the {spec.name} task has no point interval")
+    return breakdowns, point_interval
+
 
 def _read_json(real: str, path: str) -> Any:
     """The manifest's JSON value (bounded in size; one line naming the file where it is not JSON text)."""
@@ -368,7 +390,7 @@ def _bootstrap(raw: Dict[str, Any], path: str) -> Tuple[int, int]:
     return resamples, seed
 
 
-def _published(pub: Dict[str, Any], task: Task, path: str) -> Tuple[List[PublishedRow], Optional[str]]:
+def _published(pub: Dict[str, Any], task: Union[Task, str], path: str) -> Tuple[List[PublishedRow], Optional[str]]:
     """The published rows and the published baseline's name."""
     rows: List[PublishedRow] = []
     pub_names = set()

@@ -228,9 +228,11 @@ def _markdown_details(w, rows: Sequence[Dict[str, Any]], p: str) -> None:
     thresholds = list(rows[0]["results"][p]["lane_ap"]) if rows else []
     area_ap = rows[0]["results"][p].get("area_ap", {}) if rows else {}
     areas = [(c, t) for c, info in area_ap.items() for t in info["AP"]]
+    attrs = list(rows[0]["results"][p]["attribute_ap"]) if rows else []
+    if not (thresholds or areas or attrs):  # a task without lanes, areas or traffic elements (a plug-in)
+        return
     w("\nLane AP per threshold, " + ("area AP per category and Chamfer threshold, " if areas else "")
       + "and DET_t per attribute (v: vacuous, absent from GT and predictions, scored 1):\n\n")
-    attrs = list(rows[0]["results"][p]["attribute_ap"]) if rows else []
     w("| Entry | " + " | ".join(f"AP@{md_escape(t)}" for t in thresholds) + " | "
       + "".join(f"{md_escape(c)}@{md_escape(t)} | " for c, t in areas)
       + " | ".join(md_escape(a) for a in attrs) + " |\n")
@@ -384,7 +386,7 @@ def latex_table(rows: Sequence[Dict[str, Any]], caption: str, label: str, extra_
              "\\setlength{\\tabcolsep}{" + ("4pt" if wide else "3pt" if roomy else "2pt") + "}",
              f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
              "Model" + (" & $\\lambda$ & Params" if extra_cols else "") + " & "
-             + " & ".join(LATEX_NAMES[m] for m in metrics) + " \\\\", "\\midrule"]
+             + " & ".join(LATEX_NAMES.get(m) or tex_escape(m) for m in metrics) + " \\\\", "\\midrule"]
     for i, r in enumerate(rows):
         cells = []
         for m in metrics:

@@ -9,15 +9,18 @@ olv2bench version and the cache format. Adding an entry rescores only that
 entry. Each entry carries checksums (see :mod:`.store`): a damaged, truncated
 or edited entry is rescored with a warning, never used.
 
-A manifest's ``task`` (centerline by default, or lanesegment) is checked
-against the ground truth and then every submission, all before any is scored
-(a submission's task is read from as little of it as its format allows), and
-chooses the metrics, the evidence (:meth:`~olv2bench.tasks.TaskSpec.evidence`,
-through the parallel workers) and the bootstrap's terms. Its ``breakdowns`` (default: centerline
-boards only) adds close/far, intersection (where the GT carries its flags)
-and per-segment numbers of either task; they are cached in the entry's JSON
-payload (numbers written by ``json`` read back bit for bit) and the cache key
-says whether they were scored.
+A manifest's ``task`` (centerline by default, lanesegment, or any registered
+task) is checked against the ground truth and then every submission, all
+before any is scored (a submission's task is read from as little of it as
+its format allows), and its spec (:attr:`Manifest.spec`) chooses the metrics,
+the evidence (:meth:`~olv2bench.tasks.TaskSpec.evidence`, through the parallel
+workers), the cache's arrays (its evidence codec; a task without one is
+scored without the cache) and the bootstrap (:func:`.bootstrap.resampler`).
+Its ``breakdowns`` (default: centerline boards only) adds close/far,
+intersection (where the GT carries its flags) and per-segment numbers, where
+the task has them; they are cached in the entry's JSON payload (numbers
+written by ``json`` read back bit for bit) and the cache key says whether
+they were scored.
 
 A manifest's ``frames`` (a frame list, as ``--frames``) chooses the GT frames
 and its ``groups`` (a group map, as ``--groups``) adds a table per group (city)
@@ -38,8 +41,8 @@ import numpy as np
 
 from .._version import __version__
 from ..bounds import check_resamples
-from ..config import FRAME_PARTS, Breakdowns, EvalConfig, Task
-from ..constants import BREAKDOWN_COUNTS, MAX_TREE_ENTRIES, UNGROUPED_PART
+from ..config import FRAME_PARTS, Breakdowns, EvalConfig
+from ..constants import MAX_TREE_ENTRIES, UNGROUPED_PART
 from ..errors import InputError
 from ..evaluator import OLV2BenchWarning, result_from_evidence
 from ..frames.pairing import pair_frames
@@ -48,7 +51,6 @@ from ..frames.tasks import DEFAULT_TASK
 from ..io import as_frame_list, as_group_map, open_ground_truth, open_predictions, predictions_task
 from ..metrics.breakdown import has_intersection_flags
 from ..parallel import evidence_for_pairs
-from ..tasks import task_spec
 from . import bootstrap as bs
 from .manifest import Manifest, format_params, load_manifest, quote
 from .render import PNG_NAME, write_outputs
@@ -148,7 +150,7 @@ def cache_fields(manifest: Manifest, pred_digest: str, gt_digest: str) -> Dict[s
     """Everything that can change an entry's numbers, as JSON-ready data (the cache key's input)."""
     return {
         "olv2bench": __version__,
-        "task": manifest.task.value,
+        "task": manifest.spec.name,
         "predictions_sha256": pred_digest,
         "ground_truth_sha256": gt_digest,
         "split": manifest.split,
@@ -189,7 +191,7 @@ def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
             r = payload["results"][p.value]
             bd = payload["breakdown"][p.value]
             found = r.get("task", DEFAULT_TASK)  # Result.to_dict names the task where not the default one
-            if found != manifest.task.value:
+            if found != manifest.spec.name:
                 raise CacheError(f"scored for the {found} task")
             for m in manifest.metrics:
                 if not _is_number(r[m]) or not math.isfinite(r[m]):
@@ -199,11 +201,11 @@ def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
                 raise CacheError("breakdowns where the board has none")
             for part in set(parts) | set(bd):
                 row = bd[part]
-                if set(row) != set(manifest.metrics) | {k for k, _ in task_spec(manifest.task).breakdown_counts} | {"kind"}:
+                if set(row) != set(manifest.metrics) | {k for k, _ in manifest.spec.breakdown_counts} | {"kind"}:
                     raise CacheError("bad breakdown record")
                 if not isinstance(row["kind"], str):
                     raise CacheError("bad breakdown kind")
-                for k, _ in task_spec(manifest.task).breakdown_counts:
+                for k, _ in manifest.spec.breakdown_counts:
                     if not isinstance(row[k], int) or isinstance(row[k], bool):
                         raise CacheError("bad breakdown count")
                 for m in manifest.metrics:
@@ -217,17 +219,17 @@ def _check_payload(payload: Mapping[str, Any], manifest: Manifest) -> None:
 
 def _detail_keys(manifest: Manifest) -> Tuple[str, ...]:
     """The result details the report carries: APs per threshold (and per area category), counts, ties."""
-    areas = ("area_ap",) if task_spec(manifest.task).areas else ()
+    areas = ("area_ap",) if manifest.spec.areas else ()
     return ("lane_ap",) + areas + ("attribute_ap", "counts", "ties")
 
 
-def _read_predictions(path: str, folder: str, task: Task):
+def _read_predictions(path: str, folder: str, task: str):
     """The predictions of ``path``, refused unless they are of the board's ``task``."""
     try:
         pred = open_predictions(path)
     except OSError as exc:
         raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})", source=_display(path, folder)) from None
-    if not pred.is_of(task.value):
+    if not pred.is_of(task):
         _check_task(pred.task, task, path, folder)
     return pred
 
@@ -241,16 +243,16 @@ def _check_entry_tasks(manifest: Manifest) -> None:
     """
     for entry in manifest.entries:
         try:
-            found = predictions_task(entry.predictions, expected=manifest.task.value)
+            found = predictions_task(entry.predictions, expected=manifest.spec.name)
         except OSError as exc:
             raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})",
                              source=_display(entry.predictions, manifest.folder)) from None
-        _check_task(found, manifest.task, entry.predictions, manifest.folder)
+        _check_task(found, manifest.spec.name, entry.predictions, manifest.folder)
 
 
-def _check_task(found: str, task: Task, path: str, folder: str) -> None:
-    if found != task.value:  # a registered task's name is no Task
-        raise InputError(f"the frames are of the {found} task, but the manifest's task is {task.value} "
+def _check_task(found: str, task: str, path: str, folder: str) -> None:
+    if found != task:
+        raise InputError(f"the frames are of the {found} task, but the manifest's task is {task} "
                          f"(its \"task\" key; default {DEFAULT_TASK})", source=_display(path, folder))
 
 
@@ -273,14 +275,14 @@ def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_dig
             return {"evidence": evidence, "results": payload["results"], "breakdown": payload["breakdown"],
                     "cached": True}
     log(f"scoring {quote(entry.name)}")
-    pred = _read_predictions(entry.predictions, folder, manifest.task)
+    pred = _read_predictions(entry.predictions, folder, manifest.spec.name)
     config = EvalConfig(protocol=protos[0], tie_order=manifest.tie_order)
-    task = manifest.task.value
+    task = manifest.spec.name
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", OLV2BenchWarning)
         # Close/far, intersection (where the GT carries its flags) and every segment, where the task has them.
         parts = (Breakdowns(close_far=True, segment=True, close_far_x_m=manifest.close_far_x_m,
-                            intersection=has_intersection_flags(gt))
+                            intersection="intersection" in manifest.spec.breakdown_kinds and has_intersection_flags(gt))
                  if _has_breakdowns(manifest) else Breakdowns())
         # A board with a frame list scores each submission on the listed frames (a submission covers its split).
         pairs = pair_frames(gt, pred, gt_frames_only=manifest.frames is not None)
@@ -295,7 +297,7 @@ def _score_entry(gt, entry, manifest: Manifest, cache_dir: Optional[str], gt_dig
             for part, sub in r.breakdowns.items():
                 breakdown[p.value][part] = BreakdownRow(
                     metrics={m: sub[m] for m in manifest.metrics},
-                    counts={k: sub.counts[k] for k, _ in BREAKDOWN_COUNTS[manifest.task]},
+                    counts={k: sub.counts[k] for k, _ in manifest.spec.breakdown_counts},
                     kind=r.breakdown_kinds[part]).to_dict()
     if cache_dir:
         try:
@@ -315,7 +317,7 @@ def _score_check(row, manifest: Manifest) -> Dict[str, Any]:
     """Is the printed overall score (OLS or OLUS) what its printed parts give, within their rounding?"""
     m = row.metrics
     half = 0.5e-4  # printed to 4 decimals
-    spec = task_spec(manifest.task)
+    spec = manifest.spec
     *names, score = manifest.metrics
     lo = spec.overall({k: max(m[k] - half, 0.0) for k in names})  # the score rises with every part
     hi = spec.overall({k: m[k] + half for k in names})
@@ -342,9 +344,9 @@ def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
         Wf = bs.frame_weights(len(tokens), resamples, np.random.default_rng(seed))
         Ws = bs.segment_weights([t[1] for t in tokens], resamples, np.random.default_rng(seed + 1))
         for name, data in scored.items():
-            flat = bs.from_evidence(data["evidence"])
-            samples[name] = {p.value: v for p, v in bs.resampled_metrics(flat, Wf, manifest.protocols).items()}
-            seg_samples[name] = {p.value: v for p, v in bs.resampled_metrics(flat, Ws, manifest.protocols).items()}
+            resample = bs.resampler(data["evidence"], manifest.spec, manifest.tie_order)
+            samples[name] = {p.value: v for p, v in resample(Wf, manifest.protocols).items()}
+            seg_samples[name] = {p.value: v for p, v in resample(Ws, manifest.protocols).items()}
     base = manifest.baseline
     entries = []
     for e in manifest.entries:
@@ -395,7 +397,7 @@ def build_report(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
         "title": manifest.title,
         "note": manifest.note,
         "synthetic": manifest.synthetic,
-        "task": manifest.task.value,
+        "task": manifest.spec.name,
         "metrics": list(metrics),
         "breakdowns": _has_breakdowns(manifest),
         "olv2bench_version": __version__,
@@ -440,14 +442,14 @@ def group_tables(manifest: Manifest, gt, scored: Dict[str, Dict[str, Any]], resa
         entries: Dict[str, Dict[str, Any]] = {}
         for e in manifest.entries:
             evidence = [scored[e.name]["evidence"][i] for i in idx]
-            samples = (bs.resampled_metrics(bs.from_evidence(evidence), W, manifest.protocols)
+            samples = (bs.resampler(evidence, manifest.spec, manifest.tie_order)(W, manifest.protocols)
                        if W is not None else None)
             per: Dict[str, Any] = {}
             for p in manifest.protocols:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", OLV2BenchWarning)
                     r = result_from_evidence(evidence, EvalConfig(protocol=p, tie_order=manifest.tie_order),
-                                             task=manifest.task.value)
+                                             task=manifest.spec.name)
                 block: Dict[str, Any] = {"metrics": {m: r[m] for m in manifest.metrics}}
                 if samples is not None:
                     block["ci_segments"] = {m: bs.interval(samples[p][m]) for m in manifest.metrics}
@@ -492,7 +494,7 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
     gt_digest = _file_digest(manifest.ground_truth, manifest.folder)
     try:
         # A JSON tree may hold both tasks' files: the manifest's task chooses; a file is read as it is.
-        tree_task = manifest.task.value if os.path.isdir(manifest.ground_truth) else None
+        tree_task = manifest.spec.name if os.path.isdir(manifest.ground_truth) else None
         frames = None if manifest.frames is None else as_frame_list(manifest.frames)
         gt = open_ground_truth(manifest.ground_truth, split=manifest.split, point_interval=manifest.point_interval,
                                task=tree_task, frames=frames)
@@ -501,13 +503,17 @@ def run_leaderboard(folder, bootstrap: Optional[int] = None, seed: Optional[int]
         raise InputError(f"cannot read ({exc.strerror or type(exc).__name__})",
                          source=_display(manifest.ground_truth, manifest.folder)) from None
     gt.check_not_empty(_display(manifest.ground_truth, manifest.folder))
-    _check_task(gt.task, manifest.task, manifest.ground_truth, manifest.folder)
+    _check_task(gt.task, manifest.spec.name, manifest.ground_truth, manifest.folder)
     check_resamples(resamples, len(gt.frames), **where)
     _check_entry_tasks(manifest)
     cache_dir = os.path.join(manifest.folder, ".cache") if use_cache else None
     if cache_dir and os.path.lexists(cache_dir) and (os.path.islink(cache_dir) or not os.path.isdir(cache_dir)):
         warnings.warn(".cache is not a folder of the leaderboard folder (a link or a file); scoring without the cache",
                       OLV2BenchWarning, stacklevel=2)
+        cache_dir = None
+    if cache_dir and manifest.spec.evidence_codec is None:
+        warnings.warn(f"the {manifest.spec.name} task has no evidence codec (TaskSpec.evidence_codec): scoring without "
+                      "the cache", OLV2BenchWarning, stacklevel=2)
         cache_dir = None
     scored = {e.name: _score_entry(gt, e, manifest, cache_dir, gt_digest, log) for e in manifest.entries}
     report = build_report(manifest, gt, scored, resamples, seed, groups)

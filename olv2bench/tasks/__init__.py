@@ -192,9 +192,10 @@ class TaskSpec(FrameSpec):
         Its evidence as checked arrays: what :meth:`~olv2bench.Evaluator.save` and the leaderboard's score
         cache need (None: a task whose evaluator cannot be saved, refused in one line).
     resample : bool
-        Whether the leaderboard can bootstrap its metrics from its evidence
+        Whether the leaderboard can bootstrap its metrics from its evidence as flat arrays
         (:mod:`olv2bench.leaderboard.bootstrap`: evidence with the built-in tasks' fields; with
-        :attr:`areas`, area APs besides).
+        :attr:`areas`, area APs besides). Without it, each resample is scored by :attr:`aggregate_fn`
+        (:func:`~olv2bench.leaderboard.bootstrap.resampler`).
     """
 
     metric_names: Tuple[str, ...] = ()
