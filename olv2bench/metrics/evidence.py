@@ -21,22 +21,43 @@ from .det import attribute_counts
 from .matching import ElementMatches, FrameMatches, greedy_match_frames
 from .top import FrameTop, TopTerm, combine_top, frames_top
 
-__all__ = ["FrameEvidence", "frame_evidence", "frames_evidence", "kit_orders", "class_orders",
-           "combine_top", "te_matches", "class_matches", "class_matches_frames"]
+__all__ = ["FrameEvidence", "LaneEvidenceFields", "ElementEvidenceFields", "frame_evidence", "frames_evidence",
+           "kit_orders", "class_orders", "combine_top", "te_matches", "class_matches", "class_matches_frames"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class FrameEvidence:
-    """What one frame contributes to every metric.
+class LaneEvidenceFields:
+    """The first fields of every built-in task's per-frame evidence: the frame, its GT counts, its lane
+    detections (:class:`FrameEvidence`, :class:`~olv2bench.metrics.lanesegment_eval.LaneSegmentEvidence`).
+
+    The evidence classes take their fields from this block and :class:`ElementEvidenceFields` (a task's own
+    fields between them, as a base of its own), so that both keep their field order on Python 3.8 (no
+    ``kw_only``); each redeclares ``lane_tp`` and ``lane_match`` with its own type.
 
     Attributes
     ----------
     token : tuple of str
     n_gt_lanes, n_gt_te : int
     lane_conf : numpy.ndarray of float64, shape (P,)
-    lane_tp : numpy.ndarray of bool, shape (n_thresholds, P)
-    lane_match : numpy.ndarray of int64, shape (n_thresholds, P)
-        Matched GT lane where ``lane_tp``.
+    lane_tp, lane_match
+        The lane matches at each threshold (the task's type: see the evidence class).
+    """
+
+    token: Token
+    n_gt_lanes: int
+    n_gt_te: int
+    lane_conf: np.ndarray
+    lane_tp: Any
+    lane_match: Any
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ElementEvidenceFields:
+    """The traffic-element and topology fields of every built-in task's per-frame evidence (after the
+    task's lane and area fields: see :class:`LaneEvidenceFields`).
+
+    Attributes
+    ----------
     te_conf : numpy.ndarray of float64, shape (Q,)
     te_attr : numpy.ndarray of int64, shape (Q,)
     te_tp : numpy.ndarray of bool, shape (Q,)
@@ -47,24 +68,12 @@ class FrameEvidence:
     gt_attr_counts : numpy.ndarray of int64, shape (NUM_ATTRIBUTES,)
     top : dict of Protocol to FrameTop
         ``{protocol: FrameTop(ll, lt)}``, each term a ``TopTerm(total, count,
-        nontrivial)`` (see :func:`~olv2bench.metrics.top.frames_top`); plain
-        nested tuples are accepted and converted.
+        nontrivial)`` (see :func:`~olv2bench.metrics.top.frames_top`).
     te_overflow : int
         Predicted float16 boxes whose area overflows (above 65,504 px^2): as
         in the official kit, they match nothing.
-    fscore : FScoreCounts or None
-        The frame's F-score counts (None without SciPy).
-    parts : dict of str to FrameEvidence
-        The evidence of each breakdown part of the frame (``close``, ``far``,
-        ``intersection``, ``non_intersection``), where asked for.
     """
 
-    token: Token
-    n_gt_lanes: int
-    n_gt_te: int
-    lane_conf: np.ndarray
-    lane_tp: np.ndarray
-    lane_match: np.ndarray
     te_conf: np.ndarray
     te_attr: np.ndarray
     te_tp: np.ndarray
@@ -73,6 +82,34 @@ class FrameEvidence:
     gt_attr_counts: np.ndarray
     top: Dict[Protocol, FrameTop]
     te_overflow: int = 0
+
+
+# Bases in reverse field order: a dataclass's fields are its bases' from the last base to the first, then its own.
+@dataclasses.dataclass(frozen=True, eq=False)
+class FrameEvidence(ElementEvidenceFields, LaneEvidenceFields):
+    """What one frame contributes to every metric.
+
+    Its fields are, in order, :class:`LaneEvidenceFields`' (``token``,
+    ``n_gt_lanes``, ``n_gt_te``, ``lane_conf``, ``lane_tp``, ``lane_match``),
+    :class:`ElementEvidenceFields`' (``te_conf`` ... ``top``, ``te_overflow``),
+    then ``fscore`` and ``parts``.
+
+    Attributes
+    ----------
+    lane_tp : numpy.ndarray of bool, shape (n_thresholds, P)
+    lane_match : numpy.ndarray of int64, shape (n_thresholds, P)
+        Matched GT lane where ``lane_tp``.
+    top : dict of Protocol to FrameTop
+        As in :class:`ElementEvidenceFields`; plain nested tuples are accepted and converted.
+    fscore : FScoreCounts or None
+        The frame's F-score counts (None without SciPy).
+    parts : dict of str to FrameEvidence
+        The evidence of each breakdown part of the frame (``close``, ``far``,
+        ``intersection``, ``non_intersection``), where asked for.
+    """
+
+    lane_tp: np.ndarray
+    lane_match: np.ndarray
     fscore: Optional[fscore.FScoreCounts] = None
     parts: Mapping[str, "FrameEvidence"] = dataclasses.field(default_factory=dict)
 

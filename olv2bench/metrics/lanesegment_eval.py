@@ -36,14 +36,13 @@ from ..constants import (
     LaneSegmentMetric,
     Protocol,
 )
-from ..frames.frame import Token
 from ..frames.lanesegment import LaneSegmentFrame
 from . import kitsort
 from .aggregate import Aggregate, detection_scores
 from .breakdown import cut_parts, part_masks
 from .det import attribute_counts
 from .det import det_l as det_l_aps
-from .evidence import class_matches_frames, class_orders, kit_orders, te_matches
+from .evidence import ElementEvidenceFields, LaneEvidenceFields, class_matches_frames, class_orders, kit_orders, te_matches
 from .lanesegment import (
     area_distance_matrices_rules,
     closed_ground_truth,
@@ -54,7 +53,7 @@ from .matching import ElementMatches, greedy_match_frames
 from .ols import olus
 from .top import FrameTop, TopInputs, VertexAPs, combine_top, top_evidence, top_scores
 
-__all__ = ["LaneSegmentEvidence", "lanesegment_evidence", "aggregate_lanesegment", "drops_closing_point",
+__all__ = ["LaneSegmentEvidence", "AreaEvidenceFields", "lanesegment_evidence", "aggregate_lanesegment", "drops_closing_point",
            "is_lanesegment", "scored_areas"]
 
 
@@ -64,48 +63,46 @@ def drops_closing_point(protocol: Protocol) -> bool:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class LaneSegmentEvidence:
-    """What one lane-segment frame contributes to every metric.
+class AreaEvidenceFields:
+    """The area fields of lane-segment evidence, between its lane and its traffic-element fields.
 
     Attributes
     ----------
-    token : tuple of str
-    n_gt_lanes, n_gt_te : int
-    lane_conf : numpy.ndarray of float64, shape (P,)
-    lane_tp, lane_match : dict of Protocol to numpy.ndarray, shape (3, P)
-        Matches at each lane threshold (the same arrays where the protocols agree).
     area_conf : numpy.ndarray of float64, shape (A,)
     area_category : numpy.ndarray of int64, shape (A,)
     area_tp : dict of Protocol to numpy.ndarray of bool, shape (3, A)
         Matches at each area threshold, GT and predictions filtered by category alike.
     gt_area_counts : numpy.ndarray of int64, shape (len(AREA_CATEGORIES),)
-    te_conf, te_attr, te_tp, te_match, te_tp_attr, gt_attr_counts, te_overflow
-        As in :class:`~olv2bench.metrics.evidence.FrameEvidence`.
-    top : dict of Protocol to FrameTop
-        ``{protocol: FrameTop(ll, lt)}``, each term a ``TopTerm(total, count, nontrivial)``.
+    """
+
+    area_conf: np.ndarray
+    area_category: np.ndarray
+    area_tp: Dict[Protocol, np.ndarray]
+    gt_area_counts: np.ndarray
+
+
+# Bases in reverse field order (see metrics/evidence.py): lanes, areas, traffic elements, then its own.
+@dataclasses.dataclass(frozen=True, eq=False)
+class LaneSegmentEvidence(ElementEvidenceFields, AreaEvidenceFields, LaneEvidenceFields):
+    """What one lane-segment frame contributes to every metric.
+
+    Its fields are, in order, :class:`~olv2bench.metrics.evidence.LaneEvidenceFields`' (``token``,
+    ``n_gt_lanes``, ``n_gt_te``, ``lane_conf``, ``lane_tp``, ``lane_match``), :class:`AreaEvidenceFields`'
+    (``area_conf``, ``area_category``, ``area_tp``, ``gt_area_counts``),
+    :class:`~olv2bench.metrics.evidence.ElementEvidenceFields`' (``te_conf`` ... ``top``, ``te_overflow``),
+    then ``parts``.
+
+    Attributes
+    ----------
+    lane_tp, lane_match : dict of Protocol to numpy.ndarray, shape (3, P)
+        Matches at each lane threshold (the same arrays where the protocols agree).
     parts : dict of str to LaneSegmentEvidence
         The evidence of each breakdown part of the frame (``close``, ``far``,
         ``intersection``, ``non_intersection``), where asked for.
     """
 
-    token: Token
-    n_gt_lanes: int
-    n_gt_te: int
-    lane_conf: np.ndarray
     lane_tp: Dict[Protocol, np.ndarray]
     lane_match: Dict[Protocol, np.ndarray]
-    area_conf: np.ndarray
-    area_category: np.ndarray
-    area_tp: Dict[Protocol, np.ndarray]
-    gt_area_counts: np.ndarray
-    te_conf: np.ndarray
-    te_attr: np.ndarray
-    te_tp: np.ndarray
-    te_match: np.ndarray
-    te_tp_attr: np.ndarray
-    gt_attr_counts: np.ndarray
-    top: Dict[Protocol, FrameTop]
-    te_overflow: int = 0
     parts: Mapping[str, "LaneSegmentEvidence"] = dataclasses.field(default_factory=dict)
 
 
