@@ -19,7 +19,7 @@ import os
 import re
 import stat
 import warnings
-from typing import Any, Dict, Iterator, Mapping, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, Mapping, Sequence, Tuple
 
 import numpy as np
 
@@ -32,7 +32,7 @@ from ._parquet_meta import Declared, MalformedParquet, read_declared_path
 __all__ = ["WRITE_OPTIONS", "BITS_OF_RANK", "DECODE_FLOOR_BYTES", "EDGE_MODES", "MAX_DECODED_BYTES", "MAX_DECODE_RATIO", "META_COLUMNS",
            "META_EDGES", "META_FORMAT", "META_KIND", "META_SUBMISSION", "META_VERSION", "MIN_PYARROW", "RANK_LUT",
            "RANK_OF_BITS", "check_declared", "check_header", "check_source", "checked_row_groups", "compatible_type", "decode_budget",
-           "fixed_list_values", "meta_columns", "meta_text", "numpy_of", "pyarrow_modules", "pylist", "read_meta_columns",
+           "fixed_list_values", "meta_columns", "meta_text", "numpy_of", "open_checked", "pyarrow_modules", "pylist", "read_meta_columns",
            "read_submission", "short_error", "shown_text", "validity", "warn_unchecked"]
 
 #: Precision columns (``*_bits``): the bits of each float rank (0 float16, 1 float32, 2 float64) and back.
@@ -185,22 +185,87 @@ def check_header(meta: Mapping[bytes, bytes], source: str, kind: str, format_nam
                          f"{', '.join(EDGE_MODES[kind])}", source=source)
 
 
-def warn_unchecked(declared: Declared, source: str) -> None:
+def warn_unchecked(declared: Declared, source: str, stacklevel: int = 5) -> None:
     """Warn that pages without a checksum, or with headers no checksum covers (version 2 data pages), cannot be
-    checked for damage (an older or foreign writer)."""
+    checked for damage (an older or foreign writer); ``stacklevel`` as :func:`warnings.warn`'s (5: the caller of
+    the reader that calls this)."""
     if declared.pages_without_checksum:
         from ..errors import OLV2BenchWarning
 
         warnings.warn(f"{source}: {declared.pages_without_checksum} of its {declared.pages} pages carry no checksum "
                       "(written by an older olv2bench or another tool), so damage to them cannot be detected; "
-                      "convert it again to add them", OLV2BenchWarning, stacklevel=5)
+                      "convert it again to add them", OLV2BenchWarning, stacklevel=stacklevel)
     if declared.pages_v2:
         from ..errors import OLV2BenchWarning
 
         warnings.warn(f"{source}: {declared.pages_v2} of its {declared.pages} pages are data pages of version 2, "
                       "whose headers keep the byte lengths of their levels outside every checksum, so damage there "
                       "cannot be detected (olv2bench writes version 1 pages); convert it again", OLV2BenchWarning,
-                      stacklevel=5)
+                      stacklevel=stacklevel)
+
+
+def open_checked(source: str, kind: str, format_name: str, read_versions: Sequence[str],
+                 string_leaves: Sequence[str], check_schema: Callable[[Any], None], what: str = "olv2bench",
+                 schema_on_failure: bool = False) -> Tuple[Any, Mapping[bytes, bytes], Declared, int]:
+    """Open a Parquet file of one of olv2bench's formats, checked before anything is decoded.
+
+    The file must be a regular file whose footer declares no more than the budget (:func:`check_source`,
+    :func:`check_declared`); it is opened with page checksums verified and its string columns
+    (``string_leaves``, and the ground truth's :data:`META_COLUMNS` where present) read as dictionaries;
+    its metadata must be of the format (:func:`check_header`), its column names distinct and its schema
+    what ``check_schema(schema)`` accepts (raising InputError); pyarrow must see the row groups the footer
+    declares. Pages that no checksum covers are warned about (:func:`warn_unchecked`).
+
+    Parameters
+    ----------
+    source : str
+    kind : str
+        ``"predictions"`` or ``"ground_truth"``.
+    format_name, read_versions, what
+        As :func:`check_header` takes them.
+    string_leaves : sequence of str
+        The format's string columns (leaf paths).
+    check_schema : callable ``(pyarrow.Schema) -> None``
+    schema_on_failure : bool
+        Where pyarrow cannot open the file (a string leaf it lacks, say), check the schema read alone first, so
+        that the message names the missing column.
+
+    Returns
+    -------
+    (pyarrow.parquet.ParquetFile, dict, Declared, int)
+        The file, its metadata, what its footer declares, and its size in bytes.
+    """
+    _, pq = pyarrow_modules()
+    size = check_source(source)
+    declared = check_declared(source, size)  # before pyarrow reads anything
+    try:
+        # Strings stay dictionary-encoded: one long string repeated on every row is
+        # decoded once (a kilobyte file cannot expand into gigabytes of copies).
+        pf = pq.ParquetFile(source, page_checksum_verification=True, read_dictionary=list(string_leaves))
+        present = [name for name in META_COLUMNS if name in pf.schema_arrow.names] if kind == "ground_truth" else []
+        if present:  # read as dictionaries too; pyarrow refuses to be told of columns a file lacks
+            pf = pq.ParquetFile(source, page_checksum_verification=True, read_dictionary=list(string_leaves) + present)
+        meta = pf.schema_arrow.metadata or {}
+        names = pf.schema_arrow.names
+    except MemoryError:
+        raise InputError("not a readable Parquet file (its footer is too large)", source=source) from None
+    except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ... (and KeyError for a string leaf it lacks)
+        if schema_on_failure:
+            try:  # a file without one of the string columns: say which, from the schema alone
+                schema = pq.read_schema(source)
+            except Exception:
+                schema = None
+            if schema is not None and (schema.metadata or {}).get(META_FORMAT) == format_name.encode():
+                check_schema(schema)
+        raise InputError(f"not a readable Parquet file ({short_error(exc)})", source=source) from None
+    check_header(meta, source, kind, format_name, read_versions, what)
+    if len(set(names)) != len(names):
+        raise InputError("a column name appears twice", source=source)
+    check_schema(pf.schema_arrow)
+    if pf.num_row_groups != len(declared.row_group_rows):
+        raise InputError("pyarrow and the footer disagree on the row groups", source=source)
+    warn_unchecked(declared, source, stacklevel=6)
+    return pf, meta, declared, size
 
 
 def compatible_type(got, want, pa) -> bool:

@@ -45,8 +45,6 @@ from .parquet_common import (
     META_VERSION,
     RANK_LUT,
     WRITE_OPTIONS,
-    check_declared,
-    check_header,
     check_source,
     checked_row_groups,
     compatible_type,
@@ -55,6 +53,7 @@ from .parquet_common import (
     meta_columns,
     meta_text,
     numpy_of,
+    open_checked,
     pyarrow_modules,
     pylist,
     read_meta_columns,
@@ -62,7 +61,6 @@ from .parquet_common import (
     short_error,
     shown_text,
     validity,
-    warn_unchecked,
 )
 
 __all__ = [
@@ -568,39 +566,21 @@ def _write_all(w: _Writer, frames: Sequence[Frame], progress) -> None:
 
 
 def _open_file(source: str, kind: str):
-    pa, pq = pyarrow_modules()
-    size = check_source(source)
-    declared = check_declared(source, size)  # before pyarrow reads anything
-    try:
-        # Strings stay dictionary-encoded: one long string repeated on every row is
-        # decoded once (a kilobyte file cannot expand into gigabytes of copies).
-        pf = pq.ParquetFile(source, page_checksum_verification=True, read_dictionary=_STRING_LEAVES)
-        present = [name for name in META_COLUMNS if name in pf.schema_arrow.names] if kind == "ground_truth" else []
-        if present:  # read as dictionaries too; pyarrow refuses to be told of columns a file lacks
-            pf = pq.ParquetFile(source, page_checksum_verification=True, read_dictionary=_STRING_LEAVES + present)
-        meta = pf.schema_arrow.metadata or {}
-        have = pf.schema_arrow
-    except MemoryError:
-        raise InputError("not a readable Parquet file (its footer is too large)", source=source) from None
-    except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ...
-        raise InputError(f"not a readable Parquet file ({short_error(exc)})", source=source) from None
-    check_header(meta, source, kind, FORMAT_NAME, READ_VERSIONS)
-    expected = _schema(pa, kind, {n: 2 for n in _FLOAT_COLUMNS[kind]})
-    if len(set(have.names)) != len(have.names):
-        raise InputError("a column name appears twice", source=source)
-    for field in expected:
-        if field.name not in have.names:
-            if field.name in _OPTIONAL_COLUMNS:
-                continue
-            raise InputError(f"missing column {field.name!r}", source=source, field=field.name)
-        if not compatible_type(have.field(field.name).type, field.type, pa):
-            raise InputError(
-                f"column {field.name!r} has type {shown_text(have.field(field.name).type, 100, False)}, expected {field.type}",
-                source=source, field=field.name,
-            )
-    if pf.num_row_groups != len(declared.row_group_rows):
-        raise InputError("pyarrow and the footer disagree on the row groups", source=source)
-    warn_unchecked(declared, source)
+    pa, _ = pyarrow_modules()
+
+    def check_schema(have) -> None:
+        for field in _schema(pa, kind, {n: 2 for n in _FLOAT_COLUMNS[kind]}):
+            if field.name not in have.names:
+                if field.name in _OPTIONAL_COLUMNS:
+                    continue
+                raise InputError(f"missing column {field.name!r}", source=source, field=field.name)
+            if not compatible_type(have.field(field.name).type, field.type, pa):
+                raise InputError(
+                    f"column {field.name!r} has type {shown_text(have.field(field.name).type, 100, False)}, expected {field.type}",
+                    source=source, field=field.name,
+                )
+
+    pf, meta, declared, _ = open_checked(source, kind, FORMAT_NAME, READ_VERSIONS, _STRING_LEAVES, check_schema)
     return pf, meta, declared
 
 

@@ -61,7 +61,6 @@ from .parquet_common import (
     RANK_OF_BITS,
     WRITE_OPTIONS,
     check_declared,
-    check_header,
     check_source,
     checked_row_groups,
     compatible_type,
@@ -70,13 +69,13 @@ from .parquet_common import (
     meta_columns,
     meta_text,
     numpy_of,
+    open_checked,
     pyarrow_modules,
     pylist,
     read_meta_columns,
     read_submission,
     short_error,
     shown_text,
-    warn_unchecked,
 )
 from .pickle_io import ls_frame_to_official  # noqa: F401  (re-exported: it used to live here)
 
@@ -705,34 +704,9 @@ def _check_schema(have, kind: str, source: str) -> None:
 
 def _open(source: str, kind: str):
     """The Parquet file, checked as :mod:`.parquet_io` checks its own before decoding anything."""
-    _, pq = pyarrow_modules()
-    size = check_source(source)
-    declared = check_declared(source, size)  # before pyarrow reads anything
-    try:
-        pf = pq.ParquetFile(source, page_checksum_verification=True, read_dictionary=_STRING_LEAVES)
-        present = [name for name in META_COLUMNS if name in pf.schema_arrow.names] if kind == "ground_truth" else []
-        if present:  # read as dictionaries too; pyarrow refuses to be told of columns a file lacks
-            pf = pq.ParquetFile(source, page_checksum_verification=True, read_dictionary=_STRING_LEAVES + present)
-        meta = pf.schema_arrow.metadata or {}
-        names = pf.schema_arrow.names
-    except MemoryError:
-        raise InputError("not a readable Parquet file (its footer is too large)", source=source) from None
-    except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ... (and KeyError for a string leaf it lacks)
-        try:  # a file without one of the string columns: say which, from the schema alone
-            schema = pq.read_schema(source)
-        except Exception:
-            schema = None
-        if schema is not None and (schema.metadata or {}).get(META_FORMAT) == FORMAT_NAME.encode():
-            _check_schema(schema, kind, source)
-        raise InputError(f"not a readable Parquet file ({short_error(exc)})", source=source) from None
-    check_header(meta, source, kind, FORMAT_NAME, READ_VERSIONS, "olv2bench lane-segment")
-    if len(set(names)) != len(names):
-        raise InputError("a column name appears twice", source=source)
-    _check_schema(pf.schema_arrow, kind, source)
-    if pf.num_row_groups != len(declared.row_group_rows):
-        raise InputError("pyarrow and the footer disagree on the row groups", source=source)
-    warn_unchecked(declared, source)
-    return pf, meta, declared, size
+    return open_checked(source, kind, FORMAT_NAME, READ_VERSIONS, _STRING_LEAVES,
+                        lambda schema: _check_schema(schema, kind, source), "olv2bench lane-segment",
+                        schema_on_failure=True)
 
 
 def _read(path, kind: str, frame_meta: Optional[Dict[Any, FrameMeta]] = None):
