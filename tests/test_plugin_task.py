@@ -143,6 +143,8 @@ def test_score_command_with_per_frame(tmp_path):
     assert run_cli("check", result, "--baseline", result).returncode == 0
     out = run_cli("report", pred, gt, "--out", tmp_path / "r.html")
     assert out.returncode == 2 and "points task" in out.stderr and "internal error" not in out.stderr
+    out = run_cli("convert", pred, tmp_path / "pred.parquet")
+    assert out.returncode == 2 and "a registered task's own file format is not converted" in out.stderr
 
 
 def test_registry_refuses_clashes_and_incomplete_specs():

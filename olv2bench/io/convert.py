@@ -26,7 +26,8 @@ def load_any(path, split: Optional[str] = None, point_interval: Optional[int] = 
     fmt = file_format(source, "input")  # by its first bytes; the suffix is a hint
     if fmt == JSON:
         raise InputError("is a JSON file: the dataset's JSON ground truth is converted from its tree (give the "
-                         "folder: the root, a split or a segment)", source=source)
+                         "folder: the root, a split or a segment); a registered task's own file format is not "
+                         "converted", source=source)
     if fmt == PARQUET:
         return read_parquet_file(source)
     data = restricted_load(source)
