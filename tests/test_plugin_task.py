@@ -378,7 +378,8 @@ def test_a_leaderboard_of_a_registered_task(tmp_path):
 
     from olv2bench.tasks import register_task
 
-    board = _points_board(tmp_path)
+    board = _points_board(tmp_path, groups="groups.csv")
+    (board / "groups.csv").write_text("segment_id,city\ns1,north\ns2,south\n")
     register_task(dataclasses.replace(plugin_points.SPEC, evidence_codec=plugin_points.CODEC), replace=True)
     try:
         out = run_cli("leaderboard", board)
@@ -392,6 +393,10 @@ def test_a_leaderboard_of_a_registered_task(tmp_path):
         assert b["delta"]["PS"]["abs"] == pytest.approx(AP_B - AP, abs=1e-12)
         assert all(0 <= lo <= hi <= 1 for lo, hi in (a["ci"]["PS"], b["ci"]["PS"], a["ci_segments"]["PS"]))
         assert report["published"]["rows"][0]["score_check"] == {"computed": 0.5, "consistent": True}
+        north = report["groups"]["parts"][0]  # segment s1: A 2.1/3 (as its segment breakdown), B TP TP over 3 GT
+        assert north["label"] == "north" and north["frames"] == 2
+        assert north["entries"]["A"]["v1.1"]["metrics"]["PS"] == pytest.approx(2.1 / 3, abs=1e-12)
+        assert north["entries"]["B"]["v1.1"]["metrics"]["PS"] == pytest.approx(2 / 3, abs=1e-12)
         md = (board / "LEADERBOARD.md").read_text()
         assert "| lambda | DET_p | PS |" in md and "<u>0.5250</u>" in md and "**0.7500**" in md
         assert "Lane AP" not in md  # the task has no lanes: no table of lane APs
