@@ -62,8 +62,6 @@ def __getattr__(name: str) -> _Any:
     if home is not None:
         import importlib
 
-        if home.startswith("io"):  # the readers' dispatch reads each task's formats off the registry: fill it first
-            importlib.import_module(f"{__name__}.tasks")
         value = getattr(importlib.import_module(f"{__name__}.{home}"), name)
         globals()[name] = value  # imported once
         return value

@@ -165,16 +165,18 @@ def test_cli_score_prints_no_progress_on_a_pipe():
     assert res.returncode == 0 and res.stderr == "" and json.loads(res.stdout)["protocol"] == "v1.1"
 
 
-def test_the_readers_work_in_a_fresh_process():
-    """``import olv2bench`` loads nothing; its readers then find the built-in tasks' Parquet and tree formats
-    (they come from the task registry, which the first reader fills)."""
+@pytest.mark.parametrize("imported", ["import olv2bench as where", "from olv2bench import io as where",
+                                      "import olv2bench.io as where"])
+def test_the_readers_work_in_a_fresh_process(imported):
+    """``import olv2bench`` loads nothing; its readers, however imported, then find the built-in tasks' Parquet
+    and tree formats (they come from the task registry, which the first reader fills)."""
     import subprocess
     import sys
 
     from conftest import ROOT
 
-    code = ("import olv2bench, sys; print(olv2bench.open_predictions(sys.argv[1]).task, "
-            "olv2bench.open_ground_truth(sys.argv[2]).task)")
+    code = (f"import sys; {imported}; print(where.open_predictions(sys.argv[1]).task, "
+            "where.open_ground_truth(sys.argv[2]).task)")
     out = subprocess.run([sys.executable, "-c", code, str(ROOT / "fixtures" / "demo" / "preds.parquet"),
                           str(ROOT / "fixtures" / "demo" / "gt")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.split() == ["centerline", "centerline"], out.stderr

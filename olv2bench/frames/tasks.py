@@ -16,7 +16,9 @@ no registered task (:func:`load_plugins`).
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import re
+import sys
 import warnings
 from typing import Any, Callable, Dict, Mapping, Optional, Tuple, Union
 
@@ -27,7 +29,7 @@ from . import lanesegment as _lanesegment
 from .frame import Token
 from .rules import RANGE_RULES, count_raw_lanes, lane_out_of_range, no_range_rule
 
-__all__ = ["FrameSpec", "FRAME_SPECS", "ENTRY_POINT_GROUP", "frame_spec", "detect_task", "as_task",
+__all__ = ["FrameSpec", "FRAME_SPECS", "ENTRY_POINT_GROUP", "frame_spec", "whole_spec", "detect_task", "as_task",
            "register_frame_spec", "unregister_frame_spec", "load_plugins", "spec_of_frame", "claimant", "DEFAULT_TASK"]
 
 #: The entry-point group under which other packages name their tasks (a :class:`olv2bench.tasks.TaskSpec`,
@@ -145,6 +147,8 @@ FRAME_SPECS: Dict[str, FrameSpec] = _ByName({
 DEFAULT_TASK: str = Task.CENTERLINE.value
 
 _PLUGINS_LOADED = [False]
+#: The module that files the built-in tasks' whole specs over the frame halves filed here.
+_BUILTIN_TASKS = "olv2bench.tasks"
 #: A task's name: one short word (messages, tables, JSON and ``--task`` show it).
 _TASK_NAME_CHARS = 40
 _TASK_NAME = re.compile(rf"[A-Za-z][A-Za-z0-9_.-]{{0,{_TASK_NAME_CHARS - 1}}}")
@@ -266,6 +270,17 @@ def frame_spec(task: Union[str, Task, FrameSpec]) -> FrameSpec:
         return task
     found = as_task(task)
     return FRAME_SPECS[found.value if isinstance(found, Task) else found]
+
+
+def whole_spec(task: Union[str, Task, FrameSpec]) -> FrameSpec:
+    """The spec of a task with everything past its frames (formats, metrics): for a built-in task whose
+    frame half alone is filed yet, :mod:`olv2bench.tasks` is imported first, which files the whole spec
+    (the readers use this, so that ``from olv2bench.io import open_predictions`` works in a fresh process)."""
+    spec = frame_spec(task)
+    if not hasattr(spec, "metric_names") and _BUILTIN_TASKS not in sys.modules:
+        importlib.import_module(_BUILTIN_TASKS)  # by name: the registry fills itself, as it loads plug-ins
+        spec = frame_spec(spec.name)
+    return spec
 
 
 def spec_of_frame(frame: Any) -> Optional[FrameSpec]:

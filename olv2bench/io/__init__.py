@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any, List, Optional
 
 from ..errors import InputError, OLV2BenchWarning, clip, quote
 from ..frames.dataset import GroundTruth, Predictions, predictions_from_dict
-from ..frames.tasks import DEFAULT_TASK, FRAME_SPECS, frame_spec, load_plugins
+from ..frames.tasks import DEFAULT_TASK, FRAME_SPECS, frame_spec, load_plugins, whole_spec
 from ..magic import JSON, PARQUET, PICKLE, SNIFF_BYTES, head_format
 from .pickle_io import dump_ground_truth, dump_predictions, load_ground_truth, load_predictions, restricted_load
 
@@ -494,7 +494,7 @@ _NO_FORMATS = _NoFormats()
 
 def _formats(task: str) -> Any:
     """The task's readers and writers of the tree and Parquet (:class:`olv2bench.tasks.TaskFormats`; empty for none)."""
-    found = getattr(frame_spec(task), "formats", None)
+    found = getattr(whole_spec(task), "formats", None)
     return found if found is not None else _NO_FORMATS
 
 
