@@ -17,6 +17,7 @@ from olv2bench.config import Breakdowns, EvalConfig
 from olv2bench.evaluator import pair_frames
 from olv2bench.frames.dataset import GroundTruth, ground_truth_from_dict, predictions_from_dict
 from olv2bench.frames.frame import INTERSECTION_KEY
+from olv2bench.frames.polylines import Polylines
 from olv2bench.metrics import geometry
 from olv2bench.result import frame_table
 from olv2bench.testing import reference, synthetic
@@ -115,9 +116,9 @@ def test_nearest_gt_lane_is_smerfs_argmin(seed, quality):
     # Pull some predictions a few metres sideways: their columns hold no value below 3 m.
     moved = []
     for gf, pf in pairs:
-        xyz = pf.lane_xyz.copy()
+        xyz = pf.lanes.xyz.copy()
         xyz[: len(xyz) // 2, 1] += 3.5
-        moved.append((gf, dataclasses.replace(pf, lane_xyz=xyz)))
+        moved.append((gf, dataclasses.replace(pf, lanes=dataclasses.replace(pf.lanes, xyz=xyz))))
     dists = geometry.lane_distance_matrices(moved)
     got = geometry.nearest_gt_lanes(moved, dists)
     for (gf, pf), near in zip(moved, got):
@@ -127,11 +128,10 @@ def test_nearest_gt_lane_is_smerfs_argmin(seed, quality):
 def test_nearest_gt_lane_edge_cases():
     g, p = _scene(frames=1)
     gf, pf = next(iter(pair_frames(g, p)))
-    far = dataclasses.replace(pf, lane_xyz=pf.lane_xyz + 500.0)  # every column all-sentinel: argmin is 0
+    far = dataclasses.replace(pf, lanes=dataclasses.replace(pf.lanes, xyz=pf.lanes.xyz + 500.0))  # every column all-sentinel: argmin is 0
     assert not geometry.nearest_gt_lanes([(gf, far)], geometry.lane_distance_matrices([(gf, far)]))[0].any()
-    empty = dataclasses.replace(gf, lane_xyz=np.zeros((0, 3)), lane_offsets=np.zeros(1, np.int64),
-                                lane_rank=np.zeros(0, np.int8), lclc=np.zeros((0, 0)),
-                                lcte=np.zeros((0, gf.num_elements)), lane_ids=(), lane_intersection=np.zeros(0, bool))
+    empty = dataclasses.replace(gf, lanes=Polylines.empty(), ll=np.zeros((0, 0)),
+                                lt=np.zeros((0, gf.num_elements)), lane_ids=(), lane_intersection=np.zeros(0, bool))
     assert geometry.nearest_gt_lanes([(empty, pf)], geometry.lane_distance_matrices([(empty, pf)]))[0].size == 0
 
 

@@ -11,6 +11,7 @@ import pytest
 from olv2bench.errors import InputError
 from olv2bench.frames import fields as fields_mod
 from olv2bench.frames import frame as frame_mod
+from olv2bench.frames.polylines import Polylines
 
 TOKEN = ("val", "seg", "1")
 
@@ -100,9 +101,12 @@ def _same(a, b):
     if isinstance(a, tuple):
         assert a == b
         return
-    for name in frame_mod.Frame.__dataclass_fields__:
+    assert type(a) is type(b)
+    for name in a.__dataclass_fields__:
         x, y = getattr(a, name), getattr(b, name)
-        if isinstance(x, np.ndarray):
+        if isinstance(x, Polylines):  # the lanes: field by field too
+            _same(x, y)
+        elif isinstance(x, np.ndarray):
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name
         else:
             assert type(x) is type(y) and x == y, name

@@ -110,7 +110,7 @@ def test_frame_list_across_two_splits_equals_a_collection_of_those_frames(two_sp
     # With a list, every split defaults to the evaluation splits' interval (train frames too, as SMERF keeps).
     defaulted = open_ground_truth(root, frames=chosen)
     assert defaulted.point_interval == 20
-    assert all(np.array_equal(defaulted.frames[t].lane_xyz, gt_tree.frames[t].lane_xyz) for t in chosen)
+    assert all(np.array_equal(defaulted.frames[t].lanes.xyz, gt_tree.frames[t].lanes.xyz) for t in chosen)
     assert gt_tree.meta[chosen[0]].source_id == "a"
     res = _quiet(olv2bench.evaluate, str(collection), pred, frames=[list(t) for t in chosen], gt_frames_only=True)
     assert _numbers(res) == {m: want["v1.1"][m] for m in NUMBERS + ("F_score",)}

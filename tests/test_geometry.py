@@ -48,7 +48,7 @@ def test_lane_matrix_matches_reference(gts, preds, shift):
     gts = [g.astype(np.float32) for g in gts]
     preds = [p.astype(np.float32) for p in preds] + [gts[0] + np.float32(shift)]
     g, p = _frames(gts, preds)
-    r = geometry.ego_relaxation(g.lane_xyz, g.lane_offsets, g.lane_rank)
+    r = geometry.ego_relaxation(g.lanes.xyz, g.lanes.offsets, g.lanes.rank)
     fast = geometry.lane_distance_matrix(g, p)
     for i, g in enumerate(gts):
         ri = reference._relaxation(g)

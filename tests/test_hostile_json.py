@@ -104,7 +104,7 @@ def test_symlinked_frame_files_are_followed(tree, tmp_path):
     got = load_json_tree(str(tree), point_interval=20)
     assert list(got.frames) == list(want.frames)
     for t in want.frames:
-        assert np.array_equal(got.frames[t].lane_xyz, want.frames[t].lane_xyz)
+        assert np.array_equal(got.frames[t].lanes.xyz, want.frames[t].lanes.xyz)
 
 
 def test_file_size_cap(tree):

@@ -251,7 +251,7 @@ def _fingerprint(frames):
         out.append((token, [(p.xyz.tobytes(), p.offsets.tobytes(), p.rank.tobytes()) for p in
                             (fr.centerline, fr.left, fr.right, fr.area)],
                     fr.area_category.tobytes(), fr.te_boxes.tobytes(), fr.te_attr.tobytes(),
-                    np.asarray(fr.topology_lsls, np.float64).tobytes(), np.asarray(fr.topology_lste, np.float64).tobytes(),
+                    np.asarray(fr.topology_ll, np.float64).tobytes(), np.asarray(fr.topology_lt, np.float64).tobytes(),
                     None if fr.lane_conf is None else fr.lane_conf.tobytes(),
                     None if fr.area_conf is None else fr.area_conf.tobytes()))
     return out

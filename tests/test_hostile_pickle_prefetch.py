@@ -206,8 +206,8 @@ def test_the_payload_through_the_memory_file_or_the_pipe_gives_the_same_frames(t
         with pytest.raises(OSError):
             os.fstat(fd)  # closed (a mapping holds what the arrays use)
     frame = next(iter(mapped.frames.values()))
-    assert frame.lane_xyz.flags.writeable
-    frame.lane_xyz[0, 0] += 0.0  # copy-on-write: the file's pages are not the frames'
+    assert frame.lanes.xyz.flags.writeable
+    frame.lanes.xyz[0, 0] += 0.0  # copy-on-write: the file's pages are not the frames'
     for token, f in mapped.frames.items():
         assert repr(f) == repr(piped.frames[token])
 

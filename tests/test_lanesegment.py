@@ -359,7 +359,7 @@ def test_json_tree_round_trip(tmp_path):
     assert back.task == "lanesegment" and set(back.frames) == set(g.frames)
     for token, fr in g.frames.items():
         b = back.frames[token]
-        assert np.array_equal(b.topology_lsls, fr.topology_lsls) and np.array_equal(b.topology_lste, fr.topology_lste)
+        assert np.array_equal(b.topology_ll, fr.topology_ll) and np.array_equal(b.topology_lt, fr.topology_lt)
         for side in ("centerline", "left", "right", "area"):
             pa, pb = getattr(fr, side), getattr(b, side)
             assert np.array_equal(pb.lengths, np.where(pa.lengths > 0, 20 if side == "area" else 10, 0))

@@ -61,11 +61,11 @@ def test_close_far_split(case):
     for token, frame in g.frames.items():
         close, far = parts["close"][0].frames[token], parts["far"][0].frames[token]
         assert close.num_lanes + far.num_lanes == frame.num_lanes
-        assert (np.abs(close.lane_xyz[:, 0]) <= 25).all()
-        assert close.topology_lclc.shape == (close.num_lanes, close.num_lanes)
-        assert close.topology_lcte.shape == (close.num_lanes, frame.num_elements)
+        assert (np.abs(close.lanes.xyz[:, 0]) <= 25).all()
+        assert close.topology_ll.shape == (close.num_lanes, close.num_lanes)
+        assert close.topology_lt.shape == (close.num_lanes, frame.num_elements)
         keep = close_lanes(frame)
-        assert np.array_equal(close.topology_lclc, frame.topology_lclc[np.ix_(keep, keep)])
+        assert np.array_equal(close.topology_ll, frame.topology_ll[np.ix_(keep, keep)])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = olv2bench.evaluate(*parts["close"], "v1.1")

@@ -35,11 +35,11 @@ def test_marks_follow_the_metrics_matching(threshold):
         assert fp == p.num_lanes - tp
         assert missed == g.num_lanes - tp
         # Every predicted edge above the cut is correct or spurious; every GT edge is covered or missed.
-        pred_edges = int((np.asarray(p.topology_lclc, dtype=float) > config.edge_confidence_threshold).sum())
+        pred_edges = int((np.asarray(p.topology_ll, dtype=float) > config.edge_confidence_threshold).sum())
         statuses = [e[0] for e in view.edges]
         assert statuses.count("correct") + statuses.count("spurious") == pred_edges
         covered = {(int(view.pred_match[i]), int(view.pred_match[j])) for s, _, i, j in view.edges if s == "correct"}
-        assert len(covered) + statuses.count("missed") == int((np.asarray(g.topology_lclc) > 0).sum())
+        assert len(covered) + statuses.count("missed") == int((np.asarray(g.topology_ll) > 0).sum())
 
 
 def test_perfect_copy_is_all_correct():

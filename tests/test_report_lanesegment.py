@@ -111,7 +111,7 @@ def test_picture_marks_follow_the_metrics_matching(threshold):
         assert len(seg.gt_lanelines) == 2 * g.num_lanes and len(seg.pred_lanelines) == 2 * p.num_lanes
         assert len(seg.gt_areas) == g.num_areas and len(seg.pred_areas) == p.num_areas
         assert all(np.array_equal(seg.gt_lanelines[2 * i], g.left.line(i)) for i in range(g.num_lanes))
-        pred_edges = int((np.asarray(p.topology_lsls, dtype=float) > config.edge_confidence_threshold).sum())
+        pred_edges = int((np.asarray(p.topology_ll, dtype=float) > config.edge_confidence_threshold).sum())
         statuses = [e[0] for e in view.edges]
         assert statuses.count("correct") + statuses.count("spurious") == pred_edges
 

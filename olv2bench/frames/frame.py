@@ -34,8 +34,10 @@ from .fields import (
     valid_scalar,
     valid_traffic_elements,
 )
+from .polylines import Polylines
+from .renamed import renamed_keywords, warn_renamed
 
-__all__ = ["Token", "Frame", "Edges", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
+__all__ = ["Token", "Frame", "Edges", "dense", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
 
 Token = Tuple[str, str, str]
 
@@ -72,6 +74,13 @@ class Edges:
         return out
 
 
+def dense(matrix: Any) -> np.ndarray:
+    """A topology matrix as given (a dense array or :class:`Edges`) as a dense array."""
+    return matrix.dense() if isinstance(matrix, Edges) else matrix
+
+
+@renamed_keywords({"lclc": "ll", "lcte": "lt"}, {"lane_xyz": "xyz", "lane_offsets": "offsets", "lane_rank": "rank"},
+                  "lanes", Polylines)
 @dataclasses.dataclass(frozen=True, eq=False)
 class Frame:
     """One frame of lanes, traffic elements and topology.
@@ -80,13 +89,10 @@ class Frame:
     ----------
     token : tuple of str
         ``(split, segment_id, timestamp)``.
-    lane_xyz : numpy.ndarray of float, shape (N, 3)
-        The points of every lane, concatenated (metres, ego frame), in the
-        widest dtype the frame's lanes came in (upcasts are exact).
-    lane_offsets : numpy.ndarray of int64, shape (L + 1,)
-        Lane ``i`` is ``lane_xyz[lane_offsets[i]:lane_offsets[i + 1]]``.
-    lane_rank : numpy.ndarray of int8, shape (L,)
-        Precision each lane was given in: 0 float16, 1 float32, 2 float64.
+    lanes : Polylines
+        The points of every lane (``L`` lines; metres, ego frame), in the
+        widest dtype the frame's lanes came in (upcasts are exact), and the
+        precision each lane was given in.
     lane_conf : numpy.ndarray of float64, shape (L,), or None
         Lane confidences (None for ground truth).
     te_boxes : numpy.ndarray of float64, shape (T, 2, 2)
@@ -97,55 +103,57 @@ class Frame:
         Attribute codes: 0..12, or any other integer, which matches no
         attribute class (as in the kit; counted by :mod:`.rules`).
     te_conf : numpy.ndarray of float64, shape (T,), or None
-    lclc : numpy.ndarray of shape (L, L), or Edges
-        Lane-lane topology, dense (any float dtype) or as sparse edges;
-        :attr:`topology_lclc` gives it dense.
-    lcte : numpy.ndarray of shape (L, T), or Edges
+    ll : numpy.ndarray of shape (L, L), or Edges
+        Lane-lane topology (the official ``topology_lclc``; TOP_ll), dense
+        (any float dtype) or as sparse edges; :attr:`topology_ll` gives it dense.
+    lt : numpy.ndarray of shape (L, T), or Edges
+        Lane-element topology (the official ``topology_lcte``; TOP_lt);
+        :attr:`topology_lt` gives it dense.
     lane_ids, te_ids, te_category : tuple
         Carried, not scored.
     lane_intersection : numpy.ndarray of bool, shape (L,), or None
         Ground truth's ``is_intersection_or_connector`` flag of each lane;
         None when some lane does not carry it (and always for predictions).
         Only the intersection breakdown reads it.
+
+    The names before this release (``lane_xyz``, ``lane_offsets``,
+    ``lane_rank``, ``lclc``, ``lcte``, ``topology_lclc``, ``topology_lcte``)
+    still read, and still construct, with a DeprecationWarning
+    (:mod:`olv2bench.frames.renamed`).
     """
 
     token: Token
-    lane_xyz: np.ndarray
-    lane_offsets: np.ndarray
-    lane_rank: np.ndarray
+    lanes: Polylines
     lane_conf: Optional[np.ndarray]
     te_boxes: np.ndarray
     te_box_rank: np.ndarray
     te_attr: np.ndarray
     te_conf: Optional[np.ndarray]
-    lclc: Any
-    lcte: Any
+    ll: Any
+    lt: Any
     lane_ids: Tuple[Any, ...] = ()
     te_ids: Tuple[Any, ...] = ()
     te_category: Tuple[Any, ...] = ()
     lane_intersection: Optional[np.ndarray] = None
 
     @property
-    def topology_lclc(self) -> np.ndarray:
+    def topology_ll(self) -> np.ndarray:
         """Lane-lane topology as a dense ``(L, L)`` array."""
-        return self.lclc.dense() if isinstance(self.lclc, Edges) else self.lclc
+        return dense(self.ll)
 
     @property
-    def topology_lcte(self) -> np.ndarray:
+    def topology_lt(self) -> np.ndarray:
         """Lane-element topology as a dense ``(L, T)`` array."""
-        return self.lcte.dense() if isinstance(self.lcte, Edges) else self.lcte
+        return dense(self.lt)
 
     @property
     def num_lanes(self) -> int:
-        return len(self.lane_rank)
+        return self.lanes.count
 
     @property
     def lane_points(self) -> Tuple[np.ndarray, ...]:
         """Each lane's points in the dtype it was given in (exact: upcasts are exact)."""
-        o = self.lane_offsets
-        return tuple(
-            self.lane_xyz[o[i] : o[i + 1]].astype(RANK_DTYPE[int(self.lane_rank[i])]) for i in range(self.num_lanes)
-        )
+        return tuple(map(self.lanes.line, range(self.num_lanes)))
 
     @property
     def num_elements(self) -> int:
@@ -163,6 +171,49 @@ class Frame:
         if self.lane_conf is None or self.te_conf is None:
             raise ValueError(f"frame {'/'.join(self.token)} is ground truth: it has no confidences")
         return self.lane_conf, self.te_conf
+
+    # The names before this release, for one release (olv2bench.frames.renamed).
+    @property
+    def lane_xyz(self) -> np.ndarray:
+        """Deprecated: ``lanes.xyz``."""
+        warn_renamed("Frame.lane_xyz", "Frame.lanes.xyz")
+        return self.lanes.xyz
+
+    @property
+    def lane_offsets(self) -> np.ndarray:
+        """Deprecated: ``lanes.offsets``."""
+        warn_renamed("Frame.lane_offsets", "Frame.lanes.offsets")
+        return self.lanes.offsets
+
+    @property
+    def lane_rank(self) -> np.ndarray:
+        """Deprecated: ``lanes.rank``."""
+        warn_renamed("Frame.lane_rank", "Frame.lanes.rank")
+        return self.lanes.rank
+
+    @property
+    def lclc(self) -> Any:
+        """Deprecated: ``ll``."""
+        warn_renamed("Frame.lclc", "Frame.ll")
+        return self.ll
+
+    @property
+    def lcte(self) -> Any:
+        """Deprecated: ``lt``."""
+        warn_renamed("Frame.lcte", "Frame.lt")
+        return self.lt
+
+    @property
+    def topology_lclc(self) -> np.ndarray:
+        """Deprecated: ``topology_ll``."""
+        warn_renamed("Frame.topology_lclc", "Frame.topology_ll")
+        return self.topology_ll
+
+    @property
+    def topology_lcte(self) -> np.ndarray:
+        """Deprecated: ``topology_lt``."""
+        warn_renamed("Frame.topology_lcte", "Frame.topology_lt")
+        return self.topology_lt
 
 
 def as_token(token: Any, *, source: Optional[str] = None) -> Token:
@@ -278,12 +329,10 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
         raise InputError(problem[1], token=token, field=f"lane_centerline[{problem[0]}].points")
     return Frame(
         token=token,
-        lane_xyz=xyz,
-        lane_offsets=offsets,
-        lane_rank=lane_rank,
+        lanes=Polylines(xyz, offsets, lane_rank),
         lane_conf=np.asarray(lane_conf, dtype=np.float64) if predictions else None,
-        lclc=lclc,
-        lcte=lcte,
+        ll=lclc,
+        lt=lcte,
         lane_ids=tuple(lane_ids),
         lane_intersection=intersection,
         **elements.frame_fields(),
@@ -337,11 +386,9 @@ def empty_pred_frame(token: Token) -> Frame:
     """The frame scored for a missing prediction (with ``allow_missing_frames``)."""
     return Frame(
         token=token,
-        lane_xyz=np.zeros((0, 3)),
-        lane_offsets=np.zeros(1, np.int64),
-        lane_rank=np.zeros(0, np.int8),
+        lanes=Polylines.empty(),
         lane_conf=np.zeros(0),
-        lclc=np.zeros((0, 0)),
-        lcte=np.zeros((0, 0)),
+        ll=np.zeros((0, 0)),
+        lt=np.zeros((0, 0)),
         **TrafficElements.empty().frame_fields(),
     )

@@ -13,7 +13,7 @@ reads either kind of frame.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, List, Mapping, Optional, Tuple
 
 import numpy as np
 
@@ -21,7 +21,6 @@ from ..constants import INT64_MAX, INT64_MIN
 from ..errors import InputError
 from .fields import (
     DTYPE_RANK,
-    RANK_DTYPE,
     TrafficElements,
     valid_flags,
     valid_frame_dict,
@@ -32,7 +31,9 @@ from .fields import (
     valid_scalar,
     valid_traffic_elements,
 )
-from .frame import INTERSECTION_KEY, Token, as_token, check_unique_ids
+from .frame import INTERSECTION_KEY, Token, as_token, check_unique_ids, dense
+from .polylines import Polylines
+from .renamed import renamed_keywords, warn_renamed
 
 __all__ = ["Polylines", "LaneSegmentFrame", "ls_gt_frame", "ls_pred_frame", "ls_empty_pred_frame",
            "LANE_SEGMENT_KEYS", "is_lanesegment_dict"]
@@ -61,72 +62,7 @@ def is_lanesegment_dict(data: Any) -> bool:
                                       and any(k in data for k in _LANESEGMENT_ONLY_KEYS))
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class Polylines:
-    """Many polylines, concatenated.
-
-    Attributes
-    ----------
-    xyz : numpy.ndarray of float, shape (N, 3)
-        Every point (metres, ego frame), in the widest dtype given (upcasts are exact).
-    offsets : numpy.ndarray of int64, shape (K + 1,)
-        Line ``i`` is ``xyz[offsets[i]:offsets[i + 1]]``.
-    rank : numpy.ndarray of int8, shape (K,)
-        Precision each line was given in: 0 float16, 1 float32, 2 float64.
-    """
-
-    xyz: np.ndarray
-    offsets: np.ndarray
-    rank: np.ndarray
-
-    @property
-    def count(self) -> int:
-        return len(self.rank)
-
-    @property
-    def lengths(self) -> np.ndarray:
-        """Points of each line, shape (K,)."""
-        return np.diff(self.offsets)
-
-    @property
-    def closed(self) -> np.ndarray:
-        """Lines whose last point equals the first in every coordinate, shape (K,)."""
-        if self.count == 0:
-            return np.zeros(0, dtype=bool)
-        return np.all(self.xyz[self.offsets[:-1]] == self.xyz[self.offsets[1:] - 1], axis=1)
-
-    def line(self, i: int) -> np.ndarray:
-        """Line ``i`` in the dtype it was given in."""
-        return self.xyz[self.offsets[i] : self.offsets[i + 1]].astype(RANK_DTYPE[int(self.rank[i])])
-
-    def subset(self, idx: np.ndarray) -> "Polylines":
-        """The lines ``idx`` (int array, shape (k,)), in that order."""
-        idx = np.asarray(idx, dtype=np.int64)
-        lengths = np.diff(self.offsets)[idx]
-        offsets = np.zeros(len(idx) + 1, dtype=np.int64)
-        offsets[1:] = np.cumsum(lengths)
-        # Point rows of the kept lines: each line's start, shifted to its new place.
-        rows = np.repeat(self.offsets[idx] - offsets[:-1], lengths) + np.arange(offsets[-1])
-        return Polylines(self.xyz[rows], offsets, self.rank[idx])
-
-    @staticmethod
-    def empty() -> "Polylines":
-        return Polylines(np.zeros((0, 3)), np.zeros(1, np.int64), np.zeros(0, np.int8))
-
-    @staticmethod
-    def build(lines: Sequence[np.ndarray]) -> "Polylines":
-        """Concatenate validated ``(n, 3)`` arrays (see :func:`olv2bench.frames.fields.valid_lane_points`)."""
-        if not lines:
-            return Polylines.empty()
-        offsets = np.zeros(len(lines) + 1, dtype=np.int64)
-        offsets[1:] = np.cumsum([len(p) for p in lines])
-        return Polylines(
-            xyz=np.concatenate(lines),
-            offsets=offsets,
-            rank=np.asarray([DTYPE_RANK[p.dtype] for p in lines], dtype=np.int8),
-        )
-
-
+@renamed_keywords({"topology_lsls": "ll", "topology_lste": "lt"})
 @dataclasses.dataclass(frozen=True, eq=False)
 class LaneSegmentFrame:
     """One frame of the lane-segment task.
@@ -146,16 +82,24 @@ class LaneSegmentFrame:
     te_box_rank : numpy.ndarray of int8, shape (T,)
     te_attr : numpy.ndarray of int64, shape (T,)
     te_conf : numpy.ndarray of float64, shape (T,), or None
-    topology_lsls : numpy.ndarray, shape (L, L)
-        ``[i, j]``: segment j follows segment i (GT 0/1, predictions confidences).
-    topology_lste : numpy.ndarray, shape (L, T)
-        ``[i, j]``: element j governs segment i.
+    ll : numpy.ndarray, shape (L, L)
+        Lane-lane topology (the official ``topology_lsls``; TOP_ll):
+        ``[i, j]``, segment j follows segment i (GT 0/1, predictions
+        confidences). :attr:`topology_ll` gives it dense, as for a
+        :class:`~olv2bench.frames.frame.Frame`.
+    lt : numpy.ndarray, shape (L, T)
+        Lane-element topology (the official ``topology_lste``; TOP_lt):
+        ``[i, j]``, element j governs segment i.
     lane_ids, area_ids, te_ids, te_category : tuple
         Carried, not scored (laneline types are never read).
     lane_intersection : numpy.ndarray of bool, shape (L,), or None
         Ground truth's ``is_intersection_or_connector`` flag of each segment;
         None for predictions and for GT where a segment lacks it. Only the
         intersection breakdown reads it.
+
+    The names before this release (``topology_lsls``, ``topology_lste``)
+    still read, and still construct, with a DeprecationWarning
+    (:mod:`olv2bench.frames.renamed`).
     """
 
     token: Token
@@ -170,13 +114,23 @@ class LaneSegmentFrame:
     te_box_rank: np.ndarray
     te_attr: np.ndarray
     te_conf: Optional[np.ndarray]
-    topology_lsls: np.ndarray
-    topology_lste: np.ndarray
+    ll: np.ndarray
+    lt: np.ndarray
     lane_ids: Tuple[Any, ...] = ()
     area_ids: Tuple[Any, ...] = ()
     te_ids: Tuple[Any, ...] = ()
     te_category: Tuple[Any, ...] = ()
     lane_intersection: Optional[np.ndarray] = None
+
+    @property
+    def topology_ll(self) -> np.ndarray:
+        """Lane-lane topology as a dense ``(L, L)`` array."""
+        return dense(self.ll)
+
+    @property
+    def topology_lt(self) -> np.ndarray:
+        """Lane-element topology as a dense ``(L, T)`` array."""
+        return dense(self.lt)
 
     @property
     def num_lanes(self) -> int:
@@ -189,6 +143,19 @@ class LaneSegmentFrame:
     @property
     def num_elements(self) -> int:
         return len(self.te_attr)
+
+    # The names before this release, for one release (olv2bench.frames.renamed).
+    @property
+    def topology_lsls(self) -> np.ndarray:
+        """Deprecated: ``topology_ll``."""
+        warn_renamed("LaneSegmentFrame.topology_lsls", "LaneSegmentFrame.topology_ll")
+        return self.topology_ll
+
+    @property
+    def topology_lste(self) -> np.ndarray:
+        """Deprecated: ``topology_lt``."""
+        warn_renamed("LaneSegmentFrame.topology_lste", "LaneSegmentFrame.topology_lt")
+        return self.topology_lt
 
 
 _XYZ = (3,)
@@ -311,8 +278,8 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
         area=area,
         area_category=np.asarray(area_cat, dtype=np.int64),
         area_conf=np.asarray(area_conf, dtype=np.float64) if predictions else None,
-        topology_lsls=lsls,
-        topology_lste=lste,
+        ll=lsls,
+        lt=lste,
         lane_ids=tuple(lane_ids),
         area_ids=tuple(area_ids),
         lane_intersection=intersection,
@@ -341,7 +308,7 @@ def ls_empty_pred_frame(token: Token) -> LaneSegmentFrame:
         area=Polylines.empty(),
         area_category=np.zeros(0, np.int64),
         area_conf=np.zeros(0),
-        topology_lsls=np.zeros((0, 0)),
-        topology_lste=np.zeros((0, 0)),
+        ll=np.zeros((0, 0)),
+        lt=np.zeros((0, 0)),
         **TrafficElements.empty().frame_fields(),
     )

@@ -140,8 +140,8 @@ def lane_out_of_range(frame: Any) -> RangeCounts:
     """The out-of-range values of a frame of the built-in tasks.
 
     ``frame`` is a :class:`~olv2bench.frames.frame.Frame` or a lane-segment
-    frame (:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`, whose
-    topology is ``topology_lsls`` / ``topology_lste`` and which has areas).
+    frame (:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`, which
+    has areas); both hold their topology as ``ll`` / ``lt``.
     """
     boxes = frame.te_boxes
     inverted = int(np.count_nonzero((boxes[:, 1, 0] < boxes[:, 0, 0]) | (boxes[:, 1, 1] < boxes[:, 0, 1]))) if len(
@@ -149,11 +149,7 @@ def lane_out_of_range(frame: Any) -> RangeCounts:
     predictions = frame.lane_conf is not None
     lane_c = _outside_unit(frame.lane_conf) if predictions else 0
     te_c = _outside_unit(frame.te_conf) if predictions else 0
-    if isinstance(frame, Frame):
-        ll, lt = frame.lclc, frame.lcte
-    else:
-        ll, lt = frame.topology_lsls, frame.topology_lste
-    topo = (_outside_unit(_topology_values(ll)) + _outside_unit(_topology_values(lt))) if predictions else 0
+    topo = (_outside_unit(_topology_values(frame.ll)) + _outside_unit(_topology_values(frame.lt))) if predictions else 0
     area_c = _outside_unit(getattr(frame, "area_conf", None)) if predictions else 0
     attrs = frame.te_attr
     attr = int(np.count_nonzero((attrs < 0) | (attrs >= NUM_ATTRIBUTES))) if len(attrs) else 0
@@ -208,7 +204,7 @@ def count_raw_lanes(frame: Any) -> int:
     if isinstance(frame, Frame):
         if frame.token[0] not in GT_SUBSAMPLED_SPLITS:
             return 0
-        lengths = np.diff(frame.lane_offsets)
+        lengths = np.diff(frame.lanes.offsets)
     else:
         lengths = frame.centerline.lengths
     return int(np.count_nonzero(lengths == RAW_LANE_POINTS)) if len(lengths) else 0

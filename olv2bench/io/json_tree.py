@@ -461,8 +461,8 @@ def write_json_tree(ground_truth: GroundTruth, root, upsample: int = 20) -> int:
             "annotation": {
                 "lane_centerline": lanes,
                 "traffic_element": elements,
-                "topology_lclc": fr.topology_lclc.astype(int).tolist(),
-                "topology_lcte": fr.topology_lcte.astype(int).tolist(),
+                "topology_lclc": fr.topology_ll.astype(int).tolist(),
+                "topology_lcte": fr.topology_lt.astype(int).tolist(),
             },
         }
         write_atomic(os.path.join(folder, ts + ".json"), json.dumps(frame))

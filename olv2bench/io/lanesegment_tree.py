@@ -240,8 +240,8 @@ def write_lanesegment_tree(ground_truth: GroundTruth, root) -> int:
                 "lane_segment": segments,
                 "area": areas,
                 "traffic_element": elements,
-                "topology_lsls": fr.topology_lsls.astype(int).tolist(),
-                "topology_lste": fr.topology_lste.astype(int).tolist(),
+                "topology_lsls": fr.topology_ll.astype(int).tolist(),
+                "topology_lste": fr.topology_lt.astype(int).tolist(),
             },
         }
         write_atomic(os.path.join(folder, ts + "-ls.json"), json.dumps(frame))

@@ -31,6 +31,7 @@ from ..frames.checks import (
 from ..frames.dataset import FrameMeta, GroundTruth, Predictions, submission_metadata
 from ..frames.fields import RANK_DTYPE
 from ..frames.frame import Edges, Frame, Token, as_token, narrowest_rank, pred_frame
+from ..frames.polylines import Polylines
 from ..frames.rules import warn_out_of_range
 from ..frames.tasks import claimant, spec_of_frame
 from ..jsonable import to_jsonable
@@ -187,10 +188,10 @@ def _encode(frames: Sequence[Frame], kind: str, keep_all_edges: bool,
         cols["segment_id"].append(fr.token[1])
         cols["timestamp"].append(fr.token[2])
         cols["lane_id"].append(list(fr.lane_ids))
-        o = fr.lane_offsets
-        flat = fr.lane_xyz.astype(np.float64).reshape(-1)
+        o = fr.lanes.offsets
+        flat = fr.lanes.xyz.astype(np.float64).reshape(-1)
         cols["lane_points"].append([flat[3 * o[i] : 3 * o[i + 1]] for i in range(fr.num_lanes)])
-        cols["lane_points_bits"].append([BITS_OF_RANK[int(r)] for r in fr.lane_rank])
+        cols["lane_points_bits"].append([BITS_OF_RANK[int(r)] for r in fr.lanes.rank])
         cols["te_id"].append(list(fr.te_ids))
         cols["te_category"].append(list(fr.te_category))
         attrs = np.asarray(fr.te_attr)
@@ -200,10 +201,10 @@ def _encode(frames: Sequence[Frame], kind: str, keep_all_edges: bool,
         cols["te_attribute"].append(attrs.astype(np.int8))
         cols["te_box"].append(list(fr.te_boxes.reshape(-1, 4)))
         cols["te_box_bits"].append([BITS_OF_RANK[int(r)] for r in fr.te_box_rank])
-        a, b, c = _edges(fr.topology_lclc, pred, keep_all_edges)
+        a, b, c = _edges(fr.topology_ll, pred, keep_all_edges)
         cols["lclc_from"].append(a)
         cols["lclc_to"].append(b)
-        a2, b2, c2 = _edges(fr.topology_lcte, pred, keep_all_edges)
+        a2, b2, c2 = _edges(fr.topology_lt, pred, keep_all_edges)
         cols["lcte_lane"].append(a2)
         cols["lcte_element"].append(b2)
         if not pred:
@@ -231,14 +232,14 @@ def _float_values(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> D
     """Every value each float column of ``frames`` will hold (to choose its precision)."""
     cat = lambda parts: np.concatenate(parts) if parts else np.zeros(0)  # noqa: E731
     out = {
-        "lane_points": cat([f.lane_xyz.reshape(-1) for f in frames]),
+        "lane_points": cat([f.lanes.xyz.reshape(-1) for f in frames]),
         "te_box": cat([f.te_boxes.reshape(-1) for f in frames]),
     }
     if kind == "predictions":
         out["lane_confidence"] = cat([f.lane_conf for f in frames])
         out["te_confidence"] = cat([f.te_conf for f in frames])
-        out["lclc_confidence"] = cat([_edges(f.topology_lclc, True, keep_all_edges)[2] for f in frames])
-        out["lcte_confidence"] = cat([_edges(f.topology_lcte, True, keep_all_edges)[2] for f in frames])
+        out["lclc_confidence"] = cat([_edges(f.topology_ll, True, keep_all_edges)[2] for f in frames])
+        out["lcte_confidence"] = cat([_edges(f.topology_lt, True, keep_all_edges)[2] for f in frames])
     return out
 
 
@@ -807,16 +808,14 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:  # noqa: 
         out.append(
             Frame(
                 token=tokens[f],
-                lane_xyz=xyz.astype(widest, copy=False),
-                lane_offsets=offsets.astype(np.int64),
-                lane_rank=ranks,
+                lanes=Polylines(xyz.astype(widest, copy=False), offsets.astype(np.int64), ranks),
                 lane_conf=per_lane["lane_confidence"][1][la:lb] if pred else None,
                 te_boxes=boxes_all[ta:tb].reshape(T, 2, 2).astype(np.float64),
                 te_box_rank=te_rank[ta:tb],
                 te_attr=attrs_all[ta:tb],
                 te_conf=per_te["te_confidence"][1][ta:tb] if pred else None,
-                lclc=mats[0],
-                lcte=mats[1],
+                ll=mats[0],
+                lt=mats[1],
                 lane_ids=tuple(lids),
                 te_ids=tuple(tids),
                 te_category=tuple(te_cat[ta:tb]),

@@ -45,7 +45,8 @@ from ..frames.checks import MIN_POINTS_GT, MIN_POINTS_PRED, box_problem, edge_pr
 from ..frames.dataset import FrameMeta, GroundTruth, Predictions
 from ..frames.fields import RANK_DTYPE
 from ..frames.frame import INTERSECTION_KEY, as_token, check_unique_ids, narrowest_rank
-from ..frames.lanesegment import LaneSegmentFrame, Polylines, ls_gt_frame, ls_pred_frame
+from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame, ls_pred_frame
+from ..frames.polylines import Polylines
 from ..frames.rules import warn_out_of_range
 from ..jsonable import to_jsonable
 from ._atomic import AtomicFile
@@ -163,7 +164,7 @@ def _columns(frames: List[LaneSegmentFrame], pred: bool, keep_all_edges: bool) -
         put("te_attribute", [int(a) for a in fr.te_attr])
         put("te_box", [fr.te_boxes[j].reshape(-1) for j in range(fr.num_elements)])
         put("te_box_bits", [BITS_OF_RANK[int(r)] for r in fr.te_box_rank])
-        for name, mat, a, b in (("lsls", fr.topology_lsls, "from", "to"), ("lste", fr.topology_lste, "lane", "element")):
+        for name, mat, a, b in (("lsls", fr.topology_ll, "from", "to"), ("lste", fr.topology_lt, "lane", "element")):
             m = np.asarray(mat, dtype=np.float64)
             sel = (m != 0) if (not pred or keep_all_edges) else (m > _EDGE_THRESHOLD)
             i, j = np.nonzero(sel)
@@ -566,8 +567,8 @@ def _fast_frames(cols: Dict[str, _Column], pred: bool,
             te_box_rank=te_rank[t0:t1],
             te_attr=te_attr[t0:t1].astype(np.int64),
             te_conf=conf["te"][t0:t1] if pred else None,
-            topology_lsls=mats[0],
-            topology_lste=mats[1],
+            ll=mats[0],
+            lt=mats[1],
             lane_ids=lane_ids,
             area_ids=area_ids,
             te_ids=te_ids,

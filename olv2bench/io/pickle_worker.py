@@ -253,7 +253,7 @@ class _Decoder:
                 raise Malformed("dict")
             return {k: x for k, x in items}
         if tag == "P" and len(items) == 3:
-            from ..frames.lanesegment import Polylines
+            from ..frames.polylines import Polylines
 
             return Polylines(*items)
         if tag == "E" and len(items) == 4 and type(items[0]) is list:
@@ -344,12 +344,9 @@ def _check_frame(name: str, f: Dict[str, Any]) -> None:
     _ids(f["te_ids"], "te_ids", T)
     _ids(f["te_category"], "te_category", T)
     if name == "Frame":
-        xyz = _arr(f["lane_xyz"], "lane_xyz", "f", (None, 3))
-        L = len(_arr(f["lane_rank"], "lane_rank", "i", (None,), np.int8))
-        _ranks(f["lane_rank"], "lane_rank", L)
-        _offsets(f["lane_offsets"], "lane_offsets", L + 1, len(xyz))
-        _matrix(f["lclc"], "lclc", (L, L))
-        _matrix(f["lcte"], "lcte", (L, T))
+        L = _lines(f["lanes"], "lanes")
+        _matrix(f["ll"], "ll", (L, L))
+        _matrix(f["lt"], "lt", (L, T))
     else:
         L, left, right = (_lines(f[side], side) for side in ("centerline", "left", "right"))
         if left != L or right != L:
@@ -358,8 +355,8 @@ def _check_frame(name: str, f: Dict[str, Any]) -> None:
         _arr(f["area_category"], "area_category", "i", (A,), np.int64)
         _optional(f["area_conf"], "area_conf", "f", (A,), np.float64)
         _ids(f["area_ids"], "area_ids", A)
-        _arr(f["topology_lsls"], "topology_lsls", "f", (L, L))
-        _arr(f["topology_lste"], "topology_lste", "f", (L, T))
+        _arr(f["ll"], "ll", "f", (L, L))
+        _arr(f["lt"], "lt", "f", (L, T))
     _optional(f["lane_conf"], "lane_conf", "f", (L,), np.float64)
     _ids(f["lane_ids"], "lane_ids", L)
     _optional(f["lane_intersection"], "lane_intersection", "b", (L,))

@@ -60,8 +60,8 @@ def frame_to_official(frame, predictions: bool) -> Dict[str, Any]:
     lanes = [_lane_extras({"id": frame.lane_ids[i] if frame.lane_ids else i, "points": pts}, frame, i, predictions)
              for i, pts in enumerate(frame.lane_points)]
     return {"lane_centerline": lanes, "traffic_element": _elements(frame, predictions, 10_000),
-            "topology_lclc": _topology(frame.topology_lclc, predictions),
-            "topology_lcte": _topology(frame.topology_lcte, predictions)}
+            "topology_lclc": _topology(frame.topology_ll, predictions),
+            "topology_lcte": _topology(frame.topology_lt, predictions)}
 
 
 #: The three lines of a lane segment: official key, LaneSegmentFrame attribute.
@@ -84,8 +84,8 @@ def ls_frame_to_official(frame: Any, predictions: bool) -> Dict[str, Any]:
             a["confidence"] = float(frame.area_conf[i])
         areas.append(a)
     return {"lane_segment": segments, "area": areas, "traffic_element": _elements(frame, predictions, 0),
-            "topology_lsls": _topology(frame.topology_lsls, predictions),
-            "topology_lste": _topology(frame.topology_lste, predictions)}
+            "topology_lsls": _topology(frame.topology_ll, predictions),
+            "topology_lste": _topology(frame.topology_lt, predictions)}
 
 
 def official_writer(task: str) -> Callable[[Any, bool], Dict[str, Any]]:

@@ -72,7 +72,7 @@ def close_lines(xyz: np.ndarray, offsets: np.ndarray, x_limit_m: float = CLOSE_F
 
 def close_lanes(frame: Frame, x_limit_m: float = CLOSE_FAR_X_M) -> np.ndarray:
     """Which lanes have every point within ``|x| <= x_limit_m`` (shape (L,), bool)."""
-    return close_lines(frame.lane_xyz, frame.lane_offsets, x_limit_m)
+    return close_lines(frame.lanes.xyz, frame.lanes.offsets, x_limit_m)
 
 
 def keep_lanes(frame: Frame, keep: np.ndarray, keep_ids: bool = True) -> Frame:
@@ -81,21 +81,13 @@ def keep_lanes(frame: Frame, keep: np.ndarray, keep_ids: bool = True) -> Frame:
     ``keep_ids=False`` drops the lane ids (which no metric reads) instead of cutting them.
     """
     idx = np.flatnonzero(keep)
-    o = frame.lane_offsets
-    lengths = np.diff(o)[idx]
-    offsets = np.zeros(len(idx) + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum(lengths)
-    # Point rows of the kept lanes: each lane's start, shifted to its new place.
-    pts = np.repeat(o[idx] - offsets[:-1], lengths) + np.arange(offsets[-1])
     flags = frame.lane_intersection
     return dataclasses.replace(
         frame,
-        lane_xyz=frame.lane_xyz[pts],
-        lane_offsets=offsets,
-        lane_rank=frame.lane_rank[idx],
+        lanes=frame.lanes.subset(idx),
         lane_conf=None if frame.lane_conf is None else frame.lane_conf[idx],
-        lclc=frame.topology_lclc[np.ix_(idx, idx)],
-        lcte=frame.topology_lcte[idx],
+        ll=frame.topology_ll[np.ix_(idx, idx)],
+        lt=frame.topology_lt[idx],
         lane_ids=tuple(frame.lane_ids[i] for i in idx) if frame.lane_ids and keep_ids else (),
         lane_intersection=None if flags is None else flags[idx],
     )
@@ -158,8 +150,8 @@ def keep_segments(frame: LaneSegmentFrame, keep: np.ndarray, keep_areas: Optiona
         left=frame.left.subset(idx),
         right=frame.right.subset(idx),
         lane_conf=None if frame.lane_conf is None else frame.lane_conf[idx],
-        topology_lsls=frame.topology_lsls[np.ix_(idx, idx)],
-        topology_lste=frame.topology_lste[idx],
+        ll=frame.topology_ll[np.ix_(idx, idx)],
+        lt=frame.topology_lt[idx],
         lane_ids=tuple(frame.lane_ids[i] for i in idx) if frame.lane_ids and keep_ids else (),
         lane_intersection=None if flags is None else flags[idx],
     )
@@ -204,7 +196,7 @@ def judged_lines(frame: AnyFrame) -> Tuple[np.ndarray, np.ndarray]:
     """
     if isinstance(frame, LaneSegmentFrame):
         return frame.centerline.xyz, frame.centerline.offsets
-    return frame.lane_xyz, frame.lane_offsets
+    return frame.lanes.xyz, frame.lanes.offsets
 
 
 def area_lines(frame: AnyFrame) -> Optional[Tuple[np.ndarray, np.ndarray]]:

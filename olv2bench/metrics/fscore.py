@@ -265,11 +265,11 @@ def resample_lanes(xyz: np.ndarray, offsets: np.ndarray, ranks: np.ndarray) -> T
 
 def _kept(frame: Frame) -> np.ndarray:
     """Lanes the kit keeps before resampling: 2+ points, ends inside the grid's range."""
-    o = frame.lane_offsets
+    o = frame.lanes.offsets
     if frame.num_lanes == 0:
         return np.zeros(0, dtype=bool)
-    first_x = frame.lane_xyz[o[:-1], 0]
-    last_x = frame.lane_xyz[o[1:] - 1, 0]
+    first_x = frame.lanes.xyz[o[:-1], 0]
+    last_x = frame.lanes.xyz[o[1:] - 1, 0]
     return (np.diff(o) > 1) & (first_x < FSCORE_GRID_X[-1]) & (last_x > FSCORE_GRID_X[0])
 
 
@@ -281,14 +281,14 @@ def _grid_lanes(*frames: Frame) -> List[Tuple[np.ndarray, np.ndarray, np.ndarray
     xyz, subs, ranks, owners = [], [], [], []
     for f, frame in enumerate(frames):
         keep = np.flatnonzero(_kept(frame))
-        o = frame.lane_offsets
+        o = frame.lanes.offsets
         starts, ends = o[keep], o[keep + 1]
         sizes = ends - starts
         sub = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
         rows = np.repeat(starts - sub[:-1], sizes) + np.arange(int(sub[-1]))
-        xyz.append(frame.lane_xyz[rows])
+        xyz.append(frame.lanes.xyz[rows])
         subs.append(sizes)
-        ranks.append(frame.lane_rank[keep])
+        ranks.append(frame.lanes.rank[keep])
         owners.append(np.full(len(keep), f))
     sizes = np.concatenate(subs).astype(np.int64)
     offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)

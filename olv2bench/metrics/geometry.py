@@ -271,13 +271,13 @@ class LineBatch:
 
     @classmethod
     def of(cls, polylines: Sequence) -> "LineBatch":
-        """The batch of one :class:`~olv2bench.frames.lanesegment.Polylines` a frame."""
+        """The batch of one :class:`~olv2bench.frames.polylines.Polylines` a frame."""
         return cls([p.xyz for p in polylines], [p.offsets for p in polylines], [p.rank for p in polylines])
 
     @classmethod
     def lanes(cls, frames: Sequence) -> "LineBatch":
         """The batch of the lanes of :class:`~olv2bench.frames.frame.Frame` objects."""
-        return cls([f.lane_xyz for f in frames], [f.lane_offsets for f in frames], [f.lane_rank for f in frames])
+        return cls([f.lanes.xyz for f in frames], [f.lanes.offsets for f in frames], [f.lanes.rank for f in frames])
 
     @classmethod
     def pair_lanes(cls, pairs: Sequence[Tuple[object, object]]) -> Tuple["LineBatch", "LineBatch"]:

@@ -278,7 +278,7 @@ def _evidence(
     for group in _sharing_lane_matches(protocols, lanes):
         proto = group[0]
         items = [
-            TopInputs(g.topology_lsls, g.topology_lste, p.topology_lsls, p.topology_lste, _conf(p.lane_conf),
+            TopInputs(g.topology_ll, g.topology_lt, p.topology_ll, p.topology_lt, _conf(p.lane_conf),
                       lane_order, lane[proto][0], lane[proto][1], g.num_lanes,
                       _conf(p.te_conf), te.te_order, te.te_tp, te.te_match, g.num_elements)
             for (g, p), (te, lane_order, lane, _) in zip(pairs, frames)

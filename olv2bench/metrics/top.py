@@ -1050,7 +1050,7 @@ def frames_top(
     items = []
     for (g, p), m in zip(pairs, matches):
         lane_conf, te_conf = p.confidences
-        items.append(TopInputs(g.topology_lclc, g.topology_lcte, p.lclc, p.lcte,
+        items.append(TopInputs(g.topology_ll, g.topology_lt, p.ll, p.lt,
                                lane_conf, m.lane_order, m.lane_tp, m.lane_match, g.num_lanes,
                                te_conf, m.te_order, m.te_tp, m.te_match, g.num_elements))
     return top_evidence(items, config, protocols)

@@ -41,7 +41,8 @@ from ..config import EvalConfig
 from ..constants import AREA_THRESHOLDS_M, BEV_DRAW_MARGIN_M
 from ..errors import InputError, one_line
 from ..frames.frame import Frame
-from ..frames.lanesegment import LaneSegmentFrame, Polylines
+from ..frames.lanesegment import LaneSegmentFrame
+from ..frames.polylines import Polylines
 from ..io._atomic import AtomicFile
 from ..metrics.evidence import FrameEvidence, frames_evidence
 from ..metrics.lanesegment_eval import LaneSegmentEvidence, lanesegment_evidence, scored_areas
@@ -277,15 +278,15 @@ def _task_view(gt: Union[Frame, LaneSegmentFrame], pred: Union[Frame, LaneSegmen
         ls = evidence if isinstance(evidence, LaneSegmentEvidence) else lanesegment_evidence(
             [(gt, pred)], config, [proto])[0]
         return _TaskView(ls, np.asarray(ls.lane_tp[proto][k], dtype=bool),
-                         np.asarray(ls.lane_match[proto][k], dtype=np.int64), gt.topology_lsls, pred.topology_lsls,
-                         gt.topology_lste, pred.topology_lste, _lines(gt.centerline), _lines(pred.centerline),
+                         np.asarray(ls.lane_match[proto][k], dtype=np.int64), gt.topology_ll, pred.topology_ll,
+                         gt.topology_lt, pred.topology_lt, _lines(gt.centerline), _lines(pred.centerline),
                          _segment_layers(gt, pred, np.asarray(ls.area_tp[proto][k], dtype=bool),
                                          float(AREA_THRESHOLDS_M[k])))
     if isinstance(gt, Frame) and isinstance(pred, Frame):
         ev = evidence if isinstance(evidence, FrameEvidence) else frames_evidence([(gt, pred)], config, [proto])[0]
         lanes = lambda f: tuple(np.asarray(p, dtype=np.float64) for p in f.lane_points)  # noqa: E731
         return _TaskView(ev, np.asarray(ev.lane_tp[k], dtype=bool), np.asarray(ev.lane_match[k], dtype=np.int64),
-                         gt.topology_lclc, pred.topology_lclc, gt.topology_lcte, pred.topology_lcte,
+                         gt.topology_ll, pred.topology_ll, gt.topology_lt, pred.topology_lt,
                          lanes(gt), lanes(pred))
     raise ValueError("the ground truth and the predictions are frames of different tasks")
 

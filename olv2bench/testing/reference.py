@@ -289,8 +289,8 @@ def reference_scores(
                         tc = _cuts(list(p.confidences[1]), ttp, g.num_elements, tie)[r]
                         elems = {k: i for k, i in elems.items() if p.confidences[1][i] >= tc}
                 for kind, gmat, pmat, cols, vals in (
-                    ("ll", g.topology_lclc, p.topology_lclc, lanes, ll_vals),
-                    ("lt", g.topology_lcte, p.topology_lcte, elems, lt_vals),
+                    ("ll", g.topology_ll, p.topology_ll, lanes, ll_vals),
+                    ("lt", g.topology_lt, p.topology_lt, elems, lt_vals),
                 ):
                     if 0 in gmat.shape:
                         continue
