@@ -14,6 +14,7 @@ naming the replacement; this module goes with them in the next release.
 from __future__ import annotations
 
 import functools
+import sys
 import warnings
 from typing import Any, Callable, Dict, Mapping, Optional, Type, TypeVar
 
@@ -56,7 +57,9 @@ def renamed_keywords(renames: Mapping[str, str], parts: Optional[Mapping[str, st
         @functools.wraps(init)
         def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
             if not old.isdisjoint(kwargs):
-                kwargs = _converted(cls.__name__, kwargs, renames, parts or {}, whole, make)
+                # The warning names the user's line, also through dataclasses.replace.
+                level = 4 if sys._getframe(1).f_globals.get("__name__") == "dataclasses" else 3
+                kwargs = _converted(cls.__name__, kwargs, renames, parts or {}, whole, make, level)
             init(self, *args, **kwargs)
 
         setattr(cls, "__init__", __init__)  # noqa: B010 (mypy refuses assigning a method)
@@ -66,13 +69,13 @@ def renamed_keywords(renames: Mapping[str, str], parts: Optional[Mapping[str, st
 
 
 def _converted(name: str, kwargs: Dict[str, Any], renames: Mapping[str, str], parts: Mapping[str, str], whole: str,
-               make: Optional[Callable[..., Any]]) -> Dict[str, Any]:
+               make: Optional[Callable[..., Any]], stacklevel: int) -> Dict[str, Any]:
     given = [k for k in kwargs if k in renames or k in parts]
     news = [f"{renames[k]}=" for k in given if k in renames]
     if any(k in parts for k in given):
         news.insert(0, f"{whole}=")
     warnings.warn(f"{name}({', '.join(k + '=' for k in given)}) is deprecated; use {name}({', '.join(news)})" + _SUFFIX,
-                  DeprecationWarning, stacklevel=3)
+                  DeprecationWarning, stacklevel=stacklevel)
     out = {k: v for k, v in kwargs.items() if k not in renames and k not in parts}
     for k in given:
         if k in renames:

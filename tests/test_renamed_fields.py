@@ -1,0 +1,102 @@
+"""The frame attributes renamed in this release read and construct as before, with one DeprecationWarning each."""
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+
+from olv2bench.frames.frame import Edges, Frame, gt_frame, pred_frame
+from olv2bench.frames.lanesegment import LaneSegmentFrame, ls_gt_frame, ls_pred_frame
+from olv2bench.frames.lanesegment import Polylines as OldHome
+from olv2bench.frames.polylines import Polylines
+from olv2bench.testing import synthetic, synthetic_lanesegment
+
+
+@pytest.fixture(scope="module")
+def frames():
+    gt, pred = synthetic.make_case(synthetic.SceneSpec(frames=1, lanes=4, elements=2), synthetic.PredSpec(seed=3), seed=3)
+    (token, frame), = gt.items()
+    ls_gt = synthetic_lanesegment.make_ls_ground_truth(synthetic_lanesegment.LsSceneSpec(frames=1), seed=3)
+    ls_pred = synthetic_lanesegment.make_ls_predictions(ls_gt)
+    (ls_token, ls_frame), = ls_gt.items()
+    return (gt_frame(token, frame["annotation"]), pred_frame(token, pred["results"][token]["predictions"]),
+            ls_gt_frame(ls_token, ls_frame["annotation"]), ls_pred_frame(ls_token, ls_pred["results"][ls_token]["predictions"]))
+
+
+def _quiet(call):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        return call()
+
+
+def _deprecated(call, replacement):
+    """``call()``, which must warn once, at this file's line, naming ``replacement``."""
+    with pytest.warns(DeprecationWarning) as seen:
+        out = call()
+    mine = [w for w in seen if issubclass(w.category, DeprecationWarning)]
+    assert len(mine) == 1 and replacement in str(mine[0].message), [str(w.message) for w in mine]
+    assert mine[0].filename == __file__
+    return out
+
+
+def _same(a, b):
+    assert type(a) is type(b)
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if dataclasses.is_dataclass(x):
+            _same(x, y)
+        elif isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and np.array_equal(x, y), f.name
+        else:
+            assert x == y, f.name
+
+
+OLD_FRAME = {"lane_xyz": ("lanes.xyz", lambda f: f.lanes.xyz), "lane_offsets": ("lanes.offsets", lambda f: f.lanes.offsets),
+             "lane_rank": ("lanes.rank", lambda f: f.lanes.rank), "lclc": ("Frame.ll", lambda f: f.ll),
+             "lcte": ("Frame.lt", lambda f: f.lt), "topology_lclc": ("topology_ll", lambda f: f.topology_ll),
+             "topology_lcte": ("topology_lt", lambda f: f.topology_lt)}
+OLD_LANESEGMENT = {"topology_lsls": ("topology_ll", lambda f: f.topology_ll),
+                   "topology_lste": ("topology_lt", lambda f: f.topology_lt)}
+
+
+def test_the_old_attribute_names_read_the_new_fields_and_warn(frames):
+    for frame in frames:
+        old = OLD_FRAME if isinstance(frame, Frame) else OLD_LANESEGMENT
+        for name, (replacement, new) in old.items():
+            got = _deprecated(lambda: getattr(frame, name), replacement)  # noqa: B023 (called at once)
+            want = _quiet(lambda: new(frame))  # noqa: B023
+            assert got is want or np.array_equal(got, want), name
+            with pytest.raises(dataclasses.FrozenInstanceError):
+                setattr(frame, name, want)
+    # The new names are the same for both frame kinds, and dense where the topology is sparse.
+    for frame in frames:
+        _quiet(lambda: (frame.ll, frame.lt, frame.topology_ll, frame.topology_lt))  # noqa: B023
+        assert frame.topology_ll.shape == (frame.num_lanes, frame.num_lanes)
+        assert frame.topology_lt.shape == (frame.num_lanes, frame.num_elements)
+    sparse = dataclasses.replace(frames[1], ll=Edges((frames[1].num_lanes,) * 2, np.array([0]), np.array([1]),
+                                                     np.array([0.75])))
+    assert sparse.topology_ll[0, 1] == 0.75 and sparse.topology_ll.sum() == 0.75
+    assert OldHome is Polylines  # still importable where it was
+    assert type(frames[0].lanes) is Polylines and type(frames[2].centerline) is Polylines
+
+
+def test_the_old_constructor_keywords_build_the_same_frame_and_warn(frames):
+    gt, pred, ls_gt, ls_pred = frames
+    kept = {f.name: getattr(pred, f.name) for f in dataclasses.fields(pred) if f.name not in ("lanes", "ll", "lt")}
+    old = _deprecated(lambda: Frame(lane_xyz=pred.lanes.xyz, lane_offsets=pred.lanes.offsets, lane_rank=pred.lanes.rank,
+                                    lclc=pred.ll, lcte=pred.lt, **kept), "Frame(lanes=, ll=, lt=)")
+    _same(old, pred)
+    # dataclasses.replace with an old keyword: the old keyword's value wins, the other parts come from the frame.
+    moved = _deprecated(lambda: dataclasses.replace(gt, lane_xyz=gt.lanes.xyz + 1.0), "lanes=")
+    assert np.array_equal(moved.lanes.xyz, gt.lanes.xyz + 1.0) and moved.lanes.offsets is gt.lanes.offsets
+    cut = _deprecated(lambda: dataclasses.replace(gt, lclc=np.zeros_like(gt.topology_ll)), "ll=")
+    assert not cut.ll.any() and cut.lt is gt.lt
+    with pytest.raises(TypeError, match="lane_offsets="):
+        with pytest.warns(DeprecationWarning):
+            Frame(lane_xyz=pred.lanes.xyz, lclc=pred.ll, lcte=pred.lt, **kept)
+    kept = {f.name: getattr(ls_pred, f.name) for f in dataclasses.fields(ls_pred) if f.name not in ("ll", "lt")}
+    old_ls = _deprecated(lambda: LaneSegmentFrame(topology_lsls=ls_pred.ll, topology_lste=ls_pred.lt, **kept),
+                         "LaneSegmentFrame(ll=, lt=)")
+    _same(old_ls, ls_pred)
+    _same(_quiet(lambda: dataclasses.replace(ls_gt)), ls_gt)
