@@ -105,6 +105,7 @@ def test_float16_box_overflow_is_reproduced_and_warned():
     sub = olv2bench.open_predictions(pred)
     import dataclasses
 
-    frames = {t: dataclasses.replace(f, te_box_rank=np.ones_like(f.te_box_rank)) for t, f in sub.frames.items()}
+    frames = {t: dataclasses.replace(f, elements=dataclasses.replace(f.elements, box_rank=np.ones_like(f.elements.box_rank)))
+              for t, f in sub.frames.items()}
     res32 = olv2bench.evaluate(gt, dataclasses.replace(sub, frames=frames))
     assert res32["DET_t"] > res["DET_t"] + 0.05 and not any("float16" in w for w in res32.warnings)

@@ -208,7 +208,7 @@ def test_writer_keeps_float16_and_float64_exact(tmp_path):
     a = pred["results"][token]["predictions"]["traffic_element"]
     b = back.frames[token]
     for j, te in enumerate(a):
-        assert np.array_equal(te["points"].astype(np.float64), b.te_boxes[j]) and b.te_box_rank[j] == 0
+        assert np.array_equal(te["points"].astype(np.float64), b.elements.boxes[j]) and b.elements.box_rank[j] == 0
 
 
 def test_parquet_gt_and_wrong_kind(tmp_path):

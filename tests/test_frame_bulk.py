@@ -11,6 +11,7 @@ import pytest
 from olv2bench.errors import InputError
 from olv2bench.frames import fields as fields_mod
 from olv2bench.frames import frame as frame_mod
+from olv2bench.frames.fields import TrafficElements
 from olv2bench.frames.polylines import Polylines
 
 TOKEN = ("val", "seg", "1")
@@ -104,7 +105,7 @@ def _same(a, b):
     assert type(a) is type(b)
     for name in a.__dataclass_fields__:
         x, y = getattr(a, name), getattr(b, name)
-        if isinstance(x, Polylines):  # the lanes: field by field too
+        if isinstance(x, (Polylines, TrafficElements)):  # the lanes and the elements: field by field too
             _same(x, y)
         elif isinstance(x, np.ndarray):
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name

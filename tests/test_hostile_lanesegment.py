@@ -189,7 +189,7 @@ def test_te_categories_of_strings_and_huge_ids_are_written(tmp_path):
     pls.write_ls_predictions(pred, tmp_path / "p.parquet")
     back = pls.read_ls_predictions(tmp_path / "p.parquet")
     token = next(iter(back.frames))
-    assert back.frames[token].te_category[0] == "light" and str(back.frames[token].lane_ids[0]) == str(2**64)
+    assert back.frames[token].elements.category[0] == "light" and str(back.frames[token].lane_ids[0]) == str(2**64)
     want = _quiet(olv2bench.evaluate, CASE / "gt.pkl", pred, "v1.1")
     got = _quiet(olv2bench.evaluate, CASE / "gt.pkl", back, "v1.1")
     assert {m: got[m] for m in LS_METRICS} == {m: want[m] for m in LS_METRICS}
@@ -250,7 +250,7 @@ def _fingerprint(frames):
     for token, fr in frames.items():
         out.append((token, [(p.xyz.tobytes(), p.offsets.tobytes(), p.rank.tobytes()) for p in
                             (fr.centerline, fr.left, fr.right, fr.area)],
-                    fr.area_category.tobytes(), fr.te_boxes.tobytes(), fr.te_attr.tobytes(),
+                    fr.area_category.tobytes(), fr.elements.boxes.tobytes(), fr.elements.attr.tobytes(),
                     np.asarray(fr.topology_ll, np.float64).tobytes(), np.asarray(fr.topology_lt, np.float64).tobytes(),
                     None if fr.lane_conf is None else fr.lane_conf.tobytes(),
                     None if fr.area_conf is None else fr.area_conf.tobytes()))

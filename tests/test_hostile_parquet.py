@@ -350,7 +350,7 @@ def test_writer_widens_late_and_keeps_every_frame(tmp_path, precision):
     ref = predictions_from_dict(official)
     for token, fr in back.frames.items():
         want = ref.frames[token]
-        assert np.array_equal(fr.lanes.rank, want.lanes.rank) and np.array_equal(fr.te_box_rank, want.te_box_rank)
+        assert np.array_equal(fr.lanes.rank, want.lanes.rank) and np.array_equal(fr.elements.box_rank, want.elements.box_rank)
         assert all(np.array_equal(x, y) and x.dtype == y.dtype for x, y in zip(fr.lane_points, want.lane_points))
         assert [str(i) for i in fr.lane_ids] == [str(i) for i in want.lane_ids]
 

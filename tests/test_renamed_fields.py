@@ -6,6 +6,7 @@ import warnings
 import numpy as np
 import pytest
 
+from olv2bench.frames.fields import TrafficElements
 from olv2bench.frames.frame import Edges, Frame, gt_frame, pred_frame
 from olv2bench.frames.lanesegment import LaneSegmentFrame, ls_gt_frame, ls_pred_frame
 from olv2bench.frames.lanesegment import Polylines as OldHome
@@ -58,6 +59,11 @@ OLD_FRAME = {"lane_xyz": ("lanes.xyz", lambda f: f.lanes.xyz), "lane_offsets": (
              "topology_lcte": ("topology_lt", lambda f: f.topology_lt)}
 OLD_LANESEGMENT = {"topology_lsls": ("topology_ll", lambda f: f.topology_ll),
                    "topology_lste": ("topology_lt", lambda f: f.topology_lt)}
+OLD_ELEMENTS = {"te_boxes": "boxes", "te_box_rank": "box_rank", "te_attr": "attr", "te_conf": "conf", "te_ids": "ids",
+                "te_category": "category"}
+for _old, _new in OLD_ELEMENTS.items():
+    _read = (f"elements.{_new}", lambda f, new=_new: getattr(f.elements, new))
+    OLD_FRAME[_old] = OLD_LANESEGMENT[_old] = _read
 
 
 def test_the_old_attribute_names_read_the_new_fields_and_warn(frames):
@@ -79,24 +85,34 @@ def test_the_old_attribute_names_read_the_new_fields_and_warn(frames):
     assert sparse.topology_ll[0, 1] == 0.75 and sparse.topology_ll.sum() == 0.75
     assert OldHome is Polylines  # still importable where it was
     assert type(frames[0].lanes) is Polylines and type(frames[2].centerline) is Polylines
+    assert all(type(f.elements) is TrafficElements and f.num_elements == f.elements.count > 0 for f in frames)
+    assert frames[0].elements.conf is None and frames[1].elements.conf is not None
 
 
 def test_the_old_constructor_keywords_build_the_same_frame_and_warn(frames):
     gt, pred, ls_gt, ls_pred = frames
-    kept = {f.name: getattr(pred, f.name) for f in dataclasses.fields(pred) if f.name not in ("lanes", "ll", "lt")}
+    te = {old: getattr(pred.elements, new) for old, new in OLD_ELEMENTS.items()}
+    kept = {f.name: getattr(pred, f.name) for f in dataclasses.fields(pred) if f.name not in ("lanes", "ll", "lt", "elements")}
     old = _deprecated(lambda: Frame(lane_xyz=pred.lanes.xyz, lane_offsets=pred.lanes.offsets, lane_rank=pred.lanes.rank,
-                                    lclc=pred.ll, lcte=pred.lt, **kept), "Frame(lanes=, ll=, lt=)")
+                                    lclc=pred.ll, lcte=pred.lt, **te, **kept), "Frame(lanes=, elements=, ll=, lt=)")
     _same(old, pred)
+    # The elements' ids and categories were optional keywords: they still are.
+    te.pop("te_ids"), te.pop("te_category")
+    bare = _deprecated(lambda: Frame(lanes=pred.lanes, ll=pred.ll, lt=pred.lt, **te, **kept), "elements=")
+    assert bare.elements.ids == () and bare.elements.category == () and bare.elements.attr is pred.elements.attr
     # dataclasses.replace with an old keyword: the old keyword's value wins, the other parts come from the frame.
     moved = _deprecated(lambda: dataclasses.replace(gt, lane_xyz=gt.lanes.xyz + 1.0), "lanes=")
     assert np.array_equal(moved.lanes.xyz, gt.lanes.xyz + 1.0) and moved.lanes.offsets is gt.lanes.offsets
     cut = _deprecated(lambda: dataclasses.replace(gt, lclc=np.zeros_like(gt.topology_ll)), "ll=")
     assert not cut.ll.any() and cut.lt is gt.lt
-    with pytest.raises(TypeError, match="lane_offsets="):
+    moved = _deprecated(lambda: dataclasses.replace(gt, te_attr=gt.elements.attr + 1), "elements=")
+    assert np.array_equal(moved.elements.attr, gt.elements.attr + 1) and moved.elements.boxes is gt.elements.boxes
+    with pytest.raises(TypeError, match="offsets"):  # a part of the lanes alone, without lanes=
         with pytest.warns(DeprecationWarning):
-            Frame(lane_xyz=pred.lanes.xyz, lclc=pred.ll, lcte=pred.lt, **kept)
-    kept = {f.name: getattr(ls_pred, f.name) for f in dataclasses.fields(ls_pred) if f.name not in ("ll", "lt")}
-    old_ls = _deprecated(lambda: LaneSegmentFrame(topology_lsls=ls_pred.ll, topology_lste=ls_pred.lt, **kept),
-                         "LaneSegmentFrame(ll=, lt=)")
+            Frame(lane_xyz=pred.lanes.xyz, lclc=pred.ll, lcte=pred.lt, elements=pred.elements, **kept)
+    kept = {f.name: getattr(ls_pred, f.name) for f in dataclasses.fields(ls_pred) if f.name not in ("ll", "lt", "elements")}
+    te = {old: getattr(ls_pred.elements, new) for old, new in OLD_ELEMENTS.items()}
+    old_ls = _deprecated(lambda: LaneSegmentFrame(topology_lsls=ls_pred.ll, topology_lste=ls_pred.lt, **te, **kept),
+                         "LaneSegmentFrame(elements=, ll=, lt=)")
     _same(old_ls, ls_pred)
     _same(_quiet(lambda: dataclasses.replace(ls_gt)), ls_gt)

@@ -205,7 +205,7 @@ class TrafficElements:
         return TrafficElements(np.zeros((0, 2, 2)), np.zeros(0, np.int8), np.zeros(0, np.int64), np.zeros(0))
 
     def frame_fields(self) -> Dict[str, Any]:
-        """The ``te_*`` keyword arguments of :class:`~olv2bench.frames.frame.Frame` and ``LaneSegmentFrame``."""
+        """The ``te_*`` keyword arguments the frames took before this release (deprecated: give ``elements=``)."""
         return {"te_boxes": self.boxes, "te_box_rank": self.box_rank, "te_attr": self.attr, "te_conf": self.conf,
                 "te_ids": self.ids, "te_category": self.category}
 

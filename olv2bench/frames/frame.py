@@ -35,7 +35,7 @@ from .fields import (
     valid_traffic_elements,
 )
 from .polylines import Polylines
-from .renamed import renamed_keywords, warn_renamed
+from .renamed import Group, TrafficElementNames, renamed_keywords, warn_renamed
 
 __all__ = ["Token", "Frame", "Edges", "dense", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
 
@@ -74,15 +74,20 @@ class Edges:
         return out
 
 
+#: The traffic-element keywords before this release (both frame kinds).
+TE_NAMES = Group("elements", {"te_boxes": "boxes", "te_box_rank": "box_rank", "te_attr": "attr", "te_conf": "conf",
+                              "te_ids": "ids", "te_category": "category"}, TrafficElements)
+
+
 def dense(matrix: Any) -> np.ndarray:
     """A topology matrix as given (a dense array or :class:`Edges`) as a dense array."""
     return matrix.dense() if isinstance(matrix, Edges) else matrix
 
 
-@renamed_keywords({"lclc": "ll", "lcte": "lt"}, {"lane_xyz": "xyz", "lane_offsets": "offsets", "lane_rank": "rank"},
-                  "lanes", Polylines)
+@renamed_keywords({"lclc": "ll", "lcte": "lt"}, (
+    Group("lanes", {"lane_xyz": "xyz", "lane_offsets": "offsets", "lane_rank": "rank"}, Polylines), TE_NAMES))
 @dataclasses.dataclass(frozen=True, eq=False)
-class Frame:
+class Frame(TrafficElementNames):
     """One frame of lanes, traffic elements and topology.
 
     Attributes
@@ -95,21 +100,20 @@ class Frame:
         precision each lane was given in.
     lane_conf : numpy.ndarray of float64, shape (L,), or None
         Lane confidences (None for ground truth).
-    te_boxes : numpy.ndarray of float64, shape (T, 2, 2)
-        Traffic-element corners ``[[x1, y1], [x2, y2]]`` in pixels.
-    te_box_rank : numpy.ndarray of int8, shape (T,)
-        Precision of each given box: 0 float16, 1 float32, 2 float64.
-    te_attr : numpy.ndarray of int64, shape (T,)
-        Attribute codes: 0..12, or any other integer, which matches no
-        attribute class (as in the kit; counted by :mod:`.rules`).
-    te_conf : numpy.ndarray of float64, shape (T,), or None
+    elements : TrafficElements
+        The ``T`` traffic elements: corners ``[[x1, y1], [x2, y2]]`` in
+        pixels (``boxes``) and the precision each came in (``box_rank``),
+        attribute codes (``attr``: 0..12, or any other integer, which matches
+        no attribute class, as in the kit; counted by :mod:`.rules`),
+        confidences (``conf``, None for ground truth), ``ids`` and
+        ``category`` (carried, not scored).
     ll : numpy.ndarray of shape (L, L), or Edges
         Lane-lane topology (the official ``topology_lclc``; TOP_ll), dense
         (any float dtype) or as sparse edges; :attr:`topology_ll` gives it dense.
     lt : numpy.ndarray of shape (L, T), or Edges
         Lane-element topology (the official ``topology_lcte``; TOP_lt);
         :attr:`topology_lt` gives it dense.
-    lane_ids, te_ids, te_category : tuple
+    lane_ids : tuple
         Carried, not scored.
     lane_intersection : numpy.ndarray of bool, shape (L,), or None
         Ground truth's ``is_intersection_or_connector`` flag of each lane;
@@ -117,23 +121,19 @@ class Frame:
         Only the intersection breakdown reads it.
 
     The names before this release (``lane_xyz``, ``lane_offsets``,
-    ``lane_rank``, ``lclc``, ``lcte``, ``topology_lclc``, ``topology_lcte``)
-    still read, and still construct, with a DeprecationWarning
-    (:mod:`olv2bench.frames.renamed`).
+    ``lane_rank``, ``lclc``, ``lcte``, ``topology_lclc``, ``topology_lcte``,
+    ``te_boxes``, ``te_box_rank``, ``te_attr``, ``te_conf``, ``te_ids``,
+    ``te_category``) still read, and still construct, with a
+    DeprecationWarning (:mod:`olv2bench.frames.renamed`).
     """
 
     token: Token
     lanes: Polylines
     lane_conf: Optional[np.ndarray]
-    te_boxes: np.ndarray
-    te_box_rank: np.ndarray
-    te_attr: np.ndarray
-    te_conf: Optional[np.ndarray]
+    elements: TrafficElements
     ll: Any
     lt: Any
     lane_ids: Tuple[Any, ...] = ()
-    te_ids: Tuple[Any, ...] = ()
-    te_category: Tuple[Any, ...] = ()
     lane_intersection: Optional[np.ndarray] = None
 
     @property
@@ -157,7 +157,7 @@ class Frame:
 
     @property
     def num_elements(self) -> int:
-        return len(self.te_attr)
+        return self.elements.count
 
     @property
     def confidences(self) -> Tuple[np.ndarray, np.ndarray]:
@@ -168,9 +168,10 @@ class Frame:
         ValueError
             On a ground-truth frame (it has no confidences).
         """
-        if self.lane_conf is None or self.te_conf is None:
+        te_conf = self.elements.conf
+        if self.lane_conf is None or te_conf is None:
             raise ValueError(f"frame {'/'.join(self.token)} is ground truth: it has no confidences")
-        return self.lane_conf, self.te_conf
+        return self.lane_conf, te_conf
 
     # The names before this release, for one release (olv2bench.frames.renamed).
     @property
@@ -335,7 +336,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
         lt=lcte,
         lane_ids=tuple(lane_ids),
         lane_intersection=intersection,
-        **elements.frame_fields(),
+        elements=elements,
     )
 
 
@@ -390,5 +391,5 @@ def empty_pred_frame(token: Token) -> Frame:
         lane_conf=np.zeros(0),
         ll=np.zeros((0, 0)),
         lt=np.zeros((0, 0)),
-        **TrafficElements.empty().frame_fields(),
+        elements=TrafficElements.empty(),
     )

@@ -31,9 +31,9 @@ from .fields import (
     valid_scalar,
     valid_traffic_elements,
 )
-from .frame import INTERSECTION_KEY, Token, as_token, check_unique_ids, dense
+from .frame import INTERSECTION_KEY, TE_NAMES, Token, as_token, check_unique_ids, dense
 from .polylines import Polylines
-from .renamed import renamed_keywords, warn_renamed
+from .renamed import TrafficElementNames, renamed_keywords, warn_renamed
 
 __all__ = ["Polylines", "LaneSegmentFrame", "ls_gt_frame", "ls_pred_frame", "ls_empty_pred_frame",
            "LANE_SEGMENT_KEYS", "is_lanesegment_dict"]
@@ -62,9 +62,9 @@ def is_lanesegment_dict(data: Any) -> bool:
                                       and any(k in data for k in _LANESEGMENT_ONLY_KEYS))
 
 
-@renamed_keywords({"topology_lsls": "ll", "topology_lste": "lt"})
+@renamed_keywords({"topology_lsls": "ll", "topology_lste": "lt"}, (TE_NAMES,))
 @dataclasses.dataclass(frozen=True, eq=False)
-class LaneSegmentFrame:
+class LaneSegmentFrame(TrafficElementNames):
     """One frame of the lane-segment task.
 
     Attributes
@@ -78,10 +78,8 @@ class LaneSegmentFrame:
     area_category : numpy.ndarray of int64, shape (A,)
         1 pedestrian crossing, 2 road boundary (others are carried, never scored).
     area_conf : numpy.ndarray of float64, shape (A,), or None
-    te_boxes : numpy.ndarray of float64, shape (T, 2, 2)
-    te_box_rank : numpy.ndarray of int8, shape (T,)
-    te_attr : numpy.ndarray of int64, shape (T,)
-    te_conf : numpy.ndarray of float64, shape (T,), or None
+    elements : TrafficElements
+        The ``T`` traffic elements, as a :class:`~olv2bench.frames.frame.Frame` holds them.
     ll : numpy.ndarray, shape (L, L)
         Lane-lane topology (the official ``topology_lsls``; TOP_ll):
         ``[i, j]``, segment j follows segment i (GT 0/1, predictions
@@ -90,16 +88,17 @@ class LaneSegmentFrame:
     lt : numpy.ndarray, shape (L, T)
         Lane-element topology (the official ``topology_lste``; TOP_lt):
         ``[i, j]``, element j governs segment i.
-    lane_ids, area_ids, te_ids, te_category : tuple
+    lane_ids, area_ids : tuple
         Carried, not scored (laneline types are never read).
     lane_intersection : numpy.ndarray of bool, shape (L,), or None
         Ground truth's ``is_intersection_or_connector`` flag of each segment;
         None for predictions and for GT where a segment lacks it. Only the
         intersection breakdown reads it.
 
-    The names before this release (``topology_lsls``, ``topology_lste``)
-    still read, and still construct, with a DeprecationWarning
-    (:mod:`olv2bench.frames.renamed`).
+    The names before this release (``topology_lsls``, ``topology_lste``,
+    ``te_boxes``, ``te_box_rank``, ``te_attr``, ``te_conf``, ``te_ids``,
+    ``te_category``) still read, and still construct, with a
+    DeprecationWarning (:mod:`olv2bench.frames.renamed`).
     """
 
     token: Token
@@ -110,16 +109,11 @@ class LaneSegmentFrame:
     area: Polylines
     area_category: np.ndarray
     area_conf: Optional[np.ndarray]
-    te_boxes: np.ndarray
-    te_box_rank: np.ndarray
-    te_attr: np.ndarray
-    te_conf: Optional[np.ndarray]
+    elements: TrafficElements
     ll: np.ndarray
     lt: np.ndarray
     lane_ids: Tuple[Any, ...] = ()
     area_ids: Tuple[Any, ...] = ()
-    te_ids: Tuple[Any, ...] = ()
-    te_category: Tuple[Any, ...] = ()
     lane_intersection: Optional[np.ndarray] = None
 
     @property
@@ -142,7 +136,7 @@ class LaneSegmentFrame:
 
     @property
     def num_elements(self) -> int:
-        return len(self.te_attr)
+        return self.elements.count
 
     # The names before this release, for one release (olv2bench.frames.renamed).
     @property
@@ -283,7 +277,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
         lane_ids=tuple(lane_ids),
         area_ids=tuple(area_ids),
         lane_intersection=intersection,
-        **elements.frame_fields(),
+        elements=elements,
     )
 
 
@@ -310,5 +304,5 @@ def ls_empty_pred_frame(token: Token) -> LaneSegmentFrame:
         area_conf=np.zeros(0),
         ll=np.zeros((0, 0)),
         lt=np.zeros((0, 0)),
-        **TrafficElements.empty().frame_fields(),
+        elements=TrafficElements.empty(),
     )

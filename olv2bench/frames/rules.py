@@ -143,15 +143,15 @@ def lane_out_of_range(frame: Any) -> RangeCounts:
     frame (:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`, which
     has areas); both hold their topology as ``ll`` / ``lt``.
     """
-    boxes = frame.te_boxes
+    boxes = frame.elements.boxes
     inverted = int(np.count_nonzero((boxes[:, 1, 0] < boxes[:, 0, 0]) | (boxes[:, 1, 1] < boxes[:, 0, 1]))) if len(
         boxes) else 0
     predictions = frame.lane_conf is not None
     lane_c = _outside_unit(frame.lane_conf) if predictions else 0
-    te_c = _outside_unit(frame.te_conf) if predictions else 0
+    te_c = _outside_unit(frame.elements.conf) if predictions else 0
     topo = (_outside_unit(_topology_values(frame.ll)) + _outside_unit(_topology_values(frame.lt))) if predictions else 0
     area_c = _outside_unit(getattr(frame, "area_conf", None)) if predictions else 0
-    attrs = frame.te_attr
+    attrs = frame.elements.attr
     attr = int(np.count_nonzero((attrs < 0) | (attrs >= NUM_ATTRIBUTES))) if len(attrs) else 0
     any_ = 1 if (inverted or lane_c or te_c or topo or area_c or attr) else 0
     return RangeCounts(lane_c, te_c, inverted, topo, any_, area_c, attr)

@@ -482,9 +482,9 @@ def written_meta(ground_truth: GroundTruth, token: Token, writer: str) -> Dict[s
 def element_dicts(frame: Any) -> List[Dict[str, Any]]:
     """A frame's traffic elements as the dataset's JSON objects (any task); ids and categories as given."""
     return [
-        {"id": json_scalar(frame.te_ids[j]) if frame.te_ids else j,
-         "category": json_scalar(frame.te_category[j]) if frame.te_category else None,
-         "attribute": int(frame.te_attr[j]), "points": frame.te_boxes[j].tolist()}
+        {"id": json_scalar(frame.elements.ids[j]) if frame.elements.ids else j,
+         "category": json_scalar(frame.elements.category[j]) if frame.elements.category else None,
+         "attribute": int(frame.elements.attr[j]), "points": frame.elements.boxes[j].tolist()}
         for j in range(frame.num_elements)
     ]
 

@@ -29,7 +29,7 @@ from ..frames.checks import (
     topology_problem,
 )
 from ..frames.dataset import FrameMeta, GroundTruth, Predictions, submission_metadata
-from ..frames.fields import RANK_DTYPE
+from ..frames.fields import RANK_DTYPE, TrafficElements
 from ..frames.frame import Edges, Frame, Token, as_token, narrowest_rank, pred_frame
 from ..frames.polylines import Polylines
 from ..frames.rules import warn_out_of_range
@@ -192,15 +192,15 @@ def _encode(frames: Sequence[Frame], kind: str, keep_all_edges: bool,
         flat = fr.lanes.xyz.astype(np.float64).reshape(-1)
         cols["lane_points"].append([flat[3 * o[i] : 3 * o[i + 1]] for i in range(fr.num_lanes)])
         cols["lane_points_bits"].append([BITS_OF_RANK[int(r)] for r in fr.lanes.rank])
-        cols["te_id"].append(list(fr.te_ids))
-        cols["te_category"].append(list(fr.te_category))
-        attrs = np.asarray(fr.te_attr)
+        cols["te_id"].append(list(fr.elements.ids))
+        cols["te_category"].append(list(fr.elements.category))
+        attrs = np.asarray(fr.elements.attr)
         if len(attrs) and (attrs.min() < -128 or attrs.max() > 127):  # the column is int8: never wrap a code
             raise InputError(f"a traffic-element attribute code ({int(attrs[(attrs < -128) | (attrs > 127)][0])}) does "
                              "not fit this format's int8 column", token=fr.token)
         cols["te_attribute"].append(attrs.astype(np.int8))
-        cols["te_box"].append(list(fr.te_boxes.reshape(-1, 4)))
-        cols["te_box_bits"].append([BITS_OF_RANK[int(r)] for r in fr.te_box_rank])
+        cols["te_box"].append(list(fr.elements.boxes.reshape(-1, 4)))
+        cols["te_box_bits"].append([BITS_OF_RANK[int(r)] for r in fr.elements.box_rank])
         a, b, c = _edges(fr.topology_ll, pred, keep_all_edges)
         cols["lclc_from"].append(a)
         cols["lclc_to"].append(b)
@@ -212,7 +212,7 @@ def _encode(frames: Sequence[Frame], kind: str, keep_all_edges: bool,
             cols["lane_intersection"].append(None if flags is None else flags.tolist())
         if pred:
             cols["lane_confidence"].append(fr.lane_conf)
-            cols["te_confidence"].append(fr.te_conf)
+            cols["te_confidence"].append(fr.elements.conf)
             cols["lclc_confidence"].append(c)
             cols["lcte_confidence"].append(c2)
     if pred:
@@ -233,11 +233,11 @@ def _float_values(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> D
     cat = lambda parts: np.concatenate(parts) if parts else np.zeros(0)  # noqa: E731
     out = {
         "lane_points": cat([f.lanes.xyz.reshape(-1) for f in frames]),
-        "te_box": cat([f.te_boxes.reshape(-1) for f in frames]),
+        "te_box": cat([f.elements.boxes.reshape(-1) for f in frames]),
     }
     if kind == "predictions":
         out["lane_confidence"] = cat([f.lane_conf for f in frames])
-        out["te_confidence"] = cat([f.te_conf for f in frames])
+        out["te_confidence"] = cat([f.elements.conf for f in frames])
         out["lclc_confidence"] = cat([_edges(f.topology_ll, True, keep_all_edges)[2] for f in frames])
         out["lcte_confidence"] = cat([_edges(f.topology_lt, True, keep_all_edges)[2] for f in frames])
     return out
@@ -247,8 +247,8 @@ def _ranks(frames: Sequence[Frame], kind: str, keep_all_edges: bool) -> Dict[str
     """The narrowest exact type of every column whose type the writer chooses."""
     out = {name: narrowest_rank(v) for name, v in _float_values(frames, kind, keep_all_edges).items()}
     out["lane_id"] = _int_kind((i for f in frames for i in f.lane_ids), _INT64, False)
-    out["te_id"] = _int_kind((i for f in frames for i in f.te_ids), _INT64, False)
-    out["te_category"] = _int_kind((c for f in frames for c in f.te_category), _INT16, True)
+    out["te_id"] = _int_kind((i for f in frames for i in f.elements.ids), _INT64, False)
+    out["te_category"] = _int_kind((c for f in frames for c in f.elements.category), _INT16, True)
     return out
 
 
@@ -810,15 +810,17 @@ def _decode(table, pred: bool, source: str, row0: int) -> List[Frame]:  # noqa: 
                 token=tokens[f],
                 lanes=Polylines(xyz.astype(widest, copy=False), offsets.astype(np.int64), ranks),
                 lane_conf=per_lane["lane_confidence"][1][la:lb] if pred else None,
-                te_boxes=boxes_all[ta:tb].reshape(T, 2, 2).astype(np.float64),
-                te_box_rank=te_rank[ta:tb],
-                te_attr=attrs_all[ta:tb],
-                te_conf=per_te["te_confidence"][1][ta:tb] if pred else None,
+                elements=TrafficElements(
+                    boxes=boxes_all[ta:tb].reshape(T, 2, 2).astype(np.float64),
+                    box_rank=te_rank[ta:tb],
+                    attr=attrs_all[ta:tb],
+                    conf=per_te["te_confidence"][1][ta:tb] if pred else None,
+                    ids=tuple(tids),
+                    category=tuple(te_cat[ta:tb]),
+                ),
                 ll=mats[0],
                 lt=mats[1],
                 lane_ids=tuple(lids),
-                te_ids=tuple(tids),
-                te_category=tuple(te_cat[ta:tb]),
                 lane_intersection=flags[f],
             )
         )

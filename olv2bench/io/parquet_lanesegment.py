@@ -43,7 +43,7 @@ from ..constants import EDGE_CONFIDENCE_THRESHOLD, INT64_MAX, INT64_MIN, NUM_ATT
 from ..errors import InputError
 from ..frames.checks import MIN_POINTS_GT, MIN_POINTS_PRED, box_problem, edge_problem, lane_problem
 from ..frames.dataset import FrameMeta, GroundTruth, Predictions
-from ..frames.fields import RANK_DTYPE
+from ..frames.fields import RANK_DTYPE, TrafficElements
 from ..frames.frame import INTERSECTION_KEY, as_token, check_unique_ids, narrowest_rank
 from ..frames.lanesegment import LaneSegmentFrame, ls_gt_frame, ls_pred_frame
 from ..frames.polylines import Polylines
@@ -159,11 +159,11 @@ def _columns(frames: List[LaneSegmentFrame], pred: bool, keep_all_edges: bool) -
         put("area_category", [int(c) for c in fr.area_category])
         put("area_points", [_flat(fr.area.line(i)) for i in range(fr.num_areas)])
         put("area_points_bits", [BITS_OF_RANK[int(r)] for r in fr.area.rank])
-        put("te_id", list(fr.te_ids) if fr.te_ids else list(range(fr.num_elements)))
-        put("te_category", list(fr.te_category) if fr.te_category else [None] * fr.num_elements)
-        put("te_attribute", [int(a) for a in fr.te_attr])
-        put("te_box", [fr.te_boxes[j].reshape(-1) for j in range(fr.num_elements)])
-        put("te_box_bits", [BITS_OF_RANK[int(r)] for r in fr.te_box_rank])
+        put("te_id", list(fr.elements.ids) if fr.elements.ids else list(range(fr.num_elements)))
+        put("te_category", list(fr.elements.category) if fr.elements.category else [None] * fr.num_elements)
+        put("te_attribute", [int(a) for a in fr.elements.attr])
+        put("te_box", [fr.elements.boxes[j].reshape(-1) for j in range(fr.num_elements)])
+        put("te_box_bits", [BITS_OF_RANK[int(r)] for r in fr.elements.box_rank])
         for name, mat, a, b in (("lsls", fr.topology_ll, "from", "to"), ("lste", fr.topology_lt, "lane", "element")):
             m = np.asarray(mat, dtype=np.float64)
             sel = (m != 0) if (not pred or keep_all_edges) else (m > _EDGE_THRESHOLD)
@@ -175,7 +175,7 @@ def _columns(frames: List[LaneSegmentFrame], pred: bool, keep_all_edges: bool) -
         if pred:
             put("ls_confidence", np.asarray(fr.lane_conf, dtype=np.float64))
             put("area_confidence", np.asarray(fr.area_conf, dtype=np.float64))
-            put("te_confidence", np.asarray(fr.te_conf, dtype=np.float64))
+            put("te_confidence", np.asarray(fr.elements.conf, dtype=np.float64))
     if not frames:  # no frame to name the columns: every column the reader expects, empty
         pa, _ = pyarrow_modules()
         for name, _typ in _expected_schema(pa, "predictions" if pred else "ground_truth"):
@@ -563,16 +563,18 @@ def _fast_frames(cols: Dict[str, _Column], pred: bool,
             area=areas[f],
             area_category=area_cat[a0:a1].astype(np.int64),
             area_conf=conf["area"][a0:a1] if pred else None,
-            te_boxes=box64[t0:t1],
-            te_box_rank=te_rank[t0:t1],
-            te_attr=te_attr[t0:t1].astype(np.int64),
-            te_conf=conf["te"][t0:t1] if pred else None,
+            elements=TrafficElements(
+                boxes=box64[t0:t1],
+                box_rank=te_rank[t0:t1],
+                attr=te_attr[t0:t1].astype(np.int64),
+                conf=conf["te"][t0:t1] if pred else None,
+                ids=te_ids,
+                category=tuple(te_cat.values[t0:t1].tolist()),
+            ),
             ll=mats[0],
             lt=mats[1],
             lane_ids=lane_ids,
             area_ids=area_ids,
-            te_ids=te_ids,
-            te_category=tuple(te_cat.values[t0:t1].tolist()),
         ))
     return frames
 

@@ -139,6 +139,9 @@ class _Encoder:
             return {"P": [self.value(x.xyz), self.value(x.offsets), self.value(x.rank)]}
         if name == "Edges":
             return {"E": [list(x.shape), self.value(x.rows), self.value(x.cols), self.value(x.values)]}
+        if name == "TrafficElements":
+            return {"TE": [self.value(x.boxes), self.value(x.box_rank), self.value(x.attr), self.value(x.conf),
+                           self.value(x.ids), self.value(x.category)]}
         raise TypeError(f"cannot hand back a {name}")
 
 
@@ -252,18 +255,27 @@ class _Decoder:
             if not all(type(kv) is list and len(kv) == 2 for kv in items):
                 raise Malformed("dict")
             return {k: x for k, x in items}
-        if tag == "P" and len(items) == 3:
-            from ..frames.polylines import Polylines
-
-            return Polylines(*items)
-        if tag == "E" and len(items) == 4 and type(items[0]) is list:
-            from ..frames.frame import Edges
-
-            return Edges(tuple(items[0]), *items[1:])
-        raise Malformed(f"tag {tag!r}")
+        return _frame_part(tag, items)
 
 
 _INT_STR = frozenset([int, str])
+
+
+def _frame_part(tag: str, items: List[Any]) -> Any:
+    """A frame's polylines, traffic elements or sparse edges, from their tag and items."""
+    if tag == "P" and len(items) == 3:
+        from ..frames.polylines import Polylines
+
+        return Polylines(*items)
+    if tag == "TE" and len(items) == 6:
+        from ..frames.fields import TrafficElements
+
+        return TrafficElements(*items)
+    if tag == "E" and len(items) == 4 and type(items[0]) is list:
+        from ..frames.frame import Edges
+
+        return Edges(tuple(items[0]), *items[1:])
+    raise Malformed(f"tag {tag!r}")
 
 
 # --- frames: what the caller checks before using them --------------------------------------
@@ -337,12 +349,15 @@ def _check_frame(name: str, f: Dict[str, Any]) -> None:
     tok = f["token"]
     if type(tok) is not tuple or len(tok) != 3 or not all(type(t) is str for t in tok):
         raise Malformed("token")
-    T = len(_arr(f["te_attr"], "te_attr", "i", (None,), np.int64))
-    _arr(f["te_boxes"], "te_boxes", "f", (T, 2, 2), np.float64)
-    _ranks(f["te_box_rank"], "te_box_rank", T)
-    _optional(f["te_conf"], "te_conf", "f", (T,), np.float64)
-    _ids(f["te_ids"], "te_ids", T)
-    _ids(f["te_category"], "te_category", T)
+    te = f["elements"]
+    if type(te).__name__ != "TrafficElements":
+        raise Malformed("elements")
+    T = len(_arr(te.attr, "te_attr", "i", (None,), np.int64))
+    _arr(te.boxes, "te_boxes", "f", (T, 2, 2), np.float64)
+    _ranks(te.box_rank, "te_box_rank", T)
+    _optional(te.conf, "te_conf", "f", (T,), np.float64)
+    _ids(te.ids, "te_ids", T)
+    _ids(te.category, "te_category", T)
     if name == "Frame":
         L = _lines(f["lanes"], "lanes")
         _matrix(f["ll"], "ll", (L, L))

@@ -36,13 +36,13 @@ def _elements(frame: Any, predictions: bool, first_id: int) -> List[Dict[str, An
     elements = []
     for j in range(frame.num_elements):
         te = {
-            "id": frame.te_ids[j] if frame.te_ids else first_id + j,
-            "category": frame.te_category[j] if frame.te_category else None,
-            "attribute": int(frame.te_attr[j]),
-            "points": frame.te_boxes[j].astype(RANK_DTYPE[int(frame.te_box_rank[j])]),
+            "id": frame.elements.ids[j] if frame.elements.ids else first_id + j,
+            "category": frame.elements.category[j] if frame.elements.category else None,
+            "attribute": int(frame.elements.attr[j]),
+            "points": frame.elements.boxes[j].astype(RANK_DTYPE[int(frame.elements.box_rank[j])]),
         }
         if predictions:
-            te["confidence"] = float(frame.te_conf[j])
+            te["confidence"] = float(frame.elements.conf[j])
         elements.append(te)
     return elements
 

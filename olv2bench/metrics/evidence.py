@@ -161,11 +161,11 @@ def frames_evidence(
                 lane_tp=m.lane_tp,
                 lane_match=m.lane_match,
                 te_conf=te_conf,
-                te_attr=p.te_attr,
+                te_attr=p.elements.attr,
                 te_tp=m.te_tp,
                 te_match=m.te_match,
                 te_tp_attr=m.te_tp_attr,
-                gt_attr_counts=attribute_counts(g.te_attr),
+                gt_attr_counts=attribute_counts(g.elements.attr),
                 top=top,
                 te_overflow=m.te_overflow,
                 fscore=f_counts,
@@ -193,13 +193,13 @@ def te_matches(pairs: Sequence[Tuple[Any, Any]], config: EvalConfig) -> List[Ele
     """
     tie = config.tie_order
     thr = config.te_iou_distance_threshold
-    confs = [np.zeros(0) if p.te_conf is None else p.te_conf for _, p in pairs]
+    confs = [np.zeros(0) if p.elements.conf is None else p.elements.conf for _, p in pairs]
     orders = kit_orders(confs, tie)
-    attr_orders = class_orders(confs, [p.te_attr for _, p in pairs], tie)
-    dists = [geometry.te_distance_matrix(g.te_boxes, g.te_box_rank, p.te_boxes, p.te_box_rank) for g, p in pairs]
+    attr_orders = class_orders(confs, [p.elements.attr for _, p in pairs], tie)
+    dists = [geometry.te_distance_matrix(g.elements.boxes, g.elements.box_rank, p.elements.boxes, p.elements.box_rank) for g, p in pairs]
     plain = greedy_match_frames(dists, orders, (thr,))
     # Per attribute: GT and predictions filtered alike, matched on their own.
-    by_attr = class_matches_frames(dists, [g.te_attr for g, _ in pairs], [p.te_attr for _, p in pairs], attr_orders,
+    by_attr = class_matches_frames(dists, [g.elements.attr for g, _ in pairs], [p.elements.attr for _, p in pairs], attr_orders,
                                    (thr,))
     return [
         ElementMatches(
@@ -207,7 +207,7 @@ def te_matches(pairs: Sequence[Tuple[Any, Any]], config: EvalConfig) -> List[Ele
             te_tp=tp[0],
             te_match=match[0],
             te_tp_attr=attr_tp[0],
-            te_overflow=int(geometry.float16_area_overflow(p.te_boxes, p.te_box_rank).sum()),
+            te_overflow=int(geometry.float16_area_overflow(p.elements.boxes, p.elements.box_rank).sum()),
         )
         for (_, p), order, (tp, match), attr_tp in zip(pairs, orders, plain, by_attr)
     ]

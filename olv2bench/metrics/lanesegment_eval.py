@@ -280,7 +280,7 @@ def _evidence(
         items = [
             TopInputs(g.topology_ll, g.topology_lt, p.topology_ll, p.topology_lt, _conf(p.lane_conf),
                       lane_order, lane[proto][0], lane[proto][1], g.num_lanes,
-                      _conf(p.te_conf), te.te_order, te.te_tp, te.te_match, g.num_elements)
+                      _conf(p.elements.conf), te.te_order, te.te_tp, te.te_match, g.num_elements)
             for (g, p), (te, lane_order, lane, _) in zip(pairs, frames)
         ]
         for f, t in enumerate(top_evidence(items, config, group)):
@@ -301,12 +301,12 @@ def _evidence(
                 area_category=p.area_category,
                 area_tp=area,
                 gt_area_counts=(g.area_category[:, None] == cats[None, :]).sum(axis=0).astype(np.int64),
-                te_conf=_conf(p.te_conf),
-                te_attr=p.te_attr,
+                te_conf=_conf(p.elements.conf),
+                te_attr=p.elements.attr,
                 te_tp=te.te_tp,
                 te_match=te.te_match,
                 te_tp_attr=te.te_tp_attr,
-                gt_attr_counts=attribute_counts(g.te_attr),
+                gt_attr_counts=attribute_counts(g.elements.attr),
                 top=top,
                 te_overflow=te.te_overflow,
             )

@@ -236,8 +236,8 @@ def reference_scores(
                     row.append(config.sentinel_distance_m)
             rows.append(row)
         lane_d.append(rows)
-        gboxes = [b.astype(_DTYPES[k]) for b, k in zip(g.te_boxes, g.te_box_rank)]
-        pboxes = [b.astype(_DTYPES[k]) for b, k in zip(p.te_boxes, p.te_box_rank)]
+        gboxes = [b.astype(_DTYPES[k]) for b, k in zip(g.elements.boxes, g.elements.box_rank)]
+        pboxes = [b.astype(_DTYPES[k]) for b, k in zip(p.elements.boxes, p.elements.box_rank)]
         te_d.append([[iou_distance(gb, pb) for pb in pboxes] for gb in gboxes])
 
     lane_aps, lane_match = [], {}
@@ -256,8 +256,8 @@ def reference_scores(
     for a in range(NUM_ATTRIBUTES):
         confs, tps, n_gt = [], [], 0
         for f, (g, p) in enumerate(zip(gts, preds)):
-            gi = [i for i in range(g.num_elements) if g.te_attr[i] == a]
-            pi = [i for i in range(p.num_elements) if p.te_attr[i] == a]
+            gi = [i for i in range(g.num_elements) if g.elements.attr[i] == a]
+            pi = [i for i in range(p.num_elements) if p.elements.attr[i] == a]
             sub = [[te_d[f][i][j] for j in pi] for i in gi]
             tp, _ = _tpfp(sub, [p.confidences[1][j] for j in pi], config.te_iou_distance_threshold, tie)
             confs += [p.confidences[1][j] for j in pi]
