@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import operator
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -37,7 +37,7 @@ from .fields import (
 from .polylines import Polylines
 from .renamed import Group, TrafficElementNames, renamed_keywords, warn_renamed
 
-__all__ = ["Token", "Frame", "Edges", "dense", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
+__all__ = ["Token", "Frame", "FrameBase", "Edges", "dense", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
 
 Token = Tuple[str, str, str]
 
@@ -84,10 +84,33 @@ def dense(matrix: Any) -> np.ndarray:
     return matrix.dense() if isinstance(matrix, Edges) else matrix
 
 
+class FrameBase(TrafficElementNames):
+    """What both frame kinds read alike: the topology (``ll``, ``lt``), dense, and the traffic elements."""
+
+    if TYPE_CHECKING:
+        ll: Any
+        lt: Any
+        elements: TrafficElements
+
+    @property
+    def topology_ll(self) -> np.ndarray:
+        """Lane-lane topology as a dense ``(L, L)`` array."""
+        return dense(self.ll)
+
+    @property
+    def topology_lt(self) -> np.ndarray:
+        """Lane-element topology as a dense ``(L, T)`` array."""
+        return dense(self.lt)
+
+    @property
+    def num_elements(self) -> int:
+        return self.elements.count
+
+
 @renamed_keywords({"lclc": "ll", "lcte": "lt"}, (
     Group("lanes", {"lane_xyz": "xyz", "lane_offsets": "offsets", "lane_rank": "rank"}, Polylines), TE_NAMES))
 @dataclasses.dataclass(frozen=True, eq=False)
-class Frame(TrafficElementNames):
+class Frame(FrameBase):
     """One frame of lanes, traffic elements and topology.
 
     Attributes
@@ -137,16 +160,6 @@ class Frame(TrafficElementNames):
     lane_intersection: Optional[np.ndarray] = None
 
     @property
-    def topology_ll(self) -> np.ndarray:
-        """Lane-lane topology as a dense ``(L, L)`` array."""
-        return dense(self.ll)
-
-    @property
-    def topology_lt(self) -> np.ndarray:
-        """Lane-element topology as a dense ``(L, T)`` array."""
-        return dense(self.lt)
-
-    @property
     def num_lanes(self) -> int:
         return self.lanes.count
 
@@ -154,10 +167,6 @@ class Frame(TrafficElementNames):
     def lane_points(self) -> Tuple[np.ndarray, ...]:
         """Each lane's points in the dtype it was given in (exact: upcasts are exact)."""
         return tuple(map(self.lanes.line, range(self.num_lanes)))
-
-    @property
-    def num_elements(self) -> int:
-        return self.elements.count
 
     @property
     def confidences(self) -> Tuple[np.ndarray, np.ndarray]:

@@ -31,9 +31,9 @@ from .fields import (
     valid_scalar,
     valid_traffic_elements,
 )
-from .frame import INTERSECTION_KEY, TE_NAMES, Token, as_token, check_unique_ids, dense
+from .frame import INTERSECTION_KEY, TE_NAMES, FrameBase, Token, as_token, check_unique_ids
 from .polylines import Polylines
-from .renamed import TrafficElementNames, renamed_keywords, warn_renamed
+from .renamed import renamed_keywords, warn_renamed
 
 __all__ = ["Polylines", "LaneSegmentFrame", "ls_gt_frame", "ls_pred_frame", "ls_empty_pred_frame",
            "LANE_SEGMENT_KEYS", "is_lanesegment_dict"]
@@ -64,7 +64,7 @@ def is_lanesegment_dict(data: Any) -> bool:
 
 @renamed_keywords({"topology_lsls": "ll", "topology_lste": "lt"}, (TE_NAMES,))
 @dataclasses.dataclass(frozen=True, eq=False)
-class LaneSegmentFrame(TrafficElementNames):
+class LaneSegmentFrame(FrameBase):
     """One frame of the lane-segment task.
 
     Attributes
@@ -117,26 +117,12 @@ class LaneSegmentFrame(TrafficElementNames):
     lane_intersection: Optional[np.ndarray] = None
 
     @property
-    def topology_ll(self) -> np.ndarray:
-        """Lane-lane topology as a dense ``(L, L)`` array."""
-        return dense(self.ll)
-
-    @property
-    def topology_lt(self) -> np.ndarray:
-        """Lane-element topology as a dense ``(L, T)`` array."""
-        return dense(self.lt)
-
-    @property
     def num_lanes(self) -> int:
         return self.centerline.count
 
     @property
     def num_areas(self) -> int:
         return self.area.count
-
-    @property
-    def num_elements(self) -> int:
-        return self.elements.count
 
     # The names before this release, for one release (olv2bench.frames.renamed).
     @property
