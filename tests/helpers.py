@@ -8,7 +8,10 @@ import io
 import os
 import subprocess
 import sys
-from typing import Dict, Iterator, List, Optional, Tuple
+import warnings
+from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
+
+import pytest
 
 import olv2bench.cli
 
@@ -74,3 +77,21 @@ def children_of(pid: int) -> List[int]:
 def session_of(sid: int) -> Dict[int, str]:
     """Pids and states of the processes of session ``sid``."""
     return {p: fields[0] for p, fields in _processes() if int(fields[3]) == sid}
+
+
+def quiet(call: Callable[[], Any]) -> Any:
+    """``call()``, refusing any DeprecationWarning (the documented ways)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        return call()
+
+
+def deprecated(call: Callable[[], Any], replacement: str) -> Any:
+    """``call()``, which must warn once, at the calling test's line, naming ``replacement``."""
+    caller = sys._getframe(1).f_globals["__file__"]
+    with pytest.warns(DeprecationWarning) as seen:
+        out = call()
+    mine = [w for w in seen if issubclass(w.category, DeprecationWarning)]
+    assert len(mine) == 1 and replacement in str(mine[0].message), [str(w.message) for w in mine]
+    assert mine[0].filename == caller  # attributed to the user's call, not to olv2bench
+    return out

@@ -2,9 +2,10 @@
 
 import dataclasses
 import inspect
-import warnings
 
 import pytest
+from helpers import deprecated as _deprecated
+from helpers import quiet as _quiet
 
 import olv2bench
 from olv2bench import EvalConfig, Evaluator
@@ -31,23 +32,6 @@ def _fed(scene, ev):
 
 def _same(a, b):
     assert a.to_dict() == b.to_dict()
-
-
-def _quiet(call):
-    """``call()``, refusing any DeprecationWarning (the documented ways)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", DeprecationWarning)
-        return call()
-
-
-def _deprecated(call, replacement):
-    """``call()``, which must warn once, at the caller's line, naming ``replacement``."""
-    with pytest.warns(DeprecationWarning) as seen:
-        out = call()
-    mine = [w for w in seen if issubclass(w.category, DeprecationWarning)]
-    assert len(mine) == 1 and replacement in str(mine[0].message), [str(w.message) for w in mine]
-    assert mine[0].filename == __file__  # attributed to the user's call, not to olv2bench
-    return out
 
 
 def test_evaluate_takes_protocol_and_the_config_way_warns(scene):

@@ -1,10 +1,11 @@
 """The frame attributes renamed in this release read and construct as before, with one DeprecationWarning each."""
 
 import dataclasses
-import warnings
 
 import numpy as np
 import pytest
+from helpers import deprecated as _deprecated
+from helpers import quiet as _quiet
 
 from olv2bench.frames.fields import TrafficElements
 from olv2bench.frames.frame import Edges, Frame, gt_frame, pred_frame
@@ -23,22 +24,6 @@ def frames():
     (ls_token, ls_frame), = ls_gt.items()
     return (gt_frame(token, frame["annotation"]), pred_frame(token, pred["results"][token]["predictions"]),
             ls_gt_frame(ls_token, ls_frame["annotation"]), ls_pred_frame(ls_token, ls_pred["results"][ls_token]["predictions"]))
-
-
-def _quiet(call):
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", DeprecationWarning)
-        return call()
-
-
-def _deprecated(call, replacement):
-    """``call()``, which must warn once, at this file's line, naming ``replacement``."""
-    with pytest.warns(DeprecationWarning) as seen:
-        out = call()
-    mine = [w for w in seen if issubclass(w.category, DeprecationWarning)]
-    assert len(mine) == 1 and replacement in str(mine[0].message), [str(w.message) for w in mine]
-    assert mine[0].filename == __file__
-    return out
 
 
 def _same(a, b):
