@@ -181,7 +181,7 @@ def te_matches(pairs: Sequence[Tuple[Any, Any]], config: EvalConfig) -> List[Ele
     Parameters
     ----------
     pairs : sequence of (GT frame, predicted frame)
-        Frames with ``te_boxes``, ``te_box_rank``, ``te_attr`` (and ``te_conf``).
+        Frames with ``elements`` (:class:`~olv2bench.frames.fields.TrafficElements`: boxes, ranks, attributes, confidences).
     config : EvalConfig
 
     Returns
