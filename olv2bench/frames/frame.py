@@ -13,12 +13,13 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import operator
-from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ..constants import MAX_TOKEN_CHARS
 from ..errors import InputError, quote
+from .base import TE_NAMES, Edges, FrameBase, dense
 from .checks import MIN_POINTS_GT, MIN_POINTS_PRED, lane_problem
 from .fields import (
     DTYPE_RANK,
@@ -35,7 +36,7 @@ from .fields import (
     valid_traffic_elements,
 )
 from .polylines import Polylines
-from .renamed import Group, TrafficElementNames, renamed_keywords, warn_renamed
+from .renamed import Group, renamed_keywords, warn_renamed  # deprecated: remove
 
 __all__ = ["Token", "Frame", "FrameBase", "Edges", "dense", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
 
@@ -59,55 +60,7 @@ def narrowest_rank(values: Any) -> int:
 _FRAME_KEYS = ("lane_centerline", "traffic_element", "topology_lclc", "topology_lcte")
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class Edges:
-    """A sparse topology matrix: ``values`` at ``(rows, cols)``, 0 elsewhere."""
-
-    shape: Tuple[int, int]
-    rows: np.ndarray
-    cols: np.ndarray
-    values: np.ndarray
-
-    def dense(self) -> np.ndarray:
-        out = np.zeros(self.shape, dtype=np.float64)
-        out[self.rows, self.cols] = self.values
-        return out
-
-
-#: The traffic-element keywords before this release (both frame kinds).
-TE_NAMES = Group("elements", {"te_boxes": "boxes", "te_box_rank": "box_rank", "te_attr": "attr", "te_conf": "conf",
-                              "te_ids": "ids", "te_category": "category"}, TrafficElements)
-
-
-def dense(matrix: Any) -> np.ndarray:
-    """A topology matrix as given (a dense array or :class:`Edges`) as a dense array."""
-    return matrix.dense() if isinstance(matrix, Edges) else matrix
-
-
-class FrameBase(TrafficElementNames):
-    """What both frame kinds read alike: the topology (``ll``, ``lt``), dense, and the traffic elements."""
-
-    if TYPE_CHECKING:
-        ll: Any
-        lt: Any
-        elements: TrafficElements
-
-    @property
-    def topology_ll(self) -> np.ndarray:
-        """Lane-lane topology as a dense ``(L, L)`` array."""
-        return dense(self.ll)
-
-    @property
-    def topology_lt(self) -> np.ndarray:
-        """Lane-element topology as a dense ``(L, T)`` array."""
-        return dense(self.lt)
-
-    @property
-    def num_elements(self) -> int:
-        return self.elements.count
-
-
-@renamed_keywords({"lclc": "ll", "lcte": "lt"}, (
+@renamed_keywords({"lclc": "ll", "lcte": "lt"}, (  # deprecated: remove
     Group("lanes", {"lane_xyz": "xyz", "lane_offsets": "offsets", "lane_rank": "rank"}, Polylines), TE_NAMES))
 @dataclasses.dataclass(frozen=True, eq=False)
 class Frame(FrameBase):
@@ -159,6 +112,8 @@ class Frame(FrameBase):
     lane_ids: Tuple[Any, ...] = ()
     lane_intersection: Optional[np.ndarray] = None
 
+    _LINE_FIELDS = ("lanes",)
+
     @property
     def num_lanes(self) -> int:
         return self.lanes.count
@@ -182,7 +137,7 @@ class Frame(FrameBase):
             raise ValueError(f"frame {'/'.join(self.token)} is ground truth: it has no confidences")
         return self.lane_conf, te_conf
 
-    # The names before this release, for one release (olv2bench.frames.renamed).
+    # deprecated: remove. The names before this release, for one release (olv2bench.frames.renamed).
     @property
     def lane_xyz(self) -> np.ndarray:
         """Deprecated: ``lanes.xyz``."""

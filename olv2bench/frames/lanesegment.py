@@ -19,6 +19,7 @@ import numpy as np
 
 from ..constants import INT64_MAX, INT64_MIN
 from ..errors import InputError
+from .base import TE_NAMES, FrameBase
 from .fields import (
     DTYPE_RANK,
     TrafficElements,
@@ -31,9 +32,9 @@ from .fields import (
     valid_scalar,
     valid_traffic_elements,
 )
-from .frame import INTERSECTION_KEY, TE_NAMES, FrameBase, Token, as_token, check_unique_ids
+from .frame import INTERSECTION_KEY, Token, as_token, check_unique_ids
 from .polylines import Polylines
-from .renamed import renamed_keywords, warn_renamed
+from .renamed import renamed_keywords, warn_renamed  # deprecated: remove
 
 __all__ = ["Polylines", "LaneSegmentFrame", "ls_gt_frame", "ls_pred_frame", "ls_empty_pred_frame",
            "LANE_SEGMENT_KEYS", "is_lanesegment_dict"]
@@ -62,7 +63,7 @@ def is_lanesegment_dict(data: Any) -> bool:
                                       and any(k in data for k in _LANESEGMENT_ONLY_KEYS))
 
 
-@renamed_keywords({"topology_lsls": "ll", "topology_lste": "lt"}, (TE_NAMES,))
+@renamed_keywords({"topology_lsls": "ll", "topology_lste": "lt"}, (TE_NAMES,))  # deprecated: remove
 @dataclasses.dataclass(frozen=True, eq=False)
 class LaneSegmentFrame(FrameBase):
     """One frame of the lane-segment task.
@@ -116,6 +117,8 @@ class LaneSegmentFrame(FrameBase):
     area_ids: Tuple[Any, ...] = ()
     lane_intersection: Optional[np.ndarray] = None
 
+    _LINE_FIELDS = ("centerline", "left", "right", "area")
+
     @property
     def num_lanes(self) -> int:
         return self.centerline.count
@@ -124,7 +127,7 @@ class LaneSegmentFrame(FrameBase):
     def num_areas(self) -> int:
         return self.area.count
 
-    # The names before this release, for one release (olv2bench.frames.renamed).
+    # deprecated: remove. The names before this release, for one release (olv2bench.frames.renamed).
     @property
     def topology_lsls(self) -> np.ndarray:
         """Deprecated: ``topology_ll``."""
