@@ -11,13 +11,24 @@ TOP_ll and TOP_lt: ``ll`` and ``lt`` as given, ``topology_ll`` and
 ``topology_lt`` dense (were ``lclc`` / ``lcte`` / ``topology_lclc`` /
 ``topology_lcte`` and ``topology_lsls`` / ``topology_lste``). The old
 attribute names are read-only properties and the old constructor keywords
-are converted, each with one DeprecationWarning naming the replacement; this
-module goes with them in the next release.
+are converted, each with one DeprecationWarning naming the replacement.
+
+Removing them in the next release (each line carries ``# deprecated: remove``):
+this module; the deprecated properties of
+:class:`~olv2bench.frames.frame.Frame` and
+:class:`~olv2bench.frames.lanesegment.LaneSegmentFrame`; their two
+``@renamed_keywords`` decorators and the imports of ``Group``,
+``renamed_keywords`` and ``warn_renamed``; in :mod:`olv2bench.frames.base`,
+``TE_NAMES`` and ``FrameBase``'s base :class:`TrafficElementNames`; and
+``TrafficElements.frame_fields`` (:mod:`olv2bench.frames.fields`).
+:class:`~olv2bench.frames.base.FrameBase`'s type check of the fields stays.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import inspect
 import sys
 import warnings
 from typing import TYPE_CHECKING, Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence, Tuple, Type, TypeVar
@@ -65,22 +76,36 @@ def renamed_keywords(renames: Mapping[str, str], groups: Sequence[Group] = ()) -
     renames : mapping of str to str
         Old keyword to the field that replaces it.
     groups : sequence of Group
-        Old keywords that together make one field. A part not given is
-        taken from that field's value where the field is given too (as
-        :func:`dataclasses.replace` gives it), else left to ``make``'s
-        default; an old keyword's value wins over the new field's.
+        Old keywords that together make one field; those that ``make``
+        requires must all be given, else the field itself.
+
+    An old keyword given with its new field (or, for a group, with the
+    field it is a part of) is a TypeError, as Python's own "multiple values"
+    is, except in a call from :func:`dataclasses.replace` (or
+    :func:`copy.replace`), which passes every field: there the old keyword's
+    value wins, and a group's parts not given are taken from the field's
+    value (``replace(frame, lane_xyz=x)`` moves only the points).
     """
     old = frozenset(renames).union(*(g.parts for g in groups))
 
     def decorate(cls: Type[_C]) -> Type[_C]:
         init = cls.__init__
+        spec = _Spec(cls.__name__, tuple(f.name for f in dataclasses.fields(cls)), renames, groups,  # type: ignore[arg-type]
+                     {g.field: _required(g) for g in groups})
 
         @functools.wraps(init)
         def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+            if len(args) > len(spec.fields):  # the previous release's order had more fields
+                raise TypeError(f"{spec.name}() takes at most {len(spec.fields)} fields by position, "
+                                f"{spec.name}({', '.join(spec.fields)}), got {len(args)}: the fields changed in "
+                                "this release, give them by keyword")
             if not old.isdisjoint(kwargs):
-                # The warning names the user's line, also through dataclasses.replace.
-                level = 4 if sys._getframe(1).f_globals.get("__name__") == "dataclasses" else 3
-                kwargs = _converted(cls.__name__, kwargs, renames, groups, level)
+                # The warning names the user's line, past dataclasses.replace and copy.replace (3.13 has
+                # dataclasses._replace between them and this constructor).
+                level, caller = 3, sys._getframe(1)
+                while caller.f_globals.get("__name__") in _LIBRARY and caller.f_back is not None:
+                    level, caller = level + 1, caller.f_back
+                kwargs = _converted(spec, args, kwargs, level, replacing=level > 3)
             init(self, *args, **kwargs)
 
         setattr(cls, "__init__", __init__)  # noqa: B010 (mypy refuses assigning a method)
@@ -89,10 +114,44 @@ def renamed_keywords(renames: Mapping[str, str], groups: Sequence[Group] = ()) -
     return decorate
 
 
-def _converted(name: str, kwargs: Dict[str, Any], renames: Mapping[str, str], groups: Sequence[Group],
-               stacklevel: int) -> Dict[str, Any]:
+#: The modules whose calls of a frame's constructor (``replace``) pass every field, and are not the user's line.
+_LIBRARY = frozenset({"dataclasses", "copy"})
+
+
+class _Spec(NamedTuple):
+    name: str
+    fields: Tuple[str, ...]
+    renames: Mapping[str, str]
+    groups: Sequence[Group]
+    required: Mapping[str, Tuple[str, ...]]  # each group's field: the old keywords its ``make`` requires
+
+    def new_of(self, old: str) -> str:
+        return self.renames[old] if old in self.renames else next(g.field for g in self.groups if old in g.parts)
+
+
+def _required(group: Group) -> Tuple[str, ...]:
+    """The old keywords of ``group`` whose part ``make`` requires."""
+    params = inspect.signature(group.make).parameters
+    return tuple(k for k, part in group.parts.items() if params[part].default is inspect.Parameter.empty)
+
+
+def _converted(spec: _Spec, args: Tuple[Any, ...], kwargs: Dict[str, Any], stacklevel: int, *,
+               replacing: bool) -> Dict[str, Any]:
+    name, renames, groups = spec.name, spec.renames, spec.groups
     given = [k for k in kwargs if k in renames or any(k in g.parts for g in groups)]
     used = [g for g in groups if any(k in g.parts for k in given)]
+    if not replacing:
+        named = set(spec.fields[:len(args)]).union(kwargs)
+        for k in given:
+            new = spec.new_of(k)
+            if new in named:
+                was = "its name" if k in renames else "a part of it"
+                raise TypeError(f"{name}() got both {new}= and {k}= ({was} before this release): give {new}= only")
+    for g in used:
+        missing = [k for k in spec.required[g.field] if k not in kwargs]
+        if missing and g.field not in kwargs:
+            mine = ", ".join(k + "=" for k in g.parts if k in kwargs)
+            raise TypeError(f"{name}({mine}) needs {_listed(missing)} too (or {g.field}= alone)")
     news = [f"{g.field}=" for g in used] + [f"{renames[k]}=" for k in given if k in renames]
     warnings.warn(f"{name}({', '.join(k + '=' for k in given)}) is deprecated; use {name}({', '.join(news)})" + _SUFFIX,
                   DeprecationWarning, stacklevel=stacklevel)
@@ -110,6 +169,11 @@ def _converted(name: str, kwargs: Dict[str, Any], renames: Mapping[str, str], gr
                 values[part] = getattr(base, part)
         out[g.field] = g.make(**values)
     return out
+
+
+def _listed(keywords: Sequence[str]) -> str:
+    names = [k + "=" for k in keywords]
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
 
 
 class TrafficElementNames:
