@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import dis
 import io
 import os
 import subprocess
@@ -87,11 +88,13 @@ def quiet(call: Callable[[], Any]) -> Any:
 
 
 def deprecated(call: Callable[[], Any], replacement: str) -> Any:
-    """``call()``, which must warn once, at the calling test's line, naming ``replacement``."""
-    caller = sys._getframe(1).f_globals["__file__"]
+    """``call()``, which must warn once, at a line of ``call`` (the test's lambda), naming ``replacement``."""
+    code = call.__code__  # type: ignore[attr-defined]
     with pytest.warns(DeprecationWarning) as seen:
         out = call()
     mine = [w for w in seen if issubclass(w.category, DeprecationWarning)]
     assert len(mine) == 1 and replacement in str(mine[0].message), [str(w.message) for w in mine]
-    assert mine[0].filename == caller  # attributed to the user's call, not to olv2bench
+    # Attributed to the user's call, not to olv2bench nor to another line of the test.
+    assert (mine[0].filename, mine[0].lineno) in {(code.co_filename, line) for _, line in dis.findlinestarts(code)}, \
+        (mine[0].filename, mine[0].lineno, code.co_filename, code.co_firstlineno)
     return out

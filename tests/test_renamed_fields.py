@@ -1,14 +1,17 @@
 """The frame attributes renamed in this release read and construct as before, with one DeprecationWarning each."""
 
+import copy
 import dataclasses
+import sys
 
 import numpy as np
 import pytest
 from helpers import deprecated as _deprecated
 from helpers import quiet as _quiet
 
+from olv2bench.frames import base
 from olv2bench.frames.fields import TrafficElements
-from olv2bench.frames.frame import Edges, Frame, gt_frame, pred_frame
+from olv2bench.frames.frame import TE_NAMES, Edges, Frame, FrameBase, dense, gt_frame, pred_frame
 from olv2bench.frames.lanesegment import LaneSegmentFrame, ls_gt_frame, ls_pred_frame
 from olv2bench.frames.lanesegment import Polylines as OldHome
 from olv2bench.frames.polylines import Polylines
@@ -92,12 +95,93 @@ def test_the_old_constructor_keywords_build_the_same_frame_and_warn(frames):
     assert not cut.ll.any() and cut.lt is gt.lt
     moved = _deprecated(lambda: dataclasses.replace(gt, te_attr=gt.elements.attr + 1), "elements=")
     assert np.array_equal(moved.elements.attr, gt.elements.attr + 1) and moved.elements.boxes is gt.elements.boxes
-    with pytest.raises(TypeError, match="offsets"):  # a part of the lanes alone, without lanes=
-        with pytest.warns(DeprecationWarning):
-            Frame(lane_xyz=pred.lanes.xyz, lclc=pred.ll, lcte=pred.lt, elements=pred.elements, **kept)
     kept = {f.name: getattr(ls_pred, f.name) for f in dataclasses.fields(ls_pred) if f.name not in ("ll", "lt", "elements")}
     te = {old: getattr(ls_pred.elements, new) for old, new in OLD_ELEMENTS.items()}
     old_ls = _deprecated(lambda: LaneSegmentFrame(topology_lsls=ls_pred.ll, topology_lste=ls_pred.lt, **te, **kept),
                          "LaneSegmentFrame(elements=, ll=, lt=)")
     _same(old_ls, ls_pred)
     _same(_quiet(lambda: dataclasses.replace(ls_gt)), ls_gt)
+
+
+#: ``copy.replace`` as Python 3.13 has it: a library frame more between the user's line and the frame's constructor
+#: (which is ``dataclasses._replace``'s caller there), on any Python.
+_LIBRARY = {"__name__": "copy", "dataclasses": dataclasses}
+exec(compile("def replace(obj, **changes):\n    return dataclasses.replace(obj, **changes)\n", "<copy.py of 3.13>",
+             "exec"), _LIBRARY)
+
+
+def test_replace_warns_at_the_users_line_past_every_library_frame(frames):
+    gt, ls_gt = frames[0], frames[2]
+    moved = _deprecated(lambda: _LIBRARY["replace"](gt, lane_xyz=gt.lanes.xyz + 1.0), "lanes=")
+    assert np.array_equal(moved.lanes.xyz, gt.lanes.xyz + 1.0) and moved.lanes.rank is gt.lanes.rank
+    cut = _deprecated(lambda: _LIBRARY["replace"](ls_gt, topology_lsls=ls_gt.ll * 0), "ll=")
+    assert not cut.ll.any() and cut.lt is ls_gt.lt
+    if sys.version_info >= (3, 13):  # the real one
+        _deprecated(lambda: copy.replace(gt, te_attr=gt.elements.attr + 1), "elements=")  # type: ignore[attr-defined]
+
+
+def test_old_and_new_keywords_together_or_an_incomplete_group_are_type_errors(frames):
+    gt, ls_gt = frames[0], frames[2]
+    kept = {"token": gt.token, "lane_conf": None}
+    for call, both in [
+        (lambda: Frame(lanes=gt.lanes, elements=gt.elements, ll=gt.ll, lclc=gt.ll, lt=gt.lt, **kept), "ll= and lclc="),
+        (lambda: Frame(lanes=gt.lanes, elements=gt.elements, te_attr=gt.elements.attr, ll=gt.ll, lt=gt.lt, **kept),
+         "elements= and te_attr="),
+        (lambda: Frame(lanes=gt.lanes, lane_rank=gt.lanes.rank, elements=gt.elements, ll=gt.ll, lt=gt.lt, **kept),
+         "lanes= and lane_rank="),
+        (lambda: Frame(gt.token, gt.lanes, None, gt.elements, gt.ll, gt.lt, lcte=gt.lt), "lt= and lcte="),  # by position
+        (lambda: LaneSegmentFrame(**{f.name: getattr(ls_gt, f.name) for f in dataclasses.fields(ls_gt)},
+                                  topology_lste=ls_gt.lt), "lt= and topology_lste="),
+    ]:
+        with pytest.raises(TypeError, match=f"got both {both}"):
+            _quiet(call)
+    # The parts of a group the user wrote, and those missing, by their old names (not Polylines' / TrafficElements').
+    with pytest.raises(TypeError, match=r"^Frame\(lane_xyz=\) needs lane_offsets= and lane_rank= too \(or lanes= alone\)"):
+        _quiet(lambda: Frame(lane_xyz=gt.lanes.xyz, ll=gt.ll, lt=gt.lt, elements=gt.elements, **kept))
+    with pytest.raises(TypeError, match=r"^Frame\(te_boxes=, te_attr=\) needs te_box_rank= and te_conf= too \(or elements="):
+        _quiet(lambda: Frame(lanes=gt.lanes, te_boxes=gt.elements.boxes, te_attr=gt.elements.attr, ll=gt.ll, lt=gt.lt,
+                             **kept))
+    # dataclasses.replace passes every field: there an old keyword is merged (test above), never refused.
+    _same(_deprecated(lambda: dataclasses.replace(gt, lclc=gt.ll, te_conf=None), "ll="), gt)
+
+
+def test_the_previous_releases_positional_order_is_a_type_error_naming_the_fields(frames):
+    gt, ls_gt = frames[0], frames[2]
+    e = gt.elements
+    # Frame(token, lane_xyz, lane_offsets, lane_rank, lane_conf, te_boxes, te_box_rank, te_attr, te_conf, lclc, lcte)
+    for args in [(gt.token, gt.lanes.xyz, gt.lanes.offsets, gt.lanes.rank, None, e.boxes, e.box_rank, e.attr, None, gt.ll,
+                  gt.lt), (gt.token, gt.lanes.xyz, gt.lanes.offsets, gt.lanes.rank, None, e.boxes)]:
+        with pytest.raises(TypeError, match=r"Frame\(token, lanes, lane_conf, elements, ll, lt, .*give them by keyword"):
+            Frame(*args)
+    # LaneSegmentFrame's first 8 fields kept their places, and the previous release had 14 in all, as now.
+    s = ls_gt
+    old = (s.token, s.centerline, s.left, s.right, None, s.area, s.area_category, None, e.boxes, e.box_rank, e.attr, None,
+           s.ll, s.lt)
+    for n in (11, 14):
+        with pytest.raises(TypeError, match=r"elements= must be a TrafficElements, not ndarray; the fields are "
+                                            r"LaneSegmentFrame\(token, centerline, .*area_conf, elements, ll, lt, "):
+            LaneSegmentFrame(*old[:n])
+    with pytest.raises(TypeError, match="left= must be a Polylines"):
+        LaneSegmentFrame(s.token, s.centerline, s.left.xyz, s.right, None, s.area, s.area_category, None, s.elements, s.ll,
+                         s.lt)
+    # The new order by position builds the same frame.
+    _same(LaneSegmentFrame(*(getattr(s, f.name) for f in dataclasses.fields(s))), s)
+    _same(Frame(*(getattr(gt, f.name) for f in dataclasses.fields(gt))), gt)
+
+
+def test_both_frame_kinds_take_their_shared_base_from_the_shared_module():
+    assert FrameBase is base.FrameBase and TE_NAMES is base.TE_NAMES and dense is base.dense and Edges is base.Edges
+    assert Frame.__bases__ == LaneSegmentFrame.__bases__ == (base.FrameBase,)
+    import olv2bench.frames.lanesegment as ls_module
+    assert "FrameBase" not in vars(ls_module) or ls_module.FrameBase is base.FrameBase
+    assert all(getattr(base, n).__module__ == "olv2bench.frames.base" for n in ("FrameBase", "Edges", "dense"))
+
+
+def test_a_stray_old_name_in_any_test_module_is_an_error(frames):
+    """pyproject's filterwarnings: the warning of a renamed frame attribute is an error in a test (here as elsewhere)."""
+    with pytest.raises(DeprecationWarning, match="Frame.lane_xyz is deprecated; use Frame.lanes.xyz"):
+        frames[0].lane_xyz  # noqa: B018
+    with pytest.raises(DeprecationWarning, match=r"LaneSegmentFrame.te_attr is deprecated"):
+        frames[2].te_attr  # noqa: B018
+    with pytest.raises(DeprecationWarning, match=r"Frame\(lclc=\) is deprecated; use Frame\(ll=\)"):
+        dataclasses.replace(frames[0], lclc=frames[0].ll)
