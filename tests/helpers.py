@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import dis
 import io
 import os
 import subprocess
 import sys
-from typing import Dict, Iterator, List, Optional, Tuple
+import warnings
+from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
+
+import pytest
 
 import olv2bench.cli
 
@@ -74,3 +78,23 @@ def children_of(pid: int) -> List[int]:
 def session_of(sid: int) -> Dict[int, str]:
     """Pids and states of the processes of session ``sid``."""
     return {p: fields[0] for p, fields in _processes() if int(fields[3]) == sid}
+
+
+def quiet(call: Callable[[], Any]) -> Any:
+    """``call()``, refusing any DeprecationWarning (the documented ways)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        return call()
+
+
+def deprecated(call: Callable[[], Any], replacement: str) -> Any:
+    """``call()``, which must warn once, at a line of ``call`` (the test's lambda), naming ``replacement``."""
+    code = call.__code__  # type: ignore[attr-defined]
+    with pytest.warns(DeprecationWarning) as seen:
+        out = call()
+    mine = [w for w in seen if issubclass(w.category, DeprecationWarning)]
+    assert len(mine) == 1 and replacement in str(mine[0].message), [str(w.message) for w in mine]
+    # Attributed to the user's call, not to olv2bench nor to another line of the test.
+    assert (mine[0].filename, mine[0].lineno) in {(code.co_filename, line) for _, line in dis.findlinestarts(code)}, \
+        (mine[0].filename, mine[0].lineno, code.co_filename, code.co_firstlineno)
+    return out
