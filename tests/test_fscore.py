@@ -343,3 +343,89 @@ def test_fscore_does_not_import_scipy_optimize():
             " 'scipy.optimize' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(ROOT / "tests"))
     assert out.stdout.split() == ["2", "False"], out.stderr
+
+
+# -- the per-frame kernel: numpy, the kernel as plain Python, the kernel compiled ----------------
+
+from olv2bench.metrics import fscore_kernel  # noqa: E402
+
+#: The kernel's ways to run: plain Python always, numba's compiled code where numba is installed.
+FRAME_KERNELS = [fscore_kernel.PLAIN, pytest.param(
+    "compiled", marks=pytest.mark.skipif(fscore_kernel.compiled_kernels() is None, reason="no numba"))]
+
+
+def _bits(a):
+    return (a.dtype.str, a.shape, a.view(np.uint8).tobytes() if a.dtype.kind == "f" else a.tobytes())
+
+
+def _kernel(which):
+    return fscore_kernel.compiled_kernels() if which == "compiled" else which
+
+
+@pytest.mark.fuzz
+@pytest.mark.parametrize("which", FRAME_KERNELS)
+@settings(max_examples=examples(40), deadline=None)
+@given(st.one_of(lane_sets(), tie_heavy_lanes()))
+def test_frame_kernel_gives_numpys_bits(which, lanes):
+    """Resampled lanes, lower bounds, full matrices, filled pairs and counts: the kernel's equal numpy's in every bit."""
+    kernels = _kernel(which)
+    g, p = _frames(*lanes)
+    with np.errstate(all="ignore"):
+        want = fscore._grid_lanes(g, p)
+        got = fscore._grid_lanes(g, p, kernels=kernels)
+    assert [list(map(_bits, side)) for side in got] == [list(map(_bits, side)) for side in want]
+    (gy, gz, gvis), (py, pz, pvis) = want
+    if not len(gy) or not len(py):
+        return
+    args = (gy, gz, gvis, py, pz, pvis)
+    G, P = len(gy), len(py)
+    cost, matched = fscore.pair_matrices(*args)
+    k_cost, k_matched = np.empty((G, P), np.int64), np.empty((G, P), np.int64)
+    with np.errstate(all="ignore"):
+        kernels.matrices(*args, k_cost, k_matched)
+    assert (k_cost == cost).all() and (k_matched == matched).all()
+    ii, jj = np.nonzero(np.arange(G * P).reshape(G, P) % 3 == 0)
+    f_cost, f_matched, known = np.zeros((G, P), np.int64), np.zeros((G, P), np.int64), np.zeros((G, P), bool)
+    with np.errstate(all="ignore"):
+        kernels.fill(*args, ii, jj, f_cost, f_matched, known)
+    assert known[ii, jj].all() and known.sum() == len(ii)
+    assert (f_cost[ii, jj] == cost[ii, jj]).all() and (f_matched[ii, jj] == matched[ii, jj]).all()
+    if fscore._tame(gy, gz, gvis) and fscore._tame(py, pz, pvis):
+        bound, both = np.empty((G, P)), np.empty((G, P), np.int64)
+        kernels.bounds(*args, bound, both)
+        assert _bits(bound) == _bits(fscore.cost_lower_bounds(*args))
+        ga, gb = fscore._runs(gvis)
+        pa, pb = fscore._runs(pvis)
+        assert (both == np.maximum(np.minimum(gb[:, None], pb[None, :]) - np.maximum(ga[:, None], pa[None, :]), 0)).all()
+        assert fscore._counts_pruned(*args, kernels) == fscore._counts_pruned(*args)
+    assert fscore._grid_counts(*args, kernels) == fscore._grid_counts(*args)
+
+
+def test_frame_kernel_resamples_float32_and_float64_finite_lanes_only():
+    lanes = [np.array([[-10.0, 0.0, 0.0], [10.0, 1.0, 0.0]], dtype=t) for t in (np.float32, np.float64)]
+    g, _ = _frames(lanes, [])
+    xyz, offsets, ranks = g.lane_xyz, g.lane_offsets, g.lane_rank
+    assert fscore._kernel_resample(fscore_kernel.PLAIN, xyz, offsets, ranks) is not None
+    half, _ = _frames([lanes[0].astype(np.float16)], [])
+    assert fscore._kernel_resample(fscore_kernel.PLAIN, half.lane_xyz, half.lane_offsets, half.lane_rank) is None
+    far = xyz.astype(np.float64)
+    far[0, 1] = 1e300  # finite in float64, not in float32
+    assert fscore._kernel_resample(fscore_kernel.PLAIN, far, offsets, ranks) is None
+
+
+def test_frame_kernel_is_loaded_after_plain_work(monkeypatch):
+    monkeypatch.setattr(fscore, "_plain_work", 0)
+    monkeypatch.setattr(fscore, "_PLAIN_WORK", 10)
+    monkeypatch.setattr(fscore_kernel, "compiled_kernels", lambda: "compiled")
+    assert [fscore._kernels(6) for _ in range(3)] == [None, None, "compiled"]
+
+
+def test_frame_kernel_check_refuses_a_kernel_that_differs(monkeypatch):
+    """The compiled kernel is used only if it gives the plain run's bits on the sample frame."""
+    real = fscore_kernel._run
+    monkeypatch.setattr(fscore_kernel, "_compiled", None)
+    monkeypatch.setattr(fscore_kernel, "_run", lambda k, grid: real(k, grid + (1e-9 if k.compiled else 0.0)))
+    assert fscore_kernel.compiled_kernels() is None
+    monkeypatch.setattr(fscore_kernel, "_compiled", None)
+    monkeypatch.setattr(fscore_kernel, "_run", real)
+    assert (fscore_kernel.compiled_kernels() is None) == (kitflow.compiled_available() is False)

@@ -42,6 +42,7 @@ import numpy as np
 from ..constants import FSCORE_DISTANCE_M, FSCORE_GRID_X, FSCORE_RATIO
 from ..frames.fields import RANK_DTYPE
 from ..frames.frame import Frame
+from . import fscore_kernel
 
 __all__ = ["FScoreCounts", "frame_fscore", "frames_counts", "f_score", "scipy_available", "resample_lanes", "pair_matrices"]
 
@@ -273,10 +274,12 @@ def _kept(frame: Frame) -> np.ndarray:
     return (np.diff(o) > 1) & (first_x < FSCORE_GRID_X[-1]) & (last_x > FSCORE_GRID_X[0])
 
 
-def _grid_lanes(*frames: Frame) -> List[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def _grid_lanes(*frames: Frame, kernels: Optional[fscore_kernel.Kernels] = None
+                ) -> List[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Each frame's resampled kept lanes with 2+ visible grid points: y, z, visible (each (K, 100)).
 
-    The frames' lanes are resampled in one call (each lane's values do not depend on the others).
+    The frames' lanes are resampled in one call (each lane's values do not depend on the others), by the compiled
+    kernel where ``kernels`` is given and it takes the lanes (float32 or float64, finite), else by numpy.
     """
     xyz, subs, ranks, owners = [], [], [], []
     for f, frame in enumerate(frames):
@@ -292,11 +295,33 @@ def _grid_lanes(*frames: Frame) -> List[Tuple[np.ndarray, np.ndarray, np.ndarray
         owners.append(np.full(len(keep), f))
     sizes = np.concatenate(subs).astype(np.int64)
     offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
-    y, z, vis = resample_lanes(np.concatenate(xyz), offsets, np.concatenate(ranks))
+    points, rank = np.concatenate(xyz), np.concatenate(ranks)
+    done = kernels is not None and _kernel_resample(kernels, points, offsets, rank)
+    y, z, vis = done if done else resample_lanes(points, offsets, rank)
     ok = vis.sum(axis=1) > 1
     y, z, vis = y[ok], z[ok], vis[ok]
     ends = np.cumsum(np.bincount(np.concatenate(owners)[ok], minlength=len(frames))).tolist()
     return [(y[a:b], z[a:b], vis[a:b]) for a, b in zip([0] + ends[:-1], ends)]
+
+
+def _kernel_resample(kernels: fscore_kernel.Kernels, xyz: np.ndarray, offsets: np.ndarray, ranks: np.ndarray
+                     ) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`resample_lanes` by the kernel, or None where it does not take the lanes (float16, not finite)."""
+    n_lanes = len(offsets) - 1
+    if n_lanes == 0 or int(ranks.min()) < 1:
+        return None
+    p64 = np.ascontiguousarray(xyz, dtype=np.float64)
+    with np.errstate(over="ignore"):
+        p32 = p64.astype(np.float32)
+    if not np.isfinite(p32).all():  # also every float64 point finite
+        return None
+    y = np.empty((n_lanes, _NUM_STEPS))
+    z = np.empty((n_lanes, _NUM_STEPS))
+    visible = np.empty((n_lanes, _NUM_STEPS), dtype=bool)
+    scratch = np.empty(int(np.diff(offsets).max()), dtype=np.int64)
+    kernels.resample(p64, p32, np.ascontiguousarray(ranks, dtype=np.int64), offsets, FSCORE_GRID_X, scratch,
+                     y, z, visible)
+    return y, z, visible
 
 
 def _pairwise_sum_100(d: np.ndarray) -> np.ndarray:
@@ -387,10 +412,17 @@ def _count(rows: np.ndarray, cols: np.ndarray, good_r: np.ndarray, good_p: np.nd
 
 
 def _full(
-    gy: np.ndarray, gz: np.ndarray, gvis: np.ndarray, py: np.ndarray, pz: np.ndarray, pvis: np.ndarray
+    gy: np.ndarray, gz: np.ndarray, gvis: np.ndarray, py: np.ndarray, pz: np.ndarray, pvis: np.ndarray,
+    kernels: Optional[fscore_kernel.Kernels] = None,
 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The full cost matrix and the pairs that recall and that are precise (if matched)."""
-    cost, matched = pair_matrices(gy, gz, gvis, py, pz, pvis)
+    """The full cost matrix and the pairs that recall and that are precise (if matched), by the compiled kernel
+    where ``kernels`` is given (the same numbers)."""
+    if kernels is None:
+        cost, matched = pair_matrices(gy, gz, gvis, py, pz, pvis)
+    else:
+        cost = np.empty((len(gy), len(py)), dtype=np.int64)
+        matched = np.empty((len(gy), len(py)), dtype=np.int64)
+        kernels.matrices(gy, gz, gvis, py, pz, pvis, cost, matched)
     counted = cost < _MAX_COST
     good_r = counted & (matched / gvis.sum(axis=1).astype(np.float64)[:, None] >= FSCORE_RATIO)
     good_p = counted & (matched / pvis.sum(axis=1).astype(np.float64)[None, :] >= FSCORE_RATIO)
@@ -398,12 +430,13 @@ def _full(
 
 
 def _counts_kit(
-    gy: np.ndarray, gz: np.ndarray, gvis: np.ndarray, py: np.ndarray, pz: np.ndarray, pvis: np.ndarray
+    gy: np.ndarray, gz: np.ndarray, gvis: np.ndarray, py: np.ndarray, pz: np.ndarray, pvis: np.ndarray,
+    kernels: Optional[fscore_kernel.Kernels] = None,
 ) -> Tuple[int, int]:
     """(recalled, precise) of the kit solver's assignment (for frames known to be tied)."""
     from .kitflow import kit_assignment
 
-    cost, good_r, good_p = _full(gy, gz, gvis, py, pz, pvis)
+    cost, good_r, good_p = _full(gy, gz, gvis, py, pz, pvis, kernels)
     return _count(*kit_assignment(cost), good_r, good_p)
 
 
@@ -495,7 +528,8 @@ def _tame(y: np.ndarray, z: np.ndarray, vis: np.ndarray) -> bool:
 
 
 def _counts_pruned(
-    gy: np.ndarray, gz: np.ndarray, gvis: np.ndarray, py: np.ndarray, pz: np.ndarray, pvis: np.ndarray
+    gy: np.ndarray, gz: np.ndarray, gvis: np.ndarray, py: np.ndarray, pz: np.ndarray, pvis: np.ndarray,
+    kernels: Optional[fscore_kernel.Kernels] = None,
 ) -> Optional[Tuple[int, int, bool]]:
     """(recalled, precise, tied) computing only the pairs that can matter, or None for a frame it cannot settle.
 
@@ -510,6 +544,7 @@ def _counts_pruned(
     most over all optima. Where the two differ the frame has a real tie (``tied`` True, the counts then are
     not the kit's: its solver's choice decides). None: a frame that is not tame, has more than
     :data:`_PRUNE_PAIRS` pairs, or needs more than :data:`_ROUNDS` corrections (the full matrices settle it).
+    With ``kernels`` the bounds and pair values come from the compiled kernel (the same numbers).
     """
     G, P = len(gy), len(py)
     if G * P > _PRUNE_PAIRS or not (_tame(gy, gz, gvis) and _tame(py, pz, pvis)):
@@ -520,10 +555,15 @@ def _counts_pruned(
     tiers = _TAME_COST * (m + 2) * (m + 1) * (m + 1) < 2.0**52
     if not tiers and _TAME_COST * 2 * (m + 1) * (m + 1) >= 2.0**52:
         return None
-    bound = cost_lower_bounds(gy, gz, gvis, py, pz, pvis)  # finite: the lanes are tame
-    ga, gb = _runs(gvis)
-    pa, pb = _runs(pvis)
-    both = np.maximum(np.minimum(gb[:, None], pb[None, :]) - np.maximum(ga[:, None], pa[None, :]), 0)
+    if kernels is None:
+        bound = cost_lower_bounds(gy, gz, gvis, py, pz, pvis)  # finite: the lanes are tame
+        ga, gb = _runs(gvis)
+        pa, pb = _runs(pvis)
+        both = np.maximum(np.minimum(gb[:, None], pb[None, :]) - np.maximum(ga[:, None], pa[None, :]), 0)
+    else:
+        bound = np.empty((G, P))
+        both = np.empty((G, P), dtype=np.int64)
+        kernels.bounds(gy, gz, gvis, py, pz, pvis, bound, both)
     # A pair counts only below cost 150 and with 75% of a lane's points matched, so of them seen by both.
     can_count = ~(bound >= _MAX_COST + 1) & ((both / gvis.sum(axis=1).astype(np.float64)[:, None] >= FSCORE_RATIO)
                                              | (both / pvis.sum(axis=1).astype(np.float64)[None, :] >= FSCORE_RATIO))
@@ -534,9 +574,12 @@ def _counts_pruned(
     matched = np.zeros((G, P), dtype=np.int64)
     budget = [_ROUNDS]
 
-    grid = _grid_first(gy, gz, gvis, py, pz, pvis)
+    grid = _grid_first(gy, gz, gvis, py, pz, pvis) if kernels is None else []
 
     def fill(ii: np.ndarray, jj: np.ndarray) -> None:
+        if kernels is not None:
+            kernels.fill(gy, gz, gvis, py, pz, pvis, ii, jj, cost, matched, known)
+            return
         step = max(1, _BLOCK // _NUM_STEPS)
         for s in range(0, len(ii), step):
             i, j = ii[s : s + step], jj[s : s + step]
@@ -590,6 +633,22 @@ def _counts_pruned(
     return counts[0], counts[1], tied
 
 
+#: (GT x predicted lanes) pairs a process scores with numpy before it loads the compiled kernel: about 1 s of
+#: numpy's work on validation-scale frames, what importing numba and loading the kernels from its cache cost.
+_PLAIN_WORK = 1_000_000
+_plain_work = 0
+
+
+def _kernels(pairs: int) -> Optional[fscore_kernel.Kernels]:
+    """The compiled kernel for a frame of ``pairs`` pairs: None (numpy) for the process's first
+    :data:`_PLAIN_WORK` pairs, without numba, or once the kernel failed its check."""
+    global _plain_work
+    if _plain_work < _PLAIN_WORK:
+        _plain_work += pairs
+        return None
+    return fscore_kernel.compiled_kernels()
+
+
 def frame_fscore(gt: Frame, pred: Frame) -> FScoreCounts:
     """The F-score counts of one frame (needs SciPy; see :func:`scipy_available`).
 
@@ -602,15 +661,15 @@ def frame_fscore(gt: Frame, pred: Frame) -> FScoreCounts:
 
 
 def _grid_counts(gy: np.ndarray, gz: np.ndarray, gvis: np.ndarray, py: np.ndarray, pz: np.ndarray,
-                 pvis: np.ndarray) -> FScoreCounts:
+                 pvis: np.ndarray, kernels: Optional[fscore_kernel.Kernels] = None) -> FScoreCounts:
     G, P = len(gy), len(py)
     if G == 0 or P == 0:
         return FScoreCounts(gt=G, predicted=P)
-    pruned = _counts_pruned(gy, gz, gvis, py, pz, pvis)
+    pruned = _counts_pruned(gy, gz, gvis, py, pz, pvis, kernels)
     if pruned is None:
         recalled, precise, tied = _counts_exact(gy, gz, gvis, py, pz, pvis)
     elif pruned[2]:
-        (recalled, precise), tied = _counts_kit(gy, gz, gvis, py, pz, pvis), True
+        (recalled, precise), tied = _counts_kit(gy, gz, gvis, py, pz, pvis, kernels), True
     else:
         recalled, precise, tied = pruned
     return FScoreCounts(recalled=recalled, precise=precise, gt=G, predicted=P, tied_frames=int(tied))
@@ -624,8 +683,9 @@ def frames_counts(pairs: Sequence[Tuple[Frame, Frame]]) -> List[FScoreCounts]:
     """
     out = []
     for gt, pred in pairs:
-        g, p = _grid_lanes(gt, pred)
-        out.append(_grid_counts(*g, *p))
+        kernels = _kernels(gt.num_lanes * pred.num_lanes)
+        g, p = _grid_lanes(gt, pred, kernels=kernels)
+        out.append(_grid_counts(*g, *p, kernels))
     return out
 
 
