@@ -390,9 +390,10 @@ def test_frame_kernel_gives_numpys_bits(which, lanes):
         kernels.fill(*args, ii, jj, f_cost, f_matched, known)
     assert known[ii, jj].all() and known.sum() == len(ii)
     assert (f_cost[ii, jj] == cost[ii, jj]).all() and (f_matched[ii, jj] == matched[ii, jj]).all()
-    if fscore._tame(gy, gz, gvis) and fscore._tame(py, pz, pvis):
-        bound, both = np.empty((G, P)), np.empty((G, P), np.int64)
-        kernels.bounds(*args, bound, both)
+    bound, both = np.empty((G, P)), np.empty((G, P), np.int64)
+    tame = fscore._tame(gy, gz, gvis) and fscore._tame(py, pz, pvis)
+    assert kernels.bounds(*args, fscore._TAME, bound, both) == tame
+    if tame:
         assert _bits(bound) == _bits(fscore.cost_lower_bounds(*args))
         ga, gb = fscore._runs(gvis)
         pa, pb = fscore._runs(pvis)
@@ -429,3 +430,17 @@ def test_frame_kernel_check_refuses_a_kernel_that_differs(monkeypatch):
     monkeypatch.setattr(fscore_kernel, "_compiled", None)
     monkeypatch.setattr(fscore_kernel, "_run", real)
     assert (fscore_kernel.compiled_kernels() is None) == (kitflow.compiled_available() is False)
+
+
+@pytest.mark.parametrize("which", FRAME_KERNELS)
+def test_frame_kernel_bounds_only_for_tame_lanes(which):
+    """The bounds kernel declines (False) where a visible value exceeds the limit or is NaN, as ``_tame`` does."""
+    kernels = _kernel(which)
+    vis = np.zeros((1, 100), dtype=bool)
+    vis[0, 10:20] = True
+    y, z = np.zeros((1, 100)), np.zeros((1, 100))
+    bound, both = np.empty((1, 1)), np.empty((1, 1), np.int64)
+    for value, at, tame in ((2e6, 0, True), (2e6, 15, False), (np.nan, 15, False), (1e6, 19, True)):
+        y2 = y.copy()
+        y2[0, at] = value
+        assert kernels.bounds(y2, z, vis, y, z, vis, fscore._TAME, bound, both) is tame == fscore._tame(y2, z, vis)

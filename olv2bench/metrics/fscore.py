@@ -547,8 +547,16 @@ def _counts_pruned(
     With ``kernels`` the bounds and pair values come from the compiled kernel (the same numbers).
     """
     G, P = len(gy), len(py)
-    if G * P > _PRUNE_PAIRS or not (_tame(gy, gz, gvis) and _tame(py, pz, pvis)):
+    if G * P > _PRUNE_PAIRS:
         return None
+    if kernels is None:
+        if not (_tame(gy, gz, gvis) and _tame(py, pz, pvis)):
+            return None
+    else:
+        bound = np.empty((G, P))
+        both = np.empty((G, P), dtype=np.int64)
+        if not kernels.bounds(gy, gz, gvis, py, pz, pvis, _TAME, bound, both):
+            return None
     m = min(G, P)
     # Lexicographic weights: good-pair totals are at most m, so (m + 1) separates recalled from precise and
     # (m + 2) (m + 1) separates a unit of cost from both; exact while every objective stays below 2**52.
@@ -560,10 +568,6 @@ def _counts_pruned(
         ga, gb = _runs(gvis)
         pa, pb = _runs(pvis)
         both = np.maximum(np.minimum(gb[:, None], pb[None, :]) - np.maximum(ga[:, None], pa[None, :]), 0)
-    else:
-        bound = np.empty((G, P))
-        both = np.empty((G, P), dtype=np.int64)
-        kernels.bounds(gy, gz, gvis, py, pz, pvis, bound, both)
     # A pair counts only below cost 150 and with 75% of a lane's points matched, so of them seen by both.
     can_count = ~(bound >= _MAX_COST + 1) & ((both / gvis.sum(axis=1).astype(np.float64)[:, None] >= FSCORE_RATIO)
                                              | (both / pvis.sum(axis=1).astype(np.float64)[None, :] >= FSCORE_RATIO))

@@ -63,31 +63,33 @@ def _resample(p64: Any, p32: Any, rank: Any, offsets: Any, grid: Any, idx: Any, 
         lo = _key(p64, p32, single, idx[0])
         hi = _key(p64, p32, single, idx[n - 1])
         below = 0
+        last = -1
+        sy = sz = x0 = y0 = z0 = 0.0
         for k in range(_STEPS):
             step = grid[k]
             while below < n and _key(p64, p32, single, idx[below]) < step:
                 below += 1
             seg = min(max(below, 1), n - 1) - 1
-            a = idx[seg]
-            b = idx[seg + 1]
-            if single:
-                dx32 = p32[b, 0] - p32[a, 0]
-                sy = np.float64((p32[b, 1] - p32[a, 1]) / dx32)
-                sz = np.float64((p32[b, 2] - p32[a, 2]) / dx32)
-                x0 = np.float64(p32[a, 0])
-                y0 = np.float64(p32[a, 1])
-                z0 = np.float64(p32[a, 2])
-            else:
-                dx = p64[b, 0] - p64[a, 0]
-                sy = (p64[b, 1] - p64[a, 1]) / dx
-                sz = (p64[b, 2] - p64[a, 2]) / dx
-                x0 = p64[a, 0]
-                y0 = p64[a, 1]
-                z0 = p64[a, 2]
+            if seg != last:  # the segment's slopes, once
+                last = seg
+                a = idx[seg]
+                b = idx[seg + 1]
+                sy, sz, x0, y0, z0 = _slopes(p64, p32, single, a, b)
             off = step - x0
             y[lane, k] = sy * off + y0
             z[lane, k] = sz * off + z0
             vis[lane, k] = step >= lo and step <= hi
+
+
+def _slopes(p64: Any, p32: Any, single: bool, a: int, b: int) -> Any:
+    """The y and z slopes of the segment from point a to point b in the lane's float type, and a's x, y, z, all
+    as float64."""
+    if single:
+        dx32 = p32[b, 0] - p32[a, 0]
+        return (np.float64((p32[b, 1] - p32[a, 1]) / dx32), np.float64((p32[b, 2] - p32[a, 2]) / dx32),
+                np.float64(p32[a, 0]), np.float64(p32[a, 1]), np.float64(p32[a, 2]))
+    dx = p64[b, 0] - p64[a, 0]
+    return (p64[b, 1] - p64[a, 1]) / dx, (p64[b, 2] - p64[a, 2]) / dx, p64[a, 0], p64[a, 1], p64[a, 2]
 
 
 def _int_cost(total: float) -> int:
@@ -107,20 +109,15 @@ def _int_cost(total: float) -> int:
 def _pair(gy: Any, gz: Any, gvis: Any, py: Any, pz: Any, pvis: Any, i: int, j: int, d: Any) -> Any:
     """(cost, matched) of GT lane i and prediction j; ``d`` is scratch of 100 float64."""
     matched = 0
-    for t in range(_STEPS):
+    for t in range(_STEPS):  # without branches (selects), so that the compiled loop runs on vectors
         dy = gy[i, t] - py[j, t]
         dz = gz[i, t] - pz[j, t]
         dist = np.sqrt(dy * dy + dz * dz)
         g = gvis[i, t]
         p = pvis[j, t]
-        if g and p:
-            d[t] = dist
-            if dist < _DIST:
-                matched += 1
-        elif g or p:
-            d[t] = _DIST
-        else:
-            d[t] = 0.0
+        both = g & p
+        d[t] = dist if both else (_DIST if g != p else 0.0)
+        matched += both & (dist < _DIST)
     # numpy's pairwise sum of a contiguous run of 100: eight running sums, combined pairwise, then the last four.
     a0, a1, a2, a3, a4, a5, a6, a7 = d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7]
     for t in range(8, 96, 8):
@@ -161,9 +158,11 @@ def _matrices(gy: Any, gz: Any, gvis: Any, py: Any, pz: Any, pvis: Any, cost: An
             matched[i, j] = m
 
 
-def _prefix(y: Any, z: Any, vis: Any, out: Any, first: Any, end: Any) -> None:
+def _prefix(y: Any, z: Any, vis: Any, out: Any, first: Any, end: Any, limit: float) -> bool:
     """Running sums along the grid of the visible y, z and |y| + |z| (``out``: (3, L, 101), numpy's cumsum
-    order) and each lane's visible run ``[first, end)`` (``first`` 0 for a lane with none)."""
+    order) and each lane's visible run ``[first, end)`` (``first`` 0 for a lane with none); whether every
+    visible value is at most ``limit`` in size (NaN is not)."""
+    tame = True
     for lane in range(y.shape[0]):
         out[0, lane, 0] = 0.0
         out[1, lane, 0] = 0.0
@@ -174,6 +173,7 @@ def _prefix(y: Any, z: Any, vis: Any, out: Any, first: Any, end: Any) -> None:
             if vis[lane, t]:
                 vy = y[lane, t]
                 vz = z[lane, t]
+                tame = tame and abs(vy) <= limit and abs(vz) <= limit
                 count += 1
                 if start < 0:
                     start = t
@@ -191,10 +191,12 @@ def _prefix(y: Any, z: Any, vis: Any, out: Any, first: Any, end: Any) -> None:
                 out[2, lane, t + 1] = out[2, lane, t] + mag
         first[lane] = max(start, 0)
         end[lane] = max(start, 0) + count
+    return tame
 
 
-def _bounds(gy: Any, gz: Any, gvis: Any, py: Any, pz: Any, pvis: Any, bound: Any, both: Any) -> None:
-    """``fscore.cost_lower_bounds`` into ``bound`` (G, P), and the points both lanes see into ``both``."""
+def _bounds(gy: Any, gz: Any, gvis: Any, py: Any, pz: Any, pvis: Any, limit: float, bound: Any, both: Any) -> bool:
+    """``fscore.cost_lower_bounds`` into ``bound`` (G, P) and the points both lanes see into ``both``, if every
+    visible value is at most ``limit`` in size (True; else False, and nothing written)."""
     G = gy.shape[0]
     P = py.shape[0]
     gs = np.empty((3, G, _STEPS + 1))
@@ -203,8 +205,8 @@ def _bounds(gy: Any, gz: Any, gvis: Any, py: Any, pz: Any, pvis: Any, bound: Any
     gb = np.empty(G, np.int64)
     pa = np.empty(P, np.int64)
     pb = np.empty(P, np.int64)
-    _prefix(gy, gz, gvis, gs, ga, gb)
-    _prefix(py, pz, pvis, ps, pa, pb)
+    if not _prefix(gy, gz, gvis, gs, ga, gb, limit) or not _prefix(py, pz, pvis, ps, pa, pb, limit):
+        return False
     for i in range(G):
         for j in range(P):
             lo = max(ga[i], pa[j])
@@ -216,6 +218,7 @@ def _bounds(gy: Any, gz: Any, gvis: Any, py: Any, pz: Any, pvis: Any, bound: Any
             dist = np.sqrt(d0 * d0 + d1 * d1) - _MARGIN * mag
             bound[i, j] = max(dist, 0.0) * _SHRINK + _DIST * only_one
             both[i, j] = hi - lo
+    return True
 
 
 class Kernels:
@@ -255,13 +258,13 @@ def _run(k: Kernels, grid: Any) -> Any:
     g, p = slice(0, 2), slice(1, 4)
     args = (y[g].copy(), z[g].copy(), vis[g].copy(), y[p].copy(), z[p].copy(), vis[p].copy())
     bound, both = np.empty((2, 3)), np.empty((2, 3), np.int64)
-    k.bounds(*args, bound, both)
+    tame = np.array([k.bounds(*args, 1e6, bound, both)])
     cost, matched = np.empty((2, 3), np.int64), np.empty((2, 3), np.int64)
     k.matrices(*args, cost, matched)
     cost2, matched2, known = np.zeros((2, 3), np.int64), np.zeros((2, 3), np.int64), np.zeros((2, 3), dtype=bool)
     k.fill(*args, np.array([1, 0]), np.array([2, 1]), cost2, matched2, known)
-    return [a.view(np.uint8) if a.dtype.kind == "f" else a for a in (y, z, vis, bound, both, cost, matched, cost2,
-                                                                       matched2, known)]
+    return [a.view(np.uint8) if a.dtype.kind == "f" else a for a in (y, z, vis, tame, bound, both, cost, matched,
+                                                                       cost2, matched2, known)]
 
 
 def compiled_kernels() -> Optional[Kernels]:
@@ -278,7 +281,7 @@ def compiled_kernels() -> Optional[Kernels]:
 
                 from ..constants import FSCORE_GRID_X
 
-                for helper in (_key, _int_cost, _pair, _prefix):
+                for helper in (_key, _slopes, _int_cost, _pair, _prefix):
                     register_jitable(helper)
                 jit = numba.njit(cache=True, nogil=True, error_model="numpy")
                 kernels = Kernels(jit(_resample), jit(_fill), jit(_matrices), jit(_bounds), True)
