@@ -1,6 +1,6 @@
 """olv2bench's F-score: its cost in whole processes, and against the official kit's "F-Score for 3D Lane".
 
-    python benchmarks/bench_fscore.py --cost [--frames 4800] [--keep DIR] [--repeat 3] [--perf CASE]
+    python benchmarks/bench_fscore.py --cost [--frames 4800] [--keep DIR] [--repeat 3] [--perf CASE] [--in-process]
     bash benchmarks/setup_kit.sh          # once: the kit (openlanev2 2.1.0) in its pinned environment
     python benchmarks/bench_fscore.py [CASE] [--kit-python .kit/bin/python] [--repeat 3]
 
@@ -9,11 +9,18 @@ score --json`` processes with the default flags (F-score on) and with
 ``--no-f-score``: on a validation-scale Parquet pair (built, or reused with
 ``--keep``, as ``benchmarks/bench_protocols.py`` builds it: 4,800 frames x 200
 predicted lanes) and on the shared perf-100 pickles (``--perf``). It prints
-the best wall and CPU time (user + system, from ``wait4``) of each, their
-ratios (goal at validation scale: default <= 1.3x ``--no-f-score``), the
-frames with tied optima, and the machine's load average before and after.
-``--baseline DIR`` also times DIR's olv2bench (both ways), interleaved,
-for a before/after in the same run.
+the median and best wall and CPU time (user + system of the process and its
+children, from ``wait4``) of each, their ratios (goal at validation scale:
+default <= 1.3x ``--no-f-score``), the frames with tied optima, and the
+machine's load average before and after; every run's numbers must be equal
+(the F-score across default runs, the other metrics across all). The
+protocol is ``--protocol`` (default v1.1). ``--in-process`` also times the
+default flags with the F-score computed in the scoring process itself (no
+worker beside it: ``olv2bench.parallel.FSCORE_ASIDE_PAIRS = None``), the
+CPU the F-score costs without concurrency. Run it with an interpreter that
+has numba (``olv2bench[fast]``) for the compiled kernel. ``--baseline DIR``
+also times DIR's olv2bench (both ways), interleaved, for a before/after in
+the same run.
 
 CASE is a folder with ``gt.pkl`` and ``pred.pkl`` (default: the shared
 ``public-perf-100``). The kit's ``f_score.f1.bench_one_submit`` runs in the
@@ -81,6 +88,16 @@ def _run(cmd, env=None):
         return wall, usage.ru_utime + usage.ru_stime, out.read().decode()
 
 
+#: The CLI with the F-score in the scoring process (no forked worker beside it), for ``--in-process``.
+IN_PROCESS = ("import sys; import olv2bench.parallel as p; p.FSCORE_ASIDE_PAIRS = None; "
+              "from olv2bench.cli.main import main; sys.exit(main(sys.argv[1:]))")
+
+
+def _median(values):
+    v = sorted(values)
+    return v[len(v) // 2] if len(v) % 2 else (v[len(v) // 2 - 1] + v[len(v) // 2]) / 2
+
+
 def cost(args) -> int:
     """Default flags against --no-f-score, whole processes, validation scale and perf-100."""
     sys.path.insert(0, HERE)
@@ -90,45 +107,68 @@ def cost(args) -> int:
     pred, gt = prepared(folder, args.frames)
     cases = {"val": (pred, gt)}
     perf = os.path.abspath(args.perf)
-    if os.path.isdir(perf):
+    if args.perf == "none":
+        pass
+    elif os.path.isdir(perf):
         cases["perf-100"] = (os.path.join(perf, "pred.pkl"), os.path.join(perf, "gt.pkl"))
     else:
         print(f"no perf case at {perf}: validation scale only")
     score = [sys.executable, "-m", "olv2bench", "score"]
+    variants = {"default": score, "--no-f-score": score}
+    if args.in_process:
+        variants["in-process"] = [sys.executable, "-c", IN_PROCESS, "score"]
     # This checkout's olv2bench, and another checkout's, each by PYTHONPATH (the children run from a neutral folder).
     trees = {"": dict(os.environ, PYTHONPATH=os.path.abspath(os.path.join(HERE, "..")))}
     if args.baseline:  # another checkout's olv2bench, interleaved
         trees["baseline "] = dict(os.environ, PYTHONPATH=os.path.abspath(args.baseline))
-    best = {}
+    times = {}
     tied = {}
+    numbers = {}
     load0 = os.getloadavg()
     for i in range(args.repeat):
         for name, (p, g) in cases.items():
             for tree, env in trees.items():
-                for flags in ("default", "--no-f-score"):
-                    cmd = score + [p, g, "--json"] + ([] if flags == "default" else [flags])
+                for flags, prog in variants.items():
+                    if tree and flags == "in-process":
+                        continue
+                    cmd = prog + [p, g, "--json", "--protocol", args.protocol] + (
+                        [flags] if flags == "--no-f-score" else [])
                     wall, cpu, out = _run(cmd, env)
-                    if flags == "default" and not tree:
-                        tied[name] = json.loads(out)["fscore_counts"]["tied_frames"]
-                    key = (name, tree + flags)
-                    old = best.get(key, (float("inf"), float("inf")))
-                    best[key] = (min(old[0], wall), min(old[1], cpu))
+                    payload = json.loads(out)
+                    if flags != "--no-f-score" and not tree:
+                        tied[name] = payload["fscore_counts"]["tied_frames"]
+                    got = {k: payload[k] for k in ("DET_l", "DET_t", "TOP_ll", "TOP_lt", "OLS")}
+                    if flags != "--no-f-score":
+                        got["F_score"] = payload["F_score"]
+                    for k, v in got.items():
+                        if numbers.setdefault((name, k), v) != v:
+                            raise SystemExit(f"{name}: {k} {v!r} ({tree + flags}) differs from {numbers[name, k]!r}")
+                    times.setdefault((name, tree + flags), []).append((wall, cpu))
                     print(f"  run {i + 1}: {name:<8} {tree + flags:<17} wall {wall:7.2f} s  cpu {cpu:7.2f} s",
                           flush=True)
+    best = {key: (min(w for w, _ in v), min(c for _, c in v)) for key, v in times.items()}
+    med = {key: (_median([w for w, _ in v]), _median([c for _, c in v])) for key, v in times.items()}
     load1 = os.getloadavg()
     print(f"load average (1, 5, 15 min) before {load0[0]:.1f} {load0[1]:.1f} {load0[2]:.1f}, "
           f"after {load1[0]:.1f} {load1[1]:.1f} {load1[2]:.1f}; {os.cpu_count()} CPUs")
     for name in cases:
-        (dw, dc), (nw, nc) = best[name, "default"], best[name, "--no-f-score"]
-        print(f"{name:<8} best of {args.repeat}: default {dw:.2f} s (cpu {dc:.2f}) | --no-f-score {nw:.2f} s "
-              f"(cpu {nc:.2f}) | default / --no-f-score: wall {dw / nw:.2f}x, cpu {dc / nc:.2f}x "
-              f"| {tied[name]} frame(s) with tied optima")
-        if (name, "baseline default") in best:
-            (bw, bc), (bnw, bnc) = best[name, "baseline default"], best[name, "baseline --no-f-score"]
-            print(f"{'':<8} baseline: default {bw:.2f} s (cpu {bc:.2f}) | --no-f-score {bnw:.2f} s (cpu {bnc:.2f}) "
-                  f"| default / --no-f-score: wall {bw / bnw:.2f}x, cpu {bc / bnc:.2f}x; the F-score itself "
-                  f"(default less --no-f-score) costs {(dw - nw) / (bw - bnw):.2f} (wall), "
-                  f"{(dc - nc) / (bc - bnc):.2f} (cpu) of the baseline's")
+        for label, table in (("median", med), ("best", best)):
+            (dw, dc), (nw, nc) = table[name, "default"], table[name, "--no-f-score"]
+            print(f"{name:<8} {label} of {args.repeat}: default {dw:.2f} s (cpu {dc:.2f}) | --no-f-score {nw:.2f} s "
+                  f"(cpu {nc:.2f}) | default / --no-f-score: wall {dw / nw:.2f}x, cpu {dc / nc:.2f}x "
+                  f"| {tied[name]} frame(s) with tied optima")
+            if (name, "in-process") in table:
+                iw, ic = table[name, "in-process"]
+                print(f"{'':<8} {label}: F-score in the scoring process: {iw:.2f} s (cpu {ic:.2f}) | / --no-f-score: "
+                      f"wall {iw / nw:.2f}x, cpu {ic / nc:.2f}x")
+            if (name, "baseline default") in table:
+                (bw, bc), (bnw, bnc) = table[name, "baseline default"], table[name, "baseline --no-f-score"]
+                print(f"{'':<8} {label}: baseline: default {bw:.2f} s (cpu {bc:.2f}) | --no-f-score {bnw:.2f} s "
+                      f"(cpu {bnc:.2f}) | default / --no-f-score: wall {bw / bnw:.2f}x, cpu {bc / bnc:.2f}x; the "
+                      f"F-score itself (default less --no-f-score) costs {(dw - nw) / (bw - bnw):.2f} (wall), "
+                      f"{(dc - nc) / (bc - bnc):.2f} (cpu) of the baseline's")
+        print(f"{name:<8} numbers equal in every run: "
+              f"{', '.join(f'{k}={v!r}' for (n, k), v in numbers.items() if n == name)}")
     if not args.keep:
         for path in (pred, gt):
             os.remove(path)
@@ -167,7 +207,10 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", default=None,
                     help="with --cost: a checkout whose olv2bench to time too, e.g. /work/main")
     ap.add_argument("--perf", default=os.path.join(os.path.dirname(DEFAULT_CASE), "public-perf-100"),
-                    help="with --cost: the perf-100 folder (gt.pkl, pred.pkl)")
+                    help="with --cost: the perf-100 folder (gt.pkl, pred.pkl); 'none' for none")
+    ap.add_argument("--protocol", default="v1.1", help="with --cost: the protocol scored")
+    ap.add_argument("--in-process", action="store_true",
+                    help="with --cost: also the default flags with the F-score in the scoring process (no worker)")
     args = ap.parse_args(argv)
     if args.cost:
         return cost(args)

@@ -101,6 +101,8 @@ def evidence_for_pairs(
     """
     check_jobs(jobs)
     if jobs == 1 or len(pairs) < 2:
+        if _fscore_aside(pairs, config, task):
+            return _with_fscore_aside(pairs, config, protocols, progress, breakdowns, task)
         return _batched(pairs, config, protocols, progress, breakdowns, task)
     n_chunks = min(len(pairs), jobs * 4)
     size = -(-len(pairs) // n_chunks)
@@ -139,3 +141,149 @@ def _collect(parts, total: int, progress: Optional[Callable[[int, int], None]]) 
         if progress is not None:
             progress(done, total)
     return out
+
+
+# -- one process: the F-score beside the rest ------------------------------------------------------------------
+
+#: Least F-score work (GT x predicted lanes, summed over the frames) for which one process (``jobs=1``) computes
+#: the F-score in a second, forked process while it computes the other metrics: below it the worker's start and
+#: the compiled kernels' load (about 1 s of CPU) would cost more than they save; None: never. The validation set
+#: is about 31 million pairs, perf-100 0.66 million.
+FSCORE_ASIDE_PAIRS: Optional[int] = 5_000_000
+#: Frames an F-score chunk holds (the parent takes chunks from the end once its own metrics are done; on an
+#: interrupt it waits for the worker's running chunk, a fraction of a second).
+_ASIDE_CHUNK = 64
+
+
+def _fscore_aside(pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, task: str) -> bool:
+    """Whether to compute the F-score of ``pairs`` beside the other metrics (in a forked process)."""
+    if not (config.f_score and task_spec(task).f_score and FSCORE_ASIDE_PAIRS is not None):
+        return False
+    import multiprocessing
+
+    if usable_cpus() < 2 or "fork" not in multiprocessing.get_all_start_methods():
+        return False
+    work = sum(gt.num_lanes * pred.num_lanes for gt, pred in pairs)
+    if work < FSCORE_ASIDE_PAIRS:
+        return False
+    from .metrics import fscore
+
+    return fscore.scipy_available()
+
+
+def _aside_worker(parent: int) -> None:
+    """A forked F-score worker leaves Ctrl-C to its parent (which stops it) and dies with it (where the parent is
+    killed): ``PR_SET_PDEATHSIG`` on Linux, and a thread that watches the parent's pid."""
+    import signal
+    import sys
+    import threading
+    import time
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(70)
+
+    if os.getppid() != parent:
+        os._exit(70)
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _aside_loop(chunks: Sequence[Tuple[int, int]], claim: Any, out: Any) -> None:
+    """The forked worker's loop: claim the next chunk from the front until the chunks meet the parent's from the
+    back, then send all its counts at once (sent as they came, they would fill the pipe while the parent is busy);
+    any failure ends it quietly (the parent computes what it did not send)."""
+    from .metrics import fscore
+
+    done = []
+    try:
+        while True:
+            with claim.get_lock():
+                k = claim[0]
+                if k >= claim[1]:
+                    break
+                claim[0] = k + 1
+            lo, hi = chunks[k]
+            done.append((k, fscore.frames_counts(_FORKED[lo:hi])))  # type: ignore[index]  # set before the fork
+        out.send(done)
+    except BaseException:  # noqa: BLE001 - the parent redoes the chunks, and meets any real error itself
+        pass
+    finally:
+        out.close()
+
+
+def _with_fscore_aside(
+    pairs: Sequence[Tuple[Any, Any]],
+    config: EvalConfig,
+    protocols: Tuple[Protocol, ...],
+    progress: Optional[Callable[[int, int], None]],
+    breakdowns: Optional[Breakdowns],
+    task: str,
+) -> List[Any]:
+    """:func:`_batched`'s evidence, its F-score counts computed by a forked worker from the first frames on while
+    this process computes the other metrics, then by this process from the last frames back to where the worker
+    is. Every frame's counts are computed alone, so they are those of :func:`_batched`. The worker only helps:
+    what it does not send (it failed, or could not start) is computed here; it is killed on any error or
+    interrupt here and dies with this process."""
+    import dataclasses
+    import multiprocessing
+
+    from .metrics import fscore
+
+    global _FORKED
+    fscore.prepare(sum(gt.num_lanes * pred.num_lanes for gt, pred in pairs))  # loaded once, for both processes
+    chunks = [(lo, min(lo + _ASIDE_CHUNK, len(pairs))) for lo in range(0, len(pairs), _ASIDE_CHUNK)]
+    counts: List[Optional[List[Any]]] = [None] * len(chunks)
+    ctx = multiprocessing.get_context("fork")
+    claim = ctx.Array("q", [0, len(chunks)])  # [next chunk from the front, first chunk taken from the back]
+    receive, send = ctx.Pipe(duplex=False)
+    worker = None
+    _FORKED = pairs
+    try:
+        try:
+            worker = ctx.Process(target=_aside_main, args=(os.getpid(), chunks, claim, send), daemon=True)
+            worker.start()
+        except OSError:  # no process to fork (limits): everything here
+            worker = None
+        send.close()
+        evidence = _batched(pairs, dataclasses.replace(config, f_score=False), protocols, progress, breakdowns,
+                            task)
+        while True:
+            with claim.get_lock():
+                k = claim[1] - 1
+                if k < claim[0]:
+                    break
+                claim[1] = k
+            counts[k] = fscore.frames_counts(pairs[chunks[k][0] : chunks[k][1]])
+        if worker is not None:
+            try:
+                for k, got in receive.recv():
+                    counts[k] = got
+            except (EOFError, OSError):  # the worker ended without sending them
+                pass
+        for k, c in enumerate(counts):
+            if c is None:
+                counts[k] = fscore.frames_counts(pairs[chunks[k][0] : chunks[k][1]])
+    finally:
+        _FORKED = None
+        receive.close()
+        if worker is not None:
+            if worker.is_alive():
+                worker.kill()
+            worker.join()
+    flat = [c for part in counts for c in (part or ())]
+    return [dataclasses.replace(ev, fscore=c) for ev, c in zip(evidence, flat)]
+
+
+def _aside_main(parent: int, chunks: Sequence[Tuple[int, int]], claim: Any, out: Any) -> None:
+    _aside_worker(parent)
+    _aside_loop(chunks, claim, out)

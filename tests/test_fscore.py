@@ -444,3 +444,100 @@ def test_frame_kernel_bounds_only_for_tame_lanes(which):
         y2 = y.copy()
         y2[0, at] = value
         assert kernels.bounds(y2, z, vis, y, z, vis, fscore._TAME, bound, both) is tame == fscore._tame(y2, z, vis)
+
+
+# -- the F-score beside the other metrics (one process and a forked worker) ----------------------
+
+from olv2bench import parallel  # noqa: E402
+
+
+def _aside_case(monkeypatch, chunk=2):
+    """public-ties scored with the F-score in a forked worker (chunks of ``chunk`` frames)."""
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
+    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", chunk)
+    return case_paths("public-ties")
+
+
+def _scored(gt, pred):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
+        r = olv2bench.evaluate(gt, pred)
+    return {m: r[m] for m in (*METRICS, "F_score")}, r.fscore_counts
+
+
+needs_fork = pytest.mark.skipif(parallel.usable_cpus() < 2 or not hasattr(__import__("os"), "fork"),
+                                reason="one CPU or no fork: the F-score is never computed aside")
+
+
+@needs_fork
+def test_fscore_aside_gives_the_same_numbers(monkeypatch):
+    import multiprocessing
+
+    pred, gt = _aside_case(monkeypatch)
+    calls = []
+    real = parallel._with_fscore_aside
+    monkeypatch.setattr(parallel, "_with_fscore_aside", lambda *a: calls.append(1) or real(*a))
+    aside = _scored(gt, pred)
+    assert calls and multiprocessing.active_children() == []
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", None)
+    assert _scored(gt, pred) == aside
+    assert aside[0]["F_score"] == expected("public-ties")["F_score"] and aside[1]["tied_frames"] >= 1
+
+
+@needs_fork
+@pytest.mark.parametrize("how", ["raises", "dies"])
+def test_fscore_aside_worker_failing_changes_nothing(monkeypatch, how):
+    """What the worker does not send (it raised, or died) is computed by the parent; nothing is left behind."""
+    import multiprocessing
+    import os
+
+    pred, gt = _aside_case(monkeypatch)
+    parent = os.getpid()
+    real = fscore.frames_counts
+
+    def frames_counts(pairs):
+        if os.getpid() != parent:
+            if how == "dies":
+                os._exit(3)
+            raise MemoryError
+        return real(pairs)
+
+    monkeypatch.setattr(fscore, "frames_counts", frames_counts)
+    got = _scored(gt, pred)
+    assert multiprocessing.active_children() == []
+    monkeypatch.setattr(fscore, "frames_counts", real)
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", None)
+    assert _scored(gt, pred) == got
+
+
+@needs_fork
+def test_fscore_aside_error_in_parent_stops_the_worker(monkeypatch):
+    import multiprocessing
+
+    pred, gt = _aside_case(monkeypatch)
+
+    def batched(*args, **kwargs):
+        assert len(multiprocessing.active_children()) == 1  # the worker runs beside
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(parallel, "_batched", batched)
+    with pytest.raises(KeyboardInterrupt):
+        _scored(gt, pred)
+    assert multiprocessing.active_children() == []
+
+
+def test_fscore_aside_only_for_much_work(monkeypatch):
+    pred, gt = case_paths("public-ties")
+    g, p = olv2bench.open_ground_truth(gt), olv2bench.open_predictions(pred)
+    pairs = list(pair_frames(g, p))
+    work = sum(a.num_lanes * b.num_lanes for a, b in pairs)
+    config = olv2bench.EvalConfig()
+    monkeypatch.setattr(parallel, "usable_cpus", lambda: 2)
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", work)
+    assert parallel._fscore_aside(pairs, config, "centerline") == hasattr(__import__("os"), "fork")
+    assert not parallel._fscore_aside(pairs, olv2bench.EvalConfig(f_score=False), "centerline")
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", work + 1)
+    assert not parallel._fscore_aside(pairs, config, "centerline")
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
+    monkeypatch.setattr(parallel, "usable_cpus", lambda: 1)
+    assert not parallel._fscore_aside(pairs, config, "centerline")

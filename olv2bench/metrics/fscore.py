@@ -653,6 +653,19 @@ def _kernels(pairs: int) -> Optional[fscore_kernel.Kernels]:
     return fscore_kernel.compiled_kernels()
 
 
+def prepare(pairs: int) -> None:
+    """Load the compiled kernels (this one and the tie solver's, where numba is installed) now if the process is
+    about to score at least :data:`_PLAIN_WORK` pairs (GT x predicted lanes) of frames, instead of after its first
+    :data:`_PLAIN_WORK` pairs in numpy: for a process that forks F-score workers, which then inherit them."""
+    global _plain_work
+    if pairs < _PLAIN_WORK or _plain_work >= _PLAIN_WORK or fscore_kernel.compiled_kernels() is None:
+        return
+    _plain_work = _PLAIN_WORK
+    from . import kitflow
+
+    kitflow.warm()
+
+
 def frame_fscore(gt: Frame, pred: Frame) -> FScoreCounts:
     """The F-score counts of one frame (needs SciPy; see :func:`scipy_available`).
 

@@ -237,6 +237,15 @@ def compiled_available() -> bool:
     return _compiled_solve() is not None
 
 
+def warm() -> None:
+    """Load (or compile) the compiled kernel now and use it from the next frame on (plain Python where numba is
+    missing)."""
+    global _plain_pairs
+    if _compiled_solve() is not None:
+        kit_assignment(np.array([[0, 1], [1, 0]]), compiled=True)
+        _plain_pairs = max(_plain_pairs, _PLAIN_PAIRS)
+
+
 def _run(cost: np.ndarray, compiled: bool) -> Optional[np.ndarray]:
     """The flow on the GT -> prediction arcs, shape (G, P), or None where the compiled run gave up."""
     global _compiled
