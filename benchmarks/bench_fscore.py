@@ -167,6 +167,14 @@ def cost(args) -> int:
                       f"(cpu {bnc:.2f}) | default / --no-f-score: wall {bw / bnw:.2f}x, cpu {bc / bnc:.2f}x; the "
                       f"F-score itself (default less --no-f-score) costs {(dw - nw) / (bw - bnw):.2f} (wall), "
                       f"{(dc - nc) / (bc - bnc):.2f} (cpu) of the baseline's")
+        for other in ("default", "in-process", "baseline default"):
+            base = ("baseline " if "baseline" in other else "") + "--no-f-score"
+            runs = [(a[0] / b[0], a[1] / b[1]) for a, b in zip(times.get((name, other), []),
+                                                                times.get((name, base), []))]
+            if runs:
+                print(f"{'':<8} {other} / --no-f-score run by run (interleaved): wall "
+                      f"{' '.join(f'{w:.2f}x' for w, _ in runs)} (median {_median([w for w, _ in runs]):.2f}x), cpu "
+                      f"{' '.join(f'{c:.2f}x' for _, c in runs)} (median {_median([c for _, c in runs]):.2f}x)")
         print(f"{name:<8} numbers equal in every run: "
               f"{', '.join(f'{k}={v!r}' for (n, k), v in numbers.items() if n == name)}")
     if not args.keep:

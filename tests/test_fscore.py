@@ -399,7 +399,8 @@ def test_frame_kernel_gives_numpys_bits(which, lanes):
         pa, pb = fscore._runs(pvis)
         assert (both == np.maximum(np.minimum(gb[:, None], pb[None, :]) - np.maximum(ga[:, None], pa[None, :]), 0)).all()
         assert fscore._counts_pruned(*args, kernels) == fscore._counts_pruned(*args)
-    assert fscore._grid_counts(*args, kernels) == fscore._grid_counts(*args)
+    with np.errstate(all="ignore"):  # the plain kernel's scalar numpy arithmetic on inf and NaN
+        assert fscore._grid_counts(*args, kernels) == fscore._grid_counts(*args)
 
 
 def test_frame_kernel_resamples_float32_and_float64_finite_lanes_only():
@@ -541,3 +542,12 @@ def test_fscore_aside_only_for_much_work(monkeypatch):
     monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
     monkeypatch.setattr(parallel, "usable_cpus", lambda: 1)
     assert not parallel._fscore_aside(pairs, config, "centerline")
+
+
+def test_fscore_counts_add_every_field():
+    import dataclasses
+
+    names = [f.name for f in dataclasses.fields(fscore.FScoreCounts)]
+    a = fscore.FScoreCounts(**{n: i + 1 for i, n in enumerate(names)})
+    b = fscore.FScoreCounts(**{n: 10 * (i + 1) for i, n in enumerate(names)})
+    assert dataclasses.astuple(a + b) == tuple(11 * (i + 1) for i in range(len(names)))

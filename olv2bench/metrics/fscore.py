@@ -143,7 +143,9 @@ class FScoreCounts:
     tied_frames: int = 0
 
     def __add__(self, other: "FScoreCounts") -> "FScoreCounts":
-        return FScoreCounts(*(a + b for a, b in zip(dataclasses.astuple(self), dataclasses.astuple(other))))
+        # Field by field (``dataclasses.astuple`` deep-copies: a tenth of a millisecond a frame when summing).
+        return FScoreCounts(self.recalled + other.recalled, self.precise + other.precise, self.gt + other.gt,
+                            self.predicted + other.predicted, self.tied_frames + other.tied_frames)
 
 
 def f_score(counts: FScoreCounts) -> float:
