@@ -398,8 +398,9 @@ def test_frame_kernel_gives_numpys_bits(which, lanes):
         ga, gb = fscore._runs(gvis)
         pa, pb = fscore._runs(pvis)
         assert (both == np.maximum(np.minimum(gb[:, None], pb[None, :]) - np.maximum(ga[:, None], pa[None, :]), 0)).all()
-        assert fscore._counts_pruned(*args, kernels) == fscore._counts_pruned(*args)
-    with np.errstate(all="ignore"):  # the plain kernel's scalar numpy arithmetic on inf and NaN
+        with np.errstate(all="ignore"):  # the plain kernel's scalar numpy arithmetic on inf and NaN
+            assert fscore._counts_pruned(*args, kernels) == fscore._counts_pruned(*args)
+    with np.errstate(all="ignore"):
         assert fscore._grid_counts(*args, kernels) == fscore._grid_counts(*args)
 
 
