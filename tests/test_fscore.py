@@ -343,3 +343,212 @@ def test_fscore_does_not_import_scipy_optimize():
             " 'scipy.optimize' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(ROOT / "tests"))
     assert out.stdout.split() == ["2", "False"], out.stderr
+
+
+# -- the per-frame kernel: numpy, the kernel as plain Python, the kernel compiled ----------------
+
+from olv2bench.metrics import fscore_kernel  # noqa: E402
+
+#: The kernel's ways to run: plain Python always, numba's compiled code where numba is installed.
+FRAME_KERNELS = [fscore_kernel.PLAIN, pytest.param(
+    "compiled", marks=pytest.mark.skipif(fscore_kernel.compiled_kernels() is None, reason="no numba"))]
+
+
+def _bits(a):
+    return (a.dtype.str, a.shape, a.view(np.uint8).tobytes() if a.dtype.kind == "f" else a.tobytes())
+
+
+def _kernel(which):
+    return fscore_kernel.compiled_kernels() if which == "compiled" else which
+
+
+@pytest.mark.fuzz
+@pytest.mark.parametrize("which", FRAME_KERNELS)
+@settings(max_examples=examples(40), deadline=None)
+@given(st.one_of(lane_sets(), tie_heavy_lanes()))
+def test_frame_kernel_gives_numpys_bits(which, lanes):
+    """Resampled lanes, lower bounds, full matrices, filled pairs and counts: the kernel's equal numpy's in every bit."""
+    kernels = _kernel(which)
+    g, p = _frames(*lanes)
+    with np.errstate(all="ignore"):
+        want = fscore._grid_lanes(g, p)
+        got = fscore._grid_lanes(g, p, kernels=kernels)
+    assert [list(map(_bits, side)) for side in got] == [list(map(_bits, side)) for side in want]
+    (gy, gz, gvis), (py, pz, pvis) = want
+    if not len(gy) or not len(py):
+        return
+    args = (gy, gz, gvis, py, pz, pvis)
+    G, P = len(gy), len(py)
+    cost, matched = fscore.pair_matrices(*args)
+    k_cost, k_matched = np.empty((G, P), np.int64), np.empty((G, P), np.int64)
+    with np.errstate(all="ignore"):
+        kernels.matrices(*args, k_cost, k_matched)
+    assert (k_cost == cost).all() and (k_matched == matched).all()
+    ii, jj = np.nonzero(np.arange(G * P).reshape(G, P) % 3 == 0)
+    f_cost, f_matched, known = np.zeros((G, P), np.int64), np.zeros((G, P), np.int64), np.zeros((G, P), bool)
+    with np.errstate(all="ignore"):
+        kernels.fill(*args, ii, jj, f_cost, f_matched, known)
+    assert known[ii, jj].all() and known.sum() == len(ii)
+    assert (f_cost[ii, jj] == cost[ii, jj]).all() and (f_matched[ii, jj] == matched[ii, jj]).all()
+    bound, both = np.empty((G, P)), np.empty((G, P), np.int64)
+    tame = fscore._tame(gy, gz, gvis) and fscore._tame(py, pz, pvis)
+    assert kernels.bounds(*args, fscore._TAME, bound, both) == tame
+    if tame:
+        assert _bits(bound) == _bits(fscore.cost_lower_bounds(*args))
+        ga, gb = fscore._runs(gvis)
+        pa, pb = fscore._runs(pvis)
+        assert (both == np.maximum(np.minimum(gb[:, None], pb[None, :]) - np.maximum(ga[:, None], pa[None, :]), 0)).all()
+        with np.errstate(all="ignore"):  # the plain kernel's scalar numpy arithmetic on inf and NaN
+            assert fscore._counts_pruned(*args, kernels) == fscore._counts_pruned(*args)
+    with np.errstate(all="ignore"):
+        assert fscore._grid_counts(*args, kernels) == fscore._grid_counts(*args)
+
+
+def test_frame_kernel_resamples_float32_and_float64_finite_lanes_only():
+    lanes = [np.array([[-10.0, 0.0, 0.0], [10.0, 1.0, 0.0]], dtype=t) for t in (np.float32, np.float64)]
+    g, _ = _frames(lanes, [])
+    xyz, offsets, ranks = g.lane_xyz, g.lane_offsets, g.lane_rank
+    assert fscore._kernel_resample(fscore_kernel.PLAIN, xyz, offsets, ranks) is not None
+    half, _ = _frames([lanes[0].astype(np.float16)], [])
+    assert fscore._kernel_resample(fscore_kernel.PLAIN, half.lane_xyz, half.lane_offsets, half.lane_rank) is None
+    far = xyz.astype(np.float64)
+    far[0, 1] = 1e300  # finite in float64, not in float32
+    assert fscore._kernel_resample(fscore_kernel.PLAIN, far, offsets, ranks) is None
+
+
+def test_frame_kernel_is_loaded_after_plain_work(monkeypatch):
+    monkeypatch.setattr(fscore, "_plain_work", 0)
+    monkeypatch.setattr(fscore, "_PLAIN_WORK", 10)
+    monkeypatch.setattr(fscore_kernel, "compiled_kernels", lambda: "compiled")
+    assert [fscore._kernels(6) for _ in range(3)] == [None, None, "compiled"]
+
+
+def test_frame_kernel_check_refuses_a_kernel_that_differs(monkeypatch):
+    """The compiled kernel is used only if it gives the plain run's bits on the sample frame."""
+    real = fscore_kernel._run
+    monkeypatch.setattr(fscore_kernel, "_compiled", None)
+    monkeypatch.setattr(fscore_kernel, "_run", lambda k, grid: real(k, grid + (1e-9 if k.compiled else 0.0)))
+    assert fscore_kernel.compiled_kernels() is None
+    monkeypatch.setattr(fscore_kernel, "_compiled", None)
+    monkeypatch.setattr(fscore_kernel, "_run", real)
+    assert (fscore_kernel.compiled_kernels() is None) == (kitflow.compiled_available() is False)
+
+
+@pytest.mark.parametrize("which", FRAME_KERNELS)
+def test_frame_kernel_bounds_only_for_tame_lanes(which):
+    """The bounds kernel declines (False) where a visible value exceeds the limit or is NaN, as ``_tame`` does."""
+    kernels = _kernel(which)
+    vis = np.zeros((1, 100), dtype=bool)
+    vis[0, 10:20] = True
+    y, z = np.zeros((1, 100)), np.zeros((1, 100))
+    bound, both = np.empty((1, 1)), np.empty((1, 1), np.int64)
+    for value, at, tame in ((2e6, 0, True), (2e6, 15, False), (np.nan, 15, False), (1e6, 19, True)):
+        y2 = y.copy()
+        y2[0, at] = value
+        assert kernels.bounds(y2, z, vis, y, z, vis, fscore._TAME, bound, both) is tame == fscore._tame(y2, z, vis)
+
+
+# -- the F-score beside the other metrics (one process and a forked worker) ----------------------
+
+from olv2bench import parallel  # noqa: E402
+
+
+def _aside_case(monkeypatch, chunk=2):
+    """public-ties scored with the F-score in a forked worker (chunks of ``chunk`` frames)."""
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
+    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", chunk)
+    return case_paths("public-ties")
+
+
+def _scored(gt, pred):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
+        r = olv2bench.evaluate(gt, pred)
+    return {m: r[m] for m in (*METRICS, "F_score")}, r.fscore_counts
+
+
+needs_fork = pytest.mark.skipif(parallel.usable_cpus() < 2 or not hasattr(__import__("os"), "fork"),
+                                reason="one CPU or no fork: the F-score is never computed aside")
+
+
+@needs_fork
+def test_fscore_aside_gives_the_same_numbers(monkeypatch):
+    import multiprocessing
+
+    pred, gt = _aside_case(monkeypatch)
+    calls = []
+    real = parallel._with_fscore_aside
+    monkeypatch.setattr(parallel, "_with_fscore_aside", lambda *a: calls.append(1) or real(*a))
+    aside = _scored(gt, pred)
+    assert calls and multiprocessing.active_children() == []
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", None)
+    assert _scored(gt, pred) == aside
+    assert aside[0]["F_score"] == expected("public-ties")["F_score"] and aside[1]["tied_frames"] >= 1
+
+
+@needs_fork
+@pytest.mark.parametrize("how", ["raises", "dies"])
+def test_fscore_aside_worker_failing_changes_nothing(monkeypatch, how):
+    """What the worker does not send (it raised, or died) is computed by the parent; nothing is left behind."""
+    import multiprocessing
+    import os
+
+    pred, gt = _aside_case(monkeypatch)
+    parent = os.getpid()
+    real = fscore.frames_counts
+
+    def frames_counts(pairs):
+        if os.getpid() != parent:
+            if how == "dies":
+                os._exit(3)
+            raise MemoryError
+        return real(pairs)
+
+    monkeypatch.setattr(fscore, "frames_counts", frames_counts)
+    got = _scored(gt, pred)
+    assert multiprocessing.active_children() == []
+    monkeypatch.setattr(fscore, "frames_counts", real)
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", None)
+    assert _scored(gt, pred) == got
+
+
+@needs_fork
+def test_fscore_aside_error_in_parent_stops_the_worker(monkeypatch):
+    import multiprocessing
+
+    pred, gt = _aside_case(monkeypatch)
+
+    def batched(*args, **kwargs):
+        assert len(multiprocessing.active_children()) == 1  # the worker runs beside
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(parallel, "_batched", batched)
+    with pytest.raises(KeyboardInterrupt):
+        _scored(gt, pred)
+    assert multiprocessing.active_children() == []
+
+
+def test_fscore_aside_only_for_much_work(monkeypatch):
+    pred, gt = case_paths("public-ties")
+    g, p = olv2bench.open_ground_truth(gt), olv2bench.open_predictions(pred)
+    pairs = list(pair_frames(g, p))
+    work = sum(a.num_lanes * b.num_lanes for a, b in pairs)
+    config = olv2bench.EvalConfig()
+    monkeypatch.setattr(parallel, "usable_cpus", lambda: 2)
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", work)
+    assert parallel._fscore_aside(pairs, config, "centerline") == hasattr(__import__("os"), "fork")
+    assert not parallel._fscore_aside(pairs, olv2bench.EvalConfig(f_score=False), "centerline")
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", work + 1)
+    assert not parallel._fscore_aside(pairs, config, "centerline")
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
+    monkeypatch.setattr(parallel, "usable_cpus", lambda: 1)
+    assert not parallel._fscore_aside(pairs, config, "centerline")
+
+
+def test_fscore_counts_add_every_field():
+    import dataclasses
+
+    names = [f.name for f in dataclasses.fields(fscore.FScoreCounts)]
+    a = fscore.FScoreCounts(**{n: i + 1 for i, n in enumerate(names)})
+    b = fscore.FScoreCounts(**{n: 10 * (i + 1) for i, n in enumerate(names)})
+    assert dataclasses.astuple(a + b) == tuple(11 * (i + 1) for i in range(len(names)))
