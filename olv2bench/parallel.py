@@ -161,7 +161,7 @@ def _fscore_aside(pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, task: st
         return False
     import multiprocessing
 
-    if usable_cpus() < 2 or "fork" not in multiprocessing.get_all_start_methods():
+    if usable_cpus() < 2 or "fork" not in multiprocessing.get_all_start_methods() or not _one_thread():
         return False
     work = sum(gt.num_lanes * pred.num_lanes for gt, pred in pairs)
     if work < FSCORE_ASIDE_PAIRS:
@@ -169,6 +169,15 @@ def _fscore_aside(pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, task: st
     from .metrics import fscore
 
     return fscore.scipy_available()
+
+
+def _one_thread() -> bool:
+    """Whether this process runs no Python thread but its main one: a process with others (a training loop's
+    loader or logging threads) is not forked unasked, since a lock such a thread holds at the fork stays held in
+    the child. Native pools (pyarrow's, BLAS's) wait idle and mend themselves after a fork, as for ``jobs``."""
+    import threading
+
+    return threading.active_count() == 1
 
 
 def _aside_worker(parent: int) -> None:

@@ -407,10 +407,10 @@ def test_frame_kernel_gives_numpys_bits(which, lanes):
 def test_frame_kernel_resamples_float32_and_float64_finite_lanes_only():
     lanes = [np.array([[-10.0, 0.0, 0.0], [10.0, 1.0, 0.0]], dtype=t) for t in (np.float32, np.float64)]
     g, _ = _frames(lanes, [])
-    xyz, offsets, ranks = g.lane_xyz, g.lane_offsets, g.lane_rank
+    xyz, offsets, ranks = g.lanes.xyz, g.lanes.offsets, g.lanes.rank
     assert fscore._kernel_resample(fscore_kernel.PLAIN, xyz, offsets, ranks) is not None
     half, _ = _frames([lanes[0].astype(np.float16)], [])
-    assert fscore._kernel_resample(fscore_kernel.PLAIN, half.lane_xyz, half.lane_offsets, half.lane_rank) is None
+    assert fscore._kernel_resample(fscore_kernel.PLAIN, half.lanes.xyz, half.lanes.offsets, half.lanes.rank) is None
     far = xyz.astype(np.float64)
     far[0, 1] = 1e300  # finite in float64, not in float32
     assert fscore._kernel_resample(fscore_kernel.PLAIN, far, offsets, ranks) is None
@@ -543,6 +543,25 @@ def test_fscore_aside_only_for_much_work(monkeypatch):
     monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
     monkeypatch.setattr(parallel, "usable_cpus", lambda: 1)
     assert not parallel._fscore_aside(pairs, config, "centerline")
+
+
+def test_fscore_aside_never_forks_a_process_with_other_python_threads(monkeypatch):
+    import threading
+
+    pred, gt = case_paths("public-ties")
+    pairs = list(pair_frames(olv2bench.open_ground_truth(gt), olv2bench.open_predictions(pred)))
+    monkeypatch.setattr(parallel, "usable_cpus", lambda: 2)
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
+    alone = parallel._fscore_aside(pairs, olv2bench.EvalConfig(), "centerline")
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, daemon=True)  # a training loop's loader thread, say
+    other.start()
+    try:
+        assert alone == hasattr(__import__("os"), "fork") and not parallel._fscore_aside(
+            pairs, olv2bench.EvalConfig(), "centerline")
+    finally:
+        stop.set()
+        other.join()
 
 
 def test_fscore_counts_add_every_field():
