@@ -9,7 +9,7 @@ import numpy as np
 
 from ..constants import MAX_NESTING
 from ..errors import InputError, clip
-from .frame import Frame, Token, as_token
+from .frame import Frame, Token, as_token, gt_frame, pred_frame, usual_frames
 from .rules import warn_out_of_range
 from .tasks import DEFAULT_TASK, detect_task, frame_spec
 
@@ -124,6 +124,10 @@ class Predictions:
 
 def _frames(entries: Mapping[Any, Any], key: str, build: Callable[[Any, Any], Frame], source: str) -> Dict[Token, Frame]:
     """Validate ``{token: {key: frame dict}}`` into frames, naming the source on error."""
+    if build is pred_frame or build is gt_frame:  # centerline frames of the usual form: all at once
+        found = usual_frames(entries, key, predictions=build is pred_frame)
+        if found is not None:
+            return found
     frames: Dict[Token, Frame] = {}
     for raw_token, entry in entries.items():
         token = as_token(raw_token, source=source)

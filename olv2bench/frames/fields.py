@@ -214,7 +214,7 @@ class TrafficElements:
 _EXACT_INT = 1 << 53
 
 
-def _usual_elements(elements: Sequence[Any], predictions: bool) -> Optional[Tuple[list, list, list, list, list, list]]:
+def _usual_elements(elements: Sequence[Any], predictions: bool) -> Optional[Tuple[Any, list, list, list, list, list]]:
     """All of a frame's traffic elements at once, where every one is a dict holding ``id``, a finite
     float ``points`` array of shape (2, 2), an int ``attribute`` of at most 2**53 and (predictions) a
     finite float ``confidence``, else None: the per-element checks then read them. Gives what
@@ -239,7 +239,7 @@ def _usual_elements(elements: Sequence[Any], predictions: bool) -> Optional[Tupl
             if set(map(type, conf)) != {float} or not np.isfinite(np.asarray(conf, dtype=np.float64)).all():
                 return None
         cats = list(map(dict.get, elements, itertools.repeat("category")))
-        return list(boxes), list(map(DTYPE_RANK.__getitem__, dtypes)), attrs, ids, conf, cats
+        return boxes, list(map(DTYPE_RANK.__getitem__, dtypes)), attrs, ids, conf, cats
     except KeyError:
         return None
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import operator
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -25,6 +25,7 @@ from .fields import (
     INTERSECTION_KEY,
     RANK_DTYPE,
     TrafficElements,
+    _usual_elements,
     valid_flags,
     valid_frame_dict,
     valid_instance,
@@ -35,7 +36,7 @@ from .fields import (
     valid_traffic_elements,
 )
 
-__all__ = ["Token", "Frame", "Edges", "gt_frame", "pred_frame", "empty_pred_frame", "as_token"]
+__all__ = ["Token", "Frame", "Edges", "gt_frame", "pred_frame", "empty_pred_frame", "as_token", "usual_frames"]
 
 Token = Tuple[str, str, str]
 
@@ -345,3 +346,120 @@ def empty_pred_frame(token: Token) -> Frame:
         lcte=np.zeros((0, 0)),
         **TrafficElements.empty().frame_fields(),
     )
+
+
+def usual_frames(entries: Mapping[Any, Any], key: str, *, predictions: bool) -> Optional[Dict[Token, Frame]]:
+    """Every frame of ``{token: {key: frame dict}}`` at once, where all of them have the usual form, else None.
+
+    The usual form is what :func:`_build`'s bulk readers (:func:`_usual_lanes`,
+    :func:`~olv2bench.frames.fields._usual_elements`) take, in every frame, with
+    one lane dtype throughout: dicts and lists of their exact types, and every
+    lane, element, id and matrix accepted by the rules. Their checks are run
+    once over all the frames' lanes and elements together (one ``map`` over a
+    million lanes costs what 4,800 over 200 lanes cost in calls alone), the
+    per-frame rules (ids, matrices, GT flags) by the same functions
+    :func:`_build` calls. The frames are equal, field by field (dtypes,
+    shapes, values, types), to what ``_frames`` builds one at a time; their
+    lane and element arrays are slices of arrays shared by all of them. None
+    for anything else, and on any refusal: the frames are then built one at a
+    time, which names the first problem in file order.
+    """
+    try:
+        return _usual_frames(entries, key, predictions)
+    except InputError:
+        return None
+
+
+def _usual_frames(entries: Mapping[Any, Any], key: str, predictions: bool) -> Optional[Dict[Token, Frame]]:
+    if type(entries) is not dict or not entries:
+        return None
+    tokens: List[Token] = []
+    datas: List[Dict[str, Any]] = []
+    for raw, entry in entries.items():
+        if type(entry) is not dict or key not in entry:
+            return None
+        data = entry[key]
+        if type(data) is not dict or not all(k in data for k in _FRAME_KEYS):
+            return None
+        tokens.append(as_token(raw))
+        datas.append(data)
+    if len(set(tokens)) != len(tokens):
+        return None
+    lane_lists = list(map(operator.itemgetter("lane_centerline"), datas))
+    element_lists = list(map(operator.itemgetter("traffic_element"), datas))
+    if _types(lane_lists) != {list} or _types(element_lists) != {list}:
+        return None
+    lane_ends = list(itertools.accumulate(map(len, lane_lists), initial=0))
+    lanes = list(itertools.chain.from_iterable(lane_lists))
+    min_points = 1 if predictions else 2
+    if lanes:
+        bulk = _usual_lanes(lanes, min_points, predictions)
+        if bulk is None:
+            return None
+        points, lane_ids, conf, flags = bulk
+        dtypes = set(map(operator.attrgetter("dtype"), points))
+        if len(dtypes) != 1:  # np.concatenate would widen each frame to its own lanes' widest dtype
+            return None
+        (dtype,) = dtypes
+        counts = np.fromiter(map(len, points), dtype=np.int64, count=len(points))
+        point_ends = np.zeros(len(points) + 1, dtype=np.int64)
+        np.cumsum(counts, out=point_ends[1:])
+        starts = point_ends.tolist()
+        xyz_all = np.concatenate(points)
+        rank_all = np.full(len(points), DTYPE_RANK[dtype], dtype=np.int8)
+        if lane_problem(xyz_all, point_ends, rank_all, MIN_POINTS_PRED if predictions else MIN_POINTS_GT):
+            return None
+        conf_all = np.asarray(conf, dtype=np.float64)
+    else:
+        lane_ids, flags, point_ends, starts = [], [], np.zeros(1, dtype=np.int64), [0]
+    element_ends = list(itertools.accumulate(map(len, element_lists), initial=0))
+    elements = list(itertools.chain.from_iterable(element_lists))
+    if elements:
+        found = _usual_elements(elements, predictions)
+        if found is None:
+            return None
+        boxes, box_ranks, attrs, te_ids, te_conf, cats = found
+        boxes_all = np.asarray(boxes, dtype=np.float64).reshape(len(boxes), 2, 2)
+        box_rank_all = np.asarray(box_ranks, dtype=np.int8)
+        attr_all = np.asarray(attrs, dtype=np.int64)
+        te_conf_all = np.asarray(te_conf, dtype=np.float64)
+    else:
+        te_ids, cats = [], []
+        empty = TrafficElements.empty()
+        boxes_all, box_rank_all, attr_all, te_conf_all = empty.boxes, empty.box_rank, empty.attr, np.zeros(0)
+    frames: Dict[Token, Frame] = {}
+    for i, (token, data) in enumerate(zip(tokens, datas)):
+        a, b = lane_ends[i], lane_ends[i + 1]
+        c, d = element_ends[i], element_ends[i + 1]
+        ids = tuple(lane_ids[a:b])
+        element_ids = tuple(te_ids[c:d])
+        if predictions:
+            check_unique_ids((("lane_centerline", ids), ("traffic_element", element_ids)))
+        L, T = b - a, d - c
+        lclc = valid_matrix(data, "topology_lclc", (L, L), binary=not predictions)
+        lcte = valid_matrix(data, "topology_lcte", (L, T), binary=not predictions)
+        if L:
+            p, q = starts[a], starts[b]
+            xyz = xyz_all[p:q]
+            offsets = point_ends[a:b + 1] - p
+            lane_rank = rank_all[a:b]
+        else:  # as _build has it for a frame without lanes
+            xyz, offsets, lane_rank = np.zeros((0, 3)), np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int8)
+        frames[token] = Frame(
+            token=token,
+            lane_xyz=xyz,
+            lane_offsets=offsets,
+            lane_rank=lane_rank,
+            lane_conf=(conf_all[a:b] if L else np.zeros(0)) if predictions else None,
+            lclc=lclc,
+            lcte=lcte,
+            lane_ids=ids,
+            lane_intersection=None if predictions else valid_flags(flags[a:b], "lane_centerline"),
+            te_boxes=boxes_all[c:d],
+            te_box_rank=box_rank_all[c:d],
+            te_attr=attr_all[c:d],
+            te_conf=te_conf_all[c:d] if predictions else None,
+            te_ids=element_ids,
+            te_category=tuple(cats[c:d]),
+        )
+    return frames
