@@ -35,6 +35,8 @@ def _collections():
     yield "usual ground truth", _collection([(i, _usual(i, False)) for i in range(4)], False), False
     f64 = _frame([_lane(0, dtype=np.float64), _lane(1, dtype=np.float64)], [_element(0)])
     yield "lane dtypes differ between frames", _collection([(0, _usual(0)), (1, f64)], True), True
+    yield "lane dtypes differ between chunks of 2", _collection([(0, _usual(0)), (1, _usual(1)), (2, f64), (3, f64),
+                                                                 (4, _usual(4))], True), True
     yield "a frame without lanes", _collection([(0, _usual(0)), (1, _frame([], [_element(5)])), (2, _usual(2))],
                                                True), True
     yield "a frame without elements", _collection([(0, _usual(0)), (1, _usual(1, elements=0))], True), True
@@ -80,8 +82,10 @@ def _read(data, pred):
     return got.frames
 
 
+@pytest.mark.parametrize("chunk", [2, 64])
 @pytest.mark.parametrize("name,data,pred", list(_collections()), ids=[c[0] for c in _collections()])
-def test_all_frames_at_once_equal_one_at_a_time(name, data, pred, monkeypatch):
+def test_all_frames_at_once_equal_one_at_a_time(name, data, pred, chunk, monkeypatch):
+    monkeypatch.setattr(frame_mod, "_CHUNK_FRAMES", chunk)
     together = _read(data, pred)
     with monkeypatch.context() as m:
         m.setattr(dataset_mod, "usual_frames", lambda *a, **k: None)
@@ -92,6 +96,8 @@ def test_all_frames_at_once_equal_one_at_a_time(name, data, pred, monkeypatch):
     assert list(together) == list(apart)
     for token in apart:
         _same(together[token], apart[token])
+    if name == "lane dtypes differ between chunks of 2" and chunk == 2:  # one dtype in each chunk
+        assert frame_mod.usual_frames(data["results"], "predictions", predictions=True) is not None
     if name in ("usual", "usual ground truth", "a frame without lanes", "a frame without elements",
                 "no elements at all", "ground truth without elements", "ids repeat across frames"):
         frames = data["results"] if pred else data

@@ -353,16 +353,17 @@ def usual_frames(entries: Mapping[Any, Any], key: str, *, predictions: bool) -> 
 
     The usual form is what :func:`_build`'s bulk readers (:func:`_usual_lanes`,
     :func:`~olv2bench.frames.fields._usual_elements`) take, in every frame, with
-    one lane dtype throughout: dicts and lists of their exact types, and every
-    lane, element, id and matrix accepted by the rules. Their checks are run
-    once over all the frames' lanes and elements together (one ``map`` over a
-    million lanes costs what 4,800 over 200 lanes cost in calls alone), the
-    per-frame rules (ids, matrices, GT flags) by the same functions
-    :func:`_build` calls. The frames are equal, field by field (dtypes,
-    shapes, values, types), to what ``_frames`` builds one at a time; their
-    lane and element arrays are slices of arrays shared by all of them. None
-    for anything else, and on any refusal: the frames are then built one at a
-    time, which names the first problem in file order.
+    one lane dtype in each chunk of :data:`_CHUNK_FRAMES` frames: dicts and
+    lists of their exact types, and every lane, element, id and matrix
+    accepted by the rules. Their checks run once over a chunk's lanes and
+    elements together (one ``map`` over 13,000 lanes, where ``_build`` makes
+    one over 200 for each frame), the per-frame rules (ids, matrices, GT
+    flags) by the same functions :func:`_build` calls. The frames are equal,
+    field by field (dtypes, shapes, values, types), to what ``_frames`` builds
+    one at a time; their lane and element arrays are slices of arrays shared
+    by the frames of a chunk. None for anything else, and on any refusal: the
+    frames are then built one at a time, which names the first problem in file
+    order.
     """
     try:
         return _usual_frames(entries, key, predictions)
@@ -385,6 +386,21 @@ def _usual_frames(entries: Mapping[Any, Any], key: str, predictions: bool) -> Op
         datas.append(data)
     if len(set(tokens)) != len(tokens):
         return None
+    frames: Dict[Token, Frame] = {}
+    for start in range(0, len(tokens), _CHUNK_FRAMES):
+        chunk = _usual_chunk(tokens[start:start + _CHUNK_FRAMES], datas[start:start + _CHUNK_FRAMES], predictions)
+        if chunk is None:
+            return None
+        frames.update(chunk)
+    return frames
+
+
+#: Frames read together by :func:`usual_frames`: at validation scale (200 lanes a frame) 64 took 1.7 s, 256 1.8 s,
+#: all 4,800 at once 1.7-2.3 s, one at a time 3.0 s (longer lists leave the CPU's caches).
+_CHUNK_FRAMES = 64
+
+
+def _usual_chunk(tokens: List[Token], datas: List[Dict[str, Any]], predictions: bool) -> Optional[Dict[Token, Frame]]:
     lane_lists = list(map(operator.itemgetter("lane_centerline"), datas))
     element_lists = list(map(operator.itemgetter("traffic_element"), datas))
     if _types(lane_lists) != {list} or _types(element_lists) != {list}:
