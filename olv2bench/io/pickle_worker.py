@@ -639,6 +639,32 @@ def _mapped(fd: int, n: int) -> Optional[np.ndarray]:
     return np.frombuffer(mm, dtype=np.uint8)
 
 
+#: Payloads of at least this many bytes are read from the pipe into an anonymous mapping of their own.
+ANONYMOUS_MIN_BYTES = 4 << 20
+
+
+def _receiving_buffer(n: int) -> np.ndarray:
+    """``n`` writable bytes for a payload read from the pipe: from ``ANONYMOUS_MIN_BYTES`` on, an anonymous private
+    mapping, without huge pages, its pages faulted in one at a time as the reads fill them. (numpy's own buffer of
+    that size asks for huge pages, and filling those from a pipe cost 2.8-3.0 s of CPU here for 1.1 GB, against
+    0.9 s for small pages. Mapped whole at once, the pages would all be resident before the worker has freed what
+    it sends.) numpy's buffer where the system has no such mapping."""
+    if n >= ANONYMOUS_MIN_BYTES:
+        import mmap
+
+        try:
+            mm = mmap.mmap(-1, n, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+        except (AttributeError, OSError, ValueError, TypeError):
+            return np.empty(n, dtype=np.uint8)
+        if hasattr(mmap, "MADV_NOHUGEPAGE"):  # (where transparent huge pages are "always" on)
+            try:
+                mm.madvise(mmap.MADV_NOHUGEPAGE)
+            except OSError:
+                pass
+        return np.frombuffer(mm, dtype=np.uint8)
+    return np.empty(n, dtype=np.uint8)
+
+
 def _receive(out: Any, source: str, size: int, wall: float, memory: int, memfd: int = -1) -> Outcome:
     import time
 
@@ -674,7 +700,7 @@ def _receive(out: Any, source: str, size: int, wall: float, memory: int, memfd: 
         if mapped is not None:
             payload = mapped
         else:
-            payload = np.empty(n_payload, dtype=np.uint8)
+            payload = _receiving_buffer(n_payload)
             if n_payload:
                 fill(memoryview(payload))  # type: ignore[arg-type]
     except TimeoutError:
