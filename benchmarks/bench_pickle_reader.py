@@ -1,12 +1,14 @@
 """The pickle reader (CPython's unpickler in a limited worker) against plain ``pickle.load``, side by side.
 
     python benchmarks/bench_pickle_reader.py [--dir /tmp/olv2bench-pickle-val] [--frames 4800] [--skip-val]
-                                             [--against /work/main]
+                                             [--skip-perf] [--repeat N] [--against /work/main]
 
 Every measurement runs in a fresh process (its own session), timed from
 start to end, its memory the peak of the sum of the resident sets of all the
 processes of that session (the reader, its zygote and its worker), polled
-every 20 ms from ``/proc``. Printed, in one run:
+every 20 ms from ``/proc``, its CPU time the sum over those processes of
+their own user and system time as last polled (on a shared machine wall
+times move with the load; compare the CPU ratios too). Printed, in one run:
 
 * the perf-100 official pickles (``/work/shared/conformance/perf``, and the
   lane-segment one of ``/work/shared/conformance/lanesegment/perf``, v1.1):
@@ -19,7 +21,8 @@ every 20 ms from ``/proc``. Printed, in one run:
   the same frames from Parquet (both with the Parquet ground truth).
 
 The goals (issue 19): reading <= 2x ``pickle.load``, memory <= 1.3x,
-``score --no-f-score`` <= 1.6x Parquet.
+``score --no-f-score`` <= 1.6x Parquet; the last line prints the three
+ratios side by side (``--repeat N``: best of N interleaved rounds).
 """
 
 from __future__ import annotations
@@ -29,15 +32,16 @@ import os
 import subprocess
 import sys
 import time
-from typing import List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PERF = "/work/shared/conformance/perf/public-perf-100"
 LS_PERF = "/work/shared/conformance/lanesegment/perf/public-ls-perf-100"
 
 
-def _session_rss(sid: int) -> int:
-    """Resident bytes of every process of session ``sid``."""
+def _session(sid: int, cpu: Dict[int, int]) -> int:
+    """Resident bytes of every process of session ``sid``; each one's own CPU ticks (user + system, not its
+    children's, so that a reaped child is not counted twice) kept, the largest seen, in ``cpu`` by pid."""
     total = 0
     page = os.sysconf("SC_PAGE_SIZE")
     for name in os.listdir("/proc"):
@@ -50,22 +54,29 @@ def _session_rss(sid: int) -> int:
             continue
         if int(fields[3]) == sid:  # field 6 of stat: the session
             total += int(fields[21]) * page  # field 24: rss pages
+            ticks = int(fields[11]) + int(fields[12])  # fields 14, 15: utime, stime
+            cpu[int(name)] = max(cpu.get(int(name), 0), ticks)
     return total
 
 
-def measure(cmd: List[str]) -> Tuple[float, float]:
-    """Wall seconds and peak MB (all processes of its session together) of one command."""
-    env = dict(os.environ, PYTHONPATH=HERE + os.pathsep + os.environ.get("PYTHONPATH", ""))
+def measure(cmd: List[str], tree: str = HERE) -> Tuple[float, float, float]:
+    """Wall seconds, peak MB (all processes of its session together) and CPU seconds (all processes of its
+    session, each as last seen: up to one poll, 20 ms, short a process) of one command, run with the package of
+    source tree ``tree``."""
+    env = dict(os.environ, PYTHONPATH=tree + os.pathsep + os.environ.get("PYTHONPATH", ""))
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, start_new_session=True)
+    # (run from "/": "python -c" puts its working folder first on sys.path, and a checkout's would win over ``tree``)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, start_new_session=True,
+                            cwd="/")
     peak = 0
+    ticks: Dict[int, int] = {}
     while proc.poll() is None:
-        peak = max(peak, _session_rss(proc.pid))
+        peak = max(peak, _session(proc.pid, ticks))
         time.sleep(0.02)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"{cmd} failed: {proc.stderr.read().decode()[-2000:]}")
-    return wall, peak / 1e6
+    return wall, peak / 1e6, sum(ticks.values()) / os.sysconf("SC_CLK_TCK")
 
 
 def py(code: str) -> List[str]:
@@ -81,7 +92,7 @@ def cpu(tree: str, cmd: List[str]) -> Tuple[float, float]:
     with the package of source tree ``tree``."""
     env = dict(os.environ, PYTHONPATH=tree)
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd="/")
     _, status, usage = os.wait4(proc.pid, 0)
     if status:
         raise SystemExit(f"{cmd} failed with the tree {tree}")
@@ -118,10 +129,10 @@ write_predictions(pred, os.path.join({folder!r}, "preds.parquet"))
     subprocess.run(py(code), check=True, env=dict(os.environ, PYTHONPATH=HERE), stderr=subprocess.DEVNULL)
 
 
-def row(label: str, got: Tuple[float, float], ref: Tuple[float, float] = None) -> None:
-    text = f"{label:58s} {got[0]:7.2f} s {got[1]:8.0f} MB"
+def row(label: str, got: Tuple[float, float, float], ref: Optional[Tuple[float, float, float]] = None) -> None:
+    text = f"{label:48s} {got[0]:7.2f} s {got[2]:7.2f} s CPU {got[1]:8.0f} MB"
     if ref is not None:
-        text += f"   x{got[0] / ref[0]:5.2f} time  x{got[1] / ref[1]:5.2f} memory"
+        text += f"   x{got[0] / ref[0]:5.2f} time  x{got[2] / ref[2]:5.2f} CPU  x{got[1] / ref[1]:5.2f} memory"
     print(text, flush=True)
 
 
@@ -130,17 +141,20 @@ def main(argv=None) -> int:
     ap.add_argument("--dir", default="/tmp/olv2bench-pickle-val")
     ap.add_argument("--frames", type=int, default=4800)
     ap.add_argument("--skip-val", action="store_true")
+    ap.add_argument("--skip-perf", action="store_true", help="only the validation-scale figures")
+    ap.add_argument("--repeat", type=int, default=1, help="validation-scale rounds (interleaved; best of them)")
     ap.add_argument("--against", metavar="TREE", help="also time the perf-100 cases against another source tree "
-                    "(e.g. /work/main), interleaved, CPU of all processes")
+                    "(e.g. /work/main), interleaved, CPU of all processes, and its open_predictions at validation "
+                    "scale")
     args = ap.parse_args(argv)
     print(f"load average at start: {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores)")
-    if args.against:
+    if args.against and not args.skip_perf:
         against(args.against)
-    if os.path.isdir(PERF):
+    if os.path.isdir(PERF) and not args.skip_perf:
         pred, gt = os.path.join(PERF, "pred.pkl"), os.path.join(PERF, "gt.pkl")
         row("perf-100 score, default flags", measure(score(pred, gt)))
         row("perf-100 score --no-f-score", measure(score(pred, gt, "--no-f-score")))
-    if os.path.isdir(LS_PERF):
+    if os.path.isdir(LS_PERF) and not args.skip_perf:
         pred, gt = os.path.join(LS_PERF, "pred.pkl"), os.path.join(LS_PERF, "gt.pkl")
         row("lane-segment perf-100 score --protocol v1.1", measure(score(pred, gt, "--protocol", "v1.1")))
     if args.skip_val:
@@ -151,14 +165,32 @@ def main(argv=None) -> int:
         build(args.dir, args.frames)
         print(f"built the validation-scale files in {time.perf_counter() - t:.0f} s")
     print(f"validation-scale submission: {os.path.getsize(pkl) / 1e6:.0f} MB")
-    ref = measure(py(f"import pickle, numpy\nwith open({pkl!r}, 'rb') as fh: pickle.load(fh)"))
-    row("pickle.load", ref)
-    row("open_predictions (decode, validate, hand back)",
-        measure(py(f"import olv2bench\nolv2bench.open_predictions({pkl!r})")), ref)
     gt = os.path.join(args.dir, "gt.parquet")
-    parquet = measure(score(os.path.join(args.dir, "preds.parquet"), gt, "--no-f-score"))
+    cmds = {"ref": py(f"import pickle, numpy\nwith open({pkl!r}, 'rb') as fh: pickle.load(fh)"),
+            "read": py(f"import olv2bench\nolv2bench.open_predictions({pkl!r})"),
+            "parquet": score(os.path.join(args.dir, "preds.parquet"), gt, "--no-f-score"),
+            "pickle": score(pkl, gt, "--no-f-score")}
+    trees = {k: HERE for k in cmds}
+    if args.against:
+        cmds["other"], trees["other"] = cmds["read"], args.against
+    runs: Dict[str, List[Tuple[float, float, float]]] = {k: [] for k in cmds}
+    for _ in range(args.repeat):  # interleaved: each round measures all of them under the same load
+        for k, cmd in cmds.items():
+            runs[k].append(measure(cmd, trees[k]))
+    # best wall and CPU of the rounds, the largest memory
+    best = {k: (min(r[0] for r in v), max(r[1] for r in v), min(r[2] for r in v)) for k, v in runs.items()}
+    ref, read, parquet, scored = best["ref"], best["read"], best["parquet"], best["pickle"]
+    if args.repeat > 1:
+        print(f"best of {args.repeat} interleaved rounds (wall, CPU), largest memory")
+    row("pickle.load", ref)
+    if args.against:
+        row(f"open_predictions with {args.against}"[:48], best["other"], ref)
+    row("open_predictions (decode, validate, hand back)", read, ref)
     row("score --no-f-score, Parquet predictions", parquet)
-    row("score --no-f-score, pickle predictions", measure(score(pkl, gt, "--no-f-score")), parquet)
+    row("score --no-f-score, pickle predictions", scored, parquet)
+    print(f"goals (issue 19): read x{read[0] / ref[0]:.2f} pickle.load wall (<= 2), x{read[2] / ref[2]:.2f} CPU; "
+          f"memory x{read[1] / ref[1]:.2f} (<= 1.3); score from the pickle x{scored[0] / parquet[0]:.2f} "
+          f"Parquet wall (<= 1.6), x{scored[2] / parquet[2]:.2f} CPU")
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
     return 0
 
