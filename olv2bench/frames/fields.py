@@ -23,7 +23,7 @@ from ..errors import InputError, quote
 
 __all__ = ["DTYPE_RANK", "INTERSECTION_KEY", "RANK_DTYPE", "TrafficElements", "valid_array", "valid_attribute",
            "valid_box", "valid_flag", "valid_flags", "valid_frame_dict", "valid_instance", "valid_items",
-           "valid_lane_points", "valid_matrix", "valid_scalar", "valid_traffic_elements"]
+           "valid_lane_points", "valid_matrix", "valid_scalar", "valid_traffic_elements", "usual_elements"]
 
 #: Precision rank of a float dtype, as used to emulate the kit's scalar maths.
 DTYPE_RANK = {np.dtype(np.float16): 0, np.dtype(np.float32): 1, np.dtype(np.float64): 2}
@@ -242,6 +242,12 @@ def _usual_elements(elements: Sequence[Any], predictions: bool) -> Optional[Tupl
         return boxes, list(map(DTYPE_RANK.__getitem__, dtypes)), attrs, ids, conf, cats
     except KeyError:
         return None
+
+
+def usual_elements(elements: Sequence[Any], predictions: bool) -> Optional[Tuple[Any, list, list, list, list, list]]:
+    """Traffic elements of the usual form read all at once (see :func:`_usual_elements`), else None: for a reader of
+    many frames' elements together (:func:`~olv2bench.frames.frame.usual_frames`)."""
+    return _usual_elements(elements, predictions)
 
 
 def valid_traffic_elements(data: Mapping[str, Any], *, predictions: bool) -> TrafficElements:

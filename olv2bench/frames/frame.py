@@ -25,7 +25,7 @@ from .fields import (
     INTERSECTION_KEY,
     RANK_DTYPE,
     TrafficElements,
-    _usual_elements,
+    usual_elements,
     valid_flags,
     valid_frame_dict,
     valid_instance,
@@ -352,7 +352,7 @@ def usual_frames(entries: Mapping[Any, Any], key: str, *, predictions: bool) -> 
     """Every frame of ``{token: {key: frame dict}}`` at once, where all of them have the usual form, else None.
 
     The usual form is what :func:`_build`'s bulk readers (:func:`_usual_lanes`,
-    :func:`~olv2bench.frames.fields._usual_elements`) take, in every frame, with
+    :func:`~olv2bench.frames.fields.usual_elements`) take, in every frame, with
     one lane dtype in each chunk of :data:`_CHUNK_FRAMES` frames: dicts and
     lists of their exact types, and every lane, element, id and matrix
     accepted by the rules. Their checks run once over a chunk's lanes and
@@ -431,7 +431,7 @@ def _usual_chunk(tokens: List[Token], datas: List[Dict[str, Any]], predictions: 
     element_ends = list(itertools.accumulate(map(len, element_lists), initial=0))
     elements = list(itertools.chain.from_iterable(element_lists))
     if elements:
-        found = _usual_elements(elements, predictions)
+        found = usual_elements(elements, predictions)
         if found is None:
             return None
         boxes, box_ranks, attrs, te_ids, te_conf, cats = found
