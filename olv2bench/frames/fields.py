@@ -23,7 +23,7 @@ from ..errors import InputError, quote
 
 __all__ = ["DTYPE_RANK", "INTERSECTION_KEY", "RANK_DTYPE", "TrafficElements", "valid_array", "valid_attribute",
            "valid_box", "valid_flag", "valid_flags", "valid_frame_dict", "valid_instance", "valid_items",
-           "valid_lane_points", "valid_matrix", "valid_scalar", "valid_traffic_elements"]
+           "valid_lane_points", "valid_matrix", "valid_scalar", "valid_traffic_elements", "usual_elements"]
 
 #: Precision rank of a float dtype, as used to emulate the kit's scalar maths.
 DTYPE_RANK = {np.dtype(np.float16): 0, np.dtype(np.float32): 1, np.dtype(np.float64): 2}
@@ -214,7 +214,7 @@ class TrafficElements:
 _EXACT_INT = 1 << 53
 
 
-def _usual_elements(elements: Sequence[Any], predictions: bool) -> Optional[Tuple[list, list, list, list, list, list]]:
+def _usual_elements(elements: Sequence[Any], predictions: bool) -> Optional[Tuple[Any, list, list, list, list, list]]:
     """All of a frame's traffic elements at once, where every one is a dict holding ``id``, a finite
     float ``points`` array of shape (2, 2), an int ``attribute`` of at most 2**53 and (predictions) a
     finite float ``confidence``, else None: the per-element checks then read them. Gives what
@@ -239,9 +239,15 @@ def _usual_elements(elements: Sequence[Any], predictions: bool) -> Optional[Tupl
             if set(map(type, conf)) != {float} or not np.isfinite(np.asarray(conf, dtype=np.float64)).all():
                 return None
         cats = list(map(dict.get, elements, itertools.repeat("category")))
-        return list(boxes), list(map(DTYPE_RANK.__getitem__, dtypes)), attrs, ids, conf, cats
+        return boxes, list(map(DTYPE_RANK.__getitem__, dtypes)), attrs, ids, conf, cats
     except KeyError:
         return None
+
+
+def usual_elements(elements: Sequence[Any], predictions: bool) -> Optional[Tuple[Any, list, list, list, list, list]]:
+    """Traffic elements of the usual form read all at once (see :func:`_usual_elements`), else None: for a reader of
+    many frames' elements together (:func:`~olv2bench.frames.frame.usual_frames`)."""
+    return _usual_elements(elements, predictions)
 
 
 def valid_traffic_elements(data: Mapping[str, Any], *, predictions: bool) -> TrafficElements:
