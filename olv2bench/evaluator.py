@@ -902,7 +902,7 @@ def _evaluate(ground_truth: Any, predictions: Any, protos: Tuple[Protocol, ...],
                                        if evidence and spec.aggregate_protocols is not None else {})
     return {
         p.value: assemble_result(evidence, make_config(base, p), pred.metadata, notes=notes, point_interval=gt.point_interval,
-                         breakdowns=parts, spec=spec, agg=aggs.get(p), groups=labels,
+                         breakdowns=parts, spec=spec, agg=None if p not in aggs else spec.check_aggregate(aggs[p]), groups=labels,
                          frames_sha256=gt.frames_sha256,
                          groups_sha256=None if group_map is None else group_map.sha256)
         for p in protos

@@ -21,7 +21,11 @@ OpenLane-V2 UniScore). Another task is one module that builds a
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
 
 from ..config import FRAME_PARTS, Breakdowns, EvalConfig
 from ..constants import Protocol, Task
@@ -39,6 +43,10 @@ from ..frames.tasks import (
 
 __all__ = ["TaskSpec", "TaskReaders", "TaskFormats", "EvidenceCodec", "TOP_PROTOCOL_NOTE", "task_spec",
            "register_task", "unregister_task", "detect_task", "TASKS", "task_names", "evidence_spec"]
+
+#: A metric's name: one short word (tables, CSV columns, LaTeX, Markdown and JSON keys show it as it is).
+_METRIC_NAME_CHARS = 32
+_METRIC_NAME = re.compile(rf"[A-Za-z][A-Za-z0-9_]{{0,{_METRIC_NAME_CHARS - 1}}}")
 
 #: ``evidence(pairs, config, protocols, breakdowns) -> list``: per-frame evidence of ``(gt, pred)`` frame pairs.
 EvidenceFn = Callable[[Sequence[Tuple[Any, Any]], EvalConfig, Sequence[Protocol], Optional[Breakdowns]], List[Any]]
@@ -136,7 +144,8 @@ class TaskSpec(FrameSpec):
     Attributes
     ----------
     metric_names : tuple of str
-        The task's metric names, the overall score last.
+        The task's metric names, the overall score last: distinct, each a letter then at most 31 letters, digits
+        or ``_`` (tables show them as they are).
     overall_score : callable ``(parts) -> float or array``
         The overall score from the other metrics (``parts`` maps every name of
         :attr:`metric_names` but the last to a scalar, or to one value per bootstrap resample).
@@ -145,7 +154,8 @@ class TaskSpec(FrameSpec):
         evidence has ``token`` and ``parts`` (a dict of breakdown part name to
         that part's evidence; empty unless ``breakdowns`` asks for parts).
     aggregate_fn : callable ``(evidence, config) -> Aggregate``
-        The metrics of evidence (in evaluation order) under ``config.protocol``.
+        The metrics of evidence (in evaluation order) under ``config.protocol``: a finite real number for
+        each name of :attr:`metric_names` (anything else is refused in one line, :meth:`check_aggregate`).
     aggregate_protocols : callable ``(evidence, config, protocols) -> dict``, optional
         :attr:`aggregate_fn` under several protocols at once, where work can be
         shared between them (None: one :attr:`aggregate_fn` a protocol).
@@ -231,6 +241,12 @@ class TaskSpec(FrameSpec):
             missing.append("frame_types")
         if missing:
             raise ValueError(f"task {self.name!r}: its TaskSpec needs {', '.join(missing)}")
+        bad = [n for n in self.metric_names if not isinstance(n, str) or not _METRIC_NAME.fullmatch(n)]
+        if bad or len(set(self.metric_names)) != len(self.metric_names):
+            # Tables, CSV columns, LaTeX, Markdown and JSON keys show the names as they are.
+            raise ValueError(f"task {self.name!r}: its metric names must be distinct, each a letter then at most "
+                             f"{_METRIC_NAME_CHARS - 1} letters, digits or '_' (got {', '.join(map(repr, bad))[:80]})"
+                             if bad else f"task {self.name!r}: its metric names must be distinct")
 
     def evidence(self, pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, protocols: Sequence[Protocol],
                  breakdowns: Optional[Breakdowns] = None) -> List[Any]:
@@ -259,9 +275,37 @@ class TaskSpec(FrameSpec):
         return self.overall_score(parts)
 
     def aggregate(self, evidence: Sequence[Any], config: EvalConfig):
-        """The metrics of per-frame evidence (in evaluation order), as an :class:`~olv2bench.metrics.aggregate.Aggregate`."""
+        """The metrics of per-frame evidence (in evaluation order), as an :class:`~olv2bench.metrics.aggregate.Aggregate`.
+
+        Raises
+        ------
+        InputError
+            The task's aggregate gave no finite number for one of :attr:`metrics` (:meth:`check_aggregate`).
+        """
         assert self.aggregate_fn is not None  # __post_init__ refuses a spec without it
-        return self.aggregate_fn(evidence, config)
+        return self.check_aggregate(self.aggregate_fn(evidence, config))
+
+    def check_aggregate(self, agg: Any) -> Any:
+        """``agg`` (what :attr:`aggregate_fn` or :attr:`aggregate_protocols` gave), refused in one line unless its
+        ``metrics`` give every name of :attr:`metrics` a finite real number: a NaN, a string or a missing name
+        would otherwise be printed, cached, ranked and bootstrapped as if it were a score.
+
+        Raises
+        ------
+        InputError
+            A metric missing or not a finite number.
+        """
+        metrics = getattr(agg, "metrics", None)
+        if not isinstance(metrics, Mapping):
+            raise InputError(f"the {self.name} task's aggregate gave {type(agg).__name__}, not an Aggregate with its "
+                             "metrics")
+        for name in self.metrics:
+            value = metrics.get(name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not math.isfinite(value):
+                shown = "nothing" if name not in metrics else repr(value)[:40]
+                raise InputError(f"the {self.name} task's aggregate gave {name} = {shown}, not a finite number")
+        return agg
 
     def check_breakdowns(self, breakdowns: Breakdowns) -> None:
         """Refuse breakdowns the task does not support.
