@@ -7,6 +7,7 @@ The task is tests/plugin_points.py's, registered again with one part replaced (a
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 
@@ -98,3 +99,37 @@ def test_the_built_in_tasks_metric_names_pass_the_rule():
     for task in ("centerline", "lanesegment"):
         spec = task_spec(task)
         assert isinstance(dataclasses.replace(spec), TaskSpec)
+
+
+def test_an_edited_plugin_rescores_its_cached_entries(tmp_path, points_with):
+    """The score cache's key covers the plug-in's own code: after its aggregate changes, the board is scored
+    again (before: '0 scored now, 2 from cache' and the old numbers, the plug-in's version being no part of it)."""
+    import importlib.util
+
+    def load(scale):
+        (tmp_path / "points_v.py").write_text(
+            "import dataclasses\nimport plugin_points\n\n\n"
+            "def aggregate(evs, config):\n"
+            "    a = plugin_points.aggregate(evs, config)\n"
+            f"    return dataclasses.replace(a, metrics={{k: v * {scale} for k, v in a.metrics.items()}})\n")
+        spec = importlib.util.spec_from_file_location("points_v", tmp_path / "points_v.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["points_v"] = module
+        spec.loader.exec_module(module)
+        points_with(aggregate_fn=module.aggregate, evidence_codec=plugin_points.CODEC)
+
+    board = _points_board(tmp_path, bootstrap={"resamples": 2, "seed": 1})
+    try:
+        load(1)  # (sources of other sizes: no stale bytecode in __pycache__)
+        first = run_cli("leaderboard", board)
+        assert first.returncode == 0 and "2 scored now" in first.stdout, first.stderr
+        again = run_cli("leaderboard", board)
+        assert "0 scored now, 2 from cache" in again.stdout, again.stderr  # unchanged code: the cache serves
+        load(0.5)
+        out = run_cli("leaderboard", board)
+        assert out.returncode == 0 and "2 scored now, 0 from cache" in out.stdout, out.stderr
+        report = json.loads((board / "leaderboard.json").read_text())
+        a = {e["name"]: e for e in report["entries"]}["A"]["results"]["v1.1"]["metrics"]
+        assert a["PS"] == pytest.approx(0.525 / 2, abs=1e-12)
+    finally:
+        sys.modules.pop("points_v", None)

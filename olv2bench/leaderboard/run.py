@@ -34,6 +34,7 @@ import hashlib
 import math
 import os
 import stat
+import sys
 import warnings
 from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple
 
@@ -161,7 +162,32 @@ def cache_fields(manifest: Manifest, pred_digest: str, gt_digest: str) -> Dict[s
         "breakdowns": (["close-far", "intersection where the GT has its flags", "segment"]
                        if _has_breakdowns(manifest) else []),
         **_selection_fields(manifest),
+        **_task_code_fields(manifest),
     }
+
+
+def _task_code_fields(manifest: Manifest) -> Dict[str, Any]:
+    """The cache key's digests of the modules outside olv2bench that score the board's task (a plug-in's: its
+    evidence, aggregate, overall score and evidence codec), so that an upgraded or edited plug-in rescores
+    instead of reusing its old numbers (olv2bench's own code is covered by its version; boards of the built-in
+    tasks get no field, so that their keys stay as they were)."""
+    spec = manifest.spec
+    codec = spec.evidence_codec
+    parts = (spec.evidence_fn, spec.aggregate_fn, spec.aggregate_protocols, spec.overall_score,
+             None if codec is None else codec.encode, None if codec is None else codec.decode)
+    names = sorted({m for m in (getattr(f, "__module__", None) for f in parts if f is not None)
+                    if isinstance(m, str) and m.split(".")[0] != __name__.split(".")[0]})
+    if not names:
+        return {}
+    digests = {}
+    for name in names:
+        path = getattr(sys.modules.get(name), "__file__", None)
+        try:
+            with open(path, "rb") as fh:  # type: ignore[arg-type]
+                digests[name] = hashlib.sha256(fh.read()).hexdigest()
+        except (OSError, TypeError):  # no file (built in memory): a key no later run shares, so never reused
+            digests[name] = os.urandom(16).hex()
+    return {"task_code_sha256": digests}
 
 
 def _selection_fields(manifest: Manifest) -> Dict[str, str]:
