@@ -296,6 +296,8 @@ def _arr(x: Any, what: str, kinds: str, shape: Tuple[Optional[int], ...], dtype:
         raise Malformed(what)
     if dtype is not None and x.dtype != dtype:
         raise Malformed(what)
+    if x.dtype.kind == "f" and x.size and not np.isfinite(x).all():  # every builder refuses NaN and inf
+        raise Malformed(what)
     return x
 
 
@@ -345,7 +347,8 @@ def _matrix(x: Any, what: str, shape: Tuple[int, int]) -> None:
 
 
 def _check_frame(name: str, f: Dict[str, Any]) -> None:
-    """The structure of a handed-back frame: every length, offset, shape and dtype the frame's class promises."""
+    """The structure of a handed-back frame: every length, offset, shape and dtype the frame's class promises, and
+    finite floats (as every builder gives them)."""
     tok = f["token"]
     if type(tok) is not tuple or len(tok) != 3 or not all(type(t) is str for t in tok):
         raise Malformed("token")
