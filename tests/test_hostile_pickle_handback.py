@@ -226,3 +226,17 @@ def test_a_malformed_lane_segment_hand_back_is_refused_in_one_line(tmp_path, cha
     header, payload = _fresh(LANESEGMENT)
     LANESEGMENT_CHANGES[change](header, payload, "LaneSegmentFrame")
     _refused(tmp_path, header, payload)
+
+
+@pytest.mark.parametrize("path, task", [(CENTERLINE, "lanesegment"), (LANESEGMENT, "centerline")])
+def test_frames_of_another_task_than_the_one_handed_back_are_refused(tmp_path, path, task):
+    """Before: the frames were used as the other task's (an AttributeError in scoring, exit 3)."""
+    header, payload = _fresh(path)
+    header["frames_task"] = task
+    _refused(tmp_path, header, payload, "frame of another task")
+
+
+def test_an_unknown_frames_task_is_refused_in_one_line(tmp_path):
+    header, payload = _fresh(CENTERLINE)
+    header["frames_task"] = "points"
+    _refused(tmp_path, header, payload)

@@ -65,7 +65,7 @@ import numpy as np
 
 from ..constants import MAX_NESTING, Task
 from ..errors import InputError
-from ..frames.tasks import DEFAULT_TASK
+from ..frames.tasks import DEFAULT_TASK, frame_spec
 from .limits import decoded_budget
 
 __all__ = ["Outcome", "run", "CPU_SECONDS", "CPU_BYTES_PER_SECOND", "WALL_FACTOR", "WALL_SECONDS", "MEMFD_MAX_BYTES"]
@@ -752,6 +752,7 @@ def _outcome(h: Any, payload: np.ndarray, source: str, memory: int) -> Outcome:
         return out
     classes = _frame_classes()
     out.frames_task = Task(h["frames_task"]).value
+    kinds = frame_spec(out.frames_task).frame_types
     meta = dec.value(h["metadata"])
     if type(meta) is not dict:
         raise Malformed("metadata")
@@ -763,6 +764,8 @@ def _outcome(h: Any, payload: np.ndarray, source: str, memory: int) -> Outcome:
         if type(rec) is not list or len(rec) != 2 or rec[0] not in classes or type(rec[1]) is not list \
                 or len(rec[1]) != len(fields[rec[0]]):
             raise Malformed("frame")
+        if classes[rec[0]] not in kinds:  # a frame of another task than the one handed back
+            raise Malformed("frame of another task")
         values = dict(zip(fields[rec[0]], [dec.value(v) for v in rec[1]]))
         _check_frame(rec[0], values)
         frames.append(classes[rec[0]](**values))
