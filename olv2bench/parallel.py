@@ -182,29 +182,13 @@ def _one_thread() -> bool:
 
 def _aside_worker(parent: int) -> None:
     """A forked F-score worker leaves Ctrl-C to its parent (which stops it) and dies with it (where the parent is
-    killed): ``PR_SET_PDEATHSIG`` on Linux, and a thread that watches the parent's pid."""
+    killed: :func:`~olv2bench.orphans.die_with_parent`)."""
     import signal
-    import sys
-    import threading
-    import time
+
+    from .orphans import die_with_parent
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(70)
-
-    if os.getppid() != parent:
-        os._exit(70)
-    threading.Thread(target=watch, daemon=True).start()
+    die_with_parent(parent)
 
 
 def _aside_loop(chunks: Sequence[Tuple[int, int]], claim: Any, out: Any) -> None:

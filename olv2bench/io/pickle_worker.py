@@ -66,6 +66,7 @@ import numpy as np
 from ..constants import MAX_NESTING, Task
 from ..errors import InputError
 from ..frames.tasks import DEFAULT_TASK, frame_spec
+from ..orphans import die_with_parent
 from .limits import decoded_budget
 
 __all__ = ["Outcome", "run", "CPU_SECONDS", "CPU_BYTES_PER_SECOND", "WALL_FACTOR", "WALL_SECONDS", "MEMFD_MAX_BYTES"]
@@ -820,30 +821,6 @@ def _frame_meta(raw: Any) -> Dict[Any, Any]:
 
 # --- the worker's side ------------------------------------------------------------------------
 
-def _die_with_parent() -> None:
-    """Exit when the zygote does: ``PR_SET_PDEATHSIG`` (Linux), and a thread that watches the parent's pid."""
-    import threading
-    import time
-
-    parent = os.getppid()
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(70)
-
-    if os.getppid() != parent:
-        os._exit(70)
-    threading.Thread(target=watch, daemon=True).start()
-
-
 def _set_limits(memory: int, cpu: float) -> None:
     import resource
 
@@ -987,7 +964,7 @@ def _worker(req: Mapping[str, Any], fd: int, out: int, payload: int = -1) -> Non
     """A forked worker: set the limits, decode, validate, hand back (see the module docstring); never returns.
     ``payload``: the caller's memfd, where the payload goes (-1: after the header, on ``out``)."""
     try:
-        _die_with_parent()
+        die_with_parent(os.getppid())  # the zygote
         _set_limits(int(req["memory"]), float(req["cpu"]))
         try:
             header, enc = _work(dict(req, fd=fd))

@@ -21,6 +21,8 @@ from typing import Any, Optional
 
 import numpy as np
 
+from .compiled import compiler
+
 __all__ = ["compiled_kernels", "PLAIN"]
 
 _STEPS = 100
@@ -274,20 +276,16 @@ def compiled_kernels() -> Optional[Kernels]:
     if _compiled is None:
         _compiled = False
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                import numba
-                from numba.extending import register_jitable
+            from ..constants import FSCORE_GRID_X
 
-                from ..constants import FSCORE_GRID_X
-
-                for helper in (_key, _slopes, _int_cost, _pair, _prefix):
-                    register_jitable(helper)
-                jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+            jit = compiler((_key, _slopes, _int_cost, _pair, _prefix), cache=True, nogil=True, error_model="numpy")
+            if jit is not None:
                 kernels = Kernels(jit(_resample), jit(_fill), jit(_matrices), jit(_bounds), True)
-                with np.errstate(all="ignore"):
-                    want = _run(PLAIN, FSCORE_GRID_X)
-                got = _run(kernels, FSCORE_GRID_X)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    with np.errstate(all="ignore"):
+                        want = _run(PLAIN, FSCORE_GRID_X)
+                    got = _run(kernels, FSCORE_GRID_X)
                 if len(got) == len(want) and all(np.array_equal(a, b) for a, b in zip(got, want)):
                     _compiled = kernels
         except Exception:  # noqa: BLE001 - any failure of an optional accelerator means numpy's code

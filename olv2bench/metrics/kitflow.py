@@ -37,6 +37,8 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
+from .compiled import compiler
+
 __all__ = ["kit_assignment", "compiled_available"]
 
 #: OR-Tools divides epsilon by this at each phase.
@@ -219,14 +221,8 @@ def _compiled_solve() -> Any:
     if _compiled is None:
         _compiled = False
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                import numba
-                from numba.extending import register_jitable
-
-                register_jitable(_relabel)
-                register_jitable(_discharge)
-                _compiled = numba.njit(cache=True)(_solve)
+            jit = compiler((_relabel, _discharge), cache=True)
+            _compiled = False if jit is None else jit(_solve)
         except Exception:  # noqa: BLE001 - any failure of an optional accelerator means plain Python
             _compiled = False
     return _compiled or None

@@ -1,0 +1,44 @@
+"""A child process that never outlives its parent (standard library only).
+
+Both of olv2bench's own children, the pickle decoder's workers (forked by the zygote) and the F-score worker
+beside the other metrics (forked by the scoring process), call :func:`die_with_parent` first, so that a parent
+killed by any signal, SIGKILL included, leaves no process behind.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+
+__all__ = ["die_with_parent", "ORPHAN_EXIT"]
+
+#: The status a child exits with on finding its parent gone.
+ORPHAN_EXIT = 70
+
+
+def die_with_parent(parent: int) -> None:
+    """Make this process exit when the process ``parent`` (its parent at the fork) ends.
+
+    ``PR_SET_PDEATHSIG`` (SIGKILL) where Linux has it, and a daemon thread that checks every half second that
+    the parent is still the one it was (elsewhere, or if the prctl call is refused); a parent already gone is an
+    exit at once.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(ORPHAN_EXIT)
+
+    if os.getppid() != parent:
+        os._exit(ORPHAN_EXIT)
+    threading.Thread(target=watch, daemon=True).start()
