@@ -13,6 +13,8 @@ reads either kind of frame.
 from __future__ import annotations
 
 import dataclasses
+import itertools
+import operator
 from typing import Any, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
@@ -59,6 +61,9 @@ def is_lanesegment_dict(data: Any) -> bool:
         return False
     return "lane_segment" in data or ("lane_centerline" not in data
                                       and any(k in data for k in _LANESEGMENT_ONLY_KEYS))
+
+
+_DTYPE_OF = operator.attrgetter("dtype")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -119,12 +124,14 @@ class Polylines:
         if not lines:
             return Polylines.empty()
         offsets = np.zeros(len(lines) + 1, dtype=np.int64)
-        offsets[1:] = np.cumsum([len(p) for p in lines])
-        return Polylines(
-            xyz=np.concatenate(lines),
-            offsets=offsets,
-            rank=np.asarray([DTYPE_RANK[p.dtype] for p in lines], dtype=np.int8),
-        )
+        offsets[1:] = np.cumsum(np.fromiter(map(len, lines), np.int64, len(lines)))
+        dtypes = list(map(_DTYPE_OF, lines))
+        kinds = set(dtypes)
+        if len(kinds) == 1:  # the usual frame: one dtype
+            rank = np.full(len(lines), DTYPE_RANK[dtypes[0]], dtype=np.int8)
+        else:
+            rank = np.fromiter(map(DTYPE_RANK.__getitem__, dtypes), np.int8, len(lines))
+        return Polylines(xyz=np.concatenate(lines), offsets=offsets, rank=rank)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -195,6 +202,8 @@ _XYZ = (3,)
 
 
 def _finite(lines: Polylines, kind: str, what: str, token: Token) -> None:
+    if np.isfinite(lines.xyz).all():
+        return
     bad = ~np.isfinite(lines.xyz).all(axis=1)
     if bad.any():
         i = int(np.searchsorted(lines.offsets, np.flatnonzero(bad)[0], side="right")) - 1
@@ -221,6 +230,77 @@ def _category(value: Any, field: str) -> int:
     return out
 
 
+def _types(values: Sequence[Any]) -> set:
+    return set(map(type, values))
+
+
+def _usual_confidences(values: List[Any]) -> Optional[List[float]]:
+    """Confidences that are all finite Python or numpy floats, as floats (as :func:`valid_scalar` reads them); else
+    None."""
+    kinds = _types(values)
+    if kinds != {float}:
+        if not all(t is float or issubclass(t, np.floating) for t in kinds):
+            return None
+        values = list(map(float, values))
+    if not np.isfinite(np.asarray(values, dtype=np.float64)).all():
+        return None
+    return values
+
+
+def _usual_segments(items: Sequence[Any], min_points: int, predictions: bool) -> Optional[Tuple[List[Any], ...]]:
+    """All of a frame's lane segments at once, where every one has the usual form that :func:`_build`'s per-segment
+    fast path takes (a dict holding ``id``, three arrays of shape (n, 3) with n >= ``min_points`` and, predictions, a
+    finite float ``confidence``): ``(centerlines, left, right, ids, confidences, flags)``. Else None: the per-segment
+    loop then reads them (the same outcome, and the messages that name the field)."""
+    try:
+        if not items or _types(items) != {dict}:
+            return None
+        lines = [list(map(operator.itemgetter(key), items)) for key in LINE_KEYS]
+        for given in lines:
+            if _types(given) != {np.ndarray}:
+                return None
+            shapes = set(map(operator.attrgetter("shape"), given))
+            if any(len(s) != 2 or s[1] != 3 or s[0] < min_points for s in shapes):
+                return None
+        ids = list(map(operator.itemgetter("id"), items))
+        if not predictions:
+            return lines[0], lines[1], lines[2], ids, [0.0] * len(items), list(
+                map(dict.get, items, itertools.repeat(INTERSECTION_KEY)))
+        conf = _usual_confidences(list(map(operator.itemgetter("confidence"), items)))
+        if conf is None:
+            return None
+        return lines[0], lines[1], lines[2], ids, conf, []
+    except KeyError:
+        return None
+
+
+def _usual_areas(items: Sequence[Any], min_points: int, predictions: bool) -> Optional[Tuple[List[Any], ...]]:
+    """All of a frame's areas at once, where every one is a dict holding ``id``, an ``int`` ``category`` in the
+    int64 range, ``points`` of shape (n, 3) (n >= ``min_points``) in a dtype of the precision ranks and, predictions,
+    a finite float ``confidence``: ``(points, categories, ids, confidences)``. Else None: the per-area loop then
+    reads them."""
+    try:
+        if not items or _types(items) != {dict}:
+            return None
+        points = list(map(operator.itemgetter("points"), items))
+        if _types(points) != {np.ndarray} or not set(map(_DTYPE_OF, points)) <= DTYPE_RANK.keys():
+            return None
+        if any(len(s) != 2 or s[1] != 3 or s[0] < min_points for s in set(map(operator.attrgetter("shape"), points))):
+            return None
+        cats = list(map(operator.itemgetter("category"), items))
+        if _types(cats) != {int} or not _INT64_MIN <= min(cats) <= max(cats) <= _INT64_MAX:
+            return None
+        ids = list(map(operator.itemgetter("id"), items))
+        if not predictions:
+            return points, cats, ids, []
+        conf = _usual_confidences(list(map(operator.itemgetter("confidence"), items)))
+        if conf is None:
+            return None
+        return points, cats, ids, conf
+    except KeyError:
+        return None
+
+
 def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
     data = valid_frame_dict(data, LANE_SEGMENT_KEYS, token, predictions=predictions)
     try:
@@ -233,7 +313,16 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
         lane_conf: List[float] = []
         flags: List[Any] = []  # GT only: the raw flag of each segment, None where absent
         ndarray, floating = np.ndarray, np.floating
-        for i, item in enumerate(valid_items(data, "lane_segment")):
+        items = valid_items(data, "lane_segment")
+        bulk = _usual_segments(items, min_points, predictions)
+        if bulk is not None:  # all of them taken: the loop below has none left
+            for n in range(3):
+                lines[n].extend(bulk[n])
+            lane_ids.extend(bulk[3])
+            lane_conf.extend(bulk[4])
+            flags.extend(bulk[5])
+            items = ()
+        for i, item in enumerate(items):
             # Fast path for the usual layout (dtypes are checked below, at once);
             # anything else takes the checks that name the field.
             if type(item) is dict:
@@ -265,6 +354,8 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
         intersection = None if predictions else valid_flags(flags, "lane_segment")
         for n, line_key in enumerate(LINE_KEYS):
             given = lines[n]
+            if set(map(_DTYPE_OF, given)) <= DTYPE_RANK.keys():
+                continue
             for i in [i for i, pts in enumerate(given) if pts.dtype not in DTYPE_RANK]:
                 given[i] = valid_lane_points(given[i], f"lane_segment[{i}].{line_key}", min_points)
 
@@ -273,7 +364,15 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
         area_cat: List[int] = []
         area_ids: List[Any] = []
         area_conf: List[float] = []
-        for i, item in enumerate(valid_items(data, "area")):
+        items = valid_items(data, "area")
+        usual = _usual_areas(items, min_points, predictions)
+        if usual is not None:
+            area_pts.extend(usual[0])
+            area_cat.extend(usual[1])
+            area_ids.extend(usual[2])
+            area_conf.extend(usual[3])
+            items = ()
+        for i, item in enumerate(items):
             field = f"area[{i}]"
             inst = valid_instance(item, field, area_keys)
             area_pts.append(valid_lane_points(inst["points"], field + ".points", min_points))
