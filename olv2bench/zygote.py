@@ -7,20 +7,27 @@ reads a pickle. This module holds only what starting it needs (the standard
 library), outside ``olv2bench.io`` (whose package imports the readers), so
 that the command line can start it while its own imports are still under way
 (:func:`start_early`); the decoder (:mod:`olv2bench.io.pickle_worker`) then
-takes that process (:func:`take_early`) instead of starting one. Nothing here starts a
+takes that process (:func:`take_early`) instead of starting one. The command line
+may also ask it at once to decode the pickles it names (:func:`submit_early`): the
+request waits on the zygote's socket until it has loaded numpy, and the decoder's
+reader of the same file takes the worker's answer (:func:`take_submitted`), with the
+same checks and messages as if it had asked itself. Nothing here starts a
 process at import.
 """
 
 from __future__ import annotations
 
+import array
 import json
 import os
 import socket
+import stat
 import subprocess
 import sys
+import time
 from typing import List, Optional, Tuple
 
-__all__ = ["spawn", "start_early", "take_early"]
+__all__ = ["spawn", "start_early", "take_early", "Submitted", "submit_early", "take_submitted"]
 
 #: Environment of the zygote and its workers: one thread for numpy's BLAS, few malloc arenas (address space is
 #: limited), large arrays in their own mappings (freed, they leave at once).
@@ -42,6 +49,47 @@ BOOT = (
 )
 
 _EARLY: List[Tuple[int, "subprocess.Popen[bytes]", socket.socket]] = []
+
+
+class Submitted:
+    """A decoding :func:`submit_early` asked the early zygote for: what the decoder's reader needs to take it.
+
+    Attributes
+    ----------
+    source, kind : str
+        The file's name as given, and ``"predictions"`` or ``"ground_truth"`` (frames mode, no task insisted on).
+    identity : tuple
+        ``(st_dev, st_ino, st_size, st_mtime_ns, st_ctime_ns)`` of the file as opened and handed to the worker.
+    out : int
+        The read end of the worker's result pipe (-1 once taken or closed).
+    payload : int
+        The memory file the payload may come back in (-1: none).
+    seq : int
+        The request's number on the zygote's socket (its answer carries it).
+    started : float
+        ``time.monotonic()`` when it was asked: the wall-time limit runs from then.
+    pid : int or None
+        The worker, once the zygote's answer is read (None: not yet, or no worker was started).
+    """
+
+    __slots__ = ("source", "kind", "identity", "out", "payload", "seq", "started", "pid")
+
+    def __init__(self, source: str, kind: str, identity: Tuple[int, ...], out: int, payload: int, seq: int) -> None:
+        self.source, self.kind, self.identity = source, kind, identity
+        self.out, self.payload, self.seq = out, payload, seq
+        self.started = time.monotonic()
+        self.pid: Optional[int] = None
+
+    def close(self) -> None:
+        """Close this side's descriptors (a worker still writing then ends on its closed pipe)."""
+        for fd in (self.out, self.payload):
+            if fd >= 0:
+                os.close(fd)
+        self.out = self.payload = -1
+
+
+#: What :func:`submit_early` asked for in this process, in the order asked (their answers come in that order).
+_SUBMITTED: List[Tuple[int, Submitted]] = []
 
 
 def import_path() -> List[str]:
@@ -88,6 +136,64 @@ def start_early() -> bool:
         return False
     _EARLY.append((os.getpid(), proc, sock))
     return True
+
+
+def submit_early(source: str, kind: str) -> bool:
+    """Ask the zygote :func:`start_early` started to decode the pickle ``source`` as ``kind``'s frames, now.
+
+    The request (the decoder's, with the file and the result pipe attached)
+    waits on the zygote's socket: nothing here waits for the zygote. The
+    decoder computes the worker's limits from the file's size as for its own
+    requests. A file that is not a regular non-empty one, or any failure, is
+    left to its reader (False).
+    """
+    if not _EARLY or _EARLY[-1][0] != os.getpid() or kind not in ("predictions", "ground_truth"):
+        return False
+    try:
+        fd = os.open(source, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except (OSError, ValueError):
+        return False
+    fds: List[int] = []
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_size == 0:
+            return False
+        os.set_blocking(fd, True)
+        payload = os.memfd_create("olv2bench-payload", getattr(os, "MFD_CLOEXEC", 1)) if hasattr(
+            os, "memfd_create") else -1
+        if payload >= 0:
+            fds.append(payload)
+        r, w = os.pipe()
+        fds += [r, w]
+        try:
+            import fcntl
+
+            fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)  # as the decoder's own pipes
+        except (ImportError, OSError):
+            pass
+        seq = len([1 for pid, _ in _SUBMITTED if pid == os.getpid()]) + 1
+        request = {"op": "spawn", "size": st.st_size, "source": source, "mode": "frames", "kind": kind, "task": None,
+                   "seq": seq}
+        passed = (fd, w) if payload < 0 else (fd, w, payload)
+        sock = _EARLY[-1][2]
+        sock.sendmsg([json.dumps(request).encode()], [(socket.SOL_SOCKET, socket.SCM_RIGHTS, array.array("i", passed))])
+    except (OSError, ValueError, TypeError):
+        for other in fds:
+            os.close(other)
+        return False
+    finally:
+        os.close(fd)
+    os.close(w)  # the worker holds its end
+    identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+    _SUBMITTED.append((os.getpid(), Submitted(source, kind, identity, r, payload, seq)))
+    return True
+
+
+def take_submitted() -> List[Submitted]:
+    """What :func:`submit_early` asked for in this process (none from a parent through a fork), handed out once."""
+    mine = [sub for pid, sub in _SUBMITTED if pid == os.getpid()]
+    del _SUBMITTED[:]
+    return mine
 
 
 def take_early() -> Optional[Tuple["subprocess.Popen[bytes]", socket.socket]]:

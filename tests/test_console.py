@@ -10,7 +10,7 @@ import textwrap
 
 from conftest import ROOT
 
-from olv2bench.console import names_a_pickle
+from olv2bench.console import names_a_pickle, pickles_named
 
 _CASE = ROOT / "fixtures" / "conformance" / "public-edge"
 
@@ -72,3 +72,12 @@ def test_the_console_script_scores_a_pickle_as_main_does():
                            timeout=120)
     assert console.returncode == plain.returncode == 0, console.stderr + plain.stderr
     assert console.stdout == plain.stdout
+
+
+def test_the_pickles_named_are_listed_in_order(tmp_path):
+    a, b = tmp_path / "a.pkl", tmp_path / "b.pkl"
+    a.write_bytes(pickle.dumps({}, protocol=4))
+    b.write_bytes(pickle.dumps({}, protocol=2))
+    (tmp_path / "c.json").write_bytes(b"{}")
+    args = ["score", str(b), "--json", str(tmp_path / "c.json"), str(a), str(tmp_path)]
+    assert pickles_named(args) == [str(b), str(a)] and pickles_named(args, 1) == [str(b)]

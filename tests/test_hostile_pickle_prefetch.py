@@ -226,3 +226,97 @@ def test_a_memory_file_of_another_length_is_a_malformed_result():
         assert got.tolist() == list(range(10)) and got.flags.writeable
     finally:
         os.close(fd)
+
+
+def _early(code: str, *files: str) -> subprocess.CompletedProcess:
+    """``code`` in a fresh interpreter after the console script's early start: the zygote, then the early requests
+    of ``files`` (pairs of path and kind); ``calls`` there lists what the readers then decoded themselves."""
+    prologue = (
+        "import sys, warnings\n"
+        "warnings.simplefilter('ignore')\n"
+        "from olv2bench import zygote\n"
+        "assert zygote.start_early()\n"
+        f"asked = [zygote.submit_early(p, k) for p, k in {list(zip(files[::2], files[1::2]))!r}]\n"
+        "from olv2bench.io import pickle_io, pickle_worker as pw\n"
+        "from olv2bench.cli.main import main\n"
+        "calls = []\n"
+        "real = pickle_io.run\n"
+        "pickle_io.run = lambda source, *a, **k: calls.append(source) or real(source, *a, **k)\n"
+    )
+    return subprocess.run([sys.executable, "-c", prologue + code], capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "")))
+
+
+def _plain(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", "import sys; from olv2bench.cli.main import main; "
+                           "sys.exit(main(sys.argv[1:]))", *args], capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "")))
+
+
+@pytest.mark.parametrize("pred", [CL_PRED, LS_PRED], ids=["centerline", "lane segments"])
+def test_the_console_scripts_early_decoding_is_what_score_reads(tmp_path, pred):
+    """The GT and the first PRED asked for before the command line is imported: ``score`` takes both workers'
+    answers (its readers decode nothing themselves), nothing is left pending, and it prints what it prints without."""
+    gt = CL_GT if pred == CL_PRED else str(ROOT / "fixtures" / "lanesegment" / "public-ls-edge" / "gt.pkl")
+    args = ["score", pred, gt, "--json", "--no-f-score"]
+    out = _early(f"rc = main({args!r})\n"
+                 "assert asked == [True, True] and calls == [], (asked, calls)\n"
+                 "assert not zygote._SUBMITTED and not pw._ZYGOTE[0].submitted\n"
+                 "sys.exit(rc)\n", gt, "ground_truth", pred, "predictions")
+    plain = _plain(*args)
+    assert out.returncode == plain.returncode == 0, out.stderr + plain.stderr
+    assert out.stdout == plain.stdout
+
+
+def test_an_early_decoding_of_another_file_or_kind_is_not_taken_and_its_worker_is_ended(tmp_path):
+    """A PRED replaced after its early request (another inode) and a GT asked for as predictions are decoded by
+    their readers, as they are now; the workers no reader took are killed and reaped (no zombie)."""
+    pred, gt = _copy(CL_PRED, tmp_path / "pred.pkl"), _copy(CL_GT, tmp_path / "gt.pkl")
+    other = _copy(str(ROOT / "fixtures" / "conformance" / "public-edge" / "pred.pkl"), tmp_path / "other.pkl")
+    args = ["score", pred, gt, "--json", "--no-f-score", "--allow-missing-frames"]
+    out = _early(f"os = __import__('os'); os.replace({other!r}, {pred!r})\n"
+                 f"rc = main({args!r})\n"
+                 f"assert asked == [True, True] and sorted(calls) == sorted([{pred!r}, {gt!r}]), (asked, calls)\n"
+                 "sys.path.insert(0, %r)\n"
+                 "from helpers import children_of\n"
+                 "assert children_of(pw._ZYGOTE[0].proc.pid) == [], 'a worker left'\n"
+                 "sys.exit(rc)\n" % str(ROOT / "tests"), gt, "predictions", pred, "predictions")
+    plain = _plain(*args)
+    assert out.returncode == plain.returncode, out.stderr + plain.stderr
+    assert out.stdout == plain.stdout and out.stderr == plain.stderr
+
+
+@pytest.mark.parametrize("data,needle", [
+    (b"\x80\x02cos\nsystem\nq\x00.", "not a loadable pickle: refused to load os.system"),
+    (DEEP, "could not be decoded within its limits: it crashed the decoder (SIGSEGV)"),
+    (b"\x80\x04\x95", "the file is truncated"),
+], ids=["a global", "a crash", "header only"])
+def test_an_early_decoded_bad_file_is_refused_as_without(tmp_path, data, needle):
+    """The console script's early request for a bad PRED: ``olv2bench score`` exits 2 with the line it prints
+    without the early start."""
+    bad = tmp_path / "bad.pkl"
+    bad.write_bytes(data)
+    args = ["score", str(bad), CL_GT, "--no-f-score"]
+    early = subprocess.run([sys.executable, "-m", "olv2bench", *args], capture_output=True, text=True, timeout=120,
+                           env=dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "")))
+    plain = _plain(*args)
+    assert early.returncode == plain.returncode == 2 and early.stderr == plain.stderr, early.stderr + plain.stderr
+    assert needle in early.stderr and len(early.stderr.splitlines()) == 1
+
+
+def test_the_early_worker_has_the_limits_of_the_decoders_own(tmp_path):
+    """The zygote gives an early request the limits the decoder computes for the file's size (CPU time here)."""
+    slow = tmp_path / "slow.pkl"
+    slow.write_bytes(SLOW)
+    out = _early("import time\n"
+                 "from olv2bench.io.pickle_worker import limits_of\n"
+                 "with pw._ZYGOTE_LOCK:\n"
+                 "    z = pw._current()\n"
+                 "sub = z.submitted[0]\n"
+                 "time.sleep(0.3)\n"
+                 "limit = [l for l in open(f'/proc/{sub.pid}/limits') if l.startswith('Max cpu time')][0].split()\n"
+                 f"_, cpu, _ = limits_of({len(SLOW)})\n"
+                 "assert int(limit[3]) <= int(cpu) + 2, (limit, cpu)\n"
+                 "pw.forget_submitted()\n"
+                 "print('ok')\n", str(slow), "predictions")
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

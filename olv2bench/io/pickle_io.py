@@ -26,7 +26,7 @@ from ..frames.dataset import GroundTruth, Predictions, submission_metadata
 from ..frames.rules import warn_out_of_range
 from .limits import open_regular
 from .pickle_decode import RestrictedUnpickler
-from .pickle_worker import Outcome, run
+from .pickle_worker import Outcome, forget_submitted, run, run_submitted
 from .pickle_write import dump_ground_truth, dump_predictions, frame_to_official, ls_frame_to_official
 
 __all__ = ["RestrictedUnpickler", "restricted_load", "restricted_loads", "pickle_task", "load_ground_truth",
@@ -167,7 +167,9 @@ def prefetch(path: PathLike, kind: str, task: Optional[str] = None) -> bool:
 
     def decode() -> None:
         try:
-            pending.outcome = run(source, fd, size, "frames", kind=kind, task=task)
+            # The console script's early request for this very file, where it made one; else a worker of its own.
+            early = run_submitted(source, kind, task, key[2:])
+            pending.outcome = early if early is not None else run(source, fd, size, "frames", kind=kind, task=task)
         except BaseException as exc:  # handed to the reader, raised there
             pending.error = exc
         finally:
@@ -185,9 +187,11 @@ def prefetch(path: PathLike, kind: str, task: Optional[str] = None) -> bool:
 
 
 def forget_prefetched() -> None:
-    """Drop what :func:`prefetch` started and no reader took (their workers end on their own, within their limits)."""
+    """Drop what :func:`prefetch` started and no reader took (their workers end on their own, within their limits),
+    and end the workers of the console script's early requests that no prefetch took."""
     with _KEPT_LOCK:
         _PENDING.clear()
+    forget_submitted()
 
 
 def _tree(outcome: Outcome, source: str) -> Any:

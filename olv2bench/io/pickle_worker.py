@@ -422,10 +422,28 @@ class _Zygote:
     def __init__(self) -> None:
         from .. import zygote
 
-        self.proc, self.sock = zygote.take_early() or zygote.spawn()
+        early = zygote.take_early()
+        #: What the console script asked the early zygote to decode (:func:`olv2bench.zygote.submit_early`), each
+        #: with its worker's pid once the answers are read: the decoding of a reader of the same file
+        #: (:func:`run_submitted`).
+        self.submitted = zygote.take_submitted() if early is not None else []
+        self.proc, self.sock = early or zygote.spawn()
         self.owner = os.getpid()
-        self.seq = 0
+        self.seq = max([sub.seq for sub in self.submitted], default=0)
         self.orphans: List[int] = []  # workers whose start an interrupted caller never heard of
+        try:  # their answers come first, in the order asked (the zygote's first requests)
+            for sub in self.submitted:
+                answer = self._answer(sub.seq)
+                sub.pid = answer["pid"] if type(answer.get("pid")) is int else None
+        except (OSError, EOFError, ValueError):  # it ended before answering: the readers decode themselves
+            for sub in self.submitted:
+                sub.close()
+            self.submitted = []
+            self.sock.close()
+            if self.proc.poll() is None:
+                self.proc.kill()
+            self.proc.wait()
+            self.proc, self.sock = zygote.spawn()
 
     def ask(self, request: Dict[str, Any], fds: Tuple[int, ...] = ()) -> Dict[str, Any]:
         while self.orphans:  # (their pipes are closed: they end) killed and reaped, so no zombie stays
@@ -445,12 +463,15 @@ class _Zygote:
         request = dict(request, seq=self.seq)
         ancillary = [(socket.SOL_SOCKET, socket.SCM_RIGHTS, array.array("i", fds))] if fds else []
         self.sock.sendmsg([json.dumps(request).encode()], ancillary)
+        return self._answer(self.seq)
+
+    def _answer(self, seq: int) -> Dict[str, Any]:
         while True:
             reply = self.sock.recv(1 << 16)
             if not reply:
                 raise EOFError("the decoder's zygote ended")
             answer = json.loads(reply)
-            if answer.get("seq") == self.seq:  # an answer an interrupted caller did not read is skipped
+            if answer.get("seq") == seq:  # an answer an interrupted caller did not read is skipped
                 return answer
             if type(answer.get("pid")) is int:
                 self.orphans.append(answer["pid"])
@@ -497,20 +518,26 @@ def _close_zygote() -> None:
     del _ZYGOTE[:]
 
 
+def _current() -> _Zygote:
+    """This process's zygote, started where there is none yet (or only a parent's, through a fork); the caller holds
+    :data:`_ZYGOTE_LOCK`."""
+    if not _ZYGOTE or _ZYGOTE[0].owner != os.getpid():
+        if _AT_EXIT[1:]:
+            raise OSError("the process is exiting")
+        if not _AT_EXIT:
+            import atexit
+
+            atexit.register(_close_zygote)
+            _AT_EXIT.append(True)
+        _ZYGOTE[:] = [_Zygote()]
+    return _ZYGOTE[0]
+
+
 def _ask(request: Dict[str, Any], fds: Tuple[int, ...] = ()) -> Dict[str, Any]:
     """Ask this process's zygote (started, or restarted once where it died)."""
     with _ZYGOTE_LOCK:
         for attempt in (0, 1):
-            if not _ZYGOTE or _ZYGOTE[0].owner != os.getpid():  # none yet, or inherited through a fork
-                if _AT_EXIT[1:]:
-                    raise OSError("the process is exiting")
-                if not _AT_EXIT:
-                    import atexit
-
-                    atexit.register(_close_zygote)
-                    _AT_EXIT.append(True)
-                _ZYGOTE[:] = [_Zygote()]
-            z = _ZYGOTE[0]
+            z = _current()
             try:
                 return z.ask(request, fds)
             except (OSError, EOFError, ValueError):
@@ -569,7 +596,6 @@ def run(source: str, fd: int, size: int, mode: str, kind: str = "predictions", t
         fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)  # Linux: 1 MiB a read, not 64 KiB
     except (ImportError, OSError):
         pass
-    pid = 0
     try:
         try:
             try:
@@ -583,10 +609,72 @@ def run(source: str, fd: int, size: int, mode: str, kind: str = "predictions", t
             pid = int(answer["pid"])
         finally:
             os.close(w)
+    except BaseException:
+        os.close(r)
+        if payload >= 0:
+            os.close(payload)
+        raise
+    return _collect(source, size, cpu, wall, memory, r, payload, pid)
+
+
+def run_submitted(source: str, kind: str, task: Optional[str], identity: Tuple[int, ...]) -> Optional[Outcome]:
+    """What :func:`run` would give for the file ``source`` (frames mode), from the worker the console script's
+    early request started (:func:`olv2bench.zygote.submit_early`) for that file: the same name, kind, no task, and
+    the same ``identity`` (device, inode, size, modification and change times) as the file the caller opened.
+
+    Returns
+    -------
+    Outcome or None
+        None where no such request was made or its worker did not start: the caller then decodes the file itself.
+    """
+    from .. import zygote
+
+    if task is not None or not (zygote._SUBMITTED or any(z.submitted for z in _ZYGOTE)):
+        return None
+    with _ZYGOTE_LOCK:
+        try:
+            z = _current()
+        except (OSError, EOFError, ValueError):
+            return None
+        sub = next((s for s in z.submitted if (s.source, s.kind, s.identity) == (source, kind, tuple(identity))), None)
+        if sub is None:
+            return None
+        z.submitted.remove(sub)
+    if sub.pid is None:
+        sub.close()
+        return None
+    memory, cpu, wall = limits_of(sub.identity[2])
+    r, payload = sub.out, sub.payload
+    sub.out = sub.payload = -1  # closed by _collect
+    return _collect(source, sub.identity[2], cpu, wall, memory, r, payload, sub.pid, started=sub.started)
+
+
+def forget_submitted() -> None:
+    """End the workers of the console script's early requests that no reader took (killed and reaped)."""
+    from .. import zygote
+
+    for sub in zygote.take_submitted():  # the zygote was never asked for anything else: it ends with this process
+        sub.close()
+    with _ZYGOTE_LOCK:
+        left = [sub for z in _ZYGOTE if z.owner == os.getpid() for sub in z.submitted]
+        for z in _ZYGOTE:
+            z.submitted = []
+    for sub in left:
+        sub.close()
+        if sub.pid is not None:
+            _reap(sub.pid, kill=True)
+
+
+def _collect(source: str, size: int, cpu: float, wall: float, memory: int, r: int, payload: int, pid: int,
+             started: Optional[float] = None) -> Outcome:
+    """The outcome of worker ``pid`` from its result pipe ``r`` (and memory file ``payload``), both closed here, the
+    worker reaped (killed first where it is still running); its wall time counted from ``started`` (a
+    ``time.monotonic()``; by default now)."""
+    try:
         with os.fdopen(r, "rb", buffering=0) as out:
             r = -1
             try:
-                return _receive(out, source, size, wall, memory, payload)
+                return _receive(out, source, size, wall, memory, payload, started)
             except _Ended:  # the worker is gone without its result: how it ended says why
                 ended, pid = pid, 0  # asked once: once reaped, its pid may be another process's (never killed)
                 status = _reap(ended)
@@ -639,11 +727,12 @@ def _mapped(fd: int, n: int) -> Optional[np.ndarray]:
     return np.frombuffer(mm, dtype=np.uint8)
 
 
-def _receive(out: Any, source: str, size: int, wall: float, memory: int, memfd: int = -1) -> Outcome:
+def _receive(out: Any, source: str, size: int, wall: float, memory: int, memfd: int = -1,
+             started: Optional[float] = None) -> Outcome:
     import time
 
     fd = out.fileno()
-    deadline = time.monotonic() + wall
+    deadline = (time.monotonic() if started is None else started) + wall
 
     def fill(view: memoryview) -> None:
         got, n = 0, len(view)
@@ -998,6 +1087,9 @@ def zygote_main() -> None:
                 fds.extend(got)
         try:
             req = json.loads(msg)
+            if req["op"] == "spawn" and "memory" not in req:  # the console script's (olv2bench.zygote.submit_early)
+                memory, cpu, _wall = limits_of(int(req["size"]))
+                req = dict(req, memory=memory, cpu=cpu, memfd_max=MEMFD_MAX_BYTES)
             if req["op"] == "spawn" and len(fds) in (2, 3):
                 pid = os.fork()
                 if pid == 0:
