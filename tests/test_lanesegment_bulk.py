@@ -5,6 +5,8 @@ switched off: the same frame (every field, dtype and type), or the same
 refusal with the same message and field.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -109,9 +111,10 @@ def _outcome(data, pred):
 
 
 def _same_value(x, y, name):
-    if isinstance(x, ls.Polylines):
-        for part in ("xyz", "offsets", "rank"):
-            _same_value(getattr(x, part), getattr(y, part), f"{name}.{part}")
+    if dataclasses.is_dataclass(x):  # Polylines, and any other part a frame is made of
+        assert type(x) is type(y), name
+        for part in dataclasses.fields(x):
+            _same_value(getattr(x, part.name), getattr(y, part.name), f"{name}.{part.name}")
     elif isinstance(x, np.ndarray):
         assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name
     else:
@@ -125,8 +128,7 @@ def _same(a, b):
         assert a == b
         return
     assert isinstance(b, ls.LaneSegmentFrame)
-    for name in ls.LaneSegmentFrame.__dataclass_fields__:
-        _same_value(getattr(a, name), getattr(b, name), name)
+    _same_value(a, b, "frame")
 
 
 @pytest.mark.parametrize("name,data,pred", list(_variants()), ids=[v[0] for v in _variants()])

@@ -63,9 +63,6 @@ def is_lanesegment_dict(data: Any) -> bool:
                                       and any(k in data for k in _LANESEGMENT_ONLY_KEYS))
 
 
-_DTYPE_OF = operator.attrgetter("dtype")
-
-
 @dataclasses.dataclass(frozen=True, eq=False)
 class Polylines:
     """Many polylines, concatenated.
@@ -124,14 +121,12 @@ class Polylines:
         if not lines:
             return Polylines.empty()
         offsets = np.zeros(len(lines) + 1, dtype=np.int64)
-        offsets[1:] = np.cumsum(np.fromiter(map(len, lines), np.int64, len(lines)))
-        dtypes = list(map(_DTYPE_OF, lines))
-        kinds = set(dtypes)
-        if len(kinds) == 1:  # the usual frame: one dtype
-            rank = np.full(len(lines), DTYPE_RANK[dtypes[0]], dtype=np.int8)
-        else:
-            rank = np.fromiter(map(DTYPE_RANK.__getitem__, dtypes), np.int8, len(lines))
-        return Polylines(xyz=np.concatenate(lines), offsets=offsets, rank=rank)
+        offsets[1:] = np.cumsum([len(p) for p in lines])
+        return Polylines(
+            xyz=np.concatenate(lines),
+            offsets=offsets,
+            rank=np.asarray([DTYPE_RANK[p.dtype] for p in lines], dtype=np.int8),
+        )
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -228,6 +223,9 @@ def _category(value: Any, field: str) -> int:
         raise InputError(f"expected an integer category (1 pedestrian crossing, 2 road boundary), got "
                          f"{str(out)[:40]}", field=field)
     return out
+
+
+_DTYPE_OF = operator.attrgetter("dtype")
 
 
 def _types(values: Sequence[Any]) -> set:
