@@ -253,7 +253,8 @@ class LineBatch:
         counts = np.asarray([len(r) for r in rank], dtype=np.int64)
         self.base = np.concatenate(([0], np.cumsum(counts))).astype(np.int64)
         pt_base = np.concatenate(([0], np.cumsum([len(x) for x in xyz]))).astype(np.int64)
-        self.xyz = (np.concatenate(list(xyz)) if len(xyz) else np.zeros((0, 3))).astype(np.float64, copy=False)
+        # (upcast while concatenating: one pass, the same values as concatenating first)
+        self.xyz = np.concatenate(list(xyz), dtype=np.float64) if len(xyz) else np.zeros((0, 3))
         if len(offsets):
             # Each frame's line starts, shifted by the points of the frames before it.
             starts = np.concatenate([o[:-1] for o in offsets]).astype(np.int64)
@@ -286,7 +287,15 @@ class LineBatch:
 
     def points(self, idx: np.ndarray, n: int) -> np.ndarray:
         """The points of lines ``idx`` (all of ``n`` points), shape (K, n, 3)."""
-        return self.xyz[self.start[idx][:, None] + np.arange(n)]
+        xyz = self.xyz
+        if n < 1 or len(xyz) < n or xyz.ndim != 2:
+            return xyz[self.start[idx][:, None] + np.arange(n)]
+        # Every run of n points as a read-only view (N - n + 1, n, 3): one row a line start, taken in one gather
+        # (the same values as indexing each point, several times faster).
+        runs = np.lib.stride_tricks.as_strided(xyz, shape=(len(xyz) - n + 1, n, xyz.shape[1]),
+                                               strides=(xyz.strides[0], xyz.strides[0], xyz.strides[1]),
+                                               writeable=False)
+        return runs[self.start[idx]]
 
     def ends(self) -> Tuple[np.ndarray, np.ndarray]:
         """The first and the last point of every line, shape (L, 3) each."""
