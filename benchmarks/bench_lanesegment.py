@@ -7,8 +7,9 @@
 CASE is a folder with ``gt.pkl``, ``pred.pkl`` and ``expected.json`` (default:
 the shared ``lanesegment/perf/public-ls-perf-100``). Each run starts a fresh
 ``olv2bench score PRED GT --protocol P --json`` process, for P in v1.1, v1.0
-and both. It prints the best wall time and the process's CPU time (user +
-system: on a shared machine the wall time also counts waiting for a core),
+and both. It prints the best wall time and the CPU time of the run's processes (user +
+system, olv2bench's pickle decoder included: on a shared machine the wall
+time also counts waiting for a core),
 the ratio to the kit's whole-process time on the same files (15.7 s under
 v1.1, 21.0 s under the v1.0 fork, measured on an idle 2-core machine: see
 the case's README; for "both" their sum, as the kit needs one process a
@@ -36,11 +37,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
-import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_CASE = os.path.join(HERE, "..", "..", "shared", "conformance", "lanesegment", "perf", "public-ls-perf-100")
@@ -49,20 +48,8 @@ METRICS = ("DET_l", "DET_a", "DET_t", "TOP_ll", "TOP_lt", "OLUS")
 KIT_WHOLE_PROCESS_S = {"v1.1": 15.7, "v1.0": 21.0}
 
 
-def _children_cpu() -> float:
-    r = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return r.ru_utime + r.ru_stime
-
-
-def timed(cmd, env):
-    cpu0 = _children_cpu()
-    t0 = time.perf_counter()
-    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
-    wall = time.perf_counter() - t0
-    cpu = _children_cpu() - cpu0
-    if out.returncode != 0:
-        raise SystemExit(f"olv2bench failed:\n{out.stderr[-2000:]}")
-    return wall, cpu, json.loads(out.stdout)
+sys.path.insert(0, HERE)
+from bench_vs_kit import adopt_orphans, timed  # noqa: E402, I001  (wall and CPU of all of a run's processes)
 
 
 #: Runs in the kit's interpreter: its lane-segment evaluate() on the two files (cv2 and OR-Tools,
@@ -122,6 +109,7 @@ def main(argv=None) -> int:
     parser.add_argument("--format", choices=("pickle", "parquet"), default="pickle",
                         help="score the case's pickles, or the same frames converted to Parquet")
     args = parser.parse_args(argv)
+    adopt_orphans()  # the CPU column counts olv2bench's pickle decoder too
     case = os.path.abspath(args.case)
     with open(os.path.join(case, "expected.json")) as fh:
         expected = json.load(fh)

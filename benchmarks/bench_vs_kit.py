@@ -9,7 +9,9 @@ writes a case of its shape, deterministically). Each run starts a fresh process:
 numpy 1.23.5, the kit's own ``evaluate`` with its F-score replaced by a no-op,
 as the task times it) and ``olv2bench score ... --json --no-f-score`` (like for
 like: ``bench_fscore.py`` compares the two F-scores). It prints both
-wall times, their ratio and the largest difference between the five numbers.
+wall times, their ratio and the largest difference between the five numbers,
+and the CPU time of all the processes of each run (olv2bench's pickle decoder
+included: this process adopts its orphans, Linux), medians of ``--repeat``.
 ``--with-f-score`` also times, interleaved in the same run, the kit's ``evaluate``
 with its real F-score (OR-Tools installed in the kit's environment) against
 ``olv2bench score ... --json`` with the default flags (F-score on), and prints
@@ -62,13 +64,41 @@ print(json.dumps({"DET_l": float(m["DET_l"]), "DET_t": float(m["DET_t"]), "TOP_l
 """
 
 
-def timed(cmd):
+def adopt_orphans() -> bool:
+    """Make this process the reaper of its descendants' orphans (Linux ``PR_SET_CHILD_SUBREAPER``), so that the
+    CPU time of a whole run is counted: ``olv2bench score`` ends without waiting for its pickle decoder's zygote
+    (which ends on its own a moment later), whose CPU time, and its workers', would otherwise be nobody's."""
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def children_cpu() -> float:
+    """User + system seconds of every descendant waited for, after waiting for the orphans adopted."""
+    import resource
+
+    while True:
+        try:
+            os.waitpid(-1, 0)
+        except ChildProcessError:
+            break
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def timed(cmd, env=None):
+    """``(wall seconds, CPU seconds of all its processes, its JSON output)`` of one whole process."""
+    cpu0 = children_cpu()
     t0 = time.perf_counter()
-    out = subprocess.run(cmd, capture_output=True, text=True)
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
+    cpu = children_cpu() - cpu0
     if out.returncode != 0:
         raise SystemExit(f"{cmd[0]} failed:\n{out.stderr[-2000:]}")
-    return wall, json.loads(out.stdout)
+    return wall, cpu, json.loads(out.stdout)
 
 
 def main(argv=None) -> int:
@@ -82,6 +112,7 @@ def main(argv=None) -> int:
     if not os.path.exists(args.kit_python):
         print(f"no kit interpreter at {args.kit_python}; run: bash benchmarks/setup_kit.sh", file=sys.stderr)
         return 2
+    adopted = adopt_orphans()
     for case in args.cases:
         if not os.path.isdir(case):
             print(f"no case at {case}; write one of the headline case's shape with: "
@@ -90,30 +121,38 @@ def main(argv=None) -> int:
         pred, gt = os.path.join(case, "pred.pkl"), os.path.join(case, "gt.pkl")
         modes = [("no-f-score", ["--no-f-score"])] + ([("f-score", [])] if args.with_f_score else [])
         times = {mode: ([], []) for mode, _ in modes}
+        cpus = {mode: ([], []) for mode, _ in modes}
         last = {}
         for _ in range(args.repeat):
             # Alternate, so that both meet the same machine load.
             for mode, flags in modes:
-                w, kit = timed([args.kit_python, "-c", KIT_HARNESS, pred, gt, mode])
+                w, c, kit = timed([args.kit_python, "-c", KIT_HARNESS, pred, gt, mode])
                 times[mode][0].append(w)
-                w, ours = timed([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "v1.1", "--json",
-                                 *flags])
+                cpus[mode][0].append(c)
+                w, c, ours = timed([sys.executable, "-m", "olv2bench", "score", pred, gt, "--protocol", "v1.1",
+                                    "--json", *flags])
                 times[mode][1].append(w)
+                cpus[mode][1].append(c)
                 last[mode] = kit, ours
         name = os.path.basename(os.path.normpath(case))
         for mode, _ in modes:
             kit, ours = last[mode]
             off = max(abs(kit[k] - ours[k]) for k in METRICS)
             k_med, o_med = statistics.median(times[mode][0]), statistics.median(times[mode][1])
+            k_cpu, o_cpu = statistics.median(cpus[mode][0]), statistics.median(cpus[mode][1])
+            cpu_line = (f"  CPU, all processes{'' if adopted else ' (olv2bench: without its decoder)'}: kit {k_cpu:.2f} s, "
+                        f"olv2bench {o_cpu:.2f} s, ratio {k_cpu / o_cpu:.1f}x; load {os.getloadavg()[0]:.1f}")
             if mode == "no-f-score":
                 print(f"{name}: official kit {k_med:.2f} s, olv2bench --no-f-score {o_med:.2f} s "
                       f"(medians of {args.repeat} whole processes), ratio {k_med / o_med:.1f}x; "
                       f"largest difference of the five numbers {off:.1e}")
+                print(cpu_line)
             else:
                 f_off = abs(kit["F_score"] - ours["F_score"])
                 print(f"{name}: official kit with its F-score {k_med:.2f} s, olv2bench default flags {o_med:.2f} s "
                       f"(medians of {args.repeat} whole processes), ratio {k_med / o_med:.1f}x; "
                       f"largest difference of the five numbers {off:.1e}, of the F-scores {f_off:.1e}")
+            print(cpu_line)
     return 0
 
 
