@@ -63,17 +63,30 @@ def entry() -> None:
     """Start the pickle decoder early where an argument is a pickle (and, for a command of
     :data:`PRED_GT_COMMANDS`, the decoding of its ground truth and first predictions), then run the command line
     (never returns)."""
-    args = sys.argv[1:]
-    pickles = pickles_named(args)
-    if pickles:
-        from .zygote import start_early, submit_early
+    import signal
 
-        if start_early() and args[0] in PRED_GT_COMMANDS and len(pickles) >= 2:
-            submit_early(pickles[-1], "ground_truth")
-            submit_early(pickles[0], "predictions")
+    # A Ctrl-C before the command line runs (while it is imported, and its pickles already decode) is noted here and
+    # answered as the command answers one, whatever an import does with a KeyboardInterrupt raised inside it.
+    interrupted: List[int] = []
+    catch = signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if catch:
+        signal.signal(signal.SIGINT, lambda signum, frame: interrupted.append(signum))
     try:
+        args = sys.argv[1:]
+        pickles = pickles_named(args)
+        if pickles:
+            from .zygote import start_early, submit_early
+
+            if start_early() and args[0] in PRED_GT_COMMANDS and len(pickles) >= 2:
+                submit_early(pickles[-1], "ground_truth")
+                submit_early(pickles[0], "predictions")
         from .cli.main import entry as run
-    except KeyboardInterrupt:  # Ctrl-C while the command line is still being imported: as the command says it
+    except KeyboardInterrupt:  # (SIGINT handled elsewhere than at its default)
+        interrupted.append(signal.SIGINT)
+    finally:
+        if catch:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+    if interrupted:
         sys.stderr.write("olv2bench: interrupted\n")
         sys.stderr.flush()
         os._exit(130)

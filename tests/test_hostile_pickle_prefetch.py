@@ -258,6 +258,8 @@ def test_the_console_scripts_early_decoding_is_what_score_reads(tmp_path, pred):
     """The GT and the first PRED asked for before the command line is imported: ``score`` takes both workers'
     answers (its readers decode nothing themselves), nothing is left pending, and it prints what it prints without."""
     gt = CL_GT if pred == CL_PRED else str(ROOT / "fixtures" / "lanesegment" / "public-ls-edge" / "gt.pkl")
+    # copies: another test may link a fixture meanwhile (its change time then changes: another file to the reader)
+    pred, gt = _copy(pred, tmp_path / "pred.pkl"), _copy(gt, tmp_path / "gt.pkl")
     args = ["score", pred, gt, "--json", "--no-f-score"]
     out = _early(f"rc = main({args!r})\n"
                  "assert asked == [True, True] and calls == [], (asked, calls)\n"
