@@ -148,9 +148,12 @@ def test_nothing_is_left_when_score_is_interrupted_while_both_files_decode(tmp_p
     pred, gt = tmp_path / "pred.pkl", tmp_path / "gt.pkl"
     pred.write_bytes(SLOW)
     gt.write_bytes(SLOW + b"\x00")  # another file, as slow
+    # SIGINT at its default in the command, even where this run inherits it ignored (a background job: Python then
+    # installs no handler, and the command would never see the Ctrl-C)
     proc = subprocess.Popen([sys.executable, "-m", "olv2bench", "score", str(pred), str(gt)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            env=dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "")))
+                            env=dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "")),
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 20
     while len(session_of(proc.pid)) < 4 and time.monotonic() < deadline:  # caller, zygote, two workers
         time.sleep(0.02)
