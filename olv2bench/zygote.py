@@ -90,6 +90,8 @@ class Submitted:
 
 #: What :func:`submit_early` asked for in this process, in the order asked (their answers come in that order).
 _SUBMITTED: List[Tuple[int, Submitted]] = []
+#: The processes that ever asked (never cleared: the decoder's quick "was anything asked?" without its lock).
+ASKED: List[int] = []
 
 
 def import_path() -> List[str]:
@@ -186,6 +188,7 @@ def submit_early(source: str, kind: str) -> bool:
     os.close(w)  # the worker holds its end
     identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
     _SUBMITTED.append((os.getpid(), Submitted(source, kind, identity, r, payload, seq)))
+    ASKED.append(os.getpid())
     return True
 
 

@@ -423,7 +423,11 @@ def entry() -> None:
     nothing needs it. Output is flushed first; no olv2bench code registers
     exit handlers.
     """
-    code = main()
+    try:
+        code = main()
+    except KeyboardInterrupt:  # a Ctrl-C outside a command's own handling (while the arguments are parsed)
+        write_err("olv2bench: interrupted\n")
+        code = 130
     try:
         for stream in (sys.stdout, sys.stderr):
             if stream is not None:  # None: closed when the process started

@@ -629,8 +629,8 @@ def run_submitted(source: str, kind: str, task: Optional[str], identity: Tuple[i
     """
     from .. import zygote
 
-    if task is not None or not (zygote._SUBMITTED or any(z.submitted for z in _ZYGOTE)):
-        return None
+    if task is not None or os.getpid() not in zygote.ASKED:  # (the submissions move to the zygote's object under
+        return None  # the lock, where they are looked up)
     with _ZYGOTE_LOCK:
         try:
             z = _current()
