@@ -146,7 +146,6 @@ def main(argv=None) -> int:
                 print(f"{name}: official kit {k_med:.2f} s, olv2bench --no-f-score {o_med:.2f} s "
                       f"(medians of {args.repeat} whole processes), ratio {k_med / o_med:.1f}x; "
                       f"largest difference of the five numbers {off:.1e}")
-                print(cpu_line)
             else:
                 f_off = abs(kit["F_score"] - ours["F_score"])
                 print(f"{name}: official kit with its F-score {k_med:.2f} s, olv2bench default flags {o_med:.2f} s "
