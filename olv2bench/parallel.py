@@ -146,13 +146,19 @@ def _collect(parts, total: int, progress: Optional[Callable[[int, int], None]]) 
 # -- one process: the F-score beside the rest ------------------------------------------------------------------
 
 #: Least F-score work (GT x predicted lanes, summed over the frames) for which one process (``jobs=1``) computes
-#: the F-score in a second, forked process while it computes the other metrics: below it the worker's start and
-#: the compiled kernels' load (about 1 s of CPU) would cost more than they save; None: never. The validation set
-#: is about 31 million pairs, perf-100 0.66 million.
-FSCORE_ASIDE_PAIRS: Optional[int] = 5_000_000
+#: the F-score in a second, forked process while it computes the other metrics; None: never. Below it, in process:
+#: the fork and the worker's start would take a good part of what a small run's F-score costs (not tuned finer
+#: than this). perf-100 is 0.66 million pairs (its default score 1.59 s -> 1.38 s, medians of 5
+#: whole processes on an idle 2-core machine), the validation set about 31 million (where numba is installed, the
+#: compiled kernels are loaded before the fork from 1 million pairs on: see :func:`olv2bench.metrics.fscore.prepare`).
+FSCORE_ASIDE_PAIRS: Optional[int] = 200_000
 #: Frames an F-score chunk holds (the parent takes chunks from the end once its own metrics are done; on an
 #: interrupt it waits for the worker's running chunk, a fraction of a second).
 _ASIDE_CHUNK = 64
+#: Runs of fewer than ``_ASIDE_CHUNKS`` full chunks are cut into ``_ASIDE_CHUNKS`` chunks (of at least
+#: ``_ASIDE_MIN_CHUNK`` frames), so that both processes end at about the same time.
+_ASIDE_MIN_CHUNK = 4
+_ASIDE_CHUNKS = 16
 
 
 def _fscore_aside(pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, task: str) -> bool:
@@ -234,7 +240,8 @@ def _with_fscore_aside(
 
     global _FORKED
     fscore.prepare(sum(gt.num_lanes * pred.num_lanes for gt, pred in pairs))  # loaded once, for both processes
-    chunks = [(lo, min(lo + _ASIDE_CHUNK, len(pairs))) for lo in range(0, len(pairs), _ASIDE_CHUNK)]
+    size = max(_ASIDE_MIN_CHUNK, min(_ASIDE_CHUNK, len(pairs) // _ASIDE_CHUNKS))
+    chunks = [(lo, min(lo + size, len(pairs))) for lo in range(0, len(pairs), size)]
     counts: List[Optional[List[Any]]] = [None] * len(chunks)
     ctx = multiprocessing.get_context("fork")
     claim = ctx.Array("q", [0, len(chunks)])  # [next chunk from the front, first chunk taken from the back]
