@@ -153,7 +153,7 @@ def _collect(parts, total: int, progress: Optional[Callable[[int, int], None]]) 
 #: compiled kernels are loaded before the fork from 1 million pairs on: see :func:`olv2bench.metrics.fscore.prepare`).
 FSCORE_ASIDE_PAIRS: Optional[int] = 200_000
 #: Frames an F-score chunk holds (the parent takes chunks from the end once its own metrics are done; on an
-#: interrupt it waits for the worker's running chunk, a fraction of a second).
+#: error or interrupt it kills the worker at once).
 _ASIDE_CHUNK = 64
 #: Runs of fewer than ``_ASIDE_CHUNKS`` full chunks are cut into ``_ASIDE_CHUNKS`` chunks (of at least
 #: ``_ASIDE_MIN_CHUNK`` frames), so that both processes end at about the same time.
@@ -169,12 +169,22 @@ def _fscore_aside(pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, task: st
 
     if usable_cpus() < 2 or "fork" not in multiprocessing.get_all_start_methods() or not _one_thread():
         return False
-    work = sum(gt.num_lanes * pred.num_lanes for gt, pred in pairs)
-    if work < FSCORE_ASIDE_PAIRS:
+    if multiprocessing.current_process().daemon:  # a Pool's or a DataLoader's worker may have no children
+        return False
+    from .frames.frame import Frame
+
+    if not all(isinstance(gt, Frame) and isinstance(pred, Frame) for gt, pred in pairs):  # what metrics.fscore reads
+        return False
+    if _pair_work(pairs) < FSCORE_ASIDE_PAIRS:
         return False
     from .metrics import fscore
 
     return fscore.scipy_available()
+
+
+def _pair_work(pairs: Sequence[Tuple[Any, Any]]) -> int:
+    """The F-score's work: GT x predicted lanes, summed over the frames."""
+    return sum(gt.num_lanes * pred.num_lanes for gt, pred in pairs)
 
 
 def _one_thread() -> bool:
@@ -239,8 +249,8 @@ def _with_fscore_aside(
     from .metrics import fscore
 
     global _FORKED
-    fscore.prepare(sum(gt.num_lanes * pred.num_lanes for gt, pred in pairs))  # loaded once, for both processes
-    size = max(_ASIDE_MIN_CHUNK, min(_ASIDE_CHUNK, len(pairs) // _ASIDE_CHUNKS))
+    fscore.prepare(_pair_work(pairs))  # loaded once, for both processes
+    size = min(_ASIDE_CHUNK, max(_ASIDE_MIN_CHUNK, len(pairs) // _ASIDE_CHUNKS))
     chunks = [(lo, min(lo + size, len(pairs))) for lo in range(0, len(pairs), size)]
     counts: List[Optional[List[Any]]] = [None] * len(chunks)
     ctx = multiprocessing.get_context("fork")
@@ -249,20 +259,19 @@ def _with_fscore_aside(
     worker = None
     _FORKED = pairs
     try:
+        started = ctx.Process(target=_aside_main, args=(os.getpid(), chunks, claim, send), daemon=True)
         try:
-            worker = ctx.Process(target=_aside_main, args=(os.getpid(), chunks, claim, send), daemon=True)
-            worker.start()
+            started.start()
+            worker = started
         except OSError:  # no process to fork (limits): everything here
-            worker = None
+            pass
         send.close()
         evidence = _batched(pairs, dataclasses.replace(config, f_score=False), protocols, progress, breakdowns,
                             task)
         while True:
-            with claim.get_lock():
-                k = claim[1] - 1
-                if k < claim[0]:
-                    break
-                claim[1] = k
+            k = _claim_from_back(claim, worker)
+            if k is None:
+                break
             counts[k] = fscore.frames_counts(pairs[chunks[k][0] : chunks[k][1]])
         if worker is not None:
             try:
@@ -282,6 +291,26 @@ def _with_fscore_aside(
             worker.join()
     flat = [c for part in counts for c in (part or ())]
     return [dataclasses.replace(ev, fscore=c) for ev, c in zip(evidence, flat)]
+
+
+def _claim_from_back(claim: Any, worker: Any) -> Optional[int]:
+    """The next chunk this process takes from the back (None: the two have met). A worker that died holding the
+    claim's lock (killed from outside) never releases it: once it is dead nobody else writes the claim, so it is
+    read without the lock."""
+    lock = claim.get_lock()
+    held = lock.acquire(timeout=0.5)
+    while not held and worker is not None and worker.is_alive():
+        held = lock.acquire(timeout=0.5)
+    raw = claim.get_obj()  # (indexing the synchronized array itself takes the lock)
+    try:
+        k = int(raw[1]) - 1
+        if k < raw[0]:
+            return None
+        raw[1] = k
+        return k
+    finally:
+        if held:
+            lock.release()
 
 
 def _aside_main(parent: int, chunks: Sequence[Tuple[int, int]], claim: Any, out: Any) -> None:

@@ -513,6 +513,62 @@ def test_fscore_aside_worker_failing_changes_nothing(monkeypatch, how):
 
 
 @needs_fork
+def test_fscore_aside_worker_dying_with_the_claim_lock_held_changes_nothing(monkeypatch):
+    """A worker killed while it holds the chunk claim's lock (which then stays locked): the parent reads the claim
+    without it once the worker is dead, and computes everything itself."""
+    import multiprocessing
+    import os
+    import signal
+
+    pred, gt = _aside_case(monkeypatch)
+
+    def dies_holding_the_lock(chunks, claim, out):
+        claim.get_lock().acquire()
+        os._exit(3)
+
+    monkeypatch.setattr(parallel, "_aside_loop", dies_holding_the_lock)
+    signal.signal(signal.SIGALRM, lambda *a: pytest.fail("the parent waited for a lock a dead worker held"))
+    signal.alarm(120)
+    try:
+        got = _scored(gt, pred)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+    assert multiprocessing.active_children() == []
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", None)
+    assert _scored(gt, pred) == got
+
+
+def _score_in_a_pool_worker(paths):
+    return _scored(*paths)
+
+
+@needs_fork
+def test_fscore_aside_not_in_a_daemonic_process(monkeypatch):
+    """Inside a multiprocessing Pool's worker (daemonic: it may have no children) the F-score stays in the process
+    (it was an AssertionError), with the same numbers."""
+    import multiprocessing
+
+    pred, gt = _aside_case(monkeypatch)
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        got = pool.apply(_score_in_a_pool_worker, ((gt, pred),))
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", None)
+    assert got == _scored(gt, pred)
+
+
+def test_fscore_aside_only_for_the_frames_the_fscore_reads(monkeypatch):
+    """A registered task that says it has an F-score, with frames of its own: never the centerline worker (whose
+    F-score reads centerline frames); its own evidence function gives its F-score."""
+    monkeypatch.setattr(parallel, "usable_cpus", lambda: 2)
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
+
+    class Other:
+        num_lanes = 10
+
+    assert not parallel._fscore_aside([(Other(), Other())], olv2bench.EvalConfig(), "centerline")
+
+
+@needs_fork
 def test_fscore_aside_error_in_parent_stops_the_worker(monkeypatch):
     import multiprocessing
 

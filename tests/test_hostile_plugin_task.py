@@ -101,9 +101,12 @@ def test_the_built_in_tasks_metric_names_pass_the_rule():
         assert isinstance(dataclasses.replace(spec), TaskSpec)
 
 
-def test_an_edited_plugin_rescores_its_cached_entries(tmp_path, points_with):
+@pytest.mark.parametrize("wrap", ["plain", "partial"])
+def test_an_edited_plugin_rescores_its_cached_entries(tmp_path, points_with, wrap):
     """The score cache's key covers the plug-in's own code: after its aggregate changes, the board is scored
-    again (before: '0 scored now, 2 from cache' and the old numbers, the plug-in's version being no part of it)."""
+    again (before: '0 scored now, 2 from cache' and the old numbers, the plug-in's version being no part of it),
+    also where the aggregate is a ``functools.partial`` (whose own module is ``functools``)."""
+    import functools
     import importlib.util
 
     def load(scale):
@@ -116,7 +119,8 @@ def test_an_edited_plugin_rescores_its_cached_entries(tmp_path, points_with):
         module = importlib.util.module_from_spec(spec)
         sys.modules["points_v"] = module
         spec.loader.exec_module(module)
-        points_with(aggregate_fn=module.aggregate, evidence_codec=plugin_points.CODEC)
+        aggregate = functools.partial(module.aggregate) if wrap == "partial" else module.aggregate
+        points_with(aggregate_fn=aggregate, evidence_codec=plugin_points.CODEC)
 
     board = _points_board(tmp_path, bootstrap={"resamples": 2, "seed": 1})
     try:

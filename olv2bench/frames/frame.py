@@ -465,8 +465,8 @@ def _usual_chunk(tokens: List[Token], datas: List[Dict[str, Any]], predictions: 
         if predictions:
             check_unique_ids((("lane_centerline", ids), ("traffic_element", element_ids)))
         L, T = b - a, d - c
-        lclc = valid_matrix(data, "topology_lclc", (L, L), binary=not predictions)
-        lcte = valid_matrix(data, "topology_lcte", (L, T), binary=not predictions)
+        ll = valid_matrix(data, "topology_lclc", (L, L), binary=not predictions)
+        lt = valid_matrix(data, "topology_lcte", (L, T), binary=not predictions)
         if L:
             p, q = starts[a], starts[b]
             xyz = xyz_all[p:q]
@@ -480,8 +480,8 @@ def _usual_chunk(tokens: List[Token], datas: List[Dict[str, Any]], predictions: 
             lane_conf=(conf_all[a:b] if L else np.zeros(0)) if predictions else None,
             elements=TrafficElements(boxes_all[c:d], box_rank_all[c:d], attr_all[c:d],
                                      te_conf_all[c:d] if predictions else None, element_ids, tuple(cats[c:d])),
-            ll=lclc,
-            lt=lcte,
+            ll=ll,
+            lt=lt,
             lane_ids=ids,
             lane_intersection=None if predictions else valid_flags(flags[a:b], "lane_centerline"),
         )

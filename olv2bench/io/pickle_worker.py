@@ -1049,11 +1049,12 @@ def _send(fd: int, header: Dict[str, Any], enc: _Encoder, payload: int = -1) -> 
     _write_arrays(fd, enc.arrays)
 
 
-def _worker(req: Mapping[str, Any], fd: int, out: int, payload: int = -1) -> None:
+def _worker(req: Mapping[str, Any], fd: int, out: int, payload: int = -1, zygote: Optional[int] = None) -> None:
     """A forked worker: set the limits, decode, validate, hand back (see the module docstring); never returns.
-    ``payload``: the caller's memfd, where the payload goes (-1: after the header, on ``out``)."""
+    ``payload``: the caller's memfd, where the payload goes (-1: after the header, on ``out``); ``zygote``: the
+    zygote's pid, taken before the fork (a zygote gone by the time the worker runs is then noticed at once)."""
     try:
-        die_with_parent(os.getppid())  # the zygote
+        die_with_parent(os.getppid() if zygote is None else zygote)  # the zygote's pid from before the fork
         _set_limits(int(req["memory"]), float(req["cpu"]))
         try:
             header, enc = _work(dict(req, fd=fd))
@@ -1112,10 +1113,11 @@ def zygote_main() -> None:
                 memory, cpu, _wall = limits_of(int(req["size"]))
                 req = dict(req, memory=memory, cpu=cpu, memfd_max=MEMFD_MAX_BYTES)
             if req["op"] == "spawn" and len(fds) in (2, 3):
+                zygote = os.getpid()
                 pid = os.fork()
                 if pid == 0:
                     sock.close()
-                    _worker(req, fds[0], fds[1], fds[2] if len(fds) == 3 else -1)
+                    _worker(req, fds[0], fds[1], fds[2] if len(fds) == 3 else -1, zygote)
                 children[pid] = 1
                 answer: Dict[str, Any] = {"pid": pid}
             elif req["op"] == "wait" and req.get("pid") in children:

@@ -30,6 +30,7 @@ computed from the cached evidence); the digests of both files join the cache key
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
@@ -175,7 +176,7 @@ def _task_code_fields(manifest: Manifest) -> Dict[str, Any]:
     codec = spec.evidence_codec
     parts = (spec.evidence_fn, spec.aggregate_fn, spec.aggregate_protocols, spec.overall_score,
              None if codec is None else codec.encode, None if codec is None else codec.decode)
-    names = sorted({m for m in (getattr(f, "__module__", None) for f in parts if f is not None)
+    names = sorted({m for m in (getattr(_unwrapped(f), "__module__", None) for f in parts if f is not None)
                     if isinstance(m, str) and m.split(".")[0] != __name__.split(".")[0]})
     if not names:
         return {}
@@ -188,6 +189,17 @@ def _task_code_fields(manifest: Manifest) -> Dict[str, Any]:
         except (OSError, TypeError):  # no file (built in memory): a key no later run shares, so never reused
             digests[name] = os.urandom(16).hex()
     return {"task_code_sha256": digests}
+
+
+def _unwrapped(fn: Any) -> Any:
+    """The function a plug-in's callable runs: through ``functools.partial`` and ``functools.wraps`` layers
+    (a partial's own module is ``functools``, which would hash the standard library instead of the plug-in)."""
+    for _ in range(100):  # a cycle of wrappers ends here
+        inner = getattr(fn, "func", None) if isinstance(fn, functools.partial) else getattr(fn, "__wrapped__", None)
+        if inner is None:
+            return fn
+        fn = inner
+    return fn
 
 
 def _selection_fields(manifest: Manifest) -> Dict[str, str]:
