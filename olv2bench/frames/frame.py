@@ -240,7 +240,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> Frame:
         lane_points, lane_ids, lane_conf = [], [], []
         flags: List[Any] = []  # GT only: the raw flag of each lane, None where absent
         # A one-point GT lane has no Chamfer distance (the kit crashes on it).
-        min_points = 1 if predictions else 2
+        min_points = MIN_POINTS_PRED if predictions else MIN_POINTS_GT
         bulk = _usual_lanes(lanes, min_points, predictions)
         if bulk is not None:  # all of them taken: the loop below has none left
             lane_points.extend(bulk[0])
@@ -420,7 +420,7 @@ def _usual_chunk(tokens: List[Token], datas: List[Dict[str, Any]], predictions: 
         return None
     lane_ends = list(itertools.accumulate(map(len, lane_lists), initial=0))
     lanes = list(itertools.chain.from_iterable(lane_lists))
-    min_points = 1 if predictions else 2
+    min_points = MIN_POINTS_PRED if predictions else MIN_POINTS_GT
     if lanes:
         bulk = _usual_lanes(lanes, min_points, predictions)
         if bulk is None:

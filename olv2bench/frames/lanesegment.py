@@ -22,6 +22,7 @@ import numpy as np
 from ..constants import INT64_MAX, INT64_MIN
 from ..errors import InputError
 from .base import TE_NAMES, FrameBase
+from .checks import MIN_POINTS_GT, MIN_POINTS_PRED
 from .fields import (
     DTYPE_RANK,
     TrafficElements,
@@ -253,7 +254,7 @@ def _build(data: Any, token: Token, *, predictions: bool) -> LaneSegmentFrame:
     data = valid_frame_dict(data, LANE_SEGMENT_KEYS, token, predictions=predictions)
     try:
         # A one-point GT line has no Chamfer distance (the kit crashes on it).
-        min_points = 1 if predictions else 2
+        min_points = MIN_POINTS_PRED if predictions else MIN_POINTS_GT
         lane_keys = ("id",) + LINE_KEYS + (("confidence",) if predictions else ())
         lines: List[List[np.ndarray]] = [[], [], []]
         cl, ll, rl = lines
