@@ -298,7 +298,7 @@ def _claim_from_back(claim: Any, worker: Any) -> Optional[int]:
     claim's lock (killed from outside) never releases it: once it is dead nobody else writes the claim, so it is
     read without the lock."""
     lock = claim.get_lock()
-    held = lock.acquire(timeout=0.5)
+    held = lock.acquire(False)
     while not held and worker is not None and worker.is_alive():
         held = lock.acquire(timeout=0.5)
     raw = claim.get_obj()  # (indexing the synchronized array itself takes the lock)
