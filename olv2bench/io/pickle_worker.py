@@ -1049,12 +1049,12 @@ def _send(fd: int, header: Dict[str, Any], enc: _Encoder, payload: int = -1) -> 
     _write_arrays(fd, enc.arrays)
 
 
-def _worker(req: Mapping[str, Any], fd: int, out: int, payload: int = -1, zygote: Optional[int] = None) -> None:
+def _worker(req: Mapping[str, Any], fd: int, out: int, payload: int, zygote: int) -> None:
     """A forked worker: set the limits, decode, validate, hand back (see the module docstring); never returns.
     ``payload``: the caller's memfd, where the payload goes (-1: after the header, on ``out``); ``zygote``: the
     zygote's pid, taken before the fork (a zygote gone by the time the worker runs is then noticed at once)."""
     try:
-        die_with_parent(os.getppid() if zygote is None else zygote)  # the zygote's pid from before the fork
+        die_with_parent(zygote)
         _set_limits(int(req["memory"]), float(req["cpu"]))
         try:
             header, enc = _work(dict(req, fd=fd))
