@@ -56,7 +56,6 @@ import os
 import select
 import signal
 import struct
-import subprocess
 import sys
 import threading
 from typing import Any, Dict, List, Mapping, Optional, Tuple
@@ -523,6 +522,8 @@ if hasattr(os, "register_at_fork"):
 
 def _close_zygote() -> None:
     """At exit: end this process's zygote and reap it (it ends its workers); none is started after it."""
+    import subprocess  # (here: the zygote, which imports this module, never needs it)
+
     _AT_EXIT.append(False)  # (a thread still decoding, e.g. a prefetch, then fails instead of starting one)
     for z in _ZYGOTE:
         if z.owner == os.getpid():
