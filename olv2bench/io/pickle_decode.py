@@ -176,6 +176,7 @@ _FROMBUFFER_NATIVE = _unpickled_native(5)
 _PLAIN_KINDS = frozenset("fiucS")
 _frombuffer = np.frombuffer
 _ndarray = np.ndarray
+_new_stub = object.__new__
 
 
 class _ArrayStub:
@@ -370,8 +371,14 @@ class _Builders:
         self.budget = budget
 
     def reconstruct(self, cls: Any = None, shape: Any = None, typecode: Any = None) -> _ArrayStub:
-        _check_reconstruct_args(cls)
-        return _ArrayStub(self.budget)
+        # Once per array of the file: _check_reconstruct_args and _ArrayStub(budget), inline (one Python call
+        # from the unpickler instead of three).
+        if cls is not _NDARRAY:
+            _check_reconstruct_args(cls)
+        stub = _new_stub(_ArrayStub)
+        stub.array = None
+        stub.budget = self.budget
+        return stub
 
     def frombuffer(self, buf: Any = None, dtype: Any = None, shape: Any = None, order: Any = "C") -> _ArrayStub:
         if order not in ("C", "F"):
