@@ -1007,7 +1007,8 @@ def _write_all(fd: int, data: Any) -> None:
 
 #: The largest payload handed back in the caller's memory file (smaller ones, as most submissions' are): the worker
 #: then ends without waiting for the caller to read it (whose threads share one GIL), while a larger one goes through
-#: the pipe (faster there: the caller's buffer gets huge pages, a memory file's pages are small).
+#: the pipe into :func:`_receiving_buffer`. (At 111 MB the memory file, whose shared pages are 4 KiB here, cost more
+#: CPU than the pipe; at validation scale, 1.1 GB, the two read in the same time within this machine's noise.)
 MEMFD_MAX_BYTES = 256 << 20
 
 
