@@ -328,10 +328,15 @@ def test_a_null_f_score_on_one_side_is_a_warning_naming_the_extra(scored, tmp_pa
     full = _write(tmp_path, "full.json", r["single"])
     a, b = (null, full) if side == "result" else (full, null)
     code, out, err = _run(capsys, "check", a, "--baseline", b)
-    assert code == 0 and "no regression" in out
+    assert code == 0 and "no regression (5 metric(s)" in out  # the F-score is not counted as checked
     assert "F_score (v1.1) not checked" in err and "olv2bench[fscore]" in err and len(err.strip().splitlines()) == 1
     code, out, err = _run(capsys, "check", null, "--baseline", null)  # neither has one: nothing to say
-    assert code == 0 and err == ""
+    assert code == 0 and err == "" and "no regression (5 metric(s)" in out
+    # Asked for alone, an F-score one side lacks leaves nothing to check: exit 2, not a pass.
+    code, out, err = _run(capsys, "check", a, "--baseline", b, "--metrics", "F_score")
+    _one_line_error(code, err, "nothing to check", "F_score")
+    code, out, err = _run(capsys, "check", null, "--baseline", null, "--metrics", "F_score")
+    _one_line_error(code, err, "nothing to check", "olv2bench[fscore]")
 
 
 def test_every_protocol_of_the_baseline_must_be_in_the_result(scored, tmp_path, capsys):

@@ -160,6 +160,8 @@ class Comparison:
         Numbers that could not be compared (an F-score one side does not hold).
     parts : int
         Breakdown parts compared (per protocol).
+    checked : list of str
+        The metrics compared under at least one protocol (an F-score neither side holds is not among them).
     """
 
     protocols: List[str]
@@ -167,6 +169,7 @@ class Comparison:
     improvements: List[Change]
     warnings: List[str] = dataclasses.field(default_factory=list)
     parts: int = 0
+    checked: List[str] = dataclasses.field(default_factory=list)
 
 
 def _read_json(source: str) -> Any:
@@ -441,7 +444,8 @@ def compare(
     ------
     InputError
         The results are of different tasks; a metric is not one of their
-        task; the result lacks a protocol or a breakdown part of the baseline.
+        task; the result lacks a protocol or a breakdown part of the baseline;
+        no metric asked for is held by both (an F-score scored without).
     """
     c_task, b_task = _task(current), _task(baseline)
     if c_task != b_task:
@@ -474,6 +478,7 @@ def compare(
     gains: List[Change] = []
     notes: List[str] = []
     parts = 0
+    checked: Dict[str, None] = {}
 
     def one(proto: str, m: str, b: float, c: float, part: str = "") -> None:
         t = tolerances.get(m, 0.0)
@@ -487,6 +492,7 @@ def compare(
         for m in metrics:
             if m in base.metrics and m in cur.metrics:
                 one(proto, m, base.metrics[m], cur.metrics[m])
+                checked[m] = None
             elif m in base.metrics or m in cur.metrics:  # only the F-score may be null
                 holder = "the result" if m in base.metrics else "the baseline"
                 notes.append(f"{m} ({proto}) not checked: {holder} has none ({_NO_FSCORE})")
@@ -499,7 +505,11 @@ def compare(
                 if m in numbers:
                     one(proto, m, numbers[m], cur.breakdowns[part][m], part)
         parts = max(parts, len(base.breakdowns))
-    return Comparison(protocols=wanted, regressions=drops, improvements=gains, warnings=notes, parts=parts)
+    if not checked:  # (only an F-score may be missing: asked for alone, and held by neither side)
+        raise InputError(f"nothing to check: no metric of {', '.join(metrics)} is held by both the result and the "
+                         f"baseline ({_NO_FSCORE})")
+    return Comparison(protocols=wanted, regressions=drops, improvements=gains, warnings=notes, parts=parts,
+                      checked=list(checked))
 
 
 def _task(result: Mapping[str, ResultBlock]) -> str:

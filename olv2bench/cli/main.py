@@ -177,7 +177,7 @@ def _check(args: argparse.Namespace) -> int:
         return EXIT_REGRESSION
     gains = len(comparison.improvements)
     parts = f" and {comparison.parts} breakdown part(s)" if comparison.parts else ""
-    write_out(f"no regression ({len(metrics)} metric(s){parts}, protocol {', '.join(comparison.protocols)})"
+    write_out(f"no regression ({len(comparison.checked)} metric(s){parts}, protocol {', '.join(comparison.protocols)})"
          + (f"; {gains} improvement(s) beyond the tolerance" if gains else "") + "\n")
     return EXIT_OK
 
