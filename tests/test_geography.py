@@ -152,7 +152,7 @@ def test_listed_frames_missing_from_the_ground_truth_are_an_error(two_split_tree
 def test_predictions_outside_the_list_follow_gt_frames_only(two_split_tree):
     root, gt, pred = two_split_tree
     chosen = list(gt)[:3]
-    with pytest.raises(olv2bench.InputError, match="not in the ground truth"):
+    with pytest.raises(olv2bench.InputError, match="not among the 3 frame.s. of the frame list the ground truth"):
         olv2bench.evaluate(gt, pred, frames=chosen)
     res = _quiet(olv2bench.evaluate, gt, pred, frames=chosen, gt_frames_only=True)
     assert res.counts["frames"] == 3
@@ -381,7 +381,8 @@ def test_every_command_treats_predictions_outside_the_list_as_score_does(cities,
     for name, (command, *options) in commands.items():
         run = run_cli(command, pred_path, gt_path, "--frames", listed, *options)
         assert run.returncode == 2 and run.stderr.count("\n") == 1, (name, run.stderr)
-        assert "50 predicted frame(s) are not in the ground truth" in run.stderr and "--gt-frames-only" in run.stderr
+        assert "50 predicted frame(s) are not among the 4 frame(s) of the frame list" in run.stderr, (name, run.stderr)
+        assert "--gt-frames-only" in run.stderr
     ok = run_cli("report", pred_path, gt_path, "--frames", listed, "--out", tmp_path / "page", "--worst", "0",
                  "--no-f-score", "--gt-frames-only", check=True)
     assert "left out 50 of 54 predicted frame(s)" in ok.stderr

@@ -45,17 +45,21 @@ def frame_pairs(
         )
     notes = []
     extra = [t for t in pred.frames if t not in gt.frames]
+    # Ground truth cut to a frame list (frames_sha256) may hold the frames it leaves out: the message says which.
+    listed = gt.frames_sha256 is not None
+    where = (f"among the {len(gt.frames)} frame(s) of the frame list the ground truth ({clip(gt.source)}) was cut to"
+             if listed else f"in the ground truth ({clip(gt.source)})")
     if extra and not gt_frames_only:
         raise InputError(
-            f"{len(extra)} predicted frame(s) are not in the ground truth ({clip(gt.source)}), e.g. {_some(extra)}"
+            f"{len(extra)} predicted frame(s) are not {where}, e.g. {_some(extra)}"
             " (use {option} to score the ground truth's frames only)",
             source=pred.source,
             option="gt_frames_only=True",
         )
     if extra:
         notes.append(
-            f"{clip(pred.source)}: left out {len(extra)} of {len(pred.frames)} predicted frame(s) that are not in "
-            f"the ground truth; scored its {len(gt.frames)} frame(s) only"
+            f"{clip(pred.source)}: left out {len(extra)} of {len(pred.frames)} predicted frame(s) that are not "
+            f"{'among the listed frames' if listed else 'in the ground truth'}; scored its {len(gt.frames)} frame(s) only"
         )
     missing = [t for t in gt.frames if t not in pred.frames]
     if missing and not allow_missing_frames:
