@@ -289,7 +289,7 @@ class Evaluator:
             return
         stray = [t for t in tokens if t not in self._placed]
         if stray:
-            raise ValueError(
+            raise InputError(
                 f"frame {clip('/'.join(stray[0]))} is not in the evaluator's order"
                 + (f" ({len(stray)} such frames)" if len(stray) > 1 else "")
             )
@@ -312,10 +312,17 @@ class Evaluator:
         pred : dict or frame
             The frame's official ``predictions`` dict (or ``{"predictions":
             {...}}``); arrays may be numpy arrays, lists or CPU torch tensors.
+
+        Raises
+        ------
+        InputError
+            The frame was already added (a sampler that pads its last shard
+            repeats frames) or is not in the evaluator's ``order``; a frame
+            that breaks the frame rules.
         """
         tok = as_token(token)
         if tok in self._tokens:
-            raise ValueError(f"frame {clip('/'.join(tok))} was already added; each frame counts once")
+            raise InputError(f"frame {clip('/'.join(tok))} was already added; each frame counts once")
         self._check_placed([tok])
         spec = self._task
         if isinstance(gt, spec.frame_types):
@@ -349,7 +356,7 @@ class Evaluator:
 
     def _add(self, ev: Any) -> None:
         if ev.token in self._tokens:
-            raise ValueError(f"frame {clip('/'.join(ev.token))} was already added; each frame counts once")
+            raise InputError(f"frame {clip('/'.join(ev.token))} was already added; each frame counts once")
         self._tokens[ev.token] = len(self._evidence)
         self._evidence.append(ev)
 
@@ -359,8 +366,10 @@ class Evaluator:
         Raises
         ------
         ValueError
-            Different configurations, protocols or orders; a frame both hold;
-            a frame outside the order.
+            Different configurations, protocols or orders.
+        InputError
+            A frame both hold; a frame outside the order (an ``InputError`` is
+            a ``ValueError``).
         """
         if not isinstance(other, Evaluator):
             raise TypeError(f"other must be an Evaluator, got {type(other).__name__}")
@@ -380,7 +389,7 @@ class Evaluator:
             raise ValueError("cannot merge evaluators built with different frame orders")
         clash = [ev.token for ev in other._evidence if ev.token in self._tokens]
         if clash:
-            raise ValueError(
+            raise InputError(
                 f"{len(clash)} frame(s) are in both evaluators, e.g. {clip('/'.join(clash[0]))}; each frame counts "
                 "once (a sampler that pads the last shard repeats frames: drop the padding)"
             )
@@ -517,8 +526,10 @@ class Evaluator:
         Raises
         ------
         ValueError
-            No frame was added; ``order`` misses a frame that was added or
-            names one that was not; a protocol without evidence.
+            No frame was added; a protocol without evidence.
+        InputError
+            ``order`` misses a frame that was added, names one that was not,
+            or names one twice (an ``InputError`` is a ``ValueError``).
         """
         if protocol is not None and not self._computing_all:  # compute_all asks for each protocol
             _deprecated(f"Evaluator.compute(protocol={str(getattr(protocol, 'value', protocol))[:20]!r}) is "
@@ -572,7 +583,7 @@ class Evaluator:
     def _in_order(self, order: Tuple[Token, ...]) -> List[Any]:
         unknown = [t for t in order if t not in self._tokens]
         if unknown:
-            raise ValueError(
+            raise InputError(
                 f"order names {len(unknown)} frame(s) that were never added, e.g. {clip('/'.join(unknown[0]))}; "
                 "the numbers would not be those of the full ordered set (pass only the tokens of the frames added "
                 "to score a subset)"
@@ -580,7 +591,7 @@ class Evaluator:
         if len(order) != len(self._tokens):
             placed = set(order)
             missing = [t for t in self._tokens if t not in placed]
-            raise ValueError(
+            raise InputError(
                 f"{len(missing)} frame(s) that were added are not in order, e.g. {clip('/'.join(missing[0]))}"
             )
         return [self._evidence[self._tokens[t]] for t in order]
@@ -594,7 +605,7 @@ def _as_order(order: Iterable[Any]) -> Tuple[Token, ...]:
     if len(set(tokens)) != len(tokens):
         seen: set = set()
         dup = next(t for t in tokens if t in seen or seen.add(t))  # type: ignore[func-returns-value]
-        raise ValueError(f"order names frame {clip('/'.join(dup))} more than once")
+        raise InputError(f"order names frame {clip('/'.join(dup))} more than once")
     return tokens
 
 

@@ -140,22 +140,22 @@ def test_order_must_name_exactly_the_frames_added():
     g, p = CASES[2]
     tokens = list(g.frames)
     total = _merge(_shards(g, p, 2, "kit"), [0, 1])
-    with pytest.raises(ValueError, match="not in order"):
+    with pytest.raises(olv2bench.InputError, match="not in order"):
         total.compute(order=tokens[:-1])
-    with pytest.raises(ValueError, match="never added"):
+    with pytest.raises(olv2bench.InputError, match="never added"):
         total.compute(order=tokens + [("val", "nope", "1")])
-    with pytest.raises(ValueError, match="more than once"):
+    with pytest.raises(olv2bench.InputError, match="more than once"):
         total.compute(order=tokens + tokens[:1])
     with pytest.raises(TypeError):
         total.compute(order="val/seg/1")
     half = _shards(g, p, 2, "kit")[0]
-    with pytest.raises(ValueError, match="never added"):  # dropped frames (drop_last) cannot pass silently
+    with pytest.raises(olv2bench.InputError, match="never added"):  # dropped frames (drop_last) cannot pass silently
         half.compute(order=tokens)
     ordered = olv2bench.Evaluator(order=tokens[1:])
     gf, pf = pair_frames(g, p)[0]
-    with pytest.raises(ValueError, match="not in the evaluator's order"):  # refused at once, on its rank
+    with pytest.raises(olv2bench.InputError, match="not in the evaluator's order"):  # refused at once, on its rank
         ordered.update(gf.token, gf, pf)
-    with pytest.raises(ValueError, match="not in the evaluator's order"):
+    with pytest.raises(olv2bench.InputError, match="not in the evaluator's order"):
         ordered.merge(_shards(g, p, 2, "kit")[0])
     assert len(ordered) == 0
 
@@ -168,7 +168,7 @@ def test_merge_refuses_different_orders_and_repeated_frames():
     with pytest.raises(ValueError, match="different frame orders"):
         a[0].merge(b[1])
     c = _shards(g, p, 2, "kit")
-    with pytest.raises(ValueError, match="in both evaluators"):
+    with pytest.raises(olv2bench.InputError, match="in both evaluators"):
         c[0].merge(_shards(g, p, 2, "kit")[0])
     # an evaluator without an order takes the other's
     merged = c[1].merge(a[0])

@@ -157,7 +157,7 @@ def test_evaluator_reset_and_duplicate_token():
     ev = olv2bench.Evaluator()
     t = next(iter(gt))
     ev.update(t, gt[t]["annotation"], pred["results"][t]["predictions"])
-    with pytest.raises(ValueError, match="already added"):
+    with pytest.raises(olv2bench.InputError, match="already added"):
         ev.update(t, gt[t]["annotation"], pred["results"][t]["predictions"])
     ev.reset()
     assert len(ev) == 0

@@ -119,7 +119,7 @@ def open_regular(path: str, what: str, max_bytes: Optional[int] = None) -> Tuple
         if stat.S_ISDIR(st.st_mode):
             raise InputError(f"is a folder, expected a {what}", source=path)
         if not stat.S_ISREG(st.st_mode):
-            raise InputError(f"is not a regular file (a FIFO, device or socket), expected a {what}", source=path)
+            raise InputError(f"is not a regular file (a FIFO, socket or device), expected a {what}", source=path)
         if max_bytes is not None and st.st_size > max_bytes:
             raise InputError(f"is {_mib(st.st_size)}; a {what} may be at most {_mib(max_bytes)}", source=path)
         if hasattr(os, "set_blocking"):

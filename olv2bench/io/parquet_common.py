@@ -129,7 +129,7 @@ def check_source(source: str) -> int:
     if stat.S_ISDIR(st.st_mode):
         raise InputError("is a folder, expected a .parquet file", source=source)
     if not stat.S_ISREG(st.st_mode):
-        raise InputError("is not a regular file (a FIFO, socket or device?)", source=source)
+        raise InputError("is not a regular file (a FIFO, socket or device)", source=source)
     return int(st.st_size)
 
 
