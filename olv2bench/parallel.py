@@ -254,8 +254,11 @@ def _with_fscore_aside(
     chunks = [(lo, min(lo + size, len(pairs))) for lo in range(0, len(pairs), size)]
     counts: List[Optional[List[Any]]] = [None] * len(chunks)
     ctx = multiprocessing.get_context("fork")
-    claim = ctx.Array("q", [0, len(chunks)])  # [next chunk from the front, first chunk taken from the back]
-    receive, send = ctx.Pipe(duplex=False)
+    try:
+        claim = ctx.Array("q", [0, len(chunks)])  # [next chunk from the front, first chunk taken from the back]
+        receive, send = ctx.Pipe(duplex=False)
+    except (OSError, ImportError):  # no shared memory or semaphores (a missing, full or read-only /dev/shm): here
+        return _batched(pairs, config, protocols, progress, breakdowns, task)
     worker = None
     _FORKED = pairs
     try:
