@@ -278,6 +278,9 @@ def _with_fscore_aside(
             counts[k] = fscore.frames_counts(pairs[chunks[k][0] : chunks[k][1]])
         if worker is not None:
             try:
+                while not receive.poll(0.5):  # (its counts, or the end of its pipe)
+                    if _stopped(worker.pid):  # SIGSTOP, a debugger: it would never send them; the rest here
+                        worker.kill()
                 for k, got in receive.recv():
                     counts[k] = got
             except (EOFError, OSError):  # the worker ended without sending them
@@ -303,6 +306,10 @@ def _claim_from_back(claim: Any, worker: Any) -> Optional[int]:
     lock = claim.get_lock()
     held = lock.acquire(False)
     while not held and worker is not None and worker.is_alive():
+        if _stopped(worker.pid):  # it would never release it: killed, then as dead
+            worker.kill()
+            worker.join()
+            break
         held = lock.acquire(timeout=0.5)
     raw = claim.get_obj()  # (indexing the synchronized array itself takes the lock)
     try:
@@ -314,6 +321,16 @@ def _claim_from_back(claim: Any, worker: Any) -> Optional[int]:
     finally:
         if held:
             lock.release()
+
+
+def _stopped(pid: Optional[int]) -> bool:
+    """Whether the process ``pid`` is stopped (by a signal, or by a debugger), where ``/proc`` says so."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            state = fh.read().rpartition(b")")[2].split()[:1]
+    except OSError:
+        return False
+    return state in ([b"T"], [b"t"])
 
 
 def _aside_main(parent: int, chunks: Sequence[Tuple[int, int]], claim: Any, out: Any) -> None:

@@ -55,3 +55,49 @@ def test_fscore_aside_without_shared_memory_gives_the_number(monkeypatch, how):
         monkeypatch.setattr(_multiprocessing, "SemLock", refused)
     assert _scored(gt, pred) == want
     assert multiprocessing.active_children() == []
+
+
+def _alarm(seconds, why):
+    import signal
+
+    def fail(*args):
+        raise AssertionError(why)
+
+    signal.signal(signal.SIGALRM, fail)
+    signal.alarm(seconds)
+
+
+def _no_alarm():
+    import signal
+
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, signal.SIG_DFL)
+
+
+@needs_fork
+@pytest.mark.parametrize("holding", [False, True], ids=["idle", "holding the claim's lock"])
+def test_fscore_aside_worker_stopped_from_outside_changes_nothing(monkeypatch, holding):
+    """A worker stopped (SIGSTOP, a debugger's stop) never sends its counts nor releases the claim's lock: the parent,
+    done with its own metrics, kills it and computes the rest itself, the same numbers (it waited forever: in
+    ``recv`` for the counts, or for the lock)."""
+    import signal
+
+    pred, gt = case_paths("public-ties")
+    want = _in_process(monkeypatch, gt, pred)
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
+    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", 2)
+
+    def stopped(chunks, claim, out):
+        if holding:
+            claim.get_lock().acquire()
+        os.kill(os.getpid(), signal.SIGSTOP)
+        os._exit(3)  # (never reached: the parent kills it)
+
+    monkeypatch.setattr(parallel, "_aside_loop", stopped)
+    _alarm(60, "the parent waited forever for a stopped F-score worker")
+    try:
+        got = _scored(gt, pred)
+    finally:
+        _no_alarm()
+    assert got == want
+    assert multiprocessing.active_children() == []
