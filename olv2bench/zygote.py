@@ -39,6 +39,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BOOT = (
     "import json, os, sys, types\n"
     "r = json.loads(sys.argv[1])\n"
+    "if r.get('parent'):\n"  # killed (SIGKILL) when its caller's thread that started it ends, its imports or not
+    "    try:\n"
+    "        import ctypes\n"
+    "        ctypes.CDLL(None).prctl(1, 9)\n"
+    "    except (OSError, AttributeError):\n"
+    "        pass\n"
+    "    if os.getppid() != r['parent']:\n"
+    "        os._exit(0)\n"
     "sys.path[:0] = r['path']\n"
     "for n, p in (('olv2bench', ''), ('olv2bench.io', 'io')):\n"
     "    m = types.ModuleType(n)\n"
@@ -99,8 +107,12 @@ def import_path() -> List[str]:
     return [ROOT] + [p for p in sys.path if p and os.path.isabs(p) and p != ROOT]
 
 
-def spawn() -> Tuple["subprocess.Popen[bytes]", socket.socket]:
+def spawn(with_caller: bool = False) -> Tuple["subprocess.Popen[bytes]", socket.socket]:
     """Start a zygote: its process and the caller's end of its socket (its standard input).
+
+    With ``with_caller`` (Linux), the zygote is killed when the thread calling this ends (``PR_SET_PDEATHSIG``):
+    for a caller whose thread lasts as long as its process (the console script's main thread), so that the
+    zygote goes with it even while it still imports numpy (it otherwise ends once it reads its socket's end).
 
     Raises
     ------
@@ -110,7 +122,7 @@ def spawn() -> Tuple["subprocess.Popen[bytes]", socket.socket]:
     if not sys.executable:  # an embedding application that names no interpreter (None or "")
         raise OSError("no Python interpreter to start: sys.executable is empty")
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-    boot = {"path": import_path(), "root": ROOT}
+    boot = {"path": import_path(), "root": ROOT, "parent": os.getpid() if with_caller else 0}
     try:
         # -S: no site module (its .pth files cost tens of ms here); the caller's import path is passed instead
         proc = subprocess.Popen([sys.executable, "-I", "-S", "-c", BOOT, json.dumps(boot)], stdin=theirs.fileno(),
@@ -132,8 +144,10 @@ def start_early() -> bool:
     """
     if _EARLY or not sys.platform.startswith("linux"):
         return False
-    try:
-        proc, sock = spawn()
+    import threading
+
+    try:  # (the console script's main thread: it lasts as long as the process)
+        proc, sock = spawn(with_caller=threading.current_thread() is threading.main_thread())
     except OSError:
         return False
     _EARLY.append((os.getpid(), proc, sock))

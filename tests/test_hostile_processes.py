@@ -101,3 +101,77 @@ def test_fscore_aside_worker_stopped_from_outside_changes_nothing(monkeypatch, h
         _no_alarm()
     assert got == want
     assert multiprocessing.active_children() == []
+
+
+#: A ``numpy`` found first on the import path, for the console script's imports: the decoder's zygote (an isolated
+#: interpreter) hangs in it; the command line's own import waits a second, then takes the real numpy.
+_SLOW_NUMPY = '''
+import os, sys, time
+if sys.flags.isolated:
+    time.sleep(60)
+else:
+    time.sleep(1.0)
+    here = os.path.dirname(os.path.abspath(__file__))
+    sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != here]
+    del sys.modules["numpy"]
+    import numpy
+    sys.modules["numpy"] = numpy
+'''
+
+
+def _session(sid):
+    """``(pid, state, cmdline)`` of the processes of session ``sid`` (zombies included)."""
+    found = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat", "rb") as fh:
+                    fields = fh.read().rpartition(b")")[2].split()
+                with open(f"/proc/{d}/cmdline", "rb") as fh:
+                    cmd = fh.read()
+            except OSError:
+                continue
+            if int(fields[3]) == sid:
+                found.append((int(d), fields[0].decode(), cmd))
+    return found
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self") or not hasattr(os, "memfd_create"), reason="Linux only")
+@pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM", "SIGINT"])
+def test_a_parent_killed_during_the_console_imports_leaves_no_zygote(tmp_path, sig):
+    """The console script starts the decoder's zygote (and its first decodings) before importing the command line;
+    the parent killed there (SIGKILL, SIGTERM; SIGINT: exit 130) takes the zygote with it. (It lived on until
+    it had imported numpy and read its socket's end: here a minute, usually a tenth of a second.)"""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pred, gt = case_paths("public-ties")
+    (tmp_path / "numpy.py").write_text(_SLOW_NUMPY)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-m", "olv2bench", "score", pred, gt], env=env,
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 20
+        while not any(b"-I" in cmd for pid, state, cmd in _session(proc.pid) if pid != proc.pid):
+            assert proc.poll() is None and time.monotonic() < deadline, "no zygote started"
+            time.sleep(0.02)
+        os.kill(proc.pid, getattr(signal, sig))
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == (130 if sig == "SIGINT" else -getattr(signal, sig)), err
+        deadline = time.monotonic() + 5
+        while True:
+            left = [p for p in _session(proc.pid) if p[1] != "Z"]  # (an orphan's zombie is init's to reap)
+            if not left:
+                break
+            assert time.monotonic() < deadline, f"left behind: {left}"
+            time.sleep(0.05)
+    finally:
+        for pid, _, _ in _session(proc.pid):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+        proc.kill()
+        proc.wait()
