@@ -43,7 +43,7 @@ BOOT = (
     "    try:\n"
     "        import ctypes\n"
     "        ctypes.CDLL(None).prctl(1, 9)\n"
-    "    except (OSError, AttributeError):\n"
+    "    except (ImportError, OSError, AttributeError):\n"
     "        pass\n"
     "    if os.getppid() != r['parent']:\n"
     "        os._exit(0)\n"
