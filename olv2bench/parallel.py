@@ -171,6 +171,10 @@ def _fscore_aside(pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, task: st
         return False
     if multiprocessing.current_process().daemon:  # a Pool's or a DataLoader's worker may have no children
         return False
+    import signal
+
+    if signal.getsignal(signal.SIGCHLD) == signal.SIG_IGN:  # the kernel reaps children unseen: multiprocessing
+        return False  # would count the worker as running for ever (and signal its pid, by then another's, at exit)
     from .frames.frame import Frame
 
     if not all(isinstance(gt, Frame) and isinstance(pred, Frame) for gt, pred in pairs):  # what metrics.fscore reads
@@ -263,11 +267,8 @@ def _with_fscore_aside(
     _FORKED = pairs
     try:
         started = ctx.Process(target=_aside_main, args=(os.getpid(), chunks, claim, send), daemon=True)
-        try:
-            started.start()
+        if _started(started):  # else no process or descriptor left (limits): everything here
             worker = started
-        except OSError:  # no process to fork (limits): everything here
-            pass
         send.close()
         evidence = _batched(pairs, dataclasses.replace(config, f_score=False), protocols, progress, breakdowns,
                             task)
@@ -297,6 +298,34 @@ def _with_fscore_aside(
             worker.join()
     flat = [c for part in counts for c in (part or ())]
     return [dataclasses.replace(ev, fscore=c) for ev, c in zip(evidence, flat)]
+
+
+def _started(process: Any) -> bool:
+    """Start ``process`` (multiprocessing's fork); False where it could not start (no process or descriptor left),
+    with the pipes multiprocessing made for it closed (it leaves them open where the second pipe or the fork
+    fails: 2 or 4 descriptors lost at each try). (``os.pipe`` is wrapped meanwhile: this process runs no other
+    Python thread.)"""
+    made: List[int] = []
+    pipe = os.pipe
+
+    def recorded() -> Tuple[int, int]:
+        fds = pipe()
+        made.extend(fds)
+        return fds
+
+    os.pipe = recorded
+    try:
+        process.start()
+        return True
+    except OSError:
+        for fd in made:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        return False
+    finally:
+        os.pipe = pipe
 
 
 def _claim_from_back(claim: Any, worker: Any) -> Optional[int]:

@@ -175,3 +175,66 @@ def test_a_parent_killed_during_the_console_imports_leaves_no_zygote(tmp_path, s
                 pass
         proc.kill()
         proc.wait()
+
+
+def _fds():
+    return len(os.listdir("/proc/self/fd"))
+
+
+@needs_fork
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="counts descriptors through /proc")
+@pytest.mark.parametrize("how", ["no process", "no descriptor"])
+def test_fscore_aside_worker_that_cannot_start_leaves_no_descriptor(monkeypatch, how):
+    """A worker that cannot start (fork refused: RLIMIT_NPROC, EAGAIN; or RLIMIT_NOFILE reached) costs no descriptor
+    (multiprocessing's fork start leaves its pipes open there: 4 descriptors lost at each ``evaluate``, until the
+    caller's own ``open`` fails), and the numbers are the same."""
+    import resource
+
+    pred, gt = case_paths("public-ties")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
+        g, p = olv2bench.open_ground_truth(gt), olv2bench.open_predictions(pred)
+    want = _in_process(monkeypatch, g, p)
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
+    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", 2)
+    if how == "no process":
+        def refused():
+            raise BlockingIOError(11, "Resource temporarily unavailable")
+
+        monkeypatch.setattr(os, "fork", refused)
+        before = _fds()
+        for _ in range(3):
+            assert _scored(g, p) == want
+        assert _fds() == before
+        return
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    for extra in range(8):  # where the claim, the result pipe, one or both of the start's pipes fail
+        before = _fds()
+        resource.setrlimit(resource.RLIMIT_NOFILE, (before + extra, hard))
+        try:
+            got = _scored(g, p)
+        finally:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+        assert got == want and _fds() == before, extra
+
+
+@needs_fork
+def test_fscore_aside_not_where_sigchld_is_ignored(monkeypatch):
+    """A caller ignoring SIGCHLD (a training loop's choice; inherited) has its children reaped by the kernel unseen:
+    the F-score is computed in process (multiprocessing counted the worker as running for ever, one more at each
+    ``evaluate``, and would SIGTERM those pids, by then maybe other processes', at exit)."""
+    import signal
+
+    pred, gt = case_paths("public-ties")
+    want = _in_process(monkeypatch, gt, pred)
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
+    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", 2)
+    old = signal.signal(signal.SIGCHLD, signal.SIG_IGN)
+    children = set(multiprocessing.process._children)
+    try:
+        got = _scored(gt, pred)
+        stale = multiprocessing.active_children()
+    finally:
+        signal.signal(signal.SIGCHLD, old)
+        multiprocessing.process._children.intersection_update(children)  # (none signalled at this test's exit)
+    assert got == want and stale == []
