@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 
-__all__ = ["die_with_parent", "ORPHAN_EXIT"]
+__all__ = ["die_with_parent", "stopped", "ORPHAN_EXIT"]
 
 #: The status a child exits with on finding its parent gone.
 ORPHAN_EXIT = 70
@@ -42,3 +42,14 @@ def die_with_parent(parent: int) -> None:
     if os.getppid() != parent:
         os._exit(ORPHAN_EXIT)
     threading.Thread(target=watch, daemon=True).start()
+
+
+def stopped(pid: int) -> bool:
+    """Whether the process ``pid`` is stopped (by a signal, or by a debugger), where ``/proc`` says so: a child that
+    would never answer (False where it runs, is gone, or nothing says)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            state = fh.read().rpartition(b")")[2].split()[:1]
+    except OSError:
+        return False
+    return state in ([b"T"], [b"t"])

@@ -251,6 +251,7 @@ def _with_fscore_aside(
     import multiprocessing
 
     from .metrics import fscore
+    from .orphans import stopped
 
     global _FORKED
     fscore.prepare(_pair_work(pairs))  # loaded once, for both processes
@@ -280,7 +281,7 @@ def _with_fscore_aside(
         if worker is not None:
             try:
                 while not receive.poll(0.5):  # (its counts, or the end of its pipe)
-                    if _stopped(worker.pid):  # SIGSTOP, a debugger: it would never send them; the rest here
+                    if stopped(worker.pid):  # SIGSTOP, a debugger: it would never send them; the rest here
                         worker.kill()
                 for k, got in receive.recv():
                     counts[k] = got
@@ -332,10 +333,12 @@ def _claim_from_back(claim: Any, worker: Any) -> Optional[int]:
     """The next chunk this process takes from the back (None: the two have met). A worker that died holding the
     claim's lock (killed from outside) never releases it: once it is dead nobody else writes the claim, so it is
     read without the lock."""
+    from .orphans import stopped
+
     lock = claim.get_lock()
     held = lock.acquire(False)
     while not held and worker is not None and worker.is_alive():
-        if _stopped(worker.pid):  # it would never release it: killed, then as dead
+        if stopped(worker.pid):  # it would never release it: killed, then as dead
             worker.kill()
             worker.join()
             break
@@ -350,16 +353,6 @@ def _claim_from_back(claim: Any, worker: Any) -> Optional[int]:
     finally:
         if held:
             lock.release()
-
-
-def _stopped(pid: Optional[int]) -> bool:
-    """Whether the process ``pid`` is stopped (by a signal, or by a debugger), where ``/proc`` says so."""
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as fh:
-            state = fh.read().rpartition(b")")[2].split()[:1]
-    except OSError:
-        return False
-    return state in ([b"T"], [b"t"])
 
 
 def _aside_main(parent: int, chunks: Sequence[Tuple[int, int]], claim: Any, out: Any) -> None:

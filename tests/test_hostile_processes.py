@@ -238,3 +238,30 @@ def test_fscore_aside_not_where_sigchld_is_ignored(monkeypatch):
         signal.signal(signal.SIGCHLD, old)
         multiprocessing.process._children.intersection_update(children)  # (none signalled at this test's exit)
     assert got == want and stale == []
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads a process's state through /proc")
+def test_a_stopped_decoder_zygote_is_replaced():
+    """The decoder's zygote stopped (SIGSTOP) never answers: the caller kills it and starts another, the same
+    frames (it waited forever for the answer)."""
+    import signal
+
+    from olv2bench.io import pickle_worker
+
+    pred, gt = case_paths("public-ties")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
+        want = olv2bench.open_predictions(pred)
+        z = pickle_worker._ZYGOTE[0]
+        os.kill(z.proc.pid, signal.SIGSTOP)
+        _alarm(60, "the caller waited forever for a stopped zygote")
+        try:
+            got = olv2bench.open_predictions(pred)
+        finally:
+            _no_alarm()
+            if z.proc.poll() is None:
+                z.proc.kill()
+                z.proc.wait()
+    assert z.proc.returncode == -signal.SIGKILL and pickle_worker._ZYGOTE[0] is not z
+    assert list(got.frames) == list(want.frames)
+    assert all(got.frames[t].lanes.xyz.tobytes() == want.frames[t].lanes.xyz.tobytes() for t in want.frames)

@@ -66,7 +66,7 @@ import numpy as np
 from ..constants import MAX_NESTING, Task
 from ..errors import InputError
 from ..frames.tasks import DEFAULT_TASK, frame_spec
-from ..orphans import die_with_parent
+from ..orphans import die_with_parent, stopped
 from .limits import decoded_budget
 
 __all__ = ["Outcome", "run", "CPU_SECONDS", "CPU_BYTES_PER_SECOND", "WALL_FACTOR", "WALL_SECONDS", "MEMFD_MAX_BYTES"]
@@ -483,6 +483,9 @@ class _Zygote:
 
     def _answer(self, seq: int) -> Dict[str, Any]:
         while True:
+            while not select.select([self.sock], [], [], 0.5)[0]:
+                if stopped(self.proc.pid):  # (SIGSTOP): it would never answer; killed, its socket then ends
+                    self.proc.kill()
             reply = self.sock.recv(1 << 16)
             if not reply:
                 raise EOFError("the decoder's zygote ended")
