@@ -12,6 +12,7 @@ import signal
 import sys
 import threading
 import time
+from typing import Optional
 
 __all__ = ["die_with_parent", "stopped", "ORPHAN_EXIT"]
 
@@ -44,7 +45,7 @@ def die_with_parent(parent: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def stopped(pid: int) -> bool:
+def stopped(pid: Optional[int]) -> bool:
     """Whether the process ``pid`` is stopped (by a signal, or by a debugger), where ``/proc`` says so: a child that
     would never answer (False where it runs, is gone, or nothing says)."""
     try:
