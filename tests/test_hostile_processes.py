@@ -265,3 +265,41 @@ def test_a_stopped_decoder_zygote_is_replaced():
     assert z.proc.returncode == -signal.SIGKILL and pickle_worker._ZYGOTE[0] is not z
     assert list(got.frames) == list(want.frames)
     assert all(got.frames[t].lanes.xyz.tobytes() == want.frames[t].lanes.xyz.tobytes() for t in want.frames)
+
+
+_FSIZE_RUN = '''
+import json, resource, sys, warnings
+resource.setrlimit(resource.RLIMIT_FSIZE, (16384, 16384))  # a caller's ulimit -f, inherited by the decoder
+warnings.simplefilter("ignore")
+from olv2bench.cli.main import main
+from olv2bench.errors import InputError
+from olv2bench.io.pickle_io import restricted_loads
+rc = main(["score", sys.argv[1], sys.argv[2], "--json"])
+try:
+    restricted_loads(open(sys.argv[2], "rb").read(), "gt.pkl")
+except InputError as err:
+    sys.stderr.write("refused: %s\\n" % err)
+sys.exit(rc)
+'''
+
+
+@pytest.mark.skipif(not hasattr(os, "memfd_create"), reason="the payload comes back in a memory file on Linux")
+def test_a_small_file_size_limit_still_gives_the_numbers():
+    """A caller's RLIMIT_FSIZE (``ulimit -f``) smaller than a decoded payload: the worker hands it back on its pipe,
+    which the limit does not count, the same numbers (a memory file counts against it: every valid pickle was
+    "could not be decoded within its limits: the decoder ended with exit status 4"); ``restricted_loads``, whose
+    bytes go into a memory file here, is one line naming the limit (it was OSError: File too large)."""
+    import subprocess
+    import sys
+
+    from helpers import run_cli
+
+    pred, gt = case_paths("public-ties")
+    assert os.path.getsize(gt) > 16384
+    # (-B: no .pyc written under the limit, which CPython would leave truncated)
+    res = subprocess.run([sys.executable, "-B", "-c", _FSIZE_RUN, pred, gt], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == run_cli("score", pred, gt, "--json", check=True).stdout
+    refused = [line for line in res.stderr.splitlines() if line.startswith("refused: ")]
+    assert refused == ["refused: gt.pkl: could not be decoded: its 63,284 bytes are over this process's file-size "
+                       "limit (RLIMIT_FSIZE, ulimit -f), which the decoder's copy of them counts against"], res.stderr

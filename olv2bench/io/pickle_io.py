@@ -16,6 +16,7 @@ The writers of the official formats are in :mod:`olv2bench.io.pickle_write`
 
 from __future__ import annotations
 
+import errno
 import os
 import threading
 from typing import Any, Dict, List, Optional, Tuple, Union
@@ -222,8 +223,15 @@ def restricted_loads(data: bytes, source: str = "<bytes>") -> Any:
         fh.close()
     try:
         view = memoryview(data)
-        while view:
-            view = view[os.write(fd, view):]
+        try:
+            while view:
+                view = view[os.write(fd, view):]
+        except OSError as exc:
+            if exc.errno != errno.EFBIG:
+                raise
+            raise InputError(f"could not be decoded: its {len(data):,} bytes are over this process's file-size limit "
+                             "(RLIMIT_FSIZE, ulimit -f), which the decoder's copy of them counts against",
+                             source=source) from None
         os.lseek(fd, 0, os.SEEK_SET)
         return _tree(run(source, fd, len(data), "tree"), source)
     finally:

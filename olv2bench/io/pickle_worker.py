@@ -1052,6 +1052,15 @@ def _send(fd: int, header: Dict[str, Any], enc: _Encoder, payload: int = -1) -> 
     _write_arrays(fd, enc.arrays)
 
 
+def _file_size_limit() -> int:
+    """The most bytes this process may write into a file: its RLIMIT_FSIZE (a caller's ``ulimit -f``, inherited),
+    which a memory file counts against too (the pipe does not)."""
+    import resource
+
+    soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    return sys.maxsize if soft == resource.RLIM_INFINITY else soft
+
+
 def _worker(req: Mapping[str, Any], fd: int, out: int, payload: int, zygote: int) -> None:
     """A forked worker: set the limits, decode, validate, hand back (see the module docstring); never returns.
     ``payload``: the caller's memfd, where the payload goes (-1: after the header, on ``out``); ``zygote``: the
@@ -1065,7 +1074,8 @@ def _worker(req: Mapping[str, Any], fd: int, out: int, payload: int, zygote: int
             header, enc = {"status": "memory"}, _Encoder()
         except RecursionError:
             header, enc = _error_header(InputError("not a loadable pickle: nested too deeply"), None), _Encoder()
-        _send(out, header, enc, payload if enc.end <= int(req.get("memfd_max", 0)) else -1)
+        memfd_max = min(int(req.get("memfd_max", 0)), _file_size_limit())
+        _send(out, header, enc, payload if enc.end <= memfd_max else -1)
     except MemoryError:
         os._exit(3)
     except BaseException:
