@@ -303,3 +303,34 @@ def test_a_small_file_size_limit_still_gives_the_numbers():
     refused = [line for line in res.stderr.splitlines() if line.startswith("refused: ")]
     assert refused == ["refused: gt.pkl: could not be decoded: its 63,284 bytes are over this process's file-size "
                        "limit (RLIMIT_FSIZE, ulimit -f), which the decoder's copy of them counts against"], res.stderr
+
+
+_MANY_FILES = '''
+import os, resource, sys, warnings
+resource.setrlimit(resource.RLIMIT_NOFILE, (4096, resource.getrlimit(resource.RLIMIT_NOFILE)[1]))
+held = [os.open(os.devnull, os.O_RDONLY) for _ in range(1100)]  # a training loop's open files
+warnings.simplefilter("ignore")
+import olv2bench
+r = olv2bench.evaluate(sys.argv[2], sys.argv[1])
+print(repr(r["OLS"]), repr(r["F_score"]))
+'''
+
+
+@pytest.mark.skipif(not hasattr(os, "memfd_create"), reason="Linux")
+def test_a_caller_holding_many_files_reads_pickles():
+    """A caller with more than 1024 descriptors open (a training loop's files and sockets, under a raised
+    RLIMIT_NOFILE): the decoder's waits take descriptors from 1024 on, the same numbers (``select`` refused them:
+    ValueError "filedescriptor out of range in select()" out of every pickle read)."""
+    import resource
+    import subprocess
+    import sys
+
+    if resource.getrlimit(resource.RLIMIT_NOFILE)[1] < 2048:
+        pytest.skip("the hard descriptor limit is below 2048")
+    pred, gt = case_paths("public-ties")
+    res = subprocess.run([sys.executable, "-c", _MANY_FILES, pred, gt], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
+        want = olv2bench.evaluate(gt, pred)
+    assert res.stdout.split() == [repr(want["OLS"]), repr(want["F_score"])]

@@ -483,7 +483,7 @@ class _Zygote:
 
     def _answer(self, seq: int) -> Dict[str, Any]:
         while True:
-            while not select.select([self.sock], [], [], 0.5)[0]:
+            while not _readable(self.sock.fileno(), 0.5):
                 if stopped(self.proc.pid):  # (SIGSTOP): it would never answer; killed, its socket then ends
                     self.proc.kill()
             reply = self.sock.recv(1 << 16)
@@ -724,6 +724,16 @@ def _reap(pid: int, kill: bool = False) -> Optional[int]:
     return int(answer["status"]) if "status" in answer else None
 
 
+def _readable(fd: int, timeout: float) -> bool:
+    """Whether ``fd`` has something to read (data, or its end) within ``timeout`` seconds: ``poll``, which takes any
+    descriptor (``select`` refuses those from 1024 on, as a caller holding many files gets)."""
+    if not hasattr(select, "poll"):  # pragma: no cover - not Linux or macOS
+        return bool(select.select([fd], [], [], timeout)[0])
+    waiting = select.poll()
+    waiting.register(fd, select.POLLIN)
+    return bool(waiting.poll(max(0, int(timeout * 1000))))
+
+
 class _Ended(Exception):
     """The worker's output ended early."""
 
@@ -787,7 +797,7 @@ def _receive(out: Any, source: str, size: int, wall: float, memory: int, memfd: 
                 raise TimeoutError
             # Short waits: a signal that another thread took (Ctrl-C in a caller with threads) is handled by
             # the main thread only when it is back in Python, so it never waits out the worker's limits.
-            if not select.select([fd], [], [], min(left, 0.1))[0]:
+            if not _readable(fd, min(left, 0.1)):
                 continue
             k = out.readinto(view[got:])
             if not k:
