@@ -42,7 +42,10 @@ def die_with_parent(parent: int) -> None:
 
     if os.getppid() != parent:
         os._exit(ORPHAN_EXIT)
-    threading.Thread(target=watch, daemon=True).start()
+    try:
+        threading.Thread(target=watch, daemon=True).start()
+    except RuntimeError:  # no thread left (RLIMIT_NPROC, a container's pids limit): the prctl alone, where it took
+        pass
 
 
 def stopped(pid: Optional[int]) -> bool:

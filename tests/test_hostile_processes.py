@@ -334,3 +334,46 @@ def test_a_caller_holding_many_files_reads_pickles():
         warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
         want = olv2bench.evaluate(gt, pred)
     assert res.stdout.split() == [repr(want["OLS"]), repr(want["F_score"])]
+
+
+def _threads_refused(monkeypatch, which):
+    """``threading.Thread.start`` fails as where no thread is left (RLIMIT_NPROC, a container's pids limit), for the
+    threads ``which(thread)`` picks."""
+    import threading
+
+    real = threading.Thread.start
+
+    def start(self):
+        if which(self):
+            raise RuntimeError("can't start new thread")
+        return real(self)
+
+    monkeypatch.setattr(threading.Thread, "start", start)
+
+
+def test_no_thread_left_for_a_prefetch_reads_the_pickles_anyway(monkeypatch):
+    """The command line's prefetch of the GT and first PRED (a hint) cannot start its thread: the readers decode
+    the files themselves, the same output (it was exit 3, "internal error: RuntimeError: can't start new
+    thread")."""
+    from helpers import run_cli
+
+    pred, gt = case_paths("public-ties")
+    want = run_cli("score", pred, gt, check=True)
+    _threads_refused(monkeypatch, lambda t: t.name == "olv2bench-pickle-prefetch")
+    got = run_cli("score", pred, gt)
+    assert (got.returncode, got.stdout, got.stderr) == (0, want.stdout, want.stderr)
+
+
+@needs_fork
+def test_no_thread_left_in_the_fscore_worker_prints_nothing(monkeypatch, capfd):
+    """The F-score worker cannot start its parent-watching thread: it works on (the parent-death signal watches),
+    and nothing reaches stderr (it printed multiprocessing's traceback of the RuntimeError), the same numbers."""
+    pred, gt = case_paths("public-ties")
+    want = _in_process(monkeypatch, gt, pred)
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
+    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", 2)
+    parent = os.getpid()
+    _threads_refused(monkeypatch, lambda t: os.getpid() != parent)
+    capfd.readouterr()
+    assert _scored(gt, pred) == want
+    assert capfd.readouterr().err == ""

@@ -143,7 +143,7 @@ def prefetch(path: PathLike, kind: str, task: Optional[str] = None) -> bool:
     Returns
     -------
     bool
-        Whether a decoding was started (False: not a regular non-empty file, or already under way).
+        Whether a decoding was started (False: not a regular non-empty file, already under way, or no thread left).
     """
     if kind not in ("predictions", "ground_truth"):
         raise ValueError(f"kind must be 'predictions' or 'ground_truth', got {kind!r}")
@@ -179,10 +179,12 @@ def prefetch(path: PathLike, kind: str, task: Optional[str] = None) -> bool:
 
     try:
         threading.Thread(target=decode, name="olv2bench-pickle-prefetch", daemon=True).start()
-    except BaseException:
+    except BaseException as exc:
         with _KEPT_LOCK:
             _PENDING.pop(key, None)
         os.close(fd)
+        if isinstance(exc, RuntimeError):  # no thread left (RLIMIT_NPROC, a container's pids limit): left to its reader
+            return False
         raise
     return True
 
