@@ -726,7 +726,10 @@ def _reap(pid: int, kill: bool = False) -> Optional[int]:
 
 def _readable(fd: int, timeout: float) -> bool:
     """Whether ``fd`` has something to read (data, or its end) within ``timeout`` seconds: ``poll``, which takes any
-    descriptor (``select`` refuses those from 1024 on, as a caller holding many files gets)."""
+    descriptor (``select`` refuses those from 1024 on, as a caller holding many files gets). A closed one (-1) is
+    readable: its read then says so."""
+    if fd < 0:
+        return True
     if not hasattr(select, "poll"):  # pragma: no cover - not Linux or macOS
         return bool(select.select([fd], [], [], timeout)[0])
     waiting = select.poll()
