@@ -377,3 +377,39 @@ def test_no_thread_left_in_the_fscore_worker_prints_nothing(monkeypatch, capfd):
     capfd.readouterr()
     assert _scored(gt, pred) == want
     assert capfd.readouterr().err == ""
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="Linux: the matcher dies with its caller by prctl")
+def test_the_trend_pattern_matcher_dies_with_its_caller():
+    """``trend --x`` matches in a child interpreter, killed by its caller after 2 s. A caller killed before that
+    (``timeout``'s SIGTERM) takes the child with it (it ran on, for minutes on a backtracking pattern)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = "from olv2bench.plots.trend import _pattern_groups; _pattern_groups('(a|aa)+(\\\\d)', ['a' * 40 + 'b'])"
+    proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+    try:
+        deadline = time.monotonic() + 20
+        while not any(b"-I" in cmd for pid, state, cmd in _session(proc.pid) if pid != proc.pid):
+            assert proc.poll() is None and time.monotonic() < deadline, "no matcher started"
+            time.sleep(0.02)
+        time.sleep(0.3)  # (the matcher is matching)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 5
+        while True:
+            left = [p for p in _session(proc.pid) if p[1] != "Z"]
+            if not left:
+                break
+            assert time.monotonic() < deadline, f"left behind: {left}"
+            time.sleep(0.05)
+    finally:
+        for pid, _, _ in _session(proc.pid):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+        proc.kill()
+        proc.wait()

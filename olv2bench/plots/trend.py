@@ -97,8 +97,16 @@ def checkpoint_order(paths: Sequence[str], x_pattern: Optional[str] = None) -> L
     return sorted(zip(paths, xs), key=lambda px: (px[1], _natural_key(px[0])))
 
 
-_MATCHER = """import json, re, sys
+_MATCHER = """import json, os, re, sys
+if sys.platform.startswith("linux"):  # killed (SIGKILL) with its caller (a parent killed by timeout's SIGTERM, say)
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(1, 9)
+    except (ImportError, OSError, AttributeError):
+        pass
 job = json.loads(sys.stdin.read())
+if os.getppid() != job["parent"]:
+    sys.exit(1)
 rx = re.compile(job["pattern"])
 found = [rx.search(name) for name in job["names"]]
 sys.stdout.write(json.dumps([m.group(1) if m else None for m in found]))
@@ -123,7 +131,7 @@ def _pattern_groups(pattern: str, names: Sequence[str]) -> List[Optional[str]]:
     InputError
         The matching did not finish within the bound, or the child could not be run.
     """
-    job = json.dumps({"pattern": pattern, "names": list(names)}).encode("ascii")
+    job = json.dumps({"pattern": pattern, "names": list(names), "parent": os.getpid()}).encode("ascii")
     try:
         done = subprocess.run([sys.executable, "-I", "-S", "-c", _MATCHER], input=job, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, timeout=X_PATTERN_SECONDS, check=False)
