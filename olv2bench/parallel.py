@@ -110,13 +110,16 @@ def evidence_for_pairs(
     import concurrent.futures  # only with jobs > 1: keeps start-up short
     import multiprocessing
 
+    from .orphans import die_with_parent  # each worker's first call: none outlives this process, however killed
+
     global _FORKED
     if "fork" in multiprocessing.get_all_start_methods():
         # Workers inherit the frames; only their ranges and the evidence cross processes.
         _FORKED = pairs
         try:
             ctx = multiprocessing.get_context("fork")
-            with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=die_with_parent,
+                                                        initargs=(os.getpid(),)) as pool:
                 parts = _collect(pool.map(_forked_chunk, [(lo, hi, config, protocols, breakdowns, task)
                                                           for lo, hi in bounds]),
                                  len(pairs), progress)
@@ -124,7 +127,8 @@ def evidence_for_pairs(
             _FORKED = None
     else:
         spawn = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=spawn, initializer=die_with_parent,
+                                                    initargs=(os.getpid(),)) as pool:
             parts = _collect(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols, breakdowns, task)
                                                         for lo, hi in bounds]),
                              len(pairs), progress)

@@ -413,3 +413,52 @@ def test_the_trend_pattern_matcher_dies_with_its_caller():
                 pass
         proc.kill()
         proc.wait()
+
+
+_JOBS_RUN = '''
+import sys, time, warnings
+warnings.simplefilter("ignore")
+import olv2bench
+from olv2bench import parallel
+from olv2bench.frames.pairing import pair_frames
+gt, pred = olv2bench.open_ground_truth(sys.argv[2]), olv2bench.open_predictions(sys.argv[1])
+parallel._chunk_evidence = lambda args: time.sleep(60)  # (inherited by the forked workers: still busy when killed)
+parallel.evidence_for_pairs(list(pair_frames(gt, pred)), olv2bench.EvalConfig(), ("v1.0",), jobs=2)
+'''
+
+
+@needs_fork
+@pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM"])
+def test_jobs_workers_die_with_their_parent(sig):
+    """``--jobs N``'s worker processes die with a parent killed while they score (they were left behind for good:
+    a pool's worker waits on its call queue, whose write end it holds itself)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pred, gt = case_paths("public-ties")
+    proc = subprocess.Popen([sys.executable, "-c", _JOBS_RUN, pred, gt], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 30
+        while len([p for p in _session(proc.pid) if p[1] != "Z" and b"-I" not in p[2]]) < 3:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            time.sleep(0.05)
+        os.kill(proc.pid, getattr(signal, sig))
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 5
+        while True:
+            left = [p for p in _session(proc.pid) if p[1] != "Z"]
+            if not left:
+                break
+            assert time.monotonic() < deadline, f"left behind: {left}"
+            time.sleep(0.05)
+    finally:
+        for pid, _, _ in _session(proc.pid):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+        proc.kill()
+        proc.wait()
