@@ -110,13 +110,16 @@ def evidence_for_pairs(
     import concurrent.futures  # only with jobs > 1: keeps start-up short
     import multiprocessing
 
+    from .orphans import die_with_parent  # each worker's first call: none outlives this process, however killed
+
     global _FORKED
     if "fork" in multiprocessing.get_all_start_methods():
         # Workers inherit the frames; only their ranges and the evidence cross processes.
         _FORKED = pairs
         try:
             ctx = multiprocessing.get_context("fork")
-            with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=die_with_parent,
+                                                        initargs=(os.getpid(),)) as pool:
                 parts = _collect(pool.map(_forked_chunk, [(lo, hi, config, protocols, breakdowns, task)
                                                           for lo, hi in bounds]),
                                  len(pairs), progress)
@@ -124,7 +127,8 @@ def evidence_for_pairs(
             _FORKED = None
     else:
         spawn = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=spawn, initializer=die_with_parent,
+                                                    initargs=(os.getpid(),)) as pool:
             parts = _collect(pool.map(_chunk_evidence, [(pairs[lo:hi], config, protocols, breakdowns, task)
                                                         for lo, hi in bounds]),
                              len(pairs), progress)
@@ -171,6 +175,10 @@ def _fscore_aside(pairs: Sequence[Tuple[Any, Any]], config: EvalConfig, task: st
         return False
     if multiprocessing.current_process().daemon:  # a Pool's or a DataLoader's worker may have no children
         return False
+    import signal
+
+    if signal.getsignal(signal.SIGCHLD) == signal.SIG_IGN:  # the kernel reaps children unseen: multiprocessing
+        return False  # would count the worker as running for ever (and signal its pid, by then another's, at exit)
     from .frames.frame import Frame
 
     if not all(isinstance(gt, Frame) and isinstance(pred, Frame) for gt, pred in pairs):  # what metrics.fscore reads
@@ -247,6 +255,7 @@ def _with_fscore_aside(
     import multiprocessing
 
     from .metrics import fscore
+    from .orphans import stopped
 
     global _FORKED
     fscore.prepare(_pair_work(pairs))  # loaded once, for both processes
@@ -254,17 +263,17 @@ def _with_fscore_aside(
     chunks = [(lo, min(lo + size, len(pairs))) for lo in range(0, len(pairs), size)]
     counts: List[Optional[List[Any]]] = [None] * len(chunks)
     ctx = multiprocessing.get_context("fork")
-    claim = ctx.Array("q", [0, len(chunks)])  # [next chunk from the front, first chunk taken from the back]
-    receive, send = ctx.Pipe(duplex=False)
+    try:
+        claim = ctx.Array("q", [0, len(chunks)])  # [next chunk from the front, first chunk taken from the back]
+        receive, send = ctx.Pipe(duplex=False)
+    except (OSError, ImportError):  # no shared memory or semaphores (a missing, full or read-only /dev/shm): here
+        return _batched(pairs, config, protocols, progress, breakdowns, task)
     worker = None
     _FORKED = pairs
     try:
         started = ctx.Process(target=_aside_main, args=(os.getpid(), chunks, claim, send), daemon=True)
-        try:
-            started.start()
+        if _started(started):  # else no process or descriptor left (limits): everything here
             worker = started
-        except OSError:  # no process to fork (limits): everything here
-            pass
         send.close()
         evidence = _batched(pairs, dataclasses.replace(config, f_score=False), protocols, progress, breakdowns,
                             task)
@@ -275,6 +284,9 @@ def _with_fscore_aside(
             counts[k] = fscore.frames_counts(pairs[chunks[k][0] : chunks[k][1]])
         if worker is not None:
             try:
+                while not receive.poll(0.5):  # (its counts, or the end of its pipe)
+                    if stopped(worker.pid):  # SIGSTOP, a debugger: it would never send them; the rest here
+                        worker.kill()
                 for k, got in receive.recv():
                     counts[k] = got
             except (EOFError, OSError):  # the worker ended without sending them
@@ -293,13 +305,47 @@ def _with_fscore_aside(
     return [dataclasses.replace(ev, fscore=c) for ev, c in zip(evidence, flat)]
 
 
+def _started(process: Any) -> bool:
+    """Start ``process`` (multiprocessing's fork); False where it could not start (no process or descriptor left),
+    with the pipes multiprocessing made for it closed (it leaves them open where the second pipe or the fork
+    fails: 2 or 4 descriptors lost at each try). (``os.pipe`` is wrapped meanwhile: this process runs no other
+    Python thread.)"""
+    made: List[int] = []
+    pipe = os.pipe
+
+    def recorded() -> Tuple[int, int]:
+        fds = pipe()
+        made.extend(fds)
+        return fds
+
+    os.pipe = recorded
+    try:
+        process.start()
+        return True
+    except OSError:
+        for fd in made:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        return False
+    finally:
+        os.pipe = pipe
+
+
 def _claim_from_back(claim: Any, worker: Any) -> Optional[int]:
     """The next chunk this process takes from the back (None: the two have met). A worker that died holding the
     claim's lock (killed from outside) never releases it: once it is dead nobody else writes the claim, so it is
     read without the lock."""
+    from .orphans import stopped
+
     lock = claim.get_lock()
     held = lock.acquire(False)
     while not held and worker is not None and worker.is_alive():
+        if stopped(worker.pid):  # it would never release it: killed, then as dead
+            worker.kill()
+            worker.join()
+            break
         held = lock.acquire(timeout=0.5)
     raw = claim.get_obj()  # (indexing the synchronized array itself takes the lock)
     try:

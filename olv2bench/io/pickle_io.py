@@ -16,6 +16,7 @@ The writers of the official formats are in :mod:`olv2bench.io.pickle_write`
 
 from __future__ import annotations
 
+import errno
 import os
 import threading
 from typing import Any, Dict, List, Optional, Tuple, Union
@@ -142,7 +143,7 @@ def prefetch(path: PathLike, kind: str, task: Optional[str] = None) -> bool:
     Returns
     -------
     bool
-        Whether a decoding was started (False: not a regular non-empty file, or already under way).
+        Whether a decoding was started (False: not a regular non-empty file, already under way, or no thread left).
     """
     if kind not in ("predictions", "ground_truth"):
         raise ValueError(f"kind must be 'predictions' or 'ground_truth', got {kind!r}")
@@ -178,10 +179,12 @@ def prefetch(path: PathLike, kind: str, task: Optional[str] = None) -> bool:
 
     try:
         threading.Thread(target=decode, name="olv2bench-pickle-prefetch", daemon=True).start()
-    except BaseException:
+    except BaseException as exc:
         with _KEPT_LOCK:
             _PENDING.pop(key, None)
         os.close(fd)
+        if isinstance(exc, RuntimeError):  # no thread left (RLIMIT_NPROC, a container's pids limit): left to its reader
+            return False
         raise
     return True
 
@@ -222,8 +225,15 @@ def restricted_loads(data: bytes, source: str = "<bytes>") -> Any:
         fh.close()
     try:
         view = memoryview(data)
-        while view:
-            view = view[os.write(fd, view):]
+        try:
+            while view:
+                view = view[os.write(fd, view):]
+        except OSError as exc:
+            if exc.errno != errno.EFBIG:
+                raise
+            raise InputError(f"could not be decoded: its {len(data):,} bytes are over this process's file-size limit "
+                             "(RLIMIT_FSIZE, ulimit -f), which the decoder's copy of them counts against",
+                             source=source) from None
         os.lseek(fd, 0, os.SEEK_SET)
         return _tree(run(source, fd, len(data), "tree"), source)
     finally:

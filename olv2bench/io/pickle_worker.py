@@ -65,7 +65,7 @@ import numpy as np
 from ..constants import MAX_NESTING, Task
 from ..errors import InputError
 from ..frames.tasks import DEFAULT_TASK, frame_spec
-from ..orphans import die_with_parent
+from ..orphans import die_with_parent, stopped
 from .limits import decoded_budget
 
 __all__ = ["Outcome", "run", "CPU_SECONDS", "CPU_BYTES_PER_SECOND", "WALL_FACTOR", "WALL_SECONDS", "MEMFD_MAX_BYTES"]
@@ -482,6 +482,9 @@ class _Zygote:
 
     def _answer(self, seq: int) -> Dict[str, Any]:
         while True:
+            while not _readable(self.sock.fileno(), 0.5):
+                if stopped(self.proc.pid):  # (SIGSTOP): it would never answer; killed, its socket then ends
+                    self.proc.kill()
             reply = self.sock.recv(1 << 16)
             if not reply:
                 raise EOFError("the decoder's zygote ended")
@@ -722,6 +725,19 @@ def _reap(pid: int, kill: bool = False) -> Optional[int]:
     return int(answer["status"]) if "status" in answer else None
 
 
+def _readable(fd: int, timeout: float) -> bool:
+    """Whether ``fd`` has something to read (data, or its end) within ``timeout`` seconds: ``poll``, which takes any
+    descriptor (``select`` refuses those from 1024 on, as a caller holding many files gets). A closed one (-1) is
+    readable: its read then says so."""
+    if fd < 0:
+        return True
+    if not hasattr(select, "poll"):  # pragma: no cover - not Linux or macOS
+        return bool(select.select([fd], [], [], timeout)[0])
+    waiting = select.poll()
+    waiting.register(fd, select.POLLIN)
+    return bool(waiting.poll(max(0, int(timeout * 1000))))
+
+
 class _Ended(Exception):
     """The worker's output ended early."""
 
@@ -785,7 +801,7 @@ def _receive(out: Any, source: str, size: int, wall: float, memory: int, memfd: 
                 raise TimeoutError
             # Short waits: a signal that another thread took (Ctrl-C in a caller with threads) is handled by
             # the main thread only when it is back in Python, so it never waits out the worker's limits.
-            if not select.select([fd], [], [], min(left, 0.1))[0]:
+            if not _readable(fd, min(left, 0.1)):
                 continue
             k = out.readinto(view[got:])
             if not k:
@@ -1051,6 +1067,15 @@ def _send(fd: int, header: Dict[str, Any], enc: _Encoder, payload: int = -1) -> 
     _write_arrays(fd, enc.arrays)
 
 
+def _file_size_limit() -> int:
+    """The most bytes this process may write into a file: its RLIMIT_FSIZE (a caller's ``ulimit -f``, inherited),
+    which a memory file counts against too (the pipe does not)."""
+    import resource
+
+    soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    return sys.maxsize if soft == resource.RLIM_INFINITY else soft
+
+
 def _worker(req: Mapping[str, Any], fd: int, out: int, payload: int, zygote: int) -> None:
     """A forked worker: set the limits, decode, validate, hand back (see the module docstring); never returns.
     ``payload``: the caller's memfd, where the payload goes (-1: after the header, on ``out``); ``zygote``: the
@@ -1064,7 +1089,8 @@ def _worker(req: Mapping[str, Any], fd: int, out: int, payload: int, zygote: int
             header, enc = {"status": "memory"}, _Encoder()
         except RecursionError:
             header, enc = _error_header(InputError("not a loadable pickle: nested too deeply"), None), _Encoder()
-        _send(out, header, enc, payload if enc.end <= int(req.get("memfd_max", 0)) else -1)
+        memfd_max = min(int(req.get("memfd_max", 0)), _file_size_limit())
+        _send(out, header, enc, payload if enc.end <= memfd_max else -1)
     except MemoryError:
         os._exit(3)
     except BaseException:
