@@ -136,6 +136,32 @@ def _session(sid):
     return found
 
 
+def _session_empties(sid, seconds=5.0):
+    """Wait until session ``sid`` has no process left but zombies (an orphan's zombie is init's to reap)."""
+    import time
+
+    deadline = time.monotonic() + seconds
+    while True:
+        left = [p for p in _session(sid) if p[1] != "Z"]
+        if not left:
+            return
+        assert time.monotonic() < deadline, f"left behind: {left}"
+        time.sleep(0.05)
+
+
+def _end_session(proc):
+    """Kill whatever is left of ``proc``'s session, and ``proc`` (a test's cleanup, whatever it found)."""
+    import signal
+
+    for pid, _, _ in _session(proc.pid):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+    proc.kill()
+    proc.wait()
+
+
 @pytest.mark.skipif(not os.path.isdir("/proc/self") or not hasattr(os, "memfd_create"), reason="Linux only")
 @pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM", "SIGINT"])
 def test_a_parent_killed_during_the_console_imports_leaves_no_zygote(tmp_path, sig):
@@ -160,21 +186,9 @@ def test_a_parent_killed_during_the_console_imports_leaves_no_zygote(tmp_path, s
         os.kill(proc.pid, getattr(signal, sig))
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == (130 if sig == "SIGINT" else -getattr(signal, sig)), err
-        deadline = time.monotonic() + 5
-        while True:
-            left = [p for p in _session(proc.pid) if p[1] != "Z"]  # (an orphan's zombie is init's to reap)
-            if not left:
-                break
-            assert time.monotonic() < deadline, f"left behind: {left}"
-            time.sleep(0.05)
+        _session_empties(proc.pid)
     finally:
-        for pid, _, _ in _session(proc.pid):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except OSError:
-                pass
-        proc.kill()
-        proc.wait()
+        _end_session(proc)
 
 
 def _fds():
@@ -398,21 +412,9 @@ def test_the_trend_pattern_matcher_dies_with_its_caller():
         time.sleep(0.3)  # (the matcher is matching)
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
-        deadline = time.monotonic() + 5
-        while True:
-            left = [p for p in _session(proc.pid) if p[1] != "Z"]
-            if not left:
-                break
-            assert time.monotonic() < deadline, f"left behind: {left}"
-            time.sleep(0.05)
+        _session_empties(proc.pid)
     finally:
-        for pid, _, _ in _session(proc.pid):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except OSError:
-                pass
-        proc.kill()
-        proc.wait()
+        _end_session(proc)
 
 
 _JOBS_RUN = '''
@@ -447,18 +449,6 @@ def test_jobs_workers_die_with_their_parent(sig):
             time.sleep(0.05)
         os.kill(proc.pid, getattr(signal, sig))
         proc.wait(timeout=30)
-        deadline = time.monotonic() + 5
-        while True:
-            left = [p for p in _session(proc.pid) if p[1] != "Z"]
-            if not left:
-                break
-            assert time.monotonic() < deadline, f"left behind: {left}"
-            time.sleep(0.05)
+        _session_empties(proc.pid)
     finally:
-        for pid, _, _ in _session(proc.pid):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except OSError:
-                pass
-        proc.kill()
-        proc.wait()
+        _end_session(proc)
