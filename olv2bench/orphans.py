@@ -1,8 +1,10 @@
 """A child process that never outlives its parent (standard library only).
 
-Both of olv2bench's own children, the pickle decoder's workers (forked by the zygote) and the F-score worker
-beside the other metrics (forked by the scoring process), call :func:`die_with_parent` first, so that a parent
-killed by any signal, SIGKILL included, leaves no process behind.
+olv2bench's own children, the pickle decoder's workers (forked by the zygote), the F-score worker beside
+the other metrics and ``jobs``' pool workers (forked or spawned by the scoring process), call
+:func:`die_with_parent` first, so that a parent killed by any signal, SIGKILL included, leaves no process behind.
+(The console script's early zygote and ``trend --x``'s matcher, started as interpreters, set the same
+parent-death signal in their first lines; another zygote ends at the end of its socket.)
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ def die_with_parent(parent: int) -> None:
             import ctypes
 
             ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
+        except (ImportError, OSError, AttributeError):  # (ImportError: a Python built without _ctypes)
             pass
 
     def watch() -> None:

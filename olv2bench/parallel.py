@@ -308,8 +308,9 @@ def _with_fscore_aside(
 def _started(process: Any) -> bool:
     """Start ``process`` (multiprocessing's fork); False where it could not start (no process or descriptor left),
     with the pipes multiprocessing made for it closed (it leaves them open where the second pipe or the fork
-    fails: 2 or 4 descriptors lost at each try). (``os.pipe`` is wrapped meanwhile: this process runs no other
-    Python thread.)"""
+    fails: 2 or 4 descriptors lost at each try). (``os.pipe`` is wrapped meanwhile, which no other thread sees:
+    :func:`_fscore_aside` forks only a process that runs no Python thread but this one, :func:`_one_thread`; the
+    forked child keeps the wrapper, which only records.)"""
     made: List[int] = []
     pipe = os.pipe
 

@@ -385,4 +385,5 @@ def test_every_command_treats_predictions_outside_the_list_as_score_does(cities,
         assert "--gt-frames-only" in run.stderr
     ok = run_cli("report", pred_path, gt_path, "--frames", listed, "--out", tmp_path / "page", "--worst", "0",
                  "--no-f-score", "--gt-frames-only", check=True)
-    assert "left out 50 of 54 predicted frame(s)" in ok.stderr
+    assert ("left out 50 of 54 predicted frame(s) that are not among the listed frames; scored the 4 listed "
+            "frame(s) only") in ok.stderr

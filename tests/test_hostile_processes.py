@@ -321,7 +321,8 @@ def test_a_small_file_size_limit_still_gives_the_numbers():
 
 _MANY_FILES = '''
 import os, resource, sys, warnings
-resource.setrlimit(resource.RLIMIT_NOFILE, (4096, resource.getrlimit(resource.RLIMIT_NOFILE)[1]))
+hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]
+resource.setrlimit(resource.RLIMIT_NOFILE, (min(4096, hard), hard))  # (the test needs a hard limit of 2048 or more)
 held = [os.open(os.devnull, os.O_RDONLY) for _ in range(1100)]  # a training loop's open files
 warnings.simplefilter("ignore")
 import olv2bench
@@ -452,3 +453,23 @@ def test_jobs_workers_die_with_their_parent(sig):
         _session_empties(proc.pid)
     finally:
         _end_session(proc)
+
+
+_NO_CTYPES = '''
+import os, sys
+sys.modules["ctypes"] = None  # a Python built without _ctypes: "import ctypes" is an ImportError
+from olv2bench.orphans import die_with_parent
+die_with_parent(os.getppid())
+print("watched")
+'''
+
+
+def test_die_with_parent_without_ctypes_falls_back_to_its_thread():
+    """Where ``ctypes`` cannot be imported, :func:`~olv2bench.orphans.die_with_parent` (the first call of every
+    decoder worker, F-score worker and ``jobs`` pool worker) is left to its watching thread (an ImportError out of
+    it failed each of those workers: every pickle "could not be decoded", a broken ``jobs`` pool)."""
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", _NO_CTYPES], capture_output=True, text=True, timeout=60)
+    assert (res.returncode, res.stdout, res.stderr) == (0, "watched\n", "")

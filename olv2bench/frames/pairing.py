@@ -59,7 +59,8 @@ def frame_pairs(
     if extra:
         notes.append(
             f"{clip(pred.source)}: left out {len(extra)} of {len(pred.frames)} predicted frame(s) that are not "
-            f"{'among the listed frames' if listed else 'in the ground truth'}; scored its {len(gt.frames)} frame(s) only"
+            + (f"among the listed frames; scored the {len(gt.frames)} listed frame(s) only" if listed
+               else f"in the ground truth; scored its {len(gt.frames)} frame(s) only")
         )
     missing = [t for t in gt.frames if t not in pred.frames]
     if missing and not allow_missing_frames:
