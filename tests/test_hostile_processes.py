@@ -33,6 +33,23 @@ def _in_process(monkeypatch, gt, pred):
     return _scored(gt, pred)
 
 
+def _aside(monkeypatch):
+    """The F-score beside the other metrics from the smallest run on, 2 frames a chunk; the calls of
+    ``_with_fscore_aside``, so that a test of its path fails where the path was not taken (a thread left by another
+    test rules it out: :func:`olv2bench.parallel._one_thread`)."""
+    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
+    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", 2)
+    calls = []
+    real = parallel._with_fscore_aside
+
+    def counted(*args, **kwargs):
+        calls.append(len(args[0]))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(parallel, "_with_fscore_aside", counted)
+    return calls
+
+
 @needs_fork
 @pytest.mark.parametrize("how", ["no /dev/shm", "no semaphores"])
 def test_fscore_aside_without_shared_memory_gives_the_number(monkeypatch, how):
@@ -41,8 +58,7 @@ def test_fscore_aside_without_shared_memory_gives_the_number(monkeypatch, how):
     an OSError out of ``evaluate``, exit 2 "/dev/shm/pym-...: Read-only file system" on the command line)."""
     pred, gt = case_paths("public-ties")
     want = _in_process(monkeypatch, gt, pred)
-    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
-    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", 2)
+    calls = _aside(monkeypatch)
     if how == "no /dev/shm":
         monkeypatch.setattr(multiprocessing.heap.BufferWrapper, "_heap", multiprocessing.heap.Heap())
         monkeypatch.setattr(multiprocessing.heap.Arena, "_dir_candidates", ["/nonexistent/dev/shm"])
@@ -53,7 +69,7 @@ def test_fscore_aside_without_shared_memory_gives_the_number(monkeypatch, how):
             raise OSError(38, "Function not implemented")
 
         monkeypatch.setattr(_multiprocessing, "SemLock", refused)
-    assert _scored(gt, pred) == want
+    assert _scored(gt, pred) == want and calls
     assert multiprocessing.active_children() == []
 
 
@@ -84,8 +100,7 @@ def test_fscore_aside_worker_stopped_from_outside_changes_nothing(monkeypatch, h
 
     pred, gt = case_paths("public-ties")
     want = _in_process(monkeypatch, gt, pred)
-    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
-    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", 2)
+    calls = _aside(monkeypatch)
 
     def stopped(chunks, claim, out):
         if holding:
@@ -99,7 +114,7 @@ def test_fscore_aside_worker_stopped_from_outside_changes_nothing(monkeypatch, h
         got = _scored(gt, pred)
     finally:
         _no_alarm()
-    assert got == want
+    assert got == want and calls
     assert multiprocessing.active_children() == []
 
 
@@ -209,8 +224,7 @@ def test_fscore_aside_worker_that_cannot_start_leaves_no_descriptor(monkeypatch,
         warnings.simplefilter("ignore", olv2bench.OLV2BenchWarning)
         g, p = olv2bench.open_ground_truth(gt), olv2bench.open_predictions(pred)
     want = _in_process(monkeypatch, g, p)
-    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
-    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", 2)
+    calls = _aside(monkeypatch)
     if how == "no process":
         def refused():
             raise BlockingIOError(11, "Resource temporarily unavailable")
@@ -219,7 +233,7 @@ def test_fscore_aside_worker_that_cannot_start_leaves_no_descriptor(monkeypatch,
         before = _fds()
         for _ in range(3):
             assert _scored(g, p) == want
-        assert _fds() == before
+        assert _fds() == before and len(calls) == 3
         return
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     for extra in range(8):  # where the claim, the result pipe, one or both of the start's pipes fail
@@ -229,7 +243,7 @@ def test_fscore_aside_worker_that_cannot_start_leaves_no_descriptor(monkeypatch,
             got = _scored(g, p)
         finally:
             resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
-        assert got == want and _fds() == before, extra
+        assert got == want and _fds() == before and len(calls) == extra + 1, extra
 
 
 @needs_fork
@@ -241,8 +255,9 @@ def test_fscore_aside_not_where_sigchld_is_ignored(monkeypatch):
 
     pred, gt = case_paths("public-ties")
     want = _in_process(monkeypatch, gt, pred)
-    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
-    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", 2)
+    calls = _aside(monkeypatch)
+    assert _scored(gt, pred) == want and calls  # (beside the rest, where SIGCHLD is not ignored)
+    del calls[:]
     old = signal.signal(signal.SIGCHLD, signal.SIG_IGN)
     children = set(multiprocessing.process._children)
     try:
@@ -251,7 +266,7 @@ def test_fscore_aside_not_where_sigchld_is_ignored(monkeypatch):
     finally:
         signal.signal(signal.SIGCHLD, old)
         multiprocessing.process._children.intersection_update(children)  # (none signalled at this test's exit)
-    assert got == want and stale == []
+    assert got == want and stale == [] and calls == []
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads a process's state through /proc")
@@ -385,12 +400,11 @@ def test_no_thread_left_in_the_fscore_worker_prints_nothing(monkeypatch, capfd):
     and nothing reaches stderr (it printed multiprocessing's traceback of the RuntimeError), the same numbers."""
     pred, gt = case_paths("public-ties")
     want = _in_process(monkeypatch, gt, pred)
-    monkeypatch.setattr(parallel, "FSCORE_ASIDE_PAIRS", 1)
-    monkeypatch.setattr(parallel, "_ASIDE_CHUNK", 2)
+    calls = _aside(monkeypatch)
     parent = os.getpid()
     _threads_refused(monkeypatch, lambda t: os.getpid() != parent)
     capfd.readouterr()
-    assert _scored(gt, pred) == want
+    assert _scored(gt, pred) == want and calls
     assert capfd.readouterr().err == ""
 
 
