@@ -336,8 +336,8 @@ def _started(process: Any) -> bool:
 
 def _claim_from_back(claim: Any, worker: Any) -> Optional[int]:
     """The next chunk this process takes from the back (None: the two have met). A worker that died holding the
-    claim's lock (killed from outside) never releases it: once it is dead nobody else writes the claim, so it is
-    read without the lock."""
+    claim's lock (killed from outside), or is stopped (then killed here), never releases it: once it is dead nobody
+    else writes the claim, so it is read without the lock."""
     from .orphans import stopped
 
     lock = claim.get_lock()
