@@ -51,11 +51,13 @@ def die_with_parent(parent: int) -> None:
 
 
 def stopped(pid: Optional[int]) -> bool:
-    """Whether the process ``pid`` is stopped (by a signal, or by a debugger), where ``/proc`` says so: a child that
-    would never answer (False where it runs, is gone, or nothing says)."""
+    """Whether the process ``pid`` is stopped by a signal (SIGSTOP, SIGTSTP: state ``T`` in ``/proc``), a child that
+    would never answer. False where it runs, is gone, or nothing says; False too for a tracing stop (``t``: a
+    debugger's breakpoint, or each system call under ``strace -f``), which its tracer ends: a process being debugged
+    is waited for, not killed."""
     try:
         with open(f"/proc/{pid}/stat", "rb") as fh:
             state = fh.read().rpartition(b")")[2].split()[:1]
     except OSError:
         return False
-    return state in ([b"T"], [b"t"])
+    return state == [b"T"]

@@ -487,3 +487,33 @@ def test_die_with_parent_without_ctypes_falls_back_to_its_thread():
 
     res = subprocess.run([sys.executable, "-c", _NO_CTYPES], capture_output=True, text=True, timeout=60)
     assert (res.returncode, res.stdout, res.stderr) == (0, "watched\n", "")
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="Linux only")
+def test_stopped_is_a_signal_stop_only():
+    """``orphans.stopped``: True for a child stopped by SIGSTOP (state T), False while it runs and once it is gone (a
+    tracing stop, state t, is a debugger's, and is waited for: not testable without a tracer here)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from olv2bench.orphans import stopped
+
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert not stopped(proc.pid)
+        os.kill(proc.pid, signal.SIGSTOP)
+        deadline = time.monotonic() + 10
+        while not stopped(proc.pid):
+            assert time.monotonic() < deadline, "never seen stopped"
+            time.sleep(0.01)
+        os.kill(proc.pid, signal.SIGCONT)
+        deadline = time.monotonic() + 10
+        while stopped(proc.pid):
+            assert time.monotonic() < deadline, "still stopped after SIGCONT"
+            time.sleep(0.01)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert not stopped(proc.pid) and not stopped(None)
