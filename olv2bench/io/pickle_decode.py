@@ -259,11 +259,6 @@ def _make_array(raw: Any, dt: np.dtype, shape: Any, fortran: bool, budget: Budge
     return out if dt.isnative or not native else out.astype(dt.newbyteorder("="))
 
 
-def _check_reconstruct_args(cls: Any) -> None:
-    if cls is not _NDARRAY:
-        raise Refused("refused to reconstruct anything but a plain numpy.ndarray")
-
-
 def _scalar_value(dtype: Any, raw: Any = None) -> Any:
     if type(dtype) is _DtypeStub and dtype.built and type(raw) is bytes:
         dt = dtype.dtype
@@ -371,10 +366,10 @@ class _Builders:
         self.budget = budget
 
     def reconstruct(self, cls: Any = None, shape: Any = None, typecode: Any = None) -> _ArrayStub:
-        # Once per array of the file: _check_reconstruct_args and _ArrayStub(budget), inline (one Python call
-        # from the unpickler instead of three).
+        # Once per array of the file: the stub made here rather than by _ArrayStub(budget) (one Python call from
+        # the unpickler instead of two).
         if cls is not _NDARRAY:
-            _check_reconstruct_args(cls)
+            raise Refused("refused to reconstruct anything but a plain numpy.ndarray")
         stub = _new_stub(_ArrayStub)
         stub.array = None
         stub.budget = self.budget
