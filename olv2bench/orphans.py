@@ -16,10 +16,28 @@ import threading
 import time
 from typing import Optional
 
-__all__ = ["die_with_parent", "stopped", "ORPHAN_EXIT"]
+__all__ = ["die_with_parent", "parent_death_source", "stopped", "ORPHAN_EXIT"]
 
 #: The status a child exits with on finding its parent gone.
 ORPHAN_EXIT = 70
+#: prctl's option that has the kernel signal a process when its parent (the thread that started it) ends.
+_PR_SET_PDEATHSIG = 1
+_PRCTL_REFUSED = (ImportError, OSError, AttributeError)  # (ImportError: a Python built without _ctypes)
+
+
+def parent_death_source(indent: str = "") -> str:
+    """Python source (lines prefixed by ``indent``) that asks for SIGKILL at the parent's end as
+    :func:`die_with_parent` does, for a child started as a fresh interpreter (``python -c``), which imports
+    nothing of olv2bench before these lines; it needs ``sys`` imported."""
+    lines = (
+        "if sys.platform.startswith('linux'):",
+        "    try:",
+        "        import ctypes",
+        f"        ctypes.CDLL(None).prctl({_PR_SET_PDEATHSIG}, {int(signal.SIGKILL)})",
+        f"    except ({', '.join(e.__name__ for e in _PRCTL_REFUSED)}):",
+        "        pass",
+    )
+    return "".join(indent + line + "\n" for line in lines)
 
 
 def die_with_parent(parent: int) -> None:
@@ -33,8 +51,8 @@ def die_with_parent(parent: int) -> None:
         try:
             import ctypes
 
-            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except (ImportError, OSError, AttributeError):  # (ImportError: a Python built without _ctypes)
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+        except _PRCTL_REFUSED:
             pass
 
     def watch() -> None:

@@ -27,6 +27,8 @@ import sys
 import time
 from typing import List, Optional, Tuple
 
+from .orphans import parent_death_source
+
 __all__ = ["spawn", "start_early", "take_early", "Submitted", "submit_early", "take_submitted"]
 
 #: Environment of the zygote and its workers: one thread for numpy's BLAS, few malloc arenas (address space is
@@ -40,12 +42,8 @@ BOOT = (
     "import json, os, sys, types\n"
     "r = json.loads(sys.argv[1])\n"
     "if r.get('parent'):\n"  # killed (SIGKILL) when its caller's thread that started it ends, its imports or not
-    "    try:\n"
-    "        import ctypes\n"
-    "        ctypes.CDLL(None).prctl(1, 9)\n"
-    "    except (ImportError, OSError, AttributeError):\n"
-    "        pass\n"
-    "    if os.getppid() != r['parent']:\n"
+    + parent_death_source("    ")
+    + "    if os.getppid() != r['parent']:\n"
     "        os._exit(0)\n"
     "sys.path[:0] = r['path']\n"
     "for n, p in (('olv2bench', ''), ('olv2bench.io', 'io')):\n"

@@ -21,6 +21,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 from ..constants import X_PATTERN_SECONDS
 from ..errors import InputError, one_line, quote
 from ..io._atomic import AtomicFile
+from ..orphans import parent_death_source
 from ..result import Result
 from ..tasks import task_spec
 
@@ -97,14 +98,8 @@ def checkpoint_order(paths: Sequence[str], x_pattern: Optional[str] = None) -> L
     return sorted(zip(paths, xs), key=lambda px: (px[1], _natural_key(px[0])))
 
 
-_MATCHER = """import json, os, re, sys
-if sys.platform.startswith("linux"):  # killed (SIGKILL) with its caller (a parent killed by timeout's SIGTERM, say)
-    try:
-        import ctypes
-        ctypes.CDLL(None).prctl(1, 9)
-    except (ImportError, OSError, AttributeError):
-        pass
-job = json.loads(sys.stdin.read())
+# Killed (SIGKILL) with its caller (a parent killed by timeout's SIGTERM, say).
+_MATCHER = "import json, os, re, sys\n" + parent_death_source() + """job = json.loads(sys.stdin.read())
 if os.getppid() != job["parent"]:
     sys.exit(1)
 rx = re.compile(job["pattern"])
