@@ -225,6 +225,10 @@ def test_fscore_aside_worker_that_cannot_start_leaves_no_descriptor(monkeypatch,
         g, p = olv2bench.open_ground_truth(gt), olv2bench.open_predictions(pred)
     want = _in_process(monkeypatch, g, p)
     calls = _aside(monkeypatch)
+    # The first run beside the rest opens multiprocessing's shared-memory arena (two descriptors of a deleted
+    # /dev/shm file, kept and reused for the process's life): counted from the second on, as a test run alone sees.
+    assert _scored(g, p) == want and calls
+    del calls[:]
     if how == "no process":
         def refused():
             raise BlockingIOError(11, "Resource temporarily unavailable")
